@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from scipy.special import erf
 
@@ -139,6 +140,140 @@ def _sample_kernel(dx: np.ndarray, dy: np.ndarray, sigma_px: float):
     return kernel, (-y0 - r0, -x0 - c0)
 
 
+def _general_kernel(omega, v, vel, est_len, n, exposure_s, t_a, track, cx, cy, f, x_a, y_a,
+                    sigma_px):
+    """Track samples, kernel, end offsets, path length and first moment (any track, any
+    footprint; :func:`_exact_tent_kernel` is the compiled exact-track, box-footprint case)."""
+    t = (np.arange(n) + 0.5) / n * exposure_s - t_a  # midpoint rule, relative to the anchor
+    t_ends = np.array([-t_a, exposure_s - t_a])
+    if track == "linear":
+        dx, dy = vel[0] * t, vel[1] * t
+        ends = np.outer(t_ends, vel)
+    else:
+        # the exact track (as ``starbench.sim.track_px``): v(t) = R(-omega t) v0 by
+        # Rodrigues, then the pinhole
+        v0 = v / math.sqrt(v @ v)
+        wmag = math.sqrt(float(omega @ omega))
+        k = omega / wmag if wmag > 0 else np.array([0.0, 0.0, 1.0])
+        tt = np.concatenate([t, t_ends])
+        ang = -wmag * tt
+        c, sn = np.cos(ang)[:, None], np.sin(ang)[:, None]
+        kxv = np.array([k[1] * v0[2] - k[2] * v0[1], k[2] * v0[0] - k[0] * v0[2],
+                        k[0] * v0[1] - k[1] * v0[0]])
+        vt = v0 * c + kxv * sn + k * float(k @ v0) * (1.0 - c)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = np.where(vt[:, 2] > 0, 1.0 / vt[:, 2], np.nan)
+        xs = cx + f * vt[:, 0] * inv
+        ys = cy + f * vt[:, 1] * inv
+        dx, dy = xs[:n] - x_a, ys[:n] - y_a
+        ends = np.stack([xs[n:] - x_a, ys[n:] - y_a], axis=1)
+        if not np.all(np.isfinite(np.r_[dx, dy, ends.ravel()])):
+            msg = "the star leaves the visible hemisphere during the exposure (track not finite)"
+            raise ValueError(msg)
+    kernel, origin = _sample_kernel(dx, dy, sigma_px)
+    if track == "linear":
+        length = est_len
+    else:
+        length = float(np.sum(np.hypot(np.diff(np.r_[ends[0, 0], dx, ends[1, 0]]),
+                                       np.diff(np.r_[ends[0, 1], dy, ends[1, 1]]))))
+    rr, cc = np.indices(kernel.shape)
+    cen = (float(np.sum(kernel * (cc - origin[1]))), float(np.sum(kernel * (rr - origin[0]))))
+    return kernel, origin, ends, length, cen
+
+
+@numba.njit(cache=True, nogil=True)
+def _exact_tent_kernel(v0, k, wmag, exposure_s, t_a, n, cx, cy, f, x_a, y_a):  # pragma: no cover
+    """The exact track's kernel with one-pixel box footprints, compiled.
+
+    The same model as :func:`_general_kernel` with ``track="exact"`` and ``sigma_px=0``:
+    n midpoint-rule samples of v(t) = R(-omega t) v0 (Rodrigues), projected by the pinhole;
+    each sample's unit box overlaps two pixels per axis with the linear-interpolation weights
+    (1 - frac, frac); the kernel is their average, cropped to its non-zero rows and columns
+    (keeping the origin) and normalised. Returns (kernel, origin_rc, ends (2, 2), path
+    length, first moment (dx, dy)); ends are NaN if the track leaves the hemisphere.
+    """
+    kdv = k[0] * v0[0] + k[1] * v0[1] + k[2] * v0[2]
+    kx0 = k[1] * v0[2] - k[2] * v0[1]
+    kx1 = k[2] * v0[0] - k[0] * v0[2]
+    kx2 = k[0] * v0[1] - k[1] * v0[0]
+    m = n + 2
+    dx = np.empty(m)
+    dy = np.empty(m)
+    finite = True
+    for i in range(m):
+        if i < n:
+            t = (i + 0.5) / n * exposure_s - t_a
+        elif i == n:
+            t = -t_a
+        else:
+            t = exposure_s - t_a
+        ang = -wmag * t
+        c = math.cos(ang)
+        sn = math.sin(ang)
+        vx = v0[0] * c + kx0 * sn + k[0] * kdv * (1.0 - c)
+        vy = v0[1] * c + kx1 * sn + k[1] * kdv * (1.0 - c)
+        vz = v0[2] * c + kx2 * sn + k[2] * kdv * (1.0 - c)
+        if vz > 0:
+            dx[i] = cx + f * vx / vz - x_a
+            dy[i] = cy + f * vy / vz - y_a
+        else:
+            dx[i] = np.nan
+            dy[i] = np.nan
+            finite = False
+    ends = np.empty((2, 2))
+    ends[0, 0], ends[0, 1], ends[1, 0], ends[1, 1] = dx[n], dy[n], dx[n + 1], dy[n + 1]
+    if not finite:
+        ends[:] = np.nan
+        return np.zeros((1, 1)), np.zeros(2, np.int64), ends, np.nan, np.zeros(2)
+    xmin, xmax, ymin, ymax = dx[0], dx[0], dy[0], dy[0]
+    for i in range(1, n):
+        xmin, xmax = min(xmin, dx[i]), max(xmax, dx[i])
+        ymin, ymax = min(ymin, dy[i]), max(ymax, dy[i])
+    # pixel centres x0 .. x1 hold the kernel's columns (one pixel of padding, as the general
+    # path's box footprint); the origin pixel (0, 0) offset is always inside
+    x0 = min(int(math.floor(xmin)) - 1, 0)
+    x1 = max(int(math.ceil(xmax)) + 1, 0)
+    y0 = min(int(math.floor(ymin)) - 1, 0)
+    y1 = max(int(math.ceil(ymax)) + 1, 0)
+    acc = np.zeros((y1 - y0 + 1, x1 - x0 + 1))
+    for i in range(n):
+        fx = dx[i] - x0
+        fy = dy[i] - y0
+        jx = int(math.floor(fx))
+        jy = int(math.floor(fy))
+        ax = fx - jx
+        ay = fy - jy
+        acc[jy, jx] += (1.0 - ay) * (1.0 - ax)
+        acc[jy, jx + 1] += (1.0 - ay) * ax
+        acc[jy + 1, jx] += ay * (1.0 - ax)
+        acc[jy + 1, jx + 1] += ay * ax
+    # crop to the non-zero rows/columns, keeping the origin (-y0, -x0)
+    hh, ww = acc.shape
+    r0, r1, c0, c1 = -y0, -y0 + 1, -x0, -x0 + 1
+    for r in range(hh):
+        for c in range(ww):
+            if acc[r, c] > 0:
+                r0, r1 = min(r0, r), max(r1, r + 1)
+                c0, c1 = min(c0, c), max(c1, c + 1)
+    kernel = acc[r0:r1, c0:c1].copy()
+    total = kernel.sum()
+    kernel /= total
+    origin = np.array([-y0 - r0, -x0 - c0], np.int64)
+    mx = 0.0
+    my = 0.0
+    for r in range(kernel.shape[0]):
+        for c in range(kernel.shape[1]):
+            mx += kernel[r, c] * (c - origin[1])
+            my += kernel[r, c] * (r - origin[0])
+    length = math.hypot(dx[0] - ends[0, 0], dy[0] - ends[0, 1])
+    for i in range(1, n):
+        length += math.hypot(dx[i] - dx[i - 1], dy[i] - dy[i - 1])
+    length += math.hypot(ends[1, 0] - dx[n - 1], ends[1, 1] - dy[n - 1])
+    cen = np.empty(2)
+    cen[0], cen[1] = mx, my
+    return kernel, origin, ends, length, cen
+
+
 def motion_psf(
     *,
     omega_deg_s,
@@ -238,46 +373,31 @@ def motion_psf(
 
     # local image velocity at the anchor (px/s): d/dt of the projection of v' = -omega x v
     v = np.array([(x_a - cx) / f, (y_a - cy) / f, 1.0])
-    dv = -np.cross(omega, v)
-    vel = f * (dv[:2] - v[:2] * dv[2])  # derivative of f * (X/Z, Y/Z) at Z = 1
+    wx, wy, wz = (float(w) for w in omega)
+    dv = (-(wy * v[2] - wz * v[1]), -(wz * v[0] - wx * v[2]), -(wx * v[1] - wy * v[0]))
+    # derivative of f * (X/Z, Y/Z) at Z = 1, with v' = -omega x v
+    vel = np.array([f * (dv[0] - v[0] * dv[2]), f * (dv[1] - v[1] * dv[2])])
     speed = float(np.hypot(*vel))
 
     est_len = speed * exposure_s
     n = max(16, int(np.ceil(oversample * max(est_len, 1.0))))
-    t = (np.arange(n) + 0.5) / n * exposure_s - t_a  # midpoint rule, relative to the anchor
-    t_ends = np.array([-t_a, exposure_s - t_a])
-    if track == "linear":
-        dx, dy = vel[0] * t, vel[1] * t
-        ends = np.outer(t_ends, vel)
-    else:
-        # The exact track (as ``starbench.sim.track_px``, written out for speed: this runs
-        # once per restored window): v(t) = R(-omega t) v0 by Rodrigues, then the pinhole.
+    if track == "exact" and psf_sigma_px == 0:
+        # the common case (one call per restored window): track, kernel, length and first
+        # moment in one compiled pass (the same sums as the general path below)
         v0 = v / math.sqrt(v @ v)
         wmag = math.sqrt(float(omega @ omega))
         k = omega / wmag if wmag > 0 else np.array([0.0, 0.0, 1.0])
-        tt = np.concatenate([t, t_ends])
-        ang = -wmag * tt
-        c, sn = np.cos(ang)[:, None], np.sin(ang)[:, None]
-        kxv = np.array([k[1] * v0[2] - k[2] * v0[1], k[2] * v0[0] - k[0] * v0[2],
-                        k[0] * v0[1] - k[1] * v0[0]])
-        vt = v0 * c + kxv * sn + k * float(k @ v0) * (1.0 - c)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = np.where(vt[:, 2] > 0, 1.0 / vt[:, 2], np.nan)
-        xs = cx + f * vt[:, 0] * inv
-        ys = cy + f * vt[:, 1] * inv
-        dx, dy = xs[:n] - x_a, ys[:n] - y_a
-        ends = np.stack([xs[n:] - x_a, ys[n:] - y_a], axis=1)
+        kernel, origin, ends, length, cen = _exact_tent_kernel(
+            v0, k, wmag, float(exposure_s), float(t_a), n, cx, cy, f, x_a, y_a)
         if not np.all(np.isfinite(ends)):
             msg = "the star leaves the visible hemisphere during the exposure (track not finite)"
             raise ValueError(msg)
-    kernel, origin = _sample_kernel(dx, dy, float(psf_sigma_px))
-    if track == "linear":
-        length = est_len
+        origin = (int(origin[0]), int(origin[1]))
+        cen = (float(cen[0]), float(cen[1]))
     else:
-        length = float(np.sum(np.hypot(np.diff(np.r_[ends[0, 0], dx, ends[1, 0]]),
-                                       np.diff(np.r_[ends[0, 1], dy, ends[1, 1]]))))
-    rr, cc = np.indices(kernel.shape)
-    cen = (float(np.sum(kernel * (cc - origin[1]))), float(np.sum(kernel * (rr - origin[0]))))
+        kernel, origin, ends, length, cen = _general_kernel(
+            omega, v, vel, est_len, n, float(exposure_s), float(t_a), track, cx, cy, f, x_a,
+            y_a, float(psf_sigma_px))
     key = (np.float64(kernel).tobytes() + np.asarray(origin + kernel.shape).tobytes())
     return MotionPSF(
         kernel=kernel,

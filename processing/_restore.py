@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import scipy.fft as sfft
@@ -145,14 +146,17 @@ def _diff_noise_sigma(image, *, max_samples: int = 65536) -> float:
     return float(1.4826 * np.median(np.abs(d - med)) / np.sqrt(2.0))
 
 
+@lru_cache(maxsize=256)
 def _ramp(n: int, taper: int) -> np.ndarray:
-    """1-D Tukey-type weights: 1 in the interior, sin^2 ramps of ``taper`` pixels at both ends."""
+    """1-D Tukey-type weights: 1 in the interior, sin^2 ramps of ``taper`` pixels at both ends
+    (cached per (n, taper): read-only)."""
     w = np.ones(n, dtype=np.float32)
     taper = min(taper, n // 2)
     if taper > 0:
         r = np.sin(0.5 * np.pi * (np.arange(taper) + 0.5) / taper).astype(np.float32) ** 2
         w[:taper] = r
         w[n - taper:] = r[::-1]
+    w.flags.writeable = False
     return w
 
 
@@ -192,6 +196,22 @@ def _prepare(image: np.ndarray, kern: _Kernel, apodize: str, taper_px, workers):
     return g, level, (slice(0, h), slice(0, w)), (np.ones(h, np.float32), np.ones(w, np.float32))
 
 
+@lru_cache(maxsize=256)
+def _low_band(ny: int, nx: int, n_cols: int):
+    """Rows, column count and the frequency mask |u| <= 0.1 cycles/px (DC excluded) of the
+    low-frequency corner blocks of an rfft2 grid (cached per shape, read-only)."""
+    ky, kx = max(1, int(0.1 * ny)), max(1, int(0.1 * nx))
+    rows = np.unique(np.r_[0:ky + 1, ny - ky:ny] % ny)
+    cols = np.arange(min(kx + 1, n_cols))
+    fy = np.abs(sfft.fftfreq(ny))[rows][:, None]
+    fx = sfft.rfftfreq(nx)[cols][None, :]
+    fband = fy**2 + fx**2 <= 0.1**2
+    fband[0, 0] = False
+    rows.flags.writeable = False
+    fband.flags.writeable = False
+    return rows, int(cols.size), fband
+
+
 def _default_balance(spectrum: np.ndarray, otf: np.ndarray, sigma: float, weights) -> float:
     """Wiener constant a = noise PSD / low-frequency signal PSD (see ``restore`` Notes)."""
     if sigma <= 0:
@@ -200,16 +220,11 @@ def _default_balance(spectrum: np.ndarray, otf: np.ndarray, sigma: float, weight
     n_eff = float(np.sum(wy.astype(float) ** 2) * np.sum(wx.astype(float) ** 2))
     ny, nx = spectrum.shape[0], (spectrum.shape[1] - 1) * 2
     # only the low-frequency corner blocks |u| <= 0.1 cycles/px are needed
-    ky, kx = max(1, int(0.1 * ny)), max(1, int(0.1 * nx))
-    rows = np.unique(np.r_[0:ky + 1, ny - ky:ny] % ny)
-    cols = np.arange(min(kx + 1, spectrum.shape[1]))
-    spectrum = spectrum[np.ix_(rows, cols)]
-    otf = otf[np.ix_(rows, cols)]
-    fy = np.abs(sfft.fftfreq(ny))[rows][:, None]
-    fx = sfft.rfftfreq(nx)[cols][None, :]
+    rows, n_cols, fband = _low_band(ny, nx, spectrum.shape[1])
+    spectrum = spectrum[rows, :n_cols]
+    otf = otf[rows, :n_cols]
     h2 = otf.real.astype(float) ** 2 + otf.imag.astype(float) ** 2
-    band = (fy**2 + fx**2 <= 0.1**2) & (h2 >= 0.5)
-    band[0, 0] = False
+    band = fband & (h2 >= 0.5)
     if not band.any():
         return BALANCE_MAX
     p = (spectrum.real[band] ** 2 + spectrum.imag[band] ** 2) / n_eff
@@ -457,8 +472,10 @@ def _rfft_mean(power: np.ndarray, nx: int) -> float:
     return float(np.sum(power * wcol[None, :]) / (power.shape[0] * nx))
 
 
+@lru_cache(maxsize=256)
 def _gauss_power(sigma_px: float, shape) -> np.ndarray:
-    """|G(u)|^2 of the separable detection Gaussian on an rfft2 grid of ``shape``."""
+    """|G(u)|^2 of the separable detection Gaussian on an rfft2 grid of ``shape`` (cached
+    per (sigma, shape): read-only)."""
     from ._detect import _gauss_taps
 
     taps = _gauss_taps(sigma_px)
@@ -466,8 +483,11 @@ def _gauss_power(sigma_px: float, shape) -> np.ndarray:
     gy = np.abs(np.fft.fft(taps, n=max(ny, taps.size))[:ny]) ** 2 if ny >= taps.size else None
     gx = np.abs(np.fft.rfft(taps, n=max(nx, taps.size))) ** 2 if nx >= taps.size else None
     if gy is None or gx is None:  # window smaller than the taps: no reduction assumed
-        return np.ones((ny, nx // 2 + 1))
-    return gy[:, None] * gx[None, : nx // 2 + 1]
+        power = np.ones((ny, nx // 2 + 1))
+    else:
+        power = gy[:, None] * gx[None, : nx // 2 + 1]
+    power.flags.writeable = False
+    return power
 
 
 def find_candidates(image, *, threshold_sigma: float = CANDIDATE_THRESHOLD_SIGMA,
@@ -618,7 +638,7 @@ def restore_windows(
             filt = WienerFilter(kern, sub.shape, balance=a, workers=workers).filter
             p2 = filt.real.astype(float) ** 2 + filt.imag.astype(float) ** 2
             gain = np.sqrt(_rfft_mean(p2, nx))
-            sgain = (np.sqrt(_rfft_mean(p2 * _gauss_power(filter_sigma_px, (ny, nx)), nx))
+            sgain = (np.sqrt(_rfft_mean(p2 * _gauss_power(float(filter_sigma_px), (ny, nx)), nx))
                      if filter_sigma_px > 0 else gain)
             r_pix, r_s = sigma * gain, sigma * sgain
         else:

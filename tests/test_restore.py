@@ -33,6 +33,38 @@ def _blur_with_kernel(img, psf):
 
 
 # ----------------------------------------------------------------------------- PSF
+def test_compiled_exact_kernel_equals_the_general_path():
+    """The compiled exact-track kernel (one call per restored window) against the general
+    numpy path on the same samples: the same sums in another order, so equal to float64
+    round-off (1e-12 on kernel values, lengths of ~100 px and moments)."""
+    from starbench.processing import _psf
+
+    rng = np.random.default_rng(5)
+    cx = cy = 511.5
+    for i in range(60):
+        omega = rng.normal(size=3) * rng.uniform(0.1, 10.0)
+        x_a, y_a = rng.uniform(0.0, 1023.0, 2)
+        anchor = ("start", "mid", "end")[i % 3]
+        fast = motion_psf(omega_deg_s=omega, exposure_s=T_S, focal_length_px=F_PX,
+                          position_px=(x_a, y_a), principal_point_px=(cx, cy), anchor=anchor)
+        w = np.deg2rad(omega)
+        v = np.array([(x_a - cx) / F_PX, (y_a - cy) / F_PX, 1.0])
+        dv = -np.cross(w, v)
+        vel = F_PX * (dv[:2] - v[:2] * dv[2])
+        est = float(np.hypot(*vel)) * T_S
+        n = max(16, int(np.ceil(16 * max(est, 1.0))))
+        t_a = {"start": 0.0, "mid": 0.5, "end": 1.0}[anchor] * T_S
+        kernel, origin, ends, length, cen = _psf._general_kernel(
+            w, v, vel, est, n, T_S, t_a, "exact", cx, cy, F_PX, x_a, y_a, 0.0)
+        assert fast.kernel.shape == kernel.shape
+        assert fast.origin_rc == tuple(int(o) for o in origin)
+        np.testing.assert_allclose(fast.kernel, kernel, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fast.length_px, length, rtol=1e-12)
+        np.testing.assert_allclose(fast.centroid_offset_px, cen, rtol=0, atol=1e-12)
+        np.testing.assert_allclose([fast.start_offset_px, fast.end_offset_px], ends,
+                                   rtol=0, atol=1e-9)
+
+
 @pytest.mark.parametrize(("axis", "direction"), [("x", (0.0, 1.0)), ("y", (-1.0, 0.0))])
 def test_cross_boresight_trail_is_straight_with_length_f_omega_t(axis, direction):
     omega = 10.0
