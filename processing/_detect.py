@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numba
 import numpy as np
@@ -323,13 +324,25 @@ def smoothed_noise_gain(smooth: np.ndarray, rms: np.ndarray, white_gain: float) 
     return max(upper_rms(smooth) / ref, 0.9 * white_gain)
 
 
+@lru_cache(maxsize=32)
 def _gauss_taps(sigma_px: float) -> np.ndarray:
-    """Pixel-integrated Gaussian taps out to 3 sigma (at least +-1), summing to 1."""
+    """Pixel-integrated Gaussian taps out to 3 sigma (at least +-1), summing to 1 (cached per
+    sigma: read-only)."""
     r = max(1, int(np.ceil(3.0 * sigma_px)))
     x = np.arange(-r, r + 1)
     s = np.sqrt(2.0) * sigma_px
     taps = 0.5 * (erf((x + 0.5) / s) - erf((x - 0.5) / s))
-    return taps / taps.sum()
+    taps = taps / taps.sum()
+    taps.flags.writeable = False
+    return taps
+
+
+#: the 8 neighbours (row, column offsets) of a peak, in the order their values are summed
+_RING_DY = np.array([-1, -1, -1, 0, 0, 1, 1, 1])
+_RING_DX = np.array([-1, 0, 1, -1, 1, -1, 0, 1])
+#: defaults of :func:`detect`: hot-pixel sharpness cut and the largest saturated component
+HOT_PIXEL_RATIO = 0.1
+BLOB_AREA_PX = 400
 
 
 def _empty_detections() -> pd.DataFrame:
@@ -348,8 +361,8 @@ def detect(
     mesh_px: int = 64,
     background: Background | None = None,
     saturation_level: float | None = None,
-    hot_pixel_ratio: float = 0.1,
-    blob_area_px: int | None = 400,
+    hot_pixel_ratio: float = HOT_PIXEL_RATIO,
+    blob_area_px: int | None = BLOB_AREA_PX,
     mask=None,
 ) -> pd.DataFrame:
     """Detect stars (and trails) in a frame.
@@ -428,6 +441,20 @@ def detect(
                f"got {background.level.shape}")
         raise ValueError(msg)
 
+    cols = _detect_core(img, background, threshold_sigma=threshold_sigma,
+                        filter_sigma_px=filter_sigma_px, min_area_px=min_area_px,
+                        max_area_px=max_area_px, satmask=satmask, user_mask=user_mask,
+                        hot_pixel_ratio=hot_pixel_ratio, blob_area_px=blob_area_px)
+    if cols is None:
+        return _no_stars(threshold_sigma)
+    return pd.DataFrame(cols).sort_values("flux", ascending=False, ignore_index=True)
+
+
+def _detect_core(img, background: Background, *, threshold_sigma, filter_sigma_px, min_area_px,
+                 max_area_px, satmask, user_mask, hot_pixel_ratio, blob_area_px):
+    """:func:`detect` after its checks: the detection columns as arrays (unsorted), or None
+    when nothing is found."""
+    h, w = img.shape
     data = img - background.level
     if filter_sigma_px > 0:
         taps = _gauss_taps(float(filter_sigma_px))
@@ -448,19 +475,18 @@ def detect(
         above &= ~user_mask
     labels, n = ndimage.label(above, structure=np.ones((3, 3), bool))
     if n == 0:
-        return _no_stars(threshold_sigma)
+        return None
     area, flux, wsum, wx, wy, peak, py, px, y_min, y_max, x_min, x_max = (
         a[1:] for a in _component_stats(labels, data, n))
     keep = area >= min_area_px
     if max_area_px is not None:
         keep &= area <= max_area_px
-    # 8-neighbour mean around the peak (edge pixels replicate)
-    padded = np.pad(data, 1, mode="edge")
+    # 8-neighbour mean around the peak (edge pixels replicate: clamped indices)
+    ring = data[np.clip(py[:, None] + _RING_DY, 0, h - 1),
+                np.clip(px[:, None] + _RING_DX, 0, w - 1)]
     neigh = np.zeros(n, np.float64)
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            if dy or dx:
-                neigh += padded[py + 1 + dy, px + 1 + dx]
+    for q in range(_RING_DY.size):
+        neigh += ring[:, q]
     sharp = (neigh / 8.0) / np.where(peak > 0, peak, np.inf)
     is_sat = np.zeros(n, bool)
     if satmask is not None:
@@ -470,22 +496,21 @@ def detect(
     if blob_area_px is not None:
         keep &= ~(is_sat & (area > blob_area_px))
     if not keep.any():
-        return _no_stars(threshold_sigma)
+        return None
     good = wsum > 0
     cx = np.where(good, wx / np.where(good, wsum, 1.0), px)
     cy = np.where(good, wy / np.where(good, wsum, 1.0), py)
     k = keep
     pyk, pxk = py[k], px[k]
     rms = background.rms[pyk, pxk].astype(float)
-    df = pd.DataFrame({
+    return {
         "x": cx[k], "y": cy[k], "x_peak": pxk, "y_peak": pyk, "peak": peak[k],
         "flux": flux[k], "area_px": area[k], "x_min": x_min[k], "x_max": x_max[k],
         "y_min": y_min[k], "y_max": y_max[k],
         "background": background.level[pyk, pxk].astype(float), "rms": rms,
         "snr": flux[k] / (rms * np.sqrt(area[k])), "sharpness": sharp[k],
         "saturated": is_sat[k],
-    })
-    return df.sort_values("flux", ascending=False, ignore_index=True)
+    }
 
 
 def _no_stars(threshold_sigma: float) -> pd.DataFrame:

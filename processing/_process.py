@@ -55,8 +55,11 @@ import pandas as pd
 from ._centroid import centroid
 from ._denoise import DENOISE_METHODS, denoise
 from ._detect import (
+    BLOB_AREA_PX,
+    HOT_PIXEL_RATIO,
     Background,
     NoStarsFoundWarning,
+    _detect_core,
     _empty_detections,
     _gauss_taps,
     _smooth_sep,
@@ -175,6 +178,109 @@ def _near_anchors(det: pd.DataFrame, windows: pd.DataFrame, radius_px: float) ->
     dist, idx = np.atleast_2d(dist.T).T, np.atleast_2d(idx.T).T
     ok = np.any(dist <= reach[np.minimum(idx, len(anchors) - 1)], axis=1)
     return det[ok].reset_index(drop=True)
+
+
+def _window_groups(windows: pd.DataFrame, margin_px: int, shape) -> np.ndarray:
+    """(m, 4) boxes ``y0, y1, x0, x1`` (half-open, in the frame) of the windows' interiors
+    grown by ``margin_px``, overlapping boxes merged until none overlap."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    h, w = shape
+    b = np.stack([np.maximum(windows["y0"].to_numpy(int) - margin_px, 0),
+                  np.minimum(windows["y1"].to_numpy(int) + margin_px, h),
+                  np.maximum(windows["x0"].to_numpy(int) - margin_px, 0),
+                  np.minimum(windows["x1"].to_numpy(int) + margin_px, w)], axis=1)
+    while len(b) > 1:
+        ov = ((b[:, None, 0] < b[None, :, 1]) & (b[None, :, 0] < b[:, None, 1])
+              & (b[:, None, 2] < b[None, :, 3]) & (b[None, :, 2] < b[:, None, 3]))
+        n, lab = connected_components(csr_matrix(ov), directed=False)
+        if n == len(b):
+            break
+        merged = np.empty((n, 4), dtype=b.dtype)
+        merged[:, 0] = merged[:, 2] = np.iinfo(b.dtype).max
+        merged[:, 1] = merged[:, 3] = np.iinfo(b.dtype).min
+        np.minimum.at(merged[:, 0], lab, b[:, 0])
+        np.maximum.at(merged[:, 1], lab, b[:, 1])
+        np.minimum.at(merged[:, 2], lab, b[:, 2])
+        np.maximum.at(merged[:, 3], lab, b[:, 3])
+        b = merged
+    return b
+
+
+def _detect_in_windows(out, res, bkg: Background, *, threshold_sigma: float,
+                       filter_sigma_px: float, min_area_px: int) -> pd.DataFrame:
+    """Detection on a window-restored frame, only inside the windows, against each window's
+    propagated noise (``res.rms``, ``res.smoothed_rms``).
+
+    The same result as :func:`detect` on the whole frame with ``smoothed_rms`` infinite
+    outside the windows (tested), at the cost of the windows' area: each group of
+    overlapping windows is cut out with a margin m = filter radius + 1 px, and the cuts are
+    packed side by side into one mosaic on which one detection pass runs. Every window pixel
+    keeps the smoothed value and 8 neighbours it has in the whole frame (a cut at the frame
+    edge is edge-padded by m, as ``detect`` replicates the frame edge), and components,
+    all of whose pixels lie in windows, cannot touch across cuts (their windows are >= 2m
+    apart in the mosaic). Positions are mapped back by each cut's offset (barycentres to
+    float round-off).
+    """
+    if not res.mask.any():
+        return _empty_detections()
+    r = len(_gauss_taps(filter_sigma_px)) // 2 if filter_sigma_px > 0 else 0
+    m = r + 1
+    h, w = out.shape
+    boxes = _window_groups(res.windows, m, out.shape)
+    # edge padding where a cut touches the frame edge (top, bottom, left, right)
+    pads = np.stack([np.where(boxes[:, 0] == 0, m, 0), np.where(boxes[:, 1] == h, m, 0),
+                     np.where(boxes[:, 2] == 0, m, 0), np.where(boxes[:, 3] == w, m, 0)],
+                    axis=1)
+    ch = boxes[:, 1] - boxes[:, 0] + pads[:, 0] + pads[:, 1]
+    cw = boxes[:, 3] - boxes[:, 2] + pads[:, 2] + pads[:, 3]
+    # shelf packing, tallest cuts first
+    width = int(max(w, cw.max()))
+    my = np.zeros(len(boxes), int)
+    mx = np.zeros(len(boxes), int)
+    cur_x = cur_y = shelf = 0
+    for k in np.argsort(-ch, kind="stable"):
+        if cur_x + cw[k] > width:
+            cur_y, cur_x, shelf = cur_y + shelf, 0, 0
+        my[k], mx[k] = cur_y, cur_x
+        cur_x += cw[k]
+        shelf = max(shelf, int(ch[k]))
+    height = cur_y + shelf
+    img = np.zeros((height, width), np.float32)
+    level = np.zeros((height, width), np.float32)
+    rms = np.ones((height, width), np.float32)
+    srms = np.full((height, width), np.inf, np.float32)
+    owner = np.full((height, width), -1, np.int32)
+    for k, (y0, y1, x0, x1) in enumerate(boxes):
+        pt, pb, pl, pr = (int(v) for v in pads[k])
+        sy, sx = slice(y0, y1), slice(x0, x1)
+        dst = (slice(my[k], my[k] + ch[k]), slice(mx[k], mx[k] + cw[k]))
+        inner = (slice(my[k] + pt, my[k] + pt + (y1 - y0)),
+                 slice(mx[k] + pl, mx[k] + pl + (x1 - x0)))
+        padw = ((pt, pb), (pl, pr))
+        img[dst] = np.pad(out[sy, sx], padw, mode="edge") if (pt or pb or pl or pr) else out[sy, sx]
+        level[dst] = (np.pad(bkg.level[sy, sx], padw, mode="edge") if (pt or pb or pl or pr)
+                      else bkg.level[sy, sx])
+        rms[inner] = res.rms[sy, sx]
+        srms[inner] = np.where(res.mask[sy, sx], res.smoothed_rms[sy, sx], np.float32(np.inf))
+        owner[dst] = k
+    back = Background(level=level, rms=rms, global_rms=bkg.global_rms, smoothed_rms=srms)
+    # detect()'s steps after its checks, with its defaults for a float frame
+    cols = _detect_core(img, back, threshold_sigma=threshold_sigma,
+                        filter_sigma_px=filter_sigma_px, min_area_px=min_area_px,
+                        max_area_px=None, satmask=None, user_mask=None,
+                        hot_pixel_ratio=HOT_PIXEL_RATIO, blob_area_px=BLOB_AREA_PX)
+    if cols is None:
+        return _empty_detections()
+    k = owner[cols["y_peak"], cols["x_peak"]]
+    dy = boxes[k, 0] - my[k] - pads[k, 0]
+    dx = boxes[k, 2] - mx[k] - pads[k, 2]
+    for c in ("x", "x_peak", "x_min", "x_max"):
+        cols[c] = cols[c] + dx
+    for c in ("y", "y_peak", "y_min", "y_max"):
+        cols[c] = cols[c] + dy
+    return pd.DataFrame(cols).sort_values("flux", ascending=False, ignore_index=True)
 
 
 def _quiet_detect(img, **kw):
@@ -345,10 +451,7 @@ def process(
                                   **r_opts)
             timings["restore"] = 1e3 * (time.perf_counter() - t)
             out = res.image
-            # detection only inside the windows, against each window's propagated noise
-            smoothed = np.where(res.mask, res.smoothed_rms, np.float32(np.inf))
-            back = Background(level=bkg.level, rms=res.rms, global_rms=bkg.global_rms,
-                              smoothed_rms=smoothed.astype(np.float32))
+            back = bkg  # detection only inside the windows (_detect_in_windows)
             info.update(n_windows=int(len(res.windows)),
                         median_balance=float(np.nanmedian(res.windows["balance"]))
                         if len(res.windows) and used == "wiener" else None,
@@ -363,10 +466,8 @@ def process(
         t = time.perf_counter()
         if back is None:
             det = _quiet_detect(out, threshold_sigma=thr, **det_kw)
-        elif res.mask.any():
-            det = _quiet_detect(out, threshold_sigma=thr, background=back, **det_kw)
         else:
-            det = _empty_detections()
+            det = _detect_in_windows(out, res, bkg, threshold_sigma=thr, **det_kw)
         if back is not None and len(det) and anchor_radius_px is not None:
             det = _near_anchors(det, res.windows, float(anchor_radius_px))
         timings["detect"] = 1e3 * (time.perf_counter() - t)

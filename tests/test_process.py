@@ -249,3 +249,47 @@ def test_static_stars_are_not_moved_by_restoration():
 
     m = match_stars(xy, res.detections[["x_px", "y_px"]].to_numpy(), radius_px=2.0)
     assert m.n_lost == 0 and m.n_false == 0 and m.rms_px < 0.1
+
+
+def test_detection_in_windows_equals_whole_frame_detection():
+    """The mosaic detection of restored windows against detect() on the whole frame with the
+    smoothed rms infinite outside the windows: the same components with the same values
+    (barycentres to float round-off, the mosaic sums j - offset), including windows at the
+    frame edges and corners (edge-padded cuts) and overlapping windows (merged cuts)."""
+    import pandas as pd
+
+    from starbench.processing import WindowRestore, detect
+    from starbench.processing._detect import Background
+    from starbench.processing._process import _detect_in_windows
+
+    h, w = 200, 240
+    rng = np.random.default_rng(3)
+    img = rng.normal(10.0, 1.0, (h, w)).astype(np.float32)
+    for x, y in ((0.3, 5.0), (120.0, 0.2), (239.6, 199.5), (60.0, 100.0), (70.0, 104.0),
+                 (180.0, 60.0), (5.0, 195.0)):
+        add_star(img, x, y, 400.0, sigma_px=1.2)
+    boxes = [(0, 14, 0, 12), (0, 10, 110, 131), (188, 200, 228, 240), (92, 110, 50, 66),
+             (96, 114, 62, 80), (50, 70, 170, 190), (185, 200, 0, 16)]
+    mask = np.zeros((h, w), bool)
+    srms = np.full((h, w), np.nan, np.float32)
+    rms = np.full((h, w), 1.0, np.float32)
+    for y0, y1, x0, x1 in boxes:
+        mask[y0:y1, x0:x1] = True
+        srms[y0:y1, x0:x1] = rng.uniform(0.3, 0.6)
+        rms[y0:y1, x0:x1] = rng.uniform(1.0, 2.0)
+    windows = pd.DataFrame([{"x0": x0, "x1": x1, "y0": y0, "y1": y1}
+                            for y0, y1, x0, x1 in boxes])
+    res = WindowRestore(image=img, rms=rms, smoothed_rms=srms, mask=mask, windows=windows)
+    level = np.full((h, w), 10.0, np.float32) + np.linspace(0, 1, w, dtype=np.float32)
+    bkg = Background(level=level, rms=rms, global_rms=1.0)
+    got = _detect_in_windows(img, res, bkg, threshold_sigma=6.0, filter_sigma_px=1.0,
+                             min_area_px=5)
+    whole = Background(level=level, rms=rms, global_rms=1.0,
+                       smoothed_rms=np.where(mask, srms, np.inf).astype(np.float32))
+    want = detect(img, threshold_sigma=6.0, filter_sigma_px=1.0, min_area_px=5,
+                  background=whole)
+    assert len(want) >= 6  # the stars, the edge and corner ones included
+    assert list(got.columns) == list(want.columns)
+    pd.testing.assert_frame_equal(got.drop(columns=["x", "y"]), want.drop(columns=["x", "y"]))
+    np.testing.assert_allclose(got[["x", "y"]].to_numpy(), want[["x", "y"]].to_numpy(),
+                               rtol=0, atol=1e-9)
