@@ -9,9 +9,17 @@ Two implementations of one model:
   has a *discrete* output distribution, P(DN = d), that depends only on its mean dark level.
   That distribution is computed exactly once per sensor (Poisson pmf convolved with the
   Gaussian read noise, integrated over each DN bin, clipped to the ADC range), and each dark
-  pixel's DN is drawn from it by inversion with one uniform variate. Pixels with star signal
-  take the direct path. Both give the same distribution (tested); the fast one costs one
-  uniform per pixel instead of a Poisson and a Gaussian draw.
+  pixel's DN is drawn from it with one 64-bit word (Walker's alias method). Pixels with star
+  signal take the direct path, except that a faint one (mean star signal < 0.5 e-, most of a
+  trail's wings) first draws its star electrons alone and keeps its dark-pixel value when
+  there are none (Poisson thinning: exact, :func:`_lit_pixels`). Both give the same
+  distribution (tested); the fast one costs one word per dark pixel instead of a Poisson and
+  a Gaussian draw.
+
+Where the words come from: in physical mode from an SFC64 generator seeded by ``rng`` and
+stepped in compiled code (numpy's SFC64 bit for bit, tested; 4.7 -> ~1 ns per word against
+calling ``rng``'s PCG64 per word); in paper mode from ``rng`` itself, the stream the
+published Table 2 figures were measured with.
 
 The mean dark signal map (dark current x exposure with DSNU) is kept in whole electrons, so
 that dark pixels fall into a few hundred classes; that is the sensor's fixed pattern.
@@ -221,21 +229,64 @@ def _sample_dark(dn, raw, order, starts, packed):  # pragma: no cover
     (one load per pixel). Pixels are visited class by class (``order`` sorts them by dark
     class, ``starts`` marks where each class begins) so each class's table stays cached.
     """
-    k = packed.shape[1]
+    k = packed.shape[1] - 1  # the last column is a guard
     for q in range(starts.size - 1):
         row = packed[q]
         for n in range(starts[q], starts[q + 1]):
             x = (np.float64(raw[n] >> np.uint64(11)) + 0.5) * (k / 9007199254740992.0)
-            j = np.int64(x)
+            j = np.int64(x)  # k for the largest word: the table's guard column
             v = row[j]
             a = np.int64(v)
             dn[order[n]] = np.float32(j if (x - j) < (v - a) else a)
 
 
+@numba.njit(inline="always")
+def _rotl64(x, k):  # pragma: no cover
+    return (x << np.uint64(k)) | (x >> np.uint64(64 - k))
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample_dark_sfc(dn, state, order, starts, packed):  # pragma: no cover
+    """:func:`_sample_dark` with its 64-bit words drawn here, by numpy's SFC64 generator
+    (Doty-Humphrey's small fast counting generator) stepped in compiled code from
+    ``state`` = SFC64's (a, b, c, counter), which is advanced in place. The same words as
+    ``numpy.random.SFC64.random_raw`` from that state (tested), without a call per word."""
+    k = packed.shape[1] - 1  # the last column is a guard
+    a, b, c, w = state[0], state[1], state[2], state[3]
+    for q in range(starts.size - 1):
+        row = packed[q]
+        for n in range(starts[q], starts[q + 1]):
+            raw = a + b + w
+            w += np.uint64(1)
+            a = b ^ (b >> np.uint64(11))
+            b = c + (c << np.uint64(3))
+            c = _rotl64(c, 24) + raw
+            # the top 53 bits, as a signed integer (the unsigned conversion is slower)
+            x = (np.float64(np.int64(raw >> np.uint64(11))) + 0.5) * (k / 9007199254740992.0)
+            j = np.int64(x)  # k for the largest word: the table's guard column
+            v = row[j]
+            al = np.int64(v)
+            dn[order[n]] = np.float32(j if (x - j) < (v - al) else al)
+    state[0], state[1], state[2], state[3] = a, b, c, w
+
+
+def _sfc64_state(rng: np.random.Generator) -> np.ndarray:
+    """State (a, b, c, counter) of an SFC64 generator seeded from four words of ``rng``."""
+    sfc = np.random.SFC64(rng.bit_generator.random_raw(4))
+    return np.array(sfc.state["state"]["state"], dtype=np.uint64)
+
+
 def _pack_alias(prob: np.ndarray, alias: np.ndarray) -> np.ndarray:
     """alias + prob in one float64 (prob < 1; where prob is 1 the alias is the column itself,
-    so either choice gives the same outcome). The fraction keeps prob to ~1e-13."""
-    packed = alias.astype(np.float64) + np.minimum(prob, 1.0 - 2.0 ** -40)
+    so either choice gives the same outcome). The fraction keeps prob to ~1e-13 for a 10-bit
+    ADC (4 ulp of the largest alias, so that alias + prob never rounds up to alias + 1)."""
+    k = prob.shape[1]
+    cap = min(1.0 - 2.0 ** -40, 1.0 - 4.0 * float(np.spacing(np.float64(k))))
+    packed = np.empty((prob.shape[0], k + 1))
+    packed[:, :k] = alias.astype(np.float64) + np.minimum(prob, cap)
+    # guard column: the largest 53-bit word gives u K = K exactly after rounding (p = 2^-53);
+    # it reads this column, whose zero fraction selects the alias K - 1 (the top DN)
+    packed[:, k] = k - 1
     packed.setflags(write=False)
     return packed
 
@@ -296,12 +347,17 @@ def apply_noise(clean_e, scene: Scene, rng=None) -> np.ndarray:
         order = np.arange(clean.size, dtype=np.int64)
         starts = np.array([0, clean.size], dtype=np.int64)
     out = np.empty(clean.shape, dtype=np.float32)
-    raw = rng.bit_generator.random_raw(clean.size)
-    _sample_dark(out.reshape(-1), raw, order, starts, packed)
+    flat = out.reshape(-1)
+    if nz.mode == "physical":
+        _sample_dark_sfc(flat, _sfc64_state(rng), order, starts, packed)
+    else:
+        # paper mode keeps drawing its words from rng itself (the stream that the
+        # published Table 2 figures were measured with)
+        _sample_dark(flat, rng.bit_generator.random_raw(clean.size), order, starts, packed)
     idx = np.flatnonzero(clean > 0)  # pixels with star signal (a bool mask is faster)
     if idx.size:
-        out.reshape(-1)[idx] = _lit_pixels(clean.reshape(-1)[idx], idx, scene, rng,
-                                           clean.shape)
+        sel, dn = _lit_pixels(clean.reshape(-1)[idx], idx, scene, rng, clean.shape)
+        flat[sel] = dn
     return out
 
 
@@ -320,29 +376,50 @@ def _lit_finish(counts, z, full_well, clamp_e, gain, bias, read_dn, adc_max):  #
     return out
 
 
-def _lit_pixels(signal: np.ndarray, idx: np.ndarray, scene: Scene, rng, shape) -> np.ndarray:
-    """The direct model on the pixels that hold star signal."""
+#: star pixels whose mean star signal is below this (e-) are drawn by thinning (see
+#: :func:`_lit_pixels`); brighter ones by one Poisson draw of their whole mean
+THIN_BELOW_E = 0.5
+
+
+def _lit_pixels(signal: np.ndarray, idx: np.ndarray, scene: Scene, rng, shape):
+    """The direct model on the pixels that hold star signal: (pixel indices, their DN).
+
+    Physical mode with shot noise: Poisson(star + dark + sky) = Poisson(dark + sky) +
+    Poisson(star), independent. A faint pixel (mean star signal < ``THIN_BELOW_E``) first
+    draws K ~ Poisson(star); when K = 0 (most of them: the trails' far wings) its total is
+    Poisson(dark + sky), whose DN distribution is exactly its dark class's, already drawn
+    by the alias sampler, so it keeps that value (and is not returned); when K > 0 its
+    total is K + Poisson(dark + sky). Bright pixels draw Poisson(star + dark + sky) at once.
+    Either way each pixel's DN has exactly the direct model's distribution (tested).
+    """
     s, nz = scene.sensor, scene.noise
     signal = signal.astype(np.float64)
     if nz.mode == "physical":
         p = _params(scene)
         gain_map, dark = fixed_patterns(scene, shape)
-        mean = signal * gain_map.reshape(-1)[idx] + p["sky_e"]
-        dark_e = dark.reshape(-1)[idx] if nz.dark else 0.0
-        # Poisson(signal) + Poisson(dark) = Poisson(signal + dark): one draw.
-        if nz.shot and p["read_e"] > 0:
-            counts = rng.poisson(mean + dark_e)
-            z = rng.standard_normal(signal.size)
-            return _lit_finish(counts, z, float(p["full_well"]), float(p["clamp_e"]),
-                               float(s.gain_e_per_dn), float(s.bias_dn),
-                               float(p["read_e"] / s.gain_e_per_dn), float(s.adc_max_dn))
-        e = (rng.poisson(mean + dark_e).astype(np.float64) if nz.shot
-             else mean + (rng.poisson(dark_e) if nz.dark else 0.0))
+        star = signal * gain_map.reshape(-1)[idx]
+        base = (dark.reshape(-1)[idx] if nz.dark else 0.0) + p["sky_e"]
+        if nz.shot:
+            base = np.broadcast_to(base, star.shape)
+            bright = star >= THIN_BELOW_E
+            counts = rng.poisson(np.where(bright, star + base, star))
+            extra = ~bright & (counts > 0)
+            counts[extra] += rng.poisson(base[extra])
+            keep = bright | extra
+            idx, counts = idx[keep], counts[keep]
+            if p["read_e"] > 0:
+                z = rng.standard_normal(idx.size)
+                return idx, _lit_finish(counts, z, float(p["full_well"]), float(p["clamp_e"]),
+                                        float(s.gain_e_per_dn), float(s.bias_dn),
+                                        float(p["read_e"] / s.gain_e_per_dn),
+                                        float(s.adc_max_dn))
+            e = counts.astype(np.float64)
+        else:
+            e = star + p["sky_e"] + (rng.poisson(dark.reshape(-1)[idx]) if nz.dark else 0.0)
         e = np.minimum(e, p["full_well"])
         dn = (e - p["clamp_e"]) / s.gain_e_per_dn + s.bias_dn
         if p["read_e"] > 0:
-            dn += rng.standard_normal(signal.size) * (p["read_e"] / s.gain_e_per_dn)
+            dn += rng.standard_normal(idx.size) * (p["read_e"] / s.gain_e_per_dn)
     else:
         dn = signal / s.gain_e_per_dn + rng.standard_normal(signal.size) * nz.sigma_dn
-    return _finish(dn, scene)
-
+    return idx, _finish(dn, scene)

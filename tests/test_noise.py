@@ -123,3 +123,41 @@ def test_same_seed_same_bytes_and_bad_input():
         apply_noise(clean[None], sc, 0)
     with pytest.raises(ValueError, match=">= 0 e-"):
         apply_noise(-clean, sc, 0)
+
+
+def test_compiled_sfc64_words_are_numpys():
+    """The physical-mode sampler steps SFC64 itself: with a table whose every column draws
+    its own index, the output is the top bits of each word; those, and the generator state
+    after all the words, equal numpy's SFC64 from the same state."""
+    from starbench.sim import _noise
+
+    k, n = 1 << 16, 50_000
+    packed = _noise._pack_alias(np.ones((1, k)), np.arange(k)[None, :])  # prob 1: no aliases
+    ref = np.random.SFC64(2024)
+    state = np.array(ref.state["state"]["state"], dtype=np.uint64)
+    out = np.empty(n, np.float32)
+    _noise._sample_dark_sfc(out, state, np.arange(n), np.array([0, n]), packed)
+    words = ref.random_raw(n)
+    assert np.array_equal(out.astype(np.int64), (words >> np.uint64(48)).astype(np.int64))
+    assert np.array_equal(state, np.array(ref.state["state"]["state"], dtype=np.uint64))
+
+
+@pytest.mark.parametrize("signal_e", [0.05, 0.3, 0.49, 0.51, 2.0])
+def test_faint_star_pixels_by_thinning_match_the_direct_model(signal_e):
+    """Star pixels below THIN_BELOW_E draw their star electrons alone and keep the dark-pixel
+    draw when there are none (Poisson thinning). On a low-noise sensor (3 e- dark, 0.5 e-
+    read, so one electron is visible in the DN histogram) the DN distribution matches the
+    draw-by-draw model: chi-square on the histogram, and the mean to 5 standard errors."""
+    sc = _scene(shot=True, dark=True, read=True, quantize=True, saturate=True, prnu=True,
+                dark_current_e_s=15.0, read_noise_e=0.5, bias_dn=20.0)
+    clean = np.full(SHAPE, signal_e, np.float32)
+    fast = apply_noise(clean, sc, 21).ravel()
+    direct = apply_noise_direct(clean, sc, 22).ravel()
+    edges = np.arange(-0.5, 60.5)
+    h1, _ = np.histogram(fast, edges)
+    h2, _ = np.histogram(direct, edges)
+    keep = (h1 + h2) > 20
+    _, p, _, _ = stats.chi2_contingency(np.vstack([h1[keep], h2[keep]]))
+    assert p > 1e-4
+    se = math.sqrt(fast.var() / fast.size + direct.var() / direct.size)
+    assert abs(fast.mean() - direct.mean()) < Z * se
