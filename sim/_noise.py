@@ -354,11 +354,75 @@ def apply_noise(clean_e, scene: Scene, rng=None) -> np.ndarray:
         # paper mode keeps drawing its words from rng itself (the stream that the
         # published Table 2 figures were measured with)
         _sample_dark(flat, rng.bit_generator.random_raw(clean.size), order, starts, packed)
+    if nz.mode == "physical" and nz.shot and scene.sensor.read_noise_e > 0 and nz.read:
+        _lit_physical(clean, flat, scene, rng)  # the usual case, compiled passes
+        return out
     idx = np.flatnonzero(clean > 0)  # pixels with star signal (a bool mask is faster)
     if idx.size:
         sel, dn = _lit_pixels(clean.reshape(-1)[idx], idx, scene, rng, clean.shape)
         flat[sel] = dn
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _lit_prepare(clean, gain, dark, sky_e, thin_below_e):  # pragma: no cover
+    """Star pixels in index order: (indices, Poisson mean to draw first, dark + sky mean,
+    bright flag) with the arithmetic of :func:`_lit_pixels` (module notes: thinning)."""
+    n = 0
+    for i in range(clean.size):
+        if clean[i] > 0:
+            n += 1
+    idx = np.empty(n, np.int64)
+    lam = np.empty(n)
+    base = np.empty(n)
+    bright = np.empty(n, np.bool_)
+    k = 0
+    for i in range(clean.size):
+        if clean[i] > 0:
+            star = np.float64(clean[i]) * np.float64(gain[i])
+            b = np.float64(dark[i]) + sky_e
+            br = star >= thin_below_e
+            idx[k] = i
+            base[k] = b
+            bright[k] = br
+            lam[k] = star + b if br else star
+            k += 1
+    return idx, lam, base, bright
+
+
+@numba.njit(cache=True, nogil=True)
+def _lit_write(out, idx, counts, bright, z, full_well, clamp_e, gain, bias, read_dn,
+               adc_max):  # pragma: no cover
+    """:func:`_lit_finish` for the pixels that take the direct path (bright, or faint with
+    star electrons), written into ``out``; z holds their read-noise draws in index order."""
+    k = 0
+    for i in range(idx.size):
+        if bright[i] or counts[i] > 0:
+            e = min(float(counts[i]), full_well)
+            dn = (e - clamp_e) / gain + bias
+            dn += z[k] * read_dn
+            k += 1
+            dn = math.floor(dn + 0.5)
+            out[idx[i]] = min(max(dn, 0.0), adc_max)
+
+
+def _lit_physical(clean: np.ndarray, out_flat: np.ndarray, scene: Scene, rng) -> None:
+    """:func:`_lit_pixels` for physical mode with shot and read noise, in compiled passes
+    around numpy's Poisson and normal draws (the same draws in the same order)."""
+    s = scene.sensor
+    p = _params(scene)
+    gain_map, dark = fixed_patterns(scene, clean.shape)
+    idx, lam, base, bright = _lit_prepare(clean.reshape(-1), gain_map.reshape(-1),
+                                          dark.reshape(-1), float(p["sky_e"]), THIN_BELOW_E)
+    if idx.size == 0:
+        return
+    counts = rng.poisson(lam)
+    extra = ~bright & (counts > 0)
+    counts[extra] += rng.poisson(base[extra])
+    z = rng.standard_normal(int(np.count_nonzero(bright)) + int(np.count_nonzero(extra)))
+    _lit_write(out_flat, idx, counts, bright, z, float(p["full_well"]), float(p["clamp_e"]),
+               float(s.gain_e_per_dn), float(s.bias_dn), float(p["read_e"] / s.gain_e_per_dn),
+               float(s.adc_max_dn))
 
 
 @numba.njit(cache=True, nogil=True)
