@@ -29,8 +29,9 @@ detection then runs on the whole restored frame with its own background mesh).
 
 Why windows: at 10 deg/s roll the local trail changes by ``omega_z T`` = 0.035 px per px of
 position, so a tile PSF is right only within ~7 px of the tile centre (a 16 px tile grid,
-~4000 FFTs per frame); a window per star uses that star's own exact PSF (one ~1 ms window per
-trail: ~80 ms for the ~50 windows of the star1000 field). The price: stars that no candidate
+~4000 FFTs per frame); a window per star uses that star's own exact PSF (~0.8 ms a window:
+41 ms for the 49 windows of the star1000 field at 10 deg/s roll, ``starbench bench
+pipeline``). The price: stars that no candidate
 pass sees are not restored (tiles restore everything, but a star invisible to the candidate
 pass was also below the restored-frame threshold in our runs).
 

@@ -9,7 +9,7 @@
   * ``"windows"`` (default, fast): one small window per candidate trail, found by a detection
     pass on the blurred frame (or given as ``positions_px``), each restored with the exact
     local PSF of *its own* star and composed back into the frame (:func:`restore_windows`);
-    about 1 ms per star, ~60-100 ms for the 60 stars of the ``star1000`` field at 10 deg/s.
+    ~0.8 ms per window, 41 ms for the 49 windows of the ``star1000`` field at 10 deg/s roll.
   * ``"tiles"``: the whole frame in overlapping tiles, each with the PSF at its centre,
     blended with a tent partition of unity (no seams); seconds per 1024^2 frame because the
     tile spacing must stay ~16 px for roll (the trail changes by ``omega_z T`` px per px of
