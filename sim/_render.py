@@ -38,6 +38,7 @@ LABEL_COLUMNS = [
 _GAUSS_HALF_WIDTH_SIGMA = 5.0
 
 
+@lru_cache(maxsize=1)
 def _starbench_version() -> str:
     try:
         return version("starbench")
