@@ -393,8 +393,10 @@ def _lit_prepare(clean, gain, dark, sky_e, thin_below_e):  # pragma: no cover
 @numba.njit(cache=True, nogil=True)
 def _lit_write(out, idx, counts, bright, z, full_well, clamp_e, gain, bias, read_dn,
                adc_max):  # pragma: no cover
-    """:func:`_lit_finish` for the pixels that take the direct path (bright, or faint with
-    star electrons), written into ``out``; z holds their read-noise draws in index order."""
+    """DN of the star pixels that take the direct path (bright, or faint with star
+    electrons), written into ``out``, with the direct model's arithmetic: min(e, full well),
+    (e - clamp)/gain + bias + z read/gain, rounded to whole DN and clipped to the ADC range;
+    z holds their read-noise draws in index order."""
     k = 0
     for i in range(idx.size):
         if bright[i] or counts[i] > 0:
@@ -425,21 +427,6 @@ def _lit_physical(clean: np.ndarray, out_flat: np.ndarray, scene: Scene, rng) ->
                float(s.adc_max_dn))
 
 
-@numba.njit(cache=True, nogil=True)
-def _lit_finish(counts, z, full_well, clamp_e, gain, bias, read_dn, adc_max):  # pragma: no cover
-    """DN of star pixels from their electron counts and read-noise draws, the same arithmetic
-    as the direct model: min(e, full well), (e - clamp)/gain + bias + z read/gain, rounded
-    to whole DN and clipped to the ADC range."""
-    out = np.empty(counts.size, dtype=np.float32)
-    for i in range(counts.size):
-        e = min(float(counts[i]), full_well)
-        dn = (e - clamp_e) / gain + bias
-        dn += z[i] * read_dn
-        dn = math.floor(dn + 0.5)
-        out[i] = min(max(dn, 0.0), adc_max)
-    return out
-
-
 #: star pixels whose mean star signal is below this (e-) are drawn by thinning (see
 #: :func:`_lit_pixels`); brighter ones by one Poisson draw of their whole mean
 THIN_BELOW_E = 0.5
@@ -447,6 +434,7 @@ THIN_BELOW_E = 0.5
 
 def _lit_pixels(signal: np.ndarray, idx: np.ndarray, scene: Scene, rng, shape):
     """The direct model on the pixels that hold star signal: (pixel indices, their DN).
+    (Physical mode with shot and read noise takes the compiled :func:`_lit_physical`.)
 
     Physical mode with shot noise: Poisson(star + dark + sky) = Poisson(dark + sky) +
     Poisson(star), independent. A faint pixel (mean star signal < ``THIN_BELOW_E``) first
@@ -471,12 +459,6 @@ def _lit_pixels(signal: np.ndarray, idx: np.ndarray, scene: Scene, rng, shape):
             counts[extra] += rng.poisson(base[extra])
             keep = bright | extra
             idx, counts = idx[keep], counts[keep]
-            if p["read_e"] > 0:
-                z = rng.standard_normal(idx.size)
-                return idx, _lit_finish(counts, z, float(p["full_well"]), float(p["clamp_e"]),
-                                        float(s.gain_e_per_dn), float(s.bias_dn),
-                                        float(p["read_e"] / s.gain_e_per_dn),
-                                        float(s.adc_max_dn))
             e = counts.astype(np.float64)
         else:
             e = star + p["sky_e"] + (rng.poisson(dark.reshape(-1)[idx]) if nz.dark else 0.0)

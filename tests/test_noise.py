@@ -142,13 +142,16 @@ def test_compiled_sfc64_words_are_numpys():
     assert np.array_equal(state, np.array(ref.state["state"]["state"], dtype=np.uint64))
 
 
-@pytest.mark.parametrize("signal_e", [0.05, 0.3, 0.49, 0.51, 2.0])
-def test_faint_star_pixels_by_thinning_match_the_direct_model(signal_e):
+@pytest.mark.parametrize(("signal_e", "read"), [(0.05, True), (0.3, True), (0.49, True),
+                                               (0.51, True), (2.0, True), (0.3, False),
+                                               (2.0, False)])
+def test_faint_star_pixels_by_thinning_match_the_direct_model(signal_e, read):
     """Star pixels below THIN_BELOW_E draw their star electrons alone and keep the dark-pixel
     draw when there are none (Poisson thinning). On a low-noise sensor (3 e- dark, 0.5 e-
     read, so one electron is visible in the DN histogram) the DN distribution matches the
-    draw-by-draw model: chi-square on the histogram, and the mean to 5 standard errors."""
-    sc = _scene(shot=True, dark=True, read=True, quantize=True, saturate=True, prnu=True,
+    draw-by-draw model: chi-square on the histogram, and the mean to 5 standard errors.
+    Without read noise the numpy path (not the compiled one) draws the star pixels."""
+    sc = _scene(shot=True, dark=True, read=read, quantize=True, saturate=True, prnu=True,
                 dark_current_e_s=15.0, read_noise_e=0.5, bias_dn=20.0)
     clean = np.full(SHAPE, signal_e, np.float32)
     fast = apply_noise(clean, sc, 21).ravel()
