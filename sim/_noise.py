@@ -319,6 +319,11 @@ def _classes(dark: np.ndarray, qmin: int) -> np.ndarray:
     return _classes_cached(_Key((dark,)), qmin)
 
 
+#: star pixels whose mean star signal is below this (e-) are drawn by thinning (see
+#: :func:`_lit_pixels`); brighter ones by one Poisson draw of their whole mean
+THIN_BELOW_E = 0.5
+
+
 def apply_noise(clean_e, scene: Scene, rng=None) -> np.ndarray:
     """Noisy frame in DN (float32; whole numbers when quantised) from the clean signal (e-).
 
@@ -354,7 +359,7 @@ def apply_noise(clean_e, scene: Scene, rng=None) -> np.ndarray:
         # paper mode keeps drawing its words from rng itself (the stream that the
         # published Table 2 figures were measured with)
         _sample_dark(flat, rng.bit_generator.random_raw(clean.size), order, starts, packed)
-    if nz.mode == "physical" and nz.shot and scene.sensor.read_noise_e > 0 and nz.read:
+    if nz.mode == "physical" and nz.shot and p["read_e"] > 0:
         _lit_physical(clean, flat, scene, rng)  # the usual case, compiled passes
         return out
     idx = np.flatnonzero(clean > 0)  # pixels with star signal (a bool mask is faster)
@@ -425,11 +430,6 @@ def _lit_physical(clean: np.ndarray, out_flat: np.ndarray, scene: Scene, rng) ->
     _lit_write(out_flat, idx, counts, bright, z, float(p["full_well"]), float(p["clamp_e"]),
                float(s.gain_e_per_dn), float(s.bias_dn), float(p["read_e"] / s.gain_e_per_dn),
                float(s.adc_max_dn))
-
-
-#: star pixels whose mean star signal is below this (e-) are drawn by thinning (see
-#: :func:`_lit_pixels`); brighter ones by one Poisson draw of their whole mean
-THIN_BELOW_E = 0.5
 
 
 def _lit_pixels(signal: np.ndarray, idx: np.ndarray, scene: Scene, rng, shape):
