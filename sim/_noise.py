@@ -12,7 +12,7 @@ Two implementations of one model:
   pixel's DN is drawn from it with one 64-bit word (Walker's alias method). Pixels with star
   signal take the direct path, except that a faint one (mean star signal < 0.5 e-, most of a
   trail's wings) first draws its star electrons alone and keeps its dark-pixel value when
-  there are none (Poisson thinning: exact, :func:`_lit_pixels`). Both give the same
+  there are none (Poisson thinning: exact, :func:`_lit_physical`). Both give the same
   distribution (tested); the fast one costs one word per dark pixel instead of a Poisson and
   a Gaussian draw.
 
@@ -220,24 +220,33 @@ def _build_alias(cdf):  # pragma: no cover
     return prob, alias
 
 
+@numba.njit(inline="always")
+def _alias_draw(row, word, k):  # pragma: no cover
+    """One DN from a class's packed alias row (:func:`_pack_alias`) and one 64-bit word.
+
+    u = the word's top 53 bits in (0, 1); column j = floor(u K) and the fraction f = u K - j
+    decide j (f < prob[j]) or alias[j], both read from ``row[j] = alias[j] + prob[j]`` (one
+    load). The largest word rounds to u K = K: the row's guard column.
+    """
+    # the top 53 bits as a signed integer (the same value; the unsigned conversion is slower)
+    x = (np.float64(np.int64(word >> np.uint64(11))) + 0.5) * (k / 9007199254740992.0)
+    j = np.int64(x)
+    v = row[j]
+    a = np.int64(v)
+    return np.float32(j if (x - j) < (v - a) else a)
+
+
 @numba.njit(cache=True, nogil=True)
 def _sample_dark(dn, raw, order, starts, packed):  # pragma: no cover
-    """Alias-method draw of each dark pixel's DN from its class's exact pmf.
-
-    u = 53 random bits in (0, 1); column j = floor(u K) and the fraction f = u K - j decide
-    j (f < prob[j]) or alias[j]. The two tables are packed into one: ``alias[j] + prob[j]``
-    (one load per pixel). Pixels are visited class by class (``order`` sorts them by dark
-    class, ``starts`` marks where each class begins) so each class's table stays cached.
-    """
+    """Alias-method draw of each dark pixel's DN from its class's exact pmf, one word of
+    ``raw`` each (:func:`_alias_draw`). Pixels are visited class by class (``order`` sorts
+    them by dark class, ``starts`` marks where each class begins) so each class's table
+    stays cached."""
     k = packed.shape[1] - 1  # the last column is a guard
     for q in range(starts.size - 1):
         row = packed[q]
         for n in range(starts[q], starts[q + 1]):
-            x = (np.float64(raw[n] >> np.uint64(11)) + 0.5) * (k / 9007199254740992.0)
-            j = np.int64(x)  # k for the largest word: the table's guard column
-            v = row[j]
-            a = np.int64(v)
-            dn[order[n]] = np.float32(j if (x - j) < (v - a) else a)
+            dn[order[n]] = _alias_draw(row, raw[n], k)
 
 
 @numba.njit(inline="always")
@@ -256,17 +265,12 @@ def _sample_dark_sfc(dn, state, order, starts, packed):  # pragma: no cover
     for q in range(starts.size - 1):
         row = packed[q]
         for n in range(starts[q], starts[q + 1]):
-            raw = a + b + w
+            word = a + b + w
             w += np.uint64(1)
             a = b ^ (b >> np.uint64(11))
             b = c + (c << np.uint64(3))
-            c = _rotl64(c, 24) + raw
-            # the top 53 bits, as a signed integer (the unsigned conversion is slower)
-            x = (np.float64(np.int64(raw >> np.uint64(11))) + 0.5) * (k / 9007199254740992.0)
-            j = np.int64(x)  # k for the largest word: the table's guard column
-            v = row[j]
-            al = np.int64(v)
-            dn[order[n]] = np.float32(j if (x - j) < (v - al) else al)
+            c = _rotl64(c, 24) + word
+            dn[order[n]] = _alias_draw(row, word, k)
     state[0], state[1], state[2], state[3] = a, b, c, w
 
 
@@ -320,7 +324,7 @@ def _classes(dark: np.ndarray, qmin: int) -> np.ndarray:
 
 
 #: star pixels whose mean star signal is below this (e-) are drawn by thinning (see
-#: :func:`_lit_pixels`); brighter ones by one Poisson draw of their whole mean
+#: :func:`_lit_physical`); brighter ones by one Poisson draw of their whole mean
 THIN_BELOW_E = 0.5
 
 
@@ -359,7 +363,7 @@ def apply_noise(clean_e, scene: Scene, rng=None) -> np.ndarray:
         # paper mode keeps drawing its words from rng itself (the stream that the
         # published Table 2 figures were measured with)
         _sample_dark(flat, rng.bit_generator.random_raw(clean.size), order, starts, packed)
-    if nz.mode == "physical" and nz.shot and p["read_e"] > 0:
+    if nz.mode == "physical" and nz.shot:
         _lit_physical(clean, flat, scene, rng)  # the usual case, compiled passes
         return out
     idx = np.flatnonzero(clean > 0)  # pixels with star signal (a bool mask is faster)
@@ -372,7 +376,7 @@ def apply_noise(clean_e, scene: Scene, rng=None) -> np.ndarray:
 @numba.njit(cache=True, nogil=True)
 def _lit_prepare(clean, gain, dark, sky_e, thin_below_e):  # pragma: no cover
     """Star pixels in index order: (indices, Poisson mean to draw first, dark + sky mean,
-    bright flag) with the arithmetic of :func:`_lit_pixels` (module notes: thinning)."""
+    bright flag) for :func:`_lit_physical`."""
     n = 0
     for i in range(clean.size):
         if clean[i] > 0:
@@ -414,8 +418,17 @@ def _lit_write(out, idx, counts, bright, z, full_well, clamp_e, gain, bias, read
 
 
 def _lit_physical(clean: np.ndarray, out_flat: np.ndarray, scene: Scene, rng) -> None:
-    """:func:`_lit_pixels` for physical mode with shot and read noise, in compiled passes
-    around numpy's Poisson and normal draws (the same draws in the same order)."""
+    """Star pixels in physical mode with shot noise, written into ``out_flat``: compiled
+    passes around numpy's Poisson and normal draws.
+
+    Poisson(star + dark + sky) = Poisson(dark + sky) + Poisson(star), independent. A faint
+    pixel (mean star signal < ``THIN_BELOW_E``) first draws K ~ Poisson(star); when K = 0
+    (most of them: the trails' far wings) its total is Poisson(dark + sky), whose DN
+    distribution is exactly its dark class's, already drawn by the alias sampler, so it keeps
+    that value; when K > 0 its total is K + Poisson(dark + sky). Bright pixels draw
+    Poisson(star + dark + sky) at once. Either way each pixel's DN has exactly the direct
+    model's distribution (tested).
+    """
     s = scene.sensor
     p = _params(scene)
     gain_map, dark = fixed_patterns(scene, clean.shape)
@@ -426,42 +439,23 @@ def _lit_physical(clean: np.ndarray, out_flat: np.ndarray, scene: Scene, rng) ->
     counts = rng.poisson(lam)
     extra = ~bright & (counts > 0)
     counts[extra] += rng.poisson(base[extra])
-    z = rng.standard_normal(int(np.count_nonzero(bright)) + int(np.count_nonzero(extra)))
+    n_direct = int(np.count_nonzero(bright)) + int(np.count_nonzero(extra))
+    z = rng.standard_normal(n_direct) if p["read_e"] > 0 else np.zeros(n_direct)
     _lit_write(out_flat, idx, counts, bright, z, float(p["full_well"]), float(p["clamp_e"]),
                float(s.gain_e_per_dn), float(s.bias_dn), float(p["read_e"] / s.gain_e_per_dn),
                float(s.adc_max_dn))
 
 
 def _lit_pixels(signal: np.ndarray, idx: np.ndarray, scene: Scene, rng, shape):
-    """The direct model on the pixels that hold star signal: (pixel indices, their DN).
-    (Physical mode with shot and read noise takes the compiled :func:`_lit_physical`.)
-
-    Physical mode with shot noise: Poisson(star + dark + sky) = Poisson(dark + sky) +
-    Poisson(star), independent. A faint pixel (mean star signal < ``THIN_BELOW_E``) first
-    draws K ~ Poisson(star); when K = 0 (most of them: the trails' far wings) its total is
-    Poisson(dark + sky), whose DN distribution is exactly its dark class's, already drawn
-    by the alias sampler, so it keeps that value (and is not returned); when K > 0 its
-    total is K + Poisson(dark + sky). Bright pixels draw Poisson(star + dark + sky) at once.
-    Either way each pixel's DN has exactly the direct model's distribution (tested).
-    """
+    """The direct model on the pixels that hold star signal, (pixel indices, their DN), for
+    the modes :func:`_lit_physical` does not cover: physical without shot noise, and paper."""
     s, nz = scene.sensor, scene.noise
     signal = signal.astype(np.float64)
     if nz.mode == "physical":
         p = _params(scene)
         gain_map, dark = fixed_patterns(scene, shape)
         star = signal * gain_map.reshape(-1)[idx]
-        base = (dark.reshape(-1)[idx] if nz.dark else 0.0) + p["sky_e"]
-        if nz.shot:
-            base = np.broadcast_to(base, star.shape)
-            bright = star >= THIN_BELOW_E
-            counts = rng.poisson(np.where(bright, star + base, star))
-            extra = ~bright & (counts > 0)
-            counts[extra] += rng.poisson(base[extra])
-            keep = bright | extra
-            idx, counts = idx[keep], counts[keep]
-            e = counts.astype(np.float64)
-        else:
-            e = star + p["sky_e"] + (rng.poisson(dark.reshape(-1)[idx]) if nz.dark else 0.0)
+        e = star + p["sky_e"] + (rng.poisson(dark.reshape(-1)[idx]) if nz.dark else 0.0)
         e = np.minimum(e, p["full_well"])
         dn = (e - p["clamp_e"]) / s.gain_e_per_dn + s.bias_dn
         if p["read_e"] > 0:

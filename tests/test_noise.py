@@ -150,7 +150,7 @@ def test_faint_star_pixels_by_thinning_match_the_direct_model(signal_e, read):
     draw when there are none (Poisson thinning). On a low-noise sensor (3 e- dark, 0.5 e-
     read, so one electron is visible in the DN histogram) the DN distribution matches the
     draw-by-draw model: chi-square on the histogram, and the mean to 5 standard errors.
-    Without read noise the numpy path (not the compiled one) draws the star pixels."""
+    Without read noise the same compiled path runs with no read-noise draws."""
     sc = _scene(shot=True, dark=True, read=read, quantize=True, saturate=True, prnu=True,
                 dark_current_e_s=15.0, read_noise_e=0.5, bias_dn=20.0)
     clean = np.full(SHAPE, signal_e, np.float32)
