@@ -106,6 +106,38 @@ def _rotate(v: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     return v * c + kxv * s + axis * kdv * (1.0 - c)
 
 
+def star_directions(scene: Scene, stars: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, float]:
+    """(v0, axis, |omega|): the stars' unit directions in the sensor frame at exposure start
+    (n, 3), the unit rotation axis (z when the sensor does not turn) and the rate in rad/s."""
+    m0 = sensor_from_icrs(scene.pointing)
+    u = radec_to_unit(np.asarray(stars["ra_deg"], dtype=float),
+                      np.asarray(stars["dec_deg"], dtype=float))
+    v0 = np.atleast_2d(u @ m0.T)
+    omega = scene.motion.omega_rad_s
+    wmag = float(np.linalg.norm(omega))
+    axis = omega / wmag if wmag > 0 else np.array([0.0, 0.0, 1.0])
+    return v0, axis, wmag
+
+
+def coarse_tracks(cam: PinholeCamera, v0, axis, wmag: float, exposure_s: float,
+                  reach_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(length px, visible): each star's track length over the exposure from 9 points (0 for
+    a star that leaves the visible hemisphere), and whether it comes within ``reach_px`` of
+    the frame (stars whose whole coarse track is farther out need no samples)."""
+    t_coarse = np.linspace(0.0, exposure_s, 9)
+    vc = _rotate(v0[:, None, :], axis, -wmag * t_coarse[None, :])
+    xc, yc = cam.project(vc)
+    ahead = np.all(vc[..., 2] > 0, axis=1)
+    seg = np.hypot(np.diff(xc, axis=1), np.diff(yc, axis=1))
+    length = np.where(ahead, np.nansum(seg, axis=1), 0.0)
+    with np.errstate(invalid="ignore"):
+        off = ((np.nanmax(xc, axis=1) < -reach_px)
+               | (np.nanmin(xc, axis=1) > cam.width_px + reach_px)
+               | (np.nanmax(yc, axis=1) < -reach_px)
+               | (np.nanmin(yc, axis=1) > cam.height_px + reach_px))
+    return length, ahead & ~off
+
+
 def render(
     scene: Scene,
     stars: pd.DataFrame | None = None,
@@ -165,29 +197,15 @@ def render(
         msg = f"time_step_px must be > 0 px, got {time_step_px!r}"
         raise ValueError(msg)
 
-    m0 = sensor_from_icrs(scene.pointing)
-    u = radec_to_unit(stars["ra_deg"].to_numpy(), stars["dec_deg"].to_numpy())
-    v0 = np.atleast_2d(u @ m0.T)
-    omega = scene.motion.omega_rad_s
-    wmag = float(np.linalg.norm(omega))
-    axis = omega / wmag if wmag > 0 else np.array([0.0, 0.0, 1.0])
+    v0, axis, wmag = star_directions(scene, stars)
     electrons = s.electrons_for_mag(stars["v_mag"].to_numpy())
 
-    # Coarse track (9 points) -> length -> number of samples per star.
-    t_coarse = np.linspace(0.0, T, 9)
-    vc = _rotate(v0[:, None, :], axis, -wmag * t_coarse[None, :])
-    xc, yc = cam.project(vc)
-    ahead = np.all(vc[..., 2] > 0, axis=1)
-    seg = np.hypot(np.diff(xc, axis=1), np.diff(yc, axis=1))
-    length = np.where(ahead, np.nansum(seg, axis=1), 0.0)
+    # Coarse track -> length -> number of samples per star.
+    reach = (_GAUSS_HALF_WIDTH_SIGMA * s.psf_sigma_px + 2) if psf is None else psf.radius_px + 2
+    length, visible = coarse_tracks(cam, v0, axis, wmag, T, reach)
     # The arc between coarse points is longer than its chord by <= 1 %: pad by 2 %.
     nsamp = np.maximum(1, np.ceil(1.02 * length / time_step_px).astype(np.int64))
-    # Stars whose whole coarse track is far outside the frame need no samples.
-    reach = (_GAUSS_HALF_WIDTH_SIGMA * s.psf_sigma_px + 2) if psf is None else psf.radius_px + 2
-    with np.errstate(invalid="ignore"):
-        off = ((np.nanmax(xc, axis=1) < -reach) | (np.nanmin(xc, axis=1) > s.width_px + reach)
-               | (np.nanmax(yc, axis=1) < -reach) | (np.nanmin(yc, axis=1) > s.height_px + reach))
-    nsamp[~ahead | off] = 0
+    nsamp[~visible] = 0
     n_total = int(nsamp.sum())
     star_idx = np.repeat(np.arange(len(stars)), nsamp)
     xk = np.empty(n_total)

@@ -13,10 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from starbench.catalog import radec_to_unit
-from starbench.scenes import Scene, sensor_from_icrs
+from starbench.scenes import Scene
 
-from .._render import _GAUSS_HALF_WIDTH_SIGMA, _rotate, camera_for
+from .._render import _GAUSS_HALF_WIDTH_SIGMA, _rotate, camera_for, coarse_tracks, star_directions
 
 __all__ = ["TilePlan", "plan_tiles", "pupil_points", "whole_frame_plan", "TIME_STEP_SIGMA",
            "PUPIL_SPACING_SIGMA"]
@@ -135,33 +134,18 @@ def plan_tiles(scene: Scene, stars, *, time_step_sigma: float = TIME_STEP_SIGMA,
     radius = float(s.pillbox_radius_px) if s.psf_kind == "gauss_pillbox" else 0.0
     cam = camera_for(scene)
     T = s.exposure_s
-    m0 = sensor_from_icrs(scene.pointing)
-    u = radec_to_unit(np.asarray(stars["ra_deg"], dtype=float),
-                      np.asarray(stars["dec_deg"], dtype=float))
-    v0 = np.atleast_2d(u @ m0.T)
+    v0, axis, wmag = star_directions(scene, stars)
     n_st = v0.shape[0]
-    omega = scene.motion.omega_rad_s
-    wmag = float(np.linalg.norm(omega))
-    axis = omega / wmag if wmag > 0 else np.array([0.0, 0.0, 1.0])
     electrons = np.asarray(s.electrons_for_mag(np.asarray(stars["v_mag"], dtype=float)),
                            dtype=float).reshape(n_st)
 
-    # Track length from 9 points, and which stars can reach the frame (as the analytic one).
-    t_coarse = np.linspace(0.0, T, 9)
-    vc = _rotate(v0[:, None, :], axis, -wmag * t_coarse[None, :])
-    xc, yc = cam.project(vc)
-    ahead = np.all(vc[..., 2] > 0, axis=1)
-    seg = np.hypot(np.diff(xc, axis=1), np.diff(yc, axis=1))
-    length = np.where(ahead, np.nansum(seg, axis=1), 0.0)
+    # Track length and which stars can reach the frame, as the analytic renderer.
     half = int(math.ceil(_GAUSS_HALF_WIDTH_SIGMA * sigma))
-    reach = half + radius + 2
-    with np.errstate(invalid="ignore"):
-        off = ((np.nanmax(xc, axis=1) < -reach) | (np.nanmin(xc, axis=1) > s.width_px + reach)
-               | (np.nanmax(yc, axis=1) < -reach) | (np.nanmin(yc, axis=1) > s.height_px + reach))
+    length, visible = coarse_tracks(cam, v0, axis, wmag, T, half + radius + 2)
     n_time = np.maximum(1, np.ceil(1.02 * length / (time_step_sigma * sigma))).astype(np.int64)
     shifts, pw = pupil_points(radius, sigma, spacing_sigma=pupil_spacing_sigma)
     n_pup = shifts.shape[0]
-    n_time[~ahead | off] = 0
+    n_time[~visible] = 0
     n_samp = n_time * n_pup
 
     star = np.repeat(np.arange(n_st), n_samp)
