@@ -234,6 +234,18 @@ def adaptthr(
 
 
 # --------------------------------------------------------------------------- baselines
+def _shrink_subbands(image, rule, *, wavelet, level, mode, sigma_dn, threshold_scale):
+    """The baselines' common path: DWT, noise sigma (Eq. 5 unless given), every detail
+    subband ``d`` soft-thresholded at ``threshold_scale * rule(d, sigma)``, inverse DWT
+    (``LL_K`` kept)."""
+    coeffs = _decompose(image, wavelet, level, mode)
+    sigma = _noise_sigma(coeffs, sigma_dn)
+    for details in coeffs[1:]:
+        for d in details:
+            _soft_inplace(d, threshold_scale * rule(d, sigma))
+    return _reconstruct(coeffs, wavelet, mode, image.shape, image.dtype)
+
+
 def bayes(
     image: np.ndarray,
     *,
@@ -255,19 +267,15 @@ def bayes(
     S. G. Chang, B. Yu, M. Vetterli, "Adaptive wavelet thresholding for image denoising and
     compression", IEEE Trans. Image Process. 9 (2000) 1532-1546.
     """
-    coeffs = _decompose(image, wavelet, level, mode)
-    sigma = _noise_sigma(coeffs, sigma_dn)
-    var_noise = sigma * sigma
-    for details in coeffs[1:]:
-        for d in details:
-            var_y = _rms(d) ** 2
-            sigma_x = math.sqrt(max(var_y - var_noise, 0.0))
-            if sigma_x > 0:
-                th = var_noise / sigma_x
-            else:
-                th = float(np.max(np.abs(d))) if var_noise > 0 else 0.0
-            _soft_inplace(d, threshold_scale * th)
-    return _reconstruct(coeffs, wavelet, mode, image.shape, image.dtype)
+    def rule(d, sigma):
+        var_noise = sigma * sigma
+        sigma_x = math.sqrt(max(_rms(d) ** 2 - var_noise, 0.0))
+        if sigma_x > 0:
+            return var_noise / sigma_x
+        return float(np.max(np.abs(d))) if var_noise > 0 else 0.0
+
+    return _shrink_subbands(image, rule, wavelet=wavelet, level=level, mode=mode,
+                            sigma_dn=sigma_dn, threshold_scale=threshold_scale)
 
 
 def visu(
@@ -287,13 +295,10 @@ def visu(
     D. L. Donoho, I. M. Johnstone, "Ideal spatial adaptation by wavelet shrinkage",
     Biometrika 81 (1994) 425-455.
     """
-    coeffs = _decompose(image, wavelet, level, mode)
-    sigma = _noise_sigma(coeffs, sigma_dn)
-    th = threshold_scale * sigma * math.sqrt(2.0 * math.log(image.size))
-    for details in coeffs[1:]:
-        for d in details:
-            _soft_inplace(d, th)
-    return _reconstruct(coeffs, wavelet, mode, image.shape, image.dtype)
+    universal = math.sqrt(2.0 * math.log(image.size))
+    return _shrink_subbands(image, lambda d, sigma: sigma * universal, wavelet=wavelet,
+                            level=level, mode=mode, sigma_dn=sigma_dn,
+                            threshold_scale=threshold_scale)
 
 
 def sure_threshold(x: np.ndarray) -> float:
@@ -340,10 +345,7 @@ def sure(
     D. L. Donoho, I. M. Johnstone, "Adapting to unknown smoothness via wavelet shrinkage",
     J. Amer. Statist. Assoc. 90 (1995) 1200-1224.
     """
-    coeffs = _decompose(image, wavelet, level, mode)
-    sigma = _noise_sigma(coeffs, sigma_dn)
-    for details in coeffs[1:]:
-        for d in details:
-            th = sigma * sure_threshold(d / sigma) if sigma > 0 else 0.0
-            _soft_inplace(d, threshold_scale * th)
-    return _reconstruct(coeffs, wavelet, mode, image.shape, image.dtype)
+    return _shrink_subbands(
+        image, lambda d, sigma: sigma * sure_threshold(d / sigma) if sigma > 0 else 0.0,
+        wavelet=wavelet, level=level, mode=mode, sigma_dn=sigma_dn,
+        threshold_scale=threshold_scale)
