@@ -440,6 +440,10 @@ def detect(
         msg = (f"background maps must have the image's shape {img.shape}, "
                f"got {background.level.shape}")
         raise ValueError(msg)
+    if background.smoothed_rms is not None and background.smoothed_rms.shape != img.shape:
+        msg = (f"background.smoothed_rms must have the image's shape {img.shape}, "
+               f"got {background.smoothed_rms.shape}")
+        raise ValueError(msg)
 
     cols = _detect_core(img, background, threshold_sigma=threshold_sigma,
                         filter_sigma_px=filter_sigma_px, min_area_px=min_area_px,
@@ -462,10 +466,6 @@ def _detect_core(img, background: Background, *, threshold_sigma, filter_sigma_p
     else:
         smooth = data
     if background.smoothed_rms is not None:
-        if background.smoothed_rms.shape != img.shape:
-            msg = (f"background.smoothed_rms must have the image's shape {img.shape}, "
-                   f"got {background.smoothed_rms.shape}")
-            raise ValueError(msg)
         above = smooth > threshold_sigma * background.smoothed_rms
     else:
         white = float(np.sum(taps**2)) if filter_sigma_px > 0 else 1.0

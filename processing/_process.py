@@ -452,7 +452,6 @@ def process(
                                   **r_opts)
             timings["restore"] = 1e3 * (time.perf_counter() - t)
             out = res.image
-            back = bkg  # detection only inside the windows (_detect_in_windows)
             info.update(n_windows=int(len(res.windows)),
                         median_balance=float(np.nanmedian(res.windows["balance"]))
                         if len(res.windows) and used == "wiener" else None,
@@ -463,14 +462,14 @@ def process(
             out = restore(frame, blur, used, balance=balance, noise_sigma=bkg.global_rms,
                           spatial="tiles", workers=workers, **r_opts)
             timings["restore"] = 1e3 * (time.perf_counter() - t)
-            back = None
         t = time.perf_counter()
-        if back is None:
-            det = _quiet_detect(out, threshold_sigma=thr, **det_kw)
-        else:
+        if restore_spatial == "windows":
+            # only inside the windows, against each window's propagated noise
             det = _detect_in_windows(out, res, bkg, threshold_sigma=thr, **det_kw)
-        if back is not None and len(det) and anchor_radius_px is not None:
-            det = _near_anchors(det, res.windows, float(anchor_radius_px))
+            if len(det) and anchor_radius_px is not None:
+                det = _near_anchors(det, res.windows, float(anchor_radius_px))
+        else:
+            det = _quiet_detect(out, threshold_sigma=thr, **det_kw)
         timings["detect"] = 1e3 * (time.perf_counter() - t)
         anchor = "start"
     else:

@@ -332,6 +332,16 @@ def _rl_frame(image, kern, *, sigma, apodize, taper_px, workers, max_iter, tol):
     return out.astype(np.float32, copy=False), n_iter
 
 
+def _restore_frame(image, kern, method, *, balance, sigma, apodize, taper_px, workers,
+                   rl_opts) -> np.ndarray:
+    """One frame (or tile) restored with one kernel by ``method``."""
+    if method == "wiener":
+        return _wiener_frame(image, kern, balance=balance, sigma=sigma, apodize=apodize,
+                             taper_px=taper_px, workers=workers)[0]
+    return _rl_frame(image, kern, sigma=sigma, apodize=apodize, taper_px=taper_px,
+                     workers=workers, **rl_opts)[0]
+
+
 # ----------------------------------------------------------------------------- tiles
 def _auto_tile_px(blur: MotionBlur, shape) -> int:
     """Tile spacing over which the local trail changes by at most 0.5 px (clipped 16..64)."""
@@ -388,12 +398,9 @@ def _tiled(image, blur, method, *, tile_px, balance, sigma, apodize, workers, rl
             wx = _tent_weights(cols_all[c_c0:c_c1], cx, step)
             sub = image[r0:r1, c0:c1]
             kern = psfs[cy, cx]
-            if method == "wiener":
-                rest, _ = _wiener_frame(sub, kern, balance=balance, sigma=sigma, apodize=apodize,
-                                        taper_px=margin, workers=workers)
-            else:
-                rest, _ = _rl_frame(sub, kern, sigma=sigma, apodize=apodize, taper_px=margin,
-                                    workers=workers, **rl_opts)
+            rest = _restore_frame(sub, kern, method, balance=balance, sigma=sigma,
+                                  apodize=apodize, taper_px=margin, workers=workers,
+                                  rl_opts=rl_opts)
             core = rest[c_r0 - r0:c_r1 - r0, c_c0 - c0:c_c1 - c0]
             out[c_r0:c_r1, c_c0:c_c1] += core * wy[:, None] * wx[None, :]
     return out
@@ -819,10 +826,6 @@ def restore(
                       apodize=apodize, workers=workers, rl_opts=rl_opts)
     kern = _as_kernel(psf_or_motion)
     _check_fits(kern, img.shape)
-    if method == "wiener":
-        out, _ = _wiener_frame(img, kern, balance=balance, sigma=sigma, apodize=apodize,
-                               taper_px=taper_px, workers=workers)
-    else:
-        out, _ = _rl_frame(img, kern, sigma=sigma, apodize=apodize, taper_px=taper_px,
-                           workers=workers, **rl_opts)
+    out = _restore_frame(img, kern, method, balance=balance, sigma=sigma, apodize=apodize,
+                         taper_px=taper_px, workers=workers, rl_opts=rl_opts)
     return np.ascontiguousarray(out)
