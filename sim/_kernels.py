@@ -84,6 +84,17 @@ def erf_lut_array(z, table, dtable):  # pragma: no cover
     return out
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _stamp_origin(x, y, radius_px, n, h, w):  # pragma: no cover
+    """(touches the frame, first column, first row) of the n x n stamp centred on the pixel
+    nearest (x, y); a non-finite sample touches nothing."""
+    if not (math.isfinite(x) and math.isfinite(y)):
+        return False, 0, 0
+    j0 = int(math.floor(x + 0.5)) - radius_px
+    i0 = int(math.floor(y + 0.5)) - radius_px
+    return not (j0 >= w or i0 >= h or j0 + n <= 0 or i0 + n <= 0), j0, i0
+
+
 @numba.njit(cache=True, nogil=True)
 def splat_gaussian(image, xs, ys, ws, star, sigma_px, radius_px, deposited,
                    table, dtable):  # pragma: no cover
@@ -98,11 +109,8 @@ def splat_gaussian(image, xs, ys, ws, star, sigma_px, radius_px, deposited,
     for k in range(xs.shape[0]):
         x = xs[k]
         y = ys[k]
-        if not (math.isfinite(x) and math.isfinite(y)):
-            continue
-        j0 = int(math.floor(x + 0.5)) - radius_px
-        i0 = int(math.floor(y + 0.5)) - radius_px
-        if j0 >= w or i0 >= h or j0 + n <= 0 or i0 + n <= 0:
+        hit, j0, i0 = _stamp_origin(x, y, radius_px, n, h, w)
+        if not hit:
             continue
         prev = erf_lut((j0 - 0.5 - x) * inv, table, dtable)
         for a in range(n):
@@ -179,11 +187,8 @@ def splat_table(image, xs, ys, ws, star, cdf, oversample, centre_px, radius_px,
     for k in range(xs.shape[0]):
         x = xs[k]
         y = ys[k]
-        if not (math.isfinite(x) and math.isfinite(y)):
-            continue
-        j0 = int(math.floor(x + 0.5)) - radius_px
-        i0 = int(math.floor(y + 0.5)) - radius_px
-        if j0 >= w or i0 >= h or j0 + n <= 0 or i0 + n <= 0:
+        hit, j0, i0 = _stamp_origin(x, y, radius_px, n, h, w)
+        if not hit:
             continue
         for b in range(n + 1):
             v = (i0 + b - 0.5 - y + centre_px) * oversample
