@@ -283,6 +283,8 @@ class WienerFilter:
 
 # ----------------------------------------------------------------------------- whole frame
 def _wiener_frame(image, kern, *, balance, sigma, apodize, taper_px, workers):
+    """(restored frame, the WienerFilter used: its constant is the default one when
+    ``balance`` is None)."""
     g, level, crop, weights = _prepare(image, kern, apodize, taper_px, workers)
     _check_fits(kern, g.shape)
     spec = sfft.rfft2(g, workers=workers, overwrite_x=True)
@@ -291,7 +293,7 @@ def _wiener_frame(image, kern, *, balance, sigma, apodize, taper_px, workers):
     filt = WienerFilter(kern, g.shape, balance=balance, workers=workers)
     out = filt.apply_spectrum(spec)[crop]
     out += level
-    return out, balance
+    return out, filt
 
 
 def _convolve(x: np.ndarray, otf: np.ndarray, shape, workers, conj=False) -> np.ndarray:
@@ -640,9 +642,9 @@ def restore_windows(
         sub = img[np.ix_(_reflect_index(np.arange(wy0, wy0 + ny), h),
                          _reflect_index(np.arange(wx0, wx0 + nx), w))]
         if method == "wiener":
-            rest, a = _wiener_frame(sub, kern, balance=balance, sigma=sigma, apodize="tukey",
-                                    taper_px=pad, workers=workers)
-            filt = WienerFilter(kern, sub.shape, balance=a, workers=workers).filter
+            rest, wf = _wiener_frame(sub, kern, balance=balance, sigma=sigma, apodize="tukey",
+                                     taper_px=pad, workers=workers)
+            a, filt = wf.balance, wf.filter
             p2 = filt.real.astype(float) ** 2 + filt.imag.astype(float) ** 2
             gain = np.sqrt(_rfft_mean(p2, nx))
             sgain = (np.sqrt(_rfft_mean(p2 * _gauss_power(float(filter_sigma_px), (ny, nx)), nx))
