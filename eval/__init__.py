@@ -7,7 +7,7 @@ import lazy_loader as _lazy
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
-        "_crlb": ["crlb_centroid_px"],
+        "paper._crlb": ["crlb_centroid_px"],
         "_match": ["MatchResult", "match_stars"],
         "_metrics": ["psnr"],
     },

@@ -88,7 +88,7 @@ def random_pointing(seed: int, i: int) -> tuple[float, float, float]:
     dataset recipe)."""
     from scipy.spatial.transform import Rotation
 
-    from ._dataset import pointing_from_rotation
+    from starbench.eval.sweep._dataset import pointing_from_rotation
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, i, 1]))
     return pointing_from_rotation(Rotation.random(random_state=rng).as_matrix())
@@ -309,10 +309,9 @@ def identify_eval(*, frames: int = 500, attitudes: str = "random", omega_deg_s: 
     """Run the identification bench; returns (summary, one row per frame)."""
     from tqdm.auto import tqdm
 
+    from starbench.eval.sweep._dataset import star_index_for
     from starbench.scenes import load_scene
     from starbench.sim import apply_noise, field_stars, render
-
-    from ._dataset import star_index_for
 
     if attitudes not in ("fixed", "random"):
         msg = f"attitudes must be one of ['fixed', 'random'], got {attitudes!r}"
@@ -477,10 +476,9 @@ def identify_dataset(path, *, method: str | None = None, catalog=None,
 
     from tqdm.auto import tqdm
 
+    from starbench.eval.sweep._dataset import load_dataset
+    from starbench.eval.sweep._runner import atomic_write_parquet
     from starbench.scenes import scene_from_dict
-
-    from ._dataset import load_dataset
-    from ._runner import atomic_write_parquet
 
     manifest, frames = load_dataset(path)
     rows = []

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from starbench.eval._dataset import (
+from starbench.eval.sweep._dataset import (
     DatasetConfig,
     generate_dataset,
     load_dataset,
@@ -45,7 +45,7 @@ def test_pointing_round_trip():
 
 
 def test_random_attitudes_are_uniform_on_the_sphere(tmp_path):
-    from starbench.eval._dataset import frame_params
+    from starbench.eval.sweep._dataset import frame_params
 
     cfg = _cfg(400, attitudes="random")
     dec = np.array([frame_params(cfg, i)["dec_deg"] for i in range(400)])

@@ -17,7 +17,7 @@ from skimage import data as skdata
 from skimage.restoration import denoise_wavelet
 
 from starbench.eval import psnr
-from starbench.eval._bench_denoise import bench_denoise
+from starbench.eval.bench._denoise import bench_denoise
 from starbench.processing import DENOISE_METHODS, denoise, estimate_noise_sigma
 
 #: Agreement with scikit-image's BayesShrink/VisuShrink, dB: the issue's bound. (With the same

@@ -48,7 +48,7 @@ def test_bad_parameters():
 
 @pytest.mark.slow
 def test_sweep_with_gyro_rate(tmp_path):
-    from starbench.eval._runner import RunConfig, run_sweep
+    from starbench.eval.sweep._runner import RunConfig, run_sweep
     from starbench.scenes import load_scene, scene_to_toml
 
     p = tmp_path / "small.toml"

@@ -45,7 +45,7 @@ def test_bad_worker_counts_are_refused_at_once(tmp_path, workers, capsys):
 def test_a_cluster_without_live_workers_fails_with_a_message():
     from dask.distributed import Client, LocalCluster
 
-    from starbench.eval._cluster import SchedulerError, results_as_completed
+    from starbench.eval.sweep._cluster import SchedulerError, results_as_completed
 
     with LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster, \
             Client(cluster) as client:
@@ -91,7 +91,7 @@ def test_a_damaged_parquet_cache_is_rebuilt(tmp_path, monkeypatch):
 
 
 def test_a_resumed_sweep_recomputes_a_point_file_missing_a_column(tmp_path, small_scene):
-    from starbench.eval._runner import RunConfig, run_sweep
+    from starbench.eval.sweep._runner import RunConfig, run_sweep
 
     cfg = RunConfig(scene=small_scene, sweeps=("omega=0,1",), methods=("none",), runs=1)
     out = tmp_path / "r"
@@ -107,7 +107,7 @@ def test_a_resumed_sweep_recomputes_a_point_file_missing_a_column(tmp_path, smal
 
 
 def test_load_dataset_checks_columns_and_both_checksums(tmp_path):
-    from starbench.eval._dataset import (
+    from starbench.eval.sweep._dataset import (
         DatasetError,
         config_from_args,
         generate_dataset,
@@ -208,11 +208,12 @@ def test_json_stdout_is_one_object_even_when_a_c_library_prints(tmp_path):
     """--json: what a C library writes to file descriptor 1 goes to stderr instead."""
     code = (
         "import os, sys\n"
-        "from starbench.eval import cli\n"
+        "from starbench.eval.cli import _main as cli\n"
+        "from starbench.eval.cli._json import emit_json\n"
         "def noisy(args):\n"
         "    os.write(1, b'OpenEXR-like warning on fd 1\\n')\n"
         "    print('a stray print')\n"
-        "    cli.emit_json({'ok': 1})\n"
+        "    emit_json({'ok': 1})\n"
         "    return 0\n"
         "p = cli.build_parser()\n"
         "a = p.parse_args(['scene', 'info', '--json'])\n"
@@ -252,7 +253,7 @@ def test_a_rejected_sweep_point_creates_nothing(tmp_path, small_scene, capsys):
 
 
 def test_a_dead_scheduler_creates_nothing(tmp_path, small_scene, monkeypatch, capsys):
-    from starbench.eval import _cluster
+    from starbench.eval.sweep import _cluster
 
     monkeypatch.setattr(_cluster, "SCHEDULER_CONNECT_TIMEOUT_S", 1.0)
     for cmd in (["eval", "run", "--scene", small_scene, "--sweep", "omega=0", "--runs", "1",
@@ -267,7 +268,7 @@ def test_a_dead_scheduler_creates_nothing(tmp_path, small_scene, monkeypatch, ca
 
 # --------------------------------------------------------------------------- 7. two runs
 def test_a_second_run_into_the_same_folder_fails_at_once(tmp_path, small_scene, capsys):
-    from starbench.eval._outdir import LOCK_NAME, OutputLock
+    from starbench.eval.sweep._outdir import LOCK_NAME, OutputLock
 
     out = tmp_path / "shared"
     with OutputLock(out):  # another live run (this process) holds the folder
@@ -285,8 +286,8 @@ def test_a_second_run_into_the_same_folder_fails_at_once(tmp_path, small_scene, 
 def test_a_stale_lock_is_taken_over(tmp_path, small_scene):
     import socket
 
-    from starbench.eval._outdir import LOCK_NAME
-    from starbench.eval._runner import RunConfig, run_sweep
+    from starbench.eval.sweep._outdir import LOCK_NAME
+    from starbench.eval.sweep._runner import RunConfig, run_sweep
 
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()

@@ -360,7 +360,7 @@ def test_robust_solve_rejects_an_outlier():
 
 
 def test_batch_fisher_matches_single_star_crlb():
-    from starbench.eval._crlb import crlb_centroid_px
+    from starbench.eval.paper._crlb import crlb_centroid_px
 
     gain, read_e, dark_e = 2.0, 10.0, 50.0
     var0 = (read_e**2 + dark_e) / gain**2
@@ -465,7 +465,7 @@ def test_solve_command_on_rendered_frames(tmp_path, capsys, fmt, focal_mm, mirro
 
     rng = np.random.default_rng(11 + len(fmt))
     m = random_attitude(rng)
-    from starbench.eval._dataset import pointing_from_rotation
+    from starbench.eval.sweep._dataset import pointing_from_rotation
 
     ra, dec, roll = pointing_from_rotation(m)
     over = {"ra_deg": ra, "dec_deg": dec, "roll_deg": roll}
@@ -508,7 +508,7 @@ def test_solve_bad_inputs(tmp_path, capsys):
 
 
 def test_parse_fov_range():
-    from starbench.eval._cli_identify import parse_fov_range
+    from starbench.eval.cli._identify import parse_fov_range
 
     assert parse_fov_range("10..30") == (10.0, 30.0)
     assert parse_fov_range("16") == (16.0, 16.0)
@@ -541,7 +541,7 @@ def test_binomial_tail_matches_scipy_stats():
 
 
 def test_table3_reports_identification():
-    from starbench.eval._table3 import table3
+    from starbench.eval.paper._table3 import table3
 
     res = table3(omega_deg_s=5.0, axis="z", seed=0)
     for key in ("identification_blurred", "identification_restored"):

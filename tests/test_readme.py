@@ -89,7 +89,7 @@ def test_slow_readme_command_parses_and_validates(cmd):
 
     args = build_parser().parse_args(shlex.split(cmd)[1:])
     if getattr(args, "eval_cmd", None) == "run":
-        from starbench.eval._runner import RunConfig, validate_points
+        from starbench.eval.sweep._runner import RunConfig, validate_points
 
         cfg = RunConfig(scene=args.scene, sweeps=tuple(args.sweep or ["omega=0..10"]),
                         axis=args.axis, runs=args.runs, seed=args.seed)

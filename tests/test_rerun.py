@@ -1,4 +1,4 @@
-"""The rerun layer (eval/_rerun.py) and ``starbench view``.
+"""The rerun layer (eval/viz/_rerun.py) and ``starbench view``.
 
 Recordings are written to .rrd and read back with rerun's own tools: the ``rerun rrd verify``
 and ``rerun rrd print`` command line, and rerun-sdk's chunk reader (``rerun.chunk.RrdReader``),
@@ -20,7 +20,8 @@ import pandas as pd
 import pytest
 
 from starbench.eval import match_stars, psnr
-from starbench.eval._rerun import (
+from starbench.eval.cli import main
+from starbench.eval.viz._rerun import (
     ERROR_VECTOR_SCALE,
     RerunMode,
     RerunUnavailableError,
@@ -28,7 +29,6 @@ from starbench.eval._rerun import (
     open_sink,
     parse_rerun_mode,
 )
-from starbench.eval.cli import main
 
 # The sweep: roll rates (deg/s) about the boresight, on a reduced 256 x 256 px sensor.
 OMEGAS_DEG_S = (0.0, 0.5, 1.5)
@@ -285,7 +285,7 @@ def test_only_eval_rerun_module_imports_rerun():
                          else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
                 if any(n == "rerun" or n.startswith("rerun.") for n in names):
                     importers.append(py.relative_to(root).as_posix())
-    assert sorted(set(importers)) == ["eval/_rerun.py"]
+    assert sorted(set(importers)) == ["eval/viz/_rerun.py"]
     code = ("import sys; import starbench.sim, starbench.processing, starbench.eval; "
             "from starbench.eval.cli import build_parser; build_parser(); "
             "print(sorted(m for m in sys.modules if m.split('.')[0] == 'rerun'))")
@@ -415,7 +415,7 @@ def test_live_viewer_is_told_to_follow_the_newest_frame(monkeypatch):
 
     monkeypatch.setattr(rr, "Viewer", FakeViewer)
     # A connect-mode sink over an in-memory recording: no server is needed for the test.
-    from starbench.eval._rerun import RerunSink
+    from starbench.eval.viz._rerun import RerunSink
 
     rec = rr.RecordingStream("starbench-test", recording_id="follow-test")
     rec.memory_recording()

@@ -260,7 +260,7 @@ def test_directions_carried_to_the_reference_time():
 
 
 def test_readout_is_sweepable():
-    from starbench.eval._sweep import Sweep
+    from starbench.eval.sweep._grammar import Sweep
 
     assert Sweep.parse("readout=global,rolling").values == ("global", "rolling")
     lt = Sweep.parse("line_time=0,50,90")
@@ -334,7 +334,7 @@ def test_cli_eval_rolling(tmp_path, capsys):
 
 
 def test_pooled_errors_weights_frames_by_found_stars():
-    from starbench.eval._rolling import pooled_errors
+    from starbench.eval.paper._rolling import pooled_errors
 
     rows = pd.DataFrame({"axis": ["x"] * 3, "omega_deg_s": [10.0] * 3, "run": [0, 1, 2],
                          "variant": ["v"] * 3, "readout": ["rolling"] * 3,
@@ -357,7 +357,7 @@ def test_attitude_at_mid_frame_from_perfect_detections(anchor, columns, atol_arc
     track's acceleration: on a global-shutter frame the same perfect light centres give
     1.2 arcsec at mid-exposure, this frame 1.4 arcsec at mid-frame.)"""
     from starbench.eval._match import match_stars
-    from starbench.eval._runner import FULL_FRACTION, _attitude
+    from starbench.eval.sweep._runner import FULL_FRACTION, _attitude
 
     sc = load_scene("star1000_rolling", omega_deg_s=10.0, axis="x", mode="none")
     fr = render(sc)
@@ -376,7 +376,7 @@ def test_table3_scores_time_rolling_detections_by_row():
     mid-frame attitude when the result says it assumed a rolling read-out."""
     from types import SimpleNamespace
 
-    from starbench.eval._table3 import frame_scores
+    from starbench.eval.paper._table3 import frame_scores
 
     sc = load_scene("star1000_rolling", omega_deg_s=10.0, axis="y", mode="none")
     lab = render(sc).labels
@@ -391,7 +391,7 @@ def test_table3_scores_time_rolling_detections_by_row():
 
 
 def test_paired_errors_use_stars_found_by_both():
-    from starbench.eval._rolling import paired_errors
+    from starbench.eval.paper._rolling import paired_errors
 
     a, b = "global restored", "rolling restored, rolling-aware"
     stars = pd.DataFrame({

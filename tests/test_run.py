@@ -8,8 +8,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from starbench.eval._runner import RunConfig, regenerate_frame, run_sweep
 from starbench.eval.cli import main
+from starbench.eval.sweep._runner import RunConfig, regenerate_frame, run_sweep
 
 TIMING_COLS = ("render_ms", "noise_ms", "process_ms", "score_ms")
 

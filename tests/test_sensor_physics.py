@@ -308,7 +308,7 @@ def test_bv_outside_the_table_is_rejected_by_the_radiometry():
 
 
 def test_false_detections_on_defects_are_attributed():
-    from starbench.eval._runner import _false_on_defects
+    from starbench.eval.sweep._runner import _false_on_defects
 
     defects = pd.DataFrame({"row": [10, 40], "col": [20, 50], "kind": ["hot", "cosmic"],
                             "charge_e": [1e4, 5e3]})

@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from starbench.eval._sweep import Sweep, SweepError, grid
+from starbench.eval.sweep._grammar import Sweep, SweepError, grid
 
 
 def test_inclusive_integer_range():

@@ -1,4 +1,4 @@
-"""Tests for ``starbench eval table2`` (eval/_table2.py, eval/_cli_table2.py).
+"""Tests for ``starbench eval table2`` (eval/paper/_table2.py, eval/cli/_table2.py).
 
 Fast by construction: the pure table functions on synthetic tables, one reduced grid through
 the real renderer and noise model checked against closed-form PSNRs of clipped Gaussian
@@ -18,7 +18,8 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from starbench.eval._table2 import (
+from starbench.eval.cli import main
+from starbench.eval.paper._table2 import (
     OMEGAS_DEG_S,
     PAPER_METHODS,
     PAPER_TABLE2_DB,
@@ -33,7 +34,6 @@ from starbench.eval._table2 import (
     table2_markdown,
     verdict,
 )
-from starbench.eval.cli import main
 from starbench.processing import denoise
 
 #: Float64 sums of a few numbers: exact up to rounding, dB.

@@ -8,10 +8,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from starbench.eval._crlb import crlb_monte_carlo
-from starbench.eval._fig10 import parse_omega_grid
-from starbench.eval._table3 import frame_scores
 from starbench.eval.cli import main
+from starbench.eval.paper._crlb import crlb_monte_carlo
+from starbench.eval.paper._fig10 import parse_omega_grid
+from starbench.eval.paper._table3 import frame_scores
 from starbench.processing import ProcessResult
 
 #: the issue: restored mean |dx|+|dy| against the exposure start below one pixel

@@ -1,0 +1,61 @@
+"""``starbench bench pipeline``: per-stage median times for one full frame."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from starbench.eval.bench._timing import median_ms
+from starbench.scenes import load_scene
+from starbench.sim import apply_noise, field_stars, render
+
+__all__ = ["bench_pipeline"]
+
+
+_median_ms = median_ms
+
+
+def bench_pipeline(*, scene: str = "star1000", omega_deg_s: float = 10.0, axis: str = "z",
+                   repeats: int = 5, seed: int = 0) -> dict:
+    """Render, noise, dark calibration (physical mode; the master dark is built before the
+    timing, once per sensor), denoise (adaptthr), detect + centroid, restore (wiener with the
+    local motion PSF, including its own detection in the restored windows), and score, each
+    timed on the same full frame of the default scene.
+
+    The stages are what one frame costs in ``starbench eval run``; a frame takes either the
+    denoising or the restoration branch, but both are timed and counted in the total.
+    """
+    from starbench.eval.sweep._runner import clean_dn, score_method
+    from starbench.processing import calibrate, denoise, master_dark, process
+
+    sc = load_scene(scene, omega_deg_s=omega_deg_s, axis=axis)
+    stars = field_stars(sc)
+    rng = np.random.default_rng(seed)
+    t_render, frame = _median_ms(lambda: render(sc, stars), repeats)
+    t_noise, noisy = _median_ms(lambda: apply_noise(frame.clean_e, sc, rng), repeats)
+    t_cal, cal = 0.0, noisy
+    if sc.noise.mode == "physical":
+        dark = master_dark(sc)
+        t_cal, cal = _median_ms(lambda: calibrate(noisy, dark=dark,
+                                                  pedestal_dn=sc.sensor.bias_dn), repeats)
+    t_denoise, _ = _median_ms(lambda: denoise(cal, "adaptthr"), repeats)
+    # Detection on the frame as it is ('none'); the restore branch then reuses its background
+    # and its plain detection pass (``process(shared=...)``: the same computation, so the
+    # results are unchanged) and adds the candidate pass, the window restoration and the
+    # detection inside the windows.
+    shared: dict = {}
+    t_none, blurred = _median_ms(lambda: process(noisy, sc, method="none", shared=shared),
+                                 repeats)
+    t_wiener, restored = _median_ms(lambda: process(noisy, sc, method="wiener",
+                                                    shared=shared), repeats)
+    t_detect = t_none
+    t_restore = t_wiener
+    static = render(sc.replace(omega_deg_s=0.0), stars)
+    refs = {"mid": clean_dn(frame.clean_e, sc), "start": clean_dn(static.clean_e, sc)}
+    t_score, _ = _median_ms(lambda: score_method(restored, frame, sc, radius_px=3.0,
+                                                 reference_dn=refs), repeats)
+    stages = {"render": t_render, "noise": t_noise, "calibrate": t_cal, "denoise": t_denoise,
+              "restore": t_restore, "detect": t_detect, "score": t_score}
+    return {"stages_ms": {k: round(v, 3) for k, v in stages.items()},
+            "total_ms": round(sum(stages.values()), 3), "omega_deg_s": omega_deg_s,
+            "axis": axis, "stars": int(len(frame.labels)), "repeats": repeats,
+            "process_timings_ms": {"wiener": restored.timings_ms, "none": blurred.timings_ms}}

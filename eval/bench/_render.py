@@ -1,0 +1,133 @@
+"""``starbench bench render``: the analytic renderer and the noise model, against a plain
+numpy reference timed in the same run."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from starbench.eval.bench._timing import median_ms
+from starbench.scenes import load_scene
+from starbench.sim import apply_noise, camera_for, field_stars, render, track_px
+
+__all__ = ["bench_render", "reference_splat"]
+
+
+def _median_ms(fn, repeats: int) -> float:
+    """Median wall time in ms (see :func:`starbench.eval.bench._timing.median_ms`)."""
+    return median_ms(fn, repeats)[0]
+
+
+def _result(render_ms, static_ms, noise_ms, ref_ms, base, stars, frame, omega_deg_s, axis,
+            repeats) -> dict:
+    """The ``--json`` object shared by both renderers."""
+    return {
+        "render_ms": round(render_ms, 3),
+        "static_render_ms": round(static_ms, 3),
+        "noise_ms": round(noise_ms, 3),
+        "noise_mode": base.noise.mode,
+        "reference_ms": round(ref_ms, 3),
+        "ratio": round(render_ms / ref_ms, 4),
+        "stars": int(len(stars)),
+        "omega_deg_s": omega_deg_s,
+        "axis": axis,
+        "median_trail_length_px": round(float(frame.labels.trail_length_px.median()), 3),
+        "frame_px": [base.sensor.height_px, base.sensor.width_px],
+        "repeats": repeats,
+    }
+
+
+def reference_splat(scene, stars, *, step_px: float = 0.5) -> np.ndarray:
+    """The plain way: a Gaussian stamp sampled at pixel centres, splatted with numpy once
+    per time step along each star's track (same time steps as the renderer)."""
+    from starbench.scenes import sensor_from_icrs
+
+    s = scene.sensor
+    cam = camera_for(scene)
+    img = np.zeros((s.height_px, s.width_px), dtype=np.float32)
+    u = np.stack([np.cos(np.radians(stars.dec_deg)) * np.cos(np.radians(stars.ra_deg)),
+                  np.cos(np.radians(stars.dec_deg)) * np.sin(np.radians(stars.ra_deg)),
+                  np.sin(np.radians(stars.dec_deg))], axis=-1)
+    v0 = u @ sensor_from_icrs(scene.pointing).T
+    e = s.electrons_for_mag(stars.v_mag.to_numpy())
+    length = math.radians(abs(scene.motion.omega_deg_s)) * s.exposure_s * cam.focal_length_px
+    n = max(1, int(math.ceil(length / step_px)))
+    t = (np.arange(n) + 0.5) / n * s.exposure_s
+    xs, ys = track_px(cam, v0, scene.motion.omega_rad_s, t)
+    r = int(math.ceil(5 * s.psf_sigma_px))
+    off = np.arange(-r, r + 1)
+    for i in range(len(stars)):
+        w = e[i] / n
+        for x, y in zip(xs[i], ys[i], strict=True):
+            jc, ic = int(round(x)), int(round(y))
+            if not (r <= jc < s.width_px - r and r <= ic < s.height_px - r):
+                continue
+            gx = np.exp(-0.5 * ((jc + off - x) / s.psf_sigma_px) ** 2)
+            gy = np.exp(-0.5 * ((ic + off - y) / s.psf_sigma_px) ** 2)
+            stamp = np.outer(gy, gx)
+            img[ic - r:ic + r + 1, jc - r:jc + r + 1] += (w / stamp.sum()) * stamp
+    return img
+
+
+def bench_render(*, scene: str = "star1000", n_stars: int = 100, omega_deg_s: float = 10.0,
+                 axis: str = "x", repeats: int = 11, seed: int = 0,
+                 renderer: str = "analytic") -> dict:
+    """Median times (ms) of the renderer (trailed and static), the noise model and the
+    reference, on the scene's field with its ``n_stars`` brightest stars in the frame.
+
+    ``renderer='mitsuba'``: the Mitsuba renderer (warm kernels: the warm-up call compiles or
+    loads them); its reference is rendering K whole sub-frames, K = the trailed plan's
+    largest number of time samples per star, timed as one whole-frame pass times K.
+    """
+    base = load_scene(scene)
+    trailed = base.replace(omega_deg_s=omega_deg_s, axis=axis, mag_limit=9.0)
+    static = trailed.replace(omega_deg_s=0.0)
+    stars = field_stars(static.replace(mag_limit=9.0))
+    # The brightest n_stars whose whole trail stays inside the frame.
+    frame = render(trailed, stars)
+    inside = frame.labels[frame.labels.in_frame_fraction > 0.999]
+    stars = stars[stars.tyc_id.isin(inside.tyc_id)].head(n_stars).reset_index(drop=True)
+    frame = render(trailed, stars)
+    if renderer == "mitsuba":
+        return _bench_mitsuba(base, trailed, static, stars, frame, repeats=repeats, seed=seed,
+                              omega_deg_s=omega_deg_s, axis=axis)
+    rng = np.random.default_rng(seed)
+    render_ms = _median_ms(lambda: render(trailed, stars), repeats)
+    static_ms = _median_ms(lambda: render(static, stars), repeats)
+    noise_ms = _median_ms(lambda: apply_noise(frame.clean_e, base, rng), repeats)
+    ref_ms = _median_ms(lambda: reference_splat(trailed, stars), max(3, repeats // 3))
+    return _result(render_ms, static_ms, noise_ms, ref_ms, base, stars, frame,
+                   omega_deg_s, axis, repeats)
+
+
+def _bench_mitsuba(base, trailed, static, stars, frame, *, repeats, seed, omega_deg_s, axis):
+    from starbench.sim.mitsuba import plan_tiles, render_mitsuba
+    from starbench.sim.mitsuba._backend import render_tiles
+    from starbench.sim.mitsuba._plan import whole_frame_plan
+
+    rng = np.random.default_rng(seed)
+    frame_m = render_mitsuba(trailed, stars)
+    render_ms = _median_ms(lambda: render_mitsuba(trailed, stars), repeats)
+    static_ms = _median_ms(lambda: render_mitsuba(static, stars), repeats)
+    noise_ms = _median_ms(lambda: apply_noise(frame_m.clean_e, base, rng), repeats)
+    s = trailed.sensor
+    plan = plan_tiles(trailed, stars)
+    k_sub = int(plan.n_samples.max())
+    whole = whole_frame_plan(plan, width_px=s.width_px, height_px=s.height_px)
+    meta = frame_m.meta["mitsuba"]
+
+    def one_subframe():
+        render_tiles(whole, width_px=s.width_px, height_px=s.height_px,
+                     focal_length_px=s.focal_length_px, n_sub=meta["film_subsamples"],
+                     physical_falloff=True, variant=meta["variant"], n_stars=len(stars))
+
+    ref_ms = k_sub * _median_ms(one_subframe, max(1, repeats // 3))
+    return {
+        **_result(render_ms, static_ms, noise_ms, ref_ms, base, stars, frame,
+                  omega_deg_s, axis, repeats),
+        "renderer": "mitsuba",
+        "variant": meta["variant"],
+        "reference": f"{k_sub} whole-frame sub-frames (one timed, x {k_sub})",
+        "tiles": meta["tiles"],
+    }

@@ -1,0 +1,186 @@
+"""``starbench eval compare-renderers``: the Mitsuba renderer against the analytic one.
+
+For each case (static, roll about the boresight, cross-boresight turn) the same stars are
+rendered one at a time by both renderers, and each star's flux (frame sum, e-) and
+flux-weighted centroid (px) are measured from the two images. Mitsuba's physical cos^4
+falloff, which the analytic model omits, is accounted for by dividing its image by
+cos(theta) of each pixel's field angle (what remains is the pinhole's cos^3 x 1/cos^3 = 1).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import TYPE_CHECKING
+
+from starbench.eval.cli._argtypes import finite
+
+if TYPE_CHECKING:  # heavy imports live in the functions: building the parser stays light
+    import numpy as np
+
+log = logging.getLogger("starbench")
+
+__all__ = ["register", "compare_renderers", "CASES"]
+
+# name -> (omega_deg_s factor, axis): omega = factor x --omega.
+CASES = {"static": (0.0, "z"), "roll_z": (1.0, "z"), "cross_x": (1.0, "x")}
+# Stars with at least this fraction of their light in the frame are compared (both renderers
+# cut a star at the frame edge the same way, but a sliver's relative flux says little).
+MIN_IN_FRAME = 0.5
+
+
+def _moments(img: np.ndarray) -> tuple[float, float, float]:
+    import numpy as np
+
+    img = np.asarray(img, dtype=np.float64)
+    tot = img.sum()
+    ys, xs = np.nonzero(img)
+    w = img[ys, xs]
+    return tot, float((w * xs).sum() / tot), float((w * ys).sum() / tot)
+
+
+def _cos_theta(scene) -> np.ndarray:
+    import numpy as np
+
+    s = scene.sensor
+    f = s.focal_length_px
+    x = (np.arange(s.width_px) - (s.width_px - 1) / 2.0) / f
+    y = (np.arange(s.height_px) - (s.height_px - 1) / 2.0) / f
+    return 1.0 / np.sqrt(1.0 + x[None, :] ** 2 + y[:, None] ** 2)
+
+
+def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = None) -> dict:
+    """Per-star flux and centroid differences, Mitsuba vs analytic, for one scene."""
+    import numpy as np
+
+    from starbench.sim import render
+    from starbench.sim.mitsuba import render_mitsuba
+
+    cos = _cos_theta(scene) if falloff == "cos4" else None
+    rows = []
+    t_m = 0.0
+    for i in range(len(stars)):
+        one = stars.iloc[[i]].reset_index(drop=True)
+        fa = render(scene, one)
+        if len(fa.labels) == 0 or fa.labels.in_frame_fraction.iloc[0] < MIN_IN_FRAME:
+            continue
+        t0 = time.perf_counter()
+        fm = render_mitsuba(scene, one, falloff=falloff, variant=variant)
+        t_m += time.perf_counter() - t0
+        img_m = fm.clean_e.astype(np.float64)
+        raw_m = img_m.sum()
+        if cos is not None:
+            img_m = img_m / cos
+        fa_tot, ax, ay = _moments(fa.clean_e)
+        fm_tot, mx, my = _moments(img_m)
+        lab = fa.labels.iloc[0]
+        along = np.array([lab.x_end_px - lab.x_start_px, lab.y_end_px - lab.y_start_px])
+        n = np.hypot(*along)
+        u = along / n if n > 1e-9 else np.array([1.0, 0.0])
+        d = np.array([mx - ax, my - ay])
+        rows.append({"whole": bool(lab.in_frame_fraction > 0.999), "d_px": float(np.hypot(*d)),
+                     "along_px": float(abs(d @ u)),
+                     "across_px": float(abs(d[0] * -u[1] + d[1] * u[0])),
+                     "flux_frac": float(fm_tot / fa_tot - 1.0),
+                     "raw_flux_ratio": float(raw_m / fa_tot),
+                     "label_e_ratio": float(fm.labels.electrons.iloc[0] / lab.electrons)})
+    if not rows:
+        return {"stars": 0}
+    d = np.array([r["d_px"] for r in rows])
+    out = {
+        "stars": len(rows),
+        "max_centroid_diff_px": float(d.max()),
+        "rms_centroid_diff_px": float(math.sqrt((d ** 2).mean())),
+        "max_along_diff_px": max(r["along_px"] for r in rows),
+        "max_across_diff_px": max(r["across_px"] for r in rows),
+        "max_flux_diff_frac": max(abs(r["flux_frac"]) for r in rows),
+        "mitsuba_s_per_star": t_m / len(rows),
+    }
+    # The same for the stars wholly in the frame (no edge cuts through their light).
+    whole = [r for r in rows if r["whole"]]
+    out["whole_stars"] = len(whole)
+    if whole:
+        out["max_centroid_diff_whole_px"] = max(r["d_px"] for r in whole)
+        out["max_flux_diff_whole_frac"] = max(abs(r["flux_frac"]) for r in whole)
+    if falloff == "cos4":
+        # The falloff itself: the raw Mitsuba flux over the analytic one is the star's
+        # time-averaged cos(theta) (its label electrons over E); report the worst mismatch.
+        out["max_falloff_mismatch_frac"] = max(
+            abs(r["raw_flux_ratio"] / r["label_e_ratio"] - 1.0) for r in rows)
+        out["min_falloff_ratio"] = min(r["raw_flux_ratio"] for r in rows)
+    return out
+
+
+def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
+                      cases=tuple(CASES), falloff: str = "cos4", variant: str | None = None,
+                      max_stars: int | None = None, **overrides) -> dict:
+    """Run :func:`compare_case` for each named case; ``overrides`` go to ``load_scene``."""
+    from starbench.scenes import load_scene
+    from starbench.sim import field_stars
+
+    unknown = sorted(set(cases) - set(CASES))
+    if unknown:
+        msg = f"cases must be among {sorted(CASES)}, got {unknown}"
+        raise ValueError(msg)
+    base = load_scene(scene, **overrides)
+    out = []
+    for name in cases:
+        factor, axis = CASES[name]
+        sc = base.replace(omega_deg_s=factor * omega_deg_s, axis=axis)
+        stars = field_stars(sc)
+        if max_stars is not None:
+            stars = stars.sort_values("v_mag").head(max_stars)
+        t0 = time.perf_counter()
+        res = compare_case(sc, stars, falloff=falloff, variant=variant)
+        log.info("compare-renderers %s: %s (%.1f s)", name, res, time.perf_counter() - t0)
+        out.append({"name": name, "omega_deg_s": sc.motion.omega_deg_s, "axis": axis, **res})
+    return {"scene": scene, "falloff": falloff, "frame_px": [base.sensor.height_px,
+                                                             base.sensor.width_px],
+            "cases": out}
+
+
+def _cmd(args) -> int:
+    from starbench.eval.cli._json import emit_json
+
+    over = {}
+    for key in ("width_px", "height_px", "mag_limit", "psf_kind", "defocus_um"):
+        v = getattr(args, key)
+        if v is not None:
+            over[key] = v
+    res = compare_renderers(scene=args.scene, omega_deg_s=args.omega, cases=args.cases,
+                            falloff=args.falloff, variant=args.variant,
+                            max_stars=args.max_stars, **over)
+    if args.json:
+        emit_json(res)
+    else:
+        for c in res["cases"]:
+            if c.get("stars", 0) == 0:
+                print(f"{c['name']:>8}: no star wholly enough in the frame")
+                continue
+            print(f"{c['name']:>8}: {c['stars']} stars, centroid max "
+                  f"{c['max_centroid_diff_px']:.2e}"
+                  f" px (rms {c['rms_centroid_diff_px']:.2e}; along "
+                  f"{c['max_along_diff_px']:.2e}, across {c['max_across_diff_px']:.2e}), flux max "
+                  f"{c['max_flux_diff_frac']:.2e}")
+    return 0
+
+
+def register(esub) -> None:
+    p = esub.add_parser("compare-renderers",
+                        help="Mitsuba vs analytic renderer: per-star centroid and flux diffs")
+    p.add_argument("--scene", default="star1000")
+    p.add_argument("--omega", type=finite("--omega"), default=10.0,
+                   help="angular rate of moving cases, deg/s")
+    p.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    p.add_argument("--falloff", choices=["cos4", "none"], default="cos4",
+                   help="Mitsuba falloff (cos4 is accounted for before comparing)")
+    p.add_argument("--variant", help="Mitsuba variant (default: automatic)")
+    p.add_argument("--width-px", type=int, help="reduced frame width (default: the scene's)")
+    p.add_argument("--height-px", type=int)
+    p.add_argument("--mag-limit", type=finite("--mag-limit"))
+    p.add_argument("--psf-kind", choices=["gaussian", "gauss_pillbox"])
+    p.add_argument("--defocus-um", type=finite("--defocus-um"))
+    p.add_argument("--max-stars", type=int, help="compare only the brightest N stars")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd)

@@ -1,0 +1,76 @@
+"""The one JSON emitter of the CLI: ``--json`` prints exactly one object on stdout.
+
+While a ``--json`` command runs, stdout (file descriptor 1 too) points at stderr, so logs,
+progress bars and C-level prints cannot corrupt the object; :func:`emit_json` alone writes to
+the original stdout. NaN and infinities become null (JSON has no such numbers).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import sys
+
+__all__ = ["emit_json", "json_stdout"]
+
+# Where --json's one object goes: stdout as it was when the command started (set by
+# json_stdout while stdout itself points at stderr).
+_JSON_STREAM = None
+
+
+def _finite(obj):
+    """NaN and infinities -> None: JSON has no such numbers (json.dumps would write NaN)."""
+    if isinstance(obj, float):
+        return obj if obj == obj and obj not in (float("inf"), float("-inf")) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def emit_json(obj) -> None:
+    out = _JSON_STREAM if _JSON_STREAM is not None else sys.stdout
+    text = json.dumps(_finite(json.loads(json.dumps(obj, default=_json_default))),
+                      allow_nan=False)
+    out.write(text + "\n")
+    out.flush()
+
+
+@contextlib.contextmanager
+def json_stdout(active: bool):
+    """Route stdout to stderr for the command (file descriptor 1 too, when stdout is the
+    process's own), keeping the original stdout for :func:`emit_json` alone."""
+    global _JSON_STREAM
+    if not active:
+        yield
+        return
+    stream, saved_fd, py_stdout = sys.stdout, None, sys.stdout
+    try:
+        is_fd1 = stream.fileno() == 1
+    except (AttributeError, OSError, ValueError):  # a capture object (pytest's capsys)
+        is_fd1 = False
+    sys.stdout.flush()
+    if is_fd1:
+        saved_fd = os.dup(1)
+        stream = os.fdopen(os.dup(saved_fd), "w", encoding="utf-8")
+        os.dup2(2, 1)  # C-level writes to fd 1 now reach stderr
+    _JSON_STREAM = stream
+    sys.stdout = sys.stderr
+    try:
+        yield
+    finally:
+        sys.stdout = py_stdout
+        _JSON_STREAM = None
+        if saved_fd is not None:
+            stream.flush()
+            stream.close()
+            os.dup2(saved_fd, 1)
+            os.close(saved_fd)
+
+
+def _json_default(o):
+    from starbench.sim._io import jsonable
+
+    return jsonable(o)

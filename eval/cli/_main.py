@@ -1,0 +1,121 @@
+"""The ``starbench`` command line: ``main(argv=None) -> int``.
+
+Exit status: 0 done; 2 bad input (an option, a scene key, a sweep: the message names it, the
+rule, the unit and the value); 1 a failure that is not the input's fault in that sense (a file
+that cannot be read or written, a folder locked by another run, a lost cluster, too little
+memory); 130 interrupted. Errors are one line on stderr, never a traceback (``--debug`` shows
+it). ``--json`` prints exactly one JSON object on stdout: while the command runs, everything
+else written to stdout, by Python or by a C library (OpenEXR's warnings), goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from starbench.eval._errors import UsageError
+from starbench.eval.cli._json import json_stdout
+
+log = logging.getLogger("starbench")
+
+
+#: the modules under eval/cli/ that register top-level commands, in --help order; each has
+#: ``register(subparsers)`` and imports nothing heavy at module level (tests/test_startup.py)
+COMMAND_MODULES = ("_catalog", "_sim", "_eval", "_dataset", "_view", "_solve")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="starbench", description="Star-sensor image simulator and evaluation bench."
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of an error instead of one line")
+    parser.add_argument("--version", action=_VersionAction, nargs=0,
+                        help="show the version and exit")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in COMMAND_MODULES:  # one registration style: each module's register(sub)
+        importlib.import_module(f"starbench.eval.cli.{name}").register(sub)
+    return parser
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: looked up only when asked (importlib.metadata costs every command 30 ms
+    of start-up when the string is built with the parser)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"starbench {_version()}")
+        parser.exit()
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("starbench")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Logs to whatever ``sys.stderr`` is when a record is written (not the stream of the
+    first call: several main() calls in one process, as in tests, each see their own)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):
+        pass
+
+
+def exit_status(exc: BaseException) -> int | None:
+    """2 for bad input, 1 for other expected failures, None for a bug (a traceback)."""
+    # Imported here, after the error: these modules load only for commands that use them.
+    from starbench.catalog import CatalogError
+
+    if isinstance(exc, UsageError):
+        return 2
+    if isinstance(exc, CatalogError | OSError | MemoryError):
+        return 1  # a bad catalogue file, an unreadable/unwritable path, too little memory
+    if isinstance(exc, ValueError | TypeError | OverflowError):
+        return 2  # an option or a scene key out of its rule (ConfigError, SweepError, ...)
+    from starbench.eval.sweep._cluster import SchedulerError
+    from starbench.eval.sweep._outdir import OutputLockedError
+
+    if isinstance(exc, OutputLockedError | SchedulerError):
+        return 1
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: 2 for usage errors, 0 for --help
+        return int(exc.code or 0)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s",
+                        handlers=[_StderrHandler()])
+    log.setLevel(logging.DEBUG if args.verbose else logging.INFO)
+    with json_stdout(bool(getattr(args, "json", False))):
+        try:
+            return int(args.func(args) or 0)
+        except KeyboardInterrupt:
+            print("starbench: interrupted", file=sys.stderr)
+            return 130
+        except Exception as exc:
+            status = exit_status(exc)
+            if status is None or args.debug:
+                raise
+            full = str(exc)
+            if isinstance(exc, OSError) and exc.strerror and exc.filename is None:
+                full = exc.strerror  # our own OSError(errno, message): no "[Errno N]"
+            text = full.split("\n")[0] or type(exc).__name__
+            rest = full.split("\n")[1:]
+            print(f"starbench: error: {text}", file=sys.stderr)
+            for line in rest:  # e.g. the sweep grammar, indented under the error
+                print(line, file=sys.stderr)
+            return status

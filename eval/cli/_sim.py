@@ -1,0 +1,297 @@
+"""CLI: ``starbench render`` and ``starbench bench ...``."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from starbench.eval.cli._argtypes import count, finite, seed
+
+if TYPE_CHECKING:  # heavy imports live in the functions: building the parser stays light
+    import numpy as np
+
+log = logging.getLogger("starbench")
+
+__all__ = ["add_render", "add_bench", "scene_from_args", "write_preview"]
+
+
+def scene_from_args(args):
+    """The scene named by --scene with the CLI overrides applied."""
+    from starbench.scenes import load_scene
+
+    over = {}
+    for key, name in (("ra", "ra_deg"), ("dec", "dec_deg"), ("roll", "roll_deg"),
+                      ("omega", "omega_deg_s"), ("axis", "axis"), ("noise", "mode"),
+                      ("sigma_dn", "sigma_dn"), ("mag_limit", "mag_limit"),
+                      ("exposure_s", "exposure_s"), ("readout", "readout"),
+                      ("line_time_us", "line_time_us"),
+                      ("readout_direction", "readout_direction")):
+        v = getattr(args, key, None)
+        if v is not None:
+            over[name] = v
+    scene = load_scene(args.scene, **over)
+    if over.get("sigma_dn") is not None and scene.noise.mode != "paper":
+        log.warning("--sigma-dn sets the paper noise mode's Gaussian sigma; this scene's noise "
+                    "mode is %r, where it changes nothing (add --noise paper)", scene.noise.mode)
+    return scene
+
+
+def write_preview(path, image: np.ndarray, *, title: str | None = None) -> Path:
+    """PNG preview with an asinh stretch (faint stars and bright trails both visible)."""
+    import matplotlib
+    import numpy as np
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    img = np.asarray(image, dtype=np.float64)
+    lo = float(np.median(img))
+    noise = max(1.4826 * float(np.median(np.abs(img - lo))), 1e-9)  # robust sigma (MAD)
+    stretched = np.arcsinh(np.clip(img - lo, 0, None) / (2.0 * noise))
+    vmax = max(float(np.percentile(stretched, 99.97)), 1e-9)
+    fig, ax = plt.subplots(figsize=(7, 7 * img.shape[0] / img.shape[1]), dpi=110)
+    ax.imshow(stretched, cmap="gray", origin="upper", interpolation="antialiased", vmin=0,
+              vmax=vmax)
+    ax.set_xlabel("x (column) [px]")
+    ax.set_ylabel("y (row) [px]")
+    if title:
+        ax.set_title(title, fontsize=9)
+    from starbench.eval.viz._plotting import save_figure
+
+    return save_figure(fig, path)
+
+
+def _cmd_render(args) -> int:
+    import numpy as np
+
+    from starbench.eval.cli._json import emit_json
+    from starbench.eval.sweep._outdir import check_writable_parent
+    from starbench.eval.viz._rerun import open_sink
+    from starbench.sim import apply_noise, render, write_frame
+
+    check_writable_parent(Path(args.out).parent, option="--out")
+    if args.preview:
+        check_writable_parent(Path(args.preview).parent, option="--preview")
+    scene = scene_from_args(args)
+    sink = open_sink(getattr(args, "rerun", None), "starbench-render")  # fails fast w/o rerun
+    try:
+        frame = render(scene, renderer=args.renderer, catalog=args.catalog, seed=args.seed)
+        noisy, defects = apply_noise(frame.clean_e, scene, np.random.default_rng(args.seed),
+                                     defects=True)
+        exr, parquet = write_frame(args.out, frame, noisy, extra_meta={"seed": args.seed})
+        # which bright pixels are defects (hot pixels, cosmic-ray hits), to attribute false
+        # detections: FRAME.defects.parquet, one row per pixel (row, col, kind, charge_e)
+        defects_path = Path(args.out).with_suffix(".defects.parquet")
+        defects.to_parquet(defects_path, index=False)
+        if sink is not None:
+            sink.log_frame(timeline={"frame": 0, "omega_deg_s": float(scene.motion.omega_deg_s)},
+                           images={"clean": frame.clean_e, "noisy": noisy}, truth=frame.labels)
+    finally:
+        if sink is not None:
+            sink.close()
+    if args.preview:
+        m = scene.motion
+        write_preview(args.preview, noisy, title=(
+            f"{scene.name}: RA {scene.pointing.ra_deg} Dec {scene.pointing.dec_deg} roll "
+            f"{scene.pointing.roll_deg} deg, omega {m.omega_deg_s} deg/s about {m.axis_name}, "
+            f"noise {scene.noise.mode}"))
+    lab = frame.labels
+    summary = {
+        "out": str(exr), "labels": str(parquet), "stars": int(len(lab)),
+        "stars_fully_in_frame": int((lab.in_frame_fraction > 0.999).sum()),
+        "omega_deg_s": scene.motion.omega_deg_s, "axis": scene.motion.axis_name,
+        "median_trail_length_px": float(lab.trail_length_px.median()) if len(lab) else 0.0,
+        "readout": scene.sensor.readout, "line_time_us": scene.sensor.line_time_us
+        if scene.sensor.readout == "rolling" else 0.0,
+        "noise": scene.noise.mode, "seed": args.seed,
+        "noisy_mean_dn": float(noisy.mean()), "clean_total_e": float(frame.clean_e.sum()),
+        "defects": str(defects_path), "hot_pixels": int((defects["kind"] == "hot").sum()),
+        "cosmic_ray_pixels": int((defects["kind"] == "cosmic").sum()),
+    }
+    if args.json:
+        emit_json(summary)
+    else:
+        print(f"wrote {exr} and {parquet.name}: {summary['stars']} stars "
+              f"({summary['stars_fully_in_frame']} wholly in frame), omega "
+              f"{summary['omega_deg_s']} deg/s about {summary['axis']}, median trail "
+              f"{summary['median_trail_length_px']:.1f} px, noise {summary['noise']}, "
+              f"seed {args.seed}")
+    return 0
+
+
+def add_render(sub) -> None:
+    from starbench.eval.viz._rerun_mode import add_rerun_argument
+    from starbench.sim import RENDERERS
+
+    p = sub.add_parser("render", help="render one frame to EXR + labels Parquet")
+    p.add_argument("--scene", default="star1000", help="scene name or TOML path")
+    p.add_argument("--catalog", help="catalogue file or folder")
+    p.add_argument("--ra", type=finite("--ra"), help="boresight RA, deg")
+    p.add_argument("--dec", type=finite("--dec"), help="boresight Dec, deg")
+    p.add_argument("--roll", type=finite("--roll"), help="roll, deg")
+    p.add_argument("--omega", type=finite("--omega"), help="angular rate, deg/s")
+    p.add_argument("--axis", help="x | y | z | X,Y,Z (sensor frame)")
+    p.add_argument("--noise", choices=["physical", "paper", "none"])
+    p.add_argument("--sigma-dn", type=finite("--sigma-dn"), help="paper-mode noise sigma, DN")
+    p.add_argument("--mag-limit", type=finite("--mag-limit"))
+    p.add_argument("--exposure-s", type=finite("--exposure-s"))
+    p.add_argument("--readout", choices=["global", "rolling"],
+                   help="sensor read-out (default: the scene's; star1000: global)")
+    p.add_argument("--line-time-us", type=finite("--line-time-us"),
+                   help="rolling read-out: row-to-row delay, us (STAR1000: 88)")
+    p.add_argument("--readout-direction", choices=["down", "up"],
+                   help="rolling read-out: row 0 first (down) or last (up)")
+    p.add_argument("--seed", type=seed, default=0)
+    p.add_argument("--renderer", choices=list(RENDERERS), default="analytic")
+    p.add_argument("--out", required=True, help="FRAME.exr (labels go to FRAME.parquet)")
+    p.add_argument("--preview", help="also write a PNG preview of the noisy frame")
+    add_rerun_argument(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_render)
+
+
+def _cmd_scene_info(args) -> int:
+    from starbench.eval.cli._json import emit_json
+    from starbench.sim import radiometry_summary
+
+    res = radiometry_summary(scene_from_args(args))
+    if args.json:
+        emit_json(res)
+    else:
+        for k, v in res.items():
+            print(f"{k:>24}: {v}")
+    return 0
+
+
+def add_scene(sub) -> None:
+    p = sub.add_parser("scene", help="scene facts: field of view, radiometry, peak SNR")
+    ssub = p.add_subparsers(dest="scene_cmd", required=True)
+    i = ssub.add_parser("info", help="derived field of view, e- and peak SNR at the mag limit")
+    i.add_argument("--scene", default="star1000", help="scene name or TOML path")
+    i.add_argument("--noise", choices=["physical", "paper", "none"])
+    i.add_argument("--sigma-dn", type=finite("--sigma-dn"), help="paper-mode noise sigma, DN")
+    i.add_argument("--mag-limit", type=finite("--mag-limit"))
+    i.add_argument("--exposure-s", type=finite("--exposure-s"))
+    i.add_argument("--json", action="store_true")
+    i.set_defaults(func=_cmd_scene_info)
+
+
+# --------------------------------------------------------------------------- bench
+def _cmd_bench_render(args) -> int:
+    from starbench.eval.bench._render import bench_render
+    from starbench.eval.cli._json import emit_json
+
+    repeats = args.repeats
+    if repeats is None:
+        repeats = 3 if args.renderer == "mitsuba" else 11
+    res = bench_render(scene=args.scene, repeats=repeats, renderer=args.renderer)
+    if args.json:
+        emit_json(res)
+    else:
+        print(f"{args.renderer} renderer, {res['stars']} stars, "
+              f"{res['median_trail_length_px']:.1f} px "
+              f"trails: {res['render_ms']:.2f} ms (static {res['static_render_ms']:.2f} ms); "
+              f"noise ({res['noise_mode']}) {res['noise_ms']:.2f} ms per "
+              f"{res['frame_px'][0]}x{res['frame_px'][1]} frame; "
+              f"{res.get('reference', 'numpy reference')} {res['reference_ms']:.1f} ms; ratio "
+              f"{res['ratio']:.4f}")
+    return 0
+
+
+def _cmd_bench_denoise(args) -> int:
+    from starbench.eval.bench._denoise import bench_denoise
+    from starbench.eval.cli._json import emit_json
+
+    res = bench_denoise(repeats=args.repeats)
+    if args.json:
+        emit_json(res)
+    else:
+        for k, v in res["methods_ms"].items():
+            print(f"{k:>10}: {v:8.2f} ms")
+        print(f"pywt round trip {res['pywt_roundtrip_ms']:.2f} ms, skimage BayesShrink "
+              f"{res['skimage_bayes_ms']:.2f} ms, "
+              f"adaptthr/pywt {res['ratio_adaptthr_vs_pywt']:.3f}")
+    return 0
+
+
+def _simple_bench(name):
+    def run(args) -> int:
+        from starbench.eval.bench import _processing as bp
+        from starbench.eval.cli._json import emit_json
+
+        res = getattr(bp, f"bench_{name}")(repeats=args.repeats)
+        if args.json:
+            emit_json(res)
+        else:
+            print(", ".join(f"{k} {v}" for k, v in res.items()))
+        return 0
+
+    return run
+
+
+def _cmd_bench_pipeline(args) -> int:
+    from starbench.eval.bench._pipeline import bench_pipeline
+    from starbench.eval.cli._json import emit_json
+
+    res = bench_pipeline(scene=args.scene, repeats=args.repeats)
+    if args.json:
+        emit_json(res)
+    else:
+        print(", ".join(f"{k} {v:.1f} ms" for k, v in res["stages_ms"].items())
+              + f"; total {res['total_ms']:.1f} ms")
+    return 0
+
+
+def _cmd_bench_startup(args) -> int:
+    from starbench.eval.bench._startup import bench_startup
+    from starbench.eval.cli._json import emit_json
+
+    res = bench_startup(runs=args.runs)
+    if args.json:
+        emit_json(res)
+    else:
+        print(f"starbench --help {res['help_s']:.3f} s ({res['help_over_python']} x python -c "
+              f"'import numpy' {res['python_s']:.3f} s); starbench render {res['render_s']:.3f} s "
+              f"(medians of {res['runs']} processes)")
+    return 0
+
+
+def add_bench(sub) -> None:
+    p = sub.add_parser("bench", help="speed benchmarks (ratios against a library floor)")
+    bsub = p.add_subparsers(dest="bench_cmd", required=True)
+    r = bsub.add_parser("render", help="renderer (analytic or Mitsuba) and noise model")
+    r.add_argument("--scene", default="star1000")
+    r.add_argument("--renderer", choices=["analytic", "mitsuba"], default="analytic")
+    r.add_argument("--repeats", type=count("--repeats"), default=None,
+                   help="timed repeats (default 11; 3 with --renderer mitsuba)")
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=_cmd_bench_render)
+    d = bsub.add_parser("denoise", help="denoising methods vs a bare pywt round trip")
+    d.add_argument("--repeats", type=count("--repeats"), default=7)
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=_cmd_bench_denoise)
+    pl = bsub.add_parser("pipeline", help="per-stage times for one full frame")
+    pl.add_argument("--scene", default="star1000")
+    pl.add_argument("--repeats", type=count("--repeats"), default=5)
+    pl.add_argument("--json", action="store_true")
+    pl.set_defaults(func=_cmd_bench_pipeline)
+    st = bsub.add_parser("startup", help="whole-process start-up of --help and render vs "
+                                         "python -c 'import numpy'")
+    st.add_argument("--runs", type=count("--runs"), default=5,
+                    help="processes per command (median)")
+    st.add_argument("--json", action="store_true")
+    st.set_defaults(func=_cmd_bench_startup)
+    for name, helptext in (("restore", "Wiener restore vs a bare rfft2/irfft2 round trip"),
+                           ("detect", "detection + centroiding vs sep.extract")):
+        b = bsub.add_parser(name, help=helptext)
+        b.add_argument("--repeats", type=count("--repeats"), default=7)
+        b.add_argument("--json", action="store_true")
+        b.set_defaults(func=_simple_bench(name))
+
+
+def register(sub) -> None:
+    """``starbench scene``, ``starbench render`` and ``starbench bench``."""
+    add_scene(sub)
+    add_render(sub)
+    add_bench(sub)

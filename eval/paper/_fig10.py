@@ -1,0 +1,126 @@
+"""The paper's Fig. 10 regenerated: centroid error and lost stars vs angular rate.
+
+For each rate on the grid and each run, one frame of the scene (its default noise) is
+rendered, processed blurred (``method="none"``) and restored (``"wiener"``), and scored with
+:func:`starbench.eval.paper._table3.frame_scores` (same conventions as Table 3: errors against the
+exposure start, the paper's convention, and against mid-exposure). Seeds come from
+``SeedSequence([seed, point index, run index])``.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["fig10", "parse_omega_grid", "plot_fig10"]
+
+log = logging.getLogger("starbench")
+
+FIG10_COLUMNS = [
+    "omega_deg_s", "run", "seed", "method", "mean_err_px", "mean_err_mid_px", "lost",
+    "lost_v_le_6", "false", "n_stars",
+]
+
+
+def parse_omega_grid(text: str) -> list[float]:
+    """Rates in deg/s from ``"A..B"`` (inclusive integer steps), ``"A..B:S"`` (step S) or
+    ``"a,b,c"`` (a list); ``"10"`` is one rate.
+
+    Examples: ``"0..10"`` -> 0, 1, ..., 10; ``"0..10:2"`` -> 0, 2, ..., 10.
+    """
+    s = str(text).strip()
+    try:
+        if ".." in s:
+            rng, _, step = s.partition(":")
+            lo, hi = (float(v) for v in rng.split("..", 1))
+            d = float(step) if step else 1.0
+            if not d > 0:
+                msg = f"--omega step must be > 0 deg/s, got {step!r}"
+                raise ValueError(msg)
+            if hi < lo:
+                msg = f"--omega range must run low..high in deg/s, got {s!r}"
+                raise ValueError(msg)
+            n = int(np.floor((hi - lo) / d + 1e-9))
+            return [round(lo + k * d, 12) for k in range(n + 1)]
+        vals = [float(v) for v in s.split(",") if v.strip()]
+    except ValueError as exc:
+        if "--omega" in str(exc):
+            raise
+        msg = f"--omega must be A..B, A..B:STEP or a comma list of deg/s, got {s!r}"
+        raise ValueError(msg) from exc
+    if not vals:
+        msg = f"--omega must name at least one rate in deg/s, got {s!r}"
+        raise ValueError(msg)
+    return vals
+
+
+def fig10(*, omegas_deg_s, runs: int = 2, seed: int = 0, axis="z", scene: str = "star1000",
+          restore_method: str = "wiener", progress: bool = True,
+          calibration: str | None = None):
+    """Rows (pandas.DataFrame, :data:`FIG10_COLUMNS`) of blurred vs restored scores."""
+    import pandas as pd
+    from tqdm import tqdm
+
+    from starbench.eval.paper._table3 import frame_scores
+    from starbench.processing import process
+    from starbench.scenes import load_scene
+    from starbench.sim import apply_noise, field_stars, render
+
+    if not (int(runs) == runs and runs >= 1):
+        msg = f"runs must be an integer >= 1, got {runs!r}"
+        raise ValueError(msg)
+    rows = []
+    base = load_scene(scene, axis=axis)
+    stars = field_stars(base)
+    jobs = [(i, om, r) for i, om in enumerate(omegas_deg_s) for r in range(int(runs))]
+    for i, om, r in tqdm(jobs, disable=not progress, desc="fig10", unit="frame"):
+        sc = base.replace(omega_deg_s=float(om))
+        ss = np.random.SeedSequence([int(seed), i, r])
+        frame_seed = int(ss.generate_state(1)[0])
+        frame = render(sc, stars, seed=frame_seed)
+        noisy = apply_noise(frame.clean_e, sc, np.random.default_rng(ss))
+        shared: dict = {}
+        for name, method in (("blurred", "none"), ("restored", restore_method)):
+            res = process(noisy, sc, method=method, calibration=calibration, shared=shared)
+            s = frame_scores(res, frame.labels, sc)
+            rows.append({"omega_deg_s": float(om), "run": r, "seed": frame_seed,
+                         "method": name, "mean_err_px": s["mean_err_px"],
+                         "mean_err_mid_px": s["mean_err_mid_px"], "lost": s["lost"],
+                         "lost_v_le_6": s["lost_bright"], "false": s["false"],
+                         "n_stars": s["n_scored"]})
+    return pd.DataFrame(rows, columns=FIG10_COLUMNS)
+
+
+def plot_fig10(rows, path) -> Path:
+    """Two panels: mean |dx|+|dy| (vs start, dashed vs mid) and lost stars, vs omega."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = rows.groupby(["method", "omega_deg_s"]).mean(numeric_only=True).reset_index()
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4), dpi=110)
+    for name, colour in (("blurred", "tab:red"), ("restored", "tab:blue")):
+        d = g[g.method == name]
+        a1.plot(d.omega_deg_s, d.mean_err_px, "o-", color=colour,
+                label=f"{name} vs exposure start")
+        a1.plot(d.omega_deg_s, d.mean_err_mid_px, "s--", color=colour, alpha=0.6,
+                label=f"{name} vs mid-exposure")
+        a2.plot(d.omega_deg_s, d.lost, "o-", color=colour, label=f"{name}: lost")
+        a2.plot(d.omega_deg_s, d["false"], "x:", color=colour, label=f"{name}: false")
+    a1.axhline(1.0, color="grey", lw=0.8)
+    a1.set_xlabel("angular rate omega [deg/s]")
+    a1.set_ylabel("mean |dx| + |dy| [px]")
+    a1.set_yscale("log")
+    a1.legend(fontsize=7)
+    a2.set_xlabel("angular rate omega [deg/s]")
+    a2.set_ylabel("stars per frame")
+    a2.legend(fontsize=7)
+    n = int(rows["n_stars"].max()) if len(rows) else 0
+    fig.suptitle(f"Fig. 10 regenerated ({n} stars wholly in frame, mean of "
+                 f"{int(rows['run'].max()) + 1 if len(rows) else 0} runs)", fontsize=9)
+    from starbench.eval.viz._plotting import save_figure
+
+    return save_figure(fig, path)

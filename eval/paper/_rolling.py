@@ -1,0 +1,217 @@
+"""Global vs rolling-shutter frames, restored with and without knowing the read-out.
+
+For each rotation axis, rate and run the same field is rendered twice -- with the scene's
+sensor read out globally and row by row (``scene.sensor.readout``, issue 14) -- and given the
+same noise draw (``SeedSequence([seed, axis index, rate index, run])``). Each frame is
+processed blurred (``method="none"``) and restored (``restore_method``); the rolling frame is
+restored twice: rolling-aware (each star's PSF over its own rows' window) and rolling-unaware
+(the frame treated as a global-shutter one). Scores are those of
+:func:`starbench.eval.sweep._runner.score_method`: mean |dx| + |dy| of the stars wholly in the
+frame against the truth instant the method estimates (per star: when its rows opened, or
+its light centre), lost and false detections, and the attitude error at the instant the
+processing states (mid-frame for rolling-aware).
+
+About x the stars run down the columns, along the read-out (``readout_direction='down'``):
+trails are stretched to v T / (1 - v tau); about y they run along the rows, across it, and
+are sheared by v tau.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["ROLLING_COLUMNS", "STAR_COLUMNS", "VARIANTS", "paired_errors", "plot_rolling",
+           "pooled_errors", "rolling_rows"]
+
+log = logging.getLogger("starbench")
+
+#: (variant name, frame read-out, processing method key, readout_aware)
+VARIANTS = (
+    ("global blurred", "global", "none", True),
+    ("global restored", "global", "restore", True),
+    ("rolling blurred", "rolling", "none", True),
+    ("rolling restored, rolling-aware", "rolling", "restore", True),
+    ("rolling restored, rolling-unaware", "rolling", "restore", False),
+)
+STAR_COLUMNS = ["axis", "omega_deg_s", "run", "variant", "tyc_id", "abs_sum_px"]
+ROLLING_COLUMNS = ["axis", "omega_deg_s", "run", "variant", "readout", "readout_aware",
+                   "centroid_err_px", "found", "lost", "false", "n_truth",
+                   "attitude_err_arcsec"]
+
+
+def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
+                 scene: str = "star1000_rolling", restore_method: str = "wiener",
+                 progress: bool = True, star_rows: bool = False):
+    """Rows (pandas.DataFrame, :data:`ROLLING_COLUMNS`), one per (axis, rate, run, variant);
+    with ``star_rows`` also a second frame, one row per found star wholly in the frame
+    (``axis, omega_deg_s, run, variant, tyc_id, abs_sum_px``), for paired comparisons."""
+    import pandas as pd
+    from tqdm import tqdm
+
+    from starbench.eval.sweep._runner import clean_dn, score_method
+    from starbench.processing import process
+    from starbench.scenes import load_scene
+    from starbench.sim import apply_noise, field_stars, render
+
+    if not (int(runs) == runs and runs >= 1):
+        msg = f"runs must be an integer >= 1, got {runs!r}"
+        raise ValueError(msg)
+    base = load_scene(scene)
+    if base.sensor.readout != "rolling":
+        base = base.replace(readout="rolling")
+    rows, stars_out = [], []
+    jobs = [(a, ax, i, om, r) for a, ax in enumerate(axes) for i, om in enumerate(omegas_deg_s)
+            for r in range(int(runs))]
+    stars_cache: dict = {}
+    for a, ax, i, om, r in tqdm(jobs, disable=not progress, desc="rolling", unit="point"):
+        scenes = {ro: base.replace(axis=ax, omega_deg_s=float(om), readout=ro)
+                  for ro in ("global", "rolling")}
+        key = (ax, float(om))
+        if key not in stars_cache:  # the rolling field covers the global one
+            stars_cache = {key: field_stars(scenes["rolling"])}
+        stars = stars_cache[key]
+        ss = np.random.SeedSequence([int(seed), a, i, r])
+        for ro, sc in scenes.items():
+            frame = render(sc, stars, seed=int(ss.generate_state(1)[0]))
+            noisy = apply_noise(frame.clean_e, sc, np.random.default_rng(ss))
+            ref = {"start": clean_dn(frame.clean_e, sc), "mid": clean_dn(frame.clean_e, sc)}
+            shared: dict = {}
+            for name, readout, key_m, aware in VARIANTS:
+                if readout != ro:
+                    continue
+                method = "none" if key_m == "none" else restore_method
+                res = process(noisy, sc, method=method, shared=shared, readout_aware=aware)
+                m, st = score_method(res, frame, sc, radius_px=3.0, reference_dn=ref)
+                if star_rows:
+                    ok = (st["in_frame"] & st["found"]).to_numpy()
+                    stars_out.extend(
+                        {"axis": ax, "omega_deg_s": float(om), "run": r, "variant": name,
+                         "tyc_id": t, "abs_sum_px": float(e)}
+                        for t, e in zip(st["tyc_id"][ok], st["abs_sum_px"][ok], strict=True))
+                rows.append({"axis": ax, "omega_deg_s": float(om), "run": r, "variant": name,
+                             "readout": ro, "readout_aware": bool(aware),
+                             "centroid_err_px": m["centroid_err_px"], "found": m["found"],
+                             "lost": m["lost"], "false": m["false"], "n_truth": m["n_truth"],
+                             "attitude_err_arcsec": m["attitude_err_arcsec"]})
+    table = pd.DataFrame(rows, columns=ROLLING_COLUMNS)
+    if star_rows:
+        return table, pd.DataFrame(stars_out, columns=STAR_COLUMNS)
+    return table
+
+
+def paired_errors(stars, a: str = "global restored",
+                  b: str = "rolling restored, rolling-aware"):
+    """Per (axis, rate): the stars found by both variants ``a`` and ``b`` in the same run
+    (matched by catalogue id), their mean and median |dx| + |dy| under each, and the mean
+    difference b - a with its standard error."""
+    import pandas as pd
+
+    out = []
+    for (ax, om), g in stars.groupby(["axis", "omega_deg_s"], sort=False):
+        p = g.pivot_table(index=["run", "tyc_id"], columns="variant", values="abs_sum_px")
+        if a not in p or b not in p:
+            continue
+        both = p[[a, b]].dropna()
+        d = both[b] - both[a]
+        n = len(both)
+        out.append({"axis": ax, "omega_deg_s": om, "pairs": n,
+                    "mean_a_px": float(both[a].mean()), "mean_b_px": float(both[b].mean()),
+                    "median_a_px": float(both[a].median()),
+                    "median_b_px": float(both[b].median()),
+                    "mean_diff_px": float(d.mean()),
+                    "mean_diff_se_px": float(d.std(ddof=1) / np.sqrt(n)) if n > 1
+                    else float("nan")})
+    return pd.DataFrame(out)
+
+
+#: bootstrap resamples (over frames) for the pooled error's 95 % interval
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def _bootstrap_ci95(err_sum: np.ndarray, found: np.ndarray) -> tuple[float, float]:
+    """95 % percentile interval of sum(err_sum) / sum(found) over frames resampled with
+    replacement (frames, not stars, are the independent draws); fixed seed."""
+    if len(found) < 2 or found.sum() == 0:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, len(found), size=(BOOTSTRAP_RESAMPLES, len(found)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        est = err_sum[idx].sum(axis=1) / found[idx].sum(axis=1)
+    lo, hi = np.nanpercentile(est, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def pooled_errors(rows):
+    """Per (axis, rate, variant): the mean |dx| + |dy| over every found star of every run
+    (frames weighted by their found stars) with a bootstrap 95 % interval over frames, mean
+    lost / false / truth stars per frame, the median attitude error and the number of found
+    stars."""
+    import pandas as pd
+
+    d = rows.assign(err_sum=rows["centroid_err_px"].fillna(0.0) * rows["found"])
+    out = []
+    for (ax, om, var), g in d.groupby(["axis", "omega_deg_s", "variant"], sort=False):
+        es, fo = g["err_sum"].to_numpy(float), g["found"].to_numpy(float)
+        lo, hi = _bootstrap_ci95(es, fo)
+        out.append({"axis": ax, "omega_deg_s": om, "variant": var,
+                    "mean_err_px": es.sum() / fo.sum() if fo.sum() else float("nan"),
+                    "mean_err_ci95_lo_px": lo, "mean_err_ci95_hi_px": hi,
+                    "stars_found": int(fo.sum()), "lost": float(g["lost"].mean()),
+                    "false": float(g["false"].mean()), "n_truth": float(g["n_truth"].mean()),
+                    "attitude_median_arcsec": float(g["attitude_err_arcsec"].median())})
+    return pd.DataFrame(out)
+
+
+_STYLE = {
+    "global blurred": ("tab:grey", "s--"),
+    "global restored": ("tab:blue", "o-"),
+    "rolling blurred": ("tab:orange", "s--"),
+    "rolling restored, rolling-aware": ("tab:green", "o-"),
+    "rolling restored, rolling-unaware": ("tab:red", "x:"),
+}
+
+
+def plot_rolling(rows, path) -> Path:
+    """Panels of centroid error, lost stars and median attitude error vs omega, one row per
+    axis (about x: along the read-out; about y: across it), one line per variant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    g = pooled_errors(rows)
+    axes = list(dict.fromkeys(rows["axis"]))
+    fig, panels = plt.subplots(len(axes), 3, figsize=(15, 3.8 * len(axes)), dpi=100,
+                               squeeze=False)
+    what = {"x": "about x (trails along the read-out)", "y": "about y (trails across it)"}
+    for row, ax in zip(panels, axes, strict=True):
+        for name, (colour, style) in _STYLE.items():
+            d = g[(g.axis == ax) & (g.variant == name)].sort_values("omega_deg_s")
+            if not len(d):
+                continue
+            row[0].plot(d.omega_deg_s, d.mean_err_px, style, color=colour, label=name, ms=4)
+            row[1].plot(d.omega_deg_s, d.lost, style, color=colour, label=name, ms=4)
+            row[2].plot(d.omega_deg_s, d.attitude_median_arcsec, style, color=colour,
+                        label=name, ms=4)
+        n = float(g[g.axis == ax]["n_truth"].max()) if len(g) else 0.0
+        row[0].set_ylabel("mean |dx| + |dy| [px]")
+        row[0].set_yscale("log")
+        row[0].set_title(f"{what.get(ax, 'about ' + ax)}: centroid error", fontsize=9)
+        row[1].set_ylabel(f"lost stars per frame (of ~{n:.0f})")
+        row[1].set_title(f"{what.get(ax, 'about ' + ax)}: lost stars", fontsize=9)
+        row[2].set_ylabel("median attitude error [arcsec]")
+        row[2].set_yscale("log")
+        row[2].set_title(f"{what.get(ax, 'about ' + ax)}: attitude", fontsize=9)
+        for p in row:
+            p.set_xlabel("angular rate omega [deg/s]")
+        row[0].legend(fontsize=7)
+    runs = int(rows["run"].max()) + 1 if len(rows) else 0
+    fig.suptitle(f"global vs rolling shutter (star1000, 88 us line time), {runs} runs per "
+                 "point; centroids against each star's own truth instant, attitude at the "
+                 "instant the processing states (rolling-aware: mid-frame)", fontsize=9)
+    from starbench.eval.viz._plotting import save_figure
+
+    return save_figure(fig, path)

@@ -1,0 +1,109 @@
+"""Dask clusters for sweeps and datasets: a local cluster of N processes or an existing one."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+
+__all__ = ["NO_WORKER_TIMEOUT_S", "SchedulerError", "add_cluster_arguments", "check_workers",
+           "dask_client", "probe_scheduler", "results_as_completed"]
+
+
+#: seconds a run waits with no live worker before it fails (``--no-worker-timeout-s``)
+NO_WORKER_TIMEOUT_S = 120.0
+#: seconds to wait for a --scheduler to answer before giving up
+SCHEDULER_CONNECT_TIMEOUT_S = 20.0
+
+
+def check_workers(workers) -> int:
+    """``workers`` as an int >= 1, or a ValueError naming ``--workers`` and the rule."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        msg = (f"--workers must be a whole number >= 1 (local Dask worker processes), "
+               f"got {workers!r}")
+        raise ValueError(msg)
+    return workers
+
+
+class SchedulerError(RuntimeError):
+    """The Dask scheduler cannot be reached, or has had no live worker for too long."""
+
+
+@contextmanager
+def dask_client(*, workers: int | None = None, scheduler: str | None = None,
+                connect_timeout_s: float | None = None):
+    """A ``dask.distributed.Client``: on ``scheduler`` (tcp://HOST:PORT) if given, else on a
+    local cluster of ``workers`` single-threaded processes bound to 127.0.0.1."""
+    from dask.distributed import Client, LocalCluster
+
+    cluster = None
+    if connect_timeout_s is None:
+        connect_timeout_s = SCHEDULER_CONNECT_TIMEOUT_S
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout=connect_timeout_s)
+        except OSError as exc:  # TimeoutError included
+            msg = (f"--scheduler {scheduler}: no Dask scheduler answered within "
+                   f"{connect_timeout_s:g} s ({exc})")
+            raise SchedulerError(msg) from None
+    else:
+        check_workers(workers)
+        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
+                               host="127.0.0.1", dashboard_address=None)
+        client = Client(cluster)
+    try:
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def probe_scheduler(scheduler: str, *, timeout_s: float | None = None) -> None:
+    """Fail now (before an output folder is made) when ``scheduler`` does not answer."""
+    timeout_s = SCHEDULER_CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
+    with dask_client(scheduler=scheduler, connect_timeout_s=timeout_s):
+        pass
+
+
+def results_as_completed(client, futures, *, where: str,
+                         no_worker_timeout_s: float = NO_WORKER_TIMEOUT_S,
+                         poll_s: float = 0.25):
+    """Yield ``(future, result)`` as tasks finish; fail when the cluster has had no live
+    worker for ``no_worker_timeout_s`` (a cluster whose every worker died would otherwise
+    wait forever). A worker lost mid-task is survived by the tasks' ``retries``."""
+    import time
+
+    from dask.distributed import as_completed
+
+    pending = as_completed(futures)
+    alive_at = time.monotonic()
+    while not pending.is_empty():
+        batch = pending.next_batch(block=False)
+        if batch:
+            for fut in batch:
+                yield fut, fut.result()
+            continue
+        now = time.monotonic()
+        if client.nthreads():
+            alive_at = now
+        elif now - alive_at > no_worker_timeout_s:
+            msg = (f"{where}: no live Dask worker for {no_worker_timeout_s:g} s "
+                   f"(--no-worker-timeout-s); the tasks not done yet stay undone and a rerun "
+                   f"into the same --out resumes them")
+            raise SchedulerError(msg)
+        time.sleep(poll_s)
+
+
+def add_cluster_arguments(parser) -> None:
+    """--workers N | --scheduler ADDRESS, --no-worker-timeout-s, and --rerun MODE."""
+    from starbench.eval.cli._argtypes import count, finite
+    from starbench.eval.viz._rerun_mode import add_rerun_argument
+
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=count("--workers"),
+                   help="local Dask cluster with N >= 1 worker processes")
+    g.add_argument("--scheduler", help="existing Dask scheduler, tcp://HOST:PORT")
+    parser.add_argument("--no-worker-timeout-s", type=finite("--no-worker-timeout-s", gt=0),
+                        default=NO_WORKER_TIMEOUT_S,
+                        help="fail when the Dask cluster has had no live worker for this "
+                             f"long (default {NO_WORKER_TIMEOUT_S:g} s)")
+    add_rerun_argument(parser)

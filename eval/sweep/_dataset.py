@@ -1,0 +1,347 @@
+"""Labelled datasets: ``starbench dataset generate`` and :func:`load_dataset`.
+
+Each frame is ``frames/fNNNNNN.exr`` (float32 channels ``clean_e`` and ``noisy_dn``, the
+metadata in the header) with its labels ``frames/fNNNNNN.parquet``. ``manifest.parquet`` lists
+every *complete* frame: its parameters, attitude, seed and the sha256 of both files.
+
+Crash safety: every file is written under a temporary name, fsynced and renamed; the manifest
+is rewritten the same way and only lists frames whose files are complete. A frame that was in
+flight when the process died is simply made again on resume: it is a pure function of the
+configuration and its index, so the bytes are the same.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from starbench.catalog import unit_to_radec
+from starbench.eval.sweep._grammar import METHOD_PARAMS, Sweep, grid
+from starbench.scenes import Scene, load_scene, scene_from_dict, scene_to_toml
+from starbench.sim import apply_noise, field_stars, read_frame, render, write_frame
+
+__all__ = ["DatasetConfig", "generate_dataset", "load_dataset", "make_frame",
+           "pointing_from_rotation", "DatasetError"]
+
+log = logging.getLogger("starbench")
+
+MANIFEST = "manifest.parquet"
+#: columns load_dataset needs in the manifest (each row is a complete frame)
+MANIFEST_COLUMNS = ("frame", "exr_path", "labels_path", "exr_sha256", "labels_sha256", "seed")
+
+
+class DatasetError(OSError):
+    """A dataset cannot be written or read (disk full, permissions, a foreign folder)."""
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    scene_toml: str  # the full base scene, so a dataset folder is self-describing
+    frames: int = 10
+    sweeps: tuple[str, ...] = ()
+    attitudes: str = "fixed"  # fixed | random (uniform on SO(3))
+    seed: int = 0
+    renderer: str = "analytic"
+    catalog: str | None = None
+
+    def __post_init__(self):
+        if int(self.frames) != self.frames or self.frames < 1:
+            msg = f"frames must be a whole number >= 1, got {self.frames!r}"
+            raise ValueError(msg)
+        if self.attitudes not in ("fixed", "random"):
+            msg = f"attitudes must be one of ['fixed', 'random'], got {self.attitudes!r}"
+            raise ValueError(msg)
+        for s in self.sweeps:
+            if Sweep.parse(s).name in METHOD_PARAMS:
+                msg = f"dataset sweeps set scene parameters only, got {s!r}"
+                raise ValueError(msg)
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        d["sweeps"] = list(self.sweeps)
+        return json.dumps(d, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> DatasetConfig:
+        d = json.loads(text)
+        d["sweeps"] = tuple(d["sweeps"])
+        return cls(**d)
+
+    @property
+    def key(self) -> str:
+        return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
+
+    def scene(self) -> Scene:
+        import tomllib
+
+        return scene_from_dict(tomllib.loads(self.scene_toml))
+
+    def points(self) -> list[dict]:
+        return grid([Sweep.parse(s) for s in self.sweeps])
+
+
+def pointing_from_rotation(m_sensor_from_icrs: np.ndarray) -> tuple[float, float, float]:
+    """(ra_deg, dec_deg, roll_deg) of a sensor-from-ICRS matrix, in starbench's convention
+    (rows: x = -e cos(roll) - n sin(roll), y = e sin(roll) - n cos(roll), z = boresight)."""
+    m = np.asarray(m_sensor_from_icrs, dtype=float)
+    b = m[2]
+    ra, dec = unit_to_radec(b)
+    a0 = math.radians(float(ra))
+    e = np.array([-math.sin(a0), math.cos(a0), 0.0])
+    n = np.cross(b, e)
+    roll = math.degrees(math.atan2(-(m[0] @ n), -(m[0] @ e)))
+    return float(ra), float(dec), roll
+
+
+@lru_cache(maxsize=2)
+def star_index_for(catalog):
+    from starbench.catalog import StarIndex, load_tycho2
+
+    return StarIndex(load_tycho2(catalog))
+
+
+def frame_params(cfg: DatasetConfig, i: int) -> dict:
+    """Parameters of frame i: its sweep point (frames cycle through the grid) and, for random
+    attitudes, a pointing drawn uniformly on SO(3) from the frame's own seed."""
+    from scipy.spatial.transform import Rotation
+
+    points = cfg.points()
+    params = dict(points[i % len(points)])
+    if cfg.attitudes == "random":
+        rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, i, 1]))
+        rot = Rotation.random(random_state=rng)  # uniform (Haar) on SO(3)
+        ra, dec, roll = pointing_from_rotation(rot.as_matrix())
+        params.update(ra_deg=ra, dec_deg=dec, roll_deg=roll)
+    return params
+
+
+def make_frame(cfg_json: str, i: int, out: str) -> dict:
+    """Render, add noise and write frame ``i``; return its manifest row. Pure and idempotent."""
+    cfg = DatasetConfig.from_json(cfg_json)
+    params = frame_params(cfg, i)
+    scene = cfg.scene().replace(**params)
+    stars = field_stars(scene, index=star_index_for(cfg.catalog))
+    frame = render(scene, stars, renderer=cfg.renderer, seed=cfg.seed)
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, i, 0]))
+    noisy = apply_noise(frame.clean_e, scene, rng)
+    root = Path(out)
+    exr = root / "frames" / f"f{i:06d}.exr"
+    extra = {"frame_index": i, "dataset_seed": cfg.seed,
+             "seed_rule": "noise: SeedSequence([seed, frame, 0]); attitude: [seed, frame, 1]"}
+    try:
+        exr_path, lab_path = write_frame(exr, frame, noisy, extra_meta=extra)
+        for p in (exr_path, lab_path):
+            with open(p, "rb") as fh:
+                os.fsync(fh.fileno())
+    except OSError as exc:
+        raise _os_error(exc, exr) from None
+    row = {"frame": i, "exr_path": str(exr_path.relative_to(root)),
+           "labels_path": str(lab_path.relative_to(root)), "seed": cfg.seed,
+           "noise_seed_entropy": f"[{cfg.seed}, {i}, 0]", "stars": int(len(frame.labels)),
+           "exr_sha256": _sha256(exr_path), "labels_sha256": _sha256(lab_path),
+           "ra_deg": scene.pointing.ra_deg, "dec_deg": scene.pointing.dec_deg,
+           "roll_deg": scene.pointing.roll_deg, "omega_deg_s": scene.motion.omega_deg_s,
+           "axis": scene.motion.axis_name, "noise_mode": scene.noise.mode}
+    for k, v in params.items():
+        row.setdefault(k, v)
+    return row
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _os_error(exc: OSError, path: Path) -> DatasetError:
+    if exc.errno == errno.ENOSPC:
+        return DatasetError(exc.errno, f"disk full while writing {path}: free space and rerun "
+                                       "the same command to resume")
+    if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return DatasetError(exc.errno, f"no permission to write {path} ({exc.strerror})")
+    return DatasetError(exc.errno, f"cannot write {path}: {exc}")
+
+
+def _write_manifest(rows: list[dict], out: Path) -> None:
+    from starbench.eval.sweep._runner import atomic_write_parquet
+
+    df = pd.DataFrame(rows).sort_values("frame").reset_index(drop=True) if rows else (
+        pd.DataFrame({"frame": pd.Series(dtype="int64")}))
+    try:
+        atomic_write_parquet(df, out / MANIFEST)
+    except OSError as exc:
+        raise _os_error(exc, out / MANIFEST) from None
+
+
+def _prepare(cfg: DatasetConfig, out: Path) -> list[dict]:
+    try:
+        (out / "frames").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _os_error(exc, out) from None
+    for stale in out.rglob(".*.tmp*"):
+        stale.unlink(missing_ok=True)
+    info = out / "dataset.json"
+    if info.exists():
+        old = json.loads(info.read_text())
+        if old.get("key") != cfg.key:
+            msg = (f"--out {out} holds a different dataset (key {old.get('key')}, this one is "
+                   f"{cfg.key}); choose another --out")
+            raise ValueError(msg)
+    else:
+        from starbench.eval.sweep._runner import atomic_write_text
+
+        atomic_write_text(json.dumps({"key": cfg.key, "config": json.loads(cfg.to_json())},
+                                      indent=2), info)
+    mpath = out / MANIFEST
+    if not mpath.exists():
+        return []
+    try:
+        done = pd.read_parquet(mpath).to_dict("records")
+    except Exception as exc:  # unreadable: every frame is made again, none is trusted
+        log.warning("%s is unreadable (%s); regenerating its frames", mpath, exc)
+        return []
+    # Trust a manifest row only if it has every column and both files are there with the
+    # checksums the manifest recorded (taken after fsync); others are made again.
+    keep = []
+    for r in done:
+        if any(c not in r for c in MANIFEST_COLUMNS):
+            continue
+        files = ((out / r["exr_path"], r["exr_sha256"]),
+                 (out / r["labels_path"], r["labels_sha256"]))
+        if all(f.exists() and _sha256(f) == h for f, h in files):
+            keep.append(r)
+        else:
+            log.warning("frame %s: files missing or changed; making it again", r["frame"])
+    return keep
+
+
+def generate_dataset(cfg: DatasetConfig, out: str | os.PathLike[str], *,
+                     workers: int | None = None, scheduler: str | None = None,
+                     progress: bool = True, sink=None, manifest_every_s: float = 1.0,
+                     no_worker_timeout_s: float | None = None) -> dict:
+    """Generate (or resume) a dataset into ``out``; returns a summary dict.
+
+    The worker count and the scheduler are checked before ``out`` is touched, and ``out`` is
+    locked for the run (:class:`~._outdir.OutputLock`).
+    """
+    from starbench.eval.sweep._cluster import NO_WORKER_TIMEOUT_S, check_workers, probe_scheduler
+    from starbench.eval.sweep._outdir import OutputLock
+
+    if workers is not None and not scheduler:
+        check_workers(workers)
+    if no_worker_timeout_s is None:
+        no_worker_timeout_s = NO_WORKER_TIMEOUT_S
+    if scheduler:
+        probe_scheduler(scheduler)
+    with OutputLock(out):
+        return _generate_locked(cfg, out, workers=workers, scheduler=scheduler,
+                                progress=progress, sink=sink,
+                                manifest_every_s=manifest_every_s,
+                                no_worker_timeout_s=no_worker_timeout_s)
+
+
+def _generate_locked(cfg, out, *, workers, scheduler, progress, sink, manifest_every_s,
+                     no_worker_timeout_s) -> dict:
+    from tqdm.auto import tqdm
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    rows = _prepare(cfg, out)
+    have = {int(r["frame"]) for r in rows}
+    pending = [i for i in range(cfg.frames) if i not in have]
+    cfg_json = cfg.to_json()
+    bar = tqdm(total=cfg.frames, initial=len(have), desc="dataset", unit="frame",
+               disable=not progress, leave=False)
+    last = time.perf_counter()
+
+    def done(row: dict) -> None:
+        nonlocal last
+        rows.append(row)
+        bar.update(1)
+        if sink is not None:
+            frame, noisy = read_frame(out / row["exr_path"])
+            sink.log_frame(timeline={"frame": row["frame"], "omega_deg_s": row["omega_deg_s"]},
+                           images={"clean": frame.clean_e, "noisy": noisy}, truth=frame.labels,
+                           detections={}, metrics={"stars": float(row["stars"])})
+        if time.perf_counter() - last >= manifest_every_s:
+            _write_manifest(rows, out)
+            last = time.perf_counter()
+
+    try:
+        if workers is not None or scheduler:
+            from starbench.eval.sweep._cluster import dask_client, results_as_completed
+
+            with dask_client(workers=workers, scheduler=scheduler) as client:
+                futs = [client.submit(make_frame, cfg_json, i, str(out), pure=True,
+                                      key=f"starbench-frame-{cfg.key}-{i}", retries=3)
+                        for i in pending]
+                where = (f"dataset generate on "
+                         f"{scheduler or f'a local cluster of {workers} workers'}")
+                for _, row in results_as_completed(client, futs, where=where,
+                                                   no_worker_timeout_s=no_worker_timeout_s):
+                    done(row)
+        else:
+            for i in pending:
+                done(make_frame(cfg_json, i, str(out)))
+    finally:
+        _write_manifest(rows, out)
+        bar.close()
+    return {"out": str(out), "frames": len(rows), "new_frames": len(pending),
+            "wall_s": round(time.perf_counter() - t0, 3), "manifest": str(out / MANIFEST)}
+
+
+def load_dataset(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, Iterator]:
+    """(manifest, iterator of (Frame, noisy_dn, labels)) for a dataset folder.
+
+    Frames are read lazily, one at a time, and each is checked against its manifest sha256.
+    """
+    root = Path(path)
+    mpath = root / MANIFEST
+    if not mpath.exists():
+        msg = f"{root} is not a starbench dataset (no {MANIFEST})"
+        raise DatasetError(errno.ENOENT, msg)
+    try:
+        manifest = pd.read_parquet(mpath)
+    except Exception as exc:
+        msg = f"{mpath}: not a readable manifest ({exc})"
+        raise DatasetError(errno.EIO, msg) from None
+    missing = [c for c in MANIFEST_COLUMNS if c not in manifest.columns]
+    if missing:
+        msg = f"{mpath}: manifest lacks columns {missing} (expected {list(MANIFEST_COLUMNS)})"
+        raise DatasetError(errno.EIO, msg)
+
+    def frames():
+        from starbench.sim import LABEL_COLUMNS
+
+        for r in manifest.itertuples(index=False):
+            for rel, want in ((r.exr_path, r.exr_sha256), (r.labels_path, r.labels_sha256)):
+                f = root / rel
+                if not f.exists():
+                    msg = f"{f}: listed in the manifest but missing"
+                    raise DatasetError(errno.ENOENT, msg)
+                if _sha256(f) != want:
+                    msg = f"{f}: sha256 does not match the manifest (file changed or corrupt)"
+                    raise DatasetError(errno.EIO, msg)
+            frame, noisy = read_frame(root / r.exr_path)
+            lacking = [c for c in LABEL_COLUMNS if c not in frame.labels.columns]
+            if lacking:
+                msg = f"{root / r.labels_path}: labels lack columns {lacking}"
+                raise DatasetError(errno.EIO, msg)
+            yield frame, noisy, frame.labels
+
+    return manifest, frames()
+
+
+def config_from_args(scene: str, overrides: dict, **kw) -> DatasetConfig:
+    base = load_scene(scene, **overrides)
+    return DatasetConfig(scene_toml=scene_to_toml(base), **kw)

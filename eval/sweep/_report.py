@@ -1,0 +1,149 @@
+"""Tables, summaries (mean with 95 % CI) and plots of a sweep, rebuilt from its point files."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+log = logging.getLogger("starbench")
+
+__all__ = ["write_reports", "summarise", "plot_summary", "SUMMARY_METRICS"]
+
+# metric column -> (label for plots, unit)
+SUMMARY_METRICS = {
+    "centroid_err_px": ("centroid error δx+δy", "px"),
+    "lost": ("lost stars", "count"),
+    "false": ("false detections", "count"),
+    "psnr_db": ("PSNR", "dB"),
+    "attitude_err_arcsec": ("attitude error", "arcsec"),
+    "identified": ("identified (correct, lost in space)", "fraction"),
+    "id_attitude_err_arcsec": ("attitude error (identified)", "arcsec"),
+}
+
+
+def summarise(frames: pd.DataFrame, param_cols: list[str]) -> pd.DataFrame:
+    """Mean and 95 % CI half-width (Student t over runs) per point and method."""
+    from starbench.eval.sweep._runner import mean_ci95
+
+    rows = []
+    keys = ["point", *param_cols, "method"]
+    for key, g in frames.groupby(keys, sort=False, dropna=False):
+        row = dict(zip(keys, key, strict=True))
+        row["runs"] = int(len(g))
+        row["method_used"] = ",".join(sorted(set(g["method_used"])))
+        for col in SUMMARY_METRICS:
+            m, h = mean_ci95(g[col])
+            row[col] = m
+            row[f"{col}_ci95"] = h
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _markdown(summary: pd.DataFrame, param_cols: list[str]) -> str:
+    cols = [*param_cols, "method", "method_used", "runs"]
+    head = cols + [f"{SUMMARY_METRICS[c][0]} [{SUMMARY_METRICS[c][1]}]" for c in SUMMARY_METRICS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for _, r in summary.iterrows():
+        vals = [str(r[c]) for c in cols]
+        for c in SUMMARY_METRICS:
+            m, h = r[c], r[f"{c}_ci95"]
+            vals.append("n/a" if not np.isfinite(m) else (
+                f"{m:.3f}" if not np.isfinite(h) else f"{m:.3f} ± {h:.3f}"))
+        lines.append("| " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_summary(summary: pd.DataFrame, param_cols: list[str], out: Path) -> list[Path]:
+    """One PNG per metric: metric vs the first swept parameter, a line per method (and per
+    combination of the other swept parameters), 95 % CI bands."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not param_cols:
+        return []
+    x = param_cols[0]
+    if not pd.api.types.is_numeric_dtype(summary[x]):
+        return []
+    others = param_cols[1:]
+    paths = []
+    names = {"centroid_err_px": "centroid_err_vs", "lost": "lost_vs", "false": "false_vs",
+             "psnr_db": "psnr_vs", "attitude_err_arcsec": "attitude_err_vs",
+             "identified": "identified_vs", "id_attitude_err_arcsec": "id_attitude_err_vs"}
+    overview, axes = plt.subplots(2, 3, figsize=(14.0, 6.6), dpi=100)
+    panel = dict(zip(("centroid_err_px", "lost", "psnr_db", "attitude_err_arcsec",
+                      "identified", "id_attitude_err_arcsec"), axes.ravel(), strict=True))
+    for col, (label, unit) in SUMMARY_METRICS.items():
+        fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+        targets = [ax] + ([panel[col]] if col in panel else [])
+        groups = summary.groupby(["method", *others], sort=False) if others else summary.groupby(
+            ["method"], sort=False)
+        for key, g in groups:
+            key = key if isinstance(key, tuple) else (key,)
+            name = key[0] + "".join(f", {o}={v}" for o, v in zip(others, key[1:], strict=True))
+            g = g.sort_values(x)
+            y = g[col].to_numpy(dtype=float)
+            h = g[f"{col}_ci95"].to_numpy(dtype=float)
+            ok = np.isfinite(h)
+            for a in targets:
+                line, = a.plot(g[x], y, marker="o", ms=3, label=name)
+                if ok.any():
+                    a.fill_between(g[x][ok], (y - h)[ok], (y + h)[ok], alpha=0.2,
+                                   color=line.get_color(), lw=0)
+        for a in targets:
+            a.set_xlabel(x)
+            a.set_ylabel(f"{label} [{unit}]")
+            a.grid(alpha=0.3)
+            a.legend(fontsize=7)
+            a.set_title(f"{label} vs {x} (mean, 95 % CI)", fontsize=9)
+        fig.tight_layout()
+        p = out / f"{names[col]}_{x}.png"
+        fig.savefig(p)
+        plt.close(fig)
+        paths.append(p)
+    overview.tight_layout()
+    p = out / f"overview_vs_{x}.png"
+    overview.savefig(p)
+    plt.close(overview)
+    paths.append(p)
+    return paths
+
+
+def write_reports(out: Path, cfg, points: list[dict]) -> list[dict]:
+    """frames.parquet, stars.parquet, summary.csv/.md and the plots, from DIR/points/."""
+    from starbench.eval.sweep._runner import atomic_write_parquet, atomic_write_text, point_paths
+
+    fparts, sparts = [], []
+    for i in range(len(points)):
+        fpath, spath = point_paths(out, i)
+        if fpath.exists():
+            fparts.append(pd.read_parquet(fpath))
+            sparts.append(pd.read_parquet(spath))
+    frames = pd.concat(fparts, ignore_index=True) if fparts else pd.DataFrame()
+    stars = pd.concat(sparts, ignore_index=True) if sparts else pd.DataFrame()
+    atomic_write_parquet(frames, out / "frames.parquet")
+    atomic_write_parquet(stars, out / "stars.parquet")
+    param_cols = list(points[0].keys()) if points else []
+    summary = summarise(frames, param_cols) if len(frames) else pd.DataFrame()
+    tmp = out / ".summary.csv.tmp"
+    summary.to_csv(tmp, index=False)
+    tmp.replace(out / "summary.csv")
+    atomic_write_text(
+        f"# starbench eval run\n\nScene `{cfg.scene}`, sweeps {list(cfg.sweeps)}, "
+        f"{cfg.runs} runs per point, seed {cfg.seed}; mean ± 95 % CI (Student t).\n\n"
+        + (_markdown(summary, param_cols) if len(summary) else "(no points)\n"),
+        out / "summary.md")
+    if len(summary):
+        plot_summary(summary, param_cols, out)
+    keep = [*param_cols, "method", "method_used", "centroid_err_px", "centroid_err_px_ci95",
+            "lost", "lost_ci95", "false", "psnr_db", "psnr_db_ci95", "attitude_err_arcsec",
+            "identified", "id_attitude_err_arcsec"]
+    records = []
+    for r in summary[keep].to_dict("records") if len(summary) else []:
+        records.append({k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+                        for k, v in r.items()})
+    return records

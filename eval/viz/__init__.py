@@ -1,0 +1,1 @@
+"""starbench.eval.viz: the rerun viewer layer and the matplotlib figure helper."""
