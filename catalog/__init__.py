@@ -23,7 +23,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "COLUMNS", "CatalogError", "CatalogFormatError", "CatalogWarning", "parse_file",
             "read_records",
         ],
-        "_query": ["StarIndex", "query_field", "tangent_plane"],
+        "_query": ["StarIndex", "query_field", "star_index_for", "tangent_plane"],
         "_spec": ["Field", "RecordLayout", "SUPPL1_LAYOUT", "TYC2_LAYOUT"],
     },
 )

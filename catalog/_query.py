@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 import pandas as pd
 
 from ._astrometry import epoch_to_jyear, propagate_radec, radec_to_unit
 
-__all__ = ["StarIndex", "query_field", "tangent_plane"]
+__all__ = ["StarIndex", "query_field", "star_index_for", "tangent_plane"]
 
 # Largest proper motion in Tycho-2 is ~10 arcsec/yr (Barnard's star); query with this margin
 # per year of epoch difference so that no star that moves into the field is missed.
@@ -164,3 +165,12 @@ class StarIndex:
 def query_field(table: pd.DataFrame, ra_deg: float, dec_deg: float, **kwargs) -> pd.DataFrame:
     """One-off field query (builds a :class:`StarIndex`; keep one for repeated queries)."""
     return StarIndex(table).query(ra_deg, dec_deg, **kwargs)
+
+
+@lru_cache(maxsize=2)
+def star_index_for(catalog):
+    """The :class:`StarIndex` of a catalogue source (None: the embedded one), built once per
+    process for the last two sources (``star_index_for.cache_clear()`` drops them)."""
+    from ._load import load_tycho2
+
+    return StarIndex(load_tycho2(catalog))

@@ -88,7 +88,7 @@ def random_pointing(seed: int, i: int) -> tuple[float, float, float]:
     dataset recipe)."""
     from scipy.spatial.transform import Rotation
 
-    from starbench.eval.sweep._dataset import pointing_from_rotation
+    from starbench.scenes import pointing_from_rotation
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, i, 1]))
     return pointing_from_rotation(Rotation.random(random_state=rng).as_matrix())
@@ -309,7 +309,7 @@ def identify_eval(*, frames: int = 500, attitudes: str = "random", omega_deg_s: 
     """Run the identification bench; returns (summary, one row per frame)."""
     from tqdm.auto import tqdm
 
-    from starbench.eval.sweep._dataset import star_index_for
+    from starbench.catalog import star_index_for
     from starbench.scenes import load_scene
     from starbench.sim import apply_noise, field_stars, render
 
@@ -461,42 +461,3 @@ def sweep_metrics(scene, frame, res, noisy, *, catalog=None) -> dict:
             "id_bound_ratio": row["attitude_err_arcsec"] / row["crlb_total_arcsec"]
             if np.isfinite(row["crlb_total_arcsec"]) else float("nan"),
             "solve_ms": solve_ms}
-
-
-def identify_dataset(path, *, method: str | None = None, catalog=None,
-                     progress: bool = True) -> tuple[dict, pd.DataFrame]:
-    """Identification metrics of every frame of a dataset (``starbench dataset generate``).
-
-    Each frame's scene comes from its EXR metadata; frames are processed with ``method``
-    (default: 'none' within the dynamic range, 'wiener' above), identified and scored as in
-    :func:`identify_eval`. The table is written atomically to ``DIR/identify.parquet``
-    (one row per manifest frame, keyed by ``frame``); returns (summary, table).
-    """
-    from pathlib import Path
-
-    from tqdm.auto import tqdm
-
-    from starbench.eval.sweep._dataset import load_dataset
-    from starbench.eval.sweep._runner import atomic_write_parquet
-    from starbench.scenes import scene_from_dict
-
-    manifest, frames = load_dataset(path)
-    rows = []
-    for r, (frame, noisy, _) in tqdm(zip(manifest.itertuples(index=False), frames,
-                                         strict=True), total=len(manifest), desc="identify",
-                                     unit="frame", disable=not progress, leave=False):
-        if noisy is None:
-            msg = f"{path}: frame {r.frame} has no noisy_dn channel"
-            raise ValueError(msg)
-        sc = scene_from_dict(frame.meta["scene"])
-        db = db_for_scene(sc, catalog=catalog)
-        m = method or default_method(sc)
-        row = identify_frame(sc, frame, noisy, db, method=m)
-        rows.append({"frame": int(r.frame), "method": m, "omega_deg_s": sc.motion.omega_deg_s,
-                     "axis": sc.motion.axis_name, **row})
-    table = pd.DataFrame(rows)
-    out = Path(path) / "identify.parquet"
-    atomic_write_parquet(table, out)
-    summary = summarise_identify(table) if len(table) else {}
-    summary.update(frames=int(len(table)), dataset=str(path), out=str(out))
-    return summary, table

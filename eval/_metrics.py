@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-__all__ = ["psnr"]
+__all__ = ["mean_ci95", "psnr"]
 
 
 def psnr(clean, test, *, data_range: float = 1023.0) -> float:
@@ -56,3 +56,17 @@ def psnr(clean, test, *, data_range: float = 1023.0) -> float:
     if mse == 0.0:
         return math.inf
     return 10.0 * math.log10(float(data_range) ** 2 / mse)
+
+
+def mean_ci95(values) -> tuple[float, float]:
+    """Mean and half-width of the 95 % confidence interval (Student t, n - 1 dof)."""
+    from scipy import stats
+
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return float("nan"), float("nan")
+    if v.size == 1:
+        return float(v[0]), float("nan")
+    half = stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size)
+    return float(v.mean()), float(half)

@@ -7,7 +7,10 @@ import lazy_loader as _lazy
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
-        "_attitude": ["attitude_at", "quaternion_icrs_from_sensor", "sensor_from_icrs"],
+        "_attitude": [
+            "attitude_at", "pointing_from_rotation", "quaternion_icrs_from_sensor",
+            "sensor_from_icrs",
+        ],
         "_config": [
             "ConfigError", "FOV_TOLERANCE_DEG", "Motion", "NOISE_MODES", "Noise", "Pointing",
             "Scene", "Sensor", "field_index", "parse_axis", "valid_names",

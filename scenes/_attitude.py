@@ -14,8 +14,10 @@ import numpy as np
 
 from ._config import Motion, Pointing
 
-__all__ = ["sensor_from_icrs", "attitude_at", "quaternion_icrs_from_sensor", "rotvec_matrix",
-           "matrix_quaternion"]
+__all__ = [
+    "attitude_at", "matrix_quaternion", "pointing_from_rotation", "quaternion_icrs_from_sensor",
+    "rotvec_matrix", "sensor_from_icrs",
+]
 
 
 def sensor_from_icrs(pointing: Pointing) -> np.ndarray:
@@ -78,3 +80,18 @@ def matrix_quaternion(m) -> np.ndarray:
 def quaternion_icrs_from_sensor(m_sensor_from_icrs: np.ndarray) -> list[float]:
     """Scalar-last quaternion (x, y, z, w) of the sensor-to-ICRS rotation (scipy order)."""
     return [float(q) for q in matrix_quaternion(np.asarray(m_sensor_from_icrs).T)]
+
+
+def pointing_from_rotation(m_sensor_from_icrs: np.ndarray) -> tuple[float, float, float]:
+    """(ra_deg, dec_deg, roll_deg) of a sensor-from-ICRS matrix, in starbench's convention
+    (rows: x = -e cos(roll) - n sin(roll), y = e sin(roll) - n cos(roll), z = boresight)."""
+    m = np.asarray(m_sensor_from_icrs, dtype=float)
+    b = m[2]
+    from starbench.catalog import unit_to_radec
+
+    ra, dec = unit_to_radec(b)
+    a0 = math.radians(float(ra))
+    e = np.array([-math.sin(a0), math.cos(a0), 0.0])
+    n = np.cross(b, e)
+    roll = math.degrees(math.atan2(-(m[0] @ n), -(m[0] @ e)))
+    return float(ra), float(dec), roll

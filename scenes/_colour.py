@@ -45,7 +45,7 @@ _K = 1.380649e-23  # J/K (exact)
 
 def check_bv(bv, name: str = "bv_mag") -> None:
     """Raise ValueError (naming ``name``) for B-V values outside :data:`BV_RANGE`."""
-    from ._config import ConfigError
+    from ._errors import ConfigError
 
     try:
         a = np.asarray(bv, dtype=float)

@@ -12,15 +12,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._errors import ConfigError
+
 __all__ = ["Sensor", "Pointing", "Motion", "Noise", "Scene", "ConfigError"]
 
 
 #: widest field (deg, along the larger side) a scene may have: the catalogue query's limit
 MAX_FOV_DEG = 170.0
-
-
-class ConfigError(ValueError):
-    """A scene parameter breaks its rule."""
 
 
 _MIN_MAGNITUDE = 1e-12

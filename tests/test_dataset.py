@@ -18,9 +18,8 @@ from starbench.eval.sweep._dataset import (
     DatasetConfig,
     generate_dataset,
     load_dataset,
-    pointing_from_rotation,
 )
-from starbench.scenes import load_scene, scene_to_toml, sensor_from_icrs
+from starbench.scenes import load_scene, pointing_from_rotation, scene_to_toml, sensor_from_icrs
 
 SMALL = dict(width_px=192, height_px=192, mag_limit=9.0, omega_deg_s=2.0, axis="x")
 

@@ -465,7 +465,7 @@ def test_solve_command_on_rendered_frames(tmp_path, capsys, fmt, focal_mm, mirro
 
     rng = np.random.default_rng(11 + len(fmt))
     m = random_attitude(rng)
-    from starbench.eval.sweep._dataset import pointing_from_rotation
+    from starbench.scenes import pointing_from_rotation
 
     ra, dec, roll = pointing_from_rotation(m)
     over = {"ra_deg": ra, "dec_deg": dec, "roll_deg": roll}

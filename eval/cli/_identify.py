@@ -45,7 +45,7 @@ def _cmd_identify(args) -> int:
         raise UsageError(f"--fov-max-error must be a fraction within [0, 0.5), got "
                          f"{args.fov_max_error}")
     if args.dataset:
-        from starbench.eval._identify import identify_dataset
+        from starbench.eval.sweep._identify_dataset import identify_dataset
 
         summary, _ = identify_dataset(args.dataset, method=args.method, catalog=args.catalog,
                                       progress=not args.json)

@@ -92,8 +92,8 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
     import time
 
     from starbench.catalog._patterndb import load_pattern_db
-    from starbench.eval.sweep._dataset import pointing_from_rotation
     from starbench.processing._identify import solve_image
+    from starbench.scenes import pointing_from_rotation
 
     t0 = time.perf_counter()
     img, meta = read_image(path)

@@ -16,24 +16,28 @@ import errno
 import hashlib
 import json
 import logging
-import math
 import os
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from starbench.catalog import unit_to_radec
+from starbench.catalog import star_index_for
 from starbench.eval.sweep._grammar import METHOD_PARAMS, Sweep, grid
-from starbench.scenes import Scene, load_scene, scene_from_dict, scene_to_toml
+from starbench.scenes import (
+    Scene,
+    load_scene,
+    pointing_from_rotation,
+    scene_from_dict,
+    scene_to_toml,
+)
 from starbench.sim import apply_noise, field_stars, read_frame, render, write_frame
 
 __all__ = ["DatasetConfig", "generate_dataset", "load_dataset", "make_frame",
-           "pointing_from_rotation", "DatasetError"]
+           "DatasetError"]
 
 log = logging.getLogger("starbench")
 
@@ -90,26 +94,6 @@ class DatasetConfig:
 
     def points(self) -> list[dict]:
         return grid([Sweep.parse(s) for s in self.sweeps])
-
-
-def pointing_from_rotation(m_sensor_from_icrs: np.ndarray) -> tuple[float, float, float]:
-    """(ra_deg, dec_deg, roll_deg) of a sensor-from-ICRS matrix, in starbench's convention
-    (rows: x = -e cos(roll) - n sin(roll), y = e sin(roll) - n cos(roll), z = boresight)."""
-    m = np.asarray(m_sensor_from_icrs, dtype=float)
-    b = m[2]
-    ra, dec = unit_to_radec(b)
-    a0 = math.radians(float(ra))
-    e = np.array([-math.sin(a0), math.cos(a0), 0.0])
-    n = np.cross(b, e)
-    roll = math.degrees(math.atan2(-(m[0] @ n), -(m[0] @ e)))
-    return float(ra), float(dec), roll
-
-
-@lru_cache(maxsize=2)
-def star_index_for(catalog):
-    from starbench.catalog import StarIndex, load_tycho2
-
-    return StarIndex(load_tycho2(catalog))
 
 
 def frame_params(cfg: DatasetConfig, i: int) -> dict:
@@ -173,7 +157,7 @@ def _os_error(exc: OSError, path: Path) -> DatasetError:
 
 
 def _write_manifest(rows: list[dict], out: Path) -> None:
-    from starbench.eval.sweep._runner import atomic_write_parquet
+    from starbench.eval.sweep._io import atomic_write_parquet
 
     df = pd.DataFrame(rows).sort_values("frame").reset_index(drop=True) if rows else (
         pd.DataFrame({"frame": pd.Series(dtype="int64")}))
@@ -198,7 +182,7 @@ def _prepare(cfg: DatasetConfig, out: Path) -> list[dict]:
                    f"{cfg.key}); choose another --out")
             raise ValueError(msg)
     else:
-        from starbench.eval.sweep._runner import atomic_write_text
+        from starbench.eval.sweep._io import atomic_write_text
 
         atomic_write_text(json.dumps({"key": cfg.key, "config": json.loads(cfg.to_json())},
                                       indent=2), info)

@@ -26,7 +26,7 @@ SUMMARY_METRICS = {
 
 def summarise(frames: pd.DataFrame, param_cols: list[str]) -> pd.DataFrame:
     """Mean and 95 % CI half-width (Student t over runs) per point and method."""
-    from starbench.eval.sweep._runner import mean_ci95
+    from starbench.eval._metrics import mean_ci95
 
     rows = []
     keys = ["point", *param_cols, "method"]
@@ -115,7 +115,7 @@ def plot_summary(summary: pd.DataFrame, param_cols: list[str], out: Path) -> lis
 
 def write_reports(out: Path, cfg, points: list[dict]) -> list[dict]:
     """frames.parquet, stars.parquet, summary.csv/.md and the plots, from DIR/points/."""
-    from starbench.eval.sweep._runner import atomic_write_parquet, atomic_write_text, point_paths
+    from starbench.eval.sweep._io import atomic_write_parquet, atomic_write_text, point_paths
 
     fparts, sparts = [], []
     for i in range(len(points)):

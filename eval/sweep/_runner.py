@@ -27,11 +27,12 @@ from starbench.eval._identify import sweep_metrics
 from starbench.eval._match import match_stars
 from starbench.eval._metrics import psnr
 from starbench.eval.sweep._grammar import METHOD_PARAMS, Sweep, grid
+from starbench.eval.sweep._io import atomic_write_parquet, atomic_write_text, point_paths
 from starbench.scenes import attitude_at, load_scene
 from starbench.sim import apply_noise, camera_for, field_stars, render
 
 __all__ = ["RunConfig", "compute_point", "run_sweep", "regenerate_frame", "score_method",
-           "DEFAULT_METHODS", "atomic_write_parquet"]
+           "DEFAULT_METHODS"]
 
 log = logging.getLogger("starbench")
 
@@ -338,29 +339,6 @@ def _matched_detections(res, frame, cfg) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- files
-def atomic_write_parquet(df: pd.DataFrame, path: Path) -> None:
-    """Write, fsync and rename: a reader never sees a partial file under ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    df.to_parquet(tmp, index=False)
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_text(text: str, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def point_paths(out: Path, i: int) -> tuple[Path, Path]:
-    d = out / "points"
-    return d / f"p{i:05d}.frames.parquet", d / f"p{i:05d}.stars.parquet"
-
-
 #: columns every point's frames file must hold (besides the swept parameters)
 POINT_FRAME_COLUMNS = ("point", "run", "method", "psnr_db", "centroid_err_px", "lost", "false")
 
@@ -547,17 +525,3 @@ def _run_dask(cfg_json, points, pending, save, bar, *, workers, scheduler,
                                                 no_worker_timeout_s=no_worker_timeout_s):
             save(futs[fut], result)
             bar.update(1)
-
-
-def mean_ci95(values) -> tuple[float, float]:
-    """Mean and half-width of the 95 % confidence interval (Student t, n - 1 dof)."""
-    from scipy import stats
-
-    v = np.asarray(values, dtype=float)
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return float("nan"), float("nan")
-    if v.size == 1:
-        return float(v[0]), float("nan")
-    half = stats.t.ppf(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size)
-    return float(v.mean()), float(half)

@@ -1,0 +1,88 @@
+"""The package's import graph, read from the source with ``ast`` (every import, at module level
+or inside a function): no import cycles between modules, and no private (underscore) name
+imported from another module — what modules share is public in the module that owns it."""
+
+import ast
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = {"catalog": "starbench.catalog", "scenes": "starbench.scenes",
+            "sim": "starbench.sim", "processing": "starbench.processing",
+            "eval": "starbench.eval"}
+
+
+def _modules() -> dict[str, Path]:
+    mods = {}
+    for folder, pkg in PACKAGES.items():
+        for path in (ROOT / folder).rglob("*.py"):
+            rel = path.relative_to(ROOT / folder).with_suffix("")
+            parts = [p for p in rel.parts if p != "__init__"]
+            mods[".".join([pkg, *parts])] = path
+    return mods
+
+
+def _imports(name: str, path: Path, modules) -> list[tuple[str, str | None, int]]:
+    """(imported module, imported name or None, line) of every import in the file."""
+    is_pkg = path.name == "__init__.py"
+    base = name.split(".") if is_pkg else name.split(".")[:-1]
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out += [(a.name, None, node.lineno) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            mod = node.module or ""
+            if node.level:
+                mod = ".".join(base[:len(base) - node.level + 1] + ([mod] if mod else []))
+            for a in node.names:
+                sub = f"{mod}.{a.name}"
+                out.append((sub, None, node.lineno) if sub in modules
+                           else (mod, a.name, node.lineno))
+    return out
+
+
+def _graph():
+    modules = _modules()
+    edges = {}
+    for name, path in modules.items():
+        for mod, _attr, line in _imports(name, path, modules):
+            if mod in modules and mod != name:
+                edges.setdefault((name, mod), line)
+    return modules, edges
+
+
+def test_the_walk_sees_the_package():
+    modules, edges = _graph()
+    assert "starbench.eval.sweep._runner" in modules and "starbench.processing._process" in modules
+    assert ("starbench.eval.sweep._runner", "starbench.eval._match") in edges
+
+
+def test_no_import_cycles():
+    modules, edges = _graph()
+    names = sorted(modules)
+    index = {n: i for i, n in enumerate(names)}
+    src = [index[a] for a, _ in edges]
+    dst = [index[b] for _, b in edges]
+    g = coo_matrix((np.ones(len(src)), (src, dst)), shape=(len(names), len(names)))
+    n, labels = connected_components(g, directed=True, connection="strong")
+    cycles = [sorted(names[i] for i in np.flatnonzero(labels == k)) for k in range(n)
+              if (labels == k).sum() > 1]
+    assert not cycles, "import cycles:\n" + "\n".join(" <-> ".join(c) for c in cycles)
+
+
+@pytest.mark.parametrize("folder", sorted(PACKAGES))
+def test_no_private_name_imported_across_modules(folder):
+    modules = _modules()
+    bad = []
+    for name, path in modules.items():
+        if not name.startswith(PACKAGES[folder]):
+            continue
+        for mod, attr, line in _imports(name, path, modules):
+            if attr is not None and attr.startswith("_") and not attr.startswith("__") \
+                    and mod.startswith("starbench"):
+                bad.append(f"{path.relative_to(ROOT)}:{line}: {attr} from {mod}")
+    assert not bad, "private names imported across modules:\n" + "\n".join(bad)
