@@ -14,6 +14,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "apply_noise", "check_frame", "cosmic_charge", "cosmic_hits", "fixed_patterns",
             "hot_pixel_mask", "sky_map",
         ],
+        "_dispatch": ["render"],
         "_psf": ["PSFTable", "gauss_pillbox_table", "pillbox_table", "psf_table_from_array"],
         "_radiometry": [
             "dark_clip_fraction", "mag_for_peak_snr", "peak_fraction_centred", "peak_snr_static",
@@ -21,7 +22,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         ],
         "_render": [
             "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES", "camera_for", "field_stars",
-            "frame_meta", "noise_sigma_e", "peak_snr", "render",
+            "frame_meta", "noise_sigma_e", "peak_snr", "render_analytic",
         ],
     },
 )

@@ -31,7 +31,7 @@ from ._kernels import (
 )
 from ._psf import PSFTable, gauss_pillbox_table, pillbox_table, psf_table_from_array
 
-__all__ = ["Frame", "render", "camera_for", "field_stars", "LABEL_COLUMNS", "RENDERERS"]
+__all__ = ["Frame", "render_analytic", "camera_for", "field_stars", "LABEL_COLUMNS", "RENDERERS"]
 
 
 LABEL_COLUMNS = [
@@ -214,18 +214,18 @@ def check_frame_memory(scene: Scene) -> None:
         raise MemoryError(msg)
 
 
-def render(
+def render_analytic(
     scene: Scene,
     stars: pd.DataFrame | None = None,
     *,
-    renderer: str = "analytic",
     catalog=None,
     psf_table=None,
     psf_oversample: int | None = None,
     time_step_px: float | None = None,
     seed: int | None = None,
 ) -> Frame:
-    """Render the clean frame (e-) and labels of ``scene``.
+    """Render the clean frame (e-) and labels of ``scene`` with the exact analytic renderer
+    (``starbench.sim.render(..., renderer="analytic")``).
 
     Parameters
     ----------
@@ -233,8 +233,6 @@ def render(
         The scene (sensor, pointing, motion, noise).
     stars
         Catalogue rows (``tyc_id, ra_deg, dec_deg, v_mag``); default: :func:`field_stars`.
-    renderer
-        ``"analytic"`` (this exact renderer) or ``"mitsuba"``.
     psf_table, psf_oversample
         For ``psf_kind='table'``: a square PSF array and its oversampling (cells per px).
     time_step_px
@@ -251,20 +249,6 @@ def render(
     consecutive samples are at most ``time_step_px`` apart. Each sample deposits e-/N with
     the PSF integrated over pixel areas.
     """
-    if renderer not in RENDERERS:
-        msg = f"renderer must be one of {sorted(RENDERERS)}, got {renderer!r}"
-        raise ValueError(msg)
-    if renderer == "mitsuba":
-        if scene.sensor.readout != "global":
-            msg = (f"renderer='mitsuba' renders a global shutter only, got readout="
-                   f"{scene.sensor.readout!r}; use renderer='analytic' for rolling read-out")
-            raise ValueError(msg)
-        try:
-            from .mitsuba import render_mitsuba
-        except ImportError as exc:
-            msg = f"renderer='mitsuba' is not available: {exc}"
-            raise ImportError(msg) from exc
-        return render_mitsuba(scene, stars, catalog=catalog, seed=seed)
     check_frame_memory(scene)
     if stars is None:
         stars = field_stars(scene, catalog=catalog)

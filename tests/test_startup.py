@@ -37,9 +37,9 @@ def test_importing_a_stage_package_loads_no_submodule(pkg):
 
 def test_lazy_names_resolve_to_the_submodule_objects():
     import starbench.sim as sim
-    from starbench.sim import _render
+    from starbench.sim import _dispatch
 
-    assert sim.render is _render.render
+    assert sim.render is _dispatch.render
     assert set(sim.__all__) <= set(dir(sim))
     with pytest.raises(AttributeError):
         sim.no_such_name  # noqa: B018

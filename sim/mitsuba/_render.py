@@ -18,8 +18,8 @@ from .._render import (
     frame_meta,
     peak_pixels,
     peak_snr,
+    render_analytic,
 )
-from .._render import render as render_analytic
 from ._backend import render_tiles
 from ._plan import PUPIL_SPACING_SIGMA, TIME_STEP_SIGMA, plan_tiles
 from ._variant import load_mitsuba

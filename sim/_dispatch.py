@@ -1,0 +1,48 @@
+"""``render(scene, stars, renderer=...)``: the one entry point to both renderers. Its own module,
+so that the Mitsuba renderer can build on the analytic one's helpers without an import cycle."""
+
+from __future__ import annotations
+
+from ._choices import RENDERERS
+from ._render import Frame, render_analytic
+
+__all__ = ["render"]
+
+
+def render(scene, stars=None, *, renderer: str = "analytic", catalog=None, seed: int | None = None,
+           **analytic_options) -> Frame:
+    """Render the clean frame (e-) and labels of ``scene``.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+    stars : pandas.DataFrame, optional
+        Catalogue rows (``tyc_id, ra_deg, dec_deg, v_mag``); default: :func:`field_stars`.
+    renderer : {'analytic', 'mitsuba'}
+        The exact analytic renderer (:func:`~starbench.sim._render.render_analytic`, which
+        takes ``analytic_options``: psf_table, psf_oversample, time_step_px) or Mitsuba 3
+        (:mod:`starbench.sim.mitsuba`).
+    catalog : optional
+        Catalogue source for the default ``stars``.
+    seed : int, optional
+        Recorded in the metadata (the clean frame itself is deterministic).
+    """
+    if renderer not in RENDERERS:
+        msg = f"renderer must be one of {sorted(RENDERERS)}, got {renderer!r}"
+        raise ValueError(msg)
+    if renderer == "analytic":
+        return render_analytic(scene, stars, catalog=catalog, seed=seed, **analytic_options)
+    if analytic_options:
+        msg = (f"renderer='mitsuba' takes no {sorted(analytic_options)} (analytic renderer "
+               "options)")
+        raise ValueError(msg)
+    if scene.sensor.readout != "global":
+        msg = (f"renderer='mitsuba' renders a global shutter only, got readout="
+               f"{scene.sensor.readout!r}; use renderer='analytic' for rolling read-out")
+        raise ValueError(msg)
+    try:
+        from .mitsuba import render_mitsuba
+    except ImportError as exc:
+        msg = f"renderer='mitsuba' is not available: {exc}"
+        raise ImportError(msg) from exc
+    return render_mitsuba(scene, stars, catalog=catalog, seed=seed)
