@@ -310,8 +310,9 @@ def identify_eval(*, frames: int = 500, attitudes: str = "random", omega_deg_s: 
     from tqdm.auto import tqdm
 
     from starbench.catalog import star_index_for
+    from starbench.eval._frame import make_frame
     from starbench.scenes import load_scene
-    from starbench.sim import apply_noise, field_stars, render
+    from starbench.sim import field_stars, render
 
     if attitudes not in ("fixed", "random"):
         msg = f"attitudes must be one of ['fixed', 'random'], got {attitudes!r}"
@@ -332,8 +333,7 @@ def identify_eval(*, frames: int = 500, attitudes: str = "random", omega_deg_s: 
             ra, dec, roll = random_pointing(seed, i)
             sc = base.replace(ra_deg=ra, dec_deg=dec, roll_deg=roll)
         frame = render(sc, field_stars(sc, index=index), seed=seed)
-        noisy = apply_noise(frame.clean_e, sc, np.random.default_rng(
-            np.random.SeedSequence([seed, i, 0])))
+        noisy = make_frame(sc, (seed, i, 0), frame=frame).noisy_dn
         m = method or default_method(sc)
         row = identify_frame(sc, frame, noisy, db, method=m, fov_max_error=fov_max_error,
                              false_fraction=false_fraction, drop_fraction=drop_fraction,

@@ -15,6 +15,7 @@ import pandas as pd
 import pytest
 
 from starbench.eval.sweep._dataset import (
+    FAULT_KILL_ENV,
     DatasetConfig,
     generate_dataset,
     load_dataset,
@@ -82,16 +83,13 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     cmd = [sys.executable, "-m", "starbench.eval.cli", "dataset", "generate", "--scene",
            str(scene_file), "--frames", str(n), "--attitudes", "random", "--seed", "5",
            "--out", str(out)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        fr = out / "frames"
-        if fr.exists() and len(list(fr.glob("*.exr"))) >= 4:
-            break
-        time.sleep(0.02)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert len(list((out / "frames").glob("*.exr"))) < n, "run finished before the kill"
+    # a deterministic interruption point: the process SIGKILLs itself right after its 4th
+    # frame's files are written, before the manifest lists it (no sleeps, no polling)
+    env = {**os.environ, FAULT_KILL_ENV: "4"}
+    proc = subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
+                          timeout=300)
+    assert proc.returncode == -signal.SIGKILL
+    assert len(list((out / "frames").glob("*.exr"))) == 4
     # Whatever the manifest lists is complete and matches its checksums.
     if (out / "manifest.parquet").exists():
         manifest, it = load_dataset(out)
@@ -126,7 +124,11 @@ def test_dask_cluster_survives_a_killed_worker(tmp_path):
 
         t = threading.Thread(target=work)
         t.start()
-        while not list((out / "frames").glob("*.exr")) if (out / "frames").exists() else True:
+        deadline = time.monotonic() + 240  # a poll with a deadline, never a hang
+        while not (list((out / "frames").glob("*.exr")) if (out / "frames").exists() else []):
+            assert time.monotonic() < deadline, "no frame written within 240 s"
+            if not t.is_alive():
+                break  # finished (or failed) before a frame appeared: the asserts below say
             time.sleep(0.05)
         victim = next(iter(client.scheduler_info()["workers"]))
         from distributed.comm.core import CommClosedError

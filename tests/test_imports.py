@@ -58,7 +58,7 @@ def _graph():
 def test_the_walk_sees_the_package():
     modules, edges = _graph()
     assert "starbench.eval.sweep._runner" in modules and "starbench.processing._process" in modules
-    assert ("starbench.eval.sweep._runner", "starbench.eval._match") in edges
+    assert ("starbench.eval.sweep._runner", "starbench.eval._score") in edges
 
 
 def test_no_import_cycles():

@@ -94,3 +94,20 @@ def test_slow_readme_command_parses_and_validates(cmd):
         cfg = RunConfig(scene=args.scene, sweeps=tuple(args.sweep or ["omega=0..10"]),
                         axis=args.axis, runs=args.runs, seed=args.seed)
         validate_points(cfg, cfg.points())
+
+
+PYTHON_BLOCKS = re.findall(r"```python\n(.*?)```", README.read_text(encoding="utf-8"), flags=re.S)
+
+
+def test_the_readme_has_a_python_example():
+    assert PYTHON_BLOCKS, "README.md holds no ```python block"
+
+
+@pytest.mark.parametrize("code", PYTHON_BLOCKS, ids=[f"python-{i}" for i in
+                                                     range(len(PYTHON_BLOCKS))])
+def test_readme_python_block_runs_as_pasted(code, tmp_path):
+    """Each Python block runs in a fresh interpreter, in an empty folder, and prints."""
+    res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=300, check=False)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip()

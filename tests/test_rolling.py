@@ -355,38 +355,23 @@ def test_attitude_at_mid_frame_from_perfect_detections(anchor, columns, atol_arc
     true mid-frame attitude; the same detections taken as one global snapshot do not. (The
     light centre is where the star is at the middle of its window only to first order in the
     track's acceleration: on a global-shutter frame the same perfect light centres give
-    1.2 arcsec at mid-exposure, this frame 1.4 arcsec at mid-frame.)"""
-    from starbench.eval._match import match_stars
-    from starbench.eval.sweep._runner import FULL_FRACTION, _attitude
+    1.2 arcsec at mid-exposure, this frame 1.4 arcsec at mid-frame.) Scored by the one scorer
+    (eval/_score.py), as eval run, table3, fig10 and eval rolling do."""
+    from types import SimpleNamespace
+
+    from starbench.eval import SCORED_FRACTION, score
 
     sc = load_scene("star1000_rolling", omega_deg_s=10.0, axis="x", mode="none")
     fr = render(sc)
-    lab = fr.labels[fr.labels["in_frame_fraction"] >= FULL_FRACTION].reset_index(drop=True)
+    lab = fr.labels[fr.labels["in_frame_fraction"] >= SCORED_FRACTION].reset_index(drop=True)
     fr = type(fr)(fr.clean_e, lab, fr.meta)
-    dxy = lab[list(columns)].to_numpy()
-    table = match_stars(dxy, dxy, radius_px=3.0).table
-    aware = _attitude(sc, fr, table, dxy, anchor, readout="rolling")
-    assert aware["attitude_err_arcsec"] < atol_arcsec
-    unaware = _attitude(sc, fr, table, dxy, anchor, readout="global")
-    assert unaware["attitude_err_arcsec"] > 100.0
-
-
-def test_table3_scores_time_rolling_detections_by_row():
-    """eval table3 / fig10's scorer: perfect restored detections of a rolling frame give the
-    mid-frame attitude when the result says it assumed a rolling read-out."""
-    from types import SimpleNamespace
-
-    from starbench.eval.paper._table3 import frame_scores
-
-    sc = load_scene("star1000_rolling", omega_deg_s=10.0, axis="y", mode="none")
-    lab = render(sc).labels
-    lab = lab[lab["in_frame_fraction"] > 0.999].reset_index(drop=True)
-    det = pd.DataFrame({"x_px": lab["x_start_px"], "y_px": lab["y_start_px"]})
+    det = pd.DataFrame(lab[list(columns)].to_numpy(), columns=["x_px", "y_px"])
     errs = {}
     for readout in ("rolling", "global"):
-        res = SimpleNamespace(truth_anchor="start", detections=det, info={"readout": readout})
-        errs[readout] = frame_scores(res, lab, sc)["attitude"]["total_arcsec"]
-    assert errs["rolling"] < 1e-3
+        res = SimpleNamespace(truth_anchor=anchor, detections=det, info={"readout": readout},
+                              image=np.zeros(fr.clean_e.shape, np.float32), method="none")
+        errs[readout] = score(res, fr, sc).metrics["attitude_err_arcsec"]
+    assert errs["rolling"] < atol_arcsec
     assert errs["global"] > 100.0
 
 

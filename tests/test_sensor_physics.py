@@ -308,15 +308,29 @@ def test_bv_outside_the_table_is_rejected_by_the_radiometry():
 
 
 def test_false_detections_on_defects_are_attributed():
-    from starbench.eval.sweep._runner import _false_on_defects
+    from types import SimpleNamespace
+
+    from starbench.eval import score
+    from starbench.scenes import load_scene
 
     defects = pd.DataFrame({"row": [10, 40], "col": [20, 50], "kind": ["hot", "cosmic"],
                             "charge_e": [1e4, 5e3]})
-    table = pd.DataFrame({"detected_index": [0, -1]})  # detection 0 is a star
-    dxy = np.array([[20.0, 10.0], [21.0, 11.0], [51.5, 40.2], [80.0, 80.0]])
-    # detection 1 (1.4 px from the hot pixel) and 2 (the cosmic hit) are defects; 3 is not
-    assert _false_on_defects(dxy, table, defects, (100, 100)) == 2
-    assert _false_on_defects(dxy, table, defects.iloc[:0], (100, 100)) == 0
+    sc = load_scene("star1000", mode="none")
+    # one star at (20, 10): detection 0 is it; detection 1 (1.4 px from the hot pixel, 1.4 px
+    # from the star too, but the star is taken) and 2 (the cosmic hit) are false on defects,
+    # detection 3 is false elsewhere
+    lab = pd.DataFrame({"tyc_id": ["s"], "v_mag": [5.0], "ra_deg": [0.0], "dec_deg": [0.0],
+                        "in_frame_fraction": [1.0], "peak_snr": [10.0],
+                        "trail_length_px": [0.0],
+                        **{f"{a}_{t}_px": [v] for t in ("start", "mid")
+                           for a, v in (("x", 20.0), ("y", 10.0))}})
+    frame = SimpleNamespace(labels=lab, clean_e=np.zeros((100, 100), np.float32))
+    det = pd.DataFrame({"x_px": [20.0, 21.0, 51.5, 80.0], "y_px": [10.0, 11.0, 40.2, 80.0]})
+    res = SimpleNamespace(truth_anchor="mid", detections=det, info={}, method="none",
+                          image=np.zeros((100, 100), np.float32))
+    m = score(res, frame, sc, defects=defects).metrics
+    assert (m["found"], m["false"], m["false_on_defect"]) == (1, 3, 2)
+    assert score(res, frame, sc, defects=defects.iloc[:0]).metrics["false_on_defect"] == 0
 
 
 def test_render_cli_writes_the_defect_labels(tmp_path, capsys):

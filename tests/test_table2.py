@@ -41,7 +41,9 @@ ARITH_ATOL_DB = 1e-9
 #: The closed-form PSNRs below model the background only; the ~0.3 % of pixels that hold star
 #: signal (and the finite sample of 1024^2 pixels, ~0.003 dB) are not in the model, dB.
 BACKGROUND_MODEL_ATOL_DB = 0.2
-#: Where the paper's Table 2 lives in the shared workspace (its text is not part of the repo).
+#: The paper's Table 2 as its text has it, shipped with the tests (cited in the file)
+PAPER_TABLE_TEXT = Path(__file__).resolve().parent / "data" / "paper_table2.txt"
+#: The whole paper in the shared workspace, when there is one (not part of the repo)
 PAPER_TEXT = Path(__file__).resolve().parents[2] / "shared" / "paper" / \
     "blurred-star-image-processing.txt"
 
@@ -62,9 +64,11 @@ def _paper_rows_from_text(text: str) -> dict[tuple[float, float], list[float]]:
 
 
 def test_paper_table_transcribed_from_the_paper_text():
-    if not PAPER_TEXT.exists():
-        pytest.skip(f"paper text not available at {PAPER_TEXT}")
-    parsed = _paper_rows_from_text(PAPER_TEXT.read_text(encoding="utf-8"))
+    shipped = PAPER_TABLE_TEXT.read_text(encoding="utf-8")
+    if PAPER_TEXT.exists():  # the shipped lines are the paper's own, byte for byte
+        table = shipped[shipped.index("Table 2. Comparison of PSNR"):].rstrip("\n")
+        assert table in PAPER_TEXT.read_text(encoding="utf-8")
+    parsed = _paper_rows_from_text(shipped)
     assert set(parsed) == {(o, s) for o in OMEGAS_DEG_S for s in SIGMAS_DN}
     for key, values in parsed.items():
         assert [PAPER_TABLE2_DB[key][m] for m in PAPER_METHODS] == values

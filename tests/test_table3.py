@@ -8,10 +8,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from starbench.eval import score
 from starbench.eval.cli import main
 from starbench.eval.paper._crlb import crlb_monte_carlo
 from starbench.eval.paper._fig10 import parse_omega_grid
-from starbench.eval.paper._table3 import frame_scores
 from starbench.processing import ProcessResult
 
 #: the issue: restored mean |dx|+|dy| against the exposure start below one pixel
@@ -69,25 +69,26 @@ def test_table3_must_show_at_defaults(table3_json):
     assert sm["blurred_mean_err_mid_px"] < sm["blurred_mean_err_px"]
 
 
-def test_frame_scores_exact_positions_give_zero_error_and_truth_attitude():
+def test_score_exact_positions_give_zero_error_and_truth_attitude():
     """Independent of processing: truth positions in, zero centroid and attitude error out."""
     from starbench.scenes import load_scene
     from starbench.sim import render
 
     sc = load_scene("star1000", omega_deg_s=10.0)
-    lab = render(sc, seed=0).labels
+    frame = render(sc, seed=0)
+    lab = frame.labels
     for anchor in ("start", "mid"):
         det = pd.DataFrame({"x_px": lab[f"x_{anchor}_px"], "y_px": lab[f"y_{anchor}_px"],
                             "flux": 1.0})
-        res = ProcessResult(image=np.zeros((2, 2), np.float32), detections=det, method="none",
-                            truth_anchor=anchor, timings_ms={})
-        s = frame_scores(res, lab, sc)
+        res = ProcessResult(image=np.zeros(frame.clean_e.shape, np.float32), detections=det,
+                            method="none", truth_anchor=anchor, timings_ms={})
+        s = score(res, frame, sc).metrics
         assert s["lost"] == 0 and s["false"] == 0
-        assert s["attitude"]["total_arcsec"] < EXACT_ATTITUDE_ARCSEC
-        err = s["mean_err_px"] if anchor == "start" else s["mean_err_mid_px"]
-        assert err < 1e-3
+        assert s["attitude_err_arcsec"] < EXACT_ATTITUDE_ARCSEC
+        assert s[f"err_{anchor}_mean_px"] < 1e-3 and s["centroid_err_px"] < 1e-3
+        assert s[f"err_{anchor}_over_1px"] == 0.0
     # mid positions scored against the start attitude: off by half the roll over T (1 deg)
-    assert s["attitude_vs_start"]["roll_arcsec"] == pytest.approx(3600.0, rel=1e-3)
+    assert s["attitude_err_start_arcsec"] == pytest.approx(3600.0, rel=1e-3)
 
 
 # ----------------------------------------------------------------------------- fig10

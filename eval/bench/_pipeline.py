@@ -24,7 +24,7 @@ def bench_pipeline(*, scene: str = "star1000", omega_deg_s: float = 10.0, axis: 
     The stages are what one frame costs in ``starbench eval run``; a frame takes either the
     denoising or the restoration branch, but both are timed and counted in the total.
     """
-    from starbench.eval.sweep._runner import clean_dn, score_method
+    from starbench.eval._score import clean_dn, score
     from starbench.processing import calibrate, denoise, master_dark, process
 
     sc = load_scene(scene, omega_deg_s=omega_deg_s, axis=axis)
@@ -50,9 +50,8 @@ def bench_pipeline(*, scene: str = "star1000", omega_deg_s: float = 10.0, axis: 
     t_detect = t_none
     t_restore = t_wiener
     static = render(sc.replace(omega_deg_s=0.0), stars)
-    refs = {"mid": clean_dn(frame.clean_e, sc), "start": clean_dn(static.clean_e, sc)}
-    t_score, _ = _median_ms(lambda: score_method(restored, frame, sc, radius_px=3.0,
-                                                 reference_dn=refs), repeats)
+    static_dn = clean_dn(static.clean_e, sc)
+    t_score, _ = _median_ms(lambda: score(restored, frame, sc, static_dn=static_dn), repeats)
     stages = {"render": t_render, "noise": t_noise, "calibrate": t_cal, "denoise": t_denoise,
               "restore": t_restore, "detect": t_detect, "score": t_score}
     return {"stages_ms": {k: round(v, 3) for k, v in stages.items()},

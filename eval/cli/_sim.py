@@ -63,12 +63,12 @@ def write_preview(path, image: np.ndarray, *, title: str | None = None) -> Path:
 
 
 def _cmd_render(args) -> int:
-    import numpy as np
 
+    from starbench.eval._frame import make_frame
     from starbench.eval.cli._json import emit_json
     from starbench.eval.sweep._outdir import check_writable_parent
     from starbench.eval.viz._rerun import open_sink
-    from starbench.sim import apply_noise, render, write_frame
+    from starbench.sim import render, write_frame
 
     check_writable_parent(Path(args.out).parent, option="--out")
     if args.preview:
@@ -77,8 +77,8 @@ def _cmd_render(args) -> int:
     sink = open_sink(getattr(args, "rerun", None), "starbench-render")  # fails fast w/o rerun
     try:
         frame = render(scene, renderer=args.renderer, catalog=args.catalog, seed=args.seed)
-        noisy, defects = apply_noise(frame.clean_e, scene, np.random.default_rng(args.seed),
-                                     defects=True)
+        draw = make_frame(scene, args.seed, frame=frame)  # the one frame recipe
+        noisy, defects = draw.noisy_dn, draw.defects
         exr, parquet = write_frame(args.out, frame, noisy, extra_meta={"seed": args.seed})
         # which bright pixels are defects (hot pixels, cosmic-ray hits), to attribute false
         # detections: FRAME.defects.parquet, one row per pixel (row, col, kind, charge_e)

@@ -225,36 +225,50 @@ def _log_exr(sink, exr: Path, timeline: dict, *, detect: bool, denoise: str | No
         work = images[f"denoised/{denoise}"] = denoise_image(noisy, denoise)
         name = denoise
     if detect and work is not None:
-        det, extra = _detect(work, truth)
+        det, extra = _detect(work, frame, method=name)
         detections[name] = det
         metrics.update({f"{name}/{k}": v for k, v in extra.items()})
     sink.log_frame(timeline=timeline, images=images, truth=truth, detections=detections,
                    metrics=metrics)
 
 
-def _detect(noisy: np.ndarray, truth: pd.DataFrame | None) -> tuple[pd.DataFrame, dict]:
-    """Detections (x_px, y_px, matched) of a noisy frame and their match counts."""
+def _detect(work: np.ndarray, frame, *, method: str) -> tuple[pd.DataFrame, dict]:
+    """Detections (x_px, y_px, matched, truth_index) of a frame and their scores: the one
+    scorer (:func:`starbench.eval.score`, truth at mid-exposure: the light centre of a blurred
+    trail) when the EXR carries its scene and labels, the detection count otherwise."""
     import numpy as np
     import pandas as pd
 
-    from starbench.eval._match import match_stars
-    from starbench.processing import centroid, detect
+    from starbench.processing import ProcessResult, centroid, detect
 
-    found = detect(noisy)
-    cen = centroid(noisy, found) if len(found) else pd.DataFrame({"x": [], "y": []})
+    found = detect(work)
+    cen = centroid(work, found) if len(found) else pd.DataFrame({"x": [], "y": []})
     det = pd.DataFrame({"x_px": cen["x"].to_numpy(float), "y_px": cen["y"].to_numpy(float)})
-    if truth is None or not len(truth):
+    truth = frame.labels if len(frame.labels.columns) else None
+    scene_doc = (frame.meta or {}).get("scene")
+    if truth is None or not len(truth) or not scene_doc:
         det["matched"] = False
+        det["truth_index"] = -1
         return det, {"detections": float(len(det))}
-    res = match_stars(truth[["x_centroid_px", "y_centroid_px"]].to_numpy(float),
-                      det[["x_px", "y_px"]].to_numpy(float))
+    from starbench.eval._score import score
+    from starbench.scenes import scene_from_dict
+
+    scene = scene_from_dict(scene_doc)
+    res = ProcessResult(image=np.asarray(work, np.float32), detections=det, method=method,
+                        truth_anchor="mid", timings_ms={})
+    sc = score(res, frame, scene)
     truth_index = np.full(len(det), -1, dtype=int)
-    ok = res.table["found"].to_numpy(bool)
-    truth_index[res.table["detected_index"].to_numpy(int)[ok]] = np.flatnonzero(ok)
+    st = sc.stars
+    xy = det[["x_px", "y_px"]].to_numpy()
+    for k in np.flatnonzero(st["found"].to_numpy()):  # each found star's own detection
+        j = np.flatnonzero((xy[:, 0] == st["x_px"].iat[k]) & (xy[:, 1] == st["y_px"].iat[k]))
+        truth_index[j[:1]] = k
     det["truth_index"] = truth_index
-    det["matched"] = truth_index >= 0
-    return det, {"found": float(res.n_found), "lost": float(res.n_lost),
-                 "false": float(res.n_false), "centroid_rms_px": res.rms_px}
+    det["matched"] = sc.matched
+    m = sc.metrics
+    return det, {"found": float(m["found"]), "lost": float(m["lost"]),
+                 "false": float(m["false"]), "centroid_rms_px": m["err_mid_rms_px"],
+                 "centroid_err_mid_px": m["err_mid_mean_px"]}
 
 
 def _log_dataset(sink, folder: Path, manifest: pd.DataFrame, *, detect: bool,

@@ -2,9 +2,9 @@
 
 For each rate on the grid and each run, one frame of the scene (its default noise) is
 rendered, processed blurred (``method="none"``) and restored (``"wiener"``), and scored with
-:func:`starbench.eval.paper._table3.frame_scores` (same conventions as Table 3: errors against the
-exposure start, the paper's convention, and against mid-exposure). Seeds come from
-``SeedSequence([seed, point index, run index])``.
+the one scorer, :func:`starbench.eval.score` (the conventions of Table 3 and every sweep: errors
+against the exposure start, the paper's convention, and against mid-exposure, for both
+methods). Noise seeds: the frame named ``(seed, point index, run index)`` (eval/_frame.py).
 """
 
 from __future__ import annotations
@@ -63,10 +63,11 @@ def fig10(*, omegas_deg_s, runs: int = 2, seed: int = 0, axis="z", scene: str = 
     import pandas as pd
     from tqdm import tqdm
 
-    from starbench.eval.paper._table3 import frame_scores
+    from starbench.eval._frame import make_frame
+    from starbench.eval._score import score
     from starbench.processing import process
     from starbench.scenes import load_scene
-    from starbench.sim import apply_noise, field_stars, render
+    from starbench.sim import field_stars, render
 
     if not (int(runs) == runs and runs >= 1):
         msg = f"runs must be an integer >= 1, got {runs!r}"
@@ -80,16 +81,17 @@ def fig10(*, omegas_deg_s, runs: int = 2, seed: int = 0, axis="z", scene: str = 
         ss = np.random.SeedSequence([int(seed), i, r])
         frame_seed = int(ss.generate_state(1)[0])
         frame = render(sc, stars, seed=frame_seed)
-        noisy = apply_noise(frame.clean_e, sc, np.random.default_rng(ss))
+        draw = make_frame(sc, (int(seed), i, r), frame=frame)
+        noisy = draw.noisy_dn
         shared: dict = {}
         for name, method in (("blurred", "none"), ("restored", restore_method)):
             res = process(noisy, sc, method=method, calibration=calibration, shared=shared)
-            s = frame_scores(res, frame.labels, sc)
+            s = score(res, draw, sc).metrics
             rows.append({"omega_deg_s": float(om), "run": r, "seed": frame_seed,
-                         "method": name, "mean_err_px": s["mean_err_px"],
-                         "mean_err_mid_px": s["mean_err_mid_px"], "lost": s["lost"],
+                         "method": name, "mean_err_px": s["err_start_mean_px"],
+                         "mean_err_mid_px": s["err_mid_mean_px"], "lost": s["lost"],
                          "lost_v_le_6": s["lost_bright"], "false": s["false"],
-                         "n_stars": s["n_scored"]})
+                         "n_stars": s["n_truth"]})
     return pd.DataFrame(rows, columns=FIG10_COLUMNS)
 
 

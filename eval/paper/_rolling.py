@@ -6,7 +6,7 @@ same noise draw (``SeedSequence([seed, axis index, rate index, run])``). Each fr
 processed blurred (``method="none"``) and restored (``restore_method``); the rolling frame is
 restored twice: rolling-aware (each star's PSF over its own rows' window) and rolling-unaware
 (the frame treated as a global-shutter one). Scores are those of
-:func:`starbench.eval.sweep._runner.score_method`: mean |dx| + |dy| of the stars wholly in the
+the one scorer, :func:`starbench.eval.score`: mean |dx| + |dy| of the stars wholly in the
 frame against the truth instant the method estimates (per star: when its rows opened, or
 its light centre), lost and false detections, and the attitude error at the instant the
 processing states (mid-frame for rolling-aware).
@@ -51,10 +51,11 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
     import pandas as pd
     from tqdm import tqdm
 
-    from starbench.eval.sweep._runner import clean_dn, score_method
+    from starbench.eval._frame import make_frame
+    from starbench.eval._score import score
     from starbench.processing import process
     from starbench.scenes import load_scene
-    from starbench.sim import apply_noise, field_stars, render
+    from starbench.sim import field_stars, render
 
     if not (int(runs) == runs and runs >= 1):
         msg = f"runs must be an integer >= 1, got {runs!r}"
@@ -76,15 +77,16 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
         ss = np.random.SeedSequence([int(seed), a, i, r])
         for ro, sc in scenes.items():
             frame = render(sc, stars, seed=int(ss.generate_state(1)[0]))
-            noisy = apply_noise(frame.clean_e, sc, np.random.default_rng(ss))
-            ref = {"start": clean_dn(frame.clean_e, sc), "mid": clean_dn(frame.clean_e, sc)}
+            draw = make_frame(sc, (int(seed), a, i, r), frame=frame)
+            noisy = draw.noisy_dn
             shared: dict = {}
             for name, readout, key_m, aware in VARIANTS:
                 if readout != ro:
                     continue
                 method = "none" if key_m == "none" else restore_method
                 res = process(noisy, sc, method=method, shared=shared, readout_aware=aware)
-                m, st = score_method(res, frame, sc, radius_px=3.0, reference_dn=ref)
+                sco = score(res, draw, sc)
+                m, st = sco.metrics, sco.stars
                 if star_rows:
                     ok = (st["in_frame"] & st["found"]).to_numpy()
                     stars_out.extend(

@@ -131,8 +131,10 @@ def noise_rng(seed: int, omega_deg_s: float, sigma_dn: float, run: int) -> np.ra
     ``SeedSequence(seed, spawn_key=(round(1e6 omega), round(1e6 sigma), run))``: the point is
     keyed by its values (to the micro-unit), so subsets of the grid reproduce the same frames.
     """
+    from starbench.eval._frame import noise_rng as frame_noise_rng
+
     key = (round(1e6 * float(omega_deg_s)), round(1e6 * float(sigma_dn)), int(run))
-    return np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=key))
+    return frame_noise_rng(int(seed), spawn_key=key)
 
 
 def mask_background(denoised: np.ndarray, noisy: np.ndarray, *, threshold_dn: float):

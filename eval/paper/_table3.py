@@ -5,23 +5,14 @@ One frame of the scene (default ``star1000``, its default *physical* noise) is r
 ``method="none"`` (the blurred frame, detected as it is) and ``method="wiener"`` (restored
 per star window with the local Eq. 12 PSF, Eq. 13), and each result is matched to the truth.
 
-Conventions (stated in the output too)
---------------------------------------
-- Scored stars: rendered stars whose whole trail lies in the frame (``in_frame_fraction``
-  > 0.999). A detection matched to a star cut by the frame edge is neither scored nor false.
-- Matching: each method's detections are matched one-to-one, within ``MATCH_RADIUS_PX``, to
-  the truth position that the method estimates (``ProcessResult.truth_anchor``): the exposure
-  start for restored frames, mid-exposure for blurred trails. A star is "lost" when nothing
-  matches it; a detection is "false" when it matches no rendered star.
-- Errors: ``mean |dx| + |dy|`` over found scored stars against the exposure-*start* position
-  (the paper's Table 3 convention, keys ``*_mean_err_px``), and against the mid-exposure
-  position (``*_mean_err_mid_px``): a blurred trail's light centre sits near mid-exposure, so
-  against the start it carries half the trail.
-- Attitude: Wahba/SVD (:func:`starbench.processing.solve_attitude`) on every matched star,
-  body vectors ``camera_for(scene).unproject`` of the centroids, reference vectors from the
-  catalogue RA/Dec; the error is against the truth attitude at the method's anchor time
-  (start for restored, mid for blurred; ``scenes.attitude_at``), and for the blurred frame
-  also against the start attitude (``attitude_err_arcsec_blurred_vs_start``).
+Conventions: the one scorer's (:func:`starbench.eval.score`, eval/_score.py): stars wholly in
+the frame are scored; each method's detections are matched one-to-one within 3 px to the truth
+at the instant the method estimates (exposure start for the restored frame, mid-exposure for the
+blurred one); errors are reported against *both* instants for both methods, side by side (the
+paper's Table 3 scores the blurred frame against the exposure start, which adds half the trail),
+as the mean of |dx| + |dy| and as distributions (median, RMS, 95th percentile, fraction lost or
+beyond 1 px); the attitude (Wahba/SVD on the matched stars) against the truth at each method's
+anchor and at both instants.
 
 Choices that set the counts (documented in ``processing._process`` and ``_restore``):
 the restored-frame detection threshold (6 sigma of each window's propagated noise), the
@@ -35,89 +26,16 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MATCH_RADIUS_PX", "SCORED_FRACTION", "table3", "format_table3", "frame_scores"]
+from starbench.eval._score import BRIGHT_V_MAG, MATCH_RADIUS_PX, SCORED_FRACTION, score
 
-#: one-to-one matching radius (px): a restored star's error is ~1 px at worst, a blurred
-#: trail's light centre is within ~1 px of its mid-exposure point
-MATCH_RADIUS_PX = 3.0
-#: a star is scored when at least this fraction of its trail is in the frame
-SCORED_FRACTION = 0.999
-#: the issue's bright subset for "lost" counts
-BRIGHT_V_MAG = 6.0
-
-
-def _unit_radec(ra_deg, dec_deg) -> np.ndarray:
-    ra, dec = np.radians(ra_deg), np.radians(dec_deg)
-    return np.stack([np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)], axis=1)
-
-
-def frame_scores(result, labels, scene, *, radius_px: float = MATCH_RADIUS_PX) -> dict:
-    """Score one :class:`~starbench.processing.ProcessResult` against a frame's labels.
-
-    Returns a dict with the per-star ``x``/``y`` (NaN where lost), ``found`` mask, ``scored``
-    mask, ``lost``, ``lost_bright``, ``false``, ``mean_err_px`` (vs start),
-    ``mean_err_mid_px`` (vs mid), ``attitude`` (dict from ``attitude_error_arcsec``, or None
-    with fewer than 3 matched stars) and ``attitude_vs_start``.
-    """
-    from starbench.eval._match import match_stars
-    from starbench.processing import attitude_error_arcsec, solve_attitude
-    from starbench.scenes import attitude_at
-    from starbench.sim import camera_for
-
-    anchor = result.truth_anchor
-    truth = labels[[f"x_{anchor}_px", f"y_{anchor}_px"]].to_numpy(float)
-    det = result.detections[["x_px", "y_px"]].to_numpy(float)
-    m = match_stars(truth, det, radius_px=radius_px)
-    found = m.table["found"].to_numpy()
-    idx = m.table["detected_index"].to_numpy()
-    xy = np.full((len(labels), 2), np.nan)
-    xy[found] = det[idx[found]]
-    scored = (labels["in_frame_fraction"] > SCORED_FRACTION).to_numpy()
-    bright = scored & (labels["v_mag"] <= BRIGHT_V_MAG).to_numpy()
-    ok = found & scored
-    start = labels[["x_start_px", "y_start_px"]].to_numpy(float)
-    mid = labels[["x_mid_px", "y_mid_px"]].to_numpy(float)
-    err_start = np.abs(xy - start).sum(axis=1)
-    err_mid = np.abs(xy - mid).sum(axis=1)
-    att = att_start = None
-    if found.sum() >= 3:
-        from starbench.processing._rolling import (
-            detection_times_s,
-            directions_at,
-            reference_time_s,
-        )
-
-        cam = camera_for(scene)
-        body = cam.unproject(xy[found, 0], xy[found, 1])
-        ref = _unit_radec(labels["ra_deg"].to_numpy()[found], labels["dec_deg"].to_numpy()[found])
-        # a rolling-shutter result: each detection timed by its row, carried to mid-frame
-        readout = (result.info or {}).get("readout", "global")
-        t_anchor = reference_time_s(scene, readout=readout, anchor=anchor)
-        if readout == "rolling":
-            body = directions_at(body, scene.motion.omega_rad_s,
-                                 detection_times_s(scene, xy[found, 1], anchor), t_anchor)
-        sol = solve_attitude(body, ref)
-        att = attitude_error_arcsec(sol, attitude_at(scene.pointing, scene.motion, t_anchor))
-        att_start = attitude_error_arcsec(sol, attitude_at(scene.pointing, scene.motion, 0.0))
-    nan = float("nan")
-    return {
-        "xy": xy, "found": found, "scored": scored,
-        "n_scored": int(scored.sum()), "n_bright": int(bright.sum()),
-        "lost": int((~found & scored).sum()), "lost_bright": int((~found & bright).sum()),
-        "false": int(m.n_false),
-        "mean_err_px": float(err_start[ok].mean()) if ok.any() else nan,
-        "mean_err_mid_px": float(err_mid[ok].mean()) if ok.any() else nan,
-        "attitude": att, "attitude_vs_start": att_start,
-    }
+__all__ = ["BRIGHT_V_MAG", "MATCH_RADIUS_PX", "SCORED_FRACTION", "table3", "format_table3"]
 
 
 def _render(scene, seed: int):
-    from starbench.sim import apply_noise, field_stars, render
+    from starbench.eval._frame import make_frame
 
-    ss = np.random.SeedSequence(int(seed))
-    frame = render(scene, field_stars(scene), seed=int(seed))
-    noisy = apply_noise(frame.clean_e, scene, np.random.default_rng(ss))
-    return frame, noisy
+    draw = make_frame(scene, int(seed))
+    return draw.frame, draw.noisy_dn
 
 
 def _id_metrics(sc, frame, res, noisy) -> dict:
@@ -164,8 +82,10 @@ def table3(*, omega_deg_s: float = 10.0, axis="z", seed: int = 0, scene: str = "
     blurred = process(noisy, sc, method="none", calibration=calibration, shared=shared)
     restored = process(noisy, sc, method=restore_method, calibration=calibration,
                        shared=shared)
-    sb = frame_scores(blurred, labels, sc)
-    sr = frame_scores(restored, labels, sc)
+    score_b, score_r = score(blurred, frame, sc), score(restored, frame, sc)
+    sb, sr = score_b.metrics, score_r.metrics
+    xy_b = score_b.stars[["x_px", "y_px"]].to_numpy()
+    xy_r = score_r.stars[["x_px", "y_px"]].to_numpy()
     if sink is not None:
         sink.log_frame(
             timeline={"omega_deg_s": float(omega_deg_s), "frame": 0},
@@ -182,7 +102,7 @@ def table3(*, omega_deg_s: float = 10.0, axis="z", seed: int = 0, scene: str = "
         return None if not np.isfinite(v) else round(float(v), 4)
 
     stars = []
-    for k in np.flatnonzero(sb["scored"]):
+    for k in np.flatnonzero(score_b.stars["in_frame"].to_numpy()):
         row = labels.iloc[k]
         stars.append({
             "tyc_id": str(row["tyc_id"]), "v_mag": round(float(row["v_mag"]), 3),
@@ -190,30 +110,44 @@ def table3(*, omega_deg_s: float = 10.0, axis="z", seed: int = 0, scene: str = "
             "ideal_y_px": round(float(row["y_start_px"]), 4),
             "mid_x_px": round(float(row["x_mid_px"]), 4),
             "mid_y_px": round(float(row["y_mid_px"]), 4),
-            "blurred_x_px": num(sb["xy"][k, 0]), "blurred_y_px": num(sb["xy"][k, 1]),
-            "restored_x_px": num(sr["xy"][k, 0]), "restored_y_px": num(sr["xy"][k, 1]),
+            "blurred_x_px": num(xy_b[k, 0]), "blurred_y_px": num(xy_b[k, 1]),
+            "restored_x_px": num(xy_r[k, 0]), "restored_y_px": num(xy_r[k, 1]),
             "trail_length_px": round(float(row["trail_length_px"]), 3),
             "peak_snr": round(float(row["peak_snr"]), 3),
         })
 
-    def att(s, key="attitude"):
-        return None if s[key] is None else round(s[key]["total_arcsec"], 3)
+    def att(m, key="attitude_err_arcsec"):
+        return num(m[key]) if np.isfinite(m[key]) else None
 
-    n = sb["n_scored"]
+    def dist(m, who):
+        return {f"{who}_{k}": num(m[k]) for k in m if k.startswith(("err_start_", "err_mid_"))}
+
+    def attitude(m):
+        if not np.isfinite(m["attitude_err_arcsec"]):
+            return None
+        return {"total_arcsec": m["attitude_err_arcsec"],
+                "cross_boresight_arcsec": m["attitude_cross_arcsec"],
+                "roll_arcsec": m["attitude_roll_arcsec"]}
+
+    n = sb["n_truth"]
     summary = {
-        "blurred_mean_err_px": num(sb["mean_err_px"]),
-        "restored_mean_err_px": num(sr["mean_err_px"]),
+        # the paper's convention: mean |dx| + |dy| against the exposure start
+        "blurred_mean_err_px": num(sb["err_start_mean_px"]),
+        "restored_mean_err_px": num(sr["err_start_mean_px"]),
         "blurred_lost": sb["lost"], "restored_lost": sr["lost"],
         "blurred_false": sb["false"], "restored_false": sr["false"],
         "attitude_err_arcsec_blurred": att(sb), "attitude_err_arcsec_restored": att(sr),
-        # mid-exposure figures and the extra counts
-        "blurred_mean_err_mid_px": num(sb["mean_err_mid_px"]),
-        "restored_mean_err_mid_px": num(sr["mean_err_mid_px"]),
-        "attitude_err_arcsec_blurred_vs_start": att(sb, "attitude_vs_start"),
+        # against mid-exposure, for both methods
+        "blurred_mean_err_mid_px": num(sb["err_mid_mean_px"]),
+        "restored_mean_err_mid_px": num(sr["err_mid_mean_px"]),
+        "attitude_err_arcsec_blurred_vs_start": att(sb, "attitude_err_start_arcsec"),
+        "attitude_err_arcsec_restored_vs_mid": att(sr, "attitude_err_mid_arcsec"),
+        # the error distributions at both instants (eval/_score.py)
+        **dist(sb, "blurred"), **dist(sr, "restored"),
         "n_stars": n, "n_stars_v_le_6": sb["n_bright"],
         "blurred_lost_v_le_6": sb["lost_bright"], "restored_lost_v_le_6": sr["lost_bright"],
         "false_limit": max(5, int(np.floor(0.1 * n))),
-        "attitude_blurred": sb["attitude"], "attitude_restored": sr["attitude"],
+        "attitude_blurred": attitude(sb), "attitude_restored": attitude(sr),
         # lost-in-space identification from each method's detections alone (eval/_identify.py)
         "identification_blurred": _id_metrics(sc, frame, blurred, noisy),
         "identification_restored": _id_metrics(sc, frame, restored, noisy),
@@ -226,11 +160,15 @@ def table3(*, omega_deg_s: float = 10.0, axis="z", seed: int = 0, scene: str = "
         "restored_threshold_sigma": restored.info["threshold_sigma"],
         "n_windows": restored.info.get("n_windows"),
         "median_wiener_balance": restored.info.get("median_balance"),
-        "match_radius_px": MATCH_RADIUS_PX,
+        "match_radius_px": MATCH_RADIUS_PX, "scorer": "starbench.eval.score",
         "truth_anchor": {"blurred": blurred.truth_anchor, "restored": restored.truth_anchor},
         "timings_ms": {"blurred": blurred.timings_ms, "restored": restored.timings_ms},
     }
     return {"stars": stars, "summary": summary, "conditions": conditions}
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
 
 
 def format_table3(res: dict) -> str:
@@ -252,9 +190,18 @@ def format_table3(res: dict) -> str:
         f"{c['scene']}, omega {c['omega_deg_s']} deg/s about {c['axis']}, noise {c['noise']}, "
         f"seed {c['seed']}; {sm['n_stars']} stars wholly in frame ({sm['n_stars_v_le_6']} "
         f"with V <= 6)",
-        f"mean |dx|+|dy| vs exposure start: blurred {sm['blurred_mean_err_px']} px, restored "
-        f"{sm['restored_mean_err_px']} px (vs mid-exposure: blurred "
-        f"{sm['blurred_mean_err_mid_px']} px)",
+        "mean |dx|+|dy|      vs exposure start   vs mid-exposure",
+        f"  blurred           {_fmt(sm['blurred_mean_err_px']):>10} px   "
+        f"{_fmt(sm['blurred_mean_err_mid_px']):>10} px",
+        f"  restored          {_fmt(sm['restored_mean_err_px']):>10} px   "
+        f"{_fmt(sm['restored_mean_err_mid_px']):>10} px",
+        f"median / 95th pct distance: blurred {_fmt(sm['blurred_err_start_median_px'])} / "
+        f"{_fmt(sm['blurred_err_start_p95_px'])} px (start), "
+        f"{_fmt(sm['blurred_err_mid_median_px'])} / {_fmt(sm['blurred_err_mid_p95_px'])} px "
+        f"(mid); restored {_fmt(sm['restored_err_start_median_px'])} / "
+        f"{_fmt(sm['restored_err_start_p95_px'])} px (start), "
+        f"{_fmt(sm['restored_err_mid_median_px'])} / {_fmt(sm['restored_err_mid_p95_px'])} px "
+        f"(mid)",
         f"lost: blurred {sm['blurred_lost']}, restored {sm['restored_lost']} (V <= 6: "
         f"{sm['blurred_lost_v_le_6']} vs {sm['restored_lost_v_le_6']}); false: blurred "
         f"{sm['blurred_false']}, restored {sm['restored_false']}",

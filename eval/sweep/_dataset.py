@@ -17,6 +17,7 @@ import hashlib
 import json
 import logging
 import os
+import signal
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
@@ -26,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from starbench.catalog import star_index_for
+from starbench.eval._frame import make_frame
 from starbench.eval.sweep._grammar import METHOD_PARAMS, Sweep, grid
 from starbench.scenes import (
     Scene,
@@ -34,9 +36,9 @@ from starbench.scenes import (
     scene_from_dict,
     scene_to_toml,
 )
-from starbench.sim import apply_noise, field_stars, read_frame, render, write_frame
+from starbench.sim import field_stars, read_frame, render, write_frame
 
-__all__ = ["DatasetConfig", "generate_dataset", "load_dataset", "make_frame",
+__all__ = ["DatasetConfig", "generate_dataset", "load_dataset", "write_dataset_frame",
            "DatasetError"]
 
 log = logging.getLogger("starbench")
@@ -111,15 +113,15 @@ def frame_params(cfg: DatasetConfig, i: int) -> dict:
     return params
 
 
-def make_frame(cfg_json: str, i: int, out: str) -> dict:
-    """Render, add noise and write frame ``i``; return its manifest row. Pure and idempotent."""
+def write_dataset_frame(cfg_json: str, i: int, out: str) -> dict:
+    """Render, add noise (the frame recipe, eval/_frame.py: frame ``(seed, i, 0)``) and write
+    frame ``i``; return its manifest row. Pure and idempotent."""
     cfg = DatasetConfig.from_json(cfg_json)
     params = frame_params(cfg, i)
     scene = cfg.scene().replace(**params)
     stars = field_stars(scene, index=star_index_for(cfg.catalog))
     frame = render(scene, stars, renderer=cfg.renderer, seed=cfg.seed)
-    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, i, 0]))
-    noisy = apply_noise(frame.clean_e, scene, rng)
+    noisy = make_frame(scene, (cfg.seed, i, 0), frame=frame).noisy_dn
     root = Path(out)
     exr = root / "frames" / f"f{i:06d}.exr"
     extra = {"frame_index": i, "dataset_seed": cfg.seed,
@@ -234,6 +236,26 @@ def generate_dataset(cfg: DatasetConfig, out: str | os.PathLike[str], *,
                                 no_worker_timeout_s=no_worker_timeout_s)
 
 
+#: a deterministic interruption point for the resume test (tests/test_dataset.py): with this
+#: variable set to N the process kills itself (SIGKILL, no clean-up) right after its N-th new
+#: frame's files are written, before the manifest lists it
+FAULT_KILL_ENV = "STARBENCH_FAULT_KILL_AFTER_FRAMES"
+
+
+def _fault_kill_after() -> int | None:
+    text = os.environ.get(FAULT_KILL_ENV)
+    if not text:
+        return None
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        msg = f"{FAULT_KILL_ENV} must be an integer >= 1 (frames), got {text!r}"
+        raise ValueError(msg)
+    return n
+
+
 def _generate_locked(cfg, out, *, workers, scheduler, progress, sink, manifest_every_s,
                      no_worker_timeout_s) -> dict:
     from tqdm.auto import tqdm
@@ -247,11 +269,14 @@ def _generate_locked(cfg, out, *, workers, scheduler, progress, sink, manifest_e
     bar = tqdm(total=cfg.frames, initial=len(have), desc="dataset", unit="frame",
                disable=not progress, leave=False)
     last = time.perf_counter()
+    kill_after = _fault_kill_after()
 
     def done(row: dict) -> None:
         nonlocal last
         rows.append(row)
         bar.update(1)
+        if kill_after is not None and len(rows) - len(have) >= kill_after:
+            os.kill(os.getpid(), signal.SIGKILL)  # the test's interruption point (see above)
         if sink is not None:
             frame, noisy = read_frame(out / row["exr_path"])
             sink.log_frame(timeline={"frame": row["frame"], "omega_deg_s": row["omega_deg_s"]},
@@ -266,7 +291,7 @@ def _generate_locked(cfg, out, *, workers, scheduler, progress, sink, manifest_e
             from starbench.eval.sweep._cluster import dask_client, results_as_completed
 
             with dask_client(workers=workers, scheduler=scheduler) as client:
-                futs = [client.submit(make_frame, cfg_json, i, str(out), pure=True,
+                futs = [client.submit(write_dataset_frame, cfg_json, i, str(out), pure=True,
                                       key=f"starbench-frame-{cfg.key}-{i}", retries=3)
                         for i in pending]
                 where = (f"dataset generate on "
@@ -276,7 +301,7 @@ def _generate_locked(cfg, out, *, workers, scheduler, progress, sink, manifest_e
                     done(row)
         else:
             for i in pending:
-                done(make_frame(cfg_json, i, str(out)))
+                done(write_dataset_frame(cfg_json, i, str(out)))
     finally:
         _write_manifest(rows, out)
         bar.close()

@@ -22,17 +22,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from starbench.catalog import radec_to_unit
+from starbench.eval._frame import make_frame
 from starbench.eval._identify import sweep_metrics
-from starbench.eval._match import match_stars
-from starbench.eval._metrics import psnr
+from starbench.eval._score import clean_dn, score
 from starbench.eval.sweep._grammar import METHOD_PARAMS, Sweep, grid
 from starbench.eval.sweep._io import atomic_write_parquet, atomic_write_text, point_paths
-from starbench.scenes import attitude_at, load_scene
-from starbench.sim import apply_noise, camera_for, field_stars, render
+from starbench.scenes import load_scene
+from starbench.sim import field_stars, render
 
-__all__ = ["RunConfig", "compute_point", "run_sweep", "regenerate_frame", "score_method",
-           "DEFAULT_METHODS"]
+__all__ = ["RunConfig", "compute_point", "run_sweep", "regenerate_frame", "DEFAULT_METHODS"]
 
 log = logging.getLogger("starbench")
 
@@ -108,128 +106,14 @@ def _stars(scene, catalog):
     return _stars_for((key_scene, catalog))
 
 
-def clean_dn(clean_e: np.ndarray, scene) -> np.ndarray:
-    """The noiseless frame in DN: what the sensor would read without noise (bias included in
-    physical mode, none in the paper's black-background mode), clipped to the ADC range."""
-    s = scene.sensor
-    bias = s.bias_dn if scene.noise.mode == "physical" else 0.0
-    return np.clip(clean_e / scene.gain_e_per_dn + bias, 0.0, s.adc_max_dn).astype(np.float32)
-
-
-def _false_on_defects(dxy: np.ndarray, table: pd.DataFrame, defects, shape,
-                      radius_px: float = 2.0) -> int:
-    """False detections (matched to no star) within ``radius_px`` of a defect pixel (hot
-    pixel or cosmic-ray hit; ``apply_noise(..., defects=True)``)."""
-    if defects is None or len(defects) == 0 or len(dxy) == 0:
-        return 0
-    matched = np.zeros(len(dxy), bool)
-    di = table["detected_index"].to_numpy()
-    matched[di[di >= 0]] = True
-    mask = np.zeros(shape, bool)
-    mask[defects["row"].to_numpy(), defects["col"].to_numpy()] = True
-    r = int(np.ceil(radius_px))
-    n = 0
-    for x, y in dxy[~matched]:
-        i, j = int(round(y)), int(round(x))
-        if mask[max(i - r, 0):i + r + 1, max(j - r, 0):j + r + 1].any():
-            n += 1
-    return n
-
-
-def score_method(res, frame, scene, *, radius_px: float, reference_dn: dict,
-                 defects=None) -> tuple[dict, pd.DataFrame]:
-    """Metrics of one processed frame against the truth labels.
-
-    Detections estimate the exposure-start position (restored with the Eq. 12 kernel) or
-    the flux-weighted centroid of the trail (blurred or denoised), as ``res.truth_anchor``
-    says; they are scored against that truth. PSNR compares the processed image with the
-    noiseless frame of the same kind (the static frame at the exposure start for restored
-    images, the blurred frame otherwise).
-    """
-    lab = frame.labels
-    anchor = res.truth_anchor
-    if anchor == "start":
-        txy = lab[["x_start_px", "y_start_px"]].to_numpy()
-    else:
-        txy = lab[["x_centroid_px", "y_centroid_px"]].to_numpy()
-    det = res.detections
-    dxy = det[["x_px", "y_px"]].to_numpy() if len(det) else np.zeros((0, 2))
-    m = match_stars(txy, dxy, radius_px=radius_px)
-    table = m.table
-    full = lab["in_frame_fraction"].to_numpy() >= FULL_FRACTION
-    found = table["found"].to_numpy()
-    n_truth = int(full.sum())
-    lost = int((full & ~found).sum())
-    errs = table["abs_sum_px"].to_numpy()[full & found]
-    dist = table["dist_px"].to_numpy()[full & found]
-    att = _attitude(scene, frame, table, dxy, anchor,
-                    readout=(res.info or {}).get("readout", "global"))
-    ref = reference_dn["start" if anchor == "start" else "mid"]
-    metrics = {
-        "truth_anchor": anchor,
-        "method_used": res.method,
-        "psnr_db": float(psnr(ref, np.clip(res.image, 0, scene.sensor.adc_max_dn),
-                              data_range=float(scene.sensor.adc_max_dn))),
-        "centroid_err_px": float(errs.mean()) if errs.size else float("nan"),
-        "rms_px": float(np.sqrt(np.mean(dist ** 2))) if dist.size else float("nan"),
-        "n_truth": n_truth,
-        "found": n_truth - lost,
-        "lost": lost,
-        "false": int(m.n_false),
-        "false_on_defect": _false_on_defects(dxy, table, defects, frame.clean_e.shape),
-        **att,
-    }
-    stars = pd.DataFrame({
-        "tyc_id": lab["tyc_id"].to_numpy(), "v_mag": lab["v_mag"].to_numpy(),
-        "in_frame": full, "truth_x_px": txy[:, 0], "truth_y_px": txy[:, 1],
-        "found": found, "dx_px": table["dx_px"].to_numpy(), "dy_px": table["dy_px"].to_numpy(),
-        "abs_sum_px": table["abs_sum_px"].to_numpy(),
-        "peak_snr": lab["peak_snr"].to_numpy(),
-        "trail_length_px": lab["trail_length_px"].to_numpy(),
-    })
-    return metrics, stars
-
-
-def _attitude(scene, frame, table, dxy, anchor, *, readout: str = "global") -> dict:
-    """Attitude error of the detections' solution. A rolling-shutter result (``readout``
-    'rolling', what the processing assumed) times each detection by its row and carries it
-    to mid-frame (starbench.processing._rolling); it is compared with the true attitude at
-    that instant. A global one is compared at the exposure start or middle (``anchor``)."""
-    from starbench.processing import attitude_error_arcsec, solve_attitude
-    from starbench.processing._rolling import detection_times_s, directions_at, reference_time_s
-
-    nan = {"attitude_err_arcsec": float("nan"), "attitude_cross_arcsec": float("nan"),
-           "attitude_roll_arcsec": float("nan")}
-    found = table["found"].to_numpy()
-    if found.sum() < 3:
-        return nan
-    cam = camera_for(scene)
-    det = dxy[table["detected_index"].to_numpy()[found]]
-    body = cam.unproject(det[:, 0], det[:, 1])
-    lab = frame.labels[found]
-    ref = radec_to_unit(lab["ra_deg"].to_numpy(), lab["dec_deg"].to_numpy())
-    t = reference_time_s(scene, readout=readout, anchor=anchor)
-    if readout == "rolling":
-        body = directions_at(body, scene.motion.omega_rad_s,
-                             detection_times_s(scene, det[:, 1], anchor), t)
-    truth = attitude_at(scene.pointing, scene.motion, t)
-    try:
-        sol = solve_attitude(body, ref)
-    except ValueError:
-        return nan
-    e = attitude_error_arcsec(sol, truth)
-    return {"attitude_err_arcsec": e["total_arcsec"], "attitude_cross_arcsec":
-            e["cross_boresight_arcsec"], "attitude_roll_arcsec": e["roll_arcsec"]}
-
-
 def regenerate_frame(cfg: RunConfig, point_index: int, run: int):
     """The (scene, frame, noisy DN) of one (point, run), exactly as the sweep made it."""
     params = cfg.points()[point_index]
     scene_p, _ = _split(params)
     scene = cfg.base_scene().replace(**scene_p)
-    frame = render(scene, _stars(scene, cfg.catalog), renderer=cfg.renderer)
-    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, point_index, run]))
-    return scene, frame, apply_noise(frame.clean_e, scene, rng)
+    draw = make_frame(scene, (cfg.seed, point_index, run), stars=_stars(scene, cfg.catalog),
+                      renderer=cfg.renderer)
+    return scene, draw.frame, draw.noisy_dn
 
 
 def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> dict:
@@ -252,24 +136,24 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
     if "calibrate" in method_p:  # --sweep calibrate=0,1: without / with the master dark
         options["calibration"] = "dark" if method_p["calibrate"] else "none"
     static = render(scene.replace(omega_deg_s=0.0), stars, renderer=cfg.renderer)
+    static_dn = clean_dn(static.clean_e, scene)  # psnr_static_db's reference
     frames, star_rows = [], []
     for run in range(cfg.runs):
         t0 = time.perf_counter()
         frame = render(scene, stars, renderer=cfg.renderer)
         t1 = time.perf_counter()
-        rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, point_index, run]))
-        noisy, defects = apply_noise(frame.clean_e, scene, rng, defects=True)
+        draw = make_frame(scene, (cfg.seed, point_index, run), frame=frame)
+        noisy = draw.noisy_dn
         t2 = time.perf_counter()
-        refs = {"mid": clean_dn(frame.clean_e, scene), "start": clean_dn(static.clean_e, scene)}
         proc_scene, rate = _rate_source(scene, method_p, cfg.seed, point_index, run)
-        images, dets = {"clean": refs["mid"], "noisy": noisy}, {}
+        images, dets = {"clean": clean_dn(frame.clean_e, scene), "noisy": noisy}, {}
         shared: dict = {}  # 'none' leaves its background and detections for the restorers
         for method in cfg.methods:
             t3 = time.perf_counter()
             res = process(noisy, proc_scene, method=method, shared=shared, **options)
             t4 = time.perf_counter()
-            metrics, srows = score_method(res, frame, scene, radius_px=cfg.match_radius_px,
-                                          reference_dn=refs, defects=defects)
+            sc = score(res, draw, scene, radius_px=cfg.match_radius_px, static_dn=static_dn)
+            metrics, srows = dict(sc.metrics), sc.stars.copy()
             # identification from the detections alone (eval/_identify.py)
             metrics.update(sweep_metrics(scene, frame, res, noisy, catalog=cfg.catalog))
             t5 = time.perf_counter()
@@ -291,10 +175,7 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
                 if method != "none":
                     images[f"{kind}/{method}"] = res.image
                 d = res.detections.copy()
-                matched = np.zeros(len(d), bool)
-                if len(d):
-                    matched[_matched_detections(res, frame, cfg)] = True
-                d["matched"] = matched
+                d["matched"] = sc.matched
                 dets[method] = d
         if sink is not None and run == 0:
             sink.log_frame(timeline={**{k: v for k, v in params.items()
@@ -326,16 +207,6 @@ def _rate_source(scene, method_p: dict, seed: int, point: int, run: int):
                          axis=tuple(float(c) for c in w / mag) if mag > 0 else "z")
     return proc, {"omega_source": "gyro",
                   "gyro_rate_err_deg_s": math.degrees(float(np.linalg.norm(w - w_true)))}
-
-
-def _matched_detections(res, frame, cfg) -> np.ndarray:
-    lab = frame.labels
-    cols = ["x_start_px", "y_start_px"] if res.truth_anchor == "start" else [
-        "x_centroid_px", "y_centroid_px"]
-    m = match_stars(lab[cols].to_numpy(), res.detections[["x_px", "y_px"]].to_numpy(),
-                    radius_px=cfg.match_radius_px)
-    di = m.table["detected_index"].to_numpy()
-    return di[di >= 0]
 
 
 # --------------------------------------------------------------------------- files
