@@ -220,13 +220,13 @@ def _refit(noisy, scene, det, idn, db):
 
 def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float = 0.0,
                    false_fraction: float = 0.0, drop_fraction: float = 0.0, rng=None,
-                   refit: bool = True, shared=None) -> dict:
+                   refit: bool = True, prepared=None) -> dict:
     """Process, identify and score one frame; returns one metrics row."""
     from starbench.processing import process
     from starbench.processing._identify import identify
 
     t0 = time.perf_counter()
-    res = process(noisy, scene, method=method, shared=shared)
+    res = process(noisy, scene, method=method, prepared=prepared)
     t1 = time.perf_counter()
     det = res.detections.reset_index(drop=True)
     rng = np.random.default_rng(rng)

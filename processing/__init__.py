@@ -8,14 +8,18 @@ __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
         "_attitude": ["AttitudeSolution", "attitude_error_arcsec", "solve_attitude"],
+        "_cachectl": ["cache_info", "clear_caches"],
         "_calibrate": ["CALIBRATIONS", "calibrate", "master_dark", "master_flat"],
         "_centroid": ["centroid", "fit_gaussian"],
         "_denoise": ["DENOISE_METHODS", "denoise", "estimate_noise_sigma"],
         "_detect": ["Background", "NoStarsFoundWarning", "background_mesh", "detect"],
-        "_process": ["PROCESS_METHODS", "ProcessResult", "motion_blur_for", "process"],
-        "_psf": ["MotionBlur", "MotionPSF", "motion_psf"],
-        "_restore": [
-            "WienerFilter", "WindowRestore", "find_candidates", "restore", "restore_windows",
+        "_process": [
+            "PROCESS_METHODS", "PreparedFrame", "ProcessResult", "motion_blur_for", "prepare_frame",
+            "process",
         ],
+        "_psf": ["MotionBlur", "MotionPSF", "motion_psf"],
+        "_candidates": ["find_candidates"],
+        "_restore": ["WienerFilter", "restore"],
+        "_windows": ["WindowRestore", "restore_windows"],
     },
 )

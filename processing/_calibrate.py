@@ -20,6 +20,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from ._caches import register
+
 __all__ = ["calibrate", "master_dark", "master_flat", "CALIBRATIONS"]
 
 #: process(..., calibration=...) choices: none, a master dark, a master dark and flat
@@ -108,6 +110,9 @@ def _master_dark_cached(sensor, noise, n_frames: int, seed: int, clip_sigma: flo
     out = _stack_mean(frames.astype(np.float32), clip_sigma).astype(np.float32)
     out.setflags(write=False)
     return out
+
+
+register("calibrate.master_dark", _master_dark_cached)
 
 
 def master_dark(scene, n_frames: int | None = None, *, seed: int = 0,

@@ -45,6 +45,7 @@ from functools import lru_cache
 import numpy as np
 
 from ._attitude import AttitudeSolution, solve_attitude
+from ._caches import register
 
 __all__ = ["Identification", "TrackingPrior", "identify", "attitude_crlb",
            "FALSE_MATCH_PROBABILITY"]
@@ -145,6 +146,9 @@ def _combos(n: int) -> np.ndarray:
     import itertools
 
     return np.array(list(itertools.combinations(range(n), 4)), dtype=np.int64).reshape(-1, 4)
+
+
+register("identify.combos", _combos)
 
 
 _EDGE_PAIRS = np.array([(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)])

@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from ._candidates import find_candidates
 from ._centroid import centroid
 from ._denoise import DENOISE_METHODS, denoise
 from ._detect import (
@@ -67,14 +68,11 @@ from ._detect import (
 )
 from ._filters import check_image, gauss_taps, smooth_sep
 from ._psf import MotionBlur
-from ._restore import (
-    CANDIDATE_ALSO_THRESHOLD_SIGMA,
-    find_candidates,
-    restore,
-    restore_windows,
-)
+from ._restore import restore
+from ._windows import restore_windows
 
-__all__ = ["PROCESS_METHODS", "ProcessResult", "motion_blur_for", "process"]
+__all__ = ["PROCESS_METHODS", "PreparedFrame", "ProcessResult", "motion_blur_for", "prepare_frame",
+           "process"]
 
 RESTORE_METHODS = ("richardson_lucy", "wiener")
 #: every method name :func:`process` accepts
@@ -350,9 +348,8 @@ def _denoised_background(noisy: np.ndarray, out_bkg: Background, filter_sigma_px
                       smoothed_rms=np.full(denoised.shape, thr / threshold_sigma, np.float32))
 
 
-def _calibrated(img, scene, calibration, shared):
-    """(frame after the requested calibration, its name); the calibrated frame is kept in
-    ``shared`` so that several methods on one frame calibrate it once."""
+def _calibrated(img, scene, calibration):
+    """(frame after the requested calibration, its name)."""
     from ._calibrate import CALIBRATIONS, calibrate, master_dark, master_flat
 
     if calibration is None:
@@ -362,16 +359,52 @@ def _calibrated(img, scene, calibration, shared):
         raise ValueError(msg)
     if calibration == "none":
         return img, calibration
-    if shared is not None and shared.get("raw_frame") is img \
-            and shared.get("calibration") == calibration:
-        return shared["calibrated_frame"], calibration
     flat = master_flat(scene) if calibration == "dark+flat" else None
     out = calibrate(img, dark=master_dark(scene), flat=flat,
                     pedestal_dn=scene.sensor.bias_dn)
-    if shared is not None:
-        shared.clear()  # results cached for another frame do not apply to this one
-        shared.update(raw_frame=img, calibration=calibration, calibrated_frame=out)
     return out, calibration
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedFrame:
+    """The steps every method shares on one frame, done once (:func:`prepare_frame`), for
+    several :func:`process` calls on that frame (``process(..., prepared=...)``). Results are
+    the same as without it.
+
+    Attributes
+    ----------
+    raw : ndarray
+        The frame as given (DN); ``process`` checks it is handed this same array.
+    calibration : str
+        The calibration applied ('dark', 'dark+flat' or 'none').
+    image : ndarray, float32
+        The calibrated frame.
+    background : Background
+        ``background_mesh`` of ``image``.
+    plain_detections : pandas.DataFrame
+        The plain detection pass on ``image`` (``DETECT_THRESHOLD_SIGMA``, 1 px filter,
+        ``MIN_AREA_PX``): method 'none''s detections before centroiding, and the restore
+        methods' second candidate pass.
+    """
+
+    raw: np.ndarray
+    calibration: str
+    image: np.ndarray
+    background: Background
+    plain_detections: pd.DataFrame
+
+
+def prepare_frame(image_dn, scene, *, calibration: str | None = None) -> PreparedFrame:
+    """Calibrate a frame, and compute its background and plain detection pass, once for
+    several methods (:class:`PreparedFrame`; ``calibration`` as in :func:`process`)."""
+    raw = check_image(image_dn, "image_dn")
+    img, cal = _calibrated(raw, scene, calibration)
+    frame = img.astype(np.float32, copy=False)
+    bkg = background_mesh(frame)
+    det = _quiet_detect(frame, threshold_sigma=DETECT_THRESHOLD_SIGMA, background=bkg,
+                        filter_sigma_px=FILTER_SIGMA_PX, min_area_px=MIN_AREA_PX)
+    return PreparedFrame(raw=image_dn, calibration=cal, image=img, background=bkg,
+                         plain_detections=det)
 
 
 def process(
@@ -392,7 +425,7 @@ def process(
     restore_options: dict | None = None,
     centroid_options: dict | None = None,
     workers: int | None = None,
-    shared: dict | None = None,
+    prepared: PreparedFrame | None = None,
     calibration: str | None = None,
     readout_aware: bool = True,
 ) -> ProcessResult:
@@ -431,11 +464,11 @@ def process(
         ``centroid``.
     workers : int, optional
         Threads for scipy.fft.
-    shared : dict, optional
-        A dict the caller passes to several calls on the *same* frame: the ``"none"`` method
-        leaves its background and detections in it, and the restore methods reuse them (they
-        are the same computation as their own background and plain candidate pass), instead
-        of computing them again. Results are unchanged.
+    prepared : PreparedFrame, optional
+        The frame's shared steps from :func:`prepare_frame` (for several methods on the same
+        frame: its calibration, background and plain detection pass are not computed again).
+        It must have been made from this same ``image_dn`` array and with this
+        ``calibration`` (or ``calibration`` left None). Results are unchanged.
     calibration : {'dark', 'dark+flat', 'none'}, optional
         On-board calibration applied first (:func:`~starbench.processing.calibrate`): the
         sensor's master dark (:func:`~starbench.processing.master_dark`), and its master
@@ -456,7 +489,17 @@ def process(
     img = check_image(image_dn, "image_dn")
     used = _resolve(method, scene)
     t = time.perf_counter()
-    img, cal = _calibrated(img, scene, calibration, shared)
+    if prepared is not None:
+        if prepared.raw is not image_dn:
+            msg = "prepared was made from another frame: prepare_frame(image_dn, scene) first"
+            raise ValueError(msg)
+        if calibration is not None and calibration != prepared.calibration:
+            msg = (f"calibration={calibration!r} but prepared was calibrated with "
+                   f"{prepared.calibration!r}")
+            raise ValueError(msg)
+        img, cal = prepared.image, prepared.calibration
+    else:
+        img, cal = _calibrated(img, scene, calibration)
     t_cal = 1e3 * (time.perf_counter() - t)
     if restore_spatial not in _RESTORE_SPATIAL:
         msg = (f"restore_spatial only takes values from: {sorted(_RESTORE_SPATIAL)}, "
@@ -477,16 +520,15 @@ def process(
         info["threshold_sigma"] = thr
         frame = img.astype(np.float32, copy=False)
         t = time.perf_counter()
-        sh = shared if shared is not None and shared.get("frame") is img else {}
-        bkg = sh.get("background") or background_mesh(frame)
+        bkg = prepared.background if prepared is not None else background_mesh(frame)
         timings["background"] = 1e3 * (time.perf_counter() - t)
         blur = motion_blur_for(scene, anchor="start", readout_aware=readout_aware)
         r_opts = dict(restore_options or {})
         if restore_spatial == "windows":
             t = time.perf_counter()
             cand_opts = dict(candidate_options or {})
-            if "plain_detections" in sh and "also_threshold_sigma" not in cand_opts:
-                cand_opts["plain_detections"] = sh["plain_detections"]
+            if prepared is not None and "also_threshold_sigma" not in cand_opts:
+                cand_opts["plain_detections"] = prepared.plain_detections
             pos = (find_candidates(frame, background=bkg, **cand_opts)
                    if positions_px is None
                    else np.asarray(positions_px, float))
@@ -527,22 +569,25 @@ def process(
             t = time.perf_counter()
             out = np.asarray(denoise(img, used, **(denoise_options or {})), dtype=np.float32)
             timings["denoise"] = 1e3 * (time.perf_counter() - t)
+        plain = (prepared is not None and used == "none" and thr == DETECT_THRESHOLD_SIGMA
+                 and float(filter_sigma_px) == FILTER_SIGMA_PX
+                 and int(min_area_px) == MIN_AREA_PX)
         t = time.perf_counter()
-        bkg = background_mesh(out)
+        if plain:  # exactly the prepared background and plain detection pass
+            bkg = prepared.background
+        else:
+            bkg = background_mesh(out)
         if used != "none":
-            sh = shared if shared is not None and shared.get("frame") is img else {}
             bkg = _denoised_background(img, bkg, float(det_kw.get("filter_sigma_px",
                                                                   FILTER_SIGMA_PX)),
-                                       out, thr, sh.get("background"))
+                                       out, thr,
+                                       prepared.background if prepared is not None else None)
         timings["background"] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
-        det = _quiet_detect(out, threshold_sigma=thr, background=bkg, **det_kw)
+        det = (prepared.plain_detections if plain else
+               _quiet_detect(out, threshold_sigma=thr, background=bkg, **det_kw))
         timings["detect"] = 1e3 * (time.perf_counter() - t)
         anchor = "mid"
-        if (shared is not None and used == "none" and thr == CANDIDATE_ALSO_THRESHOLD_SIGMA
-                and float(filter_sigma_px) == 1.0 and int(min_area_px) == 5):
-            # exactly the restore branch's background and plain candidate pass: keep them
-            shared.update(frame=img, background=bkg, plain_detections=det)
     det = _finish(out, det, centroid_method, timings, **c_opts)
     if len(det) == 0:
         import warnings

@@ -7,6 +7,7 @@ Frames are built here from erf-integrated stamps (tests/_starframes.py) along tr
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 from _starframes import add_star, add_trail, random_positions, window_centroid
 
@@ -293,3 +294,48 @@ def test_detection_in_windows_equals_whole_frame_detection():
     pd.testing.assert_frame_equal(got.drop(columns=["x", "y"]), want.drop(columns=["x", "y"]))
     np.testing.assert_allclose(got[["x", "y"]].to_numpy(), want[["x", "y"]].to_numpy(),
                                rtol=0, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- structure
+def test_prepared_frame_changes_no_result_and_is_checked():
+    """process(prepared=...) shares the calibration, background and plain detection pass of
+    one frame between methods; each result equals the method run alone."""
+    from starbench.eval import make_frame
+    from starbench.processing import prepare_frame, process
+    from starbench.scenes import load_scene
+
+    sc = load_scene("star1000", omega_deg_s=10.0)
+    noisy = make_frame(sc, 4).noisy_dn
+    prep = prepare_frame(noisy, sc)
+    for method in ("none", "adaptthr", "wiener"):
+        alone, shared = process(noisy, sc, method=method), process(noisy, sc, method=method,
+                                                                    prepared=prep)
+        pd.testing.assert_frame_equal(alone.detections, shared.detections)
+        np.testing.assert_array_equal(alone.image, shared.image)
+    with pytest.raises(ValueError, match="prepared was made from another frame"):
+        process(noisy.copy(), sc, method="none", prepared=prep)
+    with pytest.raises(ValueError, match="calibration='none' but prepared"):
+        process(noisy, sc, method="none", prepared=prep, calibration="none")
+
+
+def test_restore_windows_checks_method_and_needs_positions():
+    blurred = np.zeros((64, 64), np.float32)
+    blur = _blur(PinholeCamera(64, 64, F_PX))
+    with pytest.raises(ValueError, match="method must be one of"):
+        restore_windows(blurred, blur, np.array([[32.0, 32.0]]), "lucy")
+    with pytest.raises(ValueError, match="positions_px is required"):
+        restore_windows(blurred, blur, None)
+
+
+def test_caches_can_be_seen_and_cleared_without_changing_results():
+    from starbench.processing import cache_info, clear_caches, restore
+
+    rng = np.random.default_rng(0)
+    img = rng.normal(100.0, 3.0, (96, 96)).astype(np.float32)
+    psf = np.zeros((1, 9), np.float32)
+    psf[0] = 1.0 / 9
+    first = restore(img, psf, balance=0.05)
+    assert cache_info()["deconvolve.otf"]["size"] >= 1
+    clear_caches()
+    assert all(v["size"] == 0 for v in cache_info().values())
+    np.testing.assert_array_equal(restore(img, psf, balance=0.05), first)

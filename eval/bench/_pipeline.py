@@ -25,7 +25,7 @@ def bench_pipeline(*, scene: str = "star1000", omega_deg_s: float = 10.0, axis: 
     denoising or the restoration branch, but both are timed and counted in the total.
     """
     from starbench.eval._score import clean_dn, score
-    from starbench.processing import calibrate, denoise, master_dark, process
+    from starbench.processing import calibrate, denoise, master_dark, prepare_frame, process
 
     sc = load_scene(scene, omega_deg_s=omega_deg_s, axis=axis)
     stars = field_stars(sc)
@@ -38,16 +38,16 @@ def bench_pipeline(*, scene: str = "star1000", omega_deg_s: float = 10.0, axis: 
         t_cal, cal = _median_ms(lambda: calibrate(noisy, dark=dark,
                                                   pedestal_dn=sc.sensor.bias_dn), repeats)
     t_denoise, _ = _median_ms(lambda: denoise(cal, "adaptthr"), repeats)
-    # Detection on the frame as it is ('none'); the restore branch then reuses its background
-    # and its plain detection pass (``process(shared=...)``: the same computation, so the
-    # results are unchanged) and adds the candidate pass, the window restoration and the
-    # detection inside the windows.
-    shared: dict = {}
-    t_none, blurred = _median_ms(lambda: process(noisy, sc, method="none", shared=shared),
+    # The frame's shared steps (calibration, background, the plain detection pass: what 'none'
+    # detects and the restore branch's second candidate pass) once; then 'none' only
+    # centroids, and the restore branch adds the candidate pass, the window restoration and
+    # the detection inside the windows.
+    t_prep, prep = _median_ms(lambda: prepare_frame(noisy, sc), repeats)
+    t_none, blurred = _median_ms(lambda: process(noisy, sc, method="none", prepared=prep),
                                  repeats)
     t_wiener, restored = _median_ms(lambda: process(noisy, sc, method="wiener",
-                                                    shared=shared), repeats)
-    t_detect = t_none
+                                                    prepared=prep), repeats)
+    t_detect = max(t_prep - t_cal, 0.0) + t_none  # calibration is its own stage
     t_restore = t_wiener
     static = render(sc.replace(omega_deg_s=0.0), stars)
     static_dn = clean_dn(static.clean_e, sc)

@@ -72,16 +72,15 @@ def table3(*, omega_deg_s: float = 10.0, axis="z", seed: int = 0, scene: str = "
     dict
         ``{"stars": [...], "summary": {...}, "conditions": {...}}`` (see the issue's keys).
     """
-    from starbench.processing import process
+    from starbench.processing import prepare_frame, process
     from starbench.scenes import load_scene
 
     sc = load_scene(scene, omega_deg_s=float(omega_deg_s), axis=axis)
     frame, noisy = _render(sc, seed)
     labels = frame.labels
-    shared: dict = {}
-    blurred = process(noisy, sc, method="none", calibration=calibration, shared=shared)
-    restored = process(noisy, sc, method=restore_method, calibration=calibration,
-                       shared=shared)
+    prep = prepare_frame(noisy, sc, calibration=calibration)
+    blurred = process(noisy, sc, method="none", prepared=prep)
+    restored = process(noisy, sc, method=restore_method, prepared=prep)
     score_b, score_r = score(blurred, frame, sc), score(restored, frame, sc)
     sb, sr = score_b.metrics, score_r.metrics
     xy_b = score_b.stars[["x_px", "y_px"]].to_numpy()

@@ -122,7 +122,7 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
     Pure: the same arguments give the same rows (timings aside), so a retried task on
     another worker produces the same results.
     """
-    from starbench.processing import process
+    from starbench.processing import prepare_frame, process
 
     cfg = RunConfig.from_json(cfg_json)
     scene_p, method_p = _split(params)
@@ -147,10 +147,13 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
         t2 = time.perf_counter()
         proc_scene, rate = _rate_source(scene, method_p, cfg.seed, point_index, run)
         images, dets = {"clean": clean_dn(frame.clean_e, scene), "noisy": noisy}, {}
-        shared: dict = {}  # 'none' leaves its background and detections for the restorers
+        # calibration, background and the plain detection pass, once for every method
+        t_prep = time.perf_counter()
+        prep = prepare_frame(noisy, proc_scene, calibration=options.get("calibration"))
+        prepare_ms = 1e3 * (time.perf_counter() - t_prep)
         for method in cfg.methods:
             t3 = time.perf_counter()
-            res = process(noisy, proc_scene, method=method, shared=shared, **options)
+            res = process(noisy, proc_scene, method=method, prepared=prep, **options)
             t4 = time.perf_counter()
             sc = score(res, draw, scene, radius_px=cfg.match_radius_px, static_dn=static_dn)
             metrics, srows = dict(sc.metrics), sc.stars.copy()
@@ -160,6 +163,7 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
             row = {"point": point_index, "run": run, **params, "method": method, **metrics,
                    **rate,
                    "render_ms": 1e3 * (t1 - t0), "noise_ms": 1e3 * (t2 - t1),
+                   "prepare_ms": prepare_ms,
                    "process_ms": 1e3 * (t4 - t3), "score_ms": 1e3 * (t5 - t4)}
             for k, v in res.timings_ms.items():
                 row[f"{k}_ms"] = float(v)
