@@ -14,7 +14,10 @@ __all__ = ["write_reports", "summarise", "plot_summary", "SUMMARY_METRICS"]
 
 # metric column -> (label for plots, unit)
 SUMMARY_METRICS = {
-    "centroid_err_px": ("centroid error δx+δy", "px"),
+    "centroid_err_px": ("centroid error δx+δy at the method's own instant", "px"),
+    "err_start_mean_px": ("δx+δy vs exposure start", "px"),
+    "err_mid_mean_px": ("δx+δy vs mid-exposure", "px"),
+    "err_mid_over_1px": ("lost or > 1 px from mid-exposure", "fraction"),
     "lost": ("lost stars", "count"),
     "false": ("false detections", "count"),
     "psnr_db": ("PSNR", "dB"),
@@ -35,6 +38,9 @@ def summarise(frames: pd.DataFrame, param_cols: list[str]) -> pd.DataFrame:
         row["runs"] = int(len(g))
         row["method_used"] = ",".join(sorted(set(g["method_used"])))
         for col in SUMMARY_METRICS:
+            if col not in g:  # a point file written before the column existed
+                row[col] = row[f"{col}_ci95"] = float("nan")
+                continue
             m, h = mean_ci95(g[col])
             row[col] = m
             row[f"{col}_ci95"] = h
@@ -101,7 +107,7 @@ def plot_summary(summary: pd.DataFrame, param_cols: list[str], out: Path) -> lis
             a.legend(fontsize=7)
             a.set_title(f"{label} vs {x} (mean, 95 % CI)", fontsize=9)
         fig.tight_layout()
-        p = out / f"{names[col]}_{x}.png"
+        p = out / f"{names.get(col, col + '_vs')}_{x}.png"
         fig.savefig(p)
         plt.close(fig)
         paths.append(p)
