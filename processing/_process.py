@@ -22,8 +22,9 @@ Restoration of spatially varying blur (roll) is done per star window (fast,
 trails, each is restored with the exact local PSF of its own star, and detection on the
 restored frame runs only inside the windows, with a threshold on the *propagated* noise of each
 window (the Wiener filter amplifies the noise by ``sqrt(mean |W|^2)``, so the input frame's
-rms would let its noise through). A restored detection is kept only near the anchor its window
-predicts (``anchor_radius_px``): ringing of saturated or frame-cut trails lands elsewhere.
+rms would let its noise through). No detection post-filter is applied by default, to any
+method; ``anchor_radius_px`` keeps a restored detection only near the anchor its window
+predicts (ringing of saturated or frame-cut trails lands elsewhere), as an option.
 ``restore_spatial="tiles"`` restores the whole frame in tiles instead (~5 s per 1024^2 frame;
 detection then runs on the whole restored frame with its own background mesh).
 
@@ -419,7 +420,7 @@ def process(
     balance: float | None = None,
     restore_spatial: str = "windows",
     positions_px=None,
-    anchor_radius_px: float | None = ANCHOR_RADIUS_PX,
+    anchor_radius_px: float | None = None,
     denoise_options: dict | None = None,
     candidate_options: dict | None = None,
     restore_options: dict | None = None,
@@ -457,8 +458,10 @@ def process(
     anchor_radius_px : float or None
         Window restoration: keep a restored detection only within
         ``max(anchor_radius_px, ANCHOR_LENGTH_FRACTION * trail length)`` of some window's
-        predicted anchor (the star that window was opened for); None keeps all. Ringing of
-        saturated or frame-cut trails lands away from the anchor.
+        predicted anchor (the star that window was opened for; :data:`ANCHOR_RADIUS_PX` is
+        the value that was the default). Default None: no post-filter, as for every other
+        method, so no method's false count is helped by a rule the others do not get (at
+        10 deg/s roll, seeds 0-2, it removed 0-1 false detections a frame).
     denoise_options, candidate_options, restore_options, centroid_options : dict, optional
         Passed to ``denoise``, ``find_candidates``, ``restore_windows`` / ``restore`` and
         ``centroid``.

@@ -1,7 +1,9 @@
 """Refactors change nothing: the frames, labels, detections and processed images of a fixed set
 of scenes (tools/fixed_set_hashes.py) hash as they did when tests/data/fixed_set_hashes.json was
-written (before the eval/ restructure of issue 17). A change that moves a number on purpose
-regenerates the file in the same commit and says why."""
+written (before the eval/ restructure of issue 17; the restructure changed none of them). A change that
+moves a number on purpose regenerates the file in the same commit and says why: since then
+only the restored detections (wiener, and auto above the dynamic range) changed, when the
+anchor-proximity post-filter stopped being a default that no other method got."""
 
 import importlib.util
 import json
