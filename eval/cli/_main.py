@@ -81,8 +81,11 @@ def exit_status(exc: BaseException) -> int | None:
         return 2
     if isinstance(exc, CatalogError | OSError | MemoryError):
         return 1  # a bad catalogue file, an unreadable/unwritable path, too little memory
-    if isinstance(exc, ValueError | TypeError | OverflowError):
-        return 2  # an option or a scene key out of its rule (ConfigError, SweepError, ...)
+    if isinstance(exc, ValueError):
+        # an option, a scene key or a sweep out of its rule (ConfigError, SweepError, ...):
+        # starbench states its input rules as ValueErrors naming the parameter. A TypeError
+        # or any other exception is a bug and shows its traceback.
+        return 2
     from starbench.eval.sweep._cluster import SchedulerError
     from starbench.eval.sweep._outdir import OutputLockedError
 
