@@ -14,6 +14,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         "_detect": ["Background", "NoStarsFoundWarning", "background_mesh", "detect"],
         "_process": ["PROCESS_METHODS", "ProcessResult", "motion_blur_for", "process"],
         "_psf": ["MotionBlur", "MotionPSF", "motion_psf"],
+        "_trail_detect": ["detect_trails"],
         "_restore": [
             "WienerFilter", "WindowRestore", "find_candidates", "restore", "restore_windows",
         ],
