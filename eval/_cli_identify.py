@@ -84,7 +84,7 @@ def register(sub) -> None:
     p.add_argument("--axis", default=None, help="rotation axis: x, y, z or 'ax,ay,az'")
     p.add_argument("--method", default=None,
                    help="processing method (default: none up to the sensor's dynamic range, "
-                        "matched above: the matched-filter trail detector)")
+                        "trail_matched above: the matched-filter trail detector)")
     p.add_argument("--scene", default="star1000")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--catalog", default=None)

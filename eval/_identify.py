@@ -95,11 +95,11 @@ def random_pointing(seed: int, i: int) -> tuple[float, float, float]:
 
 
 def default_method(scene) -> str:
-    """'none' within the sensor's dynamic range (Table 1: 2 deg/s), 'matched' (the
+    """'none' within the sensor's dynamic range (Table 1: 2 deg/s), 'trail_matched' (the
     matched-filter trail detector, :mod:`starbench.processing._trail_detect`) above: it finds
     ~3x the stars that restoration and detection ('wiener') do at 5-10 deg/s."""
     rate = abs(scene.motion.omega_deg_s)
-    return "none" if rate <= scene.sensor.dynamic_range_deg_s else "matched"
+    return "none" if rate <= scene.sensor.dynamic_range_deg_s else "trail_matched"
 
 
 def noise_model_dn(scene) -> dict:
@@ -348,7 +348,7 @@ def identify_eval(*, frames: int = 500, attitudes: str = "random", omega_deg_s: 
     summary = summarise_identify(table)
     summary.update(frames=int(frames), omega_deg_s=float(omega_deg_s),
                    axis=base.motion.axis_name, method=method or "default (none <= dynamic "
-                   "range < matched)", seed=seed, scene=scene, attitudes=attitudes,
+                   "range < trail_matched)", seed=seed, scene=scene, attitudes=attitudes,
                    fov_max_error=fov_max_error, false_fraction=false_fraction,
                    drop_fraction=drop_fraction, db_patterns=int(db.meta["patterns"]),
                    db_load_s=round(timing.get("db_load_s", float("nan")), 3),
@@ -471,7 +471,7 @@ def identify_dataset(path, *, method: str | None = None, catalog=None,
     """Identification metrics of every frame of a dataset (``starbench dataset generate``).
 
     Each frame's scene comes from its EXR metadata; frames are processed with ``method``
-    (default: 'none' within the dynamic range, 'matched' above), identified and scored as in
+    (default: 'none' within the dynamic range, 'trail_matched' above), identified and scored as in
     :func:`identify_eval`. The table is written atomically to ``DIR/identify.parquet``
     (one row per manifest frame, keyed by ``frame``); returns (summary, table).
     """

@@ -9,7 +9,7 @@ STATUS: usable
 - a denoise method (:data:`~starbench.processing.DENOISE_METHODS`): denoise, then detect;
 - ``"wiener"`` / ``"richardson_lucy"``: restore the motion blur from the scene's angular rate
   (Sec. 4, Eqs. 8-14), then detect on the restored frame;
-- ``"matched"``: detect the blurred trails with a matched filter of the rate's trail
+- ``"trail_matched"``: detect the blurred trails with a matched filter of the rate's trail
   template and a stated false-alarm rate (:func:`starbench.processing.detect_trails`); its
   positions are the trails' light centres (``truth_anchor = "mid"``);
 - ``"auto"``: the paper's decision rule (Sec. 1 and Sec. 4): denoise with ``adaptthr`` when
@@ -81,8 +81,8 @@ __all__ = ["PROCESS_METHODS", "ProcessResult", "motion_blur_for", "process"]
 
 RESTORE_METHODS = ("richardson_lucy", "wiener")
 #: every method name :func:`process` accepts
-PROCESS_METHODS: tuple[str, ...] = ("none", *DENOISE_METHODS, *RESTORE_METHODS, "matched",
-                                    "auto")
+PROCESS_METHODS: tuple[str, ...] = ("none", *DENOISE_METHODS, *RESTORE_METHODS,
+                                    "trail_matched", "auto")
 #: detection threshold in rms of the smoothed noise, blurred and denoised frames: 5 sigma
 #: gave 8 noise components of >= 5 px on a noise-only 1024^2 frame of the star1000 physical
 #: noise (its clipped, skewed background has a heavier upper tail than a Gaussian)
@@ -476,7 +476,7 @@ def process(
     det_kw = {"filter_sigma_px": float(filter_sigma_px), "min_area_px": int(min_area_px)}
     c_opts = dict(centroid_options or {})
 
-    if used == "matched":
+    if used == "trail_matched":
         return _process_matched(img, scene, threshold_sigma=threshold_sigma,
                                 readout_aware=readout_aware, timings=timings, info=info,
                                 t_total=t_total)
@@ -565,8 +565,8 @@ def process(
 
 
 def _process_matched(img, scene, *, threshold_sigma, readout_aware, timings, info, t_total):
-    """The ``"matched"`` method: :func:`~starbench.processing.detect_trails` on the calibrated
-    frame with the scene's rate (its gyro reading when the caller passes that scene) and
+    """The ``"trail_matched"`` method: :func:`~starbench.processing.detect_trails` on the
+    calibrated frame with the scene's rate (its gyro reading when the caller passes that scene) and
     optical PSF sigma."""
     import warnings
 
@@ -584,9 +584,9 @@ def _process_matched(img, scene, *, threshold_sigma, readout_aware, timings, inf
     timings["detect"] = 1e3 * (time.perf_counter() - t)
     info["threshold_sigma"] = u
     if len(det) == 0:
-        msg = f"no stars found with method='matched' at threshold_sigma={u:.3g}; returning an " \
-              "empty table"
+        msg = (f"no stars found with method='trail_matched' at threshold_sigma={u:.3g}; "
+               "returning an empty table")
         warnings.warn(msg, NoStarsFoundWarning, stacklevel=3)
     timings["total"] = 1e3 * (time.perf_counter() - t_total)
-    return ProcessResult(image=np.ascontiguousarray(frame), detections=det, method="matched",
-                         truth_anchor="mid", timings_ms=timings, info=info)
+    return ProcessResult(image=np.ascontiguousarray(frame), detections=det,
+                         method="trail_matched", truth_anchor="mid", timings_ms=timings, info=info)

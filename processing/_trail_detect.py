@@ -35,12 +35,18 @@ whole template lies in the frame are tested (a cut trail's light centre is not i
 template's), so trails that leave the frame are not detected.
 
 Each excursion is one detection at its maximum (dropped when that maximum touches the edge of
-the tested area: the star then lies beyond it, its trail cut by the frame), refined to sub-pixel by a quadratic fit to the
-3x3 z values around it. The template's origin is the star at mid-exposure (``anchor="mid"``),
-so the refined maximum estimates the mid-exposure position; the reported ``x_px, y_px`` is the
-trail's light centre (origin plus the template's first moment, ``centroid_offset_px``), the
-position a blurred pipeline's centroid estimates (``truth_anchor = "mid"``). The flux is the
-least-squares amplitude ``sum K r / sum K^2`` (DN).
+the tested area: the star then lies beyond it, its trail cut by the frame), refined to
+sub-pixel by a quadratic fit to the 3x3 z values around it. Two trails whose correlations
+overlap (closer than about a trail length along the trail, a few px across) form one
+excursion and give one detection. The template's origin is the star at mid-exposure
+(``anchor="mid"``), so the refined maximum estimates the mid-exposure position; the reported
+``x_px, y_px`` is the trail's light centre (origin plus the template's first moment,
+``centroid_offset_px``), the position a blurred pipeline's centroid estimates
+(``truth_anchor = "mid"``). The flux is the least-squares amplitude ``sum K r / sum K^2`` (DN).
+
+Along the trail the correlation peak is a rounded triangle (the autocorrelation of a
+segment), flat near its top at low SNR: the maximum moves along the trail by ~2 L / SNR^2
+(px) with a heavy tail (a change-point estimate), while across it is ~1 / SNR px.
 """
 
 from __future__ import annotations

@@ -1,0 +1,285 @@
+"""The matched-filter trail detector (processing/_trail_detect.py).
+
+References the detector did not write: a brute-force sum and scipy.signal.correlate for the
+filter; trails built here from erf-integrated stamps along ``starbench.sim.track_px`` tracks
+(tests/_starframes.py), whose optimal SNR ``phi sqrt(sum t^2) / sigma`` is computed from the
+test's own trail image; the normal distribution for detection probabilities; a Poisson count
+for false alarms on pure white-noise frames.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from _starframes import add_trail
+from scipy.signal import correlate
+from scipy.stats import norm
+
+from starbench.processing import MotionBlur, process
+from starbench.processing._detect import Background
+from starbench.processing._trail_detect import (
+    FALSE_ALARMS_PER_FRAME,
+    detect_trails,
+    expected_false_alarms,
+    matched_filter,
+    threshold_for_false_alarms,
+    tile_size_px,
+    trail_template,
+)
+from starbench.sim import PinholeCamera, track_px
+
+F_PX = 54.646e-3 / 15e-6  # Table 1: focal length / pixel pitch
+T_S = 0.2
+#: the filter against a brute-force sum: float64 FFT round-off on sums of ~1e3 terms
+FILTER_ATOL = 1e-9
+#: the template (motion_psf's exact track, erf footprint) against the test's trail (300 time
+#: samples of erf stamps): their normalised overlap is 1 to this
+TEMPLATE_MISMATCH = 0.01
+#: sub-pixel position of a noiseless trail's light centre: across the trail the 3x3 quadratic
+#: fit of a Gaussian ridge; along it the fit of the rounded triangle of the autocorrelation
+CROSS_ATOL_PX = 0.05
+ALONG_ATOL_PX = 0.35
+#: a detection is the trail's within these of its light centre (noise moves the along-trail
+#: maximum of the flat-topped correlation by several px at SNR ~5)
+MATCH_CROSS_PX = 2.0
+MATCH_ALONG_PX = 20.0
+
+
+def _blur(omega, axis, shape):
+    h, w = shape
+    return MotionBlur(omega_deg_s=omega, axis=axis, exposure_s=T_S, focal_length_px=F_PX,
+                      principal_point_px=((w - 1) / 2.0, (h - 1) / 2.0))
+
+
+def _white_bkg(shape, sigma=1.0):
+    return Background(level=np.zeros(shape, np.float32),
+                      rms=np.full(shape, sigma, np.float32), global_rms=float(sigma))
+
+
+def _trail_grid(shape, omega_deg_s, axis_vec, *, dx_px, dy_px, margin_px):
+    """Unit-flux trails (sum 1) on a grid: (image, light centres (n, 2), one trail's stamp)."""
+    h, w = shape
+    cam = PinholeCamera(w, h, F_PX)
+    xs = np.arange(margin_px, w - margin_px, dx_px)
+    ys = np.arange(margin_px, h - margin_px, dy_px)
+    xy = np.array([(x, y) for y in ys for x in xs], float)
+    v0 = cam.unproject(xy[:, 0], xy[:, 1])
+    t = (np.arange(300) + 0.5) / 300 * T_S
+    tx, ty = track_px(cam, v0, np.deg2rad(omega_deg_s) * np.asarray(axis_vec, float), t)
+    img = np.zeros(shape)
+    for k in range(len(xy)):
+        add_trail(img, tx[k], ty[k], 1.0)
+    one = np.zeros(shape)
+    add_trail(one, tx[0], ty[0], 1.0)
+    return img, np.stack([tx.mean(axis=1), ty.mean(axis=1)], axis=1), one
+
+
+def _matches(det, centres, along_axis=1):
+    """For each centre, whether a detection lies within the match box (trail along y)."""
+    if len(det) == 0:
+        return np.zeros(len(centres), bool)
+    d = det[["x_px", "y_px"]].to_numpy()
+    cross = np.abs(d[None, :, 1 - along_axis] - centres[:, None, 1 - along_axis])
+    along = np.abs(d[None, :, along_axis] - centres[:, None, along_axis])
+    return np.any((cross <= MATCH_CROSS_PX) & (along <= MATCH_ALONG_PX), axis=1)
+
+
+# ----------------------------------------------------------------------------- the filter
+@pytest.mark.parametrize("omega, axis", [(3.0, "x"), (2.0, (0.6, 0.8, 0.0)), (8.0, "z")])
+def test_matched_filter_is_the_correlation_with_the_template(omega, axis):
+    rng = np.random.default_rng(3)
+    r = rng.normal(size=(48, 61))
+    tpl = trail_template(_blur(omega, axis, (400, 400)), 330.0, 90.0, psf_sigma_px=1.0,
+                         background_margin_px=2)
+    k, (oy, ox) = tpl.kernel, tpl.origin_rc
+    c = matched_filter(r, tpl)
+    # brute force: C(p) = sum_k K[k] r(p - origin + k), zero outside the frame
+    kh, kw = k.shape
+    ref = np.zeros_like(r)
+    for py in range(r.shape[0]):
+        for px in range(r.shape[1]):
+            s = 0.0
+            for i in range(kh):
+                yy = py - oy + i
+                if 0 <= yy < r.shape[0]:
+                    x0, x1 = px - ox, px - ox + kw
+                    lo, hi = max(x0, 0), min(x1, r.shape[1])
+                    if lo < hi:
+                        s += float(np.dot(k[i, lo - x0:hi - x0], r[yy, lo:hi]))
+            ref[py, px] = s
+    np.testing.assert_allclose(c, ref, rtol=0, atol=FILTER_ATOL)
+    full = correlate(r, k, mode="full", method="direct")
+    np.testing.assert_allclose(c, full[kh - 1 - oy: kh - 1 - oy + r.shape[0],
+                                       kw - 1 - ox: kw - 1 - ox + r.shape[1]],
+                               rtol=0, atol=FILTER_ATOL)
+
+
+def test_template_matches_an_independently_built_trail():
+    shape = (201, 201)
+    img, centres, one = _trail_grid(shape, 5.0, (1, 0, 0), dx_px=500, dy_px=500,
+                                    margin_px=100)
+    tpl = trail_template(_blur(5.0, "x", shape), *centres[0], psf_sigma_px=1.0)
+    k = tpl.kernel
+    assert abs(k.sum() - 1.0) < 1e-12 and np.all(k >= 0)
+    oy, ox = tpl.origin_rc
+    # the template placed at the trail's mid-exposure position overlaps the trail fully
+    mid_x = centres[0, 0] - tpl.centroid_offset_px[0]
+    mid_y = centres[0, 1] - tpl.centroid_offset_px[1]
+    py, px = int(round(mid_y)), int(round(mid_x))
+    stamp = one[py - oy: py - oy + k.shape[0], px - ox: px - ox + k.shape[1]]
+    overlap = float(np.sum(stamp * k) / math.sqrt(np.sum(one**2) * np.sum(k**2)))
+    assert overlap > 1.0 - TEMPLATE_MISMATCH
+    # a zero-mean template sums to 0 and keeps the kernel's shape
+    z = trail_template(_blur(5.0, "x", shape), *centres[0], psf_sigma_px=1.0,
+                       background_margin_px=4)
+    assert abs(z.kernel.sum()) < 1e-12
+    assert z.kernel.shape == (k.shape[0] + 8, k.shape[1] + 8)
+    assert z.origin_rc == (oy + 4, ox + 4)
+
+
+# ----------------------------------------------------------------------------- positions
+@pytest.mark.parametrize("omega", [5.0, 10.0])
+def test_noiseless_trails_are_found_at_their_light_centres(omega):
+    # trails 2 L apart along y: closer, their correlations overlap into one excursion
+    shape = (560, 260)
+    img, centres, _ = _trail_grid(shape, omega, (1, 0, 0), dx_px=37, dy_px=300,
+                                  margin_px=90 if omega > 5 else 60)
+    img = 1e4 * img + np.random.default_rng(0).normal(0.0, 1e-3, shape)
+    det = detect_trails(img, _blur(omega, "x", shape), psf_sigma_px=1.0,
+                        background=_white_bkg(shape, 1.0), background_margin_px=0)
+    assert len(det) == len(centres)
+    d = det[["x_px", "y_px"]].to_numpy()
+    j = np.argmin(np.hypot(*(d[None] - centres[:, None]).transpose(2, 0, 1)), axis=1)
+    err = d[j] - centres
+    assert np.max(np.abs(err[:, 0])) <= CROSS_ATOL_PX
+    assert np.max(np.abs(err[:, 1])) <= ALONG_ATOL_PX
+    np.testing.assert_allclose(det["flux"].to_numpy(), 1e4, rtol=0.02)
+
+
+# ----------------------------------------------------------------------------- detection
+def test_detection_probability_follows_the_analytic_snr():
+    """Trails of SNR s = phi sqrt(sum t^2) / sigma (t: the test's own unit trail) are found
+    with probability P(z > u) = Phi(s - u) (z ~ N(s, 1) at the star): checked at s = u - 1.5,
+    u, u + 1.5 over ~450 trails each."""
+    shape = (512, 512)
+    omega = 5.0
+    img, centres, one = _trail_grid(shape, omega, (1, 0, 0), dx_px=24, dy_px=100,
+                                    margin_px=60)
+    unit_snr = math.sqrt(float(np.sum(one**2)))  # per unit flux, sigma = 1
+    u = 4.5
+    rng = np.random.default_rng(11)
+    blur = _blur(omega, "x", shape)
+    for s_offset in (-1.5, 0.0, 1.5):
+        phi = (u + s_offset) / unit_snr
+        found = []
+        zs = []
+        for _ in range(5):
+            frame = phi * img + rng.normal(size=shape)
+            det, z, _ = detect_trails(frame, blur, psf_sigma_px=1.0, threshold_sigma=u,
+                                      background=_white_bkg(shape), background_margin_px=0,
+                                      return_map=True)
+            found.append(_matches(det, centres))
+            mid = np.round(centres).astype(int)
+            zs.append(z[mid[:, 1], mid[:, 0]])
+        found = np.concatenate(found)
+        zs = np.concatenate(zs)
+        # z at the (rounded) light centre: mean s (less the sub-pixel offset's small loss)
+        assert abs(np.mean(zs) - (u + s_offset)) < 0.15
+        assert abs(np.std(zs) - 1.0) < 0.12
+        p = norm.cdf(s_offset)
+        # the maximum over the excursion lies a little above z at the centre, so the
+        # detection probability is at or above Phi(s - u), by at most ~0.1 (measured)
+        se = math.sqrt(p * (1 - p) / len(found))
+        assert p - 4 * se <= found.mean() <= p + 0.12 + 4 * se, (s_offset, found.mean(), p)
+
+
+def test_false_alarms_on_pure_noise_match_the_stated_rate():
+    """White N(0, 1) frames: the number of detections at the threshold for 5 expected per
+    frame is Poisson with that mean (20 frames: 100 +- 10); the default setting's threshold
+    gives 0.1 per frame (at most a few in 20 frames)."""
+    shape = (512, 512)
+    blur = _blur(5.0, "x", shape)
+    rng = np.random.default_rng(5)
+    n_frames = 20
+    counts = []
+    counts_default = []
+    for _ in range(n_frames):
+        frame = rng.normal(size=shape)
+        det, z, u = detect_trails(frame, blur, psf_sigma_px=1.0, background=_white_bkg(shape),
+                                  false_alarms_per_frame=5.0, return_map=True)
+        counts.append(len(det))
+        counts_default.append(int((det["snr"] > threshold_for_false_alarms(
+            FALSE_ALARMS_PER_FRAME, int(np.isfinite(z).sum()),
+            trail_template(blur, 255.5, 255.5, psf_sigma_px=1.0,
+                           background_margin_px=16).kernel)).sum()))
+    total = sum(counts)
+    expected = 5.0 * n_frames
+    # Poisson 3.5 sigma, and the Euler-characteristic count is an approximation at u ~ 4
+    assert abs(total - expected) <= 3.5 * math.sqrt(expected) + 0.1 * expected, total
+    assert sum(counts_default) <= 6  # expected 2; P(>= 7) = 0.005
+    tpl = trail_template(blur, 255.5, 255.5, psf_sigma_px=1.0, background_margin_px=16)
+    uu = threshold_for_false_alarms(5.0, 1e5, tpl.kernel)
+    assert abs(expected_false_alarms(uu, 1e5, tpl.kernel) - 5.0) < 1e-4
+
+
+def test_roll_tiles_follow_the_spatially_varying_trail():
+    shape = (400, 400)
+    blur = _blur(10.0, "z", shape)
+    assert tile_size_px(blur, shape) < 256  # roll: the template changes over the field
+    assert tile_size_px(_blur(5.0, "x", shape), shape) == 256
+    img, centres, _ = _trail_grid(shape, 10.0, (0, 0, 1), dx_px=60, dy_px=60, margin_px=30)
+    frame = 400.0 * img + np.random.default_rng(2).normal(size=shape)
+    det = detect_trails(frame, blur, psf_sigma_px=1.0, background=_white_bkg(shape))
+    d = det[["x_px", "y_px"]].to_numpy()
+    dist = np.min(np.hypot(*(d[None] - centres[:, None]).transpose(2, 0, 1)), axis=1)
+    # roll trails at the field edge are ~13 px long; all but those whose template leaves the
+    # frame are found within 1 px
+    inner = np.all((centres > 45) & (centres < 355), axis=1)
+    assert np.all(dist[inner] < 1.0)
+
+
+# ----------------------------------------------------------------------------- pipeline
+def test_process_matched_on_a_rendered_frame():
+    """Every bright (SNR > 10), isolated trail whose template lies in the frame is found (a trail
+    overlapping another's along its length merges with it into one excursion, one detection:
+    the detector's limit, not tested), and more stars than restoration finds."""
+    from starbench.scenes import load_scene
+    from starbench.sim import apply_noise, field_stars, render
+
+    sc = load_scene("star1000", omega_deg_s=10.0, axis="x")
+    frame = render(sc, field_stars(sc), seed=0)
+    noisy = apply_noise(frame.clean_e, sc, np.random.default_rng(1))
+    res = process(noisy, sc, method="trail_matched")
+    assert res.method == "trail_matched" and res.truth_anchor == "mid"
+    assert res.info["threshold_sigma"] > 4.0
+    lab = frame.labels
+    xy = lab[["x_centroid_px", "y_centroid_px"]].to_numpy()
+    length = float(lab["trail_length_px"].max())
+    dx = np.abs(xy[:, None, 0] - xy[None, :, 0])
+    dy = np.abs(xy[:, None, 1] - xy[None, :, 1])
+    # no trail of a star brighter than V 6.5 overlaps
+    near = (dx < 6.0) & (dy < length) & (lab["v_mag"].to_numpy() < 6.5)[None, :]
+    isolated = near.sum(axis=1) <= 1
+    margin = length / 2 + 4 + 16 + 2  # half the trail, the PSF, the background margin
+    # V < 5.2: > 13,000 e, SNR > 10 at 10 deg/s (V 5.5-6 trails are at SNR 5-8, found
+    # with probability < 1)
+    pick = ((lab["v_mag"] < 5.2) & (lab["in_frame_fraction"] >= 0.999) & isolated
+            & (xy[:, 1] > margin) & (xy[:, 1] < sc.sensor.height_px - 1 - margin)).to_numpy()
+    assert pick.sum() >= 3
+    assert _matches(res.detections, xy[pick]).all()
+    wiener = process(noisy, sc, method="wiener")
+    assert len(res.detections) > len(wiener.detections)
+
+
+def test_bad_input_is_refused_with_the_rule():
+    shape = (64, 64)
+    blur = _blur(5.0, "x", shape)
+    img = np.zeros(shape)
+    with pytest.raises(ValueError, match="threshold_sigma must be > 0"):
+        detect_trails(img, blur, psf_sigma_px=1.0, threshold_sigma=-1.0)
+    with pytest.raises(ValueError, match="false_alarms_per_frame must be > 0"):
+        detect_trails(img, blur, psf_sigma_px=1.0, false_alarms_per_frame=0.0)
+    with pytest.raises(ValueError, match="psf_sigma_px must be >= 0 px"):
+        trail_template(blur, 1.0, 1.0, psf_sigma_px=float("nan"))
