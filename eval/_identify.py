@@ -58,6 +58,19 @@ FOV_MARGIN = 0.05
 TRUTH_RADIUS_PX = 3.0
 #: trails shorter than this are fitted as compact stars (Gaussian) after identification
 COMPACT_TRAIL_PX = 1.5
+#: lost-in-space tolerances for the matched-filter trail detector's positions (method
+#: 'trail_matched'): along the trail its maxima wander by ~2 L / SNR^2 px with a heavy tail
+#: (processing/_trail_detect.py); of the 20 brightest detections per frame 20 % are > 4 px off
+#: at 10 deg/s about x (2 % at 5 deg/s; 8 frames each), against <~0.3 px for static stars, so
+#: the pattern ratios and the pattern fit get twice the static tolerances (RATIO_TOL 0.005,
+#: PATTERN_TOL_PX 4); the verification radius and its false-match test stay as they are
+TRAIL_ID_TOLERANCES = {"ratio_tol": 0.01, "pattern_tol_px": 8.0}
+
+
+def id_options(method_used: str) -> dict:
+    """Extra :func:`~starbench.processing._identify.identify` options for a method's
+    detections (:data:`TRAIL_ID_TOLERANCES` for 'trail_matched', none otherwise)."""
+    return dict(TRAIL_ID_TOLERANCES) if method_used == "trail_matched" else {}
 
 
 def db_for_scene(scene, *, catalog=None, fov_margin: float = FOV_MARGIN, timing=None):
@@ -247,7 +260,7 @@ def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float
                    width_px=s.width_px, height_px=s.height_px, focal_length_px=f_nom,
                    fov_max_error=fov_max_error,
                    sigma_px=star_sigma_px(det["flux"].to_numpy(float), scene) if compact
-                   else None)
+                   else None, **id_options(res.method))
     xy = None
     if idn.status == "solved" and refit and compact:
         idn, xy = _refit(noisy, scene, det, idn, db)
@@ -445,7 +458,7 @@ def sweep_metrics(scene, frame, res, noisy, *, catalog=None) -> dict:
                        width_px=s.width_px, height_px=s.height_px,
                        focal_length_px=s.focal_length_px,
                        sigma_px=star_sigma_px(det["flux"].to_numpy(float), scene) if compact
-                       else None)
+                       else None, **id_options(res.method))
     else:
         idn = identify(np.zeros((0, 2)), np.zeros(0), db, width_px=s.width_px,
                        height_px=s.height_px, focal_length_px=s.focal_length_px)

@@ -283,3 +283,17 @@ def test_bad_input_is_refused_with_the_rule():
         detect_trails(img, blur, psf_sigma_px=1.0, false_alarms_per_frame=0.0)
     with pytest.raises(ValueError, match="psf_sigma_px must be >= 0 px"):
         trail_template(blur, 1.0, 1.0, psf_sigma_px=float("nan"))
+
+
+def test_eval_identify_blurred_frames_use_the_trail_detector():
+    """Above the dynamic range eval identify feeds identification with the trail detector and
+    its tolerances: 10 deg/s about x, where restoration (wiener) identified 0.13 of frames.
+    The bench measures the rates (README); here 3 frames, all correct."""
+    from starbench.eval._identify import TRAIL_ID_TOLERANCES, id_options, identify_eval
+
+    assert id_options("trail_matched") == TRAIL_ID_TOLERANCES
+    assert id_options("wiener") == {} and id_options("none") == {}
+    summary, table = identify_eval(frames=3, omega_deg_s=10.0, axis="x", progress=False)
+    assert set(table["method_used"]) == {"trail_matched"}
+    assert summary["wrong_rate"] == 0.0 and summary["correct_rate"] == 1.0
+    assert np.all(table["n_identified"] >= 10)
