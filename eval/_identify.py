@@ -67,6 +67,22 @@ COMPACT_TRAIL_PX = 1.5
 TRAIL_ID_TOLERANCES = {"ratio_tol": 0.01, "pattern_tol_px": 8.0}
 
 
+def _sigma_px(det: pd.DataFrame, scene, method_used: str, compact: bool):
+    """Per-detection centroid sigma for the Wahba weights: the static-star bound at the
+    measured flux for compact stars, the trail detector's own error scale
+    (:func:`~starbench.processing._trail_detect.position_sigma_px`) for its detections, else
+    None (equal weights)."""
+    if method_used == "trail_matched" and len(det) and not compact:
+        from starbench.processing._trail_detect import position_sigma_px
+
+        return position_sigma_px(det["snr"].to_numpy(float),
+                                 det["trail_length_px"].to_numpy(float),
+                                 scene.sensor.psf_sigma_px)
+    if compact:
+        return star_sigma_px(det["flux"].to_numpy(float), scene)
+    return None
+
+
 def id_options(method_used: str) -> dict:
     """Extra :func:`~starbench.processing._identify.identify` options for a method's
     detections (:data:`TRAIL_ID_TOLERANCES` for 'trail_matched', none otherwise)."""
@@ -259,8 +275,8 @@ def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float
     idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float), db,
                    width_px=s.width_px, height_px=s.height_px, focal_length_px=f_nom,
                    fov_max_error=fov_max_error,
-                   sigma_px=star_sigma_px(det["flux"].to_numpy(float), scene) if compact
-                   else None, **id_options(res.method))
+                   sigma_px=_sigma_px(det, scene, res.method, compact),
+                   **id_options(res.method))
     xy = None
     if idn.status == "solved" and refit and compact:
         idn, xy = _refit(noisy, scene, det, idn, db)
@@ -457,8 +473,8 @@ def sweep_metrics(scene, frame, res, noisy, *, catalog=None) -> dict:
         idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float), db,
                        width_px=s.width_px, height_px=s.height_px,
                        focal_length_px=s.focal_length_px,
-                       sigma_px=star_sigma_px(det["flux"].to_numpy(float), scene) if compact
-                       else None, **id_options(res.method))
+                       sigma_px=_sigma_px(det, scene, res.method, compact),
+                       **id_options(res.method))
     else:
         idn = identify(np.zeros((0, 2)), np.zeros(0), db, width_px=s.width_px,
                        height_px=s.height_px, focal_length_px=s.focal_length_px)

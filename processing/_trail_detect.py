@@ -61,7 +61,8 @@ from ._filters import check_image
 from ._psf import MotionBlur, motion_psf
 
 __all__ = ["FALSE_ALARMS_PER_FRAME", "TrailTemplate", "detect_trails", "expected_false_alarms",
-           "matched_filter", "threshold_for_false_alarms", "tile_size_px", "trail_template"]
+           "matched_filter", "position_sigma_px", "threshold_for_false_alarms", "tile_size_px",
+           "trail_template"]
 
 #: stated false detections per frame of the matched-filter threshold (the Euler-characteristic
 #: count of noise excursions over the tested area; see the module notes)
@@ -118,6 +119,24 @@ def trail_template(blur: MotionBlur, x_px: float, y_px: float, *, psf_sigma_px: 
         k -= 1.0 / k.size
     oy, ox = psf.origin_rc
     return TrailTemplate(k, (oy + m, ox + m), psf.centroid_offset_px, psf.length_px)
+
+
+#: floor of :func:`position_sigma_px` (px): the along-trail rms of the brightest detections
+#: (SNR > 20) measured 0.33 px at 5 deg/s and 0.52 px at 10 deg/s (star1000, 8 frames each),
+#: 2x the change-point scale, so no detection is weighted as if better than this
+POSITION_SIGMA_FLOOR_PX = 0.5
+
+
+def position_sigma_px(snr, length_px, psf_sigma_px: float) -> np.ndarray:
+    """Scale of a detection's position error (px), for relative weights: across the trail
+    the Gaussian profile's ``sqrt(2) sigma_psf / SNR`` (Fisher information of a shift,
+    sum(h'^2) / sum(h^2) = 1 / (2 sigma^2)), along it the change-point scale
+    ``2 L / SNR^2`` of the triangle's maximum (module notes), summed in quadrature with
+    :data:`POSITION_SIGMA_FLOOR_PX`."""
+    s = np.maximum(np.asarray(snr, dtype=float), 1e-3)
+    length = np.asarray(length_px, dtype=float)
+    return np.sqrt((math.sqrt(2.0) * float(psf_sigma_px) / s) ** 2
+                   + (2.0 * length / s**2) ** 2 + POSITION_SIGMA_FLOOR_PX**2)
 
 
 def gradient_covariance(kernel) -> np.ndarray:
