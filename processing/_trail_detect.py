@@ -29,8 +29,9 @@ false detections per frame (:data:`FALSE_ALARMS_PER_FRAME`).
 
 The rate-dependent template varies over the field (roll, and the projection off axis), so the
 frame is correlated in tiles, each with the template at its centre, the tile size chosen so
-that the template's end points move by at most :data:`TILE_MISMATCH_PX` across a tile
-(:func:`tile_size_px`). Correlation is by FFT (scipy.signal.fftconvolve). Only positions whose
+that from a tile's centre to the middle of its edge each coordinate of the template's end
+points moves by at most :data:`TILE_MISMATCH_PX` (:func:`tile_size_px`; 256 px for a rate
+about x, 128 px for 10 deg/s roll on the star1000). Correlation is by FFT (scipy.signal.fftconvolve). Only positions whose
 whole template lies in the frame are tested (a cut trail's light centre is not its
 template's), so trails that leave the frame are not detected.
 
@@ -67,7 +68,7 @@ __all__ = ["FALSE_ALARMS_PER_FRAME", "TrailTemplate", "detect_trails", "expected
 #: stated false detections per frame of the matched-filter threshold (the Euler-characteristic
 #: count of noise excursions over the tested area; see the module notes)
 FALSE_ALARMS_PER_FRAME = 0.1
-#: the template's end points move by at most this across one tile (px)
+#: largest move of a template end point's coordinate from a tile's centre to its edge (px)
 TILE_MISMATCH_PX = 1.0
 MIN_TILE_PX = 32
 #: the template is made zero-mean over its box grown by this (px): the matched filter is then
@@ -181,9 +182,10 @@ def _end_points(blur: MotionBlur, x: float, y: float) -> np.ndarray:
 
 
 def tile_size_px(blur: MotionBlur, shape) -> int:
-    """Tile side (px, a power of 2 within MIN_TILE_PX..MAX_TILE_PX) over which the
-    template's end points move by at most :data:`TILE_MISMATCH_PX` (measured between the
-    frame centre and the frame corners, the largest change for roll and projection)."""
+    """Tile side (px, a power of 2 within MIN_TILE_PX..MAX_TILE_PX) such that half a tile
+    away from its centre each coordinate of the template's end points moves by at most
+    :data:`TILE_MISMATCH_PX`, the rate of change taken between the frame centre and its
+    corners (the largest for roll and for the projection off axis) as if linear."""
     h, w = shape
     cx, cy = blur.principal_point_px
     e0 = _end_points(blur, cx, cy)
