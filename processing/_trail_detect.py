@@ -31,9 +31,17 @@ The rate-dependent template varies over the field (roll, and the projection off 
 frame is correlated in tiles, each with the template at its centre, the tile size chosen so
 that from a tile's centre to the middle of its edge each coordinate of the template's end
 points moves by at most :data:`TILE_MISMATCH_PX` (:func:`tile_size_px`; 256 px for a rate
-about x, 128 px for 10 deg/s roll on the star1000). Correlation is by FFT (scipy.signal.fftconvolve). Only positions whose
-whole template lies in the frame are tested (a cut trail's light centre is not its
-template's), so trails that leave the frame are not detected.
+about x, 128 px for 10 deg/s roll on the star1000). Correlation is by FFT
+(scipy.signal.fftconvolve). Only positions whose whole template, with its background margin,
+lies in the frame are tested (a cut trail's light
+centre is not its template's): a border of half the trail plus the PSF and
+:data:`BACKGROUND_MARGIN_PX` is not searched (~20 px for a static star), and trails that leave
+the frame are not detected.
+
+The rate is the scene's (:func:`~starbench.processing.process` is given the gyro's reading
+in sweeps with ``gyro_*`` parameters, as for restoration); a wrong rate mismatches the
+template: at 10 deg/s about x a 0.5 deg/s gyro bias left 1 of 2 frames identified and a
+2 deg/s bias none (``eval run --sweep gyro_bias_deg_s=0,0.5,2``, 2 runs: a first look).
 
 Each excursion is one detection at its maximum (dropped when that maximum touches the edge of
 the tested area: the star then lies beyond it, its trail cut by the frame), refined to
