@@ -162,7 +162,7 @@ def test_noiseless_trails_are_found_at_their_light_centres(omega):
 def test_detection_probability_follows_the_analytic_snr():
     """Trails of SNR s = phi sqrt(sum t^2) / sigma (t: the test's own unit trail) are found
     with probability P(z > u) = Phi(s - u) (z ~ N(s, 1) at the star): checked at s = u - 1.5,
-    u, u + 1.5 over ~450 trails each."""
+    u, u + 1.5 over 340 trails each (68 a frame, 5 frames)."""
     shape = (512, 512)
     omega = 5.0
     img, centres, one = _trail_grid(shape, omega, (1, 0, 0), dx_px=24, dy_px=100,
@@ -190,7 +190,8 @@ def test_detection_probability_follows_the_analytic_snr():
         assert abs(np.std(zs) - 1.0) < 0.12
         p = norm.cdf(s_offset)
         # the maximum over the excursion lies a little above z at the centre, so the
-        # detection probability is at or above Phi(s - u), by at most ~0.1 (measured)
+        # detection probability is at or above Phi(s - u): measured +0.05, +0.11, +0.01 at
+        # s - u = -1.5, 0, 1.5 (seed 11)
         se = math.sqrt(p * (1 - p) / len(found))
         assert p - 4 * se <= found.mean() <= p + 0.12 + 4 * se, (s_offset, found.mean(), p)
 
