@@ -28,7 +28,9 @@ Compact stars (trails shorter than :data:`COMPACT_TRAIL_PX`) are re-centroided a
 identification by the maximum-likelihood PSF fit on the raw frame
 (:func:`starbench.processing._identify.refine`), the attitude then solved by Wahba's problem
 weighted by each star's estimated centroid variance. Trails and restored stars keep their
-detections' centroids, with equal weights.
+detections' centroids, with equal weights, except the matched-filter trail detector's
+('trail_matched', the default above the dynamic range), weighted by its own error scale and
+identified with wider pattern tolerances (:data:`TRAIL_ID_TOLERANCES`).
 """
 
 from __future__ import annotations
@@ -125,8 +127,9 @@ def random_pointing(seed: int, i: int) -> tuple[float, float, float]:
 
 def default_method(scene) -> str:
     """'none' within the sensor's dynamic range (Table 1: 2 deg/s), 'trail_matched' (the
-    matched-filter trail detector, :mod:`starbench.processing._trail_detect`) above: it finds
-    ~3x the stars that restoration and detection ('wiener') do at 5-10 deg/s."""
+    matched-filter trail detector, :mod:`starbench.processing._trail_detect`) above: it
+    identifies 2-3.5x the stars that restoration and detection ('wiener') did at 5-10 deg/s
+    about x (README)."""
     rate = abs(scene.motion.omega_deg_s)
     return "none" if rate <= scene.sensor.dynamic_range_deg_s else "trail_matched"
 
@@ -500,8 +503,8 @@ def identify_dataset(path, *, method: str | None = None, catalog=None,
     """Identification metrics of every frame of a dataset (``starbench dataset generate``).
 
     Each frame's scene comes from its EXR metadata; frames are processed with ``method``
-    (default: 'none' within the dynamic range, 'trail_matched' above), identified and scored as in
-    :func:`identify_eval`. The table is written atomically to ``DIR/identify.parquet``
+    (default: 'none' within the dynamic range, 'trail_matched' above), identified and scored
+    as in :func:`identify_eval`. The table is written atomically to ``DIR/identify.parquet``
     (one row per manifest frame, keyed by ``frame``); returns (summary, table).
     """
     from pathlib import Path
