@@ -28,7 +28,9 @@ Compact stars (trails shorter than :data:`COMPACT_TRAIL_PX`) are re-centroided a
 identification by the maximum-likelihood PSF fit on the raw frame
 (:func:`starbench.processing._identify.refine`), the attitude then solved by Wahba's problem
 weighted by each star's estimated centroid variance. Trails and restored stars keep their
-detections' centroids, with equal weights.
+detections' centroids, with equal weights, except the matched-filter trail detector's
+('trail_matched', the default above the dynamic range), weighted by its own error scale and
+identified with wider pattern tolerances (:data:`TRAIL_ID_TOLERANCES`).
 """
 
 from __future__ import annotations
@@ -58,6 +60,35 @@ FOV_MARGIN = 0.05
 TRUTH_RADIUS_PX = 3.0
 #: trails shorter than this are fitted as compact stars (Gaussian) after identification
 COMPACT_TRAIL_PX = 1.5
+#: lost-in-space tolerances for the matched-filter trail detector's positions (method
+#: 'trail_matched'): along the trail its maxima wander by ~2 L / SNR^2 px with a heavy tail
+#: (processing/_trail_detect.py); of the 20 brightest detections per frame 20 % are > 4 px off
+#: at 10 deg/s about x (2 % at 5 deg/s; 8 frames each), against <~0.3 px for static stars, so
+#: the pattern ratios and the pattern fit get twice the static tolerances (RATIO_TOL 0.005,
+#: PATTERN_TOL_PX 4); the verification radius and its false-match test stay as they are
+TRAIL_ID_TOLERANCES = {"ratio_tol": 0.01, "pattern_tol_px": 8.0}
+
+
+def _sigma_px(det: pd.DataFrame, scene, method_used: str, compact: bool):
+    """Per-detection centroid sigma for the Wahba weights: the static-star bound at the
+    measured flux for compact stars, the trail detector's own error scale
+    (:func:`~starbench.processing._trail_detect.position_sigma_px`) for its detections, else
+    None (equal weights)."""
+    if method_used == "trail_matched" and len(det) and not compact:
+        from starbench.processing._trail_detect import position_sigma_px
+
+        return position_sigma_px(det["snr"].to_numpy(float),
+                                 det["trail_length_px"].to_numpy(float),
+                                 scene.sensor.psf_sigma_px)
+    if compact:
+        return star_sigma_px(det["flux"].to_numpy(float), scene)
+    return None
+
+
+def id_options(method_used: str) -> dict:
+    """Extra :func:`~starbench.processing._identify.identify` options for a method's
+    detections (:data:`TRAIL_ID_TOLERANCES` for 'trail_matched', none otherwise)."""
+    return dict(TRAIL_ID_TOLERANCES) if method_used == "trail_matched" else {}
 
 
 def db_for_scene(scene, *, catalog=None, fov_margin: float = FOV_MARGIN, timing=None):
@@ -95,9 +126,12 @@ def random_pointing(seed: int, i: int) -> tuple[float, float, float]:
 
 
 def default_method(scene) -> str:
-    """'none' within the sensor's dynamic range (Table 1: 2 deg/s), 'wiener' above."""
+    """'none' within the sensor's dynamic range (Table 1: 2 deg/s), 'trail_matched' (the
+    matched-filter trail detector, :mod:`starbench.processing._trail_detect`) above: it
+    identifies 2-3.5x the stars that restoration and detection ('wiener') did at 5-10 deg/s
+    about x (README)."""
     rate = abs(scene.motion.omega_deg_s)
-    return "none" if rate <= scene.sensor.dynamic_range_deg_s else "wiener"
+    return "none" if rate <= scene.sensor.dynamic_range_deg_s else "trail_matched"
 
 
 def noise_model_dn(scene) -> dict:
@@ -244,8 +278,8 @@ def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float
     idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float), db,
                    width_px=s.width_px, height_px=s.height_px, focal_length_px=f_nom,
                    fov_max_error=fov_max_error,
-                   sigma_px=star_sigma_px(det["flux"].to_numpy(float), scene) if compact
-                   else None)
+                   sigma_px=_sigma_px(det, scene, res.method, compact),
+                   **id_options(res.method))
     xy = None
     if idn.status == "solved" and refit and compact:
         idn, xy = _refit(noisy, scene, det, idn, db)
@@ -345,7 +379,7 @@ def identify_eval(*, frames: int = 500, attitudes: str = "random", omega_deg_s: 
     summary = summarise_identify(table)
     summary.update(frames=int(frames), omega_deg_s=float(omega_deg_s),
                    axis=base.motion.axis_name, method=method or "default (none <= dynamic "
-                   "range < wiener)", seed=seed, scene=scene, attitudes=attitudes,
+                   "range < trail_matched)", seed=seed, scene=scene, attitudes=attitudes,
                    fov_max_error=fov_max_error, false_fraction=false_fraction,
                    drop_fraction=drop_fraction, db_patterns=int(db.meta["patterns"]),
                    db_load_s=round(timing.get("db_load_s", float("nan")), 3),
@@ -441,8 +475,8 @@ def sweep_metrics(scene, frame, res, noisy, *, catalog=None) -> dict:
         idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float), db,
                        width_px=s.width_px, height_px=s.height_px,
                        focal_length_px=s.focal_length_px,
-                       sigma_px=star_sigma_px(det["flux"].to_numpy(float), scene) if compact
-                       else None)
+                       sigma_px=_sigma_px(det, scene, res.method, compact),
+                       **id_options(res.method))
     else:
         idn = identify(np.zeros((0, 2)), np.zeros(0), db, width_px=s.width_px,
                        height_px=s.height_px, focal_length_px=s.focal_length_px)

@@ -20,6 +20,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         "_psf": ["MotionBlur", "MotionPSF", "motion_psf"],
         "_candidates": ["find_candidates"],
         "_restore": ["WienerFilter", "restore"],
+        "_trail_detect": ["detect_trails"],
         "_windows": ["WindowRestore", "restore_windows"],
     },
 )

@@ -21,7 +21,7 @@ def identify_dataset(path, *, method: str | None = None, catalog=None,
     """Identification metrics of every frame of a dataset (``starbench dataset generate``).
 
     Each frame's scene comes from its EXR metadata; frames are processed with ``method``
-    (default: 'none' within the dynamic range, 'wiener' above), identified and scored as in
+    (default: 'none' within the dynamic range, 'trail_matched' above), identified and scored as in
     :func:`identify_eval`. The table is written atomically to ``DIR/identify.parquet``
     (one row per manifest frame, keyed by ``frame``); returns (summary, table).
     """
