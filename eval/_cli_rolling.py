@@ -13,7 +13,13 @@ log = logging.getLogger("starbench")
 
 def _cmd_rolling(args) -> int:
     from ._fig10 import parse_omega_grid
-    from ._rolling import paired_errors, plot_rolling, pooled_errors, rolling_rows
+    from ._rolling import (
+        MATCHED_VARIANT,
+        paired_errors,
+        plot_rolling,
+        pooled_errors,
+        rolling_rows,
+    )
     from .cli import UsageError, emit_json
 
     try:
@@ -29,7 +35,7 @@ def _cmd_rolling(args) -> int:
     rows, stars = rolling_rows(omegas_deg_s=omegas, axes=axes, runs=args.runs,
                                seed=args.seed, scene=args.scene,
                                restore_method=args.restore, progress=not args.json,
-                               star_rows=True)
+                               star_rows=True, matched_exposure=args.matched_exposure)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     csv = out / "rolling.csv"
@@ -47,6 +53,10 @@ def _cmd_rolling(args) -> int:
         "paired": [{k: (None if v != v else v) for k, v in r.items()}
                    for r in paired_errors(stars).to_dict("records")],
     }
+    if args.matched_exposure:  # the control: a global frame exposed as long as a rolling star
+        summary["paired_matched_exposure"] = [
+            {k: (None if v != v else v) for k, v in r.items()}
+            for r in paired_errors(stars, a=MATCHED_VARIANT[0]).to_dict("records")]
     if args.json:
         emit_json(summary)
     else:
@@ -67,5 +77,8 @@ def register(esub) -> None:
                    help="scene (its sensor is read out both ways)")
     r.add_argument("--restore", choices=["wiener", "richardson_lucy"], default="wiener")
     r.add_argument("--out", default="out/rolling", help="folder for rolling.csv, rolling.png")
+    r.add_argument("--matched-exposure", action="store_true",
+                   help="also restore a global frame exposed T / (1 - v tau), as long as a "
+                   "rolling frame's star (the physical control of the comparison)")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=_cmd_rolling)

@@ -14,6 +14,20 @@ processing states (mid-frame for rolling-aware).
 About x the stars run down the columns, along the read-out (``readout_direction='down'``):
 trails are stretched to v T / (1 - v tau); about y they run along the rows, across it, and
 are sheared by v tau.
+
+Comparison convention (what "the same restoration on a global-shutter frame" means here):
+the two frames have the same sensor, exposure T, sky and noise draw; each is scored against
+its own truth -- a star's position when *its* rows opened (``x_start_px``/``y_start_px``:
+t = 0 on the global frame, its ``t_first_s`` on the rolling one). The headline is
+:func:`paired_errors`: the stars wholly in both frames and found in both (same catalogue id,
+same run), because the pooled means (:func:`pooled_errors`) average different stars -- the
+rolling frame has fewer stars wholly in frame (its trails are longer and shifted by v t_row)
+and finds more of them (each holds more light), and the mean over found stars is dominated by
+which stars pass the match radius. A rolling frame is *not* the same measurement as a global
+one: along the read-out each star is exposed T / (1 - v tau) (flux and trail 5.9 % larger at
+10 deg/s for star1000), so its restored centroid is expected to be slightly better. With
+``matched_exposure`` a control variant restores a global frame exposed that long
+(:data:`MATCHED_VARIANT`), the physical twin of the rolling frame.
 """
 
 from __future__ import annotations
@@ -23,8 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ROLLING_COLUMNS", "STAR_COLUMNS", "VARIANTS", "paired_errors", "plot_rolling",
-           "pooled_errors", "rolling_rows"]
+__all__ = ["MATCHED_VARIANT", "ROLLING_COLUMNS", "STAR_COLUMNS", "VARIANTS",
+           "matched_exposure_s", "paired_errors", "plot_rolling", "pooled_errors",
+           "rolling_rows"]
 
 log = logging.getLogger("starbench")
 
@@ -36,18 +51,44 @@ VARIANTS = (
     ("rolling restored, rolling-aware", "rolling", "restore", True),
     ("rolling restored, rolling-unaware", "rolling", "restore", False),
 )
-STAR_COLUMNS = ["axis", "omega_deg_s", "run", "variant", "tyc_id", "abs_sum_px"]
+#: the control variant of ``matched_exposure``: a global frame exposed T / (1 - v_y tau), the
+#: rolling frame's own per-star window at the principal point
+MATCHED_VARIANT = ("global restored, exposure-matched", "global_matched", "restore", True)
+STAR_COLUMNS = ["axis", "omega_deg_s", "run", "variant", "tyc_id", "abs_sum_px", "dx_px",
+                "dy_px", "v_mag", "electrons", "truth_y_px"]
 ROLLING_COLUMNS = ["axis", "omega_deg_s", "run", "variant", "readout", "readout_aware",
                    "centroid_err_px", "found", "lost", "false", "n_truth",
                    "attitude_err_arcsec"]
 
 
+def matched_exposure_s(scene) -> float:
+    """T / (1 - (d t_row/dy) v_y): how long the star at the principal point of ``scene``'s
+    rolling frame is exposed (the row under a star moving with the read-out closes later),
+    v_y its image velocity there (px/s, finite difference of the exact track over 1 ms)."""
+    from starbench.sim import camera_for
+    from starbench.sim._render import rotate_about
+
+    s = scene.sensor
+    w = np.asarray(scene.motion.omega_rad_s, dtype=float)
+    wmag = float(np.linalg.norm(w))
+    if wmag == 0 or s.row_time_rate_s_px == 0:
+        return float(s.exposure_s)
+    cam = camera_for(scene)
+    dt_s = 1e-3
+    v = rotate_about(np.array([[0.0, 0.0, 1.0]] * 2), w / wmag, -wmag * np.array([0.0, dt_s]))
+    _, y = cam.project(v)
+    vy_px_s = float(y[1] - y[0]) / dt_s
+    return float(s.exposure_s / (1.0 - s.row_time_rate_s_px * vy_px_s))
+
+
 def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
                  scene: str = "star1000_rolling", restore_method: str = "wiener",
-                 progress: bool = True, star_rows: bool = False):
+                 progress: bool = True, star_rows: bool = False,
+                 matched_exposure: bool = False):
     """Rows (pandas.DataFrame, :data:`ROLLING_COLUMNS`), one per (axis, rate, run, variant);
     with ``star_rows`` also a second frame, one row per found star wholly in the frame
-    (``axis, omega_deg_s, run, variant, tyc_id, abs_sum_px``), for paired comparisons."""
+    (:data:`STAR_COLUMNS`), for paired comparisons. ``matched_exposure`` adds
+    :data:`MATCHED_VARIANT` where the rolling window differs from T by more than 0.1 %."""
     import pandas as pd
     from tqdm import tqdm
 
@@ -55,7 +96,8 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
     from starbench.scenes import load_scene
     from starbench.sim import apply_noise, field_stars, render
 
-    from ._runner import clean_dn, score_method
+    from ._reference import reference_frames_dn
+    from ._runner import score_method
 
     if not (int(runs) == runs and runs >= 1):
         msg = f"runs must be an integer >= 1, got {runs!r}"
@@ -63,6 +105,7 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
     base = load_scene(scene)
     if base.sensor.readout != "rolling":
         base = base.replace(readout="rolling")
+    variants = VARIANTS + ((MATCHED_VARIANT,) if matched_exposure else ())
     rows, stars_out = [], []
     jobs = [(a, ax, i, om, r) for a, ax in enumerate(axes) for i, om in enumerate(omegas_deg_s)
             for r in range(int(runs))]
@@ -70,17 +113,22 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
     for a, ax, i, om, r in tqdm(jobs, disable=not progress, desc="rolling", unit="point"):
         scenes = {ro: base.replace(axis=ax, omega_deg_s=float(om), readout=ro)
                   for ro in ("global", "rolling")}
+        if matched_exposure:
+            t_m = matched_exposure_s(scenes["rolling"])
+            if abs(t_m / base.sensor.exposure_s - 1.0) > 1e-3:
+                scenes["global_matched"] = scenes["global"].replace(exposure_s=t_m)
         key = (ax, float(om))
         if key not in stars_cache:  # the rolling field covers the global one
             stars_cache = {key: field_stars(scenes["rolling"])}
         stars = stars_cache[key]
         ss = np.random.SeedSequence([int(seed), a, i, r])
         for ro, sc in scenes.items():
+            # the same noise draw for every read-out (a paired design)
             frame = render(sc, stars, seed=int(ss.generate_state(1)[0]))
             noisy = apply_noise(frame.clean_e, sc, np.random.default_rng(ss))
-            ref = {"start": clean_dn(frame.clean_e, sc), "mid": clean_dn(frame.clean_e, sc)}
+            ref = reference_frames_dn(frame, sc)
             shared: dict = {}
-            for name, readout, key_m, aware in VARIANTS:
+            for name, readout, key_m, aware in variants:
                 if readout != ro:
                     continue
                 method = "none" if key_m == "none" else restore_method
@@ -88,12 +136,18 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
                 m, st = score_method(res, frame, sc, radius_px=3.0, reference_dn=ref)
                 if star_rows:
                     ok = (st["in_frame"] & st["found"]).to_numpy()
+                    el = frame.labels["electrons"].to_numpy()
                     stars_out.extend(
                         {"axis": ax, "omega_deg_s": float(om), "run": r, "variant": name,
-                         "tyc_id": t, "abs_sum_px": float(e)}
-                        for t, e in zip(st["tyc_id"][ok], st["abs_sum_px"][ok], strict=True))
+                         "tyc_id": st["tyc_id"].iloc[k],
+                         "abs_sum_px": float(st["abs_sum_px"].iloc[k]),
+                         "dx_px": float(st["dx_px"].iloc[k]),
+                         "dy_px": float(st["dy_px"].iloc[k]),
+                         "v_mag": float(st["v_mag"].iloc[k]), "electrons": float(el[k]),
+                         "truth_y_px": float(st["truth_y_px"].iloc[k])}
+                        for k in np.flatnonzero(ok))
                 rows.append({"axis": ax, "omega_deg_s": float(om), "run": r, "variant": name,
-                             "readout": ro, "readout_aware": bool(aware),
+                             "readout": readout, "readout_aware": bool(aware),
                              "centroid_err_px": m["centroid_err_px"], "found": m["found"],
                              "lost": m["lost"], "false": m["false"], "n_truth": m["n_truth"],
                              "attitude_err_arcsec": m["attitude_err_arcsec"]})
@@ -106,8 +160,9 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
 def paired_errors(stars, a: str = "global restored",
                   b: str = "rolling restored, rolling-aware"):
     """Per (axis, rate): the stars found by both variants ``a`` and ``b`` in the same run
-    (matched by catalogue id), their mean and median |dx| + |dy| under each, and the mean
-    difference b - a with its standard error."""
+    (matched by catalogue id), their mean and median |dx| + |dy| under each, the mean
+    difference b - a with its standard error, and the ratio of the means b / a with a 95 %
+    bootstrap interval over runs (the frame pairs are the independent draws)."""
     import pandas as pd
 
     out = []
@@ -118,13 +173,18 @@ def paired_errors(stars, a: str = "global restored",
         both = p[[a, b]].dropna()
         d = both[b] - both[a]
         n = len(both)
-        out.append({"axis": ax, "omega_deg_s": om, "pairs": n,
+        per_run = both.groupby(level="run").agg(["sum", "count"])
+        lo, hi = _bootstrap_ratio_ci95(per_run[(b, "sum")].to_numpy(float),
+                                       per_run[(a, "sum")].to_numpy(float))
+        out.append({"axis": ax, "omega_deg_s": om, "a": a, "b": b, "pairs": n,
                     "mean_a_px": float(both[a].mean()), "mean_b_px": float(both[b].mean()),
                     "median_a_px": float(both[a].median()),
                     "median_b_px": float(both[b].median()),
                     "mean_diff_px": float(d.mean()),
                     "mean_diff_se_px": float(d.std(ddof=1) / np.sqrt(n)) if n > 1
-                    else float("nan")})
+                    else float("nan"),
+                    "ratio_b_a": float(both[b].sum() / both[a].sum()) if n else float("nan"),
+                    "ratio_ci95_lo": lo, "ratio_ci95_hi": hi})
     return pd.DataFrame(out)
 
 
@@ -141,6 +201,19 @@ def _bootstrap_ci95(err_sum: np.ndarray, found: np.ndarray) -> tuple[float, floa
     idx = rng.integers(0, len(found), size=(BOOTSTRAP_RESAMPLES, len(found)))
     with np.errstate(invalid="ignore", divide="ignore"):
         est = err_sum[idx].sum(axis=1) / found[idx].sum(axis=1)
+    lo, hi = np.nanpercentile(est, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def _bootstrap_ratio_ci95(num: np.ndarray, den: np.ndarray) -> tuple[float, float]:
+    """95 % percentile interval of sum(num) / sum(den) over runs resampled with replacement
+    (per-run sums of the paired stars' errors); fixed seed."""
+    if len(num) < 2 or den.sum() == 0:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(0)
+    idx = rng.integers(0, len(num), size=(BOOTSTRAP_RESAMPLES, len(num)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        est = num[idx].sum(axis=1) / den[idx].sum(axis=1)
     lo, hi = np.nanpercentile(est, [2.5, 97.5])
     return float(lo), float(hi)
 
@@ -172,6 +245,7 @@ _STYLE = {
     "rolling blurred": ("tab:orange", "s--"),
     "rolling restored, rolling-aware": ("tab:green", "o-"),
     "rolling restored, rolling-unaware": ("tab:red", "x:"),
+    MATCHED_VARIANT[0]: ("tab:purple", "d-."),
 }
 
 

@@ -29,6 +29,7 @@ from starbench.sim import apply_noise, camera_for, field_stars, render
 from ._identify import sweep_metrics
 from ._match import match_stars
 from ._metrics import psnr
+from ._reference import reference_frames_dn
 from ._sweep import METHOD_PARAMS, Sweep, grid
 
 __all__ = ["RunConfig", "compute_point", "run_sweep", "regenerate_frame", "score_method",
@@ -143,8 +144,9 @@ def score_method(res, frame, scene, *, radius_px: float, reference_dn: dict,
     Detections estimate the exposure-start position (restored with the Eq. 12 kernel) or
     the flux-weighted centroid of the trail (blurred or denoised), as ``res.truth_anchor``
     says; they are scored against that truth. PSNR compares the processed image with the
-    noiseless frame of the same kind (the static frame at the exposure start for restored
-    images, the blurred frame otherwise).
+    noiseless frame of the same kind (``reference_dn``, :mod:`._reference`: each star at its
+    own exposure start for restored images -- on a rolling-shutter frame where its rows
+    opened -- the blurred frame otherwise).
     """
     lab = frame.labels
     anchor = res.truth_anchor
@@ -251,7 +253,10 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
         options["threshold_sigma"] = method_p["threshold_sigma"]
     if "calibrate" in method_p:  # --sweep calibrate=0,1: without / with the master dark
         options["calibration"] = "dark" if method_p["calibrate"] else "none"
-    static = render(scene.replace(omega_deg_s=0.0), stars, renderer=cfg.renderer)
+    # restored frames' PSNR reference: the static frame at t = 0 for a global shutter; a
+    # rolling frame's is built from its labels (each star at its own start; eval/_reference.py)
+    static = (render(scene.replace(omega_deg_s=0.0), stars, renderer=cfg.renderer)
+              if scene.sensor.readout == "global" else None)
     frames, star_rows = [], []
     for run in range(cfg.runs):
         t0 = time.perf_counter()
@@ -260,7 +265,8 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
         rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, point_index, run]))
         noisy, defects = apply_noise(frame.clean_e, scene, rng, defects=True)
         t2 = time.perf_counter()
-        refs = {"mid": clean_dn(frame.clean_e, scene), "start": clean_dn(static.clean_e, scene)}
+        refs = reference_frames_dn(frame, scene,
+                                   static_e=None if static is None else static.clean_e)
         proc_scene, rate = _rate_source(scene, method_p, cfg.seed, point_index, run)
         images, dets = {"clean": refs["mid"], "noisy": noisy}, {}
         shared: dict = {}  # 'none' leaves its background and detections for the restorers

@@ -21,7 +21,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         ],
         "_render": [
             "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES", "camera_for", "field_stars",
-            "frame_meta", "noise_sigma_e", "peak_snr", "render",
+            "frame_meta", "noise_sigma_e", "peak_snr", "render", "start_frame_e",
         ],
     },
 )

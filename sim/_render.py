@@ -31,7 +31,8 @@ from ._kernels import (
 )
 from ._psf import PSFTable, gauss_pillbox_table, pillbox_table, psf_table_from_array
 
-__all__ = ["Frame", "render", "camera_for", "field_stars", "LABEL_COLUMNS", "RENDERERS"]
+__all__ = ["Frame", "render", "camera_for", "field_stars", "start_frame_e", "LABEL_COLUMNS",
+           "RENDERERS"]
 
 
 LABEL_COLUMNS = [
@@ -362,6 +363,40 @@ def render(
     labels = labels.loc[keep].reset_index(drop=True)
     meta = frame_meta(scene, seed=seed, renderer="analytic")
     return Frame(clean, labels, meta)
+
+
+def start_frame_e(scene: Scene, labels: pd.DataFrame, *, psf_table=None,
+                  psf_oversample: int | None = None) -> np.ndarray:
+    """The frame a perfect motion restoration of ``scene``'s frame gives (e-, float32): each
+    star of ``labels`` standing still at its exposure-start position (``x_start_px``,
+    ``y_start_px``), holding the electrons its window delivered (``electrons``), spread only
+    by the optics PSF (pixel-integrated).
+
+    The restoration kernel (Eq. 12) has unit sum and its origin at the star's start, so a
+    restored star keeps the light of its trail. On a global-shutter frame this is the static
+    frame at t = 0 (``render`` with omega = 0); on a rolling-shutter one each star is where it
+    was when its own rows opened (``t_first_s``) and holds Phi (t_last - t_first) -- along the
+    read-out Phi T / (1 - v tau), not Phi T. Stars with a non-finite start are left out.
+    """
+    s = scene.sensor
+    psf = _psf_model(scene, psf_table, psf_oversample)
+    x = labels["x_start_px"].to_numpy(float)
+    y = labels["y_start_px"].to_numpy(float)
+    e = labels["electrons"].to_numpy(float)
+    ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(e) & (e > 0)
+    xk, yk, wk = (np.ascontiguousarray(a[ok]) for a in (x, y, e))
+    star_idx = np.arange(len(xk), dtype=np.int64)
+    image = np.zeros((s.height_px, s.width_px), dtype=np.float32)
+    deposited = np.zeros(len(xk))
+    gate = (_NO_GATE, _NO_GATE, 0.0, 0.0, float(s.exposure_s))
+    if psf is None:
+        radius = int(math.ceil(GAUSS_HALF_WIDTH_SIGMA * s.psf_sigma_px))
+        splat_gaussian(image, xk, yk, wk, star_idx, float(s.psf_sigma_px), radius, deposited,
+                       ERF_TABLE, ERF_DTABLE, *gate)
+    else:
+        splat_table(image, xk, yk, wk, star_idx, psf.cdf, float(psf.oversample),
+                    float(psf.centre_px), int(psf.radius_px), deposited, *gate)
+    return image
 
 
 def _rolling_labels(scene, cam, stars, v0, axis, wmag, electrons_t, win, nsamp, star_idx,

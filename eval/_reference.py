@@ -1,0 +1,37 @@
+"""The noiseless frames a processed frame's PSNR is measured against.
+
+A blurred or denoised frame is compared with the clean frame itself (``'mid'``: the same
+trails, noise-free). A restored frame is compared with what a perfect restoration gives
+(``'start'``): every star standing at its exposure-start position, holding the light of its
+trail. On a global-shutter frame that is the static frame at t = 0 (the frame rendered with
+omega = 0, as ``eval run`` has always used). On a rolling-shutter frame it is not: each star
+is restored to where it was when *its own* rows opened (its label ``t_first_s``, up to
+(H - 1) tau after t = 0) with the light of its own window, Phi T / (1 - v tau) along the
+read-out, so the reference is :func:`starbench.sim.start_frame_e` of the frame's labels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["reference_frames_dn"]
+
+
+def reference_frames_dn(frame, scene, *, static_e: np.ndarray | None = None) -> dict:
+    """{'mid': the clean frame, 'start': the perfectly restored frame} in DN
+    (:func:`starbench.eval._runner.clean_dn`: bias in physical mode, clipped to the ADC).
+
+    ``static_e``: the frame rendered with omega = 0 (e-), used as the global-shutter
+    'start' reference when given (so ``eval run``'s global numbers are unchanged); without
+    it, and always for a rolling read-out, the reference is built from the labels' start
+    positions and electrons (:func:`starbench.sim.start_frame_e`).
+    """
+    from starbench.sim import start_frame_e
+
+    from ._runner import clean_dn
+
+    if scene.sensor.readout == "rolling" or static_e is None:
+        start_e = start_frame_e(scene, frame.labels)
+    else:
+        start_e = static_e
+    return {"mid": clean_dn(frame.clean_e, scene), "start": clean_dn(start_e, scene)}
