@@ -14,7 +14,8 @@ Scoring (truth is used only here):
 - ``status``: ``none`` when the solver returns no match; ``wrong`` when more than half of the
   identified stars are misidentified or the attitude is more than :data:`GROSS_ARCSEC` from the
   truth at the instant the centroids estimate (exposure start for restored frames,
-  mid-exposure otherwise); ``correct`` otherwise. ``accurate``: correct and within
+  mid-exposure otherwise; on a rolling-shutter frame processed rolling-aware, mid-frame, the
+  detections carried there by their row times first); ``correct`` otherwise. ``accurate``: correct and within
   :data:`CORRECT_ARCSEC` (an attitude-accuracy flag, reported as ``accurate_rate``).
 - ``attitude_crlb``: the Cramér-Rao bound of the attitude from the identified stars
   (:func:`starbench.processing.attitude_crlb`), each star's direction bound being its centroid
@@ -155,7 +156,12 @@ def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> di
     from starbench.processing._identify import attitude_crlb
     from starbench.scenes import attitude_at
 
-    t = 0.0 if anchor == "start" else scene.sensor.exposure_s / 2.0
+    from starbench.processing._rolling import reference_time_s
+
+    # the instant the solution refers to: mid-frame for a rolling-aware result (its
+    # detections were carried there, _rolling_xy), else the centroids' own instant
+    t = reference_time_s(scene, readout=(res.info or {}).get("readout", "global"),
+                         anchor=anchor)
     truth = attitude_at(scene.pointing, scene.motion, t)
     row = {"status": "none", "mode": idn.mode, "n_identified": idn.n_identified,
            "misidentified": 0, "false_match_probability": idn.false_match_probability,
@@ -206,7 +212,27 @@ def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> di
     return row
 
 
-def _refit(noisy, scene, det, idn, db):
+def _rolling_xy(scene, res, xy_px: np.ndarray) -> tuple[np.ndarray, object]:
+    """(positions to identify from, body_fn for the refit). A rolling-aware result's
+    detections are timed by their rows and carried to mid-frame with the rate the processing
+    was given (:func:`starbench.processing._rolling.xy_at_reference`), so identification
+    and Wahba see one snapshot at the reference instant; otherwise unchanged and None."""
+    from starbench.processing._rolling import body_at_reference, xy_at_reference
+
+    info = res.info or {}
+    if info.get("readout", "global") != "rolling" or scene.sensor.readout != "rolling":
+        return xy_px, None
+    w = np.asarray(info.get("omega_rad_s", scene.motion.omega_rad_s), dtype=float)
+    anchor = res.truth_anchor
+
+    def body_fn(x, y, f_px):
+        return body_at_reference(scene, x, y, anchor=anchor, omega_rad_s=w,
+                                 focal_length_px=f_px)
+
+    return xy_at_reference(scene, xy_px, anchor=anchor, omega_rad_s=w), body_fn
+
+
+def _refit(noisy, scene, det, idn, db, body_fn=None):
     """ML Gaussian re-centroiding of the identified compact stars with the scene's noise
     model, then Wahba's problem weighted by each star's bound at its fitted flux
     (:func:`starbench.processing._identify.refine`). Returns (Identification, (k, 2) px)."""
@@ -215,7 +241,7 @@ def _refit(noisy, scene, det, idn, db):
     nm = noise_model_dn(scene)
     return refine(noisy, det[["x_px", "y_px"]].to_numpy(float), idn, db,
                   psf_sigma_px=scene.sensor.psf_sigma_px, var0=nm["var0"], gain=nm["gain"],
-                  prnu=nm["prnu"], saturation=nm["saturation"])
+                  prnu=nm["prnu"], saturation=nm["saturation"], body_fn=body_fn)
 
 
 def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float = 0.0,
@@ -241,14 +267,15 @@ def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float
     # with equal weights and a robust residual scale)
     compact = _trail_px(scene) < COMPACT_TRAIL_PX
     t2 = time.perf_counter()
-    idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float), db,
+    xy_id, body_fn = _rolling_xy(scene, res, det[["x_px", "y_px"]].to_numpy(float))
+    idn = identify(xy_id, det["flux"].to_numpy(float), db,
                    width_px=s.width_px, height_px=s.height_px, focal_length_px=f_nom,
                    fov_max_error=fov_max_error,
                    sigma_px=star_sigma_px(det["flux"].to_numpy(float), scene) if compact
                    else None)
     xy = None
     if idn.status == "solved" and refit and compact:
-        idn, xy = _refit(noisy, scene, det, idn, db)
+        idn, xy = _refit(noisy, scene, det, idn, db, body_fn)
     t3 = time.perf_counter()
     if xy is not None:
         det = det.copy()
@@ -438,8 +465,9 @@ def sweep_metrics(scene, frame, res, noisy, *, catalog=None) -> dict:
     s = scene.sensor
     compact = _trail_px(scene) < COMPACT_TRAIL_PX
     t0 = time.perf_counter()
+    xy_id, body_fn = _rolling_xy(scene, res, det[["x_px", "y_px"]].to_numpy(float))
     if len(det):
-        idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float), db,
+        idn = identify(xy_id, det["flux"].to_numpy(float), db,
                        width_px=s.width_px, height_px=s.height_px,
                        focal_length_px=s.focal_length_px,
                        sigma_px=star_sigma_px(det["flux"].to_numpy(float), scene) if compact
@@ -448,7 +476,7 @@ def sweep_metrics(scene, frame, res, noisy, *, catalog=None) -> dict:
         idn = identify(np.zeros((0, 2)), np.zeros(0), db, width_px=s.width_px,
                        height_px=s.height_px, focal_length_px=s.focal_length_px)
     if idn.status == "solved" and compact and res.truth_anchor == "mid":
-        idn, xy = _refit(noisy, scene, det, idn, db)
+        idn, xy = _refit(noisy, scene, det, idn, db, body_fn)
         det = det.copy()
         det.loc[det.index[idn.detection_index], "x_px"] = xy[:, 0]
         det.loc[det.index[idn.detection_index], "y_px"] = xy[:, 1]

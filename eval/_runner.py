@@ -164,8 +164,9 @@ def score_method(res, frame, scene, *, radius_px: float, reference_dn: dict,
     lost = int((full & ~found).sum())
     errs = table["abs_sum_px"].to_numpy()[full & found]
     dist = table["dist_px"].to_numpy()[full & found]
-    att = _attitude(scene, frame, table, dxy, anchor,
-                    readout=(res.info or {}).get("readout", "global"))
+    info = res.info or {}
+    att = _attitude(scene, frame, table, dxy, anchor, readout=info.get("readout", "global"),
+                    omega_rad_s=info.get("omega_rad_s"))
     ref = reference_dn["start" if anchor == "start" else "mid"]
     metrics = {
         "truth_anchor": anchor,
@@ -192,11 +193,14 @@ def score_method(res, frame, scene, *, radius_px: float, reference_dn: dict,
     return metrics, stars
 
 
-def _attitude(scene, frame, table, dxy, anchor, *, readout: str = "global") -> dict:
+def _attitude(scene, frame, table, dxy, anchor, *, readout: str = "global",
+              omega_rad_s=None) -> dict:
     """Attitude error of the detections' solution. A rolling-shutter result (``readout``
     'rolling', what the processing assumed) times each detection by its row and carries it
-    to mid-frame (starbench.processing._rolling); it is compared with the true attitude at
-    that instant. A global one is compared at the exposure start or middle (``anchor``)."""
+    to mid-frame (starbench.processing._rolling) with the rate the processing was given
+    (``omega_rad_s``, rad/s: the truth or a gyro's reading; default the scene's); it is
+    compared with the true attitude at that instant. A global one is compared at the
+    exposure start or middle (``anchor``)."""
     from starbench.processing import attitude_error_arcsec, solve_attitude
     from starbench.processing._rolling import detection_times_s, directions_at, reference_time_s
 
@@ -212,8 +216,8 @@ def _attitude(scene, frame, table, dxy, anchor, *, readout: str = "global") -> d
     ref = radec_to_unit(lab["ra_deg"].to_numpy(), lab["dec_deg"].to_numpy())
     t = reference_time_s(scene, readout=readout, anchor=anchor)
     if readout == "rolling":
-        body = directions_at(body, scene.motion.omega_rad_s,
-                             detection_times_s(scene, det[:, 1], anchor), t)
+        w = scene.motion.omega_rad_s if omega_rad_s is None else np.asarray(omega_rad_s, float)
+        body = directions_at(body, w, detection_times_s(scene, det[:, 1], anchor), t)
     truth = attitude_at(scene.pointing, scene.motion, t)
     try:
         sol = solve_attitude(body, ref)

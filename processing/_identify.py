@@ -621,8 +621,8 @@ def attitude_crlb(body_vectors, sigma_rad) -> dict:
 
 
 def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, var0,
-           gain=None, prnu: float = 0.0, saturation=None, pixel_aspect: float = 1.0
-           ) -> tuple[Identification, np.ndarray]:
+           gain=None, prnu: float = 0.0, saturation=None, pixel_aspect: float = 1.0,
+           body_fn=None) -> tuple[Identification, np.ndarray]:
     """Fine centroids of the identified stars and the attitude again from them.
 
     The identified detections (``xy_px[idn.detection_index]``) are re-centroided by the
@@ -632,6 +632,11 @@ def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, 
     gaussian_fisher`), five times smaller where the fit failed and its first centroid is kept;
     then :func:`robust_solve` over the stars that are not blended. Returns the new
     Identification and the (k, 2) refined positions.
+
+    ``body_fn(x, y, f_px)``, when given, turns the refined pixel positions into the unit
+    sensor-frame directions solved from (a rolling-shutter frame's detections timed by row
+    and carried to mid-frame, :func:`starbench.processing._rolling.body_at_reference`);
+    default the pinhole with this identification's focal length and parity.
     """
     from ._psffit import fit_gaussian_batch, gaussian_fisher
 
@@ -656,7 +661,8 @@ def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, 
     sig = np.where(ok, sig, 5.0 * sig)
     h, w = img.shape
     f_px = idn.focal_length_px
-    v = _body(x, y, (w - 1) / 2.0, (h - 1) / 2.0, f_px, pixel_aspect, idn.parity)
+    v = (_body(x, y, (w - 1) / 2.0, (h - 1) / 2.0, f_px, pixel_aspect, idn.parity)
+         if body_fn is None else np.asarray(body_fn(x, y, f_px), dtype=float))
     used = ~idn.blended if idn.blended is not None else np.ones(x.size, bool)
     if used.sum() < 3:
         used[:] = True

@@ -467,6 +467,9 @@ def process(
         raise ValueError(msg)
     timings: dict[str, float] = {"calibrate": t_cal}
     info: dict = {"requested_method": method, "omega_deg_s": float(scene.motion.omega_deg_s),
+                  # the rate the processing was given (truth or gyro): the attitude scorers
+                  # carry rolling-shutter detections to mid-frame with it
+                  "omega_rad_s": tuple(float(c) for c in scene.motion.omega_rad_s),
                   "calibration": cal,
                   "readout": scene.sensor.readout if readout_aware else "global"}
     det_kw = {"filter_sigma_px": float(filter_sigma_px), "min_area_px": int(min_area_px)}

@@ -14,13 +14,20 @@ Before solving Wahba's problem each detection's direction is carried to the fram
 reference instant t_ref (``Sensor.reference_time_s``, mid-frame) with the known angular rate:
 the sensor turns with omega, so a star's direction obeys v(t) = R(-omega t) v(0) and
 v(t_ref) = R(-omega (t_ref - t)) v(t). The solved attitude is then the attitude at t_ref.
+
+The rate is the one the processing was given (``ProcessResult.info['omega_rad_s']``: the
+truth, or a gyro's reading with ``omega_source = 'gyro'``). For lost-in-space identification
+the detections' pixel positions are carried the same way before the pattern match
+(:func:`xy_at_reference`: the frame as a snapshot at t_ref, so the pattern's distances are not
+stretched by the read-out), and a refit's directions with :func:`body_at_reference`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["detection_times_s", "directions_at", "reference_time_s"]
+__all__ = ["body_at_reference", "detection_times_s", "directions_at", "reference_time_s",
+           "xy_at_reference"]
 
 _ANCHORS = ("start", "mid")
 
@@ -56,3 +63,41 @@ def directions_at(body, omega_rad_s, times_s, t_ref_s: float) -> np.ndarray:
     ang = -wmag * (float(t_ref_s) - np.asarray(times_s, dtype=float))
     c, sn = np.cos(ang)[:, None], np.sin(ang)[:, None]
     return body * c + np.cross(k, body) * sn + k * (body @ k)[:, None] * (1.0 - c)
+
+
+def _pinhole(scene, focal_length_px):
+    s = scene.sensor
+    f = s.focal_length_px if focal_length_px is None else float(focal_length_px)
+    return f, 0.5 * (s.width_px - 1), 0.5 * (s.height_px - 1)
+
+
+def body_at_reference(scene, x_px, y_px, *, anchor: str, omega_rad_s,
+                      focal_length_px: float | None = None) -> np.ndarray:
+    """Unit sensor-frame directions (n, 3) of detections at pixel (``x_px``, ``y_px``) of a
+    rolling-shutter frame, each timed by its row (:func:`detection_times_s`) and carried to
+    the frame's reference instant (:func:`reference_time_s`) with ``omega_rad_s`` (rad/s,
+    sensor frame). Pinhole with the principal point at the frame centre; ``focal_length_px``
+    defaults to the sensor's."""
+    f, cx, cy = _pinhole(scene, focal_length_px)
+    x = np.asarray(x_px, dtype=float)
+    y = np.asarray(y_px, dtype=float)
+    v = np.stack([x - cx, y - cy, np.full(x.shape, f)], axis=-1)
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    t_ref = reference_time_s(scene)
+    return directions_at(v, omega_rad_s, detection_times_s(scene, y, anchor), t_ref)
+
+
+def xy_at_reference(scene, xy_px, *, anchor: str, omega_rad_s,
+                    focal_length_px: float | None = None) -> np.ndarray:
+    """Pixel positions (n, 2) the detections ``xy_px`` (n, 2) would have in a snapshot at the
+    frame's reference instant: :func:`body_at_reference` projected back through the pinhole.
+    A global-shutter scene's detections are returned unchanged."""
+    xy = np.asarray(xy_px, dtype=float).reshape(-1, 2)
+    if scene.sensor.readout != "rolling" or len(xy) == 0:
+        return xy.copy()
+    f, cx, cy = _pinhole(scene, focal_length_px)
+    v = body_at_reference(scene, xy[:, 0], xy[:, 1], anchor=anchor, omega_rad_s=omega_rad_s,
+                          focal_length_px=f)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(v[:, 2] > 0, 1.0 / v[:, 2], np.nan)
+    return np.column_stack([cx + f * v[:, 0] * inv, cy + f * v[:, 1] * inv])

@@ -403,3 +403,176 @@ def test_paired_errors_use_stars_found_by_both():
     assert (p["mean_a_px"], p["mean_b_px"]) == pytest.approx((0.4, 0.45))
     assert p["mean_diff_px"] == pytest.approx(0.05)
     assert p["mean_diff_se_px"] == pytest.approx(np.std([0.2, -0.1], ddof=1) / np.sqrt(2))
+
+
+# Restored-frame reference: start positions against the pinhole track solved in the test
+# (scipy's Rotation, t = tau y(t) by fixed point); flux to the issue's 1e-3.
+START_ATOL_PX = 0.02
+
+
+def _window_on_pinhole(cam, tau_s, omega_rad_s, xy0, level_s):
+    """Exact (t, x, y) when the row under a star (at pixel xy0 at t = 0, sensor turning at
+    omega_rad_s) has been open for level_s: t = level_s + tau y(t), reading down."""
+    from scipy.spatial.transform import Rotation
+
+    v0 = cam.unproject(*xy0)
+    t = level_s
+    for _ in range(60):  # contraction by v tau ~ 0.06 a step
+        v = Rotation.from_rotvec(-np.asarray(omega_rad_s) * t).apply(v0)
+        x, y = cam.cx + cam.focal_length_px * v[0] / v[2], cam.cy + cam.focal_length_px * v[
+            1] / v[2]
+        t = level_s + tau_s * y
+    return t, x, y
+
+
+def test_restored_reference_of_a_rolling_frame_is_each_star_at_its_own_start():
+    """A perfect restoration of a rolling frame puts each star where it was when its rows
+    opened, with the light of its own window Phi (t_last - t_first) (along the read-out about
+    Phi T / (1 - v tau)), not where it was at t = 0."""
+    from starbench.eval._reference import reference_frames_dn
+    from starbench.sim import start_frame_e
+
+    sc = load_scene("star1000_rolling", omega_deg_s=10.0, axis="x", mode="none")
+    s = sc.sensor
+    cam = camera_for(sc)
+    tau, T = s.line_time_s, s.exposure_s
+    w = np.asarray(sc.motion.omega_rad_s)
+    xy0 = np.array([[300.0, 380.0], [450.0, 450.0], [600.0, 520.0], [750.0, 590.0]])
+    stars = _stars_at(sc, xy0)
+    fr = render(sc, stars)
+    phi_t = render(sc.replace(readout="global"), stars).labels["electrons"].to_numpy()
+    ref_e = start_frame_e(sc, fr.labels)
+    v = _speed_px_s(sc)
+    for k in range(len(xy0)):
+        t1, x1, y1 = _window_on_pinhole(cam, tau, w, xy0[k], 0.0)
+        t2, *_ = _window_on_pinhole(cam, tau, w, xy0[k], T)
+        i, j = int(round(y1)), int(round(x1))
+        tot, mx, my, *_ = _moments(ref_e[i - 12:i + 13, j - 12:j + 13])
+        assert j - 12 + mx == pytest.approx(x1, abs=START_ATOL_PX)
+        assert i - 12 + my == pytest.approx(y1, abs=START_ATOL_PX)
+        assert tot / phi_t[k] == pytest.approx((t2 - t1) / T, rel=FLUX_RTOL)
+        assert (t2 - t1) / T == pytest.approx(1.0 / (1.0 - v * tau), rel=LENGTH_RTOL)
+        assert y1 - xy0[k, 1] > 20.0  # the t = 0 frame would put it 23-35 px higher
+    ref = reference_frames_dn(fr, sc, static_e=render(sc.replace(omega_deg_s=0.0),
+                                                      stars).clean_e)
+    assert np.allclose(ref["start"], ref_e / sc.gain_e_per_dn, atol=1e-3)
+    assert np.array_equal(ref["mid"], np.clip(fr.clean_e / sc.gain_e_per_dn, 0,
+                                              s.adc_max_dn).astype(np.float32))
+
+
+def test_restored_reference_of_a_global_frame_is_the_static_frame():
+    """On a global shutter the start frame built from the labels is the frame rendered with
+    omega = 0 (the reference eval run has always used, which it keeps)."""
+    from starbench.sim import field_stars, start_frame_e
+
+    sc = load_scene("star1000", omega_deg_s=10.0, axis="x", mode="none")
+    stars = field_stars(sc)
+    static = render(sc.replace(omega_deg_s=0.0), stars).clean_e
+    built = start_frame_e(sc, render(sc, stars).labels)
+    assert float(static.max()) > 1e3
+    assert np.allclose(built, static, rtol=0, atol=1e-4 * float(static.max()))
+
+
+class _ImageSink:
+    def __init__(self):
+        self.images = {}
+
+    def log_frame(self, *, images, **_):
+        self.images.update(images)
+
+
+def test_eval_run_psnr_of_restored_rolling_frames_uses_the_rolling_start_frame():
+    """eval run's restored-frame PSNR on a rolling scene is measured against each star at its
+    own start (sim.start_frame_e of the frame's labels), not the t = 0 static frame."""
+    from starbench.eval._metrics import psnr
+    from starbench.eval._runner import RunConfig, clean_dn, compute_point
+    from starbench.sim import start_frame_e
+
+    cfg = RunConfig(scene="star1000_rolling", sweeps=("omega=10",), axis="x",
+                    methods=("wiener",), runs=1)
+    params = cfg.points()[0]
+    sink = _ImageSink()
+    row = compute_point(cfg.to_json(), 0, params, sink=sink)["frames"][0]
+    img = np.clip(sink.images["restored/wiener"], 0, None)
+    sc = cfg.base_scene().replace(omega_deg_s=10.0)
+    fr = render(sc, _stars_for_cfg(sc))
+    top = float(sc.sensor.adc_max_dn)
+    own = psnr(clean_dn(start_frame_e(sc, fr.labels), sc), np.minimum(img, top),
+               data_range=top)
+    t0 = psnr(clean_dn(render(sc.replace(omega_deg_s=0.0), _stars_for_cfg(sc)).clean_e, sc),
+              np.minimum(img, top), data_range=top)
+    assert row["psnr_db"] == pytest.approx(own, abs=1e-6)
+    assert abs(own - t0) > 0.01
+
+
+def _stars_for_cfg(sc):
+    from starbench.eval._runner import _stars
+
+    return _stars(sc, None)
+
+
+def test_process_records_the_rate_it_was_given():
+    from starbench.processing import process
+    from starbench.sim import apply_noise
+
+    sc = load_scene("star1000_rolling", omega_deg_s=3.0, axis=(0.6, 0.8, 0.0),
+                    mode="paper", sigma_dn=3.0)
+    noisy = apply_noise(render(sc, _stars_at(sc, [[300.0, 300.0]])).clean_e, sc,
+                        np.random.default_rng(0))
+    res = process(noisy, sc, method="none")
+    assert np.allclose(res.info["omega_rad_s"], math.radians(3.0) * np.array([0.6, 0.8, 0.0]))
+
+
+def test_runner_attitude_carries_detections_with_the_processing_rate():
+    """The row-time correction uses the rate the processing was given: the true rate gives
+    the mid-frame attitude from perfect start positions; a zero rate (no correction) does
+    not, nor does a rate 5 % off (in proportion)."""
+    from starbench.eval._match import match_stars
+    from starbench.eval._runner import FULL_FRACTION, _attitude
+
+    sc = load_scene("star1000_rolling", omega_deg_s=10.0, axis="y", mode="none")
+    fr = render(sc)
+    lab = fr.labels[fr.labels["in_frame_fraction"] >= FULL_FRACTION].reset_index(drop=True)
+    fr = type(fr)(fr.clean_e, lab, fr.meta)
+    dxy = lab[["x_start_px", "y_start_px"]].to_numpy()
+    table = match_stars(dxy, dxy, radius_px=3.0).table
+    w = np.asarray(sc.motion.omega_rad_s)
+    err = {k: _attitude(sc, fr, table, dxy, "start", readout="rolling",
+                        omega_rad_s=r)["attitude_err_arcsec"]
+           for k, r in (("true", w), ("zero", 0 * w), ("off5", 1.05 * w))}
+    assert err["true"] < 1e-3
+    assert err["zero"] > 100.0
+    # 5 % of the rate: about 5 % of the zero-rate error
+    assert 0.02 * err["zero"] < err["off5"] < 0.1 * err["zero"]
+
+
+@pytest.mark.parametrize(("omega", "axis"), [(10.0, "y"), (2.0, "y"), (10.0, "x")])
+@pytest.mark.parametrize(("anchor", "columns", "atol_arcsec"),
+                         [("start", ("x_start_px", "y_start_px"), 1e-3),
+                          ("mid", ("x_centroid_px", "y_centroid_px"), 2.0)])
+def test_lost_in_space_attitude_at_mid_frame(omega, axis, anchor, columns, atol_arcsec):
+    """Lost-in-space identification (eval identify / eval run's id_* columns) of a noiseless
+    rolling frame's perfect detections: timed by row and carried to mid-frame, the stars are
+    identified and the attitude is the true mid-frame one; with the row timing ignored the
+    identification fails (10 deg/s: the pattern is stretched 6 %) or is off by > 1000 arcsec
+    (2 deg/s)."""
+    from types import SimpleNamespace
+
+    from starbench.eval._identify import sweep_metrics
+
+    sc = load_scene("star1000_rolling", omega_deg_s=omega, axis=axis, mode="none")
+    fr = render(sc)
+    lab = fr.labels[fr.labels["in_frame_fraction"] >= 0.999].reset_index(drop=True)
+    det = pd.DataFrame({"x_px": lab[columns[0]], "y_px": lab[columns[1]],
+                        "flux": lab["electrons"]})
+    out = {}
+    for readout in ("rolling", "global"):
+        res = SimpleNamespace(truth_anchor=anchor, detections=det, method="wiener",
+                              info={"readout": readout,
+                                    "omega_rad_s": tuple(sc.motion.omega_rad_s)})
+        out[readout] = sweep_metrics(sc, fr, res, None)
+    assert out["rolling"]["id_status"] == "correct"
+    assert out["rolling"]["n_identified"] >= 40
+    assert out["rolling"]["id_attitude_err_arcsec"] < atol_arcsec
+    ignored = out["global"]["id_attitude_err_arcsec"]
+    assert out["global"]["id_status"] != "correct" or ignored > 1000.0
