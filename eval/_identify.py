@@ -15,8 +15,9 @@ Scoring (truth is used only here):
   identified stars are misidentified or the attitude is more than :data:`GROSS_ARCSEC` from the
   truth at the instant the centroids estimate (exposure start for restored frames,
   mid-exposure otherwise; on a rolling-shutter frame processed rolling-aware, mid-frame, the
-  detections carried there by their row times first); ``correct`` otherwise. ``accurate``: correct and within
-  :data:`CORRECT_ARCSEC` (an attitude-accuracy flag, reported as ``accurate_rate``).
+  detections carried there by their row times first); ``correct`` otherwise. ``accurate``:
+  correct and within :data:`CORRECT_ARCSEC` (an attitude-accuracy flag, reported as
+  ``accurate_rate``).
 - ``attitude_crlb``: the Cramér-Rao bound of the attitude from the identified stars
   (:func:`starbench.processing.attitude_crlb`), each star's direction bound being its centroid
   CRLB (:func:`starbench.eval.crlb_centroid_px` with the star's true signal and the scene's
@@ -154,9 +155,8 @@ def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> di
 
     from starbench.processing import attitude_error_arcsec
     from starbench.processing._identify import attitude_crlb
-    from starbench.scenes import attitude_at
-
     from starbench.processing._rolling import reference_time_s
+    from starbench.scenes import attitude_at
 
     # the instant the solution refers to: mid-frame for a rolling-aware result (its
     # detections were carried there, _rolling_xy), else the centroids' own instant
