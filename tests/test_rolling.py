@@ -576,3 +576,37 @@ def test_lost_in_space_attitude_at_mid_frame(omega, axis, anchor, columns, atol_
     assert out["rolling"]["id_attitude_err_arcsec"] < atol_arcsec
     ignored = out["global"]["id_attitude_err_arcsec"]
     assert out["global"]["id_status"] != "correct" or ignored > 1000.0
+
+
+@pytest.mark.parametrize(("axis", "direction", "sign"),
+                         [("x", "down", -1), ("x", "up", +1), ("y", "down", 0)])
+def test_matched_exposure_is_the_rolling_window_at_the_boresight(axis, direction, sign):
+    """eval rolling --matched-exposure: the control global frame is exposed T / (1 -+ v tau)
+    (v = f omega at the boresight), T when the stars run across the rows."""
+    from starbench.eval._rolling import matched_exposure_s
+
+    sc = load_scene("star1000_rolling", omega_deg_s=10.0, axis=axis,
+                    readout_direction=direction)
+    s = sc.sensor
+    v = _speed_px_s(sc)
+    assert matched_exposure_s(sc) == pytest.approx(
+        s.exposure_s / (1.0 + sign * v * s.line_time_s), rel=1e-5)
+    assert matched_exposure_s(sc.replace(readout="global")) == s.exposure_s
+
+
+def test_paired_ratio_and_its_interval():
+    from starbench.eval._rolling import paired_errors
+
+    a, b = "global restored", "rolling restored, rolling-aware"
+    rng = np.random.default_rng(3)
+    n_runs = 40
+    ea = rng.exponential(0.4, (n_runs, 3))
+    eb = 0.8 * ea + rng.normal(0, 0.02, ea.shape)
+    stars = pd.DataFrame([
+        {"axis": "x", "omega_deg_s": 10.0, "run": r, "variant": v, "tyc_id": f"s{k}",
+         "abs_sum_px": float(e[r, k])}
+        for v, e in ((a, ea), (b, eb)) for r in range(n_runs) for k in range(3)])
+    p = paired_errors(stars).iloc[0]
+    assert p["ratio_b_a"] == pytest.approx(eb.sum() / ea.sum())
+    assert p["ratio_ci95_lo"] < p["ratio_b_a"] < p["ratio_ci95_hi"]
+    assert 0.7 < p["ratio_ci95_lo"] and p["ratio_ci95_hi"] < 0.9
