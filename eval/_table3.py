@@ -94,9 +94,11 @@ def frame_scores(result, labels, scene, *, radius_px: float = MATCH_RADIUS_PX) -
         # a rolling-shutter result: each detection timed by its row, carried to mid-frame
         readout = (result.info or {}).get("readout", "global")
         t_anchor = reference_time_s(scene, readout=readout, anchor=anchor)
-        if readout == "rolling":
-            body = directions_at(body, scene.motion.omega_rad_s,
-                                 detection_times_s(scene, xy[found, 1], anchor), t_anchor)
+        if readout == "rolling":  # with the rate the processing was given
+            w = np.asarray((result.info or {}).get("omega_rad_s", scene.motion.omega_rad_s),
+                           dtype=float)
+            body = directions_at(body, w, detection_times_s(scene, xy[found, 1], anchor),
+                                 t_anchor)
         sol = solve_attitude(body, ref)
         att = attitude_error_arcsec(sol, attitude_at(scene.pointing, scene.motion, t_anchor))
         att_start = attitude_error_arcsec(sol, attitude_at(scene.pointing, scene.motion, 0.0))
