@@ -35,7 +35,8 @@ def _cmd_rolling(args) -> int:
     rows, stars = rolling_rows(omegas_deg_s=omegas, axes=axes, runs=args.runs,
                                seed=args.seed, scene=args.scene,
                                restore_method=args.restore, progress=not args.json,
-                               star_rows=True, matched_exposure=args.matched_exposure)
+                               star_rows=True, matched_exposure=args.matched_exposure,
+                               attitudes=args.attitudes)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     csv = out / "rolling.csv"
@@ -46,7 +47,7 @@ def _cmd_rolling(args) -> int:
     pooled = pooled_errors(rows)
     summary = {
         "csv": str(csv), "png": str(png), "omega_deg_s": omegas, "axes": axes,
-        "runs": args.runs, "scene": args.scene,
+        "runs": args.runs, "scene": args.scene, "attitudes": args.attitudes,
         "points": [{k: (None if v != v else v) for k, v in r.items()}  # NaN -> null
                    for r in pooled.to_dict("records")],
         # the same stars found by both: global restored (a) vs rolling-aware restored (b)
@@ -77,6 +78,9 @@ def register(esub) -> None:
                    help="scene (its sensor is read out both ways)")
     r.add_argument("--restore", choices=["wiener", "richardson_lucy"], default="wiener")
     r.add_argument("--out", default="out/rolling", help="folder for rolling.csv, rolling.png")
+    r.add_argument("--attitudes", choices=["fixed", "random"], default="fixed",
+                   help="the scene's pointing for every run (fixed), or one drawn uniformly "
+                   "on SO(3) per run (random: different stars in every run)")
     r.add_argument("--matched-exposure", action="store_true",
                    help="also restore a global frame exposed T / (1 - v tau), as long as a "
                    "rolling frame's star (the physical control of the comparison)")

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MATCHED_VARIANT", "ROLLING_COLUMNS", "STAR_COLUMNS", "VARIANTS",
+__all__ = ["ATTITUDES", "MATCHED_VARIANT", "ROLLING_COLUMNS", "STAR_COLUMNS", "VARIANTS",
            "matched_exposure_s", "paired_errors", "plot_rolling", "pooled_errors",
            "rolling_rows"]
 
@@ -51,6 +51,8 @@ VARIANTS = (
     ("rolling restored, rolling-aware", "rolling", "restore", True),
     ("rolling restored, rolling-unaware", "rolling", "restore", False),
 )
+#: where each run points: the scene's pointing, or one drawn per run
+ATTITUDES = ("fixed", "random")
 #: the control variant of ``matched_exposure``: a global frame exposed T / (1 - v_y tau), the
 #: rolling frame's own per-star window at the principal point
 MATCHED_VARIANT = ("global restored, exposure-matched", "global_matched", "restore", True)
@@ -84,11 +86,16 @@ def matched_exposure_s(scene) -> float:
 def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
                  scene: str = "star1000_rolling", restore_method: str = "wiener",
                  progress: bool = True, star_rows: bool = False,
-                 matched_exposure: bool = False):
+                 matched_exposure: bool = False, attitudes: str = "fixed"):
     """Rows (pandas.DataFrame, :data:`ROLLING_COLUMNS`), one per (axis, rate, run, variant);
     with ``star_rows`` also a second frame, one row per found star wholly in the frame
     (:data:`STAR_COLUMNS`), for paired comparisons. ``matched_exposure`` adds
-    :data:`MATCHED_VARIANT` where the rolling window differs from T by more than 0.1 %."""
+    :data:`MATCHED_VARIANT` where the rolling window differs from T by more than 0.1 %.
+    ``attitudes='random'`` points run r at an attitude drawn uniformly on SO(3)
+    (:func:`starbench.eval._identify.random_pointing`, ``SeedSequence([seed, r, 1])``, the
+    dataset recipe), the same for every axis and rate: the frames then hold different stars,
+    where ``'fixed'`` (the scene's pointing) repeats the same few bright stars under new noise.
+    """
     import pandas as pd
     from tqdm import tqdm
 
@@ -102,6 +109,15 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
     if not (int(runs) == runs and runs >= 1):
         msg = f"runs must be an integer >= 1, got {runs!r}"
         raise ValueError(msg)
+    if attitudes not in ATTITUDES:
+        msg = f"attitudes only takes values from: {sorted(ATTITUDES)}, got {attitudes!r}"
+        raise ValueError(msg)
+    index = None
+    if attitudes == "random":
+        from ._dataset import star_index_for
+        from ._identify import random_pointing
+
+        index = star_index_for(None)
     base = load_scene(scene)
     if base.sensor.readout != "rolling":
         base = base.replace(readout="rolling")
@@ -111,15 +127,19 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
             for r in range(int(runs))]
     stars_cache: dict = {}
     for a, ax, i, om, r in tqdm(jobs, disable=not progress, desc="rolling", unit="point"):
-        scenes = {ro: base.replace(axis=ax, omega_deg_s=float(om), readout=ro)
+        here = base
+        if attitudes == "random":
+            ra, dec, roll = random_pointing(int(seed), r)
+            here = base.replace(ra_deg=ra, dec_deg=dec, roll_deg=roll)
+        scenes = {ro: here.replace(axis=ax, omega_deg_s=float(om), readout=ro)
                   for ro in ("global", "rolling")}
         if matched_exposure:
             t_m = matched_exposure_s(scenes["rolling"])
             if abs(t_m / base.sensor.exposure_s - 1.0) > 1e-3:
                 scenes["global_matched"] = scenes["global"].replace(exposure_s=t_m)
-        key = (ax, float(om))
+        key = (ax, float(om), r if attitudes == "random" else None)
         if key not in stars_cache:  # the rolling field covers the global one
-            stars_cache = {key: field_stars(scenes["rolling"])}
+            stars_cache = {key: field_stars(scenes["rolling"], index=index)}
         stars = stars_cache[key]
         ss = np.random.SeedSequence([int(seed), a, i, r])
         for ro, sc in scenes.items():
