@@ -610,3 +610,22 @@ def test_paired_ratio_and_its_interval():
     assert p["ratio_b_a"] == pytest.approx(eb.sum() / ea.sum())
     assert p["ratio_ci95_lo"] < p["ratio_b_a"] < p["ratio_ci95_hi"]
     assert 0.7 < p["ratio_ci95_lo"] and p["ratio_ci95_hi"] < 0.9
+
+
+def test_rolling_rows_random_attitudes_hold_different_stars():
+    """--attitudes random: each run its own pointing (the same for both read-outs), so the
+    runs hold different stars; 'fixed' repeats the scene's field."""
+    from starbench.eval._identify import random_pointing
+    from starbench.eval._rolling import rolling_rows
+
+    rows, stars = rolling_rows(omegas_deg_s=[5.0], axes=["y"], runs=2, progress=False,
+                               star_rows=True, attitudes="random")
+    ids = [set(stars.loc[stars["run"] == r, "tyc_id"]) for r in (0, 1)]
+    assert ids[0] and ids[1] and not ids[0] & ids[1]
+    # the same pointing for the global and the rolling frame of a run: shared stars
+    r0 = stars[stars["run"] == 0]
+    assert set(r0.loc[r0["variant"] == "global blurred", "tyc_id"]) & set(
+        r0.loc[r0["variant"] == "rolling blurred", "tyc_id"])
+    assert random_pointing(0, 0) != random_pointing(0, 1)
+    with pytest.raises(ValueError, match="attitudes only takes values from"):
+        rolling_rows(omegas_deg_s=[5.0], attitudes="spin")
