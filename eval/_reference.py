@@ -8,6 +8,13 @@ omega = 0, as ``eval run`` has always used). On a rolling-shutter frame it is no
 is restored to where it was when *its own* rows opened (its label ``t_first_s``, up to
 (H - 1) tau after t = 0) with the light of its own window, Phi T / (1 - v tau) along the
 read-out, so the reference is :func:`starbench.sim.start_frame_e` of the frame's labels.
+
+Convention: the reference star has the optics' static PSF. A rolling frame's rows also stretch
+a star's image along the read-out by 1 / (1 - v_y tau) -- PSF included (row y integrates
+PSF(y (1 - v_y tau) - y0 - v t) over its window), so the rolling image is the global one with
+y scaled -- and the restoration kernel (the motion track alone, Eq. 12) does not undo that:
+a restored rolling star is about 6 % taller at 10 deg/s about x (sigma / (1 - v tau)), which
+this reference counts as residual blur.
 """
 
 from __future__ import annotations
