@@ -13,8 +13,9 @@ Convention: the reference star has the optics' static PSF. A rolling frame's row
 a star's image along the read-out by 1 / (1 - v_y tau) -- PSF included (row y integrates
 PSF(y (1 - v_y tau) - y0 - v t) over its window), so the rolling image is the global one with
 y scaled -- and the restoration kernel (the motion track alone, Eq. 12) does not undo that:
-a restored rolling star is about 6 % taller at 10 deg/s about x (sigma / (1 - v tau)), which
-this reference counts as residual blur.
+a perfectly restored rolling star is sigma / (1 - v tau) tall, 6 % more at 10 deg/s about x
+(derived from the row integral, not measured on restored frames), which this reference counts
+as residual blur.
 """
 
 from __future__ import annotations
