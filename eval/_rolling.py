@@ -21,11 +21,12 @@ its own truth -- a star's position when *its* rows opened (``x_start_px``/``y_st
 t = 0 on the global frame, its ``t_first_s`` on the rolling one). The headline is
 :func:`paired_errors`: the stars wholly in both frames and found in both (same catalogue id,
 same run), because the pooled means (:func:`pooled_errors`) average different stars -- the
-rolling frame has fewer stars wholly in frame (its trails are longer and shifted by v t_row)
-and finds more of them (each holds more light), and the mean over found stars is dominated by
-which stars pass the match radius. A rolling frame is *not* the same measurement as a global
-one: along the read-out each star is exposed T / (1 - v tau) (flux and trail 5.9 % larger at
-10 deg/s for star1000), so its restored centroid is expected to be slightly better. With
+rolling frame has fewer stars wholly in frame (along the read-out its rows show a shorter strip
+of sky) and finds others. At the scene's fixed pointing only two or three bright stars survive
+restoration at 10 deg/s, the same in every run, so runs there are noise draws on those stars;
+``attitudes='random'`` gives every run its own pointing, and the comparison is over many
+stars. A rolling frame is not the same measurement as a global one: along the read-out each
+star is exposed T / (1 - v tau) (flux and trail 5.9 % larger at 10 deg/s for star1000). With
 ``matched_exposure`` a control variant restores a global frame exposed that long
 (:data:`MATCHED_VARIANT`), the physical twin of the rolling frame.
 """
