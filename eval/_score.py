@@ -24,14 +24,15 @@ conventions that flatter no method:
 - **One PSNR reference per frame for every method**: ``psnr_db`` against the noiseless frame
   as the sensor records it (the blurred clean frame in DN, bias included in physical mode,
   clipped to the ADC range: :func:`clean_dn`), and ``psnr_static_db`` against the noiseless
-  static frame (the stars at their exposure-start positions) when it is given — both for
-  every method, restored or not.
+  frame of every star at its exposure-start position holding its trail's light when it is
+  given (``static_dn``; eval/_reference.py: the omega = 0 frame on a global shutter, each
+  star where its own rows opened on a rolling one) — both for every method, restored or not.
 - **Attitude**: Wahba/SVD on every matched star (body vectors from the camera model,
   reference vectors from the catalogue); against the true attitude at the method's anchor
   time (``attitude_*``) and at both instants (``attitude_err_start_arcsec``,
   ``attitude_err_mid_arcsec``). A rolling-shutter result times each detection by its row and
-  carries it to mid-frame (processing/_rolling.py) before solving; it is then compared with
-  the truth at mid-frame.
+  carries it to mid-frame (processing/_rolling.py) with the rate the processing was given
+  (``info['omega_rad_s']``) before solving; it is then compared with the truth at mid-frame.
 - The same rule for every method; no detection is filtered here.
 """
 
@@ -111,8 +112,11 @@ def _distribution(prefix: str, abs_sum, dist, n_scored: int) -> dict:
     }
 
 
-def _attitude(scene, xy_found, labels_found, *, readout: str, anchor: str) -> dict:
-    """Attitude errors of the solution from the matched detections (module notes)."""
+def _attitude(scene, xy_found, labels_found, *, readout: str, anchor: str,
+              omega_rad_s=None) -> dict:
+    """Attitude errors of the solution from the matched detections (module notes); a rolling
+    result's detections are carried to mid-frame with the rate the processing was given
+    (``omega_rad_s``, rad/s: the truth or a gyro's reading; default the scene's)."""
     from starbench.catalog import radec_to_unit
     from starbench.processing import attitude_error_arcsec, solve_attitude
     from starbench.processing._rolling import detection_times_s, directions_at, reference_time_s
@@ -129,8 +133,8 @@ def _attitude(scene, xy_found, labels_found, *, readout: str, anchor: str) -> di
     ref = radec_to_unit(labels_found["ra_deg"].to_numpy(), labels_found["dec_deg"].to_numpy())
     t_ref = reference_time_s(scene, readout=readout, anchor=anchor)
     if readout == "rolling":
-        body = directions_at(body, scene.motion.omega_rad_s,
-                             detection_times_s(scene, xy_found[:, 1], anchor), t_ref)
+        w = scene.motion.omega_rad_s if omega_rad_s is None else np.asarray(omega_rad_s, float)
+        body = directions_at(body, w, detection_times_s(scene, xy_found[:, 1], anchor), t_ref)
     try:
         sol = solve_attitude(body, ref)
     except ValueError:
@@ -232,7 +236,8 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
         "false": int(m.n_false),
         "false_on_defect": _false_on_defects(dxy, found_det, defects, frame.clean_e.shape),
         **_attitude(scene, xy[found], lab[found],
-                    readout=(result.info or {}).get("readout", "global"), anchor=anchor),
+                    readout=(result.info or {}).get("readout", "global"), anchor=anchor,
+                    omega_rad_s=(result.info or {}).get("omega_rad_s")),
     }
     stars = pd.DataFrame({
         "tyc_id": lab["tyc_id"].to_numpy(), "v_mag": lab["v_mag"].to_numpy(),

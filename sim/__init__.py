@@ -22,7 +22,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         ],
         "_render": [
             "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES", "camera_for", "field_stars",
-            "frame_meta", "noise_sigma_e", "peak_snr", "render_analytic",
+            "frame_meta", "noise_sigma_e", "peak_snr", "render_analytic", "start_frame_e",
         ],
     },
 )

@@ -24,6 +24,7 @@ import pandas as pd
 
 from starbench.eval._frame import make_frame
 from starbench.eval._identify import sweep_metrics
+from starbench.eval._reference import reference_frames_dn
 from starbench.eval._score import clean_dn, score
 from starbench.eval.sweep._grammar import METHOD_PARAMS, Sweep, grid
 from starbench.eval.sweep._io import atomic_write_parquet, atomic_write_text, point_paths
@@ -135,8 +136,10 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
         options["threshold_sigma"] = method_p["threshold_sigma"]
     if "calibrate" in method_p:  # --sweep calibrate=0,1: without / with the master dark
         options["calibration"] = "dark" if method_p["calibrate"] else "none"
-    static = render(scene.replace(omega_deg_s=0.0), stars, renderer=cfg.renderer)
-    static_dn = clean_dn(static.clean_e, scene)  # psnr_static_db's reference
+    # restored frames' PSNR reference: the static frame at t = 0 for a global shutter; a
+    # rolling frame's is built from its labels (each star at its own start; eval/_reference.py)
+    static = (render(scene.replace(omega_deg_s=0.0), stars, renderer=cfg.renderer)
+              if scene.sensor.readout == "global" else None)
     frames, star_rows = [], []
     for run in range(cfg.runs):
         t0 = time.perf_counter()
@@ -145,6 +148,9 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
         draw = make_frame(scene, (cfg.seed, point_index, run), frame=frame)
         noisy = draw.noisy_dn
         t2 = time.perf_counter()
+        refs = reference_frames_dn(frame, scene,
+                                   static_e=None if static is None else static.clean_e)
+        static_dn = refs["start"]  # psnr_static_db's reference
         proc_scene, rate = _rate_source(scene, method_p, cfg.seed, point_index, run)
         images, dets = {"clean": clean_dn(frame.clean_e, scene), "noisy": noisy}, {}
         # calibration, background and the plain detection pass, once for every method
