@@ -23,6 +23,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "COLUMNS", "CatalogError", "CatalogFormatError", "CatalogWarning", "parse_file",
             "read_records",
         ],
+        "_patterndb": ["PatternDB", "build_pattern_db", "load_pattern_db"],
         "_query": ["StarIndex", "query_field", "star_index_for", "tangent_plane"],
         "_spec": ["Field", "RecordLayout", "SUPPL1_LAYOUT", "TYC2_LAYOUT"],
     },

@@ -280,13 +280,17 @@ def _refit(noisy, scene, det, idn, db, body_fn=None):
 
 def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float = 0.0,
                    false_fraction: float = 0.0, drop_fraction: float = 0.0, rng=None,
-                   refit: bool = True, prepared=None) -> dict:
-    """Process, identify and score one frame; returns one metrics row."""
+                   refit: bool = True, prepared=None, gyro_rng=None) -> dict:
+    """Process, identify and score one frame; returns one metrics row. The processing is
+    given the scene's rate source ([gyro] keys: the truth or the gyro's reading, drawn with
+    ``gyro_rng``)."""
     from starbench.processing import process
     from starbench.processing._identify import identify
+    from starbench.sim._gyro import processing_scene
 
     t0 = time.perf_counter()
-    res = process(noisy, scene, method=method, prepared=prepared)
+    proc_scene, _ = processing_scene(scene, gyro_rng)
+    res = process(noisy, proc_scene, method=method, prepared=prepared)
     t1 = time.perf_counter()
     det = res.detections.reset_index(drop=True)
     rng = np.random.default_rng(rng)
@@ -398,7 +402,8 @@ def identify_eval(*, frames: int = 500, attitudes: str = "random", omega_deg_s: 
         m = method or default_method(sc)
         row = identify_frame(sc, frame, noisy, db, method=m, fov_max_error=fov_max_error,
                              false_fraction=false_fraction, drop_fraction=drop_fraction,
-                             rng=np.random.default_rng(np.random.SeedSequence([seed, i, 2])))
+                             rng=np.random.default_rng(np.random.SeedSequence([seed, i, 2])),
+                             gyro_rng=np.random.default_rng(np.random.SeedSequence([seed, i, 3])))
         rows.append({"frame": i, "ra_deg": sc.pointing.ra_deg, "dec_deg": sc.pointing.dec_deg,
                      "roll_deg": sc.pointing.roll_deg, "omega_deg_s": float(omega_deg_s),
                      "axis": sc.motion.axis_name, "method": m, **row})

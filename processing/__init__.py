@@ -13,6 +13,10 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         "_centroid": ["centroid", "fit_gaussian"],
         "_denoise": ["DENOISE_METHODS", "denoise", "estimate_noise_sigma"],
         "_detect": ["Background", "NoStarsFoundWarning", "background_mesh", "detect"],
+        "_identify": [
+            "FALSE_MATCH_PROBABILITY", "Identification", "TrackingPrior", "attitude_crlb",
+            "identify",
+        ],
         "_process": [
             "PROCESS_METHODS", "PreparedFrame", "ProcessResult", "motion_blur_for", "prepare_frame",
             "process",

@@ -12,8 +12,9 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "sensor_from_icrs",
         ],
         "_config": [
-            "ConfigError", "FOV_TOLERANCE_DEG", "Motion", "NOISE_MODES", "Noise", "Pointing",
-            "Scene", "Sensor", "field_index", "parse_axis", "valid_names",
+            "ConfigError", "FOV_TOLERANCE_DEG", "Gyro", "Motion", "NOISE_MODES", "Noise",
+            "OMEGA_SOURCES", "Pointing", "Scene", "Sensor", "field_index", "parse_axis",
+            "valid_names",
         ],
         "_load": ["load_scene", "scene_from_dict", "scene_names", "scene_to_toml"],
     },

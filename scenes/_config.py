@@ -14,7 +14,7 @@ import numpy as np
 
 from ._errors import ConfigError
 
-__all__ = ["Sensor", "Pointing", "Motion", "Noise", "Scene", "ConfigError"]
+__all__ = ["Sensor", "Pointing", "Motion", "Noise", "Gyro", "Scene", "ConfigError", "OMEGA_SOURCES"]
 
 
 #: widest field (deg, along the larger side) a scene may have: the catalogue query's limit
@@ -470,6 +470,41 @@ class Noise:
                 raise ConfigError(msg)
 
 
+OMEGA_SOURCES = ("truth", "gyro")
+
+
+@dataclass(frozen=True)
+class Gyro:
+    """Where the processing's angular rate comes from (``[gyro]`` scene keys).
+
+    ``omega_source='truth'``: the restoration is given the true rate. ``'gyro'``: a rate
+    gyro's reading of it (sim/_gyro.py: omega_meas = M (omega + b) + n), with a bias of
+    ``gyro_bias_deg_s`` in a direction drawn per frame, white rate noise averaged over the
+    exposure of ``gyro_noise_deg_s`` rms per axis, and an axis misalignment of
+    ``gyro_misalignment_deg``. The rendered frame never depends on these keys.
+    """
+
+    omega_source: str = "truth"
+    gyro_bias_deg_s: float = 0.0
+    gyro_noise_deg_s: float = 0.0
+    gyro_misalignment_deg: float = 0.0
+
+    def __post_init__(self):
+        if self.omega_source not in OMEGA_SOURCES:
+            msg = (f"omega_source must be one of {list(OMEGA_SOURCES)}, got "
+                   f"{self.omega_source!r}")
+            raise ConfigError(msg)
+        _num(self, "gyro_bias_deg_s", "deg/s", ge=0, le=3600.0)
+        _num(self, "gyro_noise_deg_s", "deg/s", ge=0, le=3600.0)
+        _num(self, "gyro_misalignment_deg", "deg", ge=0, le=180.0)
+        errors = {k: getattr(self, k) for k in ("gyro_bias_deg_s", "gyro_noise_deg_s",
+                                                 "gyro_misalignment_deg") if getattr(self, k)}
+        if errors and self.omega_source != "gyro":
+            msg = (f"gyro errors {errors} are used only with omega_source = 'gyro', got "
+                   f"omega_source = {self.omega_source!r}")
+            raise ConfigError(msg)
+
+
 @dataclass(frozen=True)
 class Scene:
     """Everything needed to render one frame; immutable, hashable, serialisable."""
@@ -479,6 +514,7 @@ class Scene:
     pointing: Pointing = field(default_factory=Pointing)
     motion: Motion = field(default_factory=Motion)
     noise: Noise = field(default_factory=Noise)
+    gyro: Gyro = field(default_factory=Gyro)
     mag_limit: float = 6.95
     notes: str = ""
 
@@ -501,10 +537,10 @@ class Scene:
     def replace(self, **overrides) -> Scene:
         """A copy with fields replaced by name (``omega_deg_s=10``, ``sigma_dn=70``, ...).
 
-        Names are the fields of Sensor, Pointing, Motion, Noise and Scene; a name may also be
-        written ``section.field`` (``noise.mode``).
+        Names are the fields of Sensor, Pointing, Motion, Noise, Gyro and Scene; a name may
+        also be written ``section.field`` (``noise.mode``).
         """
-        sections = {"sensor": {}, "pointing": {}, "motion": {}, "noise": {}}
+        sections = {"sensor": {}, "pointing": {}, "motion": {}, "noise": {}, "gyro": {}}
         top = {}
         index = field_index()
         for key, value in overrides.items():
@@ -526,7 +562,8 @@ class Scene:
         return dataclasses.replace(self, **kw, **top)
 
 
-_SECTION_TYPES = {"sensor": Sensor, "pointing": Pointing, "motion": Motion, "noise": Noise}
+_SECTION_TYPES = {"sensor": Sensor, "pointing": Pointing, "motion": Motion, "noise": Noise,
+                  "gyro": Gyro}
 
 
 def field_index() -> dict[str, str]:

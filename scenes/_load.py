@@ -7,7 +7,7 @@ import tomllib
 from importlib import resources
 from pathlib import Path
 
-from ._config import ConfigError, Motion, Noise, Pointing, Scene, Sensor
+from ._config import ConfigError, Gyro, Motion, Noise, Pointing, Scene, Sensor
 
 __all__ = ["load_scene", "scene_names", "scene_from_dict", "scene_to_toml"]
 
@@ -19,7 +19,7 @@ def scene_names() -> list[str]:
 
 
 def scene_from_dict(d: dict) -> Scene:
-    known = {"name", "mag_limit", "notes", "sensor", "pointing", "motion", "noise"}
+    known = {"name", "mag_limit", "notes", "sensor", "pointing", "motion", "noise", "gyro"}
     extra = set(d) - known
     if extra:
         msg = f"unknown scene keys {sorted(extra)}; valid: {sorted(known)}"
@@ -40,6 +40,7 @@ def scene_from_dict(d: dict) -> Scene:
         pointing=build(Pointing, "pointing"),
         motion=build(Motion, "motion"),
         noise=build(Noise, "noise"),
+        gyro=build(Gyro, "gyro"),
         mag_limit=d.get("mag_limit", 6.95),
         notes=d.get("notes", ""),
     )
@@ -49,7 +50,7 @@ def load_scene(name_or_path: str | os.PathLike[str] = "star1000", **overrides) -
     """Load a shipped scene by name or a TOML file by path, then apply ``overrides``.
 
     ``load_scene("star1000", omega_deg_s=10, axis="x")``; override names are the fields of
-    Sensor, Pointing, Motion and Noise (see :meth:`Scene.replace`).
+    Sensor, Pointing, Motion, Noise and Gyro (see :meth:`Scene.replace`).
     """
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
@@ -88,7 +89,7 @@ def scene_to_toml(scene: Scene) -> str:
     d = scene.to_dict()
     lines = [f"name = {_toml_value(d['name'])}", f"mag_limit = {d['mag_limit']!r}",
              f"notes = {_toml_value(d['notes'])}"]
-    for sec in ("sensor", "pointing", "motion", "noise"):
+    for sec in ("sensor", "pointing", "motion", "noise", "gyro"):
         lines.append(f"\n[{sec}]")
         for k, v in d[sec].items():
             if v is not None:

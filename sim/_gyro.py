@@ -14,8 +14,9 @@ reduced to bias, white rate noise and axis misalignment):
 - ``M``: a fixed small rotation of the gyro axes against the sensor's, ``misalignment_deg``
   about an axis drawn once per frame.
 
-All three are zero by default (``omega_source = truth``). Randomness comes from the
-``rng`` argument.
+All three are zero by default (``omega_source = truth``). They are scene keys (``[gyro]``,
+:class:`starbench.scenes.Gyro`); :func:`processing_scene` gives the scene the processing is
+told about. Randomness comes from the ``rng`` argument.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["gyro_rate", "GYRO_PARAMS"]
+__all__ = ["gyro_rate", "GYRO_PARAMS", "processing_scene"]
 
 #: sweep / option names of the model (deg/s, deg/s rms per axis, deg)
 GYRO_PARAMS = ("gyro_bias_deg_s", "gyro_noise_deg_s", "gyro_misalignment_deg")
@@ -50,3 +51,21 @@ def gyro_rate(omega_rad_s, *, bias_deg_s: float = 0.0, noise_deg_s: float = 0.0,
     m = Rotation.from_rotvec(math.radians(misalignment_deg) * _unit(rng)).as_matrix()
     n = math.radians(noise_deg_s) * rng.normal(size=3)
     return m @ (w + b) + n
+
+
+def processing_scene(scene, rng=None):
+    """(the scene the processing is given, row fields ``omega_source``,
+    ``gyro_rate_err_deg_s``): ``scene`` itself for ``omega_source = 'truth'``; for 'gyro' the
+    same scene with the motion replaced by the gyro's reading of it (``rng``: its draws)."""
+    gy = scene.gyro
+    if gy.omega_source != "gyro":
+        return scene, {"omega_source": "truth", "gyro_rate_err_deg_s": 0.0}
+    w_true = scene.motion.omega_rad_s
+    w = gyro_rate(w_true, bias_deg_s=float(gy.gyro_bias_deg_s),
+                  noise_deg_s=float(gy.gyro_noise_deg_s),
+                  misalignment_deg=float(gy.gyro_misalignment_deg), rng=rng)
+    mag = float(np.linalg.norm(w))
+    proc = scene.replace(omega_deg_s=math.degrees(mag),
+                         axis=tuple(float(c) for c in w / mag) if mag > 0 else "z")
+    return proc, {"omega_source": "gyro",
+                  "gyro_rate_err_deg_s": math.degrees(float(np.linalg.norm(w - w_true)))}

@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from starbench.scenes import load_scene
 from starbench.sim._gyro import gyro_rate
 
 RAD = math.pi / 180.0
@@ -70,3 +71,28 @@ def test_sweep_with_gyro_rate(tmp_path):
     cols = ["centroid_err_px", "lost", "false"]
     pd.testing.assert_frame_equal(f[f["gyro_bias_deg_s"] == 0][cols].reset_index(drop=True),
                                   g[cols].reset_index(drop=True))
+
+
+def test_gyro_scene_keys_round_trip_and_rules(tmp_path):
+    """[gyro] scene keys: omega_source and the three error terms, saved and loaded, and the
+    scene given to processing carries the gyro's reading (a bias alone: |w_meas - w| = b)."""
+    from starbench.scenes import ConfigError, scene_to_toml
+    from starbench.sim._gyro import processing_scene
+
+    sc = load_scene("star1000", omega_deg_s=5.0, axis="x", omega_source="gyro",
+                    gyro_bias_deg_s=0.5)
+    f = tmp_path / "g.toml"
+    f.write_text(scene_to_toml(sc))
+    assert load_scene(f).gyro == sc.gyro
+    proc, row = processing_scene(sc, np.random.default_rng(1))
+    assert row["omega_source"] == "gyro"
+    assert row["gyro_rate_err_deg_s"] == pytest.approx(0.5, rel=1e-9)
+    assert proc.motion.omega_deg_s != sc.motion.omega_deg_s
+    truth, row = processing_scene(load_scene("star1000", omega_deg_s=5.0), None)
+    assert row == {"omega_source": "truth", "gyro_rate_err_deg_s": 0.0}
+    with pytest.raises(ConfigError, match="used only with omega_source = 'gyro'"):
+        load_scene("star1000", gyro_bias_deg_s=0.5)
+    with pytest.raises(ConfigError, match="omega_source must be one of"):
+        load_scene("star1000", omega_source="imu")
+    with pytest.raises(ConfigError, match="gyro_noise_deg_s must be"):
+        load_scene("star1000", omega_source="gyro", gyro_noise_deg_s=-1.0)

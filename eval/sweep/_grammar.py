@@ -51,10 +51,9 @@ READOUT_ONLY_PARAMS = {
     "line_time_us": ("rolling",),
     "readout_direction": ("rolling",),
 }
-# Processing parameters that can be swept (passed to processing.process as options); the
-# gyro_* ones set the rate the restoration is given (omega_source = gyro, sim/_gyro.py).
-METHOD_PARAMS = ("wiener_balance", "threshold_sigma", "calibrate", "gyro_bias_deg_s",
-                 "gyro_noise_deg_s", "gyro_misalignment_deg")
+# Processing parameters that can be swept (passed to processing.process as options). The
+# gyro's (the rate the restoration is given, sim/_gyro.py) are scene keys ([gyro]).
+METHOD_PARAMS = ("wiener_balance", "threshold_sigma", "calibrate")
 
 _MAX_POINTS = 100_000
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"

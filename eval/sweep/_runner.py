@@ -12,7 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
@@ -90,8 +89,15 @@ class RunConfig:
 
 
 def _split(params: dict) -> tuple[dict, dict]:
+    """(scene parameters, processing parameters) of a sweep point. Sweeping a gyro error
+    (``gyro_bias_deg_s`` ...) makes the gyro the rate source of that point
+    (``omega_source = 'gyro'``), as a scene's ``[gyro]`` keys do."""
+    from starbench.sim._gyro import GYRO_PARAMS
+
     scene_p = {k: v for k, v in params.items() if k not in METHOD_PARAMS}
     method_p = {k: v for k, v in params.items() if k in METHOD_PARAMS}
+    if any(k in scene_p for k in GYRO_PARAMS):
+        scene_p.setdefault("omega_source", "gyro")
     return scene_p, method_p
 
 
@@ -151,7 +157,7 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
         refs = reference_frames_dn(frame, scene,
                                    static_e=None if static is None else static.clean_e)
         static_dn = refs["start"]  # psnr_static_db's reference
-        proc_scene, rate = _rate_source(scene, method_p, cfg.seed, point_index, run)
+        proc_scene, rate = _rate_source(scene, cfg.seed, point_index, run)
         images, dets = {"clean": clean_dn(frame.clean_e, scene), "noisy": noisy}, {}
         # calibration, background and the plain detection pass, once for every method
         t_prep = time.perf_counter()
@@ -198,25 +204,14 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
             if star_rows else pd.DataFrame()}
 
 
-def _rate_source(scene, method_p: dict, seed: int, point: int, run: int):
-    """(scene given to processing, row fields): the true rate, or with any gyro_* parameter
-    the gyro's reading of it (sim/_gyro.py; its draws from SeedSequence([seed, point, run,
-    3]), apart from the noise stream)."""
-    from starbench.sim._gyro import GYRO_PARAMS, gyro_rate
+def _rate_source(scene, seed: int, point: int, run: int):
+    """(scene given to processing, row fields): the scene's rate source ([gyro] keys,
+    sim/_gyro.py): the truth, or the gyro's reading, its draws from SeedSequence([seed, point,
+    run, 3]) (apart from the noise stream)."""
+    from starbench.sim._gyro import processing_scene
 
-    g = {k: float(method_p[k]) for k in GYRO_PARAMS if k in method_p}
-    if not g:
-        return scene, {"omega_source": "truth", "gyro_rate_err_deg_s": 0.0}
     rng = np.random.default_rng(np.random.SeedSequence([seed, point, run, 3]))
-    w_true = scene.motion.omega_rad_s
-    w = gyro_rate(w_true, bias_deg_s=g.get("gyro_bias_deg_s", 0.0),
-                  noise_deg_s=g.get("gyro_noise_deg_s", 0.0),
-                  misalignment_deg=g.get("gyro_misalignment_deg", 0.0), rng=rng)
-    mag = float(np.linalg.norm(w))
-    proc = scene.replace(omega_deg_s=math.degrees(mag),
-                         axis=tuple(float(c) for c in w / mag) if mag > 0 else "z")
-    return proc, {"omega_source": "gyro",
-                  "gyro_rate_err_deg_s": math.degrees(float(np.linalg.norm(w - w_true)))}
+    return processing_scene(scene, rng)
 
 
 # --------------------------------------------------------------------------- files
