@@ -79,9 +79,10 @@ def register(esub) -> None:
                    help="scene (its sensor is read out both ways)")
     r.add_argument("--restore", choices=["wiener", "richardson_lucy"], default="wiener")
     r.add_argument("--out", default="out/rolling", help="folder for rolling.csv, rolling.png")
-    r.add_argument("--attitudes", choices=["fixed", "random"], default="fixed",
-                   help="the scene's pointing for every run (fixed), or one drawn uniformly "
-                   "on SO(3) per run (random: different stars in every run)")
+    r.add_argument("--attitudes", choices=["fixed", "random"], default="random",
+                   help="one pointing drawn uniformly on SO(3) per run (random, the default: "
+                   "different stars in every run), or the scene's pointing for every run "
+                   "(fixed: the same few bright stars under new noise)")
     r.add_argument("--matched-exposure", action="store_true",
                    help="also restore a global frame exposed T / (1 - v tau), as long as a "
                    "rolling frame's star (the physical control of the comparison)")

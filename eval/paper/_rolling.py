@@ -87,7 +87,7 @@ def matched_exposure_s(scene) -> float:
 def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
                  scene: str = "star1000_rolling", restore_method: str = "wiener",
                  progress: bool = True, star_rows: bool = False,
-                 matched_exposure: bool = False, attitudes: str = "fixed"):
+                 matched_exposure: bool = False, attitudes: str = "random"):
     """Rows (pandas.DataFrame, :data:`ROLLING_COLUMNS`), one per (axis, rate, run, variant);
     with ``star_rows`` also a second frame, one row per found star wholly in the frame
     (:data:`STAR_COLUMNS`), for paired comparisons. ``matched_exposure`` adds
