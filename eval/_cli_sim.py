@@ -31,10 +31,27 @@ def scene_from_args(args):
         if v is not None:
             over[name] = v
     scene = load_scene(args.scene, **over)
+    scene = _with_psf_overrides(scene, getattr(args, "defocus_um", None),
+                                getattr(args, "psf_sigma_px", None))
     if over.get("sigma_dn") is not None and scene.noise.mode != "paper":
         log.warning("--sigma-dn sets the paper noise mode's Gaussian sigma; this scene's noise "
                     "mode is %r, where it changes nothing (add --noise paper)", scene.noise.mode)
     return scene
+
+
+def _with_psf_overrides(scene, defocus_um, psf_sigma_px):
+    """--defocus-um / --psf-sigma-px: set them and the PSF kind they make (a tabulated PSF
+    stays one): defocus > 0 gives the thin lens' disk, with a Gaussian (``gauss_pillbox``)
+    when sigma > 0 or alone (``pillbox``) when sigma = 0; no defocus gives ``gaussian``."""
+    if defocus_um is None and psf_sigma_px is None:
+        return scene
+    s = scene.sensor
+    d = s.defocus_um if defocus_um is None else defocus_um
+    sig = s.psf_sigma_px if psf_sigma_px is None else psf_sigma_px
+    kind = s.psf_kind
+    if kind != "table":
+        kind = ("gauss_pillbox" if sig > 0 else "pillbox") if d != 0 else "gaussian"
+    return scene.replace(defocus_um=d, psf_sigma_px=sig, psf_kind=kind)
 
 
 def write_preview(path, image: np.ndarray, *, title: str | None = None) -> Path:
@@ -134,6 +151,11 @@ def add_render(sub) -> None:
     p.add_argument("--roll", type=finite("--roll"), help="roll, deg")
     p.add_argument("--omega", type=finite("--omega"), help="angular rate, deg/s")
     p.add_argument("--axis", help="x | y | z | X,Y,Z (sensor frame)")
+    p.add_argument("--defocus-um", type=finite("--defocus-um"),
+                   help="detector offset behind focus, um (> 0: the thin lens' blur disk; "
+                        "psf_kind becomes gauss_pillbox, or pillbox with --psf-sigma-px 0)")
+    p.add_argument("--psf-sigma-px", type=finite("--psf-sigma-px"),
+                   help="Gaussian PSF sigma, px (0: none, with --defocus-um > 0)")
     p.add_argument("--noise", choices=["physical", "paper", "none"])
     p.add_argument("--sigma-dn", type=finite("--sigma-dn"), help="paper-mode noise sigma, DN")
     p.add_argument("--mag-limit", type=finite("--mag-limit"))

@@ -262,6 +262,13 @@ def splat_table(image, xs, ys, ws, star, cdf, oversample, centre_px, radius_px,
                 if j < 0 or j >= w:
                     continue
                 m = corner[b + 1, a + 1] - corner[b, a + 1] - corner[b + 1, a] + corner[b, a]
+                # The bilinear-CDF model's mass of a rectangle is a non-negative mix of cell
+                # values, so m < 0 is round-off: the CDF (values in [0, 1]) is a float64
+                # cumsum over rows and columns, so |m| <= 4 (rows + cols) 2^-53 of the star's
+                # flux (< 2e-13 for a 200-cell table; a pillbox's empty corners gave -3e-14 e-
+                # pixels, which the noise model refuses). Clip it to 0.
+                if m < 0.0:
+                    m = 0.0
                 v = wr * m
                 image[i, j] += v
                 acc += v

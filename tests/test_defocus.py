@@ -1,0 +1,90 @@
+"""Defocus end to end: the analytic renderer's thin-lens disk from the CLI (issue 15).
+
+References are closed forms: a uniform disk of radius R has <r^2> = R^2 / 2, and
+integrating over a 1 px square pixel adds 1/12 px^2 per axis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from starbench.scenes import load_scene
+from starbench.sim import read_frame, render
+
+from _disk_reference import disk_pixels
+
+
+def _window_moments(img, x, y, half):
+    j0, i0 = int(round(x)) - half, int(round(y)) - half
+    w = np.asarray(img[i0:i0 + 2 * half + 1, j0:j0 + 2 * half + 1], dtype=np.float64)
+    yy, xx = np.mgrid[i0:i0 + 2 * half + 1, j0:j0 + 2 * half + 1]
+    tot = w.sum()
+    xm, ym = (w * xx).sum() / tot, (w * yy).sum() / tot
+    r2 = (w * ((xx - xm) ** 2 + (yy - ym) ** 2)).sum() / tot
+    return tot, xm, ym, r2
+
+
+@pytest.mark.parametrize(("sigma_px", "kind"), [(0.0, "pillbox"), (1.0, "gauss_pillbox")])
+def test_cli_renders_a_defocused_frame(tmp_path, sigma_px, kind):
+    """`starbench render --defocus-um 80 --psf-sigma-px S` writes a frame (it used to be
+    refused: the convolution's round-off left -6.6e-12 e- pixels) whose stars are disks of
+    the thin lens' radius: <r^2> about the centroid is that of the disk integrated over the
+    pixels (computed here by quadrature), or with the Gaussian R^2 / 2 + 2 sigma^2 + 2 / 12
+    px^2 (smooth enough for Sheppard's 1/12 px^2 per axis)."""
+    from starbench.eval.cli import main
+
+    out = tmp_path / "f.exr"
+    rc = main(["render", "--omega", "0", "--defocus-um", "80", "--psf-sigma-px", str(sigma_px),
+               "--noise", "none", "--out", str(out)])
+    assert rc == 0
+    frame, _ = read_frame(out)
+    assert frame.meta["scene"]["sensor"]["psf_kind"] == kind
+    assert frame.meta["scene"]["sensor"]["defocus_um"] == 80.0
+    clean = frame.clean_e
+    assert clean.min() >= 0.0
+    r = load_scene("star1000", defocus_um=80.0).sensor.pillbox_radius_px
+    lab = frame.labels[frame.labels.in_frame_fraction > 0.999]
+    lab = lab[(lab.x_mid_px > 20) & (lab.x_mid_px < 1003) & (lab.y_mid_px > 20)
+              & (lab.y_mid_px < 1003)]
+    star = lab.sort_values("electrons").iloc[-1]
+    tot, xm, ym, r2 = _window_moments(clean, star.x_mid_px, star.y_mid_px, 9)
+    assert tot == pytest.approx(star.electrons, rel=1e-3)
+    assert np.hypot(xm - star.x_centroid_px, ym - star.y_centroid_px) < 0.01
+    if sigma_px > 0:
+        expected = r ** 2 / 2 + 2 * sigma_px ** 2 + 2 / 12
+        assert r2 == pytest.approx(expected, rel=0.02)
+    else:
+        # a sharp disk of ~2 px: Sheppard's correction is off by up to 3 %, so the
+        # reference is the pixel-integrated disk itself
+        half = 9
+        j0, i0 = int(round(star.x_mid_px)) - half, int(round(star.y_mid_px)) - half
+        ref = disk_pixels(star.x_mid_px, star.y_mid_px, r, j0, i0, (2 * half + 1,) * 2)
+        yy, xx = np.mgrid[i0:i0 + 2 * half + 1, j0:j0 + 2 * half + 1]
+        xr, yr = (ref * xx).sum(), (ref * yy).sum()
+        r2_ref = (ref * ((xx - xr) ** 2 + (yy - yr) ** 2)).sum()
+        # the renderer's disk table has 1/8 px cells whose edge coverage is sampled 8 x 8:
+        # its own <r^2> is 0.26 % above R^2 / 2 at this radius
+        assert r2 == pytest.approx(r2_ref, rel=5e-3)
+        np.testing.assert_allclose(clean[i0:i0 + 2 * half + 1, j0:j0 + 2 * half + 1]
+                                   / star.electrons, ref, atol=5e-3 * ref.max())
+
+
+def test_pillbox_pixels_never_negative():
+    """Off-grid pillbox stars: no pixel below 0 (round-off of the CDF differences clipped)."""
+    sc = load_scene("star1000", width_px=64, height_px=64, psf_kind="pillbox", defocus_um=80.0,
+                    mag_limit=12.0)
+    from starbench.sim import camera_for
+    from starbench.catalog import unit_to_radec
+    from starbench.scenes import sensor_from_icrs
+    import pandas as pd
+
+    cam = camera_for(sc)
+    xy = np.array([[10.37, 11.91], [30.5, 30.5], [47.123, 20.777], [20.01, 50.99]])
+    v = cam.unproject(xy[:, 0], xy[:, 1])
+    ra, dec = unit_to_radec(v @ sensor_from_icrs(sc.pointing))
+    stars = pd.DataFrame({"tyc_id": list("abcd"), "ra_deg": ra, "dec_deg": dec,
+                          "v_mag": [2.0, 3.0, 4.0, 5.0]})
+    f = render(sc, stars)
+    assert f.clean_e.min() >= 0.0
+    assert f.clean_e.sum() == pytest.approx(f.labels.electrons.sum(), rel=1e-6)
