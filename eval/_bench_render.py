@@ -103,32 +103,27 @@ def bench_render(*, scene: str = "star1000", n_stars: int = 100, omega_deg_s: fl
 
 
 def _bench_mitsuba(base, trailed, static, stars, frame, *, repeats, seed, omega_deg_s, axis):
-    from starbench.sim.mitsuba import plan_tiles, render_mitsuba
-    from starbench.sim.mitsuba._backend import render_tiles
-    from starbench.sim.mitsuba._plan import whole_frame_plan
+    """Mitsuba (warm: the first call compiles or loads the kernels); its reference is the
+    analytic renderer on the same stars, timed in the same run."""
+    from starbench.sim.mitsuba import render_mitsuba
 
     rng = np.random.default_rng(seed)
     frame_m = render_mitsuba(trailed, stars)
+    static_m = render_mitsuba(static, stars)
     render_ms = _median_ms(lambda: render_mitsuba(trailed, stars), repeats)
     static_ms = _median_ms(lambda: render_mitsuba(static, stars), repeats)
     noise_ms = _median_ms(lambda: apply_noise(frame_m.clean_e, base, rng), repeats)
-    s = trailed.sensor
-    plan = plan_tiles(trailed, stars)
-    k_sub = int(plan.n_samples.max())
-    whole = whole_frame_plan(plan, width_px=s.width_px, height_px=s.height_px)
+    ref_ms = _median_ms(lambda: render(trailed, stars), max(3, repeats))
     meta = frame_m.meta["mitsuba"]
-
-    def one_subframe():
-        render_tiles(whole, width_px=s.width_px, height_px=s.height_px,
-                     focal_length_px=s.focal_length_px, n_sub=meta["film_subsamples"],
-                     physical_falloff=True, variant=meta["variant"], n_stars=len(stars))
-
-    ref_ms = k_sub * _median_ms(one_subframe, max(1, repeats // 3))
     return {
         **_result(render_ms, static_ms, noise_ms, ref_ms, base, stars, frame,
                   omega_deg_s, axis, repeats),
         "renderer": "mitsuba",
         "variant": meta["variant"],
-        "reference": f"{k_sub} whole-frame sub-frames (one timed, x {k_sub})",
-        "tiles": meta["tiles"],
+        "integrator": meta["integrator"],
+        "reference": "analytic renderer, same stars",
+        "particles": meta["particles"],
+        "windows": meta["windows"],
+        "mc_error_px": meta["mc_error_px"],
+        "static_mc_error_px": static_m.meta["mitsuba"]["mc_error_px"],
     }

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import time
 
 import numpy as np
@@ -18,22 +19,29 @@ from .._render import (
     frame_meta,
     peak_pixels,
     peak_snr,
+    rotate_about,
+    star_colours,
+    star_directions,
 )
 from .._render import render as render_analytic
-from ._backend import render_tiles
-from ._plan import PUPIL_SPACING_SIGMA, TIME_STEP_SIGMA, plan_tiles
+from ._lens import render_atlas
 from ._variant import load_mitsuba
+from ._windows import group_owners, plan_atlas
 
 log = logging.getLogger("starbench")
 
-__all__ = ["render_mitsuba", "FALLOFFS", "FILM_SUBSAMPLES"]
+__all__ = ["render_mitsuba", "FALLOFFS", "SAMPLES_PER_PX", "REPLICAS"]
 
 FALLOFFS = ("cos4", "none")
-# Film points per pixel along each axis (4 x 4 per pixel): the pixel integral of a sigma = 1
-# Gaussian by the midpoint rule on 0.25 px cells is within h^2/24 |g''|/g ~ 0.3 % of the exact
-# one at the peak pixel; frame sums and centroids are exact to exp(-2 pi^2 sigma^2 / h^2).
-FILM_SUBSAMPLES = 4
-_SUPPORTED_PSF = ("gauss_pillbox", "gaussian")
+#: particles per window pixel and replica (a square power of two: the low-discrepancy
+#: sampler's sample count); the MC error this gives is measured and reported
+#: (``meta['mitsuba']['mc_error_px']``)
+SAMPLES_PER_PX = 64
+#: independent renders (seeds) averaged into the frame; their spread gives the MC error
+REPLICAS = 2
+_SUPPORTED_PSF = ("gaussian", "pillbox", "gauss_pillbox")
+# Labels: the exact track sampled at this many midpoint times for the cos(theta) weights.
+_LABEL_TIMES = 1025
 
 
 def render_mitsuba(
@@ -44,56 +52,55 @@ def render_mitsuba(
     seed: int | None = None,
     variant: str | None = None,
     falloff: str = "cos4",
-    film_subsamples: int = FILM_SUBSAMPLES,
-    time_step_sigma: float = TIME_STEP_SIGMA,
-    pupil_spacing_sigma: float = PUPIL_SPACING_SIGMA,
+    samples_per_px: int = SAMPLES_PER_PX,
+    replicas: int = REPLICAS,
 ) -> Frame:
-    """Render the clean frame (e-) and labels of ``scene`` with Mitsuba 3.
+    """Render the clean frame (e-) and labels of ``scene`` with Mitsuba 3's particle tracer
+    through the ``starbench_thinlens`` sensor (``_lens``).
 
     Parameters
     ----------
     scene
-        The scene; ``psf_kind`` must be ``'gaussian'`` or ``'gauss_pillbox'`` (the thin-lens
-        defocus disk of ``defocus_um`` combined with the Gaussian of ``psf_sigma_px``).
+        The scene; ``psf_kind`` ``'pillbox'`` (the thin lens' blur of ``defocus_um``),
+        ``'gauss_pillbox'`` (that blur and the detector-side Gaussian of ``psf_sigma_px``:
+        charge diffusion / residual aberration, a displacement of each particle) or
+        ``'gaussian'`` (in focus, the Gaussian alone).
     stars
         Catalogue rows (``tyc_id, ra_deg, dec_deg, v_mag``); default: ``field_stars``.
     catalog
         Catalogue file or folder for ``field_stars``.
     seed
-        Recorded in the metadata (the render is deterministic: no random numbers are drawn).
+        Seed of the low-discrepancy sampler (replica r uses seed + r); None: 0.
     variant
-        Mitsuba variant; default ``$STARBENCH_MITSUBA_VARIANT`` or automatic (``llvm_ad_mono``
-        with LLVM 19, else ``scalar_rgb``).
+        Mitsuba variant; default ``$STARBENCH_MITSUBA_VARIANT`` or automatic.
     falloff
-        ``'cos4'`` (default): the physical camera's irradiance falloff, cos^4 of the field
-        angle per pixel, so a star off axis by theta collects cos(theta) of the on-axis
-        electrons (the pupil seen obliquely). ``'none'``: every star delivers
-        ``electrons_for_mag`` wherever it is, as the analytic renderer assumes.
-    film_subsamples
-        Film points per pixel along each axis (a regular grid of cell centres).
-    time_step_sigma, pupil_spacing_sigma
-        Quadrature of the exposure and the pupil, in units of sigma (see ``plan_tiles``).
+        ``'cos4'`` (default): the physical camera: a point source off axis by theta
+        collects cos(theta) of the on-axis light (the pupil seen obliquely; the cos^4 of an
+        extended source's irradiance, integrated over its cos^-3 larger image).
+        ``'none'``: every star delivers ``electrons_for_mag``, as the analytic renderer.
+    samples_per_px
+        Particles per window pixel per replica (a square power of two).
+    replicas
+        Independent renders averaged; with >= 2 the Monte Carlo error of each star's
+        centroid is estimated from their spread (``meta['mitsuba']['mc_error_px']``).
 
     Returns
     -------
     Frame
         ``clean_e`` float32 (H, W) in e-, ``labels`` with the analytic renderer's columns,
-        ``meta`` with ``renderer='mitsuba'``, the variant, falloff and sample counts.
-
-    Notes
-    -----
-    Labels reuse the analytic renderer's computation where the physics is the same: ids,
-    positions, start/mid/end, trail length, and with ``falloff='none'`` also ``electrons`` and
-    the flux-weighted centroid (the time average of the track). With ``'cos4'`` the electrons
-    are the time average of E cos(theta(t)) and the centroid is weighted by cos(theta(t)) over
-    this renderer's samples. ``in_frame_fraction``, ``peak_e`` and ``peak_snr`` come from the
-    Mitsuba frame.
+        ``meta`` with ``renderer='mitsuba'`` and the sampling figures.
     """
     if falloff not in FALLOFFS:
         msg = f"falloff must be one of {sorted(FALLOFFS)}, got {falloff!r}"
         raise ValueError(msg)
-    if int(film_subsamples) != film_subsamples or film_subsamples < 1:
-        msg = f"film_subsamples must be a whole number >= 1, got {film_subsamples!r}"
+    spp = int(samples_per_px) if float(samples_per_px) == int(samples_per_px) else -1
+    root = math.isqrt(spp) if spp > 0 else 0
+    if spp < 4 or root * root != spp or root & (root - 1):
+        msg = (f"samples_per_px must be a square power of two >= 4 (4, 16, 64, 256, ...), "
+               f"got {samples_per_px!r}")
+        raise ValueError(msg)
+    if int(replicas) != replicas or replicas < 1:
+        msg = f"replicas must be a whole number >= 1, got {replicas!r}"
         raise ValueError(msg)
     s = scene.sensor
     if s.readout != "global":
@@ -101,39 +108,104 @@ def render_mitsuba(
                "use renderer='analytic' for rolling read-out")
         raise ValueError(msg)
     if s.psf_kind not in _SUPPORTED_PSF:
-        msg = (f"renderer='mitsuba' needs psf_kind in {sorted(_SUPPORTED_PSF)} (a star's image "
-               f"needs the Gaussian spread), got {s.psf_kind!r}")
+        msg = (f"renderer='mitsuba' needs psf_kind in {sorted(_SUPPORTED_PSF)} (the lens makes "
+               f"the disk; a tabulated PSF has no lens), got {s.psf_kind!r}")
         raise ValueError(msg)
     _, _, name = load_mitsuba(variant)
     if stars is None:
         stars = field_stars(scene, catalog=catalog)
     stars = stars.reset_index(drop=True)
+    seed0 = 0 if seed is None else int(seed)
+
     t0 = time.perf_counter()
-    plan = plan_tiles(scene, stars, time_step_sigma=time_step_sigma,
-                      pupil_spacing_sigma=pupil_spacing_sigma)
-    physical = falloff == "cos4"
-    image, deposited = render_tiles(
-        plan, width_px=s.width_px, height_px=s.height_px, focal_length_px=s.focal_length_px,
-        n_sub=int(film_subsamples), physical_falloff=physical, variant=name,
-        n_stars=len(stars))
+    blur_px = s.pillbox_radius_px if s.psf_kind in ("pillbox", "gauss_pillbox") else 0.0
+    sigma = s.psf_sigma_px if s.psf_kind in ("gaussian", "gauss_pillbox") else 0.0
+    # Box-Muller offsets reach sqrt(-2 ln 2^-24) sigma = 5.8 sigma at most (float32 samples)
+    reach = blur_px + 6.0 * sigma
+    atlas = plan_atlas(scene, stars, reach_px=reach, oversample=1, span_s=s.exposure_s)
+    image = np.zeros((s.height_px, s.width_px))
+    deposited = np.zeros(len(stars))
+    centroids = np.full((max(1, int(replicas)), len(stars), 2), np.nan)
+    n_particles = 0
+    if atlas.n:
+        owner, groups = group_owners(atlas)
+        v0, axis, wmag = star_directions(scene, stars)
+        electrons = s.electrons_for_mag(stars["v_mag"].to_numpy(), star_colours(stars),
+                                        colour=scene.noise.mode != "paper")
+        cam = camera_for(scene)
+        for r in range(int(replicas)):
+            fine = render_atlas(
+                variant=name, atlas=atlas, owner=owner, groups=groups, v0=v0[atlas.star],
+                electrons_e=np.asarray(electrons, float)[atlas.star],
+                falloff_cos=falloff == "cos4", focal_length_px=s.focal_length_px, cx=cam.cx,
+                cy=cam.cy, blur_radius_px=blur_px, sigma_px=sigma, axis=axis,
+                omega_rad_s=wmag, exposure_s=s.exposure_s, spp=spp, seed=seed0 * 7919 + r)
+            n_particles += atlas.width * atlas.height * spp
+            img_r, dep_r, cen_r = _paste(fine, atlas, s.width_px, s.height_px, len(stars))
+            image += img_r / replicas
+            deposited += dep_r / replicas
+            centroids[r] = cen_r
     render_s = time.perf_counter() - t0
-    labels = _labels(scene, stars, plan, image, deposited, physical=physical)
+    labels = _labels(scene, stars, image, deposited, physical=falloff == "cos4")
+    mc = _mc_error(centroids) if replicas >= 2 else None
     meta = frame_meta(scene, seed=seed, renderer="mitsuba")
     meta["mitsuba"] = {
-        "variant": name, "falloff": falloff, "film_subsamples": int(film_subsamples),
-        "time_step_sigma": float(time_step_sigma),
-        "pupil_spacing_sigma": float(pupil_spacing_sigma),
-        "pupil_radius_px": float(plan.pupil_radius_px), "tiles": plan.n_tiles,
-        "tile_px": plan.side_px, "samples": int(plan.n_tiles * plan.side_px ** 2
-                                               * film_subsamples ** 2),
+        "variant": name, "integrator": "ptracer", "sensor": "starbench_thinlens",
+        "falloff": falloff, "samples_per_px": spp, "replicas": int(replicas),
+        "particles": int(n_particles), "windows": atlas.n,
+        "atlas_px": [atlas.height, atlas.width],
+        "blur_radius_px": float(blur_px), "detector_sigma_px": float(sigma),
+        "mc_error_px": mc,
         "render_s": round(render_s, 4),
     }
-    return Frame(image, labels, meta)
+    return Frame(image.astype(np.float32), labels, meta)
 
 
-def _labels(scene, stars, plan, image, deposited, *, physical: bool) -> pd.DataFrame:
+def _paste(atlas_img, atlas, width_px, height_px, n_stars):
+    """Each window out of the atlas into the frame where it overlaps it. Returns (frame,
+    e- in frame per star, per-star centroid (x, y) of the whole window)."""
+    img = np.zeros((height_px, width_px))
+    dep = np.zeros(n_stars)
+    cen = np.full((n_stars, 2), np.nan)
+    for n in range(atlas.n):
+        k = atlas.star[n]
+        tile = atlas_img[atlas.ay[n]:atlas.ay[n] + int(atlas.h[n]),
+                         atlas.ax[n]:atlas.ax[n] + int(atlas.w[n])]
+        j0, i0 = int(atlas.j0[n]), int(atlas.i0[n])
+        tot = tile.sum()
+        if tot > 0:
+            cen[k] = ((tile.sum(axis=0) @ np.arange(tile.shape[1])) / tot + j0,
+                      (tile.sum(axis=1) @ np.arange(tile.shape[0])) / tot + i0)
+        a0, b0 = max(0, -j0), max(0, -i0)
+        a1 = min(tile.shape[1], width_px - j0)
+        b1 = min(tile.shape[0], height_px - i0)
+        if a1 > a0 and b1 > b0:
+            part = tile[b0:b1, a0:a1]
+            img[i0 + b0:i0 + b1, j0 + a0:j0 + a1] += part
+            dep[k] += part.sum()
+    return img, dep, cen
+
+
+def _mc_error(centroids: np.ndarray) -> dict:
+    """Monte Carlo error of the averaged frame's per-star centroids (px): the standard error
+    of the mean over the replicas, |std(replica centroids)| / sqrt(R), max and rms over the
+    stars."""
+    ok = np.all(np.isfinite(centroids), axis=(0, 2))
+    if not ok.any():
+        return {"max": None, "rms": None, "stars": 0}
+    c = centroids[:, ok, :]
+    r = c.shape[0]
+    se = np.sqrt(c.var(axis=0, ddof=1).sum(axis=1) / r)
+    return {"max": float(se.max()), "rms": float(np.sqrt((se ** 2).mean())),
+            "stars": int(ok.sum())}
+
+
+def _labels(scene, stars, image, deposited, *, physical: bool) -> pd.DataFrame:
+    """The analytic renderer's labels (ids, positions, trail) with this renderer's light:
+    with the cos falloff, electrons = E <cos theta(t)> and the centroid weighted by
+    cos theta(t) along the exact track (``_LABEL_TIMES`` midpoint times); in-frame
+    fraction and peak from the Mitsuba frame."""
     n = len(stars)
-    # Geometry (and, without falloff, electrons and centroid): the analytic renderer's labels.
     base = render_analytic(scene, stars).labels
     idx = _row_index(base, stars)
     full = pd.DataFrame(np.nan, index=range(n), columns=LABEL_COLUMNS)
@@ -142,30 +214,29 @@ def _labels(scene, stars, plan, image, deposited, *, physical: bool) -> pd.DataF
     full["tyc_id"] = stars["tyc_id"].to_numpy()
     for col in ("ra_deg", "dec_deg", "v_mag"):
         full[col] = stars[col].to_numpy(dtype=float)
+    s = scene.sensor
     cam = camera_for(scene)
+    v0, axis, wmag = star_directions(scene, stars)
+    t = (np.arange(_LABEL_TIMES) + 0.5) / _LABEL_TIMES * s.exposure_s
+    vt = rotate_about(v0[:, None, :], axis, -wmag * t[None, :])
+    vt = vt / np.linalg.norm(vt, axis=-1, keepdims=True)
+    x, y = cam.project(vt)
+    e = s.electrons_for_mag(stars["v_mag"].to_numpy(), star_colours(stars),
+                            colour=scene.noise.mode != "paper")
     if physical:
-        xf = (plan.all_x_px - cam.cx) / cam.focal_length_px
-        yf = (plan.all_y_px - cam.cy) / cam.focal_length_px
-        # Each sample's share of the star's light: its quadrature weight x cos(theta).
-        w = plan.sample_weight / np.sqrt(1.0 + xf * xf + yf * yf)
-        sw = np.bincount(plan.all_star, weights=w, minlength=n)
+        w = np.clip(vt[..., 2], 0.0, None)  # cos(theta(t)): the pupil's obliquity
+        sw = w.sum(axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
-            full["electrons"] = plan.electrons * sw
-            full["x_centroid_px"] = np.bincount(plan.all_star, weights=w * plan.all_x_px,
-                                                minlength=n) / sw
-            full["y_centroid_px"] = np.bincount(plan.all_star, weights=w * plan.all_y_px,
-                                                minlength=n) / sw
+            full["electrons"] = np.asarray(e, float) * sw / _LABEL_TIMES
+            full["x_centroid_px"] = np.nansum(w * x, axis=1) / sw
+            full["y_centroid_px"] = np.nansum(w * y, axis=1) / sw
     else:
-        full["electrons"] = plan.electrons
+        full["electrons"] = np.asarray(e, float) * np.ones(n)
     with np.errstate(invalid="ignore", divide="ignore"):
         frac = np.where(full["electrons"] > 0, deposited / full["electrons"].to_numpy(), 0.0)
     full["in_frame_fraction"] = frac
-    # Peak: the largest pixel under the sample centres and the midpoints between consecutive
-    # ones (the analytic renderer looks under its samples, spaced <= 0.5 sigma).
-    same = plan.star[1:] == plan.star[:-1]
-    xs = np.concatenate([plan.cx_px, 0.5 * (plan.cx_px[1:] + plan.cx_px[:-1])[same]])
-    ys = np.concatenate([plan.cy_px, 0.5 * (plan.cy_px[1:] + plan.cy_px[:-1])[same]])
-    peak = peak_pixels(image, xs, ys, np.concatenate([plan.star, plan.star[1:][same]]), n)
+    star_idx = np.repeat(np.arange(n), _LABEL_TIMES)
+    peak = peak_pixels(image, x.ravel(), y.ravel(), star_idx, n)
     full["peak_e"] = peak
     full["peak_snr"] = peak_snr(scene, peak)
     for col in LABEL_COLUMNS[1:]:

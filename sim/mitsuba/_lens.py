@@ -1,0 +1,205 @@
+"""The Mitsuba side: a thin-lens star-sensor camera written in Python, and its scene.
+
+``starbench_thinlens`` (registered with ``mi.register_sensor``) is a thin lens of aperture
+radius A = D / 2 whose detector lies behind focus. A photon of a star at infinity arriving
+along the sensor-frame direction v (|v| = 1) through the pupil point A u (|u| <= 1) lands at
+
+    x = cx + f v_x / v_z + R u_x + g_x,     y = cy + f v_y / v_z + R u_y + g_y,
+
+the pinhole image of v shifted by R u: with the detector a distance behind focus the ray
+through A u crosses the axis of the focused bundle and arrives R u away from the chief ray,
+R = f A / d_f px (d_f the plane conjugate to the detector). So the pupil maps onto the blur
+disk, radius R = (D/2) delta / f to first order in delta / f; we take R =
+``Sensor.pillbox_radius_px``, the scene's (D/2) delta / (f + delta), 0.15 % smaller at 80 um,
+so both renderers share one geometric defocus. g is the detector-side Gaussian
+(``psf_sigma_px``: charge diffusion, residual aberration) as a displacement of each
+photo-electron, g = sigma sqrt(-2 ln(1 - s1)) (cos 2 pi s2, sin 2 pi s2) (Box-Muller) from the
+sensor's 2-D sample s; none with ``psf_sigma_px = 0``.
+
+The pose turns with the time Mitsuba samples: a particle at time t sees star k along
+v(t) = R(-|omega| t) v_k(0) (Rodrigues about the unit rate axis). ``shutter_open`` /
+``shutter_close`` are set in the sensor's properties (the C++ integrator reads those fields,
+not a Python override), so every particle carries its own time in [0, T].
+
+Stars, and why this emitter: a star is a plane wave arriving along one direction. Mitsuba's
+``directional`` emitter is a delta in direction and the particle tracer does not connect
+delta emitters to a sensor (nor do camera rays of ``path`` ever hit one). What a plane wave
+does at the camera is fill the pupil uniformly, with power E cos(theta) (the pupil seen
+obliquely). So the emitter is the pupil itself: an area light on the unit disk (the pupil in
+units of A) whose uniformly sampled point is where the photon crosses the pupil, u, and the
+lens knows the wave's direction v(t). Its radiance is 1 / pi, so each particle carries unit
+power. All stars share this one emitter (light adds linearly); which star a particle belongs
+to is fixed by its sample group (the integrator's wavefront is ``spp`` samples per film
+pixel; group g = lane // spp), so each star's particles are whole groups of the
+low-discrepancy sampler, stratified in time, pupil point and Gaussian offset.
+
+Each particle is splatted (box filter: the pixel integral) into its star's window of an
+atlas film (``_windows``) with weight E_k / g_k x cos(theta(t)) (E_k the star's e- over the
+exposure, g_k its number of groups; the film's normalisation makes the window sum E_k
+<cos theta>), or without the cos with ``falloff='none'``. No PSF or texture is drawn
+anywhere: the image is where the particles land.
+
+Integrators: ``ptracer`` is used. ``path`` traces from the film and would have to find the
+pupil-and-star pair by chance (a point source seen from a pixel is a delta), so its error at
+equal cost is not comparable; see the README section for the measurement.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+
+__all__ = ["PLUGIN", "render_atlas"]
+
+PLUGIN = "starbench_thinlens"
+#: Mitsuba sampler of the particles (times, pupil points, Gaussian offsets)
+SAMPLER = "multijitter"
+
+_registered: set[str] = set()
+_plans: dict[int, dict] = {}
+_lock = threading.Lock()
+_next_key = [0]
+
+
+def _sensor_class(mi, dr):
+    """The sensor class for the loaded variant (mi.Sensor is per variant)."""
+
+    class StarThinLens(mi.Sensor):
+        """Thin lens + rotating pose; per-star data from the plan registered under
+        ``plan_key`` (see :func:`render_atlas`)."""
+
+        def __init__(self, props):
+            super().__init__(props)
+            p = _plans[int(props.get("plan_key"))]
+            self._s = {k: dr.opaque(mi.Float, float(v)) for k, v in p["scalars"].items()}
+            self._spp = dr.opaque(mi.UInt32, int(p["spp"]))
+            self._owner = mi.UInt32(p["owner"])
+            self._f = {k: mi.Float(np.asarray(v, np.float32)) for k, v in p["arrays"].items()}
+            self._cos = bool(p["cos"])
+            self._gauss = bool(p["gauss"])
+
+        def _g(self, name, k):
+            return dr.gather(mi.Float, self._f[name], k)
+
+        def _pose(self, k, t):
+            """Sensor-frame direction of star k at time t: R(-|omega| t) v_k(0)."""
+            g = self._g
+            v = mi.Vector3f(g("vx", k), g("vy", k), g("vz", k))
+            s = self._s
+            axis = mi.Vector3f(s["ax"], s["ay"], s["az"])
+            ang = -s["omega"] * t
+            c, sn = dr.cos(ang), dr.sin(ang)
+            # Rodrigues: v c + (a x v) s + a (a . v)(1 - c)
+            return v * c + dr.cross(axis, v) * sn + axis * (dr.dot(axis, v) * (1.0 - c))
+
+        def sample_direction(self, it, sample, active=True):
+            s = self._s
+            lane = dr.arange(mi.UInt32, dr.width(sample.x))
+            k = dr.gather(mi.UInt32, self._owner, lane // self._spp)
+            v = self._pose(k, it.time)
+            inv_z = dr.rcp(v.z)
+            # it.p: the emitter's sampled point, the pupil point u (the unit disk at z = 0)
+            x = s["cx"] + s["f"] * v.x * inv_z + s["blur"] * it.p.x
+            y = s["cy"] + s["f"] * v.y * inv_z + s["blur"] * it.p.y
+            if self._gauss:
+                rad = s["sigma"] * dr.sqrt(-2.0 * dr.log(dr.maximum(1.0 - sample.x, 1e-30)))
+                sn, cs = dr.sincos(2.0 * dr.pi * sample.y)
+                x = x + rad * cs
+                y = y + rad * sn
+            g = self._g
+            fx = x - g("j0", k) + 0.5
+            fy = y - g("i0", k) + 0.5
+            inside = ((v.z > 0.0) & (fx >= 0.0) & (fy >= 0.0) & (fx < g("wf", k))
+                      & (fy < g("hf", k)))
+            ds = dr.zeros(mi.DirectionSample3f)
+            # the lens, one unit in front of the pupil disk along its normal (the connection's
+            # cosine at the emitter is then 1; nothing in the scene occludes it)
+            ds.p = mi.Point3f(it.p.x, it.p.y, 1.0)
+            ds.n = mi.Normal3f(0.0, 0.0, -1.0)
+            ds.uv = mi.Point2f(fx + g("ax", k), fy + g("ay", k))
+            ds.time = it.time
+            ds.pdf = dr.select(inside, 1.0, 0.0)
+            ds.delta = mi.Bool(False)
+            ds.d = mi.Vector3f(0.0, 0.0, 1.0)
+            ds.dist = mi.Float(1.0)
+            w = g("w", k)
+            if self._cos:
+                w = w * v.z
+            return ds, mi.Spectrum(dr.select(inside, w, 0.0))
+
+        def sample_ray(self, time, sample1, sample2, sample3, active=True):
+            return dr.zeros(mi.Ray3f), mi.Spectrum(0.0)  # particle tracing only
+
+        def sample_ray_differential(self, time, sample1, sample2, sample3, active=True):
+            return dr.zeros(mi.RayDifferential3f), mi.Spectrum(0.0)
+
+        def bbox(self):
+            return mi.ScalarBoundingBox3f(mi.ScalarPoint3f(0.0, 0.0, 0.0))
+
+        def to_string(self):
+            return "StarThinLens[]"
+
+    return StarThinLens
+
+
+def _register(mi, dr, variant: str) -> None:
+    if variant in _registered:
+        return
+    cls = _sensor_class(mi, dr)
+    mi.register_sensor(PLUGIN, lambda props: cls(props))
+    _registered.add(variant)
+
+
+def render_atlas(*, variant: str, atlas, owner, groups, v0, electrons_e, falloff_cos: bool,
+                 focal_length_px: float, cx: float, cy: float, blur_radius_px: float,
+                 sigma_px: float, axis, omega_rad_s: float, exposure_s: float, spp: int,
+                 seed: int):
+    """Render the atlas film (fine px, float64 array (height, width)) with ``ptracer``.
+
+    ``owner``: the window each sample group serves; ``groups``: groups per window; ``v0``:
+    (n, 3) the windows' stars' unit sensor-frame directions at t = 0; ``electrons_e``: their
+    e- over the exposure.
+    """
+    from ._variant import load_mitsuba
+
+    mi, dr, _ = load_mitsuba(variant)
+    _register(mi, dr, variant)
+    f = float(focal_length_px)
+    v = np.asarray(v0, float)
+    v = v / np.linalg.norm(v, axis=1, keepdims=True)
+    arrays = {"vx": v[:, 0], "vy": v[:, 1], "vz": v[:, 2],
+              "j0": atlas.j0.astype(float), "i0": atlas.i0.astype(float),
+              "wf": atlas.w.astype(float), "hf": atlas.h.astype(float),
+              "ax": atlas.ax.astype(float), "ay": atlas.ay.astype(float),
+              "w": np.asarray(electrons_e, float) / groups}
+    scalars = {"f": f, "cx": cx, "cy": cy, "blur": float(blur_radius_px),
+               "sigma": float(sigma_px), "omega": float(omega_rad_s),
+               "ax": float(axis[0]), "ay": float(axis[1]), "az": float(axis[2])}
+    with _lock:
+        key = _next_key[0]
+        _next_key[0] += 1
+    _plans[key] = {"scalars": scalars, "arrays": arrays, "owner": owner.astype(np.uint32),
+                   "spp": spp, "cos": falloff_cos, "gauss": sigma_px > 0}
+    try:
+        scene = mi.load_dict({
+            "type": "scene",
+            "integrator": {"type": "ptracer", "max_depth": 1},
+            "sensor": {
+                "type": PLUGIN, "plan_key": key,
+                "shutter_open": 0.0, "shutter_close": float(exposure_s),
+                "film": {"type": "hdrfilm", "width": int(atlas.width),
+                         "height": int(atlas.height), "rfilter": {"type": "box"},
+                         "pixel_format": "luminance", "component_format": "float32",
+                         "sample_border": False},
+                "sampler": {"type": SAMPLER, "sample_count": int(spp)},
+            },
+            # the pupil (unit disk, normal +z) through which the stars' plane waves enter;
+            # radiance 1 / pi: unit power per particle (area pi, cosine 1 to the lens)
+            "pupil": {"type": "disk", "emitter": {"type": "area", "radiance": 1.0 / math.pi}},
+        })
+        img = mi.render(scene, spp=int(spp), seed=int(seed))
+        return np.asarray(img, dtype=np.float64).reshape(atlas.height, atlas.width)
+    finally:
+        _plans.pop(key, None)
