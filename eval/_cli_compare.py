@@ -5,6 +5,8 @@ rendered one at a time by both renderers, and each star's flux (frame sum, e-) a
 flux-weighted centroid (px) are measured from the two images. Mitsuba's physical cos^4
 falloff, which the analytic model omits, is accounted for by dividing its image by
 cos(theta) of each pixel's field angle (what remains is the pinhole's cos^3 x 1/cos^3 = 1).
+Mitsuba's estimate is Monte Carlo: ``mc_error_px`` is the largest standard error of a
+compared star's Mitsuba centroid (from the spread of its independent replicas).
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = N
 
     cos = _cos_theta(scene) if falloff == "cos4" else None
     rows = []
+    mc = []
     t_m = 0.0
     for i in range(len(stars)):
         one = stars.iloc[[i]].reset_index(drop=True)
@@ -68,6 +71,9 @@ def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = N
         t0 = time.perf_counter()
         fm = render_mitsuba(scene, one, falloff=falloff, variant=variant)
         t_m += time.perf_counter() - t0
+        err = (fm.meta["mitsuba"].get("mc_error_px") or {}).get("max")
+        if err is not None:
+            mc.append(err)
         img_m = fm.clean_e.astype(np.float64)
         raw_m = img_m.sum()
         if cos is not None:
@@ -96,6 +102,7 @@ def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = N
         "max_across_diff_px": max(r["across_px"] for r in rows),
         "max_flux_diff_frac": max(abs(r["flux_frac"]) for r in rows),
         "mitsuba_s_per_star": t_m / len(rows),
+        "mc_error_px": max(mc) if mc else None,
     }
     # The same for the stars wholly in the frame (no edge cuts through their light).
     whole = [r for r in rows if r["whole"]]
@@ -135,16 +142,18 @@ def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
         res = compare_case(sc, stars, falloff=falloff, variant=variant)
         log.info("compare-renderers %s: %s (%.1f s)", name, res, time.perf_counter() - t0)
         out.append({"name": name, "omega_deg_s": sc.motion.omega_deg_s, "axis": axis, **res})
+    errs = [c["mc_error_px"] for c in out if c.get("mc_error_px") is not None]
     return {"scene": scene, "falloff": falloff, "frame_px": [base.sensor.height_px,
                                                              base.sensor.width_px],
-            "cases": out}
+            "mc_error_px": max(errs) if errs else None, "cases": out}
 
 
 def _cmd(args) -> int:
     from .cli import emit_json
 
     over = {}
-    for key in ("width_px", "height_px", "mag_limit", "psf_kind", "defocus_um"):
+    for key in ("width_px", "height_px", "mag_limit", "psf_kind", "defocus_um",
+                "psf_sigma_px"):
         v = getattr(args, key)
         if v is not None:
             over[key] = v
@@ -162,7 +171,7 @@ def _cmd(args) -> int:
                   f"{c['max_centroid_diff_px']:.2e}"
                   f" px (rms {c['rms_centroid_diff_px']:.2e}; along "
                   f"{c['max_along_diff_px']:.2e}, across {c['max_across_diff_px']:.2e}), flux max "
-                  f"{c['max_flux_diff_frac']:.2e}")
+                  f"{c['max_flux_diff_frac']:.2e}; MC error {c['mc_error_px']:.1e} px")
     return 0
 
 
@@ -179,8 +188,9 @@ def register(esub) -> None:
     p.add_argument("--width-px", type=int, help="reduced frame width (default: the scene's)")
     p.add_argument("--height-px", type=int)
     p.add_argument("--mag-limit", type=finite("--mag-limit"))
-    p.add_argument("--psf-kind", choices=["gaussian", "gauss_pillbox"])
+    p.add_argument("--psf-kind", choices=["gaussian", "gauss_pillbox", "pillbox"])
     p.add_argument("--defocus-um", type=finite("--defocus-um"))
+    p.add_argument("--psf-sigma-px", type=finite("--psf-sigma-px"))
     p.add_argument("--max-stars", type=int, help="compare only the brightest N stars")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd)

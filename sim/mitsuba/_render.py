@@ -33,9 +33,8 @@ log = logging.getLogger("starbench")
 __all__ = ["render_mitsuba", "FALLOFFS", "SAMPLES_PER_PX", "REPLICAS"]
 
 FALLOFFS = ("cos4", "none")
-#: particles per window pixel and replica (a square power of two: the low-discrepancy
-#: sampler's sample count); the MC error this gives is measured and reported
-#: (``meta['mitsuba']['mc_error_px']``)
+#: particles per window pixel and replica (the sampler's sample count per film pixel); the
+#: MC error this gives is measured and reported (``meta['mitsuba']['mc_error_px']``)
 SAMPLES_PER_PX = 64
 #: independent renders (seeds) averaged into the frame; their spread gives the MC error
 REPLICAS = 2
@@ -79,7 +78,8 @@ def render_mitsuba(
         extended source's irradiance, integrated over its cos^-3 larger image).
         ``'none'``: every star delivers ``electrons_for_mag``, as the analytic renderer.
     samples_per_px
-        Particles per window pixel per replica (a square power of two).
+        Particles per window pixel per replica (Mitsuba's ``multijitter`` sampler: each
+        pixel's group of samples is stratified in time, pupil point and Gaussian offset).
     replicas
         Independent renders averaged; with >= 2 the Monte Carlo error of each star's
         centroid is estimated from their spread (``meta['mitsuba']['mc_error_px']``).
@@ -93,12 +93,11 @@ def render_mitsuba(
     if falloff not in FALLOFFS:
         msg = f"falloff must be one of {sorted(FALLOFFS)}, got {falloff!r}"
         raise ValueError(msg)
-    spp = int(samples_per_px) if float(samples_per_px) == int(samples_per_px) else -1
-    root = math.isqrt(spp) if spp > 0 else 0
-    if spp < 4 or root * root != spp or root & (root - 1):
-        msg = (f"samples_per_px must be a square power of two >= 4 (4, 16, 64, 256, ...), "
-               f"got {samples_per_px!r}")
+    if isinstance(samples_per_px, bool) or not float(samples_per_px).is_integer() \
+            or samples_per_px < 4:
+        msg = f"samples_per_px must be a whole number >= 4, got {samples_per_px!r}"
         raise ValueError(msg)
+    spp = int(samples_per_px)
     if int(replicas) != replicas or replicas < 1:
         msg = f"replicas must be a whole number >= 1, got {replicas!r}"
         raise ValueError(msg)
@@ -112,6 +111,11 @@ def render_mitsuba(
                f"the disk; a tabulated PSF has no lens), got {s.psf_kind!r}")
         raise ValueError(msg)
     _, _, name = load_mitsuba(variant)
+    if name.startswith("scalar"):
+        msg = (f"renderer='mitsuba' needs a vectorised Mitsuba variant (llvm_ad_mono, or "
+               f"cuda_ad_mono with a GPU): the Python sensor runs once per wavefront; got "
+               f"{name!r} (install libllvm19 for llvm_ad_mono)")
+        raise ImportError(msg)
     if stars is None:
         stars = field_stars(scene, catalog=catalog)
     stars = stars.reset_index(drop=True)

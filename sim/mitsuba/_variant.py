@@ -3,8 +3,10 @@
 ``llvm_ad_mono`` (Dr.Jit's LLVM back end: vectorised, compiled, kernels cached in
 ``~/.drjit``) is used when an LLVM 19 shared library is found; older LLVMs either abort while
 compiling (15: "Cannot select ... fminimum") or are refused (14), so they are never tried.
-Otherwise ``scalar_rgb`` (one ray at a time through Python: correct, slow, for small frames).
-``STARBENCH_MITSUBA_VARIANT`` or the ``variant`` argument overrides the choice.
+Otherwise ``scalar_rgb``, which the renderer refuses (its Python sensor needs a wavefront).
+``STARBENCH_MITSUBA_VARIANT`` or the ``variant`` argument overrides the choice;
+``cuda_ad_mono`` (an NVIDIA GPU) is selectable that way (not tested here). The renderer itself
+(``render_mitsuba``) needs a vectorised variant and refuses ``scalar_rgb``.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ __all__ = ["VARIANT_ENV", "LLVM_ENV", "SUPPORTED_VARIANTS", "find_libllvm", "loa
 
 VARIANT_ENV = "STARBENCH_MITSUBA_VARIANT"
 LLVM_ENV = "DRJIT_LIBLLVM_PATH"
-SUPPORTED_VARIANTS = ("llvm_ad_mono", "llvm_ad_rgb", "scalar_rgb")
+SUPPORTED_VARIANTS = ("llvm_ad_mono", "cuda_ad_mono", "scalar_rgb")
 # Dr.Jit 1.5 needs LLVM >= 16 in practice; 19 is the version the Debian package provides and
 # the one this was tested with.
 MIN_LLVM_MAJOR = 16
