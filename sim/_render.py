@@ -255,10 +255,6 @@ def render(
         msg = f"renderer must be one of {sorted(RENDERERS)}, got {renderer!r}"
         raise ValueError(msg)
     if renderer == "mitsuba":
-        if scene.sensor.readout != "global":
-            msg = (f"renderer='mitsuba' renders a global shutter only, got readout="
-                   f"{scene.sensor.readout!r}; use renderer='analytic' for rolling read-out")
-            raise ValueError(msg)
         try:
             from .mitsuba import render_mitsuba
         except ImportError as exc:

@@ -190,6 +190,22 @@ def test_agrees_with_analytic_per_star(case, psf):
     assert compared >= 3
 
 
+@pytest.mark.parametrize("motion", [{"axis": "x"}, {"axis": "y", "readout_direction": "up"}])
+def test_rolling_readout_agrees_with_analytic(motion):
+    """Rolling read-out: each row keeps the particles of its own shutter window (the
+    sensor plugin); per-star flux and centroid as the analytic renderer's gated tracks."""
+    sc = load_scene("star1000_rolling", omega_deg_s=10.0, **motion, **DEFOCUS)
+    cos = _cos_theta(sc)
+    for k, xy in enumerate([(500.3, 300.7), (200.2, 800.9)]):
+        st = _stars_at(sc, [xy])
+        fa, fm = render(sc, st), render_mitsuba(sc, st, seed=k)
+        ta, xa, ya, _ = moments(fa.clean_e, 0, 0)
+        tm, xm, ym, _ = moments(fm.clean_e / cos, 0, 0)
+        assert tm == pytest.approx(ta, rel=FLUX_RTOL)
+        assert math.hypot(xm - xa, ym - ya) < CENTROID_ATOL_PX
+        assert fm.labels.t_first_s.iloc[0] == pytest.approx(fa.labels.t_first_s.iloc[0])
+
+
 def test_labels_and_meta():
     """falloff='none': every star delivers electrons_for_mag; label columns, ids, in-frame
     fractions as the analytic renderer; the MC error is reported."""
@@ -237,15 +253,16 @@ def test_physical_falloff_is_cos_theta_of_the_star():
 def test_roll_arc_and_deterministic():
     """A star far from the boresight under roll follows the arc: its centroid is the time
     average of the exact track (closed form for a circle); the same seed gives the same
-    frame, another seed another one."""
+    frame up to the order of the film's atomic float adds (1e-5), another seed another."""
     sc = load_scene("star1000", width_px=256, height_px=256, omega_deg_s=10.0, axis="z")
     x0, y0 = 240.0, 127.5
     stars = _stars_at(sc, [[x0, y0]])
     f1 = render_mitsuba(sc, stars, falloff="none", seed=5)
     f2 = render_mitsuba(sc, stars, falloff="none", seed=5)
     f3 = render_mitsuba(sc, stars, falloff="none", seed=6)
-    np.testing.assert_array_equal(f1.clean_e, f2.clean_e)
-    assert not np.array_equal(f1.clean_e, f3.clean_e)
+    peak = float(f1.clean_e.max())
+    np.testing.assert_allclose(f1.clean_e, f2.clean_e, rtol=0, atol=1e-5 * peak)
+    assert np.abs(f1.clean_e - f3.clean_e).max() > 1e-3 * peak
     cx = cy = 127.5
     r = x0 - cx
     ang = math.radians(10.0) * sc.sensor.exposure_s

@@ -47,8 +47,10 @@ GLOBAL_HASHES = {
                   "ae43b9f972aeacda0e6d18c0d4a662f5b1eeae5fe635e4225904107070b23dd0", 69),
     "omega10_z": ("5d3668052c4212c69e65b12c9b26aa2396ed5b3be9967bdd18a1f6f18df36c0a",
                   "7240efdbf0970f109d0792d6003b7eb10b926f0c4ec5dff8bf19b6f94bced914", 60),
-    "omega5_y_pillbox": ("6f2b95084902db0674df2103d02408e74aeb43a4c1b633ef71386e01dd0957dd",
-                         "7d2a639596d8f67c1e9f896b4316feac252bac137e14f5f79f857111e9906428",
+    # re-hashed in issue 15: splat_table clips the round-off of its CDF differences (|m| <=
+    # 4 (rows + cols) 2^-53 of a star's flux) that left pixels at -1e-14 e-
+    "omega5_y_pillbox": ("a8cadaa205e4e17c36ab836c1e318221fca06b1beb006715e3a3a4d0dc38d378",
+                         "9dc95c8fe150b07e77cc33465dda88547a17552d0c0427f20d1953a9d7f8d88a",
                          59),
 }
 GLOBAL_CASES = {
@@ -193,13 +195,28 @@ def test_bad_readout_settings_name_the_key():
         load_scene("star1000", readout_direction="left")
 
 
-def test_mitsuba_refuses_rolling():
-    sc = load_scene("star1000_rolling", omega_deg_s=1.0)
-    with pytest.raises(ValueError, match=r"renderer='mitsuba' renders a global shutter only"):
-        render(sc, renderer="mitsuba")
+def test_mitsuba_renders_rolling_with_the_analytic_windows():
+    """renderer='mitsuba' gates each row by its own shutter window in the sensor plugin:
+    the star's exposure window, electrons and light centre agree with the analytic
+    renderer (the per-star flux and centroid comparison is in test_mitsuba)."""
     mitsuba = pytest.importorskip("starbench.sim.mitsuba")
-    with pytest.raises(ValueError, match=r"renderer='mitsuba' renders a global shutter only"):
-        mitsuba.render_mitsuba(sc, _stars_at(sc, [[500.0, 500.0]]))
+    try:
+        mitsuba.load_mitsuba()
+    except ImportError as exc:
+        pytest.skip(f"Mitsuba cannot run here: {exc}")
+    sc = load_scene("star1000_rolling", omega_deg_s=10.0, axis="x")
+    stars = _stars_at(sc, [[500.0, 500.0]])
+    la = render(sc, stars).labels.iloc[0]
+    try:
+        fm = render(sc, stars, renderer="mitsuba")
+    except ImportError as exc:
+        pytest.skip(f"Mitsuba cannot run here: {exc}")
+    lm = fm.labels.iloc[0]
+    assert lm.t_first_s == pytest.approx(la.t_first_s) and lm.t_last_s == pytest.approx(la.t_last_s)
+    assert la.t_first_s > 0.01  # row 500 opens 44 ms after row 0: the window really moved
+    # the physical camera collects cos(theta) of the light (0.99998 this near the axis)
+    assert lm.electrons == pytest.approx(la.electrons, rel=1e-3)
+    assert fm.clean_e.sum() == pytest.approx(la.electrons, rel=5e-3)
 
 
 def test_exr_header_has_row_timing(tmp_path):

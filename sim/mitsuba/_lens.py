@@ -19,7 +19,11 @@ sensor's 2-D sample s; none with ``psf_sigma_px = 0``.
 The pose turns with the time Mitsuba samples: a particle at time t sees star k along
 v(t) = R(-|omega| t) v_k(0) (Rodrigues about the unit rate axis). ``shutter_open`` /
 ``shutter_close`` are set in the sensor's properties (the C++ integrator reads those fields,
-not a Python override), so every particle carries its own time in [0, T].
+not a Python override), so every particle carries its own time in [0, T]. Rolling read-out:
+Mitsuba's times span the whole read-out, [0, T + (H - 1) x line time], mapped per star
+(affinely) onto the span when some row of its window is open; a particle counts only if it
+lands on a row while that row is open (row i: [t_i, t_i + T], t_i = line time x (i -
+first row)), the row-dependent shutter window of the same sensor.
 
 Stars, and why this emitter: a star is a plane wave arriving along one direction. Mitsuba's
 ``directional`` emitter is a delta in direction and the particle tracer does not connect
@@ -98,7 +102,10 @@ def _sensor_class(mi, dr):
             s = self._s
             lane = dr.arange(mi.UInt32, dr.width(sample.x))
             k = dr.gather(mi.UInt32, self._owner, lane // self._spp)
-            v = self._pose(k, it.time)
+            # Mitsuba's time in [0, span] mapped onto the star's own span [t0, t0 + dt]
+            # (the whole exposure for a global shutter; rolling: when rows under it are open)
+            t = self._g("t0", k) + it.time * (self._g("dt", k) * s["inv_span"])
+            v = self._pose(k, t)
             inv_z = dr.rcp(v.z)
             # it.p: the emitter's sampled point, the pupil point u (the unit disk at z = 0)
             x = s["cx"] + s["f"] * v.x * inv_z + s["blur"] * it.p.x
@@ -113,13 +120,17 @@ def _sensor_class(mi, dr):
             fy = y - g("i0", k) + 0.5
             inside = ((v.z > 0.0) & (fx >= 0.0) & (fy >= 0.0) & (fx < g("wf", k))
                       & (fy < g("hf", k)))
+            # the row's shutter window (rolling read-out): row i integrates over [t_i, t_i + T],
+            # t_i = rate (i - first row); a global shutter has rate 0 and t in [0, T)
+            t_row = s["rate"] * (dr.floor(y + 0.5) - s["first_row"])
+            inside &= (t >= t_row) & (t < t_row + s["T"])
             ds = dr.zeros(mi.DirectionSample3f)
             # the lens, one unit in front of the pupil disk along its normal (the connection's
             # cosine at the emitter is then 1; nothing in the scene occludes it)
             ds.p = mi.Point3f(it.p.x, it.p.y, 1.0)
             ds.n = mi.Normal3f(0.0, 0.0, -1.0)
             ds.uv = mi.Point2f(fx + g("ax", k), fy + g("ay", k))
-            ds.time = it.time
+            ds.time = t
             ds.pdf = dr.select(inside, 1.0, 0.0)
             ds.delta = mi.Bool(False)
             ds.d = mi.Vector3f(0.0, 0.0, 1.0)
@@ -154,13 +165,15 @@ def _register(mi, dr, variant: str) -> None:
 
 def render_atlas(*, variant: str, atlas, owner, groups, v0, electrons_e, falloff_cos: bool,
                  focal_length_px: float, cx: float, cy: float, blur_radius_px: float,
-                 sigma_px: float, axis, omega_rad_s: float, exposure_s: float, spp: int,
-                 seed: int):
+                 sigma_px: float, axis, omega_rad_s: float, exposure_s: float, span_s: float,
+                 row_rate_s_px: float, first_row: int, t0_s, dt_s, spp: int, seed: int):
     """Render the atlas film (fine px, float64 array (height, width)) with ``ptracer``.
 
     ``owner``: the window each sample group serves; ``groups``: groups per window; ``v0``:
     (n, 3) the windows' stars' unit sensor-frame directions at t = 0; ``electrons_e``: their
-    e- over the exposure.
+    e- over the exposure T. Mitsuba samples times over [0, span_s]; star k's are mapped onto
+    its own span [t0_s, t0_s + dt_s] (all of [0, T] for a global shutter), each row keeping
+    those within its window.
     """
     from ._variant import load_mitsuba
 
@@ -173,9 +186,13 @@ def render_atlas(*, variant: str, atlas, owner, groups, v0, electrons_e, falloff
               "j0": atlas.j0.astype(float), "i0": atlas.i0.astype(float),
               "wf": atlas.w.astype(float), "hf": atlas.h.astype(float),
               "ax": atlas.ax.astype(float), "ay": atlas.ay.astype(float),
-              "w": np.asarray(electrons_e, float) / groups}
+              # e- per exposure T -> per particle over the sampled span
+              "w": np.asarray(electrons_e, float) * (np.asarray(dt_s, float) / exposure_s) / groups,
+              "t0": np.asarray(t0_s, float), "dt": np.asarray(dt_s, float)}
     scalars = {"f": f, "cx": cx, "cy": cy, "blur": float(blur_radius_px),
                "sigma": float(sigma_px), "omega": float(omega_rad_s),
+               "rate": float(row_rate_s_px), "first_row": float(first_row),
+               "T": float(exposure_s), "inv_span": 1.0 / float(span_s),
                "ax": float(axis[0]), "ay": float(axis[1]), "az": float(axis[2])}
     with _lock:
         key = _next_key[0]
@@ -188,7 +205,7 @@ def render_atlas(*, variant: str, atlas, owner, groups, v0, electrons_e, falloff
             "integrator": {"type": "ptracer", "max_depth": 1},
             "sensor": {
                 "type": PLUGIN, "plan_key": key,
-                "shutter_open": 0.0, "shutter_close": float(exposure_s),
+                "shutter_open": 0.0, "shutter_close": float(span_s),
                 "film": {"type": "hdrfilm", "width": int(atlas.width),
                          "height": int(atlas.height), "rfilter": {"type": "box"},
                          "pixel_format": "luminance", "component_format": "float32",

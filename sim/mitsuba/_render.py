@@ -19,6 +19,7 @@ from .._render import (
     frame_meta,
     peak_pixels,
     peak_snr,
+    rolling_windows,
     rotate_about,
     star_colours,
     star_directions,
@@ -102,10 +103,6 @@ def render_mitsuba(
         msg = f"replicas must be a whole number >= 1, got {replicas!r}"
         raise ValueError(msg)
     s = scene.sensor
-    if s.readout != "global":
-        msg = (f"renderer='mitsuba' renders a global shutter only, got readout={s.readout!r}; "
-               "use renderer='analytic' for rolling read-out")
-        raise ValueError(msg)
     if s.psf_kind not in _SUPPORTED_PSF:
         msg = (f"renderer='mitsuba' needs psf_kind in {sorted(_SUPPORTED_PSF)} (the lens makes "
                f"the disk; a tabulated PSF has no lens), got {s.psf_kind!r}")
@@ -126,7 +123,8 @@ def render_mitsuba(
     sigma = s.psf_sigma_px if s.psf_kind in ("gaussian", "gauss_pillbox") else 0.0
     # Box-Muller offsets reach sqrt(-2 ln 2^-24) sigma = 5.8 sigma at most (float32 samples)
     reach = blur_px + 6.0 * sigma
-    atlas = plan_atlas(scene, stars, reach_px=reach, oversample=1, span_s=s.exposure_s)
+    span = s.readout_span_s  # T for a global shutter
+    atlas = plan_atlas(scene, stars, reach_px=reach, oversample=1, span_s=span)
     image = np.zeros((s.height_px, s.width_px))
     deposited = np.zeros(len(stars))
     centroids = np.full((max(1, int(replicas)), len(stars), 2), np.nan)
@@ -137,13 +135,17 @@ def render_mitsuba(
         electrons = s.electrons_for_mag(stars["v_mag"].to_numpy(), star_colours(stars),
                                         colour=scene.noise.mode != "paper")
         cam = camera_for(scene)
+        t0_s, dt_s = _time_spans(scene, cam, v0[atlas.star], axis, wmag, reach, span)
         for r in range(int(replicas)):
             fine = render_atlas(
                 variant=name, atlas=atlas, owner=owner, groups=groups, v0=v0[atlas.star],
                 electrons_e=np.asarray(electrons, float)[atlas.star],
                 falloff_cos=falloff == "cos4", focal_length_px=s.focal_length_px, cx=cam.cx,
                 cy=cam.cy, blur_radius_px=blur_px, sigma_px=sigma, axis=axis,
-                omega_rad_s=wmag, exposure_s=s.exposure_s, spp=spp, seed=seed0 * 7919 + r)
+                omega_rad_s=wmag, exposure_s=s.exposure_s, span_s=span,
+                row_rate_s_px=s.row_time_rate_s_px, first_row=s.first_row, t0_s=t0_s,
+                dt_s=dt_s, spp=spp,
+                seed=seed0 * 7919 + r)
             n_particles += atlas.width * atlas.height * spp
             img_r, dep_r, cen_r = _paste(fine, atlas, s.width_px, s.height_px, len(stars))
             image += img_r / replicas
@@ -163,6 +165,21 @@ def render_mitsuba(
         "render_s": round(render_s, 4),
     }
     return Frame(image.astype(np.float32), labels, meta)
+
+
+def _time_spans(scene, cam, v0, axis, wmag, reach_px, span_s):
+    """Each star's sampled time span (t0, dt): [0, T] for a global shutter; rolling: from
+    when the first row within ``reach_px`` + 1 of its centre opens to when the last closes
+    (the analytic renderer's ``rolling_windows``, within the read-out)."""
+    s = scene.sensor
+    n = len(v0)
+    if s.readout == "global":
+        return np.zeros(n), np.full(n, s.exposure_s)
+    margin = abs(s.row_time_rate_s_px) * (reach_px + 1.0)
+    win = rolling_windows(scene, cam, v0, axis, wmag, [-margin, s.exposure_s + margin])
+    lo = np.clip(np.nan_to_num(win[:, 0], nan=0.0), 0.0, span_s)
+    hi = np.clip(np.nan_to_num(win[:, 1], nan=span_s), lo, span_s)
+    return lo, hi - lo
 
 
 def _paste(atlas_img, atlas, width_px, height_px, n_stars):
@@ -205,10 +222,10 @@ def _mc_error(centroids: np.ndarray) -> dict:
 
 
 def _labels(scene, stars, image, deposited, *, physical: bool) -> pd.DataFrame:
-    """The analytic renderer's labels (ids, positions, trail) with this renderer's light:
-    with the cos falloff, electrons = E <cos theta(t)> and the centroid weighted by
-    cos theta(t) along the exact track (``_LABEL_TIMES`` midpoint times); in-frame
-    fraction and peak from the Mitsuba frame."""
+    """The analytic renderer's labels (ids, positions, trail, exposure window) with this
+    renderer's light: with the cos falloff, electrons = E <cos theta(t)> over the star's
+    window and (global shutter) the centroid weighted by cos theta(t) along the exact track
+    (``_LABEL_TIMES`` midpoint times); in-frame fraction and peak from the Mitsuba frame."""
     n = len(stars)
     base = render_analytic(scene, stars).labels
     idx = _row_index(base, stars)
@@ -221,21 +238,28 @@ def _labels(scene, stars, image, deposited, *, physical: bool) -> pd.DataFrame:
     s = scene.sensor
     cam = camera_for(scene)
     v0, axis, wmag = star_directions(scene, stars)
-    t = (np.arange(_LABEL_TIMES) + 0.5) / _LABEL_TIMES * s.exposure_s
-    vt = rotate_about(v0[:, None, :], axis, -wmag * t[None, :])
+    # each star's exposure window: [0, T], or rolling [t_first, t_last] (the row under it)
+    t_a = np.nan_to_num(full["t_first_s"].to_numpy(dtype=float), nan=0.0)
+    t_b = np.nan_to_num(full["t_last_s"].to_numpy(dtype=float), nan=s.exposure_s)
+    u = (np.arange(_LABEL_TIMES) + 0.5) / _LABEL_TIMES
+    t = t_a[:, None] + (t_b - t_a)[:, None] * u[None, :]
+    vt = rotate_about(v0[:, None, :], axis, -wmag * t)
     vt = vt / np.linalg.norm(vt, axis=-1, keepdims=True)
     x, y = cam.project(vt)
     e = s.electrons_for_mag(stars["v_mag"].to_numpy(), star_colours(stars),
                             colour=scene.noise.mode != "paper")
+    # e- over each star's window (E (t_last - t_first) / T for a rolling read-out)
+    e_win = np.asarray(e, float) * (t_b - t_a) / s.exposure_s
     if physical:
         w = np.clip(vt[..., 2], 0.0, None)  # cos(theta(t)): the pupil's obliquity
         sw = w.sum(axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
-            full["electrons"] = np.asarray(e, float) * sw / _LABEL_TIMES
-            full["x_centroid_px"] = np.nansum(w * x, axis=1) / sw
-            full["y_centroid_px"] = np.nansum(w * y, axis=1) / sw
+            full["electrons"] = e_win * sw / _LABEL_TIMES
+            if s.readout == "global":  # rolling: the analytic light centre of the gated track
+                full["x_centroid_px"] = np.nansum(w * x, axis=1) / sw
+                full["y_centroid_px"] = np.nansum(w * y, axis=1) / sw
     else:
-        full["electrons"] = np.asarray(e, float) * np.ones(n)
+        full["electrons"] = e_win
     with np.errstate(invalid="ignore", divide="ignore"):
         frac = np.where(full["electrons"] > 0, deposited / full["electrons"].to_numpy(), 0.0)
     full["in_frame_fraction"] = frac
