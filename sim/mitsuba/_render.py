@@ -184,7 +184,7 @@ def _time_spans(scene, cam, v0, axis, wmag, reach_px, span_s):
 
 def _paste(atlas_img, atlas, width_px, height_px, n_stars):
     """Each window out of the atlas into the frame where it overlaps it. Returns (frame,
-    e- in frame per star, per-star centroid (x, y) of the whole window)."""
+    e- in frame per star, per-star centroid (x, y) of its in-frame part)."""
     img = np.zeros((height_px, width_px))
     dep = np.zeros(n_stars)
     cen = np.full((n_stars, 2), np.nan)
@@ -193,17 +193,17 @@ def _paste(atlas_img, atlas, width_px, height_px, n_stars):
         tile = atlas_img[atlas.ay[n]:atlas.ay[n] + int(atlas.h[n]),
                          atlas.ax[n]:atlas.ax[n] + int(atlas.w[n])]
         j0, i0 = int(atlas.j0[n]), int(atlas.i0[n])
-        tot = tile.sum()
-        if tot > 0:
-            cen[k] = ((tile.sum(axis=0) @ np.arange(tile.shape[1])) / tot + j0,
-                      (tile.sum(axis=1) @ np.arange(tile.shape[0])) / tot + i0)
         a0, b0 = max(0, -j0), max(0, -i0)
         a1 = min(tile.shape[1], width_px - j0)
         b1 = min(tile.shape[0], height_px - i0)
         if a1 > a0 and b1 > b0:
             part = tile[b0:b1, a0:a1]
             img[i0 + b0:i0 + b1, j0 + a0:j0 + a1] += part
-            dep[k] += part.sum()
+            tot = part.sum()
+            dep[k] += tot
+            if tot > 0:  # the centroid of what the frame shows of the star
+                cen[k] = ((part.sum(axis=0) @ np.arange(a0, a1)) / tot + j0,
+                          (part.sum(axis=1) @ np.arange(b0, b1)) / tot + i0)
     return img, dep, cen
 
 
