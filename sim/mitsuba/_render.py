@@ -184,7 +184,8 @@ def _time_spans(scene, cam, v0, axis, wmag, reach_px, span_s):
 
 def _paste(atlas_img, atlas, width_px, height_px, n_stars):
     """Each window out of the atlas into the frame where it overlaps it. Returns (frame,
-    e- in frame per star, per-star centroid (x, y) of its in-frame part)."""
+    e- in frame per star, per-star centroid (x, y) of its in-frame part, NaN for stars with
+    less than half their light in the frame: a sliver's centroid error says little)."""
     img = np.zeros((height_px, width_px))
     dep = np.zeros(n_stars)
     cen = np.full((n_stars, 2), np.nan)
@@ -201,7 +202,7 @@ def _paste(atlas_img, atlas, width_px, height_px, n_stars):
             img[i0 + b0:i0 + b1, j0 + a0:j0 + a1] += part
             tot = part.sum()
             dep[k] += tot
-            if tot > 0:  # the centroid of what the frame shows of the star
+            if tot > 0.5 * tile.sum():  # the centroid of what the frame shows of the star
                 cen[k] = ((part.sum(axis=0) @ np.arange(a0, a1)) / tot + j0,
                           (part.sum(axis=1) @ np.arange(b0, b1)) / tot + i0)
     return img, dep, cen
@@ -210,7 +211,7 @@ def _paste(atlas_img, atlas, width_px, height_px, n_stars):
 def _mc_error(centroids: np.ndarray) -> dict:
     """Monte Carlo error of the averaged frame's per-star centroids (px): the standard error
     of the mean over the replicas, |std(replica centroids)| / sqrt(R), max and rms over the
-    stars."""
+    stars with at least half their light in the frame (their in-frame part)."""
     ok = np.all(np.isfinite(centroids), axis=(0, 2))
     if not ok.any():
         return {"max": None, "rms": None, "stars": 0}
