@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _disk_reference import disk_pixels
 
 from starbench.scenes import load_scene
 from starbench.sim import read_frame, render
-
-from _disk_reference import disk_pixels
 
 
 def _window_moments(img, x, y, half):
@@ -74,10 +73,11 @@ def test_pillbox_pixels_never_negative():
     """Off-grid pillbox stars: no pixel below 0 (round-off of the CDF differences clipped)."""
     sc = load_scene("star1000", width_px=64, height_px=64, psf_kind="pillbox", defocus_um=80.0,
                     mag_limit=12.0)
-    from starbench.sim import camera_for
+    import pandas as pd
+
     from starbench.catalog import unit_to_radec
     from starbench.scenes import sensor_from_icrs
-    import pandas as pd
+    from starbench.sim import camera_for
 
     cam = camera_for(sc)
     xy = np.array([[10.37, 11.91], [30.5, 30.5], [47.123, 20.777], [20.01, 50.99]])

@@ -120,7 +120,8 @@ def test_per_pixel_chi_square_against_the_geometric_optics_image(motion, xy0):
     e = sc.sensor.electrons_for_mag(5.0)
     r = sc.sensor.pillbox_radius_px
     xs, ys = _exact_track(sc, xy0, 1 if not motion else 4000)
-    cos = 1.0 / np.sqrt(1.0 + ((xs - 511.5) ** 2 + (ys - 511.5) ** 2) / sc.sensor.focal_length_px ** 2)
+    f_px = sc.sensor.focal_length_px
+    cos = 1.0 / np.sqrt(1.0 + ((xs - 511.5) ** 2 + (ys - 511.5) ** 2) / f_px ** 2)
     j0, i0 = int(math.floor(xs.min() - r)) - 2, int(math.floor(ys.min() - r)) - 2
     shape = (int(math.ceil(ys.max() + r)) + 3 - i0, int(math.ceil(xs.max() + r)) + 3 - j0)
     # the point source's collected light: cos(theta) of the pupil along the track
