@@ -1,10 +1,10 @@
 """Per-star windows and their atlas: where each star's light can land, packed into one film.
 
 Pure numpy, no Mitsuba. A star's window is the bounding box of its exact track over the
-exposure, widened by the defocus disk radius, 5 sigma of the detector-side Gaussian and 2 px;
-no light of that star can land outside it, so cropping changes nothing physical. The windows
-are packed side by side (shelves) into one atlas, the film Mitsuba renders; the host then
-copies each window back to its place in the frame.
+exposure, widened by the defocus disk radius, the detector-side Gaussian's largest offset
+(5.8 sigma) and 2 px; no light of that star can land outside it, so cropping changes
+nothing physical. The windows are packed side by side (shelves) into one atlas, the film
+Mitsuba renders; the host then copies each window back to its place in the frame.
 """
 
 from __future__ import annotations
@@ -16,13 +16,11 @@ import numpy as np
 
 from .._render import camera_for, rotate_about, star_directions
 
-__all__ = ["Atlas", "plan_atlas", "star_frames", "WINDOW_MARGIN_PX", "GAUSS_REACH_SIGMA"]
+__all__ = ["Atlas", "plan_atlas", "group_owners", "WINDOW_MARGIN_PX"]
 
 #: extra room around a window (px): covers the chord error of the 65-point track outline
 #: (< 1e-3 px for the paper's motions) with a wide margin
 WINDOW_MARGIN_PX = 2.0
-#: the detector-side Gaussian's reach: its mass beyond 5 sigma is < 6e-7 per axis
-GAUSS_REACH_SIGMA = 5.0
 _OUTLINE_POINTS = 65
 
 
@@ -49,26 +47,6 @@ class Atlas:
     @property
     def n(self) -> int:
         return int(self.star.shape[0])
-
-
-def star_frames(v0: np.ndarray) -> np.ndarray:
-    """Rotations Q (n, 3, 3) with Q e_z = v0 (unit rows of ``v0``), shortest arc: the star's
-    own frame, in which its light arrives along +z, to the sensor frame at t = 0."""
-    v = v0 / np.linalg.norm(v0, axis=1, keepdims=True)
-    z = np.array([0.0, 0.0, 1.0])
-    axis = np.cross(z, v)
-    s = np.linalg.norm(axis, axis=1)
-    c = v[:, 2]
-    q = np.empty((len(v), 3, 3))
-    for k in range(len(v)):
-        if s[k] < 1e-15:
-            q[k] = np.eye(3) if c[k] > 0 else np.diag([1.0, -1.0, -1.0])
-            continue
-        a = axis[k] / s[k]
-        kx = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-        # Rodrigues: R = I + sin K + (1 - cos) K^2
-        q[k] = np.eye(3) + s[k] * kx + (1.0 - c[k]) * (kx @ kx)
-    return q
 
 
 def plan_atlas(scene, stars, *, reach_px: float, oversample: int, span_s: float) -> Atlas:
