@@ -34,6 +34,8 @@ SLOW = {
     "eval rolling": "a sweep; tested in test_rolling.py",
     "eval crlb": "a Monte Carlo run",
     "eval compare-renderers": "Mitsuba frames",
+    "render --renderer mitsuba": "needs Mitsuba's LLVM variant; the same command runs in "
+                                 "test_mitsuba.py::test_render_dispatch_and_cli",
     "bench": "benchmarks are timed runs, not tests",
     "solve": "needs a frame made by a command before it",
 }
