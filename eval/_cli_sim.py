@@ -127,6 +127,8 @@ def _cmd_render(args) -> int:
         "defects": str(defects_path), "hot_pixels": int((defects["kind"] == "hot").sum()),
         "cosmic_ray_pixels": int((defects["kind"] == "cosmic").sum()),
     }
+    if "mitsuba" in frame.meta:  # Monte Carlo: the star centroids' error (px)
+        summary["mc_error_px"] = frame.meta["mitsuba"]["mc_error_px"]
     if args.json:
         emit_json(summary)
     else:

@@ -305,7 +305,8 @@ def test_render_dispatch_and_cli(capsys, tmp_path):
                "--psf-sigma-px", "0", "--noise", "none", "--mag-limit", "5", "--out", str(out),
                "--json"])
     assert rc == 0
-    json.loads(capsys.readouterr().out)
+    summary = json.loads(capsys.readouterr().out)
+    assert 0 < summary["mc_error_px"]["max"] < CENTROID_ATOL_PX
     back, _ = read_frame(out)
     assert back.meta["renderer"] == "mitsuba"
     assert back.meta["scene"]["sensor"]["psf_kind"] == "pillbox"
