@@ -6,7 +6,9 @@ flux-weighted centroid (px) are measured from the two images. Mitsuba's physical
 falloff, which the analytic model omits, is accounted for by dividing its image by
 cos(theta) of each pixel's field angle (what remains is the pinhole's cos^3 x 1/cos^3 = 1).
 Mitsuba's estimate is Monte Carlo: ``mc_error_px`` is the largest standard error of a
-compared star's Mitsuba centroid (from the spread of its independent replicas).
+compared star's Mitsuba centroid (from the spread of its independent replicas). Each star is
+rendered alone with ``samples_per_px`` (default 256, 4x the frame default: one star's
+render is cheap, and a trail cut by the frame edge needs the deeper stratification).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import math
 import time
 from typing import TYPE_CHECKING
 
-from ._argtypes import finite
+from ._argtypes import count, finite
 
 if TYPE_CHECKING:  # heavy imports live in the functions: building the parser stays light
     import numpy as np
@@ -27,6 +29,8 @@ __all__ = ["register", "compare_renderers", "CASES"]
 
 # name -> (omega_deg_s factor, axis): omega = factor x --omega.
 CASES = {"static": (0.0, "z"), "roll_z": (1.0, "z"), "cross_x": (1.0, "x")}
+#: particles per window pixel and replica of the per-star Mitsuba renders
+COMPARE_SAMPLES_PER_PX = 256
 # Stars with at least this fraction of their light in the frame are compared (both renderers
 # cut a star at the frame edge the same way, but a sliver's relative flux says little).
 MIN_IN_FRAME = 0.5
@@ -52,7 +56,8 @@ def _cos_theta(scene) -> np.ndarray:
     return 1.0 / np.sqrt(1.0 + x[None, :] ** 2 + y[:, None] ** 2)
 
 
-def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = None) -> dict:
+def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = None,
+                 samples_per_px: int = COMPARE_SAMPLES_PER_PX) -> dict:
     """Per-star flux and centroid differences, Mitsuba vs analytic, for one scene."""
     import numpy as np
 
@@ -69,7 +74,8 @@ def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = N
         if len(fa.labels) == 0 or fa.labels.in_frame_fraction.iloc[0] < MIN_IN_FRAME:
             continue
         t0 = time.perf_counter()
-        fm = render_mitsuba(scene, one, falloff=falloff, variant=variant)
+        fm = render_mitsuba(scene, one, falloff=falloff, variant=variant,
+                            samples_per_px=samples_per_px, seed=i)
         t_m += time.perf_counter() - t0
         err = (fm.meta["mitsuba"].get("mc_error_px") or {}).get("max")
         if err is not None:
@@ -121,7 +127,8 @@ def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = N
 
 def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
                       cases=tuple(CASES), falloff: str = "cos4", variant: str | None = None,
-                      max_stars: int | None = None, **overrides) -> dict:
+                      max_stars: int | None = None,
+                      samples_per_px: int = COMPARE_SAMPLES_PER_PX, **overrides) -> dict:
     """Run :func:`compare_case` for each named case; ``overrides`` go to ``load_scene``."""
     from starbench.scenes import load_scene
     from starbench.sim import field_stars
@@ -139,13 +146,15 @@ def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
         if max_stars is not None:
             stars = stars.sort_values("v_mag").head(max_stars)
         t0 = time.perf_counter()
-        res = compare_case(sc, stars, falloff=falloff, variant=variant)
+        res = compare_case(sc, stars, falloff=falloff, variant=variant,
+                           samples_per_px=samples_per_px)
         log.info("compare-renderers %s: %s (%.1f s)", name, res, time.perf_counter() - t0)
         out.append({"name": name, "omega_deg_s": sc.motion.omega_deg_s, "axis": axis, **res})
     errs = [c["mc_error_px"] for c in out if c.get("mc_error_px") is not None]
     return {"scene": scene, "falloff": falloff, "frame_px": [base.sensor.height_px,
                                                              base.sensor.width_px],
-            "mc_error_px": max(errs) if errs else None, "cases": out}
+            "mc_error_px": max(errs) if errs else None, "samples_per_px": samples_per_px,
+            "cases": out}
 
 
 def _cmd(args) -> int:
@@ -159,7 +168,8 @@ def _cmd(args) -> int:
             over[key] = v
     res = compare_renderers(scene=args.scene, omega_deg_s=args.omega, cases=args.cases,
                             falloff=args.falloff, variant=args.variant,
-                            max_stars=args.max_stars, **over)
+                            max_stars=args.max_stars, samples_per_px=args.samples_per_px,
+                            **over)
     if args.json:
         emit_json(res)
     else:
@@ -192,5 +202,8 @@ def register(esub) -> None:
     p.add_argument("--defocus-um", type=finite("--defocus-um"))
     p.add_argument("--psf-sigma-px", type=finite("--psf-sigma-px"))
     p.add_argument("--max-stars", type=int, help="compare only the brightest N stars")
+    p.add_argument("--samples-per-px", type=count("--samples-per-px", minimum=4),
+                   default=COMPARE_SAMPLES_PER_PX,
+                   help="Mitsuba particles per window pixel and replica (default 256)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd)
