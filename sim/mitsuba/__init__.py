@@ -18,7 +18,7 @@ copies into the frame. No PSF texture is drawn.
 The estimate is Monte Carlo (a scrambled low-discrepancy sampler): the frame is the mean of
 ``replicas`` independent renders, and their spread gives each star's centroid error,
 reported as ``meta['mitsuba']['mc_error_px']``. The same seed gives the same frame up to the
-order of the film's atomic float adds (a few 1e-6 of a pixel). Rolling read-out is the
+order of the film's float32 atomic adds (up to ~2e-5 of a pixel). Rolling read-out is the
 row-dependent shutter window of the same sensor.
 
 Path tracing (``path``) was measured against this and is not used: see ``_lens``.
