@@ -36,10 +36,6 @@ def render(scene, stars=None, *, renderer: str = "analytic", catalog=None, seed:
         msg = (f"renderer='mitsuba' takes no {sorted(analytic_options)} (analytic renderer "
                "options)")
         raise ValueError(msg)
-    if scene.sensor.readout != "global":
-        msg = (f"renderer='mitsuba' renders a global shutter only, got readout="
-               f"{scene.sensor.readout!r}; use renderer='analytic' for rolling read-out")
-        raise ValueError(msg)
     try:
         from .mitsuba import render_mitsuba
     except ImportError as exc:

@@ -5,6 +5,10 @@ rendered one at a time by both renderers, and each star's flux (frame sum, e-) a
 flux-weighted centroid (px) are measured from the two images. Mitsuba's physical cos^4
 falloff, which the analytic model omits, is accounted for by dividing its image by
 cos(theta) of each pixel's field angle (what remains is the pinhole's cos^3 x 1/cos^3 = 1).
+Mitsuba's estimate is Monte Carlo: ``mc_error_px`` is the largest standard error of a
+compared star's Mitsuba centroid (from the spread of its independent replicas). Each star is
+rendered alone with ``samples_per_px`` (default 256, 4x the frame default: one star's
+render is cheap, and a trail cut by the frame edge needs the deeper stratification).
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ import math
 import time
 from typing import TYPE_CHECKING
 
-from starbench.eval.cli._argtypes import finite
+from starbench.eval.cli._argtypes import count, finite
 
 if TYPE_CHECKING:  # heavy imports live in the functions: building the parser stays light
     import numpy as np
@@ -25,6 +29,8 @@ __all__ = ["register", "compare_renderers", "CASES"]
 
 # name -> (omega_deg_s factor, axis): omega = factor x --omega.
 CASES = {"static": (0.0, "z"), "roll_z": (1.0, "z"), "cross_x": (1.0, "x")}
+#: particles per window pixel and replica of the per-star Mitsuba renders
+COMPARE_SAMPLES_PER_PX = 256
 # Stars with at least this fraction of their light in the frame are compared (both renderers
 # cut a star at the frame edge the same way, but a sliver's relative flux says little).
 MIN_IN_FRAME = 0.5
@@ -50,7 +56,8 @@ def _cos_theta(scene) -> np.ndarray:
     return 1.0 / np.sqrt(1.0 + x[None, :] ** 2 + y[:, None] ** 2)
 
 
-def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = None) -> dict:
+def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = None,
+                 samples_per_px: int = COMPARE_SAMPLES_PER_PX) -> dict:
     """Per-star flux and centroid differences, Mitsuba vs analytic, for one scene."""
     import numpy as np
 
@@ -59,6 +66,7 @@ def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = N
 
     cos = _cos_theta(scene) if falloff == "cos4" else None
     rows = []
+    mc = []
     t_m = 0.0
     for i in range(len(stars)):
         one = stars.iloc[[i]].reset_index(drop=True)
@@ -66,8 +74,12 @@ def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = N
         if len(fa.labels) == 0 or fa.labels.in_frame_fraction.iloc[0] < MIN_IN_FRAME:
             continue
         t0 = time.perf_counter()
-        fm = render_mitsuba(scene, one, falloff=falloff, variant=variant)
+        fm = render_mitsuba(scene, one, falloff=falloff, variant=variant,
+                            samples_per_px=samples_per_px, seed=i)
         t_m += time.perf_counter() - t0
+        err = (fm.meta["mitsuba"].get("mc_error_px") or {}).get("max")
+        if err is not None:
+            mc.append(err)
         img_m = fm.clean_e.astype(np.float64)
         raw_m = img_m.sum()
         if cos is not None:
@@ -96,6 +108,7 @@ def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = N
         "max_across_diff_px": max(r["across_px"] for r in rows),
         "max_flux_diff_frac": max(abs(r["flux_frac"]) for r in rows),
         "mitsuba_s_per_star": t_m / len(rows),
+        "mc_error_px": max(mc) if mc else None,
     }
     # The same for the stars wholly in the frame (no edge cuts through their light).
     whole = [r for r in rows if r["whole"]]
@@ -114,7 +127,8 @@ def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = N
 
 def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
                       cases=tuple(CASES), falloff: str = "cos4", variant: str | None = None,
-                      max_stars: int | None = None, **overrides) -> dict:
+                      max_stars: int | None = None,
+                      samples_per_px: int = COMPARE_SAMPLES_PER_PX, **overrides) -> dict:
     """Run :func:`compare_case` for each named case; ``overrides`` go to ``load_scene``."""
     from starbench.scenes import load_scene
     from starbench.sim import field_stars
@@ -132,11 +146,14 @@ def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
         if max_stars is not None:
             stars = stars.sort_values("v_mag").head(max_stars)
         t0 = time.perf_counter()
-        res = compare_case(sc, stars, falloff=falloff, variant=variant)
+        res = compare_case(sc, stars, falloff=falloff, variant=variant,
+                           samples_per_px=samples_per_px)
         log.info("compare-renderers %s: %s (%.1f s)", name, res, time.perf_counter() - t0)
         out.append({"name": name, "omega_deg_s": sc.motion.omega_deg_s, "axis": axis, **res})
+    errs = [c["mc_error_px"] for c in out if c.get("mc_error_px") is not None]
     return {"scene": scene, "falloff": falloff, "frame_px": [base.sensor.height_px,
                                                              base.sensor.width_px],
+            "mc_error_px": max(errs) if errs else None, "samples_per_px": samples_per_px,
             "cases": out}
 
 
@@ -144,13 +161,15 @@ def _cmd(args) -> int:
     from starbench.eval.cli._json import emit_json
 
     over = {}
-    for key in ("width_px", "height_px", "mag_limit", "psf_kind", "defocus_um"):
+    for key in ("width_px", "height_px", "mag_limit", "psf_kind", "defocus_um",
+                "psf_sigma_px"):
         v = getattr(args, key)
         if v is not None:
             over[key] = v
     res = compare_renderers(scene=args.scene, omega_deg_s=args.omega, cases=args.cases,
                             falloff=args.falloff, variant=args.variant,
-                            max_stars=args.max_stars, **over)
+                            max_stars=args.max_stars, samples_per_px=args.samples_per_px,
+                            **over)
     if args.json:
         emit_json(res)
     else:
@@ -162,7 +181,7 @@ def _cmd(args) -> int:
                   f"{c['max_centroid_diff_px']:.2e}"
                   f" px (rms {c['rms_centroid_diff_px']:.2e}; along "
                   f"{c['max_along_diff_px']:.2e}, across {c['max_across_diff_px']:.2e}), flux max "
-                  f"{c['max_flux_diff_frac']:.2e}")
+                  f"{c['max_flux_diff_frac']:.2e}; MC error {c['mc_error_px']:.1e} px")
     return 0
 
 
@@ -179,8 +198,12 @@ def register(esub) -> None:
     p.add_argument("--width-px", type=int, help="reduced frame width (default: the scene's)")
     p.add_argument("--height-px", type=int)
     p.add_argument("--mag-limit", type=finite("--mag-limit"))
-    p.add_argument("--psf-kind", choices=["gaussian", "gauss_pillbox"])
+    p.add_argument("--psf-kind", choices=["gaussian", "gauss_pillbox", "pillbox"])
     p.add_argument("--defocus-um", type=finite("--defocus-um"))
+    p.add_argument("--psf-sigma-px", type=finite("--psf-sigma-px"))
     p.add_argument("--max-stars", type=int, help="compare only the brightest N stars")
+    p.add_argument("--samples-per-px", type=count("--samples-per-px", minimum=4),
+                   default=COMPARE_SAMPLES_PER_PX,
+                   help="Mitsuba particles per window pixel and replica (default 256)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd)
