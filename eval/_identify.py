@@ -236,10 +236,10 @@ def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> di
     row["n_used"] = int(ok.sum())
     if ok.sum() >= 3:
         sig_px = _crlb_px(lab.iloc[j[ok]].reset_index(drop=True), scene)
+        from starbench.sim import camera_for
+
         cam_f = scene.sensor.focal_length_px
-        cx, cy = (scene.sensor.width_px - 1) / 2, (scene.sensor.height_px - 1) / 2
-        v = np.column_stack([dxy[ok, 0] - cx, dxy[ok, 1] - cy, np.full(ok.sum(), cam_f)])
-        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        v = camera_for(scene).unproject(dxy[ok, 0], dxy[ok, 1])  # the lens' distortion undone
         cr = attitude_crlb(v, sig_px / cam_f)
         row.update(crlb_cross_arcsec=cr["cross_boresight_arcsec"],
                    crlb_roll_arcsec=cr["roll_arcsec"], crlb_total_arcsec=cr["total_arcsec"])
@@ -250,12 +250,21 @@ def _rolling_xy(scene, res, xy_px: np.ndarray) -> tuple[np.ndarray, object]:
     """(positions to identify from, body_fn for the refit). A rolling-aware result's
     detections are timed by their rows and carried to mid-frame with the rate the processing
     was given (:func:`starbench.processing._rolling.xy_at_reference`), so identification
-    and Wahba see one snapshot at the reference instant; otherwise unchanged and None."""
-    from starbench.processing._rolling import body_at_reference, xy_at_reference
+    and Wahba see one snapshot at the reference instant. A lens distortion is removed
+    (the positions are the ideal pinhole's, ``undistorted_xy``; the refit's directions come
+    from the camera's ``unproject``). Otherwise unchanged and None."""
+    from starbench.processing._rolling import body_at_reference, undistorted_xy, xy_at_reference
 
     info = res.info or {}
     if info.get("readout", "global") != "rolling" or scene.sensor.readout != "rolling":
-        return xy_px, None
+        if not scene.sensor.has_distortion:
+            return xy_px, None
+        from starbench.sim import camera_for
+
+        def body_lens(x, y, f_px):
+            return camera_for(scene, focal_length_px=f_px).unproject(x, y)
+
+        return undistorted_xy(scene, xy_px), body_lens
     w = np.asarray(info.get("omega_rad_s", scene.motion.omega_rad_s), dtype=float)
     anchor = res.truth_anchor
 

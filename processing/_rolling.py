@@ -20,6 +20,11 @@ truth, or a gyro's reading with ``omega_source = 'gyro'``). For lost-in-space id
 the detections' pixel positions are carried the same way before the pattern match
 (:func:`xy_at_reference`: the frame as a snapshot at t_ref, so the pattern's distances are not
 stretched by the read-out), and a refit's directions with :func:`body_at_reference`.
+
+Lens distortion (``Sensor.distortion_*``): pixels become directions through the scene's
+camera (``starbench.sim.camera_for(scene).unproject``: the Brown-Conrady map inverted), and
+:func:`xy_at_reference` returns where the *ideal* pinhole would image them, the model
+``identify`` matches the catalogue with.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["body_at_reference", "detection_times_s", "directions_at", "reference_time_s",
-           "xy_at_reference"]
+           "undistorted_xy", "xy_at_reference"]
 
 _ANCHORS = ("start", "mid")
 
@@ -76,13 +81,18 @@ def body_at_reference(scene, x_px, y_px, *, anchor: str, omega_rad_s,
     """Unit sensor-frame directions (n, 3) of detections at pixel (``x_px``, ``y_px``) of a
     rolling-shutter frame, each timed by its row (:func:`detection_times_s`) and carried to
     the frame's reference instant (:func:`reference_time_s`) with ``omega_rad_s`` (rad/s,
-    sensor frame). Pinhole with the principal point at the frame centre; ``focal_length_px``
-    defaults to the sensor's."""
+    sensor frame). Pinhole with the principal point at the frame centre and the scene's lens
+    distortion inverted; ``focal_length_px`` defaults to the sensor's."""
     f, cx, cy = _pinhole(scene, focal_length_px)
     x = np.asarray(x_px, dtype=float)
     y = np.asarray(y_px, dtype=float)
-    v = np.stack([x - cx, y - cy, np.full(x.shape, f)], axis=-1)
-    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    if scene.sensor.has_distortion:
+        from starbench.sim import camera_for
+
+        v = camera_for(scene, focal_length_px=f).unproject(x, y)
+    else:
+        v = np.stack([x - cx, y - cy, np.full(x.shape, f)], axis=-1)
+        v /= np.linalg.norm(v, axis=-1, keepdims=True)
     t_ref = reference_time_s(scene)
     return directions_at(v, omega_rad_s, detection_times_s(scene, y, anchor), t_ref)
 
@@ -90,8 +100,9 @@ def body_at_reference(scene, x_px, y_px, *, anchor: str, omega_rad_s,
 def xy_at_reference(scene, xy_px, *, anchor: str, omega_rad_s,
                     focal_length_px: float | None = None) -> np.ndarray:
     """Pixel positions (n, 2) the detections ``xy_px`` (n, 2) would have in a snapshot at the
-    frame's reference instant: :func:`body_at_reference` projected back through the pinhole.
-    A global-shutter scene's detections are returned unchanged."""
+    frame's reference instant: :func:`body_at_reference` projected back through the ideal
+    pinhole (no distortion). A global-shutter scene's detections are returned unchanged
+    (distortion included: :func:`undistorted_xy` removes it)."""
     xy = np.asarray(xy_px, dtype=float).reshape(-1, 2)
     if scene.sensor.readout != "rolling" or len(xy) == 0:
         return xy.copy()
@@ -101,3 +112,16 @@ def xy_at_reference(scene, xy_px, *, anchor: str, omega_rad_s,
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = np.where(v[:, 2] > 0, 1.0 / v[:, 2], np.nan)
     return np.column_stack([cx + f * v[:, 0] * inv, cy + f * v[:, 1] * inv])
+
+
+def undistorted_xy(scene, xy_px, *, focal_length_px: float | None = None) -> np.ndarray:
+    """Pixel positions (n, 2) where the ideal pinhole (the sensor's focal length, or
+    ``focal_length_px``) would image the directions of the detections ``xy_px`` (n, 2) seen
+    through the scene's lens distortion; unchanged without one."""
+    xy = np.asarray(xy_px, dtype=float).reshape(-1, 2)
+    if not scene.sensor.has_distortion or len(xy) == 0:
+        return xy.copy()
+    from starbench.sim import camera_for
+
+    x, y = camera_for(scene, focal_length_px=focal_length_px).undistort_px(xy[:, 0], xy[:, 1])
+    return np.column_stack([x, y])

@@ -12,7 +12,8 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "sensor_from_icrs",
         ],
         "_config": [
-            "ConfigError", "FOV_TOLERANCE_DEG", "Gyro", "Motion", "NOISE_MODES", "Noise",
+            "ConfigError", "DISTORTION_KEYS", "FOV_TOLERANCE_DEG", "Gyro", "Motion",
+            "NOISE_MODES", "Noise",
             "OMEGA_SOURCES", "Pointing", "Scene", "Sensor", "field_index", "parse_axis",
             "valid_names",
         ],

@@ -14,7 +14,8 @@ import numpy as np
 
 from ._errors import ConfigError
 
-__all__ = ["Sensor", "Pointing", "Motion", "Noise", "Gyro", "Scene", "ConfigError", "OMEGA_SOURCES"]
+__all__ = ["DISTORTION_KEYS", "Sensor", "Pointing", "Motion", "Noise", "Gyro", "Scene",
+           "ConfigError", "OMEGA_SOURCES"]
 
 
 #: widest field (deg, along the larger side) a scene may have: the catalogue query's limit
@@ -78,6 +79,46 @@ def _curve(obj, name_nm: str, name: str, what: str) -> None:
             raise ConfigError(msg)
     object.__setattr__(obj, name_nm, lam)
     object.__setattr__(obj, name, val)
+
+
+DISTORTION_KEYS = ("distortion_k1", "distortion_k2", "distortion_p1", "distortion_p2")
+#: the distorted field that must be covered one-to-one, in units of the frame's corner radius
+_DISTORTION_COVER = 1.25
+_DISTORTION_ANGLES = 72
+_DISTORTION_STEP = 1.0 / 256  # radial step of the check, in units of the corner radius
+
+
+def _distortion_reach(sensor) -> tuple[float, float | None, float]:
+    """(undistorted radius covering the field, first radius with a Jacobian <= 0 or None,
+    the frame's corner radius), all normalised, for ``Sensor`` distortion checks: marches the
+    undistorted radius outwards on 72 directions until every direction's image lies beyond
+    1.25 x the corner radius (Brown-Conrady forward map and its Jacobian, scenes notes)."""
+    k1, k2, p1, p2 = (float(getattr(sensor, k)) for k in DISTORTION_KEYS)
+    corner = math.hypot(sensor.width_px / 2.0, sensor.height_px / 2.0) / (
+        sensor.focal_length_mm * 1000.0 / sensor.pixel_pitch_um)
+    if not (k1 or k2 or p1 or p2):
+        return corner, None, corner
+    th = np.linspace(0.0, 2.0 * math.pi, _DISTORTION_ANGLES, endpoint=False)
+    c, s = np.cos(th), np.sin(th)
+    step = _DISTORTION_STEP * corner
+    r = 0.0
+    # a radius that gets nowhere (a map whose image stays inside the field) stops at 20 corners
+    while r < 20.0 * corner:
+        r += step
+        x, y = r * c, r * s
+        r2 = r * r
+        radial = 1.0 + r2 * (k1 + k2 * r2)
+        drad = 2.0 * k1 + 4.0 * k2 * r2
+        a = radial + x * x * drad + 2.0 * p1 * y + 6.0 * p2 * x
+        b = x * y * drad + 2.0 * p1 * x + 2.0 * p2 * y
+        d = radial + y * y * drad + 6.0 * p1 * y + 2.0 * p2 * x
+        if np.any(a * d - b * b <= 0.0):
+            return r, r, corner
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        if np.all(np.hypot(xd, yd) >= _DISTORTION_COVER * corner):
+            return r, None, corner
+    return r, r, corner
 
 
 READOUTS = ("global", "rolling")
@@ -155,6 +196,16 @@ class Sensor:
     readout: str = "global"
     line_time_us: float = 88.0
     readout_direction: str = "down"
+    # Lens distortion, Brown-Conrady (Brown 1966; the OpenCV convention), dimensionless, on
+    # the normalised image coordinates (x, y) = (X/Z, Y/Z) of the pinhole, r^2 = x^2 + y^2:
+    #   x_d = x (1 + k1 r^2 + k2 r^4) + 2 p1 x y + p2 (r^2 + 2 x^2)
+    #   y_d = y (1 + k1 r^2 + k2 r^4) + p1 (r^2 + 2 y^2) + 2 p2 x y
+    # and the pixel is (cx + f_px x_d, cy + f_px y_d). Radial k1, k2 (k1 < 0 barrel, > 0
+    # pincushion), tangential (decentering) p1, p2. All 0: the ideal pinhole.
+    distortion_k1: float = 0.0
+    distortion_k2: float = 0.0
+    distortion_p1: float = 0.0
+    distortion_p2: float = 0.0
 
     def __post_init__(self):
         _num(self, "width_px", "px", ge=8, integer=True)
@@ -249,6 +300,9 @@ class Sensor:
                    f"({self.width_px} x {self.height_px} px of {self.pixel_pitch_um} um at "
                    f"{self.focal_length_mm} mm)")
             raise ConfigError(msg)
+        for name in DISTORTION_KEYS:
+            _num(self, name, "dimensionless")
+        self._check_distortion()
         if self.fov_deg is not None:
             _num(self, "fov_deg", "deg", gt=0, lt=180)
             derived = self.derived_fov_deg
@@ -260,6 +314,32 @@ class Sensor:
                     f"{self.fov_deg} deg (omit fov_deg to derive it)"
                 )
                 raise ConfigError(msg)
+
+    @property
+    def has_distortion(self) -> bool:
+        return any(getattr(self, k) != 0.0 for k in DISTORTION_KEYS)
+
+    @property
+    def distortion_field_radius(self) -> float:
+        """Normalised radius (|(x, y)| of the pinhole, dimensionless) up to which the
+        distortion must be one-to-one: the undistorted radius whose image reaches 1.25 x the
+        frame's corner radius hypot(W/2, H/2) / f_px in every direction (the corner radius
+        itself without distortion)."""
+        return _distortion_reach(self)[0]
+
+    def _check_distortion(self) -> None:
+        """The Brown-Conrady map must be one-to-one over the field (its Jacobian determinant
+        > 0 over the undistorted disk whose image covers 1.25 x the frame's corner radius)."""
+        if not self.has_distortion:
+            return
+        _, bad_r, corner = _distortion_reach(self)
+        if bad_r is not None:
+            vals = ", ".join(f"{k} = {getattr(self, k)}" for k in DISTORTION_KEYS)
+            msg = (f"the lens distortion ({vals}, dimensionless) must be one-to-one over the "
+                   f"field: the Jacobian determinant of the Brown-Conrady map must be > 0 out "
+                   f"to the radius whose image covers 1.25 x the frame corner (normalised "
+                   f"radius {corner:.4g}), but it is <= 0 at normalised radius {bad_r:.4g}")
+            raise ConfigError(msg)
 
     @property
     def line_time_s(self) -> float:

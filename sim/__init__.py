@@ -7,7 +7,7 @@ import lazy_loader as _lazy
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
-        "_camera": ["PinholeCamera", "star_rotation", "track_px"],
+        "_camera": ["BrownConrady", "PinholeCamera", "UNDISTORT_TOL", "star_rotation", "track_px"],
         "_choices": ["RENDERERS"],
         "_io": ["labels_path", "read_frame", "write_frame"],
         "_noise": [
@@ -21,7 +21,8 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "radiometry_summary", "saturation_signal_e", "saturation_v_mag",
         ],
         "_render": [
-            "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES", "camera_for", "field_stars",
+            "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES", "camera_for", "distortion_margin_deg",
+            "field_stars",
             "frame_meta", "noise_sigma_e", "peak_snr", "render_analytic", "start_frame_e",
         ],
     },

@@ -12,32 +12,50 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["ERF_TABLE", "ERF_DTABLE", "cumulative_table", "erf_lut_array", "splat_gaussian",
-           "splat_table", "track_samples", "track_samples_span", "row_gate"]
+__all__ = ["ERF_TABLE", "ERF_DTABLE", "NO_DISTORTION", "cumulative_table", "erf_lut_array",
+           "splat_gaussian", "splat_table", "track_samples", "track_samples_span", "row_gate"]
+
+
+#: no lens distortion: (k1, k2, p1, p2) = 0 (the kernels then use the pinhole's own arithmetic)
+NO_DISTORTION = np.zeros(4)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _rotated_px(vx, vy, vz, kxv_x, kxv_y, kxv_z, kdv, ax, ay, az, ang, f_px, cx,
-                cy):  # pragma: no cover
+                cy, dist):  # pragma: no cover
     """Pixel (x, y) of direction v turned by ``ang`` about the unit axis a (Rodrigues, with
-    k x v and k . v precomputed), then the pinhole; NaN behind the camera."""
+    k x v and k . v precomputed), then the pinhole and, when ``dist`` = (k1, k2, p1, p2) is
+    not all 0, the Brown-Conrady distortion of the normalised coordinates (as
+    ``starbench.sim.BrownConrady.distort``: x_d = x (1 + k1 r^2 + k2 r^4) + 2 p1 x y +
+    p2 (r^2 + 2 x^2), y_d likewise); NaN behind the camera."""
     c = math.cos(ang)
     s = math.sin(ang)
     px = vx * c + kxv_x * s + ax * kdv * (1.0 - c)
     py = vy * c + kxv_y * s + ay * kdv * (1.0 - c)
     pz = vz * c + kxv_z * s + az * kdv * (1.0 - c)
     if pz > 0.0:
-        return cx + f_px * px / pz, cy + f_px * py / pz
+        k1, k2, p1, p2 = dist[0], dist[1], dist[2], dist[3]
+        if k1 == 0.0 and k2 == 0.0 and p1 == 0.0 and p2 == 0.0:
+            return cx + f_px * px / pz, cy + f_px * py / pz
+        x = px / pz
+        y = py / pz
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + k2 * r2)
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        return cx + f_px * xd, cy + f_px * yd
     return math.nan, math.nan
 
 
 @numba.njit(cache=True, nogil=True)
-def track_samples(v0, axis, wmag, exposure_s, nsamp, f_px, cx, cy, xs, ys):  # pragma: no cover
+def track_samples(v0, axis, wmag, exposure_s, nsamp, f_px, cx, cy, xs, ys,
+                  dist):  # pragma: no cover
     """Focal-plane positions of each star at its midpoint times t_k = (k + 1/2) T / N_i.
 
     The direction is rotated exactly by -|omega| t about the unit axis (Rodrigues) and
-    projected through the pinhole: x = cx + f X/Z, y = cy + f Y/Z. Written into xs, ys
-    (concatenated over stars, N_i entries each).
+    projected through the pinhole: x = cx + f X/Z, y = cy + f Y/Z, with the lens
+    distortion ``dist`` = (k1, k2, p1, p2) (:data:`NO_DISTORTION`: none). Written into xs,
+    ys (concatenated over stars, N_i entries each).
     """
     ax, ay, az = axis[0], axis[1], axis[2]
     pos = 0
@@ -51,13 +69,13 @@ def track_samples(v0, axis, wmag, exposure_s, nsamp, f_px, cx, cy, xs, ys):  # p
         for k in range(n):
             ang = -wmag * (k + 0.5) / n * exposure_s
             xs[pos], ys[pos] = _rotated_px(vx, vy, vz, kxv_x, kxv_y, kxv_z, kdv, ax, ay, az,
-                                           ang, f_px, cx, cy)
+                                           ang, f_px, cx, cy, dist)
             pos += 1
 
 
 @numba.njit(cache=True, nogil=True)
 def track_samples_span(v0, axis, wmag, t_lo, t_hi, nsamp, f_px, cx, cy, xs, ys,
-                       ts):  # pragma: no cover
+                       ts, dist):  # pragma: no cover
     """As :func:`track_samples`, over each star's own span: t_k = t_lo + (k + 1/2) (t_hi -
     t_lo) / N_i (rolling read-out: the times when some row under the star is open). The
     sample times are written into ts."""
@@ -74,7 +92,7 @@ def track_samples_span(v0, axis, wmag, t_lo, t_hi, nsamp, f_px, cx, cy, xs, ys,
             t = t_lo[i] + (k + 0.5) / n * (t_hi[i] - t_lo[i])
             ang = -wmag * t
             xs[pos], ys[pos] = _rotated_px(vx, vy, vz, kxv_x, kxv_y, kxv_z, kdv, ax, ay, az,
-                                           ang, f_px, cx, cy)
+                                           ang, f_px, cx, cy, dist)
             ts[pos] = t
             pos += 1
 

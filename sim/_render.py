@@ -19,11 +19,12 @@ from starbench.scenes import (
     sensor_from_icrs,
 )
 
-from ._camera import PinholeCamera
+from ._camera import BrownConrady, PinholeCamera
 from ._choices import RENDERERS
 from ._kernels import (
     ERF_DTABLE,
     ERF_TABLE,
+    NO_DISTORTION,
     splat_gaussian,
     splat_table,
     track_samples,
@@ -31,7 +32,8 @@ from ._kernels import (
 )
 from ._psf import PSFTable, gauss_pillbox_table, pillbox_table, psf_table_from_array
 
-__all__ = ["Frame", "render_analytic", "camera_for", "field_stars", "start_frame_e",
+__all__ = ["Frame", "render_analytic", "camera_for", "distortion_array",
+           "distortion_margin_deg", "field_stars", "start_frame_e",
            "LABEL_COLUMNS", "RENDERERS"]
 
 
@@ -66,9 +68,46 @@ class Frame:
     meta: dict = field(default_factory=dict)
 
 
-def camera_for(scene: Scene) -> PinholeCamera:
+def camera_for(scene: Scene, *, focal_length_px: float | None = None) -> PinholeCamera:
+    """The scene's camera: the sensor's size and focal length (or ``focal_length_px``) and
+    its Brown-Conrady lens distortion (``distortion_k1/k2/p1/p2``; None when all are 0)."""
     s = scene.sensor
-    return PinholeCamera(s.width_px, s.height_px, s.focal_length_px)
+    f = s.focal_length_px if focal_length_px is None else float(focal_length_px)
+    dist = None
+    if s.has_distortion:
+        dist = BrownConrady(s.distortion_k1, s.distortion_k2, s.distortion_p1, s.distortion_p2)
+    return PinholeCamera(s.width_px, s.height_px, f, dist)
+
+
+def distortion_array(cam: PinholeCamera) -> np.ndarray:
+    """(k1, k2, p1, p2) of the camera's lens distortion for the kernels (zeros: none)."""
+    d = cam.distortion
+    if d is None:
+        return NO_DISTORTION
+    return np.array([d.k1, d.k2, d.p1, d.p2], dtype=float)
+
+
+def distortion_margin_deg(scene: Scene) -> float:
+    """How much farther out (deg) than the pinhole the frame's border sees through the lens
+    distortion: the largest angle between the undistorted and the pinhole direction of the
+    frame's border pixels (0 without distortion, or where the distortion pulls inwards)."""
+    s = scene.sensor
+    if not s.has_distortion:
+        return 0.0
+    cam = camera_for(scene)
+    w, h = s.width_px, s.height_px
+    # the frame's outer edge (pixel edges at -0.5 and W - 0.5, H - 0.5), 64 points a side
+    t = np.linspace(0.0, 1.0, 65)
+    ex = t * w - 0.5
+    ey = t * h - 0.5
+    bx = np.concatenate([ex, np.full_like(ex, w - 0.5), ex, np.full_like(ex, -0.5)])
+    by = np.concatenate([np.full_like(ey, -0.5), ey, np.full_like(ey, h - 0.5), ey])
+    v = cam.unproject(bx, by)
+    ideal = PinholeCamera(w, h, cam.focal_length_px).unproject(bx, by)
+    ang_v = np.degrees(np.arccos(np.clip(v[:, 2], -1.0, 1.0)))
+    ang_i = np.degrees(np.arccos(np.clip(ideal[:, 2], -1.0, 1.0)))
+    extra = np.nan_to_num(ang_v - ang_i, nan=0.0)
+    return float(max(0.0, extra.max()))
 
 
 def field_stars(scene: Scene, *, catalog=None, index=None) -> pd.DataFrame:
@@ -86,10 +125,11 @@ def field_stars(scene: Scene, *, catalog=None, index=None) -> pd.DataFrame:
     fov = max(s.derived_fov_deg, s.derived_fov_y_deg)
     turn_deg = abs(scene.motion.omega_deg_s) * s.readout_span_s  # T for a global shutter
     psf_margin_deg = math.degrees(20.0 / s.focal_length_px)
+    # barrel distortion (k1 < 0) shows sky beyond the pinhole's field
+    margin_deg = turn_deg + psf_margin_deg + distortion_margin_deg(scene)
     p = scene.pointing
     return index.query(p.ra_deg, p.dec_deg, fov_deg=fov, roll_deg=p.roll_deg,
-                       mag_limit=scene.mag_limit, margin_deg=turn_deg + psf_margin_deg,
-                       epoch=p.epoch_yr)
+                       mag_limit=scene.mag_limit, margin_deg=margin_deg, epoch=p.epoch_yr)
 
 
 def _psf_model(scene: Scene, psf_table, psf_oversample) -> PSFTable | None:
@@ -288,6 +328,7 @@ def render_analytic(
     nsamp[~visible] = 0
     n_total = int(nsamp.sum())
     star_idx = np.repeat(np.arange(len(stars)), nsamp)
+    dist = distortion_array(cam)
     xk = np.empty(n_total)
     yk = np.empty(n_total)
     if rolling:
@@ -295,14 +336,15 @@ def render_analytic(
         # the part of it during which each row is open (Phi dt x the open fraction)
         tk = np.empty(n_total)
         track_samples_span(np.ascontiguousarray(v0), np.ascontiguousarray(axis), wmag, t_lo,
-                           t_hi, nsamp, cam.focal_length_px, cam.cx, cam.cy, xk, yk, tk)
+                           t_hi, nsamp, cam.focal_length_px, cam.cx, cam.cy, xk, yk, tk,
+                           dist)
         dt = (t_hi - t_lo) / np.maximum(nsamp, 1)
         wk = np.repeat(electrons / T * dt, nsamp)
         gate = (tk, np.repeat(0.5 * dt, nsamp), float(s.row_time_rate_s_px),
                 float(s.first_row), float(T))
     else:
         track_samples(np.ascontiguousarray(v0), np.ascontiguousarray(axis), wmag, T, nsamp,
-                      cam.focal_length_px, cam.cx, cam.cy, xk, yk)
+                      cam.focal_length_px, cam.cx, cam.cy, xk, yk, dist)
         wk = np.repeat(electrons / np.maximum(nsamp, 1), nsamp)
         gate = (_NO_GATE, _NO_GATE, 0.0, 0.0, float(T))
 

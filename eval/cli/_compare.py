@@ -50,6 +50,11 @@ def _cos_theta(scene) -> np.ndarray:
     import numpy as np
 
     s = scene.sensor
+    if s.has_distortion:  # each pixel's direction through the lens' distortion
+        from starbench.sim import camera_for
+
+        yy, xx = np.mgrid[:s.height_px, :s.width_px]
+        return camera_for(scene).unproject(xx, yy)[..., 2]
     f = s.focal_length_px
     x = (np.arange(s.width_px) - (s.width_px - 1) / 2.0) / f
     y = (np.arange(s.height_px) - (s.height_px - 1) / 2.0) / f

@@ -26,7 +26,9 @@ def scene_from_args(args):
                       ("sigma_dn", "sigma_dn"), ("mag_limit", "mag_limit"),
                       ("exposure_s", "exposure_s"), ("readout", "readout"),
                       ("line_time_us", "line_time_us"),
-                      ("readout_direction", "readout_direction")):
+                      ("readout_direction", "readout_direction"),
+                      ("distortion_k1", "distortion_k1"), ("distortion_k2", "distortion_k2"),
+                      ("distortion_p1", "distortion_p1"), ("distortion_p2", "distortion_p2")):
         v = getattr(args, key, None)
         if v is not None:
             over[name] = v
@@ -166,6 +168,11 @@ def add_render(sub) -> None:
                    help="rolling read-out: row-to-row delay, us (STAR1000: 88)")
     p.add_argument("--readout-direction", choices=["down", "up"],
                    help="rolling read-out: row 0 first (down) or last (up)")
+    for c, what in (("k1", "radial r^2"), ("k2", "radial r^4"), ("p1", "tangential"),
+                    ("p2", "tangential")):
+        p.add_argument(f"--distortion-{c}", type=finite(f"--distortion-{c}"),
+                       help=f"Brown-Conrady lens distortion {c} ({what}; dimensionless, on "
+                            "normalised image coordinates; default the scene's, 0)")
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--renderer", choices=list(RENDERERS), default="analytic")
     p.add_argument("--out", required=True, help="FRAME.exr (labels go to FRAME.parquet)")

@@ -6,8 +6,9 @@ along the sensor-frame direction v (|v| = 1) through the pupil point A u (|u| <=
 
     x = cx + f v_x / v_z + R u_x + g_x,     y = cy + f v_y / v_z + R u_y + g_y,
 
-the pinhole image of v shifted by R u: with the detector a distance behind focus the ray
-through A u crosses the axis of the focused bundle and arrives R u away from the chief ray,
+the pinhole image of v (through the lens distortion, below) shifted by R u: with the
+detector a distance behind focus the ray through A u crosses the axis of the focused
+bundle and arrives R u away from the chief ray,
 R = f A / d_f px (d_f the plane conjugate to the detector). So the pupil maps onto the blur
 disk, radius R = (D/2) delta / f to first order in delta / f; we take R =
 ``Sensor.pillbox_radius_px``, the scene's (D/2) delta / (f + delta), 0.15 % smaller at 80 um,
@@ -15,6 +16,13 @@ so both renderers share one geometric defocus. g is the detector-side Gaussian
 (``psf_sigma_px``: charge diffusion, residual aberration) as a displacement of each
 photo-electron, g = sigma sqrt(-2 ln(1 - s1)) (cos 2 pi s2, sin 2 pi s2) (Box-Muller) from the
 sensor's 2-D sample s; none with ``psf_sigma_px = 0``.
+
+Lens distortion (``Sensor.distortion_k1/k2/p1/p2``): the chief ray's image f v_x / v_z is
+replaced by f x_d with (x_d, y_d) the Brown-Conrady map of the normalised (v_x / v_z,
+v_y / v_z) (``starbench.sim.BrownConrady``, the same equations in float32). The distortion
+moves the chief ray; the blur disk and the Gaussian are laid around it unchanged (the
+distortion's change of scale across a blur disk of R px is ~ 3 |k1| r^2 R, below 1e-3 px
+for R = 2 px and |k1| r^2 <= 0.01).
 
 The pose turns with the time Mitsuba samples: a particle at time t sees star k along
 v(t) = R(-|omega| t) v_k(0) (Rodrigues about the unit rate axis). ``shutter_open`` /
@@ -83,6 +91,7 @@ def _sensor_class(mi, dr):
             self._f = {k: mi.Float(np.asarray(v, np.float32)) for k, v in p["arrays"].items()}
             self._cos = bool(p["cos"])
             self._gauss = bool(p["gauss"])
+            self._dist = bool(p.get("dist", False))
 
         def _g(self, name, k):
             return dr.gather(mi.Float, self._f[name], k)
@@ -108,8 +117,20 @@ def _sensor_class(mi, dr):
             v = self._pose(k, t)
             inv_z = dr.rcp(v.z)
             # it.p: the emitter's sampled point, the pupil point u (the unit disk at z = 0)
-            x = s["cx"] + s["f"] * v.x * inv_z + s["blur"] * it.p.x
-            y = s["cy"] + s["f"] * v.y * inv_z + s["blur"] * it.p.y
+            if self._dist:
+                # Brown-Conrady on the chief ray's normalised coordinates (module notes)
+                xn, yn = v.x * inv_z, v.y * inv_z
+                r2 = xn * xn + yn * yn
+                radial = 1.0 + r2 * (s["k1"] + s["k2"] * r2)
+                xd = (xn * radial + 2.0 * s["p1"] * xn * yn
+                      + s["p2"] * (r2 + 2.0 * xn * xn))
+                yd = (yn * radial + s["p1"] * (r2 + 2.0 * yn * yn)
+                      + 2.0 * s["p2"] * xn * yn)
+                x = s["cx"] + s["f"] * xd + s["blur"] * it.p.x
+                y = s["cy"] + s["f"] * yd + s["blur"] * it.p.y
+            else:
+                x = s["cx"] + s["f"] * v.x * inv_z + s["blur"] * it.p.x
+                y = s["cy"] + s["f"] * v.y * inv_z + s["blur"] * it.p.y
             if self._gauss:
                 rad = s["sigma"] * dr.sqrt(-2.0 * dr.log(dr.maximum(1.0 - sample.x, 1e-30)))
                 sn, cs = dr.sincos(2.0 * dr.pi * sample.y)
@@ -166,14 +187,16 @@ def _register(mi, dr, variant: str) -> None:
 def render_atlas(*, variant: str, atlas, owner, groups, v0, electrons_e, falloff_cos: bool,
                  focal_length_px: float, cx: float, cy: float, blur_radius_px: float,
                  sigma_px: float, axis, omega_rad_s: float, exposure_s: float, span_s: float,
-                 row_rate_s_px: float, first_row: int, t0_s, dt_s, spp: int, seed: int):
+                 row_rate_s_px: float, first_row: int, t0_s, dt_s, spp: int, seed: int,
+                 distortion=(0.0, 0.0, 0.0, 0.0)):
     """Render the atlas film (fine px, float64 array (height, width)) with ``ptracer``.
 
     ``owner``: the window each sample group serves; ``groups``: groups per window; ``v0``:
     (n, 3) the windows' stars' unit sensor-frame directions at t = 0; ``electrons_e``: their
     e- over the exposure T. Mitsuba samples times over [0, span_s]; star k's are mapped onto
     its own span [t0_s, t0_s + dt_s] (all of [0, T] for a global shutter), each row keeping
-    those within its window.
+    those within its window. ``distortion``: the lens' Brown-Conrady (k1, k2, p1, p2),
+    applied to each chief ray (all 0: the pinhole).
     """
     from ._variant import load_mitsuba
 
@@ -194,11 +217,14 @@ def render_atlas(*, variant: str, atlas, owner, groups, v0, electrons_e, falloff
                "rate": float(row_rate_s_px), "first_row": float(first_row),
                "T": float(exposure_s), "inv_span": 1.0 / float(span_s),
                "ax": float(axis[0]), "ay": float(axis[1]), "az": float(axis[2])}
+    k1, k2, p1, p2 = (float(c) for c in distortion)
+    scalars.update(k1=k1, k2=k2, p1=p1, p2=p2)
     with _lock:
         key = _next_key[0]
         _next_key[0] += 1
     _plans[key] = {"scalars": scalars, "arrays": arrays, "owner": owner.astype(np.uint32),
-                   "spp": spp, "cos": falloff_cos, "gauss": sigma_px > 0}
+                   "spp": spp, "cos": falloff_cos, "gauss": sigma_px > 0,
+                   "dist": any((k1, k2, p1, p2))}
     try:
         scene = mi.load_dict({
             "type": "scene",

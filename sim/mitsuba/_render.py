@@ -14,6 +14,7 @@ from .._render import (
     LABEL_COLUMNS,
     Frame,
     camera_for,
+    distortion_array,
     field_stars,
     frame_meta,
     peak_pixels,
@@ -144,7 +145,7 @@ def render_mitsuba(
                 omega_rad_s=wmag, exposure_s=s.exposure_s, span_s=span,
                 row_rate_s_px=s.row_time_rate_s_px, first_row=s.first_row, t0_s=t0_s,
                 dt_s=dt_s, spp=spp,
-                seed=seed0 * 7919 + r)
+                seed=seed0 * 7919 + r, distortion=tuple(distortion_array(cam)))
             n_particles += atlas.width * atlas.height * spp
             img_r, dep_r, cen_r = _paste(fine, atlas, s.width_px, s.height_px, len(stars))
             image += img_r / replicas
