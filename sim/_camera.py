@@ -34,6 +34,8 @@ __all__ = ["BrownConrady", "PinholeCamera", "UNDISTORT_TOL", "star_rotation", "t
 #: forward map, dimensionless; 1e-12 x f_px = 4e-9 px for star1000)
 UNDISTORT_TOL = 1e-12
 _UNDISTORT_ITERATIONS = 50
+#: points on the segment from the axis to a root where the Jacobian must be > 0
+_FOLD_CHECKS = 16
 
 
 @dataclass(frozen=True)
@@ -79,8 +81,9 @@ class BrownConrady:
     def undistort(self, xd, yd) -> tuple[np.ndarray, np.ndarray]:
         """Distorted normalised (x_d, y_d) -> undistorted (x, y): Newton's method on
         :meth:`distort` from x = x_d, until the forward map's residual is below
-        ``UNDISTORT_TOL``. Points where it does not converge (outside the region where the
-        map is one-to-one) give NaN."""
+        ``UNDISTORT_TOL``. Points where it does not converge, or converges to a root beyond
+        the map's fold (the Jacobian determinant <= 0 somewhere on 16 points from the axis to
+        the root: outside the region where the map is one-to-one), give NaN."""
         xd = np.asarray(xd, dtype=float)
         yd = np.asarray(yd, dtype=float)
         xd, yd = np.broadcast_arrays(xd, yd)
@@ -102,6 +105,11 @@ class BrownConrady:
         fx, fy = self.distort(x, y)
         with np.errstate(invalid="ignore"):
             bad = ~(np.hypot(fx - xd, fy - yd) <= UNDISTORT_TOL)
+            # a root beyond the map's fold is not the lens' inverse: the Jacobian determinant
+            # must stay > 0 on the way out from the axis to it
+            for frac in np.linspace(1.0 / _FOLD_CHECKS, 1.0, _FOLD_CHECKS):
+                a, b, c, d = self.jacobian(frac * x, frac * y)
+                bad |= ~(a * d - b * c > 0)
         x = np.where(bad, np.nan, x)
         y = np.where(bad, np.nan, y)
         return x, y
