@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from starbench.catalog import radec_to_unit, unit_to_radec
 from starbench.scenes import ConfigError, load_scene, sensor_from_icrs
-from starbench.sim import BrownConrady, UNDISTORT_TOL, camera_for, field_stars, render
+from starbench.sim import UNDISTORT_TOL, BrownConrady, camera_for, field_stars, render
 
 #: the round trip's tolerance in normalised coordinates (the issue's 1e-10; the camera
 #: iterates to UNDISTORT_TOL = 1e-12 on the forward residual, the Jacobian is ~1)

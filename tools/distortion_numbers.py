@@ -1,0 +1,79 @@
+"""The README's lens-distortion numbers: ``python tools/distortion_numbers.py`` (needs Mitsuba's
+LLVM variant for the renderer comparison; DRJIT_LIBLLVM_PATH as in the README).
+
+The strong test lens of tests/test_distortion.py (k1 = 0.8, k2 = -2, p1 = 2e-4, p2 = -3e-4 on
+star1000): per-star Mitsuba vs analytic centroids (falloff 'none', 256 particles per window
+pixel) and each star's shift from its undistorted image; the static frame's pixel centroids
+against the distorted labels; the attitude from the truth positions with the camera's
+undistortion and with a plain pinhole.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from test_distortion import (  # noqa: E402
+    LENS,
+    _field_directions,
+    _moments,
+    _stars_at_directions,
+    _window_centroid,
+)
+
+from starbench.catalog import radec_to_unit  # noqa: E402
+from starbench.processing import attitude_error_arcsec, solve_attitude  # noqa: E402
+from starbench.scenes import attitude_at, load_scene  # noqa: E402
+from starbench.sim import camera_for, field_stars, render  # noqa: E402
+
+
+def main() -> None:
+    from starbench.sim.mitsuba import render_mitsuba
+
+    for motion in ({}, {"omega_deg_s": 10.0, "axis": "x"}):
+        for psf in ({}, {"psf_kind": "pillbox", "defocus_um": 80.0, "psf_sigma_px": 0.0}):
+            sc = load_scene("star1000", **LENS, **motion, **psf)
+            plain = load_scene("star1000", **motion, **psf)
+            v = _field_directions()[[1, 3, 6]]
+            d, shift, mc = [], [], []
+            for k in range(len(v)):
+                one = _stars_at_directions(sc, v[[k]])
+                fa = render(sc, one)
+                fm = render_mitsuba(sc, one, seed=k, falloff="none", samples_per_px=256)
+                xa, ya = _moments(fa.clean_e)
+                xm, ym = _moments(fm.clean_e)
+                xp, yp = _moments(render(plain, one).clean_e)
+                d.append(math.hypot(xm - xa, ym - ya))
+                shift.append(math.hypot(xa - xp, ya - yp))
+                mc.append(fm.meta["mitsuba"]["mc_error_px"]["max"])
+            print(f"mitsuba vs analytic {motion or 'static'} {sc.sensor.psf_kind}: max "
+                  f"centroid diff {max(d):.4f} px (MC error <= {max(mc):.4f} px); distortion "
+                  f"shift {', '.join(f'{x:.2f}' for x in shift)} px")
+    sc = load_scene("star1000", **LENS)
+    fr = render(sc, _stars_at_directions(sc, _field_directions()))
+    lab = fr.labels
+    c = [math.hypot(*np.subtract(_window_centroid(fr.clean_e, x, y), (x, y)))
+         for x, y in zip(lab.x_mid_px, lab.y_mid_px, strict=True)]
+    print(f"static frame: pixel centroid - distorted label <= {max(c):.1e} px")
+    frame = render(sc, field_stars(sc))
+    lab = frame.labels[frame.labels.in_frame_fraction > 0.999]
+    ref = radec_to_unit(lab.ra_deg.to_numpy(), lab.dec_deg.to_numpy())
+    truth = attitude_at(sc.pointing, sc.motion, 0.0)
+    x, y = lab.x_mid_px.to_numpy(), lab.y_mid_px.to_numpy()
+    err = attitude_error_arcsec(solve_attitude(camera_for(sc).unproject(x, y), ref), truth)
+    s = sc.sensor
+    pin = np.column_stack([x - (s.width_px - 1) / 2, y - (s.height_px - 1) / 2,
+                           np.full(len(x), s.focal_length_px)])
+    pin /= np.linalg.norm(pin, axis=1, keepdims=True)
+    err_pin = attitude_error_arcsec(solve_attitude(pin, ref), truth)
+    print(f"attitude from {len(lab)} truth positions: undistorted {err['total_arcsec']:.1e} "
+          f"arcsec, plain pinhole {err_pin['total_arcsec']:.2f} arcsec")
+
+
+if __name__ == "__main__":
+    main()
