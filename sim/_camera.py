@@ -24,6 +24,7 @@ Conventions (README, "Conventions"):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,12 +44,18 @@ class BrownConrady:
     """Brown-Conrady lens distortion (Brown 1966, "Decentering distortion of lenses",
     Photogramm. Eng. 32:444; the OpenCV convention): radial k1, k2 and tangential
     (decentering) p1, p2 on normalised image coordinates (module notes for the equations).
-    All dimensionless."""
+    All dimensionless.
+
+    ``valid_radius``: the undistorted normalised radius up to which the polynomial stands
+    for the lens (``Sensor.distortion_field_radius``: one-to-one, its image covering the
+    frame); beyond it :meth:`distort` gives NaN, so that sky folded back by the polynomial
+    outside its range is not imaged."""
 
     k1: float = 0.0
     k2: float = 0.0
     p1: float = 0.0
     p2: float = 0.0
+    valid_radius: float = math.inf
 
     @property
     def is_identity(self) -> bool:
@@ -62,6 +69,10 @@ class BrownConrady:
         radial = 1.0 + r2 * (self.k1 + self.k2 * r2)
         xd = x * radial + 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x)
         yd = y * radial + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y
+        if math.isfinite(self.valid_radius):
+            out = r2 > self.valid_radius ** 2
+            xd = np.where(out, np.nan, xd)
+            yd = np.where(out, np.nan, yd)
         return xd, yd
 
     def jacobian(self, x, y) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -16,8 +16,10 @@ __all__ = ["ERF_TABLE", "ERF_DTABLE", "NO_DISTORTION", "cumulative_table", "erf_
            "splat_gaussian", "splat_table", "track_samples", "track_samples_span", "row_gate"]
 
 
-#: no lens distortion: (k1, k2, p1, p2) = 0 (the kernels then use the pinhole's own arithmetic)
-NO_DISTORTION = np.zeros(4)
+#: no lens distortion: (k1, k2, p1, p2) = 0 (the kernels then use the pinhole's own
+#: arithmetic); the fifth entry is the squared radius beyond which the distortion images
+#: nothing (``starbench.sim.BrownConrady.valid_radius``)
+NO_DISTORTION = np.array([0.0, 0.0, 0.0, 0.0, np.inf])
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -27,7 +29,7 @@ def _rotated_px(vx, vy, vz, kxv_x, kxv_y, kxv_z, kdv, ax, ay, az, ang, f_px, cx,
     k x v and k . v precomputed), then the pinhole and, when ``dist`` = (k1, k2, p1, p2) is
     not all 0, the Brown-Conrady distortion of the normalised coordinates (as
     ``starbench.sim.BrownConrady.distort``: x_d = x (1 + k1 r^2 + k2 r^4) + 2 p1 x y +
-    p2 (r^2 + 2 x^2), y_d likewise); NaN behind the camera."""
+    p2 (r^2 + 2 x^2), y_d likewise; NaN beyond r^2 = dist[4]); NaN behind the camera."""
     c = math.cos(ang)
     s = math.sin(ang)
     px = vx * c + kxv_x * s + ax * kdv * (1.0 - c)
@@ -40,6 +42,8 @@ def _rotated_px(vx, vy, vz, kxv_x, kxv_y, kxv_z, kdv, ax, ay, az, ang, f_px, cx,
         x = px / pz
         y = py / pz
         r2 = x * x + y * y
+        if r2 > dist[4]:
+            return math.nan, math.nan
         radial = 1.0 + r2 * (k1 + k2 * r2)
         xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
         yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y

@@ -75,16 +75,18 @@ def camera_for(scene: Scene, *, focal_length_px: float | None = None) -> Pinhole
     f = s.focal_length_px if focal_length_px is None else float(focal_length_px)
     dist = None
     if s.has_distortion:
-        dist = BrownConrady(s.distortion_k1, s.distortion_k2, s.distortion_p1, s.distortion_p2)
+        dist = BrownConrady(s.distortion_k1, s.distortion_k2, s.distortion_p1, s.distortion_p2,
+                            valid_radius=s.distortion_field_radius)
     return PinholeCamera(s.width_px, s.height_px, f, dist)
 
 
 def distortion_array(cam: PinholeCamera) -> np.ndarray:
-    """(k1, k2, p1, p2) of the camera's lens distortion for the kernels (zeros: none)."""
+    """(k1, k2, p1, p2, valid radius^2) of the camera's lens distortion for the kernels
+    (:data:`NO_DISTORTION`: none)."""
     d = cam.distortion
-    if d is None:
+    if d is None or d.is_identity:
         return NO_DISTORTION
-    return np.array([d.k1, d.k2, d.p1, d.p2], dtype=float)
+    return np.array([d.k1, d.k2, d.p1, d.p2, d.valid_radius ** 2], dtype=float)
 
 
 def distortion_margin_deg(scene: Scene) -> float:
@@ -186,11 +188,13 @@ def _coarse_extent(cam: PinholeCamera, vc: np.ndarray, reach_px: float):
     ahead = np.all(vc[..., 2] > 0, axis=1)
     seg = np.hypot(np.diff(xc, axis=1), np.diff(yc, axis=1))
     length = np.where(ahead, np.nansum(seg, axis=1), 0.0)
-    with np.errstate(invalid="ignore"):
-        off = ((np.nanmax(xc, axis=1) < -reach_px)
-               | (np.nanmin(xc, axis=1) > cam.width_px + reach_px)
-               | (np.nanmax(yc, axis=1) < -reach_px)
-               | (np.nanmin(yc, axis=1) > cam.height_px + reach_px))
+    # NaN points (behind the camera, or beyond the lens distortion's range) image nothing;
+    # a track with none left is off the frame
+    ok = np.isfinite(xc) & np.isfinite(yc)
+    off = ((np.where(ok, xc, -np.inf).max(axis=1) < -reach_px)
+           | (np.where(ok, xc, np.inf).min(axis=1) > cam.width_px + reach_px)
+           | (np.where(ok, yc, -np.inf).max(axis=1) < -reach_px)
+           | (np.where(ok, yc, np.inf).min(axis=1) > cam.height_px + reach_px))
     return length, ahead & ~off
 
 
@@ -488,9 +492,10 @@ def _label_table(scene, stars, electrons, xe, ye, xcen, ycen, tl, frac, peak, t_
 def peak_pixels(clean, xk, yk, star_idx, n) -> np.ndarray:
     """Clean-signal peak (e-) of each star: the largest pixel under its track samples."""
     h, w = clean.shape
-    j = np.rint(xk).astype(np.int64)
-    i = np.rint(yk).astype(np.int64)
-    ok = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+    fin = np.isfinite(xk) & np.isfinite(yk)  # NaN: behind the camera or beyond the lens' range
+    j = np.rint(np.where(fin, xk, -1.0)).astype(np.int64)
+    i = np.rint(np.where(fin, yk, -1.0)).astype(np.int64)
+    ok = fin & (i >= 0) & (i < h) & (j >= 0) & (j < w)
     peak = np.zeros(n)
     if ok.any():
         np.maximum.at(peak, star_idx[ok], clean[i[ok], j[ok]].astype(np.float64))

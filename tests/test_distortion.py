@@ -88,12 +88,17 @@ def test_against_the_forward_model_and_a_numeric_inverse(coef):
     f, cx, cy = s.focal_length_px, (s.width_px - 1) / 2, (s.height_px - 1) / 2
     # directions: scipy rotations of the boresight over the field
     rng = np.random.default_rng(3)
-    rot = Rotation.from_rotvec(np.column_stack([rng.uniform(-0.19, 0.19, (40, 2)),
+    rot = Rotation.from_rotvec(np.column_stack([rng.uniform(-0.15, 0.15, (40, 2)),
                                                 np.zeros(40)]))
     v = rot.apply([0.0, 0.0, 1.0])
     xd, yd = _forward(v[:, 0] / v[:, 2], v[:, 1] / v[:, 2], *coef)
     px, py = cam.project(v)
     assert np.max(np.hypot(px - (cx + f * xd), py - (cy + f * yd))) < 1e-9
+    # beyond the range where the polynomial stands for the lens, nothing is imaged
+    r_max = sc.sensor.distortion_field_radius
+    far = np.array([[1.01 * r_max, 0.0, 1.0], [0.0, -1.01 * r_max, 1.0]])
+    assert np.all(np.isnan(cam.project(far)[0]))
+    assert np.all(np.isfinite(cam.project(far * [0.99, 0.99, 1.0])[0]))
     # the inverse by a general least-squares solve of the test's forward model
     x, y = _grid(sc, 9)
     xn_cam, yn_cam = cam.normalised(x, y)
@@ -138,7 +143,9 @@ def test_scene_keys_default_and_validation():
     assert all(getattr(sc.sensor, k) == 0.0 for k in LENS)
     assert not sc.sensor.has_distortion and camera_for(sc).distortion is None
     sd = load_scene("star1000", **LENS)
-    assert camera_for(sd).distortion == BrownConrady(0.8, -2.0, 2e-4, -3e-4)
+    d = camera_for(sd).distortion
+    assert (d.k1, d.k2, d.p1, d.p2) == (0.8, -2.0, 2e-4, -3e-4)
+    assert d.valid_radius == sd.sensor.distortion_field_radius > 0.199
     with pytest.raises(ConfigError, match="distortion_k1 must be a number"):
         load_scene("star1000", distortion_k1="big")
     with pytest.raises(ConfigError, match="distortion_p2 must be finite"):
@@ -354,3 +361,22 @@ def _moments(img):
     ys, xs = np.nonzero(img)
     w = img[ys, xs]
     return float((w * xs).sum() / w.sum()), float((w * ys).sum() / w.sum())
+
+
+@pytest.mark.parametrize("renderer", ["analytic", "mitsuba"])
+def test_sky_beyond_the_polynomial_range_is_not_folded_in(renderer):
+    """k1 = -2: the polynomial folds a star 31 deg off axis (r = 0.6) back to r_d = 0.168,
+    inside the frame's corner; the lens model's range (valid_radius, 0.29 here) keeps it out,
+    while a star inside the range is imaged."""
+    if renderer == "mitsuba" and _MI_SKIP is not None:
+        pytest.skip(_MI_SKIP)
+    sc = load_scene("star1000", distortion_k1=-2.0)
+    r = 0.6 / math.sqrt(2.0)
+    xd, _ = _forward(r, r, -2.0, 0.0, 0.0, 0.0)
+    assert abs(xd) * sc.sensor.focal_length_px < 511  # the fold would land in the frame
+    v = np.array([[r, r, 1.0], [0.1, 0.1, 1.0]])
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    frame = render(sc, _stars_at_directions(sc, v), renderer=renderer)
+    assert list(frame.labels.tyc_id) == ["T-1"]
+    xm, ym = _moments(frame.clean_e)
+    assert math.hypot(xm - frame.labels.x_mid_px.iloc[0], ym - frame.labels.y_mid_px.iloc[0]) < 0.05

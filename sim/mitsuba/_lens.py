@@ -128,6 +128,8 @@ def _sensor_class(mi, dr):
                       + 2.0 * s["p2"] * xn * yn)
                 x = s["cx"] + s["f"] * xd + s["blur"] * it.p.x
                 y = s["cy"] + s["f"] * yd + s["blur"] * it.p.y
+                # beyond the polynomial's range (BrownConrady.valid_radius) nothing is imaged
+                x = dr.select(r2 <= s["r2max"], x, -1e30)
             else:
                 x = s["cx"] + s["f"] * v.x * inv_z + s["blur"] * it.p.x
                 y = s["cy"] + s["f"] * v.y * inv_z + s["blur"] * it.p.y
@@ -188,15 +190,15 @@ def render_atlas(*, variant: str, atlas, owner, groups, v0, electrons_e, falloff
                  focal_length_px: float, cx: float, cy: float, blur_radius_px: float,
                  sigma_px: float, axis, omega_rad_s: float, exposure_s: float, span_s: float,
                  row_rate_s_px: float, first_row: int, t0_s, dt_s, spp: int, seed: int,
-                 distortion=(0.0, 0.0, 0.0, 0.0)):
+                 distortion=(0.0, 0.0, 0.0, 0.0, math.inf)):
     """Render the atlas film (fine px, float64 array (height, width)) with ``ptracer``.
 
     ``owner``: the window each sample group serves; ``groups``: groups per window; ``v0``:
     (n, 3) the windows' stars' unit sensor-frame directions at t = 0; ``electrons_e``: their
     e- over the exposure T. Mitsuba samples times over [0, span_s]; star k's are mapped onto
     its own span [t0_s, t0_s + dt_s] (all of [0, T] for a global shutter), each row keeping
-    those within its window. ``distortion``: the lens' Brown-Conrady (k1, k2, p1, p2),
-    applied to each chief ray (all 0: the pinhole).
+    those within its window. ``distortion``: the lens' Brown-Conrady (k1, k2, p1, p2[,
+    valid radius^2]), applied to each chief ray (all 0: the pinhole).
     """
     from ._variant import load_mitsuba
 
@@ -217,8 +219,9 @@ def render_atlas(*, variant: str, atlas, owner, groups, v0, electrons_e, falloff
                "rate": float(row_rate_s_px), "first_row": float(first_row),
                "T": float(exposure_s), "inv_span": 1.0 / float(span_s),
                "ax": float(axis[0]), "ay": float(axis[1]), "az": float(axis[2])}
-    k1, k2, p1, p2 = (float(c) for c in distortion)
-    scalars.update(k1=k1, k2=k2, p1=p1, p2=p2)
+    k1, k2, p1, p2 = (float(c) for c in distortion[:4])
+    r2max = float(distortion[4]) if len(distortion) > 4 else math.inf
+    scalars.update(k1=k1, k2=k2, p1=p1, p2=p2, r2max=min(r2max, 1e30))
     with _lock:
         key = _next_key[0]
         _next_key[0] += 1

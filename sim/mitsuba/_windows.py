@@ -58,6 +58,10 @@ def plan_atlas(scene, stars, *, reach_px: float, oversample: int, span_s: float)
     vt = rotate_about(v0[:, None, :], axis, -wmag * t[None, :])
     ahead = np.all(vt[..., 2] > 1e-6, axis=1)
     x, y = cam.project(np.where(ahead[:, None, None], vt, np.array([0.0, 0.0, 1.0])))
+    # a lens distortion images nothing beyond its range (NaN): such a star has no window
+    ahead &= np.all(np.isfinite(x) & np.isfinite(y), axis=1)
+    x = np.where(ahead[:, None], x, 0.0)
+    y = np.where(ahead[:, None], y, 0.0)
     pad = reach_px + WINDOW_MARGIN_PX
     j0 = np.floor(x.min(axis=1) - pad).astype(np.int64)
     j1 = np.ceil(x.max(axis=1) + pad).astype(np.int64)
