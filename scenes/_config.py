@@ -104,9 +104,13 @@ class Sensor:
     focal_length_mm: float = 54.646
     aperture_mm: float = 40.0
     exposure_s: float = 0.2
-    psf_kind: str = "gaussian"  # gaussian | pillbox | gauss_pillbox | table
+    psf_kind: str = "gaussian"  # gaussian | pillbox | gauss_pillbox | airy | airy_pillbox | table
     psf_sigma_px: float = 1.0
     defocus_um: float = 0.0  # sensor offset from focus, for the pillbox (thin-lens) PSF
+    # Wavelength of the diffraction PSFs (psf_kind airy, airy_pillbox; sim/_diffraction.py):
+    # 550 nm, the V band's effective wavelength (the zero point's 5448 A, Bessell 1998) and
+    # the peak of the sensor's QE curve (550-600 nm); one wavelength, not a spectrum.
+    psf_wavelength_nm: float = 550.0
     qe: float = 0.25
     optics_transmission: float = 0.8
     zero_point_ph_s_cm2: float = 3.0e6
@@ -163,7 +167,7 @@ class Sensor:
         _num(self, "focal_length_mm", "mm", gt=0)
         _num(self, "aperture_mm", "mm", gt=0)
         _num(self, "exposure_s", "s", gt=0)
-        kinds = ("gauss_pillbox", "gaussian", "pillbox", "table")
+        kinds = ("airy", "airy_pillbox", "gauss_pillbox", "gaussian", "pillbox", "table")
         if self.psf_kind not in kinds:
             msg = f"psf_kind must be one of {sorted(kinds)}, got {self.psf_kind!r}"
             raise ConfigError(msg)
@@ -173,9 +177,14 @@ class Sensor:
                    f"got {self.psf_sigma_px}")
             raise ConfigError(msg)
         _num(self, "defocus_um", "um", ge=0)
-        if self.psf_kind in ("pillbox", "gauss_pillbox") and self.defocus_um <= 0:
+        if self.psf_kind in ("pillbox", "gauss_pillbox", "airy_pillbox") and self.defocus_um <= 0:
             msg = f"defocus_um must be > 0 um for psf_kind={self.psf_kind!r}, got {self.defocus_um}"
             raise ConfigError(msg)
+        if self.psf_kind == "airy" and self.defocus_um != 0:
+            msg = (f"defocus_um must be 0 um for psf_kind='airy' (in focus; 'airy_pillbox' adds "
+                   f"the defocus disk), got {self.defocus_um}")
+            raise ConfigError(msg)
+        _num(self, "psf_wavelength_nm", "nm", gt=0)
         _num(self, "qe", "", gt=0, le=1)
         _num(self, "optics_transmission", "", gt=0, le=1)
         _num(self, "zero_point_ph_s_cm2", "photons/s/cm^2", gt=0)

@@ -14,6 +14,11 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "apply_noise", "check_frame", "cosmic_charge", "cosmic_hits", "fixed_patterns",
             "hot_pixel_mask", "sky_map",
         ],
+        "_diffraction": [
+            "AIRY_ENERGY_INSIDE", "DiffractionPSF", "airy_encircled_energy", "airy_intensity",
+            "airy_radius_for_energy", "airy_scale_px", "diffraction_psf", "diffraction_psf_for",
+            "oversample_for",
+        ],
         "_dispatch": ["render"],
         "_psf": ["PSFTable", "gauss_pillbox_table", "pillbox_table", "psf_table_from_array"],
         "_radiometry": [

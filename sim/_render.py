@@ -21,6 +21,7 @@ from starbench.scenes import (
 
 from ._camera import PinholeCamera
 from ._choices import RENDERERS
+from ._diffraction import diffraction_psf_for
 from ._kernels import (
     ERF_DTABLE,
     ERF_TABLE,
@@ -100,6 +101,8 @@ def _psf_model(scene: Scene, psf_table, psf_oversample) -> PSFTable | None:
         return pillbox_table(s.pillbox_radius_px)
     if s.psf_kind == "gauss_pillbox":
         return gauss_pillbox_table(s.pillbox_radius_px, s.psf_sigma_px)
+    if s.psf_kind in ("airy", "airy_pillbox"):
+        return diffraction_psf_for(s).table
     if psf_table is None:
         msg = "psf_kind='table' needs psf_table (a square array) and psf_oversample"
         raise ValueError(msg)

@@ -44,7 +44,7 @@ def test_inconsistent_fov_rejected():
         ({"pixel_pitch_um": 0.0}, r"pixel_pitch_um must be > 0 um, got 0\.0"),
         ({"qe": 1.5}, r"qe must be <= 1, got 1\.5"),
         ({"adc_bits": 10.5}, r"adc_bits must be a whole number bits, got 10\.5"),
-        ({"psf_kind": "airy"}, r"psf_kind must be one of \['gauss_pillbox'"),
+        ({"psf_kind": "bessel"}, r"psf_kind must be one of \['airy', 'airy_pillbox'"),
         ({"focal_length_mm": float("inf")}, r"focal_length_mm must be finite mm"),
     ],
 )
