@@ -9,8 +9,9 @@ import importlib
 __all__ = ["register"]
 
 #: modules that register sub-commands of `starbench eval` (run, table2, table3, fig10, crlb,
-#: compare-renderers, identify, rolling)
-EVAL_MODULES = ("_run", "_table2", "_table3", "_compare", "_identify", "_rolling")
+#: compare-renderers, identify, rolling, diffraction)
+EVAL_MODULES = ("_run", "_table2", "_table3", "_compare", "_identify", "_rolling",
+                "_diffraction")
 
 
 def register(sub) -> None:

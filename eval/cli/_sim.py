@@ -41,15 +41,19 @@ def scene_from_args(args):
 
 def _with_psf_overrides(scene, defocus_um, psf_sigma_px):
     """--defocus-um / --psf-sigma-px: set them and the PSF kind they make (a tabulated PSF
-    stays one): defocus > 0 gives the thin lens' disk, with a Gaussian (``gauss_pillbox``)
-    when sigma > 0 or alone (``pillbox``) when sigma = 0; no defocus gives ``gaussian``."""
+    stays one; a diffraction PSF stays one: ``airy_pillbox`` with defocus, ``airy`` without,
+    the Gaussian added when sigma > 0): defocus > 0 gives the thin lens' disk, with a Gaussian
+    (``gauss_pillbox``) when sigma > 0 or alone (``pillbox``) when sigma = 0; no defocus
+    gives ``gaussian``."""
     if defocus_um is None and psf_sigma_px is None:
         return scene
     s = scene.sensor
     d = s.defocus_um if defocus_um is None else defocus_um
     sig = s.psf_sigma_px if psf_sigma_px is None else psf_sigma_px
     kind = s.psf_kind
-    if kind != "table":
+    if kind in ("airy", "airy_pillbox"):  # diffraction stays on: the disk is added or removed
+        kind = "airy_pillbox" if d != 0 else "airy"
+    elif kind != "table":
         kind = ("gauss_pillbox" if sig > 0 else "pillbox") if d != 0 else "gaussian"
     return scene.replace(defocus_um=d, psf_sigma_px=sig, psf_kind=kind)
 
