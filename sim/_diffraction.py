@@ -22,8 +22,8 @@ The paper's sensor (Table 1: D = 40 mm, f = 54.646 mm, p = 15 um, f/1.37) has la
 0.050 px at 550 nm: its in-focus Airy disk is far smaller than a pixel, and the 99 % radius is
 1.0 px. The table's cells are fine enough to resolve the narrowest component
 (:func:`oversample_for`); the cell values are cell averages over sub-points at most 1/16 of
-lambda f / D apart. Discrete convolution of cell averages adds a one-cell triangle blur, negligible at
-these cell sizes (<= 1/16 of lambda f / D or of sigma).
+lambda f / D apart. Discrete convolution of cell averages adds a one-cell triangle blur,
+negligible at these cell sizes (<= 1/16 of lambda f / D or of sigma).
 """
 
 from __future__ import annotations
@@ -199,7 +199,8 @@ def diffraction_psf_for(sensor) -> DiffractionPSF:
     (in focus) or 'airy_pillbox' (⊛ the defocus disk ``pillbox_radius_px``), at
     ``psf_wavelength_nm``, ⊛ the Gaussian ``psf_sigma_px`` when it is > 0."""
     if sensor.psf_kind not in ("airy", "airy_pillbox"):
-        msg = f"diffraction_psf_for needs psf_kind 'airy' or 'airy_pillbox', got {sensor.psf_kind!r}"
+        msg = ("diffraction_psf_for needs psf_kind 'airy' or 'airy_pillbox', got "
+               f"{sensor.psf_kind!r}")
         raise ValueError(msg)
     scale = airy_scale_px(wavelength_nm=sensor.psf_wavelength_nm, aperture_mm=sensor.aperture_mm,
                           focal_length_mm=sensor.focal_length_mm,

@@ -24,12 +24,14 @@ from starbench.sim import diffraction_psf_for, render
 #: Table 1's sensor at 550 nm: lambda f / D in px (0.55 um x 54.646 / 40 / 15 um)
 SCALE_550_PX = 0.55 * 54.646 / 40.0 / 15.0
 #: encircled energy of the table vs Born & Wolf: the cells' coverage of the circle is sampled
-#: 16 x 16 here, and the table's cells average the Airy over 1/16 lambda f / D sub-points
+#: 16 x 16 here, and the table's cells average the Airy over 1/16 lambda f / D sub-points;
+#: the table is piecewise constant in cells of 1/16 lambda f / D, steepest near 0.6 lambda f
+#: / D (measured worst 1.3e-3 there)
 EE_ATOL = 2e-3
-#: dark ring and FWHM: the table's cells are 1/16 of lambda f / D; cubic interpolation of
-#: cell averages moves the half maximum by ~0.5 % and the minimum by < 1/20 cell
-RING_RTOL = 0.01
-FWHM_RTOL = 0.02
+#: dark ring and FWHM: the table's cells are 1/16 of lambda f / D; cubic interpolation of the
+#: cell averages puts the minimum 0.09 % and the half maximum 0.06 % off (measured)
+RING_RTOL = 0.005
+FWHM_RTOL = 0.005
 #: flux and centroid of a rendered static star (table normalised to 1; symmetric table)
 FLUX_RTOL = 1e-6
 CENTROID_ATOL_PX = 1e-4
@@ -181,3 +183,44 @@ def test_off_by_default():
     s = load_scene("star1000").sensor
     assert s.psf_kind == "gaussian"
     assert s.psf_wavelength_nm == 550.0
+
+
+def test_study_against_closed_forms():
+    """The study's numbers where closed forms exist: the Gaussian's centred peak fraction
+    erf(1 / (2 sqrt(2) sigma))^2 and pixel sigma sqrt(sigma^2 + 1/12) (Sheppard); a disk much
+    wider than the pixel and the Airy gives its centre pixel 1 / (pi R^2); the in-focus
+    Airy's centre pixel holds between the Airy energy within 0.5 px and within 0.5 sqrt(2)
+    px (Born & Wolf), scaled by the light the table keeps."""
+    from scipy.special import erf
+
+    from starbench.eval.paper._diffraction import diffraction_study
+
+    rows = diffraction_study(defocus_um=(0.0, 120.0), n_sub=2)
+    g = rows.iloc[0]
+    assert g.peak_fraction_gauss == pytest.approx(erf(0.5 / math.sqrt(2.0)) ** 2, rel=1e-5)
+    assert g.sigma_px_gauss == pytest.approx(math.sqrt(1 + 1 / 12), rel=1e-3)
+    wide = rows.iloc[1]
+    assert wide.peak_fraction == pytest.approx(1 / (math.pi * wide.blur_radius_px ** 2),
+                                               rel=2e-3)
+    keep = 1.0 - g.airy_energy_outside
+    lo, hi = _ee_reference([0.5, 0.5 * math.sqrt(2.0)], SCALE_550_PX) / keep
+    assert lo < g.peak_fraction < hi
+    assert bool(g.breaks) == (max(abs(g.sigma_px_rel), abs(g.peak_fraction_rel),
+                                  abs(g.cog_rms_px_rel)) > 0.10)
+    assert g.peak_fraction_rel == pytest.approx(g.peak_fraction / g.peak_fraction_gauss - 1)
+
+
+def test_cli_diffraction(tmp_path, capsys):
+    import json
+
+    from starbench.eval.cli import main
+
+    rc = main(["eval", "diffraction", "--defocus-um", "0,80", "--n-sub", "2", "--out",
+               str(tmp_path), "--json"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out)
+    assert [r["defocus_um"] for r in res["rows"]] == [0.0, 80.0]
+    assert (tmp_path / "diffraction.png").exists()
+    assert main(["eval", "diffraction", "--defocus-um", "0,-5", "--out", str(tmp_path)]) == 2
+    assert "--defocus-um must be a comma list of finite numbers >= 0 um" in (
+        capsys.readouterr().err)
