@@ -184,7 +184,8 @@ class Sensor:
             msg = (f"defocus_um must be 0 um for psf_kind='airy' (in focus; 'airy_pillbox' adds "
                    f"the defocus disk), got {self.defocus_um}")
             raise ConfigError(msg)
-        _num(self, "psf_wavelength_nm", "nm", gt=0)
+        # UV to thermal IR: beyond, the diffraction tables get degenerate or huge
+        _num(self, "psf_wavelength_nm", "nm", ge=100, le=20000)
         _num(self, "qe", "", gt=0, le=1)
         _num(self, "optics_transmission", "", gt=0, le=1)
         _num(self, "zero_point_ph_s_cm2", "photons/s/cm^2", gt=0)

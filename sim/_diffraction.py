@@ -174,6 +174,11 @@ def diffraction_psf(scale_px: float, *, pillbox_radius_px: float = 0.0, sigma_px
                f"{os_} cells/px: lambda f / D = {scale_px:.4g} px, defocus disk radius "
                f"{pillbox_radius_px:.4g} px, sigma {sigma_px:.4g} px")
         raise ValueError(msg)
+    if 2 * half * sub > MAX_TABLE_CELLS:
+        msg = (f"diffraction PSF: lambda f / D = {scale_px:.4g} px needs "
+               f"{2 * half * sub} sub-points across the Airy table (> {MAX_TABLE_CELLS}); "
+               f"the wavelength or aperture is out of range")
+        raise ValueError(msg)
     # cell averages of the Airy PSF: cell centres at (i + 1/2)/os - half/os, sub-points inside
     s = (np.arange(2 * half * sub) + 0.5) / (sub * os_) - half / os_
     airy = airy_intensity(np.hypot(s[None, :], s[:, None]), scale_px)

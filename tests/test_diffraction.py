@@ -172,7 +172,7 @@ def test_defocus_disk_second_moment():
      r"defocus_um must be > 0 um for psf_kind='airy_pillbox', got 0\.0"),
     ({"psf_kind": "airy", "defocus_um": 80.0}, r"defocus_um must be 0 um for psf_kind='airy'"),
     ({"psf_kind": "airy", "psf_wavelength_nm": -550.0},
-     r"psf_wavelength_nm must be > 0 nm, got -550\.0"),
+     r"psf_wavelength_nm must be >= 100 nm, got -550\.0"),
 ])
 def test_bad_diffraction_scenes(kw, match):
     with pytest.raises(ConfigError, match=match):
@@ -224,3 +224,12 @@ def test_cli_diffraction(tmp_path, capsys):
     assert main(["eval", "diffraction", "--defocus-um", "0,-5", "--out", str(tmp_path)]) == 2
     assert "--defocus-um must be a comma list of finite numbers >= 0 um" in (
         capsys.readouterr().err)
+    assert main(["eval", "diffraction", "--v-mag", "30", "--out", str(tmp_path)]) == 2
+    assert "--v-mag must be within" in capsys.readouterr().err
+
+
+def test_degenerate_scale_refused():
+    from starbench.sim import diffraction_psf
+
+    with pytest.raises(ValueError, match="sub-points across the Airy table"):
+        diffraction_psf(1e-6)

@@ -27,6 +27,10 @@ def _cmd_diffraction(args) -> int:
         defocus = parse_defocus_list(args.defocus_um)
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
+    if not -2.0 <= args.v_mag <= 12.0:  # the CoG needs a star above its threshold
+        raise UsageError(f"--v-mag must be within -2 <= v_mag <= 12 mag, got {args.v_mag}")
+    if args.n_sub > 32:  # (n_sub + 1) x 24 px frames
+        raise UsageError(f"--n-sub must be a whole number <= 32, got {args.n_sub}")
     if args.diffusion_sigma_px < 0:
         raise UsageError(f"--diffusion-sigma-px must be >= 0 px, got {args.diffusion_sigma_px}")
     rows = diffraction_study(scene=args.scene, defocus_um=defocus,
