@@ -139,6 +139,14 @@ class DiffractionPSF:
     pillbox_radius_px: float
     sigma_px: float
 
+    @property
+    def time_step_px(self) -> float:
+        """The renderer's largest step between a trail's time samples: 0.25 px as for the
+        other tables, or half the PSF's widest component when that is narrower (an in-focus
+        Airy core of 0.05 px sampled every 0.25 px would leave a 0.25 px ripple along the
+        trail's pixels)."""
+        return min(0.25, 0.5 * max(self.scale_px, self.sigma_px, self.pillbox_radius_px))
+
 
 @lru_cache(maxsize=16)
 def diffraction_psf(scale_px: float, *, pillbox_radius_px: float = 0.0, sigma_px: float = 0.0,

@@ -241,7 +241,8 @@ def render_analytic(
         For ``psf_kind='table'``: a square PSF array and its oversampling (cells per px).
     time_step_px
         Largest focal-plane step between time samples; default 0.5 sigma for the Gaussian
-        (sampling ripple ~exp(-2 pi^2 sigma^2 / step^2) < 1e-30) and 0.25 px for tables.
+        (sampling ripple ~exp(-2 pi^2 sigma^2 / step^2) < 1e-30) and 0.25 px for tables
+        (diffraction tables: :attr:`~._diffraction.DiffractionPSF.time_step_px`).
     seed
         Recorded in the metadata (the clean frame itself is deterministic).
 
@@ -261,7 +262,12 @@ def render_analytic(
     T = s.exposure_s
     psf = _psf_model(scene, psf_table, psf_oversample)
     if time_step_px is None:
-        time_step_px = 0.5 * s.psf_sigma_px if psf is None else 0.25
+        if psf is None:
+            time_step_px = 0.5 * s.psf_sigma_px
+        elif s.psf_kind in ("airy", "airy_pillbox"):
+            time_step_px = diffraction_psf_for(s).time_step_px
+        else:
+            time_step_px = 0.25
     if not (time_step_px > 0 and math.isfinite(time_step_px)):
         msg = f"time_step_px must be > 0 px, got {time_step_px!r}"
         raise ValueError(msg)

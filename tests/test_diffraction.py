@@ -233,3 +233,18 @@ def test_degenerate_scale_refused():
 
     with pytest.raises(ValueError, match="sub-points across the Airy table"):
         diffraction_psf(1e-6)
+
+
+def test_trailed_in_focus_airy_is_even_along_the_trail():
+    """A 30 px trail of the 0.05 px Airy core: each row inside the trail holds e- / length
+    (the light per px of a uniformly moving point); time samples 0.25 px apart, the other
+    tables' step, leave a 9 % ripple, the diffraction table's own step (half lambda f / D)
+    2e-5."""
+    sc = load_scene("star1000", width_px=48, height_px=96, psf_kind="airy", psf_sigma_px=0.0,
+                    mag_limit=12.0, omega_deg_s=2.36, axis="x")
+    f = render(sc, _stars_at(sc, [[24.3, 30.2]], 3.0))
+    lab = f.labels.iloc[0]
+    y0, y1 = sorted([lab.y_start_px, lab.y_end_px])
+    rows = f.clean_e.astype(np.float64).sum(axis=1)[int(np.ceil(y0)) + 2:int(np.floor(y1)) - 1]
+    assert len(rows) > 20
+    np.testing.assert_allclose(rows, lab.electrons / lab.trail_length_px, rtol=1e-3)
