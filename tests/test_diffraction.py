@@ -248,3 +248,23 @@ def test_trailed_in_focus_airy_is_even_along_the_trail():
     rows = f.clean_e.astype(np.float64).sum(axis=1)[int(np.ceil(y0)) + 2:int(np.floor(y1)) - 1]
     assert len(rows) > 20
     np.testing.assert_allclose(rows, lab.electrons / lab.trail_length_px, rtol=1e-3)
+
+
+@pytest.mark.parametrize(("defocus", "kind"), [("80", "airy_pillbox"), ("0", "airy")])
+def test_render_cli_keeps_diffraction(tmp_path, defocus, kind):
+    """`render --defocus-um` on a diffraction scene adds or removes the disk and keeps the
+    Airy pattern (it does not fall back to the Gaussian kinds)."""
+    from starbench.eval.cli import main
+    from starbench.scenes import scene_to_toml
+    from starbench.sim import read_frame
+
+    toml = tmp_path / "airy.toml"
+    toml.write_text(scene_to_toml(load_scene("star1000", width_px=96, height_px=96,
+                                             psf_kind="airy", psf_sigma_px=0.0)))
+    out = tmp_path / "f.exr"
+    rc = main(["render", "--scene", str(toml), "--omega", "0", "--defocus-um", defocus,
+               "--noise", "none", "--out", str(out)])
+    assert rc == 0
+    frame, _ = read_frame(out)
+    assert frame.meta["scene"]["sensor"]["psf_kind"] == kind
+    assert frame.meta["scene"]["sensor"]["psf_wavelength_nm"] == 550.0
