@@ -21,6 +21,7 @@ from starbench.scenes import (
 
 from ._camera import BrownConrady, PinholeCamera
 from ._choices import RENDERERS
+from ._diffraction import diffraction_psf_for
 from ._kernels import (
     ERF_DTABLE,
     ERF_TABLE,
@@ -142,6 +143,8 @@ def _psf_model(scene: Scene, psf_table, psf_oversample) -> PSFTable | None:
         return pillbox_table(s.pillbox_radius_px)
     if s.psf_kind == "gauss_pillbox":
         return gauss_pillbox_table(s.pillbox_radius_px, s.psf_sigma_px)
+    if s.psf_kind in ("airy", "airy_pillbox"):
+        return diffraction_psf_for(s).table
     if psf_table is None:
         msg = "psf_kind='table' needs psf_table (a square array) and psf_oversample"
         raise ValueError(msg)
@@ -282,7 +285,8 @@ def render_analytic(
         For ``psf_kind='table'``: a square PSF array and its oversampling (cells per px).
     time_step_px
         Largest focal-plane step between time samples; default 0.5 sigma for the Gaussian
-        (sampling ripple ~exp(-2 pi^2 sigma^2 / step^2) < 1e-30) and 0.25 px for tables.
+        (sampling ripple ~exp(-2 pi^2 sigma^2 / step^2) < 1e-30) and 0.25 px for tables
+        (diffraction tables: :attr:`~._diffraction.DiffractionPSF.time_step_px`).
     seed
         Recorded in the metadata (the clean frame itself is deterministic).
 
@@ -302,7 +306,12 @@ def render_analytic(
     T = s.exposure_s
     psf = _psf_model(scene, psf_table, psf_oversample)
     if time_step_px is None:
-        time_step_px = 0.5 * s.psf_sigma_px if psf is None else 0.25
+        if psf is None:
+            time_step_px = 0.5 * s.psf_sigma_px
+        elif s.psf_kind in ("airy", "airy_pillbox"):
+            time_step_px = diffraction_psf_for(s).time_step_px
+        else:
+            time_step_px = 0.25
     if not (time_step_px > 0 and math.isfinite(time_step_px)):
         msg = f"time_step_px must be > 0 px, got {time_step_px!r}"
         raise ValueError(msg)
