@@ -135,7 +135,7 @@ def field_stars(scene: Scene, *, catalog=None, index=None) -> pd.DataFrame:
                        mag_limit=scene.mag_limit, margin_deg=margin_deg, epoch=p.epoch_yr)
 
 
-def _psf_model(scene: Scene, psf_table, psf_oversample) -> PSFTable | None:
+def psf_model(scene: Scene, psf_table=None, psf_oversample=None) -> PSFTable | None:
     s = scene.sensor
     if s.psf_kind == "gaussian":
         return None
@@ -304,7 +304,7 @@ def render_analytic(
     s = scene.sensor
     cam = camera_for(scene)
     T = s.exposure_s
-    psf = _psf_model(scene, psf_table, psf_oversample)
+    psf = psf_model(scene, psf_table, psf_oversample)
     if time_step_px is None:
         if psf is None:
             time_step_px = 0.5 * s.psf_sigma_px
@@ -379,12 +379,21 @@ def render_analytic(
         labels = labels.loc[keep].reset_index(drop=True)
         return Frame(clean, labels, frame_meta(scene, seed=seed, renderer="analytic"))
 
-    # Labels: exact start/mid/end, and the flux-weighted centroid of the noiseless trail,
-    # which is the time average of the track (the PSFs are centred on the track).
+    # Labels: exact start/mid/end, and the flux-weighted centroid of the noiseless trail's
+    # pixel image: the time average of each sample's pixel-sampled PSF centroid. For a
+    # Gaussian PSF that is the track's time average (the PSFs are centred on the track; the
+    # pixel-sampling term is below 1e-8 px at sigma >= 1 px); a tabulated PSF with sharp edges
+    # (a defocus disk) keeps a sub-pixel-phase bias of up to ~0.015 px, which the label carries.
     ends = rotate_about(v0[:, None, :], axis, -wmag * np.array([0.0, T / 2, T])[None, :])
     xe, ye = cam.project(ends)
-    sums_x = np.bincount(star_idx, weights=xk, minlength=len(stars))
-    sums_y = np.bincount(star_idx, weights=yk, minlength=len(stars))
+    if psf is None:
+        cx, cy = xk, yk
+    else:
+        c = psf.cdf
+        cx = pixel_sampled_centroid(xk, c[-1, :], psf.oversample, psf.centre_px, psf.radius_px)
+        cy = pixel_sampled_centroid(yk, c[:, -1], psf.oversample, psf.centre_px, psf.radius_px)
+    sums_x = np.bincount(star_idx, weights=cx, minlength=len(stars))
+    sums_y = np.bincount(star_idx, weights=cy, minlength=len(stars))
     with np.errstate(invalid="ignore", divide="ignore"):
         xcen = np.where(nsamp > 0, sums_x / np.maximum(nsamp, 1), np.nan)
         ycen = np.where(nsamp > 0, sums_y / np.maximum(nsamp, 1), np.nan)
@@ -404,6 +413,25 @@ def render_analytic(
     return Frame(clean, labels, meta)
 
 
+def pixel_sampled_centroid(coord, marginal_cdf, oversample: float, centre_px: float,
+                           radius_px: int) -> np.ndarray:
+    """Centroid (px) along one axis of a tabulated PSF centred at each ``coord`` (px), as its
+    pixel image shows it: sum over pixels j of j times the PSF's mass in [j - 1/2, j + 1/2]
+    (``marginal_cdf``: the table's corner CDF along this axis, integrated over the other; the
+    same bilinear-CDF pixel integrals as ``splat_table``). It differs from ``coord`` by the
+    sub-pixel-phase bias of a PSF with sharp edges."""
+    coord = np.asarray(coord, dtype=float)
+    if coord.size == 0:
+        return coord.copy()
+    a = np.arange(-(int(radius_px) + 1), int(radius_px) + 2, dtype=float)
+    j = np.floor(coord + 0.5)[:, None] + a[None, :]
+    grid = np.arange(marginal_cdf.size, dtype=float)
+    rel = (j - coord[:, None] + float(centre_px)) * float(oversample)
+    m = (np.interp(rel + 0.5 * oversample, grid, marginal_cdf)
+         - np.interp(rel - 0.5 * oversample, grid, marginal_cdf))
+    return (j * m).sum(axis=1) / m.sum(axis=1)
+
+
 def start_frame_e(scene: Scene, labels: pd.DataFrame, *, psf_table=None,
                   psf_oversample: int | None = None) -> np.ndarray:
     """The frame a perfect motion restoration of ``scene``'s frame gives (e-, float32): each
@@ -418,7 +446,7 @@ def start_frame_e(scene: Scene, labels: pd.DataFrame, *, psf_table=None,
     read-out Phi T / (1 - v tau), not Phi T. Stars with a non-finite start are left out.
     """
     s = scene.sensor
-    psf = _psf_model(scene, psf_table, psf_oversample)
+    psf = psf_model(scene, psf_table, psf_oversample)
     x = labels["x_start_px"].to_numpy(float)
     y = labels["y_start_px"].to_numpy(float)
     e = labels["electrons"].to_numpy(float)

@@ -88,3 +88,26 @@ def test_pillbox_pixels_never_negative():
     f = render(sc, stars)
     assert f.clean_e.min() >= 0.0
     assert f.clean_e.sum() == pytest.approx(f.labels.electrons.sum(), rel=1e-6)
+
+
+def test_centroid_label_is_the_pixel_sampled_centroid_of_a_sharp_disk():
+    """A sharp 2 px defocus disk's pixel image has its centroid off the star's position by its
+    sub-pixel phase (up to ~0.015 px): the pixel sum of x (f * box) picks up the disk's
+    spectrum at integer frequencies. The label x/y_centroid_px is that pixel-sampled centroid:
+    it equals the centroid of the disk integrated over the pixels by quadrature here, while
+    x/y_start_px stays the geometric position."""
+    sc = load_scene("star1000", omega_deg_s=0.0, mode="none", psf_kind="pillbox",
+                    defocus_um=80.0, psf_sigma_px=0.0)
+    frame = render(sc)
+    lab = frame.labels
+    biased = 0
+    for _, row in lab[lab["in_frame_fraction"] > 0.999].head(12).iterrows():
+        x0, y0 = float(row["x_start_px"]), float(row["y_start_px"])
+        j0, i0 = int(round(x0)) - 6, int(round(y0)) - 6
+        ref = disk_pixels(x0, y0, sc.sensor.pillbox_radius_px, j0, i0, (13, 13))
+        yy, xx = np.mgrid[i0:i0 + 13, j0:j0 + 13]
+        xr, yr = (ref * xx).sum() / ref.sum(), (ref * yy).sum() / ref.sum()
+        assert row["x_centroid_px"] == pytest.approx(xr, abs=2e-3)
+        assert row["y_centroid_px"] == pytest.approx(yr, abs=2e-3)
+        biased += abs(xr - x0) > 2e-3 or abs(yr - y0) > 2e-3
+    assert biased >= 3  # the bias is real, not a few 1e-4 px

@@ -143,15 +143,16 @@ def test_blur_radius_and_centroid_from_the_frame(xy0):
     """Static, no Gaussian: the radius from the second moment, <r^2> = R^2 / 2 for a uniform
     disk after the pixel term (its exact value for this disk and sub-pixel phase, from the
     quadrature reference, not Sheppard's 1/6 px^2), equals (D/2) delta / f / pitch within
-    2 %; the centroid matches the label to the pixel-integration bias of a sharp disk (taken
-    from the reference) plus 0.01 px."""
+    2 %; the centroid matches the label (``x/y_centroid_px``: the pixel-sampled centroid, which
+    carries the pixel-integration bias of a sharp disk) within 0.01 px, and that label agrees
+    with the quadrature reference's centroid."""
     sc = load_scene("star1000", **DEFOCUS)
     s = sc.sensor
     r_issue = (s.aperture_mm / 2) * (s.defocus_um * 1e-3) / s.focal_length_mm \
         / (s.pixel_pitch_um * 1e-3)
     f = render_mitsuba(sc, _stars_at(sc, [xy0]))
     lab = f.labels.iloc[0]
-    assert (lab.x_centroid_px, lab.y_centroid_px) == pytest.approx(xy0, abs=1e-6)
+    assert (lab.x_start_px, lab.y_start_px) == pytest.approx(xy0, abs=1e-6)
     half = 6
     j0, i0 = int(round(xy0[0])) - half, int(round(xy0[1])) - half
     win = f.clean_e[i0:i0 + 2 * half + 1, j0:j0 + 2 * half + 1]
@@ -162,9 +163,10 @@ def test_blur_radius_and_centroid_from_the_frame(xy0):
     radius = math.sqrt(2.0 * (r2 - pixel_term))
     assert radius == pytest.approx(r_issue, rel=RADIUS_RTOL)
     assert radius == pytest.approx(s.pillbox_radius_px, rel=5e-3)
-    bias = (xr - xy0[0], yr - xy0[1])
-    assert abs(xm - xy0[0] - bias[0]) < CENTROID_ATOL_PX
-    assert abs(ym - xy0[1] - bias[1]) < CENTROID_ATOL_PX
+    # the label's pixel-sampled centroid (bilinear-CDF table) vs the quadrature reference's
+    assert abs(lab.x_centroid_px - xr) < 2e-3 and abs(lab.y_centroid_px - yr) < 2e-3
+    assert abs(xm - lab.x_centroid_px) < CENTROID_ATOL_PX
+    assert abs(ym - lab.y_centroid_px) < CENTROID_ATOL_PX
     assert abs(xm - xr) < 6e-3 and abs(ym - yr) < 6e-3  # a few x the MC error of one frame
 
 

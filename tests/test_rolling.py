@@ -50,7 +50,9 @@ GLOBAL_HASHES = {
     # re-hashed in issue 15: splat_table clips the round-off of its CDF differences (|m| <=
     # 4 (rows + cols) 2^-53 of a star's flux) that left pixels at -1e-14 e-
     "omega5_y_pillbox": ("a8cadaa205e4e17c36ab836c1e318221fca06b1beb006715e3a3a4d0dc38d378",
-                         "9dc95c8fe150b07e77cc33465dda88547a17552d0c0427f20d1953a9d7f8d88a",
+                         # labels re-taken when x/y_centroid_px became the pixel-sampled
+                         # centroid of tabulated PSFs (the frame itself is unchanged)
+                         "12f6f4d2e283b6843f2789ba4354f8e77cbcaca1599f04e836ce2e46bdeca447",
                          59),
 }
 GLOBAL_CASES = {

@@ -19,6 +19,8 @@ from .._render import (
     frame_meta,
     peak_pixels,
     peak_snr,
+    pixel_sampled_centroid,
+    psf_model,
     render_analytic,
     rolling_windows,
     rotate_about,
@@ -257,8 +259,18 @@ def _labels(scene, stars, image, deposited, *, physical: bool) -> pd.DataFrame:
         with np.errstate(invalid="ignore", divide="ignore"):
             full["electrons"] = e_win * sw / _LABEL_TIMES
             if s.readout == "global":  # rolling: the analytic light centre of the gated track
-                full["x_centroid_px"] = np.nansum(w * x, axis=1) / sw
-                full["y_centroid_px"] = np.nansum(w * y, axis=1) / sw
+                # as the pixel image shows it: each time sample's pixel-sampled PSF centroid
+                # (the analytic labels' rule, sim/_render.py), weighted by cos theta(t)
+                psf = psf_model(scene)
+                xs, ys = x, y
+                if psf is not None:
+                    c = psf.cdf
+                    xs = pixel_sampled_centroid(x.ravel(), c[-1, :], psf.oversample,
+                                                psf.centre_px, psf.radius_px).reshape(x.shape)
+                    ys = pixel_sampled_centroid(y.ravel(), c[:, -1], psf.oversample,
+                                                psf.centre_px, psf.radius_px).reshape(y.shape)
+                full["x_centroid_px"] = np.nansum(w * xs, axis=1) / sw
+                full["y_centroid_px"] = np.nansum(w * ys, axis=1) / sw
     else:
         full["electrons"] = e_win
     with np.errstate(invalid="ignore", divide="ignore"):
