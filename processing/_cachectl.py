@@ -1,18 +1,37 @@
-"""``cache_info()`` and ``clear_caches()``: every cache of the processing stage
-(processing/_caches.py), after importing the modules that own them."""
+"""``cache_info()`` and ``clear_caches()``: every cache of the processing stage, by name.
+
+They hold pure functions of their keys (PSF transfer functions, Wiener filters, filter taps,
+master darks, index combinations), so a hit returns what a recomputation would; they exist for
+speed, bounded in size, and clearing them changes no result.
+"""
 
 from __future__ import annotations
 
-from . import _calibrate, _deconvolve, _filters, _identify, _windows  # noqa: F401 (registrations)
-from ._caches import registered
+from ._calibrate import master_dark_cached
+from ._deconvolve import OTF_CACHE, WIENER_FILTER_CACHE, low_band, tukey_ramp
+from ._filters import gauss_taps
+from ._identify import index_combos
+from ._windows import gauss_power
 
-__all__ = ["cache_info", "clear_caches"]
+__all__ = ["CACHES", "cache_info", "clear_caches"]
+
+#: name -> cache (a BoundedCache or an lru_cache function; both have cache_info/cache_clear)
+CACHES = {
+    "calibrate.master_dark": master_dark_cached,
+    "deconvolve.low_band": low_band,
+    "deconvolve.otf": OTF_CACHE,
+    "deconvolve.ramp": tukey_ramp,
+    "deconvolve.wiener_filter": WIENER_FILTER_CACHE,
+    "filters.gauss_taps": gauss_taps,
+    "identify.combos": index_combos,
+    "windows.gauss_power": gauss_power,
+}
 
 
 def cache_info() -> dict:
     """{name: {"size": entries held, "maxsize": bound}} of every processing cache."""
     out = {}
-    for name, cache in sorted(registered().items()):
+    for name, cache in CACHES.items():
         info = cache.cache_info()
         if isinstance(info, dict):
             out[name] = info
@@ -23,5 +42,5 @@ def cache_info() -> dict:
 
 def clear_caches() -> None:
     """Empty every processing cache (results are unchanged; the next calls rebuild them)."""
-    for cache in registered().values():
+    for cache in CACHES.values():
         cache.cache_clear()

@@ -1,18 +1,11 @@
-"""The processing stage's caches, each registered by name so that a caller can see and clear
-them (:func:`starbench.processing.cache_info`, :func:`starbench.processing.clear_caches`).
-
-They hold pure functions of their keys (PSF transfer functions, Wiener filters, filter taps,
-master darks, index combinations), so a hit returns what a recomputation would; they exist for
-speed, bounded in size, and clearing them changes no result.
-"""
+"""A bounded least-recently-used cache with lru_cache's interface, for the processing caches
+that are not functions (processing/_cachectl.py lists them all)."""
 
 from __future__ import annotations
 
 from collections import OrderedDict
 
-__all__ = ["BoundedCache", "register", "registered"]
-
-_CACHES: dict[str, object] = {}
+__all__ = ["BoundedCache"]
 
 
 class BoundedCache:
@@ -39,15 +32,3 @@ class BoundedCache:
 
     def cache_clear(self) -> None:
         self._data.clear()
-
-
-def register(name: str, cache):
-    """Register ``cache`` (a :class:`BoundedCache` or an ``lru_cache`` function) as ``name``;
-    returns it, so it can wrap a definition."""
-    _CACHES[name] = cache
-    return cache
-
-
-def registered() -> dict:
-    """{name: cache} of every cache registered so far."""
-    return dict(_CACHES)

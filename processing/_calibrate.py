@@ -20,8 +20,6 @@ from functools import lru_cache
 
 import numpy as np
 
-from ._caches import register
-
 __all__ = ["calibrate", "master_dark", "master_flat", "CALIBRATIONS"]
 
 #: process(..., calibration=...) choices: none, a master dark, a master dark and flat
@@ -97,7 +95,7 @@ def _stack_mean(frames: np.ndarray, clip_sigma: float) -> np.ndarray:
 
 
 @lru_cache(maxsize=4)
-def _master_dark_cached(sensor, noise, n_frames: int, seed: int, clip_sigma: float):
+def master_dark_cached(sensor, noise, n_frames: int, seed: int, clip_sigma: float):
     from starbench.scenes import Scene
     from starbench.sim import apply_noise
 
@@ -110,9 +108,6 @@ def _master_dark_cached(sensor, noise, n_frames: int, seed: int, clip_sigma: flo
     out = _stack_mean(frames.astype(np.float32), clip_sigma).astype(np.float32)
     out.setflags(write=False)
     return out
-
-
-register("calibrate.master_dark", _master_dark_cached)
 
 
 def master_dark(scene, n_frames: int | None = None, *, seed: int = 0,
@@ -129,7 +124,7 @@ def master_dark(scene, n_frames: int | None = None, *, seed: int = 0,
     # dark exposures see no sky: the shutter (or the covered optics) keeps stray light out
     sensor = dataclasses.replace(scene.sensor, sky_background_e_s=0.0,
                                  sky_gradient_x_e_s_px=0.0, sky_gradient_y_e_s_px=0.0)
-    return _master_dark_cached(sensor, scene.noise, n, int(seed), float(clip_sigma))
+    return master_dark_cached(sensor, scene.noise, n, int(seed), float(clip_sigma))
 
 
 def master_flat(scene, level_e: float = 20000.0, n_frames: int = 16, *, seed: int = 0,

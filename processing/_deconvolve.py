@@ -17,7 +17,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.fft as sfft
 
-from ._caches import BoundedCache, register
+from ._caches import BoundedCache
 from ._psf import MotionBlur, MotionPSF
 
 __all__ = ["APODIZE", "BALANCE_MAX", "BALANCE_MIN", "METHODS", "SPATIAL", "WienerFilter",
@@ -34,8 +34,8 @@ BALANCE_MIN = 1e-6
 BALANCE_MAX = 1e3
 #: transfer functions and Wiener filters kept per (kernel, FFT shape[, constant])
 _CACHE_SIZE = 64
-_otf_cache = register("deconvolve.otf", BoundedCache(_CACHE_SIZE))
-_filter_cache = register("deconvolve.wiener_filter", BoundedCache(_CACHE_SIZE))
+OTF_CACHE = BoundedCache(_CACHE_SIZE)
+WIENER_FILTER_CACHE = BoundedCache(_CACHE_SIZE)
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -88,7 +88,7 @@ def _otf(kern: _Kernel, shape: tuple[int, int], workers) -> np.ndarray:
         otf.flags.writeable = False
         return otf
 
-    return _otf_cache.get((kern.key, shape), build)
+    return OTF_CACHE.get((kern.key, shape), build)
 
 
 # ----------------------------------------------------------------------------- noise, windows
@@ -108,7 +108,7 @@ def diff_noise_sigma(image, *, max_samples: int = 65536) -> float:
 
 
 @lru_cache(maxsize=256)
-def _ramp(n: int, taper: int) -> np.ndarray:
+def tukey_ramp(n: int, taper: int) -> np.ndarray:
     """1-D Tukey-type weights: 1 in the interior, sin^2 ramps of ``taper`` pixels at both ends
     (cached per (n, taper): read-only)."""
     w = np.ones(n, dtype=np.float32)
@@ -119,9 +119,6 @@ def _ramp(n: int, taper: int) -> np.ndarray:
         w[n - taper:] = r[::-1]
     w.flags.writeable = False
     return w
-
-
-register("deconvolve.ramp", _ramp)
 
 
 def _prepare(image: np.ndarray, kern: _Kernel, apodize: str, taper_px, workers):
@@ -144,16 +141,16 @@ def _prepare(image: np.ndarray, kern: _Kernel, apodize: str, taper_px, workers):
         ey, ex = shape[0] - h - py, shape[1] - w - px
         g = np.pad(g, ((py, ey), (px, ex)), mode="symmetric")
         wy = np.ones(shape[0], np.float32)
-        wy[:py] = _ramp(2 * py, py)[:py]
-        wy[h + py:] = _ramp(2 * ey, ey)[ey:] if ey > 0 else wy[h + py:]
+        wy[:py] = tukey_ramp(2 * py, py)[:py]
+        wy[h + py:] = tukey_ramp(2 * ey, ey)[ey:] if ey > 0 else wy[h + py:]
         wx = np.ones(shape[1], np.float32)
-        wx[:px] = _ramp(2 * px, px)[:px]
-        wx[w + px:] = _ramp(2 * ex, ex)[ex:] if ex > 0 else wx[w + px:]
+        wx[:px] = tukey_ramp(2 * px, px)[:px]
+        wx[w + px:] = tukey_ramp(2 * ex, ex)[ex:] if ex > 0 else wx[w + px:]
         g *= wy[:, None]
         g *= wx[None, :]
         return g, level, (slice(py, py + h), slice(px, px + w)), (wy, wx)
     if apodize == "tukey":
-        wy, wx = _ramp(h, ty), _ramp(w, tx)
+        wy, wx = tukey_ramp(h, ty), tukey_ramp(w, tx)
         g *= wy[:, None]
         g *= wx[None, :]
         return g, level, (slice(0, h), slice(0, w)), (wy, wx)
@@ -161,7 +158,7 @@ def _prepare(image: np.ndarray, kern: _Kernel, apodize: str, taper_px, workers):
 
 
 @lru_cache(maxsize=256)
-def _low_band(ny: int, nx: int, n_cols: int):
+def low_band(ny: int, nx: int, n_cols: int):
     """Rows, column count and the frequency mask |u| <= 0.1 cycles/px (DC excluded) of the
     low-frequency corner blocks of an rfft2 grid (cached per shape, read-only)."""
     ky, kx = max(1, int(0.1 * ny)), max(1, int(0.1 * nx))
@@ -176,9 +173,6 @@ def _low_band(ny: int, nx: int, n_cols: int):
     return rows, int(cols.size), fband
 
 
-register("deconvolve.low_band", _low_band)
-
-
 def _default_balance(spectrum: np.ndarray, otf: np.ndarray, sigma: float, weights) -> float:
     """Wiener constant a = noise PSD / low-frequency signal PSD (see ``restore`` Notes)."""
     if sigma <= 0:
@@ -187,7 +181,7 @@ def _default_balance(spectrum: np.ndarray, otf: np.ndarray, sigma: float, weight
     n_eff = float(np.sum(wy.astype(float) ** 2) * np.sum(wx.astype(float) ** 2))
     ny, nx = spectrum.shape[0], (spectrum.shape[1] - 1) * 2
     # only the low-frequency corner blocks |u| <= 0.1 cycles/px are needed
-    rows, n_cols, fband = _low_band(ny, nx, spectrum.shape[1])
+    rows, n_cols, fband = low_band(ny, nx, spectrum.shape[1])
     spectrum = spectrum[rows, :n_cols]
     otf = otf[rows, :n_cols]
     h2 = otf.real.astype(float) ** 2 + otf.imag.astype(float) ** 2
@@ -235,7 +229,7 @@ class WienerFilter:
             filt.flags.writeable = False
             return filt
 
-        self.filter = _filter_cache.get((self.kernel.key, self.shape, self.balance), build)
+        self.filter = WIENER_FILTER_CACHE.get((self.kernel.key, self.shape, self.balance), build)
 
     def apply_spectrum(self, spectrum: np.ndarray) -> np.ndarray:
         """Filter an rfft2 spectrum in place and return the real image (float32)."""

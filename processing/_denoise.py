@@ -11,18 +11,19 @@ from collections.abc import Callable
 import numpy as np
 import pywt
 
-from starbench.processing import _denoise_spatial, _denoise_wavelet
+from starbench.processing._denoise_spatial import fixed, lowpass, matched
+from starbench.processing._denoise_wavelet import adaptthr, bayes, sigma_from_hh1, sure, visu
 
 __all__ = ["DENOISE_METHODS", "denoise", "estimate_noise_sigma"]
 
 _REGISTRY: dict[str, Callable[..., np.ndarray]] = {
-    "adaptthr": _denoise_wavelet.adaptthr,
-    "bayes": _denoise_wavelet.bayes,
-    "fixed": _denoise_spatial.fixed,
-    "lowpass": _denoise_spatial.lowpass,
-    "matched": _denoise_spatial.matched,
-    "sure": _denoise_wavelet.sure,
-    "visu": _denoise_wavelet.visu,
+    "adaptthr": adaptthr,
+    "bayes": bayes,
+    "fixed": fixed,
+    "lowpass": lowpass,
+    "matched": matched,
+    "sure": sure,
+    "visu": visu,
 }
 
 #: Names accepted by :func:`denoise`'s ``method``, sorted.
@@ -177,7 +178,7 @@ def estimate_noise_sigma(image, *, wavelet: str = "sym8", mode: str = "symmetric
     _check_mode(mode)
     _check_level(1, arr.shape, w)
     _, (_, _, hh1) = pywt.dwt2(arr, w, mode=mode)
-    return _denoise_wavelet.sigma_from_hh1(hh1)
+    return sigma_from_hh1(hh1)
 
 
 def denoise(image, method: str = "adaptthr", *, presegment_dn: float | None = None, **options):

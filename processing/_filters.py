@@ -8,8 +8,6 @@ import numba
 import numpy as np
 from scipy.special import erf
 
-from ._caches import register
-
 __all__ = ["check_image", "gauss_taps", "smooth_sep"]
 
 
@@ -45,9 +43,6 @@ def gauss_taps(sigma_px: float) -> np.ndarray:
     taps = taps / taps.sum()
     taps.flags.writeable = False
     return taps
-
-
-register("filters.gauss_taps", gauss_taps)
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True)

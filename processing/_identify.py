@@ -45,7 +45,6 @@ from functools import lru_cache
 import numpy as np
 
 from ._attitude import AttitudeSolution, solve_attitude
-from ._caches import register
 
 __all__ = ["Identification", "TrackingPrior", "identify", "attitude_crlb",
            "FALSE_MATCH_PROBABILITY"]
@@ -142,13 +141,10 @@ class Identification:
 
 
 @lru_cache(maxsize=8)
-def _combos(n: int) -> np.ndarray:
+def index_combos(n: int) -> np.ndarray:
     import itertools
 
     return np.array(list(itertools.combinations(range(n), 4)), dtype=np.int64).reshape(-1, 4)
-
-
-register("identify.combos", _combos)
 
 
 _EDGE_PAIRS = np.array([(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)])
@@ -283,7 +279,7 @@ def _lost_in_space(fr, db, *, n_pattern, info, **kw):
     for n in schedule:
         if n < 4 or n <= prev:
             continue
-        combos = _combos(n)
+        combos = index_combos(n)
         combos = combos[combos.max(axis=1) >= prev]
         res = _lis_pass(fr, db, combos, info=info, **kw)
         info["pattern_detections_used"] = n

@@ -11,7 +11,6 @@ from functools import lru_cache
 import numpy as np
 import scipy.fft as sfft
 
-from ._caches import register
 from ._deconvolve import METHODS, as_kernel, diff_noise_sigma, rl_frame, wiener_frame
 from ._filters import check_image, gauss_taps, smooth_sep
 from ._psf import MotionBlur
@@ -81,7 +80,7 @@ def _rfft_mean(power: np.ndarray, nx: int) -> float:
 
 
 @lru_cache(maxsize=256)
-def _gauss_power(sigma_px: float, shape) -> np.ndarray:
+def gauss_power(sigma_px: float, shape) -> np.ndarray:
     """|G(u)|^2 of the separable detection Gaussian on an rfft2 grid of ``shape`` (cached
     per (sigma, shape): read-only)."""
     taps = gauss_taps(sigma_px)
@@ -94,9 +93,6 @@ def _gauss_power(sigma_px: float, shape) -> np.ndarray:
         power = gy[:, None] * gx[None, : nx // 2 + 1]
     power.flags.writeable = False
     return power
-
-
-register("windows.gauss_power", _gauss_power)
 
 
 def restore_windows(
@@ -213,7 +209,7 @@ def restore_windows(
             a, filt = wf.balance, wf.filter
             p2 = filt.real.astype(float) ** 2 + filt.imag.astype(float) ** 2
             gain = np.sqrt(_rfft_mean(p2, nx))
-            sgain = (np.sqrt(_rfft_mean(p2 * _gauss_power(float(filter_sigma_px), (ny, nx)), nx))
+            sgain = (np.sqrt(_rfft_mean(p2 * gauss_power(float(filter_sigma_px), (ny, nx)), nx))
                      if filter_sigma_px > 0 else gain)
             r_pix, r_s = sigma * gain, sigma * sgain
         else:

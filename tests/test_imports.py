@@ -76,13 +76,20 @@ def test_no_import_cycles():
 
 @pytest.mark.parametrize("folder", sorted(PACKAGES))
 def test_no_private_name_imported_across_modules(folder):
+    """No ``from M import _name`` of a starbench module, function, class or submodule: what
+    another module needs is public in the module that owns it."""
     modules = _modules()
     bad = []
     for name, path in modules.items():
         if not name.startswith(PACKAGES[folder]):
             continue
-        for mod, attr, line in _imports(name, path, modules):
-            if attr is not None and attr.startswith("_") and not attr.startswith("__") \
-                    and mod.startswith("starbench"):
-                bad.append(f"{path.relative_to(ROOT)}:{line}: {attr} from {mod}")
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if not isinstance(node, ast.ImportFrom):
+                continue
+            if not (node.level or (node.module or "").startswith("starbench")):
+                continue
+            for a in node.names:
+                if a.name.startswith("_") and not a.name.startswith("__"):
+                    bad.append(f"{path.relative_to(ROOT)}:{node.lineno}: {a.name} from "
+                               f"{'.' * node.level}{node.module or ''}")
     assert not bad, "private names imported across modules:\n" + "\n".join(bad)

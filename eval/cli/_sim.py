@@ -252,10 +252,10 @@ def _cmd_bench_denoise(args) -> int:
 
 def _simple_bench(name):
     def run(args) -> int:
-        from starbench.eval.bench import _processing as bp
+        from starbench.eval.bench._processing import bench_detect, bench_restore
         from starbench.eval.cli._json import emit_json
 
-        res = getattr(bp, f"bench_{name}")(repeats=args.repeats)
+        res = {"restore": bench_restore, "detect": bench_detect}[name](repeats=args.repeats)
         if args.json:
             emit_json(res)
         else:
