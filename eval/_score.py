@@ -155,7 +155,7 @@ def _attitude(scene, xy_found, labels_found, *, readout: str, anchor: str,
 
 
 def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn=None,
-          defects=None) -> Score:
+          clean_ref_dn=None, defects=None) -> Score:
     """Score one processed frame against the truth (module notes for every convention).
 
     Parameters
@@ -173,6 +173,9 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
     static_dn : array_like, optional
         The noiseless static frame in DN (``clean_dn`` of the scene rendered at omega = 0) for
         ``psnr_static_db``; NaN without it.
+    clean_ref_dn : array_like, optional
+        ``clean_dn(frame.clean_e, scene)`` when the caller has it already (several methods
+        scored on one frame); computed here otherwise.
     defects : pandas.DataFrame, optional
         Hot pixels and cosmic-ray hits (``apply_noise(..., defects=True)``) for
         ``false_on_defect``.
@@ -222,7 +225,8 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
     metrics = {
         "truth_anchor": anchor,
         "method_used": result.method,
-        "psnr_db": float(psnr(clean_dn(frame.clean_e, scene), image, data_range=adc)),
+        "psnr_db": float(psnr(clean_dn(frame.clean_e, scene) if clean_ref_dn is None
+                              else clean_ref_dn, image, data_range=adc)),
         "psnr_static_db": float(psnr(static_dn, image, data_range=adc))
         if static_dn is not None else nan,
         "centroid_err_px": errs[f"err_{anchor}_mean_px"],

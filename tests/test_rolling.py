@@ -488,8 +488,9 @@ class _ImageSink:
 def test_eval_run_psnr_of_restored_rolling_frames_uses_the_rolling_start_frame():
     """eval run's restored-frame PSNR on a rolling scene is measured against each star at its
     own start (sim.start_frame_e of the frame's labels), not the t = 0 static frame."""
+    from starbench.eval import clean_dn
     from starbench.eval._metrics import psnr
-    from starbench.eval.sweep._runner import RunConfig, clean_dn, compute_point
+    from starbench.eval.sweep._runner import RunConfig, compute_point
     from starbench.sim import start_frame_e
 
     cfg = RunConfig(scene="star1000_rolling", sweeps=("omega=10",), axis="x",

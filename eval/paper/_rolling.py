@@ -213,22 +213,10 @@ def paired_errors(stars, a: str = "global restored",
 BOOTSTRAP_RESAMPLES = 2000
 
 
-def _bootstrap_ci95(err_sum: np.ndarray, found: np.ndarray) -> tuple[float, float]:
-    """95 % percentile interval of sum(err_sum) / sum(found) over frames resampled with
-    replacement (frames, not stars, are the independent draws); fixed seed."""
-    if len(found) < 2 or found.sum() == 0:
-        return float("nan"), float("nan")
-    rng = np.random.default_rng(0)
-    idx = rng.integers(0, len(found), size=(BOOTSTRAP_RESAMPLES, len(found)))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        est = err_sum[idx].sum(axis=1) / found[idx].sum(axis=1)
-    lo, hi = np.nanpercentile(est, [2.5, 97.5])
-    return float(lo), float(hi)
-
-
 def _bootstrap_ratio_ci95(num: np.ndarray, den: np.ndarray) -> tuple[float, float]:
-    """95 % percentile interval of sum(num) / sum(den) over runs resampled with replacement
-    (per-run sums of the paired stars' errors); fixed seed."""
+    """95 % percentile interval of sum(num) / sum(den) over the rows (frames or runs: the
+    independent draws, not stars) resampled with replacement; fixed seed. Used for the pooled
+    mean error (per-frame error sums / stars found) and the paired ratio (per-run sums)."""
     if len(num) < 2 or den.sum() == 0:
         return float("nan"), float("nan")
     rng = np.random.default_rng(0)
@@ -250,7 +238,7 @@ def pooled_errors(rows):
     out = []
     for (ax, om, var), g in d.groupby(["axis", "omega_deg_s", "variant"], sort=False):
         es, fo = g["err_sum"].to_numpy(float), g["found"].to_numpy(float)
-        lo, hi = _bootstrap_ci95(es, fo)
+        lo, hi = _bootstrap_ratio_ci95(es, fo)
         out.append({"axis": ax, "omega_deg_s": om, "variant": var,
                     "mean_err_px": es.sum() / fo.sum() if fo.sum() else float("nan"),
                     "mean_err_ci95_lo_px": lo, "mean_err_ci95_hi_px": hi,

@@ -24,7 +24,7 @@ import pandas as pd
 from starbench.eval._frame import make_frame
 from starbench.eval._identify import sweep_metrics
 from starbench.eval._reference import reference_frames_dn
-from starbench.eval._score import clean_dn, score
+from starbench.eval._score import score
 from starbench.eval.sweep._grammar import METHOD_PARAMS, Sweep, grid
 from starbench.eval.sweep._io import atomic_write_parquet, atomic_write_text, point_paths
 from starbench.scenes import load_scene
@@ -158,7 +158,7 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
                                    static_e=None if static is None else static.clean_e)
         static_dn = refs["start"]  # psnr_static_db's reference
         proc_scene, rate = _rate_source(scene, cfg.seed, point_index, run)
-        images, dets = {"clean": clean_dn(frame.clean_e, scene), "noisy": noisy}, {}
+        images, dets = {"clean": refs["mid"], "noisy": noisy}, {}
         # calibration, background and the plain detection pass, once for every method
         t_prep = time.perf_counter()
         prep = prepare_frame(noisy, proc_scene, calibration=options.get("calibration"))
@@ -167,7 +167,8 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
             t3 = time.perf_counter()
             res = process(noisy, proc_scene, method=method, prepared=prep, **options)
             t4 = time.perf_counter()
-            sc = score(res, draw, scene, radius_px=cfg.match_radius_px, static_dn=static_dn)
+            sc = score(res, draw, scene, radius_px=cfg.match_radius_px, static_dn=static_dn,
+                       clean_ref_dn=refs["mid"])
             metrics, srows = dict(sc.metrics), sc.stars.copy()
             # identification from the detections alone (eval/_identify.py)
             metrics.update(sweep_metrics(scene, frame, res, noisy, catalog=cfg.catalog))
