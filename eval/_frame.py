@@ -13,8 +13,8 @@ frames with tuples so that each one can be regenerated alone:
 - Table 2: ``seed`` with the spawn key (round(1e6 omega), round(1e6 sigma), run), so a subset
   of its grid reproduces the same frames.
 
-``default_rng(int)`` and ``default_rng(SeedSequence(int))`` are the same generator, so frames
-made before this recipe existed are unchanged (tests/test_fixed_hashes.py).
+``default_rng(int)`` and ``default_rng(SeedSequence(int))`` are the same generator, so an int
+seed draws the same noise as ``default_rng(seed)`` (tests/test_fixed_reference.py).
 """
 
 from __future__ import annotations

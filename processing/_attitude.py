@@ -99,7 +99,7 @@ def solve_attitude(body_vectors, ref_vectors, weights=None) -> AttitudeSolution:
             msg = f"weights must be {n} finite non-negative values with a positive sum"
             raise ValueError(msg)
         w = w / w.sum()
-    bmat = (b * w[:, None]).T @ r
+    bmat = np.einsum("ni,nj->ij", b * w[:, None], r)  # Wahba's B; einsum: no threaded BLAS
     u, s, vt = np.linalg.svd(bmat)
     d = np.linalg.det(u) * np.linalg.det(vt)
     if s[1] <= 1e-12 * max(s[0], 1e-300):

@@ -30,7 +30,7 @@ import pandas as pd
 from scipy import ndimage
 from scipy.interpolate import make_interp_spline
 
-from ._filters import check_image, gauss_taps, smooth_sep
+from ._filters import check_image, fixed_order_matmul, gauss_taps, smooth_sep
 
 __all__ = ["Background", "NoStarsFoundWarning", "background_mesh", "detect"]
 
@@ -257,10 +257,11 @@ def _interp_matrix(centres: np.ndarray, n: int) -> np.ndarray:
 
 
 def _interp(values: np.ndarray, yc, xc, h, w) -> np.ndarray:
-    """Separable bicubic spline interpolation of the mesh to every pixel: By @ V @ Bx^T."""
+    """Separable bicubic spline interpolation of the mesh to every pixel: By @ V @ Bx^T
+    (fixed-order sums: the same bits for any BLAS thread count)."""
     by = _interp_matrix(yc, h).astype(np.float32)
     bx = _interp_matrix(xc, w).astype(np.float32)
-    return (by @ values.astype(np.float32)) @ bx.T
+    return fixed_order_matmul(fixed_order_matmul(by, values.astype(np.float32)), bx.T)
 
 
 def upper_rms(values, *, max_samples: int = 65536) -> float:

@@ -8,7 +8,7 @@ import numba
 import numpy as np
 from scipy.special import erf
 
-__all__ = ["check_image", "gauss_taps", "smooth_sep"]
+__all__ = ["check_image", "fixed_order_matmul", "gauss_taps", "smooth_sep"]
 
 
 def check_image(image, name: str = "image") -> np.ndarray:
@@ -30,6 +30,40 @@ def check_image(image, name: str = "image") -> np.ndarray:
                    f"first at (row {i}, col {j}) = {arr[i, j]}")
             raise ValueError(msg)
     return arr
+
+
+def fixed_order_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` summed over the inner index in a fixed order, without BLAS.
+
+    A threaded BLAS (OpenBLAS, MKL) may split or block the inner sum differently for another
+    thread count, so ``a @ b`` can change in its last bits with ``OPENBLAS_NUM_THREADS``.
+    Here every output element is the sum over k = 0, 1, ... in that order, each step a
+    rounded multiply and a rounded add (compiled without fast-math: no fused multiply-add,
+    no reassociation), so the result is bit-identical for any thread count and on any CPU.
+    """
+    a = np.asarray(a)
+    b = np.asarray(b)
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[0]:
+        msg = f"fixed_order_matmul needs (m, k) and (k, n) arrays, got {a.shape} and {b.shape}"
+        raise ValueError(msg)
+    dtype = np.result_type(a, b)
+    if dtype not in (np.float32, np.float64):
+        dtype = np.dtype(np.float64)
+    return _matmul_kernel(np.ascontiguousarray(a, dtype=dtype),
+                          np.ascontiguousarray(b, dtype=dtype))
+
+
+@numba.njit(cache=True, nogil=True)
+def _matmul_kernel(a, b):  # pragma: no cover - compiled
+    m, kk = a.shape
+    n = b.shape[1]
+    out = np.zeros((m, n), dtype=a.dtype)
+    for i in range(m):
+        for k in range(kk):
+            aik = a[i, k]
+            for j in range(n):
+                out[i, j] += aik * b[k, j]
+    return out
 
 
 @lru_cache(maxsize=32)

@@ -26,6 +26,8 @@ import numba
 import numpy as np
 from scipy.special import erf
 
+from ._filters import fixed_order_matmul
+
 __all__ = ["MotionBlur", "MotionPSF", "motion_psf"]
 
 _AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
@@ -128,7 +130,7 @@ def _sample_kernel(dx: np.ndarray, dy: np.ndarray, sigma_px: float):
     y1 = int(np.ceil(dy.max())) + pad
     wx = _footprint_weights(dx, x0, x1 - x0 + 1, sigma_px)
     wy = _footprint_weights(dy, y0, y1 - y0 + 1, sigma_px)
-    kernel = wy.T @ wx  # (kh, kw): sum over samples of outer products
+    kernel = fixed_order_matmul(wy.T, wx)  # (kh, kw): sum over samples of outer products
     # trim all-zero borders left by the generous padding
     rows = np.flatnonzero(kernel.sum(axis=1) > 0)
     cols = np.flatnonzero(kernel.sum(axis=0) > 0)

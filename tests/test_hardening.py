@@ -141,23 +141,30 @@ def test_sweeping_a_parameter_the_noise_mode_ignores_is_refused(tmp_path, small_
 
 
 # --------------------------------------------------------------------------- 3. bit-exact
-def test_sweep_rows_do_not_depend_on_the_blas_thread_count(tmp_path):
-    """The same sweep at OPENBLAS_NUM_THREADS=1 and =2 writes the same numbers, bit for bit."""
-    outs = []
-    for threads in ("1", "2"):
-        out = tmp_path / f"t{threads}"
-        env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads,
-                   MKL_NUM_THREADS=threads)
-        subprocess.run([sys.executable, "-m", "starbench.eval.cli", "eval", "run", "--sweep",
-                        "omega=0,3", "--runs", "1", "--methods", "none,adaptthr,wiener",
-                        "--out", str(out), "--json"], env=env, check=True, timeout=600,
-                       capture_output=True)
-        outs.append(out)
-    fa, fb = (pd.read_parquet(o / "frames.parquet") for o in outs)
+@pytest.mark.parametrize("threads", ["2", "4"])
+def test_sweep_rows_do_not_depend_on_the_thread_count(tmp_path, threads, one_thread_sweep):
+    """The same sweep at 1, 2 and 4 BLAS / OpenMP / numba threads writes the same numbers, bit
+    for bit (the background mesh and the kernels' sums avoid threaded BLAS)."""
+    fa, sa = one_thread_sweep
+    fb, sb = _sweep_at(tmp_path / f"t{threads}", threads)
     cols = [c for c in fa.columns if not c.endswith("_ms")]
     pd.testing.assert_frame_equal(fa[cols], fb[cols], check_exact=True)
-    sa, sb = (pd.read_parquet(o / "stars.parquet") for o in outs)
     pd.testing.assert_frame_equal(sa, sb, check_exact=True)
+
+
+def _sweep_at(out, threads: str):
+    env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads,
+               MKL_NUM_THREADS=threads, NUMBA_NUM_THREADS=threads)
+    subprocess.run([sys.executable, "-m", "starbench.eval.cli", "eval", "run", "--sweep",
+                    "omega=0,3", "--runs", "1", "--methods", "none,adaptthr,wiener",
+                    "--out", str(out), "--json"], env=env, check=True, timeout=600,
+                   capture_output=True)
+    return pd.read_parquet(out / "frames.parquet"), pd.read_parquet(out / "stars.parquet")
+
+
+@pytest.fixture(scope="module")
+def one_thread_sweep(tmp_path_factory):
+    return _sweep_at(tmp_path_factory.mktemp("t1") / "t1", "1")
 
 
 def test_psnr_is_a_fixed_order_sum():
