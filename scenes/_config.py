@@ -152,6 +152,9 @@ class Sensor:
     # 550 nm, the V band's effective wavelength (the zero point's 5448 A, Bessell 1998) and
     # the peak of the sensor's QE curve (550-600 nm); one wavelength, not a spectrum.
     psf_wavelength_nm: float = 550.0
+    # The optics that image a star: "psf" (the psf_kind model above) or "lens:<name>", a
+    # traced prescription of scenes/lenses/<name>.toml (issue 24; no renderer uses it yet).
+    optics: str = "psf"
     qe: float = 0.25
     optics_transmission: float = 0.8
     zero_point_ph_s_cm2: float = 3.0e6
@@ -237,6 +240,7 @@ class Sensor:
             raise ConfigError(msg)
         # UV to thermal IR: beyond, the diffraction tables get degenerate or huge
         _num(self, "psf_wavelength_nm", "nm", ge=100, le=20000)
+        self._check_optics()
         _num(self, "qe", "", gt=0, le=1)
         _num(self, "optics_transmission", "", gt=0, le=1)
         _num(self, "zero_point_ph_s_cm2", "photons/s/cm^2", gt=0)
@@ -324,6 +328,29 @@ class Sensor:
                     f"{self.fov_deg} deg (omit fov_deg to derive it)"
                 )
                 raise ConfigError(msg)
+
+    def _check_optics(self) -> None:
+        optics = self.optics
+        if optics == "psf":
+            return
+        from ._lens import lens_names
+
+        names = lens_names()
+        if not (isinstance(optics, str) and (optics == "psf" or (
+                optics.startswith("lens:") and optics[len("lens:"):] in names))):
+            valid = ["psf", *(f"lens:{n}" for n in names)]
+            msg = f"optics must be one of {valid}, got {optics!r}"
+            raise ConfigError(msg)
+
+    @property
+    def lens(self):
+        """The traced prescription (:class:`~starbench.scenes.Lens`) of ``optics =
+        "lens:<name>"``, else None."""
+        if self.optics == "psf":
+            return None
+        from ._lens import shipped_lens
+
+        return shipped_lens(self.optics[len("lens:"):])
 
     @property
     def has_distortion(self) -> bool:

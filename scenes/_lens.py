@@ -27,6 +27,7 @@ detector itself). The object is at infinity.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import tomllib
@@ -37,7 +38,8 @@ import numpy as np
 
 from ._errors import ConfigError
 
-__all__ = ["Glass", "Lens", "LensSurface", "lens_from_dict", "lens_names", "load_lens"]
+__all__ = ["Glass", "Lens", "LensSurface", "lens_from_dict", "lens_names", "load_lens",
+           "shipped_lens"]
 
 #: medium that every prescription may name without a [glass] table
 AIR = "air"
@@ -284,6 +286,12 @@ def lens_from_dict(d: dict, *, name: str = "custom") -> Lens:
     return Lens(name=d.get("name", name), surfaces=tuple(surfaces), glasses=tuple(glasses),
                 design_wavelength_nm=d.get("design_wavelength_nm", 550.0),
                 source=d.get("source", ""), notes=d.get("notes", ""))
+
+
+@functools.cache
+def shipped_lens(name: str) -> Lens:
+    """:func:`load_lens` of a shipped prescription, read once per process (a Lens is frozen)."""
+    return load_lens(name)
 
 
 def load_lens(name_or_path: str | os.PathLike[str]) -> Lens:

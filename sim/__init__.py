@@ -20,6 +20,11 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "oversample_for",
         ],
         "_dispatch": ["render"],
+        "_lens": [
+            "FieldTrace", "LensSummary", "Paraxial", "beam_launch", "best_focus_mm",
+            "chief_ray_launch", "lens_summary", "paraxial", "require_psf_optics",
+            "spot_on_plane", "trace_rays",
+        ],
         "_psf": ["PSFTable", "gauss_pillbox_table", "pillbox_table", "psf_table_from_array"],
         "_radiometry": [
             "dark_clip_fraction", "mag_for_peak_snr", "peak_fraction_centred", "peak_snr_static",

@@ -3,7 +3,7 @@
 Pure array functions: exact ray-sphere intersections, vector Snell refraction, the Sellmeier
 index per wavelength, vignetting by every surface's semi-diameter (the stop's included). The
 object is at infinity: a star is a collimated beam of direction (0, sin θ, cos θ) for a field
-angle θ in the y-z plane (the lens is rotationally symmetric), so its image lands at -y.
+angle θ in the y-z plane (the lens is rotationally symmetric); its image lies at +y.
 
 Coordinates: z along the axis toward the image, the first surface's vertex at z = 0, mm.
 
@@ -58,7 +58,7 @@ class Paraxial:
 
 @dataclass(frozen=True)
 class FieldTrace:
-    """One field angle's real-ray results on the detector plane (mm; y of the image < 0)."""
+    """One field angle's real-ray results on the detector plane (mm; the image at y > 0)."""
 
     field_deg: float
     chief_ray_y_mm: float
@@ -347,4 +347,4 @@ def require_psf_optics(scene, renderer: str) -> None:
     if optics != "psf":
         msg = (f"renderer={renderer!r} cannot render optics={optics!r} yet: rendering through a "
                "traced lens is issue 24's next step; use optics = 'psf' (the psf_kind model)")
-        raise NotImplementedError(msg)
+        raise ValueError(msg)

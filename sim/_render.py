@@ -31,6 +31,7 @@ from ._kernels import (
     track_samples,
     track_samples_span,
 )
+from ._lens import require_psf_optics
 from ._psf import PSFTable, gauss_pillbox_table, pillbox_table, psf_table_from_array
 
 __all__ = ["Frame", "render_analytic", "camera_for", "distortion_array",
@@ -298,6 +299,7 @@ def render_analytic(
     consecutive samples are at most ``time_step_px`` apart. Each sample deposits e-/N with
     the PSF integrated over pixel areas.
     """
+    require_psf_optics(scene, "analytic")
     check_frame_memory(scene)
     if stars is None:
         stars = field_stars(scene, catalog=catalog)

@@ -16,9 +16,8 @@ import math
 import numpy as np
 import pytest
 
-from starbench.scenes import ConfigError
-from starbench.scenes._lens import lens_from_dict, lens_names, load_lens
-from starbench.sim._lens import (
+from starbench.scenes import ConfigError, lens_from_dict, lens_names, load_lens
+from starbench.sim import (
     beam_launch,
     best_focus_mm,
     lens_summary,
@@ -303,3 +302,42 @@ def test_best_focus_closed_form_matches_a_scan():
     scan = [np.mean(np.sum((xy - xy.mean(axis=0)) ** 2, axis=1))
             for xy in (spot_on_plane(p[ok], dd[ok], z_last + z + e) for e in dz)]
     assert int(np.argmin(scan)) == 40
+
+
+# ----------------------------------------------------------------------------- scenes
+
+def test_scenes_choose_the_optics():
+    from starbench.scenes import load_scene
+
+    assert load_scene("star1000").sensor.optics == "psf"  # Table 1's Gaussian stays
+    assert load_scene("star1000").sensor.lens is None
+    sc = load_scene("star1000_lens")
+    assert sc.sensor.optics == "lens:double_gauss"
+    assert sc.sensor.lens == load_lens("double_gauss")
+    for bad in ("lens:nope", "gauss", 3.0, "lens:"):
+        with pytest.raises(ConfigError, match=r"optics must be one of \['psf', 'lens:double"):
+            load_scene("star1000", optics=bad)
+
+
+def test_renderers_refuse_a_lens_scene_naming_the_key():
+    from starbench.scenes import load_scene
+    from starbench.sim import render
+
+    sc = load_scene("star1000_lens")
+    with pytest.raises(ValueError, match="cannot render optics='lens:double_gauss'"):
+        render(sc)
+
+
+def test_scene_info_prints_the_lens(capsys):
+    import json
+
+    from starbench.eval.cli import main
+
+    assert main(["scene", "info", "--scene", "star1000_lens", "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    want = lens_summary(load_lens("double_gauss"), fields_deg=(), defocus_mm=0.080)
+    assert d["lens"]["efl_mm"] == pytest.approx(54.646, rel=1e-6)
+    assert d["lens"]["bfd_mm"] == pytest.approx(want.bfd_mm, rel=1e-12)
+    assert d["detector_distance_mm"] == pytest.approx(want.best_focus_mm + 0.080, rel=1e-12)
+    assert main(["scene", "info", "--json"]) == 0
+    assert "lens" not in json.loads(capsys.readouterr().out)

@@ -30,8 +30,8 @@ from __future__ import annotations
 
 import sys
 
-from starbench.scenes._lens import lens_from_dict
-from starbench.sim._lens import paraxial
+from starbench.scenes import lens_from_dict
+from starbench.sim import paraxial
 
 EFL_MM = 54.646
 EPD_MM = 40.0

@@ -186,11 +186,29 @@ def add_render(sub) -> None:
     p.set_defaults(func=_cmd_render)
 
 
+def _lens_info(scene) -> dict:
+    """``lens`` (first-order data of ``optics = "lens:<name>"`` at its design wavelength) and
+    ``detector_distance_mm`` (last vertex to the detector: best focus + ``defocus_um``)."""
+    lens = scene.sensor.lens
+    if lens is None:
+        return {}
+    from starbench.sim import lens_summary
+
+    t = lens_summary(lens, fields_deg=(), defocus_mm=scene.sensor.defocus_um * 1e-3)
+    return {"lens": {"name": lens.name, "wavelength_nm": t.wavelength_nm, "efl_mm": t.efl_mm,
+                     "bfd_mm": t.bfd_mm, "best_focus_mm": t.best_focus_mm,
+                     "entrance_pupil_diameter_mm": t.entrance_pupil_diameter_mm,
+                     "f_number": t.f_number, "source": lens.source},
+            "detector_distance_mm": t.detector_distance_mm}
+
+
 def _cmd_scene_info(args) -> int:
     from starbench.eval.cli._json import emit_json
     from starbench.sim import radiometry_summary
 
-    res = radiometry_summary(scene_from_args(args))
+    scene = scene_from_args(args)
+    res = radiometry_summary(scene)
+    res.update(_lens_info(scene))
     if args.json:
         emit_json(res)
     else:

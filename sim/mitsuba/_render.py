@@ -10,6 +10,7 @@ import pandas as pd
 
 from starbench.scenes import Scene
 
+from .._lens import require_psf_optics
 from .._render import (
     LABEL_COLUMNS,
     Frame,
@@ -104,6 +105,7 @@ def render_mitsuba(
     if int(replicas) != replicas or replicas < 1:
         msg = f"replicas must be a whole number >= 1, got {replicas!r}"
         raise ValueError(msg)
+    require_psf_optics(scene, "mitsuba")
     s = scene.sensor
     if s.psf_kind not in _SUPPORTED_PSF:
         msg = (f"renderer='mitsuba' needs psf_kind in {sorted(_SUPPORTED_PSF)} (the lens makes "
