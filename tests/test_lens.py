@@ -15,6 +15,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from starbench.scenes import ConfigError, lens_from_dict, lens_names, load_lens
 from starbench.sim import (
@@ -150,6 +152,25 @@ def test_snell_and_flat_plate():
     assert p[0, 1] == pytest.approx(want_y, rel=1e-14)
 
 
+@settings(max_examples=25, deadline=None)
+@given(phi=st.floats(-math.pi, math.pi), field=st.floats(0.0, 11.3),
+       wavelength=st.floats(420.0, 950.0))
+def test_trace_is_rotationally_symmetric(phi, field, wavelength):
+    """Turning the incoming rays about the axis turns the traced rays by the same angle."""
+    lens = load_lens("double_gauss")
+    arr = ([s.curvature_per_mm for s in lens.surfaces], lens.vertex_z_mm(),
+           [s.semi_diameter_mm for s in lens.surfaces], lens.indices(wavelength))
+    o, d, _, _ = beam_launch(lens, field, wavelength, rays_across=21)
+    rot = np.array([[math.cos(phi), -math.sin(phi), 0.0], [math.sin(phi), math.cos(phi), 0.0],
+                    [0.0, 0.0, 1.0]])
+    p1, d1, ok1 = trace_rays(*arr, o, d)
+    p2, d2, ok2 = trace_rays(*arr, o @ rot.T, d @ rot.T)
+    # rays on an aperture's rim may go either way by rounding; none of the lattice's do here
+    np.testing.assert_array_equal(ok1, ok2)
+    np.testing.assert_allclose(p2[ok2], p1[ok1] @ rot.T, atol=1e-9)
+    np.testing.assert_allclose(d2[ok2], d1[ok1] @ rot.T, atol=1e-12)
+
+
 # ----------------------------------------------------------------------------- the reference
 
 def _scalar(v) -> float:
@@ -225,6 +246,19 @@ def test_efl_bfd_vs_optiland(traced):
     assert best.entrance_pupil_diameter_mm == pytest.approx(epd, rel=EFL_RTOL)
     print(f"{lens.name}: EFL {best.efl_mm:.9f} vs {efl:.9f} mm "
           f"({best.efl_mm / efl - 1:+.2e}); BFD {best.bfd_mm:.9f} vs {bfd:.9f} mm")
+
+
+@pytest.mark.parametrize("wavelength_nm", [450.0, 656.3, 900.0])
+def test_efl_bfd_per_wavelength_vs_optiland(traced, wavelength_nm):
+    """The Sellmeier index per wavelength: the chromatic change of focus and focal length."""
+    lens, best, _ = traced
+    o = _optiland(lens, best.best_focus_mm)
+    o.wavelengths.add(value=wavelength_nm * 1e-3, is_primary=True)
+    px = paraxial(lens, wavelength_nm)
+    assert px.efl_mm == pytest.approx(_scalar(o.paraxial.f2()), rel=EFL_RTOL)
+    bfd = _scalar(o.paraxial.F2()) + best.best_focus_mm
+    assert px.bfd_mm == pytest.approx(bfd, rel=EFL_RTOL)
+    assert px.efl_mm != pytest.approx(best.efl_mm, rel=1e-5)  # glass disperses
 
 
 def _reference_spot(lens, field_deg, image_distance_mm):
@@ -317,6 +351,28 @@ def test_scenes_choose_the_optics():
     for bad in ("lens:nope", "gauss", 3.0, "lens:"):
         with pytest.raises(ConfigError, match=r"optics must be one of \['psf', 'lens:double"):
             load_scene("star1000", optics=bad)
+
+
+def test_lens_scene_round_trips_through_toml(tmp_path):
+    from starbench.scenes import load_scene, scene_to_toml
+
+    sc = load_scene("star1000_lens")
+    path = tmp_path / "s.toml"
+    path.write_text(scene_to_toml(sc), encoding="utf-8")
+    assert load_scene(path) == sc
+
+
+def test_unknown_lens_and_bad_glass():
+    with pytest.raises(ConfigError, match=r"unknown lens 'nope'; valid: \['double_gauss'"):
+        load_lens("nope")
+    d = _singlet_dict()
+    d["glass"]["N-BK7"]["catalogue"] = ""
+    with pytest.raises(ConfigError, match="glass 'N-BK7': catalogue must name the source"):
+        lens_from_dict(d)
+    d = _singlet_dict()
+    d["glass"]["N-BK7"]["b1"] = -1.0
+    with pytest.raises(ConfigError, match="glass 'N-BK7': b1 must be >= 0, got -1.0"):
+        lens_from_dict(d)
 
 
 def test_renderers_refuse_a_lens_scene_naming_the_key():
