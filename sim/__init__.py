@@ -23,7 +23,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         "_lens": [
             "FieldTrace", "LensSummary", "Paraxial", "beam_launch", "best_focus_mm",
             "chief_ray_launch", "lens_summary", "paraxial", "require_psf_optics",
-            "spot_on_plane", "trace_rays",
+            "spot_on_plane", "spot_rays", "trace_rays",
         ],
         "_psf": ["PSFTable", "gauss_pillbox_table", "pillbox_table", "psf_table_from_array"],
         "_radiometry": [

@@ -35,7 +35,7 @@ import numpy as np
 
 __all__ = ["FieldTrace", "LensSummary", "Paraxial", "beam_launch", "best_focus_mm",
            "chief_ray_launch", "lens_summary", "paraxial", "require_psf_optics", "spot_on_plane",
-           "trace_rays"]
+           "spot_rays", "trace_rays"]
 
 #: Newton's tolerance on the chief ray's height at the stop, mm
 CHIEF_RAY_TOL_MM = 1e-12
@@ -278,6 +278,18 @@ def _passing_beam(lens, field_deg, wavelength_nm, rays_across):
     raise ValueError(msg)
 
 
+def spot_rays(lens, field_deg: float, wavelength_nm: float, *, detector_distance_mm: float,
+              rays_across: int = DEFAULT_RAYS_ACROSS):
+    """Where a star's beam at ``field_deg`` lands on a detector ``detector_distance_mm`` behind
+    the last vertex: the passing rays' (x, y) (N, 2) in mm, and the collecting area each ray
+    stands for, cos θ · h² in mm² (a star of irradiance E normal to its direction puts E times
+    that on the detector per ray; the sum over rays is the lens's effective collecting area).
+    The building block of a PSF atlas: turn (x, y) by the star's azimuth about the axis."""
+    p, d, cell = _passing_beam(lens, field_deg, wavelength_nm, rays_across)
+    z_det = float(lens.vertex_z_mm()[-1]) + float(detector_distance_mm)
+    return spot_on_plane(p, d, z_det), math.cos(math.radians(field_deg)) * cell
+
+
 def best_focus_mm(lens, wavelength_nm: float, *, fields_deg=(0.0,),
                   rays_across: int = DEFAULT_RAYS_ACROSS) -> float:
     """Detector distance from the last vertex minimising the mean square spot radius over
@@ -321,8 +333,7 @@ def lens_summary(lens, *, wavelength_nm: float | None = None,
         o = chief_ray_launch(lens, f, wl)
         pc, dc, _ = trace_rays(*arr, o[None, :], _direction(f), clip=False)
         chief = spot_on_plane(pc, dc, z_det)[0]
-        p, d, _ = _passing_beam(lens, f, wl, rays_across)
-        xy = spot_on_plane(p, d, z_det)
+        xy, _ = spot_rays(lens, f, wl, detector_distance_mm=det, rays_across=rays_across)
         cen = xy.mean(axis=0)
         rms = float(np.sqrt(np.mean(np.sum((xy - cen) ** 2, axis=1))))
         area = len(xy) * cell
