@@ -303,10 +303,11 @@ def test_fields_vs_optiland(traced, which):
     for f, h_ref, cen, rms, n_ok in rows:
         ri_ref = math.cos(math.radians(f.field_deg)) * n_ok / n0
         print(f"{lens.name} {which} {f.field_deg:5.1f} deg: chief {f.chief_ray_y_mm:.7f} vs "
-              f"{h_ref:.7f} mm; centroid {f.centroid_y_mm:.7f} vs {cen[1]:.7f} mm "
+              f"{h_ref:.7f} mm ({(f.chief_ray_y_mm - h_ref) / PIXEL_MM:+.1e} px); centroid "
+              f"{f.centroid_y_mm:.7f} vs {cen[1]:.7f} mm "
               f"({(f.centroid_y_mm - cen[1]) / PIXEL_MM:+.1e} px); RMS {f.rms_radius_mm:.6f} vs "
               f"{rms:.6f} mm ({f.rms_radius_mm / rms - 1:+.1e}); RI {f.relative_illumination:.5f}"
-              f" vs {ri_ref:.5f}")
+              f" vs {ri_ref:.5f} ({f.relative_illumination - ri_ref:+.1e})")
         assert f.chief_ray_y_mm == pytest.approx(h_ref, abs=CENTROID_ATOL_MM)
         assert f.centroid_x_mm == pytest.approx(cen[0], abs=CENTROID_ATOL_MM)
         assert f.centroid_y_mm == pytest.approx(cen[1], abs=CENTROID_ATOL_MM)
