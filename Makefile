@@ -17,7 +17,7 @@ export UV_PROJECT_ENVIRONMENT := $(abspath $(VENV))
 # it when it is missing (apt-get as root, else via sudo) and points Dr.Jit at it.
 LIBLLVM19 ?= /usr/lib/x86_64-linux-gnu/libLLVM.so.19.1
 
-.PHONY: venv demo test lint clean libllvm19 lock upgrade-check
+.PHONY: venv demo test test-fast test-portable lint clean libllvm19 lock upgrade-check
 
 $(UV):
 	$(PYTHON) -m venv $(TOOLS)
@@ -56,8 +56,28 @@ libllvm19:
 		--no-install-recommends libllvm19 >/dev/null; } || \
 	echo "libllvm19: apt-get failed; Mitsuba falls back to its scalar variant" >&2
 
+# The whole suite on every core (pytest-xdist; a file's tests stay in one worker, so module
+# fixtures are built once), the 25 slowest tests listed. CI runs it, then test-portable.
+PYTEST_PAR := -n auto --dist loadfile
 test: venv libllvm19
-	DRJIT_LIBLLVM_PATH=$(LIBLLVM19) $(PY) -m pytest -q
+	DRJIT_LIBLLVM_PATH=$(LIBLLVM19) $(PY) -m pytest -q $(PYTEST_PAR) --durations=25
+
+# Local work: the suite without the tests marked slow (whole sweeps, datasets, subprocess
+# fan-outs); `make test` still runs them.
+test-fast: venv libllvm19
+	DRJIT_LIBLLVM_PATH=$(LIBLLVM19) $(PY) -m pytest -q $(PYTEST_PAR) -m "not slow"
+
+# The numerics-sensitive tests again on another CPU code path than the host's: numpy's
+# dispatched SIMD kernels switched off down to its baseline, numba compiling for a generic
+# x86-64. Tolerances, not the host's rounding, must make them pass.
+PORTABLE_ENV := NPY_DISABLE_CPU_FEATURES="X86_V3 X86_V4 AVX512_ICL AVX512_SPR" \
+	NUMBA_CPU_NAME=generic
+PORTABLE_TESTS := tests/test_fixed_reference.py tests/test_render.py tests/test_noise.py \
+	tests/test_detect.py tests/test_denoise.py tests/test_restore.py tests/test_process.py \
+	tests/test_attitude.py tests/test_score.py tests/test_trail_detect.py tests/test_table3.py
+test-portable: venv libllvm19
+	$(PORTABLE_ENV) DRJIT_LIBLLVM_PATH=$(LIBLLVM19) $(PY) -m pytest -q $(PYTEST_PAR) \
+		-p no:cacheprovider $(PORTABLE_TESTS)
 
 lint: venv
 	$(VENV)/bin/ruff check .

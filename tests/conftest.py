@@ -36,6 +36,22 @@ def star_index(tycho2):
     return StarIndex(tycho2)
 
 
+@pytest.fixture(scope="session")
+def small_catalog(tmp_path_factory):
+    """A folder with the embedded catalogue's first 2,000 main and 200 supplement records:
+    for tests of the loader and its cache that need not parse 100k records."""
+    import gzip
+
+    from starbench.catalog import embedded_dir
+
+    root = tmp_path_factory.mktemp("small-catalog")
+    for name, n in (("tyc2_vt_lt_9.0.dat.gz", 2000), ("suppl_1.dat.gz", 200)):
+        with gzip.open(embedded_dir() / name, "rt") as fh:
+            lines = [next(fh) for _ in range(n)]
+        (root / name[:-3]).write_text("".join(lines))
+    return root
+
+
 @pytest.fixture
 def small_scene(tmp_path):
     """A 320 x 320 px crop of the default sensor (V < 8) as a scene TOML path: quick sweeps."""

@@ -67,27 +67,28 @@ def test_catalog_query_refuses_non_finite_values(opt, capsys):
     assert name in line or name.lstrip("-").replace("-", "_") in line
 
 
-def test_an_empty_catalogue_is_an_error(monkeypatch):
+def test_an_empty_catalogue_is_an_error(monkeypatch, small_catalog):
     from starbench.catalog import CatalogError, _load, load_tycho2
 
     parse = _load._parse_all
     monkeypatch.setattr(_load, "_parse_all", lambda files, errors: parse(files, errors).iloc[:0])
     with pytest.raises(CatalogError, match="holds no star records"):
-        load_tycho2(use_cache=False)
-    assert len(load_tycho2(use_cache=False, allow_empty=True)) == 0
+        load_tycho2(small_catalog, use_cache=False)
+    assert len(load_tycho2(small_catalog, use_cache=False, allow_empty=True)) == 0
 
 
-def test_a_damaged_parquet_cache_is_rebuilt(tmp_path, monkeypatch):
+def test_a_damaged_parquet_cache_is_rebuilt(tmp_path, monkeypatch, small_catalog):
     from starbench.catalog import load_tycho2
 
     monkeypatch.setenv("STARBENCH_CACHE_DIR", str(tmp_path))
-    good = load_tycho2()
+    good = load_tycho2(small_catalog)
+    assert len(good) == 2200
     (cache,) = tmp_path.glob("tycho2-*.parquet")
     good[["ra_deg", "dec_deg"]].to_parquet(cache)  # readable, wrong schema
-    again = load_tycho2()
+    again = load_tycho2(small_catalog)
     pd.testing.assert_frame_equal(good, again)
     cache.write_bytes(b"PAR1 garbage")
-    pd.testing.assert_frame_equal(good, load_tycho2())
+    pd.testing.assert_frame_equal(good, load_tycho2(small_catalog))
 
 
 def test_a_resumed_sweep_recomputes_a_point_file_missing_a_column(tmp_path, small_scene):
