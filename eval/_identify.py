@@ -37,6 +37,7 @@ identified with wider pattern tolerances (:data:`TRAIL_ID_TOLERANCES`).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -194,7 +195,7 @@ def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> di
 
     # the instant the solution refers to: mid-frame for a rolling-aware result (its
     # detections were carried there, _rolling_xy), else the centroids' own instant
-    t = reference_time_s(scene, readout=(res.info or {}).get("readout", "global"),
+    t = reference_time_s(scene.camera, readout=(res.info or {}).get("readout", "global"),
                          anchor=anchor)
     truth = attitude_at(scene.pointing, scene.motion, t)
     row = {"status": "none", "mode": idn.mode, "n_identified": idn.n_identified,
@@ -236,10 +237,9 @@ def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> di
     row["n_used"] = int(ok.sum())
     if ok.sum() >= 3:
         sig_px = _crlb_px(lab.iloc[j[ok]].reset_index(drop=True), scene)
-        from starbench.sim import camera_for
-
-        cam_f = scene.sensor.focal_length_px
-        v = camera_for(scene).unproject(dxy[ok, 0], dxy[ok, 1])  # the lens' distortion undone
+        cam = scene.camera
+        cam_f = cam.focal_length_px
+        v = cam.unproject(dxy[ok, 0], dxy[ok, 1])  # the lens' distortion undone
         cr = attitude_crlb(v, sig_px / cam_f)
         row.update(crlb_cross_arcsec=cr["cross_boresight_arcsec"],
                    crlb_roll_arcsec=cr["roll_arcsec"], crlb_total_arcsec=cr["total_arcsec"])
@@ -256,23 +256,23 @@ def _rolling_xy(scene, res, xy_px: np.ndarray) -> tuple[np.ndarray, object]:
     from starbench.processing._rolling import body_at_reference, undistorted_xy, xy_at_reference
 
     info = res.info or {}
-    if info.get("readout", "global") != "rolling" or scene.sensor.readout != "rolling":
-        if not scene.sensor.has_distortion:
+    cam = scene.camera
+    if info.get("readout", "global") != "rolling" or cam.readout != "rolling":
+        if not cam.is_distorted:
             return xy_px, None
-        from starbench.sim import camera_for
 
         def body_lens(x, y, f_px):
-            return camera_for(scene, focal_length_px=f_px).unproject(x, y)
+            return dataclasses.replace(cam, focal_length_px=float(f_px)).unproject(x, y)
 
-        return undistorted_xy(scene, xy_px), body_lens
+        return undistorted_xy(cam, xy_px), body_lens
     w = np.asarray(info.get("omega_rad_s", scene.motion.omega_rad_s), dtype=float)
     anchor = res.truth_anchor
 
     def body_fn(x, y, f_px):
-        return body_at_reference(scene, x, y, anchor=anchor, omega_rad_s=w,
+        return body_at_reference(cam, x, y, anchor=anchor, omega_rad_s=w,
                                  focal_length_px=f_px)
 
-    return xy_at_reference(scene, xy_px, anchor=anchor, omega_rad_s=w), body_fn
+    return xy_at_reference(cam, xy_px, anchor=anchor, omega_rad_s=w), body_fn
 
 
 def _refit(noisy, scene, det, idn, db, body_fn=None):
@@ -295,11 +295,12 @@ def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float
     ``gyro_rng``)."""
     from starbench.processing import process
     from starbench.processing._identify import identify
-    from starbench.sim._gyro import processing_scene
+    from starbench.sim import calibration_for, processing_rate
 
     t0 = time.perf_counter()
-    proc_scene, _ = processing_scene(scene, gyro_rng)
-    res = process(noisy, proc_scene, method=method, prepared=prepared)
+    rate, _ = processing_rate(scene, gyro_rng)
+    res = process(noisy, scene.camera, rate, method=method,
+                  noise=calibration_for(scene) if prepared is None else None, prepared=prepared)
     t1 = time.perf_counter()
     det = res.detections.reset_index(drop=True)
     rng = np.random.default_rng(rng)

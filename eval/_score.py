@@ -121,7 +121,6 @@ def _attitude(scene, xy_found, labels_found, *, readout: str, anchor: str,
     from starbench.processing import attitude_error_arcsec, solve_attitude
     from starbench.processing._rolling import detection_times_s, directions_at, reference_time_s
     from starbench.scenes import attitude_at
-    from starbench.sim import camera_for
 
     nan = float("nan")
     out = {"attitude_err_arcsec": nan, "attitude_cross_arcsec": nan,
@@ -129,12 +128,13 @@ def _attitude(scene, xy_found, labels_found, *, readout: str, anchor: str,
            "attitude_err_mid_arcsec": nan}
     if len(xy_found) < 3:
         return out
-    body = camera_for(scene).unproject(xy_found[:, 0], xy_found[:, 1])
+    cam = scene.camera
+    body = cam.unproject(xy_found[:, 0], xy_found[:, 1])
     ref = radec_to_unit(labels_found["ra_deg"].to_numpy(), labels_found["dec_deg"].to_numpy())
-    t_ref = reference_time_s(scene, readout=readout, anchor=anchor)
+    t_ref = reference_time_s(cam, readout=readout, anchor=anchor)
     if readout == "rolling":
         w = scene.motion.omega_rad_s if omega_rad_s is None else np.asarray(omega_rad_s, float)
-        body = directions_at(body, w, detection_times_s(scene, xy_found[:, 1], anchor), t_ref)
+        body = directions_at(body, w, detection_times_s(cam, xy_found[:, 1], anchor), t_ref)
     try:
         sol = solve_attitude(body, ref)
     except ValueError:
@@ -148,7 +148,7 @@ def _attitude(scene, xy_found, labels_found, *, readout: str, anchor: str,
                    attitude_err_mid_arcsec=e["total_arcsec"])
         return out
     for inst in INSTANTS:
-        t = reference_time_s(scene, readout=readout, anchor=inst)
+        t = reference_time_s(cam, readout=readout, anchor=inst)
         out[f"attitude_err_{inst}_arcsec"] = attitude_error_arcsec(
             sol, attitude_at(scene.pointing, scene.motion, t))["total_arcsec"]
     return out

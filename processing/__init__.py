@@ -9,17 +9,17 @@ __getattr__, __dir__, __all__ = _lazy.attach(
     submod_attrs={
         "_attitude": ["AttitudeSolution", "attitude_error_arcsec", "solve_attitude"],
         "_cachectl": ["cache_info", "clear_caches"],
-        "_calibrate": ["CALIBRATIONS", "calibrate", "master_dark", "master_flat"],
-        "_centroid": ["centroid", "fit_gaussian"],
+        "_calibrate": ["apply_calibration", "calibrate"],
+        "_centroid": ["centroid", "centroid_detections", "fit_gaussian"],
         "_denoise": ["DENOISE_METHODS", "denoise", "estimate_noise_sigma"],
         "_detect": ["Background", "NoStarsFoundWarning", "background_mesh", "detect"],
         "_identify": [
             "FALSE_MATCH_PROBABILITY", "Identification", "TrackingPrior", "attitude_crlb",
-            "identify",
+            "identify", "solve_image",
         ],
         "_process": [
-            "PROCESS_METHODS", "PreparedFrame", "ProcessResult", "motion_blur_for", "prepare_frame",
-            "process",
+            "PROCESS_METHODS", "PreparedFrame", "ProcessOptions", "ProcessResult",
+            "motion_blur_for", "prepare_frame", "process", "solve",
         ],
         "_psf": ["MotionBlur", "MotionPSF", "motion_psf"],
         "_candidates": ["find_candidates"],

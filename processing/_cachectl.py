@@ -7,7 +7,8 @@ speed, bounded in size, and clearing them changes no result.
 
 from __future__ import annotations
 
-from ._calibrate import master_dark_cached
+from starbench.sim import master_dark_cached
+
 from ._deconvolve import OTF_CACHE, WIENER_FILTER_CACHE, low_band, tukey_ramp
 from ._filters import gauss_taps
 from ._identify import index_combos

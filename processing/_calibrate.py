@@ -7,22 +7,20 @@ holds the fixed part of the dark signal; subtracting it leaves the temporal nois
 read, quantisation) plus the master dark's own, 1/N of a frame's variance. A *master flat*
 (N uniformly lit frames, dark subtracted, normalised to mean 1) divides out the PRNU.
 
-``calibrate(frame, dark=..., flat=...)`` applies them; :func:`master_dark` and
-:func:`master_flat` build them from simulated exposures of a scene's sensor (the fixed
-patterns come from ``noise.sensor_seed``, the temporal noise is drawn per frame). Cosmic
-rays hit dark frames too: a pixel's value in one dark frame more than ``clip_sigma``
-temporal rms above its median over the frames is left out of its mean.
+``calibrate(frame, dark=..., flat=...)`` applies them; a :class:`starbench.scenes.Calibration`
+carries a sensor's master frames to :func:`~starbench.processing.process`
+(:func:`apply_calibration`). A simulated sensor's are built by ``starbench.sim.master_dark``,
+``master_flat`` and ``calibration_for``.
 """
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
 
-__all__ = ["calibrate", "master_dark", "master_flat", "CALIBRATIONS"]
+__all__ = ["apply_calibration", "calibrate", "CALIBRATIONS"]
 
-#: process(..., calibration=...) choices: none, a master dark, a master dark and flat
+#: the calibrations a simulated scene offers (``starbench.sim.calibration_for``): none, a master
+#: dark, a master dark and flat
 CALIBRATIONS = ("none", "dark", "dark+flat")
 
 
@@ -73,78 +71,9 @@ def calibrate(frame, dark=None, flat=None, *, pedestal_dn: float = 0.0) -> np.nd
     return img
 
 
-def _check_n(n_frames) -> int:
-    if isinstance(n_frames, bool) or int(n_frames) != n_frames or n_frames < 2:
-        msg = f"n_frames must be a whole number >= 2 (dark/flat exposures), got {n_frames!r}"
-        raise ValueError(msg)
-    return int(n_frames)
-
-
-def _stack_mean(frames: np.ndarray, clip_sigma: float) -> np.ndarray:
-    """Mean over axis 0, leaving out values more than clip_sigma temporal rms above the
-    pixel's mean (cosmic-ray hits: a hit of charge q raises the mean by q/N and sits
-    (N - 1) q / N above it); the temporal rms is that of two frames' difference / sqrt 2."""
-    mean = frames.mean(axis=0)
-    rms = float(np.std(frames[0] - frames[1]) / np.sqrt(2.0))
-    high = frames > mean + clip_sigma * max(rms, 0.5)
-    if not high.any():
-        return mean
-    n = frames.shape[0] - high.sum(axis=0)
-    total = np.where(high, np.float32(0.0), frames).sum(axis=0, dtype=np.float64)
-    return np.where(n > 0, total / np.maximum(n, 1), mean)
-
-
-@lru_cache(maxsize=4)
-def master_dark_cached(sensor, noise, n_frames: int, seed: int, clip_sigma: float):
-    from starbench.scenes import Scene
-    from starbench.sim import apply_noise
-
-    scene = Scene(sensor=sensor, noise=noise)
-    shape = (sensor.height_px, sensor.width_px)
-    zeros = np.zeros(shape, np.float32)
-    ss = np.random.SeedSequence([seed, noise.sensor_seed, 0x4441524B])  # "DARK"
-    frames = np.stack([apply_noise(zeros, scene, np.random.default_rng(c))
-                       for c in ss.spawn(n_frames)])
-    out = _stack_mean(frames.astype(np.float32), clip_sigma).astype(np.float32)
-    out.setflags(write=False)
-    return out
-
-
-def master_dark(scene, n_frames: int | None = None, *, seed: int = 0,
-                clip_sigma: float = 6.0) -> np.ndarray:
-    """Master dark (DN, float32, read-only) of the scene's sensor: the mean of ``n_frames``
-    dark exposures (default ``starbench.sim.MASTER_DARK_FRAMES``; no sky or stray light)
-    with cosmic-ray values left out (module notes). Cached per sensor, noise settings, N
-    and seed."""
-    import dataclasses
-
-    from starbench.sim._render import MASTER_DARK_FRAMES
-
-    n = _check_n(MASTER_DARK_FRAMES if n_frames is None else n_frames)
-    # dark exposures see no sky: the shutter (or the covered optics) keeps stray light out
-    sensor = dataclasses.replace(scene.sensor, sky_background_e_s=0.0,
-                                 sky_gradient_x_e_s_px=0.0, sky_gradient_y_e_s_px=0.0)
-    return master_dark_cached(sensor, scene.noise, n, int(seed), float(clip_sigma))
-
-
-def master_flat(scene, level_e: float = 20000.0, n_frames: int = 16, *, seed: int = 0,
-                dark=None) -> np.ndarray:
-    """Master flat (relative response, mean 1, float32) from ``n_frames`` exposures of a
-    uniform ``level_e`` (e- per pixel), each minus the master dark, averaged and normalised.
-    """
-    from starbench.scenes import Scene
-    from starbench.sim import apply_noise
-
-    n = _check_n(n_frames)
-    if not (np.isfinite(level_e) and level_e > 0):
-        msg = f"level_e must be > 0 e- (flat-field illumination), got {level_e!r}"
-        raise ValueError(msg)
-    s = scene.sensor
-    sc = Scene(sensor=s, noise=scene.noise)
-    d = master_dark(sc) if dark is None else dark
-    lit = np.full((s.height_px, s.width_px), level_e, np.float32)
-    ss = np.random.SeedSequence([seed, scene.noise.sensor_seed, 0x464C4154])  # "FLAT"
-    frames = np.stack([apply_noise(lit, sc, np.random.default_rng(c)) - d
-                       for c in ss.spawn(n)])
-    mean = _stack_mean(frames.astype(np.float32), 6.0)
-    return (mean / mean.mean()).astype(np.float32)
+def apply_calibration(frame, noise) -> np.ndarray:
+    """``frame`` calibrated with a :class:`starbench.scenes.Calibration` (None or kind 'none':
+    the frame as it is)."""
+    if noise is None or noise.kind == "none":
+        return frame
+    return calibrate(frame, dark=noise.dark_dn, flat=noise.flat, pedestal_dn=noise.pedestal_dn)

@@ -16,7 +16,7 @@ from scipy.special import erf
 
 from ._detect import as_float
 
-__all__ = ["centroid", "fit_gaussian"]
+__all__ = ["centroid", "centroid_detections", "fit_gaussian"]
 
 _METHODS = ("cog", "cog_threshold", "gauss", "sep")
 
@@ -227,3 +227,23 @@ def centroid(
     else:
         x, y, f = _sep(img, detections, sigma_px=1.0 if psf_sigma_px is None else psf_sigma_px)
     return pd.DataFrame({"x": x, "y": y, "flux": f}, index=detections.index)
+
+
+def centroid_detections(image, detections: pd.DataFrame, *,
+                        replace_flux: bool = True) -> pd.DataFrame:
+    """The detections with their centroids (``cog_threshold``) as ``x_px, y_px`` in front,
+    rows whose centroid is not finite dropped: the step after detection that
+    :func:`~starbench.processing.process` and ``solve_image`` share. ``replace_flux``: the
+    centroid's background-subtracted flux replaces the detection's ``flux``."""
+    det = detections
+    if len(det):
+        cen = centroid(image, det)
+        new = {"x_px": cen["x"].to_numpy(), "y_px": cen["y"].to_numpy()}
+        if replace_flux:
+            new["flux"] = cen["flux"].to_numpy()
+        det = det.assign(**new)
+        det = det[np.isfinite(det["x_px"]) & np.isfinite(det["y_px"])].reset_index(drop=True)
+    else:
+        det = det.assign(x_px=pd.Series(dtype=float), y_px=pd.Series(dtype=float))
+    first = ["x_px", "y_px", "flux"] if "flux" in det.columns else ["x_px", "y_px"]
+    return det[first + [c for c in det.columns if c not in first]]

@@ -716,7 +716,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     """
     import warnings
 
-    from ._centroid import centroid
+    from ._centroid import centroid_detections
     from ._detect import NoStarsFoundWarning, detect
 
     img = np.asarray(image)
@@ -726,12 +726,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NoStarsFoundWarning)
         det = detect(img, threshold_sigma=threshold_sigma)
-    if len(det):
-        cen = centroid(img, det)
-        det = det.assign(x_px=cen["x"].to_numpy(), y_px=cen["y"].to_numpy())
-        det = det[np.isfinite(det["x_px"]) & np.isfinite(det["y_px"])].reset_index(drop=True)
-    else:
-        det = det.assign(x_px=[], y_px=[])
+    det = centroid_detections(img, det, replace_flux=False)
     h, w = img.shape
     idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float),
                    database, width_px=w, height_px=h, focal_length_px=focal_length_px,

@@ -2,18 +2,20 @@
 
 STATUS: usable
 
-``process(image_dn, scene, *, method)`` strings the stages together for one method of
-:data:`PROCESS_METHODS`:
+``process(image_dn, camera, rate, *, method)`` strings the stages together for one method of
+:data:`PROCESS_METHODS`, given the sensor's :class:`~starbench.scenes.Camera` and its angular
+:class:`~starbench.scenes.Rate` (a Scene makes both, ``scene.camera`` and ``scene.rate``; a
+real sensor and gyro build them directly):
 
 - ``"none"``: detect and centroid the noisy (blurred) frame as it is;
 - a denoise method (:data:`~starbench.processing.DENOISE_METHODS`): denoise, then detect;
-- ``"wiener"`` / ``"richardson_lucy"``: restore the motion blur from the scene's angular rate
+- ``"wiener"`` / ``"richardson_lucy"``: restore the motion blur from the angular rate
   (Sec. 4, Eqs. 8-14), then detect on the restored frame;
 - ``"trail_matched"``: detect the blurred trails with a matched filter of the rate's trail
   template and a stated false-alarm rate (:func:`starbench.processing.detect_trails`); its
   positions are the trails' light centres (``truth_anchor = "mid"``);
 - ``"auto"``: the paper's decision rule (Sec. 1 and Sec. 4): denoise with ``adaptthr`` when
-  ``|omega| <= scene.sensor.dynamic_range_deg_s`` (Table 1: 2 deg/s), restore with ``wiener``
+  ``|omega| <= camera.dynamic_range_deg_s`` (Table 1: 2 deg/s), restore with ``wiener``
   when above.
 
 Which truth position a method's centroids estimate (``ProcessResult.truth_anchor``): a restored
@@ -25,11 +27,10 @@ Restoration of spatially varying blur (roll) is done per star window (fast,
 trails, each is restored with the exact local PSF of its own star, and detection on the
 restored frame runs only inside the windows, with a threshold on the *propagated* noise of each
 window (the Wiener filter amplifies the noise by ``sqrt(mean |W|^2)``, so the input frame's
-rms would let its noise through). No detection post-filter is applied by default, to any
-method; ``anchor_radius_px`` keeps a restored detection only near the anchor its window
-predicts (ringing of saturated or frame-cut trails lands elsewhere), as an option.
-``restore_spatial="tiles"`` restores the whole frame in tiles instead (~5 s per 1024^2 frame;
-detection then runs on the whole restored frame with its own background mesh).
+rms would let its noise through). No detection post-filter is applied to any method.
+``ProcessOptions(restore_spatial="tiles")`` restores the whole frame in tiles instead (~5 s
+per 1024^2 frame; detection then runs on the whole restored frame with its own background
+mesh).
 
 Why windows: at 10 deg/s roll the local trail changes by ``omega_z T`` = 0.035 px per px of
 position, so a tile PSF is right only within ~7 px of the tile centre (a 16 px tile grid,
@@ -39,14 +40,10 @@ pipeline``). The price: stars that no candidate
 pass sees are not restored (tiles restore everything, but a star invisible to the candidate
 pass was also below the restored-frame threshold in our runs).
 
-How the defaults were set (star1000, physical noise, 10 deg/s roll, seeds 0 and 1; lost of
-54 stars wholly in frame / false; blurred pipeline 26 / 13-20): restored threshold x candidate
-threshold (sigma) 5 x 5: 13-21 / 37-43 (150 noise windows); 6 x 5: 22 / 7-8; 6 x 6: 24-25 / 4;
-7 x 6: 25-27 / 0-1; then adding the blurred pipeline's own 5-sigma detections as candidates
-and the anchor rule: 6 x 6 -> 23 / 3-4, the default. Thresholds were chosen from the false
-counts (the physical background is clipped at 0 DN and skewed, so its smoothed noise has a
-heavier upper tail than a Gaussian: 8 components at 5 sigma on a noise-only frame), not to
-match the paper's Table 3.
+The thresholds (:data:`DETECT_THRESHOLD_SIGMA`, :data:`RESTORED_THRESHOLD_SIGMA`) were chosen
+from the false-detection counts on noise (the physical background is clipped at 0 DN and
+skewed, so its smoothed noise has a heavier upper tail than a Gaussian), not to match the
+paper's Table 3.
 """
 
 from __future__ import annotations
@@ -57,8 +54,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from ._calibrate import apply_calibration
 from ._candidates import find_candidates
-from ._centroid import centroid
+from ._centroid import centroid_detections
 from ._denoise import DENOISE_METHODS, denoise
 from ._detect import (
     BLOB_AREA_PX,
@@ -75,8 +73,8 @@ from ._psf import MotionBlur
 from ._restore import restore
 from ._windows import restore_windows
 
-__all__ = ["PROCESS_METHODS", "PreparedFrame", "ProcessResult", "motion_blur_for", "prepare_frame",
-           "process"]
+__all__ = ["PROCESS_METHODS", "PreparedFrame", "ProcessOptions", "ProcessResult",
+           "motion_blur_for", "prepare_frame", "process", "solve"]
 
 RESTORE_METHODS = ("richardson_lucy", "wiener")
 #: every method name :func:`process` accepts
@@ -91,11 +89,6 @@ DETECT_THRESHOLD_SIGMA = 5.0
 RESTORED_THRESHOLD_SIGMA = 6.0
 #: Gaussian detection filter (the 1 px optical PSF of Table 1)
 FILTER_SIGMA_PX = 1.0
-#: a restored star lies near its window's predicted anchor: the prediction (candidate light
-#: centre minus half the trail) is good to ~1 px for a clean trail and to a fraction of the
-#: trail for a faint, partly thresholded one
-ANCHOR_RADIUS_PX = 3.0
-ANCHOR_LENGTH_FRACTION = 0.3
 MIN_AREA_PX = 5
 _RESTORE_SPATIAL = ("tiles", "windows")
 
@@ -133,59 +126,77 @@ class ProcessResult:
     info: dict = field(default_factory=dict)
 
 
-def motion_blur_for(scene, *, anchor: str = "start", track: str = "exact",
+@dataclass(frozen=True)
+class ProcessOptions:
+    """The rarely changed settings of :func:`process`, checked when built.
+
+    Attributes
+    ----------
+    threshold_sigma : float, optional
+        Detection threshold in rms of the smoothed noise; default
+        :data:`DETECT_THRESHOLD_SIGMA` (blurred/denoised) or :data:`RESTORED_THRESHOLD_SIGMA`
+        (restored; the rms there is each window's propagated noise).
+    balance : float, optional
+        Wiener constant a (Eq. 13) for every window; default per window from its noise and
+        signal power (``restore`` Notes).
+    restore_spatial : {'windows', 'tiles'}
+        Spatially varying restoration: per star window (default, fast) or whole-frame tiles.
+    readout_aware : bool
+        For a rolling-shutter camera: restore each star with the PSF of its own rows' window
+        (default). False: treat the frame as a global-shutter one (the rolling-unaware
+        baseline). ``info['readout']`` records the read-out the result assumes (the attitude
+        scorer times the detections by it).
+    filter_sigma_px, min_area_px : float, int
+        Detection filter and smallest component (:func:`~starbench.processing.detect`).
+    workers : int, optional
+        Threads for scipy.fft.
+    """
+
+    threshold_sigma: float | None = None
+    balance: float | None = None
+    restore_spatial: str = "windows"
+    readout_aware: bool = True
+    filter_sigma_px: float = FILTER_SIGMA_PX
+    min_area_px: int = MIN_AREA_PX
+    workers: int | None = None
+
+    def __post_init__(self):
+        if self.restore_spatial not in _RESTORE_SPATIAL:
+            msg = (f"restore_spatial only takes values from: {sorted(_RESTORE_SPATIAL)}, "
+                   f"got {self.restore_spatial!r}")
+            raise ValueError(msg)
+        t = self.threshold_sigma
+        if t is not None and not (np.isfinite(t) and t > 0):
+            msg = f"threshold_sigma must be > 0 (rms of the smoothed noise), got {t!r}"
+            raise ValueError(msg)
+
+
+def motion_blur_for(camera, rate, *, anchor: str = "start", track: str = "exact",
                     readout_aware: bool = True) -> MotionBlur:
-    """The :class:`MotionBlur` of a scene's sensor motion over one exposure; with a
-    rolling-shutter sensor (and ``readout_aware``) each star's PSF covers its own rows'
-    window (``MotionBlur`` notes)."""
-    s = scene.sensor
-    omega = tuple(float(v) for v in np.degrees(scene.motion.omega_rad_s))
-    rolling = readout_aware and s.readout == "rolling"
-    return MotionBlur(omega_deg_s=omega, exposure_s=s.exposure_s,
-                      focal_length_px=s.focal_length_px,
-                      principal_point_px=((s.width_px - 1) / 2.0, (s.height_px - 1) / 2.0),
-                      axis=None, anchor=anchor, track=track,
-                      line_time_s=s.line_time_s if rolling else 0.0,
-                      readout_direction=s.readout_direction, height_px=s.height_px)
+    """The :class:`MotionBlur` of a camera turning at ``rate`` (a
+    :class:`~starbench.scenes.Rate`) over one exposure; with a rolling-shutter camera (and
+    ``readout_aware``) each star's PSF covers its own rows' window (``MotionBlur`` notes)."""
+    rolling = readout_aware and camera.readout == "rolling"
+    return MotionBlur(omega_rad_s=rate.omega_rad_s, exposure_s=camera.exposure(),
+                      focal_length_px=camera.focal_length_px,
+                      principal_point_px=camera.principal_point_px, anchor=anchor,
+                      track=track, line_time_s=camera.line_time_s if rolling else 0.0,
+                      readout_direction=camera.readout_direction, height_px=camera.height_px)
 
 
-def _resolve(method: str, scene) -> str:
+#: relative slack of the 'auto' rule's switch, so that a rate given as exactly the dynamic
+#: range in deg/s stays within it after its conversion to rad/s
+_AUTO_RTOL = 1e-12
+
+
+def _resolve(method: str, camera, rate) -> str:
     if method not in PROCESS_METHODS:
         msg = f"method only takes values from: {sorted(PROCESS_METHODS)}, got {method!r}"
         raise ValueError(msg)
     if method != "auto":
         return method
-    rate = float(abs(scene.motion.omega_deg_s))
-    return "adaptthr" if rate <= scene.sensor.dynamic_range_deg_s else "wiener"
-
-
-def _finish(img, det, centroid_method, timings, **centroid_opts):
-    t = time.perf_counter()
-    if len(det):
-        cen = centroid(img, det, method=centroid_method, **centroid_opts)
-        det = det.assign(x_px=cen["x"].to_numpy(), y_px=cen["y"].to_numpy(),
-                         flux=cen["flux"].to_numpy())
-        det = det[np.isfinite(det["x_px"]) & np.isfinite(det["y_px"])].reset_index(drop=True)
-    else:
-        det = det.assign(x_px=pd.Series(dtype=float), y_px=pd.Series(dtype=float))
-    timings["centroid"] = 1e3 * (time.perf_counter() - t)
-    cols = ["x_px", "y_px", "flux"] + [c for c in det.columns if c not in ("x_px", "y_px",
-                                                                            "flux")]
-    return det[cols]
-
-
-def _near_anchors(det: pd.DataFrame, windows: pd.DataFrame, radius_px: float) -> pd.DataFrame:
-    """Detections within reach of a window's anchor (see ``process``'s anchor_radius_px)."""
-    if len(windows) == 0:
-        return det.iloc[:0]
-    from scipy.spatial import cKDTree
-
-    anchors = windows[["x_anchor_px", "y_anchor_px"]].to_numpy(float)
-    reach = np.maximum(radius_px, ANCHOR_LENGTH_FRACTION * windows["length_px"].to_numpy(float))
-    dist, idx = cKDTree(anchors).query(det[["x", "y"]].to_numpy(float), k=min(4, len(anchors)))
-    dist, idx = np.atleast_2d(dist.T).T, np.atleast_2d(idx.T).T
-    ok = np.any(dist <= reach[np.minimum(idx, len(anchors) - 1)], axis=1)
-    return det[ok].reset_index(drop=True)
+    within = rate.magnitude_deg_s <= camera.dynamic_range_deg_s * (1.0 + _AUTO_RTOL)
+    return "adaptthr" if within else "wiener"
 
 
 def _window_groups(windows: pd.DataFrame, margin_px: int, shape) -> np.ndarray:
@@ -353,23 +364,6 @@ def _denoised_background(noisy: np.ndarray, out_bkg: Background, filter_sigma_px
                       smoothed_rms=np.full(denoised.shape, thr / threshold_sigma, np.float32))
 
 
-def _calibrated(img, scene, calibration):
-    """(frame after the requested calibration, its name)."""
-    from ._calibrate import CALIBRATIONS, calibrate, master_dark, master_flat
-
-    if calibration is None:
-        calibration = "dark" if scene.noise.mode == "physical" else "none"
-    if calibration not in CALIBRATIONS:
-        msg = f"calibration must be one of {list(CALIBRATIONS)}, got {calibration!r}"
-        raise ValueError(msg)
-    if calibration == "none":
-        return img, calibration
-    flat = master_flat(scene) if calibration == "dark+flat" else None
-    out = calibrate(img, dark=master_dark(scene), flat=flat,
-                    pedestal_dn=scene.sensor.bias_dn)
-    return out, calibration
-
-
 @dataclass(frozen=True, eq=False)
 class PreparedFrame:
     """The steps every method shares on one frame, done once (:func:`prepare_frame`), for
@@ -380,8 +374,10 @@ class PreparedFrame:
     ----------
     raw : ndarray
         The frame as given (DN); ``process`` checks it is handed this same array.
+    noise : Calibration or None
+        The calibration it was made with.
     calibration : str
-        The calibration applied ('dark', 'dark+flat' or 'none').
+        Its kind ('dark', 'dark+flat', 'flat' or 'none').
     image : ndarray, float32
         The calibrated frame.
     background : Background
@@ -393,140 +389,101 @@ class PreparedFrame:
     """
 
     raw: np.ndarray
+    noise: object
     calibration: str
     image: np.ndarray
     background: Background
     plain_detections: pd.DataFrame
 
 
-def prepare_frame(image_dn, scene, *, calibration: str | None = None) -> PreparedFrame:
-    """Calibrate a frame, and compute its background and plain detection pass, once for
-    several methods (:class:`PreparedFrame`; ``calibration`` as in :func:`process`)."""
+def _kind(noise) -> str:
+    return "none" if noise is None else noise.kind
+
+
+def prepare_frame(image_dn, *, noise=None) -> PreparedFrame:
+    """Calibrate a frame (``noise`` as in :func:`process`), and compute its background and
+    plain detection pass, once for several methods (:class:`PreparedFrame`)."""
     raw = check_image(image_dn, "image_dn")
-    img, cal = _calibrated(raw, scene, calibration)
+    img = apply_calibration(raw, noise)
     frame = img.astype(np.float32, copy=False)
     bkg = background_mesh(frame)
     det = _quiet_detect(frame, threshold_sigma=DETECT_THRESHOLD_SIGMA, background=bkg,
                         filter_sigma_px=FILTER_SIGMA_PX, min_area_px=MIN_AREA_PX)
-    return PreparedFrame(raw=image_dn, calibration=cal, image=img, background=bkg,
-                         plain_detections=det)
+    return PreparedFrame(raw=image_dn, noise=noise, calibration=_kind(noise), image=img,
+                         background=bkg, plain_detections=det)
 
 
-def process(
-    image_dn,
-    scene,
-    *,
-    method: str,
-    centroid_method: str = "cog_threshold",
-    threshold_sigma: float | None = None,
-    filter_sigma_px: float = FILTER_SIGMA_PX,
-    min_area_px: int = MIN_AREA_PX,
-    balance: float | None = None,
-    restore_spatial: str = "windows",
-    positions_px=None,
-    anchor_radius_px: float | None = None,
-    denoise_options: dict | None = None,
-    candidate_options: dict | None = None,
-    restore_options: dict | None = None,
-    centroid_options: dict | None = None,
-    workers: int | None = None,
-    prepared: PreparedFrame | None = None,
-    calibration: str | None = None,
-    readout_aware: bool = True,
-) -> ProcessResult:
+def _timed_centroids(img, det, timings):
+    t = time.perf_counter()
+    det = centroid_detections(img, det)
+    timings["centroid"] = 1e3 * (time.perf_counter() - t)
+    return det
+
+
+def process(image_dn, camera, rate, *, method: str, noise=None,
+            options: ProcessOptions | None = None,
+            prepared: PreparedFrame | None = None) -> ProcessResult:
     """Process one noisy frame with one named method: denoise or restore, detect, centroid.
 
     Parameters
     ----------
     image_dn : array_like, shape (H, W)
         The noisy frame in DN (``starbench.sim.apply_noise``), finite.
-    scene : starbench.scenes.Scene
-        Supplies the angular rate, exposure, focal length and the dynamic range (for 'auto').
+    camera : starbench.scenes.Camera
+        Exposure, focal length, principal point, read-out, optical PSF sigma and the dynamic
+        range (for 'auto'); ``scene.camera`` for a simulated frame.
+    rate : starbench.scenes.Rate
+        The angular rate the blur is restored with (the truth, ``scene.rate``, or a gyro's
+        reading, ``starbench.sim.processing_rate``).
     method : str
         One of :data:`PROCESS_METHODS` (module notes).
-    centroid_method : str
-        :func:`~starbench.processing.centroid` method ('cog_threshold' is the paper's [2]).
-    threshold_sigma : float, optional
-        Detection threshold in rms of the smoothed noise; default
-        :data:`DETECT_THRESHOLD_SIGMA` (blurred/denoised) or :data:`RESTORED_THRESHOLD_SIGMA`
-        (restored; the rms there is each window's propagated noise).
-    filter_sigma_px, min_area_px : float, int
-        Detection filter and smallest component (:func:`~starbench.processing.detect`).
-    balance : float, optional
-        Wiener constant a (Eq. 13) for every window; default per window from its noise and
-        signal power (``restore`` Notes).
-    restore_spatial : {'windows', 'tiles'}
-        Spatially varying restoration: per star window (default, fast) or whole-frame tiles.
-    positions_px : array_like, shape (n, 2), optional
-        Light centres of the trails to restore (windows); default a candidate pass.
-    anchor_radius_px : float or None
-        Window restoration: keep a restored detection only within
-        ``max(anchor_radius_px, ANCHOR_LENGTH_FRACTION * trail length)`` of some window's
-        predicted anchor (the star that window was opened for; :data:`ANCHOR_RADIUS_PX` is
-        the value that was the default). Default None: no post-filter, as for every other
-        method, so no method's false count is helped by a rule the others do not get (at
-        10 deg/s roll, seeds 0-2, it removed 0-1 false detections a frame).
-    denoise_options, candidate_options, restore_options, centroid_options : dict, optional
-        Passed to ``denoise``, ``find_candidates``, ``restore_windows`` / ``restore`` and
-        ``centroid``.
-    workers : int, optional
-        Threads for scipy.fft.
+    noise : starbench.scenes.Calibration, optional
+        On-board calibration applied first (:func:`~starbench.processing.calibrate`): the
+        sensor's master dark, and its master flat (``starbench.sim.calibration_for(scene)``
+        for a simulated frame: the master dark in physical noise mode). None: the frame as
+        it is.
+    options : ProcessOptions, optional
+        Thresholds, Wiener constant, restoration layout, read-out awareness.
     prepared : PreparedFrame, optional
         The frame's shared steps from :func:`prepare_frame` (for several methods on the same
         frame: its calibration, background and plain detection pass are not computed again).
-        It must have been made from this same ``image_dn`` array and with this
-        ``calibration`` (or ``calibration`` left None). Results are unchanged.
-    calibration : {'dark', 'dark+flat', 'none'}, optional
-        On-board calibration applied first (:func:`~starbench.processing.calibrate`): the
-        sensor's master dark (:func:`~starbench.processing.master_dark`), and its master
-        flat with 'dark+flat'; the bias is added back so the frame keeps its DN scale.
-        Default 'dark' in physical noise mode, 'none' otherwise (the paper's frames have no
-        fixed patterns).
-    readout_aware : bool
-        For a rolling-shutter sensor (``scene.sensor.readout == 'rolling'``): restore each
-        star with the PSF of its own rows' window (default). False: treat the frame as a
-        global-shutter one (the rolling-unaware baseline). ``info['readout']`` records the
-        read-out the result assumes (the attitude scorer times the detections by it).
+        It must have been made from this same ``image_dn`` array and with this ``noise`` (or
+        ``noise`` left None). Results are unchanged.
 
     Returns
     -------
     ProcessResult
     """
     t_total = time.perf_counter()
+    opts = ProcessOptions() if options is None else options
     img = check_image(image_dn, "image_dn")
-    used = _resolve(method, scene)
+    used = _resolve(method, camera, rate)
     t = time.perf_counter()
     if prepared is not None:
         if prepared.raw is not image_dn:
-            msg = "prepared was made from another frame: prepare_frame(image_dn, scene) first"
+            msg = "prepared was made from another frame: prepare_frame(image_dn, noise=...) first"
             raise ValueError(msg)
-        if calibration is not None and calibration != prepared.calibration:
-            msg = (f"calibration={calibration!r} but prepared was calibrated with "
-                   f"{prepared.calibration!r}")
+        if noise is not None and noise is not prepared.noise:
+            msg = (f"noise ({_kind(noise)!r}) is not the calibration prepared was made with "
+                   f"({prepared.calibration!r})")
             raise ValueError(msg)
         img, cal = prepared.image, prepared.calibration
     else:
-        img, cal = _calibrated(img, scene, calibration)
+        img, cal = apply_calibration(img, noise), _kind(noise)
     t_cal = 1e3 * (time.perf_counter() - t)
-    if restore_spatial not in _RESTORE_SPATIAL:
-        msg = (f"restore_spatial only takes values from: {sorted(_RESTORE_SPATIAL)}, "
-               f"got {restore_spatial!r}")
-        raise ValueError(msg)
-    if threshold_sigma is not None and not (np.isfinite(threshold_sigma) and threshold_sigma > 0):
-        msg = f"threshold_sigma must be > 0 (rms of the smoothed noise), got {threshold_sigma!r}"
-        raise ValueError(msg)
+    threshold_sigma, readout_aware = opts.threshold_sigma, opts.readout_aware
     timings: dict[str, float] = {"calibrate": t_cal}
-    info: dict = {"requested_method": method, "omega_deg_s": float(scene.motion.omega_deg_s),
+    info: dict = {"requested_method": method, "omega_deg_s": rate.magnitude_deg_s,
                   # the rate the processing was given (truth or gyro): the attitude scorers
                   # carry rolling-shutter detections to mid-frame with it
-                  "omega_rad_s": tuple(float(c) for c in scene.motion.omega_rad_s),
+                  "omega_rad_s": rate.omega_rad_s,
                   "calibration": cal,
-                  "readout": scene.sensor.readout if readout_aware else "global"}
-    det_kw = {"filter_sigma_px": float(filter_sigma_px), "min_area_px": int(min_area_px)}
-    c_opts = dict(centroid_options or {})
+                  "readout": camera.readout if readout_aware else "global"}
+    det_kw = {"filter_sigma_px": float(opts.filter_sigma_px),
+              "min_area_px": int(opts.min_area_px)}
 
     if used == "trail_matched":
-        return _process_matched(img, scene, threshold_sigma=threshold_sigma,
+        return _process_matched(img, camera, rate, threshold_sigma=threshold_sigma,
                                 readout_aware=readout_aware, timings=timings, info=info,
                                 t_total=t_total)
     if used in RESTORE_METHODS:
@@ -536,22 +493,19 @@ def process(
         t = time.perf_counter()
         bkg = prepared.background if prepared is not None else background_mesh(frame)
         timings["background"] = 1e3 * (time.perf_counter() - t)
-        blur = motion_blur_for(scene, anchor="start", readout_aware=readout_aware)
-        r_opts = dict(restore_options or {})
-        if restore_spatial == "windows":
+        blur = motion_blur_for(camera, rate, anchor="start", readout_aware=readout_aware)
+        if opts.restore_spatial == "windows":
             t = time.perf_counter()
-            cand_opts = dict(candidate_options or {})
-            if prepared is not None and "also_threshold_sigma" not in cand_opts:
+            cand_opts = {}
+            if prepared is not None:
                 cand_opts["plain_detections"] = prepared.plain_detections
-            pos = (find_candidates(frame, background=bkg, **cand_opts)
-                   if positions_px is None
-                   else np.asarray(positions_px, float))
+            pos = find_candidates(frame, background=bkg, **cand_opts)
             timings["candidates"] = 1e3 * (time.perf_counter() - t)
             t = time.perf_counter()
-            res = restore_windows(frame, blur, pos, used, balance=balance,
+            res = restore_windows(frame, blur, pos, used, balance=opts.balance,
                                   noise_sigma=bkg.global_rms,
-                                  filter_sigma_px=float(filter_sigma_px), workers=workers,
-                                  **r_opts)
+                                  filter_sigma_px=float(opts.filter_sigma_px),
+                                  workers=opts.workers)
             timings["restore"] = 1e3 * (time.perf_counter() - t)
             out = res.image
             info.update(n_windows=int(len(res.windows)),
@@ -561,15 +515,13 @@ def process(
                         if len(res.windows) else None)
         else:
             t = time.perf_counter()
-            out = restore(frame, blur, used, balance=balance, noise_sigma=bkg.global_rms,
-                          spatial="tiles", workers=workers, **r_opts)
+            out = restore(frame, blur, used, balance=opts.balance, noise_sigma=bkg.global_rms,
+                          spatial="tiles", workers=opts.workers)
             timings["restore"] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
-        if restore_spatial == "windows":
+        if opts.restore_spatial == "windows":
             # only inside the windows, against each window's propagated noise
             det = _detect_in_windows(out, res, bkg, threshold_sigma=thr, **det_kw)
-            if len(det) and anchor_radius_px is not None:
-                det = _near_anchors(det, res.windows, float(anchor_radius_px))
         else:
             det = _quiet_detect(out, threshold_sigma=thr, **det_kw)
         timings["detect"] = 1e3 * (time.perf_counter() - t)
@@ -581,20 +533,18 @@ def process(
             out = img.astype(np.float32, copy=False)
         else:
             t = time.perf_counter()
-            out = np.asarray(denoise(img, used, **(denoise_options or {})), dtype=np.float32)
+            out = np.asarray(denoise(img, used), dtype=np.float32)
             timings["denoise"] = 1e3 * (time.perf_counter() - t)
         plain = (prepared is not None and used == "none" and thr == DETECT_THRESHOLD_SIGMA
-                 and float(filter_sigma_px) == FILTER_SIGMA_PX
-                 and int(min_area_px) == MIN_AREA_PX)
+                 and det_kw["filter_sigma_px"] == FILTER_SIGMA_PX
+                 and det_kw["min_area_px"] == MIN_AREA_PX)
         t = time.perf_counter()
         if plain:  # exactly the prepared background and plain detection pass
             bkg = prepared.background
         else:
             bkg = background_mesh(out)
         if used != "none":
-            bkg = _denoised_background(img, bkg, float(det_kw.get("filter_sigma_px",
-                                                                  FILTER_SIGMA_PX)),
-                                       out, thr,
+            bkg = _denoised_background(img, bkg, det_kw["filter_sigma_px"], out, thr,
                                        prepared.background if prepared is not None else None)
         timings["background"] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
@@ -602,7 +552,7 @@ def process(
                _quiet_detect(out, threshold_sigma=thr, background=bkg, **det_kw))
         timings["detect"] = 1e3 * (time.perf_counter() - t)
         anchor = "mid"
-    det = _finish(out, det, centroid_method, timings, **c_opts)
+    det = _timed_centroids(out, det, timings)
     if len(det) == 0:
         import warnings
 
@@ -614,11 +564,10 @@ def process(
                          method=used, truth_anchor=anchor, timings_ms=timings, info=info)
 
 
-
-def _process_matched(img, scene, *, threshold_sigma, readout_aware, timings, info, t_total):
+def _process_matched(img, camera, rate, *, threshold_sigma, readout_aware, timings, info,
+                     t_total):
     """The ``"trail_matched"`` method: :func:`~starbench.processing.detect_trails` on the
-    calibrated frame with the scene's rate (its gyro reading when the caller passes that scene) and
-    optical PSF sigma."""
+    calibrated frame with the given rate and the camera's optical PSF sigma."""
     import warnings
 
     from ._trail_detect import detect_trails
@@ -628,8 +577,8 @@ def _process_matched(img, scene, *, threshold_sigma, readout_aware, timings, inf
     bkg = background_mesh(frame)
     timings["background"] = 1e3 * (time.perf_counter() - t)
     t = time.perf_counter()
-    blur = motion_blur_for(scene, anchor="mid", readout_aware=readout_aware)
-    det, _, u = detect_trails(frame, blur, psf_sigma_px=float(scene.sensor.psf_sigma_px),
+    blur = motion_blur_for(camera, rate, anchor="mid", readout_aware=readout_aware)
+    det, _, u = detect_trails(frame, blur, psf_sigma_px=float(camera.psf_sigma_px),
                               threshold_sigma=threshold_sigma, background=bkg,
                               return_map=True)
     timings["detect"] = 1e3 * (time.perf_counter() - t)
@@ -641,3 +590,30 @@ def _process_matched(img, scene, *, threshold_sigma, readout_aware, timings, inf
     timings["total"] = 1e3 * (time.perf_counter() - t_total)
     return ProcessResult(image=np.ascontiguousarray(frame), detections=det,
                          method="trail_matched", truth_anchor="mid", timings_ms=timings, info=info)
+
+
+def solve(image, camera, *, database, rate=None, **kwargs):
+    """Detect, centroid and identify the stars of one frame of a known camera; returns
+    (Identification, detections DataFrame).
+
+    Without a ``rate``, or one within the camera's dynamic range, the stars are detected as
+    points (``solve_image``: its own background mesh, thresholded centre of gravity, then
+    the identified stars refined by a Gaussian fit with the camera's ``psf_sigma_px``).
+    Above it they are detected as trails of that rate (:func:`process`'s 'trail_matched':
+    their light centres, mid-exposure) and identified as they are. ``kwargs`` go to
+    :func:`~starbench.processing.identify` (``fov_max_error``, ``parity``, ``prior``...).
+    """
+    from ._identify import identify, solve_image
+
+    if rate is None or rate.magnitude_deg_s <= camera.dynamic_range_deg_s * (1.0 + _AUTO_RTOL):
+        return solve_image(image, database, focal_length_px=camera.focal_length_px,
+                           psf_sigma_px=camera.psf_sigma_px or None, **kwargs)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NoStarsFoundWarning)
+        det = process(image, camera, rate, method="trail_matched").detections
+    idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float),
+                   database, width_px=camera.width_px, height_px=camera.height_px,
+                   focal_length_px=camera.focal_length_px, **kwargs)
+    return idn, det

@@ -28,7 +28,6 @@ from scipy.special import erf
 
 __all__ = ["MotionBlur", "MotionPSF", "motion_psf"]
 
-_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 _ANCHORS = {"start": 0.0, "mid": 0.5, "end": 1.0}
 _TRACKS = ("exact", "linear")
 
@@ -74,35 +73,16 @@ class MotionPSF:
         return self._key
 
 
-def as_omega_rad_s(omega_deg_s, axis) -> np.ndarray:
-    if axis is None:
-        omega = np.asarray(omega_deg_s, dtype=float)
-        if omega.shape != (3,):
-            msg = (f"omega_deg_s must be a 3-vector (deg/s, sensor frame) when axis is None, "
-                   f"got shape {omega.shape}")
-            raise ValueError(msg)
-    else:
-        rate = np.asarray(omega_deg_s, dtype=float)
-        if rate.ndim != 0:
-            msg = f"omega_deg_s must be a scalar (deg/s) when axis is given, got shape {rate.shape}"
-            raise ValueError(msg)
-        if isinstance(axis, str):
-            if axis not in _AXES:
-                msg = f"axis only takes values from: {sorted(_AXES)} (or a 3-vector), got {axis!r}"
-                raise ValueError(msg)
-            u = np.array(_AXES[axis])
-        else:
-            u = np.asarray(axis, dtype=float)
-            norm = np.linalg.norm(u) if u.shape == (3,) else 0.0
-            if not norm > 0:
-                msg = f"axis must be 'x', 'y', 'z' or a non-zero 3-vector, got {axis!r}"
-                raise ValueError(msg)
-            u = u / norm
-        omega = float(rate) * u
-    if not np.all(np.isfinite(omega)):
-        msg = f"omega_deg_s must be finite, got {omega_deg_s!r}"
+def as_omega_rad_s(omega_rad_s) -> np.ndarray:
+    """The angular-velocity vector (3,) in rad/s, checked finite."""
+    omega = np.asarray(omega_rad_s, dtype=float)
+    if omega.shape != (3,):
+        msg = f"omega_rad_s must be a 3-vector (rad/s, sensor frame), got shape {omega.shape}"
         raise ValueError(msg)
-    return np.deg2rad(omega)
+    if not np.all(np.isfinite(omega)):
+        msg = f"omega_rad_s must be finite (rad/s), got {omega_rad_s!r}"
+        raise ValueError(msg)
+    return omega
 
 
 def _footprint_weights(coord: np.ndarray, lo: int, n: int, sigma_px: float) -> np.ndarray:
@@ -277,10 +257,9 @@ def _exact_tent_kernel(v0, k, wmag, exposure_s, t_a, n, cx, cy, f, x_a, y_a):  #
 
 def motion_psf(
     *,
-    omega_deg_s,
+    omega_rad_s,
     exposure_s: float,
     focal_length_px: float,
-    axis=None,
     position_px=None,
     principal_point_px=None,
     anchor: str = "start",
@@ -288,19 +267,17 @@ def motion_psf(
     oversample: int = 16,
     psf_sigma_px: float = 0.0,
 ) -> MotionPSF:
-    """Motion PSF of a star at ``position_px`` for a sensor turning at ``omega_deg_s``.
+    """Motion PSF of a star at ``position_px`` for a sensor turning at ``omega_rad_s``.
 
     Parameters
     ----------
-    omega_deg_s : float or array_like of 3 floats
-        Angular rate of the sensor in deg/s: a scalar rate about ``axis``, or the sensor-frame
-        angular-velocity vector (x, y, z) when ``axis`` is None.
+    omega_rad_s : array_like of 3 floats
+        Angular velocity of the sensor, rad/s, sensor frame (``Rate.omega_rad_s``;
+        ``Rate.from_deg_s(10, "z")`` is a 10 deg/s roll).
     exposure_s : float
         Exposure time T in s (> 0).
     focal_length_px : float
         Focal length over pixel pitch (> 0).
-    axis : {'x', 'y', 'z'} or array_like of 3 floats, optional
-        Rotation axis in the sensor frame ('z' = roll about the boresight).
     position_px : (float, float), optional
         (x, y) pixel position of the star at the anchor time. Default: the principal point.
     principal_point_px : (float, float), optional
@@ -356,7 +333,7 @@ def motion_psf(
     if not (np.isfinite(psf_sigma_px) and psf_sigma_px >= 0):
         msg = f"psf_sigma_px must be >= 0 px, got {psf_sigma_px!r}"
         raise ValueError(msg)
-    omega = as_omega_rad_s(omega_deg_s, axis)
+    omega = as_omega_rad_s(omega_rad_s)
 
     if position_px is None:
         pp = (0.0, 0.0) if principal_point_px is None else principal_point_px
@@ -451,11 +428,10 @@ class MotionBlur:
     the anchor of that window; ``MotionPSF.anchor_time_s`` is that star's anchor instant.
     """
 
-    omega_deg_s: object
+    omega_rad_s: tuple[float, float, float]
     exposure_s: float
     focal_length_px: float
     principal_point_px: tuple[float, float]
-    axis: object = None
     anchor: str = "start"
     track: str = "exact"
     oversample: int = 16
@@ -464,6 +440,8 @@ class MotionBlur:
     height_px: int = 0
 
     def __post_init__(self):
+        object.__setattr__(self, "omega_rad_s",
+                           tuple(float(c) for c in as_omega_rad_s(self.omega_rad_s)))
         if not (math.isfinite(self.line_time_s) and self.line_time_s >= 0):
             msg = f"line_time_s must be >= 0 s, got {self.line_time_s!r}"
             raise ValueError(msg)
@@ -498,7 +476,7 @@ class MotionBlur:
         T = float(self.exposure_s)
         if self.line_time_s == 0:
             return 0.0, T
-        omega = as_omega_rad_s(self.omega_deg_s, self.axis)
+        omega = np.asarray(self.omega_rad_s)
         f = float(self.focal_length_px)
         cx, cy = (float(v) for v in self.principal_point_px)
         a = _ANCHORS[self.anchor]
@@ -525,14 +503,14 @@ class MotionBlur:
         the anchor of that star's own window, ``window_at``)."""
         if self.line_time_s == 0:
             return motion_psf(
-                omega_deg_s=self.omega_deg_s, axis=self.axis, exposure_s=self.exposure_s,
+                omega_rad_s=self.omega_rad_s, exposure_s=self.exposure_s,
                 focal_length_px=self.focal_length_px, position_px=(x_px, y_px),
                 principal_point_px=self.principal_point_px, anchor=self.anchor,
                 track=self.track, oversample=self.oversample,
             )
         t_first, dur = self.window_at(float(x_px), float(y_px))
         psf = motion_psf(
-            omega_deg_s=self.omega_deg_s, axis=self.axis, exposure_s=dur,
+            omega_rad_s=self.omega_rad_s, exposure_s=dur,
             focal_length_px=self.focal_length_px, position_px=(x_px, y_px),
             principal_point_px=self.principal_point_px, anchor=self.anchor, track=self.track,
             oversample=self.oversample,

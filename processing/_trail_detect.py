@@ -38,8 +38,9 @@ centre is not its template's): a border of half the trail plus the PSF and
 :data:`BACKGROUND_MARGIN_PX` is not searched (~20 px for a static star), and trails that leave
 the frame are not detected.
 
-The rate is the scene's (:func:`~starbench.processing.process` is given the gyro's reading
-in sweeps with ``gyro_*`` parameters, as for restoration); a wrong rate mismatches the
+The rate is the :class:`~starbench.scenes.Rate` :func:`~starbench.processing.process` is given
+(the truth, or the gyro's reading in sweeps with ``gyro_*`` parameters, as for restoration);
+a wrong rate mismatches the
 template: at 10 deg/s about x a 0.5 deg/s gyro bias left 1 of 2 frames identified and a
 2 deg/s bias none (``eval run --sweep gyro_bias_deg_s=0,0.5,2``, 2 runs: a first look).
 
@@ -116,7 +117,7 @@ def trail_template(blur: MotionBlur, x_px: float, y_px: float, *, psf_sigma_px: 
 
         _, exposure = dataclasses.replace(blur, anchor="mid").window_at(float(x_px),
                                                                         float(y_px))
-    psf = motion_psf(omega_deg_s=blur.omega_deg_s, axis=blur.axis, exposure_s=exposure,
+    psf = motion_psf(omega_rad_s=blur.omega_rad_s, exposure_s=exposure,
                      focal_length_px=blur.focal_length_px, position_px=(x_px, y_px),
                      principal_point_px=blur.principal_point_px, anchor="mid",
                      track=blur.track, oversample=blur.oversample,
@@ -182,7 +183,7 @@ def threshold_for_false_alarms(false_alarms: float, area_px: float, kernel) -> f
 
 
 def _end_points(blur: MotionBlur, x: float, y: float) -> np.ndarray:
-    p = motion_psf(omega_deg_s=blur.omega_deg_s, axis=blur.axis, exposure_s=blur.exposure_s,
+    p = motion_psf(omega_rad_s=blur.omega_rad_s, exposure_s=blur.exposure_s,
                    focal_length_px=blur.focal_length_px, position_px=(x, y),
                    principal_point_px=blur.principal_point_px, anchor="mid",
                    track=blur.track, oversample=1)

@@ -53,9 +53,7 @@ class WindowRestore:
 
 def _image_velocity_px_s(blur: MotionBlur, x, y) -> np.ndarray:
     """(n, 2) image velocity (px/s) at pixel positions (x, y) for the blur's angular rate."""
-    from ._psf import as_omega_rad_s
-
-    omega = as_omega_rad_s(blur.omega_deg_s, blur.axis)
+    omega = np.asarray(blur.omega_rad_s, dtype=float)
     f = float(blur.focal_length_px)
     cx, cy = blur.principal_point_px
     v = np.stack([(np.asarray(x, float) - cx) / f, (np.asarray(y, float) - cy) / f,

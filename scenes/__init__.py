@@ -1,4 +1,5 @@
-"""starbench.scenes: frozen sensor/pointing/motion/noise configs, attitude, TOML scenes."""
+"""starbench.scenes: frozen sensor/pointing/motion/noise configs, attitude, TOML scenes, and
+the values processing takes (Camera, Rate, Calibration)."""
 
 # Names load on first use (SPEC 1, lazy_loader): `import starbench.X` and the CLI's
 # --help stay free of numpy, scipy, pandas and numba until a command needs them.
@@ -11,6 +12,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "attitude_at", "pointing_from_rotation", "quaternion_icrs_from_sensor",
             "sensor_from_icrs",
         ],
+        "_camera": ["BrownConrady", "Calibration", "Camera", "Rate", "UNDISTORT_TOL"],
         "_config": [
             "ConfigError", "DISTORTION_KEYS", "FOV_TOLERANCE_DEG", "Gyro", "Motion",
             "NOISE_MODES", "Noise",

@@ -612,6 +612,31 @@ class Scene:
         _num(self, "mag_limit", "mag", ge=-2.0, le=20.0)
 
     @property
+    def camera(self):
+        """The sensor as processing sees it (:class:`~starbench.scenes.Camera`): size, focal
+        length, principal point at the frame centre, lens distortion, read-out timing."""
+        from ._camera import BrownConrady, Camera
+
+        s = self.sensor
+        dist = None
+        if s.has_distortion:
+            dist = BrownConrady(s.distortion_k1, s.distortion_k2, s.distortion_p1,
+                                s.distortion_p2, valid_radius=s.distortion_field_radius)
+        return Camera(s.width_px, s.height_px, s.focal_length_px, dist,
+                      pixel_pitch_um=s.pixel_pitch_um, exposure_s=s.exposure_s,
+                      readout=s.readout, line_time_s=s.line_time_s,
+                      readout_direction=s.readout_direction, psf_sigma_px=s.psf_sigma_px,
+                      dynamic_range_deg_s=s.dynamic_range_deg_s)
+
+    @property
+    def rate(self):
+        """The true angular rate of the scene's motion (:class:`~starbench.scenes.Rate`,
+        rad/s, known exactly; a gyro's reading: ``starbench.sim.processing_rate``)."""
+        from ._camera import Rate
+
+        return Rate(self.motion.omega_rad_s)
+
+    @property
     def gain_e_per_dn(self) -> float:
         """e- per DN of this scene's frames: the paper mode's ``paper_gain_e_per_dn``, else
         the sensor's conversion gain."""

@@ -7,8 +7,12 @@ import lazy_loader as _lazy
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
-        "_camera": ["BrownConrady", "PinholeCamera", "UNDISTORT_TOL", "star_rotation", "track_px"],
+        "_camera": ["star_rotation", "track_px"],
+        "_calibration": [
+            "CALIBRATIONS", "calibration_for", "master_dark", "master_dark_cached", "master_flat",
+        ],
         "_choices": ["RENDERERS"],
+        "_gyro": ["GYRO_PARAMS", "gyro_rate", "processing_rate"],
         "_io": ["labels_path", "read_frame", "write_frame"],
         "_noise": [
             "apply_noise", "check_frame", "cosmic_charge", "cosmic_hits", "fixed_patterns",

@@ -15,8 +15,8 @@ reduced to bias, white rate noise and axis misalignment):
   about an axis drawn once per frame.
 
 All three are zero by default (``omega_source = truth``). They are scene keys (``[gyro]``,
-:class:`starbench.scenes.Gyro`); :func:`processing_scene` gives the scene the processing is
-told about. Randomness comes from the ``rng`` argument.
+:class:`starbench.scenes.Gyro`); :func:`processing_rate` gives the rate the processing is
+told about (a :class:`starbench.scenes.Rate`). Randomness comes from the ``rng`` argument.
 """
 
 from __future__ import annotations
@@ -26,7 +26,9 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["gyro_rate", "GYRO_PARAMS", "processing_scene"]
+from starbench.scenes import Rate
+
+__all__ = ["gyro_rate", "GYRO_PARAMS", "processing_rate"]
 
 #: sweep / option names of the model (deg/s, deg/s rms per axis, deg)
 GYRO_PARAMS = ("gyro_bias_deg_s", "gyro_noise_deg_s", "gyro_misalignment_deg")
@@ -53,19 +55,22 @@ def gyro_rate(omega_rad_s, *, bias_deg_s: float = 0.0, noise_deg_s: float = 0.0,
     return m @ (w + b) + n
 
 
-def processing_scene(scene, rng=None):
-    """(the scene the processing is given, row fields ``omega_source``,
-    ``gyro_rate_err_deg_s``): ``scene`` itself for ``omega_source = 'truth'``; for 'gyro' the
-    same scene with the motion replaced by the gyro's reading of it (``rng``: its draws)."""
+def processing_rate(scene, rng=None) -> tuple[Rate, dict]:
+    """(the rate the processing is given, row fields ``omega_source``,
+    ``gyro_rate_err_deg_s``): ``scene.rate`` for ``omega_source = 'truth'``; for 'gyro' the
+    gyro's reading of it (``rng``: its draws), with the model's 1-sigma per component,
+    sqrt(noise^2 + bias^2 / 3 + 2/9 (misalignment |omega|)^2) (a bias of fixed size and a
+    misalignment about an axis uniform on the sphere)."""
     gy = scene.gyro
     if gy.omega_source != "gyro":
-        return scene, {"omega_source": "truth", "gyro_rate_err_deg_s": 0.0}
+        return scene.rate, {"omega_source": "truth", "gyro_rate_err_deg_s": 0.0}
     w_true = scene.motion.omega_rad_s
     w = gyro_rate(w_true, bias_deg_s=float(gy.gyro_bias_deg_s),
                   noise_deg_s=float(gy.gyro_noise_deg_s),
                   misalignment_deg=float(gy.gyro_misalignment_deg), rng=rng)
-    mag = float(np.linalg.norm(w))
-    proc = scene.replace(omega_deg_s=math.degrees(mag),
-                         axis=tuple(float(c) for c in w / mag) if mag > 0 else "z")
-    return proc, {"omega_source": "gyro",
-                  "gyro_rate_err_deg_s": math.degrees(float(np.linalg.norm(w - w_true)))}
+    mis = math.radians(float(gy.gyro_misalignment_deg)) * float(np.linalg.norm(w))
+    sigma = math.sqrt(math.radians(float(gy.gyro_noise_deg_s)) ** 2
+                      + math.radians(float(gy.gyro_bias_deg_s)) ** 2 / 3.0
+                      + 2.0 / 9.0 * mis ** 2)
+    return Rate(w, sigma), {"omega_source": "gyro",
+                            "gyro_rate_err_deg_s": math.degrees(float(np.linalg.norm(w - w_true)))}

@@ -18,7 +18,7 @@ __all__ = ["ERF_TABLE", "ERF_DTABLE", "NO_DISTORTION", "cumulative_table", "erf_
 
 #: no lens distortion: (k1, k2, p1, p2) = 0 (the kernels then use the pinhole's own
 #: arithmetic); the fifth entry is the squared radius beyond which the distortion images
-#: nothing (``starbench.sim.BrownConrady.valid_radius``)
+#: nothing (``starbench.scenes.BrownConrady.valid_radius``)
 NO_DISTORTION = np.array([0.0, 0.0, 0.0, 0.0, np.inf])
 
 
@@ -28,7 +28,7 @@ def _rotated_px(vx, vy, vz, kxv_x, kxv_y, kxv_z, kdv, ax, ay, az, ang, f_px, cx,
     """Pixel (x, y) of direction v turned by ``ang`` about the unit axis a (Rodrigues, with
     k x v and k . v precomputed), then the pinhole and, when ``dist`` = (k1, k2, p1, p2) is
     not all 0, the Brown-Conrady distortion of the normalised coordinates (as
-    ``starbench.sim.BrownConrady.distort``: x_d = x (1 + k1 r^2 + k2 r^4) + 2 p1 x y +
+    ``starbench.scenes.BrownConrady.distort``: x_d = x (1 + k1 r^2 + k2 r^4) + 2 p1 x y +
     p2 (r^2 + 2 x^2), y_d likewise; NaN beyond r^2 = dist[4]); NaN behind the camera."""
     c = math.cos(ang)
     s = math.sin(ang)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from dataclasses import dataclass, field
@@ -13,13 +14,13 @@ import pandas as pd
 
 from starbench.catalog import radec_to_unit
 from starbench.scenes import (
+    Camera,
     Scene,
     attitude_at,
     quaternion_icrs_from_sensor,
     sensor_from_icrs,
 )
 
-from ._camera import BrownConrady, PinholeCamera
 from ._choices import RENDERERS
 from ._diffraction import diffraction_psf_for
 from ._kernels import (
@@ -69,19 +70,16 @@ class Frame:
     meta: dict = field(default_factory=dict)
 
 
-def camera_for(scene: Scene, *, focal_length_px: float | None = None) -> PinholeCamera:
-    """The scene's camera: the sensor's size and focal length (or ``focal_length_px``) and
-    its Brown-Conrady lens distortion (``distortion_k1/k2/p1/p2``; None when all are 0)."""
-    s = scene.sensor
-    f = s.focal_length_px if focal_length_px is None else float(focal_length_px)
-    dist = None
-    if s.has_distortion:
-        dist = BrownConrady(s.distortion_k1, s.distortion_k2, s.distortion_p1, s.distortion_p2,
-                            valid_radius=s.distortion_field_radius)
-    return PinholeCamera(s.width_px, s.height_px, f, dist)
+def camera_for(scene: Scene, *, focal_length_px: float | None = None) -> Camera:
+    """The scene's camera (``scene.camera``), with ``focal_length_px`` in place of the
+    sensor's when given."""
+    cam = scene.camera
+    if focal_length_px is None:
+        return cam
+    return dataclasses.replace(cam, focal_length_px=float(focal_length_px))
 
 
-def distortion_array(cam: PinholeCamera) -> np.ndarray:
+def distortion_array(cam: Camera) -> np.ndarray:
     """(k1, k2, p1, p2, valid radius^2) of the camera's lens distortion for the kernels
     (:data:`NO_DISTORTION`: none)."""
     d = cam.distortion
@@ -106,7 +104,7 @@ def distortion_margin_deg(scene: Scene) -> float:
     bx = np.concatenate([ex, np.full_like(ex, w - 0.5), ex, np.full_like(ex, -0.5)])
     by = np.concatenate([np.full_like(ey, -0.5), ey, np.full_like(ey, h - 0.5), ey])
     v = cam.unproject(bx, by)
-    ideal = PinholeCamera(w, h, cam.focal_length_px).unproject(bx, by)
+    ideal = Camera(w, h, cam.focal_length_px).unproject(bx, by)
     ang_v = np.degrees(np.arccos(np.clip(v[:, 2], -1.0, 1.0)))
     ang_i = np.degrees(np.arccos(np.clip(ideal[:, 2], -1.0, 1.0)))
     extra = np.nan_to_num(ang_v - ang_i, nan=0.0)
@@ -175,7 +173,7 @@ def star_directions(scene: Scene, stars: pd.DataFrame) -> tuple[np.ndarray, np.n
     return v0, axis, wmag
 
 
-def coarse_tracks(cam: PinholeCamera, v0, axis, wmag: float, exposure_s: float,
+def coarse_tracks(cam: Camera, v0, axis, wmag: float, exposure_s: float,
                   reach_px: float) -> tuple[np.ndarray, np.ndarray]:
     """(length px, visible): each star's track length over the exposure from 9 points (0 for
     a star that leaves the visible hemisphere), and whether it comes within ``reach_px`` of
@@ -185,7 +183,7 @@ def coarse_tracks(cam: PinholeCamera, v0, axis, wmag: float, exposure_s: float,
     return _coarse_extent(cam, vc, reach_px)
 
 
-def _coarse_extent(cam: PinholeCamera, vc: np.ndarray, reach_px: float):
+def _coarse_extent(cam: Camera, vc: np.ndarray, reach_px: float):
     """(length px, visible) of coarse track directions vc (n, m, 3): see coarse_tracks."""
     xc, yc = cam.project(vc)
     ahead = np.all(vc[..., 2] > 0, axis=1)
@@ -201,7 +199,7 @@ def _coarse_extent(cam: PinholeCamera, vc: np.ndarray, reach_px: float):
     return length, ahead & ~off
 
 
-def track_xy(cam: PinholeCamera, v0, axis, wmag: float, t_s) -> tuple[np.ndarray, np.ndarray]:
+def track_xy(cam: Camera, v0, axis, wmag: float, t_s) -> tuple[np.ndarray, np.ndarray]:
     """Exact focal-plane positions (x, y) px of the stars v0 (n, 3) at times ``t_s`` (n, m)
     in s: v(t) = R(-|omega| t) v0 by Rodrigues, then the pinhole (NaN behind the camera)."""
     t_s = np.asarray(t_s, dtype=float)
@@ -213,7 +211,7 @@ def track_xy(cam: PinholeCamera, v0, axis, wmag: float, t_s) -> tuple[np.ndarray
 _WINDOW_ITERATIONS = 200
 
 
-def rolling_windows(scene: Scene, cam: PinholeCamera, v0, axis, wmag: float,
+def rolling_windows(scene: Scene, cam: Camera, v0, axis, wmag: float,
                     levels_s) -> np.ndarray:
     """Times t (n, len(levels)) at which each star's centre crosses ``t - t_row(y(t)) = c``
     for each level c: c = 0 is when the row under the star opens (t_first), c = T when it

@@ -38,7 +38,7 @@ def _h(a) -> str:
 def fixed_set_hashes() -> dict:
     from starbench.processing import process
     from starbench.scenes import load_scene
-    from starbench.sim import apply_noise, field_stars, render
+    from starbench.sim import apply_noise, calibration_for, field_stars, render
 
     out = {}
     for name, over in CASES:
@@ -48,7 +48,7 @@ def fixed_set_hashes() -> dict:
         key = name + ":" + ",".join(f"{k}={v}" for k, v in over.items())
         rec = {"clean_e": _h(frame.clean_e), "noisy_dn": _h(noisy), "labels": _h(frame.labels)}
         for m in METHODS:
-            res = process(noisy, scene, method=m)
+            res = process(noisy, scene.camera, scene.rate, method=m, noise=calibration_for(scene))
             rec[f"{m}/detections"] = _h(res.detections)
             rec[f"{m}/image"] = _h(res.image)
         out[key] = rec

@@ -25,7 +25,8 @@ def bench_pipeline(*, scene: str = "star1000", omega_deg_s: float = 10.0, axis: 
     denoising or the restoration branch, but both are timed and counted in the total.
     """
     from starbench.eval._score import clean_dn, score
-    from starbench.processing import calibrate, denoise, master_dark, prepare_frame, process
+    from starbench.processing import calibrate, denoise, prepare_frame, process
+    from starbench.sim import calibration_for, master_dark
 
     sc = load_scene(scene, omega_deg_s=omega_deg_s, axis=axis)
     stars = field_stars(sc)
@@ -42,10 +43,12 @@ def bench_pipeline(*, scene: str = "star1000", omega_deg_s: float = 10.0, axis: 
     # detects and the restore branch's second candidate pass) once; then 'none' only
     # centroids, and the restore branch adds the candidate pass, the window restoration and
     # the detection inside the windows.
-    t_prep, prep = _median_ms(lambda: prepare_frame(noisy, sc), repeats)
-    t_none, blurred = _median_ms(lambda: process(noisy, sc, method="none", prepared=prep),
-                                 repeats)
-    t_wiener, restored = _median_ms(lambda: process(noisy, sc, method="wiener",
+    noise = calibration_for(sc)
+    cam, rate = sc.camera, sc.rate
+    t_prep, prep = _median_ms(lambda: prepare_frame(noisy, noise=noise), repeats)
+    t_none, blurred = _median_ms(lambda: process(noisy, cam, rate, method="none",
+                                                 prepared=prep), repeats)
+    t_wiener, restored = _median_ms(lambda: process(noisy, cam, rate, method="wiener",
                                                     prepared=prep), repeats)
     t_detect = max(t_prep - t_cal, 0.0) + t_none  # calibration is its own stage
     t_restore = t_wiener

@@ -66,6 +66,7 @@ def fig10(*, omegas_deg_s, runs: int = 2, seed: int = 0, axis="z", scene: str = 
     from starbench.eval._frame import make_frame
     from starbench.eval._score import score
     from starbench.processing import prepare_frame, process
+    from starbench.sim import calibration_for
     from starbench.scenes import load_scene
     from starbench.sim import field_stars, render
 
@@ -83,9 +84,9 @@ def fig10(*, omegas_deg_s, runs: int = 2, seed: int = 0, axis="z", scene: str = 
         frame = render(sc, stars, seed=frame_seed)
         draw = make_frame(sc, (int(seed), i, r), frame=frame)
         noisy = draw.noisy_dn
-        prep = prepare_frame(noisy, sc, calibration=calibration)
+        prep = prepare_frame(noisy, noise=calibration_for(sc, calibration))
         for name, method in (("blurred", "none"), ("restored", restore_method)):
-            res = process(noisy, sc, method=method, prepared=prep)
+            res = process(noisy, sc.camera, sc.rate, method=method, prepared=prep)
             s = score(res, draw, sc).metrics
             rows.append({"omega_deg_s": float(om), "run": r, "seed": frame_seed,
                          "method": name, "mean_err_px": s["err_start_mean_px"],

@@ -102,7 +102,8 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
 
     from starbench.eval._frame import make_frame
     from starbench.eval._score import score
-    from starbench.processing import prepare_frame, process
+    from starbench.processing import ProcessOptions, prepare_frame, process
+    from starbench.sim import calibration_for
     from starbench.scenes import load_scene
     from starbench.sim import field_stars, render
 
@@ -147,12 +148,13 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
             frame = render(sc, stars, seed=int(ss.generate_state(1)[0]))
             draw = make_frame(sc, (int(seed), a, i, r), frame=frame)
             noisy = draw.noisy_dn
-            prep = prepare_frame(noisy, sc)
+            prep = prepare_frame(noisy, noise=calibration_for(sc))
             for name, readout, key_m, aware in variants:
                 if readout != ro:
                     continue
                 method = "none" if key_m == "none" else restore_method
-                res = process(noisy, sc, method=method, prepared=prep, readout_aware=aware)
+                res = process(noisy, sc.camera, sc.rate, method=method, prepared=prep,
+                              options=ProcessOptions(readout_aware=aware))
                 sco = score(res, draw, sc)
                 m, st = sco.metrics, sco.stars
                 if star_rows:

@@ -73,14 +73,15 @@ def table3(*, omega_deg_s: float = 10.0, axis="z", seed: int = 0, scene: str = "
         ``{"stars": [...], "summary": {...}, "conditions": {...}}`` (see the issue's keys).
     """
     from starbench.processing import prepare_frame, process
+    from starbench.sim import calibration_for
     from starbench.scenes import load_scene
 
     sc = load_scene(scene, omega_deg_s=float(omega_deg_s), axis=axis)
     frame, noisy = _render(sc, seed)
     labels = frame.labels
-    prep = prepare_frame(noisy, sc, calibration=calibration)
-    blurred = process(noisy, sc, method="none", prepared=prep)
-    restored = process(noisy, sc, method=restore_method, prepared=prep)
+    prep = prepare_frame(noisy, noise=calibration_for(sc, calibration))
+    blurred = process(noisy, sc.camera, sc.rate, method="none", prepared=prep)
+    restored = process(noisy, sc.camera, sc.rate, method=restore_method, prepared=prep)
     score_b, score_r = score(blurred, frame, sc), score(restored, frame, sc)
     sb, sr = score_b.metrics, score_r.metrics
     xy_b = score_b.stars[["x_px", "y_px"]].to_numpy()

@@ -129,7 +129,8 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
     Pure: the same arguments give the same rows (timings aside), so a retried task on
     another worker produces the same results.
     """
-    from starbench.processing import prepare_frame, process
+    from starbench.processing import ProcessOptions, prepare_frame, process
+    from starbench.sim import calibration_for
 
     cfg = RunConfig.from_json(cfg_json)
     scene_p, method_p = _split(params)
@@ -140,8 +141,12 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
         options["balance"] = method_p["wiener_balance"]
     if "threshold_sigma" in method_p:
         options["threshold_sigma"] = method_p["threshold_sigma"]
+    calibration = None
     if "calibrate" in method_p:  # --sweep calibrate=0,1: without / with the master dark
-        options["calibration"] = "dark" if method_p["calibrate"] else "none"
+        calibration = "dark" if method_p["calibrate"] else "none"
+    options = ProcessOptions(**options)
+    noise = calibration_for(scene, calibration)
+    camera = scene.camera
     # restored frames' PSNR reference: the static frame at t = 0 for a global shutter; a
     # rolling frame's is built from its labels (each star at its own start; eval/_reference.py)
     static = (render(scene.replace(omega_deg_s=0.0), stars, renderer=cfg.renderer)
@@ -157,15 +162,16 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
         refs = reference_frames_dn(frame, scene,
                                    static_e=None if static is None else static.clean_e)
         static_dn = refs["start"]  # psnr_static_db's reference
-        proc_scene, rate = _rate_source(scene, cfg.seed, point_index, run)
+        proc_rate, rate = _rate_source(scene, cfg.seed, point_index, run)
         images, dets = {"clean": refs["mid"], "noisy": noisy}, {}
         # calibration, background and the plain detection pass, once for every method
         t_prep = time.perf_counter()
-        prep = prepare_frame(noisy, proc_scene, calibration=options.get("calibration"))
+        prep = prepare_frame(noisy, noise=noise)
         prepare_ms = 1e3 * (time.perf_counter() - t_prep)
         for method in cfg.methods:
             t3 = time.perf_counter()
-            res = process(noisy, proc_scene, method=method, prepared=prep, **options)
+            res = process(noisy, camera, proc_rate, method=method, noise=noise, options=options,
+                          prepared=prep)
             t4 = time.perf_counter()
             sc = score(res, draw, scene, radius_px=cfg.match_radius_px, static_dn=static_dn,
                        clean_ref_dn=refs["mid"])
@@ -206,13 +212,13 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
 
 
 def _rate_source(scene, seed: int, point: int, run: int):
-    """(scene given to processing, row fields): the scene's rate source ([gyro] keys,
+    """(the Rate given to processing, row fields): the scene's rate source ([gyro] keys,
     sim/_gyro.py): the truth, or the gyro's reading, its draws from SeedSequence([seed, point,
     run, 3]) (apart from the noise stream)."""
-    from starbench.sim._gyro import processing_scene
+    from starbench.sim import processing_rate
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, point, run, 3]))
-    return processing_scene(scene, rng)
+    return processing_rate(scene, rng)
 
 
 # --------------------------------------------------------------------------- files

@@ -19,7 +19,7 @@ sensor's 2-D sample s; none with ``psf_sigma_px = 0``.
 
 Lens distortion (``Sensor.distortion_k1/k2/p1/p2``): the chief ray's image f v_x / v_z is
 replaced by f x_d with (x_d, y_d) the Brown-Conrady map of the normalised (v_x / v_z,
-v_y / v_z) (``starbench.sim.BrownConrady``, the same equations in float32). The distortion
+v_y / v_z) (``starbench.scenes.BrownConrady``, the same equations in float32). The distortion
 moves the chief ray; the blur disk and the Gaussian are laid around it unchanged (the
 distortion's change of scale across a blur disk of R px is ~ 3 |k1| r^2 R, below 1e-3 px
 for R = 2 px and |k1| r^2 <= 0.01).

@@ -1,0 +1,407 @@
+"""The values processing takes, built by a Scene or by hand: :class:`Camera`, :class:`Rate`,
+:class:`Calibration`, and the :class:`BrownConrady` lens distortion a camera carries.
+
+Conventions (README, "Conventions"):
+
+- Sensor frame: z along the boresight (out of the lens, towards the sky), x towards the right
+  of the displayed image (+column), y towards its bottom (+row); right-handed.
+- Pixel coordinates: the centre of pixel (row i, column j) is at (x = j, y = i). The
+  principal point defaults to the image centre ((W - 1)/2, (H - 1)/2).
+- Projection: x = cx + f_px X/Z, y = cy + f_px Y/Z with f_px = focal length / pixel pitch.
+- Lens distortion (optional): Brown-Conrady (Brown 1966, the OpenCV convention) on the
+  normalised image coordinates (x, y) = (X/Z, Y/Z), r^2 = x^2 + y^2:
+
+      x_d = x (1 + k1 r^2 + k2 r^4) + 2 p1 x y + p2 (r^2 + 2 x^2)
+      y_d = y (1 + k1 r^2 + k2 r^4) + p1 (r^2 + 2 y^2) + 2 p2 x y
+
+  then x = cx + f_px x_d, y = cy + f_px y_d. The inverse has no closed form: Newton's method
+  on the map above, to ``UNDISTORT_TOL`` in normalised coordinates.
+- Read-out: global (every row integrates over [0, T]) or rolling (row y over
+  [t_row(y), t_row(y) + T], t_row(y) = line time x (y - first row), the first row 0 reading
+  "down", H - 1 reading "up").
+- Angular rate: rad/s, sensor frame, everywhere inside the code; deg/s only at the edges
+  (:meth:`Rate.from_deg_s`, configs, the CLI).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import KW_ONLY, dataclass
+
+import numpy as np
+
+__all__ = ["BrownConrady", "Calibration", "Camera", "Rate", "UNDISTORT_TOL"]
+
+#: the inversion's tolerance on the distorted normalised coordinates (|residual| of the
+#: forward map, dimensionless; 1e-12 x f_px = 4e-9 px for star1000)
+UNDISTORT_TOL = 1e-12
+_UNDISTORT_ITERATIONS = 50
+#: points on the segment from the axis to a root where the Jacobian must be > 0
+_FOLD_CHECKS = 16
+
+
+@dataclass(frozen=True)
+class BrownConrady:
+    """Brown-Conrady lens distortion (Brown 1966, "Decentering distortion of lenses",
+    Photogramm. Eng. 32:444; the OpenCV convention): radial k1, k2 and tangential
+    (decentering) p1, p2 on normalised image coordinates (module notes for the equations).
+    All dimensionless.
+
+    ``valid_radius``: the undistorted normalised radius up to which the polynomial stands
+    for the lens (``Sensor.distortion_field_radius``: one-to-one, its image covering the
+    frame); beyond it :meth:`distort` gives NaN, so that sky folded back by the polynomial
+    outside its range is not imaged."""
+
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+    valid_radius: float = math.inf
+
+    @property
+    def is_identity(self) -> bool:
+        return self.k1 == 0.0 and self.k2 == 0.0 and self.p1 == 0.0 and self.p2 == 0.0
+
+    def distort(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """Undistorted normalised (x, y) -> distorted (x_d, y_d) (module notes)."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (self.k1 + self.k2 * r2)
+        xd = x * radial + 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y
+        if math.isfinite(self.valid_radius):
+            out = r2 > self.valid_radius ** 2
+            xd = np.where(out, np.nan, xd)
+            yd = np.where(out, np.nan, yd)
+        return xd, yd
+
+    def jacobian(self, x, y) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(d x_d/dx, d x_d/dy, d y_d/dx, d y_d/dy) of :meth:`distort` at (x, y)."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        k1, k2, p1, p2 = self.k1, self.k2, self.p1, self.p2
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + k2 * r2)
+        dradial = 2.0 * k1 + 4.0 * k2 * r2  # d radial / d(x) = x dradial
+        a = radial + x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
+        b = x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+        c = x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+        d = radial + y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+        return a, b, c, d
+
+    def undistort(self, xd, yd) -> tuple[np.ndarray, np.ndarray]:
+        """Distorted normalised (x_d, y_d) -> undistorted (x, y): Newton's method on
+        :meth:`distort` from x = x_d, until the forward map's residual is below
+        ``UNDISTORT_TOL``. Points where it does not converge, or converges to a root beyond
+        the map's fold (the Jacobian determinant <= 0 somewhere on 16 points from the axis to
+        the root: outside the region where the map is one-to-one), give NaN."""
+        xd = np.asarray(xd, dtype=float)
+        yd = np.asarray(yd, dtype=float)
+        xd, yd = np.broadcast_arrays(xd, yd)
+        x = xd.copy()
+        y = yd.copy()
+        if self.is_identity:
+            return x, y
+        for _ in range(_UNDISTORT_ITERATIONS):
+            fx, fy = self.distort(x, y)
+            ex, ey = fx - xd, fy - yd
+            with np.errstate(invalid="ignore"):
+                if not np.any(np.hypot(ex, ey) > UNDISTORT_TOL):
+                    break
+            a, b, c, d = self.jacobian(x, y)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                det = a * d - b * c
+                x = x - (d * ex - b * ey) / det
+                y = y - (a * ey - c * ex) / det
+        fx, fy = self.distort(x, y)
+        with np.errstate(invalid="ignore"):
+            bad = ~(np.hypot(fx - xd, fy - yd) <= UNDISTORT_TOL)
+            # a root beyond the map's fold is not the lens' inverse: the Jacobian determinant
+            # must stay > 0 on the way out from the axis to it
+            for frac in np.linspace(1.0 / _FOLD_CHECKS, 1.0, _FOLD_CHECKS):
+                a, b, c, d = self.jacobian(frac * x, frac * y)
+                bad |= ~(a * d - b * c > 0)
+        x = np.where(bad, np.nan, x)
+        y = np.where(bad, np.nan, y)
+        return x, y
+
+
+_READOUTS = ("global", "rolling")
+_READOUT_DIRECTIONS = ("down", "up")
+
+
+def _positive(name: str, value, unit: str, *, allow_zero: bool = False) -> float:
+    v = float(value) if isinstance(value, int | float | np.integer | np.floating) else math.nan
+    if isinstance(value, bool) or not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        op = ">=" if allow_zero else ">"
+        msg = f"{name} must be {op} 0 {unit}, got {value!r}"
+        raise ValueError(msg)
+    return v
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A star sensor's camera as processing sees it: intrinsics, lens distortion, read-out.
+
+    Parameters
+    ----------
+    width_px, height_px : int
+        Frame size.
+    focal_length_px : float
+        Focal length over pixel pitch (> 0).
+    distortion : BrownConrady, optional
+        Lens distortion; None (or the identity) is the ideal pinhole.
+    principal_point_px : (float, float), optional
+        (cx, cy); default the frame centre ((W - 1)/2, (H - 1)/2).
+    pixel_pitch_um : float, optional
+        Pixel pitch, for ``focal_length_mm``.
+    exposure_s : float, optional
+        Exposure time T (needed for motion blur).
+    readout : {'global', 'rolling'}
+        Shutter; with 'rolling' row y opens ``line_time_s`` per row after the first.
+    line_time_s : float
+        Row-to-row delay of a rolling read-out (0 for a global shutter).
+    readout_direction : {'down', 'up'}
+        The row read first: 0 ('down') or H - 1 ('up').
+    psf_sigma_px : float
+        Gaussian sigma of the static optical PSF (the matched trail filter's width).
+    dynamic_range_deg_s : float
+        The rate up to which the sensor's blurred frames are processed as they are (Table 1:
+        2 deg/s; the paper's ``auto`` rule restores above it).
+    """
+
+    width_px: int
+    height_px: int
+    focal_length_px: float
+    distortion: BrownConrady | None = None
+    _: KW_ONLY
+    principal_point_px: tuple[float, float] | None = None
+    pixel_pitch_um: float | None = None
+    exposure_s: float | None = None
+    readout: str = "global"
+    line_time_s: float = 0.0
+    readout_direction: str = "down"
+    psf_sigma_px: float = 1.0
+    dynamic_range_deg_s: float = 2.0
+
+    def __post_init__(self):
+        for name in ("width_px", "height_px"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+                msg = f"{name} must be a whole number >= 1 px, got {v!r}"
+                raise ValueError(msg)
+            object.__setattr__(self, name, int(v))
+        object.__setattr__(self, "focal_length_px",
+                           _positive("focal_length_px", self.focal_length_px, "px"))
+        if self.principal_point_px is None:
+            pp = ((self.width_px - 1) / 2.0, (self.height_px - 1) / 2.0)
+        else:
+            try:
+                pp = tuple(float(v) for v in self.principal_point_px)
+            except (TypeError, ValueError):
+                pp = ()
+            if len(pp) != 2 or not all(map(math.isfinite, pp)):
+                msg = (f"principal_point_px must be two finite numbers (cx, cy) px, got "
+                       f"{self.principal_point_px!r}")
+                raise ValueError(msg)
+        object.__setattr__(self, "principal_point_px", pp)
+        if self.pixel_pitch_um is not None:
+            object.__setattr__(self, "pixel_pitch_um",
+                               _positive("pixel_pitch_um", self.pixel_pitch_um, "um"))
+        if self.exposure_s is not None:
+            object.__setattr__(self, "exposure_s", _positive("exposure_s", self.exposure_s, "s"))
+        if self.readout not in _READOUTS:
+            msg = f"readout must be one of {sorted(_READOUTS)}, got {self.readout!r}"
+            raise ValueError(msg)
+        if self.readout_direction not in _READOUT_DIRECTIONS:
+            msg = (f"readout_direction must be one of {sorted(_READOUT_DIRECTIONS)}, "
+                   f"got {self.readout_direction!r}")
+            raise ValueError(msg)
+        lt = _positive("line_time_s", self.line_time_s, "s", allow_zero=True)
+        if self.readout == "global" and lt != 0:
+            msg = f"line_time_s must be 0 s for readout='global', got {self.line_time_s!r}"
+            raise ValueError(msg)
+        object.__setattr__(self, "line_time_s", lt)
+        object.__setattr__(self, "psf_sigma_px",
+                           _positive("psf_sigma_px", self.psf_sigma_px, "px", allow_zero=True))
+        object.__setattr__(self, "dynamic_range_deg_s",
+                           _positive("dynamic_range_deg_s", self.dynamic_range_deg_s, "deg/s"))
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def cx(self) -> float:
+        return self.principal_point_px[0]
+
+    @property
+    def cy(self) -> float:
+        return self.principal_point_px[1]
+
+    @property
+    def focal_length_mm(self) -> float | None:
+        """Focal length in mm (None without ``pixel_pitch_um``)."""
+        if self.pixel_pitch_um is None:
+            return None
+        return self.focal_length_px * self.pixel_pitch_um / 1000.0
+
+    @property
+    def is_distorted(self) -> bool:
+        return self.distortion is not None and not self.distortion.is_identity
+
+    def project(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Sensor-frame directions (..., 3) -> pixel (x, y), distorted when the camera has a
+        distortion. Z <= 0 gives NaN."""
+        v = np.asarray(v, dtype=float)
+        z = v[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = np.where(z > 0, 1.0 / z, np.nan)
+        if self.is_distorted:
+            xd, yd = self.distortion.distort(v[..., 0] * inv, v[..., 1] * inv)
+            return self.cx + self.focal_length_px * xd, self.cy + self.focal_length_px * yd
+        return self.cx + self.focal_length_px * v[..., 0] * inv, (
+            self.cy + self.focal_length_px * v[..., 1] * inv
+        )
+
+    def normalised(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel (x, y) -> undistorted normalised image coordinates (X/Z, Y/Z) (NaN where the
+        distortion's inversion does not converge)."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        xn = (x - self.cx) / self.focal_length_px
+        yn = (y - self.cy) / self.focal_length_px
+        if self.is_distorted:
+            return self.distortion.undistort(xn, yn)
+        return np.broadcast_arrays(xn, yn)
+
+    def unproject(self, x, y) -> np.ndarray:
+        """Pixel (x, y) -> unit sensor-frame directions (..., 3), the distortion inverted
+        (:meth:`BrownConrady.undistort`, to ``UNDISTORT_TOL``)."""
+        xn, yn = self.normalised(x, y)
+        v = np.stack([xn, yn, np.ones(np.shape(xn))], axis=-1)
+        return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+    def undistort_px(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel (x, y) -> where the ideal pinhole of this focal length would image the same
+        direction (the distortion removed; unchanged without one)."""
+        if not self.is_distorted:
+            return (np.array(x, dtype=float, copy=True), np.array(y, dtype=float, copy=True))
+        xn, yn = self.normalised(x, y)
+        return self.cx + self.focal_length_px * xn, self.cy + self.focal_length_px * yn
+
+    # ------------------------------------------------------------------ read-out timing
+    def exposure(self) -> float:
+        """``exposure_s``, or a ValueError naming it when the camera has none."""
+        if self.exposure_s is None:
+            msg = "camera.exposure_s must be given (s) for motion blur and read-out timing"
+            raise ValueError(msg)
+        return self.exposure_s
+
+    @property
+    def first_row(self) -> int:
+        """The row read first: 0 reading down, H - 1 reading up."""
+        return 0 if self.readout_direction == "down" else self.height_px - 1
+
+    @property
+    def row_time_rate_s_px(self) -> float:
+        """d t_row / d y (s per px of row): +line time reading down, -line time up."""
+        return self.line_time_s if self.readout_direction == "down" else -self.line_time_s
+
+    def row_start_s(self, y_px):
+        """When the row at (continuous) row coordinate ``y_px`` starts integrating, in s
+        after the first row (0 for a global shutter)."""
+        return self.row_time_rate_s_px * (np.asarray(y_px, dtype=float) - self.first_row)
+
+    @property
+    def reference_time_s(self) -> float:
+        """The frame's reference instant (mid-frame): the middle of T + (H - 1) x line time."""
+        return 0.5 * (self.exposure() + (self.height_px - 1) * self.line_time_s)
+
+
+@dataclass(frozen=True)
+class Rate:
+    """The sensor's angular velocity over one exposure, in the sensor frame, with its 1-sigma
+    uncertainty (e.g. a gyro's). Build it in rad/s, or with :meth:`from_deg_s`.
+
+    Parameters
+    ----------
+    omega_rad_s : (float, float, float)
+        Angular-velocity vector, rad/s (``axis='z'`` is roll about the boresight).
+    sigma_rad_s : float
+        1-sigma uncertainty of each component, rad/s (0: known exactly).
+    """
+
+    omega_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sigma_rad_s: float = 0.0
+
+    def __post_init__(self):
+        try:
+            w = np.asarray(self.omega_rad_s, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            w = np.full(0, np.nan)
+        if w.size != 3 or not np.all(np.isfinite(w)):
+            msg = (f"omega_rad_s must be a finite 3-vector (rad/s, sensor frame), got "
+                   f"{self.omega_rad_s!r}")
+            raise ValueError(msg)
+        object.__setattr__(self, "omega_rad_s", (float(w[0]), float(w[1]), float(w[2])))
+        object.__setattr__(self, "sigma_rad_s",
+                           _positive("sigma_rad_s", self.sigma_rad_s, "rad/s", allow_zero=True))
+
+    @classmethod
+    def from_deg_s(cls, omega_deg_s: float, axis="z", *, sigma_deg_s: float = 0.0) -> Rate:
+        """``omega_deg_s`` (deg/s) about ``axis`` ('x' | 'y' | 'z' | 'X,Y,Z' | a 3-vector,
+        :func:`starbench.scenes.parse_axis`), ``sigma_deg_s`` its 1-sigma per component."""
+        from ._config import parse_axis
+
+        w = float(omega_deg_s)
+        if not math.isfinite(w):
+            msg = f"omega_deg_s must be finite (deg/s), got {omega_deg_s!r}"
+            raise ValueError(msg)
+        s = float(sigma_deg_s)
+        if not (math.isfinite(s) and s >= 0):
+            msg = f"sigma_deg_s must be >= 0 deg/s, got {sigma_deg_s!r}"
+            raise ValueError(msg)
+        return cls(np.radians(w) * np.asarray(parse_axis(axis)), math.radians(s))
+
+    @property
+    def vector(self) -> np.ndarray:
+        """``omega_rad_s`` as an array (3,)."""
+        return np.asarray(self.omega_rad_s, dtype=float)
+
+    @property
+    def magnitude_rad_s(self) -> float:
+        return float(np.linalg.norm(self.vector))
+
+    @property
+    def magnitude_deg_s(self) -> float:
+        return math.degrees(self.magnitude_rad_s)
+
+
+@dataclass(frozen=True, eq=False)
+class Calibration:
+    """The on-board calibration frames of a sensor (:func:`starbench.processing.calibrate`):
+    ``(frame - dark_dn) / flat + pedestal_dn``. A scene's come from
+    :func:`starbench.sim.calibration_for`; a real sensor's are its own master frames.
+
+    Parameters
+    ----------
+    dark_dn : ndarray (H, W), optional
+        Master dark in DN (bias included).
+    flat : ndarray (H, W), optional
+        Master flat, relative response with mean ~1 (> 0).
+    pedestal_dn : float
+        Added back after the subtraction (the bias, to keep the frame's DN scale).
+    """
+
+    dark_dn: np.ndarray | None = None
+    flat: np.ndarray | None = None
+    pedestal_dn: float = 0.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "pedestal_dn",
+                           _positive("pedestal_dn", self.pedestal_dn, "DN", allow_zero=True))
+
+    @property
+    def kind(self) -> str:
+        """'none', 'dark', 'flat' or 'dark+flat': which frames are applied."""
+        parts = [n for n, a in (("dark", self.dark_dn), ("flat", self.flat)) if a is not None]
+        return "+".join(parts) or "none"

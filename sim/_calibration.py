@@ -1,0 +1,116 @@
+"""A simulated sensor's calibration frames: master dark and flat, as star trackers take them.
+
+A frame in DN carries, besides the stars, the sensor's fixed patterns: the bias, each pixel's
+mean dark signal (its DSNU share and the hot pixels) and, under illumination, the PRNU. A
+*master dark*, the mean of N dark exposures of the same sensor at the same exposure time,
+holds the fixed part of the dark signal; subtracting it leaves the temporal noise (shot,
+read, quantisation) plus the master dark's own, 1/N of a frame's variance. A *master flat*
+(N uniformly lit frames, dark subtracted, normalised to mean 1) divides out the PRNU.
+
+:func:`master_dark` and :func:`master_flat` build them from simulated exposures of a scene's
+sensor (the fixed patterns come from ``noise.sensor_seed``, the temporal noise is drawn per
+frame); :func:`calibration_for` hands them to processing as a
+:class:`starbench.scenes.Calibration`. Cosmic rays hit dark frames too: a pixel's value in one
+dark frame more than ``clip_sigma`` temporal rms above its median over the frames is left out
+of its mean.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import lru_cache
+
+import numpy as np
+
+from starbench.scenes import Calibration, Scene
+
+from ._noise import apply_noise
+from ._render import MASTER_DARK_FRAMES
+
+__all__ = ["CALIBRATIONS", "calibration_for", "master_dark", "master_dark_cached", "master_flat"]
+
+#: calibrations of a simulated frame: none, a master dark, a master dark and flat
+CALIBRATIONS = ("none", "dark", "dark+flat")
+
+
+def _check_n(n_frames) -> int:
+    if isinstance(n_frames, bool) or int(n_frames) != n_frames or n_frames < 2:
+        msg = f"n_frames must be a whole number >= 2 (dark/flat exposures), got {n_frames!r}"
+        raise ValueError(msg)
+    return int(n_frames)
+
+
+def _stack_mean(frames: np.ndarray, clip_sigma: float) -> np.ndarray:
+    """Mean over axis 0, leaving out values more than clip_sigma temporal rms above the
+    pixel's mean (cosmic-ray hits: a hit of charge q raises the mean by q/N and sits
+    (N - 1) q / N above it); the temporal rms is that of two frames' difference / sqrt 2."""
+    mean = frames.mean(axis=0)
+    rms = float(np.std(frames[0] - frames[1]) / np.sqrt(2.0))
+    high = frames > mean + clip_sigma * max(rms, 0.5)
+    if not high.any():
+        return mean
+    n = frames.shape[0] - high.sum(axis=0)
+    total = np.where(high, np.float32(0.0), frames).sum(axis=0, dtype=np.float64)
+    return np.where(n > 0, total / np.maximum(n, 1), mean)
+
+
+@lru_cache(maxsize=4)
+def master_dark_cached(sensor, noise, n_frames: int, seed: int, clip_sigma: float):
+    scene = Scene(sensor=sensor, noise=noise)
+    shape = (sensor.height_px, sensor.width_px)
+    zeros = np.zeros(shape, np.float32)
+    ss = np.random.SeedSequence([seed, noise.sensor_seed, 0x4441524B])  # "DARK"
+    frames = np.stack([apply_noise(zeros, scene, np.random.default_rng(c))
+                       for c in ss.spawn(n_frames)])
+    out = _stack_mean(frames.astype(np.float32), clip_sigma).astype(np.float32)
+    out.setflags(write=False)
+    return out
+
+
+def master_dark(scene, n_frames: int | None = None, *, seed: int = 0,
+                clip_sigma: float = 6.0) -> np.ndarray:
+    """Master dark (DN, float32, read-only) of the scene's sensor: the mean of ``n_frames``
+    dark exposures (default ``starbench.sim.MASTER_DARK_FRAMES``; no sky or stray light)
+    with cosmic-ray values left out (module notes). Cached per sensor, noise settings, N
+    and seed."""
+    n = _check_n(MASTER_DARK_FRAMES if n_frames is None else n_frames)
+    # dark exposures see no sky: the shutter (or the covered optics) keeps stray light out
+    sensor = dataclasses.replace(scene.sensor, sky_background_e_s=0.0,
+                                 sky_gradient_x_e_s_px=0.0, sky_gradient_y_e_s_px=0.0)
+    return master_dark_cached(sensor, scene.noise, n, int(seed), float(clip_sigma))
+
+
+def master_flat(scene, level_e: float = 20000.0, n_frames: int = 16, *, seed: int = 0,
+                dark=None) -> np.ndarray:
+    """Master flat (relative response, mean 1, float32) from ``n_frames`` exposures of a
+    uniform ``level_e`` (e- per pixel), each minus the master dark, averaged and normalised.
+    """
+    n = _check_n(n_frames)
+    if not (np.isfinite(level_e) and level_e > 0):
+        msg = f"level_e must be > 0 e- (flat-field illumination), got {level_e!r}"
+        raise ValueError(msg)
+    s = scene.sensor
+    sc = Scene(sensor=s, noise=scene.noise)
+    d = master_dark(sc) if dark is None else dark
+    lit = np.full((s.height_px, s.width_px), level_e, np.float32)
+    ss = np.random.SeedSequence([seed, scene.noise.sensor_seed, 0x464C4154])  # "FLAT"
+    frames = np.stack([apply_noise(lit, sc, np.random.default_rng(c)) - d
+                       for c in ss.spawn(n)])
+    mean = _stack_mean(frames.astype(np.float32), 6.0)
+    return (mean / mean.mean()).astype(np.float32)
+
+
+def calibration_for(scene, kind: str | None = None) -> Calibration:
+    """The scene's sensor calibration for processing: ``kind`` 'dark' (the master dark, the
+    bias added back so the frame keeps its DN scale), 'dark+flat' (and the master flat) or
+    'none'; default 'dark' in physical noise mode, 'none' otherwise (the paper's frames have
+    no fixed patterns)."""
+    if kind is None:
+        kind = "dark" if scene.noise.mode == "physical" else "none"
+    if kind not in CALIBRATIONS:
+        msg = f"calibration must be one of {list(CALIBRATIONS)}, got {kind!r}"
+        raise ValueError(msg)
+    if kind == "none":
+        return Calibration()
+    flat = master_flat(scene) if kind == "dark+flat" else None
+    return Calibration(dark_dn=master_dark(scene), flat=flat, pedestal_dn=scene.sensor.bias_dn)
