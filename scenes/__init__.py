@@ -12,11 +12,13 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "attitude_at", "pointing_from_rotation", "quaternion_icrs_from_sensor",
             "sensor_from_icrs",
         ],
-        "_camera": ["BrownConrady", "Calibration", "Camera", "Rate", "UNDISTORT_TOL"],
+        "_camera": [
+            "BrownConrady", "Calibration", "Camera", "Rate", "UNDISTORT_TOL", "parse_axis",
+        ],
         "_config": [
             "ConfigError", "DISTORTION_KEYS", "FOV_TOLERANCE_DEG", "Gyro", "Motion",
             "NOISE_MODES", "Noise",
-            "OMEGA_SOURCES", "Pointing", "Scene", "Sensor", "field_index", "parse_axis",
+            "OMEGA_SOURCES", "Pointing", "Scene", "Sensor", "field_index",
             "valid_names",
         ],
         "_load": ["load_scene", "scene_from_dict", "scene_names", "scene_to_toml"],

@@ -30,7 +30,9 @@ from dataclasses import KW_ONLY, dataclass
 
 import numpy as np
 
-__all__ = ["BrownConrady", "Calibration", "Camera", "Rate", "UNDISTORT_TOL"]
+from ._errors import ConfigError
+
+__all__ = ["AXES", "BrownConrady", "Calibration", "Camera", "Rate", "UNDISTORT_TOL", "parse_axis"]
 
 #: the inversion's tolerance on the distorted normalised coordinates (|residual| of the
 #: forward map, dimensionless; 1e-12 x f_px = 4e-9 px for star1000)
@@ -125,6 +127,33 @@ class BrownConrady:
         x = np.where(bad, np.nan, x)
         y = np.where(bad, np.nan, y)
         return x, y
+
+
+#: the named rotation axes of the sensor frame
+AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+
+
+def parse_axis(axis) -> tuple[float, float, float]:
+    """'x' | 'y' | 'z' | 'X,Y,Z' | a 3-vector -> unit 3-tuple (sensor frame)."""
+    if isinstance(axis, str):
+        key = axis.strip().lower()
+        if key in AXES:
+            return AXES[key]
+        try:
+            axis = [float(p) for p in key.split(",")]
+        except ValueError:
+            msg = f"axis must be one of ['x', 'y', 'z'] or 'X,Y,Z', got {axis!r}"
+            raise ConfigError(msg) from None
+    try:
+        vec = np.asarray(axis, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        msg = f"axis must be one of ['x', 'y', 'z'], 'X,Y,Z' or a 3-vector, got {axis!r}"
+        raise ConfigError(msg) from None
+    if vec.size != 3 or not np.all(np.isfinite(vec)) or np.linalg.norm(vec) == 0:
+        msg = f"axis must be a finite, non-zero 3-vector, got {axis!r}"
+        raise ConfigError(msg)
+    vec = vec / np.linalg.norm(vec)
+    return (float(vec[0]), float(vec[1]), float(vec[2]))
 
 
 _READOUTS = ("global", "rolling")
@@ -350,8 +379,6 @@ class Rate:
     def from_deg_s(cls, omega_deg_s: float, axis="z", *, sigma_deg_s: float = 0.0) -> Rate:
         """``omega_deg_s`` (deg/s) about ``axis`` ('x' | 'y' | 'z' | 'X,Y,Z' | a 3-vector,
         :func:`starbench.scenes.parse_axis`), ``sigma_deg_s`` its 1-sigma per component."""
-        from ._config import parse_axis
-
         w = float(omega_deg_s)
         if not math.isfinite(w):
             msg = f"omega_deg_s must be finite (deg/s), got {omega_deg_s!r}"

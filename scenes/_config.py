@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._camera import AXES, parse_axis
 from ._errors import ConfigError
 
 __all__ = ["DISTORTION_KEYS", "Sensor", "Pointing", "Motion", "Noise", "Gyro", "Scene",
@@ -459,32 +460,6 @@ class Pointing:
         _num(self, "epoch_yr", "yr", ge=1000.0, le=3000.0)
 
 
-_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
-
-
-def parse_axis(axis) -> tuple[float, float, float]:
-    """'x' | 'y' | 'z' | 'X,Y,Z' | a 3-vector -> unit 3-tuple (sensor frame)."""
-    if isinstance(axis, str):
-        key = axis.strip().lower()
-        if key in _AXES:
-            return _AXES[key]
-        try:
-            axis = [float(p) for p in key.split(",")]
-        except ValueError:
-            msg = f"axis must be one of ['x', 'y', 'z'] or 'X,Y,Z', got {axis!r}"
-            raise ConfigError(msg) from None
-    try:
-        vec = np.asarray(axis, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        msg = f"axis must be one of ['x', 'y', 'z'], 'X,Y,Z' or a 3-vector, got {axis!r}"
-        raise ConfigError(msg) from None
-    if vec.size != 3 or not np.all(np.isfinite(vec)) or np.linalg.norm(vec) == 0:
-        msg = f"axis must be a finite, non-zero 3-vector, got {axis!r}"
-        raise ConfigError(msg)
-    vec = vec / np.linalg.norm(vec)
-    return (float(vec[0]), float(vec[1]), float(vec[2]))
-
-
 @dataclass(frozen=True)
 class Motion:
     """Constant angular velocity of the sensor over the exposure, in the sensor frame.
@@ -507,7 +482,7 @@ class Motion:
 
     @property
     def axis_name(self) -> str:
-        for k, v in _AXES.items():
+        for k, v in AXES.items():
             if self.axis == v:
                 return k
         return ",".join(f"{c:.6g}" for c in self.axis)

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from starbench.processing import attitude_error_arcsec, solve_attitude
-from starbench.sim import PinholeCamera
+from starbench.scenes import Camera
 
 #: Must show: a known rotation recovered to 1e-9 rad from exact vectors
 EXACT_ATOL_RAD = 1e-9
@@ -40,7 +40,7 @@ def test_recovers_known_rotation_from_exact_vectors(seed, n):
 
 def test_noisy_centroids_give_small_error_and_weights_matter():
     rng = np.random.default_rng(4)
-    cam = PinholeCamera(1024, 1024, 54.646e-3 / 15e-6)
+    cam = Camera(1024, 1024, 54.646e-3 / 15e-6)
     truth = Rotation.from_euler("zyx", [30, 10, -5], degrees=True)
     xy = rng.uniform(20, 1000, (30, 2))
     body_true = cam.unproject(xy[:, 0], xy[:, 1])

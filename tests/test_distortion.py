@@ -22,8 +22,8 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from starbench.catalog import radec_to_unit, unit_to_radec
-from starbench.scenes import ConfigError, load_scene, sensor_from_icrs
-from starbench.sim import UNDISTORT_TOL, BrownConrady, camera_for, field_stars, render
+from starbench.scenes import UNDISTORT_TOL, BrownConrady, ConfigError, load_scene, sensor_from_icrs
+from starbench.sim import camera_for, field_stars, render
 
 #: the round trip's tolerance in normalised coordinates (the issue's 1e-10; the camera
 #: iterates to UNDISTORT_TOL = 1e-12 on the forward residual, the Jacobian is ~1)
@@ -279,14 +279,14 @@ def test_score_and_rolling_paths_undistort():
     frame = render(sc, field_stars(sc))
     lab = frame.labels[frame.labels.in_frame_fraction > 0.999]
     ref = radec_to_unit(lab.ra_deg.to_numpy(), lab.dec_deg.to_numpy())
-    body = body_at_reference(sc, lab.x_start_px.to_numpy(), lab.y_start_px.to_numpy(),
+    body = body_at_reference(sc.camera, lab.x_start_px.to_numpy(), lab.y_start_px.to_numpy(),
                              anchor="start", omega_rad_s=sc.motion.omega_rad_s)
     t_ref = sc.sensor.reference_time_s
     err = attitude_error_arcsec(solve_attitude(body, ref),
                                 attitude_at(sc.pointing, sc.motion, t_ref))["total_arcsec"]
     assert err < ATTITUDE_ARCSEC
     # undistorted_xy: where the ideal pinhole images the same directions
-    xy = undistorted_xy(sc, lab[["x_mid_px", "y_mid_px"]].to_numpy())
+    xy = undistorted_xy(sc.camera, lab[["x_mid_px", "y_mid_px"]].to_numpy())
     v = camera_for(sc).unproject(lab.x_mid_px.to_numpy(), lab.y_mid_px.to_numpy())
     s = sc.sensor
     assert np.allclose(xy[:, 0], (s.width_px - 1) / 2 + s.focal_length_px * v[:, 0] / v[:, 2],

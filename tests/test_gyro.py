@@ -75,21 +75,27 @@ def test_sweep_with_gyro_rate(tmp_path):
 
 def test_gyro_scene_keys_round_trip_and_rules(tmp_path):
     """[gyro] scene keys: omega_source and the three error terms, saved and loaded, and the
-    scene given to processing carries the gyro's reading (a bias alone: |w_meas - w| = b)."""
-    from starbench.scenes import ConfigError, scene_to_toml
-    from starbench.sim._gyro import processing_scene
+    rate given to processing is the gyro's reading (a bias alone: |w_meas - w| = b)."""
+    from starbench.scenes import ConfigError, Rate, scene_to_toml
+    from starbench.sim import processing_rate
 
     sc = load_scene("star1000", omega_deg_s=5.0, axis="x", omega_source="gyro",
                     gyro_bias_deg_s=0.5)
     f = tmp_path / "g.toml"
     f.write_text(scene_to_toml(sc))
     assert load_scene(f).gyro == sc.gyro
-    proc, row = processing_scene(sc, np.random.default_rng(1))
+    rate, row = processing_rate(sc, np.random.default_rng(1))
+    assert isinstance(rate, Rate)
     assert row["omega_source"] == "gyro"
     assert row["gyro_rate_err_deg_s"] == pytest.approx(0.5, rel=1e-9)
-    assert proc.motion.omega_deg_s != sc.motion.omega_deg_s
-    truth, row = processing_scene(load_scene("star1000", omega_deg_s=5.0), None)
+    err = np.degrees(np.linalg.norm(rate.vector - sc.motion.omega_rad_s))
+    assert err == pytest.approx(0.5, rel=1e-9)
+    # a bias of fixed size in a uniform direction: b / sqrt(3) per component
+    assert rate.sigma_rad_s == pytest.approx(np.radians(0.5) / np.sqrt(3.0), rel=1e-12)
+    truth_scene = load_scene("star1000", omega_deg_s=5.0)
+    truth, row = processing_rate(truth_scene, None)
     assert row == {"omega_source": "truth", "gyro_rate_err_deg_s": 0.0}
+    assert truth == truth_scene.rate and truth.sigma_rad_s == 0.0
     with pytest.raises(ConfigError, match="used only with omega_source = 'gyro'"):
         load_scene("star1000", gyro_bias_deg_s=0.5)
     with pytest.raises(ConfigError, match="omega_source must be one of"):

@@ -56,13 +56,13 @@ def synthetic_detections(tycho2, matrix, rng, *, f_px=F_PX, sigma_px=CENTROID_SI
     """Catalogue stars (V < MAG_LIMIT) in the frame of attitude ``matrix`` with Gaussian
     centroid noise; flux from V (brightest = largest)."""
     from starbench.catalog import radec_to_unit
-    from starbench.sim._camera import PinholeCamera
+    from starbench.scenes import Camera
 
     t = tycho2[tycho2["v_mag"] < MAG_LIMIT]
     u = radec_to_unit(t["ra_deg"].to_numpy(), t["dec_deg"].to_numpy())
     v = u @ np.asarray(matrix).T
     front = v[:, 2] > 0.9
-    cam = PinholeCamera(W_PX, H_PX, f_px)
+    cam = Camera(W_PX, H_PX, f_px)
     x, y = cam.project(v[front])
     y = cam.cy + (y - cam.cy) / aspect  # pixels taller than wide: fewer rows per angle
     ok = (x >= 0) & (x <= W_PX - 1) & (y >= 0) & (y <= H_PX - 1)

@@ -16,14 +16,15 @@ from starbench.processing import (
     PROCESS_METHODS,
     MotionBlur,
     NoStarsFoundWarning,
+    ProcessOptions,
     ProcessResult,
     motion_blur_for,
     process,
     restore,
     restore_windows,
 )
-from starbench.scenes import load_scene
-from starbench.sim import PinholeCamera, track_px
+from starbench.scenes import Calibration, Camera, Rate, load_scene
+from starbench.sim import calibration_for, track_px
 
 F_PX = 54.646e-3 / 15e-6  # Table 1: focal length / pixel pitch
 T_S = 0.2
@@ -49,7 +50,7 @@ RESTORED_MAX_ERR_PX = 1.0
 
 
 def _roll_frame(n=10, seed=1, flux=2e4, omega=10.0):
-    cam = PinholeCamera(W_PX, H_PX, F_PX)
+    cam = Camera(W_PX, H_PX, F_PX)
     rng = np.random.default_rng(seed)
     xy = random_positions(rng, n, W_PX, H_PX, margin_px=30, min_sep_px=45)
     v0 = cam.unproject(xy[:, 0], xy[:, 1])
@@ -63,12 +64,20 @@ def _roll_frame(n=10, seed=1, flux=2e4, omega=10.0):
 
 
 def _blur(cam, omega=10.0):
-    return MotionBlur(omega_deg_s=omega, axis="z", exposure_s=T_S, focal_length_px=F_PX,
+    return MotionBlur(omega_rad_s=Rate.from_deg_s(omega, "z").omega_rad_s, exposure_s=T_S,
+                      focal_length_px=F_PX,
                       principal_point_px=(cam.cx, cam.cy))
 
 
 def _scene(omega, **kw):
     return load_scene("star1000", width_px=W_PX, height_px=H_PX, omega_deg_s=omega, **kw)
+
+
+def _process(image, sc, *, method, prepared=None, **options):
+    """process() of a frame of scene ``sc``: its camera, true rate and calibration."""
+    noise = None if prepared is not None else calibration_for(sc)
+    return process(image, sc.camera, sc.rate, method=method, noise=noise,
+                   options=ProcessOptions(**options), prepared=prepared)
 
 
 # ----------------------------------------------------------------------------- registry
@@ -87,13 +96,13 @@ def test_auto_is_the_papers_rule(omega, expected, anchor):
     cam, _, _, img = _roll_frame(n=3, omega=omega)
     rng = np.random.default_rng(0)
     noisy = img / sc.gain_e_per_dn + 100.0 + rng.normal(0, 10.0, img.shape)
-    res = process(noisy, sc, method="auto")
+    res = _process(noisy, sc, method="auto")
     assert isinstance(res, ProcessResult)
     assert res.method == expected and res.truth_anchor == anchor
     assert res.info["requested_method"] == "auto"
     # the dynamic range is the scene's: widen it and 10 deg/s is denoised instead
     wide = sc.replace(dynamic_range_deg_s=20.0)
-    assert process(noisy, wide, method="auto").method == "adaptthr"
+    assert _process(noisy, wide, method="auto").method == "adaptthr"
 
 
 # ----------------------------------------------------------------------------- windows
@@ -130,7 +139,7 @@ def test_window_restore_agrees_with_tiled_restore():
 
 def test_window_noise_propagation_matches_restored_noise():
     size = 1024
-    cam = PinholeCamera(size, size, F_PX)
+    cam = Camera(size, size, F_PX)
     blur = _blur(cam)
     rng = np.random.default_rng(4)
     sigma = 20.0
@@ -163,8 +172,8 @@ def test_process_restored_beats_blurred_on_synthetic_roll_frame():
     cam, xy, centres, img = _roll_frame(n=8, seed=3, flux=3e4)
     rng = np.random.default_rng(9)
     noisy = img / sc.gain_e_per_dn + 100.0 + rng.normal(0, 15.0, img.shape)
-    blurred = process(noisy, sc, method="none")
-    restored = process(noisy, sc, method="wiener")
+    blurred = _process(noisy, sc, method="none")
+    restored = _process(noisy, sc, method="wiener")
     assert restored.truth_anchor == "start" and blurred.truth_anchor == "mid"
     assert {"x_px", "y_px", "flux"} <= set(restored.detections.columns)
     assert {"restore", "detect", "centroid", "total"} <= set(restored.timings_ms)
@@ -187,7 +196,7 @@ def test_every_family_returns_a_result(method):
     _, xy, _, img = _roll_frame(n=4, seed=2, flux=5e4)
     rng = np.random.default_rng(1)
     noisy = img / sc.gain_e_per_dn + 100.0 + rng.normal(0, 10.0, img.shape)
-    res = process(noisy, sc, method=method)
+    res = _process(noisy, sc, method=method)
     assert res.method == method
     assert len(res.detections) >= 1
     assert np.all(np.isfinite(res.detections[["x_px", "y_px", "flux"]].to_numpy()))
@@ -200,7 +209,7 @@ def test_full_frame_at_10_deg_s_restored_within_a_pixel_of_start():
     sc = load_scene("star1000", omega_deg_s=10.0)
     frame = render(sc, seed=0)
     noisy = apply_noise(frame.clean_e, sc, np.random.default_rng(0))
-    res = process(noisy, sc, method="wiener")
+    res = _process(noisy, sc, method="wiener")
     from starbench.eval import match_stars
 
     lab = frame.labels
@@ -208,7 +217,7 @@ def test_full_frame_at_10_deg_s_restored_within_a_pixel_of_start():
                     res.detections[["x_px", "y_px"]].to_numpy(), radius_px=3.0)
     assert m.n_found >= 20
     assert m.mean_abs_sum_px < RESTORED_MAX_ERR_PX
-    blur = motion_blur_for(sc)
+    blur = motion_blur_for(sc.camera, sc.rate)
     assert blur.principal_point_px == (511.5, 511.5)
 
 
@@ -217,22 +226,22 @@ def test_bad_inputs_and_empty_frames():
     sc = _scene(10.0)
     img = np.full((H_PX, W_PX), 100.0)
     with pytest.raises(ValueError, match=r"method only takes values from: \['adaptthr'"):
-        process(img, sc, method="deblur")
+        _process(img, sc, method="deblur")
     bad = img.copy()
     bad[5, 7] = np.nan
     with pytest.raises(ValueError, match=r"image_dn must be finite.*\(row 5, col 7\)"):
-        process(bad, sc, method="none")
+        _process(bad, sc, method="none")
     with pytest.raises(ValueError, match="threshold_sigma must be > 0"):
-        process(img, sc, method="none", threshold_sigma=-1.0)
+        ProcessOptions(threshold_sigma=-1.0)
     with pytest.raises(ValueError, match=r"restore_spatial only takes values from"):
-        process(img, sc, method="wiener", restore_spatial="polar")
+        ProcessOptions(restore_spatial="polar")
     with pytest.raises(ValueError, match="image_dn must not be empty"):
-        process(np.zeros((0, 0)), sc, method="none")
+        _process(np.zeros((0, 0)), sc, method="none")
     rng = np.random.default_rng(0)
     noise = 100.0 + rng.normal(0, 10.0, (H_PX, W_PX))
     for method in ("none", "wiener"):
         with pytest.warns(NoStarsFoundWarning, match="no stars found"):
-            res = process(noise, sc, method=method)
+            res = _process(noise, sc, method=method)
         assert len(res.detections) == 0 and {"x_px", "y_px"} <= set(res.detections.columns)
 
 
@@ -245,7 +254,7 @@ def test_static_stars_are_not_moved_by_restoration():
     for x, y in xy:
         add_star(img, x, y, 2e4)
     noisy = img + 100.0 + rng.normal(0, 10.0, img.shape)
-    res = process(noisy, sc, method="wiener")
+    res = _process(noisy, sc, method="wiener")
     from starbench.eval import match_stars
 
     m = match_stars(xy, res.detections[["x_px", "y_px"]].to_numpy(), radius_px=2.0)
@@ -301,26 +310,26 @@ def test_prepared_frame_changes_no_result_and_is_checked():
     """process(prepared=...) shares the calibration, background and plain detection pass of
     one frame between methods; each result equals the method run alone."""
     from starbench.eval import make_frame
-    from starbench.processing import prepare_frame, process
-    from starbench.scenes import load_scene
+    from starbench.processing import prepare_frame
 
     sc = load_scene("star1000", omega_deg_s=10.0)
     noisy = make_frame(sc, 4).noisy_dn
-    prep = prepare_frame(noisy, sc)
+    noise = calibration_for(sc)
+    prep = prepare_frame(noisy, noise=noise)
     for method in ("none", "adaptthr", "wiener"):
-        alone, shared = process(noisy, sc, method=method), process(noisy, sc, method=method,
-                                                                    prepared=prep)
+        alone = process(noisy, sc.camera, sc.rate, method=method, noise=noise)
+        shared = process(noisy, sc.camera, sc.rate, method=method, noise=noise, prepared=prep)
         pd.testing.assert_frame_equal(alone.detections, shared.detections)
         np.testing.assert_array_equal(alone.image, shared.image)
     with pytest.raises(ValueError, match="prepared was made from another frame"):
-        process(noisy.copy(), sc, method="none", prepared=prep)
-    with pytest.raises(ValueError, match="calibration='none' but prepared"):
-        process(noisy, sc, method="none", prepared=prep, calibration="none")
+        process(noisy.copy(), sc.camera, sc.rate, method="none", prepared=prep)
+    with pytest.raises(ValueError, match="is not the calibration prepared was made with"):
+        process(noisy, sc.camera, sc.rate, method="none", noise=Calibration(), prepared=prep)
 
 
 def test_restore_windows_checks_method_and_needs_positions():
     blurred = np.zeros((64, 64), np.float32)
-    blur = _blur(PinholeCamera(64, 64, F_PX))
+    blur = _blur(Camera(64, 64, F_PX))
     with pytest.raises(ValueError, match="method must be one of"):
         restore_windows(blurred, blur, np.array([[32.0, 32.0]]), "lucy")
     with pytest.raises(ValueError, match="positions_px is required"):

@@ -8,7 +8,8 @@ from _starframes import add_star, add_trail, random_positions, window_centroid
 from scipy.signal import fftconvolve
 
 from starbench.processing import MotionBlur, WienerFilter, motion_psf, restore
-from starbench.sim import PinholeCamera, track_px
+from starbench.scenes import Camera, Rate
+from starbench.sim import track_px
 
 F_PX = 54.646e-3 / 15e-6  # Table 1: focal length / pixel pitch
 T_S = 0.2  # Table 1 exposure
@@ -24,6 +25,11 @@ LENGTH_RTOL = 1e-3
 #: (16 px here) keeps that below 0.5 px, and the worst star measured 0.18 px
 TILED_ROLL_ATOL_PX = 0.25
 
+
+
+def _omega(omega_deg_s, axis):
+    """The angular velocity (rad/s) of ``omega_deg_s`` about ``axis``."""
+    return Rate.from_deg_s(omega_deg_s, axis).omega_rad_s
 
 def _blur_with_kernel(img, psf):
     """Linear convolution with the kernel, aligned on its origin (the Eq. 8 model)."""
@@ -45,7 +51,7 @@ def test_compiled_exact_kernel_equals_the_general_path():
         omega = rng.normal(size=3) * rng.uniform(0.1, 10.0)
         x_a, y_a = rng.uniform(0.0, 1023.0, 2)
         anchor = ("start", "mid", "end")[i % 3]
-        fast = motion_psf(omega_deg_s=omega, exposure_s=T_S, focal_length_px=F_PX,
+        fast = motion_psf(omega_rad_s=np.deg2rad(omega), exposure_s=T_S, focal_length_px=F_PX,
                           position_px=(x_a, y_a), principal_point_px=(cx, cy), anchor=anchor)
         w = np.deg2rad(omega)
         v = np.array([(x_a - cx) / F_PX, (y_a - cy) / F_PX, 1.0])
@@ -68,7 +74,7 @@ def test_compiled_exact_kernel_equals_the_general_path():
 @pytest.mark.parametrize(("axis", "direction"), [("x", (0.0, 1.0)), ("y", (-1.0, 0.0))])
 def test_cross_boresight_trail_is_straight_with_length_f_omega_t(axis, direction):
     omega = 10.0
-    psf = motion_psf(omega_deg_s=omega, axis=axis, exposure_s=T_S, focal_length_px=F_PX,
+    psf = motion_psf(omega_rad_s=_omega(omega, axis), exposure_s=T_S, focal_length_px=F_PX,
                      track="linear")
     expected = F_PX * np.deg2rad(omega) * T_S
     assert psf.length_px == pytest.approx(expected, rel=1e-12)
@@ -88,7 +94,7 @@ def test_roll_psf_length_matches_r_omega_t(track, radius_px):
     ang = 0.7
     pos = (cx + radius_px * np.cos(ang), cy + radius_px * np.sin(ang))
     omega = 10.0
-    psf = motion_psf(omega_deg_s=omega, axis="z", exposure_s=T_S, focal_length_px=F_PX,
+    psf = motion_psf(omega_rad_s=_omega(omega, "z"), exposure_s=T_S, focal_length_px=F_PX,
                      position_px=pos, principal_point_px=(cx, cy), track=track)
     l_eq10 = radius_px * np.deg2rad(omega) * T_S
     assert psf.length_px == pytest.approx(l_eq10, rel=LENGTH_RTOL)
@@ -99,11 +105,11 @@ def test_roll_psf_length_matches_r_omega_t(track, radius_px):
 
 
 def test_psf_anchor_and_exact_track_agree_with_sim_track():
-    cam = PinholeCamera(640, 480, F_PX)
+    cam = Camera(640, 480, F_PX)
     pos = (600.0, 40.0)
     omega = np.array([2.0, -3.0, 8.0])
     for anchor, t_a in (("start", 0.0), ("mid", T_S / 2), ("end", T_S)):
-        psf = motion_psf(omega_deg_s=omega, exposure_s=T_S, focal_length_px=F_PX,
+        psf = motion_psf(omega_rad_s=np.deg2rad(omega), exposure_s=T_S, focal_length_px=F_PX,
                          position_px=pos, principal_point_px=(cam.cx, cam.cy), anchor=anchor)
         # the star at pos at the anchor time: find its direction and track it with sim
         v_a = cam.unproject(*pos)
@@ -117,14 +123,14 @@ def test_psf_anchor_and_exact_track_agree_with_sim_track():
 
 def test_psf_bad_inputs_name_the_parameter():
     with pytest.raises(ValueError, match="exposure_s must be > 0 s"):
-        motion_psf(omega_deg_s=1.0, axis="x", exposure_s=-0.1, focal_length_px=F_PX)
-    with pytest.raises(ValueError, match=r"axis only takes values from: \['x', 'y', 'z'\]"):
-        motion_psf(omega_deg_s=1.0, axis="w", exposure_s=0.1, focal_length_px=F_PX)
+        motion_psf(omega_rad_s=_omega(1.0, "x"), exposure_s=-0.1, focal_length_px=F_PX)
+    with pytest.raises(ValueError, match=r"axis must be one of \['x', 'y', 'z'\]"):
+        _omega(1.0, "w")
     with pytest.raises(ValueError, match="principal_point_px is required"):
-        motion_psf(omega_deg_s=1.0, axis="z", exposure_s=0.1, focal_length_px=F_PX,
+        motion_psf(omega_rad_s=_omega(1.0, "z"), exposure_s=0.1, focal_length_px=F_PX,
                    position_px=(3.0, 4.0))
     with pytest.raises(ValueError, match="3-vector"):
-        motion_psf(omega_deg_s=[1.0, 2.0], exposure_s=0.1, focal_length_px=F_PX)
+        motion_psf(omega_rad_s=np.deg2rad([1.0, 2.0]), exposure_s=0.1, focal_length_px=F_PX)
 
 
 # ----------------------------------------------------------------------------- restore
@@ -141,7 +147,7 @@ def _static(h=200, w=240, flux=1e4):
 @pytest.mark.parametrize("anchor", ["start", "mid"])
 @pytest.mark.parametrize("method", ["wiener", "richardson_lucy"])
 def test_noiseless_restore_with_true_psf_recovers_static_stars(anchor, method):
-    psf = motion_psf(omega_deg_s=[1.5, -1.0, 0.3], exposure_s=T_S, focal_length_px=F_PX,
+    psf = motion_psf(omega_rad_s=np.deg2rad([1.5, -1.0, 0.3]), exposure_s=T_S, focal_length_px=F_PX,
                      anchor=anchor)
     static = _static()
     blurred = _blur_with_kernel(static, psf)
@@ -159,7 +165,7 @@ def test_noiseless_restore_with_true_psf_recovers_static_stars(anchor, method):
 
 def test_noiseless_restore_of_summed_stamps_recovers_exposure_start():
     """Trails made by averaging static stamps along the track (not with our kernel)."""
-    psf = motion_psf(omega_deg_s=[1.5, -1.0, 0.3], exposure_s=T_S, focal_length_px=F_PX)
+    psf = motion_psf(omega_rad_s=np.deg2rad([1.5, -1.0, 0.3]), exposure_s=T_S, focal_length_px=F_PX)
     ex, ey = psf.end_offset_px
     t = (np.arange(1000) + 0.5) / 1000
     blurred = np.zeros((200, 240))
@@ -191,7 +197,7 @@ def test_wiener_matches_scikit_image_reference():
 
 def test_default_balance_follows_noise_and_filter_is_reused():
     rng = np.random.default_rng(3)
-    psf = motion_psf(omega_deg_s=2.0, axis="x", exposure_s=T_S, focal_length_px=F_PX)
+    psf = motion_psf(omega_rad_s=_omega(2.0, "x"), exposure_s=T_S, focal_length_px=F_PX)
     static = _static()
     blurred = _blur_with_kernel(static, psf)
     quiet = restore(blurred + rng.normal(0, 1.0, blurred.shape), psf)
@@ -204,7 +210,7 @@ def test_default_balance_follows_noise_and_filter_is_reused():
 
 
 def _roll_frame(h=300, w=360, n=14, seed=1):
-    cam = PinholeCamera(w, h, F_PX)
+    cam = Camera(w, h, F_PX)
     rng = np.random.default_rng(seed)
     xy = random_positions(rng, n, w, h, margin_px=30, min_sep_px=40)
     v0 = cam.unproject(xy[:, 0], xy[:, 1])
@@ -218,7 +224,7 @@ def _roll_frame(h=300, w=360, n=14, seed=1):
 
 def test_tiled_restore_of_roll_beats_blurred_and_single_psf():
     cam, xy, blurred = _roll_frame()
-    blur = MotionBlur(omega_deg_s=10.0, axis="z", exposure_s=T_S, focal_length_px=F_PX,
+    blur = MotionBlur(omega_rad_s=_omega(10.0, "z"), exposure_s=T_S, focal_length_px=F_PX,
                       principal_point_px=(cam.cx, cam.cy))
     tiled = restore(blurred, blur, balance=1e-3, spatial="tiles")
     corner = blur.psf_at(0.0, 0.0)
@@ -239,8 +245,8 @@ def test_tiled_restore_of_roll_beats_blurred_and_single_psf():
 
 
 def test_tiles_blend_without_seams():
-    cam = PinholeCamera(200, 150, F_PX)
-    blur = MotionBlur(omega_deg_s=10.0, axis="z", exposure_s=T_S, focal_length_px=F_PX,
+    cam = Camera(200, 150, F_PX)
+    blur = MotionBlur(omega_rad_s=_omega(10.0, "z"), exposure_s=T_S, focal_length_px=F_PX,
                       principal_point_px=(cam.cx, cam.cy))
     flat = np.full((150, 200), 123.0)
     out = restore(flat, blur, tile_px=24, balance=1e-2, spatial="tiles")
@@ -248,7 +254,7 @@ def test_tiles_blend_without_seams():
 
 
 def test_restore_bad_inputs():
-    psf = motion_psf(omega_deg_s=10.0, axis="x", exposure_s=T_S, focal_length_px=F_PX)
+    psf = motion_psf(omega_rad_s=_omega(10.0, "x"), exposure_s=T_S, focal_length_px=F_PX)
     with pytest.raises(ValueError, match="image must not be empty"):
         restore(np.zeros((0, 5)), psf)
     img = np.zeros((200, 200))

@@ -23,7 +23,7 @@ import pytest
 from starbench.catalog import unit_to_radec
 from starbench.processing import MotionBlur
 from starbench.processing._rolling import detection_times_s, directions_at
-from starbench.scenes import ConfigError, load_scene, sensor_from_icrs
+from starbench.scenes import ConfigError, Rate, load_scene, sensor_from_icrs
 from starbench.sim import camera_for, render
 
 # Trail length from the second moment (the issue's tolerance); the track's projection
@@ -244,7 +244,8 @@ def test_motion_psf_uses_the_stars_own_window(anchor):
     s = sc.sensor
     cam = camera_for(sc)
     lab = render(sc, _stars_at(sc, [[cam.cx + 100.0, 300.0]])).labels.iloc[0]
-    blur = MotionBlur(omega_deg_s=10.0, axis="x", exposure_s=s.exposure_s,
+    blur = MotionBlur(omega_rad_s=Rate.from_deg_s(10.0, "x").omega_rad_s,
+                      exposure_s=s.exposure_s,
                       focal_length_px=s.focal_length_px, principal_point_px=(cam.cx, cam.cy),
                       anchor=anchor, line_time_s=s.line_time_s)
     pos = {"start": ("x_start_px", "y_start_px"), "mid": ("x_mid_px", "y_mid_px"),
@@ -265,7 +266,7 @@ def test_directions_carried_to_the_reference_time():
     cam = camera_for(sc)
     stars = _stars_at(sc, [[300.0, 200.0], [700.0, 800.0]])
     lab = render(sc, stars).labels
-    t = detection_times_s(sc, lab["y_start_px"].to_numpy(), "start")
+    t = detection_times_s(sc.camera, lab["y_start_px"].to_numpy(), "start")
     assert t == pytest.approx(lab["t_first_s"].to_numpy(), abs=1e-12)
     t_ref = sc.sensor.reference_time_s
     carried = directions_at(cam.unproject(lab["x_start_px"], lab["y_start_px"]),
@@ -313,7 +314,7 @@ def test_rolling_aware_restoration_finds_stars_at_their_own_start():
     sit where they were when their rows opened (the labels' start); restored as if the frame
     were global they are lost or misplaced."""
     from starbench.eval._match import match_stars
-    from starbench.processing import process
+    from starbench.processing import ProcessOptions, process
     from starbench.sim import apply_noise
 
     sc = load_scene("star1000_rolling", omega_deg_s=10.0, axis="x", mode="paper",
@@ -324,7 +325,8 @@ def test_rolling_aware_restoration_finds_stars_at_their_own_start():
     truth = fr.labels[["x_start_px", "y_start_px"]].to_numpy()
     errs = {}
     for aware in (True, False):
-        res = process(noisy, sc, method="wiener", readout_aware=aware)
+        res = process(noisy, sc.camera, sc.rate, method="wiener",
+                      options=ProcessOptions(readout_aware=aware))
         assert res.info["readout"] == ("rolling" if aware else "global")
         t = match_stars(truth, res.detections[["x_px", "y_px"]].to_numpy(), radius_px=3.0).table
         errs[aware] = (int(t["found"].sum()), float(t["abs_sum_px"][t["found"]].mean()))
@@ -524,7 +526,7 @@ def test_process_records_the_rate_it_was_given():
                     mode="paper", sigma_dn=3.0)
     noisy = apply_noise(render(sc, _stars_at(sc, [[300.0, 300.0]])).clean_e, sc,
                         np.random.default_rng(0))
-    res = process(noisy, sc, method="none")
+    res = process(noisy, sc.camera, sc.rate, method="none")
     assert np.allclose(res.info["omega_rad_s"], math.radians(3.0) * np.array([0.6, 0.8, 0.0]))
 
 

@@ -13,9 +13,9 @@ import pandas as pd
 import pytest
 from scipy import integrate, stats
 
-from starbench.processing._calibrate import calibrate, master_dark
+from starbench.processing import calibrate
 from starbench.scenes import ConfigError, Sensor, load_scene
-from starbench.sim import apply_noise, render
+from starbench.sim import apply_noise, master_dark, render
 from starbench.sim._noise import apply_noise_direct, cosmic_charge, cosmic_hits, hot_pixel_mask
 from starbench.sim._radiometry import radiometry_summary, saturation_signal_e, saturation_v_mag
 from starbench.sim._render import noise_sigma_e
@@ -371,7 +371,7 @@ def test_rts_pixels_switch_between_two_levels():
 def test_master_flat_removes_the_prnu():
     """A flat-lit frame, dark- and flat-calibrated, keeps only its temporal noise; with the
     dark alone the 1 % PRNU of 20,000 e- (200 e-) dominates."""
-    from starbench.processing import master_flat
+    from starbench.sim import master_flat
 
     sc = _small(prnu_frac=0.02)
     g = sc.sensor.conversion_gain_e_per_dn

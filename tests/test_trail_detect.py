@@ -28,7 +28,8 @@ from starbench.processing._trail_detect import (
     tile_size_px,
     trail_template,
 )
-from starbench.sim import PinholeCamera, track_px
+from starbench.scenes import Camera, Rate
+from starbench.sim import track_px
 
 F_PX = 54.646e-3 / 15e-6  # Table 1: focal length / pixel pitch
 T_S = 0.2
@@ -49,7 +50,8 @@ MATCH_ALONG_PX = 20.0
 
 def _blur(omega, axis, shape):
     h, w = shape
-    return MotionBlur(omega_deg_s=omega, axis=axis, exposure_s=T_S, focal_length_px=F_PX,
+    return MotionBlur(omega_rad_s=Rate.from_deg_s(omega, axis).omega_rad_s, exposure_s=T_S,
+                      focal_length_px=F_PX,
                       principal_point_px=((w - 1) / 2.0, (h - 1) / 2.0))
 
 
@@ -61,7 +63,7 @@ def _white_bkg(shape, sigma=1.0):
 def _trail_grid(shape, omega_deg_s, axis_vec, *, dx_px, dy_px, margin_px):
     """Unit-flux trails (sum 1) on a grid: (image, light centres (n, 2), one trail's stamp)."""
     h, w = shape
-    cam = PinholeCamera(w, h, F_PX)
+    cam = Camera(w, h, F_PX)
     xs = np.arange(margin_px, w - margin_px, dx_px)
     ys = np.arange(margin_px, h - margin_px, dy_px)
     xy = np.array([(x, y) for y in ys for x in xs], float)
@@ -247,12 +249,12 @@ def test_process_matched_on_a_rendered_frame():
     overlapping another's along its length merges with it into one excursion, one detection:
     the detector's limit, not tested), and more stars than restoration finds."""
     from starbench.scenes import load_scene
-    from starbench.sim import apply_noise, field_stars, render
+    from starbench.sim import apply_noise, calibration_for, field_stars, render
 
     sc = load_scene("star1000", omega_deg_s=10.0, axis="x")
     frame = render(sc, field_stars(sc), seed=0)
     noisy = apply_noise(frame.clean_e, sc, np.random.default_rng(1))
-    res = process(noisy, sc, method="trail_matched")
+    res = process(noisy, sc.camera, sc.rate, method="trail_matched", noise=calibration_for(sc))
     assert res.method == "trail_matched" and res.truth_anchor == "mid"
     assert res.info["threshold_sigma"] > 4.0
     lab = frame.labels
@@ -270,7 +272,8 @@ def test_process_matched_on_a_rendered_frame():
             & (xy[:, 1] > margin) & (xy[:, 1] < sc.sensor.height_px - 1 - margin)).to_numpy()
     assert pick.sum() >= 3
     assert _matches(res.detections, xy[pick]).all()
-    wiener = process(noisy, sc, method="wiener")
+    wiener = process(noisy, sc.camera, sc.rate, method="wiener",
+                     noise=calibration_for(sc))
     assert len(res.detections) > len(wiener.detections)
 
 

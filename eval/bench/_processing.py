@@ -46,10 +46,13 @@ def bench_restore(*, size: int = 1024, repeats: int = 7, workers: int | None = N
     ``wiener_default_balance_ms`` key times the default, noise-derived constant.
     """
     from starbench.processing import motion_psf, restore
+    from starbench.scenes import Rate
 
     frame, _ = synthetic_star_frame(size=size, rng=0)
-    psf = motion_psf(omega_deg_s=10.0, axis="x", exposure_s=0.2, focal_length_px=3643.0)
-    psf_short = motion_psf(omega_deg_s=2.0, axis="x", exposure_s=0.2, focal_length_px=3643.0)
+    psf = motion_psf(omega_rad_s=Rate.from_deg_s(10.0, "x").omega_rad_s, exposure_s=0.2,
+                     focal_length_px=3643.0)
+    psf_short = motion_psf(omega_rad_s=Rate.from_deg_s(2.0, "x").omega_rad_s, exposure_s=0.2,
+                           focal_length_px=3643.0)
 
     def roundtrip():
         sfft.irfft2(sfft.rfft2(frame, workers=workers), s=frame.shape, workers=workers)

@@ -66,9 +66,8 @@ def fig10(*, omegas_deg_s, runs: int = 2, seed: int = 0, axis="z", scene: str = 
     from starbench.eval._frame import make_frame
     from starbench.eval._score import score
     from starbench.processing import prepare_frame, process
-    from starbench.sim import calibration_for
     from starbench.scenes import load_scene
-    from starbench.sim import field_stars, render
+    from starbench.sim import calibration_for, field_stars, render
 
     if not (int(runs) == runs and runs >= 1):
         msg = f"runs must be an integer >= 1, got {runs!r}"

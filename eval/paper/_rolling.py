@@ -103,9 +103,8 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
     from starbench.eval._frame import make_frame
     from starbench.eval._score import score
     from starbench.processing import ProcessOptions, prepare_frame, process
-    from starbench.sim import calibration_for
     from starbench.scenes import load_scene
-    from starbench.sim import field_stars, render
+    from starbench.sim import calibration_for, field_stars, render
 
     if not (int(runs) == runs and runs >= 1):
         msg = f"runs must be an integer >= 1, got {runs!r}"

@@ -73,8 +73,8 @@ def table3(*, omega_deg_s: float = 10.0, axis="z", seed: int = 0, scene: str = "
         ``{"stars": [...], "summary": {...}, "conditions": {...}}`` (see the issue's keys).
     """
     from starbench.processing import prepare_frame, process
-    from starbench.sim import calibration_for
     from starbench.scenes import load_scene
+    from starbench.sim import calibration_for
 
     sc = load_scene(scene, omega_deg_s=float(omega_deg_s), axis=axis)
     frame, noisy = _render(sc, seed)

@@ -92,7 +92,7 @@ def _split(params: dict) -> tuple[dict, dict]:
     """(scene parameters, processing parameters) of a sweep point. Sweeping a gyro error
     (``gyro_bias_deg_s`` ...) makes the gyro the rate source of that point
     (``omega_source = 'gyro'``), as a scene's ``[gyro]`` keys do."""
-    from starbench.sim._gyro import GYRO_PARAMS
+    from starbench.sim import GYRO_PARAMS
 
     scene_p = {k: v for k, v in params.items() if k not in METHOD_PARAMS}
     method_p = {k: v for k, v in params.items() if k in METHOD_PARAMS}
