@@ -17,7 +17,7 @@ export UV_PROJECT_ENVIRONMENT := $(abspath $(VENV))
 # it when it is missing (apt-get as root, else via sudo) and points Dr.Jit at it.
 LIBLLVM19 ?= /usr/lib/x86_64-linux-gnu/libLLVM.so.19.1
 
-.PHONY: venv demo test lint clean libllvm19 lock upgrade-check
+.PHONY: venv demo test test-quick lint clean libllvm19 lock upgrade-check
 
 $(UV):
 	$(PYTHON) -m venv $(TOOLS)
@@ -58,6 +58,10 @@ libllvm19:
 
 test: venv libllvm19
 	DRJIT_LIBLLVM_PATH=$(LIBLLVM19) $(PY) -m pytest -q
+
+# The suite without the tests marked slow (@pytest.mark.slow), for a quick check while working.
+test-quick: venv libllvm19
+	DRJIT_LIBLLVM_PATH=$(LIBLLVM19) $(PY) -m pytest -q -m "not slow"
 
 lint: venv
 	$(VENV)/bin/ruff check .

@@ -53,8 +53,6 @@ CELLS_PER_FEATURE = 16
 OVERSAMPLE_MIN, OVERSAMPLE_MAX = 8, 320
 #: largest table side, cells (a 4096^2 float64 table and its CDF hold 268 MB)
 MAX_TABLE_CELLS = 4096
-#: first zero of J1 (Airy first dark ring at v = 3.8317, r = 1.2197 lambda f / D)
-J1_FIRST_ZERO = 3.8317059702075125
 
 
 def airy_scale_px(*, wavelength_nm: float, aperture_mm: float, focal_length_mm: float,

@@ -12,7 +12,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["ERF_TABLE", "ERF_DTABLE", "NO_DISTORTION", "cumulative_table", "erf_lut_array",
+__all__ = ["ERF_TABLE", "ERF_DTABLE", "NO_DISTORTION", "cumulative_table",
            "splat_gaussian", "splat_table", "track_samples", "track_samples_span", "row_gate"]
 
 
@@ -138,14 +138,6 @@ def erf_lut(z, table, dtable):  # pragma: no cover
     t3 = t2 * t
     return ((2 * t3 - 3 * t2 + 1) * table[i] + (t3 - 2 * t2 + t) * h * dtable[i]
             + (-2 * t3 + 3 * t2) * table[i + 1] + (t3 - t2) * h * dtable[i + 1])
-
-
-@numba.njit(cache=True, nogil=True)
-def erf_lut_array(z, table, dtable):  # pragma: no cover
-    out = np.empty_like(z)
-    for i in range(z.shape[0]):
-        out[i] = erf_lut(z[i], table, dtable)
-    return out
 
 
 @numba.njit(cache=True, nogil=True, inline="always")

@@ -2,34 +2,56 @@
 LLVM variant for the renderer comparison; DRJIT_LIBLLVM_PATH as in the README).
 
 The strong test lens of tests/test_distortion.py (k1 = 0.8, k2 = -2, p1 = 2e-4, p2 = -3e-4 on
-star1000): per-star Mitsuba vs analytic centroids (falloff 'none', 256 particles per window
-pixel) and each star's shift from its undistorted image; the static frame's pixel centroids
-against the distorted labels; the attitude from the truth positions with the camera's
-undistortion and with a plain pinhole.
+star1000; its helpers are repeated here, a tool does not import the tests): per-star Mitsuba
+vs analytic centroids (falloff 'none', 256 particles per window pixel) and each star's shift
+from its undistorted image; the static frame's pixel centroids against the distorted labels;
+the attitude from the truth positions with the camera's undistortion and with a plain
+pinhole.
 """
 
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
+import pandas as pd
+from scipy.spatial.transform import Rotation
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from starbench.catalog import radec_to_unit, unit_to_radec
+from starbench.processing import attitude_error_arcsec, solve_attitude
+from starbench.scenes import attitude_at, load_scene, sensor_from_icrs
+from starbench.sim import camera_for, field_stars, render
 
-from test_distortion import (  # noqa: E402
-    LENS,
-    _field_directions,
-    _moments,
-    _stars_at_directions,
-    _window_centroid,
-)
+#: the strong test lens of tests/test_distortion.py
+LENS = {"distortion_k1": 0.8, "distortion_k2": -2.0, "distortion_p1": 2e-4,
+        "distortion_p2": -3e-4}
 
-from starbench.catalog import radec_to_unit  # noqa: E402
-from starbench.processing import attitude_error_arcsec, solve_attitude  # noqa: E402
-from starbench.scenes import attitude_at, load_scene  # noqa: E402
-from starbench.sim import camera_for, field_stars, render  # noqa: E402
+
+def _stars_at_directions(scene, v, v_mag=5.0):
+    ra, dec = unit_to_radec(v @ sensor_from_icrs(scene.pointing))
+    return pd.DataFrame({"tyc_id": [f"T-{i}" for i in range(len(ra))], "ra_deg": ra,
+                         "dec_deg": dec, "v_mag": np.full(len(ra), v_mag)})
+
+
+def _window_centroid(img, x, y, half=8):
+    j0, i0 = int(round(x)) - half, int(round(y)) - half
+    w = img[i0:i0 + 2 * half + 1, j0:j0 + 2 * half + 1].astype(np.float64)
+    yy, xx = np.mgrid[i0:i0 + w.shape[0], j0:j0 + w.shape[1]]
+    return (w * xx).sum() / w.sum(), (w * yy).sum() / w.sum()
+
+
+def _field_directions():
+    """Directions towards the corners, edges and centre of star1000's field."""
+    ang = np.array([[0.0, 0.0], [0.13, 0.13], [-0.13, 0.12], [0.125, -0.13], [-0.12, -0.125],
+                    [0.0, 0.135], [0.135, 0.02], [-0.06, 0.09]])
+    return Rotation.from_rotvec(np.column_stack([ang, np.zeros(len(ang))])).apply([0, 0, 1.0])
+
+
+def _moments(img):
+    img = np.asarray(img, dtype=np.float64)
+    ys, xs = np.nonzero(img)
+    w = img[ys, xs]
+    return float((w * xs).sum() / w.sum()), float((w * ys).sum() / w.sum())
 
 
 def main() -> None:

@@ -35,9 +35,6 @@ __all__ = ["RunConfig", "compute_point", "run_sweep", "regenerate_frame", "DEFAU
 log = logging.getLogger("starbench")
 
 DEFAULT_METHODS = ("none", "adaptthr", "wiener", "auto")
-# Stars count as truth when this much of their flux lands in the frame; partly visible stars
-# may be matched (not false) but are not counted as lost.
-FULL_FRACTION = 0.999
 
 
 @dataclass(frozen=True)
