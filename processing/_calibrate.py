@@ -17,11 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["apply_calibration", "calibrate", "CALIBRATIONS"]
-
-#: the calibrations a simulated scene offers (``starbench.sim.calibration_for``): none, a master
-#: dark, a master dark and flat
-CALIBRATIONS = ("none", "dark", "dark+flat")
+__all__ = ["apply_calibration", "calibrate"]
 
 
 def _as_frame(a, name: str, shape=None) -> np.ndarray:

@@ -114,8 +114,10 @@ class ProcessResult:
         Stage -> wall time in ms (``denoise``, ``background``, ``candidates``, ``restore``,
         ``detect``, ``centroid``, ``total``; only the stages that ran).
     info : dict
-        Method details: the requested method, ``omega_deg_s``, the detection threshold, and for
-        restoration the number of windows, the median Wiener constant and noise gain.
+        Method details: the requested method, the rate given (``omega_rad_s``, and its
+        magnitude ``omega_deg_s``), the calibration, the read-out assumed, the detection
+        threshold, and for restoration the number of windows, the median Wiener constant and
+        noise gain.
     """
 
     image: np.ndarray

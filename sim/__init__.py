@@ -1,4 +1,5 @@
-"""starbench.sim: camera model, star tracks, PSFs, radiometry, renderers, noise, frame I/O."""
+"""starbench.sim: star tracks, PSFs, radiometry, renderers, noise, calibration frames, the gyro,
+frame I/O (the camera model is starbench.scenes.Camera)."""
 
 # Names load on first use (SPEC 1, lazy_loader): `import starbench.X` and the CLI's
 # --help stay free of numpy, scipy, pandas and numba until a command needs them.
