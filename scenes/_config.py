@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._camera import AXES, parse_axis
 from ._errors import ConfigError
 
 __all__ = ["DISTORTION_KEYS", "Sensor", "Pointing", "Motion", "Noise", "Gyro", "Scene",
@@ -486,32 +487,6 @@ class Pointing:
         _num(self, "epoch_yr", "yr", ge=1000.0, le=3000.0)
 
 
-_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
-
-
-def parse_axis(axis) -> tuple[float, float, float]:
-    """'x' | 'y' | 'z' | 'X,Y,Z' | a 3-vector -> unit 3-tuple (sensor frame)."""
-    if isinstance(axis, str):
-        key = axis.strip().lower()
-        if key in _AXES:
-            return _AXES[key]
-        try:
-            axis = [float(p) for p in key.split(",")]
-        except ValueError:
-            msg = f"axis must be one of ['x', 'y', 'z'] or 'X,Y,Z', got {axis!r}"
-            raise ConfigError(msg) from None
-    try:
-        vec = np.asarray(axis, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        msg = f"axis must be one of ['x', 'y', 'z'], 'X,Y,Z' or a 3-vector, got {axis!r}"
-        raise ConfigError(msg) from None
-    if vec.size != 3 or not np.all(np.isfinite(vec)) or np.linalg.norm(vec) == 0:
-        msg = f"axis must be a finite, non-zero 3-vector, got {axis!r}"
-        raise ConfigError(msg)
-    vec = vec / np.linalg.norm(vec)
-    return (float(vec[0]), float(vec[1]), float(vec[2]))
-
-
 @dataclass(frozen=True)
 class Motion:
     """Constant angular velocity of the sensor over the exposure, in the sensor frame.
@@ -534,7 +509,7 @@ class Motion:
 
     @property
     def axis_name(self) -> str:
-        for k, v in _AXES.items():
+        for k, v in AXES.items():
             if self.axis == v:
                 return k
         return ",".join(f"{c:.6g}" for c in self.axis)
@@ -637,6 +612,31 @@ class Scene:
 
     def __post_init__(self):
         _num(self, "mag_limit", "mag", ge=-2.0, le=20.0)
+
+    @property
+    def camera(self):
+        """The sensor as processing sees it (:class:`~starbench.scenes.Camera`): size, focal
+        length, principal point at the frame centre, lens distortion, read-out timing."""
+        from ._camera import BrownConrady, Camera
+
+        s = self.sensor
+        dist = None
+        if s.has_distortion:
+            dist = BrownConrady(s.distortion_k1, s.distortion_k2, s.distortion_p1,
+                                s.distortion_p2, valid_radius=s.distortion_field_radius)
+        return Camera(s.width_px, s.height_px, s.focal_length_px, dist,
+                      pixel_pitch_um=s.pixel_pitch_um, exposure_s=s.exposure_s,
+                      readout=s.readout, line_time_s=s.line_time_s,
+                      readout_direction=s.readout_direction, psf_sigma_px=s.psf_sigma_px,
+                      dynamic_range_deg_s=s.dynamic_range_deg_s)
+
+    @property
+    def rate(self):
+        """The true angular rate of the scene's motion (:class:`~starbench.scenes.Rate`,
+        rad/s, known exactly; a gyro's reading: ``starbench.sim.processing_rate``)."""
+        from ._camera import Rate
+
+        return Rate(self.motion.omega_rad_s)
 
     @property
     def gain_e_per_dn(self) -> float:

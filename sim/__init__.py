@@ -1,4 +1,5 @@
-"""starbench.sim: camera model, star tracks, PSFs, radiometry, renderers, noise, frame I/O."""
+"""starbench.sim: star tracks, PSFs, radiometry, renderers, noise, calibration frames, the gyro,
+frame I/O (the camera model is starbench.scenes.Camera)."""
 
 # Names load on first use (SPEC 1, lazy_loader): `import starbench.X` and the CLI's
 # --help stay free of numpy, scipy, pandas and numba until a command needs them.
@@ -7,8 +8,12 @@ import lazy_loader as _lazy
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
-        "_camera": ["BrownConrady", "PinholeCamera", "UNDISTORT_TOL", "star_rotation", "track_px"],
+        "_camera": ["star_rotation", "track_px"],
+        "_calibration": [
+            "CALIBRATIONS", "calibration_for", "master_dark", "master_dark_cached", "master_flat",
+        ],
         "_choices": ["RENDERERS"],
+        "_gyro": ["GYRO_PARAMS", "gyro_rate", "processing_rate"],
         "_io": ["labels_path", "read_frame", "write_frame"],
         "_noise": [
             "apply_noise", "check_frame", "cosmic_charge", "cosmic_hits", "fixed_patterns",

@@ -12,13 +12,13 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["ERF_TABLE", "ERF_DTABLE", "NO_DISTORTION", "cumulative_table", "erf_lut_array",
+__all__ = ["ERF_TABLE", "ERF_DTABLE", "NO_DISTORTION", "cumulative_table",
            "splat_gaussian", "splat_table", "track_samples", "track_samples_span", "row_gate"]
 
 
 #: no lens distortion: (k1, k2, p1, p2) = 0 (the kernels then use the pinhole's own
 #: arithmetic); the fifth entry is the squared radius beyond which the distortion images
-#: nothing (``starbench.sim.BrownConrady.valid_radius``)
+#: nothing (``starbench.scenes.BrownConrady.valid_radius``)
 NO_DISTORTION = np.array([0.0, 0.0, 0.0, 0.0, np.inf])
 
 
@@ -28,7 +28,7 @@ def _rotated_px(vx, vy, vz, kxv_x, kxv_y, kxv_z, kdv, ax, ay, az, ang, f_px, cx,
     """Pixel (x, y) of direction v turned by ``ang`` about the unit axis a (Rodrigues, with
     k x v and k . v precomputed), then the pinhole and, when ``dist`` = (k1, k2, p1, p2) is
     not all 0, the Brown-Conrady distortion of the normalised coordinates (as
-    ``starbench.sim.BrownConrady.distort``: x_d = x (1 + k1 r^2 + k2 r^4) + 2 p1 x y +
+    ``starbench.scenes.BrownConrady.distort``: x_d = x (1 + k1 r^2 + k2 r^4) + 2 p1 x y +
     p2 (r^2 + 2 x^2), y_d likewise; NaN beyond r^2 = dist[4]); NaN behind the camera."""
     c = math.cos(ang)
     s = math.sin(ang)
@@ -138,14 +138,6 @@ def erf_lut(z, table, dtable):  # pragma: no cover
     t3 = t2 * t
     return ((2 * t3 - 3 * t2 + 1) * table[i] + (t3 - 2 * t2 + t) * h * dtable[i]
             + (-2 * t3 + 3 * t2) * table[i + 1] + (t3 - t2) * h * dtable[i + 1])
-
-
-@numba.njit(cache=True, nogil=True)
-def erf_lut_array(z, table, dtable):  # pragma: no cover
-    out = np.empty_like(z)
-    for i in range(z.shape[0]):
-        out[i] = erf_lut(z[i], table, dtable)
-    return out
 
 
 @numba.njit(cache=True, nogil=True, inline="always")

@@ -193,12 +193,14 @@ def test_a_lost_star_fails(got, want):
 def test_a_restored_image_changed_by_1e_4_fails(got, want, change):
     from starbench.processing import process
     from starbench.scenes import load_scene
-    from starbench.sim import apply_noise, field_stars, render
+    from starbench.sim import apply_noise, calibration_for, field_stars, render
 
     scene = load_scene("star1000", omega_deg_s=2.0, axis="x")
     frame = render(scene, field_stars(scene))
     noisy = apply_noise(frame.clean_e, scene, np.random.default_rng(TOOL.SEED))
-    image = np.asarray(process(noisy, scene, method="wiener").image, dtype=np.float64)
+    res = process(noisy, scene.camera, scene.rate, method="wiener",
+                  noise=calibration_for(scene))
+    image = np.asarray(res.image, dtype=np.float64)
     centres = TOOL.stamp_centres(frame.labels)
     ok = dict(got)
     for part, arr in TOOL.image_summary(image, centres).items():

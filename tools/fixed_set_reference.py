@@ -66,7 +66,7 @@ def compute() -> dict[str, np.ndarray]:
     """The fixed set's outputs as a flat ``{"case/what": array}`` mapping."""
     from starbench.processing import process
     from starbench.scenes import load_scene
-    from starbench.sim import apply_noise, field_stars, render
+    from starbench.sim import apply_noise, calibration_for, field_stars, render
 
     out: dict[str, np.ndarray] = {}
     for name, over in CASES:
@@ -87,7 +87,8 @@ def compute() -> dict[str, np.ndarray]:
             for part, arr in image_summary(img, centres).items():
                 out[f"{key}/{what}/{part}"] = arr
         for m in METHODS:
-            res = process(noisy, scene, method=m)
+            res = process(noisy, scene.camera, scene.rate, method=m,
+                          noise=calibration_for(scene))
             det = res.detections
             for c in DETECTION_COLUMNS:
                 out[f"{key}/{m}/detections/{c}"] = det[c].to_numpy(dtype=np.float64)
