@@ -17,7 +17,7 @@ export UV_PROJECT_ENVIRONMENT := $(abspath $(VENV))
 # it when it is missing (apt-get as root, else via sudo) and points Dr.Jit at it.
 LIBLLVM19 ?= /usr/lib/x86_64-linux-gnu/libLLVM.so.19.1
 
-.PHONY: venv demo test lint clean libllvm19 lock upgrade-check
+.PHONY: venv demo test lint docs clean libllvm19 lock upgrade-check
 
 $(UV):
 	$(PYTHON) -m venv $(TOOLS)
@@ -62,5 +62,9 @@ test: venv libllvm19
 lint: venv
 	$(VENV)/bin/ruff check .
 
+# The site (mkdocs.yml, docs/, API pages from the docstrings) into site/; any warning fails.
+docs: venv
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet
+
 clean:
-	rm -rf $(VENV) $(TOOLS) build *.egg-info
+	rm -rf $(VENV) $(TOOLS) build site *.egg-info

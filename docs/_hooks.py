@@ -1,0 +1,34 @@
+"""mkdocs hook: a ``starbench`` folder for griffe to read the sources from.
+
+The stages install as ``starbench.catalog`` ... ``starbench.eval`` from top-level folders
+(setuptools ``package-dir``; there is no ``starbench/`` folder), which griffe's static finder
+cannot map. Before the build, ``build/docs-src/starbench/<stage>`` is made a symlink to each
+stage's folder; mkdocs.yml points mkdocstrings at ``build/docs-src``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+STAGES = ("catalog", "scenes", "sim", "processing", "eval")
+
+
+def link_sources() -> Path:
+    """Create (or refresh) ``build/docs-src/starbench/<stage>`` -> ``<stage>/``."""
+    src = ROOT / "build" / "docs-src"
+    pkg = src / "starbench"
+    pkg.mkdir(parents=True, exist_ok=True)
+    for stage in STAGES:
+        link = pkg / stage
+        if link.is_symlink() or link.exists():
+            if link.resolve() == (ROOT / stage).resolve():
+                continue
+            link.unlink()
+        link.symlink_to(ROOT / stage, target_is_directory=True)
+    return src
+
+
+def on_config(config, **kwargs):
+    link_sources()
+    return config

@@ -1,0 +1,52 @@
+site_name: starbench
+site_description: A physically based star-sensor image simulator and evaluation bench
+repo_name: starbench
+docs_dir: docs
+site_dir: site
+strict: true
+exclude_docs: |
+  *.py
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+hooks:
+  - docs/_hooks.py
+markdown_extensions:
+  - admonition
+  - attr_list
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.highlight
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [build/docs-src]
+          options:
+            docstring_style: numpy
+            extensions:
+              - docs/_griffe_lazy.py:LazyExports
+            show_submodules: false
+            show_root_heading: true
+            show_source: false
+            show_if_no_docstring: true
+            members_order: alphabetical
+            heading_level: 2
+            separate_signature: true
+            show_signature_annotations: true
+            merge_init_into_class: true
+            docstring_section_style: table
+nav:
+  - Home: index.md
+  - API reference:
+      - starbench.catalog: api/catalog.md
+      - starbench.scenes: api/scenes.md
+      - starbench.sim: api/sim.md
+      - starbench.processing: api/processing.md
+      - starbench.eval: api/eval.md
