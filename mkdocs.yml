@@ -4,6 +4,11 @@ repo_name: starbench
 docs_dir: docs
 site_dir: site
 strict: true
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
 exclude_docs: |
   *.py
 theme:
@@ -44,6 +49,15 @@ plugins:
             docstring_section_style: table
 nav:
   - Home: index.md
+  - Measured numbers: measurements.md
+  - Star identification: identification.md
+  - Rolling shutter: rolling-shutter.md
+  - Optics: optics.md
+  - The catalogue: catalogue.md
+  - The command line: cli.md
+  - Conventions: conventions.md
+  - Paper deviations: paper-deviations.md
+  - Installing and testing: development.md
   - API reference:
       - starbench.catalog: api/catalog.md
       - starbench.scenes: api/scenes.md

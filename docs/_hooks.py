@@ -4,6 +4,9 @@ The stages install as ``starbench.catalog`` ... ``starbench.eval`` from top-leve
 (setuptools ``package-dir``; there is no ``starbench/`` folder), which griffe's static finder
 cannot map. Before the build, ``build/docs-src/starbench/<stage>`` is made a symlink to each
 stage's folder; mkdocs.yml points mkdocstrings at ``build/docs-src``.
+
+The figures stay where the commands write them (``eval/figures/``); the pages link them as
+``figures/<name>``, and this hook adds them to the site under that path.
 """
 
 from __future__ import annotations
@@ -32,3 +35,11 @@ def link_sources() -> Path:
 def on_config(config, **kwargs):
     link_sources()
     return config
+
+
+def on_files(files, config, **kwargs):
+    from mkdocs.structure.files import File
+
+    for png in sorted((ROOT / "eval" / "figures").glob("*.png")):
+        files.append(File.generated(config, f"figures/{png.name}", abs_src_path=str(png)))
+    return files
