@@ -38,7 +38,8 @@ plugins:
             extensions:
               - docs/_griffe_lazy.py:LazyExports
             show_submodules: false
-            show_root_heading: true
+            show_root_heading: false
+            show_root_toc_entry: false
             show_source: false
             show_if_no_docstring: true
             members_order: alphabetical
