@@ -72,6 +72,7 @@ def test_deterministic_and_loadable(tmp_path):
         generate_dataset(_cfg(2), tmp_path / "a", progress=False)
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     n = 24
     cfg = _cfg(n, attitudes="random", seed=5)

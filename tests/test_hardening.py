@@ -142,6 +142,7 @@ def test_sweeping_a_parameter_the_noise_mode_ignores_is_refused(tmp_path, small_
 
 
 # --------------------------------------------------------------------------- 3. bit-exact
+@pytest.mark.slow
 @pytest.mark.parametrize("threads", ["2", "4"])
 def test_sweep_rows_do_not_depend_on_the_thread_count(tmp_path, threads, one_thread_sweep):
     """The same sweep at 1, 2 and 4 BLAS / OpenMP / numba threads writes the same numbers, bit
@@ -308,6 +309,7 @@ def test_a_stale_lock_is_taken_over(tmp_path, small_scene):
     assert (out / "frames.parquet").exists() and not (out / LOCK_NAME).exists()
 
 
+@pytest.mark.slow
 def test_two_processes_racing_for_one_folder(tmp_path, small_scene):
     """Two real processes started together: one runs, the other is refused; nothing mixes."""
     out = tmp_path / "race"
