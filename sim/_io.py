@@ -1,5 +1,11 @@
 """Frame files: OpenEXR (float32 channels ``clean_e`` and ``noisy_dn``, metadata in the
-header) and the labels as Parquet beside it (same stem), both written atomically."""
+header) and the labels as Parquet beside it (same stem), both written atomically.
+
+Temporary files are named by the process that writes them, ``.NAME.starbench-tmp.PID``
+(:func:`temporary_path`), so a clean-up removes starbench's own debris and nothing of a
+user's (``TEMPORARY_GLOB``). A frame's files are checked before any is written
+(:func:`check_output_paths`) and renamed into place together, last of all.
+"""
 
 from __future__ import annotations
 
@@ -15,25 +21,116 @@ import pyarrow.parquet as pq
 
 from ._render import Frame
 
-__all__ = ["write_frame", "read_frame", "labels_path"]
+__all__ = ["write_frame", "read_frame", "labels_path", "temporary_path", "TEMPORARY_GLOB",
+           "check_output_paths", "AtomicFiles"]
 
 _META_KEY = "starbench_meta"
+#: the names of starbench's temporary files (what a clean-up may remove)
+TEMPORARY_TAG = ".starbench-tmp."
+TEMPORARY_GLOB = f".*{TEMPORARY_TAG}*"
 
 
 def labels_path(exr_path: str | os.PathLike[str]) -> Path:
     return Path(exr_path).with_suffix(".parquet")
 
 
-def _atomic(path: Path):
-    return path.with_name(f".{path.name}.tmp{os.getpid()}")
+def temporary_path(path: str | os.PathLike[str]) -> Path:
+    """The temporary name ``path`` is written under before its rename: ``.NAME.starbench-tmp.PID``
+    in the same folder (a rename within one file system is atomic)."""
+    path = Path(path)
+    return path.with_name(f".{path.name}{TEMPORARY_TAG}{os.getpid()}")
+
+
+def check_output_paths(*paths: str | os.PathLike[str], option: str = "--out") -> None:
+    """Fail before anything is written when one of ``paths`` cannot be written as a file.
+
+    Each must not be an existing folder, and the nearest existing folder above it must be a
+    writable folder (on a file system that takes new files: not ``/proc`` or ``/sys``).
+
+    Raises
+    ------
+    IsADirectoryError, NotADirectoryError, PermissionError
+        Naming the option and the path.
+    """
+    for raw in paths:
+        path = Path(raw)
+        if path.is_dir():
+            msg = f"{option} {path}: it would be written as a file, but it is a folder"
+            raise IsADirectoryError(errno.EISDIR, msg)
+        probe = path.parent
+        while not probe.exists() and probe.parent != probe:
+            probe = probe.parent
+        if not probe.is_dir():
+            msg = f"{option} {path}: {probe} is not a folder"
+            raise NotADirectoryError(errno.ENOTDIR, msg)
+        real = probe.resolve()
+        if real.parts[:2] in (("/", "proc"), ("/", "sys")) or not os.access(
+                probe, os.W_OK | os.X_OK):
+            msg = f"{option} {path}: the folder {probe} does not take new files"
+            raise PermissionError(errno.EACCES, msg)
+
+
+class AtomicFiles:
+    """Write several files as one step: each under its :func:`temporary_path`, renamed into
+    place only when all were written; on any error the temporary files are removed and no
+    final file is touched.
+
+    ``with AtomicFiles() as files: tmp = files.add(final); write(tmp)``.
+    """
+
+    def __init__(self):
+        self._pending: list[tuple[Path, Path]] = []
+
+    def add(self, final: str | os.PathLike[str]) -> Path:
+        final = Path(final)
+        tmp = temporary_path(final)
+        self._pending.append((tmp, final))
+        return tmp
+
+    def __enter__(self) -> AtomicFiles:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            try:
+                for tmp, _ in self._pending:
+                    with open(tmp, "rb") as fh:
+                        os.fsync(fh.fileno())
+                for tmp, final in self._pending:
+                    os.replace(tmp, final)
+            except BaseException:
+                self._discard()
+                raise
+        else:
+            self._discard()
+
+    def _discard(self) -> None:
+        for tmp, _ in self._pending:
+            tmp.unlink(missing_ok=True)
 
 
 def write_frame(path: str | os.PathLike[str], frame: Frame, noisy_dn: np.ndarray | None = None,
-                *, extra_meta: dict | None = None) -> tuple[Path, Path]:
+                *, extra_meta: dict | None = None,
+                extra_tables: dict[str, pd.DataFrame] | None = None) -> tuple[Path, Path]:
     """Write FRAME.exr (+ FRAME.parquet). Returns both paths.
 
-    Each file is written to a temporary name and renamed into place, so an interrupted write
-    never leaves a partial file under the final name.
+    Parameters
+    ----------
+    path : path
+        ``FRAME.exr``; the labels go to ``FRAME.parquet``.
+    frame, noisy_dn
+        The frame and its noisy read-out (DN), or None.
+    extra_meta : dict, optional
+        Added to the metadata header.
+    extra_tables : dict, optional
+        ``{suffix: DataFrame}`` written beside as ``FRAME<suffix>`` (``".defects.parquet"``)
+        in the same step.
+
+    Notes
+    -----
+    Every target is checked first (:func:`check_output_paths`); then each file is written to
+    its temporary name and all are renamed into place at the end, so a failure leaves no file
+    changed and no temporary file behind.
     """
     import OpenEXR
 
@@ -41,6 +138,9 @@ def write_frame(path: str | os.PathLike[str], frame: Frame, noisy_dn: np.ndarray
     if path.suffix.lower() != ".exr":
         msg = f"frame path must end in .exr, got {str(path)!r}"
         raise ValueError(msg)
+    lpath = labels_path(path)
+    extras = {path.with_suffix(suffix): df for suffix, df in (extra_tables or {}).items()}
+    check_output_paths(path, lpath, *extras)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = dict(frame.meta)
     if extra_meta:
@@ -58,17 +158,20 @@ def write_frame(path: str | os.PathLike[str], frame: Frame, noisy_dn: np.ndarray
         _META_KEY: meta_json,
         "scene_name": str(meta.get("scene_name", "")),
     }
-    tmp = _atomic(path)
-    with OpenEXR.File(header, channels) as f:
-        f.write(str(tmp))
-    lpath = labels_path(path)
     table = pa.Table.from_pandas(frame.labels, preserve_index=False)
     table = table.replace_schema_metadata({**(table.schema.metadata or {}),
                                            _META_KEY.encode(): meta_json.encode()})
-    ltmp = _atomic(lpath)
-    pq.write_table(table, ltmp)
-    os.replace(ltmp, lpath)
-    os.replace(tmp, path)
+    with AtomicFiles() as files:
+        for extra, df in extras.items():
+            df.to_parquet(files.add(extra), index=False)
+        pq.write_table(table, files.add(lpath))
+        tmp = files.add(path)  # the EXR is renamed last: it marks a complete frame
+        try:
+            with OpenEXR.File(header, channels) as f:
+                f.write(str(tmp))
+        except RuntimeError as exc:  # OpenEXR's error for a file it cannot create
+            msg = f"cannot write {path}: {exc}"
+            raise OSError(errno.EIO, msg) from None
     return path, lpath
 
 

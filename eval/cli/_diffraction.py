@@ -23,6 +23,10 @@ def _cmd_diffraction(args) -> int:
         plot_diffraction,
     )
 
+    from starbench.eval.sweep._outdir import check_folder, claim_folder
+
+    out = Path(args.out)
+    check_folder(out, "eval-diffraction")  # before the study: a foreign folder is refused
     try:
         defocus = parse_defocus_list(args.defocus_um)
     except ValueError as exc:
@@ -36,8 +40,7 @@ def _cmd_diffraction(args) -> int:
     rows = diffraction_study(scene=args.scene, defocus_um=defocus,
                              wavelength_nm=args.wavelength_nm, v_mag=args.v_mag,
                              diffusion_sigma_px=args.diffusion_sigma_px, n_sub=args.n_sub)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    claim_folder(out, "eval-diffraction")
     csv = out / "diffraction.csv"
     rows.to_csv(csv, index=False, float_format="%.6g")
     png = plot_diffraction(rows, out / "diffraction.png")

@@ -35,8 +35,12 @@ def _cmd_identify(args) -> int:
     from starbench.eval._identify import identify_eval
     from starbench.eval.cli._json import emit_json
 
+    from starbench.eval.sweep._outdir import check_folder, claim_folder
+
     if args.frames < 1:
         raise UsageError(f"--frames must be >= 1, got {args.frames}")
+    if args.out:  # before the run: a foreign folder (or a file) is refused at once
+        check_folder(args.out, "eval-identify")
     for name in ("false_fraction", "drop_fraction"):
         v = getattr(args, name)
         if not 0.0 <= v < 1.0:
@@ -61,8 +65,7 @@ def _cmd_identify(args) -> int:
         fov_max_error=args.fov_max_error, false_fraction=args.false_fraction,
         drop_fraction=args.drop_fraction, progress=not args.json)
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
+        out = claim_folder(Path(args.out), "eval-identify")
         table.to_parquet(out / "identify.parquet", index=False)
         summary["out"] = str(out / "identify.parquet")
     if args.json:

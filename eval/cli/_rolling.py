@@ -27,6 +27,10 @@ def _cmd_rolling(args) -> int:
         omegas = parse_omega_grid(args.omega)
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
+    from starbench.eval.sweep._outdir import check_folder, claim_folder
+
+    out = Path(args.out)
+    check_folder(out, "eval-rolling")  # before the run: a foreign folder is refused at once
     axes = [a.strip() for a in args.axes.split(",") if a.strip()]
     bad = [a for a in axes if a not in ("x", "y", "z")]
     if not axes or bad:
@@ -38,8 +42,7 @@ def _cmd_rolling(args) -> int:
                                restore_method=args.restore, progress=not args.json,
                                star_rows=True, matched_exposure=args.matched_exposure,
                                attitudes=args.attitudes)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    claim_folder(out, "eval-rolling")
     csv = out / "rolling.csv"
     rows.to_csv(csv, index=False, float_format="%.6g")
     stars.to_csv(out / "rolling_stars.csv", index=False, float_format="%.6g")

@@ -6,6 +6,7 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from starbench.eval._errors import UsageError
 from starbench.eval.cli._argtypes import count, finite, seed
 
 if TYPE_CHECKING:  # heavy imports live in the functions: building the parser stays light
@@ -89,24 +90,28 @@ def _cmd_render(args) -> int:
 
     from starbench.eval._frame import make_frame
     from starbench.eval.cli._json import emit_json
-    from starbench.eval.sweep._outdir import check_writable_parent
     from starbench.eval.viz._rerun import open_sink
-    from starbench.sim import render, write_frame
+    from starbench.sim import check_output_paths, labels_path, render, write_frame
 
-    check_writable_parent(Path(args.out).parent, option="--out")
+    out = Path(args.out)
+    if out.suffix.lower() != ".exr":
+        raise UsageError(f"--out must name a FRAME.exr file, got {args.out!r}")
+    # every file this command writes, checked before anything is computed or written
+    defects_path = out.with_suffix(".defects.parquet")
+    check_output_paths(out, labels_path(out), defects_path, option="--out")
     if args.preview:
-        check_writable_parent(Path(args.preview).parent, option="--preview")
+        check_output_paths(args.preview, option="--preview")
     scene = scene_from_args(args)
     sink = open_sink(getattr(args, "rerun", None), "starbench-render")  # fails fast w/o rerun
     try:
         frame = render(scene, renderer=args.renderer, catalog=args.catalog, seed=args.seed)
         draw = make_frame(scene, args.seed, frame=frame)  # the one frame recipe
         noisy, defects = draw.noisy_dn, draw.defects
-        exr, parquet = write_frame(args.out, frame, noisy, extra_meta={"seed": args.seed})
         # which bright pixels are defects (hot pixels, cosmic-ray hits), to attribute false
-        # detections: FRAME.defects.parquet, one row per pixel (row, col, kind, charge_e)
-        defects_path = Path(args.out).with_suffix(".defects.parquet")
-        defects.to_parquet(defects_path, index=False)
+        # detections: FRAME.defects.parquet, one row per pixel (row, col, kind, charge_e);
+        # written with the frame in one step (all renamed into place together)
+        exr, parquet = write_frame(out, frame, noisy, extra_meta={"seed": args.seed},
+                                   extra_tables={".defects.parquet": defects})
         if sink is not None:
             sink.log_frame(timeline={"frame": 0, "omega_deg_s": float(scene.motion.omega_deg_s)},
                            images={"clean": frame.clean_e, "noisy": noisy}, truth=frame.labels)

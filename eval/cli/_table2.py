@@ -48,12 +48,19 @@ def _cmd_table2(args) -> int:
             threshold_dn=args.threshold_dn)
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
+    from starbench.eval.sweep._outdir import check_folder, claim_folder
+
+    if args.out:  # before the run: a foreign folder is refused at once
+        check_folder(args.out, "eval-table2")
+    if args.figure:
+        from starbench.sim import check_output_paths
+
+        check_output_paths(args.figure, option="--figure")
     result = run_table2(cfg, progress=not args.no_progress,
                         fig5_omega_deg_s=None if args.no_figure else 0.6)
     md = table2_markdown(result)
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
+        out = claim_folder(Path(args.out), "eval-table2")
         result.rows.to_csv(out / "table2.csv", index=False, float_format="%.4f")
         result.per_run.to_csv(out / "table2_runs.csv", index=False, float_format="%.4f")
         (out / "table2.md").write_text(md + "\n", encoding="utf-8")

@@ -39,10 +39,13 @@ def _cmd_fig10(args) -> int:
         raise UsageError(str(exc)) from exc
     if args.runs < 1:
         raise UsageError(f"--runs must be >= 1, got {args.runs}")
+    from starbench.eval.sweep._outdir import check_folder, claim_folder
+
     out = Path(args.out)
+    check_folder(out, "eval-fig10")  # before the run: a foreign folder is refused at once
     rows = fig10(omegas_deg_s=omegas, runs=args.runs, seed=args.seed, axis=args.axis,
                  scene=args.scene, progress=not args.json, calibration=args.calibration)
-    out.mkdir(parents=True, exist_ok=True)
+    claim_folder(out, "eval-fig10")
     csv = out / "fig10.csv"
     rows.to_csv(csv, index=False, float_format="%.6g")
     png = plot_fig10(rows, out / "fig10.png")

@@ -8,6 +8,10 @@ Crash safety: every file is written under a temporary name, fsynced and renamed;
 is rewritten the same way and only lists frames whose files are complete. A frame that was in
 flight when the process died is simply made again on resume: it is a pure function of the
 configuration and its index, so the bytes are the same.
+
+Each frame records what it was made for, ``frame_tag`` (:func:`frame_tag`: a hash of the
+configuration and the frame's index) in its header and its manifest row; a resumed run keeps
+a frame only when its tag is the one it would write, whatever ``dataset.json`` says.
 """
 
 from __future__ import annotations
@@ -39,13 +43,15 @@ from starbench.scenes import (
 from starbench.sim import field_stars, read_frame, render, write_frame
 
 __all__ = ["DatasetConfig", "generate_dataset", "load_dataset", "write_dataset_frame",
-           "DatasetError"]
+           "DatasetError", "frame_tag", "DATASET_FOLDER_KIND"]
 
 log = logging.getLogger("starbench")
 
 MANIFEST = "manifest.parquet"
 #: columns load_dataset needs in the manifest (each row is a complete frame)
 MANIFEST_COLUMNS = ("frame", "exr_path", "labels_path", "exr_sha256", "labels_sha256", "seed")
+#: the kind of folder ``dataset generate`` writes (its marker, eval/sweep/_outdir.py)
+DATASET_FOLDER_KIND = "dataset"
 
 
 class DatasetError(OSError):
@@ -113,6 +119,15 @@ def frame_params(cfg: DatasetConfig, i: int) -> dict:
     return params
 
 
+def frame_tag(cfg: DatasetConfig, i: int) -> str:
+    """What frame ``i`` was made for: sha256 of the configuration (all but the frame count,
+    which does not change frame ``i``) and the index."""
+    conf = json.loads(cfg.to_json())
+    conf.pop("frames")
+    doc = {"config": conf, "frame": int(i)}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
 def write_dataset_frame(cfg_json: str, i: int, out: str) -> dict:
     """Render, add noise (the frame recipe, eval/_frame.py: frame ``(seed, i, 0)``) and write
     frame ``i``; return its manifest row. Pure and idempotent."""
@@ -124,7 +139,8 @@ def write_dataset_frame(cfg_json: str, i: int, out: str) -> dict:
     noisy = make_frame(scene, (cfg.seed, i, 0), frame=frame).noisy_dn
     root = Path(out)
     exr = root / "frames" / f"f{i:06d}.exr"
-    extra = {"frame_index": i, "dataset_seed": cfg.seed,
+    tag = frame_tag(cfg, i)
+    extra = {"frame_index": i, "dataset_seed": cfg.seed, "frame_tag": tag,
              "seed_rule": "noise: SeedSequence([seed, frame, 0]); attitude: [seed, frame, 1]"}
     try:
         exr_path, lab_path = write_frame(exr, frame, noisy, extra_meta=extra)
@@ -133,7 +149,7 @@ def write_dataset_frame(cfg_json: str, i: int, out: str) -> dict:
                 os.fsync(fh.fileno())
     except OSError as exc:
         raise _os_error(exc, exr) from None
-    row = {"frame": i, "exr_path": str(exr_path.relative_to(root)),
+    row = {"frame": i, "frame_tag": tag, "exr_path": str(exr_path.relative_to(root)),
            "labels_path": str(lab_path.relative_to(root)), "seed": cfg.seed,
            "noise_seed_entropy": f"[{cfg.seed}, {i}, 0]", "stars": int(len(frame.labels)),
            "exr_sha256": _sha256(exr_path), "labels_sha256": _sha256(lab_path),
@@ -170,15 +186,25 @@ def _write_manifest(rows: list[dict], out: Path) -> None:
 
 
 def _prepare(cfg: DatasetConfig, out: Path) -> list[dict]:
+    from starbench.eval.sweep._outdir import claim_folder, clean_temporary_files
+
     try:
+        claim_folder(out, DATASET_FOLDER_KIND)
         (out / "frames").mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise _os_error(exc, out) from None
-    for stale in out.rglob(".*.tmp*"):
-        stale.unlink(missing_ok=True)
+    clean_temporary_files(out, out / "frames")
     info = out / "dataset.json"
+    old = None
     if info.exists():
-        old = json.loads(info.read_text())
+        try:
+            old = json.loads(info.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:  # the frames' own tags decide what is kept
+            log.warning("%s is unreadable (%s); rewriting it, frames checked by their tags",
+                        info, exc)
+        if not isinstance(old, dict):
+            old = None
+    if old is not None:
         if old.get("key") != cfg.key:
             msg = (f"--out {out} holds a different dataset (key {old.get('key')}, this one is "
                    f"{cfg.key}); choose another --out")
@@ -200,7 +226,11 @@ def _prepare(cfg: DatasetConfig, out: Path) -> list[dict]:
     # checksums the manifest recorded (taken after fsync); others are made again.
     keep = []
     for r in done:
-        if any(c not in r for c in MANIFEST_COLUMNS):
+        if any(c not in r for c in MANIFEST_COLUMNS) or not 0 <= int(r["frame"]) < cfg.frames:
+            continue
+        if r.get("frame_tag") != frame_tag(cfg, int(r["frame"])):
+            log.warning("frame %s was made for another configuration; making it again",
+                        r["frame"])
             continue
         files = ((out / r["exr_path"], r["exr_sha256"]),
                  (out / r["labels_path"], r["labels_sha256"]))
@@ -229,7 +259,7 @@ def generate_dataset(cfg: DatasetConfig, out: str | os.PathLike[str], *,
         no_worker_timeout_s = NO_WORKER_TIMEOUT_S
     if scheduler:
         probe_scheduler(scheduler)
-    with OutputLock(out):
+    with OutputLock(out, kind=DATASET_FOLDER_KIND):
         return _generate_locked(cfg, out, workers=workers, scheduler=scheduler,
                                 progress=progress, sink=sink,
                                 manifest_every_s=manifest_every_s,

@@ -1,5 +1,6 @@
 """Files of sweeps and datasets: atomic writes (write, fsync, rename: a reader never sees a
-partial file) and the per-point file names."""
+partial file) and the per-point file names. Temporary files are named by the writing process
+(:func:`starbench.sim.temporary_path`), so a clean-up can tell them from a user's files."""
 
 from __future__ import annotations
 
@@ -8,25 +9,60 @@ from pathlib import Path
 
 import pandas as pd
 
-__all__ = ["atomic_write_parquet", "atomic_write_text", "point_paths"]
+from starbench.sim import temporary_path
+
+__all__ = ["atomic_write_parquet", "atomic_write_text", "point_paths", "read_parquet_tag",
+           "TAG_KEY"]
+
+#: the Parquet schema-metadata key of the tag a point file carries (what it was computed for)
+TAG_KEY = b"starbench_point"
 
 
-def atomic_write_parquet(df: pd.DataFrame, path: Path) -> None:
-    """Write, fsync and rename: a reader never sees a partial file under ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    df.to_parquet(tmp, index=False)
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+def atomic_write_parquet(df: pd.DataFrame, path: Path, *, tag: str | None = None) -> None:
+    """Write, fsync and rename: a reader never sees a partial file under ``path``.
+
+    ``tag``, when given, is stored in the file's schema metadata under ``TAG_KEY``
+    (:func:`read_parquet_tag` reads it back).
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    tmp = temporary_path(path)
+    try:
+        table = pa.Table.from_pandas(df, preserve_index=False)
+        if tag is not None:
+            table = table.replace_schema_metadata({**(table.schema.metadata or {}),
+                                                   TAG_KEY: tag.encode()})
+        pq.write_table(table, tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def read_parquet_tag(path: Path) -> str | None:
+    """The tag :func:`atomic_write_parquet` stored in ``path``, or None."""
+    import pyarrow.parquet as pq
+
+    meta = pq.read_schema(path).metadata or {}
+    tag = meta.get(TAG_KEY)
+    return None if tag is None else tag.decode()
 
 
 def atomic_write_text(text: str, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    """Write ``text`` (UTF-8), fsync and rename."""
+    tmp = temporary_path(path)
+    try:
+        with open(tmp, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def point_paths(out: Path, i: int) -> tuple[Path, Path]:

@@ -5,6 +5,14 @@ length of a run: a second run into the same folder fails at once, naming the own
 both writing the same files and deleting each other's temporary files. A lock whose owner is a
 process of this host that no longer exists is stale and taken over; a lock from another host is
 never guessed about (the message says how to remove it).
+
+Folders a run owns: starbench writes only into a folder that is new, empty, or marked as a
+starbench folder of the same kind by its marker file ``DIR/.starbench-folder.json`` (``{"kind":
+"eval-run"}``, ``"dataset"``, ``"eval-table2"`` ...), written when the folder is first used.
+``eval run --out notes/`` with the user's own files in ``notes/`` is refused before anything is
+written, and a dataset folder is never taken for a run folder. Temporary files are named by
+the run (:func:`starbench.sim.temporary_path`: ``.NAME.starbench-tmp.PID``) and only those, in
+the folders the run writes, are cleaned (:func:`clean_temporary_files`).
 """
 
 from __future__ import annotations
@@ -15,9 +23,19 @@ import socket
 import time
 from pathlib import Path
 
-__all__ = ["LOCK_NAME", "OutputLock", "OutputLockedError", "check_writable_parent"]
+__all__ = ["LOCK_NAME", "MARKER_NAME", "ForeignFolderError", "OutputLock", "OutputLockedError",
+           "check_writable_parent", "check_folder", "claim_folder", "clean_temporary_files"]
 
 LOCK_NAME = ".starbench.lock"
+#: the file that marks a folder as starbench's, with the kind of output it holds
+MARKER_NAME = ".starbench-folder.json"
+#: folders written by starbench before the marker existed, recognised by their index file (the
+#: file must be JSON with a "key"): they are taken as marked, and the marker is added
+LEGACY_INDEX = {"eval-run": "run.json", "dataset": "dataset.json"}
+
+
+class ForeignFolderError(ValueError):
+    """The output folder holds files that are not this kind of starbench output (exit 2)."""
 
 
 class OutputLockedError(RuntimeError):
@@ -49,13 +67,102 @@ def check_writable_parent(out: Path, *, option: str = "--out") -> None:
         raise PermissionError(msg)
 
 
-class OutputLock:
-    """``with OutputLock(out):`` -- create ``out`` and hold its lock file until the block ends."""
+def _marker_kind(out: Path) -> str | None:
+    """The kind the folder's marker names; None without a marker (or a legacy index)."""
+    try:
+        doc = json.loads((out / MARKER_NAME).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        doc = None
+    except (OSError, ValueError):
+        doc = {}
+    if doc is not None:
+        kind = doc.get("kind") if isinstance(doc, dict) else None
+        return kind if isinstance(kind, str) else "(an unreadable marker)"
+    for kind, name in LEGACY_INDEX.items():
+        try:
+            old = json.loads((out / name).read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if isinstance(old, dict) and "key" in old:
+            return kind
+    return None
 
-    def __init__(self, out: str | os.PathLike[str], *, option: str = "--out"):
+
+def check_folder(out: str | os.PathLike[str], kind: str, *, option: str = "--out") -> None:
+    """Fail before anything is written unless ``out`` is new, empty or a ``kind`` folder.
+
+    Parameters
+    ----------
+    out : path
+        The output folder.
+    kind : str
+        What the command writes there (``"eval-run"``, ``"dataset"``, ``"eval-table2"`` ...).
+    option : str
+        The option that named it, for the message.
+
+    Raises
+    ------
+    ForeignFolderError
+        ``out`` holds other files and no marker of this kind (exit 2).
+    NotADirectoryError, PermissionError
+        ``out`` (or the folder it would be made in) is a file or is not writable.
+    """
+    out = Path(out)
+    check_writable_parent(out, option=option)
+    if not out.exists():
+        return
+    have = _marker_kind(out)
+    if have == kind:
+        return
+    if have is not None:
+        msg = (f"{option} {out} is a starbench {have} folder ({MARKER_NAME}), not a {kind} "
+               f"folder; choose another {option}")
+        raise ForeignFolderError(msg)
+    entries = sorted(e for e in os.listdir(out) if e != LOCK_NAME)
+    if entries:
+        shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
+        msg = (f"{option} {out} is not empty ({shown}) and not a starbench {kind} folder (no "
+               f"{MARKER_NAME}); starbench writes only into a new or empty folder or one of "
+               f"its own: choose another {option}")
+        raise ForeignFolderError(msg)
+
+
+def claim_folder(out: str | os.PathLike[str], kind: str, *, option: str = "--out") -> Path:
+    """Check ``out`` (:func:`check_folder`), create it and write its marker; returns it."""
+    out = Path(out)
+    check_folder(out, kind, option=option)
+    out.mkdir(parents=True, exist_ok=True)
+    marker = out / MARKER_NAME
+    if not marker.exists():
+        from starbench.eval.sweep._io import atomic_write_text
+
+        atomic_write_text(json.dumps({"kind": kind, "written_by": "starbench"}) + "\n",
+                          marker)
+    return out
+
+
+def clean_temporary_files(*folders: Path) -> None:
+    """Remove starbench's own temporary files (``.NAME.starbench-tmp.PID``) left in
+    ``folders`` by a run that died; nothing else, and not in sub-folders."""
+    from starbench.sim import TEMPORARY_GLOB
+
+    for folder in folders:
+        if folder.is_dir():
+            for stale in folder.glob(TEMPORARY_GLOB):
+                if stale.is_file():
+                    stale.unlink(missing_ok=True)
+
+
+class OutputLock:
+    """``with OutputLock(out, kind=...):`` -- check ``out`` is new, empty or a ``kind`` folder
+    (:func:`check_folder`), create it, hold its lock file until the block ends, and mark it."""
+
+    def __init__(self, out: str | os.PathLike[str], *, option: str = "--out",
+                 kind: str | None = None):
         self.out = Path(out)
         self.path = self.out / LOCK_NAME
         self.option = option
+        self.kind = kind
         self._held = False
 
     def _owner(self) -> dict:
@@ -66,6 +173,8 @@ class OutputLock:
 
     def acquire(self) -> None:
         check_writable_parent(self.out, option=self.option)
+        if self.kind is not None:
+            check_folder(self.out, self.kind, option=self.option)
         self.out.mkdir(parents=True, exist_ok=True)
         me = {"pid": os.getpid(), "host": socket.gethostname(),
               "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
@@ -91,8 +200,15 @@ class OutputLock:
             with os.fdopen(fd, "w") as fh:
                 json.dump(me, fh)
             self._held = True
+            if self.kind is not None:
+                try:  # again, under the lock: another run may have filled it meanwhile
+                    claim_folder(self.out, self.kind, option=self.option)
+                except BaseException:
+                    self.release()
+                    raise
             return
-        msg = f"{self.option} {self.out}: could not take {self.path}"
+        msg = (f"{self.option} {self.out}: could not take {self.path} (it keeps reappearing "
+               f"empty or unreadable); if no starbench run is using {self.out}, delete it")
         raise OutputLockedError(msg)
 
     def release(self) -> None:

@@ -135,9 +135,7 @@ def write_reports(out: Path, cfg, points: list[dict]) -> list[dict]:
     atomic_write_parquet(stars, out / "stars.parquet")
     param_cols = list(points[0].keys()) if points else []
     summary = summarise(frames, param_cols) if len(frames) else pd.DataFrame()
-    tmp = out / ".summary.csv.tmp"
-    summary.to_csv(tmp, index=False)
-    tmp.replace(out / "summary.csv")
+    atomic_write_text(summary.to_csv(index=False), out / "summary.csv")
     atomic_write_text(
         f"# starbench eval run\n\nScene `{cfg.scene}`, sweeps {list(cfg.sweeps)}, "
         f"{cfg.runs} runs per point, seed {cfg.seed}; mean ± 95 % CI (Student t).\n\n"

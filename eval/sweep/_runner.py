@@ -5,6 +5,11 @@ out. The noise seed is derived with ``numpy.random.SeedSequence([seed, point, ru
 frame can be regenerated alone (:func:`regenerate_frame`). Points are written to
 ``DIR/points/`` atomically as they finish, so an interrupted run resumes where it stopped and
 never trusts a partial file; the tables, summary and plots are rebuilt from those files.
+
+Each point file carries a tag (:func:`point_tag`: a hash of the run's configuration, the
+point's index and its parameters) in its Parquet metadata; a resumed run keeps a point file
+only when its tag is the one this run would write, whatever ``run.json`` says (or if it is
+missing or corrupt), so a folder never reports another run's numbers.
 """
 
 from __future__ import annotations
@@ -26,11 +31,17 @@ from starbench.eval._identify import sweep_metrics
 from starbench.eval._reference import reference_frames_dn
 from starbench.eval._score import score
 from starbench.eval.sweep._grammar import METHOD_PARAMS, Sweep, grid
-from starbench.eval.sweep._io import atomic_write_parquet, atomic_write_text, point_paths
+from starbench.eval.sweep._io import (
+    atomic_write_parquet,
+    atomic_write_text,
+    point_paths,
+    read_parquet_tag,
+)
 from starbench.scenes import load_scene
 from starbench.sim import field_stars, render
 
-__all__ = ["RunConfig", "compute_point", "run_sweep", "regenerate_frame", "DEFAULT_METHODS"]
+__all__ = ["RunConfig", "compute_point", "run_sweep", "regenerate_frame", "point_tag",
+           "DEFAULT_METHODS", "RUN_FOLDER_KIND"]
 
 log = logging.getLogger("starbench")
 
@@ -38,6 +49,8 @@ DEFAULT_METHODS = ("none", "adaptthr", "wiener", "auto")
 # Stars count as truth when this much of their flux lands in the frame; partly visible stars
 # may be matched (not false) but are not counted as lost.
 FULL_FRACTION = 0.999
+#: the kind of folder ``eval run`` writes (its marker, eval/sweep/_outdir.py)
+RUN_FOLDER_KIND = "eval-run"
 
 
 @dataclass(frozen=True)
@@ -216,6 +229,16 @@ def _rate_source(scene, seed: int, point: int, run: int):
 
 
 # --------------------------------------------------------------------------- files
+def point_tag(cfg: RunConfig, i: int, params: dict) -> str:
+    """What point ``i``'s files were computed for: sha256 of the run's configuration (all but
+    the sweep strings, which only enumerate the points), the point's index (its seeds) and its
+    parameters."""
+    conf = json.loads(cfg.to_json())
+    conf.pop("sweeps")
+    doc = {"config": conf, "point": int(i), "params": params}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+
+
 #: columns every point's frames file must hold (besides the swept parameters)
 POINT_FRAME_COLUMNS = ("point", "run", "method", "psnr_db", "centroid_err_px", "lost", "false")
 
@@ -228,6 +251,14 @@ def _point_ok(out: Path, i: int, cfg: RunConfig, params: dict) -> bool:
     if not fpath.exists():
         return False
     try:
+        want_tag = point_tag(cfg, i, params)
+        for path in (fpath, spath):
+            tag = read_parquet_tag(path)
+            if tag != want_tag:
+                msg = (f"{path.name} was computed for other parameters (tag "
+                       f"{str(tag)[:12]}, this point's is {want_tag[:12]})" if tag else
+                       f"{path.name} does not record what it was computed for")
+                raise ValueError(msg)
         frames = pd.read_parquet(fpath)
         pd.read_parquet(spath)
         missing = [c for c in (*POINT_FRAME_COLUMNS, *params) if c not in frames.columns]
@@ -263,16 +294,20 @@ def _versions() -> dict:
 
 
 def prepare_out(cfg: RunConfig, out: Path) -> None:
-    """Create DIR, or check it holds this same run (resume); remove stale temporary files."""
-    out.mkdir(parents=True, exist_ok=True)
+    """Create DIR, or check it holds this same run (resume); remove this kind of run's stale
+    temporary files (only starbench's own names, only in DIR and DIR/points)."""
+    from starbench.eval.sweep._outdir import claim_folder, clean_temporary_files
+
+    claim_folder(out, RUN_FOLDER_KIND)
     (out / "points").mkdir(exist_ok=True)
-    for stale in out.rglob(".*.tmp*"):
-        stale.unlink(missing_ok=True)
+    clean_temporary_files(out, out / "points")
     run_json = out / "run.json"
     if run_json.exists():
         try:
             old = json.loads(run_json.read_text())
-        except json.JSONDecodeError:
+        except (OSError, ValueError):
+            old = {}
+        if not isinstance(old, dict):
             old = {}
         if old.get("key") not in (None, cfg.key):
             msg = (f"--out {out} holds a different run (key {old.get('key')}, this run is "
@@ -343,7 +378,7 @@ def run_sweep(cfg: RunConfig, out: str | os.PathLike[str], *, workers: int | Non
     validate_points(cfg, cfg.points())
     if scheduler:
         probe_scheduler(scheduler)
-    with OutputLock(out):
+    with OutputLock(out, kind=RUN_FOLDER_KIND):
         return _run_sweep_locked(cfg, out, workers=workers, scheduler=scheduler,
                                  progress=progress, sink=sink,
                                  no_worker_timeout_s=no_worker_timeout_s)
@@ -367,8 +402,10 @@ def _run_sweep_locked(cfg: RunConfig, out, *, workers, scheduler, progress, sink
 
     def save(i: int, result: dict) -> None:
         fpath, spath = point_paths(out, i)
-        atomic_write_parquet(result["stars"], spath)  # stars first: frames marks completion
-        atomic_write_parquet(pd.DataFrame(result["frames"]), fpath)
+        tag = point_tag(cfg, i, points[i])
+        # stars first: frames marks completion
+        atomic_write_parquet(result["stars"], spath, tag=tag)
+        atomic_write_parquet(pd.DataFrame(result["frames"]), fpath, tag=tag)
 
     bar = tqdm(total=len(points), initial=len(points) - len(pending), desc="sweep",
                unit="point", disable=not progress, leave=False)

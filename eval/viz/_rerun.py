@@ -34,6 +34,7 @@ images logged are exactly the ``images`` the caller passes.
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import math
 import shutil
@@ -152,14 +153,21 @@ def open_sink(mode: str | RerunMode | None, app_id: str, *,
     # the log tick would only add noise to the time panel.
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
-    if parsed.kind == "save":
-        path = Path(parsed.target)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        rec.save(path)
-    elif parsed.kind == "connect":
-        rec.connect_grpc(parsed.target)
-    else:
-        rr.spawn(recording=rec, executable_path=_viewer_executable())
+    try:
+        if parsed.kind == "save":
+            from starbench.sim import check_output_paths
+
+            path = Path(parsed.target)
+            check_output_paths(path, option="--rerun save:")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            rec.save(path)
+        elif parsed.kind == "connect":
+            rec.connect_grpc(parsed.target)
+        else:
+            rr.spawn(recording=rec, executable_path=_viewer_executable())
+    except RuntimeError as exc:  # rerun's error for a sink it cannot open
+        msg = f"--rerun {parsed.kind}{':' + parsed.target if parsed.target else ''}: {exc}"
+        raise OSError(errno.EIO, msg) from None
     log.info("rerun: %s%s", parsed.kind, f" {parsed.target}" if parsed.target else "")
     return RerunSink(rec, mode=parsed, error_scale=error_scale, colormap=colormap)
 

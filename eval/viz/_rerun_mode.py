@@ -18,6 +18,7 @@ RERUN_MODES = ("connect[:ADDRESS]", "save:PATH.rrd", "spawn")
 DEFAULT_VIEWER_URL = "rerun+http://127.0.0.1:9876/proxy"
 INSTALL_HINT = "pip install 'starbench[rerun]' (the rerun-sdk package)"
 _DEFAULT_GRPC_PORT = 9876
+_MAX_PORT = 65535  # TCP ports
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,10 @@ def parse_rerun_mode(text: str) -> RerunMode:
             host, port = rest, str(_DEFAULT_GRPC_PORT)
         if not port.isdigit():
             msg = f"--rerun connect address must be HOST:PORT or a rerun URL, got {rest!r}"
+            raise ValueError(msg)
+        if not 1 <= int(port) <= _MAX_PORT:
+            msg = (f"--rerun connect port must be a whole number within 1 <= port <= "
+                   f"{_MAX_PORT}, got {port}")
             raise ValueError(msg)
         return RerunMode("connect", f"rerun+http://{host}:{port}/proxy")
     msg = f"--rerun MODE only takes values from: {', '.join(RERUN_MODES)}; got {text!r}"

@@ -1,0 +1,200 @@
+"""Hardening, round two (issue 26): never report another run's numbers, never touch a user's
+files, bound every input.
+
+One test (or a few) per defect of the issue, numbered as there: silently wrong results (1, 3,
+5), data loss (6, 7, 8), hangs (9, 10), then the tracebacks and unclear errors. Scenes are small
+(128 x 128 px) so that each test takes seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from starbench.eval.cli import main
+from starbench.scenes import load_scene, scene_to_toml
+
+#: a command refused on its input must answer well within this (no list built, nothing run)
+REFUSAL_S = 10.0
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> str:
+    """A 128 x 128 px scene file (a handful of stars: runs take seconds)."""
+    p = tmp_path_factory.mktemp("scene") / "tiny.toml"
+    p.write_text(scene_to_toml(load_scene("star1000", width_px=128, height_px=128,
+                                          mag_limit=8.0)))
+    return str(p)
+
+
+def _error(err: str) -> str:
+    """The one ``starbench ...: error: ...`` line of stderr (never a traceback)."""
+    assert "Traceback" not in err, err
+    lines = [ln for ln in err.strip().splitlines()
+             if ln.startswith("starbench") and ": error: " in ln]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def _snapshot(root: Path) -> dict:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file()}
+
+
+def _run(tiny, out, sweep, *extra):
+    return ["eval", "run", "--scene", tiny, "--sweep", sweep, "--runs", "1", "--methods",
+            "none", "--out", str(out), *extra]
+
+
+# --------------------------------------------------------------------------- 1. resume
+def test_1_resume_without_run_json_recomputes_other_points(tiny, tmp_path, capsys):
+    """Point files record what they were computed for: with run.json deleted (or corrupt), a
+    run with other sweep values recomputes instead of reporting the old rows."""
+    out = tmp_path / "D"
+    assert main([*_run(tiny, out, "omega=0,1"), "--json"]) == 0
+    capsys.readouterr()
+    for damage in ("delete", "corrupt"):
+        if damage == "delete":
+            (out / "run.json").unlink()
+        else:
+            (out / "run.json").write_text("{not json")
+        sweep = "omega=6,7" if damage == "delete" else "omega=2,3"
+        assert main([*_run(tiny, out, sweep), "--json"]) == 0
+        res = json.loads(capsys.readouterr().out)
+        want = {6, 7} if damage == "delete" else {2, 3}
+        assert {r["omega_deg_s"] for r in res["summary"]} == want
+        frames = pd.read_parquet(out / "frames.parquet")
+        assert set(frames["omega_deg_s"]) == want
+        assert json.loads((out / "run.json").read_text())["points"] == [
+            {"omega_deg_s": v} for v in sorted(want)]
+
+
+def test_1_point_files_without_a_tag_are_not_trusted(tmp_path):
+    from starbench.eval.sweep._io import point_paths
+    from starbench.eval.sweep._runner import RunConfig, _point_ok
+
+    cfg = RunConfig(sweeps=("omega=0",), methods=("none",), runs=1)
+    (tmp_path / "points").mkdir()
+    fpath, spath = point_paths(tmp_path, 0)
+    # a file with every column the check wants, but no record of its parameters
+    pd.DataFrame({"point": [0], "run": [0], "method": ["none"], "psnr_db": [1.0],
+                  "centroid_err_px": [0.1], "lost": [0], "false": [0],
+                  "omega_deg_s": [0.0]}).to_parquet(fpath)
+    pd.DataFrame({"point": [0]}).to_parquet(spath)
+    assert not _point_ok(tmp_path, 0, cfg, {"omega_deg_s": 0.0})
+    assert not fpath.exists()
+
+
+def test_1_dataset_frames_carry_their_tag(tiny, tmp_path, capsys):
+    """A dataset whose dataset.json is gone remakes the frames made for another config."""
+    out = tmp_path / "ds"
+    assert main(["dataset", "generate", "--scene", tiny, "--frames", "1", "--out", str(out),
+                 "--seed", "1"]) == 0
+    (out / "dataset.json").unlink()
+    capsys.readouterr()
+    assert main(["dataset", "generate", "--scene", tiny, "--frames", "1", "--out", str(out),
+                 "--seed", "2", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["new_frames"] == 1
+    manifest = pd.read_parquet(out / "manifest.parquet")
+    assert list(manifest["seed"]) == [2]
+
+
+# --------------------------------------------------------------------------- 6, 7. folders
+def test_6_7_a_foreign_folder_is_refused_and_left_alone(tiny, tmp_path, capsys):
+    """An out folder that is not empty and not starbench's is refused, before anything is
+    written, by every command that writes one; the user's files are unchanged."""
+    notes = tmp_path / "notes"
+    (notes / "sub").mkdir(parents=True)
+    (notes / "summary.md").write_text("my notes\n")
+    (notes / "summary.csv").write_text("a,b\n1,2\n")
+    (notes / ".draft.tmp").write_text("draft")
+    (notes / "sub" / ".config.tmp_backup").write_text("backup")
+    before = _snapshot(notes)
+    for argv in (_run(tiny, notes, "omega=0"),
+                 ["dataset", "generate", "--scene", tiny, "--frames", "1", "--out", str(notes)],
+                 ["eval", "fig10", "--scene", tiny, "--omega", "0", "--runs", "1", "--out",
+                  str(notes)],
+                 ["eval", "identify", "--scene", tiny, "--frames", "1", "--out", str(notes)]):
+        t0 = time.perf_counter()
+        assert main(argv) == 2, argv
+        assert time.perf_counter() - t0 < REFUSAL_S
+        line = _error(capsys.readouterr().err)
+        assert "--out" in line and "not empty" in line, line
+    assert _snapshot(notes) == before
+
+
+def test_7_run_and_dataset_folders_do_not_mix(tiny, tmp_path, capsys):
+    ds = tmp_path / "ds"
+    assert main(["dataset", "generate", "--scene", tiny, "--frames", "1", "--out", str(ds)]) == 0
+    capsys.readouterr()
+    before = _snapshot(ds)
+    assert main(_run(tiny, ds, "omega=0")) == 2
+    line = _error(capsys.readouterr().err)
+    assert "dataset folder" in line and "eval-run" in line, line
+    assert _snapshot(ds) == before
+
+
+def test_6_only_starbench_temporary_files_are_cleaned(tiny, tmp_path, capsys):
+    """Resuming a dataset removes the temporary files a dead run left (starbench's own
+    names) and nothing else, not in sub-folders."""
+    out = tmp_path / "ds"
+    argv = ["dataset", "generate", "--scene", tiny, "--frames", "1", "--out", str(out)]
+    assert main(argv) == 0
+    (out / "sub").mkdir()
+    user = {out / ".draft.tmp": "draft", out / "sub" / ".config.tmp_backup": "backup",
+            out / "frames" / ".notes.tmp1": "mine"}
+    for p, text in user.items():
+        p.write_text(text)
+    debris = out / "frames" / ".f000000.exr.starbench-tmp.999999"
+    debris.write_bytes(b"partial")
+    assert main(argv) == 0
+    assert {p: p.read_text() for p in user} == user
+    assert not debris.exists()
+
+
+# --------------------------------------------------------------------------- 8. render
+def test_8_render_onto_a_folder_writes_nothing(tiny, tmp_path, capsys):
+    (tmp_path / "X.exr").mkdir()
+    (tmp_path / "X.parquet").write_text("the user's")
+    before = _snapshot(tmp_path)
+    assert main(["render", "--scene", tiny, "--out", str(tmp_path / "X.exr")]) == 1
+    line = _error(capsys.readouterr().err)
+    assert "--out" in line and "folder" in line, line
+    assert _snapshot(tmp_path) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["X.exr", "X.parquet"]
+
+
+@pytest.mark.parametrize("target", ["/proc/v.exr", "{tmp}/X.defects.parquet/"])
+def test_8_render_checks_every_target_first(tiny, tmp_path, capsys, target):
+    if "{tmp}" in target:
+        (tmp_path / "X.defects.parquet").mkdir()
+        out = str(tmp_path / "X.exr")
+    else:
+        out = target
+    assert main(["render", "--scene", tiny, "--out", out]) == 1
+    _error(capsys.readouterr().err)
+    assert not (tmp_path / "X.exr").exists() and not (tmp_path / "X.parquet").exists()
+    assert not list(tmp_path.glob(".*"))
+
+
+def test_8_write_frame_failure_leaves_nothing(tmp_path, monkeypatch):
+    """A write that fails half-way renames nothing into place and leaves no temporary file."""
+    import numpy as np
+
+    from starbench.sim import Frame, write_frame
+
+    frame = Frame(np.zeros((4, 4), np.float32), pd.DataFrame({"x": [1.0]}), {})
+
+    def boom(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("pyarrow.parquet.write_table", boom)
+    with pytest.raises(OSError, match="No space"):
+        write_frame(tmp_path / "f.exr", frame, extra_tables={".defects.parquet":
+                                                             pd.DataFrame({"a": [1]})})
+    assert list(tmp_path.iterdir()) == []
