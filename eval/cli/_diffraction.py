@@ -22,7 +22,6 @@ def _cmd_diffraction(args) -> int:
         parse_defocus_list,
         plot_diffraction,
     )
-
     from starbench.eval.sweep._outdir import check_folder, claim_folder
 
     out = Path(args.out)

@@ -34,7 +34,6 @@ def _cmd_identify(args) -> int:
     from starbench.eval._errors import UsageError
     from starbench.eval._identify import identify_eval
     from starbench.eval.cli._json import emit_json
-
     from starbench.eval.sweep._outdir import check_folder, claim_folder
 
     if args.frames < 1:
