@@ -20,6 +20,20 @@ __all__ = ["DISTORTION_KEYS", "Sensor", "Pointing", "Motion", "Noise", "Gyro", "
 
 #: widest field (deg, along the larger side) a scene may have: the catalogue query's limit
 MAX_FOV_DEG = 170.0
+#: most the camera may turn during one frame's read-out (deg): the star field is queried that
+#: far beyond the field of view (the catalogue query's margin limit is 90 deg)
+MAX_TURN_DEG = 60.0
+#: most pixels a frame may have (8192 x 8192): a float64 frame is then 512 MiB, and a sweep
+#: holds several (clean, noisy, restored, references) at once
+MAX_FRAME_PX = 8192 * 8192
+#: most ADC bits: the noise model tabulates the output distribution over every DN code
+#: (2^adc_bits of them per dark class; 2^32 would be 32 GiB a class)
+MAX_ADC_BITS = 16
+#: largest defocus blur radius (px): the disk's PSF table is 8x oversampled with 8^2 coverage
+#: samples a cell, ~(128 (R + 0.5))^2 x 9 bytes: 270 MB at 40 px
+MAX_BLUR_RADIUS_PX = 40.0
+#: largest Gaussian PSF sigma (px): its tables and per-star windows grow as sigma^2
+MAX_PSF_SIGMA_PX = 40.0
 
 
 _MIN_MAGNITUDE = 1e-12
@@ -214,6 +228,11 @@ class Sensor:
     def __post_init__(self):
         _num(self, "width_px", "px", ge=8, integer=True)
         _num(self, "height_px", "px", ge=8, integer=True)
+        if self.width_px * self.height_px > MAX_FRAME_PX:
+            msg = (f"width_px x height_px must be <= {MAX_FRAME_PX} px (8192 x 8192: the "
+                   f"frames' memory), got {self.width_px} x {self.height_px} = "
+                   f"{self.width_px * self.height_px} px")
+            raise ConfigError(msg)
         _num(self, "pixel_pitch_um", "um", gt=0)
         _num(self, "focal_length_mm", "mm", gt=0)
         _num(self, "aperture_mm", "mm", gt=0)
@@ -222,7 +241,7 @@ class Sensor:
         if self.psf_kind not in kinds:
             msg = f"psf_kind must be one of {sorted(kinds)}, got {self.psf_kind!r}"
             raise ConfigError(msg)
-        _num(self, "psf_sigma_px", "px", ge=0)
+        _num(self, "psf_sigma_px", "px", ge=0, le=MAX_PSF_SIGMA_PX)
         if self.psf_kind in ("gaussian", "gauss_pillbox") and self.psf_sigma_px <= 0:
             msg = (f"psf_sigma_px must be > 0 px for psf_kind={self.psf_kind!r}, "
                    f"got {self.psf_sigma_px}")
@@ -230,6 +249,15 @@ class Sensor:
         _num(self, "defocus_um", "um", ge=0)
         if self.psf_kind in ("pillbox", "gauss_pillbox", "airy_pillbox") and self.defocus_um <= 0:
             msg = f"defocus_um must be > 0 um for psf_kind={self.psf_kind!r}, got {self.defocus_um}"
+            raise ConfigError(msg)
+        if self.defocus_um > 0 and self.pillbox_radius_px > MAX_BLUR_RADIUS_PX:
+            # the largest defocus this optics allows: R = (D/2) d / (f + d) / pitch
+            r_mm = MAX_BLUR_RADIUS_PX * self.pixel_pitch_um * 1e-3
+            d_max = (r_mm * self.focal_length_mm / (self.aperture_mm / 2.0 - r_mm) * 1e3
+                     if self.aperture_mm / 2.0 > r_mm else math.inf)
+            msg = (f"defocus_um must give a blur radius <= {MAX_BLUR_RADIUS_PX:g} px (the PSF "
+                   f"table's memory; here defocus_um <= {d_max:.6g} um), got "
+                   f"{self.defocus_um} um (blur radius {self.pillbox_radius_px:.4g} px)")
             raise ConfigError(msg)
         if self.psf_kind == "airy" and self.defocus_um != 0:
             msg = (f"defocus_um must be 0 um for psf_kind='airy' (in focus; 'airy_pillbox' adds "
@@ -241,7 +269,7 @@ class Sensor:
         _num(self, "optics_transmission", "", gt=0, le=1)
         _num(self, "zero_point_ph_s_cm2", "photons/s/cm^2", gt=0)
         _num(self, "full_well_e", "e-", gt=0)
-        _num(self, "adc_bits", "bits", ge=1, le=32, integer=True)
+        _num(self, "adc_bits", "bits", ge=1, le=MAX_ADC_BITS, integer=True)
         if self.gain_e_per_dn is not None:
             _num(self, "gain_e_per_dn", "e-/DN", gt=0)
         _num(self, "analog_gain", "", gt=0)
@@ -291,7 +319,8 @@ class Sensor:
             msg = f"readout must be one of {sorted(READOUTS)}, got {self.readout!r}"
             raise ConfigError(msg)
         _num(self, "line_time_us", "us", ge=0)
-        if self.line_time_us * 1e-6 * (self.height_px - 1) > 10.0:
+        # a global shutter reads no line times: the rule binds only the rolling read-out
+        if self.readout == "rolling" and self.line_time_us * 1e-6 * (self.height_px - 1) > 10.0:
             msg = (f"line_time_us must read the frame in <= 10 s: {self.height_px} rows x "
                    f"line_time_us, got {self.line_time_us} us")
             raise ConfigError(msg)
@@ -610,6 +639,21 @@ class Scene:
 
     def __post_init__(self):
         _num(self, "mag_limit", "mag", ge=-2.0, le=20.0)
+        for key, typ in (("name", str), ("notes", str), ("sensor", Sensor),
+                         ("pointing", Pointing), ("motion", Motion), ("noise", Noise),
+                         ("gyro", Gyro)):
+            if not isinstance(getattr(self, key), typ):
+                msg = (f"{key} must be a {typ.__name__}, got {getattr(self, key)!r} "
+                       f"({type(getattr(self, key)).__name__})")
+                raise ConfigError(msg)
+        turn = abs(self.motion.omega_deg_s) * self.sensor.readout_span_s
+        if turn > MAX_TURN_DEG:
+            msg = (f"omega_deg_s x the read-out ({self.sensor.readout_span_s:g} s: exposure_s"
+                   f"{' + rows x line_time_us' if self.sensor.readout == 'rolling' else ''}) "
+                   f"must turn the camera by <= {MAX_TURN_DEG:g} deg during one frame, got "
+                   f"{self.motion.omega_deg_s} deg/s x {self.sensor.readout_span_s:g} s = "
+                   f"{turn:.6g} deg")
+            raise ConfigError(msg)
 
     @property
     def gain_e_per_dn(self) -> float:

@@ -25,8 +25,17 @@ def scene_from_dict(d: dict) -> Scene:
         msg = f"unknown scene keys {sorted(extra)}; valid: {sorted(known)}"
         raise ConfigError(msg)
 
+    for key in ("name", "notes"):
+        if key in d and not isinstance(d[key], str):
+            msg = f"scene key {key} must be a string, got {d[key]!r} ({type(d[key]).__name__})"
+            raise ConfigError(msg)
+
     def build(typ, key):
         sub = d.get(key, {})
+        if not isinstance(sub, dict):
+            msg = (f"scene key {key} must be a table ([{key}] with its keys), got {sub!r} "
+                   f"({type(sub).__name__})")
+            raise ConfigError(msg)
         names = {f for f in typ.__dataclass_fields__}
         bad = set(sub) - names
         if bad:
@@ -57,7 +66,15 @@ def load_scene(name_or_path: str | os.PathLike[str] = "star1000", **overrides) -
         if not p.exists():
             msg = f"scene file not found: {p}"
             raise ConfigError(msg)
-        text = p.read_text(encoding="utf-8")
+        try:
+            text = p.read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            msg = (f"scene file {p}: not UTF-8 text (TOML is UTF-8; byte "
+                   f"{exc.object[exc.start]:#04x} at offset {exc.start})")
+            raise ConfigError(msg) from None
+        except IsADirectoryError:
+            msg = f"scene file {p} is a folder, not a TOML file"
+            raise ConfigError(msg) from None
     else:
         names = scene_names()
         if str(name_or_path) not in names:

@@ -198,3 +198,107 @@ def test_8_write_frame_failure_leaves_nothing(tmp_path, monkeypatch):
         write_frame(tmp_path / "f.exr", frame, extra_tables={".defects.parquet":
                                                              pd.DataFrame({"a": [1]})})
     assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------- 3. Mitsuba
+def _mitsuba_or_skip():
+    try:
+        from starbench.sim.mitsuba import load_mitsuba
+
+        _, _, name = load_mitsuba()
+    except ImportError as exc:
+        pytest.skip(f"Mitsuba unavailable: {exc}")
+    if name.startswith("scalar"):
+        pytest.skip("no vectorised Mitsuba variant (LLVM) here")
+
+
+def test_3_mitsuba_render_is_the_same_bytes_for_a_seed(tiny, tmp_path, capsys):
+    """Two renders of one seed: identical EXR and labels files (no wall-clock in them)."""
+    _mitsuba_or_skip()
+    files = []
+    for k in (1, 2):
+        out = tmp_path / f"m{k}.exr"
+        assert main(["render", "--scene", tiny, "--renderer", "mitsuba", "--omega", "2",
+                     "--seed", "3", "--out", str(out)]) == 0
+        files.append((out.read_bytes(), out.with_suffix(".parquet").read_bytes()))
+    assert files[0] == files[1]
+    from starbench.sim import read_frame
+
+    frame, _ = read_frame(tmp_path / "m1.exr")
+    assert "render_s" not in frame.meta["mitsuba"]
+
+
+@pytest.mark.parametrize("argv", [
+    ["--variant", "scalar_rgb"], ["--max-stars", "0"], ["--width-px", "0"],
+    ["--width-px", "128", "--height-px", "128"]])
+def test_5_compare_renderers_refuses_to_compare_nothing(argv, capsys, monkeypatch):
+    monkeypatch.delenv("STARBENCH_MITSUBA_VARIANT", raising=False)
+    t0 = time.perf_counter()
+    assert main(["eval", "compare-renderers", "--cases", "static", *argv]) == 2
+    assert time.perf_counter() - t0 < REFUSAL_S
+    _error(capsys.readouterr().err)
+
+
+def test_compare_renderers_refuses_a_scalar_variant_from_the_environment(capsys, monkeypatch):
+    monkeypatch.setenv("STARBENCH_MITSUBA_VARIANT", "scalar_rgb")
+    assert main(["eval", "compare-renderers", "--cases", "static"]) == 2
+    assert "STARBENCH_MITSUBA_VARIANT" in _error(capsys.readouterr().err)
+
+
+# --------------------------------------------------------------------------- scene files
+@pytest.mark.parametrize(("text", "names"), [
+    ("sensor = 5\n", "sensor must be a table"),
+    ('notes = { a = 1 }\n', "notes must be a string"),
+    ("name = 3\n", "name must be a string"),
+    ("[sensor]\nadc_bits = 32\n", "adc_bits must be <= 16 bits, got 32"),
+    ("[sensor]\nwidth_px = 40000\nheight_px = 40000\n", "width_px x height_px must be <="),
+    ("[sensor]\npsf_sigma_px = 1e6\n", "psf_sigma_px must be <= 40.0 px"),
+    ("[motion]\nomega_deg_s = 3600\n", "must turn the camera by <= 60 deg"),
+])
+def test_bad_scene_files_are_named_errors(tmp_path, capsys, text, names):
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    t0 = time.perf_counter()
+    assert main(["scene", "info", "--scene", str(f)]) == 2
+    assert time.perf_counter() - t0 < REFUSAL_S
+    assert names in _error(capsys.readouterr().err)
+
+
+def test_a_non_utf8_scene_file_is_named(tmp_path, capsys):
+    f = tmp_path / "latin1.toml"
+    f.write_bytes('notes = "Québec"\n'.encode("latin-1"))
+    assert main(["scene", "info", "--scene", str(f)]) == 2
+    line = _error(capsys.readouterr().err)
+    assert str(f) in line and "UTF-8" in line
+
+
+def test_a_huge_global_shutter_sensor_is_not_refused_by_line_time(tmp_path, capsys):
+    """line_time_us binds only the rolling read-out."""
+    from starbench.scenes import ConfigError
+
+    s = load_scene("star1000", width_px=8000, height_px=8000, pixel_pitch_um=1.0,
+                   line_time_us=2000.0)
+    assert s.sensor.readout == "global"
+    with pytest.raises(ConfigError, match="line_time_us"):
+        s.replace(readout="rolling")
+
+
+@pytest.mark.parametrize(("opt", "names"), [
+    (["--defocus-um", "1e6"], "defocus_um must give a blur radius <= 40 px"),
+    (["--omega", "3600"], "omega_deg_s"),
+])
+def test_render_bounds_memory_before_allocating(tiny, tmp_path, capsys, opt, names):
+    t0 = time.perf_counter()
+    assert main(["render", "--scene", tiny, "--out", str(tmp_path / "f.exr"), *opt]) == 2
+    assert time.perf_counter() - t0 < REFUSAL_S
+    assert names in _error(capsys.readouterr().err)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("mode", ["save:/proc/x.rrd", "connect:notahost:99999"])
+def test_rerun_targets_that_cannot_work_are_messages(tiny, tmp_path, capsys, mode):
+    pytest.importorskip("rerun")
+    rc = main(["render", "--scene", tiny, "--out", str(tmp_path / "f.exr"), "--rerun", mode])
+    assert rc in (1, 2)
+    assert "--rerun" in _error(capsys.readouterr().err)
+    assert not (tmp_path / "f.exr").exists()

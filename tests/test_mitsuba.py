@@ -256,8 +256,8 @@ def test_physical_falloff_is_cos_theta_of_the_star():
 def test_roll_arc_and_deterministic():
     """A star far from the boresight under roll follows the arc: its centroid is the time
     average of the exact track (closed form for a circle); the same seed gives the same
-    frame up to the order of the film's float32 atomic adds (1.6e-5 of a pixel seen), another
-    seed another."""
+    frame, bit for bit (the film is rendered on one Dr.Jit thread: issue 26), another seed
+    another."""
     sc = load_scene("star1000", width_px=256, height_px=256, omega_deg_s=10.0, axis="z")
     x0, y0 = 240.0, 127.5
     stars = _stars_at(sc, [[x0, y0]])
@@ -265,7 +265,7 @@ def test_roll_arc_and_deterministic():
     f2 = render_mitsuba(sc, stars, falloff="none", seed=5)
     f3 = render_mitsuba(sc, stars, falloff="none", seed=6)
     peak = float(f1.clean_e.max())
-    np.testing.assert_allclose(f1.clean_e, f2.clean_e, rtol=0, atol=1e-4 * peak)
+    np.testing.assert_array_equal(f1.clean_e, f2.clean_e)
     assert np.abs(f1.clean_e - f3.clean_e).max() > 1e-3 * peak
     cx = cy = 127.5
     r = x0 - cx

@@ -34,6 +34,8 @@ COMPARE_SAMPLES_PER_PX = 256
 # Stars with at least this fraction of their light in the frame are compared (both renderers
 # cut a star at the frame edge the same way, but a sliver's relative flux says little).
 MIN_IN_FRAME = 0.5
+#: the Mitsuba variants the renderer runs on (its Python sensor needs a wavefront)
+VECTOR_VARIANTS = ("cuda_ad_mono", "llvm_ad_mono")
 
 
 def _moments(img: np.ndarray) -> tuple[float, float, float]:
@@ -142,14 +144,38 @@ def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
     if unknown:
         msg = f"cases must be among {sorted(CASES)}, got {unknown}"
         raise ValueError(msg)
+    if max_stars is not None and (int(max_stars) != max_stars or max_stars < 1):
+        msg = f"max_stars must be a whole number >= 1, got {max_stars!r}"
+        raise ValueError(msg)
     base = load_scene(scene, **overrides)
-    out = []
+    # Before any Mitsuba render: some case must have a star to compare (a comparison of 0
+    # stars is no comparison, and must not exit 0); a case without one is reported as such.
+    from starbench.sim import render
+
+    plan, empty = [], []
     for name in cases:
         factor, axis = CASES[name]
         sc = base.replace(omega_deg_s=factor * omega_deg_s, axis=axis)
         stars = field_stars(sc)
         if max_stars is not None:
             stars = stars.sort_values("v_mag").head(max_stars)
+        lab = render(sc, stars).labels if len(stars) else None
+        if lab is None or not (lab.in_frame_fraction >= MIN_IN_FRAME).any():
+            empty.append(name)
+        plan.append((name, sc, stars))
+    if len(empty) == len(plan):
+        limit = "" if max_stars is None else f", --max-stars {max_stars}"
+        msg = (f"compare-renderers: no star has >= {MIN_IN_FRAME:.0%} of its light in the "
+               f"{base.sensor.width_px} x {base.sensor.height_px} px frame in any case "
+               f"({', '.join(empty)}; mag_limit {base.mag_limit}{limit}): nothing to compare; "
+               f"use a larger frame or a fainter --mag-limit")
+        raise ValueError(msg)
+    for name in empty:
+        log.warning("compare-renderers case %s: no star with >= %.0f%% of its light in the "
+                    "frame; that case compares none", name, 100 * MIN_IN_FRAME)
+    out = []
+    for name, sc, stars in plan:
+        axis = CASES[name][1]
         t0 = time.perf_counter()
         res = compare_case(sc, stars, falloff=falloff, variant=variant,
                            samples_per_px=samples_per_px)
@@ -163,7 +189,18 @@ def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
 
 
 def _cmd(args) -> int:
+    from starbench.eval._errors import UsageError
     from starbench.eval.cli._json import emit_json
+    from starbench.sim.mitsuba._variant import VARIANT_ENV, choose_variant
+
+    try:
+        variant = choose_variant(args.variant)
+    except ValueError as exc:
+        raise UsageError(f"{VARIANT_ENV}: {exc}") from None
+    if variant not in VECTOR_VARIANTS:
+        where = "--variant" if args.variant else VARIANT_ENV
+        raise UsageError(f"{where} must be one of {sorted(VECTOR_VARIANTS)} (the renderer's "
+                         f"Python sensor needs a vectorised variant), got {variant!r}")
 
     over = {}
     for key in ("width_px", "height_px", "mag_limit", "psf_kind", "defocus_um",
@@ -199,14 +236,17 @@ def register(esub) -> None:
     p.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     p.add_argument("--falloff", choices=["cos4", "none"], default="cos4",
                    help="Mitsuba falloff (cos4 is accounted for before comparing)")
-    p.add_argument("--variant", help="Mitsuba variant (default: automatic)")
-    p.add_argument("--width-px", type=int, help="reduced frame width (default: the scene's)")
-    p.add_argument("--height-px", type=int)
+    p.add_argument("--variant", choices=sorted(VECTOR_VARIANTS),
+                   help="Mitsuba variant (default: $STARBENCH_MITSUBA_VARIANT or automatic)")
+    p.add_argument("--width-px", type=count("--width-px", minimum=8),
+                   help="reduced frame width (default: the scene's)")
+    p.add_argument("--height-px", type=count("--height-px", minimum=8))
     p.add_argument("--mag-limit", type=finite("--mag-limit"))
     p.add_argument("--psf-kind", choices=["gaussian", "gauss_pillbox", "pillbox"])
     p.add_argument("--defocus-um", type=finite("--defocus-um"))
     p.add_argument("--psf-sigma-px", type=finite("--psf-sigma-px"))
-    p.add_argument("--max-stars", type=int, help="compare only the brightest N stars")
+    p.add_argument("--max-stars", type=count("--max-stars"),
+                   help="compare only the brightest N stars (N >= 1)")
     p.add_argument("--samples-per-px", type=count("--samples-per-px", minimum=4),
                    default=COMPARE_SAMPLES_PER_PX,
                    help="Mitsuba particles per window pixel and replica (default 256)")

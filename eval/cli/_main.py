@@ -81,6 +81,8 @@ def exit_status(exc: BaseException) -> int | None:
         return 2
     if isinstance(exc, CatalogError | OSError | MemoryError):
         return 1  # a bad catalogue file, an unreadable/unwritable path, too little memory
+    if isinstance(exc, ImportError) and not isinstance(exc, ModuleNotFoundError):
+        return 1  # an optional back end that cannot run here (a Mitsuba variant, no LLVM)
     if isinstance(exc, ValueError):
         # an option, a scene key or a sweep out of its rule (ConfigError, SweepError, ...):
         # starbench states its input rules as ValueErrors naming the parameter. A TypeError

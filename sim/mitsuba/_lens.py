@@ -245,7 +245,24 @@ def render_atlas(*, variant: str, atlas, owner, groups, v0, electrons_e, falloff
             # radiance 1 / pi: unit power per particle (area pi, cosine 1 to the lens)
             "pupil": {"type": "disk", "emitter": {"type": "area", "radiance": 1.0 / math.pi}},
         })
-        img = mi.render(scene, spp=int(spp), seed=int(seed))
+        img = _render_deterministic(mi, dr, scene, spp=int(spp), seed=int(seed))
         return np.asarray(img, dtype=np.float64).reshape(atlas.height, atlas.width)
     finally:
         _plans.pop(key, None)
+
+
+def _render_deterministic(mi, dr, scene, *, spp: int, seed: int) -> np.ndarray:
+    """``mi.render`` on one Dr.Jit thread: the particles' splats are float32 atomic adds
+    into the film, whose sum depends on the order threads reach a pixel (two renders of one
+    seed differed by up to 3e-3 e- here, 0.35 e- on the full frame); one thread adds them in
+    one order, so a seed gives the same bytes every time (issue 26). The LLVM kernels stay
+    vectorised (SIMD): on this shared 2-core machine (load ~4) a 1024 x 1024 frame at 5 deg/s
+    took 0.34 s on one thread against 0.96 s on the default pool (medians of 3)."""
+    with _lock:  # the thread count is global to Dr.Jit
+        before = dr.thread_count()
+        dr.set_thread_count(1)
+        try:
+            img = mi.render(scene, spp=spp, seed=seed)
+            return np.array(img, dtype=np.float64)  # evaluated while on one thread
+        finally:
+            dr.set_thread_count(before)

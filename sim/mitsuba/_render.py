@@ -153,7 +153,8 @@ def render_mitsuba(
             image += img_r / replicas
             deposited += dep_r / replicas
             centroids[r] = cen_r
-    render_s = time.perf_counter() - t0
+    # the wall-clock time goes to the log, not the frame: a seed's frame is the same bytes
+    log.debug("mitsuba: %d windows rendered in %.3f s", atlas.n, time.perf_counter() - t0)
     labels = _labels(scene, stars, image, deposited, physical=falloff == "cos4")
     mc = _mc_error(centroids) if replicas >= 2 else None
     meta = frame_meta(scene, seed=seed, renderer="mitsuba")
@@ -164,7 +165,6 @@ def render_mitsuba(
         "atlas_px": [atlas.height, atlas.width],
         "blur_radius_px": float(blur_px), "detector_sigma_px": float(sigma),
         "mc_error_px": mc,
-        "render_s": round(render_s, 4),
     }
     return Frame(image.astype(np.float32), labels, meta)
 
