@@ -46,6 +46,10 @@ RATIO_BIN = 0.01
 LEVEL_RATIO = 1.4
 #: the separation of pattern stars is set for about this many of them per (level size)^2
 PATTERN_STARS_PER_FOV = 30.0
+#: the range of ``stars_per_fov``: a pattern needs 4 stars in a field, and the number of
+#: patterns grows as ~stars_per_fov^4.7 (fov 10..30 deg, V < 7.5: 924 patterns at 4, 12.3
+#: million (294 MB, 61 s) at 30, over 10 min at 60), so 40 (~1 GB) is the most allowed
+STARS_PER_FOV_RANGE = (4.0, 40.0)
 _N_BINS = int(math.ceil(1.0 / RATIO_BIN)) + 2
 
 
@@ -217,7 +221,7 @@ def _levels(fov_min_deg: float, fov_max_deg: float) -> np.ndarray:
     return np.asarray(sizes)
 
 
-def _check_inputs(fov_min_deg, fov_max_deg, mag_limit):
+def _check_inputs(fov_min_deg, fov_max_deg, mag_limit, stars_per_fov=PATTERN_STARS_PER_FOV):
     for name, v in (("fov_min_deg", fov_min_deg), ("fov_max_deg", fov_max_deg)):
         if not (isinstance(v, int | float) and math.isfinite(v) and 0.5 <= v <= 90.0):
             msg = f"{name} must be within 0.5 <= {name} <= 90 deg, got {v!r}"
@@ -229,6 +233,13 @@ def _check_inputs(fov_min_deg, fov_max_deg, mag_limit):
     if not (isinstance(mag_limit, int | float) and math.isfinite(mag_limit)
             and -2.0 < mag_limit <= 16.0):
         msg = f"mag_limit must be within -2 < mag_limit <= 16 (V), got {mag_limit!r}"
+        raise ValueError(msg)
+    lo, hi = STARS_PER_FOV_RANGE
+    if not (isinstance(stars_per_fov, int | float) and not isinstance(stars_per_fov, bool)
+            and math.isfinite(stars_per_fov) and lo <= stars_per_fov <= hi):
+        msg = (f"stars_per_fov must be within {lo:g} <= stars_per_fov <= {hi:g} pattern stars "
+               f"per (level size)^2 (the database grows as ~stars_per_fov^4.7), got "
+               f"{stars_per_fov!r}")
         raise ValueError(msg)
 
 
@@ -254,7 +265,7 @@ def build_pattern_db(table, *, fov_min_deg: float, fov_max_deg: float, mag_limit
 def _build(table, fov_min_deg, fov_max_deg, mag_limit, stars_per_fov) -> PatternDB:
     from ._astrometry import radec_to_unit
 
-    _check_inputs(fov_min_deg, fov_max_deg, mag_limit)
+    _check_inputs(fov_min_deg, fov_max_deg, mag_limit, stars_per_fov)
     t0 = time.perf_counter()
     v = table["v_mag"].to_numpy(dtype=float)
     sel = np.flatnonzero(np.isfinite(v) & (v < mag_limit))
@@ -304,6 +315,42 @@ def _db_key(files_key: str, fov_min_deg, fov_max_deg, mag_limit, stars_per_fov) 
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
+def _cache_inputs(files_key, fov_min_deg, fov_max_deg, mag_limit, stars_per_fov) -> dict:
+    """What a cached database must have been built from (in its meta, checked on load: a file
+    saved under the expected name but built for other inputs is not used)."""
+    return {"catalog_files_key": str(files_key), "fov_min_deg": float(fov_min_deg),
+            "fov_max_deg": float(fov_max_deg), "mag_limit": float(mag_limit),
+            "stars_per_fov": float(stars_per_fov), "version": PATTERN_DB_VERSION,
+            "ratio_bin": RATIO_BIN, "level_ratio": LEVEL_RATIO}
+
+
+def _check_cached(meta: dict, arrays: dict, want: dict) -> None:
+    """Raise ValueError unless the cached ``meta`` records the inputs ``want`` and the arrays
+    agree with each other and with it. (Files written before the catalogue key was stored
+    carry every build input but that one; they are checked on the others.)"""
+    if not isinstance(meta, dict):
+        msg = "its meta is not a JSON object"
+        raise ValueError(msg)
+    diff = sorted(k for k in want if meta.get(k, want[k] if k == "catalog_files_key" else None)
+                  != want[k])
+    if diff:
+        got = ", ".join(f"{k} {meta.get(k)!r} (not {want[k]!r})" for k in diff)
+        msg = f"built for other inputs: {got}"
+        raise ValueError(msg)
+    n_stars, n_pat = len(arrays["star_xyz"]), len(arrays["pattern_key"])
+    ok = (arrays["star_xyz"].shape == (n_stars, 3) and len(arrays["star_v_mag"]) == n_stars
+          and len(arrays["star_tyc"]) == n_stars
+          and arrays["pattern_stars"].shape == (n_pat, 4)
+          and len(arrays["pattern_largest_rad"]) == n_pat
+          and len(arrays["pattern_level"]) == n_pat
+          and meta.get("patterns") == n_pat and meta.get("stars") == n_stars
+          and (n_pat == 0 or (0 <= arrays["pattern_stars"].min()
+                              and arrays["pattern_stars"].max() < n_stars)))
+    if not ok:
+        msg = "its arrays disagree with each other or with its meta"
+        raise ValueError(msg)
+
+
 def load_pattern_db(catalog=None, *, fov_min_deg: float, fov_max_deg: float,
                     mag_limit: float, stars_per_fov: float = PATTERN_STARS_PER_FOV,
                     use_cache: bool = True, timing: dict | None = None) -> PatternDB:
@@ -318,11 +365,12 @@ def load_pattern_db(catalog=None, *, fov_min_deg: float, fov_max_deg: float,
 
     from ._load import cache_dir, catalog_cache_key, load_tycho2, resolve_source
 
-    _check_inputs(fov_min_deg, fov_max_deg, mag_limit)
+    _check_inputs(fov_min_deg, fov_max_deg, mag_limit, stars_per_fov)
     t0 = time.perf_counter()
     src = resolve_source(catalog)
-    key = _db_key(catalog_cache_key(src.files, "raise"), fov_min_deg, fov_max_deg, mag_limit,
-                  stars_per_fov)
+    files_key = catalog_cache_key(src.files, "raise")
+    key = _db_key(files_key, fov_min_deg, fov_max_deg, mag_limit, stars_per_fov)
+    want = _cache_inputs(files_key, fov_min_deg, fov_max_deg, mag_limit, stars_per_fov)
     path = cache_dir() / f"patterndb-{key}.npz"
     db = None
     if use_cache and path.exists():
@@ -330,16 +378,18 @@ def load_pattern_db(catalog=None, *, fov_min_deg: float, fov_max_deg: float,
             with np.load(path, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in _ARRAYS}
                 meta = json.loads(str(z["meta_json"]))
+            _check_cached(meta, arrays, want)
             db = PatternDB(**arrays, meta=meta)
-        except Exception as exc:  # a damaged cache is rebuilt, never trusted
+        except Exception as exc:  # a damaged or foreign cache is rebuilt, never trusted
             log.warning("ignoring unreadable pattern database %s: %s", path, exc)
             db = None
     cached = db is not None
     if db is None:
         db = _build(load_tycho2(catalog), fov_min_deg, fov_max_deg, mag_limit, stars_per_fov)
+        db.meta["catalog_files_key"] = want["catalog_files_key"]
         if use_cache:
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.npz")
+            tmp = path.with_name(f".{path.stem}.starbench-tmp.{os.getpid()}.npz")
             np.savez(tmp, **{k: getattr(db, k) for k in _ARRAYS},
                      meta_json=np.array(json.dumps(db.meta)))
             os.replace(tmp, path)  # atomic: a half-written cache is never read

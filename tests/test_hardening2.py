@@ -302,3 +302,101 @@ def test_rerun_targets_that_cannot_work_are_messages(tiny, tmp_path, capsys, mod
     assert rc in (1, 2)
     assert "--rerun" in _error(capsys.readouterr().err)
     assert not (tmp_path / "f.exr").exists()
+
+
+# --------------------------------------------------------------------------- 5. bounds
+@pytest.mark.parametrize(("sweep", "names"), [
+    ("calibrate=5", "calibrate must be 0 (no master dark) or 1"),
+    ("calibrate=0.5", "calibrate must be 0"),
+    ("wiener_constant=0", "wiener_balance) must be > 0"),
+    ("threshold=-1", "threshold_sigma) must be > 0"),
+    ("adc_bits=32", "adc_bits must be <= 16 bits, got 32"),
+])
+def test_5_every_sweep_point_is_checked_before_anything_is_written(tiny, tmp_path, capsys,
+                                                                    sweep, names):
+    out = tmp_path / "o"
+    t0 = time.perf_counter()
+    assert main(_run(tiny, out, sweep)) == 2
+    assert time.perf_counter() - t0 < REFUSAL_S
+    assert names in _error(capsys.readouterr().err)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("value", ["0.01", "1e9", "0.5", "2e4"])
+def test_5_crlb_peak_snr_outside_its_range_is_refused(value, capsys):
+    assert main(["eval", "crlb", "--peak-snr", value]) == 2
+    assert "--peak-snr must be within 1 <= peak_snr <= 10000" in _error(capsys.readouterr().err)
+
+
+def test_5_crlb_draws_are_bounded(capsys):
+    t0 = time.perf_counter()
+    assert main(["eval", "crlb", "--draws", "1000000000"]) == 2
+    assert time.perf_counter() - t0 < REFUSAL_S
+    assert "--draws" in _error(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize("value", ["0", "-5", "1e9", "3"])
+def test_5_build_db_stars_per_fov_is_checked(value, capsys):
+    """0 was silently the default 30, -5 a math domain error, 1e9 a MemoryError."""
+    t0 = time.perf_counter()
+    assert main(["catalog", "build-db", f"--stars-per-fov={value}"]) == 2
+    assert time.perf_counter() - t0 < REFUSAL_S
+    assert "--stars-per-fov must be within 4 <=" in _error(capsys.readouterr().err)
+
+
+def test_5_a_pattern_database_built_for_other_inputs_is_not_used(tmp_path, monkeypatch):
+    import shutil
+
+    from starbench.catalog._patterndb import load_pattern_db
+
+    monkeypatch.setenv("STARBENCH_CACHE_DIR", str(tmp_path))
+    t_other: dict = {}
+    other = load_pattern_db(fov_min_deg=25.0, fov_max_deg=40.0, mag_limit=4.0, timing=t_other)
+    t_want: dict = {}
+    want = load_pattern_db(fov_min_deg=25.0, fov_max_deg=40.0, mag_limit=4.5, timing=t_want)
+    assert other.meta["stars"] != want.meta["stars"]
+    shutil.copyfile(t_other["path"], t_want["path"])  # the mag 4.0 file under 4.5's name
+    t: dict = {}
+    got = load_pattern_db(fov_min_deg=25.0, fov_max_deg=40.0, mag_limit=4.5, timing=t)
+    assert not t["cached"]
+    assert got.meta["mag_limit"] == 4.5 and got.meta["stars"] == want.meta["stars"]
+    t2: dict = {}
+    load_pattern_db(fov_min_deg=25.0, fov_max_deg=40.0, mag_limit=4.5, timing=t2)
+    assert t2["cached"]  # the rebuilt file is trusted again
+
+
+# --------------------------------------------------------------------------- 9, 10. hangs
+@pytest.mark.parametrize("cmd", ["fig10", "rolling"])
+@pytest.mark.parametrize("omega", ["0..1e9", "0..inf", "nan", "1,inf", "0..1e6:0.001"])
+def test_9_omega_grids_are_bounded_before_they_are_built(cmd, omega, tmp_path, capsys):
+    t0 = time.perf_counter()
+    assert main(["eval", cmd, "--omega", omega, "--out", str(tmp_path / "o")]) == 2
+    assert time.perf_counter() - t0 < REFUSAL_S
+    assert "--omega" in _error(capsys.readouterr().err)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("sweeps", [["omega=0..1e9"], ["omega=0..99", "roll=0..99", "ra=0..9"],
+                                    ["omega=" + ",".join(["1"] * 20_000)]])
+def test_9_sweep_grids_are_bounded_before_they_are_built(sweeps, tmp_path, capsys):
+    argv = ["eval", "run", "--runs", "1", "--methods", "none", "--out", str(tmp_path / "o")]
+    for s in sweeps:
+        argv += ["--sweep", s]
+    t0 = time.perf_counter()
+    assert main(argv) == 2
+    assert time.perf_counter() - t0 < REFUSAL_S
+    assert "at most 10000 points" in _error(capsys.readouterr().err)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("cmd", [["eval", "run", "--sweep", "omega=0", "--runs", "1"],
+                                 ["dataset", "generate", "--frames", "1"]])
+def test_10_worker_counts_are_bounded(cmd, tmp_path, capsys):
+    from starbench.eval.sweep._cluster import max_local_workers
+
+    t0 = time.perf_counter()
+    assert main([*cmd, "--workers", "100000", "--out", str(tmp_path / "o")]) == 2
+    assert time.perf_counter() - t0 < REFUSAL_S
+    line = _error(capsys.readouterr().err)
+    assert f"--workers must be <= {max_local_workers()}" in line
+    assert not (tmp_path / "o").exists()

@@ -142,5 +142,5 @@ def test_crlb_monte_carlo_scales_with_snr():
     lo = crlb_monte_carlo(peak_snr=5.5, n_draws=500)
     hi = crlb_monte_carlo(peak_snr=22.0, n_draws=500)
     assert hi["crlb_px"] < 0.5 * lo["crlb_px"]
-    with pytest.raises(ValueError, match="peak_snr must be > 0"):
+    with pytest.raises(ValueError, match="peak_snr must be within 1 <= peak_snr <= 10000"):
         crlb_monte_carlo(peak_snr=0.0)

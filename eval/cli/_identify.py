@@ -117,14 +117,22 @@ def _cmd_build_db(args) -> int:
         lo, hi = parse_fov_range(args.fov_deg)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    from starbench.catalog._patterndb import STARS_PER_FOV_RANGE
+
+    # a given 0 is a value to check, not "the default" (it was silently 30)
+    extra = {} if args.stars_per_fov is None else {"stars_per_fov": args.stars_per_fov}
+    if extra:
+        s_lo, s_hi = STARS_PER_FOV_RANGE
+        if not s_lo <= args.stars_per_fov <= s_hi:
+            raise UsageError(f"--stars-per-fov must be within {s_lo:g} <= stars_per_fov <= "
+                             f"{s_hi:g} pattern stars per (level size)^2 (the database grows "
+                             f"as ~stars_per_fov^4.7), got {args.stars_per_fov:g}")
     timing: dict = {}
     db = load_pattern_db(args.catalog, fov_min_deg=lo, fov_max_deg=hi,
-                         mag_limit=args.mag_limit, use_cache=True, timing=timing,
-                         **({"stars_per_fov": args.stars_per_fov} if args.stars_per_fov
-                            else {}))
+                         mag_limit=args.mag_limit, use_cache=True, timing=timing, **extra)
     t0 = time.perf_counter()
     load_pattern_db(args.catalog, fov_min_deg=lo, fov_max_deg=hi, mag_limit=args.mag_limit,
-                    **({"stars_per_fov": args.stars_per_fov} if args.stars_per_fov else {}))
+                    **extra)
     load_s = time.perf_counter() - t0
     res = {"path": timing["path"], "cached": timing["cached"],
            "build_or_load_s": round(timing["seconds"], 3), "load_s": round(load_s, 3),

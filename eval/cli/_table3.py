@@ -71,10 +71,15 @@ def _cmd_fig10(args) -> int:
 def _cmd_crlb(args) -> int:
     from starbench.eval._errors import UsageError
     from starbench.eval.cli._json import emit_json
-    from starbench.eval.paper._crlb import crlb_monte_carlo
+    from starbench.eval.paper._crlb import MAX_DRAWS, PEAK_SNR_RANGE, crlb_monte_carlo
 
-    if args.draws < 10:
-        raise UsageError(f"--draws must be >= 10, got {args.draws}")
+    lo, hi = PEAK_SNR_RANGE
+    if not lo <= args.peak_snr <= hi:
+        raise UsageError(f"--peak-snr must be within {lo:g} <= peak_snr <= {hi:g} (where the "
+                         f"Monte Carlo RMS can be compared with the bound), got {args.peak_snr}")
+    if not 10 <= args.draws <= MAX_DRAWS:
+        raise UsageError(f"--draws must be a whole number within 10 <= draws <= {MAX_DRAWS}, "
+                         f"got {args.draws}")
     res = crlb_monte_carlo(peak_snr=args.peak_snr, n_draws=args.draws, seed=args.seed)
     if args.json:
         emit_json(res)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import erf
 
-__all__ = ["PEAK_SNR", "crlb_centroid_px", "crlb_monte_carlo"]
+__all__ = ["MAX_DRAWS", "PEAK_SNR", "PEAK_SNR_RANGE", "crlb_centroid_px", "crlb_monte_carlo"]
 
 
 def crlb_centroid_px(
@@ -139,6 +139,14 @@ def _ml_fit_batch(data, x0, y0, *, psf_sigma_px, read_noise_e, n_iter=12):
     return x, y
 
 
+#: peak SNRs where the Monte Carlo RMS can be compared with the bound: measured ratios
+#: (4000 draws) 1.13 at 1, 1.02 at 5.5, 1.00 from 10 to 1e4; at 0.01 the bound (~80 px) is
+#: wider than the window and the ratio falls to 0.004, at 1e9 the fit's floor gives 1e5
+PEAK_SNR_RANGE = (1.0, 1e4)
+#: most Monte Carlo draws (memory: ~4 kB each)
+MAX_DRAWS = 100_000
+
+
 def crlb_monte_carlo(*, peak_snr: float = PEAK_SNR, psf_sigma_px: float = 1.0,
                      read_noise_e: float = 56.0, background_e: float = 0.0,
                      window_px: int = 9, n_draws: int = 4000, seed: int = 0) -> dict:
@@ -164,11 +172,15 @@ def crlb_monte_carlo(*, peak_snr: float = PEAK_SNR, psf_sigma_px: float = 1.0,
     """
     from scipy.special import erf as _erf
 
-    if not (np.isfinite(peak_snr) and peak_snr > 0):
-        msg = f"peak_snr must be > 0, got {peak_snr!r}"
+    lo, hi = PEAK_SNR_RANGE
+    if not (np.isfinite(peak_snr) and lo <= peak_snr <= hi):
+        msg = (f"peak_snr must be within {lo:g} <= peak_snr <= {hi:g} (below, the bound is wider "
+               f"than the {window_px} px window the estimates are confined to; above, the "
+               f"fit's numerical floor dominates the bound), got {peak_snr!r}")
         raise ValueError(msg)
-    if not (int(n_draws) == n_draws and n_draws >= 10):
-        msg = f"n_draws must be an integer >= 10, got {n_draws!r}"
+    if not (int(n_draws) == n_draws and 10 <= n_draws <= MAX_DRAWS):
+        msg = (f"n_draws must be a whole number within 10 <= n_draws <= {MAX_DRAWS} (each draw "
+               f"holds ~4 kB of {window_px} x {window_px} px arrays), got {n_draws!r}")
         raise ValueError(msg)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x43524C42]))  # "CRLB"
     n = int(n_draws)

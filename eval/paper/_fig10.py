@@ -24,11 +24,18 @@ FIG10_COLUMNS = [
 ]
 
 
+#: most rates ``--omega`` may name (each is ``runs`` full frames)
+MAX_OMEGA_POINTS = 1_000
+
+
 def parse_omega_grid(text: str) -> list[float]:
     """Rates in deg/s from ``"A..B"`` (inclusive integer steps), ``"A..B:S"`` (step S) or
     ``"a,b,c"`` (a list); ``"10"`` is one rate.
 
     Examples: ``"0..10"`` -> 0, 1, ..., 10; ``"0..10:2"`` -> 0, 2, ..., 10.
+
+    Every number must be finite and the grid at most ``MAX_OMEGA_POINTS`` rates, checked
+    before the list is built (``0..1e9`` is refused at once, not built).
     """
     s = str(text).strip()
     try:
@@ -36,6 +43,7 @@ def parse_omega_grid(text: str) -> list[float]:
             rng, _, step = s.partition(":")
             lo, hi = (float(v) for v in rng.split("..", 1))
             d = float(step) if step else 1.0
+            _finite(s, lo, hi, d)
             if not d > 0:
                 msg = f"--omega step must be > 0 deg/s, got {step!r}"
                 raise ValueError(msg)
@@ -43,8 +51,17 @@ def parse_omega_grid(text: str) -> list[float]:
                 msg = f"--omega range must run low..high in deg/s, got {s!r}"
                 raise ValueError(msg)
             n = int(np.floor((hi - lo) / d + 1e-9))
+            if n + 1 > MAX_OMEGA_POINTS:
+                msg = (f"--omega {s!r} has {n + 1} rates; at most {MAX_OMEGA_POINTS} rates "
+                       f"(deg/s) are allowed")
+                raise ValueError(msg)
             return [round(lo + k * d, 12) for k in range(n + 1)]
+        if s.count(",") >= MAX_OMEGA_POINTS:
+            msg = (f"--omega has {s.count(',') + 1} rates; at most {MAX_OMEGA_POINTS} rates "
+                   f"(deg/s) are allowed")
+            raise ValueError(msg)
         vals = [float(v) for v in s.split(",") if v.strip()]
+        _finite(s, *vals)
     except ValueError as exc:
         if "--omega" in str(exc):
             raise
@@ -54,6 +71,12 @@ def parse_omega_grid(text: str) -> list[float]:
         msg = f"--omega must name at least one rate in deg/s, got {s!r}"
         raise ValueError(msg)
     return vals
+
+
+def _finite(text: str, *values: float) -> None:
+    if not all(np.isfinite(v) for v in values):
+        msg = f"--omega must be finite numbers of deg/s, got {text!r}"
+        raise ValueError(msg)
 
 
 def fig10(*, omegas_deg_s, runs: int = 2, seed: int = 0, axis="z", scene: str = "star1000",

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 
-__all__ = ["NO_WORKER_TIMEOUT_S", "SchedulerError", "add_cluster_arguments", "check_workers",
-           "dask_client", "probe_scheduler", "results_as_completed"]
+__all__ = ["NO_WORKER_TIMEOUT_S", "MAX_WORKERS_PER_CPU", "SchedulerError",
+           "add_cluster_arguments", "check_workers", "dask_client", "max_local_workers",
+           "probe_scheduler", "results_as_completed"]
 
 
 #: seconds a run waits with no live worker before it fails (``--no-worker-timeout-s``)
@@ -14,11 +15,34 @@ NO_WORKER_TIMEOUT_S = 120.0
 SCHEDULER_CONNECT_TIMEOUT_S = 20.0
 
 
+#: local worker processes per CPU at most: each is a Python process with its own catalogue
+#: and tables (~0.3 GB), so more than a few per core only adds memory and start-up time
+MAX_WORKERS_PER_CPU = 4
+
+
+def max_local_workers() -> int:
+    """The most local workers ``--workers`` may ask for: ``MAX_WORKERS_PER_CPU`` x the CPUs
+    this process may run on."""
+    import os
+
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return MAX_WORKERS_PER_CPU * max(1, cpus)
+
+
 def check_workers(workers) -> int:
-    """``workers`` as an int >= 1, or a ValueError naming ``--workers`` and the rule."""
+    """``workers`` as an int within 1 .. :func:`max_local_workers`, or a ValueError naming
+    ``--workers``, the rule and the value."""
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         msg = (f"--workers must be a whole number >= 1 (local Dask worker processes), "
                f"got {workers!r}")
+        raise ValueError(msg)
+    top = max_local_workers()
+    if workers > top:
+        msg = (f"--workers must be <= {top} local Dask worker processes ({MAX_WORKERS_PER_CPU} "
+               f"per CPU of this machine; use --scheduler for a larger cluster), got {workers}")
         raise ValueError(msg)
     return workers
 

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 from starbench.scenes import valid_names
 
 __all__ = ["Sweep", "SweepError", "SWEEP_ALIASES", "METHOD_PARAMS", "MODE_ONLY_PARAMS",
-           "READOUT_ONLY_PARAMS", "grid", "sweep_names", "GRAMMAR"]
+           "READOUT_ONLY_PARAMS", "grid", "sweep_names", "GRAMMAR", "MAX_SWEEP_POINTS",
+           "check_method_value"]
 
 GRAMMAR = ("name=a..b (inclusive, step 1), name=a..b:step, or name=v1,v2,... ; "
            "repeat --sweep for a grid")
@@ -55,7 +56,10 @@ READOUT_ONLY_PARAMS = {
 # gyro's (the rate the restoration is given, sim/_gyro.py) are scene keys ([gyro]).
 METHOD_PARAMS = ("wiener_balance", "threshold_sigma", "calibrate")
 
-_MAX_POINTS = 100_000
+#: most points one sweep, or the grid of all of them, may have (each point is rendered
+#: ``runs`` times: 10,000 points are hours of work; the bound is checked before any list of
+#: points is built)
+MAX_SWEEP_POINTS = 10_000
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
 _RANGE = re.compile(rf"^(?P<a>{_NUM})\.\.(?P<b>{_NUM})(?::(?P<step>{_NUM}))?$")
 
@@ -104,6 +108,10 @@ class Sweep:
                    f"a <= b and step > 0; grammar: {GRAMMAR}")
             raise SweepError(msg)
         else:
+            if spec.count(",") >= MAX_SWEEP_POINTS:
+                msg = (f"sweep {raw_name!r}: {spec.count(',') + 1} values; a sweep may have at "
+                       f"most {MAX_SWEEP_POINTS} points")
+                raise SweepError(msg)
             parts = [p.strip() for p in spec.split(",")]
             if any(not p for p in parts):
                 msg = f"sweep {raw_name!r}: empty value in {spec!r}; grammar: {GRAMMAR}"
@@ -116,6 +124,12 @@ class Sweep:
                 msg = (f"sweep {raw_name!r}: value {bad!r} is not a number; "
                        f"grammar: {GRAMMAR}")
                 raise SweepError(msg)
+            bad = [v for v in values if not isinstance(v, str) and not math.isfinite(v)]
+            if bad:
+                msg = f"sweep {raw_name!r}: values must be finite, got {bad[0]!r}"
+                raise SweepError(msg)
+        for v in values:
+            check_method_value(name, v, raw_name=raw_name)
         return cls(name, values)
 
     @staticmethod
@@ -133,20 +147,56 @@ class Sweep:
             msg = f"sweep {raw_name!r}: step must be > 0, got {step}; grammar: {GRAMMAR}"
             raise SweepError(msg)
         n = int(math.floor((b - a) / step + 1e-9)) + 1
-        if n > _MAX_POINTS:
-            msg = f"sweep {raw_name!r}: {n} points is more than {_MAX_POINTS}"
+        if n > MAX_SWEEP_POINTS:
+            msg = (f"sweep {raw_name!r}: {a}..{b}:{step} has {n} points; a sweep may have at "
+                   f"most {MAX_SWEEP_POINTS} points")
             raise SweepError(msg)
         ints = all(isinstance(v, int) for v in (a, b, step))
         vals = [a + i * step for i in range(n)]
         return tuple(int(v) for v in vals) if ints else tuple(round(v, 12) for v in vals)
 
 
+#: the rule of each swept processing parameter: (test, the rule in words with its unit)
+METHOD_PARAM_RULES = {
+    "wiener_balance": (lambda v: v > 0, "> 0 (the Wiener filter's noise-to-signal constant)"),
+    "threshold_sigma": (lambda v: v > 0, "> 0 (detection threshold, noise sigmas)"),
+    "calibrate": (lambda v: v in (0, 1), "0 (no master dark) or 1 (with it)"),
+}
+
+
+def check_method_value(name: str, value, *, raw_name: str | None = None) -> None:
+    """Refuse a swept processing parameter's value outside its rule (``METHOD_PARAM_RULES``),
+    naming the parameter, the rule and the value; other names pass (the scene checks
+    them)."""
+    rule = METHOD_PARAM_RULES.get(name)
+    if rule is None:
+        return
+    ok, words = rule
+    if isinstance(value, str) or isinstance(value, bool) or not ok(value):
+        label = name if raw_name in (None, name) else f"{raw_name} ({name})"
+        msg = f"sweep {label} must be {words}, got {value!r}"
+        raise SweepError(msg)
+
+
 def grid(sweeps: list[Sweep]) -> list[dict]:
-    """Cartesian product of the sweeps, in order: a list of {name: value} points."""
+    """Cartesian product of the sweeps, in order: a list of {name: value} points.
+
+    Raises
+    ------
+    SweepError
+        A parameter swept twice, or more than ``MAX_SWEEP_POINTS`` points in all (checked
+        before the list is built).
+    """
     names = [s.name for s in sweeps]
     if len(set(names)) != len(names):
         dup = sorted({n for n in names if names.count(n) > 1})
         msg = f"parameter(s) swept twice: {dup}"
+        raise SweepError(msg)
+    total = math.prod(len(s.values) for s in sweeps)
+    if total > MAX_SWEEP_POINTS:
+        sizes = " x ".join(str(len(s.values)) for s in sweeps)
+        msg = (f"the sweeps' grid has {sizes} = {total} points; a grid may have at most "
+               f"{MAX_SWEEP_POINTS} points")
         raise SweepError(msg)
     if not sweeps:
         return [{}]
