@@ -196,8 +196,9 @@ def read_frame(path: str | os.PathLike[str]) -> tuple[Frame, np.ndarray | None]:
             clean = np.array(ch["clean_e"].pixels, dtype=np.float32)
             noisy = (np.array(ch["noisy_dn"].pixels, dtype=np.float32) if "noisy_dn" in ch
                      else None)
-    except RuntimeError as exc:  # OpenEXR's error for a file it cannot parse
-        msg = f"{path}: not a readable OpenEXR file ({exc})"
+    except (RuntimeError, ValueError) as exc:  # OpenEXR's errors for a file it cannot parse
+        # (a truncated file: "Invalid part index '0': file has 0 parts", a ValueError)
+        msg = f"{path}: not a readable OpenEXR file (truncated or damaged: {exc})"
         raise OSError(errno.EIO, msg) from None
     try:
         meta = json.loads(meta_text)

@@ -400,3 +400,85 @@ def test_10_worker_counts_are_bounded(cmd, tmp_path, capsys):
     line = _error(capsys.readouterr().err)
     assert f"--workers must be <= {max_local_workers()}" in line
     assert not (tmp_path / "o").exists()
+
+
+# --------------------------------------------------------------------------- tracebacks
+def test_json_to_a_full_device_is_a_message():
+    import subprocess
+    import sys
+
+    with open("/dev/full", "w") as full:
+        proc = subprocess.run([sys.executable, "-m", "starbench.eval.cli", "catalog", "info",
+                               "--json"], stdout=full, stderr=subprocess.PIPE, text=True,
+                              timeout=120)
+    assert proc.returncode == 1
+    assert "cannot write the --json object to stdout" in _error(proc.stderr)
+
+
+def test_a_truncated_exr_is_named(tiny, tmp_path, capsys):
+    from starbench.sim import read_frame
+
+    exr = tmp_path / "f.exr"
+    assert main(["render", "--scene", tiny, "--out", str(exr)]) == 0
+    cut = tmp_path / "cut.exr"
+    cut.write_bytes(exr.read_bytes()[:2000])
+    with pytest.raises(OSError, match="cut.exr: not a readable OpenEXR file .truncated"):
+        read_frame(cut)
+    capsys.readouterr()
+    assert main(["view", str(cut), "--save", str(tmp_path / "v.rrd")]) == 1
+    assert "truncated or damaged" in _error(capsys.readouterr().err)
+
+
+def test_view_checks_a_dataset_and_leaves_no_partial_recording(tiny, tmp_path, capsys):
+    pytest.importorskip("rerun")
+    ds = tmp_path / "ds"
+    assert main(["dataset", "generate", "--scene", tiny, "--frames", "2", "--out", str(ds)]) == 0
+    rrd = tmp_path / "v.rrd"
+    assert main(["view", str(ds), "--save", str(rrd)]) == 0
+    assert rrd.exists()
+    rrd.unlink()
+    lab = ds / "frames" / "f000001.parquet"
+    lab.write_bytes(lab.read_bytes()[:-1] + b"\0")  # the second frame's labels changed
+    capsys.readouterr()
+    assert main(["view", str(ds), "--save", str(rrd)]) == 1
+    assert "sha256 does not match the manifest" in _error(capsys.readouterr().err)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+
+
+def test_an_ownerless_lock_is_explained_then_taken_over(tiny, tmp_path, capsys):
+    import os
+
+    out = tmp_path / "o"
+    out.mkdir()
+    lock = out / ".starbench.lock"
+    lock.write_text("")
+    assert main(_run(tiny, out, "omega=0")) == 1
+    line = _error(capsys.readouterr().err)
+    assert "names no owner" in line and "delete it" in line
+    old = time.time() - 60
+    os.utime(lock, (old, old))
+    assert main(_run(tiny, out, "omega=0")) == 0
+    assert not lock.exists() and (out / "summary.csv").exists()
+
+
+def test_a_corrupt_dataset_json_is_rewritten_not_a_traceback(tiny, tmp_path, capsys):
+    out = tmp_path / "ds"
+    argv = ["dataset", "generate", "--scene", tiny, "--frames", "1", "--out", str(out), "--json"]
+    assert main(argv) == 0
+    (out / "dataset.json").write_text("{\n")
+    capsys.readouterr()
+    assert main(argv) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["new_frames"] == 0  # the frame's own tag says it is this dataset's
+    assert json.loads((out / "dataset.json").read_text())["key"]
+
+
+def test_identify_out_naming_a_file_is_refused_at_once(tiny, tmp_path, capsys):
+    f = tmp_path / "notes.txt"
+    f.write_text("mine")
+    t0 = time.perf_counter()
+    assert main(["eval", "identify", "--scene", tiny, "--frames", "1", "--out", str(f)]) == 1
+    assert time.perf_counter() - t0 < REFUSAL_S
+    line = _error(capsys.readouterr().err)
+    assert "is not a folder" in line and "Errno" not in line
+    assert f.read_text() == "mine"

@@ -34,8 +34,12 @@ def emit_json(obj) -> None:
     out = _JSON_STREAM if _JSON_STREAM is not None else sys.stdout
     text = json.dumps(_finite(json.loads(json.dumps(obj, default=_json_default))),
                       allow_nan=False)
-    out.write(text + "\n")
-    out.flush()
+    try:
+        out.write(text + "\n")
+        out.flush()
+    except OSError as exc:  # a full disk, a closed pipe: a message, not a traceback
+        msg = f"cannot write the --json object to stdout: {exc.strerror or exc}"
+        raise OSError(exc.errno, msg) from None
 
 
 @contextlib.contextmanager
@@ -64,8 +68,10 @@ def json_stdout(active: bool):
         sys.stdout = py_stdout
         _JSON_STREAM = None
         if saved_fd is not None:
-            stream.flush()
-            stream.close()
+            with contextlib.suppress(OSError):  # a failed write was reported by emit_json
+                stream.flush()
+            with contextlib.suppress(OSError):
+                stream.close()
             os.dup2(saved_fd, 1)
             os.close(saved_fd)
 

@@ -79,12 +79,28 @@ def _cmd_view(args) -> int:
         mode = RerunMode("spawn")
     timelines = ([c.strip() for c in args.timelines.split(",") if c.strip()]
                  if args.timelines else None)
+    final = None
+    if mode.kind == "save":  # written under a temporary name, renamed when complete
+        from starbench.sim import check_output_paths, temporary_path
+
+        final = Path(mode.target)
+        check_output_paths(final, option="--save")
+        mode = RerunMode("save", str(temporary_path(final)))
     sink = open_sink(mode, "starbench-view")
+    ok = False
     try:
         summary = log_path(sink, path, detect=args.detect, denoise=args.denoise,
                            timelines=timelines, max_frames=args.max_frames)
+        ok = True
     finally:
         sink.close()
+        if final is not None:
+            if ok:
+                Path(mode.target).replace(final)
+            else:  # no partial recording left behind
+                Path(mode.target).unlink(missing_ok=True)
+    if final is not None:
+        mode = RerunMode("save", str(final))
     summary["mode"] = mode.kind
     summary["entities"] = sink.entity_paths
     if mode.kind == "save":
@@ -120,8 +136,8 @@ def _check_viewable(path: Path) -> None:
     try:
         with OpenEXR.File(str(path), header_only=True) as f:
             f.header()
-    except RuntimeError as exc:
-        msg = f"{path}: not a readable OpenEXR file ({exc})"
+    except (RuntimeError, ValueError) as exc:  # OpenEXR's errors for a damaged file
+        msg = f"{path}: not a readable OpenEXR file (truncated or damaged: {exc})"
         raise OSError(errno.EIO, msg) from None
 
 
@@ -276,11 +292,14 @@ def _log_dataset(sink, folder: Path, manifest: pd.DataFrame, *, detect: bool,
     if "exr_path" not in manifest.columns:
         msg = f"{folder / 'manifest.parquet'} has no exr_path column: {list(manifest.columns)}"
         raise ValueError(msg)
+    from starbench.eval.sweep._dataset import verify_frame_files
+
     cols = _numeric_columns(manifest)
     rows = manifest.iloc[:max_frames] if max_frames else manifest
     for k, (_, row) in enumerate(rows.iterrows()):
         tl = _timeline_of(row, cols)
         tl.setdefault("frame", k)
+        verify_frame_files(folder, row.to_dict())  # the sha256 the manifest records, if any
         _log_exr(sink, folder / str(row["exr_path"]), tl, detect=detect, denoise=denoise)
     return len(rows)
 

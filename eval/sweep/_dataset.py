@@ -43,7 +43,7 @@ from starbench.scenes import (
 from starbench.sim import field_stars, read_frame, render, write_frame
 
 __all__ = ["DatasetConfig", "generate_dataset", "load_dataset", "write_dataset_frame",
-           "DatasetError", "frame_tag", "DATASET_FOLDER_KIND"]
+           "DatasetError", "frame_tag", "verify_frame_files", "DATASET_FOLDER_KIND"]
 
 log = logging.getLogger("starbench")
 
@@ -363,14 +363,7 @@ def load_dataset(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, Iterator]:
         from starbench.sim import LABEL_COLUMNS
 
         for r in manifest.itertuples(index=False):
-            for rel, want in ((r.exr_path, r.exr_sha256), (r.labels_path, r.labels_sha256)):
-                f = root / rel
-                if not f.exists():
-                    msg = f"{f}: listed in the manifest but missing"
-                    raise DatasetError(errno.ENOENT, msg)
-                if _sha256(f) != want:
-                    msg = f"{f}: sha256 does not match the manifest (file changed or corrupt)"
-                    raise DatasetError(errno.EIO, msg)
+            verify_frame_files(root, r._asdict())
             frame, noisy = read_frame(root / r.exr_path)
             lacking = [c for c in LABEL_COLUMNS if c not in frame.labels.columns]
             if lacking:
@@ -379,6 +372,30 @@ def load_dataset(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, Iterator]:
             yield frame, noisy, frame.labels
 
     return manifest, frames()
+
+
+def verify_frame_files(root: str | os.PathLike[str], row: dict) -> None:
+    """Check a manifest row's files against the sha256 it records (``exr_path`` /
+    ``exr_sha256``, ``labels_path`` / ``labels_sha256``; a column the manifest lacks is not
+    checked).
+
+    Raises
+    ------
+    DatasetError
+        A listed file is missing or its sha256 differs (changed or corrupt).
+    """
+    root = Path(root)
+    for path_col, sha_col in (("exr_path", "exr_sha256"), ("labels_path", "labels_sha256")):
+        rel, want = row.get(path_col), row.get(sha_col)
+        if rel is None or want is None:
+            continue
+        f = root / str(rel)
+        if not f.exists():
+            msg = f"{f}: listed in the manifest but missing"
+            raise DatasetError(errno.ENOENT, msg)
+        if _sha256(f) != want:
+            msg = f"{f}: sha256 does not match the manifest (file changed or corrupt)"
+            raise DatasetError(errno.EIO, msg)
 
 
 def config_from_args(scene: str, overrides: dict, **kw) -> DatasetConfig:

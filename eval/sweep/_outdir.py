@@ -18,6 +18,7 @@ the folders the run writes, are cleaned (:func:`clean_temporary_files`).
 from __future__ import annotations
 
 import json
+import logging
 import os
 import socket
 import time
@@ -27,11 +28,17 @@ __all__ = ["LOCK_NAME", "MARKER_NAME", "ForeignFolderError", "OutputLock", "Outp
            "check_writable_parent", "check_folder", "claim_folder", "clean_temporary_files"]
 
 LOCK_NAME = ".starbench.lock"
+#: seconds after which a lock file that names no owner (empty: its run died while writing
+#: it) is taken over
+OWNERLESS_LOCK_S = 10.0
 #: the file that marks a folder as starbench's, with the kind of output it holds
 MARKER_NAME = ".starbench-folder.json"
 #: folders written by starbench before the marker existed, recognised by their index file (the
 #: file must be JSON with a "key"): they are taken as marked, and the marker is added
 LEGACY_INDEX = {"eval-run": "run.json", "dataset": "dataset.json"}
+
+
+log = logging.getLogger("starbench")
 
 
 class ForeignFolderError(ValueError):
@@ -167,9 +174,17 @@ class OutputLock:
 
     def _owner(self) -> dict:
         try:
-            return json.loads(self.path.read_text())
+            doc = json.loads(self.path.read_text())
         except (OSError, ValueError):
             return {}
+        return doc if isinstance(doc, dict) else {}
+
+    def _ownerless_for_s(self) -> float:
+        """Seconds since the lock file was last written (0 when it is gone)."""
+        try:
+            return time.time() - self.path.stat().st_mtime
+        except OSError:
+            return 0.0
 
     def acquire(self) -> None:
         check_writable_parent(self.out, option=self.option)
@@ -190,6 +205,13 @@ class OutputLock:
                 if not owner:  # being written this instant, or unreadable: look again
                     time.sleep(0.05)
                     owner = self._owner()
+                    if not owner and self._ownerless_for_s() > OWNERLESS_LOCK_S:
+                        # a run writes its lock in microseconds: one that has named no owner
+                        # for this long was left by a run that died while writing it
+                        log.warning("%s names no owner (empty or unreadable) and is %.0f s "
+                                    "old; taking it over", self.path, self._ownerless_for_s())
+                        self.path.unlink(missing_ok=True)
+                        continue
                     if not owner:
                         continue
                 msg = (f"{self.option} {self.out} is in use by another starbench run (pid "
@@ -207,8 +229,10 @@ class OutputLock:
                     self.release()
                     raise
             return
-        msg = (f"{self.option} {self.out}: could not take {self.path} (it keeps reappearing "
-               f"empty or unreadable); if no starbench run is using {self.out}, delete it")
+        msg = (f"{self.option} {self.out}: {self.path} exists but names no owner (empty or "
+               f"unreadable, written {self._ownerless_for_s():.1f} s ago; one older than "
+               f"{OWNERLESS_LOCK_S:g} s is taken over); if no starbench run is using "
+               f"{self.out}, delete it")
         raise OutputLockedError(msg)
 
     def release(self) -> None:
