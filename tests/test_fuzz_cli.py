@@ -1,4 +1,4 @@
-"""Random values at every numeric CLI option and every scene key (Hypothesis).
+"""Random values at every numeric CLI option, every scene key and whole scene files (Hypothesis).
 
 Whatever comes in (NaN, inf, negatives, huge, empty, words, tables), a command either succeeds
 (exit 0, and with ``--json`` one JSON object on stdout) or fails with exit 1 or 2 and a one-line
@@ -170,6 +170,101 @@ def test_scene_keys(key, value, capsys, tmp_path_factory):
     f.write_text("\n".join(lines) + "\n")
     run_case(["scene", "info", "--scene", str(f), "--json"], capsys,
              names=[name, f"{sec}.{name}", "TOML"], json_out=True)
+
+
+# --------------------------------------------------------------------------- scene files
+def _toml_inline(v) -> str:
+    """A TOML value (inline tables for dicts), as a user might write it."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return {math.inf: "inf", -math.inf: "-inf"}.get(v, "nan" if v != v else repr(v))
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a JSON string is a TOML basic string
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_inline(x) for x in v) + "]"
+    return "{ " + ", ".join(f"{json.dumps(k)} = {_toml_inline(x)}" for k, x in v.items()) + " }"
+
+
+_FIELD_NAMES = sorted({key for key, _ in field_index().items()})
+_TOP_KEYS = ["name", "mag_limit", "notes", "sensor", "pointing", "motion", "noise", "gyro"]
+_SCALARS = st.one_of(st.booleans(), st.integers(-10**12, 10**12), st.floats(),
+                     st.text(max_size=8), st.sampled_from([0, 1, -1, 1e300, 8, 1024, 40000]))
+_VALUES = st.recursive(_SCALARS, lambda inner: st.one_of(
+    st.lists(inner, max_size=3),
+    st.dictionaries(st.sampled_from([*_FIELD_NAMES, "x"]), inner, max_size=3)), max_leaves=6)
+SCENE_DOCS = st.dictionaries(st.sampled_from([*_TOP_KEYS, "extra"]), _VALUES, max_size=5)
+
+
+@settings(SETTINGS, max_examples=150)
+@given(doc=SCENE_DOCS)
+def test_scene_file_structures(doc, capsys, tmp_path_factory):
+    """Whole scene documents of any shape (a section that is a number, a list or a table of
+    tables, notes that are a table, unknown keys, values of every type): a scene or a
+    one-line error naming a key the document holds (or the scene / TOML), never a traceback
+    or a hang."""
+    f = tmp_path_factory.mktemp("d") / "scene.toml"
+    f.write_text("".join(f"{json.dumps(k)} = {_toml_inline(v)}\n" for k, v in doc.items()))
+
+    def keys(v):
+        if isinstance(v, dict):
+            for k, x in v.items():
+                yield k
+                yield from keys(x)
+        elif isinstance(v, list):
+            for x in v:
+                yield from keys(x)
+
+    names = ["scene", "TOML", *doc, *keys(doc)]
+    run_case(["scene", "info", "--scene", str(f), "--json"], capsys, names=names,
+             json_out=True)
+
+
+@settings(SETTINGS, max_examples=60)
+@given(data=st.one_of(st.binary(max_size=64), st.text(max_size=64).map(str.encode),
+                      st.sampled_from([b"\xff\xfe[sensor]",
+                                       "notes = 'Qu\u00e9bec'".encode("latin-1"),
+                                       b"[sensor\n", b"sensor = 5", b"[[sensor]]\nx = 1",
+                                       b"[sensor]\n[sensor]\n", b"\x00"])))
+def test_scene_file_bytes(data, capsys, tmp_path_factory):
+    """Arbitrary bytes as a scene file: not UTF-8, not TOML, TOML of the wrong shape: a
+    one-line error naming the file, the scene or TOML (exit 2), or a valid scene."""
+    f = tmp_path_factory.mktemp("b") / "scene.toml"
+    f.write_bytes(data)
+    rc = run_case(["scene", "info", "--scene", str(f), "--json"], capsys,
+                  names=["scene", "TOML", "sensor", "notes", "name", "mag_limit", "pointing",
+                         "motion", "noise", "gyro"], json_out=True)
+    assert rc in (0, 2)
+
+
+PSF_KEYS = [("sensor", "defocus_um"), ("sensor", "psf_sigma_px"), ("sensor", "psf_kind"),
+            ("sensor", "width_px"), ("sensor", "height_px"), ("sensor", "adc_bits"),
+            ("motion", "omega_deg_s"), ("sensor", "exposure_s")]
+
+
+@settings(SETTINGS, max_examples=80)
+@given(key=st.sampled_from(PSF_KEYS),
+       value=st.one_of(TOML_VALUES, st.sampled_from(['"pillbox"', '"airy"', '"table"', "1e6",
+                                                    "2000", "65", "16", "17", "1e4"])))
+def test_render_of_fuzzed_scene_files(key, value, capsys, tmp_path_factory):
+    """The keys that size what render allocates (PSF tables, frames, ADC tables, trails),
+    rendered, not only loaded: bounded before allocating, or a frame."""
+    sec, name = key
+    base = {"sensor": {"width_px": 64, "height_px": 64}, "pointing": {}, "motion": {}}
+    lines = ["mag_limit = 7.0"]
+    for s_name, fields in base.items():
+        lines.append(f"[{s_name}]")
+        fields = {k: str(v) for k, v in fields.items()}
+        fields[name] = value if s_name == sec else fields.get(name, None)
+        lines += [f"{k} = {v}" for k, v in fields.items() if v is not None]
+    d = tmp_path_factory.mktemp("p")
+    (d / "scene.toml").write_text("\n".join(lines) + "\n")
+    run_case(["render", "--scene", str(d / "scene.toml"), "--out", str(d / "f.exr"), "--json"],
+             capsys, names=[name, f"{sec}.{name}", "TOML", "psf_kind", "defocus_um",
+                            "psf_sigma_px", "width_px", "omega_deg_s", "exposure_s"],
+             json_out=True)
 
 
 def test_the_deadline_works():
