@@ -229,9 +229,10 @@ class Sensor:
         _num(self, "width_px", "px", ge=8, integer=True)
         _num(self, "height_px", "px", ge=8, integer=True)
         if self.width_px * self.height_px > MAX_FRAME_PX:
-            msg = (f"width_px x height_px must be <= {MAX_FRAME_PX} px (8192 x 8192: the "
-                   f"frames' memory), got {self.width_px} x {self.height_px} = "
-                   f"{self.width_px * self.height_px} px")
+            n = self.width_px * self.height_px
+            msg = (f"width_px x height_px must be <= {MAX_FRAME_PX} px (8192 x 8192: a float64 "
+                   f"frame is then 0.5 GiB, and a run holds several), got {self.width_px} x "
+                   f"{self.height_px} = {n} px ({n * 8 / 2**30:.1f} GiB a float64 frame)")
             raise ConfigError(msg)
         _num(self, "pixel_pitch_um", "um", gt=0)
         _num(self, "focal_length_mm", "mm", gt=0)

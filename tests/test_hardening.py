@@ -190,7 +190,8 @@ def test_output_under_a_file_and_a_sensor_too_large_for_memory(tmp_path, capsys)
     big = tmp_path / "big.toml"
     big.write_text('name = "big"\n[sensor]\nwidth_px = 100000\nheight_px = 100000\n'
                    'focal_length_mm = 5464.6\n')  # the 16 deg field, 298 GiB of frames
-    assert main(["render", "--scene", str(big), "--out", str(tmp_path / "b.exr")]) == 1
+    # a scene rule since issue 26 (scenes.MAX_FRAME_PX), so a usage error: exit 2
+    assert main(["render", "--scene", str(big), "--out", str(tmp_path / "b.exr")]) == 2
     line = _one_line_error(capsys.readouterr().err)
     assert "width_px" in line and "GiB" in line
 

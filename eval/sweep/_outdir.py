@@ -188,7 +188,9 @@ class OutputLock:
 
     def acquire(self) -> None:
         check_writable_parent(self.out, option=self.option)
-        if self.kind is not None:
+        if self.kind is not None and not self.path.exists():
+            # (with a lock there, the lock decides first: a live run is reported as such, and
+            # the folder is checked again under the lock)
             check_folder(self.out, self.kind, option=self.option)
         self.out.mkdir(parents=True, exist_ok=True)
         me = {"pid": os.getpid(), "host": socket.gethostname(),
