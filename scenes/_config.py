@@ -508,10 +508,15 @@ def parse_axis(axis) -> tuple[float, float, float]:
     except (TypeError, ValueError):
         msg = f"axis must be one of ['x', 'y', 'z'], 'X,Y,Z' or a 3-vector, got {axis!r}"
         raise ConfigError(msg) from None
-    if vec.size != 3 or not np.all(np.isfinite(vec)) or np.linalg.norm(vec) == 0:
+    if vec.size != 3 or not np.all(np.isfinite(vec)) or not np.any(vec):
         msg = f"axis must be a finite, non-zero 3-vector, got {axis!r}"
         raise ConfigError(msg)
-    vec = vec / np.linalg.norm(vec)
+    with np.errstate(over="ignore", under="ignore"):
+        norm = np.linalg.norm(vec)
+    if not 1e-150 < norm < 1e150:  # (1e308, 1e308, 0): the norm overflows; scale to ~1 first
+        vec = vec / np.abs(vec).max()
+        norm = np.linalg.norm(vec)
+    vec = vec / norm
     return (float(vec[0]), float(vec[1]), float(vec[2]))
 
 

@@ -9,7 +9,8 @@ __getattr__, __dir__, __all__ = _lazy.attach(
     submod_attrs={
         "_camera": ["BrownConrady", "PinholeCamera", "UNDISTORT_TOL", "star_rotation", "track_px"],
         "_choices": ["RENDERERS"],
-        "_io": ["AtomicFiles", "TEMPORARY_GLOB", "check_output_paths", "labels_path", "read_frame",
+        "_io": ["AtomicFiles", "TEMPORARY_GLOB", "check_frame_siblings", "check_output_paths",
+                "labels_path", "read_frame",
                 "temporary_path", "write_frame"],
         "_noise": [
             "apply_noise", "check_frame", "cosmic_charge", "cosmic_hits", "fixed_patterns",

@@ -22,9 +22,12 @@ import pyarrow.parquet as pq
 from ._render import Frame
 
 __all__ = ["write_frame", "read_frame", "labels_path", "temporary_path", "TEMPORARY_GLOB",
-           "check_output_paths", "AtomicFiles"]
+           "check_output_paths", "check_frame_siblings", "AtomicFiles"]
 
 _META_KEY = "starbench_meta"
+#: the schema-metadata key that marks a Parquet file beside a frame as starbench's own
+_OWNED_KEY = b"starbench_frame"
+_LEGACY_DEFECT_COLUMNS = {"row", "col", "kind", "charge_e"}
 #: the names of starbench's temporary files (what a clean-up may remove)
 TEMPORARY_TAG = ".starbench-tmp."
 TEMPORARY_GLOB = f".*{TEMPORARY_TAG}*"
@@ -68,6 +71,35 @@ def check_output_paths(*paths: str | os.PathLike[str], option: str = "--out") ->
                 probe, os.W_OK | os.X_OK):
             msg = f"{option} {path}: the folder {probe} does not take new files"
             raise PermissionError(errno.EACCES, msg)
+
+
+def check_frame_siblings(path: str | os.PathLike[str], *suffixes: str,
+                         option: str = "--out") -> None:
+    """Fail unless the files ``write_frame(path, ...)`` writes beside ``path`` (FRAME.parquet
+    and FRAME<suffix> for each of ``suffixes``) are absent or starbench's own (a frame's labels
+    or tables: Parquet with starbench's schema metadata), so a user's ``notes.parquet`` is
+    not overwritten by ``render --out notes.exr``.
+
+    Raises
+    ------
+    FileExistsError
+        Naming the file and what to do.
+    """
+    path = Path(path)
+    for sib in (labels_path(path), *(path.with_suffix(s) for s in suffixes)):
+        if not sib.exists() or sib.is_dir():  # a folder is check_output_paths' to refuse
+            continue
+        try:
+            schema = pq.read_schema(sib)
+        except Exception:  # not Parquet, or damaged: not known to be ours
+            schema = None
+        meta = (schema.metadata or {}) if schema is not None else {}
+        # (defects tables written before the marker: known by their columns)
+        legacy = schema is not None and set(schema.names) == _LEGACY_DEFECT_COLUMNS
+        if _META_KEY.encode() not in meta and _OWNED_KEY not in meta and not legacy:
+            msg = (f"{option} {path}: {sib} exists and is not a starbench frame's file; "
+                   f"writing the frame would replace it: move it or choose another {option}")
+            raise FileExistsError(errno.EEXIST, msg)
 
 
 class AtomicFiles:
@@ -163,7 +195,10 @@ def write_frame(path: str | os.PathLike[str], frame: Frame, noisy_dn: np.ndarray
                                            _META_KEY.encode(): meta_json.encode()})
     with AtomicFiles() as files:
         for extra, df in extras.items():
-            df.to_parquet(files.add(extra), index=False)
+            t = pa.Table.from_pandas(df, preserve_index=False)
+            t = t.replace_schema_metadata({**(t.schema.metadata or {}),
+                                           _OWNED_KEY: path.name.encode()})
+            pq.write_table(t, files.add(extra))
         pq.write_table(table, files.add(lpath))
         tmp = files.add(path)  # the EXR is renamed last: it marks a complete frame
         try:

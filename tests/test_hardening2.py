@@ -482,3 +482,24 @@ def test_identify_out_naming_a_file_is_refused_at_once(tiny, tmp_path, capsys):
     line = _error(capsys.readouterr().err)
     assert "is not a folder" in line and "Errno" not in line
     assert f.read_text() == "mine"
+
+
+def test_8_render_never_replaces_a_users_file_beside_the_frame(tiny, tmp_path, capsys):
+    """--out notes.exr writes notes.parquet and notes.defects.parquet: a user's file of that
+    name is refused, not replaced; starbench's own are replaced (a re-render)."""
+    mine = tmp_path / "notes.parquet"
+    pd.DataFrame({"my": [1, 2]}).to_parquet(mine)
+    before = mine.read_bytes()
+    assert main(["render", "--scene", tiny, "--out", str(tmp_path / "notes.exr")]) == 1
+    assert "is not a starbench frame's file" in _error(capsys.readouterr().err)
+    assert mine.read_bytes() == before and not (tmp_path / "notes.exr").exists()
+    out = tmp_path / "f.exr"
+    for omega in ("0", "1"):
+        assert main(["render", "--scene", tiny, "--out", str(out), "--omega", omega]) == 0
+
+
+def test_a_huge_axis_vector_is_normalised_not_zeroed():
+    from starbench.scenes import parse_axis
+
+    assert parse_axis("1e308,1e308,0") == pytest.approx((2 ** -0.5, 2 ** -0.5, 0.0))
+    assert parse_axis("1e-320,0,0") == (1.0, 0.0, 0.0)

@@ -91,7 +91,13 @@ def _cmd_render(args) -> int:
     from starbench.eval._frame import make_frame
     from starbench.eval.cli._json import emit_json
     from starbench.eval.viz._rerun import open_sink
-    from starbench.sim import check_output_paths, labels_path, render, write_frame
+    from starbench.sim import (
+        check_frame_siblings,
+        check_output_paths,
+        labels_path,
+        render,
+        write_frame,
+    )
 
     out = Path(args.out)
     if out.suffix.lower() != ".exr":
@@ -99,6 +105,7 @@ def _cmd_render(args) -> int:
     # every file this command writes, checked before anything is computed or written
     defects_path = out.with_suffix(".defects.parquet")
     check_output_paths(out, labels_path(out), defects_path, option="--out")
+    check_frame_siblings(out, ".defects.parquet", option="--out")  # never a user's file
     if args.preview:
         check_output_paths(args.preview, option="--preview")
     scene = scene_from_args(args)
