@@ -166,7 +166,11 @@ def build_subset(
     kept_per_file: dict[str, int] = {}
     h = hashlib.sha256()
     out = Path(out)
-    tmp = out.with_name(out.name + ".tmp")
+    if out.is_dir():
+        msg = f"--out {out}: the subset is written as a file, but it is a folder"
+        raise CatalogError(msg)
+    # named by this process (as starbench.sim.temporary_path): never a user's OUT.tmp
+    tmp = out.with_name(f".{out.name}.starbench-tmp.{os.getpid()}")
     with tmp.open("wb") as raw, gzip.GzipFile(filename="", mode="wb", compresslevel=9,
                                               fileobj=raw, mtime=0) as gz:
         for name in names:

@@ -503,3 +503,20 @@ def test_a_huge_axis_vector_is_normalised_not_zeroed():
 
     assert parse_axis("1e308,1e308,0") == pytest.approx((2 ** -0.5, 2 ** -0.5, 0.0))
     assert parse_axis("1e-320,0,0") == (1.0, 0.0, 0.0)
+
+
+def test_catalog_outputs_check_their_target_and_leave_a_users_tmp_alone(tmp_path, capsys):
+    folder = tmp_path / "qd"
+    folder.mkdir()
+    assert main(["catalog", "query", "--ra", "150", "--dec", "15", "--fov-deg", "4",
+                 "--format", "csv", "--out", str(folder)]) == 1
+    assert "is a folder" in _error(capsys.readouterr().err)
+    assert main(["catalog", "build-subset", "--from", str(tmp_path), "--out", str(folder)]) == 1
+    assert "is a folder" in _error(capsys.readouterr().err)
+    mine = tmp_path / "sub.dat.gz.tmp"
+    mine.write_text("mine")
+    assert main(["catalog", "build-subset", "--from", str(tmp_path), "--out",
+                 str(tmp_path / "sub.dat.gz")]) == 1  # no full catalogue there
+    capsys.readouterr()
+    assert mine.read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["qd", "sub.dat.gz.tmp"]

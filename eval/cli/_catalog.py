@@ -72,6 +72,10 @@ def _cmd_catalog_query(args) -> int:
 
     if (args.fov_deg is None) == (args.radius_deg is None):
         raise UsageError("give exactly one of --fov-deg or --radius-deg")
+    if args.out:  # before the query: a folder or an unwritable place is refused at once
+        from starbench.sim import check_output_paths
+
+        check_output_paths(args.out, option="--out")
     table = load_tycho2(args.catalog)
     index = StarIndex(table)
     t0 = time.perf_counter()
@@ -86,11 +90,14 @@ def _cmd_catalog_query(args) -> int:
     if fmt == "parquet" and args.out is None:
         raise UsageError("--format parquet needs --out FILE")
     if fmt == "parquet":
-        stars.to_parquet(args.out, index=False)
+        from starbench.sim import AtomicFiles
+
+        with AtomicFiles() as files:
+            stars.to_parquet(files.add(args.out), index=False)
     elif fmt == "csv":
         text = stars.to_csv(index=False, float_format="%.8f")
         if args.out:
-            Path(args.out).write_text(text)
+            _write_text(args.out, text)
         else:
             sys.stdout.write(text)
     else:
@@ -102,10 +109,18 @@ def _cmd_catalog_query(args) -> int:
         header = (f"{len(stars)} stars, V < {args.mag_limit}, around RA {args.ra} deg, "
                   f"Dec {args.dec} deg ({table.attrs['source']} catalogue)\n")
         if args.out:
-            Path(args.out).write_text(header + text + "\n")
+            _write_text(args.out, header + text + "\n")
         else:
             print(header + text)
     return 0
+
+
+def _write_text(path, text: str) -> None:
+    """Write ``text`` under a temporary name and rename it into place."""
+    from starbench.sim import AtomicFiles
+
+    with AtomicFiles() as files:
+        files.add(path).write_text(text, encoding="utf-8")
 
 
 def _cmd_catalog_fetch(args) -> int:
