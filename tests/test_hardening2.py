@@ -520,3 +520,13 @@ def test_catalog_outputs_check_their_target_and_leave_a_users_tmp_alone(tmp_path
     capsys.readouterr()
     assert mine.read_text() == "mine"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["qd", "sub.dat.gz.tmp"]
+
+
+def test_every_dataset_sweep_point_is_checked_before_anything_is_written(tiny, tmp_path,
+                                                                         capsys):
+    """A dataset stopped half-way (frame 0 written, frame 1's scene refused) before."""
+    out = tmp_path / "ds"
+    assert main(["dataset", "generate", "--scene", tiny, "--frames", "2", "--sweep",
+                 "adc_bits=8,32", "--out", str(out)]) == 2
+    assert "adc_bits must be <= 16 bits, got 32" in _error(capsys.readouterr().err)
+    assert not out.exists()

@@ -257,6 +257,7 @@ def generate_dataset(cfg: DatasetConfig, out: str | os.PathLike[str], *,
         check_workers(workers)
     if no_worker_timeout_s is None:
         no_worker_timeout_s = NO_WORKER_TIMEOUT_S
+    validate_dataset_points(cfg)
     if scheduler:
         probe_scheduler(scheduler)
     with OutputLock(out, kind=DATASET_FOLDER_KIND):
@@ -264,6 +265,20 @@ def generate_dataset(cfg: DatasetConfig, out: str | os.PathLike[str], *,
                                 progress=progress, sink=sink,
                                 manifest_every_s=manifest_every_s,
                                 no_worker_timeout_s=no_worker_timeout_s)
+
+
+def validate_dataset_points(cfg: DatasetConfig) -> None:
+    """Build every sweep point's scene (so validate it) before anything is written: a dataset
+    must not stop half-way at a point the scene rejects (``--sweep adc_bits=8,32``)."""
+    from starbench.eval.sweep._grammar import SweepError
+
+    base = cfg.scene()
+    for params in cfg.points():
+        try:
+            base.replace(**params)
+        except (ValueError, TypeError) as exc:
+            msg = f"sweep point {params}: {exc}"
+            raise SweepError(msg) from None
 
 
 #: a deterministic interruption point for the resume test (tests/test_dataset.py): with this
