@@ -530,3 +530,19 @@ def test_every_dataset_sweep_point_is_checked_before_anything_is_written(tiny, t
                  "adc_bits=8,32", "--out", str(out)]) == 2
     assert "adc_bits must be <= 16 bits, got 32" in _error(capsys.readouterr().err)
     assert not out.exists()
+
+
+@pytest.mark.parametrize("argv", [
+    ["eval", "run", "--sweep", "omega=0", "--runs", "1000000000"],
+    ["eval", "fig10", "--runs", "20000"], ["eval", "rolling", "--runs", "100000"],
+    ["eval", "table2", "--runs", "100000"], ["eval", "identify", "--frames", "100000000"],
+    ["eval", "identify", "--seed", "-1"], ["eval", "rolling", "--seed", "-1"]])
+def test_repetition_counts_are_bounded(argv, tmp_path, capsys):
+    """Each run or frame is rendered and processed, its rows held in memory: counts have a
+    stated bound (MAX_COUNT = 10,000), checked at parse time."""
+    t0 = time.perf_counter()
+    assert main([*argv, "--out", str(tmp_path / "o")]) == 2
+    assert time.perf_counter() - t0 < REFUSAL_S
+    line = _error(capsys.readouterr().err)
+    assert argv[-2] in line or argv[-2].lstrip("-") in line
+    assert not (tmp_path / "o").exists()

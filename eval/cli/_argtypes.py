@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["count", "finite", "seed"]
+__all__ = ["MAX_COUNT", "count", "finite", "seed"]
 
 # numpy.random.SeedSequence takes any non-negative integer; 2**128 keeps seeds printable and
 # far beyond any run count.
@@ -24,13 +24,19 @@ def _whole(option: str, text: str, rule: str) -> int:
     return value
 
 
-def count(option: str, *, minimum: int = 1):
-    """A type for ``option``: a whole number >= ``minimum``."""
-    rule = f">= {minimum}"
+#: the most repetitions (runs, frames, repeats) a count option takes by default: every one is
+#: a frame rendered and processed, and their rows are held in memory
+MAX_COUNT = 10_000
+
+
+def count(option: str, *, minimum: int = 1, maximum: int | None = MAX_COUNT):
+    """A type for ``option``: a whole number within ``minimum`` .. ``maximum`` (None: no upper
+    bound)."""
+    rule = f">= {minimum}" if maximum is None else f"within {minimum} .. {maximum}"
 
     def parse(text: str) -> int:
         value = _whole(option, text, rule)
-        if value < minimum:
+        if value < minimum or (maximum is not None and value > maximum):
             raise argparse.ArgumentTypeError(f"{option} must be a whole number {rule}, got "
                                              f"{text!r}")
         return value

@@ -47,7 +47,9 @@ def register(sub) -> None:
     g = dsub.add_parser("generate", help="render frames + labels + manifest (resumable)")
     g.add_argument("--scene", default="star1000")
     g.add_argument("--catalog")
-    g.add_argument("--frames", type=count("--frames"), required=True, help="number of frames")
+    # a billion frames is a valid request: written one at a time, resumable
+    g.add_argument("--frames", type=count("--frames", maximum=None), required=True,
+                   help="number of frames")
     g.add_argument("--sweep", action="append", help="name=a..b | name=a..b:step | name=v1,v2 "
                    "(frames cycle through the grid)")
     g.add_argument("--axis", help="rotation axis x | y | z | X,Y,Z")

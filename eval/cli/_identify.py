@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import math
 
-from starbench.eval.cli._argtypes import finite
+from starbench.eval.cli._argtypes import count, finite, seed
 
 __all__ = ["register", "add_build_db", "parse_fov_range"]
 
@@ -81,7 +81,7 @@ def _cmd_identify(args) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser("identify", help="lost-in-space identification and attitude, scored")
-    p.add_argument("--frames", type=int, default=100)
+    p.add_argument("--frames", type=count("--frames"), default=100)
     p.add_argument("--attitudes", choices=["fixed", "random"], default="random")
     p.add_argument("--omega", type=finite("--omega"), default=0.0, help="angular rate, deg/s")
     p.add_argument("--axis", default=None, help="rotation axis: x, y, z or 'ax,ay,az'")
@@ -89,7 +89,7 @@ def register(sub) -> None:
                    help="processing method (default: none up to the sensor's dynamic range, "
                         "trail_matched above: the matched-filter trail detector)")
     p.add_argument("--scene", default="star1000")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--catalog", default=None)
     p.add_argument("--fov-max-error", type=finite("--fov-max-error"), default=0.0,
                    help="the solver is told a focal length off by up to this fraction "

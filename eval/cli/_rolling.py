@@ -6,6 +6,8 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from starbench.eval.cli._argtypes import count, seed
+
 __all__ = ["register"]
 
 log = logging.getLogger("starbench")
@@ -76,8 +78,9 @@ def register(esub) -> None:
     r.add_argument("--omega", default="0..10", help="A..B (inclusive, step 1), A..B:S or a,b,c")
     r.add_argument("--axes", default="x,y",
                    help="rotation axes, comma list (x: along the read-out, y: across it)")
-    r.add_argument("--runs", type=int, default=2, help="frames per rate and read-out (2)")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--runs", type=count("--runs"), default=2,
+                   help="frames per rate and read-out (2)")
+    r.add_argument("--seed", type=seed, default=0)
     r.add_argument("--scene", default="star1000_rolling",
                    help="scene (its sensor is read out both ways)")
     r.add_argument("--restore", choices=["wiener", "richardson_lucy"], default="wiener")

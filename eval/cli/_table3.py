@@ -121,7 +121,8 @@ def register(esub) -> None:
     c = esub.add_parser("crlb", help="centroid RMS of static faint stars vs the Cramer-Rao bound")
     c.add_argument("--peak-snr", type=finite("--peak-snr"), default=5.5,
                    help="peak SNR (Table 1: 5.5)")
-    c.add_argument("--draws", type=int, default=4000, help="Monte-Carlo noise draws")
+    c.add_argument("--draws", type=count("--draws", minimum=10, maximum=None), default=4000,
+                   help="Monte-Carlo noise draws (10 .. 100000)")
     c.add_argument("--seed", type=seed, default=0)
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=_cmd_crlb)

@@ -50,7 +50,7 @@ def register(sub) -> None:
                         "--denoise, else the noisy one) and show them matched to the truth")
     p.add_argument("--timelines", help="comma-separated columns of frames.parquet to use as "
                                        "timelines (default: its parameter columns)")
-    p.add_argument("--max-frames", type=count("--max-frames"), default=None,
+    p.add_argument("--max-frames", type=count("--max-frames", maximum=None), default=None,
                    help="log at most N frames")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_view)

@@ -123,7 +123,7 @@ def add_cluster_arguments(parser) -> None:
     from starbench.eval.viz._rerun_mode import add_rerun_argument
 
     g = parser.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=count("--workers"),
+    g.add_argument("--workers", type=count("--workers", maximum=None),
                    help="local Dask cluster with N >= 1 worker processes")
     g.add_argument("--scheduler", help="existing Dask scheduler, tcp://HOST:PORT")
     parser.add_argument("--no-worker-timeout-s", type=finite("--no-worker-timeout-s", gt=0),

@@ -49,6 +49,8 @@ DEFAULT_METHODS = ("none", "adaptthr", "wiener", "auto")
 # Stars count as truth when this much of their flux lands in the frame; partly visible stars
 # may be matched (not false) but are not counted as lost.
 FULL_FRACTION = 0.999
+#: most noise realisations per point (``--runs``)
+MAX_RUNS = 10_000
 #: the kind of folder ``eval run`` writes (its marker, eval/sweep/_outdir.py)
 RUN_FOLDER_KIND = "eval-run"
 
@@ -69,8 +71,9 @@ class RunConfig:
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        if int(self.runs) != self.runs or self.runs < 1:
-            msg = f"runs must be a whole number >= 1, got {self.runs!r}"
+        if int(self.runs) != self.runs or not 1 <= self.runs <= MAX_RUNS:
+            msg = (f"runs must be a whole number within 1 <= runs <= {MAX_RUNS} (a point's "
+                   f"rows are held in memory until it is written), got {self.runs!r}")
             raise ValueError(msg)
         if not self.methods:
             msg = "methods must name at least one method"
