@@ -169,7 +169,10 @@ def test_8_render_onto_a_folder_writes_nothing(tiny, tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["X.exr", "X.parquet"]
 
 
-@pytest.mark.parametrize("target", ["/proc/v.exr", "{tmp}/X.defects.parquet/"])
+@pytest.mark.parametrize("target", [
+    pytest.param("/proc/v.exr", marks=pytest.mark.skipif(not Path("/proc").is_dir(),
+                                                         reason="no /proc")),
+    "{tmp}/X.defects.parquet/"])
 def test_8_render_checks_every_target_first(tiny, tmp_path, capsys, target):
     if "{tmp}" in target:
         (tmp_path / "X.defects.parquet").mkdir()
@@ -295,7 +298,10 @@ def test_render_bounds_memory_before_allocating(tiny, tmp_path, capsys, opt, nam
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("mode", ["save:/proc/x.rrd", "connect:notahost:99999"])
+@pytest.mark.parametrize("mode", [
+    pytest.param("save:/proc/x.rrd", marks=pytest.mark.skipif(not Path("/proc").is_dir(),
+                                                              reason="no /proc")),
+    "connect:notahost:99999"])
 def test_rerun_targets_that_cannot_work_are_messages(tiny, tmp_path, capsys, mode):
     pytest.importorskip("rerun")
     rc = main(["render", "--scene", tiny, "--out", str(tmp_path / "f.exr"), "--rerun", mode])
@@ -403,6 +409,7 @@ def test_10_worker_counts_are_bounded(cmd, tmp_path, capsys):
 
 
 # --------------------------------------------------------------------------- tracebacks
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full on this system")
 def test_json_to_a_full_device_is_a_message():
     import subprocess
     import sys
