@@ -14,7 +14,9 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         ],
         "_choices": ["RENDERERS"],
         "_gyro": ["GYRO_PARAMS", "gyro_rate", "processing_rate"],
-        "_io": ["labels_path", "read_frame", "write_frame"],
+        "_io": ["AtomicFiles", "TEMPORARY_GLOB", "check_frame_siblings", "check_output_paths",
+                "labels_path", "read_frame",
+                "temporary_path", "write_frame"],
         "_noise": [
             "apply_noise", "check_frame", "cosmic_charge", "cosmic_hits", "fixed_patterns",
             "hot_pixel_mask", "sky_map",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import math
 
-from starbench.eval.cli._argtypes import finite
+from starbench.eval.cli._argtypes import count, finite, seed
 
 __all__ = ["register", "add_build_db", "parse_fov_range"]
 
@@ -34,9 +34,12 @@ def _cmd_identify(args) -> int:
     from starbench.eval._errors import UsageError
     from starbench.eval._identify import identify_eval
     from starbench.eval.cli._json import emit_json
+    from starbench.eval.sweep._outdir import check_folder, claim_folder
 
     if args.frames < 1:
         raise UsageError(f"--frames must be >= 1, got {args.frames}")
+    if args.out:  # before the run: a foreign folder (or a file) is refused at once
+        check_folder(args.out, "eval-identify")
     for name in ("false_fraction", "drop_fraction"):
         v = getattr(args, name)
         if not 0.0 <= v < 1.0:
@@ -61,8 +64,7 @@ def _cmd_identify(args) -> int:
         fov_max_error=args.fov_max_error, false_fraction=args.false_fraction,
         drop_fraction=args.drop_fraction, progress=not args.json)
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
+        out = claim_folder(Path(args.out), "eval-identify")
         table.to_parquet(out / "identify.parquet", index=False)
         summary["out"] = str(out / "identify.parquet")
     if args.json:
@@ -79,7 +81,7 @@ def _cmd_identify(args) -> int:
 
 def register(sub) -> None:
     p = sub.add_parser("identify", help="lost-in-space identification and attitude, scored")
-    p.add_argument("--frames", type=int, default=100)
+    p.add_argument("--frames", type=count("--frames"), default=100)
     p.add_argument("--attitudes", choices=["fixed", "random"], default="random")
     p.add_argument("--omega", type=finite("--omega"), default=0.0, help="angular rate, deg/s")
     p.add_argument("--axis", default=None, help="rotation axis: x, y, z or 'ax,ay,az'")
@@ -87,7 +89,7 @@ def register(sub) -> None:
                    help="processing method (default: none up to the sensor's dynamic range, "
                         "trail_matched above: the matched-filter trail detector)")
     p.add_argument("--scene", default="star1000")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--catalog", default=None)
     p.add_argument("--fov-max-error", type=finite("--fov-max-error"), default=0.0,
                    help="the solver is told a focal length off by up to this fraction "
@@ -115,14 +117,22 @@ def _cmd_build_db(args) -> int:
         lo, hi = parse_fov_range(args.fov_deg)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    from starbench.catalog._patterndb import STARS_PER_FOV_RANGE
+
+    # a given 0 is a value to check, not "the default" (it was silently 30)
+    extra = {} if args.stars_per_fov is None else {"stars_per_fov": args.stars_per_fov}
+    if extra:
+        s_lo, s_hi = STARS_PER_FOV_RANGE
+        if not s_lo <= args.stars_per_fov <= s_hi:
+            raise UsageError(f"--stars-per-fov must be within {s_lo:g} <= stars_per_fov <= "
+                             f"{s_hi:g} pattern stars per (level size)^2 (the database grows "
+                             f"as ~stars_per_fov^4.7), got {args.stars_per_fov:g}")
     timing: dict = {}
     db = load_pattern_db(args.catalog, fov_min_deg=lo, fov_max_deg=hi,
-                         mag_limit=args.mag_limit, use_cache=True, timing=timing,
-                         **({"stars_per_fov": args.stars_per_fov} if args.stars_per_fov
-                            else {}))
+                         mag_limit=args.mag_limit, use_cache=True, timing=timing, **extra)
     t0 = time.perf_counter()
     load_pattern_db(args.catalog, fov_min_deg=lo, fov_max_deg=hi, mag_limit=args.mag_limit,
-                    **({"stars_per_fov": args.stars_per_fov} if args.stars_per_fov else {}))
+                    **extra)
     load_s = time.perf_counter() - t0
     res = {"path": timing["path"], "cached": timing["cached"],
            "build_or_load_s": round(timing["seconds"], 3), "load_s": round(load_s, 3),

@@ -6,6 +6,8 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from starbench.eval.cli._argtypes import count, seed
+
 __all__ = ["register"]
 
 log = logging.getLogger("starbench")
@@ -27,6 +29,10 @@ def _cmd_rolling(args) -> int:
         omegas = parse_omega_grid(args.omega)
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
+    from starbench.eval.sweep._outdir import check_folder, claim_folder
+
+    out = Path(args.out)
+    check_folder(out, "eval-rolling")  # before the run: a foreign folder is refused at once
     axes = [a.strip() for a in args.axes.split(",") if a.strip()]
     bad = [a for a in axes if a not in ("x", "y", "z")]
     if not axes or bad:
@@ -38,8 +44,7 @@ def _cmd_rolling(args) -> int:
                                restore_method=args.restore, progress=not args.json,
                                star_rows=True, matched_exposure=args.matched_exposure,
                                attitudes=args.attitudes)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    claim_folder(out, "eval-rolling")
     csv = out / "rolling.csv"
     rows.to_csv(csv, index=False, float_format="%.6g")
     stars.to_csv(out / "rolling_stars.csv", index=False, float_format="%.6g")
@@ -73,8 +78,9 @@ def register(esub) -> None:
     r.add_argument("--omega", default="0..10", help="A..B (inclusive, step 1), A..B:S or a,b,c")
     r.add_argument("--axes", default="x,y",
                    help="rotation axes, comma list (x: along the read-out, y: across it)")
-    r.add_argument("--runs", type=int, default=2, help="frames per rate and read-out (2)")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--runs", type=count("--runs"), default=2,
+                   help="frames per rate and read-out (2)")
+    r.add_argument("--seed", type=seed, default=0)
     r.add_argument("--scene", default="star1000_rolling",
                    help="scene (its sensor is read out both ways)")
     r.add_argument("--restore", choices=["wiener", "richardson_lucy"], default="wiener")

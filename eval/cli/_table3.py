@@ -39,10 +39,13 @@ def _cmd_fig10(args) -> int:
         raise UsageError(str(exc)) from exc
     if args.runs < 1:
         raise UsageError(f"--runs must be >= 1, got {args.runs}")
+    from starbench.eval.sweep._outdir import check_folder, claim_folder
+
     out = Path(args.out)
+    check_folder(out, "eval-fig10")  # before the run: a foreign folder is refused at once
     rows = fig10(omegas_deg_s=omegas, runs=args.runs, seed=args.seed, axis=args.axis,
                  scene=args.scene, progress=not args.json, calibration=args.calibration)
-    out.mkdir(parents=True, exist_ok=True)
+    claim_folder(out, "eval-fig10")
     csv = out / "fig10.csv"
     rows.to_csv(csv, index=False, float_format="%.6g")
     png = plot_fig10(rows, out / "fig10.png")
@@ -68,10 +71,15 @@ def _cmd_fig10(args) -> int:
 def _cmd_crlb(args) -> int:
     from starbench.eval._errors import UsageError
     from starbench.eval.cli._json import emit_json
-    from starbench.eval.paper._crlb import crlb_monte_carlo
+    from starbench.eval.paper._crlb import MAX_DRAWS, PEAK_SNR_RANGE, crlb_monte_carlo
 
-    if args.draws < 10:
-        raise UsageError(f"--draws must be >= 10, got {args.draws}")
+    lo, hi = PEAK_SNR_RANGE
+    if not lo <= args.peak_snr <= hi:
+        raise UsageError(f"--peak-snr must be within {lo:g} <= peak_snr <= {hi:g} (where the "
+                         f"Monte Carlo RMS can be compared with the bound), got {args.peak_snr}")
+    if not 10 <= args.draws <= MAX_DRAWS:
+        raise UsageError(f"--draws must be a whole number within 10 <= draws <= {MAX_DRAWS}, "
+                         f"got {args.draws}")
     res = crlb_monte_carlo(peak_snr=args.peak_snr, n_draws=args.draws, seed=args.seed)
     if args.json:
         emit_json(res)
@@ -113,7 +121,8 @@ def register(esub) -> None:
     c = esub.add_parser("crlb", help="centroid RMS of static faint stars vs the Cramer-Rao bound")
     c.add_argument("--peak-snr", type=finite("--peak-snr"), default=5.5,
                    help="peak SNR (Table 1: 5.5)")
-    c.add_argument("--draws", type=int, default=4000, help="Monte-Carlo noise draws")
+    c.add_argument("--draws", type=count("--draws", minimum=10, maximum=None), default=4000,
+                   help="Monte-Carlo noise draws (10 .. 100000)")
     c.add_argument("--seed", type=seed, default=0)
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=_cmd_crlb)
