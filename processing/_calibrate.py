@@ -20,7 +20,7 @@ from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["calibrate", "master_dark", "master_flat", "CALIBRATIONS"]
+__all__ = ["calibrate", "dark_scale", "master_dark", "master_flat", "CALIBRATIONS"]
 
 #: process(..., calibration=...) choices: none, a master dark, a master dark and flat
 CALIBRATIONS = ("none", "dark", "dark+flat")
@@ -110,21 +110,55 @@ def master_dark_cached(sensor, noise, n_frames: int, seed: int, clip_sigma: floa
     return out
 
 
+def dark_scale(delta_c: float, exposure_s: float, frame_exposure_s: float,
+               doubling_c: float) -> float:
+    """Dark signal of a dark exposure taken ``delta_c`` degrees C warmer and ``exposure_s``
+    long over that of a frame of ``frame_exposure_s``: ``2^(delta_c / doubling_c)
+    exposure_s / frame_exposure_s`` (dark current doubling every ``doubling_c`` degrees C)."""
+    for name, v in (("exposure_s", exposure_s), ("frame_exposure_s", frame_exposure_s),
+                    ("doubling_c", doubling_c)):
+        if not (np.isfinite(v) and v > 0):
+            msg = f"{name} must be > 0, got {v!r}"
+            raise ValueError(msg)
+    return float(2.0 ** (delta_c / doubling_c) * exposure_s / frame_exposure_s)
+
+
 def master_dark(scene, n_frames: int | None = None, *, seed: int = 0,
                 clip_sigma: float = 6.0) -> np.ndarray:
     """Master dark (DN, float32, read-only) of the scene's sensor: the mean of ``n_frames``
     dark exposures (default ``starbench.sim.MASTER_DARK_FRAMES``; no sky or stray light)
     with cosmic-ray values left out (module notes). Cached per sensor, noise settings, N
-    and seed."""
+    and seed.
+
+    The dark exposures are taken ``noise.dark_cal_delta_c`` degrees C warmer than the frame
+    and ``noise.dark_cal_exposure_s`` long (0: the frame's exposure): their dark current and
+    its non-uniformity scale by :func:`dark_scale` (the sensor's ``dark_doubling_c``). With
+    ``noise.dark_cal_scaled`` the master's dark signal above the bias is then divided by
+    that ratio, as an on-board calibration scales its dark to the frame's temperature and
+    exposure (its temporal noise is scaled with it; hot pixels capped at the full well do not
+    scale); otherwise it is subtracted as it is (the frame keeps 1 - ratio of its pattern).
+    """
     import dataclasses
 
     from starbench.sim._render import MASTER_DARK_FRAMES
 
     n = _check_n(MASTER_DARK_FRAMES if n_frames is None else n_frames)
+    s, nz = scene.sensor, scene.noise
+    t = nz.dark_cal_exposure_s or s.exposure_s
+    r = dark_scale(nz.dark_cal_delta_c, t, s.exposure_s, s.dark_doubling_c)
+    k = 2.0 ** (nz.dark_cal_delta_c / s.dark_doubling_c)
     # dark exposures see no sky: the shutter (or the covered optics) keeps stray light out
-    sensor = dataclasses.replace(scene.sensor, sky_background_e_s=0.0,
-                                 sky_gradient_x_e_s_px=0.0, sky_gradient_y_e_s_px=0.0)
-    return master_dark_cached(sensor, scene.noise, n, int(seed), float(clip_sigma))
+    sensor = dataclasses.replace(s, sky_background_e_s=0.0,
+                                 sky_gradient_x_e_s_px=0.0, sky_gradient_y_e_s_px=0.0,
+                                 dark_current_e_s=s.dark_current_e_s * k,
+                                 dsnu_e_s=s.dsnu_e_s * k, exposure_s=t)
+    out = master_dark_cached(sensor, scene.noise, n, int(seed), float(clip_sigma))
+    if r == 1.0 or not nz.dark_cal_scaled:
+        return out
+    bias = np.float32(s.bias_dn if nz.mode == "physical" else 0.0)
+    scaled = ((out - bias) / np.float32(r) + bias).astype(np.float32)
+    scaled.setflags(write=False)
+    return scaled
 
 
 def master_flat(scene, level_e: float = 20000.0, n_frames: int = 16, *, seed: int = 0,

@@ -170,6 +170,9 @@ class Sensor:
     read_noise_e: float = 47.0
     dark_current_e_s: float = 3227.0
     dsnu_e_s: float = 390.0
+    # [A] the dark current doubles every this many degrees C (silicon near room temperature:
+    # 5-8 C); scales a master dark taken at another temperature (Noise.dark_cal_delta_c)
+    dark_doubling_c: float = 6.5
     prnu_frac: float = 0.01
     # Hot pixels: this fraction of the pixels has a dark current of at least
     # hot_pixel_min_factor x the mean, Pareto distributed above it with this tail index.
@@ -258,6 +261,7 @@ class Sensor:
         _num(self, "read_noise_e", "e-", ge=0)
         _num(self, "dark_current_e_s", "e-/s", ge=0)
         _num(self, "dsnu_e_s", "e-/s", ge=0)
+        _num(self, "dark_doubling_c", "C", gt=0)
         _num(self, "prnu_frac", "", ge=0, lt=1)
         _num(self, "hot_pixel_fraction", "", ge=0, le=0.1)
         _num(self, "hot_pixel_min_factor", "x mean dark current", ge=1)
@@ -572,6 +576,13 @@ class Noise:
     # electronics do; its shot noise, the DSNU pattern and hot pixels remain.
     dark_clamp: bool = True
     sensor_seed: int = 0
+    # The master dark of the calibration (processing.master_dark): taken this many degrees C
+    # warmer than the frame (negative: cooler) and with this exposure (0: the frame's); with
+    # dark_cal_scaled its dark signal is scaled to the frame's by the sensor's doubling
+    # temperature and the exposure ratio (as on board), else subtracted as it is
+    dark_cal_delta_c: float = 0.0
+    dark_cal_exposure_s: float = 0.0
+    dark_cal_scaled: bool = True
 
     def __post_init__(self):
         if self.mode not in NOISE_MODES:
@@ -580,8 +591,10 @@ class Noise:
         _num(self, "sigma_dn", "DN", ge=0)
         _num(self, "paper_gain_e_per_dn", "e-/DN", gt=0)
         _num(self, "sensor_seed", "", ge=0, integer=True)
+        _num(self, "dark_cal_delta_c", "C", ge=-100.0, le=100.0)
+        _num(self, "dark_cal_exposure_s", "s", ge=0)
         for flag in ("shot", "dark", "dsnu", "prnu", "read", "quantize", "saturate",
-                     "dark_clamp"):
+                     "dark_clamp", "dark_cal_scaled"):
             if not isinstance(getattr(self, flag), bool):
                 msg = f"{flag} must be true or false, got {getattr(self, flag)!r}"
                 raise ConfigError(msg)
