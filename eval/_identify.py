@@ -12,23 +12,27 @@ Scoring (truth is used only here):
   within ``TRUTH_RADIUS_PX`` + half the longest trail of them (a trail's light centre can sit
   anywhere along its visible part), or that are no star at all.
 - ``status``: ``none`` when the solver returns no match; ``wrong`` when more than half of the
-  identified stars are misidentified or the attitude is more than :data:`GROSS_ARCSEC` from the
-  truth at the instant the centroids estimate (exposure start for restored frames,
-  mid-exposure otherwise; on a rolling-shutter frame processed rolling-aware, mid-frame, the
-  detections carried there by their row times first); ``correct`` otherwise. ``accurate``:
-  correct and within :data:`CORRECT_ARCSEC` (an attitude-accuracy flag, reported as
-  ``accurate_rate``).
-- ``attitude_crlb``: the Cramér-Rao bound of the attitude from the identified stars
-  (:func:`starbench.processing.attitude_crlb`), each star's direction bound being its centroid
-  CRLB (:func:`starbench.eval.crlb_centroid_px` with the star's true signal and the scene's
-  dark signal and read noise; static PSF: for trails it is the bound of a static star of the
-  same signal, so an optimistic one) divided by the focal length.
+  identified stars are misidentified or the attitude is off the truth at the instant the
+  centroids estimate (exposure start for restored frames, mid-exposure otherwise; on a
+  rolling-shutter frame processed rolling-aware, mid-frame, the detections carried there by
+  their row times first) by more than :data:`CORRECT_CROSS_ARCSEC` cross-boresight or
+  :data:`CORRECT_ROLL_ARCSEC` in roll, each limit raised to :data:`CORRECT_BOUND_SIGMAS` x
+  the frame's attitude bound where that is larger (:func:`correct_limits_arcsec`; both are
+  stated in the output); ``correct`` otherwise. ``accurate``: correct and within
+  :data:`CORRECT_ARCSEC` in all (an attitude-accuracy flag, reported as ``accurate_rate``).
+- ``attitude_crlb``: the Cramér-Rao bound of the attitude from the identified stars, each
+  star's position covariance being the bound of its own pixel-integrated trail on the
+  dark-calibrated frame at the centroids' instant (:mod:`starbench.eval._trail_bound`: the
+  frame's PSF and track, shot + dark + sky + read + quantisation noise and the master dark's
+  own, no fixed dark pattern; flux and background unknown, the rate known as the processing
+  knows it; a static star's is the Gaussian PSF fit's bound), mapped through the camera to
+  the rotation angles (:func:`starbench.processing._trail_crlb.attitude_crlb_px`).
 - ``crlb_ratio`` = max(RMS cross-boresight error / RMS of its bound, RMS roll error / RMS of its
   bound) over the correctly identified frames.
 
 Compact stars (trails shorter than :data:`COMPACT_TRAIL_PX`) are re-centroided after
-identification by the maximum-likelihood PSF fit on the raw frame
-(:func:`starbench.processing._identify.refine`), the attitude then solved by Wahba's problem
+identification by the maximum-likelihood PSF fit on the dark-calibrated frame (the master
+dark subtracted, as ``process`` does; :func:`starbench.processing._identify.refine`), the attitude then solved by Wahba's problem
 weighted by each star's estimated centroid variance. Trails and restored stars keep their
 detections' centroids, with equal weights, except the matched-filter trail detector's
 ('trail_matched', the default above the dynamic range), weighted by its own error scale and
@@ -45,7 +49,8 @@ from functools import lru_cache
 import numpy as np
 import pandas as pd
 
-__all__ = ["identify_eval", "db_for_scene", "CORRECT_ARCSEC", "FOV_MARGIN",
+__all__ = ["identify_eval", "db_for_scene", "CORRECT_ARCSEC", "CORRECT_BOUND_SIGMAS",
+           "CORRECT_CROSS_ARCSEC", "CORRECT_ROLL_ARCSEC", "FOV_MARGIN", "correct_limits_arcsec",
            "summarise_identify"]
 
 log = logging.getLogger("starbench")
@@ -53,9 +58,16 @@ log = logging.getLogger("starbench")
 #: a correct identification whose attitude is within this of the truth is also "accurate"
 #: (5 px at the star1000's 56.6 arcsec/px)
 CORRECT_ARCSEC = 300.0
-#: an attitude farther than this from the truth is a wrong identification whatever the star
-#: labels say (a misidentified pattern is off by degrees)
-GROSS_ARCSEC = 1800.0
+#: an attitude farther than these from the truth (cross-boresight, roll) is a wrong
+#: identification whatever the star labels say: ~1 px across the star1000's field (56.6
+#: arcsec/px) and 300 arcsec about the boresight (a 1 px shift at 6 px from the corner ...
+#: 300 arcsec moves a star 512 px off axis by 0.7 px); a misidentified pattern is off by
+#: degrees
+CORRECT_CROSS_ARCSEC = 60.0
+CORRECT_ROLL_ARCSEC = 300.0
+#: ... unless the frame's attitude bound is so loose that these are under this many of its
+#: sigmas: then the limit is that many sigmas
+CORRECT_BOUND_SIGMAS = 5.0
 #: the default database serves the scene's field of view within +-5 %
 FOV_MARGIN = 0.05
 #: a detection is the truth star it lies within this distance of (scoring only)
@@ -136,20 +148,46 @@ def default_method(scene) -> str:
     return "none" if rate <= scene.sensor.dynamic_range_deg_s else "trail_matched"
 
 
+def correct_limits_arcsec(bound: dict | None = None) -> tuple[float, float]:
+    """(cross-boresight, roll) limits (arcsec) of a correct attitude: the larger of
+    :data:`CORRECT_CROSS_ARCSEC` / :data:`CORRECT_ROLL_ARCSEC` and
+    :data:`CORRECT_BOUND_SIGMAS` x the frame's attitude bound (its ``crlb_cross_arcsec``,
+    ``crlb_roll_arcsec``; NaN or missing: the fixed limits)."""
+    b = bound or {}
+    cr = float(b.get("crlb_cross_arcsec", float("nan")))
+    ro = float(b.get("crlb_roll_arcsec", float("nan")))
+    return (max(CORRECT_CROSS_ARCSEC, CORRECT_BOUND_SIGMAS * cr) if math.isfinite(cr)
+            else CORRECT_CROSS_ARCSEC,
+            max(CORRECT_ROLL_ARCSEC, CORRECT_BOUND_SIGMAS * ro) if math.isfinite(ro)
+            else CORRECT_ROLL_ARCSEC)
+
+
 def noise_model_dn(scene) -> dict:
-    """The pixel noise model of a scene in DN, for the PSF fit and its bound
+    """The pixel noise model of the dark-calibrated frame in DN (``process`` subtracts the
+    master dark and adds the bias back), for the PSF fit and its bound
     (:mod:`starbench.processing._psffit`): signal-independent variance ``var0`` (read noise,
-    dark and sky shot noise, DSNU, quantisation), ``gain``, ``prnu``, ``saturation`` and the
-    mean background ``background`` (bias + dark + sky)."""
+    dark and sky shot noise, quantisation, the master dark's own noise and the fixed dark
+    pattern it leaves: :func:`starbench.eval._trail_bound.calibrated_noise_dn`), ``gain``,
+    ``prnu``, ``saturation`` and the mean background ``background`` (bias + sky)."""
+    from starbench.eval._trail_bound import calibrated_noise_dn
+
     s = scene.sensor
-    g = _gain(s)
-    t = s.exposure_s
-    var0_e2 = (s.read_noise_e ** 2 + (s.dark_current_e_s + s.sky_background_e_s) * t
-               + (s.dsnu_e_s * t) ** 2)
+    nm = calibrated_noise_dn(scene)
     bias = s.bias_dn if scene.noise.mode == "physical" else 0.0
-    return {"var0": var0_e2 / g**2 + 1.0 / 12.0, "gain": g, "prnu": float(s.prnu_frac),
+    return {"var0": nm["var0"], "gain": nm["gain"] or _gain(s), "prnu": nm["prnu"],
             "saturation": float(s.adc_max_dn) - 0.5,
-            "background": bias + (s.dark_current_e_s + s.sky_background_e_s) * t / g}
+            "background": bias + s.sky_background_e_s * s.exposure_s / _gain(s)}
+
+
+def calibrated_frame(noisy, scene) -> np.ndarray:
+    """The frame as ``process`` calibrates it by default: the master dark subtracted and the
+    bias added back in physical mode (:func:`starbench.processing.calibrate`); as it is
+    otherwise."""
+    if scene.noise.mode != "physical":
+        return np.asarray(noisy)
+    from starbench.processing import calibrate, master_dark
+
+    return calibrate(noisy, dark=master_dark(scene), pedestal_dn=scene.sensor.bias_dn)
 
 
 def bound_px(flux_dn, x, y, scene, *, background_dn=None) -> np.ndarray:
@@ -177,10 +215,16 @@ def star_sigma_px(flux_dn, scene) -> np.ndarray:
     return bound_px(f, z + 8.0, z + 8.0, scene)
 
 
-def _crlb_px(labels: pd.DataFrame, scene) -> np.ndarray:
-    fl = labels["electrons"].to_numpy(float) * labels["in_frame_fraction"].to_numpy(float)
-    return bound_px(fl / _gain(scene.sensor), labels["x_centroid_px"].to_numpy(float),
-                    labels["y_centroid_px"].to_numpy(float), scene)
+def _attitude_bound(labels: pd.DataFrame, scene, anchor: str) -> dict:
+    """The attitude bound of the identified stars' label rows at the centroids' instant
+    (the trail bound: module notes)."""
+    from starbench.eval._trail_bound import BOUND_COLUMNS, attitude_bound, star_bounds
+
+    lab = labels.reset_index(drop=True)
+    if not all(c in lab for c in BOUND_COLUMNS):
+        b = star_bounds(scene, lab, all_bounds=True)
+        lab = pd.concat([lab.drop(columns=[c for c in BOUND_COLUMNS if c in lab]), b], axis=1)
+    return attitude_bound(scene, lab, instant="start" if anchor == "start" else "mid")
 
 
 def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> dict:
@@ -188,7 +232,6 @@ def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> di
     from scipy.spatial import cKDTree
 
     from starbench.processing import attitude_error_arcsec
-    from starbench.processing._identify import attitude_crlb
     from starbench.processing._rolling import reference_time_s
     from starbench.scenes import attitude_at
 
@@ -203,6 +246,7 @@ def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> di
            "attitude_roll_arcsec": np.nan, "crlb_cross_arcsec": np.nan,
            "crlb_roll_arcsec": np.nan, "crlb_total_arcsec": np.nan,
            "fov_est_deg": np.nan, "parity": idn.parity, "accurate": False}
+    row["correct_cross_arcsec"], row["correct_roll_arcsec"] = correct_limits_arcsec()
     if idn.status != "solved":
         return row
     e = attitude_error_arcsec(idn.matrix, truth)
@@ -227,22 +271,19 @@ def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> di
             j[k] = hit[0]
     wrong_star = j < 0
     row["misidentified"] = int(wrong_star.sum())
-    gross = e["total_arcsec"] > GROSS_ARCSEC
-    row["status"] = "wrong" if gross or wrong_star.sum() > 0.5 * len(dxy) else "correct"
-    row["accurate"] = bool(row["status"] == "correct" and e["total_arcsec"] <= CORRECT_ARCSEC)
     ok = ~wrong_star
     if idn.used is not None:  # the bound of the stars the attitude was solved from
         ok &= idn.used
     row["n_used"] = int(ok.sum())
     if ok.sum() >= 3:
-        sig_px = _crlb_px(lab.iloc[j[ok]].reset_index(drop=True), scene)
-        from starbench.sim import camera_for
-
-        cam_f = scene.sensor.focal_length_px
-        v = camera_for(scene).unproject(dxy[ok, 0], dxy[ok, 1])  # the lens' distortion undone
-        cr = attitude_crlb(v, sig_px / cam_f)
+        cr = _attitude_bound(lab.iloc[j[ok]], scene, anchor)
         row.update(crlb_cross_arcsec=cr["cross_boresight_arcsec"],
                    crlb_roll_arcsec=cr["roll_arcsec"], crlb_total_arcsec=cr["total_arcsec"])
+    lim_cross, lim_roll = correct_limits_arcsec(row)
+    row["correct_cross_arcsec"], row["correct_roll_arcsec"] = lim_cross, lim_roll
+    off = (e["cross_boresight_arcsec"] > lim_cross) or (e["roll_arcsec"] > lim_roll)
+    row["status"] = "wrong" if off or wrong_star.sum() > 0.5 * len(dxy) else "correct"
+    row["accurate"] = bool(row["status"] == "correct" and e["total_arcsec"] <= CORRECT_ARCSEC)
     return row
 
 
@@ -275,14 +316,14 @@ def _rolling_xy(scene, res, xy_px: np.ndarray) -> tuple[np.ndarray, object]:
     return xy_at_reference(scene, xy_px, anchor=anchor, omega_rad_s=w), body_fn
 
 
-def _refit(noisy, scene, det, idn, db, body_fn=None):
-    """ML Gaussian re-centroiding of the identified compact stars with the scene's noise
-    model, then Wahba's problem weighted by each star's bound at its fitted flux
+def _refit(image, scene, det, idn, db, body_fn=None):
+    """ML Gaussian re-centroiding of the identified compact stars on the dark-calibrated
+    frame ``image`` with its noise model (:func:`noise_model_dn`), then Wahba's problem weighted by each star's bound at its fitted flux
     (:func:`starbench.processing._identify.refine`). Returns (Identification, (k, 2) px)."""
     from starbench.processing._identify import refine
 
     nm = noise_model_dn(scene)
-    return refine(noisy, det[["x_px", "y_px"]].to_numpy(float), idn, db,
+    return refine(image, det[["x_px", "y_px"]].to_numpy(float), idn, db,
                   psf_sigma_px=scene.sensor.psf_sigma_px, var0=nm["var0"], gain=nm["gain"],
                   prnu=nm["prnu"], saturation=nm["saturation"], body_fn=body_fn)
 
@@ -322,7 +363,8 @@ def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float
                    **id_options(res.method))
     xy = None
     if idn.status == "solved" and refit and compact:
-        idn, xy = _refit(noisy, scene, det, idn, db, body_fn)
+        cal = prepared.image if prepared is not None else calibrated_frame(noisy, scene)
+        idn, xy = _refit(cal, scene, det, idn, db, body_fn)
     t3 = time.perf_counter()
     if xy is not None:
         det = det.copy()
@@ -424,7 +466,14 @@ def identify_eval(*, frames: int = 500, attitudes: str = "random", omega_deg_s: 
                    fov_max_error=fov_max_error, false_fraction=false_fraction,
                    drop_fraction=drop_fraction, db_patterns=int(db.meta["patterns"]),
                    db_load_s=round(timing.get("db_load_s", float("nan")), 3),
-                   accurate_arcsec=CORRECT_ARCSEC, gross_arcsec=GROSS_ARCSEC)
+                   accurate_arcsec=CORRECT_ARCSEC,
+                   correct_rule=(f"correct: <= {CORRECT_CROSS_ARCSEC:g} arcsec cross-boresight "
+                                 f"and <= {CORRECT_ROLL_ARCSEC:g} arcsec roll from the truth, or "
+                                 f"{CORRECT_BOUND_SIGMAS:g} x the frame's attitude bound where "
+                                 "larger, and at most half the identified stars wrong"),
+                   correct_cross_arcsec=CORRECT_CROSS_ARCSEC,
+                   correct_roll_arcsec=CORRECT_ROLL_ARCSEC,
+                   correct_bound_sigmas=CORRECT_BOUND_SIGMAS)
     return summary, table
 
 
@@ -523,7 +572,7 @@ def sweep_metrics(scene, frame, res, noisy, *, catalog=None) -> dict:
         idn = identify(np.zeros((0, 2)), np.zeros(0), db, width_px=s.width_px,
                        height_px=s.height_px, focal_length_px=s.focal_length_px)
     if idn.status == "solved" and compact and res.truth_anchor == "mid":
-        idn, xy = _refit(noisy, scene, det, idn, db, body_fn)
+        idn, xy = _refit(calibrated_frame(noisy, scene), scene, det, idn, db, body_fn)
         det = det.copy()
         det.loc[det.index[idn.detection_index], "x_px"] = xy[:, 0]
         det.loc[det.index[idn.detection_index], "y_px"] = xy[:, 1]

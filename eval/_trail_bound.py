@@ -36,7 +36,7 @@ import numpy as np
 import pandas as pd
 
 __all__ = ["BOUND_COLUMNS", "attitude_bound", "calibrated_noise_dn", "gyro_rate_cov",
-           "star_bounds", "star_fisher", "star_track"]
+           "labels_with_bounds", "star_bounds", "star_fisher", "star_track"]
 
 #: the columns :func:`star_bounds` adds to a frame's labels
 BOUND_COLUMNS = ("crlb_along_px", "crlb_across_px", "crlb_along_start_px",
@@ -48,9 +48,9 @@ BOUND_COLUMNS = ("crlb_along_px", "crlb_across_px", "crlb_along_start_px",
 #: star1000's f = 3643 px and T = 0.2 s a step moves the track end by 4e-4 px)
 FD_STEP_PX = 1e-3
 FD_STEP_RAD_S = 1e-6
-#: largest focal-plane step between the model's time samples (px): a quarter of the star1000's
-#: PSF sigma, as the renderer samples (0.5 sigma) and finer
-TIME_STEP_PX = 0.25
+#: largest focal-plane step between the model's time samples (px): as the renderer samples a
+#: Gaussian PSF (0.5 sigma of the star1000's 1 px; ripple ~exp(-2 pi^2 sigma^2 / step^2))
+TIME_STEP_PX = 0.5
 #: the model's samples reach this many row times beyond a rolling-shutter star's window (its
 #: PSF's rows open before and close after the row under the track)
 ROLLING_MARGIN_ROWS = 8.0
@@ -111,11 +111,19 @@ def gyro_rate_cov(scene) -> np.ndarray | None:
 
 
 def _positions(cam, x_ref, y_ref, omega, dt):
-    from starbench.sim._camera import track_px
+    """Track (x, y) at times ``dt`` after the reference of stars at (x_ref, y_ref) there
+    (scalars or (k,) arrays: then (k, n) arrays): v(t) = R(-omega dt) v_ref (Rodrigues)."""
+    from starbench.sim._render import rotate_about
 
-    v = cam.unproject(np.atleast_1d(float(x_ref)), np.atleast_1d(float(y_ref)))
-    x, y = track_px(cam, v, np.asarray(omega, float), dt)
-    return x[0], y[0]
+    xr = np.atleast_1d(np.asarray(x_ref, float))
+    yr = np.atleast_1d(np.asarray(y_ref, float))
+    v = cam.unproject(xr, yr)
+    w = np.asarray(omega, float)
+    wmag = float(np.linalg.norm(w))
+    axis = w / wmag if wmag > 0 else np.array([0.0, 0.0, 1.0])
+    t = np.broadcast_to(np.asarray(dt, float)[None, :], (v.shape[0], np.size(dt)))
+    x, y = cam.project(rotate_about(v[:, None, :], axis, -wmag * t))
+    return (x[0], y[0]) if np.ndim(x_ref) == 0 else (x, y)
 
 
 def star_track(cam, x_ref: float, y_ref: float, t_ref_s: float, omega_rad_s, times_s):
@@ -126,20 +134,19 @@ def star_track(cam, x_ref: float, y_ref: float, t_ref_s: float, omega_rad_s, tim
     dt = np.asarray(times_s, float) - float(t_ref_s)
     x, y = _positions(cam, x_ref, y_ref, w, dt)
     jac = np.empty((dt.size, 2, 5))
-    for a in range(5):
-        if a < 2:
-            h = FD_STEP_PX
-            d = np.array([h, 0.0]) if a == 0 else np.array([0.0, h])
-            xp, yp = _positions(cam, x_ref + d[0], y_ref + d[1], w, dt)
-            xm, ym = _positions(cam, x_ref - d[0], y_ref - d[1], w, dt)
-        else:
-            h = FD_STEP_RAD_S
-            e = np.zeros(3)
-            e[a - 2] = h
-            xp, yp = _positions(cam, x_ref, y_ref, w + e, dt)
-            xm, ym = _positions(cam, x_ref, y_ref, w - e, dt)
-        jac[:, 0, a] = (xp - xm) / (2 * h)
-        jac[:, 1, a] = (yp - ym) / (2 * h)
+    h = FD_STEP_PX
+    xs, ys = _positions(cam, float(x_ref) + np.array([h, -h, 0.0, 0.0]),
+                        float(y_ref) + np.array([0.0, 0.0, h, -h]), w, dt)
+    jac[:, 0, 0], jac[:, 1, 0] = (xs[0] - xs[1]) / (2 * h), (ys[0] - ys[1]) / (2 * h)
+    jac[:, 0, 1], jac[:, 1, 1] = (xs[2] - xs[3]) / (2 * h), (ys[2] - ys[3]) / (2 * h)
+    h = FD_STEP_RAD_S
+    for a in range(3):
+        e = np.zeros(3)
+        e[a] = h
+        xp, yp = _positions(cam, x_ref, y_ref, w + e, dt)
+        xm, ym = _positions(cam, x_ref, y_ref, w - e, dt)
+        jac[:, 0, 2 + a] = (xp - xm) / (2 * h)
+        jac[:, 1, 2 + a] = (yp - ym) / (2 * h)
     return x, y, jac
 
 
@@ -151,12 +158,13 @@ def _window_times(scene, cam, x0, y0, t0, t1, omega):
     return t0 + (np.arange(n) + 0.5) / n * (t1 - t0)
 
 
-def star_fisher(scene, row, *, instant: str = "mid", noise=None, cam=None):
+def star_fisher(scene, row, *, instant: str = "mid", noise=None, cam=None,
+                fisher: bool = True):
     """(Fisher (7, 7) of (x, y, omega_x, omega_y, omega_z, F, B) of one label row's star at
     ``instant`` ('start' or 'mid' of its exposure window), the unit-flux model
     (:class:`~starbench.processing._trail_crlb.TrailModel`), its flux F in DN, the track's
     direction (unit 2-vector, along the trail at the instant)). NaN-free only for a star in
-    the frame."""
+    the frame. ``fisher=False``: the model alone (no Jacobian; Fisher None)."""
     from starbench.processing._trail_crlb import pixel_fisher, trail_model, trail_window
     from starbench.sim import camera_for
 
@@ -179,7 +187,11 @@ def star_fisher(scene, row, *, instant: str = "mid", noise=None, cam=None):
     xs, ys = _positions(cam, float(row["x_start_px"]), float(row["y_start_px"]), omega,
                         np.array([t_first - t_first]))
     times = _window_times(scene, cam, float(xs[0]), float(ys[0]), lo, hi, omega)
-    x, y, jac = star_track(cam, xr, yr, t_ref, omega, times)
+    if fisher:
+        x, y, jac = star_track(cam, xr, yr, t_ref, omega, times)
+    else:
+        x, y = _positions(cam, xr, yr, omega, times - t_ref)
+        jac = None
     rows, cols = trail_window(x, y, psf_sigma_px=s.psf_sigma_px,
                               shape=(s.height_px, s.width_px))
     dt = (hi - lo) / times.size
@@ -192,14 +204,16 @@ def star_fisher(scene, row, *, instant: str = "mid", noise=None, cam=None):
                         weights=weights, jac=jac, row_open=gate)
     # the star's signal per exposure T (a rolling star's label holds its window's share)
     flux_dn = float(row["electrons"]) * (T / span if span > 0 else 1.0) / scene.gain_e_per_dn
-    fisher = pixel_fisher(model, flux_dn, nm["background"], var0=nm["var0"], gain=nm["gain"],
-                          prnu=nm["prnu"], saturation=nm["saturation"])
+    if not fisher:
+        return None, model, flux_dn, None
+    info = pixel_fisher(model, flux_dn, nm["background"], var0=nm["var0"], gain=nm["gain"],
+                        prnu=nm["prnu"], saturation=nm["saturation"])
     k = int(np.clip(np.argmin(np.abs(times - t_ref)), 1, max(times.size - 2, 1)))
     v = (np.array([x[k + 1] - x[k - 1], y[k + 1] - y[k - 1]]) if times.size >= 3
          else np.zeros(2))
     nv = float(np.hypot(v[0], v[1]))
     direction = v / nv if nv > 0 else np.array([1.0, 0.0])
-    return fisher, model, flux_dn, direction
+    return info, model, flux_dn, direction
 
 
 def _along_across(cov, d):
@@ -207,9 +221,13 @@ def _along_across(cov, d):
     return math.sqrt(max(d @ cov @ d, 0.0)), math.sqrt(max(e @ cov @ e, 0.0))
 
 
-def star_bounds(scene, labels: pd.DataFrame) -> pd.DataFrame:
+def star_bounds(scene, labels: pd.DataFrame, *, all_bounds: bool = False,
+                oracle_only: bool = False) -> pd.DataFrame:
     """The :data:`BOUND_COLUMNS` of each label row (module notes); NaN for stars whose trail
-    is not wholly in the frame (``in_frame_fraction`` < 0.999) and for noise mode 'none'."""
+    is not wholly in the frame (``in_frame_fraction`` < 0.999) and for noise mode 'none'.
+    The ``crlb_*`` columns are computed for the oracle-detectable stars only (the others
+    NaN) unless ``all_bounds``; with ``oracle_only`` none are (``oracle_snr`` and
+    ``oracle_detectable`` alone: 10x faster)."""
     from starbench.processing._trail_crlb import marginal_covariance, matched_filter_snr
     from starbench.processing._trail_detect import (FALSE_ALARMS_PER_FRAME,
                                                     threshold_for_false_alarms)
@@ -233,6 +251,16 @@ def star_bounds(scene, labels: pd.DataFrame) -> pd.DataFrame:
     for i, (_, row) in enumerate(labels.iterrows()):
         if not (row["in_frame_fraction"] >= 0.999 and row["electrons"] > 0):
             continue
+        _, model, flux, _ = star_fisher(scene, row, noise=nm, cam=cam, fisher=False)
+        snr = matched_filter_snr(model, flux, var0=nm["var0"])
+        key = model.g.shape  # the threshold depends on the template's gradients, weakly
+        if key not in thresholds:
+            thresholds[key] = threshold_for_false_alarms(FALSE_ALARMS_PER_FRAME, area,
+                                                         model.g)
+        out["oracle_snr"][i] = snr
+        out["oracle_detectable"][i] = detectable = snr >= thresholds[key]
+        if oracle_only or not (detectable or all_bounds):
+            continue
         for inst in ("start", "mid"):
             fisher, model, flux, d = star_fisher(scene, row, instant=inst, noise=nm, cam=cam)
             if known:  # the rate's columns dropped: position, F, B
@@ -249,14 +277,18 @@ def star_bounds(scene, labels: pd.DataFrame) -> pd.DataFrame:
             out[f"crlb_{inst}_yy_px2"][i] = cov[1, 1]
         free = marginal_covariance(fisher, [0, 1])
         out["crlb_along_free_px"][i], out["crlb_across_free_px"][i] = _along_across(free, d)
-        snr = matched_filter_snr(model, flux, var0=nm["var0"])
-        key = model.g.shape  # the threshold depends on the template's gradients, weakly
-        if key not in thresholds:
-            thresholds[key] = threshold_for_false_alarms(FALSE_ALARMS_PER_FRAME, area,
-                                                         model.g)
-        out["oracle_snr"][i] = snr
-        out["oracle_detectable"][i] = snr >= thresholds[key]
     return pd.DataFrame(out, index=labels.index)
+
+
+def labels_with_bounds(scene, labels: pd.DataFrame) -> pd.DataFrame:
+    """``labels`` with the :data:`BOUND_COLUMNS` (:func:`star_bounds`), added in place the
+    first time (a frame's labels then carry them for every later scorer and writer)."""
+    if all(c in labels for c in BOUND_COLUMNS):
+        return labels
+    b = star_bounds(scene, labels)
+    for c in BOUND_COLUMNS:
+        labels[c] = b[c].to_numpy()
+    return labels
 
 
 def attitude_bound(scene, labels: pd.DataFrame, *, instant: str = "mid") -> dict:

@@ -32,7 +32,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         ],
         "_render": [
             "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES", "camera_for", "distortion_margin_deg",
-            "field_stars",
+            "SKY_DEPTH_MAG", "field_stars",
             "frame_meta", "noise_sigma_e", "peak_snr", "render_analytic", "start_frame_e",
         ],
     },

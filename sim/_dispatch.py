@@ -31,7 +31,8 @@ def render(scene, stars=None, *, renderer: str = "analytic", catalog=None, seed:
         msg = f"renderer must be one of {sorted(RENDERERS)}, got {renderer!r}"
         raise ValueError(msg)
     if renderer == "analytic":
-        return render_analytic(scene, stars, catalog=catalog, seed=seed, **analytic_options)
+        return _mark_database(scene, render_analytic(scene, stars, catalog=catalog, seed=seed,
+                                                     **analytic_options))
     if analytic_options:
         msg = (f"renderer='mitsuba' takes no {sorted(analytic_options)} (analytic renderer "
                "options)")
@@ -41,4 +42,12 @@ def render(scene, stars=None, *, renderer: str = "analytic", catalog=None, seed:
     except ImportError as exc:
         msg = f"renderer='mitsuba' is not available: {exc}"
         raise ImportError(msg) from exc
-    return render_mitsuba(scene, stars, catalog=catalog, seed=seed)
+    return _mark_database(scene, render_mitsuba(scene, stars, catalog=catalog, seed=seed))
+
+
+def _mark_database(scene, frame: Frame) -> Frame:
+    """The labels gain ``in_database``: the star is one the pattern database holds (V <
+    ``scene.mag_limit``; the sky is rendered deeper, ``field_stars``' ``depth_mag``)."""
+    lab = frame.labels
+    lab["in_database"] = lab["v_mag"].to_numpy(float) < scene.mag_limit
+    return frame

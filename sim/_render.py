@@ -36,7 +36,7 @@ from ._psf import PSFTable, gauss_pillbox_table, pillbox_table, psf_table_from_a
 
 __all__ = ["Frame", "render_analytic", "camera_for", "distortion_array",
            "distortion_margin_deg", "field_stars", "start_frame_e",
-           "LABEL_COLUMNS", "RENDERERS"]
+           "LABEL_COLUMNS", "RENDERERS", "SKY_DEPTH_MAG"]
 
 
 LABEL_COLUMNS = [
@@ -114,8 +114,16 @@ def distortion_margin_deg(scene: Scene) -> float:
     return float(max(0.0, extra.max()))
 
 
-def field_stars(scene: Scene, *, catalog=None, index=None) -> pd.DataFrame:
-    """Catalogue stars that can reach the frame during the exposure (V < scene.mag_limit).
+#: the sky is rendered this many magnitudes fainter than the scene's (the pattern database's)
+#: magnitude limit: the stars a real sky adds below the database (clutter, false detections);
+#: the labels' ``in_database`` marks the stars the database holds (V < mag_limit)
+SKY_DEPTH_MAG = 2.0
+
+
+def field_stars(scene: Scene, *, catalog=None, index=None,
+                depth_mag: float = SKY_DEPTH_MAG) -> pd.DataFrame:
+    """Catalogue stars that can reach the frame during the exposure (V < scene.mag_limit +
+    ``depth_mag``; :data:`SKY_DEPTH_MAG` by default, 0 for the database's stars alone).
 
     The square query field is the sensor's larger side, widened by the angle turned during
     the exposure (rolling read-out: from the first row's reset to the last row's read) and a
@@ -133,7 +141,8 @@ def field_stars(scene: Scene, *, catalog=None, index=None) -> pd.DataFrame:
     margin_deg = turn_deg + psf_margin_deg + distortion_margin_deg(scene)
     p = scene.pointing
     return index.query(p.ra_deg, p.dec_deg, fov_deg=fov, roll_deg=p.roll_deg,
-                       mag_limit=scene.mag_limit, margin_deg=margin_deg, epoch=p.epoch_yr)
+                       mag_limit=scene.mag_limit + float(depth_mag), margin_deg=margin_deg,
+                       epoch=p.epoch_yr)
 
 
 def psf_model(scene: Scene, psf_table=None, psf_oversample=None) -> PSFTable | None:
