@@ -372,7 +372,8 @@ def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float
         det.loc[det.index[idn.detection_index], "y_px"] = xy[:, 1]
     row = score_frame(scene, frame, res, idn, anchor=res.truth_anchor, det=det)
     row.update(method_used=res.method, n_detections=int(len(det)),
-               n_truth=int((frame.labels["in_frame_fraction"] >= 0.999).sum()),
+               n_truth=int(((frame.labels["in_frame_fraction"] >= 0.999)
+                            & frame.labels.get("in_database", True)).sum()),
                process_ms=1e3 * (t1 - t0), solve_ms=1e3 * (t3 - t2),
                identify_ms=idn.solve_ms)
     return row

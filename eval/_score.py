@@ -12,10 +12,12 @@ conventions that flatter no method:
   ``err_mid_*``), and ``centroid_err_px`` is the one at the method's own anchor (named in
   ``truth_anchor``). Scoring a blurred frame against the exposure start adds half the trail to
   its error; the paper's Table 3 does that, so both are shown side by side.
-- **Scored stars**: rendered stars whose whole trail lies in the frame (``in_frame_fraction``
-  >= :data:`SCORED_FRACTION`). A detection matched to a star cut by the frame edge is neither
-  scored nor false. A star is *lost* when nothing matches it; a detection is *false* when it
-  matches no rendered star.
+- **Scored stars**: rendered stars of the database (``in_database``: the sky is rendered
+  fainter, ``starbench.sim.SKY_DEPTH_MAG``) whose whole trail lies in the frame
+  (``in_frame_fraction`` >= :data:`SCORED_FRACTION`). A detection matched to a star cut by
+  the frame edge or fainter than the database is neither scored nor false (``n_fainter``,
+  ``found_fainter`` count the latter). A star is *lost* when nothing matches it; a detection
+  is *false* when it matches no rendered star.
 - **Errors as distributions.** ``err_*_mean_px`` is the mean of |dx| + |dy| over found scored
   stars (the paper's Table 3 measure); ``err_*_median_px``, ``err_*_rms_px`` and
   ``err_*_p95_px`` are of the Euclidean distance; ``err_*_over_1px`` is the fraction of *all*
@@ -33,6 +35,13 @@ conventions that flatter no method:
   ``attitude_err_mid_arcsec``). A rolling-shutter result times each detection by its row and
   carries it to mid-frame (processing/_rolling.py) with the rate the processing was given
   (``info['omega_rad_s']``) before solving; it is then compared with the truth at mid-frame.
+- **Against the physical limit**: ``oracle_detectable`` counts the scored stars whose own
+  noiseless trail, matched-filtered on the frame's calibrated noise, reaches the threshold
+  of the trail detector's stated false-alarm rate (eval/_trail_bound.py; the labels' column,
+  computed here when missing unless ``oracle=False``); ``found_over_oracle`` = found
+  oracle-detectable stars / ``oracle_detectable`` and ``false_per_frame`` (the frame's
+  false detections), for every method; over every rendered star in the frame, of the
+  database or fainter.
 - The same rule for every method; no detection is filtered here.
 """
 
@@ -155,7 +164,7 @@ def _attitude(scene, xy_found, labels_found, *, readout: str, anchor: str,
 
 
 def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn=None,
-          clean_ref_dn=None, defects=None) -> Score:
+          clean_ref_dn=None, defects=None, oracle: bool = True) -> Score:
     """Score one processed frame against the truth (module notes for every convention).
 
     Parameters
@@ -179,6 +188,9 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
     defects : pandas.DataFrame, optional
         Hot pixels and cosmic-ray hits (``apply_noise(..., defects=True)``) for
         ``false_on_defect``.
+    oracle : bool
+        Compute the labels' ``oracle_detectable`` when they lack it (module notes; ~5 ms a
+        star); False: ``found_over_oracle`` is NaN unless the labels carry it.
 
     Returns
     -------
@@ -205,7 +217,10 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
     idx = table["detected_index"].to_numpy()
     xy = np.full((len(lab), 2), np.nan)
     xy[found] = dxy[idx[found]]
-    scored = lab["in_frame_fraction"].to_numpy() >= SCORED_FRACTION
+    in_frame = lab["in_frame_fraction"].to_numpy() >= SCORED_FRACTION
+    in_db = lab["in_database"].to_numpy(bool) if "in_database" in lab else np.ones(len(lab),
+                                                                                  bool)
+    scored = in_frame & in_db
     bright = scored & (lab["v_mag"].to_numpy() <= BRIGHT_V_MAG)
     ok = found & scored
     n_scored = int(scored.sum())
@@ -219,6 +234,20 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
         errs.update(_distribution(f"err_{inst}", abs_sum[ok], dist[ok], n_scored))
     found_det = np.zeros(len(dxy), bool)
     found_det[idx[found]] = True
+    if oracle and "oracle_detectable" not in lab:
+        from starbench.eval._trail_bound import labels_with_oracle
+
+        labels_with_oracle(scene, lab)
+    if "oracle_detectable" in lab:
+        odet = in_frame & lab["oracle_detectable"].to_numpy(bool)
+        oracle_m = {"oracle_detectable": int(odet.sum()),
+                    "found_oracle": int((odet & found).sum()),
+                    "found_over_oracle": float((odet & found).sum() / odet.sum())
+                    if odet.any() else float("nan")}
+    else:
+        oracle_m = {"oracle_detectable": -1, "found_oracle": -1,
+                    "found_over_oracle": float("nan")}
+
     adc = float(scene.sensor.adc_max_dn)
     image = np.clip(result.image, 0, adc)
     nan = float("nan")
@@ -238,6 +267,10 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
         "n_bright": int(bright.sum()),
         "lost_bright": int((bright & ~found).sum()),
         "false": int(m.n_false),
+        "false_per_frame": float(m.n_false),
+        **oracle_m,
+        "n_fainter": int((in_frame & ~in_db).sum()),
+        "found_fainter": int((in_frame & ~in_db & found).sum()),
         "false_on_defect": _false_on_defects(dxy, found_det, defects, frame.clean_e.shape),
         **_attitude(scene, xy[found], lab[found],
                     readout=(result.info or {}).get("readout", "global"), anchor=anchor,
@@ -252,5 +285,9 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
         **per_star,
         "peak_snr": lab["peak_snr"].to_numpy(),
         "trail_length_px": lab["trail_length_px"].to_numpy(),
+        "in_database": in_db,
+        **({"oracle_snr": lab["oracle_snr"].to_numpy(),
+            "oracle_detectable": lab["oracle_detectable"].to_numpy(bool)}
+           if "oracle_detectable" in lab else {}),
     })
     return Score(metrics=metrics, stars=stars, matched=found_det)

@@ -36,7 +36,8 @@ import numpy as np
 import pandas as pd
 
 __all__ = ["BOUND_COLUMNS", "attitude_bound", "calibrated_noise_dn", "gyro_rate_cov",
-           "labels_with_bounds", "star_bounds", "star_fisher", "star_track"]
+           "labels_with_bounds", "labels_with_oracle", "star_bounds", "star_fisher",
+           "star_track"]
 
 #: the columns :func:`star_bounds` adds to a frame's labels
 BOUND_COLUMNS = ("crlb_along_px", "crlb_across_px", "crlb_along_start_px",
@@ -288,6 +289,17 @@ def labels_with_bounds(scene, labels: pd.DataFrame) -> pd.DataFrame:
     b = star_bounds(scene, labels)
     for c in BOUND_COLUMNS:
         labels[c] = b[c].to_numpy()
+    return labels
+
+
+def labels_with_oracle(scene, labels: pd.DataFrame) -> pd.DataFrame:
+    """``labels`` with ``oracle_snr`` and ``oracle_detectable`` (:func:`star_bounds` with
+    ``oracle_only``), added in place the first time."""
+    if "oracle_detectable" in labels and "oracle_snr" in labels:
+        return labels
+    b = star_bounds(scene, labels, oracle_only=True)
+    labels["oracle_snr"] = b["oracle_snr"].to_numpy()
+    labels["oracle_detectable"] = b["oracle_detectable"].to_numpy()
     return labels
 
 

@@ -28,7 +28,9 @@ def _result(det_xy, anchor, image, method="none", readout="global"):
 
 
 def _scored(frame):
-    return frame.labels["in_frame_fraction"].to_numpy() >= 0.999
+    """The scorer's stars: the database's (the sky is rendered fainter) wholly in the frame."""
+    lab = frame.labels
+    return (lab["in_frame_fraction"].to_numpy() >= 0.999) & lab["in_database"].to_numpy()
 
 
 @pytest.mark.parametrize("anchor", ["start", "mid"])
