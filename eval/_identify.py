@@ -32,9 +32,10 @@ Scoring (truth is used only here):
 
 Compact stars (trails shorter than :data:`COMPACT_TRAIL_PX`) are re-centroided after
 identification by the maximum-likelihood PSF fit on the dark-calibrated frame (the master
-dark subtracted, as ``process`` does; :func:`starbench.processing._identify.refine`), the attitude then solved by Wahba's problem
-weighted by each star's estimated centroid variance. Trails and restored stars keep their
-detections' centroids, with equal weights, except the matched-filter trail detector's
+dark subtracted, as ``process`` does; :func:`starbench.processing._identify.refine`), the
+attitude then solved by Wahba's problem weighted by each star's estimated centroid variance.
+Trails and restored stars keep their detections' centroids, with equal weights, except the
+matched-filter trail detector's
 ('trail_matched', the default above the dynamic range), weighted by its own error scale and
 identified with wider pattern tolerances (:data:`TRAIL_ID_TOLERANCES`).
 """
@@ -318,7 +319,8 @@ def _rolling_xy(scene, res, xy_px: np.ndarray) -> tuple[np.ndarray, object]:
 
 def _refit(image, scene, det, idn, db, body_fn=None):
     """ML Gaussian re-centroiding of the identified compact stars on the dark-calibrated
-    frame ``image`` with its noise model (:func:`noise_model_dn`), then Wahba's problem weighted by each star's bound at its fitted flux
+    frame ``image`` with its noise model (:func:`noise_model_dn`), then Wahba's problem
+    weighted by each star's bound at its fitted flux
     (:func:`starbench.processing._identify.refine`). Returns (Identification, (k, 2) px)."""
     from starbench.processing._identify import refine
 

@@ -230,8 +230,10 @@ def star_bounds(scene, labels: pd.DataFrame, *, all_bounds: bool = False,
     NaN) unless ``all_bounds``; with ``oracle_only`` none are (``oracle_snr`` and
     ``oracle_detectable`` alone: 10x faster)."""
     from starbench.processing._trail_crlb import marginal_covariance, matched_filter_snr
-    from starbench.processing._trail_detect import (FALSE_ALARMS_PER_FRAME,
-                                                    threshold_for_false_alarms)
+    from starbench.processing._trail_detect import (
+        FALSE_ALARMS_PER_FRAME,
+        threshold_for_false_alarms,
+    )
     from starbench.sim import camera_for
 
     s = scene.sensor

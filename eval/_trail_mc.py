@@ -48,6 +48,32 @@ def _model(theta, free: bool, rows, cols, n_t):
                        jac=jac if free else jac[:, :, :2])
 
 
+def _residuals(data, sd, unpack, free, rows, cols, n_t):
+    """(residual, Jacobian) functions of the weighted least squares, sharing one model per
+    parameter point (least_squares asks for both at the same points)."""
+    memo: dict = {}
+
+    def at(q):
+        key = q.tobytes()
+        if key not in memo:
+            memo.clear()
+            th, fl, bg = unpack(q)
+            memo[key] = (_model(th, free, rows, cols, n_t), fl, bg)
+        return memo[key]
+
+    def resid(q):
+        mq, fl, bg = at(q)
+        return (data - fl * mq.g - bg).ravel() / sd
+
+    def jac(q):
+        mq, fl, _ = at(q)
+        cols_ = [fl * mq.dg[k].ravel() for k in range(mq.dg.shape[0])]
+        cols_ += [mq.g.ravel(), np.ones(mq.g.size)]
+        return -np.column_stack(cols_) / sd[:, None]
+
+    return resid, jac
+
+
 def simulate_trail(snr: float, length_px: float, rng, *, free: bool):
     """One synthetic trail and its fit (module notes): returns (error (2,) of the mid
     position along/across, error of the start position along/across (free only, else NaN),
@@ -98,27 +124,7 @@ def simulate_trail(snr: float, length_px: float, rng, *, free: bool):
         th, fl, bg = unpack(p)
         mm = _model(th, free, rows, cols, n_t)
         sd = np.sqrt(var0 + np.maximum(fl * mm.g, 0.0)).ravel()
-
-        memo: dict = {}
-
-        def at(q):
-            key = q.tobytes()
-            if key not in memo:  # resid and jac are asked at the same points: one model
-                memo.clear()
-                th, fl, bg = unpack(q)
-                memo[key] = (_model(th, free, rows, cols, n_t), fl, bg)
-            return memo[key]
-
-        def resid(q, sd=sd):
-            mq, fl, bg = at(q)
-            return (data - fl * mq.g - bg).ravel() / sd
-
-        def jac(q, sd=sd):
-            mq, fl, bg = at(q)
-            cols_ = [fl * mq.dg[k].ravel() for k in range(mq.dg.shape[0])]
-            cols_ += [mq.g.ravel(), np.ones(mq.g.size)]
-            return -np.column_stack(cols_) / sd[:, None]
-
+        resid, jac = _residuals(data, sd, unpack, free, rows, cols, n_t)
         r = least_squares(resid, p, jac=jac, method="lm", xtol=1e-10, ftol=1e-12,
                           max_nfev=200)
         ok &= bool(r.success)
