@@ -9,7 +9,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
     submod_attrs={
         "_attitude": ["AttitudeSolution", "attitude_error_arcsec", "solve_attitude"],
         "_cachectl": ["cache_info", "clear_caches"],
-        "_calibrate": ["CALIBRATIONS", "calibrate", "master_dark", "master_flat"],
+        "_calibrate": ["CALIBRATIONS", "calibrate", "dark_scale", "master_dark", "master_flat"],
         "_centroid": ["centroid", "fit_gaussian"],
         "_denoise": ["DENOISE_METHODS", "denoise", "estimate_noise_sigma"],
         "_detect": ["Background", "NoStarsFoundWarning", "background_mesh", "detect"],

@@ -221,3 +221,35 @@ def test_table3_frame_all_database_stars_oracle_detectable():
     b = star_bounds(sc, lab, oracle_only=True)
     assert len(lab) > 40
     assert b["oracle_detectable"].all(), b["oracle_snr"].min()
+
+
+#: the measured rms of a dark-calibrated dark frame (128 x 128 px, no hot pixels or cosmic
+#: rays) against the noise model's: 16,384 pixels give 0.6 % (1 sigma); seen within 1.5 %
+CALIBRATED_RMS_RTOL = 0.03
+
+
+@pytest.mark.parametrize(("delta_c", "exposure_s", "scaled"),
+                         [(0.0, 0.0, True), (6.5, 0.0, True), (-13.0, 0.4, True),
+                          (6.5, 0.0, False)])
+def test_master_dark_at_another_temperature(delta_c, exposure_s, scaled):
+    """A master dark taken warmer / cooler / longer, scaled to the frame by the doubling
+    temperature or not: a dark frame calibrated with it has the rms that the bound's noise
+    model (eval/_trail_bound.calibrated_noise_dn) predicts, the unscaled one keeping
+    |1 - ratio| of the fixed dark pattern."""
+    from starbench.eval._trail_bound import calibrated_noise_dn
+    from starbench.processing import calibrate, dark_scale, master_dark
+    from starbench.scenes import load_scene
+    from starbench.sim import apply_noise
+
+    sc = load_scene("star1000", width_px=128, height_px=128, hot_pixel_fraction=0.0,
+                    cosmic_rate_cm2_s=0.0, dark_cal_delta_c=delta_c,
+                    dark_cal_exposure_s=exposure_s, dark_cal_scaled=scaled)
+    s = sc.sensor
+    r = dark_scale(delta_c, exposure_s or s.exposure_s, s.exposure_s, s.dark_doubling_c)
+    assert r == pytest.approx(2.0 ** (delta_c / 6.5) * (exposure_s or 0.2) / 0.2)
+    frame = apply_noise(np.zeros((128, 128), np.float32), sc, np.random.default_rng(5))
+    rms = float(np.std(calibrate(frame, dark=master_dark(sc))))
+    nm = calibrated_noise_dn(sc)
+    assert rms == pytest.approx(math.sqrt(nm["var0"]), rel=CALIBRATED_RMS_RTOL)
+    if not scaled:
+        assert nm["dsnu_residual_var"] > 0.5 * nm["var0"]
