@@ -208,7 +208,10 @@ def test_default_field_renders_with_labels():
                 "x_mid_px", "y_mid_px", "x_end_px", "y_end_px", "x_centroid_px",
                 "y_centroid_px", "trail_length_px", "in_frame_fraction", "peak_snr"):
         assert col in lab.columns
-    assert 40 < len(lab) < 90 and f.clean_e.dtype == np.float32
+    # the database's stars (V < 6.95) and the sky rendered 2 mag fainter (SKY_DEPTH_MAG)
+    assert 40 < lab["in_database"].sum() < 90 and f.clean_e.dtype == np.float32
+    assert lab.loc[lab["in_database"], "v_mag"].max() < sc.mag_limit <= lab["v_mag"].max()
+    assert 5 * lab["in_database"].sum() < len(lab) < 20 * lab["in_database"].sum()
     for key in ("q_icrs_from_sensor_start", "q_icrs_from_sensor_mid", "q_icrs_from_sensor_end",
                 "omega_rad_s", "exposure_s", "scene_name", "noise", "seed", "starbench_version"):
         assert key in f.meta

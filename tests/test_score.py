@@ -115,3 +115,27 @@ def test_make_frame_is_the_seed_rule():
     for bad in (-1, 1.5, "3", (), (1, -2), True):
         with pytest.raises(ValueError, match="seed must be an int >= 0"):
             make_frame(sc, bad, frame=a.frame)
+
+
+def test_found_over_oracle_and_false_per_frame():
+    """The scorer's physical-limit terms: detections exactly at every oracle-detectable star
+    (labels' ``oracle_detectable``, computed by the scorer) give found / oracle = 1, one
+    more far from every star is one false detection; the database's stars alone are scored
+    (n_truth) and the fainter ones counted apart."""
+    sc = load_scene("star1000", omega_deg_s=10.0, axis="z")
+    frame = render(sc)
+    lab = frame.labels
+    m0 = score(_result(np.zeros((0, 2)), "mid", np.zeros_like(frame.clean_e)), frame, sc)
+    odet = lab["oracle_detectable"].to_numpy(bool) & (lab["in_frame_fraction"] >= 0.999)
+    assert m0["oracle_detectable"] == odet.sum() > 40 and m0["found_over_oracle"] == 0.0
+    assert m0["n_truth"] == _scored(frame).sum() and m0["n_fainter"] > m0["n_truth"]
+    det = np.vstack([lab[["x_mid_px", "y_mid_px"]].to_numpy()[odet], [[3.0, 1000.0]]])
+    m = score(_result(det, "mid", np.zeros_like(frame.clean_e)), frame, sc).metrics
+    # an unresolved double (two catalogue stars within the matching radius) may give its
+    # one detection to the component that is not detectable
+    from scipy.spatial import cKDTree
+
+    xy = lab[["x_mid_px", "y_mid_px"]].to_numpy()
+    pairs = cKDTree(xy).query_ball_point(xy[odet], 3.0)
+    doubles = sum(len(p) > 1 for p in pairs)
+    assert m["found_oracle"] >= odet.sum() - doubles and m["false_per_frame"] == 1.0
