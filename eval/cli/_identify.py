@@ -74,6 +74,7 @@ def _cmd_identify(args) -> int:
               f"{summary['median_solve_ms']:.1f} ms; attitude error median "
               f"{summary['attitude_err_arcsec_median']:.2f} arcsec; crlb_ratio "
               f"{summary['crlb_ratio']:.2f}")
+        print(summary["correct_rule"])
     return 0
 
 
