@@ -146,6 +146,8 @@ def mc_point(snr: float, length_px: float, n: int, *, free: bool = False, seed=0
     """RMS of error / bound along and across over ``n`` trails (module notes):
     ``ratio_along``, ``ratio_across`` (mid-exposure), ``ratio_start_along``,
     ``ratio_start_across`` (the exposure start; the same as mid when the rate is known),
+    ``core_along``, ``core_across`` (1.4826 x the median of |error / bound|: the width of
+    the distribution's core, 1 for a Gaussian, against which the RMS shows its tails),
     ``bound_along_px``, ``bound_across_px`` (median), ``failed`` (fits that did not converge
     or left the window, kept in the ratios)."""
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(snr * 10),
@@ -160,8 +162,11 @@ def mc_point(snr: float, length_px: float, n: int, *, free: bool = False, seed=0
         b[i] = bd
         failed += not ok
     r = np.sqrt(np.mean(z ** 2, axis=0))
+    # the core of the distribution: 1.4826 x the median |error / bound| (1 for a Gaussian)
+    core = 1.4826 * np.median(np.abs(z), axis=0)
     return {"snr": snr, "length_px": length_px, "rate": "free" if free else "known",
             "n": int(n), "ratio_along": float(r[0]), "ratio_across": float(r[1]),
             "ratio_start_along": float(r[2]), "ratio_start_across": float(r[3]),
+            "core_along": float(core[0]), "core_across": float(core[1]),
             "bound_along_px": float(np.median(b[:, 0])),
             "bound_across_px": float(np.median(b[:, 1])), "failed": int(failed)}

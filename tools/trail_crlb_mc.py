@@ -6,7 +6,8 @@ rate knowledge (``known``: position, flux, background fitted; ``free``: the velo
 ``n`` synthetic star1000-noise trails are fitted by maximum likelihood started at the truth
 (:mod:`starbench.eval._trail_mc`); the table gives the RMS of error / bound along and across
 the trail at mid-exposure and at the exposure start (1.00 for an efficient estimator; its
-standard error is ~1 / sqrt(2 n) = 0.022 at n = 1000), the median bounds and the fits that
+standard error is ~1 / sqrt(2 n) = 0.022 at n = 1000), the width of the along-trail errors'
+core (``core``: 1.4826 x the median |error / bound|), the median bounds and the fits that
 failed. One line per point as it finishes, then the table as JSON on the last line.
 """
 
@@ -34,7 +35,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     rows = []
     print(f"{'SNR':>5} {'L px':>6} {'rate':>5} {'along':>6} {'across':>6} {'st.al':>6} "
-          f"{'st.ac':>6} {'bnd al':>8} {'bnd ac':>8} {'fail':>4} {'s':>5}")
+          f"{'st.ac':>6} {'core':>5} {'bnd al':>8} {'bnd ac':>8} {'fail':>4} {'s':>5}")
     for snr in a.snr:
         for length in a.length:
             for rate in a.rates.split(","):
@@ -44,7 +45,8 @@ def main(argv=None) -> int:
                 rows.append(r)
                 print(f"{snr:5.0f} {length:6.0f} {rate:>5} {r['ratio_along']:6.3f} "
                       f"{r['ratio_across']:6.3f} {r['ratio_start_along']:6.3f} "
-                      f"{r['ratio_start_across']:6.3f} {r['bound_along_px']:8.4f} "
+                      f"{r['ratio_start_across']:6.3f} {r['core_along']:5.2f} "
+                      f"{r['bound_along_px']:8.4f} "
                       f"{r['bound_across_px']:8.4f} {r['failed']:4d} {r['seconds']:5.0f}",
                       flush=True)
     print(json.dumps({"points": rows}))
