@@ -151,8 +151,9 @@ def star_track(cam, x_ref: float, y_ref: float, t_ref_s: float, omega_rad_s, tim
     return x, y, jac
 
 
-def _window_times(scene, cam, x0, y0, t0, t1, omega):
-    """Time samples (midpoints) over [t0, t1] at most TIME_STEP_PX apart along the track."""
+def _window_times(cam, x0, y0, t0, t1, omega):
+    """Time samples (midpoints) over [t0, t1] at most TIME_STEP_PX apart along the track of
+    the star at (x0, y0) at its exposure start (its length from 3 points, padded 2 %)."""
     xe, ye = _positions(cam, x0, y0, omega, np.array([0.0, 0.5 * (t1 - t0), t1 - t0]))
     length = float(np.hypot(np.diff(xe), np.diff(ye)).sum())
     n = max(1, math.ceil(1.02 * length / TIME_STEP_PX))
@@ -185,9 +186,8 @@ def star_fisher(scene, row, *, instant: str = "mid", noise=None, cam=None,
     if rolling:  # the PSF's rows open before / close after the track's own row
         m = ROLLING_MARGIN_ROWS * abs(s.row_time_rate_s_px) * max(s.psf_sigma_px, 1.0)
         lo, hi = max(t_first - m, 0.0), min(t_last + m, s.readout_span_s)
-    xs, ys = _positions(cam, float(row["x_start_px"]), float(row["y_start_px"]), omega,
-                        np.array([t_first - t_first]))
-    times = _window_times(scene, cam, float(xs[0]), float(ys[0]), lo, hi, omega)
+    times = _window_times(cam, float(row["x_start_px"]), float(row["y_start_px"]), lo, hi,
+                          omega)
     if fisher:
         x, y, jac = star_track(cam, xr, yr, t_ref, omega, times)
     else:
@@ -309,9 +309,10 @@ def attitude_bound(scene, labels: pd.DataFrame, *, instant: str = "mid") -> dict
     """The attitude bound (arcsec: ``cross_boresight_arcsec``, ``roll_arcsec``,
     ``total_arcsec``) from the stars of ``labels`` with their ``crlb_{instant}_*`` position
     covariances (:func:`star_bounds`; :func:`~starbench.processing._trail_crlb.
-    attitude_crlb_px`). The pixel Jacobian of a small sensor rotation phi, ``dp/dphi =
-    (dp/dv) [v]_x`` (dv = -phi x v ... the star's direction turns opposite to the sensor), by
-    central differences of the camera's projection. NaN with fewer than 3 stars."""
+    attitude_crlb_px`). A small rotation phi of the sensor turns a fixed star's sensor-frame
+    direction by ``dv = -phi x v``; the pixel Jacobian ``dp/dphi`` is taken by central
+    differences of the camera's projection (its distortion included). NaN with fewer than 3
+    stars."""
     from starbench.processing._trail_crlb import attitude_crlb_px
     from starbench.sim import camera_for
 
