@@ -23,9 +23,11 @@ and the three rate components (central differences), and the calibrated noise of
   threshold_for_false_alarms`).
 
 The bound treats each star alone (no neighbour's light, no hot pixel, no cosmic ray) and each
-star's gyro prior as its own (the gyro's error is common to the frame's stars: an attitude
-bound that used it per star would count the prior once per star, so :func:`attitude_bound`
-uses the rate-known covariances).
+star's gyro prior as its own. The gyro's error is common to the frame's stars, so
+:func:`attitude_bound`, which combines the per-star covariances as independent, is exact for
+``omega_source = 'truth'`` and an approximation with a gyro (a joint Fisher matrix of the
+attitude, the rate and every star's flux and background is the frame-level bound a joint
+trail fit would reach).
 """
 
 from __future__ import annotations
