@@ -10,7 +10,8 @@ __getattr__, __dir__, __all__ = _lazy.attach(
     submod_attrs={
         "_camera": ["star_rotation", "track_px"],
         "_calibration": [
-            "CALIBRATIONS", "calibration_for", "master_dark", "master_dark_cached", "master_flat",
+            "CALIBRATIONS", "calibration_for", "dark_scale", "master_dark", "master_dark_cached",
+            "master_flat",
         ],
         "_choices": ["RENDERERS"],
         "_gyro": ["GYRO_PARAMS", "gyro_rate", "processing_rate"],
@@ -39,7 +40,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         ],
         "_render": [
             "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES", "camera_for", "distortion_margin_deg",
-            "field_stars",
+            "SKY_DEPTH_MAG", "field_stars",
             "frame_meta", "noise_sigma_e", "peak_snr", "render_analytic", "start_frame_e",
         ],
     },
