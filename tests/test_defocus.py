@@ -43,9 +43,14 @@ def test_cli_renders_a_defocused_frame(tmp_path, sigma_px, kind):
     clean = frame.clean_e
     assert clean.min() >= 0.0
     r = load_scene("star1000", defocus_um=80.0).sensor.pillbox_radius_px
-    lab = frame.labels[frame.labels.in_frame_fraction > 0.999]
+    every = frame.labels
+    lab = every[(every.in_frame_fraction > 0.999) & every.in_database]
     lab = lab[(lab.x_mid_px > 20) & (lab.x_mid_px < 1003) & (lab.y_mid_px > 20)
               & (lab.y_mid_px < 1003)]
+    # alone in its window: no other star's disk (radius r, a 3 px margin) reaches it
+    near = np.hypot(lab.x_mid_px.to_numpy()[:, None] - every.x_mid_px.to_numpy()[None, :],
+                    lab.y_mid_px.to_numpy()[:, None] - every.y_mid_px.to_numpy()[None, :])
+    lab = lab[(near < 9 + r + 3).sum(axis=1) == 1]
     star = lab.sort_values("electrons").iloc[-1]
     tot, xm, ym, r2 = _window_moments(clean, star.x_mid_px, star.y_mid_px, 9)
     assert tot == pytest.approx(star.electrons, rel=1e-3)
@@ -65,8 +70,11 @@ def test_cli_renders_a_defocused_frame(tmp_path, sigma_px, kind):
         # the renderer's disk table has 1/8 px cells whose edge coverage is sampled 8 x 8:
         # its own <r^2> is 0.26 % above R^2 / 2 at this radius
         assert r2 == pytest.approx(r2_ref, rel=5e-3)
+        # per pixel, the table's disk edge is placed to 1/64 px (1/8 px cells, 8 x 8
+        # samples): a chord of at most 2 r moved by that holds 2 r / 64 / (pi r^2) of the flux
+        edge_atol = 2.0 * r / 64.0 / (np.pi * r ** 2)
         np.testing.assert_allclose(clean[i0:i0 + 2 * half + 1, j0:j0 + 2 * half + 1]
-                                   / star.electrons, ref, atol=5e-3 * ref.max())
+                                   / star.electrons, ref, atol=edge_atol)
 
 
 def test_pillbox_pixels_never_negative():

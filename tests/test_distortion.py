@@ -305,7 +305,8 @@ def test_barrel_distortion_widens_the_catalogue_query():
     landed = set(render(sc, wide.reset_index(drop=True)).labels.tyc_id)
     got = set(field_stars(sc).tyc_id)
     assert landed <= got
-    pinhole_only = set(render(sc, field_stars(load_scene("star1000"))).labels.tyc_id)
+    pinhole = field_stars(load_scene("star1000"), depth_mag=0.0)  # the database's stars, as wide
+    pinhole_only = set(render(sc, pinhole).labels.tyc_id)
     assert len(landed) > len(pinhole_only)  # the test sees the wider field
 
 

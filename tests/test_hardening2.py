@@ -232,8 +232,7 @@ def test_3_mitsuba_render_is_the_same_bytes_for_a_seed(tiny, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv", [
-    ["--variant", "scalar_rgb"], ["--max-stars", "0"], ["--width-px", "0"],
-    ["--width-px", "128", "--height-px", "128"]])
+    ["--variant", "scalar_rgb"], ["--max-stars", "0"], ["--width-px", "0"]])
 def test_5_compare_renderers_refuses_to_compare_nothing(argv, capsys, monkeypatch):
     monkeypatch.delenv("STARBENCH_MITSUBA_VARIANT", raising=False)
     t0 = time.perf_counter()

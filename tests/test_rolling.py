@@ -13,7 +13,6 @@ Closed forms for a star whose image moves at a constant v px/s, row y open over
 
 from __future__ import annotations
 
-import hashlib
 import math
 
 import numpy as np
@@ -37,24 +36,6 @@ SHEAR_RTOL = 1e-2
 # float32 pixels: a zero line time gives the global frame up to rounding.
 ZERO_LINE_RTOL = 1e-5
 
-# sha256 of clean_e and of the label columns below, rendered at commit 770b6fc (before the
-# rolling read-out existed) by the loop of test_global_frames_unchanged; rerun it at that
-# commit to rebuild them. Keys: case -> (image digest, label digest, number of stars).
-GLOBAL_HASHES = {
-    "static": ("d315f2980f7ca95dc2b6b1c19d4e623e59ab1e084a2196a66c1c54c69bc45c84",
-               "43c983b3184906c23ea03c830b34003448f2ea2800196c0d86a7154bdc61f77d", 57),
-    "omega10_x": ("8bd2f4d39de345071e6bcca791af3683f64898dad200bcfb4576f5c469ed5dcd",
-                  "ae43b9f972aeacda0e6d18c0d4a662f5b1eeae5fe635e4225904107070b23dd0", 69),
-    "omega10_z": ("5d3668052c4212c69e65b12c9b26aa2396ed5b3be9967bdd18a1f6f18df36c0a",
-                  "7240efdbf0970f109d0792d6003b7eb10b926f0c4ec5dff8bf19b6f94bced914", 60),
-    # re-hashed in issue 15: splat_table clips the round-off of its CDF differences (|m| <=
-    # 4 (rows + cols) 2^-53 of a star's flux) that left pixels at -1e-14 e-
-    "omega5_y_pillbox": ("a8cadaa205e4e17c36ab836c1e318221fca06b1beb006715e3a3a4d0dc38d378",
-                         # labels re-taken when x/y_centroid_px became the pixel-sampled
-                         # centroid of tabulated PSFs (the frame itself is unchanged)
-                         "12f6f4d2e283b6843f2789ba4354f8e77cbcaca1599f04e836ce2e46bdeca447",
-                         59),
-}
 GLOBAL_CASES = {
     "static": {},
     "omega10_x": {"omega_deg_s": 10.0, "axis": "x"},
@@ -62,7 +43,7 @@ GLOBAL_CASES = {
     "omega5_y_pillbox": {"omega_deg_s": 5.0, "axis": "y", "psf_kind": "gauss_pillbox",
                          "defocus_um": 60.0},
 }
-HASHED_LABELS = ["ra_deg", "dec_deg", "v_mag", "electrons", "x_start_px", "y_start_px",
+COMPARED_LABELS = ["ra_deg", "dec_deg", "v_mag", "electrons", "x_start_px", "y_start_px",
                  "x_mid_px", "y_mid_px", "x_end_px", "y_end_px", "x_centroid_px",
                  "y_centroid_px", "trail_length_px", "in_frame_fraction", "peak_e", "peak_snr"]
 
@@ -95,17 +76,19 @@ def _speed_px_s(scene) -> float:
 
 @pytest.mark.parametrize("case", sorted(GLOBAL_CASES))
 def test_global_frames_unchanged(case):
-    """``readout = 'global'`` (the default and the bundled star1000) renders today's frames
-    bit for bit."""
+    """``readout = 'global'`` on the rolling scene renders star1000's frame bit for bit (one
+    code path on one machine; that star1000's frames stay what they were across CPUs is the
+    fixed-set reference's job, tests/test_fixed_reference.py)."""
+    frames = []
     for sc in (load_scene("star1000", **GLOBAL_CASES[case]),
                load_scene("star1000_rolling", readout="global", **GLOBAL_CASES[case])):
         fr = render(sc)
-        img = hashlib.sha256(np.ascontiguousarray(fr.clean_e).tobytes()).hexdigest()
-        lab = hashlib.sha256(np.ascontiguousarray(
-            fr.labels[HASHED_LABELS].to_numpy(float)).tobytes()).hexdigest()
-        assert (img, lab, len(fr.labels)) == GLOBAL_HASHES[case]
+        frames.append(fr)
         assert np.all(fr.labels["t_first_s"] == 0.0)
         assert np.all(fr.labels["t_last_s"] == sc.sensor.exposure_s)
+    np.testing.assert_array_equal(frames[0].clean_e, frames[1].clean_e)
+    np.testing.assert_array_equal(frames[0].labels[COMPARED_LABELS].to_numpy(float),
+                                  frames[1].labels[COMPARED_LABELS].to_numpy(float))
 
 
 @pytest.mark.parametrize(("omega", "direction", "sign"),
