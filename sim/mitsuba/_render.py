@@ -105,6 +105,10 @@ def render_mitsuba(
     if int(replicas) != replicas or replicas < 1:
         msg = f"replicas must be a whole number >= 1, got {replicas!r}"
         raise ValueError(msg)
+    if scene.sensor.optics != "psf":  # a traced lens: its glass in the Mitsuba scene (_glass)
+        from ._glass import render_lens
+
+        return render_lens(scene, stars, catalog=catalog, seed=seed, variant=variant)
     require_psf_optics(scene, "mitsuba")
     s = scene.sensor
     if s.psf_kind not in _SUPPORTED_PSF:
