@@ -51,6 +51,7 @@ Rolling read-out: a ray counts when the row it lands on is open at its time (row
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 import time
@@ -59,8 +60,9 @@ import numpy as np
 
 log = logging.getLogger("starbench")
 
-__all__ = ["GlassScene", "RINGS", "N_BANDS", "SPAWN_OFFSET_MM", "cap_mesh", "annulus_mesh",
-           "launch_plane", "spectral_bands", "render_lens", "RAYS_PER_STAR", "LENS_REPLICAS"]
+__all__ = ["GlassScene", "LENS_REPLICAS", "N_BANDS", "RAYS_PER_STAR", "RINGS", "SPAWN_OFFSET_MM",
+           "annulus_mesh", "cap_mesh", "fibonacci_lattice", "glass_scene_for", "launch_plane",
+           "render_lens", "spectral_bands"]
 
 #: rings per spherical cap (facet error ~ 1/N^2: <= 0.1 um at 48, notes/mitsuba-glass.md)
 RINGS = 48
@@ -72,7 +74,7 @@ SPAWN_OFFSET_MM = 5e-3
 #: wavelength bands of a star's spectrum when the scene states no ``wavelength_nm``
 N_BANDS = 5
 #: rays per star per replica (a power of two: the scrambled Sobol sequence's balance)
-RAYS_PER_STAR = 2 ** 17
+RAYS_PER_STAR = 2 ** 14
 #: independent renders averaged; their spread gives each star's centroid MC error
 LENS_REPLICAS = 4
 #: rays traced per Mitsuba launch (memory: ~100 bytes per ray in flight)
@@ -95,21 +97,28 @@ def cap_mesh(curvature_per_mm: float, semi_diameter_mm: float, vertex_z_mm: floa
     the sphere's, unit, toward the object side (-z); faces are wound so that their geometric
     normals point the same way. Triangulated by Delaunay in the (x, y) plane.
     """
-    from scipy.spatial import Delaunay
-
     c = float(curvature_per_mm)
-    pts = [np.zeros((1, 2))]
-    for k in range(1, rings + 1):
-        a = 2.0 * np.pi * np.arange(6 * k) / (6 * k)
-        r = semi_diameter_mm * k / rings
-        pts.append(np.stack([r * np.cos(a), r * np.sin(a)], axis=1))
-    xy = np.concatenate(pts)
-    tri = Delaunay(xy).simplices.astype(np.int64)
+    unit, tri = _unit_disk_mesh(int(rings))
+    xy = semi_diameter_mm * unit
     z_rel = _sag(c, np.hypot(xy[:, 0], xy[:, 1]))
     pos = np.column_stack([xy, vertex_z_mm + z_rel])
     nrm = np.column_stack([c * xy[:, 0], c * xy[:, 1], c * z_rel - 1.0])
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     return pos, _wind(pos, tri, -1.0), nrm
+
+
+@functools.cache
+def _unit_disk_mesh(rings: int):
+    """The unit disk's ring points (6 k on ring k) and their Delaunay triangles (cached: every
+    cap is this pattern scaled by its semi-diameter)."""
+    from scipy.spatial import Delaunay
+
+    pts = [np.zeros((1, 2))]
+    for k in range(1, rings + 1):
+        a = 2.0 * np.pi * np.arange(6 * k) / (6 * k)
+        pts.append(np.stack([k / rings * np.cos(a), k / rings * np.sin(a)], axis=1))
+    xy = np.concatenate(pts)
+    return xy, Delaunay(xy).simplices.astype(np.int64)
 
 
 def annulus_mesh(z_mm: float, inner_mm: float, outer_mm: float, segments: int):
@@ -243,6 +252,22 @@ def spectral_bands(sensor, n_bands: int = N_BANDS):
         return per / per.sum(axis=1, keepdims=True)
 
     return wl, edges, fractions
+
+
+def fibonacci_lattice(n: int, rng) -> np.ndarray:
+    """A randomly shifted Fibonacci lattice in the unit square, (F, 2) with F the largest
+    Fibonacci number <= n: points ({i / F + s0}, {i F' / F + s1}), F' the Fibonacci number
+    before F, s ~ U[0, 1)^2 from ``rng`` (a Cranley-Patterson rotation: unbiased, and a
+    replica per shift). For a pupil it leaves 2-3x less centroid error than scrambled Sobol
+    at equal rays (measured on the double Gauss at 11.3 deg)."""
+    a, b = 1, 2
+    while a + b <= n:
+        a, b = b, a + b
+    if b > n:
+        a, b = b - a, a
+    i = np.arange(b)
+    s = np.random.default_rng(rng).random(2)
+    return np.column_stack([(i / b + s[0]) % 1.0, (i * a % b / b + s[1]) % 1.0])
 
 
 # --------------------------------------------------------------------------- the Mitsuba scene
@@ -415,21 +440,34 @@ class GlassScene:
         return np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a),
                                 np.full(len(d), lp.z_mm)])
 
-    def beam(self, field_deg: float, n_rays: int, *, seed: int, azimuth_deg: float = 90.0):
-        """A collimated beam at ``field_deg`` (direction (cos az sin th, sin az sin th,
-        cos th); az = 90 deg: the y-z plane, the sequential tracer's) of ``n_rays`` Sobol
-        points on the launch disk. Returns landing (x, y) mm (M, 2) of the rays that reach
-        the detector, their power weights (M,) and the disk's area per ray times cos(theta),
-        mm^2 (sum of weights x that: the lens's collecting area at this field)."""
-        from scipy.stats import qmc
-
-        th, az = math.radians(field_deg), math.radians(azimuth_deg)
-        d = np.tile([math.cos(az) * math.sin(th), math.sin(az) * math.sin(th), math.cos(th)],
-                    (n_rays, 1))
-        u = qmc.Sobol(2, scramble=True, seed=seed).random(n_rays)
-        x, y, ok, w = self.trace(self.launch_rays(d, u), d)
-        cell = math.pi * self.launch.radius_mm ** 2 / n_rays * math.cos(th)
-        return np.column_stack([x[ok], y[ok]]).astype(float), w[ok].astype(float), cell
+    def beams(self, fields_deg, n_rays: int, seeds, *, azimuth_deg: float = 90.0):
+        """Collimated beams, one per (field, seed), traced in one launch: each a shifted
+        Fibonacci lattice of <= ``n_rays`` points (:func:`fibonacci_lattice`, the shift from
+        ``seed``) on the launch disk, direction (cos az sin th,
+        sin az sin th, cos th) (az = 90 deg: the y-z plane, the sequential tracer's; its
+        image at +y). Returns {(field, seed): (landing (x, y) mm (M, 2) of the rays that
+        reach the detector, their power weights (M,), the disk's area per ray x cos(theta)
+        in mm^2: sum of weights x that = the lens's collecting area at that field)}."""
+        keys = [(float(f), int(sd)) for f in fields_deg for sd in seeds]
+        d_all, u_all = [], []
+        for f, sd in keys:
+            th, az = math.radians(f), math.radians(azimuth_deg)
+            d_all.append(np.tile([math.cos(az) * math.sin(th), math.sin(az) * math.sin(th),
+                                  math.cos(th)], (n_rays, 1)))
+            u = fibonacci_lattice(n_rays, sd)
+            d_all[-1] = d_all[-1][:len(u)]
+            u_all.append(u)
+        d = np.concatenate(d_all)
+        x, y, ok, w = self.trace(self.launch_rays(d, np.concatenate(u_all)), d)
+        out = {}
+        m_rays = len(u_all[0])
+        for k, (f, sd) in enumerate(keys):
+            sl = slice(k * m_rays, (k + 1) * m_rays)
+            m = ok[sl]
+            cell = math.pi * self.launch.radius_mm ** 2 / m_rays * math.cos(math.radians(f))
+            out[(f, sd)] = (np.column_stack([x[sl][m], y[sl][m]]).astype(float),
+                            w[sl][m].astype(float), cell)
+        return out
 
 
 # --------------------------------------------------------------------------- the renderer
@@ -439,6 +477,36 @@ def _detector_distance_mm(scene) -> float:
 
     lens = scene.sensor.lens
     return best_focus_mm(lens, lens.design_wavelength_nm) + scene.sensor.defocus_um * 1e-3
+
+
+def _max_field_deg(sensor) -> float:
+    """The field the launch disk must serve: 1.15 x the frame's corner (stars beyond it
+    cannot reach the frame through a lens of focal length ~ the sensor's)."""
+    half_diag = math.hypot(sensor.width_px, sensor.height_px) / 2.0 / sensor.focal_length_px
+    return math.degrees(math.atan(1.15 * half_diag))
+
+
+_scenes: dict = {}
+
+
+def glass_scene_for(scene, launch_wavelength_nm: float | None = None, *,
+                    variant: str | None = None, fresnel: bool = False) -> GlassScene:
+    """The :class:`GlassScene` of ``scene``'s lens, detector distance and field (built once
+    per process and kept: building takes ~1-4 s), the launch disk sized at
+    ``launch_wavelength_nm`` (default: the scene's ``wavelength_nm`` or its lens's design
+    wavelength)."""
+    s = scene.sensor
+    lens = s.lens
+    wl = launch_wavelength_nm or s.wavelength_nm or lens.design_wavelength_nm
+    det_mm = _detector_distance_mm(scene)
+    half = 1.5 * max(s.width_px, s.height_px) / 2.0 * s.pixel_pitch_um * 1e-3
+    key = (lens, det_mm, half, float(wl), _max_field_deg(s), variant, bool(fresnel))
+    if key not in _scenes:
+        launch = launch_plane(lens, float(wl), max_field_deg=_max_field_deg(s))
+        _scenes.clear()  # one at a time: each holds its meshes
+        _scenes[key] = GlassScene(lens, detector_distance_mm=det_mm, detector_half_mm=half,
+                                  launch=launch, variant=variant, fresnel=fresnel)
+    return _scenes[key]
 
 
 def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
@@ -487,8 +555,7 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     tt = np.linspace(0.0, span, 17)
     vt = rotate_about(v0[:, None, :], axis, -wmag * tt[None, :])
     cos_min = np.clip(vt[..., 2], -1.0, 1.0)
-    half_diag = math.hypot(s.width_px, s.height_px) / 2.0 / s.focal_length_px
-    max_field = math.degrees(math.atan(1.15 * half_diag))
+    max_field = _max_field_deg(s)
     # stars that can reach the frame: ahead of the sensor and within the widened field
     reach = np.any(cos_min > math.cos(math.radians(max_field)), axis=1)
     det_mm = _detector_distance_mm(scene)
@@ -502,10 +569,8 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
             np.isnan(bv), s.default_bv_mag, bv)
         frac = fractions(bv)
     pitch_mm = s.pixel_pitch_um * 1e-3
-    half = 1.5 * max(s.width_px, s.height_px) / 2.0 * pitch_mm
-    launch = launch_plane(lens, float(wls.min()), max_field_deg=max_field)
-    gs = GlassScene(lens, detector_distance_mm=det_mm, detector_half_mm=half, launch=launch,
-                    variant=variant, fresnel=fresnel)
+    gs = glass_scene_for(scene, float(wls.min()), variant=variant, fresnel=fresnel)
+    launch = gs.launch
     electrons = np.asarray(s.electrons_for_mag(stars["v_mag"].to_numpy(), star_colours(stars),
                                                colour=scene.noise.mode != "paper"), float)
     cx, cy = (s.width_px - 1) / 2.0, (s.height_px - 1) / 2.0
@@ -513,6 +578,8 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     sel = np.flatnonzero(reach)
     n_b = len(wls)
     n_sub = max(64, rays_per_star // n_b) if n_b > 1 else rays_per_star
+    if wmag == 0:
+        n_sub = len(fibonacci_lattice(n_sub, 0))
     # e- per ray before the band share: E / T x span x cos(theta) x (disk area / pupil area) / N
     area_ratio = (launch.radius_mm / (s.aperture_mm / 2.0)) ** 2
     image = np.zeros(h_px * w_px)
@@ -529,9 +596,12 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
             for c0 in range(0, len(sel), per_star):
                 ks = sel[c0:c0 + per_star]
                 kids = np.random.SeedSequence([seed0, r, b, int(ks[0])]).spawn(len(ks))
-                u = np.concatenate([qmc.Sobol(3, scramble=True,
-                                              seed=np.random.default_rng(kid)).random(n_sub)
-                                    for kid in kids])
+                if wmag == 0:  # static: only the pupil is sampled (times need not be)
+                    u = np.concatenate([np.column_stack([np.full(n_sub, 0.5), fibonacci_lattice(
+                        n_sub, kid)]) for kid in kids])
+                else:
+                    u = np.concatenate([qmc.Sobol(3, scramble=True, seed=np.random.default_rng(
+                        kid)).random(n_sub) for kid in kids])
                 star = np.repeat(ks, n_sub)
                 t = u[:, 0] * span
                 d = rotate_about(v0[star], axis, -wmag * t)
