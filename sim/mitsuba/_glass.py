@@ -74,7 +74,7 @@ SPAWN_OFFSET_MM = 5e-3
 #: wavelength bands of a star's spectrum when the scene states no ``wavelength_nm``
 N_BANDS = 5
 #: rays per star per replica (a power of two: the scrambled Sobol sequence's balance)
-RAYS_PER_STAR = 2 ** 14
+RAYS_PER_STAR = 2 ** 15
 #: independent renders averaged; their spread gives each star's centroid MC error
 LENS_REPLICAS = 4
 #: rays traced per Mitsuba launch (memory: ~100 bytes per ray in flight)
