@@ -615,11 +615,11 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
                        * frac[star, b] * fw)
                 j = np.floor(cx + x.astype(float) / pitch_mm + 0.5)
                 i = np.floor(cy + y.astype(float) / pitch_mm + 0.5)
-                keep = ok & ahead
-                od_r += np.bincount(star[keep], wgt[keep], len(stars))
                 # the row's shutter window (rolling): row i integrates over [t_i, t_i + T]
+                # (rows beyond the frame by the same rule, for the star's electrons)
                 t_row = s.row_time_rate_s_px * (i - s.first_row)
-                keep &= (t >= t_row) & (t < t_row + T)
+                keep = ok & ahead & (t >= t_row) & (t < t_row + T)
+                od_r += np.bincount(star[keep], wgt[keep], len(stars))
                 inf = keep & (j >= 0) & (j < w_px) & (i >= 0) & (i < h_px)
                 image += np.bincount((i[inf] * w_px + j[inf]).astype(np.int64), wgt[inf],
                                      h_px * w_px) / replicas
