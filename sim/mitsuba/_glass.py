@@ -659,31 +659,47 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     keep = full["in_frame_fraction"].to_numpy() > 0
     labels = full.loc[keep].reset_index(drop=True)
 
-    from ._render import _mc_error
-
     meta = frame_meta(scene, seed=seed, renderer="mitsuba")
     meta["mitsuba"] = {
         "variant": gs.variant, "integrator": "light tracing through the lens (_glass)",
         "sensor": f"lens:{lens.name}", "wavelengths_nm": [float(w) for w in wls],
         "rays_per_star": rays_per_star, "replicas": int(replicas), "rays": int(n_rays),
         "detector_distance_mm": det_mm, "fresnel": bool(fresnel), "rings": RINGS,
-        "mc_error_px": _mc_error(cen) if replicas >= 2 else None,
+        "mc_error_px": mc_error(cen) if replicas >= 2 else None,
         "render_s": round(render_s, 4),
     }
     log.info("mitsuba lens render: %d stars, %d rays, %.1f s", len(sel), n_rays, render_s)
     return Frame(img.astype(np.float32), labels, meta)
 
 
+def mc_error(centroids: np.ndarray) -> dict:
+    """Monte Carlo error of the averaged frame's per-star centroids (px) from ``centroids``
+    (replicas, stars, 2; NaN: less than half the star in the frame): the standard error of
+    the mean over the replicas, max and rms over the stars (``_render``'s definition)."""
+    ok = np.all(np.isfinite(centroids), axis=(0, 2))
+    if not ok.any():
+        return {"max": None, "rms": None, "stars": 0}
+    c = centroids[:, ok, :]
+    se = np.sqrt(c.var(axis=0, ddof=1).sum(axis=1) / c.shape[0])
+    return {"max": float(se.max()), "rms": float(np.sqrt((se ** 2).mean())),
+            "stars": int(ok.sum())}
+
+
 def _label_frame(base, stars, columns):
     """The analytic labels spread over all of ``stars`` (NaN where it had no row)."""
     import pandas as pd
 
-    from ._render import _row_index
-
     n = len(stars)
     full = pd.DataFrame(np.nan, index=range(n), columns=columns)
     full = full.astype({"tyc_id": object})
-    full.loc[_row_index(base, stars), columns] = base[columns].to_numpy()
+    # the analytic renderer keeps the stars in order, dropping those with nothing in the frame
+    pos: dict = {}
+    for i, key in enumerate(zip(stars["tyc_id"], stars["ra_deg"], stars["dec_deg"],
+                                strict=True)):
+        pos.setdefault(key, []).append(i)
+    rows = [pos[key].pop(0) for key in zip(base["tyc_id"], base["ra_deg"], base["dec_deg"],
+                                            strict=True)]
+    full.loc[np.asarray(rows, dtype=np.int64), columns] = base[columns].to_numpy()
     full["tyc_id"] = stars["tyc_id"].to_numpy()
     for col in ("ra_deg", "dec_deg", "v_mag"):
         full[col] = stars[col].to_numpy(dtype=float)
