@@ -123,3 +123,22 @@ def test_render_through_the_lens():
         assert abs(cx - row.x_centroid_px) < CENTROID_ATOL_PX
         assert abs(cy - row.y_centroid_px) < CENTROID_ATOL_PX
         np.testing.assert_allclose(win.sum(), row.electrons, rtol=1e-3)
+
+
+def test_fresnel_transmittance_near_the_axis():
+    """fresnel=True: a paraxial ray carries the product of the normal-incidence Fresnel
+    transmittances 4 n n' / (n + n')^2 of the refracting surfaces (Mitsuba's mi.fresnel)."""
+    gs = glass_scene_for(load_scene("star1000_lens"))
+    gs.set_wavelength(WAVELENGTH_NM)
+    n = load_lens("double_gauss").indices(WAVELENGTH_NM)
+    expect = np.prod([4 * a * b / (a + b) ** 2 for a, b in zip(n[:-1], n[1:], strict=True)])
+    o = np.array([[0.0, 0.0, gs.launch.z_mm], [0.05, -0.03, gs.launch.z_mm]])
+    d = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    gs.fresnel = True
+    try:
+        _, _, ok, w = gs.trace(o, d)
+    finally:
+        gs.fresnel = False
+    assert ok.all()
+    np.testing.assert_allclose(w, expect, rtol=1e-5)
+    assert 0.5 < expect < 0.7  # ten uncoated surfaces
