@@ -29,6 +29,9 @@ RMS_RTOL = 0.01
 RI_RTOL = 0.005
 #: the MC error must be well below the tolerances for the comparison to mean anything
 MC_FRACTION = 0.4
+#: a static rolling frame vs the global one at 2^13 rays x 2 replicas (5x the measured gap)
+ROLLING_FLUX_RTOL = 0.005
+ROLLING_CENTROID_ATOL_PX = 0.02
 REPLICAS = 8
 RAYS = 10946  # a Fibonacci number: the shifted lattice's size
 FIELDS_DEG = (0.0, 4.0, 8.0, 11.3)
@@ -142,3 +145,26 @@ def test_fresnel_transmittance_near_the_axis():
     assert ok.all()
     np.testing.assert_allclose(w, expect, rtol=1e-5)
     assert 0.5 < expect < 0.7  # ten uncoated surfaces
+
+
+def test_rolling_static_frame_matches_the_global_one():
+    """A static star read out row by row collects what a global shutter collects (each row
+    open for T): times are sampled over the read-out and gated by the row they land on."""
+    import pandas as pd
+
+    from starbench.sim.mitsuba._glass import render_lens
+
+    stars = pd.DataFrame({"tyc_id": ["a"], "ra_deg": [151.0], "dec_deg": [16.0],
+                          "v_mag": [4.0]})
+    out = {}
+    for readout in ("global", "rolling"):
+        scene = load_scene("star1000_lens", omega_deg_s=0.0, mode="none", readout=readout)
+        fr = render_lens(scene, stars, rays_per_star=2 ** 13, replicas=2)
+        img = fr.clean_e.astype(float)
+        yy, xx = np.mgrid[:img.shape[0], :img.shape[1]]
+        out[readout] = (img.sum(), (img * xx).sum() / img.sum(), (img * yy).sum() / img.sum())
+    g, r = out["global"], out["rolling"]
+    # measured 0.04 % and 0.004 px apart; the rolling frame's times add MC error (2^13 x 2)
+    np.testing.assert_allclose(r[0], g[0], rtol=ROLLING_FLUX_RTOL)
+    assert abs(r[1] - g[1]) < ROLLING_CENTROID_ATOL_PX
+    assert abs(r[2] - g[2]) < ROLLING_CENTROID_ATOL_PX

@@ -578,7 +578,9 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     sel = np.flatnonzero(reach)
     n_b = len(wls)
     n_sub = max(64, rays_per_star // n_b) if n_b > 1 else rays_per_star
-    if wmag == 0:
+    # a static global-shutter frame: every time sees the same image
+    static = wmag == 0 and s.readout == "global"
+    if static:
         n_sub = len(fibonacci_lattice(n_sub, 0))
     # e- per ray before the band share: E / T x span x cos(theta) x (disk area / pupil area) / N
     area_ratio = (launch.radius_mm / (s.aperture_mm / 2.0)) ** 2
@@ -596,7 +598,7 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
             for c0 in range(0, len(sel), per_star):
                 ks = sel[c0:c0 + per_star]
                 kids = np.random.SeedSequence([seed0, r, b, int(ks[0])]).spawn(len(ks))
-                if wmag == 0:  # static: only the pupil is sampled (times need not be)
+                if static:  # only the pupil is sampled (times need not be)
                     u = np.concatenate([np.column_stack([np.full(n_sub, 0.5), fibonacci_lattice(
                         n_sub, kid)]) for kid in kids])
                 else:
