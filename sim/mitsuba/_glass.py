@@ -479,6 +479,23 @@ def _detector_distance_mm(scene) -> float:
     return best_focus_mm(lens, lens.design_wavelength_nm) + scene.sensor.defocus_um * 1e-3
 
 
+def _samples(n: int, seed, static: bool) -> np.ndarray:
+    """(t, pupil u, pupil v) in [0, 1)^3 for one star, about n of them. Static: the pupil a
+    shifted Fibonacci lattice (:func:`fibonacci_lattice`), t = 0.5. Moving: scrambled Sobol
+    in 3-D (n a power of two). Measured on two stars of star1000_lens at 10 deg/s about x,
+    2^15 rays x 6 replicas: Sobol's centroid MC error 0.007 px; 4 / 16 / 64 time strata of a
+    lattice each 0.035 / 0.013 / 0.014 px; a lattice paired with jittered times in random
+    order 0.14 px (the pupil footprint that passes the lens moves with the field angle, so
+    which times get the passing rays must be stratified jointly)."""
+    rng = np.random.default_rng(seed)
+    if static:
+        uv = fibonacci_lattice(n, rng)
+        return np.column_stack([np.full(len(uv), 0.5), uv])
+    from scipy.stats import qmc
+
+    return qmc.Sobol(3, scramble=True, seed=rng).random(n)
+
+
 def _max_field_deg(sensor) -> float:
     """The field the launch disk must serve: 1.15 x the frame's corner (stars beyond it
     cannot reach the frame through a lens of focal length ~ the sensor's)."""
@@ -518,8 +535,6 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     positions, with ``electrons`` the traced light on the detector and ``x/y_centroid_px`` the
     sequential numpy trace's light centre of a global-shutter frame, ``sim._lens``), and
     ``meta['mitsuba']`` with the per-star MC error of the centroid over ``replicas``."""
-    from scipy.stats import qmc
-
     from .._render import (
         LABEL_COLUMNS,
         Frame,
@@ -577,11 +592,11 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     h_px, w_px = s.height_px, s.width_px
     sel = np.flatnonzero(reach)
     n_b = len(wls)
-    n_sub = max(64, rays_per_star // n_b) if n_b > 1 else rays_per_star
+    # rays per star and band: a power of two (Sobol's balance), the bands sharing the rays
+    n_sub = max(64, 1 << int(math.log2(rays_per_star // n_b)))
     # a static global-shutter frame: every time sees the same image
     static = wmag == 0 and s.readout == "global"
-    if static:
-        n_sub = len(fibonacci_lattice(n_sub, 0))
+    n_sub = len(_samples(n_sub, 0, static))
     # e- per ray before the band share: E / T x span x cos(theta) x (disk area / pupil area) / N
     area_ratio = (launch.radius_mm / (s.aperture_mm / 2.0)) ** 2
     image = np.zeros(h_px * w_px)
@@ -598,12 +613,7 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
             for c0 in range(0, len(sel), per_star):
                 ks = sel[c0:c0 + per_star]
                 kids = np.random.SeedSequence([seed0, r, b, int(ks[0])]).spawn(len(ks))
-                if static:  # only the pupil is sampled (times need not be)
-                    u = np.concatenate([np.column_stack([np.full(n_sub, 0.5), fibonacci_lattice(
-                        n_sub, kid)]) for kid in kids])
-                else:
-                    u = np.concatenate([qmc.Sobol(3, scramble=True, seed=np.random.default_rng(
-                        kid)).random(n_sub) for kid in kids])
+                u = np.concatenate([_samples(n_sub, kid, static) for kid in kids])
                 star = np.repeat(ks, n_sub)
                 t = u[:, 0] * span
                 d = rotate_about(v0[star], axis, -wmag * t)

@@ -106,9 +106,14 @@ def render_mitsuba(
         msg = f"replicas must be a whole number >= 1, got {replicas!r}"
         raise ValueError(msg)
     if scene.sensor.optics != "psf":  # a traced lens: its glass in the Mitsuba scene (_glass)
-        from ._glass import render_lens
+        from ._glass import LENS_REPLICAS, render_lens
 
-        return render_lens(scene, stars, catalog=catalog, seed=seed, variant=variant)
+        if falloff != "cos4":
+            msg = (f"falloff must be 'cos4' for optics={scene.sensor.optics!r} (the lens's "
+                   f"obliquity and vignetting are traced), got {falloff!r}")
+            raise ValueError(msg)
+        return render_lens(scene, stars, catalog=catalog, seed=seed, variant=variant,
+                           replicas=LENS_REPLICAS if replicas == REPLICAS else replicas)
     require_psf_optics(scene, "mitsuba")
     s = scene.sensor
     if s.psf_kind not in _SUPPORTED_PSF:
