@@ -32,6 +32,9 @@ MC_FRACTION = 0.4
 #: a static rolling frame vs the global one at 2^13 rays x 2 replicas (5x the measured gap)
 ROLLING_FLUX_RTOL = 0.005
 ROLLING_CENTROID_ATOL_PX = 0.02
+#: a trailed star at 2^13 rays x 2 replicas vs its traced label (measured 0.002 px apart at
+#: 2^15 x 8, 0.026 px at 2^13 x 2 before the label was pixel-sampled)
+MOVING_CENTROID_ATOL_PX = 0.05
 REPLICAS = 8
 RAYS = 10946  # a Fibonacci number: the shifted lattice's size
 FIELDS_DEG = (0.0, 4.0, 8.0, 11.3)
@@ -168,3 +171,22 @@ def test_rolling_static_frame_matches_the_global_one():
     np.testing.assert_allclose(r[0], g[0], rtol=ROLLING_FLUX_RTOL)
     assert abs(r[1] - g[1]) < ROLLING_CENTROID_ATOL_PX
     assert abs(r[2] - g[2]) < ROLLING_CENTROID_ATOL_PX
+
+
+def test_a_trailed_star_centroid_matches_the_traced_label():
+    """10 deg/s about x (a 128 px trail): the frame's light centre vs the sequential trace's
+    (the label, 5 times along the track), within MOVING_CENTROID_ATOL_PX."""
+    import pandas as pd
+
+    from starbench.sim.mitsuba._glass import render_lens
+
+    stars = pd.DataFrame({"tyc_id": ["a"], "ra_deg": [151.0], "dec_deg": [16.0],
+                          "v_mag": [4.0]})
+    scene = load_scene("star1000_lens", omega_deg_s=10.0, axis="x", mode="none")
+    fr = render_lens(scene, stars, rays_per_star=2 ** 13, replicas=2)
+    img = fr.clean_e.astype(float)
+    yy, xx = np.mgrid[:img.shape[0], :img.shape[1]]
+    lab = fr.labels.iloc[0]
+    assert lab.trail_length_px > 100
+    assert abs((img * xx).sum() / img.sum() - lab.x_centroid_px) < MOVING_CENTROID_ATOL_PX
+    assert abs((img * yy).sum() / img.sum() - lab.y_centroid_px) < MOVING_CENTROID_ATOL_PX

@@ -719,38 +719,62 @@ def _label_frame(base, stars, columns):
 
 
 def traced_centroids(lens, v0, axis, wmag, exposure_s, wavelengths_nm, fractions,
-                     detector_distance_mm, centre_px, pitch_mm, *, rays_across: int = 101):
-    """The stars' light centres (px) by the sequential numpy trace (``sim._lens.spot_rays``):
-    per star, band and time sample (1 static, else 5 midpoints of [0, T]) the spot's
-    centroid at its field angle, turned to its azimuth, weighted by the band's share and the
-    light that passes the lens. Returns (x, y) arrays (n,)."""
+                     detector_distance_mm, centre_px, pitch_mm, *, rays_across: int = 101,
+                     times: int = 5, sub_steps: int = 64):
+    """The stars' pixel-sampled light centres (px) by the sequential numpy trace
+    (``sim._lens.spot_rays``), the label's rule for the other renderers (the centroid of the
+    noiseless pixel image, pixel centres at integers). Per star and band the spot at
+    ``times`` midpoints of [0, T] (one when static), turned to the star's azimuth; the track
+    of its centroid a quadratic through them; at ``sub_steps`` instants per time sample the
+    nearest spot moved onto the track is binned into pixels; the bins' centroid, weighted by
+    the band's share and the light that passes the lens. Returns (x, y) arrays (n,)."""
     from .._lens import spot_rays
     from .._render import rotate_about
 
-    n_t = 1 if wmag == 0 else 5
+    n_t = 1 if wmag == 0 else int(times)
     tt = (np.arange(n_t) + 0.5) / n_t * exposure_s
+    m_sub = 1 if n_t == 1 else int(sub_steps)
+    tau = (np.arange(n_t * m_sub) + 0.5) / (n_t * m_sub) * exposure_s
     out = np.full((len(v0), 2), np.nan)
     for k in range(len(v0)):
         acc = np.zeros(3)
-        for t in tt:
-            d = rotate_about(v0[k], axis, -wmag * t)
-            d = d / np.linalg.norm(d)
-            th = math.degrees(math.acos(min(1.0, d[2])))
-            phi = math.atan2(d[1], d[0])
-            for b, wl in enumerate(wavelengths_nm):
-                if fractions[k, b] <= 0:
-                    continue
-                xy, cell = spot_rays(lens, th, float(wl), detector_distance_mm=detector_distance_mm,
+        for b, wl in enumerate(wavelengths_nm):
+            if fractions[k, b] <= 0:
+                continue
+            spots = []
+            for t in tt:
+                d = rotate_about(v0[k], axis, -wmag * t)
+                d = d / np.linalg.norm(d)
+                th = math.degrees(math.acos(min(1.0, d[2])))
+                a = math.atan2(d[1], d[0]) - math.pi / 2.0  # the tracer's image lies at +y
+                xy, cell = spot_rays(lens, th, float(wl),
+                                     detector_distance_mm=detector_distance_mm,
                                      rays_across=rays_across)
-                if len(xy) == 0:
+                px = np.column_stack([
+                    centre_px[0] + (math.cos(a) * xy[:, 0] - math.sin(a) * xy[:, 1]) / pitch_mm,
+                    centre_px[1] + (math.sin(a) * xy[:, 0] + math.cos(a) * xy[:, 1]) / pitch_mm])
+                spots.append((px, len(xy) * cell))
+            if any(len(p) == 0 for p, _ in spots):
+                spots = [(p, w) for p, w in spots if len(p)]
+                if not spots:
                     continue
-                m = xy.mean(axis=0)
-                a = phi - math.pi / 2.0  # the tracer's field lies in the y-z plane (+y image)
-                x = math.cos(a) * m[0] - math.sin(a) * m[1]
-                y = math.sin(a) * m[0] + math.cos(a) * m[1]
-                w = fractions[k, b] * len(xy) * cell
-                acc += w * np.array([1.0, x, y])
+                m_sub, tau_b, tt_b = 1, tt[:len(spots)], tt[:len(spots)]
+            else:
+                tau_b, tt_b = tau, tt
+            cen = np.array([p.mean(axis=0) for p, _ in spots])
+            flux = np.array([w for _, w in spots])
+            if len(spots) > 2:
+                track = np.stack([np.polyval(np.polyfit(tt_b, cen[:, i], 2), tau_b)
+                                  for i in range(2)], axis=1)
+                fl = np.polyval(np.polyfit(tt_b, flux, 2), tau_b)
+            else:
+                track = np.repeat(cen, len(tau_b) // len(cen), axis=0)
+                fl = np.repeat(flux, len(tau_b) // len(cen))
+            for m, c in enumerate(track):
+                p, _ = spots[min(m // max(m_sub, 1), len(spots) - 1)]
+                q = np.floor(p - p.mean(axis=0) + c + 0.5).mean(axis=0)
+                w = fractions[k, b] * fl[m]
+                acc += w * np.array([1.0, q[0], q[1]])
         if acc[0] > 0:
-            out[k] = (centre_px[0] + acc[1] / acc[0] / pitch_mm,
-                      centre_px[1] + acc[2] / acc[0] / pitch_mm)
+            out[k] = acc[1:] / acc[0]
     return out[:, 0], out[:, 1]
