@@ -19,6 +19,15 @@ image, the first vertex at z = 0, mm):
 - the detector: a rectangle ``detector_distance_mm`` behind the last vertex (the scene's best
   focus + ``defocus_um``, ``starbench.sim.best_focus_mm`` at the lens's design wavelength).
 
+The facets alone are not enough for the RMS radius: at 80 um defocus the double Gauss's
+on-axis RMS radius comes out 6.2 / 1.41 / 0.34 / 0.054 % small with 24 / 48 / 96 / 192 rings
+(centroids within 0.002 px from 48 on). So the mesh says which surface a ray meets and where
+roughly; before the dielectric acts the hit point and shading normal are put on the exact
+sphere (the ray's intersection with it, Welford's form as ``sim._lens``): then 48 rings give
+0.1 % (``GlassScene(refine=False)`` keeps the facets). A ray must meet the refracting
+surfaces in order; one that skipped one (through a crack between triangles: seen once, a
+29 % RMS outlier at 96 rings without this) is dropped.
+
 A star is a plane wave: its rays start on a disk in a plane ahead of the first surface
 (``launch_plane``), centred on the paraxial chief ray, overfilling the entrance pupil (the
 overfill is grown until no ray near the disk's rim passes, as ``sim._lens`` does), with the
@@ -64,7 +73,7 @@ __all__ = ["GlassScene", "LENS_REPLICAS", "N_BANDS", "RAYS_PER_STAR", "RINGS", "
            "annulus_mesh", "cap_mesh", "fibonacci_lattice", "glass_scene_for", "launch_plane",
            "render_lens", "spectral_bands"]
 
-#: rings per spherical cap (facet error ~ 1/N^2: <= 0.1 um at 48, notes/mitsuba-glass.md)
+#: rings per spherical cap (the facets locate the hit, refined onto the sphere: module notes)
 RINGS = 48
 #: segments of the stop's (and every air-air surface's) circular aperture edge
 STOP_SEGMENTS = 4096
