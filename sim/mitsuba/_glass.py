@@ -601,11 +601,12 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     h_px, w_px = s.height_px, s.width_px
     sel = np.flatnonzero(reach)
     n_b = len(wls)
-    # rays per star and band: a power of two (Sobol's balance), the bands sharing the rays
-    n_sub = max(64, 1 << int(math.log2(rays_per_star // n_b)))
     # a static global-shutter frame: every time sees the same image
     static = wmag == 0 and s.readout == "global"
-    n_sub = len(_samples(n_sub, 0, static))
+    # rays per star and band, the bands sharing the rays: a Fibonacci number (static: the
+    # pupil lattice) or a power of two (Sobol's balance)
+    n_sub = max(64, rays_per_star // n_b)
+    n_sub = len(fibonacci_lattice(n_sub, 0)) if static else 1 << int(math.log2(n_sub))
     # e- per ray before the band share: E / T x span x cos(theta) x (disk area / pupil area) / N
     area_ratio = (launch.radius_mm / (s.aperture_mm / 2.0)) ** 2
     image = np.zeros(h_px * w_px)
