@@ -29,7 +29,7 @@ RMS_RTOL = 0.01
 RI_RTOL = 0.005
 #: the MC error must be well below the tolerances for the comparison to mean anything
 MC_FRACTION = 0.4
-#: a static rolling frame vs the global one at 2^13 rays x 2 replicas (5x the measured gap)
+#: a static rolling frame vs the global one at 2^12 rays x 2 replicas
 ROLLING_FLUX_RTOL = 0.005
 ROLLING_CENTROID_ATOL_PX = 0.02
 #: a trailed star at 2^13 rays x 2 replicas vs its traced label (measured 0.002 px apart at
@@ -162,12 +162,12 @@ def test_rolling_static_frame_matches_the_global_one():
     out = {}
     for readout in ("global", "rolling"):
         scene = load_scene("star1000_lens", omega_deg_s=0.0, mode="none", readout=readout)
-        fr = render_lens(scene, stars, rays_per_star=2 ** 13, replicas=2)
+        fr = render_lens(scene, stars, rays_per_star=2 ** 12, replicas=2)
         img = fr.clean_e.astype(float)
         yy, xx = np.mgrid[:img.shape[0], :img.shape[1]]
         out[readout] = (img.sum(), (img * xx).sum() / img.sum(), (img * yy).sum() / img.sum())
     g, r = out["global"], out["rolling"]
-    # measured 0.04 % and 0.004 px apart; the rolling frame's times add MC error (2^13 x 2)
+    # measured 0.04 % and 0.004 px apart at 2^13 x 2; the rolling frame's times add MC error
     np.testing.assert_allclose(r[0], g[0], rtol=ROLLING_FLUX_RTOL)
     assert abs(r[1] - g[1]) < ROLLING_CENTROID_ATOL_PX
     assert abs(r[2] - g[2]) < ROLLING_CENTROID_ATOL_PX
@@ -190,3 +190,29 @@ def test_a_trailed_star_centroid_matches_the_traced_label():
     assert lab.trail_length_px > 100
     assert abs((img * xx).sum() / img.sum() - lab.x_centroid_px) < MOVING_CENTROID_ATOL_PX
     assert abs((img * yy).sum() / img.sum() - lab.y_centroid_px) < MOVING_CENTROID_ATOL_PX
+
+
+def test_the_singlet_too():
+    """The other shipped prescription (stop on the first surface, f/2.4): centroid, RMS
+    radius and collecting area at 0 and 5 deg, 50 um behind best focus."""
+    from starbench.sim.mitsuba._glass import GlassScene, launch_plane
+
+    lens = load_lens("singlet_bk7")
+    det = best_focus_mm(lens, WAVELENGTH_NM) + 0.05
+    gs = GlassScene(lens, detector_distance_mm=det, detector_half_mm=12.0,
+                    launch=launch_plane(lens, WAVELENGTH_NM, max_field_deg=5.0))
+    gs.set_wavelength(WAVELENGTH_NM)
+    beams = gs.beams((0.0, 5.0), 4181, range(REPLICAS))
+    for f in (0.0, 5.0):
+        ref, cell = spot_rays(lens, f, WAVELENGTH_NM, detector_distance_mm=det)
+        c_ref = ref.mean(axis=0)
+        rms_ref = math.sqrt(np.mean(np.sum((ref - c_ref) ** 2, axis=1)))
+        reps = [beams[(f, r)] for r in range(REPLICAS)]
+        c, c_se = _mean_se([xy.mean(axis=0) for xy, _, _ in reps])
+        r, _ = _mean_se([math.sqrt(np.mean(np.sum((xy - xy.mean(axis=0)) ** 2, axis=1)))
+                         for xy, _, _ in reps])
+        a, _ = _mean_se([len(xy) * cl for xy, _, cl in reps])
+        assert np.all(c_se / PITCH_MM < MC_FRACTION * CENTROID_ATOL_PX)
+        assert np.all(np.abs(c - c_ref) / PITCH_MM <= CENTROID_ATOL_PX)
+        assert abs(r / rms_ref - 1.0) <= RMS_RTOL
+        assert abs(a / (len(ref) * cell) - 1.0) <= RI_RTOL
