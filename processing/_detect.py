@@ -15,8 +15,15 @@ star-tracker frames with no scene attached:
    ``min_area_px`` and no upper limit, so long trails pass (tetra3's fixed ``max_area`` rejected
    them: esa/tetra3 issues 11 and 13).
 4. rejection: hot pixels (a single-pixel spike: the mean of its 8 neighbours below
-   ``hot_pixel_ratio`` times its peak; a PSF of sigma >= 0.5 px has >= 0.14) and large
-   saturated blobs (the paper's Fig. 6 "singularity spot", discarded as in its Fig. 7).
+   ``hot_pixel_ratio`` times its peak; a PSF of sigma >= 0.5 px has >= 0.14), saturated or
+   not: a stuck pixel at the ADC's top is as sharp as any other, while a saturated star's
+   neighbours are bright too; and large saturated blobs (the paper's Fig. 6 "singularity
+   spot", discarded as in its Fig. 7).
+
+An integer frame's saturation level is read from its histogram
+(:func:`saturation_from_histogram`: a pile-up at the top value), never assumed from the dtype:
+an 8-bit or a full-range 16-bit copy of a 10-bit frame has its ~25 stuck hot pixels at 255 or
+65535, and a frame that does not reach the dtype's top is not saturated.
 """
 
 from __future__ import annotations
@@ -32,7 +39,8 @@ from scipy.interpolate import make_interp_spline
 
 from ._filters import check_image, gauss_taps, smooth_sep
 
-__all__ = ["Background", "NoStarsFoundWarning", "background_mesh", "detect"]
+__all__ = ["Background", "NoStarsFoundWarning", "background_mesh", "detect",
+           "saturation_from_histogram"]
 
 DETECTION_COLUMNS = [
     "x", "y", "x_peak", "y_peak", "peak", "flux", "area_px", "x_min", "x_max", "y_min",
@@ -61,15 +69,62 @@ class Background:
 
 
 def as_float(image) -> tuple[np.ndarray, float | None]:
-    """float32 copy-free view where possible, and the integer dtype's saturation level."""
+    """float32 copy-free view where possible, and an integer image's saturation level from its
+    histogram (:func:`saturation_from_histogram`; None for float images)."""
     arr = check_image(image)
-    sat = None
-    if np.issubdtype(arr.dtype, np.integer):
-        sat = float(np.iinfo(arr.dtype).max)
     if arr.dtype == np.bool_:
         msg = "image must be a numeric array, got dtype bool"
         raise ValueError(msg)
+    sat = saturation_from_histogram(arr) if np.issubdtype(arr.dtype, np.integer) else None
     return arr.astype(np.float32, copy=False), sat
+
+
+#: a pile-up at the top value is saturation only when at least this many pixels hold it
+MIN_SATURATED_PX = 3
+#: ... and at least this many times as many as the next-lower value present: a clipped
+#: distribution piles its whole tail onto the top value, an unclipped one thins out there
+SATURATION_PILEUP = 2.0
+#: ... and at most this fraction of the frame (a flat or empty frame is not saturated)
+MAX_SATURATED_FRACTION = 0.25
+
+
+def saturation_from_histogram(image) -> float | None:
+    """The saturation level of a frame read from its own histogram, or None.
+
+    A sensor's ADC (or a conversion to 8 or 16 bits) clips every value above its top to that
+    top, so a saturated frame has a pile-up at its largest value: at least
+    :data:`MIN_SATURATED_PX` pixels at exactly the maximum, at least
+    :data:`SATURATION_PILEUP` times as many as at the next-lower value present, and no more
+    than :data:`MAX_SATURATED_FRACTION` of the frame. The dtype's range is not used: a 10-bit
+    frame stored as uint16 saturates at 1023, a frame scaled to 16 bits at 65535, and a frame
+    whose brightest pixel is below the range's top is not saturated at all.
+
+    Parameters
+    ----------
+    image : array_like (H, W)
+        Any real dtype; non-finite pixels are ignored.
+
+    Returns
+    -------
+    float or None
+        The top value when it is a pile-up, else None.
+    """
+    a = np.asarray(image)
+    if a.dtype.kind == "f":
+        a = a[np.isfinite(a)]
+    a = a.ravel()
+    if a.size == 0:
+        return None
+    top = a.max()
+    n_top = int(np.count_nonzero(a == top))
+    if n_top < MIN_SATURATED_PX or n_top > MAX_SATURATED_FRACTION * a.size:
+        return None
+    below = a[a < top]
+    if below.size:
+        n_next = int(np.count_nonzero(below == below.max()))
+        if n_top < SATURATION_PILEUP * n_next:
+            return None
+    return float(top)
 
 
 def background_mesh(
@@ -339,11 +394,12 @@ def detect(
     background : Background, optional
         A precomputed background.
     saturation_level : float, optional
-        Pixel value at or above which a pixel is saturated. Default: the integer dtype's
-        maximum (255 for uint8, 65535 for uint16); none for float frames.
+        Pixel value at or above which a pixel is saturated. Default: for integer frames the
+        top value when the histogram piles up there (:func:`saturation_from_histogram`);
+        none for float frames.
     hot_pixel_ratio : float
         A component whose peak pixel's 8-neighbour mean is below ``hot_pixel_ratio * peak`` is a
-        hot pixel and dropped (0 = keep all).
+        hot pixel and dropped, saturated or not (0 = keep all).
     blob_area_px : int, optional
         Saturated components larger than this are dropped as blobs (None = keep).
     mask : array_like of bool, optional
@@ -448,7 +504,7 @@ def detect_core(img, background: Background, *, threshold_sigma, filter_sigma_px
     if satmask is not None:
         is_sat = np.bincount(labels[satmask], minlength=n + 1)[1:] > 0
     if hot_pixel_ratio > 0:
-        keep &= ~((sharp < hot_pixel_ratio) & ~is_sat)
+        keep &= ~(sharp < hot_pixel_ratio)
     if blob_area_px is not None:
         keep &= ~(is_sat & (area > blob_area_px))
     if not keep.any():

@@ -717,7 +717,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     import warnings
 
     from ._centroid import centroid
-    from ._detect import NoStarsFoundWarning, detect
+    from ._detect import NoStarsFoundWarning, detect, saturation_from_histogram
 
     img = np.asarray(image)
     if img.ndim != 2:
@@ -740,7 +740,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     if psf_sigma_px is not None and idn.status == "solved":
         t0 = time.perf_counter()
         rms = float(np.nanmedian(det["rms"].to_numpy(float))) if "rms" in det else 1.0
-        sat = float(np.iinfo(img.dtype).max) if np.issubdtype(img.dtype, np.integer) else None
+        sat = saturation_from_histogram(img)
         idn, xy = refine(img, det[["x_px", "y_px"]].to_numpy(float), idn, database,
                          psf_sigma_px=psf_sigma_px, var0=rms**2, saturation=sat,
                          pixel_aspect=pixel_aspect)
