@@ -702,49 +702,158 @@ def sigma_from_fisher(fisher: np.ndarray) -> np.ndarray:
     return out
 
 
+#: lost-in-space tolerances for the matched-filter trail detector's positions: along a trail
+#: its maxima wander by ~2 L / SNR^2 px with a heavy tail (processing/_trail_detect.py), so the
+#: pattern ratios and the pattern fit get twice the static tolerances (the values
+#: starbench.eval's TRAIL_ID_TOLERANCES measured on star1000 frames at 5-10 deg/s)
+TRAIL_RATIO_TOL = 0.01
+TRAIL_PATTERN_TOL_PX = 8.0
+#: a rate whose longest trail in the frame is shorter than this (px) leaves stars compact
+COMPACT_TRAIL_PX = 1.5
+
+
+def longest_trail_px(omega_rad_s, exposure_s: float, focal_length_px: float, width_px: int,
+                     height_px: int) -> float:
+    """Longest trail (px) of a rate over the frame: ``f |omega_xy| T`` at the boresight plus
+    ``r |omega_z| T`` at the corner radius r (an upper bound for the small-angle track)."""
+    w = np.asarray(omega_rad_s, float).reshape(3)
+    r = math.hypot(width_px / 2.0, height_px / 2.0)
+    return float(exposure_s) * (float(focal_length_px) * math.hypot(w[0], w[1])
+                                + r * abs(w[2]))
+
+
 def solve_image(image, database, *, focal_length_px: float, fov_max_error: float = 0.0,
-                pixel_aspect: float = 1.0, parity: int | None = None,
+                pixel_aspect: float = 1.0, parity: int | None = 1,
                 threshold_sigma: float = 5.0, psf_sigma_px: float | None = 1.0,
+                saturation_level: float | None = None, omega_rad_s=None,
+                exposure_s: float | None = None, blind: bool = False,
                 **kwargs) -> tuple[Identification, object]:
     """Detect, centroid and identify the stars of one image (any frame, no scene).
 
-    Detection is :func:`~starbench.processing.detect` with its own background mesh and a
-    ``threshold_sigma`` threshold, centroids the thresholded centre of gravity; ``kwargs`` go
-    to :func:`identify`. With ``psf_sigma_px`` the identified stars are then refined by
-    :func:`refine` (noise: the detections' background rms, no shot-noise term, saturation at
-    an integer image's top value). Returns (Identification, detections DataFrame).
+    Static (no rate, or one whose trails stay under :data:`COMPACT_TRAIL_PX`): detection is
+    :func:`~starbench.processing.detect` with its own background mesh and a
+    ``threshold_sigma`` threshold, centroids the thresholded centre of gravity; with
+    ``psf_sigma_px`` the identified stars are then refined by :func:`refine` (noise: the
+    detections' background rms, no shot-noise term, saturation at ``saturation_level``,
+    default the frame's histogram pile-up,
+    :func:`~starbench.processing._detect.saturation_from_histogram`).
+
+    With a rate (``omega_rad_s``, sensor frame, and ``exposure_s``): the matched-filter trail
+    detector (:func:`~starbench.processing.detect_trails`, templates of that rate and
+    ``psf_sigma_px``), its positions weighted by their own error scale and identified with
+    :data:`TRAIL_RATIO_TOL` / :data:`TRAIL_PATTERN_TOL_PX`; the attitude is the mid-exposure one.
+
+    ``blind=True`` (``exposure_s`` required): when the static solve finds no match, the rate is
+    estimated from the frame (:func:`~starbench.processing._trail_rate.estimate_rates`) and
+    each candidate is tried as a given rate. Every attempt is held to
+    ``false_match_probability`` divided by the number of attempts that could be made
+    (Bonferroni), and the reported probability is multiplied back. ``kwargs`` go to
+    :func:`identify`. Returns (Identification, detections DataFrame); ``info["rate"]`` says
+    which rate was used (``source``: 'given', 'estimated', or absent for static) and, when
+    estimated, its components and 1-sigma uncertainty in deg/s.
     """
     import warnings
 
     from ._centroid import centroid
-    from ._detect import NoStarsFoundWarning, detect, saturation_from_histogram
+    from ._detect import NoStarsFoundWarning, background_mesh, detect, saturation_from_histogram
 
     img = np.asarray(image)
     if img.ndim != 2:
         msg = f"image must be 2-D (H, W), got shape {img.shape}"
         raise ValueError(msg)
+    if (omega_rad_s is not None or blind) and not (
+            exposure_s is not None and math.isfinite(exposure_s) and exposure_s > 0):
+        msg = f"exposure_s must be > 0 s with a rate or blind solving, got {exposure_s!r}"
+        raise ValueError(msg)
+    h, w = img.shape
+    sat = saturation_from_histogram(img) if saturation_level is None else float(
+        saturation_level)
+    p_false = float(kwargs.pop("false_match_probability", FALSE_MATCH_PROBABILITY))
+    n_attempts = 3 if blind else 1  # static, then at most two estimated rates
+    imgf = img.astype(np.float32, copy=False)
+    bkg = None
+
+    def with_trails(omega, source, extra):
+        nonlocal bkg
+        from ._psf import MotionBlur
+        from ._trail_detect import detect_trails, position_sigma_px
+        from ._trail_rate import remove_spikes
+
+        if bkg is None:
+            bkg = background_mesh(imgf, mask=None if sat is None else imgf >= sat)
+        blur = MotionBlur(omega_deg_s=tuple(float(v) for v in np.degrees(omega)),
+                          exposure_s=float(exposure_s), focal_length_px=float(focal_length_px),
+                          principal_point_px=((w - 1) / 2.0, (h - 1) / 2.0), axis=None,
+                          anchor="mid")
+        sig_psf = 1.0 if psf_sigma_px is None else float(psf_sigma_px)
+        # hot pixels, the bulk of an uncalibrated frame's bright points, scored as stars by
+        # the matched filter: replaced by their neighbours first
+        d = detect_trails(remove_spikes(imgf, bkg), blur, psf_sigma_px=sig_psf, background=bkg)
+        opts = {"ratio_tol": TRAIL_RATIO_TOL, "pattern_tol_px": TRAIL_PATTERN_TOL_PX, **kwargs}
+        sig = (position_sigma_px(d["snr"].to_numpy(float), d["trail_length_px"].to_numpy(float),
+                                 sig_psf) if len(d) else None)
+        res = identify(d[["x_px", "y_px"]].to_numpy(float), d["flux"].to_numpy(float),
+                       database, width_px=w, height_px=h, focal_length_px=focal_length_px,
+                       fov_max_error=fov_max_error, pixel_aspect=pixel_aspect, parity=parity,
+                       sigma_px=sig, false_match_probability=p_false / n_attempts, **opts)
+        res.info["rate"] = {"source": source,
+                            "omega_deg_s": [float(v) for v in np.degrees(omega)], **extra}
+        res.info["detector"] = "trail_matched"
+        return res, d
+
+    t_start = time.perf_counter()
+    if omega_rad_s is not None:
+        omega = np.asarray(omega_rad_s, float).reshape(3)
+        if longest_trail_px(omega, exposure_s, focal_length_px, w, h) > COMPACT_TRAIL_PX:
+            idn, det = with_trails(omega, "given", {})
+            return _with_prob(idn, n_attempts, t_start), det
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NoStarsFoundWarning)
-        det = detect(img, threshold_sigma=threshold_sigma)
+        det = detect(img, threshold_sigma=threshold_sigma, saturation_level=sat)
     if len(det):
         cen = centroid(img, det)
         det = det.assign(x_px=cen["x"].to_numpy(), y_px=cen["y"].to_numpy())
         det = det[np.isfinite(det["x_px"]) & np.isfinite(det["y_px"])].reset_index(drop=True)
     else:
         det = det.assign(x_px=[], y_px=[])
-    h, w = img.shape
     idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float),
                    database, width_px=w, height_px=h, focal_length_px=focal_length_px,
                    fov_max_error=fov_max_error, pixel_aspect=pixel_aspect, parity=parity,
-                   **kwargs)
+                   false_match_probability=p_false / n_attempts, **kwargs)
+    idn.info["detector"] = "static"
+    if idn.status != "solved" and blind and len(det) >= 4:
+        from ._trail_rate import estimate_rates
+
+        bkg = background_mesh(imgf, mask=None if sat is None else imgf >= sat)
+        cands = estimate_rates(imgf, focal_length_px=float(focal_length_px),
+                               exposure_s=float(exposure_s), background=bkg)
+        tried = []
+        for c in cands[:2]:
+            extra = {"kind": c.kind, "sigma_deg_s": [float(v) for v in c.sigma_deg_s],
+                     "trail_length_px": c.trail_length_px, "snr": c.snr}
+            res, d = with_trails(c.omega_rad_s, "estimated", extra)
+            tried.append(extra | {"omega_deg_s": [float(v) for v in c.omega_deg_s]})
+            if res.status == "solved":
+                res.info["rate_candidates"] = tried
+                return _with_prob(res, n_attempts, t_start), d
+        idn.info["rate_candidates"] = tried
     if psf_sigma_px is not None and idn.status == "solved":
         t0 = time.perf_counter()
         rms = float(np.nanmedian(det["rms"].to_numpy(float))) if "rms" in det else 1.0
-        sat = saturation_from_histogram(img)
         idn, xy = refine(img, det[["x_px", "y_px"]].to_numpy(float), idn, database,
                          psf_sigma_px=psf_sigma_px, var0=rms**2, saturation=sat,
                          pixel_aspect=pixel_aspect)
         det.loc[idn.detection_index, "x_px"] = xy[:, 0]
         det.loc[idn.detection_index, "y_px"] = xy[:, 1]
         idn = dataclasses.replace(idn, solve_ms=idn.solve_ms + 1e3 * (time.perf_counter() - t0))
-    return idn, det
+    return _with_prob(idn, n_attempts, t_start), det
+
+
+def _with_prob(idn: Identification, n_attempts: int, t_start: float) -> Identification:
+    """The Bonferroni-corrected false-match probability over the attempts, and the time of
+    the whole solve (detection included) in ``info['total_ms']``."""
+    idn.info["total_ms"] = 1e3 * (time.perf_counter() - t_start)
+    if idn.status != "solved" or n_attempts == 1:
+        return idn
+    return dataclasses.replace(idn, false_match_probability=min(
+        1.0, idn.false_match_probability * n_attempts))

@@ -102,7 +102,13 @@ def _cmd_render(args) -> int:
         frame = render(scene, renderer=args.renderer, catalog=args.catalog, seed=args.seed)
         draw = make_frame(scene, args.seed, frame=frame)  # the one frame recipe
         noisy, defects = draw.noisy_dn, draw.defects
-        exr, parquet = write_frame(args.out, frame, noisy, extra_meta={"seed": args.seed})
+        if Path(args.out).suffix.lower() in (".fits", ".fit", ".fts"):  # with its true WCS
+            from starbench.sim._fits import write_fits_frame
+
+            exr, parquet = write_fits_frame(args.out, frame, noisy, scene,
+                                            extra_meta={"seed": args.seed})
+        else:
+            exr, parquet = write_frame(args.out, frame, noisy, extra_meta={"seed": args.seed})
         # which bright pixels are defects (hot pixels, cosmic-ray hits), to attribute false
         # detections: FRAME.defects.parquet, one row per pixel (row, col, kind, charge_e)
         defects_path = Path(args.out).with_suffix(".defects.parquet")
@@ -179,7 +185,9 @@ def add_render(sub) -> None:
                             "normalised image coordinates; default the scene's, 0)")
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--renderer", choices=list(RENDERERS), default="analytic")
-    p.add_argument("--out", required=True, help="FRAME.exr (labels go to FRAME.parquet)")
+    p.add_argument("--out", required=True,
+                   help="FRAME.exr (labels go to FRAME.parquet), or FRAME.fits: the noisy "
+                        "frame with its true WCS")
     p.add_argument("--preview", help="also write a PNG preview of the noisy frame")
     add_rerun_argument(p)
     p.add_argument("--json", action="store_true")

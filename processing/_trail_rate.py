@@ -1,0 +1,295 @@
+"""The angular rate of a blurred frame from the frame itself: :func:`estimate_rates`.
+
+A sensor turning at a constant rate omega over an exposure T smears each star into a trail.
+Two kinds of motion are told apart, each measured from an autocorrelation of the frame:
+
+- **cross-boresight** (omega_x, omega_y): near the boresight every trail is the same segment
+  ``d = f T (-omega_y, omega_x)`` px (a star's sensor-frame direction moves as
+  ``db/dt = -omega x b``, the convention of :func:`starbench.scenes.attitude_at`, and
+  ``x = cx + f b_x / b_z``). The autocorrelation of the background-subtracted frame is the
+  sum of the stars' own autocorrelations (their cross terms average out over random
+  positions) plus the noise's, a spike at lag 0: a ridge along ``d`` whose profile is the
+  autocorrelation of a uniform segment, the triangle ``A (1 - |s| / L)`` for ``|s| < L``
+  (Papoulis, *The Fourier Integral and its Applications*, 1962, ch. 2: the self-convolution of a
+  rectangle), blurred by the PSF. The ridge's direction is the principal axis of the
+  autocorrelation above its noise, its length L the least-squares triangle fitted to the
+  profile along it (lags ``|s| > EXCLUDE_LAG_PX``, clear of the noise spike and the PSF).
+- **roll** (omega_z): trails are arcs about the principal point, ``r omega_z T`` long at radius
+  r. Resampled to polar coordinates (r, phi) every arc becomes a segment of the same angular
+  length ``omega_z T`` along phi, so the same triangle fit on the autocorrelation along phi
+  (summed over the radii, the phi axis periodic) gives ``omega_z T``. Only the outer half of
+  the radii is used (:data:`POLAR_R_MIN_FRACTION`): there a static PSF is short in phi.
+
+Each candidate's uncertainty is the standard error of L from the fit (the curvature of its
+sum of squares over the grid of L, scaled by the residual variance; Bevington & Robinson,
+*Data Reduction and Error Analysis*, 3rd ed., Sec. 8.2) propagated to the rate. The sign of
+the rate is not observable from one exposure (a trail has no head: ``omega`` and ``-omega``
+give the same image and the same mid-exposure attitude), so each estimate is returned with its
+largest component positive. A candidate is returned only when its triangle is significant
+(amplitude over its standard error above :data:`MIN_RIDGE_SNR`) and the trail is longer than
+:data:`MIN_TRAIL_PX` somewhere in the frame; a frame with neither gives no candidate.
+
+Hot pixels would add a spike at lag 0 only, but a saturated one outweighs faint trails in
+the noise estimate, so single-pixel spikes are replaced by their neighbours' mean first
+(:func:`remove_spikes`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["RateEstimate", "estimate_rates", "remove_spikes"]
+
+#: lags closer to 0 than this are left out of the ridge fit (the noise spike and the PSF, px)
+EXCLUDE_LAG_PX = 4.0
+#: half-width of the strip summed across the ridge (px)
+STRIP_HALF_PX = 2
+#: longest trail searched for (px); the autocorrelation window is this big
+MAX_TRAIL_PX = 300
+#: a ridge is a candidate only above this amplitude / standard error (on static star1000
+#: frames spurious roll ridges reached 14, on frames blurred about x 25; true ones >= 57)
+MIN_RIDGE_SNR = 30.0
+#: ... and when the trail exceeds this length somewhere in the frame (px)
+MIN_TRAIL_PX = 3.0
+#: a spike (hot pixel) must stand this many local rms above the background
+SPIKE_MIN_SIGMA = 5.0
+#: inner radius of the polar resampling (px): closer to the centre arcs are a pixel or two
+POLAR_R_MIN_PX = 40.0
+#: ... and at least this fraction of the largest radius: nearer the centre a static PSF spans
+#: many phi samples (sigma / r rad) and would read as a short arc
+POLAR_R_MIN_FRACTION = 0.5
+#: the autocorrelation's pixels this many robust sigma above its median belong to the ridge
+RIDGE_SIGMA = 4.0
+
+
+@dataclass(frozen=True)
+class RateEstimate:
+    """A rate estimated from the frame (module notes).
+
+    Attributes
+    ----------
+    kind : {'cross', 'roll'}
+    omega_rad_s : ndarray (3,)
+        Sensor-frame angular velocity (rad/s), largest component positive (the sign is not
+        observable).
+    sigma_rad_s : ndarray (3,)
+        1-sigma uncertainty of each component (rad/s).
+    trail_length_px : float
+        The fitted trail length (cross: everywhere near the boresight; roll: at the frame's
+        half-width).
+    snr : float
+        The ridge amplitude over its standard error.
+    """
+
+    kind: str
+    omega_rad_s: np.ndarray
+    sigma_rad_s: np.ndarray
+    trail_length_px: float
+    snr: float
+
+    @property
+    def omega_deg_s(self) -> np.ndarray:
+        return np.degrees(self.omega_rad_s)
+
+    @property
+    def sigma_deg_s(self) -> np.ndarray:
+        return np.degrees(self.sigma_rad_s)
+
+
+def remove_spikes(image, background, *, min_sigma: float = SPIKE_MIN_SIGMA,
+                  ratio: float | None = None) -> np.ndarray:
+    """The frame with single-pixel spikes replaced by the mean of their 8 neighbours.
+
+    A spike is a pixel more than ``min_sigma`` local rms above the background whose 8
+    neighbours' mean excess is below ``ratio`` of its own (default
+    :data:`~starbench.processing._detect.HOT_PIXEL_RATIO`, the hot-pixel rule of
+    :func:`~starbench.processing.detect`: a PSF of sigma >= 0.5 px keeps >= 0.14 of its peak
+    in that mean, a trail more). Hot pixels are what an uncalibrated frame has most of: left
+    in, each is a bright point the trail matched filter scores as a star, and the
+    autocorrelation's noise estimate grows with them. Returns float32 (image units)."""
+    from ._detect import HOT_PIXEL_RATIO
+
+    r = HOT_PIXEL_RATIO if ratio is None else float(ratio)
+    img = np.asarray(image, np.float32)
+    d = img - background.level
+    pad = np.pad(d, 1, mode="edge")
+    h, w = d.shape
+    neigh = np.zeros_like(d)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            if dy != 1 or dx != 1:
+                neigh += pad[dy:dy + h, dx:dx + w]
+    neigh /= 8.0
+    spike = (d > min_sigma * background.rms) & (neigh < r * d)
+    if not spike.any():
+        return img
+    return np.where(spike, background.level + neigh, img).astype(np.float32)
+
+
+def _clean(image, background):
+    d = remove_spikes(image, background) - background.level
+    return np.maximum(d, -5.0 * background.rms).astype(np.float64)
+
+
+def fit_triangle(lag, profile, *, min_len: float, max_len: float) -> tuple[float, float, float]:
+    """Least-squares ``A (1 - |s| / L)_+`` to a profile: (L, sigma_L, A / sigma_A).
+
+    L on a grid (0.5 px steps, the amplitude solved linearly at each), then a parabola through
+    the sum of squares around its minimum; sigma_L from its curvature with the residual
+    variance (``sigma_L^2 = 2 s^2 / chi2''``). Returns (nan, nan, 0) when no positive fit."""
+    s = np.abs(np.asarray(lag, float))
+    p = np.asarray(profile, float)
+    grid = np.arange(max(min_len, 1.0), max_len, 0.5)
+    if grid.size < 3:
+        return math.nan, math.nan, 0.0
+    tri = np.maximum(1.0 - s[None, :] / grid[:, None], 0.0)  # (g, n)
+    tt = np.sum(tri * tri, axis=1)
+    amp = np.where(tt > 0, (tri @ p) / np.where(tt > 0, tt, 1.0), 0.0)
+    ss = np.sum(p * p) - amp * (tri @ p)
+    ss = np.where(amp > 0, ss, np.inf)
+    k = int(np.argmin(ss))
+    if not np.isfinite(ss[k]):
+        return math.nan, math.nan, 0.0
+    dof = max(p.size - 2, 1)
+    var = ss[k] / dof
+    sig_a = math.sqrt(var / tt[k]) if tt[k] > 0 else math.inf
+    snr = float(amp[k] / sig_a) if sig_a > 0 else 0.0
+    if 0 < k < grid.size - 1 and np.all(np.isfinite(ss[k - 1:k + 2])):
+        h = grid[1] - grid[0]
+        c2 = (ss[k - 1] - 2 * ss[k] + ss[k + 1]) / h**2
+        off = 0.5 * (ss[k - 1] - ss[k + 1]) / (ss[k - 1] - 2 * ss[k] + ss[k + 1]) \
+            if c2 > 0 else 0.0
+        length = float(grid[k] + np.clip(off, -1, 1) * h)
+        sig_l = math.sqrt(2 * var / c2) if c2 > 0 else math.inf
+    else:
+        length, sig_l = float(grid[k]), math.inf
+    return length, sig_l, snr
+
+
+def _acf2(data, reach):
+    """The autocorrelation (lags -reach..reach in y and x) of a frame, zero-padded FFT."""
+    h, w = data.shape
+    sh = (int(2 ** math.ceil(math.log2(h + reach))), int(2 ** math.ceil(math.log2(w + reach))))
+    f = np.fft.rfft2(data, s=sh)
+    a = np.fft.irfft2(f.real**2 + f.imag**2, s=sh)
+    a = np.roll(np.roll(a, reach, axis=0), reach, axis=1)
+    return a[:2 * reach + 1, :2 * reach + 1]
+
+
+def _cross(data, f_px, exposure_s):
+    from scipy import ndimage
+
+    h, w = data.shape
+    reach = int(min(MAX_TRAIL_PX, min(h, w) // 2 - 1))
+    a = _acf2(data, reach)
+    yy, xx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
+    r = np.hypot(xx, yy)
+    ring = r > EXCLUDE_LAG_PX
+    med = float(np.median(a[ring]))
+    mad = 1.4826 * float(np.median(np.abs(a[ring] - med))) + 1e-30
+    above = ((a - med) > RIDGE_SIGMA * mad) | ~ring
+    lab, _ = ndimage.label(above)
+    ridge = (lab == lab[reach, reach]) & ring
+    wgt = np.where(ridge, a - med, 0.0)
+    if wgt.sum() <= 0:
+        return None
+    m = np.array([[np.sum(wgt * xx * xx), np.sum(wgt * xx * yy)],
+                  [np.sum(wgt * xx * yy), np.sum(wgt * yy * yy)]]) / wgt.sum()
+    ev, evec = np.linalg.eigh(m)
+    ux, uy = evec[0, 1], evec[1, 1]
+    # profile along the ridge: the autocorrelation sampled on the line, summed across a strip
+    s = np.arange(-reach, reach + 1, dtype=float)
+    prof = np.zeros(s.size)
+    for t in range(-STRIP_HALF_PX, STRIP_HALF_PX + 1):
+        px = s * ux - t * uy + reach
+        py = s * uy + t * ux + reach
+        prof += ndimage.map_coordinates(a, [py, px], order=1, cval=np.nan)
+    keep = np.isfinite(prof) & (np.abs(s) > EXCLUDE_LAG_PX)
+    length, sig_l, snr = fit_triangle(s[keep], prof[keep] - (2 * STRIP_HALF_PX + 1) * med,
+                                      min_len=EXCLUDE_LAG_PX, max_len=reach)
+    if not (math.isfinite(length) and snr >= MIN_RIDGE_SNR and length >= MIN_TRAIL_PX):
+        return None
+    k = 1.0 / (f_px * exposure_s)
+    om = np.array([uy * length * k, -ux * length * k, 0.0])
+    sg = np.abs(np.array([uy, -ux, 0.0])) * sig_l * k
+    om = om if om[np.argmax(np.abs(om))] >= 0 else -om
+    return RateEstimate("cross", om, sg, float(length), float(snr))
+
+
+def _roll(data, exposure_s, principal_point_px):
+    from scipy import ndimage
+
+    h, w = data.shape
+    cx, cy = principal_point_px
+    r1 = math.hypot(max(cx, w - 1 - cx), max(cy, h - 1 - cy))
+    if r1 <= 2 * POLAR_R_MIN_PX:
+        return None
+    n_phi = int(2 ** math.ceil(math.log2(2 * math.pi * r1)))
+    r0 = max(POLAR_R_MIN_PX, POLAR_R_MIN_FRACTION * r1)
+    radii = np.arange(r0, r1, 1.0)
+    phi = np.arange(n_phi) * (2 * math.pi / n_phi)
+    ys = cy + radii[:, None] * np.sin(phi)[None, :]
+    xs = cx + radii[:, None] * np.cos(phi)[None, :]
+    polar = ndimage.map_coordinates(data, [ys, xs], order=1, cval=0.0)
+    f = np.fft.rfft(polar, axis=1)
+    acf = np.fft.irfft(np.sum(f.real**2 + f.imag**2, axis=0), n=n_phi)
+    reach = int(min(n_phi // 4, MAX_TRAIL_PX * n_phi / (2 * math.pi * (w / 2.0))))
+    lag = np.concatenate([np.arange(0, reach + 1), np.arange(-reach, 0)])
+    prof = np.concatenate([acf[:reach + 1], acf[-reach:]])
+    far = acf[n_phi // 4: 3 * n_phi // 4]
+    base = float(np.median(far))
+    excl = EXCLUDE_LAG_PX * n_phi / (2 * math.pi * r0)  # samples at the inner radius
+    keep = np.abs(lag) > max(excl, 2.0)
+    length, sig_l, snr = fit_triangle(lag[keep], prof[keep] - base, min_len=max(excl, 2.0),
+                                      max_len=reach)
+    if not math.isfinite(length):
+        return None
+    dphi = length * 2 * math.pi / n_phi
+    if not (snr >= MIN_RIDGE_SNR and dphi * r1 >= MIN_TRAIL_PX):
+        return None
+    wz = dphi / exposure_s
+    return RateEstimate("roll", np.array([0.0, 0.0, wz]),
+                        np.array([0.0, 0.0, sig_l * 2 * math.pi / n_phi / exposure_s]),
+                        float(dphi * w / 2.0), float(snr))
+
+
+def estimate_rates(image, *, focal_length_px: float, exposure_s: float,
+                   principal_point_px=None, background=None) -> list[RateEstimate]:
+    """Candidate rates of a blurred frame, most significant first (module notes).
+
+    Parameters
+    ----------
+    image : array_like (H, W)
+    focal_length_px : float
+        Focal length in pixel widths (the cross-boresight rate is ``L / (f T)``).
+    exposure_s : float
+        Exposure time (s): the frame gives the rotation angle, the rate is that over T.
+    principal_point_px : (float, float), optional
+        Default the frame centre ((W - 1) / 2, (H - 1) / 2).
+    background : Background, optional
+        Default :func:`~starbench.processing.background_mesh` of the frame.
+
+    Returns
+    -------
+    list of RateEstimate
+        Zero, one or two candidates ('cross', 'roll'), sorted by ``snr``.
+    """
+    from ._detect import background_mesh
+    from ._filters import check_image
+
+    for name, v in (("exposure_s", exposure_s), ("focal_length_px", focal_length_px)):
+        if not (math.isfinite(v) and v > 0):
+            unit = "s" if name == "exposure_s" else "px"
+            msg = f"{name} must be > 0 {unit}, got {v!r}"
+            raise ValueError(msg)
+    img = check_image(image).astype(np.float32, copy=False)
+    h, w = img.shape
+    pp = ((w - 1) / 2.0, (h - 1) / 2.0) if principal_point_px is None else principal_point_px
+    bkg = background if background is not None else background_mesh(img)
+    data = _clean(img, bkg)
+    out = [c for c in (_cross(data, float(focal_length_px), float(exposure_s)),
+                       _roll(data, float(exposure_s), pp)) if c is not None]
+    return sorted(out, key=lambda c: -c.snr)
