@@ -756,6 +756,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
 
     from ._centroid import centroid
     from ._detect import NoStarsFoundWarning, background_mesh, detect, saturation_from_histogram
+    from ._trail_rate import remove_spikes
 
     img = np.asarray(image)
     if img.ndim != 2:
@@ -771,24 +772,28 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     p_false = float(kwargs.pop("false_match_probability", FALSE_MATCH_PROBABILITY))
     n_attempts = 3 if blind else 1  # static, then at most two estimated rates
     imgf = img.astype(np.float32, copy=False)
-    bkg = None
+    # one background for every detector: the sigma-clipped mesh with saturated pixels and
+    # their surroundings masked (as detect does); then single-pixel spikes (hot pixels, the
+    # bulk of an uncalibrated frame's bright points, 255 in an 8-bit copy) replaced by their
+    # neighbours' mean, so that a star beside one is not taken for it
+    smask = None
+    if sat is not None and (imgf >= sat).any():
+        from scipy import ndimage
+
+        smask = ndimage.binary_dilation(imgf >= sat, iterations=8)
+    bkg = background_mesh(imgf, mesh_px=min(64, max(8, min(h, w))), mask=smask)
+    clean = remove_spikes(imgf, bkg)
 
     def with_trails(omega, source, extra):
-        nonlocal bkg
         from ._psf import MotionBlur
         from ._trail_detect import detect_trails, position_sigma_px
-        from ._trail_rate import remove_spikes
 
-        if bkg is None:
-            bkg = background_mesh(imgf, mask=None if sat is None else imgf >= sat)
         blur = MotionBlur(omega_deg_s=tuple(float(v) for v in np.degrees(omega)),
                           exposure_s=float(exposure_s), focal_length_px=float(focal_length_px),
                           principal_point_px=((w - 1) / 2.0, (h - 1) / 2.0), axis=None,
                           anchor="mid")
         sig_psf = 1.0 if psf_sigma_px is None else float(psf_sigma_px)
-        # hot pixels, the bulk of an uncalibrated frame's bright points, scored as stars by
-        # the matched filter: replaced by their neighbours first
-        d = detect_trails(remove_spikes(imgf, bkg), blur, psf_sigma_px=sig_psf, background=bkg)
+        d = detect_trails(clean, blur, psf_sigma_px=sig_psf, background=bkg)
         opts = {"ratio_tol": TRAIL_RATIO_TOL, "pattern_tol_px": TRAIL_PATTERN_TOL_PX, **kwargs}
         sig = (position_sigma_px(d["snr"].to_numpy(float), d["trail_length_px"].to_numpy(float),
                                  sig_psf) if len(d) else None)
@@ -809,9 +814,10 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
             return _with_prob(idn, n_attempts, t_start), det
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NoStarsFoundWarning)
-        det = detect(img, threshold_sigma=threshold_sigma, saturation_level=sat)
+        det = detect(clean, threshold_sigma=threshold_sigma, saturation_level=sat,
+                     background=bkg)
     if len(det):
-        cen = centroid(img, det)
+        cen = centroid(clean, det)
         det = det.assign(x_px=cen["x"].to_numpy(), y_px=cen["y"].to_numpy())
         det = det[np.isfinite(det["x_px"]) & np.isfinite(det["y_px"])].reset_index(drop=True)
     else:
@@ -824,8 +830,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     if idn.status != "solved" and blind and len(det) >= 4:
         from ._trail_rate import estimate_rates
 
-        bkg = background_mesh(imgf, mask=None if sat is None else imgf >= sat)
-        cands = estimate_rates(imgf, focal_length_px=float(focal_length_px),
+        cands = estimate_rates(clean, focal_length_px=float(focal_length_px),
                                exposure_s=float(exposure_s), background=bkg)
         tried = []
         for c in cands[:2]:
@@ -840,7 +845,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     if psf_sigma_px is not None and idn.status == "solved":
         t0 = time.perf_counter()
         rms = float(np.nanmedian(det["rms"].to_numpy(float))) if "rms" in det else 1.0
-        idn, xy = refine(img, det[["x_px", "y_px"]].to_numpy(float), idn, database,
+        idn, xy = refine(clean, det[["x_px", "y_px"]].to_numpy(float), idn, database,
                          psf_sigma_px=psf_sigma_px, var0=rms**2, saturation=sat,
                          pixel_aspect=pixel_aspect)
         det.loc[idn.detection_index, "x_px"] = xy[:, 0]

@@ -105,7 +105,8 @@ def read_image(path) -> tuple:
             from astropy.io import fits
 
             img = None
-            with fits.open(p, memmap=False) as hdul:
+            # our own file object: astropy leaves its own open when a truncated file fails
+            with open(p, "rb") as fh, fits.open(fh, memmap=False) as hdul:
                 for hdu in hdul:
                     if getattr(hdu, "is_image", False) and hdu.data is not None and \
                             np.ndim(hdu.data) >= 2:
