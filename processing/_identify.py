@@ -209,11 +209,11 @@ def _match(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx):
     """Project the catalogue with ``matrix`` and match detections ``det_idx`` to it.
 
     Returns (matched detection rows, their star indices, residual px, n projected)."""
-    from scipy.spatial import cKDTree
-
     bore = matrix[2]  # boresight in ICRS
     reach = fr.half_diag_rad(f_px) + radius_px / f_px
-    near = np.asarray(db.tree.query_ball_point(bore, 2 * math.sin(reach / 2)), dtype=np.int64)
+    # brute force over the catalogue (a matrix-vector product of ~15k stars: faster than a
+    # KD-tree query, and no scipy.spatial import on the solve path)
+    near = np.flatnonzero(db.star_xyz @ bore >= math.cos(min(reach, math.pi)))
     if near.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), 0
     v = db.star_xyz[near] @ matrix.T
@@ -223,9 +223,11 @@ def _match(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx):
     near, px, py = near[inside], px[inside], py[inside]
     if near.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), 0
-    tree = cKDTree(np.column_stack([px, py]))
-    d, j = tree.query(fr.xy[det_idx], k=1, distance_upper_bound=radius_px)
-    ok = np.isfinite(d)
+    q = fr.xy[det_idx]
+    d2 = (q[:, 0, None] - px[None, :]) ** 2 + (q[:, 1, None] - py[None, :]) ** 2
+    j = np.argmin(d2, axis=1) if d2.size else np.zeros(0, np.int64)
+    d = np.sqrt(d2[np.arange(q.shape[0]), j]) if d2.size else np.zeros(0)
+    ok = d <= radius_px
     rows, stars, dist = det_idx[ok], near[j[ok]], d[ok]
     # one detection per star: keep the closest
     order = np.lexsort((dist, stars))
@@ -530,11 +532,12 @@ def blended(database, stars, matrix, f_px, blend_px: float) -> np.ndarray:
     stars = np.asarray(stars, dtype=np.int64)
     if stars.size == 0:
         return np.zeros(0, bool)
-    chord = 2.0 * math.sin(blend_px / f_px / 2.0)
-    nb = database.tree.query_ball_point(database.star_xyz[stars], chord)
-    v = database.star_v_mag
-    return np.array([any(j != i and v[j] <= v[i] + 2.5 for j in lst)
-                     for i, lst in zip(stars, nb, strict=True)], dtype=bool)
+    cos_lim = math.cos(blend_px / f_px)
+    close = (database.star_xyz @ database.star_xyz[stars].T) >= cos_lim  # (m, k)
+    close[stars, np.arange(stars.size)] = False
+    v = np.asarray(database.star_v_mag, float)
+    bright = v[:, None] <= v[stars][None, :] + 2.5
+    return np.any(close & bright, axis=0)
 
 
 def robust_solve(body, ref, weights, used, f_px, *, reject_sigma: float = REJECT_SIGMA,
@@ -770,7 +773,8 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     sat = saturation_from_histogram(img) if saturation_level is None else float(
         saturation_level)
     p_false = float(kwargs.pop("false_match_probability", FALSE_MATCH_PROBABILITY))
-    n_attempts = 3 if blind else 1  # static, then at most two estimated rates
+    # static, then at most two estimated rates (a given rate is one attempt)
+    n_attempts = 3 if blind and omega_rad_s is None else 1
     imgf = img.astype(np.float32, copy=False)
     # one background for every detector: the sigma-clipped mesh with saturated pixels and
     # their surroundings masked (as detect does); then single-pixel spikes (hot pixels, the
@@ -780,7 +784,9 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     if sat is not None and (imgf >= sat).any():
         from scipy import ndimage
 
-        smask = ndimage.binary_dilation(imgf >= sat, iterations=8)
+        # detect's 8 dilations with the 3 x 3 cross, as a separable 17 x 17 maximum (a box:
+        # the corners a little wider; a mask for the background only)
+        smask = ndimage.maximum_filter(imgf >= sat, size=17)
     bkg = background_mesh(imgf, mesh_px=min(64, max(8, min(h, w))), mask=smask)
     clean = remove_spikes(imgf, bkg)
 

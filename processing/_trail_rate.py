@@ -11,9 +11,9 @@ Two kinds of motion are told apart, each measured from an autocorrelation of the
   positions) plus the noise's, a spike at lag 0: a ridge along ``d`` whose profile is the
   autocorrelation of a uniform segment, the triangle ``A (1 - |s| / L)`` for ``|s| < L``
   (Papoulis, *The Fourier Integral and its Applications*, 1962, ch. 2: the self-convolution of a
-  rectangle), blurred by the PSF. The ridge's direction is the principal axis of the
-  autocorrelation above its noise, its length L the least-squares triangle fitted to the
-  profile along it (lags ``|s| > EXCLUDE_LAG_PX``, clear of the noise spike and the PSF).
+  rectangle), blurred by the PSF. The least-squares triangle is fitted to the profile along
+  each direction of a scan (lags ``|s| > EXCLUDE_LAG_PX``, clear of the noise spike and the
+  PSF); the direction with the most significant triangle is the trail's, its L the length.
 - **roll** (omega_z): trails are arcs about the principal point, ``r omega_z T`` long at radius
   r. Resampled to polar coordinates (r, phi) every arc becomes a segment of the same angular
   length ``omega_z T`` along phi, so the same triangle fit on the autocorrelation along phi
@@ -61,8 +61,8 @@ POLAR_R_MIN_PX = 40.0
 #: ... and at least this fraction of the largest radius: nearer the centre a static PSF spans
 #: many phi samples (sigma / r rad) and would read as a short arc
 POLAR_R_MIN_FRACTION = 0.5
-#: the autocorrelation's pixels this many robust sigma above its median belong to the ridge
-RIDGE_SIGMA = 4.0
+#: the direction scan of the cross-boresight ridge (deg)
+DIRECTION_STEP_DEG = 3.0
 
 
 @dataclass(frozen=True)
@@ -115,18 +115,23 @@ def remove_spikes(image, background, *, min_sigma: float = SPIKE_MIN_SIGMA,
     r = HOT_PIXEL_RATIO if ratio is None else float(ratio)
     img = np.asarray(image, np.float32)
     d = img - background.level
-    pad = np.pad(d, 1, mode="edge")
+    cy, cx = np.nonzero(d > min_sigma * background.rms)  # the few candidates only
+    if cy.size == 0:
+        return img
     h, w = d.shape
-    neigh = np.zeros_like(d)
-    for dy in (0, 1, 2):
-        for dx in (0, 1, 2):
-            if dy != 1 or dx != 1:
-                neigh += pad[dy:dy + h, dx:dx + w]
+    neigh = np.zeros(cy.size, np.float32)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:  # edge pixels replicate (clamped indices)
+                neigh += d[np.clip(cy + dy, 0, h - 1), np.clip(cx + dx, 0, w - 1)]
     neigh /= 8.0
-    spike = (d > min_sigma * background.rms) & (neigh < r * d)
+    spike = neigh < r * d[cy, cx]
     if not spike.any():
         return img
-    return np.where(spike, background.level + neigh, img).astype(np.float32)
+    out = img.copy()
+    sy, sx = cy[spike], cx[spike]
+    out[sy, sx] = background.level[sy, sx] + neigh[spike]
+    return out
 
 
 def _clean(image, background):
@@ -134,15 +139,16 @@ def _clean(image, background):
     return np.maximum(d, -5.0 * background.rms).astype(np.float64)
 
 
-def fit_triangle(lag, profile, *, min_len: float, max_len: float) -> tuple[float, float, float]:
+def fit_triangle(lag, profile, *, min_len: float, max_len: float,
+                 step: float = 0.5) -> tuple[float, float, float]:
     """Least-squares ``A (1 - |s| / L)_+`` to a profile: (L, sigma_L, A / sigma_A).
 
-    L on a grid (0.5 px steps, the amplitude solved linearly at each), then a parabola through
+    L on a grid (``step`` px, the amplitude solved linearly at each), then a parabola through
     the sum of squares around its minimum; sigma_L from its curvature with the residual
     variance (``sigma_L^2 = 2 s^2 / chi2''``). Returns (nan, nan, 0) when no positive fit."""
     s = np.abs(np.asarray(lag, float))
     p = np.asarray(profile, float)
-    grid = np.arange(max(min_len, 1.0), max_len, 0.5)
+    grid = np.arange(max(min_len, 1.0), max_len, float(step))
     if grid.size < 3:
         return math.nan, math.nan, 0.0
     tri = np.maximum(1.0 - s[None, :] / grid[:, None], 0.0)  # (g, n)
@@ -179,42 +185,50 @@ def _acf2(data, reach):
     return a[:2 * reach + 1, :2 * reach + 1]
 
 
-def _cross(data, f_px, exposure_s):
+def _profile(a, reach, theta, med):
+    """The autocorrelation along direction ``theta`` (lags -reach..reach), summed over a
+    strip of 2 STRIP_HALF_PX + 1 lines, baseline removed; (lags, profile) clear of lag 0."""
     from scipy import ndimage
 
+    ux, uy = math.cos(theta), math.sin(theta)
+    s = np.arange(-reach, reach + 1, dtype=float)
+    prof = np.zeros(s.size)
+    for t in range(-STRIP_HALF_PX, STRIP_HALF_PX + 1):
+        prof += ndimage.map_coordinates(a, [s * uy + t * ux + reach, s * ux - t * uy + reach],
+                                        order=1, cval=np.nan)
+    keep = np.isfinite(prof) & (np.abs(s) > EXCLUDE_LAG_PX)
+    return s[keep], prof[keep] - (2 * STRIP_HALF_PX + 1) * med
+
+
+def _cross(data, f_px, exposure_s):
+    """The cross-boresight candidate: the direction whose autocorrelation profile holds the
+    most significant triangle (a scan in :data:`DIRECTION_STEP_DEG` steps, refined to a
+    tenth of that), its length from the triangle fit."""
     h, w = data.shape
     reach = int(min(MAX_TRAIL_PX, min(h, w) // 2 - 1))
     a = _acf2(data, reach)
     yy, xx = np.mgrid[-reach:reach + 1, -reach:reach + 1]
-    r = np.hypot(xx, yy)
-    ring = r > EXCLUDE_LAG_PX
+    ring = np.hypot(xx, yy) > EXCLUDE_LAG_PX
     med = float(np.median(a[ring]))
-    mad = 1.4826 * float(np.median(np.abs(a[ring] - med))) + 1e-30
-    above = ((a - med) > RIDGE_SIGMA * mad) | ~ring
-    lab, _ = ndimage.label(above)
-    ridge = (lab == lab[reach, reach]) & ring
-    wgt = np.where(ridge, a - med, 0.0)
-    if wgt.sum() <= 0:
-        return None
-    m = np.array([[np.sum(wgt * xx * xx), np.sum(wgt * xx * yy)],
-                  [np.sum(wgt * xx * yy), np.sum(wgt * yy * yy)]]) / wgt.sum()
-    ev, evec = np.linalg.eigh(m)
-    ux, uy = evec[0, 1], evec[1, 1]
-    # profile along the ridge: the autocorrelation sampled on the line, summed across a strip
-    s = np.arange(-reach, reach + 1, dtype=float)
-    prof = np.zeros(s.size)
-    for t in range(-STRIP_HALF_PX, STRIP_HALF_PX + 1):
-        px = s * ux - t * uy + reach
-        py = s * uy + t * ux + reach
-        prof += ndimage.map_coordinates(a, [py, px], order=1, cval=np.nan)
-    keep = np.isfinite(prof) & (np.abs(s) > EXCLUDE_LAG_PX)
-    length, sig_l, snr = fit_triangle(s[keep], prof[keep] - (2 * STRIP_HALF_PX + 1) * med,
-                                      min_len=EXCLUDE_LAG_PX, max_len=reach)
+
+    def score(theta, step):
+        lag, prof = _profile(a, reach, theta, med)
+        return fit_triangle(lag, prof, min_len=EXCLUDE_LAG_PX, max_len=reach, step=step)
+
+    coarse = np.radians(np.arange(0.0, 180.0, DIRECTION_STEP_DEG))
+    snrs = np.array([score(t, 2.0)[2] for t in coarse])
+    t0 = float(coarse[int(np.argmax(snrs))])
+    fine = t0 + np.radians(np.linspace(-DIRECTION_STEP_DEG, DIRECTION_STEP_DEG, 21))
+    fits = [score(t, 0.5) for t in fine]
+    k = int(np.argmax([f[2] for f in fits]))
+    length, sig_l, snr = fits[k]
+    theta = float(fine[k])
     if not (math.isfinite(length) and snr >= MIN_RIDGE_SNR and length >= MIN_TRAIL_PX):
         return None
-    k = 1.0 / (f_px * exposure_s)
-    om = np.array([uy * length * k, -ux * length * k, 0.0])
-    sg = np.abs(np.array([uy, -ux, 0.0])) * sig_l * k
+    ux, uy = math.cos(theta), math.sin(theta)
+    kk = 1.0 / (f_px * exposure_s)
+    om = np.array([uy * length * kk, -ux * length * kk, 0.0])
+    sg = np.abs(np.array([uy, -ux, 0.0])) * sig_l * kk
     om = om if om[np.argmax(np.abs(om))] >= 0 else -om
     return RateEstimate("cross", om, sg, float(length), float(snr))
 

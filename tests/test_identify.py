@@ -474,7 +474,7 @@ def test_solve_command_on_rendered_frames(tmp_path, capsys, fmt, focal_mm, mirro
     scene = load_scene("star1000").replace(**over)
     path = _render_file(tmp_path, "frame", scene, fmt, mirror=mirror)
     fov = scene.sensor.derived_fov_deg
-    argv = ["solve", str(path), "--json"]
+    argv = ["solve", str(path), "--json"] + (["--parity", "any"] if mirror else [])
     if fmt != "exr":
         argv += ["--fov-deg", f"{fov * 1.03:.4f}", "--fov-max-error-deg",
                  f"{0.05 * fov:.4f}", "--mag-limit", str(scene.mag_limit)]
