@@ -10,9 +10,12 @@ import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import pandas as pd
 import platformdirs
+
+if TYPE_CHECKING:  # pandas loads on first use: a pattern-database solve never needs it
+    import pandas as pd
 
 from ._parse import COLUMNS, CatalogError, parse_file
 
@@ -112,6 +115,7 @@ def catalog_cache_key(files: tuple[Path, ...], errors: str) -> str:
 
 
 def _parse_all(files: tuple[Path, ...], errors: str) -> pd.DataFrame:
+    import pandas as pd
     parts = [parse_file(f, errors=errors) for f in files]
     table = pd.concat(parts, ignore_index=True)[COLUMNS]
     table["source"] = table["source"].astype("category")
@@ -122,6 +126,7 @@ def _parse_all(files: tuple[Path, ...], errors: str) -> pd.DataFrame:
 
 def _check_cached(table: pd.DataFrame) -> None:
     """The Parquet cache holds the parser's columns with numeric positions and magnitudes."""
+    import pandas as pd
     missing = [c for c in COLUMNS if c not in table.columns]
     if missing:
         msg = f"missing columns {missing}"
@@ -163,6 +168,7 @@ def load_tycho2(
     pandas.DataFrame
         Columns :data:`COLUMNS`; ``attrs`` holds ``source`` and ``path``.
     """
+    import pandas as pd
     t0 = time.perf_counter()
     src = resolve_source(catalog)
     table = None

@@ -12,9 +12,12 @@ import os
 import warnings
 import zlib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:  # pandas loads on first use: a pattern-database solve never needs it
+    import pandas as pd
 
 from ._astrometry import propagate_radec
 from ._spec import SUPPL1_LAYOUT, TYC2_LAYOUT, Field, RecordLayout
@@ -135,6 +138,7 @@ def _record_matrix(
 
 
 def _column_text(mat: np.ndarray, first: int, last: int) -> pd.Series:
+    import pandas as pd
     width = last - first + 1
     col = np.ascontiguousarray(mat[:, first - 1 : last]).view(f"S{width}").ravel()
     return pd.Series(col).str.decode("latin-1")
@@ -149,6 +153,7 @@ def read_records(
     break the format raise :class:`CatalogFormatError` (``errors="raise"``) or are dropped with
     one :class:`CatalogWarning` giving the count (``errors="skip"``).
     """
+    import pandas as pd
     if errors not in ("raise", "skip"):
         msg = f"errors must be one of ['raise', 'skip'], got {errors!r}"
         raise ValueError(msg)
@@ -196,6 +201,7 @@ def read_records(
 
 
 def _parse_field(f: Field, text: pd.Series, flag) -> pd.Series:
+    import pandas as pd
     if f.kind == "A":
         printable = text.str.fullmatch(r"[\x20-\x7e]*")
         flag(~printable.to_numpy(), f.columns, f.label, text, "must be printable ASCII")
@@ -261,6 +267,7 @@ def _consistency(rec: pd.DataFrame, cond: np.ndarray, fname: str, field: Field, 
 
 def parse_main(data: bytes, fname: str, *, errors: str = "raise") -> pd.DataFrame:
     """Tycho-2 main-catalogue records (tyc2.dat) -> starbench columns, positions at J2000."""
+    import pandas as pd
     rec = read_records(data, TYC2_LAYOUT, fname, errors=errors)
     x = (rec["pflag"] == "X").to_numpy()
     no_mean = rec["RAmdeg"].isna().to_numpy() | rec["DEmdeg"].isna().to_numpy()
@@ -308,6 +315,7 @@ def parse_suppl1(data: bytes, fname: str, *, errors: str = "raise") -> pd.DataFr
     records (flag 'T') have none and keep their J1991.25 position (``pos_flag='observed'``).
     For mflag 'H' the VT column holds Hp, used as VT (``mag_flag='hp'``).
     """
+    import pandas as pd
     rec = read_records(data, SUPPL1_LAYOUT, fname, errors=errors)
     no_mag = rec["BTmag"].isna().to_numpy() & rec["VTmag"].isna().to_numpy()
     drop = _consistency(rec, no_mag, fname, SUPPL1_LAYOUT.field("VTmag"),

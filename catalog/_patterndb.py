@@ -15,8 +15,9 @@ smallest field up in steps of :data:`LEVEL_RATIO`) and a separation proportional
 The database also holds every catalogue star brighter than the magnitude limit (the
 verification stars, unit vectors at J2000.0) with a KD-tree built at load time.
 
-Cached as an ``.npz`` in :func:`~starbench.catalog.cache_dir`, keyed by the catalogue files'
-sha256 and every build input, like the Parquet table.
+Cached as a folder of ``.npy`` arrays in :func:`~starbench.catalog.cache_dir` (read
+memory-mapped), keyed by the catalogue files' sha256 and every build input, like the Parquet
+table; the inputs recorded in it are checked on load.
 """
 
 from __future__ import annotations
@@ -304,45 +305,106 @@ def _db_key(files_key: str, fov_min_deg, fov_max_deg, mag_limit, stars_per_fov) 
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
+def _check_loaded(db: PatternDB, fov_min_deg, fov_max_deg, mag_limit, stars_per_fov) -> None:
+    """A cached database is used only if it was built for these inputs and its arrays agree
+    in length and dtype (ValueError otherwise: the caller rebuilds)."""
+    want = {"fov_min_deg": float(fov_min_deg), "fov_max_deg": float(fov_max_deg),
+            "mag_limit": float(mag_limit), "stars_per_fov": float(stars_per_fov),
+            "version": PATTERN_DB_VERSION, "ratio_bin": RATIO_BIN, "level_ratio": LEVEL_RATIO}
+    got = {k: db.meta.get(k) for k in want}
+    if got != want:
+        msg = f"built for {got}, not {want}"
+        raise ValueError(msg)
+    m, p = db.star_xyz.shape[0], db.pattern_key.shape[0]
+    shapes = {"star_xyz": (m, 3), "star_v_mag": (m,), "star_tyc": (m,),
+              "pattern_stars": (p, 4), "pattern_largest_rad": (p,), "pattern_level": (p,)}
+    for k, shp in shapes.items():
+        if getattr(db, k).shape != shp:
+            msg = f"{k} has shape {getattr(db, k).shape}, expected {shp}"
+            raise ValueError(msg)
+    if db.pattern_stars.dtype.kind != "i" or (p and (int(db.pattern_stars.max()) >= m
+                                                      or int(db.pattern_stars.min()) < 0)):
+        msg = "pattern_stars index outside the star table"
+        raise ValueError(msg)
+
+
+def _read_cache(path, fov_min_deg, fov_max_deg, mag_limit, stars_per_fov) -> PatternDB:
+    """The database in folder ``path``: one ``.npy`` per array, memory-mapped (a solve
+    touches a few hundred patterns of millions: the operating system reads just those
+    pages), and ``meta.json``."""
+    import json
+
+    arrays = {k: np.load(path / f"{k}.npy", mmap_mode="r", allow_pickle=False)
+              for k in _ARRAYS}
+    meta = json.loads((path / "meta.json").read_text())
+    if not isinstance(meta, dict):
+        msg = "meta.json is not an object"
+        raise ValueError(msg)
+    db = PatternDB(**arrays, meta=meta)
+    _check_loaded(db, fov_min_deg, fov_max_deg, mag_limit, stars_per_fov)
+    return db
+
+
+def _write_cache(path, db: PatternDB) -> None:
+    """Write the folder under a temporary name and rename it into place (atomic: a
+    half-written cache is never read; a concurrent writer's identical folder wins)."""
+    import json
+    import shutil
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        for k in _ARRAYS:
+            np.save(tmp / f"{k}.npy", np.ascontiguousarray(getattr(db, k)), allow_pickle=False)
+        (tmp / "meta.json").write_text(json.dumps({k: v for k, v in db.meta.items()
+                                                   if k != "path"}))
+        if path.exists():
+            shutil.rmtree(path, ignore_errors=True)  # a damaged cache, being replaced
+        os.replace(tmp, path)
+    except OSError:
+        if not path.exists():
+            raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def load_pattern_db(catalog=None, *, fov_min_deg: float, fov_max_deg: float,
                     mag_limit: float, stars_per_fov: float = PATTERN_STARS_PER_FOV,
                     use_cache: bool = True, timing: dict | None = None) -> PatternDB:
     """The pattern database for these inputs: read from the cache, or built and cached.
 
-    The cache file is ``cache_dir()/patterndb-KEY.npz`` with KEY a hash of the catalogue
-    files' sha256 (the Parquet cache key), the build inputs and :data:`PATTERN_DB_VERSION`.
-    A damaged cache file is rebuilt, never trusted. ``timing`` (a dict) receives
-    ``seconds``, ``cached`` and ``path``.
+    The cache is the folder ``cache_dir()/patterndb-KEY/`` (one ``.npy`` per array, read
+    memory-mapped, and ``meta.json``) with KEY a hash of the catalogue files' sha256 (the
+    Parquet cache key), the build inputs and :data:`PATTERN_DB_VERSION`. A damaged cache, or
+    one whose recorded inputs are not these, is rebuilt, never trusted. ``timing`` (a dict)
+    receives ``seconds``, ``cached`` and ``path``.
     """
-    import json
-
     from ._load import cache_dir, catalog_cache_key, load_tycho2, resolve_source
 
     _check_inputs(fov_min_deg, fov_max_deg, mag_limit)
+    if not (isinstance(stars_per_fov, int | float) and math.isfinite(stars_per_fov)
+            and 4.0 <= stars_per_fov <= 1000.0):
+        msg = f"stars_per_fov must be within 4 <= stars_per_fov <= 1000, got {stars_per_fov!r}"
+        raise ValueError(msg)
     t0 = time.perf_counter()
     src = resolve_source(catalog)
     key = _db_key(catalog_cache_key(src.files, "raise"), fov_min_deg, fov_max_deg, mag_limit,
                   stars_per_fov)
-    path = cache_dir() / f"patterndb-{key}.npz"
+    path = cache_dir() / f"patterndb-{key}"
     db = None
-    if use_cache and path.exists():
+    if use_cache and path.is_dir():
         try:
-            with np.load(path, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in _ARRAYS}
-                meta = json.loads(str(z["meta_json"]))
-            db = PatternDB(**arrays, meta=meta)
-        except Exception as exc:  # a damaged cache is rebuilt, never trusted
+            db = _read_cache(path, fov_min_deg, fov_max_deg, mag_limit, stars_per_fov)
+        except Exception as exc:  # noqa: BLE001 - a damaged cache is rebuilt, never trusted
             log.warning("ignoring unreadable pattern database %s: %s", path, exc)
             db = None
     cached = db is not None
     if db is None:
         db = _build(load_tycho2(catalog), fov_min_deg, fov_max_deg, mag_limit, stars_per_fov)
         if use_cache:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.npz")
-            np.savez(tmp, **{k: getattr(db, k) for k in _ARRAYS},
-                     meta_json=np.array(json.dumps(db.meta)))
-            os.replace(tmp, path)  # atomic: a half-written cache is never read
+            _write_cache(path, db)
     db.meta["path"] = str(path)
     if timing is not None:
         timing.update(seconds=time.perf_counter() - t0, cached=cached, path=str(path))

@@ -148,13 +148,24 @@ def test_database_cache_roundtrip_and_damage(tmp_path, monkeypatch):
     t3: dict = {}
     load_pattern_db(fov_min_deg=25.0, fov_max_deg=40.0, mag_limit=4.0, timing=t3)
     assert t3["path"] != t1["path"]
-    # a damaged file is rebuilt, never trusted
-    with open(t1["path"], "wb") as fh:
-        fh.write(b"not an npz")
+    # a damaged file is rebuilt, never trusted (copies first: a and b map the files)
+    keys = np.array(a.pattern_key)
+    from pathlib import Path
+
+    with open(Path(t1["path"]) / "pattern_key.npy", "wb") as fh:
+        fh.write(b"not an npy")
     t4: dict = {}
     c = load_pattern_db(fov_min_deg=25.0, fov_max_deg=40.0, mag_limit=4.5, timing=t4)
     assert not t4["cached"]
-    np.testing.assert_array_equal(a.pattern_key, c.pattern_key)
+    np.testing.assert_array_equal(keys, c.pattern_key)
+    # a database built for other inputs under the expected name is rebuilt too (issue 26)
+    import json
+
+    meta = Path(t1["path"]) / "meta.json"
+    meta.write_text(json.dumps({**json.loads(meta.read_text()), "mag_limit": 4.0}))
+    t5: dict = {}
+    load_pattern_db(fov_min_deg=25.0, fov_max_deg=40.0, mag_limit=4.5, timing=t5)
+    assert not t5["cached"]
 
 
 @pytest.mark.parametrize(("kwargs", "match"), [
