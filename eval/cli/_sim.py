@@ -300,6 +300,22 @@ def _cmd_bench_startup(args) -> int:
     return 0
 
 
+def _cmd_bench_solve(args) -> int:
+    from starbench.eval.bench._solve import bench_solve
+    from starbench.eval.cli._json import emit_json
+
+    res = bench_solve(runs=args.runs, repeats=args.repeats)
+    if args.json:
+        emit_json(res)
+    else:
+        print(f"starbench solve process {res['process_s']:.3f} s "
+              f"({res['process_over_python']} x python -c 'import numpy' {res['python_s']:.3f} s);"
+              f" in process: static {res['inproc_static_ms']:.1f} ms, blurred with a rate "
+              f"{res['inproc_blurred_ms']:.1f} ms, no stars {res['no_match_ms']:.1f} ms, first "
+              f"solve {res['first_solve_ms']:.1f} ms ({res['first_over_warm']} x warm)")
+    return 0
+
+
 def add_bench(sub) -> None:
     p = sub.add_parser("bench", help="speed benchmarks (ratios against a library floor)")
     bsub = p.add_subparsers(dest="bench_cmd", required=True)
@@ -325,6 +341,14 @@ def add_bench(sub) -> None:
                     help="processes per command (median)")
     st.add_argument("--json", action="store_true")
     st.set_defaults(func=_cmd_bench_startup)
+    sv = bsub.add_parser("solve", help="starbench solve: whole process vs python -c 'import "
+                                       "numpy', and in-process static / blurred / no-star")
+    sv.add_argument("--runs", type=count("--runs"), default=5,
+                    help="whole processes per figure (median)")
+    sv.add_argument("--repeats", type=count("--repeats"), default=21,
+                    help="in-process calls per figure (median)")
+    sv.add_argument("--json", action="store_true")
+    sv.set_defaults(func=_cmd_bench_solve)
     for name, helptext in (("restore", "Wiener restore vs a bare rfft2/irfft2 round trip"),
                            ("detect", "detection + centroiding vs sep.extract")):
         b = bsub.add_parser(name, help=helptext)
