@@ -110,20 +110,37 @@ def saturation_from_histogram(image) -> float | None:
         The top value when it is a pile-up, else None.
     """
     a = np.asarray(image)
-    if a.dtype.kind == "f":
-        a = a[np.isfinite(a)]
-    a = a.ravel()
     if a.size == 0:
         return None
+    if a.dtype.kind in "ub" or (a.dtype.kind == "i" and a.min() >= 0):
+        if a.dtype.itemsize <= 2:  # a histogram of every value: one pass
+            counts = np.bincount(a.ravel())
+            occupied = np.flatnonzero(counts)
+            top = occupied[-1]
+            n_top = int(counts[top])
+            n_next = int(counts[occupied[-2]]) if occupied.size > 1 else 0
+            return _pileup(float(top), n_top, n_next, a.size)
+    if a.dtype.kind == "f":
+        finite = np.isfinite(a)
+        if not finite.all():
+            a = a[finite]
+            if a.size == 0:
+                return None
     top = a.max()
-    n_top = int(np.count_nonzero(a == top))
-    if n_top < MIN_SATURATED_PX or n_top > MAX_SATURATED_FRACTION * a.size:
+    is_top = a == top
+    n_top = int(np.count_nonzero(is_top))
+    if n_top == a.size:
         return None
-    below = a[a < top]
-    if below.size:
-        n_next = int(np.count_nonzero(below == below.max()))
-        if n_top < SATURATION_PILEUP * n_next:
-            return None
+    below = a.max(where=~is_top, initial=a.min())
+    n_next = int(np.count_nonzero(a == below))
+    return _pileup(float(top), n_top, n_next, a.size)
+
+
+def _pileup(top: float, n_top: int, n_next: int, size: int) -> float | None:
+    if n_top < MIN_SATURATED_PX or n_top > MAX_SATURATED_FRACTION * size:
+        return None
+    if n_next and n_top < SATURATION_PILEUP * n_next:
+        return None
     return float(top)
 
 

@@ -725,6 +725,34 @@ def longest_trail_px(omega_rad_s, exposure_s: float, focal_length_px: float, wid
                                 + r * abs(w[2]))
 
 
+#: saturated pixels' surroundings masked from the background mesh: detect's 8 dilations
+SATURATION_MARGIN_PX = 8
+#: above this many saturated pixels the mask is one maximum filter instead of boxes
+MAX_SATURATED_BOXES = 2000
+
+
+def saturation_mask(image, saturation) -> np.ndarray | None:
+    """Pixels within :data:`SATURATION_MARGIN_PX` (a square) of a saturated one, or None.
+
+    The boxes are painted one by one when there are few saturated pixels (the stuck hot pixels
+    of an 8-bit copy: tens), the frame's maximum filter otherwise."""
+    if saturation is None:
+        return None
+    sy, sx = np.nonzero(image >= saturation)
+    if sy.size == 0:
+        return None
+    m = SATURATION_MARGIN_PX
+    if sy.size > MAX_SATURATED_BOXES:
+        from scipy import ndimage
+
+        return ndimage.maximum_filter(image >= saturation, size=2 * m + 1)
+    mask = np.zeros(image.shape, bool)
+    h, w = image.shape
+    for y, x in zip(sy.tolist(), sx.tolist(), strict=True):
+        mask[max(y - m, 0):min(y + m + 1, h), max(x - m, 0):min(x + m + 1, w)] = True
+    return mask
+
+
 def solve_image(image, database, *, focal_length_px: float, fov_max_error: float = 0.0,
                 pixel_aspect: float = 1.0, parity: int | None = 1,
                 threshold_sigma: float = 5.0, psf_sigma_px: float | None = 1.0,
@@ -780,13 +808,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     # their surroundings masked (as detect does); then single-pixel spikes (hot pixels, the
     # bulk of an uncalibrated frame's bright points, 255 in an 8-bit copy) replaced by their
     # neighbours' mean, so that a star beside one is not taken for it
-    smask = None
-    if sat is not None and (imgf >= sat).any():
-        from scipy import ndimage
-
-        # detect's 8 dilations with the 3 x 3 cross, as a separable 17 x 17 maximum (a box:
-        # the corners a little wider; a mask for the background only)
-        smask = ndimage.maximum_filter(imgf >= sat, size=17)
+    smask = saturation_mask(imgf, sat)
     bkg = background_mesh(imgf, mesh_px=min(64, max(8, min(h, w))), mask=smask)
     clean = remove_spikes(imgf, bkg)
 
