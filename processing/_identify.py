@@ -533,10 +533,15 @@ def blended(database, stars, matrix, f_px, blend_px: float) -> np.ndarray:
     if stars.size == 0:
         return np.zeros(0, bool)
     cos_lim = math.cos(blend_px / f_px)
-    close = (database.star_xyz @ database.star_xyz[stars].T) >= cos_lim  # (m, k)
-    close[stars, np.arange(stars.size)] = False
+    xyz = database.star_xyz
+    mid = xyz[stars].sum(axis=0)
+    mid /= np.linalg.norm(mid)
+    spread = float(np.max(np.arccos(np.clip(xyz[stars] @ mid, -1.0, 1.0))))
+    near = np.flatnonzero(xyz @ mid >= math.cos(min(spread + 2 * blend_px / f_px, math.pi)))
+    close = (xyz[near] @ xyz[stars].T) >= cos_lim  # (near, k): the field's stars only
+    close &= near[:, None] != stars[None, :]
     v = np.asarray(database.star_v_mag, float)
-    bright = v[:, None] <= v[stars][None, :] + 2.5
+    bright = v[near][:, None] <= v[stars][None, :] + 2.5
     return np.any(close & bright, axis=0)
 
 
