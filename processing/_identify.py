@@ -366,6 +366,10 @@ def _lis_pass(fr, db, combos, *, fov_err, ratio_tol, pattern_tol_px, n_verify,
         extra = int(np.sum(~np.isin(rows, quads[qi[c]])))
         m_extra = int(det_idx.size - 4)
         prob = _false_prob(extra, m_extra, nproj, radius_px, fr, n_hyp)
+        # the smallest probability any candidate reached (for calibration on star-free
+        # frames: under a wrong attitude P(min <= p) <= p)
+        info["min_false_match_probability"] = min(info.get("min_false_match_probability", 1.0),
+                                                  prob)
         if prob > p_false or rows.size < MIN_IDENTIFIED:
             continue
         matrix, f_fin, sol = _refine(fr, db, a, f_cand, parity, radius_px, np.arange(
@@ -758,6 +762,40 @@ def saturation_mask(image, saturation) -> np.ndarray | None:
     return mask
 
 
+#: a detection is elongated when its bounding box's long side is at least this (px) ...
+ELONGATED_MIN_PX = 6
+#: ... and it is this much longer than wide, or fills at most BLUR_FILL of its box (diagonal)
+ELONGATED_RATIO = 1.5
+BLUR_FILL = 0.5
+#: ... and its peak is not a sharp line: 8-neighbour mean / peak at least this (a trail of
+#: the optics' PSF, sigma 1 px, has ~0.6 along it; a static star 0.49; a one-pixel-wide
+#: cosmic-ray track ~0.25)
+ELONGATED_MIN_SHARPNESS = 0.35
+#: blind solving is tried when at least this fraction (and one) of the brightest 30
+#: detections are elongated (static star1000 frames: at most 2 of 30)
+MIN_ELONGATED_FRACTION = 0.1
+
+
+def looks_blurred(det) -> bool:
+    """Whether a frame's static detections show trails: at least
+    :data:`MIN_ELONGATED_FRACTION` of the 30 brightest (and at least one) are elongated (their
+    bounding box at least :data:`ELONGATED_MIN_PX` long and :data:`ELONGATED_RATIO` times
+    longer than wide, or filled to at most :data:`BLUR_FILL`, a diagonal trail; with a peak
+    no sharper than :data:`ELONGATED_MIN_SHARPNESS`). A static star of this optics is round:
+    a frame of noise, hot pixels, cosmic-ray tracks and round stars skips the rate estimate
+    (and its cost) altogether."""
+    if len(det) < 4:
+        return False
+    top = det.nlargest(30, "flux")
+    wx = top["x_max"].to_numpy(float) - top["x_min"].to_numpy(float) + 1
+    wy = top["y_max"].to_numpy(float) - top["y_min"].to_numpy(float) + 1
+    long, short = np.maximum(wx, wy), np.minimum(wx, wy)
+    fill = top["area_px"].to_numpy(float) / (wx * wy)
+    elong = (long >= ELONGATED_MIN_PX) & ((long >= ELONGATED_RATIO * short) | (fill <= BLUR_FILL))
+    elong &= top["sharpness"].to_numpy(float) >= ELONGATED_MIN_SHARPNESS
+    return int(elong.sum()) >= max(1.0, MIN_ELONGATED_FRACTION * len(top))
+
+
 def solve_image(image, database, *, focal_length_px: float, fov_max_error: float = 0.0,
                 pixel_aspect: float = 1.0, parity: int | None = 1,
                 threshold_sigma: float = 5.0, psf_sigma_px: float | None = 1.0,
@@ -779,9 +817,10 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     ``psf_sigma_px``), its positions weighted by their own error scale and identified with
     :data:`TRAIL_RATIO_TOL` / :data:`TRAIL_PATTERN_TOL_PX`; the attitude is the mid-exposure one.
 
-    ``blind=True`` (``exposure_s`` required): when the static solve finds no match, the rate is
-    estimated from the frame (:func:`~starbench.processing._trail_rate.estimate_rates`) and
-    each candidate is tried as a given rate. Every attempt is held to
+    ``blind=True`` (``exposure_s`` required): when the static solve finds no match and its
+    detections show trails (:func:`looks_blurred`), the rate is estimated from the frame
+    (:func:`~starbench.processing._trail_rate.estimate_rates`) and each candidate is tried as
+    a given rate. Every attempt is held to
     ``false_match_probability`` divided by the number of attempts that could be made
     (Bonferroni), and the reported probability is multiplied back. ``kwargs`` go to
     :func:`identify`. Returns (Identification, detections DataFrame); ``info["rate"]`` says
@@ -860,7 +899,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
                    fov_max_error=fov_max_error, pixel_aspect=pixel_aspect, parity=parity,
                    false_match_probability=p_false / n_attempts, **kwargs)
     idn.info["detector"] = "static"
-    if idn.status != "solved" and blind and len(det) >= 4:
+    if idn.status != "solved" and blind and looks_blurred(det):
         from ._trail_rate import estimate_rates
 
         cands = estimate_rates(clean, focal_length_px=float(focal_length_px),
