@@ -11,18 +11,22 @@ Two kinds of motion are told apart, each measured from an autocorrelation of the
   positions) plus the noise's, a spike at lag 0: a ridge along ``d`` whose profile is the
   autocorrelation of a uniform segment, the triangle ``A (1 - |s| / L)`` for ``|s| < L``
   (Papoulis, *The Fourier Integral and its Applications*, 1962, ch. 2: the self-convolution of a
-  rectangle), blurred by the PSF. The least-squares triangle is fitted to the profile along
-  each direction of a scan (lags ``|s| > EXCLUDE_LAG_PX``, clear of the noise spike and the
-  PSF); the direction with the most significant triangle is the trail's, its L the length.
+  rectangle), blurred by the PSF. The trail's direction is the one whose strip through the
+  autocorrelation holds the most of it (a scan); the least-squares triangle fitted to the
+  profile along it (lags ``|s| > EXCLUDE_LAG_PX``, clear of the noise spike and the PSF) gives
+  the length L.
 - **roll** (omega_z): trails are arcs about the principal point, ``r omega_z T`` long at radius
   r. Resampled to polar coordinates (r, phi) every arc becomes a segment of the same angular
   length ``omega_z T`` along phi, so the same triangle fit on the autocorrelation along phi
   (summed over the radii, the phi axis periodic) gives ``omega_z T``. Only the outer half of
   the radii is used (:data:`POLAR_R_MIN_FRACTION`): there a static PSF is short in phi.
 
-Each candidate's uncertainty is the standard error of L from the fit (the curvature of its
-sum of squares over the grid of L, scaled by the residual variance; Bevington & Robinson,
-*Data Reduction and Error Analysis*, 3rd ed., Sec. 8.2) propagated to the rate. The sign of
+Each candidate's uncertainty is the larger of the standard error of L from the fit (the
+curvature of its sum of squares over the grid of L, scaled by the residual variance;
+Bevington & Robinson, *Data Reduction and Error Analysis*, 3rd ed., Sec. 8.2) and the spread
+of L fitted on four independent parts of the frame (quadrants; phi sectors for roll) over
+sqrt(4), propagated to the rate. The fit's own error alone is far too small: neighbouring
+lags of an autocorrelation are not independent. The sign of
 the rate is not observable from one exposure (a trail has no head: ``omega`` and ``-omega``
 give the same image and the same mid-exposure attitude), so each estimate is returned with its
 largest component positive. A candidate is returned only when its triangle is significant
@@ -200,6 +204,15 @@ def _profile(a, reach, theta, med):
     return s[keep], prof[keep] - (2 * STRIP_HALF_PX + 1) * med
 
 
+def _spread(sig_fit: float, parts) -> float:
+    """max(fit error, std of the independent parts' estimates / sqrt(n)): the whole frame's
+    estimate pools the parts, so its scatter is theirs over sqrt(n)."""
+    v = np.asarray([p for p in parts if math.isfinite(p)], float)
+    if v.size < 2:
+        return float(sig_fit)
+    return float(max(sig_fit, np.std(v, ddof=1) / math.sqrt(v.size)))
+
+
 def _cross(data, f_px, exposure_s):
     """The cross-boresight candidate: the direction whose autocorrelation profile holds the
     most significant triangle (a scan in :data:`DIRECTION_STEP_DEG` steps, refined to a
@@ -211,20 +224,32 @@ def _cross(data, f_px, exposure_s):
     ring = np.hypot(xx, yy) > EXCLUDE_LAG_PX
     med = float(np.median(a[ring]))
 
-    def score(theta, step):
-        lag, prof = _profile(a, reach, theta, med)
-        return fit_triangle(lag, prof, min_len=EXCLUDE_LAG_PX, max_len=reach, step=step)
+    def mass(theta):
+        # the ridge's mass inside the strip: all of it only when the strip lies along it (a
+        # fit's SNR would also reward a strip that cuts a long ridge's tail off)
+        return float(np.sum(_profile(a, reach, theta, med)[1]))
 
     coarse = np.radians(np.arange(0.0, 180.0, DIRECTION_STEP_DEG))
-    snrs = np.array([score(t, 2.0)[2] for t in coarse])
-    t0 = float(coarse[int(np.argmax(snrs))])
-    fine = t0 + np.radians(np.linspace(-DIRECTION_STEP_DEG, DIRECTION_STEP_DEG, 21))
-    fits = [score(t, 0.5) for t in fine]
-    k = int(np.argmax([f[2] for f in fits]))
-    length, sig_l, snr = fits[k]
-    theta = float(fine[k])
+    t0 = float(coarse[int(np.argmax([mass(t) for t in coarse]))])
+    fine = t0 + np.radians(np.linspace(-DIRECTION_STEP_DEG, DIRECTION_STEP_DEG, 31))
+    theta = float(fine[int(np.argmax([mass(t) for t in fine]))])
+    lag, prof = _profile(a, reach, theta, med)
+    length, sig_l, snr = fit_triangle(lag, prof, min_len=EXCLUDE_LAG_PX, max_len=reach,
+                                      step=0.5)
     if not (math.isfinite(length) and snr >= MIN_RIDGE_SNR and length >= MIN_TRAIL_PX):
         return None
+    # the spread over the frame's quadrants (each its own stars): the fit's own error assumes
+    # independent lags, which an autocorrelation's are not
+    parts = []
+    for qy in (slice(0, h // 2), slice(h // 2, h)):
+        for qx in (slice(0, w // 2), slice(w // 2, w)):
+            q = data[qy, qx]
+            rq = int(min(reach, min(q.shape) - 1))
+            aq = _acf2(q, rq)
+            lag, prof = _profile(aq, rq, theta, float(np.median(aq)))
+            parts.append(fit_triangle(lag, prof, min_len=EXCLUDE_LAG_PX, max_len=rq,
+                                      step=0.5)[0])
+    sig_l = _spread(sig_l, parts)
     ux, uy = math.cos(theta), math.sin(theta)
     kk = 1.0 / (f_px * exposure_s)
     om = np.array([uy * length * kk, -ux * length * kk, 0.0])
@@ -264,6 +289,18 @@ def _roll(data, exposure_s, principal_point_px):
     dphi = length * 2 * math.pi / n_phi
     if not (snr >= MIN_RIDGE_SNR and dphi * r1 >= MIN_TRAIL_PX):
         return None
+    parts = []  # four phi sectors, each its own stars (see _spread)
+    for k in range(4):
+        sector = np.zeros_like(polar)
+        sl = slice(k * n_phi // 4, (k + 1) * n_phi // 4)
+        sector[:, sl] = polar[:, sl]
+        fk = np.fft.rfft(sector, axis=1)
+        ak = np.fft.irfft(np.sum(fk.real**2 + fk.imag**2, axis=0), n=n_phi)
+        pk = np.concatenate([ak[:reach + 1], ak[-reach:]])
+        bk = float(np.median(ak[n_phi // 4: 3 * n_phi // 4]))
+        parts.append(fit_triangle(lag[keep], pk[keep] - bk, min_len=max(excl, 2.0),
+                                  max_len=reach)[0])
+    sig_l = _spread(sig_l, parts)
     wz = dphi / exposure_s
     return RateEstimate("roll", np.array([0.0, 0.0, wz]),
                         np.array([0.0, 0.0, sig_l * 2 * math.pi / n_phi / exposure_s]),
