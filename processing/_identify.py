@@ -720,6 +720,11 @@ def sigma_from_fisher(fisher: np.ndarray) -> np.ndarray:
 #: starbench.eval's TRAIL_ID_TOLERANCES measured on star1000 frames at 5-10 deg/s)
 TRAIL_RATIO_TOL = 0.01
 TRAIL_PATTERN_TOL_PX = 8.0
+#: the trail detector's noise detections per frame in solve_image: ten times detect_trails'
+#: default, for the fainter trails of an uncalibrated frame (the verification's binomial test
+#: counts every detection, false ones included; on star1000 frames at 10 deg/s about x it
+#: turned a marginal 3.6e-7 match into 6e-9)
+TRAIL_FALSE_ALARMS_PER_FRAME = 1.0
 #: a rate whose longest trail in the frame is shorter than this (px) leaves stars compact
 COMPACT_TRAIL_PX = 1.5
 
@@ -767,10 +772,6 @@ ELONGATED_MIN_PX = 6
 #: ... and it is this much longer than wide, or fills at most BLUR_FILL of its box (diagonal)
 ELONGATED_RATIO = 1.5
 BLUR_FILL = 0.5
-#: ... and its peak is not a sharp line: 8-neighbour mean / peak at least this (a trail of
-#: the optics' PSF, sigma 1 px, has ~0.6 along it; a static star 0.49; a one-pixel-wide
-#: cosmic-ray track ~0.25)
-ELONGATED_MIN_SHARPNESS = 0.35
 #: blind solving is tried when at least this fraction (and one) of the brightest 30
 #: detections are elongated (static star1000 frames: at most 2 of 30)
 MIN_ELONGATED_FRACTION = 0.1
@@ -780,10 +781,10 @@ def looks_blurred(det) -> bool:
     """Whether a frame's static detections show trails: at least
     :data:`MIN_ELONGATED_FRACTION` of the 30 brightest (and at least one) are elongated (their
     bounding box at least :data:`ELONGATED_MIN_PX` long and :data:`ELONGATED_RATIO` times
-    longer than wide, or filled to at most :data:`BLUR_FILL`, a diagonal trail; with a peak
-    no sharper than :data:`ELONGATED_MIN_SHARPNESS`). A static star of this optics is round:
-    a frame of noise, hot pixels, cosmic-ray tracks and round stars skips the rate estimate
-    (and its cost) altogether."""
+    longer than wide, or filled to at most :data:`BLUR_FILL`, a diagonal trail). A static star
+    of this optics is round: a frame of noise, hot pixels and round stars skips the rate
+    estimate (and its cost) altogether. (A peak-sharpness test does not help: a long trail's
+    brightest pixel is a noise peak along it, 0.18 of it in its neighbours' mean.)"""
     if len(det) < 4:
         return False
     top = det.nlargest(30, "flux")
@@ -792,7 +793,6 @@ def looks_blurred(det) -> bool:
     long, short = np.maximum(wx, wy), np.minimum(wx, wy)
     fill = top["area_px"].to_numpy(float) / (wx * wy)
     elong = (long >= ELONGATED_MIN_PX) & ((long >= ELONGATED_RATIO * short) | (fill <= BLUR_FILL))
-    elong &= top["sharpness"].to_numpy(float) >= ELONGATED_MIN_SHARPNESS
     return int(elong.sum()) >= max(1.0, MIN_ELONGATED_FRACTION * len(top))
 
 
@@ -865,7 +865,8 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
                           principal_point_px=((w - 1) / 2.0, (h - 1) / 2.0), axis=None,
                           anchor="mid")
         sig_psf = 1.0 if psf_sigma_px is None else float(psf_sigma_px)
-        d = detect_trails(clean, blur, psf_sigma_px=sig_psf, background=bkg)
+        d = detect_trails(clean, blur, psf_sigma_px=sig_psf, background=bkg,
+                          false_alarms_per_frame=TRAIL_FALSE_ALARMS_PER_FRAME)
         opts = {"ratio_tol": TRAIL_RATIO_TOL, "pattern_tol_px": TRAIL_PATTERN_TOL_PX, **kwargs}
         sig = (position_sigma_px(d["snr"].to_numpy(float), d["trail_length_px"].to_numpy(float),
                                  sig_psf) if len(d) else None)
@@ -900,12 +901,16 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
                    false_match_probability=p_false / n_attempts, **kwargs)
     idn.info["detector"] = "static"
     if idn.status != "solved" and blind and looks_blurred(det):
-        from ._trail_rate import estimate_rates
+        from ._trail_rate import REFINE_WINDOWS, estimate_rates, refine_rate
 
         cands = estimate_rates(clean, focal_length_px=float(focal_length_px),
                                exposure_s=float(exposure_s), background=bkg)
+        centres = det.nlargest(REFINE_WINDOWS, "flux")[["x", "y"]].to_numpy(float)
         tried = []
         for c in cands[:2]:
+            c = refine_rate(clean, bkg, c, centres, focal_length_px=float(focal_length_px),
+                            exposure_s=float(exposure_s),
+                            psf_sigma_px=1.0 if psf_sigma_px is None else float(psf_sigma_px))
             extra = {"kind": c.kind, "sigma_deg_s": [float(v) for v in c.sigma_deg_s],
                      "trail_length_px": c.trail_length_px, "snr": c.snr}
             res, d = with_trails(c.omega_rad_s, "estimated", extra)

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RateEstimate", "estimate_rates", "remove_spikes"]
+__all__ = ["RateEstimate", "estimate_rates", "refine_rate", "remove_spikes"]
 
 #: lags closer to 0 than this are left out of the ridge fit (the noise spike and the PSF, px)
 EXCLUDE_LAG_PX = 4.0
@@ -344,3 +344,70 @@ def estimate_rates(image, *, focal_length_px: float, exposure_s: float,
     out = [c for c in (_cross(data, float(focal_length_px), float(exposure_s)),
                        _roll(data, float(exposure_s), pp)) if c is not None]
     return sorted(out, key=lambda c: -c.snr)
+
+
+#: the matched-filter refinement's grid: trail length scales and direction offsets (deg)
+REFINE_SCALES = (0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.15)
+REFINE_ANGLES_DEG = (-1.5, -0.75, 0.0, 0.75, 1.5)
+#: windows around this many of the brightest static detections
+REFINE_WINDOWS = 3
+
+
+def refine_rate(image, background, estimate: RateEstimate, centres_px, *,
+                focal_length_px: float, exposure_s: float, psf_sigma_px: float = 1.0,
+                principal_point_px=None) -> RateEstimate:
+    """The rate on a small grid around ``estimate`` (length scales :data:`REFINE_SCALES`, for
+    a cross-boresight rate also direction offsets :data:`REFINE_ANGLES_DEG`) that maximises the
+    matched filter (:func:`~starbench.processing._trail_detect.trail_template`, the normalised
+    correlation z) summed over windows around the brightest trails ``centres_px`` ((n, 2) x,
+    y). For a uniform trail of length L0 the normalised response of a template of length L
+    grows as sqrt(L) below L0 and falls as L0 / sqrt(L) above it: its maximum is at the
+    true length, and likewise in direction. The autocorrelation's length is biased by the
+    frame's edges and faint trail ends by ~10 %, more than a 127 px matched filter tolerates.
+    The uncertainty becomes at least half the grid step."""
+    from scipy.signal import fftconvolve
+
+    from ._psf import MotionBlur
+    from ._trail_detect import BACKGROUND_MARGIN_PX, trail_template
+
+    img = np.asarray(image, np.float32)
+    h, w = img.shape
+    pp = ((w - 1) / 2.0, (h - 1) / 2.0) if principal_point_px is None else principal_point_px
+    resid = (img - background.level).astype(np.float64)
+    om0 = np.asarray(estimate.omega_rad_s, float)
+    angles = REFINE_ANGLES_DEG if estimate.kind == "cross" else (0.0,)
+    reach = int(0.75 * estimate.trail_length_px * max(REFINE_SCALES)) + BACKGROUND_MARGIN_PX + 8
+    wins = []
+    for x, y in np.asarray(centres_px, float).reshape(-1, 2)[:REFINE_WINDOWS]:
+        x0, x1 = max(int(x) - reach, 0), min(int(x) + reach + 1, w)
+        y0, y1 = max(int(y) - reach, 0), min(int(y) + reach + 1, h)
+        wins.append(((x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0, resid[y0:y1, x0:x1],
+                     float(np.median(background.rms[y0:y1, x0:x1]))))
+    if not wins:
+        return estimate
+    best, best_om = -np.inf, om0
+    for da in angles:
+        c, s_ = math.cos(math.radians(da)), math.sin(math.radians(da))
+        rot = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+        for sc in REFINE_SCALES:
+            om = sc * (rot @ om0)
+            blur = MotionBlur(omega_deg_s=tuple(float(v) for v in np.degrees(om)),
+                              exposure_s=float(exposure_s),
+                              focal_length_px=float(focal_length_px), principal_point_px=pp,
+                              axis=None, anchor="mid")
+            total = 0.0
+            for xc, yc, win, rms in wins:
+                tpl = trail_template(blur, xc, yc, psf_sigma_px=psf_sigma_px,
+                                     background_margin_px=BACKGROUND_MARGIN_PX)
+                k = tpl.kernel
+                if win.shape[0] < k.shape[0] or win.shape[1] < k.shape[1]:
+                    continue
+                z = fftconvolve(win, k[::-1, ::-1], mode="valid")
+                total += float(z.max()) / (rms * math.sqrt(float(np.sum(k * k))))
+            if total > best:
+                best, best_om = total, om
+    step = np.abs(best_om) * (REFINE_SCALES[1] - REFINE_SCALES[0]) / 2.0
+    sig = np.maximum(np.asarray(estimate.sigma_rad_s, float), step)
+    length = estimate.trail_length_px * float(np.linalg.norm(best_om) / max(
+        np.linalg.norm(om0), 1e-30))
+    return RateEstimate(estimate.kind, best_om, sig, length, estimate.snr)
