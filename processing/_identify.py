@@ -777,23 +777,28 @@ BLUR_FILL = 0.5
 MIN_ELONGATED_FRACTION = 0.1
 
 
+def elongated(det) -> np.ndarray:
+    """Mask over ``det``'s rows: bounding box at least :data:`ELONGATED_MIN_PX` long and
+    :data:`ELONGATED_RATIO` times longer than wide, or filled to at most :data:`BLUR_FILL` (a
+    diagonal trail)."""
+    wx = det["x_max"].to_numpy(float) - det["x_min"].to_numpy(float) + 1
+    wy = det["y_max"].to_numpy(float) - det["y_min"].to_numpy(float) + 1
+    long, short = np.maximum(wx, wy), np.minimum(wx, wy)
+    fill = det["area_px"].to_numpy(float) / (wx * wy)
+    return (long >= ELONGATED_MIN_PX) & ((long >= ELONGATED_RATIO * short) | (fill <= BLUR_FILL))
+
+
 def looks_blurred(det) -> bool:
     """Whether a frame's static detections show trails: at least
-    :data:`MIN_ELONGATED_FRACTION` of the 30 brightest (and at least one) are elongated (their
-    bounding box at least :data:`ELONGATED_MIN_PX` long and :data:`ELONGATED_RATIO` times
-    longer than wide, or filled to at most :data:`BLUR_FILL`, a diagonal trail). A static star
-    of this optics is round: a frame of noise, hot pixels and round stars skips the rate
-    estimate (and its cost) altogether. (A peak-sharpness test does not help: a long trail's
-    brightest pixel is a noise peak along it, 0.18 of it in its neighbours' mean.)"""
+    :data:`MIN_ELONGATED_FRACTION` of the 30 brightest (and at least one) are
+    :func:`elongated`. A static star of this optics is round: a frame of noise, hot pixels and
+    round stars skips the rate estimate (and its cost) altogether. (A peak-sharpness test does
+    not help: a long trail's brightest pixel is a noise peak along it, 0.18 of it in its
+    neighbours' mean.)"""
     if len(det) < 4:
         return False
     top = det.nlargest(30, "flux")
-    wx = top["x_max"].to_numpy(float) - top["x_min"].to_numpy(float) + 1
-    wy = top["y_max"].to_numpy(float) - top["y_min"].to_numpy(float) + 1
-    long, short = np.maximum(wx, wy), np.minimum(wx, wy)
-    fill = top["area_px"].to_numpy(float) / (wx * wy)
-    elong = (long >= ELONGATED_MIN_PX) & ((long >= ELONGATED_RATIO * short) | (fill <= BLUR_FILL))
-    return int(elong.sum()) >= max(1.0, MIN_ELONGATED_FRACTION * len(top))
+    return int(elongated(top).sum()) >= max(1.0, MIN_ELONGATED_FRACTION * len(top))
 
 
 def solve_image(image, database, *, focal_length_px: float, fov_max_error: float = 0.0,
@@ -905,7 +910,9 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
 
         cands = estimate_rates(clean, focal_length_px=float(focal_length_px),
                                exposure_s=float(exposure_s), background=bkg)
-        centres = det.nlargest(REFINE_WINDOWS, "flux")[["x", "y"]].to_numpy(float)
+        # the brightest trails (not a hot cluster or an edge artefact) hold the refinement
+        bright = det.sort_values("flux", ascending=False)
+        centres = bright[elongated(bright)].head(REFINE_WINDOWS)[["x", "y"]].to_numpy(float)
         tried = []
         for c in cands[:2]:
             c = refine_rate(clean, bkg, c, centres, focal_length_px=float(focal_length_px),

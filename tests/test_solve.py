@@ -422,3 +422,28 @@ def test_solve_option_rules(tmp_path, capsys):
                         (["--wcs", str(tmp_path / "nodir" / "x.wcs")], "--wcs")):
         code, _, err = _solve(capsys, p, "--fov-deg", "16", *extra)
         assert code == 2 and text in err, (extra, err)
+
+
+#: star-free frames of the small calibration run: the stated bound p_min <= p must hold on at
+#: most p of them plus a binomial allowance (60 frames: 3 sigma of Binomial(60, 0.1) is 7)
+CAL_FRAMES = {"noise": 40, "dots": 20, "mirrored": 2}
+CAL_LEVEL = 0.1
+CAL_ALLOWANCE = 7 / 62
+
+
+@pytest.mark.slow
+def test_false_match_probability_is_calibrated_on_star_free_frames():
+    """tools/solve_false_matches.py at a small size (the README's run has 1,220 frames): no
+    frame solved, and P(p_min <= 0.1) within 0.1 plus the binomial allowance."""
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("solve_false_matches",
+                                                  root / "tools" / "solve_false_matches.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    res = mod.run(CAL_FRAMES["noise"], CAL_FRAMES["dots"], CAL_FRAMES["mirrored"], seed=3)
+    assert sum(res["solved"].values()) == 0, res
+    assert res["p_min_fraction"][f"{CAL_LEVEL:g}"] <= CAL_LEVEL + CAL_ALLOWANCE, res
+    assert res["p_min_fraction"]["1e-06"] == 0.0, res
