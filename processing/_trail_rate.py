@@ -250,6 +250,8 @@ def _cross(data, f_px, exposure_s):
             parts.append(fit_triangle(lag, prof, min_len=EXCLUDE_LAG_PX, max_len=rq,
                                       step=0.5)[0])
     sig_l = _spread(sig_l, parts)
+    if not math.isfinite(sig_l):
+        sig_l = length  # no curvature: as uncertain as the length itself
     ux, uy = math.cos(theta), math.sin(theta)
     kk = 1.0 / (f_px * exposure_s)
     om = np.array([uy * length * kk, -ux * length * kk, 0.0])
@@ -301,6 +303,8 @@ def _roll(data, exposure_s, principal_point_px):
         parts.append(fit_triangle(lag[keep], pk[keep] - bk, min_len=max(excl, 2.0),
                                   max_len=reach)[0])
     sig_l = _spread(sig_l, parts)
+    if not math.isfinite(sig_l):
+        sig_l = length
     wz = dphi / exposure_s
     return RateEstimate("roll", np.array([0.0, 0.0, wz]),
                         np.array([0.0, 0.0, sig_l * 2 * math.pi / n_phi / exposure_s]),

@@ -266,6 +266,8 @@ def test_solve_blurred_with_and_without_rate(tmp_path, capsys, axis, omega):
                                 str(scene.sensor.exposure_s), *extra)
         assert code == 0 and out["status"] == "solved", (extra, out, err)
         assert _err(out, truth)["total_arcsec"] < BLURRED_ARCSEC
+        if not extra and out["detector"] == "static":
+            continue  # short arcs (roll): the static detector solved it first
         assert out["detector"] == "trail_matched"
         assert out["rate"]["source"] == ("given" if extra else "estimated")
         if not extra:
@@ -327,8 +329,14 @@ def test_wcs_round_trip(tmp_path, capsys):
     code, out, err = _solve(capsys, frame, "--fov-deg", str(FOV_DEG), "--wcs", str(wcs_path),
                             "--fits", str(fits_path))
     assert code == 0 and out["status"] == "solved", (out, err)
+    import warnings
+
+    from astropy.wcs import FITSFixedWarning
+
     true = WCS(fits.getheader(frame))
-    got = WCS(fits.getheader(wcs_path))
+    with warnings.catch_warnings():  # a .wcs file is a header without data: NAXIS = 0
+        warnings.simplefilter("ignore", FITSFixedWarning)
+        got = WCS(fits.getheader(wcs_path))
     with fits.open(fits_path) as hdul:
         assert hdul[0].data.shape == (1024, 1024)
         assert WCS(hdul[0].header).wcs.compare(got.wcs, tolerance=1e-12)

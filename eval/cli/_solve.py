@@ -345,6 +345,7 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
             from astropy.io import fits
 
             hdr = wcs.to_header(relax=True)
+            hdr["IMAGEW"], hdr["IMAGEH"] = w, h  # astrometry.net's .wcs: the image size
             for k, v in cards.items():
                 hdr[k] = v
             _write_header(Path(wcs_out), fits.PrimaryHDU(header=hdr))
