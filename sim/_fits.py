@@ -156,6 +156,7 @@ def write_fits_frame(path, frame, noisy_dn, scene, *, extra_meta: dict | None = 
     from ._render import camera_for
 
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)  # as write_frame does
     q = frame.meta.get("q_icrs_from_sensor_ref", frame.meta.get("q_icrs_from_sensor_mid"))
     matrix = Rotation.from_quat(q).as_matrix().T  # sensor from ICRS
     wcs = camera_wcs(camera_for(scene), matrix)
