@@ -455,3 +455,79 @@ def test_false_match_probability_is_calibrated_on_star_free_frames():
     assert sum(res["solved"].values()) == 0, res
     assert res["p_min_fraction"][f"{CAL_LEVEL:g}"] <= CAL_LEVEL + CAL_ALLOWANCE, res
     assert res["p_min_fraction"]["1e-06"] == 0.0, res
+
+
+# --------------------------------------------------------------------------- fuzz (issue 26)
+def _image_bytes(fmt: str, arr) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    if fmt == "png":
+        import imageio.v3 as iio
+
+        return iio.imwrite("<bytes>", arr, extension=".png")
+    if fmt == "tiff":
+        import tifffile
+
+        tifffile.imwrite(buf, arr, photometric="rgb" if arr.ndim == 3 else "minisblack")
+        return buf.getvalue()
+    from astropy.io import fits
+
+    fits.PrimaryHDU(arr).writeto(buf)
+    return buf.getvalue()
+
+
+_FUZZ_DTYPES = {"png": ["uint8", "uint16"], "tiff": ["uint8", "uint16", "float32", "int16"],
+                "fits": ["uint8", "int16", "float32", "float64"]}
+
+
+@pytest.mark.slow
+def test_solve_never_tracebacks_on_generated_images(tmp_path, capsys):
+    """Hypothesis: PNG / TIFF / FITS images of random shapes (channels too), dtypes and
+    contents, whole or cut at a random byte: ``solve`` exits 0 (a result), 1 (unreadable) or
+    2 (a rule), with one line on stderr and no traceback; exit 0 only for a whole file."""
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    from starbench.eval.cli import main
+
+    @settings(max_examples=40, deadline=None, derandomize=True,
+              suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(fmt=st.sampled_from(sorted(_FUZZ_DTYPES)), data=st.data())
+    def case(fmt, data):
+        dtype = data.draw(st.sampled_from(_FUZZ_DTYPES[fmt]))
+        h = data.draw(st.sampled_from([1, 7, 32, 40, 64]))
+        w = data.draw(st.sampled_from([1, 31, 32, 48, 64]))
+        ch = data.draw(st.sampled_from([None, 2, 3, 4] if fmt == "png" else [None, 3]))
+        shape = (h, w) if ch is None else (h, w, ch)
+        if ch is not None:  # Pillow writes 8-bit colour only; tifffile RGB
+            dtype = "uint8"
+        seed = data.draw(st.integers(0, 2**16))
+        kind = data.draw(st.sampled_from(["noise", "flat", "zeros", "extreme"]))
+        rng = np.random.default_rng(seed)
+        info = np.iinfo(dtype) if np.dtype(dtype).kind in "ui" else None
+        if kind == "noise":
+            arr = rng.normal(100, 10, shape)
+        elif kind == "flat":
+            arr = np.full(shape, 77.0)
+        elif kind == "zeros":
+            arr = np.zeros(shape)
+        else:
+            arr = rng.choice([0.0, 1.0, 1e30, -1e30] if info is None else
+                             [info.min, info.max], size=shape)
+        if info is not None:
+            arr = np.clip(arr, info.min, info.max)
+        raw = _image_bytes(fmt, arr.astype(dtype))
+        cut = data.draw(st.one_of(st.just(len(raw)), st.integers(0, max(len(raw) - 1, 0))))
+        path = tmp_path / f"f.{fmt}"
+        path.write_bytes(raw[:cut])
+        code = main(["solve", str(path), "--fov-deg", "16", "--json"])
+        err = capsys.readouterr().err
+        assert code in (0, 1, 2), (fmt, dtype, shape, cut, err)
+        assert "Traceback" not in err
+        if code == 0:
+            assert cut == len(raw), (fmt, dtype, shape, cut)
+        else:
+            assert err.count("\n") == 1 and str(path.name) in err or "--" in err, err
+
+    case()
