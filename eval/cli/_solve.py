@@ -385,6 +385,14 @@ def _cmd_solve(args) -> int:
               f"{res['roll_deg']:.4f} deg, fov {res['fov_deg']:.4f} deg, parity "
               f"{res['parity']:+d}; {res['n_identified']} stars, rms "
               f"{res['rms_residual_arcsec']:.2f} arcsec, {res['solve_ms']:.1f} ms")
+        rate = res.get("rate") or {}
+        if rate.get("source") == "estimated":
+            key = "omega_deg_s" if "omega_deg_s" in rate else "rotation_deg"
+            unit = "deg/s" if key == "omega_deg_s" else "deg over the exposure"
+            sig = rate.get("sigma_deg_s", rate.get("rotation_sigma_deg"))
+            print("rate estimated from the image: " + ", ".join(
+                f"{v:.3f} +- {e:.3f}" for v, e in zip(rate[key], sig, strict=True))
+                + f" {unit} (sensor x, y, z; the sign is not observable)")
     else:
         print(f"no match ({res['n_detections']} detections, {res['solve_ms']:.1f} ms): "
               f"{res['reason']}")
