@@ -209,11 +209,11 @@ def _match(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx):
     """Project the catalogue with ``matrix`` and match detections ``det_idx`` to it.
 
     Returns (matched detection rows, their star indices, residual px, n projected)."""
-    from scipy.spatial import cKDTree
-
     bore = matrix[2]  # boresight in ICRS
     reach = fr.half_diag_rad(f_px) + radius_px / f_px
-    near = np.asarray(db.tree.query_ball_point(bore, 2 * math.sin(reach / 2)), dtype=np.int64)
+    # brute force over the catalogue (a matrix-vector product of ~15k stars: faster than a
+    # KD-tree query, and no scipy.spatial import on the solve path)
+    near = np.flatnonzero(db.star_xyz @ bore >= math.cos(min(reach, math.pi)))
     if near.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), 0
     v = db.star_xyz[near] @ matrix.T
@@ -223,9 +223,11 @@ def _match(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx):
     near, px, py = near[inside], px[inside], py[inside]
     if near.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), 0
-    tree = cKDTree(np.column_stack([px, py]))
-    d, j = tree.query(fr.xy[det_idx], k=1, distance_upper_bound=radius_px)
-    ok = np.isfinite(d)
+    q = fr.xy[det_idx]
+    d2 = (q[:, 0, None] - px[None, :]) ** 2 + (q[:, 1, None] - py[None, :]) ** 2
+    j = np.argmin(d2, axis=1) if d2.size else np.zeros(0, np.int64)
+    d = np.sqrt(d2[np.arange(q.shape[0]), j]) if d2.size else np.zeros(0)
+    ok = d <= radius_px
     rows, stars, dist = det_idx[ok], near[j[ok]], d[ok]
     # one detection per star: keep the closest
     order = np.lexsort((dist, stars))
@@ -364,6 +366,10 @@ def _lis_pass(fr, db, combos, *, fov_err, ratio_tol, pattern_tol_px, n_verify,
         extra = int(np.sum(~np.isin(rows, quads[qi[c]])))
         m_extra = int(det_idx.size - 4)
         prob = _false_prob(extra, m_extra, nproj, radius_px, fr, n_hyp)
+        # the smallest probability any candidate reached (for calibration on star-free
+        # frames: under a wrong attitude P(min <= p) <= p)
+        info["min_false_match_probability"] = min(info.get("min_false_match_probability", 1.0),
+                                                  prob)
         if prob > p_false or rows.size < MIN_IDENTIFIED:
             continue
         matrix, f_fin, sol = _refine(fr, db, a, f_cand, parity, radius_px, np.arange(
@@ -530,11 +536,17 @@ def blended(database, stars, matrix, f_px, blend_px: float) -> np.ndarray:
     stars = np.asarray(stars, dtype=np.int64)
     if stars.size == 0:
         return np.zeros(0, bool)
-    chord = 2.0 * math.sin(blend_px / f_px / 2.0)
-    nb = database.tree.query_ball_point(database.star_xyz[stars], chord)
-    v = database.star_v_mag
-    return np.array([any(j != i and v[j] <= v[i] + 2.5 for j in lst)
-                     for i, lst in zip(stars, nb, strict=True)], dtype=bool)
+    cos_lim = math.cos(blend_px / f_px)
+    xyz = database.star_xyz
+    mid = xyz[stars].sum(axis=0)
+    mid /= np.linalg.norm(mid)
+    spread = float(np.max(np.arccos(np.clip(xyz[stars] @ mid, -1.0, 1.0))))
+    near = np.flatnonzero(xyz @ mid >= math.cos(min(spread + 2 * blend_px / f_px, math.pi)))
+    close = (xyz[near] @ xyz[stars].T) >= cos_lim  # (near, k): the field's stars only
+    close &= near[:, None] != stars[None, :]
+    v = np.asarray(database.star_v_mag, float)
+    bright = v[near][:, None] <= v[stars][None, :] + 2.5
+    return np.any(close & bright, axis=0)
 
 
 def robust_solve(body, ref, weights, used, f_px, *, reject_sigma: float = REJECT_SIGMA,
@@ -702,44 +714,229 @@ def sigma_from_fisher(fisher: np.ndarray) -> np.ndarray:
     return out
 
 
+#: lost-in-space tolerances for the matched-filter trail detector's positions: along a trail
+#: its maxima wander by ~2 L / SNR^2 px with a heavy tail (processing/_trail_detect.py), so the
+#: pattern ratios and the pattern fit get twice the static tolerances (the values
+#: starbench.eval's TRAIL_ID_TOLERANCES measured on star1000 frames at 5-10 deg/s)
+TRAIL_RATIO_TOL = 0.01
+TRAIL_PATTERN_TOL_PX = 8.0
+#: the trail detector's noise detections per frame in solve_image: ten times detect_trails'
+#: default, for the fainter trails of an uncalibrated frame (the verification's binomial test
+#: counts every detection, false ones included; on star1000 frames at 10 deg/s about x it
+#: turned a marginal 3.6e-7 match into 6e-9)
+TRAIL_FALSE_ALARMS_PER_FRAME = 1.0
+#: a rate whose longest trail in the frame is shorter than this (px) leaves stars compact
+COMPACT_TRAIL_PX = 1.5
+
+
+def longest_trail_px(omega_rad_s, exposure_s: float, focal_length_px: float, width_px: int,
+                     height_px: int) -> float:
+    """Longest trail (px) of a rate over the frame: ``f |omega_xy| T`` at the boresight plus
+    ``r |omega_z| T`` at the corner radius r (an upper bound for the small-angle track)."""
+    w = np.asarray(omega_rad_s, float).reshape(3)
+    r = math.hypot(width_px / 2.0, height_px / 2.0)
+    return float(exposure_s) * (float(focal_length_px) * math.hypot(w[0], w[1])
+                                + r * abs(w[2]))
+
+
+#: saturated pixels' surroundings masked from the background mesh: detect's 8 dilations
+SATURATION_MARGIN_PX = 8
+#: above this many saturated pixels the mask is one maximum filter instead of boxes
+MAX_SATURATED_BOXES = 2000
+
+
+def saturation_mask(image, saturation) -> np.ndarray | None:
+    """Pixels within :data:`SATURATION_MARGIN_PX` (a square) of a saturated one, or None.
+
+    The boxes are painted one by one when there are few saturated pixels (the stuck hot pixels
+    of an 8-bit copy: tens), the frame's maximum filter otherwise."""
+    if saturation is None:
+        return None
+    sy, sx = np.nonzero(image >= saturation)
+    if sy.size == 0:
+        return None
+    m = SATURATION_MARGIN_PX
+    if sy.size > MAX_SATURATED_BOXES:
+        from scipy import ndimage
+
+        return ndimage.maximum_filter(image >= saturation, size=2 * m + 1)
+    mask = np.zeros(image.shape, bool)
+    h, w = image.shape
+    for y, x in zip(sy.tolist(), sx.tolist(), strict=True):
+        mask[max(y - m, 0):min(y + m + 1, h), max(x - m, 0):min(x + m + 1, w)] = True
+    return mask
+
+
+#: a detection is elongated when its bounding box's long side is at least this (px) ...
+ELONGATED_MIN_PX = 6
+#: ... and it is this much longer than wide, or fills at most BLUR_FILL of its box (diagonal)
+ELONGATED_RATIO = 1.5
+BLUR_FILL = 0.5
+#: blind solving is tried when at least this fraction (and one) of the brightest 30
+#: detections are elongated (static star1000 frames: at most 2 of 30)
+MIN_ELONGATED_FRACTION = 0.1
+
+
+def elongated(det) -> np.ndarray:
+    """Mask over ``det``'s rows: bounding box at least :data:`ELONGATED_MIN_PX` long and
+    :data:`ELONGATED_RATIO` times longer than wide, or filled to at most :data:`BLUR_FILL` (a
+    diagonal trail)."""
+    wx = det["x_max"].to_numpy(float) - det["x_min"].to_numpy(float) + 1
+    wy = det["y_max"].to_numpy(float) - det["y_min"].to_numpy(float) + 1
+    long, short = np.maximum(wx, wy), np.minimum(wx, wy)
+    fill = det["area_px"].to_numpy(float) / (wx * wy)
+    return (long >= ELONGATED_MIN_PX) & ((long >= ELONGATED_RATIO * short) | (fill <= BLUR_FILL))
+
+
+def looks_blurred(det) -> bool:
+    """Whether a frame's static detections show trails: at least
+    :data:`MIN_ELONGATED_FRACTION` of the 30 brightest (and at least one) are
+    :func:`elongated`. A static star of this optics is round: a frame of noise, hot pixels and
+    round stars skips the rate estimate (and its cost) altogether. (A peak-sharpness test does
+    not help: a long trail's brightest pixel is a noise peak along it, 0.18 of it in its
+    neighbours' mean.)"""
+    if len(det) < 4:
+        return False
+    top = det.nlargest(30, "flux")
+    return int(elongated(top).sum()) >= max(1.0, MIN_ELONGATED_FRACTION * len(top))
+
+
 def solve_image(image, database, *, focal_length_px: float, fov_max_error: float = 0.0,
-                pixel_aspect: float = 1.0, parity: int | None = None,
+                pixel_aspect: float = 1.0, parity: int | None = 1,
                 threshold_sigma: float = 5.0, psf_sigma_px: float | None = 1.0,
+                saturation_level: float | None = None, omega_rad_s=None,
+                exposure_s: float | None = None, blind: bool = False,
                 **kwargs) -> tuple[Identification, object]:
     """Detect, centroid and identify the stars of one image (any frame, no scene).
 
-    Detection is :func:`~starbench.processing.detect` with its own background mesh and a
-    ``threshold_sigma`` threshold, centroids the thresholded centre of gravity; ``kwargs`` go
-    to :func:`identify`. With ``psf_sigma_px`` the identified stars are then refined by
-    :func:`refine` (noise: the detections' background rms, no shot-noise term, saturation at
-    an integer image's top value). Returns (Identification, detections DataFrame).
+    Static (no rate, or one whose trails stay under :data:`COMPACT_TRAIL_PX`): detection is
+    :func:`~starbench.processing.detect` with its own background mesh and a
+    ``threshold_sigma`` threshold, centroids the thresholded centre of gravity; with
+    ``psf_sigma_px`` the identified stars are then refined by :func:`refine` (noise: the
+    detections' background rms, no shot-noise term, saturation at ``saturation_level``,
+    default the frame's histogram pile-up,
+    :func:`~starbench.processing._detect.saturation_from_histogram`).
+
+    With a rate (``omega_rad_s``, sensor frame, and ``exposure_s``): the matched-filter trail
+    detector (:func:`~starbench.processing.detect_trails`, templates of that rate and
+    ``psf_sigma_px``), its positions weighted by their own error scale and identified with
+    :data:`TRAIL_RATIO_TOL` / :data:`TRAIL_PATTERN_TOL_PX`; the attitude is the mid-exposure one.
+
+    ``blind=True`` (``exposure_s`` required): when the static solve finds no match and its
+    detections show trails (:func:`looks_blurred`), the rate is estimated from the frame
+    (:func:`~starbench.processing._trail_rate.estimate_rates`) and each candidate is tried as
+    a given rate. Every attempt is held to
+    ``false_match_probability`` divided by the number of attempts that could be made
+    (Bonferroni), and the reported probability is multiplied back. ``kwargs`` go to
+    :func:`identify`. Returns (Identification, detections DataFrame); ``info["rate"]`` says
+    which rate was used (``source``: 'given', 'estimated', or absent for static) and, when
+    estimated, its components and 1-sigma uncertainty in deg/s.
     """
     import warnings
 
     from ._centroid import centroid_detections
-    from ._detect import NoStarsFoundWarning, detect
+    from ._detect import NoStarsFoundWarning, background_mesh, detect, saturation_from_histogram
+    from ._trail_rate import remove_spikes
 
     img = np.asarray(image)
     if img.ndim != 2:
         msg = f"image must be 2-D (H, W), got shape {img.shape}"
         raise ValueError(msg)
+    if (omega_rad_s is not None or blind) and not (
+            exposure_s is not None and math.isfinite(exposure_s) and exposure_s > 0):
+        msg = f"exposure_s must be > 0 s with a rate or blind solving, got {exposure_s!r}"
+        raise ValueError(msg)
+    h, w = img.shape
+    sat = saturation_from_histogram(img) if saturation_level is None else float(
+        saturation_level)
+    p_false = float(kwargs.pop("false_match_probability", FALSE_MATCH_PROBABILITY))
+    # static, then at most two estimated rates (a given rate is one attempt)
+    n_attempts = 3 if blind and omega_rad_s is None else 1
+    imgf = img.astype(np.float32, copy=False)
+    # one background for every detector: the sigma-clipped mesh with saturated pixels and
+    # their surroundings masked (as detect does); then single-pixel spikes (hot pixels, the
+    # bulk of an uncalibrated frame's bright points, 255 in an 8-bit copy) replaced by their
+    # neighbours' mean, so that a star beside one is not taken for it
+    smask = saturation_mask(imgf, sat)
+    bkg = background_mesh(imgf, mesh_px=min(64, max(8, min(h, w))), mask=smask)
+    clean = remove_spikes(imgf, bkg)
+
+    def with_trails(omega, source, extra):
+        from ._psf import MotionBlur
+        from ._trail_detect import detect_trails, position_sigma_px
+
+        blur = MotionBlur(omega_rad_s=tuple(float(v) for v in omega),
+                          exposure_s=float(exposure_s), focal_length_px=float(focal_length_px),
+                          principal_point_px=((w - 1) / 2.0, (h - 1) / 2.0), anchor="mid")
+        sig_psf = 1.0 if psf_sigma_px is None else float(psf_sigma_px)
+        d = detect_trails(clean, blur, psf_sigma_px=sig_psf, background=bkg,
+                          false_alarms_per_frame=TRAIL_FALSE_ALARMS_PER_FRAME)
+        opts = {"ratio_tol": TRAIL_RATIO_TOL, "pattern_tol_px": TRAIL_PATTERN_TOL_PX, **kwargs}
+        sig = (position_sigma_px(d["snr"].to_numpy(float), d["trail_length_px"].to_numpy(float),
+                                 sig_psf) if len(d) else None)
+        res = identify(d[["x_px", "y_px"]].to_numpy(float), d["flux"].to_numpy(float),
+                       database, width_px=w, height_px=h, focal_length_px=focal_length_px,
+                       fov_max_error=fov_max_error, pixel_aspect=pixel_aspect, parity=parity,
+                       sigma_px=sig, false_match_probability=p_false / n_attempts, **opts)
+        res.info["rate"] = {"source": source,
+                            "omega_deg_s": [float(v) for v in np.degrees(omega)], **extra}
+        res.info["detector"] = "trail_matched"
+        return res, d
+
+    t_start = time.perf_counter()
+    if omega_rad_s is not None:
+        omega = np.asarray(omega_rad_s, float).reshape(3)
+        if longest_trail_px(omega, exposure_s, focal_length_px, w, h) > COMPACT_TRAIL_PX:
+            idn, det = with_trails(omega, "given", {})
+            return _with_prob(idn, n_attempts, t_start), det
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NoStarsFoundWarning)
-        det = detect(img, threshold_sigma=threshold_sigma)
-    det = centroid_detections(img, det, replace_flux=False)
-    h, w = img.shape
+        det = detect(clean, threshold_sigma=threshold_sigma, saturation_level=sat,
+                     background=bkg)
+    det = centroid_detections(clean, det, replace_flux=False)
     idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float),
                    database, width_px=w, height_px=h, focal_length_px=focal_length_px,
                    fov_max_error=fov_max_error, pixel_aspect=pixel_aspect, parity=parity,
-                   **kwargs)
+                   false_match_probability=p_false / n_attempts, **kwargs)
+    idn.info["detector"] = "static"
+    if idn.status != "solved" and blind and looks_blurred(det):
+        from ._trail_rate import REFINE_WINDOWS, estimate_rates, refine_rate
+
+        cands = estimate_rates(clean, focal_length_px=float(focal_length_px),
+                               exposure_s=float(exposure_s), background=bkg)
+        # the brightest trails (not a hot cluster or an edge artefact) hold the refinement
+        bright = det.sort_values("flux", ascending=False)
+        centres = bright[elongated(bright)].head(REFINE_WINDOWS)[["x", "y"]].to_numpy(float)
+        tried = []
+        for c in cands[:2]:
+            c = refine_rate(clean, bkg, c, centres, focal_length_px=float(focal_length_px),
+                            exposure_s=float(exposure_s),
+                            psf_sigma_px=1.0 if psf_sigma_px is None else float(psf_sigma_px))
+            extra = {"kind": c.kind, "sigma_deg_s": [float(v) for v in c.sigma_deg_s],
+                     "trail_length_px": c.trail_length_px, "snr": c.snr}
+            res, d = with_trails(c.omega_rad_s, "estimated", extra)
+            tried.append(extra | {"omega_deg_s": [float(v) for v in c.omega_deg_s]})
+            if res.status == "solved":
+                res.info["rate_candidates"] = tried
+                return _with_prob(res, n_attempts, t_start), d
+        idn.info["rate_candidates"] = tried
     if psf_sigma_px is not None and idn.status == "solved":
         t0 = time.perf_counter()
         rms = float(np.nanmedian(det["rms"].to_numpy(float))) if "rms" in det else 1.0
-        sat = float(np.iinfo(img.dtype).max) if np.issubdtype(img.dtype, np.integer) else None
-        idn, xy = refine(img, det[["x_px", "y_px"]].to_numpy(float), idn, database,
+        idn, xy = refine(clean, det[["x_px", "y_px"]].to_numpy(float), idn, database,
                          psf_sigma_px=psf_sigma_px, var0=rms**2, saturation=sat,
                          pixel_aspect=pixel_aspect)
         det.loc[idn.detection_index, "x_px"] = xy[:, 0]
         det.loc[idn.detection_index, "y_px"] = xy[:, 1]
         idn = dataclasses.replace(idn, solve_ms=idn.solve_ms + 1e3 * (time.perf_counter() - t0))
-    return idn, det
+    return _with_prob(idn, n_attempts, t_start), det
+
+
+def _with_prob(idn: Identification, n_attempts: int, t_start: float) -> Identification:
+    """The Bonferroni-corrected false-match probability over the attempts, and the time of
+    the whole solve (detection included) in ``info['total_ms']``."""
+    idn.info["total_ms"] = 1e3 * (time.perf_counter() - t_start)
+    if idn.status != "solved" or n_attempts == 1:
+        return idn
+    return dataclasses.replace(idn, false_match_probability=min(
+        1.0, idn.false_match_probability * n_attempts))

@@ -601,21 +601,14 @@ def solve(image, camera, *, database, rate=None, **kwargs):
     Without a ``rate``, or one within the camera's dynamic range, the stars are detected as
     points (``solve_image``: its own background mesh, thresholded centre of gravity, then
     the identified stars refined by a Gaussian fit with the camera's ``psf_sigma_px``).
-    Above it they are detected as trails of that rate (:func:`process`'s 'trail_matched':
+    Above it they are detected as trails of that rate (the matched-filter trail detector:
     their light centres, mid-exposure) and identified as they are. ``kwargs`` go to
-    :func:`~starbench.processing.identify` (``fov_max_error``, ``parity``, ``prior``...).
+    ``solve_image`` (``parity``, ``blind``, ``saturation_level``) and
+    :func:`~starbench.processing.identify` (``fov_max_error``, ``prior``...).
     """
-    from ._identify import identify, solve_image
+    from ._identify import solve_image
 
-    if rate is None or rate.magnitude_deg_s <= camera.dynamic_range_deg_s * (1.0 + _AUTO_RTOL):
-        return solve_image(image, database, focal_length_px=camera.focal_length_px,
-                           psf_sigma_px=camera.psf_sigma_px or None, **kwargs)
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", NoStarsFoundWarning)
-        det = process(image, camera, rate, method="trail_matched").detections
-    idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float),
-                   database, width_px=camera.width_px, height_px=camera.height_px,
-                   focal_length_px=camera.focal_length_px, **kwargs)
-    return idn, det
+    kw = {"focal_length_px": camera.focal_length_px, "psf_sigma_px": camera.psf_sigma_px or None}
+    if rate is not None and rate.magnitude_deg_s > camera.dynamic_range_deg_s * (1 + _AUTO_RTOL):
+        kw.update(omega_rad_s=rate.omega_rad_s, exposure_s=camera.exposure_s)
+    return solve_image(image, database, **kw, **kwargs)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -100,8 +101,9 @@ def _cmd_render(args) -> int:
     )
 
     out = Path(args.out)
-    if out.suffix.lower() != ".exr":
-        raise UsageError(f"--out must name a FRAME.exr file, got {args.out!r}")
+    fits = out.suffix.lower() in (".fits", ".fit", ".fts")
+    if out.suffix.lower() != ".exr" and not fits:
+        raise UsageError(f"--out must name a FRAME.exr or FRAME.fits file, got {args.out!r}")
     # every file this command writes, checked before anything is computed or written
     defects_path = out.with_suffix(".defects.parquet")
     check_output_paths(out, labels_path(out), defects_path, option="--out")
@@ -117,8 +119,17 @@ def _cmd_render(args) -> int:
         # which bright pixels are defects (hot pixels, cosmic-ray hits), to attribute false
         # detections: FRAME.defects.parquet, one row per pixel (row, col, kind, charge_e);
         # written with the frame in one step (all renamed into place together)
-        exr, parquet = write_frame(out, frame, noisy, extra_meta={"seed": args.seed},
-                                   extra_tables={".defects.parquet": defects})
+        if fits:  # the noisy frame with its true WCS (sim/_fits.py), labels and defects beside
+            from starbench.sim import write_fits_frame
+
+            exr, parquet = write_fits_frame(out, frame, noisy, scene,
+                                            extra_meta={"seed": args.seed})
+            tmp = defects_path.with_name(f".{defects_path.name}.starbench-tmp.{os.getpid()}")
+            defects.to_parquet(tmp, index=False)
+            os.replace(tmp, defects_path)
+        else:
+            exr, parquet = write_frame(out, frame, noisy, extra_meta={"seed": args.seed},
+                                       extra_tables={".defects.parquet": defects})
         if sink is not None:
             sink.log_frame(timeline={"frame": 0, "omega_deg_s": float(scene.motion.omega_deg_s)},
                            images={"clean": frame.clean_e, "noisy": noisy}, truth=frame.labels)
@@ -191,7 +202,9 @@ def add_render(sub) -> None:
                             "normalised image coordinates; default the scene's, 0)")
     p.add_argument("--seed", type=seed, default=0)
     p.add_argument("--renderer", choices=list(RENDERERS), default="analytic")
-    p.add_argument("--out", required=True, help="FRAME.exr (labels go to FRAME.parquet)")
+    p.add_argument("--out", required=True,
+                   help="FRAME.exr (labels go to FRAME.parquet), or FRAME.fits: the noisy "
+                        "frame with its true WCS")
     p.add_argument("--preview", help="also write a PNG preview of the noisy frame")
     add_rerun_argument(p)
     p.add_argument("--json", action="store_true")
@@ -322,6 +335,22 @@ def _cmd_bench_startup(args) -> int:
     return 0
 
 
+def _cmd_bench_solve(args) -> int:
+    from starbench.eval.bench._solve import bench_solve
+    from starbench.eval.cli._json import emit_json
+
+    res = bench_solve(runs=args.runs, repeats=args.repeats)
+    if args.json:
+        emit_json(res)
+    else:
+        print(f"starbench solve process {res['process_s']:.3f} s "
+              f"({res['process_over_python']} x python -c 'import numpy' {res['python_s']:.3f} s);"
+              f" in process: static {res['inproc_static_ms']:.1f} ms, blurred with a rate "
+              f"{res['inproc_blurred_ms']:.1f} ms, no stars {res['no_match_ms']:.1f} ms, first "
+              f"solve {res['first_solve_ms']:.1f} ms ({res['first_over_warm']} x warm)")
+    return 0
+
+
 def add_bench(sub) -> None:
     p = sub.add_parser("bench", help="speed benchmarks (ratios against a library floor)")
     bsub = p.add_subparsers(dest="bench_cmd", required=True)
@@ -347,6 +376,14 @@ def add_bench(sub) -> None:
                     help="processes per command (median)")
     st.add_argument("--json", action="store_true")
     st.set_defaults(func=_cmd_bench_startup)
+    sv = bsub.add_parser("solve", help="starbench solve: whole process vs python -c 'import "
+                                       "numpy', and in-process static / blurred / no-star")
+    sv.add_argument("--runs", type=count("--runs"), default=5,
+                    help="whole processes per figure (median)")
+    sv.add_argument("--repeats", type=count("--repeats"), default=21,
+                    help="in-process calls per figure (median)")
+    sv.add_argument("--json", action="store_true")
+    sv.set_defaults(func=_cmd_bench_solve)
     for name, helptext in (("restore", "Wiener restore vs a bare rfft2/irfft2 round trip"),
                            ("detect", "detection + centroiding vs sep.extract")):
         b = bsub.add_parser(name, help=helptext)
