@@ -34,7 +34,7 @@ import numpy as np
 
 __all__ = ["PatternDB", "build_pattern_db", "load_pattern_db", "pattern_keys",
            "canonical_order", "PATTERN_DB_VERSION", "RATIO_BIN", "LEVEL_RATIO",
-           "PATTERN_STARS_PER_FOV"]
+           "PATTERN_STARS_PER_FOV", "STARS_PER_FOV_RANGE"]
 
 log = logging.getLogger("starbench")
 
@@ -47,6 +47,10 @@ RATIO_BIN = 0.01
 LEVEL_RATIO = 1.4
 #: the separation of pattern stars is set for about this many of them per (level size)^2
 PATTERN_STARS_PER_FOV = 30.0
+#: the range of ``stars_per_fov``: a pattern needs 4 stars in a field, and the number of
+#: patterns grows as ~stars_per_fov^4.7 (fov 10..30 deg, V < 7.5: 924 patterns at 4, 12.3
+#: million (294 MB, 61 s) at 30, over 10 min at 60), so 40 (~1 GB) is the most allowed
+STARS_PER_FOV_RANGE = (4.0, 40.0)
 _N_BINS = int(math.ceil(1.0 / RATIO_BIN)) + 2
 
 
@@ -218,7 +222,7 @@ def _levels(fov_min_deg: float, fov_max_deg: float) -> np.ndarray:
     return np.asarray(sizes)
 
 
-def _check_inputs(fov_min_deg, fov_max_deg, mag_limit):
+def _check_inputs(fov_min_deg, fov_max_deg, mag_limit, stars_per_fov=PATTERN_STARS_PER_FOV):
     for name, v in (("fov_min_deg", fov_min_deg), ("fov_max_deg", fov_max_deg)):
         if not (isinstance(v, int | float) and math.isfinite(v) and 0.5 <= v <= 90.0):
             msg = f"{name} must be within 0.5 <= {name} <= 90 deg, got {v!r}"
@@ -230,6 +234,13 @@ def _check_inputs(fov_min_deg, fov_max_deg, mag_limit):
     if not (isinstance(mag_limit, int | float) and math.isfinite(mag_limit)
             and -2.0 < mag_limit <= 16.0):
         msg = f"mag_limit must be within -2 < mag_limit <= 16 (V), got {mag_limit!r}"
+        raise ValueError(msg)
+    lo, hi = STARS_PER_FOV_RANGE
+    if not (isinstance(stars_per_fov, int | float) and not isinstance(stars_per_fov, bool)
+            and math.isfinite(stars_per_fov) and lo <= stars_per_fov <= hi):
+        msg = (f"stars_per_fov must be within {lo:g} <= stars_per_fov <= {hi:g} pattern stars "
+               f"per (level size)^2 (the database grows as ~stars_per_fov^4.7), got "
+               f"{stars_per_fov!r}")
         raise ValueError(msg)
 
 
@@ -255,7 +266,7 @@ def build_pattern_db(table, *, fov_min_deg: float, fov_max_deg: float, mag_limit
 def _build(table, fov_min_deg, fov_max_deg, mag_limit, stars_per_fov) -> PatternDB:
     from ._astrometry import radec_to_unit
 
-    _check_inputs(fov_min_deg, fov_max_deg, mag_limit)
+    _check_inputs(fov_min_deg, fov_max_deg, mag_limit, stars_per_fov)
     t0 = time.perf_counter()
     v = table["v_mag"].to_numpy(dtype=float)
     sel = np.flatnonzero(np.isfinite(v) & (v < mag_limit))
@@ -383,7 +394,7 @@ def load_pattern_db(catalog=None, *, fov_min_deg: float, fov_max_deg: float,
     """
     from ._load import cache_dir, catalog_cache_key, load_tycho2, resolve_source
 
-    _check_inputs(fov_min_deg, fov_max_deg, mag_limit)
+    _check_inputs(fov_min_deg, fov_max_deg, mag_limit, stars_per_fov)
     if not (isinstance(stars_per_fov, int | float) and math.isfinite(stars_per_fov)
             and 4.0 <= stars_per_fov <= 1000.0):
         msg = f"stars_per_fov must be within 4 <= stars_per_fov <= 1000, got {stars_per_fov!r}"

@@ -360,7 +360,8 @@ def test_5_a_pattern_database_built_for_other_inputs_is_not_used(tmp_path, monke
     t_want: dict = {}
     want = load_pattern_db(fov_min_deg=25.0, fov_max_deg=40.0, mag_limit=4.5, timing=t_want)
     assert other.meta["stars"] != want.meta["stars"]
-    shutil.copyfile(t_other["path"], t_want["path"])  # the mag 4.0 file under 4.5's name
+    shutil.rmtree(t_want["path"])  # the mag 4.0 database under 4.5's name
+    shutil.copytree(t_other["path"], t_want["path"])
     t: dict = {}
     got = load_pattern_db(fov_min_deg=25.0, fov_max_deg=40.0, mag_limit=4.5, timing=t)
     assert not t["cached"]
