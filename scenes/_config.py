@@ -156,6 +156,9 @@ class Sensor:
     # The optics that image a star: "psf" (the psf_kind model above) or "lens:<name>", a
     # traced prescription of scenes/lenses/<name>.toml (issue 24; no renderer uses it yet).
     optics: str = "psf"
+    # Traced lens only: None images each star's spectrum in bands (blackbody at its B-V x QE x
+    # transmission, sim/_atlas.py); a wavelength (nm) images that one wavelength (checks).
+    wavelength_nm: float | None = None
     qe: float = 0.25
     optics_transmission: float = 0.8
     zero_point_ph_s_cm2: float = 3.0e6
@@ -242,6 +245,8 @@ class Sensor:
         # UV to thermal IR: beyond, the diffraction tables get degenerate or huge
         _num(self, "psf_wavelength_nm", "nm", ge=100, le=20000)
         self._check_optics()
+        if self.wavelength_nm is not None:  # the glass catalogues' Sellmeier range
+            _num(self, "wavelength_nm", "nm", ge=200, le=2500)
         _num(self, "qe", "", gt=0, le=1)
         _num(self, "optics_transmission", "", gt=0, le=1)
         _num(self, "zero_point_ph_s_cm2", "photons/s/cm^2", gt=0)

@@ -32,7 +32,6 @@ from ._kernels import (
     track_samples,
     track_samples_span,
 )
-from ._lens import require_psf_optics
 from ._psf import PSFTable, gauss_pillbox_table, pillbox_table, psf_table_from_array
 
 __all__ = ["Frame", "render_analytic", "camera_for", "distortion_array",
@@ -297,7 +296,13 @@ def render_analytic(
     consecutive samples are at most ``time_step_px`` apart. Each sample deposits e-/N with
     the PSF integrated over pixel areas.
     """
-    require_psf_optics(scene, "analytic")
+    if scene.sensor.optics != "psf":  # a traced lens: its PSF atlas (sim/_atlas.py)
+        if psf_table is not None or psf_oversample is not None:
+            msg = f"psf_table applies to optics='psf', not optics={scene.sensor.optics!r}"
+            raise ValueError(msg)
+        from ._atlas import render_lens
+
+        return render_lens(scene, stars, catalog=catalog, time_step_px=time_step_px, seed=seed)
     check_frame_memory(scene)
     if stars is None:
         stars = field_stars(scene, catalog=catalog)

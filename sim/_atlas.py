@@ -1,0 +1,540 @@
+"""A field- and wavelength-dependent PSF atlas of a traced lens, and the analytic renderer's
+path through it (``optics = "lens:<name>"``; issue 24, deliverable 4).
+
+The atlas is built from :func:`starbench.sim.spot_rays` (the sequential trace of
+``sim/_lens.py``) on a detector ``detector_distance_mm`` behind the last vertex (best focus at
+the lens's design wavelength + ``defocus_um``, as ``starbench scene info`` prints it):
+
+- **Grid.** Nodes at pinhole radii rho_i = i * spacing px from the principal point, 0 to past
+  the frame's corner (field angle theta_i = atan(rho_i / f_px)); the prescription is
+  rotationally symmetric, so one radial line serves the whole field: the PSF at radius rho is
+  turned to the star's azimuth (its radial axis along the star's direction from the principal
+  point; it is mirror-symmetric about that axis).
+- **Each node, each band**: the passing rays' landing points (equal power per ray), in px,
+  binned into square cells of ``cell_px`` that keep their mass and the mean position of their
+  rays (so the binned PSF has the rays' centroid exactly and their second moment to within
+  the cell's), **centred on the PSF's centroid**; the node stores the centroid's radial
+  position minus rho (the *offset*: distortion and lateral colour, out of the trace, not
+  Brown-Conrady) and the collecting area, the sum of spot_rays' cos(theta) h^2 per ray (mm^2).
+- **Bands.** ``sensor.wavelength_nm`` set: that wavelength alone. Otherwise the sensor's
+  response QE(lambda) x transmission(lambda) on 1 nm, cut into :data:`N_BANDS` bands holding
+  equal shares of an A0V star's electrons (blackbody at T(B-V = 0), scenes/_colour.py), each
+  traced at its A0V-weighted mean wavelength; a star of colour B-V weights band b by
+  w_b = int_b N(lambda, T) QE tau / int N(lambda, T) QE tau (the renderer's colour model).
+- **Between nodes** (along rho): the PSF is the linear blend of the two nodes' centroid-centred
+  PSFs (its second moment is then the linear interpolation of theirs), its offset and area
+  cubic splines through the nodes (per band, then combined with the star's band weights and
+  areas).
+
+Rendering: each star's exact pinhole track (``track_samples``, as the Gaussian path) at steps
+of at most :data:`TIME_STEP_PX`; at each sample the star's light centre is the pinhole point
+moved radially by its offset, its flux the star's electrons (``Sensor.electrons_for_mag``, which
+assumes the paraxial pupil pi (D/2)^2) times A(rho) / (pi (D/2)^2), i.e. the traced collecting
+area (on axis 3.8 % more than the 40 mm pupil of star1000_lens) including the vignetting and
+the cos(theta) of the oblique beam: the relative illumination of ``sim/_lens.py``. Each cell
+is laid on the pixels as a ``cell_px`` square integrated over their areas (exact overlaps).
+
+Labels: start, mid and end are the traced light centres (pinhole + offset) at t = 0, T/2 and
+T; ``x/y_centroid_px`` is the centroid of the star's noiseless pixel image (all its samples'
+deposits, inside the frame or not), so it equals the rendered centroid; ``electrons`` is what
+the lens delivers (the time average of the area factor along the track).
+
+The atlas is cached on disk (``sim/_diskcache.py``) keyed by the prescription, the detector
+distance, the pitch and focal length, the grid, the wavelengths, the rays and the code.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property, lru_cache
+
+import numba
+import numpy as np
+
+from ._diskcache import cached_arrays
+from ._lens import _passing_beam, beam_launch, best_focus_mm, spot_on_plane, spot_rays, trace_rays
+
+__all__ = ["LensAtlas", "N_BANDS", "TIME_STEP_PX", "atlas_for", "band_weights", "build_atlas",
+           "render_lens", "spectral_bands"]
+
+#: spectral bands of a star's light when the sensor names no single wavelength_nm
+N_BANDS = 5
+#: node spacing along the pinhole radius, px (interpolation error: tests/test_lens_atlas.py)
+NODE_SPACING_PX = 32.0
+#: the grid reaches this far past the frame's corner (stars just outside still shed light in)
+GRID_MARGIN_PX = 48.0
+#: lattice rays across the entrance pupil per node (spot_rays' ``rays_across``): RMS radii
+#: within 0.05 % of 401 rays across at 0 and 11.3 deg
+RAYS_ACROSS = 201
+#: side of the square cells the landing points are binned into, px. At 1 px each cell laid
+#: on the pixels is the cloud-in-cell tent, which keeps its position as the pixel image's
+#: centroid exactly, and the pixel image's second moment is the rays' + 1/12 px^2 per axis
+#: (the cell's lost spread 1/12 + the tent's 1/6 on average over phases, as a
+#: pixel-integrated continuous PSF: its variance + 1/12); the kernel assumes 1 px
+CELL_PX = 1.0
+#: largest focal-plane step between time samples, px: the cells' 1 px tent has no response
+#: at the 1 px sampling frequency along a row or column, and the PSFs (>= 0.7 px RMS) damp it
+#: along other directions
+TIME_STEP_PX = 1.0
+
+
+@dataclass(frozen=True, eq=False)
+class LensAtlas:
+    """The PSF atlas of one lens, detector and pixel geometry (module notes).
+
+    Arrays: ``radii_px`` (N,) node pinhole radii; ``wavelengths_nm`` (B,); ``offset_px``
+    (B, N) the PSF centroid's radial position minus the node's pinhole radius; ``area_mm2``
+    (B, N) the collecting area; ``rms_px`` (B, N) the rays' RMS radius about their centroid;
+    ``cells`` (B, N, 3, n_r, n_t): per cell of side ``cell_px`` the rays' mass (a node's sums
+    to 1), mass x tangential and mass x radial position (px, from the node's pinhole point),
+    cell (a, c) centred at (t, r) = (``origin_px[0]`` + c, ``origin_px[1]`` + a) x cell_px.
+    """
+
+    lens_name: str
+    detector_distance_mm: float
+    pixel_pitch_um: float
+    focal_length_px: float
+    cell_px: float
+    radii_px: np.ndarray
+    wavelengths_nm: np.ndarray
+    offset_px: np.ndarray
+    area_mm2: np.ndarray
+    rms_px: np.ndarray
+    cells: np.ndarray
+    origin_px: np.ndarray
+
+    @property
+    def spacing_px(self) -> float:
+        return float(self.radii_px[1] - self.radii_px[0])
+
+    @property
+    def reach_px(self) -> float:
+        """Farthest a cell lies from its PSF's centroid, px (a bound: the grid's span)."""
+        n_r, n_t = self.cells.shape[-2:]
+        span_t = max(abs(self.origin_px[0]), abs(self.origin_px[0] + n_t - 1)) * self.cell_px
+        span_r = max(abs(self.origin_px[1]), abs(self.origin_px[1] + n_r - 1)) * self.cell_px
+        off = float(np.abs(self.offset_px).max())
+        return float(math.hypot(span_t, span_r + off)) + 1.0
+
+    def psf_cells(self, node: int, band_weights=None) -> np.ndarray:
+        """The PSF at node ``node`` for a star whose light falls into the bands by
+        ``band_weights`` (B,) (default: the first band alone), centred on its own centroid:
+        (K, 3) of (tangential px, radial px, mass), masses summing to 1. The bands enter in
+        proportion to weight x collecting area; each cell keeps the mean position of all its
+        rays, so the centroid is the rays' (zero here) and the second moment theirs to within
+        the cells'."""
+        if band_weights is None:
+            band_weights = np.eye(self.wavelengths_nm.size)[0]
+        w = np.asarray(band_weights, dtype=float) * self.area_mm2[:, node]
+        d = np.tensordot(w / w.sum(), self.cells[:, node], axes=(0, 0))  # (3, n_r, n_t)
+        m = d[0]
+        keep = m > 0
+        mass = m[keep]
+        t = d[1][keep] / mass
+        r = d[2][keep] / mass
+        total = mass.sum()
+        t -= np.sum(mass * t) / total
+        r -= np.sum(mass * r) / total
+        return np.stack([t, r, mass / total], axis=1)
+
+    @cached_property
+    def _splines(self):
+        from scipy.interpolate import CubicSpline
+
+        return (CubicSpline(self.radii_px, self.offset_px, axis=1),
+                CubicSpline(self.radii_px, self.area_mm2, axis=1))
+
+    def offset_at(self, rho_px) -> np.ndarray:
+        """Per band, the centroid's radial offset (px) at pinhole radii ``rho_px``: (B, ...)."""
+        return self._splines[0](np.clip(rho_px, 0.0, self.radii_px[-1]))
+
+    def area_at(self, rho_px) -> np.ndarray:
+        """Per band, the collecting area (mm^2) at pinhole radii ``rho_px``: (B, ...)."""
+        return self._splines[1](np.clip(rho_px, 0.0, self.radii_px[-1]))
+
+
+def _node_rays(lens, field_deg, wavelength_nm, det_mm, pitch_mm, rays_across):
+    """(landing points (n, 2) px, tangential and radial; collecting area mm^2 per ray)."""
+    xy, area = spot_rays(lens, field_deg, wavelength_nm, detector_distance_mm=det_mm,
+                         rays_across=rays_across)
+    return xy / pitch_mm, area
+
+
+def build_atlas(lens, *, detector_distance_mm: float, pixel_pitch_um: float,
+                focal_length_px: float, radii_px, wavelengths_nm, rays_across: int = RAYS_ACROSS,
+                cell_px: float = CELL_PX) -> LensAtlas:
+    """Trace ``lens`` at every node radius and wavelength into a :class:`LensAtlas` (disk-cached:
+    the same prescription, detector, geometry, grid and wavelengths are traced once)."""
+    radii = np.asarray(radii_px, dtype=float)
+    wls = np.atleast_1d(np.asarray(wavelengths_nm, dtype=float))
+    pitch_mm = pixel_pitch_um * 1e-3
+    det = float(detector_distance_mm)
+    cell = float(cell_px)
+
+    def compute():
+        nb, nn = len(wls), len(radii)
+        off = np.empty((nb, nn))
+        area = np.empty_like(off)
+        rms = np.empty_like(off)
+        rays = []
+        for b, wl in enumerate(wls):
+            for i, rho in enumerate(radii):
+                field = math.degrees(math.atan(rho / focal_length_px))
+                xy, a = _node_rays(lens, field, float(wl), det, pitch_mm, rays_across)
+                xy[:, 1] -= rho
+                cen = xy.mean(axis=0)
+                d = xy - cen
+                off[b, i] = cen[1]
+                area[b, i] = len(xy) * a
+                rms[b, i] = np.sqrt(np.mean(np.sum(d * d, axis=1)))
+                rays.append(xy)
+        allxy = np.concatenate(rays)
+        lo = np.floor(allxy.min(axis=0) / cell + 0.5).astype(np.int64) - 1
+        hi = np.floor(allxy.max(axis=0) / cell + 0.5).astype(np.int64) + 1
+        n_t, n_r = (hi - lo + 1).tolist()
+        cells = np.zeros((nb, nn, 3, n_r, n_t))
+        for k, xy in enumerate(rays):
+            b, i = divmod(k, nn)
+            jt = np.floor(xy[:, 0] / cell + 0.5).astype(np.int64) - lo[0]
+            jr = np.floor(xy[:, 1] / cell + 0.5).astype(np.int64) - lo[1]
+            flat = jr * n_t + jt
+            m = 1.0 / len(xy)
+            for q, wgt in enumerate((None, xy[:, 0], xy[:, 1])):
+                cells[b, i, q] = np.bincount(flat, weights=None if wgt is None else wgt,
+                                             minlength=n_r * n_t).reshape(n_r, n_t) * m
+        return off, area, rms, cells, lo.astype(float)
+
+    inputs = (repr(lens), det, float(pixel_pitch_um), float(focal_length_px),
+              tuple(radii.tolist()), tuple(wls.tolist()), int(rays_across), cell)
+    off, area, rms, cells, origin = cached_arrays(
+        "lens_atlas", inputs, compute,
+        code=(build_atlas, _node_rays, spot_rays, _passing_beam, beam_launch, trace_rays,
+              spot_on_plane))
+    return LensAtlas(lens_name=lens.name, detector_distance_mm=det,
+                     pixel_pitch_um=float(pixel_pitch_um), focal_length_px=float(focal_length_px),
+                     cell_px=cell, radii_px=radii, wavelengths_nm=wls, offset_px=off,
+                     area_mm2=area, rms_px=rms, cells=cells, origin_px=origin)
+
+
+# ------------------------------------------------------------------------------ spectrum
+
+def _response(sensor):
+    from starbench.scenes._colour import _grid_curve
+
+    lam = np.arange(300.0, 1101.0, 1.0)
+    resp = (_grid_curve(lam, sensor.qe_curve_nm, sensor.qe_curve)
+            * _grid_curve(lam, sensor.transmission_curve_nm, sensor.transmission_curve))
+    return lam, resp
+
+
+def spectral_bands(sensor, n_bands: int = N_BANDS) -> tuple[np.ndarray, np.ndarray]:
+    """(wavelengths_nm (B,), edges_nm (B + 1,)): the bands a star's light is traced in.
+
+    ``sensor.wavelength_nm`` set: that one wavelength (edges NaN). A sensor without spectral
+    curves: its ``psf_wavelength_nm``. Otherwise ``n_bands`` bands of the response QE x
+    transmission holding equal shares of an A0V star's photo-electrons, each traced at its
+    A0V-weighted mean wavelength.
+    """
+    if sensor.wavelength_nm is not None:
+        return np.array([float(sensor.wavelength_nm)]), np.array([np.nan, np.nan])
+    if not sensor.qe_curve and not sensor.transmission_curve:
+        return np.array([float(sensor.psf_wavelength_nm)]), np.array([np.nan, np.nan])
+    from starbench.scenes._colour import photon_radiance, temperature_for_bv
+
+    lam, resp = _response(sensor)
+    s = photon_radiance(lam, temperature_for_bv(0.0)) * resp
+    cum = np.concatenate([[0.0], np.cumsum(0.5 * (s[1:] + s[:-1]))])
+    cum /= cum[-1]
+    edges = np.interp(np.linspace(0.0, 1.0, n_bands + 1), cum, lam)
+    edges[0], edges[-1] = lam[np.nonzero(s > 0)[0][[0, -1]]]
+    centres = np.empty(n_bands)
+    for b in range(n_bands):
+        sel = (lam >= edges[b]) & (lam <= edges[b + 1])
+        centres[b] = float(np.sum(lam[sel] * s[sel]) / np.sum(s[sel]))
+    return centres, edges
+
+
+def band_weights(sensor, bv_mag, edges_nm) -> np.ndarray:
+    """(n, B): each star's share of its photo-electrons in each band (rows sum to 1); B-V NaN:
+    the sensor's ``default_bv_mag``."""
+    bv = np.atleast_1d(np.asarray(bv_mag, dtype=float))
+    bv = np.where(np.isnan(bv), sensor.default_bv_mag, bv)
+    if len(edges_nm) == 2 and np.isnan(edges_nm[0]):
+        return np.ones((len(bv), 1))
+    from starbench.scenes._colour import BV_RANGE, photon_radiance, temperature_for_bv
+
+    lam, resp = _response(sensor)
+    grid = np.round(np.linspace(BV_RANGE[0], BV_RANGE[1], 241), 10)
+    rad = photon_radiance(lam[None, :], temperature_for_bv(grid)[:, None]) * resp[None, :]
+    band = np.clip(np.searchsorted(edges_nm, lam, side="right") - 1, 0, len(edges_nm) - 2)
+    w = np.stack([rad[:, band == b].sum(axis=1) for b in range(len(edges_nm) - 1)], axis=1)
+    w /= w.sum(axis=1, keepdims=True)
+    bvc = np.clip(bv, *BV_RANGE)
+    return np.stack([np.interp(bvc, grid, w[:, b]) for b in range(w.shape[1])], axis=1)
+
+
+# ------------------------------------------------------------------------------ per scene
+
+@lru_cache(maxsize=8)
+def _detector_distance_mm(lens, defocus_um: float) -> float:
+    """Last vertex to the detector: best focus at the design wavelength + defocus (as ``scene
+    info``'s ``detector_distance_mm``)."""
+    return best_focus_mm(lens, lens.design_wavelength_nm) + defocus_um * 1e-3
+
+
+@lru_cache(maxsize=8)
+def _atlas_cached(lens, det, pitch, f_px, radii, wls) -> LensAtlas:
+    return build_atlas(lens, detector_distance_mm=det, pixel_pitch_um=pitch,
+                       focal_length_px=f_px, radii_px=radii, wavelengths_nm=wls)
+
+
+def atlas_for(sensor) -> LensAtlas:
+    """The atlas of ``sensor``'s traced lens (``optics = "lens:<name>"``), built once per
+    process and cached on disk."""
+    lens = sensor.lens
+    if lens is None:
+        msg = f"atlas_for needs optics = 'lens:<name>', got optics={sensor.optics!r}"
+        raise ValueError(msg)
+    det = _detector_distance_mm(lens, float(sensor.defocus_um))
+    reach = math.hypot(sensor.width_px / 2.0, sensor.height_px / 2.0) + GRID_MARGIN_PX
+    n = int(math.ceil(reach / NODE_SPACING_PX)) + 1
+    radii = tuple(float(NODE_SPACING_PX * i) for i in range(n))
+    wls, _ = spectral_bands(sensor)
+    return _atlas_cached(lens, det, float(sensor.pixel_pitch_um), float(sensor.focal_length_px),
+                         radii, tuple(wls.tolist()))
+
+
+def star_point_sets(atlas: LensAtlas, weights: np.ndarray, node_lo: np.ndarray,
+                    node_hi: np.ndarray):
+    """Each star's PSF (:meth:`LensAtlas.psf_cells` with its band weights) at its nodes
+    node_lo..node_hi: (points (P, 3), start (S,), count (S,), base (n,)), set base[s] + (i -
+    node_lo[s]) being star s at node i."""
+    sets = []
+    base = np.zeros(len(weights), dtype=np.int64)
+    memo = {}
+    for s in range(len(weights)):
+        base[s] = len(sets)
+        key_w = weights[s].tobytes()
+        for i in range(int(node_lo[s]), int(node_hi[s]) + 1):
+            key = (key_w, i)
+            if key not in memo:
+                memo[key] = atlas.psf_cells(i, weights[s])
+            sets.append(memo[key])
+    count = np.array([len(p) for p in sets], dtype=np.int64)
+    start = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
+    pts = np.ascontiguousarray(np.concatenate(sets)) if sets else np.zeros((0, 3))
+    return pts, start, count, base
+
+
+@numba.njit(cache=True, nogil=True)
+def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, set_start,
+                set_count, reach_px, deposited, moments):  # pragma: no cover
+    """For each sample k: the cells of point set ``set_a[k]`` (weight 1 - frac_b[k]) and
+    ``set_a[k] + 1`` (weight frac_b[k]), turned so that their radial axis is (cosp, sinp), laid
+    around (xc, yc) as 1 px squares integrated over the pixels (pixel (i, j) spans [j - 1/2,
+    j + 1/2) x [i - 1/2, i + 1/2)): the cloud-in-cell weights of the 4 pixels around each
+    cell's centre, times wk[k]. No cell is farther than ``reach_px`` from the centre (the
+    bounds checks are skipped for samples that far inside the frame). ``deposited[s]``: what
+    landed in the frame; ``moments[s]``: (sum v, sum v x, sum v y) of every deposit, in the
+    frame or not (the pixel image's centroid: cloud-in-cell keeps each cell's position)."""
+    h, w = image.shape
+    for k in range(xc.shape[0]):
+        x0 = xc[k]
+        y0 = yc[k]
+        if not (math.isfinite(x0) and math.isfinite(y0)):
+            continue
+        if (x0 + reach_px < -1.0 or x0 - reach_px > w or y0 + reach_px < -1.0
+                or y0 - reach_px > h):
+            continue
+        inside = (x0 - reach_px >= 1.0 and x0 + reach_px <= w - 2.0
+                  and y0 - reach_px >= 1.0 and y0 + reach_px <= h - 2.0)
+        c = cosp[k]
+        s = sinp[k]
+        st = star[k]
+        acc = 0.0
+        m0 = 0.0
+        mx = 0.0
+        my = 0.0
+        for side in range(2):
+            sw = wk[k] * (frac_b[k] if side == 1 else 1.0 - frac_b[k])
+            if sw == 0.0:
+                continue
+            q = set_a[k] + side
+            a0 = set_start[q]
+            for p in range(a0, a0 + set_count[q]):
+                t = pt[p]
+                r = pr[p]
+                v = sw * pm[p]
+                x = x0 + r * c - t * s
+                y = y0 + r * s + t * c
+                m0 += v
+                mx += v * x
+                my += v * y
+                j0 = int(math.floor(x))
+                i0 = int(math.floor(y))
+                ax = x - j0
+                ay = y - i0
+                v00 = v * (1.0 - ax) * (1.0 - ay)
+                v01 = v * ax * (1.0 - ay)
+                v10 = v * (1.0 - ax) * ay
+                v11 = v * ax * ay
+                if inside:
+                    image[i0, j0] += v00
+                    image[i0, j0 + 1] += v01
+                    image[i0 + 1, j0] += v10
+                    image[i0 + 1, j0 + 1] += v11
+                    acc += v
+                    continue
+                if 0 <= i0 < h:
+                    if 0 <= j0 < w:
+                        image[i0, j0] += v00
+                        acc += v00
+                    if 0 <= j0 + 1 < w:
+                        image[i0, j0 + 1] += v01
+                        acc += v01
+                if 0 <= i0 + 1 < h:
+                    if 0 <= j0 < w:
+                        image[i0 + 1, j0] += v10
+                        acc += v10
+                    if 0 <= j0 + 1 < w:
+                        image[i0 + 1, j0 + 1] += v11
+                        acc += v11
+        deposited[st] += acc
+        moments[st, 0] += m0
+        moments[st, 1] += mx
+        moments[st, 2] += my
+
+
+def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None = None,
+                seed: int | None = None):
+    """The analytic renderer through ``scene``'s traced lens (module notes): clean frame (e-)
+    and labels, as :func:`~starbench.sim._render.render_analytic` returns them."""
+    from ._kernels import NO_DISTORTION, track_samples
+    from ._render import (
+        Frame,
+        _label_table,
+        camera_for,
+        check_frame_memory,
+        coarse_tracks,
+        field_stars,
+        frame_meta,
+        peak_pixels,
+        rotate_about,
+        star_colours,
+        star_directions,
+    )
+
+    s = scene.sensor
+    if s.readout != "global":
+        msg = (f"optics={s.optics!r} renders a global shutter only for now, got "
+               f"readout={s.readout!r}")
+        raise ValueError(msg)
+    if s.has_distortion:
+        msg = (f"optics={s.optics!r} takes its distortion from the trace: distortion_k1, "
+               "distortion_k2, distortion_p1 and distortion_p2 must be 0")
+        raise ValueError(msg)
+    check_frame_memory(scene)
+    if stars is None:
+        stars = field_stars(scene, catalog=catalog)
+    atlas = atlas_for(s)
+    _, edges = spectral_bands(s)
+    cam = camera_for(scene)
+    T = s.exposure_s
+    step = TIME_STEP_PX if time_step_px is None else float(time_step_px)
+    if not (step > 0 and math.isfinite(step)):
+        msg = f"time_step_px must be > 0 px, got {time_step_px!r}"
+        raise ValueError(msg)
+    n = len(stars)
+    v0, axis, wmag = star_directions(scene, stars)
+    colours = star_colours(stars)
+    paper = scene.noise.mode == "paper"
+    electrons = s.electrons_for_mag(stars["v_mag"].to_numpy(), colours, colour=not paper)
+    bv = np.full(n, np.nan) if colours is None or paper else colours
+    if paper:
+        bv = np.zeros(n)  # the paper's colour-blind stars: A0V's band shares
+    weights = band_weights(s, bv, edges)  # (n, B)
+
+    reach_px = atlas.reach_px
+    reach = reach_px + 2.0
+    length, visible = coarse_tracks(cam, v0, axis, wmag, T, reach)
+    nsamp = np.maximum(1, np.ceil(1.02 * length / step).astype(np.int64))
+    nsamp[~visible] = 0
+    n_total = int(nsamp.sum())
+    star_idx = np.repeat(np.arange(n), nsamp)
+    xk = np.empty(n_total)
+    yk = np.empty(n_total)
+    track_samples(np.ascontiguousarray(v0), np.ascontiguousarray(axis), wmag, T, nsamp,
+                  cam.focal_length_px, cam.cx, cam.cy, xk, yk, NO_DISTORTION)
+    dx = xk - cam.cx
+    dy = yk - cam.cy
+    rho = np.hypot(dx, dy)
+    fin = np.isfinite(rho)
+    rho_c = np.where(fin, np.clip(rho, 0.0, atlas.radii_px[-1]), 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cosp = np.where(rho > 0, dx / rho, 1.0)
+        sinp = np.where(rho > 0, dy / rho, 0.0)
+    # the star's light centre and flux factor at each sample (band-weighted, traced areas)
+    wb = weights[star_idx].T  # (B, K)
+    area_b = atlas.area_at(rho_c) * wb
+    area = area_b.sum(axis=0)
+    offset = (atlas.offset_at(rho_c) * area_b).sum(axis=0) / np.where(area > 0, area, 1.0)
+    pupil_mm2 = math.pi * (s.aperture_mm / 2.0) ** 2
+    factor = area / pupil_mm2
+    xc = np.where(fin, xk + offset * cosp, np.nan)
+    yc = np.where(fin, yk + offset * sinp, np.nan)
+    # node interval of each sample, and each star's range of nodes
+    last = atlas.radii_px.size - 2
+    node = np.minimum(np.floor(rho_c / atlas.spacing_px).astype(np.int64), last)
+    frac_b = np.clip(rho_c / atlas.spacing_px - node, 0.0, 1.0)
+    lo = np.full(n, np.iinfo(np.int64).max, dtype=np.int64)
+    node_hi = np.full(n, -1, dtype=np.int64)
+    np.minimum.at(lo, star_idx, node)
+    np.maximum.at(node_hi, star_idx, node + 1)
+    node_lo = np.where(node_hi >= 0, lo, 0)
+    pts, set_start, set_count, base = star_point_sets(atlas, weights, node_lo, node_hi)
+    set_a = base[star_idx] + node - node_lo[star_idx]
+    wk = np.repeat(electrons / np.maximum(nsamp, 1), nsamp) * factor
+
+    image = np.zeros((s.height_px, s.width_px), dtype=np.float32)
+    deposited = np.zeros(n)
+    moments = np.zeros((n, 3))
+    splat_cells(image, np.ascontiguousarray(xc), np.ascontiguousarray(yc),
+                np.ascontiguousarray(cosp), np.ascontiguousarray(sinp), wk,
+                np.ascontiguousarray(set_a, dtype=np.int64), np.ascontiguousarray(frac_b),
+                star_idx, np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]),
+                np.ascontiguousarray(pts[:, 2]), set_start, set_count, reach_px, deposited,
+                moments)
+
+    # labels: the traced light centres at t = 0, T/2, T
+    ends = rotate_about(v0[:, None, :], axis, -wmag * np.array([0.0, T / 2, T])[None, :])
+    xe, ye = cam.project(ends)
+    ex, ey = xe - cam.cx, ye - cam.cy
+    er = np.hypot(ex, ey)
+    er_c = np.clip(np.nan_to_num(er), 0.0, atlas.radii_px[-1])
+    a_e = atlas.area_at(er_c) * weights.T[:, :, None]  # (B, n, 3)
+    off_e = (atlas.offset_at(er_c) * a_e).sum(axis=0) / np.maximum(a_e.sum(axis=0), 1e-300)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ux = np.where(er > 0, ex / er, 0.0)
+        uy = np.where(er > 0, ey / er, 0.0)
+        xe = xe + off_e * ux
+        ye = ye + off_e * uy
+        delivered = np.bincount(star_idx, weights=wk, minlength=n)
+        xcen = np.where(moments[:, 0] > 0, moments[:, 1] / moments[:, 0], np.nan)
+        ycen = np.where(moments[:, 0] > 0, moments[:, 2] / moments[:, 0], np.nan)
+        frac = np.where(delivered > 0, deposited / delivered, 0.0)
+    same = star_idx[1:] == star_idx[:-1]
+    tl = np.bincount(star_idx[1:][same], weights=np.hypot(np.diff(xc), np.diff(yc))[same],
+                     minlength=n)
+    tl = tl * (nsamp / np.maximum(nsamp - 1, 1))
+    tl = np.where(nsamp > 1, tl, length)
+    peak = peak_pixels(image, xc, yc, star_idx, n)
+    labels = _label_table(scene, stars, delivered, xe, ye, xcen, ycen, tl, frac, peak,
+                          np.zeros(n), np.full(n, T))
+    labels = labels.loc[frac > 0].reset_index(drop=True)
+    meta = frame_meta(scene, seed=seed, renderer="analytic")
+    meta["optics"] = {"lens": atlas.lens_name, "detector_distance_mm": atlas.detector_distance_mm,
+                      "wavelengths_nm": [float(w) for w in atlas.wavelengths_nm],
+                      "atlas_nodes": int(atlas.radii_px.size),
+                      "atlas_spacing_px": atlas.spacing_px, "cell_px": atlas.cell_px}
+    return Frame(image, labels, meta)
