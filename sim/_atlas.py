@@ -22,9 +22,10 @@ the lens's design wavelength + ``defocus_um``, as ``starbench scene info`` print
   traced at its A0V-weighted mean wavelength; a star of colour B-V weights band b by
   w_b = int_b N(lambda, T) QE tau / int N(lambda, T) QE tau (the renderer's colour model).
 - **Between nodes** (along rho): the PSF is the linear blend of the two nodes' centroid-centred
-  PSFs (its second moment is then the linear interpolation of theirs), its offset and area
-  cubic splines through the nodes (per band, then combined with the star's band weights and
-  areas).
+  PSFs (its second moment is then the linear interpolation of theirs; in the first interval
+  the blend is linear in rho^2, as the spot's second moment is near the axis), its offset and
+  area cubic (4-point Lagrange) through the nodes, per band, then combined with the star's band
+  weights and areas.
 
 Rendering: each star's exact pinhole track (``track_samples``, as the Gaussian path) at steps
 of at most :data:`TIME_STEP_PX`; at each sample the star's light centre is the pinhole point
@@ -47,7 +48,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from functools import lru_cache
 
 import numba
 import numpy as np
@@ -60,8 +61,10 @@ __all__ = ["LensAtlas", "N_BANDS", "TIME_STEP_PX", "atlas_for", "band_weights", 
 
 #: spectral bands of a star's light when the sensor names no single wavelength_nm
 N_BANDS = 5
-#: node spacing along the pinhole radius, px (interpolation error: tests/test_lens_atlas.py)
-NODE_SPACING_PX = 32.0
+#: node spacing along the pinhole radius, px: halfway between nodes the linear blend's RMS
+#: radius is within 0.5 % of a direct trace at 550 nm for the double Gauss at 80 um
+#: (1.2 % at 32 px; tests/test_lens_atlas.py)
+NODE_SPACING_PX = 16.0
 #: the grid reaches this far past the frame's corner (stars just outside still shed light in)
 GRID_MARGIN_PX = 48.0
 #: lattice rays across the entrance pupil per node (spot_rays' ``rays_across``): RMS radii
@@ -138,20 +141,29 @@ class LensAtlas:
         r -= np.sum(mass * r) / total
         return np.stack([t, r, mass / total], axis=1)
 
-    @cached_property
-    def _splines(self):
-        from scipy.interpolate import CubicSpline
-
-        return (CubicSpline(self.radii_px, self.offset_px, axis=1),
-                CubicSpline(self.radii_px, self.area_mm2, axis=1))
-
     def offset_at(self, rho_px) -> np.ndarray:
         """Per band, the centroid's radial offset (px) at pinhole radii ``rho_px``: (B, ...)."""
-        return self._splines[0](np.clip(rho_px, 0.0, self.radii_px[-1]))
+        return _cubic(self.offset_px, self.spacing_px, rho_px, odd=True)
 
     def area_at(self, rho_px) -> np.ndarray:
         """Per band, the collecting area (mm^2) at pinhole radii ``rho_px``: (B, ...)."""
-        return self._splines[1](np.clip(rho_px, 0.0, self.radii_px[-1]))
+        return _cubic(self.area_mm2, self.spacing_px, rho_px)
+
+
+def _cubic(values, spacing_px: float, rho_px, *, odd: bool = False) -> np.ndarray:
+    """Cubic (4-point Lagrange) interpolation of ``values`` (B, N) on nodes 0, h, 2h, ... at
+    ``rho_px`` (clipped to the grid). The lens is rotationally symmetric, so node -h mirrors
+    node h: the same value (an area, even in rho) or its negative (``odd``: the radial offset
+    of the image, odd in the signed radius)."""
+    mirror = -values[:, 1:2] if odd else values[:, 1:2]
+    v = np.concatenate([mirror, values], axis=1)  # index k + 1 holds node k
+    n = values.shape[1]
+    u = np.clip(np.asarray(rho_px, dtype=float), 0.0, (n - 1) * spacing_px) / spacing_px
+    i = np.clip(np.floor(u).astype(np.int64), 0, n - 3)
+    t = u - i
+    w = (-t * (t - 1) * (t - 2) / 6, (t + 1) * (t - 1) * (t - 2) / 2,
+         -(t + 1) * t * (t - 2) / 2, (t + 1) * t * (t - 1) / 6)
+    return sum(wk * v[:, i + k] for k, wk in enumerate(w))
 
 
 def _node_rays(lens, field_deg, wavelength_nm, det_mm, pitch_mm, rays_across):
@@ -303,6 +315,13 @@ def atlas_for(sensor) -> LensAtlas:
     wls, _ = spectral_bands(sensor)
     return _atlas_cached(lens, det, float(sensor.pixel_pitch_um), float(sensor.focal_length_px),
                          radii, tuple(wls.tolist()))
+
+
+def blend_weight(rho_px, spacing_px: float, node) -> np.ndarray:
+    """Weight of node ``node + 1`` in the PSF at pinhole radius ``rho_px`` (linear in rho; in
+    the first interval linear in rho^2, as the spot's second moment grows near the axis)."""
+    u = np.clip(np.asarray(rho_px, dtype=float) / spacing_px - node, 0.0, 1.0)
+    return np.where(node == 0, u * u, u)
 
 
 def star_point_sets(atlas: LensAtlas, weights: np.ndarray, node_lo: np.ndarray,
@@ -486,7 +505,7 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     # node interval of each sample, and each star's range of nodes
     last = atlas.radii_px.size - 2
     node = np.minimum(np.floor(rho_c / atlas.spacing_px).astype(np.int64), last)
-    frac_b = np.clip(rho_c / atlas.spacing_px - node, 0.0, 1.0)
+    frac_b = blend_weight(rho_c, atlas.spacing_px, node)
     lo = np.full(n, np.iinfo(np.int64).max, dtype=np.int64)
     node_hi = np.full(n, -1, dtype=np.int64)
     np.minimum.at(lo, star_idx, node)

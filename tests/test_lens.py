@@ -376,13 +376,14 @@ def test_unknown_lens_and_bad_glass():
         lens_from_dict(d)
 
 
-def test_renderers_refuse_a_lens_scene_naming_the_key():
+def test_mitsuba_refuses_a_lens_scene_naming_the_key():
     from starbench.scenes import load_scene
-    from starbench.sim import render
+    from starbench.sim import require_psf_optics
 
+    # the analytic renderer images through the lens's PSF atlas (tests/test_lens_atlas.py)
     sc = load_scene("star1000_lens")
     with pytest.raises(ValueError, match="cannot render optics='lens:double_gauss'"):
-        render(sc)
+        require_psf_optics(sc, "mitsuba")
 
 
 def test_scene_info_prints_the_lens(capsys):

@@ -1,0 +1,267 @@
+"""The PSF atlas of a traced lens (sim/_atlas.py) and the analytic renderer through it, checked
+against the sequential trace itself (sim/_lens.py's ``spot_rays``, which tests/test_lens.py
+checks against optiland): issue 24, deliverable 4.
+
+The references trace every star directly, with 301 rays across the pupil (the atlas uses 201)
+at the star's own field angle (the atlas interpolates between nodes 32 px apart), rotated to
+the star's azimuth about the principal point. Frames are 1100 px square so that the 11.3 deg
+field (728 px from the centre along the diagonal) is wholly inside.
+"""
+
+from __future__ import annotations
+
+import math
+import numpy as np
+import pandas as pd
+import pytest
+
+from starbench.catalog import unit_to_radec
+from starbench.scenes import load_scene, sensor_from_icrs
+from starbench.sim import camera_for, render, spot_rays
+
+FIELDS_DEG = (0.0, 4.0, 8.0, 11.3)  # on axis ... star1000's corner (11.24 deg)
+WAVELENGTH_NM = 550.0
+FRAME_PX = 1100
+# rays across the pupil of the direct traces (as tests/test_lens.py's comparisons)
+REFERENCE_RAYS_ACROSS = 301
+# Issue 24's tolerances: rendered star vs the trace
+CENTROID_ATOL_PX = 0.01
+RMS_RTOL = 0.01
+FLUX_RTOL = 0.005
+# The label is the pixel image's centroid, summed in float64 from the same deposits the
+# float32 frame holds: they differ by the float32 rounding of ~1e6 e- stars
+LABEL_ATOL_PX = 1e-4
+# A shifted star: its rendered centroid moves as its traced image does (distortion's slope
+# is <= 0.02 over 0.5 px, so the comparison is against the traced shift, not the input's)
+SHIFT_ATOL_PX = 2e-3
+# Pixel-integrated second moment: the rays' + 1/12 px^2 per axis (the 1 px cells' lost spread
+# 1/12 + the cloud-in-cell tent's 1/6, averaged over the cells' sub-pixel phases)
+PIXEL_VAR_PX2 = 2.0 / 12.0
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """A fresh on-disk table cache for this module (and a fresh in-process one)."""
+    from starbench.sim import _atlas, _diskcache
+
+    mp = pytest.MonkeyPatch()
+    folder = tmp_path_factory.mktemp("tables")
+    mp.setattr(_diskcache, "table_cache_dir", lambda: folder)  # the catalogue's cache stays
+    _atlas._atlas_cached.cache_clear()
+    yield
+    _atlas._atlas_cached.cache_clear()
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def scene(cache):
+    return load_scene("star1000_lens", wavelength_nm=WAVELENGTH_NM, width_px=FRAME_PX,
+                      height_px=FRAME_PX, mag_limit=6.95)
+
+
+def _stars_at(scene, xy_px, v_mag=5.0):
+    cam = camera_for(scene)
+    xy = np.atleast_2d(xy_px)
+    v = cam.unproject(xy[:, 0], xy[:, 1])
+    ra, dec = unit_to_radec(v @ sensor_from_icrs(scene.pointing))
+    return pd.DataFrame({"tyc_id": [f"T-{i}" for i in range(len(ra))], "ra_deg": ra,
+                         "dec_deg": dec, "v_mag": np.full(len(ra), v_mag)})
+
+
+def _pinhole(scene, field_deg, azimuth_rad):
+    cam = camera_for(scene)
+    r = cam.focal_length_px * math.tan(math.radians(field_deg))
+    return np.array([cam.cx + r * math.cos(azimuth_rad), cam.cy + r * math.sin(azimuth_rad)])
+
+
+def _traced(scene, xy_px):
+    """The star at pinhole position ``xy_px`` traced directly: its rays' landing points on the
+    frame (px) and the lens's collecting area for it (mm^2)."""
+    from starbench.sim._atlas import _detector_distance_mm
+
+    s = scene.sensor
+    cam = camera_for(scene)
+    d = np.asarray(xy_px, dtype=float) - [cam.cx, cam.cy]
+    rho = float(np.hypot(*d))
+    er = d / rho if rho > 0 else np.array([1.0, 0.0])
+    et = np.array([-er[1], er[0]])
+    field = math.degrees(math.atan(rho / cam.focal_length_px))
+    xy, area = spot_rays(s.lens, field, s.wavelength_nm,
+                         detector_distance_mm=_detector_distance_mm(s.lens, s.defocus_um),
+                         rays_across=REFERENCE_RAYS_ACROSS)
+    xy = xy / (s.pixel_pitch_um * 1e-3)
+    pts = np.array([cam.cx, cam.cy]) + np.outer(xy[:, 1], er) + np.outer(xy[:, 0], et)
+    return pts, len(xy) * area
+
+
+def _moments(img):
+    """(sum, x, y, second moment about (x, y)) of a frame's non-zero pixels."""
+    rows = np.flatnonzero(img.any(axis=1))
+    cols = np.flatnonzero(img.any(axis=0))
+    img = img[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1].astype(np.float64)
+    yy, xx = np.mgrid[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+    tot = img.sum()
+    x, y = (img * xx).sum() / tot, (img * yy).sum() / tot
+    return tot, x, y, (img * ((xx - x) ** 2 + (yy - y) ** 2)).sum() / tot
+
+
+@pytest.mark.parametrize("field_deg", FIELDS_DEG)
+def test_static_star_centroid_rms_and_flux_match_the_trace(scene, field_deg):
+    """A static star at each field: the rendered centroid is the traced rays' centroid, its RMS
+    radius (pixel term removed) theirs, its electrons photons x collecting area x QE (the
+    relative illumination of sim/_lens.py times the on-axis area), and its label centroid
+    the rendered one."""
+    s = scene.sensor
+    # off the pixel axes, two sub-pixel phases (11.3 deg: near the frame's diagonals)
+    azimuths = (0.8, 2.3) if field_deg < 11 else (math.pi / 4 + 0.02, 3 * math.pi / 4 - 0.03)
+    for azimuth in azimuths:
+        xy = _pinhole(scene, field_deg, azimuth)
+        xy = xy + (0.31, -0.17)
+        frame = render(scene, _stars_at(scene, xy))
+        tot, x, y, m2 = _moments(frame.clean_e)
+        pts, area = _traced(scene, xy)
+        c = pts.mean(axis=0)
+        rms = math.sqrt(np.mean(np.sum((pts - c) ** 2, axis=1)))
+        assert abs(x - c[0]) <= CENTROID_ATOL_PX and abs(y - c[1]) <= CENTROID_ATOL_PX
+        assert math.sqrt(m2 - PIXEL_VAR_PX2) == pytest.approx(rms, rel=RMS_RTOL)
+        want_e = s.electrons_for_mag(5.0) * area / (math.pi * (s.aperture_mm / 2) ** 2)
+        assert tot == pytest.approx(want_e, rel=FLUX_RTOL)
+        lab = frame.labels.iloc[0]
+        assert lab["electrons"] == pytest.approx(want_e, rel=FLUX_RTOL)
+        assert lab["in_frame_fraction"] == pytest.approx(1.0, abs=1e-12)
+        assert abs(lab["x_centroid_px"] - x) <= LABEL_ATOL_PX
+        assert abs(lab["y_centroid_px"] - y) <= LABEL_ATOL_PX
+        # start = mid = end = the traced light centre
+        assert abs(lab["x_start_px"] - c[0]) <= CENTROID_ATOL_PX
+        assert abs(lab["y_mid_px"] - c[1]) <= CENTROID_ATOL_PX
+
+
+def test_on_axis_area_is_the_traced_one(scene):
+    """The traced on-axis collecting area is 3.8 % above the paraxial 40 mm pupil's, and the
+    atlas uses it (not the pupil)."""
+    from starbench.sim._atlas import atlas_for
+
+    atlas = atlas_for(scene.sensor)
+    ratio = atlas.area_mm2[0, 0] / (math.pi * 20.0 ** 2)
+    assert ratio == pytest.approx(1.038, abs=0.001)
+
+
+def test_interpolation_between_nodes_is_bounded(scene):
+    """Halfway between atlas nodes (where the linear blend of PSFs is worst) the atlas's
+    centroid, RMS radius and area agree with a direct trace at that field."""
+    from starbench.sim._atlas import atlas_for
+
+    atlas = atlas_for(scene.sensor)
+    cam = camera_for(scene)
+    h = atlas.spacing_px
+    for rho in (0.5 * h, 1.5 * h, 7.5 * h, 15.5 * h, 30.5 * h, 44.5 * h):
+        xy = np.array([cam.cx, cam.cy]) + rho * np.array([math.cos(0.83), math.sin(0.83)])
+        frame = render(scene, _stars_at(scene, xy))
+        tot, x, y, m2 = _moments(frame.clean_e)
+        pts, area = _traced(scene, xy)
+        c = pts.mean(axis=0)
+        rms = math.sqrt(np.mean(np.sum((pts - c) ** 2, axis=1)))
+        assert math.hypot(x - c[0], y - c[1]) <= CENTROID_ATOL_PX, rho
+        assert math.sqrt(m2 - PIXEL_VAR_PX2) == pytest.approx(rms, rel=RMS_RTOL), rho
+        assert float(atlas.area_at(rho)[0]) == pytest.approx(area, rel=1e-3)
+
+
+def test_a_shifted_star_gives_the_traced_shift(scene):
+    """Shift in, shift out: moving a star by a sub-pixel step moves its rendered centroid as
+    the trace moves its image (and its label with it)."""
+    base = _pinhole(scene, 6.0, 2.0)
+    step = np.array([0.37, -0.46])
+    frames = [render(scene, _stars_at(scene, base + d)) for d in (0.0 * step, step)]
+    got = np.subtract(_moments(frames[1].clean_e)[1:3], _moments(frames[0].clean_e)[1:3])
+    want = _traced(scene, base + step)[0].mean(axis=0) - _traced(scene, base)[0].mean(axis=0)
+    np.testing.assert_allclose(got, want, rtol=0, atol=SHIFT_ATOL_PX)
+    lab = [f.labels.iloc[0] for f in frames]
+    np.testing.assert_allclose([lab[1]["x_centroid_px"] - lab[0]["x_centroid_px"],
+                                lab[1]["y_centroid_px"] - lab[0]["y_centroid_px"]], got,
+                               rtol=0, atol=LABEL_ATOL_PX)
+
+
+def test_trail_conserves_flux_and_labels_its_light_centre(scene):
+    """At 10 deg/s about x a star's trail holds the time average of its traced flux, and its
+    label centroid is the rendered one."""
+    sc = load_scene("star1000_lens", wavelength_nm=WAVELENGTH_NM, width_px=FRAME_PX,
+                    height_px=FRAME_PX, omega_deg_s=10.0, axis="x")
+    frame = render(sc, _stars_at(sc, _pinhole(sc, 5.0, 0.4)))
+    tot, x, y, _ = _moments(frame.clean_e)
+    lab = frame.labels.iloc[0]
+    assert lab["trail_length_px"] == pytest.approx(127, abs=3)
+    assert tot == pytest.approx(lab["electrons"], rel=1e-6)
+    assert abs(lab["x_centroid_px"] - x) <= LABEL_ATOL_PX
+    assert abs(lab["y_centroid_px"] - y) <= LABEL_ATOL_PX
+
+
+def test_atlas_is_cached_on_disk(cache, monkeypatch):
+    """A second build of the same atlas (a new process's) reads it from disk: no ray is traced."""
+    from starbench.scenes import load_lens
+    from starbench.sim import _atlas
+
+    calls = []
+    real = _atlas._node_rays
+
+    def counted(*args):
+        calls.append(args[1])
+        return real(*args)
+
+    monkeypatch.setattr(_atlas, "_node_rays", counted)
+    kw = dict(detector_distance_mm=30.0, pixel_pitch_um=15.0, focal_length_px=3643.07,
+              radii_px=(0.0, 100.0), wavelengths_nm=(500.0, 600.0))
+    a = _atlas.build_atlas(load_lens("double_gauss"), **kw)
+    assert len(calls) == 4
+    b = _atlas.build_atlas(load_lens("double_gauss"), **kw)
+    assert len(calls) == 4
+    np.testing.assert_array_equal(a.cells, b.cells)
+    np.testing.assert_array_equal(a.offset_px, b.offset_px)
+    _atlas.build_atlas(load_lens("double_gauss"), **{**kw, "detector_distance_mm": 30.01})
+    assert len(calls) == 8  # another detector distance is another atlas
+
+
+def test_bands_follow_the_colour_model():
+    """Five bands of equal A0V shares; a star's band weights sum to 1 and redden with B-V;
+    its electrons through the lens are the colour model's times its traced area."""
+    from starbench.scenes._colour import colour_factor
+    from starbench.sim._atlas import band_weights, spectral_bands
+
+    s = load_scene("star1000_lens").sensor
+    wl, edges = spectral_bands(s)
+    assert len(wl) == 5 and np.all(np.diff(wl) > 0) and np.all((wl > edges[:-1]) & (wl < edges[1:]))
+    w = band_weights(s, np.array([0.0, 0.65, 1.5, np.nan]), edges)
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, rtol=1e-12)
+    np.testing.assert_allclose(w[0], 0.2, atol=2e-3)  # A0V: equal shares by construction
+    assert np.all(np.diff(w[:3, -1]) > 0) and np.all(np.diff(w[:3, 0]) < 0)
+    np.testing.assert_allclose(w[3], band_weights(s, [s.default_bv_mag], edges)[0])
+    assert colour_factor(0.65, s) > 0  # the electrons' colour factor is the scene's own
+    one, e1 = spectral_bands(load_scene("star1000_lens", wavelength_nm=700.0).sensor)
+    assert one.tolist() == [700.0] and band_weights(s, [1.0], e1).tolist() == [[1.0]]
+
+
+def test_mitsuba_still_refuses_a_lens_scene():
+    from starbench.sim import require_psf_optics
+
+    with pytest.raises(ValueError, match="cannot render optics='lens:double_gauss'"):
+        require_psf_optics(load_scene("star1000_lens"), "mitsuba")
+    with pytest.raises(ValueError, match="psf_table applies to optics='psf'"):
+        render(load_scene("star1000_lens"), _stars_at(load_scene("star1000_lens"), [512, 512]),
+               psf_table=np.ones((4, 4)))
+
+
+def test_cli_renders_the_lens_scene(tmp_path, cache):
+    """``starbench render --scene star1000_lens --omega 10 --axis x`` (here at one wavelength
+    and 1100 px, this module's atlas): a frame and labels for the whole field."""
+    from starbench.eval.cli import main
+    from starbench.scenes import scene_to_toml
+
+    path = tmp_path / "lens550.toml"
+    sc = load_scene("star1000_lens", wavelength_nm=WAVELENGTH_NM, width_px=FRAME_PX,
+                    height_px=FRAME_PX)  # the other tests' atlas
+    path.write_text(scene_to_toml(sc), encoding="utf-8")
+    out = tmp_path / "f.exr"
+    assert main(["render", "--scene", str(path), "--omega", "10", "--axis", "x", "--noise",
+                 "none", "--out", str(out)]) == 0
+    assert out.exists() and out.with_suffix(".parquet").exists()
+    labels = pd.read_parquet(out.with_suffix(".parquet"))
+    assert len(labels) > 40 and labels["trail_length_px"].median() > 100
