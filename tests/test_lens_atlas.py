@@ -11,6 +11,7 @@ field (728 px from the centre along the diagonal) is wholly inside.
 from __future__ import annotations
 
 import math
+
 import numpy as np
 import pandas as pd
 import pytest
