@@ -154,7 +154,8 @@ class Sensor:
     # the peak of the sensor's QE curve (550-600 nm); one wavelength, not a spectrum.
     psf_wavelength_nm: float = 550.0
     # The optics that image a star: "psf" (the psf_kind model above) or "lens:<name>", a
-    # traced prescription of scenes/lenses/<name>.toml (issue 24; no renderer uses it yet).
+    # traced prescription of scenes/lenses/<name>.toml (issue 24; the analytic renderer images
+    # through its PSF atlas, sim/_atlas.py).
     optics: str = "psf"
     # Traced lens only: None images each star's spectrum in bands (blackbody at its B-V x QE x
     # transmission, sim/_atlas.py); a wavelength (nm) images that one wavelength (checks).

@@ -70,12 +70,19 @@ GRID_MARGIN_PX = 48.0
 #: lattice rays across the entrance pupil per node (spot_rays' ``rays_across``): RMS radii
 #: within 0.05 % of 401 rays across at 0 and 11.3 deg
 RAYS_ACROSS = 201
-#: side of the square cells the landing points are binned into, px. At 1 px each cell laid
-#: on the pixels is the cloud-in-cell tent, which keeps its position as the pixel image's
-#: centroid exactly, and the pixel image's second moment is the rays' + 1/12 px^2 per axis
-#: (the cell's lost spread 1/12 + the tent's 1/6 on average over phases, as a
-#: pixel-integrated continuous PSF: its variance + 1/12); the kernel assumes 1 px
-CELL_PX = 1.0
+#: side of the square cells the landing points are binned into, px; each cell is laid on the
+#: pixels as a square of that side (exact overlaps). 0.25 px: the pixel image of the rays
+#: themselves (each ray in the pixel it lands in) within 0.006 px in centroid and 0.4 % in
+#: RMS radius at 0-11.3 deg (550 nm, double Gauss at 80 um), including its sub-pixel-phase
+#: bias (the pixel centroid up to 0.031 px from the rays' on axis). 1 px (COARSE_CELL_PX,
+#: ~10x faster on trails): the cloud-in-cell tent, whose pixel centroid is the rays' centroid
+#: exactly, i.e. without that bias (RMS radius up to 3.9 % off the rays' pixel image on axis)
+CELL_PX = 0.25
+#: the coarse cells, px (see CELL_PX)
+COARSE_CELL_PX = 1.0
+#: stars whose track is shorter than this (px) are laid with CELL_PX cells, longer trails with
+#: COARSE_CELL_PX ones (the sub-pixel-phase bias is then not rendered)
+FINE_TRAIL_PX = 4.0
 #: largest focal-plane step between time samples, px: the cells' 1 px tent has no response
 #: at the 1 px sampling frequency along a row or column, and the PSFs (>= 0.7 px RMS) damp it
 #: along other directions
@@ -89,38 +96,38 @@ class LensAtlas:
     Arrays: ``radii_px`` (N,) node pinhole radii; ``wavelengths_nm`` (B,); ``offset_px``
     (B, N) the PSF centroid's radial position minus the node's pinhole radius; ``area_mm2``
     (B, N) the collecting area; ``rms_px`` (B, N) the rays' RMS radius about their centroid;
-    ``cells`` (B, N, 3, n_r, n_t): per cell of side ``cell_px`` the rays' mass (a node's sums
-    to 1), mass x tangential and mass x radial position (px, from the node's pinhole point),
-    cell (a, c) centred at (t, r) = (``origin_px[0]`` + c, ``origin_px[1]`` + a) x cell_px.
+    ``cells``: per node i a block (B, 3, n_r, n_t) = ``cells[box[i, 0]:][:B * 3 * n_r * n_t]``
+    with (n_r, n_t) = ``box[i, 1:3]``: per cell of side ``cell_px`` (cells of the node's own
+    bounding box) the rays' mass (a band's sum to 1), mass x tangential and mass x radial
+    position (px, from the node's pinhole point); ``reach_px``: the farthest ray from its
+    band's centroid + the spread of the bands' centroids + a cell + 1 px.
     """
 
     lens_name: str
     detector_distance_mm: float
     pixel_pitch_um: float
     focal_length_px: float
-    cell_px: float
+    cell_px: tuple
     radii_px: np.ndarray
     wavelengths_nm: np.ndarray
     offset_px: np.ndarray
     area_mm2: np.ndarray
     rms_px: np.ndarray
-    cells: np.ndarray
-    origin_px: np.ndarray
+    cells: tuple
+    box: tuple
+    reach_px: float
 
     @property
     def spacing_px(self) -> float:
         return float(self.radii_px[1] - self.radii_px[0])
 
-    @property
-    def reach_px(self) -> float:
-        """Farthest a cell lies from its PSF's centroid, px (a bound: the grid's span)."""
-        n_r, n_t = self.cells.shape[-2:]
-        span_t = max(abs(self.origin_px[0]), abs(self.origin_px[0] + n_t - 1)) * self.cell_px
-        span_r = max(abs(self.origin_px[1]), abs(self.origin_px[1] + n_r - 1)) * self.cell_px
-        off = float(np.abs(self.offset_px).max())
-        return float(math.hypot(span_t, span_r + off)) + 1.0
+    def node_cells(self, node: int, level: int = 0) -> np.ndarray:
+        """Node ``node``'s block of cells of side ``cell_px[level]``, (B, 3, n_r, n_t)."""
+        a, n_r, n_t = (int(v) for v in self.box[level][node])
+        nb = self.wavelengths_nm.size
+        return self.cells[level][a:a + nb * 3 * n_r * n_t].reshape(nb, 3, n_r, n_t)
 
-    def psf_cells(self, node: int, band_weights=None) -> np.ndarray:
+    def psf_cells(self, node: int, band_weights=None, level: int = 0) -> np.ndarray:
         """The PSF at node ``node`` for a star whose light falls into the bands by
         ``band_weights`` (B,) (default: the first band alone), centred on its own centroid:
         (K, 3) of (tangential px, radial px, mass), masses summing to 1. The bands enter in
@@ -130,7 +137,7 @@ class LensAtlas:
         if band_weights is None:
             band_weights = np.eye(self.wavelengths_nm.size)[0]
         w = np.asarray(band_weights, dtype=float) * self.area_mm2[:, node]
-        d = np.tensordot(w / w.sum(), self.cells[:, node], axes=(0, 0))  # (3, n_r, n_t)
+        d = np.tensordot(w / w.sum(), self.node_cells(node, level), axes=(0, 0))
         m = d[0]
         keep = m > 0
         mass = m[keep]
@@ -175,14 +182,17 @@ def _node_rays(lens, field_deg, wavelength_nm, det_mm, pitch_mm, rays_across):
 
 def build_atlas(lens, *, detector_distance_mm: float, pixel_pitch_um: float,
                 focal_length_px: float, radii_px, wavelengths_nm, rays_across: int = RAYS_ACROSS,
-                cell_px: float = CELL_PX) -> LensAtlas:
+                cell_px=(CELL_PX, COARSE_CELL_PX)) -> LensAtlas:
     """Trace ``lens`` at every node radius and wavelength into a :class:`LensAtlas` (disk-cached:
     the same prescription, detector, geometry, grid and wavelengths are traced once)."""
     radii = np.asarray(radii_px, dtype=float)
     wls = np.atleast_1d(np.asarray(wavelengths_nm, dtype=float))
     pitch_mm = pixel_pitch_um * 1e-3
     det = float(detector_distance_mm)
-    cell = float(cell_px)
+    sizes = tuple(float(c) for c in np.atleast_1d(cell_px))
+    if not all(0 < c <= 1 for c in sizes):
+        msg = f"cell_px must be within (0, 1] px, got {cell_px!r}"
+        raise ValueError(msg)
 
     def compute():
         nb, nn = len(wls), len(radii)
@@ -190,6 +200,7 @@ def build_atlas(lens, *, detector_distance_mm: float, pixel_pitch_um: float,
         area = np.empty_like(off)
         rms = np.empty_like(off)
         rays = []
+        far = 0.0  # the farthest ray from its band's centroid
         for b, wl in enumerate(wls):
             for i, rho in enumerate(radii):
                 field = math.degrees(math.atan(rho / focal_length_px))
@@ -200,33 +211,52 @@ def build_atlas(lens, *, detector_distance_mm: float, pixel_pitch_um: float,
                 off[b, i] = cen[1]
                 area[b, i] = len(xy) * a
                 rms[b, i] = np.sqrt(np.mean(np.sum(d * d, axis=1)))
+                far = max(far, float(np.sqrt(np.max(np.sum(d * d, axis=1)))))
                 rays.append(xy)
-        allxy = np.concatenate(rays)
-        lo = np.floor(allxy.min(axis=0) / cell + 0.5).astype(np.int64) - 1
-        hi = np.floor(allxy.max(axis=0) / cell + 0.5).astype(np.int64) + 1
-        n_t, n_r = (hi - lo + 1).tolist()
-        cells = np.zeros((nb, nn, 3, n_r, n_t))
-        for k, xy in enumerate(rays):
-            b, i = divmod(k, nn)
+        out = [off, area, rms]
+        for cell in sizes:
+            out.extend(_cell_blocks(rays, nb, nn, cell))
+        # a star's centroid lies between its bands' (lateral colour)
+        reach = far + float(np.max(off.max(axis=0) - off.min(axis=0))) + max(sizes) + 1.0
+        return (*out, np.array([reach]))
+
+    inputs = (repr(lens), det, float(pixel_pitch_um), float(focal_length_px),
+              tuple(radii.tolist()), tuple(wls.tolist()), int(rays_across), sizes)
+    off, area, rms, *levels, reach = cached_arrays(
+        "lens_atlas", inputs, compute,
+        code=(build_atlas, _cell_blocks, _node_rays, spot_rays, _passing_beam, beam_launch,
+              trace_rays, spot_on_plane))
+    return LensAtlas(lens_name=lens.name, detector_distance_mm=det,
+                     pixel_pitch_um=float(pixel_pitch_um), focal_length_px=float(focal_length_px),
+                     cell_px=sizes, radii_px=radii, wavelengths_nm=wls, offset_px=off,
+                     area_mm2=area, rms_px=rms, cells=tuple(levels[0::2]),
+                     box=tuple(levels[1::2]), reach_px=float(reach[0]))
+
+
+def _cell_blocks(rays, nb, nn, cell):
+    """(cells, box) of :class:`LensAtlas` for cells of side ``cell`` from the landing points
+    ``rays`` (band-major: rays[b * nn + i])."""
+    blocks = []
+    box = np.zeros((nn, 3), dtype=np.int64)
+    at = 0
+    for i in range(nn):
+        node_rays = [rays[b * nn + i] for b in range(nb)]
+        allxy = np.concatenate(node_rays)
+        lo = np.floor(allxy.min(axis=0) / cell + 0.5).astype(np.int64)
+        n_t, n_r = (np.floor(allxy.max(axis=0) / cell + 0.5).astype(np.int64) - lo + 1).tolist()
+        block = np.zeros((nb, 3, n_r, n_t))
+        for b, xy in enumerate(node_rays):
             jt = np.floor(xy[:, 0] / cell + 0.5).astype(np.int64) - lo[0]
             jr = np.floor(xy[:, 1] / cell + 0.5).astype(np.int64) - lo[1]
             flat = jr * n_t + jt
             m = 1.0 / len(xy)
             for q, wgt in enumerate((None, xy[:, 0], xy[:, 1])):
-                cells[b, i, q] = np.bincount(flat, weights=None if wgt is None else wgt,
-                                             minlength=n_r * n_t).reshape(n_r, n_t) * m
-        return off, area, rms, cells, lo.astype(float)
-
-    inputs = (repr(lens), det, float(pixel_pitch_um), float(focal_length_px),
-              tuple(radii.tolist()), tuple(wls.tolist()), int(rays_across), cell)
-    off, area, rms, cells, origin = cached_arrays(
-        "lens_atlas", inputs, compute,
-        code=(build_atlas, _node_rays, spot_rays, _passing_beam, beam_launch, trace_rays,
-              spot_on_plane))
-    return LensAtlas(lens_name=lens.name, detector_distance_mm=det,
-                     pixel_pitch_um=float(pixel_pitch_um), focal_length_px=float(focal_length_px),
-                     cell_px=cell, radii_px=radii, wavelengths_nm=wls, offset_px=off,
-                     area_mm2=area, rms_px=rms, cells=cells, origin_px=origin)
+                block[b, q] = np.bincount(flat, weights=wgt,
+                                          minlength=n_r * n_t).reshape(n_r, n_t) * m
+        box[i] = (at, n_r, n_t)
+        at += block.size
+        blocks.append(block.ravel())
+    return np.concatenate(blocks), box
 
 
 # ------------------------------------------------------------------------------ spectrum
@@ -325,10 +355,10 @@ def blend_weight(rho_px, spacing_px: float, node) -> np.ndarray:
 
 
 def star_point_sets(atlas: LensAtlas, weights: np.ndarray, node_lo: np.ndarray,
-                    node_hi: np.ndarray):
-    """Each star's PSF (:meth:`LensAtlas.psf_cells` with its band weights) at its nodes
-    node_lo..node_hi: (points (P, 3), start (S,), count (S,), base (n,)), set base[s] + (i -
-    node_lo[s]) being star s at node i."""
+                    node_hi: np.ndarray, level: np.ndarray):
+    """Each star's PSF (:meth:`LensAtlas.psf_cells` with its band weights, cells of level
+    ``level[s]``) at its nodes node_lo..node_hi: (points (P, 3), start (S,), count (S,), base
+    (n,)), set base[s] + (i - node_lo[s]) being star s at node i."""
     sets = []
     base = np.zeros(len(weights), dtype=np.int64)
     memo = {}
@@ -336,9 +366,9 @@ def star_point_sets(atlas: LensAtlas, weights: np.ndarray, node_lo: np.ndarray,
         base[s] = len(sets)
         key_w = weights[s].tobytes()
         for i in range(int(node_lo[s]), int(node_hi[s]) + 1):
-            key = (key_w, i)
+            key = (key_w, i, int(level[s]))
             if key not in memo:
-                memo[key] = atlas.psf_cells(i, weights[s])
+                memo[key] = atlas.psf_cells(i, weights[s], int(level[s]))
             sets.append(memo[key])
     count = np.array([len(p) for p in sets], dtype=np.int64)
     start = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
@@ -348,15 +378,16 @@ def star_point_sets(atlas: LensAtlas, weights: np.ndarray, node_lo: np.ndarray,
 
 @numba.njit(cache=True, nogil=True)
 def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, set_start,
-                set_count, reach_px, deposited, moments):  # pragma: no cover
+                set_count, star_cell, reach_px, deposited, moments):  # pragma: no cover
     """For each sample k: the cells of point set ``set_a[k]`` (weight 1 - frac_b[k]) and
     ``set_a[k] + 1`` (weight frac_b[k]), turned so that their radial axis is (cosp, sinp), laid
-    around (xc, yc) as 1 px squares integrated over the pixels (pixel (i, j) spans [j - 1/2,
-    j + 1/2) x [i - 1/2, i + 1/2)): the cloud-in-cell weights of the 4 pixels around each
-    cell's centre, times wk[k]. No cell is farther than ``reach_px`` from the centre (the
-    bounds checks are skipped for samples that far inside the frame). ``deposited[s]``: what
-    landed in the frame; ``moments[s]``: (sum v, sum v x, sum v y) of every deposit, in the
-    frame or not (the pixel image's centroid: cloud-in-cell keeps each cell's position)."""
+    around (xc, yc) as squares of side ``star_cell[star[k]]`` <= 1 px integrated over the
+    pixels (pixel (i, j) spans [j - 1/2, j + 1/2) x [i - 1/2, i + 1/2)): at most 4 pixels
+    each, by their exact overlaps (for a 1 px cell: the cloud-in-cell weights), times wk[k].
+    No cell is farther than ``reach_px`` from the centre (the bounds checks are skipped for
+    samples that far inside the frame). ``deposited[s]``: what landed in the frame;
+    ``moments[s]``: (sum v, sum v x, sum v y) of every deposit over the pixels' centres, in
+    the frame or not (the pixel image's centroid)."""
     h, w = image.shape
     for k in range(xc.shape[0]):
         x0 = xc[k]
@@ -371,6 +402,8 @@ def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, 
         c = cosp[k]
         s = sinp[k]
         st = star[k]
+        cell = star_cell[st]
+        half = 0.5 * cell
         acc = 0.0
         m0 = 0.0
         mx = 0.0
@@ -387,13 +420,19 @@ def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, 
                 v = sw * pm[p]
                 x = x0 + r * c - t * s
                 y = y0 + r * s + t * c
+                lo = x - half
+                j0 = int(math.floor(lo + 0.5))
+                ax = 1.0 - (j0 + 0.5 - lo) / cell  # the share of pixel j0 + 1
+                if ax < 0.0:
+                    ax = 0.0
+                lo = y - half
+                i0 = int(math.floor(lo + 0.5))
+                ay = 1.0 - (i0 + 0.5 - lo) / cell
+                if ay < 0.0:
+                    ay = 0.0
                 m0 += v
-                mx += v * x
-                my += v * y
-                j0 = int(math.floor(x))
-                i0 = int(math.floor(y))
-                ax = x - j0
-                ay = y - i0
+                mx += v * (j0 + ax)
+                my += v * (i0 + ay)
                 v00 = v * (1.0 - ax) * (1.0 - ay)
                 v01 = v * ax * (1.0 - ay)
                 v10 = v * (1.0 - ax) * ay
@@ -426,7 +465,7 @@ def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, 
 
 
 def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None = None,
-                seed: int | None = None):
+                fine: bool | None = None, seed: int | None = None):
     """The analytic renderer through ``scene``'s traced lens (module notes): clean frame (e-)
     and labels, as :func:`~starbench.sim._render.render_analytic` returns them."""
     from ._kernels import NO_DISTORTION, track_samples
@@ -511,7 +550,12 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     np.minimum.at(lo, star_idx, node)
     np.maximum.at(node_hi, star_idx, node + 1)
     node_lo = np.where(node_hi >= 0, lo, 0)
-    pts, set_start, set_count, base = star_point_sets(atlas, weights, node_lo, node_hi)
+    # static and slowly trailing stars: fine cells (their pixel image's sub-pixel-phase
+    # bias); long trails: 1 px cells, ~10x faster
+    level = np.where(length < FINE_TRAIL_PX, 0, 1) if fine is None else np.full(
+        n, 0 if fine else 1)
+    star_cell = np.array(atlas.cell_px)[level]
+    pts, set_start, set_count, base = star_point_sets(atlas, weights, node_lo, node_hi, level)
     set_a = base[star_idx] + node - node_lo[star_idx]
     wk = np.repeat(electrons / np.maximum(nsamp, 1), nsamp) * factor
 
@@ -522,8 +566,8 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
                 np.ascontiguousarray(cosp), np.ascontiguousarray(sinp), wk,
                 np.ascontiguousarray(set_a, dtype=np.int64), np.ascontiguousarray(frac_b),
                 star_idx, np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]),
-                np.ascontiguousarray(pts[:, 2]), set_start, set_count, reach_px, deposited,
-                moments)
+                np.ascontiguousarray(pts[:, 2]), set_start, set_count, star_cell, reach_px,
+                deposited, moments)
 
     # labels: the traced light centres at t = 0, T/2, T
     ends = rotate_about(v0[:, None, :], axis, -wmag * np.array([0.0, T / 2, T])[None, :])
@@ -555,5 +599,7 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     meta["optics"] = {"lens": atlas.lens_name, "detector_distance_mm": atlas.detector_distance_mm,
                       "wavelengths_nm": [float(w) for w in atlas.wavelengths_nm],
                       "atlas_nodes": int(atlas.radii_px.size),
-                      "atlas_spacing_px": atlas.spacing_px, "cell_px": atlas.cell_px}
+                      "atlas_spacing_px": atlas.spacing_px,
+                      "cell_px": [float(c) for c in atlas.cell_px],
+                      "fine_cell_stars": int(np.sum(level == 0))}
     return Frame(image, labels, meta)

@@ -3,9 +3,12 @@ against the sequential trace itself (sim/_lens.py's ``spot_rays``, which tests/t
 checks against optiland): issue 24, deliverable 4.
 
 The references trace every star directly, with 301 rays across the pupil (the atlas uses 201)
-at the star's own field angle (the atlas interpolates between nodes 32 px apart), rotated to
-the star's azimuth about the principal point. Frames are 1100 px square so that the 11.3 deg
-field (728 px from the centre along the diagonal) is wholly inside.
+at the star's own field angle (the atlas interpolates between nodes 16 px apart), rotated to
+the star's azimuth about the principal point, and count each ray in the pixel it lands in:
+the exact pixel image of the traced spot, whose centroid differs from the rays' own by a
+sub-pixel-phase bias (up to 0.031 px here) that the renderer reproduces. Frames are 1100 px
+square so that the 11.3 deg field (728 px from the centre along the diagonal) is wholly
+inside.
 """
 
 from __future__ import annotations
@@ -32,12 +35,16 @@ FLUX_RTOL = 0.005
 # The label is the pixel image's centroid, summed in float64 from the same deposits the
 # float32 frame holds: they differ by the float32 rounding of ~1e6 e- stars
 LABEL_ATOL_PX = 1e-4
-# A shifted star: its rendered centroid moves as its traced image does (distortion's slope
-# is <= 0.02 over 0.5 px, so the comparison is against the traced shift, not the input's)
+# A star shifted by whole pixels: its rendered centroid moves as its traced image does
+# (distortion's slope is <= 0.02, so the comparison is against the traced shift, not the input's)
 SHIFT_ATOL_PX = 2e-3
-# Pixel-integrated second moment: the rays' + 1/12 px^2 per axis (the 1 px cells' lost spread
-# 1/12 + the cloud-in-cell tent's 1/6, averaged over the cells' sub-pixel phases)
+# The rays' pixel image (each ray in the pixel it lands in) vs their geometric centroid and RMS
+# radius: its sub-pixel-phase bias, measured up to 0.031 px and 3.6 % (with Sheppard's 1/12
+# px^2 per axis removed) on axis at 550 nm (tools/lens_atlas_numbers.py); the renderer
+# reproduces that image, so it is this far from the geometric figures
 PIXEL_VAR_PX2 = 2.0 / 12.0
+PHASE_BIAS_ATOL_PX = 0.04
+PHASE_RMS_RTOL = 0.045
 
 
 @pytest.fixture(scope="module")
@@ -106,25 +113,40 @@ def _moments(img):
     return tot, x, y, (img * ((xx - x) ** 2 + (yy - y) ** 2)).sum() / tot
 
 
+def _pixel_image_stats(pts):
+    """(x, y, second moment) of the rays' own pixel image: each ray (equal power) counted in
+    the pixel it lands in (the exact pixel integral of the traced spot)."""
+    j = np.floor(pts[:, 0] + 0.5)
+    i = np.floor(pts[:, 1] + 0.5)
+    x, y = j.mean(), i.mean()
+    return x, y, np.mean((j - x) ** 2 + (i - y) ** 2)
+
+
+def _geometric_stats(pts):
+    c = pts.mean(axis=0)
+    return c[0], c[1], math.sqrt(np.mean(np.sum((pts - c) ** 2, axis=1)))
+
+
 @pytest.mark.parametrize("field_deg", FIELDS_DEG)
 def test_static_star_centroid_rms_and_flux_match_the_trace(scene, field_deg):
-    """A static star at each field: the rendered centroid is the traced rays' centroid, its RMS
-    radius (pixel term removed) theirs, its electrons photons x collecting area x QE (the
-    relative illumination of sim/_lens.py times the on-axis area), and its label centroid
-    the rendered one."""
+    """A static star at each field: the rendered centroid and RMS radius are those of the
+    traced rays' pixel image, its electrons photons x collecting area x QE (the relative
+    illumination of sim/_lens.py times the on-axis area), its label centroid the rendered
+    one and its start the rays' centroid."""
     s = scene.sensor
     # off the pixel axes, two sub-pixel phases (11.3 deg: near the frame's diagonals)
     azimuths = (0.8, 2.3) if field_deg < 11 else (math.pi / 4 + 0.02, 3 * math.pi / 4 - 0.03)
-    for azimuth in azimuths:
-        xy = _pinhole(scene, field_deg, azimuth)
-        xy = xy + (0.31, -0.17)
+    for azimuth, phase in zip(azimuths, ((0.31, -0.17), (-0.08, 0.44)), strict=True):
+        xy = _pinhole(scene, field_deg, azimuth) + phase
         frame = render(scene, _stars_at(scene, xy))
         tot, x, y, m2 = _moments(frame.clean_e)
         pts, area = _traced(scene, xy)
-        c = pts.mean(axis=0)
-        rms = math.sqrt(np.mean(np.sum((pts - c) ** 2, axis=1)))
-        assert abs(x - c[0]) <= CENTROID_ATOL_PX and abs(y - c[1]) <= CENTROID_ATOL_PX
-        assert math.sqrt(m2 - PIXEL_VAR_PX2) == pytest.approx(rms, rel=RMS_RTOL)
+        px, py, pm2 = _pixel_image_stats(pts)
+        assert abs(x - px) <= CENTROID_ATOL_PX and abs(y - py) <= CENTROID_ATOL_PX
+        assert math.sqrt(m2) == pytest.approx(math.sqrt(pm2), rel=RMS_RTOL)
+        gx, gy, grms = _geometric_stats(pts)
+        assert math.hypot(x - gx, y - gy) <= PHASE_BIAS_ATOL_PX
+        assert math.sqrt(m2 - PIXEL_VAR_PX2) == pytest.approx(grms, rel=PHASE_RMS_RTOL)
         want_e = s.electrons_for_mag(5.0) * area / (math.pi * (s.aperture_mm / 2) ** 2)
         assert tot == pytest.approx(want_e, rel=FLUX_RTOL)
         lab = frame.labels.iloc[0]
@@ -133,8 +155,8 @@ def test_static_star_centroid_rms_and_flux_match_the_trace(scene, field_deg):
         assert abs(lab["x_centroid_px"] - x) <= LABEL_ATOL_PX
         assert abs(lab["y_centroid_px"] - y) <= LABEL_ATOL_PX
         # start = mid = end = the traced light centre
-        assert abs(lab["x_start_px"] - c[0]) <= CENTROID_ATOL_PX
-        assert abs(lab["y_mid_px"] - c[1]) <= CENTROID_ATOL_PX
+        assert abs(lab["x_start_px"] - gx) <= CENTROID_ATOL_PX
+        assert abs(lab["y_mid_px"] - gy) <= CENTROID_ATOL_PX
 
 
 def test_on_axis_area_is_the_traced_one(scene):
@@ -160,26 +182,28 @@ def test_interpolation_between_nodes_is_bounded(scene):
         frame = render(scene, _stars_at(scene, xy))
         tot, x, y, m2 = _moments(frame.clean_e)
         pts, area = _traced(scene, xy)
-        c = pts.mean(axis=0)
-        rms = math.sqrt(np.mean(np.sum((pts - c) ** 2, axis=1)))
-        assert math.hypot(x - c[0], y - c[1]) <= CENTROID_ATOL_PX, rho
-        assert math.sqrt(m2 - PIXEL_VAR_PX2) == pytest.approx(rms, rel=RMS_RTOL), rho
+        px, py, pm2 = _pixel_image_stats(pts)
+        assert math.hypot(x - px, y - py) <= CENTROID_ATOL_PX, rho
+        assert math.sqrt(m2) == pytest.approx(math.sqrt(pm2), rel=RMS_RTOL), rho
         assert float(atlas.area_at(rho)[0]) == pytest.approx(area, rel=1e-3)
 
 
 def test_a_shifted_star_gives_the_traced_shift(scene):
-    """Shift in, shift out: moving a star by a sub-pixel step moves its rendered centroid as
-    the trace moves its image (and its label with it)."""
+    """Shift in, shift out: moving a star by whole pixels moves its rendered centroid as the
+    trace moves its image (the same sub-pixel phase), and by a sub-pixel step as the rays'
+    pixel image moves; its label moves with it."""
     base = _pinhole(scene, 6.0, 2.0)
-    step = np.array([0.37, -0.46])
-    frames = [render(scene, _stars_at(scene, base + d)) for d in (0.0 * step, step)]
-    got = np.subtract(_moments(frames[1].clean_e)[1:3], _moments(frames[0].clean_e)[1:3])
-    want = _traced(scene, base + step)[0].mean(axis=0) - _traced(scene, base)[0].mean(axis=0)
-    np.testing.assert_allclose(got, want, rtol=0, atol=SHIFT_ATOL_PX)
-    lab = [f.labels.iloc[0] for f in frames]
-    np.testing.assert_allclose([lab[1]["x_centroid_px"] - lab[0]["x_centroid_px"],
-                                lab[1]["y_centroid_px"] - lab[0]["y_centroid_px"]], got,
-                               rtol=0, atol=LABEL_ATOL_PX)
+    for step, ref, tol in ((np.array([3.0, -2.0]), _geometric_stats, SHIFT_ATOL_PX),
+                           (np.array([0.37, -0.46]), _pixel_image_stats, 2 * CENTROID_ATOL_PX)):
+        frames = [render(scene, _stars_at(scene, base + d)) for d in (0.0 * step, step)]
+        got = np.subtract(_moments(frames[1].clean_e)[1:3], _moments(frames[0].clean_e)[1:3])
+        want = np.subtract(ref(_traced(scene, base + step)[0])[:2],
+                           ref(_traced(scene, base)[0])[:2])
+        np.testing.assert_allclose(got, want, rtol=0, atol=tol)
+        lab = [f.labels.iloc[0] for f in frames]
+        np.testing.assert_allclose([lab[1]["x_centroid_px"] - lab[0]["x_centroid_px"],
+                                    lab[1]["y_centroid_px"] - lab[0]["y_centroid_px"]], got,
+                                   rtol=0, atol=LABEL_ATOL_PX)
 
 
 def test_trail_conserves_flux_and_labels_its_light_centre(scene):
@@ -215,7 +239,8 @@ def test_atlas_is_cached_on_disk(cache, monkeypatch):
     assert len(calls) == 4
     b = _atlas.build_atlas(load_lens("double_gauss"), **kw)
     assert len(calls) == 4
-    np.testing.assert_array_equal(a.cells, b.cells)
+    for ca, cb in zip(a.cells, b.cells, strict=True):
+        np.testing.assert_array_equal(ca, cb)
     np.testing.assert_array_equal(a.offset_px, b.offset_px)
     _atlas.build_atlas(load_lens("double_gauss"), **{**kw, "detector_distance_mm": 30.01})
     assert len(calls) == 8  # another detector distance is another atlas
