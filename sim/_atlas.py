@@ -255,7 +255,7 @@ def _cell_blocks(rays, nb, nn, cell):
                                           minlength=n_r * n_t).reshape(n_r, n_t) * m
         box[i] = (at, n_r, n_t)
         at += block.size
-        blocks.append(block.ravel())
+        blocks.append(block.ravel().astype(np.float32))  # 7 digits: 1e-6 px in a position
     return np.concatenate(blocks), box
 
 

@@ -102,14 +102,18 @@ def _accuracy():
                                                                                 [-er[1], er[0]])
             c = p.mean(axis=0)
             rms = math.sqrt(np.mean(np.sum((p - c) ** 2, axis=1)))
+            j, i = np.floor(p[:, 0] + 0.5), np.floor(p[:, 1] + 0.5)  # the rays' pixel image
+            pc = np.array([j.mean(), i.mean()])
+            pm2 = np.mean((j - pc[0]) ** 2 + (i - pc[1]) ** 2)
             e = s.electrons_for_mag(5.0) * len(pts) * area / (math.pi * (s.aperture_mm / 2) ** 2)
-            w = worst.setdefault(field, [0.0, 0.0, 0.0])
-            w[0] = max(w[0], math.hypot(x - c[0], y - c[1]))
-            w[1] = max(w[1], abs(math.sqrt(m2 - 1 / 6) / rms - 1))
-            w[2] = max(w[2], abs(tot / e - 1))
-    for field, (dc, dr, df) in worst.items():
-        print(f"{field:4.1f} deg, 8 stars, 550 nm: centroid <= {dc:.4f} px, RMS radius within "
-              f"{100 * dr:.2f} %, flux within {100 * df:.3f} % of the direct trace")
+            w = worst.setdefault(field, np.zeros(5))
+            w[:] = np.maximum(w, [math.hypot(x - pc[0], y - pc[1]), abs(math.sqrt(m2 / pm2) - 1),
+                                  abs(tot / e - 1), math.hypot(*(pc - c)),
+                                  abs(math.sqrt(pm2 - 1 / 6) / rms - 1)])
+    for field, (dc, dr, df, bias, brms) in worst.items():
+        print(f"{field:4.1f} deg, 8 static stars, 550 nm, vs the rays' pixel image: centroid <= "
+              f"{dc:.4f} px, RMS radius within {100 * dr:.2f} %, flux within {100 * df:.3f} % "
+              f"(that image vs the rays' centroid: {bias:.4f} px, RMS {100 * brms:.2f} %)")
 
 
 if __name__ == "__main__":
