@@ -62,7 +62,7 @@ __all__ = ["LensAtlas", "N_BANDS", "TIME_STEP_PX", "atlas_for", "band_weights", 
 #: spectral bands of a star's light when the sensor names no single wavelength_nm
 N_BANDS = 5
 #: node spacing along the pinhole radius, px: halfway between nodes the linear blend's RMS
-#: radius is within 0.5 % of a direct trace at 550 nm for the double Gauss at 80 um
+#: radius is within 0.6 % of a direct trace at 550 nm for the double Gauss at 80 um
 #: (1.2 % at 32 px; tests/test_lens_atlas.py)
 NODE_SPACING_PX = 16.0
 #: the grid reaches this far past the frame's corner (stars just outside still shed light in)
