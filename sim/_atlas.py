@@ -47,6 +47,7 @@ distance, the pitch and focal length, the grid, the wavelengths, the rays and th
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -54,7 +55,7 @@ import numba
 import numpy as np
 
 from ._diskcache import cached_arrays
-from ._lens import _passing_beam, beam_launch, best_focus_mm, spot_on_plane, spot_rays, trace_rays
+from ._lens import best_focus_mm, spot_rays
 
 __all__ = ["LensAtlas", "N_BANDS", "TIME_STEP_PX", "atlas_for", "band_weights", "build_atlas",
            "render_lens", "spectral_bands"]
@@ -224,8 +225,7 @@ def build_atlas(lens, *, detector_distance_mm: float, pixel_pitch_um: float,
               tuple(radii.tolist()), tuple(wls.tolist()), int(rays_across), sizes)
     off, area, rms, *levels, reach = cached_arrays(
         "lens_atlas", inputs, compute,
-        code=(build_atlas, _cell_blocks, _node_rays, spot_rays, _passing_beam, beam_launch,
-              trace_rays, spot_on_plane))
+        code=(build_atlas, _cell_blocks, _node_rays, sys.modules[spot_rays.__module__]))
     return LensAtlas(lens_name=lens.name, detector_distance_mm=det,
                      pixel_pitch_um=float(pixel_pitch_um), focal_length_px=float(focal_length_px),
                      cell_px=sizes, radii_px=radii, wavelengths_nm=wls, offset_px=off,
@@ -262,11 +262,14 @@ def _cell_blocks(rays, nb, nn, cell):
 # ------------------------------------------------------------------------------ spectrum
 
 def _response(sensor):
-    from starbench.scenes._colour import _grid_curve
-
+    """QE x transmission on 300..1100 nm by 1 nm (as scenes/_colour.py: 0 outside a curve, 1
+    without one)."""
     lam = np.arange(300.0, 1101.0, 1.0)
-    resp = (_grid_curve(lam, sensor.qe_curve_nm, sensor.qe_curve)
-            * _grid_curve(lam, sensor.transmission_curve_nm, sensor.transmission_curve))
+    resp = np.ones_like(lam)
+    for nm, val in ((sensor.qe_curve_nm, sensor.qe_curve),
+                    (sensor.transmission_curve_nm, sensor.transmission_curve)):
+        if nm:
+            resp = resp * np.interp(lam, nm, val, left=0.0, right=0.0)
     return lam, resp
 
 
@@ -471,12 +474,12 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     from ._kernels import NO_DISTORTION, track_samples
     from ._render import (
         Frame,
-        _label_table,
         camera_for,
         check_frame_memory,
         coarse_tracks,
         field_stars,
         frame_meta,
+        label_table,
         peak_pixels,
         rotate_about,
         star_colours,
@@ -592,7 +595,7 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     tl = tl * (nsamp / np.maximum(nsamp - 1, 1))
     tl = np.where(nsamp > 1, tl, length)
     peak = peak_pixels(image, xc, yc, star_idx, n)
-    labels = _label_table(scene, stars, delivered, xe, ye, xcen, ycen, tl, frac, peak,
+    labels = label_table(scene, stars, delivered, xe, ye, xcen, ycen, tl, frac, peak,
                           np.zeros(n), np.full(n, T))
     labels = labels.loc[frac > 0].reset_index(drop=True)
     meta = frame_meta(scene, seed=seed, renderer="analytic")

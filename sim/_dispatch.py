@@ -3,6 +3,7 @@ so that the Mitsuba renderer can build on the analytic one's helpers without an 
 
 from __future__ import annotations
 
+from ._atlas import render_lens
 from ._choices import RENDERERS
 from ._render import Frame, render_analytic
 
@@ -20,7 +21,8 @@ def render(scene, stars=None, *, renderer: str = "analytic", catalog=None, seed:
         Catalogue rows (``tyc_id, ra_deg, dec_deg, v_mag``); default: :func:`field_stars`.
     renderer : {'analytic', 'mitsuba'}
         The exact analytic renderer (:func:`~starbench.sim._render.render_analytic`, which
-        takes ``analytic_options``: psf_table, psf_oversample, time_step_px) or Mitsuba 3
+        takes ``analytic_options``: psf_table, psf_oversample, time_step_px; for ``optics =
+        "lens:<name>"`` :func:`~starbench.sim._atlas.render_lens`, time_step_px) or Mitsuba 3
         (:mod:`starbench.sim.mitsuba`).
     catalog : optional
         Catalogue source for the default ``stars``.
@@ -31,6 +33,13 @@ def render(scene, stars=None, *, renderer: str = "analytic", catalog=None, seed:
         msg = f"renderer must be one of {sorted(RENDERERS)}, got {renderer!r}"
         raise ValueError(msg)
     if renderer == "analytic":
+        if scene.sensor.optics != "psf":  # a traced lens: its PSF atlas
+            bad = sorted(set(analytic_options) - {"time_step_px"})
+            if bad:
+                msg = (f"optics={scene.sensor.optics!r} takes no {bad} (psf_table applies to "
+                       "optics='psf')")
+                raise ValueError(msg)
+            return render_lens(scene, stars, catalog=catalog, seed=seed, **analytic_options)
         return render_analytic(scene, stars, catalog=catalog, seed=seed, **analytic_options)
     if analytic_options:
         msg = (f"renderer='mitsuba' takes no {sorted(analytic_options)} (analytic renderer "

@@ -296,13 +296,11 @@ def render_analytic(
     consecutive samples are at most ``time_step_px`` apart. Each sample deposits e-/N with
     the PSF integrated over pixel areas.
     """
-    if scene.sensor.optics != "psf":  # a traced lens: its PSF atlas (sim/_atlas.py)
-        if psf_table is not None or psf_oversample is not None:
-            msg = f"psf_table applies to optics='psf', not optics={scene.sensor.optics!r}"
-            raise ValueError(msg)
-        from ._atlas import render_lens
-
-        return render_lens(scene, stars, catalog=catalog, time_step_px=time_step_px, seed=seed)
+    if scene.sensor.optics != "psf":  # a traced lens: sim/_atlas.py, through render()
+        msg = (f"render_analytic takes optics='psf', got optics={scene.sensor.optics!r}: a traced "
+               "lens renders through its PSF atlas, starbench.sim.render(scene, "
+               "renderer='analytic')")
+        raise ValueError(msg)
     check_frame_memory(scene)
     if stars is None:
         stars = field_stars(scene, catalog=catalog)
@@ -529,6 +527,10 @@ def _label_table(scene, stars, electrons, xe, ye, xcen, ycen, tl, frac, peak, t_
         "t_first_s": t_first,
         "t_last_s": t_last,
     })
+
+
+#: the label table of a frame, for the lens renderer (sim/_atlas.py)
+label_table = _label_table
 
 
 def peak_pixels(clean, xk, yk, star_idx, n) -> np.ndarray:
