@@ -291,3 +291,43 @@ def test_cli_renders_the_lens_scene(tmp_path, cache):
     assert out.exists() and out.with_suffix(".parquet").exists()
     labels = pd.read_parquet(out.with_suffix(".parquet"))
     assert len(labels) > 40 and labels["trail_length_px"].median() > 100
+
+
+def test_five_band_star_is_its_bands_traced_light(cache):
+    """A red star through the 5-band atlas (a 96 px sensor, so the atlas stays small): its
+    rendered centroid, RMS radius and flux are those of the five direct traces' rays, each band
+    weighted by the star's share of electrons in it and the lens's area per ray there."""
+    from starbench.sim._atlas import _detector_distance_mm, band_weights, spectral_bands
+
+    sc = load_scene("star1000_lens", width_px=96, height_px=96)
+    s, cam = sc.sensor, camera_for(sc)
+    xy = np.array([cam.cx + 21.3, cam.cy - 9.6])
+    stars = _stars_at(sc, xy).assign(bv_mag=1.2)
+    frame = render(sc, stars)
+    tot, x, y, m2 = _moments(frame.clean_e)
+    wl, edges = spectral_bands(s)
+    w = band_weights(s, [1.2], edges)[0]
+    d = xy - [cam.cx, cam.cy]
+    rho = float(np.hypot(*d))
+    er, field = d / rho, math.degrees(math.atan(rho / cam.focal_length_px))
+    det = _detector_distance_mm(s.lens, s.defocus_um)
+    pts, wts, area = [], [], 0.0
+    for b in range(len(wl)):
+        p, a = spot_rays(s.lens, field, wl[b], detector_distance_mm=det,
+                         rays_across=REFERENCE_RAYS_ACROSS)
+        p = p / (s.pixel_pitch_um * 1e-3)
+        pts.append(np.array([cam.cx, cam.cy]) + np.outer(p[:, 1], er)
+                   + np.outer(p[:, 0], [-er[1], er[0]]))
+        wts.append(np.full(len(p), w[b] * a))
+        area += w[b] * a * len(p)
+    pts, wts = np.concatenate(pts), np.concatenate(wts)
+    j, i = np.floor(pts[:, 0] + 0.5), np.floor(pts[:, 1] + 0.5)
+    px, py = np.average(j, weights=wts), np.average(i, weights=wts)
+    pm2 = np.average((j - px) ** 2 + (i - py) ** 2, weights=wts)
+    assert math.hypot(x - px, y - py) <= CENTROID_ATOL_PX
+    assert math.sqrt(m2) == pytest.approx(math.sqrt(pm2), rel=RMS_RTOL)
+    want_e = s.electrons_for_mag(5.0, np.array([1.2])) * area / (math.pi * (s.aperture_mm / 2) ** 2)
+    assert tot == pytest.approx(want_e[0], rel=FLUX_RTOL)
+    lab = frame.labels.iloc[0]
+    assert abs(lab["x_centroid_px"] - x) <= LABEL_ATOL_PX
+    assert abs(lab["x_start_px"] - np.average(pts[:, 0], weights=wts)) <= CENTROID_ATOL_PX
