@@ -294,14 +294,15 @@ def test_cli_renders_the_lens_scene(tmp_path, cache):
 
 
 def test_five_band_star_is_its_bands_traced_light(cache):
-    """A red star through the 5-band atlas (a 96 px sensor, so the atlas stays small): its
+    """A red star through the 5-band atlas (an 80 px sensor, so the atlas stays small): its
     rendered centroid, RMS radius and flux are those of the five direct traces' rays, each band
-    weighted by the star's share of electrons in it and the lens's area per ray there."""
+    weighted by the star's share of electrons in it and the lens's area per ray there (201
+    rays across, as the atlas: its RMS radii are within 0.05 % of 401's)."""
     from starbench.sim._atlas import _detector_distance_mm, band_weights, spectral_bands
 
-    sc = load_scene("star1000_lens", width_px=96, height_px=96)
+    sc = load_scene("star1000_lens", width_px=80, height_px=80)
     s, cam = sc.sensor, camera_for(sc)
-    xy = np.array([cam.cx + 21.3, cam.cy - 9.6])
+    xy = np.array([cam.cx + 17.3, cam.cy - 9.6])
     stars = _stars_at(sc, xy).assign(bv_mag=1.2)
     frame = render(sc, stars)
     tot, x, y, m2 = _moments(frame.clean_e)
@@ -313,8 +314,7 @@ def test_five_band_star_is_its_bands_traced_light(cache):
     det = _detector_distance_mm(s.lens, s.defocus_um)
     pts, wts, area = [], [], 0.0
     for b in range(len(wl)):
-        p, a = spot_rays(s.lens, field, wl[b], detector_distance_mm=det,
-                         rays_across=REFERENCE_RAYS_ACROSS)
+        p, a = spot_rays(s.lens, field, wl[b], detector_distance_mm=det, rays_across=201)
         p = p / (s.pixel_pitch_um * 1e-3)
         pts.append(np.array([cam.cx, cam.cy]) + np.outer(p[:, 1], er)
                    + np.outer(p[:, 0], [-er[1], er[0]]))
