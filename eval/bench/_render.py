@@ -96,6 +96,15 @@ def bench_render(*, scene: str = "star1000", n_stars: int = 100, omega_deg_s: fl
     render_ms = _median_ms(lambda: render(trailed, stars), repeats)
     static_ms = _median_ms(lambda: render(static, stars), repeats)
     noise_ms = _median_ms(lambda: apply_noise(frame.clean_e, base, rng), repeats)
+    if base.sensor.optics != "psf":
+        # a traced lens (its PSF atlas): beside the same stars through the scene's psf_kind
+        psf = trailed.replace(optics="psf")
+        render(psf, stars)
+        ref_ms = _median_ms(lambda: render(psf, stars), repeats)
+        return {**_result(render_ms, static_ms, noise_ms, ref_ms, base, stars, frame,
+                          omega_deg_s, axis, repeats),
+                "optics": base.sensor.optics, "reference": f"optics='psf' ({base.sensor.psf_kind}"
+                f" PSF), same stars", "atlas": frame.meta.get("optics")}
     ref_ms = _median_ms(lambda: reference_splat(trailed, stars), max(3, repeats // 3))
     return _result(render_ms, static_ms, noise_ms, ref_ms, base, stars, frame,
                    omega_deg_s, axis, repeats)
