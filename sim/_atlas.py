@@ -66,7 +66,8 @@ N_BANDS = 5
 #: radius is within 0.6 % of a direct trace at 550 nm for the double Gauss at 80 um
 #: (1.2 % at 32 px; tests/test_lens_atlas.py)
 NODE_SPACING_PX = 16.0
-#: the grid reaches this far past the frame's corner (stars just outside still shed light in)
+#: the grid reaches this far past the frame's corner (stars just outside still shed light in;
+#: field_stars queries that margin for a lens scene)
 GRID_MARGIN_PX = 48.0
 #: lattice rays across the entrance pupil per node (spot_rays' ``rays_across``): RMS radii
 #: within 0.05 % of 401 rays across at 0 and 11.3 deg

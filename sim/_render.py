@@ -125,7 +125,8 @@ def field_stars(scene: Scene, *, catalog=None, index=None) -> pd.DataFrame:
     s = scene.sensor
     fov = max(s.derived_fov_deg, s.derived_fov_y_deg)
     turn_deg = abs(scene.motion.omega_deg_s) * s.readout_span_s  # T for a global shutter
-    psf_margin_deg = math.degrees(20.0 / s.focal_length_px)
+    # a traced lens's PSF (sim/_atlas.py) reaches farther: its atlas's grid margin, 48 px
+    psf_margin_deg = math.degrees((20.0 if s.optics == "psf" else 48.0) / s.focal_length_px)
     # barrel distortion (k1 < 0) shows sky beyond the pinhole's field
     margin_deg = turn_deg + psf_margin_deg + distortion_margin_deg(scene)
     p = scene.pointing
