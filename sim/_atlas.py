@@ -33,7 +33,10 @@ moved radially by its offset, its flux the star's electrons (``Sensor.electrons_
 assumes the paraxial pupil pi (D/2)^2) times A(rho) / (pi (D/2)^2), i.e. the traced collecting
 area (on axis 3.8 % more than the 40 mm pupil of star1000_lens) including the vignetting and
 the cos(theta) of the oblique beam: the relative illumination of ``sim/_lens.py``. Each cell
-is laid on the pixels as a ``cell_px`` square integrated over their areas (exact overlaps).
+is laid on the pixels as a square of its side integrated over their areas (exact overlaps):
+0.25 px cells (and time steps) for stars whose track is shorter than :data:`FINE_TRAIL_PX`, so
+that a static star is the rays' own pixel image with its sub-pixel-phase bias; 1 px cells
+(cloud in cell, which keeps each cell's centroid and drops that bias) for longer trails.
 
 Labels: start, mid and end are the traced light centres (pinhole + offset) at t = 0, T/2 and
 T; ``x/y_centroid_px`` is the centroid of the star's noiseless pixel image (all its samples'
@@ -85,9 +88,9 @@ COARSE_CELL_PX = 1.0
 #: stars whose track is shorter than this (px) are laid with CELL_PX cells, longer trails with
 #: COARSE_CELL_PX ones (the sub-pixel-phase bias is then not rendered)
 FINE_TRAIL_PX = 4.0
-#: largest focal-plane step between time samples, px: the cells' 1 px tent has no response
-#: at the 1 px sampling frequency along a row or column, and the PSFs (>= 0.7 px RMS) damp it
-#: along other directions
+#: largest focal-plane step between time samples of a long trail (1 px cells), px: the cells'
+#: 1 px tent has no response at the 1 px sampling frequency along a row or column, and the
+#: PSFs (>= 0.7 px RMS) damp it along other directions; short tracks step by a fine cell
 TIME_STEP_PX = 1.0
 
 
@@ -520,7 +523,12 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     reach_px = atlas.reach_px
     reach = reach_px + 2.0
     length, visible = coarse_tracks(cam, v0, axis, wmag, T, reach)
-    nsamp = np.maximum(1, np.ceil(1.02 * length / step).astype(np.int64))
+    # static and slowly trailing stars: fine cells (their pixel image's sub-pixel-phase
+    # bias) and time steps of a fine cell; long trails: 1 px cells, ~10x faster
+    level = np.where(length < FINE_TRAIL_PX, 0, 1) if fine is None else np.full(
+        n, 0 if fine else 1)
+    star_step = np.where(level == 0, min(step, atlas.cell_px[0]), step)
+    nsamp = np.maximum(1, np.ceil(1.02 * length / star_step).astype(np.int64))
     nsamp[~visible] = 0
     n_total = int(nsamp.sum())
     star_idx = np.repeat(np.arange(n), nsamp)
@@ -554,10 +562,6 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     np.minimum.at(lo, star_idx, node)
     np.maximum.at(node_hi, star_idx, node + 1)
     node_lo = np.where(node_hi >= 0, lo, 0)
-    # static and slowly trailing stars: fine cells (their pixel image's sub-pixel-phase
-    # bias); long trails: 1 px cells, ~10x faster
-    level = np.where(length < FINE_TRAIL_PX, 0, 1) if fine is None else np.full(
-        n, 0 if fine else 1)
     star_cell = np.array(atlas.cell_px)[level]
     pts, set_start, set_count, base = star_point_sets(atlas, weights, node_lo, node_hi, level)
     set_a = base[star_idx] + node - node_lo[star_idx]

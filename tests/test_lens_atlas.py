@@ -220,6 +220,24 @@ def test_trail_conserves_flux_and_labels_its_light_centre(scene):
     assert abs(lab["y_centroid_px"] - y) <= LABEL_ATOL_PX
 
 
+def test_short_trail_uses_fine_cells_and_keeps_its_light(scene):
+    """A 3.8 px trail (0.3 deg/s about x) is laid with the fine cells in 0.25 px steps: its
+    flux is the time average of its traced flux and its label centroid the rendered one."""
+    sc = load_scene("star1000_lens", wavelength_nm=WAVELENGTH_NM, width_px=FRAME_PX,
+                    height_px=FRAME_PX, omega_deg_s=0.3, axis="x")
+    frame = render(sc, _stars_at(sc, _pinhole(sc, 7.0, 2.6)))
+    assert frame.meta["optics"]["fine_cell_stars"] == 1
+    tot, x, y, _ = _moments(frame.clean_e)
+    lab = frame.labels.iloc[0]
+    assert lab["trail_length_px"] == pytest.approx(3.8, abs=0.1)
+    assert tot == pytest.approx(lab["electrons"], rel=1e-6)
+    assert abs(lab["x_centroid_px"] - x) <= LABEL_ATOL_PX
+    assert abs(lab["y_centroid_px"] - y) <= LABEL_ATOL_PX
+    # the light centre lies on the traced track, between its start and end
+    mid = np.array([lab["x_mid_px"], lab["y_mid_px"]])
+    assert math.hypot(x - mid[0], y - mid[1]) <= PHASE_BIAS_ATOL_PX
+
+
 def test_atlas_is_cached_on_disk(cache, monkeypatch):
     """A second build of the same atlas (a new process's) reads it from disk: no ray is traced."""
     from starbench.scenes import load_lens
