@@ -52,7 +52,7 @@ from __future__ import annotations
 import math
 import sys
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numba
 import numpy as np
@@ -132,6 +132,21 @@ class LensAtlas:
         nb = self.wavelengths_nm.size
         return self.cells[level][a:a + nb * 3 * n_r * n_t].reshape(nb, 3, n_r, n_t)
 
+    @cached_property
+    def _occupied_cells(self) -> dict:
+        return {}
+
+    def _occupied(self, node: int, level: int) -> np.ndarray:
+        """(B, 3, K) float64: node ``node``'s cells that any band's rays reach (memoised)."""
+        key = (node, level)
+        got = self._occupied_cells.get(key)
+        if got is None:
+            block = self.node_cells(node, level)
+            keep = (block[:, 0] > 0).any(axis=0).ravel()
+            got = block.reshape(block.shape[0], 3, -1)[:, :, keep].astype(np.float64)
+            self._occupied_cells[key] = got
+        return got
+
     def psf_cells(self, node: int, band_weights=None, level: int = 0) -> np.ndarray:
         """The PSF at node ``node`` for a star whose light falls into the bands by
         ``band_weights`` (B,) (default: the first band alone), centred on its own centroid:
@@ -142,7 +157,11 @@ class LensAtlas:
         if band_weights is None:
             band_weights = np.eye(self.wavelengths_nm.size)[0]
         w = np.asarray(band_weights, dtype=float) * self.area_mm2[:, node]
-        d = np.tensordot(w / w.sum(), self.node_cells(node, level), axes=(0, 0))
+        occ = self._occupied(node, level)
+        w = w / w.sum()
+        d = w[0] * occ[0]  # (3, K); a sum, not BLAS (whose threads crawl on a busy machine)
+        for b in range(1, len(w)):
+            d += w[b] * occ[b]
         m = d[0]
         keep = m > 0
         mass = m[keep]
@@ -233,7 +252,8 @@ def build_atlas(lens, *, detector_distance_mm: float, pixel_pitch_um: float,
     return LensAtlas(lens_name=lens.name, detector_distance_mm=det,
                      pixel_pitch_um=float(pixel_pitch_um), focal_length_px=float(focal_length_px),
                      cell_px=sizes, radii_px=radii, wavelengths_nm=wls, offset_px=off,
-                     area_mm2=area, rms_px=rms, cells=tuple(levels[0::2]),
+                     area_mm2=area, rms_px=rms,
+                     cells=tuple(levels[0::2]),
                      box=tuple(levels[1::2]), reach_px=float(reach[0]))
 
 
