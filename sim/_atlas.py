@@ -157,20 +157,7 @@ class LensAtlas:
         if band_weights is None:
             band_weights = np.eye(self.wavelengths_nm.size)[0]
         w = np.asarray(band_weights, dtype=float) * self.area_mm2[:, node]
-        occ = self._occupied(node, level)
-        w = w / w.sum()
-        d = w[0] * occ[0]  # (3, K); a sum, not BLAS (whose threads crawl on a busy machine)
-        for b in range(1, len(w)):
-            d += w[b] * occ[b]
-        m = d[0]
-        keep = m > 0
-        mass = m[keep]
-        t = d[1][keep] / mass
-        r = d[2][keep] / mass
-        total = mass.sum()
-        t -= np.sum(mass * t) / total
-        r -= np.sum(mass * r) / total
-        return np.stack([t, r, mass / total], axis=1)
+        return _combine_cells(self._occupied(node, level), w / w.sum())
 
     def offset_at(self, rho_px) -> np.ndarray:
         """Per band, the centroid's radial offset (px) at pinhole radii ``rho_px``: (B, ...)."""
@@ -179,6 +166,40 @@ class LensAtlas:
     def area_at(self, rho_px) -> np.ndarray:
         """Per band, the collecting area (mm^2) at pinhole radii ``rho_px``: (B, ...)."""
         return _cubic(self.area_mm2, self.spacing_px, rho_px)
+
+
+@numba.njit(cache=True, nogil=True)
+def _combine_cells(occ, w):  # pragma: no cover
+    """(K', 3) of (t, r, mass) of the cells ``occ`` (B, 3, K: mass, mass t, mass r per band)
+    summed with band weights ``w`` (summing to 1), empty cells dropped, centred on their
+    centroid, masses normalised to 1."""
+    nb, _, k = occ.shape
+    out = np.empty((k, 3))
+    n = 0
+    total = 0.0
+    st = 0.0
+    sr = 0.0
+    for j in range(k):
+        m = 0.0
+        mt = 0.0
+        mr = 0.0
+        for b in range(nb):
+            m += w[b] * occ[b, 0, j]
+            mt += w[b] * occ[b, 1, j]
+            mr += w[b] * occ[b, 2, j]
+        if m > 0.0:
+            out[n, 0] = mt / m
+            out[n, 1] = mr / m
+            out[n, 2] = m
+            total += m
+            st += mt
+            sr += mr
+            n += 1
+    out = out[:n]
+    out[:, 0] -= st / total
+    out[:, 1] -= sr / total
+    out[:, 2] /= total
+    return out
 
 
 def _cubic(values, spacing_px: float, rho_px, *, odd: bool = False) -> np.ndarray:
