@@ -8,6 +8,10 @@ import lazy_loader as _lazy
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
+        "_atlas": [
+            "LensAtlas", "atlas_for", "band_weights", "build_atlas", "render_lens",
+            "spectral_bands",
+        ],
         "_camera": ["star_rotation", "track_px"],
         "_calibration": [
             "CALIBRATIONS", "calibration_for", "master_dark", "master_dark_cached", "master_flat",
