@@ -9,7 +9,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
         "_atlas": [
-            "LensAtlas", "atlas_for", "band_weights", "build_atlas", "render_lens",
+            "LensAtlas", "atlas_for", "band_weights", "build_atlas", "dithered", "render_lens",
             "spectral_bands",
         ],
         "_camera": ["star_rotation", "track_px"],

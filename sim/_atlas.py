@@ -36,7 +36,9 @@ the cos(theta) of the oblique beam: the relative illumination of ``sim/_lens.py`
 is laid on the pixels as a square of its side integrated over their areas (exact overlaps):
 0.25 px cells (and time steps) for stars whose track is shorter than :data:`FINE_TRAIL_PX`, so
 that a static star is the rays' own pixel image with its sub-pixel-phase bias; 1 px cells
-(cloud in cell, which keeps each cell's centroid and drops that bias) for longer trails.
+(cloud in cell, which keeps each cell's centroid and drops that bias) for longer trails, whose
+samples each lay one node's PSF, the blend between nodes dithered along the track
+(:func:`dithered`; the centroid and flux of every sample stay exact).
 
 Labels: start, mid and end are the traced light centres (pinhole + offset) at t = 0, T/2 and
 T; ``x/y_centroid_px`` is the centroid of the star's noiseless pixel image (all its samples'
@@ -61,7 +63,7 @@ from ._diskcache import cached_arrays
 from ._lens import best_focus_mm, spot_rays
 
 __all__ = ["LensAtlas", "N_BANDS", "TIME_STEP_PX", "atlas_for", "band_weights", "build_atlas",
-           "render_lens", "spectral_bands"]
+           "dithered", "render_lens", "spectral_bands"]
 
 #: spectral bands of a star's light when the sensor names no single wavelength_nm
 N_BANDS = 5
@@ -402,6 +404,18 @@ def blend_weight(rho_px, spacing_px: float, node) -> np.ndarray:
     return np.where(node == 0, u * u, u)
 
 
+def dithered(frac, star_idx) -> np.ndarray:
+    """0 or 1 per sample in place of the blend weights ``frac`` along each star's track
+    (samples grouped by ``star_idx``), by error diffusion: over any run of a star's samples
+    the ones sum to the weights' sum within 1/2. A long trail then lays one node's PSF per
+    sample (half the work) and the blend in its time average."""
+    c = np.cumsum(frac)
+    start = np.flatnonzero(np.r_[True, star_idx[1:] != star_idx[:-1]])
+    first = np.repeat(c[start] - frac[start], np.diff(np.r_[start, len(frac)]))
+    c = c - first  # each star's own running sum
+    return np.floor(c + 0.5) - np.floor(c - frac + 0.5)
+
+
 def star_point_sets(atlas: LensAtlas, weights: np.ndarray, node_lo: np.ndarray,
                     node_hi: np.ndarray, level: np.ndarray):
     """Each star's PSF (:meth:`LensAtlas.psf_cells` with its band weights, cells of level
@@ -598,6 +612,8 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     last = atlas.radii_px.size - 2
     node = np.minimum(np.floor(rho_c / atlas.spacing_px).astype(np.int64), last)
     frac_b = blend_weight(rho_c, atlas.spacing_px, node)
+    if n_total:
+        frac_b = np.where(level[star_idx] == 1, dithered(frac_b, star_idx), frac_b)
     lo = np.full(n, np.iinfo(np.int64).max, dtype=np.int64)
     node_hi = np.full(n, -1, dtype=np.int64)
     np.minimum.at(lo, star_idx, node)

@@ -349,3 +349,18 @@ def test_five_band_star_is_its_bands_traced_light(cache):
     lab = frame.labels.iloc[0]
     assert abs(lab["x_centroid_px"] - x) <= LABEL_ATOL_PX
     assert abs(lab["x_start_px"] - np.average(pts[:, 0], weights=wts)) <= CENTROID_ATOL_PX
+
+
+def test_dithered_blend_keeps_each_star_s_running_weight():
+    """Error diffusion of the node blend along a trail: 0 or 1 per sample, and over every
+    star's first k samples the ones sum to the weights' sum within 1/2."""
+    from starbench.sim import dithered
+
+    rng = np.random.default_rng(3)
+    frac = rng.uniform(size=300)
+    star = np.repeat([0, 1, 2], [7, 150, 143])
+    d = dithered(frac, star)
+    assert set(np.unique(d)) <= {0.0, 1.0}
+    for s in range(3):
+        run = np.cumsum(d[star == s]) - np.cumsum(frac[star == s])
+        assert np.all(np.abs(run) <= 0.5 + 1e-12)
