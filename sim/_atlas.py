@@ -40,8 +40,11 @@ that a static star is the rays' own pixel image with its sub-pixel-phase bias; 1
 samples each lay one node's PSF, the blend between nodes dithered along the track
 (:func:`dithered`; the centroid and flux of every sample stay exact).
 
+Rolling read-out: as render_analytic, each star is sampled over the span when some row its
+PSF reaches is open, and each row's share is gated by that row's window (``row_gate``).
+
 Labels: start, mid and end are the traced light centres (pinhole + offset) at t = 0, T/2 and
-T; ``x/y_centroid_px`` is the centroid of the star's noiseless pixel image (all its samples'
+T (rolling: at the star's own window's start, middle and end, as render_analytic); ``x/y_centroid_px`` is the centroid of the star's noiseless pixel image (all its samples'
 deposits, inside the frame or not), so it equals the rendered centroid; ``electrons`` is what
 the lens delivers (the time average of the area factor along the track).
 
@@ -60,6 +63,7 @@ import numba
 import numpy as np
 
 from ._diskcache import cached_arrays
+from ._kernels import row_gate
 from ._lens import best_focus_mm, spot_rays
 
 __all__ = ["LensAtlas", "N_BANDS", "TIME_STEP_PX", "atlas_for", "band_weights", "build_atlas",
@@ -440,7 +444,8 @@ def star_point_sets(atlas: LensAtlas, weights: np.ndarray, node_lo: np.ndarray,
 
 @numba.njit(cache=True, nogil=True)
 def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, set_start,
-                set_count, star_cell, reach_px, deposited, moments):  # pragma: no cover
+                set_count, star_cell, reach_px, deposited, moments, ts, half_dt, rate_s_px,
+                first_row, exposure_s):  # pragma: no cover
     """For each sample k: the cells of point set ``set_a[k]`` (weight 1 - frac_b[k]) and
     ``set_a[k] + 1`` (weight frac_b[k]), turned so that their radial axis is (cosp, sinp), laid
     around (xc, yc) as squares of side ``star_cell[star[k]]`` <= 1 px integrated over the
@@ -449,7 +454,10 @@ def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, 
     No cell is farther than ``reach_px`` from the centre (the bounds checks are skipped for
     samples that far inside the frame). ``deposited[s]``: what landed in the frame;
     ``moments[s]``: (sum v, sum v x, sum v y) of every deposit over the pixels' centres, in
-    the frame or not (the pixel image's centroid)."""
+    the frame or not (the pixel image's centroid). Rolling read-out (``ts`` not empty): a
+    row's share is multiplied by the fraction of the sample's interval [ts[k] - half_dt[k],
+    ts[k] + half_dt[k]] during which that row is open (``row_gate``)."""
+    rolling = ts.shape[0] > 0
     h, w = image.shape
     for k in range(xc.shape[0]):
         x0 = xc[k]
@@ -492,19 +500,26 @@ def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, 
                 ay = 1.0 - (i0 + 0.5 - lo) / cell
                 if ay < 0.0:
                     ay = 0.0
-                m0 += v
-                mx += v * (j0 + ax)
-                my += v * (i0 + ay)
-                v00 = v * (1.0 - ax) * (1.0 - ay)
-                v01 = v * ax * (1.0 - ay)
-                v10 = v * (1.0 - ax) * ay
-                v11 = v * ax * ay
+                v0 = v
+                v1 = v
+                if rolling:
+                    v0 = v * row_gate(i0, ts[k], half_dt[k], rate_s_px, first_row, exposure_s)
+                    v1 = v * row_gate(i0 + 1, ts[k], half_dt[k], rate_s_px, first_row,
+                                      exposure_s)
+                v00 = v0 * (1.0 - ax) * (1.0 - ay)
+                v01 = v0 * ax * (1.0 - ay)
+                v10 = v1 * (1.0 - ax) * ay
+                v11 = v1 * ax * ay
+                mass = v00 + v01 + v10 + v11
+                m0 += mass
+                mx += (v00 + v10) * j0 + (v01 + v11) * (j0 + 1)
+                my += (v00 + v01) * i0 + (v10 + v11) * (i0 + 1)
                 if inside:
                     image[i0, j0] += v00
                     image[i0, j0 + 1] += v01
                     image[i0 + 1, j0] += v10
                     image[i0 + 1, j0 + 1] += v11
-                    acc += v
+                    acc += mass
                     continue
                 if 0 <= i0 < h:
                     if 0 <= j0 < w:
@@ -530,7 +545,7 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
                 fine: bool | None = None, seed: int | None = None):
     """The analytic renderer through ``scene``'s traced lens (module notes): clean frame (e-)
     and labels, as :func:`~starbench.sim._render.render_analytic` returns them."""
-    from ._kernels import NO_DISTORTION, track_samples
+    from ._kernels import NO_DISTORTION, track_samples, track_samples_span
     from ._render import (
         Frame,
         camera_for,
@@ -540,16 +555,14 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
         frame_meta,
         label_table,
         peak_pixels,
+        rolling_windows,
         rotate_about,
         star_colours,
         star_directions,
+        track_xy,
     )
 
     s = scene.sensor
-    if s.readout != "global":
-        msg = (f"optics={s.optics!r} renders a global shutter only for now, got "
-               f"readout={s.readout!r}")
-        raise ValueError(msg)
     if s.has_distortion:
         msg = (f"optics={s.optics!r} takes its distortion from the trace: distortion_k1, "
                "distortion_k2, distortion_p1 and distortion_p2 must be 0")
@@ -577,7 +590,24 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
 
     reach_px = atlas.reach_px
     reach = reach_px + 2.0
-    length, visible = coarse_tracks(cam, v0, axis, wmag, T, reach)
+    rolling = s.readout == "rolling"
+    if rolling:
+        # each star's window (the row under it opens / closes) and its span: the times when
+        # any row its PSF reaches is open, within the frame's read-out (as render_analytic)
+        margin = abs(s.row_time_rate_s_px) * (reach + 1.0)
+        win = rolling_windows(scene, cam, v0, axis, wmag, [0.0, T, -margin, T + margin])
+        t_lo = np.clip(np.nan_to_num(win[:, 2], nan=0.0), 0.0, s.readout_span_s)
+        t_hi = np.clip(np.nan_to_num(win[:, 3], nan=0.0), t_lo, s.readout_span_s)
+        tc = t_lo[:, None] + (t_hi - t_lo)[:, None] * np.linspace(0.0, 1.0, 9)[None, :]
+        xc9, yc9 = cam.project(rotate_about(v0[:, None, :], axis, -wmag * tc))
+        length = np.nansum(np.hypot(np.diff(xc9, axis=1), np.diff(yc9, axis=1)), axis=1)
+        ok9 = np.isfinite(xc9) & np.isfinite(yc9)
+        near = ok9 & (xc9 > -reach) & (xc9 < s.width_px + reach) & (yc9 > -reach) & (
+            yc9 < s.height_px + reach)
+        visible = (near.any(axis=1) & np.all(np.isfinite(win[:, :2]), axis=1)
+                   & (t_hi > t_lo))
+    else:
+        length, visible = coarse_tracks(cam, v0, axis, wmag, T, reach)
     # static and slowly trailing stars: fine cells (their pixel image's sub-pixel-phase
     # bias) and time steps of a fine cell; long trails: 1 px cells, ~10x faster
     level = np.where(length < FINE_TRAIL_PX, 0, 1) if fine is None else np.full(
@@ -589,8 +619,20 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     star_idx = np.repeat(np.arange(n), nsamp)
     xk = np.empty(n_total)
     yk = np.empty(n_total)
-    track_samples(np.ascontiguousarray(v0), np.ascontiguousarray(axis), wmag, T, nsamp,
-                  cam.focal_length_px, cam.cx, cam.cy, xk, yk, NO_DISTORTION)
+    if rolling:
+        tk = np.empty(n_total)
+        track_samples_span(np.ascontiguousarray(v0), np.ascontiguousarray(axis), wmag, t_lo,
+                           t_hi, nsamp, cam.focal_length_px, cam.cx, cam.cy, xk, yk, tk,
+                           NO_DISTORTION)
+        dt = (t_hi - t_lo) / np.maximum(nsamp, 1)
+        e_sample = np.repeat(electrons / T * dt, nsamp)
+        gate = (tk, np.repeat(0.5 * dt, nsamp), float(s.row_time_rate_s_px),
+                float(s.first_row), float(T))
+    else:
+        track_samples(np.ascontiguousarray(v0), np.ascontiguousarray(axis), wmag, T, nsamp,
+                      cam.focal_length_px, cam.cx, cam.cy, xk, yk, NO_DISTORTION)
+        e_sample = np.repeat(electrons / np.maximum(nsamp, 1), nsamp)
+        gate = (np.zeros(0), np.zeros(0), 0.0, 0.0, float(T))
     dx = xk - cam.cx
     dy = yk - cam.cy
     rho = np.hypot(dx, dy)
@@ -622,7 +664,7 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     star_cell = np.array(atlas.cell_px)[level]
     pts, set_start, set_count, base = star_point_sets(atlas, weights, node_lo, node_hi, level)
     set_a = base[star_idx] + node - node_lo[star_idx]
-    wk = np.repeat(electrons / np.maximum(nsamp, 1), nsamp) * factor
+    wk = e_sample * factor
 
     image = np.zeros((s.height_px, s.width_px), dtype=np.float32)
     deposited = np.zeros(n)
@@ -632,11 +674,17 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
                 np.ascontiguousarray(set_a, dtype=np.int64), np.ascontiguousarray(frac_b),
                 star_idx, np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]),
                 np.ascontiguousarray(pts[:, 2]), set_start, set_count, star_cell, reach_px,
-                deposited, moments)
+                deposited, moments, *gate)
 
-    # labels: the traced light centres at t = 0, T/2, T
-    ends = rotate_about(v0[:, None, :], axis, -wmag * np.array([0.0, T / 2, T])[None, :])
-    xe, ye = cam.project(ends)
+    # labels: the traced light centres at t = 0, T/2, T (rolling: the star's own window,
+    # when the row under it opens, the middle, when it closes)
+    if rolling:
+        t_first, t_last = win[:, 0], win[:, 1]
+        times = np.nan_to_num(np.stack([t_first, 0.5 * (t_first + t_last), t_last], axis=1))
+    else:
+        t_first, t_last = np.zeros(n), np.full(n, T)
+        times = np.broadcast_to(np.array([0.0, T / 2, T]), (n, 3))
+    xe, ye = track_xy(cam, v0, axis, wmag, times)
     ex, ey = xe - cam.cx, ye - cam.cy
     er = np.hypot(ex, ey)
     er_c = np.clip(np.nan_to_num(er), 0.0, atlas.radii_px[-1])
@@ -648,6 +696,10 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
         xe = xe + off_e * ux
         ye = ye + off_e * uy
         delivered = np.bincount(star_idx, weights=wk, minlength=n)
+        if rolling:  # what the lens delivers in the star's window (as render_analytic)
+            mean_factor = delivered / np.bincount(star_idx, weights=e_sample, minlength=n)
+            delivered = np.where(nsamp > 0, electrons / T * np.nan_to_num(t_last - t_first)
+                                 * np.nan_to_num(mean_factor), 0.0)
         xcen = np.where(moments[:, 0] > 0, moments[:, 1] / moments[:, 0], np.nan)
         ycen = np.where(moments[:, 0] > 0, moments[:, 2] / moments[:, 0], np.nan)
         frac = np.where(delivered > 0, deposited / delivered, 0.0)
@@ -656,9 +708,14 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
                      minlength=n)
     tl = tl * (nsamp / np.maximum(nsamp - 1, 1))
     tl = np.where(nsamp > 1, tl, length)
+    if rolling:  # the trail over the star's window: 64 chords of the exact track
+        u = np.linspace(0.0, 1.0, 65)[None, :]
+        xt, yt = track_xy(cam, v0, axis, wmag,
+                          np.nan_to_num(t_first[:, None] + (t_last - t_first)[:, None] * u))
+        tl = np.nansum(np.hypot(np.diff(xt, axis=1), np.diff(yt, axis=1)), axis=1)
     peak = peak_pixels(image, xc, yc, star_idx, n)
     labels = label_table(scene, stars, delivered, xe, ye, xcen, ycen, tl, frac, peak,
-                          np.zeros(n), np.full(n, T))
+                         t_first, t_last)
     labels = labels.loc[frac > 0].reset_index(drop=True)
     meta = frame_meta(scene, seed=seed, renderer="analytic")
     meta["optics"] = {"lens": atlas.lens_name, "detector_distance_mm": atlas.detector_distance_mm,

@@ -364,3 +364,25 @@ def test_dithered_blend_keeps_each_star_s_running_weight():
     for s in range(3):
         run = np.cumsum(d[star == s]) - np.cumsum(frac[star == s])
         assert np.all(np.abs(run) <= 0.5 + 1e-12)
+
+
+def test_rolling_readout_gates_the_rows_as_the_psf_path_does(scene):
+    """Rolling read-out through the lens at 10 deg/s about x: each star's window (t_first,
+    t_last) is the PSF path's, its light centre label the rendered centroid, and its flux the
+    traced flux over that window."""
+    kw = dict(wavelength_nm=WAVELENGTH_NM, width_px=FRAME_PX, height_px=FRAME_PX,
+              omega_deg_s=10.0, axis="x", readout="rolling")
+    sc = load_scene("star1000_lens", **kw)
+    stars = _stars_at(sc, _pinhole(sc, 5.0, 0.4))
+    frame = render(sc, stars)
+    lab = frame.labels.iloc[0]
+    ref = render(load_scene("star1000", **{k: v for k, v in kw.items()
+                                           if k != "wavelength_nm"}), stars).labels.iloc[0]
+    assert lab["t_first_s"] == pytest.approx(ref["t_first_s"], abs=1e-12)
+    assert lab["t_last_s"] == pytest.approx(ref["t_last_s"], abs=1e-12)
+    tot, x, y, _ = _moments(frame.clean_e)
+    assert abs(lab["x_centroid_px"] - x) <= LABEL_ATOL_PX
+    assert abs(lab["y_centroid_px"] - y) <= LABEL_ATOL_PX
+    # the rows' windows around the star's gate its PSF as the window of its centre row does
+    assert tot == pytest.approx(lab["electrons"], rel=FLUX_RTOL)
+    assert frame.meta["row_timing"]["readout"] == "rolling"
