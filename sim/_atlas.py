@@ -44,9 +44,11 @@ Rolling read-out: as render_analytic, each star is sampled over the span when so
 PSF reaches is open, and each row's share is gated by that row's window (``row_gate``).
 
 Labels: start, mid and end are the traced light centres (pinhole + offset) at t = 0, T/2 and
-T (rolling: at the star's own window's start, middle and end, as render_analytic); ``x/y_centroid_px`` is the centroid of the star's noiseless pixel image (all its samples'
+T (rolling: at the star's own window's start, middle and end, as render_analytic);
+``x/y_centroid_px`` is the centroid of the star's noiseless pixel image (all its samples'
 deposits, inside the frame or not), so it equals the rendered centroid; ``electrons`` is what
-the lens delivers (the time average of the area factor along the track).
+the lens delivers (the time average of the area factor along the track; rolling: over the
+star's window).
 
 The atlas is cached on disk (``sim/_diskcache.py``) keyed by the prescription, the detector
 distance, the pitch and focal length, the grid, the wavelengths, the rays and the code.
