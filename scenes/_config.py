@@ -168,10 +168,11 @@ class Sensor:
     # the peak of the sensor's QE curve (550-600 nm); one wavelength, not a spectrum.
     psf_wavelength_nm: float = 550.0
     # The optics that image a star: "psf" (the psf_kind model above) or "lens:<name>", a
-    # traced prescription of scenes/lenses/<name>.toml (issue 24; Mitsuba traces it).
+    # traced prescription of scenes/lenses/<name>.toml: Mitsuba traces its glass, the analytic
+    # renderer images through its PSF atlas (sim/_atlas.py).
     optics: str = "psf"
-    # Wavelength (nm) at which Mitsuba traces a lens (optics = "lens:<name>") for checks;
-    # None: the star's spectrum in bands (blackbody at its B-V x QE x transmission).
+    # Traced lens only: None images each star's spectrum in bands (blackbody at its B-V x QE x
+    # transmission); a wavelength (nm) images that one wavelength (checks).
     wavelength_nm: float | None = None
     qe: float = 0.25
     optics_transmission: float = 0.8
@@ -277,7 +278,7 @@ class Sensor:
         # UV to thermal IR: beyond, the diffraction tables get degenerate or huge
         _num(self, "psf_wavelength_nm", "nm", ge=100, le=20000)
         self._check_optics()
-        if self.wavelength_nm is not None:
+        if self.wavelength_nm is not None:  # the glass catalogues' Sellmeier range
             _num(self, "wavelength_nm", "nm", ge=200, le=2500)
         _num(self, "qe", "", gt=0, le=1)
         _num(self, "optics_transmission", "", gt=0, le=1)

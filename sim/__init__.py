@@ -8,6 +8,10 @@ import lazy_loader as _lazy
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
+        "_atlas": [
+            "LensAtlas", "atlas_for", "band_weights", "build_atlas", "dithered", "render_lens",
+            "spectral_bands",
+        ],
         "_camera": ["star_rotation", "track_px"],
         "_calibration": [
             "CALIBRATIONS", "calibration_for", "dark_scale", "master_dark", "master_dark_cached",
@@ -31,7 +35,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         "_dispatch": ["render"],
         "_lens": [
             "FieldTrace", "LensSummary", "Paraxial", "beam_launch", "best_focus_mm",
-            "chief_ray_launch", "lens_summary", "paraxial", "require_psf_optics",
+            "chief_ray_launch", "lens_summary", "paraxial",
             "spot_on_plane", "spot_rays", "trace_rays",
         ],
         "_psf": ["PSFTable", "gauss_pillbox_table", "pillbox_table", "psf_table_from_array"],

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["FieldTrace", "LensSummary", "Paraxial", "beam_launch", "best_focus_mm",
-           "chief_ray_launch", "lens_summary", "paraxial", "require_psf_optics", "spot_on_plane",
+           "chief_ray_launch", "lens_summary", "paraxial", "spot_on_plane",
            "spot_rays", "trace_rays"]
 
 #: Newton's tolerance on the chief ray's height at the stop, mm
@@ -351,11 +351,3 @@ def lens_summary(lens, *, wavelength_nm: float | None = None,
                        f_number=px.efl_mm / (2.0 * px.entrance_pupil_radius_mm),
                        fields=tuple(out[1:]))
 
-
-def require_psf_optics(scene, renderer: str) -> None:
-    """Refuse a scene whose ``optics`` is a traced lens: no renderer images through one yet."""
-    optics = scene.sensor.optics
-    if optics != "psf":
-        msg = (f"renderer={renderer!r} cannot render optics={optics!r} yet: rendering through a "
-               "traced lens is issue 24's next step; use optics = 'psf' (the psf_kind model)")
-        raise ValueError(msg)

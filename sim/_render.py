@@ -32,7 +32,6 @@ from ._kernels import (
     track_samples,
     track_samples_span,
 )
-from ._lens import require_psf_optics
 from ._psf import PSFTable, gauss_pillbox_table, pillbox_table, psf_table_from_array
 
 __all__ = ["Frame", "render_analytic", "camera_for", "distortion_array",
@@ -134,7 +133,8 @@ def field_stars(scene: Scene, *, catalog=None, index=None,
     s = scene.sensor
     fov = max(s.derived_fov_deg, s.derived_fov_y_deg)
     turn_deg = abs(scene.motion.omega_deg_s) * s.readout_span_s  # T for a global shutter
-    psf_margin_deg = math.degrees(20.0 / s.focal_length_px)
+    # a traced lens's PSF (sim/_atlas.py) reaches farther: its atlas's grid margin, 48 px
+    psf_margin_deg = math.degrees((20.0 if s.optics == "psf" else 48.0) / s.focal_length_px)
     # barrel distortion (k1 < 0) shows sky beyond the pinhole's field
     margin_deg = turn_deg + psf_margin_deg + distortion_margin_deg(scene)
     p = scene.pointing
@@ -306,7 +306,11 @@ def render_analytic(
     consecutive samples are at most ``time_step_px`` apart. Each sample deposits e-/N with
     the PSF integrated over pixel areas.
     """
-    require_psf_optics(scene, "analytic")
+    if scene.sensor.optics != "psf":  # a traced lens: sim/_atlas.py, through render()
+        msg = (f"render_analytic takes optics='psf', got optics={scene.sensor.optics!r}: a traced "
+               "lens renders through its PSF atlas, starbench.sim.render(scene, "
+               "renderer='analytic')")
+        raise ValueError(msg)
     check_frame_memory(scene)
     if stars is None:
         stars = field_stars(scene, catalog=catalog)
@@ -533,6 +537,10 @@ def _label_table(scene, stars, electrons, xe, ye, xcen, ycen, tl, frac, peak, t_
         "t_first_s": t_first,
         "t_last_s": t_last,
     })
+
+
+#: the label table of a frame, for the lens renderer (sim/_atlas.py)
+label_table = _label_table
 
 
 def peak_pixels(clean, xk, yk, star_idx, n) -> np.ndarray:

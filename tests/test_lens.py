@@ -376,15 +376,6 @@ def test_unknown_lens_and_bad_glass():
         lens_from_dict(d)
 
 
-def test_renderers_refuse_a_lens_scene_naming_the_key():
-    from starbench.scenes import load_scene
-    from starbench.sim import render
-
-    sc = load_scene("star1000_lens")
-    with pytest.raises(ValueError, match="cannot render optics='lens:double_gauss'"):
-        render(sc)
-
-
 def test_scene_info_prints_the_lens(capsys):
     import json
 

@@ -10,7 +10,6 @@ import pandas as pd
 
 from starbench.scenes import Scene
 
-from .._lens import require_psf_optics
 from .._render import (
     LABEL_COLUMNS,
     Frame,
@@ -114,7 +113,6 @@ def render_mitsuba(
             raise ValueError(msg)
         return render_lens(scene, stars, catalog=catalog, seed=seed, variant=variant,
                            replicas=LENS_REPLICAS if replicas == REPLICAS else replicas)
-    require_psf_optics(scene, "mitsuba")
     s = scene.sensor
     if s.psf_kind not in _SUPPORTED_PSF:
         msg = (f"renderer='mitsuba' needs psf_kind in {sorted(_SUPPORTED_PSF)} (the lens makes "
