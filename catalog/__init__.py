@@ -23,7 +23,10 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "COLUMNS", "CatalogError", "CatalogFormatError", "CatalogWarning", "parse_file",
             "read_records",
         ],
-        "_patterndb": ["PatternDB", "build_pattern_db", "load_pattern_db"],
+        "_patterndb": [
+            "PATTERN_STARS_PER_FOV", "PatternDB", "RATIO_BIN", "STARS_PER_FOV_RANGE",
+            "build_pattern_db", "canonical_order", "key_of_bins", "load_pattern_db"
+        ],
         "_query": ["StarIndex", "query_field", "star_index_for", "tangent_plane"],
         "_spec": ["Field", "RecordLayout", "SUPPL1_LAYOUT", "TYC2_LAYOUT"],
     },

@@ -91,7 +91,7 @@ def _sigma_px(det: pd.DataFrame, scene, method_used: str, compact: bool):
     (:func:`~starbench.processing._trail_detect.position_sigma_px`) for its detections, else
     None (equal weights)."""
     if method_used == "trail_matched" and len(det) and not compact:
-        from starbench.processing._trail_detect import position_sigma_px
+        from starbench.processing import position_sigma_px
 
         return position_sigma_px(det["snr"].to_numpy(float),
                                  det["trail_length_px"].to_numpy(float),
@@ -117,7 +117,7 @@ def db_for_scene(scene, *, catalog=None, fov_margin: float = FOV_MARGIN, timing=
 
 @lru_cache(maxsize=4)
 def _db_cached(catalog, lo, hi, mag):
-    from starbench.catalog._patterndb import load_pattern_db
+    from starbench.catalog import load_pattern_db
 
     return load_pattern_db(catalog, fov_min_deg=lo, fov_max_deg=hi, mag_limit=mag)
 
@@ -195,14 +195,14 @@ def bound_px(flux_dn, x, y, scene, *, background_dn=None) -> np.ndarray:
     """Per-star centroid CRLB (px, per axis: sqrt of the mean of the x and y variances) from
     the Fisher information of the pixel-integrated Gaussian with the scene's noise model,
     flux and background estimated jointly."""
-    from starbench.processing._psffit import gaussian_fisher
+    from starbench.processing import gaussian_fisher
 
     nm = noise_model_dn(scene)
     bg = nm["background"] if background_dn is None else background_dn
     fisher = gaussian_fisher(np.maximum(np.asarray(flux_dn, float), 1e-3), x, y, bg,
                              sigma_px=scene.sensor.psf_sigma_px, var0=nm["var0"],
                              gain=nm["gain"], prnu=nm["prnu"], saturation=nm["saturation"])
-    from starbench.processing._identify import sigma_from_fisher
+    from starbench.processing import sigma_from_fisher
 
     return sigma_from_fisher(fisher)
 
@@ -232,8 +232,7 @@ def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> di
     """Status, misidentifications, attitude error and bound of one identified frame."""
     from scipy.spatial import cKDTree
 
-    from starbench.processing import attitude_error_arcsec
-    from starbench.processing._rolling import reference_time_s
+    from starbench.processing import attitude_error_arcsec, reference_time_s
     from starbench.scenes import attitude_at
 
     # the instant the solution refers to: mid-frame for a rolling-aware result (its
@@ -295,7 +294,7 @@ def _rolling_xy(scene, res, xy_px: np.ndarray) -> tuple[np.ndarray, object]:
     and Wahba see one snapshot at the reference instant. A lens distortion is removed
     (the positions are the ideal pinhole's, ``undistorted_xy``; the refit's directions come
     from the camera's ``unproject``). Otherwise unchanged and None."""
-    from starbench.processing._rolling import body_at_reference, undistorted_xy, xy_at_reference
+    from starbench.processing import body_at_reference, undistorted_xy, xy_at_reference
 
     info = res.info or {}
     cam = scene.camera
@@ -322,7 +321,7 @@ def _refit(image, scene, det, idn, db, body_fn=None):
     frame ``image`` with its noise model (:func:`noise_model_dn`), then Wahba's problem
     weighted by each star's bound at its fitted flux
     (:func:`starbench.processing._identify.refine`). Returns (Identification, (k, 2) px)."""
-    from starbench.processing._identify import refine
+    from starbench.processing import refine
 
     nm = noise_model_dn(scene)
     return refine(image, det[["x_px", "y_px"]].to_numpy(float), idn, db,
@@ -336,8 +335,7 @@ def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float
     """Process, identify and score one frame; returns one metrics row. The processing is
     given the scene's rate source ([gyro] keys: the truth or the gyro's reading, drawn with
     ``gyro_rng``)."""
-    from starbench.processing import process
-    from starbench.processing._identify import identify
+    from starbench.processing import identify, process
     from starbench.sim import calibration_for, processing_rate
 
     t0 = time.perf_counter()
@@ -533,7 +531,7 @@ MAX_SWEEP_PATTERN_STARS = 20_000
 def db_feasible(scene) -> bool:
     """Whether the scene's pattern database is small enough to build inside a sweep: the
     whole sky (41,253 deg^2) over the square of the pattern-star separation."""
-    from starbench.catalog._patterndb import PATTERN_STARS_PER_FOV
+    from starbench.catalog import PATTERN_STARS_PER_FOV
 
     s = scene.sensor
     fov = min(s.derived_fov_deg, s.derived_fov_y_deg) * (1.0 - FOV_MARGIN)
@@ -552,7 +550,7 @@ def sweep_metrics(scene, frame, res, noisy, *, catalog=None) -> dict:
     error over the full-angle bound), ``solve_ms``. Fields too small for a database of a
     sweep's size (:func:`db_feasible`) give ``id_status = 'skipped'`` and NaN.
     """
-    from starbench.processing._identify import identify
+    from starbench.processing import identify
 
     if not db_feasible(scene):
         return {"id_status": "skipped", "identified": float("nan"), "n_identified": 0,

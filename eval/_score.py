@@ -127,8 +127,13 @@ def _attitude(scene, xy_found, labels_found, *, readout: str, anchor: str,
     result's detections are carried to mid-frame with the rate the processing was given
     (``omega_rad_s``, rad/s: the truth or a gyro's reading; default the scene's)."""
     from starbench.catalog import radec_to_unit
-    from starbench.processing import attitude_error_arcsec, solve_attitude
-    from starbench.processing._rolling import detection_times_s, directions_at, reference_time_s
+    from starbench.processing import (
+        attitude_error_arcsec,
+        detection_times_s,
+        directions_at,
+        reference_time_s,
+        solve_attitude,
+    )
     from starbench.scenes import attitude_at
 
     nan = float("nan")

@@ -115,7 +115,7 @@ def gyro_rate_cov(scene) -> np.ndarray | None:
 def _positions(cam, x_ref, y_ref, omega, dt):
     """Track (x, y) at times ``dt`` after the reference of stars at (x_ref, y_ref) there
     (scalars or (k,) arrays: then (k, n) arrays): v(t) = R(-omega dt) v_ref (Rodrigues)."""
-    from starbench.sim._render import rotate_about
+    from starbench.sim import rotate_about
 
     xr = np.atleast_1d(np.asarray(x_ref, float))
     yr = np.atleast_1d(np.asarray(y_ref, float))
@@ -168,7 +168,7 @@ def star_fisher(scene, row, *, instant: str = "mid", noise=None, cam=None,
     (:class:`~starbench.processing._trail_crlb.TrailModel`), its flux F in DN, the track's
     direction (unit 2-vector, along the trail at the instant)). NaN-free only for a star in
     the frame. ``fisher=False``: the model alone (no Jacobian; Fisher None)."""
-    from starbench.processing._trail_crlb import pixel_fisher, trail_model, trail_window
+    from starbench.processing import pixel_fisher, trail_model, trail_window
     from starbench.sim import camera_for
 
     s = scene.sensor
@@ -230,9 +230,10 @@ def star_bounds(scene, labels: pd.DataFrame, *, all_bounds: bool = False,
     The ``crlb_*`` columns are computed for the oracle-detectable stars only (the others
     NaN) unless ``all_bounds``; with ``oracle_only`` none are (``oracle_snr`` and
     ``oracle_detectable`` alone: 10x faster)."""
-    from starbench.processing._trail_crlb import marginal_covariance, matched_filter_snr
-    from starbench.processing._trail_detect import (
+    from starbench.processing import (
         FALSE_ALARMS_PER_FRAME,
+        marginal_covariance,
+        matched_filter_snr,
         threshold_for_false_alarms,
     )
     from starbench.sim import camera_for
@@ -314,7 +315,7 @@ def attitude_bound(scene, labels: pd.DataFrame, *, instant: str = "mid") -> dict
     direction by ``dv = -phi x v``; the pixel Jacobian ``dp/dphi`` is taken by central
     differences of the camera's projection (its distortion included). NaN with fewer than 3
     stars."""
-    from starbench.processing._trail_crlb import attitude_crlb_px
+    from starbench.processing import attitude_crlb_px
     from starbench.sim import camera_for
 
     nan = {"cross_boresight_arcsec": float("nan"), "roll_arcsec": float("nan"),

@@ -40,7 +40,7 @@ IRLS_PASSES = 2
 
 
 def _model(theta, free: bool, rows, cols, n_t):
-    from starbench.processing._trail_crlb import linear_track, trail_model
+    from starbench.processing import linear_track, trail_model
 
     x, y, vx, vy = theta[0], theta[1], theta[2], theta[3]
     xs, ys, w, jac = linear_track(x, y, vx, vy, exposure_s=EXPOSURE_S, anchor=0.5, n=n_t)
@@ -80,7 +80,7 @@ def simulate_trail(snr: float, length_px: float, rng, *, free: bool):
     bound (2,) mid along/across, bound (2,) start along/across, ok)."""
     from scipy.optimize import least_squares
 
-    from starbench.processing._trail_crlb import marginal_covariance, pixel_fisher, trail_window
+    from starbench.processing import marginal_covariance, pixel_fisher, trail_window
 
     ang = rng.uniform(0.0, math.pi)
     d = np.array([math.cos(ang), math.sin(ang)])

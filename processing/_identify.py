@@ -293,7 +293,7 @@ def _lost_in_space(fr, db, *, n_pattern, info, **kw):
 
 def _lis_pass(fr, db, combos, *, fov_err, ratio_tol, pattern_tol_px, n_verify,
               radius_px, p_false, max_verify, parities, fit_focal, weights_fn, info):
-    from starbench.catalog._patterndb import RATIO_BIN, canonical_order, key_of_bins
+    from starbench.catalog import RATIO_BIN, canonical_order, key_of_bins
 
     n = int(combos.max()) + 1
     top = fr.order[:n]

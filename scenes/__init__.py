@@ -8,6 +8,7 @@ import lazy_loader as _lazy
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
+        "_colour": ["BV_RANGE", "photon_radiance", "temperature_for_bv"],
         "_attitude": [
             "attitude_at", "pointing_from_rotation", "quaternion_icrs_from_sensor",
             "sensor_from_icrs",

@@ -18,11 +18,12 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "master_flat",
         ],
         "_choices": ["RENDERERS"],
-        "_fits": ["camera_wcs", "write_fits_frame", "write_fits_image"],
+        "_fits": ["camera_wcs", "tan_wcs", "write_fits_frame", "write_fits_image"],
         "_gyro": ["GYRO_PARAMS", "gyro_rate", "processing_rate"],
-        "_io": ["AtomicFiles", "TEMPORARY_GLOB", "check_frame_siblings", "check_output_paths",
-                "labels_path", "read_frame",
-                "temporary_path", "write_frame"],
+        "_io": [
+            "AtomicFiles", "TEMPORARY_GLOB", "check_frame_siblings", "check_output_paths",
+            "jsonable", "labels_path", "read_frame", "temporary_path", "write_frame"
+        ],
         "_noise": [
             "apply_noise", "check_frame", "cosmic_charge", "cosmic_hits", "fixed_patterns",
             "hot_pixel_mask", "sky_map",
@@ -44,9 +45,9 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "radiometry_summary", "saturation_signal_e", "saturation_v_mag",
         ],
         "_render": [
-            "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES", "camera_for", "distortion_margin_deg",
-            "SKY_DEPTH_MAG", "field_stars",
-            "frame_meta", "noise_sigma_e", "peak_snr", "render_analytic", "start_frame_e",
+            "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES", "SKY_DEPTH_MAG", "camera_for",
+            "distortion_margin_deg", "field_stars", "frame_meta", "noise_sigma_e", "peak_snr",
+            "render_analytic", "rotate_about", "start_frame_e"
         ],
     },
 )

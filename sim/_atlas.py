@@ -338,7 +338,7 @@ def spectral_bands(sensor, n_bands: int = N_BANDS) -> tuple[np.ndarray, np.ndarr
         return np.array([float(sensor.wavelength_nm)]), np.array([np.nan, np.nan])
     if not sensor.qe_curve and not sensor.transmission_curve:
         return np.array([float(sensor.psf_wavelength_nm)]), np.array([np.nan, np.nan])
-    from starbench.scenes._colour import photon_radiance, temperature_for_bv
+    from starbench.scenes import photon_radiance, temperature_for_bv
 
     lam, resp = _response(sensor)
     s = photon_radiance(lam, temperature_for_bv(0.0)) * resp
@@ -360,7 +360,7 @@ def band_weights(sensor, bv_mag, edges_nm) -> np.ndarray:
     bv = np.where(np.isnan(bv), sensor.default_bv_mag, bv)
     if len(edges_nm) == 2 and np.isnan(edges_nm[0]):
         return np.ones((len(bv), 1))
-    from starbench.scenes._colour import BV_RANGE, photon_radiance, temperature_for_bv
+    from starbench.scenes import BV_RANGE, photon_radiance, temperature_for_bv
 
     lam, resp = _response(sensor)
     grid = np.round(np.linspace(BV_RANGE[0], BV_RANGE[1], 241), 10)

@@ -559,7 +559,7 @@ def peak_pixels(clean, xk, yk, star_idx, n) -> np.ndarray:
 def star_colours(stars: pd.DataFrame) -> np.ndarray | None:
     """The stars' B-V for the colour factor: NaN (no colour: the sensor's default) kept,
     catalogue colours beyond the colour table clipped to its edges (scenes._colour)."""
-    from starbench.scenes._colour import BV_RANGE
+    from starbench.scenes import BV_RANGE
 
     if "bv_mag" not in stars:
         return None

@@ -93,3 +93,39 @@ def test_no_private_name_imported_across_modules(folder):
                     bad.append(f"{path.relative_to(ROOT)}:{node.lineno}: {a.name} from "
                                f"{'.' * node.level}{node.module or ''}")
     assert not bad, "private names imported across modules:\n" + "\n".join(bad)
+
+
+
+def _stage(module: str) -> str:
+    return module.split(".")[1]
+
+
+def _cross_stage_private(files: dict[str, Path], modules) -> list[str]:
+    """``path:line: module`` of every import of another stage's underscore module."""
+    bad = []
+    for name, path in files.items():
+        for mod, _attr, line in _imports(name, path, modules):
+            if not mod.startswith("starbench.") or _stage(mod) == _stage(name):
+                continue
+            if any(part.startswith("_") for part in mod.split(".")[2:]):
+                bad.append(f"{path}:{line}: {mod}")
+    return sorted(bad)
+
+
+def test_other_stages_are_reached_through_their_public_names():
+    """A stage imports another stage only through that stage's public names (its package
+    ``__init__``, or a public subpackage such as ``starbench.sim.mitsuba``), never from one of
+    its underscore modules."""
+    modules = _modules()
+    bad = _cross_stage_private(modules, modules)
+    assert not bad, "underscore modules of another stage imported:\n" + "\n".join(bad)
+
+
+def test_the_cross_stage_rule_refuses_a_private_module(tmp_path):
+    modules = _modules()
+    f = tmp_path / "probe.py"
+    f.write_text("from starbench.processing._identify import identify\n"
+                 "from starbench.processing import solve\n"
+                 "from starbench.eval._score import score\n")
+    bad = _cross_stage_private({"starbench.eval.probe": f}, modules)
+    assert bad == [f"{f}:1: starbench.processing._identify"]

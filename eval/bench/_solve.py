@@ -63,7 +63,7 @@ def _db(img_shape):
     h, w = img_shape
     fy = math.degrees(2 * math.atan(math.tan(math.radians(FOV_DEG) / 2) * h / w))
     lo, hi = min(FOV_DEG, fy) * (1 - DB_FOV_MARGIN), max(FOV_DEG, fy) * (1 + DB_FOV_MARGIN)
-    from starbench.catalog._patterndb import load_pattern_db
+    from starbench.catalog import load_pattern_db
 
     return load_pattern_db(None, fov_min_deg=round(lo, 2), fov_max_deg=round(hi, 2),
                            mag_limit=6.95)
@@ -75,7 +75,7 @@ def first_solve_child(path: str, repeats: int = 5) -> dict:
     import imageio.v3 as iio
     import numpy as np
 
-    from starbench.processing._identify import solve_image
+    from starbench.processing import solve_image
 
     img = np.asarray(iio.imread(path))
     db = _db(img.shape)
@@ -123,7 +123,7 @@ def bench_solve(runs: int = 5, repeats: int = 21) -> dict:
     import numpy as np
 
     from starbench.eval.bench._startup import starbench_command
-    from starbench.processing._identify import solve_image
+    from starbench.processing import solve_image
 
     with tempfile.TemporaryDirectory(prefix="starbench-bench-solve-") as tmpd:
         tmp = Path(tmpd)

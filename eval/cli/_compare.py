@@ -191,7 +191,7 @@ def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
 def _cmd(args) -> int:
     from starbench.eval._errors import UsageError
     from starbench.eval.cli._json import emit_json
-    from starbench.sim.mitsuba._variant import VARIANT_ENV, choose_variant
+    from starbench.sim.mitsuba import VARIANT_ENV, choose_variant
 
     try:
         variant = choose_variant(args.variant)

@@ -110,7 +110,7 @@ def register(sub) -> None:
 def _cmd_build_db(args) -> int:
     import time
 
-    from starbench.catalog._patterndb import load_pattern_db
+    from starbench.catalog import load_pattern_db
     from starbench.eval._errors import UsageError
     from starbench.eval.cli._json import emit_json
 
@@ -118,7 +118,7 @@ def _cmd_build_db(args) -> int:
         lo, hi = parse_fov_range(args.fov_deg)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    from starbench.catalog._patterndb import STARS_PER_FOV_RANGE
+    from starbench.catalog import STARS_PER_FOV_RANGE
 
     # a given 0 is a value to check, not "the default" (it was silently 30)
     extra = {} if args.stars_per_fov is None else {"stars_per_fov": args.stars_per_fov}

@@ -77,6 +77,6 @@ def json_stdout(active: bool):
 
 
 def _json_default(o):
-    from starbench.sim._io import jsonable
+    from starbench.sim import jsonable
 
     return jsonable(o)

@@ -288,8 +288,8 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
         msg = (f"the image's {w} x {h} px at --fov-deg {fov_deg:g} (+- {err:g}) spans "
                f"{lo:.3g}..{hi:.3g} deg across its sides; both must be within 0.5..90 deg")
         raise ValueError(msg)
-    from starbench.catalog._patterndb import load_pattern_db
-    from starbench.processing._identify import solve_image
+    from starbench.catalog import load_pattern_db
+    from starbench.processing import solve_image
     from starbench.scenes import pointing_from_rotation
 
     db = load_pattern_db(catalog, fov_min_deg=round(lo, 2), fov_max_deg=round(hi, 2),
@@ -335,7 +335,7 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
                sigma_cross_arcsec=idn.info.get("sigma_cross_arcsec"),
                sigma_roll_arcsec=idn.info.get("sigma_roll_arcsec"))
     if wcs_out is not None or fits_out is not None:
-        from starbench.sim._fits import tan_wcs, write_fits_image
+        from starbench.sim import tan_wcs, write_fits_image
 
         wcs = tan_wcs(idn.matrix, focal_length_px=idn.focal_length_px, width_px=w,
                       height_px=h, parity=idn.parity, pixel_aspect=pixel_aspect)

@@ -68,8 +68,7 @@ def matched_exposure_s(scene) -> float:
     """T / (1 - (d t_row/dy) v_y): how long the star at the principal point of ``scene``'s
     rolling frame is exposed (the row under a star moving with the read-out closes later),
     v_y its image velocity there (px/s, finite difference of the exact track over 1 ms)."""
-    from starbench.sim import camera_for
-    from starbench.sim._render import rotate_about
+    from starbench.sim import camera_for, rotate_about
 
     s = scene.sensor
     w = np.asarray(scene.motion.omega_rad_s, dtype=float)

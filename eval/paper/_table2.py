@@ -302,7 +302,7 @@ class Table2Result:
 
 
 def _method_options(method: str, scene, cfg: Table2Config) -> dict:
-    from starbench.processing._denoise import WAVELET_METHODS
+    from starbench.processing import WAVELET_METHODS
 
     opts: dict = {}
     if method == "fixed":

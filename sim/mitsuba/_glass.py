@@ -231,7 +231,7 @@ def spectral_bands(sensor, n_bands: int = N_BANDS):
     equal A0V (B-V = 0) photon response. Returns (wavelengths_nm (B,): each band's A0V
     response-weighted mean, edges_nm (B + 1,), fractions(bv) -> (n, B): a star's photon
     response per band over its total)."""
-    from starbench.scenes._colour import photon_radiance, temperature_for_bv
+    from starbench.scenes import photon_radiance, temperature_for_bv
 
     lam = np.arange(300.0, 1101.0)
 
