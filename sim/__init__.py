@@ -18,7 +18,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "master_flat",
         ],
         "_choices": ["RENDERERS"],
-        "_fits": ["camera_wcs", "tan_wcs", "write_fits_frame", "write_fits_image"],
+        "_fits": ["camera_wcs", "tan_wcs", "write_fits_frame", "write_fits_image", "write_hdu"],
         "_gyro": ["GYRO_PARAMS", "gyro_rate", "processing_rate"],
         "_io": [
             "AtomicFiles", "TEMPORARY_GLOB", "check_frame_siblings", "check_output_paths",

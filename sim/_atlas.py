@@ -547,7 +547,7 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
                 fine: bool | None = None, seed: int | None = None):
     """The analytic renderer through ``scene``'s traced lens (module notes): clean frame (e-)
     and labels, as :func:`~starbench.sim._render.render_analytic` returns them."""
-    from ._kernels import NO_DISTORTION, track_samples, track_samples_span
+    from ._kernels import NO_DISTORTION
     from ._render import (
         Frame,
         camera_for,
@@ -559,6 +559,7 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
         peak_pixels,
         rolling_windows,
         rotate_about,
+        sample_tracks,
         star_colours,
         star_directions,
         track_xy,
@@ -619,22 +620,9 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     nsamp[~visible] = 0
     n_total = int(nsamp.sum())
     star_idx = np.repeat(np.arange(n), nsamp)
-    xk = np.empty(n_total)
-    yk = np.empty(n_total)
-    if rolling:
-        tk = np.empty(n_total)
-        track_samples_span(np.ascontiguousarray(v0), np.ascontiguousarray(axis), wmag, t_lo,
-                           t_hi, nsamp, cam.focal_length_px, cam.cx, cam.cy, xk, yk, tk,
-                           NO_DISTORTION)
-        dt = (t_hi - t_lo) / np.maximum(nsamp, 1)
-        e_sample = np.repeat(electrons / T * dt, nsamp)
-        gate = (tk, np.repeat(0.5 * dt, nsamp), float(s.row_time_rate_s_px),
-                float(s.first_row), float(T))
-    else:
-        track_samples(np.ascontiguousarray(v0), np.ascontiguousarray(axis), wmag, T, nsamp,
-                      cam.focal_length_px, cam.cx, cam.cy, xk, yk, NO_DISTORTION)
-        e_sample = np.repeat(electrons / np.maximum(nsamp, 1), nsamp)
-        gate = (np.zeros(0), np.zeros(0), 0.0, 0.0, float(T))
+    xk, yk, e_sample, gate = sample_tracks(v0, axis, wmag, nsamp, electrons, cam, s,
+                                           t_lo if rolling else None,
+                                           t_hi if rolling else None, NO_DISTORTION)
     dx = xk - cam.cx
     dy = yk - cam.cy
     rho = np.hypot(dx, dy)

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["FITS_SUFFIXES", "camera_wcs", "tan_wcs", "wcs_from_directions", "write_fits_frame",
-           "write_fits_image"]
+           "write_fits_image", "write_hdu"]
 
 FITS_SUFFIXES = (".fits", ".fit", ".fts")
 #: polynomial degree of the SIP terms fitted to a distorted camera
@@ -130,8 +130,14 @@ def write_fits_image(path, image, wcs=None, *, header_cards: dict | None = None)
     hdr = fits.Header() if wcs is None else wcs.to_header(relax=True)
     for k, v in (header_cards or {}).items():
         hdr[k] = v
-    hdu = fits.PrimaryHDU(np.asarray(image), header=hdr)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    return write_hdu(path, fits.PrimaryHDU(np.asarray(image), header=hdr))
+
+
+def write_hdu(path, hdu) -> Path:
+    """Write one FITS HDU (an image, or a header only: astrometry.net's ``.wcs``) atomically:
+    a temporary name in the same folder, then renamed."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.starbench-tmp.{os.getpid()}")
     try:
         hdu.writeto(tmp, overwrite=True)
         os.replace(tmp, path)

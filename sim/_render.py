@@ -270,6 +270,37 @@ def check_frame_memory(scene: Scene) -> None:
         raise MemoryError(msg)
 
 
+def sample_tracks(v0, axis, wmag, nsamp, electrons, cam, sensor, t_lo=None, t_hi=None,
+                  dist=None):
+    """Every star's track samples for the splat kernels: (x, y, electrons per sample, gate).
+
+    Global shutter (``t_lo`` None): ``nsamp[i]`` midpoint samples of star i over the exposure,
+    each carrying electrons / n. Rolling: samples of the star's span [t_lo, t_hi]; sample k
+    stands for [t_k - dt/2, t_k + dt/2] and the kernels keep the part of it during which each
+    row is open (Phi dt x the open fraction), through ``gate``.
+    """
+    n_total = int(np.sum(nsamp))
+    dist = distortion_array(cam) if dist is None else dist
+    T = sensor.exposure_s
+    xk = np.empty(n_total)
+    yk = np.empty(n_total)
+    v0, axis = np.ascontiguousarray(v0), np.ascontiguousarray(axis)
+    if t_lo is not None:
+        tk = np.empty(n_total)
+        track_samples_span(v0, axis, wmag, t_lo, t_hi, nsamp, cam.focal_length_px, cam.cx,
+                           cam.cy, xk, yk, tk, dist)
+        dt = (t_hi - t_lo) / np.maximum(nsamp, 1)
+        wk = np.repeat(electrons / T * dt, nsamp)
+        gate = (tk, np.repeat(0.5 * dt, nsamp), float(sensor.row_time_rate_s_px),
+                float(sensor.first_row), float(T))
+    else:
+        track_samples(v0, axis, wmag, T, nsamp, cam.focal_length_px, cam.cx, cam.cy, xk, yk,
+                      dist)
+        wk = np.repeat(electrons / np.maximum(nsamp, 1), nsamp)
+        gate = (_NO_GATE, _NO_GATE, 0.0, 0.0, float(T))
+    return xk, yk, wk, gate
+
+
 def render_analytic(
     scene: Scene,
     stars: pd.DataFrame | None = None,
@@ -352,27 +383,10 @@ def render_analytic(
     # The arc between coarse points is longer than its chord by <= 1 %: pad by 2 %.
     nsamp = np.maximum(1, np.ceil(1.02 * length / time_step_px).astype(np.int64))
     nsamp[~visible] = 0
-    n_total = int(nsamp.sum())
     star_idx = np.repeat(np.arange(len(stars)), nsamp)
-    dist = distortion_array(cam)
-    xk = np.empty(n_total)
-    yk = np.empty(n_total)
-    if rolling:
-        # sample k stands for [t_k - dt/2, t_k + dt/2] of the star's span; the kernels keep
-        # the part of it during which each row is open (Phi dt x the open fraction)
-        tk = np.empty(n_total)
-        track_samples_span(np.ascontiguousarray(v0), np.ascontiguousarray(axis), wmag, t_lo,
-                           t_hi, nsamp, cam.focal_length_px, cam.cx, cam.cy, xk, yk, tk,
-                           dist)
-        dt = (t_hi - t_lo) / np.maximum(nsamp, 1)
-        wk = np.repeat(electrons / T * dt, nsamp)
-        gate = (tk, np.repeat(0.5 * dt, nsamp), float(s.row_time_rate_s_px),
-                float(s.first_row), float(T))
-    else:
-        track_samples(np.ascontiguousarray(v0), np.ascontiguousarray(axis), wmag, T, nsamp,
-                      cam.focal_length_px, cam.cx, cam.cy, xk, yk, dist)
-        wk = np.repeat(electrons / np.maximum(nsamp, 1), nsamp)
-        gate = (_NO_GATE, _NO_GATE, 0.0, 0.0, float(T))
+    xk, yk, wk, gate = sample_tracks(v0, axis, wmag, nsamp, electrons, cam, s,
+                                     t_lo if rolling else None, t_hi if rolling else None,
+                                     distortion_array(cam))
 
     image = np.zeros((s.height_px, s.width_px), dtype=np.float32)
     deposited = np.zeros(len(stars))
@@ -387,7 +401,8 @@ def render_analytic(
     clean = image
     if rolling:
         labels = _rolling_labels(scene, cam, stars, v0, axis, wmag, electrons, win, nsamp,
-                                 star_idx, xk, yk, tk, 0.5 * dt, deposited, clean)
+                                 star_idx, xk, yk, gate[0],
+                                 0.5 * (t_hi - t_lo) / np.maximum(nsamp, 1), deposited, clean)
         keep = labels["in_frame_fraction"].to_numpy() > 0
         labels = labels.loc[keep].reset_index(drop=True)
         return Frame(clean, labels, frame_meta(scene, seed=seed, renderer="analytic"))

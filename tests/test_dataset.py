@@ -112,7 +112,7 @@ def test_dask_cluster_survives_a_killed_worker(tmp_path):
     serial = tmp_path / "serial"
     generate_dataset(cfg, serial, progress=False)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster, Client(cluster) as client:
+                      dashboard_address="127.0.0.1:0") as cluster, Client(cluster) as client:
         out = tmp_path / "dask"
         result = {}
 

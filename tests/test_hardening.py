@@ -47,7 +47,7 @@ def test_a_cluster_without_live_workers_fails_with_a_message():
 
     from starbench.eval.sweep._cluster import SchedulerError, results_as_completed
 
-    with LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster, \
+    with LocalCluster(n_workers=0, processes=False, dashboard_address="127.0.0.1:0") as cluster, \
             Client(cluster) as client:
         fut = client.submit(sum, [1, 2], pure=False)
         t0 = time.perf_counter()

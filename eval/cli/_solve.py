@@ -335,7 +335,7 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
                sigma_cross_arcsec=idn.info.get("sigma_cross_arcsec"),
                sigma_roll_arcsec=idn.info.get("sigma_roll_arcsec"))
     if wcs_out is not None or fits_out is not None:
-        from starbench.sim import tan_wcs, write_fits_image
+        from starbench.sim import tan_wcs, write_fits_image, write_hdu
 
         wcs = tan_wcs(idn.matrix, focal_length_px=idn.focal_length_px, width_px=w,
                       height_px=h, parity=idn.parity, pixel_aspect=pixel_aspect)
@@ -348,25 +348,12 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
             hdr["IMAGEW"], hdr["IMAGEH"] = w, h  # astrometry.net's .wcs: the image size
             for k, v in cards.items():
                 hdr[k] = v
-            _write_header(Path(wcs_out), fits.PrimaryHDU(header=hdr))
+            write_hdu(wcs_out, fits.PrimaryHDU(header=hdr))
             out["wcs"] = str(wcs_out)
         if fits_out is not None:
             write_fits_image(fits_out, img, wcs, header_cards=cards)
             out["fits"] = str(fits_out)
     return out
-
-
-def _write_header(path: Path, hdu) -> None:
-    """A header-only FITS file (astrometry.net's ``.wcs``), written atomically."""
-    import os
-
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        hdu.writeto(tmp, overwrite=True)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _cmd_solve(args) -> int:

@@ -70,8 +70,10 @@ def dask_client(*, workers: int | None = None, scheduler: str | None = None,
             raise SchedulerError(msg) from None
     else:
         check_workers(workers)
+        # the scheduler's HTTP server on a free loopback port: with None it takes 8787 and
+        # warns when another cluster (another run, a parallel test) holds it
         cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=True,
-                               host="127.0.0.1", dashboard_address=None)
+                               host="127.0.0.1", dashboard_address="127.0.0.1:0")
         client = Client(cluster)
     try:
         yield client
