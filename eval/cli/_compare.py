@@ -9,6 +9,12 @@ Mitsuba's estimate is Monte Carlo: ``mc_error_px`` is the largest standard error
 compared star's Mitsuba centroid (from the spread of its independent replicas). Each star is
 rendered alone with ``samples_per_px`` (default 256, 4x the frame default: one star's
 render is cheap, and a trail cut by the frame edge needs the deeper stratification).
+
+A lens scene (``optics = "lens:<name>"``) is compared raw, nothing divided out: both
+renderers take the star's light, obliquity and vignetting from the same trace (Mitsuba
+through the glass, the analytic renderer through the PSF atlas). The whole field is rendered
+once by each (:func:`compare_lens_case`), and each isolated star wholly in the frame is
+measured in a window around its light in both frames.
 """
 
 from __future__ import annotations
@@ -132,11 +138,128 @@ def compare_case(scene, stars, *, falloff: str = "cos4", variant: str | None = N
     return out
 
 
+#: lens scenes: a star is isolated when no other star's window comes within this (px)
+LENS_ISOLATION_GAP_PX = 4
+#: lens scenes: the window is the star's analytic support grown by this (px; MC rays stray)
+LENS_WINDOW_MARGIN_PX = 2
+
+
+def _window_moments(img, box) -> tuple[float, float, float]:
+    import numpy as np
+
+    i0, i1, j0, j1 = box
+    win = np.asarray(img[i0:i1 + 1, j0:j1 + 1], dtype=np.float64)
+    tot = win.sum()
+    yy, xx = np.mgrid[i0:i1 + 1, j0:j1 + 1]
+    return tot, float((win * xx).sum() / tot), float((win * yy).sum() / tot)
+
+
+def lens_star_windows(scene, stars, *, gap_px: int = LENS_ISOLATION_GAP_PX,
+                      margin_px: int = LENS_WINDOW_MARGIN_PX):
+    """The analytic frame of ``stars`` and, per isolated star wholly in the frame, its row in
+    ``stars`` with its window ``(i0, i1, j0, j1)`` (inclusive): the bounding box of the
+    pixels its analytic image lights, grown by ``margin_px``; isolated when no other star's
+    box comes within ``gap_px``, whole when the box lies inside the frame and the label's
+    ``in_frame_fraction`` > 0.999."""
+    import numpy as np
+
+    from starbench.sim import render
+
+    s = scene.sensor
+    frame = render(scene, stars)
+    boxes = []
+    for k in range(len(stars)):
+        one = render(scene, stars.iloc[[k]].reset_index(drop=True))
+        if len(one.labels) == 0:
+            boxes.append(None)
+            continue
+        ii, jj = np.nonzero(one.clean_e > 0)
+        if len(ii) == 0:
+            boxes.append(None)
+            continue
+        whole = bool(one.labels.in_frame_fraction.iloc[0] > 0.999)
+        boxes.append((int(ii.min()) - margin_px, int(ii.max()) + margin_px,
+                      int(jj.min()) - margin_px, int(jj.max()) + margin_px, whole,
+                      one.labels.iloc[0]))
+    out = []
+    for k, b in enumerate(boxes):
+        if b is None or not b[4]:
+            continue
+        i0, i1, j0, j1 = b[:4]
+        if i0 < 0 or j0 < 0 or i1 >= s.height_px or j1 >= s.width_px:
+            continue
+        if any(o is not None and m != k and o[0] - gap_px <= i1 and i0 <= o[1] + gap_px
+               and o[2] - gap_px <= j1 and j0 <= o[3] + gap_px
+               for m, o in enumerate(boxes)):
+            continue
+        out.append((k, (i0, i1, j0, j1), b[5]))
+    return frame, out
+
+
+def compare_lens_case(scene, stars, *, variant: str | None = None,
+                      rays_per_star: int | None = None, replicas: int | None = None,
+                      seed: int = 0) -> dict:
+    """Per-star raw flux and centroid differences, Mitsuba vs analytic, for a lens scene:
+    each renders the whole field once; each isolated star wholly in the frame is measured in
+    its window (:func:`lens_star_windows`) in both frames, nothing divided out."""
+    import numpy as np
+
+    from starbench.sim.mitsuba._glass import LENS_REPLICAS, RAYS_PER_STAR, render_lens
+
+    stars = stars.reset_index(drop=True)
+    fa, wins = lens_star_windows(scene, stars)
+    if not wins:
+        return {"stars": 0}
+    t0 = time.perf_counter()
+    fm = render_lens(scene, stars, variant=variant, seed=seed,
+                     rays_per_star=RAYS_PER_STAR if rays_per_star is None else rays_per_star,
+                     replicas=LENS_REPLICAS if replicas is None else replicas)
+    t_m = time.perf_counter() - t0
+    rows = []
+    for k, box, lab in wins:
+        fa_tot, ax, ay = _window_moments(fa.clean_e, box)
+        fm_tot, mx, my = _window_moments(fm.clean_e, box)
+        along = np.array([lab.x_end_px - lab.x_start_px, lab.y_end_px - lab.y_start_px])
+        n = np.hypot(*along)
+        u = along / n if n > 1e-9 else np.array([1.0, 0.0])
+        d = np.array([mx - ax, my - ay])
+        rows.append({"star": k, "tyc_id": str(lab.tyc_id), "x_px": ax, "y_px": ay,
+                     "dx_px": float(d[0]), "dy_px": float(d[1]), "d_px": float(np.hypot(*d)),
+                     "along_px": float(d @ u), "across_px": float(d[0] * -u[1] + d[1] * u[0]),
+                     "flux_frac": float(fm_tot / fa_tot - 1.0),
+                     "window_px": [box[1] - box[0] + 1, box[3] - box[2] + 1]})
+    d = np.array([r["d_px"] for r in rows])
+    fl = np.array([r["flux_frac"] for r in rows])
+    mc = fm.meta["mitsuba"].get("mc_error_px") or {}
+    return {
+        "stars": len(rows), "whole_stars": len(rows),
+        "max_centroid_diff_px": float(d.max()),
+        "rms_centroid_diff_px": float(math.sqrt((d ** 2).mean())),
+        "mean_dx_px": float(np.mean([r["dx_px"] for r in rows])),
+        "mean_dy_px": float(np.mean([r["dy_px"] for r in rows])),
+        "max_along_diff_px": max(abs(r["along_px"]) for r in rows),
+        "max_across_diff_px": max(abs(r["across_px"]) for r in rows),
+        "mean_across_diff_px": float(np.mean([r["across_px"] for r in rows])),
+        "max_flux_diff_frac": float(np.abs(fl).max()),
+        "mean_flux_diff_frac": float(fl.mean()),
+        "max_centroid_diff_whole_px": float(d.max()),
+        "max_flux_diff_whole_frac": float(np.abs(fl).max()),
+        "mitsuba_s": round(t_m, 2), "mitsuba_s_per_star": t_m / len(rows),
+        "mc_error_px": mc.get("max"), "mc_error_px_rms": mc.get("rms"),
+        "rays_per_star": fm.meta["mitsuba"]["rays_per_star"],
+        "replicas": fm.meta["mitsuba"]["replicas"], "variant": fm.meta["mitsuba"]["variant"],
+        "per_star": rows,
+    }
+
+
 def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
                       cases=tuple(CASES), falloff: str = "cos4", variant: str | None = None,
                       max_stars: int | None = None,
-                      samples_per_px: int = COMPARE_SAMPLES_PER_PX, **overrides) -> dict:
-    """Run :func:`compare_case` for each named case; ``overrides`` go to ``load_scene``."""
+                      samples_per_px: int = COMPARE_SAMPLES_PER_PX,
+                      rays_per_star: int | None = None, replicas: int | None = None,
+                      **overrides) -> dict:
+    """Run :func:`compare_case` (a lens scene: :func:`compare_lens_case`, raw) for each named
+    case; ``overrides`` go to ``load_scene``."""
     from starbench.scenes import load_scene
     from starbench.sim import field_stars
 
@@ -148,6 +271,9 @@ def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
         msg = f"max_stars must be a whole number >= 1, got {max_stars!r}"
         raise ValueError(msg)
     base = load_scene(scene, **overrides)
+    lens = base.sensor.optics != "psf"
+    if lens:
+        falloff = "traced"  # raw: obliquity and vignetting from the same trace in both
     # Before any Mitsuba render: some case must have a star to compare (a comparison of 0
     # stars is no comparison, and must not exit 0); a case without one is reported as such.
     from starbench.sim import render
@@ -177,14 +303,20 @@ def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
     for name, sc, stars in plan:
         axis = CASES[name][1]
         t0 = time.perf_counter()
-        res = compare_case(sc, stars, falloff=falloff, variant=variant,
-                           samples_per_px=samples_per_px)
+        if lens:
+            res = compare_lens_case(sc, stars, variant=variant, rays_per_star=rays_per_star,
+                                    replicas=replicas)
+        else:
+            res = compare_case(sc, stars, falloff=falloff, variant=variant,
+                               samples_per_px=samples_per_px)
         log.info("compare-renderers %s: %s (%.1f s)", name, res, time.perf_counter() - t0)
         out.append({"name": name, "omega_deg_s": sc.motion.omega_deg_s, "axis": axis, **res})
     errs = [c["mc_error_px"] for c in out if c.get("mc_error_px") is not None]
     return {"scene": scene, "falloff": falloff, "frame_px": [base.sensor.height_px,
                                                              base.sensor.width_px],
-            "mc_error_px": max(errs) if errs else None, "samples_per_px": samples_per_px,
+            "mc_error_px": max(errs) if errs else None,
+            **({"optics": base.sensor.optics, "wavelength_nm": base.sensor.wavelength_nm,
+                "raw": True} if lens else {"samples_per_px": samples_per_px}),
             "cases": out}
 
 
@@ -211,7 +343,7 @@ def _cmd(args) -> int:
     res = compare_renderers(scene=args.scene, omega_deg_s=args.omega, cases=args.cases,
                             falloff=args.falloff, variant=args.variant,
                             max_stars=args.max_stars, samples_per_px=args.samples_per_px,
-                            **over)
+                            rays_per_star=args.rays_per_star, replicas=args.replicas, **over)
     if args.json:
         emit_json(res)
     else:
@@ -224,6 +356,10 @@ def _cmd(args) -> int:
                   f" px (rms {c['rms_centroid_diff_px']:.2e}; along "
                   f"{c['max_along_diff_px']:.2e}, across {c['max_across_diff_px']:.2e}), flux max "
                   f"{c['max_flux_diff_frac']:.2e}; MC error {c['mc_error_px']:.1e} px")
+            for r in c.get("per_star", []):
+                print(f"{'':>10}{r['tyc_id']:>14} ({r['x_px']:7.1f}, {r['y_px']:7.1f}) "
+                      f"dx {r['dx_px']:+.4f} dy {r['dy_px']:+.4f} px, "
+                      f"flux {100 * r['flux_frac']:+.3f} %")
     return 0
 
 
@@ -250,5 +386,10 @@ def register(esub) -> None:
     p.add_argument("--samples-per-px", type=count("--samples-per-px", minimum=4),
                    default=COMPARE_SAMPLES_PER_PX,
                    help="Mitsuba particles per window pixel and replica (default 256)")
+    p.add_argument("--rays-per-star", type=count("--rays-per-star", minimum=64),
+                   help="lens scenes: Mitsuba rays per star and replica (a power of two; "
+                        "default the renderer's 2^15)")
+    p.add_argument("--replicas", type=count("--replicas", minimum=1),
+                   help="lens scenes: Mitsuba replicas (default the renderer's 4)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd)
