@@ -89,6 +89,9 @@ def bench_render(*, scene: str = "star1000", n_stars: int = 100, omega_deg_s: fl
     inside = frame.labels[frame.labels.in_frame_fraction > 0.999]
     stars = stars[stars.tyc_id.isin(inside.tyc_id)].head(n_stars).reset_index(drop=True)
     frame = render(trailed, stars)
+    if renderer == "mitsuba" and base.sensor.optics != "psf":
+        return _bench_mitsuba_lens(scene, trailed, stars, frame, repeats=repeats, seed=seed,
+                                   omega_deg_s=omega_deg_s, axis=axis)
     if renderer == "mitsuba":
         return _bench_mitsuba(base, trailed, static, stars, frame, repeats=repeats, seed=seed,
                               omega_deg_s=omega_deg_s, axis=axis)
@@ -134,4 +137,43 @@ def _bench_mitsuba(base, trailed, static, stars, frame, *, repeats, seed, omega_
         "windows": meta["windows"],
         "mc_error_px": meta["mc_error_px"],
         "static_mc_error_px": static_m.meta["mitsuba"]["mc_error_px"],
+    }
+
+
+def _bench_mitsuba_lens(scene_name, trailed, stars, frame, *, repeats, seed, omega_deg_s,
+                        axis):
+    """A lens scene through Mitsuba's glass (``sim.mitsuba._glass``): the trailed frame
+    ``repeats`` times (each ~100 s on 2 CPU cores: no static frame, no noise timing), after a
+    one-star warm-up that builds the glass scene and compiles the kernels; beside it the
+    analytic renderer through the PSF atlas on the same stars (atlas cached by the warm-up).
+    ``mc_error_px_*``: the per-star centroid MC error of the frame (its replicas' spread)."""
+    import time
+
+    from starbench.sim.mitsuba import render_mitsuba
+
+    render_mitsuba(trailed.replace(omega_deg_s=0.0), stars.head(1), seed=seed)  # warm-up
+    times, frame_m = [], None
+    for r in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        frame_m = render_mitsuba(trailed, stars, seed=seed + r)
+        times.append(time.perf_counter() - t0)
+    mitsuba_s = float(np.median(times))
+    render(trailed, stars)
+    analytic_s = _median_ms(lambda: render(trailed, stars), max(3, repeats)) / 1e3
+    meta = frame_m.meta["mitsuba"]
+    mc = meta["mc_error_px"] or {}
+    s = trailed.sensor
+    return {
+        "scene": scene_name, "renderer": "mitsuba", "optics": s.optics,
+        "variant": meta["variant"], "integrator": meta["integrator"],
+        "mitsuba_s": round(mitsuba_s, 3), "mitsuba_runs_s": [round(t, 3) for t in times],
+        "analytic_s": round(analytic_s, 5), "ratio": round(mitsuba_s / analytic_s, 1),
+        "reference": "analytic renderer through the PSF atlas, same stars",
+        "mc_error_px_rms": mc.get("rms"), "mc_error_px_max": mc.get("max"),
+        "mc_error_stars": mc.get("stars"),
+        "rays_per_star": meta["rays_per_star"], "replicas": meta["replicas"],
+        "rays": meta["rays"], "wavelengths_nm": meta["wavelengths_nm"],
+        "stars": int(len(stars)), "omega_deg_s": omega_deg_s, "axis": axis,
+        "median_trail_length_px": round(float(frame.labels.trail_length_px.median()), 3),
+        "frame_px": [s.height_px, s.width_px], "repeats": max(1, repeats),
     }

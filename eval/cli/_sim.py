@@ -259,13 +259,22 @@ def add_scene(sub) -> None:
 def _cmd_bench_render(args) -> int:
     from starbench.eval.bench._render import bench_render
     from starbench.eval.cli._json import emit_json
+    from starbench.scenes import load_scene
 
     repeats = args.repeats
     if repeats is None:
         repeats = 3 if args.renderer == "mitsuba" else 11
+        if args.renderer == "mitsuba" and load_scene(args.scene).sensor.optics != "psf":
+            repeats = 1  # a lens frame through the glass: ~100 s each on this CPU
     res = bench_render(scene=args.scene, repeats=repeats, renderer=args.renderer)
     if args.json:
         emit_json(res)
+    elif "mitsuba_s" in res:
+        print(f"mitsuba ({res['variant']}) through {res['optics']}, {res['stars']} stars, "
+              f"{res['median_trail_length_px']:.1f} px trails: {res['mitsuba_s']:.1f} s; "
+              f"analytic (atlas) {1e3 * res['analytic_s']:.1f} ms; ratio {res['ratio']:.0f}; "
+              f"centroid MC error rms {res['mc_error_px_rms']:.4f} px, max "
+              f"{res['mc_error_px_max']:.4f} px")
     else:
         print(f"{args.renderer} renderer, {res['stars']} stars, "
               f"{res['median_trail_length_px']:.1f} px "
@@ -358,7 +367,7 @@ def add_bench(sub) -> None:
     r.add_argument("--scene", default="star1000")
     r.add_argument("--renderer", choices=["analytic", "mitsuba"], default="analytic")
     r.add_argument("--repeats", type=count("--repeats"), default=None,
-                   help="timed repeats (default 11; 3 with --renderer mitsuba)")
+                   help="timed repeats (default 11; 3 with --renderer mitsuba, 1 on a lens scene)")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=_cmd_bench_render)
     d = bsub.add_parser("denoise", help="denoising methods vs a bare pywt round trip")
