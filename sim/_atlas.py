@@ -84,13 +84,15 @@ GRID_MARGIN_PX = 48.0
 #: within 0.05 % of 401 rays across at 0 and 11.3 deg
 RAYS_ACROSS = 201
 #: side of the square cells the landing points are binned into, px; each cell is laid on the
-#: pixels as a square of that side (exact overlaps). 0.25 px: the pixel image of the rays
-#: themselves (each ray in the pixel it lands in) within 0.006 px in centroid and 0.4 % in
-#: RMS radius at 0-11.3 deg (550 nm, double Gauss at 80 um), including its sub-pixel-phase
-#: bias (the pixel centroid up to 0.031 px from the rays' on axis). 1 px (COARSE_CELL_PX,
+#: pixels as a square of that side (exact overlaps). 0.125 px: the pixel image of the rays
+#: themselves (each ray in the pixel it lands in), including its sub-pixel-phase bias (the
+#: pixel centroid up to 0.031 px from the rays' on axis): on the 14 isolated stars of a
+#: 256 px crop of star1000_lens (550 nm) within 0.0039 px of 801 rays across (0.25 px
+#: cells: 0.0084 px, the renderer comparison's largest term; 0.0625 px: 0.0030 px; static
+#: render 1.8x the 0.25 px cells' time). 1 px (COARSE_CELL_PX,
 #: ~10x faster on trails): the cloud-in-cell tent, whose pixel centroid is the rays' centroid
 #: exactly, i.e. without that bias (RMS radius up to 3.9 % off the rays' pixel image on axis)
-CELL_PX = 0.25
+CELL_PX = 0.125
 #: the coarse cells, px (see CELL_PX)
 COARSE_CELL_PX = 1.0
 #: stars whose track is shorter than this (px) are laid with CELL_PX cells, longer trails with
