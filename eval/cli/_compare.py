@@ -204,7 +204,7 @@ def compare_lens_case(scene, stars, *, variant: str | None = None,
     its window (:func:`lens_star_windows`) in both frames, nothing divided out."""
     import numpy as np
 
-    from starbench.sim.mitsuba._glass import LENS_REPLICAS, RAYS_PER_STAR, render_lens
+    from starbench.sim.mitsuba import LENS_REPLICAS, RAYS_PER_STAR, render_lens
 
     stars = stars.reset_index(drop=True)
     fa, wins = lens_star_windows(scene, stars)

@@ -24,6 +24,7 @@ row-dependent shutter window of the same sensor.
 Path tracing (``path``) was measured against this and is not used: see ``_lens``.
 """
 
+from ._glass import LENS_REPLICAS, RAYS_PER_STAR, render_lens
 from ._lens import PLUGIN
 from ._render import FALLOFFS, REPLICAS, SAMPLES_PER_PX, render_mitsuba
 from ._variant import (
@@ -39,8 +40,10 @@ from ._windows import Atlas, plan_atlas
 __all__ = [
     "Atlas",
     "FALLOFFS",
+    "LENS_REPLICAS",
     "LLVM_ENV",
     "PLUGIN",
+    "RAYS_PER_STAR",
     "REPLICAS",
     "SAMPLES_PER_PX",
     "SUPPORTED_VARIANTS",
@@ -49,5 +52,6 @@ __all__ = [
     "find_libllvm",
     "load_mitsuba",
     "plan_atlas",
+    "render_lens",
     "render_mitsuba",
 ]
