@@ -51,7 +51,8 @@ from functools import lru_cache
 import numpy as np
 import pandas as pd
 
-__all__ = ["identify_eval", "db_for_scene", "CORRECT_ARCSEC", "CORRECT_BOUND_SIGMAS",
+__all__ = ["identify_eval", "identify_frame", "identify_result", "db_for_scene",
+           "CORRECT_ARCSEC", "CORRECT_BOUND_SIGMAS",
            "CORRECT_CROSS_ARCSEC", "CORRECT_ROLL_ARCSEC", "FOV_MARGIN", "correct_limits_arcsec",
            "summarise_identify"]
 
@@ -335,14 +336,29 @@ def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float
     """Process, identify and score one frame; returns one metrics row. The processing is
     given the scene's rate source ([gyro] keys: the truth or the gyro's reading, drawn with
     ``gyro_rng``)."""
-    from starbench.processing import identify, process
+    from starbench.processing import process
     from starbench.sim import calibration_for, processing_rate
 
     t0 = time.perf_counter()
     rate, _ = processing_rate(scene, gyro_rng)
     res = process(noisy, scene.camera, rate, method=method,
                   noise=calibration_for(scene) if prepared is None else None, prepared=prepared)
-    t1 = time.perf_counter()
+    process_ms = 1e3 * (time.perf_counter() - t0)
+    row = identify_result(scene, frame, noisy, db, res, fov_max_error=fov_max_error,
+                          false_fraction=false_fraction, drop_fraction=drop_fraction, rng=rng,
+                          refit=refit, prepared=prepared)
+    row["process_ms"] = process_ms
+    return row
+
+
+def identify_result(scene, frame, noisy, db, res, *, fov_max_error: float = 0.0,
+                    false_fraction: float = 0.0, drop_fraction: float = 0.0, rng=None,
+                    refit: bool = True, prepared=None) -> dict:
+    """Identify and score one processed frame (``res``: :func:`~starbench.processing.process`
+    of ``noisy``); the metrics row of :func:`identify_frame` without ``process_ms``
+    (``solve_ms``: identification and the compact stars' refit)."""
+    from starbench.processing import identify
+
     det = res.detections.reset_index(drop=True)
     rng = np.random.default_rng(rng)
     det = perturb_detections(det, scene, false_fraction=false_fraction,
@@ -375,8 +391,7 @@ def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float
     row.update(method_used=res.method, n_detections=int(len(det)),
                n_truth=int(((frame.labels["in_frame_fraction"] >= 0.999)
                             & frame.labels.get("in_database", True)).sum()),
-               process_ms=1e3 * (t1 - t0), solve_ms=1e3 * (t3 - t2),
-               identify_ms=idn.solve_ms)
+               solve_ms=1e3 * (t3 - t2), identify_ms=idn.solve_ms)
     return row
 
 

@@ -39,7 +39,7 @@ import pandas as pd
 
 __all__ = ["BOUND_COLUMNS", "attitude_bound", "calibrated_noise_dn", "gyro_rate_cov",
            "labels_with_bounds", "labels_with_oracle", "star_bounds", "star_fisher",
-           "star_track"]
+           "star_track", "trail_directions"]
 
 #: the columns :func:`star_bounds` adds to a frame's labels
 BOUND_COLUMNS = ("crlb_along_px", "crlb_across_px", "crlb_along_start_px",
@@ -216,6 +216,28 @@ def star_fisher(scene, row, *, instant: str = "mid", noise=None, cam=None,
     nv = float(np.hypot(v[0], v[1]))
     direction = v / nv if nv > 0 else np.array([1.0, 0.0])
     return info, model, flux_dn, direction
+
+
+def trail_directions(scene, labels: pd.DataFrame, *, instant: str = "mid") -> np.ndarray:
+    """(n, 2) unit vectors along each label row's trail at ``instant`` ('start' or 'mid'):
+    the tangent of its exact track there (the camera's projection and distortion, the
+    scene's rate; central difference over +-1 ms), the direction :func:`star_bounds`' along
+    and across refer to; (1, 0) for a star at rest (omega = 0), as there."""
+    from starbench.sim import camera_for
+
+    n = len(labels)
+    out = np.tile([1.0, 0.0], (n, 1))
+    omega = np.asarray(scene.motion.omega_rad_s, float)
+    if n == 0 or not np.linalg.norm(omega) > 0:
+        return out
+    x, y = _positions(camera_for(scene), labels[f"x_{instant}_px"].to_numpy(float),
+                      labels[f"y_{instant}_px"].to_numpy(float), omega,
+                      np.array([-1e-3, 1e-3]))
+    v = np.stack([x[:, 1] - x[:, 0], y[:, 1] - y[:, 0]], axis=1)
+    nv = np.hypot(v[:, 0], v[:, 1])
+    ok = np.isfinite(nv) & (nv > 0)
+    out[ok] = v[ok] / nv[ok, None]
+    return out
 
 
 def _along_across(cov, d):

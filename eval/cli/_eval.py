@@ -9,9 +9,9 @@ import importlib
 __all__ = ["register"]
 
 #: modules that register sub-commands of `starbench eval` (run, table2, table3, fig10, crlb,
-#: compare-renderers, identify, rolling, diffraction)
+#: compare-renderers, identify, rolling, diffraction, limit)
 EVAL_MODULES = ("_run", "_table2", "_table3", "_compare", "_identify", "_rolling",
-                "_diffraction")
+                "_diffraction", "_limit")
 
 
 def register(sub) -> None:

@@ -1,0 +1,280 @@
+"""``starbench eval limit``: each method against the physical limit, per rate x axis.
+
+One point per rate x axis x method; every point's frames are the ones ``eval identify
+--attitudes random`` draws (frame i: a pointing uniform on SO(3) from
+``SeedSequence([seed, i, 1])``, the scene rendered, its noise from ``SeedSequence([seed, i,
+0])`` through the one frame recipe, :func:`starbench.eval.make_frame`; the gyro's reading, when
+the scene has one, from ``SeedSequence([seed, i, 3])``), so every rate, axis and method sees
+the same sky. Each method processes the raw frame from scratch (dark-calibrated by
+``process`` with the scene's master dark); its result is scored once by the one scorer
+(:func:`starbench.eval.score`) and identified once as ``eval identify`` does
+(:func:`starbench.eval._identify.identify_result`).
+
+The point's keys (``frames`` frames pooled):
+
+- ``found_over_oracle``: found oracle-detectable stars over oracle-detectable stars (the
+  scorer's counts summed over the frames); ``false_per_frame``: the scorer's false detections,
+  mean per frame.
+- ``centroid_rms_over_crlb_along``, ``centroid_rms_over_crlb_across``: over the matched stars
+  whose trail lies in the frame (``in_frame_fraction`` >= 0.999) with an oracle SNR >=
+  :data:`SNR_HIGH` and a finite bound,
+
+  .. math:: \\sqrt{\\tfrac1N \\sum_i (e_{\\parallel,i} / \\sigma_{\\parallel,i})^2}, \\quad
+            \\sqrt{\\tfrac1N \\sum_i (e_{\\perp,i} / \\sigma_{\\perp,i})^2},
+
+  where ``e`` is the detection minus the truth at the method's truth instant (the scorer's
+  anchor: mid-exposure for blurred, denoised and ``trail_matched`` detections, the exposure
+  start for restored frames), split along and across the trail's tangent at that instant
+  (:func:`~starbench.eval._trail_bound.trail_directions`), and ``sigma`` the star's bound at
+  that instant (``crlb_along_px`` / ``crlb_across_px`` at mid-exposure,
+  ``crlb_along_start_px`` / ``crlb_across_start_px`` at the start; the rate known as the
+  processing knows it: :func:`~starbench.eval._trail_bound.star_bounds`). The positions are
+  the method's own (``process``' detections, before identification's refit).
+  ``..._snr5_20``: the same for oracle SNR in [:data:`SNR_LOW`, :data:`SNR_HIGH`) (only the
+  oracle-detectable ones carry a bound); ``n_centroid``, ``n_centroid_snr5_20``: the star
+  counts. NaN with no such star.
+- ``attitude_rms_over_crlb``: RMS over the correctly identified frames of the
+  identification's total attitude error over the RMS of the frames' attitude bound
+  (:func:`~starbench.eval._trail_bound.attitude_bound` of the identified stars at the
+  centroids' instant, as ``eval identify`` reports it); ``..._cross``, ``..._roll``: the
+  cross-boresight and roll components.
+- ``id_correct``, ``id_wrong``: fractions of the frames identified correctly / wrongly under
+  ``eval identify``'s rule (within 60 arcsec cross-boresight and 300 arcsec roll, or 5 sigma
+  of the attitude bound where larger, and at most half the identified stars wrong).
+- ``median_ms``: the median over the frames of the processing (calibration, detection,
+  centroiding) plus identification (and the compact stars' refit) wall time (ms), on
+  however many threads the machine gives; each method runs once untimed first (imports,
+  compiled kernels).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["LIMIT_AXES", "MAX_FRAMES", "MAX_OMEGA_DEG_S", "MAX_OMEGA_VALUES", "SNR_HIGH",
+           "SNR_LOW", "check_limit_options", "limit_points", "parse_list"]
+
+log = logging.getLogger("starbench")
+
+#: the rotation axes a point takes (the sensor's)
+LIMIT_AXES = ("x", "y", "z")
+#: the largest rate a point takes (deg/s): a trail of ~2 * 10^3 px on the star1000
+MAX_OMEGA_DEG_S = 60.0
+#: the most rates one run takes
+MAX_OMEGA_VALUES = 100
+#: the most frames a point takes
+MAX_FRAMES = 10_000
+#: centroid ratios are over stars with oracle SNR >= SNR_HIGH; SNR_LOW .. SNR_HIGH apart
+SNR_HIGH = 20.0
+SNR_LOW = 5.0
+#: methods of the issue not implemented yet, with why
+PLANNED_METHODS = {"trail_fit": "the maximum-likelihood trail fit (issue 27, deliverable 3) "
+                                "is not implemented yet"}
+
+
+def parse_list(text: str) -> list[str]:
+    """``"1, 2,5"`` -> ['1', '2', '5'] (empty items dropped)."""
+    return [t.strip() for t in str(text).split(",") if t.strip()]
+
+
+def _methods_rule() -> str:
+    from starbench.processing import PROCESS_METHODS
+
+    return ", ".join(sorted(PROCESS_METHODS))
+
+
+def check_limit_options(*, omega_deg_s, axes, frames, methods) -> tuple:
+    """Validate a run's options; returns (omegas (floats), axes, frames (int), methods), or
+    raises ValueError naming the parameter, the rule, the unit and the value."""
+    from starbench.processing import PROCESS_METHODS
+
+    om = list(omega_deg_s)
+    if not 1 <= len(om) <= MAX_OMEGA_VALUES:
+        msg = (f"omega_deg_s must hold 1 .. {MAX_OMEGA_VALUES} rates (deg/s), got {len(om)} "
+               f"values")
+        raise ValueError(msg)
+    vals = []
+    for v in om:
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            msg = f"omega_deg_s must be numbers in deg/s, got {v!r}"
+            raise ValueError(msg) from None
+        if not (math.isfinite(f) and 0.0 <= f <= MAX_OMEGA_DEG_S):
+            msg = (f"omega_deg_s must be finite within 0 <= omega <= {MAX_OMEGA_DEG_S:g} "
+                   f"deg/s, got {v!r}")
+            raise ValueError(msg)
+        vals.append(f)
+    ax = list(axes)
+    if not ax or any(a not in LIMIT_AXES for a in ax):
+        bad = next((a for a in ax if a not in LIMIT_AXES), "")
+        msg = (f"axis must be one or more of {', '.join(LIMIT_AXES)} (the sensor's axes), "
+               f"got {bad!r}")
+        raise ValueError(msg)
+    if isinstance(frames, bool) or int(frames) != frames or not 1 <= frames <= MAX_FRAMES:
+        msg = f"frames must be a whole number within 1 .. {MAX_FRAMES}, got {frames!r}"
+        raise ValueError(msg)
+    me = list(methods)
+    if not me:
+        msg = f"methods must name at least one method of: {_methods_rule()}"
+        raise ValueError(msg)
+    for m in me:
+        if m in PLANNED_METHODS:
+            msg = (f"methods: {m!r}: {PLANNED_METHODS[m]}; methods must be from: "
+                   f"{_methods_rule()}")
+            raise ValueError(msg)
+        if m not in PROCESS_METHODS:
+            msg = f"methods must be from: {_methods_rule()}; got {m!r}"
+            raise ValueError(msg)
+    return vals, ax, int(frames), me
+
+
+def _rms(v) -> float:
+    v = np.asarray(v, float)
+    v = v[np.isfinite(v)]
+    return float(np.sqrt(np.mean(v ** 2))) if v.size else float("nan")
+
+
+def centroid_ratios(scene, labels: pd.DataFrame, stars: pd.DataFrame, anchor: str) -> dict:
+    """Per matched star: oracle SNR and (error along / bound along, error across / bound
+    across) at the method's truth instant ``anchor`` (module notes); ``labels`` carry the
+    :data:`~starbench.eval._trail_bound.BOUND_COLUMNS`, ``stars`` is the scorer's table."""
+    from starbench.eval._trail_bound import trail_directions
+
+    suffix = "_start" if anchor == "start" else ""
+    ok = (stars["found"].to_numpy(bool)
+          & (labels["in_frame_fraction"].to_numpy(float) >= 0.999))
+    d = trail_directions(scene, labels, instant=anchor)
+    ex = stars["x_px"].to_numpy(float) - stars["truth_x_px"].to_numpy(float)
+    ey = stars["y_px"].to_numpy(float) - stars["truth_y_px"].to_numpy(float)
+    along = ex * d[:, 0] + ey * d[:, 1]
+    across = -ex * d[:, 1] + ey * d[:, 0]
+    sa = labels[f"crlb_along{suffix}_px"].to_numpy(float)
+    sc = labels[f"crlb_across{suffix}_px"].to_numpy(float)
+    ok &= np.isfinite(sa) & np.isfinite(sc) & (sa > 0) & (sc > 0)
+    return {"snr": labels["oracle_snr"].to_numpy(float)[ok], "along": (along / sa)[ok],
+            "across": (across / sc)[ok]}
+
+
+def _point(rows: list[dict], ratios: list[dict]) -> dict:
+    t = pd.DataFrame(rows)
+    snr = np.concatenate([r["snr"] for r in ratios]) if ratios else np.zeros(0)
+    al = np.concatenate([r["along"] for r in ratios]) if ratios else np.zeros(0)
+    ac = np.concatenate([r["across"] for r in ratios]) if ratios else np.zeros(0)
+    hi = snr >= SNR_HIGH
+    lo = (snr >= SNR_LOW) & ~hi
+    ok = t[t["status"] == "correct"]
+    n = len(t)
+    odet = int(t["oracle_detectable"].sum())
+
+    def att(err, bound):
+        return _rms(ok[err]) / _rms(ok[bound]) if len(ok) else float("nan")
+
+    return {
+        "found_over_oracle": float(t["found_oracle"].sum() / odet) if odet > 0
+        else float("nan"),
+        "false_per_frame": float(t["false"].mean()),
+        "centroid_rms_over_crlb_along": _rms(al[hi]),
+        "centroid_rms_over_crlb_across": _rms(ac[hi]),
+        "centroid_rms_over_crlb_along_snr5_20": _rms(al[lo]),
+        "centroid_rms_over_crlb_across_snr5_20": _rms(ac[lo]),
+        "n_centroid": int(hi.sum()), "n_centroid_snr5_20": int(lo.sum()),
+        "attitude_rms_over_crlb": att("attitude_err_arcsec", "crlb_total_arcsec"),
+        "attitude_rms_over_crlb_cross": att("attitude_cross_arcsec", "crlb_cross_arcsec"),
+        "attitude_rms_over_crlb_roll": att("attitude_roll_arcsec", "crlb_roll_arcsec"),
+        "id_correct": float((t["status"] == "correct").sum() / n),
+        "id_wrong": float((t["status"] == "wrong").sum() / n),
+        "median_ms": float(np.median(t["ms"])),
+        "oracle_detectable": odet,
+    }
+
+
+def limit_points(scene, *, omega_deg_s, axes, frames: int, methods, seed: int = 0,
+                 catalog=None, progress: bool = True) -> list[dict]:
+    """The points of ``eval limit`` (module notes for every key).
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        The base scene (its pointing and rate are replaced per frame and point).
+    omega_deg_s : sequence of float
+        Rates (deg/s), each within 0 .. :data:`MAX_OMEGA_DEG_S`.
+    axes : sequence of {'x', 'y', 'z'}
+    frames : int
+        Frames per point, 1 .. :data:`MAX_FRAMES`.
+    methods : sequence of str
+        Processing methods (:data:`starbench.processing.PROCESS_METHODS`).
+    seed : int
+        Names the frames (module notes).
+    catalog : optional
+        Catalogue source (the scene's default).
+    progress : bool
+        A tqdm bar on stderr.
+
+    Returns
+    -------
+    list of dict
+        One per rate x axis x method, in that order.
+    """
+    from tqdm.auto import tqdm
+
+    from starbench.catalog import star_index_for
+    from starbench.eval._frame import make_frame
+    from starbench.eval._identify import db_for_scene, identify_result, random_pointing
+    from starbench.eval._score import score
+    from starbench.eval._trail_bound import labels_with_bounds
+    from starbench.processing import process
+    from starbench.sim import calibration_for, field_stars, processing_rate, render
+
+    omegas, axes, frames, methods = check_limit_options(omega_deg_s=omega_deg_s, axes=axes,
+                                                        frames=frames, methods=methods)
+    index = star_index_for(catalog)
+    db = db_for_scene(scene, catalog=catalog)
+    points = []
+    warm = False
+    bar = tqdm(total=len(omegas) * len(axes) * frames, desc="limit", unit="frame",
+               disable=not progress, leave=False)
+    for w in omegas:
+        for a in axes:
+            base = scene.replace(omega_deg_s=float(w), axis=a)
+            rows = {m: [] for m in methods}
+            ratios = {m: [] for m in methods}
+            for i in range(frames):
+                ra, dec, roll = random_pointing(seed, i)
+                sc = base.replace(ra_deg=ra, dec_deg=dec, roll_deg=roll)
+                frame = render(sc, field_stars(sc, index=index), seed=seed)
+                draw = make_frame(sc, (seed, i, 0), frame=frame)
+                labels_with_bounds(sc, frame.labels)
+                if not warm:  # imports and compiled kernels load outside the timing
+                    for m in methods:
+                        process(draw.noisy_dn, sc.camera, sc.rate, method=m,
+                                noise=calibration_for(sc))
+                    warm = True
+                for m in methods:
+                    gyro = np.random.default_rng(np.random.SeedSequence([seed, i, 3]))
+                    t0 = time.perf_counter()
+                    rate, _ = processing_rate(sc, gyro)
+                    res = process(draw.noisy_dn, sc.camera, rate, method=m,
+                                  noise=calibration_for(sc))
+                    process_ms = 1e3 * (time.perf_counter() - t0)
+                    sco = score(res, draw, sc)
+                    idr = identify_result(sc, frame, draw.noisy_dn, db, res)
+                    rows[m].append({**idr, "ms": process_ms + idr["solve_ms"],
+                                    "found_oracle": sco["found_oracle"],
+                                    "oracle_detectable": sco["oracle_detectable"],
+                                    "false": sco["false"],
+                                    "truth_anchor": res.truth_anchor})
+                    ratios[m].append(centroid_ratios(sc, frame.labels, sco.stars,
+                                                     res.truth_anchor))
+                bar.update(1)
+            for m in methods:
+                points.append({"omega_deg_s": float(w), "axis": a, "method": m,
+                               "frames": frames, **_point(rows[m], ratios[m]),
+                               "truth_anchor": rows[m][0]["truth_anchor"]})
+    bar.close()
+    return points
