@@ -47,6 +47,7 @@ SLOW = {
     "eval fig10": "minutes; tested in test_table3.py",
     "eval identify": "hundreds of frames; tested in test_identify.py",
     "eval rolling": "a sweep; tested in test_rolling.py",
+    "eval limit": "minutes (frames x rates x axes x methods); tested in test_limit.py",
     "eval crlb": "a Monte Carlo run",
     "eval compare-renderers": "Mitsuba frames",
     "render --renderer mitsuba": "needs Mitsuba's LLVM variant; the same command runs in "
