@@ -30,7 +30,7 @@ STATIC_FOUND_OVER_ORACLE_MIN = 0.6
 #: difference (1 ms of a 5 deg/s track)
 RATIO_ATOL = 1e-6
 
-TINY = ["eval", "limit", "--omega", "0,5", "--axis", "x", "--frames", "2", "--methods",
+TINY = ["eval", "limit", "--omega", "0", "--axis", "x", "--frames", "2", "--methods",
         "none,trail_matched", "--json"]
 
 
@@ -54,8 +54,7 @@ def test_json_shape(tiny_run):
     assert set(obj) == {"points"}
     pts = obj["points"]
     assert [(p["omega_deg_s"], p["axis"], p["method"]) for p in pts] == [
-        (0.0, "x", "none"), (0.0, "x", "trail_matched"), (5.0, "x", "none"),
-        (5.0, "x", "trail_matched")]
+        (0.0, "x", "none"), (0.0, "x", "trail_matched")]
     for p in pts:
         assert POINT_KEYS <= set(p)
         assert p["frames"] == 2
@@ -65,14 +64,38 @@ def test_json_shape(tiny_run):
 
 def test_static_numbers(tiny_run):
     pts = json.loads(tiny_run[1])["points"]
-    p = next(q for q in pts if q["omega_deg_s"] == 0 and q["method"] == "none")
+    p = next(q for q in pts if q["method"] == "none")
     assert p["id_correct"] == 1.0 and p["id_wrong"] == 0.0
     assert p["found_over_oracle"] >= STATIC_FOUND_OVER_ORACLE_MIN
     for q in pts:
-        if q["method"] == "trail_matched" or q["omega_deg_s"] == 0:
-            for k in ("centroid_rms_over_crlb_along", "centroid_rms_over_crlb_across",
-                      "attitude_rms_over_crlb"):
-                assert q[k] is not None and math.isfinite(q[k]) and q[k] > 0, (q, k)
+        for k in ("centroid_rms_over_crlb_along", "centroid_rms_over_crlb_across",
+                  "attitude_rms_over_crlb"):
+            assert q[k] is not None and math.isfinite(q[k]) and q[k] > 0, (q, k)
+
+
+def test_trailed_point():
+    """The pure function on one trailed frame: one point per method, ratios finite and
+    positive, the matched-filter detector scored at mid-exposure."""
+    from starbench.eval._limit import limit_points
+    from starbench.scenes import load_scene
+
+    (p,) = limit_points(load_scene("star1000"), omega_deg_s=[5.0], axes=["x"], frames=1,
+                        methods=["trail_matched"], progress=False)
+    assert (p["omega_deg_s"], p["axis"], p["method"], p["frames"]) == (5.0, "x",
+                                                                        "trail_matched", 1)
+    assert p["truth_anchor"] == "mid"
+    assert p["found_over_oracle"] > 0 and p["n_centroid"] > 0
+    for k in ("centroid_rms_over_crlb_along", "centroid_rms_over_crlb_across"):
+        assert math.isfinite(p[k]) and p[k] > 0
+
+
+def test_options_checked_before_work():
+    from starbench.eval._limit import check_limit_options
+
+    assert check_limit_options(omega_deg_s=["0", 60], axes=["z"], frames=3,
+                               methods=["wiener"]) == ([0.0, 60.0], ["z"], 3, ["wiener"])
+    with pytest.raises(ValueError, match="frames must be a whole number within 1 .. 10000"):
+        check_limit_options(omega_deg_s=[1], axes=["x"], frames=2.5, methods=["none"])
 
 
 @pytest.mark.parametrize(("args", "word"), [
