@@ -174,8 +174,29 @@ def _positive(name: str, value, unit: str, *, allow_zero: bool = False) -> float
     return v
 
 
+class RowTiming:
+    """Row timing of a read-out, for any class with ``height_px``, ``line_time_s`` (0 for a
+    global shutter) and ``readout_direction`` ('down' | 'up'): the Camera and the Sensor."""
+
+    @property
+    def first_row(self) -> int:
+        """The row read first (its window is [0, T]): 0 reading down, H - 1 reading up."""
+        return 0 if self.readout_direction == "down" else self.height_px - 1
+
+    @property
+    def row_time_rate_s_px(self) -> float:
+        """d t_row / d y (s per px of row): +line time reading down, -line time up."""
+        return self.line_time_s if self.readout_direction == "down" else -self.line_time_s
+
+    def row_start_s(self, y_px):
+        """When the row at (continuous) row coordinate ``y_px`` starts integrating, in s
+        after the first row: line time x (y - first row) reading down, x (first row - y)
+        reading up; 0 for a global shutter. Its window is [row_start_s, row_start_s + T]."""
+        return self.row_time_rate_s_px * (np.asarray(y_px, dtype=float) - self.first_row)
+
+
 @dataclass(frozen=True)
-class Camera:
+class Camera(RowTiming):
     """A star sensor's camera as processing sees it: intrinsics, lens distortion, read-out.
 
     Parameters
@@ -329,21 +350,6 @@ class Camera:
             msg = "camera.exposure_s must be given (s) for motion blur and read-out timing"
             raise ValueError(msg)
         return self.exposure_s
-
-    @property
-    def first_row(self) -> int:
-        """The row read first: 0 reading down, H - 1 reading up."""
-        return 0 if self.readout_direction == "down" else self.height_px - 1
-
-    @property
-    def row_time_rate_s_px(self) -> float:
-        """d t_row / d y (s per px of row): +line time reading down, -line time up."""
-        return self.line_time_s if self.readout_direction == "down" else -self.line_time_s
-
-    def row_start_s(self, y_px):
-        """When the row at (continuous) row coordinate ``y_px`` starts integrating, in s
-        after the first row (0 for a global shutter)."""
-        return self.row_time_rate_s_px * (np.asarray(y_px, dtype=float) - self.first_row)
 
     @property
     def reference_time_s(self) -> float:

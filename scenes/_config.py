@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._camera import AXES, parse_axis
+from ._camera import AXES, RowTiming, parse_axis
 from ._errors import ConfigError
 
 __all__ = ["DISTORTION_KEYS", "Sensor", "Pointing", "Motion", "Noise", "Gyro", "Scene",
@@ -146,7 +146,7 @@ FOV_TOLERANCE_DEG = 0.05
 
 
 @dataclass(frozen=True)
-class Sensor:
+class Sensor(RowTiming):
     """Detector, optics and read-out of a star sensor.
 
     Radiometry (``electrons_for_mag``): photons at the aperture from a V = 0 star,
@@ -423,22 +423,6 @@ class Sensor:
     def line_time_s(self) -> float:
         """Row-to-row delay of the read-out in s: 0 for a global shutter."""
         return self.line_time_us * 1e-6 if self.readout == "rolling" else 0.0
-
-    @property
-    def first_row(self) -> int:
-        """The row read first (its window is [0, T]): 0 reading down, H - 1 reading up."""
-        return 0 if self.readout_direction == "down" else self.height_px - 1
-
-    @property
-    def row_time_rate_s_px(self) -> float:
-        """d t_row / d y (s per px of row): +line time reading down, -line time up."""
-        return self.line_time_s if self.readout_direction == "down" else -self.line_time_s
-
-    def row_start_s(self, y_px):
-        """When the row at (continuous) row coordinate ``y_px`` starts integrating, in s
-        after the first row: line time x (y - first row) reading down, x (first row - y)
-        reading up; 0 for a global shutter. Its window is [row_start_s, row_start_s + T]."""
-        return self.row_time_rate_s_px * (np.asarray(y_px, dtype=float) - self.first_row)
 
     @property
     def readout_span_s(self) -> float:
