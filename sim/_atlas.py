@@ -559,7 +559,7 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
         frame_meta,
         label_table,
         peak_pixels,
-        rolling_windows,
+        rolling_spans,
         rotate_about,
         sample_tracks,
         star_colours,
@@ -599,11 +599,7 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     if rolling:
         # each star's window (the row under it opens / closes) and its span: the times when
         # any row its PSF reaches is open, within the frame's read-out (as render_analytic)
-        margin = abs(s.row_time_rate_s_px) * (reach + 1.0)
-        win = rolling_windows(scene, cam, v0, axis, wmag, [0.0, T, -margin, T + margin])
-        t_lo = np.clip(np.nan_to_num(win[:, 2], nan=0.0), 0.0, s.readout_span_s)
-        t_hi = np.clip(np.nan_to_num(win[:, 3], nan=0.0), t_lo, s.readout_span_s)
-        tc = t_lo[:, None] + (t_hi - t_lo)[:, None] * np.linspace(0.0, 1.0, 9)[None, :]
+        win, t_lo, t_hi, tc = rolling_spans(scene, cam, v0, axis, wmag, reach)
         xc9, yc9 = cam.project(rotate_about(v0[:, None, :], axis, -wmag * tc))
         length = np.nansum(np.hypot(np.diff(xc9, axis=1), np.diff(yc9, axis=1)), axis=1)
         ok9 = np.isfinite(xc9) & np.isfinite(yc9)

@@ -270,6 +270,21 @@ def check_frame_memory(scene: Scene) -> None:
         raise MemoryError(msg)
 
 
+def rolling_spans(scene, cam, v0, axis, wmag, reach_px: float):
+    """Each star's rolling-shutter window and span: ``win`` (n, 4: the row under the star
+    opens / closes, and with a margin of the PSF's reach), the span [t_lo, t_hi] during which
+    any row its PSF reaches (+-``reach_px``) is open, within the frame's read-out, and 9
+    coarse times ``tc`` (n, 9) over that span."""
+    s = scene.sensor
+    T = s.exposure_s
+    margin = abs(s.row_time_rate_s_px) * (reach_px + 1.0)
+    win = rolling_windows(scene, cam, v0, axis, wmag, [0.0, T, -margin, T + margin])
+    t_lo = np.clip(np.nan_to_num(win[:, 2], nan=0.0), 0.0, s.readout_span_s)
+    t_hi = np.clip(np.nan_to_num(win[:, 3], nan=0.0), t_lo, s.readout_span_s)
+    tc = t_lo[:, None] + (t_hi - t_lo)[:, None] * np.linspace(0.0, 1.0, 9)[None, :]
+    return win, t_lo, t_hi, tc
+
+
 def sample_tracks(v0, axis, wmag, nsamp, electrons, cam, sensor, t_lo=None, t_hi=None,
                   dist=None):
     """Every star's track samples for the splat kernels: (x, y, electrons per sample, gate).
@@ -371,11 +386,7 @@ def render_analytic(
     if rolling:
         # each star's window (row under it opens / closes) and its span: the times when any
         # row of its PSF stamp (+-reach px) is open, within the frame's read-out
-        margin = abs(s.row_time_rate_s_px) * (reach + 1.0)
-        win = rolling_windows(scene, cam, v0, axis, wmag, [0.0, T, -margin, T + margin])
-        t_lo = np.clip(np.nan_to_num(win[:, 2], nan=0.0), 0.0, s.readout_span_s)
-        t_hi = np.clip(np.nan_to_num(win[:, 3], nan=0.0), t_lo, s.readout_span_s)
-        tc = t_lo[:, None] + (t_hi - t_lo)[:, None] * np.linspace(0.0, 1.0, 9)[None, :]
+        win, t_lo, t_hi, tc = rolling_spans(scene, cam, v0, axis, wmag, reach)
         length, visible = _coarse_extent(cam, rotate_about(v0[:, None, :], axis, -wmag * tc), reach)
         visible &= np.all(np.isfinite(win[:, :2]), axis=1) & (t_hi > t_lo)
     else:

@@ -14,15 +14,15 @@ renderers, the labels and the attitude step, against references written here.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from starbench.catalog import radec_to_unit, unit_to_radec
-from starbench.scenes import UNDISTORT_TOL, BrownConrady, ConfigError, load_scene, sensor_from_icrs
+from starbench.catalog import radec_to_unit
+from starbench.scenes import UNDISTORT_TOL, BrownConrady, ConfigError, load_scene
 from starbench.sim import camera_for, field_stars, render
 
 #: the round trip's tolerance in normalised coordinates (the issue's 1e-10; the camera
@@ -163,24 +163,23 @@ def test_scene_keys_default_and_validation():
     assert "distortion_k1 = 0.8" in txt
 
 
-def _stars_at_directions(scene, v, v_mag=5.0):
-    ra, dec = unit_to_radec(v @ sensor_from_icrs(scene.pointing))
-    return pd.DataFrame({"tyc_id": [f"T-{i}" for i in range(len(ra))], "ra_deg": ra,
-                         "dec_deg": dec, "v_mag": np.full(len(ra), v_mag)})
+def _tool():
+    """tools/distortion_numbers.py: the README's distortion numbers and the helpers they share
+    with these tests (one copy: the tool owns them)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "distortion_numbers.py"
+    spec = importlib.util.spec_from_file_location("distortion_numbers", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
 
 
-def _window_centroid(img, x, y, half=8):
-    j0, i0 = int(round(x)) - half, int(round(y)) - half
-    w = img[i0:i0 + 2 * half + 1, j0:j0 + 2 * half + 1].astype(np.float64)
-    yy, xx = np.mgrid[i0:i0 + w.shape[0], j0:j0 + w.shape[1]]
-    return (w * xx).sum() / w.sum(), (w * yy).sum() / w.sum()
-
-
-def _field_directions():
-    """Directions towards the corners, edges and centre of star1000's field."""
-    ang = np.array([[0.0, 0.0], [0.13, 0.13], [-0.13, 0.12], [0.125, -0.13], [-0.12, -0.125],
-                    [0.0, 0.135], [0.135, 0.02], [-0.06, 0.09]])
-    return Rotation.from_rotvec(np.column_stack([ang, np.zeros(len(ang))])).apply([0, 0, 1.0])
+_TOOL = _tool()
+_stars_at_directions = _TOOL.stars_at_directions
+_window_centroid = _TOOL.window_centroid
+_field_directions = _TOOL.field_directions
+_moments = _TOOL.moments
 
 
 def test_rendered_static_stars_land_at_the_distorted_labels():
@@ -355,13 +354,6 @@ def test_mitsuba_agrees_with_analytic_per_star(motion, psf):
         assert math.hypot(xm - fm.labels.x_centroid_px.iloc[0],
                           ym - fm.labels.y_centroid_px.iloc[0]) < RENDERER_ATOL_PX
         assert fm.clean_e.sum() == pytest.approx(fa.clean_e.sum(), rel=5e-3)
-
-
-def _moments(img):
-    img = np.asarray(img, dtype=np.float64)
-    ys, xs = np.nonzero(img)
-    w = img[ys, xs]
-    return float((w * xs).sum() / w.sum()), float((w * ys).sum() / w.sum())
 
 
 @pytest.mark.parametrize("renderer", ["analytic", "mitsuba"])

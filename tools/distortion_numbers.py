@@ -27,27 +27,27 @@ LENS = {"distortion_k1": 0.8, "distortion_k2": -2.0, "distortion_p1": 2e-4,
         "distortion_p2": -3e-4}
 
 
-def _stars_at_directions(scene, v, v_mag=5.0):
+def stars_at_directions(scene, v, v_mag=5.0):
     ra, dec = unit_to_radec(v @ sensor_from_icrs(scene.pointing))
     return pd.DataFrame({"tyc_id": [f"T-{i}" for i in range(len(ra))], "ra_deg": ra,
                          "dec_deg": dec, "v_mag": np.full(len(ra), v_mag)})
 
 
-def _window_centroid(img, x, y, half=8):
+def window_centroid(img, x, y, half=8):
     j0, i0 = int(round(x)) - half, int(round(y)) - half
     w = img[i0:i0 + 2 * half + 1, j0:j0 + 2 * half + 1].astype(np.float64)
     yy, xx = np.mgrid[i0:i0 + w.shape[0], j0:j0 + w.shape[1]]
     return (w * xx).sum() / w.sum(), (w * yy).sum() / w.sum()
 
 
-def _field_directions():
+def field_directions():
     """Directions towards the corners, edges and centre of star1000's field."""
     ang = np.array([[0.0, 0.0], [0.13, 0.13], [-0.13, 0.12], [0.125, -0.13], [-0.12, -0.125],
                     [0.0, 0.135], [0.135, 0.02], [-0.06, 0.09]])
     return Rotation.from_rotvec(np.column_stack([ang, np.zeros(len(ang))])).apply([0, 0, 1.0])
 
 
-def _moments(img):
+def moments(img):
     img = np.asarray(img, dtype=np.float64)
     ys, xs = np.nonzero(img)
     w = img[ys, xs]
@@ -61,15 +61,15 @@ def main() -> None:
         for psf in ({}, {"psf_kind": "pillbox", "defocus_um": 80.0, "psf_sigma_px": 0.0}):
             sc = load_scene("star1000", **LENS, **motion, **psf)
             plain = load_scene("star1000", **motion, **psf)
-            v = _field_directions()[[1, 3, 6]]
+            v = field_directions()[[1, 3, 6]]
             d, shift, mc = [], [], []
             for k in range(len(v)):
-                one = _stars_at_directions(sc, v[[k]])
+                one = stars_at_directions(sc, v[[k]])
                 fa = render(sc, one)
                 fm = render_mitsuba(sc, one, seed=k, falloff="none", samples_per_px=256)
-                xa, ya = _moments(fa.clean_e)
-                xm, ym = _moments(fm.clean_e)
-                xp, yp = _moments(render(plain, one).clean_e)
+                xa, ya = moments(fa.clean_e)
+                xm, ym = moments(fm.clean_e)
+                xp, yp = moments(render(plain, one).clean_e)
                 d.append(math.hypot(xm - xa, ym - ya))
                 shift.append(math.hypot(xa - xp, ya - yp))
                 mc.append(fm.meta["mitsuba"]["mc_error_px"]["max"])
@@ -77,9 +77,9 @@ def main() -> None:
                   f"centroid diff {max(d):.4f} px (MC error <= {max(mc):.4f} px); distortion "
                   f"shift {', '.join(f'{x:.2f}' for x in shift)} px")
     sc = load_scene("star1000", **LENS)
-    fr = render(sc, _stars_at_directions(sc, _field_directions()))
+    fr = render(sc, stars_at_directions(sc, field_directions()))
     lab = fr.labels
-    c = [math.hypot(*np.subtract(_window_centroid(fr.clean_e, x, y), (x, y)))
+    c = [math.hypot(*np.subtract(window_centroid(fr.clean_e, x, y), (x, y)))
          for x, y in zip(lab.x_mid_px, lab.y_mid_px, strict=True)]
     print(f"static frame: pixel centroid - distorted label <= {max(c):.1e} px")
     frame = render(sc, field_stars(sc))
