@@ -26,13 +26,14 @@ Scoring (truth is used only here):
   frame's PSF and track, shot + dark + sky + read + quantisation noise and the master dark's
   own, no fixed dark pattern; flux and background unknown, the rate known as the processing
   knows it; a static star's is the Gaussian PSF fit's bound), mapped through the camera to
-  the rotation angles (:func:`starbench.processing._trail_crlb.attitude_crlb_px`).
+  the rotation angles (:func:`starbench.processing.centroids._trail_crlb.attitude_crlb_px`).
 - ``crlb_ratio`` = max(RMS cross-boresight error / RMS of its bound, RMS roll error / RMS of its
   bound) over the correctly identified frames.
 
 Compact stars (trails shorter than :data:`COMPACT_TRAIL_PX`) are re-centroided after
 identification by the maximum-likelihood PSF fit on the dark-calibrated frame (the master
-dark subtracted, as ``process`` does; :func:`starbench.processing._identify.refine`), the
+dark subtracted, as ``process`` does; :func:`starbench.processing.identification._star_id.refine`),
+the
 attitude then solved by Wahba's problem weighted by each star's estimated centroid variance.
 Trails and restored stars keep their detections' centroids, with equal weights, except the
 matched-filter trail detector's
@@ -79,7 +80,8 @@ TRUTH_RADIUS_PX = 3.0
 COMPACT_TRAIL_PX = 1.5
 #: lost-in-space tolerances for the matched-filter trail detector's positions (method
 #: 'trail_matched'): along the trail its maxima wander by ~2 L / SNR^2 px with a heavy tail
-#: (processing/_trail_detect.py); of the 20 brightest detections per frame 20 % are > 4 px off
+#: (processing/detection/_trail_detect.py); of the 20 brightest detections per frame 20 % are > 4 px
+#: off
 #: at 10 deg/s about x (2 % at 5 deg/s; 8 frames each), against <~0.3 px for static stars, so
 #: the pattern ratios and the pattern fit get twice the static tolerances (RATIO_TOL 0.005,
 #: PATTERN_TOL_PX 4); the verification radius and its false-match test stay as they are
@@ -89,7 +91,8 @@ TRAIL_ID_TOLERANCES = {"ratio_tol": 0.01, "pattern_tol_px": 8.0}
 def _sigma_px(det: pd.DataFrame, scene, method_used: str, compact: bool):
     """Per-detection centroid sigma for the Wahba weights: the static-star bound at the
     measured flux for compact stars, the trail detector's own error scale
-    (:func:`~starbench.processing._trail_detect.position_sigma_px`) for its detections, else
+    (:func:`~starbench.processing.detection._trail_detect.position_sigma_px`) for its detections,
+    else
     None (equal weights)."""
     if method_used == "trail_matched" and len(det) and not compact:
         from starbench.processing import position_sigma_px
@@ -103,7 +106,7 @@ def _sigma_px(det: pd.DataFrame, scene, method_used: str, compact: bool):
 
 
 def id_options(method_used: str) -> dict:
-    """Extra :func:`~starbench.processing._identify.identify` options for a method's
+    """Extra :func:`~starbench.processing.identification._star_id.identify` options for a method's
     detections (:data:`TRAIL_ID_TOLERANCES` for 'trail_matched', none otherwise)."""
     return dict(TRAIL_ID_TOLERANCES) if method_used == "trail_matched" else {}
 
@@ -144,7 +147,7 @@ def random_pointing(seed: int, i: int) -> tuple[float, float, float]:
 
 def default_method(scene) -> str:
     """'none' within the sensor's dynamic range (Table 1: 2 deg/s), 'trail_matched' (the
-    matched-filter trail detector, :mod:`starbench.processing._trail_detect`) above: it
+    matched-filter trail detector, :mod:`starbench.processing.detection._trail_detect`) above: it
     identifies 2-3.5x the stars that restoration and detection ('wiener') did at 5-10 deg/s
     about x (README)."""
     rate = abs(scene.motion.omega_deg_s)
@@ -168,7 +171,8 @@ def correct_limits_arcsec(bound: dict | None = None) -> tuple[float, float]:
 def noise_model_dn(scene) -> dict:
     """The pixel noise model of the dark-calibrated frame in DN (``process`` subtracts the
     master dark and adds the bias back), for the PSF fit and its bound
-    (:mod:`starbench.processing._psffit`): signal-independent variance ``var0`` (read noise,
+    (:mod:`starbench.processing.centroids._psffit`): signal-independent variance ``var0`` (read
+    noise,
     dark and sky shot noise, quantisation, the master dark's own noise and the fixed dark
     pattern it leaves: :func:`starbench.eval._trail_bound.calibrated_noise_dn`), ``gain``,
     ``prnu``, ``saturation`` and the mean background ``background`` (bias + sky)."""
@@ -291,7 +295,8 @@ def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> di
 def _rolling_xy(scene, res, xy_px: np.ndarray) -> tuple[np.ndarray, object]:
     """(positions to identify from, body_fn for the refit). A rolling-aware result's
     detections are timed by their rows and carried to mid-frame with the rate the processing
-    was given (:func:`starbench.processing._rolling.xy_at_reference`), so identification
+    was given (:func:`starbench.processing.attitude._rolling_shutter.xy_at_reference`), so
+    identification
     and Wahba see one snapshot at the reference instant. A lens distortion is removed
     (the positions are the ideal pinhole's, ``undistorted_xy``; the refit's directions come
     from the camera's ``unproject``). Otherwise unchanged and None."""
@@ -321,7 +326,8 @@ def _refit(image, scene, det, idn, db, body_fn=None):
     """ML Gaussian re-centroiding of the identified compact stars on the dark-calibrated
     frame ``image`` with its noise model (:func:`noise_model_dn`), then Wahba's problem
     weighted by each star's bound at its fitted flux
-    (:func:`starbench.processing._identify.refine`). Returns (Identification, (k, 2) px)."""
+    (:func:`starbench.processing.identification._star_id.refine`). Returns (Identification, (k, 2)
+    px)."""
     from starbench.processing import refine
 
     nm = noise_model_dn(scene)

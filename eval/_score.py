@@ -33,7 +33,8 @@ conventions that flatter no method:
   reference vectors from the catalogue); against the true attitude at the method's anchor
   time (``attitude_*``) and at both instants (``attitude_err_start_arcsec``,
   ``attitude_err_mid_arcsec``). A rolling-shutter result times each detection by its row and
-  carries it to mid-frame (processing/_rolling.py) with the rate the processing was given
+  carries it to mid-frame (processing/attitude/_rolling_shutter.py) with the rate the processing was
+  given
   (``info['omega_rad_s']``) before solving; it is then compared with the truth at mid-frame.
 - **Against the physical limit**: ``oracle_detectable`` counts the scored stars whose own
   noiseless trail, matched-filtered on the frame's calibrated noise, reaches the threshold

@@ -1,6 +1,6 @@
 """Per-star Cramér-Rao bounds and oracle detectability of a frame's (trailed) stars.
 
-The scene side of :mod:`starbench.processing._trail_crlb`: each star's exact track (the
+The scene side of :mod:`starbench.processing.centroids._trail_crlb`: each star's exact track (the
 camera's projection and distortion, the rotation axis and rate, a rolling shutter's row
 windows) sampled in time, its Jacobian with respect to the position at a reference instant
 and the three rate components (central differences), and the calibrated noise of the frame
@@ -18,8 +18,8 @@ and the three rate components (central differences), and the calibrated noise of
 - ``oracle_snr``: the matched-filter SNR of the star's own noiseless trail on the frame's
   calibrated background noise, and ``oracle_detectable``: ``oracle_snr`` at or above the
   threshold that the trail detector's stated false-alarm rate
-  (:data:`~starbench.processing._trail_detect.FALSE_ALARMS_PER_FRAME` over the frame)
-  implies for that template (:func:`~starbench.processing._trail_detect.
+  (:data:`~starbench.processing.detection._trail_detect.FALSE_ALARMS_PER_FRAME` over the frame)
+  implies for that template (:func:`~starbench.processing.detection._trail_detect.
   threshold_for_false_alarms`).
 
 The bound treats each star alone (no neighbour's light, no hot pixel, no cosmic ray) and each
@@ -165,7 +165,7 @@ def star_fisher(scene, row, *, instant: str = "mid", noise=None, cam=None,
                 fisher: bool = True):
     """(Fisher (7, 7) of (x, y, omega_x, omega_y, omega_z, F, B) of one label row's star at
     ``instant`` ('start' or 'mid' of its exposure window), the unit-flux model
-    (:class:`~starbench.processing._trail_crlb.TrailModel`), its flux F in DN, the track's
+    (:class:`~starbench.processing.centroids._trail_crlb.TrailModel`), its flux F in DN, the track's
     direction (unit 2-vector, along the trail at the instant)). NaN-free only for a star in
     the frame. ``fisher=False``: the model alone (no Jacobian; Fisher None)."""
     from starbench.processing import pixel_fisher, trail_model, trail_window
@@ -332,7 +332,7 @@ def labels_with_oracle(scene, labels: pd.DataFrame) -> pd.DataFrame:
 def attitude_bound(scene, labels: pd.DataFrame, *, instant: str = "mid") -> dict:
     """The attitude bound (arcsec: ``cross_boresight_arcsec``, ``roll_arcsec``,
     ``total_arcsec``) from the stars of ``labels`` with their ``crlb_{instant}_*`` position
-    covariances (:func:`star_bounds`; :func:`~starbench.processing._trail_crlb.
+    covariances (:func:`star_bounds`; :func:`~starbench.processing.centroids._trail_crlb.
     attitude_crlb_px`). A small rotation phi of the sensor turns a fixed star's sensor-frame
     direction by ``dv = -phi x v``; the pixel Jacobian ``dp/dphi`` is taken by central
     differences of the camera's projection (its distortion included). NaN with fewer than 3

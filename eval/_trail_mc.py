@@ -1,4 +1,5 @@
-"""Monte Carlo check of the trailed-star Cramér-Rao bound (:mod:`starbench.processing._trail_crlb`).
+"""Monte Carlo check of the trailed-star Cramér-Rao bound
+(:mod:`starbench.processing.centroids._trail_crlb`).
 
 Synthetic straight trails of a Gaussian PSF (sigma 1 px) at a random angle and sub-pixel
 position are drawn with the star1000's calibrated noise in electrons (gain 1 e-/e-): Poisson

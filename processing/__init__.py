@@ -7,36 +7,35 @@ import lazy_loader as _lazy
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
-        "_rolling": [
+        "attitude": [
             "body_at_reference", "detection_times_s", "directions_at", "reference_time_s",
-            "undistorted_xy", "xy_at_reference"
+            "undistorted_xy", "xy_at_reference", "AttitudeSolution", "attitude_error_arcsec",
+            "solve_attitude",
         ],
-        "_psffit": ["gaussian_fisher"],
-        "_trail_crlb": [
-            "attitude_crlb_px", "linear_track", "marginal_covariance", "matched_filter_snr",
-            "pixel_fisher", "trail_model", "trail_window"
+        "centroids": [
+            "gaussian_fisher", "attitude_crlb_px", "linear_track", "marginal_covariance",
+            "matched_filter_snr", "pixel_fisher", "trail_model", "trail_window", "centroid",
+            "centroid_detections", "fit_gaussian",
         ],
-        "_attitude": ["AttitudeSolution", "attitude_error_arcsec", "solve_attitude"],
         "_cachectl": ["cache_info", "clear_caches"],
-        "_calibrate": ["apply_calibration", "calibrate"],
-        "_centroid": ["centroid", "centroid_detections", "fit_gaussian"],
-        "_denoise": ["DENOISE_METHODS", "WAVELET_METHODS", "denoise", "estimate_noise_sigma"],
-        "_detect": ["Background", "NoStarsFoundWarning", "background_mesh", "detect"],
-        "_identify": [
+        "calibration": ["apply_calibration", "calibrate"],
+        "denoising": ["DENOISE_METHODS", "WAVELET_METHODS", "denoise", "estimate_noise_sigma"],
+        "detection": [
+            "Background", "NoStarsFoundWarning", "background_mesh", "detect", "find_candidates",
+            "FALSE_ALARMS_PER_FRAME", "detect_trails", "position_sigma_px",
+            "threshold_for_false_alarms",
+        ],
+        "identification": [
             "FALSE_MATCH_PROBABILITY", "Identification", "TrackingPrior", "attitude_crlb",
-            "identify", "refine", "sigma_from_fisher", "solve_image"
+            "identify", "refine", "sigma_from_fisher", "solve_image",
         ],
         "_process": [
             "PROCESS_METHODS", "PreparedFrame", "ProcessOptions", "ProcessResult",
             "motion_blur_for", "prepare_frame", "process", "solve",
         ],
-        "_psf": ["MotionBlur", "MotionPSF", "motion_psf"],
-        "_candidates": ["find_candidates"],
-        "_restore": ["WienerFilter", "restore"],
-        "_trail_detect": [
-            "FALSE_ALARMS_PER_FRAME", "detect_trails", "position_sigma_px",
-            "threshold_for_false_alarms"
+        "restoration": [
+            "MotionBlur", "MotionPSF", "motion_psf", "WienerFilter", "restore", "WindowRestore",
+            "restore_windows",
         ],
-        "_windows": ["WindowRestore", "restore_windows"],
     },
 )

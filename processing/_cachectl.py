@@ -9,10 +9,10 @@ from __future__ import annotations
 
 from starbench.sim import master_dark_cached
 
-from ._deconvolve import OTF_CACHE, WIENER_FILTER_CACHE, low_band, tukey_ramp
 from ._filters import gauss_taps
-from ._identify import index_combos
-from ._windows import gauss_power
+from .identification._star_id import index_combos
+from .restoration._deconvolve import OTF_CACHE, WIENER_FILTER_CACHE, low_band, tukey_ramp
+from .restoration._windowed import gauss_power
 
 __all__ = ["CACHES", "cache_info", "clear_caches"]
 

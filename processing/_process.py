@@ -54,11 +54,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from ._calibrate import apply_calibration
-from ._candidates import find_candidates
-from ._centroid import centroid_detections
-from ._denoise import DENOISE_METHODS, denoise
-from ._detect import (
+from ._filters import check_image, gauss_taps, smooth_sep
+from .calibration._calibrate import apply_calibration
+from .centroids._centroid import centroid_detections
+from .denoising._denoise import DENOISE_METHODS, denoise
+from .detection._candidates import find_candidates
+from .detection._detect import (
     BLOB_AREA_PX,
     HOT_PIXEL_RATIO,
     Background,
@@ -68,10 +69,9 @@ from ._detect import (
     detect_core,
     empty_detections,
 )
-from ._filters import check_image, gauss_taps, smooth_sep
-from ._psf import MotionBlur
-from ._restore import restore
-from ._windows import restore_windows
+from .restoration._motion_psf import MotionBlur
+from .restoration._restore import restore
+from .restoration._windowed import restore_windows
 
 __all__ = ["PROCESS_METHODS", "PreparedFrame", "ProcessOptions", "ProcessResult",
            "motion_blur_for", "prepare_frame", "process", "solve"]
@@ -572,7 +572,7 @@ def _process_matched(img, camera, rate, *, threshold_sigma, readout_aware, timin
     calibrated frame with the given rate and the camera's optical PSF sigma."""
     import warnings
 
-    from ._trail_detect import detect_trails
+    from .detection._trail_detect import detect_trails
 
     frame = img.astype(np.float32, copy=False)
     t = time.perf_counter()
@@ -606,7 +606,7 @@ def solve(image, camera, *, database, rate=None, **kwargs):
     ``solve_image`` (``parity``, ``blind``, ``saturation_level``) and
     :func:`~starbench.processing.identify` (``fov_max_error``, ``prior``...).
     """
-    from ._identify import solve_image
+    from .identification._star_id import solve_image
 
     kw = {"focal_length_px": camera.focal_length_px, "psf_sigma_px": camera.psf_sigma_px or None}
     if rate is not None and rate.magnitude_deg_s > camera.dynamic_range_deg_s * (1 + _AUTO_RTOL):

@@ -163,13 +163,13 @@ class Sensor(RowTiming):
     psf_kind: str = "gaussian"  # gaussian | pillbox | gauss_pillbox | airy | airy_pillbox | table
     psf_sigma_px: float = 1.0
     defocus_um: float = 0.0  # sensor offset from focus, for the pillbox (thin-lens) PSF
-    # Wavelength of the diffraction PSFs (psf_kind airy, airy_pillbox; sim/_diffraction.py):
+    # Wavelength of the diffraction PSFs (psf_kind airy, airy_pillbox; sim/optics/_airy.py):
     # 550 nm, the V band's effective wavelength (the zero point's 5448 A, Bessell 1998) and
     # the peak of the sensor's QE curve (550-600 nm); one wavelength, not a spectrum.
     psf_wavelength_nm: float = 550.0
     # The optics that image a star: "psf" (the psf_kind model above) or "lens:<name>", a
     # traced prescription of scenes/lenses/<name>.toml: Mitsuba traces its glass, the analytic
-    # renderer images through its PSF atlas (sim/_atlas.py).
+    # renderer images through its PSF atlas (sim/renderers/_lens_atlas.py).
     optics: str = "psf"
     # Traced lens only: None images each star's spectrum in bands (blackbody at its B-V x QE x
     # transmission); a wavelength (nm) images that one wavelength (checks).
@@ -603,7 +603,7 @@ class Gyro:
     """Where the processing's angular rate comes from (``[gyro]`` scene keys).
 
     ``omega_source='truth'``: the restoration is given the true rate. ``'gyro'``: a rate
-    gyro's reading of it (sim/_gyro.py: omega_meas = M (omega + b) + n), with a bias of
+    gyro's reading of it (sim/tracks/_gyro.py: omega_meas = M (omega + b) + n), with a bias of
     ``gyro_bias_deg_s`` in a direction drawn per frame, white rate noise averaged over the
     exposure of ``gyro_noise_deg_s`` rms per axis, and an axis misalignment of
     ``gyro_misalignment_deg``. The rendered frame never depends on these keys.

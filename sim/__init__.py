@@ -8,46 +8,34 @@ import lazy_loader as _lazy
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
-        "_atlas": [
+        "renderers": [
             "LensAtlas", "atlas_for", "band_weights", "build_atlas", "dithered", "render_lens",
-            "spectral_bands",
+            "spectral_bands", "RENDERERS", "render", "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES",
+            "SKY_DEPTH_MAG", "camera_for", "distortion_margin_deg", "field_stars", "frame_meta",
+            "noise_sigma_e", "peak_snr", "render_analytic", "rotate_about", "start_frame_e",
         ],
-        "_camera": ["star_rotation", "track_px"],
-        "_calibration": [
+        "tracks": ["star_rotation", "track_px", "GYRO_PARAMS", "gyro_rate", "processing_rate"],
+        "noise": [
             "CALIBRATIONS", "calibration_for", "dark_scale", "master_dark", "master_dark_cached",
-            "master_flat",
+            "master_flat", "apply_noise", "check_frame", "cosmic_charge", "cosmic_hits",
+            "fixed_patterns", "hot_pixel_mask", "sky_map",
         ],
-        "_choices": ["RENDERERS"],
-        "_fits": ["camera_wcs", "tan_wcs", "write_fits_frame", "write_fits_image", "write_hdu"],
-        "_gyro": ["GYRO_PARAMS", "gyro_rate", "processing_rate"],
-        "_io": [
+        "io": [
+            "camera_wcs", "tan_wcs", "write_fits_frame", "write_fits_image", "write_hdu",
             "AtomicFiles", "TEMPORARY_GLOB", "check_frame_siblings", "check_output_paths",
-            "jsonable", "labels_path", "read_frame", "temporary_path", "write_frame"
+            "jsonable", "labels_path", "read_frame", "temporary_path", "write_frame",
         ],
-        "_noise": [
-            "apply_noise", "check_frame", "cosmic_charge", "cosmic_hits", "fixed_patterns",
-            "hot_pixel_mask", "sky_map",
-        ],
-        "_diffraction": [
+        "optics": [
             "AIRY_ENERGY_INSIDE", "DiffractionPSF", "airy_encircled_energy", "airy_intensity",
             "airy_radius_for_energy", "airy_scale_px", "diffraction_psf", "diffraction_psf_for",
-            "oversample_for",
+            "oversample_for", "FieldTrace", "LensSummary", "Paraxial", "beam_launch",
+            "best_focus_mm", "chief_ray_launch", "lens_summary", "paraxial", "spot_on_plane",
+            "spot_rays", "trace_rays", "PSFTable", "gauss_pillbox_table", "pillbox_table",
+            "psf_table_from_array",
         ],
-        "_dispatch": ["render"],
-        "_lens": [
-            "FieldTrace", "LensSummary", "Paraxial", "beam_launch", "best_focus_mm",
-            "chief_ray_launch", "lens_summary", "paraxial",
-            "spot_on_plane", "spot_rays", "trace_rays",
-        ],
-        "_psf": ["PSFTable", "gauss_pillbox_table", "pillbox_table", "psf_table_from_array"],
-        "_radiometry": [
+        "radiometry": [
             "dark_clip_fraction", "mag_for_peak_snr", "peak_fraction_centred", "peak_snr_static",
             "radiometry_summary", "saturation_signal_e", "saturation_v_mag",
-        ],
-        "_render": [
-            "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES", "SKY_DEPTH_MAG", "camera_for",
-            "distortion_margin_deg", "field_stars", "frame_meta", "noise_sigma_e", "peak_snr",
-            "render_analytic", "rotate_about", "start_frame_e"
         ],
     },
 )

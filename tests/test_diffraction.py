@@ -1,6 +1,6 @@
 """The diffraction PSF (psf_kind 'airy', 'airy_pillbox'; issue 15) against closed forms.
 
-References written here, not through sim/_diffraction.py: the Airy encircled energy
+References written here, not through sim/optics/_airy.py: the Airy encircled energy
 1 - J0(v)^2 - J1(v)^2 (Born & Wolf, Principles of Optics, Eq. 8.5(21)), the first dark ring
 at v = 3.8317 (the first zero of J1: r = 1.2197 lambda f / D) and the FWHM 1.029 lambda f / D
 (the half-maximum of [2 J1(v)/v]^2 at v = 1.6163, found here with brentq), all at

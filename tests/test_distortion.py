@@ -269,9 +269,9 @@ def test_attitude_recovered_only_when_undistorted():
 
 def test_score_and_rolling_paths_undistort():
     """The scorer's attitude (eval/_score.py) and the rolling read-out's directions
-    (processing/_rolling.py) go through the camera."""
+    (processing/attitude/_rolling_shutter.py) go through the camera."""
     from starbench.processing import attitude_error_arcsec, solve_attitude
-    from starbench.processing._rolling import body_at_reference, undistorted_xy
+    from starbench.processing.attitude._rolling_shutter import body_at_reference, undistorted_xy
     from starbench.scenes import attitude_at
 
     sc = load_scene("star1000_rolling", omega_deg_s=2.0, axis="x", **LENS)

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from starbench.scenes import load_scene
-from starbench.sim._gyro import gyro_rate
+from starbench.sim.tracks._gyro import gyro_rate
 
 RAD = math.pi / 180.0
 

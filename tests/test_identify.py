@@ -22,13 +22,13 @@ from starbench.catalog._patterndb import (
     pattern_keys,
 )
 from starbench.processing import attitude_error_arcsec
-from starbench.processing._identify import (
+from starbench.processing.centroids._psffit import fit_gaussian_batch, gaussian_fisher
+from starbench.processing.identification._star_id import (
     TrackingPrior,
     attitude_crlb,
     identify,
     robust_solve,
 )
-from starbench.processing._psffit import fit_gaussian_batch, gaussian_fisher
 
 # The default scene: 1024 px, f = 54.646 mm / 15 um.
 W_PX = H_PX = 1024
@@ -385,7 +385,7 @@ def test_batch_fisher_matches_single_star_crlb():
 
 
 def test_batch_psf_fit_is_unbiased_and_near_its_bound():
-    from starbench.processing._psffit import _profile
+    from starbench.processing.centroids._psffit import _profile
 
     rng = np.random.default_rng(10)
     n = 400
@@ -438,7 +438,7 @@ def test_eval_identify_with_false_and_missing():
 
 def _render_file(tmp_path, name, scene, fmt, *, mirror=False):
     from starbench.sim import apply_noise, field_stars, render
-    from starbench.sim._io import write_frame
+    from starbench.sim.io._frame_files import write_frame
 
     frame = render(scene, field_stars(scene))
     noisy = apply_noise(frame.clean_e, scene, np.random.default_rng(0))
@@ -545,7 +545,7 @@ def test_perturb_detections_fractions():
 def test_binomial_tail_matches_scipy_stats():
     from scipy.stats import binom
 
-    from starbench.processing._identify import _binom_sf
+    from starbench.processing.identification._star_id import _binom_sf
 
     for k, m, p in ((3, 10, 0.01), (10, 60, 0.002), (1, 5, 0.3), (6, 5, 0.1), (0, 5, 0.1)):
         assert _binom_sf(k, m, p) == pytest.approx(binom.sf(k - 1, m, p), rel=1e-9, abs=1e-300)

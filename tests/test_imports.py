@@ -124,8 +124,44 @@ def test_other_stages_are_reached_through_their_public_names():
 def test_the_cross_stage_rule_refuses_a_private_module(tmp_path):
     modules = _modules()
     f = tmp_path / "probe.py"
-    f.write_text("from starbench.processing._identify import identify\n"
+    f.write_text("from starbench.processing.identification._star_id import identify\n"
                  "from starbench.processing import solve\n"
                  "from starbench.eval._score import score\n")
     bad = _cross_stage_private({"starbench.eval.probe": f}, modules)
-    assert bad == [f"{f}:1: starbench.processing._identify"]
+    assert bad == [f"{f}:1: starbench.processing.identification._star_id"]
+
+
+def test_a_subpackages_private_modules_are_private_to_its_stage(tmp_path):
+    """The science-named subpackages (``starbench.processing.detection`` ...) export their names
+    through their ``__init__``; another stage may not reach their underscore modules, while the
+    stage itself may."""
+    modules = _modules()
+    assert "starbench.processing.detection._detect" in modules
+    f = tmp_path / "probe.py"
+    f.write_text("from starbench.processing.detection._detect import detect\n"
+                 "from starbench.sim.renderers._analytic import Frame\n"
+                 "from starbench.processing import detect\n")
+    bad = _cross_stage_private({"starbench.eval.probe": f}, modules)
+    assert bad == [f"{f}:1: starbench.processing.detection._detect",
+                   f"{f}:2: starbench.sim.renderers._analytic"]
+    inside = _cross_stage_private({"starbench.processing.probe": f}, modules)
+    assert inside == [f"{f}:2: starbench.sim.renderers._analytic"]
+
+
+@pytest.mark.parametrize("stage", ["processing", "sim"])
+def test_the_stage_exports_reach_through_its_subpackages(stage):
+    """Each public name of a stage resolves, and each subpackage's ``__init__`` exports exactly
+    the names the stage ``__init__`` routes to it (so both spellings give the same object)."""
+    import importlib
+
+    pkg = importlib.import_module(f"starbench.{stage}")
+    subs = sorted(p.parent.name for p in (ROOT / stage).glob("*/__init__.py")
+                  if p.parent.name != "mitsuba")
+    assert subs, stage
+    for sub in subs:
+        mod = importlib.import_module(f"starbench.{stage}.{sub}")
+        assert mod.__doc__ and len(mod.__doc__.split()) >= 10, f"{stage}.{sub} has no docstring"
+        for name in mod.__all__:
+            assert getattr(pkg, name) is getattr(mod, name), f"{stage}.{sub}.{name}"
+    for name in pkg.__all__:
+        assert getattr(pkg, name) is not None

@@ -1,4 +1,5 @@
-"""Lens prescriptions (scenes/lenses/*.toml) and the sequential tracer (sim/_lens.py), checked
+"""Lens prescriptions (scenes/lenses/*.toml) and the sequential tracer (sim/optics/_raytrace.py),
+checked
 against the thick-lens formula and against optiland, an optical-design library we did not
 write (issue 24, deliverable 3).
 

@@ -1,5 +1,7 @@
-"""The PSF atlas of a traced lens (sim/_atlas.py) and the analytic renderer through it, checked
-against the sequential trace itself (sim/_lens.py's ``spot_rays``, which tests/test_lens.py
+"""The PSF atlas of a traced lens (sim/renderers/_lens_atlas.py) and the analytic renderer through
+it, checked
+against the sequential trace itself (sim/optics/_raytrace.py's ``spot_rays``, which
+tests/test_lens.py
 checks against optiland): issue 24, deliverable 4.
 
 The references trace every star directly, with 301 rays across the pupil (the atlas uses 201)
@@ -85,7 +87,7 @@ def _pinhole(scene, field_deg, azimuth_rad):
 def _traced(scene, xy_px):
     """The star at pinhole position ``xy_px`` traced directly: its rays' landing points on the
     frame (px) and the lens's collecting area for it (mm^2)."""
-    from starbench.sim._atlas import _detector_distance_mm
+    from starbench.sim.renderers._lens_atlas import _detector_distance_mm
 
     s = scene.sensor
     cam = camera_for(scene)
@@ -131,7 +133,7 @@ def _geometric_stats(pts):
 def test_static_star_centroid_rms_and_flux_match_the_trace(scene, field_deg):
     """A static star at each field: the rendered centroid and RMS radius are those of the
     traced rays' pixel image, its electrons photons x collecting area x QE (the relative
-    illumination of sim/_lens.py times the on-axis area), its label centroid the rendered
+    illumination of sim/optics/_raytrace.py times the on-axis area), its label centroid the rendered
     one and its start the rays' centroid."""
     s = scene.sensor
     # off the pixel axes, two sub-pixel phases (11.3 deg: near the frame's diagonals)
@@ -162,7 +164,7 @@ def test_static_star_centroid_rms_and_flux_match_the_trace(scene, field_deg):
 def test_on_axis_area_is_the_traced_one(scene):
     """The traced on-axis collecting area is 3.8 % above the paraxial 40 mm pupil's, and the
     atlas uses it (not the pupil)."""
-    from starbench.sim._atlas import atlas_for
+    from starbench.sim.renderers._lens_atlas import atlas_for
 
     atlas = atlas_for(scene.sensor)
     ratio = atlas.area_mm2[0, 0] / (math.pi * 20.0 ** 2)
@@ -172,7 +174,7 @@ def test_on_axis_area_is_the_traced_one(scene):
 def test_interpolation_between_nodes_is_bounded(scene):
     """Halfway between atlas nodes (where the linear blend of PSFs is worst) the atlas's
     centroid, RMS radius and area agree with a direct trace at that field."""
-    from starbench.sim._atlas import atlas_for
+    from starbench.sim.renderers._lens_atlas import atlas_for
 
     atlas = atlas_for(scene.sensor)
     cam = camera_for(scene)
@@ -268,7 +270,7 @@ def test_bands_follow_the_colour_model():
     """Five bands of equal A0V shares; a star's band weights sum to 1 and redden with B-V;
     its electrons through the lens are the colour model's times its traced area."""
     from starbench.scenes._colour import colour_factor
-    from starbench.sim._atlas import band_weights, spectral_bands
+    from starbench.sim.renderers._lens_atlas import band_weights, spectral_bands
 
     s = load_scene("star1000_lens", wavelength_nm=None).sensor  # the scene's file picks 550 nm
     wl, edges = spectral_bands(s)
@@ -312,7 +314,11 @@ def test_five_band_star_is_its_bands_traced_light(cache):
     rendered centroid, RMS radius and flux are those of the five direct traces' rays, each band
     weighted by the star's share of electrons in it and the lens's area per ray there (201
     rays across, as the atlas: its RMS radii are within 0.05 % of 401's)."""
-    from starbench.sim._atlas import _detector_distance_mm, band_weights, spectral_bands
+    from starbench.sim.renderers._lens_atlas import (
+        _detector_distance_mm,
+        band_weights,
+        spectral_bands,
+    )
 
     sc = load_scene("star1000_lens", width_px=80, height_px=80)
     s, cam = sc.sensor, camera_for(sc)

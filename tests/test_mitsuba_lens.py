@@ -1,5 +1,5 @@
 """Mitsuba traces the lens (sim/mitsuba/_glass.py) vs the sequential numpy trace of the same
-prescription (sim/_lens.py, itself checked against optiland in tests/test_lens.py).
+prescription (sim/optics/_raytrace.py, itself checked against optiland in tests/test_lens.py).
 
 Statistical: each figure is the mean over REPLICAS independent Sobol scramblings, its Monte
 Carlo error their standard error; the tolerances are issue 24's."""

@@ -10,7 +10,7 @@ from scipy import stats
 
 from starbench.scenes import load_scene
 from starbench.sim import apply_noise, fixed_patterns
-from starbench.sim._noise import apply_noise_direct
+from starbench.sim.noise._noise import apply_noise_direct
 
 SHAPE = (256, 256)
 N = SHAPE[0] * SHAPE[1]

@@ -269,8 +269,8 @@ def test_detection_in_windows_equals_whole_frame_detection():
     import pandas as pd
 
     from starbench.processing import WindowRestore, detect
-    from starbench.processing._detect import Background
     from starbench.processing._process import _detect_in_windows
+    from starbench.processing.detection._detect import Background
 
     h, w = 200, 240
     rng = np.random.default_rng(3)

@@ -16,9 +16,18 @@ from scipy import integrate, stats
 from starbench.processing import calibrate
 from starbench.scenes import ConfigError, Sensor, load_scene
 from starbench.sim import apply_noise, master_dark, render
-from starbench.sim._noise import apply_noise_direct, cosmic_charge, cosmic_hits, hot_pixel_mask
-from starbench.sim._radiometry import radiometry_summary, saturation_signal_e, saturation_v_mag
-from starbench.sim._render import noise_sigma_e
+from starbench.sim.noise._noise import (
+    apply_noise_direct,
+    cosmic_charge,
+    cosmic_hits,
+    hot_pixel_mask,
+)
+from starbench.sim.radiometry._radiometry import (
+    radiometry_summary,
+    saturation_signal_e,
+    saturation_v_mag,
+)
+from starbench.sim.renderers._analytic import noise_sigma_e
 
 SHAPE = (256, 256)
 N = SHAPE[0] * SHAPE[1]
@@ -349,7 +358,7 @@ def test_render_cli_writes_the_defect_labels(tmp_path, capsys):
 def test_rts_pixels_switch_between_two_levels():
     """Random-telegraph pixels: high in about half the frames, then amplitude x T more dark
     signal (the DN difference of the high and low ones, against the closed form)."""
-    from starbench.sim._noise import rts_pixels
+    from starbench.sim.noise._noise import rts_pixels
 
     sc = _small(rts_pixel_fraction=0.02, rts_amplitude_e_s=2000.0, dsnu=False)
     s = sc.sensor

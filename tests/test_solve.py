@@ -16,7 +16,7 @@ STATIC_CROSS_ARCSEC = 10.0
 #: ... and in roll (sigma_roll ~3 arcsec: a 16 deg field's lever arm)
 STATIC_ROLL_ARCSEC = 30.0
 #: a blurred frame's attitude (mid-exposure) within this: trail centroids wander along the
-#: trail (processing/_trail_detect.py), eval identify's CORRECT_ARCSEC
+#: trail (processing/detection/_trail_detect.py), eval identify's CORRECT_ARCSEC
 BLURRED_ARCSEC = 300.0
 #: the rate estimated from a frame within this fraction of the truth
 RATE_RTOL = 0.1
@@ -72,7 +72,7 @@ def _png(path, img):
 
 # --------------------------------------------------------------------------- detection
 def test_saturation_from_histogram():
-    from starbench.processing._detect import saturation_from_histogram
+    from starbench.processing.detection._detect import saturation_from_histogram
 
     rng = np.random.default_rng(0)
     noise = rng.normal(100, 10, (256, 256))
@@ -134,7 +134,7 @@ def test_spike_removal_keeps_a_star_beside_a_hot_pixel():
     detect alone drops the pair as a hot pixel; solve_image's spike removal first
     (remove_spikes) keeps every star."""
     from starbench.processing import background_mesh, detect
-    from starbench.processing._trail_rate import remove_spikes
+    from starbench.processing.identification._trail_rate import remove_spikes
 
     img8, stars, hot = _stars_and_hot_pixels()
     d_hot = np.hypot(hot[:, None, 0] - stars[:, 0], hot[:, None, 1] - stars[:, 1]).min(axis=1)
@@ -227,7 +227,7 @@ def test_star_free_frames_give_no_match(tmp_path, capsys):
 def test_estimated_rate_of_blurred_frames(axis, omega):
     """The rate estimated from the frame's autocorrelation within RATE_RTOL of the truth,
     the truth within 4 of its own sigma or RATE_RTOL."""
-    from starbench.processing._trail_rate import estimate_rates
+    from starbench.processing.identification._trail_rate import estimate_rates
 
     noisy, _, scene = _frame(2, omega=omega, axis=axis)
     est = estimate_rates(noisy, focal_length_px=scene.sensor.focal_length_px,
@@ -244,7 +244,7 @@ def test_estimated_rate_of_blurred_frames(axis, omega):
 def test_static_frame_gives_no_confident_rate():
     """A static frame: no candidate, or none above a fraction of a degree per second's trail
     at the frame's edge (a spurious ridge must not be mistaken for a blur)."""
-    from starbench.processing._trail_rate import MIN_TRAIL_PX, estimate_rates
+    from starbench.processing.identification._trail_rate import MIN_TRAIL_PX, estimate_rates
 
     noisy, _, scene = _frame(0)
     f = scene.sensor.focal_length_px
@@ -291,7 +291,7 @@ def test_tan_wcs_is_the_pinhole():
     projection, in both parities and with non-square pixels."""
     from scipy.spatial.transform import Rotation
 
-    from starbench.sim._fits import tan_wcs
+    from starbench.sim.io._fits import tan_wcs
 
     a = Rotation.random(random_state=3).as_matrix()
     f, w, h = 3643.0, 1024, 800

@@ -1,4 +1,4 @@
-"""The trailed-star Cramér-Rao bound (processing/_trail_crlb.py, eval/_trail_bound.py):
+"""The trailed-star Cramér-Rao bound (processing/centroids/_trail_crlb.py, eval/_trail_bound.py):
 closed forms, an independent numerical integration, the Schur complement, the attitude bound
 against the static one, and a Monte Carlo of an efficient estimator (eval/_trail_mc.py; the
 full table: tools/trail_crlb_mc.py)."""
@@ -10,7 +10,7 @@ import pytest
 from scipy import integrate, stats
 
 from starbench.processing import attitude_crlb
-from starbench.processing._trail_crlb import (
+from starbench.processing.centroids._trail_crlb import (
     attitude_crlb_px,
     linear_track,
     marginal_covariance,
@@ -89,9 +89,9 @@ def _quad_fisher(flux, x0, y0, bg, sigma, var0, gain, half=7, h=1e-4):
 
 def test_static_with_background_against_quadrature_and_psffit():
     """With background and read noise: the bound of (x, y) with F and B unknown equals an
-    independent quadrature Fisher and processing/_psffit.gaussian_fisher (not written
+    independent quadrature Fisher and processing/centroids/_psffit.gaussian_fisher (not written
     here)."""
-    from starbench.processing._psffit import gaussian_fisher
+    from starbench.processing.centroids._psffit import gaussian_fisher
 
     flux, x0, y0, bg, sigma, var0, gain = 3000.0, 10.37, 12.81, 40.0, 1.3, 25.0, 2.0
     ref, rows, cols = _quad_fisher(flux, x0, y0, bg, sigma, var0, gain)

@@ -1,4 +1,4 @@
-"""The matched-filter trail detector (processing/_trail_detect.py).
+"""The matched-filter trail detector (processing/detection/_trail_detect.py).
 
 References the detector did not write: a brute-force sum and scipy.signal.correlate for the
 filter; trails built here from erf-integrated stamps along ``starbench.sim.track_px`` tracks
@@ -18,8 +18,8 @@ from scipy.signal import correlate
 from scipy.stats import norm
 
 from starbench.processing import MotionBlur, process
-from starbench.processing._detect import Background
-from starbench.processing._trail_detect import (
+from starbench.processing.detection._detect import Background
+from starbench.processing.detection._trail_detect import (
     FALSE_ALARMS_PER_FRAME,
     detect_trails,
     expected_false_alarms,

@@ -1,5 +1,5 @@
 """The PSF atlas's figures for docs/optics.md: build time, render times beside star1000's, and
-static stars at 0, 4, 8, 11.3 deg against a direct trace (sim/_lens.py's spot_rays).
+static stars at 0, 4, 8, 11.3 deg against a direct trace (sim/optics/_raytrace.py's spot_rays).
 
     .venv/bin/python tools/lens_atlas_numbers.py [--cold]
 
@@ -44,7 +44,7 @@ def main(argv=None) -> int:
         _diskcache.table_cache_dir = lambda: folder
     from starbench.scenes import load_scene
     from starbench.sim import field_stars
-    from starbench.sim._atlas import atlas_for
+    from starbench.sim.renderers._lens_atlas import atlas_for
 
     for wl in (None, 550.0):
         sc = load_scene("star1000_lens", wavelength_nm=wl)
@@ -71,7 +71,7 @@ def _accuracy():
     from starbench.catalog import unit_to_radec
     from starbench.scenes import load_scene, sensor_from_icrs
     from starbench.sim import camera_for, render, spot_rays
-    from starbench.sim._atlas import _detector_distance_mm
+    from starbench.sim.renderers._lens_atlas import _detector_distance_mm
 
     sc = load_scene("star1000_lens", wavelength_nm=550.0, width_px=1100, height_px=1100)
     s, cam = sc.sensor, camera_for(sc)

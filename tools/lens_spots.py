@@ -1,7 +1,8 @@
 """Spot diagrams of a shipped lens across the field (issue 24): ``eval/figures/lens_spots.png``.
 
 Each panel is one field angle of the frame's diagonal (0 deg to the 11.3 deg corner) at best
-focus and 80 um behind it, traced by starbench's sequential tracer (sim/_lens.py) at 550 nm;
+focus and 80 um behind it, traced by starbench's sequential tracer (sim/optics/_raytrace.py) at 550
+nm;
 points are relative to the chief ray, in pixels (15 um), with the RMS radius and the relative
 illumination in the title. tests/test_lens.py checks those numbers against optiland.
 

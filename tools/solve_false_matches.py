@@ -11,7 +11,8 @@ Frames (all 1024 x 1024, the ``star1000`` sensor's field of view, 16 deg):
 - ``mirrored``: real frames of the dataset recipe flipped left-right (parity +1 is the
   default, so a match is wrong).
 
-Each frame is solved in-process by :func:`starbench.processing._identify.solve_image` with
+Each frame is solved in-process by :func:`starbench.processing.identification._star_id.solve_image`
+with
 the options ``starbench solve`` uses (parity +1, blind re-try on, exposure 0.2 s). Reported:
 frames solved (every one is a false match), and the calibration of the verification's bound:
 on frames where no attitude is right, the smallest false-match probability any candidate
@@ -68,7 +69,7 @@ def _frames(kind: str, n: int, seed: int):
 
 def run(n_noise: int, n_dots: int, n_mirrored: int, seed: int = 0) -> dict:
     from starbench.eval.bench._solve import _db
-    from starbench.processing._identify import solve_image
+    from starbench.processing.identification._star_id import solve_image
 
     db = _db((1024, 1024))
     f_px = 512.0 / math.tan(math.radians(8.0))

@@ -9,7 +9,8 @@ and defects, no stars). The pattern database is built (cached) before anything i
   processes, interleaved with ``python -c "import numpy"`` (``python_s``, the floor) so that a
   slow moment of the machine hits both alike; one untimed warm-up each (disk cache, numba's
   kernel cache).
-- ``first_solve_ms``: the first :func:`~starbench.processing._identify.solve_image` of a fresh
+- ``first_solve_ms``: the first :func:`~starbench.processing.identification._star_id.solve_image` of
+a fresh
   process (its modules imported and the database loaded before the clock starts, so this is
   the first call's own cost: lazy imports inside, compiled kernels loaded), the median over
   ``runs`` processes; ``warm_in_that_process_ms`` the same process's next calls.

@@ -119,7 +119,7 @@ def _cmd_render(args) -> int:
         # which bright pixels are defects (hot pixels, cosmic-ray hits), to attribute false
         # detections: FRAME.defects.parquet, one row per pixel (row, col, kind, charge_e);
         # written with the frame in one step (all renamed into place together)
-        if fits:  # the noisy frame with its true WCS (sim/_fits.py), labels and defects beside
+        if fits:  # the noisy frame with its true WCS (sim/io/_fits.py), labels and defects beside
             from starbench.sim import write_fits_frame
 
             exr, parquet = write_fits_frame(out, frame, noisy, scene,

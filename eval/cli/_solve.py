@@ -8,7 +8,7 @@ the matched-filter trail detector; without a rate, a frame the static solve cann
 tried again with the rate estimated from its own trails (``--blind auto``, the default). The
 parity is +1 unless ``--parity`` says otherwise (a star tracker's optics do not mirror;
 ``any`` for scanned photos or mirror optics). ``--wcs`` / ``--fits`` write the solution as a
-FITS TAN WCS (:mod:`starbench.sim._fits`).
+FITS TAN WCS (:mod:`starbench.sim.io._fits`).
 """
 
 from __future__ import annotations

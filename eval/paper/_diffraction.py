@@ -1,6 +1,6 @@
 """Where the paper's Gaussian PSF (Table 1: "Radius of Gaussian PSF 1 sigma_PSF") stops
 describing the optics of its own sensor: the Airy pattern of the 40 mm aperture ⊛ the thin
-lens' defocus disk (:mod:`starbench.sim._diffraction`), against the scene's Gaussian, vs the
+lens' defocus disk (:mod:`starbench.sim.optics._airy`), against the scene's Gaussian, vs the
 detector's defocus.
 
 Per defocus, for a static star sampled by the pixels (the analytic renderer's

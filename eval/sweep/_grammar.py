@@ -37,7 +37,7 @@ SWEEP_ALIASES = {
     "line_time": "line_time_us",
 }
 # Scene parameters that act in some noise modes only: sweeping one in another mode would
-# change nothing, so the runner refuses it (sim/_noise.py: paper mode adds N(0, sigma_dn) to a
+# change nothing, so the runner refuses it (sim/noise/_noise.py: paper mode adds N(0, sigma_dn) to a
 # black background; physical mode draws read noise, dark current, DSNU and PRNU).
 MODE_ONLY_PARAMS = {
     "sigma_dn": ("paper",),
@@ -47,13 +47,13 @@ MODE_ONLY_PARAMS = {
     "prnu_frac": ("physical",),
 }
 # Sensor parameters that act only with a rolling read-out (a global shutter reads every row
-# at once: sim/_render.py).
+# at once: sim/renderers/_analytic.py).
 READOUT_ONLY_PARAMS = {
     "line_time_us": ("rolling",),
     "readout_direction": ("rolling",),
 }
 # Processing parameters that can be swept (passed to processing.process as options). The
-# gyro's (the rate the restoration is given, sim/_gyro.py) are scene keys ([gyro]).
+# gyro's (the rate the restoration is given, sim/tracks/_gyro.py) are scene keys ([gyro]).
 METHOD_PARAMS = ("wiener_balance", "threshold_sigma", "calibrate")
 
 #: most points one sweep, or the grid of all of them, may have (each point is rendered

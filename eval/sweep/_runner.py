@@ -226,7 +226,8 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
 
 def _rate_source(scene, seed: int, point: int, run: int):
     """(the Rate given to processing, row fields): the scene's rate source ([gyro] keys,
-    sim/_gyro.py): the truth, or the gyro's reading, its draws from SeedSequence([seed, point,
+    sim/tracks/_gyro.py): the truth, or the gyro's reading, its draws from SeedSequence([seed,
+    point,
     run, 3]) (apart from the noise stream)."""
     from starbench.sim import processing_rate
 

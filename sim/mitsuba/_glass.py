@@ -23,14 +23,16 @@ The facets alone are not enough for the RMS radius: at 80 um defocus the double 
 on-axis RMS radius comes out 6.2 / 1.41 / 0.34 / 0.054 % small with 24 / 48 / 96 / 192 rings
 (centroids within 0.002 px from 48 on). So the mesh says which surface a ray meets and where
 roughly; before the dielectric acts the hit point and shading normal are put on the exact
-sphere (the ray's intersection with it, Welford's form as ``sim._lens``): then 48 rings give
+sphere (the ray's intersection with it, Welford's form as ``sim.optics._raytrace``): then 48 rings
+give
 0.1 % (``GlassScene(refine=False)`` keeps the facets). A ray must meet the refracting
 surfaces in order; one that skipped one (through a crack between triangles: seen once, a
 29 % RMS outlier at 96 rings without this) is dropped.
 
 A star is a plane wave: its rays start on a disk in a plane ahead of the first surface
 (``launch_plane``), centred on the paraxial chief ray, overfilling the entrance pupil (the
-overfill is grown until no ray near the disk's rim passes, as ``sim._lens`` does), with the
+overfill is grown until no ray near the disk's rim passes, as ``sim.optics._raytrace`` does), with
+the
 star's direction at the ray's time t (the sensor's rotation over the exposure, Rodrigues
 about the rate axis) and a power E cos(theta) x (disk area) / N: the flux that crosses the
 launch disk. Rays that miss an aperture are absorbed, so vignetting (relative illumination)
@@ -173,9 +175,10 @@ class LaunchPlane:
 
 def launch_plane(lens, wavelength_nm: float, *, max_field_deg: float) -> LaunchPlane:
     """The launch disk overfilling the entrance pupil for every field up to ``max_field_deg``:
-    1.25 pupil radii (``sim._lens``'s lattice), doubled until no ray of a 101-across lattice
+    1.25 pupil radii (``sim.optics._raytrace``'s lattice), doubled until no ray of a 101-across
+    lattice
     near its rim passes the lens at 0 .. ``max_field_deg`` (8 fields, 0.1 deg beyond it)."""
-    from .._lens import beam_launch, paraxial, trace_rays
+    from ..optics._raytrace import beam_launch, paraxial, trace_rays
 
     px = paraxial(lens, wavelength_nm)
     curv = np.array([s.curvature_per_mm for s in lens.surfaces])
@@ -406,7 +409,7 @@ class GlassScene:
             if self.refine:
                 # the mesh found the surface; the point and normal are the exact sphere's:
                 # the ray meets it at t = F / (G + sqrt(G^2 - c F)) past the vertex plane
-                # (Welford 1986, as sim._lens), its normal toward -z (c x, c y, c z - 1)
+                # (Welford 1986, as sim.optics._raytrace), its normal toward -z (c x, c y, c z - 1)
                 o_, d_ = ray.o, ray.d
                 t0 = (z_v - o_.z) / d_.z
                 x0 = o_.x + t0 * d_.x
@@ -482,7 +485,7 @@ class GlassScene:
 # --------------------------------------------------------------------------- the renderer
 
 def _detector_distance_mm(scene) -> float:
-    from .._lens import best_focus_mm
+    from ..optics._raytrace import best_focus_mm
 
     lens = scene.sensor.lens
     return best_focus_mm(lens, lens.design_wavelength_nm) + scene.sensor.defocus_um * 1e-3
@@ -542,9 +545,9 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     lens in Mitsuba (module notes). Returns a :class:`~starbench.sim.Frame`: ``clean_e``
     (float32 H x W, e-), labels (the analytic renderer's columns: the pinhole model's
     positions, with ``electrons`` the traced light on the detector and ``x/y_centroid_px`` the
-    sequential numpy trace's light centre of a global-shutter frame, ``sim._lens``), and
+    sequential numpy trace's light centre of a global-shutter frame, ``sim.optics._raytrace``), and
     ``meta['mitsuba']`` with the per-star MC error of the centroid over ``replicas``."""
-    from .._render import (
+    from ..renderers._analytic import (
         LABEL_COLUMNS,
         Frame,
         field_stars,
@@ -732,14 +735,15 @@ def traced_centroids(lens, v0, axis, wmag, exposure_s, wavelengths_nm, fractions
                      detector_distance_mm, centre_px, pitch_mm, *, rays_across: int = 101,
                      times: int = 5, sub_steps: int = 64):
     """The stars' pixel-sampled light centres (px) by the sequential numpy trace
-    (``sim._lens.spot_rays``), the label's rule for the other renderers (the centroid of the
+    (``sim.optics._raytrace.spot_rays``), the label's rule for the other renderers (the centroid of
+    the
     noiseless pixel image, pixel centres at integers). Per star and band the spot at
     ``times`` midpoints of [0, T] (one when static), turned to the star's azimuth; the track
     of its centroid a quadratic through them; at ``sub_steps`` instants per time sample the
     nearest spot moved onto the track is binned into pixels; the bins' centroid, weighted by
     the band's share and the light that passes the lens. Returns (x, y) arrays (n,)."""
-    from .._lens import spot_rays
-    from .._render import rotate_about
+    from ..optics._raytrace import spot_rays
+    from ..renderers._analytic import rotate_about
 
     n_t = 1 if wmag == 0 else int(times)
     tt = (np.arange(n_t) + 0.5) / n_t * exposure_s

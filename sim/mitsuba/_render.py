@@ -10,7 +10,7 @@ import pandas as pd
 
 from starbench.scenes import Scene
 
-from .._render import (
+from ..renderers._analytic import (
     LABEL_COLUMNS,
     Frame,
     camera_for,
@@ -269,7 +269,7 @@ def _labels(scene, stars, image, deposited, *, physical: bool) -> pd.DataFrame:
             full["electrons"] = e_win * sw / _LABEL_TIMES
             if s.readout == "global":  # rolling: the analytic light centre of the gated track
                 # as the pixel image shows it: each time sample's pixel-sampled PSF centroid
-                # (the analytic labels' rule, sim/_render.py), weighted by cos theta(t)
+                # (the analytic labels' rule, sim/renderers/_analytic.py), weighted by cos theta(t)
                 psf = psf_model(scene)
                 xs, ys = x, y
                 if psf is not None:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._render import camera_for, rotate_about, star_directions
+from ..renderers._analytic import camera_for, rotate_about, star_directions
 
 __all__ = ["Atlas", "plan_atlas", "group_owners", "WINDOW_MARGIN_PX"]
 

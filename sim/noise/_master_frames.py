@@ -24,8 +24,8 @@ import numpy as np
 
 from starbench.scenes import Calibration, Scene
 
+from ..renderers._analytic import MASTER_DARK_FRAMES
 from ._noise import apply_noise
-from ._render import MASTER_DARK_FRAMES
 
 __all__ = ["CALIBRATIONS", "calibration_for", "dark_scale", "master_dark", "master_dark_cached",
            "master_flat"]

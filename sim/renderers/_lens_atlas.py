@@ -2,7 +2,8 @@
 path through it (``optics = "lens:<name>"``; issue 24, deliverable 4).
 
 The atlas is built from :func:`starbench.sim.spot_rays` (the sequential trace of
-``sim/_lens.py``) on a detector ``detector_distance_mm`` behind the last vertex (best focus at
+``sim/optics/_raytrace.py``) on a detector ``detector_distance_mm`` behind the last vertex (best
+focus at
 the lens's design wavelength + ``defocus_um``, as ``starbench scene info`` prints it):
 
 - **Grid.** Nodes at pinhole radii rho_i = i * spacing px from the principal point, 0 to past
@@ -32,7 +33,8 @@ of at most :data:`TIME_STEP_PX`; at each sample the star's light centre is the p
 moved radially by its offset, its flux the star's electrons (``Sensor.electrons_for_mag``, which
 assumes the paraxial pupil pi (D/2)^2) times A(rho) / (pi (D/2)^2), i.e. the traced collecting
 area (on axis 3.8 % more than the 40 mm pupil of star1000_lens) including the vignetting and
-the cos(theta) of the oblique beam: the relative illumination of ``sim/_lens.py``. Each cell
+the cos(theta) of the oblique beam: the relative illumination of ``sim/optics/_raytrace.py``. Each
+cell
 is laid on the pixels as a square of its side integrated over their areas (exact overlaps):
 0.25 px cells (and time steps) for stars whose track is shorter than :data:`FINE_TRAIL_PX`, so
 that a static star is the rays' own pixel image with its sub-pixel-phase bias; 1 px cells
@@ -64,9 +66,9 @@ from functools import cached_property, lru_cache
 import numba
 import numpy as np
 
-from ._diskcache import cached_arrays
-from ._kernels import row_gate
-from ._lens import best_focus_mm, spot_rays
+from .._diskcache import cached_arrays
+from .._kernels import row_gate
+from ..optics._raytrace import best_focus_mm, spot_rays
 
 __all__ = ["LensAtlas", "N_BANDS", "TIME_STEP_PX", "atlas_for", "band_weights", "build_atlas",
            "dithered", "render_lens", "spectral_bands"]
@@ -548,9 +550,9 @@ def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, 
 def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None = None,
                 fine: bool | None = None, seed: int | None = None):
     """The analytic renderer through ``scene``'s traced lens (module notes): clean frame (e-)
-    and labels, as :func:`~starbench.sim._render.render_analytic` returns them."""
-    from ._kernels import NO_DISTORTION
-    from ._render import (
+    and labels, as :func:`~starbench.sim.renderers._analytic.render_analytic` returns them."""
+    from .._kernels import NO_DISTORTION
+    from ._analytic import (
         Frame,
         camera_for,
         check_frame_memory,

@@ -14,7 +14,7 @@ import pandas as pd
 from scipy.optimize import least_squares
 from scipy.special import erf
 
-from ._detect import as_float
+from ..detection._detect import as_float
 
 __all__ = ["centroid", "centroid_detections", "fit_gaussian"]
 

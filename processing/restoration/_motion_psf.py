@@ -26,7 +26,7 @@ import numba
 import numpy as np
 from scipy.special import erf
 
-from ._filters import fixed_order_matmul
+from .._filters import fixed_order_matmul
 
 __all__ = ["MotionBlur", "MotionPSF", "motion_psf"]
 

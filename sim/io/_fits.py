@@ -158,8 +158,8 @@ def write_fits_frame(path, frame, noisy_dn, scene, *, extra_meta: dict | None = 
     import pandas as pd
     from scipy.spatial.transform import Rotation
 
-    from ._io import jsonable, labels_path
-    from ._render import camera_for
+    from ..renderers._analytic import camera_for
+    from ._frame_files import jsonable, labels_path
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)  # as write_frame does

@@ -66,9 +66,9 @@ import math
 import numpy as np
 import pandas as pd
 
+from .._filters import check_image
+from ..restoration._motion_psf import MotionBlur, motion_psf
 from ._detect import DETECTION_COLUMNS, Background, background_mesh, empty_detections
-from ._filters import check_image
-from ._psf import MotionBlur, motion_psf
 
 __all__ = ["FALSE_ALARMS_PER_FRAME", "TrailTemplate", "detect_trails", "expected_false_alarms",
            "matched_filter", "position_sigma_px", "threshold_for_false_alarms", "tile_size_px",

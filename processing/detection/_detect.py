@@ -37,7 +37,7 @@ import pandas as pd
 from scipy import ndimage
 from scipy.interpolate import make_interp_spline
 
-from ._filters import check_image, fixed_order_matmul, gauss_taps, smooth_sep
+from .._filters import check_image, fixed_order_matmul, gauss_taps, smooth_sep
 
 __all__ = ["Background", "NoStarsFoundWarning", "background_mesh", "detect",
            "saturation_from_histogram"]

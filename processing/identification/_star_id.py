@@ -44,7 +44,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ._attitude import AttitudeSolution, solve_attitude
+from ..attitude._wahba import AttitudeSolution, solve_attitude
 
 __all__ = ["Identification", "TrackingPrior", "identify", "attitude_crlb",
            "FALSE_MATCH_PROBABILITY"]
@@ -638,19 +638,21 @@ def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, 
     """Fine centroids of the identified stars and the attitude again from them.
 
     The identified detections (``xy_px[idn.detection_index]``) are re-centroided by the
-    maximum-likelihood PSF fit (:func:`~starbench.processing._psffit.fit_gaussian_batch`, noise
+    maximum-likelihood PSF fit (:func:`~starbench.processing.centroids._psffit.fit_gaussian_batch`,
+    noise
     model ``var0, gain, prnu, saturation`` in image units); each star's weight is the inverse
-    of its Cramér-Rao variance at the fitted flux (:func:`~starbench.processing._psffit.
+    of its Cramér-Rao variance at the fitted flux (:func:`~starbench.processing.centroids._psffit.
     gaussian_fisher`), five times smaller where the fit failed and its first centroid is kept;
     then :func:`robust_solve` over the stars that are not blended. Returns the new
     Identification and the (k, 2) refined positions.
 
     ``body_fn(x, y, f_px)``, when given, turns the refined pixel positions into the unit
     sensor-frame directions solved from (a rolling-shutter frame's detections timed by row
-    and carried to mid-frame, :func:`starbench.processing._rolling.body_at_reference`);
+    and carried to mid-frame,
+    :func:`starbench.processing.attitude._rolling_shutter.body_at_reference`);
     default the pinhole with this identification's focal length and parity.
     """
-    from ._psffit import fit_gaussian_batch, gaussian_fisher
+    from ..centroids._psffit import fit_gaussian_batch, gaussian_fisher
 
     if idn.status != "solved" or idn.n_identified < 3:
         return idn, np.asarray(xy_px, float)[idn.detection_index]
@@ -715,7 +717,8 @@ def sigma_from_fisher(fisher: np.ndarray) -> np.ndarray:
 
 
 #: lost-in-space tolerances for the matched-filter trail detector's positions: along a trail
-#: its maxima wander by ~2 L / SNR^2 px with a heavy tail (processing/_trail_detect.py), so the
+#: its maxima wander by ~2 L / SNR^2 px with a heavy tail (processing/detection/_trail_detect.py),
+#: so the
 #: pattern ratios and the pattern fit get twice the static tolerances (the values
 #: starbench.eval's TRAIL_ID_TOLERANCES measured on star1000 frames at 5-10 deg/s)
 TRAIL_RATIO_TOL = 0.01
@@ -815,7 +818,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     ``psf_sigma_px`` the identified stars are then refined by :func:`refine` (noise: the
     detections' background rms, no shot-noise term, saturation at ``saturation_level``,
     default the frame's histogram pile-up,
-    :func:`~starbench.processing._detect.saturation_from_histogram`).
+    :func:`~starbench.processing.detection._detect.saturation_from_histogram`).
 
     With a rate (``omega_rad_s``, sensor frame, and ``exposure_s``): the matched-filter trail
     detector (:func:`~starbench.processing.detect_trails`, templates of that rate and
@@ -824,7 +827,8 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
 
     ``blind=True`` (``exposure_s`` required): when the static solve finds no match and its
     detections show trails (:func:`looks_blurred`), the rate is estimated from the frame
-    (:func:`~starbench.processing._trail_rate.estimate_rates`) and each candidate is tried as
+    (:func:`~starbench.processing.identification._trail_rate.estimate_rates`) and each candidate is
+    tried as
     a given rate. Every attempt is held to
     ``false_match_probability`` divided by the number of attempts that could be made
     (Bonferroni), and the reported probability is multiplied back. ``kwargs`` go to
@@ -834,8 +838,13 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     """
     import warnings
 
-    from ._centroid import centroid_detections
-    from ._detect import NoStarsFoundWarning, background_mesh, detect, saturation_from_histogram
+    from ..centroids._centroid import centroid_detections
+    from ..detection._detect import (
+        NoStarsFoundWarning,
+        background_mesh,
+        detect,
+        saturation_from_histogram,
+    )
     from ._trail_rate import remove_spikes
 
     img = np.asarray(image)
@@ -862,8 +871,8 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     clean = remove_spikes(imgf, bkg)
 
     def with_trails(omega, source, extra):
-        from ._psf import MotionBlur
-        from ._trail_detect import detect_trails, position_sigma_px
+        from ..detection._trail_detect import detect_trails, position_sigma_px
+        from ..restoration._motion_psf import MotionBlur
 
         blur = MotionBlur(omega_rad_s=tuple(float(v) for v in omega),
                           exposure_s=float(exposure_s), focal_length_px=float(focal_length_px),

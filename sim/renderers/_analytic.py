@@ -21,9 +21,7 @@ from starbench.scenes import (
     sensor_from_icrs,
 )
 
-from ._choices import RENDERERS
-from ._diffraction import diffraction_psf_for
-from ._kernels import (
+from .._kernels import (
     ERF_DTABLE,
     ERF_TABLE,
     NO_DISTORTION,
@@ -32,7 +30,9 @@ from ._kernels import (
     track_samples,
     track_samples_span,
 )
-from ._psf import PSFTable, gauss_pillbox_table, pillbox_table, psf_table_from_array
+from ..optics._airy import diffraction_psf_for
+from ..optics._psf_tables import PSFTable, gauss_pillbox_table, pillbox_table, psf_table_from_array
+from ._choices import RENDERERS
 
 __all__ = ["Frame", "render_analytic", "camera_for", "distortion_array",
            "distortion_margin_deg", "field_stars", "start_frame_e",
@@ -133,7 +133,8 @@ def field_stars(scene: Scene, *, catalog=None, index=None,
     s = scene.sensor
     fov = max(s.derived_fov_deg, s.derived_fov_y_deg)
     turn_deg = abs(scene.motion.omega_deg_s) * s.readout_span_s  # T for a global shutter
-    # a traced lens's PSF (sim/_atlas.py) reaches farther: its atlas's grid margin, 48 px
+    # a traced lens's PSF (sim/renderers/_lens_atlas.py) reaches farther: its atlas's grid margin,
+    # 48 px
     psf_margin_deg = math.degrees((20.0 if s.optics == "psf" else 48.0) / s.focal_length_px)
     # barrel distortion (k1 < 0) shows sky beyond the pinhole's field
     margin_deg = turn_deg + psf_margin_deg + distortion_margin_deg(scene)
@@ -352,7 +353,7 @@ def render_analytic(
     consecutive samples are at most ``time_step_px`` apart. Each sample deposits e-/N with
     the PSF integrated over pixel areas.
     """
-    if scene.sensor.optics != "psf":  # a traced lens: sim/_atlas.py, through render()
+    if scene.sensor.optics != "psf":  # a traced lens: renderers/_lens_atlas.py, via render()
         msg = (f"render_analytic takes optics='psf', got optics={scene.sensor.optics!r}: a traced "
                "lens renders through its PSF atlas, starbench.sim.render(scene, "
                "renderer='analytic')")
@@ -565,7 +566,7 @@ def _label_table(scene, stars, electrons, xe, ye, xcen, ycen, tl, frac, peak, t_
     })
 
 
-#: the label table of a frame, for the lens renderer (sim/_atlas.py)
+#: the label table of a frame, for the lens renderer (sim/renderers/_lens_atlas.py)
 label_table = _label_table
 
 

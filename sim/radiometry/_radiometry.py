@@ -10,7 +10,7 @@ from scipy import optimize, special
 
 from starbench.scenes import Scene
 
-from ._render import MASTER_DARK_FRAMES, noise_sigma_e
+from ..renderers._analytic import MASTER_DARK_FRAMES, noise_sigma_e
 
 __all__ = ["peak_fraction_centred", "peak_snr_static", "mag_for_peak_snr", "radiometry_summary",
            "saturation_signal_e", "saturation_v_mag", "dark_clip_fraction"]
@@ -80,7 +80,7 @@ def saturation_v_mag(scene: Scene) -> float:
 
 def dark_clip_fraction(scene: Scene, seed: int = 0) -> float:
     """Fraction of the pixels of one dark frame (seed ``seed``) that read 0 DN."""
-    from ._noise import apply_noise
+    from ..noise._noise import apply_noise
 
     s = scene.sensor
     dark = apply_noise(np.zeros((s.height_px, s.width_px), np.float32), scene,
@@ -94,7 +94,7 @@ def radiometry_summary(scene: Scene) -> dict:
     cosmic rays and the peak SNR at V = 6.95 raw / without DSNU / dark-calibrated; figures
     that do not exist in a mode (the paper mode has no bias or fixed patterns, 'none' no
     noise) are null."""
-    from ._noise import hot_pixel_mask
+    from ..noise._noise import hot_pixel_mask
 
     s, nz = scene.sensor, scene.noise
     physical = nz.mode == "physical"

@@ -206,7 +206,7 @@ def matched_filter_snr(model: TrailModel, flux: float, *, var0: float, dsnu_var=
     """SNR of the matched filter of the trail's own noiseless signal on background noise of
     variance ``var0`` (+ ``dsnu_var``) per pixel: ``F sqrt(sum g^2 / var)`` (prewhitened;
     the mean of the normalised statistic z over the star, as in
-    :mod:`starbench.processing._trail_detect`)."""
+    :mod:`starbench.processing.detection._trail_detect`)."""
     var = var0 + (0.0 if dsnu_var is None else np.asarray(dsnu_var, float))
     return float(flux) * math.sqrt(float(np.sum(model.g ** 2 / var)))
 

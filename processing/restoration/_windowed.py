@@ -1,7 +1,7 @@
 """Window restoration: each star restored in its own window with the exact local motion PSF
 of that star (:func:`restore_windows`), for spatially varying blur (roll) and rolling
 read-out. It restores where it is told (``positions_px``, from the candidate pass in
-processing/_candidates.py) and detects nothing itself."""
+processing/detection/_candidates.py) and detects nothing itself."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from functools import lru_cache
 import numpy as np
 import scipy.fft as sfft
 
+from .._filters import check_image, gauss_taps, smooth_sep
 from ._deconvolve import METHODS, as_kernel, diff_noise_sigma, rl_frame, wiener_frame
-from ._filters import check_image, gauss_taps, smooth_sep
-from ._psf import MotionBlur
+from ._motion_psf import MotionBlur
 
 __all__ = ["HALO_PX", "WindowRestore", "restore_windows"]
 

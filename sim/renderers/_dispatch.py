@@ -3,9 +3,9 @@ so that the Mitsuba renderer can build on the analytic one's helpers without an 
 
 from __future__ import annotations
 
-from ._atlas import render_lens
+from ._analytic import Frame, render_analytic
 from ._choices import RENDERERS
-from ._render import Frame, render_analytic
+from ._lens_atlas import render_lens
 
 __all__ = ["render"]
 
@@ -20,9 +20,11 @@ def render(scene, stars=None, *, renderer: str = "analytic", catalog=None, seed:
     stars : pandas.DataFrame, optional
         Catalogue rows (``tyc_id, ra_deg, dec_deg, v_mag``); default: :func:`field_stars`.
     renderer : {'analytic', 'mitsuba'}
-        The exact analytic renderer (:func:`~starbench.sim._render.render_analytic`, which
+        The exact analytic renderer (:func:`~starbench.sim.renderers._analytic.render_analytic`,
+        which
         takes ``analytic_options``: psf_table, psf_oversample, time_step_px; for ``optics =
-        "lens:<name>"`` :func:`~starbench.sim._atlas.render_lens`, time_step_px) or Mitsuba 3
+        "lens:<name>"`` :func:`~starbench.sim.renderers._lens_atlas.render_lens`, time_step_px) or
+        Mitsuba 3
         (:mod:`starbench.sim.mitsuba`).
     catalog : optional
         Catalogue source for the default ``stars``.
@@ -48,7 +50,7 @@ def render(scene, stars=None, *, renderer: str = "analytic", catalog=None, seed:
                "options)")
         raise ValueError(msg)
     try:
-        from .mitsuba import render_mitsuba
+        from ..mitsuba import render_mitsuba
     except ImportError as exc:
         msg = f"renderer='mitsuba' is not available: {exc}"
         raise ImportError(msg) from exc

@@ -7,7 +7,7 @@
   in one of two ways (``spatial=``):
 
   * ``"windows"`` (default, fast): one small window per trail at ``positions_px`` (the
-    candidate pass on the blurred frame finds them: processing/_candidates.py; restoration
+    candidate pass on the blurred frame finds them: processing/detection/_candidates.py; restoration
     itself detects nothing), each restored with the exact
     local PSF of *its own* star and composed back into the frame (:func:`restore_windows`);
     ~0.8 ms per window, 41 ms for the 49 windows of the ``star1000`` field at 10 deg/s roll.
@@ -16,14 +16,16 @@
     tile spacing must stay ~16 px for roll (the trail changes by ``omega_z T`` px per px of
     position). It restores faint stars that no detection pass saw; windows do not.
 
-The engine (kernels, Wiener, Richardson-Lucy, tiles) is processing/_deconvolve.py, the windows
-processing/_windows.py.
+The engine (kernels, Wiener, Richardson-Lucy, tiles) is processing/restoration/_deconvolve.py, the
+windows
+processing/restoration/_windowed.py.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .._filters import check_image
 from ._deconvolve import (
     APODIZE,
     METHODS,
@@ -36,9 +38,8 @@ from ._deconvolve import (
     restore_frame,
     tiled,
 )
-from ._filters import check_image
-from ._psf import MotionBlur
-from ._windows import WindowRestore, restore_windows
+from ._motion_psf import MotionBlur
+from ._windowed import WindowRestore, restore_windows
 
 __all__ = ["WienerFilter", "WindowRestore", "restore", "restore_windows"]
 

@@ -1,7 +1,8 @@
 """The deconvolution engine behind :func:`starbench.processing.restore`: PSF kernels and their
 cached transfer functions, the Eq. 13 Wiener filter, Richardson-Lucy, apodisation, and the
 tiled restoration of a spatially varying blur. Window restoration (one window per star) is in
-processing/_windows.py; the candidate pass that finds the trails in processing/_candidates.py.
+processing/restoration/_windowed.py; the candidate pass that finds the trails in
+processing/detection/_candidates.py.
 
 All FFTs are real ``scipy.fft.rfft2`` / ``irfft2`` in float32; the optical transfer function
 (OTF) and the Wiener filter are cached per (PSF, FFT shape, constant) and reused
@@ -17,8 +18,8 @@ from functools import lru_cache
 import numpy as np
 import scipy.fft as sfft
 
-from ._caches import BoundedCache
-from ._psf import MotionBlur, MotionPSF
+from .._caches import BoundedCache
+from ._motion_psf import MotionBlur, MotionPSF
 
 __all__ = ["APODIZE", "BALANCE_MAX", "BALANCE_MIN", "METHODS", "SPATIAL", "WienerFilter",
            "as_kernel", "auto_tile_px", "check_fits", "diff_noise_sigma", "restore_frame",

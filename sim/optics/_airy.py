@@ -34,7 +34,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from ._psf import PSFTable, pillbox_table, psf_table_from_array
+from ._psf_tables import PSFTable, pillbox_table, psf_table_from_array
 
 __all__ = [
     "AIRY_ENERGY_INSIDE", "DiffractionPSF", "airy_encircled_energy", "airy_intensity",

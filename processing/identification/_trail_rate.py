@@ -109,12 +109,12 @@ def remove_spikes(image, background, *, min_sigma: float = SPIKE_MIN_SIGMA,
 
     A spike is a pixel more than ``min_sigma`` local rms above the background whose 8
     neighbours' mean excess is below ``ratio`` of its own (default
-    :data:`~starbench.processing._detect.HOT_PIXEL_RATIO`, the hot-pixel rule of
+    :data:`~starbench.processing.detection._detect.HOT_PIXEL_RATIO`, the hot-pixel rule of
     :func:`~starbench.processing.detect`: a PSF of sigma >= 0.5 px keeps >= 0.14 of its peak
     in that mean, a trail more). Hot pixels are what an uncalibrated frame has most of: left
     in, each is a bright point the trail matched filter scores as a star, and the
     autocorrelation's noise estimate grows with them. Returns float32 (image units)."""
-    from ._detect import HOT_PIXEL_RATIO
+    from ..detection._detect import HOT_PIXEL_RATIO
 
     r = HOT_PIXEL_RATIO if ratio is None else float(ratio)
     img = np.asarray(image, np.float32)
@@ -332,8 +332,8 @@ def estimate_rates(image, *, focal_length_px: float, exposure_s: float,
     list of RateEstimate
         Zero, one or two candidates ('cross', 'roll'), sorted by ``snr``.
     """
-    from ._detect import background_mesh
-    from ._filters import check_image
+    from .._filters import check_image
+    from ..detection._detect import background_mesh
 
     for name, v in (("exposure_s", exposure_s), ("focal_length_px", focal_length_px)):
         if not (math.isfinite(v) and v > 0):
@@ -362,7 +362,8 @@ def refine_rate(image, background, estimate: RateEstimate, centres_px, *,
                 principal_point_px=None) -> RateEstimate:
     """The rate on a small grid around ``estimate`` (length scales :data:`REFINE_SCALES`, for
     a cross-boresight rate also direction offsets :data:`REFINE_ANGLES_DEG`) that maximises the
-    matched filter (:func:`~starbench.processing._trail_detect.trail_template`, the normalised
+    matched filter (:func:`~starbench.processing.detection._trail_detect.trail_template`, the
+    normalised
     correlation z) summed over windows around the brightest trails ``centres_px`` ((n, 2) x,
     y). For a uniform trail of length L0 the normalised response of a template of length L
     grows as sqrt(L) below L0 and falls as L0 / sqrt(L) above it: its maximum is at the
@@ -371,8 +372,8 @@ def refine_rate(image, background, estimate: RateEstimate, centres_px, *,
     The uncertainty becomes at least half the grid step."""
     from scipy.signal import fftconvolve
 
-    from ._psf import MotionBlur
-    from ._trail_detect import BACKGROUND_MARGIN_PX, trail_template
+    from ..detection._trail_detect import BACKGROUND_MARGIN_PX, trail_template
+    from ..restoration._motion_psf import MotionBlur
 
     img = np.asarray(image, np.float32)
     h, w = img.shape

@@ -11,8 +11,8 @@ from collections.abc import Callable
 import numpy as np
 import pywt
 
-from starbench.processing._denoise_spatial import fixed, lowpass, matched
-from starbench.processing._denoise_wavelet import adaptthr, bayes, sigma_from_hh1, sure, visu
+from starbench.processing.denoising._spatial import fixed, lowpass, matched
+from starbench.processing.denoising._wavelet import adaptthr, bayes, sigma_from_hh1, sure, visu
 
 __all__ = ["DENOISE_METHODS", "denoise", "estimate_noise_sigma"]
 
@@ -198,7 +198,7 @@ def denoise(image, method: str = "adaptthr", *, presegment_dn: float | None = No
             ``level=4``, ``mode="symmetric"``, ``window=4`` (M, in coarsest-scale
             coefficients), ``sigma_dn=None``, ``threshold_scale=1.0``, ``paper_literal=False``.
             The reading of the paper's open points is documented in
-            :func:`starbench.processing._denoise_wavelet.adaptthr`.
+            :func:`starbench.processing.denoising._wavelet.adaptthr`.
         ``"bayes"``, ``"sure"``, ``"visu"``
             BayesShrink, SureShrink (hybrid), VisuShrink soft thresholding of every detail
             subband; options ``wavelet``, ``level``, ``mode``, ``sigma_dn``,

@@ -47,7 +47,7 @@ import numpy as np
 
 from starbench.scenes import Scene
 
-from ._diskcache import cached_arrays
+from .._diskcache import cached_arrays
 
 __all__ = ["apply_noise", "apply_noise_direct", "fixed_patterns", "check_frame", "cosmic_hits",
            "cosmic_charge", "hot_pixel_mask", "sky_map"]

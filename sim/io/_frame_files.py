@@ -19,7 +19,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ._render import Frame
+from ..renderers._analytic import Frame
 
 __all__ = ["write_frame", "read_frame", "labels_path", "temporary_path", "TEMPORARY_GLOB",
            "check_output_paths", "check_frame_siblings", "AtomicFiles"]

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kernels import cumulative_table
+from .._kernels import cumulative_table
 
 __all__ = ["PSFTable", "pillbox_table", "gauss_pillbox_table", "psf_table_from_array"]
 
