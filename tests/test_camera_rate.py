@@ -115,7 +115,7 @@ def test_the_gyro_gives_a_rate_not_a_scene():
 
 def test_solve_without_a_rate_is_solve_image(monkeypatch):
     """solve(image, camera) hands the camera's focal length and PSF to solve_image."""
-    from starbench.processing import _identify
+    from starbench.processing.identification import _star_id as _identify
 
     seen = {}
 

@@ -52,7 +52,8 @@ PHASE_RMS_RTOL = 0.045
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory):
     """A fresh on-disk table cache for this module (and a fresh in-process one)."""
-    from starbench.sim import _atlas, _diskcache
+    from starbench.sim import _diskcache
+    from starbench.sim.renderers import _lens_atlas as _atlas
 
     mp = pytest.MonkeyPatch()
     folder = tmp_path_factory.mktemp("tables")
@@ -243,7 +244,7 @@ def test_short_trail_uses_fine_cells_and_keeps_its_light(scene):
 def test_atlas_is_cached_on_disk(cache, monkeypatch):
     """A second build of the same atlas (a new process's) reads it from disk: no ray is traced."""
     from starbench.scenes import load_lens
-    from starbench.sim import _atlas
+    from starbench.sim.renderers import _lens_atlas as _atlas
 
     calls = []
     real = _atlas._node_rays

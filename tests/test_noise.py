@@ -130,7 +130,7 @@ def test_compiled_sfc64_words_are_numpys():
     """The physical-mode sampler steps SFC64 itself: with a table whose every column draws
     its own index, the output is the top bits of each word; those, and the generator state
     after all the words, equal numpy's SFC64 from the same state."""
-    from starbench.sim import _noise
+    from starbench.sim.noise import _noise
 
     k, n = 1 << 16, 50_000
     packed = _noise._pack_alias(np.ones((1, k)), np.arange(k)[None, :])  # prob 1: no aliases

@@ -43,7 +43,7 @@ def test_compiled_exact_kernel_equals_the_general_path():
     """The compiled exact-track kernel (one call per restored window) against the general
     numpy path on the same samples: the same sums in another order, so equal to float64
     round-off (1e-12 on kernel values, lengths of ~100 px and moments)."""
-    from starbench.processing import _psf
+    from starbench.processing.restoration import _motion_psf as _psf
 
     rng = np.random.default_rng(5)
     cx = cy = 511.5

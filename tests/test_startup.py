@@ -37,7 +37,7 @@ def test_importing_a_stage_package_loads_no_submodule(pkg):
 
 def test_lazy_names_resolve_to_the_submodule_objects():
     import starbench.sim as sim
-    from starbench.sim import _dispatch
+    from starbench.sim.renderers import _dispatch
 
     assert sim.render is _dispatch.render
     assert set(sim.__all__) <= set(dir(sim))
@@ -56,7 +56,7 @@ def test_render_command_does_not_import_scipy_stats_or_astropy(tmp_path):
 
 def test_dark_tables_from_disk_are_the_computed_tables(tmp_path, monkeypatch):
     from starbench.sim import _diskcache
-    from starbench.sim import _noise as nz
+    from starbench.sim.noise import _noise as nz
 
     monkeypatch.setenv("STARBENCH_CACHE_DIR", str(tmp_path))
     args = ((0, 40), 3.0, 0.0, 47.0, 2.0, 100.0, 1023, 135000.0)
