@@ -13,6 +13,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "solve_attitude",
         ],
         "centroids": [
+            "CENTROID_METHODS",
             "gaussian_fisher", "attitude_crlb_px", "linear_track", "marginal_covariance",
             "matched_filter_snr", "pixel_fisher", "trail_model", "trail_window", "centroid",
             "centroid_detections", "fit_gaussian",

@@ -55,6 +55,7 @@ import numpy as np
 import pandas as pd
 
 from ._filters import check_image, gauss_taps, smooth_sep
+from ._registry import Method, Registry
 from .calibration._calibrate import apply_calibration
 from .centroids._centroid import centroid_detections
 from .denoising._denoise import DENOISE_METHODS, denoise
@@ -69,6 +70,7 @@ from .detection._detect import (
     detect_core,
     empty_detections,
 )
+from .restoration._deconvolve import RESTORERS
 from .restoration._motion_psf import MotionBlur
 from .restoration._restore import restore
 from .restoration._windowed import restore_windows
@@ -76,10 +78,7 @@ from .restoration._windowed import restore_windows
 __all__ = ["PROCESS_METHODS", "PreparedFrame", "ProcessOptions", "ProcessResult",
            "motion_blur_for", "prepare_frame", "process", "solve"]
 
-RESTORE_METHODS = ("richardson_lucy", "wiener")
-#: every method name :func:`process` accepts
-PROCESS_METHODS: tuple[str, ...] = ("none", *DENOISE_METHODS, *RESTORE_METHODS,
-                                    "trail_matched", "auto")
+RESTORE_METHODS: tuple[str, ...] = RESTORERS.names
 #: detection threshold in rms of the smoothed noise, blurred and denoised frames: 5 sigma
 #: gave 8 noise components of >= 5 px on a noise-only 1024^2 frame of the star1000 physical
 #: noise (its clipped, skewed background has a heavier upper tail than a Gaussian)
@@ -192,10 +191,7 @@ _AUTO_RTOL = 1e-12
 
 
 def _resolve(method: str, camera, rate) -> str:
-    if method not in PROCESS_METHODS:
-        msg = f"method only takes values from: {sorted(PROCESS_METHODS)}, got {method!r}"
-        raise ValueError(msg)
-    if method != "auto":
+    if _PIPELINES.lookup(method).family != "auto":
         return method
     within = rate.magnitude_deg_s <= camera.dynamic_range_deg_s * (1.0 + _AUTO_RTOL)
     return "adaptthr" if within else "wiener"
@@ -473,107 +469,121 @@ def process(image_dn, camera, rate, *, method: str, noise=None,
     else:
         img, cal = apply_calibration(img, noise), _kind(noise)
     t_cal = 1e3 * (time.perf_counter() - t)
-    threshold_sigma, readout_aware = opts.threshold_sigma, opts.readout_aware
     timings: dict[str, float] = {"calibrate": t_cal}
     info: dict = {"requested_method": method, "omega_deg_s": rate.magnitude_deg_s,
                   # the rate the processing was given (truth or gyro): the attitude scorers
                   # carry rolling-shutter detections to mid-frame with it
                   "omega_rad_s": rate.omega_rad_s,
                   "calibration": cal,
-                  "readout": camera.readout if readout_aware else "global"}
+                  "readout": camera.readout if opts.readout_aware else "global"}
     det_kw = {"filter_sigma_px": float(opts.filter_sigma_px),
               "min_area_px": int(opts.min_area_px)}
+    run = _PIPELINES[used].func
+    return run(img, camera, rate, used, opts=opts, prepared=prepared, timings=timings,
+               info=info, det_kw=det_kw, t_total=t_total)
 
-    if used == "trail_matched":
-        return _process_matched(img, camera, rate, threshold_sigma=threshold_sigma,
-                                readout_aware=readout_aware, timings=timings, info=info,
-                                t_total=t_total)
-    if used in RESTORE_METHODS:
-        thr = RESTORED_THRESHOLD_SIGMA if threshold_sigma is None else float(threshold_sigma)
-        info["threshold_sigma"] = thr
-        frame = img.astype(np.float32, copy=False)
+
+def _run_restored(img, camera, rate, used, *, opts, prepared, timings, info, det_kw,
+                  t_total) -> ProcessResult:
+    """A restoration method: restore the blur (per star window or in tiles), then detect on
+    the restored frame against its propagated noise."""
+    threshold_sigma, readout_aware = opts.threshold_sigma, opts.readout_aware
+    thr = RESTORED_THRESHOLD_SIGMA if threshold_sigma is None else float(threshold_sigma)
+    info["threshold_sigma"] = thr
+    frame = img.astype(np.float32, copy=False)
+    t = time.perf_counter()
+    bkg = prepared.background if prepared is not None else background_mesh(frame)
+    timings["background"] = 1e3 * (time.perf_counter() - t)
+    blur = motion_blur_for(camera, rate, anchor="start", readout_aware=readout_aware)
+    if opts.restore_spatial == "windows":
         t = time.perf_counter()
-        bkg = prepared.background if prepared is not None else background_mesh(frame)
-        timings["background"] = 1e3 * (time.perf_counter() - t)
-        blur = motion_blur_for(camera, rate, anchor="start", readout_aware=readout_aware)
-        if opts.restore_spatial == "windows":
-            t = time.perf_counter()
-            cand_opts = {}
-            if prepared is not None:
-                cand_opts["plain_detections"] = prepared.plain_detections
-            pos = find_candidates(frame, background=bkg, **cand_opts)
-            timings["candidates"] = 1e3 * (time.perf_counter() - t)
-            t = time.perf_counter()
-            res = restore_windows(frame, blur, pos, used, balance=opts.balance,
-                                  noise_sigma=bkg.global_rms,
-                                  filter_sigma_px=float(opts.filter_sigma_px),
-                                  workers=opts.workers)
-            timings["restore"] = 1e3 * (time.perf_counter() - t)
-            out = res.image
-            info.update(n_windows=int(len(res.windows)),
-                        median_balance=float(np.nanmedian(res.windows["balance"]))
-                        if len(res.windows) and used == "wiener" else None,
-                        median_noise_gain=float(np.nanmedian(res.windows["noise_gain"]))
-                        if len(res.windows) else None)
-        else:
-            t = time.perf_counter()
-            out = restore(frame, blur, used, balance=opts.balance, noise_sigma=bkg.global_rms,
-                          spatial="tiles", workers=opts.workers)
-            timings["restore"] = 1e3 * (time.perf_counter() - t)
+        cand_opts = {}
+        if prepared is not None:
+            cand_opts["plain_detections"] = prepared.plain_detections
+        pos = find_candidates(frame, background=bkg, **cand_opts)
+        timings["candidates"] = 1e3 * (time.perf_counter() - t)
         t = time.perf_counter()
-        if opts.restore_spatial == "windows":
-            # only inside the windows, against each window's propagated noise
-            det = _detect_in_windows(out, res, bkg, threshold_sigma=thr, **det_kw)
-        else:
-            det = _quiet_detect(out, threshold_sigma=thr, **det_kw)
-        timings["detect"] = 1e3 * (time.perf_counter() - t)
-        anchor = "start"
+        res = restore_windows(frame, blur, pos, used, balance=opts.balance,
+                              noise_sigma=bkg.global_rms,
+                              filter_sigma_px=float(opts.filter_sigma_px),
+                              workers=opts.workers)
+        timings["restore"] = 1e3 * (time.perf_counter() - t)
+        out = res.image
+        info.update(n_windows=int(len(res.windows)),
+                    median_balance=float(np.nanmedian(res.windows["balance"]))
+                    if len(res.windows) and used == "wiener" else None,
+                    median_noise_gain=float(np.nanmedian(res.windows["noise_gain"]))
+                    if len(res.windows) else None)
     else:
-        thr = DETECT_THRESHOLD_SIGMA if threshold_sigma is None else float(threshold_sigma)
-        info["threshold_sigma"] = thr
-        if used == "none":
-            out = img.astype(np.float32, copy=False)
-        else:
-            t = time.perf_counter()
-            out = np.asarray(denoise(img, used), dtype=np.float32)
-            timings["denoise"] = 1e3 * (time.perf_counter() - t)
-        plain = (prepared is not None and used == "none" and thr == DETECT_THRESHOLD_SIGMA
-                 and det_kw["filter_sigma_px"] == FILTER_SIGMA_PX
-                 and det_kw["min_area_px"] == MIN_AREA_PX)
         t = time.perf_counter()
-        if plain:  # exactly the prepared background and plain detection pass
-            bkg = prepared.background
-        else:
-            bkg = background_mesh(out)
-        if used != "none":
-            bkg = _denoised_background(img, bkg, det_kw["filter_sigma_px"], out, thr,
-                                       prepared.background if prepared is not None else None)
-        timings["background"] = 1e3 * (time.perf_counter() - t)
+        out = restore(frame, blur, used, balance=opts.balance, noise_sigma=bkg.global_rms,
+                      spatial="tiles", workers=opts.workers)
+        timings["restore"] = 1e3 * (time.perf_counter() - t)
+    t = time.perf_counter()
+    if opts.restore_spatial == "windows":
+        # only inside the windows, against each window's propagated noise
+        det = _detect_in_windows(out, res, bkg, threshold_sigma=thr, **det_kw)
+    else:
+        det = _quiet_detect(out, threshold_sigma=thr, **det_kw)
+    timings["detect"] = 1e3 * (time.perf_counter() - t)
+    anchor = "start"
+    return _finish(out, det, used, thr, anchor, timings, info, t_total)
+
+
+def _run_denoised(img, camera, rate, used, *, opts, prepared, timings, info, det_kw,
+                  t_total) -> ProcessResult:
+    """'none' or a denoise method: (denoise,) then detect against the background."""
+    threshold_sigma = opts.threshold_sigma
+    thr = DETECT_THRESHOLD_SIGMA if threshold_sigma is None else float(threshold_sigma)
+    info["threshold_sigma"] = thr
+    if used == "none":
+        out = img.astype(np.float32, copy=False)
+    else:
         t = time.perf_counter()
-        det = (prepared.plain_detections if plain else
-               _quiet_detect(out, threshold_sigma=thr, background=bkg, **det_kw))
-        timings["detect"] = 1e3 * (time.perf_counter() - t)
-        anchor = "mid"
+        out = np.asarray(denoise(img, used), dtype=np.float32)
+        timings["denoise"] = 1e3 * (time.perf_counter() - t)
+    plain = (prepared is not None and used == "none" and thr == DETECT_THRESHOLD_SIGMA
+             and det_kw["filter_sigma_px"] == FILTER_SIGMA_PX
+             and det_kw["min_area_px"] == MIN_AREA_PX)
+    t = time.perf_counter()
+    if plain:  # exactly the prepared background and plain detection pass
+        bkg = prepared.background
+    else:
+        bkg = background_mesh(out)
+    if used != "none":
+        bkg = _denoised_background(img, bkg, det_kw["filter_sigma_px"], out, thr,
+                                   prepared.background if prepared is not None else None)
+    timings["background"] = 1e3 * (time.perf_counter() - t)
+    t = time.perf_counter()
+    det = (prepared.plain_detections if plain else
+           _quiet_detect(out, threshold_sigma=thr, background=bkg, **det_kw))
+    timings["detect"] = 1e3 * (time.perf_counter() - t)
+    anchor = "mid"
+    return _finish(out, det, used, thr, anchor, timings, info, t_total)
+
+
+def _finish(out, det, used, thr, anchor, timings, info, t_total) -> ProcessResult:
+    """Centroid the detections and pack the result (the restored and denoised branches)."""
     det = _timed_centroids(out, det, timings)
     if len(det) == 0:
         import warnings
 
         msg = (f"no stars found with method={used!r} at threshold_sigma={thr}; returning an "
                "empty table")
-        warnings.warn(msg, NoStarsFoundWarning, stacklevel=2)
+        warnings.warn(msg, NoStarsFoundWarning, stacklevel=4)
     timings["total"] = 1e3 * (time.perf_counter() - t_total)
     return ProcessResult(image=np.ascontiguousarray(out, dtype=np.float32), detections=det,
                          method=used, truth_anchor=anchor, timings_ms=timings, info=info)
 
 
-def _process_matched(img, camera, rate, *, threshold_sigma, readout_aware, timings, info,
-                     t_total):
+def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, t_total):
     """The ``"trail_matched"`` method: :func:`~starbench.processing.detect_trails` on the
     calibrated frame with the given rate and the camera's optical PSF sigma."""
     import warnings
 
     from .detection._trail_detect import detect_trails
 
+    threshold_sigma, readout_aware = opts.threshold_sigma, opts.readout_aware
     frame = img.astype(np.float32, copy=False)
     t = time.perf_counter()
     bkg = background_mesh(frame)
@@ -592,6 +602,23 @@ def _process_matched(img, camera, rate, *, threshold_sigma, readout_aware, timin
     timings["total"] = 1e3 * (time.perf_counter() - t_total)
     return ProcessResult(image=np.ascontiguousarray(frame), detections=det,
                          method="trail_matched", truth_anchor="mid", timings_ms=timings, info=info)
+
+
+def _run_auto(*args, **kwargs):  # pragma: no cover - 'auto' is resolved before dispatch
+    msg = "method='auto' is resolved to 'adaptthr' or 'wiener' before it runs"
+    raise AssertionError(msg)
+
+
+#: the branch of :func:`process` each method name runs, in the order of PROCESS_METHODS
+_PIPELINES = Registry("method", [
+    Method("none", _run_denoised, family="plain"),
+    *(Method(n, _run_denoised, family="denoise") for n in DENOISE_METHODS),
+    *(Method(n, _run_restored, family="restore") for n in RESTORE_METHODS),
+    Method("trail_matched", _run_matched, family="matched"),
+    Method("auto", _run_auto, family="auto"),
+])
+#: every method name :func:`process` accepts
+PROCESS_METHODS: tuple[str, ...] = _PIPELINES.names
 
 
 def solve(image, camera, *, database, rate=None, **kwargs):

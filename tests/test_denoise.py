@@ -264,7 +264,7 @@ def test_image_too_small_for_level(method):
 
 
 def test_unknown_method_lists_valid_sorted():
-    with pytest.raises(ValueError, match="method must be one of") as info:
+    with pytest.raises(ValueError, match="method only takes values from") as info:
         denoise(np.zeros((256, 256)), "wiener")
     listed = str(list(sorted(DENOISE_METHODS)))
     assert listed in str(info.value)

@@ -330,7 +330,8 @@ def test_prepared_frame_changes_no_result_and_is_checked():
 def test_restore_windows_checks_method_and_needs_positions():
     blurred = np.zeros((64, 64), np.float32)
     blur = _blur(Camera(64, 64, F_PX))
-    with pytest.raises(ValueError, match="method must be one of"):
+    with pytest.raises(ValueError, match=r"method only takes values from: \['richardson_lucy', "
+                                         r"'wiener'\], got 'lucy'"):
         restore_windows(blurred, blur, np.array([[32.0, 32.0]]), "lucy")
     with pytest.raises(ValueError, match="positions_px is required"):
         restore_windows(blurred, blur, None)

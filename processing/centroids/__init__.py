@@ -13,6 +13,6 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "attitude_crlb_px", "linear_track", "marginal_covariance", "matched_filter_snr",
             "pixel_fisher", "trail_model", "trail_window",
         ],
-        "_centroid": ["centroid", "centroid_detections", "fit_gaussian"],
+        "_centroid": ["CENTROID_METHODS", "centroid", "centroid_detections", "fit_gaussian"],
     },
 )

@@ -14,11 +14,10 @@ import pandas as pd
 from scipy.optimize import least_squares
 from scipy.special import erf
 
+from .._registry import Method, Registry
 from ..detection._detect import as_float
 
-__all__ = ["centroid", "centroid_detections", "fit_gaussian"]
-
-_METHODS = ("cog", "cog_threshold", "gauss", "sep")
+__all__ = ["CENTROID_METHODS", "centroid", "centroid_detections", "fit_gaussian"]
 
 
 def _windows(det: pd.DataFrame, margin_px: int, h: int, w: int):
@@ -170,6 +169,34 @@ def _sep(img, det, *, sigma_px):
     return xw, yw, det["flux"].to_numpy(float)
 
 
+def _by_cog(img, det, *, margin_px):
+    return _cog(img, det, margin_px=margin_px, threshold_sigma=None)
+
+
+def _by_cog_threshold(img, det, *, margin_px, threshold_sigma):
+    return _cog(img, det, margin_px=margin_px, threshold_sigma=threshold_sigma)
+
+
+def _by_gauss(img, det, *, fit_half_px, psf_sigma_px):
+    return _gauss(img, det, half_px=int(fit_half_px), sigma_px=psf_sigma_px)
+
+
+def _by_sep(img, det, *, psf_sigma_px):
+    return _sep(img, det, sigma_px=1.0 if psf_sigma_px is None else psf_sigma_px)
+
+
+#: the centroid estimators by name; each takes (image, detections) and its options of
+#: :func:`centroid`'s keywords, and returns x, y, flux arrays
+_CENTROIDS = Registry("method", [
+    Method.of("cog", _by_cog),
+    Method.of("cog_threshold", _by_cog_threshold),
+    Method.of("gauss", _by_gauss),
+    Method.of("sep", _by_sep),
+])
+#: names accepted by :func:`centroid`'s ``method``
+CENTROID_METHODS: tuple[str, ...] = _CENTROIDS.names
+
+
 def centroid(
     image,
     detections: pd.DataFrame,
@@ -206,9 +233,7 @@ def centroid(
         Same index as ``detections``; columns ``x, y`` (px; NaN where a method failed) and
         ``flux``.
     """
-    if method not in _METHODS:
-        msg = f"method only takes values from: {sorted(_METHODS)}, got {method!r}"
-        raise ValueError(msg)
+    entry = _CENTROIDS.lookup(method)
     img, _ = as_float(image)
     need = {"x", "y", "x_peak", "y_peak", "x_min", "x_max", "y_min", "y_max", "background",
             "rms"}
@@ -218,14 +243,9 @@ def centroid(
         raise ValueError(msg)
     if len(detections) == 0:
         return pd.DataFrame({"x": [], "y": [], "flux": []}, index=detections.index, dtype=float)
-    if method == "cog_threshold":
-        x, y, f = _cog(img, detections, margin_px=margin_px, threshold_sigma=threshold_sigma)
-    elif method == "cog":
-        x, y, f = _cog(img, detections, margin_px=margin_px, threshold_sigma=None)
-    elif method == "gauss":
-        x, y, f = _gauss(img, detections, half_px=int(fit_half_px), sigma_px=psf_sigma_px)
-    else:
-        x, y, f = _sep(img, detections, sigma_px=1.0 if psf_sigma_px is None else psf_sigma_px)
+    given = {"threshold_sigma": threshold_sigma, "margin_px": margin_px,
+             "psf_sigma_px": psf_sigma_px, "fit_half_px": fit_half_px}
+    x, y, f = entry.func(img, detections, **entry.pick(given))
     return pd.DataFrame({"x": x, "y": y, "flux": f}, index=detections.index)
 
 

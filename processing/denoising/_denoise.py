@@ -4,32 +4,33 @@ and the baselines of §5.1, Table 2), and the robust noise estimator of Eq. 5.
 
 from __future__ import annotations
 
-import inspect
 import math
-from collections.abc import Callable
 
 import numpy as np
 import pywt
 
-from starbench.processing.denoising._spatial import fixed, lowpass, matched
-from starbench.processing.denoising._wavelet import adaptthr, bayes, sigma_from_hh1, sure, visu
+from .._registry import Method, Registry
+from ._spatial import fixed, lowpass, matched
+from ._wavelet import adaptthr, bayes, sigma_from_hh1, sure, visu
 
-__all__ = ["DENOISE_METHODS", "denoise", "estimate_noise_sigma"]
+__all__ = ["DENOISE_METHODS", "WAVELET_METHODS", "denoise", "estimate_noise_sigma"]
 
-_REGISTRY: dict[str, Callable[..., np.ndarray]] = {
-    "adaptthr": adaptthr,
-    "bayes": bayes,
-    "fixed": fixed,
-    "lowpass": lowpass,
-    "matched": matched,
-    "sure": sure,
-    "visu": visu,
-}
+#: the denoisers by name (sorted); each takes the float image and its keyword options
+_DENOISERS = Registry("method", [
+    Method.of("adaptthr", adaptthr, family="wavelet"),
+    Method.of("bayes", bayes, family="wavelet"),
+    Method.of("fixed", fixed, family="spatial"),
+    Method.of("lowpass", lowpass, family="spatial"),
+    Method.of("matched", matched, family="spatial"),
+    Method.of("sure", sure, family="wavelet"),
+    Method.of("visu", visu, family="wavelet"),
+])
 
 #: Names accepted by :func:`denoise`'s ``method``, sorted.
-DENOISE_METHODS: tuple[str, ...] = tuple(sorted(_REGISTRY))
+DENOISE_METHODS: tuple[str, ...] = _DENOISERS.names
 
-WAVELET_METHODS = frozenset({"adaptthr", "bayes", "sure", "visu"})
+#: the wavelet-shrinkage methods (paper §3.2-3.3), whose options are checked together
+WAVELET_METHODS = frozenset(_DENOISERS.family("wavelet"))
 
 
 # --------------------------------------------------------------------------- validation
@@ -111,15 +112,14 @@ def _check_int(name: str, value, *, minimum: int) -> None:
 
 
 def _check_options(method: str, image: np.ndarray, options: dict) -> None:
-    func = _REGISTRY[method]
-    params = inspect.signature(func).parameters
-    valid = sorted(p for p in params if params[p].kind is inspect.Parameter.KEYWORD_ONLY)
+    entry = _DENOISERS[method]
+    valid = sorted(entry.options)
     unknown = sorted(set(options) - set(valid))
     if unknown:
         msg = f"unknown option(s) {unknown} for method {method!r}; valid options: {valid}"
         raise TypeError(msg)
-    opts = {p: params[p].default for p in valid} | options
-    if method in WAVELET_METHODS:
+    opts = dict(entry.options) | options
+    if entry.family == "wavelet":
         w = _check_wavelet(opts["wavelet"])
         _check_mode(opts["mode"])
         _check_level(opts["level"], image.shape, w)
@@ -231,14 +231,12 @@ def denoise(image, method: str = "adaptthr", *, presegment_dn: float | None = No
         Non-2-D, non-real or non-finite image; unknown method or wavelet; an image too small
         for the decomposition level; an out-of-range option.
     """
-    if method not in _REGISTRY:
-        msg = f"method must be one of {list(DENOISE_METHODS)}, got {method!r}"
-        raise ValueError(msg)
+    entry = _DENOISERS.lookup(method)
     arr = _as_float_image(image)
     _check_options(method, arr, options)
     if presegment_dn is not None:
         _check_number("presegment_dn", presegment_dn, unit=" DN", minimum=-math.inf, strict=True)
-    out = _REGISTRY[method](arr, **options)
+    out = entry.func(arr, **options)
     if presegment_dn is not None:
         out[arr < presegment_dn] = 0
     return out

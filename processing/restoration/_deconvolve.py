@@ -19,14 +19,14 @@ import numpy as np
 import scipy.fft as sfft
 
 from .._caches import BoundedCache
+from .._registry import Method, Registry
 from ._motion_psf import MotionBlur, MotionPSF
 
-__all__ = ["APODIZE", "BALANCE_MAX", "BALANCE_MIN", "METHODS", "SPATIAL", "WienerFilter",
+__all__ = ["APODIZE", "BALANCE_MAX", "BALANCE_MIN", "METHODS", "RESTORERS", "SPATIAL",
+           "WienerFilter",
            "as_kernel", "auto_tile_px", "check_fits", "diff_noise_sigma", "restore_frame",
            "rl_frame", "tiled", "wiener_frame"]
 
-#: restoration methods (Eq. 13 Wiener, Richardson-Lucy)
-METHODS = ("richardson_lucy", "wiener")
 SPATIAL = ("tiles", "windows")
 APODIZE = ("none", "pad", "tukey")
 #: smallest Wiener constant: a noiseless frame gets a (nearly) inverse filter
@@ -296,14 +296,23 @@ def rl_frame(image, kern, *, sigma, apodize, taper_px, workers, max_iter, tol):
     return out.astype(np.float32, copy=False), n_iter
 
 
+#: the restorations by name; each takes (image, kernel) and its keyword options and returns
+#: (restored frame, details)
+RESTORERS = Registry("method", [
+    Method.of("richardson_lucy", rl_frame),
+    Method.of("wiener", wiener_frame),
+])
+#: restoration methods (Eq. 13 Wiener, Richardson-Lucy)
+METHODS: tuple[str, ...] = RESTORERS.names
+
+
 def restore_frame(image, kern, method, *, balance, sigma, apodize, taper_px, workers,
                    rl_opts) -> np.ndarray:
     """One frame (or tile) restored with one kernel by ``method``."""
-    if method == "wiener":
-        return wiener_frame(image, kern, balance=balance, sigma=sigma, apodize=apodize,
-                             taper_px=taper_px, workers=workers)[0]
-    return rl_frame(image, kern, sigma=sigma, apodize=apodize, taper_px=taper_px,
-                     workers=workers, **rl_opts)[0]
+    entry = RESTORERS.lookup(method)
+    given = {"balance": balance, "sigma": sigma, "apodize": apodize, "taper_px": taper_px,
+             "workers": workers, **rl_opts}
+    return entry.func(image, kern, **entry.pick(given))[0]
 
 
 # ----------------------------------------------------------------------------- tiles

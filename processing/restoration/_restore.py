@@ -28,7 +28,7 @@ import numpy as np
 from .._filters import check_image
 from ._deconvolve import (
     APODIZE,
-    METHODS,
+    RESTORERS,
     SPATIAL,
     WienerFilter,
     as_kernel,
@@ -141,9 +141,7 @@ def restore(
     weights would not cancel them. Each tile is apodised over its margin, which the blend
     gives zero weight, so tile borders never reach the output.
     """
-    if method not in METHODS:
-        msg = f"method only takes values from: {sorted(METHODS)}, got {method!r}"
-        raise ValueError(msg)
+    RESTORERS.lookup(method)
     if apodize not in APODIZE:
         msg = f"apodize only takes values from: {sorted(APODIZE)}, got {apodize!r}"
         raise ValueError(msg)

@@ -12,7 +12,7 @@ import numpy as np
 import scipy.fft as sfft
 
 from .._filters import check_image, gauss_taps, smooth_sep
-from ._deconvolve import METHODS, as_kernel, diff_noise_sigma, rl_frame, wiener_frame
+from ._deconvolve import RESTORERS, as_kernel, diff_noise_sigma, rl_frame, wiener_frame
 from ._motion_psf import MotionBlur
 
 __all__ = ["HALO_PX", "WindowRestore", "restore_windows"]
@@ -153,9 +153,7 @@ def restore_windows(
     img = check_image(image).astype(np.float32, copy=False)
     h, w = img.shape
     sigma = diff_noise_sigma(img) if noise_sigma is None else float(noise_sigma)
-    if method not in METHODS:
-        msg = f"method must be one of {list(METHODS)}, got {method!r}"
-        raise ValueError(msg)
+    RESTORERS.lookup(method)
     if positions_px is None:
         msg = ("positions_px is required: restoration runs no detection of its own; pass the "
                "trails' light centres, e.g. starbench.processing.find_candidates(image)")
