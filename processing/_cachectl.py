@@ -30,7 +30,14 @@ CACHES = {
 
 
 def cache_info() -> dict:
-    """{name: {"size": entries held, "maxsize": bound}} of every processing cache."""
+    """The size and bound of every processing cache (kernels, OTFs, Wiener filters, taps,
+    pattern combinations, master darks).
+
+    Returns
+    -------
+    dict
+        ``{name: {"size": entries held, "maxsize": bound}}``.
+    """
     out = {}
     for name, cache in CACHES.items():
         info = cache.cache_info()

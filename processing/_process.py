@@ -1,7 +1,5 @@
 """One named processing method, from a noisy frame to star detections: :func:`process`.
 
-STATUS: usable
-
 ``process(image_dn, camera, rate, *, method)`` strings the stages together for one method of
 :data:`PROCESS_METHODS`, given the sensor's :class:`~starbench.scenes.Camera` and its angular
 :class:`~starbench.scenes.Rate` (a Scene makes both, ``scene.camera`` and ``scene.rate``; a
@@ -38,7 +36,7 @@ position, so a tile PSF is right only within ~7 px of the tile centre (a 16 px t
 41 ms for the 49 windows of the star1000 field at 10 deg/s roll, ``starbench bench
 pipeline``). The price: stars that no candidate
 pass sees are not restored (tiles restore everything, but a star invisible to the candidate
-pass was also below the restored-frame threshold in our runs).
+pass was also below the restored-frame threshold on the star1000 field).
 
 The thresholds (:data:`DETECT_THRESHOLD_SIGMA`, :data:`RESTORED_THRESHOLD_SIGMA`) were chosen
 from the false-detection counts on noise (the physical background is clipped at 0 DN and
@@ -83,8 +81,8 @@ RESTORE_METHODS: tuple[str, ...] = RESTORERS.names
 #: gave 8 noise components of >= 5 px on a noise-only 1024^2 frame of the star1000 physical
 #: noise (its clipped, skewed background has a heavier upper tail than a Gaussian)
 DETECT_THRESHOLD_SIGMA = 5.0
-#: detection threshold on restored windows, in rms of the propagated (smoothed) noise; see
-#: the module notes for the sweep that set it
+#: detection threshold on restored windows, in rms of the propagated (smoothed) noise
+#: (module notes)
 RESTORED_THRESHOLD_SIGMA = 6.0
 #: Gaussian detection filter (the 1 px optical PSF of Table 1)
 FILTER_SIGMA_PX = 1.0
@@ -174,9 +172,26 @@ class ProcessOptions:
 
 def motion_blur_for(camera, rate, *, anchor: str = "start", track: str = "exact",
                     readout_aware: bool = True) -> MotionBlur:
-    """The :class:`MotionBlur` of a camera turning at ``rate`` (a
-    :class:`~starbench.scenes.Rate`) over one exposure; with a rolling-shutter camera (and
-    ``readout_aware``) each star's PSF covers its own rows' window (``MotionBlur`` notes)."""
+    """The :class:`MotionBlur` of a camera turning at ``rate`` over one exposure.
+
+    Parameters
+    ----------
+    camera : starbench.scenes.Camera
+        Exposure, focal length, principal point and read-out.
+    rate : starbench.scenes.Rate
+        The angular rate (rad/s, sensor frame).
+    anchor : {'start', 'mid', 'end'}
+        The instant the PSF's origin stands for (``motion_psf``).
+    track : str
+        The track model (``MotionBlur``).
+    readout_aware : bool
+        With a rolling-shutter camera, each star's PSF covers its own rows' window
+        (``MotionBlur`` notes); False treats the frame as global-shutter.
+
+    Returns
+    -------
+    MotionBlur
+    """
     rolling = readout_aware and camera.readout == "rolling"
     return MotionBlur(omega_rad_s=rate.omega_rad_s, exposure_s=camera.exposure(),
                       focal_length_px=camera.focal_length_px,
@@ -399,8 +414,21 @@ def _kind(noise) -> str:
 
 
 def prepare_frame(image_dn, *, noise=None) -> PreparedFrame:
-    """Calibrate a frame (``noise`` as in :func:`process`), and compute its background and
-    plain detection pass, once for several methods (:class:`PreparedFrame`)."""
+    """Calibrate a frame and compute its background and plain detection pass once, for
+    several methods on the same frame.
+
+    Parameters
+    ----------
+    image_dn : array_like (H, W)
+        The noisy frame in DN.
+    noise : starbench.scenes.Calibration, optional
+        As in :func:`process`.
+
+    Returns
+    -------
+    PreparedFrame
+        Pass it to :func:`process` as ``prepared`` (results are unchanged).
+    """
     raw = check_image(image_dn, "image_dn")
     img = apply_calibration(raw, noise)
     frame = img.astype(np.float32, copy=False)
@@ -622,16 +650,34 @@ PROCESS_METHODS: tuple[str, ...] = _PIPELINES.names
 
 
 def solve(image, camera, *, database, rate=None, **kwargs):
-    """Detect, centroid and identify the stars of one frame of a known camera; returns
-    (Identification, detections DataFrame).
+    """Detect, centroid and identify the stars of one frame of a known camera.
 
     Without a ``rate``, or one within the camera's dynamic range, the stars are detected as
-    points (``solve_image``: its own background mesh, thresholded centre of gravity, then
-    the identified stars refined by a Gaussian fit with the camera's ``psf_sigma_px``).
-    Above it they are detected as trails of that rate (the matched-filter trail detector:
-    their light centres, mid-exposure) and identified as they are. ``kwargs`` go to
-    ``solve_image`` (``parity``, ``blind``, ``saturation_level``) and
-    :func:`~starbench.processing.identify` (``fov_max_error``, ``prior``...).
+    points (``solve_image``: its own background mesh, thresholded centre of gravity, then the
+    identified stars refined by a Gaussian fit with the camera's ``psf_sigma_px``). Above it
+    they are detected as trails of that rate (the matched-filter trail detector: their light
+    centres, mid-exposure) and identified as they are.
+
+    Parameters
+    ----------
+    image : array_like (H, W)
+        The frame (DN), calibrated or not.
+    camera : starbench.scenes.Camera
+        Focal length, PSF sigma, exposure and dynamic range.
+    database : PatternDB
+        The pattern database (``starbench.catalog.load_pattern_db``).
+    rate : starbench.scenes.Rate, optional
+        The angular rate (a gyro's reading, or the truth); None: a static solve.
+    **kwargs
+        To ``solve_image`` (``parity``, ``blind``, ``saturation_level``) and
+        :func:`~starbench.processing.identify` (``fov_max_error``, ``prior`` ...).
+
+    Returns
+    -------
+    Identification
+        The match and attitude (``info["rate"]`` says which rate was used).
+    pandas.DataFrame
+        The detections with their centroids ``x_px, y_px``.
     """
     from .identification._star_id import solve_image
 

@@ -21,13 +21,22 @@ __all__ = [
 
 
 def sensor_from_icrs(pointing: Pointing) -> np.ndarray:
-    """3x3 matrix taking ICRS unit vectors to the sensor frame at the exposure start.
+    """The matrix taking ICRS unit vectors to the sensor frame at the exposure start.
 
     Rows are the sensor axes in ICRS. With e (east) and n (north) at the boresight b and roll
     phi: x = -e cos(phi) - n sin(phi), y = e sin(phi) - n cos(phi), z = b. So at roll 0 north
     is up (-y) and east left (-x) on the displayed image, the sky as seen; a positive roll
     turns north counter-clockwise on the display. Same convention as
     ``starbench.catalog.tangent_plane``.
+
+    Parameters
+    ----------
+    pointing : Pointing
+        Boresight (ra_deg, dec_deg) and roll_deg.
+
+    Returns
+    -------
+    ndarray (3, 3)
     """
     a0, d0 = math.radians(pointing.ra_deg), math.radians(pointing.dec_deg)
     b = np.array([math.cos(d0) * math.cos(a0), math.cos(d0) * math.sin(a0), math.sin(d0)])
@@ -39,7 +48,21 @@ def sensor_from_icrs(pointing: Pointing) -> np.ndarray:
 
 def attitude_at(pointing: Pointing, motion: Motion, t_s: float) -> np.ndarray:
     """Sensor-from-ICRS matrix at time t: the sensor turns with omega (sensor frame), so a
-    fixed direction's sensor coordinates evolve as v(t) = R(-omega t) v(0)."""
+    fixed direction's sensor coordinates evolve as v(t) = R(-omega t) v(0).
+
+    Parameters
+    ----------
+    pointing : Pointing
+        The attitude at the exposure start.
+    motion : Motion
+        The angular rate.
+    t_s : float
+        Time from the exposure start (s).
+
+    Returns
+    -------
+    ndarray (3, 3)
+    """
     r0 = sensor_from_icrs(pointing)
     rt = rotvec_matrix(-motion.omega_rad_s * t_s)
     return rt @ r0
@@ -78,13 +101,35 @@ def matrix_quaternion(m) -> np.ndarray:
 
 
 def quaternion_icrs_from_sensor(m_sensor_from_icrs: np.ndarray) -> list[float]:
-    """Scalar-last quaternion (x, y, z, w) of the sensor-to-ICRS rotation (scipy order)."""
+    """The sensor-to-ICRS rotation as a quaternion.
+
+    Parameters
+    ----------
+    m_sensor_from_icrs : ndarray (3, 3)
+        A rotation matrix.
+
+    Returns
+    -------
+    list of float
+        Scalar-last (x, y, z, w), scipy's order.
+    """
     return [float(q) for q in matrix_quaternion(np.asarray(m_sensor_from_icrs).T)]
 
 
 def pointing_from_rotation(m_sensor_from_icrs: np.ndarray) -> tuple[float, float, float]:
-    """(ra_deg, dec_deg, roll_deg) of a sensor-from-ICRS matrix, in starbench's convention
-    (rows: x = -e cos(roll) - n sin(roll), y = e sin(roll) - n cos(roll), z = boresight)."""
+    """The pointing of a sensor-from-ICRS matrix, in starbench's convention (rows:
+    x = -e cos(roll) - n sin(roll), y = e sin(roll) - n cos(roll), z = boresight).
+
+    Parameters
+    ----------
+    m_sensor_from_icrs : ndarray (3, 3)
+        A rotation matrix.
+
+    Returns
+    -------
+    tuple of float
+        (ra_deg, dec_deg, roll_deg).
+    """
     m = np.asarray(m_sensor_from_icrs, dtype=float)
     b = m[2]
     from starbench.catalog import unit_to_radec

@@ -134,7 +134,23 @@ AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 
 
 def parse_axis(axis) -> tuple[float, float, float]:
-    """'x' | 'y' | 'z' | 'X,Y,Z' | a 3-vector -> unit 3-tuple (sensor frame)."""
+    """The one parser of a rotation axis (sensor frame).
+
+    Parameters
+    ----------
+    axis : str or array_like (3,)
+        ``'x'``, ``'y'``, ``'z'``, ``'X,Y,Z'`` or a 3-vector (not zero).
+
+    Returns
+    -------
+    tuple of float
+        The unit 3-vector.
+
+    Raises
+    ------
+    ConfigError
+        Anything else (a ``ValueError``; the message names the allowed values).
+    """
     if isinstance(axis, str):
         key = axis.strip().lower()
         if key in AXES:

@@ -61,13 +61,36 @@ def check_bv(bv, name: str = "bv_mag") -> None:
 
 
 def temperature_for_bv(bv):
-    """Blackbody temperature (K) of a star of colour B-V (Ballesteros 2012, Eq. 14)."""
+    """Blackbody temperature of a star of colour B-V (Ballesteros 2012, Eq. 14).
+
+    Parameters
+    ----------
+    bv : float or array_like
+        B-V colour index (mag), within :data:`BV_RANGE`.
+
+    Returns
+    -------
+    float or ndarray
+        Temperature (K).
+    """
     bv = np.asarray(bv, dtype=float)
     return 4600.0 * (1.0 / (0.92 * bv + 1.7) + 1.0 / (0.92 * bv + 0.62))
 
 
 def photon_radiance(lam_nm, temp_k):
-    """Blackbody photon radiance per nm, up to a constant: lambda^-4 / (exp(hc/lambda k T) - 1)."""
+    """Blackbody photon radiance per nm, up to a constant: lambda^-4 / (exp(hc/lambda k T) - 1).
+
+    Parameters
+    ----------
+    lam_nm : array_like
+        Wavelength (nm).
+    temp_k : array_like
+        Temperature (K).
+
+    Returns
+    -------
+    ndarray
+    """
     lam = np.asarray(lam_nm, dtype=float) * 1e-9
     x = _H * _C / (lam * _K * np.asarray(temp_k, dtype=float))
     return (lam * 1e6) ** -4 / np.expm1(x)

@@ -732,7 +732,14 @@ _SECTION_TYPES = {"sensor": Sensor, "pointing": Pointing, "motion": Motion, "noi
 
 
 def field_index() -> dict[str, str]:
-    """Field name -> section, for names that are unique across sections."""
+    """Where each scene field lives, for the names that are unique across sections (the
+    override names of :func:`load_scene`).
+
+    Returns
+    -------
+    dict
+        Field name -> section (``"sensor"``, ``"motion"`` ...).
+    """
     out: dict[str, str] = {}
     for sec, typ in _SECTION_TYPES.items():
         for f in dataclasses.fields(typ):
@@ -741,4 +748,11 @@ def field_index() -> dict[str, str]:
 
 
 def valid_names() -> list[str]:
+    """Every name :func:`load_scene` and ``Scene.replace`` accept as an override.
+
+    Returns
+    -------
+    list of str
+        Sorted.
+    """
     return sorted(set(field_index()) | {"mag_limit"})

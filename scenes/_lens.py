@@ -240,13 +240,35 @@ class Lens:
 
 
 def lens_names() -> list[str]:
-    """Names of the prescriptions shipped in ``starbench/scenes/lenses/*.toml``."""
+    """Names of the prescriptions shipped in ``starbench/scenes/lenses/*.toml``.
+
+    Returns
+    -------
+    list of str
+    """
     root = resources.files("starbench.scenes") / "lenses"
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
 def lens_from_dict(d: dict, *, name: str = "custom") -> Lens:
-    """Build a :class:`Lens` from a parsed prescription TOML (see the module docstring)."""
+    """Build a :class:`Lens` from a parsed prescription TOML (module docstring).
+
+    Parameters
+    ----------
+    d : dict
+        The parsed TOML (``surface`` and ``glass`` tables, ``design_wavelength_nm`` ...).
+    name : str
+        Name used when ``d`` has none.
+
+    Returns
+    -------
+    Lens
+
+    Raises
+    ------
+    ConfigError
+        An unknown key, or a value out of range (the message names it).
+    """
     where = f"lens {d.get('name', name)!r}"
     known = {"name", "source", "notes", "design_wavelength_nm", "surface", "glass"}
     extra = set(d) - known
@@ -295,7 +317,17 @@ def shipped_lens(name: str) -> Lens:
 
 
 def load_lens(name_or_path: str | os.PathLike[str]) -> Lens:
-    """Load a shipped prescription by name (``double_gauss``) or a TOML file by path."""
+    """Load a shipped prescription by name (``double_gauss``) or a TOML file by path.
+
+    Parameters
+    ----------
+    name_or_path : str or path-like
+        A name of :func:`lens_names` or a path.
+
+    Returns
+    -------
+    Lens
+    """
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         if not p.exists():

@@ -13,12 +13,34 @@ __all__ = ["load_scene", "scene_names", "scene_from_dict", "scene_to_toml"]
 
 
 def scene_names() -> list[str]:
-    """Names of the scenes shipped in ``starbench/scenes/*.toml``."""
+    """Names of the scenes shipped in ``starbench/scenes/*.toml``.
+
+    Returns
+    -------
+    list of str
+    """
     root = resources.files("starbench.scenes")
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
 def scene_from_dict(d: dict) -> Scene:
+    """Build a :class:`Scene` from a parsed scene TOML.
+
+    Parameters
+    ----------
+    d : dict
+        Keys ``name``, ``mag_limit``, ``notes`` and the tables ``sensor``, ``pointing``,
+        ``motion``, ``noise``, ``gyro``.
+
+    Returns
+    -------
+    Scene
+
+    Raises
+    ------
+    ConfigError
+        An unknown key or a value out of range.
+    """
     known = {"name", "mag_limit", "notes", "sensor", "pointing", "motion", "noise", "gyro"}
     extra = set(d) - known
     if extra:
@@ -59,7 +81,23 @@ def load_scene(name_or_path: str | os.PathLike[str] = "star1000", **overrides) -
     """Load a shipped scene by name or a TOML file by path, then apply ``overrides``.
 
     ``load_scene("star1000", omega_deg_s=10, axis="x")``; override names are the fields of
-    Sensor, Pointing, Motion, Noise and Gyro (see :meth:`Scene.replace`).
+    Sensor, Pointing, Motion, Noise and Gyro (:func:`valid_names`, :meth:`Scene.replace`).
+
+    Parameters
+    ----------
+    name_or_path : str or path-like
+        A name of :func:`scene_names` or a path to a TOML file.
+    **overrides
+        Field values to replace.
+
+    Returns
+    -------
+    Scene
+
+    Raises
+    ------
+    ConfigError
+        An unknown name or field, or a value out of range (the message names it).
     """
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
@@ -102,7 +140,16 @@ def _toml_value(v) -> str:
 
 
 def scene_to_toml(scene: Scene) -> str:
-    """Serialise a scene to TOML (round-trips through :func:`load_scene`)."""
+    """Serialise a scene to TOML (round-trips through :func:`load_scene`).
+
+    Parameters
+    ----------
+    scene : Scene
+
+    Returns
+    -------
+    str
+    """
     d = scene.to_dict()
     lines = [f"name = {_toml_value(d['name'])}", f"mag_limit = {d['mag_limit']!r}",
              f"notes = {_toml_value(d['notes'])}"]

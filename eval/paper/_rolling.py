@@ -1,7 +1,7 @@
 """Global vs rolling-shutter frames, restored with and without knowing the read-out.
 
 For each rotation axis, rate and run the same field is rendered twice -- with the scene's
-sensor read out globally and row by row (``scene.sensor.readout``, issue 14) -- and given the
+sensor read out globally and row by row (``scene.sensor.readout``) -- and given the
 same noise draw (``SeedSequence([seed, axis index, rate index, run])``). Each frame is
 processed blurred (``method="none"``) and restored (``restore_method``); the rolling frame is
 restored twice: rolling-aware (each star's PSF over its own rows' window) and rolling-unaware

@@ -40,8 +40,22 @@ _ANCHORS = ("start", "mid")
 
 
 def reference_time_s(camera, *, readout: str | None = None, anchor: str = "start") -> float:
-    """The instant an attitude solved from ``camera``'s frame refers to: mid-frame for a
-    rolling read-out, else the exposure start ('start') or its middle ('mid')."""
+    """The instant an attitude solved from ``camera``'s frame refers to.
+
+    Parameters
+    ----------
+    camera : starbench.scenes.Camera
+        Read-out and exposure.
+    readout : {'global', 'rolling'}, optional
+        Override of the camera's read-out.
+    anchor : {'start', 'mid'}
+        For a global read-out, the exposure start or its middle.
+
+    Returns
+    -------
+    float
+        Seconds from the exposure start: mid-frame for a rolling read-out.
+    """
     readout = camera.readout if readout is None else readout
     if readout == "rolling":
         return float(camera.reference_time_s)
@@ -49,7 +63,22 @@ def reference_time_s(camera, *, readout: str | None = None, anchor: str = "start
 
 
 def detection_times_s(camera, y_px, anchor: str) -> np.ndarray:
-    """The instant (s) each detection at row coordinate ``y_px`` estimates (module notes)."""
+    """The instant each detection estimates (module notes).
+
+    Parameters
+    ----------
+    camera : starbench.scenes.Camera
+        Read-out timing.
+    y_px : array_like (n,)
+        Row coordinates of the detections (px).
+    anchor : {'start', 'mid'}
+        The instant of its row's exposure window a detection estimates.
+
+    Returns
+    -------
+    ndarray (n,)
+        Times (s) on the camera's row clock (``Camera.row_start_s``).
+    """
     if anchor not in _ANCHORS:
         msg = f"anchor only takes values from: {sorted(_ANCHORS)}, got {anchor!r}"
         raise ValueError(msg)
@@ -58,8 +87,24 @@ def detection_times_s(camera, y_px, anchor: str) -> np.ndarray:
 
 
 def directions_at(body, omega_rad_s, times_s, t_ref_s: float) -> np.ndarray:
-    """Unit sensor-frame directions ``body`` (n, 3), each seen at ``times_s`` (n,), carried to
-    ``t_ref_s``: v(t_ref) = R(-omega (t_ref - t)) v(t) (Rodrigues)."""
+    """Unit directions seen at ``times_s``, carried to ``t_ref_s``:
+    v(t_ref) = R(-omega (t_ref - t)) v(t) (Rodrigues).
+
+    Parameters
+    ----------
+    body : ndarray (n, 3)
+        Unit sensor-frame directions.
+    omega_rad_s : array_like (3,)
+        Angular rate (rad/s, sensor frame).
+    times_s : array_like (n,)
+        When each was seen (s).
+    t_ref_s : float
+        The reference instant (s).
+
+    Returns
+    -------
+    ndarray (n, 3)
+    """
     body = np.atleast_2d(np.asarray(body, dtype=float))
     omega = np.asarray(omega_rad_s, dtype=float)
     wmag = float(np.linalg.norm(omega))
@@ -79,11 +124,27 @@ def _with_focal_length(camera, focal_length_px):
 
 def body_at_reference(camera, x_px, y_px, *, anchor: str, omega_rad_s,
                       focal_length_px: float | None = None) -> np.ndarray:
-    """Unit sensor-frame directions (n, 3) of detections at pixel (``x_px``, ``y_px``) of a
-    rolling-shutter frame, each timed by its row (:func:`detection_times_s`) and carried to
-    the frame's reference instant (:func:`reference_time_s`) with ``omega_rad_s`` (rad/s,
-    sensor frame). The camera's pinhole and lens distortion inverted; ``focal_length_px``
-    defaults to the camera's."""
+    """Unit sensor-frame directions of a rolling-shutter frame's detections at the frame's
+    reference instant: each timed by its row (:func:`detection_times_s`), the camera's
+    pinhole and distortion inverted, and carried to :func:`reference_time_s` with the rate.
+
+    Parameters
+    ----------
+    camera : starbench.scenes.Camera
+        Intrinsics, distortion and read-out timing.
+    x_px, y_px : array_like (n,)
+        Detection positions (px).
+    anchor : {'start', 'mid'}
+        Which instant of its exposure window a detection estimates.
+    omega_rad_s : array_like (3,)
+        Angular rate (rad/s, sensor frame).
+    focal_length_px : float, optional
+        Default the camera's.
+
+    Returns
+    -------
+    ndarray (n, 3)
+    """
     cam = _with_focal_length(camera, focal_length_px)
     f, cx, cy = cam.focal_length_px, cam.cx, cam.cy
     x = np.asarray(x_px, dtype=float)
@@ -99,10 +160,29 @@ def body_at_reference(camera, x_px, y_px, *, anchor: str, omega_rad_s,
 
 def xy_at_reference(camera, xy_px, *, anchor: str, omega_rad_s,
                     focal_length_px: float | None = None) -> np.ndarray:
-    """Pixel positions (n, 2) the detections ``xy_px`` (n, 2) would have in a snapshot at the
-    frame's reference instant: :func:`body_at_reference` projected back through the ideal
-    pinhole (no distortion). A global-shutter camera's detections are returned unchanged
-    (distortion included: :func:`undistorted_xy` removes it)."""
+    """The positions the detections would have in a snapshot at the frame's reference
+    instant: :func:`body_at_reference` projected back through the ideal pinhole (no
+    distortion).
+
+    Parameters
+    ----------
+    camera : starbench.scenes.Camera
+        Intrinsics, distortion and read-out timing.
+    xy_px : ndarray (n, 2)
+        Detection positions (px).
+    anchor : {'start', 'mid'}
+        As in :func:`detection_times_s`.
+    omega_rad_s : array_like (3,)
+        Angular rate (rad/s, sensor frame).
+    focal_length_px : float, optional
+        Default the camera's.
+
+    Returns
+    -------
+    ndarray (n, 2)
+        Positions (px); a global-shutter camera's detections unchanged (distortion
+        included: :func:`undistorted_xy` removes it).
+    """
     xy = np.asarray(xy_px, dtype=float).reshape(-1, 2)
     if camera.readout != "rolling" or len(xy) == 0:
         return xy.copy()
@@ -115,9 +195,23 @@ def xy_at_reference(camera, xy_px, *, anchor: str, omega_rad_s,
 
 
 def undistorted_xy(camera, xy_px, *, focal_length_px: float | None = None) -> np.ndarray:
-    """Pixel positions (n, 2) where the ideal pinhole (the camera's focal length, or
-    ``focal_length_px``) would image the directions of the detections ``xy_px`` (n, 2) seen
-    through the camera's lens distortion; unchanged without one."""
+    """Where the ideal pinhole would image the detections seen through the camera's lens
+    distortion.
+
+    Parameters
+    ----------
+    camera : starbench.scenes.Camera
+        Intrinsics and distortion.
+    xy_px : ndarray (n, 2)
+        Detection positions (px).
+    focal_length_px : float, optional
+        The pinhole's focal length; default the camera's.
+
+    Returns
+    -------
+    ndarray (n, 2)
+        Positions (px); unchanged without distortion.
+    """
     xy = np.asarray(xy_px, dtype=float).reshape(-1, 2)
     if not camera.is_distorted or len(xy) == 0:
         return xy.copy()

@@ -68,8 +68,21 @@ def calibrate(frame, dark=None, flat=None, *, pedestal_dn: float = 0.0) -> np.nd
 
 
 def apply_calibration(frame, noise) -> np.ndarray:
-    """``frame`` calibrated with a :class:`starbench.scenes.Calibration` (None or kind 'none':
-    the frame as it is)."""
+    """A frame calibrated as a :class:`starbench.scenes.Calibration` says.
+
+    Parameters
+    ----------
+    frame : array_like (H, W)
+        Raw frame in DN.
+    noise : starbench.scenes.Calibration or None
+        The master dark (and flat) to apply with :func:`calibrate`; None or kind 'none':
+        the frame as it is.
+
+    Returns
+    -------
+    ndarray (H, W)
+        The calibrated frame in DN (float32 when calibrated).
+    """
     if noise is None or noise.kind == "none":
         return frame
     return calibrate(frame, dark=noise.dark_dn, flat=noise.flat, pedestal_dn=noise.pedestal_dn)

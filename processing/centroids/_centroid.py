@@ -251,10 +251,24 @@ def centroid(
 
 def centroid_detections(image, detections: pd.DataFrame, *,
                         replace_flux: bool = True) -> pd.DataFrame:
-    """The detections with their centroids (``cog_threshold``) as ``x_px, y_px`` in front,
-    rows whose centroid is not finite dropped: the step after detection that
-    :func:`~starbench.processing.process` and ``solve_image`` share. ``replace_flux``: the
-    centroid's background-subtracted flux replaces the detection's ``flux``."""
+    """The detections with their thresholded-CoG centroids in front: the step after detection
+    that :func:`~starbench.processing.process` and ``solve_image`` share.
+
+    Parameters
+    ----------
+    image : array_like (H, W)
+        The frame the detections were found on (DN).
+    detections : pandas.DataFrame
+        Rows of :func:`~starbench.processing.detect`.
+    replace_flux : bool
+        The centroid's background-subtracted flux replaces the detection's ``flux``.
+
+    Returns
+    -------
+    pandas.DataFrame
+        ``x_px, y_px`` (and ``flux``) first, then the detection columns; rows whose centroid
+        is not finite dropped, index reset.
+    """
     det = detections
     if len(det):
         cen = centroid(image, det)

@@ -53,12 +53,28 @@ def _var(signal, var0, gain, prnu):
 
 def gaussian_fisher(flux, x, y, background, *, sigma_px, var0, gain=None, prnu=0.0,
                     saturation=None, half_px=4) -> np.ndarray:
-    """Fisher matrices (n, 4, 4) of (x, y, F, B) for stars at (x, y) (pixel coordinates).
+    """Fisher matrices of (x, y, F, B) for pixel-integrated Gaussian stars.
 
-    ``flux`` and ``background`` in the image unit (DN), ``var0`` the signal-independent pixel
-    variance (DN^2), ``gain`` in e-/DN for the signal's shot noise, ``prnu`` the rms gain
-    non-uniformity, ``saturation`` the level at and above which a pixel carries no
-    information. Windows of ``2 half_px + 1`` pixels centred on the nearest pixel.
+    Parameters
+    ----------
+    flux, x, y, background : array_like (n,)
+        Flux and background in the image unit (DN); positions in pixel coordinates.
+    sigma_px : float
+        Gaussian PSF sigma (px).
+    var0 : float
+        Signal-independent pixel variance (DN^2).
+    gain : float, optional
+        e-/DN for the signal's shot noise; None: none.
+    prnu : float
+        The rms gain non-uniformity.
+    saturation : float, optional
+        The level at and above which a pixel carries no information.
+    half_px : int
+        Windows of ``2 half_px + 1`` pixels centred on the nearest pixel.
+
+    Returns
+    -------
+    ndarray (n, 4, 4)
     """
     x = np.asarray(x, float)
     y = np.asarray(y, float)

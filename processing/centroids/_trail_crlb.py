@@ -81,8 +81,22 @@ def _profile(c, x, sigma):
 
 
 def trail_window(x_px, y_px, *, psf_sigma_px: float, shape=None) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, cols): the pixels within ``WINDOW_SIGMAS`` PSF sigmas (+ 1 px) of a track
-    (samples ``x_px, y_px``), clipped to a frame of ``shape`` (h, w) when given."""
+    """The pixels within ``WINDOW_SIGMAS`` PSF sigmas (+ 1 px) of a track.
+
+    Parameters
+    ----------
+    x_px, y_px : array_like (n,)
+        The track's samples (px).
+    psf_sigma_px : float
+        Optical PSF sigma (px).
+    shape : tuple of int, optional
+        (h, w) of the frame to clip to.
+
+    Returns
+    -------
+    rows, cols : ndarray
+        Pixel indices of the window.
+    """
     x = np.asarray(x_px, float)
     y = np.asarray(y_px, float)
     r = WINDOW_SIGMAS * float(psf_sigma_px) + 1.0
@@ -158,13 +172,28 @@ def trail_model(x_px, y_px, *, psf_sigma_px: float, rows, cols, weights=None, ja
 def pixel_fisher(model: TrailModel, flux: float, background: float, *, var0: float,
                  gain: float | None = None, prnu: float = 0.0, saturation: float | None = None,
                  dsnu_var=None) -> np.ndarray:
-    """Fisher matrix (p + 2, p + 2) of (theta_1..p, F, B) of one trail (module notes).
+    """Fisher matrix of (theta_1..p, F, B) of one trail (module notes).
 
-    ``flux`` F and ``background`` B in DN; ``var0`` the signal-independent pixel variance
-    (DN^2); ``gain`` (e-/DN) for the star's shot noise (None: none); ``prnu`` the rms gain
-    non-uniformity; ``saturation`` (DN) the level at which a pixel carries no information;
-    ``dsnu_var`` (DN^2, scalar or (h, w)) an extra signal-independent variance (the dark
-    pattern the master dark leaves).
+    Parameters
+    ----------
+    model : TrailModel
+        The trail and its Jacobian in the track parameters theta (:func:`trail_model`).
+    flux, background : float
+        F and B (DN).
+    var0 : float
+        Signal-independent pixel variance (DN^2).
+    gain : float, optional
+        e-/DN for the star's shot noise; None: no shot noise.
+    prnu : float
+        The rms gain non-uniformity.
+    saturation : float, optional
+        The level (DN) at which a pixel carries no information.
+    dsnu_var : float or ndarray (h, w), optional
+        Extra signal-independent variance (DN^2): the dark pattern the master dark leaves.
+
+    Returns
+    -------
+    ndarray (p + 2, p + 2)
     """
     s = float(flux) * model.g
     var = var0 + (0.0 if dsnu_var is None else np.asarray(dsnu_var, float))
@@ -180,11 +209,24 @@ def pixel_fisher(model: TrailModel, flux: float, background: float, *, var0: flo
 def marginal_covariance(fisher, keep, *, prior=None) -> np.ndarray:
     """Covariance bound of the parameters ``keep`` with all others unknown (nuisance).
 
-    ``fisher`` (m, m); ``keep`` the indices of interest; ``prior`` an (m, m) information
-    matrix added first (e.g. a gyro's ``Sigma^-1`` on the rate entries). Returns the inverse
-    of the Schur complement ``I_kk - I_kn I_nn^+ I_nk``, where ``I_nn^+`` drops nuisance
-    directions with eigenvalues below :data:`NUISANCE_RCOND` of the largest (a rate
-    component that does not move the star informs nothing and costs nothing)."""
+    The inverse of the Schur complement ``I_kk - I_kn I_nn^+ I_nk``, where ``I_nn^+`` drops
+    nuisance directions with eigenvalues below :data:`NUISANCE_RCOND` of the largest (a rate
+    component that does not move the star informs nothing and costs nothing).
+
+    Parameters
+    ----------
+    fisher : ndarray (m, m)
+        Fisher information of all parameters.
+    keep : sequence of int
+        Indices of the parameters of interest.
+    prior : ndarray (m, m), optional
+        Information added first (e.g. a gyro's ``Sigma^-1`` on the rate entries).
+
+    Returns
+    -------
+    ndarray (k, k)
+        The covariance bound of ``keep``.
+    """
     f = np.asarray(fisher, float)
     if prior is not None:
         f = f + np.asarray(prior, float)
@@ -203,10 +245,25 @@ def marginal_covariance(fisher, keep, *, prior=None) -> np.ndarray:
 
 
 def matched_filter_snr(model: TrailModel, flux: float, *, var0: float, dsnu_var=None) -> float:
-    """SNR of the matched filter of the trail's own noiseless signal on background noise of
-    variance ``var0`` (+ ``dsnu_var``) per pixel: ``F sqrt(sum g^2 / var)`` (prewhitened;
-    the mean of the normalised statistic z over the star, as in
-    :mod:`starbench.processing.detection._trail_detect`)."""
+    """SNR of the matched filter of the trail's own noiseless signal: ``F sqrt(sum g^2 / var)``
+    (prewhitened; the mean of the normalised statistic z over the star, as in
+    :func:`~starbench.processing.detect_trails`).
+
+    Parameters
+    ----------
+    model : TrailModel
+        The trail (:func:`trail_model`).
+    flux : float
+        F (DN).
+    var0 : float
+        Signal-independent pixel variance (DN^2).
+    dsnu_var : float or ndarray (h, w), optional
+        Extra signal-independent variance (DN^2).
+
+    Returns
+    -------
+    float
+    """
     var = var0 + (0.0 if dsnu_var is None else np.asarray(dsnu_var, float))
     return float(flux) * math.sqrt(float(np.sum(model.g ** 2 / var)))
 
@@ -214,12 +271,31 @@ def matched_filter_snr(model: TrailModel, flux: float, *, var0: float, dsnu_var=
 def linear_track(x_ref: float, y_ref: float, vx_px_s: float, vy_px_s: float, *,
                  exposure_s: float, anchor: float = 0.5, n: int | None = None,
                  step_px: float = 0.25):
-    """Samples of a straight trail at constant velocity and their Jacobian.
+    """Samples of a straight trail at constant velocity, and their Jacobian.
 
-    Position ``p(t) = p_ref + v (t - anchor T)`` at the midpoints of n equal steps of
-    [0, T] (default: at most ``step_px`` apart). Returns (x, y, weights, jac (n, 2, 4)) with
-    the parameters (x_ref, y_ref, vx, vy); ``anchor`` 0 puts p_ref at the exposure start,
-    0.5 at mid-exposure.
+    Position ``p(t) = p_ref + v (t - anchor T)`` at the midpoints of n equal steps of [0, T].
+
+    Parameters
+    ----------
+    x_ref, y_ref : float
+        The reference position (px) at ``anchor T``.
+    vx_px_s, vy_px_s : float
+        The image velocity (px/s).
+    exposure_s : float
+        T (s).
+    anchor : float
+        Fraction of T the reference stands for: 0 the exposure start, 0.5 mid-exposure.
+    n : int, optional
+        Number of samples; default such that they are at most ``step_px`` apart.
+    step_px : float
+        Largest step between samples (px) when ``n`` is None.
+
+    Returns
+    -------
+    x, y, weights : ndarray (n,)
+        Sample positions (px) and their weights (sum 1).
+    jac : ndarray (n, 2, 4)
+        d(x, y)/d(x_ref, y_ref, vx, vy).
     """
     length = math.hypot(vx_px_s, vy_px_s) * exposure_s
     if n is None:
@@ -251,10 +327,22 @@ def attitude_fisher_px(jac_px_rad, cov_px2) -> np.ndarray:
 
 
 def attitude_crlb_px(jac_px_rad, cov_px2) -> dict:
-    """The attitude bound (arcsec) from per-star position covariances
-    (:func:`attitude_fisher_px`): ``cross_boresight_arcsec`` = sqrt(P_xx + P_yy),
-    ``roll_arcsec`` = sqrt(P_zz), ``total_arcsec`` = sqrt(trace P), P the inverse Fisher, as
-    :func:`starbench.processing.attitude_crlb`."""
+    """The attitude's Cramér-Rao bound (arcsec) from the stars' position covariances.
+
+    Parameters
+    ----------
+    jac_px_rad : ndarray (n, 2, 3)
+        d(x, y)/d(rotation vector) of each star (px/rad), as :func:`attitude_fisher_px` takes.
+    cov_px2 : ndarray (n, 2, 2)
+        Each star's position covariance (px^2).
+
+    Returns
+    -------
+    dict
+        ``cross_boresight_arcsec`` = sqrt(P_xx + P_yy), ``roll_arcsec`` = sqrt(P_zz),
+        ``total_arcsec`` = sqrt(trace P), P the inverse Fisher, as
+        :func:`starbench.processing.attitude_crlb`.
+    """
     p = np.linalg.inv(attitude_fisher_px(jac_px_rad, cov_px2))
     k = 180.0 / math.pi * 3600.0
     return {"cross_boresight_arcsec": float(math.sqrt(p[0, 0] + p[1, 1]) * k),

@@ -25,17 +25,35 @@ def find_candidates(image, *, threshold_sigma: float = CANDIDATE_THRESHOLD_SIGMA
                     min_area_px: int = CANDIDATE_MIN_AREA_PX, max_windows: int = MAX_WINDOWS,
                     also_threshold_sigma: float | None = CANDIDATE_ALSO_THRESHOLD_SIGMA,
                     background=None, plain_detections=None):
-    """Candidate trails for window restoration: (n, 2) light centres (x, y) in px.
+    """Candidate trails for window restoration: their light centres on the blurred frame.
 
-    The union of two detection passes on the blurred frame
-    (:func:`starbench.processing.detect`): one with the module's ``CANDIDATE_*`` settings (a
-    2 px filter, for long faint trails) and, unless ``also_threshold_sigma`` is None, the
-    plain pass (1 px filter at ``also_threshold_sigma``, the blurred pipeline's own
-    detection, so no trail that the blurred frame shows goes without a window). Candidates
-    within 3 px of a stronger one are merged; the ``max_windows`` strongest by SNR are kept.
-    No candidates: an empty (0, 2) array (no warning: the caller decides).
-    ``plain_detections``: the plain pass's result if the caller already has it (the same
-    frame, background and settings), so it is not computed twice.
+    The union of two detection passes (:func:`starbench.processing.detect`): one with the
+    module's ``CANDIDATE_*`` settings (a 2 px filter, for long faint trails) and, unless
+    ``also_threshold_sigma`` is None, the plain pass (1 px filter, the blurred pipeline's own
+    detection, so no trail the blurred frame shows goes without a window). Candidates within
+    3 px of a stronger one are merged; the ``max_windows`` strongest by SNR are kept.
+
+    Parameters
+    ----------
+    image : array_like (H, W)
+        The blurred frame (DN).
+    threshold_sigma, filter_sigma_px, min_area_px : float, float, int
+        The candidate pass's detection settings.
+    max_windows : int
+        Most candidates kept.
+    also_threshold_sigma : float or None
+        Threshold of the plain pass; None: no plain pass.
+    background : Background, optional
+        The frame's background mesh, if the caller has it.
+    plain_detections : pandas.DataFrame, optional
+        The plain pass's result if the caller already has it (same frame, background and
+        settings), so it is not computed twice.
+
+    Returns
+    -------
+    ndarray (n, 2)
+        Light centres (x, y) in px; (0, 2) when there are none (no warning: the caller
+        decides).
     """
     import warnings
 

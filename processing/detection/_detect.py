@@ -54,12 +54,19 @@ class NoStarsFoundWarning(UserWarning):
 
 @dataclass(frozen=True, eq=False)
 class Background:
-    """Background level and noise maps (image units, float32, the frame's shape).
+    """Background level and noise maps of a frame (:func:`background_mesh`).
 
-    ``smoothed_rms`` (optional) is the rms of the noise *after* the detection filter, for frames
-    whose noise is not white (restored or denoised frames, where the filter's white-noise gain
-    does not apply); :func:`detect` uses it, when given, in place of its own estimate. It must
-    have been computed for the ``filter_sigma_px`` that ``detect`` is called with.
+    Attributes
+    ----------
+    level, rms : ndarray (H, W), float32
+        Background level and noise rms (image units).
+    global_rms : float
+        One rms for the whole frame.
+    smoothed_rms : ndarray (H, W), optional
+        The rms of the noise *after* the detection filter, for frames whose noise is not
+        white (restored or denoised frames, where the filter's white-noise gain does not
+        apply); :func:`detect` uses it, when given, in place of its own estimate. It must have
+        been computed for the ``filter_sigma_px`` that ``detect`` is called with.
     """
 
     level: np.ndarray

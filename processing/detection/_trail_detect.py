@@ -1,7 +1,5 @@
 """Matched-filter detection of motion-blurred stars: :func:`detect_trails`.
 
-STATUS: usable
-
 A star trailed over the focal plane by a known angular rate has a known shape: the motion PSF
 of Sec. 4 (Eq. 12, :func:`~starbench.processing.motion_psf`) convolved with the optical PSF.
 For white noise of rms sigma, the optimal linear detector of a signal of known shape K (sum 1)
@@ -42,7 +40,7 @@ The rate is the :class:`~starbench.scenes.Rate` :func:`~starbench.processing.pro
 (the truth, or the gyro's reading in sweeps with ``gyro_*`` parameters, as for restoration);
 a wrong rate mismatches the
 template: at 10 deg/s about x a 0.5 deg/s gyro bias left 1 of 2 frames identified and a
-2 deg/s bias none (``eval run --sweep gyro_bias_deg_s=0,0.5,2``, 2 runs: a first look).
+2 deg/s bias none (``eval run --sweep gyro_bias_deg_s=0,0.5,2``, 2 runs only).
 
 Each excursion is one detection at its maximum (dropped when that maximum touches the edge of
 the tested area: the star then lies beyond it, its trail cut by the frame), refined to
@@ -138,11 +136,26 @@ POSITION_SIGMA_FLOOR_PX = 0.5
 
 
 def position_sigma_px(snr, length_px, psf_sigma_px: float) -> np.ndarray:
-    """Scale of a detection's position error (px), for relative weights: across the trail
-    the Gaussian profile's ``sqrt(2) sigma_psf / SNR`` (Fisher information of a shift,
-    sum(h'^2) / sum(h^2) = 1 / (2 sigma^2)), along it the change-point scale
+    """Scale of a trail detection's position error (px), for relative weights.
+
+    Across the trail the Gaussian profile's ``sqrt(2) sigma_psf / SNR`` (Fisher information of a
+    shift, sum(h'^2) / sum(h^2) = 1 / (2 sigma^2)), along it the change-point scale
     ``2 L / SNR^2`` of the triangle's maximum (module notes), summed in quadrature with
-    :data:`POSITION_SIGMA_FLOOR_PX`."""
+    :data:`POSITION_SIGMA_FLOOR_PX`.
+
+    Parameters
+    ----------
+    snr : array_like
+        The detections' matched-filter SNR.
+    length_px : array_like
+        Trail length L (px).
+    psf_sigma_px : float
+        Optical PSF sigma (px).
+
+    Returns
+    -------
+    ndarray
+    """
     s = np.maximum(np.asarray(snr, dtype=float), 1e-3)
     length = np.asarray(length_px, dtype=float)
     return np.sqrt((math.sqrt(2.0) * float(psf_sigma_px) / s) ** 2
@@ -169,8 +182,22 @@ def expected_false_alarms(threshold: float, area_px: float, kernel) -> float:
 
 
 def threshold_for_false_alarms(false_alarms: float, area_px: float, kernel) -> float:
-    """The threshold u (in sigma of z) with ``expected_false_alarms(u) = false_alarms``, on the
-    decreasing branch u > 1."""
+    """The threshold u (in sigma of z) at which the expected number of false excursions is
+    ``false_alarms`` (Euler characteristic, module notes), on the decreasing branch u > 1.
+
+    Parameters
+    ----------
+    false_alarms : float
+        Expected false detections over ``area_px``.
+    area_px : float
+        Searched area (px^2).
+    kernel : ndarray
+        The matched-filter template.
+
+    Returns
+    -------
+    float
+    """
     from scipy.optimize import brentq
 
     if not (math.isfinite(false_alarms) and false_alarms > 0):

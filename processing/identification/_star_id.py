@@ -69,7 +69,17 @@ MIN_IDENTIFIED = 5
 
 @dataclass(frozen=True)
 class TrackingPrior:
-    """A previous attitude (``b = A r``), the sensor-frame angular rate and the time since."""
+    """A previous attitude and the motion since, for tracking identification.
+
+    Attributes
+    ----------
+    matrix : ndarray (3, 3)
+        The previous attitude ``A`` (``b = A r``: reference to sensor frame).
+    omega_rad_s : array_like (3,)
+        Angular rate (rad/s, sensor frame).
+    dt_s : float
+        Time since that attitude (s).
+    """
 
     matrix: np.ndarray
     omega_rad_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -635,22 +645,41 @@ def attitude_crlb(body_vectors, sigma_rad) -> dict:
 def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, var0,
            gain=None, prnu: float = 0.0, saturation=None, pixel_aspect: float = 1.0,
            body_fn=None) -> tuple[Identification, np.ndarray]:
-    """Fine centroids of the identified stars and the attitude again from them.
+    """Fine centroids of the identified stars, and the attitude again from them.
 
     The identified detections (``xy_px[idn.detection_index]``) are re-centroided by the
-    maximum-likelihood PSF fit (:func:`~starbench.processing.centroids._psffit.fit_gaussian_batch`,
-    noise
-    model ``var0, gain, prnu, saturation`` in image units); each star's weight is the inverse
-    of its Cramér-Rao variance at the fitted flux (:func:`~starbench.processing.centroids._psffit.
-    gaussian_fisher`), five times smaller where the fit failed and its first centroid is kept;
-    then :func:`robust_solve` over the stars that are not blended. Returns the new
-    Identification and the (k, 2) refined positions.
+    maximum-likelihood PSF fit (``fit_gaussian_batch``); each star's weight is the inverse of
+    its Cramér-Rao variance at the fitted flux (:func:`~starbench.processing.gaussian_fisher`),
+    five times smaller where the fit failed (its first centroid is then kept); then
+    :func:`robust_solve` over the stars that are not blended.
 
-    ``body_fn(x, y, f_px)``, when given, turns the refined pixel positions into the unit
-    sensor-frame directions solved from (a rolling-shutter frame's detections timed by row
-    and carried to mid-frame,
-    :func:`starbench.processing.attitude._rolling_shutter.body_at_reference`);
-    default the pinhole with this identification's focal length and parity.
+    Parameters
+    ----------
+    image : array_like (H, W)
+        The frame (image units, DN).
+    xy_px : ndarray (n, 2)
+        All detections' positions (px).
+    idn : Identification
+        The match to refine.
+    database : PatternDB
+        The pattern database (the stars' catalogue vectors).
+    psf_sigma_px : float
+        Gaussian PSF sigma (px) of the fit.
+    var0, gain, prnu, saturation
+        The noise model in image units (``gaussian_fisher``).
+    pixel_aspect : float
+        Pixel height over width.
+    body_fn : callable, optional
+        ``body_fn(x, y, f_px)`` -> unit sensor-frame directions (n, 3) (e.g. a rolling-shutter
+        frame's detections carried to mid-frame, ``body_at_reference``); default the pinhole
+        with this identification's focal length and parity.
+
+    Returns
+    -------
+    Identification
+        The refined match and attitude.
+    ndarray (k, 2)
+        The refined positions (px).
     """
     from ..centroids._psffit import fit_gaussian_batch, gaussian_fisher
 
@@ -705,8 +734,18 @@ def _sigma_info(v, sig_rad) -> dict:
 
 
 def sigma_from_fisher(fisher: np.ndarray) -> np.ndarray:
-    """sqrt of the mean of the x and y CRLB variances of (n, 4, 4) Fisher matrices; NaN
-    where a matrix is singular."""
+    """The centroid's Cramér-Rao sigma from Fisher matrices of (x, y, F, B).
+
+    Parameters
+    ----------
+    fisher : ndarray (n, 4, 4)
+        Fisher matrices (:func:`~starbench.processing.gaussian_fisher`).
+
+    Returns
+    -------
+    ndarray (n,)
+        sqrt of the mean of the x and y CRLB variances (px); NaN where a matrix is singular.
+    """
     det = np.linalg.det(fisher)
     ok = np.isfinite(det) & (np.abs(det) > 0)
     out = np.full(len(fisher), np.nan)
@@ -813,28 +852,56 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     """Detect, centroid and identify the stars of one image (any frame, no scene).
 
     Static (no rate, or one whose trails stay under :data:`COMPACT_TRAIL_PX`): detection is
-    :func:`~starbench.processing.detect` with its own background mesh and a
-    ``threshold_sigma`` threshold, centroids the thresholded centre of gravity; with
-    ``psf_sigma_px`` the identified stars are then refined by :func:`refine` (noise: the
-    detections' background rms, no shot-noise term, saturation at ``saturation_level``,
-    default the frame's histogram pile-up,
-    :func:`~starbench.processing.detection._detect.saturation_from_histogram`).
+    :func:`~starbench.processing.detect` with its own background mesh, centroids the
+    thresholded centre of gravity; with ``psf_sigma_px`` the identified stars are then refined
+    by :func:`refine` (noise: the detections' background rms, no shot-noise term, saturation at
+    ``saturation_level``, default the frame's histogram pile-up). With a rate: the
+    matched-filter trail detector (:func:`~starbench.processing.detect_trails`, templates of
+    that rate), its positions weighted by their own error scale and identified with
+    :data:`TRAIL_RATIO_TOL` / :data:`TRAIL_PATTERN_TOL_PX`; the attitude is the mid-exposure
+    one.
 
-    With a rate (``omega_rad_s``, sensor frame, and ``exposure_s``): the matched-filter trail
-    detector (:func:`~starbench.processing.detect_trails`, templates of that rate and
-    ``psf_sigma_px``), its positions weighted by their own error scale and identified with
-    :data:`TRAIL_RATIO_TOL` / :data:`TRAIL_PATTERN_TOL_PX`; the attitude is the mid-exposure one.
+    ``blind=True``: when the static solve finds no match and its detections show trails
+    (:func:`looks_blurred`), the rate is estimated from the frame and each candidate rate is
+    tried. Every attempt is held to ``false_match_probability`` divided by the number of
+    attempts that could be made (Bonferroni), and the reported probability is multiplied back.
 
-    ``blind=True`` (``exposure_s`` required): when the static solve finds no match and its
-    detections show trails (:func:`looks_blurred`), the rate is estimated from the frame
-    (:func:`~starbench.processing.identification._trail_rate.estimate_rates`) and each candidate is
-    tried as
-    a given rate. Every attempt is held to
-    ``false_match_probability`` divided by the number of attempts that could be made
-    (Bonferroni), and the reported probability is multiplied back. ``kwargs`` go to
-    :func:`identify`. Returns (Identification, detections DataFrame); ``info["rate"]`` says
-    which rate was used (``source``: 'given', 'estimated', or absent for static) and, when
-    estimated, its components and 1-sigma uncertainty in deg/s.
+    Parameters
+    ----------
+    image : array_like (H, W)
+        The frame (DN).
+    database : PatternDB
+        The pattern database.
+    focal_length_px : float
+        Focal length (px).
+    fov_max_error : float
+        Relative uncertainty of the focal length the match allows.
+    pixel_aspect : float
+        Pixel height over width.
+    parity : {1, -1} or None
+        The image's handedness; None tries both.
+    threshold_sigma : float
+        Detection threshold (rms of the smoothed noise).
+    psf_sigma_px : float or None
+        Optical PSF sigma (px) for the refinement and the trail templates; None: no refinement.
+    saturation_level : float, optional
+        DN at which a pixel saturates (default from the histogram).
+    omega_rad_s : array_like (3,), optional
+        Angular rate (rad/s, sensor frame); with ``exposure_s`` it selects the trail detector.
+    exposure_s : float, optional
+        Exposure (s); required with ``omega_rad_s`` or ``blind``.
+    blind : bool
+        Estimate the rate from the frame when the static solve fails.
+    **kwargs
+        To :func:`identify`.
+
+    Returns
+    -------
+    Identification
+        ``info["rate"]`` says which rate was used (``source``: 'given', 'estimated', or absent
+        for static) and, when estimated, its components and 1-sigma uncertainty in deg/s.
+    pandas.DataFrame
+        The detections with their centroids.
     """
     import warnings
 

@@ -3,7 +3,7 @@
 Imported only when asked for (``render(scene, renderer="mitsuba")``). It returns the same
 ``Frame`` as the analytic renderer: clean signal in e-, the same label columns.
 
-Mitsuba renders the optics and the motion itself (issue 15): Mitsuba's particle tracer
+Mitsuba renders the optics and the motion itself: Mitsuba's particle tracer
 (``ptracer``) emits light from the stars and connects each particle to ``starbench_thinlens``,
 a sensor plugin written in Python (``_lens``): a thin lens with the scene's aperture whose
 detector lies ``defocus_um`` behind focus, so the defocus disk comes out of the ray geometry,

@@ -1,5 +1,5 @@
 """Measurement: particle tracing (``ptracer``) against path tracing (``path``) for a
-defocused star, at equal Monte Carlo error (issue 15: keep the faster).
+defocused star, at equal Monte Carlo error (the faster one is kept).
 
 Both integrators render the same Mitsuba scene: the built-in ``thinlens`` sensor (the
 paper's plate scale, a blur disk of the scene's radius) looking at a small disk emitter

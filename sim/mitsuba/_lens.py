@@ -255,7 +255,7 @@ def _render_deterministic(mi, dr, scene, *, spp: int, seed: int) -> np.ndarray:
     """``mi.render`` on one Dr.Jit thread: the particles' splats are float32 atomic adds
     into the film, whose sum depends on the order threads reach a pixel (two renders of one
     seed differed by up to 3e-3 e- here, 0.35 e- on the full frame); one thread adds them in
-    one order, so a seed gives the same bytes every time (issue 26). The LLVM kernels stay
+    one order, so a seed gives the same bytes every time. The LLVM kernels stay
     vectorised (SIMD): on this shared 2-core machine (load ~4) a 1024 x 1024 frame at 5 deg/s
     took 0.34 s on one thread against 0.96 s on the default pool (medians of 3)."""
     with _lock:  # the thread count is global to Dr.Jit

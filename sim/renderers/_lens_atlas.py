@@ -1,5 +1,5 @@
 """A field- and wavelength-dependent PSF atlas of a traced lens, and the analytic renderer's
-path through it (``optics = "lens:<name>"``; issue 24, deliverable 4).
+path through it (``optics = "lens:<name>"``).
 
 The atlas is built from :func:`starbench.sim.spot_rays` (the sequential trace of
 ``sim/optics/_raytrace.py``) on a detector ``detector_distance_mm`` behind the last vertex (best
