@@ -130,14 +130,14 @@ def test_compiled_sfc64_words_are_numpys():
     """The physical-mode sampler steps SFC64 itself: with a table whose every column draws
     its own index, the output is the top bits of each word; those, and the generator state
     after all the words, equal numpy's SFC64 from the same state."""
-    from starbench.sim.noise import _noise
+    from starbench.sim.noise import _alias
 
     k, n = 1 << 16, 50_000
-    packed = _noise._pack_alias(np.ones((1, k)), np.arange(k)[None, :])  # prob 1: no aliases
+    packed = _alias.pack_alias(np.ones((1, k)), np.arange(k)[None, :])  # prob 1: no aliases
     ref = np.random.SFC64(2024)
     state = np.array(ref.state["state"]["state"], dtype=np.uint64)
     out = np.empty(n, np.float32)
-    _noise._sample_dark_sfc(out, state, np.arange(n), np.array([0, n]), packed)
+    _alias.sample_dark_sfc(out, state, np.arange(n), np.array([0, n]), packed)
     words = ref.random_raw(n)
     assert np.array_equal(out.astype(np.int64), (words >> np.uint64(48)).astype(np.int64))
     assert np.array_equal(state, np.array(ref.state["state"]["state"], dtype=np.uint64))

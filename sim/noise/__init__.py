@@ -12,9 +12,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "CALIBRATIONS", "calibration_for", "dark_scale", "master_dark", "master_dark_cached",
             "master_flat",
         ],
-        "_noise": [
-            "apply_noise", "check_frame", "cosmic_charge", "cosmic_hits", "fixed_patterns",
-            "hot_pixel_mask", "sky_map",
-        ],
+        "_noise": ["apply_noise", "check_frame", "fixed_patterns", "hot_pixel_mask", "sky_map"],
+        "_cosmic": ["cosmic_charge", "cosmic_hits"],
     },
 )

@@ -9,12 +9,12 @@ Two implementations of one model:
   has a *discrete* output distribution, P(DN = d), that depends only on its mean dark level.
   That distribution is computed exactly once per sensor (Poisson pmf convolved with the
   Gaussian read noise, integrated over each DN bin, clipped to the ADC range), and each dark
-  pixel's DN is drawn from it with one 64-bit word (Walker's alias method). Pixels with star
-  signal take the direct path, except that a faint one (mean star signal < 0.5 e-, most of a
-  trail's wings) first draws its star electrons alone and keeps its dark-pixel value when
-  there are none (Poisson thinning: exact, :func:`_lit_physical`). Both give the same
-  distribution (tested); the fast one costs one word per dark pixel instead of a Poisson and
-  a Gaussian draw.
+  pixel's DN is drawn from it with one 64-bit word (Walker's alias method, ``_alias``). Pixels
+  with star signal take the direct path, except that a faint one (mean star signal < 0.5 e-,
+  most of a trail's wings) first draws its star electrons alone and keeps its dark-pixel value
+  when there are none (Poisson thinning: exact, :func:`_lit_physical`). Both give the same
+  distribution (tested); the fast one costs one word per dark pixel instead of a Poisson and a
+  Gaussian draw.
 
 Where the words come from: in physical mode from an SFC64 generator seeded by ``rng`` and
 stepped in compiled code (numpy's SFC64 bit for bit, tested; 4.7 -> ~1 ns per word against
@@ -26,7 +26,7 @@ whole electrons, so that dark pixels fall into a few hundred classes; that is th
 fixed pattern. A stray-light ramp (whole e- per pixel too) is folded into those classes.
 Pixels the alias tables do not cover are drawn by the direct model after the fast passes
 (:func:`_special_physical`): hot pixels, classes beyond ``MAX_CLASSES`` and pixels hit by
-cosmic rays (:func:`cosmic_hits`: Poisson count per exposure, isotropic incidence, track
+cosmic rays (``_cosmic``: Poisson count per exposure, isotropic incidence, track
 length from the sensitive depth, charge per um of silicon path).
 
 Read-out chain (physical mode): e = min(e, full well), optionally compressed near full well
@@ -48,9 +48,11 @@ import numpy as np
 from starbench.scenes import Scene
 
 from .._diskcache import cached_arrays
+from ._alias import build_alias, pack_alias, sample_dark, sample_dark_sfc, sfc64_state
+from ._cosmic import cosmic_charge, cosmic_hits
 
-__all__ = ["apply_noise", "apply_noise_direct", "fixed_patterns", "check_frame", "cosmic_hits",
-           "cosmic_charge", "hot_pixel_mask", "sky_map"]
+__all__ = ["apply_noise", "apply_noise_direct", "fixed_patterns", "check_frame", "hot_pixel_mask",
+           "sky_map"]
 
 
 def check_frame(image, name: str = "clean_e") -> np.ndarray:
@@ -224,72 +226,6 @@ def _nonlinear(e, nl: float, fw: float):
     return e * (1.0 - nl * np.minimum(e, fw) / fw)
 
 
-# --------------------------------------------------------------------------- cosmic rays
-def cosmic_hits(scene: Scene, shape=None, rng=None):
-    """Cosmic-ray tracks of one exposure (a DataFrame, one row per particle).
-
-    Count ~ Poisson(rate x array area x T); entry point uniform on the array; azimuth
-    uniform; zenith angle of an isotropic flux through a plane, p(theta) ~ cos theta
-    sin theta (cos theta = sqrt(u)); the track crosses the sensitive depth d, so its length
-    on the array is d tan theta and its path in silicon d / cos theta; charge = path x
-    ``cosmic_e_per_um`` x a Landau-like (Moyal, scale 0.2) fluctuation. Columns: x0_px,
-    y0_px, x1_px, y1_px, theta_deg, charge_e.
-    """
-    import pandas as pd
-
-    s = scene.sensor
-    shape = (s.height_px, s.width_px) if shape is None else tuple(shape)
-    rng = np.random.default_rng(rng)
-    area_cm2 = shape[0] * shape[1] * (s.pixel_pitch_um * 1e-4) ** 2
-    n = int(rng.poisson(s.cosmic_rate_cm2_s * area_cm2 * s.exposure_s))
-    x0 = rng.uniform(-0.5, shape[1] - 0.5, n)
-    y0 = rng.uniform(-0.5, shape[0] - 0.5, n)
-    phi = rng.uniform(0.0, 2.0 * math.pi, n)
-    cos_t = np.sqrt(rng.uniform(0.0, 1.0, n))
-    cos_t = np.maximum(cos_t, 1e-3)  # grazing tracks capped at ~1000 depths
-    tan_t = np.sqrt(1.0 - cos_t ** 2) / cos_t
-    length_px = s.cosmic_depth_um * tan_t / s.pixel_pitch_um
-    path_um = s.cosmic_depth_um / cos_t
-    # Moyal(loc 1, scale 0.2) as scipy.stats.moyal draws it (-log of a Gamma(1/2, scale 2)
-    # variate; the same draws bit for bit) without importing scipy.stats (0.3 s).
-    moyal = -np.log(rng.standard_gamma(0.5, n) * 2.0) * 0.2 + 1.0
-    fluct = np.maximum(moyal, 0.05)
-    return pd.DataFrame({
-        "x0_px": x0, "y0_px": y0,
-        "x1_px": x0 + length_px * np.cos(phi), "y1_px": y0 + length_px * np.sin(phi),
-        "theta_deg": np.degrees(np.arccos(cos_t)),
-        "charge_e": path_um * s.cosmic_e_per_um * fluct,
-    })
-
-
-def cosmic_charge(hits, shape) -> tuple[np.ndarray, np.ndarray]:
-    """(flat pixel indices, e-) of the charge the tracks leave: each track sampled every
-    0.25 px, its charge shared equally between the samples and split bilinearly between the
-    four nearest pixel centres; charge falling off the array is lost."""
-    h, w = shape
-    idx_all, val_all = [], []
-    for x0, y0, x1, y1, q in hits[["x0_px", "y0_px", "x1_px", "y1_px", "charge_e"]].itertuples(
-            index=False):
-        n = max(1, int(math.ceil(math.hypot(x1 - x0, y1 - y0) / 0.25)))
-        t = (np.arange(n) + 0.5) / n
-        x = x0 + t * (x1 - x0)
-        y = y0 + t * (y1 - y0)
-        ix, iy = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-        fx, fy = x - ix, y - iy
-        for dx, dy, wgt in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
-                            (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-            jj, ii = ix + dx, iy + dy
-            ok = (jj >= 0) & (jj < w) & (ii >= 0) & (ii < h)
-            idx_all.append(ii[ok] * w + jj[ok])
-            val_all.append(wgt[ok] * (q / n))
-    if not idx_all:
-        return np.zeros(0, np.int64), np.zeros(0)
-    idx = np.concatenate(idx_all)
-    val = np.concatenate(val_all)
-    uniq, inv = np.unique(idx, return_inverse=True)
-    return uniq, np.bincount(inv, weights=val)
-
-
 def _gain(scene: Scene) -> float:
     return scene.gain_e_per_dn
 
@@ -370,7 +306,7 @@ def _dark_tables(classes: tuple[int, int], sky_e: float, clamp_e: float, read_e:
             float(gain), float(bias), int(adc_max), float(full_well), float(nl), float(fw_nl))
     cdf, packed = cached_arrays(
         "dark", args, lambda: _compute_dark_tables(*args),
-        code=(_compute_dark_tables, _nonlinear, _build_alias, _pack_alias))
+        code=(_compute_dark_tables, _nonlinear, build_alias, pack_alias))
     return cdf, packed
 
 
@@ -413,126 +349,8 @@ def _compute_dark_tables(classes: tuple[int, int], sky_e: float, clamp_e: float,
     cdf[:, adc_max] = 1.0
     np.clip(cdf, 0.0, 1.0, out=cdf)
     np.maximum.accumulate(cdf, axis=1, out=cdf)
-    prob, alias = _build_alias(cdf)
-    return cdf, _pack_alias(prob, alias)
-
-
-@numba.njit(cache=True, nogil=True)
-def _build_alias(cdf):  # pragma: no cover
-    """Walker/Vose alias tables of each row's pmf (exact O(1) sampling, no search)."""
-    nq, k = cdf.shape
-    prob = np.empty((nq, k))
-    alias = np.empty((nq, k), dtype=np.int32)
-    small = np.empty(k, dtype=np.int64)
-    large = np.empty(k, dtype=np.int64)
-    scaled = np.empty(k)
-    for q in range(nq):
-        prev = 0.0
-        for d in range(k):
-            scaled[d] = (cdf[q, d] - prev) * k
-            prev = cdf[q, d]
-        ns = 0
-        nl = 0
-        for d in range(k):
-            if scaled[d] < 1.0:
-                small[ns] = d
-                ns += 1
-            else:
-                large[nl] = d
-                nl += 1
-        while ns > 0 and nl > 0:
-            ns -= 1
-            sm = small[ns]
-            lg = large[nl - 1]
-            prob[q, sm] = scaled[sm]
-            alias[q, sm] = lg
-            scaled[lg] = (scaled[lg] + scaled[sm]) - 1.0
-            if scaled[lg] < 1.0:
-                nl -= 1
-                small[ns] = lg
-                ns += 1
-        for i in range(nl):
-            prob[q, large[i]] = 1.0
-            alias[q, large[i]] = large[i]
-        for i in range(ns):
-            prob[q, small[i]] = 1.0
-            alias[q, small[i]] = small[i]
-    return prob, alias
-
-
-@numba.njit(inline="always")
-def _alias_draw(row, word, k):  # pragma: no cover
-    """One DN from a class's packed alias row (:func:`_pack_alias`) and one 64-bit word.
-
-    u = the word's top 53 bits in (0, 1); column j = floor(u K) and the fraction f = u K - j
-    decide j (f < prob[j]) or alias[j], both read from ``row[j] = alias[j] + prob[j]`` (one
-    load). The largest word rounds to u K = K: the row's guard column.
-    """
-    # the top 53 bits as a signed integer (the same value; the unsigned conversion is slower)
-    x = (np.float64(np.int64(word >> np.uint64(11))) + 0.5) * (k / 9007199254740992.0)
-    j = np.int64(x)
-    v = row[j]
-    a = np.int64(v)
-    return np.float32(j if (x - j) < (v - a) else a)
-
-
-@numba.njit(cache=True, nogil=True)
-def _sample_dark(dn, raw, order, starts, packed):  # pragma: no cover
-    """Alias-method draw of each dark pixel's DN from its class's exact pmf, one word of
-    ``raw`` each (:func:`_alias_draw`). Pixels are visited class by class (``order`` sorts
-    them by dark class, ``starts`` marks where each class begins) so each class's table
-    stays cached."""
-    k = packed.shape[1] - 1  # the last column is a guard
-    for q in range(starts.size - 1):
-        row = packed[q]
-        for n in range(starts[q], starts[q + 1]):
-            dn[order[n]] = _alias_draw(row, raw[n], k)
-
-
-@numba.njit(inline="always")
-def _rotl64(x, k):  # pragma: no cover
-    return (x << np.uint64(k)) | (x >> np.uint64(64 - k))
-
-
-@numba.njit(cache=True, nogil=True)
-def _sample_dark_sfc(dn, state, order, starts, packed):  # pragma: no cover
-    """:func:`_sample_dark` with its 64-bit words drawn here, by numpy's SFC64 generator
-    (Doty-Humphrey's small fast counting generator) stepped in compiled code from
-    ``state`` = SFC64's (a, b, c, counter), which is advanced in place. The same words as
-    ``numpy.random.SFC64.random_raw`` from that state (tested), without a call per word."""
-    k = packed.shape[1] - 1  # the last column is a guard
-    a, b, c, w = state[0], state[1], state[2], state[3]
-    for q in range(starts.size - 1):
-        row = packed[q]
-        for n in range(starts[q], starts[q + 1]):
-            word = a + b + w
-            w += np.uint64(1)
-            a = b ^ (b >> np.uint64(11))
-            b = c + (c << np.uint64(3))
-            c = _rotl64(c, 24) + word
-            dn[order[n]] = _alias_draw(row, word, k)
-    state[0], state[1], state[2], state[3] = a, b, c, w
-
-
-def _sfc64_state(rng: np.random.Generator) -> np.ndarray:
-    """State (a, b, c, counter) of an SFC64 generator seeded from four words of ``rng``."""
-    sfc = np.random.SFC64(rng.bit_generator.random_raw(4))
-    return np.array(sfc.state["state"]["state"], dtype=np.uint64)
-
-
-def _pack_alias(prob: np.ndarray, alias: np.ndarray) -> np.ndarray:
-    """alias + prob in one float64 (prob < 1; where prob is 1 the alias is the column itself,
-    so either choice gives the same outcome). The fraction keeps prob to ~1e-13 for a 10-bit
-    ADC (4 ulp of the largest alias, so that alias + prob never rounds up to alias + 1)."""
-    k = prob.shape[1]
-    cap = min(1.0 - 2.0 ** -40, 1.0 - 4.0 * float(np.spacing(np.float64(k))))
-    packed = np.empty((prob.shape[0], k + 1))
-    packed[:, :k] = alias.astype(np.float64) + np.minimum(prob, cap)
-    # guard column: the largest 53-bit word gives u K = K exactly after rounding (p = 2^-53);
-    # it reads this column, whose zero fraction selects the alias K - 1 (the top DN)
-    packed[:, k] = k - 1
-    packed.setflags(write=False)
-    return packed
+    prob, alias = build_alias(cdf)
+    return cdf, pack_alias(prob, alias)
 
 
 #: at most this many whole-e- background classes get an alias table (2 x 8 MB for a 10-bit
@@ -635,7 +453,7 @@ def apply_noise(clean_e, scene: Scene, rng=None, *, defects: bool = False):
     out = np.empty(clean.shape, dtype=np.float32)
     flat = out.reshape(-1)
     if nz.mode == "physical":
-        _sample_dark_sfc(flat, _sfc64_state(rng), order, starts, packed)
+        sample_dark_sfc(flat, sfc64_state(rng), order, starts, packed)
         if nz.shot:
             _lit_physical(clean, flat, scene, rng, lay)  # the usual case, compiled passes
         else:
@@ -649,7 +467,7 @@ def apply_noise(clean_e, scene: Scene, rng=None, *, defects: bool = False):
         return out
     # paper mode keeps drawing its words from rng itself (the stream that the published
     # Table 2 figures were measured with)
-    _sample_dark(flat, rng.bit_generator.random_raw(clean.size), order, starts, packed)
+    sample_dark(flat, rng.bit_generator.random_raw(clean.size), order, starts, packed)
     idx = np.flatnonzero(clean > 0)  # pixels with star signal (a bool mask is faster)
     if idx.size:
         sel, dn = _lit_pixels(clean.reshape(-1)[idx], idx, scene, rng, None)
