@@ -1,5 +1,5 @@
-"""starbench.sim: star tracks, PSFs, radiometry, renderers, noise, calibration frames, the gyro,
-frame I/O (the camera model is starbench.scenes.Camera)."""
+"""starbench.sim: star tracks, PSFs, radiometry, renderers, labels, noise, calibration frames,
+the gyro, frame I/O (the camera model is starbench.scenes.Camera)."""
 
 # Names load on first use (SPEC 1, lazy_loader): `import starbench.X` and the CLI's
 # --help stay free of numpy, scipy, pandas and numba until a command needs them.
@@ -10,11 +10,14 @@ __getattr__, __dir__, __all__ = _lazy.attach(
     submod_attrs={
         "renderers": [
             "LensAtlas", "atlas_for", "band_weights", "build_atlas", "dithered", "render_lens",
-            "spectral_bands", "RENDERERS", "render", "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES",
-            "SKY_DEPTH_MAG", "camera_for", "distortion_margin_deg", "field_stars", "frame_meta",
-            "noise_sigma_e", "peak_snr", "render_analytic", "rotate_about", "start_frame_e",
+            "spectral_bands", "RENDERERS", "render", "Frame", "render_analytic", "start_frame_e",
+            "SKY_DEPTH_MAG", "camera_for", "distortion_margin_deg", "field_stars",
         ],
-        "tracks": ["star_rotation", "track_px", "GYRO_PARAMS", "gyro_rate", "processing_rate"],
+        "labels": ["LABEL_COLUMNS", "frame_meta"],
+        "tracks": [
+            "star_rotation", "track_px", "GYRO_PARAMS", "gyro_rate", "processing_rate",
+            "rotate_about",
+        ],
         "noise": [
             "CALIBRATIONS", "calibration_for", "dark_scale", "master_dark", "master_dark_cached",
             "master_flat", "apply_noise", "check_frame", "cosmic_charge", "cosmic_hits",
@@ -36,6 +39,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         "radiometry": [
             "dark_clip_fraction", "mag_for_peak_snr", "peak_fraction_centred", "peak_snr_static",
             "radiometry_summary", "saturation_signal_e", "saturation_v_mag",
+            "MASTER_DARK_FRAMES", "noise_sigma_e", "peak_snr",
         ],
     },
 )

@@ -254,7 +254,7 @@ def test_directions_carried_to_the_reference_time():
     t_ref = sc.sensor.reference_time_s
     carried = directions_at(cam.unproject(lab["x_start_px"], lab["y_start_px"]),
                             sc.motion.omega_rad_s, t, t_ref)
-    from starbench.sim.renderers._analytic import star_directions, track_xy
+    from starbench.sim.tracks._exact_tracks import star_directions, track_xy
 
     v0, axis, wmag = star_directions(sc, stars)
     x, y = track_xy(cam, v0, axis, wmag, np.full((2, 1), t_ref))

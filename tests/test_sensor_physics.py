@@ -16,18 +16,14 @@ from scipy import integrate, stats
 from starbench.processing import calibrate
 from starbench.scenes import ConfigError, Sensor, load_scene
 from starbench.sim import apply_noise, master_dark, render
-from starbench.sim.noise._noise import (
-    apply_noise_direct,
-    cosmic_charge,
-    cosmic_hits,
-    hot_pixel_mask,
-)
+from starbench.sim.noise._cosmic import cosmic_charge, cosmic_hits
+from starbench.sim.noise._noise import apply_noise_direct, hot_pixel_mask
+from starbench.sim.radiometry._noise_sigma import noise_sigma_e
 from starbench.sim.radiometry._radiometry import (
     radiometry_summary,
     saturation_signal_e,
     saturation_v_mag,
 )
-from starbench.sim.renderers._analytic import noise_sigma_e
 
 SHAPE = (256, 256)
 N = SHAPE[0] * SHAPE[1]

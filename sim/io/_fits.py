@@ -158,7 +158,7 @@ def write_fits_frame(path, frame, noisy_dn, scene, *, extra_meta: dict | None = 
     import pandas as pd
     from scipy.spatial.transform import Rotation
 
-    from ..renderers._analytic import camera_for
+    from ..renderers._field import camera_for
     from ._frame_files import jsonable, labels_path
 
     path = Path(path)

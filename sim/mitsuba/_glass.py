@@ -547,18 +547,12 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     positions, with ``electrons`` the traced light on the detector and ``x/y_centroid_px`` the
     sequential numpy trace's light centre of a global-shutter frame, ``sim.optics._raytrace``), and
     ``meta['mitsuba']`` with the per-star MC error of the centroid over ``replicas``."""
-    from ..renderers._analytic import (
-        LABEL_COLUMNS,
-        Frame,
-        field_stars,
-        frame_meta,
-        peak_pixels,
-        peak_snr,
-        render_analytic,
-        rotate_about,
-        star_colours,
-        star_directions,
-    )
+    from ..labels._frame_meta import frame_meta
+    from ..labels._labels import LABEL_COLUMNS, peak_pixels
+    from ..radiometry._noise_sigma import peak_snr
+    from ..renderers._analytic import Frame, render_analytic
+    from ..renderers._field import field_stars, star_colours
+    from ..tracks._exact_tracks import rotate_about, star_directions
 
     rays_per_star = int(rays_per_star)
     if rays_per_star < 64 or rays_per_star & (rays_per_star - 1):
@@ -743,7 +737,7 @@ def traced_centroids(lens, v0, axis, wmag, exposure_s, wavelengths_nm, fractions
     nearest spot moved onto the track is binned into pixels; the bins' centroid, weighted by
     the band's share and the light that passes the lens. Returns (x, y) arrays (n,)."""
     from ..optics._raytrace import spot_rays
-    from ..renderers._analytic import rotate_about
+    from ..tracks._exact_tracks import rotate_about
 
     n_t = 1 if wmag == 0 else int(times)
     tt = (np.arange(n_t) + 0.5) / n_t * exposure_s

@@ -10,23 +10,12 @@ import pandas as pd
 
 from starbench.scenes import Scene
 
-from ..renderers._analytic import (
-    LABEL_COLUMNS,
-    Frame,
-    camera_for,
-    distortion_array,
-    field_stars,
-    frame_meta,
-    peak_pixels,
-    peak_snr,
-    pixel_sampled_centroid,
-    psf_model,
-    render_analytic,
-    rolling_windows,
-    rotate_about,
-    star_colours,
-    star_directions,
-)
+from ..labels._frame_meta import frame_meta
+from ..labels._labels import LABEL_COLUMNS, peak_pixels, pixel_sampled_centroid
+from ..radiometry._noise_sigma import peak_snr
+from ..renderers._analytic import Frame, render_analytic
+from ..renderers._field import camera_for, field_stars, psf_model, star_colours
+from ..tracks._exact_tracks import distortion_array, rolling_windows, rotate_about, star_directions
 from ._lens import render_atlas
 from ._variant import load_mitsuba
 from ._windows import group_owners, plan_atlas
@@ -269,7 +258,7 @@ def _labels(scene, stars, image, deposited, *, physical: bool) -> pd.DataFrame:
             full["electrons"] = e_win * sw / _LABEL_TIMES
             if s.readout == "global":  # rolling: the analytic light centre of the gated track
                 # as the pixel image shows it: each time sample's pixel-sampled PSF centroid
-                # (the analytic labels' rule, sim/renderers/_analytic.py), weighted by cos theta(t)
+                # (the analytic labels' rule, sim/labels/_labels.py), weighted by cos theta(t)
                 psf = psf_model(scene)
                 xs, ys = x, y
                 if psf is not None:

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..renderers._analytic import camera_for, rotate_about, star_directions
+from ..renderers._field import camera_for
+from ..tracks._exact_tracks import rotate_about, star_directions
 
 __all__ = ["Atlas", "plan_atlas", "group_owners", "WINDOW_MARGIN_PX"]
 

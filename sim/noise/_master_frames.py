@@ -24,7 +24,7 @@ import numpy as np
 
 from starbench.scenes import Calibration, Scene
 
-from ..renderers._analytic import MASTER_DARK_FRAMES
+from ..radiometry._noise_sigma import MASTER_DARK_FRAMES
 from ._noise import apply_noise
 
 __all__ = ["CALIBRATIONS", "calibration_for", "dark_scale", "master_dark", "master_dark_cached",

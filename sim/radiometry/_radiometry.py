@@ -10,7 +10,7 @@ from scipy import optimize, special
 
 from starbench.scenes import Scene
 
-from ..renderers._analytic import MASTER_DARK_FRAMES, noise_sigma_e
+from ._noise_sigma import MASTER_DARK_FRAMES, noise_sigma_e
 
 __all__ = ["peak_fraction_centred", "peak_snr_static", "mag_for_peak_snr", "radiometry_summary",
            "saturation_signal_e", "saturation_v_mag", "dark_clip_fraction"]

@@ -1,6 +1,6 @@
-"""Renderers: the exact analytic renderer (with its camera, field query, labels and frame
-metadata), the lens-atlas renderer, and ``render``, which dispatches a scene to one of them (or
-to ``starbench.sim.mitsuba``)."""
+"""Renderers: the exact analytic renderer, the lens-atlas renderer, what both take from a scene
+(camera, field stars, PSF model, colours), and ``render``, which dispatches a scene to one of
+them (or to ``starbench.sim.mitsuba``)."""
 
 # Names load on first use (SPEC 1, lazy_loader), as in the stage's __init__.
 import lazy_loader as _lazy
@@ -14,10 +14,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         ],
         "_choices": ["RENDERERS"],
         "_dispatch": ["render"],
-        "_analytic": [
-            "Frame", "LABEL_COLUMNS", "MASTER_DARK_FRAMES", "SKY_DEPTH_MAG", "camera_for",
-            "distortion_margin_deg", "field_stars", "frame_meta", "noise_sigma_e", "peak_snr",
-            "render_analytic", "rotate_about", "start_frame_e",
-        ],
+        "_analytic": ["Frame", "render_analytic", "start_frame_e"],
+        "_field": ["SKY_DEPTH_MAG", "camera_for", "distortion_margin_deg", "field_stars"],
     },
 )

@@ -552,22 +552,18 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     """The analytic renderer through ``scene``'s traced lens (module notes): clean frame (e-)
     and labels, as :func:`~starbench.sim.renderers._analytic.render_analytic` returns them."""
     from .._kernels import NO_DISTORTION
-    from ._analytic import (
-        Frame,
-        camera_for,
-        check_frame_memory,
+    from ..labels._frame_meta import frame_meta
+    from ..labels._labels import label_table, peak_pixels
+    from ..tracks._exact_tracks import (
         coarse_tracks,
-        field_stars,
-        frame_meta,
-        label_table,
-        peak_pixels,
         rolling_spans,
         rotate_about,
         sample_tracks,
-        star_colours,
         star_directions,
         track_xy,
     )
+    from ._analytic import Frame, check_frame_memory
+    from ._field import camera_for, field_stars, star_colours
 
     s = scene.sensor
     if s.has_distortion:

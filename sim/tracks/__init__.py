@@ -8,6 +8,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
         "_tracks": ["star_rotation", "track_px"],
+        "_exact_tracks": ["rotate_about"],
         "_gyro": ["GYRO_PARAMS", "gyro_rate", "processing_rate"],
     },
 )
