@@ -211,7 +211,20 @@ def write_frame(path: str | os.PathLike[str], frame: Frame, noisy_dn: np.ndarray
 
 
 def read_frame(path: str | os.PathLike[str]) -> tuple[Frame, np.ndarray | None]:
-    """Read FRAME.exr (+ FRAME.parquet if present) -> (Frame, noisy_dn or None)."""
+    """Read a frame written by :func:`write_frame`.
+
+    Parameters
+    ----------
+    path : path
+        ``FRAME.exr``; its labels are read from ``FRAME.parquet`` when present.
+
+    Returns
+    -------
+    Frame
+        Clean signal, labels and metadata.
+    ndarray or None
+        The noisy read-out (DN), if the file has one.
+    """
     import OpenEXR
 
     path = Path(path)

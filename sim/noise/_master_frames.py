@@ -117,8 +117,25 @@ def master_dark(scene, n_frames: int | None = None, *, seed: int = 0,
 
 def master_flat(scene, level_e: float = 20000.0, n_frames: int = 16, *, seed: int = 0,
                 dark=None) -> np.ndarray:
-    """Master flat (relative response, mean 1, float32) from ``n_frames`` exposures of a
-    uniform ``level_e`` (e- per pixel), each minus the master dark, averaged and normalised.
+    """Master flat of the scene's sensor: ``n_frames`` exposures of a uniform ``level_e``,
+    each minus the master dark, averaged and normalised.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+    level_e : float
+        Uniform illumination (e- per pixel).
+    n_frames : int
+        Exposures averaged.
+    seed : int
+        Noise seed.
+    dark : ndarray, optional
+        The master dark to subtract (default :func:`master_dark`).
+
+    Returns
+    -------
+    ndarray (H, W), float32
+        Relative response, mean 1.
     """
     n = _check_n(n_frames)
     if not (np.isfinite(level_e) and level_e > 0):
@@ -136,10 +153,21 @@ def master_flat(scene, level_e: float = 20000.0, n_frames: int = 16, *, seed: in
 
 
 def calibration_for(scene, kind: str | None = None) -> Calibration:
-    """The scene's sensor calibration for processing: ``kind`` 'dark' (the master dark, the
-    bias added back so the frame keeps its DN scale), 'dark+flat' (and the master flat) or
-    'none'; default 'dark' in physical noise mode, 'none' otherwise (the paper's frames have
-    no fixed patterns)."""
+    """The scene's sensor calibration for processing.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+    kind : {'none', 'dark', 'dark+flat'}, optional
+        'dark': the master dark, the bias added back so the frame keeps its DN scale;
+        'dark+flat': and the master flat. Default 'dark' in physical noise mode, 'none'
+        otherwise (the paper's frames have no fixed patterns).
+
+    Returns
+    -------
+    starbench.scenes.Calibration
+        What :func:`starbench.processing.process` takes as ``noise``.
+    """
     if kind is None:
         kind = "dark" if scene.noise.mode == "physical" else "none"
     if kind not in CALIBRATIONS:

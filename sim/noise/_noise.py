@@ -418,7 +418,7 @@ THIN_BELOW_E = 0.5
 
 
 def apply_noise(clean_e, scene: Scene, rng=None, *, defects: bool = False):
-    """Noisy frame in DN (float32; whole numbers when quantised) from the clean signal (e-).
+    """Noisy frame in DN from the clean signal (e-), with the scene's noise model.
 
     physical: e = Poisson(PRNU * signal + sky_i) + Poisson(dark_i) + cosmic-ray charge
     (dark_i: the fixed DSNU map with its hot pixels, in whole e-; sky_i: a level or a
@@ -428,9 +428,25 @@ def apply_noise(clean_e, scene: Scene, rng=None, *, defects: bool = False):
     N(0, sigma_dn) on a black background, rounded and clipped the same way (Sec. 5.1).
     none: DN = signal / gain.
 
-    ``defects=True`` returns (frame, defects): one row per hot pixel and per pixel a cosmic
-    ray hit (row, col, kind 'hot' | 'cosmic', charge_e: mean dark signal or deposited e-),
-    so a detection on a defect can be attributed.
+    Parameters
+    ----------
+    clean_e : array_like (H, W)
+        Clean signal (e-, >= 0), e.g. ``render(scene).clean_e``.
+    scene : starbench.scenes.Scene
+        Sensor and noise settings.
+    rng : int or numpy.random.Generator, optional
+        The only source of randomness.
+    defects : bool
+        Also return the defects table.
+
+    Returns
+    -------
+    ndarray (H, W), float32
+        The frame in DN (whole numbers when quantised).
+    pandas.DataFrame
+        With ``defects=True`` only: one row per hot pixel and per pixel a cosmic ray hit
+        (row, col, kind 'hot' | 'cosmic', charge_e: mean dark signal or deposited e-), so a
+        detection on a defect can be attributed.
     """
     clean = check_frame(clean_e)
     nz, s = scene.noise, scene.sensor

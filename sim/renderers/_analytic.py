@@ -131,9 +131,14 @@ def render_analytic(
     time_step_px
         Largest focal-plane step between time samples; default 0.5 sigma for the Gaussian
         (sampling ripple ~exp(-2 pi^2 sigma^2 / step^2) < 1e-30) and 0.25 px for tables
-        (diffraction tables: :attr:`~._diffraction.DiffractionPSF.time_step_px`).
+        (diffraction tables: ``DiffractionPSF.time_step_px``).
     seed
         Recorded in the metadata (the clean frame itself is deterministic).
+
+    Returns
+    -------
+    Frame
+        The clean signal (e-, float32), the labels and the metadata.
 
     Notes
     -----

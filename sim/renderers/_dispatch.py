@@ -20,16 +20,19 @@ def render(scene, stars=None, *, renderer: str = "analytic", catalog=None, seed:
     stars : pandas.DataFrame, optional
         Catalogue rows (``tyc_id, ra_deg, dec_deg, v_mag``); default: :func:`field_stars`.
     renderer : {'analytic', 'mitsuba'}
-        The exact analytic renderer (:func:`~starbench.sim.renderers._analytic.render_analytic`,
-        which
-        takes ``analytic_options``: psf_table, psf_oversample, time_step_px; for ``optics =
-        "lens:<name>"`` :func:`~starbench.sim.renderers._lens_atlas.render_lens`, time_step_px) or
-        Mitsuba 3
+        The exact analytic renderer (:func:`~starbench.sim.render_analytic`, which takes
+        ``analytic_options``: psf_table, psf_oversample, time_step_px; for ``optics =
+        "lens:<name>"`` :func:`~starbench.sim.render_lens`, time_step_px) or Mitsuba 3
         (:mod:`starbench.sim.mitsuba`).
     catalog : optional
         Catalogue source for the default ``stars``.
     seed : int, optional
         Recorded in the metadata (the clean frame itself is deterministic).
+
+    Returns
+    -------
+    Frame
+        The clean signal (e-, float32), the labels (one row per star) and the metadata.
     """
     if renderer not in RENDERERS:
         msg = f"renderer must be one of {sorted(RENDERERS)}, got {renderer!r}"

@@ -23,8 +23,18 @@ __all__ = ["SKY_DEPTH_MAG", "camera_for", "distortion_margin_deg", "field_stars"
 
 
 def camera_for(scene: Scene, *, focal_length_px: float | None = None) -> Camera:
-    """The scene's camera (``scene.camera``), with ``focal_length_px`` in place of the
-    sensor's when given."""
+    """The scene's camera (``scene.camera``), with another focal length if given.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+    focal_length_px : float, optional
+        In place of the sensor's.
+
+    Returns
+    -------
+    starbench.scenes.Camera
+    """
     cam = scene.camera
     if focal_length_px is None:
         return cam
@@ -62,12 +72,28 @@ SKY_DEPTH_MAG = 2.0
 
 def field_stars(scene: Scene, *, catalog=None, index=None,
                 depth_mag: float = SKY_DEPTH_MAG) -> pd.DataFrame:
-    """Catalogue stars that can reach the frame during the exposure (V < scene.mag_limit +
-    ``depth_mag``; :data:`SKY_DEPTH_MAG` by default, 0 for the database's stars alone).
+    """Catalogue stars that can reach the frame during the exposure.
 
     The square query field is the sensor's larger side, widened by the angle turned during
     the exposure (rolling read-out: from the first row's reset to the last row's read) and a
     PSF margin, so that stars entering the frame are included.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+    catalog : optional
+        Catalogue source (default the embedded Tycho-2 subset).
+    index : StarIndex, optional
+        A prebuilt index of it.
+    depth_mag : float
+        Stars down to V < ``scene.mag_limit + depth_mag`` (:data:`SKY_DEPTH_MAG`; 0 for the
+        database's stars alone).
+
+    Returns
+    -------
+    pandas.DataFrame
+        The rows of ``StarIndex.query`` (``tyc_id, ra_deg, dec_deg, v_mag`` ...), positions
+        at the pointing's epoch.
     """
     from starbench.catalog import StarIndex, load_tycho2
 
@@ -76,8 +102,8 @@ def field_stars(scene: Scene, *, catalog=None, index=None,
     s = scene.sensor
     fov = max(s.derived_fov_deg, s.derived_fov_y_deg)
     turn_deg = abs(scene.motion.omega_deg_s) * s.readout_span_s  # T for a global shutter
-    # a traced lens's PSF (sim/renderers/_lens_atlas.py) reaches farther: its atlas's grid margin,
-    # 48 px
+    # a traced lens's PSF (renderers/_lens_atlas.py) reaches farther: its atlas's grid
+    # margin, 48 px
     psf_margin_deg = math.degrees((20.0 if s.optics == "psf" else 48.0) / s.focal_length_px)
     # barrel distortion (k1 < 0) shows sky beyond the pinhole's field
     margin_deg = turn_deg + psf_margin_deg + distortion_margin_deg(scene)

@@ -41,7 +41,26 @@ def _unit(rng) -> np.ndarray:
 
 def gyro_rate(omega_rad_s, *, bias_deg_s: float = 0.0, noise_deg_s: float = 0.0,
               misalignment_deg: float = 0.0, rng=None) -> np.ndarray:
-    """The gyro's reading (rad/s, sensor frame) of the true rate ``omega_rad_s`` (3,)."""
+    """The gyro's reading of the true rate: ``omega_meas = M (omega + b) + n``.
+
+    Parameters
+    ----------
+    omega_rad_s : array_like (3,)
+        True rate (rad/s, sensor frame).
+    bias_deg_s : float
+        Size of the bias b (deg/s), its direction uniform on the sphere.
+    noise_deg_s : float
+        Per-component white noise n (deg/s, 1 sigma).
+    misalignment_deg : float
+        Angle of the small rotation M (deg), about an axis uniform on the sphere.
+    rng : int or numpy.random.Generator, optional
+        Its draws.
+
+    Returns
+    -------
+    ndarray (3,)
+        The reading (rad/s, sensor frame).
+    """
     for name, v in (("bias_deg_s", bias_deg_s), ("noise_deg_s", noise_deg_s),
                     ("misalignment_deg", misalignment_deg)):
         if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
@@ -56,11 +75,23 @@ def gyro_rate(omega_rad_s, *, bias_deg_s: float = 0.0, noise_deg_s: float = 0.0,
 
 
 def processing_rate(scene, rng=None) -> tuple[Rate, dict]:
-    """(the rate the processing is given, row fields ``omega_source``,
-    ``gyro_rate_err_deg_s``): ``scene.rate`` for ``omega_source = 'truth'``; for 'gyro' the
-    gyro's reading of it (``rng``: its draws), with the model's 1-sigma per component,
-    sqrt(noise^2 + bias^2 / 3 + 2/9 (misalignment |omega|)^2) (a bias of fixed size and a
-    misalignment about an axis uniform on the sphere)."""
+    """The rate the processing is given for a scene: ``scene.rate`` for
+    ``omega_source = 'truth'``; for 'gyro' the gyro's reading of it, with the model's 1-sigma
+    per component, sqrt(noise^2 + bias^2 / 3 + 2/9 (misalignment |omega|)^2) (a bias of fixed
+    size and a misalignment about an axis uniform on the sphere).
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+    rng : int or numpy.random.Generator, optional
+        The gyro's draws.
+
+    Returns
+    -------
+    starbench.scenes.Rate
+    dict
+        Row fields ``omega_source`` and ``gyro_rate_err_deg_s``.
+    """
     gy = scene.gyro
     if gy.omega_source != "gyro":
         return scene.rate, {"omega_source": "truth", "gyro_rate_err_deg_s": 0.0}
