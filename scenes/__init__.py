@@ -14,7 +14,8 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "sensor_from_icrs",
         ],
         "_camera": [
-            "BrownConrady", "Calibration", "Camera", "Rate", "UNDISTORT_TOL", "parse_axis",
+            "BrownConrady", "Calibration", "Camera", "RadialDistortion", "Rate", "UNDISTORT_TOL",
+            "parse_axis",
         ],
         "_config": [
             "ConfigError", "DISTORTION_KEYS", "FOV_TOLERANCE_DEG", "Gyro", "Motion",

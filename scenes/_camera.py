@@ -16,6 +16,9 @@ Conventions (README, "Conventions"):
 
   then x = cx + f_px x_d, y = cy + f_px y_d. The inverse has no closed form: Newton's method
   on the map above, to ``UNDISTORT_TOL`` in normalised coordinates.
+- Or a tabulated radial distortion (:class:`RadialDistortion`, a traced lens's: the image of
+  a star's light centroid at undistorted radius r lies at radius g(r) in the same azimuth,
+  g a cubic spline through nodes), for maps that a low-order polynomial does not follow.
 - Read-out: global (every row integrates over [0, T]) or rolling (row y over
   [t_row(y), t_row(y) + T], t_row(y) = line time x (y - first row), the first row 0 reading
   "down", H - 1 reading "up").
@@ -32,7 +35,8 @@ import numpy as np
 
 from ._errors import ConfigError
 
-__all__ = ["AXES", "BrownConrady", "Calibration", "Camera", "Rate", "UNDISTORT_TOL", "parse_axis"]
+__all__ = ["AXES", "BrownConrady", "Calibration", "Camera", "RadialDistortion", "Rate",
+           "UNDISTORT_TOL", "parse_axis"]
 
 #: the inversion's tolerance on the distorted normalised coordinates (|residual| of the
 #: forward map, dimensionless; 1e-12 x f_px = 4e-9 px for star1000)
@@ -129,6 +133,128 @@ class BrownConrady:
         return x, y
 
 
+#: Newton steps of the radial inversion (the spline's map is monotone: converges in a few)
+_RADIAL_ITERATIONS = 60
+
+
+@dataclass(frozen=True)
+class RadialDistortion:
+    """A rotationally symmetric distortion given as a table: a direction at undistorted
+    normalised radius r = |(X/Z, Y/Z)| images at normalised radius g(r) in the same azimuth,
+    g the cubic spline (scipy ``CubicSpline``, not-a-knot) through ``(radius[i],
+    distorted_radius[i])`` continued as an odd function through 0 (g(-r) = -g(r), so g is
+    smooth on the axis). A traced lens's camera carries one (``starbench.sim.lens_distortion``:
+    the nodes are its PSF atlas's, the values its traced light centroids), because its
+    distortion has a kink where vignetting sets in that no few-term polynomial follows to
+    0.01 px (Brown-Conrady k1, k2 leave 0.1 px on the double Gauss of star1000_lens).
+
+    Parameters
+    ----------
+    radius : tuple of float
+        Undistorted normalised node radii, increasing, the first 0.
+    distorted_radius : tuple of float
+        g at the nodes (the first 0); g must increase (one-to-one).
+    valid_radius : float, optional
+        Beyond this undistorted radius :meth:`distort` gives NaN; default the last node.
+    source : str
+        Where the table came from (for the record).
+    """
+
+    radius: tuple
+    distorted_radius: tuple
+    valid_radius: float = math.nan
+    source: str = ""
+
+    def __post_init__(self):
+        r = np.asarray(self.radius, dtype=float).ravel()
+        g = np.asarray(self.distorted_radius, dtype=float).ravel()
+        if (r.size < 4 or r.shape != g.shape or not np.all(np.isfinite(r))
+                or not np.all(np.isfinite(g)) or r[0] != 0 or g[0] != 0
+                or np.any(np.diff(r) <= 0) or np.any(np.diff(g) <= 0)):
+            msg = ("RadialDistortion: radius and distorted_radius must be >= 4 finite, "
+                   "increasing nodes starting at (0, 0) (dimensionless), got "
+                   f"{r.size} radii from {r[:1]} and {g.size} values from {g[:1]}")
+            raise ValueError(msg)
+        object.__setattr__(self, "radius", tuple(float(v) for v in r))
+        object.__setattr__(self, "distorted_radius", tuple(float(v) for v in g))
+        vr = float(r[-1]) if math.isnan(self.valid_radius) else float(self.valid_radius)
+        if not 0 < vr <= r[-1]:
+            msg = f"RadialDistortion: valid_radius must be in (0, {r[-1]:g}], got {vr!r}"
+            raise ValueError(msg)
+        object.__setattr__(self, "valid_radius", vr)
+
+    @property
+    def is_identity(self) -> bool:
+        return self.radius == self.distorted_radius
+
+    @property
+    def _spline(self):
+        from scipy.interpolate import CubicSpline
+
+        spl = self.__dict__.get("_spl")
+        if spl is None:
+            r = np.asarray(self.radius)
+            g = np.asarray(self.distorted_radius)
+            spl = CubicSpline(np.r_[-r[:0:-1], r], np.r_[-g[:0:-1], g])
+            self.__dict__["_spl"] = spl
+        return spl
+
+    def radial(self, r) -> np.ndarray:
+        """g(r): the distorted normalised radius of undistorted radius ``r`` (NaN beyond
+        ``valid_radius``)."""
+        r = np.asarray(r, dtype=float)
+        return np.where(np.abs(r) <= self.valid_radius, self._spline(r), np.nan)
+
+    def _scale(self, r):
+        """(g(r)/r, g'(r)) with the limit g'(0) on the axis."""
+        spl = self._spline
+        d1 = spl(r, 1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.where(r > 0, spl(r) / np.where(r > 0, r, 1.0), d1)
+        return s, d1
+
+    def distort(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """Undistorted normalised (x, y) -> distorted (x_d, y_d) = (x, y) g(r) / r."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        r = np.hypot(x, y)
+        s, _ = self._scale(r)
+        s = np.where(r <= self.valid_radius, s, np.nan)
+        return x * s, y * s
+
+    def jacobian(self, x, y) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(d x_d/dx, d x_d/dy, d y_d/dx, d y_d/dy): s I + (g' - s) u u^T, s = g/r, u the
+        unit radial direction."""
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        r = np.hypot(x, y)
+        s, d1 = self._scale(r)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ux = np.where(r > 0, x / np.where(r > 0, r, 1.0), 1.0)
+            uy = np.where(r > 0, y / np.where(r > 0, r, 1.0), 0.0)
+        e = d1 - s
+        return s + e * ux * ux, e * ux * uy, e * ux * uy, s + e * uy * uy
+
+    def undistort(self, xd, yd) -> tuple[np.ndarray, np.ndarray]:
+        """Distorted normalised (x_d, y_d) -> undistorted (x, y): Newton's method on
+        g(r) = |(x_d, y_d)| to ``UNDISTORT_TOL`` (NaN beyond ``g(valid_radius)``)."""
+        xd, yd = np.broadcast_arrays(np.asarray(xd, dtype=float), np.asarray(yd, dtype=float))
+        rd = np.hypot(xd, yd)
+        spl = self._spline
+        r = rd / float(spl(0.0, 1))
+        for _ in range(_RADIAL_ITERATIONS):
+            e = spl(r) - rd
+            with np.errstate(invalid="ignore"):
+                if not np.any(np.abs(e) > UNDISTORT_TOL):
+                    break
+            r = r - e / spl(r, 1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            bad = ~(np.abs(spl(r) - rd) <= UNDISTORT_TOL) | ~(r <= self.valid_radius)
+            s = np.where(rd > 0, r / np.where(rd > 0, rd, 1.0), 1.0 / float(spl(0.0, 1)))
+        s = np.where(bad, np.nan, s)
+        return xd * s, yd * s
+
+
 #: the named rotation axes of the sensor frame
 AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 
@@ -205,7 +331,7 @@ class Camera(RowTiming):
         Frame size.
     focal_length_px : float
         Focal length over pixel pitch (> 0).
-    distortion : BrownConrady, optional
+    distortion : BrownConrady or RadialDistortion, optional
         Lens distortion; None (or the identity) is the ideal pinhole.
     principal_point_px : (float, float), optional
         (cx, cy); default the frame centre ((W - 1)/2, (H - 1)/2).
@@ -229,7 +355,7 @@ class Camera(RowTiming):
     width_px: int
     height_px: int
     focal_length_px: float
-    distortion: BrownConrady | None = None
+    distortion: BrownConrady | RadialDistortion | None = None
     _: KW_ONLY
     principal_point_px: tuple[float, float] | None = None
     pixel_pitch_um: float | None = None

@@ -664,12 +664,21 @@ class Scene:
     @property
     def camera(self):
         """The sensor as processing sees it (:class:`~starbench.scenes.Camera`): size, focal
-        length, principal point at the frame centre, lens distortion, read-out timing."""
+        length, principal point at the frame centre, lens distortion, read-out timing. A
+        traced lens (``optics = "lens:<name>"``) brings its own distortion, the map from the
+        pinhole image to the light centroid (:class:`~starbench.scenes.RadialDistortion`,
+        ``starbench.sim.lens_distortion``)."""
         from ._camera import BrownConrady, Camera
 
         s = self.sensor
         dist = None
-        if s.has_distortion:
+        if s.lens is not None:
+            # a traced lens: its distortion is the trace's (the light centroid's image,
+            # starbench.sim.lens_distortion), derived data of this scene
+            from starbench.sim import lens_distortion
+
+            dist = lens_distortion(s)
+        elif s.has_distortion:
             dist = BrownConrady(s.distortion_k1, s.distortion_k2, s.distortion_p1,
                                 s.distortion_p2, valid_radius=s.distortion_field_radius)
         return Camera(s.width_px, s.height_px, s.focal_length_px, dist,

@@ -43,8 +43,10 @@ samples each lay one node's PSF, the blend between nodes dithered along the trac
 Rolling read-out: as render_analytic, each star is sampled over the span when some row its
 PSF reaches is open, and each row's share is gated by that row's window (``row_gate``).
 
-Labels: start, mid and end are the traced light centres (pinhole + offset) at t = 0, T/2 and
-T (rolling: at the star's own window's start, middle and end, as render_analytic);
+Labels: start, mid and end are the traced light centres at t = 0, T/2 and T (rolling: at the
+star's own window's start, middle and end, as render_analytic): the camera's projection
+(``scene.camera`` carries the lens's light-centroid distortion, sim/_lens_camera.py) plus the
+star's lateral colour against the camera's reference colour (0 at one wavelength);
 ``x/y_centroid_px`` is the centroid of the star's noiseless pixel image (all its samples'
 deposits, inside the frame or not), so it equals the rendered centroid; ``electrons`` is what
 the lens delivers (the time average of the area factor along the track; rolling: over the
@@ -56,6 +58,7 @@ distance, the pitch and focal length, the grid, the wavelengths, the rays and th
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from dataclasses import dataclass
@@ -672,12 +675,15 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     else:
         t_first, t_last = np.zeros(n), np.full(n, T)
         times = np.broadcast_to(np.array([0.0, T / 2, T]), (n, 3))
+    # the camera's map (scene.camera carries the lens's light-centroid distortion,
+    # sim/_lens_camera.py) plus the star's lateral colour against the camera's colour
+    from ._lens_camera import colour_offset_px
+
     xe, ye = track_xy(cam, v0, axis, wmag, times)
-    ex, ey = xe - cam.cx, ye - cam.cy
+    xp, yp = track_xy(dataclasses.replace(cam, distortion=None), v0, axis, wmag, times)
+    ex, ey = xp - cam.cx, yp - cam.cy
     er = np.hypot(ex, ey)
-    er_c = np.clip(np.nan_to_num(er), 0.0, atlas.radii_px[-1])
-    a_e = atlas.area_at(er_c) * weights.T[:, :, None]  # (B, n, 3)
-    off_e = (atlas.offset_at(er_c) * a_e).sum(axis=0) / np.maximum(a_e.sum(axis=0), 1e-300)
+    off_e = colour_offset_px(s, weights, er)
     with np.errstate(invalid="ignore", divide="ignore"):
         ux = np.where(er > 0, ex / er, 0.0)
         uy = np.where(er > 0, ey / er, 0.0)

@@ -540,8 +540,8 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
                 replicas: int = LENS_REPLICAS, fresnel: bool = False):
     """Render ``scene`` (``optics = "lens:<name>"``) by tracing each star's light through the
     lens in Mitsuba (module notes). Returns a :class:`~starbench.sim.Frame`: ``clean_e``
-    (float32 H x W, e-), labels (the analytic renderer's columns: the pinhole model's
-    positions, with ``electrons`` the traced light on the detector and ``x/y_centroid_px`` the
+    (float32 H x W, e-), labels (the analytic renderer's columns: the light centroid's
+    positions through ``scene.camera``'s lens distortion, with ``electrons`` the traced light on the detector and ``x/y_centroid_px`` the
     sequential numpy trace's light centre of a global-shutter frame, ``sim._lens``), and
     ``meta['mitsuba']`` with the per-star MC error of the centroid over ``replicas``."""
     from .._render import (
@@ -551,11 +551,11 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
         frame_meta,
         peak_pixels,
         peak_snr,
-        render_analytic,
         rotate_about,
         star_colours,
         star_directions,
     )
+    from .._atlas import render_lens as render_atlas
 
     rays_per_star = int(rays_per_star)
     if rays_per_star < 64 or rays_per_star & (rays_per_star - 1):
@@ -659,9 +659,10 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     render_s = time.perf_counter() - t_start
     img = image.reshape(h_px, w_px)
 
-    # labels: the analytic renderer's (pinhole) columns; the traced light in electrons
+    # labels: the analytic lens renderer's columns (positions: the light centroid through
+    # scene.camera's traced-lens distortion, sim/_lens_camera.py); the traced light in e-
     n = len(stars)
-    base = render_analytic(scene.replace(optics="psf"), stars).labels
+    base = render_atlas(scene, stars).labels
     full = _label_frame(base, stars, LABEL_COLUMNS)
     full["electrons"] = on_det
     if s.readout == "global":

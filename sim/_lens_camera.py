@@ -1,0 +1,98 @@
+"""The camera model of a traced lens: its distortion as the map from the pinhole image to the
+light centroid (``optics = "lens:<name>"``; issue 24 and issue 27, deliverable 4).
+
+Definition (the labels' truth): a star's position on a lens frame is the **centroid of its
+light** on the detector -- the centroid of the traced rays that pass every aperture, over the
+pupil, at the scene's wavelength or band-weighted over its spectral bands -- not the chief
+ray (on star1000_lens at 80 um defocus the two differ by 0.1 px at 16 px from the axis and
+1.2 px at the corner: coma and vignetting move the light off the chief ray). The scorer
+compares measured centroids with the labels, so the light centroid is what they must hold.
+
+The lens is rotationally symmetric, so that centroid lies on the star's azimuth at a radius
+g(rho) of its pinhole radius rho = f_px tan(theta). g is read from the scene's PSF atlas
+(:func:`starbench.sim.atlas_for`, the same sequential trace the analytic renderer images
+with: per node the rays' centroid radius rho + offset), weighted over the bands by the
+collecting area and the band shares of a star of the sensor's ``default_bv_mag`` colour (one
+wavelength: that wavelength alone), and carried by the camera as a
+:class:`~starbench.scenes.RadialDistortion` (a cubic spline through the nodes). Stars of
+another colour land up to the lens's lateral colour away from it; :func:`colour_offset_px`
+gives that radial difference, which the renderers add to the labels.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+
+from starbench.scenes import RadialDistortion
+
+__all__ = ["colour_offset_px", "lens_distortion", "reference_offset_px"]
+
+
+def _reference_weights(sensor, atlas) -> np.ndarray:
+    from ._atlas import band_weights, spectral_bands
+
+    _, edges = spectral_bands(sensor)
+    w = band_weights(sensor, [sensor.default_bv_mag], edges)[0]
+    assert w.size == atlas.wavelengths_nm.size
+    return w
+
+
+def _offset(atlas, weights, rho_px) -> np.ndarray:
+    """The band-weighted light-centroid offset (px, radial) at pinhole radii ``rho_px`` for
+    band weights (B,) or (B, ...) (the analytic renderer's rule, sim/_atlas.py)."""
+    w = np.asarray(weights, dtype=float)
+    if w.ndim == 1:
+        w = w.reshape((-1,) + (1,) * np.ndim(rho_px))
+    a = atlas.area_at(rho_px) * w
+    return (atlas.offset_at(rho_px) * a).sum(axis=0) / np.maximum(a.sum(axis=0), 1e-300)
+
+
+def reference_offset_px(sensor, rho_px) -> np.ndarray:
+    """The light centroid's radial offset (px) from the pinhole image at pinhole radii
+    ``rho_px`` for a star of the sensor's ``default_bv_mag`` colour: g(rho) - rho in px."""
+    from ._atlas import atlas_for
+
+    atlas = atlas_for(sensor)
+    return _offset(atlas, _reference_weights(sensor, atlas), np.asarray(rho_px, dtype=float))
+
+
+def colour_offset_px(sensor, weights, rho_px) -> np.ndarray:
+    """Radial offset (px) of a star with band weights ``weights`` (n, B) at pinhole radii
+    ``rho_px`` (n, m) from the camera's light centroid (the reference colour's): the lens's
+    lateral colour; 0 at one wavelength."""
+    from ._atlas import atlas_for
+
+    atlas = atlas_for(sensor)
+    rho = np.clip(np.nan_to_num(np.asarray(rho_px, dtype=float)), 0.0, atlas.radii_px[-1])
+    w = np.asarray(weights, dtype=float).T[:, :, None]  # (B, n, 1)
+    ref = _reference_weights(sensor, atlas)
+    return _offset(atlas, w, rho) - _offset(atlas, ref, rho)
+
+
+@lru_cache(maxsize=16)
+def _lens_distortion(sensor) -> RadialDistortion:
+    from ._atlas import atlas_for
+
+    atlas = atlas_for(sensor)
+    rho = np.asarray(atlas.radii_px, dtype=float)
+    off = _offset(atlas, _reference_weights(sensor, atlas), rho)
+    off[rho == 0] = 0.0  # on the axis by symmetry (the trace leaves ~1e-16 px)
+    f = float(sensor.focal_length_px)
+    # the frame's corner, beyond which the table is extrapolated by nothing
+    corner = math.hypot(sensor.width_px / 2.0, sensor.height_px / 2.0)
+    valid = min(float(rho[-1]), corner + 0.5 * (float(rho[-1]) - corner)) / f
+    wl = ", ".join(f"{w:g}" for w in atlas.wavelengths_nm)
+    return RadialDistortion(tuple(rho / f), tuple((rho + off) / f), valid_radius=valid,
+                            source=f"lens:{atlas.lens_name} light centroid, "
+                                   f"detector {atlas.detector_distance_mm:.6f} mm, {wl} nm")
+
+
+def lens_distortion(sensor) -> RadialDistortion | None:
+    """The distortion of ``sensor``'s traced lens (module notes), None for ``optics = "psf"``.
+    Built from the scene's PSF atlas (traced once, cached on disk)."""
+    if sensor.lens is None:
+        return None
+    return _lens_distortion(sensor)
