@@ -16,6 +16,9 @@ from starbench.sim import beam_launch, best_focus_mm, paraxial, render, spot_on_
 
 #: labels and camera vs the independent trace: the light centroid within 0.01 px (issue 24)
 CENTROID_TOL_PX = 0.01
+#: the atlas frame's light (1 px cells) vs its labels: the two interpolations of one table
+#: (INTERP_TOL_PX) and float32 pixels; measured 0.0007 px
+RENDER_TOL_PX = 3e-3
 #: the camera's spline vs the atlas's own interpolation of the same nodes (what the analytic
 #: renderer images with): both interpolate one table, so far below the tolerance
 INTERP_TOL_PX = 2e-3
@@ -77,3 +80,77 @@ def test_camera_is_the_light_centroid_of_an_independent_trace(lens_scene):
     # the distortion is real: +1.2 px at 4 deg, -3.6 px at the corner (issue 24's numbers)
     assert rows[2][2] == pytest.approx(1.3, abs=0.15)
     assert rows[-1][2] == pytest.approx(-3.64, abs=0.15)
+
+
+def _window_centroids(image, x, y, half):
+    """First moments of ``image`` over the pixels within ``half`` px of the nearest pixels of
+    (x, y)."""
+    out = np.full((len(x), 2), np.nan)
+    for k, (xk, yk) in enumerate(zip(x, y, strict=True)):
+        j, i = round(xk), round(yk)
+        win = image[i - half:i + half + 1, j - half:j + half + 1].astype(float)
+        jj, ii = np.meshgrid(np.arange(j - half, j + half + 1), np.arange(i - half, i + half + 1))
+        win = np.where(np.hypot(jj - j, ii - i) <= half, win, 0.0)
+        out[k] = (win * jj).sum() / win.sum(), (win * ii).sum() / win.sum()
+    return out
+
+
+def test_analytic_frame_puts_the_light_where_the_labels_say(lens_scene):
+    """The atlas renderer (its own interpolation of the traced offsets) deposits each isolated
+    static star's light with its centroid on the label (the camera's spline). Rendered with
+    the atlas's 1 px cells, whose pixel image keeps the light centroid exactly (no
+    sub-pixel-phase bias, sim/_atlas.py), so the comparison is the positions alone."""
+    from starbench.sim import atlas_for, render_lens
+
+    fr = render_lens(lens_scene, fine=False)
+    lab = fr.labels
+    x, y = lab["x_start_px"].to_numpy(), lab["y_start_px"].to_numpy()
+    half = int(math.ceil(atlas_for(lens_scene.sensor).reach_px))
+    d = np.hypot(x[:, None] - x[None, :], y[:, None] - y[None, :])
+    np.fill_diagonal(d, np.inf)
+    s = lens_scene.sensor
+    iso = ((d.min(axis=1) > 2 * half + 2) & (x > half + 1) & (x < s.width_px - half - 2)
+           & (y > half + 1) & (y < s.height_px - half - 2))
+    assert iso.sum() >= 20
+    cen = _window_centroids(fr.clean_e, x[iso], y[iso], half)
+    err = np.hypot(cen[:, 0] - x[iso], cen[:, 1] - y[iso])
+    r = np.hypot(x[iso] - lens_scene.camera.cx, y[iso] - lens_scene.camera.cy)
+    print(f"{iso.sum()} isolated stars, r up to {r.max():.0f} px: |centroid - label| max "
+          f"{err.max():.4f} px, rms {np.sqrt(np.mean(err ** 2)):.4f} px")
+    assert err.max() <= RENDER_TOL_PX
+    # and the labels are not the pinhole's: the lens moves the outer stars by > 1 px
+    pin = Camera(s.width_px, s.height_px, s.focal_length_px)
+    xp, yp = pin.project(lens_scene.camera.unproject(x, y))
+    assert np.hypot(xp - x, yp - y).max() > 1.0
+
+
+def test_camera_spline_matches_the_atlas_interpolation(lens_scene):
+    """Two interpolations of one table: the camera's spline and the atlas's cubic Lagrange."""
+    from starbench.sim import reference_offset_px
+
+    cam = lens_scene.camera
+    f = cam.focal_length_px
+    rho = np.linspace(0.0, 740.0, 2961)
+    g = cam.distortion.radial(rho / f) * f
+    e = np.abs(g - (rho + reference_offset_px(lens_scene.sensor, rho)))
+    assert e.max() <= INTERP_TOL_PX
+
+
+def test_radial_distortion_round_trip_and_jacobian():
+    """undistort inverts distort to UNDISTORT_TOL; the Jacobian is the map's derivative."""
+    r = np.linspace(0.0, 0.3, 16)
+    d = RadialDistortion(tuple(r), tuple(r * (1 - 0.2 * r ** 2) + 0.01 * r ** 3))
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-0.2, 0.2, (2, 500))
+    xd, yd = d.distort(*xy)
+    xu, yu = d.undistort(xd, yd)
+    np.testing.assert_allclose(np.c_[xu, yu], xy.T, atol=1e-11)
+    h = 1e-6
+    a, b, c, e = d.jacobian(*xy)
+    ax = (np.array(d.distort(xy[0] + h, xy[1])) - np.array(d.distort(xy[0] - h, xy[1]))) / 2 / h
+    ay = (np.array(d.distort(xy[0], xy[1] + h)) - np.array(d.distort(xy[0], xy[1] - h))) / 2 / h
+    np.testing.assert_allclose(np.c_[a, c], ax.T, atol=1e-7)
+    np.testing.assert_allclose(np.c_[b, e], ay.T, atol=1e-7)
+    assert np.isnan(d.distort(0.31, 0.0)[0])
+    with pytest.raises(ValueError, match="increasing"):
+        RadialDistortion((0.0, 0.1, 0.2, 0.3), (0.0, 0.1, 0.09, 0.3))
