@@ -30,7 +30,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "PROCESS_METHODS", "PreparedFrame", "ProcessOptions", "ProcessResult",
             "motion_blur_for", "prepare_frame", "process", "solve",
         ],
-        "_psf": ["MotionBlur", "MotionPSF", "motion_psf"],
+        "_psf": ["MotionBlur", "MotionPSF", "motion_psf", "track_pixels"],
         "_candidates": ["find_candidates"],
         "_restore": ["WienerFilter", "restore"],
         "_trail_detect": [

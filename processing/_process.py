@@ -177,13 +177,15 @@ def motion_blur_for(camera, rate, *, anchor: str = "start", track: str = "exact"
                     readout_aware: bool = True) -> MotionBlur:
     """The :class:`MotionBlur` of a camera turning at ``rate`` (a
     :class:`~starbench.scenes.Rate`) over one exposure; with a rolling-shutter camera (and
-    ``readout_aware``) each star's PSF covers its own rows' window (``MotionBlur`` notes)."""
+    ``readout_aware``) each star's PSF covers its own rows' window (``MotionBlur`` notes);
+    with a distorted camera each follows the distorted track."""
     rolling = readout_aware and camera.readout == "rolling"
     return MotionBlur(omega_rad_s=rate.omega_rad_s, exposure_s=camera.exposure(),
                       focal_length_px=camera.focal_length_px,
                       principal_point_px=camera.principal_point_px, anchor=anchor,
                       track=track, line_time_s=camera.line_time_s if rolling else 0.0,
-                      readout_direction=camera.readout_direction, height_px=camera.height_px)
+                      readout_direction=camera.readout_direction, height_px=camera.height_px,
+                      distortion=camera.distortion if camera.is_distorted else None)
 
 
 #: relative slack of the 'auto' rule's switch, so that a rate given as exactly the dynamic

@@ -28,7 +28,7 @@ from scipy.special import erf
 
 from ._filters import fixed_order_matmul
 
-__all__ = ["MotionBlur", "MotionPSF", "motion_psf"]
+__all__ = ["MotionBlur", "MotionPSF", "motion_psf", "track_pixels"]
 
 _ANCHORS = {"start": 0.0, "mid": 0.5, "end": 1.0}
 _TRACKS = ("exact", "linear")
@@ -124,7 +124,7 @@ def _sample_kernel(dx: np.ndarray, dy: np.ndarray, sigma_px: float):
 
 
 def _general_kernel(omega, v, vel, est_len, n, exposure_s, t_a, track, cx, cy, f, x_a, y_a,
-                    sigma_px):
+                    sigma_px, distortion=None):
     """Track samples, kernel, end offsets, path length and first moment (any track, any
     footprint; :func:`_exact_tent_kernel` is the compiled exact-track, box-footprint case)."""
     t = (np.arange(n) + 0.5) / n * exposure_s - t_a  # midpoint rule, relative to the anchor
@@ -146,8 +146,7 @@ def _general_kernel(omega, v, vel, est_len, n, exposure_s, t_a, track, cx, cy, f
         vt = v0 * c + kxv * sn + k * float(k @ v0) * (1.0 - c)
         with np.errstate(divide="ignore", invalid="ignore"):
             inv = np.where(vt[:, 2] > 0, 1.0 / vt[:, 2], np.nan)
-        xs = cx + f * vt[:, 0] * inv
-        ys = cy + f * vt[:, 1] * inv
+        xs, ys = track_pixels(vt[:, 0] * inv, vt[:, 1] * inv, f, cx, cy, distortion)
         dx, dy = xs[:n] - x_a, ys[:n] - y_a
         ends = np.stack([xs[n:] - x_a, ys[n:] - y_a], axis=1)
         if not np.all(np.isfinite(np.r_[dx, dy, ends.ravel()])):
@@ -162,6 +161,28 @@ def _general_kernel(omega, v, vel, est_len, n, exposure_s, t_a, track, cx, cy, f
     rr, cc = np.indices(kernel.shape)
     cen = (float(np.sum(kernel * (cc - origin[1]))), float(np.sum(kernel * (rr - origin[0]))))
     return kernel, origin, ends, length, cen
+
+
+def track_pixels(xn, yn, f_px: float, cx: float, cy: float, distortion=None):
+    """Pixel (x, y) of pinhole-normalised track points (X/Z, Y/Z): through the camera's lens
+    distortion when one is given (``starbench.scenes.BrownConrady`` or ``RadialDistortion``:
+    the track a star's light follows on the detector), else the pinhole; the kernels and
+    the trail templates take their tracks from here."""
+    if distortion is not None and not distortion.is_identity:
+        xn, yn = distortion.distort(xn, yn)
+    return cx + f_px * np.asarray(xn, dtype=float), cy + f_px * np.asarray(yn, dtype=float)
+
+
+def _pinhole_position(distortion, x_px, y_px, f_px, cx, cy):
+    """The pinhole-normalised (X/Z, Y/Z) of pixel (x, y) (the distortion inverted)."""
+    xn, yn = (x_px - cx) / f_px, (y_px - cy) / f_px
+    if distortion is not None and not distortion.is_identity:
+        xn, yn = (float(v) for v in distortion.undistort(xn, yn))
+        if not (math.isfinite(xn) and math.isfinite(yn)):
+            msg = (f"position_px = ({x_px}, {y_px}) px lies beyond the lens distortion's "
+                   "range (its inverse does not converge there)")
+            raise ValueError(msg)
+    return xn, yn
 
 
 @numba.njit(cache=True, nogil=True)
@@ -268,6 +289,7 @@ def motion_psf(
     track: str = "exact",
     oversample: int = 16,
     psf_sigma_px: float = 0.0,
+    distortion=None,
 ) -> MotionPSF:
     """Motion PSF of a star at ``position_px`` for a sensor turning at ``omega_rad_s``.
 
@@ -298,6 +320,13 @@ def motion_psf(
     psf_sigma_px : float
         0 (default): the pure motion kernel for restoration. > 0: also convolve with a Gaussian
         optical PSF of this sigma (useful to render trails).
+    distortion : BrownConrady or RadialDistortion, optional
+        The camera's lens distortion (``Camera.distortion``): ``position_px`` is then a
+        distorted (observed) pixel, and the track is the pinhole track of its direction
+        mapped through the distortion (:func:`track_pixels`), the track the star's light
+        follows; its length and the kernel's moments are the distorted track's. With
+        ``track='linear'`` the segment follows the distorted image velocity (the
+        distortion's Jacobian times the pinhole's).
 
     Returns
     -------
@@ -351,17 +380,21 @@ def motion_psf(
     f = float(focal_length_px)
     t_a = _ANCHORS[anchor] * exposure_s
 
+    dist = None if distortion is None or distortion.is_identity else distortion
     # local image velocity at the anchor (px/s): d/dt of the projection of v' = -omega x v
-    v = np.array([(x_a - cx) / f, (y_a - cy) / f, 1.0])
+    v = np.array([*_pinhole_position(dist, x_a, y_a, f, cx, cy), 1.0])
     wx, wy, wz = (float(w) for w in omega)
     dv = (-(wy * v[2] - wz * v[1]), -(wz * v[0] - wx * v[2]), -(wx * v[1] - wy * v[0]))
     # derivative of f * (X/Z, Y/Z) at Z = 1, with v' = -omega x v
     vel = np.array([f * (dv[0] - v[0] * dv[2]), f * (dv[1] - v[1] * dv[2])])
+    if dist is not None:  # through the distortion: its Jacobian at the anchor
+        a, b, c_, d = (float(j) for j in dist.jacobian(v[0], v[1]))
+        vel = np.array([a * vel[0] + b * vel[1], c_ * vel[0] + d * vel[1]])
     speed = float(np.hypot(*vel))
 
     est_len = speed * exposure_s
     n = max(16, int(np.ceil(oversample * max(est_len, 1.0))))
-    if track == "exact" and psf_sigma_px == 0:
+    if track == "exact" and psf_sigma_px == 0 and dist is None:
         # the common case (one call per restored window): track, kernel, length and first
         # moment in one compiled pass (the same sums as the general path below)
         v0 = v / math.sqrt(v @ v)
@@ -377,7 +410,7 @@ def motion_psf(
     else:
         kernel, origin, ends, length, cen = _general_kernel(
             omega, v, vel, est_len, n, float(exposure_s), float(t_a), track, cx, cy, f, x_a,
-            y_a, float(psf_sigma_px))
+            y_a, float(psf_sigma_px), dist)
     key = (np.float64(kernel).tobytes() + np.asarray(origin + kernel.shape).tobytes())
     return MotionPSF(
         kernel=kernel,
@@ -392,10 +425,11 @@ def motion_psf(
 
 
 def _track_point(omega_rad_s, f_px: float, cx: float, cy: float, x_px: float, y_px: float,
-                 dt_s: float) -> tuple[float, float]:
+                 dt_s: float, distortion=None) -> tuple[float, float]:
     """(x, y) px, ``dt_s`` after (or before, dt < 0) a star is at (x_px, y_px): its direction
-    turned by R(-omega dt) (Rodrigues) and projected by the pinhole (NaN behind the camera)."""
-    v = np.array([(x_px - cx) / f_px, (y_px - cy) / f_px, 1.0])
+    turned by R(-omega dt) (Rodrigues) and projected by the pinhole, through the lens
+    ``distortion`` when given (NaN behind the camera)."""
+    v = np.array([*_pinhole_position(distortion, x_px, y_px, f_px, cx, cy), 1.0])
     v /= math.sqrt(float(v @ v))
     wmag = math.sqrt(float(omega_rad_s @ omega_rad_s))
     if wmag == 0:
@@ -406,7 +440,8 @@ def _track_point(omega_rad_s, f_px: float, cx: float, cy: float, x_px: float, y_
     vt = v * c + np.cross(k, v) * sn + k * float(k @ v) * (1.0 - c)
     if vt[2] <= 0:
         return math.nan, math.nan
-    return cx + f_px * vt[0] / vt[2], cy + f_px * vt[1] / vt[2]
+    x, y = track_pixels(vt[0] / vt[2], vt[1] / vt[2], f_px, cx, cy, distortion)
+    return float(x), float(y)
 
 
 #: fixed-point iterations of a star's rolling-shutter window (each multiplies the error by
@@ -440,6 +475,9 @@ class MotionBlur:
     line_time_s: float = 0.0
     readout_direction: str = "down"
     height_px: int = 0
+    #: the camera's lens distortion (``Camera.distortion``): every PSF follows the distorted
+    #: track (:func:`motion_psf`'s ``distortion``)
+    distortion: object = None
 
     def __post_init__(self):
         object.__setattr__(self, "omega_rad_s",
@@ -484,9 +522,9 @@ class MotionBlur:
         a = _ANCHORS[self.anchor]
         dur, t1 = T, 0.0
         for _ in range(_WINDOW_ITERATIONS):
-            qx, qy = _track_point(omega, f, cx, cy, x_px, y_px, -a * dur)
+            qx, qy = _track_point(omega, f, cx, cy, x_px, y_px, -a * dur, self.distortion)
             t1 = float(self.row_start_s(qy))
-            _, ey = _track_point(omega, f, cx, cy, qx, qy, dur)
+            _, ey = _track_point(omega, f, cx, cy, qx, qy, dur, self.distortion)
             new = T + float(self.row_start_s(ey)) - t1
             if not math.isfinite(new):
                 msg = ("the star leaves the visible hemisphere during the exposure (track not "
@@ -508,13 +546,13 @@ class MotionBlur:
                 omega_rad_s=self.omega_rad_s, exposure_s=self.exposure_s,
                 focal_length_px=self.focal_length_px, position_px=(x_px, y_px),
                 principal_point_px=self.principal_point_px, anchor=self.anchor,
-                track=self.track, oversample=self.oversample,
+                track=self.track, oversample=self.oversample, distortion=self.distortion,
             )
         t_first, dur = self.window_at(float(x_px), float(y_px))
         psf = motion_psf(
             omega_rad_s=self.omega_rad_s, exposure_s=dur,
             focal_length_px=self.focal_length_px, position_px=(x_px, y_px),
             principal_point_px=self.principal_point_px, anchor=self.anchor, track=self.track,
-            oversample=self.oversample,
+            oversample=self.oversample, distortion=self.distortion,
         )
         return dataclasses.replace(psf, anchor_time_s=t_first + _ANCHORS[self.anchor] * dur)

@@ -121,7 +121,7 @@ def trail_template(blur: MotionBlur, x_px: float, y_px: float, *, psf_sigma_px: 
                      focal_length_px=blur.focal_length_px, position_px=(x_px, y_px),
                      principal_point_px=blur.principal_point_px, anchor="mid",
                      track=blur.track, oversample=blur.oversample,
-                     psf_sigma_px=float(psf_sigma_px))
+                     psf_sigma_px=float(psf_sigma_px), distortion=blur.distortion)
     k = psf.kernel / psf.kernel.sum()
     m = int(background_margin_px)
     if m > 0:  # zero-mean over the box grown by m: a local constant background drops out
@@ -186,7 +186,7 @@ def _end_points(blur: MotionBlur, x: float, y: float) -> np.ndarray:
     p = motion_psf(omega_rad_s=blur.omega_rad_s, exposure_s=blur.exposure_s,
                    focal_length_px=blur.focal_length_px, position_px=(x, y),
                    principal_point_px=blur.principal_point_px, anchor="mid",
-                   track=blur.track, oversample=1)
+                   track=blur.track, oversample=1, distortion=blur.distortion)
     return np.array([p.start_offset_px, p.end_offset_px])
 
 

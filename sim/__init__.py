@@ -39,7 +39,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "chief_ray_launch", "lens_summary", "paraxial",
             "spot_on_plane", "spot_rays", "trace_rays",
         ],
-        "_lens_camera": ["colour_offset_px", "lens_distortion", "reference_offset_px"],
+        "_lens_camera": ["lens_distortion", "reference_offset_px"],
         "_psf": ["PSFTable", "gauss_pillbox_table", "pillbox_table", "psf_table_from_array"],
         "_radiometry": [
             "dark_clip_fraction", "mag_for_peak_snr", "peak_fraction_centred", "peak_snr_static",

@@ -176,6 +176,13 @@ class LensAtlas:
         """Per band, the centroid's radial offset (px) at pinhole radii ``rho_px``: (B, ...)."""
         return _cubic(self.offset_px, self.spacing_px, rho_px, odd=True)
 
+    def centroid_offset(self, rho_px, band_weights) -> np.ndarray:
+        """The light centroid's radial offset (px) from the pinhole point at radii ``rho_px``
+        for a star with ``band_weights`` (B, ...; broadcast against ``rho_px``): the bands
+        weighted by their share and collecting area (the renderer's rule)."""
+        a = self.area_at(rho_px) * np.asarray(band_weights, dtype=float)
+        return (self.offset_at(rho_px) * a).sum(axis=0) / np.maximum(a.sum(axis=0), 1e-300)
+
     def area_at(self, rho_px) -> np.ndarray:
         """Per band, the collecting area (mm^2) at pinhole radii ``rho_px``: (B, ...)."""
         return _cubic(self.area_mm2, self.spacing_px, rho_px)
@@ -675,15 +682,16 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     else:
         t_first, t_last = np.zeros(n), np.full(n, T)
         times = np.broadcast_to(np.array([0.0, T / 2, T]), (n, 3))
-    # the camera's map (scene.camera carries the lens's light-centroid distortion,
-    # sim/_lens_camera.py) plus the star's lateral colour against the camera's colour
-    from ._lens_camera import colour_offset_px
-
+    # the camera's map (scene.camera carries the lens's light-centroid distortion for the
+    # sensor's default_bv_mag colour, sim/_lens_camera.py) plus the star's lateral colour
     xe, ye = track_xy(cam, v0, axis, wmag, times)
     xp, yp = track_xy(dataclasses.replace(cam, distortion=None), v0, axis, wmag, times)
     ex, ey = xp - cam.cx, yp - cam.cy
     er = np.hypot(ex, ey)
-    off_e = colour_offset_px(s, weights, er)
+    er_c = np.clip(np.nan_to_num(er), 0.0, atlas.radii_px[-1])
+    ref_w = band_weights(s, [s.default_bv_mag], edges)[0][:, None, None]
+    off_e = (atlas.centroid_offset(er_c, weights.T[:, :, None])
+             - atlas.centroid_offset(er_c, ref_w))
     with np.errstate(invalid="ignore", divide="ignore"):
         ux = np.where(er > 0, ex / er, 0.0)
         uy = np.where(er > 0, ey / er, 0.0)

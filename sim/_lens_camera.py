@@ -15,8 +15,9 @@ with: per node the rays' centroid radius rho + offset), weighted over the bands 
 collecting area and the band shares of a star of the sensor's ``default_bv_mag`` colour (one
 wavelength: that wavelength alone), and carried by the camera as a
 :class:`~starbench.scenes.RadialDistortion` (a cubic spline through the nodes). Stars of
-another colour land up to the lens's lateral colour away from it; :func:`colour_offset_px`
-gives that radial difference, which the renderers add to the labels.
+another colour land up to the lens's lateral colour away from it; the renderers add that
+radial difference to their labels (``LensAtlas.centroid_offset`` of the star's bands minus the
+reference's).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import numpy as np
 
 from starbench.scenes import RadialDistortion
 
-__all__ = ["colour_offset_px", "lens_distortion", "reference_offset_px"]
+__all__ = ["lens_distortion", "reference_offset_px"]
 
 
 def _reference_weights(sensor, atlas) -> np.ndarray:
@@ -42,12 +43,11 @@ def _reference_weights(sensor, atlas) -> np.ndarray:
 
 def _offset(atlas, weights, rho_px) -> np.ndarray:
     """The band-weighted light-centroid offset (px, radial) at pinhole radii ``rho_px`` for
-    band weights (B,) or (B, ...) (the analytic renderer's rule, sim/_atlas.py)."""
+    band weights (B,) (the analytic renderer's rule, ``LensAtlas.centroid_offset``)."""
     w = np.asarray(weights, dtype=float)
     if w.ndim == 1:
         w = w.reshape((-1,) + (1,) * np.ndim(rho_px))
-    a = atlas.area_at(rho_px) * w
-    return (atlas.offset_at(rho_px) * a).sum(axis=0) / np.maximum(a.sum(axis=0), 1e-300)
+    return atlas.centroid_offset(rho_px, w)
 
 
 def reference_offset_px(sensor, rho_px) -> np.ndarray:
@@ -57,19 +57,6 @@ def reference_offset_px(sensor, rho_px) -> np.ndarray:
 
     atlas = atlas_for(sensor)
     return _offset(atlas, _reference_weights(sensor, atlas), np.asarray(rho_px, dtype=float))
-
-
-def colour_offset_px(sensor, weights, rho_px) -> np.ndarray:
-    """Radial offset (px) of a star with band weights ``weights`` (n, B) at pinhole radii
-    ``rho_px`` (n, m) from the camera's light centroid (the reference colour's): the lens's
-    lateral colour; 0 at one wavelength."""
-    from ._atlas import atlas_for
-
-    atlas = atlas_for(sensor)
-    rho = np.clip(np.nan_to_num(np.asarray(rho_px, dtype=float)), 0.0, atlas.radii_px[-1])
-    w = np.asarray(weights, dtype=float).T[:, :, None]  # (B, n, 1)
-    ref = _reference_weights(sensor, atlas)
-    return _offset(atlas, w, rho) - _offset(atlas, ref, rho)
 
 
 @lru_cache(maxsize=16)
