@@ -13,6 +13,7 @@ inside.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -67,8 +68,14 @@ def scene(cache):
                       height_px=FRAME_PX, mag_limit=6.95)
 
 
+def _pinhole_camera(scene):
+    """The scene's camera without its lens distortion: these tests place stars at pinhole
+    positions and trace them (scene.camera maps to the traced light centroid)."""
+    return dataclasses.replace(camera_for(scene), distortion=None)
+
+
 def _stars_at(scene, xy_px, v_mag=5.0):
-    cam = camera_for(scene)
+    cam = _pinhole_camera(scene)
     xy = np.atleast_2d(xy_px)
     v = cam.unproject(xy[:, 0], xy[:, 1])
     ra, dec = unit_to_radec(v @ sensor_from_icrs(scene.pointing))
@@ -77,7 +84,7 @@ def _stars_at(scene, xy_px, v_mag=5.0):
 
 
 def _pinhole(scene, field_deg, azimuth_rad):
-    cam = camera_for(scene)
+    cam = _pinhole_camera(scene)
     r = cam.focal_length_px * math.tan(math.radians(field_deg))
     return np.array([cam.cx + r * math.cos(azimuth_rad), cam.cy + r * math.sin(azimuth_rad)])
 
@@ -88,7 +95,7 @@ def _traced(scene, xy_px):
     from starbench.sim._atlas import _detector_distance_mm
 
     s = scene.sensor
-    cam = camera_for(scene)
+    cam = _pinhole_camera(scene)
     d = np.asarray(xy_px, dtype=float) - [cam.cx, cam.cy]
     rho = float(np.hypot(*d))
     er = d / rho if rho > 0 else np.array([1.0, 0.0])
@@ -315,7 +322,7 @@ def test_five_band_star_is_its_bands_traced_light(cache):
     from starbench.sim._atlas import _detector_distance_mm, band_weights, spectral_bands
 
     sc = load_scene("star1000_lens", width_px=80, height_px=80)
-    s, cam = sc.sensor, camera_for(sc)
+    s, cam = sc.sensor, _pinhole_camera(sc)
     xy = np.array([cam.cx + 17.3, cam.cy - 9.6])
     stars = _stars_at(sc, xy).assign(bv_mag=1.2)
     frame = render(sc, stars)
@@ -374,8 +381,13 @@ def test_rolling_readout_gates_the_rows_as_the_psf_path_does(scene):
     lab = frame.labels.iloc[0]
     ref = render(load_scene("star1000", **{k: v for k, v in kw.items()
                                            if k != "wavelength_nm"}), stars).labels.iloc[0]
-    assert lab["t_first_s"] == pytest.approx(ref["t_first_s"], abs=1e-12)
-    assert lab["t_last_s"] == pytest.approx(ref["t_last_s"], abs=1e-12)
+    # the window is that of the row under the star's light (its label, through the lens's
+    # distortion), which opens at t_first and closes at t_last (the PSF path's rule)
+    s = sc.sensor
+    assert lab["t_first_s"] == pytest.approx(float(s.row_start_s(lab["y_start_px"])), abs=1e-9)
+    assert lab["t_last_s"] == pytest.approx(float(s.row_start_s(lab["y_end_px"]))
+                                            + s.exposure_s, abs=1e-9)
+    assert abs(lab["t_first_s"] - ref["t_first_s"]) < 3 * s.line_time_s  # a px or two apart
     tot, x, y, _ = _moments(frame.clean_e)
     assert abs(lab["x_centroid_px"] - x) <= LABEL_ATOL_PX
     assert abs(lab["y_centroid_px"] - y) <= LABEL_ATOL_PX

@@ -154,3 +154,55 @@ def test_radial_distortion_round_trip_and_jacobian():
     assert np.isnan(d.distort(0.31, 0.0)[0])
     with pytest.raises(ValueError, match="increasing"):
         RadialDistortion((0.0, 0.1, 0.2, 0.3), (0.0, 0.1, 0.09, 0.3))
+
+
+# ------------------------------------------------------------------ kernels along the track
+#: the README's strong test lens (tests/test_distortion.py), on star1000
+BC_LENS = {"distortion_k1": 0.8, "distortion_k2": -2.0, "distortion_p1": 2e-4,
+           "distortion_p2": -3e-4}
+#: kernel track length vs the rendered trail (both sample the same track; the midpoint rule's
+#: chords differ by ~L / n^2)
+LENGTH_RTOL = 1e-4
+#: the kernel's first moment (the blurred star's centroid) vs the rendered trail's pixel
+#: centroid (a pixel-integrated Gaussian of sigma 1 px: exact to ~1e-8 px; the window holds
+#: the trail and 6 sigma around it)
+TRAIL_CENTROID_TOL_PX = 0.01
+
+
+@pytest.mark.parametrize("axis", ["x", "z"])
+def test_kernel_follows_the_distorted_trail(axis):
+    """A corner star's 10 deg/s trail through the README's lens: the restoration kernel
+    (motion_blur_for(scene.camera)) is as long as the rendered trail and its first moment lands
+    on the rendered trail's centroid; the pinhole kernel is ~2 % short."""
+    from scipy.spatial.transform import Rotation
+    from test_distortion import _stars_at_directions
+
+    from starbench.processing import motion_blur_for, motion_psf
+
+    sc = load_scene("star1000", **BC_LENS, omega_deg_s=10.0, axis=axis)
+    cam = sc.camera
+    v0 = Rotation.from_rotvec([[0.12, -0.115, 0.0]]).apply([0.0, 0.0, 1.0])
+    fr = render(sc, _stars_at_directions(sc, v0))
+    lab = fr.labels.iloc[0]
+    assert lab.in_frame_fraction > 0.999
+    blur = motion_blur_for(cam, sc.rate, anchor="mid")
+    psf = blur.psf_at(float(lab.x_mid_px), float(lab.y_mid_px))
+    pin = motion_psf(omega_rad_s=sc.rate.omega_rad_s, exposure_s=cam.exposure_s,
+                     focal_length_px=cam.focal_length_px,
+                     position_px=tuple(cam.undistort_px(lab.x_mid_px, lab.y_mid_px)),
+                     principal_point_px=cam.principal_point_px, anchor="mid")
+    print(f"axis {axis}: rendered trail {lab.trail_length_px:.2f} px, distorted kernel "
+          f"{psf.length_px:.2f} px, pinhole kernel {pin.length_px:.2f} px")
+    assert psf.length_px == pytest.approx(lab.trail_length_px, rel=LENGTH_RTOL)
+    assert abs(pin.length_px / lab.trail_length_px - 1) > 0.01  # the defect this fixes
+    # the ends and the centroid, measured on the frame
+    assert lab.x_start_px - lab.x_mid_px == pytest.approx(psf.start_offset_px[0], abs=1e-6)
+    assert lab.y_end_px - lab.y_mid_px == pytest.approx(psf.end_offset_px[1], abs=1e-6)
+    img = fr.clean_e.astype(float)
+    ys, xs = np.nonzero(img > 0)
+    w = img[ys, xs]
+    xm, ym = (w * xs).sum() / w.sum(), (w * ys).sum() / w.sum()
+    assert xm == pytest.approx(lab.x_mid_px + psf.centroid_offset_px[0],
+                               abs=TRAIL_CENTROID_TOL_PX)
+    assert ym == pytest.approx(lab.y_mid_px + psf.centroid_offset_px[1],
+                               abs=TRAIL_CENTROID_TOL_PX)
