@@ -806,8 +806,14 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
                 threshold_sigma: float = 5.0, psf_sigma_px: float | None = 1.0,
                 saturation_level: float | None = None, omega_rad_s=None,
                 exposure_s: float | None = None, blind: bool = False,
-                **kwargs) -> tuple[Identification, object]:
+                distortion=None, **kwargs) -> tuple[Identification, object]:
     """Detect, centroid and identify the stars of one image (any frame, no scene).
+
+    ``distortion`` (a ``starbench.scenes.BrownConrady`` or ``RadialDistortion`` on the
+    normalised coordinates of ``focal_length_px`` and the image centre): the lens's; the
+    detections are undistorted before identification and the trail templates follow the
+    distorted tracks. The detections keep their image positions; the PSF refinement
+    (:func:`refine`, pinhole-only) is skipped (``info["refine"]`` says so).
 
     Static (no rate, or one whose trails stay under :data:`COMPACT_TRAIL_PX`): detection is
     :func:`~starbench.processing.detect` with its own background mesh and a
@@ -860,6 +866,17 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     smask = saturation_mask(imgf, sat)
     bkg = background_mesh(imgf, mesh_px=min(64, max(8, min(h, w))), mask=smask)
     clean = remove_spikes(imgf, bkg)
+    dist = None if distortion is None or distortion.is_identity else distortion
+
+    def pinhole_xy(d):
+        """The detections' positions as the pinhole of ``focal_length_px`` would see them."""
+        xy = d[["x_px", "y_px"]].to_numpy(float)
+        if dist is None or not len(xy):
+            return xy
+        cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+        f = float(focal_length_px)
+        xn, yn = dist.undistort((xy[:, 0] - cx) / f, (xy[:, 1] - cy) / f)
+        return np.column_stack([cx + f * xn, cy + f * yn])
 
     def with_trails(omega, source, extra):
         from ._psf import MotionBlur
@@ -867,14 +884,15 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
 
         blur = MotionBlur(omega_rad_s=tuple(float(v) for v in omega),
                           exposure_s=float(exposure_s), focal_length_px=float(focal_length_px),
-                          principal_point_px=((w - 1) / 2.0, (h - 1) / 2.0), anchor="mid")
+                          principal_point_px=((w - 1) / 2.0, (h - 1) / 2.0), anchor="mid",
+                          distortion=dist)
         sig_psf = 1.0 if psf_sigma_px is None else float(psf_sigma_px)
         d = detect_trails(clean, blur, psf_sigma_px=sig_psf, background=bkg,
                           false_alarms_per_frame=TRAIL_FALSE_ALARMS_PER_FRAME)
         opts = {"ratio_tol": TRAIL_RATIO_TOL, "pattern_tol_px": TRAIL_PATTERN_TOL_PX, **kwargs}
         sig = (position_sigma_px(d["snr"].to_numpy(float), d["trail_length_px"].to_numpy(float),
                                  sig_psf) if len(d) else None)
-        res = identify(d[["x_px", "y_px"]].to_numpy(float), d["flux"].to_numpy(float),
+        res = identify(pinhole_xy(d), d["flux"].to_numpy(float),
                        database, width_px=w, height_px=h, focal_length_px=focal_length_px,
                        fov_max_error=fov_max_error, pixel_aspect=pixel_aspect, parity=parity,
                        sigma_px=sig, false_match_probability=p_false / n_attempts, **opts)
@@ -894,7 +912,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         det = detect(clean, threshold_sigma=threshold_sigma, saturation_level=sat,
                      background=bkg)
     det = centroid_detections(clean, det, replace_flux=False)
-    idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float),
+    idn = identify(pinhole_xy(det), det["flux"].to_numpy(float),
                    database, width_px=w, height_px=h, focal_length_px=focal_length_px,
                    fov_max_error=fov_max_error, pixel_aspect=pixel_aspect, parity=parity,
                    false_match_probability=p_false / n_attempts, **kwargs)
@@ -920,7 +938,9 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
                 res.info["rate_candidates"] = tried
                 return _with_prob(res, n_attempts, t_start), d
         idn.info["rate_candidates"] = tried
-    if psf_sigma_px is not None and idn.status == "solved":
+    if dist is not None and idn.status == "solved":
+        idn.info["refine"] = "skipped: the PSF refinement models a pinhole, not the distortion"
+    elif psf_sigma_px is not None and idn.status == "solved":
         t0 = time.perf_counter()
         rms = float(np.nanmedian(det["rms"].to_numpy(float))) if "rms" in det else 1.0
         idn, xy = refine(clean, det[["x_px", "y_px"]].to_numpy(float), idn, database,

@@ -167,6 +167,10 @@ LENGTH_RTOL = 1e-4
 #: centroid (a pixel-integrated Gaussian of sigma 1 px: exact to ~1e-8 px; the window holds
 #: the trail and 6 sigma around it)
 TRAIL_CENTROID_TOL_PX = 0.01
+#: solve with the lens's distortion given vs the undistorted sky's solve (same detector and
+#: centroids): the residual and attitude error at the centroid noise level, within 1.5x (the
+#: distorted frame's stars sit elsewhere on the pixel grid)
+RESIDUAL_RATIO = 1.5
 
 
 @pytest.mark.parametrize("axis", ["x", "z"])
@@ -206,3 +210,54 @@ def test_kernel_follows_the_distorted_trail(axis):
                                abs=TRAIL_CENTROID_TOL_PX)
     assert ym == pytest.approx(lab.y_mid_px + psf.centroid_offset_px[1],
                                abs=TRAIL_CENTROID_TOL_PX)
+
+
+# ------------------------------------------------------------------ solve with distortion
+def test_solve_with_the_given_distortion(tmp_path, capsys):
+    """A static star1000 frame through the README's lens (16-bit PNG): `starbench solve
+    --distortion` solves with residuals at the centroid noise level and the true attitude;
+    without it the residuals carry the distortion (~12 px at the corner)."""
+    import imageio.v3 as iio
+    from test_solve import _err, _solve
+
+    from starbench.eval._frame import make_frame
+
+    sc = load_scene("star1000", **BC_LENS)
+    draw = make_frame(sc, (0, 0, 0))
+    path = tmp_path / "f.png"
+    iio.imwrite(path, np.clip(np.round(draw.noisy_dn), 0, 65535).astype(np.uint16))
+    truth = load_scene("star1000").replace()  # the pointing is the scene's
+    from starbench.scenes import sensor_from_icrs
+
+    m_true = sensor_from_icrs(truth.pointing)
+    code, with_d, _ = _solve(capsys, path, "--fov-deg", "16",
+                             "--distortion", "0.8,-2,2e-4,-3e-4")
+    assert code == 0 and with_d["status"] == "solved"
+    code, plain, _ = _solve(capsys, path, "--fov-deg", "16")
+    err = _err(with_d, m_true)
+    print(f"with --distortion: {with_d['n_identified']} stars, rms residual "
+          f"{with_d['rms_residual_arcsec']:.2f} arcsec, attitude error "
+          f"{err['total_arcsec']:.2f} arcsec; pinhole: {plain['status']}, rms "
+          f"{plain.get('rms_residual_arcsec')}")
+    # the centroid noise level: the same frame's sky without the lens, solved with the same
+    # (unrefined centre-of-gravity) centroids
+    from starbench.catalog import load_pattern_db
+    from starbench.processing import solve_image
+
+    base = make_frame(load_scene("star1000"), (0, 0, 0))
+    db = load_pattern_db(None, fov_min_deg=15.36, fov_max_deg=16.64, mag_limit=6.95)
+    f_px = 512.0 / math.tan(math.radians(8.0))
+    ref, _ = solve_image(base.noisy_dn.astype(np.float32), db, focal_length_px=f_px,
+                         psf_sigma_px=None)
+    print(f"pinhole frame, same centroids: rms {ref.rms_residual_arcsec:.2f} arcsec")
+    assert ref.status == "solved"
+    assert with_d["rms_residual_arcsec"] <= RESIDUAL_RATIO * ref.rms_residual_arcsec
+    assert err["total_arcsec"] <= RESIDUAL_RATIO * _err_of(ref, m_true)
+    assert plain["status"] != "solved" or plain["rms_residual_arcsec"] > 3 * with_d[
+        "rms_residual_arcsec"]
+
+
+def _err_of(idn, truth):
+    from starbench.processing import attitude_error_arcsec
+
+    return attitude_error_arcsec(idn.matrix, truth)["total_arcsec"]

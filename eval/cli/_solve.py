@@ -226,7 +226,7 @@ def _scene_info(meta) -> dict:
 def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
                mag_limit=None, catalog=None, parity="+1", saturation=None,
                omega_deg_s=None, exposure_s=None, blind="auto", wcs_out=None,
-               fits_out=None) -> dict:
+               fits_out=None, distortion=None) -> dict:
     """The ``starbench solve`` result object of one image file (module notes)."""
     import time
 
@@ -303,7 +303,7 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
                            pixel_aspect=pixel_aspect, parity=_PARITY[parity],
                            saturation_level=saturation, omega_rad_s=omega,
                            exposure_s=t_exp if (omega is not None or blind == "auto") else None,
-                           blind=blind == "auto")
+                           blind=blind == "auto", distortion=_distortion(distortion))
     t2 = time.perf_counter()
     out = {"status": idn.status, "ra_deg": None, "dec_deg": None, "roll_deg": None,
            "fov_deg": None, "n_identified": idn.n_identified, "rms_residual_arcsec": None,
@@ -356,15 +356,40 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
     return out
 
 
+def parse_distortion(text: str) -> tuple[float, ...]:
+    """``--distortion K1,K2[,P1,P2]``: Brown-Conrady coefficients (dimensionless, OpenCV
+    convention, on the normalised coordinates of the solve's focal length and the image
+    centre)."""
+    try:
+        vals = tuple(float(p) for p in str(text).split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) not in (2, 4) or not all(map(math.isfinite, vals)):
+        msg = (f"--distortion must be K1,K2 or K1,K2,P1,P2 (finite, dimensionless), got "
+               f"{text!r}")
+        raise ValueError(msg)
+    return vals + (0.0,) * (4 - len(vals))
+
+
+def _distortion(coef):
+    """The BrownConrady of ``--distortion`` coefficients (None: a pinhole)."""
+    if coef is None:
+        return None
+    from starbench.scenes import BrownConrady
+
+    return BrownConrady(*coef)
+
+
 def _cmd_solve(args) -> int:
     from starbench.eval.cli._json import emit_json
 
     omega = None if args.omega_deg_s is None else parse_omega(args.omega_deg_s)
+    dist = None if args.distortion is None else parse_distortion(args.distortion)
     res = solve_file(args.image, fov_deg=args.fov_deg, fov_max_error_deg=args.fov_max_error_deg,
                      pixel_aspect=args.pixel_aspect, mag_limit=args.mag_limit,
                      catalog=args.catalog, parity=args.parity, saturation=args.saturation,
                      omega_deg_s=omega, exposure_s=args.exposure_s, blind=args.blind,
-                     wcs_out=args.wcs, fits_out=args.fits)
+                     wcs_out=args.wcs, fits_out=args.fits, distortion=dist)
     if args.json:
         emit_json(res)
     elif res["status"] == "solved":
@@ -414,6 +439,10 @@ def register(sub) -> None:
                    help="write the solution as a FITS WCS header (TAN)")
     p.add_argument("--fits", default=None, metavar="OUT.fits",
                    help="write the image with the solution's WCS")
+    p.add_argument("--distortion", default=None, metavar="K1,K2[,P1,P2]",
+                   help="the lens's Brown-Conrady distortion (dimensionless, OpenCV "
+                        "convention, on the normalised coordinates of --fov-deg's focal "
+                        "length about the image centre); default a pinhole")
     p.add_argument("--catalog", default=None)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_solve)
