@@ -10,6 +10,7 @@ the user's cache is used. Timings: the median of 5 renders after a warm-up, one 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import os
 import statistics
@@ -74,7 +75,8 @@ def _accuracy():
     from starbench.sim._atlas import _detector_distance_mm
 
     sc = load_scene("star1000_lens", wavelength_nm=550.0, width_px=1100, height_px=1100)
-    s, cam = sc.sensor, camera_for(sc)
+    # stars placed at pinhole positions (the traced lens's distortion removed from the camera)
+    s, cam = sc.sensor, dataclasses.replace(camera_for(sc), distortion=None)
     det = _detector_distance_mm(s.lens, s.defocus_um)
     worst = {}
     for field in (0.0, 4.0, 8.0, 11.3):
