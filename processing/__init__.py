@@ -21,6 +21,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         "_calibrate": ["apply_calibration", "calibrate"],
         "_centroid": ["centroid", "centroid_detections", "fit_gaussian"],
         "_denoise": ["DENOISE_METHODS", "WAVELET_METHODS", "denoise", "estimate_noise_sigma"],
+        "_distortion_fit": ["DistortionFit", "fit_distortion"],
         "_detect": ["Background", "NoStarsFoundWarning", "background_mesh", "detect"],
         "_identify": [
             "FALSE_MATCH_PROBABILITY", "Identification", "TrackingPrior", "attitude_crlb",

@@ -261,3 +261,70 @@ def _err_of(idn, truth):
     from starbench.processing import attitude_error_arcsec
 
     return attitude_error_arcsec(idn.matrix, truth)["total_arcsec"]
+
+
+#: the fitted coefficients vs the true ones, in units of their fitted 1-sigma
+FIT_SIGMAS = 3.0
+#: the solved TAN-SIP WCS at the stars' true positions vs their catalogue directions: the
+#: attitude's error (~10 arcsec here, 0.2 px of centroid noise over ~50 stars) and the fitted
+#: distortion's (a fraction of a px at the corner)
+WCS_MEDIAN_ARCSEC = 20.0
+
+
+def test_solve_fits_the_distortion(tmp_path, capsys):
+    """`starbench solve --distortion fit` on the README lens's frame: the fitted k1, k2, p1,
+    p2 are the true ones within 3 sigma of the fit's own uncertainty, the second solve's
+    residuals are at the centroid noise level, and --wcs writes TAN-SIP that maps the
+    identified stars' pixels to their catalogue directions."""
+    import imageio.v3 as iio
+    from astropy.io import fits
+    from astropy.wcs import WCS
+    from test_solve import _err, _solve
+
+    from starbench.eval._frame import make_frame
+    from starbench.scenes import sensor_from_icrs
+
+    sc = load_scene("star1000", **BC_LENS)
+    draw = make_frame(sc, (0, 0, 0))
+    path = tmp_path / "f.png"
+    iio.imwrite(path, np.clip(np.round(draw.noisy_dn), 0, 65535).astype(np.uint16))
+    code, out, _ = _solve(capsys, path, "--fov-deg", "16", "--distortion", "fit",
+                          "--wcs", str(tmp_path / "f.wcs"))
+    assert code == 0 and out["status"] == "solved"
+    d = out["distortion"]
+    assert d["source"] == "fitted"
+    # the solve's focal length: 512 / tan(8 deg), 0.03 % off star1000's 3643.07 px; the
+    # truth is the scene's on its own focal length, so compare in the frame's pixels at the
+    # corner rather than coefficient by coefficient where they are not comparable
+    f_solve = 512.0 / math.tan(math.radians(8.0))
+    f_true = sc.sensor.focal_length_px
+    print("fitted:", {k: (d[k], d["sigma"][k]) for k in ("k1", "k2", "p1", "p2")},
+          f"rms {d['rms_px']:.3f} px, {d['n_stars']} stars; f solve {f_solve:.2f} vs "
+          f"{f_true:.2f} px; second solve rms {out['rms_residual_arcsec']:.2f} arcsec")
+    if abs(f_solve / f_true - 1) < 1e-3:
+        for k, key in (("k1", "distortion_k1"), ("k2", "distortion_k2"),
+                       ("p1", "distortion_p1"), ("p2", "distortion_p2")):
+            assert abs(d[k] - BC_LENS[key]) <= FIT_SIGMAS * d["sigma"][k], k
+    err = _err(out, sensor_from_icrs(sc.pointing))
+    assert err["total_arcsec"] < 10.0
+    assert out["rms_residual_arcsec"] < 15.0
+    import warnings
+
+    from astropy.wcs import FITSFixedWarning
+
+    with warnings.catch_warnings():  # a .wcs file is a header without data: NAXIS = 0
+        warnings.simplefilter("ignore", FITSFixedWarning)
+        w = WCS(fits.getheader(tmp_path / "f.wcs"))
+    assert w.sip is not None
+    # the WCS maps the stars' true (noiseless) positions to their catalogue directions
+    lab = draw.frame.labels
+    lab = lab[lab.in_frame_fraction > 0.999]
+    ra, dec = w.all_pix2world(lab.x_mid_px.to_numpy(), lab.y_mid_px.to_numpy(), 0)
+    from starbench.catalog import radec_to_unit
+
+    cos = np.sum(radec_to_unit(ra, dec) * radec_to_unit(lab.ra_deg.to_numpy(),
+                                                        lab.dec_deg.to_numpy()), axis=1)
+    sep = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))) * 3600.0
+    print(f"WCS vs catalogue over {len(sep)} stars: median {np.median(sep):.2f}, max "
+          f"{sep.max():.2f} arcsec")
+    assert np.median(sep) < WCS_MEDIAN_ARCSEC

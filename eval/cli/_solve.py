@@ -299,11 +299,36 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
     omega = None if omega_deg_s is None else np.radians(np.asarray(omega_deg_s, float))
     # blind solving without a known exposure: the rate per 1 s stands for the rotation
     t_exp = exposure_s if exposure_s is not None else 1.0
-    idn, det = solve_image(img, db, focal_length_px=f_px, fov_max_error=err / fov_deg,
+    fit = distortion == "fit"
+
+    def run(dist):
+        return solve_image(img, db, focal_length_px=f_px, fov_max_error=err / fov_deg,
                            pixel_aspect=pixel_aspect, parity=_PARITY[parity],
                            saturation_level=saturation, omega_rad_s=omega,
                            exposure_s=t_exp if (omega is not None or blind == "auto") else None,
-                           blind=blind == "auto", distortion=_distortion(distortion))
+                           blind=blind == "auto", distortion=dist)
+
+    dist = None if fit else _distortion(distortion)
+    idn, det = run(dist)
+    fitted = None
+    if fit and idn.status == "solved":
+        # the distortion from the identified stars (their image positions), then solved again
+        # through it
+        from starbench.processing import fit_distortion
+
+        # refitted from each solve's stars: through the distortion more stars match (16 ->
+        # 54 on the README lens's frame), so the second fit is the better one
+        for _ in range(DISTORTION_REFITS):
+            use = idn.used if idn.used is not None else np.ones(len(idn.detection_index), bool)
+            xy = det.loc[idn.detection_index, ["x_px", "y_px"]].to_numpy(float)[use]
+            fitted = fit_distortion(xy, db.star_xyz[idn.star_index][use], idn.matrix,
+                                    focal_length_px=idn.focal_length_px,
+                                    principal_point_px=((w - 1) / 2.0, (h - 1) / 2.0))
+            dist = fitted.distortion
+            idn2, det2 = run(dist)
+            if idn2.status != "solved":
+                break
+            idn, det = idn2, det2
     t2 = time.perf_counter()
     out = {"status": idn.status, "ra_deg": None, "dec_deg": None, "roll_deg": None,
            "fov_deg": None, "n_identified": idn.n_identified, "rms_residual_arcsec": None,
@@ -311,7 +336,13 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
            "n_detections": int(len(det)), "false_match_probability": None,
            "total_ms": round(1e3 * (t2 - t0), 2), "mag_limit": float(mag),
            "detector": idn.info.get("detector"), "reason": None, "rate": None,
-           "image": str(path), "wcs": None, "fits": None}
+           "image": str(path), "wcs": None, "fits": None,
+           "distortion": None}
+    if fitted is not None:
+        out["distortion"] = {"source": "fitted", **fitted.to_dict()}
+    elif dist is not None:
+        out["distortion"] = {"source": "given", "model": "brown_conrady",
+                             **{k: float(getattr(dist, k)) for k in ("k1", "k2", "p1", "p2")}}
     rate = idn.info.get("rate")
     if rate is not None:
         rate = dict(rate)
@@ -337,8 +368,15 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
     if wcs_out is not None or fits_out is not None:
         from starbench.sim import tan_wcs, write_fits_image, write_hdu
 
-        wcs = tan_wcs(idn.matrix, focal_length_px=idn.focal_length_px, width_px=w,
-                      height_px=h, parity=idn.parity, pixel_aspect=pixel_aspect)
+        if dist is not None and idn.parity == 1 and pixel_aspect == 1.0:
+            # TAN with SIP terms fitted to the distorted camera (sim._fits.camera_wcs)
+            from starbench.scenes import Camera
+            from starbench.sim import camera_wcs
+
+            wcs = camera_wcs(Camera(w, h, idn.focal_length_px, dist), idn.matrix)
+        else:
+            wcs = tan_wcs(idn.matrix, focal_length_px=idn.focal_length_px, width_px=w,
+                          height_px=h, parity=idn.parity, pixel_aspect=pixel_aspect)
         cards = {"SB_NID": idn.n_identified, "SB_PFAL": float(idn.false_match_probability),
                  "SB_RMSAS": float(idn.rms_residual_arcsec)}
         if wcs_out is not None:
@@ -356,17 +394,23 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
     return out
 
 
-def parse_distortion(text: str) -> tuple[float, ...]:
+#: fits of the distortion in `solve --distortion fit`, each from the previous solve's stars
+DISTORTION_REFITS = 2
+
+
+def parse_distortion(text: str):
     """``--distortion K1,K2[,P1,P2]``: Brown-Conrady coefficients (dimensionless, OpenCV
     convention, on the normalised coordinates of the solve's focal length and the image
-    centre)."""
+    centre); ``fit``: fitted from the identified stars."""
+    if str(text).strip().lower() == "fit":
+        return "fit"
     try:
         vals = tuple(float(p) for p in str(text).split(","))
     except ValueError:
         vals = ()
     if len(vals) not in (2, 4) or not all(map(math.isfinite, vals)):
-        msg = (f"--distortion must be K1,K2 or K1,K2,P1,P2 (finite, dimensionless), got "
-               f"{text!r}")
+        msg = (f"--distortion must be 'fit', K1,K2 or K1,K2,P1,P2 (finite, dimensionless), "
+               f"got {text!r}")
         raise ValueError(msg)
     return vals + (0.0,) * (4 - len(vals))
 
@@ -439,10 +483,12 @@ def register(sub) -> None:
                    help="write the solution as a FITS WCS header (TAN)")
     p.add_argument("--fits", default=None, metavar="OUT.fits",
                    help="write the image with the solution's WCS")
-    p.add_argument("--distortion", default=None, metavar="K1,K2[,P1,P2]",
+    p.add_argument("--distortion", default=None, metavar="K1,K2[,P1,P2] | fit",
                    help="the lens's Brown-Conrady distortion (dimensionless, OpenCV "
                         "convention, on the normalised coordinates of --fov-deg's focal "
-                        "length about the image centre); default a pinhole")
+                        "length about the image centre), or 'fit': fitted with the attitude "
+                        "from the first identification's stars, then solved again through "
+                        "it; default a pinhole")
     p.add_argument("--catalog", default=None)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_solve)

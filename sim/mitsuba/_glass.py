@@ -541,9 +541,11 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     """Render ``scene`` (``optics = "lens:<name>"``) by tracing each star's light through the
     lens in Mitsuba (module notes). Returns a :class:`~starbench.sim.Frame`: ``clean_e``
     (float32 H x W, e-), labels (the analytic renderer's columns: the light centroid's
-    positions through ``scene.camera``'s lens distortion, with ``electrons`` the traced light on the detector and ``x/y_centroid_px`` the
-    sequential numpy trace's light centre of a global-shutter frame, ``sim._lens``), and
+    positions through ``scene.camera``'s lens distortion, with ``electrons`` the traced light
+    on the detector and ``x/y_centroid_px`` the sequential numpy trace's light centre of a
+    global-shutter frame, ``sim._lens``), and
     ``meta['mitsuba']`` with the per-star MC error of the centroid over ``replicas``."""
+    from .._atlas import render_lens as render_atlas
     from .._render import (
         LABEL_COLUMNS,
         Frame,
@@ -555,7 +557,6 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
         star_colours,
         star_directions,
     )
-    from .._atlas import render_lens as render_atlas
 
     rays_per_star = int(rays_per_star)
     if rays_per_star < 64 or rays_per_star & (rays_per_star - 1):
