@@ -14,6 +14,7 @@ import pandas as pd
 
 from starbench.catalog import radec_to_unit
 from starbench.scenes import (
+    BrownConrady,
     Camera,
     Scene,
     attitude_at,
@@ -85,6 +86,10 @@ def distortion_array(cam: Camera) -> np.ndarray:
     d = cam.distortion
     if d is None or d.is_identity:
         return NO_DISTORTION
+    if not isinstance(d, BrownConrady):  # a traced lens's table: its own renderer (_atlas)
+        msg = (f"the analytic kernels take a Brown-Conrady distortion, got "
+               f"{type(d).__name__} (a traced lens renders through its PSF atlas)")
+        raise TypeError(msg)
     return np.array([d.k1, d.k2, d.p1, d.p2, d.valid_radius ** 2], dtype=float)
 
 

@@ -328,3 +328,40 @@ def test_solve_fits_the_distortion(tmp_path, capsys):
     print(f"WCS vs catalogue over {len(sep)} stars: median {np.median(sep):.2f}, max "
           f"{sep.max():.2f} arcsec")
     assert np.median(sep) < WCS_MEDIAN_ARCSEC
+
+
+#: a pixel image's centroid vs the light centroid of the same rays: the sub-pixel-phase bias
+#: of star1000_lens's spot, measured up to 0.031 px (tests/test_lens_atlas.py), plus Mitsuba's
+#: MC error (< 0.005 px at the default rays)
+PHASE_BIAS_ATOL_PX = 0.04
+
+
+def test_mitsuba_labels_are_the_light_centroid():
+    """Mitsuba through the glass (it traces the lens itself): each static star's pixel
+    centroid lies on its start label (the light centroid through scene.camera) to within the
+    pixel-phase bias, while the pinhole position is > 1 px away (at 300 and 665 px)."""
+    import pandas as pd
+
+    from starbench.sim.mitsuba._glass import render_lens as render_mitsuba_lens
+
+    sc = load_scene("star1000_lens", mode="none")
+    cam = sc.camera
+    pin = Camera(cam.width_px, cam.height_px, cam.focal_length_px)
+    xy_pin = np.array([[cam.cx + 212.0, cam.cy + 212.0], [cam.cx - 470.0, cam.cy + 470.0]])
+    from starbench.catalog import unit_to_radec
+    from starbench.scenes import sensor_from_icrs
+
+    ra, dec = unit_to_radec(pin.unproject(xy_pin[:, 0], xy_pin[:, 1])
+                            @ sensor_from_icrs(sc.pointing))
+    stars = pd.DataFrame({"tyc_id": ["a", "b"], "ra_deg": ra, "dec_deg": dec,
+                          "v_mag": [4.0, 4.0]})
+    fr = render_mitsuba_lens(sc, stars, replicas=2)
+    img = fr.clean_e.astype(float)
+    assert len(fr.labels) == 2
+    for k, row in fr.labels.iterrows():
+        cen = _window_centroids(img, [row.x_start_px], [row.y_start_px], 24)[0]
+        err = math.hypot(cen[0] - row.x_start_px, cen[1] - row.y_start_px)
+        shift = math.hypot(row.x_start_px - xy_pin[k, 0], row.y_start_px - xy_pin[k, 1])
+        print(f"star {k}: Mitsuba centroid - label {err:.4f} px; label - pinhole {shift:.3f} px")
+        assert err <= PHASE_BIAS_ATOL_PX
+        assert shift > 1.0
