@@ -13,30 +13,30 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "solve_attitude",
         ],
         "centroids": [
-            "CENTROID_METHODS",
             "gaussian_fisher", "attitude_crlb_px", "linear_track", "marginal_covariance",
             "matched_filter_snr", "pixel_fisher", "trail_model", "trail_window", "centroid",
-            "centroid_detections", "fit_gaussian",
+            "centroid_detections", "fit_gaussian", "CENTROID_METHODS",
         ],
         "_cachectl": ["cache_info", "clear_caches"],
         "calibration": ["apply_calibration", "calibrate"],
         "denoising": ["DENOISE_METHODS", "WAVELET_METHODS", "denoise", "estimate_noise_sigma"],
+        "identification": [
+            "DistortionFit", "fit_distortion", "FALSE_MATCH_PROBABILITY", "Identification",
+            "TrackingPrior", "attitude_crlb", "identify", "refine", "sigma_from_fisher",
+            "solve_image",
+        ],
         "detection": [
             "Background", "NoStarsFoundWarning", "background_mesh", "detect", "find_candidates",
             "FALSE_ALARMS_PER_FRAME", "detect_trails", "position_sigma_px",
             "threshold_for_false_alarms",
-        ],
-        "identification": [
-            "FALSE_MATCH_PROBABILITY", "Identification", "TrackingPrior", "attitude_crlb",
-            "identify", "refine", "sigma_from_fisher", "solve_image",
         ],
         "_process": [
             "PROCESS_METHODS", "PreparedFrame", "ProcessOptions", "ProcessResult",
             "motion_blur_for", "prepare_frame", "process", "solve",
         ],
         "restoration": [
-            "MotionBlur", "MotionPSF", "motion_psf", "WienerFilter", "restore", "WindowRestore",
-            "restore_windows",
+            "MotionBlur", "MotionPSF", "motion_psf", "track_pixels", "WienerFilter", "restore",
+            "WindowRestore", "restore_windows",
         ],
     },
 )

@@ -177,7 +177,8 @@ def motion_blur_for(camera, rate, *, anchor: str = "start", track: str = "exact"
     Parameters
     ----------
     camera : starbench.scenes.Camera
-        Exposure, focal length, principal point and read-out.
+        Exposure, focal length, principal point, read-out and distortion (each star's PSF
+        follows the distorted track).
     rate : starbench.scenes.Rate
         The angular rate (rad/s, sensor frame).
     anchor : {'start', 'mid', 'end'}
@@ -197,7 +198,8 @@ def motion_blur_for(camera, rate, *, anchor: str = "start", track: str = "exact"
                       focal_length_px=camera.focal_length_px,
                       principal_point_px=camera.principal_point_px, anchor=anchor,
                       track=track, line_time_s=camera.line_time_s if rolling else 0.0,
-                      readout_direction=camera.readout_direction, height_px=camera.height_px)
+                      readout_direction=camera.readout_direction, height_px=camera.height_px,
+                      distortion=camera.distortion if camera.is_distorted else None)
 
 
 #: relative slack of the 'auto' rule's switch, so that a rate given as exactly the dynamic

@@ -1,5 +1,5 @@
-"""starbench.sim: star tracks, PSFs, radiometry, renderers, labels, noise, calibration frames,
-the gyro, frame I/O (the camera model is starbench.scenes.Camera)."""
+"""starbench.sim: star tracks, PSFs, radiometry, renderers, noise, calibration frames, the gyro,
+frame I/O (the camera model is starbench.scenes.Camera)."""
 
 # Names load on first use (SPEC 1, lazy_loader): `import starbench.X` and the CLI's
 # --help stay free of numpy, scipy, pandas and numba until a command needs them.
@@ -10,10 +10,9 @@ __getattr__, __dir__, __all__ = _lazy.attach(
     submod_attrs={
         "renderers": [
             "LensAtlas", "atlas_for", "band_weights", "build_atlas", "dithered", "render_lens",
-            "spectral_bands", "RENDERERS", "render", "Frame", "render_analytic", "start_frame_e",
-            "SKY_DEPTH_MAG", "camera_for", "distortion_margin_deg", "field_stars",
+            "spectral_bands", "RENDERERS", "render", "Frame", "SKY_DEPTH_MAG", "camera_for",
+            "distortion_margin_deg", "field_stars", "render_analytic", "start_frame_e",
         ],
-        "labels": ["LABEL_COLUMNS", "frame_meta"],
         "tracks": [
             "star_rotation", "track_px", "GYRO_PARAMS", "gyro_rate", "processing_rate",
             "rotate_about",
@@ -33,13 +32,14 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "airy_radius_for_energy", "airy_scale_px", "diffraction_psf", "diffraction_psf_for",
             "oversample_for", "FieldTrace", "LensSummary", "Paraxial", "beam_launch",
             "best_focus_mm", "chief_ray_launch", "lens_summary", "paraxial", "spot_on_plane",
-            "spot_rays", "trace_rays", "PSFTable", "gauss_pillbox_table", "pillbox_table",
-            "psf_table_from_array",
+            "spot_rays", "trace_rays", "lens_distortion", "reference_offset_px", "PSFTable",
+            "gauss_pillbox_table", "pillbox_table", "psf_table_from_array",
         ],
         "radiometry": [
             "dark_clip_fraction", "mag_for_peak_snr", "peak_fraction_centred", "peak_snr_static",
-            "radiometry_summary", "saturation_signal_e", "saturation_v_mag",
-            "MASTER_DARK_FRAMES", "noise_sigma_e", "peak_snr",
+            "radiometry_summary", "saturation_signal_e", "saturation_v_mag", "MASTER_DARK_FRAMES",
+            "noise_sigma_e", "peak_snr",
         ],
+        "labels": ["LABEL_COLUMNS", "frame_meta"],
     },
 )

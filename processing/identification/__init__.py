@@ -12,5 +12,6 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "FALSE_MATCH_PROBABILITY", "Identification", "TrackingPrior", "attitude_crlb",
             "identify", "refine", "sigma_from_fisher", "solve_image",
         ],
+        "_distortion_fit": ["DistortionFit", "fit_distortion"],
     },
 )

@@ -543,15 +543,17 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
                 replicas: int = LENS_REPLICAS, fresnel: bool = False):
     """Render ``scene`` (``optics = "lens:<name>"``) by tracing each star's light through the
     lens in Mitsuba (module notes). Returns a :class:`~starbench.sim.Frame`: ``clean_e``
-    (float32 H x W, e-), labels (the analytic renderer's columns: the pinhole model's
-    positions, with ``electrons`` the traced light on the detector and ``x/y_centroid_px`` the
-    sequential numpy trace's light centre of a global-shutter frame, ``sim.optics._raytrace``), and
+    (float32 H x W, e-), labels (the analytic renderer's columns: the light centroid's
+    positions through ``scene.camera``'s lens distortion, with ``electrons`` the traced light
+    on the detector and ``x/y_centroid_px`` the sequential numpy trace's light centre of a
+    global-shutter frame, ``sim.optics._raytrace``), and
     ``meta['mitsuba']`` with the per-star MC error of the centroid over ``replicas``."""
     from ..labels._frame_meta import frame_meta
     from ..labels._labels import LABEL_COLUMNS, peak_pixels
     from ..radiometry._noise_sigma import peak_snr
-    from ..renderers._analytic import Frame, render_analytic
+    from ..renderers._analytic import Frame
     from ..renderers._field import field_stars, star_colours
+    from ..renderers._lens_atlas import render_lens as render_atlas
     from ..tracks._exact_tracks import rotate_about, star_directions
 
     rays_per_star = int(rays_per_star)
@@ -656,9 +658,10 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     render_s = time.perf_counter() - t_start
     img = image.reshape(h_px, w_px)
 
-    # labels: the analytic renderer's (pinhole) columns; the traced light in electrons
+    # labels: the analytic lens renderer's columns (positions: the light centroid through
+    # scene.camera's traced-lens distortion, sim/optics/_lens_camera.py); the traced light in e-
     n = len(stars)
-    base = render_analytic(scene.replace(optics="psf"), stars).labels
+    base = render_atlas(scene, stars).labels
     full = _label_frame(base, stars, LABEL_COLUMNS)
     full["electrons"] = on_det
     if s.readout == "global":

@@ -19,5 +19,6 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "trace_rays",
         ],
         "_psf_tables": ["PSFTable", "gauss_pillbox_table", "pillbox_table", "psf_table_from_array"],
+        "_lens_camera": ["lens_distortion", "reference_offset_px"],
     },
 )
