@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 __all__ = ["AttitudeSolution", "attitude_error_arcsec", "solve_attitude"]
 
@@ -29,7 +28,8 @@ class AttitudeSolution:
     matrix : ndarray (3, 3)
         Rotation A with ``b ~= A r``.
     rotation : scipy.spatial.transform.Rotation
-        The same rotation.
+        The same rotation (built on first access: scipy.spatial costs a solve 0.2 s of
+        import).
     loss : float
         Wahba's loss ``1/2 sum w_i |b_i - A r_i|^2`` (weights normalised to sum 1).
     rms_residual_arcsec : float
@@ -38,10 +38,15 @@ class AttitudeSolution:
     """
 
     matrix: np.ndarray
-    rotation: Rotation
     loss: float
     rms_residual_arcsec: float
     n_stars: int
+
+    @property
+    def rotation(self):
+        from scipy.spatial.transform import Rotation
+
+        return Rotation.from_matrix(self.matrix)
 
 
 def _unit_rows(v, name: str) -> np.ndarray:
@@ -112,8 +117,7 @@ def solve_attitude(body_vectors, ref_vectors, weights=None) -> AttitudeSolution:
     sinang = np.linalg.norm(np.cross(b, pred), axis=1)
     ang = np.arctan2(sinang, cosang)
     rms = float(np.sqrt(np.sum(w * ang**2))) * _ARCSEC_PER_RAD
-    return AttitudeSolution(matrix=a, rotation=Rotation.from_matrix(a), loss=loss,
-                            rms_residual_arcsec=rms, n_stars=n)
+    return AttitudeSolution(matrix=a, loss=loss, rms_residual_arcsec=rms, n_stars=n)
 
 
 def attitude_error_arcsec(estimated, truth) -> dict:
@@ -131,6 +135,8 @@ def attitude_error_arcsec(estimated, truth) -> dict:
         ``roll_arcsec`` (|phi_z|, about the boresight) and ``total_arcsec`` (|phi|), where phi
         is the rotation vector of the error ``A_est A_true^T`` in the sensor frame.
     """
+
+    from scipy.spatial.transform import Rotation
 
     def as_matrix(a):
         if isinstance(a, AttitudeSolution):

@@ -29,7 +29,6 @@ an 8-bit or a full-range 16-bit copy of a 10-bit frame has its ~25 stuck hot pix
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -38,9 +37,18 @@ from scipy import ndimage
 from scipy.interpolate import make_interp_spline
 
 from ._filters import check_image, fixed_order_matmul, gauss_taps, smooth_sep
+from ._quickdetect import (  # the numpy-only pieces, shared with solve_image's detector
+    BLOB_AREA_PX,
+    HOT_PIXEL_RATIO,
+    Background,
+    saturation_from_histogram,
+    smoothed_noise_gain,
+    upper_rms,
+)
 
-__all__ = ["Background", "NoStarsFoundWarning", "background_mesh", "detect",
-           "saturation_from_histogram"]
+__all__ = ["BLOB_AREA_PX", "HOT_PIXEL_RATIO", "Background", "NoStarsFoundWarning",
+           "background_mesh", "detect", "saturation_from_histogram", "smoothed_noise_gain",
+           "upper_rms"]
 
 DETECTION_COLUMNS = [
     "x", "y", "x_peak", "y_peak", "peak", "flux", "area_px", "x_min", "x_max", "y_min",
@@ -52,22 +60,6 @@ class NoStarsFoundWarning(UserWarning):
     """No source passed the detection threshold and the rejection rules."""
 
 
-@dataclass(frozen=True, eq=False)
-class Background:
-    """Background level and noise maps (image units, float32, the frame's shape).
-
-    ``smoothed_rms`` (optional) is the rms of the noise *after* the detection filter, for frames
-    whose noise is not white (restored or denoised frames, where the filter's white-noise gain
-    does not apply); :func:`detect` uses it, when given, in place of its own estimate. It must
-    have been computed for the ``filter_sigma_px`` that ``detect`` is called with.
-    """
-
-    level: np.ndarray
-    rms: np.ndarray
-    global_rms: float
-    smoothed_rms: np.ndarray | None = None
-
-
 def as_float(image) -> tuple[np.ndarray, float | None]:
     """float32 copy-free view where possible, and an integer image's saturation level from its
     histogram (:func:`saturation_from_histogram`; None for float images)."""
@@ -77,71 +69,6 @@ def as_float(image) -> tuple[np.ndarray, float | None]:
         raise ValueError(msg)
     sat = saturation_from_histogram(arr) if np.issubdtype(arr.dtype, np.integer) else None
     return arr.astype(np.float32, copy=False), sat
-
-
-#: a pile-up at the top value is saturation only when at least this many pixels hold it
-MIN_SATURATED_PX = 3
-#: ... and at least this many times as many as the next-lower value present: a clipped
-#: distribution piles its whole tail onto the top value, an unclipped one thins out there
-SATURATION_PILEUP = 2.0
-#: ... and at most this fraction of the frame (a flat or empty frame is not saturated)
-MAX_SATURATED_FRACTION = 0.25
-
-
-def saturation_from_histogram(image) -> float | None:
-    """The saturation level of a frame read from its own histogram, or None.
-
-    A sensor's ADC (or a conversion to 8 or 16 bits) clips every value above its top to that
-    top, so a saturated frame has a pile-up at its largest value: at least
-    :data:`MIN_SATURATED_PX` pixels at exactly the maximum, at least
-    :data:`SATURATION_PILEUP` times as many as at the next-lower value present, and no more
-    than :data:`MAX_SATURATED_FRACTION` of the frame. The dtype's range is not used: a 10-bit
-    frame stored as uint16 saturates at 1023, a frame scaled to 16 bits at 65535, and a frame
-    whose brightest pixel is below the range's top is not saturated at all.
-
-    Parameters
-    ----------
-    image : array_like (H, W)
-        Any real dtype; non-finite pixels are ignored.
-
-    Returns
-    -------
-    float or None
-        The top value when it is a pile-up, else None.
-    """
-    a = np.asarray(image)
-    if a.size == 0:
-        return None
-    if a.dtype.kind in "ub" or (a.dtype.kind == "i" and a.min() >= 0):
-        if a.dtype.itemsize <= 2:  # a histogram of every value: one pass
-            counts = np.bincount(a.ravel())
-            occupied = np.flatnonzero(counts)
-            top = occupied[-1]
-            n_top = int(counts[top])
-            n_next = int(counts[occupied[-2]]) if occupied.size > 1 else 0
-            return _pileup(float(top), n_top, n_next, a.size)
-    if a.dtype.kind == "f":
-        finite = np.isfinite(a)
-        if not finite.all():
-            a = a[finite]
-            if a.size == 0:
-                return None
-    top = a.max()
-    is_top = a == top
-    n_top = int(np.count_nonzero(is_top))
-    if n_top == a.size:
-        return None
-    below = a.max(where=~is_top, initial=a.min())
-    n_next = int(np.count_nonzero(a == below))
-    return _pileup(float(top), n_top, n_next, a.size)
-
-
-def _pileup(top: float, n_top: int, n_next: int, size: int) -> float | None:
-    if n_top < MIN_SATURATED_PX or n_top > MAX_SATURATED_FRACTION * size:
-        return None
-    if n_next and n_top < SATURATION_PILEUP * n_next:
-        return None
-    return float(top)
 
 
 def background_mesh(
@@ -336,42 +263,9 @@ def _interp(values: np.ndarray, yc, xc, h, w) -> np.ndarray:
     return fixed_order_matmul(fixed_order_matmul(by, values.astype(np.float32)), bx.T)
 
 
-def upper_rms(values, *, max_samples: int = 65536) -> float:
-    """Robust rms of the upper side of a distribution: 84.13th percentile minus the median.
-
-    For Gaussian noise this is sigma. Unlike a symmetric (clipped) std it measures the side
-    that a detection threshold cuts: a background clipped at 0 DN (the physical noise mode of
-    ``star1000`` clips ~30 % of dark pixels) or a right-skewed dark signal has a heavier upper
-    tail than its std suggests. A few stars (well under 16 % of the samples) barely move it.
-    """
-    v = np.asarray(values, dtype=np.float32).ravel()
-    step = max(1, v.size // max_samples)
-    v = v[::step]
-    med, hi = np.percentile(v, [50.0, 84.134])
-    return float(hi - med)
-
-
-def smoothed_noise_gain(smooth: np.ndarray, rms: np.ndarray, white_gain: float) -> float:
-    """Measured noise gain of the detection filter: ``upper_rms(smooth) / median(rms)``.
-
-    For white Gaussian noise it equals the filter's white-noise gain ``sum(taps^2)``; it also
-    covers pixel-to-pixel correlation and non-Gaussian (clipped, skewed) backgrounds, where the
-    white-noise gain under-estimates the smoothed noise and a 5-sigma threshold lets hundreds
-    of noise peaks through on a 1024^2 frame. Never below 90 % of ``white_gain`` (a frame
-    with little noise, where the percentile sees only zeros).
-    """
-    ref = float(np.median(rms[:: max(1, rms.shape[0] // 64), :: max(1, rms.shape[1] // 64)]))
-    if not ref > 0:
-        return white_gain
-    return max(upper_rms(smooth) / ref, 0.9 * white_gain)
-
-
 #: the 8 neighbours (row, column offsets) of a peak, in the order their values are summed
 _RING_DY = np.array([-1, -1, -1, 0, 0, 1, 1, 1])
 _RING_DX = np.array([-1, 0, 1, -1, 1, -1, 0, 1])
-#: defaults of :func:`detect`: hot-pixel sharpness cut and the largest saturated component
-HOT_PIXEL_RATIO = 0.1
-BLOB_AREA_PX = 400
 
 
 def empty_detections() -> pd.DataFrame:

@@ -175,15 +175,25 @@ def _batch_wahba(b, r):
     return u @ vt
 
 
-def _binom_sf(k: int, m: int, p: float) -> float:
-    """P(X >= k) for X ~ Binomial(m, p) (scipy.special.bdtrc: no scipy.stats import)."""
-    from scipy.special import bdtrc
-
+def binomial_sf(k: int, m: int, p: float) -> float:
+    """P(X >= k) for X ~ Binomial(m, p): the sum of the tail's terms
+    ``C(m, i) p^i (1 - p)^(m - i)``, i = k..m, each from log-gamma (no scipy on the solve
+    path: scipy.special costs a process 0.2 s of import; m is at most a few hundred
+    detections). Positive terms only, so the tiny tails the verification meets (1e-100)
+    keep their relative precision."""
+    k, m = int(k), int(m)
     if k <= 0:
         return 1.0
-    if k > m:
+    if k > m or p <= 0.0:
         return 0.0
-    return float(bdtrc(k - 1, m, p))
+    if p >= 1.0:
+        return 1.0
+    lp, lq = math.log(p), math.log1p(-p)
+    lg_m = math.lgamma(m + 1)
+    logs = [lg_m - math.lgamma(i + 1) - math.lgamma(m - i + 1) + i * lp + (m - i) * lq
+            for i in range(k, m + 1)]
+    top = max(logs)
+    return min(1.0, math.exp(top) * math.fsum(math.exp(v - top) for v in logs))
 
 
 class _Frame:
@@ -240,7 +250,7 @@ def _match(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx):
 def _false_prob(n_matched_extra, n_tested, n_projected, radius_px, fr: _Frame, n_hyp):
     area = float(fr.w * fr.h)
     p = min(1.0, n_projected * math.pi * radius_px**2 / area)
-    return min(1.0, n_hyp * _binom_sf(n_matched_extra, n_tested, p))
+    return min(1.0, n_hyp * binomial_sf(n_matched_extra, n_tested, p))
 
 
 def _refine(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx, fit_focal, weights_fn):
@@ -757,9 +767,9 @@ def saturation_mask(image, saturation) -> np.ndarray | None:
         return None
     m = SATURATION_MARGIN_PX
     if sy.size > MAX_SATURATED_BOXES:
-        from scipy import ndimage
+        from ._quickdetect import box_dilate
 
-        return ndimage.maximum_filter(image >= saturation, size=2 * m + 1)
+        return box_dilate(image >= saturation, m)
     mask = np.zeros(image.shape, bool)
     h, w = image.shape
     for y, x in zip(sy.tolist(), sx.tolist(), strict=True):
@@ -777,14 +787,30 @@ BLUR_FILL = 0.5
 MIN_ELONGATED_FRACTION = 0.1
 
 
+def _col(det, name: str) -> np.ndarray:
+    """A column of a detections DataFrame or dict of arrays, as float."""
+    return np.asarray(det[name], dtype=float)
+
+
+def _rows(det, idx):
+    """Rows ``idx`` of a detections DataFrame or dict of arrays."""
+    if isinstance(det, dict):
+        return {k: np.asarray(v)[idx] for k, v in det.items()}
+    return det.iloc[idx]
+
+
+def _n_rows(det) -> int:
+    return len(det["flux"]) if isinstance(det, dict) else len(det)
+
+
 def elongated(det) -> np.ndarray:
     """Mask over ``det``'s rows: bounding box at least :data:`ELONGATED_MIN_PX` long and
     :data:`ELONGATED_RATIO` times longer than wide, or filled to at most :data:`BLUR_FILL` (a
     diagonal trail)."""
-    wx = det["x_max"].to_numpy(float) - det["x_min"].to_numpy(float) + 1
-    wy = det["y_max"].to_numpy(float) - det["y_min"].to_numpy(float) + 1
+    wx = _col(det, "x_max") - _col(det, "x_min") + 1
+    wy = _col(det, "y_max") - _col(det, "y_min") + 1
     long, short = np.maximum(wx, wy), np.minimum(wx, wy)
-    fill = det["area_px"].to_numpy(float) / (wx * wy)
+    fill = _col(det, "area_px") / (wx * wy)
     return (long >= ELONGATED_MIN_PX) & ((long >= ELONGATED_RATIO * short) | (fill <= BLUR_FILL))
 
 
@@ -795,27 +821,29 @@ def looks_blurred(det) -> bool:
     round stars skips the rate estimate (and its cost) altogether. (A peak-sharpness test does
     not help: a long trail's brightest pixel is a noise peak along it, 0.18 of it in its
     neighbours' mean.)"""
-    if len(det) < 4:
+    if _n_rows(det) < 4:
         return False
-    top = det.nlargest(30, "flux")
-    return int(elongated(top).sum()) >= max(1.0, MIN_ELONGATED_FRACTION * len(top))
+    top = _rows(det, np.argsort(-_col(det, "flux"), kind="stable")[:30])
+    return int(elongated(top).sum()) >= max(1.0, MIN_ELONGATED_FRACTION * _n_rows(top))
 
 
 def solve_image(image, database, *, focal_length_px: float, fov_max_error: float = 0.0,
                 pixel_aspect: float = 1.0, parity: int | None = 1,
                 threshold_sigma: float = 5.0, psf_sigma_px: float | None = 1.0,
                 saturation_level: float | None = None, omega_rad_s=None,
-                exposure_s: float | None = None, blind: bool = False,
+                exposure_s: float | None = None, blind: bool = False, table: bool = True,
                 **kwargs) -> tuple[Identification, object]:
     """Detect, centroid and identify the stars of one image (any frame, no scene).
 
-    Static (no rate, or one whose trails stay under :data:`COMPACT_TRAIL_PX`): detection is
-    :func:`~starbench.processing.detect` with its own background mesh and a
-    ``threshold_sigma`` threshold, centroids the thresholded centre of gravity; with
-    ``psf_sigma_px`` the identified stars are then refined by :func:`refine` (noise: the
-    detections' background rms, no shot-noise term, saturation at ``saturation_level``,
-    default the frame's histogram pile-up,
-    :func:`~starbench.processing._detect.saturation_from_histogram`).
+    Static (no rate, or one whose trails stay under :data:`COMPACT_TRAIL_PX`): detection
+    follows :func:`~starbench.processing.detect` (its own background mesh, a
+    ``threshold_sigma`` threshold, the hot-pixel and blob rules) in numpy alone
+    (:func:`~starbench.processing._quickdetect.detect_static`: no scipy, pandas or numba on
+    this path, whose whole process has a few hundred ms), centroids the thresholded centre of
+    gravity; with ``psf_sigma_px`` the identified stars are then refined by :func:`refine`
+    (noise: the detections' background rms, no shot-noise term, saturation at
+    ``saturation_level``, default the frame's histogram pile-up,
+    :func:`~starbench.processing._quickdetect.saturation_from_histogram`).
 
     With a rate (``omega_rad_s``, sensor frame, and ``exposure_s``): the matched-filter trail
     detector (:func:`~starbench.processing.detect_trails`, templates of that rate and
@@ -828,14 +856,17 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     a given rate. Every attempt is held to
     ``false_match_probability`` divided by the number of attempts that could be made
     (Bonferroni), and the reported probability is multiplied back. ``kwargs`` go to
-    :func:`identify`. Returns (Identification, detections DataFrame); ``info["rate"]`` says
-    which rate was used (``source``: 'given', 'estimated', or absent for static) and, when
-    estimated, its components and 1-sigma uncertainty in deg/s.
+    :func:`identify`. Returns (Identification, detections): a pandas DataFrame, or with
+    ``table=False`` a dict of column arrays (no pandas import: what ``starbench solve``
+    uses); ``info["rate"]`` says which rate was used (``source``: 'given', 'estimated', or
+    absent for static) and, when estimated, its components and 1-sigma uncertainty in deg/s.
     """
-    import warnings
-
-    from ._centroid import centroid_detections
-    from ._detect import NoStarsFoundWarning, background_mesh, detect, saturation_from_histogram
+    from ._quickdetect import (
+        as_table,
+        background_mesh_numpy,
+        detect_static,
+        saturation_from_histogram,
+    )
     from ._trail_rate import remove_spikes
 
     img = np.asarray(image)
@@ -853,13 +884,21 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     # static, then at most two estimated rates (a given rate is one attempt)
     n_attempts = 3 if blind and omega_rad_s is None else 1
     imgf = img.astype(np.float32, copy=False)
+    if imgf.dtype.kind == "f" and not np.isfinite(imgf).all():
+        msg = "image must be finite everywhere (NaN or infinite pixels)"
+        raise ValueError(msg)
     # one background for every detector: the sigma-clipped mesh with saturated pixels and
     # their surroundings masked (as detect does); then single-pixel spikes (hot pixels, the
     # bulk of an uncalibrated frame's bright points, 255 in an 8-bit copy) replaced by their
     # neighbours' mean, so that a star beside one is not taken for it
     smask = saturation_mask(imgf, sat)
-    bkg = background_mesh(imgf, mesh_px=min(64, max(8, min(h, w))), mask=smask)
+    bkg = background_mesh_numpy(imgf, mesh_px=min(64, max(8, min(h, w))), mask=smask)
     clean = remove_spikes(imgf, bkg)
+
+    def out_table(d):
+        if table:
+            return d if not isinstance(d, dict) else as_table(d)
+        return d if isinstance(d, dict) else {c: d[c].to_numpy() for c in d.columns}
 
     def with_trails(omega, source, extra):
         from ._psf import MotionBlur
@@ -888,15 +927,12 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         omega = np.asarray(omega_rad_s, float).reshape(3)
         if longest_trail_px(omega, exposure_s, focal_length_px, w, h) > COMPACT_TRAIL_PX:
             idn, det = with_trails(omega, "given", {})
-            return _with_prob(idn, n_attempts, t_start), det
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", NoStarsFoundWarning)
-        det = detect(clean, threshold_sigma=threshold_sigma, saturation_level=sat,
-                     background=bkg)
-    det = centroid_detections(clean, det, replace_flux=False)
-    idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float),
-                   database, width_px=w, height_px=h, focal_length_px=focal_length_px,
-                   fov_max_error=fov_max_error, pixel_aspect=pixel_aspect, parity=parity,
+            return _with_prob(idn, n_attempts, t_start), out_table(det)
+    det = detect_static(clean, bkg, threshold_sigma=threshold_sigma, saturation_level=sat)
+    xy = np.column_stack([det["x_px"], det["y_px"]])
+    idn = identify(xy, det["flux"], database, width_px=w, height_px=h,
+                   focal_length_px=focal_length_px, fov_max_error=fov_max_error,
+                   pixel_aspect=pixel_aspect, parity=parity,
                    false_match_probability=p_false / n_attempts, **kwargs)
     idn.info["detector"] = "static"
     if idn.status != "solved" and blind and looks_blurred(det):
@@ -905,8 +941,9 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         cands = estimate_rates(clean, focal_length_px=float(focal_length_px),
                                exposure_s=float(exposure_s), background=bkg)
         # the brightest trails (not a hot cluster or an edge artefact) hold the refinement
-        bright = det.sort_values("flux", ascending=False)
-        centres = bright[elongated(bright)].head(REFINE_WINDOWS)[["x", "y"]].to_numpy(float)
+        # (det is brightest first)
+        el = np.flatnonzero(elongated(det))[:REFINE_WINDOWS]
+        centres = np.column_stack([det["x"][el], det["y"][el]]).astype(float)
         tried = []
         for c in cands[:2]:
             c = refine_rate(clean, bkg, c, centres, focal_length_px=float(focal_length_px),
@@ -918,18 +955,19 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
             tried.append(extra | {"omega_deg_s": [float(v) for v in c.omega_deg_s]})
             if res.status == "solved":
                 res.info["rate_candidates"] = tried
-                return _with_prob(res, n_attempts, t_start), d
+                return _with_prob(res, n_attempts, t_start), out_table(d)
         idn.info["rate_candidates"] = tried
     if psf_sigma_px is not None and idn.status == "solved":
         t0 = time.perf_counter()
-        rms = float(np.nanmedian(det["rms"].to_numpy(float))) if "rms" in det else 1.0
-        idn, xy = refine(clean, det[["x_px", "y_px"]].to_numpy(float), idn, database,
-                         psf_sigma_px=psf_sigma_px, var0=rms**2, saturation=sat,
-                         pixel_aspect=pixel_aspect)
-        det.loc[idn.detection_index, "x_px"] = xy[:, 0]
-        det.loc[idn.detection_index, "y_px"] = xy[:, 1]
+        rms = float(np.nanmedian(det["rms"])) if det["rms"].size else 1.0
+        idn, xy_ref = refine(clean, xy, idn, database, psf_sigma_px=psf_sigma_px,
+                             var0=rms**2, saturation=sat, pixel_aspect=pixel_aspect)
+        det["x_px"] = det["x_px"].copy()
+        det["y_px"] = det["y_px"].copy()
+        det["x_px"][idn.detection_index] = xy_ref[:, 0]
+        det["y_px"][idn.detection_index] = xy_ref[:, 1]
         idn = dataclasses.replace(idn, solve_ms=idn.solve_ms + 1e3 * (time.perf_counter() - t0))
-    return _with_prob(idn, n_attempts, t_start), det
+    return _with_prob(idn, n_attempts, t_start), out_table(det)
 
 
 def _with_prob(idn: Identification, n_attempts: int, t_start: float) -> Identification:

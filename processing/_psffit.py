@@ -21,8 +21,9 @@ All stars are fitted together in numpy (no per-star optimiser calls): ~1 ms for 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
-from scipy.special import erf
 
 __all__ = ["fit_gaussian_batch", "gaussian_fisher"]
 
@@ -35,13 +36,27 @@ STEP_TOL_PX = 1e-4
 SPIKE_RATIO = 5.0
 
 
+#: the error function elementwise (the C library's, through Python's math module): the few
+#: thousand pixel edges of a solve's fits take 0.2 ms, where importing scipy.special for it
+#: costs a process 0.2 s
+_erf = np.frompyfunc(math.erf, 1, 1)
+
+
+def erf(x) -> np.ndarray:
+    """The error function of an array (float64)."""
+    return _erf(np.asarray(x, dtype=float)).astype(float)
+
+
 def _profile(c, x0, sigma):
-    """Pixel-integrated 1-D Gaussian at pixel centres c (n, w) and its d/dx0."""
+    """Pixel-integrated 1-D Gaussian at consecutive pixel centres c (n, w) and its d/dx0
+    (the error function at the w + 1 pixel edges, each shared by two pixels)."""
     s = np.sqrt(2.0) * sigma
-    a = (c + 0.5 - x0[:, None]) / s
-    b = (c - 0.5 - x0[:, None]) / s
-    g = 0.5 * (erf(a) - erf(b))
-    dg = -(np.exp(-a * a) - np.exp(-b * b)) / (_SQRT_PI * s)
+    edges = np.concatenate([c - 0.5, c[:, -1:] + 0.5], axis=1)
+    t = (edges - x0[:, None]) / s
+    e = erf(t)
+    g = 0.5 * (e[:, 1:] - e[:, :-1])
+    ex = np.exp(-t * t)
+    dg = -(ex[:, 1:] - ex[:, :-1]) / (_SQRT_PI * s)
     return g, dg
 
 

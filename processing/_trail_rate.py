@@ -114,12 +114,13 @@ def remove_spikes(image, background, *, min_sigma: float = SPIKE_MIN_SIGMA,
     in that mean, a trail more). Hot pixels are what an uncalibrated frame has most of: left
     in, each is a bright point the trail matched filter scores as a star, and the
     autocorrelation's noise estimate grows with them. Returns float32 (image units)."""
-    from ._detect import HOT_PIXEL_RATIO
+    from ._quickdetect import HOT_PIXEL_RATIO
 
     r = HOT_PIXEL_RATIO if ratio is None else float(ratio)
     img = np.asarray(image, np.float32)
     d = img - background.level
-    cy, cx = np.nonzero(d > min_sigma * background.rms)  # the few candidates only
+    # the few candidates only (flat indices: np.nonzero of a 2-D mask costs ten times more)
+    cy, cx = np.divmod(np.flatnonzero(d > np.float32(min_sigma) * background.rms), d.shape[1])
     if cy.size == 0:
         return img
     h, w = d.shape

@@ -545,10 +545,12 @@ def test_perturb_detections_fractions():
 def test_binomial_tail_matches_scipy_stats():
     from scipy.stats import binom
 
-    from starbench.processing._identify import _binom_sf
+    from starbench.processing._identify import binomial_sf
 
-    for k, m, p in ((3, 10, 0.01), (10, 60, 0.002), (1, 5, 0.3), (6, 5, 0.1), (0, 5, 0.1)):
-        assert _binom_sf(k, m, p) == pytest.approx(binom.sf(k - 1, m, p), rel=1e-9, abs=1e-300)
+    for k, m, p in ((3, 10, 0.01), (10, 60, 0.002), (1, 5, 0.3), (6, 5, 0.1), (0, 5, 0.1),
+                    (40, 56, 0.004), (56, 56, 0.01), (2, 300, 0.5), (5, 5, 0.0), (3, 5, 1.0)):
+        assert binomial_sf(k, m, p) == pytest.approx(binom.sf(k - 1, m, p), rel=1e-9,
+                                                      abs=1e-300)
 
 
 def test_table3_reports_identification():

@@ -83,7 +83,7 @@ def first_solve_child(path: str, repeats: int = 5) -> dict:
     times = []
     for _ in range(1 + repeats):
         t0 = time.perf_counter()
-        idn, _ = solve_image(img, db, focal_length_px=f_px)
+        idn, _ = solve_image(img, db, focal_length_px=f_px, table=False)
         times.append(1e3 * (time.perf_counter() - t0))
         if idn.status != "solved":
             msg = "bench solve: the static frame did not solve"
@@ -135,7 +135,7 @@ def bench_solve(runs: int = 5, repeats: int = 21) -> dict:
 
         def run(name, **kw):
             def call():
-                idn, _ = solve_image(imgs[name], db, focal_length_px=f_px, **kw)
+                idn, _ = solve_image(imgs[name], db, focal_length_px=f_px, table=False, **kw)
                 status[name] = idn.status
             return call
 

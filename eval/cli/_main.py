@@ -24,9 +24,36 @@ log = logging.getLogger("starbench")
 #: the modules under eval/cli/ that register top-level commands, in --help order; each has
 #: ``register(subparsers)`` and imports nothing heavy at module level (tests/test_startup.py)
 COMMAND_MODULES = ("_catalog", "_sim", "_eval", "_dataset", "_view", "_solve")
+#: each top-level command: the module that registers it and its one-line help (the same text
+#: as the module's own registration, tests/test_startup.py). A command line loads only the
+#: module of the command it runs; the others stand in the parser as their name and help
+COMMANDS = {
+    "catalog": ("_catalog", "Tycho-2 catalogue: info, query, fetch, build-subset"),
+    "render": ("_sim", "render one frame to EXR + labels Parquet"),
+    "scene": ("_sim", "scene facts: field of view, radiometry, peak SNR"),
+    "bench": ("_sim", "speed benchmarks (ratios against a library floor)"),
+    "eval": ("_eval", "sweeps, the paper's tables and figure, comparisons"),
+    "dataset": ("_dataset", "labelled datasets"),
+    "view": ("_view", "open a frame, dataset or results folder in rerun"),
+    "solve": ("_solve", "identify the stars of an image and give its attitude"),
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _command_of(argv) -> str | None:
+    """The command a command line runs: its first word that is not an option (the top-level
+    options take no value)."""
+    for tok in argv:
+        if tok == "--":
+            return None
+        if not tok.startswith("-"):
+            return tok
+    return None
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The ``starbench`` parser: every command registered in full, or, given the command
+    line ``argv``, only the module of the command it runs (``starbench solve`` loads no
+    other command's module: the registration costs a whole ``solve`` process nothing)."""
     parser = argparse.ArgumentParser(
         prog="starbench", description="Star-sensor image simulator and evaluation bench."
     )
@@ -36,8 +63,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action=_VersionAction, nargs=0,
                         help="show the version and exit")
     sub = parser.add_subparsers(dest="command", required=True)
-    for name in COMMAND_MODULES:  # one registration style: each module's register(sub)
-        importlib.import_module(f"starbench.eval.cli.{name}").register(sub)
+    chosen = None if argv is None else _command_of(argv)
+    if argv is None or chosen not in COMMANDS:
+        if argv is None:
+            for name in COMMAND_MODULES:  # one registration style: each module's register(sub)
+                importlib.import_module(f"starbench.eval.cli.{name}").register(sub)
+        else:  # --help, no command or an unknown one: the names and their help suffice
+            for name, (_, helptext) in COMMANDS.items():
+                sub.add_parser(name, help=helptext)
+        return parser
+    importlib.import_module(f"starbench.eval.cli.{COMMANDS[chosen][0]}").register(sub)
+    for name, (_, helptext) in COMMANDS.items():
+        if name not in sub.choices:
+            sub.add_parser(name, help=helptext)
     return parser
 
 
@@ -97,7 +135,8 @@ def exit_status(exc: BaseException) -> int | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     try:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: 2 for usage errors, 0 for --help

@@ -21,7 +21,7 @@ from pathlib import Path
 from starbench.eval.cli._argtypes import finite
 
 __all__ = ["register", "read_image", "solve_file", "parse_omega", "no_match_reason",
-           "MIN_SIDE_PX", "MAX_PIXELS"]
+           "keep_freed_memory", "MIN_SIDE_PX", "MAX_PIXELS"]
 
 log = logging.getLogger("starbench")
 
@@ -72,6 +72,48 @@ def _read_exr(p: Path) -> tuple:
     return img, meta
 
 
+#: PNG modes Pillow decodes to the stored values as they are (grey 8/16/32-bit, float, grey
+#: + alpha, RGB, RGBA): read with Pillow alone, which imports in a tenth of imageio's time
+_PIL_MODES = {"L", "I;16", "I;16L", "I;16B", "I", "F", "LA", "RGB", "RGBA"}
+
+
+def _read_png(p: Path):
+    """A PNG's pixels: Pillow directly for :data:`_PIL_MODES`, imageio (its conversions, e.g.
+    of palettes) otherwise."""
+    import numpy as np
+    from PIL import Image, PngImagePlugin  # noqa: F401 - the PNG decoder alone
+
+    with Image.open(p, formats=["PNG"]) as im:
+        if im.mode in _PIL_MODES:
+            im.load()
+            return np.asarray(im)
+    import imageio.v3 as iio
+
+    return np.asarray(iio.imread(p, extension=".png"))
+
+
+def keep_freed_memory() -> None:
+    """Ask glibc's allocator to keep freed memory for reuse (no trimming below 1 GiB, no
+    separate mappings below 256 MiB) for the rest of this process.
+
+    A solve of a 1024^2 frame makes ~30 full-frame float32 temporaries; with the default
+    settings each comes from fresh, page-faulting memory (about 1 ms per 4 MiB on a loaded
+    machine, more than the arithmetic). ``starbench solve`` is a short process, so keeping
+    what it freed costs nothing; elsewhere (other C libraries) this is not called."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to set
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    mallopt(m_trim_threshold, 1 << 30)
+    mallopt(m_mmap_threshold, 1 << 28)
+
+
 def read_image(path) -> tuple:
     """(2-D array, metadata dict) of an image file.
 
@@ -116,9 +158,7 @@ def read_image(path) -> tuple:
                 msg = "no HDU with a 2-D image"
                 raise ValueError(msg)
         elif kind == "png":
-            import imageio.v3 as iio
-
-            img = np.asarray(iio.imread(p, extension=".png"))
+            img = _read_png(p)
         else:
             import tifffile
 
@@ -303,12 +343,12 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
                            pixel_aspect=pixel_aspect, parity=_PARITY[parity],
                            saturation_level=saturation, omega_rad_s=omega,
                            exposure_s=t_exp if (omega is not None or blind == "auto") else None,
-                           blind=blind == "auto")
+                           blind=blind == "auto", table=False)
     t2 = time.perf_counter()
     out = {"status": idn.status, "ra_deg": None, "dec_deg": None, "roll_deg": None,
            "fov_deg": None, "n_identified": idn.n_identified, "rms_residual_arcsec": None,
            "solve_ms": round(1e3 * (t2 - t1), 2), "parity": None,
-           "n_detections": int(len(det)), "false_match_probability": None,
+           "n_detections": int(len(det["flux"])), "false_match_probability": None,
            "total_ms": round(1e3 * (t2 - t0), 2), "mag_limit": float(mag),
            "detector": idn.info.get("detector"), "reason": None, "rate": None,
            "image": str(path), "wcs": None, "fits": None}
@@ -325,7 +365,7 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
     if idn.info.get("rate_candidates"):
         out["rate_candidates_tried"] = len(idn.info["rate_candidates"])
     if idn.status != "solved":
-        out["reason"] = no_match_reason(idn.info, len(det), _PARITY[parity])
+        out["reason"] = no_match_reason(idn.info, len(det["flux"]), _PARITY[parity])
         return out
     ra, dec, roll = pointing_from_rotation(idn.matrix)
     out.update(ra_deg=ra, dec_deg=dec, roll_deg=roll,
@@ -358,6 +398,8 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
 
 def _cmd_solve(args) -> int:
     from starbench.eval.cli._json import emit_json
+
+    keep_freed_memory()
 
     omega = None if args.omega_deg_s is None else parse_omega(args.omega_deg_s)
     res = solve_file(args.image, fov_deg=args.fov_deg, fov_max_error_deg=args.fov_max_error_deg,
