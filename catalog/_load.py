@@ -98,12 +98,53 @@ def resolve_source(catalog: str | os.PathLike[str] | None = None) -> CatalogSour
     return CatalogSource("embedded", emb, _catalog_files(emb))
 
 
-def _sha256(path: Path) -> str:
+def _sha256_of(path: Path) -> str:
     h = hashlib.sha256()
     with path.open("rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+#: the memo of catalogue files' sha256 in cache_dir(): {resolved path: [size, mtime_ns,
+#: inode, sha256]}
+SHA_MEMO = "sha256-memo.json"
+
+
+def _sha256(path: Path) -> str:
+    """A file's sha256, memoised by its size, modification time (ns) and inode: hashing the
+    embedded 8 MB catalogue is 14 ms of every ``starbench solve`` process, which only needs
+    the key of its cached pattern database. A file changed in any of the three is hashed
+    again (as git's index trusts a file's stat); a memo that cannot be read or written is
+    ignored."""
+    import json
+
+    try:
+        st = path.stat()
+        key = str(path.resolve())
+    except OSError:
+        return _sha256_of(path)
+    stamp = [int(st.st_size), int(st.st_mtime_ns), int(st.st_ino)]
+    memo_path = cache_dir() / SHA_MEMO
+    try:
+        memo = json.loads(memo_path.read_text())
+        if not isinstance(memo, dict):
+            memo = {}
+    except (OSError, ValueError):
+        memo = {}
+    got = memo.get(key)
+    if isinstance(got, list) and len(got) == 4 and got[:3] == stamp and isinstance(got[3], str):
+        return got[3]
+    digest = _sha256_of(path)
+    memo[key] = [*stamp, digest]
+    try:
+        memo_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = memo_path.with_name(f".{SHA_MEMO}.tmp{os.getpid()}")
+        tmp.write_text(json.dumps(memo))
+        os.replace(tmp, memo_path)
+    except OSError:
+        pass
+    return digest
 
 
 def catalog_cache_key(files: tuple[Path, ...], errors: str) -> str:

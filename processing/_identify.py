@@ -45,6 +45,7 @@ from functools import lru_cache
 import numpy as np
 
 from ._attitude import AttitudeSolution, solve_attitude
+from ._quickdetect import median
 
 __all__ = ["Identification", "TrackingPrior", "identify", "attitude_crlb",
            "FALSE_MATCH_PROBABILITY"]
@@ -201,7 +202,7 @@ class _Frame:
 
     def __init__(self, xy, flux, width_px, height_px, f_px, aspect):
         self.xy = xy
-        self.order = np.argsort(-np.nan_to_num(flux, nan=-np.inf), kind="stable")
+        self.order = np.argsort(-np.where(np.isnan(flux), -np.inf, flux), kind="stable")
         self.w, self.h = int(width_px), int(height_px)
         self.cx, self.cy = (self.w - 1) / 2.0, (self.h - 1) / 2.0
         self.f = float(f_px)
@@ -582,7 +583,7 @@ def robust_solve(body, ref, weights, used, f_px, *, reject_sigma: float = REJECT
         if w_all is not None:
             z = r_px * np.sqrt(w_all)
         else:
-            scale = np.median(r_px[used]) / 1.1774 + 1e-9  # Rayleigh median -> sigma
+            scale = median(r_px[used]) / 1.1774 + 1e-9  # Rayleigh median -> sigma
             z = r_px / scale
         zmax = float(np.max(z[used]))
         if zmax <= reject_sigma:
@@ -661,6 +662,7 @@ def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, 
     default the pinhole with this identification's focal length and parity.
     """
     from ._psffit import fit_gaussian_batch, gaussian_fisher
+    from ._quickdetect import nanmedian
 
     if idn.status != "solved" or idn.n_identified < 3:
         return idn, np.asarray(xy_px, float)[idn.detection_index]
@@ -673,8 +675,8 @@ def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, 
     x = np.where(ok, fit["x"], xy0[:, 0])
     y = np.where(ok, fit["y"], xy0[:, 1])
     fl = np.where(ok, fit["flux"], np.nan)
-    bg = np.where(ok, fit["background"], np.nanmedian(fit["background"]))
-    fl = np.where(np.isfinite(fl) & (fl > 0), fl, np.nanmedian(fl[ok]) if ok.any() else 1.0)
+    bg = np.where(ok, fit["background"], nanmedian(fit["background"]))
+    fl = np.where(np.isfinite(fl) & (fl > 0), fl, nanmedian(fl[ok]) if ok.any() else 1.0)
     fisher = gaussian_fisher(fl, x, y, bg, sigma_px=psf_sigma_px, var0=var0, gain=gain,
                              prnu=prnu, saturation=saturation)
     sig = sigma_from_fisher(fisher)
@@ -865,6 +867,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         as_table,
         background_mesh_numpy,
         detect_static,
+        nanmedian,
         saturation_from_histogram,
     )
     from ._trail_rate import remove_spikes
@@ -959,7 +962,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         idn.info["rate_candidates"] = tried
     if psf_sigma_px is not None and idn.status == "solved":
         t0 = time.perf_counter()
-        rms = float(np.nanmedian(det["rms"])) if det["rms"].size else 1.0
+        rms = nanmedian(det["rms"]) if det["rms"].size else 1.0
         idn, xy_ref = refine(clean, xy, idn, database, psf_sigma_px=psf_sigma_px,
                              var0=rms**2, saturation=sat, pixel_aspect=pixel_aspect)
         det["x_px"] = det["x_px"].copy()

@@ -25,6 +25,8 @@ import math
 
 import numpy as np
 
+from ._quickdetect import median
+
 __all__ = ["fit_gaussian_batch", "gaussian_fisher"]
 
 _SQRT_PI = np.sqrt(np.pi)
@@ -156,7 +158,7 @@ def fit_gaussian_batch(image, x0, y0, *, sigma_px: float, var0: float, gain=None
     data = img[(iy[k, None] + off[None, :])[:, :, None], (ix[k, None] + off[None, :])[:, None, :]]
     border = np.concatenate([data[:, 0], data[:, -1], data[:, 1:-1, 0], data[:, 1:-1, -1]],
                             axis=1)
-    bg = np.median(border, axis=1)
+    bg = median(border, axis=1)
     fl = np.maximum(np.sum(data - bg[:, None, None], axis=(1, 2)), 1e-6)
     xs, ys = x[k], y[k]
     bad = np.zeros(data.shape, bool) if saturation is None else data >= saturation

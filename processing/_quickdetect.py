@@ -131,8 +131,26 @@ def upper_rms(values, *, max_samples: int = 65536) -> float:
     v = np.asarray(values, dtype=np.float32).ravel()
     step = max(1, v.size // max_samples)
     v = v[::step]
-    med, hi = np.percentile(v, [50.0, 84.134])
+    med, hi = percentile(v, (50.0, 84.134))
     return float(hi - med)
+
+
+def percentile(v: np.ndarray, qs) -> list:
+    """``np.percentile(v, qs)`` (its default 'linear' method, the same arithmetic) of a
+    1-D array of finite values by one partition (np.percentile imports numpy.ma)."""
+    n = v.size
+    pos = [q / 100.0 * (n - 1) for q in qs]
+    lo = [int(math.floor(p)) for p in pos]
+    ks = sorted({k for i in lo for k in (i, min(i + 1, n - 1))})
+    part = np.partition(v, ks)
+    out = []
+    for p, i in zip(pos, lo, strict=True):
+        a, b = part[i], part[min(i + 1, n - 1)]
+        t = p - i
+        d = float(b - a)  # in the array's dtype, as numpy's _lerp; the rest in float64
+        # numpy's _lerp: a + d t, or b - d (1 - t) from the upper end when t >= 0.5
+        out.append(float(b) - d * (1 - t) if t >= 0.5 else float(a) + d * t)
+    return out
 
 
 def smoothed_noise_gain(smooth: np.ndarray, rms: np.ndarray, white_gain: float) -> float:
@@ -144,10 +162,30 @@ def smoothed_noise_gain(smooth: np.ndarray, rms: np.ndarray, white_gain: float) 
     of noise peaks through on a 1024^2 frame. Never below 90 % of ``white_gain`` (a frame
     with little noise, where the percentile sees only zeros).
     """
-    ref = float(np.median(rms[:: max(1, rms.shape[0] // 64), :: max(1, rms.shape[1] // 64)]))
+    ref = float(median(rms[:: max(1, rms.shape[0] // 64), :: max(1, rms.shape[1] // 64)]))
     if not ref > 0:
         return white_gain
     return max(upper_rms(smooth) / ref, 0.9 * white_gain)
+
+
+def median(a, axis=None):
+    """``np.median`` of finite values by a sort (np.median's NaN check imports numpy.ma,
+    15 ms of a solve process; the values and the mean of the middle two are the same)."""
+    v = np.sort(np.asarray(a).ravel() if axis is None else np.asarray(a), axis=-1 if axis
+                is not None else 0)
+    if axis is not None and axis not in (-1, v.ndim - 1):
+        v = np.moveaxis(np.sort(np.asarray(a), axis=axis), axis, -1)
+    n = v.shape[-1]
+    if n == 0:
+        return np.nan if axis is None else np.full(v.shape[:-1], np.nan)
+    mid = v[..., n // 2]
+    return mid if n % 2 else (v[..., n // 2 - 1] + mid) / 2
+
+
+def nanmedian(a) -> float:
+    """The median of the finite values of ``a`` (NaN when there are none)."""
+    a = np.asarray(a, float).ravel()
+    return float(median(a[np.isfinite(a)]))
 
 
 def gauss_taps(sigma_px: float) -> np.ndarray:
@@ -234,7 +272,7 @@ def _median_filter_odd(values: np.ndarray, size: int) -> np.ndarray:
     py, px = min(r, values.shape[0] - 1), min(r, values.shape[1] - 1)
     padded = np.pad(values, ((py, py), (px, px)), mode="reflect", reflect_type="odd")
     win = np.lib.stride_tricks.sliding_window_view(padded, (2 * py + 1, 2 * px + 1))
-    return np.median(win.reshape(*win.shape[:2], -1), axis=-1)
+    return median(win.reshape(*win.shape[:2], -1), axis=-1)
 
 
 def _solve_dense(a: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -407,8 +445,8 @@ def background_mesh_numpy(img, *, mesh_px: int = 64, filter_size: int = 3,
     xc = (np.arange(nx) * m + np.minimum((np.arange(nx) + 1) * m, w) - 1) / 2.0
     level_map = _interp(level, yc, xc, h, w)
     rms_map = _interp(rms, yc, xc, h, w)
-    np.maximum(rms_map, np.float32(max(float(np.median(rms)) * 1e-3, 1e-12)), out=rms_map)
-    return Background(level=level_map, rms=rms_map, global_rms=float(np.median(rms)))
+    np.maximum(rms_map, np.float32(max(float(median(rms)) * 1e-3, 1e-12)), out=rms_map)
+    return Background(level=level_map, rms=rms_map, global_rms=float(median(rms)))
 
 
 def box_dilate(mask: np.ndarray, radius_px: int) -> np.ndarray:
@@ -583,8 +621,9 @@ blob_area_px
     if idx.size == 0:
         return _empty()
     lab = _components(idx, w)
-    roots, inv = np.unique(lab, return_inverse=True)
-    n = roots.size
+    is_root = lab == np.arange(lab.size)  # each component's label is its first pixel
+    inv = (np.cumsum(is_root) - 1)[lab]
+    n = int(is_root.sum())
     iy, ix = np.divmod(idx, w)
     v = data.ravel()[idx].astype(np.float64)
     area = np.bincount(inv, minlength=n)

@@ -15,6 +15,13 @@ and defects, no stars). The pattern database is built (cached) before anything i
   ``runs`` processes; ``warm_in_that_process_ms`` the same process's next calls.
 - ``inproc_static_ms``, ``inproc_blurred_ms``, ``no_match_ms``: medians over ``repeats`` warm
   calls in this process, detection included (image in memory, database loaded).
+
+The in-process figures run with the allocator setting that ``starbench solve`` makes
+(:func:`~starbench.eval.cli._solve.keep_freed_memory`: glibc keeps freed memory instead of
+returning it, so the frame-sized temporaries do not page-fault anew on every call).
+``inproc_static_default_alloc_ms`` is the static figure before that setting is made;
+``blurred_identify_ms`` the identification's share of the blurred figure (the rest is the
+background, the trail detector and the set-up).
 """
 
 from __future__ import annotations
@@ -72,12 +79,11 @@ def _db(img_shape):
 def first_solve_child(path: str, repeats: int = 5) -> dict:
     """In a fresh process: the first solve_image of the static frame and the warm ones after
     (ms), the modules imported and the database loaded first."""
-    import imageio.v3 as iio
-    import numpy as np
-
+    from starbench.eval.cli._solve import keep_freed_memory, read_image
     from starbench.processing import solve_image
 
-    img = np.asarray(iio.imread(path))
+    keep_freed_memory()  # as starbench solve does
+    img, _ = read_image(path)
     db = _db(img.shape)
     f_px = (img.shape[1] / 2.0) / math.tan(math.radians(FOV_DEG) / 2.0)
     times = []
@@ -133,12 +139,19 @@ def bench_solve(runs: int = 5, repeats: int = 21) -> dict:
         f_px = (imgs["static"].shape[1] / 2.0) / math.tan(math.radians(FOV_DEG) / 2.0)
         status = {}
 
+        ident_ms: dict[str, list[float]] = {}
+
         def run(name, **kw):
             def call():
                 idn, _ = solve_image(imgs[name], db, focal_length_px=f_px, table=False, **kw)
                 status[name] = idn.status
+                ident_ms.setdefault(name, []).append(idn.solve_ms)
             return call
 
+        default_alloc_ms = _median_ms(run("static"), repeats)
+        from starbench.eval.cli._solve import keep_freed_memory
+
+        keep_freed_memory()  # as starbench solve does (module notes)
         static_ms = _median_ms(run("static"), repeats)
         blurred_ms = _median_ms(run("blurred", omega_rad_s=np.radians(BLUR_OMEGA_DEG_S),
                                     exposure_s=0.2), max(3, repeats // 3))
@@ -167,6 +180,8 @@ def bench_solve(runs: int = 5, repeats: int = 21) -> dict:
     out = {k: round(statistics.median(v), 4) for k, v in times.items()}
     out.update(
         inproc_static_ms=round(static_ms, 2), inproc_blurred_ms=round(blurred_ms, 2),
+        inproc_static_default_alloc_ms=round(default_alloc_ms, 2),
+        blurred_identify_ms=round(statistics.median(ident_ms["blurred"]), 2),
         no_match_ms=round(empty_ms, 2), first_solve_ms=round(statistics.median(firsts), 2),
         warm_in_that_process_ms=round(statistics.median(warms), 2),
         status={k: status.get(k) for k in ("static", "blurred", "empty")}, runs=int(runs),
