@@ -45,7 +45,16 @@ from functools import lru_cache
 import numpy as np
 
 from ._attitude import AttitudeSolution, solve_attitude
-from ._quickdetect import median
+from ._psffit import fit_gaussian_batch, gaussian_fisher
+from ._quickdetect import (
+    as_table,
+    background_mesh_numpy,
+    detect_static,
+    median,
+    nanmedian,
+    saturation_from_histogram,
+)
+from ._trail_rate import remove_spikes
 
 __all__ = ["Identification", "TrackingPrior", "identify", "attitude_crlb",
            "FALSE_MATCH_PROBABILITY"]
@@ -661,8 +670,6 @@ def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, 
     and carried to mid-frame, :func:`starbench.processing._rolling.body_at_reference`);
     default the pinhole with this identification's focal length and parity.
     """
-    from ._psffit import fit_gaussian_batch, gaussian_fisher
-    from ._quickdetect import nanmedian
 
     if idn.status != "solved" or idn.n_identified < 3:
         return idn, np.asarray(xy_px, float)[idn.detection_index]
@@ -863,15 +870,6 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     uses); ``info["rate"]`` says which rate was used (``source``: 'given', 'estimated', or
     absent for static) and, when estimated, its components and 1-sigma uncertainty in deg/s.
     """
-    from ._quickdetect import (
-        as_table,
-        background_mesh_numpy,
-        detect_static,
-        nanmedian,
-        saturation_from_histogram,
-    )
-    from ._trail_rate import remove_spikes
-
     img = np.asarray(image)
     if img.ndim != 2:
         msg = f"image must be 2-D (H, W), got shape {img.shape}"

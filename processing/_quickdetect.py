@@ -470,7 +470,7 @@ def box_dilate(mask: np.ndarray, radius_px: int) -> np.ndarray:
 
 # --- detection ----------------------------------------------------------------------------
 
-def _smooth(data: np.ndarray, taps: np.ndarray) -> np.ndarray:
+def _smooth(data: np.ndarray, taps: np.ndarray, scratch: list | None = None) -> np.ndarray:
     """Separable correlation with the symmetric taps, edges replicated (float32).
 
     The column pass reads rows shifted up and down (contiguous blocks); the row pass reads the
@@ -485,6 +485,8 @@ def _smooth(data: np.ndarray, taps: np.ndarray) -> np.ndarray:
         return _smooth_padded(data, t)
     col = np.multiply(data, t[r])
     tmp = np.empty_like(col)
+    if scratch is not None:  # the caller reuses the scratch frame (one page-faulting 4 MB less)
+        scratch.append(tmp)
     for q in range(1, r + 1):  # rows r .. h - r - 1 (interior): no padding needed
         np.add(data[r - q:h - r - q], data[r + q:h - r + q], out=tmp[r:h - r])
         np.multiply(tmp[r:h - r], t[r - q], out=tmp[r:h - r])
@@ -610,13 +612,16 @@ blob_area_px
     level, rms_map = background.level, background.rms
     data = img - level
     taps = gauss_taps(float(filter_sigma_px)) if filter_sigma_px > 0 else None
-    smooth = _smooth(data, taps) if taps is not None else data
+    scratch: list = []
+    smooth = _smooth(data, taps, scratch) if taps is not None else data
     if background.smoothed_rms is not None:
         above = smooth > threshold_sigma * background.smoothed_rms
     else:
         white = float(np.sum(taps**2)) if taps is not None else 1.0
         gain = smoothed_noise_gain(smooth, rms_map, white)
-        above = smooth > np.float32(threshold_sigma * gain) * rms_map
+        thr = np.multiply(rms_map, np.float32(threshold_sigma * gain),
+                          out=scratch[0] if scratch else None)
+        above = smooth > thr
     idx = np.flatnonzero(above)
     if idx.size == 0:
         return _empty()
