@@ -49,12 +49,12 @@ from ._psffit import fit_gaussian_batch, gaussian_fisher
 from ._quickdetect import (
     as_table,
     background_mesh_numpy,
+    despike,
     detect_static,
     median,
     nanmedian,
     saturation_from_histogram,
 )
-from ._trail_rate import remove_spikes
 
 __all__ = ["Identification", "TrackingPrior", "identify", "attitude_crlb",
            "FALSE_MATCH_PROBABILITY"]
@@ -771,7 +771,7 @@ def saturation_mask(image, saturation) -> np.ndarray | None:
     of an 8-bit copy: tens), the frame's maximum filter otherwise."""
     if saturation is None:
         return None
-    sy, sx = np.nonzero(image >= saturation)
+    sy, sx = np.divmod(np.flatnonzero(image >= saturation), image.shape[1])
     if sy.size == 0:
         return None
     m = SATURATION_MARGIN_PX
@@ -885,6 +885,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     # static, then at most two estimated rates (a given rate is one attempt)
     n_attempts = 3 if blind and omega_rad_s is None else 1
     imgf = img.astype(np.float32, copy=False)
+    owned = imgf is not img and not np.shares_memory(imgf, img)  # a copy: despike in place
     if imgf.dtype.kind == "f" and not np.isfinite(imgf).all():
         msg = "image must be finite everywhere (NaN or infinite pixels)"
         raise ValueError(msg)
@@ -894,7 +895,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     # neighbours' mean, so that a star beside one is not taken for it
     smask = saturation_mask(imgf, sat)
     bkg = background_mesh_numpy(imgf, mesh_px=min(64, max(8, min(h, w))), mask=smask)
-    clean = remove_spikes(imgf, bkg)
+    clean, data = despike(imgf, bkg, in_place=owned)
 
     def out_table(d):
         if table:
@@ -929,7 +930,9 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         if longest_trail_px(omega, exposure_s, focal_length_px, w, h) > COMPACT_TRAIL_PX:
             idn, det = with_trails(omega, "given", {})
             return _with_prob(idn, n_attempts, t_start), out_table(det)
-    det = detect_static(clean, bkg, threshold_sigma=threshold_sigma, saturation_level=sat)
+    det = detect_static(clean, bkg, threshold_sigma=threshold_sigma, saturation_level=sat,
+                        data=data)
+    del data
     xy = np.column_stack([det["x_px"], det["y_px"]])
     idn = identify(xy, det["flux"], database, width_px=w, height_px=h,
                    focal_length_px=focal_length_px, fov_max_error=fov_max_error,

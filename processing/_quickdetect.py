@@ -207,13 +207,13 @@ def _box_stats(buf, m, step, clip_sigma, n_iter, h, w):
     rows = (np.arange(ny)[:, None] * m + off[None, :]).ravel()
     cols = (np.arange(nx)[:, None] * m + off[None, :]).ravel()
     k_off = off.size
-    s = buf[rows][:, cols].astype(np.float64)
+    s = buf[rows][:, cols]
     s = s.reshape(ny, k_off, nx, k_off).transpose(0, 2, 1, 3).reshape(ny * nx, k_off * k_off)
     # in-frame samples of each box (the padding beyond the frame is not counted)
     n_r = (rows < h).reshape(ny, k_off).sum(axis=1)
     n_c = (cols < w).reshape(nx, k_off).sum(axis=1)
     total = (n_r[:, None] * n_c[None, :]).ravel()
-    vals = np.sort(s, axis=1)  # NaN (masked, padding) last
+    vals = np.sort(s, axis=1).astype(np.float64)  # NaN (masked, padding) last
     k = np.count_nonzero(np.isfinite(vals), axis=1)
     frac = k / np.maximum(total, 1)
     nb = ny * nx
@@ -244,9 +244,12 @@ def _box_stats(buf, m, step, clip_sigma, n_iter, h, w):
         if it == n_iter:
             break
         cut = clip_sigma * np.sqrt(var)
-        vb = vals[b]
-        nlo = np.count_nonzero(vb < (med - cut)[:, None], axis=1)
-        nhi = np.count_nonzero(vb <= (med + cut)[:, None], axis=1)
+        # searchsorted in each sorted row: the count of values below / up to the cut
+        lo_cut = np.full(nb, -np.inf)
+        hi_cut = np.full(nb, -np.inf)
+        lo_cut[b], hi_cut[b] = med - cut, med + cut
+        nlo = np.count_nonzero(vals < lo_cut[:, None], axis=1)[b]
+        nhi = np.count_nonzero(vals <= hi_cut[:, None], axis=1)[b]
         done = (nhi - nlo < 3) | ((nlo == lo_b) & (nhi == hi_b))
         go = ~done
         lo[b[go]], hi[b[go]] = nlo[go], nhi[go]
@@ -470,6 +473,47 @@ def box_dilate(mask: np.ndarray, radius_px: int) -> np.ndarray:
 
 # --- detection ----------------------------------------------------------------------------
 
+#: a spike (hot pixel) must stand this many local rms above the background
+SPIKE_MIN_SIGMA = 5.0
+
+
+def despike(image, background: Background, *, min_sigma: float = SPIKE_MIN_SIGMA,
+            ratio: float | None = None, in_place: bool = False):
+    """The frame with single-pixel spikes replaced by the mean of their 8 neighbours, and
+    that frame minus the background level (float32 both).
+
+    A spike is a pixel more than ``min_sigma`` local rms above the background whose 8
+    neighbours' mean excess is below ``ratio`` of its own (default :data:`HOT_PIXEL_RATIO`,
+    the hot-pixel rule of detection: a PSF of sigma >= 0.5 px keeps >= 0.14 of its peak in
+    that mean, a trail more); its new value is the background level plus that mean.
+    ``in_place``: write the replacements into ``image`` (a float32 copy the caller owns)
+    instead of a copy. Returns (clean, clean - level)."""
+    r = HOT_PIXEL_RATIO if ratio is None else float(ratio)
+    img = np.asarray(image, np.float32)
+    d = img - background.level
+    # the few candidates only (flat indices: np.nonzero of a 2-D mask costs ten times more)
+    thr = np.multiply(background.rms, np.float32(min_sigma))
+    cy, cx = np.divmod(np.flatnonzero(np.greater(d, thr)), d.shape[1])
+    if cy.size == 0:
+        return img, d
+    h, w = d.shape
+    neigh = np.zeros(cy.size, np.float32)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:  # edge pixels replicate (clamped indices)
+                neigh += d[np.clip(cy + dy, 0, h - 1), np.clip(cx + dx, 0, w - 1)]
+    neigh /= 8.0
+    spike = neigh < r * d[cy, cx]
+    if not spike.any():
+        return img, d
+    out = img if in_place else img.copy()
+    sy, sx = cy[spike], cx[spike]
+    lv = background.level[sy, sx]
+    out[sy, sx] = lv + neigh[spike]
+    d[sy, sx] = out[sy, sx] - lv
+    return out, d
+
+
 def _smooth(data: np.ndarray, taps: np.ndarray, scratch: list | None = None) -> np.ndarray:
     """Separable correlation with the symmetric taps, edges replicated (float32).
 
@@ -585,7 +629,7 @@ def detect_static(img, background: Background, *, threshold_sigma: float = 5.0,
                   saturation_level: float | None = None,
                   hot_pixel_ratio: float = HOT_PIXEL_RATIO,
                   blob_area_px: int | None = BLOB_AREA_PX, cog_threshold_sigma: float = 3.0,
-                  cog_margin_px: int = 2) -> dict:
+                  cog_margin_px: int = 2, data: np.ndarray | None = None) -> dict:
     """Detections and their thresholded centre-of-gravity centroids (module notes).
 
     Parameters
@@ -600,6 +644,8 @@ blob_area_px
     cog_threshold_sigma, cog_margin_px
         The centroid's threshold above the background (rms) and box margin (px), as in
         :func:`~starbench.processing.centroid` ``method='cog_threshold'``.
+    data : ndarray (H, W), optional
+        ``img - background.level`` when the caller has it (:func:`despike` returns it).
 
     Returns
     -------
@@ -610,7 +656,8 @@ blob_area_px
     img = np.asarray(img, dtype=np.float32)
     h, w = img.shape
     level, rms_map = background.level, background.rms
-    data = img - level
+    if data is None:
+        data = img - level
     taps = gauss_taps(float(filter_sigma_px)) if filter_sigma_px > 0 else None
     scratch: list = []
     smooth = _smooth(data, taps, scratch) if taps is not None else data

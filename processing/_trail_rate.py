@@ -45,6 +45,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._quickdetect import SPIKE_MIN_SIGMA
+
 __all__ = ["RateEstimate", "estimate_rates", "refine_rate", "remove_spikes"]
 
 #: lags closer to 0 than this are left out of the ridge fit (the noise spike and the PSF, px)
@@ -58,8 +60,6 @@ MAX_TRAIL_PX = 300
 MIN_RIDGE_SNR = 30.0
 #: ... and when the trail exceeds this length somewhere in the frame (px)
 MIN_TRAIL_PX = 3.0
-#: a spike (hot pixel) must stand this many local rms above the background
-SPIKE_MIN_SIGMA = 5.0
 #: inner radius of the polar resampling (px): closer to the centre arcs are a pixel or two
 POLAR_R_MIN_PX = 40.0
 #: ... and at least this fraction of the largest radius: nearer the centre a static PSF spans
@@ -114,29 +114,10 @@ def remove_spikes(image, background, *, min_sigma: float = SPIKE_MIN_SIGMA,
     in that mean, a trail more). Hot pixels are what an uncalibrated frame has most of: left
     in, each is a bright point the trail matched filter scores as a star, and the
     autocorrelation's noise estimate grows with them. Returns float32 (image units)."""
-    from ._quickdetect import HOT_PIXEL_RATIO
+    from ._quickdetect import despike
 
-    r = HOT_PIXEL_RATIO if ratio is None else float(ratio)
-    img = np.asarray(image, np.float32)
-    d = img - background.level
-    # the few candidates only (flat indices: np.nonzero of a 2-D mask costs ten times more)
-    cy, cx = np.divmod(np.flatnonzero(d > np.float32(min_sigma) * background.rms), d.shape[1])
-    if cy.size == 0:
-        return img
-    h, w = d.shape
-    neigh = np.zeros(cy.size, np.float32)
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            if dy or dx:  # edge pixels replicate (clamped indices)
-                neigh += d[np.clip(cy + dy, 0, h - 1), np.clip(cx + dx, 0, w - 1)]
-    neigh /= 8.0
-    spike = neigh < r * d[cy, cx]
-    if not spike.any():
-        return img
-    out = img.copy()
-    sy, sx = cy[spike], cx[spike]
-    out[sy, sx] = background.level[sy, sx] + neigh[spike]
-    return out
+    # one implementation: solve_image's detector uses it with the frame minus its level
+    return despike(image, background, min_sigma=min_sigma, ratio=ratio)[0]
 
 
 def _clean(image, background):
