@@ -45,6 +45,16 @@ from functools import lru_cache
 import numpy as np
 
 from ..attitude._wahba import AttitudeSolution, solve_attitude
+from ..centroids._psffit import fit_gaussian_batch, gaussian_fisher
+from ..detection._quickdetect import (
+    as_table,
+    background_mesh_numpy,
+    despike,
+    detect_static,
+    median,
+    nanmedian,
+    saturation_from_histogram,
+)
 
 __all__ = ["Identification", "TrackingPrior", "identify", "attitude_crlb",
            "FALSE_MATCH_PROBABILITY"]
@@ -185,15 +195,25 @@ def _batch_wahba(b, r):
     return u @ vt
 
 
-def _binom_sf(k: int, m: int, p: float) -> float:
-    """P(X >= k) for X ~ Binomial(m, p) (scipy.special.bdtrc: no scipy.stats import)."""
-    from scipy.special import bdtrc
-
+def binomial_sf(k: int, m: int, p: float) -> float:
+    """P(X >= k) for X ~ Binomial(m, p): the sum of the tail's terms
+    ``C(m, i) p^i (1 - p)^(m - i)``, i = k..m, each from log-gamma (no scipy on the solve
+    path: scipy.special costs a process 0.2 s of import; m is at most a few hundred
+    detections). Positive terms only, so the tiny tails the verification meets (1e-100)
+    keep their relative precision."""
+    k, m = int(k), int(m)
     if k <= 0:
         return 1.0
-    if k > m:
+    if k > m or p <= 0.0:
         return 0.0
-    return float(bdtrc(k - 1, m, p))
+    if p >= 1.0:
+        return 1.0
+    lp, lq = math.log(p), math.log1p(-p)
+    lg_m = math.lgamma(m + 1)
+    logs = [lg_m - math.lgamma(i + 1) - math.lgamma(m - i + 1) + i * lp + (m - i) * lq
+            for i in range(k, m + 1)]
+    top = max(logs)
+    return min(1.0, math.exp(top) * math.fsum(math.exp(v - top) for v in logs))
 
 
 class _Frame:
@@ -201,7 +221,7 @@ class _Frame:
 
     def __init__(self, xy, flux, width_px, height_px, f_px, aspect):
         self.xy = xy
-        self.order = np.argsort(-np.nan_to_num(flux, nan=-np.inf), kind="stable")
+        self.order = np.argsort(-np.where(np.isnan(flux), -np.inf, flux), kind="stable")
         self.w, self.h = int(width_px), int(height_px)
         self.cx, self.cy = (self.w - 1) / 2.0, (self.h - 1) / 2.0
         self.f = float(f_px)
@@ -250,7 +270,7 @@ def _match(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx):
 def _false_prob(n_matched_extra, n_tested, n_projected, radius_px, fr: _Frame, n_hyp):
     area = float(fr.w * fr.h)
     p = min(1.0, n_projected * math.pi * radius_px**2 / area)
-    return min(1.0, n_hyp * _binom_sf(n_matched_extra, n_tested, p))
+    return min(1.0, n_hyp * binomial_sf(n_matched_extra, n_tested, p))
 
 
 def _refine(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx, fit_focal, weights_fn):
@@ -582,7 +602,7 @@ def robust_solve(body, ref, weights, used, f_px, *, reject_sigma: float = REJECT
         if w_all is not None:
             z = r_px * np.sqrt(w_all)
         else:
-            scale = np.median(r_px[used]) / 1.1774 + 1e-9  # Rayleigh median -> sigma
+            scale = median(r_px[used]) / 1.1774 + 1e-9  # Rayleigh median -> sigma
             z = r_px / scale
         zmax = float(np.max(z[used]))
         if zmax <= reject_sigma:
@@ -681,7 +701,6 @@ def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, 
     ndarray (k, 2)
         The refined positions (px).
     """
-    from ..centroids._psffit import fit_gaussian_batch, gaussian_fisher
 
     if idn.status != "solved" or idn.n_identified < 3:
         return idn, np.asarray(xy_px, float)[idn.detection_index]
@@ -694,8 +713,8 @@ def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, 
     x = np.where(ok, fit["x"], xy0[:, 0])
     y = np.where(ok, fit["y"], xy0[:, 1])
     fl = np.where(ok, fit["flux"], np.nan)
-    bg = np.where(ok, fit["background"], np.nanmedian(fit["background"]))
-    fl = np.where(np.isfinite(fl) & (fl > 0), fl, np.nanmedian(fl[ok]) if ok.any() else 1.0)
+    bg = np.where(ok, fit["background"], nanmedian(fit["background"]))
+    fl = np.where(np.isfinite(fl) & (fl > 0), fl, nanmedian(fl[ok]) if ok.any() else 1.0)
     fisher = gaussian_fisher(fl, x, y, bg, sigma_px=psf_sigma_px, var0=var0, gain=gain,
                              prnu=prnu, saturation=saturation)
     sig = sigma_from_fisher(fisher)
@@ -794,14 +813,14 @@ def saturation_mask(image, saturation) -> np.ndarray | None:
     of an 8-bit copy: tens), the frame's maximum filter otherwise."""
     if saturation is None:
         return None
-    sy, sx = np.nonzero(image >= saturation)
+    sy, sx = np.divmod(np.flatnonzero(image >= saturation), image.shape[1])
     if sy.size == 0:
         return None
     m = SATURATION_MARGIN_PX
     if sy.size > MAX_SATURATED_BOXES:
-        from scipy import ndimage
+        from ..detection._quickdetect import box_dilate
 
-        return ndimage.maximum_filter(image >= saturation, size=2 * m + 1)
+        return box_dilate(image >= saturation, m)
     mask = np.zeros(image.shape, bool)
     h, w = image.shape
     for y, x in zip(sy.tolist(), sx.tolist(), strict=True):
@@ -819,14 +838,30 @@ BLUR_FILL = 0.5
 MIN_ELONGATED_FRACTION = 0.1
 
 
+def _col(det, name: str) -> np.ndarray:
+    """A column of a detections DataFrame or dict of arrays, as float."""
+    return np.asarray(det[name], dtype=float)
+
+
+def _rows(det, idx):
+    """Rows ``idx`` of a detections DataFrame or dict of arrays."""
+    if isinstance(det, dict):
+        return {k: np.asarray(v)[idx] for k, v in det.items()}
+    return det.iloc[idx]
+
+
+def _n_rows(det) -> int:
+    return len(det["flux"]) if isinstance(det, dict) else len(det)
+
+
 def elongated(det) -> np.ndarray:
     """Mask over ``det``'s rows: bounding box at least :data:`ELONGATED_MIN_PX` long and
     :data:`ELONGATED_RATIO` times longer than wide, or filled to at most :data:`BLUR_FILL` (a
     diagonal trail)."""
-    wx = det["x_max"].to_numpy(float) - det["x_min"].to_numpy(float) + 1
-    wy = det["y_max"].to_numpy(float) - det["y_min"].to_numpy(float) + 1
+    wx = _col(det, "x_max") - _col(det, "x_min") + 1
+    wy = _col(det, "y_max") - _col(det, "y_min") + 1
     long, short = np.maximum(wx, wy), np.minimum(wx, wy)
-    fill = det["area_px"].to_numpy(float) / (wx * wy)
+    fill = _col(det, "area_px") / (wx * wy)
     return (long >= ELONGATED_MIN_PX) & ((long >= ELONGATED_RATIO * short) | (fill <= BLUR_FILL))
 
 
@@ -837,17 +872,17 @@ def looks_blurred(det) -> bool:
     round stars skips the rate estimate (and its cost) altogether. (A peak-sharpness test does
     not help: a long trail's brightest pixel is a noise peak along it, 0.18 of it in its
     neighbours' mean.)"""
-    if len(det) < 4:
+    if _n_rows(det) < 4:
         return False
-    top = det.nlargest(30, "flux")
-    return int(elongated(top).sum()) >= max(1.0, MIN_ELONGATED_FRACTION * len(top))
+    top = _rows(det, np.argsort(-_col(det, "flux"), kind="stable")[:30])
+    return int(elongated(top).sum()) >= max(1.0, MIN_ELONGATED_FRACTION * _n_rows(top))
 
 
 def solve_image(image, database, *, focal_length_px: float, fov_max_error: float = 0.0,
                 pixel_aspect: float = 1.0, parity: int | None = 1,
                 threshold_sigma: float = 5.0, psf_sigma_px: float | None = 1.0,
                 saturation_level: float | None = None, omega_rad_s=None,
-                exposure_s: float | None = None, blind: bool = False,
+                exposure_s: float | None = None, blind: bool = False, table: bool = True,
                 distortion=None, **kwargs) -> tuple[Identification, object]:
     """Detect, centroid and identify the stars of one image (any frame, no scene).
 
@@ -857,20 +892,32 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     distorted tracks. The detections keep their image positions; the PSF refinement
     (:func:`refine`, pinhole-only) is skipped (``info["refine"]`` says so).
 
-    Static (no rate, or one whose trails stay under :data:`COMPACT_TRAIL_PX`): detection is
-    :func:`~starbench.processing.detect` with its own background mesh, centroids the
-    thresholded centre of gravity; with ``psf_sigma_px`` the identified stars are then refined
-    by :func:`refine` (noise: the detections' background rms, no shot-noise term, saturation at
-    ``saturation_level``, default the frame's histogram pile-up). With a rate: the
-    matched-filter trail detector (:func:`~starbench.processing.detect_trails`, templates of
-    that rate), its positions weighted by their own error scale and identified with
-    :data:`TRAIL_RATIO_TOL` / :data:`TRAIL_PATTERN_TOL_PX`; the attitude is the mid-exposure
-    one.
+    Static (no rate, or one whose trails stay under :data:`COMPACT_TRAIL_PX`): detection
+    follows :func:`~starbench.processing.detect` (its own background mesh, a
+    ``threshold_sigma`` threshold, the hot-pixel and blob rules) in numpy alone
+    (:func:`~starbench.processing.detection._quickdetect.detect_static`: no scipy, pandas or numba
+    on
+    this path, whose whole process has a few hundred ms), centroids the thresholded centre of
+    gravity; with ``psf_sigma_px`` the identified stars are then refined by :func:`refine`
+    (noise: the detections' background rms, no shot-noise term, saturation at
+    ``saturation_level``, default the frame's histogram pile-up,
+    :func:`~starbench.processing.detection._quickdetect.saturation_from_histogram`).
 
     ``blind=True``: when the static solve finds no match and its detections show trails
     (:func:`looks_blurred`), the rate is estimated from the frame and each candidate rate is
     tried. Every attempt is held to ``false_match_probability`` divided by the number of
     attempts that could be made (Bonferroni), and the reported probability is multiplied back.
+
+    ``blind=True`` (``exposure_s`` required): when the static solve finds no match and its
+    detections show trails (:func:`looks_blurred`), the rate is estimated from the frame
+    (:func:`~starbench.processing.identification._trail_rate.estimate_rates`) and each candidate is
+    tried as
+    a given rate. Every attempt is held to
+    ``false_match_probability`` divided by the number of attempts that could be made
+    (Bonferroni), and the reported probability is multiplied back. ``kwargs`` go to
+    :func:`identify`. Returns (Identification, detections): a pandas DataFrame, or with
+    ``table=False`` a dict of column arrays (no pandas import: what ``starbench solve``
+    uses).
 
     Parameters
     ----------
@@ -898,6 +945,10 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         Exposure (s); required with ``omega_rad_s`` or ``blind``.
     blind : bool
         Estimate the rate from the frame when the static solve fails.
+    table : bool
+        Return the detections as a pandas DataFrame (default) or a dict of column arrays.
+    distortion : BrownConrady or RadialDistortion, optional
+        The lens's distortion (above).
     **kwargs
         To :func:`identify`.
 
@@ -906,20 +957,9 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     Identification
         ``info["rate"]`` says which rate was used (``source``: 'given', 'estimated', or absent
         for static) and, when estimated, its components and 1-sigma uncertainty in deg/s.
-    pandas.DataFrame
-        The detections with their centroids.
+    pandas.DataFrame or dict
+        The detections with their centroids (a dict of column arrays with ``table=False``).
     """
-    import warnings
-
-    from ..centroids._centroid import centroid_detections
-    from ..detection._detect import (
-        NoStarsFoundWarning,
-        background_mesh,
-        detect,
-        saturation_from_histogram,
-    )
-    from ._trail_rate import remove_spikes
-
     img = np.asarray(image)
     if img.ndim != 2:
         msg = f"image must be 2-D (H, W), got shape {img.shape}"
@@ -935,18 +975,27 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     # static, then at most two estimated rates (a given rate is one attempt)
     n_attempts = 3 if blind and omega_rad_s is None else 1
     imgf = img.astype(np.float32, copy=False)
+    owned = imgf is not img and not np.shares_memory(imgf, img)  # a copy: despike in place
+    if imgf.dtype.kind == "f" and not np.isfinite(imgf).all():
+        msg = "image must be finite everywhere (NaN or infinite pixels)"
+        raise ValueError(msg)
     # one background for every detector: the sigma-clipped mesh with saturated pixels and
     # their surroundings masked (as detect does); then single-pixel spikes (hot pixels, the
     # bulk of an uncalibrated frame's bright points, 255 in an 8-bit copy) replaced by their
     # neighbours' mean, so that a star beside one is not taken for it
     smask = saturation_mask(imgf, sat)
-    bkg = background_mesh(imgf, mesh_px=min(64, max(8, min(h, w))), mask=smask)
-    clean = remove_spikes(imgf, bkg)
+    bkg = background_mesh_numpy(imgf, mesh_px=min(64, max(8, min(h, w))), mask=smask)
+    clean, data = despike(imgf, bkg, in_place=owned)
+
+    def out_table(d):
+        if table:
+            return d if not isinstance(d, dict) else as_table(d)
+        return d if isinstance(d, dict) else {c: d[c].to_numpy() for c in d.columns}
     dist = None if distortion is None or distortion.is_identity else distortion
 
     def pinhole_xy(d):
         """The detections' positions as the pinhole of ``focal_length_px`` would see them."""
-        xy = d[["x_px", "y_px"]].to_numpy(float)
+        xy = np.column_stack([np.asarray(d["x_px"], float), np.asarray(d["y_px"], float)])
         if dist is None or not len(xy):
             return xy
         cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
@@ -982,15 +1031,14 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         omega = np.asarray(omega_rad_s, float).reshape(3)
         if longest_trail_px(omega, exposure_s, focal_length_px, w, h) > COMPACT_TRAIL_PX:
             idn, det = with_trails(omega, "given", {})
-            return _with_prob(idn, n_attempts, t_start), det
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", NoStarsFoundWarning)
-        det = detect(clean, threshold_sigma=threshold_sigma, saturation_level=sat,
-                     background=bkg)
-    det = centroid_detections(clean, det, replace_flux=False)
-    idn = identify(pinhole_xy(det), det["flux"].to_numpy(float),
-                   database, width_px=w, height_px=h, focal_length_px=focal_length_px,
-                   fov_max_error=fov_max_error, pixel_aspect=pixel_aspect, parity=parity,
+            return _with_prob(idn, n_attempts, t_start), out_table(det)
+    det = detect_static(clean, bkg, threshold_sigma=threshold_sigma, saturation_level=sat,
+                        data=data)
+    del data
+    xy = pinhole_xy(det)
+    idn = identify(xy, det["flux"], database, width_px=w, height_px=h,
+                   focal_length_px=focal_length_px, fov_max_error=fov_max_error,
+                   pixel_aspect=pixel_aspect, parity=parity,
                    false_match_probability=p_false / n_attempts, **kwargs)
     idn.info["detector"] = "static"
     if idn.status != "solved" and blind and looks_blurred(det):
@@ -999,8 +1047,9 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         cands = estimate_rates(clean, focal_length_px=float(focal_length_px),
                                exposure_s=float(exposure_s), background=bkg)
         # the brightest trails (not a hot cluster or an edge artefact) hold the refinement
-        bright = det.sort_values("flux", ascending=False)
-        centres = bright[elongated(bright)].head(REFINE_WINDOWS)[["x", "y"]].to_numpy(float)
+        # (det is brightest first)
+        el = np.flatnonzero(elongated(det))[:REFINE_WINDOWS]
+        centres = np.column_stack([det["x"][el], det["y"][el]]).astype(float)
         tried = []
         for c in cands[:2]:
             c = refine_rate(clean, bkg, c, centres, focal_length_px=float(focal_length_px),
@@ -1012,20 +1061,21 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
             tried.append(extra | {"omega_deg_s": [float(v) for v in c.omega_deg_s]})
             if res.status == "solved":
                 res.info["rate_candidates"] = tried
-                return _with_prob(res, n_attempts, t_start), d
+                return _with_prob(res, n_attempts, t_start), out_table(d)
         idn.info["rate_candidates"] = tried
     if dist is not None and idn.status == "solved":
         idn.info["refine"] = "skipped: the PSF refinement models a pinhole, not the distortion"
     elif psf_sigma_px is not None and idn.status == "solved":
         t0 = time.perf_counter()
-        rms = float(np.nanmedian(det["rms"].to_numpy(float))) if "rms" in det else 1.0
-        idn, xy = refine(clean, det[["x_px", "y_px"]].to_numpy(float), idn, database,
-                         psf_sigma_px=psf_sigma_px, var0=rms**2, saturation=sat,
-                         pixel_aspect=pixel_aspect)
-        det.loc[idn.detection_index, "x_px"] = xy[:, 0]
-        det.loc[idn.detection_index, "y_px"] = xy[:, 1]
+        rms = nanmedian(det["rms"]) if det["rms"].size else 1.0
+        idn, xy_ref = refine(clean, xy, idn, database, psf_sigma_px=psf_sigma_px,
+                             var0=rms**2, saturation=sat, pixel_aspect=pixel_aspect)
+        det["x_px"] = det["x_px"].copy()
+        det["y_px"] = det["y_px"].copy()
+        det["x_px"][idn.detection_index] = xy_ref[:, 0]
+        det["y_px"][idn.detection_index] = xy_ref[:, 1]
         idn = dataclasses.replace(idn, solve_ms=idn.solve_ms + 1e3 * (time.perf_counter() - t0))
-    return _with_prob(idn, n_attempts, t_start), det
+    return _with_prob(idn, n_attempts, t_start), out_table(det)
 
 
 def _with_prob(idn: Identification, n_attempts: int, t_start: float) -> Identification:
