@@ -66,6 +66,7 @@ import math
 import numpy as np
 import pandas as pd
 
+from ._caches import BoundedCache
 from ._detect import DETECTION_COLUMNS, Background, background_mesh, empty_detections
 from ._filters import check_image
 from ._psf import MotionBlur, motion_psf
@@ -100,6 +101,15 @@ class TrailTemplate:
         self.length_px = float(length_px)
 
 
+def _template_oversample(blur: MotionBlur, psf_sigma_px: float) -> int:
+    """Track samples per px of trail for a template: steps of at most half the PSF sigma
+    (the footprint sum's ripple is then ~exp(-2 pi^2 sigma^2 / step^2) = exp(-79)), the
+    blur's own for a PSF under 1/4 px."""
+    if psf_sigma_px < 0.25:
+        return int(blur.oversample)
+    return int(min(blur.oversample, max(2, math.ceil(2.0 / psf_sigma_px))))
+
+
 def trail_template(blur: MotionBlur, x_px: float, y_px: float, *, psf_sigma_px: float,
                    background_margin_px: int = 0) -> TrailTemplate:
     """The trail of a star at (x_px, y_px) at mid-exposure: the motion PSF of ``blur`` (its
@@ -120,7 +130,7 @@ def trail_template(blur: MotionBlur, x_px: float, y_px: float, *, psf_sigma_px: 
     psf = motion_psf(omega_rad_s=blur.omega_rad_s, exposure_s=exposure,
                      focal_length_px=blur.focal_length_px, position_px=(x_px, y_px),
                      principal_point_px=blur.principal_point_px, anchor="mid",
-                     track=blur.track, oversample=blur.oversample,
+                     track=blur.track, oversample=_template_oversample(blur, psf_sigma_px),
                      psf_sigma_px=float(psf_sigma_px))
     k = psf.kernel / psf.kernel.sum()
     m = int(background_margin_px)
@@ -249,12 +259,118 @@ def _quad_peak(z, y, x) -> tuple[float, float]:
     return float(y + np.clip(dy, -1, 1)), float(x + np.clip(dx, -1, 1))
 
 
+def _sat(a) -> np.ndarray:
+    """Summed-area table of ``a`` with a leading row and column of zeros (float64)."""
+    out = np.zeros((a.shape[0] + 1, a.shape[1] + 1))
+    np.cumsum(np.cumsum(a, axis=0, dtype=np.float64), axis=1, out=out[1:, 1:])
+    return out
+
+
+def _rect_sums(sat, r0, r1, c0, c1):
+    """Sums of the array behind ``sat`` over rows r0..r1-1 x cols c0..c1-1 (broadcast)."""
+    return sat[r1, c1] - sat[r0, c1] - sat[r1, c0] + sat[r0, c0]
+
+
+class _Tile:
+    """One tile of the correlation plan: its frame slice, template, the kernel's spectrum at
+    the tile's FFT shape, and the summed-area tables of K and K^2 for cut templates."""
+
+    __slots__ = ("y0", "y1", "x0", "x1", "tpl", "spec", "fft_shape", "den_k", "cut",
+                 "direction", "skip")
+
+    def __init__(self, shape, y0, y1, x0, x1, tpl: TrailTemplate, margin, direction):
+        from scipy import fft as sfft
+
+        self.y0, self.y1, self.x0, self.x1 = y0, y1, x0, x1
+        self.tpl = tpl
+        k = tpl.kernel
+        kh, kw = k.shape
+        self.fft_shape = (sfft.next_fast_len(y1 - y0 + kh - 1, real=True),
+                          sfft.next_fast_len(x1 - x0 + kw - 1, real=True))
+        # correlation = convolution with the flipped kernel; float32 like the frame
+        self.spec = sfft.rfft2(k[::-1, ::-1].astype(np.float32), s=self.fft_shape, workers=1)
+        sat_k, sat_k2 = _sat(k), _sat(k * k)
+        k_sum, k2_sum = float(k.sum()), float(np.sum(k * k))
+        self.den_k = k2_sum - (k_sum ** 2 / k.size if margin else 0.0)
+        # positions whose template the frame's edge cuts: the rows (all columns) and the
+        # columns (of the other rows) within a template of the edge, with what a cut template
+        # needs there (data-independent): where it is tested (its light in the frame), the
+        # in-frame sums of K and K^2 and the box's pixel count
+        h, w = shape
+        oy, ox = tpl.origin_rc
+        py, px = np.arange(y0, y1), np.arange(x0, x1)
+        kr0, kr1 = np.clip(oy - py, 0, kh), np.clip(h - py + oy, 0, kh)
+        kc0, kc1 = np.clip(ox - px, 0, kw), np.clip(w - px + ox, 0, kw)
+        row_cut = (kr0 > 0) | (kr1 < kh)
+        col_cut = (kc0 > 0) | (kc1 < kw)
+        sat_light = _sat(k + (1.0 / k.size if margin > 0 else 0.0))
+        self.cut = []
+        for ri, ci in ((np.flatnonzero(row_cut), np.arange(x1 - x0)),
+                       (np.flatnonzero(~row_cut), np.flatnonzero(col_cut))):
+            if ri.size == 0 or ci.size == 0:
+                continue
+            r0, r1 = kr0[ri][:, None], kr1[ri][:, None]
+            c0, c1 = kc0[ci][None, :], kc1[ci][None, :]
+            ok = _rect_sums(sat_light, r0, r1, c0, c1) >= MIN_IN_FRAME_FRACTION
+            self.cut.append((ri, ci, ok, _rect_sums(sat_k, r0, r1, c0, c1),
+                             _rect_sums(sat_k2, r0, r1, c0, c1),
+                             ((r1 - r0) * (c1 - c0)).astype(np.float64)))
+        # a tile whose every position is cut too much is not correlated
+        self.skip = (row_cut.all() or col_cut.all()) and not any(c[2].any() for c in self.cut)
+        self.direction = direction
+
+
+#: a position is tested when at least this fraction of its trail template's light (the part
+#: without the background margin) lies in the frame; the scorer's stars hold 0.999 of theirs
+MIN_IN_FRAME_FRACTION = 0.99
+#: one detection per trail: a local maximum is dropped when a higher one lies within the
+#: trail's length (+ this, px) along its direction and within ACROSS_NMS_SIGMA sigma_psf +
+#: this across it (the correlation of a trail with its template is a ridge of that length and
+#: of rms width sqrt(2) sigma_psf across)
+NMS_PAD_PX = 2.0
+ACROSS_NMS_SIGMA = 2.0 * math.sqrt(2.0)
+PLAN_CACHE = BoundedCache(16)
+TEMPLATE_CACHE = BoundedCache(1024)
+
+
+def _cached_template(blur, x, y, sigma, margin):
+    return TEMPLATE_CACHE.get((blur, float(x), float(y), float(sigma), int(margin)),
+                              lambda: trail_template(blur, x, y, psf_sigma_px=sigma,
+                                                     background_margin_px=margin))
+
+
+def _plan(blur: MotionBlur, shape, sigma, margin, tile) -> tuple[list, TrailTemplate]:
+    """The tiles (with their templates and spectra) for a frame shape, rate and PSF: a pure
+    function of its arguments, kept in :data:`PLAN_CACHE`."""
+    def build():
+        h, w = shape
+        tiles = []
+        cx, cy = blur.principal_point_px
+        centre = None
+        for y0 in range(0, h, tile):
+            for x0 in range(0, w, tile):
+                y1, x1 = min(y0 + tile, h), min(x0 + tile, w)
+                xc, yc = (x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0
+                tpl = _cached_template(blur, xc, yc, sigma, margin)
+                e = _end_points(blur, xc, yc)
+                d = e[1] - e[0]
+                nd = float(np.hypot(d[0], d[1]))
+                direction = (d / nd) if nd > 1e-9 else np.array([1.0, 0.0])
+                tiles.append(_Tile(shape, y0, y1, x0, x1, tpl, margin, direction))
+                if centre is None or (abs(xc - cx) <= tile / 2 and abs(yc - cy) <= tile / 2):
+                    centre = tpl
+        return tiles, centre
+
+    key = (blur, tuple(int(v) for v in shape), float(sigma), int(margin), int(tile))
+    return PLAN_CACHE.get(key, build)
+
+
 def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
                   false_alarms_per_frame: float = FALSE_ALARMS_PER_FRAME,
                   threshold_sigma: float | None = None, background: Background | None = None,
                   tile_px: int | None = None,
                   background_margin_px: int = BACKGROUND_MARGIN_PX,
-                  return_map: bool = False):
+                  return_map: bool = False, variance=None):
     """Detect motion-blurred stars with a matched filter (module notes).
 
     Parameters
@@ -278,16 +394,25 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
         Zero-mean template box margin (:func:`trail_template`; 0: rely on ``background``).
     return_map : bool
         Also return the z map (NaN where untested) and the threshold used.
+    variance : array_like (H, W), optional
+        The per-pixel noise variance of the frame (DN^2) that whitens it; default the
+        background's ``rms`` squared.
 
     Returns
     -------
     pandas.DataFrame
-        One row per detection, brightest first: ``x_px, y_px`` (light centre), ``flux`` (DN),
-        the :func:`~starbench.processing.detect` columns (``x, y`` = ``x_px, y_px``;
-        ``x_peak, y_peak`` the integer z maximum; ``peak`` and ``snr`` the z maximum; ``area_px``
-        the excursion's area; ``sharpness`` NaN), and ``x_mid_px, y_mid_px`` (the refined
-        mid-exposure position), ``trail_length_px``. With ``return_map``: (table, z, u).
+        One row per detection (one per trail), brightest first: ``x_px, y_px`` (the
+        mid-exposure position, the instant ``truth_anchor = "mid"`` names), ``flux`` (DN), the
+        :func:`~starbench.processing.detect` columns (``x, y`` = ``x_px, y_px``; ``x_peak,
+        y_peak`` the integer z maximum; ``peak`` and ``snr`` the z maximum; ``area_px`` the
+        pixels above the threshold within the trail's suppression box; ``sharpness`` NaN),
+        ``x_mid_px, y_mid_px`` (= ``x_px, y_px``), ``trail_length_px``, ``x_light_px,
+        y_light_px`` (the trail's light centre: the template's first moment) and
+        ``trail_dx, trail_dy`` (the unit vector from the trail's start to its end). With
+        ``return_map``: (table, z, u).
     """
+    from scipy import fft as sfft
+
     img = check_image(image, "image").astype(np.float32, copy=False)
     if threshold_sigma is not None and not (math.isfinite(threshold_sigma)
                                             and threshold_sigma > 0):
@@ -297,95 +422,166 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
         msg = (f"false_alarms_per_frame must be > 0 (detections per frame), got "
                f"{false_alarms_per_frame!r}")
         raise ValueError(msg)
+    if not (math.isfinite(psf_sigma_px) and psf_sigma_px >= 0):
+        msg = f"psf_sigma_px must be >= 0 px, got {psf_sigma_px!r}"
+        raise ValueError(msg)
     h, w = img.shape
     bkg = background if background is not None else background_mesh(img)
-    resid = (img - bkg.level).astype(np.float64)
     tile = int(tile_px) if tile_px is not None else tile_size_px(blur, img.shape)
     if tile < 8:
         msg = f"tile_px must be >= 8 px, got {tile_px!r}"
         raise ValueError(msg)
-    z = np.full((h, w), np.nan)
-    flux_map = np.full((h, w), np.nan)
-    offset = np.zeros((h, w, 2), np.float32)
-    length = np.zeros((h, w), np.float32)
+    if variance is None:
+        var = np.square(bkg.rms, dtype=np.float32)
+    else:
+        var = np.asarray(variance, dtype=np.float32)
+        if var.shape != img.shape or not np.all(np.isfinite(var) & (var > 0)):
+            msg = (f"variance must be a finite map > 0 (DN^2) of the image's shape {img.shape}, "
+                   f"got shape {var.shape}")
+            raise ValueError(msg)
+    margin = int(background_margin_px)
+    tiles, centre_template = _plan(blur, (h, w), float(psf_sigma_px), margin, tile)
+    # whitened residual r / var (weighted least squares; module notes), zero outside the frame
+    wr = (img - bkg.level) / var
+    wvar = 1.0 / var
+    pad_y = max(max(t.tpl.kernel.shape[0] for t in tiles), 1)
+    pad_x = max(max(t.tpl.kernel.shape[1] for t in tiles), 1)
+    wr_pad = np.zeros((h + 2 * pad_y, w + 2 * pad_x), np.float32)
+    wr_pad[pad_y:pad_y + h, pad_x:pad_x + w] = wr
+    z = np.full((h, w), np.nan, np.float32)
+    flux_map = np.full((h, w), np.nan, np.float32)
+    tile_of = np.full((h, w), -1, np.int32)
     tested = 0
-    centre_template = None
-    cx, cy = blur.principal_point_px
-    for y0 in range(0, h, tile):
-        for x0 in range(0, w, tile):
-            y1, x1 = min(y0 + tile, h), min(x0 + tile, w)
-            tpl = trail_template(blur, (x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0,
-                                 psf_sigma_px=psf_sigma_px,
-                                 background_margin_px=background_margin_px)
-            if centre_template is None or (abs((x0 + x1 - 1) / 2.0 - cx) <= tile / 2
-                                           and abs((y0 + y1 - 1) / 2.0 - cy) <= tile / 2):
-                centre_template = tpl
-            k = tpl.kernel
-            kh, kw = k.shape
-            oy, ox = tpl.origin_rc
-            vy, vx = _valid_mask((h, w), (kh, kw), (oy, ox))
-            ty0, ty1 = max(y0, vy.start), min(y1, vy.stop)
-            tx0, tx1 = max(x0, vx.start), min(x1, vx.stop)
-            if ty1 <= ty0 or tx1 <= tx0:
-                continue
-            from scipy.signal import fftconvolve
-
-            sub = resid[ty0 - oy: ty1 - oy + kh - 1, tx0 - ox: tx1 - ox + kw - 1]
-            c = fftconvolve(sub, k[::-1, ::-1], mode="valid")
-            k2 = float(np.sum(k * k))
-            # noise of the sum at the light centre's rms (the rms map is smooth: 64 px mesh)
-            ly = np.clip(np.arange(ty0, ty1) + round(tpl.centroid_offset_px[1]), 0, h - 1)
-            lx = np.clip(np.arange(tx0, tx1) + round(tpl.centroid_offset_px[0]), 0, w - 1)
-            sig = bkg.rms[np.ix_(ly, lx)].astype(np.float64)
-            z[ty0:ty1, tx0:tx1] = c / (sig * math.sqrt(k2))
-            flux_map[ty0:ty1, tx0:tx1] = c / k2
-            offset[ty0:ty1, tx0:tx1] = tpl.centroid_offset_px
-            length[ty0:ty1, tx0:tx1] = tpl.length_px
-            tested += (ty1 - ty0) * (tx1 - tx0)
-    if centre_template is None:
-        centre_template = trail_template(blur, cx, cy, psf_sigma_px=psf_sigma_px,
-                                         background_margin_px=background_margin_px)
+    for it, t in enumerate(tiles):
+        if t.skip:
+            continue
+        k = t.tpl.kernel
+        kh, kw = k.shape
+        oy, ox = t.tpl.origin_rc
+        ny, nx = t.y1 - t.y0, t.x1 - t.x0
+        # p's template covers rows p_y - oy .. p_y - oy + kh - 1 (frame coordinates)
+        ry0, rx0 = t.y0 - oy + pad_y, t.x0 - ox + pad_x
+        sub = wr_pad[ry0:ry0 + ny + kh - 1, rx0:rx0 + nx + kw - 1]
+        c = sfft.irfft2(sfft.rfft2(sub, s=t.fft_shape, workers=1) * t.spec, s=t.fft_shape,
+                        workers=1)[kh - 1:kh - 1 + ny, kw - 1:kw - 1 + nx]
+        num = c
+        den_k = np.full((ny, nx), t.den_k)
+        ok = np.ones((ny, nx), bool)
+        if t.cut:  # templates cut by the frame's edge: their part inside, refitted
+            ss = _sat(sub) if margin else None
+            for ri, ci, cut_ok, sk, sk2, n in t.cut:
+                ix = np.ix_(ri, ci)
+                ok[ix] = cut_ok
+                if margin:
+                    # least squares of r = Phi K + b over the box inside the frame, the
+                    # weight 1 / var taken constant over it for the normaliser:
+                    # Phi = (C - S_K B / n) / (w_p (S_K2 - S_K^2 / n))
+                    rr, cc = ri[:, None], ci[None, :]
+                    box = (ss[rr + kh, cc + kw] - ss[rr, cc + kw] - ss[rr + kh, cc]
+                           + ss[rr, cc])
+                    num[ix] = c[ix] - sk * box / n
+                    den_k[ix] = sk2 - sk * sk / n
+                else:
+                    den_k[ix] = sk2
+        py = np.arange(t.y0, t.y1)
+        px = np.arange(t.x0, t.x1)
+        # the weight at the light centre (the variance map is smooth on the mesh scale)
+        ly = np.clip(py + round(t.tpl.centroid_offset_px[1]), 0, h - 1)
+        lx = np.clip(px + round(t.tpl.centroid_offset_px[0]), 0, w - 1)
+        den = wvar[np.ix_(ly, lx)] * den_k
+        with np.errstate(divide="ignore", invalid="ignore"):
+            zt = np.where(ok & (den > 0), num / np.sqrt(den), np.nan)
+            ft = np.where(ok & (den > 0), num / den, np.nan)
+        z[t.y0:t.y1, t.x0:t.x1] = zt
+        flux_map[t.y0:t.y1, t.x0:t.x1] = ft
+        tile_of[t.y0:t.y1, t.x0:t.x1] = it
+        tested += int(np.count_nonzero(np.isfinite(zt)))
     u = (float(threshold_sigma) if threshold_sigma is not None else
          threshold_for_false_alarms(false_alarms_per_frame, max(tested, 1),
                                     centre_template.kernel))
-    table = _excursions(z, flux_map, offset, length, bkg, u)
+    table = _peaks(z, flux_map, tile_of, tiles, bkg, u, float(psf_sigma_px))
     return (table, z, u) if return_map else table
 
 
-def _excursions(z, flux_map, offset, length, bkg: Background, u: float) -> pd.DataFrame:
-    from scipy import ndimage
+def _empty_table() -> pd.DataFrame:
+    extra = ["x_px", "y_px", "x_mid_px", "y_mid_px", "trail_length_px", "x_light_px",
+             "y_light_px", "trail_dx", "trail_dy"]
+    return empty_detections().assign(**{c: pd.Series(dtype=float) for c in extra})
 
-    above = np.nan_to_num(z, nan=-np.inf) > u
-    labels, n = ndimage.label(above, structure=np.ones((3, 3), bool))
-    if n == 0:
-        return empty_detections().assign(x_px=pd.Series(dtype=float),
-                                         y_px=pd.Series(dtype=float))
-    idx = np.arange(1, n + 1)
-    zf = np.nan_to_num(z, nan=-np.inf)
-    peaks = ndimage.maximum_position(zf, labels, idx)
-    area = ndimage.sum_labels(np.ones_like(zf), labels, idx).astype(int)
-    objs = ndimage.find_objects(labels)
-    rows = []
+
+#: least-squares quadratic z = a + b x + c y + d x^2 + e xy + f y^2 on the 3x3 neighbourhood
+_YY, _XX = (g.ravel() for g in np.mgrid[-1:2, -1:2])
+_QUAD_PINV = np.linalg.pinv(np.column_stack([np.ones(9), _XX, _YY, _XX**2, _XX * _YY, _YY**2]))
+
+
+def _peaks(z, flux_map, tile_of, tiles, bkg: Background, u: float, psf_sigma: float):
+    """Local maxima of z above u (3x3; none touching the untested area), refined to sub-pixel
+    by the 3x3 quadratic, then one per trail (non-maximum suppression along the trail)."""
     h, w = z.shape
-    for (py, px), a, sl in zip(peaks, area, objs, strict=True):
-        py, px = int(py), int(px)
-        nb = z[max(py - 1, 0):py + 2, max(px - 1, 0):px + 2]
-        if nb.size < 9 or not np.all(np.isfinite(nb)):
-            continue  # the maximum is on the tested area's edge: the star's is beyond it
-        fy, fx = _quad_peak(zf, py, px)
-        oxy = offset[py, px]
-        rows.append({
-            "x_px": fx + float(oxy[0]), "y_px": fy + float(oxy[1]),
-            "flux": float(flux_map[py, px]), "x_peak": px, "y_peak": py,
-            "peak": float(z[py, px]), "area_px": int(a), "x_min": sl[1].start,
-            "x_max": sl[1].stop - 1, "y_min": sl[0].start, "y_max": sl[0].stop - 1,
-            "background": float(bkg.level[py, px]), "rms": float(bkg.rms[py, px]),
-            "snr": float(z[py, px]), "sharpness": float("nan"), "saturated": False,
-            "x_mid_px": fx, "y_mid_px": fy, "trail_length_px": float(length[py, px])})
-    if not rows:
-        return _excursions(np.full_like(z, np.nan), flux_map, offset, length, bkg, u)
+    zf = np.where(np.isfinite(z), z, -np.inf).astype(np.float32)
+    zp = np.pad(zf, 1, constant_values=-np.inf)
+    cand = np.flatnonzero(zf > u)
+    if cand.size == 0:
+        return _empty_table()
+    cy, cx = np.divmod(cand, w)
+    nb = np.stack([zp[cy + 1 + dy, cx + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)],
+                  axis=1)  # (n, 9), row-major as _YY, _XX
+    centre = nb[:, 4]
+    is_max = np.all(centre[:, None] >= nb, axis=1) & np.all(np.isfinite(nb), axis=1)
+    # ties on a plateau: keep the first in row-major order
+    earlier = np.arange(9) < 4
+    is_max &= ~np.any((nb == centre[:, None]) & earlier[None, :], axis=1)
+    sel = np.flatnonzero(is_max)
+    if sel.size == 0:
+        return _empty_table()
+    cy, cx, nb = cy[sel], cx[sel], nb[sel].astype(np.float64)
+    coef = nb @ _QUAD_PINV.T  # (n, 6): a, b(x), c(y), d(x^2), e(xy), f(y^2)
+    hyy, hxy, hxx = 2 * coef[:, 5], coef[:, 4], 2 * coef[:, 3]
+    det = hyy * hxx - hxy * hxy
+    good = (det > 0) & (hyy < 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dy = np.where(good, (-coef[:, 2] * hxx + coef[:, 1] * hxy) / det, 0.0)
+        dx = np.where(good, (-coef[:, 1] * hyy + coef[:, 2] * hxy) / det, 0.0)
+    fy = cy + np.clip(dy, -1.0, 1.0)
+    fx = cx + np.clip(dx, -1.0, 1.0)
+    zpk = z[cy, cx].astype(np.float64)
+    it = tile_of[cy, cx]
+    length = np.array([tiles[i].tpl.length_px for i in it])
+    dirs = np.array([tiles[i].direction for i in it]).reshape(-1, 2)
+    # one detection per trail, highest first
+    order = np.argsort(-zpk, kind="stable")
+    keep = np.zeros(sel.size, bool)
+    alive = np.ones(sel.size, bool)
+    area = np.zeros(sel.size, int)
+    across_gate = ACROSS_NMS_SIGMA * psf_sigma + NMS_PAD_PX
+    for i in order:
+        if not alive[i]:
+            continue
+        keep[i] = True
+        ex, ey = fx - fx[i], fy - fy[i]
+        along = np.abs(ex * dirs[i, 0] + ey * dirs[i, 1])
+        across = np.abs(-ex * dirs[i, 1] + ey * dirs[i, 0])
+        near = (along <= length[i] + NMS_PAD_PX) & (across <= across_gate)
+        alive &= ~near
+        area[i] = int(near.sum())
+    k = np.flatnonzero(keep)
+    rows = {
+        "x_px": fx[k], "y_px": fy[k], "flux": flux_map[cy[k], cx[k]].astype(np.float64),
+        "x_peak": cx[k], "y_peak": cy[k], "peak": zpk[k], "area_px": area[k],
+        "background": bkg.level[cy[k], cx[k]].astype(np.float64),
+        "rms": bkg.rms[cy[k], cx[k]].astype(np.float64), "snr": zpk[k],
+        "sharpness": np.full(k.size, np.nan), "saturated": np.zeros(k.size, bool),
+        "x_mid_px": fx[k], "y_mid_px": fy[k], "trail_length_px": length[k],
+        "x_light_px": fx[k] + np.array([tiles[i].tpl.centroid_offset_px[0] for i in it[k]]),
+        "y_light_px": fy[k] + np.array([tiles[i].tpl.centroid_offset_px[1] for i in it[k]]),
+        "trail_dx": dirs[k, 0], "trail_dy": dirs[k, 1],
+    }
+    half = np.ceil(length[k] / 2.0 + 3.0 * psf_sigma).astype(int)
+    rows.update(x_min=np.maximum(cx[k] - half, 0), x_max=np.minimum(cx[k] + half, w - 1),
+                y_min=np.maximum(cy[k] - half, 0), y_max=np.minimum(cy[k] + half, h - 1))
     det = pd.DataFrame(rows)
     det["x"], det["y"] = det["x_px"], det["y_px"]
     cols = ["x_px", "y_px", "flux"] + [c for c in DETECTION_COLUMNS if c != "flux"] + [
-        "x_mid_px", "y_mid_px", "trail_length_px"]
+        "x_mid_px", "y_mid_px", "trail_length_px", "x_light_px", "y_light_px", "trail_dx",
+        "trail_dy"]
     return det[cols].sort_values("flux", ascending=False, ignore_index=True)
