@@ -276,7 +276,7 @@ class _Tile:
     the tile's FFT shape, and the summed-area tables of K and K^2 for cut templates."""
 
     __slots__ = ("y0", "y1", "x0", "x1", "tpl", "spec", "fft_shape", "den_k", "cut",
-                 "direction", "skip")
+                 "direction", "skip", "rho")
 
     def __init__(self, shape, y0, y1, x0, x1, tpl: TrailTemplate, margin, direction):
         from scipy import fft as sfft
@@ -289,6 +289,11 @@ class _Tile:
                           sfft.next_fast_len(x1 - x0 + kw - 1, real=True))
         # correlation = convolution with the flipped kernel; float32 like the frame
         self.spec = sfft.rfft2(k[::-1, ::-1].astype(np.float32), s=self.fft_shape, workers=1)
+        from scipy.signal import fftconvolve
+
+        # rho[d]: the correlation of z at a lag d (rows, cols; centre kh - 1, kw - 1) on white
+        # noise, and the shape of z around a star: K's normalised autocorrelation
+        self.rho = (fftconvolve(k, k[::-1, ::-1]) / float(np.sum(k * k))).astype(np.float32)
         sat_k, sat_k2 = _sat(k), _sat(k * k)
         k_sum, k2_sum = float(k.sum()), float(np.sum(k * k))
         self.den_k = k2_sum - (k_sum ** 2 / k.size if margin else 0.0)
@@ -323,12 +328,11 @@ class _Tile:
 #: a position is tested when at least this fraction of its trail template's light (the part
 #: without the background margin) lies in the frame; the scorer's stars hold 0.999 of theirs
 MIN_IN_FRAME_FRACTION = 0.99
-#: one detection per trail: a local maximum is dropped when a higher one lies within the
-#: trail's length (+ this, px) along its direction and within ACROSS_NMS_SIGMA sigma_psf +
-#: this across it (the correlation of a trail with its template is a ridge of that length and
-#: of rms width sqrt(2) sigma_psf across)
-NMS_PAD_PX = 2.0
-ACROSS_NMS_SIGMA = 2.0 * math.sqrt(2.0)
+#: one detection per trail: a local maximum of z whose value, less the z that the brighter
+#: detections predict there (their z times the template autocorrelation), stays below the
+#: threshold is theirs; the prediction is trusted to this fraction of itself (template
+#: mismatch over a tile, pixel phase)
+NMS_MODEL_TOLERANCE = 0.1
 PLAN_CACHE = BoundedCache(16)
 TEMPLATE_CACHE = BoundedCache(1024)
 
@@ -548,22 +552,30 @@ def _peaks(z, flux_map, tile_of, tiles, bkg: Background, u: float, psf_sigma: fl
     it = tile_of[cy, cx]
     length = np.array([tiles[i].tpl.length_px for i in it])
     dirs = np.array([tiles[i].direction for i in it]).reshape(-1, 2)
-    # one detection per trail, highest first
+    # one detection per trail, highest first: a maximum is its own source when its z, less
+    # what the sources kept so far put there (their z times the template's autocorrelation at
+    # the lag, rho), still reaches u (module notes)
     order = np.argsort(-zpk, kind="stable")
     keep = np.zeros(sel.size, bool)
-    alive = np.ones(sel.size, bool)
     area = np.zeros(sel.size, int)
-    across_gate = ACROSS_NMS_SIGMA * psf_sigma + NMS_PAD_PX
-    for i in order:
-        if not alive[i]:
-            continue
-        keep[i] = True
-        ex, ey = fx - fx[i], fy - fy[i]
-        along = np.abs(ex * dirs[i, 0] + ey * dirs[i, 1])
-        across = np.abs(-ex * dirs[i, 1] + ey * dirs[i, 0])
-        near = (along <= length[i] + NMS_PAD_PX) & (across <= across_gate)
-        alive &= ~near
-        area[i] = int(near.sum())
+    kept: list[int] = []
+    half_h = np.array([tiles[i].rho.shape[0] // 2 for i in it])
+    half_w = np.array([tiles[i].rho.shape[1] // 2 for i in it])
+    for j in order:
+        pred = 0.0
+        if kept:
+            ki = np.asarray(kept)
+            ry = cy[j] - cy[ki]
+            rx = cx[j] - cx[ki]
+            near = (np.abs(ry) <= half_h[ki]) & (np.abs(rx) <= half_w[ki])
+            for i, dy_, dx_ in zip(ki[near], ry[near], rx[near], strict=True):
+                pred += float(tiles[it[i]].rho[half_h[i] + dy_, half_w[i] + dx_]) * zpk[i]
+        if zpk[j] - pred - NMS_MODEL_TOLERANCE * abs(pred) >= u:
+            keep[j] = True
+            kept.append(j)
+        elif kept:
+            # the maximum is the light of a source kept before: count it in that one's area
+            area[kept[int(np.argmin(np.hypot(cy[j] - cy[ki], cx[j] - cx[ki])))]] += 1
     k = np.flatnonzero(keep)
     rows = {
         "x_px": fx[k], "y_px": fy[k], "flux": flux_map[cy[k], cx[k]].astype(np.float64),
