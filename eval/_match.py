@@ -50,12 +50,40 @@ def _xy(a, name: str) -> np.ndarray:
     return arr
 
 
-def match_stars(truth_xy, detected_xy, *, radius_px: float = 3.0) -> MatchResult:
-    """Match detections to truth positions one-to-one within ``radius_px``.
+def _trail_pairs(t, d, radius_px, along_px, direction):
+    """Candidate (truth, detection, normalised distance) within each truth star's trail box
+    (:func:`match_stars`)."""
+    a = np.maximum(np.nan_to_num(np.asarray(along_px, float).reshape(len(t)), nan=0.0),
+                   radius_px)
+    u = np.asarray(direction, float).reshape(len(t), 2)
+    # candidates within the box's circumscribed radius, then the box
+    reach = float(np.hypot(a.max(), radius_px))
+    pairs = cKDTree(t).sparse_distance_matrix(cKDTree(d), reach, output_type="ndarray")
+    ti, dj = pairs["i"], pairs["j"]
+    ex = d[dj, 0] - t[ti, 0]
+    ey = d[dj, 1] - t[ti, 1]
+    along = ex * u[ti, 0] + ey * u[ti, 1]
+    across = -ex * u[ti, 1] + ey * u[ti, 0]
+    ok = (np.abs(along) <= a[ti]) & (np.abs(across) <= radius_px)
+    cost = np.hypot(along / a[ti], across / radius_px)
+    return ti[ok], dj[ok], cost[ok]
+
+
+def match_stars(truth_xy, detected_xy, *, radius_px: float = 3.0, along_px=None,
+                direction=None) -> MatchResult:
+    """Match detections to truth positions one-to-one within ``radius_px``, or, for trails,
+    within a box along each truth star's trail.
 
     Candidate pairs within the radius (``cKDTree.sparse_distance_matrix``) are assigned
     greedily from the closest, so each truth star and each detection is used at most once.
-    Detections with NaN coordinates (a failed centroid) count as false.
+    Detections with NaN coordinates (a failed centroid) count as false. With ``along_px`` and
+    ``direction``, a pair is a candidate when the detection lies within ``radius_px`` across
+    truth star i's trail and within ``max(radius_px, along_px[i])`` along it (``direction[i]``
+    the unit vector along it), and pairs are assigned from the smallest normalised distance
+    ``hypot(along / max(radius_px, along_px[i]), across / radius_px)``: a trail's detection
+    moves along it by much more than across (the along-trail bound), and one on the trail's
+    light is that star's, however far along it lies; a second detection of the trail still
+    finds no star.
 
     Parameters
     ----------
@@ -65,6 +93,10 @@ def match_stars(truth_xy, detected_xy, *, radius_px: float = 3.0) -> MatchResult
     detected_xy : array_like, shape (m, 2)
     radius_px : float
         Matching radius in px (> 0).
+    along_px : array_like, shape (n,), optional
+        Per truth star, the half-length (px) of the box along its trail (0 for a compact star).
+    direction : array_like, shape (n, 2), optional
+        Per truth star, the unit vector (dx, dy) along its trail (with ``along_px``).
 
     Returns
     -------
@@ -81,13 +113,20 @@ def match_stars(truth_xy, detected_xy, *, radius_px: float = 3.0) -> MatchResult
     ok = np.all(np.isfinite(d), axis=1)
     d_idx = np.flatnonzero(ok)
     det_of = np.full(len(t), -1, dtype=int)
+    if (along_px is None) != (direction is None):
+        msg = "along_px and direction must be given together (px, unit vectors)"
+        raise ValueError(msg)
     if len(t) and len(d_idx):
-        pairs = cKDTree(t).sparse_distance_matrix(cKDTree(d[d_idx]), radius_px,
-                                                  output_type="ndarray")
-        order = np.argsort(pairs["v"], kind="stable")
+        if along_px is None:
+            pairs = cKDTree(t).sparse_distance_matrix(cKDTree(d[d_idx]), radius_px,
+                                                      output_type="ndarray")
+            ti, dj, cost = pairs["i"], pairs["j"], pairs["v"]
+        else:
+            ti, dj, cost = _trail_pairs(t, d[d_idx], radius_px, along_px, direction)
+        order = np.argsort(cost, kind="stable")
         used_t = np.zeros(len(t), bool)
         used_d = np.zeros(len(d_idx), bool)
-        for i, j in zip(pairs["i"][order], pairs["j"][order], strict=True):
+        for i, j in zip(ti[order], dj[order], strict=True):
             if not (used_t[i] or used_d[j]):
                 used_t[i] = used_d[j] = True
                 det_of[i] = d_idx[j]

@@ -4,8 +4,11 @@ Every number starbench reports about centroids, lost and false stars, attitude a
 from here (sweeps, Table 3, Fig. 10, the rolling study, datasets, ``view`` and the benches), with
 conventions that flatter no method:
 
-- **Truth instants, named.** A detection is matched one-to-one, within ``radius_px``, to the
-  truth position at the instant its method estimates (``ProcessResult.truth_anchor``: the
+- **Truth instants, named.** A detection is matched one-to-one to the truth position at the
+  instant its method estimates (within ``radius_px`` across the star's trail and within
+  ``max(radius_px, TRAIL_GATE_FRACTION x trail length)`` along it, :func:`match_stars`: a
+  detection on a trail's light is that trail's, wherever along it; how far off it is, is
+  the error columns' business; a second detection of one trail is false) (``ProcessResult.truth_anchor``: the
   exposure *start* for restored frames, Eq. 12's kernel runs from 0 to l; *mid*-exposure for
   blurred or denoised trails, whose light centre sits there). The errors of the matched stars
   are then reported against **both** instants for every method (``err_start_*`` and
@@ -38,7 +41,9 @@ conventions that flatter no method:
 - **Against the physical limit**: ``oracle_detectable`` counts the scored stars whose own
   noiseless trail, matched-filtered on the frame's calibrated noise, reaches the threshold
   of the trail detector's stated false-alarm rate (eval/_trail_bound.py; the labels' column,
-  computed here when missing unless ``oracle=False``); ``found_over_oracle`` = found
+  computed here when missing unless ``oracle=False``), less the *blended* ones (a brighter
+  rendered star within :data:`BLEND_RADIUS_PX` at the anchor instant: one source to any
+  detector, counted once, ``oracle_blended``); ``found_over_oracle`` = found
   oracle-detectable stars / ``oracle_detectable`` and ``false_per_frame`` (the frame's
   false detections), for every method; over every rendered star in the frame, of the
   database or fainter.
@@ -55,12 +60,19 @@ import pandas as pd
 from starbench.eval._match import match_stars
 from starbench.eval._metrics import psnr
 
-__all__ = ["BRIGHT_V_MAG", "INSTANTS", "MATCH_RADIUS_PX", "SCORED_FRACTION", "Score", "clean_dn",
-           "score"]
+__all__ = ["BLEND_RADIUS_PX", "BRIGHT_V_MAG", "INSTANTS", "MATCH_RADIUS_PX", "SCORED_FRACTION",
+           "Score", "TRAIL_GATE_FRACTION", "clean_dn", "score"]
 
 #: one-to-one matching radius (px): a restored star's error is ~1 px at worst, a blurred
 #: trail's light centre is within ~1 px of its mid-exposure point
 MATCH_RADIUS_PX = 3.0
+#: the half-length of the matching box along a trail, as a fraction of the trail's length: a
+#: detection anywhere on the trail's light (its mid-exposure point +- half the trail) is its
+TRAIL_GATE_FRACTION = 0.5
+#: a star within this (px) of a brighter rendered star at the anchor instant is blended with
+#: it: the two are one source (the optical PSF's 2 sigma on the star1000), so the oracle
+#: counts only the brighter (Tycho holds pairs 0.1-1 px apart on this sensor's 15" pixels)
+BLEND_RADIUS_PX = 2.0
 #: a star is scored when at least this fraction of its flux lands in the frame
 SCORED_FRACTION = 0.999
 #: the bright subset whose lost count Table 3 reports
@@ -105,6 +117,23 @@ def _false_on_defects(dxy, found_det, defects, shape, radius_px: float = 2.0) ->
         if mask[max(i - r, 0):i + r + 1, max(j - r, 0):j + r + 1].any():
             n += 1
     return n
+
+
+def _blended(xy, electrons) -> np.ndarray:
+    """Per star: a brighter star (more electrons; ties: the lower index) lies within
+    :data:`BLEND_RADIUS_PX` of it."""
+    from scipy.spatial import cKDTree
+
+    out = np.zeros(len(xy), bool)
+    if len(xy) < 2:
+        return out
+    pairs = cKDTree(xy).query_pairs(BLEND_RADIUS_PX, output_type="ndarray")
+    for i, j in pairs:
+        if (electrons[j], -j) > (electrons[i], -i):
+            out[i] = True
+        else:
+            out[j] = True
+    return out
 
 
 def _distribution(prefix: str, abs_sum, dist, n_scored: int) -> dict:
@@ -216,7 +245,11 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
     truth = {inst: lab[[f"x_{inst}_px", f"y_{inst}_px"]].to_numpy(float) for inst in INSTANTS}
     det = result.detections
     dxy = det[["x_px", "y_px"]].to_numpy(float) if len(det) else np.zeros((0, 2))
-    m = match_stars(truth[anchor], dxy, radius_px=radius_px)
+    from starbench.eval._trail_bound import trail_directions
+
+    m = match_stars(truth[anchor], dxy, radius_px=radius_px,
+                    along_px=TRAIL_GATE_FRACTION * lab["trail_length_px"].to_numpy(float),
+                    direction=trail_directions(scene, lab, instant=anchor))
     table = m.table
     found = table["found"].to_numpy()
     idx = table["detected_index"].to_numpy()
@@ -244,13 +277,16 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
 
         labels_with_oracle(scene, lab)
     if "oracle_detectable" in lab:
+        blended = _blended(truth[anchor], lab["electrons"].to_numpy(float))
         odet = in_frame & lab["oracle_detectable"].to_numpy(bool)
-        oracle_m = {"oracle_detectable": int(odet.sum()),
+        n_blend = int((odet & blended).sum())
+        odet &= ~blended
+        oracle_m = {"oracle_detectable": int(odet.sum()), "oracle_blended": n_blend,
                     "found_oracle": int((odet & found).sum()),
                     "found_over_oracle": float((odet & found).sum() / odet.sum())
                     if odet.any() else float("nan")}
     else:
-        oracle_m = {"oracle_detectable": -1, "found_oracle": -1,
+        oracle_m = {"oracle_detectable": -1, "oracle_blended": -1, "found_oracle": -1,
                     "found_over_oracle": float("nan")}
 
     adc = float(scene.sensor.adc_max_dn)

@@ -127,7 +127,9 @@ def test_found_over_oracle_and_false_per_frame():
     lab = frame.labels
     m0 = score(_result(np.zeros((0, 2)), "mid", np.zeros_like(frame.clean_e)), frame, sc)
     odet = lab["oracle_detectable"].to_numpy(bool) & (lab["in_frame_fraction"] >= 0.999)
-    assert m0["oracle_detectable"] == odet.sum() > 40 and m0["found_over_oracle"] == 0.0
+    # a star within BLEND_RADIUS_PX of a brighter one is one source with it, counted apart
+    assert m0["oracle_detectable"] + m0["oracle_blended"] == odet.sum()
+    assert m0["oracle_detectable"] > 40 and m0["found_over_oracle"] == 0.0
     assert m0["n_truth"] == _scored(frame).sum() and m0["n_fainter"] > m0["n_truth"]
     det = np.vstack([lab[["x_mid_px", "y_mid_px"]].to_numpy()[odet], [[3.0, 1000.0]]])
     m = score(_result(det, "mid", np.zeros_like(frame.clean_e)), frame, sc).metrics
@@ -139,3 +141,59 @@ def test_found_over_oracle_and_false_per_frame():
     pairs = cKDTree(xy).query_ball_point(xy[odet], 3.0)
     doubles = sum(len(p) > 1 for p in pairs)
     assert m["found_oracle"] >= odet.sum() - doubles and m["false_per_frame"] == 1.0
+
+
+def test_blended_stars_are_the_brighter_ones_source():
+    """``oracle_blended``: oracle-detectable stars with a brighter rendered star within
+    BLEND_RADIUS_PX at mid-exposure, counted by brute force over every pair here."""
+    from starbench.eval import BLEND_RADIUS_PX
+
+    sc = load_scene("star1000", omega_deg_s=10.0, axis="x")
+    frame = render(sc)
+    lab = frame.labels
+    m = score(_result(np.zeros((0, 2)), "mid", np.zeros_like(frame.clean_e)), frame, sc)
+    xy = lab[["x_mid_px", "y_mid_px"]].to_numpy()
+    e = lab["electrons"].to_numpy()
+    odet = lab["oracle_detectable"].to_numpy(bool) & (lab["in_frame_fraction"] >= 0.999)
+    d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+    brighter = (e[None, :] > e[:, None]) | ((e[None, :] == e[:, None])
+                                            & (np.arange(len(e))[None, :]
+                                               < np.arange(len(e))[:, None]))
+    blended = np.any((d <= BLEND_RADIUS_PX) & brighter & ~np.eye(len(e), dtype=bool), axis=1)
+    assert m["oracle_blended"] == int((odet & blended).sum())
+    assert m["oracle_detectable"] == int((odet & ~blended).sum())
+
+
+def test_a_detection_along_a_trail_is_its_star_once(scene_frame):
+    """The matching box follows the trail (5 deg/s about x: trails ~64 px along y): a
+    detection 20 px along a trail from its mid point finds the star (error 20 px), a second
+    on the same trail is false, one 4 px across it (beyond the 3 px radius) is lost + false."""
+    from starbench.eval import TRAIL_GATE_FRACTION
+
+    sc, frame = scene_frame
+    lab = frame.labels
+    ok = _scored(frame)
+    length = lab["trail_length_px"].to_numpy()
+    assert np.all(TRAIL_GATE_FRACTION * length[ok] > 25.0)
+    xy = lab[["x_mid_px", "y_mid_px"]].to_numpy()
+    # the most isolated scored star: no other within the box's reach (32 px along)
+    d = np.hypot(xy[:, None, 0] - xy[None, :, 0], xy[:, None, 1] - xy[None, :, 1])
+    np.fill_diagonal(d, np.inf)
+    k = int(np.argmax(np.where(ok, d.min(axis=1), -1.0)))
+    assert d[k].min() > 0.5 * length.max() + 3.0 + 20.0
+    others = np.delete(np.arange(len(lab)), k)
+    base = xy[others]
+    # the trail's direction here: along the track from start to end (about x: along y)
+    u = (lab[["x_end_px", "y_end_px"]].to_numpy()[k] - lab[["x_start_px", "y_start_px"]]
+         .to_numpy()[k])
+    u /= np.hypot(*u)
+    img = np.zeros_like(frame.clean_e)
+    m1 = score(_result(np.vstack([base, xy[k] + 20.0 * u]), "mid", img), frame, sc).metrics
+    m2 = score(_result(np.vstack([base, xy[k] + 20.0 * u, xy[k] - 10.0 * u]), "mid", img),
+               frame, sc).metrics
+    across = np.array([-u[1], u[0]])
+    m3 = score(_result(np.vstack([base, xy[k] + 4.0 * across]), "mid", img), frame, sc).metrics
+    assert m1["lost"] == 0 and m1["false"] == 0
+    assert m1["err_mid_over_1px"] == pytest.approx(1.0 / ok.sum())
+    assert m2["lost"] == 0 and m2["false"] == 1
+    assert m3["lost"] == 1 and m3["false"] == 1
