@@ -70,7 +70,7 @@ def _trail_pairs(t, d, radius_px, along_px, direction):
 
 
 def match_stars(truth_xy, detected_xy, *, radius_px: float = 3.0, along_px=None,
-                direction=None) -> MatchResult:
+                direction=None, rank=None) -> MatchResult:
     """Match detections to truth positions one-to-one within ``radius_px``, or, for trails,
     within a box along each truth star's trail.
 
@@ -97,6 +97,9 @@ def match_stars(truth_xy, detected_xy, *, radius_px: float = 3.0, along_px=None,
         Per truth star, the half-length (px) of the box along its trail (0 for a compact star).
     direction : array_like, shape (n, 2), optional
         Per truth star, the unit vector (dx, dy) along its trail (with ``along_px``).
+    rank : array_like of int, shape (n,), optional
+        Pairs are assigned by increasing rank of their truth star first, then distance (the
+        scorer ranks a blended star after the brighter star it is blended with).
 
     Returns
     -------
@@ -123,7 +126,10 @@ def match_stars(truth_xy, detected_xy, *, radius_px: float = 3.0, along_px=None,
             ti, dj, cost = pairs["i"], pairs["j"], pairs["v"]
         else:
             ti, dj, cost = _trail_pairs(t, d[d_idx], radius_px, along_px, direction)
-        order = np.argsort(cost, kind="stable")
+        if rank is None:
+            order = np.argsort(cost, kind="stable")
+        else:
+            order = np.lexsort((cost, np.asarray(rank).reshape(len(t))[ti]))
         used_t = np.zeros(len(t), bool)
         used_d = np.zeros(len(d_idx), bool)
         for i, j in zip(ti[order], dj[order], strict=True):

@@ -43,7 +43,8 @@ conventions that flatter no method:
   of the trail detector's stated false-alarm rate (eval/_trail_bound.py; the labels' column,
   computed here when missing unless ``oracle=False``), less the *blended* ones (a brighter
   rendered star within :data:`BLEND_RADIUS_PX` at the anchor instant: one source to any
-  detector, counted once, ``oracle_blended``); ``found_over_oracle`` = found
+  detector, counted once, ``oracle_blended``; a detection there goes to the brighter
+  first); ``found_over_oracle`` = found
   oracle-detectable stars / ``oracle_detectable`` and ``false_per_frame`` (the frame's
   false detections), for every method; over every rendered star in the frame, of the
   database or fainter.
@@ -247,9 +248,11 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
     dxy = det[["x_px", "y_px"]].to_numpy(float) if len(det) else np.zeros((0, 2))
     from starbench.eval._trail_bound import trail_directions
 
+    blended = _blended(truth[anchor], lab["electrons"].to_numpy(float))
     m = match_stars(truth[anchor], dxy, radius_px=radius_px,
                     along_px=TRAIL_GATE_FRACTION * lab["trail_length_px"].to_numpy(float),
-                    direction=trail_directions(scene, lab, instant=anchor))
+                    direction=trail_directions(scene, lab, instant=anchor),
+                    rank=blended.astype(int))
     table = m.table
     found = table["found"].to_numpy()
     idx = table["detected_index"].to_numpy()
@@ -277,7 +280,6 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
 
         labels_with_oracle(scene, lab)
     if "oracle_detectable" in lab:
-        blended = _blended(truth[anchor], lab["electrons"].to_numpy(float))
         odet = in_frame & lab["oracle_detectable"].to_numpy(bool)
         n_blend = int((odet & blended).sum())
         odet &= ~blended

@@ -333,6 +333,14 @@ MIN_IN_FRAME_FRACTION = 0.99
 #: threshold is theirs; the prediction is trusted to this fraction of itself (template
 #: mismatch over a tile, pixel phase)
 NMS_MODEL_TOLERANCE = 0.1
+#: in the residual (z less the kept sources' predicted z) the prediction is trusted to this
+#: fraction of itself: the tile's template is not the star's own (at 10 deg/s roll a bright
+#: star's residual peaks at ~0.27 of its z a few px off)
+RESIDUAL_MODEL_TOLERANCE = 0.35
+#: local maxima of z above this fraction of the threshold are refined to sub-pixel, and the
+#: refined peak value is compared with the threshold (sampling z at whole pixels loses up to
+#: ~12 % of a compact star's peak at a half-pixel phase)
+PEAK_SEARCH_FRACTION = 0.8
 PLAN_CACHE = BoundedCache(16)
 TEMPLATE_CACHE = BoundedCache(1024)
 
@@ -518,27 +526,23 @@ _YY, _XX = (g.ravel() for g in np.mgrid[-1:2, -1:2])
 _QUAD_PINV = np.linalg.pinv(np.column_stack([np.ones(9), _XX, _YY, _XX**2, _XX * _YY, _YY**2]))
 
 
-def _peaks(z, flux_map, tile_of, tiles, bkg: Background, u: float, psf_sigma: float):
-    """Local maxima of z above u (3x3; none touching the untested area), refined to sub-pixel
-    by the 3x3 quadratic, then one per trail (non-maximum suppression along the trail)."""
-    h, w = z.shape
-    zf = np.where(np.isfinite(z), z, -np.inf).astype(np.float32)
+def _local_maxima(zmap, lo: float):
+    """3x3 local maxima of ``zmap`` above ``lo`` whose neighbourhood is all tested, refined
+    by the least-squares quadratic: (row, col, y, x, peak value), the value never below the
+    pixel's own (between pixel centres, where the continuous field's maximum lies)."""
+    h, w = zmap.shape
+    zf = np.where(np.isfinite(zmap), zmap, -np.inf).astype(np.float32)
     zp = np.pad(zf, 1, constant_values=-np.inf)
-    cand = np.flatnonzero(zf > u)
-    if cand.size == 0:
-        return _empty_table()
+    cand = np.flatnonzero(zf > lo)
     cy, cx = np.divmod(cand, w)
     nb = np.stack([zp[cy + 1 + dy, cx + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)],
-                  axis=1)  # (n, 9), row-major as _YY, _XX
+                  axis=1).reshape(-1, 9)  # (n, 9), row-major as _YY, _XX
     centre = nb[:, 4]
     is_max = np.all(centre[:, None] >= nb, axis=1) & np.all(np.isfinite(nb), axis=1)
     # ties on a plateau: keep the first in row-major order
     earlier = np.arange(9) < 4
     is_max &= ~np.any((nb == centre[:, None]) & earlier[None, :], axis=1)
-    sel = np.flatnonzero(is_max)
-    if sel.size == 0:
-        return _empty_table()
-    cy, cx, nb = cy[sel], cx[sel], nb[sel].astype(np.float64)
+    cy, cx, nb = cy[is_max], cx[is_max], nb[is_max].astype(np.float64)
     coef = nb @ _QUAD_PINV.T  # (n, 6): a, b(x), c(y), d(x^2), e(xy), f(y^2)
     hyy, hxy, hxx = 2 * coef[:, 5], coef[:, 4], 2 * coef[:, 3]
     det = hyy * hxx - hxy * hxy
@@ -546,22 +550,25 @@ def _peaks(z, flux_map, tile_of, tiles, bkg: Background, u: float, psf_sigma: fl
     with np.errstate(divide="ignore", invalid="ignore"):
         dy = np.where(good, (-coef[:, 2] * hxx + coef[:, 1] * hxy) / det, 0.0)
         dx = np.where(good, (-coef[:, 1] * hyy + coef[:, 2] * hxy) / det, 0.0)
-    fy = cy + np.clip(dy, -1.0, 1.0)
-    fx = cx + np.clip(dx, -1.0, 1.0)
-    zpk = z[cy, cx].astype(np.float64)
-    it = tile_of[cy, cx]
-    length = np.array([tiles[i].tpl.length_px for i in it])
-    dirs = np.array([tiles[i].direction for i in it]).reshape(-1, 2)
-    # one detection per trail, highest first: a maximum is its own source when its z, less
-    # what the sources kept so far put there (their z times the template's autocorrelation at
-    # the lag, rho), still reaches u (module notes)
-    order = np.argsort(-zpk, kind="stable")
-    keep = np.zeros(sel.size, bool)
-    area = np.zeros(sel.size, int)
+    dy, dx = np.clip(dy, -1.0, 1.0), np.clip(dx, -1.0, 1.0)
+    zq = (coef[:, 0] + coef[:, 1] * dx + coef[:, 2] * dy + coef[:, 3] * dx * dx
+          + coef[:, 4] * dx * dy + coef[:, 5] * dy * dy)
+    zpk = np.maximum(np.where(good, zq, -np.inf), nb[:, 4])
+    return cy, cx, cy + dy, cx + dx, zpk
+
+
+def _select(cy, cx, zpk, it, tiles, u, tol, kept_before=None):
+    """One source per maximum, highest first: a maximum is its own source when its z, less
+    what the sources kept so far put there (their z times the template's autocorrelation at
+    the lag, rho) and the tolerances (``tol`` + NMS_MODEL_TOLERANCE of that prediction),
+    still reaches u; the others count in the nearest kept source's ``area``."""
+    n = cy.size
+    keep = np.zeros(n, bool)
+    area = np.zeros(n, int)
     kept: list[int] = []
-    half_h = np.array([tiles[i].rho.shape[0] // 2 for i in it])
-    half_w = np.array([tiles[i].rho.shape[1] // 2 for i in it])
-    for j in order:
+    half_h = np.array([tiles[i].rho.shape[0] // 2 for i in it], int)
+    half_w = np.array([tiles[i].rho.shape[1] // 2 for i in it], int)
+    for j in np.argsort(-zpk, kind="stable"):
         pred = 0.0
         if kept:
             ki = np.asarray(kept)
@@ -570,15 +577,72 @@ def _peaks(z, flux_map, tile_of, tiles, bkg: Background, u: float, psf_sigma: fl
             near = (np.abs(ry) <= half_h[ki]) & (np.abs(rx) <= half_w[ki])
             for i, dy_, dx_ in zip(ki[near], ry[near], rx[near], strict=True):
                 pred += float(tiles[it[i]].rho[half_h[i] + dy_, half_w[i] + dx_]) * zpk[i]
-        if zpk[j] - pred - NMS_MODEL_TOLERANCE * abs(pred) >= u:
+        if zpk[j] - pred - NMS_MODEL_TOLERANCE * abs(pred) - tol[j] >= u:
             keep[j] = True
             kept.append(j)
         elif kept:
-            # the maximum is the light of a source kept before: count it in that one's area
             area[kept[int(np.argmin(np.hypot(cy[j] - cy[ki], cx[j] - cx[ki])))]] += 1
-    k = np.flatnonzero(keep)
+    return keep, area
+
+
+def _subtract(zres, pred, cy, cx, zpk, it, tiles):
+    """The z that kept sources put around them, ``zpk rho(. - p)``, taken from ``zres`` and
+    its magnitude added to ``pred`` (in place)."""
+    h, w = zres.shape
+    for y, x, zk, i in zip(cy, cx, zpk, it, strict=True):
+        rho = tiles[i].rho
+        hh, hw = rho.shape[0] // 2, rho.shape[1] // 2
+        y0, y1 = max(y - hh, 0), min(y + hh + 1, h)
+        x0, x1 = max(x - hw, 0), min(x + hw + 1, w)
+        patch = zk * rho[y0 - y + hh:y1 - y + hh, x0 - x + hw:x1 - x + hw]
+        zres[y0:y1, x0:x1] -= patch
+        pred[y0:y1, x0:x1] += np.abs(patch)
+
+
+def _peaks(z, flux_map, tile_of, tiles, bkg: Background, u: float, psf_sigma: float):
+    """Local maxima of z above u, refined to sub-pixel, one per source (module notes): the
+    maxima of z, then those of z less the kept sources' predicted z (a fainter star on a
+    brighter one's flank, no maximum of its own in z)."""
+    h, w = z.shape
+    cy, cx, fy, fx, zpk = _local_maxima(z, PEAK_SEARCH_FRACTION * u)
+    up = zpk >= u
+    cy, cx, fy, fx, zpk = cy[up], cx[up], fy[up], fx[up], zpk[up]
+    if cy.size == 0:
+        return _empty_table()
+    it = tile_of[cy, cx]
+    keep, area = _select(cy, cx, zpk, it, tiles, u, np.zeros(cy.size))
+    # a second look in the residual: z less what the kept sources predict
+    k1 = np.flatnonzero(keep)
+    zres = np.array(z, dtype=np.float32)
+    pred = np.zeros_like(zres)
+    _subtract(zres, pred, cy[k1], cx[k1], zpk[k1], it[k1], tiles)
+    ry, rx, rfy, rfx, rz = _local_maxima(zres, PEAK_SEARCH_FRACTION * u)
+    tol = RESIDUAL_MODEL_TOLERANCE * pred[ry, rx]
+    up = rz - tol >= u
+    ry, rx, rfy, rfx, rz, tol = ry[up], rx[up], rfy[up], rfx[up], rz[up], tol[up]
+    zpix = z[cy, cx].astype(np.float64)
+    if ry.size:
+        rit = tile_of[ry, rx]
+        keep2, area2 = _select(ry, rx, rz, rit, tiles, u, tol)
+        cy = np.r_[cy[k1], ry[keep2]]
+        cx = np.r_[cx[k1], rx[keep2]]
+        fy = np.r_[fy[k1], rfy[keep2]]
+        fx = np.r_[fx[k1], rfx[keep2]]
+        zpix = np.r_[zpix[k1], zres[ry, rx][keep2]]
+        zpk = np.r_[zpk[k1], rz[keep2]]
+        area = np.r_[area[k1], area2[keep2]]
+        it = np.r_[it[k1], rit[keep2]]
+    else:
+        cy, cx, fy, fx, zpix, zpk, area, it = (a[k1] for a in (cy, cx, fy, fx, zpix, zpk,
+                                                                 area, it))
+    length = np.array([tiles[i].tpl.length_px for i in it])
+    dirs = np.array([tiles[i].direction for i in it]).reshape(-1, 2)
+    # the least-squares amplitude (z and Phi share the normaliser) at the refined peak
+    with np.errstate(divide="ignore", invalid="ignore"):
+        flux = flux_map[cy, cx].astype(np.float64) / z[cy, cx].astype(np.float64) * zpk
+    k = np.arange(cy.size)
     rows = {
-        "x_px": fx[k], "y_px": fy[k], "flux": flux_map[cy[k], cx[k]].astype(np.float64),
+        "x_px": fx[k], "y_px": fy[k], "flux": flux[k],
         "x_peak": cx[k], "y_peak": cy[k], "peak": zpk[k], "area_px": area[k],
         "background": bkg.level[cy[k], cx[k]].astype(np.float64),
         "rms": bkg.rms[cy[k], cx[k]].astype(np.float64), "snr": zpk[k],
