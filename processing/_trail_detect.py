@@ -276,12 +276,15 @@ class _Tile:
     the tile's FFT shape, and the summed-area tables of K and K^2 for cut templates."""
 
     __slots__ = ("y0", "y1", "x0", "x1", "tpl", "spec", "fft_shape", "den_k", "cut",
-                 "direction", "skip", "rho")
+                 "direction", "skip", "rho", "core")
 
-    def __init__(self, shape, y0, y1, x0, x1, tpl: TrailTemplate, margin, direction):
+    def __init__(self, shape, y0, y1, x0, x1, tpl: TrailTemplate, margin, direction, core):
         from scipy import fft as sfft
 
+        # y0..y1, x0..x1: the tile grown by a pixel (within the frame), so that its own z is
+        # known around every maximum of its core (core: the tile's own y0, y1, x0, x1)
         self.y0, self.y1, self.x0, self.x1 = y0, y1, x0, x1
+        self.core = core
         self.tpl = tpl
         k = tpl.kernel
         kh, kw = k.shape
@@ -333,10 +336,20 @@ MIN_IN_FRAME_FRACTION = 0.99
 #: threshold is theirs; the prediction is trusted to this fraction of itself (template
 #: mismatch over a tile, pixel phase)
 NMS_MODEL_TOLERANCE = 0.1
-#: in the residual (z less the kept sources' predicted z) the prediction is trusted to this
-#: fraction of itself: the tile's template is not the star's own (at 10 deg/s roll a bright
-#: star's residual peaks at ~0.27 of its z a few px off)
-RESIDUAL_MODEL_TOLERANCE = 0.35
+#: in the residual (z less the kept sources' predicted z) the prediction is trusted to
+#: RESIDUAL_MODEL_TOLERANCE + RESIDUAL_MISMATCH_GAIN TILE_MISMATCH_PX / L of itself (at most
+#: 1): the tile's template is not the star's own (at 10 deg/s roll, L = 8 px, a bright star's
+#: residual peaked at ~0.3 of its z a few px off; 0.06 of it off a 127 px trail)
+RESIDUAL_MODEL_TOLERANCE = 0.1
+RESIDUAL_MISMATCH_GAIN = 30.0
+#: within a trail's length of a brighter source i, a maximum j is its own only when z_j also
+#: exceeds tau z_i, tau = SHAPE_MISMATCH_GAIN TILE_MISMATCH_PX / L (at most 1): 0.05 for the
+#: 127 px trails of 10 deg/s about x, 0.3-0.5 for the 8-14 px ones of 10 deg/s roll, whose
+#: z, with a template turned by up to ~1 / (L / 2) rad, had secondary maxima at 0.3 of the peak
+#: 4-9 px off
+SHAPE_MISMATCH_GAIN = 4.0
+#: ... within a trail's length along it and this many PSF sigma + 1 px across it
+SHAPE_ACROSS_SIGMA = 3.0
 #: local maxima of z above this fraction of the threshold are refined to sub-pixel, and the
 #: refined peak value is compared with the threshold (sampling z at whole pixels loses up to
 #: ~12 % of a compact star's peak at a half-pixel phase)
@@ -368,7 +381,8 @@ def _plan(blur: MotionBlur, shape, sigma, margin, tile) -> tuple[list, TrailTemp
                 d = e[1] - e[0]
                 nd = float(np.hypot(d[0], d[1]))
                 direction = (d / nd) if nd > 1e-9 else np.array([1.0, 0.0])
-                tiles.append(_Tile(shape, y0, y1, x0, x1, tpl, margin, direction))
+                tiles.append(_Tile(shape, max(y0 - 1, 0), min(y1 + 1, h), max(x0 - 1, 0),
+                                   min(x1 + 1, w), tpl, margin, direction, (y0, y1, x0, x1)))
                 if centre is None or (abs(xc - cx) <= tile / 2 and abs(yc - cy) <= tile / 2):
                     centre = tpl
         return tiles, centre
@@ -463,6 +477,7 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
     z = np.full((h, w), np.nan, np.float32)
     flux_map = np.full((h, w), np.nan, np.float32)
     tile_of = np.full((h, w), -1, np.int32)
+    fields = []  # per correlated tile: (index, z, Phi) over its grown area
     tested = 0
     for it, t in enumerate(tiles):
         if t.skip:
@@ -504,14 +519,17 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
         with np.errstate(divide="ignore", invalid="ignore"):
             zt = np.where(ok & (den > 0), num / np.sqrt(den), np.nan)
             ft = np.where(ok & (den > 0), num / den, np.nan)
-        z[t.y0:t.y1, t.x0:t.x1] = zt
-        flux_map[t.y0:t.y1, t.x0:t.x1] = ft
-        tile_of[t.y0:t.y1, t.x0:t.x1] = it
-        tested += int(np.count_nonzero(np.isfinite(zt)))
+        fields.append((it, zt, ft))
+        c0y, c1y, c0x, c1x = t.core
+        core = (slice(c0y - t.y0, c1y - t.y0), slice(c0x - t.x0, c1x - t.x0))
+        z[c0y:c1y, c0x:c1x] = zt[core]
+        flux_map[c0y:c1y, c0x:c1x] = ft[core]
+        tile_of[c0y:c1y, c0x:c1x] = it
+        tested += int(np.count_nonzero(np.isfinite(zt[core])))
     u = (float(threshold_sigma) if threshold_sigma is not None else
          threshold_for_false_alarms(false_alarms_per_frame, max(tested, 1),
                                     centre_template.kernel))
-    table = _peaks(z, flux_map, tile_of, tiles, bkg, u, float(psf_sigma_px))
+    table = _peaks(z, fields, tiles, bkg, u, float(psf_sigma_px))
     return (table, z, u) if return_map else table
 
 
@@ -557,7 +575,7 @@ def _local_maxima(zmap, lo: float):
     return cy, cx, cy + dy, cx + dx, zpk
 
 
-def _select(cy, cx, zpk, it, tiles, u, tol, kept_before=None):
+def _select(cy, cx, zpk, it, tiles, u, tol, psf_sigma):
     """One source per maximum, highest first: a maximum is its own source when its z, less
     what the sources kept so far put there (their z times the template's autocorrelation at
     the lag, rho) and the tolerances (``tol`` + NMS_MODEL_TOLERANCE of that prediction),
@@ -568,6 +586,9 @@ def _select(cy, cx, zpk, it, tiles, u, tol, kept_before=None):
     kept: list[int] = []
     half_h = np.array([tiles[i].rho.shape[0] // 2 for i in it], int)
     half_w = np.array([tiles[i].rho.shape[1] // 2 for i in it], int)
+    length = np.array([tiles[i].tpl.length_px for i in it])
+    dirs = np.array([tiles[i].direction for i in it]).reshape(-1, 2)
+    tau = np.minimum(SHAPE_MISMATCH_GAIN * TILE_MISMATCH_PX / np.maximum(length, 1.0), 1.0)
     for j in np.argsort(-zpk, kind="stable"):
         pred = 0.0
         if kept:
@@ -577,7 +598,20 @@ def _select(cy, cx, zpk, it, tiles, u, tol, kept_before=None):
             near = (np.abs(ry) <= half_h[ki]) & (np.abs(rx) <= half_w[ki])
             for i, dy_, dx_ in zip(ki[near], ry[near], rx[near], strict=True):
                 pred += float(tiles[it[i]].rho[half_h[i] + dy_, half_w[i] + dx_]) * zpk[i]
-        if zpk[j] - pred - NMS_MODEL_TOLERANCE * abs(pred) - tol[j] >= u:
+            # within a trail's length of a brighter source, its z's shape is the template's
+            # only to the tile's mismatch (a flat top with maxima at its corners when the
+            # template is turned against the trail, as for roll): trusted to tau z_i
+            reach = length[ki] + 3.0 * psf_sigma
+            d = dirs[ki]
+            on = ((np.abs(rx * d[:, 0] + ry * d[:, 1]) <= reach)
+                  & (np.abs(-rx * d[:, 1] + ry * d[:, 0]) <= SHAPE_ACROSS_SIGMA * psf_sigma + 1.0))
+            if on.any():
+                pred_tol = float(np.max(tau[ki[on]] * zpk[ki[on]]))
+            else:
+                pred_tol = 0.0
+        else:
+            pred_tol = 0.0
+        if zpk[j] - pred - NMS_MODEL_TOLERANCE * abs(pred) - pred_tol - tol[j] >= u:
             keep[j] = True
             kept.append(j)
         elif kept:
@@ -585,61 +619,106 @@ def _select(cy, cx, zpk, it, tiles, u, tol, kept_before=None):
     return keep, area
 
 
-def _subtract(zres, pred, cy, cx, zpk, it, tiles):
-    """The z that kept sources put around them, ``zpk rho(. - p)``, taken from ``zres`` and
-    its magnitude added to ``pred`` (in place)."""
+def _subtract(zres, pred, org, cy, cx, zpk, it, tiles, psf_sigma):
+    """The z that kept sources put around them, ``zpk rho(. - p)``, taken from ``zres`` (a
+    field whose pixel (0, 0) is the frame's ``org``) and its magnitude added to ``pred``."""
     h, w = zres.shape
-    for y, x, zk, i in zip(cy, cx, zpk, it, strict=True):
+    for y, x, zk, i in zip(cy - org[0], cx - org[1], zpk, it, strict=True):
         rho = tiles[i].rho
         hh, hw = rho.shape[0] // 2, rho.shape[1] // 2
         y0, y1 = max(y - hh, 0), min(y + hh + 1, h)
         x0, x1 = max(x - hw, 0), min(x + hw + 1, w)
+        if y1 <= y0 or x1 <= x0:
+            continue
         patch = zk * rho[y0 - y + hh:y1 - y + hh, x0 - x + hw:x1 - x + hw]
         zres[y0:y1, x0:x1] -= patch
-        pred[y0:y1, x0:x1] += np.abs(patch)
+        # the prediction's own error: the tile's template is not the star's (its end points
+        # off by up to TILE_MISMATCH_PX), a larger fraction of a shorter trail
+        tol = min(RESIDUAL_MODEL_TOLERANCE
+                  + RESIDUAL_MISMATCH_GAIN * TILE_MISMATCH_PX / max(tiles[i].tpl.length_px, 1.0),
+                  1.0)
+        pred[y0:y1, x0:x1] += tol * np.abs(patch)
+        # and within its trail's length its z's shape is trusted to tau z_i only (_select)
+        length = tiles[i].tpl.length_px
+        reach = length + 3.0 * psf_sigma
+        yy, xx = np.ogrid[y0 - y:y1 - y, x0 - x:x1 - x]
+        tau = min(SHAPE_MISMATCH_GAIN * TILE_MISMATCH_PX / max(length, 1.0), 1.0)
+        d = tiles[i].direction
+        along = np.abs(xx * d[0] + yy * d[1])
+        across = np.abs(-xx * d[1] + yy * d[0])
+        pred[y0:y1, x0:x1] += np.where((along <= reach) & (across <= SHAPE_ACROSS_SIGMA
+                                                            * psf_sigma + 1.0), tau * zk, 0.0)
 
 
-def _peaks(z, flux_map, tile_of, tiles, bkg: Background, u: float, psf_sigma: float):
+def _tile_maxima(fields, tiles, lo, residual=None, psf_sigma=1.0):
+    """Local maxima above ``lo`` in each tile's own field (its core only; neighbours from its
+    grown area), as arrays (row, col, y, x, z, Phi / z, tile, tolerance); with ``residual`` =
+    (rows, cols, z, tiles) of kept sources, in the field less their predicted z, the
+    tolerance RESIDUAL_MODEL_TOLERANCE of that prediction."""
+    out = [[] for _ in range(8)]
+    for it, z0, ft in fields:
+        t = tiles[it]
+        org = (t.y0, t.x0)
+        zt = z0
+        tol_map = None
+        if residual is not None:
+            ky, kx, kz, ki = residual
+            reach_y = max(tiles[i].rho.shape[0] for i in set(ki.tolist())) // 2 if ki.size else 0
+            reach_x = max(tiles[i].rho.shape[1] for i in set(ki.tolist())) // 2 if ki.size else 0
+            near = ((ky >= t.y0 - reach_y) & (ky < t.y1 + reach_y) & (kx >= t.x0 - reach_x)
+                    & (kx < t.x1 + reach_x))
+            if not near.any():
+                continue
+            zt = np.array(zt, dtype=np.float32)
+            tol_map = np.zeros_like(zt)
+            _subtract(zt, tol_map, org, ky[near], kx[near], kz[near], ki[near], tiles,
+                      psf_sigma)
+        ry, rx, fy, fx, zp = _local_maxima(zt, lo)
+        c0y, c1y, c0x, c1x = t.core
+        ry, rx = ry + org[0], rx + org[1]
+        inc = (ry >= c0y) & (ry < c1y) & (rx >= c0x) & (rx < c1x)
+        ry, rx, fy, fx, zp = ry[inc], rx[inc], fy[inc] + org[0], fx[inc] + org[1], zp[inc]
+        with np.errstate(divide="ignore", invalid="ignore"):  # Phi / z: the normaliser's
+            ratio = ft[ry - org[0], rx - org[1]] / z0[ry - org[0], rx - org[1]]
+        tol = (tol_map[ry - org[0], rx - org[1]]
+               if tol_map is not None else np.zeros(ry.size))
+        for lst, v in zip(out, (ry, rx, fy, fx, zp, ratio, np.full(ry.size, it), tol),
+                          strict=True):
+            lst.append(v)
+    return tuple(np.concatenate(v) if v else np.zeros(0) for v in out)
+
+
+def _peaks(z, fields, tiles, bkg: Background, u: float, psf_sigma: float):
     """Local maxima of z above u, refined to sub-pixel, one per source (module notes): the
-    maxima of z, then those of z less the kept sources' predicted z (a fainter star on a
-    brighter one's flank, no maximum of its own in z)."""
+    maxima of each tile's z, then those of z less the kept sources' predicted z (a fainter
+    star on a brighter one's flank, no maximum of its own in z)."""
     h, w = z.shape
-    cy, cx, fy, fx, zpk = _local_maxima(z, PEAK_SEARCH_FRACTION * u)
+    cy, cx, fy, fx, zpk, ratio, it, tol = _tile_maxima(fields, tiles, PEAK_SEARCH_FRACTION * u)
     up = zpk >= u
-    cy, cx, fy, fx, zpk = cy[up], cx[up], fy[up], fx[up], zpk[up]
-    if cy.size == 0:
+    if not up.any():
         return _empty_table()
-    it = tile_of[cy, cx]
-    keep, area = _select(cy, cx, zpk, it, tiles, u, np.zeros(cy.size))
-    # a second look in the residual: z less what the kept sources predict
+    cy, cx, fy, fx, zpk, ratio = (a[up] for a in (cy, cx, fy, fx, zpk, ratio))
+    cy, cx, it = cy.astype(int), cx.astype(int), it[up].astype(int)
+    keep, area = _select(cy, cx, zpk, it, tiles, u, np.zeros(cy.size), psf_sigma)
     k1 = np.flatnonzero(keep)
-    zres = np.array(z, dtype=np.float32)
-    pred = np.zeros_like(zres)
-    _subtract(zres, pred, cy[k1], cx[k1], zpk[k1], it[k1], tiles)
-    ry, rx, rfy, rfx, rz = _local_maxima(zres, PEAK_SEARCH_FRACTION * u)
-    tol = RESIDUAL_MODEL_TOLERANCE * pred[ry, rx]
-    up = rz - tol >= u
-    ry, rx, rfy, rfx, rz, tol = ry[up], rx[up], rfy[up], rfx[up], rz[up], tol[up]
-    zpix = z[cy, cx].astype(np.float64)
-    if ry.size:
-        rit = tile_of[ry, rx]
-        keep2, area2 = _select(ry, rx, rz, rit, tiles, u, tol)
-        cy = np.r_[cy[k1], ry[keep2]]
-        cx = np.r_[cx[k1], rx[keep2]]
-        fy = np.r_[fy[k1], rfy[keep2]]
-        fx = np.r_[fx[k1], rfx[keep2]]
-        zpix = np.r_[zpix[k1], zres[ry, rx][keep2]]
-        zpk = np.r_[zpk[k1], rz[keep2]]
-        area = np.r_[area[k1], area2[keep2]]
-        it = np.r_[it[k1], rit[keep2]]
-    else:
-        cy, cx, fy, fx, zpix, zpk, area, it = (a[k1] for a in (cy, cx, fy, fx, zpix, zpk,
-                                                                 area, it))
+    parts = [(cy[k1], cx[k1], fy[k1], fx[k1], zpk[k1], ratio[k1], it[k1], area[k1])]
+    # a second look: each tile's z less what the kept sources predict there
+    r = _tile_maxima(fields, tiles, PEAK_SEARCH_FRACTION * u,
+                     residual=(cy[k1], cx[k1], zpk[k1], it[k1]), psf_sigma=psf_sigma)
+    ry, rx, rfy, rfx, rz, rratio, rit, rtol = r
+    up = rz - rtol >= u
+    if up.any():
+        ry, rx, rfy, rfx, rz, rratio, rtol = (a[up] for a in (ry, rx, rfy, rfx, rz, rratio,
+                                                               rtol))
+        ry, rx, rit = ry.astype(int), rx.astype(int), rit[up].astype(int)
+        keep2, area2 = _select(ry, rx, rz, rit, tiles, u, rtol, psf_sigma)
+        parts.append((ry[keep2], rx[keep2], rfy[keep2], rfx[keep2], rz[keep2], rratio[keep2],
+                      rit[keep2], area2[keep2]))
+    cy, cx, fy, fx, zpk, ratio, it, area = (np.concatenate(v) for v in zip(*parts, strict=True))
+    cy, cx, it = cy.astype(int), cx.astype(int), it.astype(int)
+    flux = ratio * zpk  # the least-squares amplitude (z and Phi share the normaliser)
     length = np.array([tiles[i].tpl.length_px for i in it])
     dirs = np.array([tiles[i].direction for i in it]).reshape(-1, 2)
-    # the least-squares amplitude (z and Phi share the normaliser) at the refined peak
-    with np.errstate(divide="ignore", invalid="ignore"):
-        flux = flux_map[cy, cx].astype(np.float64) / z[cy, cx].astype(np.float64) * zpk
     k = np.arange(cy.size)
     rows = {
         "x_px": fx[k], "y_px": fy[k], "flux": flux[k],
