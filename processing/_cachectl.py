@@ -12,6 +12,7 @@ from starbench.sim import master_dark_cached
 from ._deconvolve import OTF_CACHE, WIENER_FILTER_CACHE, low_band, tukey_ramp
 from ._filters import gauss_taps
 from ._identify import index_combos
+from ._trail_detect import PLAN_CACHE, TEMPLATE_CACHE
 from ._windows import gauss_power
 
 __all__ = ["CACHES", "cache_info", "clear_caches"]
@@ -25,6 +26,8 @@ CACHES = {
     "deconvolve.wiener_filter": WIENER_FILTER_CACHE,
     "filters.gauss_taps": gauss_taps,
     "identify.combos": index_combos,
+    "trail_detect.plan": PLAN_CACHE,
+    "trail_detect.template": TEMPLATE_CACHE,
     "windows.gauss_power": gauss_power,
 }
 

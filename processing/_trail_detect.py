@@ -27,32 +27,53 @@ with Lambda the covariance of the gradient of z, ``Lambda = sum(grad K grad K^T)
 for a white-noise input. :func:`threshold_for_false_alarms` solves this for u given the
 false detections per frame (:data:`FALSE_ALARMS_PER_FRAME`).
 
-The rate-dependent template varies over the field (roll, and the projection off axis), so the
-frame is correlated in tiles, each with the template at its centre, the tile size chosen so
-that from a tile's centre to the middle of its edge each coordinate of the template's end
-points moves by at most :data:`TILE_MISMATCH_PX` (:func:`tile_size_px`; 256 px for a rate
-about x, 128 px for 10 deg/s roll on the star1000). Correlation is by FFT
-(scipy.signal.fftconvolve). Only positions whose whole template, with its background margin,
-lies in the frame are tested (a cut trail's light
-centre is not its template's): a border of half the trail plus the PSF and
-:data:`BACKGROUND_MARGIN_PX` is not searched (~20 px for a static star), and trails that leave
-the frame are not detected.
+Whitening and the local background. The frame is divided by its per-pixel noise variance
+(``variance``, default the background mesh's rms squared) before the correlation, and the
+amplitude is the weighted least-squares fit of ``Phi K + b`` (b a constant over the
+template's box, :data:`BACKGROUND_MARGIN_PX` beyond the trail, the variance taken constant
+over the box in the normaliser): with the zero-mean template of :func:`trail_template`
+that is the correlation itself. Near the frame's edge the box is cut; there the fit is made
+on the part inside (the in-frame sums of K, K^2 and of the box from summed-area tables), so
+every star whose trail holds :data:`MIN_IN_FRAME_FRACTION` of its light in the frame is
+tested; beyond that the trail is not detected.
+
+Tiles and speed. The rate-dependent template varies over the field (roll, and the projection
+off axis), so the frame is correlated in tiles, each with the template at its centre, the
+tile size chosen so that from a tile's centre to the middle of its edge each coordinate of
+the template's end points moves by at most :data:`TILE_MISMATCH_PX` (:func:`tile_size_px`;
+256 px for a rate about x, 128 px for 10 deg/s roll on the star1000). Each tile is one
+overlap-save FFT correlation (scipy.fft rfft2 / irfft2, float32, one worker) of the tile
+grown by the template, with the template's spectrum, its autocorrelation and the edge sums
+kept per rate and frame shape (:data:`PLAN_CACHE`; a new rate, as a gyro gives each frame,
+rebuilds them). Each tile's z is computed on the tile grown by one pixel, so that its maxima
+are found in its own field (a star on a tile seam has two slightly different z fields,
+stitched they would show two maxima).
 
 The rate is the :class:`~starbench.scenes.Rate` :func:`~starbench.processing.process` is given
 (the truth, or the gyro's reading in sweeps with ``gyro_*`` parameters, as for restoration);
-a wrong rate mismatches the
-template: at 10 deg/s about x a 0.5 deg/s gyro bias left 1 of 2 frames identified and a
-2 deg/s bias none (``eval run --sweep gyro_bias_deg_s=0,0.5,2``, 2 runs: a first look).
+a wrong rate mismatches the template: at 10 deg/s about x a 0.5 deg/s gyro bias left 1 of 2
+frames identified and a 2 deg/s bias none (``eval run --sweep gyro_bias_deg_s=0,0.5,2``, 2
+runs: a first look).
 
-Each excursion is one detection at its maximum (dropped when that maximum touches the edge of
-the tested area: the star then lies beyond it, its trail cut by the frame), refined to
-sub-pixel by a quadratic fit to the 3x3 z values around it. Two trails whose correlations
-overlap (closer than about a trail length along the trail, a few px across) form one
-excursion and give one detection. The template's origin is the star at mid-exposure
-(``anchor="mid"``), so the refined maximum estimates the mid-exposure position; the reported
-``x_px, y_px`` is the trail's light centre (origin plus the template's first moment,
-``centroid_offset_px``), the position a blurred pipeline's centroid estimates
-(``truth_anchor = "mid"``). The flux is the least-squares amplitude ``sum K r / sum K^2`` (DN).
+One detection per source. Every 3x3 local maximum of z above :data:`PEAK_SEARCH_FRACTION` u
+(its neighbourhood all tested) is refined to sub-pixel by the least-squares quadratic on its
+3x3 values, and its value there is the one compared with u (whole-pixel samples of z miss up
+to ~12 % of a compact star's peak). Going from the highest, a maximum is a source of its own
+when its z, less the z the sources kept so far predict there (their z times the template's
+autocorrelation at the lag, trusted to :data:`NMS_MODEL_TOLERANCE` of itself, and within a
+trail's footprint of a brighter source to ``tau`` of that source's z, tau =
+:data:`SHAPE_MISMATCH_GAIN` TILE_MISMATCH_PX / L: the template turned against the trail, as
+for roll, flattens z's top and puts maxima at its corners), still reaches u; a second look
+does the same on z less the kept sources' prediction, for a fainter star on a brighter one's
+flank that has no maximum of its own in z. A trail thus gives one detection, not fragments;
+two trails a few px apart across give two.
+
+Positions. The template's origin is the star at mid-exposure (``anchor="mid"``, a rolling
+shutter's star: the middle of its own rows' window), so the refined maximum estimates the
+mid-exposure position: ``x_px, y_px`` (= ``x_mid_px, y_mid_px``), the instant
+``truth_anchor = "mid"`` names. The trail's light centre (origin plus the template's first
+moment, ``centroid_offset_px``) is ``x_light_px, y_light_px``; on a curved (roll) or rolling
+trail it is not the mid-exposure point. The flux is the least-squares amplitude (DN).
 
 Along the trail the correlation peak is a rounded triangle (the autocorrelation of a
 segment), flat near its top at low SNR: the maximum moves along the trail by ~2 L / SNR^2

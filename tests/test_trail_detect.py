@@ -305,3 +305,122 @@ def test_eval_identify_blurred_frames_use_the_trail_detector():
     assert summary["none_rate"] == 0.0 and summary["correct_rate"] >= 2 / 3
     assert np.all(table["misidentified"] == 0)
     assert np.all(table["n_identified"] >= 10)
+
+
+# ----------------------------------------------------------------------------- the sensor
+def _tool(name):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+#: the Euler-characteristic count is an approximation at u ~ 4 and one detection per source
+#: merges a few noise maxima: the measured count is within this fraction of the stated rate
+#: (beyond the Poisson error) on the sensor's own noise
+FALSE_ALARM_RTOL = 0.25
+
+
+@pytest.mark.parametrize("axis", ["x", "z"])
+def test_false_alarms_on_star_free_sensor_frames_match_the_stated_rate(axis):
+    """The star1000's sensor with no star (sky, dark current with its fixed pattern and hot
+    pixels, read noise, quantisation, cosmic rays; dark-calibrated as process does) at
+    10 deg/s: at the threshold for 5 false detections a frame, 12 frames give 60 +-
+    3.5 sqrt(60) + 25 %; at the default FALSE_ALARMS_PER_FRAME (0.1) none but a few."""
+    false_alarms = _tool("trail_false_alarms").false_alarms
+    n = 12
+    got = false_alarms("star1000", 10.0, axis, n, seed=3, false_alarms_per_frame=5.0)
+    expected = 5.0 * n
+    total = got["false_per_frame"] * n
+    assert abs(total - expected) <= 3.5 * math.sqrt(expected) + FALSE_ALARM_RTOL * expected
+    default = false_alarms("star1000", 10.0, axis, n, seed=4)
+    # expected 1.2 in 12 frames; P(Poisson(1.2 x 1.25) >= 6) < 0.005
+    assert default["false_per_frame"] * n <= 5
+
+
+def test_a_bright_trail_is_found_once_and_a_shift_in_is_the_shift_out():
+    """A trail of SNR ~60 in white noise, built here from erf stamps along the exact track
+    (tests/_starframes.py), at two sub-pixel positions: one detection each (no fragment),
+    at the track's mid-exposure point (starbench.sim.track_px at T / 2), and the difference
+    of the two detections is the shift put in."""
+    shape = (300, 200)
+    cam = Camera(shape[1], shape[0], F_PX)
+    omega = Rate.from_deg_s(8.0, "x").omega_rad_s
+    blur = _blur(8.0, "x", shape)
+    t = (np.arange(400) + 0.5) / 400 * T_S
+    out = []
+    rng = np.random.default_rng(8)
+    for x0, y0 in ((97.3, 121.6), (97.3 + 0.37, 121.6 - 0.41)):
+        v0 = cam.unproject(np.array([x0]), np.array([y0]))
+        tx, ty = track_px(cam, v0, omega, t)
+        mx, my = track_px(cam, v0, omega, np.array([T_S / 2]))
+        img = np.zeros(shape)
+        add_trail(img, tx[0], ty[0], 1.0)
+        phi = 60.0 / math.sqrt(float(np.sum(img ** 2)))  # SNR = phi sqrt(sum t^2) / sigma
+        frame = phi * img + rng.normal(size=shape)
+        det = detect_trails(frame, blur, psf_sigma_px=1.0, background=_white_bkg(shape))
+        # detections on the trail's light (within 5 px across, its length along): one
+        on = det[(np.abs(det["x_px"] - mx[0, 0]) < 5.0) & (np.abs(det["y_px"] - my[0, 0]) < 130)]
+        assert len(on) == 1, det[["x_px", "y_px", "snr"]]
+        det = on
+        d = det.iloc[0]
+        assert abs(d["snr"] - 60.0) < 5.0
+        # across (x) ~1 / SNR px; along (y) the change-point scale 2 L / SNR^2 ~ 2 px
+        assert abs(d["x_px"] - mx[0, 0]) < 0.1 and abs(d["y_px"] - my[0, 0]) < 2.0
+        out.append((d["x_px"], d["y_px"], mx[0, 0], my[0, 0]))
+    (xa, ya, mxa, mya), (xb, yb, mxb, myb) = out
+    assert abs((xb - xa) - (mxb - mxa)) < 0.1
+    assert abs((yb - ya) - (myb - mya)) < 3.0
+
+
+def test_a_trail_whose_background_box_leaves_the_frame_is_still_found():
+    """The template's zero-mean box is cut at the frame's edge and refitted on its part
+    inside: a trail 6 px from the top edge along x (its box reaches 16 px beyond) is found
+    at its mid point; the part of its template inside the frame is tested, not dropped."""
+    shape = (200, 300)
+    cam = Camera(shape[1], shape[0], F_PX)
+    omega = Rate.from_deg_s(5.0, "y").omega_rad_s  # about y: trails along x
+    blur = _blur(5.0, "y", shape)
+    t = (np.arange(300) + 0.5) / 300 * T_S
+    v0 = cam.unproject(np.array([150.2]), np.array([6.4]))
+    tx, ty = track_px(cam, v0, omega, t)
+    mx, my = track_px(cam, v0, omega, np.array([T_S / 2]))
+    img = np.zeros(shape)
+    add_trail(img, tx[0], ty[0], 1.0)
+    phi = 30.0 / math.sqrt(float(np.sum(img ** 2)))
+    frame = phi * img + np.random.default_rng(9).normal(size=shape)
+    det, z, _ = detect_trails(frame, blur, psf_sigma_px=1.0, background=_white_bkg(shape),
+                              return_map=True)
+    assert np.isfinite(z[6, 150])
+    near = det[np.hypot(det["x_px"] - mx[0, 0], det["y_px"] - my[0, 0]) < 3.0]
+    assert len(near) == 1 and abs(near.iloc[0]["y_px"] - my[0, 0]) < 0.2
+
+
+def test_two_trails_side_by_side_are_two_detections():
+    """Two parallel trails 5 px apart across and 30 px apart along (overlapping over most of
+    their 127 px): one excursion of z, two sources (the fainter's z less what the brighter
+    predicts there still passes the threshold); a lone bright trail gives one."""
+    shape = (400, 200)
+    cam = Camera(shape[1], shape[0], F_PX)
+    omega = Rate.from_deg_s(10.0, "x").omega_rad_s
+    blur = _blur(10.0, "x", shape)
+    t = (np.arange(500) + 0.5) / 500 * T_S
+    img = np.zeros(shape)
+    mids = []
+    for (x0, y0), snr in (((100.0, 180.0), 40.0), ((105.0, 210.0), 20.0)):
+        v0 = cam.unproject(np.array([x0]), np.array([y0]))
+        tx, ty = track_px(cam, v0, omega, t)
+        one = np.zeros(shape)
+        add_trail(one, tx[0], ty[0], 1.0)
+        img += snr / math.sqrt(float(np.sum(one ** 2))) * one
+        mids.append(np.ravel(track_px(cam, v0, omega, np.array([T_S / 2]))))
+    frame = img + np.random.default_rng(10).normal(size=shape)
+    det = detect_trails(frame, blur, psf_sigma_px=1.0, background=_white_bkg(shape))
+    assert len(det) == 2
+    for m in mids:
+        d = np.hypot(det["x_px"] - m[0], det["y_px"] - m[1])
+        assert d.min() < 5.0
