@@ -297,7 +297,7 @@ class _Tile:
     the tile's FFT shape, and the summed-area tables of K and K^2 for cut templates."""
 
     __slots__ = ("y0", "y1", "x0", "x1", "tpl", "spec", "fft_shape", "den_k", "cut",
-                 "direction", "skip", "rho", "core")
+                 "direction", "skip", "rho", "core", "seam", "residual_ok")
 
     def __init__(self, shape, y0, y1, x0, x1, tpl: TrailTemplate, margin, direction, core):
         from scipy import fft as sfft
@@ -306,6 +306,23 @@ class _Tile:
         # known around every maximum of its core (core: the tile's own y0, y1, x0, x1)
         self.y0, self.y1, self.x0, self.x1 = y0, y1, x0, x1
         self.core = core
+        # the core's pixels next to another tile (in the grown field's coordinates): there
+        # the stitched z mixes two fields, so maxima are looked for in the tile's own
+        h_, w_ = shape
+        seam = np.zeros((y1 - y0, x1 - x0), bool)
+        c0y, c1y, c0x, c1x = (core[0] - y0, core[1] - y0, core[2] - x0, core[3] - x0)
+        if core[0] > 0:
+            seam[c0y, c0x:c1x] = True
+        if core[1] < h_:
+            seam[c1y - 1, c0x:c1x] = True
+        if core[2] > 0:
+            seam[c0y:c1y, c0x] = True
+        if core[3] < w_:
+            seam[c0y:c1y, c1x - 1] = True
+        self.seam = seam
+        # the residual pass (module notes) is made where the prediction can be trusted
+        self.residual_ok = (RESIDUAL_MODEL_TOLERANCE + RESIDUAL_MISMATCH_GAIN * TILE_MISMATCH_PX
+                            / max(tpl.length_px, 1.0)) < 1.0
         self.tpl = tpl
         k = tpl.kernel
         kh, kw = k.shape
@@ -550,7 +567,7 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
     u = (float(threshold_sigma) if threshold_sigma is not None else
          threshold_for_false_alarms(false_alarms_per_frame, max(tested, 1),
                                     centre_template.kernel))
-    table = _peaks(z, fields, tiles, bkg, u, float(psf_sigma_px))
+    table = _peaks(z, fields, tiles, bkg, u, float(psf_sigma_px), flux_map, tile_of)
     return (table, z, u) if return_map else table
 
 
@@ -565,14 +582,14 @@ _YY, _XX = (g.ravel() for g in np.mgrid[-1:2, -1:2])
 _QUAD_PINV = np.linalg.pinv(np.column_stack([np.ones(9), _XX, _YY, _XX**2, _XX * _YY, _YY**2]))
 
 
-def _local_maxima(zmap, lo: float):
+def _local_maxima(zmap, lo: float, mask=None):
     """3x3 local maxima of ``zmap`` above ``lo`` whose neighbourhood is all tested, refined
     by the least-squares quadratic: (row, col, y, x, peak value), the value never below the
     pixel's own (between pixel centres, where the continuous field's maximum lies)."""
     h, w = zmap.shape
     zf = np.where(np.isfinite(zmap), zmap, -np.inf).astype(np.float32)
     zp = np.pad(zf, 1, constant_values=-np.inf)
-    cand = np.flatnonzero(zf > lo)
+    cand = np.flatnonzero((zf > lo) if mask is None else ((zf > lo) & mask))
     cy, cx = np.divmod(cand, w)
     nb = np.stack([zp[cy + 1 + dy, cx + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)],
                   axis=1).reshape(-1, 9)  # (n, 9), row-major as _YY, _XX
@@ -671,18 +688,38 @@ def _subtract(zres, pred, org, cy, cx, zpk, it, tiles, psf_sigma):
                                                             * psf_sigma + 1.0), tau * zk, 0.0)
 
 
-def _tile_maxima(fields, tiles, lo, residual=None, psf_sigma=1.0):
+def _tile_maxima(fields, tiles, lo, residual=None, psf_sigma=1.0, stitched=None):
     """Local maxima above ``lo`` in each tile's own field (its core only; neighbours from its
-    grown area), as arrays (row, col, y, x, z, Phi / z, tile, tolerance); with ``residual`` =
-    (rows, cols, z, tiles) of kept sources, in the field less their predicted z, the
-    tolerance RESIDUAL_MODEL_TOLERANCE of that prediction."""
+    grown area), as arrays (row, col, y, x, z, Phi / z, tile, tolerance). Without
+    ``residual``, ``stitched`` = (z, Phi, tile index) of the frame gives the maxima off the
+    tiles' seams at once and each tile's own field those on its seam. With ``residual`` =
+    (rows, cols, z, tiles) of kept sources: in the field less their predicted z (tiles whose
+    prediction is trusted, ``residual_ok``), the tolerance from :func:`_subtract`."""
     out = [[] for _ in range(8)]
+
+    def add(*vals):
+        for lst, v in zip(out, vals, strict=True):
+            lst.append(v)
+
+    if residual is None and stitched is not None:
+        zs, fs, tile_of = stitched
+        ry, rx, fy, fx, zp = _local_maxima(zs, lo)
+        it = tile_of[ry, rx]
+        off_seam = np.array([not tiles[i].seam[y - tiles[i].y0, x - tiles[i].x0]
+                             for y, x, i in zip(ry, rx, it, strict=True)], bool)
+        ry, rx, fy, fx, zp, it = (a[off_seam] for a in (ry, rx, fy, fx, zp, it))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = fs[ry, rx] / zs[ry, rx]
+        add(ry, rx, fy, fx, zp, ratio, it, np.zeros(ry.size))
     for it, z0, ft in fields:
         t = tiles[it]
         org = (t.y0, t.x0)
         zt = z0
         tol_map = None
+        mask = None
         if residual is not None:
+            if not t.residual_ok:
+                continue
             ky, kx, kz, ki = residual
             reach_y = max(tiles[i].rho.shape[0] for i in set(ki.tolist())) // 2 if ki.size else 0
             reach_x = max(tiles[i].rho.shape[1] for i in set(ki.tolist())) // 2 if ki.size else 0
@@ -694,7 +731,11 @@ def _tile_maxima(fields, tiles, lo, residual=None, psf_sigma=1.0):
             tol_map = np.zeros_like(zt)
             _subtract(zt, tol_map, org, ky[near], kx[near], kz[near], ki[near], tiles,
                       psf_sigma)
-        ry, rx, fy, fx, zp = _local_maxima(zt, lo)
+        elif stitched is not None:
+            mask = t.seam
+            if not np.any(np.nan_to_num(zt[mask], nan=-np.inf) > lo):
+                continue
+        ry, rx, fy, fx, zp = _local_maxima(zt, lo, mask)
         c0y, c1y, c0x, c1x = t.core
         ry, rx = ry + org[0], rx + org[1]
         inc = (ry >= c0y) & (ry < c1y) & (rx >= c0x) & (rx < c1x)
@@ -703,18 +744,18 @@ def _tile_maxima(fields, tiles, lo, residual=None, psf_sigma=1.0):
             ratio = ft[ry - org[0], rx - org[1]] / z0[ry - org[0], rx - org[1]]
         tol = (tol_map[ry - org[0], rx - org[1]]
                if tol_map is not None else np.zeros(ry.size))
-        for lst, v in zip(out, (ry, rx, fy, fx, zp, ratio, np.full(ry.size, it), tol),
-                          strict=True):
-            lst.append(v)
+        add(ry, rx, fy, fx, zp, ratio, np.full(ry.size, it), tol)
     return tuple(np.concatenate(v) if v else np.zeros(0) for v in out)
 
 
-def _peaks(z, fields, tiles, bkg: Background, u: float, psf_sigma: float):
+def _peaks(z, fields, tiles, bkg: Background, u: float, psf_sigma: float, flux_map,
+           tile_of):
     """Local maxima of z above u, refined to sub-pixel, one per source (module notes): the
     maxima of each tile's z, then those of z less the kept sources' predicted z (a fainter
     star on a brighter one's flank, no maximum of its own in z)."""
     h, w = z.shape
-    cy, cx, fy, fx, zpk, ratio, it, tol = _tile_maxima(fields, tiles, PEAK_SEARCH_FRACTION * u)
+    cy, cx, fy, fx, zpk, ratio, it, tol = _tile_maxima(fields, tiles, PEAK_SEARCH_FRACTION * u,
+                                                       stitched=(z, flux_map, tile_of))
     up = zpk >= u
     if not up.any():
         return _empty_table()
