@@ -69,7 +69,9 @@ def test_lost_stars_count_beyond_one_pixel(scene_frame):
     assert m["n_truth"] == ok.size and m["found"] == keep.size
     assert m["lost"] == ok.size - keep.size
     assert m["err_mid_over_1px"] == pytest.approx((ok.size - keep.size) / ok.size)
-    assert m["err_mid_mean_px"] < 1e-4  # the found ones are exact: the mean alone hides it
+    # the found ones are exact (the mean alone hides the lost), but for the 0.1 px double
+    # TYC 1423-1349-1/2: a detection on a blend goes to its brighter star (BLEND_RADIUS_PX)
+    assert m["err_mid_mean_px"] < 0.3 / keep.size
 
 
 def test_psnr_has_one_reference_for_every_method(scene_frame):
