@@ -248,7 +248,10 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
     dxy = det[["x_px", "y_px"]].to_numpy(float) if len(det) else np.zeros((0, 2))
     from starbench.eval._trail_bound import trail_directions
 
-    blended = _blended(truth[anchor], lab["electrons"].to_numpy(float))
+    # brightness: the star's electrons (labels without them: the catalogue magnitude)
+    bright_e = (lab["electrons"].to_numpy(float) if "electrons" in lab
+                else -lab["v_mag"].to_numpy(float))
+    blended = _blended(truth[anchor], bright_e)
     m = match_stars(truth[anchor], dxy, radius_px=radius_px,
                     along_px=TRAIL_GATE_FRACTION * lab["trail_length_px"].to_numpy(float),
                     direction=trail_directions(scene, lab, instant=anchor),
