@@ -9,8 +9,9 @@ conventions that flatter no method:
   ``max(radius_px, TRAIL_GATE_FRACTION x trail length)`` along it, :func:`match_stars`: a
   detection on a trail's light is that trail's, wherever along it; how far off it is, is
   the error columns' business; a second detection of one trail is false;
-  ``ProcessResult.truth_anchor``: the exposure *start* for restored frames, Eq. 12's kernel runs from 0 to l; *mid*-exposure for
-  blurred or denoised trails, whose light centre sits there). The errors of the matched stars
+  ``ProcessResult.truth_anchor``: the exposure *start* for restored frames, Eq. 12's
+  kernel runs from 0 to l; *mid*-exposure for blurred or denoised trails, whose light
+  centre sits there). The errors of the matched stars
   are then reported against **both** instants for every method (``err_start_*`` and
   ``err_mid_*``), and ``centroid_err_px`` is the one at the method's own anchor (named in
   ``truth_anchor``). Scoring a blurred frame against the exposure start adds half the trail to
