@@ -25,16 +25,27 @@ with Lambda the covariance of the gradient of z, ``Lambda = sum(grad K grad K^T)
 for a white-noise input. :func:`threshold_for_false_alarms` solves this for u given the
 false detections per frame (:data:`FALSE_ALARMS_PER_FRAME`).
 
-The rate-dependent template varies over the field (roll, and the projection off axis), so the
-frame is correlated in tiles, each with the template at its centre, the tile size chosen so
-that from a tile's centre to the middle of its edge each coordinate of the template's end
-points moves by at most :data:`TILE_MISMATCH_PX` (:func:`tile_size_px`; 256 px for a rate
-about x, 128 px for 10 deg/s roll on the star1000). Correlation is by FFT
-(scipy.signal.fftconvolve). Only positions whose whole template, with its background margin,
-lies in the frame are tested (a cut trail's light
-centre is not its template's): a border of half the trail plus the PSF and
-:data:`BACKGROUND_MARGIN_PX` is not searched (~20 px for a static star), and trails that leave
-the frame are not detected.
+Whitening and the local background. The frame is divided by its per-pixel noise variance
+(``variance``, default the background mesh's rms squared) before the correlation, and the
+amplitude is the weighted least-squares fit of ``Phi K + b`` (b a constant over the
+template's box, :data:`BACKGROUND_MARGIN_PX` beyond the trail, the variance taken constant
+over the box in the normaliser): with the zero-mean template of :func:`trail_template`
+that is the correlation itself. Near the frame's edge the box is cut; there the fit is made
+on the part inside (the in-frame sums of K, K^2 and of the box from summed-area tables), so
+every star whose trail holds :data:`MIN_IN_FRAME_FRACTION` of its light in the frame is
+tested; beyond that the trail is not detected.
+
+Tiles and speed. The rate-dependent template varies over the field (roll, and the projection
+off axis), so the frame is correlated in tiles, each with the template at its centre, the
+tile size chosen so that from a tile's centre to the middle of its edge each coordinate of
+the template's end points moves by at most :data:`TILE_MISMATCH_PX` (:func:`tile_size_px`;
+256 px for a rate about x, 128 px for 10 deg/s roll on the star1000). Each tile is one
+overlap-save FFT correlation (scipy.fft rfft2 / irfft2, float32, one worker) of the tile
+grown by the template, with the template's spectrum, its autocorrelation and the edge sums
+kept per rate and frame shape (:data:`PLAN_CACHE`; a new rate, as a gyro gives each frame,
+rebuilds them). Each tile's z is computed on the tile grown by one pixel, so that its maxima
+are found in its own field (a star on a tile seam has two slightly different z fields,
+stitched they would show two maxima).
 
 The rate is the :class:`~starbench.scenes.Rate` :func:`~starbench.processing.process` is given
 (the truth, or the gyro's reading in sweeps with ``gyro_*`` parameters, as for restoration);
@@ -42,15 +53,25 @@ a wrong rate mismatches the
 template: at 10 deg/s about x a 0.5 deg/s gyro bias left 1 of 2 frames identified and a
 2 deg/s bias none (``eval run --sweep gyro_bias_deg_s=0,0.5,2``, 2 runs only).
 
-Each excursion is one detection at its maximum (dropped when that maximum touches the edge of
-the tested area: the star then lies beyond it, its trail cut by the frame), refined to
-sub-pixel by a quadratic fit to the 3x3 z values around it. Two trails whose correlations
-overlap (closer than about a trail length along the trail, a few px across) form one
-excursion and give one detection. The template's origin is the star at mid-exposure
-(``anchor="mid"``), so the refined maximum estimates the mid-exposure position; the reported
-``x_px, y_px`` is the trail's light centre (origin plus the template's first moment,
-``centroid_offset_px``), the position a blurred pipeline's centroid estimates
-(``truth_anchor = "mid"``). The flux is the least-squares amplitude ``sum K r / sum K^2`` (DN).
+One detection per source. Every 3x3 local maximum of z above :data:`PEAK_SEARCH_FRACTION` u
+(its neighbourhood all tested) is refined to sub-pixel by the least-squares quadratic on its
+3x3 values, and its value there is the one compared with u (whole-pixel samples of z miss up
+to ~12 % of a compact star's peak). Going from the highest, a maximum is a source of its own
+when its z, less the z the sources kept so far predict there (their z times the template's
+autocorrelation at the lag, trusted to :data:`NMS_MODEL_TOLERANCE` of itself, and within a
+trail's footprint of a brighter source to ``tau`` of that source's z, tau =
+:data:`SHAPE_MISMATCH_GAIN` TILE_MISMATCH_PX / L: the template turned against the trail, as
+for roll, flattens z's top and puts maxima at its corners), still reaches u; a second look
+does the same on z less the kept sources' prediction, for a fainter star on a brighter one's
+flank that has no maximum of its own in z. A trail thus gives one detection, not fragments;
+two trails a few px apart across give two.
+
+Positions. The template's origin is the star at mid-exposure (``anchor="mid"``, a rolling
+shutter's star: the middle of its own rows' window), so the refined maximum estimates the
+mid-exposure position: ``x_px, y_px`` (= ``x_mid_px, y_mid_px``), the instant
+``truth_anchor = "mid"`` names. The trail's light centre (origin plus the template's first
+moment, ``centroid_offset_px``) is ``x_light_px, y_light_px``; on a curved (roll) or rolling
+trail it is not the mid-exposure point. The flux is the least-squares amplitude (DN).
 
 Along the trail the correlation peak is a rounded triangle (the autocorrelation of a
 segment), flat near its top at low SNR: the maximum moves along the trail by ~2 L / SNR^2
@@ -64,6 +85,7 @@ import math
 import numpy as np
 import pandas as pd
 
+from .._caches import BoundedCache
 from .._filters import check_image
 from ..restoration._motion_psf import MotionBlur, motion_psf
 from ._detect import DETECTION_COLUMNS, Background, background_mesh, empty_detections
@@ -98,6 +120,15 @@ class TrailTemplate:
         self.length_px = float(length_px)
 
 
+def _template_oversample(blur: MotionBlur, psf_sigma_px: float) -> int:
+    """Track samples per px of trail for a template: steps of at most half the PSF sigma
+    (the footprint sum's ripple is then ~exp(-2 pi^2 sigma^2 / step^2) = exp(-79)), the
+    blur's own for a PSF under 1/4 px."""
+    if psf_sigma_px < 0.25:
+        return int(blur.oversample)
+    return int(min(blur.oversample, max(2, math.ceil(2.0 / psf_sigma_px))))
+
+
 def trail_template(blur: MotionBlur, x_px: float, y_px: float, *, psf_sigma_px: float,
                    background_margin_px: int = 0) -> TrailTemplate:
     """The trail of a star at (x_px, y_px) at mid-exposure: the motion PSF of ``blur`` (its
@@ -118,7 +149,7 @@ def trail_template(blur: MotionBlur, x_px: float, y_px: float, *, psf_sigma_px: 
     psf = motion_psf(omega_rad_s=blur.omega_rad_s, exposure_s=exposure,
                      focal_length_px=blur.focal_length_px, position_px=(x_px, y_px),
                      principal_point_px=blur.principal_point_px, anchor="mid",
-                     track=blur.track, oversample=blur.oversample,
+                     track=blur.track, oversample=_template_oversample(blur, psf_sigma_px),
                      psf_sigma_px=float(psf_sigma_px), distortion=blur.distortion)
     k = psf.kernel / psf.kernel.sum()
     m = int(background_margin_px)
@@ -276,12 +307,161 @@ def _quad_peak(z, y, x) -> tuple[float, float]:
     return float(y + np.clip(dy, -1, 1)), float(x + np.clip(dx, -1, 1))
 
 
+def _sat(a) -> np.ndarray:
+    """Summed-area table of ``a`` with a leading row and column of zeros (float64)."""
+    out = np.zeros((a.shape[0] + 1, a.shape[1] + 1))
+    np.cumsum(np.cumsum(a, axis=0, dtype=np.float64), axis=1, out=out[1:, 1:])
+    return out
+
+
+def _rect_sums(sat, r0, r1, c0, c1):
+    """Sums of the array behind ``sat`` over rows r0..r1-1 x cols c0..c1-1 (broadcast)."""
+    return sat[r1, c1] - sat[r0, c1] - sat[r1, c0] + sat[r0, c0]
+
+
+class _Tile:
+    """One tile of the correlation plan: its frame slice, template, the kernel's spectrum at
+    the tile's FFT shape, and the summed-area tables of K and K^2 for cut templates."""
+
+    __slots__ = ("y0", "y1", "x0", "x1", "tpl", "spec", "fft_shape", "den_k", "cut",
+                 "direction", "skip", "rho", "core", "seam", "residual_ok")
+
+    def __init__(self, shape, y0, y1, x0, x1, tpl: TrailTemplate, margin, direction, core):
+        from scipy import fft as sfft
+
+        # y0..y1, x0..x1: the tile grown by a pixel (within the frame), so that its own z is
+        # known around every maximum of its core (core: the tile's own y0, y1, x0, x1)
+        self.y0, self.y1, self.x0, self.x1 = y0, y1, x0, x1
+        self.core = core
+        # the core's pixels next to another tile (in the grown field's coordinates): there
+        # the stitched z mixes two fields, so maxima are looked for in the tile's own
+        h_, w_ = shape
+        seam = np.zeros((y1 - y0, x1 - x0), bool)
+        c0y, c1y, c0x, c1x = (core[0] - y0, core[1] - y0, core[2] - x0, core[3] - x0)
+        if core[0] > 0:
+            seam[c0y, c0x:c1x] = True
+        if core[1] < h_:
+            seam[c1y - 1, c0x:c1x] = True
+        if core[2] > 0:
+            seam[c0y:c1y, c0x] = True
+        if core[3] < w_:
+            seam[c0y:c1y, c1x - 1] = True
+        self.seam = seam
+        # the residual pass (module notes) is made where the prediction can be trusted
+        self.residual_ok = (RESIDUAL_MODEL_TOLERANCE + RESIDUAL_MISMATCH_GAIN * TILE_MISMATCH_PX
+                            / max(tpl.length_px, 1.0)) < 1.0
+        self.tpl = tpl
+        k = tpl.kernel
+        kh, kw = k.shape
+        self.fft_shape = (sfft.next_fast_len(y1 - y0 + kh - 1, real=True),
+                          sfft.next_fast_len(x1 - x0 + kw - 1, real=True))
+        # correlation = convolution with the flipped kernel; float32 like the frame
+        self.spec = sfft.rfft2(k[::-1, ::-1].astype(np.float32), s=self.fft_shape, workers=1)
+        from scipy.signal import fftconvolve
+
+        # rho[d]: the correlation of z at a lag d (rows, cols; centre kh - 1, kw - 1) on white
+        # noise, and the shape of z around a star: K's normalised autocorrelation
+        self.rho = (fftconvolve(k, k[::-1, ::-1]) / float(np.sum(k * k))).astype(np.float32)
+        sat_k, sat_k2 = _sat(k), _sat(k * k)
+        k_sum, k2_sum = float(k.sum()), float(np.sum(k * k))
+        self.den_k = k2_sum - (k_sum ** 2 / k.size if margin else 0.0)
+        # positions whose template the frame's edge cuts: the rows (all columns) and the
+        # columns (of the other rows) within a template of the edge, with what a cut template
+        # needs there (data-independent): where it is tested (its light in the frame), the
+        # in-frame sums of K and K^2 and the box's pixel count
+        h, w = shape
+        oy, ox = tpl.origin_rc
+        py, px = np.arange(y0, y1), np.arange(x0, x1)
+        kr0, kr1 = np.clip(oy - py, 0, kh), np.clip(h - py + oy, 0, kh)
+        kc0, kc1 = np.clip(ox - px, 0, kw), np.clip(w - px + ox, 0, kw)
+        row_cut = (kr0 > 0) | (kr1 < kh)
+        col_cut = (kc0 > 0) | (kc1 < kw)
+        sat_light = _sat(k + (1.0 / k.size if margin > 0 else 0.0))
+        self.cut = []
+        for ri, ci in ((np.flatnonzero(row_cut), np.arange(x1 - x0)),
+                       (np.flatnonzero(~row_cut), np.flatnonzero(col_cut))):
+            if ri.size == 0 or ci.size == 0:
+                continue
+            r0, r1 = kr0[ri][:, None], kr1[ri][:, None]
+            c0, c1 = kc0[ci][None, :], kc1[ci][None, :]
+            ok = _rect_sums(sat_light, r0, r1, c0, c1) >= MIN_IN_FRAME_FRACTION
+            self.cut.append((ri, ci, ok, _rect_sums(sat_k, r0, r1, c0, c1),
+                             _rect_sums(sat_k2, r0, r1, c0, c1),
+                             ((r1 - r0) * (c1 - c0)).astype(np.float64)))
+        # a tile whose every position is cut too much is not correlated
+        self.skip = (row_cut.all() or col_cut.all()) and not any(c[2].any() for c in self.cut)
+        self.direction = direction
+
+
+#: a position is tested when at least this fraction of its trail template's light (the part
+#: without the background margin) lies in the frame; the scorer's stars hold 0.999 of theirs
+MIN_IN_FRAME_FRACTION = 0.99
+#: one detection per trail: a local maximum of z whose value, less the z that the brighter
+#: detections predict there (their z times the template autocorrelation), stays below the
+#: threshold is theirs; the prediction is trusted to this fraction of itself (template
+#: mismatch over a tile, pixel phase)
+NMS_MODEL_TOLERANCE = 0.1
+#: in the residual (z less the kept sources' predicted z) the prediction is trusted to
+#: RESIDUAL_MODEL_TOLERANCE + RESIDUAL_MISMATCH_GAIN TILE_MISMATCH_PX / L of itself (at most
+#: 1): the tile's template is not the star's own (at 10 deg/s roll, L = 8 px, a bright star's
+#: residual peaked at ~0.3 of its z a few px off; 0.06 of it off a 127 px trail)
+RESIDUAL_MODEL_TOLERANCE = 0.1
+RESIDUAL_MISMATCH_GAIN = 30.0
+#: within a trail's length of a brighter source i, a maximum j is its own only when z_j also
+#: exceeds tau z_i, tau = SHAPE_MISMATCH_GAIN TILE_MISMATCH_PX / L (at most 1): 0.05 for the
+#: 127 px trails of 10 deg/s about x, 0.3-0.5 for the 8-14 px ones of 10 deg/s roll, whose
+#: z, with a template turned by up to ~1 / (L / 2) rad, had secondary maxima at 0.3 of the peak
+#: 4-9 px off
+SHAPE_MISMATCH_GAIN = 4.0
+#: ... within a trail's length along it and this many PSF sigma + 1 px across it
+SHAPE_ACROSS_SIGMA = 3.0
+#: local maxima of z above this fraction of the threshold are refined to sub-pixel, and the
+#: refined peak value is compared with the threshold (sampling z at whole pixels loses up to
+#: ~12 % of a compact star's peak at a half-pixel phase)
+PEAK_SEARCH_FRACTION = 0.8
+PLAN_CACHE = BoundedCache(16)
+TEMPLATE_CACHE = BoundedCache(1024)
+
+
+def _cached_template(blur, x, y, sigma, margin):
+    return TEMPLATE_CACHE.get((blur, float(x), float(y), float(sigma), int(margin)),
+                              lambda: trail_template(blur, x, y, psf_sigma_px=sigma,
+                                                     background_margin_px=margin))
+
+
+def _plan(blur: MotionBlur, shape, sigma, margin, tile) -> tuple[list, TrailTemplate]:
+    """The tiles (with their templates and spectra) for a frame shape, rate and PSF: a pure
+    function of its arguments, kept in :data:`PLAN_CACHE`."""
+    def build():
+        h, w = shape
+        tiles = []
+        cx, cy = blur.principal_point_px
+        centre = None
+        for y0 in range(0, h, tile):
+            for x0 in range(0, w, tile):
+                y1, x1 = min(y0 + tile, h), min(x0 + tile, w)
+                xc, yc = (x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0
+                tpl = _cached_template(blur, xc, yc, sigma, margin)
+                e = _end_points(blur, xc, yc)
+                d = e[1] - e[0]
+                nd = float(np.hypot(d[0], d[1]))
+                direction = (d / nd) if nd > 1e-9 else np.array([1.0, 0.0])
+                tiles.append(_Tile(shape, max(y0 - 1, 0), min(y1 + 1, h), max(x0 - 1, 0),
+                                   min(x1 + 1, w), tpl, margin, direction, (y0, y1, x0, x1)))
+                if centre is None or (abs(xc - cx) <= tile / 2 and abs(yc - cy) <= tile / 2):
+                    centre = tpl
+        return tiles, centre
+
+    key = (blur, tuple(int(v) for v in shape), float(sigma), int(margin), int(tile))
+    return PLAN_CACHE.get(key, build)
+
+
 def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
                   false_alarms_per_frame: float = FALSE_ALARMS_PER_FRAME,
                   threshold_sigma: float | None = None, background: Background | None = None,
                   tile_px: int | None = None,
                   background_margin_px: int = BACKGROUND_MARGIN_PX,
-                  return_map: bool = False):
+                  return_map: bool = False, variance=None):
     """Detect motion-blurred stars with a matched filter (module notes).
 
     Parameters
@@ -305,16 +485,25 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
         Zero-mean template box margin (:func:`trail_template`; 0: rely on ``background``).
     return_map : bool
         Also return the z map (NaN where untested) and the threshold used.
+    variance : array_like (H, W), optional
+        The per-pixel noise variance of the frame (DN^2) that whitens it; default the
+        background's ``rms`` squared.
 
     Returns
     -------
     pandas.DataFrame
-        One row per detection, brightest first: ``x_px, y_px`` (light centre), ``flux`` (DN),
-        the :func:`~starbench.processing.detect` columns (``x, y`` = ``x_px, y_px``;
-        ``x_peak, y_peak`` the integer z maximum; ``peak`` and ``snr`` the z maximum; ``area_px``
-        the excursion's area; ``sharpness`` NaN), and ``x_mid_px, y_mid_px`` (the refined
-        mid-exposure position), ``trail_length_px``. With ``return_map``: (table, z, u).
+        One row per detection (one per trail), brightest first: ``x_px, y_px`` (the
+        mid-exposure position, the instant ``truth_anchor = "mid"`` names), ``flux`` (DN), the
+        :func:`~starbench.processing.detect` columns (``x, y`` = ``x_px, y_px``; ``x_peak,
+        y_peak`` the integer z maximum; ``peak`` and ``snr`` the z maximum; ``area_px`` the
+        pixels above the threshold within the trail's suppression box; ``sharpness`` NaN),
+        ``x_mid_px, y_mid_px`` (= ``x_px, y_px``), ``trail_length_px``, ``x_light_px,
+        y_light_px`` (the trail's light centre: the template's first moment) and
+        ``trail_dx, trail_dy`` (the unit vector from the trail's start to its end). With
+        ``return_map``: (table, z, u).
     """
+    from scipy import fft as sfft
+
     img = check_image(image, "image").astype(np.float32, copy=False)
     if threshold_sigma is not None and not (math.isfinite(threshold_sigma)
                                             and threshold_sigma > 0):
@@ -324,95 +513,319 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
         msg = (f"false_alarms_per_frame must be > 0 (detections per frame), got "
                f"{false_alarms_per_frame!r}")
         raise ValueError(msg)
+    if not (math.isfinite(psf_sigma_px) and psf_sigma_px >= 0):
+        msg = f"psf_sigma_px must be >= 0 px, got {psf_sigma_px!r}"
+        raise ValueError(msg)
     h, w = img.shape
     bkg = background if background is not None else background_mesh(img)
-    resid = (img - bkg.level).astype(np.float64)
     tile = int(tile_px) if tile_px is not None else tile_size_px(blur, img.shape)
     if tile < 8:
         msg = f"tile_px must be >= 8 px, got {tile_px!r}"
         raise ValueError(msg)
-    z = np.full((h, w), np.nan)
-    flux_map = np.full((h, w), np.nan)
-    offset = np.zeros((h, w, 2), np.float32)
-    length = np.zeros((h, w), np.float32)
+    if variance is None:
+        var = np.square(bkg.rms, dtype=np.float32)
+    else:
+        var = np.asarray(variance, dtype=np.float32)
+        if var.shape != img.shape or not np.all(np.isfinite(var) & (var > 0)):
+            msg = (f"variance must be a finite map > 0 (DN^2) of the image's shape {img.shape}, "
+                   f"got shape {var.shape}")
+            raise ValueError(msg)
+    margin = int(background_margin_px)
+    tiles, centre_template = _plan(blur, (h, w), float(psf_sigma_px), margin, tile)
+    # whitened residual r / var (weighted least squares; module notes), zero outside the frame
+    wr = (img - bkg.level) / var
+    wvar = 1.0 / var
+    pad_y = max(max(t.tpl.kernel.shape[0] for t in tiles), 1)
+    pad_x = max(max(t.tpl.kernel.shape[1] for t in tiles), 1)
+    wr_pad = np.zeros((h + 2 * pad_y, w + 2 * pad_x), np.float32)
+    wr_pad[pad_y:pad_y + h, pad_x:pad_x + w] = wr
+    z = np.full((h, w), np.nan, np.float32)
+    flux_map = np.full((h, w), np.nan, np.float32)
+    tile_of = np.full((h, w), -1, np.int32)
+    fields = []  # per correlated tile: (index, z, Phi) over its grown area
     tested = 0
-    centre_template = None
-    cx, cy = blur.principal_point_px
-    for y0 in range(0, h, tile):
-        for x0 in range(0, w, tile):
-            y1, x1 = min(y0 + tile, h), min(x0 + tile, w)
-            tpl = trail_template(blur, (x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0,
-                                 psf_sigma_px=psf_sigma_px,
-                                 background_margin_px=background_margin_px)
-            if centre_template is None or (abs((x0 + x1 - 1) / 2.0 - cx) <= tile / 2
-                                           and abs((y0 + y1 - 1) / 2.0 - cy) <= tile / 2):
-                centre_template = tpl
-            k = tpl.kernel
-            kh, kw = k.shape
-            oy, ox = tpl.origin_rc
-            vy, vx = _valid_mask((h, w), (kh, kw), (oy, ox))
-            ty0, ty1 = max(y0, vy.start), min(y1, vy.stop)
-            tx0, tx1 = max(x0, vx.start), min(x1, vx.stop)
-            if ty1 <= ty0 or tx1 <= tx0:
-                continue
-            from scipy.signal import fftconvolve
-
-            sub = resid[ty0 - oy: ty1 - oy + kh - 1, tx0 - ox: tx1 - ox + kw - 1]
-            c = fftconvolve(sub, k[::-1, ::-1], mode="valid")
-            k2 = float(np.sum(k * k))
-            # noise of the sum at the light centre's rms (the rms map is smooth: 64 px mesh)
-            ly = np.clip(np.arange(ty0, ty1) + round(tpl.centroid_offset_px[1]), 0, h - 1)
-            lx = np.clip(np.arange(tx0, tx1) + round(tpl.centroid_offset_px[0]), 0, w - 1)
-            sig = bkg.rms[np.ix_(ly, lx)].astype(np.float64)
-            z[ty0:ty1, tx0:tx1] = c / (sig * math.sqrt(k2))
-            flux_map[ty0:ty1, tx0:tx1] = c / k2
-            offset[ty0:ty1, tx0:tx1] = tpl.centroid_offset_px
-            length[ty0:ty1, tx0:tx1] = tpl.length_px
-            tested += (ty1 - ty0) * (tx1 - tx0)
-    if centre_template is None:
-        centre_template = trail_template(blur, cx, cy, psf_sigma_px=psf_sigma_px,
-                                         background_margin_px=background_margin_px)
+    for it, t in enumerate(tiles):
+        if t.skip:
+            continue
+        k = t.tpl.kernel
+        kh, kw = k.shape
+        oy, ox = t.tpl.origin_rc
+        ny, nx = t.y1 - t.y0, t.x1 - t.x0
+        # p's template covers rows p_y - oy .. p_y - oy + kh - 1 (frame coordinates)
+        ry0, rx0 = t.y0 - oy + pad_y, t.x0 - ox + pad_x
+        sub = wr_pad[ry0:ry0 + ny + kh - 1, rx0:rx0 + nx + kw - 1]
+        c = sfft.irfft2(sfft.rfft2(sub, s=t.fft_shape, workers=1) * t.spec, s=t.fft_shape,
+                        workers=1)[kh - 1:kh - 1 + ny, kw - 1:kw - 1 + nx]
+        num = c
+        den_k = np.full((ny, nx), t.den_k)
+        ok = np.ones((ny, nx), bool)
+        if t.cut:  # templates cut by the frame's edge: their part inside, refitted
+            ss = _sat(sub) if margin else None
+            for ri, ci, cut_ok, sk, sk2, n in t.cut:
+                ix = np.ix_(ri, ci)
+                ok[ix] = cut_ok
+                if margin:
+                    # least squares of r = Phi K + b over the box inside the frame, the
+                    # weight 1 / var taken constant over it for the normaliser:
+                    # Phi = (C - S_K B / n) / (w_p (S_K2 - S_K^2 / n))
+                    rr, cc = ri[:, None], ci[None, :]
+                    box = (ss[rr + kh, cc + kw] - ss[rr, cc + kw] - ss[rr + kh, cc]
+                           + ss[rr, cc])
+                    num[ix] = c[ix] - sk * box / n
+                    den_k[ix] = sk2 - sk * sk / n
+                else:
+                    den_k[ix] = sk2
+        py = np.arange(t.y0, t.y1)
+        px = np.arange(t.x0, t.x1)
+        # the weight at the light centre (the variance map is smooth on the mesh scale)
+        ly = np.clip(py + round(t.tpl.centroid_offset_px[1]), 0, h - 1)
+        lx = np.clip(px + round(t.tpl.centroid_offset_px[0]), 0, w - 1)
+        den = wvar[np.ix_(ly, lx)] * den_k
+        with np.errstate(divide="ignore", invalid="ignore"):
+            zt = np.where(ok & (den > 0), num / np.sqrt(den), np.nan)
+            ft = np.where(ok & (den > 0), num / den, np.nan)
+        fields.append((it, zt, ft))
+        c0y, c1y, c0x, c1x = t.core
+        core = (slice(c0y - t.y0, c1y - t.y0), slice(c0x - t.x0, c1x - t.x0))
+        z[c0y:c1y, c0x:c1x] = zt[core]
+        flux_map[c0y:c1y, c0x:c1x] = ft[core]
+        tile_of[c0y:c1y, c0x:c1x] = it
+        tested += int(np.count_nonzero(np.isfinite(zt[core])))
     u = (float(threshold_sigma) if threshold_sigma is not None else
          threshold_for_false_alarms(false_alarms_per_frame, max(tested, 1),
                                     centre_template.kernel))
-    table = _excursions(z, flux_map, offset, length, bkg, u)
+    table = _peaks(z, fields, tiles, bkg, u, float(psf_sigma_px), flux_map, tile_of)
     return (table, z, u) if return_map else table
 
 
-def _excursions(z, flux_map, offset, length, bkg: Background, u: float) -> pd.DataFrame:
-    from scipy import ndimage
+def _empty_table() -> pd.DataFrame:
+    extra = ["x_px", "y_px", "x_mid_px", "y_mid_px", "trail_length_px", "x_light_px",
+             "y_light_px", "trail_dx", "trail_dy"]
+    return empty_detections().assign(**{c: pd.Series(dtype=float) for c in extra})
 
-    above = np.nan_to_num(z, nan=-np.inf) > u
-    labels, n = ndimage.label(above, structure=np.ones((3, 3), bool))
-    if n == 0:
-        return empty_detections().assign(x_px=pd.Series(dtype=float),
-                                         y_px=pd.Series(dtype=float))
-    idx = np.arange(1, n + 1)
-    zf = np.nan_to_num(z, nan=-np.inf)
-    peaks = ndimage.maximum_position(zf, labels, idx)
-    area = ndimage.sum_labels(np.ones_like(zf), labels, idx).astype(int)
-    objs = ndimage.find_objects(labels)
-    rows = []
+
+#: least-squares quadratic z = a + b x + c y + d x^2 + e xy + f y^2 on the 3x3 neighbourhood
+_YY, _XX = (g.ravel() for g in np.mgrid[-1:2, -1:2])
+_QUAD_PINV = np.linalg.pinv(np.column_stack([np.ones(9), _XX, _YY, _XX**2, _XX * _YY, _YY**2]))
+
+
+def _local_maxima(zmap, lo: float, mask=None):
+    """3x3 local maxima of ``zmap`` above ``lo`` whose neighbourhood is all tested, refined
+    by the least-squares quadratic: (row, col, y, x, peak value), the value never below the
+    pixel's own (between pixel centres, where the continuous field's maximum lies)."""
+    h, w = zmap.shape
+    zf = np.where(np.isfinite(zmap), zmap, -np.inf).astype(np.float32)
+    zp = np.pad(zf, 1, constant_values=-np.inf)
+    cand = np.flatnonzero((zf > lo) if mask is None else ((zf > lo) & mask))
+    cy, cx = np.divmod(cand, w)
+    nb = np.stack([zp[cy + 1 + dy, cx + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)],
+                  axis=1).reshape(-1, 9)  # (n, 9), row-major as _YY, _XX
+    centre = nb[:, 4]
+    is_max = np.all(centre[:, None] >= nb, axis=1) & np.all(np.isfinite(nb), axis=1)
+    # ties on a plateau: keep the first in row-major order
+    earlier = np.arange(9) < 4
+    is_max &= ~np.any((nb == centre[:, None]) & earlier[None, :], axis=1)
+    cy, cx, nb = cy[is_max], cx[is_max], nb[is_max].astype(np.float64)
+    coef = nb @ _QUAD_PINV.T  # (n, 6): a, b(x), c(y), d(x^2), e(xy), f(y^2)
+    hyy, hxy, hxx = 2 * coef[:, 5], coef[:, 4], 2 * coef[:, 3]
+    det = hyy * hxx - hxy * hxy
+    good = (det > 0) & (hyy < 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dy = np.where(good, (-coef[:, 2] * hxx + coef[:, 1] * hxy) / det, 0.0)
+        dx = np.where(good, (-coef[:, 1] * hyy + coef[:, 2] * hxy) / det, 0.0)
+    dy, dx = np.clip(dy, -1.0, 1.0), np.clip(dx, -1.0, 1.0)
+    zq = (coef[:, 0] + coef[:, 1] * dx + coef[:, 2] * dy + coef[:, 3] * dx * dx
+          + coef[:, 4] * dx * dy + coef[:, 5] * dy * dy)
+    zpk = np.maximum(np.where(good, zq, -np.inf), nb[:, 4])
+    return cy, cx, cy + dy, cx + dx, zpk
+
+
+def _select(cy, cx, zpk, it, tiles, u, tol, psf_sigma):
+    """One source per maximum, highest first: a maximum is its own source when its z, less
+    what the sources kept so far put there (their z times the template's autocorrelation at
+    the lag, rho) and the tolerances (``tol`` + NMS_MODEL_TOLERANCE of that prediction),
+    still reaches u; the others count in the nearest kept source's ``area``."""
+    n = cy.size
+    keep = np.zeros(n, bool)
+    area = np.zeros(n, int)
+    kept: list[int] = []
+    half_h = np.array([tiles[i].rho.shape[0] // 2 for i in it], int)
+    half_w = np.array([tiles[i].rho.shape[1] // 2 for i in it], int)
+    length = np.array([tiles[i].tpl.length_px for i in it])
+    dirs = np.array([tiles[i].direction for i in it]).reshape(-1, 2)
+    tau = np.minimum(SHAPE_MISMATCH_GAIN * TILE_MISMATCH_PX / np.maximum(length, 1.0), 1.0)
+    for j in np.argsort(-zpk, kind="stable"):
+        pred = 0.0
+        if kept:
+            ki = np.asarray(kept)
+            ry = cy[j] - cy[ki]
+            rx = cx[j] - cx[ki]
+            near = (np.abs(ry) <= half_h[ki]) & (np.abs(rx) <= half_w[ki])
+            for i, dy_, dx_ in zip(ki[near], ry[near], rx[near], strict=True):
+                pred += float(tiles[it[i]].rho[half_h[i] + dy_, half_w[i] + dx_]) * zpk[i]
+            # within a trail's length of a brighter source, its z's shape is the template's
+            # only to the tile's mismatch (a flat top with maxima at its corners when the
+            # template is turned against the trail, as for roll): trusted to tau z_i
+            reach = length[ki] + 3.0 * psf_sigma
+            d = dirs[ki]
+            on = ((np.abs(rx * d[:, 0] + ry * d[:, 1]) <= reach)
+                  & (np.abs(-rx * d[:, 1] + ry * d[:, 0]) <= SHAPE_ACROSS_SIGMA * psf_sigma + 1.0))
+            if on.any():
+                pred_tol = float(np.max(tau[ki[on]] * zpk[ki[on]]))
+            else:
+                pred_tol = 0.0
+        else:
+            pred_tol = 0.0
+        if zpk[j] - pred - NMS_MODEL_TOLERANCE * abs(pred) - pred_tol - tol[j] >= u:
+            keep[j] = True
+            kept.append(j)
+        elif kept:
+            area[kept[int(np.argmin(np.hypot(cy[j] - cy[ki], cx[j] - cx[ki])))]] += 1
+    return keep, area
+
+
+def _subtract(zres, pred, org, cy, cx, zpk, it, tiles, psf_sigma):
+    """The z that kept sources put around them, ``zpk rho(. - p)``, taken from ``zres`` (a
+    field whose pixel (0, 0) is the frame's ``org``) and its magnitude added to ``pred``."""
+    h, w = zres.shape
+    for y, x, zk, i in zip(cy - org[0], cx - org[1], zpk, it, strict=True):
+        rho = tiles[i].rho
+        hh, hw = rho.shape[0] // 2, rho.shape[1] // 2
+        y0, y1 = max(y - hh, 0), min(y + hh + 1, h)
+        x0, x1 = max(x - hw, 0), min(x + hw + 1, w)
+        if y1 <= y0 or x1 <= x0:
+            continue
+        patch = zk * rho[y0 - y + hh:y1 - y + hh, x0 - x + hw:x1 - x + hw]
+        zres[y0:y1, x0:x1] -= patch
+        # the prediction's own error: the tile's template is not the star's (its end points
+        # off by up to TILE_MISMATCH_PX), a larger fraction of a shorter trail
+        tol = min(RESIDUAL_MODEL_TOLERANCE
+                  + RESIDUAL_MISMATCH_GAIN * TILE_MISMATCH_PX / max(tiles[i].tpl.length_px, 1.0),
+                  1.0)
+        pred[y0:y1, x0:x1] += tol * np.abs(patch)
+        # and within its trail's length its z's shape is trusted to tau z_i only (_select)
+        length = tiles[i].tpl.length_px
+        reach = length + 3.0 * psf_sigma
+        yy, xx = np.ogrid[y0 - y:y1 - y, x0 - x:x1 - x]
+        tau = min(SHAPE_MISMATCH_GAIN * TILE_MISMATCH_PX / max(length, 1.0), 1.0)
+        d = tiles[i].direction
+        along = np.abs(xx * d[0] + yy * d[1])
+        across = np.abs(-xx * d[1] + yy * d[0])
+        pred[y0:y1, x0:x1] += np.where((along <= reach) & (across <= SHAPE_ACROSS_SIGMA
+                                                            * psf_sigma + 1.0), tau * zk, 0.0)
+
+
+def _tile_maxima(fields, tiles, lo, residual=None, psf_sigma=1.0, stitched=None):
+    """Local maxima above ``lo`` in each tile's own field (its core only; neighbours from its
+    grown area), as arrays (row, col, y, x, z, Phi / z, tile, tolerance). Without
+    ``residual``, ``stitched`` = (z, Phi, tile index) of the frame gives the maxima off the
+    tiles' seams at once and each tile's own field those on its seam. With ``residual`` =
+    (rows, cols, z, tiles) of kept sources: in the field less their predicted z (tiles whose
+    prediction is trusted, ``residual_ok``), the tolerance from :func:`_subtract`."""
+    out = [[] for _ in range(8)]
+
+    def add(*vals):
+        for lst, v in zip(out, vals, strict=True):
+            lst.append(v)
+
+    if residual is None and stitched is not None:
+        zs, fs, tile_of = stitched
+        ry, rx, fy, fx, zp = _local_maxima(zs, lo)
+        it = tile_of[ry, rx]
+        off_seam = np.array([not tiles[i].seam[y - tiles[i].y0, x - tiles[i].x0]
+                             for y, x, i in zip(ry, rx, it, strict=True)], bool)
+        ry, rx, fy, fx, zp, it = (a[off_seam] for a in (ry, rx, fy, fx, zp, it))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = fs[ry, rx] / zs[ry, rx]
+        add(ry, rx, fy, fx, zp, ratio, it, np.zeros(ry.size))
+    for it, z0, ft in fields:
+        t = tiles[it]
+        org = (t.y0, t.x0)
+        zt = z0
+        tol_map = None
+        mask = None
+        if residual is not None:
+            if not t.residual_ok:
+                continue
+            ky, kx, kz, ki = residual
+            reach_y = max(tiles[i].rho.shape[0] for i in set(ki.tolist())) // 2 if ki.size else 0
+            reach_x = max(tiles[i].rho.shape[1] for i in set(ki.tolist())) // 2 if ki.size else 0
+            near = ((ky >= t.y0 - reach_y) & (ky < t.y1 + reach_y) & (kx >= t.x0 - reach_x)
+                    & (kx < t.x1 + reach_x))
+            if not near.any():
+                continue
+            zt = np.array(zt, dtype=np.float32)
+            tol_map = np.zeros_like(zt)
+            _subtract(zt, tol_map, org, ky[near], kx[near], kz[near], ki[near], tiles,
+                      psf_sigma)
+        elif stitched is not None:
+            mask = t.seam
+            if not np.any(np.nan_to_num(zt[mask], nan=-np.inf) > lo):
+                continue
+        ry, rx, fy, fx, zp = _local_maxima(zt, lo, mask)
+        c0y, c1y, c0x, c1x = t.core
+        ry, rx = ry + org[0], rx + org[1]
+        inc = (ry >= c0y) & (ry < c1y) & (rx >= c0x) & (rx < c1x)
+        ry, rx, fy, fx, zp = ry[inc], rx[inc], fy[inc] + org[0], fx[inc] + org[1], zp[inc]
+        with np.errstate(divide="ignore", invalid="ignore"):  # Phi / z: the normaliser's
+            ratio = ft[ry - org[0], rx - org[1]] / z0[ry - org[0], rx - org[1]]
+        tol = (tol_map[ry - org[0], rx - org[1]]
+               if tol_map is not None else np.zeros(ry.size))
+        add(ry, rx, fy, fx, zp, ratio, np.full(ry.size, it), tol)
+    return tuple(np.concatenate(v) if v else np.zeros(0) for v in out)
+
+
+def _peaks(z, fields, tiles, bkg: Background, u: float, psf_sigma: float, flux_map,
+           tile_of):
+    """Local maxima of z above u, refined to sub-pixel, one per source (module notes): the
+    maxima of each tile's z, then those of z less the kept sources' predicted z (a fainter
+    star on a brighter one's flank, no maximum of its own in z)."""
     h, w = z.shape
-    for (py, px), a, sl in zip(peaks, area, objs, strict=True):
-        py, px = int(py), int(px)
-        nb = z[max(py - 1, 0):py + 2, max(px - 1, 0):px + 2]
-        if nb.size < 9 or not np.all(np.isfinite(nb)):
-            continue  # the maximum is on the tested area's edge: the star's is beyond it
-        fy, fx = _quad_peak(zf, py, px)
-        oxy = offset[py, px]
-        rows.append({
-            "x_px": fx + float(oxy[0]), "y_px": fy + float(oxy[1]),
-            "flux": float(flux_map[py, px]), "x_peak": px, "y_peak": py,
-            "peak": float(z[py, px]), "area_px": int(a), "x_min": sl[1].start,
-            "x_max": sl[1].stop - 1, "y_min": sl[0].start, "y_max": sl[0].stop - 1,
-            "background": float(bkg.level[py, px]), "rms": float(bkg.rms[py, px]),
-            "snr": float(z[py, px]), "sharpness": float("nan"), "saturated": False,
-            "x_mid_px": fx, "y_mid_px": fy, "trail_length_px": float(length[py, px])})
-    if not rows:
-        return _excursions(np.full_like(z, np.nan), flux_map, offset, length, bkg, u)
+    cy, cx, fy, fx, zpk, ratio, it, tol = _tile_maxima(fields, tiles, PEAK_SEARCH_FRACTION * u,
+                                                       stitched=(z, flux_map, tile_of))
+    up = zpk >= u
+    if not up.any():
+        return _empty_table()
+    cy, cx, fy, fx, zpk, ratio = (a[up] for a in (cy, cx, fy, fx, zpk, ratio))
+    cy, cx, it = cy.astype(int), cx.astype(int), it[up].astype(int)
+    keep, area = _select(cy, cx, zpk, it, tiles, u, np.zeros(cy.size), psf_sigma)
+    k1 = np.flatnonzero(keep)
+    parts = [(cy[k1], cx[k1], fy[k1], fx[k1], zpk[k1], ratio[k1], it[k1], area[k1])]
+    # a second look: each tile's z less what the kept sources predict there
+    r = _tile_maxima(fields, tiles, PEAK_SEARCH_FRACTION * u,
+                     residual=(cy[k1], cx[k1], zpk[k1], it[k1]), psf_sigma=psf_sigma)
+    ry, rx, rfy, rfx, rz, rratio, rit, rtol = r
+    up = rz - rtol >= u
+    if up.any():
+        ry, rx, rfy, rfx, rz, rratio, rtol = (a[up] for a in (ry, rx, rfy, rfx, rz, rratio,
+                                                               rtol))
+        ry, rx, rit = ry.astype(int), rx.astype(int), rit[up].astype(int)
+        keep2, area2 = _select(ry, rx, rz, rit, tiles, u, rtol, psf_sigma)
+        parts.append((ry[keep2], rx[keep2], rfy[keep2], rfx[keep2], rz[keep2], rratio[keep2],
+                      rit[keep2], area2[keep2]))
+    cy, cx, fy, fx, zpk, ratio, it, area = (np.concatenate(v) for v in zip(*parts, strict=True))
+    cy, cx, it = cy.astype(int), cx.astype(int), it.astype(int)
+    flux = ratio * zpk  # the least-squares amplitude (z and Phi share the normaliser)
+    length = np.array([tiles[i].tpl.length_px for i in it])
+    dirs = np.array([tiles[i].direction for i in it]).reshape(-1, 2)
+    k = np.arange(cy.size)
+    rows = {
+        "x_px": fx[k], "y_px": fy[k], "flux": flux[k],
+        "x_peak": cx[k], "y_peak": cy[k], "peak": zpk[k], "area_px": area[k],
+        "background": bkg.level[cy[k], cx[k]].astype(np.float64),
+        "rms": bkg.rms[cy[k], cx[k]].astype(np.float64), "snr": zpk[k],
+        "sharpness": np.full(k.size, np.nan), "saturated": np.zeros(k.size, bool),
+        "x_mid_px": fx[k], "y_mid_px": fy[k], "trail_length_px": length[k],
+        "x_light_px": fx[k] + np.array([tiles[i].tpl.centroid_offset_px[0] for i in it[k]]),
+        "y_light_px": fy[k] + np.array([tiles[i].tpl.centroid_offset_px[1] for i in it[k]]),
+        "trail_dx": dirs[k, 0], "trail_dy": dirs[k, 1],
+    }
+    half = np.ceil(length[k] / 2.0 + 3.0 * psf_sigma).astype(int)
+    rows.update(x_min=np.maximum(cx[k] - half, 0), x_max=np.minimum(cx[k] + half, w - 1),
+                y_min=np.maximum(cy[k] - half, 0), y_max=np.minimum(cy[k] + half, h - 1))
     det = pd.DataFrame(rows)
     det["x"], det["y"] = det["x_px"], det["y_px"]
     cols = ["x_px", "y_px", "flux"] + [c for c in DETECTION_COLUMNS if c != "flux"] + [
-        "x_mid_px", "y_mid_px", "trail_length_px"]
+        "x_mid_px", "y_mid_px", "trail_length_px", "x_light_px", "y_light_px", "trail_dx",
+        "trail_dy"]
     return det[cols].sort_values("flux", ascending=False, ignore_index=True)
