@@ -12,7 +12,18 @@ EPOCH_RANGE_YR = (1000.0, 3000.0)
 
 
 def radec_to_unit(ra_deg, dec_deg) -> np.ndarray:
-    """ICRS (RA, Dec) in degrees -> unit vectors, shape (..., 3)."""
+    """ICRS (RA, Dec) -> unit vectors in the equatorial frame.
+
+    Parameters
+    ----------
+    ra_deg, dec_deg : float or array_like
+        Right ascension and declination, degrees; broadcast against each other.
+
+    Returns
+    -------
+    numpy.ndarray
+        Unit vectors, shape ``(..., 3)``: (cos δ cos α, cos δ sin α, sin δ).
+    """
     ra = np.radians(np.asarray(ra_deg, dtype=float))
     dec = np.radians(np.asarray(dec_deg, dtype=float))
     cd = np.cos(dec)
@@ -20,7 +31,20 @@ def radec_to_unit(ra_deg, dec_deg) -> np.ndarray:
 
 
 def unit_to_radec(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit vectors (..., 3) -> (RA in [0, 360), Dec) in degrees."""
+    """Unit vectors -> ICRS (RA, Dec), the inverse of :func:`radec_to_unit`.
+
+    Parameters
+    ----------
+    u : array_like, shape (..., 3)
+        Direction vectors (need not be normalised).
+
+    Returns
+    -------
+    ra_deg : numpy.ndarray
+        Right ascension in [0, 360) degrees.
+    dec_deg : numpy.ndarray
+        Declination in [-90, 90] degrees.
+    """
     u = np.asarray(u, dtype=float)
     ra = np.degrees(np.arctan2(u[..., 1], u[..., 0])) % 360.0
     dec = np.degrees(np.arctan2(u[..., 2], np.hypot(u[..., 0], u[..., 1])))
@@ -28,7 +52,25 @@ def unit_to_radec(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def epoch_to_jyear(epoch) -> float:
-    """A Julian year (2000.0), a string ('J2016.0', '2016-01-01') or an astropy Time -> jyear."""
+    """An epoch in any of the accepted spellings -> Julian year.
+
+    Parameters
+    ----------
+    epoch : float, str or astropy.time.Time
+        A Julian year (``2016.0``), a string (``'J2016.0'``, ``'2016-01-01'``) or an astropy
+        ``Time``.
+
+    Returns
+    -------
+    float
+        The Julian year (TT), e.g. 2016.0.
+
+    Raises
+    ------
+    ValueError
+        If the epoch cannot be parsed, is not finite, or lies outside 1000..3000: positions move
+        linearly along their proper motions, which holds over centuries, not millennia.
+    """
     # astropy.time is imported only for what needs it (0.15 s of every command's start-up).
     if type(epoch).__module__.startswith("astropy."):
         from astropy.time import Time
@@ -74,6 +116,22 @@ def propagate_radec(ra_deg, dec_deg, pmra_mas_yr, pmdec_mas_yr, from_jyear, to_j
     and radial-velocity terms set to zero). This is what astropy's
     ``SkyCoord.apply_space_motion`` computes for a star without distance or RV; the tests
     check the two against each other.
+
+    Parameters
+    ----------
+    ra_deg, dec_deg : array_like
+        Positions at ``from_jyear``, degrees.
+    pmra_mas_yr, pmdec_mas_yr : array_like
+        Proper motions, mas/yr; ``pmra`` is mu_a* (already times cos δ), as Tycho-2 gives it.
+    from_jyear, to_jyear : float or array_like
+        Epochs of the given and the wanted positions, Julian years.
+
+    Returns
+    -------
+    ra_deg : numpy.ndarray
+        Right ascension at ``to_jyear`` in [0, 360) degrees.
+    dec_deg : numpy.ndarray
+        Declination at ``to_jyear``, degrees.
     """
     ra = np.radians(np.asarray(ra_deg, dtype=float))
     dec = np.radians(np.asarray(dec_deg, dtype=float))

@@ -23,22 +23,47 @@ __all__ = ["CDS_BASE_URL", "CDS_FILES", "known_checksums", "fetch", "build_subse
 log = logging.getLogger("starbench")
 
 CDS_BASE_URL = "https://cdsarc.cds.unistra.fr/ftp/I/259/"
-# The I/259 files the ReadMe lists (guide.ps/pdf left out: documentation only).
+"""Where CDS serves Tycho-2 (catalogue I/259)."""
 CDS_FILES = (
     ("ReadMe",)
     + tuple(f"tyc2.dat.{i:02d}.gz" for i in range(20))
     + ("suppl_1.dat.gz", "suppl_2.dat.gz", "index.dat.gz")
 )
+"""The I/259 files :func:`fetch` downloads: the ReadMe, the 20 main-catalogue parts, both
+supplements and the index (the PostScript/PDF guide is documentation only).
+"""
 
 
 def known_checksums() -> dict[str, str]:
-    """sha256 of the uncompressed originals, read from the shipped PROVENANCE.md."""
+    """The sha256 of the uncompressed CDS originals, read from the shipped PROVENANCE.md.
+
+    Returns
+    -------
+    dict of str to str
+        File name (without ``.gz``) -> hex sha256.
+    """
     text = (embedded_dir() / "PROVENANCE.md").read_text(encoding="utf-8")
     return {m.group(2): m.group(1) for m in re.finditer(r"^([0-9a-f]{64})\s+(\S+)$", text, re.M)}
 
 
 def sha256_of(path: Path) -> str:
-    """sha256 of a file's content, uncompressed if it is gzipped."""
+    """The sha256 of a file's content, of the uncompressed bytes if it is gzipped.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The file.
+
+    Returns
+    -------
+    str
+        Hex digest.
+
+    Raises
+    ------
+    CatalogError
+        If the file cannot be read (including a truncated gzip stream).
+    """
     h = hashlib.sha256()
     with path.open("rb") as raw:
         magic = raw.read(2)
@@ -107,8 +132,37 @@ def fetch(
     """Download Tycho-2 into ``dest``: resumable, each file checked against its sha256.
 
     A file already present with the right checksum is skipped. A partial download is kept
-    as ``NAME.part`` and resumed; a finished file whose checksum is wrong is removed and an
-    error raised. Checksums are of the uncompressed originals (PROVENANCE.md).
+    as ``NAME.part`` and resumed with an HTTP Range request; a finished file whose checksum is
+    wrong is removed and an error raised. Checksums are of the uncompressed originals
+    (PROVENANCE.md).
+
+    Parameters
+    ----------
+    dest : str or os.PathLike
+        Folder to download into (created if missing).
+    base_url : str
+        Where the files are served.
+    files : iterable of str
+        File names under ``base_url``.
+    checksums : mapping of str to str, optional
+        Name -> sha256 of the uncompressed file; None: :func:`known_checksums`.
+    timeout_s : float
+        Socket timeout per request, seconds.
+    retries : int
+        Tries per file before giving up.
+    progress : bool
+        Show a progress bar on stderr.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The downloaded (or already present) files, in ``files`` order.
+
+    Raises
+    ------
+    CatalogError
+        A file with no known checksum, a download that fails ``retries`` times, or a checksum
+        mismatch.
     """
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
@@ -157,7 +211,29 @@ def build_subset(
     The full files in ``src_dir`` (``tyc2.dat.00``..``19``, gzipped or not) are first checked
     against their sha256. Lines are kept byte for byte, in the original order, and written
     with gzip level 9 and no name or time stamp (``gzip -n -9``), so the output is
-    reproducible. Returns counts and the sha256 of the uncompressed output.
+    reproducible.
+
+    Parameters
+    ----------
+    src_dir : str or os.PathLike
+        Folder with the full main catalogue.
+    out : str or os.PathLike
+        The gzipped subset file to write (atomically).
+    vt_max : float
+        Keep records with Tycho VT magnitude below this.
+    checksums : mapping of str to str, optional
+        Name -> sha256; None: :func:`known_checksums`.
+
+    Returns
+    -------
+    dict
+        ``out``, ``records`` (total kept), ``per_file`` (kept per input file) and
+        ``sha256_uncompressed`` of the output.
+
+    Raises
+    ------
+    CatalogError
+        ``out`` is a folder, or an input file is missing or has the wrong checksum.
     """
     src_dir = Path(src_dir)
     sums = dict(known_checksums() if checksums is None else checksums)

@@ -39,24 +39,49 @@ _SUPPL_RE = re.compile(r"^suppl_1\.dat(\.gz)?$")
 
 
 def embedded_dir() -> Path:
-    """Folder of the embedded subset (VT < 9.0 main records + all of Supplement-1)."""
+    """The folder of the embedded subset (VT < 9.0 main records and all of Supplement-1).
+
+    Returns
+    -------
+    pathlib.Path
+    """
     return Path(str(resources.files("starbench.catalog") / "data"))
 
 
 def user_catalog_dir() -> Path:
-    """Where ``starbench catalog fetch`` puts the full catalogue by default."""
+    """Where ``starbench catalog fetch`` puts the full catalogue by default (the user cache).
+
+    Returns
+    -------
+    pathlib.Path
+    """
     return Path(platformdirs.user_cache_dir("starbench")) / "tycho2"
 
 
 def cache_dir() -> Path:
-    """Where parsed tables are cached (``$STARBENCH_CACHE_DIR`` overrides)."""
+    """Where parsed tables and pattern databases are cached (``$STARBENCH_CACHE_DIR`` overrides).
+
+    Returns
+    -------
+    pathlib.Path
+    """
     env = os.environ.get("STARBENCH_CACHE_DIR")
     return Path(env) if env else Path(platformdirs.user_cache_dir("starbench")) / "parsed"
 
 
 @dataclass(frozen=True)
 class CatalogSource:
-    """The files a catalogue is read from, and which rule chose them."""
+    """The files a catalogue is read from, and which rule chose them.
+
+    Attributes
+    ----------
+    kind : str
+        ``"argument"``, ``"environment"``, ``"user-cache"`` or ``"embedded"``.
+    path : pathlib.Path
+        The file or folder given or found.
+    files : tuple of pathlib.Path
+        The Tycho-2 files read from it (the uncompressed copy where both X and X.gz exist).
+    """
 
     kind: str  # "argument", "environment", "user-cache", "embedded"
     path: Path
@@ -83,7 +108,22 @@ def _catalog_files(path: Path) -> tuple[Path, ...]:
 
 
 def resolve_source(catalog: str | os.PathLike[str] | None = None) -> CatalogSource:
-    """``catalog`` argument > ``$STARBENCH_CATALOG`` > user cache dir > embedded subset."""
+    """Which catalogue to read: ``catalog`` > ``$STARBENCH_CATALOG`` > user cache > embedded subset.
+
+    Parameters
+    ----------
+    catalog : str or os.PathLike, optional
+        A Tycho-2 file or a folder holding ``tyc2.dat[.NN][.gz]`` (and ``suppl_1.dat``).
+
+    Returns
+    -------
+    CatalogSource
+
+    Raises
+    ------
+    CatalogError
+        The path does not exist or holds no main-catalogue file.
+    """
     if catalog is not None:
         p = Path(catalog)
         return CatalogSource("argument", p, _catalog_files(p))

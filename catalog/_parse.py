@@ -55,6 +55,10 @@ COLUMNS = [
     "pos_epoch_yr",
     "mag_flag",
 ]
+"""The columns of a parsed catalogue table, in order: Tycho identifier, Hipparcos number,
+ICRS position (deg) and proper motion (mas/yr), BT/VT/Johnson V/B-V magnitudes, the source
+file kind, position and magnitude flags and the position's epoch (Julian year).
+"""
 
 
 class CatalogError(ValueError):
@@ -62,7 +66,26 @@ class CatalogError(ValueError):
 
 
 class CatalogFormatError(CatalogError):
-    """A record breaks the CDS byte-by-byte format."""
+    """A record breaks the CDS byte-by-byte format.
+
+    The message names everything needed to find the byte: ``FILE: line N, bytes a-b, field F:
+    RULE, got 'TEXT'``.
+
+    Attributes
+    ----------
+    file : str
+        The file name.
+    line : int
+        1-based line number.
+    columns : str
+        The byte columns, e.g. ``"bytes 124-129"``.
+    field : str
+        The ReadMe's field label.
+    text : str
+        The offending text.
+    rule : str
+        The rule it breaks.
+    """
 
     def __init__(self, file: str, line: int, columns: str, field: str, text: str, rule: str):
         self.file, self.line, self.columns = file, line, columns
@@ -147,11 +170,33 @@ def _column_text(mat: np.ndarray, first: int, last: int) -> pd.Series:
 def read_records(
     data: bytes, layout: RecordLayout, fname: str, *, errors: str = "raise"
 ) -> pd.DataFrame:
-    """Parse raw record bytes into a DataFrame of the ReadMe's labels (values validated).
+    """Parse raw record bytes into a DataFrame of the ReadMe's labels, every value validated.
 
-    Numeric fields become float64 (NaN where blank and allowed), flags stay strings. Rows that
-    break the format raise :class:`CatalogFormatError` (``errors="raise"``) or are dropped with
-    one :class:`CatalogWarning` giving the count (``errors="skip"``).
+    Numeric fields become float64 (NaN where blank and allowed), flags stay strings.
+
+    Parameters
+    ----------
+    data : bytes
+        The uncompressed file content.
+    layout : RecordLayout
+        :data:`TYC2_LAYOUT` or :data:`SUPPL1_LAYOUT`.
+    fname : str
+        File name used in error messages.
+    errors : {"raise", "skip"}
+        ``"raise"``: the first bad record raises; ``"skip"``: bad records are dropped with one
+        :class:`CatalogWarning` giving the count.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One column per field label, one row per kept record.
+
+    Raises
+    ------
+    CatalogFormatError
+        A record breaks the format (``errors="raise"``).
+    ValueError
+        ``errors`` is neither ``"raise"`` nor ``"skip"``.
     """
     import pandas as pd
     if errors not in ("raise", "skip"):
@@ -359,7 +404,27 @@ def parse_suppl1(data: bytes, fname: str, *, errors: str = "raise") -> pd.DataFr
 
 
 def parse_file(path: str | os.PathLike[str], *, errors: str = "raise") -> pd.DataFrame:
-    """Parse one Tycho-2 file (main or Supplement-1, gzipped or not)."""
+    """Parse one Tycho-2 file (main or Supplement-1, gzipped or not) into :data:`COLUMNS`.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file; its layout is told from its record length.
+    errors : {"raise", "skip"}
+        What to do with a malformed record (see :func:`read_records`).
+
+    Returns
+    -------
+    pandas.DataFrame
+        Positions ICRS; main records at J2000.0, Supplement-1 records propagated from J1991.25.
+
+    Raises
+    ------
+    CatalogError
+        The file is unreadable or of an unknown layout.
+    CatalogFormatError
+        A record breaks the format (``errors="raise"``).
+    """
     path = Path(path)
     data = _read_bytes(path)
     layout = layout_for(path, data)

@@ -40,17 +40,21 @@ log = logging.getLogger("starbench")
 
 # Bump when the layout or the meaning of the arrays changes: it is part of the cache key.
 PATTERN_DB_VERSION = "1"
-#: width of a ratio bin of the hash key; a look-up searches the 2^5 bins around a key, so any
-#: pattern whose ratios are within RATIO_BIN / 2 of the query's in every ratio is found
 RATIO_BIN = 0.01
-#: pattern size of successive scale levels grows by this factor
+"""Width of a ratio bin of the hash key. A look-up searches the 2^5 bins around a key, so any
+pattern whose ratios are all within RATIO_BIN / 2 of the query's is found.
+"""
 LEVEL_RATIO = 1.4
-#: the separation of pattern stars is set for about this many of them per (level size)^2
+"""Pattern size of successive scale levels grows by this factor."""
 PATTERN_STARS_PER_FOV = 30.0
-#: the range of ``stars_per_fov``: a pattern needs 4 stars in a field, and the number of
-#: patterns grows as ~stars_per_fov^4.7 (fov 10..30 deg, V < 7.5: 924 patterns at 4, 12.3
-#: million (294 MB, 61 s) at 30, over 10 min at 60), so 40 (~1 GB) is the most allowed
+"""Default pattern-star density: the separation is set for about this many pattern stars per
+(level size)^2.
+"""
 STARS_PER_FOV_RANGE = (4.0, 40.0)
+"""Allowed range of ``stars_per_fov``. A pattern needs 4 stars in a field, and the number of
+patterns grows as ~stars_per_fov^4.7 (fov 10..30 deg, V < 7.5: 924 patterns at 4, 12.3
+million (294 MB, 61 s to build) at 30), so 40 (~1 GB) is the most allowed.
+"""
 _N_BINS = int(math.ceil(1.0 / RATIO_BIN)) + 2
 
 
@@ -79,7 +83,17 @@ def pattern_keys(edges_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def key_of_bins(bins: np.ndarray) -> np.ndarray:
-    """int64 hash key of (n, 5) integer ratio bins."""
+    """The int64 hash key of integer ratio bins (base-``N`` digits, one per ratio).
+
+    Parameters
+    ----------
+    bins : array_like of int, shape (..., 5)
+        Bin index of each of the five ratios (ratio // :data:`RATIO_BIN`).
+
+    Returns
+    -------
+    numpy.ndarray of int64, shape (...)
+    """
     b = np.asarray(bins, dtype=np.int64)
     k = np.zeros(b.shape[:-1], dtype=np.int64)
     for i in range(5):
@@ -90,9 +104,18 @@ def key_of_bins(bins: np.ndarray) -> np.ndarray:
 def canonical_order(vecs: np.ndarray) -> np.ndarray:
     """Order the four stars of each pattern by distance from the pattern's mean direction.
 
-    ``vecs`` is (n, 4, 3) unit vectors (or (n, 4, 2) plane positions); returns (n, 4) indices.
     The same rule is applied to catalogue and image patterns, so the orders correspond (a
     near tie may swap two stars; the image-side check then rejects that candidate).
+
+    Parameters
+    ----------
+    vecs : array_like, shape (n, 4, 3) or (n, 4, 2)
+        Unit vectors, or plane positions, of each pattern's stars.
+
+    Returns
+    -------
+    numpy.ndarray of int, shape (n, 4)
+        Indices into axis 1, nearest the mean first.
     """
     v = np.asarray(vecs, dtype=float)
     c = v.mean(axis=1, keepdims=True)
@@ -148,10 +171,24 @@ class PatternDB:
 
     @property
     def fov_range_deg(self) -> tuple[float, float]:
+        """The (min, max) field of view the database was built for, degrees."""
         return float(self.meta["fov_min_deg"]), float(self.meta["fov_max_deg"])
 
     def lookup(self, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(query index, pattern index) of every pattern filed under one of ``keys``."""
+        """Every pattern filed under one of ``keys``.
+
+        Parameters
+        ----------
+        keys : array_like of int64
+            Hash keys (:func:`key_of_bins`).
+
+        Returns
+        -------
+        query : numpy.ndarray of int
+            Index into ``keys`` of each hit.
+        pattern : numpy.ndarray of int
+            Index of the pattern hit (into ``pattern_*``).
+        """
         keys = np.asarray(keys, dtype=np.int64).ravel()
         lo = np.searchsorted(self.pattern_key, keys, side="left")
         hi = np.searchsorted(self.pattern_key, keys, side="right")
@@ -258,7 +295,16 @@ def build_pattern_db(table, *, fov_min_deg: float, fov_max_deg: float, mag_limit
         Stars with V < mag_limit are used.
     stars_per_fov : float
         Target number of pattern stars per (level size)^2; their separation is
-        ``size / sqrt(stars_per_fov)``.
+        ``size / sqrt(stars_per_fov)``. Within :data:`STARS_PER_FOV_RANGE`.
+
+    Returns
+    -------
+    PatternDB
+
+    Raises
+    ------
+    ValueError
+        An input outside its range.
     """
     return _build(table, fov_min_deg, fov_max_deg, mag_limit, stars_per_fov)
 
@@ -388,9 +434,29 @@ def load_pattern_db(catalog=None, *, fov_min_deg: float, fov_max_deg: float,
 
     The cache is the folder ``cache_dir()/patterndb-KEY/`` (one ``.npy`` per array, read
     memory-mapped, and ``meta.json``) with KEY a hash of the catalogue files' sha256 (the
-    Parquet cache key), the build inputs and :data:`PATTERN_DB_VERSION`. A damaged cache, or
-    one whose recorded inputs are not these, is rebuilt, never trusted. ``timing`` (a dict)
-    receives ``seconds``, ``cached`` and ``path``.
+    Parquet cache key), the build inputs and the database layout version. A damaged cache, or
+    one whose recorded inputs are not these, is rebuilt, never trusted.
+
+    Parameters
+    ----------
+    catalog : str or os.PathLike, optional
+        Catalogue file or folder (:func:`resolve_source`); None: the default source.
+    fov_min_deg, fov_max_deg, mag_limit, stars_per_fov : float
+        As for :func:`build_pattern_db`.
+    use_cache : bool
+        Read and write the cache.
+    timing : dict, optional
+        Receives ``seconds``, ``cached`` (bool) and ``path``.
+
+    Returns
+    -------
+    PatternDB
+        With ``meta["path"]`` the cache folder.
+
+    Raises
+    ------
+    ValueError
+        An input outside its range.
     """
     from ._load import cache_dir, catalog_cache_key, load_tycho2, resolve_source
 

@@ -42,10 +42,26 @@ def _check_mag(value) -> float:
 def tangent_plane(ra_deg, dec_deg, ra0_deg: float, dec0_deg: float, roll_deg: float = 0.0):
     """Gnomonic coordinates in the sensor's image axes, in units of the focal length.
 
-    Returns ``(x, y, cos_sep)``: x to the right of the displayed image, y down, both
-    tan-projected; at roll 0 north is up (-y) and east left (-x); a positive roll turns north
-    counter-clockwise on the displayed image. ``cos_sep`` is the cosine of the angle to the
-    boresight (negative: behind the sensor).
+    x points to the right of the displayed image, y down, both tan-projected; at roll 0 north
+    is up (-y) and east left (-x); a positive roll turns north counter-clockwise on the
+    displayed image.
+
+    Parameters
+    ----------
+    ra_deg, dec_deg : array_like
+        Star positions, degrees.
+    ra0_deg, dec0_deg : float
+        Boresight (tangent point), degrees.
+    roll_deg : float
+        Roll about the boresight, degrees.
+
+    Returns
+    -------
+    x, y : numpy.ndarray
+        Tangent-plane coordinates, focal lengths (multiply by f / pixel pitch for pixels).
+    cos_sep : numpy.ndarray
+        Cosine of each star's angle to the boresight (negative: behind the sensor, where x and y
+        are meaningless).
     """
     u = radec_to_unit(ra_deg, dec_deg)
     a0, d0 = math.radians(ra0_deg), math.radians(dec0_deg)
@@ -60,11 +76,16 @@ def tangent_plane(ra_deg, dec_deg, ra0_deg: float, dec0_deg: float, roll_deg: fl
 
 
 class StarIndex:
-    """A catalogue table with a KD-tree on its J2000 unit vectors.
+    """A catalogue table with a KD-tree on its J2000 unit vectors, for repeated field queries.
 
     The tree is built at the second cone query: building it costs ~20x a brute-force
     scan of the unit vectors, so a process that asks once (``starbench render``) scans, and
     one that asks many times (sweeps, datasets) pays for the tree once.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A catalogue with :data:`~starbench.catalog.COLUMNS` (as :func:`load_tycho2` returns).
     """
 
     def __init__(self, table: pd.DataFrame):
@@ -80,6 +101,20 @@ class StarIndex:
         self._mean = (table["pos_flag"] == "mean").to_numpy()
 
     def cone_indices(self, ra_deg: float, dec_deg: float, radius_deg: float) -> np.ndarray:
+        """Row indices of the stars within ``radius_deg`` of (``ra_deg``, ``dec_deg``) at J2000.0.
+
+        Parameters
+        ----------
+        ra_deg, dec_deg : float
+            Cone centre, degrees.
+        radius_deg : float
+            Cone radius, degrees (clipped at 180).
+
+        Returns
+        -------
+        numpy.ndarray of int64
+            Ascending row indices into ``table``.
+        """
         centre = radec_to_unit(ra_deg, dec_deg)
         chord = 2.0 * math.sin(math.radians(min(radius_deg, 180.0)) / 2.0) * (1 + 1e-12)
         self._cone_queries += 1
@@ -112,8 +147,36 @@ class StarIndex:
 
         The square field is the sensor's: |x|, |y| <= tan(fov/2 + margin) in the tangent plane
         rotated by ``roll_deg`` (see :func:`tangent_plane`). Positions are propagated to
-        ``epoch`` (Julian year or astropy Time; default J2000.0) before the cut. The result is
-        sorted by V magnitude, brightest first.
+        ``epoch`` before the cut, so a star that moves into the field is found.
+
+        Parameters
+        ----------
+        ra_deg, dec_deg : float
+            Field centre, degrees (RA in -360..360, Dec in -90..90).
+        radius_deg : float, optional
+            Cone radius, degrees (0 < r <= 180). Give this or ``fov_deg``.
+        fov_deg : float, optional
+            Side of the square field, degrees (0 < fov <= 170; fov/2 * sqrt(2) + margin < 89).
+        roll_deg : float
+            Roll of the square field about the boresight, degrees.
+        mag_limit : float, optional
+            Keep stars with V < ``mag_limit``; None keeps all.
+        margin_deg : float
+            Extra angle added around the field, degrees (0..90).
+        epoch : float, str or astropy.time.Time, optional
+            Epoch of the returned positions (see :func:`epoch_to_jyear`); None: J2000.0.
+
+        Returns
+        -------
+        pandas.DataFrame
+            The selected rows, sorted by V magnitude (brightest first), with ``ra_deg``/``dec_deg``
+            (and ``pos_epoch_yr`` of mean positions) at ``epoch``.
+
+        Raises
+        ------
+        ValueError
+            An angle outside its range, both or neither of ``radius_deg`` and ``fov_deg``, or a
+            non-finite ``mag_limit``.
         """
         ra_deg = _check_angle("ra_deg", ra_deg, -360.0, 360.0)
         dec_deg = _check_angle("dec_deg", dec_deg, -90.0, 90.0)
@@ -163,14 +226,42 @@ class StarIndex:
         return out
 
 def query_field(table: pd.DataFrame, ra_deg: float, dec_deg: float, **kwargs) -> pd.DataFrame:
-    """One-off field query (builds a :class:`StarIndex`; keep one for repeated queries)."""
+    """One-off field query (builds a :class:`StarIndex`; keep one for repeated queries).
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        A catalogue table (:func:`load_tycho2`).
+    ra_deg, dec_deg : float
+        Field centre, degrees.
+    **kwargs
+        The keyword arguments of :meth:`StarIndex.query` (``radius_deg`` or ``fov_deg``,
+        ``roll_deg``, ``mag_limit``, ``margin_deg``, ``epoch``).
+
+    Returns
+    -------
+    pandas.DataFrame
+        The stars in the field, brightest first.
+    """
     return StarIndex(table).query(ra_deg, dec_deg, **kwargs)
 
 
 @lru_cache(maxsize=2)
 def star_index_for(catalog):
-    """The :class:`StarIndex` of a catalogue source (None: the embedded one), built once per
-    process for the last two sources (``star_index_for.cache_clear()`` drops them)."""
+    """The :class:`StarIndex` of a catalogue source, built once per process.
+
+    The last two sources are kept (``star_index_for.cache_clear()`` drops them), so a sweep over
+    many scenes of one catalogue loads and indexes it once.
+
+    Parameters
+    ----------
+    catalog : str, os.PathLike or None
+        A catalogue file or folder; None: the source :func:`resolve_source` picks.
+
+    Returns
+    -------
+    StarIndex
+    """
     from ._load import load_tycho2
 
     return StarIndex(load_tycho2(catalog))

@@ -17,6 +17,25 @@ __all__ = ["Field", "RecordLayout", "TYC2_LAYOUT", "SUPPL1_LAYOUT"]
 
 @dataclass(frozen=True)
 class Field:
+    """One field of a record layout, as the CDS ReadMe's byte-by-byte description gives it.
+
+    Attributes
+    ----------
+    label : str
+        The ReadMe's label (``"VTmag"``).
+    first, last : int
+        1-based inclusive byte columns.
+    fmt : str
+        Fortran format (``I4``, ``F12.8``, ``A1``).
+    nullable : bool
+        Blank allowed.
+    lo, hi : float or None
+        Allowed range (the ReadMe's ``[a,b]``, or the physically possible one).
+    choices : str or None
+        Allowed characters of an ``A1`` flag.
+    hi_open : bool
+        The value must be below ``hi`` (RA < 360).
+    """
     label: str
     first: int  # 1-based first byte
     last: int  # 1-based last byte (inclusive)
@@ -29,10 +48,12 @@ class Field:
 
     @property
     def width(self) -> int:
+        """Width of the field in bytes."""
         return self.last - self.first + 1
 
     @property
     def kind(self) -> str:
+        """The format's type letter: ``I``, ``F`` or ``A``."""
         return self.fmt[0]
 
     @property
@@ -47,17 +68,48 @@ class Field:
 
     @property
     def columns(self) -> str:
+        """The byte columns as an error message names them (``bytes 124-129``)."""
         return f"bytes {self.first}-{self.last}" if self.last > self.first else f"byte {self.first}"
 
 
 @dataclass(frozen=True)
 class RecordLayout:
+    """The byte layout of one kind of Tycho-2 record.
+
+    Attributes
+    ----------
+    name : str
+        The file it describes (``"tyc2.dat"``).
+    record_length : int
+        Bytes per record, without the newline.
+    fields : tuple of Field
+        The fields, in byte order.
+    space_separators : tuple of int
+        1-based bytes whose separator is a space (inside the TYC identifier); all other bytes
+        outside a field must be ``|``.
+    """
     name: str
     record_length: int
     fields: tuple[Field, ...]
     space_separators: tuple[int, ...] = (5, 11)
 
     def field(self, label: str) -> Field:
+        """The field labelled ``label``.
+
+        Parameters
+        ----------
+        label : str
+            The ReadMe's label.
+
+        Returns
+        -------
+        Field
+
+        Raises
+        ------
+        KeyError
+            The layout has no such field.
+        """
         for f in self.fields:
             if f.label == label:
                 return f
@@ -76,6 +128,7 @@ class RecordLayout:
         }
 
     def compiled(self) -> dict[str, re.Pattern[str]]:
+        """Field label -> compiled :attr:`Field.regex`."""
         return {f.label: re.compile(f.regex) for f in self.fields}
 
 
@@ -121,6 +174,7 @@ TYC2_LAYOUT = RecordLayout(
         Field("corr", 203, 206, "F4.1", lo=-1.0, hi=1.0),
     ),
 )
+"""The main catalogue's records (ReadMe: "Byte-by-byte Description of file: tyc2.dat")."""
 
 # suppl_1.dat (ReadMe: "Byte-by-byte Description of file: suppl_1.dat, suppl_2.dat")
 SUPPL1_LAYOUT = RecordLayout(
@@ -151,3 +205,4 @@ SUPPL1_LAYOUT = RecordLayout(
         Field("CCDM", 122, 122, "A1"),
     ),
 )
+"""Supplement-1's records (ReadMe: "Byte-by-byte Description of file: suppl_1.dat")."""
