@@ -57,8 +57,10 @@ def tangent_plane(ra_deg, dec_deg, ra0_deg: float, dec0_deg: float, roll_deg: fl
 
     Returns
     -------
-    x, y : numpy.ndarray
-        Tangent-plane coordinates, focal lengths (multiply by f / pixel pitch for pixels).
+    x : numpy.ndarray
+        Tangent-plane coordinate to the right, focal lengths (times f / pixel pitch: px).
+    y : numpy.ndarray
+        Tangent-plane coordinate downwards, focal lengths.
     cos_sep : numpy.ndarray
         Cosine of each star's angle to the boresight (negative: behind the sensor, where x and y
         are meaningless).

@@ -105,8 +105,22 @@ def wcs_from_directions(x_px, y_px, icrs_xyz, *, width_px: int, height_px: int,
 
 
 def camera_wcs(camera, matrix):
-    """The WCS of a :class:`~starbench.sim.PinholeCamera` at ``matrix``: exact TAN for an
-    ideal pinhole, TAN-SIP fitted to a grid of true directions for a distorted one."""
+    """The WCS of a camera at attitude ``matrix``.
+
+    Exact TAN for an ideal pinhole; for a distorted camera, TAN-SIP (degree 4) fitted to a
+    24 x 24 grid of its true directions.
+
+    Parameters
+    ----------
+    camera : starbench.scenes.Camera
+        The camera (intrinsics and distortion).
+    matrix : array_like, shape (3, 3)
+        Sensor-from-ICRS attitude (``b = A r``).
+
+    Returns
+    -------
+    astropy.wcs.WCS
+    """
     w, h = camera.width_px, camera.height_px
     if not camera.is_distorted:
         return tan_wcs(matrix, focal_length_px=camera.focal_length_px, width_px=w,
@@ -118,9 +132,28 @@ def camera_wcs(camera, matrix):
 
 
 def write_fits_image(path, image, wcs=None, *, header_cards: dict | None = None) -> Path:
-    """Write ``image`` as a FITS primary HDU with ``wcs`` (and SIP) in its header, atomically
-    (a temporary name in the same folder, then renamed). ``header_cards``: extra keywords
-    (8 characters, values str / int / float / bool)."""
+    """Write ``image`` as a FITS primary HDU with ``wcs`` (and SIP) in its header, atomically.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Ends in ``.fits``, ``.fit`` or ``.fts``.
+    image : array_like
+        The image data.
+    wcs : astropy.wcs.WCS, optional
+        Written into the header (relaxed: SIP kept).
+    header_cards : dict, optional
+        Extra keywords (8 characters; values str, int, float or bool).
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    ValueError
+        The path has no FITS suffix.
+    """
     from astropy.io import fits
 
     path = Path(path)
@@ -134,8 +167,19 @@ def write_fits_image(path, image, wcs=None, *, header_cards: dict | None = None)
 
 
 def write_hdu(path, hdu) -> Path:
-    """Write one FITS HDU (an image, or a header only: astrometry.net's ``.wcs``) atomically:
-    a temporary name in the same folder, then renamed."""
+    """Write one FITS HDU atomically: to a temporary name in the same folder, then renamed.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The target file.
+    hdu : astropy.io.fits HDU
+        An image, or a header only (astrometry.net's ``.wcs``).
+
+    Returns
+    -------
+    pathlib.Path
+    """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.starbench-tmp.{os.getpid()}")
     try:
@@ -148,10 +192,32 @@ def write_hdu(path, hdu) -> Path:
 
 
 def write_fits_frame(path, frame, noisy_dn, scene, *, extra_meta: dict | None = None):
-    """``starbench render --out F.fits``: the noisy frame (DN, float32) with its true WCS at
-    the frame's reference instant (``q_icrs_from_sensor_ref``: mid-exposure, mid-frame for a
-    rolling read-out), TAN for an ideal pinhole and TAN-SIP for a distorted lens
-    (:func:`camera_wcs`), and the labels as Parquet beside it (same stem). Returns both paths.
+    """Write a rendered frame as FITS (``starbench render --out F.fits``) with its labels beside it.
+
+    The noisy frame (DN, float32) gets its true WCS at the frame's reference instant
+    (``q_icrs_from_sensor_ref``: mid-exposure, mid-frame for a rolling read-out), TAN for an
+    ideal pinhole and TAN-SIP for a distorted lens (:func:`camera_wcs`); the labels go to
+    Parquet with the same stem.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The FITS file.
+    frame : Frame
+        The rendered frame (its labels and metadata).
+    noisy_dn : numpy.ndarray
+        The noisy read-out, DN.
+    scene : starbench.scenes.Scene
+        The scene rendered (for the camera).
+    extra_meta : dict, optional
+        Added to the metadata stored in the header.
+
+    Returns
+    -------
+    fits_path : pathlib.Path
+        The FITS frame.
+    labels_path : pathlib.Path
+        The labels (``.parquet``).
     """
     import json
 

@@ -31,15 +31,38 @@ _LEGACY_DEFECT_COLUMNS = {"row", "col", "kind", "charge_e"}
 #: the names of starbench's temporary files (what a clean-up may remove)
 TEMPORARY_TAG = ".starbench-tmp."
 TEMPORARY_GLOB = f".*{TEMPORARY_TAG}*"
+"""Glob of starbench's temporary files (:func:`temporary_path`), for cleaning up after a killed
+run.
+"""
 
 
 def labels_path(exr_path: str | os.PathLike[str]) -> Path:
+    """The label table's path beside a frame: ``FRAME.exr`` -> ``FRAME.parquet``.
+
+    Parameters
+    ----------
+    exr_path : str or os.PathLike
+
+    Returns
+    -------
+    pathlib.Path
+    """
     return Path(exr_path).with_suffix(".parquet")
 
 
 def temporary_path(path: str | os.PathLike[str]) -> Path:
-    """The temporary name ``path`` is written under before its rename: ``.NAME.starbench-tmp.PID``
-    in the same folder (a rename within one file system is atomic)."""
+    """The temporary name ``path`` is written under before its rename: ``.NAME.starbench-tmp.PID``.
+
+    It lies in the same folder, since a rename within one file system is atomic.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+
+    Returns
+    -------
+    pathlib.Path
+    """
     path = Path(path)
     return path.with_name(f".{path.name}{TEMPORARY_TAG}{os.getpid()}")
 
@@ -49,6 +72,13 @@ def check_output_paths(*paths: str | os.PathLike[str], option: str = "--out") ->
 
     Each must not be an existing folder, and the nearest existing folder above it must be a
     writable folder (on a file system that takes new files: not ``/proc`` or ``/sys``).
+
+    Parameters
+    ----------
+    *paths : str or os.PathLike
+        The files to be written.
+    option : str
+        The command-line option named in the error.
 
     Raises
     ------
@@ -75,10 +105,20 @@ def check_output_paths(*paths: str | os.PathLike[str], option: str = "--out") ->
 
 def check_frame_siblings(path: str | os.PathLike[str], *suffixes: str,
                          option: str = "--out") -> None:
-    """Fail unless the files ``write_frame(path, ...)`` writes beside ``path`` (FRAME.parquet
-    and FRAME<suffix> for each of ``suffixes``) are absent or starbench's own (a frame's labels
-    or tables: Parquet with starbench's schema metadata), so a user's ``notes.parquet`` is
-    not overwritten by ``render --out notes.exr``.
+    """Fail unless the files written beside a frame are absent or starbench's own.
+
+    ``write_frame(path, ...)`` writes FRAME.parquet and FRAME<suffix> for each of ``suffixes``;
+    each must be absent or a starbench frame's file (Parquet with starbench's schema metadata),
+    so a user's ``notes.parquet`` is not overwritten by ``render --out notes.exr``.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The frame (``FRAME.exr``).
+    *suffixes : str
+        Further sibling suffixes (``".defects.parquet"``).
+    option : str
+        The command-line option named in the error.
 
     Raises
     ------
@@ -103,10 +143,10 @@ def check_frame_siblings(path: str | os.PathLike[str], *suffixes: str,
 
 
 class AtomicFiles:
-    """Write several files as one step: each under its :func:`temporary_path`, renamed into
-    place only when all were written; on any error the temporary files are removed and no
-    final file is touched.
+    """Write several files as one step.
 
+    Each file is written under its :func:`temporary_path` and renamed into place only when all
+    were written; on any error the temporary files are removed and no final file is touched.
     ``with AtomicFiles() as files: tmp = files.add(final); write(tmp)``.
     """
 
@@ -114,6 +154,17 @@ class AtomicFiles:
         self._pending: list[tuple[Path, Path]] = []
 
     def add(self, final: str | os.PathLike[str]) -> Path:
+        """Register ``final`` and return the temporary path to write it to.
+
+        Parameters
+        ----------
+        final : str or os.PathLike
+            Where the file should end up.
+
+        Returns
+        -------
+        pathlib.Path
+        """
         final = Path(final)
         tmp = temporary_path(final)
         self._pending.append((tmp, final))
@@ -144,25 +195,37 @@ class AtomicFiles:
 def write_frame(path: str | os.PathLike[str], frame: Frame, noisy_dn: np.ndarray | None = None,
                 *, extra_meta: dict | None = None,
                 extra_tables: dict[str, pd.DataFrame] | None = None) -> tuple[Path, Path]:
-    """Write FRAME.exr (+ FRAME.parquet). Returns both paths.
+    """Write FRAME.exr (the clean frame, and the noisy one) and FRAME.parquet (the labels).
 
-    Parameters
-    ----------
-    path : path
-        ``FRAME.exr``; the labels go to ``FRAME.parquet``.
-    frame, noisy_dn
-        The frame and its noisy read-out (DN), or None.
-    extra_meta : dict, optional
-        Added to the metadata header.
-    extra_tables : dict, optional
-        ``{suffix: DataFrame}`` written beside as ``FRAME<suffix>`` (``".defects.parquet"``)
-        in the same step.
-
-    Notes
-    -----
     Every target is checked first (:func:`check_output_paths`); then each file is written to
     its temporary name and all are renamed into place at the end, so a failure leaves no file
     changed and no temporary file behind.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        ``FRAME.exr``; the labels go to ``FRAME.parquet``.
+    frame : Frame
+        The rendered frame.
+    noisy_dn : numpy.ndarray, optional
+        Its noisy read-out, DN; None writes the clean frame only.
+    extra_meta : dict, optional
+        Added to the metadata header.
+    extra_tables : dict of str to pandas.DataFrame, optional
+        ``{suffix: table}`` written beside as ``FRAME<suffix>`` (``".defects.parquet"``)
+        in the same step.
+
+    Returns
+    -------
+    exr_path : pathlib.Path
+        The frame.
+    labels_path : pathlib.Path
+        The labels (``.parquet``).
+
+    Raises
+    ------
+    ValueError
+        ``path`` does not end in ``.exr``.
     """
     import OpenEXR
 
@@ -259,6 +322,18 @@ def read_frame(path: str | os.PathLike[str]) -> tuple[Frame, np.ndarray | None]:
 
 
 def jsonable(o):
+    """A JSON-serialisable stand-in for ``o`` (numpy scalars and arrays; anything else as str).
+
+    For ``json.dumps(..., default=jsonable)``.
+
+    Parameters
+    ----------
+    o : object
+
+    Returns
+    -------
+    int, float, list or str
+    """
     if isinstance(o, np.integer):
         return int(o)
     if isinstance(o, np.floating):

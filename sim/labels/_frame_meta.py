@@ -46,7 +46,24 @@ def readout_meta(scene: Scene) -> dict:
 
 
 def frame_meta(scene: Scene, *, seed, renderer: str) -> dict:
-    """Frame metadata: scene, attitude quaternions at start/mid/end, omega, seed, version."""
+    """A frame's metadata (the EXR header, ``Frame.meta``).
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        The scene rendered.
+    seed : int or None
+        The frame's seed.
+    renderer : str
+        The renderer's name.
+
+    Returns
+    -------
+    dict
+        The scene as a dict, the ICRS-from-sensor quaternions at start, mid, end and the
+        reference instant, row timing, omega (rad/s), exposure (s), the noise settings, seed,
+        starbench version, units and the pixel convention.
+    """
     import copy
 
     T = scene.sensor.exposure_s

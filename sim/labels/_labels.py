@@ -21,6 +21,11 @@ LABEL_COLUMNS = [
     "x_centroid_px", "y_centroid_px", "trail_length_px", "in_frame_fraction", "peak_e",
     "peak_snr", "t_first_s", "t_last_s",
 ]
+"""The label table's columns: catalogue entry (Tycho id, RA/Dec in deg, V), signal (e-), the
+star's pixel position at exposure start, mid and end and its pixel-sampled centroid, trail
+length and in-frame fraction, clean peak (e-) and peak SNR, and the first and last instants
+the star's rows integrate (s).
+"""
 
 
 def pixel_sampled_centroid(coord, marginal_cdf, oversample: float, centre_px: float,

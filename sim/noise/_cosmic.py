@@ -17,14 +17,27 @@ __all__ = ["cosmic_charge", "cosmic_hits"]
 
 
 def cosmic_hits(scene: Scene, shape=None, rng=None):
-    """Cosmic-ray tracks of one exposure (a DataFrame, one row per particle).
+    """Cosmic-ray tracks of one exposure, one row per particle.
 
     Count ~ Poisson(rate x array area x T); entry point uniform on the array; azimuth
     uniform; zenith angle of an isotropic flux through a plane, p(theta) ~ cos theta
     sin theta (cos theta = sqrt(u)); the track crosses the sensitive depth d, so its length
     on the array is d tan theta and its path in silicon d / cos theta; charge = path x
-    ``cosmic_e_per_um`` x a Landau-like (Moyal, scale 0.2) fluctuation. Columns: x0_px,
-    y0_px, x1_px, y1_px, theta_deg, charge_e.
+    ``cosmic_e_per_um`` x a Landau-like (Moyal, scale 0.2) fluctuation.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        Sensor (``cosmic_rate_cm2_s``, pixel pitch, depth, ``cosmic_e_per_um``, exposure).
+    shape : tuple of int, optional
+        (height, width) in pixels; None: the sensor's.
+    rng : numpy.random.Generator or int, optional
+        Randomness (anything ``numpy.random.default_rng`` takes).
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns x0_px, y0_px, x1_px, y1_px (track ends), theta_deg (zenith angle), charge_e.
     """
     import pandas as pd
 
@@ -54,9 +67,25 @@ def cosmic_hits(scene: Scene, shape=None, rng=None):
 
 
 def cosmic_charge(hits, shape) -> tuple[np.ndarray, np.ndarray]:
-    """(flat pixel indices, e-) of the charge the tracks leave: each track sampled every
-    0.25 px, its charge shared equally between the samples and split bilinearly between the
-    four nearest pixel centres; charge falling off the array is lost."""
+    """The charge cosmic-ray tracks leave on the pixels.
+
+    Each track is sampled every 0.25 px, its charge shared equally between the samples and split
+    bilinearly between the four nearest pixel centres; charge falling off the array is lost.
+
+    Parameters
+    ----------
+    hits : pandas.DataFrame
+        Tracks as :func:`cosmic_hits` returns them.
+    shape : tuple of int
+        (height, width) of the frame, pixels.
+
+    Returns
+    -------
+    index : numpy.ndarray of int64
+        Flat pixel indices.
+    charge_e : numpy.ndarray of float
+        Charge deposited at each index, e- (indices may repeat: add with ``numpy.add.at``).
+    """
     h, w = shape
     idx_all, val_all = [], []
     for x0, y0, x1, y1, q in hits[["x0_px", "y0_px", "x1_px", "y1_px", "charge_e"]].itertuples(

@@ -30,8 +30,8 @@ from ._noise import apply_noise
 __all__ = ["CALIBRATIONS", "calibration_for", "dark_scale", "master_dark", "master_dark_cached",
            "master_flat"]
 
-#: calibrations of a simulated frame: none, a master dark, a master dark and flat
 CALIBRATIONS = ("none", "dark", "dark+flat")
+"""Calibrations a simulated frame can get: none, a master dark, a master dark and flat."""
 
 
 def _check_n(n_frames) -> int:
@@ -57,6 +57,31 @@ def _stack_mean(frames: np.ndarray, clip_sigma: float) -> np.ndarray:
 
 @lru_cache(maxsize=4)
 def master_dark_cached(sensor, noise, n_frames: int, seed: int, clip_sigma: float):
+    """The master dark of one sensor and noise setting, cached (the 4 most recent).
+
+    The work behind :func:`master_dark`, keyed by hashable frozen configs so that a sweep over
+    frames of one sensor averages its dark exposures once. The array is read-only.
+
+    Parameters
+    ----------
+    sensor : starbench.scenes.Sensor
+        The sensor as the dark exposures see it (no sky; temperature and exposure already
+        applied to its dark current).
+    noise : starbench.scenes.Noise
+        The noise model (its ``sensor_seed`` fixes the patterns).
+    n_frames : int
+        Dark exposures averaged.
+    seed : int
+        Seed of the exposures' temporal noise.
+    clip_sigma : float
+        Values more than this many temporal rms above a pixel's median are left out (cosmic
+        rays).
+
+    Returns
+    -------
+    numpy.ndarray of float32
+        The master dark, DN, shape (height_px, width_px).
+    """
     scene = Scene(sensor=sensor, noise=noise)
     shape = (sensor.height_px, sensor.width_px)
     zeros = np.zeros(shape, np.float32)
@@ -70,9 +95,32 @@ def master_dark_cached(sensor, noise, n_frames: int, seed: int, clip_sigma: floa
 
 def dark_scale(delta_c: float, exposure_s: float, frame_exposure_s: float,
                doubling_c: float) -> float:
-    """Dark signal of a dark exposure taken ``delta_c`` degrees C warmer and ``exposure_s``
-    long over that of a frame of ``frame_exposure_s``: ``2^(delta_c / doubling_c)
-    exposure_s / frame_exposure_s`` (dark current doubling every ``doubling_c`` degrees C)."""
+    """Dark signal of a dark exposure over that of the frame it calibrates.
+
+    ``2^(delta_c / doubling_c) * exposure_s / frame_exposure_s``: dark current doubles every
+    ``doubling_c`` degrees C and grows linearly with exposure.
+
+    Parameters
+    ----------
+    delta_c : float
+        How much warmer the dark exposure is than the frame, degrees C.
+    exposure_s : float
+        Exposure of the dark frame, seconds (> 0).
+    frame_exposure_s : float
+        Exposure of the frame, seconds (> 0).
+    doubling_c : float
+        Temperature step that doubles the dark current, degrees C (> 0).
+
+    Returns
+    -------
+    float
+        The ratio.
+
+    Raises
+    ------
+    ValueError
+        A time or the doubling step is not finite and positive.
+    """
     for name, v in (("exposure_s", exposure_s), ("frame_exposure_s", frame_exposure_s),
                     ("doubling_c", doubling_c)):
         if not (np.isfinite(v) and v > 0):
@@ -83,10 +131,10 @@ def dark_scale(delta_c: float, exposure_s: float, frame_exposure_s: float,
 
 def master_dark(scene, n_frames: int | None = None, *, seed: int = 0,
                 clip_sigma: float = 6.0) -> np.ndarray:
-    """Master dark (DN, float32, read-only) of the scene's sensor: the mean of ``n_frames``
-    dark exposures (default ``starbench.sim.MASTER_DARK_FRAMES``; no sky or stray light)
-    with cosmic-ray values left out (module notes). Cached per sensor, noise settings, N
-    and seed.
+    """Master dark of the scene's sensor: the mean of ``n_frames`` dark exposures.
+
+    No sky or stray light reaches the dark exposures, and cosmic-ray values are left out of the
+    mean (module notes). Cached per sensor, noise settings, N and seed.
 
     The dark exposures are taken ``noise.dark_cal_delta_c`` degrees C warmer than the frame
     and ``noise.dark_cal_exposure_s`` long (0: the frame's exposure): their dark current and
@@ -95,6 +143,27 @@ def master_dark(scene, n_frames: int | None = None, *, seed: int = 0,
     that ratio, as an on-board calibration scales its dark to the frame's temperature and
     exposure (its temporal noise is scaled with it; hot pixels capped at the full well do not
     scale); otherwise it is subtracted as it is (the frame keeps 1 - ratio of its pattern).
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        Its sensor and noise model are used.
+    n_frames : int, optional
+        Dark exposures averaged; None: :data:`~starbench.sim.MASTER_DARK_FRAMES`.
+    seed : int
+        Seed of the exposures' temporal noise.
+    clip_sigma : float
+        Cosmic-ray rejection threshold, temporal rms above the pixel's median.
+
+    Returns
+    -------
+    numpy.ndarray of float32
+        The master dark, DN, read-only, shape (height_px, width_px).
+
+    Raises
+    ------
+    ValueError
+        ``n_frames`` is not a positive integer.
     """
     n = _check_n(MASTER_DARK_FRAMES if n_frames is None else n_frames)
     s, nz = scene.sensor, scene.noise

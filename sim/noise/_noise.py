@@ -56,7 +56,25 @@ __all__ = ["apply_noise", "apply_noise_direct", "fixed_patterns", "check_frame",
 
 
 def check_frame(image, name: str = "clean_e") -> np.ndarray:
-    """A 2-D, finite, non-negative array, or a ValueError naming what is wrong."""
+    """Check a clean frame: a 2-D, numeric, finite, non-negative array.
+
+    Parameters
+    ----------
+    image : array_like
+        The frame, e-.
+    name : str
+        The parameter name used in the error message.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``image`` as an array (not copied).
+
+    Raises
+    ------
+    ValueError
+        Naming what is wrong (shape, dtype, NaN/inf or negative values).
+    """
     a = np.asarray(image)
     if a.ndim != 2:
         msg = f"{name} must be a 2-D array, got shape {a.shape}"
@@ -122,9 +140,25 @@ def _compute_patterns(seed: int, shape: tuple[int, int], prnu_frac: float, dark_
 
 
 def fixed_patterns(scene: Scene, shape=None) -> tuple[np.ndarray, np.ndarray]:
-    """(PRNU gain map, mean dark signal in whole e- over the exposure, int32): fixed for one
-    sensor (``noise.sensor_seed``), the same in every frame; terms switched off give 1, 0.
-    The dark map includes the hot pixels (``hot_pixel_fraction`` > 0)."""
+    """The sensor's fixed patterns: the same in every frame of one sensor (``noise.sensor_seed``).
+
+    The dark map includes the hot pixels (``hot_pixel_fraction`` > 0); terms switched off give a
+    gain of 1 and a dark signal of 0.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        Sensor and noise model.
+    shape : tuple of int, optional
+        (height, width) in pixels; None: the sensor's.
+
+    Returns
+    -------
+    prnu_gain : numpy.ndarray of float
+        Per-pixel gain (PRNU), mean 1.
+    dark_e : numpy.ndarray of int32
+        Mean dark signal over the exposure, whole e- per pixel.
+    """
     s, nz = scene.sensor, scene.noise
     shape = (s.height_px, s.width_px) if shape is None else tuple(shape)
     dark_e = s.dark_current_e_s * s.exposure_s if nz.dark else 0.0
@@ -138,7 +172,20 @@ def fixed_patterns(scene: Scene, shape=None) -> tuple[np.ndarray, np.ndarray]:
 
 
 def hot_pixel_mask(scene: Scene, shape=None) -> np.ndarray:
-    """Pixels whose mean dark signal is >= ``hot_pixel_min_factor`` x the mean (bool)."""
+    """The hot pixels: mean dark signal at least ``hot_pixel_min_factor`` times the sensor's mean.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        Sensor and noise model.
+    shape : tuple of int, optional
+        (height, width) in pixels; None: the sensor's.
+
+    Returns
+    -------
+    numpy.ndarray of bool
+        True at hot pixels (all False when the sensor has none or no dark current).
+    """
     s = scene.sensor
     _, dark = fixed_patterns(scene, shape)
     mean_e = s.dark_current_e_s * s.exposure_s
@@ -190,8 +237,21 @@ def _sky_map(shape: tuple[int, int], sky_e: float, gx_e: float, gy_e: float) -> 
 
 
 def sky_map(scene: Scene, shape=None) -> np.ndarray | float:
-    """The sky background's mean (e-) per pixel over the exposure: a float when uniform, a
-    whole-e- map (:func:`_sky_map`) with a stray-light gradient."""
+    """The sky background's mean per pixel over the exposure, e-.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        Sensor (sky level and stray-light gradient) and noise model.
+    shape : tuple of int, optional
+        (height, width) in pixels; None: the sensor's.
+
+    Returns
+    -------
+    float or numpy.ndarray
+        A float when the sky is uniform (0 without shot noise), else a whole-e- map with the
+        stray-light gradient.
+    """
     s, nz = scene.sensor, scene.noise
     shape = (s.height_px, s.width_px) if shape is None else tuple(shape)
     T = s.exposure_s

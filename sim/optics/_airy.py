@@ -42,8 +42,10 @@ __all__ = [
     "oversample_for",
 ]
 
-#: Airy light kept inside the table's radius (the brief's floor: >= 99 %)
 AIRY_ENERGY_INSIDE = 0.99
+"""Fraction of the Airy light kept inside a diffraction table's radius; the table is
+normalised to 1, so the 1 % beyond is put back inside.
+"""
 #: sub-samples per table cell and axis for the Airy cell averages (at least; more where the
 #: cells are wider than lambda f / D / CELLS_PER_FEATURE)
 AIRY_SUBSAMPLE = 4
@@ -57,7 +59,29 @@ MAX_TABLE_CELLS = 4096
 
 def airy_scale_px(*, wavelength_nm: float, aperture_mm: float, focal_length_mm: float,
                   pixel_pitch_um: float) -> float:
-    """lambda f / D in pixels: the Airy pattern's length unit (first dark ring at 1.22 x)."""
+    """lambda f / D in pixels: the Airy pattern's length unit (first dark ring at 1.22 x).
+
+    Parameters
+    ----------
+    wavelength_nm : float
+        Wavelength, nm.
+    aperture_mm : float
+        Entrance-pupil diameter D, mm.
+    focal_length_mm : float
+        Focal length f, mm.
+    pixel_pitch_um : float
+        Pixel pitch, µm.
+
+    Returns
+    -------
+    float
+        lambda f / D, px.
+
+    Raises
+    ------
+    ValueError
+        An input is not finite and positive.
+    """
     for name, value in (("wavelength_nm", wavelength_nm), ("aperture_mm", aperture_mm),
                         ("focal_length_mm", focal_length_mm),
                         ("pixel_pitch_um", pixel_pitch_um)):
@@ -70,8 +94,22 @@ def airy_scale_px(*, wavelength_nm: float, aperture_mm: float, focal_length_mm: 
 
 
 def airy_intensity(r_px, scale_px: float) -> np.ndarray:
-    """The Airy PSF at radius ``r_px`` (per px^2, unit integral): k^2/(4 pi) [2 J1(kr)/(kr)]^2,
-    k = pi / scale_px (Born & Wolf Eq. 8.5(14))."""
+    """The Airy PSF of a circular aperture at radius ``r_px``, normalised to unit integral.
+
+    k^2/(4 pi) [2 J1(kr)/(kr)]^2 with k = pi / scale_px (Born & Wolf Eq. 8.5(14)).
+
+    Parameters
+    ----------
+    r_px : float or array_like
+        Radius from the centre, px.
+    scale_px : float
+        lambda f / D, px (:func:`airy_scale_px`).
+
+    Returns
+    -------
+    numpy.ndarray
+        Intensity per px^2.
+    """
     from scipy.special import j1
 
     k = math.pi / scale_px
@@ -83,8 +121,22 @@ def airy_intensity(r_px, scale_px: float) -> np.ndarray:
 
 
 def airy_encircled_energy(r_px, scale_px: float) -> np.ndarray:
-    """Fraction of the Airy light within radius ``r_px``: 1 - J0(v)^2 - J1(v)^2,
-    v = pi r / scale_px (Born & Wolf Eq. 8.5(21))."""
+    """Fraction of the Airy light within radius ``r_px``.
+
+    1 - J0(v)^2 - J1(v)^2 with v = pi r / scale_px (Born & Wolf Eq. 8.5(21)).
+
+    Parameters
+    ----------
+    r_px : float or array_like
+        Radius, px.
+    scale_px : float
+        lambda f / D, px.
+
+    Returns
+    -------
+    numpy.ndarray
+        Encircled energy in [0, 1).
+    """
     from scipy.special import j0, j1
 
     v = math.pi * np.asarray(r_px, dtype=float) / scale_px
@@ -92,7 +144,25 @@ def airy_encircled_energy(r_px, scale_px: float) -> np.ndarray:
 
 
 def airy_radius_for_energy(energy: float, scale_px: float) -> float:
-    """Smallest radius (px) holding ``energy`` of the Airy light (EE rises monotonically)."""
+    """Smallest radius holding ``energy`` of the Airy light (encircled energy rises monotonically).
+
+    Parameters
+    ----------
+    energy : float
+        Fraction of the light, in (0, 1).
+    scale_px : float
+        lambda f / D, px.
+
+    Returns
+    -------
+    float
+        Radius, px.
+
+    Raises
+    ------
+    ValueError
+        ``energy`` is outside (0, 1).
+    """
     from scipy.optimize import brentq
 
     if not (0.0 < energy < 1.0):
@@ -112,9 +182,25 @@ def _j0j1(v: float) -> float:
 
 def oversample_for(scale_px: float, *, pillbox_radius_px: float = 0.0,
                    sigma_px: float = 0.0) -> int:
-    """Cells per px: ``CELLS_PER_FEATURE`` cells across the widest of lambda f / D, sigma and
-    1/16 of the disk radius (the narrowest feature the sum keeps: a wider Gaussian or disk
-    smooths the Airy core away), within [``OVERSAMPLE_MIN``, ``OVERSAMPLE_MAX``]."""
+    """Table cells per pixel for a diffraction PSF.
+
+    ``CELLS_PER_FEATURE`` (16) cells across the widest of lambda f / D, sigma and 1/16 of the disk
+    radius: the narrowest feature the sum keeps, since a wider Gaussian or disk smooths the Airy
+    core away. Clipped to the renderer's oversampling range.
+
+    Parameters
+    ----------
+    scale_px : float
+        lambda f / D, px.
+    pillbox_radius_px : float
+        Defocus-disk radius, px (0: none).
+    sigma_px : float
+        Gaussian sigma, px (0: none).
+
+    Returns
+    -------
+    int
+    """
     feature = max(scale_px, sigma_px, pillbox_radius_px / 16.0)
     os_ = math.ceil(CELLS_PER_FEATURE / feature)
     return int(min(max(os_, OVERSAMPLE_MIN), OVERSAMPLE_MAX))
@@ -124,10 +210,20 @@ def oversample_for(scale_px: float, *, pillbox_radius_px: float = 0.0,
 class DiffractionPSF:
     """A tabulated diffraction PSF and what it leaves out.
 
-    ``table`` sums to 1 (the renderer's table path); ``energy_outside`` is the fraction of the
-    Airy light beyond the square Airy table (<= 1 - ``energy_inside``: the table's inscribed
-    circle holds ``energy_inside``), which the normalisation puts back inside; ``airy_radius_px``
-    is that circle's radius and ``scale_px`` is lambda f / D in px.
+    Attributes
+    ----------
+    table : PSFTable
+        The PSF, summing to 1 (the renderer's table path).
+    scale_px : float
+        lambda f / D, px.
+    airy_radius_px : float
+        Radius of the circle holding ``energy_inside`` of the Airy light (the table's inscribed
+        circle), px.
+    energy_outside : float
+        Fraction of the Airy light beyond the square table (<= 1 - ``energy_inside``), which the
+        normalisation puts back inside.
+    pillbox_radius_px, sigma_px : float
+        The defocus disk and Gaussian convolved in, px (0: none).
     """
 
     table: PSFTable
@@ -150,14 +246,35 @@ class DiffractionPSF:
 def diffraction_psf(scale_px: float, *, pillbox_radius_px: float = 0.0, sigma_px: float = 0.0,
                     energy_inside: float = AIRY_ENERGY_INSIDE,
                     oversample: int | None = None) -> DiffractionPSF:
-    """Airy (lambda f / D = ``scale_px``) ⊛ uniform disk (``pillbox_radius_px``, none at 0)
-    ⊛ Gaussian (``sigma_px``, none at 0), as an oversampled table summing to 1.
+    """Airy ⊛ uniform disk ⊛ Gaussian, as an oversampled table summing to 1 (16 kept in memory).
 
     The Airy cells are averages of :func:`airy_intensity` over ``AIRY_SUBSAMPLE``^2 points
     within the square that circumscribes the ``energy_inside`` circle; the disk is
-    :func:`~._psf.pillbox_table` on the same cells; the Gaussian is ``scipy.ndimage``'s
+    :func:`pillbox_table` on the same cells; the Gaussian is ``scipy.ndimage``'s
     (truncated at 5 sigma, 6e-7 of its mass per axis). Every component is symmetric about
     the table's centre, so the table's centroid is its centre.
+
+    Parameters
+    ----------
+    scale_px : float
+        lambda f / D, px (> 0).
+    pillbox_radius_px : float
+        Defocus-disk radius, px (0: no disk).
+    sigma_px : float
+        Gaussian sigma, px (0: no Gaussian).
+    energy_inside : float
+        Fraction of the Airy light the table's inscribed circle holds.
+    oversample : int, optional
+        Cells per px; None: :func:`oversample_for`.
+
+    Returns
+    -------
+    DiffractionPSF
+
+    Raises
+    ------
+    ValueError
+        A negative or non-finite radius or sigma, or a non-positive ``scale_px``.
     """
     from scipy import ndimage, signal
 
@@ -206,9 +323,24 @@ def diffraction_psf(scale_px: float, *, pillbox_radius_px: float = 0.0, sigma_px
 
 
 def diffraction_psf_for(sensor) -> DiffractionPSF:
-    """The diffraction PSF of a :class:`~starbench.scenes.Sensor` with ``psf_kind`` 'airy'
-    (in focus) or 'airy_pillbox' (⊛ the defocus disk ``pillbox_radius_px``), at
-    ``psf_wavelength_nm``, ⊛ the Gaussian ``psf_sigma_px`` when it is > 0."""
+    """The diffraction PSF of a sensor whose ``psf_kind`` is 'airy' or 'airy_pillbox'.
+
+    At ``psf_wavelength_nm``; 'airy_pillbox' adds the defocus disk ``pillbox_radius_px``, and the
+    Gaussian ``psf_sigma_px`` is convolved in when it is > 0.
+
+    Parameters
+    ----------
+    sensor : starbench.scenes.Sensor
+
+    Returns
+    -------
+    DiffractionPSF
+
+    Raises
+    ------
+    ValueError
+        ``psf_kind`` is not a diffraction kind.
+    """
     if sensor.psf_kind not in ("airy", "airy_pillbox"):
         msg = ("diffraction_psf_for needs psf_kind 'airy' or 'airy_pillbox', got "
                f"{sensor.psf_kind!r}")

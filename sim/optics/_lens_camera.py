@@ -51,8 +51,21 @@ def _offset(atlas, weights, rho_px) -> np.ndarray:
 
 
 def reference_offset_px(sensor, rho_px) -> np.ndarray:
-    """The light centroid's radial offset (px) from the pinhole image at pinhole radii
-    ``rho_px`` for a star of the sensor's ``default_bv_mag`` colour: g(rho) - rho in px."""
+    """The light centroid's radial offset from the pinhole image, g(rho) - rho, for a star of the
+    sensor's ``default_bv_mag`` colour.
+
+    Parameters
+    ----------
+    sensor : starbench.scenes.Sensor
+        A sensor with a traced lens.
+    rho_px : float or array_like
+        Pinhole image radii, px.
+
+    Returns
+    -------
+    numpy.ndarray
+        Offsets, px (positive: outward).
+    """
     from ..renderers._lens_atlas import atlas_for
 
     atlas = atlas_for(sensor)
@@ -78,8 +91,19 @@ def _lens_distortion(sensor) -> RadialDistortion:
 
 
 def lens_distortion(sensor) -> RadialDistortion | None:
-    """The distortion of ``sensor``'s traced lens (module notes), None for ``optics = "psf"``.
-    Built from the scene's PSF atlas (traced once, cached on disk)."""
+    """The distortion of ``sensor``'s traced lens (module notes), built from the scene's PSF atlas.
+
+    The atlas is traced once and cached on disk.
+
+    Parameters
+    ----------
+    sensor : starbench.scenes.Sensor
+
+    Returns
+    -------
+    starbench.scenes.RadialDistortion or None
+        None for ``optics = "psf"`` (no lens).
+    """
     if sensor.lens is None:
         return None
     return _lens_distortion(sensor)

@@ -15,10 +15,16 @@ __all__ = ["PSFTable", "pillbox_table", "gauss_pillbox_table", "psf_table_from_a
 
 @dataclass(frozen=True, eq=False)
 class PSFTable:
-    """A PSF sampled in cells of ``1/oversample`` px, summing to 1.
+    """A PSF sampled in square cells of ``1/oversample`` px, summing to 1.
 
-    ``centre_px`` is the PSF's centre measured from the table's top-left corner, in px (the
-    same along both axes; tables are square). ``radius_px`` bounds the support.
+    Attributes
+    ----------
+    values : numpy.ndarray
+        The square table.
+    oversample : int
+        Cells per px.
+    centre_px : float
+        The PSF's centre from the table's top-left corner, px (the same along both axes).
     """
 
     values: np.ndarray
@@ -27,10 +33,12 @@ class PSFTable:
 
     @property
     def radius_px(self) -> int:
+        """A bound on the support's radius, whole px."""
         return int(math.ceil(self.values.shape[0] / self.oversample / 2.0)) + 1
 
     @property
     def cdf(self) -> np.ndarray:
+        """The cumulative table the renderer samples photon positions from."""
         return cumulative_table(self.values)
 
 
@@ -47,9 +55,29 @@ def _square_table(values: np.ndarray, oversample: int) -> PSFTable:
 
 
 def pillbox_table(radius_px: float, *, oversample: int = 8, subsample: int = 8) -> PSFTable:
-    """Uniform disk of ``radius_px`` (geometric defocus, thin lens), cell coverage computed by
-    ``subsample``^2 points per cell. Symmetric about the table centre, so its centroid is
-    exactly the centre."""
+    """Uniform disk of ``radius_px`` (geometric defocus, thin lens).
+
+    Each cell's coverage is computed from ``subsample``^2 points. The table is symmetric about
+    its centre, so its centroid is exactly the centre.
+
+    Parameters
+    ----------
+    radius_px : float
+        Disk radius, px (> 0).
+    oversample : int
+        Cells per px.
+    subsample : int
+        Points per cell and axis.
+
+    Returns
+    -------
+    PSFTable
+
+    Raises
+    ------
+    ValueError
+        ``radius_px`` is not finite and positive.
+    """
     if not (radius_px > 0 and math.isfinite(radius_px)):
         msg = f"pillbox radius_px must be > 0 px, got {radius_px!r}"
         raise ValueError(msg)
@@ -62,7 +90,21 @@ def pillbox_table(radius_px: float, *, oversample: int = 8, subsample: int = 8) 
 
 
 def gauss_pillbox_table(radius_px: float, sigma_px: float, *, oversample: int = 8) -> PSFTable:
-    """Defocus disk convolved with a Gaussian of ``sigma_px`` (residual aberrations)."""
+    """Defocus disk convolved with a Gaussian of ``sigma_px`` (residual aberrations).
+
+    Parameters
+    ----------
+    radius_px : float
+        Disk radius, px (> 0).
+    sigma_px : float
+        Gaussian sigma, px (truncated at 5 sigma).
+    oversample : int
+        Cells per px.
+
+    Returns
+    -------
+    PSFTable
+    """
     disk = pillbox_table(radius_px, oversample=oversample)
     pad = int(math.ceil(5 * sigma_px * oversample))
     v = np.pad(disk.values, pad)
@@ -73,7 +115,24 @@ def gauss_pillbox_table(radius_px: float, sigma_px: float, *, oversample: int = 
 
 
 def psf_table_from_array(psf: np.ndarray, *, oversample: int = 1) -> PSFTable:
-    """A user PSF (square array whose centre is the star position), normalised to sum 1."""
+    """A user PSF as a table: a square array whose centre is the star position, normalised to sum 1.
+
+    Parameters
+    ----------
+    psf : numpy.ndarray
+        Square, non-negative array.
+    oversample : int
+        Cells per px of ``psf`` (a whole number >= 1).
+
+    Returns
+    -------
+    PSFTable
+
+    Raises
+    ------
+    ValueError
+        ``oversample`` is not a whole number >= 1, or the array is not a valid PSF.
+    """
     if int(oversample) != oversample or oversample < 1:
         msg = f"oversample must be a whole number >= 1, got {oversample!r}"
         raise ValueError(msg)

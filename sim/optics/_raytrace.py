@@ -48,7 +48,19 @@ _OVERFILL = 1.25
 
 @dataclass(frozen=True)
 class Paraxial:
-    """First-order properties at one wavelength (mm)."""
+    """First-order properties of a lens at one wavelength.
+
+    Attributes
+    ----------
+    efl_mm : float
+        Effective focal length, mm.
+    bfd_mm : float
+        Back focal distance, last vertex to the paraxial focus, mm.
+    entrance_pupil_z_mm : float
+        Entrance-pupil position from the first vertex, mm.
+    entrance_pupil_radius_mm : float
+        Entrance-pupil radius, mm.
+    """
 
     efl_mm: float
     bfd_mm: float  # last vertex to the paraxial focus
@@ -58,7 +70,23 @@ class Paraxial:
 
 @dataclass(frozen=True)
 class FieldTrace:
-    """One field angle's real-ray results on the detector plane (mm; the image at y > 0)."""
+    """One field angle's real-ray results on the detector plane (the image at y > 0).
+
+    Attributes
+    ----------
+    field_deg : float
+        Field angle, degrees.
+    chief_ray_y_mm : float
+        Image height of the chief ray, mm.
+    centroid_x_mm, centroid_y_mm : float
+        Centroid of the passing rays, mm.
+    rms_radius_mm : float
+        RMS spot radius about the centroid, mm.
+    relative_illumination : float
+        Power reaching the detector relative to the on-axis star's (module notes).
+    rays_passed : int
+        Lattice rays that passed every aperture.
+    """
 
     field_deg: float
     chief_ray_y_mm: float
@@ -71,7 +99,25 @@ class FieldTrace:
 
 @dataclass(frozen=True)
 class LensSummary:
-    """What :func:`lens_summary` measured; ``detector_distance_mm`` = best focus + defocus."""
+    """What :func:`lens_summary` measured.
+
+    Attributes
+    ----------
+    wavelength_nm : float
+        The wavelength traced, nm.
+    efl_mm, bfd_mm : float
+        Paraxial effective focal length and back focal distance, mm.
+    best_focus_mm : float
+        Detector distance from the last vertex minimising the on-axis RMS spot, mm.
+    detector_distance_mm : float
+        Best focus + defocus, mm.
+    entrance_pupil_diameter_mm, entrance_pupil_z_mm : float
+        Entrance pupil's diameter and position from the first vertex, mm.
+    f_number : float
+        EFL / entrance-pupil diameter.
+    fields : tuple of FieldTrace
+        Per field angle (the axis first).
+    """
 
     wavelength_nm: float
     efl_mm: float
@@ -84,6 +130,12 @@ class LensSummary:
     fields: tuple[FieldTrace, ...]
 
     def to_dict(self) -> dict:
+        """The summary as plain dicts and floats (for ``--json``).
+
+        Returns
+        -------
+        dict
+        """
         d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "fields"}
         d["fields"] = [{k: getattr(f, k) for k in f.__dataclass_fields__} for f in self.fields]
         return d
@@ -97,6 +149,22 @@ def _arrays(lens, wavelength_nm):
 
 def paraxial(lens, wavelength_nm: float) -> Paraxial:
     """EFL, BFD and the entrance pupil from the paraxial (y, n·u) transfer matrices.
+
+    Parameters
+    ----------
+    lens : starbench.scenes.Lens
+        The prescription.
+    wavelength_nm : float
+        Wavelength, nm (the Sellmeier index of each glass).
+
+    Returns
+    -------
+    Paraxial
+
+    Raises
+    ------
+    ValueError
+        The system has no power (C = 0).
 
     Notes
     -----
@@ -201,8 +269,30 @@ def _launch_z(lens) -> float:
 
 
 def chief_ray_launch(lens, field_deg: float, wavelength_nm: float) -> np.ndarray:
-    """Origin (3,) on the launch plane of the real ray at ``field_deg`` through the stop's centre
-    (Newton's method on its height at the stop, from the paraxial pupil's guess)."""
+    """Launch-plane origin of the real ray at ``field_deg`` through the stop's centre.
+
+    Found by Newton's method on the ray's height at the stop (to 1e-12 mm), starting from the
+    paraxial pupil's guess.
+
+    Parameters
+    ----------
+    lens : starbench.scenes.Lens
+        The prescription.
+    field_deg : float
+        Field angle in the y-z plane, degrees.
+    wavelength_nm : float
+        Wavelength, nm.
+
+    Returns
+    -------
+    numpy.ndarray, shape (3,)
+        The origin, mm.
+
+    Raises
+    ------
+    ValueError
+        The chief ray does not reach the stop, or Newton's method does not converge.
+    """
     arr = _arrays(lens, wavelength_nm)
     px = paraxial(lens, wavelength_nm)
     z0 = _launch_z(lens)
@@ -233,15 +323,34 @@ def chief_ray_launch(lens, field_deg: float, wavelength_nm: float) -> np.ndarray
 
 def beam_launch(lens, field_deg: float, wavelength_nm: float, *,
                 rays_across: int = DEFAULT_RAYS_ACROSS, overfill: float = _OVERFILL):
-    """A square lattice of ray origins on the launch plane, ``rays_across`` per entrance-pupil
-    diameter, over a disk of ``overfill`` pupil radii centred on the paraxial chief ray.
+    """A star's collimated beam as a square lattice of rays on the launch plane.
+
+    ``rays_across`` rays per entrance-pupil diameter, over a disk of ``overfill`` pupil radii
+    centred on the paraxial chief ray; every ray carries the same power.
+
+    Parameters
+    ----------
+    lens : starbench.scenes.Lens
+        The prescription.
+    field_deg : float
+        Field angle, degrees.
+    wavelength_nm : float
+        Wavelength, nm.
+    rays_across : int
+        Lattice rays across the entrance-pupil diameter.
+    overfill : float
+        Lattice disk radius in entrance-pupil radii.
 
     Returns
     -------
-    origins : (N, 3) array, mm
-    directions : (N, 3) array
-    cell_mm2 : float, the area each ray stands for in the launch plane
-    rim : (N,) bool, the lattice's outer ring (a ray passing there means the lattice is too small)
+    origins : numpy.ndarray, shape (N, 3)
+        Ray origins, mm.
+    directions : numpy.ndarray, shape (N, 3)
+        Unit directions.
+    cell_mm2 : float
+        The launch-plane area each ray stands for, mm^2.
+    rim : numpy.ndarray of bool, shape (N,)
+        The lattice's outer ring (a ray passing there means the lattice is too small).
     """
     px = paraxial(lens, wavelength_nm)
     z0 = _launch_z(lens)
@@ -259,7 +368,22 @@ def beam_launch(lens, field_deg: float, wavelength_nm: float, *,
 
 
 def spot_on_plane(points, directions, z_mm: float):
-    """(x, y) where the rays cross the plane z = ``z_mm``: (N, 2)."""
+    """Where rays cross the plane z = ``z_mm``.
+
+    Parameters
+    ----------
+    points : numpy.ndarray, shape (N, 3)
+        Points on the rays, mm.
+    directions : numpy.ndarray, shape (N, 3)
+        Ray directions (z component non-zero).
+    z_mm : float
+        The plane, mm.
+
+    Returns
+    -------
+    numpy.ndarray, shape (N, 2)
+        (x, y), mm.
+    """
     t = (z_mm - points[:, 2]) / directions[:, 2]
     return points[:, :2] + t[:, None] * directions[:, :2]
 
@@ -280,11 +404,33 @@ def _passing_beam(lens, field_deg, wavelength_nm, rays_across):
 
 def spot_rays(lens, field_deg: float, wavelength_nm: float, *, detector_distance_mm: float,
               rays_across: int = DEFAULT_RAYS_ACROSS):
-    """Where a star's beam at ``field_deg`` lands on a detector ``detector_distance_mm`` behind
-    the last vertex: the passing rays' (x, y) (N, 2) in mm, and the collecting area each ray
-    stands for, cos θ · h² in mm² (a star of irradiance E normal to its direction puts E times
-    that on the detector per ray; the sum over rays is the lens's effective collecting area).
-    The building block of a PSF atlas: turn (x, y) by the star's azimuth about the axis."""
+    """Where a star's beam at ``field_deg`` lands on a detector ``detector_distance_mm`` behind the
+    last vertex: the building block of a PSF atlas.
+
+    A star of irradiance E normal to its direction puts E times the returned area on the detector
+    per ray; the sum over rays is the lens's effective collecting area. An atlas turns (x, y) by
+    the star's azimuth about the axis.
+
+    Parameters
+    ----------
+    lens : starbench.scenes.Lens
+        The prescription.
+    field_deg : float
+        Field angle, degrees.
+    wavelength_nm : float
+        Wavelength, nm.
+    detector_distance_mm : float
+        Detector distance behind the last vertex, mm.
+    rays_across : int
+        Lattice rays across the entrance-pupil diameter.
+
+    Returns
+    -------
+    xy_mm : numpy.ndarray, shape (N, 2)
+        Landing points of the passing rays, mm.
+    area_mm2 : float
+        Collecting area each ray stands for, cos θ · h², mm^2.
+    """
     p, d, cell = _passing_beam(lens, field_deg, wavelength_nm, rays_across)
     z_det = float(lens.vertex_z_mm()[-1]) + float(detector_distance_mm)
     return spot_on_plane(p, d, z_det), math.cos(math.radians(field_deg)) * cell
@@ -293,7 +439,23 @@ def spot_rays(lens, field_deg: float, wavelength_nm: float, *, detector_distance
 def best_focus_mm(lens, wavelength_nm: float, *, fields_deg=(0.0,),
                   rays_across: int = DEFAULT_RAYS_ACROSS) -> float:
     """Detector distance from the last vertex minimising the mean square spot radius over
-    ``fields_deg`` (default on axis).
+    ``fields_deg``.
+
+    Parameters
+    ----------
+    lens : starbench.scenes.Lens
+        The prescription.
+    wavelength_nm : float
+        Wavelength, nm.
+    fields_deg : sequence of float
+        Field angles averaged over, degrees (default: on axis).
+    rays_across : int
+        Lattice rays across the entrance-pupil diameter.
+
+    Returns
+    -------
+    float
+        Distance, mm.
 
     Notes
     -----
@@ -317,9 +479,26 @@ def best_focus_mm(lens, wavelength_nm: float, *, fields_deg=(0.0,),
 def lens_summary(lens, *, wavelength_nm: float | None = None,
                  fields_deg=(0.0, 4.0, 8.0, 11.3), defocus_mm: float = 0.0,
                  rays_across: int = DEFAULT_RAYS_ACROSS) -> LensSummary:
-    """Trace ``lens`` at one wavelength (default its design wavelength): first-order data, best
-    focus, and per field the chief ray, the spot and the relative illumination on a detector
-    ``defocus_mm`` behind best focus (the module docstring states each definition)."""
+    """Trace ``lens`` at one wavelength: first-order data, best focus, and per field the chief ray,
+    the spot and the relative illumination (the module notes state each definition).
+
+    Parameters
+    ----------
+    lens : starbench.scenes.Lens
+        The prescription.
+    wavelength_nm : float, optional
+        Wavelength, nm; None: the lens's design wavelength.
+    fields_deg : sequence of float
+        Field angles traced besides the axis, degrees.
+    defocus_mm : float
+        Detector distance behind best focus, mm.
+    rays_across : int
+        Lattice rays across the entrance-pupil diameter.
+
+    Returns
+    -------
+    LensSummary
+    """
     wl = lens.design_wavelength_nm if wavelength_nm is None else float(wavelength_nm)
     px = paraxial(lens, wl)
     arr = _arrays(lens, wl)

@@ -17,7 +17,17 @@ __all__ = ["peak_fraction_centred", "peak_snr_static", "mag_for_peak_snr", "radi
 
 
 def peak_fraction_centred(sigma_px: float) -> float:
-    """Fraction of a Gaussian PSF's flux in the pixel it is centred on: erf(1/(2 sqrt2 s))^2."""
+    """Fraction of a Gaussian PSF's flux in the pixel it is centred on: erf(1/(2 sqrt2 sigma))^2.
+
+    Parameters
+    ----------
+    sigma_px : float
+        Gaussian sigma, px.
+
+    Returns
+    -------
+    float
+    """
     return special.erf(0.5 / (math.sqrt(2.0) * sigma_px)) ** 2
 
 
@@ -28,10 +38,27 @@ def _peak_e(scene: Scene, v_mag: float, bv_mag: float = 0.0) -> float:
 
 def peak_snr_static(scene: Scene, v_mag: float, *, calibration: str = "dark",
                     bv_mag: float = 0.0) -> float:
-    """Peak-pixel SNR of a static star (colour ``bv_mag``, default A0V) centred on a pixel (the
-    best case), for the scene's noise model: temporal noise (shot, dark shot, read,
-    quantisation) plus, per ``calibration``: 'none' the DSNU's spatial rms, 'dark' the
-    master dark's temporal noise (1/``MASTER_DARK_FRAMES`` of a frame's), 'temporal' nothing."""
+    """Peak-pixel SNR of a static star centred on a pixel (the best case), for the scene's noise.
+
+    Temporal noise (shot, dark shot, read, quantisation) plus, per ``calibration``: 'none' the
+    DSNU's spatial rms, 'dark' the master dark's temporal noise (1/``MASTER_DARK_FRAMES`` of a
+    frame's), 'temporal' nothing.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        Sensor and noise model.
+    v_mag : float
+        Johnson V magnitude.
+    calibration : {"dark", "none", "temporal"}
+        What the frame's fixed pattern is left as (above).
+    bv_mag : float
+        B-V colour (0: A0V).
+
+    Returns
+    -------
+    float
+    """
     peak = _peak_e(scene, v_mag, bv_mag)
     kw = {"none": {"dsnu": True}, "temporal": {"dsnu": False},
           "dark": {"master_dark_frames": MASTER_DARK_FRAMES}}[calibration]
@@ -39,8 +66,23 @@ def peak_snr_static(scene: Scene, v_mag: float, *, calibration: str = "dark",
 
 
 def mag_for_peak_snr(scene: Scene, snr: float, *, calibration: str = "dark") -> float:
-    """V magnitude (A0V) whose static, pixel-centred peak SNR equals ``snr``; NaN when no V
-    in -5 .. 25 reaches it (a sensor too noisy or too insensitive for that SNR)."""
+    """V magnitude (A0V) whose static, pixel-centred peak SNR equals ``snr``.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        Sensor and noise model.
+    snr : float
+        Target peak SNR.
+    calibration : {"dark", "none", "temporal"}
+        As for :func:`peak_snr_static`.
+
+    Returns
+    -------
+    float
+        V magnitude; NaN when no V in -5 .. 25 reaches it (a sensor too noisy or too insensitive
+        for that SNR).
+    """
     def f(m):
         return peak_snr_static(scene, m, calibration=calibration) - snr
 
@@ -50,9 +92,22 @@ def mag_for_peak_snr(scene: Scene, snr: float, *, calibration: str = "dark") -> 
 
 
 def saturation_signal_e(scene: Scene) -> float:
-    """Star signal (e-) that saturates a pixel of mean dark signal: the full well (less the
-    dark signal) or the ADC top, (2^bits - 1/2 - bias) gain + the clamped dark level,
-    whichever comes first."""
+    """Star signal that saturates a pixel of mean dark signal.
+
+    The full well (less the dark signal) or the ADC top, (2^bits - 1/2 - bias) gain + the clamped
+    dark level, whichever comes first; with a non-linear response the ADC top is inverted
+    through it.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+
+    Returns
+    -------
+    float
+        Signal, e- (may be <= 0 when the dark signal alone saturates; inf when the ADC never
+        clips).
+    """
     s, nz = scene.sensor, scene.noise
     dark_e = s.dark_current_e_s * s.exposure_s if nz.dark else 0.0
     clamp_e = dark_e if (nz.dark and nz.dark_clamp) else 0.0
@@ -69,8 +124,17 @@ def saturation_signal_e(scene: Scene) -> float:
 
 
 def saturation_v_mag(scene: Scene) -> float:
-    """V (A0V) of a pixel-centred static star whose peak pixel's mean reaches saturation;
-    -inf when the dark signal alone already saturates (every star does)."""
+    """V magnitude (A0V) of a pixel-centred static star whose peak pixel's mean reaches saturation.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+
+    Returns
+    -------
+    float
+        V magnitude; -inf when the dark signal alone already saturates (every star does).
+    """
     peak_v0 = _peak_e(scene, 0.0)
     room_e = saturation_signal_e(scene)
     if not room_e > 0:
@@ -79,7 +143,18 @@ def saturation_v_mag(scene: Scene) -> float:
 
 
 def dark_clip_fraction(scene: Scene, seed: int = 0) -> float:
-    """Fraction of the pixels of one dark frame (seed ``seed``) that read 0 DN."""
+    """Fraction of the pixels of one dark frame that read 0 DN (the read-out clips them).
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+    seed : int
+        Seed of the dark frame's noise.
+
+    Returns
+    -------
+    float
+    """
     from ..noise._noise import apply_noise
 
     s = scene.sensor
@@ -89,11 +164,21 @@ def dark_clip_fraction(scene: Scene, seed: int = 0) -> float:
 
 
 def radiometry_summary(scene: Scene) -> dict:
-    """``starbench scene info``: the field, the radiometry and the read-out chain's derived
-    figures. Physical mode adds saturation, the dark frame's clipped fraction, hot pixels,
-    cosmic rays and the peak SNR at V = 6.95 raw / without DSNU / dark-calibrated; figures
-    that do not exist in a mode (the paper mode has no bias or fixed patterns, 'none' no
-    noise) are null."""
+    """The field, radiometry and read-out chain's derived figures (``starbench scene info``).
+
+    Physical mode adds saturation, the dark frame's clipped fraction, hot pixels, cosmic rays and
+    the peak SNR at V = 6.95 raw / without DSNU / dark-calibrated; figures that do not exist in a
+    mode (the paper mode has no bias or fixed patterns, 'none' no noise) are null.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+
+    Returns
+    -------
+    dict
+        JSON-serialisable figures, units in the keys.
+    """
     from ..noise._noise import hot_pixel_mask
 
     s, nz = scene.sensor, scene.noise

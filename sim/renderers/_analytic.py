@@ -48,8 +48,18 @@ GAUSS_HALF_WIDTH_SIGMA = 5.0
 
 @dataclass(frozen=True, eq=False)
 class Frame:
-    """A rendered frame: the stars' clean signal (e-, float32, no background, dark or bias),
-    one label row per star, and metadata (scene, attitude, seed, version)."""
+    """A rendered frame.
+
+    Attributes
+    ----------
+    clean_e : numpy.ndarray of float32
+        The stars' clean signal, e- (no background, dark or bias), shape (height_px, width_px).
+    labels : pandas.DataFrame
+        One row per star (:data:`~starbench.sim.LABEL_COLUMNS`).
+    meta : dict
+        Scene, attitude quaternions, row timing, seed, renderer, version
+        (:func:`~starbench.sim.frame_meta`).
+    """
 
     clean_e: np.ndarray
     labels: pd.DataFrame
@@ -252,16 +262,33 @@ def render_analytic(
 
 def start_frame_e(scene: Scene, labels: pd.DataFrame, *, psf_table=None,
                   psf_oversample: int | None = None) -> np.ndarray:
-    """The frame a perfect motion restoration of ``scene``'s frame gives (e-, float32): each
-    star of ``labels`` standing still at its exposure-start position (``x_start_px``,
-    ``y_start_px``), holding the electrons its window delivered (``electrons``), spread only
-    by the optics PSF (pixel-integrated).
+    """The frame a perfect motion restoration of ``scene``'s frame gives.
+
+    Each star of ``labels`` stands still at its exposure-start position (``x_start_px``,
+    ``y_start_px``), holding the electrons its window delivered (``electrons``), spread only by
+    the optics PSF (pixel-integrated).
 
     The restoration kernel (Eq. 12) has unit sum and its origin at the star's start, so a
     restored star keeps the light of its trail. On a global-shutter frame this is the static
     frame at t = 0 (``render`` with omega = 0); on a rolling-shutter one each star is where it
     was when its own rows opened (``t_first_s``) and holds Phi (t_last - t_first) -- along the
     read-out Phi T / (1 - v tau), not Phi T. Stars with a non-finite start are left out.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        The scene rendered.
+    labels : pandas.DataFrame
+        The frame's labels.
+    psf_table : PSFTable, optional
+        A table PSF to draw with instead of the scene's.
+    psf_oversample : int, optional
+        Oversampling of the scene's table PSF.
+
+    Returns
+    -------
+    numpy.ndarray of float32
+        The frame, e-.
     """
     s = scene.sensor
     psf = psf_model(scene, psf_table, psf_oversample)

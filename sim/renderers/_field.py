@@ -42,9 +42,20 @@ def camera_for(scene: Scene, *, focal_length_px: float | None = None) -> Camera:
 
 
 def distortion_margin_deg(scene: Scene) -> float:
-    """How much farther out (deg) than the pinhole the frame's border sees through the lens
-    distortion: the largest angle between the undistorted and the pinhole direction of the
-    frame's border pixels (0 without distortion, or where the distortion pulls inwards)."""
+    """How much farther out than the pinhole the frame's border sees through the lens distortion.
+
+    The largest angle between the undistorted and the pinhole direction of the frame's border
+    pixels; the field query widens by it so no star that lands in the frame is missed.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+
+    Returns
+    -------
+    float
+        Degrees; 0 without distortion, or where the distortion pulls inwards.
+    """
     s = scene.sensor
     if not s.has_distortion:
         return 0.0
@@ -64,10 +75,11 @@ def distortion_margin_deg(scene: Scene) -> float:
     return float(max(0.0, extra.max()))
 
 
-#: the sky is rendered this many magnitudes fainter than the scene's (the pattern database's)
-#: magnitude limit: the stars a real sky adds below the database (clutter, false detections);
-#: the labels' ``in_database`` marks the stars the database holds (V < mag_limit)
 SKY_DEPTH_MAG = 2.0
+"""The sky is rendered this many magnitudes fainter than the scene's (the pattern database's)
+magnitude limit: the stars a real sky adds below the database (clutter, false detections).
+The labels' ``in_database`` marks the stars the database holds (V < mag_limit).
+"""
 
 
 def field_stars(scene: Scene, *, catalog=None, index=None,

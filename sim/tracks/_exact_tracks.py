@@ -43,7 +43,21 @@ def distortion_array(cam: Camera) -> np.ndarray:
 
 
 def rotate_about(v: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotate vectors v (..., 3) about unit axis by angle (...) radians."""
+    """Rotate vectors about a unit axis by an angle (Rodrigues' formula).
+
+    Parameters
+    ----------
+    v : numpy.ndarray, shape (..., 3)
+        Vectors to rotate.
+    axis : numpy.ndarray, shape (3,)
+        Unit rotation axis.
+    angle : numpy.ndarray, shape (...)
+        Rotation angles, radians (right-handed about ``axis``).
+
+    Returns
+    -------
+    numpy.ndarray, shape (..., 3)
+    """
     c = np.cos(angle)[..., None]
     s = np.sin(angle)[..., None]
     kxv = np.cross(axis, v)

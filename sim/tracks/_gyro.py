@@ -30,8 +30,10 @@ from starbench.scenes import Rate
 
 __all__ = ["gyro_rate", "GYRO_PARAMS", "processing_rate"]
 
-#: sweep / option names of the model (deg/s, deg/s rms per axis, deg)
 GYRO_PARAMS = ("gyro_bias_deg_s", "gyro_noise_deg_s", "gyro_misalignment_deg")
+"""Sweep and option names of the gyro model: bias (deg/s), white rate noise (deg/s rms per
+axis) and axis misalignment (deg).
+"""
 
 
 def _unit(rng) -> np.ndarray:
