@@ -51,10 +51,12 @@ class FrameDraw:
 
     @property
     def labels(self) -> pd.DataFrame:
+        """The frame's truth table (``frame.labels``)."""
         return self.frame.labels
 
     @property
     def clean_e(self) -> np.ndarray:
+        """The clean frame, e- (``frame.clean_e``)."""
         return self.frame.clean_e
 
 
@@ -68,7 +70,24 @@ def _check_seed(seed):
 
 
 def noise_rng(seed, *, spawn_key=()) -> np.random.Generator:
-    """The noise generator of the frame named ``seed`` (and ``spawn_key``; module notes)."""
+    """The noise generator of the frame named ``seed`` (the seed rule of the module notes).
+
+    Parameters
+    ----------
+    seed : int or tuple of int
+        Names the frame (non-negative integers).
+    spawn_key : tuple of int
+        ``SeedSequence``'s spawn key, for frames keyed by their parameter values.
+
+    Returns
+    -------
+    numpy.random.Generator
+
+    Raises
+    ------
+    ValueError
+        ``seed`` is not a non-negative int or a tuple of them.
+    """
     key = tuple(int(k) for k in spawn_key)
     return np.random.default_rng(np.random.SeedSequence(_check_seed(seed), spawn_key=key))
 

@@ -59,7 +59,22 @@ def psnr(clean, test, *, data_range: float = 1023.0) -> float:
 
 
 def mean_ci95(values) -> tuple[float, float]:
-    """Mean and half-width of the 95 % confidence interval (Student t, n - 1 dof)."""
+    """Mean and half-width of the 95 % confidence interval of the mean (Student t, n - 1 dof).
+
+    Non-finite values are left out.
+
+    Parameters
+    ----------
+    values : array_like
+        Samples (one per noise realisation).
+
+    Returns
+    -------
+    mean : float
+        NaN when no value is finite.
+    half_width : float
+        NaN for fewer than two finite values.
+    """
     from scipy import stats
 
     v = np.asarray(values, dtype=float)

@@ -51,9 +51,22 @@ def _command_of(argv) -> str | None:
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
-    """The ``starbench`` parser: every command registered in full, or, given the command
-    line ``argv``, only the module of the command it runs (``starbench solve`` loads no
-    other command's module: the registration costs a whole ``solve`` process nothing)."""
+    """The ``starbench`` parser: every command registered in full, or only the one a command
+    line runs.
+
+    Given ``argv``, only the module of the command it runs is imported and registered; the
+    other commands stand in the parser as their name and help (``starbench solve`` loads no
+    other command's module, so registration costs a ``solve`` process nothing).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The command line (after ``starbench``); None registers every command in full.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+    """
     parser = argparse.ArgumentParser(
         prog="starbench", description="Star-sensor image simulator and evaluation bench."
     )
@@ -111,7 +124,21 @@ class _StderrHandler(logging.StreamHandler):
 
 
 def exit_status(exc: BaseException) -> int | None:
-    """2 for bad input, 1 for other expected failures, None for a bug (a traceback)."""
+    """The exit status an exception stands for.
+
+    Parameters
+    ----------
+    exc : BaseException
+        What a command raised.
+
+    Returns
+    -------
+    int or None
+        2 for bad input (a usage error, or a ValueError naming the parameter), 1 for other
+        expected failures (a bad catalogue, an unreadable path, too little memory, an optional
+        back end that cannot run, a locked output folder, an unreachable scheduler), None for
+        a bug (the traceback is shown).
+    """
     # Imported here, after the error: these modules load only for commands that use them.
     from starbench.catalog import CatalogError
 
@@ -135,6 +162,21 @@ def exit_status(exc: BaseException) -> int | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The console script: parse ``argv``, run the command, and return its exit status.
+
+    Errors print as one line on stderr (``--debug``: the traceback); with ``--json`` stdout holds
+    exactly one JSON object.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments after ``starbench``; None: ``sys.argv[1:]``.
+
+    Returns
+    -------
+    int
+        0 on success, 1 for an expected failure, 2 for bad input (:func:`exit_status`).
+    """
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(argv)
     try:

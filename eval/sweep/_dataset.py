@@ -60,6 +60,32 @@ class DatasetError(OSError):
 
 @dataclass(frozen=True)
 class DatasetConfig:
+    """Everything that defines a labelled dataset (its hash, :attr:`key`, names it).
+
+    Parameters
+    ----------
+    scene_toml : str
+        The full base scene as TOML, so a dataset folder is self-describing.
+    frames : int
+        Frames in the dataset (a whole number >= 1).
+    sweeps : tuple of str
+        Scene-parameter sweeps in ``eval run``'s grammar (``"omega=0..10"``); frame ``i``
+        takes point ``i mod len(grid)``. Processing parameters are refused.
+    attitudes : {"fixed", "random"}
+        The scene's pointing, or one drawn uniformly on SO(3) per frame.
+    seed : int
+        The dataset's seed (frame ``i`` is named ``(seed, i, 0)``).
+    renderer : {"analytic", "mitsuba"}
+        Renderer of the clean frames.
+    catalog : str, optional
+        Catalogue file or folder; None: the default source.
+
+    Raises
+    ------
+    ValueError
+        ``frames`` is not a whole number >= 1, ``attitudes`` is unknown, or a sweep names a
+        processing parameter.
+    """
     scene_toml: str  # the full base scene, so a dataset folder is self-describing
     frames: int = 10
     sweeps: tuple[str, ...] = ()
@@ -81,26 +107,52 @@ class DatasetConfig:
                 raise ValueError(msg)
 
     def to_json(self) -> str:
+        """The configuration as canonical JSON (sorted keys): what ``dataset.json`` holds and
+        :attr:`key` hashes.
+        """
         d = asdict(self)
         d["sweeps"] = list(self.sweeps)
         return json.dumps(d, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> DatasetConfig:
+        """The configuration :meth:`to_json` wrote.
+
+        Parameters
+        ----------
+        text : str
+
+        Returns
+        -------
+        DatasetConfig
+        """
         d = json.loads(text)
         d["sweeps"] = tuple(d["sweeps"])
         return cls(**d)
 
     @property
     def key(self) -> str:
+        """16 hex digits of the sha256 of :meth:`to_json`."""
         return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
 
     def scene(self) -> Scene:
+        """The base scene parsed from ``scene_toml``.
+
+        Returns
+        -------
+        starbench.scenes.Scene
+        """
         import tomllib
 
         return scene_from_dict(tomllib.loads(self.scene_toml))
 
     def points(self) -> list[dict]:
+        """The sweep grid the frames cycle through: one dict of scene-parameter values per point.
+
+        Returns
+        -------
+        list of dict
+        """
         return grid([Sweep.parse(s) for s in self.sweeps])
 
 
@@ -245,10 +297,46 @@ def generate_dataset(cfg: DatasetConfig, out: str | os.PathLike[str], *,
                      workers: int | None = None, scheduler: str | None = None,
                      progress: bool = True, sink=None, manifest_every_s: float = 1.0,
                      no_worker_timeout_s: float | None = None) -> dict:
-    """Generate (or resume) a dataset into ``out``; returns a summary dict.
+    """Generate (or resume) a dataset into ``out``.
 
     The worker count and the scheduler are checked before ``out`` is touched, and ``out`` is
-    locked for the run (:class:`~._outdir.OutputLock`).
+    locked for the run, so two runs cannot write one folder. Frames already complete (their tag
+    matches) are kept; the rest are made (module notes).
+
+    Parameters
+    ----------
+    cfg : DatasetConfig
+        What to make.
+    out : str or os.PathLike
+        The dataset folder.
+    workers : int, optional
+        Local Dask worker processes; None: in this process.
+    scheduler : str, optional
+        Address of a running Dask scheduler to use instead of local workers.
+    progress : bool
+        Show a progress bar on stderr.
+    sink : optional
+        A rerun sink (``starbench.eval.viz``) that each new frame is logged to.
+    manifest_every_s : float
+        Least time between rewrites of the manifest while frames arrive, seconds.
+    no_worker_timeout_s : float, optional
+        How long to wait with no live worker before failing, seconds (default 120).
+
+    Returns
+    -------
+    dict
+        ``out``, ``frames`` (complete frames), ``new_frames`` (made by this call), ``wall_s`` and
+        ``manifest`` (its path).
+
+    Raises
+    ------
+    ValueError
+        A bad worker count, sweep point or scheduler address, or ``out`` is a folder that is not a
+        dataset (``ForeignFolderError``).
+    OutputLockedError
+        Another live process holds ``out``.
+    OSError
+        ``out`` cannot be written (``DatasetError`` for a frame or manifest write).
     """
     from starbench.eval.sweep._cluster import NO_WORKER_TIMEOUT_S, check_workers, probe_scheduler
     from starbench.eval.sweep._outdir import OutputLock
@@ -355,9 +443,28 @@ def _generate_locked(cfg, out, *, workers, scheduler, progress, sink, manifest_e
 
 
 def load_dataset(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, Iterator]:
-    """(manifest, iterator of (Frame, noisy_dn, labels)) for a dataset folder.
+    """Open a dataset folder: its manifest and a lazy iterator over its frames.
 
-    Frames are read lazily, one at a time, and each is checked against its manifest sha256.
+    Frames are read one at a time, and each one's files are checked against the sha256 the
+    manifest records before it is returned.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The dataset folder.
+
+    Returns
+    -------
+    manifest : pandas.DataFrame
+        One row per complete frame: its parameters, attitude, seed, file paths and sha256.
+    frames : iterator of (Frame, numpy.ndarray, pandas.DataFrame)
+        ``(frame, noisy_dn, labels)`` per manifest row.
+
+    Raises
+    ------
+    DatasetError
+        No or an unreadable manifest; while iterating, a missing or changed frame file or labels
+        lacking columns.
     """
     root = Path(path)
     mpath = root / MANIFEST

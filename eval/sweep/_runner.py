@@ -54,7 +54,37 @@ RUN_FOLDER_KIND = "eval-run"
 
 @dataclass(frozen=True)
 class RunConfig:
-    """Everything that defines a sweep's results (its hash names the run)."""
+    """Everything that defines a sweep's results (its hash, :attr:`key`, names the run).
+
+    Parameters
+    ----------
+    scene : str
+        A bundled scene name or a TOML path.
+    sweeps : tuple of str
+        Sweeps in the grammar of ``starbench eval run --sweep`` (``"omega=0..10"``).
+    axis : str, optional
+        Rotation axis overriding the scene's.
+    methods : tuple of str
+        Processing methods scored at every point.
+    runs : int
+        Noise realisations per point (1..10000; a point's rows are held in memory until written).
+    seed : int
+        The run's seed (frame ``(seed, point, run)``).
+    renderer : {"analytic", "mitsuba"}
+        Renderer of the clean frames.
+    match_radius_px : float
+        Detection-to-truth matching radius, px.
+    catalog : str, optional
+        Catalogue file or folder; None: the default source.
+    extra : dict
+        Free-form values recorded with the configuration (and so part of its hash); the runner
+        reads none of them.
+
+    Raises
+    ------
+    ValueError
+        ``runs`` out of range or no method.
+    """
 
     scene: str = "star1000"
     sweeps: tuple[str, ...] = ("omega=0..10",)
@@ -77,6 +107,9 @@ class RunConfig:
             raise ValueError(msg)
 
     def to_json(self) -> str:
+        """The configuration as canonical JSON (sorted keys): what ``run.json`` holds and
+        :attr:`key` hashes.
+        """
         d = asdict(self)
         d["sweeps"] = list(self.sweeps)
         d["methods"] = list(self.methods)
@@ -84,6 +117,16 @@ class RunConfig:
 
     @classmethod
     def from_json(cls, text: str) -> RunConfig:
+        """The configuration :meth:`to_json` wrote.
+
+        Parameters
+        ----------
+        text : str
+
+        Returns
+        -------
+        RunConfig
+        """
         d = json.loads(text)
         d["sweeps"] = tuple(d["sweeps"])
         d["methods"] = tuple(d["methods"])
@@ -91,12 +134,25 @@ class RunConfig:
 
     @property
     def key(self) -> str:
+        """16 hex digits of the sha256 of :meth:`to_json`."""
         return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
 
     def points(self) -> list[dict]:
+        """The sweep's grid: one dict of parameter values per point, in run order.
+
+        Returns
+        -------
+        list of dict
+        """
         return grid([Sweep.parse(s) for s in self.sweeps])
 
     def base_scene(self):
+        """The scene every point starts from (``axis`` applied).
+
+        Returns
+        -------
+        starbench.scenes.Scene
+        """
         base = load_scene(self.scene)
         return base.replace(axis=self.axis) if self.axis else base
 
@@ -370,10 +426,44 @@ def validate_points(cfg: RunConfig, points: list[dict]) -> None:
 def run_sweep(cfg: RunConfig, out: str | os.PathLike[str], *, workers: int | None = None,
               scheduler: str | None = None, progress: bool = True, sink=None,
               no_worker_timeout_s: float | None = None) -> dict:
-    """Run (or resume) a sweep into ``out``; returns a summary dict (the ``--json`` object).
+    """Run (or resume) a sweep into ``out``.
 
     Everything is checked before ``out`` is touched (the sweep's points, the worker count, the
-    scheduler), and ``out`` is locked for the run (:class:`~._outdir.OutputLock`).
+    scheduler), and ``out`` is locked for the run. Points already written with this run's tag
+    are kept (module notes); the tables, summary and plots are rebuilt from the point files.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        What to run.
+    out : str or os.PathLike
+        The run folder.
+    workers : int, optional
+        Local Dask worker processes; None: in this process.
+    scheduler : str, optional
+        Address of a running Dask scheduler to use instead of local workers.
+    progress : bool
+        Show a progress bar on stderr.
+    sink : optional
+        A rerun sink (``starbench.eval.viz``) that each point's first run is logged to.
+    no_worker_timeout_s : float, optional
+        How long to wait with no live worker before failing, seconds (default 120).
+
+    Returns
+    -------
+    dict
+        The ``--json`` object: ``out``, ``points``, ``frames``, ``rows``, ``wall_s`` and
+        ``summary`` (per method and point).
+
+    Raises
+    ------
+    ValueError
+        A bad sweep point, worker count or scheduler address, or ``out`` is a folder that is not
+        a run (``ForeignFolderError``).
+    OutputLockedError
+        Another live process holds ``out``.
+    OSError
+        ``out`` cannot be written.
     """
     from starbench.eval.sweep._cluster import NO_WORKER_TIMEOUT_S, check_workers, probe_scheduler
     from starbench.eval.sweep._outdir import OutputLock
