@@ -148,8 +148,8 @@ def random_pointing(seed: int, i: int) -> tuple[float, float, float]:
 def default_method(scene) -> str:
     """'none' within the sensor's dynamic range (Table 1: 2 deg/s), 'trail_matched' (the
     matched-filter trail detector, :mod:`starbench.processing.detection._trail_detect`) above: it
-    identifies 2-3.5x the stars that restoration and detection ('wiener') did at 5-10 deg/s
-    about x (README)."""
+    identifies 2-3.5x the stars that restoration and detection ('wiener') do at 5-10 deg/s
+    about x (docs/identification.md)."""
     rate = abs(scene.motion.omega_deg_s)
     return "none" if rate <= scene.sensor.dynamic_range_deg_s else "trail_matched"
 

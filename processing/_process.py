@@ -38,7 +38,7 @@ pipeline``). The price: stars that no candidate
 pass sees are not restored (tiles restore everything, but a star invisible to the candidate
 pass was also below the restored-frame threshold on the star1000 field).
 
-The thresholds (:data:`DETECT_THRESHOLD_SIGMA`, :data:`RESTORED_THRESHOLD_SIGMA`) were chosen
+The thresholds (:data:`DETECT_THRESHOLD_SIGMA`, :data:`RESTORED_THRESHOLD_SIGMA`) are set
 from the false-detection counts on noise (the physical background is clipped at 0 DN and
 skewed, so its smoothed noise has a heavier upper tail than a Gaussian), not to match the
 paper's Table 3.

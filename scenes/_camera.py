@@ -1,7 +1,7 @@
 """The values processing takes, built by a Scene or by hand: :class:`Camera`, :class:`Rate`,
 :class:`Calibration`, and the :class:`BrownConrady` lens distortion a camera carries.
 
-Conventions (README, "Conventions"):
+Conventions (docs/conventions.md):
 
 - Sensor frame: z along the boresight (out of the lens, towards the sky), x towards the right
   of the displayed image (+column), y towards its bottom (+row); right-handed.

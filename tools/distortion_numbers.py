@@ -1,5 +1,5 @@
-"""The README's lens-distortion numbers: ``python tools/distortion_numbers.py`` (needs Mitsuba's
-LLVM variant for the renderer comparison; DRJIT_LIBLLVM_PATH as in the README).
+"""The lens-distortion numbers of docs/optics.md: ``python tools/distortion_numbers.py`` (needs
+Mitsuba's LLVM variant for the renderer comparison; DRJIT_LIBLLVM_PATH as in docs/development.md).
 
 The strong test lens of tests/test_distortion.py (k1 = 0.8, k2 = -2, p1 = 2e-4, p2 = -3e-4 on
 star1000; its helpers are repeated here, a tool does not import the tests): per-star Mitsuba

@@ -1,4 +1,4 @@
-"""Spot diagrams of a shipped lens across the field (issue 24): ``eval/figures/lens_spots.png``.
+"""Spot diagrams of a shipped lens across the field: ``eval/figures/lens_spots.png``.
 
 Each panel is one field angle of the frame's diagonal (0 deg to the 11.3 deg corner) at best
 focus and 80 um behind it, traced by starbench's sequential tracer (sim/optics/_raytrace.py) at 550

@@ -16,7 +16,7 @@ itself, on the detector plane that ``starbench scene info --json`` reports
 - the reference flux: the star's electrons (``electrons_for_mag``: the on-axis light through
   the D = aperture_mm pupil) x the collecting area of the passing rays / (pi (D/2)^2).
 
-Prints one row per star and the worst figures against issue 24's tolerances (centroid 0.01
+Prints one row per star and the worst figures against the tolerances (centroid 0.01
 px, RMS radius 1 %, flux (relative illumination) 0.5 %)::
 
     python tools/mitsuba_lens_check.py [--frame FRAME.exr] [--scene star1000_lens]

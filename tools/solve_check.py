@@ -1,4 +1,4 @@
-"""Score ``starbench solve`` on a dataset's frames written as image files (issue 25's tables).
+"""Score ``starbench solve`` on a dataset's frames written as image files (docs/measurements.md).
 
 Each frame of ``DATASET`` (``starbench dataset generate --frames 20 --attitudes random --seed 0
 [--sweep omega=10 --axis x] --out DATASET``) is written as a PNG in one of the variants below

@@ -1,5 +1,5 @@
 """False matches of ``starbench solve`` on star-free frames, and the calibration of the
-false-match probability it states (issue 25).
+false-match probability it states.
 
 Frames (all 1024 x 1024, the ``star1000`` sensor's field of view, 16 deg):
 

@@ -154,7 +154,7 @@ def register(sub) -> None:
     csub = p.add_subparsers(dest="catalog_cmd", required=True)
 
     info = csub.add_parser("info", help="which catalogue is used and how many stars it holds")
-    info.add_argument("--catalog", help="catalogue file or folder (default: see README)")
+    info.add_argument("--catalog", help="catalogue file or folder (default: see docs/catalogue.md)")
     info.add_argument("--mag-limit", type=finite("--mag-limit"), default=None,
                       help="count stars with V < M")
     info.add_argument("--timing", action="store_true", help="time a cold parse and a warm load")

@@ -120,7 +120,7 @@ def _cmd_build_db(args) -> int:
         raise UsageError(str(exc)) from None
     from starbench.catalog import STARS_PER_FOV_RANGE
 
-    # a given 0 is a value to check, not "the default" (it was silently 30)
+    # a given 0 is a value to check against the range, not a request for the default
     extra = {} if args.stars_per_fov is None else {"stars_per_fov": args.stars_per_fov}
     if extra:
         s_lo, s_hi = STARS_PER_FOV_RANGE

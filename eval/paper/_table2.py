@@ -23,8 +23,8 @@ Readings stated once (the paper leaves them open)
   the value the experiment sets, as denoising benchmarks usually do, and the same for every
   method) or ``"estimate"`` (each method's own estimate from the ``HH_1`` subband of its input,
   Eq. 5). On the clipped black background the Eq. 5 estimate is about 0.55 sigma (the clipped
-  noise really has a smaller spread). The default was chosen after both readings had been
-  run: with ``"estimate"`` AdaptThr does not lead the baselines (see the README).
+  noise really has a smaller spread), and with it AdaptThr does not lead the baselines
+  (docs/measurements.md gives both readings' tables).
 
 Randomness: each frame is rendered once per omega (the renderer is deterministic) and reused
 for every sigma, run and method; the noise of cell (omega, sigma) in run ``r`` comes from

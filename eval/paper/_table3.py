@@ -17,9 +17,8 @@ anchor and at both instants.
 Choices that set the counts (documented in ``processing._process`` and ``_restore``):
 the restored-frame detection threshold (6 sigma of each window's propagated noise), the
 candidate pass (6 sigma, 2 px Gaussian, >= 10 px), and the Wiener constant rule (per window,
-Eq. 13's a = noise / signal power of the window). They were set from the false detections
-of noise-only frames and one sweep at the default seed, reported with the results; they were
-not tuned to the paper's table.
+Eq. 13's a = noise / signal power of the window). They are set from the false detections
+of noise-only frames and one sweep at the default seed, not tuned to the paper's table.
 """
 
 from __future__ import annotations

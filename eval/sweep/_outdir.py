@@ -33,8 +33,8 @@ LOCK_NAME = ".starbench.lock"
 OWNERLESS_LOCK_S = 10.0
 #: the file that marks a folder as starbench's, with the kind of output it holds
 MARKER_NAME = ".starbench-folder.json"
-#: folders written by starbench before the marker existed, recognised by their index file (the
-#: file must be JSON with a "key"): they are taken as marked, and the marker is added
+#: folders with no marker but starbench's index file (JSON with a "key") are taken as that
+#: kind, and the marker is added
 LEGACY_INDEX = {"eval-run": "run.json", "dataset": "dataset.json"}
 
 
@@ -75,7 +75,7 @@ def check_writable_parent(out: Path, *, option: str = "--out") -> None:
 
 
 def _marker_kind(out: Path) -> str | None:
-    """The kind the folder's marker names; None without a marker (or a legacy index)."""
+    """The kind the folder's marker (or, without one, its index file) names; None otherwise."""
     try:
         doc = json.loads((out / MARKER_NAME).read_text(encoding="utf-8"))
     except FileNotFoundError:

@@ -1,6 +1,6 @@
 """Star centroids from detections: thresholded / intensity-weighted CoG, Gaussian fit, sep.
 
-Every method returns positions in the pixel convention of the README (the centre of pixel
+Every method returns positions in the pixel convention of docs/conventions.md (the centre of pixel
 (row i, col j) is at (x = j, y = i)). On a blurred trail every method measures the trail's
 light centre, which sits near the mid-exposure position; on a frame restored with an Eq. 12
 kernel (anchor "start") the star sits at its exposure-start position (see ``motion_psf``).

@@ -1,4 +1,4 @@
-"""A lens's Brown-Conrady distortion fitted from identified stars (issue 27, deliverable 4):
+"""A lens's Brown-Conrady distortion fitted from identified stars:
 the attitude and k1, k2, p1, p2 together, by least squares on the pixel residuals.
 
 Model (``starbench.scenes.BrownConrady``, the OpenCV convention): a catalogue star's ICRS

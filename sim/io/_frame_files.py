@@ -134,7 +134,7 @@ def check_frame_siblings(path: str | os.PathLike[str], *suffixes: str,
         except Exception:  # not Parquet, or damaged: not known to be ours
             schema = None
         meta = (schema.metadata or {}) if schema is not None else {}
-        # (defects tables written before the marker: known by their columns)
+        # (a defects table without the marker is known by its columns)
         legacy = schema is not None and set(schema.names) == _LEGACY_DEFECT_COLUMNS
         if _META_KEY.encode() not in meta and _OWNED_KEY not in meta and not legacy:
             msg = (f"{option} {path}: {sib} exists and is not a starbench frame's file; "

@@ -18,8 +18,8 @@ Two implementations of one model:
 
 Where the words come from: in physical mode from an SFC64 generator seeded by ``rng`` and
 stepped in compiled code (numpy's SFC64 bit for bit, tested; 4.7 -> ~1 ns per word against
-calling ``rng``'s PCG64 per word); in paper mode from ``rng`` itself, the stream the
-published Table 2 figures were measured with.
+calling ``rng``'s PCG64 per word); in paper mode from ``rng`` itself, so paper-mode frames
+(Table 2) keep the noise stream of ``default_rng(seed)``.
 
 The mean dark signal map (dark current x exposure with DSNU, and the hot pixels) is kept in
 whole electrons, so that dark pixels fall into a few hundred classes; that is the sensor's
@@ -541,8 +541,8 @@ def apply_noise(clean_e, scene: Scene, rng=None, *, defects: bool = False):
         if defects:
             return out, _defect_table(scene, clean.shape, c_idx, c_e, rts)
         return out
-    # paper mode keeps drawing its words from rng itself (the stream that the published
-    # Table 2 figures were measured with)
+    # paper mode draws its words from rng itself (Table 2's frames: the default_rng(seed)
+    # stream)
     sample_dark(flat, rng.bit_generator.random_raw(clean.size), order, starts, packed)
     idx = np.flatnonzero(clean > 0)  # pixels with star signal (a bool mask is faster)
     if idx.size:

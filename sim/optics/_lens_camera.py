@@ -1,5 +1,5 @@
 """The camera model of a traced lens: its distortion as the map from the pinhole image to the
-light centroid (``optics = "lens:<name>"``; issue 24 and issue 27, deliverable 4).
+light centroid (``optics = "lens:<name>"``).
 
 Definition (the labels' truth): a star's position on a lens frame is the **centroid of its
 light** on the detector -- the centroid of the traced rays that pass every aperture, over the
