@@ -37,6 +37,7 @@ plugins:
             docstring_style: numpy
             extensions:
               - docs/_griffe_lazy.py:LazyExports
+              - docs/_griffe_roles.py:SphinxRoles
             show_submodules: false
             show_root_heading: false
             show_root_toc_entry: false
