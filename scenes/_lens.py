@@ -312,7 +312,17 @@ def lens_from_dict(d: dict, *, name: str = "custom") -> Lens:
 
 @functools.cache
 def shipped_lens(name: str) -> Lens:
-    """:func:`load_lens` of a shipped prescription, read once per process (a Lens is frozen)."""
+    """:func:`load_lens` of a shipped prescription, read once per process (a Lens is frozen).
+
+    Parameters
+    ----------
+    name : str
+        A name of :func:`lens_names` (``"double_gauss"``).
+
+    Returns
+    -------
+    Lens
+    """
     return load_lens(name)
 
 

@@ -107,8 +107,12 @@ class RunConfig:
             raise ValueError(msg)
 
     def to_json(self) -> str:
-        """The configuration as canonical JSON (sorted keys): what ``run.json`` holds and
-        :attr:`key` hashes.
+        """The configuration as canonical JSON (sorted keys): what ``run.json`` holds.
+
+        Returns
+        -------
+        str
+            The text :attr:`key` hashes.
         """
         d = asdict(self)
         d["sweeps"] = list(self.sweeps)

@@ -50,6 +50,17 @@ def calibrate(frame, dark=None, flat=None, *, pedestal_dn: float = 0.0) -> np.nd
         Master flat, relative response with mean ~1 (> 0 everywhere), e.g. :func:`master_flat`.
     pedestal_dn : float
         Added back after the subtraction (e.g. the bias, to keep the frame's DN scale).
+
+    Returns
+    -------
+    numpy.ndarray of float32
+        The calibrated frame, DN (a new array: ``frame`` is not changed).
+
+    Raises
+    ------
+    ValueError
+        A frame that is not 2-D and finite, a dark or flat of another shape, or a flat that is not
+        > 0 everywhere.
     """
     raw = _as_frame(frame, "frame")
     if dark is not None:

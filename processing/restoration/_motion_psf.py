@@ -164,10 +164,30 @@ def _general_kernel(omega, v, vel, est_len, n, exposure_s, t_a, track, cx, cy, f
 
 
 def track_pixels(xn, yn, f_px: float, cx: float, cy: float, distortion=None):
-    """Pixel (x, y) of pinhole-normalised track points (X/Z, Y/Z): through the camera's lens
-    distortion when one is given (``starbench.scenes.BrownConrady`` or ``RadialDistortion``:
-    the track a star's light follows on the detector), else the pinhole; the kernels and
-    the trail templates take their tracks from here."""
+    """Pixel positions of pinhole-normalised track points (X/Z, Y/Z).
+
+    Through the camera's lens distortion when one is given (the track a star's light follows on
+    the detector), else the pinhole; the kernels and the trail templates take their tracks from
+    here.
+
+    Parameters
+    ----------
+    xn, yn : array_like
+        Pinhole-normalised coordinates X/Z, Y/Z.
+    f_px : float
+        Focal length, px.
+    cx, cy : float
+        Principal point, px.
+    distortion : starbench.scenes.BrownConrady or starbench.scenes.RadialDistortion, optional
+        The lens distortion; None (or an identity distortion): the pinhole.
+
+    Returns
+    -------
+    x_px : numpy.ndarray
+        Columns, px.
+    y_px : numpy.ndarray
+        Rows, px.
+    """
     if distortion is not None and not distortion.is_identity:
         xn, yn = distortion.distort(xn, yn)
     return cx + f_px * np.asarray(xn, dtype=float), cy + f_px * np.asarray(yn, dtype=float)
