@@ -37,7 +37,8 @@ plugins:
             docstring_style: numpy
             extensions:
               - docs/_griffe_lazy.py:LazyExports
-              - docs/_griffe_roles.py:SphinxRoles
+              - docs/_griffe_docstrings.py:SphinxRoles
+              - docs/_griffe_docstrings.py:CommentDocs
             show_submodules: false
             show_root_heading: false
             show_root_toc_entry: false

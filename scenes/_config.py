@@ -97,6 +97,9 @@ def _curve(obj, name_nm: str, name: str, what: str) -> None:
 
 
 DISTORTION_KEYS = ("distortion_k1", "distortion_k2", "distortion_p1", "distortion_p2")
+"""Scene keys of the Brown-Conrady lens distortion (``[sensor]``): radial k1, k2 and tangential
+p1, p2 (OpenCV convention, dimensionless).
+"""
 #: the distorted field that must be covered one-to-one, in units of the frame's corner radius
 _DISTORTION_COVER = 1.25
 _DISTORTION_ANGLES = 72
@@ -143,6 +146,9 @@ READOUT_DIRECTIONS = ("down", "up")
 # 2 atan(7.68 mm / 54.646 mm) = 16.0 deg. We derive the field from the focal length and pitch;
 # a config that states both a field and a focal length must make them agree to this tolerance.
 FOV_TOLERANCE_DEG = 0.05
+"""How far a stated field of view may differ from the one the focal length and pixel pitch give,
+deg (the field is derived from them).
+"""
 
 
 @dataclass(frozen=True)
@@ -540,6 +546,9 @@ class Motion:
 
 
 NOISE_MODES = ("none", "paper", "physical")
+"""Noise models a scene takes: none, the paper's additive Gaussian (``sigma_dn``), or the
+physical sensor model.
+"""
 
 
 @dataclass(frozen=True)
@@ -596,6 +605,7 @@ class Noise:
 
 
 OMEGA_SOURCES = ("truth", "gyro")
+"""Where the processing's angular rate comes from: the truth, or the gyro model (``[gyro]``)."""
 
 
 @dataclass(frozen=True)
