@@ -69,7 +69,19 @@ class BrownConrady:
         return self.k1 == 0.0 and self.k2 == 0.0 and self.p1 == 0.0 and self.p2 == 0.0
 
     def distort(self, x, y) -> tuple[np.ndarray, np.ndarray]:
-        """Undistorted normalised (x, y) -> distorted (x_d, y_d) (module notes)."""
+        """Undistorted normalised (x, y) -> distorted (x_d, y_d) (module notes).
+
+        Parameters
+        ----------
+        x, y : array_like
+            Undistorted normalised image coordinates (X/Z, Y/Z), broadcast together.
+
+        Returns
+        -------
+        x_d : numpy.ndarray
+        y_d : numpy.ndarray
+            Distorted normalised coordinates.
+        """
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
         r2 = x * x + y * y
@@ -83,7 +95,18 @@ class BrownConrady:
         return xd, yd
 
     def jacobian(self, x, y) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(d x_d/dx, d x_d/dy, d y_d/dx, d y_d/dy) of :meth:`distort` at (x, y)."""
+        """The Jacobian of :meth:`distort` at (x, y).
+
+        Parameters
+        ----------
+        x, y : array_like
+            Undistorted normalised image coordinates (X/Z, Y/Z), broadcast together.
+
+        Returns
+        -------
+        dxd_dx, dxd_dy, dyd_dx, dyd_dy : numpy.ndarray
+            Its four entries, row by row.
+        """
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
         k1, k2, p1, p2 = self.k1, self.k2, self.p1, self.p2
@@ -97,11 +120,24 @@ class BrownConrady:
         return a, b, c, d
 
     def undistort(self, xd, yd) -> tuple[np.ndarray, np.ndarray]:
-        """Distorted normalised (x_d, y_d) -> undistorted (x, y): Newton's method on
-        :meth:`distort` from x = x_d, until the forward map's residual is below
-        ``UNDISTORT_TOL``. Points where it does not converge, or converges to a root beyond
-        the map's fold (the Jacobian determinant <= 0 somewhere on 16 points from the axis to
-        the root: outside the region where the map is one-to-one), give NaN."""
+        """Distorted normalised (x_d, y_d) -> undistorted (x, y).
+
+        Newton's method on :meth:`distort` from x = x_d, until the forward map's residual is below
+        ``UNDISTORT_TOL``. Points where it does not converge, or converges to a root beyond the
+        map's fold (the Jacobian determinant <= 0 somewhere on 16 points from the axis to the
+        root: outside the region where the map is one-to-one), give NaN.
+
+        Parameters
+        ----------
+        xd, yd : array_like
+            Distorted normalised coordinates.
+
+        Returns
+        -------
+        x : numpy.ndarray
+        y : numpy.ndarray
+            Undistorted normalised coordinates (NaN where not invertible).
+        """
         xd = np.asarray(xd, dtype=float)
         yd = np.asarray(yd, dtype=float)
         xd, yd = np.broadcast_arrays(xd, yd)
@@ -200,8 +236,18 @@ class RadialDistortion:
         return spl
 
     def radial(self, r) -> np.ndarray:
-        """g(r): the distorted normalised radius of undistorted radius ``r`` (NaN beyond
-        ``valid_radius``)."""
+        """g(r): the distorted normalised radius of undistorted radius ``r``.
+
+        Parameters
+        ----------
+        r : array_like
+            Undistorted normalised radius (tan of the field angle).
+
+        Returns
+        -------
+        numpy.ndarray
+            g(r); NaN beyond ``valid_radius``.
+        """
         r = np.asarray(r, dtype=float)
         return np.where(np.abs(r) <= self.valid_radius, self._spline(r), np.nan)
 
@@ -214,7 +260,19 @@ class RadialDistortion:
         return s, d1
 
     def distort(self, x, y) -> tuple[np.ndarray, np.ndarray]:
-        """Undistorted normalised (x, y) -> distorted (x_d, y_d) = (x, y) g(r) / r."""
+        """Undistorted normalised (x, y) -> distorted (x_d, y_d) = (x, y) g(r) / r.
+
+        Parameters
+        ----------
+        x, y : array_like
+            Undistorted normalised image coordinates (X/Z, Y/Z), broadcast together.
+
+        Returns
+        -------
+        x_d : numpy.ndarray
+        y_d : numpy.ndarray
+            Distorted normalised coordinates.
+        """
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
         r = np.hypot(x, y)
@@ -223,8 +281,19 @@ class RadialDistortion:
         return x * s, y * s
 
     def jacobian(self, x, y) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(d x_d/dx, d x_d/dy, d y_d/dx, d y_d/dy): s I + (g' - s) u u^T, s = g/r, u the
-        unit radial direction."""
+        """The Jacobian of :meth:`distort`: s I + (g' - s) u u^T with s = g/r and u the unit radial
+        direction.
+
+        Parameters
+        ----------
+        x, y : array_like
+            Undistorted normalised image coordinates (X/Z, Y/Z), broadcast together.
+
+        Returns
+        -------
+        dxd_dx, dxd_dy, dyd_dx, dyd_dy : numpy.ndarray
+            Its four entries, row by row.
+        """
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
         r = np.hypot(x, y)
@@ -236,8 +305,21 @@ class RadialDistortion:
         return s + e * ux * ux, e * ux * uy, e * ux * uy, s + e * uy * uy
 
     def undistort(self, xd, yd) -> tuple[np.ndarray, np.ndarray]:
-        """Distorted normalised (x_d, y_d) -> undistorted (x, y): Newton's method on
-        g(r) = |(x_d, y_d)| to ``UNDISTORT_TOL`` (NaN beyond ``g(valid_radius)``)."""
+        """Distorted normalised (x_d, y_d) -> undistorted (x, y).
+
+        Newton's method on g(r) = |(x_d, y_d)| to ``UNDISTORT_TOL``.
+
+        Parameters
+        ----------
+        xd, yd : array_like
+            Distorted normalised coordinates.
+
+        Returns
+        -------
+        x : numpy.ndarray
+        y : numpy.ndarray
+            Undistorted normalised coordinates (NaN beyond g(``valid_radius``)).
+        """
         xd, yd = np.broadcast_arrays(np.asarray(xd, dtype=float), np.asarray(yd, dtype=float))
         rd = np.hypot(xd, yd)
         spl = self._spline
@@ -446,8 +528,19 @@ class Camera(RowTiming):
         return self.distortion is not None and not self.distortion.is_identity
 
     def project(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Sensor-frame directions (..., 3) -> pixel (x, y), distorted when the camera has a
-        distortion. Z <= 0 gives NaN."""
+        """Sensor-frame directions -> pixel (x, y), through the distortion when the camera has one.
+
+        Parameters
+        ----------
+        v : numpy.ndarray, shape (..., 3)
+            Directions in the sensor frame (need not be unit vectors).
+
+        Returns
+        -------
+        x_px : numpy.ndarray
+        y_px : numpy.ndarray
+            Pixel coordinates (NaN where Z <= 0: behind the camera).
+        """
         v = np.asarray(v, dtype=float)
         z = v[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -460,8 +553,19 @@ class Camera(RowTiming):
         )
 
     def normalised(self, x, y) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel (x, y) -> undistorted normalised image coordinates (X/Z, Y/Z) (NaN where the
-        distortion's inversion does not converge)."""
+        """Pixel (x, y) -> undistorted normalised image coordinates (X/Z, Y/Z).
+
+        Parameters
+        ----------
+        x, y : array_like
+            Pixel coordinates.
+
+        Returns
+        -------
+        xn : numpy.ndarray
+        yn : numpy.ndarray
+            Normalised coordinates (NaN where the distortion's inversion does not converge).
+        """
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
         xn = (x - self.cx) / self.focal_length_px
@@ -471,15 +575,37 @@ class Camera(RowTiming):
         return np.broadcast_arrays(xn, yn)
 
     def unproject(self, x, y) -> np.ndarray:
-        """Pixel (x, y) -> unit sensor-frame directions (..., 3), the distortion inverted
-        (:meth:`BrownConrady.undistort`, to ``UNDISTORT_TOL``)."""
+        """Pixel (x, y) -> unit sensor-frame directions, the distortion inverted
+        (:meth:`BrownConrady.undistort`, to ``UNDISTORT_TOL``).
+
+        Parameters
+        ----------
+        x, y : array_like
+            Pixel coordinates.
+
+        Returns
+        -------
+        numpy.ndarray, shape (..., 3)
+            Unit directions.
+        """
         xn, yn = self.normalised(x, y)
         v = np.stack([xn, yn, np.ones(np.shape(xn))], axis=-1)
         return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
     def undistort_px(self, x, y) -> tuple[np.ndarray, np.ndarray]:
-        """Pixel (x, y) -> where the ideal pinhole of this focal length would image the same
-        direction (the distortion removed; unchanged without one)."""
+        """Pixel (x, y) -> where the ideal pinhole of this focal length images the same direction.
+
+        Parameters
+        ----------
+        x, y : array_like
+            Pixel coordinates (distorted, as in the image).
+
+        Returns
+        -------
+        x_px : numpy.ndarray
+        y_px : numpy.ndarray
+            Pinhole pixel coordinates (unchanged without a distortion).
+        """
         if not self.is_distorted:
             return (np.array(x, dtype=float, copy=True), np.array(y, dtype=float, copy=True))
         xn, yn = self.normalised(x, y)
@@ -530,8 +656,21 @@ class Rate:
 
     @classmethod
     def from_deg_s(cls, omega_deg_s: float, axis="z", *, sigma_deg_s: float = 0.0) -> Rate:
-        """``omega_deg_s`` (deg/s) about ``axis`` ('x' | 'y' | 'z' | 'X,Y,Z' | a 3-vector,
-        :func:`starbench.scenes.parse_axis`), ``sigma_deg_s`` its 1-sigma per component."""
+        """A rate of ``omega_deg_s`` about ``axis``, in the code's unit (rad/s).
+
+        Parameters
+        ----------
+        omega_deg_s : float
+            Angular speed, deg/s.
+        axis : str or array_like
+            'x', 'y', 'z', 'X,Y,Z' or a 3-vector (:func:`starbench.scenes.parse_axis`).
+        sigma_deg_s : float
+            1-sigma uncertainty per component, deg/s.
+
+        Returns
+        -------
+        Rate
+        """
         w = float(omega_deg_s)
         if not math.isfinite(w):
             msg = f"omega_deg_s must be finite (deg/s), got {omega_deg_s!r}"

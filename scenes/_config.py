@@ -484,9 +484,22 @@ class Sensor(RowTiming):
         """Mean signal electrons collected from a star of V magnitude over the exposure.
 
         The zero point is an A0V star's (B-V = 0); a star of another colour gets the colour
-        factor of :func:`starbench.scenes._colour.colour_factor` (1 at B-V = 0, and
+        factor of its blackbody spectrum through the sensor's spectral curves (1 at B-V = 0, and
         everywhere when the sensor has no spectral curves or ``colour`` is False).
-        ``bv_mag`` None or NaN: ``default_bv_mag``.
+
+        Parameters
+        ----------
+        v_mag : float or array_like
+            Johnson V magnitude.
+        bv_mag : float or array_like, optional
+            B-V colour, mag; None or NaN: ``default_bv_mag``.
+        colour : bool
+            Apply the colour factor.
+
+        Returns
+        -------
+        numpy.ndarray
+            e- per star.
         """
         from ._colour import colour_factor
 
@@ -714,6 +727,12 @@ class Scene:
         return self.sensor.conversion_gain_e_per_dn
 
     def to_dict(self) -> dict:
+        """The scene as nested plain dicts, one per section (what :func:`scene_to_toml` writes).
+
+        Returns
+        -------
+        dict
+        """
         d = dataclasses.asdict(self)
         d["motion"]["axis"] = list(self.motion.axis)
         return d
@@ -721,8 +740,21 @@ class Scene:
     def replace(self, **overrides) -> Scene:
         """A copy with fields replaced by name (``omega_deg_s=10``, ``sigma_dn=70``, ...).
 
-        Names are the fields of Sensor, Pointing, Motion, Noise, Gyro and Scene; a name may
-        also be written ``section.field`` (``noise.mode``).
+        Parameters
+        ----------
+        **overrides
+            Fields of Sensor, Pointing, Motion, Noise, Gyro and Scene by name; a name may also be
+            written ``section.field`` (``noise.mode``).
+
+        Returns
+        -------
+        Scene
+            Validated as a new scene is.
+
+        Raises
+        ------
+        ConfigError
+            An unknown name or a value out of its rule.
         """
         sections = {"sensor": {}, "pointing": {}, "motion": {}, "noise": {}, "gyro": {}}
         top = {}

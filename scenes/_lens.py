@@ -91,7 +91,16 @@ class Glass:
             raise ConfigError(msg)
 
     def index(self, wavelength_nm):
-        """Refractive index at ``wavelength_nm`` (array-like, nm).
+        """Refractive index at ``wavelength_nm``.
+
+        Parameters
+        ----------
+        wavelength_nm : float or array_like
+            Vacuum wavelength, nm.
+
+        Returns
+        -------
+        float or numpy.ndarray
 
         Notes
         -----
@@ -146,7 +155,18 @@ class LensSurface:
         return 0.0 if self.radius_mm == 0 else 1.0 / self.radius_mm
 
     def sag_mm(self, h_mm):
-        """The surface's z at height ``h_mm`` from its vertex (exact sphere)."""
+        """The surface's z at height ``h_mm`` from its vertex (exact sphere).
+
+        Parameters
+        ----------
+        h_mm : float or array_like
+            Height from the axis, mm.
+
+        Returns
+        -------
+        float or numpy.ndarray
+            Sag, mm (positive toward the image for a positive curvature).
+        """
         c = self.curvature_per_mm
         h2 = np.asarray(h_mm, dtype=float) ** 2
         return c * h2 / (1.0 + np.sqrt(1.0 - c * c * h2))
@@ -217,7 +237,22 @@ class Lens:
         return next(i for i, s in enumerate(self.surfaces) if s.stop)
 
     def glass(self, name: str) -> Glass:
-        """The [glass.<name>] of this prescription."""
+        """The ``[glass.<name>]`` of this prescription.
+
+        Parameters
+        ----------
+        name : str
+            The glass's name in the prescription.
+
+        Returns
+        -------
+        Glass
+
+        Raises
+        ------
+        ConfigError
+            The prescription has no such glass (the message lists those it has).
+        """
         for g in self.glasses:
             if g.name == name:
                 return g
@@ -226,8 +261,17 @@ class Lens:
         raise ConfigError(msg)
 
     def indices(self, wavelength_nm: float) -> np.ndarray:
-        """Refractive index of the medium after each surface, index 0 the object space (air):
-        ``len(surfaces) + 1`` values at ``wavelength_nm``."""
+        """Refractive index of the medium after each surface, index 0 the object space (air).
+
+        Parameters
+        ----------
+        wavelength_nm : float
+            Wavelength, nm.
+
+        Returns
+        -------
+        numpy.ndarray, shape (len(surfaces) + 1,)
+        """
         out = [1.0]
         for s in self.surfaces:
             out.append(1.0 if s.material == AIR else float(self.glass(s.material).index(
@@ -235,7 +279,13 @@ class Lens:
         return np.asarray(out)
 
     def vertex_z_mm(self) -> np.ndarray:
-        """z of each surface's vertex, the first at 0, +z toward the image."""
+        """z of each surface's vertex, the first at 0, +z toward the image.
+
+        Returns
+        -------
+        numpy.ndarray
+            mm, one per surface.
+        """
         return np.concatenate(([0.0], np.cumsum([s.thickness_mm for s in self.surfaces[:-1]])))
 
 

@@ -1,12 +1,13 @@
 """The public names of each stage carry numpydoc sections, so the API pages (mkdocstrings,
 docs/api/) show every parameter and what comes back.
 
-For every function a stage's ``__init__`` exports (and, in catalog, sim and eval, the public
-methods of its classes):
+For every function a stage's ``__init__`` exports (and the public methods of its classes):
 a ``Parameters`` section when it takes parameters, a ``Returns`` (or ``Yields``) section when
 its body returns a value. Exported classes of catalog, sim and eval have a docstring, and a
-dataclass with fields an ``Attributes`` or ``Parameters`` section. The names are read from the
-packages as a user imports them; the sections from the docstrings as numpydoc writes them.
+dataclass with fields an ``Attributes`` or ``Parameters`` section (the configuration
+dataclasses of scenes and processing document their fields in comments: not checked here).
+The names are read from the packages as a user imports them; the sections from the docstrings
+as numpydoc writes them.
 """
 
 from __future__ import annotations
@@ -22,11 +23,12 @@ import pytest
 
 STAGES = ["starbench.catalog", "starbench.scenes", "starbench.sim", "starbench.processing",
           "starbench.eval", "starbench.eval.cli"]
-CLASS_STAGES = {"starbench.catalog", "starbench.sim", "starbench.eval"}
+CLASS_STAGES = ["starbench.catalog", "starbench.sim", "starbench.eval"]
 
-# Modules whose docstrings are being written on other branches, checked once those are merged.
+# Modules (or module.qualname) whose docstrings are being written on other branches.
 PENDING = {
     "starbench.sim.renderers._lens_atlas", "starbench.eval._score",
+    "starbench.processing.identification._star_id.TrackingPrior.predicted",
 }
 
 
@@ -73,13 +75,14 @@ def _functions(stage: str):
             continue
         if inspect.isfunction(inspect.unwrap(obj)) or hasattr(obj, "cache_info"):
             yield f"{stage}.{name}", obj
-        elif inspect.isclass(obj) and stage in CLASS_STAGES:
+        elif inspect.isclass(obj) and obj.__module__.startswith("starbench."):
             for mname, meth in vars(obj).items():
                 if mname.startswith("_"):
                     continue
                 if isinstance(meth, classmethod | staticmethod):
                     meth = meth.__func__
-                if inspect.isfunction(meth):
+                if inspect.isfunction(meth) and f"{obj.__module__}.{obj.__qualname__}.{mname}" \
+                        not in PENDING:
                     yield f"{stage}.{name}.{mname}", meth
 
 
@@ -105,7 +108,7 @@ def test_public_functions_have_numpydoc_sections(stage):
     assert not missing, "\n".join(missing)
 
 
-@pytest.mark.parametrize("stage", sorted(CLASS_STAGES))
+@pytest.mark.parametrize("stage", CLASS_STAGES)
 def test_public_classes_document_their_fields(stage):
     pkg = importlib.import_module(stage)
     bad = []

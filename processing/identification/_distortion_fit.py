@@ -36,6 +36,12 @@ class DistortionFit:
     n_stars: int
 
     def to_dict(self) -> dict:
+        """The fit as plain values (``--json``): model, k1, k2, p1, p2, their sigmas, rms, count.
+
+        Returns
+        -------
+        dict
+        """
         d = self.distortion
         return {"model": "brown_conrady", **{k: float(getattr(d, k)) for k in TERMS},
                 "sigma": {k: float(v) for k, v in self.sigma.items()},

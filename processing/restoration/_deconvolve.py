@@ -233,7 +233,18 @@ class WienerFilter:
         self.filter = WIENER_FILTER_CACHE.get((self.kernel.key, self.shape, self.balance), build)
 
     def apply_spectrum(self, spectrum: np.ndarray) -> np.ndarray:
-        """Filter an rfft2 spectrum in place and return the real image (float32)."""
+        """Filter an rfft2 spectrum in place and return the real image.
+
+        Parameters
+        ----------
+        spectrum : numpy.ndarray of complex
+            ``scipy.fft.rfft2`` of a prepared frame of this filter's shape (overwritten).
+
+        Returns
+        -------
+        numpy.ndarray of float32
+            The restored frame.
+        """
         spectrum *= self.filter
         return sfft.irfft2(spectrum, s=self.shape, workers=self.workers, overwrite_x=True)
 

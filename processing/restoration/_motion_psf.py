@@ -521,17 +521,39 @@ class MotionBlur:
         return self.line_time_s if self.readout_direction == "down" else -self.line_time_s
 
     def row_start_s(self, y_px):
-        """When the row at row coordinate ``y_px`` opens (s after the first row)."""
+        """When the row at row coordinate ``y_px`` opens.
+
+        Parameters
+        ----------
+        y_px : float or array_like
+            Row coordinate, px.
+
+        Returns
+        -------
+        numpy.ndarray
+            Seconds after the first row opens (0 for a global shutter).
+        """
         first = 0.0 if self.readout_direction == "down" else float(self.height_px - 1)
         return self.row_rate_s_px * (np.asarray(y_px, dtype=float) - first)
 
     def window_at(self, x_px: float, y_px: float) -> tuple[float, float]:
-        """(t_first, duration) in s of the window of a star that is at (x_px, y_px) at the
-        anchor instant of its own window: the row under it opens at t_first, closes
-        ``duration`` later (T for a global shutter).
+        """The integration window of a star at (x_px, y_px) at the anchor instant of its window.
 
+        The row under it opens at t_first and closes ``duration`` later (T for a global shutter).
         Solved by fixed-point iteration: the start q = the track ``anchor x duration`` before
         (x, y); t_first = t_row(q_y); duration = T + t_row(y(t_first + duration)) - t_first.
+
+        Parameters
+        ----------
+        x_px, y_px : float
+            The star's position at its anchor instant, px.
+
+        Returns
+        -------
+        t_first_s : float
+            When its window opens, s.
+        duration_s : float
+            How long it integrates, s.
         """
         T = float(self.exposure_s)
         if self.line_time_s == 0:
@@ -559,8 +581,19 @@ class MotionBlur:
         raise ValueError(msg)
 
     def psf_at(self, x_px: float, y_px: float) -> MotionPSF:
-        """The local motion PSF of a star at (x_px, y_px) at the anchor time (rolling read-out:
-        the anchor of that star's own window, ``window_at``)."""
+        """The local motion PSF of a star at (x_px, y_px) at the anchor time.
+
+        For a rolling read-out the anchor is that of the star's own window (:meth:`window_at`).
+
+        Parameters
+        ----------
+        x_px, y_px : float
+            The star's position, px.
+
+        Returns
+        -------
+        MotionPSF
+        """
         if self.line_time_s == 0:
             return motion_psf(
                 omega_rad_s=self.omega_rad_s, exposure_s=self.exposure_s,
