@@ -73,8 +73,7 @@ MAX_FRAMES = 10_000
 SNR_HIGH = 20.0
 SNR_LOW = 5.0
 #: methods of the issue not implemented yet, with why
-PLANNED_METHODS = {"trail_fit": "the maximum-likelihood trail fit (issue 27, deliverable 3) "
-                                "is not implemented yet"}
+PLANNED_METHODS: dict[str, str] = {}
 
 
 def parse_list(text: str) -> list[str]:

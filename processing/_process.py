@@ -79,7 +79,7 @@ __all__ = ["PROCESS_METHODS", "PreparedFrame", "ProcessOptions", "ProcessResult"
 RESTORE_METHODS = ("richardson_lucy", "wiener")
 #: every method name :func:`process` accepts
 PROCESS_METHODS: tuple[str, ...] = ("none", *DENOISE_METHODS, *RESTORE_METHODS,
-                                    "trail_matched", "auto")
+                                    "trail_matched", "trail_fit", "auto")
 #: detection threshold in rms of the smoothed noise, blurred and denoised frames: 5 sigma
 #: gave 8 noise components of >= 5 px on a noise-only 1024^2 frame of the star1000 physical
 #: noise (its clipped, skewed background has a heavier upper tail than a Gaussian)
@@ -152,6 +152,10 @@ class ProcessOptions:
         Detection filter and smallest component (:func:`~starbench.processing.detect`).
     workers : int, optional
         Threads for scipy.fft.
+    gain_e_per_dn : float, optional
+        The sensor's conversion gain (e-/DN): ``"trail_fit"`` weights each pixel with the
+        star's own shot noise too (:mod:`starbench.processing._trail_fit`); None: the
+        background's variance alone.
     """
 
     threshold_sigma: float | None = None
@@ -161,11 +165,16 @@ class ProcessOptions:
     filter_sigma_px: float = FILTER_SIGMA_PX
     min_area_px: int = MIN_AREA_PX
     workers: int | None = None
+    gain_e_per_dn: float | None = None
 
     def __post_init__(self):
         if self.restore_spatial not in _RESTORE_SPATIAL:
             msg = (f"restore_spatial only takes values from: {sorted(_RESTORE_SPATIAL)}, "
                    f"got {self.restore_spatial!r}")
+            raise ValueError(msg)
+        g = self.gain_e_per_dn
+        if g is not None and not (np.isfinite(g) and g > 0):
+            msg = f"gain_e_per_dn must be > 0 (e-/DN), got {g!r}"
             raise ValueError(msg)
         t = self.threshold_sigma
         if t is not None and not (np.isfinite(t) and t > 0):
@@ -484,10 +493,11 @@ def process(image_dn, camera, rate, *, method: str, noise=None,
     det_kw = {"filter_sigma_px": float(opts.filter_sigma_px),
               "min_area_px": int(opts.min_area_px)}
 
-    if used == "trail_matched":
+    if used in ("trail_matched", "trail_fit"):
         return _process_matched(img, camera, rate, threshold_sigma=threshold_sigma,
                                 readout_aware=readout_aware, timings=timings, info=info,
-                                t_total=t_total)
+                                t_total=t_total, fit=used == "trail_fit",
+                                gain_e_per_dn=opts.gain_e_per_dn)
     if used in RESTORE_METHODS:
         thr = RESTORED_THRESHOLD_SIGMA if threshold_sigma is None else float(threshold_sigma)
         info["threshold_sigma"] = thr
@@ -567,9 +577,11 @@ def process(image_dn, camera, rate, *, method: str, noise=None,
 
 
 def _process_matched(img, camera, rate, *, threshold_sigma, readout_aware, timings, info,
-                     t_total):
+                     t_total, fit: bool = False, gain_e_per_dn=None):
     """The ``"trail_matched"`` method: :func:`~starbench.processing.detect_trails` on the
-    calibrated frame with the given rate and the camera's optical PSF sigma."""
+    calibrated frame with the given rate and the camera's optical PSF sigma; ``fit``
+    (``"trail_fit"``): then the maximum-likelihood trail fit of its detections
+    (:mod:`starbench.processing._trail_fit`), the rate refined when uncertain."""
     import warnings
 
     from ._trail_detect import detect_trails
@@ -585,13 +597,30 @@ def _process_matched(img, camera, rate, *, threshold_sigma, readout_aware, timin
                               return_map=True)
     timings["detect"] = 1e3 * (time.perf_counter() - t)
     info["threshold_sigma"] = u
+    name = "trail_fit" if fit else "trail_matched"
     if len(det) == 0:
-        msg = (f"no stars found with method='trail_matched' at threshold_sigma={u:.3g}; "
+        msg = (f"no stars found with method={name!r} at threshold_sigma={u:.3g}; "
                "returning an empty table")
         warnings.warn(msg, NoStarsFoundWarning, stacklevel=3)
+    elif fit:
+        from ._trail_fit import fit_trails
+
+        t = time.perf_counter()
+        tf = fit_trails(frame, camera, blur, det, background=bkg,
+                        omega_sigma_rad_s=float(rate.sigma_rad_s),
+                        gain_e_per_dn=gain_e_per_dn, prune_snr=u)
+        timings["fit"] = 1e3 * (time.perf_counter() - t)
+        det = tf.detections
+        sig = np.sqrt(np.diag(tf.omega_cov))
+        info.update(tf.info, omega_fit_rad_s=tuple(float(v) for v in tf.omega_rad_s),
+                    omega_fit_sigma_rad_s=tuple(float(v) for v in sig),
+                    omega_fit_cov_rad2_s2=tf.omega_cov.tolist(),
+                    gain_e_per_dn=gain_e_per_dn)
+        # the attitude scorers carry rolling-shutter detections with the rate given them
+        info["omega_rad_s"] = tuple(float(v) for v in tf.omega_rad_s)
     timings["total"] = 1e3 * (time.perf_counter() - t_total)
     return ProcessResult(image=np.ascontiguousarray(frame), detections=det,
-                         method="trail_matched", truth_anchor="mid", timings_ms=timings, info=info)
+                         method=name, truth_anchor="mid", timings_ms=timings, info=info)
 
 
 def solve(image, camera, *, database, rate=None, **kwargs):

@@ -1,0 +1,848 @@
+"""Maximum-likelihood fit of trailed stars, their common rate and overlapping trails:
+:func:`fit_trails` (``process(..., method="trail_fit")``).
+
+STATUS: usable
+
+Each detection of the matched-filter trail detector
+(:func:`~starbench.processing.detect_trails`, its mid-exposure positions as the start) is
+fitted with its full trail model on the calibrated frame, the model of
+:mod:`~starbench.processing._trail_crlb` (the paper's Eq. 8-12 made pixel-exact):
+
+    mu_k = sum_i F_i g_k(p_i, omega) + B,
+
+``g`` the time average over the star's exposure window of the pixel-integrated Gaussian
+optical PSF (the camera's ``psf_sigma_px``) along the track ``p(t)`` that the rate ``omega``
+draws through the camera's projection and lens distortion (``v(t) = R(-omega (t - t_ref))
+v_ref``, Rodrigues; ``Camera.project`` / ``unproject``), with a rolling shutter's row
+windows (each row integrates over its own ``[row_start_s, row_start_s + T]``); ``F_i`` the
+star's signal (DN), ``B`` the local background (DN, one per group of trails), ``p_i`` the
+star's position at its own mid-exposure instant (a rolling-shutter star: the middle of its
+rows' window, :meth:`MotionBlur.window_at`).
+
+Likelihood. The pixels are independent Gaussians of variance
+``var_k = rms_k^2 + max(F g_k, 0) / gain``: ``rms_k`` the background mesh's rms of the
+calibrated frame at the pixel (it holds everything signal-independent: read noise, dark and
+sky shot noise, quantisation, the master dark's own noise and the fixed dark pattern the
+master dark leaves), the second term the star's own shot noise when the conversion gain is
+given (``gain_e_per_dn``; none without). Maximising it is weighted least squares with the
+weights re-evaluated at the estimate (iteratively reweighted, :data:`IRLS_PASSES` passes),
+the Gaussian approximation of the Poisson-Gaussian pixel that the bound of
+:mod:`~starbench.processing._trail_crlb` uses (its Fisher matrix leaves out the variance's
+own dependence on the parameters, as here). Each pass is ``scipy.optimize.least_squares``
+(MINPACK Levenberg-Marquardt) with the model's analytic Jacobian (``trail_model``'s ``dg``:
+the erf profile's derivative chained through the track); within a pass the track's shape is
+held and shifted with the position (its change over a pass's few-pixel move is 0.035 px per
+px at the star1000's 10 deg/s roll), each pass re-draws it exactly at the new position.
+
+Deblending. Trails whose windows (the track's box grown by 5 PSF sigma + 1 px and
+:data:`INIT_MARGIN_PX`) overlap are fitted together, one group, one background, the
+residuals over the union of their windows.
+
+The common rate. With an uncertain rate (``Rate.sigma_rad_s`` > 0: a gyro's reading) the
+three components of omega are refined jointly over all trails after the per-group fits:
+Gauss-Newton steps of the whole frame's least squares plus the gyro prior
+``|omega - omega_gyro|^2 / sigma^2``, each step solved through the Schur complement on omega
+(each group's own parameters eliminated: the reduced system ``sum_g (C_g - B_g^T A_g^-1 B_g)
++ I / sigma^2``, as in bundle adjustment), the groups' parameters then updated
+(:data:`RATE_STEPS` steps, stopping when omega moves by less than 1e-3 of its sigma). The
+refined rate and its covariance (the inverse reduced system) are returned; with the rate
+known exactly (sigma 0) it is not refined.
+
+Covariance. The Gauss-Newton (Fisher at the fit) covariance of each star's mid-exposure
+position, with its flux, the background, and (refined rate) the rate marginalised:
+``A^-1 + A^-1 B S^-1 B^T A^-1`` per group; the exposure-start position (the track at the
+window's start) carries it through the track's Jacobian, rate terms included.
+
+The fit runs in float64 on ~10^3 pixels a star; a fit whose position leaves its window, whose
+flux is not positive or which does not converge keeps the detector's position, flagged
+``fit_ok = False`` and with the detector's error scale as an isotropic covariance.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+import pandas as pd
+
+from ._trail_crlb import WINDOW_SIGMAS
+
+__all__ = ["INIT_MARGIN_PX", "IRLS_PASSES", "RATE_STEPS", "TrailFit", "fit_trails",
+           "trail_track"]
+
+#: weighted least-squares passes, the pixel variances re-evaluated at each pass's estimate
+IRLS_PASSES = 2
+#: Levenberg-Marquardt iterations of one group's fit at most, and its convergence: every
+#: position step below POSITION_TOL_PX and every relative flux step below 1e-5
+MAX_ITERATIONS = 30
+MAX_EVALUATIONS = 60
+POSITION_TOL_PX = 1e-3
+CHI2_TOL = 1e-2
+#: a further pass is skipped when no position moved by more than REPASS_PX (px) and no flux
+#: changed by more than REPASS_FLUX (relative) in the last: its weights and tracks would be
+#: the same to ~1 %
+REPASS_PX = 0.5
+REPASS_FLUX = 0.2
+#: joint Gauss-Newton steps of the rate over all trails
+RATE_STEPS = 4
+#: two detections whose single-trail fits end closer than this (px) are one star
+DUPLICATE_PX = 2.0
+#: the first pass's window reaches this far (px) beyond the detector's track at both ends
+#: (its mid-exposure position along the trail is off by ~2 L / SNR^2 px, heavy-tailed)
+INIT_MARGIN_PX = 6.0
+#: ... or this fraction of the trail's length where longer
+INIT_MARGIN_LENGTH = 0.25
+#: largest focal-plane step between the model's time samples, in PSF sigmas: a Gaussian
+#: sampled at step d sums with a relative ripple ~2 exp(-2 pi^2 sigma^2 / d^2) (Poisson
+#: summation), 5e-9 at d = sigma
+TIME_STEP_SIGMA = 1.0
+#: central-difference steps of the track Jacobian (px; rad/s)
+FD_STEP_PX = 1e-3
+FD_STEP_RAD_S = 1e-6
+#: a rolling-shutter star's samples reach this many row times beyond its window
+ROLLING_MARGIN_ROWS = 8.0
+
+
+#: the pixel-integrated Gaussian profile and its derivative are tabulated at this step (px)
+#: and interpolated linearly: error <= step^2 / 8 x max |G''| ~ 1e-6 of the peak
+PROFILE_STEP_PX = 1.0 / 256.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _trail_kernel(xs, ys, wts, jac, gate, row0, col0, h, w, reach, tab_g, tab_d,
+                  tab_u0, tab_inv):  # pragma: no cover
+    """The unit-flux trail ``g`` (h, w) on the box at (row0, col0) and ``dg`` (p, h, w) for
+    the track Jacobian ``jac`` (n, 2, p): the sum over time samples of the weight times the
+    pixel-integrated Gaussian, each sample touching only the pixels within ``reach`` px
+    (the model of :func:`~starbench.processing.trail_model`, whose full outer products cost
+    the whole box per sample). The 1-D profile ``G(c - x)`` and ``dG/dx`` come from the
+    tables ``tab_g``, ``tab_d`` (step ``1 / tab_inv`` from ``tab_u0``), linearly
+    interpolated. ``gate`` (h, n): 1 where the row integrates at the sample."""
+    n = xs.size
+    p = jac.shape[2]
+    g = np.zeros((h, w))
+    dg = np.zeros((p, h, w))
+    m = int(math.ceil(reach))
+    gx = np.empty(2 * m + 2)
+    dx = np.empty(2 * m + 2)
+    gy = np.empty(2 * m + 2)
+    dy = np.empty(2 * m + 2)
+    nt = tab_g.size
+    for t in range(n):
+        x = xs[t] - col0
+        y = ys[t] - row0
+        if not (x > -reach and x < w - 1 + reach and y > -reach and y < h - 1 + reach):
+            continue
+        c0 = max(int(math.floor(x)) - m, 0)
+        c1 = min(int(math.floor(x)) + m + 1, w - 1)
+        r0 = max(int(math.floor(y)) - m, 0)
+        r1 = min(int(math.floor(y)) + m + 1, h - 1)
+        if c1 < c0 or r1 < r0:
+            continue
+        for c in range(c0, c1 + 1):
+            f = (c - x - tab_u0) * tab_inv
+            i = int(f)
+            if i < 0 or i >= nt - 1:
+                gx[c - c0] = 0.0
+                dx[c - c0] = 0.0
+                continue
+            a = f - i
+            gx[c - c0] = tab_g[i] + a * (tab_g[i + 1] - tab_g[i])
+            dx[c - c0] = tab_d[i] + a * (tab_d[i + 1] - tab_d[i])
+        for r in range(r0, r1 + 1):
+            f = (r - y - tab_u0) * tab_inv
+            i = int(f)
+            if i < 0 or i >= nt - 1:
+                gy[r - r0] = 0.0
+                dy[r - r0] = 0.0
+                continue
+            a = f - i
+            gy[r - r0] = tab_g[i] + a * (tab_g[i + 1] - tab_g[i])
+            dy[r - r0] = tab_d[i] + a * (tab_d[i + 1] - tab_d[i])
+        wt = wts[t]
+        for r in range(r0, r1 + 1):
+            if gate[r, t] == 0:
+                continue
+            a = wt * gy[r - r0]
+            b = wt * dy[r - r0]
+            for c in range(c0, c1 + 1):
+                vx = gx[c - c0]
+                g[r, c] += a * vx
+                ux = a * dx[c - c0]
+                uy = b * vx
+                for k in range(p):
+                    dg[k, r, c] += ux * jac[t, 0, k] + uy * jac[t, 1, k]
+    return g, dg
+
+
+@numba.njit(cache=True, nogil=True)
+def _shift_kernel(xs, ys, wts, gate, gated, row0, col0, h, w, reach, tab_g, tab_d, tab_u0,
+                  tab_inv):  # pragma: no cover
+    """:func:`_trail_kernel` for the Jacobian of a shift of the whole track (dx/dx_ref = 1,
+    dy/dy_ref = 1): (g, dg/dx, dg/dy), each (h, w); ``gated`` False ignores ``gate``."""
+    n = xs.size
+    g = np.zeros((h, w))
+    gdx = np.zeros((h, w))
+    gdy = np.zeros((h, w))
+    m = int(math.ceil(reach))
+    gx = np.empty(2 * m + 2)
+    dx = np.empty(2 * m + 2)
+    gy = np.empty(2 * m + 2)
+    dy = np.empty(2 * m + 2)
+    nt = tab_g.size
+    for t in range(n):
+        x = xs[t] - col0
+        y = ys[t] - row0
+        if not (x > -reach and x < w - 1 + reach and y > -reach and y < h - 1 + reach):
+            continue
+        c0 = max(int(math.floor(x)) - m, 0)
+        c1 = min(int(math.floor(x)) + m + 1, w - 1)
+        r0 = max(int(math.floor(y)) - m, 0)
+        r1 = min(int(math.floor(y)) + m + 1, h - 1)
+        if c1 < c0 or r1 < r0:
+            continue
+        for c in range(c0, c1 + 1):
+            f = (c - x - tab_u0) * tab_inv
+            i = int(f)
+            if i < 0 or i >= nt - 1:
+                gx[c - c0] = 0.0
+                dx[c - c0] = 0.0
+                continue
+            a = f - i
+            gx[c - c0] = tab_g[i] + a * (tab_g[i + 1] - tab_g[i])
+            dx[c - c0] = tab_d[i] + a * (tab_d[i + 1] - tab_d[i])
+        for r in range(r0, r1 + 1):
+            f = (r - y - tab_u0) * tab_inv
+            i = int(f)
+            if i < 0 or i >= nt - 1:
+                gy[r - r0] = 0.0
+                dy[r - r0] = 0.0
+                continue
+            a = f - i
+            gy[r - r0] = tab_g[i] + a * (tab_g[i + 1] - tab_g[i])
+            dy[r - r0] = tab_d[i] + a * (tab_d[i + 1] - tab_d[i])
+        wt = wts[t]
+        for r in range(r0, r1 + 1):
+            if gated and gate[r, t] == 0:
+                continue
+            a = wt * gy[r - r0]
+            b = wt * dy[r - r0]
+            for c in range(c0, c1 + 1):
+                vx = gx[c - c0]
+                g[r, c] += a * vx
+                gdx[r, c] += a * dx[c - c0]
+                gdy[r, c] += b * vx
+    return g, gdx, gdy
+
+
+def trail_model_shift(x_px, y_px, *, psf_sigma_px, rows, cols, weights, row_open=None):
+    """The unit-flux trail on a contiguous box and its derivatives by a shift of the whole
+    track (:func:`_shift_kernel`): (g, dg/dx, dg/dy), each (h, w)."""
+    rows = np.asarray(rows)
+    cols = np.asarray(cols)
+    h, w = rows.size, cols.size
+    gated = row_open is not None
+    gate = (np.ascontiguousarray(row_open, dtype=np.uint8) if gated
+            else np.zeros((1, 1), np.uint8))
+    reach = WINDOW_SIGMAS * float(psf_sigma_px) + 1.0
+    gt, dt, u0, inv = _profile_table(psf_sigma_px)
+    return _shift_kernel(np.ascontiguousarray(x_px, dtype=np.float64),
+                         np.ascontiguousarray(y_px, dtype=np.float64),
+                         np.ascontiguousarray(weights, dtype=np.float64), gate, gated,
+                         int(rows[0]), int(cols[0]), h, w, reach, gt, dt, u0, inv)
+
+
+_TABLES: dict = {}
+
+
+def _profile_table(sigma: float):
+    """(G, dG/dx, u0, 1/step) of the pixel-integrated Gaussian of ``sigma`` at offsets
+    u = c - x from ``u0`` to ``-u0`` (px), cached by sigma."""
+    key = float(sigma)
+    if key not in _TABLES:
+        from scipy.special import erf
+
+        reach = WINDOW_SIGMAS * key + 1.0
+        u0 = -(math.ceil(reach) + 2.0)
+        u = np.arange(u0, -u0 + PROFILE_STEP_PX / 2, PROFILE_STEP_PX)
+        s2 = math.sqrt(2.0) * key
+        b, a = (u + 0.5) / s2, (u - 0.5) / s2
+        gtab = 0.5 * (erf(b) - erf(a))
+        dtab = -(np.exp(-b * b) - np.exp(-a * a)) / (math.sqrt(math.pi) * s2)
+        if len(_TABLES) > 8:
+            _TABLES.clear()
+        _TABLES[key] = (gtab, dtab, u0, 1.0 / PROFILE_STEP_PX)
+    return _TABLES[key]
+
+
+def trail_model_fast(x_px, y_px, *, psf_sigma_px, rows, cols, weights, jac, row_open=None):
+    """:func:`~starbench.processing.trail_model` on a contiguous box (``rows``, ``cols``
+    ranges) by :func:`_trail_kernel`: (g (h, w), dg (p, h, w))."""
+    rows = np.asarray(rows)
+    cols = np.asarray(cols)
+    h, w = rows.size, cols.size
+    x = np.ascontiguousarray(x_px, dtype=np.float64)
+    gate = (np.ones((h, x.size), np.uint8) if row_open is None
+            else np.ascontiguousarray(row_open, dtype=np.uint8))
+    reach = WINDOW_SIGMAS * float(psf_sigma_px) + 1.0
+    gt, dt, u0, inv = _profile_table(psf_sigma_px)
+    return _trail_kernel(x, np.ascontiguousarray(y_px, dtype=np.float64),
+                         np.ascontiguousarray(weights, dtype=np.float64),
+                         np.ascontiguousarray(jac, dtype=np.float64), gate, int(rows[0]),
+                         int(cols[0]), h, w, reach, gt, dt, u0, inv)
+
+
+class TrailFit:
+    """What :func:`fit_trails` returns: ``detections`` (one row per detection, module
+    notes for the columns), ``omega_rad_s`` (3,) the refined (or given) rate,
+    ``omega_cov`` (3, 3, rad^2/s^2; zeros when the rate was known), ``info`` (counts)."""
+
+    __slots__ = ("detections", "omega_rad_s", "omega_cov", "info")
+
+    def __init__(self, detections, omega_rad_s, omega_cov, info):
+        self.detections = detections
+        self.omega_rad_s = omega_rad_s
+        self.omega_cov = omega_cov
+        self.info = info
+
+
+def trail_track(camera, x_ref, y_ref, t_ref_s, omega_rad_s, times_s):
+    """The track of stars at (x_ref, y_ref) (k,) at ``t_ref_s`` sampled at ``times_s`` (n,)
+    for rates ``omega_rad_s`` ((3,) or (k, 3)): (x, y), each (k, n). The sensor turns with
+    omega, so a fixed star's sensor-frame direction is ``v(t) = R(-omega (t - t_ref)) v_ref``
+    (Rodrigues), through the camera's ``unproject`` / ``project`` (distortion included)."""
+    xr = np.atleast_1d(np.asarray(x_ref, float))
+    yr = np.atleast_1d(np.asarray(y_ref, float))
+    v = camera.unproject(xr, yr)                                     # (k, 3)
+    w = np.broadcast_to(np.asarray(omega_rad_s, float), v.shape)
+    mag = np.linalg.norm(w, axis=1)
+    a = np.where(mag[:, None] > 0, w / np.where(mag > 0, mag, 1.0)[:, None], [0.0, 0.0, 1.0])
+    th = -mag[:, None] * (np.asarray(times_s, float)[None, :] - float(t_ref_s))   # (k, n)
+    c, s = np.cos(th)[..., None], np.sin(th)[..., None]
+    axv = np.cross(a, v)[:, None, :]
+    adv = (a * np.sum(a * v, axis=1)[:, None])[:, None, :]
+    vt = v[:, None, :] * c + axv * s + adv * (1.0 - c)
+    return camera.project(vt)
+
+
+class _Star:
+    """One trail's state: mid-exposure position, flux, its exposure window and samples."""
+
+    __slots__ = ("x", "y", "flux", "t_first", "dur", "t_ref", "times", "weights", "dx", "dy",
+                 "box", "length", "ok")
+
+
+def _window(camera, blur, x, y):
+    """(t_first, duration) of the star's exposure window (its rows' for a rolling shutter)."""
+    if blur.line_time_s > 0:
+        return blur.window_at(float(x), float(y))
+    return 0.0, float(blur.exposure_s)
+
+
+def _samples(camera, blur, st: _Star, omega, psf_sigma_px):
+    """Time samples and weights over the star's window (rolling: with a margin, gated)."""
+    T = float(blur.exposure_s)
+    st.t_first, st.dur = _window(camera, blur, st.x, st.y)
+    st.t_ref = st.t_first + 0.5 * st.dur
+    lo, hi = st.t_first, st.t_first + st.dur
+    if blur.line_time_s > 0:
+        m = ROLLING_MARGIN_ROWS * blur.line_time_s * max(psf_sigma_px, 1.0)
+        span = blur.line_time_s * (blur.height_px - 1) + T
+        lo, hi = max(lo - m, 0.0), min(hi + m, span)
+    xe, ye = trail_track(camera, st.x, st.y, st.t_ref, omega,
+                         np.array([st.t_first, st.t_ref, st.t_first + st.dur]))
+    st.length = float(np.sum(np.hypot(np.diff(xe[0]), np.diff(ye[0]))))
+    if not math.isfinite(st.length):
+        st.length = 0.0
+    n = max(2, math.ceil(1.02 * st.length * (hi - lo) / max(st.dur, 1e-300)
+                         / (TIME_STEP_SIGMA * psf_sigma_px)))
+    st.times = lo + (np.arange(n) + 0.5) / n * (hi - lo)
+    st.weights = np.full(n, (hi - lo) / n / T)
+    x, y = trail_track(camera, st.x, st.y, st.t_ref, omega, st.times)
+    st.dx, st.dy = x[0] - st.x, y[0] - st.y
+
+
+def _box(st: _Star, psf_sigma_px, shape, margin_px=0.0):
+    """(y0, y1, x0, x1) inclusive box of the track grown by the PSF reach, its ends
+    prolonged along the track by ``margin_px``."""
+    r = WINDOW_SIGMAS * psf_sigma_px + 1.0
+    xs, ys = st.x + st.dx, st.y + st.dy
+    if margin_px > 0 and xs.size >= 2:
+        d = np.array([xs[-1] - xs[0], ys[-1] - ys[0]])
+        nd = math.hypot(d[0], d[1])
+        if nd > 0:
+            d *= margin_px / nd
+            xs = np.array([xs.min(), xs.max(), xs[0] - d[0], xs[-1] + d[0]])
+            ys = np.array([ys.min(), ys.max(), ys[0] - d[1], ys[-1] + d[1]])
+    h, w = shape
+    return (max(math.floor(np.min(ys) - r), 0), min(math.ceil(np.max(ys) + r), h - 1),
+            max(math.floor(np.min(xs) - r), 0), min(math.ceil(np.max(xs) + r), w - 1))
+
+
+def _gate(blur, rows, times):
+    if blur.line_time_s <= 0:
+        return None
+    r0 = blur.row_start_s(rows)
+    T = float(blur.exposure_s)
+    return (times[None, :] >= r0[:, None]) & (times[None, :] < r0[:, None] + T)
+
+
+def _union_box(boxes):
+    b = np.asarray(boxes)
+    return int(b[:, 0].min()), int(b[:, 1].max()), int(b[:, 2].min()), int(b[:, 3].max())
+
+
+def _groups(boxes) -> list[list[int]]:
+    """Indices of trails whose boxes overlap, transitively (connected components)."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    b = np.asarray(boxes)
+    if len(b) == 0:
+        return []
+    ov = ((b[:, None, 0] <= b[None, :, 1]) & (b[None, :, 0] <= b[:, None, 1])
+          & (b[:, None, 2] <= b[None, :, 3]) & (b[None, :, 2] <= b[:, None, 3]))
+    n, lab = connected_components(csr_matrix(ov), directed=False)
+    return [list(np.flatnonzero(lab == k)) for k in range(n)]
+
+
+class _Group:
+    """A group's pixels: box, union mask, data and background variance."""
+
+    def __init__(self, idx, stars, image, var_bg, psf_sigma_px, margin_px, blur):
+        self.idx = idx
+        boxes = [_box(stars[i], psf_sigma_px, image.shape, margin_px) for i in idx]
+        y0, y1, x0, x1 = _union_box(boxes)
+        self.rows = np.arange(y0, y1 + 1)
+        self.cols = np.arange(x0, x1 + 1)
+        mask = np.zeros((y1 - y0 + 1, x1 - x0 + 1), bool)
+        for b in boxes:
+            mask[b[0] - y0:b[1] - y0 + 1, b[2] - x0:b[3] - x0 + 1] = True
+        self.mask = mask.ravel()
+        self.full = bool(self.mask.all())
+        self.gates = [None if blur.line_time_s <= 0 else
+                      np.ascontiguousarray(_gate(blur, self.rows, stars[i].times), np.uint8)
+                      for i in idx]
+        self.data = image[y0:y1 + 1, x0:x1 + 1].astype(np.float64).ravel()[self.mask]
+        self.var_bg = var_bg[y0:y1 + 1, x0:x1 + 1].astype(np.float64).ravel()[self.mask]
+        self.background = float(np.median(self.data))
+
+
+def _models(group: _Group, stars, blur, psf_sigma_px, xy=None):
+    """Unit-flux models (g (m,), dg (2, m)) of the group's stars, each at ``xy`` (its
+    current position by default) with its held track shape, on the group's pixels."""
+    out = []
+    gt, dt, u0, inv = _profile_table(psf_sigma_px)
+    reach = WINDOW_SIGMAS * float(psf_sigma_px) + 1.0
+    h, w = group.rows.size, group.cols.size
+    for k, i in enumerate(group.idx):
+        st = stars[i]
+        x, y = (st.x, st.y) if xy is None else xy[k]
+        gate = group.gates[k]
+        g, gdx, gdy = _shift_kernel(x + st.dx, y + st.dy, st.weights,
+                                    _NO_GATE if gate is None else gate, gate is not None,
+                                    int(group.rows[0]), int(group.cols[0]), h, w, reach, gt,
+                                    dt, u0, inv)
+        if group.full:
+            out.append((g.ravel(), np.stack([gdx.ravel(), gdy.ravel()])))
+        else:
+            m = group.mask
+            out.append((g.ravel()[m], np.stack([gdx.ravel()[m], gdy.ravel()[m]])))
+    return out
+
+
+_NO_GATE = np.zeros((1, 1), np.uint8)
+
+
+def _sd(group, models, fluxes, gain):
+    var = group.var_bg.copy()
+    if gain:
+        s = sum(f * g for (g, _), f in zip(models, fluxes, strict=True))
+        var += np.maximum(s, 0.0) / gain
+    return np.sqrt(np.maximum(var, 1e-12))
+
+
+def _group_eval(group: _Group, stars, blur, psf_sigma_px, q, k):
+    """Model mu (m,) and Jacobian (m, 3k + 1) of the group at parameters q, tracks held."""
+    models = _models(group, stars, blur, psf_sigma_px, xy=q[:-1].reshape(k, 3)[:, :2])
+    m = group.data.size
+    jac = np.empty((m, 3 * k + 1))
+    mu = np.full(m, q[-1])
+    for j, (g, dg) in enumerate(models):
+        f = q[3 * j + 2]
+        mu += f * g
+        jac[:, 3 * j], jac[:, 3 * j + 1], jac[:, 3 * j + 2] = f * dg[0], f * dg[1], g
+    jac[:, -1] = 1.0
+    return mu, jac, models
+
+
+def _fit_group(group: _Group, stars, blur, psf_sigma_px, gain):
+    """Maximum likelihood of the group's (x_i, y_i, F_i ..., B), tracks held (module notes):
+    Levenberg-Marquardt on the normal equations (Marquardt's diagonal scaling), the pixel
+    variances those of the pass's starting point; returns
+    (params, converged)."""
+    k = len(group.idx)
+    q = np.empty(3 * k + 1)
+    for j, i in enumerate(group.idx):
+        q[3 * j:3 * j + 3] = stars[i].x, stars[i].y, stars[i].flux
+    q[-1] = group.background
+    mu, jac, models = _group_eval(group, stars, blur, psf_sigma_px, q, k)
+    # the pixel variances at the pass's start (the previous pass's estimate): fixed within
+    # the pass, so that each pass is one weighted least squares
+    sd = _sd(group, models, q[2:-1:3], gain)
+    lam = 1e-3
+    done = False
+    evals = 0
+    for _ in range(MAX_ITERATIONS):
+        if evals >= MAX_EVALUATIONS:
+            break
+        r = (group.data - mu) / sd
+        jw = jac / sd[:, None]
+        a = jw.T @ jw
+        gv = jw.T @ r
+        cost = float(r @ r)
+        dia = np.maximum(np.diag(a), 1e-30)
+        for _ in range(8):
+            try:
+                d = np.linalg.solve(a + lam * np.diag(dia), gv)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            pos = np.abs(d[:-1].reshape(k, 3)[:, :2]).max()
+            fl = np.abs(d[2:-1:3] / np.maximum(np.abs(q[2:-1:3]), 1e-3)).max()
+            # converged: the steps are below the tolerances, or the step would lower the
+            # chi^2 by less than CHI2_TOL (a fraction ~ sqrt(CHI2_TOL) of any parameter's
+            # sigma)
+            small = (pos < POSITION_TOL_PX and fl < 1e-5) or float(d @ gv) < CHI2_TOL
+            qn = q + d
+            mu_n, jac_n, models_n = _group_eval(group, stars, blur, psf_sigma_px, qn, k)
+            evals += 1
+            rn = (group.data - mu_n) / sd
+            if float(rn @ rn) <= cost:
+                q, mu, jac, models = qn, mu_n, jac_n, models_n
+                lam = max(lam / 3.0, 1e-4)
+                break
+            if small:
+                break
+            lam *= 10.0
+        else:  # no step lowers the cost: a minimum to round-off
+            done = True
+            break
+        if small:
+            done = True
+            break
+    jw = jac / sd[:, None]
+    return q, done, jw.T @ jw
+
+
+def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init, bkg):
+    """The passes of one group's fit (module notes), the stars' states updated; returns each
+    member's flux over its sigma (-inf where the fit failed)."""
+    snr = np.full(len(members), -np.inf)
+    for it in range(IRLS_PASSES):
+        start = np.array([[stars[i].x, stars[i].y, stars[i].flux] for i in members])
+        margin = max(INIT_MARGIN_PX, INIT_MARGIN_LENGTH * max(stars[i].length
+                                                              for i in members))
+        grp = _Group(members, stars, img, var_bg, psf, margin if it == 0 else 0.0, blur)
+        p, done, a = _fit_group(grp, stars, blur, psf, gain)
+        try:
+            var = np.diag(np.linalg.inv(a))
+        except np.linalg.LinAlgError:
+            var = np.full(a.shape[0], np.inf)
+        for j, i in enumerate(members):
+            st = stars[i]
+            x, y, f = p[3 * j:3 * j + 3]
+            bad = (not (np.isfinite(x) and np.isfinite(y) and np.isfinite(f)) or f <= 0
+                   or math.hypot(x - init[i, 0], y - init[i, 1])
+                   > (0.5 + INIT_MARGIN_LENGTH) * st.length + WINDOW_SIGMAS * psf
+                   + INIT_MARGIN_PX)
+            if bad:
+                st.ok = False
+                st.x, st.y = init[i]
+                snr[j] = -np.inf
+                _samples(camera, blur, st, omega, psf)
+                continue
+            st.ok = bool(done)
+            st.x, st.y, st.flux = float(x), float(y), float(f)
+            snr[j] = f / math.sqrt(var[3 * j + 2]) if var[3 * j + 2] > 0 else -np.inf
+            _samples(camera, blur, st, omega, psf)
+        bkg[members] = p[-1]
+        now = np.array([[stars[i].x, stars[i].y, stars[i].flux] for i in members])
+        moved = np.hypot(now[:, 0] - start[:, 0], now[:, 1] - start[:, 1]).max()
+        dflux = np.abs(now[:, 2] / np.maximum(start[:, 2], 1e-3) - 1.0).max()
+        if np.isfinite(snr).all() and moved < REPASS_PX and dflux < REPASS_FLUX:
+            break  # the weights and the track would not change: the next pass is this one
+    return snr
+
+
+def _full_jacobian(group: _Group, stars, blur, camera, omega, psf_sigma_px, gain, fluxes,
+                   background, with_rate: bool):
+    """Weighted residual (m,), Jacobian of the group's own parameters (m, 3k + 1) and of the
+    rate (m, 3), with the exact track (its Jacobian by central differences)."""
+    k = len(group.idx)
+    m = group.data.size
+    jl = np.empty((m, 3 * k + 1))
+    jw = np.zeros((m, 3))
+    mu = np.full(m, background)
+    models = []
+    for j, i in enumerate(group.idx):
+        st = stars[i]
+        h, hw = FD_STEP_PX, FD_STEP_RAD_S
+        xs = st.x + np.array([0.0, h, -h, 0.0, 0.0])
+        ys = st.y + np.array([0.0, 0.0, 0.0, h, -h])
+        ws = np.tile(np.asarray(omega, float), (5, 1))
+        if with_rate:
+            xs = np.concatenate([xs, np.full(6, st.x)])
+            ys = np.concatenate([ys, np.full(6, st.y)])
+            dw = np.zeros((6, 3))
+            for a in range(3):
+                dw[2 * a, a], dw[2 * a + 1, a] = hw, -hw
+            ws = np.vstack([ws, np.asarray(omega, float) + dw])
+        tx, ty = trail_track(camera, xs, ys, st.t_ref, ws, st.times)
+        n = st.times.size
+        p = 5 if with_rate else 2
+        jac = np.empty((n, 2, p))
+        jac[:, 0, 0], jac[:, 1, 0] = (tx[1] - tx[2]) / (2 * h), (ty[1] - ty[2]) / (2 * h)
+        jac[:, 0, 1], jac[:, 1, 1] = (tx[3] - tx[4]) / (2 * h), (ty[3] - ty[4]) / (2 * h)
+        if with_rate:
+            for a in range(3):
+                jac[:, 0, 2 + a] = (tx[5 + 2 * a] - tx[6 + 2 * a]) / (2 * hw)
+                jac[:, 1, 2 + a] = (ty[5 + 2 * a] - ty[6 + 2 * a]) / (2 * hw)
+        g, dg = trail_model_fast(tx[0], ty[0], psf_sigma_px=psf_sigma_px, rows=group.rows,
+                                 cols=group.cols, weights=st.weights, jac=jac,
+                                 row_open=_gate(blur, group.rows, st.times))
+        g = g.ravel()[group.mask]
+        dg = dg.reshape(p, -1)[:, group.mask]
+        f = fluxes[j]
+        models.append((g, dg))
+        mu += f * g
+        jl[:, 3 * j], jl[:, 3 * j + 1], jl[:, 3 * j + 2] = f * dg[0], f * dg[1], g
+        if with_rate:
+            jw += (f * dg[2:5]).T
+    jl[:, -1] = 1.0
+    sd = _sd(group, models, fluxes, gain)
+    return (group.data - mu) / sd, jl / sd[:, None], jw / sd[:, None]
+
+
+def _start_jacobian(camera, st: _Star, omega, with_rate: bool):
+    """The exposure-start position (track at the window start) and its Jacobian (2, 5)
+    with respect to (x_mid, y_mid, omega)."""
+    h, hw = FD_STEP_PX, FD_STEP_RAD_S
+    xs = st.x + np.array([0.0, h, -h, 0.0, 0.0, 0, 0, 0, 0, 0, 0])
+    ys = st.y + np.array([0.0, 0.0, 0.0, h, -h, 0, 0, 0, 0, 0, 0])
+    ws = np.tile(np.asarray(omega, float), (11, 1))
+    for a in range(3):
+        ws[5 + 2 * a, a] += hw
+        ws[6 + 2 * a, a] -= hw
+    tx, ty = trail_track(camera, xs, ys, st.t_ref, ws, np.array([st.t_first]))
+    tx, ty = tx[:, 0], ty[:, 0]
+    j = np.zeros((2, 5))
+    j[:, 0] = (tx[1] - tx[2]) / (2 * h), (ty[1] - ty[2]) / (2 * h)
+    j[:, 1] = (tx[3] - tx[4]) / (2 * h), (ty[3] - ty[4]) / (2 * h)
+    if with_rate:
+        for a in range(3):
+            j[:, 2 + a] = ((tx[5 + 2 * a] - tx[6 + 2 * a]) / (2 * hw),
+                           (ty[5 + 2 * a] - ty[6 + 2 * a]) / (2 * hw))
+    return float(tx[0]), float(ty[0]), j
+
+
+def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
+               omega_sigma_rad_s: float = 0.0, gain_e_per_dn: float | None = None,
+               refine_rate: bool = True, prune_snr: float | None = None) -> TrailFit:
+    """Maximum-likelihood trail fit of every detection, deblended, with the common rate
+    (module notes).
+
+    Parameters
+    ----------
+    image : ndarray (H, W)
+        The calibrated frame (DN).
+    camera : starbench.scenes.Camera
+        Projection, distortion and the optical PSF sigma (``psf_sigma_px``).
+    blur : MotionBlur
+        The rate given (``omega_rad_s``: the truth or a gyro's reading), the exposure and the
+        rolling read-out (:func:`~starbench.processing.motion_blur_for`).
+    detections : pandas.DataFrame
+        :func:`~starbench.processing.detect_trails`' table (``x_mid_px``, ``y_mid_px``,
+        ``flux``, ``snr``, ``trail_length_px`` are used).
+    background : Background
+        The calibrated frame's background mesh (its ``rms`` is the pixel noise).
+    omega_sigma_rad_s : float
+        1-sigma of each rate component (rad/s); 0: the rate is known, not refined.
+    gain_e_per_dn : float, optional
+        Conversion gain for the star's own shot noise (module notes); None: none.
+    refine_rate : bool
+        Refine the rate jointly when it is uncertain.
+    prune_snr : float, optional
+        In a group of overlapping trails, the member with the lowest fitted flux over its
+        sigma is dropped while that is below this (a second detection of one trail), and
+        the group refitted; None: none dropped.
+
+    Returns
+    -------
+    TrailFit
+        ``detections``: the input's columns with ``x_px, y_px`` (= ``x, y`` = ``x_mid_px,
+        y_mid_px``, the fitted mid-exposure position), ``x_start_px, y_start_px``, ``flux``
+        (fitted F, DN), ``background`` (the group's B), ``cov_xx, cov_xy, cov_yy`` (mid, px^2),
+        ``cov_start_xx, cov_start_xy, cov_start_yy``, ``sigma_px`` (sqrt of the mean of the
+        two variances), ``fit_snr`` (F over its sigma), ``group`` and ``group_size``
+        (deblended groups), ``fit_ok``, ``x_init_px, y_init_px`` (the detector's).
+    """
+    psf = float(camera.psf_sigma_px)
+    omega0 = np.asarray(blur.omega_rad_s, float)
+    omega = omega0.copy()
+    img = np.asarray(image)
+    var_bg = np.asarray(background.rms, np.float64) ** 2
+    gain = float(gain_e_per_dn) if gain_e_per_dn else None
+    det = detections.reset_index(drop=True)
+    n = len(det)
+    stars: list[_Star] = []
+    for r in det.itertuples(index=False):
+        st = _Star()
+        st.x, st.y = float(r.x_mid_px), float(r.y_mid_px)
+        st.flux = max(float(r.flux), 1e-3)
+        st.ok = True
+        _samples(camera, blur, st, omega, psf)
+        stars.append(st)
+    init = np.array([[s.x, s.y] for s in stars]).reshape(-1, 2)
+    bkg = np.zeros(n)
+    gid = np.zeros(n, int)
+    gsize = np.ones(n, int)
+    objs = []
+    pruned = np.zeros(n, bool)
+    # each trail alone first; two detections that converge onto one trail are one star
+    # (the detector splits some long trails into two excursions): the weaker is dropped
+    snr1 = np.array([_fit_members([i], stars, img, var_bg, psf, gain, blur, camera, omega,
+                                  init, bkg)[0] for i in range(n)])
+    if n > 1:
+        from scipy.spatial import cKDTree
+
+        xy = np.array([[s.x, s.y] for s in stars])
+        for i, j in sorted(cKDTree(xy).query_pairs(DUPLICATE_PX)):
+            if pruned[i] or pruned[j]:
+                continue
+            pruned[j if snr1[j] < snr1[i] else i] = True
+    live = np.flatnonzero(~pruned)
+    boxes = [_box(stars[i], psf, img.shape, 0.0) for i in live]
+    groups = [[int(live[k]) for k in grp] for grp in _groups(boxes)]
+    for idx in groups:
+        members = list(idx)
+        while len(members) > 1:
+            snr = _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega,
+                               init, bkg)
+            if prune_snr is None:
+                break
+            worst = int(np.argmin(snr))
+            if snr[worst] >= prune_snr:
+                break
+            pruned[members[worst]] = True
+            del members[worst]
+            if len(members) == 1:  # alone again
+                _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega,
+                             init, bkg)
+        g = len(objs)
+        gid[members] = g
+        gsize[members] = len(members)
+        grp = _Group(members, stars, img, var_bg, psf, 0.0, blur)
+        grp.background = float(bkg[members[0]])
+        objs.append(grp)
+    with_rate = bool(refine_rate and omega_sigma_rad_s > 0 and n > 0)
+    prior = (np.eye(3) / float(omega_sigma_rad_s) ** 2) if omega_sigma_rad_s > 0 else None
+    s_inv = np.zeros((3, 3))
+    steps = 0
+    blocks = []
+    for step in range(RATE_STEPS + 1 if with_rate else 1):
+        blocks = []
+        s_mat = prior.copy() if with_rate else np.zeros((3, 3))
+        rhs = -prior @ (omega - omega0) if with_rate else np.zeros(3)
+        for grp in objs:
+            fl = [stars[i].flux for i in grp.idx]
+            r, jl, jw = _full_jacobian(grp, stars, blur, camera, omega, psf, gain, fl,
+                                       grp.background, with_rate)
+            a = jl.T @ jl
+            try:
+                a_inv = np.linalg.inv(a)
+            except np.linalg.LinAlgError:
+                a_inv = np.linalg.pinv(a)
+            b = jl.T @ jw
+            gl = jl.T @ r
+            blocks.append((a_inv, b, gl))
+            if with_rate:
+                s_mat += jw.T @ jw - b.T @ a_inv @ b
+                rhs += jw.T @ r - b.T @ a_inv @ gl
+        if not with_rate or step == RATE_STEPS:
+            break
+        s_inv = np.linalg.inv(s_mat)
+        dw = s_inv @ rhs
+        omega = omega + dw
+        steps += 1
+        for grp, (a_inv, b, gl) in zip(objs, blocks, strict=True):
+            dl = a_inv @ (gl - b @ dw)
+            for j, i in enumerate(grp.idx):
+                st = stars[i]
+                if not st.ok:
+                    continue
+                st.x += dl[3 * j]
+                st.y += dl[3 * j + 1]
+                st.flux = max(st.flux + dl[3 * j + 2], 1e-3)
+                _samples(camera, blur, st, omega, psf)
+            grp.background += dl[-1]
+        if float(np.sqrt(dw @ dw)) < 1e-3 * float(omega_sigma_rad_s):
+            break
+    if with_rate:
+        s_inv = np.linalg.inv(s_mat)
+    out = det.copy()
+    cols = {c: np.full(n, np.nan) for c in (
+        "x_start_px", "y_start_px", "cov_xx", "cov_xy", "cov_yy", "cov_start_xx",
+        "cov_start_xy", "cov_start_yy", "fit_snr")}
+    xm = np.array([s.x for s in stars]) if n else np.zeros(0)
+    ym = np.array([s.y for s in stars]) if n else np.zeros(0)
+    for grp, (a_inv, b, _) in zip(objs, blocks, strict=True):
+        cov_l = a_inv + (a_inv @ b @ s_inv @ b.T @ a_inv if with_rate else 0.0)
+        cross = -a_inv @ b @ s_inv if with_rate else np.zeros((a_inv.shape[0], 3))
+        for j, i in enumerate(grp.idx):
+            st = stars[i]
+            sl = slice(3 * j, 3 * j + 2)
+            c2 = cov_l[sl, sl]
+            full = np.zeros((5, 5))
+            full[:2, :2] = c2
+            if with_rate:
+                full[:2, 2:] = cross[sl]
+                full[2:, :2] = cross[sl].T
+                full[2:, 2:] = s_inv
+            xs, ys, js = _start_jacobian(camera, st, omega, with_rate)
+            cs = js @ full @ js.T
+            cols["x_start_px"][i], cols["y_start_px"][i] = xs, ys
+            cols["cov_xx"][i], cols["cov_xy"][i], cols["cov_yy"][i] = c2[0, 0], c2[0, 1], c2[1, 1]
+            cols["cov_start_xx"][i], cols["cov_start_xy"][i] = cs[0, 0], cs[0, 1]
+            cols["cov_start_yy"][i] = cs[1, 1]
+            vf = cov_l[3 * j + 2, 3 * j + 2]
+            cols["fit_snr"][i] = st.flux / math.sqrt(vf) if vf > 0 else np.nan
+            bkg[i] = grp.background
+    ok = np.array([s.ok for s in stars], bool) if n else np.zeros(0, bool)
+    if n and (~ok).any():  # the detector's position and error scale
+        from ._trail_detect import position_sigma_px
+
+        sig = position_sigma_px(det["snr"].to_numpy(float), det["trail_length_px"].to_numpy(
+            float), psf)
+        for c in ("cov_xx", "cov_yy", "cov_start_xx", "cov_start_yy"):
+            cols[c][~ok] = sig[~ok] ** 2
+        for c in ("cov_xy", "cov_start_xy"):
+            cols[c][~ok] = 0.0
+    out["x_init_px"], out["y_init_px"] = init[:, 0], init[:, 1]
+    out["x_px"] = out["x"] = out["x_mid_px"] = xm
+    out["y_px"] = out["y"] = out["y_mid_px"] = ym
+    out["flux"] = np.array([s.flux for s in stars]) if n else np.zeros(0)
+    out["background"] = bkg
+    for c, v in cols.items():
+        out[c] = v
+    out["sigma_px"] = np.sqrt(0.5 * (out["cov_xx"] + out["cov_yy"]))
+    out["group"], out["group_size"], out["fit_ok"] = gid, gsize, ok
+    out = out[~pruned].reset_index(drop=True)
+    ok = ok[~pruned]
+    info = {"n_fitted": int(ok.sum()), "n_failed": int((~ok).sum()),
+            "n_pruned": int(pruned.sum()), "n_groups": len(objs),
+            "n_deblended": int((gsize[~pruned] > 1).sum()),
+            "rate_refined": with_rate, "rate_steps": steps}
+    cov_w = s_inv if with_rate else np.zeros((3, 3))
+    return TrailFit(out, omega, cov_w, info)
