@@ -34,7 +34,10 @@ Compact stars (trails shorter than :data:`COMPACT_TRAIL_PX`) are re-centroided a
 identification by the maximum-likelihood PSF fit on the dark-calibrated frame (the master
 dark subtracted, as ``process`` does; :func:`starbench.processing._identify.refine`), the
 attitude then solved by Wahba's problem weighted by each star's estimated centroid variance.
-Trails and restored stars keep their detections' centroids, with equal weights, except the
+The trail fit's stars ('trail_fit') keep their fitted mid-exposure positions, identified
+with Wahba weights from their covariance, the attitude then refined with each star's full
+position covariance (:func:`starbench.processing.refine_attitude_cov`). Other trails and
+restored stars keep their detections' centroids, with equal weights, except the
 matched-filter trail detector's
 ('trail_matched', the default above the dynamic range), weighted by its own error scale and
 identified with wider pattern tolerances (:data:`TRAIL_ID_TOLERANCES`).
@@ -91,6 +94,8 @@ def _sigma_px(det: pd.DataFrame, scene, method_used: str, compact: bool):
     measured flux for compact stars, the trail detector's own error scale
     (:func:`~starbench.processing._trail_detect.position_sigma_px`) for its detections, else
     None (equal weights)."""
+    if method_used == "trail_fit" and len(det) and not compact and "sigma_px" in det:
+        return det["sigma_px"].to_numpy(float)
     if method_used == "trail_matched" and len(det) and not compact:
         from starbench.processing import position_sigma_px
 
@@ -105,7 +110,7 @@ def _sigma_px(det: pd.DataFrame, scene, method_used: str, compact: bool):
 def id_options(method_used: str) -> dict:
     """Extra :func:`~starbench.processing._identify.identify` options for a method's
     detections (:data:`TRAIL_ID_TOLERANCES` for 'trail_matched', none otherwise)."""
-    return dict(TRAIL_ID_TOLERANCES) if method_used == "trail_matched" else {}
+    return dict(TRAIL_ID_TOLERANCES) if method_used in ("trail_matched", "trail_fit") else {}
 
 
 def db_for_scene(scene, *, catalog=None, fov_margin: float = FOV_MARGIN, timing=None):
@@ -382,6 +387,8 @@ def identify_result(scene, frame, noisy, db, res, *, fov_max_error: float = 0.0,
     if idn.status == "solved" and refit and compact:
         cal = prepared.image if prepared is not None else calibrated_frame(noisy, scene)
         idn, xy = _refit(cal, scene, det, idn, db, body_fn)
+    elif idn.status == "solved" and res.method == "trail_fit" and not compact:
+        idn = _covariance_attitude(idn, det, xy_id, db, s.width_px, s.height_px)
     t3 = time.perf_counter()
     if xy is not None:
         det = det.copy()
@@ -393,6 +400,28 @@ def identify_result(scene, frame, noisy, db, res, *, fov_max_error: float = 0.0,
                             & frame.labels.get("in_database", True)).sum()),
                solve_ms=1e3 * (t3 - t2), identify_ms=idn.solve_ms)
     return row
+
+
+def _covariance_attitude(idn, det: pd.DataFrame, xy_id, db, width_px: int, height_px: int):
+    """The trail fit's attitude: Wahba's solution refined with each identified star's full
+    position covariance (``cov_xx``, ``cov_xy``, ``cov_yy``;
+    :func:`starbench.processing.refine_attitude_cov`) over the stars it was solved from."""
+    from starbench.processing import refine_attitude_cov
+
+    if idn.parity != 1 or idn.matrix is None:
+        return idn
+    used = np.ones(len(idn.detection_index), bool) if idn.used is None else idn.used
+    k = idn.detection_index[used]
+    if len(k) < 3:
+        return idn
+    c = det[["cov_xx", "cov_xy", "cov_xy", "cov_yy"]].to_numpy(float)[k].reshape(-1, 2, 2)
+    if not np.all(np.isfinite(c)):
+        return idn
+    pp = ((width_px - 1) / 2.0, (height_px - 1) / 2.0)  # identify's principal point
+    mat, _ = refine_attitude_cov(idn.matrix, np.asarray(xy_id)[k], c,
+                                 db.star_xyz[idn.star_index[used]],
+                                 focal_length_px=idn.focal_length_px, principal_point_px=pp)
+    return dataclasses.replace(idn, matrix=mat)
 
 
 def _gain(sensor) -> float:

@@ -17,6 +17,8 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "pixel_fisher", "trail_model", "trail_window"
         ],
         "_attitude": ["AttitudeSolution", "attitude_error_arcsec", "solve_attitude"],
+        "_attitude_cov": ["refine_attitude_cov"],
+        "_trail_fit": ["TrailFit", "fit_trails", "trail_track"],
         "_cachectl": ["cache_info", "clear_caches"],
         "_calibrate": ["apply_calibration", "calibrate"],
         "_centroid": ["centroid", "centroid_detections", "fit_gaussian"],
