@@ -85,9 +85,7 @@ CHI2_TOL = 1e-2
 REPASS_PX = 0.5
 REPASS_FLUX = 0.2
 #: joint Gauss-Newton steps of the rate over all trails
-RATE_STEPS = 4
-#: two detections whose single-trail fits end closer than this (px) are one star
-DUPLICATE_PX = 2.0
+RATE_STEPS = 10
 #: the first pass's window reaches this far (px) beyond the detector's track at both ends
 #: (its mid-exposure position along the trail is off by ~2 L / SNR^2 px, heavy-tailed)
 INIT_MARGIN_PX = 6.0
@@ -710,23 +708,14 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     gsize = np.ones(n, int)
     objs = []
     pruned = np.zeros(n, bool)
-    # each trail alone first; two detections that converge onto one trail are one star
-    # (the detector splits some long trails into two excursions): the weaker is dropped
-    snr1 = np.array([_fit_members([i], stars, img, var_bg, psf, gain, blur, camera, omega,
-                                  init, bkg)[0] for i in range(n)])
-    if n > 1:
-        from scipy.spatial import cKDTree
-
-        xy = np.array([[s.x, s.y] for s in stars])
-        for i, j in sorted(cKDTree(xy).query_pairs(DUPLICATE_PX)):
-            if pruned[i] or pruned[j]:
-                continue
-            pruned[j if snr1[j] < snr1[i] else i] = True
-    live = np.flatnonzero(~pruned)
-    boxes = [_box(stars[i], psf, img.shape, 0.0) for i in live]
-    groups = [[int(live[k]) for k in grp] for grp in _groups(boxes)]
+    # trails whose windows overlap are fitted together (deblending); a member whose flux
+    # is not significant there (a second detection of one trail) is dropped
+    groups = _groups([_box(st, psf, img.shape, 0.0) for st in stars])
     for idx in groups:
         members = list(idx)
+        if len(members) == 1:
+            _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init,
+                         bkg)
         while len(members) > 1:
             snr = _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega,
                                init, bkg)
@@ -755,6 +744,11 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         blocks = []
         s_mat = prior.copy() if with_rate else np.zeros((3, 3))
         rhs = -prior @ (omega - omega0) if with_rate else np.zeros(3)
+        if with_rate and step > 0:  # the tracks changed with the rate: their windows too
+            for k, grp in enumerate(objs):
+                bg = grp.background
+                objs[k] = _Group(grp.idx, stars, img, var_bg, psf, INIT_MARGIN_PX, blur)
+                objs[k].background = bg
         for grp in objs:
             fl = [stars[i].flux for i in grp.idx]
             r, jl, jw = _full_jacobian(grp, stars, blur, camera, omega, psf, gain, fl,
@@ -780,8 +774,6 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             dl = a_inv @ (gl - b @ dw)
             for j, i in enumerate(grp.idx):
                 st = stars[i]
-                if not st.ok:
-                    continue
                 st.x += dl[3 * j]
                 st.y += dl[3 * j + 1]
                 st.flux = max(st.flux + dl[3 * j + 2], 1e-3)

@@ -1,0 +1,344 @@
+"""The maximum-likelihood trail fit (``process(..., method="trail_fit")``,
+processing/_trail_fit.py) against references it does not share code with.
+
+The synthetic trails are drawn with the bound's own model code (the numpy/erf
+``trail_model`` of processing/_trail_crlb.py along eval/_trail_bound.py's ``star_track``,
+which rotates with sim's Rodrigues), not with the fit's numba kernel and track, and with
+Poisson star + background counts plus Gaussian read noise. The fit must reach the Fisher
+bound of the same trails statistically, and the closed form ``sqrt(sigma^2 + 1/12) / sqrt(N)``
+across a long trail with the star's shot noise alone.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from starbench.eval._trail_bound import star_track
+from starbench.processing import (
+    Background,
+    fit_trails,
+    marginal_covariance,
+    motion_blur_for,
+    pixel_fisher,
+    process,
+    refine_attitude_cov,
+    trail_model,
+    trail_track,
+    trail_window,
+)
+from starbench.scenes import Camera, Rate
+
+#: star1000 noise in electrons (gain 1 e-/DN): read noise and the dark signal of 0.2 s
+READ_E = 47.0
+BACKGROUND_E = 645.4
+VAR0 = READ_E ** 2 + BACKGROUND_E
+F_PX = 3643.0
+T_S = 0.2
+#: RMS(error / bound) of an efficient estimator is 1 with a standard error ~1 / sqrt(2 n):
+#: 0.047 for the ~225 trails below; 3 standard errors
+RATIO_TOL = 0.15
+#: the closed form sqrt(sigma^2 + 1/12) / sqrt(N) is the pixel-integrated Gaussian's Fisher
+#: to ~1 % at sigma = 1 px (checked against the exact sum in the test); the empirical RMS of
+#: 100 trails has a 7 % standard error
+CLOSED_FORM_RTOL = 0.25
+#: noiseless trails: positions recovered to this (px) and flux to this (relative)
+NOISELESS_PX = 2e-3
+NOISELESS_FLUX_RTOL = 1e-3
+
+
+def _camera(size=512):
+    return Camera(size, size, F_PX, exposure_s=T_S, psf_sigma_px=1.0)
+
+
+def _trail_image(cam, rate, stars, *, rng=None, background=BACKGROUND_E, gain=1.0,
+                 read=READ_E, shape=None):
+    """An image of trails at their mid-exposure positions ``stars`` (x, y, F), drawn with
+    the bound's model (module notes); returns (image, per-star (model, jac) for the bound)."""
+    shape = shape or (cam.height_px, cam.width_px)
+    mu = np.full(shape, float(background))
+    omega = np.asarray(rate, float)
+    models = []
+    for x, y, f in stars:
+        n = 200
+        times = (np.arange(n) + 0.5) / n * T_S
+        xs, ys, jac = star_track(cam, x, y, 0.5 * T_S, omega, times)
+        rows, cols = trail_window(xs, ys, psf_sigma_px=1.0, shape=shape)
+        m = trail_model(xs, ys, psf_sigma_px=1.0, rows=rows, cols=cols,
+                        weights=np.full(n, 1.0 / n), jac=jac[:, :, :2])
+        mu[np.ix_(rows, cols)] += f * m.g
+        models.append(m)
+    if rng is None:
+        return mu.astype(np.float32), models
+    img = rng.poisson(mu * gain) / gain + rng.normal(0.0, read, shape)
+    return img.astype(np.float32), models
+
+
+def _background(shape, var):
+    rms = np.full(shape, math.sqrt(var), np.float32)
+    return Background(level=np.full(shape, BACKGROUND_E, np.float32), rms=rms,
+                      global_rms=float(math.sqrt(var)), smoothed_rms=rms)
+
+
+def _detections(xy_init, flux, length_px):
+    xy = np.asarray(xy_init, float)
+    return pd.DataFrame({"x_px": xy[:, 0], "y_px": xy[:, 1], "x_mid_px": xy[:, 0],
+                         "y_mid_px": xy[:, 1], "flux": np.asarray(flux, float),
+                         "snr": np.full(len(xy), 30.0),
+                         "trail_length_px": np.full(len(xy), float(length_px))})
+
+
+def _grid(size, dx, dy, margin):
+    xs = np.arange(margin, size - margin + 1, dx, dtype=float)
+    ys = np.arange(margin, size - margin + 1, dy, dtype=float)
+    return [(x, y) for y in ys for x in xs]
+
+
+def test_track_matches_the_bounds_track():
+    """The fit's track (its own Rodrigues through Camera.project) is eval's star_track."""
+    cam = _camera(1024)
+    w = np.array([0.05, -0.03, 0.1])
+    t = np.linspace(0.0, T_S, 7)
+    for x, y in ((100.0, 900.0), (511.5, 511.5), (1000.0, 30.0)):
+        xs, ys = trail_track(cam, x, y, 0.1, w, t)
+        xr, yr, _ = star_track(cam, x, y, 0.1, w, t)
+        np.testing.assert_allclose(xs[0], xr, atol=1e-9)
+        np.testing.assert_allclose(ys[0], yr, atol=1e-9)
+
+
+def test_fit_reaches_the_bound_snr30_length30():
+    """~225 trails of 30 px at matched-filter SNR 30: RMS(error / bound) along and across
+    within RATIO_TOL of 1, the bound from pixel_fisher of the same trails; the fit's own
+    covariance agrees with that bound."""
+    cam = _camera()
+    length = 30.0
+    w = np.array([length / (F_PX * T_S), 0.0, 0.0])  # about x: trails along y
+    rng = np.random.default_rng(7)
+    z_al, z_ac, cov_ratio = [], [], []
+    for _ in range(5):
+        pos = [(x + rng.uniform(-0.5, 0.5), y + rng.uniform(-0.5, 0.5))
+               for x, y in _grid(512, 50, 100, 56)]
+        # flux for SNR 30 on the background noise: F sqrt(sum g^2 / var0)
+        _, m0 = _trail_image(cam, w, [(pos[0][0], pos[0][1], 1.0)], shape=(512, 512))
+        flux = 30.0 / math.sqrt(float(np.sum(m0[0].g ** 2)) / VAR0)
+        img, models = _trail_image(cam, w, [(x, y, flux) for x, y in pos], rng=rng)
+        init = np.array(pos) + rng.normal(0.0, 0.3, (len(pos), 2))
+        blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+        tf = fit_trails(img, cam, blur, _detections(init, [flux * 0.9] * len(pos), length),
+                        background=_background(img.shape, VAR0), gain_e_per_dn=1.0)
+        d = tf.detections
+        assert len(d) == len(pos) and d["fit_ok"].all()
+        for k, (x, y) in enumerate(pos):
+            fisher = pixel_fisher(models[k], flux, BACKGROUND_E, var0=VAR0, gain=1.0)
+            cov = marginal_covariance(fisher, [0, 1])
+            err = np.array([d["x_px"][k] - x, d["y_px"][k] - y])
+            z_al.append(err[1] / math.sqrt(cov[1, 1]))
+            z_ac.append(err[0] / math.sqrt(cov[0, 0]))
+            cov_ratio.append(math.sqrt(d["cov_yy"][k] / cov[1, 1]))
+    r_al = math.sqrt(np.mean(np.square(z_al)))
+    r_ac = math.sqrt(np.mean(np.square(z_ac)))
+    assert abs(r_al - 1.0) < RATIO_TOL, r_al
+    assert abs(r_ac - 1.0) < RATIO_TOL, r_ac
+    # the fit's covariance is the Fisher bound at its estimate (flux, background there)
+    assert abs(np.median(cov_ratio) - 1.0) < 0.05
+
+
+def test_closed_form_across_a_long_trail():
+    """Shot noise alone, 1e5 e- over 30 px: across the trail the position's sigma is
+    sqrt(sigma^2 + 1/12) / sqrt(N) (each photon's pixel-integrated Gaussian)."""
+    from scipy.special import erf
+
+    cam = _camera()
+    n_e = 1e5
+    length = 30.0
+    w = np.array([length / (F_PX * T_S), 0.0, 0.0])
+    closed = math.sqrt(1.0 + 1.0 / 12.0) / math.sqrt(n_e)
+    # the closed form against the exact per-photon Fisher of the pixel-integrated Gaussian
+    c = np.arange(-8, 9, dtype=float)
+    for u in (0.0, 0.25, 0.5):
+        a, b = (c + 0.5 - u) / math.sqrt(2), (c - 0.5 - u) / math.sqrt(2)
+        g = 0.5 * (erf(a) - erf(b))
+        dg = -(np.exp(-a * a) - np.exp(-b * b)) / math.sqrt(2 * math.pi)
+        exact = 1.0 / math.sqrt(n_e * np.sum(dg ** 2 / g))
+        assert abs(exact / closed - 1.0) < 0.015
+    rng = np.random.default_rng(3)
+    errs, sig = [], []
+    for _ in range(3):
+        pos = [(x + rng.uniform(-0.5, 0.5), y + rng.uniform(-0.5, 0.5))
+               for x, y in _grid(512, 60, 120, 60)]
+        img, _ = _trail_image(cam, w, [(x, y, n_e) for x, y in pos], rng=rng, background=0.0,
+                              read=0.0)
+        blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+        tf = fit_trails(img, cam, blur, _detections(pos, [n_e] * len(pos), length),
+                        background=_background(img.shape, 1e-2), gain_e_per_dn=1.0)
+        d = tf.detections
+        errs += list(d["x_px"].to_numpy() - np.array(pos)[:, 0])
+        sig += list(np.sqrt(d["cov_xx"].to_numpy()))
+    rms = math.sqrt(np.mean(np.square(errs)))
+    assert abs(rms / closed - 1.0) < CLOSED_FORM_RTOL, (rms, closed)
+    assert abs(np.median(sig) / closed - 1.0) < 0.05
+
+
+def test_shift_in_shift_out_and_flux():
+    """A noiseless trail moved by (0.37, -0.61) px is fitted moved by that, its flux
+    recovered, its start position on the track half an exposure earlier."""
+    cam = _camera(256)
+    w = np.array([0.02, 0.03, 0.05])
+    bkg = _background((256, 256), VAR0)
+    blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+    out = []
+    for dx, dy in ((0.0, 0.0), (0.37, -0.61)):
+        x, y, f = 120.2 + dx, 131.7 + dy, 5000.0
+        img, _ = _trail_image(cam, w, [(x, y, f)], shape=(256, 256))
+        tf = fit_trails(img, cam, blur, _detections([(x + 0.4, y - 0.3)], [4000.0], 30.0),
+                        background=bkg)
+        d = tf.detections.iloc[0]
+        assert abs(d["x_px"] - x) < NOISELESS_PX and abs(d["y_px"] - y) < NOISELESS_PX
+        assert abs(d["flux"] / f - 1.0) < NOISELESS_FLUX_RTOL
+        xs, ys, _ = star_track(cam, x, y, 0.5 * T_S, w, np.array([0.0]))
+        assert abs(d["x_start_px"] - xs[0]) < NOISELESS_PX
+        assert abs(d["y_start_px"] - ys[0]) < NOISELESS_PX
+        out.append((d["x_px"], d["y_px"]))
+    np.testing.assert_allclose(np.subtract(out[1], out[0]), (0.37, -0.61), atol=NOISELESS_PX)
+
+
+def test_joint_rate_from_a_biased_gyro():
+    """The gyro's reading off by (2, -2, 1.5) sigma: the rate refined over ~40 trails lies
+    within 4 of its own sigmas of the truth, and 3x closer than the gyro; the positions
+    are fitted with the refined rate."""
+    cam = _camera(512)
+    w_true = np.array([0.03, -0.02, 0.2])
+    sigma = math.radians(0.3)
+    w_gyro = w_true + sigma * np.array([2.0, -2.0, 1.5])
+    rng = np.random.default_rng(11)
+    pos = [(x + rng.uniform(-0.5, 0.5), y + rng.uniform(-0.5, 0.5))
+           for x, y in _grid(512, 80, 80, 56)]
+    img, _ = _trail_image(cam, w_true, [(x, y, 20000.0) for x, y in pos], rng=rng)
+    blur = motion_blur_for(cam, Rate(tuple(w_gyro), sigma), anchor="mid")
+    tf = fit_trails(img, cam, blur, _detections(pos, [15000.0] * len(pos), 30.0),
+                    background=_background(img.shape, VAR0), omega_sigma_rad_s=sigma,
+                    gain_e_per_dn=1.0)
+    assert tf.info["rate_refined"]
+    err = tf.omega_rad_s - w_true
+    sd = np.sqrt(np.diag(tf.omega_cov))
+    assert np.all(np.abs(err) < 4.0 * sd), (err, sd)
+    assert np.linalg.norm(err) < np.linalg.norm(w_gyro - w_true) / 3.0
+    # positions with the refined rate: their errors are as large as their covariance says
+    # (mean chi^2 of 2 dof is 2; ~36 stars: standard error 0.24 of it)
+    d = tf.detections
+    e = np.column_stack([d["x_px"] - np.array(pos)[:, 0], d["y_px"] - np.array(pos)[:, 1]])
+    c = d[["cov_xx", "cov_xy", "cov_xy", "cov_yy"]].to_numpy().reshape(-1, 2, 2)
+    chi2 = np.einsum("ni,nij,nj->n", e, np.linalg.inv(c), e)
+    assert 0.5 < np.mean(chi2) / 2.0 < 1.7, np.mean(chi2)
+
+
+def test_overlapping_trails_deblended():
+    """Two parallel trails 3 px apart across and 8 px along: fitted together (one group)
+    their positions are closer to the truth than each fitted alone (which takes the other's
+    light for its own), and their errors match the joint covariance."""
+    cam = _camera(256)
+    length = 30.0
+    w = np.array([length / (F_PX * T_S), 0.0, 0.0])
+    bkg = _background((256, 256), VAR0)
+    blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+    rng = np.random.default_rng(5)
+    err_joint, err_alone, chi2 = [], [], []
+    for _ in range(20):
+        a = (100.3 + rng.uniform(-0.5, 0.5), 120.0 + rng.uniform(-0.5, 0.5))
+        b = (a[0] + 3.0, a[1] + 8.0)
+        stars = [(a[0], a[1], 12000.0), (b[0], b[1], 9000.0)]  # SNR 22 and 16
+        img, _ = _trail_image(cam, w, stars, rng=rng, shape=(256, 256))
+        init = np.array([a, b]) + rng.normal(0, 0.3, (2, 2))
+        det = _detections(init, [10000.0, 10000.0], length)
+        joint = fit_trails(img, cam, blur, det, background=bkg, gain_e_per_dn=1.0)
+        assert joint.info["n_deblended"] == 2
+        truth = np.array([a, b])
+        jd = joint.detections[["x_px", "y_px"]].to_numpy()
+        err_joint += list(np.hypot(*(jd - truth).T))
+        e = jd - truth
+        c = joint.detections[["cov_xx", "cov_xy", "cov_xy", "cov_yy"]].to_numpy().reshape(
+            -1, 2, 2)
+        chi2 += list(np.einsum("ni,nij,nj->n", e, np.linalg.inv(c), e))
+        for k in range(2):
+            one = fit_trails(img, cam, blur, det.iloc[[k]], background=bkg, gain_e_per_dn=1.0)
+            xy = one.detections[["x_px", "y_px"]].to_numpy()[0]
+            err_alone.append(float(np.hypot(*(xy - truth[k]))))
+    rj = math.sqrt(np.mean(np.square(err_joint)))
+    ra = math.sqrt(np.mean(np.square(err_alone)))
+    assert rj < 0.5 * ra, (rj, ra)
+    # and as large as the joint fit's covariance says (mean chi^2 of 2 dof: 2; 40 stars)
+    assert 0.5 < np.mean(chi2) / 2.0 < 1.7, np.mean(chi2)
+
+
+def test_attitude_from_covariances_reaches_its_bound():
+    """Stars with elongated error ellipses: the covariance-weighted attitude's RMS error
+    per axis is within 25 % of sqrt of its inverse Fisher, Wahba's with equal weights is
+    worse."""
+    from scipy.spatial.transform import Rotation
+
+    from starbench.processing import attitude_error_arcsec, solve_attitude
+
+    rng = np.random.default_rng(2)
+    f, c = 3643.0, 511.5
+    n = 30
+    xy_true = rng.uniform(50, 970, (n, 2))
+    v = np.column_stack([xy_true - c, np.full(n, f)])
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    a_true = Rotation.from_rotvec([0.3, -0.2, 1.0]).as_matrix()
+    ref = v @ a_true  # b = A r  ->  r = A^T b
+    ang = rng.uniform(0, math.pi, n)
+    d = np.stack([np.cos(ang), np.sin(ang)], 1)
+    e = np.stack([-d[:, 1], d[:, 0]], 1)
+    cov = (np.einsum("ni,nj->nij", d, d) * 0.5 ** 2 + np.einsum("ni,nj->nij", e, e) * 0.02 ** 2)
+    errs_cov, errs_w = [], []
+    bound = None
+    for _ in range(60):
+        noise = np.einsum("nij,nj->ni", np.linalg.cholesky(cov), rng.normal(size=(n, 2)))
+        xy = xy_true + noise
+        b = np.column_stack([xy - c, np.full(n, f)])
+        b /= np.linalg.norm(b, axis=1, keepdims=True)
+        w0 = solve_attitude(b, ref).matrix
+        a_fit, p = refine_attitude_cov(w0, xy, cov, ref, focal_length_px=f,
+                                       principal_point_px=(c, c))
+        bound = p
+        rv = Rotation.from_matrix(a_fit @ a_true.T).as_rotvec()
+        errs_cov.append(rv)
+        errs_w.append(attitude_error_arcsec(w0, a_true)["total_arcsec"])
+    rms = np.sqrt(np.mean(np.square(errs_cov), axis=0))
+    np.testing.assert_allclose(rms, np.sqrt(np.diag(bound)), rtol=0.25)
+    tot = math.degrees(math.sqrt(np.mean(np.sum(np.square(errs_cov), 1)))) * 3600
+    assert tot < 0.8 * math.sqrt(np.mean(np.square(errs_w)))
+
+
+def test_process_trail_fit_reports_rate_and_positions():
+    """``process(method='trail_fit')`` on a frame of synthetic trails: mid-exposure anchor,
+    start and mid columns with covariances, the rate and its sigma in info."""
+    cam = _camera(256)
+    w = np.array([0.02, 0.0, 0.0])
+    pos = [(60.3, 70.6, 30000.0), (180.8, 150.2, 20000.0), (100.1, 200.4, 25000.0)]
+    rng = np.random.default_rng(0)
+    img, _ = _trail_image(cam, w, pos, rng=rng, shape=(256, 256))
+    res = process(img, cam, Rate(tuple(w), math.radians(0.1)), method="trail_fit")
+    assert res.method == "trail_fit" and res.truth_anchor == "mid"
+    d = res.detections
+    for col in ("x_start_px", "y_start_px", "x_mid_px", "y_mid_px", "cov_xx", "cov_xy",
+                "cov_yy", "cov_start_xx", "cov_start_yy"):
+        assert col in d and np.all(np.isfinite(d[col]))
+    assert len(d) == 3
+    truth = np.array(pos)[:, :2]
+    for x, y in d[["x_px", "y_px"]].to_numpy():
+        assert np.min(np.hypot(truth[:, 0] - x, truth[:, 1] - y)) < 0.5
+    assert res.info["rate_refined"] and len(res.info["omega_fit_rad_s"]) == 3
+    assert all(s > 0 for s in res.info["omega_fit_sigma_rad_s"])
+    assert "fit" in res.timings_ms
+
+
+@pytest.mark.parametrize("gain", [0.0, -1.0, float("nan")])
+def test_gain_option_checked(gain):
+    from starbench.processing import ProcessOptions
+
+    with pytest.raises(ValueError, match="gain_e_per_dn"):
+        ProcessOptions(gain_e_per_dn=gain)
