@@ -41,6 +41,8 @@ The point's keys (``frames`` frames pooled):
 - ``id_correct``, ``id_wrong``: fractions of the frames identified correctly / wrongly under
   ``eval identify``'s rule (within 60 arcsec cross-boresight and 300 arcsec roll, or 5 sigma
   of the attitude bound where larger, and at most half the identified stars wrong).
+- The processing is given the sensor's conversion gain (``ProcessOptions.gain_e_per_dn``,
+  the trail fit's weights for the star's own shot noise; the other methods ignore it).
 - ``median_ms``: the median over the frames of the processing (calibration, detection,
   centroiding) plus identification (and the compact stars' refit) wall time (ms), on
   however many threads the machine gives; each method runs once untimed first (imports,
@@ -227,7 +229,7 @@ def limit_points(scene, *, omega_deg_s, axes, frames: int, methods, seed: int = 
     from starbench.eval._identify import db_for_scene, identify_result, random_pointing
     from starbench.eval._score import score
     from starbench.eval._trail_bound import labels_with_bounds
-    from starbench.processing import process
+    from starbench.processing import ProcessOptions, process
     from starbench.sim import calibration_for, field_stars, processing_rate, render
 
     omegas, axes, frames, methods = check_limit_options(omega_deg_s=omega_deg_s, axes=axes,
@@ -249,17 +251,20 @@ def limit_points(scene, *, omega_deg_s, axes, frames: int, methods, seed: int = 
                 frame = render(sc, field_stars(sc, index=index), seed=seed)
                 draw = make_frame(sc, (seed, i, 0), frame=frame)
                 labels_with_bounds(sc, frame.labels)
+                # the sensor's conversion gain: the trail fit's star shot noise (others
+                # ignore it)
+                opts = ProcessOptions(gain_e_per_dn=float(sc.gain_e_per_dn))
                 if not warm:  # imports and compiled kernels load outside the timing
                     for m in methods:
                         process(draw.noisy_dn, sc.camera, sc.rate, method=m,
-                                noise=calibration_for(sc))
+                                noise=calibration_for(sc), options=opts)
                     warm = True
                 for m in methods:
                     gyro = np.random.default_rng(np.random.SeedSequence([seed, i, 3]))
                     t0 = time.perf_counter()
                     rate, _ = processing_rate(sc, gyro)
                     res = process(draw.noisy_dn, sc.camera, rate, method=m,
-                                  noise=calibration_for(sc))
+                                  noise=calibration_for(sc), options=opts)
                     process_ms = 1e3 * (time.perf_counter() - t0)
                     sco = score(res, draw, sc)
                     idr = identify_result(sc, frame, draw.noisy_dn, db, res)
