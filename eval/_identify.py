@@ -54,7 +54,7 @@ from functools import lru_cache
 import numpy as np
 import pandas as pd
 
-__all__ = ["identify_eval", "identify_frame", "identify_result", "db_for_scene",
+__all__ = ["covariance_attitude", "identify_eval", "identify_frame", "identify_result", "db_for_scene",
            "CORRECT_ARCSEC", "CORRECT_BOUND_SIGMAS",
            "CORRECT_CROSS_ARCSEC", "CORRECT_ROLL_ARCSEC", "FOV_MARGIN", "correct_limits_arcsec",
            "summarise_identify"]
@@ -388,7 +388,7 @@ def identify_result(scene, frame, noisy, db, res, *, fov_max_error: float = 0.0,
         cal = prepared.image if prepared is not None else calibrated_frame(noisy, scene)
         idn, xy = _refit(cal, scene, det, idn, db, body_fn)
     elif idn.status == "solved" and res.method == "trail_fit" and not compact:
-        idn = _covariance_attitude(idn, det, xy_id, db, s.width_px, s.height_px)
+        idn = covariance_attitude(idn, det, xy_id, db, s.width_px, s.height_px)
     t3 = time.perf_counter()
     if xy is not None:
         det = det.copy()
@@ -402,7 +402,7 @@ def identify_result(scene, frame, noisy, db, res, *, fov_max_error: float = 0.0,
     return row
 
 
-def _covariance_attitude(idn, det: pd.DataFrame, xy_id, db, width_px: int, height_px: int):
+def covariance_attitude(idn, det: pd.DataFrame, xy_id, db, width_px: int, height_px: int):
     """The trail fit's attitude: Wahba's solution refined with each identified star's full
     position covariance (``cov_xx``, ``cov_xy``, ``cov_yy``;
     :func:`starbench.processing.refine_attitude_cov`) over the stars it was solved from."""

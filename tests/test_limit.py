@@ -107,7 +107,7 @@ def test_options_checked_before_work():
     (["--axis", "x,w"], "--axis must be one or more of x, y, z"),
     (["--frames", "0"], "--frames must be a whole number within 1 .. 10000"),
     (["--frames", "10001"], "--frames must be a whole number within 1 .. 10000"),
-    (["--methods", "trail_fit"], "not implemented yet"),
+    (["--methods", "trail_fit,bogus"], "--methods must be from: adaptthr, auto"),
     (["--methods", "none,bogus"], "--methods must be from: adaptthr, auto"),
 ])
 def test_input_errors(args, word, capsys):
@@ -134,3 +134,28 @@ def test_ratio_of_known_error():
     r = centroid_ratios(scene, labels, stars, "mid")
     np.testing.assert_allclose(np.abs(r["along"]), [2.0], rtol=0, atol=RATIO_ATOL)
     np.testing.assert_allclose(np.abs(r["across"]), [1.0], rtol=0, atol=RATIO_ATOL)
+
+
+def test_trail_fit_point_beats_the_detector():
+    """One frame at 10 deg/s about x, trail_fit and trail_matched: the fit's point carries
+    every key, its frame is identified, and its across-trail centroids and attitude are
+    nearer their bounds than the detector's it started from (measured on this frame:
+    across 0.97 vs 1.27 x the bound; attitude 1.6 vs 7.8 x over two frames)."""
+    import contextlib
+    import io
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
+        rc = main(["eval", "limit", "--omega", "10", "--axis", "x", "--frames", "1",
+                   "--methods", "trail_fit,trail_matched", "--json"])
+    assert rc == 0
+    fit, det = json.loads(out.getvalue())["points"]
+    assert (fit["method"], det["method"]) == ("trail_fit", "trail_matched")
+    assert POINT_KEYS <= set(fit)
+    assert fit["truth_anchor"] == "mid"
+    assert fit["id_correct"] == 1.0 and fit["id_wrong"] == 0.0
+    assert 0 < fit["centroid_rms_over_crlb_across"] < det["centroid_rms_over_crlb_across"]
+    assert 0 < fit["attitude_rms_over_crlb"] < det["attitude_rms_over_crlb"] or (
+        det["id_correct"] == 0.0)
+    # the fit starts from the detector's detections and drops only second detections
+    assert fit["false_per_frame"] <= det["false_per_frame"]

@@ -330,6 +330,34 @@ def _cmd_bench_pipeline(args) -> int:
     return 0
 
 
+def _cmd_bench_trail(args) -> int:
+    from starbench.eval._errors import UsageError
+    from starbench.eval.bench._trail import bench_trail
+    from starbench.eval.cli._json import emit_json
+
+    try:
+        omegas = [float(v) for v in args.omega.split(",") if v.strip()]
+    except ValueError:
+        raise UsageError(f"--omega must be a comma-separated list of rates in deg/s, got "
+                         f"{args.omega!r}") from None
+    if not omegas or any(not (0.0 < w <= 60.0) for w in omegas):
+        raise UsageError(f"--omega must hold rates within 0 < omega <= 60 deg/s, got "
+                         f"{args.omega!r}")
+    axes = [a.strip() for a in args.axis.split(",") if a.strip()]
+    if not axes or any(a not in ("x", "y", "z") for a in axes):
+        raise UsageError(f"--axis must be one or more of x, y, z, got {args.axis!r}")
+    res = bench_trail(omegas=omegas, axes=axes, repeats=args.repeats)
+    if args.json:
+        emit_json(res)
+    else:
+        for p in res["points"]:
+            print(f"{p['omega_deg_s']:g} deg/s about {p['axis']}: detect {p['detect_ms']:.1f} "
+                  f"ms, trail_fit {p['trail_fit_ms']:.1f} ms (fit {p['fit_ms']:.1f}), identify "
+                  f"{p['identify_ms']:.1f} ms; total {p['total_ms']:.1f} ms = "
+                  f"{p['total_over_fft']} x one FFT correlation ({p['fft_ms']:.2f} ms)")
+    return 0
+
+
 def _cmd_bench_startup(args) -> int:
     from starbench.eval.bench._startup import bench_startup
     from starbench.eval.cli._json import emit_json
@@ -379,6 +407,13 @@ def add_bench(sub) -> None:
     pl.add_argument("--repeats", type=count("--repeats"), default=5)
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=_cmd_bench_pipeline)
+    tr = bsub.add_parser("trail", help="detection + trail_fit + identification + attitude "
+                                       "of blurred frames, 1 core, vs one FFT correlation")
+    tr.add_argument("--omega", default="10,20", help="rates, deg/s, comma-separated")
+    tr.add_argument("--axis", default="x,z", help="rotation axes, comma-separated")
+    tr.add_argument("--repeats", type=count("--repeats"), default=5)
+    tr.add_argument("--json", action="store_true")
+    tr.set_defaults(func=_cmd_bench_trail)
     st = bsub.add_parser("startup", help="whole-process start-up of --help and render vs "
                                          "python -c 'import numpy'")
     st.add_argument("--runs", type=count("--runs"), default=5,
