@@ -14,6 +14,11 @@ real sensor and gyro build them directly):
 - ``"trail_matched"``: detect the blurred trails with a matched filter of the rate's trail
   template and a stated false-alarm rate (:func:`starbench.processing.detect_trails`); its
   positions are the trails' light centres (``truth_anchor = "mid"``);
+- ``"trail_fit"``: ``trail_matched``'s detections, each then fitted by maximum likelihood
+  with its full trail model (the camera's PSF, projection and read-out; position, flux and
+  local background; overlapping trails together; the rate refined over all trails when it
+  is uncertain: :func:`starbench.processing.fit_trails`); positions at mid-exposure
+  (``truth_anchor = "mid"``) and at the exposure start, with their covariances;
 - ``"auto"``: the paper's decision rule (Sec. 1 and Sec. 4): denoise with ``adaptthr`` when
   ``|omega| <= camera.dynamic_range_deg_s`` (Table 1: 2 deg/s), restore with ``wiener``
   when above.

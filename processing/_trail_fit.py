@@ -24,19 +24,35 @@ Likelihood. The pixels are independent Gaussians of variance
 calibrated frame at the pixel (it holds everything signal-independent: read noise, dark and
 sky shot noise, quantisation, the master dark's own noise and the fixed dark pattern the
 master dark leaves), the second term the star's own shot noise when the conversion gain is
-given (``gain_e_per_dn``; none without). Maximising it is weighted least squares with the
-weights re-evaluated at the estimate (iteratively reweighted, :data:`IRLS_PASSES` passes),
-the Gaussian approximation of the Poisson-Gaussian pixel that the bound of
-:mod:`~starbench.processing._trail_crlb` uses (its Fisher matrix leaves out the variance's
-own dependence on the parameters, as here). Each pass is ``scipy.optimize.least_squares``
-(MINPACK Levenberg-Marquardt) with the model's analytic Jacobian (``trail_model``'s ``dg``:
-the erf profile's derivative chained through the track); within a pass the track's shape is
-held and shifted with the position (its change over a pass's few-pixel move is 0.035 px per
-px at the star1000's 10 deg/s roll), each pass re-draws it exactly at the new position.
+given (``gain_e_per_dn``; none without). This is the Gaussian approximation of the
+Poisson-Gaussian pixel that the bound of :mod:`~starbench.processing._trail_crlb` uses (its
+Fisher matrix leaves out the variance's own dependence on the parameters, as here).
+Maximising it is weighted least squares with the weights of the previous estimate
+(iteratively reweighted, :data:`IRLS_PASSES` passes, the first from the detector's flux):
+each pass is Levenberg-Marquardt on the normal equations (Marquardt's diagonal scaling) with
+the model's analytic Jacobian (the erf profile's derivative chained through the track; no
+finite differences). ``scipy.optimize.least_squares`` (MINPACK) found the same optima but
+took ~27 model evaluations a fit against ~9 here (10 deg/s frame, 29 detections). Within a pass the track's shape is held
+and shifted with the position (its change over a pass's move is 0.035 px per px at the
+star1000's 10 deg/s roll); each pass re-draws it exactly at the new position, and a second
+pass is skipped when the first moved no position by :data:`REPASS_PX` nor any flux by
+:data:`REPASS_FLUX`.
 
-Deblending. Trails whose windows (the track's box grown by 5 PSF sigma + 1 px and
-:data:`INIT_MARGIN_PX`) overlap are fitted together, one group, one background, the
-residuals over the union of their windows.
+The model is evaluated by a numba kernel (:func:`_trail_kernel`, :func:`_shift_kernel`):
+per time sample only the pixels within 5 PSF sigma + 1 px, the 1-D pixel-integrated Gaussian
+and its derivative tabulated every :data:`PROFILE_STEP_PX` (linear interpolation: within
+~2e-6 of the trail's peak of the erf model, tested), the samples at most one PSF sigma apart along the
+track (:data:`TIME_STEP_SIGMA`). The first pass's window reaches :data:`INIT_MARGIN_PX` or
+:data:`INIT_MARGIN_LENGTH` of the trail beyond the detector's track at both ends (its
+position along a trail is heavy-tailed).
+
+Deblending. Trails whose windows (the track's box grown by 5 PSF sigma + 1 px, at the
+detector's positions) overlap are fitted together, one group, one background, the residuals
+over the union of their windows. With ``prune_snr`` (``process`` gives the detector's
+threshold), the member whose fitted flux over its sigma is lowest is dropped while that is
+below it, and the group refitted: the trail detector reports some long trails twice (two
+excursions of one trail), and the second copy takes no significant flux in the joint fit
+(``info['n_pruned']``).
 
 The common rate. With an uncertain rate (``Rate.sigma_rad_s`` > 0: a gyro's reading) the
 three components of omega are refined jointly over all trails after the per-group fits:
@@ -53,9 +69,10 @@ position, with its flux, the background, and (refined rate) the rate marginalise
 ``A^-1 + A^-1 B S^-1 B^T A^-1`` per group; the exposure-start position (the track at the
 window's start) carries it through the track's Jacobian, rate terms included.
 
-The fit runs in float64 on ~10^3 pixels a star; a fit whose position leaves its window, whose
-flux is not positive or which does not converge keeps the detector's position, flagged
-``fit_ok = False`` and with the detector's error scale as an isotropic covariance.
+The fit runs in float64 on ~10^3 pixels a star. A fit whose position leaves its window or
+whose flux is not positive keeps the detector's position, with the detector's error scale
+(:func:`~starbench.processing.position_sigma_px`) as an isotropic covariance; such fits and
+those that stopped before converging are flagged ``fit_ok = False``.
 """
 
 from __future__ import annotations

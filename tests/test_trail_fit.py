@@ -97,6 +97,24 @@ def _grid(size, dx, dy, margin):
     return [(x, y) for y in ys for x in xs]
 
 
+def test_kernel_matches_trail_model():
+    """The fit's numba kernel (tabulated profile, only the pixels near each sample) against
+    the bound's numpy/erf trail_model: values and track derivatives, a rolling gate."""
+    from starbench.processing import linear_track
+    from starbench.processing._trail_fit import trail_model_fast
+
+    x, y, w, jac = linear_track(30.3, 40.7, 20.0, 35.0, exposure_s=1.0, n=120)
+    rows, cols = np.arange(10, 80), np.arange(5, 60)
+    gate = np.random.default_rng(0).random((rows.size, x.size)) > 0.3
+    ref = trail_model(x, y, psf_sigma_px=1.3, rows=rows, cols=cols, weights=w, jac=jac,
+                      row_open=gate)
+    g, dg = trail_model_fast(x, y, psf_sigma_px=1.3, rows=rows, cols=cols, weights=w,
+                             jac=jac, row_open=gate)
+    peak = ref.g.max()
+    assert np.abs(g - ref.g).max() < 2e-6 * peak
+    assert np.abs(dg - ref.dg).max() < 2e-5 * np.abs(ref.dg).max()
+
+
 def test_track_matches_the_bounds_track():
     """The fit's track (its own Rodrigues through Camera.project) is eval's star_track."""
     cam = _camera(1024)
