@@ -84,6 +84,7 @@ def _process(image, sc, *, method, prepared=None, **options):
 def test_process_methods_list_every_method_once():
     assert PROCESS_METHODS[0] == "none" and PROCESS_METHODS[-1] == "auto"
     assert set(PROCESS_METHODS) == {"none", "auto", "wiener", "richardson_lucy", "trail_matched",
+                                    "trail_fit",
                                     *DENOISE_METHODS}
     assert len(set(PROCESS_METHODS)) == len(PROCESS_METHODS)
 
