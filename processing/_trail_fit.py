@@ -64,7 +64,8 @@ Gauss-Newton steps of the whole frame's least squares plus the gyro prior
 ``|omega - omega_gyro|^2 / sigma^2``, each step solved through the Schur complement on omega
 (each group's own parameters eliminated: the reduced system ``sum_g (C_g - B_g^T A_g^-1 B_g)
 + I / sigma^2``, as in bundle adjustment), the groups' parameters then updated
-(:data:`RATE_STEPS` steps, stopping when omega moves by less than 1e-3 of its sigma). The
+(at most :data:`RATE_STEPS` steps, stopping when every component moves by less than
+:data:`RATE_TOL` of its own sigma). The
 refined rate and its covariance (the inverse reduced system) are returned; with the rate
 known exactly (sigma 0) it is not refined.
 
@@ -107,6 +108,8 @@ REPASS_PX = 0.5
 REPASS_FLUX = 0.2
 #: joint Gauss-Newton steps of the rate over all trails
 RATE_STEPS = 10
+#: ... stopping when every rate component moves by less than this many of its sigmas
+RATE_TOL = 0.05
 #: the first pass's window reaches this far (px) beyond the detector's track at both ends
 #: (its mid-exposure position along the trail is off by ~2 L / SNR^2 px, heavy-tailed)
 INIT_MARGIN_PX = 6.0
@@ -846,7 +849,11 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                 st.flux = max(st.flux + dl[3 * j + 2], 1e-3)
                 _samples(camera, blur, st, omega, psf)
             grp.background += dl[-1]
-        if float(np.sqrt(dw @ dw)) < 1e-3 * float(omega_sigma_rad_s):
+        # converged: every component moved by less than RATE_TOL of its own sigma (the
+        # reduced system's), or of the prior's
+        sd_w = np.sqrt(np.maximum(np.diag(s_inv), 0.0))
+        if np.all(np.abs(dw) < RATE_TOL * sd_w) or (
+                float(np.sqrt(dw @ dw)) < 1e-3 * float(omega_sigma_rad_s)):
             break
     if with_rate:
         s_inv = np.linalg.inv(s_mat)
