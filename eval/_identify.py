@@ -54,7 +54,8 @@ from functools import lru_cache
 import numpy as np
 import pandas as pd
 
-__all__ = ["covariance_attitude", "identify_eval", "identify_frame", "identify_result", "db_for_scene",
+__all__ = ["covariance_attitude", "identify_eval", "identify_frame", "identify_result",
+           "db_for_scene",
            "CORRECT_ARCSEC", "CORRECT_BOUND_SIGMAS",
            "CORRECT_CROSS_ARCSEC", "CORRECT_ROLL_ARCSEC", "FOV_MARGIN", "correct_limits_arcsec",
            "summarise_identify"]

@@ -41,8 +41,9 @@ The point's keys (``frames`` frames pooled):
 - ``id_correct``, ``id_wrong``: fractions of the frames identified correctly / wrongly under
   ``eval identify``'s rule (within 60 arcsec cross-boresight and 300 arcsec roll, or 5 sigma
   of the attitude bound where larger, and at most half the identified stars wrong).
-- The processing is given the sensor's conversion gain (``ProcessOptions.gain_e_per_dn``,
-  the trail fit's weights for the star's own shot noise; the other methods ignore it).
+- The processing is given the sensor's conversion gain and its PRNU
+  (``ProcessOptions.gain_e_per_dn``, ``prnu_frac``: the trail fit's weights for the star's
+  own shot noise and gain non-uniformity; the other methods ignore them).
 - ``median_ms``: the median over the frames of the processing (calibration, detection,
   centroiding) plus identification (and the compact stars' refit) wall time (ms), on
   however many threads the machine gives; each method runs once untimed first (imports,
@@ -133,6 +134,12 @@ def check_limit_options(*, omega_deg_s, axes, frames, methods) -> tuple:
             msg = f"methods must be from: {_methods_rule()}; got {m!r}"
             raise ValueError(msg)
     return vals, ax, int(frames), me
+
+
+def _prnu(scene) -> float:
+    """The PRNU left in a dark-calibrated frame of ``scene`` (0 when its noise has none)."""
+    nz = scene.noise
+    return float(scene.sensor.prnu_frac) if nz.mode == "physical" and nz.prnu else 0.0
 
 
 def _rms(v) -> float:
@@ -251,9 +258,10 @@ def limit_points(scene, *, omega_deg_s, axes, frames: int, methods, seed: int = 
                 frame = render(sc, field_stars(sc, index=index), seed=seed)
                 draw = make_frame(sc, (seed, i, 0), frame=frame)
                 labels_with_bounds(sc, frame.labels)
-                # the sensor's conversion gain: the trail fit's star shot noise (others
-                # ignore it)
-                opts = ProcessOptions(gain_e_per_dn=float(sc.gain_e_per_dn))
+                # the sensor's conversion gain and PRNU (no master flat): the trail fit's
+                # star shot noise and gain non-uniformity (the others ignore them)
+                opts = ProcessOptions(gain_e_per_dn=float(sc.gain_e_per_dn),
+                                      prnu_frac=_prnu(sc))
                 if not warm:  # imports and compiled kernels load outside the timing
                     for m in methods:
                         process(draw.noisy_dn, sc.camera, sc.rate, method=m,

@@ -161,6 +161,9 @@ class ProcessOptions:
         The sensor's conversion gain (e-/DN): ``"trail_fit"`` weights each pixel with the
         star's own shot noise too (:mod:`starbench.processing._trail_fit`); None: the
         background's variance alone.
+    prnu_frac : float
+        The pixels' rms gain non-uniformity left in the frame (no master flat):
+        ``"trail_fit"`` adds ``(prnu s)^2`` to a pixel of star signal s; 0: none.
     """
 
     threshold_sigma: float | None = None
@@ -171,6 +174,7 @@ class ProcessOptions:
     min_area_px: int = MIN_AREA_PX
     workers: int | None = None
     gain_e_per_dn: float | None = None
+    prnu_frac: float = 0.0
 
     def __post_init__(self):
         if self.restore_spatial not in _RESTORE_SPATIAL:
@@ -180,6 +184,10 @@ class ProcessOptions:
         g = self.gain_e_per_dn
         if g is not None and not (np.isfinite(g) and g > 0):
             msg = f"gain_e_per_dn must be > 0 (e-/DN), got {g!r}"
+            raise ValueError(msg)
+        p = self.prnu_frac
+        if not (np.isfinite(p) and 0.0 <= p < 1.0):
+            msg = f"prnu_frac must be within 0 <= prnu_frac < 1 (rms fraction), got {p!r}"
             raise ValueError(msg)
         t = self.threshold_sigma
         if t is not None and not (np.isfinite(t) and t > 0):
@@ -502,7 +510,8 @@ def process(image_dn, camera, rate, *, method: str, noise=None,
         return _process_matched(img, camera, rate, threshold_sigma=threshold_sigma,
                                 readout_aware=readout_aware, timings=timings, info=info,
                                 t_total=t_total, fit=used == "trail_fit",
-                                gain_e_per_dn=opts.gain_e_per_dn)
+                                gain_e_per_dn=opts.gain_e_per_dn,
+                                prnu_frac=opts.prnu_frac)
     if used in RESTORE_METHODS:
         thr = RESTORED_THRESHOLD_SIGMA if threshold_sigma is None else float(threshold_sigma)
         info["threshold_sigma"] = thr
@@ -582,7 +591,7 @@ def process(image_dn, camera, rate, *, method: str, noise=None,
 
 
 def _process_matched(img, camera, rate, *, threshold_sigma, readout_aware, timings, info,
-                     t_total, fit: bool = False, gain_e_per_dn=None):
+                     t_total, fit: bool = False, gain_e_per_dn=None, prnu_frac=0.0):
     """The ``"trail_matched"`` method: :func:`~starbench.processing.detect_trails` on the
     calibrated frame with the given rate and the camera's optical PSF sigma; ``fit``
     (``"trail_fit"``): then the maximum-likelihood trail fit of its detections
@@ -613,14 +622,14 @@ def _process_matched(img, camera, rate, *, threshold_sigma, readout_aware, timin
         t = time.perf_counter()
         tf = fit_trails(frame, camera, blur, det, background=bkg,
                         omega_sigma_rad_s=float(rate.sigma_rad_s),
-                        gain_e_per_dn=gain_e_per_dn, prune_snr=u)
+                        gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, prune_snr=u)
         timings["fit"] = 1e3 * (time.perf_counter() - t)
         det = tf.detections
         sig = np.sqrt(np.diag(tf.omega_cov))
         info.update(tf.info, omega_fit_rad_s=tuple(float(v) for v in tf.omega_rad_s),
                     omega_fit_sigma_rad_s=tuple(float(v) for v in sig),
                     omega_fit_cov_rad2_s2=tf.omega_cov.tolist(),
-                    gain_e_per_dn=gain_e_per_dn)
+                    gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac)
         # the attitude scorers carry rolling-shutter detections with the rate given them
         info["omega_rad_s"] = tuple(float(v) for v in tf.omega_rad_s)
     timings["total"] = 1e3 * (time.perf_counter() - t_total)

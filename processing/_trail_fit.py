@@ -19,31 +19,32 @@ star's signal (DN), ``B`` the local background (DN, one per group of trails), ``
 star's position at its own mid-exposure instant (a rolling-shutter star: the middle of its
 rows' window, :meth:`MotionBlur.window_at`).
 
-Likelihood. The pixels are independent Gaussians of variance
-``var_k = rms_k^2 + max(F g_k, 0) / gain``: ``rms_k`` the background mesh's rms of the
+Likelihood. The pixels are independent Gaussians of variance ``var_k = rms_k^2 + s_k / gain
++ (prnu s_k)^2`` (``s_k = max(F g_k, 0)``): ``rms_k`` the background mesh's rms of the
 calibrated frame at the pixel (it holds everything signal-independent: read noise, dark and
 sky shot noise, quantisation, the master dark's own noise and the fixed dark pattern the
 master dark leaves), the second term the star's own shot noise when the conversion gain is
-given (``gain_e_per_dn``; none without). This is the Gaussian approximation of the
+given (``gain_e_per_dn``; none without), the third its pixels' gain non-uniformity when
+given (``prnu_frac``: no master flat applied). This is the Gaussian approximation of the
 Poisson-Gaussian pixel that the bound of :mod:`~starbench.processing._trail_crlb` uses (its
 Fisher matrix leaves out the variance's own dependence on the parameters, as here).
 Maximising it is weighted least squares with the weights of the previous estimate
 (iteratively reweighted, :data:`IRLS_PASSES` passes, the first from the detector's flux):
 each pass is Levenberg-Marquardt on the normal equations (Marquardt's diagonal scaling) with
-the model's analytic Jacobian (the erf profile's derivative chained through the track; no
-finite differences). ``scipy.optimize.least_squares`` (MINPACK) found the same optima but
-took ~27 model evaluations a fit against ~9 here (10 deg/s frame, 29 detections). Within a pass the track's shape is held
-and shifted with the position (its change over a pass's move is 0.035 px per px at the
-star1000's 10 deg/s roll); each pass re-draws it exactly at the new position, and a second
-pass is skipped when the first moved no position by :data:`REPASS_PX` nor any flux by
-:data:`REPASS_FLUX`.
+the model's analytic Jacobian (the erf profile's derivative chained through the track; the
+track's own Jacobian, for the covariance and the rate, by central differences). ``scipy.optimize.least_squares`` (MINPACK) found the same optima but
+took ~27 model evaluations a fit against ~9 here (10 deg/s frame, 29 detections). Within a
+pass the track's shape is held and shifted with the position (its change over a pass's move
+is 0.035 px per px at the star1000's 10 deg/s roll); each pass re-draws it exactly at the
+new position, and a second pass is skipped when the first moved no position by
+:data:`REPASS_PX` nor any flux by :data:`REPASS_FLUX`.
 
-The model is evaluated by a numba kernel (:func:`_trail_kernel`, :func:`_shift_kernel`):
-per time sample only the pixels within 5 PSF sigma + 1 px, the 1-D pixel-integrated Gaussian
-and its derivative tabulated every :data:`PROFILE_STEP_PX` (linear interpolation: within
-~2e-6 of the trail's peak of the erf model, tested), the samples at most one PSF sigma apart along the
-track (:data:`TIME_STEP_SIGMA`). The first pass's window reaches :data:`INIT_MARGIN_PX` or
-:data:`INIT_MARGIN_LENGTH` of the trail beyond the detector's track at both ends (its
+The model is evaluated by a numba kernel (:func:`_trail_kernel`, :func:`_shift_kernel`): per
+time sample only the pixels within 5 PSF sigma + 1 px, the 1-D pixel-integrated Gaussian and
+its derivative tabulated every :data:`PROFILE_STEP_PX` (linear interpolation: within ~2e-6
+of the trail's peak of the erf model, tested), the samples at most one PSF sigma apart along
+the track (:data:`TIME_STEP_SIGMA`). The first pass's window reaches :data:`INIT_MARGIN_PX`
+or :data:`INIT_MARGIN_LENGTH` of the trail beyond the detector's track at both ends (its
 position along a trail is heavy-tailed).
 
 Deblending. Trails whose windows (the track's box grown by 5 PSF sigma + 1 px, at the
@@ -477,11 +478,17 @@ def _models(group: _Group, stars, blur, psf_sigma_px, xy=None):
 _NO_GATE = np.zeros((1, 1), np.uint8)
 
 
-def _sd(group, models, fluxes, gain):
+def _sd(group, models, fluxes, noise):
+    """Pixel sigmas: the background's variance plus, with ``noise`` = (gain, prnu), the
+    star's shot noise ``s / gain`` and its gain non-uniformity ``(prnu s)^2``."""
     var = group.var_bg.copy()
-    if gain:
-        s = sum(f * g for (g, _), f in zip(models, fluxes, strict=True))
-        var += np.maximum(s, 0.0) / gain
+    gain, prnu = noise
+    if gain or prnu:
+        s = np.maximum(sum(f * g for (g, _), f in zip(models, fluxes, strict=True)), 0.0)
+        if gain:
+            var += s / gain
+        if prnu:
+            var += (prnu * s) ** 2
     return np.sqrt(np.maximum(var, 1e-12))
 
 
@@ -712,6 +719,7 @@ def _start_jacobian(camera, st: _Star, omega, with_rate: bool):
 
 def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                omega_sigma_rad_s: float = 0.0, gain_e_per_dn: float | None = None,
+               prnu_frac: float = 0.0,
                refine_rate: bool = True, prune_snr: float | None = None) -> TrailFit:
     """Maximum-likelihood trail fit of every detection, deblended, with the common rate
     (module notes).
@@ -734,6 +742,9 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         1-sigma of each rate component (rad/s); 0: the rate is known, not refined.
     gain_e_per_dn : float, optional
         Conversion gain for the star's own shot noise (module notes); None: none.
+    prnu_frac : float
+        rms gain non-uniformity left in the frame (no master flat): adds ``(prnu s)^2`` to a
+        pixel of star signal s, as the bound counts it.
     refine_rate : bool
         Refine the rate jointly when it is uncertain.
     prune_snr : float, optional
@@ -756,7 +767,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     omega = omega0.copy()
     img = np.asarray(image)
     var_bg = np.asarray(background.rms, np.float64) ** 2
-    gain = float(gain_e_per_dn) if gain_e_per_dn else None
+    gain = (float(gain_e_per_dn) if gain_e_per_dn else None, float(prnu_frac))
     det = detections.reset_index(drop=True)
     n = len(det)
     stars: list[_Star] = []

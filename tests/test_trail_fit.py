@@ -360,3 +360,11 @@ def test_gain_option_checked(gain):
 
     with pytest.raises(ValueError, match="gain_e_per_dn"):
         ProcessOptions(gain_e_per_dn=gain)
+
+
+@pytest.mark.parametrize("prnu", [-0.1, 1.0, float("nan")])
+def test_prnu_option_checked(prnu):
+    from starbench.processing import ProcessOptions
+
+    with pytest.raises(ValueError, match="prnu_frac"):
+        ProcessOptions(prnu_frac=prnu)
