@@ -35,7 +35,10 @@ identification by the maximum-likelihood PSF fit on the dark-calibrated frame (t
 dark subtracted, as ``process`` does; :func:`starbench.processing.identification._star_id.refine`),
 the
 attitude then solved by Wahba's problem weighted by each star's estimated centroid variance.
-Trails and restored stars keep their detections' centroids, with equal weights, except the
+The trail fit's stars ('trail_fit') keep their fitted mid-exposure positions, identified
+with Wahba weights from their covariance, the attitude then refined with each star's full
+position covariance (:func:`starbench.processing.refine_attitude_cov`). Other trails and
+restored stars keep their detections' centroids, with equal weights, except the
 matched-filter trail detector's
 ('trail_matched', the default above the dynamic range), weighted by its own error scale and
 identified with wider pattern tolerances (:data:`TRAIL_ID_TOLERANCES`).
@@ -52,7 +55,8 @@ from functools import lru_cache
 import numpy as np
 import pandas as pd
 
-__all__ = ["identify_eval", "identify_frame", "identify_result", "db_for_scene",
+__all__ = ["covariance_attitude", "identify_eval", "identify_frame", "identify_result",
+           "db_for_scene",
            "CORRECT_ARCSEC", "CORRECT_BOUND_SIGMAS",
            "CORRECT_CROSS_ARCSEC", "CORRECT_ROLL_ARCSEC", "FOV_MARGIN", "correct_limits_arcsec",
            "summarise_identify"]
@@ -94,6 +98,8 @@ def _sigma_px(det: pd.DataFrame, scene, method_used: str, compact: bool):
     (:func:`~starbench.processing.detection._trail_detect.position_sigma_px`) for its detections,
     else
     None (equal weights)."""
+    if method_used == "trail_fit" and len(det) and not compact and "sigma_px" in det:
+        return det["sigma_px"].to_numpy(float)
     if method_used == "trail_matched" and len(det) and not compact:
         from starbench.processing import position_sigma_px
 
@@ -108,7 +114,7 @@ def _sigma_px(det: pd.DataFrame, scene, method_used: str, compact: bool):
 def id_options(method_used: str) -> dict:
     """Extra :func:`~starbench.processing.identification._star_id.identify` options for a method's
     detections (:data:`TRAIL_ID_TOLERANCES` for 'trail_matched', none otherwise)."""
-    return dict(TRAIL_ID_TOLERANCES) if method_used == "trail_matched" else {}
+    return dict(TRAIL_ID_TOLERANCES) if method_used in ("trail_matched", "trail_fit") else {}
 
 
 def db_for_scene(scene, *, catalog=None, fov_margin: float = FOV_MARGIN, timing=None):
@@ -388,6 +394,8 @@ def identify_result(scene, frame, noisy, db, res, *, fov_max_error: float = 0.0,
     if idn.status == "solved" and refit and compact:
         cal = prepared.image if prepared is not None else calibrated_frame(noisy, scene)
         idn, xy = _refit(cal, scene, det, idn, db, body_fn)
+    elif idn.status == "solved" and res.method == "trail_fit" and not compact:
+        idn = covariance_attitude(idn, det, xy_id, db, s.width_px, s.height_px)
     t3 = time.perf_counter()
     if xy is not None:
         det = det.copy()
@@ -399,6 +407,28 @@ def identify_result(scene, frame, noisy, db, res, *, fov_max_error: float = 0.0,
                             & frame.labels.get("in_database", True)).sum()),
                solve_ms=1e3 * (t3 - t2), identify_ms=idn.solve_ms)
     return row
+
+
+def covariance_attitude(idn, det: pd.DataFrame, xy_id, db, width_px: int, height_px: int):
+    """The trail fit's attitude: Wahba's solution refined with each identified star's full
+    position covariance (``cov_xx``, ``cov_xy``, ``cov_yy``;
+    :func:`starbench.processing.refine_attitude_cov`) over the stars it was solved from."""
+    from starbench.processing import refine_attitude_cov
+
+    if idn.parity != 1 or idn.matrix is None:
+        return idn
+    used = np.ones(len(idn.detection_index), bool) if idn.used is None else idn.used
+    k = idn.detection_index[used]
+    if len(k) < 3:
+        return idn
+    c = det[["cov_xx", "cov_xy", "cov_xy", "cov_yy"]].to_numpy(float)[k].reshape(-1, 2, 2)
+    if not np.all(np.isfinite(c)):
+        return idn
+    pp = ((width_px - 1) / 2.0, (height_px - 1) / 2.0)  # identify's principal point
+    mat, _ = refine_attitude_cov(idn.matrix, np.asarray(xy_id)[k], c,
+                                 db.star_xyz[idn.star_index[used]],
+                                 focal_length_px=idn.focal_length_px, principal_point_px=pp)
+    return dataclasses.replace(idn, matrix=mat)
 
 
 def _gain(sensor) -> float:

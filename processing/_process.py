@@ -12,6 +12,11 @@ real sensor and gyro build them directly):
 - ``"trail_matched"``: detect the blurred trails with a matched filter of the rate's trail
   template and a stated false-alarm rate (:func:`starbench.processing.detect_trails`); its
   positions are the trails' light centres (``truth_anchor = "mid"``);
+- ``"trail_fit"``: ``trail_matched``'s detections, each then fitted by maximum likelihood
+  with its full trail model (the camera's PSF, projection and read-out; position, flux and
+  local background; overlapping trails together; the rate refined over all trails when it
+  is uncertain: :func:`starbench.processing.fit_trails`); positions at mid-exposure
+  (``truth_anchor = "mid"``) and at the exposure start, with their covariances;
 - ``"auto"``: the paper's decision rule (Sec. 1 and Sec. 4): denoise with ``adaptthr`` when
   ``|omega| <= camera.dynamic_range_deg_s`` (Table 1: 2 deg/s), restore with ``wiener``
   when above.
@@ -149,6 +154,13 @@ class ProcessOptions:
         Detection filter and smallest component (:func:`~starbench.processing.detect`).
     workers : int, optional
         Threads for scipy.fft.
+    gain_e_per_dn : float, optional
+        The sensor's conversion gain (e-/DN): ``"trail_fit"`` weights each pixel with the
+        star's own shot noise too (:mod:`starbench.processing.centroids._trail_fit`); None: the
+        background's variance alone.
+    prnu_frac : float
+        The pixels' rms gain non-uniformity left in the frame (no master flat):
+        ``"trail_fit"`` adds ``(prnu s)^2`` to a pixel of star signal s; 0: none.
     """
 
     threshold_sigma: float | None = None
@@ -158,11 +170,21 @@ class ProcessOptions:
     filter_sigma_px: float = FILTER_SIGMA_PX
     min_area_px: int = MIN_AREA_PX
     workers: int | None = None
+    gain_e_per_dn: float | None = None
+    prnu_frac: float = 0.0
 
     def __post_init__(self):
         if self.restore_spatial not in _RESTORE_SPATIAL:
             msg = (f"restore_spatial only takes values from: {sorted(_RESTORE_SPATIAL)}, "
                    f"got {self.restore_spatial!r}")
+            raise ValueError(msg)
+        g = self.gain_e_per_dn
+        if g is not None and not (np.isfinite(g) and g > 0):
+            msg = f"gain_e_per_dn must be > 0 (e-/DN), got {g!r}"
+            raise ValueError(msg)
+        p = self.prnu_frac
+        if not (np.isfinite(p) and 0.0 <= p < 1.0):
+            msg = f"prnu_frac must be within 0 <= prnu_frac < 1 (rms fraction), got {p!r}"
             raise ValueError(msg)
         t = self.threshold_sigma
         if t is not None and not (np.isfinite(t) and t > 0):
@@ -608,12 +630,16 @@ def _finish(out, det, used, thr, anchor, timings, info, t_total) -> ProcessResul
 
 def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, t_total):
     """The ``"trail_matched"`` method: :func:`~starbench.processing.detect_trails` on the
-    calibrated frame with the given rate and the camera's optical PSF sigma."""
+    calibrated frame with the given rate and the camera's optical PSF sigma; ``fit``
+    (``"trail_fit"``): then the maximum-likelihood trail fit of its detections
+    (:mod:`starbench.processing.centroids._trail_fit`), the rate refined when uncertain."""
     import warnings
 
     from .detection._trail_detect import detect_trails
 
     threshold_sigma, readout_aware = opts.threshold_sigma, opts.readout_aware
+    fit = used == "trail_fit"
+    gain_e_per_dn, prnu_frac = opts.gain_e_per_dn, opts.prnu_frac
     frame = img.astype(np.float32, copy=False)
     t = time.perf_counter()
     bkg = background_mesh(frame)
@@ -625,13 +651,30 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
                               return_map=True)
     timings["detect"] = 1e3 * (time.perf_counter() - t)
     info["threshold_sigma"] = u
+    name = "trail_fit" if fit else "trail_matched"
     if len(det) == 0:
-        msg = (f"no stars found with method='trail_matched' at threshold_sigma={u:.3g}; "
+        msg = (f"no stars found with method={name!r} at threshold_sigma={u:.3g}; "
                "returning an empty table")
         warnings.warn(msg, NoStarsFoundWarning, stacklevel=3)
+    elif fit:
+        from .centroids._trail_fit import fit_trails
+
+        t = time.perf_counter()
+        tf = fit_trails(frame, camera, blur, det, background=bkg,
+                        omega_sigma_rad_s=float(rate.sigma_rad_s),
+                        gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, prune_snr=u)
+        timings["fit"] = 1e3 * (time.perf_counter() - t)
+        det = tf.detections
+        sig = np.sqrt(np.diag(tf.omega_cov))
+        info.update(tf.info, omega_fit_rad_s=tuple(float(v) for v in tf.omega_rad_s),
+                    omega_fit_sigma_rad_s=tuple(float(v) for v in sig),
+                    omega_fit_cov_rad2_s2=tf.omega_cov.tolist(),
+                    gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac)
+        # the attitude scorers carry rolling-shutter detections with the rate given them
+        info["omega_rad_s"] = tuple(float(v) for v in tf.omega_rad_s)
     timings["total"] = 1e3 * (time.perf_counter() - t_total)
     return ProcessResult(image=np.ascontiguousarray(frame), detections=det,
-                         method="trail_matched", truth_anchor="mid", timings_ms=timings, info=info)
+                         method=name, truth_anchor="mid", timings_ms=timings, info=info)
 
 
 def _run_auto(*args, **kwargs):  # pragma: no cover - 'auto' is resolved before dispatch
@@ -645,6 +688,7 @@ _PIPELINES = Registry("method", [
     *(Method(n, _run_denoised, family="denoise") for n in DENOISE_METHODS),
     *(Method(n, _run_restored, family="restore") for n in RESTORE_METHODS),
     Method("trail_matched", _run_matched, family="matched"),
+    Method("trail_fit", _run_matched, family="matched"),
     Method("auto", _run_auto, family="auto"),
 ])
 #: every method name :func:`process` accepts

@@ -39,7 +39,7 @@ def test_the_registry_refuses_an_unknown_name_and_a_repeated_one():
 
 def test_process_lists_its_branches_in_order():
     assert PROCESS_METHODS == ("none", *DENOISE_METHODS, "richardson_lucy", "wiener",
-                               "trail_matched", "auto")
+                               "trail_matched", "trail_fit", "auto")
 
 
 def test_every_centroid_method_finds_an_isolated_star():

@@ -12,5 +12,6 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "undistorted_xy", "xy_at_reference",
         ],
         "_wahba": ["AttitudeSolution", "attitude_error_arcsec", "solve_attitude"],
+        "_attitude_cov": ["refine_attitude_cov"],
     },
 )

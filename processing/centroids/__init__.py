@@ -14,5 +14,6 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "pixel_fisher", "trail_model", "trail_window",
         ],
         "_centroid": ["CENTROID_METHODS", "centroid", "centroid_detections", "fit_gaussian"],
+        "_trail_fit": ["TrailFit", "fit_trails", "trail_track"],
     },
 )
