@@ -69,7 +69,7 @@ from ._kernels import row_gate
 from ._lens import best_focus_mm, spot_rays
 
 __all__ = ["LensAtlas", "N_BANDS", "TIME_STEP_PX", "atlas_for", "band_weights", "build_atlas",
-           "dithered", "render_lens", "spectral_bands"]
+           "dithered", "render_lens", "spectral_bands", "trail_strips"]
 
 #: spectral bands of a star's light when the sensor names no single wavelength_nm
 N_BANDS = 5
@@ -98,6 +98,14 @@ COARSE_CELL_PX = 1.0
 #: stars whose track is shorter than this (px) are laid with CELL_PX cells, longer trails with
 #: COARSE_CELL_PX ones (the sub-pixel-phase bias is then not rendered)
 FINE_TRAIL_PX = 4.0
+#: the strip cells' level (trail_strips): after the atlas's CELL_PX and COARSE_CELL_PX ones
+STRIP_LEVEL = 2
+#: azimuth buckets of a long trail's strips, deg: within a bucket the PSF is turned to the
+#: bucket's centre, so its cells are off their own azimuth by <= 0.5 deg (0.07 px at 8 px
+#: from the centroid: the caustic edges' blur damps the pixel-phase bias by < 1 %)
+STRIP_AZIMUTH_DEG = 1.0
+#: long-trail stars whose strips are built and held at once
+STRIP_CHUNK_STARS = 16
 #: largest focal-plane step between time samples of a long trail (1 px cells), px: the cells'
 #: 1 px tent has no response at the 1 px sampling frequency along a row or column, and the
 #: PSFs (>= 0.7 px RMS) damp it along other directions; short tracks step by a fine cell
@@ -412,6 +420,65 @@ def blend_weight(rho_px, spacing_px: float, node) -> np.ndarray:
     return np.where(node == 0, u * u, u)
 
 
+def trail_strips(cells, cos_a: float, sin_a: float, along_y: bool,
+                 cross_px: float) -> np.ndarray:
+    """A long trail's cells at one node and azimuth: the fine cells ``cells`` (K, 3) of
+    (tangential, radial, mass) turned so that their radial axis is (cos_a, sin_a), in pixel
+    axes, merged into strips 1 px long along the track's main pixel axis (``along_y``: y) and
+    ``cross_px`` wide across it, each keeping its mass and its cells' mean position. Returns
+    (K', 3) of (y, x, mass) offsets from the light centre (the kernel's (t, r) with cos = 1,
+    sin = 0).
+
+    Why: the track sweeps the PSF along that axis, averaging its sub-pixel phase there (the
+    1 px cloud-in-cell tent does the same in one sample); across it the phase stays nearly
+    fixed over the trail, and the rays' pixel image keeps its sub-pixel-phase bias, which
+    the strips' ``cross_px`` resolution renders (1 px cells leave it out)."""
+    return _strips(np.ascontiguousarray(cells, dtype=np.float64), float(cos_a), float(sin_a),
+                   bool(along_y), float(cross_px))
+
+
+@numba.njit(cache=True, nogil=True)
+def _strips(cells, cos_a, sin_a, along_y, cross_px):  # pragma: no cover
+    """trail_strips on a dense grid of strips (the cells' bounding box)."""
+    k = cells.shape[0]
+    xs = np.empty(k)
+    ys = np.empty(k)
+    ia = np.empty(k, dtype=np.int64)
+    ic = np.empty(k, dtype=np.int64)
+    for j in range(k):
+        x = cells[j, 1] * cos_a - cells[j, 0] * sin_a
+        y = cells[j, 1] * sin_a + cells[j, 0] * cos_a
+        xs[j] = x
+        ys[j] = y
+        a, c = (y, x) if along_y else (x, y)
+        ia[j] = int(math.floor(a + 0.5))
+        ic[j] = int(math.floor(c / cross_px + 0.5))
+    a0 = ia.min()
+    c0 = ic.min()
+    na = ia.max() - a0 + 1
+    nc = ic.max() - c0 + 1
+    acc = np.zeros((na * nc, 3))
+    for j in range(k):
+        q = (ia[j] - a0) * nc + ic[j] - c0
+        m = cells[j, 2]
+        acc[q, 0] += m
+        acc[q, 1] += m * xs[j]
+        acc[q, 2] += m * ys[j]
+    n = 0
+    for q in range(na * nc):
+        if acc[q, 0] > 0.0:
+            n += 1
+    out = np.empty((n, 3))
+    n = 0
+    for q in range(na * nc):
+        if acc[q, 0] > 0.0:
+            out[n, 0] = acc[q, 2] / acc[q, 0]
+            out[n, 1] = acc[q, 1] / acc[q, 0]
+            out[n, 2] = acc[q, 0]
+            n += 1
+    return out
+
+
 def dithered(frac, star_idx) -> np.ndarray:
     """0 or 1 per sample in place of the blend weights ``frac`` along each star's track
     (samples grouped by ``star_idx``), by error diffusion: over any run of a star's samples
@@ -448,13 +515,14 @@ def star_point_sets(atlas: LensAtlas, weights: np.ndarray, node_lo: np.ndarray,
 
 @numba.njit(cache=True, nogil=True)
 def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, set_start,
-                set_count, star_cell, reach_px, deposited, moments, ts, half_dt, rate_s_px,
-                first_row, exposure_s):  # pragma: no cover
+                set_count, star_cell_x, star_cell_y, reach_px, deposited, moments, ts, half_dt,
+                rate_s_px, first_row, exposure_s):  # pragma: no cover
     """For each sample k: the cells of point set ``set_a[k]`` (weight 1 - frac_b[k]) and
     ``set_a[k] + 1`` (weight frac_b[k]), turned so that their radial axis is (cosp, sinp), laid
-    around (xc, yc) as squares of side ``star_cell[star[k]]`` <= 1 px integrated over the
-    pixels (pixel (i, j) spans [j - 1/2, j + 1/2) x [i - 1/2, i + 1/2)): at most 4 pixels
-    each, by their exact overlaps (for a 1 px cell: the cloud-in-cell weights), times wk[k].
+    around (xc, yc) as rectangles of ``star_cell_x[star[k]]`` x ``star_cell_y[star[k]]``
+    (each <= 1 px) integrated over the pixels (pixel (i, j) spans [j - 1/2, j + 1/2) x
+    [i - 1/2, i + 1/2)): at most 4 pixels each, by their exact overlaps (for a 1 px side: the
+    cloud-in-cell weights along that axis), times wk[k].
     No cell is farther than ``reach_px`` from the centre (the bounds checks are skipped for
     samples that far inside the frame). ``deposited[s]``: what landed in the frame;
     ``moments[s]``: (sum v, sum v x, sum v y) of every deposit over the pixels' centres, in
@@ -476,8 +544,10 @@ def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, 
         c = cosp[k]
         s = sinp[k]
         st = star[k]
-        cell = star_cell[st]
-        half = 0.5 * cell
+        cell_x = star_cell_x[st]
+        cell_y = star_cell_y[st]
+        half_x = 0.5 * cell_x
+        half_y = 0.5 * cell_y
         acc = 0.0
         m0 = 0.0
         mx = 0.0
@@ -494,14 +564,14 @@ def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, 
                 v = sw * pm[p]
                 x = x0 + r * c - t * s
                 y = y0 + r * s + t * c
-                lo = x - half
+                lo = x - half_x
                 j0 = int(math.floor(lo + 0.5))
-                ax = 1.0 - (j0 + 0.5 - lo) / cell  # the share of pixel j0 + 1
+                ax = 1.0 - (j0 + 0.5 - lo) / cell_x  # the share of pixel j0 + 1
                 if ax < 0.0:
                     ax = 0.0
-                lo = y - half
+                lo = y - half_y
                 i0 = int(math.floor(lo + 0.5))
-                ay = 1.0 - (i0 + 0.5 - lo) / cell
+                ay = 1.0 - (i0 + 0.5 - lo) / cell_y
                 if ay < 0.0:
                     ay = 0.0
                 v0 = v
@@ -610,8 +680,9 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     else:
         length, visible = coarse_tracks(cam, v0, axis, wmag, T, reach)
     # static and slowly trailing stars: fine cells (their pixel image's sub-pixel-phase
-    # bias) and time steps of a fine cell; long trails: 1 px cells, ~10x faster
-    level = np.where(length < FINE_TRAIL_PX, 0, 1) if fine is None else np.full(
+    # bias) and time steps of a fine cell; long trails: strips of the fine cells (level 2,
+    # STRIP_LEVEL) in 1 px time steps; fine=False: 1 px cells for every star (no bias)
+    level = np.where(length < FINE_TRAIL_PX, 0, STRIP_LEVEL) if fine is None else np.full(
         n, 0 if fine else 1)
     star_step = np.where(level == 0, min(step, atlas.cell_px[0]), step)
     nsamp = np.maximum(1, np.ceil(1.02 * length / star_step).astype(np.int64))
@@ -643,26 +714,97 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
     node = np.minimum(np.floor(rho_c / atlas.spacing_px).astype(np.int64), last)
     frac_b = blend_weight(rho_c, atlas.spacing_px, node)
     if n_total:
-        frac_b = np.where(level[star_idx] == 1, dithered(frac_b, star_idx), frac_b)
+        frac_b = np.where(level[star_idx] >= 1, dithered(frac_b, star_idx), frac_b)
     lo = np.full(n, np.iinfo(np.int64).max, dtype=np.int64)
     node_hi = np.full(n, -1, dtype=np.int64)
     np.minimum.at(lo, star_idx, node)
     np.maximum.at(node_hi, star_idx, node + 1)
     node_lo = np.where(node_hi >= 0, lo, 0)
-    star_cell = np.array(atlas.cell_px)[level]
-    pts, set_start, set_count, base = star_point_sets(atlas, weights, node_lo, node_hi, level)
+    strip = level == STRIP_LEVEL
+    # per star the cells' sides along x and y (px); strips: below
+    cell_x = np.array(atlas.cell_px + (1.0,))[level]
+    cell_y = cell_x.copy()
+    pts, set_start, set_count, base = star_point_sets(
+        atlas, weights, node_lo, np.where(strip, node_lo - 1, node_hi), level)
     set_a = base[star_idx] + node - node_lo[star_idx]
     wk = e_sample * factor
 
     image = np.zeros((s.height_px, s.width_px), dtype=np.float32)
     deposited = np.zeros(n)
     moments = np.zeros((n, 3))
-    splat_cells(image, np.ascontiguousarray(xc), np.ascontiguousarray(yc),
-                np.ascontiguousarray(cosp), np.ascontiguousarray(sinp), wk,
-                np.ascontiguousarray(set_a, dtype=np.int64), np.ascontiguousarray(frac_b),
-                star_idx, np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]),
-                np.ascontiguousarray(pts[:, 2]), set_start, set_count, star_cell, reach_px,
-                deposited, moments, *gate)
+    xc = np.ascontiguousarray(xc)
+    yc = np.ascontiguousarray(yc)
+
+    def splat(k, pts, set_start, set_count, set_a, frac_b, cosp, sinp):
+        g = gate if not rolling else (np.ascontiguousarray(gate[0][k]),
+                                      np.ascontiguousarray(gate[1][k]), *gate[2:])
+        splat_cells(image, xc[k], yc[k], np.ascontiguousarray(cosp), np.ascontiguousarray(sinp),
+                    wk[k], np.ascontiguousarray(set_a, dtype=np.int64),
+                    np.ascontiguousarray(frac_b), star_idx[k],
+                    np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1]),
+                    np.ascontiguousarray(pts[:, 2]), set_start, set_count, cell_x, cell_y,
+                    reach_px, deposited, moments, *g)
+
+    plain = np.flatnonzero(~strip[star_idx])
+    if plain.size:
+        splat(plain, pts, set_start, set_count, set_a[plain], frac_b[plain], cosp[plain],
+              sinp[plain])
+    if strip.any():
+        # each long trail's samples lay, per (node, azimuth bucket), the node's fine cells
+        # turned to the bucket's azimuth and merged into strips along the track's main pixel
+        # axis (trail_strips); the sample's node is the dithered blend's choice
+        ks = np.flatnonzero(strip[star_idx])
+        st = star_idx[ks]
+        first = np.full(n, np.iinfo(np.int64).max, dtype=np.int64)
+        last_k = np.full(n, -1, dtype=np.int64)
+        np.minimum.at(first, st, ks)
+        np.maximum.at(last_k, st, ks)
+        sel = np.flatnonzero(strip & (last_k >= 0))
+        dx_t = np.abs(xc[last_k[sel]] - xc[first[sel]])
+        dy_t = np.abs(yc[last_k[sel]] - yc[first[sel]])
+        along_y = np.zeros(n, dtype=bool)
+        along_y[sel] = dy_t >= dx_t
+        # the cross-track pixel axis's motion per sample widens that side (the union of
+        # the samples' boxes covers the cross-axis motion)
+        cross = np.zeros(n)
+        cross[sel] = np.where(along_y[sel], dx_t, dy_t) / np.maximum(nsamp[sel] - 1, 1)
+        cw = np.maximum(atlas.cell_px[0], np.minimum(cross, 1.0))
+        cell_x[sel] = np.where(along_y[sel], cw[sel], 1.0)
+        cell_y[sel] = np.where(along_y[sel], 1.0, cw[sel])
+        az = np.round(np.degrees(np.arctan2(sinp[ks], cosp[ks])) / STRIP_AZIMUTH_DEG)
+        chosen = node[ks] + (frac_b[ks] > 0.5)
+        memo: dict = {}
+        psf_memo: dict = {}
+        # stars in chunks: the strips of a chunk's (node, azimuth) pairs are held at once
+        stars_s = np.unique(st)
+        for c0 in range(0, len(stars_s), STRIP_CHUNK_STARS):
+            group = stars_s[c0:c0 + STRIP_CHUNK_STARS]
+            m = np.isin(st, group)
+            kk, ss, nn, aa = ks[m], st[m], chosen[m], az[m]
+            keys = np.stack([ss, nn, aa.astype(np.int64)], axis=1)
+            uniq, inv = np.unique(keys, axis=0, return_inverse=True)
+            sets = []
+            for q, nd, b in uniq:
+                wkey = weights[q].tobytes()
+                key = (wkey, int(nd), int(b), bool(along_y[q]))
+                got = memo.get(key)
+                if got is None:
+                    psf = psf_memo.get((wkey, int(nd)))
+                    if psf is None:
+                        psf = psf_memo[(wkey, int(nd))] = atlas.psf_cells(int(nd), weights[q], 0)
+                    a = math.radians(b * STRIP_AZIMUTH_DEG)
+                    got = trail_strips(psf, math.cos(a), math.sin(a), bool(along_y[q]),
+                                       atlas.cell_px[0])
+                    memo[key] = got
+                sets.append(got)
+            cnt = np.array([len(p) for p in sets], dtype=np.int64)
+            stt = np.concatenate([[0], np.cumsum(cnt)[:-1]]).astype(np.int64)
+            one = np.ones(len(kk))
+            splat(kk, np.concatenate(sets), stt, cnt, inv.ravel(), np.zeros(len(kk)), one,
+                  0.0 * one)
+            if len(memo) > 64 * STRIP_CHUNK_STARS:
+                memo.clear()
+                psf_memo.clear()
 
     # labels: the traced light centres at t = 0, T/2, T (rolling: the star's own window,
     # when the row under it opens, the middle, when it closes)
@@ -711,5 +853,6 @@ def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None =
                       "atlas_nodes": int(atlas.radii_px.size),
                       "atlas_spacing_px": atlas.spacing_px,
                       "cell_px": [float(c) for c in atlas.cell_px],
-                      "fine_cell_stars": int(np.sum(level == 0))}
+                      "fine_cell_stars": int(np.sum(level == 0)),
+                      "strip_stars": int(np.sum(level == STRIP_LEVEL))}
     return Frame(image, labels, meta)
