@@ -66,7 +66,7 @@ import numpy as np
 
 from ._diskcache import cached_arrays
 from ._kernels import row_gate
-from ._lens import best_focus_mm, spot_rays
+from ._lens import best_focus_mm, chief_ray_launch, paraxial, spot_rays, trace_rays
 
 __all__ = ["LensAtlas", "N_BANDS", "TIME_STEP_PX", "atlas_for", "band_weights", "build_atlas",
            "dithered", "render_lens", "spectral_bands", "trail_strips"]
@@ -83,6 +83,8 @@ GRID_MARGIN_PX = 48.0
 #: lattice rays across the entrance pupil per node (spot_rays' ``rays_across``): RMS radii
 #: within 0.05 % of 401 rays across at 0 and 11.3 deg
 RAYS_ACROSS = 201
+#: azimuths of the footprint's boundary for a node's collecting area (collecting_area_mm2)
+AREA_AZIMUTHS = 720
 #: side of the square cells the landing points are binned into, px; each cell is laid on the
 #: pixels as a square of that side (exact overlaps). 0.125 px: the pixel image of the rays
 #: themselves (each ray in the pixel it lands in), including its sub-pixel-phase bias (the
@@ -272,7 +274,9 @@ def build_atlas(lens, *, detector_distance_mm: float, pixel_pitch_um: float,
                 cen = xy.mean(axis=0)
                 d = xy - cen
                 off[b, i] = cen[1]
-                area[b, i] = len(xy) * a
+                # the lattice's count of passing rays is noisy (+-4e-4 from node to node at
+                # 201 across: 0.008 px along a 128 px trail); the footprint's boundary is not
+                area[b, i] = collecting_area_mm2(lens, field, float(wl))
                 rms[b, i] = np.sqrt(np.mean(np.sum(d * d, axis=1)))
                 far = max(far, float(np.sqrt(np.max(np.sum(d * d, axis=1)))))
                 rays.append(xy)
@@ -287,13 +291,55 @@ def build_atlas(lens, *, detector_distance_mm: float, pixel_pitch_um: float,
               tuple(radii.tolist()), tuple(wls.tolist()), int(rays_across), sizes)
     off, area, rms, *levels, reach = cached_arrays(
         "lens_atlas", inputs, compute,
-        code=(build_atlas, _cell_blocks, _node_rays, sys.modules[spot_rays.__module__]))
+        code=(build_atlas, _cell_blocks, _node_rays, collecting_area_mm2,
+              sys.modules[spot_rays.__module__]))
     return LensAtlas(lens_name=lens.name, detector_distance_mm=det,
                      pixel_pitch_um=float(pixel_pitch_um), focal_length_px=float(focal_length_px),
                      cell_px=sizes, radii_px=radii, wavelengths_nm=wls, offset_px=off,
                      area_mm2=area, rms_px=rms,
                      cells=tuple(levels[0::2]),
                      box=tuple(levels[1::2]), reach_px=float(reach[0]))
+
+
+def collecting_area_mm2(lens, field_deg: float, wavelength_nm: float, *,
+                        azimuths: int = AREA_AZIMUTHS, steps: int = 36) -> float:
+    """The lens's collecting area for a star at ``field_deg`` (mm^2): cos(theta) x the area,
+    on the sequential trace's launch plane, of the collimated beam that passes every
+    aperture (what ``spot_rays`` counts on its lattice, without the lattice's counting
+    noise). The footprint's boundary r(phi) is found by bisection along ``azimuths`` rays
+    from the real chief ray's launch point (the footprint, an intersection of the apertures'
+    images, is taken as star-shaped about it), its area by the trapezoid rule on
+    r(phi)^2 / 2 (periodic: spectrally accurate away from the corners where two apertures'
+    edges meet)."""
+    cv = np.array([q.curvature_per_mm for q in lens.surfaces])
+    sd = np.array([q.semi_diameter_mm for q in lens.surfaces])
+    arr = (cv, lens.vertex_z_mm(), sd, lens.indices(float(wavelength_nm)))
+    th = math.radians(float(field_deg))
+    c = chief_ray_launch(lens, float(field_deg), float(wavelength_nm))
+    phi = 2.0 * math.pi * np.arange(int(azimuths)) / int(azimuths)
+    u = np.stack([np.cos(phi), np.sin(phi)], axis=1)
+    d = np.tile([0.0, math.sin(th), math.cos(th)], (len(phi), 1))
+
+    def passes(r):
+        o = np.column_stack([c[0] + r * u[:, 0], c[1] + r * u[:, 1], np.full(len(r), c[2])])
+        return trace_rays(*arr, o, d)[2]
+
+    if not passes(np.zeros(len(phi)))[0]:
+        msg = f"lens {lens.name!r}: the chief ray at {field_deg} deg is vignetted"
+        raise ValueError(msg)
+    hi = np.full(len(phi), 2.0 * paraxial(lens, float(wavelength_nm)).entrance_pupil_radius_mm)
+    for _ in range(8):
+        if not passes(hi).any():
+            break
+        hi *= 2.0
+    lo = np.zeros(len(phi))
+    for _ in range(int(steps)):
+        mid = 0.5 * (lo + hi)
+        ok = passes(mid)
+        lo = np.where(ok, mid, lo)
+        hi = np.where(ok, hi, mid)
+    r = 0.5 * (lo + hi)
+    return float(math.cos(th) * 0.5 * np.sum(r * r) * (2.0 * math.pi / len(phi)))
 
 
 def _cell_blocks(rays, nb, nn, cell):

@@ -220,6 +220,88 @@ def test_trail_conserves_flux_and_labels_its_light_centre(scene):
     assert abs(lab["y_centroid_px"] - y) <= LABEL_ATOL_PX
 
 
+#: a 25 px trail (2 deg/s about x) through the strips vs the rays binned into pixels over its
+#: exposure: across the track (where the pixel phase stays fixed and its bias survives)
+#: measured within 0.0013 px on six stars (1 px cells: up to 0.028 px); along it within
+#: 0.0032 px (the reference's lattice flux noise and the atlas's interpolation)
+TRAIL_CROSS_ATOL_PX = 0.004
+TRAIL_ALONG_ATOL_PX = 0.008
+#: the 1 px cells' cross-track error on this star, which the strips remove (measured 0.028)
+TRAIL_COARSE_BIAS_PX = 0.015
+#: time steps of the reference trail (0.4 px apart) and its rays across the pupil
+TRAIL_TIMES = 64
+TRAIL_RAYS_ACROSS = 161
+
+
+def test_trail_strips_render_the_rays_pixel_image(scene):
+    """A 2 deg/s trail about x (its track along y, 25 px): the rendered centroid against the
+    rays of the sequential trace at 64 times over the exposure (each at its own field angle,
+    turned to its azimuth, weighted by its lattice's collecting area) counted in the pixels
+    they land in; the 1 px cloud-in-cell cells (``fine=False``) miss the cross-track bias."""
+    from starbench.sim._atlas import _detector_distance_mm, render_lens
+    from starbench.sim._render import rotate_about, star_directions
+
+    sc = load_scene("star1000_lens", wavelength_nm=WAVELENGTH_NM, omega_deg_s=2.0, axis="x",
+                    mode="none")
+    stars = pd.DataFrame({"tyc_id": ["a"], "ra_deg": [150.5], "dec_deg": [15.3],
+                          "v_mag": [4.0]})
+    fr = render_lens(sc, stars)
+    coarse = render_lens(sc, stars, fine=False)
+    assert fr.meta["optics"]["strip_stars"] == 1
+    s = sc.sensor
+    det = _detector_distance_mm(s.lens, s.defocus_um)
+    pitch = s.pixel_pitch_um * 1e-3
+    cx, cy = (s.width_px - 1) / 2.0, (s.height_px - 1) / 2.0
+    v0, axis, wmag = star_directions(sc, stars)
+    acc = np.zeros(3)
+    for t in (np.arange(TRAIL_TIMES) + 0.5) / TRAIL_TIMES * s.exposure_s:
+        d = rotate_about(v0[0], axis, -wmag * t)
+        d = d / np.linalg.norm(d)
+        th = math.degrees(math.acos(min(1.0, d[2])))
+        a = math.atan2(d[1], d[0]) - math.pi / 2.0  # the trace's image lies at +y
+        xy, cell = spot_rays(s.lens, th, WAVELENGTH_NM, detector_distance_mm=det,
+                             rays_across=TRAIL_RAYS_ACROSS)
+        x = cx + (math.cos(a) * xy[:, 0] - math.sin(a) * xy[:, 1]) / pitch
+        y = cy + (math.sin(a) * xy[:, 0] + math.cos(a) * xy[:, 1]) / pitch
+        acc += cell * np.array([len(x), np.floor(x + 0.5).sum(), np.floor(y + 0.5).sum()])
+    ref = acc[1:] / acc[0]
+    lab, lab_c = fr.labels.iloc[0], coarse.labels.iloc[0]
+    assert lab["trail_length_px"] == pytest.approx(25.6, abs=0.5)
+    assert abs(lab["x_centroid_px"] - ref[0]) <= TRAIL_CROSS_ATOL_PX
+    assert abs(lab["y_centroid_px"] - ref[1]) <= TRAIL_ALONG_ATOL_PX
+    assert abs(lab_c["x_centroid_px"] - ref[0]) > TRAIL_COARSE_BIAS_PX
+    tot, x, y, _ = _moments(fr.clean_e)
+    assert abs(lab["x_centroid_px"] - x) <= LABEL_ATOL_PX
+    assert tot == pytest.approx(lab["electrons"], rel=1e-6)
+
+
+def test_trail_strips_keep_mass_and_centroid():
+    """trail_strips merges cells without moving their light centre or losing mass, along y or
+    x, at any azimuth (Hypothesis would add little: the merge is a sum)."""
+    from starbench.sim._atlas import trail_strips
+
+    rng = np.random.default_rng(3)
+    cells = np.column_stack([rng.normal(0, 3, 5000), rng.normal(0.4, 2, 5000),
+                             rng.random(5000)])
+    for az in (0.0, 0.7, 2.9):
+        c, s_ = math.cos(az), math.sin(az)
+        x = cells[:, 1] * c - cells[:, 0] * s_
+        y = cells[:, 1] * s_ + cells[:, 0] * c
+        for along_y in (True, False):
+            st = trail_strips(cells, c, s_, along_y, 0.125)
+            assert st[:, 2].sum() == pytest.approx(cells[:, 2].sum(), rel=1e-12)
+            m = cells[:, 2]
+            assert np.sum(st[:, 2] * st[:, 1]) / st[:, 2].sum() == pytest.approx(
+                np.sum(m * x) / m.sum(), abs=1e-9)
+            assert np.sum(st[:, 2] * st[:, 0]) / st[:, 2].sum() == pytest.approx(
+                np.sum(m * y) / m.sum(), abs=1e-9)
+            # one strip per occupied 1 px (along the track's axis) x 0.125 px (across) bin
+            along, cross = (y, x) if along_y else (x, y)
+            bins = {(a, b) for a, b in zip(np.floor(along + 0.5), np.floor(cross / 0.125 + 0.5),
+                                           strict=True)}
+            assert len(st) == len(bins)
+
+
 def test_short_trail_uses_fine_cells_and_keeps_its_light(scene):
     """A 3.8 px trail (0.3 deg/s about x) is laid with the fine cells in 0.25 px steps: its
     flux is the time average of its traced flux and its label centroid the rendered one."""

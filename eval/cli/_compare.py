@@ -390,6 +390,6 @@ def register(esub) -> None:
                    help="lens scenes: Mitsuba rays per star and replica (a power of two; "
                         "default the renderer's 2^15)")
     p.add_argument("--replicas", type=count("--replicas", minimum=1),
-                   help="lens scenes: Mitsuba replicas (default the renderer's 4)")
+                   help="lens scenes: Mitsuba replicas (default the renderer's 8)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd)

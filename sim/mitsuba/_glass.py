@@ -29,8 +29,8 @@ surfaces in order; one that skipped one (through a crack between triangles: seen
 29 % RMS outlier at 96 rings without this) is dropped.
 
 A star is a plane wave: its rays start on a disk in a plane ahead of the first surface
-(``launch_plane``), centred on the paraxial chief ray, overfilling the entrance pupil (the
-overfill is grown until no ray near the disk's rim passes, as ``sim._lens`` does), with the
+(``launch_plane``) that holds every ray that can pass (the first surface's clear aperture
+seen along the ray, or the overfilled paraxial entrance pupil if smaller), with the
 star's direction at the ray's time t (the sensor's rotation over the exposure, Rodrigues
 about the rate axis) and a power E cos(theta) x (disk area) / N: the flux that crosses the
 launch disk. Rays that miss an aperture are absorbed, so vignetting (relative illumination)
@@ -84,8 +84,9 @@ SPAWN_OFFSET_MM = 5e-3
 N_BANDS = 5
 #: rays per star per replica (a power of two: the scrambled Sobol sequence's balance)
 RAYS_PER_STAR = 2 ** 15
-#: independent renders averaged; their spread gives each star's centroid MC error
-LENS_REPLICAS = 4
+#: independent renders averaged (each its own scramble of the samples); their spread gives each
+#: star's centroid MC error (8: the error estimated from 8, not 2 or 4)
+LENS_REPLICAS = 8
 #: rays traced per Mitsuba launch (memory: ~100 bytes per ray in flight)
 _CHUNK = 2 ** 21
 
@@ -159,46 +160,81 @@ def _wind(pos, tri, sign_z):
 @dataclasses.dataclass(frozen=True)
 class LaunchPlane:
     """Where a star's rays start: the plane z = ``z_mm``; the disk of ``radius_mm`` centred
-    where the paraxial chief ray crosses it, (z - entrance_pupil_z) (d_x/d_z, d_y/d_z)."""
+    where the line of direction d through the axis point z = ``pivot_z_mm`` crosses it,
+    (z - pivot_z) (d_x/d_z, d_y/d_z) (the pivot: the first surface's mid-sag, or the
+    paraxial entrance pupil, :func:`launch_plane`)."""
 
     z_mm: float
     radius_mm: float
-    entrance_pupil_z_mm: float
+    pivot_z_mm: float
 
     def centre(self, d):
         d = np.asarray(d, float)
-        s = (self.z_mm - self.entrance_pupil_z_mm) / d[..., 2]
+        s = (self.z_mm - self.pivot_z_mm) / d[..., 2]
         return d[..., 0] * s, d[..., 1] * s
 
 
 def launch_plane(lens, wavelength_nm: float, *, max_field_deg: float) -> LaunchPlane:
-    """The launch disk overfilling the entrance pupil for every field up to ``max_field_deg``:
-    1.25 pupil radii (``sim._lens``'s lattice), doubled until no ray of a 101-across lattice
-    near its rim passes the lens at 0 .. ``max_field_deg`` (8 fields, 0.1 deg beyond it)."""
-    from .._lens import beam_launch, paraxial, trace_rays
+    """The launch disk holding every ray that can pass the lens at fields up to
+    ``max_field_deg``, the smaller of two:
+
+    - the first surface's clear aperture seen along the ray: a passing ray meets that cap
+      within its semi-diameter h at a depth z in [0, sag(h)] (or [sag(h), 0]), so on the
+      launch plane it lies within h + |sag(h)| / 2 tan(theta) of the point where the line
+      through the axis at z = sag(h) / 2 crosses it (geometry: nothing can pass outside);
+    - the paraxial entrance pupil's disk, 1.25 pupil radii (``sim._lens``'s lattice),
+      doubled until no ray of a 101-across lattice near its rim passes.
+
+    Either way it is checked: no lattice ray near its rim may pass at 0 .. ``max_field_deg``
+    (8 fields, 0.1 deg beyond it). The first is the tighter for the double Gauss (21.3 vs
+    25 mm: 1.4x fewer rays traced for the same passing ones)."""
+    from .._lens import paraxial, trace_rays
 
     px = paraxial(lens, wavelength_nm)
     curv = np.array([s.curvature_per_mm for s in lens.surfaces])
     sd = np.array([s.semi_diameter_mm for s in lens.surfaces])
     arr = (curv, lens.vertex_z_mm(), sd, lens.indices(wavelength_nm))
-    overfill = 1.25
     fields = np.linspace(0.0, float(max_field_deg) + 0.1, 8)
-    for _ in range(6):
-        ok = True
+    s0 = lens.surfaces[0]
+    sag0 = float(_sag(s0.curvature_per_mm, s0.semi_diameter_mm))
+    # sim._lens's launch plane: 1 mm ahead of the first surface's vertex or rim
+    z0 = float(lens.vertex_z_mm()[0]) - 1.0 - max(0.0, -sag0)
+
+    def rim_passes(lp: LaunchPlane, at=(0.999, 0.99)) -> bool:
+        a = 2.0 * np.pi * np.arange(720) / 720
         for f in fields:
-            o, d, _, rim = beam_launch(lens, float(f), wavelength_nm, rays_across=101,
-                                       overfill=overfill)
+            th = math.radians(float(f))
+            d = np.tile([0.0, math.sin(th), math.cos(th)], (len(at) * len(a), 1))
+            c = np.array(lp.centre(d[0]))
+            rr = np.repeat(at, len(a)) * lp.radius_mm
+            o = np.column_stack([c[0] + rr * np.tile(np.cos(a), len(at)),
+                                 c[1] + rr * np.tile(np.sin(a), len(at)), np.full(len(d), z0)])
             _, _, alive = trace_rays(*arr, o, d)
-            if np.any(alive & rim):
-                ok = False
-                break
-        if ok:
-            z0 = float(o[0, 2])
-            return LaunchPlane(z_mm=z0, radius_mm=overfill * px.entrance_pupil_radius_mm,
-                               entrance_pupil_z_mm=px.entrance_pupil_z_mm)
+            if alive.any():
+                return True
+        return False
+
+    tan_max = math.tan(math.radians(float(max_field_deg) + 0.1))
+    front = LaunchPlane(z_mm=z0, radius_mm=s0.semi_diameter_mm + abs(sag0) / 2.0 * tan_max
+                        * 1.001 + 1e-3, pivot_z_mm=float(lens.vertex_z_mm()[0]) + sag0 / 2.0)
+    overfill = 1.25
+    for _ in range(6):
+        pupil = LaunchPlane(z_mm=z0, radius_mm=overfill * px.entrance_pupil_radius_mm,
+                            pivot_z_mm=px.entrance_pupil_z_mm)
+        if not rim_passes(pupil):
+            break
         overfill *= 2.0
-    msg = f"lens {lens.name!r}: the beam is not bounded by its apertures up to {max_field_deg} deg"
-    raise ValueError(msg)
+    else:
+        pupil = None
+    # the front disk bounds the passing rays by geometry (rays just beyond it are checked);
+    # the pupil's by the lattice rim test
+    if rim_passes(front, at=(1.0005, 1.01)):
+        msg = (f"lens {lens.name!r}: a ray outside the first surface's aperture passes "
+               f"(up to {max_field_deg} deg): the surfaces' walls are not sequential")
+        raise ValueError(msg)
+    if pupil is None or front.radius_mm < pupil.radius_mm:
+        return front
+    return pupil
 
 
 def _walls(lens):
@@ -304,7 +340,7 @@ class GlassScene:
         self.z_det_mm = float(lens.vertex_z_mm()[-1]) + float(detector_distance_mm)
         walls = _walls(lens)
         outer = 1.5 * max(max(w[2] for w in walls),
-                          launch.radius_mm + abs(launch.z_mm - launch.entrance_pupil_z_mm))
+                          launch.radius_mm + abs(launch.z_mm - launch.pivot_z_mm))
         self.outer_mm = outer
         _check_walls(lens, walls, outer)
         absorber = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}}
