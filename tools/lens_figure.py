@@ -7,8 +7,8 @@ Four stars on the frame's +y axis at 0, 4, 8 and 11.3 deg (the corner's field an
 - top row: the reference library's spot diagram, optiland's trace of a square lattice of
   rays across the entrance pupil onto that detector (its own SCHOTT catalogue), on the pixel
   grid (lines: pixel edges);
-- middle (pixel values to the power 0.35, so the wings show): Mitsuba's rendered star (``--renderer mitsuba``, the glass traced in Mitsuba,
-  2^16 rays x 8 replicas), its pixel image;
+- middle: Mitsuba's rendered star (``--renderer mitsuba``, the glass traced in Mitsuba,
+  2^16 rays x 8 replicas), its pixel image (values to the power 0.35: the wings show);
 - bottom: the analytic renderer's star through the PSF atlas.
 
 Each title: the centroid's offset from the optiland rays counted in the pixels they land in

@@ -3,12 +3,15 @@
 
     .venv/bin/python tools/lens_renderer_bias.py static   # crop: both vs a direct trace
     .venv/bin/python tools/lens_renderer_bias.py trail --omega 2   # atlas vs traced labels
+    .venv/bin/python tools/lens_renderer_bias.py rays --omega 10   # atlas trails vs the rays
 
 ``static``: the isolated stars of a 256 x 256 px crop of star1000_lens (550 nm, V <= 8.5),
 each renderer's window centroid against the rays' own pixel image traced directly
 (``spot_rays``, 801 rays across). ``trail``: the brightest 100 stars at ``--omega`` deg/s
 about x, the atlas's rendered centroid labels against the traced pixel-sampled labels of the
 Mitsuba renderer (``traced_centroids``; 64 rays: the labels do not depend on the rays).
+``rays``: six stars' trails through the atlas against the rays of the sequential trace at 400
+instants, counted in the pixels they land in (``--coarse``: the 1 px cells).
 """
 
 from __future__ import annotations
@@ -75,6 +78,50 @@ def trail(omega: float) -> None:
           f"{math.sqrt((dy ** 2).mean()):.4f}, mean {dy.mean():+.4f})")
 
 
+def rays(omega: float, axis: str, times: int, fine) -> None:
+    """Six stars' trails through the atlas against the sequential trace's rays at ``times``
+    instants over the exposure (each at its own field angle and azimuth, 161 rays across,
+    weighted by the collecting area of its footprint) counted in the pixels they land in."""
+    import pandas as pd
+
+    from starbench.scenes import load_scene
+    from starbench.sim import spot_rays
+    from starbench.sim._atlas import _detector_distance_mm, collecting_area_mm2, render_lens
+    from starbench.sim._render import rotate_about, star_directions
+
+    sc = load_scene("star1000_lens", omega_deg_s=omega, axis=axis, mode="none")
+    s = sc.sensor
+    det = _detector_distance_mm(s.lens, s.defocus_um)
+    pitch = s.pixel_pitch_um * 1e-3
+    cx, cy = (s.width_px - 1) / 2.0, (s.height_px - 1) / 2.0
+    stars = pd.DataFrame({"tyc_id": list("abcdef"),
+                          "ra_deg": [150.5, 151.6, 148.3, 153.0, 147.2, 150.0],
+                          "dec_deg": [15.3, 16.2, 13.9, 17.5, 12.0, 15.02], "v_mag": [4.0] * 6})
+    fr = render_lens(sc, stars, fine=fine)
+    v0, ax, wmag = star_directions(sc, stars)
+    worst = np.zeros(2)
+    for k in range(len(stars)):
+        acc = np.zeros(3)
+        for t in (np.arange(times) + 0.5) / times * s.exposure_s:
+            d = rotate_about(v0[k], ax, -wmag * t)
+            d = d / np.linalg.norm(d)
+            th = math.degrees(math.acos(min(1.0, d[2])))
+            a = math.atan2(d[1], d[0]) - math.pi / 2.0  # the trace's image lies at +y
+            xy, _ = spot_rays(s.lens, th, float(s.wavelength_nm), detector_distance_mm=det,
+                              rays_across=161)
+            x = cx + (math.cos(a) * xy[:, 0] - math.sin(a) * xy[:, 1]) / pitch
+            y = cy + (math.sin(a) * xy[:, 0] + math.cos(a) * xy[:, 1]) / pitch
+            acc += collecting_area_mm2(s.lens, th, float(s.wavelength_nm)) * np.array(
+                [1.0, np.floor(x + 0.5).mean(), np.floor(y + 0.5).mean()])
+        lab = fr.labels.iloc[k]
+        dxy = np.array([lab.x_centroid_px - acc[1] / acc[0], lab.y_centroid_px - acc[2] / acc[0]])
+        worst = np.maximum(worst, np.abs(dxy))
+        print(f"{lab.tyc_id}: {lab.trail_length_px:6.1f} px trail, atlas - rays: dx {dxy[0]:+.4f}"
+              f" dy {dxy[1]:+.4f} px")
+    print(f"{omega:g} deg/s about {axis} ({'1 px cells' if fine is False else 'strips'}): "
+          f"max |dx| {worst[0]:.4f}, |dy| {worst[1]:.4f} px")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="what", required=True)
@@ -83,9 +130,16 @@ def main(argv=None) -> int:
     s.add_argument("--replicas", type=int, default=4)
     t = sub.add_parser("trail")
     t.add_argument("--omega", type=float, default=2.0)
+    r = sub.add_parser("rays")
+    r.add_argument("--omega", type=float, default=10.0)
+    r.add_argument("--axis", default="x")
+    r.add_argument("--times", type=int, default=400)
+    r.add_argument("--coarse", action="store_true", help="the 1 px cells (fine=False)")
     args = p.parse_args(argv)
     if args.what == "static":
         static(args.rays, args.replicas)
+    elif args.what == "rays":
+        rays(args.omega, args.axis, args.times, False if args.coarse else None)
     else:
         trail(args.omega)
     return 0
