@@ -33,12 +33,20 @@ moved radially by its offset, its flux the star's electrons (``Sensor.electrons_
 assumes the paraxial pupil pi (D/2)^2) times A(rho) / (pi (D/2)^2), i.e. the traced collecting
 area (on axis 3.8 % more than the 40 mm pupil of star1000_lens) including the vignetting and
 the cos(theta) of the oblique beam: the relative illumination of ``sim/_lens.py``. Each cell
-is laid on the pixels as a square of its side integrated over their areas (exact overlaps):
-0.25 px cells (and time steps) for stars whose track is shorter than :data:`FINE_TRAIL_PX`, so
-that a static star is the rays' own pixel image with its sub-pixel-phase bias; 1 px cells
-(cloud in cell, which keeps each cell's centroid and drops that bias) for longer trails, whose
-samples each lay one node's PSF, the blend between nodes dithered along the track
-(:func:`dithered`; the centroid and flux of every sample stay exact).
+is laid on the pixels as a rectangle integrated over their areas (exact overlaps):
+:data:`CELL_PX` cells (and time steps) for stars whose track is shorter than
+:data:`FINE_TRAIL_PX`, so that a static star is the rays' own pixel image with its
+sub-pixel-phase bias; longer trails (1 px time steps) lay strips of those cells
+(:func:`trail_strips`: the PSF turned to the star's azimuth in 1 deg buckets, merged 1 px
+along the track's main pixel axis, a cloud-in-cell tent there where the motion averages the
+phase, and CELL_PX across it, where the phase and its bias stay), their samples each laying
+one node's PSF, the blend between nodes dithered along the track (:func:`dithered`; the
+centroid and flux of every sample stay exact). ``fine=False``: 1 px cells (cloud in cell,
+which keeps each cell's centroid and drops that bias) for every star, 6-8x faster on trails.
+
+The collecting area of each node is :func:`collecting_area_mm2`, the passing footprint's
+boundary found by bisection (a lattice's count of passing rays is +-4e-4 noisy from node to
+node, which moved a 128 px trail's centroid by up to 0.008 px along it).
 
 Rolling read-out: as render_analytic, each star is sampled over the span when some row its
 PSF reaches is open, and each row's share is gated by that row's window (``row_gate``).
