@@ -11,12 +11,14 @@ from starbench.eval.bench._timing import median_ms
 from starbench.scenes import load_scene
 from starbench.sim import apply_noise, camera_for, field_stars, render, track_px
 
-__all__ = ["BENCH_LENS_RAYS_PER_STAR", "bench_render", "reference_splat"]
+__all__ = ["BENCH_LENS_RAYS_PER_STAR", "BENCH_LENS_REPLICAS", "bench_render", "reference_splat"]
 
-#: rays per star per replica of the lens bench (x the renderer's 8 replicas, each its own
-#: scramble): per-star centroid MC error ~0.0035 px rms at 10 deg/s, twice the renderer's
-#: default 2^15 (docs/optics.md)
+#: rays per star per replica of the lens bench, twice the renderer's default 2^15
 BENCH_LENS_RAYS_PER_STAR = 2 ** 16
+#: replicas of the lens bench, each its own scramble: at 8 (the renderer's default) the
+#: per-star centroid MC error at 10 deg/s was 0.0030 px rms with its largest star at 0.00503
+#: px, over the 0.005 px target; the error falls as 1/sqrt(replicas), so 12 leave ~20 % margin
+BENCH_LENS_REPLICAS = 12
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -149,21 +151,22 @@ def _bench_mitsuba_lens(scene_name, trailed, stars, frame, *, repeats, seed, ome
                         axis):
     """A lens scene through Mitsuba's glass (``sim.mitsuba._glass``): the trailed frame
     ``repeats`` times (each ~2-4 min on 2 CPU cores: no static frame, no noise timing) at
-    :data:`BENCH_LENS_RAYS_PER_STAR` rays x the renderer's ``LENS_REPLICAS`` (8) replicas per
+    :data:`BENCH_LENS_RAYS_PER_STAR` rays x :data:`BENCH_LENS_REPLICAS` replicas per
     star, after a one-star warm-up that builds the glass scene and compiles the kernels;
     beside it the analytic renderer through the PSF atlas on the same stars (atlas cached by
     the warm-up). ``mc_error_px_*``: the per-star centroid MC error of the frame, the
-    standard error of the mean of its 8 replicas (each its own scrambled Sobol points)."""
+    standard error of the mean of its replicas (each its own scrambled Sobol points)."""
     import time
 
-    from starbench.sim.mitsuba import LENS_REPLICAS, render_lens
+    from starbench.sim.mitsuba import render_lens
 
     render_lens(trailed.replace(omega_deg_s=0.0), stars.head(1), seed=seed)  # warm-up
     times, frame_m = [], None
     for r in range(max(1, repeats)):
         t0 = time.perf_counter()
         frame_m = render_lens(trailed, stars, seed=seed + r,
-                              rays_per_star=BENCH_LENS_RAYS_PER_STAR, replicas=LENS_REPLICAS)
+                              rays_per_star=BENCH_LENS_RAYS_PER_STAR,
+                              replicas=BENCH_LENS_REPLICAS)
         times.append(time.perf_counter() - t0)
     mitsuba_s = float(np.median(times))
     render(trailed, stars)
