@@ -16,7 +16,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "gaussian_fisher", "attitude_crlb_px", "linear_track", "marginal_covariance",
             "matched_filter_snr", "pixel_fisher", "trail_model", "trail_window", "TrailFit",
             "fit_trails", "trail_track", "centroid", "centroid_detections", "fit_gaussian",
-            "CENTROID_METHODS",
+            "CENTROID_METHODS", "fit_psf_grid", "pixel_psf",
         ],
         "_cachectl": ["cache_info", "clear_caches"],
         "calibration": ["apply_calibration", "calibrate"],

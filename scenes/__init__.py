@@ -23,6 +23,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "OMEGA_SOURCES", "Pointing", "Scene", "Sensor", "field_index",
             "valid_names",
         ],
+        "_psf_grid": ["PSFGrid"],
         "_lens": ["Glass", "Lens", "LensSurface", "lens_from_dict", "lens_names", "load_lens",
                   "shipped_lens"],
         "_load": ["load_scene", "scene_from_dict", "scene_names", "scene_to_toml"],

@@ -34,6 +34,7 @@ from dataclasses import KW_ONLY, dataclass
 import numpy as np
 
 from ._errors import ConfigError
+from ._psf_grid import PSFGrid
 
 __all__ = ["AXES", "BrownConrady", "Calibration", "Camera", "RadialDistortion", "Rate",
            "UNDISTORT_TOL", "parse_axis"]
@@ -448,6 +449,10 @@ class Camera(RowTiming):
     dynamic_range_deg_s : float
         The rate up to which the sensor's blurred frames are processed as they are (Table 1:
         2 deg/s; the paper's ``auto`` rule restores above it).
+    psf : PSFGrid, optional
+        The local PSF over the field (a traced lens's, ``starbench.sim.lens_psf``, or one
+        built from measured PSFs); with it the static frames' centroids are the PSF fit's
+        light centroids (centroid method ``psf_fit``).
     """
 
     width_px: int
@@ -463,6 +468,7 @@ class Camera(RowTiming):
     readout_direction: str = "down"
     psf_sigma_px: float = 1.0
     dynamic_range_deg_s: float = 2.0
+    psf: PSFGrid | None = None
 
     def __post_init__(self):
         for name in ("width_px", "height_px"):
@@ -506,6 +512,9 @@ class Camera(RowTiming):
                            _positive("psf_sigma_px", self.psf_sigma_px, "px", allow_zero=True))
         object.__setattr__(self, "dynamic_range_deg_s",
                            _positive("dynamic_range_deg_s", self.dynamic_range_deg_s, "deg/s"))
+        if self.psf is not None and not isinstance(self.psf, PSFGrid):
+            msg = f"psf must be a starbench.scenes.PSFGrid or None, got {type(self.psf).__name__}"
+            raise ValueError(msg)
 
     # ------------------------------------------------------------------ geometry
     @property

@@ -690,17 +690,19 @@ class Scene:
         length, principal point at the frame centre, lens distortion, read-out timing. A
         traced lens (``optics = "lens:<name>"``) brings its own distortion, the map from the
         pinhole image to the light centroid (:class:`~starbench.scenes.RadialDistortion`,
-        ``starbench.sim.lens_distortion``)."""
+        ``starbench.sim.lens_distortion``), and its local PSF (:class:`~starbench.scenes.PSFGrid`,
+        ``starbench.sim.lens_psf``)."""
         from ._camera import BrownConrady, Camera
 
         s = self.sensor
-        dist = None
+        dist = psf = None
         if s.lens is not None:
             # a traced lens: its distortion is the trace's (the light centroid's image,
             # starbench.sim.lens_distortion), derived data of this scene
-            from starbench.sim import lens_distortion
+            from starbench.sim import lens_distortion, lens_psf
 
             dist = lens_distortion(s)
+            psf = lens_psf(s)
         elif s.has_distortion:
             dist = BrownConrady(s.distortion_k1, s.distortion_k2, s.distortion_p1,
                                 s.distortion_p2, valid_radius=s.distortion_field_radius)
@@ -708,7 +710,7 @@ class Scene:
                       pixel_pitch_um=s.pixel_pitch_um, exposure_s=s.exposure_s,
                       readout=s.readout, line_time_s=s.line_time_s,
                       readout_direction=s.readout_direction, psf_sigma_px=s.psf_sigma_px,
-                      dynamic_range_deg_s=s.dynamic_range_deg_s)
+                      dynamic_range_deg_s=s.dynamic_range_deg_s, psf=psf)
 
     @property
     def rate(self):

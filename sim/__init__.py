@@ -32,7 +32,8 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "airy_radius_for_energy", "airy_scale_px", "diffraction_psf", "diffraction_psf_for",
             "oversample_for", "FieldTrace", "LensSummary", "Paraxial", "beam_launch",
             "best_focus_mm", "chief_ray_launch", "lens_summary", "paraxial", "spot_on_plane",
-            "spot_rays", "trace_rays", "lens_distortion", "reference_offset_px", "PSFTable",
+            "spot_rays", "trace_rays", "lens_distortion", "lens_psf", "PSF_SAMPLE_PX",
+            "reference_offset_px", "PSFTable",
             "gauss_pillbox_table", "pillbox_table", "psf_table_from_array",
         ],
         "radiometry": [

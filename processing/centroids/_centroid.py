@@ -181,6 +181,21 @@ def _by_gauss(img, det, *, fit_half_px, psf_sigma_px):
     return _gauss(img, det, half_px=int(fit_half_px), sigma_px=psf_sigma_px)
 
 
+def _by_psf_fit(img, det, *, psf):
+    if psf is None:
+        msg = ("method='psf_fit' needs psf (a starbench.scenes.PSFGrid, e.g. camera.psf), "
+               "got None")
+        raise ValueError(msg)
+    from ._psf_grid_fit import fit_psf_grid
+
+    # started from each detection's centre of gravity (background-subtracted, its box)
+    x0, y0, _ = _cog(img, det, margin_px=2, threshold_sigma=None)
+    x0 = np.where(np.isfinite(x0), x0, det["x"].to_numpy(float))
+    y0 = np.where(np.isfinite(y0), y0, det["y"].to_numpy(float))
+    fit = fit_psf_grid(img, x0, y0, psf, rms=det["rms"].to_numpy(float))
+    return fit["x"], fit["y"], fit["flux"]
+
+
 def _by_sep(img, det, *, psf_sigma_px):
     return _sep(img, det, sigma_px=1.0 if psf_sigma_px is None else psf_sigma_px)
 
@@ -192,6 +207,7 @@ _CENTROIDS = Registry("method", [
     Method.of("cog_threshold", _by_cog_threshold),
     Method.of("gauss", _by_gauss),
     Method.of("sep", _by_sep),
+    Method.of("psf_fit", _by_psf_fit),
 ])
 #: names accepted by :func:`centroid`'s ``method``
 CENTROID_METHODS: tuple[str, ...] = _CENTROIDS.names
@@ -206,6 +222,7 @@ def centroid(
     margin_px: int = 2,
     psf_sigma_px: float | None = None,
     fit_half_px: int = 4,
+    psf=None,
 ) -> pd.DataFrame:
     """Centroids of detected stars.
 
@@ -215,7 +232,7 @@ def centroid(
         The frame the detections came from.
     detections : pandas.DataFrame
         Output of :func:`detect` (uses the bounding box, peak, ``background`` and ``rms``).
-    method : {'cog', 'cog_threshold', 'gauss', 'sep'}
+    method : {'cog', 'cog_threshold', 'gauss', 'sep', 'psf_fit'}
         'cog_threshold' (default; the paper's [2]): centre of gravity of ``I - T`` over the
         pixels above ``T = background + threshold_sigma * rms`` in the detection's box grown by
         ``margin_px``. 'cog': background-subtracted intensity-weighted CoG over the same box.
@@ -224,8 +241,14 @@ def centroid(
         None); meaningful for compact (static or restored) stars, not for trails.
         'sep': ``sep.winpos`` (windowed positions, SExtractor's XWIN) with ``sig =
         psf_sigma_px`` (default 1 px), started from the detections' barycentres.
+        'psf_fit': weighted least-squares fit of the camera's local PSF (``psf``, pixel-
+        integrated, shifted by the sub-pixel position) + constant, started from the
+        detection's centre of gravity; reports the light centroid and the star's total flux
+        (``starbench.processing.fit_psf_grid``).
     threshold_sigma : float
         For 'cog_threshold', the threshold above the local background in rms.
+    psf : starbench.scenes.PSFGrid, optional
+        For 'psf_fit' (required there): the camera's local PSF (``camera.psf``).
 
     Returns
     -------
@@ -244,15 +267,16 @@ def centroid(
     if len(detections) == 0:
         return pd.DataFrame({"x": [], "y": [], "flux": []}, index=detections.index, dtype=float)
     given = {"threshold_sigma": threshold_sigma, "margin_px": margin_px,
-             "psf_sigma_px": psf_sigma_px, "fit_half_px": fit_half_px}
+             "psf_sigma_px": psf_sigma_px, "fit_half_px": fit_half_px, "psf": psf}
     x, y, f = entry.func(img, detections, **entry.pick(given))
     return pd.DataFrame({"x": x, "y": y, "flux": f}, index=detections.index)
 
 
 def centroid_detections(image, detections: pd.DataFrame, *,
-                        replace_flux: bool = True) -> pd.DataFrame:
-    """The detections with their thresholded-CoG centroids in front: the step after detection
-    that :func:`~starbench.processing.process` and ``solve_image`` share.
+                        replace_flux: bool = True, psf=None) -> pd.DataFrame:
+    """The detections with their centroids in front (thresholded CoG; the local PSF's fit,
+    'psf_fit', when ``psf`` is given): the step after detection that
+    :func:`~starbench.processing.process` and ``solve_image`` share.
 
     Parameters
     ----------
@@ -262,6 +286,9 @@ def centroid_detections(image, detections: pd.DataFrame, *,
         Rows of :func:`~starbench.processing.detect`.
     replace_flux : bool
         The centroid's background-subtracted flux replaces the detection's ``flux``.
+    psf : starbench.scenes.PSFGrid, optional
+        The camera's local PSF (``camera.psf``): the centroids are then its fit's light
+        centroids (method 'psf_fit'); rows where the fit fails keep the thresholded CoG.
 
     Returns
     -------
@@ -272,6 +299,10 @@ def centroid_detections(image, detections: pd.DataFrame, *,
     det = detections
     if len(det):
         cen = centroid(image, det)
+        if psf is not None:
+            fit = centroid(image, det, "psf_fit", psf=psf)
+            good = np.isfinite(fit["x"]) & np.isfinite(fit["y"])
+            cen = cen.where(~good, fit)
         new = {"x_px": cen["x"].to_numpy(), "y_px": cen["y"].to_numpy()}
         if replace_flux:
             new["flux"] = cen["flux"].to_numpy()

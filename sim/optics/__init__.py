@@ -19,6 +19,6 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "trace_rays",
         ],
         "_psf_tables": ["PSFTable", "gauss_pillbox_table", "pillbox_table", "psf_table_from_array"],
-        "_lens_camera": ["lens_distortion", "reference_offset_px"],
+        "_lens_camera": ["PSF_SAMPLE_PX", "lens_distortion", "lens_psf", "reference_offset_px"],
     },
 )

@@ -29,7 +29,7 @@ import numpy as np
 
 from starbench.scenes import RadialDistortion
 
-__all__ = ["lens_distortion", "reference_offset_px"]
+__all__ = ["PSF_SAMPLE_PX", "lens_distortion", "lens_psf", "reference_offset_px"]
 
 
 def _reference_weights(sensor, atlas) -> np.ndarray:
@@ -107,3 +107,73 @@ def lens_distortion(sensor) -> RadialDistortion | None:
     if sensor.lens is None:
         return None
     return _lens_distortion(sensor)
+
+
+#: sample spacing of the lens's PSF grid (px): the atlas's fine cells (CELL_PX)
+PSF_SAMPLE_PX = 0.125
+
+
+def _deposit_cic(t, r, m, sample_px: float, half: int) -> np.ndarray:
+    """(2 half + 1)^2 stamp (rows radial, columns tangential) of point masses at (t, r) px by
+    cloud in cell on a ``sample_px`` lattice centred on 0: each mass shared bilinearly among
+    its 4 nearest samples, which keeps the mass and the first moment exactly."""
+    n = 2 * half + 1
+    out = np.zeros((n, n))
+    u = t / sample_px + half
+    v = r / sample_px + half
+    j0 = np.floor(u).astype(np.int64)
+    i0 = np.floor(v).astype(np.int64)
+    fu = u - j0
+    fv = v - i0
+    for di, wi in ((0, 1.0 - fv), (1, fv)):
+        for dj, wj in ((0, 1.0 - fu), (1, fu)):
+            np.add.at(out, (i0 + di, j0 + dj), m * wi * wj)
+    return out
+
+
+@lru_cache(maxsize=16)
+def _lens_psf(sensor):
+    from starbench.scenes import PSFGrid
+
+    from ..renderers._lens_atlas import atlas_for
+
+    atlas = atlas_for(sensor)
+    w = _reference_weights(sensor, atlas)
+    rho = np.asarray(atlas.radii_px, dtype=float)
+    off = _offset(atlas, w, rho)
+    off[rho == 0] = 0.0
+    cells = [atlas.psf_cells(i, w, 0) for i in range(rho.size)]
+    far = max(float(np.max(np.abs(c[:, :2]))) for c in cells)
+    half = int(math.ceil(far / PSF_SAMPLE_PX)) + 2
+    stamps = np.stack([_deposit_cic(c[:, 0], c[:, 1], c[:, 2], PSF_SAMPLE_PX, half)
+                       for c in cells])
+    wl = ", ".join(f"{v:g}" for v in atlas.wavelengths_nm)
+    band = (f"lens:{atlas.lens_name} traced PSF, {wl} nm, bands weighted for B-V = "
+            f"{sensor.default_bv_mag:g}" if atlas.wavelengths_nm.size > 1
+            else f"lens:{atlas.lens_name} traced PSF, {wl} nm")
+    cam_pp = ((sensor.width_px - 1) / 2.0, (sensor.height_px - 1) / 2.0)
+    return PSFGrid(rho + off, stamps, PSF_SAMPLE_PX, cam_pp, band=band)
+
+
+def lens_psf(sensor):
+    """The local PSF of ``sensor``'s traced lens as a :class:`~starbench.scenes.PSFGrid`, None
+    for ``optics = "psf"``.
+
+    One stamp per atlas node (:func:`starbench.sim.atlas_for`, the renderer's own sequential
+    trace): the node's rays binned in the atlas's fine cells, bands weighted as for the
+    camera's distortion (the sensor's ``default_bv_mag`` colour), laid on a
+    :data:`PSF_SAMPLE_PX` lattice by cloud in cell (mass and centroid kept exactly), centred on
+    the rays' centroid; the node's field position is its light centroid's image radius
+    rho + offset(rho) (the distortion's g(rho)).
+
+    Parameters
+    ----------
+    sensor : starbench.scenes.Sensor
+
+    Returns
+    -------
+    starbench.scenes.PSFGrid or None
+    """
+    if sensor.lens is None:
+        return None
+    return _lens_psf(sensor)

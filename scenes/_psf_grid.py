@@ -1,0 +1,151 @@
+"""The local PSF of a rotationally symmetric camera as plain data (:class:`PSFGrid`): what a
+PSF-fitting centroid needs to measure a star's light centroid where the PSF is not a Gaussian
+(coma, vignetting; issue 27, deliverable 4).
+
+The grid is one radial line of the field: node k sits at image radius ``radii_px[k]`` from the
+principal point (the radius of the star's light centroid on the detector, where a detection
+lands), and its stamp is the PSF there in the star's own frame: columns along the tangential
+direction, rows along the radial one (outward), sampled every ``sample_px`` px (a fraction of
+a pixel: the PSF before the pixels integrate it), normalised to unit sum, and with its light
+centroid at the stamp's centre ``((n - 1) / 2, (n - 1) / 2)`` samples. A star at azimuth phi
+about the principal point sees the stamp turned by phi: the radial axis along (cos phi,
+sin phi), the tangential one along (-sin phi, cos phi). Between nodes the PSF is the linear
+blend of the two neighbours' (centroid-centred, so the blend keeps the centroid).
+
+A lens scene's camera carries the grid traced from its PSF atlas (``starbench.sim.lens_psf``);
+a real camera's can be built from measured PSFs (stacked, centred stars at a few radii).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["PSFGrid"]
+
+
+@dataclass(frozen=True, eq=False)
+class PSFGrid:
+    """Local PSF stamps along one radius of a rotationally symmetric camera (module notes).
+
+    Parameters
+    ----------
+    radii_px : array_like (N,)
+        Image radii of the nodes (px from the principal point, the light centroid's radius),
+        increasing, N >= 1.
+    stamps : array_like (N, n, n)
+        The PSF at each node: rows radial (outward), columns tangential, sample spacing
+        ``sample_px``; each is normalised here to unit sum and must have its centroid at the
+        centre sample (within 1e-3 of a sample; recentre a measured PSF before).
+    sample_px : float
+        Sample spacing (px), in (0, 1].
+    principal_point_px : (float, float)
+        (cx, cy), the centre of the radial symmetry.
+    band : str
+        What light the stamps hold (a wavelength, or the band weighting: e.g. the star colour
+        the bands were weighted for).
+    """
+
+    radii_px: np.ndarray
+    stamps: np.ndarray
+    sample_px: float
+    principal_point_px: tuple[float, float]
+    band: str = ""
+
+    def __post_init__(self):
+        r = np.asarray(self.radii_px, dtype=float).reshape(-1)
+        st = np.array(self.stamps, dtype=float)
+        if st.ndim == 2:
+            st = st[None]
+        if r.size < 1 or not np.all(np.isfinite(r)) or np.any(np.diff(r) <= 0) or r[0] < 0:
+            msg = f"radii_px must be finite, >= 0 px and increasing, got {self.radii_px!r}"
+            raise ValueError(msg)
+        if st.ndim != 3 or st.shape[0] != r.size or st.shape[1] != st.shape[2] or st.shape[1] < 3:
+            msg = (f"stamps must be (N, n, n) with N = len(radii_px) = {r.size} and n >= 3, got "
+                   f"shape {st.shape}")
+            raise ValueError(msg)
+        if not np.all(np.isfinite(st)):
+            msg = "stamps must be finite"
+            raise ValueError(msg)
+        s = float(self.sample_px)
+        if not (math.isfinite(s) and 0 < s <= 1):
+            msg = f"sample_px must be within (0, 1] px, got {self.sample_px!r}"
+            raise ValueError(msg)
+        tot = st.sum(axis=(1, 2))
+        if np.any(tot <= 0):
+            msg = "each stamp must hold positive light (sum > 0)"
+            raise ValueError(msg)
+        st = st / tot[:, None, None]
+        n = st.shape[1]
+        u = np.arange(n) - 0.5 * (n - 1)
+        cr = np.einsum("kij,i->k", st, u)
+        ct = np.einsum("kij,j->k", st, u)
+        bad = np.hypot(cr, ct) > 1e-3
+        if np.any(bad):
+            k = int(np.flatnonzero(bad)[0])
+            msg = (f"stamps must have their light centroid at the centre sample; stamp {k} is "
+                   f"off by ({ct[k]:.4g}, {cr[k]:.4g}) samples (tangential, radial)")
+            raise ValueError(msg)
+        pp = tuple(float(v) for v in self.principal_point_px)
+        if len(pp) != 2 or not all(map(math.isfinite, pp)):
+            msg = f"principal_point_px must be two finite numbers (cx, cy) px, got {pp!r}"
+            raise ValueError(msg)
+        st.setflags(write=False)
+        r.setflags(write=False)
+        object.__setattr__(self, "radii_px", r)
+        object.__setattr__(self, "stamps", st)
+        object.__setattr__(self, "sample_px", s)
+        object.__setattr__(self, "principal_point_px", pp)
+        object.__setattr__(self, "band", str(self.band))
+
+    @property
+    def half_width_px(self) -> float:
+        """Half the stamps' side (px)."""
+        return 0.5 * (self.stamps.shape[1] - 1) * self.sample_px
+
+    def radial_stamp(self, radius_px: float) -> np.ndarray:
+        """The PSF (n, n) at image radius ``radius_px`` in the star's (radial, tangential)
+        frame: the linear blend of the two neighbouring nodes (the end node beyond the grid)."""
+        r = self.radii_px
+        if r.size == 1:
+            return self.stamps[0]
+        u = float(np.clip(radius_px, r[0], r[-1]))
+        k = int(np.clip(np.searchsorted(r, u, side="right") - 1, 0, r.size - 2))
+        t = (u - r[k]) / (r[k + 1] - r[k])
+        return (1.0 - t) * self.stamps[k] + t * self.stamps[k + 1]
+
+    def stamp_at(self, x_px: float, y_px: float) -> np.ndarray:
+        """The PSF (n, n) of a star whose light centroid is at (x_px, y_px), turned to the
+        image axes (rows y, columns x, the same spacing ``sample_px``, centroid at the centre
+        sample up to the resampling's ~1e-3 samples; unit sum)."""
+        from scipy.ndimage import map_coordinates
+
+        cx, cy = self.principal_point_px
+        dx, dy = float(x_px) - cx, float(y_px) - cy
+        rho = math.hypot(dx, dy)
+        c, s = (dx / rho, dy / rho) if rho > 0 else (1.0, 0.0)
+        p = self.radial_stamp(rho)
+        n = p.shape[0]
+        u = np.arange(n) - 0.5 * (n - 1)
+        # image sample (row iy, col ix) at offset (X, Y) samples: radial r = X c + Y s,
+        # tangential t = -X s + Y c (the renderer's x = r c - t s, y = r s + t c)
+        Y, X = np.meshgrid(u, u, indexing="ij")
+        rr = X * c + Y * s
+        tt = -X * s + Y * c
+        out = map_coordinates(p, [rr + 0.5 * (n - 1), tt + 0.5 * (n - 1)], order=1,
+                              mode="constant", cval=0.0)
+        return out / out.sum()
+
+    @classmethod
+    def gaussian(cls, sigma_px: float, *, principal_point_px=(0.0, 0.0), sample_px: float = 0.125,
+                 half_width_px: float | None = None) -> PSFGrid:
+        """A one-node grid of a circular Gaussian of ``sigma_px`` (px) (e.g. to compare with
+        the Gaussian fit); ``half_width_px`` default 5 sigma."""
+        hw = 5.0 * float(sigma_px) if half_width_px is None else float(half_width_px)
+        m = int(math.ceil(hw / sample_px))
+        u = np.arange(-m, m + 1) * sample_px
+        g = np.exp(-0.5 * (u / sigma_px) ** 2)
+        return cls(np.array([0.0]), np.outer(g, g)[None], sample_px, principal_point_px,
+                   band=f"Gaussian sigma {sigma_px:g} px")
