@@ -328,10 +328,11 @@ def _rolling_xy(scene, res, xy_px: np.ndarray) -> tuple[np.ndarray, object]:
     return xy_at_reference(cam, xy_px, anchor=anchor, omega_rad_s=w), body_fn
 
 
-def _refit(image, scene, det, idn, db, body_fn=None):
-    """ML Gaussian re-centroiding of the identified compact stars on the dark-calibrated
-    frame ``image`` with its noise model (:func:`noise_model_dn`), then Wahba's problem
-    weighted by each star's bound at its fitted flux
+def _refit(image, scene, det, idn, db, body_fn=None, psf=None):
+    """ML Gaussian re-centroiding (with ``psf``, the camera's local PSF: its fit, light
+    centroids) of the identified compact stars on the dark-calibrated frame ``image`` with its
+    noise model (:func:`noise_model_dn`), then Wahba's problem weighted by each star's bound
+    at its fitted flux
     (:func:`starbench.processing.identification._star_id.refine`). Returns (Identification, (k, 2)
     px)."""
     from starbench.processing import refine
@@ -339,7 +340,7 @@ def _refit(image, scene, det, idn, db, body_fn=None):
     nm = noise_model_dn(scene)
     return refine(image, det[["x_px", "y_px"]].to_numpy(float), idn, db,
                   psf_sigma_px=scene.sensor.psf_sigma_px, var0=nm["var0"], gain=nm["gain"],
-                  prnu=nm["prnu"], saturation=nm["saturation"], body_fn=body_fn)
+                  prnu=nm["prnu"], saturation=nm["saturation"], body_fn=body_fn, psf=psf)
 
 
 def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float = 0.0,
@@ -393,7 +394,9 @@ def identify_result(scene, frame, noisy, db, res, *, fov_max_error: float = 0.0,
     xy = None
     if idn.status == "solved" and refit and compact:
         cal = prepared.image if prepared is not None else calibrated_frame(noisy, scene)
-        idn, xy = _refit(cal, scene, det, idn, db, body_fn)
+        # the processing's static centroids fitted the camera's local PSF: the refit too
+        psf = scene.camera.psf if (res.info or {}).get("centroid") == "psf_fit" else None
+        idn, xy = _refit(cal, scene, det, idn, db, body_fn, psf)
     elif idn.status == "solved" and res.method == "trail_fit" and not compact:
         idn = covariance_attitude(idn, det, xy_id, db, s.width_px, s.height_px)
     t3 = time.perf_counter()

@@ -5,7 +5,10 @@
 :class:`~starbench.scenes.Rate` (a Scene makes both, ``scene.camera`` and ``scene.rate``; a
 real sensor and gyro build them directly):
 
-- ``"none"``: detect and centroid the noisy (blurred) frame as it is;
+- ``"none"``: detect and centroid the noisy (blurred) frame as it is (with a camera that
+  carries its local PSF, ``camera.psf``, and stars trailed less than
+  :data:`PSF_FIT_MAX_TRAIL_PX`: the PSF fit's light centroids, centroid method 'psf_fit';
+  ``info["centroid"]`` says which);
 - a denoise method (:data:`~starbench.processing.DENOISE_METHODS`): denoise, then detect;
 - ``"wiener"`` / ``"richardson_lucy"``: restore the motion blur from the angular rate
   (Sec. 4, Eqs. 8-14), then detect on the restored frame;
@@ -92,6 +95,11 @@ RESTORED_THRESHOLD_SIGMA = 6.0
 #: Gaussian detection filter (the 1 px optical PSF of Table 1)
 FILTER_SIGMA_PX = 1.0
 MIN_AREA_PX = 5
+#: with a camera that carries its local PSF (``camera.psf``), method 'none' centroids by the
+#: PSF fit ('psf_fit') while the longest trail of the rate over the exposure stays under this
+#: (px; the Gaussian refit's compact-star limit): a slightly trailed star's light is still
+#: centred on the static PSF's centroid, a longer trail is not that PSF
+PSF_FIT_MAX_TRAIL_PX = 1.5
 _RESTORE_SPATIAL = ("tiles", "windows")
 
 
@@ -463,9 +471,9 @@ def prepare_frame(image_dn, *, noise=None) -> PreparedFrame:
                          background=bkg, plain_detections=det)
 
 
-def _timed_centroids(img, det, timings):
+def _timed_centroids(img, det, timings, psf=None):
     t = time.perf_counter()
-    det = centroid_detections(img, det)
+    det = centroid_detections(img, det, psf=psf)
     timings["centroid"] = 1e3 * (time.perf_counter() - t)
     return det
 
@@ -611,12 +619,33 @@ def _run_denoised(img, camera, rate, used, *, opts, prepared, timings, info, det
            _quiet_detect(out, threshold_sigma=thr, background=bkg, **det_kw))
     timings["detect"] = 1e3 * (time.perf_counter() - t)
     anchor = "mid"
-    return _finish(out, det, used, thr, anchor, timings, info, t_total)
+    # the plain frame of a camera with its local PSF, stars compact: the PSF fit's light
+    # centroids (a denoised frame's PSF is no longer the camera's)
+    psf = _static_psf(camera, rate) if used == "none" else None
+    return _finish(out, det, used, thr, anchor, timings, info, t_total, psf)
 
 
-def _finish(out, det, used, thr, anchor, timings, info, t_total) -> ProcessResult:
-    """Centroid the detections and pack the result (the restored and denoised branches)."""
-    det = _timed_centroids(out, det, timings)
+def _static_psf(camera, rate):
+    """The local PSF the static centroids fit (``camera.psf``), or None: none carried, or the
+    rate trails stars longer than :data:`PSF_FIT_MAX_TRAIL_PX` over the exposure."""
+    if getattr(camera, "psf", None) is None:
+        return None
+    w = np.asarray(rate.omega_rad_s, dtype=float) if rate is not None else np.zeros(3)
+    if not np.any(w):
+        return camera.psf
+    if camera.exposure_s is None:
+        return None
+    r = float(np.hypot(camera.width_px / 2.0, camera.height_px / 2.0))
+    trail = camera.exposure_s * (camera.focal_length_px * float(np.hypot(w[0], w[1]))
+                                 + r * abs(float(w[2])))
+    return camera.psf if trail < PSF_FIT_MAX_TRAIL_PX else None
+
+
+def _finish(out, det, used, thr, anchor, timings, info, t_total, psf=None) -> ProcessResult:
+    """Centroid the detections and pack the result (the restored and denoised branches);
+    ``psf``: the local PSF of a static frame (:func:`_static_psf`), fitted for the centroids."""
+    info["centroid"] = "psf_fit" if psf is not None else "cog_threshold"
+    det = _timed_centroids(out, det, timings, psf)
     if len(det) == 0:
         import warnings
 

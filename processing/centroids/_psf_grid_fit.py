@@ -13,9 +13,12 @@ and interpolated between the fine samples by a cubic spline. The stamps carry th
 centroid at the centre sample, so the fitted (x0, y0) is the light centroid (the labels'
 definition), and ``flux`` the star's whole flux (including the light outside the window).
 
-Fit: weighted least squares (``scipy.optimize.least_squares``) on a square window around the
-detection, per-pixel variance the detection's background rms^2 plus, with ``gain``, the
-model's shot noise (model / gain, one reweighting pass); parameters x0, y0, flux, background.
+Fit: weighted least squares on a square window around the detection, per-pixel variance the
+detection's background rms^2 plus, with ``gain``, the model's shot noise (model / gain, one
+reweighting pass); parameters x0, y0, flux, background, the two linear ones solved in closed
+form at each position (variable projection) and the position by
+``scipy.optimize.least_squares`` within ``MAX_SHIFT_PX`` of the start (a free four-parameter
+Levenberg-Marquardt start from the window's sum stepped off the star on bright ones).
 The window's half side is the radius holding 95 % of the local PSF's light + 1 px, within
 [``MIN_HALF_PX``, ``MAX_HALF_PX``].
 """
@@ -40,17 +43,17 @@ WINDOW_ENERGY = 0.95
 
 
 def pixel_psf(fine: np.ndarray, sample_px: float) -> np.ndarray:
-    """The PSF integrated over a 1 px square, on the fine lattice: ``fine`` (n, n) correlated
-    along both axes with a box of one pixel (trapezoid taps: 1/sample_px + 1 samples, the end
-    taps halved; exact for a PSF linear between samples when 1/sample_px is whole)."""
+    """The PSF integrated over a 1 px square, on the fine lattice: ``fine`` (n, n, sample
+    masses summing to 1) summed along both axes over a box of one pixel (trapezoid taps:
+    1/sample_px + 1 samples of weight 1, the end ones 1/2), so that the value at an offset is
+    the share of the light that a pixel centred there collects."""
     m = 1.0 / sample_px
     k = int(round(m))
     if abs(k - m) > 1e-9:
         msg = f"sample_px must be 1 / a whole number for pixel_psf, got {sample_px!r}"
         raise ValueError(msg)
     taps = np.ones(k + 1)
-    taps[0] = taps[-1] = 0.5
-    taps /= k
+    taps[0] = taps[-1] = 0.5  # the samples are masses: a pixel holds the sum of its own
     out = correlate1d(fine, taps, axis=0, mode="constant")
     return correlate1d(out, taps, axis=1, mode="constant")
 
@@ -65,7 +68,8 @@ def _half_px(fine: np.ndarray, sample_px: float) -> int:
     return int(np.clip(math.ceil(r95) + 1, MIN_HALF_PX, MAX_HALF_PX))
 
 
-def fit_psf_grid(image, x_px, y_px, psf, *, rms, gain=None, half_px: int | None = None):
+def fit_psf_grid(image, x_px, y_px, psf, *, rms, gain=None, saturation=None,
+                 half_px: int | None = None):
     """Fit the local PSF of ``psf`` to each star of ``image`` (module notes).
 
     Parameters
@@ -80,6 +84,8 @@ def fit_psf_grid(image, x_px, y_px, psf, *, rms, gain=None, half_px: int | None 
         Each star's background noise rms (image units): the weights' floor.
     gain : float, optional
         Image units -> Poisson counts (e-/DN) for the model's shot noise in the weights.
+    saturation : float, optional
+        Pixels at or above it are left out of the fit (image units).
     half_px : int, optional
         The fit window's half side (px); default from the local PSF's 95 % radius.
 
@@ -87,8 +93,10 @@ def fit_psf_grid(image, x_px, y_px, psf, *, rms, gain=None, half_px: int | None 
     -------
     dict of ndarray (n,)
         ``x, y`` (the light centroid, px), ``flux`` (the star's total, image units),
-        ``background``, ``ok`` (converged, positive flux, within ``MAX_SHIFT_PX`` of the
-        start); ``x, y, flux`` NaN where not ok.
+        ``background``, ``sigma_px`` (the fit's position sigma per axis, px: the root mean
+        of the x and y variances of the weighted fit's covariance, the Cramér-Rao bound of the
+        model at its weights), ``ok`` (converged, positive flux, within ``MAX_SHIFT_PX`` of
+        the start); ``x, y, flux, sigma_px`` NaN where not ok.
     """
     img = np.asarray(image, dtype=float)
     h, w = img.shape
@@ -96,7 +104,7 @@ def fit_psf_grid(image, x_px, y_px, psf, *, rms, gain=None, half_px: int | None 
     ys = np.atleast_1d(np.asarray(y_px, dtype=float))
     rms_a = np.broadcast_to(np.asarray(rms, dtype=float), xs.shape)
     n = xs.size
-    out = {k: np.full(n, np.nan) for k in ("x", "y", "flux", "background")}
+    out = {k: np.full(n, np.nan) for k in ("x", "y", "flux", "background", "sigma_px")}
     out["ok"] = np.zeros(n, bool)
     s = psf.sample_px
     for k in range(n):
@@ -122,6 +130,8 @@ def fit_psf_grid(image, x_px, y_px, psf, *, rms, gain=None, half_px: int | None 
                                    prefilter=False, mode="constant", cval=0.0)
 
         var0 = np.full(sub.shape, max(float(rms_a[k]) ** 2, 1e-12))
+        if saturation is not None:
+            var0 = np.where(sub >= float(saturation), np.inf, var0)  # weight 0
         var = var0
         res = None
         start = np.array([xs[k], ys[k]])
@@ -153,4 +163,12 @@ def fit_psf_grid(image, x_px, y_px, psf, *, rms, gain=None, half_px: int | None 
         out["ok"][k] = ok
         if ok:
             out["x"][k], out["y"][k], out["flux"][k] = p[0], p[1], p[2]
+            # the profiled residual's Jacobian gives the positions' covariance (variable
+            # projection: the linear parameters' uncertainty is folded in)
+            jac = res.jac
+            try:
+                cov = np.linalg.inv(jac.T @ jac)
+                out["sigma_px"][k] = math.sqrt(max(0.5 * (cov[0, 0] + cov[1, 1]), 0.0))
+            except np.linalg.LinAlgError:
+                out["sigma_px"][k] = np.nan
     return out

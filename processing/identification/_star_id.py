@@ -664,7 +664,7 @@ def attitude_crlb(body_vectors, sigma_rad) -> dict:
 
 def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, var0,
            gain=None, prnu: float = 0.0, saturation=None, pixel_aspect: float = 1.0,
-           body_fn=None) -> tuple[Identification, np.ndarray]:
+           body_fn=None, psf=None) -> tuple[Identification, np.ndarray]:
     """Fine centroids of the identified stars, and the attitude again from them.
 
     The identified detections (``xy_px[idn.detection_index]``) are re-centroided by the
@@ -693,6 +693,10 @@ def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, 
         ``body_fn(x, y, f_px)`` -> unit sensor-frame directions (n, 3) (e.g. a rolling-shutter
         frame's detections carried to mid-frame, ``body_at_reference``); default the pinhole
         with this identification's focal length and parity.
+    psf : starbench.scenes.PSFGrid, optional
+        The camera's local PSF (``camera.psf``): the stars are then re-centroided by its fit
+        (``fit_psf_grid``, light centroids) and weighted by that fit's own position sigma, in
+        place of the Gaussian's.
 
     Returns
     -------
@@ -706,8 +710,14 @@ def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, 
         return idn, np.asarray(xy_px, float)[idn.detection_index]
     img = np.asarray(image, dtype=float)
     xy0 = np.asarray(xy_px, float)[idn.detection_index]
-    fit = fit_gaussian_batch(img, xy0[:, 0], xy0[:, 1], sigma_px=psf_sigma_px, var0=var0,
-                             gain=gain, prnu=prnu, saturation=saturation)
+    if psf is not None:
+        from ..centroids._psf_grid_fit import fit_psf_grid
+
+        fit = fit_psf_grid(img, xy0[:, 0], xy0[:, 1], psf, rms=math.sqrt(float(var0)),
+                           gain=gain, saturation=saturation)
+    else:
+        fit = fit_gaussian_batch(img, xy0[:, 0], xy0[:, 1], sigma_px=psf_sigma_px, var0=var0,
+                                 gain=gain, prnu=prnu, saturation=saturation)
     # a fit that wandered off its first centroid found a neighbour or a defect: keep the first
     ok = fit["ok"] & (np.hypot(fit["x"] - xy0[:, 0], fit["y"] - xy0[:, 1]) <= MAX_REFIT_SHIFT_PX)
     x = np.where(ok, fit["x"], xy0[:, 0])
@@ -718,6 +728,8 @@ def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, 
     fisher = gaussian_fisher(fl, x, y, bg, sigma_px=psf_sigma_px, var0=var0, gain=gain,
                              prnu=prnu, saturation=saturation)
     sig = sigma_from_fisher(fisher)
+    if psf is not None:  # the local PSF fit's own bound where it converged
+        sig = np.where(ok & np.isfinite(fit["sigma_px"]), fit["sigma_px"], sig)
     good = np.isfinite(sig) & (sig > 0)
     sig = np.where(good, sig, np.nanmax(sig[good]) if good.any() else 1.0)
     sig = np.where(ok, sig, 5.0 * sig)
