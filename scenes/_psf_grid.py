@@ -100,6 +100,23 @@ class PSFGrid:
         object.__setattr__(self, "principal_point_px", pp)
         object.__setattr__(self, "band", str(self.band))
 
+    def encircled_radius_px(self, radius_px: float, fraction: float = 0.95) -> float:
+        """The radius (px, about the light centroid) holding ``fraction`` of the light at
+        image radius ``radius_px``: each node's, linear between nodes (memoised per
+        fraction)."""
+        memo = self.__dict__.setdefault("_encircled", {})
+        f = float(fraction)
+        if f not in memo:
+            n = self.stamps.shape[1]
+            u = (np.arange(n) - 0.5 * (n - 1)) * self.sample_px
+            r = np.hypot(u[:, None], u[None, :]).ravel()
+            order = np.argsort(r, kind="stable")
+            rs = r[order]
+            cum = np.cumsum(self.stamps.reshape(self.stamps.shape[0], -1)[:, order], axis=1)
+            idx = [min(int(np.searchsorted(c, f * c[-1])), rs.size - 1) for c in cum]
+            memo[f] = rs[idx]
+        return float(np.interp(radius_px, self.radii_px, memo[f]))
+
     @property
     def half_width_px(self) -> float:
         """Half the stamps' side (px)."""
@@ -116,10 +133,13 @@ class PSFGrid:
         t = (u - r[k]) / (r[k + 1] - r[k])
         return (1.0 - t) * self.stamps[k] + t * self.stamps[k + 1]
 
-    def stamp_at(self, x_px: float, y_px: float) -> np.ndarray:
-        """The PSF (n, n) of a star whose light centroid is at (x_px, y_px), turned to the
-        image axes (rows y, columns x, the same spacing ``sample_px``, centroid at the centre
-        sample up to the resampling's ~1e-3 samples; unit sum)."""
+    def stamp_at(self, x_px: float, y_px: float, half_px: float | None = None) -> np.ndarray:
+        """The PSF of a star whose light centroid is at (x_px, y_px), turned to the image axes:
+        rows y, columns x, the same spacing ``sample_px`` and centre sample as the stamps
+        (bilinear resampling: on the traced double Gauss the centroid stays within 0.002 px
+        of the centre and the sum within 1e-3 of 1).
+        ``half_px``: only the samples within that many px of the centre (a square of
+        2 ceil(half_px / sample_px) + 1 samples, at most the stamps' side)."""
         from scipy.ndimage import map_coordinates
 
         cx, cy = self.principal_point_px
@@ -128,15 +148,17 @@ class PSFGrid:
         c, s = (dx / rho, dy / rho) if rho > 0 else (1.0, 0.0)
         p = self.radial_stamp(rho)
         n = p.shape[0]
-        u = np.arange(n) - 0.5 * (n - 1)
-        # image sample (row iy, col ix) at offset (X, Y) samples: radial r = X c + Y s,
+        m = (n - 1) // 2
+        if half_px is not None:
+            m = min(m, int(math.ceil(float(half_px) / self.sample_px)))
+        u = np.arange(-m, m + 1) + (0.5 * (n - 1) - (n - 1) // 2)
+        # image sample (row, col) at offset (X, Y) samples: radial r = X c + Y s,
         # tangential t = -X s + Y c (the renderer's x = r c - t s, y = r s + t c)
         Y, X = np.meshgrid(u, u, indexing="ij")
         rr = X * c + Y * s
         tt = -X * s + Y * c
-        out = map_coordinates(p, [rr + 0.5 * (n - 1), tt + 0.5 * (n - 1)], order=1,
-                              mode="constant", cval=0.0)
-        return out / out.sum()
+        return map_coordinates(p, [rr + 0.5 * (n - 1), tt + 0.5 * (n - 1)], order=1,
+                               mode="constant", cval=0.0)
 
     @classmethod
     def gaussian(cls, sigma_px: float, *, principal_point_px=(0.0, 0.0), sample_px: float = 0.125,

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 from scipy.spatial import cKDTree
 
-from starbench.processing import apply_calibration, centroid, detect
+from starbench.processing import apply_calibration, centroid, detect, fit_psf_grid
 from starbench.scenes import load_scene
 from starbench.sim import apply_noise, calibration_for, render
 
@@ -51,9 +51,19 @@ def main(seed: int = 1) -> None:
             print(f"{name:18s} {method:14s} n={ok.sum():3d}/{len(e)} |err| vs centroid label "
                   f"median {np.nanmedian(e):.4f} max {np.nanmax(e):.4f} px; vs mid label "
                   f"median {np.nanmedian(em):.4f}; radial mean {np.nanmean(er):+.4f} px")
+            print(f"{'':33s} max vs mid label {np.nanmax(em):.4f} px")
             if method == "psf_fit":
                 fl = c["flux"].to_numpy() * g / lab["electrons"].to_numpy()[j]
-                print(f"{'':18s} {'':14s} flux / label electrons median {np.nanmedian(fl):.4f}")
+                print(f"{'':33s} flux / label electrons median {np.nanmedian(fl):.4f}")
+            if method == "psf_fit" and name != "noise-free":
+                # the fit's own sigma (with the shot noise of the scene's gain) vs its error
+                f = fit_psf_grid(img, c["x"], c["y"], cam.psf, rms=det["rms"].to_numpy(float),
+                                 gain=g)
+                ex, ey = f["x"] - mxy[j, 0], f["y"] - mxy[j, 1]
+                z = np.r_[ex, ey] / np.r_[f["sigma_px"], f["sigma_px"]]
+                print(f"{'':33s} with gain: median |err| {np.nanmedian(np.hypot(ex, ey)):.4f} "
+                      f"px; rms(err / fit sigma) {np.sqrt(np.nanmean(z ** 2)):.3f} "
+                      f"(median sigma {np.nanmedian(f['sigma_px']):.4f} px)")
 
 
 if __name__ == "__main__":

@@ -14,11 +14,11 @@ centroid at the centre sample, so the fitted (x0, y0) is the light centroid (the
 definition), and ``flux`` the star's whole flux (including the light outside the window).
 
 Fit: weighted least squares on a square window around the detection, per-pixel variance the
-detection's background rms^2 plus, with ``gain``, the model's shot noise (model / gain, one
-reweighting pass); parameters x0, y0, flux, background, the two linear ones solved in closed
-form at each position (variable projection) and the position by
-``scipy.optimize.least_squares`` within ``MAX_SHIFT_PX`` of the start (a free four-parameter
-Levenberg-Marquardt start from the window's sum stepped off the star on bright ones).
+detection's background rms^2 plus, with ``gain``, the model's shot noise (model / gain,
+refreshed at each iteration); parameters x0, y0, flux, background: at each position the two
+linear ones in closed form at the start, then Levenberg-Marquardt on all four (a result more
+than ``MAX_SHIFT_PX`` from the start is rejected); the position sigma from the fit's
+covariance.
 The window's half side is the radius holding 95 % of the local PSF's light + 1 px, within
 [``MIN_HALF_PX``, ``MAX_HALF_PX``].
 """
@@ -29,7 +29,6 @@ import math
 
 import numpy as np
 from scipy.ndimage import correlate1d, map_coordinates, spline_filter
-from scipy.optimize import least_squares
 
 __all__ = ["MAX_HALF_PX", "MAX_SHIFT_PX", "MIN_HALF_PX", "fit_psf_grid", "pixel_psf"]
 
@@ -58,14 +57,74 @@ def pixel_psf(fine: np.ndarray, sample_px: float) -> np.ndarray:
     return correlate1d(out, taps, axis=1, mode="constant")
 
 
-def _half_px(fine: np.ndarray, sample_px: float) -> int:
-    n = fine.shape[0]
-    u = (np.arange(n) - 0.5 * (n - 1)) * sample_px
-    r = np.hypot(u[:, None], u[None, :]).ravel()
-    order = np.argsort(r)
-    cum = np.cumsum(fine.ravel()[order])
-    r95 = float(r[order][np.searchsorted(cum, WINDOW_ENERGY * cum[-1])])
-    return int(np.clip(math.ceil(r95) + 1, MIN_HALF_PX, MAX_HALF_PX))
+#: Levenberg-Marquardt: at most MAX_ITER steps, done when the position step is under
+#: STEP_TOL_PX; the position derivatives by forward differences of DIFF_PX (the cubic
+#: spline's own; its truncation ~1e-4 relative)
+MAX_ITER = 50
+#: ... or when a kept step lowers chi^2 by less than this fraction
+CHI2_RTOL = 1e-10
+STEP_TOL_PX = 1e-5
+DIFF_PX = 1e-4
+
+
+def _levenberg_marquardt(unit, data, var0, x0, y0, gain):
+    """Weighted least squares of ``flux * unit(x, y) + background`` to ``data`` over
+    (x, y, flux, background): flux and background first solved in closed form at the start,
+    then Levenberg-Marquardt steps on all four (the Jacobian's position columns by forward
+    differences), a step kept only where it lowers chi^2. With ``gain`` the variance is
+    var0 + model / gain, refreshed after each kept step (iteratively reweighted).
+    Returns (x, y, flux, background), the 4 x 4 covariance (J^T W J)^-1, converged."""
+    ones = np.ones_like(data)
+    u = unit(x0, y0)
+    wts = 1.0 / np.sqrt(var0)
+    lin, *_ = np.linalg.lstsq(np.stack([u, ones], axis=1) * wts[:, None], data * wts,
+                              rcond=None)
+    p = np.array([float(x0), float(y0), lin[0], lin[1]])
+    var = var0 if gain is None else var0 + np.maximum(p[2] * u, 0.0) / float(gain)
+    lam = 1e-3
+    conv = False
+    cov = np.full((4, 4), np.nan)
+
+    def chi2(q, wts):
+        return float(np.sum(((q[2] * unit(q[0], q[1]) + q[3] - data) * wts) ** 2))
+
+    for _ in range(MAX_ITER):
+        wts = 1.0 / np.sqrt(var)
+        u = unit(p[0], p[1])
+        r = (p[2] * u + p[3] - data) * wts
+        c0 = float(r @ r)
+        jx = p[2] * (unit(p[0] + DIFF_PX, p[1]) - u) / DIFF_PX
+        jy = p[2] * (unit(p[0], p[1] + DIFF_PX) - u) / DIFF_PX
+        jac = np.column_stack([jx, jy, u, ones]) * wts[:, None]
+        a = jac.T @ jac
+        g = jac.T @ r
+        moved = False
+        for _ in range(12):
+            try:
+                d = np.linalg.solve(a + lam * np.diag(np.diag(a)), -g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            q = p + d
+            c1 = chi2(q, wts)
+            if c1 <= c0:
+                p, lam, moved = q, max(lam / 10.0, 1e-9), True
+                break
+            lam *= 10.0
+        step = math.hypot(d[0], d[1]) if moved else 0.0
+        if moved and c0 - c1 <= CHI2_RTOL * c0:
+            step = 0.0  # chi^2 no longer falls: done
+        if gain is not None:
+            var = var0 + np.maximum(p[2] * unit(p[0], p[1]), 0.0) / float(gain)
+        if not moved or step < STEP_TOL_PX:
+            # no step lowers chi^2 (a minimum to the damping's resolution) or a tiny one
+            conv = True
+            try:
+                cov = np.linalg.inv(a)
+            except np.linalg.LinAlgError:
+                conv = False
+            break
+    return p, cov, conv
 
 
 def fit_psf_grid(image, x_px, y_px, psf, *, rms, gain=None, saturation=None,
@@ -110,65 +169,36 @@ def fit_psf_grid(image, x_px, y_px, psf, *, rms, gain=None, saturation=None,
     for k in range(n):
         if not (np.isfinite(xs[k]) and np.isfinite(ys[k])):
             continue
-        fine = psf.stamp_at(xs[k], ys[k])
-        hw = int(half_px) if half_px is not None else _half_px(fine, s)
+        if half_px is None:
+            rho = math.hypot(xs[k] - psf.principal_point_px[0], ys[k] - psf.principal_point_px[1])
+            r95 = psf.encircled_radius_px(rho, WINDOW_ENERGY)
+            hw = int(np.clip(math.ceil(r95) + 1, MIN_HALF_PX, MAX_HALF_PX))
+        else:
+            hw = int(half_px)
         jc, ic = int(round(xs[k])), int(round(ys[k]))
         y0, y1 = max(0, ic - hw), min(h, ic + hw + 1)
         x0, x1 = max(0, jc - hw), min(w, jc + hw + 1)
         if y1 - y0 < 3 or x1 - x0 < 3:
             continue
-        sub = img[y0:y1, x0:x1]
-        yy, xx = np.mgrid[y0:y1, x0:x1].astype(float)
-        # the pixel-integrated PSF, cropped to the offsets the window can reach, as a spline
-        c = 0.5 * (fine.shape[0] - 1)
-        m = min(int(math.ceil((hw + MAX_SHIFT_PX + 2) / s)), int(c))
-        q = pixel_psf(fine, s)[int(c) - m:int(c) + m + 1, int(c) - m:int(c) + m + 1]
-        coef = spline_filter(q, order=3)
+        sub = img[y0:y1, x0:x1].ravel()
+        yy, xx = (a.ravel() for a in np.mgrid[y0:y1, x0:x1].astype(float))
+        # the pixel-integrated PSF over the offsets the window can reach, as a cubic spline
+        fine = psf.stamp_at(xs[k], ys[k], half_px=hw + MAX_SHIFT_PX + 2.0)
+        m = (fine.shape[0] - 1) // 2
+        coef = spline_filter(pixel_psf(fine, s), order=3)
 
-        def unit(p, coef=coef, xx=xx, yy=yy, m=m):
-            return map_coordinates(coef, [(yy - p[1]) / s + m, (xx - p[0]) / s + m], order=3,
+        def unit(px, py, coef=coef, xx=xx, yy=yy, m=m):
+            return map_coordinates(coef, [(yy - py) / s + m, (xx - px) / s + m], order=3,
                                    prefilter=False, mode="constant", cval=0.0)
 
         var0 = np.full(sub.shape, max(float(rms_a[k]) ** 2, 1e-12))
         if saturation is not None:
             var0 = np.where(sub >= float(saturation), np.inf, var0)  # weight 0
-        var = var0
-        res = None
-        start = np.array([xs[k], ys[k]])
-        lo, hi = start - MAX_SHIFT_PX, start + MAX_SHIFT_PX
-        p = start.copy()
-        lin = np.array([0.0, 0.0])
-        for _ in range(1 if gain is None else 2):
-            wts = 1.0 / np.sqrt(var)
-
-            def linear(pos, wts=wts, sub=sub, unit=unit):
-                """(flux, background) of the weighted linear fit at ``pos``, and its
-                weighted residual (the linear parameters profiled out)."""
-                a = (np.stack([unit(pos).ravel(), np.ones(sub.size)], axis=1)
-                     * wts.ravel()[:, None])
-                bw = sub.ravel() * wts.ravel()
-                coef, *_ = np.linalg.lstsq(a, bw, rcond=None)
-                return coef, a @ coef - bw
-
-            res = least_squares(lambda pos, linear=linear: linear(pos)[1], p, bounds=(lo, hi),
-                                method="trf", x_scale=np.full(2, 0.1), diff_step=1e-6)
-            p = res.x
-            lin = linear(p)[0]
-            if gain is not None:
-                var = var0 + np.maximum(lin[0] * unit(p), 0.0) / float(gain)
-        p = np.r_[p, lin]
-        ok = bool(res.success and p[2] > 0 and math.hypot(p[0] - xs[k], p[1] - ys[k])
-                  <= MAX_SHIFT_PX)
+        p, cov, conv = _levenberg_marquardt(unit, sub, var0, xs[k], ys[k], gain)
+        ok = bool(conv and p[2] > 0 and math.hypot(p[0] - xs[k], p[1] - ys[k]) <= MAX_SHIFT_PX)
         out["background"][k] = p[3]
         out["ok"][k] = ok
         if ok:
             out["x"][k], out["y"][k], out["flux"][k] = p[0], p[1], p[2]
-            # the profiled residual's Jacobian gives the positions' covariance (variable
-            # projection: the linear parameters' uncertainty is folded in)
-            jac = res.jac
-            try:
-                cov = np.linalg.inv(jac.T @ jac)
-                out["sigma_px"][k] = math.sqrt(max(0.5 * (cov[0, 0] + cov[1, 1]), 0.0))
-            except np.linalg.LinAlgError:
-                out["sigma_px"][k] = np.nan
+            out["sigma_px"][k] = math.sqrt(max(0.5 * (cov[0, 0] + cov[1, 1]), 0.0))
     return out
