@@ -136,8 +136,7 @@ class PSFGrid:
     def stamp_at(self, x_px: float, y_px: float, half_px: float | None = None) -> np.ndarray:
         """The PSF of a star whose light centroid is at (x_px, y_px), turned to the image axes:
         rows y, columns x, the same spacing ``sample_px`` and centre sample as the stamps
-        (bilinear resampling: on the traced double Gauss the centroid stays within 0.002 px
-        of the centre and the sum within 1e-3 of 1).
+        (cubic-spline resampling).
         ``half_px``: only the samples within that many px of the centre (a square of
         2 ceil(half_px / sample_px) + 1 samples, at most the stamps' side)."""
         from scipy.ndimage import map_coordinates
@@ -157,17 +156,25 @@ class PSFGrid:
         Y, X = np.meshgrid(u, u, indexing="ij")
         rr = X * c + Y * s
         tt = -X * s + Y * c
-        return map_coordinates(p, [rr + 0.5 * (n - 1), tt + 0.5 * (n - 1)], order=1,
-                               mode="constant", cval=0.0)
+        # a cubic spline through the samples (a linear one would blur the PSF by a tent of
+        # one sample: +0.2 % in a 1 px Gaussian's variance, and its flux fit 0.1 % high)
+        return map_coordinates(p, [rr + 0.5 * (n - 1), tt + 0.5 * (n - 1)], order=3,
+                               mode="grid-constant", cval=0.0)
 
     @classmethod
     def gaussian(cls, sigma_px: float, *, principal_point_px=(0.0, 0.0), sample_px: float = 0.125,
                  half_width_px: float | None = None) -> PSFGrid:
         """A one-node grid of a circular Gaussian of ``sigma_px`` (px) (e.g. to compare with
-        the Gaussian fit); ``half_width_px`` default 5 sigma."""
+        the Gaussian fit): each sample the light in its cell; ``half_width_px`` default
+        5 sigma."""
+        from scipy.special import erf
+
         hw = 5.0 * float(sigma_px) if half_width_px is None else float(half_width_px)
         m = int(math.ceil(hw / sample_px))
         u = np.arange(-m, m + 1) * sample_px
-        g = np.exp(-0.5 * (u / sigma_px) ** 2)
+        # each sample holds the light of its cell of side sample_px (as the traced grid's
+        # cloud-in-cell samples hold their rays)
+        k = math.sqrt(2.0) * float(sigma_px)
+        g = 0.5 * (erf((u + 0.5 * sample_px) / k) - erf((u - 0.5 * sample_px) / k))
         return cls(np.array([0.0]), np.outer(g, g)[None], sample_px, principal_point_px,
                    band=f"Gaussian sigma {sigma_px:g} px")

@@ -8,8 +8,8 @@ centroid, on the bright core. Fitting the PSF itself measures where its light ce
 Model of a star whose light centroid is at (x0, y0): ``flux * Q(x - x0, y - y0) + background``
 on each pixel centre (x, y), Q the local PSF (``PSFGrid.stamp_at``: the grid nodes' stamps
 blended at the star's radius and turned to its azimuth) integrated over a 1 px square (the
-fine stamp correlated with a box of one pixel: trapezoid taps over ``1 / sample_px`` samples)
-and interpolated between the fine samples by a cubic spline. The stamps carry their light
+``1 / sample_px`` whole cells a pixel covers, :func:`pixel_psf`) and interpolated between
+those lattice offsets by a cubic spline. The stamps carry their light
 centroid at the centre sample, so the fitted (x0, y0) is the light centroid (the labels'
 definition), and ``flux`` the star's whole flux (including the light outside the window).
 
@@ -41,26 +41,37 @@ MAX_SHIFT_PX = 3.0
 WINDOW_ENERGY = 0.95
 
 
-def pixel_psf(fine: np.ndarray, sample_px: float) -> np.ndarray:
-    """The PSF integrated over a 1 px square, on the fine lattice: ``fine`` (n, n, sample
-    masses summing to 1) summed along both axes over a box of one pixel (trapezoid taps:
-    1/sample_px + 1 samples of weight 1, the end ones 1/2), so that the value at an offset is
-    the share of the light that a pixel centred there collects."""
+def pixel_psf(fine: np.ndarray, sample_px: float) -> tuple[np.ndarray, float]:
+    """The PSF integrated over a 1 px square, on a lattice of ``sample_px``: ``fine`` (n, n
+    samples, each the light of its cell of side ``sample_px``, centre sample (n - 1) / 2 at
+    offset 0) summed over the k = 1 / sample_px whole cells a pixel covers when its edges lie
+    on cell edges. Returns (q, lo): q[i, j] is the light in the pixel centred at offset
+    ((j + lo) sample_px, (i + lo) sample_px) from the centre sample (lo = -(n - 1) / 2 - 1/2
+    for even k, the pixel centres on cell edges; -(n - 1) / 2 for odd k)."""
     m = 1.0 / sample_px
     k = int(round(m))
     if abs(k - m) > 1e-9:
         msg = f"sample_px must be 1 / a whole number for pixel_psf, got {sample_px!r}"
         raise ValueError(msg)
-    taps = np.ones(k + 1)
-    taps[0] = taps[-1] = 0.5  # the samples are masses: a pixel holds the sum of its own
-    out = correlate1d(fine, taps, axis=0, mode="constant")
-    return correlate1d(out, taps, axis=1, mode="constant")
+    n = fine.shape[0]
+    half = (n - 1) / 2.0
+    if k % 2 == 0:  # pixel i spans cells i - k/2 .. i + k/2 - 1 (edge i - 1/2 at its centre)
+        idx = np.arange(n + 1)
+        hi, lo_i, lo = np.minimum(idx + k // 2, n), np.maximum(idx - k // 2, 0), -half - 0.5
+    else:  # pixel i spans cells i - (k - 1)/2 .. i + (k - 1)/2
+        idx = np.arange(n)
+        hi = np.minimum(idx + (k + 1) // 2, n)
+        lo_i, lo = np.maximum(idx - (k - 1) // 2, 0), -half
+    c = np.concatenate([np.zeros((1, n)), np.cumsum(fine, axis=0)], axis=0)
+    rows = c[hi] - c[lo_i]
+    c = np.concatenate([np.zeros((rows.shape[0], 1)), np.cumsum(rows, axis=1)], axis=1)
+    return c[:, hi] - c[:, lo_i], lo
 
 
 #: Levenberg-Marquardt: at most MAX_ITER steps, done when the position step is under
 #: STEP_TOL_PX; the position derivatives by forward differences of DIFF_PX (the cubic
 #: spline's own; its truncation ~1e-4 relative)
-MAX_ITER = 50
+MAX_ITER = 200
 #: ... or when a kept step lowers chi^2 by less than this fraction
 CHI2_RTOL = 1e-10
 STEP_TOL_PX = 1e-5
@@ -184,11 +195,11 @@ def fit_psf_grid(image, x_px, y_px, psf, *, rms, gain=None, saturation=None,
         yy, xx = (a.ravel() for a in np.mgrid[y0:y1, x0:x1].astype(float))
         # the pixel-integrated PSF over the offsets the window can reach, as a cubic spline
         fine = psf.stamp_at(xs[k], ys[k], half_px=hw + MAX_SHIFT_PX + 2.0)
-        m = (fine.shape[0] - 1) // 2
-        coef = spline_filter(pixel_psf(fine, s), order=3)
+        q, lo = pixel_psf(fine, s)
+        coef = spline_filter(q, order=3)
 
-        def unit(px, py, coef=coef, xx=xx, yy=yy, m=m):
-            return map_coordinates(coef, [(yy - py) / s + m, (xx - px) / s + m], order=3,
+        def unit(px, py, coef=coef, xx=xx, yy=yy, lo=lo):
+            return map_coordinates(coef, [(yy - py) / s - lo, (xx - px) / s - lo], order=3,
                                    prefilter=False, mode="constant", cval=0.0)
 
         var0 = np.full(sub.shape, max(float(rms_a[k]) ** 2, 1e-12))
