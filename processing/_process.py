@@ -728,8 +728,10 @@ def solve(image, camera, *, database, rate=None, **kwargs):
     """Detect, centroid and identify the stars of one frame of a known camera.
 
     Without a ``rate``, or one within the camera's dynamic range, the stars are detected as
-    points (``solve_image``: its own background mesh, thresholded centre of gravity, then the
-    identified stars refined by a Gaussian fit with the camera's ``psf_sigma_px``). Above it
+    points (``solve_image``: its own background mesh, thresholded centre of gravity, or the
+    fit of the camera's local PSF where it carries one, ``camera.psf``, and the stars are
+    compact (:data:`PSF_FIT_MAX_TRAIL_PX`), then the identified stars refined by a Gaussian
+    fit with the camera's ``psf_sigma_px``). Above it
     they are detected as trails of that rate (the matched-filter trail detector: their light
     centres, mid-exposure) and identified as they are.
 
@@ -759,4 +761,7 @@ def solve(image, camera, *, database, rate=None, **kwargs):
     kw = {"focal_length_px": camera.focal_length_px, "psf_sigma_px": camera.psf_sigma_px or None}
     if rate is not None and rate.magnitude_deg_s > camera.dynamic_range_deg_s * (1 + _AUTO_RTOL):
         kw.update(omega_rad_s=rate.omega_rad_s, exposure_s=camera.exposure_s)
+    psf = _static_psf(camera, rate)
+    if psf is not None:  # the camera's local PSF: the static detections' light centroids
+        kw["psf"] = psf
     return solve_image(image, database, **kw, **kwargs)

@@ -13,6 +13,7 @@ from starbench.processing import (
     detect,
 )
 from starbench.processing._registry import Method, Registry
+from starbench.scenes import PSFGrid
 
 
 def _twice(x, *, k=2):
@@ -56,9 +57,10 @@ def test_every_centroid_method_finds_an_isolated_star():
     except ImportError:
         methods.remove("sep")
     for method in methods:
-        c = centroid(img, det, method, psf_sigma_px=1.2)
+        c = centroid(img, det, method, psf_sigma_px=1.2, psf=PSFGrid.gaussian(1.2))
         assert isinstance(c, pd.DataFrame)
         assert abs(c["x"].iloc[0] - 20.3) < 0.05 and abs(c["y"].iloc[0] - 17.6) < 0.05, method
     with pytest.raises(ValueError, match=r"method only takes values from: \['cog', "
-                                         r"'cog_threshold', 'gauss', 'sep'\], got 'median'"):
+                                         r"'cog_threshold', 'gauss', 'psf_fit', 'sep'\], "
+                                         r"got 'median'"):
         centroid(img, det, "median")

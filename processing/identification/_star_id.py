@@ -895,7 +895,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
                 threshold_sigma: float = 5.0, psf_sigma_px: float | None = 1.0,
                 saturation_level: float | None = None, omega_rad_s=None,
                 exposure_s: float | None = None, blind: bool = False, table: bool = True,
-                distortion=None, **kwargs) -> tuple[Identification, object]:
+                distortion=None, psf=None, **kwargs) -> tuple[Identification, object]:
     """Detect, centroid and identify the stars of one image (any frame, no scene).
 
     ``distortion`` (a ``starbench.scenes.BrownConrady`` or ``RadialDistortion`` on the
@@ -961,6 +961,10 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         Return the detections as a pandas DataFrame (default) or a dict of column arrays.
     distortion : BrownConrady or RadialDistortion, optional
         The lens's distortion (above).
+    psf : starbench.scenes.PSFGrid, optional
+        The camera's local PSF (``camera.psf``): the static detections are centroided by its
+        fit (:func:`~starbench.processing.fit_psf_grid`, light centroids; the thresholded CoG
+        where it fails) and :func:`refine` fits it in place of the Gaussian.
     **kwargs
         To :func:`identify`.
 
@@ -1047,6 +1051,14 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
     det = detect_static(clean, bkg, threshold_sigma=threshold_sigma, saturation_level=sat,
                         data=data)
     del data
+    if psf is not None and det["x_px"].size:
+        # the camera's local PSF: its fit's light centroids (the CoG where it fails)
+        from ..centroids._psf_grid_fit import fit_psf_grid
+
+        fit = fit_psf_grid(clean, det["x_px"], det["y_px"], psf, rms=det["rms"],
+                           saturation=sat)
+        det["x_px"] = np.where(fit["ok"], fit["x"], det["x_px"])
+        det["y_px"] = np.where(fit["ok"], fit["y"], det["y_px"])
     xy = pinhole_xy(det)
     idn = identify(xy, det["flux"], database, width_px=w, height_px=h,
                    focal_length_px=focal_length_px, fov_max_error=fov_max_error,
@@ -1081,7 +1093,8 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         t0 = time.perf_counter()
         rms = nanmedian(det["rms"]) if det["rms"].size else 1.0
         idn, xy_ref = refine(clean, xy, idn, database, psf_sigma_px=psf_sigma_px,
-                             var0=rms**2, saturation=sat, pixel_aspect=pixel_aspect)
+                             var0=rms**2, saturation=sat, pixel_aspect=pixel_aspect,
+                             psf=psf)
         det["x_px"] = det["x_px"].copy()
         det["y_px"] = det["y_px"].copy()
         det["x_px"][idn.detection_index] = xy_ref[:, 0]
