@@ -101,9 +101,21 @@ class PSFGrid:
         object.__setattr__(self, "band", str(self.band))
 
     def encircled_radius_px(self, radius_px: float, fraction: float = 0.95) -> float:
-        """The radius (px, about the light centroid) holding ``fraction`` of the light at
-        image radius ``radius_px``: each node's, linear between nodes (memoised per
-        fraction)."""
+        """The radius holding ``fraction`` of the light about the light centroid: each
+        node's, linear between nodes (memoised per fraction).
+
+        Parameters
+        ----------
+        radius_px : float
+            The star's image radius (px from the principal point).
+        fraction : float
+            The share of the light, in (0, 1].
+
+        Returns
+        -------
+        float
+            The radius (px).
+        """
         memo = self.__dict__.setdefault("_encircled", {})
         f = float(fraction)
         if f not in memo:
@@ -123,8 +135,19 @@ class PSFGrid:
         return 0.5 * (self.stamps.shape[1] - 1) * self.sample_px
 
     def radial_stamp(self, radius_px: float) -> np.ndarray:
-        """The PSF (n, n) at image radius ``radius_px`` in the star's (radial, tangential)
-        frame: the linear blend of the two neighbouring nodes (the end node beyond the grid)."""
+        """The PSF in the star's (radial, tangential) frame: the linear blend of the two
+        neighbouring nodes (the end node beyond the grid).
+
+        Parameters
+        ----------
+        radius_px : float
+            The star's image radius (px from the principal point).
+
+        Returns
+        -------
+        ndarray (n, n)
+            Rows radial, columns tangential, unit sum, centroid at the centre sample.
+        """
         r = self.radii_px
         if r.size == 1:
             return self.stamps[0]
@@ -134,11 +157,23 @@ class PSFGrid:
         return (1.0 - t) * self.stamps[k] + t * self.stamps[k + 1]
 
     def stamp_at(self, x_px: float, y_px: float, half_px: float | None = None) -> np.ndarray:
-        """The PSF of a star whose light centroid is at (x_px, y_px), turned to the image axes:
-        rows y, columns x, the same spacing ``sample_px`` and centre sample as the stamps
-        (cubic-spline resampling).
-        ``half_px``: only the samples within that many px of the centre (a square of
-        2 ceil(half_px / sample_px) + 1 samples, at most the stamps' side)."""
+        """The PSF of a star whose light centroid is at (x_px, y_px), turned to the image axes
+        (cubic-spline resampling of :meth:`radial_stamp`).
+
+        Parameters
+        ----------
+        x_px, y_px : float
+            The star's light centroid (px).
+        half_px : float, optional
+            Only the samples within that many px of the centre (a square of
+            2 ceil(half_px / sample_px) + 1 samples, at most the stamps' side).
+
+        Returns
+        -------
+        ndarray
+            Rows y, columns x, the spacing ``sample_px``, the centroid at the centre sample
+            (the sum and centroid kept to ~1e-4 by the resampling).
+        """
         from scipy.ndimage import map_coordinates
 
         cx, cy = self.principal_point_px
@@ -164,9 +199,24 @@ class PSFGrid:
     @classmethod
     def gaussian(cls, sigma_px: float, *, principal_point_px=(0.0, 0.0), sample_px: float = 0.125,
                  half_width_px: float | None = None) -> PSFGrid:
-        """A one-node grid of a circular Gaussian of ``sigma_px`` (px) (e.g. to compare with
-        the Gaussian fit): each sample the light in its cell; ``half_width_px`` default
-        5 sigma."""
+        """A one-node grid of a circular Gaussian (e.g. to compare with the Gaussian fit):
+        each sample the light in its cell.
+
+        Parameters
+        ----------
+        sigma_px : float
+            The Gaussian's sigma (px).
+        principal_point_px : (float, float)
+            The grid's centre (immaterial for one node).
+        sample_px : float
+            Sample spacing (px).
+        half_width_px : float, optional
+            Half the stamp's side (px); default 5 sigma.
+
+        Returns
+        -------
+        PSFGrid
+        """
         from scipy.special import erf
 
         hw = 5.0 * float(sigma_px) if half_width_px is None else float(half_width_px)

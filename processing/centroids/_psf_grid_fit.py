@@ -9,18 +9,19 @@ Model of a star whose light centroid is at (x0, y0): ``flux * Q(x - x0, y - y0) 
 on each pixel centre (x, y), Q the local PSF (``PSFGrid.stamp_at``: the grid nodes' stamps
 blended at the star's radius and turned to its azimuth) integrated over a 1 px square (the
 ``1 / sample_px`` whole cells a pixel covers, :func:`pixel_psf`) and interpolated between
-those lattice offsets by a cubic spline. The stamps carry their light
-centroid at the centre sample, so the fitted (x0, y0) is the light centroid (the labels'
-definition), and ``flux`` the star's whole flux (including the light outside the window).
+those lattice offsets by a cubic spline. The stamps carry their light centroid at the centre
+sample, so the fitted (x0, y0) is the light centroid (the labels' definition), and ``flux``
+the star's whole flux (including the light outside the window).
 
 Fit: weighted least squares on a square window around the detection, per-pixel variance the
 detection's background rms^2 plus, with ``gain``, the model's shot noise (model / gain,
-refreshed at each iteration); parameters x0, y0, flux, background: at each position the two
-linear ones in closed form at the start, then Levenberg-Marquardt on all four (a result more
-than ``MAX_SHIFT_PX`` from the start is rejected); the position sigma from the fit's
-covariance.
+refreshed at each step); parameters x0, y0, flux, background: the two linear ones in closed
+form at the start, then Levenberg-Marquardt on all four (a result more than
+``MAX_SHIFT_PX`` from the start is rejected); the position sigma from the fit's covariance.
 The window's half side is the radius holding 95 % of the local PSF's light + 1 px, within
-[``MIN_HALF_PX``, ``MAX_HALF_PX``].
+[``MIN_HALF_PX``, ``MAX_HALF_PX``]. Started from the detection's background-subtracted centre
+of gravity (method 'psf_fit'); a detection whose fit fails keeps its thresholded CoG in
+``centroid_detections``.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.ndimage import correlate1d, map_coordinates, spline_filter
+from scipy.ndimage import map_coordinates, spline_filter
 
 __all__ = ["MAX_HALF_PX", "MAX_SHIFT_PX", "MIN_HALF_PX", "fit_psf_grid", "pixel_psf"]
 
@@ -42,12 +43,27 @@ WINDOW_ENERGY = 0.95
 
 
 def pixel_psf(fine: np.ndarray, sample_px: float) -> tuple[np.ndarray, float]:
-    """The PSF integrated over a 1 px square, on a lattice of ``sample_px``: ``fine`` (n, n
-    samples, each the light of its cell of side ``sample_px``, centre sample (n - 1) / 2 at
-    offset 0) summed over the k = 1 / sample_px whole cells a pixel covers when its edges lie
-    on cell edges. Returns (q, lo): q[i, j] is the light in the pixel centred at offset
-    ((j + lo) sample_px, (i + lo) sample_px) from the centre sample (lo = -(n - 1) / 2 - 1/2
-    for even k, the pixel centres on cell edges; -(n - 1) / 2 for odd k)."""
+    """The PSF integrated over a 1 px square, on a lattice of ``sample_px``: the samples
+    summed over the k = 1 / sample_px whole cells a pixel covers when its edges lie on cell
+    edges (exact for samples that hold their cells' light).
+
+    Parameters
+    ----------
+    fine : ndarray (n, n)
+        The PSF's samples, each the light of its cell of side ``sample_px``; the centre
+        sample (n - 1) / 2 at offset 0.
+    sample_px : float
+        The sample spacing (px), 1 / a whole number.
+
+    Returns
+    -------
+    q : ndarray
+        q[i, j]: the light in the pixel centred at offset ((j + lo) sample_px,
+        (i + lo) sample_px) from the centre sample.
+    lo : float
+        -(n - 1) / 2 - 1/2 for even k (the pixel centres on cell edges), -(n - 1) / 2 for
+        odd k.
+    """
     m = 1.0 / sample_px
     k = int(round(m))
     if abs(k - m) > 1e-9:
