@@ -148,13 +148,17 @@ class PSFGrid:
         ndarray (n, n)
             Rows radial, columns tangential, unit sum, centroid at the centre sample.
         """
+        return self._blend(self.stamps, radius_px)
+
+    def _blend(self, arrays: np.ndarray, radius_px: float) -> np.ndarray:
+        """The linear blend at ``radius_px`` of per-node ``arrays`` (N, ...)."""
         r = self.radii_px
         if r.size == 1:
-            return self.stamps[0]
+            return arrays[0]
         u = float(np.clip(radius_px, r[0], r[-1]))
         k = int(np.clip(np.searchsorted(r, u, side="right") - 1, 0, r.size - 2))
         t = (u - r[k]) / (r[k + 1] - r[k])
-        return (1.0 - t) * self.stamps[k] + t * self.stamps[k + 1]
+        return (1.0 - t) * arrays[k] + t * arrays[k + 1]
 
     def stamp_at(self, x_px: float, y_px: float, half_px: float | None = None) -> np.ndarray:
         """The PSF of a star whose light centroid is at (x_px, y_px), turned to the image axes
@@ -180,8 +184,10 @@ class PSFGrid:
         dx, dy = float(x_px) - cx, float(y_px) - cy
         rho = math.hypot(dx, dy)
         c, s = (dx / rho, dy / rho) if rho > 0 else (1.0, 0.0)
-        p = self.radial_stamp(rho)
-        n = p.shape[0]
+        # the blend of the nodes' cubic-spline coefficients is the blend's (the prefilter is
+        # linear), so each node is prefiltered once
+        coef = self._blend(self._spline_coefficients(), rho)
+        n = coef.shape[0]
         m = (n - 1) // 2
         if half_px is not None:
             m = min(m, int(math.ceil(float(half_px) / self.sample_px)))
@@ -193,8 +199,19 @@ class PSFGrid:
         tt = -X * s + Y * c
         # a cubic spline through the samples (a linear one would blur the PSF by a tent of
         # one sample: +0.2 % in a 1 px Gaussian's variance, and its flux fit 0.1 % high)
-        return map_coordinates(p, [rr + 0.5 * (n - 1), tt + 0.5 * (n - 1)], order=3,
-                               mode="grid-constant", cval=0.0)
+        return map_coordinates(coef, [rr + 0.5 * (n - 1), tt + 0.5 * (n - 1)], order=3,
+                               mode="grid-constant", cval=0.0, prefilter=False)
+
+    def _spline_coefficients(self) -> np.ndarray:
+        """The stamps' cubic-spline coefficients (zero beyond the stamps), memoised."""
+        got = self.__dict__.get("_coef")
+        if got is None:
+            from scipy.ndimage import spline_filter
+
+            got = np.stack([spline_filter(st, order=3, mode="grid-constant")
+                            for st in self.stamps])
+            self.__dict__["_coef"] = got
+        return got
 
     @classmethod
     def gaussian(cls, sigma_px: float, *, principal_point_px=(0.0, 0.0), sample_px: float = 0.125,
