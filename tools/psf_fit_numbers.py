@@ -46,11 +46,11 @@ def main(seed: int = 1) -> None:
             em = np.hypot(c["x"].to_numpy() - mxy[j, 0], c["y"].to_numpy() - mxy[j, 1])
             # the radial component (+ outward)
             ur = (txy[j] - [cam.cx, cam.cy]) / np.maximum(rho, 1e-9)[:, None]
-            er = ((c[["x", "y"]].to_numpy() - txy[j]) * ur).sum(axis=1)
+            er = ((c[["x", "y"]].to_numpy() - mxy[j]) * ur).sum(axis=1)
             ok = np.isfinite(e)
             print(f"{name:18s} {method:14s} n={ok.sum():3d}/{len(e)} |err| vs centroid label "
                   f"median {np.nanmedian(e):.4f} max {np.nanmax(e):.4f} px; vs mid label "
-                  f"median {np.nanmedian(em):.4f}; radial mean {np.nanmean(er):+.4f} px")
+                  f"median {np.nanmedian(em):.4f}; radial mean (vs mid) {np.nanmean(er):+.4f} px")
             print(f"{'':33s} max vs mid label {np.nanmax(em):.4f} px")
             if method == "psf_fit":
                 fl = c["flux"].to_numpy() * g / lab["electrons"].to_numpy()[j]
