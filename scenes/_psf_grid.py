@@ -100,6 +100,12 @@ class PSFGrid:
         object.__setattr__(self, "principal_point_px", pp)
         object.__setattr__(self, "band", str(self.band))
 
+    def __repr__(self) -> str:
+        n = self.stamps.shape[1]
+        return (f"PSFGrid({self.radii_px.size} nodes at {self.radii_px[0]:g}..."
+                f"{self.radii_px[-1]:g} px, {n}x{n} samples of {self.sample_px:g} px, "
+                f"principal point {self.principal_point_px}, band {self.band!r})")
+
     def encircled_radius_px(self, radius_px: float, fraction: float = 0.95) -> float:
         """The radius holding ``fraction`` of the light about the light centroid: each
         node's, linear between nodes (memoised per fraction).
