@@ -731,7 +731,9 @@ def solve(image, camera, *, database, rate=None, **kwargs):
     points (``solve_image``: its own background mesh, thresholded centre of gravity, or the
     fit of the camera's local PSF where it carries one, ``camera.psf``, and the stars are
     compact (:data:`PSF_FIT_MAX_TRAIL_PX`), then the identified stars refined by a Gaussian
-    fit with the camera's ``psf_sigma_px``). Above it
+    fit with the camera's ``psf_sigma_px``; with the camera's distortion, given to
+    ``solve_image`` when its principal point is the image centre, that pinhole refinement is
+    skipped). Above it
     they are detected as trails of that rate (the matched-filter trail detector: their light
     centres, mid-exposure) and identified as they are.
 
@@ -761,6 +763,11 @@ def solve(image, camera, *, database, rate=None, **kwargs):
     kw = {"focal_length_px": camera.focal_length_px, "psf_sigma_px": camera.psf_sigma_px or None}
     if rate is not None and rate.magnitude_deg_s > camera.dynamic_range_deg_s * (1 + _AUTO_RTOL):
         kw.update(omega_rad_s=rate.omega_rad_s, exposure_s=camera.exposure_s)
+    h, w = np.shape(image)[:2]
+    centred = camera.principal_point_px == ((w - 1) / 2.0, (h - 1) / 2.0)
+    if camera.is_distorted and centred and "distortion" not in kwargs:
+        # solve_image's distortion is about the image centre, as a scene's camera's
+        kw["distortion"] = camera.distortion
     psf = _static_psf(camera, rate)
     if psf is not None:  # the camera's local PSF: the static detections' light centroids
         kw["psf"] = psf

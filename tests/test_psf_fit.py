@@ -251,3 +251,32 @@ def test_process_uses_the_psf_fit_on_a_static_lens_frame(lens_frame):
     assert res2.info["centroid"] == "cog_threshold"
     res3 = process(img, load_scene("star1000").camera, sc.rate, method="none")
     assert res3.info["centroid"] == "cog_threshold"
+
+
+def test_solve_fits_the_local_psf_on_a_lens_frame(lens_frame):
+    """processing.solve with the lens camera: the static detections and the refine fit its
+    local PSF, so the identified stars sit on their light centroids (the CoG's radial bias
+    gone), and solve passes the camera's distortion: the boresight within 2 arcsec (0.46 on
+    this frame; 6.6 with the CoG's centroids)."""
+    from starbench.catalog import load_pattern_db
+    from starbench.processing import apply_calibration, attitude_error_arcsec, solve
+    from starbench.scenes import attitude_at
+    from starbench.sim import apply_noise, calibration_for
+
+    sc, _, lab, _, _, _ = lens_frame
+    fr = render(sc, seed=0)
+    noisy = apply_noise(fr.clean_e, sc, np.random.default_rng(2))
+    img = apply_calibration(noisy, calibration_for(sc))
+    fov = sc.sensor.derived_fov_deg
+    db = load_pattern_db(fov_min_deg=0.95 * fov, fov_max_deg=1.05 * fov,
+                         mag_limit=float(sc.mag_limit))
+    idn, det = solve(img, sc.camera, database=db)
+    assert idn.status == "solved"
+    xy = np.column_stack([np.asarray(det["x_px"]), np.asarray(det["y_px"])])
+    xy = xy[idn.detection_index]
+    mxy = lab[["x_mid_px", "y_mid_px"]].to_numpy(float)
+    dist, _ = cKDTree(mxy).query(xy)
+    assert np.median(dist) < 0.2  # the CoG's median is ~0.9 px on this frame
+    err = attitude_error_arcsec(idn.matrix, attitude_at(sc.pointing, sc.motion,
+                                                        0.5 * sc.sensor.exposure_s))
+    assert err["cross_boresight_arcsec"] < 2.0
