@@ -228,7 +228,7 @@ def test_json_stdout_is_one_object_even_when_a_c_library_prints(tmp_path):
         "p = cli.build_parser()\n"
         "a = p.parse_args(['scene', 'info', '--json'])\n"
         "a.func = noisy\n"
-        "cli.build_parser = lambda *_a, **_k: type('P', (), {'parse_args': lambda self, argv: a})()\n"
+        "cli.build_parser = lambda *_: type('P', (), {'parse_args': lambda self, argv: a})()\n"
         "sys.exit(cli.main([]))\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True)
