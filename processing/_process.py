@@ -662,7 +662,8 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
         t = time.perf_counter()
         tf = fit_trails(frame, camera, blur, det, background=bkg,
                         omega_sigma_rad_s=float(rate.sigma_rad_s),
-                        gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, prune_snr=u)
+                        gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, prune_snr=u,
+                        residual_snr=u)
         timings["fit"] = 1e3 * (time.perf_counter() - t)
         det = tf.detections
         sig = np.sqrt(np.diag(tf.omega_cov))

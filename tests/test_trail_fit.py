@@ -368,3 +368,83 @@ def test_prnu_option_checked(prnu):
 
     with pytest.raises(ValueError, match="prnu_frac"):
         ProcessOptions(prnu_frac=prnu)
+
+
+#: a noiseless isolated trail drawn by the simulator: the fit's error over the trailed-star
+#: bound (eval/_trail_bound.py labels) stays below this; measured < 3e-4 on star1000 at
+#: 10 deg/s about x (global and rolling), so any model mismatch larger than 2 % of the bound
+#: (PSF, pixel integration, track, shutter gating, reference instant) fails
+ISOLATED_BOUND_TOL = 0.02
+
+
+@pytest.mark.parametrize(("scene_name", "axis"), [("star1000", "x"), ("star1000", "z"),
+                                                   ("star1000_rolling", "x")])
+def test_sim_rendered_isolated_trail_fitted_exactly(scene_name, axis):
+    """The sim's analytic renderer (sim/renderers/_analytic.py, exact tracks) draws one
+    star alone, noiselessly; the fit, started 1.5 px along and 0.6 px across off, finds the
+    labels' mid-exposure position to ISOLATED_BOUND_TOL of the per-star bound, so the fit's
+    model is the renderer's (the across-trail excess of crowded frames is neighbours' light,
+    not model mismatch)."""
+    from starbench.eval._trail_bound import labels_with_bounds, trail_directions
+    from starbench.scenes import load_scene
+    from starbench.sim import field_stars, render
+
+    sc = load_scene(scene_name).replace(omega_deg_s=10.0, axis=axis)
+    fs = field_stars(sc)
+    frame = render(sc, fs, seed=0)
+    lab = frame.labels
+    labels_with_bounds(sc, lab)
+    inside = lab[(lab["in_frame_fraction"] >= 0.999) & lab["in_database"]]
+    j = int(inside["electrons"].idxmax())
+    one = render(sc, fs[fs["tyc_id"] == lab.loc[j, "tyc_id"]], seed=0)
+    gain = float(sc.gain_e_per_dn)
+    img = (one.clean_e / gain).astype(np.float64) + 16.0
+    var = (READ_E ** 2 + BACKGROUND_E) / gain ** 2
+    bkg = Background(level=np.full(img.shape, 16.0, np.float32),
+                     rms=np.full(img.shape, math.sqrt(var), np.float32),
+                     global_rms=math.sqrt(var), smoothed_rms=None)
+    d = trail_directions(sc, lab, instant="mid")[j]
+    truth = lab.loc[j, ["x_mid_px", "y_mid_px"]].to_numpy(float)
+    start = truth + 1.5 * d + 0.6 * np.array([-d[1], d[0]])
+    det = _detections([start], [0.8 * lab.loc[j, "electrons"] / gain],
+                      lab.loc[j, "trail_length_px"])
+    blur = motion_blur_for(sc.camera, sc.rate, anchor="mid")
+    fit = fit_trails(img, sc.camera, blur, det, background=bkg, gain_e_per_dn=gain)
+    e = fit.detections[["x_px", "y_px"]].to_numpy(float)[0] - truth
+    along = (e @ d) / lab.loc[j, "crlb_along_px"]
+    across = (-e[0] * d[1] + e[1] * d[0]) / lab.loc[j, "crlb_across_px"]
+    assert abs(along) < ISOLATED_BOUND_TOL, along
+    assert abs(across) < ISOLATED_BOUND_TOL, across
+    assert abs(fit.detections["flux"].iloc[0] * gain / lab.loc[j, "electrons"] - 1) < 1e-2
+
+
+def test_undetected_neighbour_added_from_the_residual():
+    """A trail the detections leave out (SNR ~16), 3 px across and 8 px along a detected
+    one: with ``residual_snr`` the fit finds it in the group's residual (matched filter at
+    the rate), fits it as a nuisance member (not reported) and the detected star's error
+    drops to below half of the fit that takes the neighbour's light for its own."""
+    cam = _camera(256)
+    length = 30.0
+    w = np.array([length / (F_PX * T_S), 0.0, 0.0])
+    bkg = _background((256, 256), VAR0)
+    blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+    rng = np.random.default_rng(7)
+    err_with, err_without, added = [], [], []
+    for _ in range(12):
+        a = (100.3 + rng.uniform(-0.5, 0.5), 120.0 + rng.uniform(-0.5, 0.5))
+        b = (a[0] + 8.0, a[1] + 3.0)
+        img, _ = _trail_image(cam, w, [(a[0], a[1], 12000.0), (b[0], b[1], 9000.0)],
+                              rng=rng, shape=(256, 256))
+        det = _detections(np.array([a]) + rng.normal(0, 0.3, (1, 2)), [10000.0], length)
+        with_res = fit_trails(img, cam, blur, det, background=bkg, gain_e_per_dn=1.0,
+                              residual_snr=5.0)
+        without = fit_trails(img, cam, blur, det, background=bkg, gain_e_per_dn=1.0)
+        assert len(with_res.detections) == 1
+        added.append(with_res.info["n_residual_trails"])
+        err_with.append(np.hypot(*(with_res.detections[["x_px", "y_px"]].to_numpy()[0] - a)))
+        err_without.append(np.hypot(*(without.detections[["x_px", "y_px"]].to_numpy()[0]
+                                      - a)))
+    assert np.mean(np.asarray(added) >= 1) >= 0.9, added
+    rw = math.sqrt(np.mean(np.square(err_with)))
+    ro = math.sqrt(np.mean(np.square(err_without)))
+    assert rw < 0.5 * ro, (rw, ro)

@@ -124,6 +124,8 @@ TIME_STEP_SIGMA = 1.0
 #: central-difference steps of the track Jacobian (px; rad/s)
 FD_STEP_PX = 1e-3
 FD_STEP_RAD_S = 1e-6
+#: residual trails (undetected neighbours) added to one group at most
+MAX_RESIDUAL_TRAILS = 3
 #: a rolling-shutter star's samples reach this many row times beyond its window
 ROLLING_MARGIN_ROWS = 8.0
 
@@ -667,6 +669,70 @@ def _screen(members, snr_det, stars, img, var_bg, psf, gain, blur, camera, omega
     return kept
 
 
+
+def _residual_peaks(members, stars, img, var_bg, psf, gain, blur, background):
+    """The strongest residual trail in a fitted group's box (module notes, "Residual
+    trails"): the matched filter of the frame minus the group's model at the group's own
+    rate, the template the brightest member's track shape; returns (snr, x, y, amplitude)
+    of its peak (mid-exposure position, px; amplitude in DN)."""
+    from scipy.signal import fftconvolve
+
+    y0, y1, x0, x1 = _union_box([_box(stars[i], psf, img.shape, 0.0) for i in members])
+    h, w = y1 - y0 + 1, x1 - x0 + 1
+    gt, dt, u0, inv = _profile_table(psf)
+    reach = WINDOW_SIGMAS * psf + 1.0
+    model = np.zeros((h, w))
+    for i in members:
+        st = stars[i]
+        gate = (_NO_GATE if blur.line_time_s <= 0 else
+                np.ascontiguousarray(_gate(blur, np.arange(y0, y1 + 1), st.times), np.uint8))
+        g, _, _ = _shift_kernel(st.x + st.dx, st.y + st.dy, st.weights, gate,
+                                blur.line_time_s > 0, y0, x0, h, w, reach, gt, dt, u0, inv)
+        model += st.flux * g
+    var = var_bg[y0:y1 + 1, x0:x1 + 1].astype(np.float64).copy()
+    if gain[0]:
+        var += np.maximum(model, 0.0) / gain[0]
+    if gain[1]:
+        var += (gain[1] * np.maximum(model, 0.0)) ** 2
+    r = img[y0:y1 + 1, x0:x1 + 1].astype(np.float64) - background - model
+    ref = stars[max(members, key=lambda i: stars[i].flux)]
+    hy = math.ceil(np.max(np.abs(ref.dy)) + reach)
+    hx = math.ceil(np.max(np.abs(ref.dx)) + reach)
+    k, _, _ = _shift_kernel(hx + ref.dx, hy + ref.dy, ref.weights, _NO_GATE, False, 0, 0,
+                            2 * hy + 1, 2 * hx + 1, reach, gt, dt, u0, inv)
+    kf = k[::-1, ::-1]
+    num = fftconvolve(r / var, kf, mode="same")
+    den = fftconvolve(1.0 / var, kf * kf, mode="same")
+    snr = num / np.sqrt(np.maximum(den, 1e-300))
+    j = int(np.argmax(snr))
+    py, px = divmod(j, w)
+    return (float(snr[py, px]), float(x0 + px), float(y0 + py),
+            float(num[py, px] / max(den[py, px], 1e-300)))
+
+
+def _add_residual_trails(members, stars, img, var_bg, psf, gain, blur, camera, omega, init,
+                         bkg, threshold_snr, extra):
+    """Deblend undetected neighbours (module notes, "Residual trails"): while the group's
+    residual holds a trail of matched-filter SNR >= ``threshold_snr`` (and fewer than
+    :data:`MAX_RESIDUAL_TRAILS` were added), add it as a nuisance member and refit the
+    group. Returns the members (the added ones last) and ``init`` (grown)."""
+    members = list(members)
+    for _ in range(MAX_RESIDUAL_TRAILS):
+        snr, x, y, amp = _residual_peaks(members, stars, img, var_bg, psf, gain, blur,
+                                         float(bkg[members[0]]))
+        if not snr >= threshold_snr:
+            break
+        st = _Star()
+        st.x, st.y, st.flux, st.ok = x, y, max(amp, 1e-3), True
+        _samples(camera, blur, st, omega, psf)
+        stars.append(st)
+        extra.append(len(stars) - 1)
+        init = np.vstack([init, [[x, y]]])
+        members.append(len(stars) - 1)
+        _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init, bkg)
+    return members, init
+
+
 def _full_jacobian(group: _Group, stars, blur, camera, omega, psf_sigma_px, gain, fluxes,
                    background, with_rate: bool):
     """Weighted residual (m,), Jacobian of the group's own parameters (m, 3k + 1) and of the
@@ -741,7 +807,8 @@ def _start_jacobian(camera, st: _Star, omega, with_rate: bool):
 def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                omega_sigma_rad_s: float = 0.0, gain_e_per_dn: float | None = None,
                prnu_frac: float = 0.0,
-               refine_rate: bool = True, prune_snr: float | None = None) -> TrailFit:
+               refine_rate: bool = True, prune_snr: float | None = None,
+               residual_snr: float | None = None) -> TrailFit:
     """Maximum-likelihood trail fit of every detection, deblended, with the common rate
     (module notes).
 
@@ -772,6 +839,10 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         In a group of overlapping trails, the member with the lowest fitted flux over its
         sigma is dropped while that is below this (a second detection of one trail), and
         the group refitted; None: none dropped.
+    residual_snr : float, optional
+        Add to each group the residual trails (undetected neighbours) whose matched-filter
+        SNR on the group's residual reaches this, as nuisance members (not reported);
+        None: none added.
 
     Returns
     -------
@@ -801,6 +872,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         stars.append(st)
     init = np.array([[s.x, s.y] for s in stars]).reshape(-1, 2)
     bkg = np.zeros(n)
+    extra: list[int] = []
     gid = np.zeros(n, int)
     gsize = np.ones(n, int)
     objs = []
@@ -809,6 +881,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     # is not significant there (a second detection of one trail) is dropped
     groups = _groups([_box(st, psf, img.shape, 0.0) for st in stars])
     snr_det = det["snr"].to_numpy(float) if "snr" in det else np.zeros(n)
+    bkg = np.zeros(n + MAX_RESIDUAL_TRAILS * len(groups))  # residual trails' slots
     for idx in groups:
         members = list(idx)
         if len(members) > 1 and prune_snr is not None:
@@ -831,9 +904,14 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             if len(members) == 1:  # alone again
                 _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega,
                              init, bkg)
+        if residual_snr is not None and members:
+            members, init = _add_residual_trails(members, stars, img, var_bg, psf, gain,
+                                                 blur, camera, omega, init, bkg,
+                                                 float(residual_snr), extra)
         g = len(objs)
-        gid[members] = g
-        gsize[members] = len(members)
+        real = [i for i in members if i < n]
+        gid[real] = g
+        gsize[real] = len(real)
         grp = _Group(members, stars, img, var_bg, psf, 0.0, blur)
         grp.background = float(bkg[members[0]])
         objs.append(grp)
@@ -893,12 +971,14 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     cols = {c: np.full(n, np.nan) for c in (
         "x_start_px", "y_start_px", "cov_xx", "cov_xy", "cov_yy", "cov_start_xx",
         "cov_start_xy", "cov_start_yy", "fit_snr")}
-    xm = np.array([s.x for s in stars]) if n else np.zeros(0)
-    ym = np.array([s.y for s in stars]) if n else np.zeros(0)
+    xm = np.array([s.x for s in stars[:n]]) if n else np.zeros(0)
+    ym = np.array([s.y for s in stars[:n]]) if n else np.zeros(0)
     for grp, (a_inv, b, _) in zip(objs, blocks, strict=True):
         cov_l = a_inv + (a_inv @ b @ s_inv @ b.T @ a_inv if with_rate else 0.0)
         cross = -a_inv @ b @ s_inv if with_rate else np.zeros((a_inv.shape[0], 3))
         for j, i in enumerate(grp.idx):
+            if i >= n:  # a residual trail: a nuisance member, not reported
+                continue
             st = stars[i]
             sl = slice(3 * j, 3 * j + 2)
             c2 = cov_l[sl, sl]
@@ -917,6 +997,8 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             vf = cov_l[3 * j + 2, 3 * j + 2]
             cols["fit_snr"][i] = st.flux / math.sqrt(vf) if vf > 0 else np.nan
             bkg[i] = grp.background
+    bkg = bkg[:n]
+    stars = stars[:n]
     ok = np.array([s.ok for s in stars], bool) if n else np.zeros(0, bool)
     if n and (~ok).any():  # the detector's position and error scale
         from ..detection._trail_detect import position_sigma_px
@@ -927,7 +1009,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             cols[c][~ok] = sig[~ok] ** 2
         for c in ("cov_xy", "cov_start_xy"):
             cols[c][~ok] = 0.0
-    out["x_init_px"], out["y_init_px"] = init[:, 0], init[:, 1]
+    out["x_init_px"], out["y_init_px"] = init[:n, 0], init[:n, 1]
     out["x_px"] = out["x"] = out["x_mid_px"] = xm
     out["y_px"] = out["y"] = out["y_mid_px"] = ym
     out["flux"] = np.array([s.flux for s in stars]) if n else np.zeros(0)
@@ -941,6 +1023,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     info = {"n_fitted": int(ok.sum()), "n_failed": int((~ok).sum()),
             "n_pruned": int(pruned.sum()), "n_groups": len(objs),
             "n_deblended": int((gsize[~pruned] > 1).sum()),
+            "n_residual_trails": len(extra),
             "rate_refined": with_rate, "rate_steps": steps}
     cov_w = s_inv if with_rate else np.zeros((3, 3))
     return TrailFit(out, omega, cov_w, info)
