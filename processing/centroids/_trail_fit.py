@@ -60,6 +60,21 @@ that is below ``prune_snr``, and the group refitted (``info['n_pruned']`` counts
 The screening cut the fit of a 20 deg/s frame about x (29 detections, 14 second copies)
 from 1.56 s to 0.61 s on the loaded machine, the same stars kept.
 
+Residual trails. The sky holds stars the detector does not report (fainter than its
+threshold, or merged with a brighter trail); their light on a detected trail biases its
+fit (on noiseless star1000 frames every detected star fitted alone is exact to 2e-4 of
+its bound, while the same stars on the full sky are off by up to 0.95 of it across).
+With ``residual_snr`` (``process`` gives the detector's threshold) each fitted group's
+residual over its box is searched with the matched filter of the brightest member's trail
+at the rate (its SNR map ``sum(t r / var) / sqrt(sum(t^2 / var))``, FFT correlations,
+``var`` the pixel variances at the fit), away from the members' own tracks
+(:data:`RESIDUAL_EXCLUDE_SIGMAS`); a peak at or above the threshold becomes a nuisance
+member (position, flux) of the group, which is refitted, up to :data:`MAX_RESIDUAL_TRAILS`
+times. Nuisance members take part in the rate's refinement and are not reported
+(``info['n_residual_trails']`` counts them). Most contaminating neighbours are far below
+any threshold (on noiseless star1000 frames the strongest residual trail of a group
+reaches 2.4 sigma), so this removes only part of the crowding error.
+
 The common rate. With an uncertain rate (``Rate.sigma_rad_s`` > 0: a gyro's reading) the
 three components of omega are refined jointly over all trails after the per-group fits:
 Gauss-Newton steps of the whole frame's least squares plus the gyro prior
@@ -126,6 +141,8 @@ FD_STEP_PX = 1e-3
 FD_STEP_RAD_S = 1e-6
 #: residual trails (undetected neighbours) added to one group at most
 MAX_RESIDUAL_TRAILS = 3
+#: ... none within this many PSF sigma (+ 0.5 px) of a member's track
+RESIDUAL_EXCLUDE_SIGMAS = 2.0
 #: a rolling-shutter star's samples reach this many row times beyond its window
 ROLLING_MARGIN_ROWS = 8.0
 
@@ -188,10 +205,11 @@ def _trail_kernel(xs, ys, wts, jac, gate, row0, col0, h, w, reach, tab_g, tab_d,
             dy[r - r0] = tab_d[i] + a * (tab_d[i + 1] - tab_d[i])
         wt = wts[t]
         for r in range(r0, r1 + 1):
-            if gate[r, t] == 0:
+            gf = gate[r, t]
+            if gf == 0.0:
                 continue
-            a = wt * gy[r - r0]
-            b = wt * dy[r - r0]
+            a = wt * gf * gy[r - r0]
+            b = wt * gf * dy[r - r0]
             for c in range(c0, c1 + 1):
                 vx = gx[c - c0]
                 g[r, c] += a * vx
@@ -250,10 +268,11 @@ def _shift_kernel(xs, ys, wts, gate, gated, row0, col0, h, w, reach, tab_g, tab_
             dy[r - r0] = tab_d[i] + a * (tab_d[i + 1] - tab_d[i])
         wt = wts[t]
         for r in range(r0, r1 + 1):
-            if gated and gate[r, t] == 0:
+            gf = gate[r, t] if gated else 1.0
+            if gf == 0.0:
                 continue
-            a = wt * gy[r - r0]
-            b = wt * dy[r - r0]
+            a = wt * gf * gy[r - r0]
+            b = wt * gf * dy[r - r0]
             for c in range(c0, c1 + 1):
                 vx = gx[c - c0]
                 g[r, c] += a * vx
@@ -269,8 +288,8 @@ def trail_model_shift(x_px, y_px, *, psf_sigma_px, rows, cols, weights, row_open
     cols = np.asarray(cols)
     h, w = rows.size, cols.size
     gated = row_open is not None
-    gate = (np.ascontiguousarray(row_open, dtype=np.uint8) if gated
-            else np.zeros((1, 1), np.uint8))
+    gate = (np.ascontiguousarray(row_open, dtype=np.float64) if gated
+            else np.zeros((1, 1)))
     reach = WINDOW_SIGMAS * float(psf_sigma_px) + 1.0
     gt, dt, u0, inv = _profile_table(psf_sigma_px)
     return _shift_kernel(np.ascontiguousarray(x_px, dtype=np.float64),
@@ -309,8 +328,8 @@ def trail_model_fast(x_px, y_px, *, psf_sigma_px, rows, cols, weights, jac, row_
     cols = np.asarray(cols)
     h, w = rows.size, cols.size
     x = np.ascontiguousarray(x_px, dtype=np.float64)
-    gate = (np.ones((h, x.size), np.uint8) if row_open is None
-            else np.ascontiguousarray(row_open, dtype=np.uint8))
+    gate = (np.ones((h, x.size)) if row_open is None
+            else np.ascontiguousarray(row_open, dtype=np.float64))
     reach = WINDOW_SIGMAS * float(psf_sigma_px) + 1.0
     gt, dt, u0, inv = _profile_table(psf_sigma_px)
     return _trail_kernel(x, np.ascontiguousarray(y_px, dtype=np.float64),
@@ -427,11 +446,21 @@ def _box(st: _Star, psf_sigma_px, shape, margin_px=0.0):
 
 
 def _gate(blur, rows, times):
+    """(rows, samples) fraction of each time sample's interval ``[t - dt/2, t + dt/2]``
+    (uniform samples) during which the row integrates (``[row_start, row_start + T]``), as
+    the renderer gates its samples (``sim/_kernels.py`` ``row_gate``); None for a global
+    shutter. A 0/1 gate at the sample instant puts up to half a sample interval of light on
+    the wrong side of each row's opening: 0.07 px along (1.4 x the bound) for the brightest
+    star of a star1000_rolling frame at 10 deg/s about x (tests/test_trail_fit.py)."""
     if blur.line_time_s <= 0:
         return None
-    r0 = blur.row_start_s(rows)
+    r0 = blur.row_start_s(rows)[:, None]
     T = float(blur.exposure_s)
-    return (times[None, :] >= r0[:, None]) & (times[None, :] < r0[:, None] + T)
+    t = np.asarray(times, float)[None, :]
+    half = 0.5 * (float(t[0, 1] - t[0, 0]) if t.size > 1 else T)
+    lo = np.maximum(t - half, r0)
+    hi = np.minimum(t + half, r0 + T)
+    return np.clip(hi - lo, 0.0, None) / (2.0 * half)
 
 
 def _union_box(boxes):
@@ -468,7 +497,7 @@ class _Group:
         self.mask = mask.ravel()
         self.full = bool(self.mask.all())
         self.gates = [None if blur.line_time_s <= 0 else
-                      np.ascontiguousarray(_gate(blur, self.rows, stars[i].times), np.uint8)
+                      np.ascontiguousarray(_gate(blur, self.rows, stars[i].times), np.float64)
                       for i in idx]
         self.data = image[y0:y1 + 1, x0:x1 + 1].astype(np.float64).ravel()[self.mask]
         self.var_bg = var_bg[y0:y1 + 1, x0:x1 + 1].astype(np.float64).ravel()[self.mask]
@@ -498,7 +527,7 @@ def _models(group: _Group, stars, blur, psf_sigma_px, xy=None):
     return out
 
 
-_NO_GATE = np.zeros((1, 1), np.uint8)
+_NO_GATE = np.zeros((1, 1))
 
 
 def _sd(group, models, fluxes, noise):
@@ -640,7 +669,7 @@ def _residual_snr(k, kept, stars, img, var_bg, psf, blur, background):
     grp.mask = np.ones(grp.data.size, bool)
     grp.full = True
     grp.gates = [None if blur.line_time_s <= 0 else
-                 np.ascontiguousarray(_gate(blur, grp.rows, stars[i].times), np.uint8)
+                 np.ascontiguousarray(_gate(blur, grp.rows, stars[i].times), np.float64)
                  for i in grp.idx]
     models = _models(grp, stars, blur, psf)
     r = grp.data - background
@@ -675,6 +704,7 @@ def _residual_peaks(members, stars, img, var_bg, psf, gain, blur, background):
     trails"): the matched filter of the frame minus the group's model at the group's own
     rate, the template the brightest member's track shape; returns (snr, x, y, amplitude)
     of its peak (mid-exposure position, px; amplitude in DN)."""
+    from scipy.ndimage import distance_transform_edt
     from scipy.signal import fftconvolve
 
     y0, y1, x0, x1 = _union_box([_box(stars[i], psf, img.shape, 0.0) for i in members])
@@ -685,7 +715,7 @@ def _residual_peaks(members, stars, img, var_bg, psf, gain, blur, background):
     for i in members:
         st = stars[i]
         gate = (_NO_GATE if blur.line_time_s <= 0 else
-                np.ascontiguousarray(_gate(blur, np.arange(y0, y1 + 1), st.times), np.uint8))
+                np.ascontiguousarray(_gate(blur, np.arange(y0, y1 + 1), st.times), np.float64))
         g, _, _ = _shift_kernel(st.x + st.dx, st.y + st.dy, st.weights, gate,
                                 blur.line_time_s > 0, y0, x0, h, w, reach, gt, dt, u0, inv)
         model += st.flux * g
@@ -704,6 +734,16 @@ def _residual_peaks(members, stars, img, var_bg, psf, gain, blur, background):
     num = fftconvolve(r / var, kf, mode="same")
     den = fftconvolve(1.0 / var, kf * kf, mode="same")
     snr = num / np.sqrt(np.maximum(den, 1e-300))
+    # not on a member's own track (within RESIDUAL_EXCLUDE_SIGMAS PSF sigma): there the
+    # residual of the member's own light would be taken for a second star
+    on = np.zeros((h, w), bool)
+    for i in members:
+        st = stars[i]
+        ci = np.clip(np.rint(st.x + st.dx - x0).astype(int), 0, w - 1)
+        ri = np.clip(np.rint(st.y + st.dy - y0).astype(int), 0, h - 1)
+        on[ri, ci] = True
+    near = distance_transform_edt(~on) <= RESIDUAL_EXCLUDE_SIGMAS * psf + 0.5
+    snr[near] = -np.inf
     j = int(np.argmax(snr))
     py, px = divmod(j, w)
     return (float(snr[py, px]), float(x0 + px), float(y0 + py),
