@@ -368,3 +368,100 @@ def test_prnu_option_checked(prnu):
 
     with pytest.raises(ValueError, match="prnu_frac"):
         ProcessOptions(prnu_frac=prnu)
+
+
+#: a noiseless isolated trail drawn by the simulator: the fit's error over the trailed-star
+#: bound (eval/_trail_bound.py labels) stays below this; measured < 3e-4 on star1000 at
+#: 10 deg/s about x (global and rolling), so any model mismatch larger than 2 % of the bound
+#: (PSF, pixel integration, track, shutter gating, reference instant) fails
+ISOLATED_BOUND_TOL = 0.02
+#: ... and a rolling-shutter one to this: 0.094 x the bound along (0.003 px) remains on the
+#: star1000_rolling frame with the fit's row gates as the renderer's (0.072 px, 1.4 x, with a
+#: 0/1 gate); neither the fit's nor the renderer's time step changes it (unexplained)
+ROLLING_BOUND_TOL = 0.15
+
+
+@pytest.mark.parametrize(("scene_name", "axis"), [("star1000", "x"), ("star1000", "z"),
+                                                   ("star1000_rolling", "x")])
+def test_sim_rendered_isolated_trail_fitted_exactly(scene_name, axis):
+    """The sim's analytic renderer (sim/renderers/_analytic.py, exact tracks) draws one
+    star alone, noiselessly; the fit, started 1.5 px along and 0.6 px across off, finds the
+    labels' mid-exposure position to ISOLATED_BOUND_TOL of the per-star bound, so the fit's
+    model is the renderer's (the across-trail excess of crowded frames is neighbours' light,
+    not model mismatch)."""
+    from starbench.eval._trail_bound import labels_with_bounds, trail_directions
+    from starbench.scenes import load_scene
+    from starbench.sim import field_stars, render
+
+    sc = load_scene(scene_name).replace(omega_deg_s=10.0, axis=axis)
+    fs = field_stars(sc)
+    frame = render(sc, fs, seed=0)
+    lab = frame.labels
+    labels_with_bounds(sc, lab)
+    inside = lab[(lab["in_frame_fraction"] >= 0.999) & lab["in_database"]]
+    j = int(inside["electrons"].idxmax())
+    one = render(sc, fs[fs["tyc_id"] == lab.loc[j, "tyc_id"]], seed=0)
+    gain = float(sc.gain_e_per_dn)
+    img = (one.clean_e / gain).astype(np.float64) + 16.0
+    var = (READ_E ** 2 + BACKGROUND_E) / gain ** 2
+    bkg = Background(level=np.full(img.shape, 16.0, np.float32),
+                     rms=np.full(img.shape, math.sqrt(var), np.float32),
+                     global_rms=math.sqrt(var), smoothed_rms=None)
+    d = trail_directions(sc, lab, instant="mid")[j]
+    truth = lab.loc[j, ["x_mid_px", "y_mid_px"]].to_numpy(float)
+    start = truth + 1.5 * d + 0.6 * np.array([-d[1], d[0]])
+    det = _detections([start], [0.8 * lab.loc[j, "electrons"] / gain],
+                      lab.loc[j, "trail_length_px"])
+    blur = motion_blur_for(sc.camera, sc.rate, anchor="mid")
+    fit = fit_trails(img, sc.camera, blur, det, background=bkg, gain_e_per_dn=gain)
+    xy = fit.detections[["x_px", "y_px"]].to_numpy(float)[0]
+    if blur.line_time_s > 0:
+        # the fit's position is at the middle of its own row's window, the labels' at the
+        # middle of the star's whole light window: the truth at the fit's instant, from the
+        # labels' start position along the true track
+        t0, dur = blur.window_at(*xy)
+        tx, ty = trail_track(sc.camera, lab.loc[j, "x_start_px"], lab.loc[j, "y_start_px"],
+                             lab.loc[j, "t_first_s"], blur.omega_rad_s,
+                             np.array([t0 + 0.5 * dur]))
+        truth = np.array([tx[0, 0], ty[0, 0]])
+    e = xy - truth
+    along = (e @ d) / lab.loc[j, "crlb_along_px"]
+    across = (-e[0] * d[1] + e[1] * d[0]) / lab.loc[j, "crlb_across_px"]
+    tol = ROLLING_BOUND_TOL if blur.line_time_s > 0 else ISOLATED_BOUND_TOL
+    assert abs(along) < tol, along
+    assert abs(across) < tol, across
+    # F is the signal of a full exposure T (a rolling-shutter star chasing the read-out
+    # collects it over its longer window t_last - t_first)
+    f_e = lab.loc[j, "electrons"] * sc.sensor.exposure_s / (lab.loc[j, "t_last_s"]
+                                                           - lab.loc[j, "t_first_s"])
+    assert abs(fit.detections["flux"].iloc[0] * gain / f_e - 1) < 1e-2
+
+
+def test_undetected_neighbour_added_from_the_residual():
+    """Noiseless: a trail the detections leave out (flux 6000 e-, SNR ~10 on the star1000
+    noise), 3 px across and 8 px along a detected one (12000 e-) biases the detected star's
+    fit by 0.23 px; with ``residual_snr`` the fit finds it in the group's residual (matched
+    filter at the rate), fits it as a nuisance member (not reported) and the bias drops to
+    below a fifth (measured 7e-5 px)."""
+    cam = _camera(256)
+    length = 30.0
+    w = np.array([length / (F_PX * T_S), 0.0, 0.0])
+    bkg = _background((256, 256), VAR0)
+    blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+    bias_with, bias_without, added = [], [], []
+    for k in range(4):
+        a = np.array([100.3 + 0.25 * k, 120.1 + 0.2 * k])
+        b = (a[0] + 3.0, a[1] + 8.0)
+        img, _ = _trail_image(cam, w, [(a[0], a[1], 12000.0), (b[0], b[1], 6000.0)],
+                              shape=(256, 256))
+        det = _detections(np.array([a + [0.4, -0.3]]), [10000.0], length)
+        with_res = fit_trails(img, cam, blur, det, background=bkg, gain_e_per_dn=1.0,
+                              residual_snr=5.0)
+        without = fit_trails(img, cam, blur, det, background=bkg, gain_e_per_dn=1.0)
+        assert len(with_res.detections) == 1
+        added.append(with_res.info["n_residual_trails"])
+        bias_with.append(np.hypot(*(with_res.detections[["x_px", "y_px"]].to_numpy()[0] - a)))
+        bias_without.append(np.hypot(*(without.detections[["x_px", "y_px"]].to_numpy()[0]
+                                       - a)))
+    assert min(added) >= 1, added
+    assert max(bias_with) < 0.2 * min(bias_without), (bias_with, bias_without)
