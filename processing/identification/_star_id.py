@@ -836,6 +836,11 @@ BLUR_FILL = 0.5
 #: blind solving is tried when at least this fraction (and one) of the brightest 30
 #: detections are elongated (static star1000 frames: at most 2 of 30)
 MIN_ELONGATED_FRACTION = 0.1
+#: ... or when the static detector found fewer than this many sources: at 10 deg/s about x
+#: (127 px trails) 2 of 20 frames of the star1000 gave 7 static detections, none elongated
+#: (each a noise-lifted piece of a trail too faint to pass the elongation test), while their
+#: autocorrelation held the trail (ridge SNR 35, :data:`~._trail_rate.MIN_RIDGE_SNR` 30)
+BLIND_FEW_DETECTIONS = 12
 
 
 def _col(det, name: str) -> np.ndarray:
@@ -1041,15 +1046,18 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
                    pixel_aspect=pixel_aspect, parity=parity,
                    false_match_probability=p_false / n_attempts, **kwargs)
     idn.info["detector"] = "static"
-    if idn.status != "solved" and blind and looks_blurred(det):
-        from ._trail_rate import REFINE_WINDOWS, estimate_rates, refine_rate
+    if idn.status != "solved" and blind and (looks_blurred(det)
+                                             or _n_rows(det) < BLIND_FEW_DETECTIONS):
+        from ._trail_rate import estimate_rates, refine_rate
 
         cands = estimate_rates(clean, focal_length_px=float(focal_length_px),
                                exposure_s=float(exposure_s), background=bkg)
-        # the brightest trails (not a hot cluster or an edge artefact) hold the refinement
-        # (det is brightest first)
-        el = np.flatnonzero(elongated(det))[:REFINE_WINDOWS]
-        centres = np.column_stack([det["x"][el], det["y"][el]]).astype(float)
+        # the brightest trails (not a hot cluster or an edge artefact) hold the refinement,
+        # then the other detections (fragments of trails too faint to look elongated); det is
+        # brightest first
+        is_el = elongated(det)
+        order = np.concatenate([np.flatnonzero(is_el), np.flatnonzero(~is_el)])
+        centres = np.column_stack([det["x"][order], det["y"][order]]).astype(float)
         tried = []
         for c in cands[:2]:
             c = refine_rate(clean, bkg, c, centres, focal_length_px=float(focal_length_px),

@@ -332,26 +332,71 @@ def estimate_rates(image, *, focal_length_px: float, exposure_s: float,
     return sorted(out, key=lambda c: -c.snr)
 
 
-#: the matched-filter refinement's grid: trail length scales and direction offsets (deg)
-REFINE_SCALES = (0.85, 0.9, 0.95, 1.0, 1.05, 1.1, 1.15)
+#: the matched-filter refinement's grid: trail length scales (a first pass at the estimated
+#: direction; the autocorrelation's length came out 4-27 % short on the frames of 10 deg/s
+#: about x that failed to solve, so the grid reaches 1.3) and then direction offsets (deg) at
+#: the best scale
+REFINE_SCALES = tuple(round(0.8 + 0.05 * k, 2) for k in range(11))
 REFINE_ANGLES_DEG = (-1.5, -0.75, 0.0, 0.75, 1.5)
-#: windows around this many of the brightest static detections
+#: windows around this many of the brightest trails (distinct, wholly inside the frame)
 REFINE_WINDOWS = 3
+
+
+def _parabola_vertex(x, y) -> float:
+    """The abscissa of the parabola's vertex through three equally spaced points (x[1] the
+    largest), clamped to the middle one's neighbours."""
+    den = y[0] - 2.0 * y[1] + y[2]
+    if not (den < 0):
+        return float(x[1])
+    off = 0.5 * (y[0] - y[2]) / den
+    return float(x[1] + np.clip(off, -1.0, 1.0) * (x[1] - x[0]))
 
 
 def refine_rate(image, background, estimate: RateEstimate, centres_px, *,
                 focal_length_px: float, exposure_s: float, psf_sigma_px: float = 1.0,
                 principal_point_px=None) -> RateEstimate:
-    """The rate on a small grid around ``estimate`` (length scales :data:`REFINE_SCALES`, for
-    a cross-boresight rate also direction offsets :data:`REFINE_ANGLES_DEG`) that maximises the
-    matched filter (:func:`~starbench.processing.detection._trail_detect.trail_template`, the
-    normalised
+    """The rate around ``estimate`` that maximises the matched filter
+    (:func:`~starbench.processing.detection._trail_detect.trail_template`, the normalised
     correlation z) summed over windows around the brightest trails ``centres_px`` ((n, 2) x,
-    y). For a uniform trail of length L0 the normalised response of a template of length L
-    grows as sqrt(L) below L0 and falls as L0 / sqrt(L) above it: its maximum is at the
-    true length, and likewise in direction. The autocorrelation's length is biased by the
-    frame's edges and faint trail ends by ~10 %, more than a 127 px matched filter tolerates.
-    The uncertainty becomes at least half the grid step."""
+    y, brightest first). For a uniform trail of length L0 the normalised response of a
+    template of length L grows as sqrt(L) below L0 and falls as L0 / sqrt(L) above it: its
+    maximum is at the true length, and likewise in direction. The autocorrelation's length is
+    biased by the frame's edges and faint trail ends by up to ~30 %, more than a 127 px matched
+    filter tolerates.
+
+    Search: the length scales :data:`REFINE_SCALES` at the estimated direction, then (a
+    cross-boresight rate) the direction offsets :data:`REFINE_ANGLES_DEG` at the best scale,
+    and the scale's parabola vertex through the best and its two neighbours. Windows: a
+    static detection may be a fragment at one end of a faint trail, so each window reaches
+    a whole (largest) trail length beyond its centre; a window the frame's edge cuts is left
+    out (a trail cut by the edge prefers a short template), and so is a centre within half a
+    trail of a brighter one (the same trail twice). The uncertainty becomes at least half the
+    grid step.
+
+    Parameters
+    ----------
+    image : array_like (H, W)
+        The frame (DN), single-pixel spikes removed.
+    background : Background
+        Its background (``level``, ``rms``).
+    estimate : RateEstimate
+        The candidate from :func:`estimate_rates`.
+    centres_px : array_like (n, 2)
+        Trail centres (x, y px), brightest first.
+    focal_length_px : float
+        Focal length (px).
+    exposure_s : float
+        Exposure (s).
+    psf_sigma_px : float
+        Optical PSF sigma (px).
+    principal_point_px : (float, float), optional
+        Default the frame centre.
+
+    Returns
+    -------
+    RateEstimate
+        The refined rate (``estimate`` itself when no window qualifies).
+    """
     from scipy.signal import fftconvolve
 
     from ..detection._trail_detect import BACKGROUND_MARGIN_PX, trail_template
@@ -362,39 +407,68 @@ def refine_rate(image, background, estimate: RateEstimate, centres_px, *,
     pp = ((w - 1) / 2.0, (h - 1) / 2.0) if principal_point_px is None else principal_point_px
     resid = (img - background.level).astype(np.float64)
     om0 = np.asarray(estimate.omega_rad_s, float)
-    angles = REFINE_ANGLES_DEG if estimate.kind == "cross" else (0.0,)
-    reach = int(0.75 * estimate.trail_length_px * max(REFINE_SCALES)) + BACKGROUND_MARGIN_PX + 8
-    wins = []
-    for x, y in np.asarray(centres_px, float).reshape(-1, 2)[:REFINE_WINDOWS]:
-        x0, x1 = max(int(x) - reach, 0), min(int(x) + reach + 1, w)
-        y0, y1 = max(int(y) - reach, 0), min(int(y) + reach + 1, h)
+    l_max = estimate.trail_length_px * max(REFINE_SCALES)
+    # per axis: the trail's extent along it (cross: the direction d = (-omega_y, omega_x);
+    # roll: arcs, every direction) plus the template's margin and the PSF
+    if estimate.kind == "cross" and np.hypot(om0[0], om0[1]) > 0:
+        ux, uy = np.abs([-om0[1], om0[0]]) / np.hypot(om0[0], om0[1])
+    else:
+        ux = uy = 1.0
+    pad = BACKGROUND_MARGIN_PX + 8
+    reach_x = int(math.ceil(l_max * ux)) + pad
+    reach_y = int(math.ceil(l_max * uy)) + pad
+    wins, kept = [], []
+    for x, y in np.asarray(centres_px, float).reshape(-1, 2):
+        if len(wins) == REFINE_WINDOWS:
+            break
+        x0, x1 = int(x) - reach_x, int(x) + reach_x + 1
+        y0, y1 = int(y) - reach_y, int(y) + reach_y + 1
+        if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+            continue
+        if any(math.hypot(x - a, y - b) < 0.5 * estimate.trail_length_px for a, b in kept):
+            continue
+        kept.append((x, y))
         wins.append(((x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0, resid[y0:y1, x0:x1],
                      float(np.median(background.rms[y0:y1, x0:x1]))))
     if not wins:
         return estimate
-    best, best_om = -np.inf, om0
-    for da in angles:
-        c, s_ = math.cos(math.radians(da)), math.sin(math.radians(da))
-        rot = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-        for sc in REFINE_SCALES:
-            om = sc * (rot @ om0)
-            blur = MotionBlur(omega_rad_s=tuple(float(v) for v in om),
-                              exposure_s=float(exposure_s),
-                              focal_length_px=float(focal_length_px), principal_point_px=pp,
-                              anchor="mid")
-            total = 0.0
-            for xc, yc, win, rms in wins:
-                tpl = trail_template(blur, xc, yc, psf_sigma_px=psf_sigma_px,
-                                     background_margin_px=BACKGROUND_MARGIN_PX)
-                k = tpl.kernel
-                if win.shape[0] < k.shape[0] or win.shape[1] < k.shape[1]:
-                    continue
-                z = fftconvolve(win, k[::-1, ::-1], mode="valid")
-                total += float(z.max()) / (rms * math.sqrt(float(np.sum(k * k))))
-            if total > best:
-                best, best_om = total, om
+
+    def score(om):
+        blur = MotionBlur(omega_rad_s=tuple(float(v) for v in om), exposure_s=float(exposure_s),
+                          focal_length_px=float(focal_length_px), principal_point_px=pp,
+                          anchor="mid")
+        total = 0.0
+        for xc, yc, win, rms in wins:
+            k = trail_template(blur, xc, yc, psf_sigma_px=psf_sigma_px,
+                               background_margin_px=BACKGROUND_MARGIN_PX).kernel
+            if win.shape[0] < k.shape[0] or win.shape[1] < k.shape[1]:
+                return -np.inf
+            z = fftconvolve(win, k[::-1, ::-1], mode="valid")
+            total += float(z.max()) / (rms * math.sqrt(float(np.sum(k * k))))
+        return total
+
+    def turned(da_deg):
+        c, s_ = math.cos(math.radians(da_deg)), math.sin(math.radians(da_deg))
+        return np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ om0
+
+    scales = np.asarray(REFINE_SCALES, float)
+    sc_score = np.array([score(sc * om0) for sc in scales])
+    kb = int(np.argmax(sc_score))
+    if not np.isfinite(sc_score[kb]):
+        return estimate
+    best_sc, best_dir = float(scales[kb]), om0
+    if estimate.kind == "cross":
+        a_score = [sc_score[kb] if da == 0.0 else score(best_sc * turned(da))
+                   for da in REFINE_ANGLES_DEG]
+        da_best = REFINE_ANGLES_DEG[int(np.argmax(a_score))]
+        if da_best != 0.0:
+            best_dir = turned(da_best)
+            sc_score = np.array([score(sc * best_dir) if abs(k - kb) <= 1 else -np.inf
+                                 for k, sc in enumerate(scales)])
+    if 0 < kb < scales.size - 1 and np.all(np.isfinite(sc_score[kb - 1:kb + 2])):
+        best_sc = _parabola_vertex(scales[kb - 1:kb + 2], sc_score[kb - 1:kb + 2])
+    best_om = best_sc * best_dir
     step = np.abs(best_om) * (REFINE_SCALES[1] - REFINE_SCALES[0]) / 2.0
     sig = np.maximum(np.asarray(estimate.sigma_rad_s, float), step)
-    length = estimate.trail_length_px * float(np.linalg.norm(best_om) / max(
-        np.linalg.norm(om0), 1e-30))
+    length = estimate.trail_length_px * best_sc
     return RateEstimate(estimate.kind, best_om, sig, length, estimate.snr)
