@@ -1008,17 +1008,23 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         xn, yn = dist.undistort((xy[:, 0] - cx) / f, (xy[:, 1] - cy) / f)
         return np.column_stack([cx + f * xn, cy + f * yn])
 
-    def with_trails(omega, source, extra):
-        from ..detection._trail_detect import detect_trails, position_sigma_px
+    sig_psf = 1.0 if psf_sigma_px is None else float(psf_sigma_px)
+
+    def trails(omega):
+        from ..detection._trail_detect import detect_trails
         from ..restoration._motion_psf import MotionBlur
 
         blur = MotionBlur(omega_rad_s=tuple(float(v) for v in omega),
                           exposure_s=float(exposure_s), focal_length_px=float(focal_length_px),
                           principal_point_px=((w - 1) / 2.0, (h - 1) / 2.0), anchor="mid",
                           distortion=dist)
-        sig_psf = 1.0 if psf_sigma_px is None else float(psf_sigma_px)
-        d = detect_trails(clean, blur, psf_sigma_px=sig_psf, background=bkg,
-                          false_alarms_per_frame=TRAIL_FALSE_ALARMS_PER_FRAME)
+        return detect_trails(clean, blur, psf_sigma_px=sig_psf, background=bkg,
+                             false_alarms_per_frame=TRAIL_FALSE_ALARMS_PER_FRAME)
+
+    def with_trails(omega, source, extra):
+        from ..detection._trail_detect import position_sigma_px
+
+        d = trails(omega)
         opts = {"ratio_tol": TRAIL_RATIO_TOL, "pattern_tol_px": TRAIL_PATTERN_TOL_PX, **kwargs}
         sig = (position_sigma_px(d["snr"].to_numpy(float), d["trail_length_px"].to_numpy(float),
                                  sig_psf) if len(d) else None)
@@ -1052,14 +1058,13 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
 
         cands = estimate_rates(clean, focal_length_px=float(focal_length_px),
                                exposure_s=float(exposure_s), background=bkg)
-        # the brightest trails (not a hot cluster or an edge artefact) hold the refinement,
-        # then the other detections (fragments of trails too faint to look elongated); det is
-        # brightest first
-        is_el = elongated(det)
-        order = np.concatenate([np.flatnonzero(is_el), np.flatnonzero(~is_el)])
-        centres = np.column_stack([det["x"][order], det["y"][order]]).astype(float)
         tried = []
         for c in cands[:2]:
+            # the refinement's windows sit on the trails the matched filter finds at the
+            # estimated rate (their mid-points, brightest first): a static detection of a
+            # faint trail is often a fragment at one end of it
+            d0 = trails(c.omega_rad_s)
+            centres = np.column_stack([d0["x_px"].to_numpy(float), d0["y_px"].to_numpy(float)])
             c = refine_rate(clean, bkg, c, centres, focal_length_px=float(focal_length_px),
                             exposure_s=float(exposure_s),
                             psf_sigma_px=1.0 if psf_sigma_px is None else float(psf_sigma_px))

@@ -340,6 +340,9 @@ REFINE_SCALES = tuple(round(0.8 + 0.05 * k, 2) for k in range(11))
 REFINE_ANGLES_DEG = (-1.5, -0.75, 0.0, 0.75, 1.5)
 #: windows around this many of the brightest trails (distinct, wholly inside the frame)
 REFINE_WINDOWS = 3
+#: two centres this close across the trail direction (px), and within a trail length along
+#: it, are pieces of one trail (a faint trail breaks into several static detections)
+SAME_TRAIL_ACROSS_PX = 6.0
 
 
 def _parabola_vertex(x, y) -> float:
@@ -350,6 +353,14 @@ def _parabola_vertex(x, y) -> float:
         return float(x[1])
     off = 0.5 * (y[0] - y[2]) / den
     return float(x[1] + np.clip(off, -1.0, 1.0) * (x[1] - x[0]))
+
+
+def _same_trail(dx, dy, ux, uy, l_max, length) -> bool:
+    """Whether a centre (dx, dy) px from a kept one lies on its trail (direction (ux, uy);
+    (0, 0) for roll arcs: within half a trail)."""
+    if ux == 0.0 and uy == 0.0:
+        return math.hypot(dx, dy) < 0.5 * length
+    return abs(dx * uy - dy * ux) < SAME_TRAIL_ACROSS_PX and abs(dx * ux + dy * uy) < l_max
 
 
 def refine_rate(image, background, estimate: RateEstimate, centres_px, *,
@@ -366,11 +377,14 @@ def refine_rate(image, background, estimate: RateEstimate, centres_px, *,
 
     Search: the length scales :data:`REFINE_SCALES` at the estimated direction, then (a
     cross-boresight rate) the direction offsets :data:`REFINE_ANGLES_DEG` at the best scale,
-    and the scale's parabola vertex through the best and its two neighbours. Windows: a
-    static detection may be a fragment at one end of a faint trail, so each window reaches
-    a whole (largest) trail length beyond its centre; a window the frame's edge cuts is left
-    out (a trail cut by the edge prefers a short template), and so is a centre within half a
-    trail of a brighter one (the same trail twice). The uncertainty becomes at least half the
+    and the scale's parabola vertex through the best and its two neighbours. Windows: the
+    centres are trail mid-points (the trail detector's positions at the estimated rate: a
+    static detection may be a fragment at one end of a faint trail), each window reaches half
+    a (largest) trail beyond its centre plus the template's margin; a window the frame's edge
+    cuts is left out (a trail cut by the edge prefers a short template), and so is a centre
+    on the line of
+    a brighter one's trail within a trail length (:data:`SAME_TRAIL_ACROSS_PX`; roll: within
+    half a trail), the same trail twice. The uncertainty becomes at least half the
     grid step.
 
     Parameters
@@ -382,7 +396,7 @@ def refine_rate(image, background, estimate: RateEstimate, centres_px, *,
     estimate : RateEstimate
         The candidate from :func:`estimate_rates`.
     centres_px : array_like (n, 2)
-        Trail centres (x, y px), brightest first.
+        Trail mid-points (x, y px), brightest first.
     focal_length_px : float
         Focal length (px).
     exposure_s : float
@@ -411,12 +425,15 @@ def refine_rate(image, background, estimate: RateEstimate, centres_px, *,
     # per axis: the trail's extent along it (cross: the direction d = (-omega_y, omega_x);
     # roll: arcs, every direction) plus the template's margin and the PSF
     if estimate.kind == "cross" and np.hypot(om0[0], om0[1]) > 0:
-        ux, uy = np.abs([-om0[1], om0[0]]) / np.hypot(om0[0], om0[1])
-    else:
-        ux = uy = 1.0
+        ux, uy = np.array([-om0[1], om0[0]]) / np.hypot(om0[0], om0[1])
+        ex, ey = abs(ux), abs(uy)
+    else:  # roll: arcs in every direction; the same-trail test then by distance alone
+        ux = uy = 0.0
+        ex = ey = 1.0
+    # the centre's own error along the trail (the template at the estimated rate) is a few px
     pad = BACKGROUND_MARGIN_PX + 8
-    reach_x = int(math.ceil(l_max * ux)) + pad
-    reach_y = int(math.ceil(l_max * uy)) + pad
+    reach_x = int(math.ceil(0.5 * l_max * ex)) + pad
+    reach_y = int(math.ceil(0.5 * l_max * ey)) + pad
     wins, kept = [], []
     for x, y in np.asarray(centres_px, float).reshape(-1, 2):
         if len(wins) == REFINE_WINDOWS:
@@ -425,7 +442,9 @@ def refine_rate(image, background, estimate: RateEstimate, centres_px, *,
         y0, y1 = int(y) - reach_y, int(y) + reach_y + 1
         if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
             continue
-        if any(math.hypot(x - a, y - b) < 0.5 * estimate.trail_length_px for a, b in kept):
+        # the same trail: within a trail length along it and SAME_TRAIL_ACROSS_PX across
+        if any(_same_trail(x - a, y - b, ux, uy, l_max, estimate.trail_length_px)
+               for a, b in kept):
             continue
         kept.append((x, y))
         wins.append(((x0 + x1 - 1) / 2.0, (y0 + y1 - 1) / 2.0, resid[y0:y1, x0:x1],
@@ -465,6 +484,8 @@ def refine_rate(image, background, estimate: RateEstimate, centres_px, *,
             best_dir = turned(da_best)
             sc_score = np.array([score(sc * best_dir) if abs(k - kb) <= 1 else -np.inf
                                  for k, sc in enumerate(scales)])
+            kb = int(np.argmax(sc_score))
+            best_sc = float(scales[kb])
     if 0 < kb < scales.size - 1 and np.all(np.isfinite(sc_score[kb - 1:kb + 2])):
         best_sc = _parabola_vertex(scales[kb - 1:kb + 2], sc_score[kb - 1:kb + 2])
     best_om = best_sc * best_dir
