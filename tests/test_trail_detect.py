@@ -424,3 +424,41 @@ def test_two_trails_side_by_side_are_two_detections():
     for m in mids:
         d = np.hypot(det["x_px"] - m[0], det["y_px"] - m[1])
         assert d.min() < 5.0
+
+
+@pytest.mark.parametrize("omega_deg_s", [(5.0, 0.0, 0.0), (10.0, 0.0, 0.0), (7.0, 7.0, 0.0),
+                                         (0.0, 0.0, 10.0), (3.0, 0.0, 5.0)])
+def test_rate_grid_snr_loss_below_one_percent(omega_deg_s):
+    """The plan's rate grid (grid_rate): a template at the rate off by half a grid step in
+    every component (the cell's corners) keeps > 99 % of the matched filter's SNR on the exact
+    trail, i.e. their normalised correlation (maximised over the lag, as the peak search
+    does; scipy.signal.correlate) exceeds 0.99, at the centre and a corner of the frame."""
+    import itertools
+
+    from starbench.processing.detection._trail_detect import (
+        BACKGROUND_MARGIN_PX,
+        RATE_GRID_END_PX,
+        rate_grid_rad_s,
+    )
+
+    f_px, shape = 3643.0, (1024, 1024)
+    exact = MotionBlur(omega_rad_s=tuple(math.radians(v) for v in omega_deg_s),
+                       exposure_s=0.2, focal_length_px=f_px,
+                       principal_point_px=(511.5, 511.5), anchor="mid")
+    step = rate_grid_rad_s(exact, shape)
+    # the roll step holds the end points to RATE_GRID_END_PX at the farthest pixel
+    assert 511.5 * math.sqrt(2) * step[2] * 0.2 / 4 == pytest.approx(RATE_GRID_END_PX)
+    worst = 1.0
+    for x, y in ((511.5, 511.5), (40.0, 980.0)):
+        k0 = trail_template(exact, x, y, psf_sigma_px=1.0,
+                            background_margin_px=BACKGROUND_MARGIN_PX).kernel
+        for signs in itertools.product((-1, 1), repeat=3):
+            om = np.asarray(exact.omega_rad_s) + 0.5 * step * np.asarray(signs)
+            blur = MotionBlur(omega_rad_s=tuple(om), exposure_s=0.2, focal_length_px=f_px,
+                              principal_point_px=(511.5, 511.5), anchor="mid")
+            k1 = trail_template(blur, x, y, psf_sigma_px=1.0,
+                                background_margin_px=BACKGROUND_MARGIN_PX).kernel
+            rho = correlate(k0, k1, mode="full").max() / math.sqrt(
+                np.sum(k0 * k0) * np.sum(k1 * k1))
+            worst = min(worst, float(rho))
+    assert worst > 0.99

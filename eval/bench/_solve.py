@@ -15,7 +15,10 @@ a fresh
   the first call's own cost: lazy imports inside, compiled kernels loaded), the median over
   ``runs`` processes; ``warm_in_that_process_ms`` the same process's next calls.
 - ``inproc_static_ms``, ``inproc_blurred_ms``, ``no_match_ms``: medians over ``repeats`` warm
-  calls in this process, detection included (image in memory, database loaded).
+  calls in this process, detection included (image in memory, database loaded). The blurred
+  calls are given the rate a gyro would read, a little different each call
+  (:data:`GYRO_NOISE_DEG_S`); ``blurred_over_fft`` is the blurred figure over one 1024^2
+  float32 ``rfft2`` + ``irfft2`` (``fft_1024_ms``) timed in the same run.
 
 The in-process figures run with the allocator setting that ``starbench solve`` makes
 (:func:`~starbench.eval.cli._solve.keep_freed_memory`: glibc keeps freed memory instead of
@@ -40,6 +43,10 @@ __all__ = ["bench_solve", "first_solve_child"]
 
 FOV_DEG = 16.0
 BLUR_OMEGA_DEG_S = (5.0, 0.0, 0.0)
+#: the blurred calls get the rate as a gyro reads it, different every call: the true rate plus
+#: white noise of this rms per axis (deg/s; a MEMS gyro's ~0.005-0.01 deg/s/sqrt(Hz) angle
+#: random walk over a 0.2 s exposure), seeded
+GYRO_NOISE_DEG_S = 0.01
 
 
 def _frames(tmp: Path) -> dict:
@@ -154,8 +161,21 @@ def bench_solve(runs: int = 5, repeats: int = 21) -> dict:
 
         keep_freed_memory()  # as starbench solve does (module notes)
         static_ms = _median_ms(run("static"), repeats)
-        blurred_ms = _median_ms(run("blurred", omega_rad_s=np.radians(BLUR_OMEGA_DEG_S),
-                                    exposure_s=0.2), max(3, repeats // 3))
+        rng = np.random.default_rng(0)
+
+        def gyro_call():
+            omega = np.radians(np.asarray(BLUR_OMEGA_DEG_S)
+                               + GYRO_NOISE_DEG_S * rng.standard_normal(3))
+            run("blurred", omega_rad_s=omega, exposure_s=0.2)()
+
+        blurred_ms = _median_ms(gyro_call, max(3, repeats // 3))
+        # the floor the blurred figure is read against on a loaded machine: one 1024^2 float32
+        # rfft2 + irfft2 (scipy.fft, one worker), the median over as many calls
+        from scipy import fft as sfft
+
+        a = rng.standard_normal((1024, 1024)).astype(np.float32)
+        fft_ms = _median_ms(lambda: sfft.irfft2(sfft.rfft2(a, workers=1), s=a.shape, workers=1),
+                            max(3, repeats // 3))
         empty_ms = _median_ms(run("empty"), repeats)
         sb = starbench_command()
         cmds = {"python_s": [sys.executable, "-c", "import numpy"],
@@ -181,6 +201,7 @@ def bench_solve(runs: int = 5, repeats: int = 21) -> dict:
     out = {k: round(statistics.median(v), 4) for k, v in times.items()}
     out.update(
         inproc_static_ms=round(static_ms, 2), inproc_blurred_ms=round(blurred_ms, 2),
+        fft_1024_ms=round(fft_ms, 2), blurred_over_fft=round(blurred_ms / fft_ms, 2),
         inproc_static_default_alloc_ms=round(default_alloc_ms, 2),
         blurred_identify_ms=round(statistics.median(ident_ms["blurred"]), 2),
         no_match_ms=round(empty_ms, 2), first_solve_ms=round(statistics.median(firsts), 2),

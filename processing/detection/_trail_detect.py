@@ -53,6 +53,15 @@ a wrong rate mismatches the
 template: at 10 deg/s about x a 0.5 deg/s gyro bias left 1 of 2 frames identified and a
 2 deg/s bias none (``eval run --sweep gyro_bias_deg_s=0,0.5,2``, 2 runs only).
 
+Rate grid. The plan is built for the rate rounded to a grid (:func:`grid_rate`) on which
+each end point of a template moves by at most :data:`RATE_GRID_END_PX` = 0.1 px (0.031 deg/s
+across the boresight, 0.11 deg/s in roll for the star1000's 1024 px frame, f = 3643 px and
+0.2 s), a tenth of the mismatch a tile already allows at its edge. The matched filter's SNR
+falls by the template's normalised correlation with the exact one: at most 0.43 % at half a
+step off in every component (5 and 10 deg/s about x, 7 deg/s about x and y, 10 deg/s roll,
+3 + 5 deg/s; frame centre and corner), < 1 % tested (tests/test_trail_detect.py); at 0.25 px
+it reached 2.6 % at a corner.
+
 One detection per source. Every 3x3 local maximum of z above :data:`PEAK_SEARCH_FRACTION` u
 (its neighbourhood all tested) is refined to sub-pixel by the least-squares quadratic on its
 3x3 values, and its value there is the one compared with u (whole-pixel samples of z miss up
@@ -421,6 +430,47 @@ SHAPE_ACROSS_SIGMA = 3.0
 PEAK_SEARCH_FRACTION = 0.8
 PLAN_CACHE = BoundedCache(16)
 TEMPLATE_CACHE = BoundedCache(1024)
+#: the plan's rate is rounded to a grid on which each end point of a template moves by at
+#: most this (px; module notes, "Rate grid"): a gyro's reading differs a little every frame,
+#: and templates, spectra and edge sums built anew for each would cost more than the
+#: correlation itself
+RATE_GRID_END_PX = 0.1
+
+
+def rate_grid_rad_s(blur: MotionBlur, shape) -> np.ndarray:
+    """The rate grid's step per sensor axis (rad/s) for a frame shape: a rounding error of
+    half a step turns the rotation ``omega T`` by ``step T / 2``, which moves a trail's end
+    points (``+-`` half the rotation from the mid-exposure point) by ``f step T / 4``
+    across the boresight (x, y) and ``r_max step T / 4`` in roll (z; r_max the farthest
+    pixel from the principal point); both are held to :data:`RATE_GRID_END_PX`.
+
+    Parameters
+    ----------
+    blur : MotionBlur
+        The sensor motion.
+    shape : (int, int)
+        Frame (H, W).
+
+    Returns
+    -------
+    ndarray (3,)
+    """
+    h, w = shape
+    cx, cy = blur.principal_point_px
+    r_max = max(math.hypot(max(cx, w - 1 - cx), max(cy, h - 1 - cy)), 1.0)
+    t = float(blur.exposure_s)
+    f = float(blur.focal_length_px)
+    step_xy = 4.0 * RATE_GRID_END_PX / (f * t)
+    return np.array([step_xy, step_xy, 4.0 * RATE_GRID_END_PX / (r_max * t)])
+
+
+def grid_rate(blur: MotionBlur, shape) -> MotionBlur:
+    """``blur`` with its rate rounded to :func:`rate_grid_rad_s` (the plan's key)."""
+    import dataclasses
+
+    step = rate_grid_rad_s(blur, shape)
+    om = np.round(np.asarray(blur.omega_rad_s, float) / step) * step
+    return dataclasses.replace(blur, omega_rad_s=tuple(float(v) + 0.0 for v in om))
 
 
 def _cached_template(blur, x, y, sigma, margin):
@@ -518,6 +568,7 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
         raise ValueError(msg)
     h, w = img.shape
     bkg = background if background is not None else background_mesh(img)
+    blur = grid_rate(blur, (h, w))
     tile = int(tile_px) if tile_px is not None else tile_size_px(blur, img.shape)
     if tile < 8:
         msg = f"tile_px must be >= 8 px, got {tile_px!r}"
