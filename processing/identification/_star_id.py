@@ -841,6 +841,9 @@ MIN_ELONGATED_FRACTION = 0.1
 #: (each a noise-lifted piece of a trail too faint to pass the elongation test), while their
 #: autocorrelation held the trail (ridge SNR 35, :data:`~._trail_rate.MIN_RIDGE_SNR` 30)
 BLIND_FEW_DETECTIONS = 12
+#: the blind rate is refined again, from the trails found at the refined rate, when the first
+#: refinement moved it by more than this fraction
+REFINE_AGAIN_FRACTION = 0.05
 
 
 def _col(det, name: str) -> np.ndarray:
@@ -1061,13 +1064,20 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         tried = []
         for c in cands[:2]:
             # the refinement's windows sit on the trails the matched filter finds at the
-            # estimated rate (their mid-points, brightest first): a static detection of a
-            # faint trail is often a fragment at one end of it
-            d0 = trails(c.omega_rad_s)
-            centres = np.column_stack([d0["x_px"].to_numpy(float), d0["y_px"].to_numpy(float)])
-            c = refine_rate(clean, bkg, c, centres, focal_length_px=float(focal_length_px),
-                            exposure_s=float(exposure_s),
-                            psf_sigma_px=1.0 if psf_sigma_px is None else float(psf_sigma_px))
+            # estimated rate (their mid-points, brightest first: a static detection of a
+            # faint trail is often a fragment at one end of it); a second pass from the
+            # trails at the refined rate when the first moved it by more than
+            # REFINE_AGAIN_FRACTION (a template 20 % short finds pieces, not whole trails)
+            for _ in range(2):
+                d0 = trails(c.omega_rad_s)
+                centres = np.column_stack([d0["x_px"].to_numpy(float),
+                                           d0["y_px"].to_numpy(float)])
+                c0, c = c, refine_rate(clean, bkg, c, centres,
+                                       focal_length_px=float(focal_length_px),
+                                       exposure_s=float(exposure_s), psf_sigma_px=sig_psf)
+                moved = np.linalg.norm(c.omega_rad_s - c0.omega_rad_s)
+                if moved <= REFINE_AGAIN_FRACTION * np.linalg.norm(c0.omega_rad_s):
+                    break
             extra = {"kind": c.kind, "sigma_deg_s": [float(v) for v in c.sigma_deg_s],
                      "trail_length_px": c.trail_length_px, "snr": c.snr}
             res, d = with_trails(c.omega_rad_s, "estimated", extra)
