@@ -531,3 +531,33 @@ def test_solve_never_tracebacks_on_generated_images(tmp_path, capsys):
             assert err.count("\n") == 1 and str(path.name) in err or "--" in err, err
 
     case()
+
+
+def test_refine_rate_recovers_a_short_estimate():
+    """refine_rate: an estimate 22 % short (the autocorrelation's bias on faint trails) is
+    brought back to within 3 % of the true rate on trails drawn as sums of static Gaussian
+    stamps along the track (tests/_starframes.add_trail, not the template code), the windows
+    given at trail mid-points, including one near the frame's edge (left out) and a second
+    piece of the same trail (left out)."""
+    from _starframes import add_trail
+
+    from starbench.processing.detection._quickdetect import background_mesh_numpy
+    from starbench.processing.identification._trail_rate import RateEstimate, refine_rate
+
+    f_px, t_s, w_deg_s = 3643.0, 0.2, 10.0
+    length = f_px * t_s * math.radians(w_deg_s)  # rotation about x: trails along y, 127 px
+    rng = np.random.default_rng(3)
+    img = np.full((1024, 1024), 100.0)
+    mids = [(300.0, 400.0), (700.0, 520.0), (500.0, 700.0), (820.0, 990.0)]
+    for x, y in mids:
+        ys = y + np.linspace(-length / 2, length / 2, 400)
+        add_trail(img, np.full_like(ys, x), ys, 30000.0)
+    img = (img + rng.normal(0.0, 5.0, img.shape)).astype(np.float32)
+    bkg = background_mesh_numpy(img, mesh_px=64)
+    short = 0.78 * math.radians(w_deg_s)
+    est = RateEstimate("cross", np.array([short, 0.0, 0.0]), np.array([0.01, 0.0, 0.0]),
+                       0.78 * length, 100.0)
+    centres = [(820.0, 990.0), (300.0, 400.0), (300.0, 430.0), (700.0, 520.0), (500.0, 700.0)]
+    got = refine_rate(img, bkg, est, centres, focal_length_px=f_px, exposure_s=t_s)
+    assert np.degrees(got.omega_rad_s[0]) == pytest.approx(w_deg_s, rel=0.03)
+    assert abs(got.omega_rad_s[1]) < 0.02 * got.omega_rad_s[0]
