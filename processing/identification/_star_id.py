@@ -836,11 +836,6 @@ BLUR_FILL = 0.5
 #: blind solving is tried when at least this fraction (and one) of the brightest 30
 #: detections are elongated (static star1000 frames: at most 2 of 30)
 MIN_ELONGATED_FRACTION = 0.1
-#: ... or when the static detector found fewer than this many sources: at 10 deg/s about x
-#: (127 px trails) 2 of 20 frames of the star1000 gave 7 static detections, none elongated
-#: (each a noise-lifted piece of a trail too faint to pass the elongation test), while their
-#: autocorrelation held the trail (ridge SNR 35, :data:`~._trail_rate.MIN_RIDGE_SNR` 30)
-BLIND_FEW_DETECTIONS = 12
 #: the blind rate is refined again, from the trails found at the refined rate, when the first
 #: refinement moved it by more than this fraction
 REFINE_AGAIN_FRACTION = 0.05
@@ -1055,8 +1050,7 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
                    pixel_aspect=pixel_aspect, parity=parity,
                    false_match_probability=p_false / n_attempts, **kwargs)
     idn.info["detector"] = "static"
-    if idn.status != "solved" and blind and (looks_blurred(det)
-                                             or _n_rows(det) < BLIND_FEW_DETECTIONS):
+    if idn.status != "solved" and blind and looks_blurred(det):
         from ._trail_rate import estimate_rates, refine_rate
 
         cands = estimate_rates(clean, focal_length_px=float(focal_length_px),
