@@ -333,7 +333,7 @@ class _Tile:
     the tile's FFT shape, and the summed-area tables of K and K^2 for cut templates."""
 
     __slots__ = ("y0", "y1", "x0", "x1", "tpl", "spec", "fft_shape", "den_k", "cut",
-                 "direction", "skip", "rho", "core", "seam", "residual_ok")
+                 "direction", "skip", "rho", "core", "seam", "residual_ok", "sat_box")
 
     def __init__(self, shape, y0, y1, x0, x1, tpl: TrailTemplate, margin, direction, core):
         from scipy import fft as sfft
@@ -399,6 +399,16 @@ class _Tile:
                              ((r1 - r0) * (c1 - c0)).astype(np.float64)))
         # a tile whose every position is cut too much is not correlated
         self.skip = (row_cut.all() or col_cut.all()) and not any(c[2].any() for c in self.cut)
+        # the part of the tile's data window whose box sums the cut positions need (rows
+        # r0..r1-1, cols c0..c1-1): a side tile's cut columns are a template's width, so its
+        # summed-area table need not span the whole window
+        if self.cut:
+            self.sat_box = (min(int(c[0].min()) for c in self.cut),
+                            max(int(c[0].max()) for c in self.cut) + kh,
+                            min(int(c[1].min()) for c in self.cut),
+                            max(int(c[1].max()) for c in self.cut) + kw)
+        else:
+            self.sat_box = None
         self.direction = direction
 
 
@@ -611,7 +621,9 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
         den_k = np.full((ny, nx), t.den_k)
         ok = np.ones((ny, nx), bool)
         if t.cut:  # templates cut by the frame's edge: their part inside, refitted
-            ss = _sat(sub) if margin else None
+            if margin:
+                b0, b1, d0, d1 = t.sat_box
+                ss = _sat(sub[b0:b1, d0:d1])
             for ri, ci, cut_ok, sk, sk2, n in t.cut:
                 ix = np.ix_(ri, ci)
                 ok[ix] = cut_ok
@@ -619,7 +631,7 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
                     # least squares of r = Phi K + b over the box inside the frame, the
                     # weight 1 / var taken constant over it for the normaliser:
                     # Phi = (C - S_K B / n) / (w_p (S_K2 - S_K^2 / n))
-                    rr, cc = ri[:, None], ci[None, :]
+                    rr, cc = ri[:, None] - b0, ci[None, :] - d0
                     box = (ss[rr + kh, cc + kw] - ss[rr, cc + kw] - ss[rr + kh, cc]
                            + ss[rr, cc])
                     num[ix] = c[ix] - sk * box / n
