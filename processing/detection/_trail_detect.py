@@ -475,7 +475,19 @@ def rate_grid_rad_s(blur: MotionBlur, shape) -> np.ndarray:
 
 
 def grid_rate(blur: MotionBlur, shape) -> MotionBlur:
-    """``blur`` with its rate rounded to :func:`rate_grid_rad_s` (the plan's key)."""
+    """``blur`` with its rate rounded to :func:`rate_grid_rad_s` (the plan's key).
+
+    Parameters
+    ----------
+    blur : MotionBlur
+        The sensor motion.
+    shape : (int, int)
+        Frame (H, W).
+
+    Returns
+    -------
+    MotionBlur
+    """
     import dataclasses
 
     step = rate_grid_rad_s(blur, shape)
