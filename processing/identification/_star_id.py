@@ -848,6 +848,9 @@ BLUR_FILL = 0.5
 #: blind solving is tried when at least this fraction (and one) of the brightest 30
 #: detections are elongated (static star1000 frames: at most 2 of 30)
 MIN_ELONGATED_FRACTION = 0.1
+#: the blind rate is refined again, from the trails found at the refined rate, when the first
+#: refinement moved it by more than this fraction
+REFINE_AGAIN_FRACTION = 0.05
 
 
 def _col(det, name: str) -> np.ndarray:
@@ -1019,17 +1022,23 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
         xn, yn = dist.undistort((xy[:, 0] - cx) / f, (xy[:, 1] - cy) / f)
         return np.column_stack([cx + f * xn, cy + f * yn])
 
-    def with_trails(omega, source, extra):
-        from ..detection._trail_detect import detect_trails, position_sigma_px
+    sig_psf = 1.0 if psf_sigma_px is None else float(psf_sigma_px)
+
+    def trails(omega):
+        from ..detection._trail_detect import detect_trails
         from ..restoration._motion_psf import MotionBlur
 
         blur = MotionBlur(omega_rad_s=tuple(float(v) for v in omega),
                           exposure_s=float(exposure_s), focal_length_px=float(focal_length_px),
                           principal_point_px=((w - 1) / 2.0, (h - 1) / 2.0), anchor="mid",
                           distortion=dist)
-        sig_psf = 1.0 if psf_sigma_px is None else float(psf_sigma_px)
-        d = detect_trails(clean, blur, psf_sigma_px=sig_psf, background=bkg,
-                          false_alarms_per_frame=TRAIL_FALSE_ALARMS_PER_FRAME)
+        return detect_trails(clean, blur, psf_sigma_px=sig_psf, background=bkg,
+                             false_alarms_per_frame=TRAIL_FALSE_ALARMS_PER_FRAME)
+
+    def with_trails(omega, source, extra):
+        from ..detection._trail_detect import position_sigma_px
+
+        d = trails(omega)
         opts = {"ratio_tol": TRAIL_RATIO_TOL, "pattern_tol_px": TRAIL_PATTERN_TOL_PX, **kwargs}
         sig = (position_sigma_px(d["snr"].to_numpy(float), d["trail_length_px"].to_numpy(float),
                                  sig_psf) if len(d) else None)
@@ -1066,19 +1075,27 @@ def solve_image(image, database, *, focal_length_px: float, fov_max_error: float
                    false_match_probability=p_false / n_attempts, **kwargs)
     idn.info["detector"] = "static"
     if idn.status != "solved" and blind and looks_blurred(det):
-        from ._trail_rate import REFINE_WINDOWS, estimate_rates, refine_rate
+        from ._trail_rate import estimate_rates, refine_rate
 
         cands = estimate_rates(clean, focal_length_px=float(focal_length_px),
                                exposure_s=float(exposure_s), background=bkg)
-        # the brightest trails (not a hot cluster or an edge artefact) hold the refinement
-        # (det is brightest first)
-        el = np.flatnonzero(elongated(det))[:REFINE_WINDOWS]
-        centres = np.column_stack([det["x"][el], det["y"][el]]).astype(float)
         tried = []
         for c in cands[:2]:
-            c = refine_rate(clean, bkg, c, centres, focal_length_px=float(focal_length_px),
-                            exposure_s=float(exposure_s),
-                            psf_sigma_px=1.0 if psf_sigma_px is None else float(psf_sigma_px))
+            # the refinement's windows sit on the trails the matched filter finds at the
+            # estimated rate (their mid-points, brightest first: a static detection of a
+            # faint trail is often a fragment at one end of it); a second pass from the
+            # trails at the refined rate when the first moved it by more than
+            # REFINE_AGAIN_FRACTION (a template 20 % short finds pieces, not whole trails)
+            for _ in range(2):
+                d0 = trails(c.omega_rad_s)
+                centres = np.column_stack([d0["x_px"].to_numpy(float),
+                                           d0["y_px"].to_numpy(float)])
+                c0, c = c, refine_rate(clean, bkg, c, centres,
+                                       focal_length_px=float(focal_length_px),
+                                       exposure_s=float(exposure_s), psf_sigma_px=sig_psf)
+                moved = np.linalg.norm(c.omega_rad_s - c0.omega_rad_s)
+                if moved <= REFINE_AGAIN_FRACTION * np.linalg.norm(c0.omega_rad_s):
+                    break
             extra = {"kind": c.kind, "sigma_deg_s": [float(v) for v in c.sigma_deg_s],
                      "trail_length_px": c.trail_length_px, "snr": c.snr}
             res, d = with_trails(c.omega_rad_s, "estimated", extra)
