@@ -362,12 +362,12 @@ def test_variant_choice(monkeypatch, tmp_path):
 
 def test_particle_tracing_beats_path_tracing_at_equal_error():
     """The integrator choice, measured (``_integrators``): on Mitsuba's own thin lens and a
-    distant disk star, ptracer at 64 spp has a smaller centroid error than path at 4096 spp,
-    and is the faster to reach 3e-3 px."""
+    distant disk star, ptracer at 64 spp has a smaller centroid error than path at 4096 spp
+    (64x fewer samples). Which is faster in wall time is the benchmark's to say (it moves with
+    the machine's load), not this test's."""
     from starbench.sim.mitsuba._integrators import compare_integrators
 
     res = compare_integrators(seeds=3)
     pt = {r["spp"]: r for r in res["integrators"]["ptracer"]["runs"]}
     pa = {r["spp"]: r for r in res["integrators"]["path"]["runs"]}
     assert pt[64]["rms_error_px"] < pa[4096]["rms_error_px"]
-    assert res["faster"] == "ptracer"
