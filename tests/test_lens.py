@@ -179,35 +179,18 @@ def _scalar(v) -> float:
 
 
 def _optiland(lens, image_distance_mm, *, launch_epd_mm=None):
-    """The prescription as an optiland Optic: its catalogue glass, every semi-diameter a
-    radial aperture, the stop's size fixing the pupil, the image plane where we ask.
+    """The prescription as an optiland Optic: tools/lens_figure.py's ``optiland_optic`` (its
+    catalogue glass, every semi-diameter a radial aperture, the stop's size fixing the pupil
+    unless ``launch_epd_mm`` is given), the image plane where we ask."""
+    import importlib.util
+    from pathlib import Path
 
-    ``launch_epd_mm``: launch rays over a disk this wide instead (optiland's normalised pupil
-    coordinates stop at 1, and an overfilled beam must reach past the pupil); the physical
-    apertures, the stop's included, still decide which rays pass."""
-    from optiland.materials import Material
-    from optiland.optic import Optic
-    from optiland.physical_apertures import RadialAperture
-
-    o = Optic()
-    o.surfaces.add(index=0, radius=np.inf, thickness=np.inf)
-    last = len(lens.surfaces) - 1
-    for i, s in enumerate(lens.surfaces):
-        kw = {} if s.material == "air" else {"material": Material(s.material, "schott")}
-        o.surfaces.add(index=i + 1, radius=np.inf if s.radius_mm == 0 else s.radius_mm,
-                       thickness=image_distance_mm if i == last else s.thickness_mm,
-                       is_stop=s.stop, aperture=RadialAperture(r_max=s.semi_diameter_mm), **kw)
-    o.surfaces.add(index=last + 2)
-    if launch_epd_mm is None:
-        o.set_aperture(aperture_type="float_by_stop_size",
-                       value=2 * lens.surfaces[lens.stop_index].semi_diameter_mm)
-    else:
-        o.set_aperture(aperture_type="EPD", value=launch_epd_mm)
-    o.fields.set_type(field_type="angle")
-    o.fields.add(y=0.0)
-    o.fields.add(y=max(FIELDS_DEG))
-    o.wavelengths.add(value=WAVELENGTH_NM * 1e-3, is_primary=True)
-    return o
+    path = Path(__file__).resolve().parents[1] / "tools" / "lens_figure.py"
+    spec = importlib.util.spec_from_file_location("lens_figure", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.FIELDS_DEG == FIELDS_DEG and mod.WAVELENGTH_NM == WAVELENGTH_NM
+    return mod.optiland_optic(lens, image_distance_mm, launch_epd_mm)
 
 
 @pytest.fixture(scope="module", params=["double_gauss", "singlet_bk7"])

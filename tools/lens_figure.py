@@ -39,10 +39,14 @@ RAYS_ACROSS = 201
 HALF_BOX_PX = 8
 
 
-def optiland_optic(lens, image_distance_mm: float, launch_epd_mm: float):
+def optiland_optic(lens, image_distance_mm: float, launch_epd_mm: float | None = None):
     """The prescription as an optiland Optic (its catalogue glass, every semi-diameter a radial
-    aperture, the stop marked), the image plane ``image_distance_mm`` behind the last vertex;
-    rays launched over a disk ``launch_epd_mm`` wide (the apertures decide which pass)."""
+    aperture, the stop marked), the image plane ``image_distance_mm`` behind the last vertex.
+
+    ``launch_epd_mm``: rays launched over a disk this wide (optiland's normalised pupil
+    coordinates stop at 1, and an overfilled beam must reach past the pupil; the apertures,
+    the stop's included, decide which pass); None: the stop's size fixes the pupil.
+    tests/test_lens.py checks the trace against this Optic."""
     from optiland.materials import Material
     from optiland.optic import Optic
     from optiland.physical_apertures import RadialAperture
@@ -56,7 +60,11 @@ def optiland_optic(lens, image_distance_mm: float, launch_epd_mm: float):
                        thickness=image_distance_mm if i == last else s.thickness_mm,
                        is_stop=s.stop, aperture=RadialAperture(r_max=s.semi_diameter_mm), **kw)
     o.surfaces.add(index=last + 2)
-    o.set_aperture(aperture_type="EPD", value=launch_epd_mm)
+    if launch_epd_mm is None:
+        o.set_aperture(aperture_type="float_by_stop_size",
+                       value=2 * lens.surfaces[lens.stop_index].semi_diameter_mm)
+    else:
+        o.set_aperture(aperture_type="EPD", value=launch_epd_mm)
     o.fields.set_type(field_type="angle")
     o.fields.add(y=0.0)
     o.fields.add(y=max(FIELDS_DEG))
