@@ -41,6 +41,9 @@ from ._quickdetect import (  # the numpy-only pieces, shared with solve_image's 
     BLOB_AREA_PX,
     HOT_PIXEL_RATIO,
     Background,
+    mesh_buffer,
+    mesh_centres,
+    mesh_good,
     saturation_from_histogram,
     smoothed_noise_gain,
     upper_rms,
@@ -99,34 +102,10 @@ def background_mesh(
     Background
     """
     img, _ = as_float(image)
-    if not (int(mesh_px) == mesh_px and mesh_px >= 8):
-        msg = f"mesh_px must be an integer >= 8 px, got {mesh_px!r}"
-        raise ValueError(msg)
     h, w = img.shape
-    m = int(min(mesh_px, max(h, w)))
-    ny, nx = -(-h // m), -(-w // m)
-    # subsample each box to ~500 pixels: enough for a 3 % rms, and m^2 / 8 times cheaper
-    step = max(1, int(round(m / 22)))
-    if mask is None and ny * m == h and nx * m == w:
-        buf = img  # no padding needed: read the frame in place
-    else:
-        buf = np.full((ny * m, nx * m), np.nan, dtype=np.float32)
-        buf[:h, :w] = img
-    if mask is not None:
-        mk = np.asarray(mask, dtype=bool)
-        if mk.shape != img.shape:
-            msg = f"mask must have the image's shape {img.shape}, got {mk.shape}"
-            raise ValueError(msg)
-        buf[:h, :w][mk] = np.nan
+    buf, m, step = mesh_buffer(img, mesh_px, mask)
     level, rms, valid_frac = _box_stats(buf, m, step, float(clip_sigma), int(n_iter), h, w)
-    good = (valid_frac >= 0.5) & np.isfinite(level) & np.isfinite(rms)
-    if not good.any():
-        msg = ("image has no usable background: every mesh box is more than half masked or "
-               "saturated")
-        raise ValueError(msg)
-    level = level.reshape(ny, nx)
-    rms = rms.reshape(ny, nx)
-    good = good.reshape(ny, nx)
+    level, rms, good = mesh_good(level, rms, valid_frac, buf.shape[0] // m, buf.shape[1] // m)
     if not good.all():
         idx = ndimage.distance_transform_edt(~good, return_distances=False, return_indices=True)
         level = level[tuple(idx)]
@@ -134,9 +113,7 @@ def background_mesh(
     if filter_size > 1:
         level = _median_filter_odd(level, int(filter_size))
         rms = _median_filter_odd(rms, int(filter_size))
-    # centres of the boxes' real pixels (the last box may be partial)
-    yc = (np.arange(ny) * m + np.minimum((np.arange(ny) + 1) * m, h) - 1) / 2.0
-    xc = (np.arange(nx) * m + np.minimum((np.arange(nx) + 1) * m, w) - 1) / 2.0
+    yc, xc = mesh_centres(m, h, w)
     level_map = _interp(level, yc, xc, h, w)
     rms_map = _interp(rms, yc, xc, h, w)
     np.maximum(rms_map, np.float32(max(float(np.median(rms)) * 1e-3, 1e-12)), out=rms_map)

@@ -398,6 +398,50 @@ def _interp(values: np.ndarray, yc, xc, h, w) -> np.ndarray:
     return out
 
 
+def mesh_buffer(img: np.ndarray, mesh_px, mask) -> tuple[np.ndarray, int, int]:
+    """The frame padded with NaN to whole ``m`` x ``m`` boxes, masked pixels NaN (read in
+    place when neither is needed); the box size ``m`` (px) and the subsampling step (px)."""
+    if not (int(mesh_px) == mesh_px and mesh_px >= 8):
+        msg = f"mesh_px must be an integer >= 8 px, got {mesh_px!r}"
+        raise ValueError(msg)
+    h, w = img.shape
+    m = int(min(mesh_px, max(h, w)))
+    ny, nx = -(-h // m), -(-w // m)
+    # subsample each box to ~500 pixels: enough for a 3 % rms, and m^2 / 8 times cheaper
+    step = max(1, int(round(m / 22)))
+    if mask is None and ny * m == h and nx * m == w:
+        buf = img  # no padding needed: read the frame in place
+    else:
+        buf = np.full((ny * m, nx * m), np.nan, dtype=np.float32)
+        buf[:h, :w] = img
+    if mask is not None:
+        mk = np.asarray(mask, dtype=bool)
+        if mk.shape != img.shape:
+            msg = f"mask must have the image's shape {img.shape}, got {mk.shape}"
+            raise ValueError(msg)
+        buf[:h, :w][mk] = np.nan
+    return buf, m, step
+
+
+def mesh_good(level, rms, valid_frac, ny: int, nx: int):
+    """The boxes' (level, rms) as (ny, nx) maps and which are usable (at least half their
+    pixels valid, finite statistics); ValueError when none is."""
+    good = (valid_frac >= 0.5) & np.isfinite(level) & np.isfinite(rms)
+    if not good.any():
+        msg = ("image has no usable background: every mesh box is more than half masked or "
+               "saturated")
+        raise ValueError(msg)
+    return level.reshape(ny, nx), rms.reshape(ny, nx), good.reshape(ny, nx)
+
+
+def mesh_centres(m: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (px) of the boxes' real pixels along y and x (the last box may be partial)."""
+    ny, nx = -(-h // m), -(-w // m)
+    yc = (np.arange(ny) * m + np.minimum((np.arange(ny) + 1) * m, h) - 1) / 2.0
+    xc = (np.arange(nx) * m + np.minimum((np.arange(nx) + 1) * m, w) - 1) / 2.0
+    return yc, xc
+
+
 def background_mesh_numpy(img, *, mesh_px: int = 64, filter_size: int = 3,
                           clip_sigma: float = 3.0, n_iter: int = 3, mask=None) -> Background:
     """:func:`~starbench.processing.background_mesh` in numpy alone (module notes).
@@ -414,38 +458,16 @@ def background_mesh_numpy(img, *, mesh_px: int = 64, filter_size: int = 3,
     Background
     """
     img = np.asarray(img, dtype=np.float32)
-    if not (int(mesh_px) == mesh_px and mesh_px >= 8):
-        msg = f"mesh_px must be an integer >= 8 px, got {mesh_px!r}"
-        raise ValueError(msg)
     h, w = img.shape
-    m = int(min(mesh_px, max(h, w)))
-    ny, nx = -(-h // m), -(-w // m)
-    step = max(1, int(round(m / 22)))
-    if mask is None and ny * m == h and nx * m == w:
-        buf = img
-    else:
-        buf = np.full((ny * m, nx * m), np.nan, dtype=np.float32)
-        buf[:h, :w] = img
-    if mask is not None:
-        mk = np.asarray(mask, dtype=bool)
-        if mk.shape != img.shape:
-            msg = f"mask must have the image's shape {img.shape}, got {mk.shape}"
-            raise ValueError(msg)
-        buf[:h, :w][mk] = np.nan
+    buf, m, step = mesh_buffer(img, mesh_px, mask)
     level, rms, valid_frac = _box_stats(buf, m, step, float(clip_sigma), int(n_iter), h, w)
-    good = (valid_frac >= 0.5) & np.isfinite(level) & np.isfinite(rms)
-    if not good.any():
-        msg = ("image has no usable background: every mesh box is more than half masked or "
-               "saturated")
-        raise ValueError(msg)
-    level, rms, good = level.reshape(ny, nx), rms.reshape(ny, nx), good.reshape(ny, nx)
+    level, rms, good = mesh_good(level, rms, valid_frac, buf.shape[0] // m, buf.shape[1] // m)
     if not good.all():
         level, rms = _nearest_fill(level, good), _nearest_fill(rms, good)
     if filter_size > 1:
         level = _median_filter_odd(level, int(filter_size))
         rms = _median_filter_odd(rms, int(filter_size))
-    yc = (np.arange(ny) * m + np.minimum((np.arange(ny) + 1) * m, h) - 1) / 2.0
-    xc = (np.arange(nx) * m + np.minimum((np.arange(nx) + 1) * m, w) - 1) / 2.0
+    yc, xc = mesh_centres(m, h, w)
     level_map = _interp(level, yc, xc, h, w)
     rms_map = _interp(rms, yc, xc, h, w)
     np.maximum(rms_map, np.float32(max(float(median(rms)) * 1e-3, 1e-12)), out=rms_map)
