@@ -153,6 +153,23 @@ PROFILE_STEP_PX = 1.0 / 256.0
 
 
 @numba.njit(cache=True, nogil=True)
+def _profile_run(pos, k0, k1, tab_g, tab_d, tab_u0, tab_inv, gv, dv):  # pragma: no cover
+    """The 1-D profile ``G(k - pos)`` and ``dG/dx`` for the pixels k0..k1 into ``gv``, ``dv``
+    (index k - k0), linearly interpolated in the tables (zero outside them)."""
+    nt = tab_g.size
+    for k in range(k0, k1 + 1):
+        f = (k - pos - tab_u0) * tab_inv
+        i = int(f)
+        if i < 0 or i >= nt - 1:
+            gv[k - k0] = 0.0
+            dv[k - k0] = 0.0
+            continue
+        a = f - i
+        gv[k - k0] = tab_g[i] + a * (tab_g[i + 1] - tab_g[i])
+        dv[k - k0] = tab_d[i] + a * (tab_d[i + 1] - tab_d[i])
+
+
+@numba.njit(cache=True, nogil=True)
 def _trail_kernel(xs, ys, wts, jac, gate, row0, col0, h, w, reach, tab_g, tab_d,
                   tab_u0, tab_inv):  # pragma: no cover
     """The unit-flux trail ``g`` (h, w) on the box at (row0, col0) and ``dg`` (p, h, w) for
@@ -171,7 +188,6 @@ def _trail_kernel(xs, ys, wts, jac, gate, row0, col0, h, w, reach, tab_g, tab_d,
     dx = np.empty(2 * m + 2)
     gy = np.empty(2 * m + 2)
     dy = np.empty(2 * m + 2)
-    nt = tab_g.size
     for t in range(n):
         x = xs[t] - col0
         y = ys[t] - row0
@@ -183,26 +199,8 @@ def _trail_kernel(xs, ys, wts, jac, gate, row0, col0, h, w, reach, tab_g, tab_d,
         r1 = min(int(math.floor(y)) + m + 1, h - 1)
         if c1 < c0 or r1 < r0:
             continue
-        for c in range(c0, c1 + 1):
-            f = (c - x - tab_u0) * tab_inv
-            i = int(f)
-            if i < 0 or i >= nt - 1:
-                gx[c - c0] = 0.0
-                dx[c - c0] = 0.0
-                continue
-            a = f - i
-            gx[c - c0] = tab_g[i] + a * (tab_g[i + 1] - tab_g[i])
-            dx[c - c0] = tab_d[i] + a * (tab_d[i + 1] - tab_d[i])
-        for r in range(r0, r1 + 1):
-            f = (r - y - tab_u0) * tab_inv
-            i = int(f)
-            if i < 0 or i >= nt - 1:
-                gy[r - r0] = 0.0
-                dy[r - r0] = 0.0
-                continue
-            a = f - i
-            gy[r - r0] = tab_g[i] + a * (tab_g[i + 1] - tab_g[i])
-            dy[r - r0] = tab_d[i] + a * (tab_d[i + 1] - tab_d[i])
+        _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
+        _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
         wt = wts[t]
         for r in range(r0, r1 + 1):
             gf = gate[r, t]
@@ -234,7 +232,6 @@ def _shift_kernel(xs, ys, wts, gate, gated, row0, col0, h, w, reach, tab_g, tab_
     dx = np.empty(2 * m + 2)
     gy = np.empty(2 * m + 2)
     dy = np.empty(2 * m + 2)
-    nt = tab_g.size
     for t in range(n):
         x = xs[t] - col0
         y = ys[t] - row0
@@ -246,26 +243,8 @@ def _shift_kernel(xs, ys, wts, gate, gated, row0, col0, h, w, reach, tab_g, tab_
         r1 = min(int(math.floor(y)) + m + 1, h - 1)
         if c1 < c0 or r1 < r0:
             continue
-        for c in range(c0, c1 + 1):
-            f = (c - x - tab_u0) * tab_inv
-            i = int(f)
-            if i < 0 or i >= nt - 1:
-                gx[c - c0] = 0.0
-                dx[c - c0] = 0.0
-                continue
-            a = f - i
-            gx[c - c0] = tab_g[i] + a * (tab_g[i + 1] - tab_g[i])
-            dx[c - c0] = tab_d[i] + a * (tab_d[i + 1] - tab_d[i])
-        for r in range(r0, r1 + 1):
-            f = (r - y - tab_u0) * tab_inv
-            i = int(f)
-            if i < 0 or i >= nt - 1:
-                gy[r - r0] = 0.0
-                dy[r - r0] = 0.0
-                continue
-            a = f - i
-            gy[r - r0] = tab_g[i] + a * (tab_g[i + 1] - tab_g[i])
-            dy[r - r0] = tab_d[i] + a * (tab_d[i + 1] - tab_d[i])
+        _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
+        _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
         wt = wts[t]
         for r in range(r0, r1 + 1):
             gf = gate[r, t] if gated else 1.0
