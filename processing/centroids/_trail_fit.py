@@ -153,6 +153,19 @@ PROFILE_STEP_PX = 1.0 / 256.0
 
 
 @numba.njit(cache=True, nogil=True)
+def _sample_box(x, y, h, w, reach, m):  # pragma: no cover
+    """The pixels (c0..c1, r0..r1) of an h x w box within ``m`` px of the sample at (x, y)
+    (box coordinates); empty (c1 < c0) when the sample lies more than ``reach`` px out."""
+    if not (x > -reach and x < w - 1 + reach and y > -reach and y < h - 1 + reach):
+        return 0, -1, 0, -1
+    c0 = max(int(math.floor(x)) - m, 0)
+    c1 = min(int(math.floor(x)) + m + 1, w - 1)
+    r0 = max(int(math.floor(y)) - m, 0)
+    r1 = min(int(math.floor(y)) + m + 1, h - 1)
+    return c0, c1, r0, r1
+
+
+@numba.njit(cache=True, nogil=True)
 def _profile_run(pos, k0, k1, tab_g, tab_d, tab_u0, tab_inv, gv, dv):  # pragma: no cover
     """The 1-D profile ``G(k - pos)`` and ``dG/dx`` for the pixels k0..k1 into ``gv``, ``dv``
     (index k - k0), linearly interpolated in the tables (zero outside them)."""
@@ -191,12 +204,7 @@ def _trail_kernel(xs, ys, wts, jac, gate, row0, col0, h, w, reach, tab_g, tab_d,
     for t in range(n):
         x = xs[t] - col0
         y = ys[t] - row0
-        if not (x > -reach and x < w - 1 + reach and y > -reach and y < h - 1 + reach):
-            continue
-        c0 = max(int(math.floor(x)) - m, 0)
-        c1 = min(int(math.floor(x)) + m + 1, w - 1)
-        r0 = max(int(math.floor(y)) - m, 0)
-        r1 = min(int(math.floor(y)) + m + 1, h - 1)
+        c0, c1, r0, r1 = _sample_box(x, y, h, w, reach, m)
         if c1 < c0 or r1 < r0:
             continue
         _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
@@ -235,12 +243,7 @@ def _shift_kernel(xs, ys, wts, gate, gated, row0, col0, h, w, reach, tab_g, tab_
     for t in range(n):
         x = xs[t] - col0
         y = ys[t] - row0
-        if not (x > -reach and x < w - 1 + reach and y > -reach and y < h - 1 + reach):
-            continue
-        c0 = max(int(math.floor(x)) - m, 0)
-        c1 = min(int(math.floor(x)) + m + 1, w - 1)
-        r0 = max(int(math.floor(y)) - m, 0)
-        r1 = min(int(math.floor(y)) + m + 1, h - 1)
+        c0, c1, r0, r1 = _sample_box(x, y, h, w, reach, m)
         if c1 < c0 or r1 < r0:
             continue
         _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
