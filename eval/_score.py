@@ -86,9 +86,17 @@ INSTANTS = ("start", "mid")
 
 @dataclass(frozen=True)
 class Score:
-    """What :func:`score` returns: ``metrics`` (one flat dict of numbers and names, the row a
-    sweep writes), ``stars`` (one row per rendered star) and ``matched`` (per detection: True
-    when it matched a rendered star)."""
+    """What :func:`score` returns; ``score_result[key]`` reads ``metrics[key]``.
+
+    Attributes
+    ----------
+    metrics : dict
+        One flat dict of numbers and names: the row a sweep writes.
+    stars : DataFrame
+        One row per rendered star (its label and how it was matched).
+    matched : ndarray of bool, shape (n_detections,)
+        Per detection: True when it matched a rendered star.
+    """
 
     metrics: dict
     stars: pd.DataFrame
@@ -99,8 +107,21 @@ class Score:
 
 
 def clean_dn(clean_e: np.ndarray, scene) -> np.ndarray:
-    """The noiseless frame in DN: what the sensor would read without noise (bias included in
-    physical mode, none in the paper's black-background mode), clipped to the ADC range."""
+    """The noiseless frame in DN: what the sensor would read without noise.
+
+    Parameters
+    ----------
+    clean_e : ndarray
+        The clean signal, e-.
+    scene : Scene
+        Its gain, bias (added in physical noise mode, none in the paper's black-background
+        mode) and ADC range.
+
+    Returns
+    -------
+    ndarray, float32
+        clean_e / gain + bias, DN, clipped to [0, adc_max_dn].
+    """
     s = scene.sensor
     bias = s.bias_dn if scene.noise.mode == "physical" else 0.0
     return np.clip(clean_e / scene.gain_e_per_dn + bias, 0.0, s.adc_max_dn).astype(np.float32)

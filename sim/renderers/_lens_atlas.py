@@ -131,14 +131,42 @@ TIME_STEP_PX = 1.0
 class LensAtlas:
     """The PSF atlas of one lens, detector and pixel geometry (module notes).
 
-    Arrays: ``radii_px`` (N,) node pinhole radii; ``wavelengths_nm`` (B,); ``offset_px``
-    (B, N) the PSF centroid's radial position minus the node's pinhole radius; ``area_mm2``
-    (B, N) the collecting area; ``rms_px`` (B, N) the rays' RMS radius about their centroid;
-    ``cells``: per node i a block (B, 3, n_r, n_t) = ``cells[box[i, 0]:][:B * 3 * n_r * n_t]``
-    with (n_r, n_t) = ``box[i, 1:3]``: per cell of side ``cell_px`` (cells of the node's own
-    bounding box) the rays' mass (a band's sum to 1), mass x tangential and mass x radial
-    position (px, from the node's pinhole point); ``reach_px``: the farthest ray from its
-    band's centroid + the spread of the bands' centroids + a cell + 1 px.
+    N nodes along the pinhole radius, B wavelength bands; built by :func:`build_atlas` (per
+    sensor: :func:`atlas_for`).
+
+    Attributes
+    ----------
+    lens_name : str
+        The traced lens's name.
+    detector_distance_mm : float
+        Last vertex to the detector, mm.
+    pixel_pitch_um : float
+        Pixel pitch, um.
+    focal_length_px : float
+        Focal length, px (node radius rho <-> field angle atan(rho / f)).
+    cell_px : tuple of float
+        The cell side of each level of cells, px (level 0 finest).
+    radii_px : ndarray, shape (N,)
+        Node pinhole radii from the principal point, px (evenly spaced from 0).
+    wavelengths_nm : ndarray, shape (B,)
+        The bands' traced wavelengths, nm.
+    offset_px : ndarray, shape (B, N)
+        The PSF centroid's radial position minus the node's pinhole radius, px (distortion
+        and lateral colour, from the trace).
+    area_mm2 : ndarray, shape (B, N)
+        The collecting area, mm^2 (:func:`collecting_area_mm2`).
+    rms_px : ndarray, shape (B, N)
+        The rays' RMS radius about their centroid, px.
+    cells : tuple of ndarray
+        Per level, the flat float32 cells of every node: node i's block (B, 3, n_r, n_t) is
+        ``cells[level][box[level][i, 0]:][:B * 3 * n_r * n_t]``, per cell the rays' mass (a
+        band's sum to 1), mass x tangential and mass x radial position (px, from the node's
+        pinhole point), over the node's own bounding box.
+    box : tuple of ndarray
+        Per level, (N, 3) int64: each node's start in ``cells`` and its (n_r, n_t).
+    reach_px : float
+        The farthest ray from its band's centroid + the spread of the bands' centroids + a
+        cell + 1 px: no PSF cell lies farther from the light centre.
     """
 
     lens_name: str
@@ -157,10 +185,25 @@ class LensAtlas:
 
     @property
     def spacing_px(self) -> float:
+        """The node spacing along the pinhole radius, px."""
         return float(self.radii_px[1] - self.radii_px[0])
 
     def node_cells(self, node: int, level: int = 0) -> np.ndarray:
-        """Node ``node``'s block of cells of side ``cell_px[level]``, (B, 3, n_r, n_t)."""
+        """Node ``node``'s block of cells of side ``cell_px[level]``.
+
+        Parameters
+        ----------
+        node : int
+            Node index along ``radii_px``.
+        level : int
+            Cell level (index into ``cell_px``).
+
+        Returns
+        -------
+        ndarray, shape (B, 3, n_r, n_t), float32
+            Per band and cell: mass, mass x tangential, mass x radial position (px); a view
+            into ``cells``.
+        """
         a, n_r, n_t = (int(v) for v in self.box[level][node])
         nb = self.wavelengths_nm.size
         return self.cells[level][a:a + nb * 3 * n_r * n_t].reshape(nb, 3, n_r, n_t)
@@ -181,30 +224,83 @@ class LensAtlas:
         return got
 
     def psf_cells(self, node: int, band_weights=None, level: int = 0) -> np.ndarray:
-        """The PSF at node ``node`` for a star whose light falls into the bands by
-        ``band_weights`` (B,) (default: the first band alone), centred on its own centroid:
-        (K, 3) of (tangential px, radial px, mass), masses summing to 1. The bands enter in
-        proportion to weight x collecting area; each cell keeps the mean position of all its
-        rays, so the centroid is the rays' (zero here) and the second moment theirs to within
-        the cells'."""
+        """The PSF at node ``node`` for a star of given band weights, centred on its centroid.
+
+        The bands enter in proportion to weight x collecting area; each cell keeps the mean
+        position of all its rays, so the centroid is the rays' (zero here) and the second
+        moment theirs to within the cells'.
+
+        Parameters
+        ----------
+        node : int
+            Node index along ``radii_px``.
+        band_weights : array_like, shape (B,), optional
+            The star's share of its photo-electrons per band (:func:`band_weights`); default
+            the first band alone.
+        level : int
+            Cell level (index into ``cell_px``).
+
+        Returns
+        -------
+        ndarray, shape (K, 3), float64
+            The occupied cells' (tangential px, radial px, mass), masses summing to 1.
+        """
         if band_weights is None:
             band_weights = np.eye(self.wavelengths_nm.size)[0]
         w = np.asarray(band_weights, dtype=float) * self.area_mm2[:, node]
         return _combine_cells(self._occupied(node, level), w / w.sum())
 
     def offset_at(self, rho_px) -> np.ndarray:
-        """Per band, the centroid's radial offset (px) at pinhole radii ``rho_px``: (B, ...)."""
+        """Per band, the PSF centroid's radial offset from the pinhole point.
+
+        Cubic (4-point Lagrange) through the nodes, odd in the signed radius.
+
+        Parameters
+        ----------
+        rho_px : array_like
+            Pinhole radii, px (clipped to the grid).
+
+        Returns
+        -------
+        ndarray, shape (B, ...)
+            The offset, px, per band and radius.
+        """
         return _cubic(self.offset_px, self.spacing_px, rho_px, odd=True)
 
     def centroid_offset(self, rho_px, band_weights) -> np.ndarray:
-        """The light centroid's radial offset (px) from the pinhole point at radii ``rho_px``
-        for a star with ``band_weights`` (B, ...; broadcast against ``rho_px``): the bands
-        weighted by their share and collecting area (the renderer's rule)."""
+        """The light centroid's radial offset from the pinhole point for a star's colour.
+
+        The bands are weighted by the star's share and their collecting area (the
+        renderer's rule).
+
+        Parameters
+        ----------
+        rho_px : array_like
+            Pinhole radii, px.
+        band_weights : array_like, shape (B, ...)
+            The star's band shares, broadcast against ``rho_px``.
+
+        Returns
+        -------
+        ndarray
+            The offset, px, shaped as ``rho_px`` broadcast with ``band_weights[0]``.
+        """
         a = self.area_at(rho_px) * np.asarray(band_weights, dtype=float)
         return (self.offset_at(rho_px) * a).sum(axis=0) / np.maximum(a.sum(axis=0), 1e-300)
 
     def area_at(self, rho_px) -> np.ndarray:
-        """Per band, the collecting area (mm^2) at pinhole radii ``rho_px``: (B, ...)."""
+        """Per band, the collecting area at pinhole radii ``rho_px``.
+
+        Parameters
+        ----------
+        rho_px : array_like
+            Pinhole radii, px (clipped to the grid).
+
+        Returns
+        -------
+        ndarray, shape (B, ...)
+            The area, mm^2 (cubic through the nodes).
+        """
         return _cubic(self.area_mm2, self.spacing_px, rho_px)
 
 
@@ -268,8 +364,40 @@ def _node_rays(lens, field_deg, wavelength_nm, det_mm, pitch_mm, rays_across):
 def build_atlas(lens, *, detector_distance_mm: float, pixel_pitch_um: float,
                 focal_length_px: float, radii_px, wavelengths_nm, rays_across: int = RAYS_ACROSS,
                 cell_px=(CELL_PX, COARSE_CELL_PX)) -> LensAtlas:
-    """Trace ``lens`` at every node radius and wavelength into a :class:`LensAtlas` (disk-cached:
-    the same prescription, detector, geometry, grid and wavelengths are traced once)."""
+    """Trace ``lens`` at every node radius and wavelength into a :class:`LensAtlas`.
+
+    Disk-cached: the same prescription, detector, geometry, grid and wavelengths are traced
+    once.
+
+    Parameters
+    ----------
+    lens : Lens
+        The prescription (``starbench.scenes.Lens``).
+    detector_distance_mm : float
+        Last vertex to the detector, mm.
+    pixel_pitch_um : float
+        Pixel pitch, um.
+    focal_length_px : float
+        Focal length, px: node radius rho is traced at field angle atan(rho / f).
+    radii_px : array_like, shape (N,)
+        Node pinhole radii, px, evenly spaced from 0.
+    wavelengths_nm : array_like, shape (B,)
+        The bands' wavelengths, nm.
+    rays_across : int
+        Lattice rays across the entrance pupil per node (``spot_rays``).
+    cell_px : float or tuple of float
+        The cell side of each level, px, each within (0, 1].
+
+    Returns
+    -------
+    LensAtlas
+        The atlas.
+
+    Raises
+    ------
+    ValueError
+        A cell side outside (0, 1] px.
+    """
     radii = np.asarray(radii_px, dtype=float)
     wls = np.atleast_1d(np.asarray(wavelengths_nm, dtype=float))
     pitch_mm = pixel_pitch_um * 1e-3
@@ -323,14 +451,39 @@ def build_atlas(lens, *, detector_distance_mm: float, pixel_pitch_um: float,
 
 def collecting_area_mm2(lens, field_deg: float, wavelength_nm: float, *,
                         azimuths: int = AREA_AZIMUTHS, steps: int = 36) -> float:
-    """The lens's collecting area for a star at ``field_deg`` (mm^2): cos(theta) x the area,
-    on the sequential trace's launch plane, of the collimated beam that passes every
-    aperture (what ``spot_rays`` counts on its lattice, without the lattice's counting
-    noise). The footprint's boundary r(phi) is found by bisection along ``azimuths`` rays
-    from the real chief ray's launch point (the footprint, an intersection of the apertures'
-    images, is taken as star-shaped about it), its area by the trapezoid rule on
-    r(phi)^2 / 2 (periodic: spectrally accurate away from the corners where two apertures'
-    edges meet)."""
+    """The lens's collecting area for a star at ``field_deg``.
+
+    cos(theta) x the area, on the sequential trace's launch plane, of the collimated beam
+    that passes every aperture (what ``spot_rays`` counts on its lattice, without the
+    lattice's counting noise). The footprint's boundary r(phi) is found by bisection along
+    ``azimuths`` rays from the real chief ray's launch point (the footprint, an intersection
+    of the apertures' images, is taken as star-shaped about it), its area by the trapezoid
+    rule on r(phi)^2 / 2 (periodic: spectrally accurate away from the corners where two
+    apertures' edges meet).
+
+    Parameters
+    ----------
+    lens : Lens
+        The prescription.
+    field_deg : float
+        Field angle of the star, deg.
+    wavelength_nm : float
+        Wavelength, nm.
+    azimuths : int
+        Directions of the boundary search.
+    steps : int
+        Bisection steps per direction.
+
+    Returns
+    -------
+    float
+        The collecting area, mm^2.
+
+    Raises
+    ------
+    ValueError
+        The chief ray itself is vignetted at ``field_deg``.
+    """
     cv = np.array([q.curvature_per_mm for q in lens.surfaces])
     sd = np.array([q.semi_diameter_mm for q in lens.surfaces])
     arr = (cv, lens.vertex_z_mm(), sd, lens.indices(float(wavelength_nm)))
@@ -403,12 +556,26 @@ def _response(sensor):
 
 
 def spectral_bands(sensor, n_bands: int = N_BANDS) -> tuple[np.ndarray, np.ndarray]:
-    """(wavelengths_nm (B,), edges_nm (B + 1,)): the bands a star's light is traced in.
+    """The bands a star's light is traced in.
 
     ``sensor.wavelength_nm`` set: that one wavelength (edges NaN). A sensor without spectral
     curves: its ``psf_wavelength_nm``. Otherwise ``n_bands`` bands of the response QE x
     transmission holding equal shares of an A0V star's photo-electrons, each traced at its
     A0V-weighted mean wavelength.
+
+    Parameters
+    ----------
+    sensor : Sensor
+        The sensor (its wavelength, spectral curves).
+    n_bands : int
+        Bands when the sensor has spectral curves.
+
+    Returns
+    -------
+    wavelengths_nm : ndarray, shape (B,)
+        Each band's traced wavelength, nm.
+    edges_nm : ndarray, shape (B + 1,)
+        The bands' edges, nm (two NaN for a single wavelength).
     """
     if sensor.wavelength_nm is not None:
         return np.array([float(sensor.wavelength_nm)]), np.array([np.nan, np.nan])
@@ -430,8 +597,22 @@ def spectral_bands(sensor, n_bands: int = N_BANDS) -> tuple[np.ndarray, np.ndarr
 
 
 def band_weights(sensor, bv_mag, edges_nm) -> np.ndarray:
-    """(n, B): each star's share of its photo-electrons in each band (rows sum to 1); B-V NaN:
-    the sensor's ``default_bv_mag``."""
+    """Each star's share of its photo-electrons in each band (blackbody at T(B-V)).
+
+    Parameters
+    ----------
+    sensor : Sensor
+        The sensor (spectral response, ``default_bv_mag`` for a NaN colour).
+    bv_mag : array_like, shape (n,)
+        The stars' B-V colours, mag (clipped to ``scenes.BV_RANGE``).
+    edges_nm : array_like, shape (B + 1,)
+        Band edges, nm, from :func:`spectral_bands`.
+
+    Returns
+    -------
+    ndarray, shape (n, B)
+        The shares; rows sum to 1 (a single band: all ones).
+    """
     bv = np.atleast_1d(np.asarray(bv_mag, dtype=float))
     bv = np.where(np.isnan(bv), sensor.default_bv_mag, bv)
     if len(edges_nm) == 2 and np.isnan(edges_nm[0]):
@@ -464,8 +645,26 @@ def _atlas_cached(lens, det, pitch, f_px, radii, wls) -> LensAtlas:
 
 
 def atlas_for(sensor) -> LensAtlas:
-    """The atlas of ``sensor``'s traced lens (``optics = "lens:<name>"``), built once per
-    process and cached on disk."""
+    """The atlas of ``sensor``'s traced lens, built once per process and cached on disk.
+
+    Nodes every ``NODE_SPACING_PX`` to ``GRID_MARGIN_PX`` past the frame's corner, the
+    detector at best focus + ``defocus_um``, the bands of :func:`spectral_bands`.
+
+    Parameters
+    ----------
+    sensor : Sensor
+        A sensor with ``optics = "lens:<name>"``.
+
+    Returns
+    -------
+    LensAtlas
+        The atlas.
+
+    Raises
+    ------
+    ValueError
+        The sensor has no traced lens.
+    """
     lens = sensor.lens
     if lens is None:
         msg = f"atlas_for needs optics = 'lens:<name>', got optics={sensor.optics!r}"
@@ -480,25 +679,58 @@ def atlas_for(sensor) -> LensAtlas:
 
 
 def blend_weight(rho_px, spacing_px: float, node) -> np.ndarray:
-    """Weight of node ``node + 1`` in the PSF at pinhole radius ``rho_px`` (linear in rho; in
-    the first interval linear in rho^2, as the spot's second moment grows near the axis)."""
+    """Weight of node ``node + 1`` in the PSF blended between nodes ``node`` and ``node + 1``.
+
+    Linear in rho; in the first interval linear in rho^2, as the spot's second moment grows
+    near the axis.
+
+    Parameters
+    ----------
+    rho_px : array_like
+        Pinhole radii, px.
+    spacing_px : float
+        Node spacing, px.
+    node : array_like of int
+        The lower node of each radius.
+
+    Returns
+    -------
+    ndarray
+        Weights in [0, 1].
+    """
     u = np.clip(np.asarray(rho_px, dtype=float) / spacing_px - node, 0.0, 1.0)
     return np.where(node == 0, u * u, u)
 
 
 def trail_strips(cells, cos_a: float, sin_a: float, along_y: bool,
                  cross_px: float) -> np.ndarray:
-    """A long trail's cells at one node and azimuth: the fine cells ``cells`` (K, 3) of
-    (tangential, radial, mass) turned so that their radial axis is (cos_a, sin_a), in pixel
-    axes, merged into strips 1 px long along the track's main pixel axis (``along_y``: y) and
-    ``cross_px`` wide across it, each keeping its mass and its cells' mean position. Returns
-    (K', 3) of (y, x, mass) offsets from the light centre (the kernel's (t, r) with cos = 1,
-    sin = 0).
+    """A long trail's cells at one node and azimuth, merged into strips.
 
-    Why: the track sweeps the PSF along that axis, averaging its sub-pixel phase there (the
-    1 px cloud-in-cell tent does the same in one sample); across it the phase stays nearly
-    fixed over the trail, and the rays' pixel image keeps its sub-pixel-phase bias, which
-    the strips' ``cross_px`` resolution renders (1 px cells leave it out)."""
+    The fine cells, turned so that their radial axis is (cos_a, sin_a) in pixel axes, are
+    merged into strips 1 px long along the track's main pixel axis and ``cross_px`` wide
+    across it, each keeping its mass and its cells' mean position. Why: the track sweeps the
+    PSF along that axis, averaging its sub-pixel phase there (the 1 px cloud-in-cell tent
+    does the same in one sample); across it the phase stays nearly fixed over the trail, and
+    the rays' pixel image keeps its sub-pixel-phase bias, which the strips' ``cross_px``
+    resolution renders (1 px cells leave it out).
+
+    Parameters
+    ----------
+    cells : array_like, shape (K, 3)
+        (tangential px, radial px, mass), as :meth:`LensAtlas.psf_cells`.
+    cos_a, sin_a : float
+        The direction of the PSF's radial axis in pixel axes (x, y).
+    along_y : bool
+        The track's main pixel axis is y (else x).
+    cross_px : float
+        Strip width across the track, px.
+
+    Returns
+    -------
+    ndarray, shape (K', 3)
+        (y, x, mass) offsets from the light centre, px (the kernel's (t, r) with cos = 1,
+        sin = 0).
+    """
     return _strips(np.ascontiguousarray(cells, dtype=np.float64), float(cos_a), float(sin_a),
                    bool(along_y), float(cross_px))
 
@@ -546,10 +778,24 @@ def _strips(cells, cos_a, sin_a, along_y, cross_px):  # pragma: no cover
 
 
 def dithered(frac, star_idx) -> np.ndarray:
-    """0 or 1 per sample in place of the blend weights ``frac`` along each star's track
-    (samples grouped by ``star_idx``), by error diffusion: over any run of a star's samples
-    the ones sum to the weights' sum within 1/2. A long trail then lays one node's PSF per
-    sample (half the work) and the blend in its time average."""
+    """Blend weights along each star's track replaced by 0 or 1, by error diffusion.
+
+    Over any run of a star's samples the ones sum to the weights' sum within 1/2: a long
+    trail then lays one node's PSF per sample (half the work) and the blend in its time
+    average.
+
+    Parameters
+    ----------
+    frac : ndarray, shape (k,)
+        Blend weights in [0, 1], samples grouped by star.
+    star_idx : ndarray, shape (k,)
+        Each sample's star (contiguous runs).
+
+    Returns
+    -------
+    ndarray, shape (k,)
+        0.0 or 1.0 per sample.
+    """
     c = np.cumsum(frac)
     start = np.flatnonzero(np.r_[True, star_idx[1:] != star_idx[:-1]])
     first = np.repeat(c[start] - frac[start], np.diff(np.r_[start, len(frac)]))
@@ -559,9 +805,28 @@ def dithered(frac, star_idx) -> np.ndarray:
 
 def star_point_sets(atlas: LensAtlas, weights: np.ndarray, node_lo: np.ndarray,
                     node_hi: np.ndarray, level: np.ndarray):
-    """Each star's PSF (:meth:`LensAtlas.psf_cells` with its band weights, cells of level
-    ``level[s]``) at its nodes node_lo..node_hi: (points (P, 3), start (S,), count (S,), base
-    (n,)), set base[s] + (i - node_lo[s]) being star s at node i."""
+    """Each star's PSF at each of its nodes, packed as point sets for :func:`splat_cells`.
+
+    Parameters
+    ----------
+    atlas : LensAtlas
+        The atlas.
+    weights : ndarray, shape (n, B)
+        The stars' band weights.
+    node_lo, node_hi : ndarray of int, shape (n,)
+        The first and last node each star's track reaches.
+    level : ndarray of int, shape (n,)
+        Each star's cell level.
+
+    Returns
+    -------
+    points : ndarray, shape (P, 3)
+        All sets' (tangential px, radial px, mass) (:meth:`LensAtlas.psf_cells`).
+    start, count : ndarray of int64, shape (S,)
+        Each set's first row in ``points`` and its length.
+    base : ndarray of int64, shape (n,)
+        Set ``base[s] + (i - node_lo[s])`` is star s at node i.
+    """
     sets = []
     base = np.zeros(len(weights), dtype=np.int64)
     memo = {}
@@ -583,7 +848,9 @@ def star_point_sets(atlas: LensAtlas, weights: np.ndarray, node_lo: np.ndarray,
 def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, set_start,
                 set_count, star_cell_x, star_cell_y, reach_px, deposited, moments, ts, half_dt,
                 rate_s_px, first_row, exposure_s):  # pragma: no cover
-    """For each sample k: the cells of point set ``set_a[k]`` (weight 1 - frac_b[k]) and
+    """Lay each time sample's PSF cells on the image, in place (numba).
+
+    For each sample k: the cells of point set ``set_a[k]`` (weight 1 - frac_b[k]) and
     ``set_a[k] + 1`` (weight frac_b[k]), turned so that their radial axis is (cosp, sinp), laid
     around (xc, yc) as rectangles of ``star_cell_x[star[k]]`` x ``star_cell_y[star[k]]``
     (each <= 1 px) integrated over the pixels (pixel (i, j) spans [j - 1/2, j + 1/2) x
@@ -594,7 +861,35 @@ def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, 
     ``moments[s]``: (sum v, sum v x, sum v y) of every deposit over the pixels' centres, in
     the frame or not (the pixel image's centroid). Rolling read-out (``ts`` not empty): a
     row's share is multiplied by the fraction of the sample's interval [ts[k] - half_dt[k],
-    ts[k] + half_dt[k]] during which that row is open (``row_gate``)."""
+    ts[k] + half_dt[k]] during which that row is open (``row_gate``).
+
+    Parameters
+    ----------
+    image : ndarray, shape (h, w), float64
+        The frame, e-, added to.
+    xc, yc, cosp, sinp, wk : ndarray, shape (k,)
+        Per sample: light centre (px), the radial axis's direction, the sample's e-.
+    set_a, frac_b, star : ndarray, shape (k,)
+        Per sample: the lower node's point set, the upper node's blend weight, the star.
+    pt, pr, pm : ndarray, shape (P,)
+        The point sets' tangential, radial offsets (px) and masses
+        (:func:`star_point_sets`).
+    set_start, set_count : ndarray of int64, shape (S,)
+        Each point set's first point and length.
+    star_cell_x, star_cell_y : ndarray, shape (n,)
+        Each star's cell sides, px.
+    reach_px : float
+        The farthest cell from the light centre, px.
+    deposited : ndarray, shape (n,)
+        Added to: each star's e- landed in the frame.
+    moments : ndarray, shape (n, 3)
+        Added to: each star's (sum v, sum v x, sum v y) over every deposit.
+    ts, half_dt : ndarray, shape (k,) or (0,)
+        Rolling read-out: each sample's time and half interval, s; empty for a global
+        shutter.
+    rate_s_px, first_row, exposure_s : float
+        The rows' read-out rate (s per row), the first row's index and the exposure, s.
+    """
     rolling = ts.shape[0] > 0
     h, w = image.shape
     for k in range(xc.shape[0]):
@@ -683,8 +978,38 @@ def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, 
 
 def render_lens(scene, stars=None, *, catalog=None, time_step_px: float | None = None,
                 fine: bool | None = None, seed: int | None = None):
-    """The analytic renderer through ``scene``'s traced lens (module notes): clean frame (e-)
-    and labels, as :func:`~starbench.sim.renderers._analytic.render_analytic` returns them."""
+    """Render the clean frame (e-) and labels of ``scene`` through its traced lens's atlas.
+
+    The analytic renderer's path for ``optics = "lens:<name>"`` (module notes).
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene; its sensor has a traced lens and no Brown-Conrady distortion.
+    stars : DataFrame, optional
+        Catalogue rows; default: ``field_stars(scene, catalog=catalog)``.
+    catalog : optional
+        The catalogue ``field_stars`` queries when ``stars`` is not given.
+    time_step_px : float, optional
+        Largest focal-plane step between time samples of a long trail, px (default
+        :data:`TIME_STEP_PX`; short tracks step by a fine cell).
+    fine : bool, optional
+        None: fine cells for tracks shorter than ``FINE_TRAIL_PX``, strips for longer ones;
+        True: fine cells for every star; False: 1 px cells (no sub-pixel-phase bias).
+    seed : int, optional
+        Recorded in the metadata (the clean frame is deterministic).
+
+    Returns
+    -------
+    Frame
+        The clean signal (e-), the labels and the metadata (``meta["optics"]`` describes
+        the atlas).
+
+    Raises
+    ------
+    ValueError
+        Brown-Conrady distortion set on a traced lens, or ``time_step_px`` not > 0.
+    """
     from .._kernels import NO_DISTORTION
     from ..labels._frame_meta import frame_meta
     from ..labels._labels import label_table, peak_pixels
