@@ -117,8 +117,19 @@ MAX_TILE_PX = 256
 
 
 class TrailTemplate:
-    """A trail template: ``kernel`` (sum 1, float64), ``origin_rc`` (row, col of the star's
-    mid-exposure position) and ``centroid_offset_px`` (dx, dy of the light centre from it)."""
+    """A trail template (:func:`trail_template`).
+
+    Attributes
+    ----------
+    kernel : ndarray, float64
+        The pixel-integrated trail, sum 1 (sum 0 with a background margin).
+    origin_rc : (int, int)
+        Row, col in ``kernel`` of the star's mid-exposure position.
+    centroid_offset_px : (float, float)
+        dx, dy of the light centre from the mid-exposure position, px.
+    length_px : float
+        The trail's length, px.
+    """
 
     __slots__ = ("kernel", "origin_rc", "centroid_offset_px", "length_px")
 
@@ -145,7 +156,29 @@ def trail_template(blur: MotionBlur, x_px: float, y_px: float, *, psf_sigma_px: 
     :meth:`MotionBlur.psf_at`) convolved with a Gaussian optical PSF of ``psf_sigma_px``,
     pixel-integrated (:func:`motion_psf`'s ``psf_sigma_px``), normalised to sum 1. With
     ``background_margin_px`` = m > 0 the kernel is padded by m and its mean over the padded
-    box is subtracted (sum 0: the least-squares fit of a template plus a local constant)."""
+    box is subtracted (sum 0: the least-squares fit of a template plus a local constant).
+
+    Parameters
+    ----------
+    blur : MotionBlur
+        The sensor motion over the exposure.
+    x_px, y_px : float
+        The star's mid-exposure position, px.
+    psf_sigma_px : float
+        Gaussian optical PSF sigma, px (>= 0).
+    background_margin_px : int
+        Padding m of the zero-sum kernel, px (0: no background term).
+
+    Returns
+    -------
+    TrailTemplate
+        The kernel, its origin and the light centre's offset.
+
+    Raises
+    ------
+    ValueError
+        ``psf_sigma_px`` negative or not finite.
+    """
     if not (math.isfinite(psf_sigma_px) and psf_sigma_px >= 0):
         msg = f"psf_sigma_px must be >= 0 px, got {psf_sigma_px!r}"
         raise ValueError(msg)
@@ -203,8 +236,21 @@ def position_sigma_px(snr, length_px, psf_sigma_px: float) -> np.ndarray:
 
 
 def gradient_covariance(kernel) -> np.ndarray:
-    """Lambda (2x2, per px^2; order y, x) of the matched-filter output of white noise: the
-    covariance of its gradient, ``sum(grad K grad K^T) / sum(K^2)`` (central differences)."""
+    """Lambda, the gradient covariance of the normalised matched filter's output on white noise.
+
+    ``sum(grad K grad K^T) / sum(K^2)`` (central differences): with the area it sets the
+    Euler-characteristic count of noise excursions (:func:`expected_false_alarms`).
+
+    Parameters
+    ----------
+    kernel : ndarray, 2-D
+        The template kernel K.
+
+    Returns
+    -------
+    ndarray, shape (2, 2)
+        Lambda, per px^2, order (y, x).
+    """
     k = np.pad(np.asarray(kernel, dtype=float), 1)
     gy, gx = np.gradient(k)
     s = float(np.sum(k * k))
@@ -213,8 +259,25 @@ def gradient_covariance(kernel) -> np.ndarray:
 
 
 def expected_false_alarms(threshold: float, area_px: float, kernel) -> float:
-    """Expected number of noise excursions of the normalised matched filter above
-    ``threshold`` over ``area_px`` (the 2-D Euler-characteristic density, module notes)."""
+    """Expected number of noise excursions of the normalised matched filter above a threshold.
+
+    The 2-D Euler-characteristic density of a Gaussian field (module notes) over the tested
+    area.
+
+    Parameters
+    ----------
+    threshold : float
+        Threshold on the normalised filter output (sigma units).
+    area_px : float
+        Tested area, px^2.
+    kernel : ndarray, 2-D
+        The template kernel (its :func:`gradient_covariance`).
+
+    Returns
+    -------
+    float
+        The expected count per frame.
+    """
     lam = gradient_covariance(kernel)
     u = float(threshold)
     return float(area_px * math.sqrt(max(np.linalg.det(lam), 0.0)) / (2 * math.pi) ** 1.5
@@ -261,7 +324,20 @@ def tile_size_px(blur: MotionBlur, shape) -> int:
     """Tile side (px, a power of 2 within MIN_TILE_PX..MAX_TILE_PX) such that half a tile
     away from its centre each coordinate of the template's end points moves by at most
     :data:`TILE_MISMATCH_PX`, the rate of change taken between the frame centre and its
-    corners (the largest for roll and for the projection off axis) as if linear."""
+    corners (the largest for roll and for the projection off axis) as if linear.
+
+    Parameters
+    ----------
+    blur : MotionBlur
+        The sensor motion.
+    shape : (int, int)
+        Frame (H, W).
+
+    Returns
+    -------
+    int
+        The tile side, px.
+    """
     h, w = shape
     cx, cy = blur.principal_point_px
     e0 = _end_points(blur, cx, cy)
@@ -276,8 +352,24 @@ def tile_size_px(blur: MotionBlur, shape) -> int:
 
 
 def matched_filter(residual, template: TrailTemplate, *, workers=None) -> np.ndarray:
-    """``C(p) = sum_k K[k] r(p - origin + k)`` over the whole frame (zero outside it): the
-    correlation of ``residual`` with the template placed with its origin at p (float64)."""
+    """The correlation of ``residual`` with the template placed with its origin at each pixel.
+
+    ``C(p) = sum_k K[k] r(p - origin + k)`` over the whole frame (zero outside it), by FFT.
+
+    Parameters
+    ----------
+    residual : ndarray, 2-D
+        The background-subtracted frame.
+    template : TrailTemplate
+        The template.
+    workers : int, optional
+        FFT worker threads (``scipy.fft``).
+
+    Returns
+    -------
+    ndarray, float64
+        C, the frame's shape.
+    """
     from scipy.signal import fftconvolve
 
     r = np.asarray(residual, dtype=np.float64)
@@ -463,7 +555,8 @@ def rate_grid_rad_s(blur: MotionBlur, shape) -> np.ndarray:
 
     Returns
     -------
-    ndarray (3,)
+    ndarray, shape (3,)
+        The step about x, y, z, rad/s.
     """
     h, w = shape
     cx, cy = blur.principal_point_px
@@ -487,6 +580,7 @@ def grid_rate(blur: MotionBlur, shape) -> MotionBlur:
     Returns
     -------
     MotionBlur
+        A copy of ``blur`` with the rounded rate.
     """
     import dataclasses
 
