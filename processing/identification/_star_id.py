@@ -96,6 +96,14 @@ class TrackingPrior:
     dt_s: float = 0.0
 
     def predicted(self) -> np.ndarray:
+        """The attitude now: the previous one turned by the sensor's rotation over ``dt_s``.
+
+        Returns
+        -------
+        ndarray, shape (3, 3)
+            ``R(-omega dt) A``: a fixed reference vector seen from a sensor turning at omega
+            turns by -omega dt in the sensor frame.
+        """
         from scipy.spatial.transform import Rotation
 
         w = np.asarray(self.omega_rad_s, dtype=float).reshape(3)
@@ -157,11 +165,24 @@ class Identification:
 
     @property
     def n_identified(self) -> int:
+        """The number of identified detections."""
         return int(self.detection_index.size)
 
 
 @lru_cache(maxsize=8)
 def index_combos(n: int) -> np.ndarray:
+    """Every 4-subset of the n brightest detections, in lexicographic order (memoised).
+
+    Parameters
+    ----------
+    n : int
+        Detections the patterns are drawn from.
+
+    Returns
+    -------
+    ndarray of int64, shape (C(n, 4), 4)
+        Detection indices, each row ascending.
+    """
     import itertools
 
     return np.array(list(itertools.combinations(range(n), 4)), dtype=np.int64).reshape(-1, 4)
@@ -200,7 +221,22 @@ def binomial_sf(k: int, m: int, p: float) -> float:
     ``C(m, i) p^i (1 - p)^(m - i)``, i = k..m, each from log-gamma (no scipy on the solve
     path: scipy.special costs a process 0.2 s of import; m is at most a few hundred
     detections). Positive terms only, so the tiny tails the verification meets (1e-100)
-    keep their relative precision."""
+    keep their relative precision.
+
+    Parameters
+    ----------
+    k : int
+        Successes at least.
+    m : int
+        Trials.
+    p : float
+        Success probability per trial.
+
+    Returns
+    -------
+    float
+        The tail probability, in [0, 1].
+    """
     k, m = int(k), int(m)
     if k <= 0:
         return 1.0
@@ -560,9 +596,29 @@ def identify(xy_px, flux, database, *, width_px: int, height_px: int, focal_leng
 
 
 def blended(database, stars, matrix, f_px, blend_px: float) -> np.ndarray:
-    """Stars with another catalogue star within ``blend_px`` that is at most 2.5 mag fainter
-    (flux ratio 10): their centroids are pulled by the neighbour, so the attitude leaves them
-    out (they stay identified)."""
+    """Which stars have a catalogue neighbour close and bright enough to pull their centroids.
+
+    A neighbour within ``blend_px`` that is at most 2.5 mag fainter (flux ratio 10) pulls
+    the centroid, so the attitude leaves such stars out (they stay identified).
+
+    Parameters
+    ----------
+    database : PatternDatabase
+        The catalogue (``star_xyz``, ``star_v_mag``).
+    stars : array_like of int, shape (k,)
+        Database rows of the identified stars.
+    matrix : ndarray, shape (3, 3)
+        The attitude (unused by the angular test).
+    f_px : float
+        Focal length, px (turns ``blend_px`` into an angle).
+    blend_px : float
+        Blend radius, px.
+
+    Returns
+    -------
+    ndarray of bool, shape (k,)
+        True for a blended star.
+    """
     stars = np.asarray(stars, dtype=np.int64)
     if stars.size == 0:
         return np.zeros(0, bool)
@@ -585,8 +641,32 @@ def robust_solve(body, ref, weights, used, f_px, *, reject_sigma: float = REJECT
     residual exceeds ``reject_sigma`` of its own sigma (``weights`` = 1/sigma_px^2; a robust
     scale of the residuals when None), drop the stars above max(reject_sigma, half the largest
     normalised residual) and solve again (one bad star biases the others' residuals, so only
-    the worst go each pass); at least half of the stars first used are kept. Returns
-    (solution, used mask)."""
+    the worst go each pass); at least half of the stars first used are kept.
+
+    Parameters
+    ----------
+    body : array_like, shape (n, 3)
+        Sensor-frame directions of the detections (normalised here).
+    ref : array_like, shape (n, 3)
+        Their catalogue unit vectors.
+    weights : array_like, shape (n,), or None
+        1 / sigma_px^2 per star; None: a robust scale of the residuals.
+    used : array_like of bool, shape (n,)
+        The stars solved with at first.
+    f_px : float
+        Focal length, px (residual angles to px).
+    reject_sigma : float
+        Rejection threshold, in each star's own sigma.
+    max_passes : int
+        Solve-and-reject passes at most.
+
+    Returns
+    -------
+    solution : AttitudeSolution
+        The last weighted Wahba solution.
+    used : ndarray of bool, shape (n,)
+        The stars it used.
+    """
     used = np.asarray(used, bool).copy()
     n_min = int(math.ceil(0.5 * used.sum()))
     body = np.asarray(body, float)
@@ -805,7 +885,24 @@ COMPACT_TRAIL_PX = 1.5
 def longest_trail_px(omega_rad_s, exposure_s: float, focal_length_px: float, width_px: int,
                      height_px: int) -> float:
     """Longest trail (px) of a rate over the frame: ``f |omega_xy| T`` at the boresight plus
-    ``r |omega_z| T`` at the corner radius r (an upper bound for the small-angle track)."""
+    ``r |omega_z| T`` at the corner radius r (an upper bound for the small-angle track).
+
+    Parameters
+    ----------
+    omega_rad_s : array_like, shape (3,)
+        Angular rate, rad/s, sensor frame.
+    exposure_s : float
+        Exposure, s.
+    focal_length_px : float
+        Focal length, px.
+    width_px, height_px : int
+        Frame size, px.
+
+    Returns
+    -------
+    float
+        The bound, px.
+    """
     w = np.asarray(omega_rad_s, float).reshape(3)
     r = math.hypot(width_px / 2.0, height_px / 2.0)
     return float(exposure_s) * (float(focal_length_px) * math.hypot(w[0], w[1])
@@ -822,7 +919,20 @@ def saturation_mask(image, saturation) -> np.ndarray | None:
     """Pixels within :data:`SATURATION_MARGIN_PX` (a square) of a saturated one, or None.
 
     The boxes are painted one by one when there are few saturated pixels (the stuck hot pixels
-    of an 8-bit copy: tens), the frame's maximum filter otherwise."""
+    of an 8-bit copy: tens), the frame's maximum filter otherwise.
+
+    Parameters
+    ----------
+    image : ndarray, 2-D
+        The frame.
+    saturation : float or None
+        The saturation level, in the frame's units; None: no mask.
+
+    Returns
+    -------
+    ndarray of bool or None
+        The mask (the frame's shape), or None when nothing is saturated.
+    """
     if saturation is None:
         return None
     sy, sx = np.divmod(np.flatnonzero(image >= saturation), image.shape[1])
@@ -872,7 +982,18 @@ def _n_rows(det) -> int:
 def elongated(det) -> np.ndarray:
     """Mask over ``det``'s rows: bounding box at least :data:`ELONGATED_MIN_PX` long and
     :data:`ELONGATED_RATIO` times longer than wide, or filled to at most :data:`BLUR_FILL` (a
-    diagonal trail)."""
+    diagonal trail).
+
+    Parameters
+    ----------
+    det : DataFrame or dict of arrays
+        Detections with ``x_min, x_max, y_min, y_max`` (px) and ``area_px``.
+
+    Returns
+    -------
+    ndarray of bool
+        One per detection.
+    """
     wx = _col(det, "x_max") - _col(det, "x_min") + 1
     wy = _col(det, "y_max") - _col(det, "y_min") + 1
     long, short = np.maximum(wx, wy), np.minimum(wx, wy)
@@ -886,7 +1007,18 @@ def looks_blurred(det) -> bool:
     :func:`elongated`. A static star of this optics is round: a frame of noise, hot pixels and
     round stars skips the rate estimate (and its cost) altogether. (A peak-sharpness test does
     not help: a long trail's brightest pixel is a noise peak along it, 0.18 of it in its
-    neighbours' mean.)"""
+    neighbours' mean.)
+
+    Parameters
+    ----------
+    det : DataFrame or dict of arrays
+        Static detections with ``flux`` and the columns :func:`elongated` reads.
+
+    Returns
+    -------
+    bool
+        True when the frame looks blurred.
+    """
     if _n_rows(det) < 4:
         return False
     top = _rows(det, np.argsort(-_col(det, "flux"), kind="stable")[:30])
