@@ -123,6 +123,27 @@ def read_image(path) -> tuple:
     over R, G, B; a stack of planes keeps the first. Non-finite pixels are set to the median
     of the others. Refused: empty or unreadable files (OSError, naming the file), sides under
     :data:`MIN_SIDE_PX`, more than :data:`MAX_PIXELS` pixels, non-numeric pixels (ValueError).
+
+    Parameters
+    ----------
+    path : str or Path
+        The image file (``.exr``, ``.fits``/``.fit``/``.fts``, ``.png``, ``.tif``/``.tiff``).
+
+    Returns
+    -------
+    image : ndarray, 2-D
+        The grey frame, in the file's units.
+    meta : dict
+        The EXR's starbench metadata (its ``scene``), else empty.
+
+    Raises
+    ------
+    ValueError
+        An unknown suffix, a refused size or non-numeric pixels.
+    FileNotFoundError
+        No such file.
+    OSError
+        A folder, an empty or an unreadable file.
     """
     import numpy as np
 
@@ -206,8 +227,23 @@ def _to_grey(p: Path, img):
 
 
 def parse_omega(text: str) -> tuple[float, float, float]:
-    """``WX,WY,WZ`` in deg/s (sensor frame) -> a tuple, each finite and within
-    +-:data:`MAX_OMEGA_DEG_S`."""
+    """Parse ``--omega-deg-s WX,WY,WZ``.
+
+    Parameters
+    ----------
+    text : str
+        Three comma-separated rates, deg/s, sensor frame.
+
+    Returns
+    -------
+    tuple of float
+        (wx, wy, wz), deg/s.
+
+    Raises
+    ------
+    ValueError
+        Not three numbers, or one not finite or beyond +-:data:`MAX_OMEGA_DEG_S`.
+    """
     parts = [t.strip() for t in str(text).split(",")]
     try:
         vals = [float(t) for t in parts]
@@ -221,7 +257,22 @@ def parse_omega(text: str) -> tuple[float, float, float]:
 
 
 def no_match_reason(info: dict, n_detections: int, parity) -> str:
-    """Why a solve found no match, from the identification's counters."""
+    """Why a solve found no match, from the identification's counters.
+
+    Parameters
+    ----------
+    info : dict
+        ``Identification.info`` (``queries``, ``candidates``, ``pattern_fits``).
+    n_detections : int
+        Detections the solve had.
+    parity : int or None
+        The parity tried (+1 adds a hint about mirrored images).
+
+    Returns
+    -------
+    str
+        One sentence for the result's ``reason``.
+    """
     if n_detections < 4:
         return f"too few detections ({n_detections}; a 4-star pattern needs 4)"
     if info.get("queries", 0) == 0:
@@ -267,7 +318,55 @@ def solve_file(path, *, fov_deg=None, fov_max_error_deg=None, pixel_aspect=1.0,
                mag_limit=None, catalog=None, parity="+1", saturation=None,
                omega_deg_s=None, exposure_s=None, blind="auto", wcs_out=None,
                fits_out=None, distortion=None) -> dict:
-    """The ``starbench solve`` result object of one image file (module notes)."""
+    """The ``starbench solve`` result object of one image file (module notes).
+
+    The options are the command's (``starbench solve --help``); ``None`` takes the value
+    from the EXR's scene where it has one.
+
+    Parameters
+    ----------
+    path : str or Path
+        The image (:func:`read_image`).
+    fov_deg : float, optional
+        Field of view along the image width, deg, within [0.5, 90].
+    fov_max_error_deg : float, optional
+        The field of view is known within +- this, deg (< fov_deg / 2).
+    pixel_aspect : float
+        Pixel height / width, within [0.1, 10].
+    mag_limit : float, optional
+        Catalogue stars brighter than this V, mag.
+    catalog : str or Path, optional
+        The catalogue file (default: the shipped one).
+    parity : {'+1', '-1', 'any'}
+        Image parity.
+    saturation : float, optional
+        Saturation level, image units (default: from the histogram).
+    omega_deg_s : tuple of float, optional
+        Angular rate during the exposure, deg/s, sensor frame (needs an exposure).
+    exposure_s : float, optional
+        Exposure, s, within (0, 3600].
+    blind : {'auto', 'off'}
+        ``auto``: a failed static solve is tried again with the rate estimated from the
+        image's trails.
+    wcs_out, fits_out : str or Path, optional
+        Where to write the solution's TAN WCS header / the image with it.
+    distortion : 'fit' or tuple of float, optional
+        Brown-Conrady (k1, k2, p1, p2) (:func:`parse_distortion`), or fitted.
+
+    Returns
+    -------
+    dict
+        The JSON result: ``status``, ``ra_deg``, ``dec_deg``, ``roll_deg``, ``fov_deg``,
+        ``n_identified``, ``n_detections``, ``rms_residual_arcsec``, ``parity``,
+        ``false_match_probability``, ``solve_ms``, ``total_ms``, ``mag_limit``, ``detector``,
+        ``reason`` (no match), ``rate``, ``image``, ``wcs``, ``fits``, ``distortion``.
+
+    Raises
+    ------
+    ValueError
+        An option out of its range (the message names it, its rule and unit), a missing
+        field of view or exposure, or an image too small for the field of view.
+    """
     import time
 
     import numpy as np
@@ -441,7 +540,23 @@ DISTORTION_REFITS = 2
 def parse_distortion(text: str):
     """``--distortion K1,K2[,P1,P2]``: Brown-Conrady coefficients (dimensionless, OpenCV
     convention, on the normalised coordinates of the solve's focal length and the image
-    centre); ``fit``: fitted from the identified stars."""
+    centre); ``fit``: fitted from the identified stars.
+
+    Parameters
+    ----------
+    text : str
+        ``fit``, ``K1,K2`` or ``K1,K2,P1,P2``.
+
+    Returns
+    -------
+    'fit' or tuple of float
+        ``"fit"``, or (k1, k2, p1, p2) with P1, P2 = 0 when not given.
+
+    Raises
+    ------
+    ValueError
+        Not 2 or 4 finite numbers.
+    """
     if str(text).strip().lower() == "fit":
         return "fit"
     try:
@@ -498,6 +613,13 @@ def _cmd_solve(args) -> int:
 
 
 def register(sub) -> None:
+    """Add the ``solve`` command and its options to the CLI.
+
+    Parameters
+    ----------
+    sub : argparse._SubParsersAction
+        The ``starbench`` parser's subcommands.
+    """
     p = sub.add_parser("solve", help="identify the stars of an image and give its attitude")
     p.add_argument("image", help="EXR, FITS, PNG or TIFF frame (8/16-bit or float; grey, "
                                  "grey+alpha, RGB)")
