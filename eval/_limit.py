@@ -80,7 +80,18 @@ PLANNED_METHODS: dict[str, str] = {}
 
 
 def parse_list(text: str) -> list[str]:
-    """``"1, 2,5"`` -> ['1', '2', '5'] (empty items dropped)."""
+    """Split a comma-separated option: ``"1, 2,5"`` -> ['1', '2', '5'].
+
+    Parameters
+    ----------
+    text : str
+        The option's text.
+
+    Returns
+    -------
+    list of str
+        The stripped items, empty ones dropped.
+    """
     return [t.strip() for t in str(text).split(",") if t.strip()]
 
 
@@ -91,8 +102,33 @@ def _methods_rule() -> str:
 
 
 def check_limit_options(*, omega_deg_s, axes, frames, methods) -> tuple:
-    """Validate a run's options; returns (omegas (floats), axes, frames (int), methods), or
-    raises ValueError naming the parameter, the rule, the unit and the value."""
+    """Validate an ``eval limit`` run's options.
+
+    Parameters
+    ----------
+    omega_deg_s : sequence
+        1 .. :data:`MAX_OMEGA_VALUES` rates, deg/s, each within 0 .. :data:`MAX_OMEGA_DEG_S`.
+    axes : sequence of str
+        One or more of :data:`LIMIT_AXES` (the sensor's axes).
+    frames : int
+        Frames per point, 1 .. :data:`MAX_FRAMES`.
+    methods : sequence of str
+        Processing methods, from ``starbench.processing.PROCESS_METHODS``.
+
+    Returns
+    -------
+    omegas : list of float
+        The rates, deg/s.
+    axes : list of str
+    frames : int
+    methods : list of str
+
+    Raises
+    ------
+    ValueError
+        An option out of its rule; the message names the parameter, the rule, the unit and
+        the value.
+    """
     from starbench.processing import PROCESS_METHODS
 
     om = list(omega_deg_s)
@@ -150,8 +186,28 @@ def _rms(v) -> float:
 
 def centroid_ratios(scene, labels: pd.DataFrame, stars: pd.DataFrame, anchor: str) -> dict:
     """Per matched star: oracle SNR and (error along / bound along, error across / bound
-    across) at the method's truth instant ``anchor`` (module notes); ``labels`` carry the
-    :data:`~starbench.eval._trail_bound.BOUND_COLUMNS`, ``stars`` is the scorer's table."""
+    across) at the method's truth instant ``anchor`` (module notes).
+
+    Only stars found, wholly in the frame (``in_frame_fraction`` >= 0.999) and with finite,
+    positive bounds count.
+
+    Parameters
+    ----------
+    scene : Scene
+        The frame's scene (the trails' directions).
+    labels : DataFrame
+        The frame's labels with the ``BOUND_COLUMNS`` of ``eval._trail_bound``.
+    stars : DataFrame
+        The scorer's per-star table (``Score.stars``), row for row with ``labels``.
+    anchor : str
+        The method's truth instant: ``"start"`` or the mid-exposure one.
+
+    Returns
+    -------
+    dict of ndarray
+        ``snr`` (oracle SNR), ``along`` and ``across`` (error / CRLB, dimensionless), one
+        entry per counted star.
+    """
     from starbench.eval._trail_bound import trail_directions
 
     suffix = "_start" if anchor == "start" else ""
@@ -213,6 +269,7 @@ def limit_points(scene, *, omega_deg_s, axes, frames: int, methods, seed: int = 
     omega_deg_s : sequence of float
         Rates (deg/s), each within 0 .. :data:`MAX_OMEGA_DEG_S`.
     axes : sequence of {'x', 'y', 'z'}
+        The rotation axes (the sensor's).
     frames : int
         Frames per point, 1 .. :data:`MAX_FRAMES`.
     methods : sequence of str
