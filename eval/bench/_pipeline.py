@@ -23,6 +23,26 @@ def bench_pipeline(*, scene: str = "star1000", omega_deg_s: float = 10.0, axis: 
 
     The stages are what one frame costs in ``starbench eval run``; a frame takes either the
     denoising or the restoration branch, but both are timed and counted in the total.
+
+    Parameters
+    ----------
+    scene : str
+        Shipped scene name.
+    omega_deg_s : float
+        Rotation rate, deg/s.
+    axis : str
+        Rotation axis (``x``, ``y``, ``z`` or a vector, as ``load_scene`` takes it).
+    repeats : int
+        Timed calls per stage (medians).
+    seed : int
+        Seed of the frame's noise.
+
+    Returns
+    -------
+    dict
+        ``stages_ms`` (median ms per stage), ``total_ms``, ``omega_deg_s``, ``axis``,
+        ``stars`` (rendered), ``repeats`` and ``process_timings_ms`` (``process``'s own
+        split, wiener and none).
     """
     from starbench.eval._score import clean_dn, score
     from starbench.processing import calibrate, denoise, prepare_frame, process

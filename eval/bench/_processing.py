@@ -20,7 +20,28 @@ def synthetic_star_frame(*, size: int = 1024, n_stars: int = 100, psf_sigma_px: 
                          background: float = 100.0, noise_sigma: float = 10.0, rng=None):
     """A static float32 frame with ``n_stars`` erf-integrated Gaussian stars and white noise.
 
-    Returns ``(frame, xy)`` with the true (x, y) positions.
+    Parameters
+    ----------
+    size : int
+        Frame side, px.
+    n_stars : int
+        Stars, placed uniformly at least 8 px from the edges, fluxes 10^3 .. 10^4.5 DN
+        (log-uniform).
+    psf_sigma_px : float
+        Gaussian PSF sigma, px.
+    background : float
+        Constant background, DN.
+    noise_sigma : float
+        White noise sigma, DN.
+    rng : numpy.random.Generator or int, optional
+        Source of positions, fluxes and noise (``numpy.random.default_rng``'s argument).
+
+    Returns
+    -------
+    frame : ndarray, float32, shape (size, size)
+        The frame, DN.
+    xy : ndarray, shape (n_stars, 2)
+        The true (x, y) positions, px.
     """
     rng = np.random.default_rng(rng)
     xy = rng.uniform(8, size - 8, (n_stars, 2))
@@ -44,6 +65,21 @@ def bench_restore(*, size: int = 1024, repeats: int = 7, workers: int | None = N
 
     The Wiener run uses a fixed constant (filter cached, as for a frame sequence); the
     ``wiener_default_balance_ms`` key times the default, noise-derived constant.
+
+    Parameters
+    ----------
+    size : int
+        Frame side, px.
+    repeats : int
+        Timed calls per figure (medians).
+    workers : int, optional
+        FFT worker threads.
+
+    Returns
+    -------
+    dict
+        ``wiener_ms``, ``fft_roundtrip_ms``, ``ratio`` (wiener / FFT round trip),
+        ``wiener_default_balance_ms``, ``wiener_127px_trail_ms`` (ms) and ``size``.
     """
     from starbench.processing import motion_psf, restore
     from starbench.scenes import Rate
@@ -78,6 +114,21 @@ def bench_detect(*, repeats: int = 7, size: int = 1024, n_stars: int = 100) -> d
 
     ``sep_ms`` includes ``sep.Background`` because ``detect`` estimates its own background;
     ``sep_extract_only_ms`` is ``sep.extract`` alone on the background-subtracted frame.
+
+    Parameters
+    ----------
+    repeats : int
+        Timed calls per figure (medians).
+    size : int
+        Frame side, px (:func:`synthetic_star_frame`).
+    n_stars : int
+        Stars in the frame.
+
+    Returns
+    -------
+    dict
+        ``detect_ms``, ``sep_ms``, ``ratio`` (detect / sep), ``sep_extract_only_ms`` (ms) and
+        ``n_detected``.
     """
     import sep
 

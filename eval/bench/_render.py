@@ -47,7 +47,22 @@ def _result(render_ms, static_ms, noise_ms, ref_ms, base, stars, frame, omega_de
 
 def reference_splat(scene, stars, *, step_px: float = 0.5) -> np.ndarray:
     """The plain way: a Gaussian stamp sampled at pixel centres, splatted with numpy once
-    per time step along each star's track (same time steps as the renderer)."""
+    per time step along each star's track (same time steps as the renderer).
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene (sensor, attitude, motion).
+    stars : DataFrame
+        The stars to render (catalogue rows).
+    step_px : float
+        Largest focal-plane step between time samples, px.
+
+    Returns
+    -------
+    ndarray, 2-D
+        The clean frame, e-.
+    """
     from starbench.scenes import sensor_from_icrs
 
     s = scene.sensor
@@ -86,6 +101,30 @@ def bench_render(*, scene: str = "star1000", n_stars: int = 100, omega_deg_s: fl
     ``renderer='mitsuba'``: the Mitsuba renderer (warm kernels: the warm-up call compiles or
     loads them); its reference is rendering K whole sub-frames, K = the trailed plan's
     largest number of time samples per star, timed as one whole-frame pass times K.
+
+    Parameters
+    ----------
+    scene : str
+        Shipped scene name.
+    n_stars : int
+        The brightest stars whose whole trail stays in the frame.
+    omega_deg_s : float
+        Rotation rate of the trailed frame, deg/s.
+    axis : str
+        Rotation axis.
+    repeats : int
+        Timed calls per figure (medians).
+    seed : int
+        Seed of the noise.
+    renderer : {'analytic', 'mitsuba'}
+        The renderer timed.
+
+    Returns
+    -------
+    dict
+        ``render_ms``, ``static_render_ms``, ``noise_ms``, ``reference_ms`` (ms), ``ratio``
+        (render / reference), ``stars``, ``omega_deg_s``, ``axis`` and the renderer's own
+        keys.
     """
     base = load_scene(scene)
     trailed = base.replace(omega_deg_s=omega_deg_s, axis=axis, mag_limit=9.0)

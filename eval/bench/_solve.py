@@ -86,7 +86,25 @@ def _db(img_shape):
 
 def first_solve_child(path: str, repeats: int = 5) -> dict:
     """In a fresh process: the first solve_image of the static frame and the warm ones after
-    (ms), the modules imported and the database loaded first."""
+    (ms), the modules imported and the database loaded first.
+
+    Parameters
+    ----------
+    path : str
+        The static frame (PNG).
+    repeats : int
+        Solves in all (the first and ``repeats - 1`` warm ones).
+
+    Returns
+    -------
+    dict
+        ``first_ms`` and ``warm_ms`` (median of the others).
+
+    Raises
+    ------
+    RuntimeError
+        The frame did not solve.
+    """
     from starbench.eval.cli._solve import keep_freed_memory, read_image
     from starbench.processing import solve_image
 
@@ -127,8 +145,28 @@ def _median_ms(fn, repeats: int) -> float:
 
 
 def bench_solve(runs: int = 5, repeats: int = 21) -> dict:
-    """The figures of the module notes (s and ms, medians), with the ratios the issue sets
-    targets for: ``process_over_python`` (<= 3), ``first_over_warm`` (<= 2)."""
+    """The figures of the module notes (s and ms, medians), with the ratios that have
+    targets: ``process_over_python`` (<= 3), ``first_over_warm`` (<= 2).
+
+    Parameters
+    ----------
+    runs : int
+        Whole processes per figure (>= 1).
+    repeats : int
+        Solves inside one process (>= 1).
+
+    Returns
+    -------
+    dict
+        The module notes' figures, the frames' ``status`` and the two ratios.
+
+    Raises
+    ------
+    ValueError
+        ``runs`` or ``repeats`` < 1.
+    RuntimeError
+        A timed process failed.
+    """
     if runs < 1 or repeats < 1:
         msg = (f"--runs and --repeats must be >= 1 (processes, calls), got {runs} and "
                f"{repeats}")

@@ -18,7 +18,13 @@ __all__ = ["bench_startup", "starbench_command"]
 
 
 def starbench_command() -> list[str]:
-    """The ``starbench`` console script beside this interpreter, else ``python -m``."""
+    """The ``starbench`` console script beside this interpreter, else ``python -m``.
+
+    Returns
+    -------
+    list of str
+        The command's argv prefix.
+    """
     script = Path(sys.executable).parent / "starbench"
     if script.exists():
         return [str(script)]
@@ -41,7 +47,26 @@ def bench_startup(runs: int = 5) -> dict:
     render`` (default scene, omega 0, into a temporary folder) and ``python -c "import
     numpy"``, interleaved so that a slow moment of the machine hits all three alike. One
     untimed warm-up of each first (disk cache, numba's compiled-kernel cache, the catalogue's
-    Parquet cache)."""
+    Parquet cache).
+
+    Parameters
+    ----------
+    runs : int
+        Whole-process runs per command (>= 1).
+
+    Returns
+    -------
+    dict
+        ``help_s``, ``render_s``, ``python_s`` (medians, s), ``help_over_python`` and
+        ``runs``.
+
+    Raises
+    ------
+    ValueError
+        ``runs`` < 1.
+    RuntimeError
+        A command exited with an error.
+    """
     if runs < 1:
         msg = f"--runs must be >= 1 (whole-process runs per command), got {runs}"
         raise ValueError(msg)

@@ -11,8 +11,23 @@ __all__ = ["median_ms"]
 
 
 def median_ms(fn: Callable[[], object], repeats: int) -> tuple[float, object]:
-    """(median wall time in ms over ``repeats`` calls, the last result), after one warm-up
-    call (compiled kernels, caches, FFT plans)."""
+    """Median wall time of ``repeats`` calls, after one warm-up call (compiled kernels,
+    caches, FFT plans).
+
+    Parameters
+    ----------
+    fn : callable
+        Called with no arguments.
+    repeats : int
+        Timed calls.
+
+    Returns
+    -------
+    ms : float
+        The median, ms.
+    result : object
+        The last call's result.
+    """
     out = fn()
     times = []
     for _ in range(int(repeats)):

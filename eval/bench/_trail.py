@@ -48,7 +48,31 @@ def _pin_one_core() -> int | None:
 
 def bench_trail(*, omegas=(10.0, 20.0), axes=("x", "z"), repeats: int = 5,
                 pin: bool = True) -> dict:
-    """The figures of the module notes, one point per rate x axis."""
+    """The figures of the module notes, one point per rate x axis.
+
+    Parameters
+    ----------
+    omegas : sequence of float
+        Rotation rates, deg/s.
+    axes : sequence of str
+        Rotation axes.
+    repeats : int
+        Timed calls per figure (>= 1; medians).
+    pin : bool
+        Pin the process to one CPU first.
+
+    Returns
+    -------
+    dict
+        ``points`` (per rate x axis: ``detect_ms``, ``trail_fit_ms``, ``fit_ms``,
+        ``identify_ms``, ``total_ms``, ``fft_ms``, their ratios to the FFT floor, counts,
+        ``identified`` and ``target_ms``), ``repeats``, ``cores`` and ``frame_px``.
+
+    Raises
+    ------
+    ValueError
+        ``repeats`` < 1.
+    """
     import scipy.fft as sfft
 
     from starbench.eval._frame import make_frame
