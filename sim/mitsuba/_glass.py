@@ -107,6 +107,26 @@ def cap_mesh(curvature_per_mm: float, semi_diameter_mm: float, vertex_z_mm: floa
     angle (the outer ring: the rim, ``6 rings`` vertices), on the exact sphere; normals are
     the sphere's, unit, toward the object side (-z); faces are wound so that their geometric
     normals point the same way. Triangulated by Delaunay in the (x, y) plane.
+
+    Parameters
+    ----------
+    curvature_per_mm : float
+        The surface's curvature 1/R, per mm (0: flat).
+    semi_diameter_mm : float
+        Its clear semi-diameter, mm.
+    vertex_z_mm : float
+        Its vertex on the axis, mm (lens frame).
+    rings : int
+        Rings of vertices.
+
+    Returns
+    -------
+    positions : ndarray, shape (V, 3)
+        Vertices, mm.
+    faces : ndarray of int, shape (F, 3)
+        Triangles.
+    normals : ndarray, shape (V, 3)
+        Unit vertex normals toward -z.
     """
     c = float(curvature_per_mm)
     unit, tri = _unit_disk_mesh(int(rings))
@@ -133,9 +153,27 @@ def _unit_disk_mesh(rings: int):
 
 
 def annulus_mesh(z_mm: float, inner_mm: float, outer_mm: float, segments: int):
-    """A flat ring at z between two circles' inscribed ``segments``-gons: (positions, faces);
-    faces wound with their normals toward -z. The inner polygon's vertices are at the angles
-    2 pi j / segments (a cap's rim ring for ``segments = 6 RINGS``)."""
+    """A flat ring at z between two circles' inscribed ``segments``-gons.
+
+    Faces are wound with their normals toward -z. The inner polygon's vertices are at the
+    angles 2 pi j / segments (a cap's rim ring for ``segments = 6 RINGS``).
+
+    Parameters
+    ----------
+    z_mm : float
+        The ring's plane, mm (lens frame).
+    inner_mm, outer_mm : float
+        The circles' radii, mm.
+    segments : int
+        Polygon sides.
+
+    Returns
+    -------
+    positions : ndarray, shape (V, 3)
+        Vertices, mm.
+    faces : ndarray of int, shape (F, 3)
+        Triangles.
+    """
     a = 2.0 * np.pi * np.arange(segments) / segments
     ring = np.stack([np.cos(a), np.sin(a)], axis=1)
     pos = np.concatenate([np.column_stack([inner_mm * ring, np.full(segments, z_mm)]),
@@ -163,13 +201,35 @@ class LaunchPlane:
     """Where a star's rays start: the plane z = ``z_mm``; the disk of ``radius_mm`` centred
     where the line of direction d through the axis point z = ``pivot_z_mm`` crosses it,
     (z - pivot_z) (d_x/d_z, d_y/d_z) (the pivot: the first surface's mid-sag, or the
-    paraxial entrance pupil, :func:`launch_plane`)."""
+    paraxial entrance pupil, :func:`launch_plane`).
+
+    Attributes
+    ----------
+    z_mm : float
+        The launch plane, mm (lens frame).
+    radius_mm : float
+        The launch disk's radius, mm.
+    pivot_z_mm : float
+        The axis point the disk's centre line passes through, mm.
+    """
 
     z_mm: float
     radius_mm: float
     pivot_z_mm: float
 
     def centre(self, d):
+        """The launch disk's centre for rays of direction ``d``.
+
+        Parameters
+        ----------
+        d : array_like, shape (..., 3)
+            Ray directions (d_z != 0).
+
+        Returns
+        -------
+        x, y : ndarray
+            The centre on the launch plane, mm.
+        """
         d = np.asarray(d, float)
         s = (self.z_mm - self.pivot_z_mm) / d[..., 2]
         return d[..., 0] * s, d[..., 1] * s
@@ -188,7 +248,27 @@ def launch_plane(lens, wavelength_nm: float, *, max_field_deg: float) -> LaunchP
 
     Either way it is checked: no lattice ray near its rim may pass at 0 .. ``max_field_deg``
     (8 fields, 0.1 deg beyond it). The first is the tighter for the double Gauss (21.3 vs
-    25 mm: 1.4x fewer rays traced for the same passing ones)."""
+    25 mm: 1.4x fewer rays traced for the same passing ones).
+
+    Parameters
+    ----------
+    lens : Lens
+        The prescription.
+    wavelength_nm : float
+        Wavelength of the check's trace, nm.
+    max_field_deg : float
+        The largest field angle served, deg.
+
+    Returns
+    -------
+    LaunchPlane
+        The smaller of the two disks.
+
+    Raises
+    ------
+    ValueError
+        A ray outside the first surface's aperture passes (the walls are not sequential).
+    """
     from ..optics._raytrace import paraxial, trace_rays
 
     px = paraxial(lens, wavelength_nm)
@@ -265,9 +345,25 @@ def _check_walls(lens, walls, outer_mm):
 
 def spectral_bands(sensor, n_bands: int = N_BANDS):
     """Bands of the sensor's response S = QE x transmission (1 nm grid): ``n_bands`` bands of
-    equal A0V (B-V = 0) photon response. Returns (wavelengths_nm (B,): each band's A0V
-    response-weighted mean, edges_nm (B + 1,), fractions(bv) -> (n, B): a star's photon
-    response per band over its total)."""
+    equal A0V (B-V = 0) photon response (a sensor without curves: 400-700 nm).
+
+    Parameters
+    ----------
+    sensor : Sensor
+        The sensor (its spectral curves).
+    n_bands : int
+        Bands.
+
+    Returns
+    -------
+    wavelengths_nm : ndarray, shape (B,)
+        Each band's A0V response-weighted mean wavelength, nm.
+    edges_nm : ndarray, shape (B + 1,)
+        The bands' edges, nm.
+    fractions : callable
+        ``fractions(bv)`` -> (n, B): a star's photon response per band over its total, for
+        colours B-V (mag).
+    """
     from starbench.scenes import photon_radiance, temperature_for_bv
 
     lam = np.arange(300.0, 1101.0)
@@ -305,7 +401,20 @@ def fibonacci_lattice(n: int, rng) -> np.ndarray:
     Fibonacci number <= n: points ({i / F + s0}, {i F' / F + s1}), F' the Fibonacci number
     before F, s ~ U[0, 1)^2 from ``rng`` (a Cranley-Patterson rotation: unbiased, and a
     replica per shift). For a pupil it leaves 2-3x less centroid error than scrambled Sobol
-    at equal rays (measured on the double Gauss at 11.3 deg)."""
+    at equal rays (measured on the double Gauss at 11.3 deg).
+
+    Parameters
+    ----------
+    n : int
+        Points at most.
+    rng : numpy.random.Generator or int
+        Source of the shift (``numpy.random.default_rng``'s argument).
+
+    Returns
+    -------
+    ndarray, shape (F, 2)
+        Points in [0, 1)^2.
+    """
     a, b = 1, 2
     while a + b <= n:
         a, b = b, a + b
@@ -394,7 +503,13 @@ class GlassScene:
         self.wavelength_nm = None
 
     def set_wavelength(self, wavelength_nm: float) -> None:
-        """Each dielectric's relative index n_after / n_before at ``wavelength_nm``."""
+        """Set each dielectric's relative index n_after / n_before at ``wavelength_nm``.
+
+        Parameters
+        ----------
+        wavelength_nm : float
+            Wavelength, nm.
+        """
         n = self.lens.indices(float(wavelength_nm))
         for i in self._caps:
             self._params[f"cap{i}.bsdf.eta"] = float(n[i + 1] / n[i])
@@ -402,9 +517,22 @@ class GlassScene:
         self.wavelength_nm = float(wavelength_nm)
 
     def trace(self, origins, directions):
-        """Follow rays (mm, lens frame; (N, 3) arrays) through the scene. Returns the landing
-        points on the detector (x, y) float32 (N,) each in mm, whether the ray reached it
-        (N,) bool and its Fresnel transmittance (N,) float32 (1 unless ``fresnel``)."""
+        """Follow rays through the scene to the detector.
+
+        Parameters
+        ----------
+        origins, directions : array_like, shape (N, 3)
+            Ray origins (mm) and directions, lens frame.
+
+        Returns
+        -------
+        x, y : ndarray, float32, shape (N,)
+            Landing points on the detector, mm.
+        reached : ndarray of bool, shape (N,)
+            Whether the ray reached it.
+        transmittance : ndarray, float32, shape (N,)
+            Its Fresnel transmittance (1 unless ``fresnel``).
+        """
         mi, dr = self.mi, self.dr
         o = np.asarray(origins, np.float32)
         d = np.asarray(directions, np.float32)
@@ -477,8 +605,20 @@ class GlassScene:
                 np.array(landed, bool), np.array(w, np.float32))
 
     def launch_rays(self, d, u):
-        """Origins on the launch disk for unit directions ``d`` (N, 3) and uniform samples
-        ``u`` (N, 2) (the disk's area-uniform map r = R sqrt(u0), phi = 2 pi u1)."""
+        """Origins on the launch disk (the area-uniform map r = R sqrt(u0), phi = 2 pi u1).
+
+        Parameters
+        ----------
+        d : ndarray, shape (N, 3)
+            Unit ray directions.
+        u : ndarray, shape (N, 2)
+            Uniform samples in [0, 1)^2.
+
+        Returns
+        -------
+        ndarray, shape (N, 3)
+            Origins, mm, lens frame.
+        """
         lp = self.launch
         cx, cy = lp.centre(d)
         r = lp.radius_mm * np.sqrt(u[:, 0])
@@ -491,9 +631,26 @@ class GlassScene:
         Fibonacci lattice of <= ``n_rays`` points (:func:`fibonacci_lattice`, the shift from
         ``seed``) on the launch disk, direction (cos az sin th,
         sin az sin th, cos th) (az = 90 deg: the y-z plane, the sequential tracer's; its
-        image at +y). Returns {(field, seed): (landing (x, y) mm (M, 2) of the rays that
-        reach the detector, their power weights (M,), the disk's area per ray x cos(theta)
-        in mm^2: sum of weights x that = the lens's collecting area at that field)}."""
+        image at +y).
+
+        Parameters
+        ----------
+        fields_deg : sequence of float
+            Field angles theta, deg.
+        n_rays : int
+            Lattice points per beam at most.
+        seeds : sequence of int
+            One beam per seed and field (the lattice's shift).
+        azimuth_deg : float
+            The beams' azimuth az, deg.
+
+        Returns
+        -------
+        dict
+            {(field, seed): (landing (x, y) mm (M, 2) of the rays that reach the detector,
+            their power weights (M,), the disk's area per ray x cos(theta) in mm^2)}; the
+            sum of weights x that area is the lens's collecting area at that field.
+        """
         keys = [(float(f), int(sd)) for f in fields_deg for sd in seeds]
         d_all, u_all = [], []
         for f, sd in keys:
@@ -557,7 +714,24 @@ def glass_scene_for(scene, launch_wavelength_nm: float | None = None, *,
     """The :class:`GlassScene` of ``scene``'s lens, detector distance and field (built once
     per process and kept: building takes ~1-4 s), the launch disk sized at
     ``launch_wavelength_nm`` (default: the scene's ``wavelength_nm`` or its lens's design
-    wavelength)."""
+    wavelength).
+
+    Parameters
+    ----------
+    scene : Scene
+        A scene with ``optics = "lens:<name>"``.
+    launch_wavelength_nm : float, optional
+        Wavelength the launch disk is sized at, nm.
+    variant : str, optional
+        Mitsuba variant (:func:`~starbench.sim.mitsuba._variant.choose_variant`).
+    fresnel : bool
+        Weight rays by their Fresnel transmittance.
+
+    Returns
+    -------
+    GlassScene
+        The (kept) scene.
+    """
     s = scene.sensor
     lens = s.lens
     wl = launch_wavelength_nm or s.wavelength_nm or lens.design_wavelength_nm
@@ -581,7 +755,37 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
     positions through ``scene.camera``'s lens distortion, with ``electrons`` the traced light
     on the detector and ``x/y_centroid_px`` the sequential numpy trace's light centre of a
     global-shutter frame, ``sim.optics._raytrace``), and
-    ``meta['mitsuba']`` with the per-star MC error of the centroid over ``replicas``."""
+    ``meta['mitsuba']`` with the per-star MC error of the centroid over ``replicas``.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene, ``optics = "lens:<name>"``.
+    stars : DataFrame, optional
+        Catalogue rows; default: ``field_stars``.
+    catalog : optional
+        The catalogue ``field_stars`` queries.
+    seed : int, optional
+        Seed of the rays' lattices (None: 0).
+    variant : str, optional
+        Mitsuba variant (a vectorised one).
+    rays_per_star : int
+        Rays per star per replica, a power of two >= 64.
+    replicas : int
+        Independent renders averaged (>= 1).
+    fresnel : bool
+        Weight rays by their Fresnel transmittance.
+
+    Returns
+    -------
+    Frame
+        The clean frame (e-), labels and metadata.
+
+    Raises
+    ------
+    ValueError
+        ``rays_per_star`` or ``replicas`` out of their rules.
+    """
     from ..labels._frame_meta import frame_meta
     from ..labels._labels import LABEL_COLUMNS, peak_pixels
     from ..radiometry._noise_sigma import peak_snr
@@ -731,7 +935,19 @@ def render_lens(scene, stars=None, *, catalog=None, seed: int | None = None,
 def mc_error(centroids: np.ndarray) -> dict:
     """Monte Carlo error of the averaged frame's per-star centroids (px) from ``centroids``
     (replicas, stars, 2; NaN: less than half the star in the frame): the standard error of
-    the mean over the replicas, max and rms over the stars (``_render``'s definition)."""
+    the mean over the replicas, max and rms over the stars (``_render``'s definition).
+
+    Parameters
+    ----------
+    centroids : ndarray, shape (replicas, stars, 2)
+        Each replica's per-star centroids, px.
+
+    Returns
+    -------
+    dict
+        ``max`` and ``rms`` of the standard error, px (None when no star counts), and
+        ``stars``, the stars counted.
+    """
     ok = np.all(np.isfinite(centroids), axis=(0, 2))
     if not ok.any():
         return {"max": None, "rms": None, "stars": 0}
@@ -772,7 +988,42 @@ def traced_centroids(lens, v0, axis, wmag, exposure_s, wavelengths_nm, fractions
     ``times`` midpoints of [0, T] (one when static), turned to the star's azimuth; the track
     of its centroid a quadratic through them; at ``sub_steps`` instants per time sample the
     nearest spot moved onto the track is binned into pixels; the bins' centroid, weighted by
-    the band's share and the light that passes the lens. Returns (x, y) arrays (n,)."""
+    the band's share and the light that passes the lens.
+
+    Parameters
+    ----------
+    lens : Lens
+        The prescription.
+    v0 : ndarray, shape (n, 3)
+        The stars' unit sensor-frame directions at exposure start.
+    axis : ndarray, shape (3,)
+        The unit rotation axis.
+    wmag : float
+        The rotation rate, rad/s (0: static).
+    exposure_s : float
+        Exposure T, s.
+    wavelengths_nm : sequence of float, shape (B,)
+        The bands' wavelengths, nm.
+    fractions : ndarray, shape (n, B)
+        Each star's share per band.
+    detector_distance_mm : float
+        Last vertex to the detector, mm.
+    centre_px : (float, float)
+        The principal point (cx, cy), px.
+    pitch_mm : float
+        Pixel pitch, mm.
+    rays_across : int
+        Lattice rays across the pupil (``spot_rays``).
+    times : int
+        Spots traced along a moving star's exposure.
+    sub_steps : int
+        Instants binned per time sample.
+
+    Returns
+    -------
+    x, y : ndarray, shape (n,)
+        The light centres, px (NaN where none).
+    """
     from ..optics._raytrace import spot_rays
     from ..tracks._exact_tracks import rotate_about
 

@@ -57,6 +57,28 @@ def _scene(mi, integrator: str, spp: int, *, f_px: float, blur_px: float, apertu
 
 def compare_integrators(*, seeds: int = 8, target_error_px: float = 0.003,
                         variant: str | None = None) -> dict:
+    """Centroid MC error and render time of ``ptracer`` and ``path`` on one defocused star.
+
+    The module notes' measurement: the ``star1000`` scene's plate scale with an 80 um
+    defocus (pillbox), a 16 px film, three sample counts per integrator.
+
+    Parameters
+    ----------
+    seeds : int
+        Renders per sample count (the error is their centroids' spread).
+    target_error_px : float
+        The centroid error whose render time is reported, px.
+    variant : str, optional
+        Mitsuba variant.
+
+    Returns
+    -------
+    dict
+        ``variant``, ``blur_radius_px``, ``star_radius_px``, ``seeds``, ``target_error_px``
+        and ``integrators``: per integrator its ``runs`` (``spp``, ``rms_error_px``,
+        ``render_s``), ``error_time_slope`` and ``time_for_target_s`` (None when the error
+        does not fall with time).
+    """
     from starbench.scenes import load_scene
 
     from ._variant import load_mitsuba

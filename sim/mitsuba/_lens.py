@@ -199,6 +199,51 @@ def render_atlas(*, variant: str, atlas, owner, groups, v0, electrons_e, falloff
     its own span [t0_s, t0_s + dt_s] (all of [0, T] for a global shutter), each row keeping
     those within its window. ``distortion``: the lens' Brown-Conrady (k1, k2, p1, p2[,
     valid radius^2]), applied to each chief ray (all 0: the pinhole).
+
+    Parameters
+    ----------
+    variant : str
+        Mitsuba variant.
+    atlas : Atlas
+        The windows and their places in the film (``_windows.plan_atlas``).
+    owner, groups : ndarray of int
+        The window each sample group serves and the groups per window
+        (``_windows.group_owners``).
+    v0 : ndarray, shape (n, 3)
+        The windows' stars' sensor-frame directions at t = 0.
+    electrons_e : ndarray, shape (n,)
+        Their e- over the exposure.
+    falloff_cos : bool
+        Scale each star by cos(theta) (the pupil seen obliquely).
+    focal_length_px, cx, cy : float
+        Focal length and principal point, px.
+    blur_radius_px : float
+        The thin lens's blur-disk radius, px.
+    sigma_px : float
+        Detector-side Gaussian sigma, px.
+    axis : array_like, shape (3,)
+        Unit rotation axis, sensor frame.
+    omega_rad_s : float
+        Rotation rate, rad/s.
+    exposure_s, span_s : float
+        Exposure T and the span Mitsuba samples times over, s.
+    row_rate_s_px : float
+        Rolling read-out: row delay, s per row (0: global shutter).
+    first_row : int
+        The first row of the read-out.
+    t0_s, dt_s : ndarray, shape (n,)
+        Each star's own time span (start, length), s.
+    spp : int
+        Samples per film pixel.
+    seed : int
+        Sampler seed.
+    distortion : tuple of float
+        (k1, k2, p1, p2[, valid radius^2]).
+
+    Returns
+    -------
+    ndarray, float64, shape (atlas.height, atlas.width)
+        The film, e- per fine px.
     """
     from ._variant import load_mitsuba
 

@@ -48,7 +48,13 @@ def _llvm_major(path: str) -> int | None:
 
 def find_libllvm() -> str | None:
     """Path of a usable LLVM shared library: ``$DRJIT_LIBLLVM_PATH`` if it names one of
-    version >= 16, else the first Debian/Ubuntu LLVM 19 path that exists; None if none."""
+    version >= 16, else the first Debian/Ubuntu LLVM 19 path that exists; None if none.
+
+    Returns
+    -------
+    str or None
+        The library's path.
+    """
     env = os.environ.get(LLVM_ENV)
     if env:
         major = _llvm_major(os.path.realpath(env)) or _llvm_major(env)
@@ -64,7 +70,23 @@ def find_libllvm() -> str | None:
 
 def choose_variant(variant: str | None = None) -> str:
     """The variant to use: ``variant``, else ``$STARBENCH_MITSUBA_VARIANT``, else
-    ``llvm_ad_mono`` when LLVM >= 16 is found, else ``scalar_rgb``."""
+    ``llvm_ad_mono`` when LLVM >= 16 is found, else ``scalar_rgb``.
+
+    Parameters
+    ----------
+    variant : str, optional
+        The variant asked for, one of ``SUPPORTED_VARIANTS``.
+
+    Returns
+    -------
+    str
+        The variant's name.
+
+    Raises
+    ------
+    ValueError
+        A variant (given or from the environment) outside ``SUPPORTED_VARIANTS``.
+    """
     choice = variant or os.environ.get(VARIANT_ENV) or None
     if choice is not None:
         if choice not in SUPPORTED_VARIANTS:
@@ -78,8 +100,29 @@ def load_mitsuba(variant: str | None = None):
     """Import Mitsuba, select the variant and return ``(mi, dr, variant)``.
 
     For LLVM variants ``DRJIT_LIBLLVM_PATH`` is set to the library found (before Dr.Jit
-    starts its LLVM back end). Raises ImportError when Mitsuba is not installed or an LLVM
-    variant is asked for without a usable LLVM.
+    starts its LLVM back end).
+
+    Parameters
+    ----------
+    variant : str, optional
+        The variant (:func:`choose_variant`).
+
+    Returns
+    -------
+    mi : module
+        ``mitsuba``, the variant set.
+    dr : module
+        ``drjit``.
+    variant : str
+        The variant's name.
+
+    Raises
+    ------
+    ImportError
+        Mitsuba is not installed, the variant is not in its build, or an LLVM variant is
+        asked for without a usable LLVM.
+    ValueError
+        An unsupported variant name.
     """
     name = choose_variant(variant)
     if name.startswith("llvm"):

@@ -29,9 +29,20 @@ _OUTLINE_POINTS = 65
 class Atlas:
     """Windows (frame px) and their places in the atlas (fine px = px x ``oversample``).
 
-    ``star``: index into the stars table of each window; ``j0, i0``: the window's first
-    column / row in the frame; ``w, h``: its size (px); ``ax, ay``: its top-left corner in the
-    atlas (fine px); ``width, height``: the atlas (fine px).
+    Attributes
+    ----------
+    star : ndarray of int
+        Index into the stars table of each window.
+    j0, i0 : ndarray of int
+        The window's first column / row in the frame.
+    w, h : ndarray of int
+        Its size, px.
+    ax, ay : ndarray of int
+        Its top-left corner in the atlas, fine px.
+    width, height : int
+        The atlas, fine px.
+    oversample : int
+        Fine px per px.
     """
 
     star: np.ndarray
@@ -47,11 +58,34 @@ class Atlas:
 
     @property
     def n(self) -> int:
+        """The number of windows."""
         return int(self.star.shape[0])
 
 
 def plan_atlas(scene, stars, *, reach_px: float, oversample: int, span_s: float) -> Atlas:
-    """Windows of the stars whose light can reach the frame over [0, span_s], packed."""
+    """Windows of the stars whose light can reach the frame over [0, span_s], packed.
+
+    Each window bounds the star's track over the span (65 points) grown by ``reach_px`` and
+    a margin; the windows are shelf-packed into one film, tallest first.
+
+    Parameters
+    ----------
+    scene : Scene
+        The scene (camera, attitude, motion).
+    stars : DataFrame
+        Catalogue rows.
+    reach_px : float
+        The PSF's reach from the star's centre, px.
+    oversample : int
+        Fine px per px.
+    span_s : float
+        The time span, s.
+
+    Returns
+    -------
+    Atlas
+        The windows of the stars that touch the frame.
+    """
     s = scene.sensor
     cam = camera_for(scene)
     v0, axis, wmag = star_directions(scene, stars)
@@ -95,7 +129,20 @@ def plan_atlas(scene, stars, *, reach_px: float, oversample: int, span_s: float)
 
 def group_owners(atlas: Atlas) -> np.ndarray:
     """Which window each sample group (one per atlas pixel, Mitsuba's film size) serves:
-    contiguous runs, each window's run as long as its area (fine px) share of the atlas."""
+    contiguous runs, each window's run as long as its area (fine px) share of the atlas.
+
+    Parameters
+    ----------
+    atlas : Atlas
+        The packed windows.
+
+    Returns
+    -------
+    owner : ndarray of int, shape (width * height,)
+        The window of each group.
+    groups : ndarray of int, shape (n,)
+        Groups per window (>= 1).
+    """
     n_groups = atlas.width * atlas.height
     area = (atlas.w * atlas.h).astype(float)
     g = np.floor(n_groups * area / area.sum()).astype(np.int64)
