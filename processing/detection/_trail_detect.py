@@ -555,8 +555,7 @@ def rate_grid_rad_s(blur: MotionBlur, shape) -> np.ndarray:
 
     Returns
     -------
-    ndarray, shape (3,)
-        The step about x, y, z, rad/s.
+    ndarray (3,)
     """
     h, w = shape
     cx, cy = blur.principal_point_px
@@ -580,7 +579,6 @@ def grid_rate(blur: MotionBlur, shape) -> MotionBlur:
     Returns
     -------
     MotionBlur
-        A copy of ``blur`` with the rounded rate.
     """
     import dataclasses
 
