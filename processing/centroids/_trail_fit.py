@@ -283,7 +283,27 @@ def _shift_kernel(xs, ys, wts, gate, gated, row0, col0, h, w, reach, tab_g, tab_
 
 def trail_model_shift(x_px, y_px, *, psf_sigma_px, rows, cols, weights, row_open=None):
     """The unit-flux trail on a contiguous box and its derivatives by a shift of the whole
-    track (:func:`_shift_kernel`): (g, dg/dx, dg/dy), each (h, w)."""
+    track (:func:`_shift_kernel`).
+
+    Parameters
+    ----------
+    x_px, y_px : array_like, shape (n,)
+        The star's focal-plane position at n time samples, px.
+    psf_sigma_px : float
+        Gaussian optical PSF sigma, px, pixel-integrated.
+    rows, cols : array_like of int
+        The box's consecutive pixel rows (y) and columns (x).
+    weights : array_like, shape (n,)
+        Fraction of the exposure each sample stands for.
+    row_open : array_like, shape (len(rows), n), optional
+        1 where the row integrates at the sample, 0 where not (rolling shutter); default
+        all open.
+
+    Returns
+    -------
+    g, dg_dx, dg_dy : ndarray, shape (h, w)
+        The model and its derivatives by the track's shift in x and y (per px).
+    """
     rows = np.asarray(rows)
     cols = np.asarray(cols)
     h, w = rows.size, cols.size
@@ -322,8 +342,30 @@ def _profile_table(sigma: float):
 
 
 def trail_model_fast(x_px, y_px, *, psf_sigma_px, rows, cols, weights, jac, row_open=None):
-    """:func:`~starbench.processing.trail_model` on a contiguous box (``rows``, ``cols``
-    ranges) by :func:`_trail_kernel`: (g (h, w), dg (p, h, w))."""
+    """:func:`~starbench.processing.trail_model` on a contiguous box by :func:`_trail_kernel`.
+
+    Parameters
+    ----------
+    x_px, y_px : array_like, shape (n,)
+        The star's focal-plane position at n time samples, px.
+    psf_sigma_px : float
+        Gaussian optical PSF sigma, px, pixel-integrated.
+    rows, cols : array_like of int
+        The box's consecutive pixel rows (y) and columns (x).
+    weights : array_like, shape (n,)
+        Fraction of the exposure each sample stands for.
+    jac : array_like, shape (n, 2, p)
+        ``d(x, y)(t) / d theta`` of the p track parameters.
+    row_open : array_like, shape (len(rows), n), optional
+        1 where the row integrates at the sample, 0 where not; default all open.
+
+    Returns
+    -------
+    g : ndarray, shape (h, w)
+        The unit-flux model.
+    dg : ndarray, shape (p, h, w)
+        Its derivatives by the track parameters.
+    """
     rows = np.asarray(rows)
     cols = np.asarray(cols)
     h, w = rows.size, cols.size
