@@ -66,6 +66,17 @@ class Background:
     does not apply); :func:`~starbench.processing.detect` uses it, when given, in place of its
     own estimate. It must have been computed for the ``filter_sigma_px`` that ``detect`` is
     called with.
+
+    Attributes
+    ----------
+    level : ndarray, float32
+        Background level per pixel.
+    rms : ndarray, float32
+        Noise rms per pixel.
+    global_rms : float
+        One noise rms for the frame.
+    smoothed_rms : ndarray, float32, optional
+        The noise rms after the detection filter.
     """
 
     level: np.ndarray
@@ -127,6 +138,18 @@ def upper_rms(values, *, max_samples: int = 65536) -> float:
     that a detection threshold cuts: a background clipped at 0 DN (the physical noise mode of
     ``star1000`` clips ~30 % of dark pixels) or a right-skewed dark signal has a heavier upper
     tail than its std suggests. A few stars (well under 16 % of the samples) barely move it.
+
+    Parameters
+    ----------
+    values : array_like
+        The samples (flattened).
+    max_samples : int
+        At most about this many, taken at an even stride.
+
+    Returns
+    -------
+    float
+        The upper rms, in the values' units.
     """
     v = np.asarray(values, dtype=np.float32).ravel()
     step = max(1, v.size // max_samples)
@@ -137,7 +160,20 @@ def upper_rms(values, *, max_samples: int = 65536) -> float:
 
 def percentile(v: np.ndarray, qs) -> list:
     """``np.percentile(v, qs)`` (its default 'linear' method, the same arithmetic) of a
-    1-D array of finite values by one partition (np.percentile imports numpy.ma)."""
+    1-D array of finite values by one partition (np.percentile imports numpy.ma).
+
+    Parameters
+    ----------
+    v : ndarray, 1-D
+        Finite values.
+    qs : sequence of float
+        Percentiles, 0 .. 100.
+
+    Returns
+    -------
+    list of float
+        One value per percentile.
+    """
     n = v.size
     pos = [q / 100.0 * (n - 1) for q in qs]
     lo = [int(math.floor(p)) for p in pos]
@@ -161,6 +197,20 @@ def smoothed_noise_gain(smooth: np.ndarray, rms: np.ndarray, white_gain: float) 
     white-noise gain under-estimates the smoothed noise and a 5-sigma threshold lets hundreds
     of noise peaks through on a 1024^2 frame. Never below 90 % of ``white_gain`` (a frame
     with little noise, where the percentile sees only zeros).
+
+    Parameters
+    ----------
+    smooth : ndarray
+        The filtered, background-subtracted frame.
+    rms : ndarray
+        The background rms map (before the filter).
+    white_gain : float
+        The filter's white-noise gain (returned when the rms is 0).
+
+    Returns
+    -------
+    float
+        The gain (filtered rms per unfiltered rms).
     """
     ref = float(median(rms[:: max(1, rms.shape[0] // 64), :: max(1, rms.shape[1] // 64)]))
     if not ref > 0:
@@ -170,7 +220,20 @@ def smoothed_noise_gain(smooth: np.ndarray, rms: np.ndarray, white_gain: float) 
 
 def median(a, axis=None):
     """``np.median`` of finite values by a sort (np.median's NaN check imports numpy.ma,
-    15 ms of a solve process; the values and the mean of the middle two are the same)."""
+    15 ms of a solve process; the values and the mean of the middle two are the same).
+
+    Parameters
+    ----------
+    a : array_like
+        Finite values.
+    axis : int, optional
+        The axis; None: of all values.
+
+    Returns
+    -------
+    float or ndarray
+        The median (NaN when empty), an array with ``axis`` removed when given.
+    """
     v = np.sort(np.asarray(a).ravel() if axis is None else np.asarray(a), axis=-1 if axis
                 is not None else 0)
     if axis is not None and axis not in (-1, v.ndim - 1):
@@ -183,13 +246,35 @@ def median(a, axis=None):
 
 
 def nanmedian(a) -> float:
-    """The median of the finite values of ``a`` (NaN when there are none)."""
+    """The median of the finite values of ``a``.
+
+    Parameters
+    ----------
+    a : array_like
+        Values, NaN and inf ignored.
+
+    Returns
+    -------
+    float
+        The median, NaN when no value is finite.
+    """
     a = np.asarray(a, float).ravel()
     return float(median(a[np.isfinite(a)]))
 
 
 def gauss_taps(sigma_px: float) -> np.ndarray:
-    """Pixel-integrated Gaussian taps out to 3 sigma (at least +-1), summing to 1."""
+    """Pixel-integrated Gaussian taps out to 3 sigma (at least +-1), summing to 1.
+
+    Parameters
+    ----------
+    sigma_px : float
+        Gaussian sigma, px (> 0).
+
+    Returns
+    -------
+    ndarray, shape (2 r + 1,)
+        The taps, r = max(1, ceil(3 sigma)).
+    """
     r = max(1, int(math.ceil(3.0 * sigma_px)))
     s = math.sqrt(2.0) * sigma_px
     taps = np.array([0.5 * (math.erf((x + 0.5) / s) - math.erf((x - 0.5) / s))
@@ -310,7 +395,20 @@ def spline_pieces(centres) -> tuple[np.ndarray, np.ndarray]:
     it, the last beyond the last centre: the end polynomials extended) and its value at ``t``
     px past ``starts[j]`` is ``sum_p (coef[j, p] @ values) t^p`` (coef: (pieces, 4, K)). K >= 4:
     the not-a-knot cubic spline (``scipy.interpolate.make_interp_spline(k=3)``'s); K < 4 the
-    polynomial of degree K - 1 through the values (its ``k = K - 1``)."""
+    polynomial of degree K - 1 through the values (its ``k = K - 1``).
+
+    Parameters
+    ----------
+    centres : array_like, shape (K,)
+        The increasing knots (px) the values sit at.
+
+    Returns
+    -------
+    starts : ndarray
+        Each piece's start, px.
+    coef : ndarray, shape (pieces, 4, K)
+        The pieces' polynomial coefficients per value.
+    """
     c = np.asarray(centres, float)
     n = c.size
     eye = np.eye(n)
@@ -343,7 +441,20 @@ def spline_pieces(centres) -> tuple[np.ndarray, np.ndarray]:
 
 
 def spline_basis(centres, n: int) -> np.ndarray:
-    """(n, K) matrix: the interpolating spline of :func:`spline_pieces` at 0 .. n-1."""
+    """The interpolating spline of :func:`spline_pieces` at 0 .. n-1, as a matrix.
+
+    Parameters
+    ----------
+    centres : array_like, shape (K,)
+        The knots, px.
+    n : int
+        Sample points 0 .. n-1.
+
+    Returns
+    -------
+    ndarray, shape (n, K)
+        ``basis @ values`` is the spline through ``values`` at each point.
+    """
     starts, coef = spline_pieces(centres)
     x = np.arange(n, dtype=float)
     j = np.clip(np.searchsorted(starts, x, side="right") - 1, 0, len(starts) - 1)
@@ -454,7 +565,20 @@ def background_mesh_numpy(img, *, mesh_px: int = 64, filter_size: int = 3,
 
 def box_dilate(mask: np.ndarray, radius_px: int) -> np.ndarray:
     """Pixels within ``radius_px`` (a square) of a True pixel: a separable maximum filter of
-    bool shifts (``scipy.ndimage.maximum_filter(size=2 r + 1)`` of a mask)."""
+    bool shifts (``scipy.ndimage.maximum_filter(size=2 r + 1)`` of a mask).
+
+    Parameters
+    ----------
+    mask : ndarray of bool, 2-D
+        The marked pixels.
+    radius_px : int
+        Half side r of the square, px.
+
+    Returns
+    -------
+    ndarray of bool
+        The grown mask.
+    """
     out = np.asarray(mask, bool)
     r = int(radius_px)
     for axis in (0, 1):
@@ -487,7 +611,28 @@ def despike(image, background: Background, *, min_sigma: float = SPIKE_MIN_SIGMA
     the hot-pixel rule of detection: a PSF of sigma >= 0.5 px keeps >= 0.14 of its peak in
     that mean, a trail more); its new value is the background level plus that mean.
     ``in_place``: write the replacements into ``image`` (a float32 copy the caller owns)
-    instead of a copy. Returns (clean, clean - level)."""
+    instead of a copy.
+
+    Parameters
+    ----------
+    image : ndarray, 2-D
+        The frame.
+    background : Background
+        Its background level and rms.
+    min_sigma : float
+        A spike stands this many local rms above the background.
+    ratio : float, optional
+        Largest neighbours' mean excess over the pixel's own.
+    in_place : bool
+        Write into ``image``.
+
+    Returns
+    -------
+    clean : ndarray, float32
+        The frame, spikes replaced.
+    residual : ndarray, float32
+        ``clean`` minus the background level.
+    """
     r = HOT_PIXEL_RATIO if ratio is None else float(ratio)
     img = np.asarray(image, np.float32)
     d = img - background.level
@@ -739,8 +884,24 @@ blob_area_px
 def cog_threshold(img, det: dict, *, threshold_sigma: float = 3.0, margin_px: int = 2):
     """Thresholded centre of gravity ([2] of the paper) of each detection: weights ``I - T``
     over the pixels with ``I > T``, ``T = background + threshold_sigma rms``, in its bounding
-    box grown by ``margin_px``; sums in raster order as ``_centroid``'s kernel. Returns
-    (x, y), NaN where no pixel is above T."""
+    box grown by ``margin_px``; sums in raster order as ``_centroid``'s kernel.
+
+    Parameters
+    ----------
+    img : ndarray, 2-D
+        The frame.
+    det : dict of arrays
+        Detections with ``x_min, x_max, y_min, y_max`` (px), ``background`` and ``rms``.
+    threshold_sigma : float
+        T in background rms above the background.
+    margin_px : int
+        The bounding box's growth, px.
+
+    Returns
+    -------
+    x, y : ndarray
+        The centroids, px; NaN where no pixel is above T.
+    """
     h, w = img.shape
     y0 = np.clip(det["y_min"] - margin_px, 0, h - 1)
     y1 = np.clip(det["y_max"] + margin_px, 0, h - 1) + 1
@@ -766,7 +927,18 @@ def cog_threshold(img, det: dict, *, threshold_sigma: float = 3.0, margin_px: in
 
 
 def as_table(det: dict):
-    """The detections as a pandas DataFrame (the columns of :data:`COLUMNS`)."""
+    """The detections as a pandas DataFrame.
+
+    Parameters
+    ----------
+    det : dict of arrays
+        The detections (the columns of :data:`COLUMNS`).
+
+    Returns
+    -------
+    DataFrame
+        One row per detection.
+    """
     import pandas as pd
 
     return pd.DataFrame({c: det[c] for c in det})
