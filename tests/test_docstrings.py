@@ -7,7 +7,9 @@ its body returns a value. Exported classes of catalog, sim and eval have a docst
 dataclass with fields an ``Attributes`` or ``Parameters`` section (the configuration
 dataclasses of scenes and processing document their fields in comments: not checked here).
 The names are read from the packages as a user imports them; the sections from the docstrings
-as numpydoc writes them.
+as numpydoc writes them. The same rules hold for the names in every stage module's own
+``__all__`` (checked in the module that defines them), which the tools, the benchmarks and
+the other stages' modules use without the stage ``__init__`` exporting them.
 """
 
 from __future__ import annotations
@@ -18,17 +20,47 @@ import importlib
 import inspect
 import re
 import textwrap
+from pathlib import Path
 
 import pytest
 
 STAGES = ["starbench.catalog", "starbench.scenes", "starbench.sim", "starbench.processing",
           "starbench.eval", "starbench.eval.cli"]
 CLASS_STAGES = ["starbench.catalog", "starbench.sim", "starbench.eval"]
+ROOT = Path(__file__).resolve().parents[1]
+FOLDERS = {"catalog": "starbench.catalog", "scenes": "starbench.scenes", "sim": "starbench.sim",
+           "processing": "starbench.processing", "eval": "starbench.eval"}
 
 # Modules (or module.qualname) whose docstrings are being written on other branches.
-PENDING = {
-    "starbench.sim.renderers._lens_atlas", "starbench.eval._score",
-    "starbench.processing.identification._star_id.TrackingPrior.predicted",
+PENDING: set[str] = set()
+
+# Modules whose own ``__all__`` names do not all have their sections yet (the names their
+# stage ``__init__`` exports are checked above all the same). An entry leaves this list when
+# its module passes: test_not_yet_documented_modules_still_fail says which.
+NOT_YET_DOCUMENTED = {
+    "starbench.catalog._parse", "starbench.eval._identify", "starbench.eval._reference",
+    "starbench.eval._trail_bound", "starbench.eval._trail_mc", "starbench.eval.cli._argtypes",
+    "starbench.eval.cli._catalog", "starbench.eval.cli._compare", "starbench.eval.cli._dataset",
+    "starbench.eval.cli._diffraction", "starbench.eval.cli._eval", "starbench.eval.cli._identify",
+    "starbench.eval.cli._json", "starbench.eval.cli._limit", "starbench.eval.cli._rolling",
+    "starbench.eval.cli._run", "starbench.eval.cli._sim", "starbench.eval.cli._table2",
+    "starbench.eval.cli._table3", "starbench.eval.cli._view", "starbench.eval.paper._crlb",
+    "starbench.eval.paper._diffraction", "starbench.eval.paper._fig10",
+    "starbench.eval.paper._rolling", "starbench.eval.paper._table2",
+    "starbench.eval.paper._table3", "starbench.eval.sweep._cluster",
+    "starbench.eval.sweep._dataset", "starbench.eval.sweep._grammar",
+    "starbench.eval.sweep._identify_dataset", "starbench.eval.sweep._io",
+    "starbench.eval.sweep._outdir", "starbench.eval.sweep._report", "starbench.eval.sweep._runner",
+    "starbench.eval.viz._plotting", "starbench.eval.viz._rerun", "starbench.eval.viz._rerun_mode",
+    "starbench.processing._caches", "starbench.processing._filters",
+    "starbench.processing._registry", "starbench.processing.centroids._trail_crlb",
+    "starbench.processing.identification._trail_rate",
+    "starbench.processing.restoration._deconvolve", "starbench.scenes._attitude",
+    "starbench.scenes._colour", "starbench.sim._diskcache", "starbench.sim._kernels",
+    "starbench.sim.io._fits", "starbench.sim.labels._frame_meta", "starbench.sim.labels._labels",
+    "starbench.sim.noise._alias", "starbench.sim.noise._noise",
+    "starbench.sim.renderers._analytic", "starbench.sim.renderers._field",
+    "starbench.sim.tracks._exact_tracks",
 }
 
 
@@ -66,12 +98,16 @@ def _params(func) -> list[str]:
     return [p for p in sig.parameters if p not in ("self", "cls")]
 
 
-def _functions(stage: str):
-    """(qualified name, function) of the stage's exported functions and its classes' methods."""
+def _functions(stage: str, *, home_only: bool = False):
+    """(qualified name, function) of the exported functions of ``stage`` (a package or a
+    module: the names in its ``__all__``) and its classes' methods; ``home_only``: only the
+    names ``stage`` itself defines (a module's re-exports are checked where they live)."""
     pkg = importlib.import_module(stage)
     for name in sorted(pkg.__all__):
         obj = getattr(pkg, name)
         if getattr(obj, "__module__", "") in PENDING:
+            continue
+        if home_only and getattr(obj, "__module__", None) != stage:
             continue
         if inspect.isfunction(inspect.unwrap(obj)) or hasattr(obj, "cache_info"):
             yield f"{stage}.{name}", obj
@@ -86,9 +122,9 @@ def _functions(stage: str):
                     yield f"{stage}.{name}.{mname}", meth
 
 
-def _missing(stage: str) -> list[str]:
+def _missing(stage: str, *, home_only: bool = False) -> list[str]:
     out = []
-    for qual, func in _functions(stage):
+    for qual, func in _functions(stage, home_only=home_only):
         doc = func.__doc__
         if not doc:
             out.append(f"{qual}: no docstring")
@@ -108,13 +144,14 @@ def test_public_functions_have_numpydoc_sections(stage):
     assert not missing, "\n".join(missing)
 
 
-@pytest.mark.parametrize("stage", CLASS_STAGES)
-def test_public_classes_document_their_fields(stage):
+def _class_problems(stage: str, *, home_only: bool = False) -> list[str]:
     pkg = importlib.import_module(stage)
     bad = []
     for name in sorted(pkg.__all__):
         obj = getattr(pkg, name)
         if not inspect.isclass(obj) or obj.__module__ in PENDING:
+            continue
+        if home_only and obj.__module__ != stage:
             continue
         if not obj.__doc__ or obj.__doc__.startswith(f"{obj.__name__}("):  # dataclass default
             bad.append(f"{name}: no docstring")
@@ -122,7 +159,47 @@ def test_public_classes_document_their_fields(stage):
                                                 if not f.name.startswith("_")]:
             if not _section(obj.__doc__, "Attributes", "Parameters"):
                 bad.append(f"{name}: no Attributes/Parameters section")
+    return bad
+
+
+@pytest.mark.parametrize("stage", CLASS_STAGES)
+def test_public_classes_document_their_fields(stage):
+    bad = _class_problems(stage)
     assert not bad, "\n".join(bad)
+
+
+def _stage_modules() -> list[str]:
+    """Every module of the five stages that has an ``__all__`` (not packages, not
+    ``__main__``), named from the source tree."""
+    out = []
+    for folder, pkg in FOLDERS.items():
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            if path.name in ("__init__.py", "__main__.py") or "__all__" not in path.read_text():
+                continue
+            out.append(".".join([pkg, *path.relative_to(ROOT / folder).with_suffix("").parts]))
+    return out
+
+
+def _module_problems(module: str) -> list[str]:
+    bad = _missing(module, home_only=True)
+    if module.split(".")[1] in ("catalog", "sim", "eval"):
+        bad += _class_problems(module, home_only=True)
+    return bad
+
+
+@pytest.mark.parametrize("module", [m for m in _stage_modules() if m not in NOT_YET_DOCUMENTED])
+def test_module_public_names_have_numpydoc_sections(module):
+    """The names in a stage module's own ``__all__``: the same rules as the stage's."""
+    bad = _module_problems(module)
+    assert not bad, "\n".join(bad)
+
+
+def test_not_yet_documented_modules_still_fail():
+    """NOT_YET_DOCUMENTED names real modules that still miss a section (else: remove them)."""
+    known = set(_stage_modules())
+    assert NOT_YET_DOCUMENTED <= known, sorted(NOT_YET_DOCUMENTED - known)
+    done = sorted(m for m in NOT_YET_DOCUMENTED if not _module_problems(m))
+    assert not done, f"documented now, remove from NOT_YET_DOCUMENTED: {done}"
 
 
 def test_the_check_sees_a_missing_section():
