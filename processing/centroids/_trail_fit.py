@@ -381,9 +381,19 @@ def trail_model_fast(x_px, y_px, *, psf_sigma_px, rows, cols, weights, jac, row_
 
 
 class TrailFit:
-    """What :func:`fit_trails` returns: ``detections`` (one row per detection, module
-    notes for the columns), ``omega_rad_s`` (3,) the refined (or given) rate,
-    ``omega_cov`` (3, 3, rad^2/s^2; zeros when the rate was known), ``info`` (counts)."""
+    """What :func:`fit_trails` returns.
+
+    Attributes
+    ----------
+    detections : DataFrame
+        One row per detection (module notes for the columns).
+    omega_rad_s : ndarray, shape (3,)
+        The refined (or given) rate, rad/s, sensor frame.
+    omega_cov : ndarray, shape (3, 3)
+        Its covariance, rad^2/s^2 (zeros when the rate was known).
+    info : dict
+        Counts of the fit.
+    """
 
     __slots__ = ("detections", "omega_rad_s", "omega_cov", "info")
 
