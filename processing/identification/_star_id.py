@@ -171,7 +171,8 @@ class Identification:
 
 @lru_cache(maxsize=8)
 def index_combos(n: int) -> np.ndarray:
-    """Every 4-subset of the n brightest detections, in lexicographic order (memoised).
+    """Every 4-subset of range(n) (the n brightest detections' indices), in lexicographic
+    order (memoised).
 
     Parameters
     ----------

@@ -865,8 +865,8 @@ def splat_cells(image, xc, yc, cosp, sinp, wk, set_a, frac_b, star, pt, pr, pm, 
 
     Parameters
     ----------
-    image : ndarray, shape (h, w), float64
-        The frame, e-, added to.
+    image : ndarray, shape (h, w)
+        The frame, e- (float32 in :func:`render_lens`), added to.
     xc, yc, cosp, sinp, wk : ndarray, shape (k,)
         Per sample: light centre (px), the radial axis's direction, the sample's e-.
     set_a, frac_b, star : ndarray, shape (k,)
