@@ -10,7 +10,13 @@ __all__ = ["BoundedCache"]
 
 class BoundedCache:
     """A least-recently-used dict of at most ``maxsize`` entries, with the ``cache_info`` /
-    ``cache_clear`` of :func:`functools.lru_cache`."""
+    ``cache_clear`` of :func:`functools.lru_cache`.
+
+    Parameters
+    ----------
+    maxsize : int
+        The most entries kept; the least recently used one is dropped past it.
+    """
 
     def __init__(self, maxsize: int):
         self.maxsize = int(maxsize)

@@ -12,6 +12,26 @@ __all__ = ["check_image", "fixed_order_matmul", "gauss_taps", "smooth_sep"]
 
 
 def check_image(image, name: str = "image") -> np.ndarray:
+    """The frame as an array, checked: 2-D, not empty, real numeric, finite if floating.
+
+    Parameters
+    ----------
+    image : array_like
+        The frame (rows, columns), any real numeric dtype.
+    name : str
+        The parameter's name in the error message.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``np.asarray(image)`` (no copy where none is needed).
+
+    Raises
+    ------
+    ValueError
+        If the array is not 2-D, is empty, is not real numeric, or holds NaN/inf (the
+        message gives their count and the first one's row and column).
+    """
     arr = np.asarray(image)
     if arr.ndim != 2:
         msg = f"{name} must be a 2-D array, got {arr.ndim} dimension(s) (shape {arr.shape})"
@@ -40,6 +60,23 @@ def fixed_order_matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     Here every output element is the sum over k = 0, 1, ... in that order, each step a
     rounded multiply and a rounded add (compiled without fast-math: no fused multiply-add,
     no reassociation), so the result is bit-identical for any thread count and on any CPU.
+
+    Parameters
+    ----------
+    a : numpy.ndarray
+        Left factor, shape (m, k).
+    b : numpy.ndarray
+        Right factor, shape (k, n).
+
+    Returns
+    -------
+    numpy.ndarray
+        The product, shape (m, n); float32 if both are float32, else float64.
+
+    Raises
+    ------
+    ValueError
+        If the arrays are not 2-D or their inner sizes differ.
     """
     a = np.asarray(a)
     b = np.asarray(b)
@@ -69,7 +106,21 @@ def _matmul_kernel(a, b):  # pragma: no cover - compiled
 @lru_cache(maxsize=32)
 def gauss_taps(sigma_px: float) -> np.ndarray:
     """Pixel-integrated Gaussian taps out to 3 sigma (at least +-1), summing to 1 (cached per
-    sigma: read-only)."""
+    sigma: read-only).
+
+    Tap k is the integral of the unit Gaussian over pixel [k - 1/2, k + 1/2] (a difference of
+    error functions), so a sub-pixel sigma still gives a kernel that conserves flux.
+
+    Parameters
+    ----------
+    sigma_px : float
+        Gaussian standard deviation, pixels.
+
+    Returns
+    -------
+    numpy.ndarray
+        The 2r + 1 taps, r = max(1, ceil(3 sigma)), float64, read-only.
+    """
     r = max(1, int(np.ceil(3.0 * sigma_px)))
     x = np.arange(-r, r + 1)
     s = np.sqrt(2.0) * sigma_px
@@ -81,7 +132,22 @@ def gauss_taps(sigma_px: float) -> np.ndarray:
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
 def smooth_sep(data, taps):  # pragma: no cover - compiled
-    """Separable correlation with a symmetric 1-D kernel, edges replicated."""
+    """Separable correlation with a symmetric 1-D kernel, edges replicated.
+
+    Rows first, then columns, in float32 (numba-compiled).
+
+    Parameters
+    ----------
+    data : numpy.ndarray
+        The frame, 2-D (rows, columns), any real dtype (summed as float32).
+    taps : numpy.ndarray
+        The odd-length, symmetric 1-D kernel (e.g. :func:`gauss_taps`).
+
+    Returns
+    -------
+    numpy.ndarray
+        The smoothed frame, float32, same shape as ``data``.
+    """
     h, w = data.shape
     r = taps.size // 2
     row = np.empty(w + 2 * r, np.float32)

@@ -42,13 +42,39 @@ class Method:
     @classmethod
     def of(cls, name: str, func: Callable[..., Any], *, family: str = "") -> Method:
         """The entry of ``func``, its options its keyword-only parameters and their
-        defaults (``inspect.Parameter.empty`` where a parameter has none)."""
+        defaults (``inspect.Parameter.empty`` where a parameter has none).
+
+        Parameters
+        ----------
+        name : str
+            The name callers pass.
+        func : callable
+            The function that runs the method.
+        family : str
+            The group the method belongs to; empty if none.
+
+        Returns
+        -------
+        Method
+            The entry, its options a read-only mapping.
+        """
         params = inspect.signature(func).parameters.values()
         opts = {p.name: p.default for p in params if p.kind is inspect.Parameter.KEYWORD_ONLY}
         return cls(name, func, MappingProxyType(opts), family)
 
     def pick(self, given: Mapping[str, Any]) -> dict[str, Any]:
-        """The items of ``given`` that are options of this method."""
+        """The items of ``given`` that are options of this method.
+
+        Parameters
+        ----------
+        given : mapping
+            Keyword options, some of which may belong to other methods.
+
+        Returns
+        -------
+        dict
+            The items whose key is one of :attr:`options`.
+        """
         return {k: v for k, v in given.items() if k in self.options}
 
 
@@ -78,12 +104,39 @@ class Registry(Mapping[str, Method]):
         return tuple(self._methods)
 
     def family(self, family: str) -> tuple[str, ...]:
-        """The names of one family, in registration order."""
+        """The names of one family, in registration order.
+
+        Parameters
+        ----------
+        family : str
+            The family (``"wavelet"``, ``"spatial"`` ...).
+
+        Returns
+        -------
+        tuple of str
+            The names of its methods; empty if it has none.
+        """
         return tuple(n for n, m in self._methods.items() if m.family == family)
 
     def lookup(self, name) -> Method:
-        """The entry of ``name``; ``ValueError`` naming the parameter, the allowed values and
-        the value if there is none."""
+        """The entry of ``name``.
+
+        Parameters
+        ----------
+        name : str
+            The method's name.
+
+        Returns
+        -------
+        Method
+            Its entry.
+
+        Raises
+        ------
+        ValueError
+            If no method has that name (the message names the parameter, the allowed values
+            and the value).
+        """
         try:
             return self._methods[name]
         except (KeyError, TypeError):

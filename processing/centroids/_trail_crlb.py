@@ -319,7 +319,21 @@ def attitude_fisher_px(jac_px_rad, cov_px2) -> np.ndarray:
     rotation phi of the sensor (the camera's projection Jacobian times ``[b_i]_x``);
     ``cov_px2`` (n, 2, 2) each star's position covariance. ``I = sum_i H_i^T C_i^-1 H_i``;
     for an isotropic ``C_i = sigma_i^2`` on the pinhole's axis it is the static bound's
-    ``sum (I - b b^T) / (sigma_i / f)^2`` (Shuster & Oh 1981)."""
+    ``sum (I - b b^T) / (sigma_i / f)^2`` (Shuster & Oh 1981).
+
+    Parameters
+    ----------
+    jac_px_rad : array_like
+        Shape (n, 2, 3): each star's pixel-position Jacobian, px per rad.
+    cov_px2 : array_like
+        Shape (n, 2, 2): each star's position covariance, px^2 (invertible).
+
+    Returns
+    -------
+    numpy.ndarray
+        The Fisher information, shape (3, 3), per rad^2; its inverse bounds the attitude
+        angles' covariance.
+    """
     h = np.asarray(jac_px_rad, float)
     c = np.asarray(cov_px2, float)
     cinv = np.linalg.inv(c)

@@ -113,7 +113,25 @@ def remove_spikes(image, background, *, min_sigma: float = SPIKE_MIN_SIGMA,
     :func:`~starbench.processing.detect`: a PSF of sigma >= 0.5 px keeps >= 0.14 of its peak
     in that mean, a trail more). Hot pixels are what an uncalibrated frame has most of: left
     in, each is a bright point the trail matched filter scores as a star, and the
-    autocorrelation's noise estimate grows with them. Returns float32 (image units)."""
+    autocorrelation's noise estimate grows with them.
+
+    Parameters
+    ----------
+    image : array_like
+        The frame, 2-D, image units (DN or e-).
+    background : Background
+        The frame's background level and local rms (from the detection stage's estimate).
+    min_sigma : float
+        The detection threshold, in local rms above the background.
+    ratio : float, optional
+        The largest neighbour-mean-to-pixel excess ratio of a spike; default the hot-pixel
+        rule's.
+
+    Returns
+    -------
+    numpy.ndarray
+        The despiked frame, float32, image units.
+    """
     from ..detection._quickdetect import despike
 
     # one implementation: solve_image's detector uses it with the frame minus its level

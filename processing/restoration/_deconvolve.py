@@ -48,6 +48,24 @@ class _Kernel:
 
 
 def as_kernel(psf) -> _Kernel:
+    """The restoration's kernel of ``psf``: normalised to sum 1, with its origin pixel and a
+    cache key (so transfer functions and Wiener filters are built once per kernel).
+
+    Parameters
+    ----------
+    psf : MotionPSF or array_like
+        A motion PSF (its own origin), or a 2-D kernel (origin at its centre pixel).
+
+    Returns
+    -------
+    _Kernel
+        The kernel (float64, sum 1), origin (row, col) and key; ``psf`` itself if it is one.
+
+    Raises
+    ------
+    ValueError
+        If the array is not 2-D, is empty, holds NaN/inf, or does not sum to > 0.
+    """
     if isinstance(psf, _Kernel):
         return psf
     if isinstance(psf, MotionPSF):
@@ -70,6 +88,20 @@ def as_kernel(psf) -> _Kernel:
 
 
 def check_fits(kern: _Kernel, shape) -> None:
+    """Check that the kernel is no larger than the frame in either axis.
+
+    Parameters
+    ----------
+    kern : _Kernel
+        The kernel (from :func:`as_kernel`).
+    shape : tuple of int
+        The frame's (rows, columns).
+
+    Raises
+    ------
+    ValueError
+        If the kernel is longer than the frame in either axis.
+    """
     if kern.kernel.shape[0] > shape[0] or kern.kernel.shape[1] > shape[1]:
         msg = (f"psf shape {kern.kernel.shape} must not exceed the image shape {tuple(shape)} "
                "in either axis (the blur would be longer than the frame)")
@@ -98,6 +130,18 @@ def diff_noise_sigma(image, *, max_samples: int = 65536) -> float:
 
     ``1.4826 * MAD(d) / sqrt(2)`` over ``d = g[i, j+1] - g[i, j]`` (on a row subsample of at most
     ``max_samples`` pixels): insensitive to smooth backgrounds and to sparse stars.
+
+    Parameters
+    ----------
+    image : array_like
+        The frame, 2-D, image units.
+    max_samples : int
+        The most pixels used (every k-th row is taken).
+
+    Returns
+    -------
+    float
+        The noise sigma, image units; 0.0 for a frame of one column.
     """
     g = np.asarray(image)
     step = max(1, int(np.ceil(g.size / max_samples)))
@@ -256,8 +300,38 @@ class WienerFilter:
 
 # ----------------------------------------------------------------------------- whole frame
 def wiener_frame(image, kern, *, balance, sigma, apodize, taper_px, workers):
-    """(restored frame, the WienerFilter used: its constant is the default one when
-    ``balance`` is None)."""
+    """One frame restored by the Wiener filter of Eq. 13 with one kernel.
+
+    Parameters
+    ----------
+    image : array_like
+        The frame, 2-D, image units.
+    kern : _Kernel
+        The blur kernel (from :func:`as_kernel`).
+    balance : float or None
+        The Wiener constant a (> 0); None: estimated from the noise and the low-frequency
+        signal power.
+    sigma : float
+        Per-pixel noise sigma, image units.
+    apodize : {'none', 'pad', 'tukey'}
+        Edge treatment before the DFT (see :func:`~starbench.processing.restore`).
+    taper_px : int or None
+        Width of the border ramps, px; None: the kernel extent + 2 px.
+    workers : int or None
+        Threads for scipy.fft.
+
+    Returns
+    -------
+    restored : numpy.ndarray
+        The restored frame, float32, the frame's shape, background level restored.
+    filter : WienerFilter
+        The filter used (its constant the estimated one when ``balance`` is None).
+
+    Raises
+    ------
+    ValueError
+        If the kernel is larger than the (padded) frame.
+    """
     g, level, crop, weights = _prepare(image, kern, apodize, taper_px, workers)
     check_fits(kern, g.shape)
     spec = sfft.rfft2(g, workers=workers, overwrite_x=True)
@@ -276,6 +350,43 @@ def _convolve(x: np.ndarray, otf: np.ndarray, shape, workers, conj=False) -> np.
 
 
 def rl_frame(image, kern, *, sigma, apodize, taper_px, workers, max_iter, tol):
+    """One frame restored by Richardson-Lucy iterations with one kernel.
+
+    The frame is made positive (its level plus a floor of max(1e-3, 3 sigma)) for the
+    multiplicative update; iterations stop when the residual variance reaches ``sigma**2``
+    (discrepancy principle) or the relative change of the estimate falls below ``tol``.
+
+    Parameters
+    ----------
+    image : array_like
+        The frame, 2-D, image units.
+    kern : _Kernel
+        The blur kernel (from :func:`as_kernel`).
+    sigma : float
+        Per-pixel noise sigma, image units.
+    apodize : {'none', 'pad', 'tukey'}
+        Edge treatment before the DFT (see :func:`~starbench.processing.restore`).
+    taper_px : int or None
+        Width of the border ramps, px; None: the kernel extent + 2 px.
+    workers : int or None
+        Threads for scipy.fft.
+    max_iter : int
+        The most iterations.
+    tol : float
+        Relative change of the estimate below which the iterations stop.
+
+    Returns
+    -------
+    restored : numpy.ndarray
+        The restored frame, float32, the frame's shape, image units.
+    n_iter : int
+        The iterations run.
+
+    Raises
+    ------
+    ValueError
+        If the kernel is larger than the (padded) frame.
+    """
     g, level, crop, _ = _prepare(image, kern, apodize, taper_px, workers)
     check_fits(kern, g.shape)
     # Richardson-Lucy needs a positive image: restore the level (and a floor) that was removed
@@ -319,7 +430,39 @@ METHODS: tuple[str, ...] = RESTORERS.names
 
 def restore_frame(image, kern, method, *, balance, sigma, apodize, taper_px, workers,
                    rl_opts) -> np.ndarray:
-    """One frame (or tile) restored with one kernel by ``method``."""
+    """One frame (or tile) restored with one kernel by ``method``.
+
+    Parameters
+    ----------
+    image : array_like
+        The frame or tile, 2-D, image units.
+    kern : _Kernel
+        The blur kernel (from :func:`as_kernel`).
+    method : str
+        A name of :data:`RESTORERS` (``"wiener"``, ``"richardson_lucy"``).
+    balance : float or None
+        Wiener constant (ignored by Richardson-Lucy); None: estimated.
+    sigma : float
+        Per-pixel noise sigma, image units.
+    apodize : {'none', 'pad', 'tukey'}
+        Edge treatment before the DFT (see :func:`~starbench.processing.restore`).
+    taper_px : int or None
+        Width of the border ramps, px; None: the kernel extent + 2 px.
+    workers : int or None
+        Threads for scipy.fft.
+    rl_opts : dict
+        Richardson-Lucy's ``max_iter`` and ``tol`` (ignored by Wiener).
+
+    Returns
+    -------
+    numpy.ndarray
+        The restored frame, float32, the input's shape.
+
+    Raises
+    ------
+    ValueError
+        If ``method`` is not a registered name, or the kernel is larger than the frame.
+    """
     entry = RESTORERS.lookup(method)
     given = {"balance": balance, "sigma": sigma, "apodize": apodize, "taper_px": taper_px,
              "workers": workers, **rl_opts}
@@ -328,7 +471,23 @@ def restore_frame(image, kern, method, *, balance, sigma, apodize, taper_px, wor
 
 # ----------------------------------------------------------------------------- tiles
 def auto_tile_px(blur: MotionBlur, shape) -> int:
-    """Tile spacing over which the local trail changes by at most 0.5 px (clipped 16..64)."""
+    """Tile spacing over which the local trail changes by at most 0.5 px (clipped 16..64).
+
+    The change of the trail (end minus start offset) per pixel of position is measured at the
+    corners and centre of the frame, 32 px steps in x and y; the largest sets the spacing.
+
+    Parameters
+    ----------
+    blur : MotionBlur
+        The field-dependent motion blur.
+    shape : tuple of int
+        The frame's (rows, columns).
+
+    Returns
+    -------
+    int
+        The spacing, px, a multiple of 8 in [16, 64]; 64 for a blur that does not change.
+    """
     h, w = shape
     step = 32.0
     grad = 0.0
@@ -355,6 +514,38 @@ def _tent_weights(coords: np.ndarray, centre: int, step: int) -> np.ndarray:
 
 
 def tiled(image, blur, method, *, tile_px, balance, sigma, apodize, workers, rl_opts):
+    """The frame restored in overlapping tiles, each with the blur's local PSF at its centre.
+
+    Tile centres lie ``tile_px`` apart; each tile restores a window of ``2 tile_px`` plus a
+    margin of the longest local kernel, and the restored cores are blended with tent weights
+    (which sum to 1 everywhere), so the result varies smoothly across tile borders.
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        The frame, 2-D, image units.
+    blur : MotionBlur
+        The field-dependent motion blur.
+    method : str
+        A name of :data:`RESTORERS`.
+    tile_px : int
+        Spacing of the tile centres, px.
+    balance : float or None
+        Wiener constant; None: one estimated for the whole frame.
+    sigma : float
+        Per-pixel noise sigma, image units.
+    apodize : {'none', 'pad', 'tukey'}
+        Edge treatment of each tile before its DFT.
+    workers : int or None
+        Threads for scipy.fft.
+    rl_opts : dict
+        Richardson-Lucy's ``max_iter`` and ``tol``.
+
+    Returns
+    -------
+    numpy.ndarray
+        The restored frame, float32, the frame's shape.
+    """
     h, w = image.shape
     step = int(tile_px)
     ys, xs = _tile_centres(h, step), _tile_centres(w, step)
