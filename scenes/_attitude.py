@@ -70,7 +70,18 @@ def attitude_at(pointing: Pointing, motion: Motion, t_s: float) -> np.ndarray:
 
 def rotvec_matrix(rotvec) -> np.ndarray:
     """Matrix of the rotation by |v| rad about v / |v| (right-handed): Rodrigues' formula
-    R = I + sin(t) K + (1 - cos(t)) K^2, K the cross-product matrix of the unit axis."""
+    R = I + sin(t) K + (1 - cos(t)) K^2, K the cross-product matrix of the unit axis.
+
+    Parameters
+    ----------
+    rotvec : array_like
+        The rotation vector, 3 components, rad (its norm the angle, its direction the axis).
+
+    Returns
+    -------
+    numpy.ndarray
+        The rotation matrix, shape (3, 3); the identity for a zero vector.
+    """
     v = np.asarray(rotvec, dtype=float).reshape(3)
     t = float(np.linalg.norm(v))
     if t == 0.0:
@@ -83,7 +94,18 @@ def rotvec_matrix(rotvec) -> np.ndarray:
 def matrix_quaternion(m) -> np.ndarray:
     """Scalar-last unit quaternion (x, y, z, w) of a rotation matrix, by the largest of
     trace and diagonal (Shepperd 1978, J. Guidance Control 1, 223), with the sign scipy's
-    ``Rotation.from_matrix(m).as_quat()`` gives."""
+    ``Rotation.from_matrix(m).as_quat()`` gives.
+
+    Parameters
+    ----------
+    m : array_like
+        A rotation matrix, shape (3, 3).
+
+    Returns
+    -------
+    numpy.ndarray
+        The quaternion (x, y, z, w), shape (4,), unit norm.
+    """
     m = np.asarray(m, dtype=float)
     tr = m[0, 0] + m[1, 1] + m[2, 2]
     decision = (m[0, 0], m[1, 1], m[2, 2], tr)

@@ -44,7 +44,20 @@ _K = 1.380649e-23  # J/K (exact)
 
 
 def check_bv(bv, name: str = "bv_mag") -> None:
-    """Raise ValueError (naming ``name``) for B-V values outside :data:`BV_RANGE`."""
+    """Check B-V colour indices against the colour table's range, :data:`BV_RANGE`.
+
+    Parameters
+    ----------
+    bv : float or array_like
+        B-V colour index (mag), one or many.
+    name : str
+        The parameter's name in the error message.
+
+    Raises
+    ------
+    ConfigError
+        (a ValueError) If a value is not a number or lies outside :data:`BV_RANGE`.
+    """
     from ._errors import ConfigError
 
     try:
@@ -119,7 +132,27 @@ def _table(qe_nm, qe, tr_nm, tr) -> tuple[np.ndarray, np.ndarray]:
 
 def colour_factor(bv_mag, sensor):
     """Sensor electrons of a star of colour ``bv_mag`` over those of an A0V star of the same V
-    (module notes); raises ValueError outside :data:`BV_RANGE`."""
+    (module notes): the ratio of the sensor's photon counts to the V band's, over a
+    Ballesteros (2012) blackbody of that colour, normalised at B-V = 0.
+
+    Parameters
+    ----------
+    bv_mag : float or array_like
+        B-V colour index (mag), within :data:`BV_RANGE`.
+    sensor : Sensor
+        The sensor; its ``qe_curve`` and ``transmission_curve`` (on their nm grids) give
+        the response. Without either curve every factor is 1.
+
+    Returns
+    -------
+    numpy.ndarray
+        The factor (dimensionless), the shape of ``bv_mag``.
+
+    Raises
+    ------
+    ConfigError
+        (a ValueError) If a value lies outside :data:`BV_RANGE`.
+    """
     check_bv(bv_mag)
     if not sensor.qe_curve and not sensor.transmission_curve:
         return np.ones(np.shape(bv_mag))
