@@ -45,7 +45,29 @@ def _code_text(fn) -> str:
 def cached_arrays(kind: str, inputs: tuple, compute: Callable[[], Sequence[np.ndarray]], *,
                   code: Sequence = ()) -> tuple[np.ndarray, ...]:
     """``compute()`` (a tuple of arrays), read from the cache when the same ``inputs`` and
-    ``code`` (functions whose source enters the key) were computed before."""
+    ``code`` (functions whose source enters the key) were computed before.
+
+    The key is a SHA-256 of ``kind``, ``inputs``, the numpy and scipy versions and the
+    source of ``code``; entries are ``.npy`` files under :func:`table_cache_dir`, written to
+    a temporary folder and renamed, so a reader never sees a half-written entry. An
+    unreadable or read-only cache just recomputes; ``STARBENCH_NO_TABLE_CACHE=1`` skips it.
+
+    Parameters
+    ----------
+    kind : str
+        A name for the table (the entry folder's prefix).
+    inputs : tuple
+        Everything the result depends on, by its ``repr``.
+    compute : callable
+        Builds the arrays when there is no entry.
+    code : sequence of callable
+        Functions whose source text enters the key (a code change invalidates it).
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        The arrays; from the cache as copy-on-write memory maps.
+    """
     if os.environ.get("STARBENCH_NO_TABLE_CACHE") == "1":
         return tuple(compute())
     import scipy

@@ -60,6 +60,28 @@ def track_samples(v0, axis, wmag, exposure_s, nsamp, f_px, cx, cy, xs, ys,
     projected through the pinhole: x = cx + f X/Z, y = cy + f Y/Z, with the lens
     distortion ``dist`` = (k1, k2, p1, p2) (:data:`NO_DISTORTION`: none). Written into xs,
     ys (concatenated over stars, N_i entries each).
+
+    Parameters
+    ----------
+    v0 : numpy.ndarray
+        Shape (n, 3): each star's unit direction in the sensor frame at t = 0.
+    axis : numpy.ndarray
+        Shape (3,): the unit rotation axis (sensor frame).
+    wmag : float
+        The rotation rate |omega|, rad/s.
+    exposure_s : float
+        Exposure T, s.
+    nsamp : numpy.ndarray
+        Shape (n,), integer: the samples N_i of each star.
+    f_px : float
+        Focal length, px.
+    cx, cy : float
+        Principal point, px.
+    xs, ys : numpy.ndarray
+        Shape (sum N_i,), float64: filled with the positions, px.
+    dist : numpy.ndarray
+        Shape (5,): the distortion (k1, k2, p1, p2) and the squared normalised radius it
+        holds to (:data:`NO_DISTORTION`: none).
     """
     ax, ay, az = axis[0], axis[1], axis[2]
     pos = 0
@@ -82,7 +104,32 @@ def track_samples_span(v0, axis, wmag, t_lo, t_hi, nsamp, f_px, cx, cy, xs, ys,
                        ts, dist):  # pragma: no cover
     """As :func:`track_samples`, over each star's own span: t_k = t_lo + (k + 1/2) (t_hi -
     t_lo) / N_i (rolling read-out: the times when some row under the star is open). The
-    sample times are written into ts."""
+    sample times are written into ts.
+
+    Parameters
+    ----------
+    v0 : numpy.ndarray
+        Shape (n, 3): each star's unit direction in the sensor frame at t = 0.
+    axis : numpy.ndarray
+        Shape (3,): the unit rotation axis (sensor frame).
+    wmag : float
+        The rotation rate |omega|, rad/s.
+    t_lo, t_hi : numpy.ndarray
+        Shape (n,): each star's span, s.
+    nsamp : numpy.ndarray
+        Shape (n,), integer: the samples N_i of each star.
+    f_px : float
+        Focal length, px.
+    cx, cy : float
+        Principal point, px.
+    xs, ys : numpy.ndarray
+        Shape (sum N_i,), float64: filled with the positions, px.
+    ts : numpy.ndarray
+        Shape (sum N_i,), float64: filled with the sample times, s.
+    dist : numpy.ndarray
+        Shape (5,): the distortion (k1, k2, p1, p2) and the squared normalised radius it
+        holds to (:data:`NO_DISTORTION`: none).
+    """
     ax, ay, az = axis[0], axis[1], axis[2]
     pos = 0
     for i in range(v0.shape[0]):
@@ -104,7 +151,28 @@ def track_samples_span(v0, axis, wmag, t_lo, t_hi, nsamp, f_px, cx, cy, xs, ys,
 @numba.njit(cache=True, nogil=True, inline="always")
 def row_gate(row, t, half_dt, rate_s_px, first_row, exposure_s):  # pragma: no cover
     """Fraction of the sample interval [t - half_dt, t + half_dt] during which ``row`` is
-    open: its window is [t_row, t_row + T], t_row = rate x (row - first row)."""
+    open: its window is [t_row, t_row + T], t_row = rate x (row - first row).
+
+    Parameters
+    ----------
+    row : int
+        The row.
+    t : float
+        The sample's time, s.
+    half_dt : float
+        Half the sample's interval, s (> 0).
+    rate_s_px : float
+        Line time, s per row.
+    first_row : float
+        The row whose window opens at t = 0.
+    exposure_s : float
+        Each row's exposure T, s.
+
+    Returns
+    -------
+    float
+        The open fraction, in [0, 1].
+    """
     t0 = rate_s_px * (row - first_row)
     lo = max(t - half_dt, t0)
     hi = min(t + half_dt, t0 + exposure_s)
@@ -161,7 +229,35 @@ def splat_gaussian(image, xs, ys, ws, star, sigma_px, radius_px, deposited,
 
     Rolling read-out (``ts`` not empty: sample k stands for [ts[k] - half_dt[k], ts[k] +
     half_dt[k]]): row i's share is multiplied by the fraction of that interval during which
-    row i is open (:func:`row_gate`). Empty ``ts``: a global shutter, every row open."""
+    row i is open (:func:`row_gate`). Empty ``ts``: a global shutter, every row open.
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        The frame (rows, columns), float; the PSF mass is added in place, e- or photons.
+    xs, ys : numpy.ndarray
+        Shape (m,): sample positions, px.
+    ws : numpy.ndarray
+        Shape (m,): each sample's weight (its share of the star's signal).
+    star : numpy.ndarray
+        Shape (m,), integer: the star each sample belongs to.
+    sigma_px : float
+        Gaussian PSF sigma, px.
+    radius_px : int
+        Half-width of the stamp, px.
+    deposited : numpy.ndarray
+        Per star, float64: the mass that landed inside the frame is added to it (in place).
+    table, dtable : numpy.ndarray
+        The erf table and its derivative (the interpolation of :func:`erf_lut`).
+    ts, half_dt : numpy.ndarray
+        Per sample: its time and half its interval, s; empty for a global shutter.
+    rate_s_px : float
+        Rolling read-out line time, s per row.
+    first_row : float
+        The row whose window opens at t = 0.
+    exposure_s : float
+        Each row's exposure T, s.
+    """
     rolling = ts.shape[0] > 0
     h, w = image.shape
     inv = 1.0 / (math.sqrt(2.0) * sigma_px)
@@ -211,6 +307,16 @@ def cumulative_table(table: np.ndarray) -> np.ndarray:
 
     For a PSF that is constant within each table cell, the mass below and left of any point
     is the bilinear interpolation of this array, so pixel integrals are exact for that model.
+
+    Parameters
+    ----------
+    table : array_like
+        The PSF table, 2-D, mass per cell.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (rows + 1, columns + 1), float64: mass below and left of each cell corner.
     """
     t = np.asarray(table, dtype=np.float64)
     c = np.zeros((t.shape[0] + 1, t.shape[1] + 1))
@@ -246,7 +352,37 @@ def splat_table(image, xs, ys, ws, star, cdf, oversample, centre_px, radius_px,
                 deposited, ts, half_dt, rate_s_px, first_row, exposure_s):  # pragma: no cover
     """Tabulated PSF (cells of 1/oversample px, PSF centre at table coordinate centre_px
     measured in px from the table's top-left corner): pixel integral = CDF differences.
-    Rolling read-out (``ts`` not empty) as in :func:`splat_gaussian`."""
+    Rolling read-out (``ts`` not empty) as in :func:`splat_gaussian`.
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        The frame (rows, columns), float; the PSF mass is added in place, e- or photons.
+    xs, ys : numpy.ndarray
+        Shape (m,): sample positions, px.
+    ws : numpy.ndarray
+        Shape (m,): each sample's weight (its share of the star's signal).
+    star : numpy.ndarray
+        Shape (m,), integer: the star each sample belongs to.
+    cdf : numpy.ndarray
+        The table's corner cumulative sum (:func:`cumulative_table`).
+    oversample : int
+        Table cells per px.
+    centre_px : float
+        The PSF centre in the table, px from its top-left corner.
+    radius_px : int
+        Half-width of the stamp, px.
+    deposited : numpy.ndarray
+        Per star, float64: the mass that landed inside the frame is added to it (in place).
+    ts, half_dt : numpy.ndarray
+        Per sample: its time and half its interval, s; empty for a global shutter.
+    rate_s_px : float
+        Rolling read-out line time, s per row.
+    first_row : float
+        The row whose window opens at t = 0.
+    exposure_s : float
+        Each row's exposure T, s.
+    """
     rolling = ts.shape[0] > 0
     h, w = image.shape
     n = 2 * radius_px + 1

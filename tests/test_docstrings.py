@@ -52,11 +52,6 @@ NOT_YET_DOCUMENTED = {
     "starbench.eval.sweep._identify_dataset", "starbench.eval.sweep._io",
     "starbench.eval.sweep._outdir", "starbench.eval.sweep._report", "starbench.eval.sweep._runner",
     "starbench.eval.viz._plotting", "starbench.eval.viz._rerun", "starbench.eval.viz._rerun_mode",
-    "starbench.sim._diskcache", "starbench.sim._kernels",
-    "starbench.sim.io._fits", "starbench.sim.labels._frame_meta", "starbench.sim.labels._labels",
-    "starbench.sim.noise._alias", "starbench.sim.noise._noise",
-    "starbench.sim.renderers._analytic", "starbench.sim.renderers._field",
-    "starbench.sim.tracks._exact_tracks",
 }
 
 

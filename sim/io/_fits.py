@@ -88,7 +88,24 @@ def tan_wcs(matrix, *, focal_length_px: float, width_px: int, height_px: int,
 def wcs_from_directions(x_px, y_px, icrs_xyz, *, width_px: int, height_px: int,
                         sip_degree: int | None = SIP_DEGREE):
     """A TAN(-SIP) WCS fitted to pixels (0-based) and their ICRS unit vectors
-    (:func:`astropy.wcs.utils.fit_wcs_from_points`, reference pixel the frame centre)."""
+    (:func:`astropy.wcs.utils.fit_wcs_from_points`, reference pixel the frame centre).
+
+    Parameters
+    ----------
+    x_px, y_px : array_like
+        Shape (n,): pixel positions, px, 0-based.
+    icrs_xyz : array_like
+        Shape (n, 3): the ICRS unit vectors seen at those pixels.
+    width_px, height_px : int
+        The frame size, px (the WCS's ``pixel_shape``).
+    sip_degree : int or None
+        Degree of the SIP distortion polynomials; None: a plain TAN projection.
+
+    Returns
+    -------
+    astropy.wcs.WCS
+        The fitted celestial WCS.
+    """
     import astropy.units as u
     from astropy.coordinates import SkyCoord
     from astropy.wcs.utils import fit_wcs_from_points

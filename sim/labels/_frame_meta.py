@@ -36,7 +36,20 @@ def _static_meta(scene: Scene) -> tuple:
 
 def readout_meta(scene: Scene) -> dict:
     """The frame's row timing (EXR header): row i integrates over [t_i, t_i + T] with
-    t_i = line_time_s x (i - first_row) x (+1 reading down, -1 up); 0 for a global shutter."""
+    t_i = line_time_s x (i - first_row) x (+1 reading down, -1 up); 0 for a global shutter.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        The scene; its sensor gives the timing.
+
+    Returns
+    -------
+    dict
+        ``readout``, ``line_time_s``, ``readout_direction``, ``first_row``,
+        ``row_start_s`` (the rule above, as text), ``exposure_s``, ``readout_span_s`` and
+        ``reference_time_s`` (times in s).
+    """
     s = scene.sensor
     return {"readout": s.readout, "line_time_s": s.line_time_s,
             "readout_direction": s.readout_direction, "first_row": s.first_row,

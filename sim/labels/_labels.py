@@ -34,7 +34,26 @@ def pixel_sampled_centroid(coord, marginal_cdf, oversample: float, centre_px: fl
     pixel image shows it: sum over pixels j of j times the PSF's mass in [j - 1/2, j + 1/2]
     (``marginal_cdf``: the table's corner CDF along this axis, integrated over the other; the
     same bilinear-CDF pixel integrals as ``splat_table``). It differs from ``coord`` by the
-    sub-pixel-phase bias of a PSF with sharp edges."""
+    sub-pixel-phase bias of a PSF with sharp edges.
+
+    Parameters
+    ----------
+    coord : array_like
+        Shape (n,): PSF centres along the axis, px.
+    marginal_cdf : numpy.ndarray
+        The table's marginal corner CDF along the axis (mass below each cell edge).
+    oversample : float
+        Table cells per px.
+    centre_px : float
+        The PSF centre in the table, px from its first edge.
+    radius_px : int
+        Half-width of the PSF's stamp, px.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (n,): the pixel-sampled centroids, px.
+    """
     coord = np.asarray(coord, dtype=float)
     if coord.size == 0:
         return coord.copy()
@@ -52,7 +71,44 @@ def rolling_labels(scene, cam, stars, v0, axis, wmag, electrons_t, win, nsamp, s
     """Labels of a rolling-shutter frame: each star's own window [t_first, t_last] (the row
     under it opens / closes), its start / mid / end positions at t_first, the middle and
     t_last, the electrons it delivers in that window (Phi (t_last - t_first), Phi = e- per
-    exposure T / T), and the light centre of the gated track."""
+    exposure T / T), and the light centre of the gated track.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        The scene (row timing, exposure).
+    cam : Camera
+        The scene's camera.
+    stars : pandas.DataFrame
+        The rendered stars, n rows.
+    v0 : numpy.ndarray
+        Shape (n, 3): the stars' unit directions in the sensor frame at t = 0.
+    axis : numpy.ndarray
+        Shape (3,): the unit rotation axis.
+    wmag : float
+        The rotation rate |omega|, rad/s.
+    electrons_t : numpy.ndarray
+        Per star: the electrons of a full exposure T, e-.
+    win : numpy.ndarray
+        Shape (n, >= 2): each star's [t_first, t_last], s (:func:`rolling_spans`).
+    nsamp : numpy.ndarray
+        Per star: its track samples.
+    star_idx : numpy.ndarray
+        Integer: the star of each sample.
+    xk, yk, tk : numpy.ndarray
+        Each sample's position, px, and time, s.
+    half_dt : numpy.ndarray
+        Per star: half a sample's interval, s.
+    deposited : numpy.ndarray
+        Per star: the signal that landed in the frame, e-.
+    clean : numpy.ndarray
+        The clean frame, e-.
+
+    Returns
+    -------
+    pandas.DataFrame
+        The labels (:func:`label_table`), one row per star.
+    """
     s = scene.sensor
     T = s.exposure_s
     n = len(stars)
@@ -87,7 +143,34 @@ def rolling_labels(scene, cam, stars, v0, axis, wmag, electrons_t, win, nsamp, s
 def label_table(scene, stars, electrons, xe, ye, xcen, ycen, tl, frac, peak, t_first,
                  t_last) -> pd.DataFrame:
     """One row per star in :data:`LABEL_COLUMNS` order: catalogue entry, signal, start / mid /
-    end positions (``xe``, ``ye``: (n, 3)), light centre, trail, exposure window."""
+    end positions (``xe``, ``ye``: (n, 3)), light centre, trail, exposure window.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        The scene (its noise model gives the peak SNR).
+    stars : pandas.DataFrame
+        The catalogue entries (``tyc_id``, ``ra_deg``, ``dec_deg``, ``v_mag``), n rows.
+    electrons : numpy.ndarray
+        Per star: the signal delivered in its exposure window, e-.
+    xe, ye : numpy.ndarray
+        Shape (n, 3): start, mid and end positions, px.
+    xcen, ycen : numpy.ndarray
+        Per star: the light centre, px.
+    tl : numpy.ndarray
+        Per star: trail length, px.
+    frac : numpy.ndarray
+        Per star: the fraction of its signal that lands in the frame.
+    peak : numpy.ndarray
+        Per star: the clean-signal peak pixel, e-.
+    t_first, t_last : numpy.ndarray or float
+        The exposure window, s (per star for a rolling shutter).
+
+    Returns
+    -------
+    pandas.DataFrame
+        The labels, one row per star.
+    """
     return pd.DataFrame({
         "tyc_id": stars["tyc_id"].to_numpy(),
         "ra_deg": stars["ra_deg"].to_numpy(),
@@ -112,7 +195,24 @@ label_table = label_table
 
 
 def peak_pixels(clean, xk, yk, star_idx, n) -> np.ndarray:
-    """Clean-signal peak (e-) of each star: the largest pixel under its track samples."""
+    """Clean-signal peak (e-) of each star: the largest pixel under its track samples.
+
+    Parameters
+    ----------
+    clean : numpy.ndarray
+        The clean frame (rows, columns), e-.
+    xk, yk : numpy.ndarray
+        The track samples' positions, px (NaN: images nothing).
+    star_idx : numpy.ndarray
+        Integer: the star of each sample.
+    n : int
+        The number of stars.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (n,), float64, e-; 0 for a star with no sample on the frame.
+    """
     h, w = clean.shape
     fin = np.isfinite(xk) & np.isfinite(yk)  # NaN: behind the camera or beyond the lens' range
     j = np.rint(np.where(fin, xk, -1.0)).astype(np.int64)

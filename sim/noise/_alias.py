@@ -19,7 +19,20 @@ __all__ = ["alias_draw", "build_alias", "pack_alias", "sample_dark", "sample_dar
 
 @numba.njit(cache=True, nogil=True)
 def build_alias(cdf):  # pragma: no cover
-    """Walker/Vose alias tables of each row's pmf (exact O(1) sampling, no search)."""
+    """Walker/Vose alias tables of each row's pmf (exact O(1) sampling, no search).
+
+    Parameters
+    ----------
+    cdf : numpy.ndarray
+        Shape (classes, K): each class's cumulative distribution over the K DN values.
+
+    Returns
+    -------
+    prob : numpy.ndarray
+        Shape (classes, K), float64: the probability of keeping column j.
+    alias : numpy.ndarray
+        Shape (classes, K), int32: the column taken otherwise.
+    """
     nq, k = cdf.shape
     prob = np.empty((nq, k))
     alias = np.empty((nq, k), dtype=np.int32)
@@ -67,6 +80,20 @@ def alias_draw(row, word, k):  # pragma: no cover
     u = the word's top 53 bits in (0, 1); column j = floor(u K) and the fraction f = u K - j
     decide j (f < prob[j]) or alias[j], both read from ``row[j] = alias[j] + prob[j]`` (one
     load). The largest word rounds to u K = K: the row's guard column.
+
+    Parameters
+    ----------
+    row : numpy.ndarray
+        Shape (K + 1,): one class's packed alias row.
+    word : numpy.uint64
+        A uniform 64-bit random word.
+    k : int
+        K, the number of DN values.
+
+    Returns
+    -------
+    numpy.float32
+        The drawn DN, in [0, K).
     """
     # the top 53 bits as a signed integer (the same value; the unsigned conversion is slower)
     x = (np.float64(np.int64(word >> np.uint64(11))) + 0.5) * (k / 9007199254740992.0)
@@ -81,7 +108,21 @@ def sample_dark(dn, raw, order, starts, packed):  # pragma: no cover
     """Alias-method draw of each dark pixel's DN from its class's exact pmf, one word of
     ``raw`` each (:func:`alias_draw`). Pixels are visited class by class (``order`` sorts
     them by dark class, ``starts`` marks where each class begins) so each class's table
-    stays cached."""
+    stays cached.
+
+    Parameters
+    ----------
+    dn : numpy.ndarray
+        Per pixel, float32: the drawn DN is written at ``order[n]`` (in place).
+    raw : numpy.ndarray
+        uint64: one random word per entry of ``order``.
+    order : numpy.ndarray
+        Integer: pixel indices sorted by dark class.
+    starts : numpy.ndarray
+        Integer, classes + 1 entries: where each class begins in ``order``.
+    packed : numpy.ndarray
+        Shape (classes, K + 1): the packed alias rows (:func:`pack_alias`).
+    """
     k = packed.shape[1] - 1  # the last column is a guard
     for q in range(starts.size - 1):
         row = packed[q]
@@ -99,7 +140,21 @@ def sample_dark_sfc(dn, state, order, starts, packed):  # pragma: no cover
     """:func:`sample_dark` with its 64-bit words drawn here, by numpy's SFC64 generator
     (Doty-Humphrey's small fast counting generator) stepped in compiled code from
     ``state`` = SFC64's (a, b, c, counter), which is advanced in place. The same words as
-    ``numpy.random.SFC64.random_raw`` from that state (tested), without a call per word."""
+    ``numpy.random.SFC64.random_raw`` from that state (tested), without a call per word.
+
+    Parameters
+    ----------
+    dn : numpy.ndarray
+        Per pixel, float32: the drawn DN is written at ``order[n]`` (in place).
+    state : numpy.ndarray
+        Shape (4,), uint64: SFC64's (a, b, c, counter), advanced in place.
+    order : numpy.ndarray
+        Integer: pixel indices sorted by dark class.
+    starts : numpy.ndarray
+        Integer, classes + 1 entries: where each class begins in ``order``.
+    packed : numpy.ndarray
+        Shape (classes, K + 1): the packed alias rows (:func:`pack_alias`).
+    """
     k = packed.shape[1] - 1  # the last column is a guard
     a, b, c, w = state[0], state[1], state[2], state[3]
     for q in range(starts.size - 1):
@@ -115,7 +170,18 @@ def sample_dark_sfc(dn, state, order, starts, packed):  # pragma: no cover
 
 
 def sfc64_state(rng: np.random.Generator) -> np.ndarray:
-    """State (a, b, c, counter) of an SFC64 generator seeded from four words of ``rng``."""
+    """State (a, b, c, counter) of an SFC64 generator seeded from four words of ``rng``.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        The caller's generator (advanced by four words).
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (4,), uint64: the state for :func:`sample_dark_sfc`.
+    """
     sfc = np.random.SFC64(rng.bit_generator.random_raw(4))
     return np.array(sfc.state["state"]["state"], dtype=np.uint64)
 
@@ -123,7 +189,18 @@ def sfc64_state(rng: np.random.Generator) -> np.ndarray:
 def pack_alias(prob: np.ndarray, alias: np.ndarray) -> np.ndarray:
     """alias + prob in one float64 (prob < 1; where prob is 1 the alias is the column itself,
     so either choice gives the same outcome). The fraction keeps prob to ~1e-13 for a 10-bit
-    ADC (4 ulp of the largest alias, so that alias + prob never rounds up to alias + 1)."""
+    ADC (4 ulp of the largest alias, so that alias + prob never rounds up to alias + 1).
+
+    Parameters
+    ----------
+    prob, alias : numpy.ndarray
+        Shape (classes, K): the tables of :func:`build_alias`.
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape (classes, K + 1), float64, read-only: the packed rows and a guard column.
+    """
     k = prob.shape[1]
     cap = min(1.0 - 2.0 ** -40, 1.0 - 4.0 * float(np.spacing(np.float64(k))))
     packed = np.empty((prob.shape[0], k + 1))

@@ -310,7 +310,32 @@ def _defect_table(scene: Scene, shape, cosmic_idx, cosmic_e, rts=None):
 
 
 def apply_noise_direct(clean_e, scene: Scene, rng=None, *, defects: bool = False):
-    """The noise model written out draw by draw (reference for :func:`apply_noise`)."""
+    """The noise model written out draw by draw (reference for :func:`apply_noise`).
+
+    The same physics as :func:`apply_noise` (shot, dark with RTS, cosmic rays, full well
+    and non-linearity, read noise, bias and quantisation; or the paper's Gaussian noise,
+    Sec. 5.1), each term drawn with plain numpy calls, so the fast path can be tested
+    against it in distribution.
+
+    Parameters
+    ----------
+    clean_e : array_like (H, W)
+        Clean signal (e-, >= 0).
+    scene : starbench.scenes.Scene
+        Sensor and noise settings.
+    rng : int or numpy.random.Generator, optional
+        The only source of randomness.
+    defects : bool
+        Also return the defects table.
+
+    Returns
+    -------
+    ndarray (H, W), float32
+        The frame in DN.
+    pandas.DataFrame
+        With ``defects=True`` only: one row per hot pixel and per cosmic-ray pixel (row,
+        col, kind, charge_e), as :func:`apply_noise` gives.
+    """
     clean = check_frame(clean_e).astype(np.float64, copy=False)
     rng = np.random.default_rng(rng)
     s, nz = scene.sensor, scene.noise

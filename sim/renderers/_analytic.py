@@ -99,7 +99,19 @@ _FRAMES_IN_MEMORY = 8
 
 def check_frame_memory(scene: Scene) -> None:
     """A MemoryError naming the sensor size when one frame's arrays cannot fit this machine's
-    memory (instead of numpy failing deep inside with a traceback)."""
+    memory (instead of numpy failing deep inside with a traceback).
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        The scene; its sensor's ``width_px`` x ``height_px`` sets the need.
+
+    Raises
+    ------
+    MemoryError
+        If the frame's float32 arrays exceed the machine's physical memory (not checked
+        where the OS does not report it).
+    """
     s = scene.sensor
     need = s.width_px * s.height_px * 4 * _FRAMES_IN_MEMORY
     try:

@@ -126,6 +126,27 @@ def field_stars(scene: Scene, *, catalog=None, index=None,
 
 
 def psf_model(scene: Scene, psf_table=None, psf_oversample=None) -> PSFTable | None:
+    """The tabulated PSF the renderer integrates for the sensor's ``psf_kind``.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        The scene; its sensor's ``psf_kind`` (and pillbox radius, sigma, optics) pick it.
+    psf_table : PSFTable or array_like, optional
+        For ``psf_kind='table'``: the PSF, a table or a square array.
+    psf_oversample : int, optional
+        Cells per px of an array ``psf_table`` (default 1).
+
+    Returns
+    -------
+    PSFTable or None
+        The table; None for the Gaussian PSF (integrated analytically).
+
+    Raises
+    ------
+    ValueError
+        If ``psf_kind='table'`` and no ``psf_table`` is given.
+    """
     s = scene.sensor
     if s.psf_kind == "gaussian":
         return None
@@ -145,7 +166,19 @@ def psf_model(scene: Scene, psf_table=None, psf_oversample=None) -> PSFTable | N
 
 def star_colours(stars: pd.DataFrame) -> np.ndarray | None:
     """The stars' B-V for the colour factor: NaN (no colour: the sensor's default) kept,
-    catalogue colours beyond the colour table clipped to its edges (scenes._colour)."""
+    catalogue colours beyond the colour table clipped to its edges (scenes._colour).
+
+    Parameters
+    ----------
+    stars : pandas.DataFrame
+        The stars; their ``bv_mag`` column (mag) if there is one.
+
+    Returns
+    -------
+    numpy.ndarray or None
+        B-V per star, mag, clipped to :data:`~starbench.scenes.BV_RANGE`, NaN kept; None
+        when the table has no ``bv_mag`` column.
+    """
     from starbench.scenes import BV_RANGE
 
     if "bv_mag" not in stars:
