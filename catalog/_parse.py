@@ -114,7 +114,25 @@ def _read_bytes(path: Path) -> bytes:
 
 
 def layout_for(path: Path, data: bytes) -> RecordLayout:
-    """Pick the record layout from the file name, or else from the first record's length."""
+    """Pick the record layout from the file name, or else from the first record's length.
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The file (``tyc2*`` and ``suppl_1*`` names decide by themselves).
+    data : bytes
+        Its uncompressed content.
+
+    Returns
+    -------
+    RecordLayout
+        :data:`TYC2_LAYOUT` or :data:`SUPPL1_LAYOUT`.
+
+    Raises
+    ------
+    CatalogError
+        If neither name nor first-record length (206 or 122 bytes) matches.
+    """
     name = path.name.lower()
     if name.startswith("suppl_1"):
         return SUPPL1_LAYOUT
@@ -311,7 +329,34 @@ def _consistency(rec: pd.DataFrame, cond: np.ndarray, fname: str, field: Field, 
 
 
 def parse_main(data: bytes, fname: str, *, errors: str = "raise") -> pd.DataFrame:
-    """Tycho-2 main-catalogue records (tyc2.dat) -> starbench columns, positions at J2000."""
+    """Tycho-2 main-catalogue records (tyc2.dat) -> starbench columns, positions at J2000.
+
+    Records without a mean position (pflag 'X') keep their observed position
+    (``pos_flag='observed'``, its epoch in ``pos_epoch_yr``); Johnson V and B-V come from
+    BT and VT (ESA 1997, SP-1200, Vol. 1, Sect. 1.3).
+
+    Parameters
+    ----------
+    data : bytes
+        The uncompressed file content.
+    fname : str
+        File name used in messages.
+    errors : {"raise", "skip"}
+        ``"raise"``: the first bad or inconsistent record raises; ``"skip"``: such records
+        are dropped with a :class:`CatalogWarning` giving the count.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per kept record, the :data:`COLUMNS` of starbench (degrees, mas/yr, mag).
+
+    Raises
+    ------
+    CatalogFormatError
+        A record breaks the format or is inconsistent (``errors="raise"``).
+    ValueError
+        ``errors`` is neither ``"raise"`` nor ``"skip"``.
+    """
     import pandas as pd
     rec = read_records(data, TYC2_LAYOUT, fname, errors=errors)
     x = (rec["pflag"] == "X").to_numpy()
@@ -359,6 +404,28 @@ def parse_suppl1(data: bytes, fname: str, *, errors: str = "raise") -> pd.DataFr
     Hipparcos records (flag 'H') carry proper motions and are brought to J2000.0; Tycho-1
     records (flag 'T') have none and keep their J1991.25 position (``pos_flag='observed'``).
     For mflag 'H' the VT column holds Hp, used as VT (``mag_flag='hp'``).
+
+    Parameters
+    ----------
+    data : bytes
+        The uncompressed file content.
+    fname : str
+        File name used in messages.
+    errors : {"raise", "skip"}
+        ``"raise"``: the first bad or inconsistent record raises; ``"skip"``: such records
+        are dropped with a :class:`CatalogWarning` giving the count.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per kept record, the :data:`COLUMNS` of starbench (degrees, mas/yr, mag).
+
+    Raises
+    ------
+    CatalogFormatError
+        A record breaks the format or is inconsistent (``errors="raise"``).
+    ValueError
+        ``errors`` is neither ``"raise"`` nor ``"skip"``.
     """
     import pandas as pd
     rec = read_records(data, SUPPL1_LAYOUT, fname, errors=errors)

@@ -38,7 +38,7 @@ PENDING: set[str] = set()
 # stage ``__init__`` exports are checked above all the same). An entry leaves this list when
 # its module passes: test_not_yet_documented_modules_still_fail says which.
 NOT_YET_DOCUMENTED = {
-    "starbench.catalog._parse", "starbench.eval._identify", "starbench.eval._reference",
+    "starbench.eval._identify", "starbench.eval._reference",
     "starbench.eval._trail_bound", "starbench.eval._trail_mc", "starbench.eval.cli._argtypes",
     "starbench.eval.cli._catalog", "starbench.eval.cli._compare", "starbench.eval.cli._dataset",
     "starbench.eval.cli._diffraction", "starbench.eval.cli._eval", "starbench.eval.cli._identify",
