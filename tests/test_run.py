@@ -80,3 +80,52 @@ def test_dask_equals_serial(tmp_path, small_scene):
     sa = pd.read_parquet(tmp_path / "serial" / "stars.parquet")
     sb = pd.read_parquet(tmp_path / "dask" / "stars.parquet")
     pd.testing.assert_frame_equal(sa, sb)
+
+
+def test_sweep_carries_the_centroid_bound_and_plots_it(tmp_path, small_scene):
+    """Each frame row carries the Cramér-Rao bounds of its centroid errors over its found
+    scored stars (positive, finite; the RMS one equals the stars' own sqrt(mean(along^2 +
+    across^2)), computed by projection on the trail direction instead of from the
+    covariance's trace), and the centroid plot draws them as lines labelled as the bound."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from starbench.eval.sweep._report import plot_summary
+
+    cfg = RunConfig(scene=small_scene, sweeps=("omega=0,4",), methods=("none",), runs=1)
+    out = tmp_path / "b"
+    run_sweep(cfg, out, progress=False)
+    frames = pd.read_parquet(out / "frames.parquet")
+    stars = pd.read_parquet(out / "stars.parquet")
+    for col in ("crlb_rms_px", "crlb_l1_px"):
+        v = frames[col].to_numpy(float)
+        assert np.isfinite(v).all() and (v > 0).all(), (col, v)
+    for _, r in frames.iterrows():
+        s = stars[(stars.point == r.point) & stars.found & stars.in_frame]
+        rms = np.sqrt(np.mean(s.crlb_along_px ** 2 + s.crlb_across_px ** 2))
+        assert r.crlb_stars == len(s) > 0
+        assert r.crlb_rms_px == pytest.approx(rms, rel=1e-9)
+        # a lower bound on the RMS error the sweep measured (loose: few stars, one frame)
+        assert r.crlb_rms_px < 1.5 * r.rms_px
+    summary = pd.read_csv(out / "summary.csv")
+    assert np.isfinite(summary["crlb_l1_px"]).all()
+    captured = []
+    real_subplots = plt.subplots
+
+    def spy(*a, **k):
+        fig, ax = real_subplots(*a, **k)
+        captured.append(ax)
+        return fig, ax
+
+    plt.subplots = spy
+    try:
+        plot_summary(summary, ["omega_deg_s"], tmp_path)
+    finally:
+        plt.subplots = real_subplots
+    overview = captured[0].ravel()[0]  # the overview's centroid panel
+    bound = [ln for ln in overview.get_lines() if "CRLB" in ln.get_label()]
+    assert len(bound) == 1 and bound[0].get_linestyle() == "--"
+    np.testing.assert_allclose(bound[0].get_ydata(), summary.sort_values(
+        "omega_deg_s")["crlb_l1_px"].to_numpy(), rtol=1e-12)

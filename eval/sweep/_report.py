@@ -10,11 +10,12 @@ import pandas as pd
 
 log = logging.getLogger("starbench")
 
-__all__ = ["write_reports", "summarise", "plot_summary", "SUMMARY_METRICS"]
+__all__ = ["write_reports", "summarise", "plot_summary", "SUMMARY_METRICS", "BOUND_OF"]
 
 # metric column -> (label for plots, unit)
 SUMMARY_METRICS = {
     "centroid_err_px": ("centroid error δx+δy at the method's own instant", "px"),
+    "rms_px": ("RMS radial centroid error at the method's own instant", "px"),
     "err_start_mean_px": ("δx+δy vs exposure start", "px"),
     "err_mid_mean_px": ("δx+δy vs mid-exposure", "px"),
     "err_mid_over_1px": ("lost or > 1 px from mid-exposure", "fraction"),
@@ -26,9 +27,17 @@ SUMMARY_METRICS = {
     "id_attitude_err_arcsec": ("attitude error (identified)", "arcsec"),
 }
 
+#: metric -> the column of its Cramér-Rao bound over the same stars at the same instant
+#: (eval/sweep/_runner.py ``bound_metrics``), drawn as a dashed line per method on its plots
+BOUND_OF = {"centroid_err_px": "crlb_l1_px", "rms_px": "crlb_rms_px"}
+#: the legend's name of each bound line
+BOUND_LABEL = {"crlb_l1_px": "CRLB (efficient Gaussian estimator's δx+δy)",
+               "crlb_rms_px": "CRLB of the RMS"}
+
 
 def summarise(frames: pd.DataFrame, param_cols: list[str]) -> pd.DataFrame:
-    """Mean and 95 % CI half-width (Student t over runs) per point and method."""
+    """Mean and 95 % CI half-width (Student t over runs) per point and method, and the mean
+    over runs of each :data:`BOUND_OF` bound (NaN where a point file predates it)."""
     from starbench.eval._metrics import mean_ci95
 
     rows = []
@@ -44,6 +53,9 @@ def summarise(frames: pd.DataFrame, param_cols: list[str]) -> pd.DataFrame:
             m, h = mean_ci95(g[col])
             row[col] = m
             row[f"{col}_ci95"] = h
+        for col in BOUND_OF.values():
+            row[col] = float(np.nanmean(g[col])) if col in g and g[col].notna().any() else (
+                float("nan"))
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -64,7 +76,25 @@ def _markdown(summary: pd.DataFrame, param_cols: list[str]) -> str:
 
 def plot_summary(summary: pd.DataFrame, param_cols: list[str], out: Path) -> list[Path]:
     """One PNG per metric: metric vs the first swept parameter, a line per method (and per
-    combination of the other swept parameters), 95 % CI bands."""
+    combination of the other swept parameters), 95 % CI bands; the centroid errors' plots
+    (and the overview's centroid panel) also draw each method's Cramér-Rao bound over the
+    same stars at the same instant (:data:`BOUND_OF`) as a dashed line in its colour,
+    labelled "NAME: CRLB ...".
+
+    Parameters
+    ----------
+    summary : pandas.DataFrame
+        :func:`summarise`'s table.
+    param_cols : list of str
+        The swept parameters; the first is the x axis.
+    out : pathlib.Path
+        The folder the PNGs go to.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The PNGs written (none when the first parameter is not numeric).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -77,7 +107,7 @@ def plot_summary(summary: pd.DataFrame, param_cols: list[str], out: Path) -> lis
         return []
     others = param_cols[1:]
     paths = []
-    names = {"centroid_err_px": "centroid_err_vs", "lost": "lost_vs", "false": "false_vs",
+    names = {"centroid_err_px": "centroid_err_vs", "rms_px": "rms_err_vs", "lost": "lost_vs", "false": "false_vs",
              "psnr_db": "psnr_vs", "attitude_err_arcsec": "attitude_err_vs",
              "identified": "identified_vs", "id_attitude_err_arcsec": "id_attitude_err_vs"}
     overview, axes = plt.subplots(2, 3, figsize=(14.0, 6.6), dpi=100)
@@ -95,11 +125,18 @@ def plot_summary(summary: pd.DataFrame, param_cols: list[str], out: Path) -> lis
             y = g[col].to_numpy(dtype=float)
             h = g[f"{col}_ci95"].to_numpy(dtype=float)
             ok = np.isfinite(h)
+            bound = BOUND_OF.get(col)
+            b = (g[bound].to_numpy(dtype=float) if bound in g
+                 else np.full(len(g), np.nan))
             for a in targets:
                 line, = a.plot(g[x], y, marker="o", ms=3, label=name)
                 if ok.any():
                     a.fill_between(g[x][ok], (y - h)[ok], (y + h)[ok], alpha=0.2,
                                    color=line.get_color(), lw=0)
+                if np.isfinite(b).any():
+                    fin = np.isfinite(b)
+                    a.plot(g[x][fin], b[fin], ls="--", lw=1, color=line.get_color(),
+                           label=f"{name}: {BOUND_LABEL[bound]}")
         for a in targets:
             a.set_xlabel(x)
             a.set_ylabel(f"{label} [{unit}]")
@@ -144,7 +181,7 @@ def write_reports(out: Path, cfg, points: list[dict]) -> list[dict]:
     if len(summary):
         plot_summary(summary, param_cols, out)
     keep = [*param_cols, "method", "method_used", "centroid_err_px", "centroid_err_px_ci95",
-            "lost", "lost_ci95", "false", "psnr_db", "psnr_db_ci95", "attitude_err_arcsec",
+            "crlb_l1_px", "rms_px", "crlb_rms_px", "lost", "lost_ci95", "false", "psnr_db", "psnr_db_ci95", "attitude_err_arcsec",
             "identified", "id_attitude_err_arcsec"]
     records = []
     for r in summary[keep].to_dict("records") if len(summary) else []:

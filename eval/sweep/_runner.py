@@ -225,10 +225,13 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
     static = (render(scene.replace(omega_deg_s=0.0), stars, renderer=cfg.renderer)
               if scene.sensor.readout == "global" else None)
     frames, star_rows = [], []
+    bounds = None  # the per-star trail bounds: noise-free, the same for every run
     for run in range(cfg.runs):
         t0 = time.perf_counter()
         frame = render(scene, stars, renderer=cfg.renderer)
         t1 = time.perf_counter()
+        if bounds is None or len(bounds) != len(frame.labels):
+            bounds = _bounds(scene, frame.labels)
         draw = make_frame(scene, (cfg.seed, point_index, run), frame=frame)
         noisy = draw.noisy_dn
         t2 = time.perf_counter()
@@ -249,6 +252,9 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
             sc = score(res, draw, scene, radius_px=cfg.match_radius_px, static_dn=static_dn,
                        clean_ref_dn=refs["mid"])
             metrics, srows = dict(sc.metrics), sc.stars.copy()
+            metrics.update(bound_metrics(bounds, srows, res.truth_anchor))
+            for c in STAR_BOUND_COLUMNS:
+                srows[c] = bounds[c].to_numpy()
             # identification from the detections alone (eval/_identify.py)
             metrics.update(sweep_metrics(scene, frame, res, noisy, catalog=cfg.catalog))
             t5 = time.perf_counter()
@@ -282,6 +288,61 @@ def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> d
                                                                 "psnr_db")})
     return {"frames": frames, "stars": pd.concat(star_rows, ignore_index=True)
             if star_rows else pd.DataFrame()}
+
+
+#: the per-star trail bounds (eval/_trail_bound.py) each sweep star row carries, px
+STAR_BOUND_COLUMNS = ("crlb_along_px", "crlb_across_px", "crlb_along_start_px",
+                      "crlb_across_start_px")
+
+
+def _bounds(scene, labels: pd.DataFrame) -> pd.DataFrame:
+    """Every in-frame star's trail bounds (``all_bounds``: the found stars of every method
+    have one, not only the oracle-detectable ones; ~1 s a star1000 frame)."""
+    from starbench.eval._trail_bound import star_bounds
+
+    return star_bounds(scene, labels, all_bounds=True).reset_index(drop=True)
+
+
+def bound_metrics(bounds: pd.DataFrame, stars: pd.DataFrame, anchor: str) -> dict:
+    """The Cramér-Rao bounds of a frame's two centroid-error figures, over the very stars
+    those are averaged over (found scored stars) at the method's anchor instant.
+
+    With C the star's position covariance bound at the anchor (eval/_trail_bound.py) and
+    tr C = crlb_along^2 + crlb_across^2:
+
+    - ``crlb_rms_px`` = sqrt(mean tr C), a lower bound on ``rms_px`` (RMS Euclidean error) of
+      any unbiased estimator, since E|e|^2 >= tr C per star;
+    - ``crlb_l1_px`` = mean sqrt(2/pi) (sqrt C_xx + sqrt C_yy): the ``centroid_err_px``
+      (mean |dx| + |dy|) of an efficient unbiased estimator with Gaussian errors
+      (E|X| = sqrt(2/pi) sigma for X ~ N(0, sigma^2)); a heavier-tailed estimator can go below it.
+
+    ``crlb_stars`` counts the stars with a bound (NaN bounds: noise mode 'none').
+
+    Parameters
+    ----------
+    bounds : pandas.DataFrame
+        ``star_bounds(scene, labels, all_bounds=True)``, row for row with ``stars``.
+    stars : pandas.DataFrame
+        The scorer's per-star table (``found``, ``in_frame``).
+    anchor : {"start", "mid"}
+        The instant the method's centroids estimate (``ProcessResult.truth_anchor``).
+
+    Returns
+    -------
+    dict
+        ``crlb_rms_px``, ``crlb_l1_px`` (px; NaN with no bounded star) and ``crlb_stars``.
+    """
+    inst = "start" if anchor == "start" else "mid"
+    xx = bounds[f"crlb_{inst}_xx_px2"].to_numpy(float)
+    yy = bounds[f"crlb_{inst}_yy_px2"].to_numpy(float)
+    use = (stars["found"].to_numpy(bool) & stars["in_frame"].to_numpy(bool)
+           & np.isfinite(xx) & np.isfinite(yy))
+    if not use.any():
+        return {"crlb_rms_px": float("nan"), "crlb_l1_px": float("nan"), "crlb_stars": 0}
+    xx, yy = np.maximum(xx[use], 0.0), np.maximum(yy[use], 0.0)
+    return {"crlb_rms_px": float(np.sqrt(np.mean(xx + yy))),
+            "crlb_l1_px": float(np.mean(np.sqrt(2.0 / np.pi) * (np.sqrt(xx) + np.sqrt(yy)))),
+            "crlb_stars": int(use.sum())}
 
 
 def _rate_source(scene, seed: int, point: int, run: int):
