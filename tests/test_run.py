@@ -109,6 +109,19 @@ def test_sweep_carries_the_centroid_bound_and_plots_it(tmp_path, small_scene):
         assert r.crlb_rms_px == pytest.approx(rms, rel=1e-9)
         # a lower bound on the RMS error the sweep measured (loose: few stars, one frame)
         assert r.crlb_rms_px < 1.5 * r.rms_px
+    # at omega = 0 the trail bound is the static star's: processing's pixel-integrated
+    # Gaussian Fisher bound (another code path, eval/_identify.bound_px: per-axis sigma)
+    from starbench.eval._identify import bound_px
+
+    scene, frame, _ = regenerate_frame(cfg, 0, 0)
+    lab = frame.labels
+    p0 = stars[stars.point == 0]
+    s0 = (p0.found & p0.in_frame).to_numpy()
+    assert len(p0) == len(lab)
+    sig = bound_px(lab.electrons[s0] / scene.gain_e_per_dn, lab.x_mid_px[s0],
+                   lab.y_mid_px[s0], scene)
+    static_rms = float(np.sqrt(np.mean(2 * sig ** 2)))
+    assert frames.crlb_rms_px[frames.point == 0].item() == pytest.approx(static_rms, rel=1e-5)
     summary = pd.read_csv(out / "summary.csv")
     assert np.isfinite(summary["crlb_l1_px"]).all()
     captured = []
