@@ -31,8 +31,8 @@ SUMMARY_METRICS = {
 #: (eval/sweep/_runner.py ``bound_metrics``), drawn as a dashed line per method on its plots
 BOUND_OF = {"centroid_err_px": "crlb_l1_px", "rms_px": "crlb_rms_px"}
 #: the legend's name of each bound line
-BOUND_LABEL = {"crlb_l1_px": "CRLB (efficient Gaussian estimator's δx+δy)",
-               "crlb_rms_px": "CRLB of the RMS"}
+BOUND_LABEL = {"crlb_l1_px": "CRLB: an efficient Gaussian estimator's δx+δy",
+               "crlb_rms_px": "CRLB of the RMS radial error"}
 
 
 def summarise(frames: pd.DataFrame, param_cols: list[str]) -> pd.DataFrame:
@@ -79,7 +79,7 @@ def plot_summary(summary: pd.DataFrame, param_cols: list[str], out: Path) -> lis
     combination of the other swept parameters), 95 % CI bands; the centroid errors' plots
     (and the overview's centroid panel) also draw each method's Cramér-Rao bound over the
     same stars at the same instant (:data:`BOUND_OF`) as a dashed line in its colour,
-    labelled "NAME: CRLB ...".
+    labelled "NAME: CRLB" (a note on the panel names the bound).
 
     Parameters
     ----------
@@ -136,12 +136,17 @@ def plot_summary(summary: pd.DataFrame, param_cols: list[str], out: Path) -> lis
                 if np.isfinite(b).any():
                     fin = np.isfinite(b)
                     a.plot(g[x][fin], b[fin], ls="--", lw=1, color=line.get_color(),
-                           label=f"{name}: {BOUND_LABEL[bound]}")
+                           label=f"{name}: CRLB")
+        bound = BOUND_OF.get(col)
+        drawn = bound in summary and bool(np.isfinite(summary[bound].to_numpy(float)).any())
         for a in targets:
             a.set_xlabel(x)
             a.set_ylabel(f"{label} [{unit}]")
             a.grid(alpha=0.3)
-            a.legend(fontsize=7)
+            a.legend(fontsize=7, ncol=2 if drawn else 1)
+            if drawn:  # what the dashed lines are
+                a.text(0.99, 0.01, f"dashed: {BOUND_LABEL[bound]} (same stars)",
+                       transform=a.transAxes, ha="right", va="bottom", fontsize=7)
             a.set_title(f"{label} vs {x} (mean, 95 % CI)", fontsize=9)
         fig.tight_layout()
         p = out / f"{names.get(col, col + '_vs')}_{x}.png"
