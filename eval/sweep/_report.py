@@ -107,7 +107,8 @@ def plot_summary(summary: pd.DataFrame, param_cols: list[str], out: Path) -> lis
         return []
     others = param_cols[1:]
     paths = []
-    names = {"centroid_err_px": "centroid_err_vs", "rms_px": "rms_err_vs", "lost": "lost_vs", "false": "false_vs",
+    names = {"centroid_err_px": "centroid_err_vs", "rms_px": "rms_err_vs", "lost": "lost_vs",
+             "false": "false_vs",
              "psnr_db": "psnr_vs", "attitude_err_arcsec": "attitude_err_vs",
              "identified": "identified_vs", "id_attitude_err_arcsec": "id_attitude_err_vs"}
     overview, axes = plt.subplots(2, 3, figsize=(14.0, 6.6), dpi=100)
@@ -186,7 +187,8 @@ def write_reports(out: Path, cfg, points: list[dict]) -> list[dict]:
     if len(summary):
         plot_summary(summary, param_cols, out)
     keep = [*param_cols, "method", "method_used", "centroid_err_px", "centroid_err_px_ci95",
-            "crlb_l1_px", "rms_px", "crlb_rms_px", "lost", "lost_ci95", "false", "psnr_db", "psnr_db_ci95", "attitude_err_arcsec",
+            "crlb_l1_px", "rms_px", "crlb_rms_px", "lost", "lost_ci95", "false", "psnr_db",
+            "psnr_db_ci95", "attitude_err_arcsec",
             "identified", "id_attitude_err_arcsec"]
     records = []
     for r in summary[keep].to_dict("records") if len(summary) else []:
