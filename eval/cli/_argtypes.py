@@ -30,8 +30,24 @@ MAX_COUNT = 10_000
 
 
 def count(option: str, *, minimum: int = 1, maximum: int | None = MAX_COUNT):
-    """A type for ``option``: a whole number within ``minimum`` .. ``maximum`` (None: no upper
-    bound)."""
+    """An argparse type for a count option: a whole number within ``minimum`` .. ``maximum``.
+
+    Parameters
+    ----------
+    option : str
+        The option's name as typed (``--frames``), named in the error message.
+    minimum : int
+        The smallest count allowed.
+    maximum : int or None
+        The largest count allowed (:data:`MAX_COUNT` by default: each is a frame rendered and
+        held in memory); None: no upper bound.
+
+    Returns
+    -------
+    callable
+        ``parse(text) -> int``, which raises ``argparse.ArgumentTypeError`` naming the option,
+        the rule and the value for anything else.
+    """
     rule = f">= {minimum}" if maximum is None else f"within {minimum} .. {maximum}"
 
     def parse(text: str) -> int:
@@ -46,7 +62,24 @@ def count(option: str, *, minimum: int = 1, maximum: int | None = MAX_COUNT):
 
 
 def seed(text: str) -> int:
-    """``--seed``: a whole number in 0 .. 2**128 - 1 (numpy's SeedSequence entropy)."""
+    """The argparse type of ``--seed``: a whole number in 0 .. 2**128 - 1 (the entropy
+    ``numpy.random.SeedSequence`` takes, kept printable).
+
+    Parameters
+    ----------
+    text : str
+        The option's value as typed.
+
+    Returns
+    -------
+    int
+        The seed.
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        Not a whole number, or outside 0 .. 2**128 - 1.
+    """
     value = _whole("--seed", text, "0 <= seed < 2**128")
     if not 0 <= value < _MAX_SEED:
         raise argparse.ArgumentTypeError(f"--seed must be a whole number with 0 <= seed < "
@@ -55,9 +88,24 @@ def seed(text: str) -> int:
 
 
 def finite(option: str, *, gt: float | None = None):
-    """A type for a numeric ``option``: any finite number (NaN and infinities mean nothing to
-    any of starbench's options; the option's own range is checked where it is used), and
-    > ``gt`` when given."""
+    """An argparse type for a numeric option: any finite number, and > ``gt`` when given.
+
+    NaN and infinities mean nothing to any of starbench's options, so they are refused at
+    parse time; the option's own range is checked where the value is used.
+
+    Parameters
+    ----------
+    option : str
+        The option's name as typed (``--omega``), named in the error message.
+    gt : float, optional
+        The value must be strictly greater than this (None: no bound).
+
+    Returns
+    -------
+    callable
+        ``parse(text) -> float``, which raises ``argparse.ArgumentTypeError`` naming the
+        option, the rule and the value.
+    """
 
     def parse(text: str) -> float:
         import math

@@ -149,7 +149,13 @@ def _cmd_catalog_build_subset(args) -> int:
 
 # --------------------------------------------------------------------------- parser
 def register(sub) -> None:
-    """``starbench catalog info|query|fetch|build-subset|build-db``."""
+    """Add ``starbench catalog info|query|fetch|build-subset|build-db`` and their options.
+
+    Parameters
+    ----------
+    sub : argparse._SubParsersAction
+        The ``starbench`` parser's sub-commands.
+    """
     p = sub.add_parser("catalog", help="Tycho-2 catalogue: info, query, fetch, build-subset")
     csub = p.add_subparsers(dest="catalog_cmd", required=True)
 

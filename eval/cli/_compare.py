@@ -258,8 +258,52 @@ def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
                       samples_per_px: int = COMPARE_SAMPLES_PER_PX,
                       rays_per_star: int | None = None, replicas: int | None = None,
                       **overrides) -> dict:
-    """Run :func:`compare_case` (a lens scene: :func:`compare_lens_case`, raw) for each named
-    case; ``overrides`` go to ``load_scene``."""
+    """Compare the Mitsuba renderer with the analytic one, star by star, for each named case.
+
+    Each case sets the rate (a multiple of ``omega_deg_s``) and axis of the scene. A PSF scene
+    renders every star alone in both (:func:`compare_case`) and divides the analytic cos^4
+    falloff out of Mitsuba's frame with ``falloff="cos4"``; a lens scene renders the whole
+    field once in both and compares isolated stars raw (:func:`compare_lens_case`). Only stars
+    with at least half their light in the frame count; it is an error when no case has one.
+
+    Parameters
+    ----------
+    scene : str
+        Scene name or TOML path.
+    omega_deg_s : float
+        Angular rate of the moving cases, deg/s (each case's factor times this).
+    cases : iterable of str
+        Names among :data:`CASES` (``static``, ``roll_z``, ``cross_x``).
+    falloff : {"cos4", "none"}
+        Mitsuba's illumination falloff (a lens scene: always ``traced``, from its trace).
+    variant : str, optional
+        Mitsuba variant (``cuda_ad_mono`` or ``llvm_ad_mono``); None chooses one.
+    max_stars : int, optional
+        Compare only the brightest this many stars of the field (>= 1); None: all.
+    samples_per_px : int
+        Mitsuba particles per window pixel and replica (PSF scenes).
+    rays_per_star, replicas : int, optional
+        Rays per star and independent replicas of the lens scene's trace (None: the
+        renderer's defaults).
+    **overrides
+        Scene fields passed to ``load_scene`` (``width_px``, ``mag_limit`` ...).
+
+    Returns
+    -------
+    dict
+        ``scene``, ``falloff``, ``frame_px`` (height, width), ``mc_error_px`` (the largest
+        Monte-Carlo centroid error of the Mitsuba renders, px, or None) and ``cases``: one dict
+        per case with ``name``, ``omega_deg_s``, ``axis``, ``stars`` and the largest and RMS
+        centroid differences (px; along and across the trail), flux differences (fractions)
+        and Mitsuba's time per star (s). PSF scenes add ``samples_per_px``; lens scenes
+        ``optics``, ``wavelength_nm`` and ``raw``.
+
+    Raises
+    ------
+    ValueError
+        An unknown case, a ``max_stars`` that is not a whole number >= 1, or no star to
+        compare in any case.
+    """
     from starbench.scenes import load_scene
     from starbench.sim import field_stars
 
@@ -364,6 +408,14 @@ def _cmd(args) -> int:
 
 
 def register(esub) -> None:
+    """Add ``starbench eval compare-renderers`` (Mitsuba against the analytic renderer,
+    case by case) and its options.
+
+    Parameters
+    ----------
+    esub : argparse._SubParsersAction
+        The sub-commands of ``starbench eval``.
+    """
     p = esub.add_parser("compare-renderers",
                         help="Mitsuba vs analytic renderer: per-star centroid and flux diffs")
     p.add_argument("--scene", default="star1000")

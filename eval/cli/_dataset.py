@@ -39,6 +39,14 @@ def _cmd_generate(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``starbench dataset generate`` (frames, labels and a manifest rendered one frame
+    at a time, resumably) and its options, the cluster ones included.
+
+    Parameters
+    ----------
+    sub : argparse._SubParsersAction
+        The ``starbench`` parser's sub-commands.
+    """
     from starbench.eval.sweep._cluster import add_cluster_arguments
     from starbench.sim import RENDERERS
 

@@ -65,6 +65,14 @@ def _cmd_diffraction(args) -> int:
 
 
 def register(esub) -> None:
+    """Add ``starbench eval diffraction`` (the Gaussian PSF against Airy convolved with
+    the defocus disk, over defocus) and its options.
+
+    Parameters
+    ----------
+    esub : argparse._SubParsersAction
+        The sub-commands of ``starbench eval``.
+    """
     p = esub.add_parser("diffraction", help="the paper's Gaussian PSF vs Airy ⊛ defocus disk: "
                         "sigma, peak fraction and thresholded-CoG error vs defocus")
     p.add_argument("--scene", default="star1000", help="scene (its sensor's optics)")

@@ -15,6 +15,14 @@ EVAL_MODULES = ("_run", "_table2", "_table3", "_compare", "_identify", "_rolling
 
 
 def register(sub) -> None:
+    """Add the ``starbench eval`` group and register each of its sub-commands, one
+    module of :data:`EVAL_MODULES` each.
+
+    Parameters
+    ----------
+    sub : argparse._SubParsersAction
+        The ``starbench`` parser's sub-commands.
+    """
     p = sub.add_parser("eval", help="sweeps, the paper's tables and figure, comparisons")
     esub = p.add_subparsers(dest="eval_cmd", required=True)
     for name in EVAL_MODULES:

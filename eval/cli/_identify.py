@@ -13,7 +13,27 @@ log = logging.getLogger("starbench")
 
 
 def parse_fov_range(text: str) -> tuple[float, float]:
-    """``"16"`` -> (16, 16); ``"10..30"`` -> (10, 30) (degrees)."""
+    """Read a field of view, or a range of them, as ``--fov-deg`` gives it.
+
+    ``"16"`` is (16, 16); ``"10..30"`` is (10, 30). The pattern database covers the range,
+    so a solver is built for any field of view in it.
+
+    Parameters
+    ----------
+    text : str
+        ``F`` or ``A..B``, degrees.
+
+    Returns
+    -------
+    tuple of float
+        (smallest, largest) field of view, deg, with 0 < smallest <= largest.
+
+    Raises
+    ------
+    ValueError
+        Not a number or a range of two, not finite and positive, or reversed; the message
+        names ``--fov-deg``.
+    """
     parts = str(text).split("..")
     try:
         vals = [float(p) for p in parts]
@@ -81,6 +101,14 @@ def _cmd_identify(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``starbench eval identify`` (lost-in-space identification and attitude of simulated
+    frames, or of a dataset's, scored against the truth) and its options.
+
+    Parameters
+    ----------
+    sub : argparse._SubParsersAction
+        The sub-commands of ``starbench eval``.
+    """
     p = sub.add_parser("identify", help="lost-in-space identification and attitude, scored")
     p.add_argument("--frames", type=count("--frames"), default=100)
     p.add_argument("--attitudes", choices=["fixed", "random"], default="random")
@@ -151,7 +179,14 @@ def _cmd_build_db(args) -> int:
 
 
 def add_build_db(csub) -> None:
-    """``catalog build-db`` (registered on the catalog command's sub-parsers)."""
+    """Add ``starbench catalog build-db`` (build, or load from its cache, the star-pattern
+    database for a field-of-view range) and its options.
+
+    Parameters
+    ----------
+    csub : argparse._SubParsersAction
+        The sub-commands of ``starbench catalog``.
+    """
     b = csub.add_parser("build-db", help="build (or load) the star-pattern database")
     b.add_argument("--fov-deg", default="10..30", help="field of view F or range A..B, deg")
     b.add_argument("--mag-limit", type=finite("--mag-limit"), default=7.5, help="stars with V < M")

@@ -31,6 +31,22 @@ def _finite(obj):
 
 
 def emit_json(obj) -> None:
+    """Write ``obj`` as the command's one JSON object, on one line, to the original stdout.
+
+    Inside :func:`json_stdout` this is the only way to the real stdout (everything else
+    printed goes to stderr). Values json cannot write (numpy numbers and arrays, paths,
+    dataclasses) go through ``starbench.sim.jsonable``; NaN and infinities become null.
+
+    Parameters
+    ----------
+    obj : object
+        The result: a dict, usually.
+
+    Raises
+    ------
+    OSError
+        The object cannot be written (a full disk, a closed pipe), with a one-line message.
+    """
     out = _JSON_STREAM if _JSON_STREAM is not None else sys.stdout
     text = json.dumps(_finite(json.loads(json.dumps(obj, default=_json_default))),
                       allow_nan=False)
@@ -44,8 +60,23 @@ def emit_json(obj) -> None:
 
 @contextlib.contextmanager
 def json_stdout(active: bool):
-    """Route stdout to stderr for the command (file descriptor 1 too, when stdout is the
-    process's own), keeping the original stdout for :func:`emit_json` alone."""
+    """Route stdout to stderr while a ``--json`` command runs, keeping the original stdout for
+    :func:`emit_json` alone.
+
+    When stdout is the process's own (file descriptor 1), the descriptor is redirected too, so
+    prints from C extensions and subprocesses land on stderr; a capture object (pytest's) is
+    swapped at the Python level only. Everything is restored on leaving.
+
+    Parameters
+    ----------
+    active : bool
+        Whether the command was given ``--json``; False changes nothing.
+
+    Yields
+    ------
+    None
+        Control to the command's body, with stdout rerouted.
+    """
     global _JSON_STREAM
     if not active:
         yield

@@ -64,6 +64,14 @@ def _cmd_limit(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``starbench eval limit`` (each processing method against the physical limit per
+    rate and axis) and its options.
+
+    Parameters
+    ----------
+    sub : argparse._SubParsersAction
+        The sub-commands of ``starbench eval``.
+    """
     p = sub.add_parser("limit", help="each method against the physical limit (bounds, "
                                      "oracle detection, identification) per rate and axis")
     p.add_argument("--omega", default="1,2,5,10",

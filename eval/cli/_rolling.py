@@ -73,6 +73,14 @@ def _cmd_rolling(args) -> int:
 
 
 def register(esub) -> None:
+    """Add ``starbench eval rolling`` (global against rolling-shutter read-out over the
+    angular rate) and its options.
+
+    Parameters
+    ----------
+    esub : argparse._SubParsersAction
+        The sub-commands of ``starbench eval``.
+    """
     r = esub.add_parser("rolling", help="global vs rolling-shutter frames: centroid error and "
                         "lost stars vs omega, restored with and without the read-out timing")
     r.add_argument("--omega", default="0..10", help="A..B (inclusive, step 1), A..B:S or a,b,c")

@@ -69,6 +69,14 @@ def _check_methods(methods) -> None:
 
 
 def register(esub) -> None:
+    """Add ``starbench eval run`` (a parameter sweep: render, noise, process, score) and its
+    options, the cluster ones included.
+
+    Parameters
+    ----------
+    esub : argparse._SubParsersAction
+        The sub-commands of ``starbench eval``.
+    """
     from starbench.eval.sweep._cluster import add_cluster_arguments
     from starbench.sim import RENDERERS
 

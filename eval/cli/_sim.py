@@ -19,7 +19,27 @@ __all__ = ["add_render", "add_bench", "scene_from_args", "write_preview"]
 
 
 def scene_from_args(args):
-    """The scene named by --scene with the CLI overrides applied."""
+    """The scene named by ``--scene`` with the command line's overrides applied.
+
+    Each override given (attitude, rate and axis, noise mode and sigma, magnitude limit,
+    exposure, read-out, lens distortion; then defocus and PSF sigma, which also choose the PSF
+    kind) replaces the scene's value; options left out keep it. A ``--sigma-dn`` outside the
+    paper noise mode changes nothing and is warned about.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed options: ``scene`` (name or TOML path) and any of ``ra``, ``dec``,
+        ``roll`` (deg), ``omega`` (deg/s), ``axis``, ``noise``, ``sigma_dn`` (DN),
+        ``mag_limit``, ``exposure_s``, ``readout``, ``line_time_us``, ``readout_direction``,
+        ``distortion_k1`` .. ``distortion_p2``, ``defocus_um``, ``psf_sigma_px``; a missing
+        or None attribute leaves the scene's value.
+
+    Returns
+    -------
+    starbench.scenes.Scene
+        The loaded scene with the overrides.
+    """
     from starbench.scenes import load_scene
 
     over = {}
@@ -63,7 +83,26 @@ def _with_psf_overrides(scene, defocus_um, psf_sigma_px):
 
 
 def write_preview(path, image: np.ndarray, *, title: str | None = None) -> Path:
-    """PNG preview with an asinh stretch (faint stars and bright trails both visible)."""
+    """Write a PNG preview of a frame with an asinh stretch.
+
+    The median is taken as the background and the robust (MAD) noise sigma as the stretch's
+    scale, ``asinh((image - median) / (2 sigma))``, so faint stars near the noise and bright
+    trails are visible in one picture; the top 0.03 % saturates.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        The image file to write (folder created; written atomically).
+    image : numpy.ndarray
+        The frame, 2-D, DN (any real dtype).
+    title : str, optional
+        Title printed above the image.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path`` as written.
+    """
     import matplotlib
     import numpy as np
 
@@ -169,6 +208,13 @@ def _cmd_render(args) -> int:
 
 
 def add_render(sub) -> None:
+    """Add ``starbench render`` (one frame to EXR or FITS with its labels) and its options.
+
+    Parameters
+    ----------
+    sub : argparse._SubParsersAction
+        The ``starbench`` parser's sub-commands.
+    """
     from starbench.eval.viz._rerun_mode import add_rerun_argument
     from starbench.sim import RENDERERS
 
@@ -389,6 +435,15 @@ def _cmd_bench_solve(args) -> int:
 
 
 def add_bench(sub) -> None:
+    """Add ``starbench bench render|denoise|pipeline|trail|startup|solve|restore|detect``:
+    speed benchmarks timed as ratios against a library floor, so they mean the same on a
+    loaded or a fast machine.
+
+    Parameters
+    ----------
+    sub : argparse._SubParsersAction
+        The ``starbench`` parser's sub-commands.
+    """
     p = sub.add_parser("bench", help="speed benchmarks (ratios against a library floor)")
     bsub = p.add_subparsers(dest="bench_cmd", required=True)
     r = bsub.add_parser("render", help="renderer (analytic or Mitsuba) and noise model")

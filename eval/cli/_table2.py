@@ -81,7 +81,14 @@ def _cmd_table2(args) -> int:
 
 
 def register(esub) -> None:
-    """Add ``table2`` to the ``starbench eval`` sub-commands."""
+    """Add ``starbench eval table2`` (the paper's Table 2: PSNR of every denoiser over
+    sigma x omega) and its options.
+
+    Parameters
+    ----------
+    esub : argparse._SubParsersAction
+        The sub-commands of ``starbench eval``.
+    """
     from starbench.eval.paper._table2_options import (
         DEFAULT_METHODS,
         PAPER_THRESHOLD_DN,

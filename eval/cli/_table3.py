@@ -92,6 +92,14 @@ def _cmd_crlb(args) -> int:
 
 
 def register(esub) -> None:
+    """Add ``starbench eval table3`` (the paper's Table 3: blurred against restored
+    centroids of one frame) and its options.
+
+    Parameters
+    ----------
+    esub : argparse._SubParsersAction
+        The sub-commands of ``starbench eval``.
+    """
     from starbench.eval.viz._rerun_mode import add_rerun_argument
 
     t = esub.add_parser("table3", help="paper Table 3: blurred vs restored centroids, one frame")

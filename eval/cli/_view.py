@@ -35,7 +35,14 @@ PARAMETER_COLUMNS = ("frame", "point", "run", "seed")
 
 
 def register(sub) -> None:
-    """Add ``starbench view`` to the top-level sub-parsers."""
+    """Add ``starbench view`` (a frame, dataset or results folder shown in rerun) and its
+    options.
+
+    Parameters
+    ----------
+    sub : argparse._SubParsersAction
+        The ``starbench`` parser's sub-commands.
+    """
     p = sub.add_parser("view", help="open a frame, dataset or results folder in rerun")
     p.add_argument("path", help="FRAME.exr, a dataset folder (manifest.parquet) or a results "
                                 "folder (frames.parquet)")

@@ -21,8 +21,17 @@ MAX_WORKERS_PER_CPU = 4
 
 
 def max_local_workers() -> int:
-    """The most local workers ``--workers`` may ask for: ``MAX_WORKERS_PER_CPU`` x the CPUs
-    this process may run on."""
+    """The most local workers ``--workers`` may ask for.
+
+    Each worker is a Python process holding its own catalogue and tables (~0.3 GB), so more
+    than :data:`MAX_WORKERS_PER_CPU` per CPU only adds memory and start-up time.
+
+    Returns
+    -------
+    int
+        :data:`MAX_WORKERS_PER_CPU` times the CPUs this process may run on (its affinity mask
+        where the platform has one, else ``os.cpu_count()``).
+    """
     import os
 
     try:
@@ -33,8 +42,24 @@ def max_local_workers() -> int:
 
 
 def check_workers(workers) -> int:
-    """``workers`` as an int within 1 .. :func:`max_local_workers`, or a ValueError naming
-    ``--workers``, the rule and the value."""
+    """Check a ``--workers`` value: a whole number within 1 .. :func:`max_local_workers`.
+
+    Parameters
+    ----------
+    workers : int
+        Local Dask worker processes asked for (a bool is refused).
+
+    Returns
+    -------
+    int
+        ``workers``, unchanged.
+
+    Raises
+    ------
+    ValueError
+        Not a whole number >= 1, or more than this machine allows; the message names
+        ``--workers``, the rule and the value.
+    """
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         msg = (f"--workers must be a whole number >= 1 (local Dask worker processes), "
                f"got {workers!r}")
@@ -54,8 +79,33 @@ class SchedulerError(RuntimeError):
 @contextmanager
 def dask_client(*, workers: int | None = None, scheduler: str | None = None,
                 connect_timeout_s: float | None = None):
-    """A ``dask.distributed.Client``: on ``scheduler`` (tcp://HOST:PORT) if given, else on a
-    local cluster of ``workers`` single-threaded processes bound to 127.0.0.1."""
+    """A ``dask.distributed.Client`` for the duration of a ``with`` block.
+
+    On ``scheduler`` when given; otherwise on a local cluster of ``workers`` single-threaded
+    processes bound to 127.0.0.1, its dashboard on a free port (so parallel runs do not fight
+    over 8787). The client, and a local cluster, are closed on leaving.
+
+    Parameters
+    ----------
+    workers : int, optional
+        Local worker processes (checked by :func:`check_workers`); used without
+        ``scheduler``.
+    scheduler : str, optional
+        Address of a running Dask scheduler, ``tcp://HOST:PORT``.
+    connect_timeout_s : float, optional
+        How long to wait for ``scheduler`` to answer, s (default
+        ``SCHEDULER_CONNECT_TIMEOUT_S``, 20 s).
+
+    Yields
+    ------
+    dask.distributed.Client
+        The connected client.
+
+    Raises
+    ------
+    SchedulerError
+        ``scheduler`` did not answer within ``connect_timeout_s``.
+    """
     from dask.distributed import Client, LocalCluster
 
     cluster = None
@@ -84,7 +134,20 @@ def dask_client(*, workers: int | None = None, scheduler: str | None = None,
 
 
 def probe_scheduler(scheduler: str, *, timeout_s: float | None = None) -> None:
-    """Fail now (before an output folder is made) when ``scheduler`` does not answer."""
+    """Fail now, before an output folder is made, when ``scheduler`` does not answer.
+
+    Parameters
+    ----------
+    scheduler : str
+        Dask scheduler address, ``tcp://HOST:PORT``.
+    timeout_s : float, optional
+        How long to wait for it, s (default ``SCHEDULER_CONNECT_TIMEOUT_S``, 20 s).
+
+    Raises
+    ------
+    SchedulerError
+        No scheduler answered in time.
+    """
     timeout_s = SCHEDULER_CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
     with dask_client(scheduler=scheduler, connect_timeout_s=timeout_s):
         pass
@@ -93,9 +156,35 @@ def probe_scheduler(scheduler: str, *, timeout_s: float | None = None) -> None:
 def results_as_completed(client, futures, *, where: str,
                          no_worker_timeout_s: float = NO_WORKER_TIMEOUT_S,
                          poll_s: float = 0.25):
-    """Yield ``(future, result)`` as tasks finish; fail when the cluster has had no live
-    worker for ``no_worker_timeout_s`` (a cluster whose every worker died would otherwise
-    wait forever). A worker lost mid-task is survived by the tasks' ``retries``."""
+    """Yield each task's result as it finishes, failing when the cluster has no live worker.
+
+    A cluster whose every worker died would otherwise wait forever; a worker lost mid-task is
+    survived by the tasks' own ``retries``. The tasks not finished when it fails stay undone,
+    and a rerun into the same output folder resumes them.
+
+    Parameters
+    ----------
+    client : dask.distributed.Client
+        The client the futures were submitted on (asked for its live workers).
+    futures : iterable of dask.distributed.Future
+        The submitted tasks.
+    where : str
+        What runs (``eval run``, ``dataset generate``), named in the error message.
+    no_worker_timeout_s : float
+        How long the cluster may have no live worker before the run fails, s.
+    poll_s : float
+        Sleep between checks while nothing has finished, s.
+
+    Yields
+    ------
+    tuple
+        ``(future, result)`` in the order the tasks finish.
+
+    Raises
+    ------
+    SchedulerError
+        No live worker for ``no_worker_timeout_s``.
+    """
     import time
 
     from dask.distributed import as_completed
@@ -120,7 +209,14 @@ def results_as_completed(client, futures, *, where: str,
 
 
 def add_cluster_arguments(parser) -> None:
-    """--workers N | --scheduler ADDRESS, --no-worker-timeout-s, and --rerun MODE."""
+    """Add the options of a command that runs on a Dask cluster: ``--workers N`` or
+    ``--scheduler ADDRESS`` (one of them), ``--no-worker-timeout-s`` and ``--rerun MODE``.
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        The command's parser.
+    """
     from starbench.eval.cli._argtypes import count, finite
     from starbench.eval.viz._rerun_mode import add_rerun_argument
 

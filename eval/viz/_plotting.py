@@ -8,8 +8,24 @@ __all__ = ["save_figure"]
 
 
 def save_figure(fig, path) -> Path:
-    """Lay out, write (creating the folder; under a temporary name, then renamed) and close a
-    figure; return its path."""
+    """Lay out, write and close a matplotlib figure.
+
+    The file is written under a temporary name and renamed (``AtomicFiles``), so an
+    interrupted run leaves no half-written image; its folder is created. The format follows
+    the suffix (PNG when there is none), and the figure is closed even when writing fails.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure to write.
+    path : str or pathlib.Path
+        Where to write it; the suffix picks the format (``.png``, ``.pdf``, ``.svg`` ...).
+
+    Returns
+    -------
+    pathlib.Path
+        ``path`` as written.
+    """
     import matplotlib.pyplot as plt
 
     from starbench.sim import AtomicFiles
