@@ -26,13 +26,29 @@ __all__ = ["reference_frames_dn"]
 
 
 def reference_frames_dn(frame, scene, *, static_e: np.ndarray | None = None) -> dict:
-    """{'mid': the clean frame, 'start': the perfectly restored frame} in DN
-    (:func:`starbench.eval.clean_dn`: bias in physical mode, clipped to the ADC).
+    """The two noiseless frames, in DN, that processed frames are scored against.
 
-    ``static_e``: the frame rendered with omega = 0 (e-), used as the global-shutter
-    'start' reference when given (so ``eval run``'s global numbers are unchanged); without
-    it, and always for a rolling read-out, the reference is built from the labels' start
-    positions and electrons (:func:`starbench.sim.start_frame_e`).
+    ``'mid'`` is the clean frame itself (same trails, no noise): the reference of blurred
+    and denoised frames. ``'start'`` is what a perfect restoration gives, each star at its
+    exposure-start position with its trail's light: the reference of restored frames. Both
+    go through :func:`starbench.eval.clean_dn` (bias in physical mode, clipped to the ADC).
+
+    Parameters
+    ----------
+    frame : starbench.sim.Frame
+        The rendered frame: its ``clean_e`` (e-) and ``labels``.
+    scene : starbench.scenes.Scene
+        The scene it was rendered from (sensor read-out, gain, bias, ADC).
+    static_e : numpy.ndarray, optional
+        The same frame rendered with omega = 0, e-; the global-shutter ``'start'``
+        reference when given (so ``eval run``'s global numbers stay as they were). Without
+        it, and always for a rolling read-out, ``'start'`` is built from the labels' start
+        positions and electrons (:func:`starbench.sim.start_frame_e`).
+
+    Returns
+    -------
+    dict
+        ``{'mid': ndarray, 'start': ndarray}``, frames of the sensor's shape in DN.
     """
     from starbench.eval._score import clean_dn
     from starbench.sim import start_frame_e

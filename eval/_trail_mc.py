@@ -76,9 +76,39 @@ def _residuals(data, sd, unpack, free, rows, cols, n_t):
 
 
 def simulate_trail(snr: float, length_px: float, rng, *, free: bool):
-    """One synthetic trail and its fit (module notes): returns (error (2,) of the mid
-    position along/across, error of the start position along/across (free only, else NaN),
-    bound (2,) mid along/across, bound (2,) start along/across, ok)."""
+    """Draw one synthetic trail and fit it, returning its position errors and their bounds.
+
+    The trail (Gaussian PSF, sigma 1 px, exposure 1 s) lies at a random angle and sub-pixel
+    position; its flux is set so that the oracle matched-filter SNR on the background noise
+    is ``snr``. The noisy window (Poisson star + dark background plus Gaussian read noise, in
+    e-) is fitted by reweighted least squares started at the truth (module notes), and the
+    errors are projected on the trail's direction and its normal.
+
+    Parameters
+    ----------
+    snr : float
+        Oracle matched-filter SNR of the trail.
+    length_px : float
+        Trail length over the exposure, px.
+    rng : numpy.random.Generator
+        Source of the angle, position and noise.
+    free : bool
+        Fit the velocity as well (``free``) instead of knowing it (``known``).
+
+    Returns
+    -------
+    err_mid : numpy.ndarray
+        Mid-exposure position error (along, across), px.
+    err_start : numpy.ndarray
+        Exposure-start position error (along, across), px; the mid error when the rate is
+        known.
+    bound : numpy.ndarray
+        Cramér-Rao bound (standard deviation) of the mid position (along, across), px.
+    bound_start : numpy.ndarray
+        The same for the exposure-start position, px (the mid bound when the rate is known).
+    ok : bool
+        Every fit pass converged and the estimate stayed in the window.
+    """
     from scipy.optimize import least_squares
 
     from starbench.processing import marginal_covariance, pixel_fisher, trail_window
@@ -144,13 +174,36 @@ def simulate_trail(snr: float, length_px: float, rng, *, free: bool):
 
 
 def mc_point(snr: float, length_px: float, n: int, *, free: bool = False, seed=0) -> dict:
-    """RMS of error / bound along and across over ``n`` trails (module notes):
-    ``ratio_along``, ``ratio_across`` (mid-exposure), ``ratio_start_along``,
-    ``ratio_start_across`` (the exposure start; the same as mid when the rate is known),
-    ``core_along``, ``core_across`` (1.4826 x the median of |error / bound|: the width of
-    the distribution's core, 1 for a Gaussian, against which the RMS shows its tails),
-    ``bound_along_px``, ``bound_across_px`` (median), ``failed`` (fits that did not converge
-    or left the window, kept in the ratios)."""
+    """The fitted error over the Cramér-Rao bound, as RMS over ``n`` synthetic trails.
+
+    An efficient estimator gives ratios of 1 (standard error ~ 1 / sqrt(2 n)). Failed fits
+    (not converged, or out of the window) keep their error in the ratios and are counted.
+    The trails are drawn from a seed spawned from (``seed``, ``snr``, ``length_px``,
+    ``free``), so each point is reproducible on its own.
+
+    Parameters
+    ----------
+    snr : float
+        Oracle matched-filter SNR of every trail.
+    length_px : float
+        Trail length over the exposure, px.
+    n : int
+        Number of trails.
+    free : bool
+        Fit the velocity as well (else it is known exactly).
+    seed : int
+        Base seed.
+
+    Returns
+    -------
+    dict
+        ``snr``, ``length_px``, ``rate`` (``"free"`` or ``"known"``), ``n``;
+        ``ratio_along``, ``ratio_across`` (RMS of error / bound at mid-exposure),
+        ``ratio_start_along``, ``ratio_start_across`` (at the exposure start; equal to the mid
+        ones when the rate is known); ``core_along``, ``core_across`` (1.4826 x the median of
+        abs(error / bound): the core's width, 1 for a Gaussian, against which the RMS shows the
+        tails); ``bound_along_px``, ``bound_across_px`` (median bounds, px); ``failed``.
+    """
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(snr * 10),
                                                         int(length_px * 10), int(free)]))
     z = np.empty((n, 4))

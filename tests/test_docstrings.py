@@ -38,13 +38,13 @@ PENDING: set[str] = set()
 # stage ``__init__`` exports are checked above all the same). An entry leaves this list when
 # its module passes: test_not_yet_documented_modules_still_fail says which.
 NOT_YET_DOCUMENTED = {
-    "starbench.eval._identify", "starbench.eval._reference", "starbench.eval._trail_bound",
-    "starbench.eval._trail_mc", "starbench.eval.paper._crlb", "starbench.eval.paper._diffraction",
-    "starbench.eval.paper._fig10", "starbench.eval.paper._rolling", "starbench.eval.paper._table2",
+    "starbench.eval._identify", "starbench.eval._trail_bound", "starbench.eval.paper._crlb",
+    "starbench.eval.paper._diffraction", "starbench.eval.paper._fig10",
+    "starbench.eval.paper._rolling", "starbench.eval.paper._table2",
     "starbench.eval.paper._table3", "starbench.eval.sweep._dataset",
     "starbench.eval.sweep._grammar", "starbench.eval.sweep._identify_dataset",
     "starbench.eval.sweep._io", "starbench.eval.sweep._outdir", "starbench.eval.sweep._report",
-    "starbench.eval.sweep._runner", "starbench.eval.viz._rerun", "starbench.eval.viz._rerun_mode",
+    "starbench.eval.sweep._runner",
 }
 
 

@@ -293,6 +293,18 @@ class RerunSink:
         "second" is one unit of the parameter (rerun has no float timeline; a duration keeps
         the value to 1e-9 units and shows it with its magnitude, e.g. ``omega_deg_s`` 0.5 as
         ``0.5s``). A name keeps the kind it was first given.
+
+        Parameters
+        ----------
+        timeline : Mapping[str, float or int]
+            Timeline name -> this frame's value (``{'frame': 3, 'omega_deg_s': 0.5}``); at least
+            one, every value finite.
+
+        Raises
+        ------
+        ValueError
+            An empty mapping, a non-finite value, or a fraction on a timeline first given
+            integers.
         """
         if not timeline:
             msg = "timeline must name at least one timeline, e.g. {'frame': 0}"
@@ -319,7 +331,21 @@ class RerunSink:
                 self.recording.set_time(name, duration=v)
 
     def log_images(self, images: Mapping[str, np.ndarray]) -> None:
-        """Log ``images`` as ``camera/<key>`` at the current time (see the module notes)."""
+        """Log frames as ``camera/<key>`` at the current time.
+
+        Each is logged once, in its own dtype (``uint16`` when lossless, else ``float32``), with
+        the sink's colormap over the robust range of :func:`image_range` (module notes).
+
+        Parameters
+        ----------
+        images : Mapping[str, numpy.ndarray]
+            Entity key -> 2-D frame (DN or e-): ``clean``, ``noisy``, ``denoised/<method>`` ...
+
+        Raises
+        ------
+        ValueError
+            An image that is not 2-D.
+        """
         rr = self._rr
         for key, image in images.items():
             arr = _compact(image)
@@ -330,7 +356,18 @@ class RerunSink:
                 self._images.append(key)
 
     def log_truth(self, truth: pd.DataFrame, *, truth_anchor: str = "centroid") -> None:
-        """True positions (points with labels) and trails (line strips)."""
+        """Log the true star positions (points labelled "TYC id V=mag") and, where the labels have
+        them, each star's trail (start -> mid -> end of exposure, a line strip).
+
+        Parameters
+        ----------
+        truth : pandas.DataFrame
+            Renderer labels: ``x_<anchor>_px``, ``y_<anchor>_px``; optional ``tyc_id``, ``v_mag``
+            and the ``x/y_start/mid/end_px`` columns of the trails.
+        truth_anchor : str
+            Which position is drawn as the star's point: ``centroid``, ``start``, ``mid`` or
+            ``end`` (columns ``x_<anchor>_px``, ``y_<anchor>_px``).
+        """
         rr = self._rr
         xc, yc = _anchor_cols(truth_anchor)
         self._log("camera/truth/points", rr.Points2D(
@@ -396,7 +433,15 @@ class RerunSink:
             self._methods.append(method)
 
     def log_metrics(self, metrics: Mapping[str, float]) -> None:
-        """``metrics/<name>`` scalars at the current time (NaN values are skipped)."""
+        """Log scalars as ``metrics/<name>`` at the current time; NaN and infinite values are
+        skipped (a metric a frame does not have leaves a gap, not a zero).
+
+        Parameters
+        ----------
+        metrics : Mapping[str, float]
+            Metric name (may contain ``/``, e.g. ``wiener/centroid_err_px``) -> value, in the
+            metric's own unit.
+        """
         rr = self._rr
         for name, value in metrics.items():
             v = float(value)

@@ -40,13 +40,24 @@ class RerunMode:
 def parse_rerun_mode(text: str) -> RerunMode:
     """Parse ``spawn``, ``save:PATH.rrd`` or ``connect[:ADDRESS]``.
 
-    ``ADDRESS`` is ``HOST:PORT`` (turned into ``rerun+http://HOST:PORT/proxy``) or a full
-    rerun URL (anything containing ``://``), passed on unchanged.
+    ``ADDRESS`` is ``HOST:PORT`` (turned into ``rerun+http://HOST:PORT/proxy``; a bare host
+    gets port 9876) or a full rerun URL (anything containing ``://``), passed on unchanged.
+
+    Parameters
+    ----------
+    text : str
+        The value of ``--rerun``.
+
+    Returns
+    -------
+    RerunMode
+        The mode's kind and target (the .rrd path, the viewer URL, or None).
 
     Raises
     ------
     ValueError
-        For any other text, listing the valid modes.
+        For any other text (a save path not ending in .rrd, a port outside 1 .. 65535),
+        listing the valid modes or naming the rule.
     """
     text = str(text).strip()
     kind, sep, rest = text.partition(":")
@@ -90,7 +101,16 @@ def _mode_type(text: str) -> str:
 
 
 def add_rerun_argument(parser: argparse.ArgumentParser, *, dest: str = "rerun") -> None:
-    """Add ``--rerun MODE`` to ``parser`` (validated at parse time; needs no rerun)."""
+    """Add ``--rerun MODE`` to ``parser``, validated at parse time by
+    :func:`parse_rerun_mode` (which needs no rerun installed).
+
+    Parameters
+    ----------
+    parser : argparse.ArgumentParser
+        The command's parser.
+    dest : str
+        Attribute of the parsed namespace that holds the mode's text (None when not given).
+    """
     parser.add_argument(
         "--rerun", dest=dest, metavar="MODE", type=_mode_type, default=None,
         help="log to the rerun viewer: spawn (start the viewer), save:PATH.rrd, "
