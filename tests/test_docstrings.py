@@ -41,10 +41,7 @@ NOT_YET_DOCUMENTED = {
     "starbench.eval._identify", "starbench.eval._trail_bound", "starbench.eval.paper._crlb",
     "starbench.eval.paper._diffraction", "starbench.eval.paper._fig10",
     "starbench.eval.paper._rolling", "starbench.eval.paper._table2",
-    "starbench.eval.paper._table3", "starbench.eval.sweep._dataset",
-    "starbench.eval.sweep._grammar", "starbench.eval.sweep._identify_dataset",
-    "starbench.eval.sweep._io", "starbench.eval.sweep._outdir", "starbench.eval.sweep._report",
-    "starbench.eval.sweep._runner",
+    "starbench.eval.paper._table3",
 }
 
 

@@ -176,8 +176,21 @@ def frame_params(cfg: DatasetConfig, i: int) -> dict:
 
 
 def frame_tag(cfg: DatasetConfig, i: int) -> str:
-    """What frame ``i`` was made for: sha256 of the configuration (all but the frame count,
-    which does not change frame ``i``) and the index."""
+    """What frame ``i`` was made for, as a hash a resumed run compares before reusing a file.
+
+    Parameters
+    ----------
+    cfg : DatasetConfig
+        The dataset's configuration; its frame count is left out (asking for more frames
+        does not change frame ``i``).
+    i : int
+        Frame index.
+
+    Returns
+    -------
+    str
+        sha256 hex digest of the configuration and the index (sorted-key JSON).
+    """
     conf = json.loads(cfg.to_json())
     conf.pop("frames")
     doc = {"config": conf, "frame": int(i)}
@@ -185,8 +198,36 @@ def frame_tag(cfg: DatasetConfig, i: int) -> str:
 
 
 def write_dataset_frame(cfg_json: str, i: int, out: str) -> dict:
-    """Render, add noise (the frame recipe, eval/_frame.py: frame ``(seed, i, 0)``) and write
-    frame ``i``; return its manifest row. Pure and idempotent."""
+    """Render frame ``i`` of a dataset, add its noise and write it with its labels.
+
+    The frame recipe of eval/_frame.py: the scene with frame ``i``'s swept parameters, the
+    noise drawn from ``SeedSequence([seed, i, 0])``. The EXR and labels Parquet are fsynced
+    before the row is returned, so a manifest row never names a file still in the page
+    cache. Pure and idempotent: a Dask task may run it again.
+
+    Parameters
+    ----------
+    cfg_json : str
+        The :class:`DatasetConfig` as JSON (what a Dask task carries).
+    i : int
+        Frame index.
+    out : str
+        The dataset folder; the files go to ``frames/f{i:06d}.exr`` and its ``.parquet``.
+
+    Returns
+    -------
+    dict
+        The frame's manifest row: ``frame``, ``frame_tag``, ``exr_path``, ``labels_path``
+        (relative to ``out``), their ``exr_sha256`` and ``labels_sha256``, ``seed``,
+        ``noise_seed_entropy``, ``stars`` (labels rows), the attitude (``ra_deg``,
+        ``dec_deg``, ``roll_deg``), ``omega_deg_s``, ``axis``, ``noise_mode`` and the swept
+        parameters.
+
+    Raises
+    ------
+    OSError
+        A file cannot be written, with a message naming it.
+    """
     cfg = DatasetConfig.from_json(cfg_json)
     params = frame_params(cfg, i)
     scene = cfg.scene().replace(**params)
@@ -504,6 +545,13 @@ def verify_frame_files(root: str | os.PathLike[str], row: dict) -> None:
     """Check a manifest row's files against the sha256 it records (``exr_path`` /
     ``exr_sha256``, ``labels_path`` / ``labels_sha256``; a column the manifest lacks is not
     checked).
+
+    Parameters
+    ----------
+    root : str or os.PathLike
+        The dataset folder the row's paths are relative to.
+    row : dict
+        One manifest row.
 
     Raises
     ------

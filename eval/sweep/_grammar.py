@@ -80,13 +80,51 @@ def _number(text: str):
 
 @dataclass(frozen=True)
 class Sweep:
-    """One swept parameter: its canonical name and its values, in order."""
+    """One swept parameter: its canonical name and its values, in order.
+
+    Attributes
+    ----------
+    name : str
+        The parameter set: a scene field (``omega_deg_s``, ``sigma_dn`` ...) or a method
+        parameter (``wiener_balance`` ...), aliases resolved.
+    values : tuple
+        Its values in sweep order: ints for a range of whole numbers, floats (rounded to
+        12 decimals) for a fractional one, numbers or strings (``axis``, ``mode`` ...) for a
+        list. Units are the parameter's own (deg/s for ``omega_deg_s``, DN for
+        ``sigma_dn``).
+    """
 
     name: str
     values: tuple
 
     @classmethod
     def parse(cls, text: str) -> Sweep:
+        """Parse one ``--sweep`` string: ``name=a..b`` (inclusive, step 1), ``name=a..b:step`` or
+        ``name=v1,v2,...``.
+
+        Short names (``omega``, ``sigma`` ...) become the parameter they set
+        (:data:`SWEEP_ALIASES`). Numbers are whole when written without a point; a list may hold
+        words only for the parameters that take them (``axis``, ``mode``, ``psf_kind``, ``name``,
+        ``readout``, ``readout_direction``). Processing parameters are checked against their rule
+        (:func:`check_method_value`); scene parameters are checked by the scene when loaded.
+
+        Parameters
+        ----------
+        text : str
+            The sweep, as typed after ``--sweep``.
+
+        Returns
+        -------
+        Sweep
+            The canonical name and its values.
+
+        Raises
+        ------
+        SweepError
+            Not of the grammar, an unknown name, an empty or non-finite value, a reversed range or
+            a step <= 0, more than :data:`MAX_SWEEP_POINTS` values, or a method value outside its
+            rule.
+        """
         if not isinstance(text, str) or "=" not in text:
             msg = f"sweep must look like {GRAMMAR}; got {text!r}"
             raise SweepError(msg)
@@ -167,7 +205,23 @@ METHOD_PARAM_RULES = {
 def check_method_value(name: str, value, *, raw_name: str | None = None) -> None:
     """Refuse a swept processing parameter's value outside its rule (``METHOD_PARAM_RULES``),
     naming the parameter, the rule and the value; other names pass (the scene checks
-    them)."""
+    them).
+
+    Parameters
+    ----------
+    name : str
+        The canonical parameter name (``wiener_balance``, ``threshold_sigma``, ``calibrate``;
+        any other passes).
+    value : int, float or str
+        One swept value.
+    raw_name : str, optional
+        The name as the user typed it (an alias), shown beside the canonical one.
+
+    Raises
+    ------
+    SweepError
+        The value breaks the parameter's rule, or is a string or a bool.
+    """
     rule = METHOD_PARAM_RULES.get(name)
     if rule is None:
         return
@@ -180,6 +234,19 @@ def check_method_value(name: str, value, *, raw_name: str | None = None) -> None
 
 def grid(sweeps: list[Sweep]) -> list[dict]:
     """Cartesian product of the sweeps, in order: a list of {name: value} points.
+
+    The last sweep varies fastest (``itertools.product``); no sweeps give one point with
+    nothing set.
+
+    Parameters
+    ----------
+    sweeps : list of Sweep
+        The parsed sweeps, each parameter at most once.
+
+    Returns
+    -------
+    list of dict
+        One ``{name: value}`` per grid point.
 
     Raises
     ------

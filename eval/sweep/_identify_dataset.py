@@ -21,9 +21,36 @@ def identify_dataset(path, *, method: str | None = None, catalog=None,
     """Identification metrics of every frame of a dataset (``starbench dataset generate``).
 
     Each frame's scene comes from its EXR metadata; frames are processed with ``method``
-    (default: 'none' within the dynamic range, 'trail_matched' above), identified and scored as in
-    :func:`identify_eval`. The table is written atomically to ``DIR/identify.parquet``
-    (one row per manifest frame, keyed by ``frame``); returns (summary, table).
+    (default: 'none' within the dynamic range, 'trail_matched' above), identified and scored
+    as in :func:`identify_eval`. The table is written atomically to ``DIR/identify.parquet``
+    (one row per manifest frame, keyed by ``frame``).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The dataset folder (its ``manifest.parquet`` and frames).
+    method : str, optional
+        Processing method for every frame (processing's ``PROCESS_METHODS``); None chooses
+        per frame from its scene.
+    catalog : str or os.PathLike, optional
+        Catalogue file or folder for the pattern database (None: the default catalogue).
+    progress : bool
+        Show a progress bar on stderr.
+
+    Returns
+    -------
+    summary : dict
+        The ``eval identify`` summary (correct / wrong / none rates, attitude errors and
+        their ratio to the Cramér-Rao bound ...), plus ``frames``, ``dataset`` and ``out``
+        (the table's path); only the last three for an empty dataset.
+    table : pandas.DataFrame
+        One row per frame: ``frame``, ``method``, ``omega_deg_s``, ``axis`` and the metrics
+        of ``identify_frame``.
+
+    Raises
+    ------
+    ValueError
+        A frame has no ``noisy_dn`` channel.
     """
     from pathlib import Path
 

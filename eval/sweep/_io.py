@@ -19,10 +19,19 @@ TAG_KEY = b"starbench_point"
 
 
 def atomic_write_parquet(df: pd.DataFrame, path: Path, *, tag: str | None = None) -> None:
-    """Write, fsync and rename: a reader never sees a partial file under ``path``.
+    """Write a table to Parquet, fsync and rename: a reader never sees a partial file under
+    ``path``, and an interrupted write leaves only a temporary file named by this process.
 
-    ``tag``, when given, is stored in the file's schema metadata under ``TAG_KEY``
-    (:func:`read_parquet_tag` reads it back).
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        The table (its index is not written).
+    path : pathlib.Path
+        The file to write or replace; its folder must exist.
+    tag : str, optional
+        Stored in the file's schema metadata under ``TAG_KEY`` (:func:`read_parquet_tag`
+        reads it back): what a point file was computed for, so a resumed run can tell a
+        stale one.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -43,7 +52,18 @@ def atomic_write_parquet(df: pd.DataFrame, path: Path, *, tag: str | None = None
 
 
 def read_parquet_tag(path: Path) -> str | None:
-    """The tag :func:`atomic_write_parquet` stored in ``path``, or None."""
+    """The tag :func:`atomic_write_parquet` stored in a Parquet file (only the schema is read).
+
+    Parameters
+    ----------
+    path : pathlib.Path
+        The Parquet file.
+
+    Returns
+    -------
+    str or None
+        The tag, or None when the file carries none.
+    """
     import pyarrow.parquet as pq
 
     meta = pq.read_schema(path).metadata or {}
@@ -52,7 +72,15 @@ def read_parquet_tag(path: Path) -> str | None:
 
 
 def atomic_write_text(text: str, path: Path) -> None:
-    """Write ``text`` (UTF-8), fsync and rename."""
+    """Write ``text`` (UTF-8), fsync and rename, like :func:`atomic_write_parquet`.
+
+    Parameters
+    ----------
+    text : str
+        The file's whole content.
+    path : pathlib.Path
+        The file to write or replace; its folder must exist.
+    """
     tmp = temporary_path(path)
     try:
         with open(tmp, "w", encoding="utf-8") as fh:
@@ -66,5 +94,20 @@ def atomic_write_text(text: str, path: Path) -> None:
 
 
 def point_paths(out: Path, i: int) -> tuple[Path, Path]:
+    """The two files of sweep point ``i`` under a results folder: its per-frame and per-star
+    tables.
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        The results folder of ``eval run``.
+    i : int
+        Point index in the sweep grid.
+
+    Returns
+    -------
+    tuple of pathlib.Path
+        ``out/points/pNNNNN.frames.parquet`` and ``out/points/pNNNNN.stars.parquet``.
+    """
     d = out / "points"
     return d / f"p{i:05d}.frames.parquet", d / f"p{i:05d}.stars.parquet"

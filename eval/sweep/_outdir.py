@@ -60,7 +60,25 @@ def _alive(pid: int) -> bool:
 
 
 def check_writable_parent(out: Path, *, option: str = "--out") -> None:
-    """Fail before anything is created when ``out`` cannot be made or written."""
+    """Fail before anything is created when ``out`` cannot be made or written.
+
+    The nearest existing folder on the way to ``out`` (``out`` itself when it exists) must be
+    a folder this process may write into.
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        The output folder, existing or not.
+    option : str
+        The option that named it, for the message.
+
+    Raises
+    ------
+    NotADirectoryError
+        ``out``, or the nearest existing path above it, is a file.
+    PermissionError
+        That folder is not writable.
+    """
     probe = out
     while not probe.exists():
         if probe.parent == probe:
@@ -135,7 +153,30 @@ def check_folder(out: str | os.PathLike[str], kind: str, *, option: str = "--out
 
 
 def claim_folder(out: str | os.PathLike[str], kind: str, *, option: str = "--out") -> Path:
-    """Check ``out`` (:func:`check_folder`), create it and write its marker; returns it."""
+    """Check ``out`` (:func:`check_folder`), create it and write its marker (once), so later runs
+    of the same kind may write into it and runs of other kinds are refused.
+
+    Parameters
+    ----------
+    out : str or os.PathLike
+        The output folder.
+    kind : str
+        What the command writes there (``"eval-run"``, ``"dataset"``, ``"eval-table2"`` ...).
+    option : str
+        The option that named it, for the messages.
+
+    Returns
+    -------
+    pathlib.Path
+        ``out``, now an existing folder marked as ``kind``.
+
+    Raises
+    ------
+    ForeignFolderError
+        ``out`` holds other files and no marker of this kind.
+    NotADirectoryError, PermissionError
+        ``out`` (or the folder it would be made in) is a file or is not writable.
+    """
     out = Path(out)
     check_folder(out, kind, option=option)
     out.mkdir(parents=True, exist_ok=True)
@@ -150,7 +191,13 @@ def claim_folder(out: str | os.PathLike[str], kind: str, *, option: str = "--out
 
 def clean_temporary_files(*folders: Path) -> None:
     """Remove starbench's own temporary files (``.NAME.starbench-tmp.PID``) left in
-    ``folders`` by a run that died; nothing else, and not in sub-folders."""
+    ``folders`` by a run that died; nothing else, and not in sub-folders.
+
+    Parameters
+    ----------
+    *folders : pathlib.Path
+        The folders a run writes into; those that do not exist are skipped.
+    """
     from starbench.sim import TEMPORARY_GLOB
 
     for folder in folders:
@@ -187,6 +234,21 @@ class OutputLock:
             return 0.0
 
     def acquire(self) -> None:
+        """Take the folder's lock: check the folder (with ``kind``), create it, write the lock file
+        (this process's pid, host and start time) and, under the lock, claim the folder.
+
+        A lock left by a process of this host that no longer exists is taken over, as is one
+        that has named no owner for ``OWNERLESS_LOCK_S`` seconds (its run died while writing it);
+        a lock from another host is never guessed about.
+
+        Raises
+        ------
+        OutputLockedError
+            Another live run (or another host's) holds the lock; the message names it and says
+            how to remove a stale one.
+        ForeignFolderError, NotADirectoryError, PermissionError
+            As :func:`check_folder`.
+        """
         check_writable_parent(self.out, option=self.option)
         if self.kind is not None and not self.path.exists():
             # (with a lock there, the lock decides first: a live run is reported as such, and
@@ -238,6 +300,8 @@ class OutputLock:
         raise OutputLockedError(msg)
 
     def release(self) -> None:
+        """Remove the lock file if this object holds it (calling it again does nothing).
+        """
         if self._held:
             self.path.unlink(missing_ok=True)
             self._held = False

@@ -36,8 +36,26 @@ BOUND_LABEL = {"crlb_l1_px": "CRLB: an efficient Gaussian estimator's δx+δy",
 
 
 def summarise(frames: pd.DataFrame, param_cols: list[str]) -> pd.DataFrame:
-    """Mean and 95 % CI half-width (Student t over runs) per point and method, and the mean
-    over runs of each :data:`BOUND_OF` bound (NaN where a point file predates it)."""
+    """Reduce the per-frame rows of a sweep to one row per point and method.
+
+    Each of :data:`SUMMARY_METRICS` becomes its mean over the runs and the 95 % confidence
+    half-width of that mean (Student t over runs); each :data:`BOUND_OF` bound its mean over
+    runs. A metric or bound a point file predates is NaN.
+
+    Parameters
+    ----------
+    frames : pandas.DataFrame
+        One row per frame and method: ``point``, the swept columns, ``method``,
+        ``method_used`` and the metric columns (units as in :data:`SUMMARY_METRICS`).
+    param_cols : list of str
+        The swept parameters' columns.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per (point, parameters, method) in first-seen order: ``runs``,
+        ``method_used`` (comma-joined), each metric and its ``<metric>_ci95``, and each bound.
+    """
     from starbench.eval._metrics import mean_ci95
 
     rows = []
@@ -163,7 +181,28 @@ def plot_summary(summary: pd.DataFrame, param_cols: list[str], out: Path) -> lis
 
 
 def write_reports(out: Path, cfg, points: list[dict]) -> list[dict]:
-    """frames.parquet, stars.parquet, summary.csv/.md and the plots, from DIR/points/."""
+    """Gather a sweep's point files into its reports: ``frames.parquet``, ``stars.parquet``,
+    ``summary.csv``, ``summary.md`` and the plots, all written atomically into ``out``.
+
+    Points whose files are missing (not computed yet) are left out, so the reports of a run
+    cut short show what it has.
+
+    Parameters
+    ----------
+    out : pathlib.Path
+        The results folder (point files under ``out/points/``).
+    cfg : RunConfig
+        The run's configuration (scene, sweeps, runs, seed: the Markdown's header).
+    points : list of dict
+        The sweep grid, one ``{name: value}`` per point, in point order.
+
+    Returns
+    -------
+    list of dict
+        The summary rows with the main columns (parameters, method, centroid error, RMS and
+        their bounds, lost, false, PSNR, attitude and identification), NaN as None: the
+        ``results`` of ``eval run --json``.
+    """
     from starbench.eval.sweep._io import atomic_write_parquet, atomic_write_text, point_paths
 
     fparts, sparts = [], []

@@ -187,7 +187,28 @@ def _stars(scene, catalog):
 
 
 def regenerate_frame(cfg: RunConfig, point_index: int, run: int):
-    """The (scene, frame, noisy DN) of one (point, run), exactly as the sweep made it."""
+    """The scene, clean frame and noisy frame of one (point, run), exactly as the sweep made
+    them: the same scene parameters and the frame seed ``(seed, point_index, run)``, so a
+    result can be looked at again without storing its frames.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        The run's configuration (as in its ``run.json``).
+    point_index : int
+        Index of the point in the sweep grid.
+    run : int
+        Noise realisation, 0 .. ``cfg.runs`` - 1.
+
+    Returns
+    -------
+    scene : starbench.scenes.Scene
+        The point's scene.
+    frame : starbench.sim.Frame
+        The rendered frame (clean electrons and labels).
+    noisy : numpy.ndarray
+        The noisy frame, DN.
+    """
     params = cfg.points()[point_index]
     scene_p, _ = _split(params)
     scene = cfg.base_scene().replace(**scene_p)
@@ -197,10 +218,34 @@ def regenerate_frame(cfg: RunConfig, point_index: int, run: int):
 
 
 def compute_point(cfg_json: str, point_index: int, params: dict, sink=None) -> dict:
-    """All runs and methods of one sweep point -> {"frames": [...], "stars": [...]} records.
+    """Render, process and score every run and method of one sweep point.
 
-    Pure: the same arguments give the same rows (timings aside), so a retried task on
-    another worker produces the same results.
+    Each run draws frame ``(seed, point_index, run)``; every method processes the same noisy
+    frame (calibration and background prepared once) and is scored against the truth, with
+    the Cramér-Rao bounds of its stars and the identification metrics added. Pure: the same
+    arguments give the same rows (timings aside), so a retried task on another worker
+    produces the same results.
+
+    Parameters
+    ----------
+    cfg_json : str
+        The :class:`RunConfig` as JSON (what a Dask task carries).
+    point_index : int
+        Index of the point in the sweep grid (its seeds).
+    params : dict
+        The point's swept values, ``{name: value}``: scene fields and processing parameters
+        (``wiener_balance``, ``threshold_sigma``, ``calibrate``).
+    sink : RerunSink, optional
+        When given, run 0's images, truth, detections and main metrics are logged to it.
+
+    Returns
+    -------
+    dict
+        ``frames``: one dict per (run, method) with ``point``, ``run``, the parameters,
+        ``method``, the metrics (centroid error px, lost, false, PSNR dB, bounds,
+        identification ...), the rate given to processing and the stage times (ms);
+        ``stars``: a DataFrame of the per-star scores of every run and method, with their
+        bounds (px).
     """
     from starbench.processing import ProcessOptions, prepare_frame, process
     from starbench.sim import calibration_for
@@ -358,9 +403,24 @@ def _rate_source(scene, seed: int, point: int, run: int):
 
 # --------------------------------------------------------------------------- files
 def point_tag(cfg: RunConfig, i: int, params: dict) -> str:
-    """What point ``i``'s files were computed for: sha256 of the run's configuration (all but
-    the sweep strings, which only enumerate the points), the point's index (its seeds) and its
-    parameters."""
+    """What point ``i``'s files were computed for, as a hash a resumed run compares before
+    reusing them.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+        The run's configuration; its sweep strings are left out (they only enumerate the
+        points, which ``i`` and ``params`` already say).
+    i : int
+        Point index (its seeds).
+    params : dict
+        The point's swept values.
+
+    Returns
+    -------
+    str
+        sha256 hex digest of the configuration, index and parameters (sorted-key JSON).
+    """
     conf = json.loads(cfg.to_json())
     conf.pop("sweeps")
     doc = {"config": conf, "point": int(i), "params": params}
