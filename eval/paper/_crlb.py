@@ -164,11 +164,36 @@ def crlb_monte_carlo(*, peak_snr: float = PEAK_SNR, psf_sigma_px: float = 1.0,
     'cog_threshold' / 'cog' = the thresholded (3 sigma) and plain centre of gravity over the
     window. Errors are x_est - x_true (the bound is per axis); nothing is clipped or dropped.
 
+    Parameters
+    ----------
+    peak_snr : float
+        Peak-pixel SNR of a centred star, within :data:`PEAK_SNR_RANGE`.
+    psf_sigma_px : float
+        Gaussian PSF sigma, px (known to the fit).
+    read_noise_e : float
+        Read noise, e- rms.
+    background_e : float
+        Background per pixel, e- (Poisson).
+    window_px : int
+        Side of the square window the star is drawn and measured in, px.
+    n_draws : int
+        Number of stars drawn, 10 .. :data:`MAX_DRAWS`.
+    seed : int
+        Seed of the draws (its own stream: ``SeedSequence([seed, "CRLB"])``).
+
     Returns
     -------
     dict
         ``rms_px`` (best method), ``crlb_px`` (RMS of the bound over the same offsets),
-        ``ratio``, ``method`` (the best), and ``methods`` with every method's RMS.
+        ``ratio``, ``method`` (the best), and ``methods`` with every method's RMS (px);
+        the inputs ``peak_snr``, ``flux_e`` (the star's total flux, e-), ``read_noise_e``,
+        ``background_e`` and ``n_draws``.
+
+    Raises
+    ------
+    ValueError
+        ``peak_snr`` outside :data:`PEAK_SNR_RANGE` or ``n_draws`` outside 10 ..
+        :data:`MAX_DRAWS`.
     """
     from scipy.special import erf as _erf
 

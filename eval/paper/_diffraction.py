@@ -41,7 +41,23 @@ THRESHOLD_SIGMA = 3.0
 
 
 def parse_defocus_list(text: str) -> tuple[float, ...]:
-    """``"0,10,80"`` -> (0.0, 10.0, 80.0): finite numbers >= 0 um."""
+    """Read ``--defocus-um``: ``"0,10,80"`` is (0.0, 10.0, 80.0).
+
+    Parameters
+    ----------
+    text : str
+        Comma-separated detector offsets behind focus, um.
+
+    Returns
+    -------
+    tuple of float
+        The offsets in the order given, um, each finite and >= 0.
+
+    Raises
+    ------
+    ValueError
+        A part that is not a finite number >= 0; the message names ``--defocus-um``.
+    """
     out = []
     for part in str(text).split(","):
         try:
@@ -103,11 +119,37 @@ def _table_sigma_px(table) -> float:
 def diffraction_study(*, scene: str = "star1000", defocus_um=DEFAULT_DEFOCUS_UM,
                       wavelength_nm: float | None = None, v_mag: float = 5.0,
                       diffusion_sigma_px: float = 0.0, n_sub: int = 8) -> pd.DataFrame:
-    """One row per defocus: the diffraction PSF's numbers, the scene Gaussian's, their
-    relative differences and whether any exceeds ``BREAK_FRACTION``.
+    """Where the scene's Gaussian PSF stops describing its diffraction-limited optics: one row
+    per defocus comparing the Airy ⊛ defocus-disk PSF with the Gaussian.
 
-    ``diffusion_sigma_px`` adds a Gaussian (charge diffusion) to the diffraction PSF (0: the
-    optics alone, Airy ⊛ disk); ``wavelength_nm`` overrides the scene's psf_wavelength_nm.
+    The numbers (module notes) are measured noise-free on pixel-sampled stars; each gets its
+    relative difference from the Gaussian's, and ``breaks`` marks a row where any exceeds
+    ``BREAK_FRACTION`` (10 %).
+
+    Parameters
+    ----------
+    scene : str
+        Scene name or TOML path (its sensor's aperture, focal length, pixels and noise).
+    defocus_um : iterable of float
+        Detector offsets behind focus, um (0: in focus, the Airy pattern alone).
+    wavelength_nm : float, optional
+        Diffraction wavelength, nm; None: the scene's ``psf_wavelength_nm``.
+    v_mag : float
+        Magnitude of the star the thresholded centre of gravity is measured on.
+    diffusion_sigma_px : float
+        Gaussian (charge diffusion) added to the diffraction PSF, px (0: the optics alone).
+    n_sub : int
+        The star is placed at an ``n_sub`` x ``n_sub`` grid of sub-pixel offsets.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per defocus: ``defocus_um``, ``blur_radius_px`` (the disk's radius),
+        ``wavelength_nm``, ``airy_scale_px``, ``airy_energy_outside``, ``sigma_table_px``;
+        ``sigma_px``, ``peak_fraction``, ``cog_rms_px``, each with ``_gauss`` (the Gaussian's)
+        and ``_rel`` (relative difference); ``cog_max_px`` and its ``_gauss``, ``cog_lost``
+        and ``breaks``. ``attrs`` holds the inputs, the star's electrons and the noise rms
+        (e-).
     """
     from starbench.scenes import load_scene
     from starbench.sim import MASTER_DARK_FRAMES, diffraction_psf_for, noise_sigma_e
@@ -151,8 +193,22 @@ def diffraction_study(*, scene: str = "star1000", defocus_um=DEFAULT_DEFOCUS_UM,
 
 
 def plot_diffraction(rows: pd.DataFrame, path) -> str:
-    """Three panels vs defocus: sigma, peak fraction, CoG rms error; the Gaussian dashed,
-    the +-10 % band shaded."""
+    """Plot a :func:`diffraction_study` against defocus in three panels (second-moment sigma,
+    peak fraction, thresholded-CoG rms error), the Gaussian's value dashed and the
+    +-10 % band around it shaded.
+
+    Parameters
+    ----------
+    rows : pandas.DataFrame
+        The study's table.
+    path : str or pathlib.Path
+        The image file to write (the format from its suffix).
+
+    Returns
+    -------
+    str
+        ``path``.
+    """
     import matplotlib
 
     matplotlib.use("Agg")

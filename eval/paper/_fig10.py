@@ -36,6 +36,22 @@ def parse_omega_grid(text: str) -> list[float]:
 
     Every number must be finite and the grid at most ``MAX_OMEGA_POINTS`` rates, checked
     before the list is built (``0..1e9`` is refused at once, not built).
+
+    Parameters
+    ----------
+    text : str
+        The value of ``--omega``.
+
+    Returns
+    -------
+    list of float
+        The rates, deg/s, in order (a range's values rounded to 12 decimals).
+
+    Raises
+    ------
+    ValueError
+        Not of the grammar, a non-finite number, a step <= 0, a reversed range, no rate, or
+        more than ``MAX_OMEGA_POINTS`` rates; the message names ``--omega``.
     """
     s = str(text).strip()
     try:
@@ -82,7 +98,46 @@ def _finite(text: str, *values: float) -> None:
 def fig10(*, omegas_deg_s, runs: int = 2, seed: int = 0, axis="z", scene: str = "star1000",
           restore_method: str = "wiener", progress: bool = True,
           calibration: str | None = None):
-    """Rows (pandas.DataFrame, :data:`FIG10_COLUMNS`) of blurred vs restored scores."""
+    """Regenerate the rows of the paper's Fig. 10: blurred against restored centroid errors
+    and lost stars over the angular rate.
+
+    For each rate and run one frame is rendered (noise from frame ``(seed, rate index,
+    run)``), processed as it is (``"none"``, "blurred") and restored (``restore_method``),
+    both from the same prepared frame, and scored by :func:`starbench.eval.score`.
+
+    Parameters
+    ----------
+    omegas_deg_s : iterable of float
+        Angular rates, deg/s.
+    runs : int
+        Frames per rate (>= 1).
+    seed : int
+        The run's seed.
+    axis : str
+        Rotation axis in the sensor frame: ``x``, ``y``, ``z`` (roll) or ``X,Y,Z``.
+    scene : str
+        Scene name or TOML path.
+    restore_method : str
+        Processing method of the "restored" rows (``wiener``, ``richardson_lucy`` ...).
+    progress : bool
+        Show a progress bar on stderr.
+    calibration : {'none', 'dark', 'dark+flat'}, optional
+        Frame calibration before processing; None: ``'dark'`` in physical noise mode, else
+        ``'none'``.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns :data:`FIG10_COLUMNS`, two rows (``blurred``, ``restored``) per frame:
+        ``mean_err_px`` (mean |dx| + |dy| against the exposure start, px),
+        ``mean_err_mid_px`` (against mid-exposure), ``lost``, ``lost_v_le_6`` (lost stars of
+        V <= 6), ``false``, ``n_stars`` (true stars scored) and the renderer's ``seed``.
+
+    Raises
+    ------
+    ValueError
+        ``runs`` not a whole number >= 1.
+    """
     import pandas as pd
     from tqdm import tqdm
 
@@ -119,7 +174,22 @@ def fig10(*, omegas_deg_s, runs: int = 2, seed: int = 0, axis="z", scene: str = 
 
 
 def plot_fig10(rows, path) -> Path:
-    """Two panels: mean |dx|+|dy| (vs start, dashed vs mid) and lost stars, vs omega."""
+    """Plot :func:`fig10`'s rows as the figure: mean |dx| + |dy| against the exposure start
+    (solid) and mid-exposure (dashed), and lost and false stars per frame, over omega, each
+    the mean over runs.
+
+    Parameters
+    ----------
+    rows : pandas.DataFrame
+        The rows of :func:`fig10`.
+    path : str or pathlib.Path
+        The image file to write (folder created; the format from its suffix).
+
+    Returns
+    -------
+    pathlib.Path
+        ``path`` as written.
+    """
     import matplotlib
 
     matplotlib.use("Agg")

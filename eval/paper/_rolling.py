@@ -65,9 +65,23 @@ ROLLING_COLUMNS = ["axis", "omega_deg_s", "run", "variant", "readout", "readout_
 
 
 def matched_exposure_s(scene) -> float:
-    """T / (1 - (d t_row/dy) v_y): how long the star at the principal point of ``scene``'s
-    rolling frame is exposed (the row under a star moving with the read-out closes later),
-    v_y its image velocity there (px/s, finite difference of the exact track over 1 ms)."""
+    """How long the star at the principal point of ``scene``'s rolling frame is exposed:
+    T / (1 - (d t_row/dy) v_y), since the row under a star moving with the read-out closes
+    later (and one moving against it earlier).
+
+    v_y is the star's image velocity there, px/s, from a finite difference of the exact
+    track over 1 ms.
+
+    Parameters
+    ----------
+    scene : starbench.scenes.Scene
+        A scene with a rolling read-out (a global one, or no rotation, gives T itself).
+
+    Returns
+    -------
+    float
+        The star's exposure window, s.
+    """
     from starbench.sim import camera_for, rotate_about
 
     s = scene.sensor
@@ -87,14 +101,52 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
                  scene: str = "star1000_rolling", restore_method: str = "wiener",
                  progress: bool = True, star_rows: bool = False,
                  matched_exposure: bool = False, attitudes: str = "random"):
-    """Rows (pandas.DataFrame, :data:`ROLLING_COLUMNS`), one per (axis, rate, run, variant);
-    with ``star_rows`` also a second frame, one row per found star wholly in the frame
-    (:data:`STAR_COLUMNS`), for paired comparisons. ``matched_exposure`` adds
-    :data:`MATCHED_VARIANT` where the rolling window differs from T by more than 0.1 %.
-    ``attitudes='random'`` points run r at an attitude drawn uniformly on SO(3)
-    (:func:`starbench.eval._identify.random_pointing`, ``SeedSequence([seed, r, 1])``, the
-    dataset recipe), the same for every axis and rate: the frames then hold different stars,
-    where ``'fixed'`` (the scene's pointing) repeats the same few bright stars under new noise.
+    """Score global against rolling-shutter frames, blurred and restored, over axes and rates.
+
+    One row per (axis, rate, run, variant) of :data:`VARIANTS`; the global and rolling frames
+    of a (axis, rate, run) share their field and noise draw (module notes). With
+    ``star_rows`` also one row per found star wholly in the frame (:data:`STAR_COLUMNS`), for
+    paired comparisons. ``matched_exposure`` adds :data:`MATCHED_VARIANT` where the rolling
+    window differs from T by more than 0.1 %. ``attitudes='random'`` points run r at an
+    attitude drawn uniformly on SO(3) (``random_pointing``, ``SeedSequence([seed, r, 1])``,
+    the dataset recipe), the same for every axis and rate: the frames then hold different
+    stars, where ``'fixed'`` (the scene's pointing) repeats the same few bright stars under
+    new noise.
+
+    Parameters
+    ----------
+    omegas_deg_s : iterable of float
+        Angular rates, deg/s.
+    axes : iterable of str
+        Rotation axes (``x``: trails along the read-out, ``y``: across it).
+    runs : int
+        Frames per (axis, rate) and read-out (>= 1).
+    seed : int
+        The run's seed.
+    scene : str
+        Scene name or TOML path; read out rolling whatever the scene says.
+    restore_method : str
+        Processing method of the restored variants (``wiener``, ``richardson_lucy``).
+    progress : bool
+        Show a progress bar on stderr.
+    star_rows : bool
+        Also return the per-star table.
+    matched_exposure : bool
+        Add the exposure-matched global control variant.
+    attitudes : {'random', 'fixed'}
+        Where each run points (:data:`ATTITUDES`).
+
+    Returns
+    -------
+    pandas.DataFrame or tuple of pandas.DataFrame
+        The rows (:data:`ROLLING_COLUMNS`: ``centroid_err_px`` mean |dx| + |dy| of the stars
+        wholly in frame, px; ``found``, ``lost``, ``false``, ``n_truth``;
+        ``attitude_err_arcsec``); with ``star_rows`` (rows, stars).
+
+    Raises
+    ------
+    ValueError
+        ``runs`` not a whole number >= 1, or an unknown ``attitudes``.
     """
     import pandas as pd
     from tqdm import tqdm
@@ -180,10 +232,29 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
 
 def paired_errors(stars, a: str = "global restored",
                   b: str = "rolling restored, rolling-aware"):
-    """Per (axis, rate): the stars found by both variants ``a`` and ``b`` in the same run
-    (matched by catalogue id), their mean and median |dx| + |dy| under each, the mean
-    difference b - a with its standard error, and the ratio of the means b / a with a 95 %
-    bootstrap interval over runs (the frame pairs are the independent draws)."""
+    """Compare two variants on the very same stars: per (axis, rate), the stars found by both
+    ``a`` and ``b`` in the same run (matched by catalogue id).
+
+    The pooled means (:func:`pooled_errors`) average different stars, since the rolling frame
+    holds and finds others; this pairing is the headline comparison. The runs (frame pairs)
+    are the independent draws of the bootstrap.
+
+    Parameters
+    ----------
+    stars : pandas.DataFrame
+        The per-star rows of :func:`rolling_rows` (``star_rows=True``).
+    a, b : str
+        The variants compared (names from :data:`VARIANTS`); the difference and ratio are
+        b - a and b / a.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per (axis, rate) with both variants: ``pairs``, ``mean_a_px``,
+        ``mean_b_px``, ``median_a_px``, ``median_b_px`` (|dx| + |dy|, px), ``mean_diff_px``
+        and its standard error ``mean_diff_se_px``, ``ratio_b_a`` (ratio of the means) and its
+        95 % bootstrap interval ``ratio_ci95_lo`` .. ``ratio_ci95_hi``.
+    """
     import pandas as pd
 
     out = []
@@ -228,10 +299,22 @@ def _bootstrap_ratio_ci95(num: np.ndarray, den: np.ndarray) -> tuple[float, floa
 
 
 def pooled_errors(rows):
-    """Per (axis, rate, variant): the mean |dx| + |dy| over every found star of every run
-    (frames weighted by their found stars) with a bootstrap 95 % interval over frames, mean
-    lost / false / truth stars per frame, the median attitude error and the number of found
-    stars."""
+    """Pool each variant's frames: per (axis, rate, variant), the mean |dx| + |dy| over every
+    found star of every run (frames weighted by their found stars), with a 95 % bootstrap
+    interval over frames.
+
+    Parameters
+    ----------
+    rows : pandas.DataFrame
+        The rows of :func:`rolling_rows`.
+
+    Returns
+    -------
+    pandas.DataFrame
+        ``axis``, ``omega_deg_s``, ``variant``, ``mean_err_px`` with
+        ``mean_err_ci95_lo_px`` .. ``mean_err_ci95_hi_px`` (px), ``stars_found``, the mean
+        ``lost``, ``false`` and ``n_truth`` per frame, and ``attitude_median_arcsec``.
+    """
     import pandas as pd
 
     d = rows.assign(err_sum=rows["centroid_err_px"].fillna(0.0) * rows["found"])
@@ -259,8 +342,22 @@ _STYLE = {
 
 
 def plot_rolling(rows, path) -> Path:
-    """Panels of centroid error, lost stars and median attitude error vs omega, one row per
-    axis (about x: along the read-out; about y: across it), one line per variant."""
+    """Plot the pooled results against omega: centroid error, lost stars and median attitude
+    error, one row of panels per axis (about x: along the read-out; about y: across it), one
+    line per variant.
+
+    Parameters
+    ----------
+    rows : pandas.DataFrame
+        The rows of :func:`rolling_rows` (pooled by :func:`pooled_errors`).
+    path : str or pathlib.Path
+        The image file to write (folder created; the format from its suffix).
+
+    Returns
+    -------
+    pathlib.Path
+        ``path`` as written.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
