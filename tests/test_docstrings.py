@@ -38,8 +38,7 @@ PENDING: set[str] = set()
 # stage ``__init__`` exports are checked above all the same). An entry leaves this list when
 # its module passes: test_not_yet_documented_modules_still_fail says which.
 NOT_YET_DOCUMENTED = {
-    "starbench.eval._identify", "starbench.eval._trail_bound", "starbench.eval.paper._table2",
-    "starbench.eval.paper._table3",
+    "starbench.eval._identify", "starbench.eval._trail_bound",
 }
 
 

@@ -130,6 +130,22 @@ def noise_rng(seed: int, omega_deg_s: float, sigma_dn: float, run: int) -> np.ra
 
     ``SeedSequence(seed, spawn_key=(round(1e6 omega), round(1e6 sigma), run))``: the point is
     keyed by its values (to the micro-unit), so subsets of the grid reproduce the same frames.
+
+    Parameters
+    ----------
+    seed : int
+        The run's seed.
+    omega_deg_s : float
+        The cell's angular rate, deg/s.
+    sigma_dn : float
+        The cell's noise sigma, DN.
+    run : int
+        Run index within the cell.
+
+    Returns
+    -------
+    numpy.random.Generator
+        The cell's noise generator, the same whichever other cells are computed.
     """
     from starbench.eval._frame import noise_rng as frame_noise_rng
 
@@ -140,7 +156,22 @@ def noise_rng(seed: int, omega_deg_s: float, sigma_dn: float, run: int) -> np.ra
 def mask_background(denoised: np.ndarray, noisy: np.ndarray, *, threshold_dn: float):
     """§5.1 pre-segmentation, ``"mask"`` reading: 0 DN where the *noisy* frame is below
     ``threshold_dn``, the method's estimate elsewhere. The same rule as
-    ``denoise(..., presegment_dn=threshold_dn)``, applied to an output already computed."""
+    ``denoise(..., presegment_dn=threshold_dn)``, applied to an output already computed.
+
+    Parameters
+    ----------
+    denoised : numpy.ndarray
+        The method's output, DN.
+    noisy : numpy.ndarray
+        The noisy frame it was computed from, DN (same shape).
+    threshold_dn : float
+        The fixed threshold Th, DN.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``denoised`` with the background set to 0, in ``denoised``'s dtype.
+    """
     return np.where(noisy < threshold_dn, np.zeros((), dtype=denoised.dtype), denoised)
 
 
@@ -218,8 +249,18 @@ def advantage_shrinks(v: pd.DataFrame, *, high_omega_deg_s: float = 5.0
     """Per sigma: is the margin at ``high_omega_deg_s`` below the smallest margin at the lower
     rates (the paper's "the advantage shrinks at omega = 5 deg/s")?
 
-    ``None`` where there is no advantage to shrink (a margin at a lower rate is negative) or
-    the grid lacks ``high_omega_deg_s`` or a lower rate. ``v`` is a :func:`verdict` table.
+    Parameters
+    ----------
+    v : pandas.DataFrame
+        A :func:`verdict` table (``sigma_dn``, ``omega_deg_s``, ``margin_db``).
+    high_omega_deg_s : float
+        The rate at which the advantage should have shrunk, deg/s.
+
+    Returns
+    -------
+    dict
+        sigma (DN) -> True or False; ``None`` where there is no advantage to shrink (a margin
+        at a lower rate is negative) or the grid lacks ``high_omega_deg_s`` or a lower rate.
     """
     out: dict[float, bool | None] = {}
     for sigma, cells in v.groupby("sigma_dn"):
@@ -237,8 +278,39 @@ def advantage_shrinks(v: pd.DataFrame, *, high_omega_deg_s: float = 5.0
 class Table2Config:
     """What :func:`run_table2` computes; every field is a CLI option of ``eval table2``.
 
-    ``presegment``: ``"both"`` (default: the table with and without the §5.1 pre-segmentation),
-    ``"no"`` or ``"yes"``. ``segment_reading`` and ``sigma_source``: see the module docstring.
+    Attributes
+    ----------
+    scene : str
+        Scene name or TOML path; run in the paper noise mode whatever it says.
+    axis : str
+        Rotation axis in the sensor frame (``x``, ``y``, ``z`` or ``X,Y,Z``).
+    runs : int
+        Noise seeds per cell (>= 1; the paper averages four).
+    seed : int
+        The run's seed (>= 0), keyed per cell by :func:`noise_rng`.
+    methods : tuple of str
+        Distinct names among ``"noisy"`` (the noisy frame itself) and
+        :func:`starbench.processing.denoise`'s methods.
+    presegment : {"both", "no", "yes"}
+        The table with and without the §5.1 fixed-threshold pre-segmentation (default
+        ``"both"``), or one of them.
+    segment_reading : {"mask", "input"}
+        How pre-segmentation is read (module notes): the output masked where the noisy
+        frame is below ``threshold_dn``, or the method given the segmented frame.
+    sigma_source : {"known", "estimate"}
+        The noise sigma given to the wavelet methods: the scene's ``sigma_dn``, or each
+        method's own Eq. 5 estimate (module notes).
+    threshold_dn : float
+        Pre-segmentation threshold Th, DN (> 0; the paper's 128).
+    omegas_deg_s : tuple of float
+        Angular rates of the grid, deg/s (each finite and >= 0).
+    sigmas_dn : tuple of float
+        Noise levels of the grid, DN (each finite and >= 0).
+
+    Raises
+    ------
+    ValueError
+        A field outside its rule, named with the rule and the value.
     """
 
     scene: str = "star1000"
@@ -290,7 +362,27 @@ class Table2Config:
 
 @dataclass
 class Table2Result:
-    """Output of :func:`run_table2`: per-run PSNRs, their summary and the Fig. 5 crops."""
+    """Output of :func:`run_table2`: per-run PSNRs, their summary and the Fig. 5 crops.
+
+    Attributes
+    ----------
+    config : Table2Config
+        What was computed.
+    per_run : pandas.DataFrame
+        One row per (omega, sigma, method, presegment, run): ``omega_deg_s``,
+        ``sigma_dn``, ``method``, ``presegment`` (bool), ``run``, ``psnr_db``.
+    rows : pandas.DataFrame
+        :func:`summarize_runs` of ``per_run`` with ``paper_psnr_db`` (NaN where the paper
+        has no number) and ``axis``.
+    fig5 : dict
+        The Fig. 5 crops, ``crops`` (``"clean"`` and ``(method, presegment)`` -> 2-D DN
+        array), with the frame's ``omega_deg_s``, ``sigma_dn``, ``axis`` and the star's
+        ``tyc_id``, ``v_mag``, ``x_px``, ``y_px``; empty when no star qualified or the
+        figure was skipped.
+    noise : pandas.DataFrame
+        Eq. 5's noise estimate on each raw noisy frame: ``omega_deg_s``, ``sigma_dn``,
+        ``run``, ``sigma_est_dn``.
+    """
 
     config: Table2Config
     per_run: pd.DataFrame
@@ -465,8 +557,20 @@ def _readings_line(cfg: Table2Config, axis_name: str) -> str:
 
 
 def table2_markdown(result: Table2Result) -> str:
-    """Markdown report: one table per pre-segmentation setting (ours ± SE, the paper's
-    number in brackets), then the verdict on the paper's claims."""
+    """Markdown report: one table per pre-segmentation setting (ours ± SE, the paper's number
+    in brackets), then, when AdaptThr and the baselines were run, the verdict on the paper's
+    claims (AdaptThr ahead at omega <= 1 deg/s; its margin shrinking at 5 deg/s).
+
+    Parameters
+    ----------
+    result : Table2Result
+        The output of :func:`run_table2`.
+
+    Returns
+    -------
+    str
+        The report, with the readings used and the Eq. 5 noise estimates stated at the top.
+    """
     cfg, rows = result.config, result.rows
     axis_name = str(rows["axis"].iloc[0]) if len(rows) else cfg.axis
     methods = list(cfg.methods)
@@ -522,7 +626,19 @@ def table2_markdown(result: Table2Result) -> str:
 def write_fig5(result: Table2Result, path) -> Path | None:
     """Fig. 5 of the paper: the noisy crop and each method's result around one star, one row
     per pre-segmentation setting, on one grey scale (0 to the clean crop's maximum, DN).
-    Saved with matplotlib's Agg backend; ``None`` if no star qualified for the crop."""
+
+    Parameters
+    ----------
+    result : Table2Result
+        The output of :func:`run_table2`, with its ``fig5`` crops.
+    path : str or pathlib.Path
+        The image file to write (folder created; the format from its suffix).
+
+    Returns
+    -------
+    pathlib.Path or None
+        ``path`` as written; None if no star qualified for the crop (nothing is written).
+    """
     fig5 = result.fig5
     if not fig5:
         return None

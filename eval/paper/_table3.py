@@ -171,7 +171,23 @@ def _fmt(v) -> str:
 
 
 def format_table3(res: dict) -> str:
-    """A plain-text table in the paper's Table 3 layout, with the summary under it."""
+    """A plain-text table in the paper's Table 3 layout (each star's ideal, blurred and restored
+    centroid, "Fail" where a method lost it), with the summary under it: mean, median and
+    95th-percentile errors against the exposure start and mid-exposure, lost and false stars,
+    and the attitude errors.
+
+    Parameters
+    ----------
+    res : dict
+        The result of :func:`table3`: ``stars`` (rows with ``tyc_id``, ``v_mag`` and the
+        ``ideal_``, ``blurred_``, ``restored_`` ``x_px``/``y_px``), ``summary`` and
+        ``conditions``.
+
+    Returns
+    -------
+    str
+        The table and summary, one line each, positions and errors in px.
+    """
 
     def pair(x, y):
         return "Fail" if x is None else f"({x:9.4f}, {y:9.4f})"
