@@ -178,8 +178,8 @@ def mc_point(snr: float, length_px: float, n: int, *, free: bool = False, seed=0
 
     An efficient estimator gives ratios of 1 (standard error ~ 1 / sqrt(2 n)). Failed fits
     (not converged, or out of the window) keep their error in the ratios and are counted.
-    The trails are drawn from a seed spawned from (``seed``, ``snr``, ``length_px``,
-    ``free``), so each point is reproducible on its own.
+    The trails are drawn from ``SeedSequence([seed, int(10 snr), int(10 length_px),
+    free])``, so each point is reproducible on its own.
 
     Parameters
     ----------

@@ -261,10 +261,11 @@ def compare_renderers(*, scene: str = "star1000", omega_deg_s: float = 10.0,
     """Compare the Mitsuba renderer with the analytic one, star by star, for each named case.
 
     Each case sets the rate (a multiple of ``omega_deg_s``) and axis of the scene. A PSF scene
-    renders every star alone in both (:func:`compare_case`) and divides the analytic cos^4
-    falloff out of Mitsuba's frame with ``falloff="cos4"``; a lens scene renders the whole
-    field once in both and compares isolated stars raw (:func:`compare_lens_case`). Only stars
-    with at least half their light in the frame count; it is an error when no case has one.
+    renders every star alone in both (:func:`compare_case`; with ``falloff="cos4"``
+    Mitsuba's frame is divided by each pixel's cos(theta) before the moments are compared);
+    a lens scene renders the whole field once in both and compares isolated stars raw
+    (:func:`compare_lens_case`). Only stars with at least half their light in the frame
+    count; it is an error when no case has one.
 
     Parameters
     ----------

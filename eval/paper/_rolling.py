@@ -124,7 +124,8 @@ def rolling_rows(*, omegas_deg_s, axes=("x", "y"), runs: int = 2, seed: int = 0,
     seed : int
         The run's seed.
     scene : str
-        Scene name or TOML path; read out rolling whatever the scene says.
+        Scene name or TOML path, its sensor read out both ways (a global-shutter scene is
+        given a rolling read-out for the rolling frames).
     restore_method : str
         Processing method of the restored variants (``wiener``, ``richardson_lucy``).
     progress : bool
