@@ -43,7 +43,9 @@ The point's keys (``frames`` frames pooled):
   of the attitude bound where larger, and at most half the identified stars wrong).
 - The processing is given the sensor's conversion gain and its PRNU
   (``ProcessOptions.gain_e_per_dn``, ``prnu_frac``: the trail fit's weights for the star's
-  own shot noise and gain non-uniformity; the other methods ignore them).
+  own shot noise and gain non-uniformity; the other methods ignore them) and its saturation
+  level (``saturation_dn``, the raw DN the bound censors at: the trail fit gives those
+  pixels no weight).
 - ``median_ms``: the median over the frames of the processing (calibration, detection,
   centroiding) plus identification (and the compact stars' refit) wall time (ms), on
   however many threads the machine gives; each method runs once untimed first (imports,
@@ -292,7 +294,7 @@ def limit_points(scene, *, omega_deg_s, axes, frames: int, methods, seed: int = 
     from starbench.eval._frame import make_frame
     from starbench.eval._identify import db_for_scene, identify_result, random_pointing
     from starbench.eval._score import score
-    from starbench.eval._trail_bound import labels_with_bounds
+    from starbench.eval._trail_bound import calibrated_noise_dn, labels_with_bounds
     from starbench.processing import ProcessOptions, process
     from starbench.sim import calibration_for, field_stars, processing_rate, render
 
@@ -317,8 +319,10 @@ def limit_points(scene, *, omega_deg_s, axes, frames: int, methods, seed: int = 
                 labels_with_bounds(sc, frame.labels)
                 # the sensor's conversion gain and PRNU (no master flat): the trail fit's
                 # star shot noise and gain non-uniformity (the others ignore them)
+                # and the raw level the bound censors at (the fit drops the same pixels)
                 opts = ProcessOptions(gain_e_per_dn=float(sc.gain_e_per_dn),
-                                      prnu_frac=_prnu(sc))
+                                      prnu_frac=_prnu(sc),
+                                      saturation_dn=calibrated_noise_dn(sc)["saturation"])
                 if not warm:  # imports and compiled kernels load outside the timing
                     for m in methods:
                         process(draw.noisy_dn, sc.camera, sc.rate, method=m,

@@ -169,6 +169,13 @@ class ProcessOptions:
     prnu_frac : float
         The pixels' rms gain non-uniformity left in the frame (no master flat):
         ``"trail_fit"`` adds ``(prnu s)^2`` to a pixel of star signal s; 0: none.
+    saturation_dn : float, optional
+        The raw frame's level (DN, before calibration) at and above which a pixel is
+        saturated: ``"trail_fit"`` gives those pixels no weight (a clipped pixel says only
+        that the signal exceeded the level). None: the raw frame's histogram pile-up
+        (:func:`~starbench.processing.detection._quickdetect.saturation_from_histogram`;
+        no pixel saturated when there is none). A simulated sensor's is
+        ``sensor.adc_max_dn - 0.5``, the level its bound uses.
     """
 
     threshold_sigma: float | None = None
@@ -180,6 +187,7 @@ class ProcessOptions:
     workers: int | None = None
     gain_e_per_dn: float | None = None
     prnu_frac: float = 0.0
+    saturation_dn: float | None = None
 
     def __post_init__(self):
         if self.restore_spatial not in _RESTORE_SPATIAL:
@@ -193,6 +201,12 @@ class ProcessOptions:
         p = self.prnu_frac
         if not (np.isfinite(p) and 0.0 <= p < 1.0):
             msg = f"prnu_frac must be within 0 <= prnu_frac < 1 (rms fraction), got {p!r}"
+            raise ValueError(msg)
+        sd = self.saturation_dn
+        if sd is not None and not (isinstance(sd, (int, float, np.number))
+                                   and not isinstance(sd, bool) and np.isfinite(sd)
+                                   and sd > 0):
+            msg = f"saturation_dn must be finite and > 0 (DN of the raw frame), got {sd!r}"
             raise ValueError(msg)
         t = self.threshold_sigma
         if t is not None and not (np.isfinite(t) and t > 0):
@@ -514,7 +528,7 @@ def process(image_dn, camera, rate, *, method: str, noise=None,
     """
     t_total = time.perf_counter()
     opts = ProcessOptions() if options is None else options
-    img = check_image(image_dn, "image_dn")
+    img = raw = check_image(image_dn, "image_dn")
     used = _resolve(method, camera, rate)
     t = time.perf_counter()
     if prepared is not None:
@@ -539,8 +553,9 @@ def process(image_dn, camera, rate, *, method: str, noise=None,
     det_kw = {"filter_sigma_px": float(opts.filter_sigma_px),
               "min_area_px": int(opts.min_area_px)}
     run = _PIPELINES[used].func
+    kw = {"raw": raw} if used == "trail_fit" else {}
     return run(img, camera, rate, used, opts=opts, prepared=prepared, timings=timings,
-               info=info, det_kw=det_kw, t_total=t_total)
+               info=info, det_kw=det_kw, t_total=t_total, **kw)
 
 
 def _run_restored(img, camera, rate, used, *, opts, prepared, timings, info, det_kw,
@@ -657,7 +672,20 @@ def _finish(out, det, used, thr, anchor, timings, info, t_total, psf=None) -> Pr
                          method=used, truth_anchor=anchor, timings_ms=timings, info=info)
 
 
-def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, t_total):
+def _saturated(raw, level) -> np.ndarray | None:
+    """The raw frame's saturated pixels (``raw >= level``; ``level`` None: the histogram
+    pile-up's top value), or None when there are none."""
+    from .detection._quickdetect import saturation_from_histogram
+
+    lev = saturation_from_histogram(raw) if level is None else float(level)
+    if lev is None:
+        return None
+    mask = np.asarray(raw) >= lev
+    return mask if mask.any() else None
+
+
+def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, t_total,
+                 raw=None):
     """The ``"trail_matched"`` method: :func:`~starbench.processing.detect_trails` on the
     calibrated frame with the given rate and the camera's optical PSF sigma; ``fit``
     (``"trail_fit"``): then the maximum-likelihood trail fit of its detections
@@ -689,10 +717,14 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
         from .centroids._trail_fit import fit_trails
 
         t = time.perf_counter()
+        # saturation is read on the raw frame: the master dark moves a clipped pixel's
+        # calibrated value by its own dark level
+        sat = _saturated(img if raw is None else raw, opts.saturation_dn)
         tf = fit_trails(frame, camera, blur, det, background=bkg,
                         omega_sigma_rad_s=float(rate.sigma_rad_s),
                         gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, prune_snr=u,
-                        residual_snr=u)
+                        residual_snr=u, saturated=sat)
+        info["n_saturated_px"] = 0 if sat is None else int(np.count_nonzero(sat))
         timings["fit"] = 1e3 * (time.perf_counter() - t)
         det = tf.detections
         sig = np.sqrt(np.diag(tf.omega_cov))

@@ -465,3 +465,97 @@ def test_undetected_neighbour_added_from_the_residual():
                                        - a)))
     assert min(added) >= 1, added
     assert max(bias_with) < 0.2 * min(bias_without), (bias_with, bias_without)
+
+
+#: a saturated trail: the ADC's level (DN = e- at gain 1), its star's signal and the fixed
+#: dark pattern's rms (e-) that the master dark removes (so that a clipped pixel's calibrated
+#: value is the level less its own dark offset, as on a real sensor)
+SAT_LEVEL = 20000.0
+SAT_FLUX_E = 3.0e6
+SAT_DARK_RMS_E = 80.0
+#: the censored fit's error stays within this many of its bound per component; the old fit
+#: (clipped pixels taken as measured, measured 26-27 bounds off) is beyond SAT_OLD_MIN
+SAT_BOUND_TOL = 4.0
+SAT_OLD_MIN = 10.0
+
+
+def _saturated_frame(cam, w, xy, rng):
+    """(raw, master dark, noiseless mu) of one trail at ``xy`` whose core clips at
+    SAT_LEVEL: Poisson star + background, Gaussian read noise, a fixed dark pattern, then
+    the clip (the ADC's), as sim/noise does."""
+    mu, models = _trail_image(cam, w, [(xy[0], xy[1], SAT_FLUX_E)], shape=(256, 256))
+    dark = 100.0 + rng.normal(0.0, SAT_DARK_RMS_E, mu.shape)
+    raw = rng.poisson(mu).astype(float) + rng.normal(0.0, READ_E, mu.shape) + dark
+    return np.minimum(raw, SAT_LEVEL), dark, models[0]
+
+
+def test_saturated_trail_censored():
+    """A trail whose core the ADC clips (~60 px): with the clipped pixels given no weight
+    (``saturated``) the fit lands within SAT_BOUND_TOL of the bound that drops the same
+    pixels (pixel_fisher's ``saturation``, not the fit's code), along and across; taking them
+    as measured (the old fit) puts it > SAT_OLD_MIN bounds off, so this test fails on it."""
+    cam = _camera(256)
+    length = 20.0
+    u = np.array([0.6, 0.8])  # the trail's direction in the image
+    w = np.array([0.8, -0.6, 0.0]) * length / (F_PX * T_S)
+    blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+    bkg = _background((256, 256), VAR0)
+    rng = np.random.default_rng(11)
+    z_new, z_old = [], []
+    for _ in range(4):
+        xy = np.array([128.0, 128.0]) + rng.uniform(-0.5, 0.5, 2)
+        raw, dark, model = _saturated_frame(cam, w, xy, rng)
+        sat = raw >= SAT_LEVEL
+        assert 30 < sat.sum() < 150
+        cal = (raw - dark).astype(np.float32)
+        # the bound: the pixels whose mean reaches the level carry nothing
+        fisher = pixel_fisher(model, SAT_FLUX_E, BACKGROUND_E + 100.0, var0=VAR0, gain=1.0,
+                              saturation=SAT_LEVEL)
+        cov = marginal_covariance(fisher, [0, 1])
+        det = _detections([xy + [0.3, -0.2]], [0.5 * SAT_FLUX_E], length)
+        rot = np.array([u, [-u[1], u[0]]])  # (along, across)
+        sd = np.sqrt(np.diag(rot @ cov @ rot.T))
+        for s, out in ((sat, z_new), (None, z_old)):
+            d = fit_trails(cal, cam, blur, det, background=bkg, gain_e_per_dn=1.0,
+                           saturated=s).detections
+            err = d[["x_px", "y_px"]].to_numpy()[0] - xy
+            out.append(rot @ err / sd)
+    z_new, z_old = np.array(z_new), np.array(z_old)
+    assert np.abs(z_new).max() < SAT_BOUND_TOL, z_new
+    assert np.hypot(z_old[:, 0], z_old[:, 1]).min() > SAT_OLD_MIN, z_old
+
+
+def test_process_reads_saturation_on_the_raw_frame():
+    """``process(method='trail_fit')`` censors the raw frame's clipped pixels, whose
+    calibrated values (level minus each pixel's dark) lie below the level: the pixels at
+    ``ProcessOptions.saturation_dn``, and by default the histogram's pile-up, the same ones;
+    the fitted position within 0.02 px (~10 bounds; measured 0.002 px, and 0.87 px with the
+    clipped pixels taken as measured)."""
+    from starbench.processing import ProcessOptions
+    from starbench.scenes import Calibration
+
+    cam = _camera(256)
+    length = 20.0
+    w = np.array([0.8, -0.6, 0.0]) * length / (F_PX * T_S)
+    rng = np.random.default_rng(5)
+    xy = np.array([128.2, 127.7])
+    raw, dark, _ = _saturated_frame(cam, w, xy, rng)
+    n_sat = int((raw >= SAT_LEVEL).sum())
+    cal = Calibration(dark_dn=dark)
+    # the calibrated frame hides most of them below the level
+    assert np.mean((raw - dark)[raw >= SAT_LEVEL] < SAT_LEVEL) > 0.8
+    for opts in (ProcessOptions(gain_e_per_dn=1.0, saturation_dn=SAT_LEVEL),
+                 ProcessOptions(gain_e_per_dn=1.0)):
+        res = process(raw, cam, Rate(tuple(w)), method="trail_fit", noise=cal, options=opts)
+        assert res.info["n_saturated_px"] == n_sat
+        d = res.detections
+        k = int(np.argmax(d["flux"].to_numpy()))
+        assert np.hypot(*(d[["x_px", "y_px"]].to_numpy()[k] - xy)) < 0.02
+
+
+@pytest.mark.parametrize("level", [0.0, -5.0, float("nan"), float("inf"), True])
+def test_saturation_option_checked(level):
+    from starbench.processing import ProcessOptions
+
+    with pytest.raises(ValueError, match="saturation_dn"):
+        ProcessOptions(saturation_dn=level)

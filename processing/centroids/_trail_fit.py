@@ -91,6 +91,13 @@ position, with its flux, the background, and (refined rate) the rate marginalise
 ``A^-1 + A^-1 B S^-1 B^T A^-1`` per group; the exposure-start position (the track at the
 window's start) carries it through the track's Jacobian, rate terms included.
 
+Saturation. Pixels the ADC clipped (``saturated``, read on the raw frame by ``process``)
+get zero weight (an infinite variance): their value is the ADC's top, not the signal, and
+the censored likelihood ``P(signal >= level)`` is flat in the position over a saturated
+core, so they carry ~no position information (the bound drops the same pixels). The
+simulated sensors do not bloom (charge above the full well is lost, not spilled), so the
+neighbours of a saturated pixel keep their weight.
+
 The fit runs in float64 on ~10^3 pixels a star. A fit whose position leaves its window or
 whose flux is not positive keeps the detector's position, with the detector's error scale
 (:func:`~starbench.processing.position_sigma_px`) as an isotropic covariance; such fits and
@@ -882,7 +889,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                omega_sigma_rad_s: float = 0.0, gain_e_per_dn: float | None = None,
                prnu_frac: float = 0.0,
                refine_rate: bool = True, prune_snr: float | None = None,
-               residual_snr: float | None = None) -> TrailFit:
+               residual_snr: float | None = None, saturated=None) -> TrailFit:
     """Maximum-likelihood trail fit of every detection, deblended, with the common rate
     (module notes).
 
@@ -917,6 +924,9 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         Add to each group the residual trails (undetected neighbours) whose matched-filter
         SNR on the group's residual reaches this, as nuisance members (not reported);
         None: none added.
+    saturated : ndarray of bool (H, W), optional
+        Pixels the ADC clipped (read on the raw frame): they take no part in the fit, the
+        screening or the residual search (module notes, "Saturation"); None: none.
 
     Returns
     -------
@@ -933,6 +943,13 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     omega = omega0.copy()
     img = np.asarray(image)
     var_bg = np.asarray(background.rms, np.float64) ** 2
+    if saturated is not None and np.any(saturated):
+        # a clipped pixel's likelihood is P(signal >= level): flat in the position over the
+        # core of a saturated trail, so it carries ~no position information, and as a
+        # measured value (the level, not the signal) it biases the fit. Infinite variance
+        # is weight 0 everywhere the variance enters (residual, Jacobian, matched filters);
+        # the bound drops the same pixels (pixel_fisher's ``saturation``)
+        var_bg = np.where(np.asarray(saturated, bool), np.inf, var_bg)
     gain = (float(gain_e_per_dn) if gain_e_per_dn else None, float(prnu_frac))
     det = detections.reset_index(drop=True)
     n = len(det)
