@@ -17,7 +17,11 @@ The point's keys (``frames`` frames pooled):
   mean per frame.
 - ``centroid_rms_over_crlb_along``, ``centroid_rms_over_crlb_across``: over the matched stars
   whose trail lies in the frame (``in_frame_fraction`` >= 0.999) with an oracle SNR >=
-  :data:`SNR_HIGH` and a finite bound,
+  :data:`SNR_HIGH`, a finite bound and no other rendered star within the scorer's
+  ``BLEND_RADIUS_PX`` at the anchor instant (``in_blend``: the scorer takes such a pair for
+  one source and matches its detection to the brighter, while each star's bound is that of
+  the star alone; a pair 1 px apart puts the one source's light centre ~0.5 px off either
+  star),
 
   .. math:: \\sqrt{\\tfrac1N \\sum_i (e_{\\parallel,i} / \\sigma_{\\parallel,i})^2}, \\quad
             \\sqrt{\\tfrac1N \\sum_i (e_{\\perp,i} / \\sigma_{\\perp,i})^2},
@@ -31,8 +35,9 @@ The point's keys (``frames`` frames pooled):
   processing knows it: :func:`~starbench.eval._trail_bound.star_bounds`). The positions are
   the method's own (``process``' detections, before identification's refit).
   ``..._snr5_20``: the same for oracle SNR in [:data:`SNR_LOW`, :data:`SNR_HIGH`) (only the
-  oracle-detectable ones carry a bound); ``n_centroid``, ``n_centroid_snr5_20``: the star
-  counts. NaN with no such star.
+  oracle-detectable ones carry a bound); ``..._blend``: the blend members left out, oracle
+  SNR >= :data:`SNR_HIGH`, against their own truth and bound; ``n_centroid``,
+  ``n_centroid_snr5_20``, ``n_centroid_blend``: the star counts. NaN with no such star.
 - ``attitude_rms_over_crlb``: RMS over the correctly identified frames of the
   identification's total attitude error over the RMS of the frames' attitude bound
   (:func:`~starbench.eval._trail_bound.attitude_bound` of the identified stars at the
@@ -191,7 +196,8 @@ def centroid_ratios(scene, labels: pd.DataFrame, stars: pd.DataFrame, anchor: st
     across) at the method's truth instant ``anchor`` (module notes).
 
     Only stars found, wholly in the frame (``in_frame_fraction`` >= 0.999) and with finite,
-    positive bounds count.
+    positive bounds count; ``blend`` marks the members of blended pairs (the scorer's
+    ``in_blend``), which the point's headline ratios leave out (module notes).
 
     Parameters
     ----------
@@ -207,8 +213,8 @@ def centroid_ratios(scene, labels: pd.DataFrame, stars: pd.DataFrame, anchor: st
     Returns
     -------
     dict of ndarray
-        ``snr`` (oracle SNR), ``along`` and ``across`` (error / CRLB, dimensionless), one
-        entry per counted star.
+        ``snr`` (oracle SNR), ``along`` and ``across`` (error / CRLB, dimensionless),
+        ``blend`` (bool), one entry per counted star.
     """
     from starbench.eval._trail_bound import trail_directions
 
@@ -223,8 +229,10 @@ def centroid_ratios(scene, labels: pd.DataFrame, stars: pd.DataFrame, anchor: st
     sa = labels[f"crlb_along{suffix}_px"].to_numpy(float)
     sc = labels[f"crlb_across{suffix}_px"].to_numpy(float)
     ok &= np.isfinite(sa) & np.isfinite(sc) & (sa > 0) & (sc > 0)
+    blend = (stars["in_blend"].to_numpy(bool) if "in_blend" in stars
+             else np.zeros(len(stars), bool))
     return {"snr": labels["oracle_snr"].to_numpy(float)[ok], "along": (along / sa)[ok],
-            "across": (across / sc)[ok]}
+            "across": (across / sc)[ok], "blend": blend[ok]}
 
 
 def _point(rows: list[dict], ratios: list[dict]) -> dict:
@@ -232,8 +240,10 @@ def _point(rows: list[dict], ratios: list[dict]) -> dict:
     snr = np.concatenate([r["snr"] for r in ratios]) if ratios else np.zeros(0)
     al = np.concatenate([r["along"] for r in ratios]) if ratios else np.zeros(0)
     ac = np.concatenate([r["across"] for r in ratios]) if ratios else np.zeros(0)
-    hi = snr >= SNR_HIGH
-    lo = (snr >= SNR_LOW) & ~hi
+    bl = (np.concatenate([r["blend"] for r in ratios]) if ratios else np.zeros(0, bool))
+    hi = (snr >= SNR_HIGH) & ~bl
+    lo = (snr >= SNR_LOW) & (snr < SNR_HIGH) & ~bl
+    hb = (snr >= SNR_HIGH) & bl
     ok = t[t["status"] == "correct"]
     n = len(t)
     odet = int(t["oracle_detectable"].sum())
@@ -249,7 +259,10 @@ def _point(rows: list[dict], ratios: list[dict]) -> dict:
         "centroid_rms_over_crlb_across": _rms(ac[hi]),
         "centroid_rms_over_crlb_along_snr5_20": _rms(al[lo]),
         "centroid_rms_over_crlb_across_snr5_20": _rms(ac[lo]),
+        "centroid_rms_over_crlb_along_blend": _rms(al[hb]),
+        "centroid_rms_over_crlb_across_blend": _rms(ac[hb]),
         "n_centroid": int(hi.sum()), "n_centroid_snr5_20": int(lo.sum()),
+        "n_centroid_blend": int(hb.sum()),
         "attitude_rms_over_crlb": att("attitude_err_arcsec", "crlb_total_arcsec"),
         "attitude_rms_over_crlb_cross": att("attitude_cross_arcsec", "crlb_cross_arcsec"),
         "attitude_rms_over_crlb_roll": att("attitude_roll_arcsec", "crlb_roll_arcsec"),

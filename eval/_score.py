@@ -93,7 +93,9 @@ class Score:
     metrics : dict
         One flat dict of numbers and names: the row a sweep writes.
     stars : DataFrame
-        One row per rendered star (its label and how it was matched).
+        One row per rendered star (its label and how it was matched; ``blended``: a
+        brighter star within :data:`BLEND_RADIUS_PX` at the anchor instant, ``in_blend``:
+        any other star there, either member of a blended pair).
     matched : ndarray of bool, shape (n_detections,)
         Per detection: True when it matched a rendered star.
     """
@@ -141,6 +143,18 @@ def _false_on_defects(dxy, found_det, defects, shape, radius_px: float = 2.0) ->
         if mask[max(i - r, 0):i + r + 1, max(j - r, 0):j + r + 1].any():
             n += 1
     return n
+
+
+def _in_blend(xy) -> np.ndarray:
+    """Per star: another rendered star lies within :data:`BLEND_RADIUS_PX` of it (either
+    member of a blended pair)."""
+    from scipy.spatial import cKDTree
+
+    out = np.zeros(len(xy), bool)
+    if len(xy) >= 2:
+        pairs = cKDTree(xy).query_pairs(BLEND_RADIUS_PX, output_type="ndarray")
+        out[pairs.ravel()] = True
+    return out
 
 
 def _blended(xy, electrons) -> np.ndarray:
@@ -355,6 +369,7 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
         "peak_snr": lab["peak_snr"].to_numpy(),
         "trail_length_px": lab["trail_length_px"].to_numpy(),
         "in_database": in_db,
+        "blended": blended, "in_blend": _in_blend(truth[anchor]),
         **({"oracle_snr": lab["oracle_snr"].to_numpy(),
             "oracle_detectable": lab["oracle_detectable"].to_numpy(bool)}
            if "oracle_detectable" in lab else {}),

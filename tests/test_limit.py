@@ -136,6 +136,37 @@ def test_ratio_of_known_error():
     np.testing.assert_allclose(np.abs(r["across"]), [1.0], rtol=0, atol=RATIO_ATOL)
 
 
+def test_blend_members_left_out_of_the_headline_ratio():
+    """Two stars 1 px apart (one source to the scorer) and one alone: the pair's members are
+    marked ``blend`` by centroid_ratios (from the scorer's ``in_blend``) and counted only in
+    the ``..._blend`` keys, so a pair whose one detection sits between its stars (10 bounds
+    off each) does not enter ``centroid_rms_over_crlb_along`` (2.0 from the lone star)."""
+    from starbench.eval._limit import _point, centroid_ratios
+    from starbench.scenes import load_scene
+
+    scene = load_scene("star1000").replace(omega_deg_s=5.0, axis="x")
+    s = scene.sensor
+    cx, cy = (s.width_px - 1) / 2.0, (s.height_px - 1) / 2.0
+    x = np.array([cx, cx + 1.0, cx + 100.0])
+    labels = pd.DataFrame({"x_mid_px": x, "y_mid_px": [cy] * 3, "in_frame_fraction": [1.0] * 3,
+                           "crlb_along_px": [0.05] * 3, "crlb_across_px": [0.05] * 3,
+                           "oracle_snr": [30.0] * 3})
+    in_blend = np.array([True, True, False])
+    stars = pd.DataFrame({"found": [True] * 3, "x_px": [cx + 0.5, cx + 0.5, cx + 100.0],
+                          "y_px": [cy, cy, cy + 0.1], "truth_x_px": x,
+                          "truth_y_px": [cy] * 3, "in_blend": in_blend})
+    r = centroid_ratios(scene, labels, stars, "mid")
+    np.testing.assert_array_equal(r["blend"], in_blend)
+    rows = [{"status": "correct", "oracle_detectable": 2, "found_oracle": 2, "false": 0,
+             "ms": 1.0, **{k: 1.0 for k in ("attitude_err_arcsec", "crlb_total_arcsec",
+                                             "attitude_cross_arcsec", "crlb_cross_arcsec",
+                                             "attitude_roll_arcsec", "crlb_roll_arcsec")}}]
+    p = _point(rows, [r])
+    assert p["n_centroid"] == 1 and p["n_centroid_blend"] == 2
+    assert abs(p["centroid_rms_over_crlb_along"] - 2.0) < RATIO_ATOL
+    assert abs(p["centroid_rms_over_crlb_across_blend"] - 10.0) < RATIO_ATOL
+
+
 def test_trail_fit_point_beats_the_detector():
     """One frame at 10 deg/s about x, trail_fit and trail_matched: the fit's point carries
     every key, its frame is identified, and its across-trail centroids and attitude are

@@ -164,6 +164,11 @@ def test_blended_stars_are_the_brighter_ones_source():
     blended = np.any((d <= BLEND_RADIUS_PX) & brighter & ~np.eye(len(e), dtype=bool), axis=1)
     assert m["oracle_blended"] == int((odet & blended).sum())
     assert m["oracle_detectable"] == int((odet & ~blended).sum())
+    # the per-star table carries both: the fainter member, and either member of a pair
+    np.testing.assert_array_equal(m.stars["blended"].to_numpy(bool), blended)
+    near = np.any((d <= BLEND_RADIUS_PX) & ~np.eye(len(e), dtype=bool), axis=1)
+    np.testing.assert_array_equal(m.stars["in_blend"].to_numpy(bool), near)
+    assert near.sum() > blended.sum() > 0
 
 
 def test_a_detection_along_a_trail_is_its_star_once(scene_frame):
