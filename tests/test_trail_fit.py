@@ -559,3 +559,39 @@ def test_saturation_option_checked(level):
 
     with pytest.raises(ValueError, match="saturation_dn"):
         ProcessOptions(saturation_dn=level)
+
+
+def test_cosmic_ray_spike_censored(monkeypatch):
+    """A 2-px cosmic-ray track (600 and 1100 e-, as one measured on a star1000 frame) on the
+    end of a 12 px trail of SNR ~50: the fit censors it (SPIKE_SIGMA, SPIKE_RATIO) and lands
+    within 3 bounds along the trail; with the censoring off (SPIKE_SIGMA infinite) the same
+    frames' fits are pulled 5.4-9.1 bounds along (> 4 asserted), so this test fails without it."""
+    import starbench.processing.centroids._trail_fit as tfm
+
+    cam = _camera(128)
+    length = 12.0
+    w = np.array([length / (F_PX * T_S), 0.0, 0.0])  # about x: the trail runs along y
+    blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+    bkg = _background((128, 128), VAR0)
+    rng = np.random.default_rng(3)
+    z = {True: [], False: []}
+    for _ in range(4):
+        x, y = 64.0 + rng.uniform(-0.5, 0.5), 64.0 + rng.uniform(-0.5, 0.5)
+        _, m0 = _trail_image(cam, w, [(x, y, 1.0)], shape=(128, 128))
+        flux = 50.0 / math.sqrt(float(np.sum(m0[0].g ** 2)) / VAR0)
+        img, models = _trail_image(cam, w, [(x, y, flux)], rng=rng, shape=(128, 128))
+        # the track's end 0.5 px beyond the trail's last point, one column off
+        r0, c0 = int(round(y + 0.5 * length + 0.5)), int(round(x)) + 1
+        img[r0, c0] += 1100.0
+        img[r0 - 1, c0] += 600.0
+        fisher = pixel_fisher(models[0], flux, BACKGROUND_E, var0=VAR0, gain=1.0)
+        sd_along = math.sqrt(marginal_covariance(fisher, [0, 1])[1, 1])
+        det = _detections([(x + 0.2, y + 0.3)], [flux], length)
+        for on in (True, False):
+            monkeypatch.setattr(tfm, "SPIKE_SIGMA", 5.0 if on else math.inf)
+            tf = fit_trails(img, cam, blur, det, background=bkg, gain_e_per_dn=1.0)
+            z[on].append((tf.detections["y_px"][0] - y) / sd_along)
+            if on:
+                assert tf.info["n_spike_groups"] == 1
+    assert np.abs(z[True]).max() < 3.0, z
+    assert np.abs(z[False]).min() > 4.0, z

@@ -91,6 +91,13 @@ position, with its flux, the background, and (refined rate) the rate marginalise
 ``A^-1 + A^-1 B S^-1 B^T A^-1`` per group; the exposure-start position (the track at the
 window's start) carries it through the track's Jacobian, rate terms included.
 
+Spikes. After a group's fit (residual trails included), a pixel far above the model
+(:data:`SPIKE_SIGMA`) and sharper than the optical PSF allows (:data:`SPIKE_RATIO` times
+its neighbours' median residual) is a cosmic-ray hit or a hot pixel's shot noise; it is
+censored as a saturated one and the group refitted (``info['n_spike_groups']``). A 2-px
+cosmic-ray track on the end of a V = 5 trail (star1000, 5 deg/s about z) had pulled its fit
+10.7 bounds along the trail.
+
 Saturation. Pixels the ADC clipped (``saturated``, read on the raw frame by ``process``)
 get zero weight (an infinite variance): their value is the ADC's top, not the signal, and
 the censored likelihood ``P(signal >= level)`` is flat in the position over a saturated
@@ -152,6 +159,12 @@ MAX_RESIDUAL_TRAILS = 3
 RESIDUAL_EXCLUDE_SIGMAS = 2.0
 #: a rolling-shutter star's samples reach this many row times beyond its window
 ROLLING_MARGIN_ROWS = 8.0
+#: a pixel this many sigma above a group's fitted model, and SPIKE_RATIO times the median of
+#: its 8 neighbours' residuals, is a spike (a cosmic-ray hit, a hot pixel's shot noise) and
+#: is censored: the optical PSF (sigma >= 1 px) keeps a star's neighbour pixels at >= 0.37 of
+#: its peak (a median >= 0.49), a 1-2 px cosmic-ray track leaves them near 0
+SPIKE_SIGMA = 5.0
+SPIKE_RATIO = 3.0
 
 
 #: the pixel-integrated Gaussian profile and its derivative are tabulated at this step (px)
@@ -814,6 +827,32 @@ def _add_residual_trails(members, stars, img, var_bg, psf, gain, blur, camera, o
     return members, init
 
 
+def _censor_spikes(members, stars, img, var_bg, psf, gain, blur, background) -> int:
+    """Spikes in a fitted group's residual (:data:`SPIKE_SIGMA`, :data:`SPIKE_RATIO`):
+    their variance is set to infinity in ``var_bg`` (weight 0 from then on, as a saturated
+    pixel's); returns how many."""
+    grp = _Group(members, stars, img, var_bg, psf, 0.0, blur)
+    models = _models(grp, stars, blur, psf)
+    fl = [stars[i].flux for i in members]
+    mu = background + sum(f * g for (g, _), f in zip(models, fl, strict=True))
+    z = (grp.data - mu) / _sd(grp, models, fl, gain)
+    cand = np.flatnonzero(z > SPIKE_SIGMA)
+    if cand.size == 0:
+        return 0
+    h, w = grp.rows.size, grp.cols.size
+    zz = np.zeros(h * w)
+    zz[grp.mask] = z
+    zz = np.pad(zz.reshape(h, w), 1)
+    flat = np.flatnonzero(grp.mask)[cand]
+    n = 0
+    for r, c in zip(*np.divmod(flat, w), strict=True):
+        nb = zz[r:r + 3, c:c + 3].ravel()
+        if zz[r + 1, c + 1] > SPIKE_RATIO * np.median(np.delete(nb, 4)):
+            var_bg[grp.rows[r], grp.cols[c]] = np.inf
+            n += 1
+    return n
+
+
 def _full_jacobian(group: _Group, stars, blur, camera, omega, psf_sigma_px, gain, fluxes,
                    background, with_rate: bool):
     """Weighted residual (m,), Jacobian of the group's own parameters (m, 3k + 1) and of the
@@ -968,6 +1007,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     gsize = np.ones(n, int)
     objs = []
     pruned = np.zeros(n, bool)
+    n_spikes = 0
     # trails whose windows overlap are fitted together (deblending); a member whose flux
     # is not significant there (a second detection of one trail) is dropped
     groups = _groups([_box(st, psf, img.shape, 0.0) for st in stars])
@@ -999,6 +1039,11 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             members, init = _add_residual_trails(members, stars, img, var_bg, psf, gain,
                                                  blur, camera, omega, init, bkg,
                                                  float(residual_snr), extra)
+        if members and _censor_spikes(members, stars, img, var_bg, psf, gain, blur,
+                                      float(bkg[members[0]])):
+            n_spikes += 1
+            _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init,
+                         bkg)
         g = len(objs)
         real = [i for i in members if i < n]
         gid[real] = g
@@ -1114,7 +1159,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     info = {"n_fitted": int(ok.sum()), "n_failed": int((~ok).sum()),
             "n_pruned": int(pruned.sum()), "n_groups": len(objs),
             "n_deblended": int((gsize[~pruned] > 1).sum()),
-            "n_residual_trails": len(extra),
+            "n_residual_trails": len(extra), "n_spike_groups": n_spikes,
             "rate_refined": with_rate, "rate_steps": steps}
     cov_w = s_inv if with_rate else np.zeros((3, 3))
     return TrailFit(out, omega, cov_w, info)
