@@ -328,16 +328,24 @@ def _rolling_xy(scene, res, xy_px: np.ndarray) -> tuple[np.ndarray, object]:
     return xy_at_reference(cam, xy_px, anchor=anchor, omega_rad_s=w), body_fn
 
 
-def _refit(image, scene, det, idn, db, body_fn=None, psf=None):
+def _refit(image, scene, det, idn, db, body_fn=None, psf=None, raw=None):
     """ML Gaussian re-centroiding (with ``psf``, the camera's local PSF: its fit, light
     centroids) of the identified compact stars on the dark-calibrated frame ``image`` with its
     noise model (:func:`noise_model_dn`), then Wahba's problem weighted by each star's bound
     at its fitted flux
     (:func:`starbench.processing.identification._star_id.refine`). Returns (Identification, (k, 2)
-    px)."""
+    px). ``raw``: the frame before calibration, whose clipped pixels (at the noise model's
+    ``saturation``, a raw level) are raised to that level in ``image`` so that the fit drops
+    them: the master dark puts a clipped pixel's calibrated value its own dark level (~15 DN
+    on the star1000) below it, where the fit would take it as measured."""
     from starbench.processing import refine
 
     nm = noise_model_dn(scene)
+    if raw is not None and nm["saturation"] is not None:
+        clipped = np.asarray(raw) >= nm["saturation"]
+        if clipped.any():
+            image = np.array(image, dtype=float)
+            image[clipped] = np.maximum(image[clipped], nm["saturation"])
     return refine(image, det[["x_px", "y_px"]].to_numpy(float), idn, db,
                   psf_sigma_px=scene.sensor.psf_sigma_px, var0=nm["var0"], gain=nm["gain"],
                   prnu=nm["prnu"], saturation=nm["saturation"], body_fn=body_fn, psf=psf)
@@ -396,7 +404,7 @@ def identify_result(scene, frame, noisy, db, res, *, fov_max_error: float = 0.0,
         cal = prepared.image if prepared is not None else calibrated_frame(noisy, scene)
         # the processing's static centroids fitted the camera's local PSF: the refit too
         psf = scene.camera.psf if (res.info or {}).get("centroid") == "psf_fit" else None
-        idn, xy = _refit(cal, scene, det, idn, db, body_fn, psf)
+        idn, xy = _refit(cal, scene, det, idn, db, body_fn, psf, raw=noisy)
     elif idn.status == "solved" and res.method == "trail_fit" and not compact:
         idn = covariance_attitude(idn, det, xy_id, db, s.width_px, s.height_px)
     t3 = time.perf_counter()
@@ -628,7 +636,8 @@ def sweep_metrics(scene, frame, res, noisy, *, catalog=None) -> dict:
         idn = identify(np.zeros((0, 2)), np.zeros(0), db, width_px=s.width_px,
                        height_px=s.height_px, focal_length_px=s.focal_length_px)
     if idn.status == "solved" and compact and res.truth_anchor == "mid":
-        idn, xy = _refit(calibrated_frame(noisy, scene), scene, det, idn, db, body_fn)
+        idn, xy = _refit(calibrated_frame(noisy, scene), scene, det, idn, db, body_fn,
+                         raw=noisy)
         det = det.copy()
         det.loc[det.index[idn.detection_index], "x_px"] = xy[:, 0]
         det.loc[det.index[idn.detection_index], "y_px"] = xy[:, 1]

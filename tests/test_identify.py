@@ -582,3 +582,56 @@ def test_identify_a_dataset(tmp_path, capsys):
     _, direct = identify_eval(frames=2, progress=False)
     np.testing.assert_allclose(table["attitude_err_arcsec"], direct["attitude_err_arcsec"],
                                rtol=1e-9)
+
+
+#: the refit of a saturated star with its clipped pixels dropped: within this many of its
+#: static bound (2-D error over the per-axis bound; measured 0.93 on frame 21, 1.85 on frame
+#: 36, against 2.6 and 3.7 with them taken as measured) and below this fraction of the error
+#: with them taken as measured (measured 0.36 and 0.49)
+SATURATED_REFIT_BOUNDS = 2.5
+SATURATED_REFIT_GAIN = 0.6
+
+
+@pytest.mark.parametrize("frame_index", [21])
+def test_refit_drops_a_saturated_stars_clipped_pixels(frame_index):
+    """Static frame 21 of ``eval identify --attitudes random`` holds a V = 1.09 star whose
+    core the ADC clips (32 px; frame 36's V = 1.22 star behaves alike). The master dark leaves those pixels ~15 DN
+    below the clip level in the calibrated frame, where the refit took them as measured;
+    with the raw frame (``raw``) they are dropped and the star's refit error shrinks, near
+    its bound (``bound_px``: the Fisher information of the pixel-integrated Gaussian)."""
+    from starbench.catalog import star_index_for
+    from starbench.eval._frame import make_frame
+    from starbench.eval._identify import (_refit, _sigma_px, bound_px, calibrated_frame,
+                                          db_for_scene, id_options, random_pointing)
+    from starbench.processing import identify, process
+    from starbench.scenes import load_scene
+    from starbench.sim import calibration_for, field_stars, render
+
+    base = load_scene("star1000").replace(omega_deg_s=0.0, axis="z")
+    ra, dec, roll = random_pointing(0, frame_index)
+    sc = base.replace(ra_deg=ra, dec_deg=dec, roll_deg=roll)
+    frame = render(sc, field_stars(sc, index=star_index_for(None)), seed=0)
+    draw = make_frame(sc, (0, frame_index, 0), frame=frame)
+    res = process(draw.noisy_dn, sc.camera, sc.rate, method="none", noise=calibration_for(sc))
+    det = res.detections.reset_index(drop=True)
+    s = sc.sensor
+    dbs = db_for_scene(sc)
+    idn = identify(det[["x_px", "y_px"]].to_numpy(float), det["flux"].to_numpy(float), dbs,
+                   width_px=s.width_px, height_px=s.height_px,
+                   focal_length_px=s.focal_length_px,
+                   sigma_px=_sigma_px(det, sc, res.method, True), **id_options(res.method))
+    assert idn.status == "solved"
+    lab = frame.labels
+    k = int(np.argmin(lab["v_mag"].to_numpy()))
+    truth = lab.loc[k, ["x_start_px", "y_start_px"]].to_numpy(float)
+    raw = np.asarray(draw.noisy_dn)
+    assert (raw >= s.adc_max_dn - 0.5).sum() > 20
+    cal = calibrated_frame(raw, sc)
+    err = {}
+    for name, r in (("raw", raw), ("old", None)):
+        _, xy = _refit(cal, sc, det, idn, dbs, raw=r)
+        err[name] = float(np.min(np.hypot(*(xy - truth).T)))
+    bound = float(bound_px(np.array([lab.loc[k, "electrons"] / sc.gain_e_per_dn]),
+                           truth[:1], truth[1:], sc)[0])
+    assert err["raw"] < SATURATED_REFIT_BOUNDS * bound, (err, bound)
+    assert err["raw"] < SATURATED_REFIT_GAIN * err["old"], err
