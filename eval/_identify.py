@@ -272,7 +272,10 @@ def score_frame(scene, frame, res, idn, *, anchor: str, det: pd.DataFrame) -> di
     dxy = det[["x_px", "y_px"]].to_numpy(float)[idn.detection_index]
     # correct: the identified star is one of the truth stars within TRUTH_RADIUS_PX (an
     # unresolved double is correctly either component)
-    near = cKDTree(txy).query_ball_point(dxy, TRUTH_RADIUS_PX + 0.5 * _trail_px(scene))
+    # (a star without a truth position there, its track beyond the distortion table: none)
+    fin = np.flatnonzero(np.all(np.isfinite(txy), axis=1))
+    near = [fin[lst].tolist() for lst in cKDTree(txy[fin]).query_ball_point(
+        dxy, TRUTH_RADIUS_PX + 0.5 * _trail_px(scene))]
     ids = lab["tyc_id"].to_numpy().astype(str)
     got = idn.tyc_id.astype(str)
     j = np.full(len(dxy), -1)

@@ -110,22 +110,25 @@ def match_stars(truth_xy, detected_xy, *, radius_px: float = 3.0, along_px=None,
         raise ValueError(msg)
     t = _xy(truth_xy, "truth_xy")
     d = _xy(detected_xy, "detected_xy")
-    if not np.all(np.isfinite(t)):
-        msg = "truth_xy must be finite"
-        raise ValueError(msg)
+    # a truth star without a position at this instant (its track leaves the camera's
+    # distortion table) is never matched
+    t_idx = np.flatnonzero(np.all(np.isfinite(t), axis=1))
     ok = np.all(np.isfinite(d), axis=1)
     d_idx = np.flatnonzero(ok)
     det_of = np.full(len(t), -1, dtype=int)
     if (along_px is None) != (direction is None):
         msg = "along_px and direction must be given together (px, unit vectors)"
         raise ValueError(msg)
-    if len(t) and len(d_idx):
+    if len(t_idx) and len(d_idx):
         if along_px is None:
-            pairs = cKDTree(t).sparse_distance_matrix(cKDTree(d[d_idx]), radius_px,
-                                                      output_type="ndarray")
+            pairs = cKDTree(t[t_idx]).sparse_distance_matrix(cKDTree(d[d_idx]), radius_px,
+                                                             output_type="ndarray")
             ti, dj, cost = pairs["i"], pairs["j"], pairs["v"]
         else:
-            ti, dj, cost = _trail_pairs(t, d[d_idx], radius_px, along_px, direction)
+            ti, dj, cost = _trail_pairs(t[t_idx], d[d_idx], radius_px,
+                                        np.broadcast_to(along_px, len(t))[t_idx],
+                                        np.asarray(direction).reshape(len(t), 2)[t_idx])
+        ti = t_idx[ti]
         if rank is None:
             order = np.argsort(cost, kind="stable")
         else:

@@ -151,7 +151,10 @@ def _blended(xy, electrons) -> np.ndarray:
     out = np.zeros(len(xy), bool)
     if len(xy) < 2:
         return out
-    pairs = cKDTree(xy).query_pairs(BLEND_RADIUS_PX, output_type="ndarray")
+    # a star without a position at this instant (its track leaves the camera's distortion
+    # table) blends with none
+    ok = np.flatnonzero(np.all(np.isfinite(xy), axis=1))
+    pairs = ok[cKDTree(xy[ok]).query_pairs(BLEND_RADIUS_PX, output_type="ndarray")]
     for i, j in pairs:
         if (electrons[j], -j) > (electrons[i], -i):
             out[i] = True

@@ -343,7 +343,16 @@ def tile_size_px(blur: MotionBlur, shape) -> int:
     e0 = _end_points(blur, cx, cy)
     grad = 0.0
     for x, y in ((0.0, 0.0), (w - 1.0, 0.0), (0.0, h - 1.0), (w - 1.0, h - 1.0)):
-        d = float(np.max(np.abs(_end_points(blur, x, y) - e0)))
+        # a corner whose track leaves the distortion's range (a lens table ends past the
+        # corner by less than a long trail): probed closer to the centre instead
+        for _ in range(8):
+            try:
+                d = float(np.max(np.abs(_end_points(blur, x, y) - e0)))
+                break
+            except ValueError:
+                x, y = cx + 0.8 * (x - cx), cy + 0.8 * (y - cy)
+        else:
+            continue
         grad = max(grad, d / max(math.hypot(x - cx, y - cy), 1.0))
     # half a tile away from its centre the end points move by grad * tile / 2
     tile = MAX_TILE_PX if grad == 0 else 2.0 * TILE_MISMATCH_PX / grad

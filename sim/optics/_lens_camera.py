@@ -81,9 +81,10 @@ def _lens_distortion(sensor) -> RadialDistortion:
     off = _offset(atlas, _reference_weights(sensor, atlas), rho)
     off[rho == 0] = 0.0  # on the axis by symmetry (the trace leaves ~1e-16 px)
     f = float(sensor.focal_length_px)
-    # the frame's corner, beyond which the table is extrapolated by nothing
-    corner = math.hypot(sensor.width_px / 2.0, sensor.height_px / 2.0)
-    valid = min(float(rho[-1]), corner + 0.5 * (float(rho[-1]) - corner)) / f
+    # valid over the whole traced table (the atlas's nodes reach GRID_MARGIN_PX past the
+    # frame's corner): a trail's ends beyond the corner (63 px at 10 deg/s) keep their
+    # positions; beyond the last node the table is extrapolated by nothing
+    valid = float(rho[-1]) / f
     wl = ", ".join(f"{w:g}" for w in atlas.wavelengths_nm)
     return RadialDistortion(tuple(rho / f), tuple((rho + off) / f), valid_radius=valid,
                             source=f"lens:{atlas.lens_name} light centroid, "
