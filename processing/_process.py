@@ -677,7 +677,7 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
     blur = motion_blur_for(camera, rate, anchor="mid", readout_aware=readout_aware)
     det, _, u = detect_trails(frame, blur, psf_sigma_px=float(camera.psf_sigma_px),
                               threshold_sigma=threshold_sigma, background=bkg,
-                              return_map=True)
+                              return_map=True, psf=getattr(camera, "psf", None))
     timings["detect"] = 1e3 * (time.perf_counter() - t)
     info["threshold_sigma"] = u
     name = "trail_fit" if fit else "trail_matched"

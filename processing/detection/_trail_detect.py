@@ -154,7 +154,9 @@ def trail_template(blur: MotionBlur, x_px: float, y_px: float, *, psf_sigma_px: 
     """The trail of a star at (x_px, y_px) at mid-exposure: the motion PSF of ``blur`` (its
     anchor is ignored; rolling read-out: the star's own rows' window, as
     :meth:`MotionBlur.psf_at`) convolved with a Gaussian optical PSF of ``psf_sigma_px``,
-    pixel-integrated (:func:`motion_psf`'s ``psf_sigma_px``), normalised to sum 1. With
+    pixel-integrated (:func:`motion_psf`'s ``psf_sigma_px``), normalised to sum 1; where
+    ``blur`` carries the camera's local PSF (``blur.psf``, a PSFGrid) that PSF instead
+    (:func:`motion_psf`'s ``psf``; ``psf_sigma_px`` then unused). With
     ``background_margin_px`` = m > 0 the kernel is padded by m and its mean over the padded
     box is subtracted (sum 0: the least-squares fit of a template plus a local constant).
 
@@ -188,11 +190,13 @@ def trail_template(blur: MotionBlur, x_px: float, y_px: float, *, psf_sigma_px: 
 
         _, exposure = dataclasses.replace(blur, anchor="mid").window_at(float(x_px),
                                                                         float(y_px))
+    local = getattr(blur, "psf", None)
     psf = motion_psf(omega_rad_s=blur.omega_rad_s, exposure_s=exposure,
                      focal_length_px=blur.focal_length_px, position_px=(x_px, y_px),
                      principal_point_px=blur.principal_point_px, anchor="mid",
                      track=blur.track, oversample=_template_oversample(blur, psf_sigma_px),
-                     psf_sigma_px=float(psf_sigma_px), distortion=blur.distortion)
+                     psf_sigma_px=0.0 if local is not None else float(psf_sigma_px),
+                     distortion=blur.distortion, psf=local)
     k = psf.kernel / psf.kernel.sum()
     m = int(background_margin_px)
     if m > 0:  # zero-mean over the box grown by m: a local constant background drops out
@@ -634,7 +638,7 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
                   threshold_sigma: float | None = None, background: Background | None = None,
                   tile_px: int | None = None,
                   background_margin_px: int = BACKGROUND_MARGIN_PX,
-                  return_map: bool = False, variance=None):
+                  return_map: bool = False, variance=None, psf=None):
     """Detect motion-blurred stars with a matched filter (module notes).
 
     Parameters
@@ -661,6 +665,11 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
     variance : array_like (H, W), optional
         The per-pixel noise variance of the frame (DN^2) that whitens it; default the
         background's ``rms`` squared.
+    psf : starbench.scenes.PSFGrid, optional
+        The camera's local optical PSF (``Camera.psf``): the templates are then the tracks
+        convolved with it (:func:`trail_template`, each tile's at its centre) instead of the
+        Gaussian of ``psf_sigma_px`` (which still sizes the peak search and the position
+        sigma).
 
     Returns
     -------
@@ -692,6 +701,10 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
     h, w = img.shape
     bkg = background if background is not None else background_mesh(img)
     blur = grid_rate(blur, (h, w))
+    if psf is not None:  # the templates' PSF (and the plan's key, through the blur)
+        import dataclasses
+
+        blur = dataclasses.replace(blur, psf=psf)
     tile = int(tile_px) if tile_px is not None else tile_size_px(blur, img.shape)
     if tile < 8:
         msg = f"tile_px must be >= 8 px, got {tile_px!r}"

@@ -123,8 +123,107 @@ def _sample_kernel(dx: np.ndarray, dy: np.ndarray, sigma_px: float):
     return kernel, (-y0 - r0, -x0 - c0)
 
 
+#: share of the local PSF's light the kernel keeps about its centroid (its radius,
+#: ``PSFGrid.encircled_radius_px``; a lens's coma flare holds the last per cent out to ~18 px
+#: and would widen every kernel and template by that much for 1 % of the light)
+LOCAL_PSF_ENERGY = 0.99
+#: the track is cut into pieces of at most this length (px), each with the local PSF at its
+#: middle (the PSF changes with the radius and turns with the azimuth along a long trail)
+LOCAL_PSF_SEGMENT_PX = 32.0
+#: the coarsest lattice (px) the pixel-integrated local PSF is interpolated on (linearly:
+#: the pixel's box has smoothed it over 1 px): a Gaussian grid's kernel is then within
+#: 0.2-1.5 % (L2) of the erf-integrated Gaussian kernel for sigma 1.5-0.7 px (0.125 px:
+#: 0.05-0.5 %, at 1.7x the time)
+LOCAL_PSF_LATTICE_PX = 0.25
+
+
+def _local_psf_kernel(dx: np.ndarray, dy: np.ndarray, psf, x_a: float, y_a: float):
+    """The time-averaged track (dx, dy relative to the anchor at (x_a, y_a)) convolved with
+    the camera's local PSF (a ``PSFGrid``), pixel-integrated, normalised.
+
+    Kernel value of the pixel at integer offset X: the mean over the track samples of
+    Q(X - d_t), Q the local PSF integrated over a 1 px square (``pixel_psf`` on the grid's
+    lattice, then every few lattice points: a lattice of :data:`LOCAL_PSF_LATTICE_PX`). The
+    samples are laid on that lattice by cloud in cell (Q linearly interpolated between
+    lattice points) and convolved with Q piece by piece of the track
+    (:data:`LOCAL_PSF_SEGMENT_PX`), each piece's PSF the grid's at its middle
+    (``PSFGrid.stamp_at``: the radial stamp blended at its radius, turned to its azimuth),
+    cut to the radius holding :data:`LOCAL_PSF_ENERGY` of its light."""
+    from scipy.signal import fftconvolve
+
+    from ..centroids._psf_grid_fit import pixel_psf
+
+    s = float(psf.sample_px)
+    k_fine = int(round(1.0 / s))
+    if abs(k_fine * s - 1.0) > 1e-9:
+        msg = f"psf.sample_px must be 1 / a whole number of px for a kernel, got {s!r}"
+        raise ValueError(msg)
+    # lattice points per px: the grid's, thinned by a whole factor to no finer than
+    # LOCAL_PSF_LATTICE_PX
+    step = max(1, int(LOCAL_PSF_LATTICE_PX * k_fine))
+    while k_fine % step:
+        step -= 1
+    k = k_fine // step
+    n = dx.size
+    cx, cy = psf.principal_point_px
+    arc = np.r_[0.0, np.cumsum(np.hypot(np.diff(dx), np.diff(dy)))]
+    n_seg = max(1, int(math.ceil(arc[-1] / LOCAL_PSF_SEGMENT_PX)))
+    bounds = np.linspace(0, n, n_seg + 1).round().astype(int)
+    pieces = []
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        if b <= a:
+            continue
+        mid = (a + b - 1) // 2
+        xm, ym = x_a + float(dx[mid]), y_a + float(dy[mid])
+        hw = psf.encircled_radius_px(math.hypot(xm - cx, ym - cy), LOCAL_PSF_ENERGY)
+        q, lo = pixel_psf(psf.stamp_at(xm, ym, half_px=hw + 1.0), s)
+        # every step-th lattice point: offsets (i step + lo) s = (i + lo / step) / k px
+        q, lo = q[::step, ::step], lo / step
+        pieces.append((a, b, q, lo, int(math.ceil(-lo / k)) + 1))
+    reach = max(p[4] for p in pieces)
+    x0 = int(math.floor(dx.min())) - reach
+    x1 = int(math.ceil(dx.max())) + reach
+    y0 = int(math.floor(dy.min())) - reach
+    y1 = int(math.ceil(dy.max())) + reach
+    kernel = np.zeros((y1 - y0 + 1, x1 - x0 + 1))
+    for a, b, q, lo, r in pieces:
+        # this piece's box of pixels (its own reach), its lattice index m of sample t:
+        # (d_t - bx0) k + c, c = lo - floor(lo); the full convolution's index
+        # j = (X - bx0) k - floor(lo) then holds K(X) (Q's lattice point (i + lo) / k,
+        # linearly interpolated)
+        sx, sy = dx[a:b], dy[a:b]
+        bx0, by0 = int(math.floor(sx.min())) - r, int(math.floor(sy.min())) - r
+        bx1, by1 = int(math.ceil(sx.max())) + r, int(math.ceil(sy.max())) + r
+        c = lo - math.floor(lo)
+        px = (sx - bx0) * k + c
+        py = (sy - by0) * k + c
+        jx, jy = np.floor(px).astype(int), np.floor(py).astype(int)
+        fx, fy = px - jx, py - jy
+        ny, nx = int(jy.max()) + 2, int(jx.max()) + 2
+        dens = np.zeros(ny * nx)
+        for oy, ox, wgt in ((0, 0, (1 - fy) * (1 - fx)), (0, 1, (1 - fy) * fx),
+                            (1, 0, fy * (1 - fx)), (1, 1, fy * fx)):
+            dens += np.bincount((jy + oy) * nx + jx + ox, weights=wgt, minlength=ny * nx)
+        full = fftconvolve(dens.reshape(ny, nx), q, mode="full")
+        sh = -int(math.floor(lo))
+        jr = np.arange(by1 - by0 + 1) * k + sh
+        jc = np.arange(bx1 - bx0 + 1) * k + sh
+        okr, okc = jr < full.shape[0], jc < full.shape[1]
+        kernel[by0 - y0:by1 - y0 + 1, bx0 - x0:bx1 - x0 + 1][np.ix_(okr, okc)] += \
+            full[np.ix_(jr[okr], jc[okc])]
+    kernel = np.maximum(kernel, 0.0)  # the FFT's round-off about zero
+    tot = kernel.sum()
+    rows = np.flatnonzero(kernel.sum(axis=1) > 1e-12 * tot)
+    cols = np.flatnonzero(kernel.sum(axis=0) > 1e-12 * tot)
+    r0, r1 = min(rows[0], -y0), max(rows[-1] + 1, -y0 + 1)
+    c0, c1 = min(cols[0], -x0), max(cols[-1] + 1, -x0 + 1)
+    kernel = kernel[r0:r1, c0:c1]
+    kernel /= kernel.sum()
+    return kernel, (-y0 - r0, -x0 - c0)
+
+
 def _general_kernel(omega, v, vel, est_len, n, exposure_s, t_a, track, cx, cy, f, x_a, y_a,
-                    sigma_px, distortion=None):
+                    sigma_px, distortion=None, local_psf=None):
     """Track samples, kernel, end offsets, path length and first moment (any track, any
     footprint; :func:`_exact_tent_kernel` is the compiled exact-track, box-footprint case)."""
     t = (np.arange(n) + 0.5) / n * exposure_s - t_a  # midpoint rule, relative to the anchor
@@ -152,7 +251,10 @@ def _general_kernel(omega, v, vel, est_len, n, exposure_s, t_a, track, cx, cy, f
         if not np.all(np.isfinite(np.r_[dx, dy, ends.ravel()])):
             msg = "the star leaves the visible hemisphere during the exposure (track not finite)"
             raise ValueError(msg)
-    kernel, origin = _sample_kernel(dx, dy, sigma_px)
+    if local_psf is not None:
+        kernel, origin = _local_psf_kernel(dx, dy, local_psf, x_a, y_a)
+    else:
+        kernel, origin = _sample_kernel(dx, dy, sigma_px)
     if track == "linear":
         length = est_len
     else:
@@ -310,6 +412,7 @@ def motion_psf(
     oversample: int = 16,
     psf_sigma_px: float = 0.0,
     distortion=None,
+    psf=None,
 ) -> MotionPSF:
     """Motion PSF of a star at ``position_px`` for a sensor turning at ``omega_rad_s``.
 
@@ -347,6 +450,12 @@ def motion_psf(
         follows; its length and the kernel's moments are the distorted track's. With
         ``track='linear'`` the segment follows the distorted image velocity (the
         distortion's Jacobian times the pinhole's).
+    psf : starbench.scenes.PSFGrid, optional
+        The camera's local optical PSF (``Camera.psf``): the kernel is then the track
+        convolved with the grid's PSF along it (its stamp at the track's position, turned to
+        the radial direction there, pixel-integrated; one PSF per
+        :data:`LOCAL_PSF_SEGMENT_PX` of track), cut to the radius holding
+        :data:`LOCAL_PSF_ENERGY` of its light and normalised. Not with ``psf_sigma_px > 0``.
 
     Returns
     -------
@@ -384,6 +493,10 @@ def motion_psf(
     if not (np.isfinite(psf_sigma_px) and psf_sigma_px >= 0):
         msg = f"psf_sigma_px must be >= 0 px, got {psf_sigma_px!r}"
         raise ValueError(msg)
+    if psf is not None and psf_sigma_px > 0:
+        msg = ("psf (a local PSF grid) and psf_sigma_px > 0 (a Gaussian PSF) exclude each "
+               f"other, got psf_sigma_px = {psf_sigma_px!r} px")
+        raise ValueError(msg)
     omega = as_omega_rad_s(omega_rad_s)
 
     if position_px is None:
@@ -414,7 +527,9 @@ def motion_psf(
 
     est_len = speed * exposure_s
     n = max(16, int(np.ceil(oversample * max(est_len, 1.0))))
-    if track == "exact" and psf_sigma_px == 0 and dist is None:
+    if psf is not None:  # samples at most one lattice cell of the local PSF apart
+        n = max(n, int(np.ceil(est_len / float(psf.sample_px))) + 1)
+    if track == "exact" and psf_sigma_px == 0 and dist is None and psf is None:
         # the common case (one call per restored window): track, kernel, length and first
         # moment in one compiled pass (the same sums as the general path below)
         v0 = v / math.sqrt(v @ v)
@@ -430,7 +545,7 @@ def motion_psf(
     else:
         kernel, origin, ends, length, cen = _general_kernel(
             omega, v, vel, est_len, n, float(exposure_s), float(t_a), track, cx, cy, f, x_a,
-            y_a, float(psf_sigma_px), dist)
+            y_a, float(psf_sigma_px), dist, psf)
     key = (np.float64(kernel).tobytes() + np.asarray(origin + kernel.shape).tobytes())
     return MotionPSF(
         kernel=kernel,
@@ -498,6 +613,9 @@ class MotionBlur:
     #: the camera's lens distortion (``Camera.distortion``): every PSF follows the distorted
     #: track (:func:`motion_psf`'s ``distortion``)
     distortion: object = None
+    #: the camera's local optical PSF (``Camera.psf``, a PSFGrid) or None: every PSF is then
+    #: the track convolved with it (:func:`motion_psf`'s ``psf``)
+    psf: object = None
 
     def __post_init__(self):
         object.__setattr__(self, "omega_rad_s",
@@ -512,8 +630,12 @@ class MotionBlur:
         if self.line_time_s > 0 and self.readout_direction == "up" and self.height_px < 1:
             msg = f"height_px must be >= 1 px to read 'up', got {self.height_px!r}"
             raise ValueError(msg)
-        # validate once by building the PSF at the principal point
-        self.psf_at(*self.principal_point_px)
+        # validate once by building the PSF at the principal point (the track alone: a
+        # local PSF's convolution would cost ~50 ms each time a blur is copied)
+        if self.psf is None:
+            self.psf_at(*self.principal_point_px)
+        else:
+            dataclasses.replace(self, psf=None)
 
     @property
     def row_rate_s_px(self) -> float:
@@ -600,12 +722,13 @@ class MotionBlur:
                 focal_length_px=self.focal_length_px, position_px=(x_px, y_px),
                 principal_point_px=self.principal_point_px, anchor=self.anchor,
                 track=self.track, oversample=self.oversample, distortion=self.distortion,
+                psf=self.psf,
             )
         t_first, dur = self.window_at(float(x_px), float(y_px))
         psf = motion_psf(
             omega_rad_s=self.omega_rad_s, exposure_s=dur,
             focal_length_px=self.focal_length_px, position_px=(x_px, y_px),
             principal_point_px=self.principal_point_px, anchor=self.anchor, track=self.track,
-            oversample=self.oversample, distortion=self.distortion,
+            oversample=self.oversample, distortion=self.distortion, psf=self.psf,
         )
         return dataclasses.replace(psf, anchor_time_s=t_first + _ANCHORS[self.anchor] * dur)
