@@ -11,10 +11,13 @@ real sensor and gyro build them directly):
   ``info["centroid"]`` says which);
 - a denoise method (:data:`~starbench.processing.DENOISE_METHODS`): denoise, then detect;
 - ``"wiener"`` / ``"richardson_lucy"``: restore the motion blur from the angular rate
-  (Sec. 4, Eqs. 8-14), then detect on the restored frame;
+  (Sec. 4, Eqs. 8-14), then detect on the restored frame (with a camera that carries its
+  local PSF, ``camera.psf``, each kernel is the track convolved with it, so the optics are
+  restored too: ``info["restore_psf"]``);
 - ``"trail_matched"``: detect the blurred trails with a matched filter of the rate's trail
-  template and a stated false-alarm rate (:func:`starbench.processing.detect_trails`); its
-  positions are the trails' light centres (``truth_anchor = "mid"``);
+  template (the track convolved with ``camera.psf`` where the camera carries one) and a
+  stated false-alarm rate (:func:`starbench.processing.detect_trails`); its positions are
+  the trails' light centres (``truth_anchor = "mid"``);
 - ``"trail_fit"``: ``trail_matched``'s detections, each then fitted by maximum likelihood
   with its full trail model (the camera's PSF, projection and read-out; position, flux and
   local background; overlapping trails together; the rate refined over all trails when it
@@ -555,6 +558,14 @@ def _run_restored(img, camera, rate, used, *, opts, prepared, timings, info, det
     bkg = prepared.background if prepared is not None else background_mesh(frame)
     timings["background"] = 1e3 * (time.perf_counter() - t)
     blur = motion_blur_for(camera, rate, anchor="start", readout_aware=readout_aware)
+    if getattr(camera, "psf", None) is not None:
+        # the camera's local PSF in each kernel: the optics restored with the motion, so that
+        # the restored star is the filter's compact, zero-phase response about its light
+        # centroid (a lens's coma left in would pull a thresholded centroid to its core)
+        import dataclasses
+
+        blur = dataclasses.replace(blur, psf=camera.psf)
+    info["restore_psf"] = "local" if blur.psf is not None else "none"
     if opts.restore_spatial == "windows":
         t = time.perf_counter()
         cand_opts = {}

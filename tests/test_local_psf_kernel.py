@@ -124,3 +124,45 @@ def test_lens_trail_kernel_follows_the_rendered_trail():
     assert res_local.max() < LENS_RESIDUAL_MAX
     assert np.all(res_local < res_gauss)
     assert np.median(res_gauss / res_local) > LENS_GAIN_MIN
+
+
+#: restored lone lens stars (10 deg/s about x): the half-maximum centre of gravity's error at
+#: least this many times smaller with the local PSF in the kernels, median (measured 0.77 px
+#: motion only against 0.13 px on 6 stars, 5.9x), and more light within 2 px of the star
+RESTORED_COG_GAIN_MIN = 3.0
+
+
+def test_restoring_with_the_local_psf_restores_the_optics_too():
+    import dataclasses
+
+    from starbench.processing import motion_blur_for, restore_windows
+    from starbench.sim import field_stars, render
+
+    scene = load_scene("star1000_lens").replace(omega_deg_s=10.0, axis="x", ra_deg=40.0,
+                                                dec_deg=30.0, roll_deg=0.0)
+    cam = scene.camera
+    stars = field_stars(scene)
+    lab = render(scene, stars, seed=0).labels
+    xy = lab[["x_start_px", "y_start_px"]].to_numpy(float)
+    inside = (xy[:, 0] > 60) & (xy[:, 0] < 964) & (xy[:, 1] > 40) & (xy[:, 1] < 860)
+    pick = [i for i in np.argsort(-lab["electrons"].to_numpy()) if inside[i]][:4]
+    blur = motion_blur_for(cam, scene.rate, anchor="start")
+    errs = {"motion": [], "local": []}
+    for i in pick:
+        one = render(scene, stars[stars["tyc_id"] == lab["tyc_id"].iloc[i]], seed=0)
+        noise = np.random.default_rng(1).normal(0.0, 1.0, one.clean_e.shape)
+        img = np.asarray(one.clean_e, float) + 10.0 + noise
+        x0, y0 = one.labels[["x_start_px", "y_start_px"]].to_numpy(float)[0]
+        pos = one.labels[["x_centroid_px", "y_centroid_px"]].to_numpy(float)
+        ee = {}
+        for name, b in (("motion", blur), ("local", dataclasses.replace(blur, psf=cam.psf))):
+            r = restore_windows(img, b, pos, "wiener", noise_sigma=1.0).image - 10.0
+            yy, xx = np.mgrid[:r.shape[0], :r.shape[1]]
+            d = np.hypot(xx - x0, yy - y0)
+            win = d < 15
+            ee[name] = r[d < 2].sum() / r[win].sum()
+            m = win & (r > 0.5 * r[win].max())
+            cx, cy = (r[m] * xx[m]).sum() / r[m].sum(), (r[m] * yy[m]).sum() / r[m].sum()
+            errs[name].append(np.hypot(cx - x0, cy - y0))
+        assert ee["local"] > ee["motion"]
+    assert np.median(errs["motion"]) > RESTORED_COG_GAIN_MIN * np.median(errs["local"])
