@@ -128,7 +128,12 @@ def _sample_kernel(dx: np.ndarray, dy: np.ndarray, sigma_px: float):
 #: and would widen every kernel and template by that much for 1 % of the light)
 LOCAL_PSF_ENERGY = 0.99
 #: the track is cut into pieces of at most this length (px), each with the local PSF at its
-#: middle (the PSF changes with the radius and turns with the azimuth along a long trail)
+#: middle (the PSF changes with the radius and turns with the azimuth along a long trail):
+#: against the lens renderer's 127 px trails (tools/local_psf_kernel_numbers.py, 10 deg/s
+#: about x) the residual is 0.0885 median with one piece, 0.0658 with 64 px, 0.0638 with
+#: 32 px, 0.0632 with 16 px; each piece's stamp costs ~8 ms (64 px pieces halve a
+#: restoration window's kernel time, but on 10 frames of eval limit at 10 deg/s about x
+#: trail_matched then misidentified one frame that 32 px pieces identify)
 LOCAL_PSF_SEGMENT_PX = 32.0
 #: the coarsest lattice (px) the pixel-integrated local PSF is interpolated on (linearly:
 #: the pixel's box has smoothed it over 1 px): a Gaussian grid's kernel is then within
