@@ -13,8 +13,13 @@ the same sky. Each method processes the raw frame from scratch (dark-calibrated 
 The point's keys (``frames`` frames pooled):
 
 - ``found_over_oracle``: found oracle-detectable stars over oracle-detectable stars (the
-  scorer's counts summed over the frames); ``false_per_frame``: the scorer's false detections,
-  mean per frame.
+  scorer's counts summed over the frames); ``found_over_ideal``: the same found stars over
+  what an ideal detector at the oracle's threshold u would find of them, sum Phi(s_i - u)
+  over the oracle-detectable stars (s_i their oracle SNR: the scorer's ``oracle_ideal``
+  summed over the frames; 1 is the ideal, and ``found_over_oracle`` of the ideal itself is
+  ``oracle_ideal / oracle_detectable``, below 1); ``false_per_frame``: the scorer's false
+  detections, mean per frame, and ``false_on_defect_per_frame`` those of them within 2 px
+  of a hot pixel or a cosmic-ray hit.
 - ``centroid_rms_over_crlb_along``, ``centroid_rms_over_crlb_across``: over the matched stars
   whose trail lies in the frame (``in_frame_fraction`` >= 0.999) with an oracle SNR >=
   :data:`SNR_HIGH` and a finite bound,
@@ -242,7 +247,10 @@ def _point(rows: list[dict], ratios: list[dict]) -> dict:
     return {
         "found_over_oracle": float(t["found_oracle"].sum() / odet) if odet > 0
         else float("nan"),
+        "found_over_ideal": float(t["found_oracle"].sum() / t["oracle_ideal"].sum())
+        if t["oracle_ideal"].sum() > 0 else float("nan"),
         "false_per_frame": float(t["false"].mean()),
+        "false_on_defect_per_frame": float(t["false_on_defect"].mean()),
         "centroid_rms_over_crlb_along": _rms(al[hi]),
         "centroid_rms_over_crlb_across": _rms(ac[hi]),
         "centroid_rms_over_crlb_along_snr5_20": _rms(al[lo]),
@@ -255,6 +263,7 @@ def _point(rows: list[dict], ratios: list[dict]) -> dict:
         "id_wrong": float((t["status"] == "wrong").sum() / n),
         "median_ms": float(np.median(t["ms"])),
         "oracle_detectable": odet,
+        "oracle_ideal": float(t["oracle_ideal"].sum()),
     }
 
 
@@ -336,7 +345,9 @@ def limit_points(scene, *, omega_deg_s, axes, frames: int, methods, seed: int = 
                     rows[m].append({**idr, "ms": process_ms + idr["solve_ms"],
                                     "found_oracle": sco["found_oracle"],
                                     "oracle_detectable": sco["oracle_detectable"],
+                                    "oracle_ideal": sco["oracle_ideal"],
                                     "false": sco["false"],
+                                    "false_on_defect": sco["false_on_defect"],
                                     "truth_anchor": res.truth_anchor})
                     ratios[m].append(centroid_ratios(sc, frame.labels, sco.stars,
                                                      res.truth_anchor))

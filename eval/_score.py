@@ -49,7 +49,11 @@ conventions that flatter no method:
   first); ``found_over_oracle`` = found
   oracle-detectable stars / ``oracle_detectable`` and ``false_per_frame`` (the frame's
   false detections), for every method; over every rendered star in the frame, of the
-  database or fainter.
+  database or fainter. An ideal detector at the oracle's threshold u finds a star of
+  noiseless SNR s with probability Phi(s - u) (its statistic is N(s, 1)), so it expects
+  ``oracle_ideal`` = sum Phi(s_i - u_i) of the oracle-detectable stars, and
+  ``found_over_ideal`` = found oracle-detectable / ``oracle_ideal`` is the method against
+  that detector (1 at the ideal; labels without ``oracle_threshold``: NaN).
 - The same rule for every method; no detection is filtered here.
 """
 
@@ -309,13 +313,25 @@ def score(result, frame, scene, *, radius_px: float = MATCH_RADIUS_PX, static_dn
         odet = in_frame & lab["oracle_detectable"].to_numpy(bool)
         n_blend = int((odet & blended).sum())
         odet &= ~blended
+        if "oracle_threshold" in lab:  # Phi(s - u): an ideal detector's chance (notes)
+            from scipy.special import ndtr
+
+            s_u = (lab["oracle_snr"].to_numpy(float)
+                   - lab["oracle_threshold"].to_numpy(float))[odet]
+            ideal = float(ndtr(s_u).sum())
+        else:
+            ideal = float("nan")
         oracle_m = {"oracle_detectable": int(odet.sum()), "oracle_blended": n_blend,
                     "found_oracle": int((odet & found).sum()),
                     "found_over_oracle": float((odet & found).sum() / odet.sum())
-                    if odet.any() else float("nan")}
+                    if odet.any() else float("nan"),
+                    "oracle_ideal": ideal,
+                    "found_over_ideal": float((odet & found).sum() / ideal)
+                    if ideal > 0 else float("nan")}
     else:
         oracle_m = {"oracle_detectable": -1, "oracle_blended": -1, "found_oracle": -1,
-                    "found_over_oracle": float("nan")}
+                    "found_over_oracle": float("nan"), "oracle_ideal": float("nan"),
+                    "found_over_ideal": float("nan")}
 
     adc = float(scene.sensor.adc_max_dn)
     image = np.clip(result.image, 0, adc)

@@ -20,7 +20,8 @@ and the three rate components (central differences), and the calibrated noise of
   threshold that the trail detector's stated false-alarm rate
   (:data:`~starbench.processing.detection._trail_detect.FALSE_ALARMS_PER_FRAME` over the frame)
   implies for that template (:func:`~starbench.processing.detection._trail_detect.
-  threshold_for_false_alarms`).
+  threshold_for_false_alarms`), that threshold ``oracle_threshold`` (sigma): an ideal
+  detector at it finds the star with probability ``Phi(oracle_snr - oracle_threshold)``.
 
 The bound treats each star alone (no neighbour's light, no hot pixel, no cosmic ray) and each
 star's gyro prior as its own. The gyro's error is common to the frame's stars, so
@@ -46,7 +47,7 @@ BOUND_COLUMNS = ("crlb_along_px", "crlb_across_px", "crlb_along_start_px",
                  "crlb_across_start_px", "crlb_along_free_px", "crlb_across_free_px",
                  "crlb_start_xx_px2", "crlb_start_xy_px2", "crlb_start_yy_px2",
                  "crlb_mid_xx_px2", "crlb_mid_xy_px2", "crlb_mid_yy_px2", "oracle_snr",
-                 "oracle_detectable")
+                 "oracle_threshold", "oracle_detectable")
 #: central-difference steps of the track Jacobian: position (px) and rate (rad/s; at the
 #: star1000's f = 3643 px and T = 0.2 s a step moves the track end by 4e-4 px)
 FD_STEP_PX = 1e-3
@@ -285,6 +286,7 @@ def star_bounds(scene, labels: pd.DataFrame, *, all_bounds: bool = False,
             thresholds[key] = threshold_for_false_alarms(FALSE_ALARMS_PER_FRAME, area,
                                                          model.g)
         out["oracle_snr"][i] = snr
+        out["oracle_threshold"][i] = thresholds[key]
         out["oracle_detectable"][i] = detectable = snr >= thresholds[key]
         if oracle_only or not (detectable or all_bounds):
             continue
@@ -319,12 +321,13 @@ def labels_with_bounds(scene, labels: pd.DataFrame) -> pd.DataFrame:
 
 
 def labels_with_oracle(scene, labels: pd.DataFrame) -> pd.DataFrame:
-    """``labels`` with ``oracle_snr`` and ``oracle_detectable`` (:func:`star_bounds` with
-    ``oracle_only``), added in place the first time."""
-    if "oracle_detectable" in labels and "oracle_snr" in labels:
+    """``labels`` with ``oracle_snr``, ``oracle_threshold`` and ``oracle_detectable``
+    (:func:`star_bounds` with ``oracle_only``), added in place the first time."""
+    if all(c in labels for c in ("oracle_detectable", "oracle_snr", "oracle_threshold")):
         return labels
     b = star_bounds(scene, labels, oracle_only=True)
     labels["oracle_snr"] = b["oracle_snr"].to_numpy()
+    labels["oracle_threshold"] = b["oracle_threshold"].to_numpy()
     labels["oracle_detectable"] = b["oracle_detectable"].to_numpy()
     return labels
 

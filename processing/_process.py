@@ -539,11 +539,13 @@ def process(image_dn, camera, rate, *, method: str, noise=None,
     det_kw = {"filter_sigma_px": float(opts.filter_sigma_px),
               "min_area_px": int(opts.min_area_px)}
     run = _PIPELINES[used].func
+    if noise is None and prepared is not None:
+        noise = prepared.noise
     return run(img, camera, rate, used, opts=opts, prepared=prepared, timings=timings,
-               info=info, det_kw=det_kw, t_total=t_total)
+               info=info, det_kw=det_kw, t_total=t_total, noise=noise)
 
 
-def _run_restored(img, camera, rate, used, *, opts, prepared, timings, info, det_kw,
+def _run_restored(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, noise,
                   t_total) -> ProcessResult:
     """A restoration method: restore the blur (per star window or in tiles), then detect on
     the restored frame against its propagated noise."""
@@ -590,7 +592,7 @@ def _run_restored(img, camera, rate, used, *, opts, prepared, timings, info, det
     return _finish(out, det, used, thr, anchor, timings, info, t_total)
 
 
-def _run_denoised(img, camera, rate, used, *, opts, prepared, timings, info, det_kw,
+def _run_denoised(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, noise,
                   t_total) -> ProcessResult:
     """'none' or a denoise method: (denoise,) then detect against the background."""
     threshold_sigma = opts.threshold_sigma
@@ -657,11 +659,51 @@ def _finish(out, det, used, thr, anchor, timings, info, t_total, psf=None) -> Pr
                          method=used, truth_anchor=anchor, timings_ms=timings, info=info)
 
 
-def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, t_total):
+#: a pixel whose dark charge's own shot noise (the master dark above the frame's median, over
+#: the conversion gain) reaches this fraction of the background variance is hot: the matched
+#: filter and the trail fit give it no weight (its shot noise, 2-4x the background rms on the
+#: star1000, is white noise to neither; 1049 of 10^6 pixels)
+HOT_PIXEL_VAR_FRACTION = 1.0
+
+
+def hot_pixel_mask(noise, gain_e_per_dn, background_rms):
+    """Hot pixels of a dark-calibrated frame: the shot noise of a pixel's dark charge,
+    ``(d - median d) / gain`` (DN^2, ``d = dark_dn - pedestal_dn`` the master dark's signal in
+    DN: Poisson charge, variance = mean in e-), at least :data:`HOT_PIXEL_VAR_FRACTION` of the
+    background variance (the mesh's ``rms^2``, which holds the median pixel's).
+
+    Parameters
+    ----------
+    noise : starbench.scenes.Calibration or None
+        The calibration the frame was given (its ``dark_dn``).
+    gain_e_per_dn : float or None
+        The sensor's conversion gain (e-/DN).
+    background_rms : ndarray (H, W)
+        The calibrated frame's background rms (DN).
+
+    Returns
+    -------
+    ndarray of bool (H, W) or None
+        None without a master dark or a gain.
+    """
+    dark = getattr(noise, "dark_dn", None)
+    if dark is None or not gain_e_per_dn:
+        return None
+    d = np.asarray(dark, np.float32) - np.float32(noise.pedestal_dn)
+    if d.shape != np.shape(background_rms):
+        return None
+    excess = (d - np.median(d)) / np.float32(gain_e_per_dn)
+    return excess >= HOT_PIXEL_VAR_FRACTION * np.square(background_rms, dtype=np.float32)
+
+
+def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, t_total,
+                 noise=None):
     """The ``"trail_matched"`` method: :func:`~starbench.processing.detect_trails` on the
     calibrated frame with the given rate and the camera's optical PSF sigma; ``fit``
     (``"trail_fit"``): then the maximum-likelihood trail fit of its detections
-    (:mod:`starbench.processing.centroids._trail_fit`), the rate refined when uncertain."""
+    (:mod:`starbench.processing.centroids._trail_fit`), the rate refined when uncertain.
+    With a master dark and the gain, hot pixels (:func:`hot_pixel_mask`) have no weight in
+    either: the detector sees the background level there, the fit an infinite variance."""
     import warnings
 
     from .detection._trail_detect import detect_trails
@@ -672,10 +714,17 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
     frame = img.astype(np.float32, copy=False)
     t = time.perf_counter()
     bkg = background_mesh(frame)
+    hot = hot_pixel_mask(noise, gain_e_per_dn, bkg.rms)
+    det_frame, fit_bkg = frame, bkg
+    if hot is not None and hot.any():
+        det_frame = np.where(hot, bkg.level, frame).astype(np.float32)
+        fit_bkg = Background(level=bkg.level, rms=np.where(hot, np.float32(1e6), bkg.rms),
+                             global_rms=bkg.global_rms)
+    info["n_hot_pixels"] = int(hot.sum()) if hot is not None else 0
     timings["background"] = 1e3 * (time.perf_counter() - t)
     t = time.perf_counter()
     blur = motion_blur_for(camera, rate, anchor="mid", readout_aware=readout_aware)
-    det, _, u = detect_trails(frame, blur, psf_sigma_px=float(camera.psf_sigma_px),
+    det, _, u = detect_trails(det_frame, blur, psf_sigma_px=float(camera.psf_sigma_px),
                               threshold_sigma=threshold_sigma, background=bkg,
                               return_map=True)
     timings["detect"] = 1e3 * (time.perf_counter() - t)
@@ -689,7 +738,7 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
         from .centroids._trail_fit import fit_trails
 
         t = time.perf_counter()
-        tf = fit_trails(frame, camera, blur, det, background=bkg,
+        tf = fit_trails(frame, camera, blur, det, background=fit_bkg,
                         omega_sigma_rad_s=float(rate.sigma_rad_s),
                         gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, prune_snr=u,
                         residual_snr=u)

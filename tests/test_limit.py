@@ -18,7 +18,8 @@ import pytest
 from starbench.eval.cli._main import main
 
 #: the keys every point carries (issue 27, deliverable 5)
-POINT_KEYS = {"omega_deg_s", "axis", "method", "frames", "found_over_oracle",
+POINT_KEYS = {"omega_deg_s", "axis", "method", "frames", "found_over_oracle", "found_over_ideal",
+              "false_on_defect_per_frame",
               "false_per_frame", "centroid_rms_over_crlb_along",
               "centroid_rms_over_crlb_across", "attitude_rms_over_crlb", "id_correct",
               "id_wrong", "median_ms"}

@@ -1,0 +1,121 @@
+"""Hot pixels in the trail methods, and the ideal detector the scorer compares found stars with.
+
+- A hot pixel's dark charge is subtracted by the master dark, its shot noise is not: with the
+  gain given, ``hot_pixel_mask`` marks the pixels whose dark shot variance reaches the
+  background's, and ``trail_matched`` / ``trail_fit`` give them no weight (on 20 frames of
+  1 deg/s about z the unmasked detector put 7 of its 22 false detections on hot pixels).
+- ``found_over_ideal``: an ideal detector at the oracle's threshold u sees N(s, 1) for a star
+  of oracle SNR s (Kay vol. II, Sec. 4.3), so it finds it with probability Phi(s - u); the
+  scorer's ``oracle_ideal`` is checked against a Monte Carlo of that detector.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+#: hot pixels drawn at this many sigma of their own shot noise: each alone a matched-filter
+#: excursion well above the ~5.3 sigma threshold of a compact template
+HOT_SIGMAS = 6.0
+#: Monte Carlo draws of the ideal detector, and the tolerance in its standard errors
+MC_DRAWS = 4000
+MC_SIGMAS = 5.0
+
+
+def _hot_frame(seed=1):
+    from starbench.scenes import Calibration, load_scene
+
+    scene = load_scene("star1000").replace(omega_deg_s=1.0, axis="z")
+    s = scene.sensor
+    g = float(scene.gain_e_per_dn)
+    h, w = s.height_px, s.width_px
+    rng = np.random.default_rng(seed)
+    bias, dark_dn, rms_dn = 100.0, 5.0, 1.3
+    dark = np.full((h, w), dark_dn)
+    # 40 hot pixels of 30,000 e- (~680 DN: shot sigma sqrt(680 / g) = 3.9 DN, 3x the rms)
+    iy = rng.integers(40, h - 40, 40)
+    ix = rng.integers(40, w - 40, 40)
+    dark[iy, ix] += 30000.0 / g
+    raw = bias + dark + rng.normal(0.0, rms_dn, (h, w))
+    hot_sigma = np.sqrt(30000.0) / g
+    raw[iy, ix] += HOT_SIGMAS * hot_sigma  # each an upward fluctuation of its shot noise
+    cal = Calibration(dark_dn=(bias + dark).astype(np.float32), pedestal_dn=bias)
+    return scene, raw.astype(np.float32), cal, np.column_stack([ix, iy]), g
+
+
+def test_hot_pixel_mask_marks_the_noisy_pixels():
+    from starbench.processing import background_mesh
+    from starbench.processing._process import hot_pixel_mask
+
+    scene, raw, cal, hot_xy, g = _hot_frame()
+    bkg = background_mesh((raw - cal.dark_dn + cal.pedestal_dn).astype(np.float32))
+    m = hot_pixel_mask(cal, g, bkg.rms)
+    assert m is not None and m[hot_xy[:, 1], hot_xy[:, 0]].all()
+    assert int(m.sum()) == len({tuple(p) for p in hot_xy.tolist()})
+    assert hot_pixel_mask(cal, None, bkg.rms) is None  # no gain: no variance to compare
+    assert hot_pixel_mask(None, g, bkg.rms) is None
+
+
+@pytest.mark.parametrize("method", ["trail_matched", "trail_fit"])
+def test_hot_pixels_make_no_detections(method):
+    from scipy.spatial import cKDTree
+
+    from starbench.processing import ProcessOptions, process
+
+    scene, raw, cal, hot_xy, g = _hot_frame()
+
+    def near_hot(gain):
+        res = process(raw, scene.camera, scene.rate, method=method, noise=cal,
+                      options=ProcessOptions(gain_e_per_dn=gain))
+        d = res.detections[["x_px", "y_px"]].to_numpy(float)
+        if len(d) == 0:
+            return 0, res
+        return int((cKDTree(hot_xy).query(d)[0] <= 2.0).sum()), res
+
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        n_off, _ = near_hot(None)
+        n_on, res = near_hot(g)
+    assert n_off >= 20  # unmasked, the hot pixels' fluctuations are detected as stars
+    assert n_on == 0
+    assert res.info["n_hot_pixels"] == len({tuple(p) for p in hot_xy.tolist()})
+
+
+def test_oracle_ideal_is_the_ideal_detector():
+    from scipy.spatial import cKDTree
+
+    from starbench.eval import make_frame
+    from starbench.eval._score import BLEND_RADIUS_PX, SCORED_FRACTION, score
+    from starbench.processing import process
+    from starbench.scenes import load_scene
+    from starbench.sim import calibration_for, field_stars, render
+
+    scene = load_scene("star1000").replace(omega_deg_s=2.0, axis="x")
+    frame = render(scene, field_stars(scene), seed=0)
+    draw = make_frame(scene, (0, 0, 0), frame=frame)
+    res = process(draw.noisy_dn, scene.camera, scene.rate, method="trail_matched",
+                  noise=calibration_for(scene))
+    sc = score(res, draw, scene)
+    lab = frame.labels
+    assert {"oracle_threshold", "oracle_snr"} <= set(lab)
+    # the scored oracle-detectable stars, less those within the blend radius of a brighter one
+    xy = lab[["x_mid_px", "y_mid_px"]].to_numpy(float)
+    e = lab["electrons"].to_numpy(float)
+    blended = np.zeros(len(lab), bool)
+    for i, j in cKDTree(xy).query_pairs(BLEND_RADIUS_PX):
+        blended[j if (e[i], -i) > (e[j], -j) else i] = True
+    sel = ((lab["in_frame_fraction"].to_numpy() >= SCORED_FRACTION)
+           & lab["oracle_detectable"].to_numpy(bool) & ~blended)
+    assert sel.sum() == sc["oracle_detectable"] > 5
+    s = lab["oracle_snr"].to_numpy(float)[sel]
+    u = lab["oracle_threshold"].to_numpy(float)[sel]
+    assert np.all(s >= u)
+    # Monte Carlo of the ideal detector: its statistic N(s, 1) against u
+    rng = np.random.default_rng(7)
+    hits = (rng.normal(s, 1.0, (MC_DRAWS, s.size)) >= u).sum(axis=1)
+    se = hits.std() / np.sqrt(MC_DRAWS)
+    assert abs(hits.mean() - sc["oracle_ideal"]) <= MC_SIGMAS * se + 1e-9
+    assert sc["oracle_ideal"] < sc["oracle_detectable"]
+    assert sc["found_over_ideal"] == pytest.approx(sc["found_oracle"] / sc["oracle_ideal"])
