@@ -54,6 +54,7 @@ paper's Table 3.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -696,14 +697,61 @@ def hot_pixel_mask(noise, gain_e_per_dn, background_rms):
     return excess >= HOT_PIXEL_VAR_FRACTION * np.square(background_rms, dtype=np.float32)
 
 
+#: a pixel is sharp (a cosmic-ray hit) when it exceeds SHARP_PIXEL_RATIO(psf) x the median
+#: of its 4 neighbours by this many sigma: the optical PSF band-limits a star, so its
+#: brightest pixel is at most that ratio over them (1.58 for sigma = 1 px, a centred star;
+#: a trail only lowers it), while a particle's charge sits in 1-4 pixels (van Dokkum 2001,
+#: PASP 113:1420, the same argument with the Laplacian)
+SHARP_PIXEL_SIGMAS = 5.0
+
+
+def sharp_pixel_ratio(psf_sigma_px: float) -> float:
+    """The largest ratio of a star's brightest pixel to the median of its 4 neighbours: a
+    pixel-integrated Gaussian of ``psf_sigma_px``, its centre over a 21 x 21 grid of phases
+    within a pixel (the centred star gives the largest)."""
+    from scipy.special import ndtr
+
+    sig = max(float(psf_sigma_px), 0.05)
+    ph = np.linspace(-0.5, 0.5, 21)[:, None]
+    c = np.arange(-2, 3)[None, :]
+    p1 = ndtr((c + 0.5 - ph) / sig) - ndtr((c - 0.5 - ph) / sig)  # (phase, pixel -2..2)
+    best = 0.0
+    for py in p1:
+        for px in p1:
+            k = py[:, None] * px[None, :]
+            i, j = np.unravel_index(np.argmax(k[1:4, 1:4]), (3, 3))
+            i, j = i + 1, j + 1
+            nb = np.sort([k[i - 1, j], k[i + 1, j], k[i, j - 1], k[i, j + 1]])
+            best = max(best, float(k[i, j] / (0.5 * (nb[1] + nb[2]))))
+    return best
+
+
+def sharp_pixel_mask(frame, level, var, psf_sigma_px: float):
+    """Cosmic-ray pixels of a calibrated frame: ``r - K m > SHARP_PIXEL_SIGMAS sqrt(var (1 +
+    K^2 / 2))`` (``r`` the frame less its background level, ``m`` the median of the 4
+    neighbours, K = :func:`sharp_pixel_ratio`, ``var`` the pixel variances; the median of 4
+    has ~var / 2), grown by one pixel (a track's middle pixels and charge shared with the
+    next ones)."""
+    from scipy.ndimage import binary_dilation
+
+    r = np.asarray(frame, np.float32) - level
+    rp = np.pad(r, 1, mode="edge")
+    nb = np.stack([rp[:-2, 1:-1], rp[2:, 1:-1], rp[1:-1, :-2], rp[1:-1, 2:]])
+    med = 0.5 * (nb.sum(axis=0) - nb.max(axis=0) - nb.min(axis=0))
+    k = np.float32(sharp_pixel_ratio(psf_sigma_px))
+    flag = (r - k * med) > np.float32(SHARP_PIXEL_SIGMAS) * np.sqrt(var * (1.0 + k * k / 2.0))
+    return binary_dilation(flag, np.ones((3, 3), bool)) if flag.any() else flag
+
+
 def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, t_total,
                  noise=None):
     """The ``"trail_matched"`` method: :func:`~starbench.processing.detect_trails` on the
     calibrated frame with the given rate and the camera's optical PSF sigma; ``fit``
     (``"trail_fit"``): then the maximum-likelihood trail fit of its detections
     (:mod:`starbench.processing.centroids._trail_fit`), the rate refined when uncertain.
-    With a master dark and the gain, hot pixels (:func:`hot_pixel_mask`) have no weight in
-    either: the detector sees the background level there, the fit an infinite variance."""
+    With a master dark and the gain, hot pixels (:func:`hot_pixel_mask`), and cosmic-ray
+    hits (:func:`sharp_pixel_mask`), have no weight in either: the detector sees the
+    background level there, the fit an infinite variance."""
     import warnings
 
     from .detection._trail_detect import detect_trails
@@ -715,6 +763,12 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
     t = time.perf_counter()
     bkg = background_mesh(frame)
     hot = hot_pixel_mask(noise, gain_e_per_dn, bkg.rms)
+    var = np.square(bkg.rms, dtype=np.float32)
+    if gain_e_per_dn:  # the star's own shot noise (DN^2)
+        var = var + np.maximum(frame - bkg.level, 0.0) / np.float32(gain_e_per_dn)
+    sharp = sharp_pixel_mask(frame, bkg.level, var, float(camera.psf_sigma_px))
+    info["n_sharp_pixels"] = int(sharp.sum())
+    hot = sharp if hot is None else (hot | sharp)
     det_frame, fit_bkg = frame, bkg
     if hot is not None and hot.any():
         det_frame = np.where(hot, bkg.level, frame).astype(np.float32)

@@ -57,10 +57,14 @@ def test_hot_pixel_mask_marks_the_noisy_pixels():
 
 
 @pytest.mark.parametrize("method", ["trail_matched", "trail_fit"])
-def test_hot_pixels_make_no_detections(method):
+def test_hot_pixels_make_no_detections(method, monkeypatch):
     from scipy.spatial import cKDTree
 
     from starbench.processing import ProcessOptions, process
+    from starbench.processing import _process as pm
+
+    # the sharp-pixel (cosmic-ray) test off: a hot pixel's fluctuation is sharp too
+    monkeypatch.setattr(pm, "SHARP_PIXEL_SIGMAS", np.inf)
 
     scene, raw, cal, hot_xy, g = _hot_frame()
 
@@ -119,3 +123,72 @@ def test_oracle_ideal_is_the_ideal_detector():
     assert abs(hits.mean() - sc["oracle_ideal"]) <= MC_SIGMAS * se + 1e-9
     assert sc["oracle_ideal"] < sc["oracle_detectable"]
     assert sc["found_over_ideal"] == pytest.approx(sc["found_oracle"] / sc["oracle_ideal"])
+
+
+def _spike_frame(seed=2):
+    """Background noise, 30 compact stars (pixel-integrated Gaussian of the camera's PSF) and
+    30 cosmic-ray-like hits of 1-2 pixels (40 DN each pixel)."""
+    from scipy.special import ndtr
+
+    from starbench.scenes import load_scene
+
+    scene = load_scene("star1000").replace(omega_deg_s=1.0, axis="z")
+    s = scene.sensor
+    h, w = s.height_px, s.width_px
+    sig = float(scene.camera.psf_sigma_px)
+    rng = np.random.default_rng(seed)
+    img = 100.0 + rng.normal(0.0, 1.3, (h, w))
+    stars = rng.uniform(50, min(h, w) - 50, (30, 2))
+    for x0, y0 in stars:  # 2,000 DN each: its peak pixel ~300 DN
+        c = np.arange(-6, 7)
+        px = ndtr((c + 0.5 - (x0 - round(x0))) / sig) - ndtr((c - 0.5 - (x0 - round(x0))) / sig)
+        py = ndtr((c + 0.5 - (y0 - round(y0))) / sig) - ndtr((c - 0.5 - (y0 - round(y0))) / sig)
+        img[round(y0) - 6:round(y0) + 7, round(x0) - 6:round(x0) + 7] += 2000.0 * np.outer(py, px)
+    hits = rng.integers(60, min(h, w) - 60, (30, 2))
+    for k, (x, y) in enumerate(hits):
+        img[y, x] += 40.0
+        if k % 2:
+            img[y, x + 1] += 40.0  # a two-pixel track
+    return scene, img.astype(np.float32), stars, hits
+
+
+def test_sharp_pixels_are_cosmic_rays_not_stars():
+    from scipy.spatial import cKDTree
+
+    from starbench.processing import background_mesh
+    from starbench.processing._process import sharp_pixel_mask
+
+    scene, img, stars, hits = _spike_frame()
+    bkg = background_mesh(img)
+    var = np.square(bkg.rms) + np.maximum(img - bkg.level, 0) / float(scene.gain_e_per_dn)
+    m = sharp_pixel_mask(img, bkg.level, var, float(scene.camera.psf_sigma_px))
+    assert m[hits[:, 1], hits[:, 0]].all()
+    yy, xx = np.nonzero(m)
+    d_star = cKDTree(stars).query(np.column_stack([xx, yy]))[0]
+    assert (d_star > 4).all(), d_star.min()  # no pixel of a star masked
+
+
+@pytest.mark.parametrize("method", ["trail_matched", "trail_fit"])
+def test_cosmic_rays_make_no_detections(method, monkeypatch):
+    import warnings
+
+    from scipy.spatial import cKDTree
+
+    from starbench.processing import process
+    from starbench.processing import _process as pm
+
+    scene, img, stars, hits = _spike_frame()
+
+    def run():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = process(img, scene.camera, scene.rate, method=method)
+        d = res.detections[["x_px", "y_px"]].to_numpy(float)
+        return (int((cKDTree(hits).query(d)[0] <= 2.0).sum()),
+                int((cKDTree(stars).query(d)[0] <= 2.0).sum()))
+
+    on_hits, on_stars = run()
+    assert on_hits == 0 and on_stars == len(stars)
+    monkeypatch.setattr(pm, "SHARP_PIXEL_SIGMAS", np.inf)  # the test off
+    off_hits, off_stars = run()
+    assert off_hits >= 20 and off_stars == len(stars)
