@@ -54,7 +54,6 @@ paper's Table 3.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 

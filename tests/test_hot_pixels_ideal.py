@@ -174,8 +174,8 @@ def test_cosmic_rays_make_no_detections(method, monkeypatch):
 
     from scipy.spatial import cKDTree
 
-    from starbench.processing import process
     from starbench.processing import _process as pm
+    from starbench.processing import process
 
     scene, img, stars, hits = _spike_frame()
 

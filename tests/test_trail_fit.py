@@ -465,3 +465,37 @@ def test_undetected_neighbour_added_from_the_residual():
                                        - a)))
     assert min(added) >= 1, added
     assert max(bias_with) < 0.2 * min(bias_without), (bias_with, bias_without)
+
+
+def test_lone_detection_without_a_trail_dropped():
+    """A detection fitted alone is dropped when its fitted F / sigma is
+    SINGLE_PRUNE_MARGIN_SIGMA below ``prune_snr``: on pure noise (a detection claimed where
+    no star is) the fit's F / sigma is the largest noise excursion within its search window,
+    below 3 sigma in most draws, and those are dropped; a real trail at SNR ~6 (near a
+    threshold of 5) is kept, and without ``prune_snr`` nothing is dropped."""
+    from starbench.processing.centroids._trail_fit import SINGLE_PRUNE_MARGIN_SIGMA
+
+    cam = _camera(256)
+    length = 30.0
+    w = np.array([length / (F_PX * T_S), 0.0, 0.0])
+    bkg = _background((256, 256), VAR0)
+    blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+    # a trail of 30 px, F = 7 sqrt(VAR0 N_eff) (N_eff ~ 30 x 2 sqrt(pi) px): fitted SNR ~6
+    f = 7.0 * math.sqrt(VAR0 * length * 2.0 * math.sqrt(math.pi))
+    kept = dropped = 0
+    for seed in range(16):
+        rng = np.random.default_rng(seed)
+        img, _ = _trail_image(cam, w, [(80.3, 90.2, f)], rng=rng, shape=(256, 256))
+        det = _detections(np.array([[80.5, 90.0], [180.0, 170.0]]), [f, f], length)
+        det["snr"] = [6.0, 6.0]
+        fit = fit_trails(img, cam, blur, det, background=bkg, gain_e_per_dn=1.0,
+                         prune_snr=5.0)
+        xy = fit.detections[["x_px", "y_px"]].to_numpy()
+        # along the trail (y: the rate is about x) the fit's error at SNR ~6 reaches ~7 px
+        kept += int(np.any((np.abs(xy[:, 0] - 80.3) < 3.0) & (np.abs(xy[:, 1] - 90.2) < 15.0)))
+        dropped += int(not np.any(np.hypot(xy[:, 0] - 180.0, xy[:, 1] - 170.0) < 20.0))
+        snr = fit.detections["fit_snr"].to_numpy()
+        assert np.all(snr >= 5.0 - SINGLE_PRUNE_MARGIN_SIGMA)
+        assert len(fit_trails(img, cam, blur, det, background=bkg,
+                              gain_e_per_dn=1.0).detections) == 2
+    assert kept == 16 and dropped >= 8, (kept, dropped)

@@ -56,7 +56,9 @@ alone, and each next one is kept only when its matched-filter SNR on the residua
 kept reaches ``prune_snr`` (:func:`_screen`); the trail detector reports some long trails
 twice (two excursions of one trail), and the second copy finds no light left. In the joint
 fit of those kept, the member whose fitted flux over its sigma is lowest is dropped while
-that is below ``prune_snr``, and the group refitted (``info['n_pruned']`` counts both).
+that is below ``prune_snr``, and the group refitted (``info['n_pruned']`` counts both);
+a detection fitted alone is dropped when its F / sigma is :data:`SINGLE_PRUNE_MARGIN_SIGMA`
+below ``prune_snr`` (a noise excursion of z that no trail of the template's shape explains).
 The screening cut the fit of a 20 deg/s frame about x (29 detections, 14 second copies)
 from 1.56 s to 0.61 s on the loaded machine, the same stars kept.
 
@@ -141,6 +143,14 @@ FD_STEP_PX = 1e-3
 FD_STEP_RAD_S = 1e-6
 #: residual trails (undetected neighbours) added to one group at most
 MAX_RESIDUAL_TRAILS = 3
+#: a detection fitted alone is dropped when its flux over sigma falls this far below
+#: ``prune_snr`` (the detector's threshold): z and F / sigma_F measure one amplitude on the
+#: same pixels but for z's search over positions (its upward bias) and the fit's shot noise
+#: and position-flux covariance; on 20 frames each of 1, 2 deg/s about z and 10 deg/s about
+#: x the matched detections with z < u + 2 had z - F / sigma_F <= 1.76 (3,655 of them, none
+#: below u - 1.3), while two noise excursions at z ~ 8 (one at the frame's edge) fitted to
+#: 1.4 and 1.9: no trail of the template's shape there
+SINGLE_PRUNE_MARGIN_SIGMA = 2.0
 #: ... none within this many PSF sigma (+ 0.5 px) of a member's track
 RESIDUAL_EXCLUDE_SIGMAS = 2.0
 #: a rolling-shutter star's samples reach this many row times beyond its window
@@ -429,7 +439,7 @@ class _Star:
     """One trail's state: mid-exposure position, flux, its exposure window and samples."""
 
     __slots__ = ("x", "y", "flux", "t_first", "dur", "t_ref", "times", "weights", "dx", "dy",
-                 "box", "length", "ok")
+                 "box", "length", "ok", "snr")
 
 
 def _window(camera, blur, x, y):
@@ -672,6 +682,9 @@ def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, in
                    or math.hypot(x - init[i, 0], y - init[i, 1])
                    > (0.5 + INIT_MARGIN_LENGTH) * st.length + WINDOW_SIGMAS * psf
                    + INIT_MARGIN_PX)
+            # the pass's flux over its sigma, a non-positive flux's too (no star there)
+            st.snr = (float(f) / math.sqrt(var[3 * j + 2])
+                      if np.isfinite(f) and 0 < var[3 * j + 2] < np.inf else -np.inf)
             if bad:
                 st.ok = False
                 st.x, st.y = init[i]
@@ -912,7 +925,8 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     prune_snr : float, optional
         In a group of overlapping trails, the member with the lowest fitted flux over its
         sigma is dropped while that is below this (a second detection of one trail), and
-        the group refitted; None: none dropped.
+        the group refitted, and one fitted alone when its F / sigma is below this less
+        :data:`SINGLE_PRUNE_MARGIN_SIGMA`; None: none dropped.
     residual_snr : float, optional
         Add to each group the residual trails (undetected neighbours) whose matched-filter
         SNR on the group's residual reaches this, as nuisance members (not reported);
@@ -965,6 +979,10 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         if len(members) == 1:
             _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init,
                          bkg)
+            if prune_snr is not None and -np.inf < stars[members[0]].snr < (
+                    float(prune_snr) - SINGLE_PRUNE_MARGIN_SIGMA):
+                pruned[members[0]] = True  # no trail there (SINGLE_PRUNE_MARGIN_SIGMA)
+                continue
         while len(members) > 1:
             snr = _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega,
                                init, bkg)
