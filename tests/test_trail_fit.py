@@ -441,8 +441,8 @@ def test_undetected_neighbour_added_from_the_residual():
     """Noiseless: a trail the detections leave out (flux 6000 e-, SNR ~10 on the star1000
     noise), 3 px across and 8 px along a detected one (12000 e-) biases the detected star's
     fit by 0.23 px; with ``residual_snr`` the fit finds it in the group's residual (matched
-    filter at the rate), fits it as a nuisance member (not reported) and the bias drops to
-    below a fifth (measured 7e-5 px)."""
+    filter at the rate), fits it jointly, reports it (``residual_trail``: its fitted SNR
+    reaches the threshold) and the bias drops to below a fifth (measured 7e-5 px)."""
     cam = _camera(256)
     length = 30.0
     w = np.array([length / (F_PX * T_S), 0.0, 0.0])
@@ -458,9 +458,12 @@ def test_undetected_neighbour_added_from_the_residual():
         with_res = fit_trails(img, cam, blur, det, background=bkg, gain_e_per_dn=1.0,
                               residual_snr=5.0)
         without = fit_trails(img, cam, blur, det, background=bkg, gain_e_per_dn=1.0)
-        assert len(with_res.detections) == 1
+        # the neighbour, at SNR ~10 above the threshold of 5, is reported as a detection
+        d = with_res.detections
+        assert len(d) == 2 and d["residual_trail"].tolist() == [False, True]
+        assert abs(d["x_px"].iloc[1] - b[0]) < 1.0 and abs(d["y_px"].iloc[1] - b[1]) < 2.0
         added.append(with_res.info["n_residual_trails"])
-        bias_with.append(np.hypot(*(with_res.detections[["x_px", "y_px"]].to_numpy()[0] - a)))
+        bias_with.append(np.hypot(*(d[["x_px", "y_px"]].to_numpy()[0] - a)))
         bias_without.append(np.hypot(*(without.detections[["x_px", "y_px"]].to_numpy()[0]
                                        - a)))
     assert min(added) >= 1, added

@@ -72,8 +72,14 @@ at the rate (its SNR map ``sum(t r / var) / sqrt(sum(t^2 / var))``, FFT correlat
 ``var`` the pixel variances at the fit), away from the members' own tracks
 (:data:`RESIDUAL_EXCLUDE_SIGMAS`); a peak at or above the threshold becomes a nuisance
 member (position, flux) of the group, which is refitted, up to :data:`MAX_RESIDUAL_TRAILS`
-times. Nuisance members take part in the rate's refinement and are not reported
-(``info['n_residual_trails']`` counts them). Most contaminating neighbours are far below
+times. They take part in the rate's refinement; those whose fitted flux over its sigma
+reaches the threshold at the end are reported as detections (``residual_trail`` True: the
+same matched-filter test as the detector's, on the residual of the trails fitted; on 20 frames
+of 1-2 deg/s about z the detector had missed 22-24 stars 1.3-3 px from a brighter one), the
+others not (``info['n_residual_trails']`` counts all, ``n_residual_reported`` those
+reported). A detection whose flux the residual trails took (F / sigma
+:data:`SINGLE_PRUNE_MARGIN_SIGMA` below ``prune_snr``: a piece of a brighter trail cut by the
+frame's edge, at 10 deg/s) is dropped. Most contaminating neighbours are far below
 any threshold (on noiseless star1000 frames the strongest residual trail of a group
 reaches 2.4 sigma), so this removes only part of the crowding error.
 
@@ -940,7 +946,9 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         (fitted F, DN), ``background`` (the group's B), ``cov_xx, cov_xy, cov_yy`` (mid, px^2),
         ``cov_start_xx, cov_start_xy, cov_start_yy``, ``sigma_px`` (sqrt of the mean of the
         two variances), ``fit_snr`` (F over its sigma), ``group`` and ``group_size``
-        (deblended groups), ``fit_ok``, ``x_init_px, y_init_px`` (the detector's).
+        (deblended groups), ``fit_ok``, ``x_init_px, y_init_px`` (the detector's),
+        ``residual_trail`` (a residual trail reported, module notes; its detector columns
+        NaN, ``snr`` its fitted one).
     """
     psf = float(camera.psf_sigma_px)
     omega0 = np.asarray(blur.omega_rad_s, float)
@@ -965,6 +973,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     gsize = np.ones(n, int)
     objs = []
     pruned = np.zeros(n, bool)
+    extra_group: dict[int, int] = {}
     # trails whose windows overlap are fitted together (deblending); a member whose flux
     # is not significant there (a second detection of one trail) is dropped
     groups = _groups([_box(st, psf, img.shape, 0.0) for st in stars])
@@ -1000,8 +1009,20 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             members, init = _add_residual_trails(members, stars, img, var_bg, psf, gain,
                                                  blur, camera, omega, init, bkg,
                                                  float(residual_snr), extra)
+            # a detection whose light the residual trails took (a piece of a brighter trail
+            # cut by the frame's edge) is dropped by the lone detection's rule
+            low = [i for i in members if i < n and prune_snr is not None and len(members) > 1
+                   and -np.inf < stars[i].snr < float(prune_snr) - SINGLE_PRUNE_MARGIN_SIGMA]
+            if low:
+                pruned[low] = True
+                members = [i for i in members if i not in low]
+                _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega,
+                             init, bkg)
         g = len(objs)
         real = [i for i in members if i < n]
+        for i in members:
+            if i >= n:
+                extra_group[i] = g
         gid[real] = g
         gsize[real] = len(real)
         grp = _Group(members, stars, img, var_bg, psf, 0.0, blur)
@@ -1060,7 +1081,8 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     if with_rate:
         s_inv = np.linalg.inv(s_mat)
     out = det.copy()
-    cols = {c: np.full(n, np.nan) for c in (
+    n_all = len(stars)  # the detections, then the residual trails
+    cols = {c: np.full(n_all, np.nan) for c in (
         "x_start_px", "y_start_px", "cov_xx", "cov_xy", "cov_yy", "cov_start_xx",
         "cov_start_xy", "cov_start_yy", "fit_snr")}
     xm = np.array([s.x for s in stars[:n]]) if n else np.zeros(0)
@@ -1069,8 +1091,6 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         cov_l = a_inv + (a_inv @ b @ s_inv @ b.T @ a_inv if with_rate else 0.0)
         cross = -a_inv @ b @ s_inv if with_rate else np.zeros((a_inv.shape[0], 3))
         for j, i in enumerate(grp.idx):
-            if i >= n:  # a residual trail: a nuisance member, not reported
-                continue
             st = stars[i]
             sl = slice(3 * j, 3 * j + 2)
             c2 = cov_l[sl, sl]
@@ -1089,8 +1109,18 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             vf = cov_l[3 * j + 2, 3 * j + 2]
             cols["fit_snr"][i] = st.flux / math.sqrt(vf) if vf > 0 else np.nan
             bkg[i] = grp.background
+    # residual trails at the threshold are detections too (module notes, "Residual trails")
+    rep = [i for i in extra if i in extra_group and residual_snr is not None and stars[i].ok
+           and cols["fit_snr"][i] >= float(residual_snr)]
+    extra_rows = pd.DataFrame({
+        "x_px": [stars[i].x for i in rep], "y_px": [stars[i].y for i in rep],
+        "flux": [stars[i].flux for i in rep], "snr": cols["fit_snr"][rep],
+        "trail_length_px": [stars[i].length for i in rep],
+        "background": bkg[rep], **{c: v[rep] for c, v in cols.items()},
+        "group": [extra_group[i] for i in rep], "fit_ok": True, "residual_trail": True})
     bkg = bkg[:n]
     stars = stars[:n]
+    cols = {c: v[:n] for c, v in cols.items()}
     ok = np.array([s.ok for s in stars], bool) if n else np.zeros(0, bool)
     if n and (~ok).any():  # the detector's position and error scale
         from ..detection._trail_detect import position_sigma_px
@@ -1110,12 +1140,23 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         out[c] = v
     out["sigma_px"] = np.sqrt(0.5 * (out["cov_xx"] + out["cov_yy"]))
     out["group"], out["group_size"], out["fit_ok"] = gid, gsize, ok
+    out["residual_trail"] = False
     out = out[~pruned].reset_index(drop=True)
     ok = ok[~pruned]
+    if len(extra_rows):
+        extra_rows["x"] = extra_rows["x_mid_px"] = extra_rows["x_init_px"] = extra_rows["x_px"]
+        extra_rows["y"] = extra_rows["y_mid_px"] = extra_rows["y_init_px"] = extra_rows["y_px"]
+        extra_rows["peak"] = extra_rows["snr"]
+        extra_rows["sigma_px"] = np.sqrt(0.5 * (extra_rows["cov_xx"] + extra_rows["cov_yy"]))
+        sizes = pd.concat([out["group"], extra_rows["group"]]).value_counts()
+        out = pd.concat([out, extra_rows[[c for c in out.columns if c in extra_rows]]],
+                        ignore_index=True)
+        out["group_size"] = out["group"].map(sizes).to_numpy()
+        ok = np.concatenate([ok, np.ones(len(extra_rows), bool)])
     info = {"n_fitted": int(ok.sum()), "n_failed": int((~ok).sum()),
             "n_pruned": int(pruned.sum()), "n_groups": len(objs),
             "n_deblended": int((gsize[~pruned] > 1).sum()),
-            "n_residual_trails": len(extra),
+            "n_residual_trails": len(extra), "n_residual_reported": len(extra_rows),
             "rate_refined": with_rate, "rate_steps": steps}
     cov_w = s_inv if with_rate else np.zeros((3, 3))
     return TrailFit(out, omega, cov_w, info)
