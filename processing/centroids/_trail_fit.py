@@ -1112,6 +1112,18 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     # residual trails at the threshold are detections too (module notes, "Residual trails")
     rep = [i for i in extra if i in extra_group and residual_snr is not None and stars[i].ok
            and cols["fit_snr"][i] >= float(residual_snr)]
+    if rep:  # not on another group's detection (a group's box can hold another's star)
+        tracks = [np.column_stack([stars[i].x + stars[i].dx, stars[i].y + stars[i].dy])
+                  for i in range(n) if not pruned[i]]
+        reach = RESIDUAL_EXCLUDE_SIGMAS * psf + 0.5
+        kept_rep = []
+        for i in rep:
+            p_i = np.array([stars[i].x, stars[i].y])
+            if not any(np.min(np.hypot(*(t - p_i).T)) <= reach for t in tracks):
+                kept_rep.append(i)
+                tracks.append(np.column_stack([stars[i].x + stars[i].dx,
+                                               stars[i].y + stars[i].dy]))
+        rep = kept_rep
     extra_rows = pd.DataFrame({
         "x_px": [stars[i].x for i in rep], "y_px": [stars[i].y for i in rep],
         "flux": [stars[i].flux for i in rep], "snr": cols["fit_snr"][rep],
