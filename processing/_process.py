@@ -730,16 +730,25 @@ def sharp_pixel_mask(frame, level, var, psf_sigma_px: float):
     K^2 / 2))`` (``r`` the frame less its background level, ``m`` the median of the 4
     neighbours, K = :func:`sharp_pixel_ratio`, ``var`` the pixel variances; the median of 4
     has ~var / 2), grown by one pixel (a track's middle pixels and charge shared with the
-    next ones)."""
-    from scipy.ndimage import binary_dilation
-
+    next ones). Tested only where ``r`` > 2 sqrt(var) (else ``m`` would have to be below
+    -3.5 sigma)."""
     r = np.asarray(frame, np.float32) - level
-    rp = np.pad(r, 1, mode="edge")
-    nb = np.stack([rp[:-2, 1:-1], rp[2:, 1:-1], rp[1:-1, :-2], rp[1:-1, 2:]])
+    h, w = r.shape
+    var = np.asarray(var, np.float32)
+    cand = np.flatnonzero(r > 2.0 * np.sqrt(var))
+    mask = np.zeros((h, w), bool)
+    if cand.size == 0:
+        return mask
+    cy, cx = np.divmod(cand, w)
+    nb = np.stack([r[np.maximum(cy - 1, 0), cx], r[np.minimum(cy + 1, h - 1), cx],
+                   r[cy, np.maximum(cx - 1, 0)], r[cy, np.minimum(cx + 1, w - 1)]])
     med = 0.5 * (nb.sum(axis=0) - nb.max(axis=0) - nb.min(axis=0))
     k = np.float32(sharp_pixel_ratio(psf_sigma_px))
-    flag = (r - k * med) > np.float32(SHARP_PIXEL_SIGMAS) * np.sqrt(var * (1.0 + k * k / 2.0))
-    return binary_dilation(flag, np.ones((3, 3), bool)) if flag.any() else flag
+    rc, vc = r[cy, cx], var[cy, cx]
+    flag = (rc - k * med) > np.float32(SHARP_PIXEL_SIGMAS) * np.sqrt(vc * (1.0 + k * k / 2.0))
+    for y, x in zip(cy[flag], cx[flag], strict=True):
+        mask[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2] = True
+    return mask
 
 
 def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, t_total,
