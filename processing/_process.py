@@ -19,7 +19,9 @@ real sensor and gyro build them directly):
   with its full trail model (the camera's PSF, projection and read-out; position, flux and
   local background; overlapping trails together; the rate refined over all trails when it
   is uncertain: :func:`starbench.processing.fit_trails`); positions at mid-exposure
-  (``truth_anchor = "mid"``) and at the exposure start, with their covariances;
+  (``truth_anchor = "mid"``) and at the exposure start, with their covariances. Both trail
+  methods give hot pixels (from the master dark, with the gain) and cosmic-ray pixels
+  (:func:`sharp_pixel_mask`) no weight;
 - ``"auto"``: the paper's decision rule (Sec. 1 and Sec. 4): denoise with ``adaptthr`` when
   ``|omega| <= camera.dynamic_range_deg_s`` (Table 1: 2 deg/s), restore with ``wiener``
   when above.
