@@ -99,6 +99,20 @@ position, with its flux, the background, and (refined rate) the rate marginalise
 ``A^-1 + A^-1 B S^-1 B^T A^-1`` per group; the exposure-start position (the track at the
 window's start) carries it through the track's Jacobian, rate terms included.
 
+Spikes. After a group's fit (residual trails included), a pixel far above the model
+(:data:`SPIKE_SIGMA`) and sharper than the optical PSF allows (:data:`SPIKE_RATIO` times
+its neighbours' median residual) is a cosmic-ray hit or a hot pixel's shot noise; it is
+censored as a saturated one and the group refitted (``info['n_spike_groups']``). A 2-px
+cosmic-ray track on the end of a V = 5 trail (star1000, 5 deg/s about z) had pulled its fit
+10.7 bounds along the trail.
+
+Saturation. Pixels the ADC clipped (``saturated``, read on the raw frame by ``process``)
+get zero weight (an infinite variance): their value is the ADC's top, not the signal, and
+the censored likelihood ``P(signal >= level)`` is flat in the position over a saturated
+core, so they carry ~no position information (the bound drops the same pixels). The
+simulated sensors do not bloom (charge above the full well is lost, not spilled), so the
+neighbours of a saturated pixel keep their weight.
+
 The fit runs in float64 on ~10^3 pixels a star. A fit whose position leaves its window or
 whose flux is not positive keeps the detector's position, with the detector's error scale
 (:func:`~starbench.processing.position_sigma_px`) as an isotropic covariance; such fits and
@@ -161,6 +175,12 @@ SINGLE_PRUNE_MARGIN_SIGMA = 2.0
 RESIDUAL_EXCLUDE_SIGMAS = 2.0
 #: a rolling-shutter star's samples reach this many row times beyond its window
 ROLLING_MARGIN_ROWS = 8.0
+#: a pixel this many sigma above a group's fitted model, and SPIKE_RATIO times the median of
+#: its 8 neighbours' residuals, is a spike (a cosmic-ray hit, a hot pixel's shot noise) and
+#: is censored: the optical PSF (sigma >= 1 px) keeps a star's neighbour pixels at >= 0.37 of
+#: its peak (a median >= 0.49), a 1-2 px cosmic-ray track leaves them near 0
+SPIKE_SIGMA = 5.0
+SPIKE_RATIO = 3.0
 
 
 #: the pixel-integrated Gaussian profile and its derivative are tabulated at this step (px)
@@ -826,6 +846,32 @@ def _add_residual_trails(members, stars, img, var_bg, psf, gain, blur, camera, o
     return members, init
 
 
+def _censor_spikes(members, stars, img, var_bg, psf, gain, blur, background) -> int:
+    """Spikes in a fitted group's residual (:data:`SPIKE_SIGMA`, :data:`SPIKE_RATIO`):
+    their variance is set to infinity in ``var_bg`` (weight 0 from then on, as a saturated
+    pixel's); returns how many."""
+    grp = _Group(members, stars, img, var_bg, psf, 0.0, blur)
+    models = _models(grp, stars, blur, psf)
+    fl = [stars[i].flux for i in members]
+    mu = background + sum(f * g for (g, _), f in zip(models, fl, strict=True))
+    z = (grp.data - mu) / _sd(grp, models, fl, gain)
+    cand = np.flatnonzero(z > SPIKE_SIGMA)
+    if cand.size == 0:
+        return 0
+    h, w = grp.rows.size, grp.cols.size
+    zz = np.zeros(h * w)
+    zz[grp.mask] = z
+    zz = np.pad(zz.reshape(h, w), 1)
+    flat = np.flatnonzero(grp.mask)[cand]
+    n = 0
+    for r, c in zip(*np.divmod(flat, w), strict=True):
+        nb = zz[r:r + 3, c:c + 3].ravel()
+        if zz[r + 1, c + 1] > SPIKE_RATIO * np.median(np.delete(nb, 4)):
+            var_bg[grp.rows[r], grp.cols[c]] = np.inf
+            n += 1
+    return n
+
+
 def _full_jacobian(group: _Group, stars, blur, camera, omega, psf_sigma_px, gain, fluxes,
                    background, with_rate: bool):
     """Weighted residual (m,), Jacobian of the group's own parameters (m, 3k + 1) and of the
@@ -901,7 +947,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                omega_sigma_rad_s: float = 0.0, gain_e_per_dn: float | None = None,
                prnu_frac: float = 0.0,
                refine_rate: bool = True, prune_snr: float | None = None,
-               residual_snr: float | None = None) -> TrailFit:
+               residual_snr: float | None = None, saturated=None) -> TrailFit:
     """Maximum-likelihood trail fit of every detection, deblended, with the common rate
     (module notes).
 
@@ -937,6 +983,9 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         Add to each group the residual trails (undetected neighbours) whose matched-filter
         SNR on the group's residual reaches this, as nuisance members (not reported);
         None: none added.
+    saturated : ndarray of bool (H, W), optional
+        Pixels the ADC clipped (read on the raw frame): they take no part in the fit, the
+        screening or the residual search (module notes, "Saturation"); None: none.
 
     Returns
     -------
@@ -955,6 +1004,13 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     omega = omega0.copy()
     img = np.asarray(image)
     var_bg = np.asarray(background.rms, np.float64) ** 2
+    if saturated is not None and np.any(saturated):
+        # a clipped pixel's likelihood is P(signal >= level): flat in the position over the
+        # core of a saturated trail, so it carries ~no position information, and as a
+        # measured value (the level, not the signal) it biases the fit. Infinite variance
+        # is weight 0 everywhere the variance enters (residual, Jacobian, matched filters);
+        # the bound drops the same pixels (pixel_fisher's ``saturation``)
+        var_bg = np.where(np.asarray(saturated, bool), np.inf, var_bg)
     gain = (float(gain_e_per_dn) if gain_e_per_dn else None, float(prnu_frac))
     det = detections.reset_index(drop=True)
     n = len(det)
@@ -974,6 +1030,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     objs = []
     pruned = np.zeros(n, bool)
     extra_group: dict[int, int] = {}
+    n_spikes = 0
     # trails whose windows overlap are fitted together (deblending); a member whose flux
     # is not significant there (a second detection of one trail) is dropped
     groups = _groups([_box(st, psf, img.shape, 0.0) for st in stars])
@@ -1018,6 +1075,11 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                 members = [i for i in members if i not in low]
                 _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega,
                              init, bkg)
+        if members and _censor_spikes(members, stars, img, var_bg, psf, gain, blur,
+                                      float(bkg[members[0]])):
+            n_spikes += 1
+            _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init,
+                         bkg)
         g = len(objs)
         real = [i for i in members if i < n]
         for i in members:
@@ -1169,6 +1231,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             "n_pruned": int(pruned.sum()), "n_groups": len(objs),
             "n_deblended": int((gsize[~pruned] > 1).sum()),
             "n_residual_trails": len(extra), "n_residual_reported": len(extra_rows),
+            "n_spike_groups": n_spikes,
             "rate_refined": with_rate, "rate_steps": steps}
     cov_w = s_inv if with_rate else np.zeros((3, 3))
     return TrailFit(out, omega, cov_w, info)
