@@ -240,6 +240,8 @@ def _point(rows: list[dict], ratios: list[dict]) -> dict:
     ok = t[t["status"] == "correct"]
     n = len(t)
     odet = int(t["oracle_detectable"].sum())
+    nan = float("nan")
+    ideal = float(t["oracle_ideal"].sum()) if "oracle_ideal" in t else nan
 
     def att(err, bound):
         return _rms(ok[err]) / _rms(ok[bound]) if len(ok) else float("nan")
@@ -247,10 +249,10 @@ def _point(rows: list[dict], ratios: list[dict]) -> dict:
     return {
         "found_over_oracle": float(t["found_oracle"].sum() / odet) if odet > 0
         else float("nan"),
-        "found_over_ideal": float(t["found_oracle"].sum() / t["oracle_ideal"].sum())
-        if t["oracle_ideal"].sum() > 0 else float("nan"),
+        "found_over_ideal": float(t["found_oracle"].sum() / ideal) if ideal > 0 else nan,
         "false_per_frame": float(t["false"].mean()),
-        "false_on_defect_per_frame": float(t["false_on_defect"].mean()),
+        "false_on_defect_per_frame": float(t["false_on_defect"].mean())
+        if "false_on_defect" in t else nan,
         "centroid_rms_over_crlb_along": _rms(al[hi]),
         "centroid_rms_over_crlb_across": _rms(ac[hi]),
         "centroid_rms_over_crlb_along_snr5_20": _rms(al[lo]),
@@ -263,7 +265,7 @@ def _point(rows: list[dict], ratios: list[dict]) -> dict:
         "id_wrong": float((t["status"] == "wrong").sum() / n),
         "median_ms": float(np.median(t["ms"])),
         "oracle_detectable": odet,
-        "oracle_ideal": float(t["oracle_ideal"].sum()),
+        "oracle_ideal": ideal,
     }
 
 
