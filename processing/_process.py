@@ -22,7 +22,9 @@ real sensor and gyro build them directly):
   with its full trail model (the camera's PSF, projection and read-out; position, flux and
   local background; overlapping trails together; the rate refined over all trails when it
   is uncertain: :func:`starbench.processing.fit_trails`); positions at mid-exposure
-  (``truth_anchor = "mid"``) and at the exposure start, with their covariances;
+  (``truth_anchor = "mid"``) and at the exposure start, with their covariances. Both trail
+  methods give hot pixels (from the master dark, with the gain) and cosmic-ray pixels
+  (:func:`sharp_pixel_mask`) no weight;
 - ``"auto"``: the paper's decision rule (Sec. 1 and Sec. 4): denoise with ``adaptthr`` when
   ``|omega| <= camera.dynamic_range_deg_s`` (Table 1: 2 deg/s), restore with ``wiener``
   when above.
@@ -556,12 +558,14 @@ def process(image_dn, camera, rate, *, method: str, noise=None,
     det_kw = {"filter_sigma_px": float(opts.filter_sigma_px),
               "min_area_px": int(opts.min_area_px)}
     run = _PIPELINES[used].func
+    if noise is None and prepared is not None:
+        noise = prepared.noise
     kw = {"raw": raw} if used == "trail_fit" else {}
     return run(img, camera, rate, used, opts=opts, prepared=prepared, timings=timings,
-               info=info, det_kw=det_kw, t_total=t_total, **kw)
+               info=info, det_kw=det_kw, t_total=t_total, noise=noise, **kw)
 
 
-def _run_restored(img, camera, rate, used, *, opts, prepared, timings, info, det_kw,
+def _run_restored(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, noise,
                   t_total) -> ProcessResult:
     """A restoration method: restore the blur (per star window or in tiles), then detect on
     the restored frame against its propagated noise."""
@@ -616,7 +620,7 @@ def _run_restored(img, camera, rate, used, *, opts, prepared, timings, info, det
     return _finish(out, det, used, thr, anchor, timings, info, t_total)
 
 
-def _run_denoised(img, camera, rate, used, *, opts, prepared, timings, info, det_kw,
+def _run_denoised(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, noise,
                   t_total) -> ProcessResult:
     """'none' or a denoise method: (denoise,) then detect against the background."""
     threshold_sigma = opts.threshold_sigma
@@ -683,6 +687,98 @@ def _finish(out, det, used, thr, anchor, timings, info, t_total, psf=None) -> Pr
                          method=used, truth_anchor=anchor, timings_ms=timings, info=info)
 
 
+#: a pixel whose dark charge's own shot noise (the master dark above the frame's median, over
+#: the conversion gain) reaches this fraction of the background variance is hot: the matched
+#: filter and the trail fit give it no weight (its shot noise, 2-4x the background rms on the
+#: star1000, is white noise to neither; 1049 of 10^6 pixels)
+HOT_PIXEL_VAR_FRACTION = 1.0
+
+
+def hot_pixel_mask(noise, gain_e_per_dn, background_rms):
+    """Hot pixels of a dark-calibrated frame: the shot noise of a pixel's dark charge,
+    ``(d - median d) / gain`` (DN^2, ``d = dark_dn - pedestal_dn`` the master dark's signal in
+    DN: Poisson charge, variance = mean in e-), at least :data:`HOT_PIXEL_VAR_FRACTION` of the
+    background variance (the mesh's ``rms^2``, which holds the median pixel's).
+
+    Parameters
+    ----------
+    noise : starbench.scenes.Calibration or None
+        The calibration the frame was given (its ``dark_dn``).
+    gain_e_per_dn : float or None
+        The sensor's conversion gain (e-/DN).
+    background_rms : ndarray (H, W)
+        The calibrated frame's background rms (DN).
+
+    Returns
+    -------
+    ndarray of bool (H, W) or None
+        None without a master dark or a gain.
+    """
+    dark = getattr(noise, "dark_dn", None)
+    if dark is None or not gain_e_per_dn:
+        return None
+    d = np.asarray(dark, np.float32) - np.float32(noise.pedestal_dn)
+    if d.shape != np.shape(background_rms):
+        return None
+    excess = (d - np.median(d)) / np.float32(gain_e_per_dn)
+    return excess >= HOT_PIXEL_VAR_FRACTION * np.square(background_rms, dtype=np.float32)
+
+
+#: a pixel is sharp (a cosmic-ray hit) when it exceeds SHARP_PIXEL_RATIO(psf) x the median
+#: of its 4 neighbours by this many sigma: the optical PSF band-limits a star, so its
+#: brightest pixel is at most that ratio over them (1.58 for sigma = 1 px, a centred star;
+#: a trail only lowers it), while a particle's charge sits in 1-4 pixels (van Dokkum 2001,
+#: PASP 113:1420, the same argument with the Laplacian)
+SHARP_PIXEL_SIGMAS = 5.0
+
+
+def sharp_pixel_ratio(psf_sigma_px: float) -> float:
+    """The largest ratio of a star's brightest pixel to the median of its 4 neighbours: a
+    pixel-integrated Gaussian of ``psf_sigma_px``, its centre over a 21 x 21 grid of phases
+    within a pixel (the centred star gives the largest)."""
+    from scipy.special import ndtr
+
+    sig = max(float(psf_sigma_px), 0.05)
+    ph = np.linspace(-0.5, 0.5, 21)[:, None]
+    c = np.arange(-2, 3)[None, :]
+    p1 = ndtr((c + 0.5 - ph) / sig) - ndtr((c - 0.5 - ph) / sig)  # (phase, pixel -2..2)
+    best = 0.0
+    for py in p1:
+        for px in p1:
+            k = py[:, None] * px[None, :]
+            i, j = np.unravel_index(np.argmax(k[1:4, 1:4]), (3, 3))
+            i, j = i + 1, j + 1
+            nb = np.sort([k[i - 1, j], k[i + 1, j], k[i, j - 1], k[i, j + 1]])
+            best = max(best, float(k[i, j] / (0.5 * (nb[1] + nb[2]))))
+    return best
+
+
+def sharp_pixel_mask(frame, level, var, psf_sigma_px: float):
+    """Cosmic-ray pixels of a calibrated frame: ``r - K m > SHARP_PIXEL_SIGMAS sqrt(var (1 +
+    K^2 / 2))`` (``r`` the frame less its background level, ``m`` the median of the 4
+    neighbours, K = :func:`sharp_pixel_ratio`, ``var`` the pixel variances; the median of 4
+    has ~var / 2), grown by one pixel (a track's middle pixels and charge shared with the
+    next ones). Tested only where ``r`` > 2 sqrt(var) (else ``m`` would have to be below
+    -3.5 sigma)."""
+    r = np.asarray(frame, np.float32) - level
+    h, w = r.shape
+    var = np.asarray(var, np.float32)
+    cand = np.flatnonzero(r > 2.0 * np.sqrt(var))
+    mask = np.zeros((h, w), bool)
+    if cand.size == 0:
+        return mask
+    cy, cx = np.divmod(cand, w)
+    nb = np.stack([r[np.maximum(cy - 1, 0), cx], r[np.minimum(cy + 1, h - 1), cx],
+                   r[cy, np.maximum(cx - 1, 0)], r[cy, np.minimum(cx + 1, w - 1)]])
+    med = 0.5 * (nb.sum(axis=0) - nb.max(axis=0) - nb.min(axis=0))
+    k = np.float32(sharp_pixel_ratio(psf_sigma_px))
+    rc, vc = r[cy, cx], var[cy, cx]
+    flag = (rc - k * med) > np.float32(SHARP_PIXEL_SIGMAS) * np.sqrt(vc * (1.0 + k * k / 2.0))
+    for y, x in zip(cy[flag], cx[flag], strict=True):
+        mask[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2] = True
+    return mask
+
+
 def _saturated(raw, level) -> np.ndarray | None:
     """The raw frame's saturated pixels (``raw >= level``; ``level`` None: the histogram
     pile-up's top value), or None when there are none."""
@@ -696,11 +792,14 @@ def _saturated(raw, level) -> np.ndarray | None:
 
 
 def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_kw, t_total,
-                 raw=None):
+                 noise=None, raw=None):
     """The ``"trail_matched"`` method: :func:`~starbench.processing.detect_trails` on the
     calibrated frame with the given rate and the camera's optical PSF sigma; ``fit``
     (``"trail_fit"``): then the maximum-likelihood trail fit of its detections
-    (:mod:`starbench.processing.centroids._trail_fit`), the rate refined when uncertain."""
+    (:mod:`starbench.processing.centroids._trail_fit`), the rate refined when uncertain.
+    With a master dark and the gain, hot pixels (:func:`hot_pixel_mask`), and cosmic-ray
+    hits (:func:`sharp_pixel_mask`), have no weight in either: the detector sees the
+    background level there, the fit an infinite variance."""
     import warnings
 
     from .detection._trail_detect import detect_trails
@@ -711,10 +810,23 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
     frame = img.astype(np.float32, copy=False)
     t = time.perf_counter()
     bkg = background_mesh(frame)
+    hot = hot_pixel_mask(noise, gain_e_per_dn, bkg.rms)
+    var = np.square(bkg.rms, dtype=np.float32)
+    if gain_e_per_dn:  # the star's own shot noise (DN^2)
+        var = var + np.maximum(frame - bkg.level, 0.0) / np.float32(gain_e_per_dn)
+    sharp = sharp_pixel_mask(frame, bkg.level, var, float(camera.psf_sigma_px))
+    info["n_sharp_pixels"] = int(sharp.sum())
+    hot = sharp if hot is None else (hot | sharp)
+    det_frame, fit_bkg = frame, bkg
+    if hot is not None and hot.any():
+        det_frame = np.where(hot, bkg.level, frame).astype(np.float32)
+        fit_bkg = Background(level=bkg.level, rms=np.where(hot, np.float32(1e6), bkg.rms),
+                             global_rms=bkg.global_rms)
+    info["n_hot_pixels"] = int(hot.sum()) if hot is not None else 0
     timings["background"] = 1e3 * (time.perf_counter() - t)
     t = time.perf_counter()
     blur = motion_blur_for(camera, rate, anchor="mid", readout_aware=readout_aware)
-    det, _, u = detect_trails(frame, blur, psf_sigma_px=float(camera.psf_sigma_px),
+    det, _, u = detect_trails(det_frame, blur, psf_sigma_px=float(camera.psf_sigma_px),
                               threshold_sigma=threshold_sigma, background=bkg,
                               return_map=True, psf=getattr(camera, "psf", None))
     timings["detect"] = 1e3 * (time.perf_counter() - t)
@@ -731,7 +843,7 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
         # saturation is read on the raw frame: the master dark moves a clipped pixel's
         # calibrated value by its own dark level
         sat = _saturated(img if raw is None else raw, opts.saturation_dn)
-        tf = fit_trails(frame, camera, blur, det, background=bkg,
+        tf = fit_trails(frame, camera, blur, det, background=fit_bkg,
                         omega_sigma_rad_s=float(rate.sigma_rad_s),
                         gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, prune_snr=u,
                         residual_snr=u, saturated=sat)
