@@ -55,7 +55,7 @@ from functools import lru_cache
 import numpy as np
 import pandas as pd
 
-__all__ = ["covariance_attitude", "identify_eval", "identify_frame", "identify_result",
+__all__ = ["cov_px", "covariance_attitude", "identify_eval", "identify_frame", "identify_result",
            "db_for_scene",
            "CORRECT_ARCSEC", "CORRECT_BOUND_SIGMAS",
            "CORRECT_CROSS_ARCSEC", "CORRECT_ROLL_ARCSEC", "FOV_MARGIN", "correct_limits_arcsec",
@@ -109,6 +109,16 @@ def _sigma_px(det: pd.DataFrame, scene, method_used: str, compact: bool):
     if compact:
         return star_sigma_px(det["flux"].to_numpy(float), scene)
     return None
+
+
+def cov_px(det: pd.DataFrame, method_used: str, compact: bool = False):
+    """The trail fit's position covariances (n, 2, 2) (px^2; ``cov_xx, cov_xy, cov_yy``) for
+    :func:`~starbench.processing.identify`'s error-ellipse gates, or None (other methods, or
+    compact stars, whose circles are right)."""
+    cols = ["cov_xx", "cov_xy", "cov_xy", "cov_yy"]
+    if method_used != "trail_fit" or compact or not len(det) or not all(c in det for c in cols):
+        return None
+    return det[cols].to_numpy(float).reshape(-1, 2, 2)
 
 
 def id_options(method_used: str) -> dict:
@@ -390,7 +400,7 @@ def identify_result(scene, frame, noisy, db, res, *, fov_max_error: float = 0.0,
                    width_px=s.width_px, height_px=s.height_px, focal_length_px=f_nom,
                    fov_max_error=fov_max_error,
                    sigma_px=_sigma_px(det, scene, res.method, compact),
-                   **id_options(res.method))
+                   cov_px=cov_px(det, res.method, compact), **id_options(res.method))
     xy = None
     if idn.status == "solved" and refit and compact:
         cal = prepared.image if prepared is not None else calibrated_frame(noisy, scene)
@@ -623,7 +633,7 @@ def sweep_metrics(scene, frame, res, noisy, *, catalog=None) -> dict:
                        width_px=s.width_px, height_px=s.height_px,
                        focal_length_px=s.focal_length_px,
                        sigma_px=_sigma_px(det, scene, res.method, compact),
-                       **id_options(res.method))
+                       cov_px=cov_px(det, res.method, compact), **id_options(res.method))
     else:
         idn = identify(np.zeros((0, 2)), np.zeros(0), db, width_px=s.width_px,
                        height_px=s.height_px, focal_length_px=s.focal_length_px)

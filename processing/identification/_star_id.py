@@ -37,6 +37,7 @@ returned matrix maps ICRS unit vectors to the sensor frame (``b = A r``).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -68,6 +69,14 @@ MATCH_RADIUS_PX = 3.0
 PATTERN_TOL_PX = 4.0
 MAX_VERIFY = 64
 TRACK_WINDOW_PX = 12.0
+#: error-ellipse match gates (:func:`match_gates`): this many sigmas of the covariance
+#: widened by GATE_COV_SCALE, with GATE_FLOOR_PX (px) added in quadrature
+GATE_SIGMAS = 3.0
+GATE_COV_SCALE = 1.5
+GATE_FLOOR_PX = 0.3
+#: a verified attitude from error ellipses is polished with the gates this much wider
+#: (:func:`_polish`)
+POLISH_WIDEN = 3.0
 #: catalogue neighbours closer than this (px) blend with a star (PSF sigma 1 px: ~4 sigma)
 BLEND_PX = 4.0
 #: a refitted centroid more than this from the detection's is a failed fit (px)
@@ -184,12 +193,12 @@ def index_combos(n: int) -> np.ndarray:
     ndarray of int64, shape (C(n, 4), 4)
         Detection indices, each row ascending.
     """
-    import itertools
-
     return np.array(list(itertools.combinations(range(n), 4)), dtype=np.int64).reshape(-1, 4)
 
 
 _EDGE_PAIRS = np.array([(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)])
+#: the 24 orders of four stars (the identity first)
+_PERMS = np.array(sorted(itertools.permutations(range(4))), dtype=np.int64)
 
 
 def _body(x, y, cx, cy, f_px, aspect, parity):
@@ -254,15 +263,33 @@ def binomial_sf(k: int, m: int, p: float) -> float:
 
 
 class _Frame:
-    """Detections of one frame and the camera model, prepared once per call."""
+    """Detections of one frame and the camera model, prepared once per call.
 
-    def __init__(self, xy, flux, width_px, height_px, f_px, aspect):
+    With ``cov_px`` each detection's match gate is its error ellipse (:func:`match_gates`):
+    ``gate_inv`` (n, 2, 2), ``gate_area_px2`` (n,), ``gate_reach_px`` (the longest semi-axis);
+    without, the gates are the circles of the ``radius_px`` each call names."""
+
+    def __init__(self, xy, flux, width_px, height_px, f_px, aspect, cov_px=None,
+                 gate_sigmas=GATE_SIGMAS, cov_scale=GATE_COV_SCALE,
+                 floor_px=GATE_FLOOR_PX):
         self.xy = xy
         self.order = np.argsort(-np.where(np.isnan(flux), -np.inf, flux), kind="stable")
         self.w, self.h = int(width_px), int(height_px)
         self.cx, self.cy = (self.w - 1) / 2.0, (self.h - 1) / 2.0
         self.f = float(f_px)
         self.aspect = float(aspect)
+        self.gate_inv = None
+        if cov_px is not None:
+            self.gate_inv, self.gate_area_px2, semi = match_gates(
+                cov_px, gate_sigmas=gate_sigmas, cov_scale=cov_scale, floor_px=floor_px)
+            self.gate_reach_px = float(np.max(semi)) if semi.size else 0.0
+            # the widened covariance the gates are gate_sigmas of: the attitude's weights
+            # and its outlier test (in the pinhole plane u = parity (x - cx), v = aspect
+            # (y - cy): the aspect scales y)
+            c = np.linalg.inv(self.gate_inv) / float(gate_sigmas) ** 2
+            c[:, 1, :] *= self.aspect
+            c[:, :, 1] *= self.aspect
+            self.plane_cov = c
 
     def body(self, f_px, parity, idx=None):
         xy = self.xy if idx is None else self.xy[idx]
@@ -272,12 +299,17 @@ class _Frame:
         return math.atan(math.hypot(self.w / 2.0, self.h * self.aspect / 2.0) / f_px)
 
 
-def _match(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx):
-    """Project the catalogue with ``matrix`` and match detections ``det_idx`` to it.
+def _match(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx, gated=True,
+           widen=1.0):
+    """Project the catalogue with ``matrix`` and match detections ``det_idx`` to it: within
+    ``radius_px``, or, when the frame has error ellipses and ``gated``, within each
+    detection's gate (:func:`match_gates`; the nearest star in its Mahalanobis metric).
 
-    Returns (matched detection rows, their star indices, residual px, n projected)."""
+    Returns (matched detection rows, their star indices, residual (px, or gate units with
+    ellipses), n projected). ``widen`` scales the ellipses."""
+    ell = gated and fr.gate_inv is not None
     bore = matrix[2]  # boresight in ICRS
-    reach = fr.half_diag_rad(f_px) + radius_px / f_px
+    reach = fr.half_diag_rad(f_px) + (widen * fr.gate_reach_px if ell else radius_px) / f_px
     # brute force over the catalogue (a matrix-vector product of ~15k stars: faster than a
     # KD-tree query, and no scipy.spatial import on the solve path)
     near = np.flatnonzero(db.star_xyz @ bore >= math.cos(min(reach, math.pi)))
@@ -291,10 +323,19 @@ def _match(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx):
     if near.size == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0), 0
     q = fr.xy[det_idx]
-    d2 = (q[:, 0, None] - px[None, :]) ** 2 + (q[:, 1, None] - py[None, :]) ** 2
+    ex = q[:, 0, None] - px[None, :]
+    ey = q[:, 1, None] - py[None, :]
+    if ell:  # e^T G^-1 e, G the gate (1 on its edge)
+        g = fr.gate_inv[det_idx]
+        d2 = (g[:, 0, 0, None] * ex * ex + 2.0 * g[:, 0, 1, None] * ex * ey
+              + g[:, 1, 1, None] * ey * ey)
+        lim = float(widen)  # the gates scaled by widen
+    else:
+        d2 = ex * ex + ey * ey
+        lim = radius_px
     j = np.argmin(d2, axis=1) if d2.size else np.zeros(0, np.int64)
     d = np.sqrt(d2[np.arange(q.shape[0]), j]) if d2.size else np.zeros(0)
-    ok = d <= radius_px
+    ok = d <= lim
     rows, stars, dist = det_idx[ok], near[j[ok]], d[ok]
     # one detection per star: keep the closest
     order = np.lexsort((dist, stars))
@@ -304,10 +345,99 @@ def _match(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx):
     return rows[keep], stars[keep], dist[keep], int(near.size)
 
 
-def _false_prob(n_matched_extra, n_tested, n_projected, radius_px, fr: _Frame, n_hyp):
+def _false_prob(n_matched_extra, n_tested, n_projected, radius_px, fr: _Frame, n_hyp,
+                tested=None):
+    """Bonferroni over ``n_hyp`` of the chance that a wrong attitude matches
+    ``n_matched_extra`` or more of the ``n_tested`` detections (module notes): each falls in
+    a circle of ``radius_px`` around one of ``n_projected`` stars with ``p = n pi r^2 / (W
+    H)``; with error ellipses (``tested``: the detections' rows), in its own gate with
+    ``p_i = n a_i / (W H)`` (:func:`poisson_binomial_sf`)."""
     area = float(fr.w * fr.h)
+    if fr.gate_inv is not None and tested is not None:
+        p = np.minimum(1.0, n_projected * fr.gate_area_px2[np.asarray(tested)] / area)
+        return min(1.0, n_hyp * poisson_binomial_sf(n_matched_extra, p))
     p = min(1.0, n_projected * math.pi * radius_px**2 / area)
     return min(1.0, n_hyp * binomial_sf(n_matched_extra, n_tested, p))
+
+
+def poisson_binomial_sf(k: int, p) -> float:
+    """P(X >= k) for X the number of successes of independent trials of probabilities ``p``
+    (the Poisson-binomial distribution), by the exact recursion over the trials:
+    ``P_j(i) = P_{j-1}(i) (1 - p_j) + P_{j-1}(i - 1) p_j`` (sums of positive terms only, so a
+    tail of 1e-100 keeps its relative precision).
+
+    Parameters
+    ----------
+    k : int
+        Successes at least.
+    p : array_like (m,)
+        Each trial's success probability, in [0, 1].
+
+    Returns
+    -------
+    float
+        The tail probability, in [0, 1].
+    """
+    p = np.clip(np.asarray(p, dtype=float).reshape(-1), 0.0, 1.0)
+    k = int(k)
+    if k <= 0:
+        return 1.0
+    if k > p.size:
+        return 0.0
+    dist = np.zeros(p.size + 1)
+    dist[0] = 1.0
+    for j, pj in enumerate(p.tolist(), start=1):
+        dist[1:j + 1] = dist[1:j + 1] * (1.0 - pj) + dist[:j] * pj
+        dist[0] *= 1.0 - pj
+    return float(min(1.0, math.fsum(dist[k:].tolist())))
+
+
+def match_gates(cov_px, *, gate_sigmas: float = GATE_SIGMAS,
+                cov_scale: float = GATE_COV_SCALE, floor_px: float = GATE_FLOOR_PX):
+    """Match gates from the detections' position covariances: the ellipse
+    ``e^T G^-1 e <= 1`` with ``G = gate_sigmas^2 (cov_scale^2 C + floor_px^2 I)``.
+
+    A trail's fitted position is known to ~0.1 px across the trail and to several px along it
+    (its ends alone fix it there), so a circle either rejects the true star along the trail
+    or takes in a large area across it; the ellipse does neither, and its area (which is
+    what the verification's false-match test charges, :func:`_false_prob`) follows each
+    detection's own accuracy. ``cov_scale`` widens the stated covariance (the trail fit's is
+    its Cramér-Rao covariance; its errors at SNR < 15 run ~1.5 x wider, with heavier tails),
+    ``floor_px`` adds what the covariance leaves out (the catalogue's and the pattern
+    attitude's errors).
+
+    Parameters
+    ----------
+    cov_px : array_like (n, 2, 2)
+        Position covariances (px^2); a non-finite or non-positive one is taken as the
+        isotropic ``floor_px`` alone widened to :data:`MATCH_RADIUS_PX`.
+    gate_sigmas, cov_scale, floor_px : float
+        As above (dimensionless, dimensionless, px).
+
+    Returns
+    -------
+    gate_inv : ndarray (n, 2, 2)
+        ``G^-1`` (px^-2).
+    area_px2 : ndarray (n,)
+        The gates' areas, ``pi sqrt(det G)`` (px^2).
+    semi_px : ndarray (n,)
+        Their longest semi-axes (px).
+    """
+    c = np.asarray(cov_px, dtype=float).reshape(-1, 2, 2)
+    c = 0.5 * (c + np.swapaxes(c, 1, 2))
+    det = c[:, 0, 0] * c[:, 1, 1] - c[:, 0, 1] ** 2
+    bad = ~(np.all(np.isfinite(c), axis=(1, 2)) & (c[:, 0, 0] > 0) & (det > 0))
+    fallback = (MATCH_RADIUS_PX / float(gate_sigmas)) ** 2 - float(floor_px) ** 2
+    c[bad] = np.eye(2) * max(fallback, 0.0) / float(cov_scale) ** 2
+    g = float(gate_sigmas) ** 2 * (float(cov_scale) ** 2 * c + float(floor_px) ** 2 * np.eye(2))
+    det = g[:, 0, 0] * g[:, 1, 1] - g[:, 0, 1] ** 2
+    inv = np.empty_like(g)
+    inv[:, 0, 0] = g[:, 1, 1] / det
+    inv[:, 1, 1] = g[:, 0, 0] / det
+    inv[:, 0, 1] = inv[:, 1, 0] = -g[:, 0, 1] / det
+    half_tr = 0.5 * (g[:, 0, 0] + g[:, 1, 1])
+    lam = half_tr + np.sqrt(np.maximum(half_tr ** 2 - det, 0.0))
+    return inv, math.pi * np.sqrt(det), np.sqrt(lam)
 
 
 def _refine(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx, fit_focal, weights_fn):
@@ -323,11 +453,135 @@ def _refine(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx, fit_focal,
         b = fr.body(f_px, parity, rows)
         w = weights_fn(rows)
         try:
-            sol = solve_attitude(b, db.star_xyz[stars], weights=w)
-        except ValueError:
+            if fr.gate_inv is not None:
+                sol, _ = cov_solve(fr, rows, db.star_xyz[stars], f_px, parity,
+                                   np.ones(rows.size, bool))
+            else:
+                sol = solve_attitude(b, db.star_xyz[stars], weights=w)
+        except (ValueError, np.linalg.LinAlgError):
             break
         matrix = sol.matrix
     return matrix, f_px, sol
+
+
+def _solution(body, ref, matrix, weights) -> AttitudeSolution:
+    """An :class:`AttitudeSolution` of ``matrix`` with its Wahba loss and weighted RMS
+    residual over the stars (``weights`` normalised to sum 1; equal when None)."""
+    b = body / np.linalg.norm(body, axis=1, keepdims=True)
+    w = np.full(len(b), 1.0 / len(b)) if weights is None else np.asarray(weights, float)
+    w = w / w.sum()
+    pred = ref @ matrix.T
+    ang = np.arctan2(np.linalg.norm(np.cross(b, pred), axis=1), np.sum(b * pred, axis=1))
+    loss = 0.5 * float(np.sum(w * np.sum((b - pred) ** 2, axis=1)))
+    return AttitudeSolution(matrix=matrix, loss=loss, rms_residual_arcsec=float(
+        np.sqrt(np.sum(w * ang ** 2))) * 180.0 / math.pi * 3600.0, n_stars=len(b))
+
+
+def _polish(fr: _Frame, db, matrix, f_px, parity, info) -> np.ndarray:
+    """A verified attitude from error-ellipse detections, polished: every detection matched
+    within :data:`POLISH_WIDEN` x its gate, :func:`cov_solve` (outliers out), then matched
+    within its gate and solved again; kept when it matches more detections than the
+    attitude it started from. A pattern of trails all displaced along their common direction
+    (the fit's tails) verifies with its attitude shifted along it, its precise stars then
+    just outside their narrow gates; the wider gates let them pull the attitude back. The
+    identification's false-match probability is the verification's, of the pattern it
+    started from."""
+    det_idx = np.arange(len(fr.xy))
+    n0 = _match(fr, db, matrix, f_px, parity, 0.0, det_idx)[0].size
+    a = matrix
+    try:
+        for widen in (POLISH_WIDEN, 1.0):
+            rows, stars, _, _ = _match(fr, db, a, f_px, parity, 0.0, det_idx, widen=widen)
+            if rows.size < 3:
+                return matrix
+            a = cov_solve(fr, rows, db.star_xyz[stars], f_px, parity,
+                          np.ones(rows.size, bool))[0].matrix
+    except (ValueError, np.linalg.LinAlgError):
+        return matrix
+    n1 = _match(fr, db, a, f_px, parity, 0.0, det_idx)[0].size
+    info["polish_matches"] = [int(n0), int(n1)]
+    return a if n1 > n0 else matrix
+
+
+def _plane(fr: _Frame, rows, parity):
+    """Detections ``rows`` in the pinhole plane (u = parity (x - cx), v = aspect (y - cy),
+    px) with their widened covariances there."""
+    xy = fr.xy[rows]
+    uv = np.column_stack([parity * (xy[:, 0] - fr.cx), fr.aspect * (xy[:, 1] - fr.cy)])
+    c = fr.plane_cov[rows].copy()
+    c[:, 0, 1] *= parity
+    c[:, 1, 0] *= parity
+    return uv, c
+
+
+def _cov_refine(fr: _Frame, rows, ref, matrix, f_px, parity) -> np.ndarray:
+    """``matrix`` refined by the detections ``rows``' full widened covariances (no outlier
+    test: :func:`cov_solve` for that)."""
+    from ..attitude._attitude_cov import refine_attitude_cov
+
+    uv, c = _plane(fr, rows, parity)
+    return refine_attitude_cov(matrix, uv, c, ref, focal_length_px=f_px,
+                               principal_point_px=(0.0, 0.0))[0]
+
+
+def cov_solve(fr: _Frame, rows, ref, f_px, parity, used, *,
+              reject_sigma: float = REJECT_SIGMA, max_passes: int = 12):
+    """The attitude from detections with error ellipses: weighted Wahba as the start, then
+    the maximum-likelihood refinement with each star's full widened covariance
+    (``fr.plane_cov``; :func:`~starbench.processing.refine_attitude_cov`), with
+    :func:`robust_solve`'s outlier rule on the Mahalanobis residuals
+    ``sqrt(r^T C^-1 r)``: a star long along its trail is not rejected for an error along it
+    that its covariance allows, nor kept for one across it that it does not.
+
+    Parameters
+    ----------
+    fr : _Frame
+        The frame, with error ellipses.
+    rows : ndarray of int (n,)
+        The detections' rows.
+    ref : ndarray (n, 3)
+        Their catalogue unit vectors.
+    f_px : float
+        Focal length, px.
+    parity : {1, -1}
+    used : ndarray of bool (n,)
+        The stars solved with at first.
+    reject_sigma : float
+        Rejection threshold (Mahalanobis, in each star's own widened sigma).
+    max_passes : int
+        Solve-and-reject passes at most.
+
+    Returns
+    -------
+    solution : AttitudeSolution
+    used : ndarray of bool (n,)
+    """
+    from ..attitude._attitude_cov import refine_attitude_cov
+
+    rows = np.asarray(rows)
+    used = np.asarray(used, bool).copy()
+    n_min = int(math.ceil(0.5 * used.sum()))
+    uv, c = _plane(fr, rows, parity)
+    cinv = np.linalg.inv(c)
+    body = fr.body(f_px, parity, rows)
+    w_iso = 2.0 / (c[:, 0, 0] + c[:, 1, 1])
+    matrix = solve_attitude(body[used], ref[used], weights=w_iso[used]).matrix
+    for _ in range(max_passes):
+        matrix, _ = refine_attitude_cov(matrix, uv[used], c[used], ref[used],
+                                        focal_length_px=f_px, principal_point_px=(0.0, 0.0))
+        v = ref @ matrix.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = uv - f_px * v[:, :2] / v[:, 2:3]
+        z = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", r, cinv, r), 0.0))
+        z = np.where(np.isfinite(z), z, np.inf)
+        zmax = float(np.max(z[used]))
+        if zmax <= reject_sigma:
+            break
+        new = used & (z <= max(reject_sigma, 0.5 * zmax))
+        if new.sum() < max(3, n_min):
+            break
+        used = new
+    return _solution(body[used], ref[used], matrix, w_iso[used]), used
 
 
 def _fit_focal(fr, db, matrix, f_px, parity, rows, stars):
@@ -355,11 +609,22 @@ def _lost_in_space(fr, db, *, n_pattern, info, **kw):
         if res is not None:
             return res
         prev = n
+    from starbench.catalog import RATIO_BIN
+
+    if fr.gate_inv is not None and kw["ratio_tol"] > 0.5 * RATIO_BIN and prev >= 4:
+        # error ellipses (trails): the patterns once more, every ratio bin within ratio_tol
+        # of the query's looked up (3^5 in place of 2^5 bins; a faint trail's ends shift an
+        # edge ratio by up to ~0.01) and the four stars' correspondence by the best of their
+        # 24 orders when the canonical one does not fit (the canonical order swaps stars
+        # at near ties)
+        info["wide_pass"] = True
+        return _lis_pass(fr, db, index_combos(prev), info=info, wide=True, **kw)
     return None
 
 
 def _lis_pass(fr, db, combos, *, fov_err, ratio_tol, pattern_tol_px, n_verify,
-              radius_px, p_false, max_verify, parities, fit_focal, weights_fn, info):
+              radius_px, p_false, max_verify, parities, fit_focal, weights_fn, info,
+              wide=False):
     from starbench.catalog import RATIO_BIN, canonical_order, key_of_bins
 
     n = int(combos.max()) + 1
@@ -381,9 +646,17 @@ def _lis_pass(fr, db, combos, *, fov_err, ratio_tol, pattern_tol_px, n_verify,
     if len(combos) == 0:
         return None
     ratios = srt[:, :5] / largest[:, None]
-    base = np.floor(ratios / RATIO_BIN - 0.5).astype(np.int64)
-    offs = np.array(np.meshgrid(*[[0, 1]] * 5, indexing="ij")).reshape(5, -1).T
-    keys = key_of_bins(base[:, None, :] + offs[None, :, :])  # (q, 32)
+    if wide:  # every bin within ratio_tol: floor((r - tol) / bin) .. floor((r + tol) / bin)
+        base = np.floor((ratios - ratio_tol) / RATIO_BIN).astype(np.int64)
+        top_bin = np.floor((ratios + ratio_tol) / RATIO_BIN).astype(np.int64)
+        offs = np.array(np.meshgrid(*[[0, 1, 2]] * 5, indexing="ij")).reshape(5, -1).T
+        bins = base[:, None, :] + offs[None, :, :]
+        keys = key_of_bins(bins)  # (q, 243)
+        keys[np.any(bins > top_bin[:, None, :], axis=2)] = -1  # no pattern has key -1
+    else:
+        base = np.floor(ratios / RATIO_BIN - 0.5).astype(np.int64)
+        offs = np.array(np.meshgrid(*[[0, 1]] * 5, indexing="ij")).reshape(5, -1).T
+        keys = key_of_bins(base[:, None, :] + offs[None, :, :])  # (q, 32)
     qi, pi = db.lookup(keys)
     qi = qi // offs.shape[0]
     info["queries"] = info.get("queries", 0) + int(len(combos))
@@ -408,12 +681,25 @@ def _lis_pass(fr, db, combos, *, fov_err, ratio_tol, pattern_tol_px, n_verify,
     for parity in parities:
         xy = fr.xy[quads[qi]]  # (c, 4, 2)
         b = _body(xy[..., 0], xy[..., 1], fr.cx, fr.cy, f_c[:, None], fr.aspect, parity)
-        b = np.take_along_axis(b, canonical_order(b)[:, :, None], axis=1)
+        ordr = canonical_order(b)  # (c, 4): the quad's members in the database's order
+        b = np.take_along_axis(b, ordr[:, :, None], axis=1)
         a = _batch_wahba(b, db_v4)
         pred = np.einsum("nij,nkj->nki", a, db_v4)
         res = np.max(np.linalg.norm(b - pred, axis=2), axis=1) * f_c  # px (small angles)
+        if wide and (res > pattern_tol_px).any():
+            # the candidates the canonical order failed: the best of the 24 orders
+            bad = np.flatnonzero(res > pattern_tol_px)
+            for perm in _PERMS[1:]:
+                bp = b[bad][:, perm]
+                ap = _batch_wahba(bp, db_v4[bad])
+                rp = np.max(np.linalg.norm(bp - np.einsum("nij,nkj->nki", ap, db_v4[bad]),
+                                           axis=2), axis=1) * f_c[bad]
+                better = rp < res[bad]
+                res[bad[better]] = rp[better]
+                a[bad[better]] = ap[better]
+                ordr[bad[better]] = ordr[bad[better]][:, perm]
         for c in np.flatnonzero(res <= pattern_tol_px):
-            best.append((float(res[c]), int(c), parity, a[c], float(f_c[c])))
+            best.append((float(res[c]), int(c), parity, a[c], float(f_c[c]), ordr[c]))
     info["pattern_fits"] = info.get("pattern_fits", 0) + len(best)
     if not best:
         return None
@@ -421,9 +707,18 @@ def _lis_pass(fr, db, combos, *, fov_err, ratio_tol, pattern_tol_px, n_verify,
     det_idx = fr.order[:n_verify]
     tried = []
     n_hyp = min(len(best), max_verify)
-    for _res_px, c, parity, a, f_cand in best[:max_verify]:
+    for _res_px, c, parity, a, f_cand, ordr_c in best[:max_verify]:
         if not fit_focal:  # the focal length is known: the pattern's scale only filtered
             f_cand = fr.f
+        if fr.gate_inv is not None:
+            # the pattern's attitude from its four stars' full covariances (Wahba's equal
+            # weights let a trail's along-track error turn the attitude by ~0.1 deg): the
+            # verification's matches then sit inside the narrow across-track gates. The
+            # four are the pattern's own stars, so the test below stays one of the others
+            try:
+                a = _cov_refine(fr, quads[qi[c]][ordr_c], db_v4[c], a, f_cand, parity)
+            except (ValueError, np.linalg.LinAlgError):
+                pass
         bore = a[2]
         if any(par == parity and float(bore @ b0) > math.cos(2 * radius_px / fr.f)
                for par, b0 in tried):
@@ -432,7 +727,8 @@ def _lis_pass(fr, db, combos, *, fov_err, ratio_tol, pattern_tol_px, n_verify,
         rows, stars, _, nproj = _match(fr, db, a, f_cand, parity, radius_px, det_idx)
         extra = int(np.sum(~np.isin(rows, quads[qi[c]])))
         m_extra = int(det_idx.size - 4)
-        prob = _false_prob(extra, m_extra, nproj, radius_px, fr, n_hyp)
+        prob = _false_prob(extra, m_extra, nproj, radius_px, fr, n_hyp,
+                           tested=det_idx[~np.isin(det_idx, quads[qi[c]])])
         # the smallest probability any candidate reached (for calibration on star-free
         # frames: under a wrong attitude P(min <= p) <= p)
         info["min_false_match_probability"] = min(info.get("min_false_match_probability", 1.0),
@@ -452,7 +748,7 @@ def _tracking(fr, db, prior: TrackingPrior, *, window_px, radius_px, p_false, pa
               fit_focal, weights_fn, info):
     a = prior.predicted()
     det_idx = np.arange(len(fr.xy))
-    rows, stars, _, nproj = _match(fr, db, a, fr.f, parity, window_px, det_idx)
+    rows, stars, _, nproj = _match(fr, db, a, fr.f, parity, window_px, det_idx, gated=False)
     if rows.size < 3:
         return None
     try:
@@ -466,7 +762,13 @@ def _tracking(fr, db, prior: TrackingPrior, *, window_px, radius_px, p_false, pa
     rows, stars, _, nproj = _match(fr, db, matrix, f_fin, parity, radius_px, det_idx)
     m = min(len(det_idx), VERIFY_DETECTIONS)
     # the window search tried one hypothesis, but its first matches were free: discount 3
-    prob = _false_prob(max(rows.size - 3, 0), max(m - 3, 1), nproj, radius_px, fr, 1)
+    # (with error ellipses the 3 matched with the smallest gates, the strongest evidence)
+    tested = None
+    if fr.gate_inv is not None:
+        free = rows[np.argsort(fr.gate_area_px2[rows], kind="stable")[:3]]
+        tested = det_idx[~np.isin(det_idx, free)]
+    prob = _false_prob(max(rows.size - 3, 0), max(m - 3, 1), nproj, radius_px, fr, 1,
+                       tested=tested)
     info["tracking_matches"] = int(rows.size)
     if prob > p_false or rows.size < MIN_IDENTIFIED:
         return None
@@ -481,7 +783,7 @@ def identify(xy_px, flux, database, *, width_px: int, height_px: int, focal_leng
              pattern_detections: int = PATTERN_DETECTIONS,
              verify_detections: int = VERIFY_DETECTIONS, ratio_tol: float | None = None,
              track_window_px: float = TRACK_WINDOW_PX, max_verify: int = MAX_VERIFY,
-             blend_px: float = BLEND_PX) -> Identification:
+             blend_px: float = BLEND_PX, cov_px=None) -> Identification:
     """Identify detected stars against a pattern database and solve the attitude.
 
     Parameters
@@ -510,6 +812,10 @@ def identify(xy_px, flux, database, *, width_px: int, height_px: int, focal_leng
         Image parity; None tries both (mirrored images).
     false_match_probability : float
         Largest accepted false-match probability of the verification (module notes).
+    cov_px : array_like (n, 2, 2), optional
+        Each detection's position covariance (px^2, e.g. the trail fit's): detections are
+        then matched within their error ellipses (:func:`match_gates`) in place of the
+        ``match_radius_px`` circle, and the verification charges each its own gate's area.
 
     Returns
     -------
@@ -536,7 +842,15 @@ def identify(xy_px, flux, database, *, width_px: int, height_px: int, focal_leng
     keep = np.all(np.isfinite(xy), axis=1)
     idx_map = np.flatnonzero(keep)
     xy, fl = xy[keep], fl[keep]
-    fr = _Frame(xy, fl, width_px, height_px, focal_length_px, pixel_aspect)
+    cov = None
+    if cov_px is not None:
+        cov = np.asarray(cov_px, dtype=float).reshape(-1, 2, 2)
+        if cov.shape[0] != keep.size:
+            msg = (f"cov_px must have one 2 x 2 covariance per detection ({keep.size}), got "
+                   f"{cov.shape[0]}")
+            raise ValueError(msg)
+        cov = cov[keep]
+    fr = _Frame(xy, fl, width_px, height_px, focal_length_px, pixel_aspect, cov)
     if sigma_px is not None:
         sig = np.asarray(sigma_px, dtype=float).reshape(-1)[keep]
         sig = np.where(np.isfinite(sig) & (sig > 0), sig, np.nanmedian(sig))
@@ -575,6 +889,8 @@ def identify(xy_px, flux, database, *, width_px: int, height_px: int, focal_leng
                               1e3 * (time.perf_counter() - t0), None, info,
                               np.zeros(0, bool), np.zeros(0, bool))
     matrix, f_fin, par, prob, ncand = res
+    if fr.gate_inv is not None:
+        matrix = _polish(fr, database, matrix, f_fin, par, info)
     rows, stars, _, _ = _match(fr, database, matrix, f_fin, par, match_radius_px,
                                np.arange(len(xy)))
     order = np.argsort(rows)
@@ -586,6 +902,12 @@ def identify(xy_px, flux, database, *, width_px: int, height_px: int, focal_leng
         used[:] = True
     w = weights_fn(rows)
     sol, used = robust_solve(b, database.star_xyz[stars], w, used, f_fin)
+    if fr.gate_inv is not None:
+        try:
+            sol, used = cov_solve(fr, rows, database.star_xyz[stars], f_fin, par, ~blend
+                                  if (~blend).sum() >= 3 else np.ones(rows.size, bool))
+        except (ValueError, np.linalg.LinAlgError):
+            pass
     matrix = sol.matrix
     pred = database.star_xyz[stars] @ matrix.T
     resid = np.degrees(np.arctan2(np.linalg.norm(np.cross(b, pred), axis=1),
