@@ -958,6 +958,57 @@ def blended(database, stars, matrix, f_px, blend_px: float) -> np.ndarray:
     return np.any(close & bright, axis=0)
 
 
+def neighbour_pull_px(database, stars, f_px: float, psf_sigma_px: float) -> np.ndarray:
+    """How far the catalogue's neighbours pull each star's PSF-fit centroid (px).
+
+    A least-squares fit of one Gaussian PSF (sigma s, position free) to a star of flux F
+    with an unmodelled neighbour of flux r F at distance d moves the position towards the
+    neighbour by
+
+    ``delta = r d exp(-d^2 / (4 s^2))``
+
+    (the overlap of the neighbour with the position derivative ``(x / s^2) g(x)`` over that
+    derivative's norm: for normalised 2-D Gaussians ``(d/2) e^{-d^2/4s^2} / (4 pi s^4)``
+    over ``1 / (8 pi s^4)``); ``r`` from the catalogue's V magnitudes. The pulls of every
+    neighbour within ``6 s`` add (an upper bound: their directions are not combined).
+
+    Parameters
+    ----------
+    database : PatternDB
+        The catalogue (``star_xyz``, ``star_v_mag``).
+    stars : array_like of int, shape (k,)
+        Database rows of the identified stars.
+    f_px : float
+        Focal length, px.
+    psf_sigma_px : float
+        The PSF's sigma, px.
+
+    Returns
+    -------
+    ndarray, shape (k,)
+        The pull of each star's neighbours, px (0 with none).
+    """
+    stars = np.asarray(stars, dtype=np.int64)
+    out = np.zeros(stars.size)
+    if stars.size == 0:
+        return out
+    s = float(psf_sigma_px)
+    reach = 6.0 * s / float(f_px)
+    xyz = database.star_xyz
+    mid = xyz[stars].sum(axis=0)
+    mid /= np.linalg.norm(mid)
+    spread = float(np.max(np.arccos(np.clip(xyz[stars] @ mid, -1.0, 1.0))))
+    near = np.flatnonzero(xyz @ mid >= math.cos(min(spread + 2 * reach, math.pi)))
+    cosang = np.clip(xyz[near] @ xyz[stars].T, -1.0, 1.0)  # (near, k)
+    close = (cosang >= math.cos(reach)) & (near[:, None] != stars[None, :])
+    if not close.any():
+        return out
+    d = np.arccos(cosang) * float(f_px)
+    v = np.asarray(database.star_v_mag, float)
+    r = 10.0 ** (-0.4 * (v[near][:, None] - v[stars][None, :]))
+    return np.sum(np.where(close, r * d * np.exp(-d ** 2 / (4.0 * s * s)), 0.0), axis=0)
+
+
 def robust_solve(body, ref, weights, used, f_px, *, reject_sigma: float = REJECT_SIGMA,
                  max_passes: int = 12):
     """Weighted Wahba over ``used`` stars with outlier rejection: while some used star's
@@ -1138,6 +1189,11 @@ def refine(image, xy_px, idn: Identification, database, *, psf_sigma_px: float, 
     sig = np.where(ok, sig, 5.0 * sig)
     h, w = img.shape
     f_px = idn.focal_length_px
+    # a catalogue neighbour the single-star fit does not model pulls the centroid: add its
+    # pull to the star's variance (a bright star's own sigma is a few mpx, so a neighbour
+    # 5 mag fainter 2 px away moves it by several sigmas)
+    sig = np.sqrt(sig ** 2 + neighbour_pull_px(database, idn.star_index, f_px,
+                                               psf_sigma_px) ** 2)
     v = (_body(x, y, (w - 1) / 2.0, (h - 1) / 2.0, f_px, pixel_aspect, idn.parity)
          if body_fn is None else np.asarray(body_fn(x, y, f_px), dtype=float))
     used = ~idn.blended if idn.blended is not None else np.ones(x.size, bool)
