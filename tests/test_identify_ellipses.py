@@ -17,7 +17,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from starbench.catalog import load_pattern_db
-from starbench.processing import attitude_error_arcsec
+from starbench.processing import attitude_error_arcsec, refine_attitude_cov
 from starbench.processing.identification._star_id import (
     GATE_COV_SCALE,
     GATE_FLOOR_PX,
@@ -165,8 +165,15 @@ def test_trail_positions_identify_with_their_ellipses(tycho2, db):
                         sigma_px=sig, ratio_tol=0.01, pattern_tol_px=8.0)
         lim = BOUND_SIGMAS * _bound_arcsec(truth, cov[:len(truth)]) + 10.0
         assert ell.status == "solved", ell.info
-        e = attitude_error_arcsec(ell.matrix, m)["total_arcsec"]
+        # the attitude as eval identify takes it: Wahba's over the stars used, refined with
+        # their covariances (refine_attitude_cov), against the bound of all stars
+        k = ell.detection_index[ell.used]
+        a, _ = refine_attitude_cov(ell.matrix, xy[k], cov[k], db.star_xyz[ell.star_index[
+            ell.used]], focal_length_px=F_PX, principal_point_px=((W_PX - 1) / 2,
+                                                                   (H_PX - 1) / 2))
+        e = attitude_error_arcsec(a, m)["total_arcsec"]
         assert e < lim, (e, lim)
+        assert not np.any(ell.detection_index >= len(truth))  # no false one identified
         assert ell.false_match_probability < 1e-6
         ok_ell += 1
         if circ.status == "solved" and attitude_error_arcsec(circ.matrix, m)[
@@ -202,3 +209,42 @@ def test_cov_px_shape_is_checked(db):
     with pytest.raises(ValueError, match="cov_px must have one 2 x 2 covariance"):
         identify(np.zeros((3, 2)), np.ones(3), db, width_px=W_PX, height_px=H_PX,
                  focal_length_px=F_PX, cov_px=np.zeros((2, 2, 2)))
+
+
+def test_neighbour_pull_matches_a_least_squares_fit():
+    """The pull of an unmodelled neighbour on a one-Gaussian fit, against scipy's
+    least_squares fitting that Gaussian (position, flux, background free) to the pair
+    sampled finely (0.1 px: the continuous image the formula is for): r = 0.02 and 0.05,
+    d = 1 .. 4 sigma."""
+    from types import SimpleNamespace
+
+    from scipy.optimize import least_squares
+
+    from starbench.processing.identification._star_id import neighbour_pull_px
+
+    s = 1.2  # PSF sigma, px
+    f = 3000.0  # focal length, px
+    g = np.arange(-8, 8, 0.1)
+    xx, yy = np.meshgrid(g, g)
+
+    def gauss(x0, y0):
+        return np.exp(-((xx - x0) ** 2 + (yy - y0) ** 2) / (2 * s * s))
+
+    for r in (0.02, 0.05):
+        for d in (1.0, 2.0, 3.0, 4.0):
+            img = gauss(0.0, 0.0) + r * gauss(d, 0.0)
+            fit = least_squares(lambda p, img=img: (p[2] * gauss(p[0], p[1]) + p[3] - img)
+                                .ravel(), [0.0, 0.0, 1.0, 0.0])
+            # two catalogue stars d px apart at focal length f, r in flux (V magnitudes)
+            ang = d / f
+            xyz = np.array([[0.0, 0.0, 1.0], [math.sin(ang), 0.0, math.cos(ang)]])
+            db = SimpleNamespace(star_xyz=xyz, star_v_mag=np.array([3.0, 3.0 - 2.5 *
+                                                                    math.log10(r)]))
+            pull = neighbour_pull_px(db, [0], f, s)[0]
+            assert pull == pytest.approx(fit.x[0], rel=0.1, abs=2e-4), (r, d)
+            assert abs(fit.x[1]) < 1e-6  # along the separation only
+    # no neighbour within 6 sigma: no pull
+    far = SimpleNamespace(star_xyz=np.array([[0.0, 0.0, 1.0], [math.sin(8 * s / f), 0.0,
+                                                              math.cos(8 * s / f)]]),
+                          star_v_mag=np.array([3.0, 3.0]))
+    assert neighbour_pull_px(far, [0], f, s)[0] == 0.0

@@ -24,6 +24,16 @@ Conference, 2017), written here from that description:
 6. the attitude is refined from all matched stars (weighted Wahba, and the focal length by
    least squares when the field of view was uncertain), matching again with the refined one.
 
+With error ellipses (``cov_px``: each detection's position covariance, e.g. the trail
+fit's, ~0.1 px across a trail and several px along it) a detection matches a star inside its
+own gate, the ellipse of :func:`match_gates`, in place of the ``match_radius_px`` circle; the
+verification charges each detection its own gate's area (``p_i = n_projected a_i / (W H)``,
+the Poisson-binomial tail :func:`poisson_binomial_sf`); a pattern's attitude is refined from
+its four stars' covariances before it is verified; when no pattern verifies, the patterns
+are tried once more with every ratio bin within ``ratio_tol`` and all 24 star orders
+(:func:`_lost_in_space`); the verified attitude is polished (:func:`_polish`) and the
+attitude solved from the identified stars within :data:`ATTITUDE_RADIUS_PX`.
+
 Tracking (``prior=`` a previous attitude, the angular rate and the time step) predicts the
 attitude ``A(t + dt) = R(-omega dt) A(t)`` (the sensor-frame rate convention of
 :func:`starbench.scenes.attitude_at`), matches detections to the projected catalogue within
@@ -77,6 +87,14 @@ GATE_FLOOR_PX = 0.3
 #: a verified attitude from error ellipses is polished with the gates this much wider
 #: (:func:`_polish`)
 POLISH_WIDEN = 3.0
+#: Gauss-Newton steps of the covariance-weighted attitude (from Wahba's or a pattern's)
+COV_GN_STEPS = 3
+#: with error ellipses the attitude is solved from the identified stars within this of their
+#: catalogue positions (px): the trail fit's faint trails err along the track beyond their
+#: stated covariance (at 20 deg/s, SNR < 8: median |error| / sigma 1.1-1.4, against 0.67
+#: for a normal), and with them in the attitude RMS over its bound rose from 0.94 to 1.22
+#: at 10 deg/s about x (50 frames)
+ATTITUDE_RADIUS_PX = 3.0
 #: catalogue neighbours closer than this (px) blend with a star (PSF sigma 1 px: ~4 sigma)
 BLEND_PX = 4.0
 #: a refitted centroid more than this from the detection's is a failed fit (px)
@@ -444,7 +462,8 @@ def _refine(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx, fit_focal,
     """Re-match all detections, weighted Wahba (and focal length); two passes."""
     rows = stars = dist = None
     sol = None
-    for _ in range(2):
+    # with error ellipses one pass: identify polishes the attitude after (_polish)
+    for _ in range(1 if fr.gate_inv is not None else 2):
         rows, stars, dist, nproj = _match(fr, db, matrix, f_px, parity, radius_px, det_idx)
         if rows.size < 3:
             break
@@ -455,7 +474,7 @@ def _refine(fr: _Frame, db, matrix, f_px, parity, radius_px, det_idx, fit_focal,
         try:
             if fr.gate_inv is not None:
                 sol, _ = cov_solve(fr, rows, db.star_xyz[stars], f_px, parity,
-                                   np.ones(rows.size, bool))
+                                   np.ones(rows.size, bool), start=matrix)
             else:
                 sol = solve_attitude(b, db.star_xyz[stars], weights=w)
         except (ValueError, np.linalg.LinAlgError):
@@ -471,8 +490,9 @@ def _solution(body, ref, matrix, weights) -> AttitudeSolution:
     w = np.full(len(b), 1.0 / len(b)) if weights is None else np.asarray(weights, float)
     w = w / w.sum()
     pred = ref @ matrix.T
-    ang = np.arctan2(np.linalg.norm(np.cross(b, pred), axis=1), np.sum(b * pred, axis=1))
-    loss = 0.5 * float(np.sum(w * np.sum((b - pred) ** 2, axis=1)))
+    chord2 = np.sum((b - pred) ** 2, axis=1)
+    ang = 2.0 * np.arcsin(np.minimum(0.5 * np.sqrt(chord2), 1.0))  # unit vectors' angle
+    loss = 0.5 * float(np.sum(w * chord2))
     return AttitudeSolution(matrix=matrix, loss=loss, rms_residual_arcsec=float(
         np.sqrt(np.sum(w * ang ** 2))) * 180.0 / math.pi * 3600.0, n_stars=len(b))
 
@@ -495,7 +515,7 @@ def _polish(fr: _Frame, db, matrix, f_px, parity, info) -> np.ndarray:
             if rows.size < 3:
                 return matrix
             a = cov_solve(fr, rows, db.star_xyz[stars], f_px, parity,
-                          np.ones(rows.size, bool))[0].matrix
+                          np.ones(rows.size, bool), start=a)[0].matrix
     except (ValueError, np.linalg.LinAlgError):
         return matrix
     n1 = _match(fr, db, a, f_px, parity, 0.0, det_idx)[0].size
@@ -514,17 +534,47 @@ def _plane(fr: _Frame, rows, parity):
     return uv, c
 
 
+def _cov_gn(matrix, uv, cinv, ref, f_px, steps: int = COV_GN_STEPS) -> np.ndarray:
+    """Gauss-Newton on ``sum r_i^T C_i^-1 r_i`` over the small rotation (the model of
+    :func:`~starbench.processing.refine_attitude_cov`, written out here for the pinhole plane
+    of principal point 0 without its scipy rotations: it runs for every pattern candidate).
+    A rotation phi turns a star's direction b to ``b + b x phi``; ``d p / d phi = (d p /
+    d b) [b]_x``; the update is ``A <- R(-phi) A`` (Rodrigues)."""
+    a = np.asarray(matrix, float)
+    f = float(f_px)
+    for _ in range(int(steps)):
+        b = ref @ a.T
+        bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
+        r = uv - f * b[:, :2] / bz[:, None]
+        # [b]_x rows: (0, -bz, by), (bz, 0, -bx), (-by, bx, 0)
+        s0 = np.stack([np.zeros_like(bz), -bz, by], -1)
+        s1 = np.stack([bz, np.zeros_like(bz), -bx], -1)
+        s2 = np.stack([-by, bx, np.zeros_like(bz)], -1)
+        j0 = (f / bz)[:, None] * s0 - (f * bx / bz ** 2)[:, None] * s2
+        j1 = (f / bz)[:, None] * s1 - (f * by / bz ** 2)[:, None] * s2
+        # J^T C^-1 with J = [j0; j1] (n, 2, 3)
+        t0 = cinv[:, 0, 0, None] * j0 + cinv[:, 0, 1, None] * j1
+        t1 = cinv[:, 1, 0, None] * j0 + cinv[:, 1, 1, None] * j1
+        h = t0.T @ j0 + t1.T @ j1
+        g = t0.T @ r[:, 0] + t1.T @ r[:, 1]
+        phi = np.linalg.solve(h, g)
+        th = math.sqrt(float(phi @ phi))
+        if th < 1e-12:
+            break
+        k = -phi / th
+        kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        a = (np.eye(3) + math.sin(th) * kx + (1.0 - math.cos(th)) * (kx @ kx)) @ a
+    return a
+
+
 def _cov_refine(fr: _Frame, rows, ref, matrix, f_px, parity) -> np.ndarray:
     """``matrix`` refined by the detections ``rows``' full widened covariances (no outlier
     test: :func:`cov_solve` for that)."""
-    from ..attitude._attitude_cov import refine_attitude_cov
-
     uv, c = _plane(fr, rows, parity)
-    return refine_attitude_cov(matrix, uv, c, ref, focal_length_px=f_px,
-                               principal_point_px=(0.0, 0.0))[0]
+    return _cov_gn(matrix, uv, np.linalg.inv(c), ref, f_px)
 
 
-def cov_solve(fr: _Frame, rows, ref, f_px, parity, used, *,
+def cov_solve(fr: _Frame, rows, ref, f_px, parity, used, *, start=None,
               reject_sigma: float = REJECT_SIGMA, max_passes: int = 12):
     """The attitude from detections with error ellipses: weighted Wahba as the start, then
     the maximum-likelihood refinement with each star's full widened covariance
@@ -546,6 +596,8 @@ def cov_solve(fr: _Frame, rows, ref, f_px, parity, used, *,
     parity : {1, -1}
     used : ndarray of bool (n,)
         The stars solved with at first.
+    start : ndarray (3, 3), optional
+        The attitude to start from (one that matched these stars); default Wahba's.
     reject_sigma : float
         Rejection threshold (Mahalanobis, in each star's own widened sigma).
     max_passes : int
@@ -556,8 +608,6 @@ def cov_solve(fr: _Frame, rows, ref, f_px, parity, used, *,
     solution : AttitudeSolution
     used : ndarray of bool (n,)
     """
-    from ..attitude._attitude_cov import refine_attitude_cov
-
     rows = np.asarray(rows)
     used = np.asarray(used, bool).copy()
     n_min = int(math.ceil(0.5 * used.sum()))
@@ -565,10 +615,10 @@ def cov_solve(fr: _Frame, rows, ref, f_px, parity, used, *,
     cinv = np.linalg.inv(c)
     body = fr.body(f_px, parity, rows)
     w_iso = 2.0 / (c[:, 0, 0] + c[:, 1, 1])
-    matrix = solve_attitude(body[used], ref[used], weights=w_iso[used]).matrix
+    matrix = (solve_attitude(body[used], ref[used], weights=w_iso[used]).matrix
+              if start is None else np.asarray(start, float))
     for _ in range(max_passes):
-        matrix, _ = refine_attitude_cov(matrix, uv[used], c[used], ref[used],
-                                        focal_length_px=f_px, principal_point_px=(0.0, 0.0))
+        matrix = _cov_gn(matrix, uv[used], cinv[used], ref[used], f_px)
         v = ref @ matrix.T
         with np.errstate(divide="ignore", invalid="ignore"):
             r = uv - f_px * v[:, :2] / v[:, 2:3]
@@ -815,7 +865,8 @@ def identify(xy_px, flux, database, *, width_px: int, height_px: int, focal_leng
     cov_px : array_like (n, 2, 2), optional
         Each detection's position covariance (px^2, e.g. the trail fit's): detections are
         then matched within their error ellipses (:func:`match_gates`) in place of the
-        ``match_radius_px`` circle, and the verification charges each its own gate's area.
+        ``match_radius_px`` circle, and the verification charges each its own gate's area
+        (module notes).
 
     Returns
     -------
@@ -901,13 +952,16 @@ def identify(xy_px, flux, database, *, width_px: int, height_px: int, focal_leng
     if used.sum() < 3:
         used[:] = True
     w = weights_fn(rows)
-    sol, used = robust_solve(b, database.star_xyz[stars], w, used, f_fin)
     if fr.gate_inv is not None:
-        try:
-            sol, used = cov_solve(fr, rows, database.star_xyz[stars], f_fin, par, ~blend
-                                  if (~blend).sum() >= 3 else np.ones(rows.size, bool))
-        except (ValueError, np.linalg.LinAlgError):
-            pass
+        # error ellipses: the attitude from the identified stars within ATTITUDE_RADIUS_PX
+        # of their catalogue positions under the verified (polished) attitude; the others
+        # stay identified
+        v = database.star_xyz[stars] @ matrix.T
+        px, py = _project(v, fr.cx, fr.cy, f_fin, fr.aspect, par)
+        near = np.hypot(fr.xy[rows, 0] - px, fr.xy[rows, 1] - py) <= ATTITUDE_RADIUS_PX
+        if (used & near).sum() >= 3:
+            used = used & near
+    sol, used = robust_solve(b, database.star_xyz[stars], w, used, f_fin)
     matrix = sol.matrix
     pred = database.star_xyz[stars] @ matrix.T
     resid = np.degrees(np.arctan2(np.linalg.norm(np.cross(b, pred), axis=1),
