@@ -77,6 +77,7 @@ def bench_trail(*, omegas=(10.0, 20.0), axes=("x", "z"), repeats: int = 5,
 
     from starbench.eval._frame import make_frame
     from starbench.eval._identify import (
+        cov_px,
         covariance_attitude,
         db_for_scene,
         id_options,
@@ -120,7 +121,7 @@ def bench_trail(*, omegas=(10.0, 20.0), axes=("x", "z"), repeats: int = 5,
                 idn = identify(xy, det["flux"].to_numpy(float), db, width_px=s.width_px,
                                height_px=s.height_px, focal_length_px=s.focal_length_px,
                                sigma_px=det["sigma_px"].to_numpy(float),
-                               **id_options("trail_fit"))
+                               cov_px=cov_px(det, "trail_fit"), **id_options("trail_fit"))
                 if idn.status == "solved":
                     idn = covariance_attitude(idn, det, xy, db, s.width_px, s.height_px)
                 return idn
