@@ -89,6 +89,8 @@ GATE_FLOOR_PX = 0.3
 POLISH_WIDEN = 3.0
 #: Gauss-Newton steps of the covariance-weighted attitude (from Wahba's or a pattern's)
 COV_GN_STEPS = 3
+#: the wide pattern pass looks a quad up within this many sigmas of its ratios
+WIDE_RATIO_SIGMAS = 3.0
 #: with error ellipses the attitude is solved from the identified stars within this of their
 #: catalogue positions (px): the trail fit's faint trails err along the track beyond their
 #: stated covariance (at 20 deg/s, SNR < 8: median |error| / sigma 1.1-1.4, against 0.67
@@ -672,6 +674,26 @@ def _lost_in_space(fr, db, *, n_pattern, info, **kw):
     return None
 
 
+def _ratio_tol(fr: _Frame, quads, edges, ratio_tol: float) -> np.ndarray:
+    """Per quad, :data:`WIDE_RATIO_SIGMAS` x the largest standard deviation of its five
+    edge ratios (``e_k / e_max``: ``var = (var e_k + r_k^2 var e_max) / e_max^2``, each
+    edge's length variance ``n^T (C_i + C_j) n`` along it from the widened covariances),
+    at most ``ratio_tol``."""
+    uv = np.column_stack([fr.xy[:, 0] - fr.cx, fr.aspect * (fr.xy[:, 1] - fr.cy)])
+    a, b = quads[:, _EDGE_PAIRS[:, 0]], quads[:, _EDGE_PAIRS[:, 1]]  # (q, 6)
+    d = uv[b] - uv[a]
+    length = np.maximum(np.hypot(d[..., 0], d[..., 1]), 1e-9)
+    nv = d / length[..., None]
+    c = fr.plane_cov[a] + fr.plane_cov[b]  # (q, 6, 2, 2)
+    var = np.einsum("qei,qeij,qej->qe", nv, c, nv)
+    order = np.argsort(edges, axis=1)
+    length = np.take_along_axis(length, order, axis=1)
+    var = np.take_along_axis(var, order, axis=1)
+    r = length[:, :5] / length[:, 5:6]
+    sd = np.sqrt(var[:, :5] + r ** 2 * var[:, 5:6]) / length[:, 5:6]
+    return np.minimum(WIDE_RATIO_SIGMAS * np.max(sd, axis=1), float(ratio_tol))
+
+
 def _lis_pass(fr, db, combos, *, fov_err, ratio_tol, pattern_tol_px, n_verify,
               radius_px, p_false, max_verify, parities, fit_focal, weights_fn, info,
               wide=False):
@@ -692,23 +714,31 @@ def _lis_pass(fr, db, combos, *, fov_err, ratio_tol, pattern_tol_px, n_verify,
     ok = np.zeros(len(combos), bool)
     for s_k, e_k in zip(sizes, seps, strict=True):
         ok |= (largest * lo_s <= s_k * 1.0001) & (srt[:, 0] * hi_s >= e_k * 0.97)
+    if wide:  # each quad's own ratio tolerance from its stars' ellipses
+        tol_q = _ratio_tol(fr, quads, edges, ratio_tol)
+        ok &= tol_q > 0.5 * RATIO_BIN  # the others' bins were all looked up already
+        tol_q = tol_q[ok]
     combos, quads, srt, largest = combos[ok], quads[ok], srt[ok], largest[ok]
     if len(combos) == 0:
         return None
     ratios = srt[:, :5] / largest[:, None]
-    if wide:  # every bin within ratio_tol: floor((r - tol) / bin) .. floor((r + tol) / bin)
-        base = np.floor((ratios - ratio_tol) / RATIO_BIN).astype(np.int64)
-        top_bin = np.floor((ratios + ratio_tol) / RATIO_BIN).astype(np.int64)
+    if wide:  # every bin within tol_q: floor((r - tol) / bin) .. floor((r + tol) / bin)
+        base = np.floor((ratios - tol_q[:, None]) / RATIO_BIN).astype(np.int64)
+        top_bin = np.floor((ratios + tol_q[:, None]) / RATIO_BIN).astype(np.int64)
         offs = np.array(np.meshgrid(*[[0, 1, 2]] * 5, indexing="ij")).reshape(5, -1).T
         bins = base[:, None, :] + offs[None, :, :]
-        keys = key_of_bins(bins)  # (q, 243)
-        keys[np.any(bins > top_bin[:, None, :], axis=2)] = -1  # no pattern has key -1
+        live = np.flatnonzero(~np.any(bins > top_bin[:, None, :], axis=2).ravel())
+        keys = key_of_bins(bins).ravel()[live]  # the (quad, bin set)s within tolerance
+        srt_k = np.argsort(keys, kind="stable")  # sorted needles: a cache-friendly search
+        qi, pi = db.lookup(keys[srt_k])
+        qi = live[srt_k[qi]] // offs.shape[0]
     else:
         base = np.floor(ratios / RATIO_BIN - 0.5).astype(np.int64)
         offs = np.array(np.meshgrid(*[[0, 1]] * 5, indexing="ij")).reshape(5, -1).T
-        keys = key_of_bins(base[:, None, :] + offs[None, :, :])  # (q, 32)
-    qi, pi = db.lookup(keys)
-    qi = qi // offs.shape[0]
+        keys = key_of_bins(base[:, None, :] + offs[None, :, :]).ravel()  # (q * 32)
+        srt_k = np.argsort(keys, kind="stable")
+        qi, pi = db.lookup(keys[srt_k])
+        qi = srt_k[qi] // offs.shape[0]
     info["queries"] = info.get("queries", 0) + int(len(combos))
     info["hash_hits"] = info.get("hash_hits", 0) + int(qi.size)
     if qi.size == 0:
