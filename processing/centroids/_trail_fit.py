@@ -413,16 +413,36 @@ def trail_track(camera, x_ref, y_ref, t_ref_s, omega_rad_s, times_s):
     """
     xr = np.atleast_1d(np.asarray(x_ref, float))
     yr = np.atleast_1d(np.asarray(y_ref, float))
-    v = camera.unproject(xr, yr)                                     # (k, 3)
-    w = np.broadcast_to(np.asarray(omega_rad_s, float), v.shape)
-    mag = np.linalg.norm(w, axis=1)
-    a = np.where(mag[:, None] > 0, w / np.where(mag > 0, mag, 1.0)[:, None], [0.0, 0.0, 1.0])
-    th = -mag[:, None] * (np.asarray(times_s, float)[None, :] - float(t_ref_s))   # (k, n)
-    c, s = np.cos(th)[..., None], np.sin(th)[..., None]
-    axv = np.cross(a, v)[:, None, :]
-    adv = (a * np.sum(a * v, axis=1)[:, None])[:, None, :]
-    vt = v[:, None, :] * c + axv * s + adv * (1.0 - c)
-    return camera.project(vt)
+    v = np.ascontiguousarray(camera.unproject(xr, yr).reshape(-1, 3))     # (k, 3)
+    w = np.ascontiguousarray(np.broadcast_to(np.asarray(omega_rad_s, float), v.shape))
+    t = np.ascontiguousarray(np.asarray(times_s, float).reshape(-1))
+    return camera.project(_rotate_tracks(v, w, t, float(t_ref_s)))
+
+
+@numba.njit(cache=True, nogil=True)
+def _rotate_tracks(v, w, times, t_ref):  # pragma: no cover
+    """``v(t) = R(-|w| (t - t_ref), w / |w|) v`` (Rodrigues) for each of the k directions
+    ``v`` (k, 3) and rates ``w`` (k, 3) at the n instants: (k, n, 3). One compiled loop in
+    place of numpy's per-call overhead on these small arrays (:func:`trail_track`)."""
+    k = v.shape[0]
+    n = times.size
+    out = np.empty((k, n, 3))
+    for i in range(k):
+        mag = math.sqrt(w[i, 0] ** 2 + w[i, 1] ** 2 + w[i, 2] ** 2)
+        if mag > 0:
+            ax, ay, az = w[i, 0] / mag, w[i, 1] / mag, w[i, 2] / mag
+        else:
+            ax, ay, az = 0.0, 0.0, 1.0
+        vx, vy, vz = v[i, 0], v[i, 1], v[i, 2]
+        cx, cy, cz = ay * vz - az * vy, az * vx - ax * vz, ax * vy - ay * vx   # a x v
+        d = ax * vx + ay * vy + az * vz
+        for j in range(n):
+            th = -mag * (times[j] - t_ref)
+            c, s = math.cos(th), math.sin(th)
+            out[i, j, 0] = vx * c + cx * s + ax * d * (1.0 - c)
+            out[i, j, 1] = vy * c + cy * s + ay * d * (1.0 - c)
+            out[i, j, 2] = vz * c + cz * s + az * d * (1.0 - c)
+    return out
 
 
 class _Star:
@@ -449,15 +469,25 @@ def _samples(camera, blur, st: _Star, omega, psf_sigma_px):
         m = ROLLING_MARGIN_ROWS * blur.line_time_s * max(psf_sigma_px, 1.0)
         span = blur.line_time_s * (blur.height_px - 1) + T
         lo, hi = max(lo - m, 0.0), min(hi + m, span)
-    xe, ye = trail_track(camera, st.x, st.y, st.t_ref, omega,
-                         np.array([st.t_first, st.t_ref, st.t_first + st.dur]))
-    st.length = float(np.sum(np.hypot(np.diff(xe[0]), np.diff(ye[0]))))
+    ends = np.array([st.t_first, st.t_ref, st.t_first + st.dur])
+    # one track call for the window's ends and the samples, guessing the star's previous
+    # number of samples (the usual case); redrawn when its length asks for another
+    prev = getattr(st, "times", None)
+    n0 = prev.size if prev is not None else 0
+    times = lo + (np.arange(n0) + 0.5) / max(n0, 1) * (hi - lo)
+    x, y = trail_track(camera, st.x, st.y, st.t_ref, omega, np.concatenate([ends, times]))
+    st.length = float(math.hypot(x[0, 1] - x[0, 0], y[0, 1] - y[0, 0])
+                      + math.hypot(x[0, 2] - x[0, 1], y[0, 2] - y[0, 1]))
     if not math.isfinite(st.length):
         st.length = 0.0
     n = max(2, math.ceil(1.02 * st.length * (hi - lo) / max(st.dur, 1e-300)
                          / (TIME_STEP_SIGMA * psf_sigma_px)))
-    st.times = lo + (np.arange(n) + 0.5) / n * (hi - lo)
     st.weights = np.full(n, (hi - lo) / n / T)
+    if n == n0:
+        st.times = times
+        st.dx, st.dy = x[0, 3:] - st.x, y[0, 3:] - st.y
+        return
+    st.times = lo + (np.arange(n) + 0.5) / n * (hi - lo)
     x, y = trail_track(camera, st.x, st.y, st.t_ref, omega, st.times)
     st.dx, st.dy = x[0] - st.x, y[0] - st.y
 
@@ -533,8 +563,11 @@ class _Group:
         self.gates = [None if blur.line_time_s <= 0 else
                       np.ascontiguousarray(_gate(blur, self.rows, stars[i].times), np.float64)
                       for i in idx]
-        self.data = image[y0:y1 + 1, x0:x1 + 1].astype(np.float64).ravel()[self.mask]
-        self.var_bg = var_bg[y0:y1 + 1, x0:x1 + 1].astype(np.float64).ravel()[self.mask]
+        self.mask_box = mask
+        self.data_box = np.ascontiguousarray(image[y0:y1 + 1, x0:x1 + 1], np.float64)
+        self.var_box = np.ascontiguousarray(var_bg[y0:y1 + 1, x0:x1 + 1], np.float64)
+        self.data = self.data_box.ravel()[self.mask]
+        self.var_bg = self.var_box.ravel()[self.mask]
         self.background = float(np.median(self.data))
 
 
@@ -578,45 +611,146 @@ def _sd(group, models, fluxes, noise):
     return np.sqrt(np.maximum(var, 1e-12))
 
 
-def _group_eval(group: _Group, stars, blur, psf_sigma_px, q, k):
-    """Model mu (m,) and Jacobian (m, 3k + 1) of the group at parameters q, tracks held."""
-    models = _models(group, stars, blur, psf_sigma_px, xy=q[:-1].reshape(k, 3)[:, :2])
-    m = group.data.size
-    jac = np.empty((m, 3 * k + 1))
-    mu = np.full(m, q[-1])
-    for j, (g, dg) in enumerate(models):
-        f = q[3 * j + 2]
-        mu += f * g
-        jac[:, 3 * j], jac[:, 3 * j + 1], jac[:, 3 * j + 2] = f * dg[0], f * dg[1], g
-    jac[:, -1] = 1.0
-    return mu, jac, models
+@numba.njit(cache=True, nogil=True)
+def _group_models(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g, tab_d,
+                  tab_u0, tab_inv):  # pragma: no cover
+    """The unit-flux models of a group's k stars at the parameters ``q`` (x_j, y_j, F_j ...,
+    B), each track shape held (``dxs``, ``dys``, ``wts`` of star j at ``off[j]:off[j+1]``;
+    ``gates`` (h, sum n_j) as :func:`_shift_kernel`'s): (k, 3, h, w) of g, dg/dx, dg/dy."""
+    k = off.size - 1
+    out = np.zeros((k, 3, h, w))
+    m = int(math.ceil(reach))
+    gx = np.empty(2 * m + 2)
+    dx = np.empty(2 * m + 2)
+    gy = np.empty(2 * m + 2)
+    dy = np.empty(2 * m + 2)
+    for j in range(k):
+        xj = q[3 * j] - col0
+        yj = q[3 * j + 1] - row0
+        for t in range(off[j], off[j + 1]):
+            x = xj + dxs[t]
+            y = yj + dys[t]
+            c0, c1, r0, r1 = _sample_box(x, y, h, w, reach, m)
+            if c1 < c0 or r1 < r0:
+                continue
+            _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
+            _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
+            wt = wts[t]
+            for r in range(r0, r1 + 1):
+                gf = gates[r, t] if gated else 1.0
+                if gf == 0.0:
+                    continue
+                a = wt * gf * gy[r - r0]
+                b = wt * gf * dy[r - r0]
+                for c in range(c0, c1 + 1):
+                    vx = gx[c - c0]
+                    out[j, 0, r, c] += a * vx
+                    out[j, 1, r, c] += a * dx[c - c0]
+                    out[j, 2, r, c] += b * vx
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _group_normal(models, q, data, isd):  # pragma: no cover
+    """chi^2, the Gauss-Newton matrix ``J^T J`` and ``J^T r`` of the whitened residual
+    ``r = (data - mu) isd`` (``mu = sum_j F_j g_j + B``; ``isd`` the pixels' inverse sigma,
+    0 outside the group's mask) over the parameters (x_j, y_j, F_j ..., B): the normal
+    equations of :func:`_fit_group` in one pass over the box, the Jacobian never stored."""
+    k = models.shape[0]
+    h, w = data.shape
+    p = 3 * k + 1
+    a = np.zeros((p, p))
+    gv = np.zeros(p)
+    jv = np.empty(p)
+    cost = 0.0
+    bkg = q[p - 1]
+    for r in range(h):
+        for c in range(w):
+            s = isd[r, c]
+            if s == 0.0:
+                continue
+            mu = bkg
+            for j in range(k):
+                mu += q[3 * j + 2] * models[j, 0, r, c]
+            res = (data[r, c] - mu) * s
+            cost += res * res
+            for j in range(k):
+                f = q[3 * j + 2] * s
+                jv[3 * j] = f * models[j, 1, r, c]
+                jv[3 * j + 1] = f * models[j, 2, r, c]
+                jv[3 * j + 2] = s * models[j, 0, r, c]
+            jv[p - 1] = s
+            for u in range(p):
+                ju = jv[u]
+                if ju == 0.0:
+                    continue
+                gv[u] += ju * res
+                for v in range(u, p):
+                    a[u, v] += ju * jv[v]
+    for u in range(p):
+        for v in range(u):
+            a[u, v] = a[v, u]
+    return cost, a, gv
+
+
+class _GroupTracks:
+    """The held track shapes of a group's stars, concatenated for :func:`_group_models`."""
+
+    def __init__(self, group: _Group, stars, psf_sigma_px):
+        sts = [stars[i] for i in group.idx]
+        self.dxs = np.ascontiguousarray(np.concatenate([st.dx for st in sts]), np.float64)
+        self.dys = np.ascontiguousarray(np.concatenate([st.dy for st in sts]), np.float64)
+        self.wts = np.ascontiguousarray(np.concatenate([st.weights for st in sts]),
+                                        np.float64)
+        self.off = np.concatenate([[0], np.cumsum([st.dx.size for st in sts])]).astype(
+            np.int64)
+        self.gated = group.gates[0] is not None
+        self.gates = (np.ascontiguousarray(np.concatenate(group.gates, axis=1), np.float64)
+                      if self.gated else _NO_GATE)
+        self.row0, self.col0 = int(group.rows[0]), int(group.cols[0])
+        self.h, self.w = group.rows.size, group.cols.size
+        self.reach = WINDOW_SIGMAS * float(psf_sigma_px) + 1.0
+        self.tables = _profile_table(psf_sigma_px)
+
+    def models(self, q):
+        """(k, 3, h, w): each star's g, dg/dx, dg/dy at ``q``."""
+        gt, dt, u0, inv = self.tables
+        return _group_models(q, self.dxs, self.dys, self.wts, self.off, self.gates,
+                             self.gated, self.row0, self.col0, self.h, self.w, self.reach,
+                             gt, dt, u0, inv)
 
 
 def _fit_group(group: _Group, stars, blur, psf_sigma_px, gain):
     """Maximum likelihood of the group's (x_i, y_i, F_i ..., B), tracks held (module notes):
     Levenberg-Marquardt on the normal equations (Marquardt's diagonal scaling), the pixel
-    variances those of the pass's starting point; returns
-    (params, converged)."""
+    variances those of the pass's starting point; returns (params, converged, J^T J at
+    the params). The model and the normal equations come from :func:`_group_models` and
+    :func:`_group_normal` on the group's box (its mask as zero weights)."""
     k = len(group.idx)
     q = np.empty(3 * k + 1)
     for j, i in enumerate(group.idx):
         q[3 * j:3 * j + 3] = stars[i].x, stars[i].y, stars[i].flux
     q[-1] = group.background
-    mu, jac, models = _group_eval(group, stars, blur, psf_sigma_px, q, k)
+    tracks = _GroupTracks(group, stars, psf_sigma_px)
+    models = tracks.models(q)
     # the pixel variances at the pass's start (the previous pass's estimate): fixed within
-    # the pass, so that each pass is one weighted least squares
-    sd = _sd(group, models, q[2:-1:3], gain)
+    # the pass, so that each pass is one weighted least squares (:func:`_sd`)
+    var = group.var_box.copy()
+    gn, prnu = gain
+    if gn or prnu:
+        sig = np.maximum(np.tensordot(q[2:-1:3], models[:, 0], axes=1), 0.0)
+        if gn:
+            var += sig / gn
+        if prnu:
+            var += (prnu * sig) ** 2
+    isd = np.where(group.mask_box, 1.0 / np.sqrt(np.maximum(var, 1e-12)), 0.0)
+    cost, a, gv = _group_normal(models, q, group.data_box, isd)
     lam = 1e-3
     done = False
     evals = 0
     for _ in range(MAX_ITERATIONS):
         if evals >= MAX_EVALUATIONS:
             break
-        r = (group.data - mu) / sd
-        jw = jac / sd[:, None]
-        a = jw.T @ jw
-        gv = jw.T @ r
-        cost = float(r @ r)
         dia = np.maximum(np.diag(a), 1e-30)
         for _ in range(8):
             try:
@@ -631,11 +765,10 @@ def _fit_group(group: _Group, stars, blur, psf_sigma_px, gain):
             # sigma)
             small = (pos < POSITION_TOL_PX and fl < 1e-5) or float(d @ gv) < CHI2_TOL
             qn = q + d
-            mu_n, jac_n, models_n = _group_eval(group, stars, blur, psf_sigma_px, qn, k)
+            cost_n, a_n, gv_n = _group_normal(tracks.models(qn), qn, group.data_box, isd)
             evals += 1
-            rn = (group.data - mu_n) / sd
-            if float(rn @ rn) <= cost:
-                q, mu, jac, models = qn, mu_n, jac_n, models_n
+            if cost_n <= cost:
+                q, cost, a, gv = qn, cost_n, a_n, gv_n
                 lam = max(lam / 3.0, 1e-4)
                 break
             if small:
@@ -647,8 +780,7 @@ def _fit_group(group: _Group, stars, blur, psf_sigma_px, gain):
         if small:
             done = True
             break
-    jw = jac / sd[:, None]
-    return q, done, jw.T @ jw
+    return q, done, a
 
 
 def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init, bkg):
