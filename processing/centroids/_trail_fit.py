@@ -568,7 +568,18 @@ class _Group:
         self.var_box = np.ascontiguousarray(var_bg[y0:y1 + 1, x0:x1 + 1], np.float64)
         self.data = self.data_box.ravel()[self.mask]
         self.var_bg = self.var_box.ravel()[self.mask]
-        self.background = float(np.median(self.data))
+        self._background = None
+
+    @property
+    def background(self) -> float:
+        """The group's background B: the median of its pixels until set."""
+        if self._background is None:
+            self._background = float(np.median(self.data))
+        return self._background
+
+    @background.setter
+    def background(self, value: float):
+        self._background = float(value)
 
 
 def _models(group: _Group, stars, blur, psf_sigma_px, xy=None):
@@ -655,13 +666,15 @@ def _group_normal(models, q, data, isd):  # pragma: no cover
     """chi^2, the Gauss-Newton matrix ``J^T J`` and ``J^T r`` of the whitened residual
     ``r = (data - mu) isd`` (``mu = sum_j F_j g_j + B``; ``isd`` the pixels' inverse sigma,
     0 outside the group's mask) over the parameters (x_j, y_j, F_j ..., B): the normal
-    equations of :func:`_fit_group` in one pass over the box, the Jacobian never stored."""
+    equations of :func:`_fit_group` in one pass over the box, the Jacobian never stored and
+    each pixel's products taken only over the stars whose model reaches it."""
     k = models.shape[0]
     h, w = data.shape
     p = 3 * k + 1
     a = np.zeros((p, p))
     gv = np.zeros(p)
-    jv = np.empty(p)
+    jv = np.zeros(p)
+    act = np.empty(k, np.int64)
     cost = 0.0
     bkg = q[p - 1]
     for r in range(h):
@@ -670,23 +683,33 @@ def _group_normal(models, q, data, isd):  # pragma: no cover
             if s == 0.0:
                 continue
             mu = bkg
+            na = 0
             for j in range(k):
-                mu += q[3 * j + 2] * models[j, 0, r, c]
+                g0 = models[j, 0, r, c]
+                if g0 != 0.0 or models[j, 1, r, c] != 0.0 or models[j, 2, r, c] != 0.0:
+                    act[na] = j
+                    na += 1
+                    mu += q[3 * j + 2] * g0
             res = (data[r, c] - mu) * s
             cost += res * res
-            for j in range(k):
+            gv[p - 1] += s * res
+            a[p - 1, p - 1] += s * s
+            for e in range(na):
+                j = act[e]
                 f = q[3 * j + 2] * s
                 jv[3 * j] = f * models[j, 1, r, c]
                 jv[3 * j + 1] = f * models[j, 2, r, c]
                 jv[3 * j + 2] = s * models[j, 0, r, c]
-            jv[p - 1] = s
-            for u in range(p):
-                ju = jv[u]
-                if ju == 0.0:
-                    continue
-                gv[u] += ju * res
-                for v in range(u, p):
-                    a[u, v] += ju * jv[v]
+            for e in range(na):
+                j = act[e]
+                for u in range(3 * j, 3 * j + 3):
+                    ju = jv[u]
+                    gv[u] += ju * res
+                    a[u, p - 1] += ju * s
+                    for e2 in range(e, na):
+                        j2 = act[e2]
+                        for v in range(max(u, 3 * j2), 3 * j2 + 3):
+                            a[u, v] += ju * jv[v]
     for u in range(p):
         for v in range(u):
             a[u, v] = a[v, u]
@@ -865,14 +888,47 @@ def _screen(members, snr_det, stars, img, var_bg, psf, gain, blur, camera, omega
 
 
 
+def _correlate_same(x, k):
+    """The cross-correlations ``sum_u k[i](u) x[i](p + u)`` of each image ``x[i]`` (h, w)
+    with its odd-sized kernel ``k[i]`` (kernel centred), on the image's own grid (zero
+    outside it): ``scipy.signal.fftconvolve(x[i], k[i][::-1, ::-1], mode="same")``, both
+    pairs through one batched real FFT of the padded size."""
+    import scipy.fft as sfft
+
+    h, w = x.shape[1:]
+    kh, kw = k.shape[1:]
+    sh = (sfft.next_fast_len(h + kh - 1, True), sfft.next_fast_len(w + kw - 1, True))
+    spec = sfft.rfft2(x, s=sh) * sfft.rfft2(k[:, ::-1, ::-1], s=sh)
+    full = sfft.irfft2(spec, s=sh)
+    hy, hx = (kh - 1) // 2, (kw - 1) // 2
+    return full[:, hy:hy + h, hx:hx + w]
+
+
+@numba.njit(cache=True, nogil=True)
+def _near_track(ri, ci, h, w, radius):  # pragma: no cover
+    """(h, w) True within ``radius`` px (Euclidean, pixel centres) of any pixel (ri, ci):
+    ``scipy.ndimage.distance_transform_edt(~on) <= radius`` drawn only around the track."""
+    out = np.zeros((h, w), np.bool_)
+    m = int(math.floor(radius))
+    for t in range(ri.size):
+        for di in range(-m, m + 1):
+            rr = ri[t] + di
+            if rr < 0 or rr >= h:
+                continue
+            for dj in range(-m, m + 1):
+                cc = ci[t] + dj
+                if cc < 0 or cc >= w or out[rr, cc]:
+                    continue
+                if math.sqrt(float(di * di + dj * dj)) <= radius:
+                    out[rr, cc] = True
+    return out
+
+
 def _residual_peaks(members, stars, img, var_bg, psf, gain, blur, background):
     """The strongest residual trail in a fitted group's box (module notes, "Residual
     trails"): the matched filter of the frame minus the group's model at the group's own
     rate, the template the brightest member's track shape; returns (snr, x, y, amplitude)
     of its peak (mid-exposure position, px; amplitude in DN)."""
-    from scipy.ndimage import distance_transform_edt
-    from scipy.signal import fftconvolve
-
     y0, y1, x0, x1 = _union_box([_box(stars[i], psf, img.shape, 0.0) for i in members])
     h, w = y1 - y0 + 1, x1 - x0 + 1
     gt, dt, u0, inv = _profile_table(psf)
@@ -896,20 +952,15 @@ def _residual_peaks(members, stars, img, var_bg, psf, gain, blur, background):
     hx = math.ceil(np.max(np.abs(ref.dx)) + reach)
     k, _, _ = _shift_kernel(hx + ref.dx, hy + ref.dy, ref.weights, _NO_GATE, False, 0, 0,
                             2 * hy + 1, 2 * hx + 1, reach, gt, dt, u0, inv)
-    kf = k[::-1, ::-1]
-    num = fftconvolve(r / var, kf, mode="same")
-    den = fftconvolve(1.0 / var, kf * kf, mode="same")
+    num, den = _correlate_same(np.stack([r / var, 1.0 / var]), np.stack([k, k * k]))
     snr = num / np.sqrt(np.maximum(den, 1e-300))
     # not on a member's own track (within RESIDUAL_EXCLUDE_SIGMAS PSF sigma): there the
     # residual of the member's own light would be taken for a second star
-    on = np.zeros((h, w), bool)
-    for i in members:
-        st = stars[i]
-        ci = np.clip(np.rint(st.x + st.dx - x0).astype(int), 0, w - 1)
-        ri = np.clip(np.rint(st.y + st.dy - y0).astype(int), 0, h - 1)
-        on[ri, ci] = True
-    near = distance_transform_edt(~on) <= RESIDUAL_EXCLUDE_SIGMAS * psf + 0.5
-    snr[near] = -np.inf
+    ci = np.concatenate([np.clip(np.rint(stars[i].x + stars[i].dx - x0).astype(np.int64), 0,
+                                 w - 1) for i in members])
+    ri = np.concatenate([np.clip(np.rint(stars[i].y + stars[i].dy - y0).astype(np.int64), 0,
+                                 h - 1) for i in members])
+    snr[_near_track(ri, ci, h, w, RESIDUAL_EXCLUDE_SIGMAS * psf + 0.5)] = -np.inf
     j = int(np.argmax(snr))
     py, px = divmod(j, w)
     return (float(snr[py, px]), float(x0 + px), float(y0 + py),
