@@ -98,6 +98,7 @@ from .._caches import BoundedCache
 from .._filters import check_image
 from ..restoration._motion_psf import MotionBlur, motion_psf
 from ._detect import DETECTION_COLUMNS, Background, background_mesh, empty_detections
+from ._trail_kernels import maxima_3x3, summed_area
 
 __all__ = ["FALSE_ALARMS_PER_FRAME", "TrailTemplate", "detect_trails", "expected_false_alarms",
            "matched_filter", "position_sigma_px", "threshold_for_false_alarms", "tile_size_px",
@@ -410,9 +411,7 @@ def _quad_peak(z, y, x) -> tuple[float, float]:
 
 def _sat(a) -> np.ndarray:
     """Summed-area table of ``a`` with a leading row and column of zeros (float64)."""
-    out = np.zeros((a.shape[0] + 1, a.shape[1] + 1))
-    np.cumsum(np.cumsum(a, axis=0, dtype=np.float64), axis=1, out=out[1:, 1:])
-    return out
+    return summed_area(np.ascontiguousarray(a))
 
 
 def _rect_sums(sat, r0, r1, c0, c1):
@@ -776,23 +775,18 @@ _YY, _XX = (g.ravel() for g in np.mgrid[-1:2, -1:2])
 _QUAD_PINV = np.linalg.pinv(np.column_stack([np.ones(9), _XX, _YY, _XX**2, _XX * _YY, _YY**2]))
 
 
+_NO_MASK = np.zeros((1, 1), bool)
+
+
 def _local_maxima(zmap, lo: float, mask=None):
     """3x3 local maxima of ``zmap`` above ``lo`` whose neighbourhood is all tested, refined
     by the least-squares quadratic: (row, col, y, x, peak value), the value never below the
     pixel's own (between pixel centres, where the continuous field's maximum lies)."""
-    h, w = zmap.shape
-    zf = np.where(np.isfinite(zmap), zmap, -np.inf).astype(np.float32)
-    zp = np.pad(zf, 1, constant_values=-np.inf)
-    cand = np.flatnonzero((zf > lo) if mask is None else ((zf > lo) & mask))
-    cy, cx = np.divmod(cand, w)
-    nb = np.stack([zp[cy + 1 + dy, cx + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)],
-                  axis=1).reshape(-1, 9)  # (n, 9), row-major as _YY, _XX
-    centre = nb[:, 4]
-    is_max = np.all(centre[:, None] >= nb, axis=1) & np.all(np.isfinite(nb), axis=1)
-    # ties on a plateau: keep the first in row-major order
-    earlier = np.arange(9) < 4
-    is_max &= ~np.any((nb == centre[:, None]) & earlier[None, :], axis=1)
-    cy, cx, nb = cy[is_max], cx[is_max], nb[is_max].astype(np.float64)
+    # (n, 9) neighbourhoods, row-major as _YY, _XX; ties on a plateau: the first pixel
+    zf = np.ascontiguousarray(zmap, dtype=np.float32)
+    use = mask is not None
+    cy, cx, nb = maxima_3x3(zf, np.float32(lo), np.ascontiguousarray(mask, dtype=bool)
+                            if use else _NO_MASK, use)
     coef = nb @ _QUAD_PINV.T  # (n, 6): a, b(x), c(y), d(x^2), e(xy), f(y^2)
     hyy, hxy, hxx = 2 * coef[:, 5], coef[:, 4], 2 * coef[:, 3]
     det = hyy * hxx - hxy * hxy
