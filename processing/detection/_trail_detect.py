@@ -98,7 +98,7 @@ from .._caches import BoundedCache
 from .._filters import check_image
 from ..restoration._motion_psf import MotionBlur, motion_psf
 from ._detect import DETECTION_COLUMNS, Background, background_mesh, empty_detections
-from ._trail_kernels import maxima_3x3, summed_area
+from ._trail_kernels import maxima_3x3, summed_area, tile_z
 
 __all__ = ["FALSE_ALARMS_PER_FRAME", "TrailTemplate", "detect_trails", "expected_false_alarms",
            "matched_filter", "position_sigma_px", "threshold_for_false_alarms", "tile_size_px",
@@ -721,9 +721,10 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
         c = sfft.irfft2(sfft.rfft2(sub, s=t.fft_shape, workers=1) * t.spec, s=t.fft_shape,
                         workers=1)[kh - 1:kh - 1 + ny, kw - 1:kw - 1 + nx]
         num = c
-        den_k = np.full((ny, nx), t.den_k)
-        ok = np.ones((ny, nx), bool)
+        den_k = ok = _NO_MAP
         if t.cut:  # templates cut by the frame's edge: their part inside, refitted
+            den_k = np.full((ny, nx), t.den_k)
+            ok = np.ones((ny, nx), bool)
             if margin:
                 b0, b1, d0, d1 = t.sat_box
                 ss = _sat(sub[b0:b1, d0:d1])
@@ -746,10 +747,9 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
         # the weight at the light centre (the variance map is smooth on the mesh scale)
         ly = np.clip(py + round(t.tpl.centroid_offset_px[1]), 0, h - 1)
         lx = np.clip(px + round(t.tpl.centroid_offset_px[0]), 0, w - 1)
-        den = wvar[np.ix_(ly, lx)] * den_k
-        with np.errstate(divide="ignore", invalid="ignore"):
-            zt = np.where(ok & (den > 0), num / np.sqrt(den), np.nan)
-            ft = np.where(ok & (den > 0), num / den, np.nan)
+        # den = wvar[ly, lx] den_k; z = num / sqrt(den), Phi = num / den where ok, den > 0
+        zt, ft = tile_z(np.ascontiguousarray(num), float(t.den_k), den_k, bool(t.cut), ok,
+                        bool(t.cut), wvar, ly.astype(np.int64), lx.astype(np.int64))
         fields.append((it, zt, ft))
         c0y, c1y, c0x, c1x = t.core
         core = (slice(c0y - t.y0, c1y - t.y0), slice(c0x - t.x0, c1x - t.x0))
@@ -776,6 +776,7 @@ _QUAD_PINV = np.linalg.pinv(np.column_stack([np.ones(9), _XX, _YY, _XX**2, _XX *
 
 
 _NO_MASK = np.zeros((1, 1), bool)
+_NO_MAP = np.zeros((1, 1))
 
 
 def _local_maxima(zmap, lo: float, mask=None):

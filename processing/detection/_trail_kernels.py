@@ -10,7 +10,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["maxima_3x3", "summed_area"]
+__all__ = ["maxima_3x3", "summed_area", "tile_z"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -81,3 +81,26 @@ def maxima_3x3(z, lo, mask, use_mask):  # pragma: no cover
                 nbs[n, k] = np.float64(vals[k])
             n += 1
     return rows[:n], cols[:n], nbs[:n]
+
+
+@numba.njit(cache=True, nogil=True)
+def tile_z(num, den_k, den_k_map, use_map, ok, use_ok, wvar, ly, lx):  # pragma: no cover
+    """A tile's z and amplitude: ``den = wvar[ly, lx] den_k`` (``den_k_map`` (ny, nx) with
+    ``use_map``, else the scalar), ``z = num / sqrt(den)`` and ``Phi = num / den`` where
+    ``ok`` (with ``use_ok``) and ``den > 0``, NaN elsewhere; float64 as numpy's
+    ``float32 * float64`` promotion gives. Returns (z, Phi)."""
+    ny, nx = num.shape
+    z = np.empty((ny, nx))
+    f = np.empty((ny, nx))
+    for r in range(ny):
+        for c in range(nx):
+            dk = den_k_map[r, c] if use_map else den_k
+            den = np.float64(wvar[ly[r], lx[c]]) * dk
+            if (use_ok and not ok[r, c]) or not den > 0:
+                z[r, c] = np.nan
+                f[r, c] = np.nan
+            else:
+                v = np.float64(num[r, c])
+                z[r, c] = v / math.sqrt(den)
+                f[r, c] = v / den
+    return z, f
