@@ -411,21 +411,29 @@ def trail_track(camera, x_ref, y_ref, t_ref_s, omega_rad_s, times_s):
     x, y : ndarray (k, n)
         The tracks (px).
     """
+    t = np.asarray(times_s, float).reshape(1, -1) - float(t_ref_s)
+    xr = np.atleast_1d(np.asarray(x_ref, float))
+    return _track_rows(camera, xr, y_ref, omega_rad_s, np.broadcast_to(t, (xr.size, t.size)))
+
+
+def _track_rows(camera, x_ref, y_ref, omega_rad_s, dt_s):
+    """:func:`trail_track` with each star's own instants: ``dt_s`` (k, n) the times from
+    each star's reference instant (s); returns x, y (k, n) px."""
     xr = np.atleast_1d(np.asarray(x_ref, float))
     yr = np.atleast_1d(np.asarray(y_ref, float))
     v = np.ascontiguousarray(camera.unproject(xr, yr).reshape(-1, 3))     # (k, 3)
     w = np.ascontiguousarray(np.broadcast_to(np.asarray(omega_rad_s, float), v.shape))
-    t = np.ascontiguousarray(np.asarray(times_s, float).reshape(-1))
-    return camera.project(_rotate_tracks(v, w, t, float(t_ref_s)))
+    return camera.project(_rotate_tracks(v, w, np.ascontiguousarray(dt_s, np.float64)))
 
 
 @numba.njit(cache=True, nogil=True)
-def _rotate_tracks(v, w, times, t_ref):  # pragma: no cover
-    """``v(t) = R(-|w| (t - t_ref), w / |w|) v`` (Rodrigues) for each of the k directions
-    ``v`` (k, 3) and rates ``w`` (k, 3) at the n instants: (k, n, 3). One compiled loop in
-    place of numpy's per-call overhead on these small arrays (:func:`trail_track`)."""
+def _rotate_tracks(v, w, dt):  # pragma: no cover
+    """``v(t) = R(-|w| dt, w / |w|) v`` (Rodrigues) for each of the k directions ``v``
+    (k, 3) and rates ``w`` (k, 3) at its n times ``dt`` (k, n) from its reference instant:
+    (k, n, 3). One compiled loop in place of numpy's per-call overhead on these small
+    arrays (:func:`trail_track`)."""
     k = v.shape[0]
-    n = times.size
+    n = dt.shape[1]
     out = np.empty((k, n, 3))
     for i in range(k):
         mag = math.sqrt(w[i, 0] ** 2 + w[i, 1] ** 2 + w[i, 2] ** 2)
@@ -437,7 +445,7 @@ def _rotate_tracks(v, w, times, t_ref):  # pragma: no cover
         cx, cy, cz = ay * vz - az * vy, az * vx - ax * vz, ax * vy - ay * vx   # a x v
         d = ax * vx + ay * vy + az * vz
         for j in range(n):
-            th = -mag * (times[j] - t_ref)
+            th = -mag * dt[i, j]
             c, s = math.cos(th), math.sin(th)
             out[i, j, 0] = vx * c + cx * s + ax * d * (1.0 - c)
             out[i, j, 1] = vy * c + cy * s + ay * d * (1.0 - c)
@@ -898,8 +906,8 @@ def _correlate_same(x, k):
     h, w = x.shape[1:]
     kh, kw = k.shape[1:]
     sh = (sfft.next_fast_len(h + kh - 1, True), sfft.next_fast_len(w + kw - 1, True))
-    spec = sfft.rfft2(x, s=sh) * sfft.rfft2(k[:, ::-1, ::-1], s=sh)
-    full = sfft.irfft2(spec, s=sh)
+    spec = sfft.rfft2(x, s=sh, workers=1) * sfft.rfft2(k[:, ::-1, ::-1], s=sh, workers=1)
+    full = sfft.irfft2(spec, s=sh, workers=1)
     hy, hx = (kh - 1) // 2, (kw - 1) // 2
     return full[:, hy:hy + h, hx:hx + w]
 
@@ -1039,26 +1047,31 @@ def _full_jacobian(group: _Group, stars, blur, camera, omega, psf_sigma_px, gain
     return (group.data - mu) / sd, jl / sd[:, None], jw / sd[:, None]
 
 
-def _start_jacobian(camera, st: _Star, omega, with_rate: bool):
-    """The exposure-start position (track at the window start) and its Jacobian (2, 5)
-    with respect to (x_mid, y_mid, omega)."""
+def _start_jacobians(camera, sts, omega, with_rate: bool):
+    """The exposure-start positions (each track at its window's start) of the stars ``sts``
+    and their Jacobians (k, 2, 5) with respect to (x_mid, y_mid, omega), by central
+    differences, all stars' 11 tracks in one call."""
     h, hw = FD_STEP_PX, FD_STEP_RAD_S
-    xs = st.x + np.array([0.0, h, -h, 0.0, 0.0, 0, 0, 0, 0, 0, 0])
-    ys = st.y + np.array([0.0, 0.0, 0.0, h, -h, 0, 0, 0, 0, 0, 0])
+    k = len(sts)
+    dxy = np.array([0.0, h, -h, 0.0, 0.0, 0, 0, 0, 0, 0, 0])
+    dyy = np.array([0.0, 0.0, 0.0, h, -h, 0, 0, 0, 0, 0, 0])
     ws = np.tile(np.asarray(omega, float), (11, 1))
     for a in range(3):
         ws[5 + 2 * a, a] += hw
         ws[6 + 2 * a, a] -= hw
-    tx, ty = trail_track(camera, xs, ys, st.t_ref, ws, np.array([st.t_first]))
-    tx, ty = tx[:, 0], ty[:, 0]
-    j = np.zeros((2, 5))
-    j[:, 0] = (tx[1] - tx[2]) / (2 * h), (ty[1] - ty[2]) / (2 * h)
-    j[:, 1] = (tx[3] - tx[4]) / (2 * h), (ty[3] - ty[4]) / (2 * h)
+    xs = np.concatenate([st.x + dxy for st in sts])
+    ys = np.concatenate([st.y + dyy for st in sts])
+    dt = np.repeat([st.t_first - st.t_ref for st in sts], 11)[:, None]
+    tx, ty = _track_rows(camera, xs, ys, np.tile(ws, (k, 1)), dt)
+    tx, ty = tx[:, 0].reshape(k, 11), ty[:, 0].reshape(k, 11)
+    j = np.zeros((k, 2, 5))
+    j[:, 0, 0], j[:, 1, 0] = (tx[:, 1] - tx[:, 2]) / (2 * h), (ty[:, 1] - ty[:, 2]) / (2 * h)
+    j[:, 0, 1], j[:, 1, 1] = (tx[:, 3] - tx[:, 4]) / (2 * h), (ty[:, 3] - ty[:, 4]) / (2 * h)
     if with_rate:
         for a in range(3):
-            j[:, 2 + a] = ((tx[5 + 2 * a] - tx[6 + 2 * a]) / (2 * hw),
-                           (ty[5 + 2 * a] - ty[6 + 2 * a]) / (2 * hw))
-    return float(tx[0]), float(ty[0]), j
+            j[:, 0, 2 + a] = (tx[:, 5 + 2 * a] - tx[:, 6 + 2 * a]) / (2 * hw)
+            j[:, 1, 2 + a] = (ty[:, 5 + 2 * a] - ty[:, 6 + 2 * a]) / (2 * hw)
+    return tx[:, 0], ty[:, 0], j
 
 
 def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
@@ -1230,6 +1243,8 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         "cov_start_xy", "cov_start_yy", "fit_snr")}
     xm = np.array([s.x for s in stars[:n]]) if n else np.zeros(0)
     ym = np.array([s.y for s in stars[:n]]) if n else np.zeros(0)
+    start_x, start_y, start_j = (_start_jacobians(camera, stars[:n], omega, with_rate) if n
+                                 else (np.zeros(0), np.zeros(0), np.zeros((0, 2, 5))))
     for grp, (a_inv, b, _) in zip(objs, blocks, strict=True):
         cov_l = a_inv + (a_inv @ b @ s_inv @ b.T @ a_inv if with_rate else 0.0)
         cross = -a_inv @ b @ s_inv if with_rate else np.zeros((a_inv.shape[0], 3))
@@ -1245,7 +1260,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                 full[:2, 2:] = cross[sl]
                 full[2:, :2] = cross[sl].T
                 full[2:, 2:] = s_inv
-            xs, ys, js = _start_jacobian(camera, st, omega, with_rate)
+            xs, ys, js = float(start_x[i]), float(start_y[i]), start_j[i]
             cs = js @ full @ js.T
             cols["x_start_px"][i], cols["y_start_px"][i] = xs, ys
             cols["cov_xx"][i], cols["cov_xy"][i], cols["cov_yy"][i] = c2[0, 0], c2[0, 1], c2[1, 1]
