@@ -421,9 +421,45 @@ def _track_rows(camera, x_ref, y_ref, omega_rad_s, dt_s):
     each star's reference instant (s); returns x, y (k, n) px."""
     xr = np.atleast_1d(np.asarray(x_ref, float))
     yr = np.atleast_1d(np.asarray(y_ref, float))
+    w = np.ascontiguousarray(np.broadcast_to(np.asarray(omega_rad_s, float), (xr.size, 3)))
+    dt = np.ascontiguousarray(dt_s, np.float64)
+    if not camera.is_distorted:  # the pinhole's projection compiled with the rotation
+        cx, cy = camera.principal_point_px
+        return _pinhole_tracks(np.ascontiguousarray(xr.reshape(-1)),
+                               np.ascontiguousarray(np.broadcast_to(yr, xr.shape).reshape(-1)),
+                               w, dt, float(cx), float(cy), float(camera.focal_length_px))
     v = np.ascontiguousarray(camera.unproject(xr, yr).reshape(-1, 3))     # (k, 3)
-    w = np.ascontiguousarray(np.broadcast_to(np.asarray(omega_rad_s, float), v.shape))
-    return camera.project(_rotate_tracks(v, w, np.ascontiguousarray(dt_s, np.float64)))
+    return camera.project(_rotate_tracks(v, w, dt))
+
+
+@numba.njit(cache=True, nogil=True)
+def _pinhole_tracks(xr, yr, w, dt, cx, cy, f):  # pragma: no cover
+    """:func:`_track_rows` for an undistorted camera: ``Camera.unproject`` (the unit
+    direction of ((x - cx) / f, (y - cy) / f, 1)), :func:`_rotate_tracks` and
+    ``Camera.project`` (``cx + f X / Z``, NaN behind the camera), the same operations in
+    the same order, in one loop."""
+    k = xr.size
+    n = dt.shape[1]
+    v = np.empty((k, 3))
+    for i in range(k):
+        xn = (xr[i] - cx) / f
+        yn = (yr[i] - cy) / f
+        nrm = math.sqrt(xn * xn + yn * yn + 1.0)
+        v[i, 0], v[i, 1], v[i, 2] = xn / nrm, yn / nrm, 1.0 / nrm
+    vt = _rotate_tracks(v, w, dt)
+    x = np.empty((k, n))
+    y = np.empty((k, n))
+    for i in range(k):
+        for j in range(n):
+            z = vt[i, j, 2]
+            if z > 0:
+                inv = 1.0 / z
+                x[i, j] = cx + f * vt[i, j, 0] * inv
+                y[i, j] = cy + f * vt[i, j, 1] * inv
+            else:
+                x[i, j] = np.nan
+                y[i, j] = np.nan
+    return x, y
 
 
 @numba.njit(cache=True, nogil=True)
