@@ -668,12 +668,16 @@ def _sd(group, models, fluxes, noise):
 
 @numba.njit(cache=True, nogil=True)
 def _group_models(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g, tab_d,
-                  tab_u0, tab_inv):  # pragma: no cover
+                  tab_u0, tab_inv, mode):  # pragma: no cover
     """The unit-flux models of a group's k stars at the parameters ``q`` (x_j, y_j, F_j ...,
     B), each track shape held (``dxs``, ``dys``, ``wts`` of star j at ``off[j]:off[j+1]``;
-    ``gates`` (h, sum n_j) as :func:`_shift_kernel`'s): (k, 3, h, w) of g, dg/dx, dg/dy."""
+    ``gates`` (h, sum n_j) as :func:`_shift_kernel`'s): (k, 3, h, w) of g, dg/dx, dg/dy
+    (``mode`` 1); (k, 1, h, w) of g alone (mode 0: a trial step's cost); (k, 3, h, w) with
+    the derivatives alone, g left zero (mode 2: those of an accepted trial)."""
     k = off.size - 1
-    out = np.zeros((k, 3, h, w))
+    out = np.zeros((k, 1 if mode == 0 else 3, h, w))
+    with_g = mode != 2
+    with_d = mode != 0
     m = int(math.ceil(reach))
     gx = np.empty(2 * m + 2)
     dx = np.empty(2 * m + 2)
@@ -697,67 +701,65 @@ def _group_models(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, 
                     continue
                 a = wt * gf * gy[r - r0]
                 b = wt * gf * dy[r - r0]
-                for c in range(c0, c1 + 1):
-                    vx = gx[c - c0]
-                    out[j, 0, r, c] += a * vx
-                    out[j, 1, r, c] += a * dx[c - c0]
-                    out[j, 2, r, c] += b * vx
+                if with_g:
+                    for c in range(c0, c1 + 1):
+                        out[j, 0, r, c] += a * gx[c - c0]
+                if with_d:
+                    for c in range(c0, c1 + 1):
+                        out[j, 1, r, c] += a * dx[c - c0]
+                    for c in range(c0, c1 + 1):
+                        out[j, 2, r, c] += b * gx[c - c0]
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _group_normal(models, q, data, isd):  # pragma: no cover
-    """chi^2, the Gauss-Newton matrix ``J^T J`` and ``J^T r`` of the whitened residual
-    ``r = (data - mu) isd`` (``mu = sum_j F_j g_j + B``; ``isd`` the pixels' inverse sigma,
-    0 outside the group's mask) over the parameters (x_j, y_j, F_j ..., B): the normal
-    equations of :func:`_fit_group` in one pass over the box, the Jacobian never stored and
-    each pixel's products taken only over the stars whose model reaches it."""
+def _group_residual(models, q, data, isd):  # pragma: no cover
+    """The whitened residual ``r = (data - mu) isd`` (h w,) of the model ``mu = sum_j F_j g_j
+    + B`` (``models[:, 0]`` the g_j; ``isd`` the pixels' inverse sigma, 0 outside the group's
+    mask) at the parameters ``q`` = (x_j, y_j, F_j ..., B)."""
     k = models.shape[0]
-    h, w = data.shape
+    npx = data.size
+    md = models.reshape(k, models.shape[1], npx)
+    dd = data.reshape(npx)
+    sd = isd.reshape(npx)
+    res = np.empty(npx)
+    bkg = q[3 * k]
+    for i in range(npx):
+        mu = bkg
+        for j in range(k):
+            mu += q[3 * j + 2] * md[j, 0, i]
+        res[i] = (dd[i] - mu) * sd[i]
+    return res
+
+
+@numba.njit(cache=True, nogil=True)
+def _group_cost(models, q, data, isd):  # pragma: no cover
+    """chi^2 of :func:`_group_residual`."""
+    res = _group_residual(models, q, data, isd)
+    return float(res @ res)
+
+
+@numba.njit(cache=True, nogil=True)
+def _group_normal(models, q, data, isd):  # pragma: no cover
+    """chi^2, the Gauss-Newton matrix ``J^T J`` and ``J^T r`` of :func:`_group_residual`
+    over the parameters (x_j, y_j, F_j ..., B): the normal equations of :func:`_fit_group`,
+    the whitened Jacobian (3k + 1, h w) built in one pass and multiplied by BLAS."""
+    k = models.shape[0]
+    npx = data.size
     p = 3 * k + 1
-    a = np.zeros((p, p))
-    gv = np.zeros(p)
-    jv = np.zeros(p)
-    act = np.empty(k, np.int64)
-    cost = 0.0
-    bkg = q[p - 1]
-    for r in range(h):
-        for c in range(w):
-            s = isd[r, c]
-            if s == 0.0:
-                continue
-            mu = bkg
-            na = 0
-            for j in range(k):
-                g0 = models[j, 0, r, c]
-                if g0 != 0.0 or models[j, 1, r, c] != 0.0 or models[j, 2, r, c] != 0.0:
-                    act[na] = j
-                    na += 1
-                    mu += q[3 * j + 2] * g0
-            res = (data[r, c] - mu) * s
-            cost += res * res
-            gv[p - 1] += s * res
-            a[p - 1, p - 1] += s * s
-            for e in range(na):
-                j = act[e]
-                f = q[3 * j + 2] * s
-                jv[3 * j] = f * models[j, 1, r, c]
-                jv[3 * j + 1] = f * models[j, 2, r, c]
-                jv[3 * j + 2] = s * models[j, 0, r, c]
-            for e in range(na):
-                j = act[e]
-                for u in range(3 * j, 3 * j + 3):
-                    ju = jv[u]
-                    gv[u] += ju * res
-                    a[u, p - 1] += ju * s
-                    for e2 in range(e, na):
-                        j2 = act[e2]
-                        for v in range(max(u, 3 * j2), 3 * j2 + 3):
-                            a[u, v] += ju * jv[v]
-    for u in range(p):
-        for v in range(u):
-            a[u, v] = a[v, u]
-    return cost, a, gv
+    md = models.reshape(k, 3, npx)
+    sd = isd.reshape(npx)
+    res = _group_residual(models, q, data, isd)
+    jm = np.empty((p, npx))
+    for j in range(k):
+        f = q[3 * j + 2]
+        for i in range(npx):
+            s = sd[i]
+            jm[3 * j, i] = f * s * md[j, 1, i]
+            jm[3 * j + 1, i] = f * s * md[j, 2, i]
+            jm[3 * j + 2, i] = s * md[j, 0, i]
+    jm[p - 1] = sd
+    return float(res @ res), jm @ jm.T, jm @ res
 
 
 class _GroupTracks:
@@ -779,12 +781,13 @@ class _GroupTracks:
         self.reach = WINDOW_SIGMAS * float(psf_sigma_px) + 1.0
         self.tables = _profile_table(psf_sigma_px)
 
-    def models(self, q):
-        """(k, 3, h, w): each star's g, dg/dx, dg/dy at ``q``."""
+    def models(self, q, mode=1):
+        """(k, 3, h, w): each star's g, dg/dx, dg/dy at ``q`` (:func:`_group_models`'
+        ``mode``)."""
         gt, dt, u0, inv = self.tables
         return _group_models(q, self.dxs, self.dys, self.wts, self.off, self.gates,
                              self.gated, self.row0, self.col0, self.h, self.w, self.reach,
-                             gt, dt, u0, inv)
+                             gt, dt, u0, inv, mode)
 
 
 def _fit_group(group: _Group, stars, blur, psf_sigma_px, gain):
@@ -832,10 +835,15 @@ def _fit_group(group: _Group, stars, blur, psf_sigma_px, gain):
             # sigma)
             small = (pos < POSITION_TOL_PX and fl < 1e-5) or float(d @ gv) < CHI2_TOL
             qn = q + d
-            cost_n, a_n, gv_n = _group_normal(tracks.models(qn), qn, group.data_box, isd)
+            # the trial's cost from its model alone; its derivatives only when it is taken
+            g_n = tracks.models(qn, 0)
+            cost_n = _group_cost(g_n, qn, group.data_box, isd)
             evals += 1
             if cost_n <= cost:
-                q, cost, a, gv = qn, cost_n, a_n, gv_n
+                models = tracks.models(qn, 2)
+                models[:, 0] = g_n[:, 0]
+                q = qn
+                cost, a, gv = _group_normal(models, q, group.data_box, isd)
                 lam = max(lam / 3.0, 1e-4)
                 break
             if small:
