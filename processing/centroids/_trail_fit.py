@@ -686,6 +686,10 @@ def _group_models(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, 
     for j in range(k):
         xj = q[3 * j] - col0
         yj = q[3 * j + 1] - row0
+        # 2-D planes and unit-stride runs: the loops below compile to vector code
+        g0 = out[j, 0]
+        g1 = out[j, 1] if with_d else out[j, 0]
+        g2 = out[j, 2] if with_d else out[j, 0]
         for t in range(off[j], off[j + 1]):
             x = xj + dxs[t]
             y = yj + dys[t]
@@ -695,20 +699,21 @@ def _group_models(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, 
             _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
             _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
             wt = wts[t]
+            nc = c1 - c0 + 1
             for r in range(r0, r1 + 1):
                 gf = gates[r, t] if gated else 1.0
                 if gf == 0.0:
                     continue
                 a = wt * gf * gy[r - r0]
-                b = wt * gf * dy[r - r0]
                 if with_g:
-                    for c in range(c0, c1 + 1):
-                        out[j, 0, r, c] += a * gx[c - c0]
+                    for c in range(nc):
+                        g0[r, c0 + c] += a * gx[c]
                 if with_d:
-                    for c in range(c0, c1 + 1):
-                        out[j, 1, r, c] += a * dx[c - c0]
-                    for c in range(c0, c1 + 1):
-                        out[j, 2, r, c] += b * gx[c - c0]
+                    b = wt * gf * dy[r - r0]
+                    for c in range(nc):
+                        g1[r, c0 + c] += a * dx[c]
+                    for c in range(nc):
+                        g2[r, c0 + c] += b * gx[c]
     return out
 
 
