@@ -249,17 +249,20 @@ def _shift_kernel(xs, ys, wts, gate, gated, row0, col0, h, w, reach, tab_g, tab_
         _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
         _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
         wt = wts[t]
+        nc = c1 - c0 + 1
         for r in range(r0, r1 + 1):
             gf = gate[r, t] if gated else 1.0
             if gf == 0.0:
                 continue
             a = wt * gf * gy[r - r0]
             b = wt * gf * dy[r - r0]
-            for c in range(c0, c1 + 1):
-                vx = gx[c - c0]
-                g[r, c] += a * vx
-                gdx[r, c] += a * dx[c - c0]
-                gdy[r, c] += b * vx
+            # unit-stride runs, one array each (vector code; :func:`_group_models`)
+            for c in range(nc):
+                g[r, c0 + c] += a * gx[c]
+            for c in range(nc):
+                gdx[r, c0 + c] += a * dx[c]
+            for c in range(nc):
+                gdy[r, c0 + c] += b * gx[c]
     return g, gdx, gdy
 
 
