@@ -416,7 +416,8 @@ def trail_track(camera, x_ref, y_ref, t_ref_s, omega_rad_s, times_s):
     """
     t = np.asarray(times_s, float).reshape(1, -1) - float(t_ref_s)
     xr = np.atleast_1d(np.asarray(x_ref, float))
-    return _track_rows(camera, xr, y_ref, omega_rad_s, np.broadcast_to(t, (xr.size, t.size)))
+    dt = t if xr.size == 1 else np.repeat(t, xr.size, axis=0)
+    return _track_rows(camera, xr, y_ref, omega_rad_s, dt)
 
 
 def _track_rows(camera, x_ref, y_ref, omega_rad_s, dt_s):
@@ -424,12 +425,16 @@ def _track_rows(camera, x_ref, y_ref, omega_rad_s, dt_s):
     each star's reference instant (s); returns x, y (k, n) px."""
     xr = np.atleast_1d(np.asarray(x_ref, float))
     yr = np.atleast_1d(np.asarray(y_ref, float))
-    w = np.ascontiguousarray(np.broadcast_to(np.asarray(omega_rad_s, float), (xr.size, 3)))
+    w = np.asarray(omega_rad_s, float)
+    w = (np.repeat(w.reshape(1, 3), xr.size, axis=0) if w.ndim == 1
+         else np.ascontiguousarray(w.reshape(-1, 3)))
     dt = np.ascontiguousarray(dt_s, np.float64)
     if not camera.is_distorted:  # the pinhole's projection compiled with the rotation
         cx, cy = camera.principal_point_px
+        if yr.size != xr.size:
+            yr = np.broadcast_to(yr, xr.shape)
         return _pinhole_tracks(np.ascontiguousarray(xr.reshape(-1)),
-                               np.ascontiguousarray(np.broadcast_to(yr, xr.shape).reshape(-1)),
+                               np.ascontiguousarray(yr.reshape(-1)),
                                w, dt, float(cx), float(cy), float(camera.focal_length_px))
     v = np.ascontiguousarray(camera.unproject(xr, yr).reshape(-1, 3))     # (k, 3)
     return camera.project(_rotate_tracks(v, w, dt))
@@ -530,6 +535,7 @@ def _samples(camera, blur, st: _Star, omega, psf_sigma_px):
     n = max(2, math.ceil(1.02 * st.length * (hi - lo) / max(st.dur, 1e-300)
                          / (TIME_STEP_SIGMA * psf_sigma_px)))
     st.weights = np.full(n, (hi - lo) / n / T)
+    st.box = None  # the track's extent (_extent) is redrawn with it
     if n == n0:
         st.times = times
         st.dx, st.dy = x[0, 3:] - st.x, y[0, 3:] - st.y
@@ -543,17 +549,31 @@ def _box(st: _Star, psf_sigma_px, shape, margin_px=0.0):
     """(y0, y1, x0, x1) inclusive box of the track grown by the PSF reach, its ends
     prolonged along the track by ``margin_px``."""
     r = WINDOW_SIGMAS * psf_sigma_px + 1.0
-    xs, ys = st.x + st.dx, st.y + st.dy
-    if margin_px > 0 and xs.size >= 2:
-        d = np.array([xs[-1] - xs[0], ys[-1] - ys[0]])
+    x_lo, x_hi, y_lo, y_hi, x_a, x_b, y_a, y_b = _extent(st)
+    if margin_px > 0 and st.dx.size >= 2:
+        d = np.array([x_b - x_a, y_b - y_a])
         nd = math.hypot(d[0], d[1])
         if nd > 0:
             d *= margin_px / nd
-            xs = np.array([xs.min(), xs.max(), xs[0] - d[0], xs[-1] + d[0]])
-            ys = np.array([ys.min(), ys.max(), ys[0] - d[1], ys[-1] + d[1]])
+            x_lo, x_hi = min(x_lo, x_a - d[0], x_b + d[0]), max(x_hi, x_a - d[0], x_b + d[0])
+            y_lo, y_hi = min(y_lo, y_a - d[1], y_b + d[1]), max(y_hi, y_a - d[1], y_b + d[1])
     h, w = shape
-    return (max(math.floor(np.min(ys) - r), 0), min(math.ceil(np.max(ys) + r), h - 1),
-            max(math.floor(np.min(xs) - r), 0), min(math.ceil(np.max(xs) + r), w - 1))
+    return (max(math.floor(y_lo - r), 0), min(math.ceil(y_hi + r), h - 1),
+            max(math.floor(x_lo - r), 0), min(math.ceil(x_hi + r), w - 1))
+
+
+def _extent(st: _Star):
+    """(x min, x max, y min, y max, x first, x last, y first, y last) of the star's track
+    ``(x + dx, y + dy)``, px; kept on the star until its position moves or
+    :func:`_samples` redraws it."""
+    key = (st.x, st.y)
+    box = getattr(st, "box", None)
+    if box is None or box[0] != key:
+        xs, ys = st.x + st.dx, st.y + st.dy
+        box = (key, (float(xs.min()), float(xs.max()), float(ys.min()), float(ys.max()),
+                     float(xs[0]), float(xs[-1]), float(ys[0]), float(ys[-1])))
+        st.box = box
+    return box[1]
 
 
 def _gate(blur, rows, times):
