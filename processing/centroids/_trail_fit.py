@@ -842,42 +842,73 @@ def _fit_group(group: _Group, stars, blur, psf_sigma_px, gain):
         if prnu:
             var += (prnu * sig) ** 2
     isd = np.where(group.mask_box, 1.0 / np.sqrt(np.maximum(var, 1e-12)), 0.0)
-    cost, a, gv = _group_normal(models, q, group.data_box, isd)
+    gt, dt, u0, inv = tracks.tables
+    q, done, a = _lm_fit(q, tracks.dxs, tracks.dys, tracks.wts, tracks.off, tracks.gates,
+                         tracks.gated, tracks.row0, tracks.col0, tracks.h, tracks.w,
+                         tracks.reach, gt, dt, u0, inv, models, group.data_box, isd,
+                         MAX_ITERATIONS, MAX_EVALUATIONS, POSITION_TOL_PX, CHI2_TOL)
+    return q, bool(done), a
+
+
+@numba.njit(cache=True, nogil=True)
+def _lm_fit(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g, tab_d,
+            tab_u0, tab_inv, models, data, isd, max_iterations, max_evaluations,
+            position_tol_px, chi2_tol):  # pragma: no cover
+    """The Levenberg-Marquardt iterations of :func:`_fit_group` from ``q`` (its models
+    ``models`` at q): Marquardt's diagonal scaling, lambda from 1e-3, divided by 3 on a step
+    taken (at least 1e-4), times 10 on one refused; converged when a step is below the
+    tolerances (every position step < ``position_tol_px`` and every relative flux step
+    < 1e-5) or would lower chi^2 by less than ``chi2_tol`` (a fraction ~ sqrt(chi2_tol) of
+    any parameter's sigma), or when no step lowers the cost (a minimum to round-off).
+    A trial's cost comes from its model alone (:func:`_group_models` mode 0), its
+    derivatives only for a step taken. Returns (params, converged, J^T J at the params)."""
+    k = off.size - 1
+    p = 3 * k + 1
+    cost, a, gv = _group_normal(models, q, data, isd)
     lam = 1e-3
     done = False
     evals = 0
-    for _ in range(MAX_ITERATIONS):
-        if evals >= MAX_EVALUATIONS:
+    small = False
+    for _ in range(max_iterations):
+        if evals >= max_evaluations:
             break
-        dia = np.maximum(np.diag(a), 1e-30)
+        dia = np.empty(p)
+        for u in range(p):
+            dia[u] = max(a[u, u], 1e-30)
+        taken = False
         for _ in range(8):
+            mat = a.copy()
+            for u in range(p):
+                mat[u, u] += lam * dia[u]
             try:
-                d = np.linalg.solve(a + lam * np.diag(dia), gv)
-            except np.linalg.LinAlgError:
+                d = np.linalg.solve(mat, gv)
+            except Exception:  # singular to machine precision
                 lam *= 10.0
                 continue
-            pos = np.abs(d[:-1].reshape(k, 3)[:, :2]).max()
-            fl = np.abs(d[2:-1:3] / np.maximum(np.abs(q[2:-1:3]), 1e-3)).max()
-            # converged: the steps are below the tolerances, or the step would lower the
-            # chi^2 by less than CHI2_TOL (a fraction ~ sqrt(CHI2_TOL) of any parameter's
-            # sigma)
-            small = (pos < POSITION_TOL_PX and fl < 1e-5) or float(d @ gv) < CHI2_TOL
+            pos = 0.0
+            fl = 0.0
+            for j in range(k):
+                pos = max(pos, abs(d[3 * j]), abs(d[3 * j + 1]))
+                fl = max(fl, abs(d[3 * j + 2] / max(abs(q[3 * j + 2]), 1e-3)))
+            small = (pos < position_tol_px and fl < 1e-5) or float(d @ gv) < chi2_tol
             qn = q + d
-            # the trial's cost from its model alone; its derivatives only when it is taken
-            g_n = tracks.models(qn, 0)
-            cost_n = _group_cost(g_n, qn, group.data_box, isd)
+            g_n = _group_models(qn, dxs, dys, wts, off, gates, gated, row0, col0, h, w,
+                                reach, tab_g, tab_d, tab_u0, tab_inv, 0)
+            cost_n = _group_cost(g_n, qn, data, isd)
             evals += 1
             if cost_n <= cost:
-                models = tracks.models(qn, 2)
+                models = _group_models(qn, dxs, dys, wts, off, gates, gated, row0, col0, h,
+                                       w, reach, tab_g, tab_d, tab_u0, tab_inv, 2)
                 models[:, 0] = g_n[:, 0]
                 q = qn
-                cost, a, gv = _group_normal(models, q, group.data_box, isd)
+                cost, a, gv = _group_normal(models, q, data, isd)
                 lam = max(lam / 3.0, 1e-4)
+                taken = True
                 break
             if small:
                 break
             lam *= 10.0
-        else:  # no step lowers the cost: a minimum to round-off
+        if not taken and not small:  # no step lowers the cost: a minimum to round-off
             done = True
             break
         if small:
