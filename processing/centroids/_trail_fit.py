@@ -210,19 +210,21 @@ def _trail_kernel(xs, ys, wts, jac, gate, row0, col0, h, w, reach, tab_g, tab_d,
         _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
         _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
         wt = wts[t]
+        nc = c1 - c0 + 1
         for r in range(r0, r1 + 1):
             gf = gate[r, t]
             if gf == 0.0:
                 continue
             a = wt * gf * gy[r - r0]
             b = wt * gf * dy[r - r0]
-            for c in range(c0, c1 + 1):
-                vx = gx[c - c0]
-                g[r, c] += a * vx
-                ux = a * dx[c - c0]
-                uy = b * vx
-                for k in range(p):
-                    dg[k, r, c] += ux * jac[t, 0, k] + uy * jac[t, 1, k]
+            # unit-stride runs, one plane each (vector code; :func:`_group_models`)
+            for c in range(nc):
+                g[r, c0 + c] += a * gx[c]
+            for k in range(p):
+                jx, jy = jac[t, 0, k], jac[t, 1, k]
+                dk = dg[k]
+                for c in range(nc):
+                    dk[r, c0 + c] += (a * dx[c]) * jx + (b * gx[c]) * jy
     return g, dg
 
 
