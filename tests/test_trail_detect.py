@@ -462,3 +462,53 @@ def test_rate_grid_snr_loss_below_one_percent(omega_deg_s):
                 np.sum(k0 * k0) * np.sum(k1 * k1))
             worst = min(worst, float(rho))
     assert worst > 0.99
+
+
+def test_compiled_detector_loops_are_the_numpy_expressions():
+    """The detector's compiled loops (processing/detection/_trail_kernels.py) against the
+    numpy expressions they stand for, on a noise field with NaNs, a frame border and a
+    plateau of ties: the summed-area table, the 3x3 maxima and each tile's z / amplitude."""
+    from starbench.processing.detection._trail_kernels import maxima_3x3, summed_area, tile_z
+
+    rng = np.random.default_rng(11)
+    a = rng.normal(size=(37, 53)).astype(np.float32)
+    ref = np.zeros((38, 54))
+    np.cumsum(np.cumsum(a, axis=0, dtype=np.float64), axis=1, out=ref[1:, 1:])
+    np.testing.assert_array_equal(summed_area(a), ref)
+
+    z = rng.normal(size=(40, 50)).astype(np.float32)
+    z[5, 7] = np.nan
+    z[20:22, 30:32] = 9.0  # a plateau: its first pixel in row-major order is the maximum
+    z[0, 10] = 12.0  # on the border: never a maximum (its neighbourhood leaves the map)
+    mask = rng.random(z.shape) > 0.2
+    for m in (None, mask):
+        lo = np.float32(0.5)
+        zf = np.where(np.isfinite(z), z, -np.inf).astype(np.float32)
+        zp = np.pad(zf, 1, constant_values=-np.inf)
+        cand = np.flatnonzero((zf > lo) if m is None else ((zf > lo) & m))
+        cy, cx = np.divmod(cand, z.shape[1])
+        nb = np.stack([zp[cy + 1 + dy, cx + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)],
+                      axis=1)
+        keep = (np.all(nb[:, 4:5] >= nb, axis=1) & np.all(np.isfinite(nb), axis=1)
+                & ~np.any(nb[:, :4] == nb[:, 4:5], axis=1))
+        r, c, n = maxima_3x3(z, lo, np.zeros((1, 1), bool) if m is None else m, m is not None)
+        np.testing.assert_array_equal(r, cy[keep])
+        np.testing.assert_array_equal(c, cx[keep])
+        np.testing.assert_array_equal(n, nb[keep].astype(np.float64))
+    assert (20, 30) in set(zip(r.tolist(), c.tolist()))
+
+    num = rng.normal(size=(30, 40)).astype(np.float32)
+    wvar = rng.uniform(0.5, 2.0, (60, 70)).astype(np.float32)
+    ly, lx = rng.integers(0, 60, 30), rng.integers(0, 70, 40)
+    den_k = rng.normal(1.0, 0.5, (30, 40))
+    ok = rng.random((30, 40)) > 0.1
+    for use in (False, True):
+        dk = den_k if use else np.full((30, 40), 0.7)
+        okk = ok if use else np.ones((30, 40), bool)
+        den = wvar[np.ix_(ly, lx)] * dk
+        with np.errstate(divide="ignore", invalid="ignore"):
+            zr = np.where(okk & (den > 0), num / np.sqrt(den), np.nan)
+            fr = np.where(okk & (den > 0), num / den, np.nan)
+        zt, ft = tile_z(num, 0.7, den_k, use, ok, use, wvar, ly, lx)
+        np.testing.assert_array_equal(zt, zr)
+        np.testing.assert_array_equal(ft, fr)

@@ -127,6 +127,27 @@ def test_track_matches_the_bounds_track():
         np.testing.assert_allclose(ys[0], yr, atol=1e-9)
 
 
+def test_batched_tracks_match_the_bounds_track_with_and_without_distortion():
+    """Many stars at once, each with its own rate (the fit's batched calls; the compiled
+    pinhole path and, with a Brown-Conrady lens, the Camera methods) against eval's
+    star_track one star at a time."""
+    import dataclasses
+
+    from starbench.scenes import BrownConrady
+
+    rng = np.random.default_rng(3)
+    xs, ys = rng.uniform(20.0, 1000.0, 6), rng.uniform(20.0, 1000.0, 6)
+    ws = rng.normal(0.0, 0.1, (6, 3))
+    t = np.linspace(0.0, T_S, 9)
+    for cam in (_camera(1024), dataclasses.replace(
+            _camera(1024), distortion=BrownConrady(k1=-0.08, k2=0.01, p1=1e-3, p2=-5e-4))):
+        bx, by = trail_track(cam, xs, ys, 0.07, ws, t)
+        for i in range(xs.size):
+            xr, yr, _ = star_track(cam, xs[i], ys[i], 0.07, ws[i], t)
+            np.testing.assert_allclose(bx[i], xr, atol=1e-9)
+            np.testing.assert_allclose(by[i], yr, atol=1e-9)
+
+
 def test_fit_reaches_the_bound_snr30_length30():
     """~225 trails of 30 px at matched-filter SNR 30: RMS(error / bound) along and across
     within RATIO_TOL of 1, the bound from pixel_fisher of the same trails; the fit's own
