@@ -1054,30 +1054,62 @@ def _residual_peaks(members, stars, img, var_bg, psf, gain, blur, background):
         g, _, _ = _shift_kernel(st.x + st.dx, st.y + st.dy, st.weights, gate,
                                 blur.line_time_s > 0, y0, x0, h, w, reach, gt, dt, u0, inv)
         model += st.flux * g
-    var = var_bg[y0:y1 + 1, x0:x1 + 1].astype(np.float64).copy()
-    if gain[0]:
-        var += np.maximum(model, 0.0) / gain[0]
-    if gain[1]:
-        var += (gain[1] * np.maximum(model, 0.0)) ** 2
-    r = img[y0:y1 + 1, x0:x1 + 1].astype(np.float64) - background - model
     ref = stars[max(members, key=lambda i: stars[i].flux)]
     hy = math.ceil(np.max(np.abs(ref.dy)) + reach)
     hx = math.ceil(np.max(np.abs(ref.dx)) + reach)
     k, _, _ = _shift_kernel(hx + ref.dx, hy + ref.dy, ref.weights, _NO_GATE, False, 0, 0,
                             2 * hy + 1, 2 * hx + 1, reach, gt, dt, u0, inv)
-    num, den = _correlate_same(np.stack([r / var, 1.0 / var]), np.stack([k, k * k]))
-    snr = num / np.sqrt(np.maximum(den, 1e-300))
+    num, den = _correlate_same(
+        _residual_maps(model, var_bg[y0:y1 + 1, x0:x1 + 1], img[y0:y1 + 1, x0:x1 + 1],
+                       float(background), float(gain[0] or 0.0), float(gain[1])),
+        np.stack([k, k * k]))
     # not on a member's own track (within RESIDUAL_EXCLUDE_SIGMAS PSF sigma): there the
     # residual of the member's own light would be taken for a second star
     ci = np.concatenate([np.clip(np.rint(stars[i].x + stars[i].dx - x0).astype(np.int64), 0,
                                  w - 1) for i in members])
     ri = np.concatenate([np.clip(np.rint(stars[i].y + stars[i].dy - y0).astype(np.int64), 0,
                                  h - 1) for i in members])
-    snr[_near_track(ri, ci, h, w, RESIDUAL_EXCLUDE_SIGMAS * psf + 0.5)] = -np.inf
-    j = int(np.argmax(snr))
-    py, px = divmod(j, w)
-    return (float(snr[py, px]), float(x0 + px), float(y0 + py),
-            float(num[py, px] / max(den[py, px], 1e-300)))
+    near = _near_track(ri, ci, h, w, RESIDUAL_EXCLUDE_SIGMAS * psf + 0.5)
+    snr, py, px = _snr_peak(num, den, near)
+    return (snr, float(x0 + px), float(y0 + py), float(num[py, px] / max(den[py, px], 1e-300)))
+
+
+@numba.njit(cache=True, nogil=True)
+def _residual_maps(model, var_bg, img, background, gain, prnu):  # pragma: no cover
+    """(2, h, w): ``r / var`` and ``1 / var`` of the residual ``r = img - B - model`` with
+    ``var = var_bg + s / gain + (prnu s)^2``, ``s = max(model, 0)`` (the terms whose gain /
+    prnu is 0 left out): the matched filter's inputs of :func:`_residual_peaks`."""
+    h, w = model.shape
+    out = np.empty((2, h, w))
+    for r in range(h):
+        for c in range(w):
+            m = model[r, c]
+            v = np.float64(var_bg[r, c])
+            s = max(m, 0.0)
+            if gain != 0.0:
+                v += s / gain
+            if prnu != 0.0:
+                v += (prnu * s) * (prnu * s)
+            out[0, r, c] = (np.float64(img[r, c]) - background - m) / v
+            out[1, r, c] = 1.0 / v
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _snr_peak(num, den, near):  # pragma: no cover
+    """The largest ``num / sqrt(max(den, 1e-300))`` off ``near`` (the first in row-major
+    order on ties) and its (row, col); (-inf, 0, 0) where every pixel is near."""
+    h, w = num.shape
+    best = -np.inf
+    br, bc = 0, 0
+    for r in range(h):
+        for c in range(w):
+            if near[r, c]:
+                continue
+            v = num[r, c] / math.sqrt(max(den[r, c], 1e-300))
+            if v > best:
+                best, br, bc = v, r, c
+    return best, br, bc
 
 
 def _add_residual_trails(members, stars, img, var_bg, psf, gain, blur, camera, omega, init,
