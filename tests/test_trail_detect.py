@@ -495,7 +495,10 @@ def test_compiled_detector_loops_are_the_numpy_expressions():
         np.testing.assert_array_equal(r, cy[keep])
         np.testing.assert_array_equal(c, cx[keep])
         np.testing.assert_array_equal(n, nb[keep].astype(np.float64))
-    assert (20, 30) in set(zip(r.tolist(), c.tolist()))
+        if m is None:  # the plateau's first pixel, and none of its other three
+            found = set(zip(r.tolist(), c.tolist(), strict=True))
+            assert (20, 30) in found
+            assert not found & {(20, 31), (21, 30), (21, 31), (0, 10)}
 
     num = rng.normal(size=(30, 40)).astype(np.float32)
     wvar = rng.uniform(0.5, 2.0, (60, 70)).astype(np.float32)

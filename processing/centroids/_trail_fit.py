@@ -40,11 +40,20 @@ is 0.035 px per px at the star1000's 10 deg/s roll); each pass re-draws it exact
 new position, and a second pass is skipped when the first moved no position by
 :data:`REPASS_PX` nor any flux by :data:`REPASS_FLUX`.
 
-The model is evaluated by a numba kernel (:func:`_trail_kernel`, :func:`_shift_kernel`): per
-time sample only the pixels within 5 PSF sigma + 1 px, the 1-D pixel-integrated Gaussian and
-its derivative tabulated every :data:`PROFILE_STEP_PX` (linear interpolation: within ~2e-6
-of the trail's peak of the erf model, tested), the samples at most one PSF sigma apart along
-the track (:data:`TIME_STEP_SIGMA`). The first pass's window reaches :data:`INIT_MARGIN_PX`
+The model is evaluated by numba kernels (:func:`_group_models` in the fit,
+:func:`_trail_kernel`, :func:`_shift_kernel`): per time sample only the pixels within 5 PSF
+sigma + 1 px, the 1-D pixel-integrated Gaussian and its derivative tabulated every
+:data:`PROFILE_STEP_PX` (linear interpolation: within ~2e-6 of the trail's peak of the erf
+model, tested), the samples at most one PSF sigma apart along the track
+(:data:`TIME_STEP_SIGMA`). The Levenberg-Marquardt loop itself is compiled
+(:func:`_lm_fit`): a trial step's chi^2 from its model alone, the derivatives drawn and the
+normal equations formed (:func:`_group_normal`, the whitened Jacobian through BLAS) only for
+a step taken; the tracks (:func:`trail_track`) are one compiled loop for an undistorted
+camera and go through ``Camera.unproject`` / ``project`` with a distortion. Where the time
+goes (a 20 deg/s frame about x, 19 trails of ~380 px): the model and normal equations of
+the ~270 LM evaluations; on a 10 deg/s roll frame (100 short trails, 93 groups), the
+residual-trail search's FFTs and the per-group Python around the compiled parts. The
+first pass's window reaches :data:`INIT_MARGIN_PX`
 or :data:`INIT_MARGIN_LENGTH` of the trail beyond the detector's track at both ends (its
 position along a trail is heavy-tailed).
 
