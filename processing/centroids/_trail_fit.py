@@ -784,6 +784,8 @@ def _group_normal(models, q, data, isd):  # pragma: no cover
     over the parameters (x_j, y_j, F_j ..., B): the normal equations of :func:`_fit_group`,
     the whitened Jacobian (3k + 1, h w) built in one pass and multiplied by BLAS."""
     k = models.shape[0]
+    if k == 1:
+        return _single_normal(models, q, data, isd)
     npx = data.size
     p = 3 * k + 1
     md = models.reshape(k, 3, npx)
@@ -799,6 +801,47 @@ def _group_normal(models, q, data, isd):  # pragma: no cover
             jm[3 * j + 2, i] = s * md[j, 0, i]
     jm[p - 1] = sd
     return float(res @ res), jm @ jm.T, jm @ res
+
+
+@numba.njit(cache=True, nogil=True)
+def _single_normal(models, q, data, isd):  # pragma: no cover
+    """:func:`_group_normal` of a lone star (x, y, F, B): the ten sums of ``J^T J`` and the
+    four of ``J^T r`` in scalar accumulators, one pass over the pixels."""
+    npx = data.size
+    md = models.reshape(3, npx)
+    dd = data.reshape(npx)
+    sd = isd.reshape(npx)
+    f, bkg = q[2], q[3]
+    cost = 0.0
+    axx = axy = axf = axb = ayy = ayf = ayb = aff = afb = abb = 0.0
+    gx = gy = gf = gb = 0.0
+    for i in range(npx):
+        s = sd[i]
+        if s == 0.0:
+            continue
+        g = md[0, i]
+        res = (dd[i] - (bkg + f * g)) * s
+        jx = f * s * md[1, i]
+        jy = f * s * md[2, i]
+        jf = s * g
+        cost += res * res
+        axx += jx * jx
+        axy += jx * jy
+        axf += jx * jf
+        axb += jx * s
+        ayy += jy * jy
+        ayf += jy * jf
+        ayb += jy * s
+        aff += jf * jf
+        afb += jf * s
+        abb += s * s
+        gx += jx * res
+        gy += jy * res
+        gf += jf * res
+        gb += s * res
+    a = np.array([[axx, axy, axf, axb], [axy, ayy, ayf, ayb], [axf, ayf, aff, afb],
+                  [axb, ayb, afb, abb]])
+    return cost, a, np.array([gx, gy, gf, gb])
 
 
 class _GroupTracks:
