@@ -17,7 +17,18 @@ __all__ = ["maxima_3x3", "summed_area", "tile_z"]
 def summed_area(a):  # pragma: no cover
     """``out[1:, 1:] = cumsum(cumsum(a, axis=0, dtype=float64), axis=1)`` with a leading row
     and column of zeros (the running sums in numpy's order: down the columns, then along
-    the rows)."""
+    the rows).
+
+    Parameters
+    ----------
+    a : ndarray (h, w)
+        The array to sum (any real dtype; summed in float64).
+
+    Returns
+    -------
+    ndarray (h + 1, w + 1)
+        The summed-area table.
+    """
     h, w = a.shape
     out = np.zeros((h + 1, w + 1))
     for c in range(w):
@@ -38,7 +49,26 @@ def maxima_3x3(z, lo, mask, use_mask):  # pragma: no cover
     """The pixels of ``z`` above ``lo`` (and in ``mask`` with ``use_mask``) that are >= their
     8 neighbours, all of which are finite and inside the map, and equal to none of those
     before them in row-major order (a plateau keeps its first pixel); non-finite values
-    count as -inf. Returns (rows, cols, the 3x3 neighbourhoods (n, 9) row-major, float64)."""
+    count as -inf.
+
+    Parameters
+    ----------
+    z : ndarray (h, w), float32
+        The map (the detector's z).
+    lo : float32
+        Only pixels above it.
+    mask : ndarray (h, w) of bool
+        Only pixels where True (with ``use_mask``; any array otherwise).
+    use_mask : bool
+        Apply ``mask``.
+
+    Returns
+    -------
+    rows, cols : ndarray of int64
+        The maxima, row-major order.
+    nbs : ndarray (n, 9), float64
+        Their 3x3 neighbourhoods, row-major.
+    """
     h, w = z.shape
     n = 0
     cap = 64
@@ -85,10 +115,34 @@ def maxima_3x3(z, lo, mask, use_mask):  # pragma: no cover
 
 @numba.njit(cache=True, nogil=True)
 def tile_z(num, den_k, den_k_map, use_map, ok, use_ok, wvar, ly, lx):  # pragma: no cover
-    """A tile's z and amplitude: ``den = wvar[ly, lx] den_k`` (``den_k_map`` (ny, nx) with
-    ``use_map``, else the scalar), ``z = num / sqrt(den)`` and ``Phi = num / den`` where
-    ``ok`` (with ``use_ok``) and ``den > 0``, NaN elsewhere; float64 as numpy's
-    ``float32 * float64`` promotion gives. Returns (z, Phi)."""
+    """A tile's z and amplitude: ``den = wvar[ly, lx] den_k``, ``z = num / sqrt(den)`` and
+    ``Phi = num / den`` where ``ok`` and ``den > 0``, NaN elsewhere; float64 as numpy's
+    ``float32 * float64`` promotion gives.
+
+    Parameters
+    ----------
+    num : ndarray (ny, nx)
+        The tile's correlation (the normal equation's right-hand side).
+    den_k : float
+        The template's normaliser where the tile's templates are whole.
+    den_k_map : ndarray (ny, nx)
+        Per-position normalisers (templates cut by the frame's edge), with ``use_map``.
+    use_map : bool
+        Take ``den_k_map`` instead of ``den_k``.
+    ok : ndarray (ny, nx) of bool
+        Tested positions, with ``use_ok``.
+    use_ok : bool
+        Apply ``ok``.
+    wvar : ndarray (H, W)
+        The frame's inverse variance.
+    ly, lx : ndarray of int64
+        The rows and columns of ``wvar`` at each position's light centre.
+
+    Returns
+    -------
+    z, phi : ndarray (ny, nx), float64
+        The matched-filter SNR and the least-squares amplitude.
+    """
     ny, nx = num.shape
     z = np.empty((ny, nx))
     f = np.empty((ny, nx))
