@@ -1432,7 +1432,8 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         "cov_start_xy", "cov_start_yy", "fit_snr")}
     xm = np.array([s.x for s in stars[:n]]) if n else np.zeros(0)
     ym = np.array([s.y for s in stars[:n]]) if n else np.zeros(0)
-    start_x, start_y, start_j = (_start_jacobians(camera, stars[:n], omega, with_rate) if n
+    # every fitted star's, residual trails included (indexed as ``stars``)
+    start_x, start_y, start_j = (_start_jacobians(camera, stars, omega, with_rate) if stars
                                  else (np.zeros(0), np.zeros(0), np.zeros((0, 2, 5))))
     for grp, (a_inv, b, _) in zip(objs, blocks, strict=True):
         cov_l = a_inv + (a_inv @ b @ s_inv @ b.T @ a_inv if with_rate else 0.0)
