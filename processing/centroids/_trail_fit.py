@@ -40,11 +40,20 @@ is 0.035 px per px at the star1000's 10 deg/s roll); each pass re-draws it exact
 new position, and a second pass is skipped when the first moved no position by
 :data:`REPASS_PX` nor any flux by :data:`REPASS_FLUX`.
 
-The model is evaluated by a numba kernel (:func:`_trail_kernel`, :func:`_shift_kernel`): per
-time sample only the pixels within 5 PSF sigma + 1 px, the 1-D pixel-integrated Gaussian and
-its derivative tabulated every :data:`PROFILE_STEP_PX` (linear interpolation: within ~2e-6
-of the trail's peak of the erf model, tested), the samples at most one PSF sigma apart along
-the track (:data:`TIME_STEP_SIGMA`). The first pass's window reaches :data:`INIT_MARGIN_PX`
+The model is evaluated by numba kernels (:func:`_group_models` in the fit,
+:func:`_trail_kernel`, :func:`_shift_kernel`): per time sample only the pixels within 5 PSF
+sigma + 1 px, the 1-D pixel-integrated Gaussian and its derivative tabulated every
+:data:`PROFILE_STEP_PX` (linear interpolation: within ~2e-6 of the trail's peak of the erf
+model, tested), the samples at most one PSF sigma apart along the track
+(:data:`TIME_STEP_SIGMA`). The Levenberg-Marquardt loop itself is compiled
+(:func:`_lm_fit`): a trial step's chi^2 from its model alone, the derivatives drawn and the
+normal equations formed (:func:`_group_normal`, the whitened Jacobian through BLAS) only for
+a step taken; the tracks (:func:`trail_track`) are one compiled loop for an undistorted
+camera and go through ``Camera.unproject`` / ``project`` with a distortion. Where the time
+goes (a 20 deg/s frame about x, 19 trails of ~380 px): the model and normal equations of
+the ~270 LM evaluations; on a 10 deg/s roll frame (100 short trails, 93 groups), the
+residual-trail search's FFTs and the per-group Python around the compiled parts. The
+first pass's window reaches :data:`INIT_MARGIN_PX`
 or :data:`INIT_MARGIN_LENGTH` of the trail beyond the detector's track at both ends (its
 position along a trail is heavy-tailed).
 
@@ -246,19 +255,21 @@ def _trail_kernel(xs, ys, wts, jac, gate, row0, col0, h, w, reach, tab_g, tab_d,
         _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
         _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
         wt = wts[t]
+        nc = c1 - c0 + 1
         for r in range(r0, r1 + 1):
             gf = gate[r, t]
             if gf == 0.0:
                 continue
             a = wt * gf * gy[r - r0]
             b = wt * gf * dy[r - r0]
-            for c in range(c0, c1 + 1):
-                vx = gx[c - c0]
-                g[r, c] += a * vx
-                ux = a * dx[c - c0]
-                uy = b * vx
-                for k in range(p):
-                    dg[k, r, c] += ux * jac[t, 0, k] + uy * jac[t, 1, k]
+            # unit-stride runs, one plane each (vector code; :func:`_group_models`)
+            for c in range(nc):
+                g[r, c0 + c] += a * gx[c]
+            for k in range(p):
+                jx, jy = jac[t, 0, k], jac[t, 1, k]
+                dk = dg[k]
+                for c in range(nc):
+                    dk[r, c0 + c] += (a * dx[c]) * jx + (b * gx[c]) * jy
     return g, dg
 
 
@@ -285,17 +296,20 @@ def _shift_kernel(xs, ys, wts, gate, gated, row0, col0, h, w, reach, tab_g, tab_
         _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
         _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
         wt = wts[t]
+        nc = c1 - c0 + 1
         for r in range(r0, r1 + 1):
             gf = gate[r, t] if gated else 1.0
             if gf == 0.0:
                 continue
             a = wt * gf * gy[r - r0]
             b = wt * gf * dy[r - r0]
-            for c in range(c0, c1 + 1):
-                vx = gx[c - c0]
-                g[r, c] += a * vx
-                gdx[r, c] += a * dx[c - c0]
-                gdy[r, c] += b * vx
+            # unit-stride runs, one array each (vector code; :func:`_group_models`)
+            for c in range(nc):
+                g[r, c0 + c] += a * gx[c]
+            for c in range(nc):
+                gdx[r, c0 + c] += a * dx[c]
+            for c in range(nc):
+                gdy[r, c0 + c] += b * gx[c]
     return g, gdx, gdy
 
 
@@ -447,18 +461,87 @@ def trail_track(camera, x_ref, y_ref, t_ref_s, omega_rad_s, times_s):
     x, y : ndarray (k, n)
         The tracks (px).
     """
+    t = np.asarray(times_s, float).reshape(1, -1) - float(t_ref_s)
+    xr = np.atleast_1d(np.asarray(x_ref, float))
+    dt = t if xr.size == 1 else np.repeat(t, xr.size, axis=0)
+    return _track_rows(camera, xr, y_ref, omega_rad_s, dt)
+
+
+def _track_rows(camera, x_ref, y_ref, omega_rad_s, dt_s):
+    """:func:`trail_track` with each star's own instants: ``dt_s`` (k, n) the times from
+    each star's reference instant (s); returns x, y (k, n) px."""
     xr = np.atleast_1d(np.asarray(x_ref, float))
     yr = np.atleast_1d(np.asarray(y_ref, float))
-    v = camera.unproject(xr, yr)                                     # (k, 3)
-    w = np.broadcast_to(np.asarray(omega_rad_s, float), v.shape)
-    mag = np.linalg.norm(w, axis=1)
-    a = np.where(mag[:, None] > 0, w / np.where(mag > 0, mag, 1.0)[:, None], [0.0, 0.0, 1.0])
-    th = -mag[:, None] * (np.asarray(times_s, float)[None, :] - float(t_ref_s))   # (k, n)
-    c, s = np.cos(th)[..., None], np.sin(th)[..., None]
-    axv = np.cross(a, v)[:, None, :]
-    adv = (a * np.sum(a * v, axis=1)[:, None])[:, None, :]
-    vt = v[:, None, :] * c + axv * s + adv * (1.0 - c)
-    return camera.project(vt)
+    w = np.asarray(omega_rad_s, float)
+    w = (np.repeat(w.reshape(1, 3), xr.size, axis=0) if w.ndim == 1
+         else np.ascontiguousarray(w.reshape(-1, 3)))
+    dt = np.ascontiguousarray(dt_s, np.float64)
+    if not camera.is_distorted:  # the pinhole's projection compiled with the rotation
+        cx, cy = camera.principal_point_px
+        if yr.size != xr.size:
+            yr = np.broadcast_to(yr, xr.shape)
+        return _pinhole_tracks(np.ascontiguousarray(xr.reshape(-1)),
+                               np.ascontiguousarray(yr.reshape(-1)),
+                               w, dt, float(cx), float(cy), float(camera.focal_length_px))
+    v = np.ascontiguousarray(camera.unproject(xr, yr).reshape(-1, 3))     # (k, 3)
+    return camera.project(_rotate_tracks(v, w, dt))
+
+
+@numba.njit(cache=True, nogil=True)
+def _pinhole_tracks(xr, yr, w, dt, cx, cy, f):  # pragma: no cover
+    """:func:`_track_rows` for an undistorted camera: ``Camera.unproject`` (the unit
+    direction of ((x - cx) / f, (y - cy) / f, 1)), :func:`_rotate_tracks` and
+    ``Camera.project`` (``cx + f X / Z``, NaN behind the camera), the same operations in
+    the same order, in one loop."""
+    k = xr.size
+    n = dt.shape[1]
+    v = np.empty((k, 3))
+    for i in range(k):
+        xn = (xr[i] - cx) / f
+        yn = (yr[i] - cy) / f
+        nrm = math.sqrt(xn * xn + yn * yn + 1.0)
+        v[i, 0], v[i, 1], v[i, 2] = xn / nrm, yn / nrm, 1.0 / nrm
+    vt = _rotate_tracks(v, w, dt)
+    x = np.empty((k, n))
+    y = np.empty((k, n))
+    for i in range(k):
+        for j in range(n):
+            z = vt[i, j, 2]
+            if z > 0:
+                inv = 1.0 / z
+                x[i, j] = cx + f * vt[i, j, 0] * inv
+                y[i, j] = cy + f * vt[i, j, 1] * inv
+            else:
+                x[i, j] = np.nan
+                y[i, j] = np.nan
+    return x, y
+
+
+@numba.njit(cache=True, nogil=True)
+def _rotate_tracks(v, w, dt):  # pragma: no cover
+    """``v(t) = R(-|w| dt, w / |w|) v`` (Rodrigues) for each of the k directions ``v``
+    (k, 3) and rates ``w`` (k, 3) at its n times ``dt`` (k, n) from its reference instant:
+    (k, n, 3). One compiled loop in place of numpy's per-call overhead on these small
+    arrays (:func:`trail_track`)."""
+    k = v.shape[0]
+    n = dt.shape[1]
+    out = np.empty((k, n, 3))
+    for i in range(k):
+        mag = math.sqrt(w[i, 0] ** 2 + w[i, 1] ** 2 + w[i, 2] ** 2)
+        if mag > 0:
+            ax, ay, az = w[i, 0] / mag, w[i, 1] / mag, w[i, 2] / mag
+        else:
+            ax, ay, az = 0.0, 0.0, 1.0
+        vx, vy, vz = v[i, 0], v[i, 1], v[i, 2]
+        cx, cy, cz = ay * vz - az * vy, az * vx - ax * vz, ax * vy - ay * vx   # a x v
+        d = ax * vx + ay * vy + az * vz
+        for j in range(n):
+            th = -mag * dt[i, j]
+            c, s = math.cos(th), math.sin(th)
+            out[i, j, 0] = vx * c + cx * s + ax * d * (1.0 - c)
+            out[i, j, 1] = vy * c + cy * s + ay * d * (1.0 - c)
+            out[i, j, 2] = vz * c + cz * s + az * d * (1.0 - c)
+    return out
 
 
 class _Star:
@@ -485,15 +568,26 @@ def _samples(camera, blur, st: _Star, omega, psf_sigma_px):
         m = ROLLING_MARGIN_ROWS * blur.line_time_s * max(psf_sigma_px, 1.0)
         span = blur.line_time_s * (blur.height_px - 1) + T
         lo, hi = max(lo - m, 0.0), min(hi + m, span)
-    xe, ye = trail_track(camera, st.x, st.y, st.t_ref, omega,
-                         np.array([st.t_first, st.t_ref, st.t_first + st.dur]))
-    st.length = float(np.sum(np.hypot(np.diff(xe[0]), np.diff(ye[0]))))
+    ends = np.array([st.t_first, st.t_ref, st.t_first + st.dur])
+    # one track call for the window's ends and the samples, guessing the star's previous
+    # number of samples (the usual case); redrawn when its length asks for another
+    prev = getattr(st, "times", None)
+    n0 = prev.size if prev is not None else 0
+    times = lo + (np.arange(n0) + 0.5) / max(n0, 1) * (hi - lo)
+    x, y = trail_track(camera, st.x, st.y, st.t_ref, omega, np.concatenate([ends, times]))
+    st.length = float(math.hypot(x[0, 1] - x[0, 0], y[0, 1] - y[0, 0])
+                      + math.hypot(x[0, 2] - x[0, 1], y[0, 2] - y[0, 1]))
     if not math.isfinite(st.length):
         st.length = 0.0
     n = max(2, math.ceil(1.02 * st.length * (hi - lo) / max(st.dur, 1e-300)
                          / (TIME_STEP_SIGMA * psf_sigma_px)))
-    st.times = lo + (np.arange(n) + 0.5) / n * (hi - lo)
     st.weights = np.full(n, (hi - lo) / n / T)
+    st.box = None  # the track's extent (_extent) is redrawn with it
+    if n == n0:
+        st.times = times
+        st.dx, st.dy = x[0, 3:] - st.x, y[0, 3:] - st.y
+        return
+    st.times = lo + (np.arange(n) + 0.5) / n * (hi - lo)
     x, y = trail_track(camera, st.x, st.y, st.t_ref, omega, st.times)
     st.dx, st.dy = x[0] - st.x, y[0] - st.y
 
@@ -502,17 +596,31 @@ def _box(st: _Star, psf_sigma_px, shape, margin_px=0.0):
     """(y0, y1, x0, x1) inclusive box of the track grown by the PSF reach, its ends
     prolonged along the track by ``margin_px``."""
     r = WINDOW_SIGMAS * psf_sigma_px + 1.0
-    xs, ys = st.x + st.dx, st.y + st.dy
-    if margin_px > 0 and xs.size >= 2:
-        d = np.array([xs[-1] - xs[0], ys[-1] - ys[0]])
+    x_lo, x_hi, y_lo, y_hi, x_a, x_b, y_a, y_b = _extent(st)
+    if margin_px > 0 and st.dx.size >= 2:
+        d = np.array([x_b - x_a, y_b - y_a])
         nd = math.hypot(d[0], d[1])
         if nd > 0:
             d *= margin_px / nd
-            xs = np.array([xs.min(), xs.max(), xs[0] - d[0], xs[-1] + d[0]])
-            ys = np.array([ys.min(), ys.max(), ys[0] - d[1], ys[-1] + d[1]])
+            x_lo, x_hi = min(x_lo, x_a - d[0], x_b + d[0]), max(x_hi, x_a - d[0], x_b + d[0])
+            y_lo, y_hi = min(y_lo, y_a - d[1], y_b + d[1]), max(y_hi, y_a - d[1], y_b + d[1])
     h, w = shape
-    return (max(math.floor(np.min(ys) - r), 0), min(math.ceil(np.max(ys) + r), h - 1),
-            max(math.floor(np.min(xs) - r), 0), min(math.ceil(np.max(xs) + r), w - 1))
+    return (max(math.floor(y_lo - r), 0), min(math.ceil(y_hi + r), h - 1),
+            max(math.floor(x_lo - r), 0), min(math.ceil(x_hi + r), w - 1))
+
+
+def _extent(st: _Star):
+    """(x min, x max, y min, y max, x first, x last, y first, y last) of the star's track
+    ``(x + dx, y + dy)``, px; kept on the star until its position moves or
+    :func:`_samples` redraws it."""
+    key = (st.x, st.y)
+    box = getattr(st, "box", None)
+    if box is None or box[0] != key:
+        xs, ys = st.x + st.dx, st.y + st.dy
+        box = (key, (float(xs.min()), float(xs.max()), float(ys.min()), float(ys.max()),
+                     float(xs[0]), float(xs[-1]), float(ys[0]), float(ys[-1])))
+        st.box = box
+    return box[1]
 
 
 def _gate(blur, rows, times):
@@ -569,9 +677,23 @@ class _Group:
         self.gates = [None if blur.line_time_s <= 0 else
                       np.ascontiguousarray(_gate(blur, self.rows, stars[i].times), np.float64)
                       for i in idx]
-        self.data = image[y0:y1 + 1, x0:x1 + 1].astype(np.float64).ravel()[self.mask]
-        self.var_bg = var_bg[y0:y1 + 1, x0:x1 + 1].astype(np.float64).ravel()[self.mask]
-        self.background = float(np.median(self.data))
+        self.mask_box = mask
+        self.data_box = np.ascontiguousarray(image[y0:y1 + 1, x0:x1 + 1], np.float64)
+        self.var_box = np.ascontiguousarray(var_bg[y0:y1 + 1, x0:x1 + 1], np.float64)
+        self.data = self.data_box.ravel()[self.mask]
+        self.var_bg = self.var_box.ravel()[self.mask]
+        self._background = None
+
+    @property
+    def background(self) -> float:
+        """The group's background B: the median of its pixels until set."""
+        if self._background is None:
+            self._background = float(np.median(self.data))
+        return self._background
+
+    @background.setter
+    def background(self, value: float):
+        self._background = float(value)
 
 
 def _models(group: _Group, stars, blur, psf_sigma_px, xy=None):
@@ -614,77 +736,275 @@ def _sd(group, models, fluxes, noise):
     return np.sqrt(np.maximum(var, 1e-12))
 
 
-def _group_eval(group: _Group, stars, blur, psf_sigma_px, q, k):
-    """Model mu (m,) and Jacobian (m, 3k + 1) of the group at parameters q, tracks held."""
-    models = _models(group, stars, blur, psf_sigma_px, xy=q[:-1].reshape(k, 3)[:, :2])
-    m = group.data.size
-    jac = np.empty((m, 3 * k + 1))
-    mu = np.full(m, q[-1])
-    for j, (g, dg) in enumerate(models):
+@numba.njit(cache=True, nogil=True)
+def _group_models(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g, tab_d,
+                  tab_u0, tab_inv, mode):  # pragma: no cover
+    """The unit-flux models of a group's k stars at the parameters ``q`` (x_j, y_j, F_j ...,
+    B), each track shape held (``dxs``, ``dys``, ``wts`` of star j at ``off[j]:off[j+1]``;
+    ``gates`` (h, sum n_j) as :func:`_shift_kernel`'s): (k, 3, h, w) of g, dg/dx, dg/dy
+    (``mode`` 1); (k, 1, h, w) of g alone (mode 0: a trial step's cost); (k, 3, h, w) with
+    the derivatives alone, g left zero (mode 2: those of an accepted trial)."""
+    k = off.size - 1
+    out = np.zeros((k, 1 if mode == 0 else 3, h, w))
+    with_g = mode != 2
+    with_d = mode != 0
+    m = int(math.ceil(reach))
+    gx = np.empty(2 * m + 2)
+    dx = np.empty(2 * m + 2)
+    gy = np.empty(2 * m + 2)
+    dy = np.empty(2 * m + 2)
+    for j in range(k):
+        xj = q[3 * j] - col0
+        yj = q[3 * j + 1] - row0
+        # 2-D planes and unit-stride runs: the loops below compile to vector code
+        g0 = out[j, 0]
+        g1 = out[j, 1] if with_d else out[j, 0]
+        g2 = out[j, 2] if with_d else out[j, 0]
+        for t in range(off[j], off[j + 1]):
+            x = xj + dxs[t]
+            y = yj + dys[t]
+            c0, c1, r0, r1 = _sample_box(x, y, h, w, reach, m)
+            if c1 < c0 or r1 < r0:
+                continue
+            _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
+            _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
+            wt = wts[t]
+            nc = c1 - c0 + 1
+            for r in range(r0, r1 + 1):
+                gf = gates[r, t] if gated else 1.0
+                if gf == 0.0:
+                    continue
+                a = wt * gf * gy[r - r0]
+                if with_g:
+                    for c in range(nc):
+                        g0[r, c0 + c] += a * gx[c]
+                if with_d:
+                    b = wt * gf * dy[r - r0]
+                    for c in range(nc):
+                        g1[r, c0 + c] += a * dx[c]
+                    for c in range(nc):
+                        g2[r, c0 + c] += b * gx[c]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _group_residual(models, q, data, isd):  # pragma: no cover
+    """The whitened residual ``r = (data - mu) isd`` (h w,) of the model ``mu = sum_j F_j g_j
+    + B`` (``models[:, 0]`` the g_j; ``isd`` the pixels' inverse sigma, 0 outside the group's
+    mask) at the parameters ``q`` = (x_j, y_j, F_j ..., B)."""
+    k = models.shape[0]
+    npx = data.size
+    md = models.reshape(k, models.shape[1], npx)
+    dd = data.reshape(npx)
+    sd = isd.reshape(npx)
+    res = np.empty(npx)
+    bkg = q[3 * k]
+    for i in range(npx):
+        mu = bkg
+        for j in range(k):
+            mu += q[3 * j + 2] * md[j, 0, i]
+        res[i] = (dd[i] - mu) * sd[i]
+    return res
+
+
+@numba.njit(cache=True, nogil=True)
+def _group_cost(models, q, data, isd):  # pragma: no cover
+    """chi^2 of :func:`_group_residual`."""
+    res = _group_residual(models, q, data, isd)
+    return float(res @ res)
+
+
+@numba.njit(cache=True, nogil=True)
+def _group_normal(models, q, data, isd):  # pragma: no cover
+    """chi^2, the Gauss-Newton matrix ``J^T J`` and ``J^T r`` of :func:`_group_residual`
+    over the parameters (x_j, y_j, F_j ..., B): the normal equations of :func:`_fit_group`,
+    the whitened Jacobian (3k + 1, h w) built in one pass and multiplied by BLAS."""
+    k = models.shape[0]
+    if k == 1:
+        return _single_normal(models, q, data, isd)
+    npx = data.size
+    p = 3 * k + 1
+    md = models.reshape(k, 3, npx)
+    sd = isd.reshape(npx)
+    res = _group_residual(models, q, data, isd)
+    jm = np.empty((p, npx))
+    for j in range(k):
         f = q[3 * j + 2]
-        mu += f * g
-        jac[:, 3 * j], jac[:, 3 * j + 1], jac[:, 3 * j + 2] = f * dg[0], f * dg[1], g
-    jac[:, -1] = 1.0
-    return mu, jac, models
+        for i in range(npx):
+            s = sd[i]
+            jm[3 * j, i] = f * s * md[j, 1, i]
+            jm[3 * j + 1, i] = f * s * md[j, 2, i]
+            jm[3 * j + 2, i] = s * md[j, 0, i]
+    jm[p - 1] = sd
+    return float(res @ res), jm @ jm.T, jm @ res
+
+
+@numba.njit(cache=True, nogil=True)
+def _single_normal(models, q, data, isd):  # pragma: no cover
+    """:func:`_group_normal` of a lone star (x, y, F, B): the ten sums of ``J^T J`` and the
+    four of ``J^T r`` in scalar accumulators, one pass over the pixels."""
+    npx = data.size
+    md = models.reshape(3, npx)
+    dd = data.reshape(npx)
+    sd = isd.reshape(npx)
+    f, bkg = q[2], q[3]
+    cost = 0.0
+    axx = axy = axf = axb = ayy = ayf = ayb = aff = afb = abb = 0.0
+    gx = gy = gf = gb = 0.0
+    for i in range(npx):
+        s = sd[i]
+        if s == 0.0:
+            continue
+        g = md[0, i]
+        res = (dd[i] - (bkg + f * g)) * s
+        jx = f * s * md[1, i]
+        jy = f * s * md[2, i]
+        jf = s * g
+        cost += res * res
+        axx += jx * jx
+        axy += jx * jy
+        axf += jx * jf
+        axb += jx * s
+        ayy += jy * jy
+        ayf += jy * jf
+        ayb += jy * s
+        aff += jf * jf
+        afb += jf * s
+        abb += s * s
+        gx += jx * res
+        gy += jy * res
+        gf += jf * res
+        gb += s * res
+    a = np.array([[axx, axy, axf, axb], [axy, ayy, ayf, ayb], [axf, ayf, aff, afb],
+                  [axb, ayb, afb, abb]])
+    return cost, a, np.array([gx, gy, gf, gb])
+
+
+class _GroupTracks:
+    """The held track shapes of a group's stars, concatenated for :func:`_group_models`."""
+
+    def __init__(self, group: _Group, stars, psf_sigma_px):
+        sts = [stars[i] for i in group.idx]
+        self.dxs = np.ascontiguousarray(np.concatenate([st.dx for st in sts]), np.float64)
+        self.dys = np.ascontiguousarray(np.concatenate([st.dy for st in sts]), np.float64)
+        self.wts = np.ascontiguousarray(np.concatenate([st.weights for st in sts]),
+                                        np.float64)
+        self.off = np.concatenate([[0], np.cumsum([st.dx.size for st in sts])]).astype(
+            np.int64)
+        self.gated = group.gates[0] is not None
+        self.gates = (np.ascontiguousarray(np.concatenate(group.gates, axis=1), np.float64)
+                      if self.gated else _NO_GATE)
+        self.row0, self.col0 = int(group.rows[0]), int(group.cols[0])
+        self.h, self.w = group.rows.size, group.cols.size
+        self.reach = WINDOW_SIGMAS * float(psf_sigma_px) + 1.0
+        self.tables = _profile_table(psf_sigma_px)
+
+    def models(self, q, mode=1):
+        """(k, 3, h, w): each star's g, dg/dx, dg/dy at ``q`` (:func:`_group_models`'
+        ``mode``)."""
+        gt, dt, u0, inv = self.tables
+        return _group_models(q, self.dxs, self.dys, self.wts, self.off, self.gates,
+                             self.gated, self.row0, self.col0, self.h, self.w, self.reach,
+                             gt, dt, u0, inv, mode)
 
 
 def _fit_group(group: _Group, stars, blur, psf_sigma_px, gain):
     """Maximum likelihood of the group's (x_i, y_i, F_i ..., B), tracks held (module notes):
     Levenberg-Marquardt on the normal equations (Marquardt's diagonal scaling), the pixel
-    variances those of the pass's starting point; returns
-    (params, converged)."""
+    variances those of the pass's starting point; returns (params, converged, J^T J at
+    the params). The model and the normal equations come from :func:`_group_models` and
+    :func:`_group_normal` on the group's box (its mask as zero weights)."""
     k = len(group.idx)
     q = np.empty(3 * k + 1)
     for j, i in enumerate(group.idx):
         q[3 * j:3 * j + 3] = stars[i].x, stars[i].y, stars[i].flux
     q[-1] = group.background
-    mu, jac, models = _group_eval(group, stars, blur, psf_sigma_px, q, k)
+    tracks = _GroupTracks(group, stars, psf_sigma_px)
+    models = tracks.models(q)
     # the pixel variances at the pass's start (the previous pass's estimate): fixed within
-    # the pass, so that each pass is one weighted least squares
-    sd = _sd(group, models, q[2:-1:3], gain)
+    # the pass, so that each pass is one weighted least squares (:func:`_sd`)
+    var = group.var_box.copy()
+    gn, prnu = gain
+    if gn or prnu:
+        sig = np.maximum(np.tensordot(q[2:-1:3], models[:, 0], axes=1), 0.0)
+        if gn:
+            var += sig / gn
+        if prnu:
+            var += (prnu * sig) ** 2
+    isd = np.where(group.mask_box, 1.0 / np.sqrt(np.maximum(var, 1e-12)), 0.0)
+    gt, dt, u0, inv = tracks.tables
+    q, done, a = _lm_fit(q, tracks.dxs, tracks.dys, tracks.wts, tracks.off, tracks.gates,
+                         tracks.gated, tracks.row0, tracks.col0, tracks.h, tracks.w,
+                         tracks.reach, gt, dt, u0, inv, models, group.data_box, isd,
+                         MAX_ITERATIONS, MAX_EVALUATIONS, POSITION_TOL_PX, CHI2_TOL)
+    return q, bool(done), a
+
+
+@numba.njit(cache=True, nogil=True)
+def _lm_fit(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g, tab_d,
+            tab_u0, tab_inv, models, data, isd, max_iterations, max_evaluations,
+            position_tol_px, chi2_tol):  # pragma: no cover
+    """The Levenberg-Marquardt iterations of :func:`_fit_group` from ``q`` (its models
+    ``models`` at q): Marquardt's diagonal scaling, lambda from 1e-3, divided by 3 on a step
+    taken (at least 1e-4), times 10 on one refused; converged when a step is below the
+    tolerances (every position step < ``position_tol_px`` and every relative flux step
+    < 1e-5) or would lower chi^2 by less than ``chi2_tol`` (a fraction ~ sqrt(chi2_tol) of
+    any parameter's sigma), or when no step lowers the cost (a minimum to round-off).
+    A trial's cost comes from its model alone (:func:`_group_models` mode 0), its
+    derivatives only for a step taken. Returns (params, converged, J^T J at the params)."""
+    k = off.size - 1
+    p = 3 * k + 1
+    cost, a, gv = _group_normal(models, q, data, isd)
     lam = 1e-3
     done = False
     evals = 0
-    for _ in range(MAX_ITERATIONS):
-        if evals >= MAX_EVALUATIONS:
+    small = False
+    for _ in range(max_iterations):
+        if evals >= max_evaluations:
             break
-        r = (group.data - mu) / sd
-        jw = jac / sd[:, None]
-        a = jw.T @ jw
-        gv = jw.T @ r
-        cost = float(r @ r)
-        dia = np.maximum(np.diag(a), 1e-30)
+        dia = np.empty(p)
+        for u in range(p):
+            dia[u] = max(a[u, u], 1e-30)
+        taken = False
         for _ in range(8):
+            mat = a.copy()
+            for u in range(p):
+                mat[u, u] += lam * dia[u]
             try:
-                d = np.linalg.solve(a + lam * np.diag(dia), gv)
-            except np.linalg.LinAlgError:
+                d = np.linalg.solve(mat, gv)
+            except Exception:  # singular to machine precision
                 lam *= 10.0
                 continue
-            pos = np.abs(d[:-1].reshape(k, 3)[:, :2]).max()
-            fl = np.abs(d[2:-1:3] / np.maximum(np.abs(q[2:-1:3]), 1e-3)).max()
-            # converged: the steps are below the tolerances, or the step would lower the
-            # chi^2 by less than CHI2_TOL (a fraction ~ sqrt(CHI2_TOL) of any parameter's
-            # sigma)
-            small = (pos < POSITION_TOL_PX and fl < 1e-5) or float(d @ gv) < CHI2_TOL
+            pos = 0.0
+            fl = 0.0
+            for j in range(k):
+                pos = max(pos, abs(d[3 * j]), abs(d[3 * j + 1]))
+                fl = max(fl, abs(d[3 * j + 2] / max(abs(q[3 * j + 2]), 1e-3)))
+            small = (pos < position_tol_px and fl < 1e-5) or float(d @ gv) < chi2_tol
             qn = q + d
-            mu_n, jac_n, models_n = _group_eval(group, stars, blur, psf_sigma_px, qn, k)
+            g_n = _group_models(qn, dxs, dys, wts, off, gates, gated, row0, col0, h, w,
+                                reach, tab_g, tab_d, tab_u0, tab_inv, 0)
+            cost_n = _group_cost(g_n, qn, data, isd)
             evals += 1
-            rn = (group.data - mu_n) / sd
-            if float(rn @ rn) <= cost:
-                q, mu, jac, models = qn, mu_n, jac_n, models_n
+            if cost_n <= cost:
+                models = _group_models(qn, dxs, dys, wts, off, gates, gated, row0, col0, h,
+                                       w, reach, tab_g, tab_d, tab_u0, tab_inv, 2)
+                models[:, 0] = g_n[:, 0]
+                q = qn
+                cost, a, gv = _group_normal(models, q, data, isd)
                 lam = max(lam / 3.0, 1e-4)
+                taken = True
                 break
             if small:
                 break
             lam *= 10.0
-        else:  # no step lowers the cost: a minimum to round-off
+        if not taken and not small:  # no step lowers the cost: a minimum to round-off
             done = True
             break
         if small:
             done = True
             break
-    jw = jac / sd[:, None]
-    return q, done, jw.T @ jw
+    return q, done, a
 
 
 def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init, bkg):
@@ -772,14 +1092,47 @@ def _screen(members, snr_det, stars, img, var_bg, psf, gain, blur, camera, omega
 
 
 
+def _correlate_same(x, k):
+    """The cross-correlations ``sum_u k[i](u) x[i](p + u)`` of each image ``x[i]`` (h, w)
+    with its odd-sized kernel ``k[i]`` (kernel centred), on the image's own grid (zero
+    outside it): ``scipy.signal.fftconvolve(x[i], k[i][::-1, ::-1], mode="same")``, both
+    pairs through one batched real FFT of the padded size."""
+    import scipy.fft as sfft
+
+    h, w = x.shape[1:]
+    kh, kw = k.shape[1:]
+    sh = (sfft.next_fast_len(h + kh - 1, True), sfft.next_fast_len(w + kw - 1, True))
+    spec = sfft.rfft2(x, s=sh, workers=1) * sfft.rfft2(k[:, ::-1, ::-1], s=sh, workers=1)
+    full = sfft.irfft2(spec, s=sh, workers=1)
+    hy, hx = (kh - 1) // 2, (kw - 1) // 2
+    return full[:, hy:hy + h, hx:hx + w]
+
+
+@numba.njit(cache=True, nogil=True)
+def _near_track(ri, ci, h, w, radius):  # pragma: no cover
+    """(h, w) True within ``radius`` px (Euclidean, pixel centres) of any pixel (ri, ci):
+    ``scipy.ndimage.distance_transform_edt(~on) <= radius`` drawn only around the track."""
+    out = np.zeros((h, w), np.bool_)
+    m = int(math.floor(radius))
+    for t in range(ri.size):
+        for di in range(-m, m + 1):
+            rr = ri[t] + di
+            if rr < 0 or rr >= h:
+                continue
+            for dj in range(-m, m + 1):
+                cc = ci[t] + dj
+                if cc < 0 or cc >= w or out[rr, cc]:
+                    continue
+                if math.sqrt(float(di * di + dj * dj)) <= radius:
+                    out[rr, cc] = True
+    return out
+
+
 def _residual_peaks(members, stars, img, var_bg, psf, gain, blur, background):
     """The strongest residual trail in a fitted group's box (module notes, "Residual
     trails"): the matched filter of the frame minus the group's model at the group's own
     rate, the template the brightest member's track shape; returns (snr, x, y, amplitude)
     of its peak (mid-exposure position, px; amplitude in DN)."""
-    from scipy.ndimage import distance_transform_edt
-    from scipy.signal import fftconvolve
-
     y0, y1, x0, x1 = _union_box([_box(stars[i], psf, img.shape, 0.0) for i in members])
     h, w = y1 - y0 + 1, x1 - x0 + 1
     gt, dt, u0, inv = _profile_table(psf)
@@ -792,35 +1145,62 @@ def _residual_peaks(members, stars, img, var_bg, psf, gain, blur, background):
         g, _, _ = _shift_kernel(st.x + st.dx, st.y + st.dy, st.weights, gate,
                                 blur.line_time_s > 0, y0, x0, h, w, reach, gt, dt, u0, inv)
         model += st.flux * g
-    var = var_bg[y0:y1 + 1, x0:x1 + 1].astype(np.float64).copy()
-    if gain[0]:
-        var += np.maximum(model, 0.0) / gain[0]
-    if gain[1]:
-        var += (gain[1] * np.maximum(model, 0.0)) ** 2
-    r = img[y0:y1 + 1, x0:x1 + 1].astype(np.float64) - background - model
     ref = stars[max(members, key=lambda i: stars[i].flux)]
     hy = math.ceil(np.max(np.abs(ref.dy)) + reach)
     hx = math.ceil(np.max(np.abs(ref.dx)) + reach)
     k, _, _ = _shift_kernel(hx + ref.dx, hy + ref.dy, ref.weights, _NO_GATE, False, 0, 0,
                             2 * hy + 1, 2 * hx + 1, reach, gt, dt, u0, inv)
-    kf = k[::-1, ::-1]
-    num = fftconvolve(r / var, kf, mode="same")
-    den = fftconvolve(1.0 / var, kf * kf, mode="same")
-    snr = num / np.sqrt(np.maximum(den, 1e-300))
+    num, den = _correlate_same(
+        _residual_maps(model, var_bg[y0:y1 + 1, x0:x1 + 1], img[y0:y1 + 1, x0:x1 + 1],
+                       float(background), float(gain[0] or 0.0), float(gain[1])),
+        np.stack([k, k * k]))
     # not on a member's own track (within RESIDUAL_EXCLUDE_SIGMAS PSF sigma): there the
     # residual of the member's own light would be taken for a second star
-    on = np.zeros((h, w), bool)
-    for i in members:
-        st = stars[i]
-        ci = np.clip(np.rint(st.x + st.dx - x0).astype(int), 0, w - 1)
-        ri = np.clip(np.rint(st.y + st.dy - y0).astype(int), 0, h - 1)
-        on[ri, ci] = True
-    near = distance_transform_edt(~on) <= RESIDUAL_EXCLUDE_SIGMAS * psf + 0.5
-    snr[near] = -np.inf
-    j = int(np.argmax(snr))
-    py, px = divmod(j, w)
-    return (float(snr[py, px]), float(x0 + px), float(y0 + py),
-            float(num[py, px] / max(den[py, px], 1e-300)))
+    ci = np.concatenate([np.clip(np.rint(stars[i].x + stars[i].dx - x0).astype(np.int64), 0,
+                                 w - 1) for i in members])
+    ri = np.concatenate([np.clip(np.rint(stars[i].y + stars[i].dy - y0).astype(np.int64), 0,
+                                 h - 1) for i in members])
+    near = _near_track(ri, ci, h, w, RESIDUAL_EXCLUDE_SIGMAS * psf + 0.5)
+    snr, py, px = _snr_peak(num, den, near)
+    return (snr, float(x0 + px), float(y0 + py), float(num[py, px] / max(den[py, px], 1e-300)))
+
+
+@numba.njit(cache=True, nogil=True)
+def _residual_maps(model, var_bg, img, background, gain, prnu):  # pragma: no cover
+    """(2, h, w): ``r / var`` and ``1 / var`` of the residual ``r = img - B - model`` with
+    ``var = var_bg + s / gain + (prnu s)^2``, ``s = max(model, 0)`` (the terms whose gain /
+    prnu is 0 left out): the matched filter's inputs of :func:`_residual_peaks`."""
+    h, w = model.shape
+    out = np.empty((2, h, w))
+    for r in range(h):
+        for c in range(w):
+            m = model[r, c]
+            v = np.float64(var_bg[r, c])
+            s = max(m, 0.0)
+            if gain != 0.0:
+                v += s / gain
+            if prnu != 0.0:
+                v += (prnu * s) * (prnu * s)
+            out[0, r, c] = (np.float64(img[r, c]) - background - m) / v
+            out[1, r, c] = 1.0 / v
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _snr_peak(num, den, near):  # pragma: no cover
+    """The largest ``num / sqrt(max(den, 1e-300))`` off ``near`` (the first in row-major
+    order on ties) and its (row, col); (-inf, 0, 0) where every pixel is near."""
+    h, w = num.shape
+    best = -np.inf
+    br, bc = 0, 0
+    for r in range(h):
+        for c in range(w):
+            if near[r, c]:
+                continue
+            v = num[r, c] / math.sqrt(max(den[r, c], 1e-300))
+            if v > best:
+                best, br, bc = v, r, c
+    return best, br, bc
 
 
 def _add_residual_trails(members, stars, img, var_bg, psf, gain, blur, camera, omega, init,
@@ -921,26 +1301,31 @@ def _full_jacobian(group: _Group, stars, blur, camera, omega, psf_sigma_px, gain
     return (group.data - mu) / sd, jl / sd[:, None], jw / sd[:, None]
 
 
-def _start_jacobian(camera, st: _Star, omega, with_rate: bool):
-    """The exposure-start position (track at the window start) and its Jacobian (2, 5)
-    with respect to (x_mid, y_mid, omega)."""
+def _start_jacobians(camera, sts, omega, with_rate: bool):
+    """The exposure-start positions (each track at its window's start) of the stars ``sts``
+    and their Jacobians (k, 2, 5) with respect to (x_mid, y_mid, omega), by central
+    differences, all stars' 11 tracks in one call."""
     h, hw = FD_STEP_PX, FD_STEP_RAD_S
-    xs = st.x + np.array([0.0, h, -h, 0.0, 0.0, 0, 0, 0, 0, 0, 0])
-    ys = st.y + np.array([0.0, 0.0, 0.0, h, -h, 0, 0, 0, 0, 0, 0])
+    k = len(sts)
+    dxy = np.array([0.0, h, -h, 0.0, 0.0, 0, 0, 0, 0, 0, 0])
+    dyy = np.array([0.0, 0.0, 0.0, h, -h, 0, 0, 0, 0, 0, 0])
     ws = np.tile(np.asarray(omega, float), (11, 1))
     for a in range(3):
         ws[5 + 2 * a, a] += hw
         ws[6 + 2 * a, a] -= hw
-    tx, ty = trail_track(camera, xs, ys, st.t_ref, ws, np.array([st.t_first]))
-    tx, ty = tx[:, 0], ty[:, 0]
-    j = np.zeros((2, 5))
-    j[:, 0] = (tx[1] - tx[2]) / (2 * h), (ty[1] - ty[2]) / (2 * h)
-    j[:, 1] = (tx[3] - tx[4]) / (2 * h), (ty[3] - ty[4]) / (2 * h)
+    xs = np.concatenate([st.x + dxy for st in sts])
+    ys = np.concatenate([st.y + dyy for st in sts])
+    dt = np.repeat([st.t_first - st.t_ref for st in sts], 11)[:, None]
+    tx, ty = _track_rows(camera, xs, ys, np.tile(ws, (k, 1)), dt)
+    tx, ty = tx[:, 0].reshape(k, 11), ty[:, 0].reshape(k, 11)
+    j = np.zeros((k, 2, 5))
+    j[:, 0, 0], j[:, 1, 0] = (tx[:, 1] - tx[:, 2]) / (2 * h), (ty[:, 1] - ty[:, 2]) / (2 * h)
+    j[:, 0, 1], j[:, 1, 1] = (tx[:, 3] - tx[:, 4]) / (2 * h), (ty[:, 3] - ty[:, 4]) / (2 * h)
     if with_rate:
         for a in range(3):
-            j[:, 2 + a] = ((tx[5 + 2 * a] - tx[6 + 2 * a]) / (2 * hw),
-                           (ty[5 + 2 * a] - ty[6 + 2 * a]) / (2 * hw))
-    return float(tx[0]), float(ty[0]), j
+            j[:, 0, 2 + a] = (tx[:, 5 + 2 * a] - tx[:, 6 + 2 * a]) / (2 * hw)
+            j[:, 1, 2 + a] = (ty[:, 5 + 2 * a] - ty[:, 6 + 2 * a]) / (2 * hw)
+    return tx[:, 0], ty[:, 0], j
 
 
 def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
@@ -1149,6 +1534,9 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         "cov_start_xy", "cov_start_yy", "fit_snr")}
     xm = np.array([s.x for s in stars[:n]]) if n else np.zeros(0)
     ym = np.array([s.y for s in stars[:n]]) if n else np.zeros(0)
+    # every fitted star's, residual trails included (indexed as ``stars``)
+    start_x, start_y, start_j = (_start_jacobians(camera, stars, omega, with_rate) if stars
+                                 else (np.zeros(0), np.zeros(0), np.zeros((0, 2, 5))))
     for grp, (a_inv, b, _) in zip(objs, blocks, strict=True):
         cov_l = a_inv + (a_inv @ b @ s_inv @ b.T @ a_inv if with_rate else 0.0)
         cross = -a_inv @ b @ s_inv if with_rate else np.zeros((a_inv.shape[0], 3))
@@ -1162,7 +1550,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                 full[:2, 2:] = cross[sl]
                 full[2:, :2] = cross[sl].T
                 full[2:, 2:] = s_inv
-            xs, ys, js = _start_jacobian(camera, st, omega, with_rate)
+            xs, ys, js = float(start_x[i]), float(start_y[i]), start_j[i]
             cs = js @ full @ js.T
             cols["x_start_px"][i], cols["y_start_px"][i] = xs, ys
             cols["cov_xx"][i], cols["cov_xy"][i], cols["cov_yy"][i] = c2[0, 0], c2[0, 1], c2[1, 1]
