@@ -135,6 +135,7 @@ import math
 import numba
 import numpy as np
 import pandas as pd
+from scipy.special import ndtri
 
 from ._trail_crlb import WINDOW_SIGMAS
 
@@ -190,6 +191,14 @@ ROLLING_MARGIN_ROWS = 8.0
 #: its peak (a median >= 0.49), a 1-2 px cosmic-ray track leaves them near 0
 SPIKE_SIGMA = 5.0
 SPIKE_RATIO = 3.0
+#: relative step of the PSF sigma for the width test's derivative (:func:`_width_scores`)
+PSF_WIDTH_STEP = 0.01
+#: a detection whose PSF width score (:func:`_width_scores`, N(0, 1) on a star) is below
+#: -PSF_WIDTH_REJECT_SIGMA is sharper than the optics can make it and is dropped: the
+#: one-sided N(0, 1) quantile of PSF_WIDTH_FALSE_REJECT, the fraction of real stars the test
+#: may drop (module notes, "PSF width test")
+PSF_WIDTH_FALSE_REJECT = 1e-3
+PSF_WIDTH_REJECT_SIGMA = float(-ndtri(PSF_WIDTH_FALSE_REJECT))
 
 
 #: the pixel-integrated Gaussian profile and its derivative are tabulated at this step (px)
@@ -1252,6 +1261,56 @@ def _censor_spikes(members, stars, img, var_bg, psf, gain, blur, background) -> 
     return n
 
 
+
+def _width_scores(grp: _Group, stars, blur, psf_sigma_px, gain):
+    """Per member of a fitted group: the score (Rao) test of the optical PSF's width, and
+    the one Gauss-Newton step of the width it asks for (module notes, "PSF width test").
+
+    The direction is the model's derivative by its PSF sigma (central difference),
+    ``h = F_k dg_k / d sigma``, made orthogonal (weight ``1 / var``) to every nuisance of the
+    group: each member's flux and position and the background. On a star (the model
+    holds) ``z = h^T W r / sqrt(h^T W h)`` is N(0, 1) to first order; a signal sharper than
+    the PSF (a cosmic-ray track's charge in a few pixels) pulls it negative.
+
+    Returns
+    -------
+    z : ndarray (k,)
+        The width score in sigma (negative: sharper than the PSF).
+    dsigma : ndarray (k,)
+        ``h^T W r / h^T W h``: the width change it asks for, in PSF sigmas.
+    """
+    k = len(grp.idx)
+    eps = PSF_WIDTH_STEP * psf_sigma_px
+    base = _models(grp, stars, blur, psf_sigma_px)
+    hi = _models(grp, stars, blur, psf_sigma_px + eps)
+    lo = _models(grp, stars, blur, psf_sigma_px - eps)
+    fl = np.array([stars[i].flux for i in grp.idx])
+    sd = _sd(grp, base, fl, gain)
+    wt = 1.0 / (sd * sd)
+    model = grp.background + sum(f * g for (g, _), f in zip(base, fl, strict=True))
+    r = grp.data - model
+    cols = [np.ones_like(r)]
+    for (g, dg), f in zip(base, fl, strict=True):
+        cols += [g, f * dg[0], f * dg[1]]
+    a = np.stack(cols, axis=1)
+    aw = a * wt[:, None]
+    try:
+        ata_inv = np.linalg.pinv(a.T @ aw)
+    except np.linalg.LinAlgError:
+        return np.full(k, np.nan), np.full(k, np.nan)
+    z = np.full(k, np.nan)
+    ds = np.full(k, np.nan)
+    for j in range(k):
+        h = fl[j] * (hi[j][0] - lo[j][0]) / (2.0 * eps) * psf_sigma_px  # per PSF sigma
+        h = h - a @ (ata_inv @ (aw.T @ h))
+        hwh = float(np.sum(h * h * wt))
+        if hwh > 0 and math.isfinite(hwh):
+            s = float(np.sum(h * r * wt))
+            z[j] = s / math.sqrt(hwh)
+            ds[j] = s / hwh
+    return z, ds
+
+
 def _full_jacobian(group: _Group, stars, blur, camera, omega, psf_sigma_px, gain, fluxes,
                    background, with_rate: bool):
     """Weighted residual (m,), Jacobian of the group's own parameters (m, 3k + 1) and of the
@@ -1332,7 +1391,8 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                omega_sigma_rad_s: float = 0.0, gain_e_per_dn: float | None = None,
                prnu_frac: float = 0.0,
                refine_rate: bool = True, prune_snr: float | None = None,
-               residual_snr: float | None = None, saturated=None) -> TrailFit:
+               residual_snr: float | None = None, saturated=None,
+               width_test: bool = True) -> TrailFit:
     """Maximum-likelihood trail fit of every detection, deblended, with the common rate
     (module notes).
 
@@ -1371,6 +1431,9 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     saturated : ndarray of bool (H, W), optional
         Pixels the ADC clipped (read on the raw frame): they take no part in the fit, the
         screening or the residual search (module notes, "Saturation"); None: none.
+    width_test : bool
+        Drop the detections (and residual trails) sharper than the optical PSF (module
+        notes, "PSF width test"; ``psf_width_z`` below -:data:`PSF_WIDTH_REJECT_SIGMA`).
 
     Returns
     -------
@@ -1537,6 +1600,11 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     # every fitted star's, residual trails included (indexed as ``stars``)
     start_x, start_y, start_j = (_start_jacobians(camera, stars, omega, with_rate) if stars
                                  else (np.zeros(0), np.zeros(0), np.zeros((0, 2, 5))))
+    wz = np.full(len(stars), np.nan)
+    wds = np.full(len(stars), np.nan)
+    for grp in objs:  # the PSF width test on the final fit (module notes)
+        wz[grp.idx], wds[grp.idx] = _width_scores(grp, stars, blur, psf, gain)
+    cols["psf_width_z"], cols["psf_width_dsigma"] = wz, wds
     for grp, (a_inv, b, _) in zip(objs, blocks, strict=True):
         cov_l = a_inv + (a_inv @ b @ s_inv @ b.T @ a_inv if with_rate else 0.0)
         cross = -a_inv @ b @ s_inv if with_rate else np.zeros((a_inv.shape[0], 3))
@@ -1559,9 +1627,19 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             vf = cov_l[3 * j + 2, 3 * j + 2]
             cols["fit_snr"][i] = st.flux / math.sqrt(vf) if vf > 0 else np.nan
             bkg[i] = grp.background
+    sharp = np.zeros(len(stars), bool)
+    if width_test:  # sharper than the optical PSF: no star (module notes, "PSF width test")
+        sharp = np.nan_to_num(wz, nan=0.0) < -PSF_WIDTH_REJECT_SIGMA
+        pruned |= sharp[:n]
+    if prune_snr is not None:  # the lone detection's rule on the final fit (spikes censored)
+        for grp in objs:
+            real = [i for i in grp.idx if i < n and not pruned[i]]
+            if len(real) == 1 and -np.inf < cols["fit_snr"][real[0]] < (
+                    float(prune_snr) - SINGLE_PRUNE_MARGIN_SIGMA):
+                pruned[real[0]] = True
     # residual trails at the threshold are detections too (module notes, "Residual trails")
     rep = [i for i in extra if i in extra_group and residual_snr is not None and stars[i].ok
-           and cols["fit_snr"][i] >= float(residual_snr)]
+           and cols["fit_snr"][i] >= float(residual_snr) and not sharp[i]]
     if rep:  # not on another group's detection (a group's box can hold another's star)
         tracks = [np.column_stack([stars[i].x + stars[i].dx, stars[i].y + stars[i].dy])
                   for i in range(n) if not pruned[i]]
@@ -1619,7 +1697,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             "n_pruned": int(pruned.sum()), "n_groups": len(objs),
             "n_deblended": int((gsize[~pruned] > 1).sum()),
             "n_residual_trails": len(extra), "n_residual_reported": len(extra_rows),
-            "n_spike_groups": n_spikes,
+            "n_spike_groups": n_spikes, "n_width_rejected": int(sharp.sum()),
             "rate_refined": with_rate, "rate_steps": steps}
     cov_w = s_inv if with_rate else np.zeros((3, 3))
     return TrailFit(out, omega, cov_w, info)
