@@ -653,3 +653,84 @@ def test_cosmic_ray_spike_censored(monkeypatch):
                 assert tf.info["n_spike_groups"] == 1
     assert np.abs(z[True]).max() < 3.0, z
     assert np.abs(z[False]).min() > 4.0, z
+
+
+#: the PSF width score is N(0, 1) on stars: over n trails its mean within 4 / sqrt(n) of 0,
+#: its sd within 4 / sqrt(2 n) of 1 (4 standard errors)
+WIDTH_Z_SIGMAS = 4.0
+
+
+def test_psf_width_score_standard_normal_on_stars():
+    """~225 trails each at matched-filter SNR 8 and 40 (8 px, about x): ``psf_width_z`` is
+    N(0, 1) (mean, sd, and scipy's Kolmogorov-Smirnov test against the normal), and the test
+    drops at most the Poisson 99.9 % count of PSF_WIDTH_FALSE_REJECT of them."""
+    from scipy import stats
+
+    import starbench.processing.centroids._trail_fit as tfm
+
+    cam = _camera()
+    length = 8.0
+    w = np.array([length / (F_PX * T_S), 0.0, 0.0])
+    blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+    rng = np.random.default_rng(11)
+    zs, kept, n_all = [], 0, 0
+    for snr in (8.0, 40.0):
+        pos = [(x + rng.uniform(-0.5, 0.5), y + rng.uniform(-0.5, 0.5))
+               for x, y in _grid(512, 34, 34, 20)]
+        _, m0 = _trail_image(cam, w, [(pos[0][0], pos[0][1], 1.0)], shape=(512, 512))
+        flux = snr / math.sqrt(float(np.sum(m0[0].g ** 2)) / VAR0)
+        img, _ = _trail_image(cam, w, [(x, y, flux) for x, y in pos], rng=rng)
+        det = _detections(np.array(pos) + rng.normal(0.0, 0.2, (len(pos), 2)),
+                          [flux] * len(pos), length)
+        tf = fit_trails(img, cam, blur, det, background=_background(img.shape, VAR0),
+                        gain_e_per_dn=1.0, width_test=False)
+        zs.append(tf.detections["psf_width_z"].to_numpy(float))
+        tf2 = fit_trails(img, cam, blur, det, background=_background(img.shape, VAR0),
+                         gain_e_per_dn=1.0)
+        kept += len(tf2.detections)
+        n_all += len(pos)
+    z = np.concatenate(zs)
+    assert np.isfinite(z).all() and z.size == n_all
+    assert abs(z.mean()) < WIDTH_Z_SIGMAS / math.sqrt(z.size), z.mean()
+    assert abs(z.std() - 1.0) < WIDTH_Z_SIGMAS / math.sqrt(2 * z.size), z.std()
+    assert stats.kstest(z, "norm").pvalue > 1e-3
+    lost = n_all - kept
+    assert lost <= stats.poisson.ppf(0.999, tfm.PSF_WIDTH_FALSE_REJECT * n_all), lost
+
+
+def test_faint_cosmic_ray_track_dropped():
+    """A faint 2.5 px cosmic-ray track (the simulator's own deposit, ``cosmic_charge``:
+    bilinear over the pixel centres), reported by the detector at z ~ 8 on a 2 px trail's
+    template, is sharper than the PSF: the width test drops most such tracks (random
+    angles and positions), and with ``width_test=False`` every one is kept."""
+    from starbench.sim import cosmic_charge
+
+    cam = _camera(96)
+    length = 2.0
+    w = np.array([length / (F_PX * T_S), 0.0, 0.0])
+    blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+    bkg = _background((96, 96), VAR0)
+    _, m0 = _trail_image(cam, w, [(48.0, 48.0, 1.0)], shape=(96, 96))
+    # the charge at which the star template's matched filter on the track reaches ~8
+    q = 8.0 / math.sqrt(float(np.sum(m0[0].g ** 2)) / VAR0) * 0.7
+    rng = np.random.default_rng(5)
+    dropped, kept_off, n = 0, 0, 12
+    for _ in range(n):
+        x0, y0 = 48.0 + rng.uniform(-0.5, 0.5), 48.0 + rng.uniform(-0.5, 0.5)
+        a = rng.uniform(0, math.pi)
+        hits = pd.DataFrame({"x0_px": [x0 - 1.25 * math.cos(a)], "y0_px": [y0 - 1.25 * math.sin(a)],
+                             "x1_px": [x0 + 1.25 * math.cos(a)], "y1_px": [y0 + 1.25 * math.sin(a)],
+                             "charge_e": [q]})
+        idx, val = cosmic_charge(hits, (96, 96))
+        img = np.full(96 * 96, BACKGROUND_E)
+        np.add.at(img, idx, val)
+        img = img.reshape(96, 96)
+        img = (rng.poisson(img) + rng.normal(0.0, READ_E, img.shape)).astype(np.float32)
+        det = _detections([(x0, y0)], [q], length)
+        tf = fit_trails(img, cam, blur, det, background=bkg, gain_e_per_dn=1.0)
+        dropped += tf.info["n_width_rejected"] == 1 and len(tf.detections) == 0
+        off = fit_trails(img, cam, blur, det, background=bkg, gain_e_per_dn=1.0,
+                         width_test=False)
+        kept_off += len(off.detections) == 1
+    assert kept_off == n
+    assert dropped >= 0.75 * n, dropped

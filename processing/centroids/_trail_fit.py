@@ -115,6 +115,23 @@ censored as a saturated one and the group refitted (``info['n_spike_groups']``).
 cosmic-ray track on the end of a V = 5 trail (star1000, 5 deg/s about z) had pulled its fit
 10.7 bounds along the trail.
 
+PSF width test. A cosmic-ray track the sharp-pixel mask misses (its charge shared over 2-4
+pixels, faint) can still pass the detector's threshold, but the optics cannot make it: it is
+sharper than the PSF. After the final fit each member is tested against a wider or narrower
+PSF by the score (Rao) test of the PSF sigma (:func:`_width_scores`): with ``h`` the
+model's derivative by the PSF sigma (flux times dg/dsigma, central difference), made
+orthogonal under the weights ``1 / var`` to the group's nuisances (each member's flux and
+position, the background), ``psf_width_z = h^T W r / sqrt(h^T W h)`` (r the residual) is
+N(0, 1) on a star to first order (Rao 1948; Kay vol. II, Sec. 6.6). A detection with
+``psf_width_z < -PSF_WIDTH_REJECT_SIGMA`` (3.09: at most
+:data:`PSF_WIDTH_FALSE_REJECT` = 1e-3 of real stars) is dropped (``info['n_width_rejected']``;
+``psf_width_dsigma`` is the width step it asks for, in PSF sigmas). On 20 star1000 frames at
+1 deg/s about z the matched detections had ``psf_width_z`` mean -0.01, sd 1.04 (5,330;
+N(0, 1) at every SNR band up to 100, mean +1.1 above), the cosmic-ray false ones -1.8 to
+-5.6. After it the lone detection's rule (F / sigma :data:`SINGLE_PRUNE_MARGIN_SIGMA` below
+``prune_snr``) is applied again on the final fit: a spike's censoring can take a detection's
+light away after that rule first ran.
+
 Saturation. Pixels the ADC clipped (``saturated``, read on the raw frame by ``process``)
 get zero weight (an infinite variance): their value is the ADC's top, not the signal, and
 the censored likelihood ``P(signal >= level)`` is flat in the position over a saturated
@@ -1445,7 +1462,8 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         two variances), ``fit_snr`` (F over its sigma), ``group`` and ``group_size``
         (deblended groups), ``fit_ok``, ``x_init_px, y_init_px`` (the detector's),
         ``residual_trail`` (a residual trail reported, module notes; its detector columns
-        NaN, ``snr`` its fitted one).
+        NaN, ``snr`` its fitted one), ``psf_width_z``, ``psf_width_dsigma`` (module notes,
+        "PSF width test").
     """
     psf = float(camera.psf_sigma_px)
     omega0 = np.asarray(blur.omega_rad_s, float)
