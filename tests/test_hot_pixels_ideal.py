@@ -63,8 +63,14 @@ def test_hot_pixels_make_no_detections(method, monkeypatch):
     from starbench.processing import ProcessOptions, process
     from starbench.processing import _process as pm
 
-    # the sharp-pixel (cosmic-ray) test off: a hot pixel's fluctuation is sharp too
+    import starbench.processing.centroids._trail_fit as tfm
+
+    # the sharp-pixel (cosmic-ray) test off: a hot pixel's fluctuation is sharp too; and the
+    # trail fit's own defences (its PSF width test and the lone-detection rule), so that the
+    # mask alone is tested
     monkeypatch.setattr(pm, "SHARP_PIXEL_SIGMAS", np.inf)
+    monkeypatch.setattr(tfm, "PSF_WIDTH_REJECT_SIGMA", np.inf)
+    monkeypatch.setattr(tfm, "SINGLE_PRUNE_MARGIN_SIGMA", np.inf)
 
     scene, raw, cal, hot_xy, g = _hot_frame()
 
@@ -187,8 +193,16 @@ def test_cosmic_rays_make_no_detections(method, monkeypatch):
         return (int((cKDTree(hits).query(d)[0] <= 2.0).sum()),
                 int((cKDTree(stars).query(d)[0] <= 2.0).sum()))
 
+    import starbench.processing.centroids._trail_fit as tfm
+
     on_hits, on_stars = run()
     assert on_hits == 0 and on_stars == len(stars)
     monkeypatch.setattr(pm, "SHARP_PIXEL_SIGMAS", np.inf)  # the test off
+    width_hits, width_stars = run()  # trail_fit: its PSF width and lone tests drop many
+    assert width_stars == len(stars)
+    monkeypatch.setattr(tfm, "PSF_WIDTH_REJECT_SIGMA", np.inf)  # and those off too
+    monkeypatch.setattr(tfm, "SINGLE_PRUNE_MARGIN_SIGMA", np.inf)
     off_hits, off_stars = run()
     assert off_hits >= 20 and off_stars == len(stars)
+    if method == "trail_fit":
+        assert width_hits <= 0.6 * off_hits, (width_hits, off_hits)

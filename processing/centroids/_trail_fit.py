@@ -124,8 +124,10 @@ orthogonal under the weights ``1 / var`` to the group's nuisances (each member's
 position, the background), ``psf_width_z = h^T W r / sqrt(h^T W h)`` (r the residual) is
 N(0, 1) on a star to first order (Rao 1948; Kay vol. II, Sec. 6.6). A detection with
 ``psf_width_z < -PSF_WIDTH_REJECT_SIGMA`` (3.09: at most
-:data:`PSF_WIDTH_FALSE_REJECT` = 1e-3 of real stars) is dropped (``info['n_width_rejected']``;
-``psf_width_dsigma`` is the width step it asks for, in PSF sigmas). On 20 star1000 frames at
+:data:`PSF_WIDTH_FALSE_REJECT` = 1e-3 of real stars) that also asks for a PSF narrower than
+:data:`PSF_WIDTH_MIN_FRACTION` of the optics' (``psf_width_dsigma``, the one-step width
+change in PSF sigmas, below -0.25: a bright star's small model error is significant but
+small) is dropped (``info['n_width_rejected']``). On 20 star1000 frames at
 1 deg/s about z the matched detections had ``psf_width_z`` mean -0.01, sd 1.04 (5,330;
 N(0, 1) at every SNR band up to 100, mean +1.1 above), the cosmic-ray false ones -1.8 to
 -5.6. After it the lone detection's rule (F / sigma :data:`SINGLE_PRUNE_MARGIN_SIGMA` below
@@ -216,6 +218,13 @@ PSF_WIDTH_STEP = 0.01
 #: may drop (module notes, "PSF width test")
 PSF_WIDTH_FALSE_REJECT = 1e-3
 PSF_WIDTH_REJECT_SIGMA = float(-ndtri(PSF_WIDTH_FALSE_REJECT))
+#: ... and only when the width it asks for (``psf_width_dsigma``, one Gauss-Newton step) is
+#: below this fraction of the optics' PSF: the model's own width error (a rate error's
+#: shorter trail, a PSF that varies over the field) makes a bright star's score significant
+#: while its width stays within a few % (a 2,000 DN static star under a 1.7 px trail model),
+#: a cosmic-ray track's charge sits in ~1 px (bilinear, sigma ~0.3-0.4 px; the 1 deg/s
+#: about z tracks asked for -0.47 to -0.94)
+PSF_WIDTH_MIN_FRACTION = 0.75
 
 
 #: the pixel-integrated Gaussian profile and its derivative are tabulated at this step (px)
@@ -1647,7 +1656,8 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             bkg[i] = grp.background
     sharp = np.zeros(len(stars), bool)
     if width_test:  # sharper than the optical PSF: no star (module notes, "PSF width test")
-        sharp = np.nan_to_num(wz, nan=0.0) < -PSF_WIDTH_REJECT_SIGMA
+        sharp = ((np.nan_to_num(wz, nan=0.0) < -PSF_WIDTH_REJECT_SIGMA)
+                 & (np.nan_to_num(wds, nan=0.0) < PSF_WIDTH_MIN_FRACTION - 1.0))
         pruned |= sharp[:n]
     if prune_snr is not None:  # the lone detection's rule on the final fit (spikes censored)
         for grp in objs:
