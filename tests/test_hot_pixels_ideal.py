@@ -60,10 +60,9 @@ def test_hot_pixel_mask_marks_the_noisy_pixels():
 def test_hot_pixels_make_no_detections(method, monkeypatch):
     from scipy.spatial import cKDTree
 
+    import starbench.processing.centroids._trail_fit as tfm
     from starbench.processing import ProcessOptions, process
     from starbench.processing import _process as pm
-
-    import starbench.processing.centroids._trail_fit as tfm
 
     # the sharp-pixel (cosmic-ray) test off: a hot pixel's fluctuation is sharp too; and the
     # trail fit's own defences (its PSF width test and the lone-detection rule), so that the

@@ -119,7 +119,7 @@ PSF width test. A cosmic-ray track the sharp-pixel mask misses (its charge share
 pixels, faint) can still pass the detector's threshold, but the optics cannot make it: it is
 sharper than the PSF. After the final fit each member is tested against a wider or narrower
 PSF by the score (Rao) test of the PSF sigma (:func:`_width_scores`): with ``h`` the
-model's derivative by the PSF sigma (flux times dg/dsigma, central difference), made
+model's derivative by the PSF sigma (flux times dg/dsigma, forward difference), made
 orthogonal under the weights ``1 / var`` to the group's nuisances (each member's flux and
 position, the background), ``psf_width_z = h^T W r / sqrt(h^T W h)`` (r the residual) is
 N(0, 1) on a star to first order (Rao 1948; Kay vol. II, Sec. 6.6). A detection with
@@ -210,7 +210,8 @@ ROLLING_MARGIN_ROWS = 8.0
 #: its peak (a median >= 0.49), a 1-2 px cosmic-ray track leaves them near 0
 SPIKE_SIGMA = 5.0
 SPIKE_RATIO = 3.0
-#: relative step of the PSF sigma for the width test's derivative (:func:`_width_scores`)
+#: relative step of the PSF sigma for the width test's forward-difference derivative
+#: (:func:`_width_scores`)
 PSF_WIDTH_STEP = 0.01
 #: a detection whose PSF width score (:func:`_width_scores`, N(0, 1) on a star) is below
 #: -PSF_WIDTH_REJECT_SIGMA is sharper than the optics can make it and is dropped: the
@@ -1292,7 +1293,8 @@ def _width_scores(grp: _Group, stars, blur, psf_sigma_px, gain):
     """Per member of a fitted group: the score (Rao) test of the optical PSF's width, and
     the one Gauss-Newton step of the width it asks for (module notes, "PSF width test").
 
-    The direction is the model's derivative by its PSF sigma (central difference),
+    The direction is the model's derivative by its PSF sigma (forward difference of
+    :data:`PSF_WIDTH_STEP`: its O(step) error is 1 % of the derivative),
     ``h = F_k dg_k / d sigma``, made orthogonal (weight ``1 / var``) to every nuisance of the
     group: each member's flux and position and the background. On a star (the model
     holds) ``z = h^T W r / sqrt(h^T W h)`` is N(0, 1) to first order; a signal sharper than
@@ -1309,7 +1311,6 @@ def _width_scores(grp: _Group, stars, blur, psf_sigma_px, gain):
     eps = PSF_WIDTH_STEP * psf_sigma_px
     base = _models(grp, stars, blur, psf_sigma_px)
     hi = _models(grp, stars, blur, psf_sigma_px + eps)
-    lo = _models(grp, stars, blur, psf_sigma_px - eps)
     fl = np.array([stars[i].flux for i in grp.idx])
     sd = _sd(grp, base, fl, gain)
     wt = 1.0 / (sd * sd)
@@ -1327,7 +1328,7 @@ def _width_scores(grp: _Group, stars, blur, psf_sigma_px, gain):
     z = np.full(k, np.nan)
     ds = np.full(k, np.nan)
     for j in range(k):
-        h = fl[j] * (hi[j][0] - lo[j][0]) / (2.0 * eps) * psf_sigma_px  # per PSF sigma
+        h = fl[j] * (hi[j][0] - base[j][0]) / eps * psf_sigma_px  # per PSF sigma
         h = h - a @ (ata_inv @ (aw.T @ h))
         hwh = float(np.sum(h * h * wt))
         if hwh > 0 and math.isfinite(hwh):
