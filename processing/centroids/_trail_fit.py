@@ -190,6 +190,15 @@ ROLLING_MARGIN_ROWS = 8.0
 #: its peak (a median >= 0.49), a 1-2 px cosmic-ray track leaves them near 0
 SPIKE_SIGMA = 5.0
 SPIKE_RATIO = 3.0
+#: the along-trail scan of a lone trail's first pass (:func:`_along_scan`): trails of at
+#: least SCAN_MIN_LENGTH_SIGMAS PSF sigmas, offsets to SCAN_REACH_LENGTH of the trail's length
+#: either way in steps of SCAN_STEP_SIGMA PSF sigmas; the start moves to the scan's best when
+#: that is more than SCAN_MIN_MOVE_SIGMAS PSF sigmas away and lowers chi^2 by SCAN_MIN_GAIN
+SCAN_MIN_LENGTH_SIGMAS = 20.0
+SCAN_REACH_LENGTH = 0.5
+SCAN_STEP_SIGMA = 0.25
+SCAN_MIN_MOVE_SIGMAS = 2.0
+SCAN_MIN_GAIN = 1.0
 
 
 #: the pixel-integrated Gaussian profile and its derivative are tabulated at this step (px)
@@ -1007,10 +1016,109 @@ def _lm_fit(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g,
     return q, done, a
 
 
+@numba.njit(cache=True, nogil=True)
+def _scan_sums(xs, ys, res, ivar, reach, tab_g, tab_d, tab_u0, tab_inv):  # pragma: no cover
+    """Per point (xs, ys) of a box's coordinates: the pixel-integrated PSF's sums
+    ``sum_x P(x - p) res(x) ivar(x)`` and ``sum_x P(x - p) ivar(x)`` over the box."""
+    h, w = res.shape
+    m = int(math.ceil(reach))
+    gx = np.empty(2 * m + 2)
+    dx = np.empty(2 * m + 2)
+    gy = np.empty(2 * m + 2)
+    dy = np.empty(2 * m + 2)
+    a = np.zeros(xs.size)
+    v = np.zeros(xs.size)
+    for t in range(xs.size):
+        c0, c1, r0, r1 = _sample_box(xs[t], ys[t], h, w, reach, m)
+        if c1 < c0 or r1 < r0:
+            continue
+        _profile_run(xs[t], c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
+        _profile_run(ys[t], r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
+        sa = 0.0
+        sv = 0.0
+        for r in range(r0, r1 + 1):
+            for c in range(c0, c1 + 1):
+                p = gy[r - r0] * gx[c - c0]
+                sa += p * res[r, c]
+                sv += p * ivar[r, c]
+        a[t] = sa
+        v[t] = sv
+    return a, v
+
+
+def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega):
+    """The best start along a lone trail: a 1-D scan of its mid-exposure instant.
+
+    The fit's chi^2 along the trail is flat over its middle and informed by its two ends
+    only; beyond the PSF's reach of the optimum it is a random walk with a drift of
+    ~2 SNR^2 / L per px (the light of the ``|s|`` px of trail the model puts off the data at
+    either end), whose local minima (several per trail at SNR 10-30 on 250 px trails) stop
+    Levenberg-Marquardt (a start 20 px off along a 250 px trail at SNR 30 stays 12.6 px
+    off). The scan moves the star's reference instant by tau in steps of
+    :data:`SCAN_STEP_SIGMA` PSF sigmas of the track, to :data:`SCAN_REACH_LENGTH` of the
+    trail either way: the star's track at ``t + tau`` over its window, the exact path the
+    rate draws. With the unit trail ``g_tau = sum_t w P(x - p(t + tau))`` (P the
+    pixel-integrated PSF) its correlation with the data less the background,
+    ``C(tau) = sum_x g_tau (d - B) / var``, is the sum of the PSF-weighted data along the
+    extended track over the window (one cumulative sum), and ``sum_x g_tau^2 / var`` is
+    ``N(tau) rho``: N the same sum of the PSF-weighted inverse variance, rho the unit trail's
+    ``sum g^2`` for unit variance (its autocorrelation along the track, ``1 / (L sqrt(2 pi)
+    s)``, ``s^2 = 2 sigma^2 + 1/6``: two pixel-integrated Gaussians). The flux profiled
+    out (F >= 0), chi^2 is ``-C^2 / (N rho)`` up to a constant. Returns the scan's best
+    mid-exposure position and its chi^2 gain over the current one, or None (a rolling
+    shutter, whose rows' windows move with the star; a trail shorter than
+    :data:`SCAN_MIN_LENGTH_SIGMAS` PSF sigmas, within the optimum's basin)."""
+    if blur.line_time_s > 0 or not st.length >= SCAN_MIN_LENGTH_SIGMAS * psf or st.dur <= 0:
+        return None
+    step_px = SCAN_STEP_SIGMA * psf
+    n_win = max(2, math.ceil(st.length / step_px))
+    dt = st.dur / n_win
+    k_max = math.ceil(SCAN_REACH_LENGTH * n_win)
+    times = st.t_first + (np.arange(-k_max, n_win + k_max) + 0.5) * dt
+    x, y = trail_track(camera, st.x, st.y, st.t_ref, omega, times)
+    x, y = x[0], y[0]
+    if not (np.isfinite(x).all() and np.isfinite(y).all()):
+        return None
+    reach = WINDOW_SIGMAS * psf + 1.0
+    hgt, wid = img.shape
+    y0, y1 = max(math.floor(y.min() - reach), 0), min(math.ceil(y.max() + reach), hgt - 1)
+    x0, x1 = max(math.floor(x.min() - reach), 0), min(math.ceil(x.max() + reach), wid - 1)
+    if y1 < y0 or x1 < x0:
+        return None
+    data = np.asarray(img[y0:y1 + 1, x0:x1 + 1], np.float64)
+    var = np.asarray(var_bg[y0:y1 + 1, x0:x1 + 1], np.float64)
+    ivar = np.where(np.isfinite(var) & (var > 0), 1.0 / np.where(var > 0, var, 1.0), 0.0)
+    ivar = np.where(np.isfinite(data), ivar, 0.0)
+    data = np.where(ivar > 0, data, 0.0)
+    bkg = float(np.median(data[ivar > 0])) if (ivar > 0).any() else 0.0
+    gt, gd, u0, inv = _profile_table(psf)
+    a, v = _scan_sums(x - x0, y - y0, np.ascontiguousarray((data - bkg) * ivar),
+                      np.ascontiguousarray(ivar), reach, gt, gd, u0, inv)
+    ca, cv = np.concatenate([[0.0], np.cumsum(a)]), np.concatenate([[0.0], np.cumsum(v)])
+    c = (ca[n_win:] - ca[:-n_win]) / n_win  # window k: samples k .. k + n_win - 1
+    nv = (cv[n_win:] - cv[:-n_win]) / n_win
+    s_px = math.sqrt(2.0 * psf * psf + 1.0 / 6.0)
+    rho = 1.0 / (max(st.length, step_px) * math.sqrt(2.0 * math.pi) * s_px)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z2 = np.where((c > 0) & (nv > 0), c * c / (nv * rho), 0.0)
+    kb = int(np.argmax(z2))
+    gain = float(z2[kb] - z2[k_max])
+    xb, yb = trail_track(camera, st.x, st.y, st.t_ref, omega,
+                         np.array([st.t_ref + (kb - k_max) * dt]))
+    return float(xb[0, 0]), float(yb[0, 0]), gain
+
+
 def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init, bkg):
     """The passes of one group's fit (module notes), the stars' states updated; returns each
     member's flux over its sigma (-inf where the fit failed)."""
     snr = np.full(len(members), -np.inf)
+    if len(members) == 1:  # a lone trail's start: the best along it (:func:`_along_scan`)
+        st = stars[members[0]]
+        scan = _along_scan(st, img, var_bg, psf, camera, blur, omega)
+        if scan is not None and scan[2] > SCAN_MIN_GAIN and math.hypot(
+                scan[0] - st.x, scan[1] - st.y) > SCAN_MIN_MOVE_SIGMAS * psf:
+            st.x, st.y = scan[0], scan[1]
+            _samples(camera, blur, st, omega, psf)
     for it in range(IRLS_PASSES):
         start = np.array([[stars[i].x, stars[i].y, stars[i].flux] for i in members])
         margin = max(INIT_MARGIN_PX, INIT_MARGIN_LENGTH * max(stars[i].length
