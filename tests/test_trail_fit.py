@@ -653,3 +653,57 @@ def test_cosmic_ray_spike_censored(monkeypatch):
                 assert tf.info["n_spike_groups"] == 1
     assert np.abs(z[True]).max() < 3.0, z
     assert np.abs(z[False]).min() > 4.0, z
+
+
+#: a start this far off along a long trail (px): beyond the basin Levenberg-Marquardt can
+#: leave at SNR 30 (the chi^2 along the trail is a random walk with drift there)
+SCAN_START_OFF_PX = 20.0
+#: the fit started that far off lands on the optimum of the fit started at the truth to
+#: this many bounds along (the chi^2 has shallow local minima within a bound or so of its
+#: optimum: 0.46 bounds apart for one of these trails), and within SCAN_BOUND_TOL bounds of the truth (the optimum
+#: itself: 3.6 bounds for one of these 12 trails, the along-trail error's heavy tail at
+#: SNR 30 on 250 px); without the scan one lands beyond SCAN_OLD_MIN bounds of that optimum
+SCAN_SAME_TOL = 1.0
+SCAN_BOUND_TOL = 4.0
+SCAN_OLD_MIN = 3.0
+
+
+def test_long_trail_started_far_off_along_lands_at_its_optimum(monkeypatch):
+    """Four lone 250 px trails at SNR 30 a draw, each fit started 20 px off along the
+    trail (alternately ahead and behind): with the along-trail scan every one lands where
+    the fit started at the truth lands, within SCAN_BOUND_TOL of its bound (pixel_fisher of
+    the bound's own model); without it (the scan's gain threshold infinite) at least one
+    stays SCAN_OLD_MIN bounds away (measured: 12.6 px = 18 bounds for the first draw)."""
+    import starbench.processing.centroids._trail_fit as tf_mod
+
+    cam = _camera(512)
+    length = 250.0
+    w = np.array([length / (F_PX * T_S), 0.0, 0.0])  # about x: trails along y
+    blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+    bkg = _background((512, 512), VAR0)
+    pos = np.array([(100.3, 255.6), (200.7, 250.2), (300.1, 260.9), (400.6, 248.4)])
+    _, m0 = _trail_image(cam, w, [(pos[0][0], pos[0][1], 1.0)], shape=(512, 512))
+    flux = 30.0 / math.sqrt(float(np.sum(m0[0].g ** 2)) / VAR0)
+    far = pos + np.column_stack([np.full(4, 0.2),
+                                 SCAN_START_OFF_PX * np.array([1.0, -1.0, 1.0, -1.0])])
+
+    def errors(seed):
+        """(truth start, far start) along-trail errors over the bound (4,) each."""
+        img, models = _trail_image(cam, w, [(x, y, flux) for x, y in pos],
+                                   rng=np.random.default_rng(seed))
+        sd = np.array([math.sqrt(marginal_covariance(pixel_fisher(
+            m, flux, BACKGROUND_E, var0=VAR0, gain=1.0), [0, 1])[1, 1]) for m in models])
+        out = []
+        for init in (pos, far):
+            d = fit_trails(img, cam, blur, _detections(init, [flux] * 4, length),
+                           background=bkg, gain_e_per_dn=1.0).detections
+            out.append((d["y_px"].to_numpy() - pos[:, 1]) / sd)
+        return out
+
+    for seed in range(3):
+        e0, e1 = errors(seed)
+        assert np.max(np.abs(e1 - e0)) < SCAN_SAME_TOL, (seed, e0, e1)
+        assert np.max(np.abs(e1)) < SCAN_BOUND_TOL, (seed, e1)
+    monkeypatch.setattr(tf_mod, "SCAN_MIN_GAIN", math.inf)
+    off = [np.max(np.abs(np.subtract(*errors(seed)))) for seed in range(3)]
+    assert max(off) > SCAN_OLD_MIN, off
