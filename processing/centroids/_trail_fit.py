@@ -57,6 +57,22 @@ first pass's window reaches :data:`INIT_MARGIN_PX`
 or :data:`INIT_MARGIN_LENGTH` of the trail beyond the detector's track at both ends (its
 position along a trail is heavy-tailed).
 
+The start along a long trail. Along a trail the likelihood is informed by the trail's two
+ends only: beyond the PSF's reach of its optimum, chi^2 against the offset s is a random
+walk with a drift of ~2 SNR^2 / L per px (``|s|`` px of trail off the data at either end,
+each px ~SNR^2 / L), which at SNR 10-30 on 250 px trails has local minima every few px, and
+Levenberg-Marquardt stops at the first (started 20 px off at SNR 30 it stayed 12.6 px off).
+A lone trail's first pass therefore starts from the best of a 1-D scan of its reference
+instant over +- :data:`SCAN_REACH_LENGTH` of the trail (:func:`_along_scan`: the F-profiled
+chi^2 from the PSF-weighted data along the track, a cumulative sum), when that is
+:data:`SCAN_MIN_MOVE_SIGMAS` PSF sigmas away and :data:`SCAN_MIN_GAIN` better. The same
+drift sets the estimate's own scale there: a change point, whose maximum-likelihood error
+has an RMS of sqrt(26) / mu for a drift mu = 2 SNR^2 / L (two-sided Brownian motion with
+drift, Ibragimov & Has'minskii 1981, Ch. VII), ~2.5 L / SNR^2 px against the Fisher bound's
+sqrt(sqrt(pi) sigma L) / SNR; the two meet near SNR ~ sqrt(2 L / sigma) (22 for 250 px at
+sigma 1 px), and below it no estimator reaches the bound (the measured along-trail RMS /
+CRLB of 2-5 at SNR 5-20 on 250 px trails is that regime, the fit at its global optimum).
+
 Deblending. Trails whose windows (the track's box grown by 5 PSF sigma + 1 px, at the
 detector's positions) overlap are fitted together, one group, one background, the residuals
 over the union of their windows. With ``prune_snr`` (``process`` gives the detector's
@@ -106,7 +122,13 @@ known exactly (sigma 0) it is not refined.
 Covariance. The Gauss-Newton (Fisher at the fit) covariance of each star's mid-exposure
 position, with its flux, the background, and (refined rate) the rate marginalised:
 ``A^-1 + A^-1 B S^-1 B^T A^-1`` per group; the exposure-start position (the track at the
-window's start) carries it through the track's Jacobian, rate terms included.
+window's start) carries it through the track's Jacobian, rate terms included. For a lone
+scanned trail the variance along it is at least the second moment of the scan's profile
+likelihood ``exp(-chi^2 / 2)`` about its best: the Fisher curvature at the optimum describes
+only the regular regime, and a flat or many-minima profile (the change-point regime above)
+spreads the estimate wider: where the profile's is :data:`SCAN_COV_FACTOR` times the
+Fisher's or more, it replaces it (for a location family with a flat prior, the posterior's
+second moment about an equivariant estimate is its mean squared error, on average).
 
 Spikes. After a group's fit (residual trails included), a pixel far above the model
 (:data:`SPIKE_SIGMA`) and sharper than the optical PSF allows (:data:`SPIKE_RATIO` times
@@ -199,6 +221,11 @@ SCAN_REACH_LENGTH = 0.5
 SCAN_STEP_SIGMA = 0.25
 SCAN_MIN_MOVE_SIGMAS = 2.0
 SCAN_MIN_GAIN = 1.0
+#: the along-trail variance is the scan's profile-likelihood variance where that exceeds the
+#: Fisher variance by this factor (module notes, "Covariance"): below it the two agree to
+#: the scan's own approximations (its grid, its variance without the star's shot noise;
+#: 1.11x the Fisher's median sigma at SNR 30 on 30 px trails, where the Fisher is exact)
+SCAN_COV_FACTOR = 1.5
 
 
 #: the pixel-integrated Gaussian profile and its derivative are tabulated at this step (px)
@@ -557,7 +584,7 @@ class _Star:
     """One trail's state: mid-exposure position, flux, its exposure window and samples."""
 
     __slots__ = ("x", "y", "flux", "t_first", "dur", "t_ref", "times", "weights", "dx", "dy",
-                 "box", "length", "ok", "snr")
+                 "box", "length", "ok", "snr", "along")
 
 
 def _window(camera, blur, x, y):
@@ -1046,7 +1073,7 @@ def _scan_sums(xs, ys, res, ivar, reach, tab_g, tab_d, tab_u0, tab_inv):  # prag
     return a, v
 
 
-def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega):
+def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega, others=()):
     """The best start along a lone trail: a 1-D scan of its mid-exposure instant.
 
     The fit's chi^2 along the trail is flat over its middle and informed by its two ends
@@ -1065,9 +1092,11 @@ def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega):
     ``sum g^2`` for unit variance (its autocorrelation along the track, ``1 / (L sqrt(2 pi)
     s)``, ``s^2 = 2 sigma^2 + 1/6``: two pixel-integrated Gaussians). The flux profiled
     out (F >= 0), chi^2 is ``-C^2 / (N rho)`` up to a constant. Returns the scan's best
-    mid-exposure position and its chi^2 gain over the current one, or None (a rolling
-    shutter, whose rows' windows move with the star; a trail shorter than
-    :data:`SCAN_MIN_LENGTH_SIGMAS` PSF sigmas, within the optimum's basin)."""
+    mid-exposure position, its chi^2 gain over the current one, the profile likelihood's
+    second moment about the best (px^2, module notes "Covariance") and the trail's unit
+    direction, or None (a rolling shutter, whose rows' windows move with the star; a trail
+    shorter than :data:`SCAN_MIN_LENGTH_SIGMAS` PSF sigmas, within the optimum's basin).
+    ``others``: the (star, flux) of a group's other members, their models subtracted."""
     if blur.line_time_s > 0 or not st.length >= SCAN_MIN_LENGTH_SIGMAS * psf or st.dur <= 0:
         return None
     step_px = SCAN_STEP_SIGMA * psf
@@ -1090,6 +1119,11 @@ def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega):
     ivar = np.where(np.isfinite(var) & (var > 0), 1.0 / np.where(var > 0, var, 1.0), 0.0)
     ivar = np.where(np.isfinite(data), ivar, 0.0)
     data = np.where(ivar > 0, data, 0.0)
+    for o, f_o in others:
+        g_o = trail_model_shift(o.x + o.dx, o.y + o.dy, psf_sigma_px=psf,
+                                rows=np.arange(y0, y1 + 1), cols=np.arange(x0, x1 + 1),
+                                weights=o.weights)[0]
+        data = data - f_o * g_o * (ivar > 0)
     bkg = float(np.median(data[ivar > 0])) if (ivar > 0).any() else 0.0
     gt, gd, u0, inv = _profile_table(psf)
     a, v = _scan_sums(x - x0, y - y0, np.ascontiguousarray((data - bkg) * ivar),
@@ -1103,9 +1137,17 @@ def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega):
         z2 = np.where((c > 0) & (nv > 0), c * c / (nv * rho), 0.0)
     kb = int(np.argmax(z2))
     gain = float(z2[kb] - z2[k_max])
+    # the profile likelihood's second moment about its best, px^2 (module notes,
+    # "Covariance"): exp(-chi^2 / 2) over the scan, the offsets at the track's mean speed
+    lik = np.exp(-0.5 * (z2[kb] - z2))
+    off_px = (np.arange(z2.size) - kb) * (st.length / n_win)
+    # less the grid's own spread (Sheppard's correction, h^2 / 12)
+    var_pl = float(np.sum(lik * off_px ** 2) / np.sum(lik)) - (st.length / n_win) ** 2 / 12
     xb, yb = trail_track(camera, st.x, st.y, st.t_ref, omega,
                          np.array([st.t_ref + (kb - k_max) * dt]))
-    return float(xb[0, 0]), float(yb[0, 0]), gain
+    d = np.array([x[-1] - x[0], y[-1] - y[0]])
+    d /= max(float(np.hypot(d[0], d[1])), 1e-300)
+    return float(xb[0, 0]), float(yb[0, 0]), gain, var_pl, d
 
 
 def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init, bkg):
@@ -1115,6 +1157,7 @@ def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, in
     if len(members) == 1:  # a lone trail's start: the best along it (:func:`_along_scan`)
         st = stars[members[0]]
         scan = _along_scan(st, img, var_bg, psf, camera, blur, omega)
+        st.along = None if scan is None else scan[3:]
         if scan is not None and scan[2] > SCAN_MIN_GAIN and math.hypot(
                 scan[0] - st.x, scan[1] - st.y) > SCAN_MIN_MOVE_SIGMAS * psf:
             st.x, st.y = scan[0], scan[1]
@@ -1652,6 +1695,18 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             st = stars[i]
             sl = slice(3 * j, 3 * j + 2)
             c2 = cov_l[sl, sl]
+            if len(grp.idx) > 1:  # a group's member: its profile with the others subtracted
+                scan = _along_scan(st, img, var_bg, psf, camera, blur, omega,
+                                   [(stars[o], stars[o].flux) for o in grp.idx if o != i])
+                st.along = None if scan is None else scan[3:]
+            along = getattr(st, "along", None)
+            if along is not None and np.isfinite(along[0]):
+                # the along-trail variance at least the scan's profile likelihood's
+                # (module notes, "Covariance": the Fisher curvature misses a flat profile)
+                u = along[1]
+                v_fit = float(u @ c2 @ u)
+                if along[0] > SCAN_COV_FACTOR * v_fit:
+                    c2 = c2 + (along[0] - v_fit) * np.outer(u, u)
             full = np.zeros((5, 5))
             full[:2, :2] = c2
             if with_rate:
