@@ -218,7 +218,7 @@ SPIKE_RATIO = 3.0
 #: that is more than SCAN_MIN_MOVE_SIGMAS PSF sigmas away and lowers chi^2 by SCAN_MIN_GAIN
 SCAN_MIN_LENGTH_SIGMAS = 20.0
 SCAN_REACH_LENGTH = 0.5
-SCAN_STEP_SIGMA = 0.25
+SCAN_STEP_SIGMA = 0.5
 SCAN_MIN_MOVE_SIGMAS = 2.0
 SCAN_MIN_GAIN = 1.0
 #: the along-trail variance is the scan's profile-likelihood variance where that exceeds the
