@@ -226,6 +226,10 @@ SCAN_MIN_GAIN = 1.0
 #: the scan's own approximations (its grid, its variance without the star's shot noise;
 #: 1.11x the Fisher's median sigma at SNR 30 on 30 px trails, where the Fisher is exact)
 SCAN_COV_FACTOR = 1.5
+#: ... looked for in a group's members of F / sigma_F below SCAN_COV_SNR sqrt(L / sigma):
+#: above it the change point's RMS error 2.5 L / SNR^2 is below the Fisher bound
+#: sqrt(sqrt(pi) sigma L) / SNR (module notes, "The start along a long trail")
+SCAN_COV_SNR = 2.0
 
 
 #: the pixel-integrated Gaussian profile and its derivative are tabulated at this step (px)
@@ -1044,17 +1048,45 @@ def _lm_fit(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g,
 
 
 @numba.njit(cache=True, nogil=True)
-def _scan_sums(xs, ys, res, ivar, reach, tab_g, tab_d, tab_u0, tab_inv):  # pragma: no cover
+def _scan_sums(xs, ys, data, var, reach, tab_g, tab_d, tab_u0, tab_inv):  # pragma: no cover
     """Per point (xs, ys) of a box's coordinates: the pixel-integrated PSF's sums
-    ``sum_x P(x - p) res(x) ivar(x)`` and ``sum_x P(x - p) ivar(x)`` over the box."""
-    h, w = res.shape
+    ``sum_x P(x - p) (d(x) - B) / var(x)`` and ``sum_x P(x - p) / var(x)`` over the box
+    (``data`` d, ``var`` its variances: a pixel of infinite, non-positive or NaN variance
+    or NaN data has no weight), B the median of every third weighted pixel."""
+    h, w = data.shape
+    ivar = np.zeros((h, w))
+    n = 0
+    for r in range(h):
+        for c in range(w):
+            v = var[r, c]
+            if v > 0 and v < np.inf and np.isfinite(data[r, c]):
+                ivar[r, c] = 1.0 / v
+                n += 1
+    a = np.zeros(xs.size)
+    s = np.zeros(xs.size)
+    if n == 0:
+        return a, s
+    sub = np.empty((n + 2) // 3)
+    k = 0
+    j = 0
+    for r in range(h):
+        for c in range(w):
+            if ivar[r, c] > 0:
+                if k % 3 == 0 and j < sub.size:
+                    sub[j] = data[r, c]
+                    j += 1
+                k += 1
+    bkg = np.median(sub[:j])
+    res = np.zeros((h, w))
+    for r in range(h):
+        for c in range(w):
+            if ivar[r, c] > 0:
+                res[r, c] = (data[r, c] - bkg) * ivar[r, c]
     m = int(math.ceil(reach))
     gx = np.empty(2 * m + 2)
     dx = np.empty(2 * m + 2)
     gy = np.empty(2 * m + 2)
     dy = np.empty(2 * m + 2)
-    a = np.zeros(xs.size)
-    v = np.zeros(xs.size)
     for t in range(xs.size):
         c0, c1, r0, r1 = _sample_box(xs[t], ys[t], h, w, reach, m)
         if c1 < c0 or r1 < r0:
@@ -1069,8 +1101,8 @@ def _scan_sums(xs, ys, res, ivar, reach, tab_g, tab_d, tab_u0, tab_inv):  # prag
                 sa += p * res[r, c]
                 sv += p * ivar[r, c]
         a[t] = sa
-        v[t] = sv
-    return a, v
+        s[t] = sv
+    return a, s
 
 
 def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega, others=()):
@@ -1115,19 +1147,14 @@ def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega, others=()):
     if y1 < y0 or x1 < x0:
         return None
     data = np.asarray(img[y0:y1 + 1, x0:x1 + 1], np.float64)
-    var = np.asarray(var_bg[y0:y1 + 1, x0:x1 + 1], np.float64)
-    ivar = np.where(np.isfinite(var) & (var > 0), 1.0 / np.where(var > 0, var, 1.0), 0.0)
-    ivar = np.where(np.isfinite(data), ivar, 0.0)
-    data = np.where(ivar > 0, data, 0.0)
     for o, f_o in others:
-        g_o = trail_model_shift(o.x + o.dx, o.y + o.dy, psf_sigma_px=psf,
-                                rows=np.arange(y0, y1 + 1), cols=np.arange(x0, x1 + 1),
-                                weights=o.weights)[0]
-        data = data - f_o * g_o * (ivar > 0)
-    bkg = float(np.median(data[ivar > 0])) if (ivar > 0).any() else 0.0
+        data = data - f_o * trail_model_shift(
+            o.x + o.dx, o.y + o.dy, psf_sigma_px=psf, rows=np.arange(y0, y1 + 1),
+            cols=np.arange(x0, x1 + 1), weights=o.weights)[0]
     gt, gd, u0, inv = _profile_table(psf)
-    a, v = _scan_sums(x - x0, y - y0, np.ascontiguousarray((data - bkg) * ivar),
-                      np.ascontiguousarray(ivar), reach, gt, gd, u0, inv)
+    a, v = _scan_sums(x - x0, y - y0, np.ascontiguousarray(data),
+                      np.ascontiguousarray(var_bg[y0:y1 + 1, x0:x1 + 1], np.float64), reach,
+                      gt, gd, u0, inv)
     ca, cv = np.concatenate([[0.0], np.cumsum(a)]), np.concatenate([[0.0], np.cumsum(v)])
     c = (ca[n_win:] - ca[:-n_win]) / n_win  # window k: samples k .. k + n_win - 1
     nv = (cv[n_win:] - cv[:-n_win]) / n_win
@@ -1143,18 +1170,20 @@ def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega, others=()):
     off_px = (np.arange(z2.size) - kb) * (st.length / n_win)
     # less the grid's own spread (Sheppard's correction, h^2 / 12)
     var_pl = float(np.sum(lik * off_px ** 2) / np.sum(lik)) - (st.length / n_win) ** 2 / 12
-    xb, yb = trail_track(camera, st.x, st.y, st.t_ref, omega,
-                         np.array([st.t_ref + (kb - k_max) * dt]))
+    # window kb's middle, t_ref + (kb - k_max) dt: sample index kb + n_win / 2 - 1/2
+    ib = kb + 0.5 * n_win - 0.5
+    idx = np.arange(x.size)
     d = np.array([x[-1] - x[0], y[-1] - y[0]])
     d /= max(float(np.hypot(d[0], d[1])), 1e-300)
-    return float(xb[0, 0]), float(yb[0, 0]), gain, var_pl, d
+    return float(np.interp(ib, idx, x)), float(np.interp(ib, idx, y)), gain, var_pl, d
 
 
 def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init, bkg):
     """The passes of one group's fit (module notes), the stars' states updated; returns each
     member's flux over its sigma (-inf where the fit failed)."""
     snr = np.full(len(members), -np.inf)
-    if len(members) == 1:  # a lone trail's start: the best along it (:func:`_along_scan`)
+    if len(members) == 1 and not hasattr(stars[members[0]], "along"):
+        # a lone trail's start: the best along it (:func:`_along_scan`), once
         st = stars[members[0]]
         scan = _along_scan(st, img, var_bg, psf, camera, blur, omega)
         st.along = None if scan is None else scan[3:]
@@ -1695,7 +1724,11 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             st = stars[i]
             sl = slice(3 * j, 3 * j + 2)
             c2 = cov_l[sl, sl]
-            if len(grp.idx) > 1:  # a group's member: its profile with the others subtracted
+            vf = cov_l[3 * j + 2, 3 * j + 2]
+            if len(grp.idx) > 1 and (not vf > 0 or st.flux / math.sqrt(vf) < SCAN_COV_SNR
+                                     * math.sqrt(max(st.length, 0.0) / psf)):
+                # a group's member below the change-point regime's SNR: its profile with
+                # the others subtracted
                 scan = _along_scan(st, img, var_bg, psf, camera, blur, omega,
                                    [(stars[o], stars[o].flux) for o in grp.idx if o != i])
                 st.along = None if scan is None else scan[3:]
