@@ -659,10 +659,11 @@ def test_cosmic_ray_spike_censored(monkeypatch):
 #: leave at SNR 30 (the chi^2 along the trail is a random walk with drift there)
 SCAN_START_OFF_PX = 20.0
 #: the fit started that far off lands on the optimum of the fit started at the truth to
-#: this many bounds along (the chi^2 has shallow local minima within a bound or so of its
-#: optimum: 0.46 bounds apart for one of these trails), and within SCAN_BOUND_TOL bounds of the truth (the optimum
-#: itself: 3.6 bounds for one of these 12 trails, the along-trail error's heavy tail at
-#: SNR 30 on 250 px); without the scan one lands beyond SCAN_OLD_MIN bounds of that optimum
+#: SCAN_SAME_TOL bounds along (the chi^2 has shallow local minima within a bound or so of
+#: its optimum: 0.46 bounds apart for one of these trails), and within SCAN_BOUND_TOL
+#: bounds of the truth (the optimum itself: 3.6 bounds for one of these 12 trails, the
+#: along-trail error's heavy tail at SNR 30 on 250 px); without the scan one lands beyond
+#: SCAN_OLD_MIN bounds of that optimum
 SCAN_SAME_TOL = 1.0
 SCAN_BOUND_TOL = 4.0
 SCAN_OLD_MIN = 3.0

@@ -65,7 +65,10 @@ Levenberg-Marquardt stops at the first (started 20 px off at SNR 30 it stayed 12
 A lone trail's first pass therefore starts from the best of a 1-D scan of its reference
 instant over +- :data:`SCAN_REACH_LENGTH` of the trail (:func:`_along_scan`: the F-profiled
 chi^2 from the PSF-weighted data along the track, a cumulative sum), when that is
-:data:`SCAN_MIN_MOVE_SIGMAS` PSF sigmas away and :data:`SCAN_MIN_GAIN` better. The same
+:data:`SCAN_MIN_MOVE_SIGMAS` PSF sigmas away and :data:`SCAN_MIN_GAIN` better (10 frames of
+20 deg/s about x: 8 of 107 trails at oracle SNR 5-20 had been left 10-117 px off at a local
+optimum, the detector's start one of them 117 px off; the scan costs ~9 ms of a ~70 ms fit
+at 10 deg/s about x, one core). The same
 drift sets the estimate's own scale there: a change point, whose maximum-likelihood error
 has an RMS of sqrt(26) / mu for a drift mu = 2 SNR^2 / L (two-sided Brownian motion with
 drift, Ibragimov & Has'minskii 1981, Ch. VII), ~2.5 L / SNR^2 px against the Fisher bound's
