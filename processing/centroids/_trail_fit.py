@@ -57,6 +57,25 @@ first pass's window reaches :data:`INIT_MARGIN_PX`
 or :data:`INIT_MARGIN_LENGTH` of the trail beyond the detector's track at both ends (its
 position along a trail is heavy-tailed).
 
+The start along a long trail. Along a trail the likelihood is informed by the trail's two
+ends only: beyond the PSF's reach of its optimum, chi^2 against the offset s is a random
+walk with a drift of ~2 SNR^2 / L per px (``|s|`` px of trail off the data at either end,
+each px ~SNR^2 / L), which at SNR 10-30 on 250 px trails has local minima every few px, and
+Levenberg-Marquardt stops at the first (started 20 px off at SNR 30 it stayed 12.6 px off).
+A lone trail's first pass therefore starts from the best of a 1-D scan of its reference
+instant over +- :data:`SCAN_REACH_LENGTH` of the trail (:func:`_along_scan`: the F-profiled
+chi^2 from the PSF-weighted data along the track, a cumulative sum), when that is
+:data:`SCAN_MIN_MOVE_SIGMAS` PSF sigmas away and :data:`SCAN_MIN_GAIN` better (10 frames of
+20 deg/s about x: 8 of 107 trails at oracle SNR 5-20 had been left 10-117 px off at a local
+optimum, the detector's start one of them 117 px off; the scan costs ~9 ms of a ~70 ms fit
+at 10 deg/s about x, one core). The same
+drift sets the estimate's own scale there: a change point, whose maximum-likelihood error
+has an RMS of sqrt(26) / mu for a drift mu = 2 SNR^2 / L (two-sided Brownian motion with
+drift, Ibragimov & Has'minskii 1981, Ch. VII), ~2.5 L / SNR^2 px against the Fisher bound's
+sqrt(sqrt(pi) sigma L) / SNR; the two meet near SNR ~ sqrt(2 L / sigma) (22 for 250 px at
+sigma 1 px), and below it no estimator reaches the bound (the measured along-trail RMS /
+CRLB of 2-5 at SNR 5-20 on 250 px trails is that regime, the fit at its global optimum).
+
 Deblending. Trails whose windows (the track's box grown by 5 PSF sigma + 1 px, at the
 detector's positions) overlap are fitted together, one group, one background, the residuals
 over the union of their windows. With ``prune_snr`` (``process`` gives the detector's
@@ -106,7 +125,13 @@ known exactly (sigma 0) it is not refined.
 Covariance. The Gauss-Newton (Fisher at the fit) covariance of each star's mid-exposure
 position, with its flux, the background, and (refined rate) the rate marginalised:
 ``A^-1 + A^-1 B S^-1 B^T A^-1`` per group; the exposure-start position (the track at the
-window's start) carries it through the track's Jacobian, rate terms included.
+window's start) carries it through the track's Jacobian, rate terms included. For a lone
+scanned trail the variance along it is at least the second moment of the scan's profile
+likelihood ``exp(-chi^2 / 2)`` about its best: the Fisher curvature at the optimum describes
+only the regular regime, and a flat or many-minima profile (the change-point regime above)
+spreads the estimate wider: where the profile's is :data:`SCAN_COV_FACTOR` times the
+Fisher's or more, it replaces it (for a location family with a flat prior, the posterior's
+second moment about an equivariant estimate is its mean squared error, on average).
 
 Spikes. After a group's fit (residual trails included), a pixel far above the model
 (:data:`SPIKE_SIGMA`) and sharper than the optical PSF allows (:data:`SPIKE_RATIO` times
@@ -226,6 +251,24 @@ PSF_WIDTH_REJECT_SIGMA = float(-ndtri(PSF_WIDTH_FALSE_REJECT))
 #: a cosmic-ray track's charge sits in ~1 px (bilinear, sigma ~0.3-0.4 px; the 1 deg/s
 #: about z tracks asked for -0.47 to -0.94)
 PSF_WIDTH_MIN_FRACTION = 0.75
+#: the along-trail scan of a lone trail's first pass (:func:`_along_scan`): trails of at
+#: least SCAN_MIN_LENGTH_SIGMAS PSF sigmas, offsets to SCAN_REACH_LENGTH of the trail's length
+#: either way in steps of SCAN_STEP_SIGMA PSF sigmas; the start moves to the scan's best when
+#: that is more than SCAN_MIN_MOVE_SIGMAS PSF sigmas away and lowers chi^2 by SCAN_MIN_GAIN
+SCAN_MIN_LENGTH_SIGMAS = 20.0
+SCAN_REACH_LENGTH = 0.5
+SCAN_STEP_SIGMA = 0.5
+SCAN_MIN_MOVE_SIGMAS = 2.0
+SCAN_MIN_GAIN = 1.0
+#: the along-trail variance is the scan's profile-likelihood variance where that exceeds the
+#: Fisher variance by this factor (module notes, "Covariance"): below it the two agree to
+#: the scan's own approximations (its grid, its variance without the star's shot noise;
+#: 1.11x the Fisher's median sigma at SNR 30 on 30 px trails, where the Fisher is exact)
+SCAN_COV_FACTOR = 1.5
+#: ... looked for in a group's members of F / sigma_F below SCAN_COV_SNR sqrt(L / sigma):
+#: above it the change point's RMS error 2.5 L / SNR^2 is below the Fisher bound
+#: sqrt(sqrt(pi) sigma L) / SNR (module notes, "The start along a long trail")
+SCAN_COV_SNR = 2.0
 
 
 #: the pixel-integrated Gaussian profile and its derivative are tabulated at this step (px)
@@ -584,7 +627,7 @@ class _Star:
     """One trail's state: mid-exposure position, flux, its exposure window and samples."""
 
     __slots__ = ("x", "y", "flux", "t_first", "dur", "t_ref", "times", "weights", "dx", "dy",
-                 "box", "length", "ok", "snr")
+                 "box", "length", "ok", "snr", "along")
 
 
 def _window(camera, blur, x, y):
@@ -1043,10 +1086,150 @@ def _lm_fit(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g,
     return q, done, a
 
 
+@numba.njit(cache=True, nogil=True)
+def _scan_sums(xs, ys, data, var, reach, tab_g, tab_d, tab_u0, tab_inv):  # pragma: no cover
+    """Per point (xs, ys) of a box's coordinates: the pixel-integrated PSF's sums
+    ``sum_x P(x - p) (d(x) - B) / var(x)`` and ``sum_x P(x - p) / var(x)`` over the box
+    (``data`` d, ``var`` its variances: a pixel of infinite, non-positive or NaN variance
+    or NaN data has no weight), B the median of every third weighted pixel."""
+    h, w = data.shape
+    ivar = np.zeros((h, w))
+    n = 0
+    for r in range(h):
+        for c in range(w):
+            v = var[r, c]
+            if v > 0 and v < np.inf and np.isfinite(data[r, c]):
+                ivar[r, c] = 1.0 / v
+                n += 1
+    a = np.zeros(xs.size)
+    s = np.zeros(xs.size)
+    if n == 0:
+        return a, s
+    sub = np.empty((n + 2) // 3)
+    k = 0
+    j = 0
+    for r in range(h):
+        for c in range(w):
+            if ivar[r, c] > 0:
+                if k % 3 == 0 and j < sub.size:
+                    sub[j] = data[r, c]
+                    j += 1
+                k += 1
+    bkg = np.median(sub[:j])
+    res = np.zeros((h, w))
+    for r in range(h):
+        for c in range(w):
+            if ivar[r, c] > 0:
+                res[r, c] = (data[r, c] - bkg) * ivar[r, c]
+    m = int(math.ceil(reach))
+    gx = np.empty(2 * m + 2)
+    dx = np.empty(2 * m + 2)
+    gy = np.empty(2 * m + 2)
+    dy = np.empty(2 * m + 2)
+    for t in range(xs.size):
+        c0, c1, r0, r1 = _sample_box(xs[t], ys[t], h, w, reach, m)
+        if c1 < c0 or r1 < r0:
+            continue
+        _profile_run(xs[t], c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
+        _profile_run(ys[t], r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
+        sa = 0.0
+        sv = 0.0
+        for r in range(r0, r1 + 1):
+            for c in range(c0, c1 + 1):
+                p = gy[r - r0] * gx[c - c0]
+                sa += p * res[r, c]
+                sv += p * ivar[r, c]
+        a[t] = sa
+        s[t] = sv
+    return a, s
+
+
+def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega, others=()):
+    """The best start along a lone trail: a 1-D scan of its mid-exposure instant.
+
+    The fit's chi^2 along the trail is flat over its middle and informed by its two ends
+    only; beyond the PSF's reach of the optimum it is a random walk with a drift of
+    ~2 SNR^2 / L per px (the light of the ``|s|`` px of trail the model puts off the data at
+    either end), whose local minima (several per trail at SNR 10-30 on 250 px trails) stop
+    Levenberg-Marquardt (a start 20 px off along a 250 px trail at SNR 30 stays 12.6 px
+    off). The scan moves the star's reference instant by tau in steps of
+    :data:`SCAN_STEP_SIGMA` PSF sigmas of the track, to :data:`SCAN_REACH_LENGTH` of the
+    trail either way: the star's track at ``t + tau`` over its window, the exact path the
+    rate draws. With the unit trail ``g_tau = sum_t w P(x - p(t + tau))`` (P the
+    pixel-integrated PSF) its correlation with the data less the background,
+    ``C(tau) = sum_x g_tau (d - B) / var``, is the sum of the PSF-weighted data along the
+    extended track over the window (one cumulative sum), and ``sum_x g_tau^2 / var`` is
+    ``N(tau) rho``: N the same sum of the PSF-weighted inverse variance, rho the unit trail's
+    ``sum g^2`` for unit variance (its autocorrelation along the track, ``1 / (L sqrt(2 pi)
+    s)``, ``s^2 = 2 sigma^2 + 1/6``: two pixel-integrated Gaussians). The flux profiled
+    out (F >= 0), chi^2 is ``-C^2 / (N rho)`` up to a constant. Returns the scan's best
+    mid-exposure position, its chi^2 gain over the current one, the profile likelihood's
+    second moment about the best (px^2, module notes "Covariance") and the trail's unit
+    direction, or None (a rolling shutter, whose rows' windows move with the star; a trail
+    shorter than :data:`SCAN_MIN_LENGTH_SIGMAS` PSF sigmas, within the optimum's basin).
+    ``others``: the (star, flux) of a group's other members, their models subtracted."""
+    if blur.line_time_s > 0 or not st.length >= SCAN_MIN_LENGTH_SIGMAS * psf or st.dur <= 0:
+        return None
+    step_px = SCAN_STEP_SIGMA * psf
+    n_win = max(2, math.ceil(st.length / step_px))
+    dt = st.dur / n_win
+    k_max = math.ceil(SCAN_REACH_LENGTH * n_win)
+    times = st.t_first + (np.arange(-k_max, n_win + k_max) + 0.5) * dt
+    x, y = trail_track(camera, st.x, st.y, st.t_ref, omega, times)
+    x, y = x[0], y[0]
+    if not (np.isfinite(x).all() and np.isfinite(y).all()):
+        return None
+    reach = WINDOW_SIGMAS * psf + 1.0
+    hgt, wid = img.shape
+    y0, y1 = max(math.floor(y.min() - reach), 0), min(math.ceil(y.max() + reach), hgt - 1)
+    x0, x1 = max(math.floor(x.min() - reach), 0), min(math.ceil(x.max() + reach), wid - 1)
+    if y1 < y0 or x1 < x0:
+        return None
+    data = np.asarray(img[y0:y1 + 1, x0:x1 + 1], np.float64)
+    for o, f_o in others:
+        data = data - f_o * trail_model_shift(
+            o.x + o.dx, o.y + o.dy, psf_sigma_px=psf, rows=np.arange(y0, y1 + 1),
+            cols=np.arange(x0, x1 + 1), weights=o.weights)[0]
+    gt, gd, u0, inv = _profile_table(psf)
+    a, v = _scan_sums(x - x0, y - y0, np.ascontiguousarray(data),
+                      np.ascontiguousarray(var_bg[y0:y1 + 1, x0:x1 + 1], np.float64), reach,
+                      gt, gd, u0, inv)
+    ca, cv = np.concatenate([[0.0], np.cumsum(a)]), np.concatenate([[0.0], np.cumsum(v)])
+    c = (ca[n_win:] - ca[:-n_win]) / n_win  # window k: samples k .. k + n_win - 1
+    nv = (cv[n_win:] - cv[:-n_win]) / n_win
+    s_px = math.sqrt(2.0 * psf * psf + 1.0 / 6.0)
+    rho = 1.0 / (max(st.length, step_px) * math.sqrt(2.0 * math.pi) * s_px)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z2 = np.where((c > 0) & (nv > 0), c * c / (nv * rho), 0.0)
+    kb = int(np.argmax(z2))
+    gain = float(z2[kb] - z2[k_max])
+    # the profile likelihood's second moment about its best, px^2 (module notes,
+    # "Covariance"): exp(-chi^2 / 2) over the scan, the offsets at the track's mean speed
+    lik = np.exp(-0.5 * (z2[kb] - z2))
+    off_px = (np.arange(z2.size) - kb) * (st.length / n_win)
+    # less the grid's own spread (Sheppard's correction, h^2 / 12)
+    var_pl = float(np.sum(lik * off_px ** 2) / np.sum(lik)) - (st.length / n_win) ** 2 / 12
+    # window kb's middle, t_ref + (kb - k_max) dt: sample index kb + n_win / 2 - 1/2
+    ib = kb + 0.5 * n_win - 0.5
+    idx = np.arange(x.size)
+    d = np.array([x[-1] - x[0], y[-1] - y[0]])
+    d /= max(float(np.hypot(d[0], d[1])), 1e-300)
+    return float(np.interp(ib, idx, x)), float(np.interp(ib, idx, y)), gain, var_pl, d
+
+
 def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init, bkg):
     """The passes of one group's fit (module notes), the stars' states updated; returns each
     member's flux over its sigma (-inf where the fit failed)."""
     snr = np.full(len(members), -np.inf)
+    if len(members) == 1 and not hasattr(stars[members[0]], "along"):
+        # a lone trail's start: the best along it (:func:`_along_scan`), once
+        st = stars[members[0]]
+        scan = _along_scan(st, img, var_bg, psf, camera, blur, omega)
+        st.along = None if scan is None else scan[3:]
+        if scan is not None and scan[2] > SCAN_MIN_GAIN and math.hypot(
+                scan[0] - st.x, scan[1] - st.y) > SCAN_MIN_MOVE_SIGMAS * psf:
+            st.x, st.y = scan[0], scan[1]
+            _samples(camera, blur, st, omega, psf)
     for it in range(IRLS_PASSES):
         start = np.array([[stars[i].x, stars[i].y, stars[i].flux] for i in members])
         margin = max(INIT_MARGIN_PX, INIT_MARGIN_LENGTH * max(stars[i].length
@@ -1640,6 +1823,22 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             st = stars[i]
             sl = slice(3 * j, 3 * j + 2)
             c2 = cov_l[sl, sl]
+            vf = cov_l[3 * j + 2, 3 * j + 2]
+            if len(grp.idx) > 1 and (not vf > 0 or st.flux / math.sqrt(vf) < SCAN_COV_SNR
+                                     * math.sqrt(max(st.length, 0.0) / psf)):
+                # a group's member below the change-point regime's SNR: its profile with
+                # the others subtracted
+                scan = _along_scan(st, img, var_bg, psf, camera, blur, omega,
+                                   [(stars[o], stars[o].flux) for o in grp.idx if o != i])
+                st.along = None if scan is None else scan[3:]
+            along = getattr(st, "along", None)
+            if along is not None and np.isfinite(along[0]):
+                # the along-trail variance at least the scan's profile likelihood's
+                # (module notes, "Covariance": the Fisher curvature misses a flat profile)
+                u = along[1]
+                v_fit = float(u @ c2 @ u)
+                if along[0] > SCAN_COV_FACTOR * v_fit:
+                    c2 = c2 + (along[0] - v_fit) * np.outer(u, u)
             full = np.zeros((5, 5))
             full[:2, :2] = c2
             if with_rate:
