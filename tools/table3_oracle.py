@@ -3,7 +3,8 @@
 The frame of ``starbench eval paper table3`` (``star1000``, 10 deg/s about z, noise seed 0,
 dark-calibrated), processed by each method and scored by the one scorer over every rendered
 star wholly in the frame. Prints one JSON object: per method ``found_oracle``,
-``oracle_detectable``, ``found_over_oracle``, ``false``, the database stars found, and the
+``oracle_detectable``, ``found_over_oracle``, ``oracle_ideal`` (an ideal detector's
+expected count), ``found_over_ideal``, ``false``, the database stars found, and the
 oracle-detectable stars missed (their oracle SNR, trail length and nearest rendered star).
 
     .venv/bin/python tools/table3_oracle.py --methods trail_fit,trail_matched,wiener
@@ -50,7 +51,8 @@ def main() -> None:
         in_db = lab["in_database"].to_numpy(bool) if "in_database" in lab else None
         found = st["found"].to_numpy(bool) & st["in_frame"].to_numpy(bool)
         row = {k: s[k] for k in ("found_oracle", "oracle_detectable", "oracle_blended",
-                                 "found_over_oracle", "false")}
+                                 "found_over_oracle", "oracle_ideal", "found_over_ideal",
+                                 "false")}
         if in_db is not None:
             scored_db = in_db & st["in_frame"].to_numpy(bool)
             row["database_found"] = int((found & scored_db).sum())
