@@ -58,6 +58,15 @@ TIME_STEP_PX = 0.5
 #: the model's samples reach this many row times beyond a rolling-shutter star's window (its
 #: PSF's rows open before and close after the row under the track)
 ROLLING_MARGIN_ROWS = 8.0
+#: with a local PSF grid (``Camera.psf``) the trail is the track convolved with the grid's PSF
+#: (:func:`~starbench.processing.local_psf_trail`, the kernel ``motion_psf(psf=...)`` builds)
+#: and its derivatives are central differences of that kernel with the track moved by at most
+#: this much (px) per parameter: the kernel interpolates the PSF linearly on a 0.25 px
+#: lattice, so the step stays inside one cell (tests/test_trail_crlb.py checks it against
+#: a 5x smaller one)
+GRID_FD_STEP_PX = 0.05
+#: the grid path's largest step between time samples (px): motion_psf's 16 per px
+GRID_TIME_STEP_PX = 1.0 / 16.0
 
 
 def calibrated_noise_dn(scene, *, master_dark_frames: int | None = None) -> dict:
@@ -153,22 +162,66 @@ def star_track(cam, x_ref: float, y_ref: float, t_ref_s: float, omega_rad_s, tim
     return x, y, jac
 
 
-def _window_times(cam, x0, y0, t0, t1, omega):
-    """Time samples (midpoints) over [t0, t1] at most TIME_STEP_PX apart along the track of
+def _window_times(cam, x0, y0, t0, t1, omega, step_px=TIME_STEP_PX):
+    """Time samples (midpoints) over [t0, t1] at most ``step_px`` apart along the track of
     the star at (x0, y0) at its exposure start (its length from 3 points, padded 2 %)."""
     xe, ye = _positions(cam, x0, y0, omega, np.array([0.0, 0.5 * (t1 - t0), t1 - t0]))
     length = float(np.hypot(np.diff(xe), np.diff(ye)).sum())
-    n = max(1, math.ceil(1.02 * length / TIME_STEP_PX))
+    n = max(1, math.ceil(1.02 * length / step_px))
     return t0 + (np.arange(n) + 0.5) / n * (t1 - t0)
 
 
+def _grid_model(x, y, jac, psf, share, shape, step_px=GRID_FD_STEP_PX):
+    """The unit-flux trail of track samples (x, y) (equal weights summing to ``share``)
+    through the local PSF grid ``psf`` on the frame's pixels (clipped to ``shape``), and its
+    derivatives (central differences: parameter a moves the track by ``jac[:, :, a] h_a``,
+    ``h_a`` such that no sample moves more than ``step_px``)."""
+    from starbench.processing import TrailModel, local_psf_trail
+
+    runs = [local_psf_trail(x, y, psf)]
+    steps = []
+    for a in range(0 if jac is None else jac.shape[2]):
+        big = float(np.max(np.abs(jac[:, :, a])))
+        h = step_px / big if big > 0 else 0.0
+        steps.append(h)
+        if h > 0:
+            runs += [local_psf_trail(x + h * jac[:, 0, a], y + h * jac[:, 1, a], psf),
+                     local_psf_trail(x - h * jac[:, 0, a], y - h * jac[:, 1, a], psf)]
+    r0 = max(min(r[1] for r in runs), 0)
+    c0 = max(min(r[2] for r in runs), 0)
+    r1 = min(max(r[1] + r[0].shape[0] for r in runs), shape[0])
+    c1 = min(max(r[2] + r[0].shape[1] for r in runs), shape[1])
+
+    def placed(run):
+        k, kr, kc = run
+        out = np.zeros((r1 - r0, c1 - c0))
+        a0, b0 = max(kr, r0), max(kc, c0)
+        a1, b1 = min(kr + k.shape[0], r1), min(kc + k.shape[1], c1)
+        if a1 > a0 and b1 > b0:
+            out[a0 - r0:a1 - r0, b0 - c0:b1 - c0] = k[a0 - kr:a1 - kr, b0 - kc:b1 - kc]
+        return share * out
+
+    g = placed(runs[0])
+    dg, j = [], 1
+    for h in steps:
+        if h > 0:
+            dg.append((placed(runs[j]) - placed(runs[j + 1])) / (2.0 * h))
+            j += 2
+        else:
+            dg.append(np.zeros_like(g))
+    dg = np.stack(dg) if dg else np.zeros((0,) + g.shape)
+    return TrailModel(g, dg, np.arange(r0, r1), np.arange(c0, c1))
+
+
 def star_fisher(scene, row, *, instant: str = "mid", noise=None, cam=None,
-                fisher: bool = True):
+                fisher: bool = True, psf=None):
     """(Fisher (7, 7) of (x, y, omega_x, omega_y, omega_z, F, B) of one label row's star at
     ``instant`` ('start' or 'mid' of its exposure window), the unit-flux model
     (:class:`~starbench.processing.centroids._trail_crlb.TrailModel`), its flux F in DN, the track's
     direction (unit 2-vector, along the trail at the instant)). NaN-free only for a star in
-    the frame. ``fisher=False``: the model alone (no Jacobian; Fisher None)."""
+    the frame. ``fisher=False``: the model alone (no Jacobian; Fisher None). ``psf``: a
+    ``PSFGrid`` in place of the Gaussian ``psf_sigma_px`` (:func:`_grid_model`; a global
+    shutter only: the grid's kernel has no row gate)."""
     from starbench.processing import pixel_fisher, trail_model, trail_window
     from starbench.sim import camera_for
 
@@ -184,27 +237,33 @@ def star_fisher(scene, row, *, instant: str = "mid", noise=None, cam=None,
     xr = float(row[f"x_{instant}_px"])
     yr = float(row[f"y_{instant}_px"])
     rolling = s.readout == "rolling"
+    if psf is not None and rolling:
+        msg = "a local PSF grid (psf) takes a global shutter: its kernel has no row gate"
+        raise ValueError(msg)
     lo, hi = t_first, t_last
     if rolling:  # the PSF's rows open before / close after the track's own row
         m = ROLLING_MARGIN_ROWS * abs(s.row_time_rate_s_px) * max(s.psf_sigma_px, 1.0)
         lo, hi = max(t_first - m, 0.0), min(t_last + m, s.readout_span_s)
     times = _window_times(cam, float(row["x_start_px"]), float(row["y_start_px"]), lo, hi,
-                          omega)
+                          omega, TIME_STEP_PX if psf is None else GRID_TIME_STEP_PX)
     if fisher:
         x, y, jac = star_track(cam, xr, yr, t_ref, omega, times)
     else:
         x, y = _positions(cam, xr, yr, omega, times - t_ref)
         jac = None
-    rows, cols = trail_window(x, y, psf_sigma_px=s.psf_sigma_px,
-                              shape=(s.height_px, s.width_px))
     dt = (hi - lo) / times.size
-    weights = np.full(times.size, dt / T)
-    gate = None
-    if rolling:
-        r0 = s.row_start_s(rows)
-        gate = ((times[None, :] >= r0[:, None]) & (times[None, :] < r0[:, None] + T))
-    model = trail_model(x, y, psf_sigma_px=s.psf_sigma_px, rows=rows, cols=cols,
-                        weights=weights, jac=jac, row_open=gate)
+    if psf is not None:
+        model = _grid_model(x, y, jac, psf, (hi - lo) / T, (s.height_px, s.width_px))
+    else:
+        rows, cols = trail_window(x, y, psf_sigma_px=s.psf_sigma_px,
+                                  shape=(s.height_px, s.width_px))
+        weights = np.full(times.size, dt / T)
+        gate = None
+        if rolling:
+            r0 = s.row_start_s(rows)
+            gate = ((times[None, :] >= r0[:, None]) & (times[None, :] < r0[:, None] + T))
+        model = trail_model(x, y, psf_sigma_px=s.psf_sigma_px, rows=rows, cols=cols,
+                            weights=weights, jac=jac, row_open=gate)
     # the star's signal per exposure T (a rolling star's label holds its window's share)
     flux_dn = float(row["electrons"]) * (T / span if span > 0 else 1.0) / scene.gain_e_per_dn
     if not fisher:
@@ -247,12 +306,14 @@ def _along_across(cov, d):
 
 
 def star_bounds(scene, labels: pd.DataFrame, *, all_bounds: bool = False,
-                oracle_only: bool = False) -> pd.DataFrame:
+                oracle_only: bool = False, psf="camera") -> pd.DataFrame:
     """The :data:`BOUND_COLUMNS` of each label row (module notes); NaN for stars whose trail
     is not wholly in the frame (``in_frame_fraction`` < 0.999) and for noise mode 'none'.
     The ``crlb_*`` columns are computed for the oracle-detectable stars only (the others
     NaN) unless ``all_bounds``; with ``oracle_only`` none are (``oracle_snr`` and
-    ``oracle_detectable`` alone: 10x faster)."""
+    ``oracle_detectable`` alone: 10x faster). ``psf``: the optical PSF of the model,
+    'camera' (the camera's ``PSFGrid`` where it carries one on a global shutter, else the
+    Gaussian ``psf_sigma_px``), None (the Gaussian) or a ``PSFGrid``."""
     from starbench.processing import (
         FALSE_ALARMS_PER_FRAME,
         marginal_covariance,
@@ -269,6 +330,8 @@ def star_bounds(scene, labels: pd.DataFrame, *, all_bounds: bool = False,
     if n == 0 or not math.isfinite(nm["var0"]):
         return pd.DataFrame(out, index=labels.index)
     cam = camera_for(scene)
+    if isinstance(psf, str) and psf == "camera":
+        psf = cam.psf if s.readout != "rolling" else None
     prior_w = gyro_rate_cov(scene)
     prior = np.zeros((7, 7))
     known = prior_w is None
@@ -279,7 +342,8 @@ def star_bounds(scene, labels: pd.DataFrame, *, all_bounds: bool = False,
     for i, (_, row) in enumerate(labels.iterrows()):
         if not (row["in_frame_fraction"] >= 0.999 and row["electrons"] > 0):
             continue
-        _, model, flux, _ = star_fisher(scene, row, noise=nm, cam=cam, fisher=False)
+        _, model, flux, _ = star_fisher(scene, row, noise=nm, cam=cam, fisher=False,
+                                        psf=psf)
         snr = matched_filter_snr(model, flux, var0=nm["var0"])
         key = model.g.shape  # the threshold depends on the template's gradients, weakly
         if key not in thresholds:
@@ -291,7 +355,8 @@ def star_bounds(scene, labels: pd.DataFrame, *, all_bounds: bool = False,
         if oracle_only or not (detectable or all_bounds):
             continue
         for inst in ("start", "mid"):
-            fisher, model, flux, d = star_fisher(scene, row, instant=inst, noise=nm, cam=cam)
+            fisher, model, flux, d = star_fisher(scene, row, instant=inst, noise=nm, cam=cam,
+                                                 psf=psf)
             if known:  # the rate's columns dropped: position, F, B
                 sub = fisher[np.ix_([0, 1, 5, 6], [0, 1, 5, 6])]
                 cov = marginal_covariance(sub, [0, 1])

@@ -14,9 +14,9 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         ],
         "centroids": [
             "gaussian_fisher", "attitude_crlb_px", "linear_track", "marginal_covariance",
-            "matched_filter_snr", "pixel_fisher", "trail_model", "trail_window", "TrailFit",
-            "fit_trails", "trail_track", "centroid", "centroid_detections", "fit_gaussian",
-            "CENTROID_METHODS", "fit_psf_grid", "pixel_psf",
+            "matched_filter_snr", "pixel_fisher", "TrailModel", "trail_model", "trail_window",
+            "TrailFit", "fit_trails", "trail_track", "centroid", "centroid_detections",
+            "fit_gaussian", "CENTROID_METHODS", "fit_psf_grid", "pixel_psf",
         ],
         "_cachectl": ["cache_info", "clear_caches"],
         "calibration": ["apply_calibration", "calibrate"],
@@ -36,8 +36,8 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "motion_blur_for", "prepare_frame", "process", "solve",
         ],
         "restoration": [
-            "MotionBlur", "MotionPSF", "motion_psf", "WienerFilter", "restore", "WindowRestore",
-            "restore_windows", "track_pixels",
+            "MotionBlur", "MotionPSF", "local_psf_trail", "motion_psf", "WienerFilter",
+            "restore", "WindowRestore", "restore_windows", "track_pixels",
         ],
     },
 )

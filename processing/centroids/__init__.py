@@ -11,8 +11,8 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         "_psffit": ["gaussian_fisher"],
         "_psf_grid_fit": ["fit_psf_grid", "pixel_psf"],
         "_trail_crlb": [
-            "attitude_crlb_px", "linear_track", "marginal_covariance", "matched_filter_snr",
-            "pixel_fisher", "trail_model", "trail_window",
+            "TrailModel", "attitude_crlb_px", "linear_track", "marginal_covariance",
+            "matched_filter_snr", "pixel_fisher", "trail_model", "trail_window",
         ],
         "_centroid": ["CENTROID_METHODS", "centroid", "centroid_detections", "fit_gaussian"],
         "_trail_fit": ["TrailFit", "fit_trails", "trail_track"],

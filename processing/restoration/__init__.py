@@ -8,7 +8,8 @@ import lazy_loader as _lazy
 __getattr__, __dir__, __all__ = _lazy.attach(
     __name__,
     submod_attrs={
-        "_motion_psf": ["MotionBlur", "MotionPSF", "motion_psf", "track_pixels"],
+        "_motion_psf": ["MotionBlur", "MotionPSF", "local_psf_trail", "motion_psf",
+                        "track_pixels"],
         "_restore": ["WienerFilter", "restore"],
         "_windowed": ["WindowRestore", "restore_windows"],
     },

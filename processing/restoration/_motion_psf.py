@@ -28,7 +28,7 @@ from scipy.special import erf
 
 from .._filters import fixed_order_matmul
 
-__all__ = ["MotionBlur", "MotionPSF", "motion_psf", "track_pixels"]
+__all__ = ["MotionBlur", "MotionPSF", "local_psf_trail", "motion_psf", "track_pixels"]
 
 _ANCHORS = {"start": 0.0, "mid": 0.5, "end": 1.0}
 _TRACKS = ("exact", "linear")
@@ -225,6 +225,36 @@ def _local_psf_kernel(dx: np.ndarray, dy: np.ndarray, psf, x_a: float, y_a: floa
     kernel = kernel[r0:r1, c0:c1]
     kernel /= kernel.sum()
     return kernel, (-y0 - r0, -x0 - c0)
+
+
+def local_psf_trail(x_px, y_px, psf) -> tuple[np.ndarray, int, int]:
+    """The time-averaged track samples (x, y) convolved with a local PSF grid, on the frame's
+    own pixels: the kernel :func:`motion_psf` builds with ``psf`` (its pieces, lattice and
+    energy cut), anchored at a whole pixel so that its values are those of whole pixels
+    (a trail model's, e.g. the Cramér-Rao bound's, where the star sits at a sub-pixel phase).
+
+    Parameters
+    ----------
+    x_px, y_px : array_like (n,)
+        The star's positions (px) at n equally weighted time samples.
+    psf : starbench.scenes.PSFGrid
+        The camera's local optical PSF.
+
+    Returns
+    -------
+    kernel : ndarray (kh, kw)
+        Sums to 1.
+    row0, col0 : int
+        The frame pixel (row, column) of ``kernel[0, 0]``.
+    """
+    x = np.asarray(x_px, float).ravel()
+    y = np.asarray(y_px, float).ravel()
+    if x.size == 0 or y.size != x.size or not np.all(np.isfinite(np.r_[x, y])):
+        msg = f"x_px and y_px must be finite, non-empty and of one length, got {x.size}, {y.size}"
+        raise ValueError(msg)
+    xa, ya = round(float(x.mean())), round(float(y.mean()))
+    kernel, (orow, ocol) = _local_psf_kernel(x - xa, y - ya, psf, float(xa), float(ya))
+    return kernel, int(ya - orow), int(xa - ocol)
 
 
 def _general_kernel(omega, v, vel, est_len, n, exposure_s, t_a, track, cx, cy, f, x_a, y_a,
