@@ -62,7 +62,7 @@ ROLLING_MARGIN_ROWS = 8.0
 #: (:func:`~starbench.processing.local_psf_trail`, the kernel ``motion_psf(psf=...)`` builds)
 #: and its derivatives are central differences of that kernel with the track moved by at most
 #: this much (px) per parameter: the kernel interpolates the PSF linearly on a 0.25 px
-#: lattice, so the step stays inside one cell (tests/test_trail_crlb.py checks it against
+#: lattice, so the step stays inside one cell (tests/test_trail_crlb_grid.py checks it against
 #: a 5x smaller one)
 GRID_FD_STEP_PX = 0.05
 #: the grid path's largest step between time samples (px): motion_psf's 16 per px
