@@ -61,10 +61,11 @@ ROLLING_MARGIN_ROWS = 8.0
 #: with a local PSF grid (``Camera.psf``) the trail is the track convolved with the grid's PSF
 #: (:func:`~starbench.processing.local_psf_trail`, the kernel ``motion_psf(psf=...)`` builds)
 #: and its derivatives are central differences of that kernel with the track moved by at most
-#: this much (px) per parameter: the kernel interpolates the PSF linearly on a 0.25 px
-#: lattice, so the step stays inside one cell (tests/test_trail_crlb_grid.py checks it against
-#: a 5x smaller one)
-GRID_FD_STEP_PX = 0.05
+#: this much (px) per parameter. The kernel interpolates the PSF linearly on a 0.25 px
+#: lattice, so a step well inside one cell: on Gaussian stamps (sigma 0.7, 1 px) 0.01 px
+#: gives the erf bound within 0.3-0.9 % (median), 0.05 px 0.5-1.6 %, 0.25 px 1.4-3.4 %; on
+#: star1000_lens's traced grid 0.01 px is within 1.5 % (along) / 0.1 % (across) of 0.002 px
+GRID_FD_STEP_PX = 0.01
 #: the grid path's largest step between time samples (px): motion_psf's 16 per px
 GRID_TIME_STEP_PX = 1.0 / 16.0
 
@@ -171,13 +172,14 @@ def _window_times(cam, x0, y0, t0, t1, omega, step_px=TIME_STEP_PX):
     return t0 + (np.arange(n) + 0.5) / n * (t1 - t0)
 
 
-def _grid_model(x, y, jac, psf, share, shape, step_px=GRID_FD_STEP_PX):
+def _grid_model(x, y, jac, psf, share, shape, step_px=None):
     """The unit-flux trail of track samples (x, y) (equal weights summing to ``share``)
     through the local PSF grid ``psf`` on the frame's pixels (clipped to ``shape``), and its
     derivatives (central differences: parameter a moves the track by ``jac[:, :, a] h_a``,
     ``h_a`` such that no sample moves more than ``step_px``)."""
     from starbench.processing import TrailModel, local_psf_trail
 
+    step_px = GRID_FD_STEP_PX if step_px is None else float(step_px)
     runs = [local_psf_trail(x, y, psf)]
     steps = []
     for a in range(0 if jac is None else jac.shape[2]):

@@ -7,10 +7,10 @@ import pytest
 
 #: grid bound vs Gaussian bound for the same sigma: the kernel interpolates the
 #: pixel-integrated PSF on a 0.25 px lattice (motion_psf's LOCAL_PSF_LATTICE_PX) and cuts it at
-#: 99 % of its light; seen 1.0 % along, 0.5 % across, 0.2 % in the oracle SNR (sigma 1 px)
+#: 99 % of its light; seen 0.7 % along, 0.3 % across, 0.2 % in the oracle SNR (sigma 1 px)
 GRID_VS_GAUSS_RTOL = 0.02
-#: the finite-difference step's own error: h = 0.05 px against 0.01 px (seen < 5e-6)
-FD_STEP_RTOL = 1e-3
+#: the finite-difference step's own error: GRID_FD_STEP_PX = 0.01 px against 0.002 px
+FD_STEP_RTOL = 1e-2
 COLUMNS = ("crlb_along_px", "crlb_across_px", "crlb_along_start_px", "crlb_across_start_px",
            "crlb_along_free_px", "crlb_across_free_px", "oracle_snr")
 
@@ -59,10 +59,14 @@ def test_grid_derivative_step(frame, monkeypatch):
     sc, lab, _ = frame
     grid = _gauss_grid(float(sc.sensor.psf_sigma_px), sc.camera.principal_point_px)
     a = tb.star_bounds(sc, lab.iloc[:1], all_bounds=True, psf=grid)
-    monkeypatch.setattr(tb, "GRID_FD_STEP_PX", 0.01)
+    monkeypatch.setattr(tb, "GRID_FD_STEP_PX", 0.002)
     b = tb.star_bounds(sc, lab.iloc[:1], all_bounds=True, psf=grid)
     for c in COLUMNS:
         np.testing.assert_allclose(a[c], b[c], rtol=FD_STEP_RTOL, err_msg=c)
+    # and the step matters: a 25x larger one moves the bound by more than that
+    monkeypatch.setattr(tb, "GRID_FD_STEP_PX", 0.25)
+    c = tb.star_bounds(sc, lab.iloc[:1], all_bounds=True, psf=grid)
+    assert abs(float(c["crlb_across_px"].iloc[0] / b["crlb_across_px"].iloc[0]) - 1) > FD_STEP_RTOL
 
 
 def test_grid_on_rolling_shutter_refused():
