@@ -155,8 +155,10 @@ def _in_blend(xy) -> np.ndarray:
     from scipy.spatial import cKDTree
 
     out = np.zeros(len(xy), bool)
-    if len(xy) >= 2:
-        pairs = cKDTree(xy).query_pairs(BLEND_RADIUS_PX, output_type="ndarray")
+    # a star without a position at this instant blends with none (as in :func:`_blended`)
+    ok = np.flatnonzero(np.all(np.isfinite(xy), axis=1))
+    if len(ok) >= 2:
+        pairs = ok[cKDTree(xy[ok]).query_pairs(BLEND_RADIUS_PX, output_type="ndarray")]
         out[pairs.ravel()] = True
     return out
 

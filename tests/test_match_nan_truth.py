@@ -20,3 +20,20 @@ def test_truth_without_position_is_lost_and_the_rest_match_as_without_it():
     u = np.array([[0.0, 1.0]] * 3)
     mt = match_stars(truth, det, radius_px=2.0, along_px=along, direction=u)
     assert mt.table["detected_index"].tolist() == [1, -1, 0]
+
+
+def test_blend_flags_skip_stars_without_a_position():
+    """The scorer's blend flags (the fainter member, either member) treat a star without a
+    position as blended with none, and flag the others as they would without it (a lens
+    scene's corner track made ``eval limit --scene star1000_lens`` fail here)."""
+    from starbench.eval import _score as sc
+
+    xy = np.array([[10.0, 10.0], [np.nan, np.nan], [10.5, 10.0], [40.0, 40.0]])
+    e = np.array([100.0, 500.0, 50.0, 10.0])
+    keep = [0, 2, 3]
+    both = sc._in_blend(xy)
+    faint = sc._blended(xy, e)
+    assert both.tolist() == [True, False, True, False]
+    assert faint.tolist() == [False, False, True, False]
+    assert both[keep].tolist() == sc._in_blend(xy[keep]).tolist()
+    assert faint[keep].tolist() == sc._blended(xy[keep], e[keep]).tolist()
