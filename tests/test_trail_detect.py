@@ -464,6 +464,12 @@ def test_rate_grid_snr_loss_below_one_percent(omega_deg_s):
     assert worst > 0.99
 
 
+#: the compiled loops against numpy: the same operations, but another compiler may order or
+#: contract them differently (SIMD, FMA), so a few ulps of float64 and none of the indices
+LOOP_RTOL = 1e-12
+LOOP_ATOL = 1e-12
+
+
 def test_compiled_detector_loops_are_the_numpy_expressions():
     """The detector's compiled loops (processing/detection/_trail_kernels.py) against the
     numpy expressions they stand for, on a noise field with NaNs, a frame border and a
@@ -474,7 +480,7 @@ def test_compiled_detector_loops_are_the_numpy_expressions():
     a = rng.normal(size=(37, 53)).astype(np.float32)
     ref = np.zeros((38, 54))
     np.cumsum(np.cumsum(a, axis=0, dtype=np.float64), axis=1, out=ref[1:, 1:])
-    np.testing.assert_array_equal(summed_area(a), ref)
+    np.testing.assert_allclose(summed_area(a), ref, rtol=LOOP_RTOL, atol=LOOP_ATOL)
 
     z = rng.normal(size=(40, 50)).astype(np.float32)
     z[5, 7] = np.nan
@@ -513,5 +519,5 @@ def test_compiled_detector_loops_are_the_numpy_expressions():
             zr = np.where(okk & (den > 0), num / np.sqrt(den), np.nan)
             fr = np.where(okk & (den > 0), num / den, np.nan)
         zt, ft = tile_z(num, 0.7, den_k, use, ok, use, wvar, ly, lx)
-        np.testing.assert_array_equal(zt, zr)
-        np.testing.assert_array_equal(ft, fr)
+        np.testing.assert_allclose(zt, zr, rtol=LOOP_RTOL, atol=0.0)  # NaN where numpy has NaN
+        np.testing.assert_allclose(ft, fr, rtol=LOOP_RTOL, atol=0.0)
