@@ -149,33 +149,31 @@ def _false_on_defects(dxy, found_det, defects, shape, radius_px: float = 2.0) ->
     return n
 
 
+def _blend_pairs(xy) -> np.ndarray:
+    """Index pairs (k, 2) of stars within :data:`BLEND_RADIUS_PX` of each other; a star
+    without a position at this instant (its track leaves the camera's distortion table)
+    blends with none."""
+    from scipy.spatial import cKDTree
+
+    ok = np.flatnonzero(np.all(np.isfinite(xy), axis=1))
+    if len(ok) < 2:
+        return np.zeros((0, 2), int)
+    return ok[cKDTree(xy[ok]).query_pairs(BLEND_RADIUS_PX, output_type="ndarray")]
+
+
 def _in_blend(xy) -> np.ndarray:
     """Per star: another rendered star lies within :data:`BLEND_RADIUS_PX` of it (either
     member of a blended pair)."""
-    from scipy.spatial import cKDTree
-
     out = np.zeros(len(xy), bool)
-    # a star without a position at this instant blends with none (as in :func:`_blended`)
-    ok = np.flatnonzero(np.all(np.isfinite(xy), axis=1))
-    if len(ok) >= 2:
-        pairs = ok[cKDTree(xy[ok]).query_pairs(BLEND_RADIUS_PX, output_type="ndarray")]
-        out[pairs.ravel()] = True
+    out[_blend_pairs(xy).ravel()] = True
     return out
 
 
 def _blended(xy, electrons) -> np.ndarray:
     """Per star: a brighter star (more electrons; ties: the lower index) lies within
     :data:`BLEND_RADIUS_PX` of it."""
-    from scipy.spatial import cKDTree
-
     out = np.zeros(len(xy), bool)
-    if len(xy) < 2:
-        return out
-    # a star without a position at this instant (its track leaves the camera's distortion
-    # table) blends with none
-    ok = np.flatnonzero(np.all(np.isfinite(xy), axis=1))
-    pairs = ok[cKDTree(xy[ok]).query_pairs(BLEND_RADIUS_PX, output_type="ndarray")]
-    for i, j in pairs:
+    for i, j in _blend_pairs(xy):
         if (electrons[j], -j) > (electrons[i], -i):
             out[i] = True
         else:

@@ -27,7 +27,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from starbench.eval import make_frame, score
-    from starbench.eval._score import BLEND_RADIUS_PX, SCORED_FRACTION
+    from starbench.eval._score import SCORED_FRACTION
     from starbench.eval._trail_bound import labels_with_oracle
     from starbench.processing import ProcessOptions, prepare_frame, process
     from starbench.scenes import load_scene
@@ -61,11 +61,8 @@ def main() -> None:
         whole = lab["in_frame_fraction"].to_numpy() >= SCORED_FRACTION
         xy = lab[["x_mid_px", "y_mid_px"]].to_numpy(float)
         e = lab["electrons"].to_numpy(float)
-        # less the blended (a brighter rendered star within BLEND_RADIUS_PX: the scorer's rule)
-        d_all = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
-        brighter = e[None, :] > e[:, None]
-        blended = ((d_all <= BLEND_RADIUS_PX) & brighter).any(axis=1)
-        odet = lab["oracle_detectable"].to_numpy(bool) & whole & ~blended
+        # less the blended (the scorer's own per-star flag)
+        odet = lab["oracle_detectable"].to_numpy(bool) & whole & ~st["blended"].to_numpy(bool)
         found_all = st["found"].to_numpy(bool)
         miss = np.flatnonzero(odet & ~found_all)
         row["missed"] = []
