@@ -10,6 +10,7 @@ from __future__ import annotations
 from starbench.sim import master_dark_cached
 
 from ._filters import gauss_taps
+from ._process import HOT_EXCESS_CACHE
 from .detection._trail_detect import PLAN_CACHE, TEMPLATE_CACHE
 from .identification._star_id import index_combos
 from .restoration._deconvolve import OTF_CACHE, WIENER_FILTER_CACHE, low_band, tukey_ramp
@@ -26,6 +27,7 @@ CACHES = {
     "deconvolve.wiener_filter": WIENER_FILTER_CACHE,
     "filters.gauss_taps": gauss_taps,
     "identify.combos": index_combos,
+    "process.hot_excess": HOT_EXCESS_CACHE,
     "trail_detect.plan": PLAN_CACHE,
     "trail_detect.template": TEMPLATE_CACHE,
     "windows.gauss_power": gauss_power,

@@ -65,6 +65,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from ._caches import BoundedCache
 from ._filters import check_image, gauss_taps, smooth_sep
 from ._registry import Method, Registry
 from .calibration._calibrate import apply_calibration
@@ -694,6 +695,11 @@ def _finish(out, det, used, thr, anchor, timings, info, t_total, psf=None) -> Pr
 HOT_PIXEL_VAR_FRACTION = 1.0
 
 
+#: per Calibration (hashed by identity): its master dark's signal less the signal's median
+#: (DN, float32), the fixed part of :func:`hot_pixel_mask` (a 1 Mpx median is ~10 ms a frame)
+HOT_EXCESS_CACHE = BoundedCache(4)
+
+
 def hot_pixel_mask(noise, gain_e_per_dn, background_rms):
     """Hot pixels of a dark-calibrated frame: the shot noise of a pixel's dark charge,
     ``(d - median d) / gain`` (DN^2, ``d = dark_dn - pedestal_dn`` the master dark's signal in
@@ -717,10 +723,14 @@ def hot_pixel_mask(noise, gain_e_per_dn, background_rms):
     dark = getattr(noise, "dark_dn", None)
     if dark is None or not gain_e_per_dn:
         return None
-    d = np.asarray(dark, np.float32) - np.float32(noise.pedestal_dn)
-    if d.shape != np.shape(background_rms):
+    if np.shape(dark) != np.shape(background_rms):
         return None
-    excess = (d - np.median(d)) / np.float32(gain_e_per_dn)
+
+    def dark_excess_dn():
+        d = np.asarray(dark, np.float32) - np.float32(noise.pedestal_dn)
+        return d - np.median(d)
+
+    excess = HOT_EXCESS_CACHE.get(noise, dark_excess_dn) / np.float32(gain_e_per_dn)
     return excess >= HOT_PIXEL_VAR_FRACTION * np.square(background_rms, dtype=np.float32)
 
 
