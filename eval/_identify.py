@@ -387,10 +387,11 @@ def identify_frame(scene, frame, noisy, db, *, method: str, fov_max_error: float
 
 def identify_result(scene, frame, noisy, db, res, *, fov_max_error: float = 0.0,
                     false_fraction: float = 0.0, drop_fraction: float = 0.0, rng=None,
-                    refit: bool = True, prepared=None) -> dict:
+                    refit: bool = True, prepared=None, return_identification: bool = False):
     """Identify and score one processed frame (``res``: :func:`~starbench.processing.process`
     of ``noisy``); the metrics row of :func:`identify_frame` without ``process_ms``
-    (``solve_ms``: identification and the compact stars' refit)."""
+    (``solve_ms``: identification and the compact stars' refit); with
+    ``return_identification``, (row, Identification)."""
     from starbench.processing import identify
 
     det = res.detections.reset_index(drop=True)
@@ -430,7 +431,46 @@ def identify_result(scene, frame, noisy, db, res, *, fov_max_error: float = 0.0,
                n_truth=int(((frame.labels["in_frame_fraction"] >= 0.999)
                             & frame.labels.get("in_database", True)).sum()),
                solve_ms=1e3 * (t3 - t2), identify_ms=idn.solve_ms)
-    return row
+    return (row, idn) if return_identification else row
+
+
+#: the V magnitude to which the embedded catalogue is complete: it holds every Tycho-2 star of
+#: VT < 9.0 (catalog/_load.py), and V = VT - 0.090 (BT - VT) (ESA 1997, The Hipparcos and
+#: Tycho Catalogues, Vol. 1, Sect. 1.3, Appendix 4) is below 8.8 for BT - VT < 2.2
+GUIDE_DEPTH_V_MAG = 8.8
+#: the guide catalogue's cone reaches this far beyond the frame's half-diagonal and the
+#: exposure's turn (deg): the trails' and the PSF's reach
+GUIDE_MARGIN_DEG = 0.05
+
+
+def guide_stars(scene, idn, index) -> pd.DataFrame:
+    """The guide catalogue of an identified frame: every star of ``index`` (a
+    ``StarIndex``) in the cone about the identified boresight that can reach the frame,
+    positions at the scene's epoch."""
+    s = scene.sensor
+    bore = np.asarray(idn.matrix, float).T @ np.array([0.0, 0.0, 1.0])
+    ra = math.degrees(math.atan2(bore[1], bore[0])) % 360.0
+    dec = math.degrees(math.asin(max(-1.0, min(1.0, float(bore[2])))))
+    half_diag = math.degrees(math.atan(math.hypot(s.width_px, s.height_px) / 2.0
+                                       / float(idn.focal_length_px)))
+    turn = abs(scene.motion.omega_deg_s) * s.readout_span_s
+    return index.query(ra, dec, radius_deg=half_diag + turn + GUIDE_MARGIN_DEG,
+                       epoch=scene.pointing.epoch_yr)
+
+
+def recover_result(scene, res, idn, index, *, catalog=None):
+    """``res`` after the catalogue-guided recovery and confirmation
+    (:func:`starbench.processing.recover_stars`) with the guide stars of ``index``
+    (:func:`guide_stars`; complete to :data:`GUIDE_DEPTH_V_MAG` for the embedded catalogue,
+    ``catalog`` None); ``res`` itself for a method other than ``trail_fit`` or a frame not
+    identified."""
+    from starbench.processing import recover_stars
+
+    if res.method != "trail_fit" or idn is None or idn.status != "solved":
+        return res
+    g = guide_stars(scene, idn, index)
+    return recover_stars(res, scene.camera, idn, g,
+                         guide_depth_mag=GUIDE_DEPTH_V_MAG if catalog is None else None)
 
 
 def covariance_attitude(idn, det: pd.DataFrame, xy_id, db, width_px: int, height_px: int):

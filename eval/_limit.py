@@ -56,8 +56,19 @@ The point's keys (``frames`` frames pooled):
   own shot noise and gain non-uniformity; the other methods ignore them) and its saturation
   level (``saturation_dn``, the raw DN the bound censors at: the trail fit gives those
   pixels no weight).
+- ``trail_fit``'s stars are those after identification
+  (:func:`starbench.processing.recover_stars`: the guide catalogue's stars missed by the
+  blind detector recovered by a forced test at their predicted trails, and the faint
+  trails no catalogue star explains dropped, with the embedded catalogue, complete to
+  ``GUIDE_DEPTH_V_MAG``), so its ``found_over_oracle``, ``found_over_ideal``,
+  ``false_per_frame`` and centroid ratios are of those; ``found_over_oracle_blind`` and
+  ``false_per_frame_blind`` are of ``process``' detections alone (the lost-in-space
+  detector; for the other methods the same as the headline keys),
+  ``recovered_per_frame``, ``unexplained_dropped_per_frame`` the mean counts a frame. The
+  oracle's threshold stays the blind detector's (the labels' ``oracle_threshold``).
 - ``median_ms``: the median over the frames of the processing (calibration, detection,
-  centroiding) plus identification (and the compact stars' refit) wall time (ms), on
+  centroiding) plus identification (and the compact stars' refit) and the recovery
+  (``median_recover_ms`` that alone) wall time (ms), on
   however many threads the machine gives; each method runs once untimed first (imports,
   compiled kernels).
 """
@@ -278,7 +289,13 @@ def _point(rows: list[dict], ratios: list[dict]) -> dict:
         "attitude_rms_over_crlb_roll": att("attitude_roll_arcsec", "crlb_roll_arcsec"),
         "id_correct": float((t["status"] == "correct").sum() / n),
         "id_wrong": float((t["status"] == "wrong").sum() / n),
+        "found_over_oracle_blind": float(t["found_oracle_blind"].sum() / odet) if odet > 0
+        else float("nan"),
+        "false_per_frame_blind": float(t["false_blind"].mean()),
+        "recovered_per_frame": float(t["n_recovered"].mean()),
+        "unexplained_dropped_per_frame": float(t["n_unexplained_dropped"].mean()),
         "median_ms": float(np.median(t["ms"])),
+        "median_recover_ms": float(np.median(t["recover_ms"])),
         "oracle_detectable": odet,
         "oracle_ideal": ideal,
     }
@@ -316,7 +333,12 @@ def limit_points(scene, *, omega_deg_s, axes, frames: int, methods, seed: int = 
 
     from starbench.catalog import star_index_for
     from starbench.eval._frame import make_frame
-    from starbench.eval._identify import db_for_scene, identify_result, random_pointing
+    from starbench.eval._identify import (
+        db_for_scene,
+        identify_result,
+        random_pointing,
+        recover_result,
+    )
     from starbench.eval._score import score
     from starbench.eval._trail_bound import calibrated_noise_dn, labels_with_bounds
     from starbench.processing import ProcessOptions, process
@@ -359,14 +381,28 @@ def limit_points(scene, *, omega_deg_s, axes, frames: int, methods, seed: int = 
                     res = process(draw.noisy_dn, sc.camera, rate, method=m,
                                   noise=calibration_for(sc), options=opts)
                     process_ms = 1e3 * (time.perf_counter() - t0)
-                    sco = score(res, draw, sc)
-                    idr = identify_result(sc, frame, draw.noisy_dn, db, res)
-                    rows[m].append({**idr, "ms": process_ms + idr["solve_ms"],
+                    blind = score(res, draw, sc)
+                    idr, idn = identify_result(sc, frame, draw.noisy_dn, db, res,
+                                               return_identification=True)
+                    t1 = time.perf_counter()
+                    # the trail fit's stars after identification: the guide catalogue's
+                    # recovered, the unexplained faint ones dropped (recover_stars)
+                    res = recover_result(sc, res, idn, index, catalog=catalog)
+                    recover_ms = 1e3 * (time.perf_counter() - t1)
+                    sco = score(res, draw, sc) if res.method == "trail_fit" else blind
+                    rec = (res.info or {}).get("recover", {})
+                    rows[m].append({**idr, "ms": process_ms + idr["solve_ms"] + recover_ms,
+                                    "recover_ms": recover_ms,
                                     "found_oracle": sco["found_oracle"],
                                     "oracle_detectable": sco["oracle_detectable"],
                                     "oracle_ideal": sco["oracle_ideal"],
                                     "false": sco["false"],
                                     "false_on_defect": sco["false_on_defect"],
+                                    "found_oracle_blind": blind["found_oracle"],
+                                    "false_blind": blind["false"],
+                                    "n_recovered": rec.get("n_recovered", 0),
+                                    "n_unexplained_dropped": rec.get(
+                                        "n_unexplained_dropped", 0),
                                     "truth_anchor": res.truth_anchor})
                     ratios[m].append(centroid_ratios(sc, frame.labels, sco.stars,
                                                      res.truth_anchor))

@@ -29,7 +29,7 @@ __getattr__, __dir__, __all__ = _lazy.attach(
         "identification": [
             "FALSE_MATCH_PROBABILITY", "Identification", "TrackingPrior", "attitude_crlb",
             "identify", "refine", "sigma_from_fisher", "solve_image", "DistortionFit",
-            "fit_distortion",
+            "fit_distortion", "GUIDE_FALSE_ALARMS_PER_FRAME", "recover_stars",
         ],
         "_process": [
             "PROCESS_METHODS", "PreparedFrame", "ProcessOptions", "ProcessResult",

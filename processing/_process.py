@@ -59,6 +59,7 @@ paper's Table 3.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -142,6 +143,11 @@ class ProcessResult:
     truth_anchor: str
     timings_ms: dict
     info: dict = field(default_factory=dict)
+    #: what a later step needs of the trail fit (``method="trail_fit"``; None otherwise):
+    #: ``background`` (the mesh the fit weighted by, hot pixels at a huge rms), ``blur``
+    #: (the refined rate's), ``saturated``, ``gain_e_per_dn``, ``prnu_frac``,
+    #: ``threshold_sigma`` (:func:`~starbench.processing.recover_stars`)
+    fit_state: dict | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)
@@ -842,6 +848,7 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
     timings["detect"] = 1e3 * (time.perf_counter() - t)
     info["threshold_sigma"] = u
     name = "trail_fit" if fit else "trail_matched"
+    state = None
     if len(det) == 0:
         msg = (f"no stars found with method={name!r} at threshold_sigma={u:.3g}; "
                "returning an empty table")
@@ -867,9 +874,14 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
                     gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac)
         # the attitude scorers carry rolling-shutter detections with the rate given them
         info["omega_rad_s"] = tuple(float(v) for v in tf.omega_rad_s)
+        state = {"background": fit_bkg, "saturated": sat, "gain_e_per_dn": gain_e_per_dn,
+                 "prnu_frac": prnu_frac, "threshold_sigma": float(u),
+                 "blur": dataclasses.replace(blur, omega_rad_s=tuple(
+                     float(v) for v in tf.omega_rad_s))}
     timings["total"] = 1e3 * (time.perf_counter() - t_total)
     return ProcessResult(image=np.ascontiguousarray(frame), detections=det,
-                         method=name, truth_anchor="mid", timings_ms=timings, info=info)
+                         method=name, truth_anchor="mid", timings_ms=timings, info=info,
+                         fit_state=state)
 
 
 def _run_auto(*args, **kwargs):  # pragma: no cover - 'auto' is resolved before dispatch

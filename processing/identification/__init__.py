@@ -13,5 +13,6 @@ __getattr__, __dir__, __all__ = _lazy.attach(
             "identify", "refine", "sigma_from_fisher", "solve_image",
         ],
         "_distortion_fit": ["DistortionFit", "fit_distortion"],
+        "_guide": ["GUIDE_FALSE_ALARMS_PER_FRAME", "recover_stars"],
     },
 )

@@ -1,0 +1,245 @@
+"""Forced matched-filter tests of trails at predicted positions, and their fit:
+:func:`guided_trails` (the catalogue-guided recovery of
+:func:`starbench.processing.recover_stars`).
+
+STATUS: usable
+
+A blind detector tests every position of the frame, so its threshold u is set by some 10^6
+trials; once the attitude is known, a catalogue star's trail is predicted to a fraction of a
+pixel (the attitude's error, ~0.01 px on the star1000), and testing it is one trial. For each
+predicted trail (its mid-exposure position, the rate's track through the camera: the model of
+:mod:`~starbench.processing.centroids._trail_fit`, unit flux ``g``) the statistic is the
+likelihood-ratio test of a trail of unknown flux and unknown constant background on the
+frame less the fitted models of the stars already found (``m``):
+
+    z = sum w g' (d - m) / sqrt(sum w g'^2),   g' = g - sum w g / sum w,   w = 1 / var,
+
+over the trail's box (the track grown by the fit's PSF reach and :data:`RING_PX`), ``var`` the background mesh's
+variance plus the found stars' shot noise and gain non-uniformity at their model. Subtracting
+the weighted mean of ``g`` profiles the background out, so ``z`` ~ N(0, 1) exactly where no
+star is (Gaussian pixels of known variance), and ~ N(s, 1) on a star whose noiseless matched
+filter SNR (with the background free) is s. Trails with ``z`` at or above the threshold are
+then fitted (:func:`~starbench.processing.centroids._trail_fit.fit_trails`, the rate held,
+overlapping recovered trails together) on the frame less the found stars' models, from the
+predicted position; a fit that fails or moves farther than :data:`MAX_SHIFT_SIGMAS` of its
+own covariance (plus :data:`MAX_SHIFT_FLOOR_PX`) from the prediction is not reported.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+
+from ._trail_fit import (
+    _NO_GATE,
+    WINDOW_SIGMAS,
+    _box,
+    _gate,
+    _profile_table,
+    _samples,
+    _shift_kernel,
+    _Star,
+    fit_trails,
+)
+
+__all__ = ["MAX_SHIFT_FLOOR_PX", "MAX_SHIFT_SIGMAS", "RING_PX", "found_model", "guided_trails",
+           "trail_template_z"]
+
+#: the forced test's box reaches this far (px) beyond the trail's model box: the constant
+#: background it profiles out is measured mostly there, so the test keeps most of the
+#: star's SNR (a 127 px trail at sigma 1 px: ~0.97 of it, against 0.84 in the model box alone)
+RING_PX = 16.0
+#: a recovered trail's fit may move from its predicted position by this many sigma of its
+#: fitted covariance (Mahalanobis) ...
+MAX_SHIFT_SIGMAS = 5.0
+#: ... plus this floor (px): the prediction's own error (the attitude's, ~0.01 px) is far
+#: below; the floor keeps a well-measured bright trail from failing on a sub-pixel offset
+MAX_SHIFT_FLOOR_PX = 1.0
+
+
+def _star_at(camera, blur, x, y, flux, omega, psf):
+    st = _Star()
+    st.x, st.y, st.flux, st.ok = float(x), float(y), float(flux), True
+    _samples(camera, blur, st, omega, psf)
+    return st
+
+
+def _unit_model(st, blur, psf, shape, ring_px: float = 0.0):
+    """(box, g): the star's unit-flux trail on its box (y0, y1, x0, x1 inclusive), the box
+    grown by ``ring_px`` on every side."""
+    gt, dt, u0, inv = _profile_table(psf)
+    reach = WINDOW_SIGMAS * psf + 1.0
+    y0, y1, x0, x1 = _box(st, psf, shape, 0.0)
+    if ring_px > 0:
+        r = math.ceil(ring_px)
+        y0, y1 = max(y0 - r, 0), min(y1 + r, shape[0] - 1)
+        x0, x1 = max(x0 - r, 0), min(x1 + r, shape[1] - 1)
+    h, w = y1 - y0 + 1, x1 - x0 + 1
+    gate = (None if blur.line_time_s <= 0 else
+            np.ascontiguousarray(_gate(blur, np.arange(y0, y1 + 1), st.times), np.float64))
+    g, _, _ = _shift_kernel(st.x + st.dx, st.y + st.dy, st.weights,
+                            _NO_GATE if gate is None else gate, gate is not None, y0, x0, h,
+                            w, reach, gt, dt, u0, inv)
+    return (y0, y1, x0, x1), g
+
+
+def found_model(shape, camera, blur, detections: pd.DataFrame) -> np.ndarray:
+    """The model image (DN, background excluded) of fitted trails: sum of ``flux`` times the
+    unit trail at each row's ``x_px, y_px`` (mid-exposure) with the rate of ``blur``.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        The frame's (H, W).
+    camera : starbench.scenes.Camera
+        Projection, distortion, ``psf_sigma_px``.
+    blur : MotionBlur
+        The rate and exposure (:func:`~starbench.processing.motion_blur_for`).
+    detections : pandas.DataFrame
+        ``x_px``, ``y_px``, ``flux`` (DN); rows with a non-finite or non-positive one are
+        left out.
+
+    Returns
+    -------
+    ndarray, float64 (H, W)
+    """
+    psf = float(camera.psf_sigma_px)
+    omega = np.asarray(blur.omega_rad_s, float)
+    out = np.zeros(shape)
+    for x, y, f in detections[["x_px", "y_px", "flux"]].to_numpy(float):
+        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(f) and f > 0):
+            continue
+        st = _star_at(camera, blur, x, y, f, omega, psf)
+        (y0, y1, x0, x1), g = _unit_model(st, blur, psf, shape)
+        out[y0:y1 + 1, x0:x1 + 1] += f * g
+    return out
+
+
+def trail_template_z(image, var, camera, blur, x_px, y_px) -> tuple[np.ndarray, np.ndarray]:
+    """The forced test of a trail at each predicted position (module notes).
+
+    Parameters
+    ----------
+    image : ndarray (H, W)
+        The frame less the found stars' models (DN; its background left in).
+    var : ndarray (H, W)
+        Pixel variances (DN^2; ``inf``: no weight).
+    camera : starbench.scenes.Camera
+    blur : MotionBlur
+    x_px, y_px : array_like (n,)
+        Predicted mid-exposure positions.
+
+    Returns
+    -------
+    z : ndarray (n,)
+        The test statistic (sigma); NaN where the trail's box holds no weighted pixel.
+    flux : ndarray (n,)
+        The least-squares flux at that position (DN; background profiled out).
+    """
+    psf = float(camera.psf_sigma_px)
+    omega = np.asarray(blur.omega_rad_s, float)
+    img = np.asarray(image)
+    z = np.full(len(x_px), np.nan)
+    flux = np.full(len(x_px), np.nan)
+    for k, (x, y) in enumerate(zip(np.asarray(x_px, float), np.asarray(y_px, float),
+                                   strict=True)):
+        st = _star_at(camera, blur, x, y, 1.0, omega, psf)
+        (y0, y1, x0, x1), g = _unit_model(st, blur, psf, img.shape, RING_PX)
+        w = 1.0 / var[y0:y1 + 1, x0:x1 + 1]
+        sw = float(w.sum())
+        if not sw > 0:
+            continue
+        gp = g - float((w * g).sum()) / sw  # the background profiled out
+        d = img[y0:y1 + 1, x0:x1 + 1]
+        den = float((w * gp * gp).sum())
+        if not den > 0:
+            continue
+        num = float((w * gp * d).sum())
+        z[k] = num / math.sqrt(den)
+        flux[k] = num / den
+    return z, flux
+
+
+def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.DataFrame,
+                  *, background, threshold_sigma: float, gain_e_per_dn: float | None = None,
+                  prnu_frac: float = 0.0, saturated=None) -> tuple[pd.DataFrame, np.ndarray]:
+    """Test each candidate trail at its predicted position and fit those at the threshold
+    (module notes).
+
+    Parameters
+    ----------
+    image : ndarray (H, W)
+        The calibrated frame (DN).
+    camera : starbench.scenes.Camera
+    blur : MotionBlur
+        The rate (the trail fit's refined one) and exposure.
+    detections : pandas.DataFrame
+        The stars found (``x_px``, ``y_px`` mid-exposure, ``flux``): their models are taken
+        out first.
+    candidates : pandas.DataFrame
+        ``x_mid_px``, ``y_mid_px``: predicted mid-exposure positions; every other column is
+        carried to the rows reported.
+    background : Background
+        The frame's background mesh (its ``rms``: the pixel noise; hot pixels at a huge rms).
+    threshold_sigma : float
+        The test's threshold (sigma).
+    gain_e_per_dn : float, optional
+        For the stars' own shot noise; None: none.
+    prnu_frac : float
+        rms gain non-uniformity left in the frame.
+    saturated : ndarray of bool (H, W), optional
+        Clipped pixels: no weight.
+
+    Returns
+    -------
+    recovered : pandas.DataFrame
+        The fitted trails at the threshold (the columns of
+        :func:`~starbench.processing.centroids._trail_fit.fit_trails`, the candidate's own,
+        and ``guided_z``, ``guided_flux``); none when no candidate passes.
+    z : ndarray (n_candidates,)
+        Each candidate's statistic (sigma).
+    """
+    from ..detection._quickdetect import Background
+
+    img = np.asarray(image, np.float64)
+    model = found_model(img.shape, camera, blur, detections)
+    var = np.asarray(background.rms, np.float64) ** 2
+    if gain_e_per_dn:
+        var = var + model / float(gain_e_per_dn)
+    if prnu_frac:
+        var = var + (float(prnu_frac) * model) ** 2
+    if saturated is not None and np.any(saturated):
+        var = np.where(np.asarray(saturated, bool), np.inf, var)
+    resid = img - model
+    cand = candidates.reset_index(drop=True)
+    z, flux = trail_template_z(resid, var, camera, blur, cand["x_mid_px"].to_numpy(float),
+                               cand["y_mid_px"].to_numpy(float))
+    keep = np.flatnonzero(np.nan_to_num(z, nan=-np.inf) >= float(threshold_sigma))
+    if keep.size == 0:
+        return pd.DataFrame(), z
+    acc = cand.iloc[keep].reset_index(drop=True)
+    acc["x_pred_px"], acc["y_pred_px"] = acc["x_mid_px"], acc["y_mid_px"]
+    acc["flux"] = np.maximum(flux[keep], 1e-3)
+    acc["snr"] = z[keep]
+    acc["trail_length_px"] = np.nan
+    bkg = Background(level=background.level, rms=np.sqrt(np.minimum(var, 1e12)).astype(
+        np.float32), global_rms=background.global_rms)
+    # the found stars' shot noise is in var already: the fit adds only its own stars'
+    tf = fit_trails(resid, camera, blur, acc, background=bkg, omega_sigma_rad_s=0.0,
+                    gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, refine_rate=False,
+                    prune_snr=None, residual_snr=None, saturated=saturated, width_test=False)
+    out = tf.detections
+    out["guided_z"] = z[keep]
+    out["guided_flux"] = flux[keep]
+    dx = out["x_px"].to_numpy(float) - out["x_pred_px"].to_numpy(float)
+    dy = out["y_px"].to_numpy(float) - out["y_pred_px"].to_numpy(float)
+    cxx, cxy, cyy = (out[c].to_numpy(float) for c in ("cov_xx", "cov_xy", "cov_yy"))
+    det = cxx * cyy - cxy * cxy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m2 = (cyy * dx * dx - 2 * cxy * dx * dy + cxx * dy * dy) / det
+    near = np.hypot(dx, dy) <= MAX_SHIFT_FLOOR_PX
+    ok = (out["fit_ok"].to_numpy(bool) & (out["flux"].to_numpy(float) > 0)
+          & (near | (np.nan_to_num(m2, nan=np.inf) <= MAX_SHIFT_SIGMAS ** 2)))
+    return out[ok].reset_index(drop=True), z

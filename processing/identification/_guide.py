@@ -1,0 +1,309 @@
+"""Catalogue-guided recovery and confirmation of a trail fit's stars after identification:
+:func:`recover_stars`.
+
+STATUS: usable
+
+A lost-in-space detector has to test every position of the frame, and its threshold u (the
+trail detector's: :data:`~starbench.processing.detection._trail_detect.FALSE_ALARMS_PER_FRAME`
+false alarms in ~10^6 positions) finds a star of noiseless SNR s with probability
+Phi(s - u): half of those at s = u are lost. Once the frame is identified, the attitude and
+the trail fit's rate predict where each star of a deeper guide catalogue lies, to ~0.01 px on
+the star1000, and a star there is one test, not 10^6. This step
+
+1. projects the guide catalogue's stars (ICRS directions, V magnitudes) with the
+   identified attitude through the camera (its distortion included) to their mid-exposure
+   positions, and their trails with the fit's rate;
+2. leaves out those the fit already reports (a reported trail within
+   :data:`FOUND_RADIUS_PX`, or :data:`FOUND_SIGMAS` of its fitted covariance), and
+   merges candidates within :data:`MERGE_PX` of a brighter one (one source to the optics);
+3. keeps the candidates whose predicted SNR (the identified stars' median flux per
+   10^(-0.4 V), the background rms, the trail length) reaches :data:`MIN_PREDICTED_SNR`, and
+   tests each with the forced matched filter of
+   :func:`~starbench.processing.centroids._trail_recover.guided_trails` at the threshold
+   that :data:`GUIDE_FALSE_ALARMS_PER_FRAME` implies over that many tests:
+   ``u_g = Phi^-1(1 - r / n)`` (one-sided: each statistic is N(0, 1) without a star);
+4. fits those at ``u_g`` and reports them (``recovered`` True, ``tyc_id``, ``v_mag``);
+5. with a guide catalogue complete to ``guide_depth_mag``, drops a reported trail that no
+   guide star explains (none within :data:`EXPLAIN_PX` across its track and half its
+   length along it) when its fitted F / sigma is
+   below ``u +`` :data:`CONFIRM_MARGIN_SIGMA`, provided no star fainter than the catalogue
+   could reach the detector's threshold on this frame (the predicted SNR at
+   ``guide_depth_mag`` on the frame's shortest trail at least :data:`DEPTH_MARGIN_SIGMA`
+   below u). Such a trail is noise
+   or a sensor defect: the sky holds no star there that the sensor could see. A brighter
+   unexplained source (a planet, a satellite) is kept.
+
+The guided threshold on the star1000 (~100-300 tests a frame at r = 0.05) is u_g ~ 3.5-3.9
+against the blind u ~ 5.0-5.5. Rolling-shutter frames (each star's own window) and mirrored
+solutions are returned unchanged (``info['recover']`` says why).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pandas as pd
+from scipy.special import ndtri
+
+__all__ = ["CONFIRM_MARGIN_SIGMA", "DEPTH_MARGIN_SIGMA", "FOUND_RADIUS_PX", "FOUND_SIGMAS",
+           "GUIDE_FALSE_ALARMS_PER_FRAME", "MERGE_PX", "MIN_PREDICTED_SNR", "recover_stars"]
+
+#: false alarms a frame the guided tests may add (their threshold, module notes)
+GUIDE_FALSE_ALARMS_PER_FRAME = 0.05
+#: candidates predicted (catalogue V, the frame's zero point) below this SNR are not tested:
+#: a star's flux per 10^(-0.4 V) scatters by its colour (B - V) by ~x1.5 about the median,
+#: so one predicted at 2 is rarely above 3.5 in fact
+MIN_PREDICTED_SNR = 2.0
+#: a candidate is the star of a reported trail within this of its position (px; the
+#: scorer's blend radius: the optical PSF's 2 sigma on the star1000) ...
+FOUND_RADIUS_PX = 2.0
+#: ... or within this many sigma of the trail's fitted position covariance
+FOUND_SIGMAS = 3.0
+#: candidates closer than this (px) at mid-exposure are one source: the brightest is tested
+MERGE_PX = 2.0
+#: an unexplained trail is kept when its F / sigma reaches u + this (module notes, step 5)
+CONFIRM_MARGIN_SIGMA = 3.0
+#: the guide catalogue confirms (step 5) only when a static star at its depth would reach at
+#: most u - this on the frame
+DEPTH_MARGIN_SIGMA = 2.0
+#: a reported trail is explained by a guide star within this across its track (px) and
+#: within max(this, half its trail) along it
+EXPLAIN_PX = 3.0
+
+
+def _guide_vectors(guide: pd.DataFrame) -> np.ndarray:
+    ra = np.radians(guide["ra_deg"].to_numpy(float))
+    dec = np.radians(guide["dec_deg"].to_numpy(float))
+    return np.column_stack([np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)])
+
+
+def _tracks(camera, blur, x, y):
+    """(x0, y0, x1, y1): the exposure's start and end of the trails through (x, y) at
+    mid-exposure (the camera's projection, the blur's rate)."""
+    from ..centroids._trail_fit import trail_track
+
+    T = float(blur.exposure_s)
+    xs, ys = trail_track(camera, x, y, 0.5 * T, np.asarray(blur.omega_rad_s, float),
+                         np.array([0.0, T]))
+    return xs[:, 0], ys[:, 0], xs[:, 1], ys[:, 1]
+
+
+def _gate_hits(px, py, d, half_len, qx, qy, across_px, along_px):
+    """For each point p (with its track direction d and half-length): whether any q lies
+    within ``across_px`` across and max(``along_px``, half-length) along."""
+    from scipy.spatial import cKDTree
+
+    hit = np.zeros(len(px), bool)
+    if len(qx) == 0 or len(px) == 0:
+        return hit
+    tree = cKDTree(np.column_stack([qx, qy]))
+    reach = np.hypot(np.maximum(along_px, half_len), across_px)
+    for i, lst in enumerate(tree.query_ball_point(np.column_stack([px, py]), reach)):
+        if not lst:
+            continue
+        ex, ey = qx[lst] - px[i], qy[lst] - py[i]
+        al = np.abs(ex * d[i, 0] + ey * d[i, 1])
+        ac = np.abs(-ex * d[i, 1] + ey * d[i, 0])
+        hit[i] = bool(np.any((ac <= across_px) & (al <= max(along_px, half_len[i]))))
+    return hit
+
+
+def _found(gx, gy, det: pd.DataFrame) -> np.ndarray:
+    """Per guide star: a reported trail is it, within :data:`FOUND_RADIUS_PX` or
+    :data:`FOUND_SIGMAS` of that trail's position covariance (its error along a faint long
+    trail reaches several px)."""
+    from scipy.spatial import cKDTree
+
+    hit = np.zeros(len(gx), bool)
+    if len(det) == 0 or len(gx) == 0:
+        return hit
+    xy = det[["x_px", "y_px"]].to_numpy(float)
+    c = (det[["cov_xx", "cov_xy", "cov_yy"]].to_numpy(float) if "cov_xx" in det
+         else np.zeros((len(det), 3)))
+    c = np.nan_to_num(c, nan=0.0)
+    sd = np.sqrt(np.maximum(c[:, 0], c[:, 2]))
+    tree = cKDTree(xy)
+    reach = max(FOUND_RADIUS_PX, FOUND_SIGMAS * float(sd.max()))
+    for i, lst in enumerate(tree.query_ball_point(np.column_stack([gx, gy]), reach)):
+        for j in lst:
+            ex, ey = gx[i] - xy[j, 0], gy[i] - xy[j, 1]
+            if math.hypot(ex, ey) <= FOUND_RADIUS_PX:
+                hit[i] = True
+                break
+            a, b, e = c[j]
+            dt = a * e - b * b
+            if dt > 0 and (e * ex * ex - 2 * b * ex * ey + a * ey * ey) / dt <= FOUND_SIGMAS ** 2:
+                hit[i] = True
+                break
+    return hit
+
+
+def _directions(x0, y0, x1, y1):
+    d = np.column_stack([x1 - x0, y1 - y0])
+    n = np.hypot(d[:, 0], d[:, 1])
+    d = np.where(n[:, None] > 1e-9, d / np.maximum(n, 1e-300)[:, None], [1.0, 0.0])
+    return d, 0.5 * n
+
+
+def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
+                  guide_depth_mag: float | None = None,
+                  false_alarms_per_frame: float = GUIDE_FALSE_ALARMS_PER_FRAME,
+                  confirm: bool = True):
+    """The trail fit's stars after identification: the guide catalogue's stars it missed,
+    recovered by a forced test at their predicted trails, and (with a complete catalogue) the
+    faint trails no star explains dropped (module notes).
+
+    Parameters
+    ----------
+    result : ProcessResult
+        :func:`~starbench.processing.process` with ``method="trail_fit"``.
+    camera : starbench.scenes.Camera
+        The camera the frame was processed with.
+    identification : Identification
+        The frame's solved identification (:func:`~starbench.processing.identify`): its
+        ``matrix`` (sensor from ICRS, at the centroids' instant: mid-exposure),
+        ``focal_length_px``, ``detection_index`` and ``tyc_id``.
+    guide : pandas.DataFrame
+        The guide catalogue around the field: ``ra_deg``, ``dec_deg`` (ICRS, at the
+        frame's epoch), ``v_mag``, ``tyc_id`` (``StarIndex.query``).
+    guide_depth_mag : float, optional
+        The magnitude to which ``guide`` is complete (V); None: no trail is dropped.
+    false_alarms_per_frame : float
+        The guided tests' false-alarm budget (> 0, a frame).
+    confirm : bool
+        Drop the unexplained faint trails (step 5) when the depth allows.
+
+    Returns
+    -------
+    ProcessResult
+        ``result`` with the recovered rows appended (``recovered`` True; the blind rows
+        False) and the unexplained ones dropped; ``info['recover']``: the counts
+        (``n_candidates``, ``n_tested``, ``threshold_sigma``, ``n_recovered``,
+        ``n_unexplained_dropped``, ``zero_point_dn``, ``confirmed``) or why it did not run
+        (``skipped``).
+
+    Raises
+    ------
+    ValueError
+        A method other than ``trail_fit``, or ``false_alarms_per_frame`` not > 0.
+    """
+    from ..centroids._trail_recover import guided_trails
+
+    if result.method != "trail_fit":
+        msg = f"recover_stars needs a method='trail_fit' result, got method={result.method!r}"
+        raise ValueError(msg)
+    r = float(false_alarms_per_frame)
+    if not (math.isfinite(r) and r > 0):
+        msg = f"false_alarms_per_frame must be finite and > 0 (a frame), got {r!r}"
+        raise ValueError(msg)
+    det = result.detections.reset_index(drop=True).copy()
+    det["recovered"] = False
+    info = dict(result.info or {})
+    state = result.fit_state
+    idn = identification
+
+    def done(why, out=det, **kw):
+        info["recover"] = {"skipped": why, **kw} if why else kw
+        return dataclasses.replace(result, detections=out, info=info)
+
+    if state is None:
+        return done("no trail fit state (no star found)")
+    if idn is None or idn.status != "solved" or idn.matrix is None:
+        return done("not identified")
+    if idn.parity != 1:
+        return done("mirrored solution")
+    blur = state["blur"]
+    if blur.line_time_s > 0:
+        return done("rolling shutter")
+    cam = dataclasses.replace(camera, focal_length_px=float(idn.focal_length_px))
+    h, w = result.image.shape
+    b = _guide_vectors(guide) @ np.asarray(idn.matrix, float).T
+    gx, gy = cam.project(b)
+    inside = (np.isfinite(gx) & np.isfinite(gy) & (gx >= -0.5) & (gx <= w - 0.5)
+              & (gy >= -0.5) & (gy <= h - 0.5))
+    g = guide[inside].reset_index(drop=True)
+    gx, gy = gx[inside], gy[inside]
+    vmag = g["v_mag"].to_numpy(float)
+    # the frame's zero point: the identified stars' fitted flux per 10^(-0.4 V)
+    ids = pd.Series(np.arange(len(g)), index=g["tyc_id"].astype(str).to_numpy())
+    ids = ids[~ids.index.duplicated()]
+    k = np.asarray(idn.detection_index, int)
+    tyc = np.asarray(idn.tyc_id).astype(str)
+    have = np.isin(tyc, ids.index)
+    f_id = det["flux"].to_numpy(float)[k[have]]
+    v_id = vmag[ids[tyc[have]].to_numpy()]
+    good = np.isfinite(f_id) & (f_id > 0) & np.isfinite(v_id)
+    if good.sum() < 3:
+        return done("fewer than 3 identified stars with a flux and a magnitude")
+    zp = float(np.median(f_id[good] * 10.0 ** (0.4 * v_id[good])))
+    x0, y0, x1, y1 = _tracks(cam, blur, gx, gy)
+    d, half = _directions(x0, y0, x1, y1)
+    psf = float(cam.psf_sigma_px)
+    rms = float(np.median(np.asarray(state["background"].rms)[
+        np.asarray(state["background"].rms) < 1e5]))
+    # a static Gaussian's sum g^2 = 1 / (4 pi sigma^2), a long trail's ~1 / (2 sqrt(pi)
+    # sigma L): the predicted SNR F sqrt(sum g^2) / rms, both ends joined
+    norm = 1.0 / np.sqrt(2.0 * math.sqrt(math.pi) * psf * (2.0 * half + 2.0 * math.sqrt(
+        math.pi) * psf))
+    s_pred = zp * 10.0 ** (-0.4 * vmag) * norm / rms
+    dx, dy = det["x_px"].to_numpy(float), det["y_px"].to_numpy(float)
+    fin = np.isfinite(dx) & np.isfinite(dy)
+    found = _found(gx, gy, det[fin])
+    # one source: a candidate within MERGE_PX of a brighter guide star is that star's
+    order = np.argsort(vmag, kind="stable")
+    merged = np.zeros(len(g), bool)
+    if len(g):
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(np.column_stack([gx, gy]))
+        for i in order:
+            if merged[i]:
+                continue
+            for j in tree.query_ball_point([gx[i], gy[i]], MERGE_PX):
+                if j != i and vmag[j] >= vmag[i]:
+                    merged[j] = True
+    test = (~found) & (~merged) & (s_pred >= MIN_PREDICTED_SNR)
+    n_test = int(test.sum())
+    u = float(state["threshold_sigma"])
+    counts = {"n_candidates": int(len(g)), "n_tested": n_test, "zero_point_dn": zp,
+              "threshold_sigma": float("nan"), "n_recovered": 0,
+              "n_unexplained_dropped": 0, "confirmed": False}
+    rec = pd.DataFrame()
+    if n_test:
+        u_g = float(-ndtri(r / n_test))
+        counts["threshold_sigma"] = u_g
+        cand = pd.DataFrame({"x_mid_px": gx[test], "y_mid_px": gy[test],
+                             "tyc_id": g["tyc_id"].to_numpy()[test], "v_mag": vmag[test],
+                             "predicted_snr": s_pred[test]})
+        rec, _ = guided_trails(result.image, cam, blur, det, cand,
+                               background=state["background"], threshold_sigma=u_g,
+                               gain_e_per_dn=state["gain_e_per_dn"],
+                               prnu_frac=state["prnu_frac"], saturated=state["saturated"])
+        counts["n_recovered"] = int(len(rec))
+    # step 5: the faint trails no guide star explains
+    # the brightest a star at the depth can be on this frame: its shortest trail's
+    best_norm = float(norm.max()) if len(norm) else 1.0 / (2.0 * math.sqrt(math.pi) * psf)
+    depth_snr = (zp * 10.0 ** (-0.4 * float(guide_depth_mag)) * best_norm / rms
+                 if guide_depth_mag is not None else np.inf)
+    if confirm and depth_snr <= u - DEPTH_MARGIN_SIGMA and len(det):
+        counts["confirmed"] = True
+        explained = np.zeros(len(det), bool)
+        if fin.any():
+            ex0, ey0, ex1, ey1 = _tracks(cam, blur, dx[fin], dy[fin])
+            dd, dh = _directions(ex0, ey0, ex1, ey1)
+            explained[fin] = _gate_hits(dx[fin], dy[fin], dd, dh, gx, gy, EXPLAIN_PX,
+                                        EXPLAIN_PX)
+        fs = det["fit_snr"].to_numpy(float) if "fit_snr" in det else det["snr"].to_numpy(
+            float)
+        drop = fin & ~explained & (np.nan_to_num(fs, nan=-np.inf) < u + CONFIRM_MARGIN_SIGMA)
+        counts["n_unexplained_dropped"] = int(drop.sum())
+        det = det[~drop].reset_index(drop=True)
+    counts["depth_snr"] = float(depth_snr)
+    if len(rec):
+        rec["recovered"] = True
+        rec["group"] = -1
+        det = pd.concat([det, rec[[c for c in rec.columns if c in det.columns or c in (
+            "tyc_id", "v_mag", "guided_z", "predicted_snr")]]], ignore_index=True)
+    return done(None, det, **counts)
