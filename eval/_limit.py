@@ -266,6 +266,9 @@ def _point(rows: list[dict], ratios: list[dict]) -> dict:
     nan = float("nan")
     ideal = float(t["oracle_ideal"].sum()) if "oracle_ideal" in t else nan
 
+    def col(name):  # a column the rows may leave out (NaN then)
+        return t[name] if name in t else pd.Series(np.full(n, np.nan))
+
     def att(err, bound):
         return _rms(ok[err]) / _rms(ok[bound]) if len(ok) else float("nan")
 
@@ -289,13 +292,13 @@ def _point(rows: list[dict], ratios: list[dict]) -> dict:
         "attitude_rms_over_crlb_roll": att("attitude_roll_arcsec", "crlb_roll_arcsec"),
         "id_correct": float((t["status"] == "correct").sum() / n),
         "id_wrong": float((t["status"] == "wrong").sum() / n),
-        "found_over_oracle_blind": float(t["found_oracle_blind"].sum() / odet) if odet > 0
+        "found_over_oracle_blind": float(col("found_oracle_blind").sum() / odet) if odet > 0
         else float("nan"),
-        "false_per_frame_blind": float(t["false_blind"].mean()),
-        "recovered_per_frame": float(t["n_recovered"].mean()),
-        "unexplained_dropped_per_frame": float(t["n_unexplained_dropped"].mean()),
+        "false_per_frame_blind": float(col("false_blind").mean()),
+        "recovered_per_frame": float(col("n_recovered").mean()),
+        "unexplained_dropped_per_frame": float(col("n_unexplained_dropped").mean()),
         "median_ms": float(np.median(t["ms"])),
-        "median_recover_ms": float(np.median(t["recover_ms"])),
+        "median_recover_ms": float(np.median(col("recover_ms"))),
         "oracle_detectable": odet,
         "oracle_ideal": ideal,
     }

@@ -595,14 +595,22 @@ SATURATED_REFIT_GAIN = 0.6
 @pytest.mark.parametrize("frame_index", [21])
 def test_refit_drops_a_saturated_stars_clipped_pixels(frame_index):
     """Static frame 21 of ``eval identify --attitudes random`` holds a V = 1.09 star whose
-    core the ADC clips (32 px; frame 36's V = 1.22 star behaves alike). The master dark leaves those pixels ~15 DN
-    below the clip level in the calibrated frame, where the refit took them as measured;
+    core the ADC clips (32 px; frame 36's V = 1.22 star behaves alike). The master dark
+    leaves those pixels ~15 DN below the clip level in the calibrated frame, where the refit
+    took them as measured;
     with the raw frame (``raw``) they are dropped and the star's refit error shrinks, near
     its bound (``bound_px``: the Fisher information of the pixel-integrated Gaussian)."""
     from starbench.catalog import star_index_for
     from starbench.eval._frame import make_frame
-    from starbench.eval._identify import (_refit, _sigma_px, bound_px, calibrated_frame,
-                                          db_for_scene, id_options, random_pointing)
+    from starbench.eval._identify import (
+        _refit,
+        _sigma_px,
+        bound_px,
+        calibrated_frame,
+        db_for_scene,
+        id_options,
+        random_pointing,
+    )
     from starbench.processing import identify, process
     from starbench.scenes import load_scene
     from starbench.sim import calibration_for, field_stars, render

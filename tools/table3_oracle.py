@@ -6,6 +6,9 @@ star wholly in the frame. Prints one JSON object: per method ``found_oracle``,
 ``oracle_detectable``, ``found_over_oracle``, ``oracle_ideal`` (an ideal detector's
 expected count), ``found_over_ideal``, ``false``, the database stars found, and the
 oracle-detectable stars missed (their oracle SNR, trail length and nearest rendered star).
+``trail_fit`` is scored after identification and the catalogue-guided recovery
+(``starbench.processing.recover_stars``, as ``eval limit`` scores it); its ``blind`` entry
+is ``process``' detections alone, ``recover`` the recovery's counts.
 
     .venv/bin/python tools/table3_oracle.py --methods trail_fit,trail_matched,wiener
 """
@@ -26,7 +29,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
+    from starbench.catalog import star_index_for
     from starbench.eval import make_frame, score
+    from starbench.eval._identify import db_for_scene, identify_result, recover_result
     from starbench.eval._score import SCORED_FRACTION
     from starbench.eval._trail_bound import labels_with_oracle
     from starbench.processing import ProcessOptions, prepare_frame, process
@@ -37,6 +42,7 @@ def main() -> None:
     draw = make_frame(sc, args.seed)
     labels_with_oracle(sc, draw.frame.labels)
     prep = prepare_frame(draw.noisy_dn, noise=calibration_for(sc))
+    db, index = db_for_scene(sc), star_index_for(None)
     nz = sc.noise
     opts = ProcessOptions(gain_e_per_dn=float(sc.gain_e_per_dn),
                           prnu_frac=float(sc.sensor.prnu_frac)
@@ -45,6 +51,12 @@ def main() -> None:
     for m in args.methods.split(","):
         res = process(draw.noisy_dn, sc.camera, sc.rate, method=m, prepared=prep,
                       options=opts)
+        blind = None
+        if m == "trail_fit":  # the trail fit's stars after identification (recover_stars)
+            blind = score(res, draw, sc)
+            _, idn = identify_result(sc, draw.frame, draw.noisy_dn, db, res, prepared=prep,
+                                     return_identification=True)
+            res = recover_result(sc, res, idn, index)
         s = score(res, draw, sc)
         st = s.stars
         lab = draw.frame.labels
@@ -53,6 +65,12 @@ def main() -> None:
         row = {k: s[k] for k in ("found_oracle", "oracle_detectable", "oracle_blended",
                                  "found_over_oracle", "oracle_ideal", "found_over_ideal",
                                  "false")}
+        if blind is not None:
+            row["blind"] = {k: blind[k] for k in ("found_oracle", "found_over_oracle",
+                                                  "false")}
+            row["recover"] = {k: v for k, v in res.info["recover"].items()
+                              if k in ("n_tested", "threshold_sigma", "n_recovered",
+                                       "n_unexplained_dropped", "confirmed")}
         if in_db is not None:
             scored_db = in_db & st["in_frame"].to_numpy(bool)
             row["database_found"] = int((found & scored_db).sum())

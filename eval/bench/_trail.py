@@ -11,6 +11,11 @@ one untimed warm-up (compiled kernels, FFT plans, the pattern database):
 - ``identify_ms``: lost-in-space identification of the fitted positions and the attitude
   refined with their covariances (what ``eval identify`` runs for ``trail_fit``, without
   the scoring);
+- ``recover_ms``: the catalogue-guided recovery after identification (the guide stars'
+  query about the identified boresight, their forced tests and fits, the confirmation:
+  :func:`starbench.eval._identify.recover_result`, what ``eval limit`` scores ``trail_fit``
+  after), ``n_recovered`` its count, and ``total_with_recover_ms`` = ``total_ms +
+  recover_ms`` with ``total_with_recover_over_fft``;
 - ``total_ms`` = ``trail_fit_ms + identify_ms``; ``fft_ms``: one FFT correlation of the frame
   (``scipy.fft.rfft2`` of the 1024^2 float32 frame, times a fixed spectrum, ``irfft2``),
   timed interleaved with the rest so that a slow moment of the machine hits both, and
@@ -65,7 +70,8 @@ def bench_trail(*, omegas=(10.0, 20.0), axes=("x", "z"), repeats: int = 5,
     -------
     dict
         ``points`` (per rate x axis: ``detect_ms``, ``trail_fit_ms``, ``fit_ms``,
-        ``identify_ms``, ``total_ms``, ``fft_ms``, their ratios to the FFT floor, counts,
+        ``identify_ms``, ``total_ms``, ``recover_ms``, ``total_with_recover_ms``,
+        ``fft_ms``, their ratios to the FFT floor, counts,
         ``identified`` and ``target_ms``), ``repeats``, ``cores`` and ``frame_px``.
 
     Raises
@@ -75,6 +81,7 @@ def bench_trail(*, omegas=(10.0, 20.0), axes=("x", "z"), repeats: int = 5,
     """
     import scipy.fft as sfft
 
+    from starbench.catalog import star_index_for
     from starbench.eval._frame import make_frame
     from starbench.eval._identify import (
         cov_px,
@@ -82,6 +89,7 @@ def bench_trail(*, omegas=(10.0, 20.0), axes=("x", "z"), repeats: int = 5,
         db_for_scene,
         id_options,
         random_pointing,
+        recover_result,
     )
     from starbench.processing import ProcessOptions, identify, process
     from starbench.scenes import load_scene
@@ -94,6 +102,7 @@ def bench_trail(*, omegas=(10.0, 20.0), axes=("x", "z"), repeats: int = 5,
     ra, dec, roll = random_pointing(0, 0)
     base = load_scene("star1000").replace(ra_deg=ra, dec_deg=dec, roll_deg=roll)
     db = db_for_scene(base)
+    index = star_index_for(None)
     points = []
     for w in omegas:
         for a in axes:
@@ -127,10 +136,12 @@ def bench_trail(*, omegas=(10.0, 20.0), axes=("x", "z"), repeats: int = 5,
                 return idn
 
             res = fit()  # warm-up: kernels, plans, caches
-            ident(res)
+            recover_result(sc, res, ident(res), index)
             detect()
             fft_corr()
-            t = {"fft": [], "detect": [], "trail_fit": [], "fit": [], "identify": []}
+            t = {"fft": [], "detect": [], "trail_fit": [], "fit": [], "identify": [],
+                 "recover": []}
+            rec = res
             idn = None
             for _ in range(int(repeats)):
                 for name, fn in (("fft", fft_corr), ("detect", detect), ("trail_fit", fit)):
@@ -143,8 +154,12 @@ def bench_trail(*, omegas=(10.0, 20.0), axes=("x", "z"), repeats: int = 5,
                 t0 = time.perf_counter()
                 idn = ident(res)
                 t["identify"].append(1e3 * (time.perf_counter() - t0))
+                t0 = time.perf_counter()
+                rec = recover_result(sc, res, idn, index)
+                t["recover"].append(1e3 * (time.perf_counter() - t0))
             med = {k: statistics.median(v) for k, v in t.items()}
             total = med["trail_fit"] + med["identify"]
+            with_rec = total + med["recover"]
             points.append({
                 "omega_deg_s": float(w), "axis": a,
                 "detect_ms": round(med["detect"], 2), "trail_fit_ms": round(med["trail_fit"], 2),
@@ -152,6 +167,10 @@ def bench_trail(*, omegas=(10.0, 20.0), axes=("x", "z"), repeats: int = 5,
                 "total_ms": round(total, 2), "fft_ms": round(med["fft"], 3),
                 "total_over_fft": round(total / med["fft"], 2),
                 "fit_over_fft": round(med["fit"] / med["fft"], 2),
+                "recover_ms": round(med["recover"], 2),
+                "total_with_recover_ms": round(with_rec, 2),
+                "total_with_recover_over_fft": round(with_rec / med["fft"], 2),
+                "n_recovered": int((rec.info or {}).get("recover", {}).get("n_recovered", 0)),
                 "n_detections": int(len(res.detections)),
                 "n_pruned": int(res.info.get("n_pruned", 0)),
                 "identified": bool(idn is not None and idn.status == "solved"),

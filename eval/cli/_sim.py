@@ -400,7 +400,9 @@ def _cmd_bench_trail(args) -> int:
             print(f"{p['omega_deg_s']:g} deg/s about {p['axis']}: detect {p['detect_ms']:.1f} "
                   f"ms, trail_fit {p['trail_fit_ms']:.1f} ms (fit {p['fit_ms']:.1f}), identify "
                   f"{p['identify_ms']:.1f} ms; total {p['total_ms']:.1f} ms = "
-                  f"{p['total_over_fft']} x one FFT correlation ({p['fft_ms']:.2f} ms)")
+                  f"{p['total_over_fft']} x one FFT correlation ({p['fft_ms']:.2f} ms); "
+                  f"guided recovery {p['recover_ms']:.1f} ms ({p['n_recovered']} stars), "
+                  f"with it {p['total_with_recover_ms']:.1f} ms")
     return 0
 
 

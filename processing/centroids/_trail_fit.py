@@ -184,7 +184,7 @@ from scipy.special import ndtri
 from ._trail_crlb import WINDOW_SIGMAS
 
 __all__ = ["INIT_MARGIN_PX", "IRLS_PASSES", "RATE_STEPS", "TrailFit", "fit_trails",
-           "trail_track"]
+           "trail_track", "unit_trail_box"]
 
 #: weighted least-squares passes, the pixel variances re-evaluated at each pass's estimate
 IRLS_PASSES = 2
@@ -669,6 +669,51 @@ def _samples(camera, blur, st: _Star, omega, psf_sigma_px):
     st.times = lo + (np.arange(n) + 0.5) / n * (hi - lo)
     x, y = trail_track(camera, st.x, st.y, st.t_ref, omega, st.times)
     st.dx, st.dy = x[0] - st.x, y[0] - st.y
+
+
+def unit_trail_box(camera, blur, x_px: float, y_px: float, shape, ring_px: float = 0.0):
+    """The unit-flux trail model of a star at (``x_px``, ``y_px``) (its mid-exposure
+    position) on the fit's box around its track, the box grown by ``ring_px``.
+
+    Parameters
+    ----------
+    camera : starbench.scenes.Camera
+        Projection, distortion, ``psf_sigma_px``.
+    blur : MotionBlur
+        The rate (``omega_rad_s``), the exposure and the read-out.
+    x_px, y_px : float
+        The star's mid-exposure position (px).
+    shape : tuple of int
+        The frame's (H, W): the box is clipped to it.
+    ring_px : float
+        Extra px on every side of the box (0: the fit's box, the track grown by the PSF's
+        reach).
+
+    Returns
+    -------
+    box : tuple of int
+        (y0, y1, x0, x1), inclusive.
+    g : ndarray (y1 - y0 + 1, x1 - x0 + 1)
+        The model (sums to the star's light in the box, 1 for a trail wholly inside).
+    """
+    psf = float(camera.psf_sigma_px)
+    st = _Star()
+    st.x, st.y, st.flux, st.ok = float(x_px), float(y_px), 1.0, True
+    _samples(camera, blur, st, np.asarray(blur.omega_rad_s, float), psf)
+    gt, dt, u0, inv = _profile_table(psf)
+    reach = WINDOW_SIGMAS * psf + 1.0
+    y0, y1, x0, x1 = _box(st, psf, shape, 0.0)
+    if ring_px > 0:
+        r = math.ceil(ring_px)
+        y0, y1 = max(y0 - r, 0), min(y1 + r, shape[0] - 1)
+        x0, x1 = max(x0 - r, 0), min(x1 + r, shape[1] - 1)
+    h, w = y1 - y0 + 1, x1 - x0 + 1
+    gate = (None if blur.line_time_s <= 0 else
+            np.ascontiguousarray(_gate(blur, np.arange(y0, y1 + 1), st.times), np.float64))
+    g, _, _ = _shift_kernel(st.x + st.dx, st.y + st.dy, st.weights,
+                            _NO_GATE if gate is None else gate, gate is not None, y0, x0, h,
+                            w, reach, gt, dt, u0, inv)
+    return (y0, y1, x0, x1), g
 
 
 def _box(st: _Star, psf_sigma_px, shape, margin_px=0.0):

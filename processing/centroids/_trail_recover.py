@@ -14,13 +14,14 @@ frame less the fitted models of the stars already found (``m``):
 
     z = sum w g' (d - m) / sqrt(sum w g'^2),   g' = g - sum w g / sum w,   w = 1 / var,
 
-over the trail's box (the track grown by the fit's PSF reach and :data:`RING_PX`), ``var`` the background mesh's
-variance plus the found stars' shot noise and gain non-uniformity at their model. Subtracting
-the weighted mean of ``g`` profiles the background out, so ``z`` ~ N(0, 1) exactly where no
-star is (Gaussian pixels of known variance), and ~ N(s, 1) on a star whose noiseless matched
-filter SNR (with the background free) is s. Trails with ``z`` at or above the threshold are
-then fitted (:func:`~starbench.processing.centroids._trail_fit.fit_trails`, the rate held,
-overlapping recovered trails together) on the frame less the found stars' models, from the
+over the trail's box (the track grown by the fit's PSF reach and :data:`RING_PX`), ``var``
+the background mesh's variance plus the found stars' shot noise and gain non-uniformity at
+their model. Subtracting the weighted mean of ``g`` profiles the background out, so ``z`` ~
+N(0, 1) exactly where no star is (Gaussian pixels of known variance), and ~ N(s, 1) on a
+star whose noiseless matched-filter SNR (with the background free) is s. Trails with ``z``
+at or above the threshold are then fitted
+(:func:`~starbench.processing.centroids._trail_fit.fit_trails`, the rate held, overlapping
+recovered trails together) on the frame less the found stars' models, from the
 predicted position; a fit that fails or moves farther than :data:`MAX_SHIFT_SIGMAS` of its
 own covariance (plus :data:`MAX_SHIFT_FLOOR_PX`) from the prediction is not reported.
 """
@@ -32,17 +33,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from ._trail_fit import (
-    _NO_GATE,
-    WINDOW_SIGMAS,
-    _box,
-    _gate,
-    _profile_table,
-    _samples,
-    _shift_kernel,
-    _Star,
-    fit_trails,
-)
+from ._trail_fit import fit_trails, unit_trail_box
 
 __all__ = ["MAX_SHIFT_FLOOR_PX", "MAX_SHIFT_SIGMAS", "RING_PX", "found_model", "guided_trails",
            "trail_template_z"]
@@ -57,32 +48,6 @@ MAX_SHIFT_SIGMAS = 5.0
 #: ... plus this floor (px): the prediction's own error (the attitude's, ~0.01 px) is far
 #: below; the floor keeps a well-measured bright trail from failing on a sub-pixel offset
 MAX_SHIFT_FLOOR_PX = 1.0
-
-
-def _star_at(camera, blur, x, y, flux, omega, psf):
-    st = _Star()
-    st.x, st.y, st.flux, st.ok = float(x), float(y), float(flux), True
-    _samples(camera, blur, st, omega, psf)
-    return st
-
-
-def _unit_model(st, blur, psf, shape, ring_px: float = 0.0):
-    """(box, g): the star's unit-flux trail on its box (y0, y1, x0, x1 inclusive), the box
-    grown by ``ring_px`` on every side."""
-    gt, dt, u0, inv = _profile_table(psf)
-    reach = WINDOW_SIGMAS * psf + 1.0
-    y0, y1, x0, x1 = _box(st, psf, shape, 0.0)
-    if ring_px > 0:
-        r = math.ceil(ring_px)
-        y0, y1 = max(y0 - r, 0), min(y1 + r, shape[0] - 1)
-        x0, x1 = max(x0 - r, 0), min(x1 + r, shape[1] - 1)
-    h, w = y1 - y0 + 1, x1 - x0 + 1
-    gate = (None if blur.line_time_s <= 0 else
-            np.ascontiguousarray(_gate(blur, np.arange(y0, y1 + 1), st.times), np.float64))
-    g, _, _ = _shift_kernel(st.x + st.dx, st.y + st.dy, st.weights,
-                            _NO_GATE if gate is None else gate, gate is not None, y0, x0, h,
-                            w, reach, gt, dt, u0, inv)
-    return (y0, y1, x0, x1), g
 
 
 def found_model(shape, camera, blur, detections: pd.DataFrame) -> np.ndarray:
@@ -105,14 +70,11 @@ def found_model(shape, camera, blur, detections: pd.DataFrame) -> np.ndarray:
     -------
     ndarray, float64 (H, W)
     """
-    psf = float(camera.psf_sigma_px)
-    omega = np.asarray(blur.omega_rad_s, float)
     out = np.zeros(shape)
     for x, y, f in detections[["x_px", "y_px", "flux"]].to_numpy(float):
         if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(f) and f > 0):
             continue
-        st = _star_at(camera, blur, x, y, f, omega, psf)
-        (y0, y1, x0, x1), g = _unit_model(st, blur, psf, shape)
+        (y0, y1, x0, x1), g = unit_trail_box(camera, blur, x, y, shape)
         out[y0:y1 + 1, x0:x1 + 1] += f * g
     return out
 
@@ -138,15 +100,12 @@ def trail_template_z(image, var, camera, blur, x_px, y_px) -> tuple[np.ndarray, 
     flux : ndarray (n,)
         The least-squares flux at that position (DN; background profiled out).
     """
-    psf = float(camera.psf_sigma_px)
-    omega = np.asarray(blur.omega_rad_s, float)
     img = np.asarray(image)
     z = np.full(len(x_px), np.nan)
     flux = np.full(len(x_px), np.nan)
     for k, (x, y) in enumerate(zip(np.asarray(x_px, float), np.asarray(y_px, float),
                                    strict=True)):
-        st = _star_at(camera, blur, x, y, 1.0, omega, psf)
-        (y0, y1, x0, x1), g = _unit_model(st, blur, psf, img.shape, RING_PX)
+        (y0, y1, x0, x1), g = unit_trail_box(camera, blur, x, y, img.shape, RING_PX)
         w = 1.0 / var[y0:y1 + 1, x0:x1 + 1]
         sw = float(w.sum())
         if not sw > 0:

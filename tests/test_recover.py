@@ -1,0 +1,235 @@
+"""The catalogue-guided recovery (processing/centroids/_trail_recover.py,
+processing/identification/_guide.py) against references it does not share code with: the
+forced test's null distribution on white Gaussian noise (N(0, 1)), its response on trails
+drawn with the bound's numpy model (``trail_model`` of processing/centroids/_trail_crlb.py
+along eval/_trail_bound.py's ``star_track``) against their own matched-filter SNR, and, on a
+simulated frame, the scorer's matching of each recovered detection to the rendered star it
+was predicted from.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from starbench.eval._trail_bound import star_track
+from starbench.processing import Background, fit_trails, motion_blur_for, trail_model, trail_window
+from starbench.processing.centroids._trail_recover import (
+    RING_PX,
+    guided_trails,
+    trail_template_z,
+)
+from starbench.scenes import Camera, Rate
+
+F_PX = 3643.0
+T_S = 0.2
+SIGMA_DN = 3.0
+LEVEL_DN = 20.0
+#: 10 deg/s about x: trails of ~127 px along y on the star1000's focal length
+OMEGA = (math.radians(10.0), 0.0, 0.0)
+#: z of N(0, 1) over N_NULL near-independent positions: mean within 4 / sqrt(N), sd within
+#: 4 / sqrt(2 N) of 1 (4 standard errors)
+N_NULL = 300
+NULL_MEAN_ATOL = 4.0 / math.sqrt(N_NULL)
+NULL_SD_ATOL = 4.0 / math.sqrt(2 * N_NULL)
+#: on a noiseless trail the forced test keeps this share of the known-background SNR at
+#: least (module notes of _trail_recover: the background profiled over the model box grown by
+#: RING_PX loses (sum g)^2 / (n sum g^2) ~ 6 % of s^2 on a 127 px trail)
+PROFILE_SNR_FLOOR = 0.95
+#: a template 3 px across the trail from the star sees at most this share of its SNR
+#: (exp(-9 / 4) = 0.105 for the Gaussian's autocorrelation at sigma 1 px)
+MISPLACED_SNR_CEIL = 0.2
+
+
+def _camera(size=512):
+    return Camera(size, size, F_PX, exposure_s=T_S, psf_sigma_px=1.0)
+
+
+def _blur(cam):
+    return motion_blur_for(cam, Rate(OMEGA), anchor="mid")
+
+
+def _trail(cam, x, y, shape):
+    """The unit-flux trail at mid-exposure (x, y) with the bound's model (module notes)."""
+    n = 400
+    times = (np.arange(n) + 0.5) / n * T_S
+    xs, ys, jac = star_track(cam, x, y, 0.5 * T_S, np.asarray(OMEGA), times)
+    rows, cols = trail_window(xs, ys, psf_sigma_px=1.0, shape=shape)
+    m = trail_model(xs, ys, psf_sigma_px=1.0, rows=rows, cols=cols,
+                    weights=np.full(n, 1.0 / n), jac=jac[:, :, :2])
+    out = np.zeros(shape)
+    out[np.ix_(rows, cols)] = m.g
+    return out
+
+
+def _background(shape):
+    return Background(level=np.full(shape, LEVEL_DN, np.float32),
+                      rms=np.full(shape, SIGMA_DN, np.float32), global_rms=SIGMA_DN)
+
+
+def test_forced_test_is_standard_normal_on_noise():
+    cam = _camera()
+    shape = (cam.height_px, cam.width_px)
+    rng = np.random.default_rng(11)
+    img = LEVEL_DN + rng.normal(0.0, SIGMA_DN, shape)
+    var = np.full(shape, SIGMA_DN ** 2)
+    x = rng.uniform(20, 490, N_NULL)
+    y = rng.uniform(80, 430, N_NULL)
+    z, _ = trail_template_z(img, var, cam, _blur(cam), x, y)
+    assert np.all(np.isfinite(z))
+    assert abs(float(z.mean())) < NULL_MEAN_ATOL
+    assert abs(float(z.std()) - 1.0) < NULL_SD_ATOL
+
+
+def test_forced_test_keeps_the_trails_snr_and_falls_off_across():
+    cam = _camera()
+    shape = (cam.height_px, cam.width_px)
+    flux = 400.0
+    g = _trail(cam, 255.3, 250.6, shape)
+    img = LEVEL_DN + flux * g
+    var = np.full(shape, SIGMA_DN ** 2)
+    s_known = flux * math.sqrt(float((g * g).sum())) / SIGMA_DN  # background known
+    z, f = trail_template_z(img, var, cam, _blur(cam), [255.3, 258.3], [250.6, 250.6])
+    assert PROFILE_SNR_FLOOR * s_known <= z[0] <= s_known * (1 + 1e-6)
+    assert abs(f[0] / flux - 1.0) < 1e-2  # the least-squares flux, background profiled
+    assert z[1] < MISPLACED_SNR_CEIL * s_known
+    assert RING_PX > 0
+
+
+def test_guided_trail_beside_a_bright_one_recovered_and_fitted():
+    """A faint trail (SNR ~ 5) 4 px across a bright one (SNR ~ 150) the blind fit reports:
+    the forced test on the frame less the bright one's model finds it, and its fit lands
+    within 4 sigma of its covariance on the truth; an empty candidate is not reported."""
+    cam = _camera()
+    shape = (cam.height_px, cam.width_px)
+    rng = np.random.default_rng(5)
+    bright = (250.2, 256.4, 12000.0)
+    faint = (254.2, 251.9, 0.0)
+    gb = _trail(cam, *bright[:2], shape)
+    gf = _trail(cam, *faint[:2], shape)
+    norm = math.sqrt(float((gf * gf).sum())) / SIGMA_DN
+    faint = (faint[0], faint[1], 6.0 / norm)
+    img = LEVEL_DN + bright[2] * gb + faint[2] * gf + rng.normal(0.0, SIGMA_DN, shape)
+    bkg = _background(shape)
+    blur = _blur(cam)
+    det = pd.DataFrame({"x_mid_px": [bright[0] + 0.3], "y_mid_px": [bright[1] - 0.5],
+                        "flux": [bright[2] * 0.9], "snr": [150.0],
+                        "trail_length_px": [127.0]})
+    fitted = fit_trails(img, cam, blur, det, background=bkg).detections
+    cand = pd.DataFrame({"x_mid_px": [faint[0], 400.0], "y_mid_px": [faint[1], 100.0],
+                         "tyc_id": ["faint", "empty"]})
+    rec, z = guided_trails(img, cam, blur, fitted, cand, background=bkg, threshold_sigma=3.0)
+    assert z[0] > 3.0 and z[1] < 3.0
+    assert list(rec["tyc_id"]) == ["faint"]
+    e = np.array([rec["x_px"][0] - faint[0], rec["y_px"][0] - faint[1]])
+    c = np.array([[rec["cov_xx"][0], rec["cov_xy"][0]], [rec["cov_xy"][0], rec["cov_yy"][0]]])
+    assert float(e @ np.linalg.solve(c, e)) < 16.0
+
+
+@pytest.fixture(scope="module")
+def frame10x():
+    """Frame 3 of ``eval limit``'s 10 deg/s about x (star1000, 75 guide stars tested there):
+    processed by the trail fit, identified, recovered."""
+    from starbench.catalog import star_index_for
+    from starbench.eval._frame import make_frame
+    from starbench.eval._identify import (
+        db_for_scene,
+        identify_result,
+        random_pointing,
+        recover_result,
+    )
+    from starbench.eval._limit import _prnu
+    from starbench.eval._trail_bound import calibrated_noise_dn, labels_with_bounds
+    from starbench.processing import ProcessOptions, process
+    from starbench.scenes import load_scene
+    from starbench.sim import calibration_for, field_stars, processing_rate, render
+
+    base = load_scene("star1000").replace(omega_deg_s=10.0, axis="x")
+    index = star_index_for(None)
+    ra, dec, roll = random_pointing(0, 3)
+    sc = base.replace(ra_deg=ra, dec_deg=dec, roll_deg=roll)
+    frame = render(sc, field_stars(sc, index=index), seed=0)
+    draw = make_frame(sc, (0, 3, 0), frame=frame)
+    labels_with_bounds(sc, frame.labels)
+    opts = ProcessOptions(gain_e_per_dn=float(sc.gain_e_per_dn), prnu_frac=_prnu(sc),
+                          saturation_dn=calibrated_noise_dn(sc)["saturation"])
+    rate, _ = processing_rate(sc, np.random.default_rng(np.random.SeedSequence([0, 3, 3])))
+    res = process(draw.noisy_dn, sc.camera, rate, method="trail_fit",
+                  noise=calibration_for(sc), options=opts)
+    _, idn = identify_result(sc, frame, draw.noisy_dn, db_for_scene(sc), res,
+                             return_identification=True)
+    assert idn.status == "solved"
+    return sc, draw, res, idn, index, recover_result(sc, res, idn, index)
+
+
+def test_recovered_stars_are_the_predicted_ones(frame10x):
+    from starbench.eval._score import score
+
+    sc, draw, res, _, _, rec = frame10x
+    before, after = score(res, draw, sc), score(rec, draw, sc)
+    info = rec.info["recover"]
+    assert info["n_recovered"] >= 3 and info["n_tested"] >= info["n_recovered"]
+    # one test a candidate: far below the blind detector's threshold over the frame
+    assert 2.5 < info["threshold_sigma"] < float(res.fit_state["threshold_sigma"]) - 1.0
+    assert after["found_oracle"] > before["found_oracle"]
+    assert after["false"] <= before["false"]
+    # each recovered detection of an oracle-detectable star is matched by the scorer (on
+    # the truth labels) to the very rendered star whose catalogue entry predicted it (below
+    # the oracle's threshold a long trail's fitted position wanders along it by tens of px,
+    # the change-point regime of _trail_fit's notes, and may land on another faint star)
+    det = rec.detections
+    stars = after.stars
+    lab = draw.labels
+    # (the scorer's per-star table carries its matched detection's position)
+    pos = {(float(x), float(y)): str(t) for x, y, t, f in zip(
+        stars["x_px"], stars["y_px"], lab["tyc_id"], stars["found"], strict=True) if f}
+    detectable = set(lab["tyc_id"].astype(str)[lab["oracle_detectable"].to_numpy(bool)])
+    k_rec = [k for k in np.flatnonzero(det["recovered"].to_numpy(bool))
+             if str(det["tyc_id"].iloc[k]) in detectable]
+    assert len(k_rec) >= 2
+    got = [pos.get((float(det["x_px"].iloc[k]), float(det["y_px"].iloc[k]))) for k in k_rec]
+    assert got == [str(det["tyc_id"].iloc[k]) for k in k_rec]
+
+
+def test_unexplained_faint_trail_dropped_bright_one_kept(frame10x):
+    """Two made-up detections where no catalogue star is: one at F / sigma = u + 1 (noise
+    can put one there) is dropped, one at u + 10 is kept; the catalogue is complete far
+    below this frame's reach (``depth_snr`` below u - 2) so the rule applies."""
+    import dataclasses
+
+    from starbench.eval._identify import recover_result
+
+    sc, _, res, idn, index, _ = frame10x
+    u = float(res.fit_state["threshold_sigma"])
+    fake = res.detections.iloc[:2].copy()
+    fake[["x_px", "y_px"]] = [[30.0, 500.0], [990.0, 520.0]]
+    fake["fit_snr"] = [u + 1.0, u + 10.0]
+    res2 = dataclasses.replace(res, detections=pd.concat([res.detections, fake],
+                                                         ignore_index=True))
+    out = recover_result(sc, res2, idn, index)
+    info = out.info["recover"]
+    assert info["confirmed"] and info["depth_snr"] < u - 2.0
+    xy = out.detections[["x_px", "y_px"]].to_numpy(float)
+    assert not np.any(np.all(np.isclose(xy, [30.0, 500.0]), axis=1))
+    assert np.any(np.all(np.isclose(xy, [990.0, 520.0]), axis=1))
+    assert info["n_unexplained_dropped"] >= 1
+
+
+def test_recover_stars_checks_its_input(frame10x):
+    import dataclasses
+
+    from starbench.processing import recover_stars
+
+    sc, _, res, idn, _, _ = frame10x
+    g = pd.DataFrame({"ra_deg": [0.0], "dec_deg": [0.0], "v_mag": [5.0], "tyc_id": ["x"]})
+    with pytest.raises(ValueError, match="method='trail_fit'"):
+        recover_stars(dataclasses.replace(res, method="trail_matched"), sc.camera, idn, g)
+    with pytest.raises(ValueError, match="false_alarms_per_frame must be finite and > 0"):
+        recover_stars(res, sc.camera, idn, g, false_alarms_per_frame=0.0)
+    none = dataclasses.replace(idn, status="no_match")
+    out = recover_stars(res, sc.camera, none, g)
+    assert out.info["recover"]["skipped"] == "not identified"
+    assert len(out.detections) == len(res.detections)
