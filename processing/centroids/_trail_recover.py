@@ -22,8 +22,9 @@ star whose noiseless matched-filter SNR (with the background free) is s. Trails 
 at or above the threshold are then fitted
 (:func:`~starbench.processing.centroids._trail_fit.fit_trails`, the rate held, overlapping
 recovered trails together) on the frame less the found stars' models, from the
-predicted position; a fit that fails or moves farther than :data:`MAX_SHIFT_SIGMAS` of its
-own covariance (plus :data:`MAX_SHIFT_FLOOR_PX`) from the prediction is not reported.
+predicted position; a fit that fails, moves farther than :data:`MAX_SHIFT_SIGMAS` of its
+own covariance (plus :data:`MAX_SHIFT_FLOOR_PX`) from the prediction, or whose F / sigma
+falls more than :data:`FIT_SNR_SLACK_SIGMA` below the threshold is not reported.
 """
 
 from __future__ import annotations
@@ -35,13 +36,17 @@ import pandas as pd
 
 from ._trail_fit import fit_trails, unit_trail_box
 
-__all__ = ["MAX_SHIFT_FLOOR_PX", "MAX_SHIFT_SIGMAS", "RING_PX", "found_model", "guided_trails",
-           "trail_template_z"]
+__all__ = ["FIT_SNR_SLACK_SIGMA", "MAX_SHIFT_FLOOR_PX", "MAX_SHIFT_SIGMAS", "RING_PX",
+           "found_model", "guided_trails", "trail_template_z"]
 
 #: the forced test's box reaches this far (px) beyond the trail's model box: the constant
 #: background it profiles out is measured mostly there, so the test keeps most of the
 #: star's SNR (a 127 px trail at sigma 1 px: ~0.97 of it, against 0.84 in the model box alone)
 RING_PX = 16.0
+#: a recovered trail's fitted F / sigma may fall this far below the test's threshold (the
+#: free fit's statistic and the forced one differ by the position's freedom and the
+#: background's, ~1 sigma)
+FIT_SNR_SLACK_SIGMA = 1.0
 #: a recovered trail's fit may move from its predicted position by this many sigma of its
 #: fitted covariance (Mahalanobis) ...
 MAX_SHIFT_SIGMAS = 5.0
@@ -199,6 +204,10 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     with np.errstate(divide="ignore", invalid="ignore"):
         m2 = (cyy * dx * dx - 2 * cxy * dx * dy + cxx * dy * dy) / det
     near = np.hypot(dx, dy) <= MAX_SHIFT_FLOOR_PX
+    # the free fit must bear the test out (its F / sigma within FIT_SNR_SLACK_SIGMA of the
+    # threshold): one that left for other light, or found none, is not this star
+    fs = np.nan_to_num(out["fit_snr"].to_numpy(float), nan=-np.inf)
     ok = (out["fit_ok"].to_numpy(bool) & (out["flux"].to_numpy(float) > 0)
+          & (fs >= float(threshold_sigma) - FIT_SNR_SLACK_SIGMA)
           & (near | (np.nan_to_num(m2, nan=np.inf) <= MAX_SHIFT_SIGMAS ** 2)))
     return out[ok].reset_index(drop=True), z

@@ -14,7 +14,8 @@ the star1000, and a star there is one test, not 10^6. This step
    identified attitude through the camera (its distortion included) to their mid-exposure
    positions, and their trails with the fit's rate;
 2. leaves out those the fit already reports (a reported trail within
-   :data:`FOUND_RADIUS_PX`, or :data:`FOUND_SIGMAS` of its fitted covariance), and
+   :data:`FOUND_RADIUS_PX`, or :data:`FOUND_SIGMAS` of its fitted covariance, or on the
+   star's track within half its length, the brightest such star's), and
    merges candidates within :data:`MERGE_PX` of a brighter one (one source to the optics);
 3. keeps the candidates whose predicted SNR (the identified stars' median flux per
    10^(-0.4 V), the background rms, the trail length) reaches :data:`MIN_PREDICTED_SNR`, and
@@ -68,6 +69,11 @@ CONFIRM_MARGIN_SIGMA = 3.0
 #: the guide catalogue confirms (step 5) only when a static star at its depth would reach at
 #: most u - this on the frame
 DEPTH_MARGIN_SIGMA = 2.0
+#: a reported trail is refitted (step 6) when its template sees the unreported catalogue
+#: stars' and the recovered stars' light at this many sigma (|z| of that light alone)
+NEIGHBOUR_REFIT_SIGMA = 0.1
+#: ... and its refitted position is kept when it moved less than this (px)
+NEIGHBOUR_MAX_MOVE_PX = 2.0
 #: a reported trail is explained by a guide star within this across its track (px) and
 #: within max(this, half its trail) along it
 EXPLAIN_PX = 3.0
@@ -140,6 +146,94 @@ def _found(gx, gy, det: pd.DataFrame) -> np.ndarray:
     return hit
 
 
+def _assigned(gx, gy, d, half, vmag, qx, qy) -> np.ndarray:
+    """Per guide star: some reported trail (at ``qx, qy``) lies on its track (within
+    :data:`FOUND_RADIUS_PX` across it and half its length along) and it is the brightest
+    guide star whose track holds that trail: the trail is its light, however far along (a
+    blind fit of a trail the frame's edge cuts can sit tens of px along from its star)."""
+    from scipy.spatial import cKDTree
+
+    out = np.zeros(len(gx), bool)
+    if len(qx) == 0 or len(gx) == 0:
+        return out
+    tree = cKDTree(np.column_stack([gx, gy]))
+    reach = float(np.max(np.hypot(np.maximum(half, FOUND_RADIUS_PX), FOUND_RADIUS_PX)))
+    for px, py, lst in zip(qx, qy, tree.query_ball_point(np.column_stack([qx, qy]), reach),
+                           strict=True):
+        best = -1
+        for i in lst:
+            ex, ey = px - gx[i], py - gy[i]
+            al = abs(ex * d[i, 0] + ey * d[i, 1])
+            ac = abs(-ex * d[i, 1] + ey * d[i, 0])
+            if ac <= FOUND_RADIUS_PX and al <= max(FOUND_RADIUS_PX, half[i]) and (
+                    best < 0 or vmag[i] < vmag[best]):
+                best = i
+        if best >= 0:
+            out[best] = True
+    return out
+
+
+def _neighbour_refit(image, cam, blur, det, rec, nx, ny, nflux, state):
+    """(det, n): the reported trails whose template sees the unreported catalogue stars'
+    predicted light (``nflux`` at ``nx, ny``) and the recovered stars' fitted light at
+    :data:`NEIGHBOUR_REFIT_SIGMA` or more refitted on the frame less that light (rate held,
+    residual trails searched as in the first fit); their positions move, their covariances
+    (the first fit's, rate marginalised) are kept."""
+    from ..centroids._trail_fit import fit_trails
+    from ..centroids._trail_recover import found_model, trail_template_z
+    from ..detection._quickdetect import Background
+
+    shape = np.shape(image)
+    light = found_model(shape, cam, blur, pd.DataFrame({"x_px": nx, "y_px": ny,
+                                                         "flux": nflux}))
+    if len(rec):
+        light += found_model(shape, cam, blur, rec)
+    bkg = state["background"]
+    var = np.asarray(bkg.rms, np.float64) ** 2
+    zc, _ = trail_template_z(light, var, cam, blur, det["x_px"].to_numpy(float),
+                             det["y_px"].to_numpy(float))
+    pick = np.nan_to_num(np.abs(zc), nan=0.0) >= NEIGHBOUR_REFIT_SIGMA
+    sel = np.flatnonzero(pick)
+    if sel.size == 0:
+        return det, 0
+    # the reported trails not refitted stay in the model as fitted
+    light += found_model(shape, cam, blur, det[~pick])
+    gain = state["gain_e_per_dn"]
+    if gain:
+        var = var + np.maximum(light, 0.0) / float(gain)
+    sub = det.iloc[sel].reset_index(drop=True)
+    start = pd.DataFrame({"x_mid_px": sub["x_px"], "y_mid_px": sub["y_px"],
+                          "flux": sub["flux"], "snr": sub.get("fit_snr", sub["snr"]),
+                          "trail_length_px": sub["trail_length_px"]})
+    b2 = Background(level=bkg.level, rms=np.sqrt(np.minimum(var, 1e12)).astype(np.float32),
+                    global_rms=bkg.global_rms)
+    tf = fit_trails(np.asarray(image, np.float64) - light, cam, blur, start, background=b2,
+                    omega_sigma_rad_s=0.0, gain_e_per_dn=gain,
+                    prnu_frac=state["prnu_frac"], refine_rate=False, prune_snr=None,
+                    residual_snr=state["threshold_sigma"], saturated=state["saturated"],
+                    width_test=False)
+    new = tf.detections[~tf.detections["residual_trail"].to_numpy(bool)].reset_index(drop=True)
+    if len(new) != len(sub):
+        return det, 0
+    moved = np.hypot(new["x_px"].to_numpy(float) - sub["x_px"].to_numpy(float),
+                     new["y_px"].to_numpy(float) - sub["y_px"].to_numpy(float))
+    ok = new["fit_ok"].to_numpy(bool) & (moved <= NEIGHBOUR_MAX_MOVE_PX)
+    rows = sel[ok]
+    det = det.copy()
+    dxm = new["x_px"].to_numpy(float)[ok] - det["x_px"].to_numpy(float)[rows]
+    dym = new["y_px"].to_numpy(float)[ok] - det["y_px"].to_numpy(float)[rows]
+    for c in ("x_px", "x", "x_mid_px", "x_start_px"):
+        if c in det:
+            det.loc[rows, c] = det[c].to_numpy(float)[rows] + dxm
+    for c in ("y_px", "y", "y_mid_px", "y_start_px"):
+        if c in det:
+            det.loc[rows, c] = det[c].to_numpy(float)[rows] + dym
+    det.loc[rows, "flux"] = new["flux"].to_numpy(float)[ok]
+    det["neighbour_refit"] = False
+    det.loc[rows, "neighbour_refit"] = True
+    return det, int(rows.size)
+
+
 def _directions(x0, y0, x1, y1):
     d = np.column_stack([x1 - x0, y1 - y0])
     n = np.hypot(d[:, 0], d[:, 1])
@@ -150,7 +244,7 @@ def _directions(x0, y0, x1, y1):
 def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
                   guide_depth_mag: float | None = None,
                   false_alarms_per_frame: float = GUIDE_FALSE_ALARMS_PER_FRAME,
-                  confirm: bool = True):
+                  confirm: bool = True, refit_neighbours: bool = True):
     """The trail fit's stars after identification: the guide catalogue's stars it missed,
     recovered by a forced test at their predicted trails, and (with a complete catalogue) the
     faint trails no star explains dropped (module notes).
@@ -250,7 +344,7 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     s_pred = zp * 10.0 ** (-0.4 * vmag) * norm / rms
     dx, dy = det["x_px"].to_numpy(float), det["y_px"].to_numpy(float)
     fin = np.isfinite(dx) & np.isfinite(dy)
-    found = _found(gx, gy, det[fin])
+    found = _found(gx, gy, det[fin]) | _assigned(gx, gy, d, half, vmag, dx[fin], dy[fin])
     # one source: a candidate within MERGE_PX of a brighter guide star is that star's
     order = np.argsort(vmag, kind="stable")
     merged = np.zeros(len(g), bool)
@@ -301,6 +395,17 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
         counts["n_unexplained_dropped"] = int(drop.sum())
         det = det[~drop].reset_index(drop=True)
     counts["depth_snr"] = float(depth_snr)
+    counts["n_neighbour_refit"] = 0
+    if refit_neighbours and len(det):
+        # step 6: the reported trails refitted with the catalogue's unreported stars' light
+        # (at the zero point's flux) and the recovered ones' fitted light taken out
+        left = ~found & ~merged
+        if len(rec):
+            near_rec = _found(gx, gy, rec)
+            left &= ~near_rec
+        det, n_refit = _neighbour_refit(result.image, cam, blur, det, rec, gx[left],
+                                        gy[left], zp * 10.0 ** (-0.4 * vmag[left]), state)
+        counts["n_neighbour_refit"] = n_refit
     if len(rec):
         rec["recovered"] = True
         rec["group"] = -1
