@@ -233,3 +233,65 @@ def test_recover_stars_checks_its_input(frame10x):
     out = recover_stars(res, sc.camera, none, g)
     assert out.info["recover"]["skipped"] == "not identified"
     assert len(out.detections) == len(res.detections)
+
+
+def test_neighbour_light_taken_out_before_the_refit():
+    """A bright trail (SNR ~ 100) with a catalogue neighbour 2.5 px across it far below any
+    threshold (SNR ~ 3, unreported): on the noiseless frame the blind fit is pulled across
+    towards the neighbour; refitted with the neighbour's light at its true flux taken out
+    (step 6 of _guide.py) the pull is gone, and with the flux 1.5 x off (a zero point's
+    colour error) at least halved."""
+    from starbench.processing.identification._guide import _neighbour_refit
+
+    cam = _camera()
+    shape = (cam.height_px, cam.width_px)
+    blur = _blur(cam)
+    star, nb = (250.3, 256.2), (252.8, 259.0)
+    gs, gn = _trail(cam, *star, shape), _trail(cam, *nb, shape)
+    f_star = 100.0 / (math.sqrt(float((gs * gs).sum())) / SIGMA_DN)
+    f_nb = 3.0 / (math.sqrt(float((gn * gn).sum())) / SIGMA_DN)
+    img = LEVEL_DN + f_star * gs + f_nb * gn
+    bkg = _background(shape)
+    det0 = pd.DataFrame({"x_mid_px": [star[0]], "y_mid_px": [star[1]], "flux": [f_star],
+                         "snr": [100.0], "trail_length_px": [127.0]})
+    fit = fit_trails(img, cam, blur, det0, background=bkg).detections
+    state = {"background": bkg, "gain_e_per_dn": None, "prnu_frac": 0.0,
+             "threshold_sigma": 5.0, "saturated": None}
+    # across the trail (the trail runs along y at rotation about x): the x offset
+    pull = float(fit["x_px"][0] - star[0])
+    assert abs(pull) > 0.01, pull
+    out, n = _neighbour_refit(img, cam, blur, fit, pd.DataFrame(), np.array([nb[0]]),
+                              np.array([nb[1]]), np.array([f_nb]), state)
+    assert n == 1 and bool(out["neighbour_refit"][0])
+    assert abs(float(out["x_px"][0] - star[0])) < 0.05 * abs(pull)
+    off, _ = _neighbour_refit(img, cam, blur, fit, pd.DataFrame(), np.array([nb[0]]),
+                              np.array([nb[1]]), np.array([1.5 * f_nb]), state)
+    assert abs(float(off["x_px"][0] - star[0])) < 0.5 * abs(pull)
+
+
+#: the fit's model against the bound's 400-sample erf model, relative to the trail's peak:
+#: its time samples one PSF sigma apart (TIME_STEP_SIGMA) leave 0.8 % of the peak at a
+#: 127 px trail's two ends (measured), the tabulated profile ~2e-6
+MODEL_RTOL = 0.015
+#: the batch against the fit's own one-star kernel: the same model, every trail sampled at
+#: the longest one's count (4.6e-5 of the peak at the ends here, measured)
+BATCH_RTOL = 5e-4
+
+
+def test_batched_trail_models_match_the_bounds_model():
+    """``add_trail_models`` (one batch of tracks, the numba kernel) against the bound's
+    numpy ``trail_model`` along ``star_track`` for three trails, one cut by the frame's
+    edge."""
+    from starbench.processing.centroids._trail_fit import add_trail_models, unit_trail_box
+
+    cam = _camera()
+    shape = (cam.height_px, cam.width_px)
+    stars = [(250.3, 256.2, 500.0), (100.7, 30.1, 80.0), (400.2, 480.9, 1500.0)]
+    ref = sum(f * _trail(cam, x, y, shape) for x, y, f in stars)
+    got = add_trail_models(np.zeros(shape), cam, _blur(cam), *np.array(stars).T)
+    assert np.max(np.abs(got - ref)) < MODEL_RTOL * float(ref.max())
+    one = np.zeros(shape)
+    for x, y, f in stars:
+        (y0, y1, x0, x1), g = unit_trail_box(cam, _blur(cam), x, y, shape)
+        one[y0:y1 + 1, x0:x1 + 1] += f * g
+    assert np.max(np.abs(got - one)) < BATCH_RTOL * float(one.max())

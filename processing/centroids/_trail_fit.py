@@ -184,7 +184,7 @@ from scipy.special import ndtri
 from ._trail_crlb import WINDOW_SIGMAS
 
 __all__ = ["INIT_MARGIN_PX", "IRLS_PASSES", "RATE_STEPS", "TrailFit", "fit_trails",
-           "trail_track", "unit_trail_box"]
+           "add_trail_models", "trail_track", "unit_trail_box"]
 
 #: weighted least-squares passes, the pixel variances re-evaluated at each pass's estimate
 IRLS_PASSES = 2
@@ -714,6 +714,85 @@ def unit_trail_box(camera, blur, x_px: float, y_px: float, shape, ring_px: float
                             _NO_GATE if gate is None else gate, gate is not None, y0, x0, h,
                             w, reach, gt, dt, u0, inv)
     return (y0, y1, x0, x1), g
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_tracks(out, xs, ys, wts, flux, reach, tab_g, tab_d, tab_u0, tab_inv):  # pragma: no cover
+    """Add ``flux[k]`` times the unit trail of each track ``xs[k], ys[k]`` (samples of
+    weight ``wts``) to ``out`` (H, W), each sample touching the pixels within ``reach``."""
+    h, w = out.shape
+    m = int(math.ceil(reach))
+    gx = np.empty(2 * m + 2)
+    dx = np.empty(2 * m + 2)
+    gy = np.empty(2 * m + 2)
+    dy = np.empty(2 * m + 2)
+    for k in range(xs.shape[0]):
+        f = flux[k]
+        for t in range(xs.shape[1]):
+            x = xs[k, t]
+            y = ys[k, t]
+            c0, c1, r0, r1 = _sample_box(x, y, h, w, reach, m)
+            if c1 < c0 or r1 < r0:
+                continue
+            _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
+            _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
+            a = f * wts[t]
+            for r in range(r0, r1 + 1):
+                b = a * gy[r - r0]
+                for c in range(c1 - c0 + 1):
+                    out[r, c0 + c] += b * gx[c]
+
+
+def add_trail_models(out, camera, blur, x_px, y_px, flux) -> np.ndarray:
+    """Add the trails of stars at mid-exposure (``x_px``, ``y_px``) of signal ``flux`` (DN)
+    to ``out`` in place: the fit's model (:func:`unit_trail_box`), drawn for all of them at
+    once on a global shutter (one batch of tracks, every star sampled as finely as the
+    longest needs).
+
+    Parameters
+    ----------
+    out : ndarray, float64 (H, W)
+        The image to add to (changed in place).
+    camera : starbench.scenes.Camera
+        Projection, distortion, ``psf_sigma_px``.
+    blur : MotionBlur
+        The rate and the exposure; a rolling shutter (``line_time_s`` > 0) is drawn star by
+        star (:func:`unit_trail_box`).
+    x_px, y_px, flux : array_like (k,)
+        Positions (px) and signals (DN); non-finite or non-positive ones are left out.
+
+    Returns
+    -------
+    ndarray
+        ``out``.
+    """
+    x = np.asarray(x_px, float).ravel()
+    y = np.asarray(y_px, float).ravel()
+    f = np.asarray(flux, float).ravel()
+    ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(f) & (f > 0)
+    x, y, f = x[ok], y[ok], f[ok]
+    if x.size == 0:
+        return out
+    if blur.line_time_s > 0:
+        for xi, yi, fi in zip(x, y, f, strict=True):
+            (y0, y1, x0, x1), g = unit_trail_box(camera, blur, xi, yi, out.shape)
+            out[y0:y1 + 1, x0:x1 + 1] += fi * g
+        return out
+    psf = float(camera.psf_sigma_px)
+    T = float(blur.exposure_s)
+    omega = np.asarray(blur.omega_rad_s, float)
+    ex, ey = trail_track(camera, x, y, 0.5 * T, omega, np.array([0.0, 0.5 * T, T]))
+    length = np.hypot(ex[:, 1] - ex[:, 0], ey[:, 1] - ey[:, 0]) + np.hypot(
+        ex[:, 2] - ex[:, 1], ey[:, 2] - ey[:, 1])
+    lmax = float(np.nanmax(np.where(np.isfinite(length), length, 0.0)))
+    n = max(2, math.ceil(1.02 * lmax / (TIME_STEP_SIGMA * psf)))
+    times = (np.arange(n) + 0.5) / n * T
+    xs, ys = trail_track(camera, x, y, 0.5 * T, omega, times)
+    gt, dt, u0, inv = _profile_table(psf)
+    _add_tracks(out, np.ascontiguousarray(xs, np.float64), np.ascontiguousarray(ys, np.float64),
+                np.full(n, 1.0 / n), np.ascontiguousarray(f), WINDOW_SIGMAS * psf + 1.0, gt,
+                dt, u0, inv)
+    return out
 
 
 def _box(st: _Star, psf_sigma_px, shape, margin_px=0.0):

@@ -34,7 +34,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from ._trail_fit import fit_trails, unit_trail_box
+from ._trail_fit import add_trail_models, fit_trails, unit_trail_box
 
 __all__ = ["FIT_SNR_SLACK_SIGMA", "MAX_SHIFT_FLOOR_PX", "MAX_SHIFT_SIGMAS", "RING_PX",
            "found_model", "guided_trails", "trail_template_z"]
@@ -76,12 +76,11 @@ def found_model(shape, camera, blur, detections: pd.DataFrame) -> np.ndarray:
     ndarray, float64 (H, W)
     """
     out = np.zeros(shape)
-    for x, y, f in detections[["x_px", "y_px", "flux"]].to_numpy(float):
-        if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(f) and f > 0):
-            continue
-        (y0, y1, x0, x1), g = unit_trail_box(camera, blur, x, y, shape)
-        out[y0:y1 + 1, x0:x1 + 1] += f * g
-    return out
+    if len(detections) == 0:
+        return out
+    return add_trail_models(out, camera, blur, detections["x_px"].to_numpy(float),
+                            detections["y_px"].to_numpy(float),
+                            detections["flux"].to_numpy(float))
 
 
 def trail_template_z(image, var, camera, blur, x_px, y_px) -> tuple[np.ndarray, np.ndarray]:

@@ -72,6 +72,10 @@ DEPTH_MARGIN_SIGMA = 2.0
 #: a reported trail is refitted (step 6) when its template sees the unreported catalogue
 #: stars' and the recovered stars' light at this many sigma (|z| of that light alone)
 NEIGHBOUR_REFIT_SIGMA = 0.1
+#: the unreported catalogue stars predicted below this SNR are left out of that light (a
+#: neighbour's pull on a trail scales with its flux; the catalogue holds ~10^3 fainter stars
+#: a frame, each a model to draw)
+NEIGHBOUR_MIN_SNR = 0.3
 #: ... and its refitted position is kept when it moved less than this (px)
 NEIGHBOUR_MAX_MOVE_PX = 2.0
 #: a reported trail is explained by a guide star within this across its track (px) and
@@ -399,7 +403,7 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     if refit_neighbours and len(det):
         # step 6: the reported trails refitted with the catalogue's unreported stars' light
         # (at the zero point's flux) and the recovered ones' fitted light taken out
-        left = ~found & ~merged
+        left = ~found & ~merged & (s_pred >= NEIGHBOUR_MIN_SNR)
         if len(rec):
             near_rec = _found(gx, gy, rec)
             left &= ~near_rec
