@@ -146,7 +146,8 @@ class ProcessResult:
     #: what a later step needs of the trail fit (``method="trail_fit"``; None otherwise):
     #: ``background`` (the mesh the fit weighted by, hot pixels at a huge rms), ``blur``
     #: (the refined rate's), ``saturated``, ``gain_e_per_dn``, ``prnu_frac``,
-    #: ``threshold_sigma`` (:func:`~starbench.processing.recover_stars`)
+    #: ``threshold_sigma``, ``omega_sigma_rad_s`` (the rate's given sigma)
+    #: (:func:`~starbench.processing.recover_stars`)
     fit_state: dict | None = field(default=None, repr=False)
 
 
@@ -876,6 +877,7 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
         info["omega_rad_s"] = tuple(float(v) for v in tf.omega_rad_s)
         state = {"background": fit_bkg, "saturated": sat, "gain_e_per_dn": gain_e_per_dn,
                  "prnu_frac": prnu_frac, "threshold_sigma": float(u),
+                 "omega_sigma_rad_s": float(rate.sigma_rad_s),
                  "blur": dataclasses.replace(blur, omega_rad_s=tuple(
                      float(v) for v in tf.omega_rad_s))}
     timings["total"] = 1e3 * (time.perf_counter() - t_total)

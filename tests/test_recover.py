@@ -121,8 +121,10 @@ def test_guided_trail_beside_a_bright_one_recovered_and_fitted():
     fitted = fit_trails(img, cam, blur, det, background=bkg).detections
     cand = pd.DataFrame({"x_mid_px": [faint[0], 400.0], "y_mid_px": [faint[1], 100.0],
                          "tyc_id": ["faint", "empty"]})
-    rec, z = guided_trails(img, cam, blur, fitted, cand, background=bkg, threshold_sigma=3.0)
+    rec, z, joint = guided_trails(img, cam, blur, fitted, cand, background=bkg,
+                                  threshold_sigma=3.0)
     assert z[0] > 3.0 and z[1] < 3.0
+    assert list(joint.index) == [0]  # the bright trail overlaps the faint one: refitted with it
     assert list(rec["tyc_id"]) == ["faint"]
     e = np.array([rec["x_px"][0] - faint[0], rec["y_px"][0] - faint[1]])
     c = np.array([[rec["cov_xx"][0], rec["cov_xy"][0]], [rec["cov_xy"][0], rec["cov_yy"][0]]])

@@ -20,8 +20,9 @@ their model. Subtracting the weighted mean of ``g`` profiles the background out,
 N(0, 1) exactly where no star is (Gaussian pixels of known variance), and ~ N(s, 1) on a
 star whose noiseless matched-filter SNR (with the background free) is s. Trails with ``z``
 at or above the threshold are then fitted
-(:func:`~starbench.processing.centroids._trail_fit.fit_trails`, the rate held, overlapping
-recovered trails together) on the frame less the found stars' models, from the
+(:func:`~starbench.processing.centroids._trail_fit.fit_trails`, the rate held) together with
+the found stars whose trails overlap theirs, on the frame less the other found stars'
+models, from the
 predicted position; a fit that fails, moves farther than :data:`MAX_SHIFT_SIGMAS` of its
 own covariance (plus :data:`MAX_SHIFT_FLOOR_PX`) from the prediction, or whose F / sigma
 falls more than :data:`FIT_SNR_SLACK_SIGMA` below the threshold is not reported.
@@ -127,7 +128,7 @@ def trail_template_z(image, var, camera, blur, x_px, y_px) -> tuple[np.ndarray, 
 
 def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.DataFrame,
                   *, background, threshold_sigma: float, gain_e_per_dn: float | None = None,
-                  prnu_frac: float = 0.0, saturated=None) -> tuple[pd.DataFrame, np.ndarray]:
+                  prnu_frac: float = 0.0, saturated=None):
     """Test each candidate trail at its predicted position and fit those at the threshold
     (module notes).
 
@@ -163,6 +164,10 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
         and ``guided_z``, ``guided_flux``); none when no candidate passes.
     z : ndarray (n_candidates,)
         Each candidate's statistic (sigma).
+    joint : pandas.DataFrame
+        The refitted rows of the found stars whose trails overlap a reported one (fitted
+        together with it), indexed by their row in ``detections``: the fit's columns at the
+        held rate.
     """
     from ..detection._quickdetect import Background
 
@@ -181,18 +186,50 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
                                cand["y_mid_px"].to_numpy(float))
     keep = np.flatnonzero(np.nan_to_num(z, nan=-np.inf) >= float(threshold_sigma))
     if keep.size == 0:
-        return pd.DataFrame(), z
+        return pd.DataFrame(), z, pd.DataFrame()
     acc = cand.iloc[keep].reset_index(drop=True)
     acc["x_pred_px"], acc["y_pred_px"] = acc["x_mid_px"], acc["y_mid_px"]
     acc["flux"] = np.maximum(flux[keep], 1e-3)
     acc["snr"] = z[keep]
     acc["trail_length_px"] = np.nan
-    bkg = Background(level=background.level, rms=np.sqrt(np.minimum(var, 1e12)).astype(
+    # the found stars whose trails overlap an accepted one are fitted with it (a blind fit of
+    # two trails on one line, 7 px apart along and 1 px across, took both stars' light);
+    # the others' models stay subtracted
+    det = detections.reset_index(drop=True)
+    xy = det[["x_px", "y_px"]].to_numpy(float)
+    fd = det["flux"].to_numpy(float)
+    live = np.flatnonzero(np.all(np.isfinite(xy), axis=1) & np.isfinite(fd) & (fd > 0))
+    boxes_acc = np.array([unit_trail_box(camera, blur, x, y, img.shape)[0] for x, y in
+                          acc[["x_mid_px", "y_mid_px"]].to_numpy(float)])
+    joint = []
+    for k in live:
+        b = unit_trail_box(camera, blur, xy[k, 0], xy[k, 1], img.shape)[0]
+        if np.any((boxes_acc[:, 0] <= b[1]) & (b[0] <= boxes_acc[:, 1])
+                  & (boxes_acc[:, 2] <= b[3]) & (b[2] <= boxes_acc[:, 3])):
+            joint.append(int(k))
+    rest = det.drop(index=joint)
+    model2 = found_model(img.shape, camera, blur, rest)
+    var2 = np.asarray(background.rms, np.float64) ** 2
+    if gain_e_per_dn:
+        var2 = var2 + model2 / float(gain_e_per_dn)
+    if prnu_frac:
+        var2 = var2 + (float(prnu_frac) * model2) ** 2
+    bkg = Background(level=background.level, rms=np.sqrt(np.minimum(var2, 1e12)).astype(
         np.float32), global_rms=background.global_rms)
-    # the found stars' shot noise is in var already: the fit adds only its own stars'
-    tf = fit_trails(resid, camera, blur, acc, background=bkg, omega_sigma_rad_s=0.0,
+    jd = det.iloc[joint]
+    fs0 = jd["fit_snr"] if "fit_snr" in jd else jd["snr"]
+    start = pd.concat([pd.DataFrame({
+        "x_mid_px": jd["x_px"].to_numpy(float), "y_mid_px": jd["y_px"].to_numpy(float),
+        "flux": jd["flux"].to_numpy(float), "snr": fs0.to_numpy(float),
+        "trail_length_px": jd["trail_length_px"].to_numpy(float)}), acc], ignore_index=True)
+    # the other stars' shot noise is in var2: the fit adds only its own stars'
+    tf = fit_trails(img - model2, camera, blur, start, background=bkg, omega_sigma_rad_s=0.0,
                     gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, refine_rate=False,
                     prune_snr=None, residual_snr=None, saturated=saturated, width_test=False)
+    nj = len(joint)
+    upd = tf.detections.iloc[:nj].copy()
+    upd.index = np.asarray(joint, int)
+    tf.detections = tf.detections.iloc[nj:].reset_index(drop=True)
     out = tf.detections
     out["guided_z"] = z[keep]
     out["guided_flux"] = flux[keep]
@@ -209,4 +246,4 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     ok = (out["fit_ok"].to_numpy(bool) & (out["flux"].to_numpy(float) > 0)
           & (fs >= float(threshold_sigma) - FIT_SNR_SLACK_SIGMA)
           & (near | (np.nan_to_num(m2, nan=np.inf) <= MAX_SHIFT_SIGMAS ** 2)))
-    return out[ok].reset_index(drop=True), z
+    return out[ok].reset_index(drop=True), z, upd

@@ -23,7 +23,9 @@ the star1000, and a star there is one test, not 10^6. This step
    :func:`~starbench.processing.centroids._trail_recover.guided_trails` at the threshold
    that :data:`GUIDE_FALSE_ALARMS_PER_FRAME` implies over that many tests:
    ``u_g = Phi^-1(1 - r / n)`` (one-sided: each statistic is N(0, 1) without a star);
-4. fits those at ``u_g`` and reports them (``recovered`` True, ``tyc_id``, ``v_mag``);
+4. fits those at ``u_g``, each together with the reported trails that overlap it (those
+   take the joint fit's position and flux), and reports them (``recovered`` True,
+   ``tyc_id``, ``v_mag``);
 5. with a guide catalogue complete to ``guide_depth_mag``, drops a reported trail that no
    guide star explains (none within :data:`EXPLAIN_PX` across its track and half its
    length along it) when its fitted F / sigma is
@@ -175,6 +177,26 @@ def _assigned(gx, gy, d, half, vmag, qx, qy) -> np.ndarray:
         if best >= 0:
             out[best] = True
     return out
+
+
+def _apply_joint(det, upd, state):
+    """(det, n): the found stars refitted with an overlapping recovered one take that fit's
+    position and flux; its covariance too when the rate was known (with a gyro's rate the
+    first fit's, which marginalised the rate, is kept)."""
+    if len(upd) == 0:
+        return det, 0
+    upd = upd[upd["fit_ok"].to_numpy(bool)]
+    rows = upd.index.to_numpy(int)
+    det = det.copy()
+    cols = ["x_px", "y_px", "x", "y", "x_mid_px", "y_mid_px", "x_start_px", "y_start_px",
+            "flux", "background"]
+    if not float(state.get("omega_sigma_rad_s", 0.0)) > 0:
+        cols += ["cov_xx", "cov_xy", "cov_yy", "cov_start_xx", "cov_start_xy",
+                 "cov_start_yy", "sigma_px", "fit_snr"]
+    for c in cols:
+        if c in det and c in upd:
+            det.loc[rows, c] = upd[c].to_numpy(float)
+    return det, int(rows.size)
 
 
 def _neighbour_refit(image, cam, blur, det, rec, nx, ny, nflux, state):
@@ -366,7 +388,7 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     n_test = int(test.sum())
     u = float(state["threshold_sigma"])
     counts = {"n_candidates": int(len(g)), "n_tested": n_test, "zero_point_dn": zp,
-              "threshold_sigma": float("nan"), "n_recovered": 0,
+              "threshold_sigma": float("nan"), "n_recovered": 0, "n_joint_refit": 0,
               "n_unexplained_dropped": 0, "confirmed": False}
     rec = pd.DataFrame()
     if n_test:
@@ -375,11 +397,13 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
         cand = pd.DataFrame({"x_mid_px": gx[test], "y_mid_px": gy[test],
                              "tyc_id": g["tyc_id"].to_numpy()[test], "v_mag": vmag[test],
                              "predicted_snr": s_pred[test]})
-        rec, _ = guided_trails(result.image, cam, blur, det, cand,
-                               background=state["background"], threshold_sigma=u_g,
-                               gain_e_per_dn=state["gain_e_per_dn"],
-                               prnu_frac=state["prnu_frac"], saturated=state["saturated"])
+        rec, _, upd = guided_trails(result.image, cam, blur, det, cand,
+                                    background=state["background"], threshold_sigma=u_g,
+                                    gain_e_per_dn=state["gain_e_per_dn"],
+                                    prnu_frac=state["prnu_frac"],
+                                    saturated=state["saturated"])
         counts["n_recovered"] = int(len(rec))
+        det, counts["n_joint_refit"] = _apply_joint(det, upd, state)
     # step 5: the faint trails no guide star explains
     # the brightest a star at the depth can be on this frame: its shortest trail's
     best_norm = float(norm.max()) if len(norm) else 1.0 / (2.0 * math.sqrt(math.pi) * psf)
