@@ -76,7 +76,8 @@ PORTABLE_TESTS := tests/test_fixed_reference.py tests/test_render.py tests/test_
 	tests/test_detect.py tests/test_denoise.py tests/test_restore.py tests/test_process.py \
 	tests/test_attitude.py tests/test_score.py tests/test_trail_detect.py tests/test_table3.py \
 	tests/test_quickdetect.py tests/test_trail_fit.py tests/test_psf_fit.py tests/test_lens_distortion.py \
-	tests/test_local_psf_kernel.py tests/test_hot_pixels_ideal.py tests/test_identify_ellipses.py
+	tests/test_local_psf_kernel.py tests/test_hot_pixels_ideal.py tests/test_identify_ellipses.py \
+	tests/test_recover.py
 test-portable: venv libllvm19
 	$(PORTABLE_ENV) DRJIT_LIBLLVM_PATH=$(LIBLLVM19) $(PY) -m pytest -q $(PYTEST_PAR) \
 		-p no:cacheprovider $(PORTABLE_TESTS)

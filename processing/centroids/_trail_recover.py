@@ -38,7 +38,7 @@ import pandas as pd
 from ._trail_fit import add_trail_models, fit_trails, unit_trail_box
 
 __all__ = ["FIT_SNR_SLACK_SIGMA", "MAX_SHIFT_FLOOR_PX", "MAX_SHIFT_SIGMAS", "RING_PX",
-           "found_model", "guided_trails", "trail_template_z"]
+           "found_model", "guided_trails", "model_variance", "trail_template_z"]
 
 #: the forced test's box reaches this far (px) beyond the trail's model box: the constant
 #: background it profiles out is measured mostly there, so the test keeps most of the
@@ -82,6 +82,34 @@ def found_model(shape, camera, blur, detections: pd.DataFrame) -> np.ndarray:
     return add_trail_models(out, camera, blur, detections["x_px"].to_numpy(float),
                             detections["y_px"].to_numpy(float),
                             detections["flux"].to_numpy(float))
+
+
+def model_variance(background, model, gain_e_per_dn=None, prnu_frac=0.0) -> np.ndarray:
+    """Pixel variances (DN^2) of a frame holding the stars' light ``model`` (DN): the
+    background mesh's ``rms``^2 plus their shot noise ``model / gain`` and gain
+    non-uniformity ``(prnu model)^2`` (the fit's noise model, _trail_fit's notes).
+
+    Parameters
+    ----------
+    background : Background
+        The mesh (its ``rms``).
+    model : ndarray (H, W)
+        The stars' light (DN).
+    gain_e_per_dn : float, optional
+        Conversion gain; None: no shot-noise term.
+    prnu_frac : float
+        rms gain non-uniformity; 0: none.
+
+    Returns
+    -------
+    ndarray, float64 (H, W)
+    """
+    var = np.asarray(background.rms, np.float64) ** 2
+    if gain_e_per_dn:
+        var = var + np.maximum(model, 0.0) / float(gain_e_per_dn)
+    if prnu_frac:
+        var = var + (float(prnu_frac) * model) ** 2
+    return var
 
 
 def trail_template_z(image, var, camera, blur, x_px, y_px) -> tuple[np.ndarray, np.ndarray]:
@@ -173,11 +201,7 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
 
     img = np.asarray(image, np.float64)
     model = found_model(img.shape, camera, blur, detections)
-    var = np.asarray(background.rms, np.float64) ** 2
-    if gain_e_per_dn:
-        var = var + model / float(gain_e_per_dn)
-    if prnu_frac:
-        var = var + (float(prnu_frac) * model) ** 2
+    var = model_variance(background, model, gain_e_per_dn, prnu_frac)
     if saturated is not None and np.any(saturated):
         var = np.where(np.asarray(saturated, bool), np.inf, var)
     resid = img - model
@@ -209,11 +233,7 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
             joint.append(int(k))
     rest = det.drop(index=joint)
     model2 = found_model(img.shape, camera, blur, rest)
-    var2 = np.asarray(background.rms, np.float64) ** 2
-    if gain_e_per_dn:
-        var2 = var2 + model2 / float(gain_e_per_dn)
-    if prnu_frac:
-        var2 = var2 + (float(prnu_frac) * model2) ** 2
+    var2 = model_variance(background, model2, gain_e_per_dn, prnu_frac)
     bkg = Background(level=background.level, rms=np.sqrt(np.minimum(var2, 1e12)).astype(
         np.float32), global_rms=background.global_rms)
     jd = det.iloc[joint]

@@ -206,7 +206,7 @@ def _neighbour_refit(image, cam, blur, det, rec, nx, ny, nflux, state):
     residual trails searched as in the first fit); their positions move, their covariances
     (the first fit's, rate marginalised) are kept."""
     from ..centroids._trail_fit import fit_trails
-    from ..centroids._trail_recover import found_model, trail_template_z
+    from ..centroids._trail_recover import found_model, model_variance, trail_template_z
     from ..detection._quickdetect import Background
 
     shape = np.shape(image)
@@ -215,7 +215,7 @@ def _neighbour_refit(image, cam, blur, det, rec, nx, ny, nflux, state):
     if len(rec):
         light += found_model(shape, cam, blur, rec)
     bkg = state["background"]
-    var = np.asarray(bkg.rms, np.float64) ** 2
+    var = model_variance(bkg, light)
     zc, _ = trail_template_z(light, var, cam, blur, det["x_px"].to_numpy(float),
                              det["y_px"].to_numpy(float))
     pick = np.nan_to_num(np.abs(zc), nan=0.0) >= NEIGHBOUR_REFIT_SIGMA
@@ -225,8 +225,7 @@ def _neighbour_refit(image, cam, blur, det, rec, nx, ny, nflux, state):
     # the reported trails not refitted stay in the model as fitted
     light += found_model(shape, cam, blur, det[~pick])
     gain = state["gain_e_per_dn"]
-    if gain:
-        var = var + np.maximum(light, 0.0) / float(gain)
+    var = model_variance(bkg, light, gain, state["prnu_frac"])
     sub = det.iloc[sel].reset_index(drop=True)
     start = pd.DataFrame({"x_mid_px": sub["x_px"], "y_mid_px": sub["y_px"],
                           "flux": sub["flux"], "snr": sub.get("fit_snr", sub["snr"]),
