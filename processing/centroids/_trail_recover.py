@@ -6,9 +6,10 @@ STATUS: usable
 
 A blind detector tests every position of the frame, so its threshold u is set by some 10^6
 trials; once the attitude is known, a catalogue star's trail is predicted to a fraction of a
-pixel (the attitude's error, ~0.01 px on the star1000), and testing it is one trial. For each
-predicted trail (its mid-exposure position, the rate's track through the camera: the model of
-:mod:`~starbench.processing.centroids._trail_fit`, unit flux ``g``) the statistic is the
+pixel (the attitude's error, 0.02 px or better on the star1000), and testing it is one
+trial. For each predicted trail (its mid-exposure position, the rate's track through the
+camera: the model of :mod:`~starbench.processing.centroids._trail_fit`, unit flux ``g``) the
+statistic is the
 likelihood-ratio test of a trail of unknown flux and unknown constant background on the
 frame less the fitted models of the stars already found (``m``):
 
@@ -51,7 +52,7 @@ FIT_SNR_SLACK_SIGMA = 1.0
 #: a recovered trail's fit may move from its predicted position by this many sigma of its
 #: fitted covariance (Mahalanobis) ...
 MAX_SHIFT_SIGMAS = 5.0
-#: ... plus this floor (px): the prediction's own error (the attitude's, ~0.01 px) is far
+#: ... plus this floor (px): the prediction's own error (the attitude's, <= 0.02 px) is far
 #: below; the floor keeps a well-measured bright trail from failing on a sub-pixel offset
 MAX_SHIFT_FLOOR_PX = 1.0
 

@@ -5,10 +5,11 @@ STATUS: usable
 
 A lost-in-space detector has to test every position of the frame, and its threshold u (the
 trail detector's: :data:`~starbench.processing.detection._trail_detect.FALSE_ALARMS_PER_FRAME`
-false alarms in ~10^6 positions) finds a star of noiseless SNR s with probability
+false alarms over the frame's ~10^6 pixels) finds a star of noiseless SNR s with probability
 Phi(s - u): half of those at s = u are lost. Once the frame is identified, the attitude and
-the trail fit's rate predict where each star of a deeper guide catalogue lies, to ~0.01 px on
-the star1000, and a star there is one test, not 10^6. This step
+the trail fit's rate predict where each star of a deeper guide catalogue lies, to 0.02 px or
+better on the star1000 (10 deg/s frames, against the truth), and a star there is one test,
+not 10^6. This step
 
 1. projects the guide catalogue's stars (ICRS directions, V magnitudes) with the
    identified attitude through the camera (its distortion included) to their mid-exposure
@@ -36,9 +37,10 @@ the star1000, and a star there is one test, not 10^6. This step
    or a sensor defect: the sky holds no star there that the sensor could see. A brighter
    unexplained source (a planet, a satellite) is kept.
 
-The guided threshold on the star1000 (~100-300 tests a frame at r = 0.05) is u_g ~ 3.5-3.9
-against the blind u ~ 5.0-5.5. Rolling-shutter frames (each star's own window) and mirrored
-solutions are returned unchanged (``info['recover']`` says why).
+On the star1000 (40-800 tests a frame at r = 0.05, the frame's rate and sky) the guided
+threshold is u_g = 3.0-3.9 against the blind u of 4.7-5.3. Rolling-shutter frames (each
+star's own window) and mirrored solutions are returned unchanged (``info['recover']`` says
+why).
 """
 
 from __future__ import annotations
