@@ -241,10 +241,8 @@ def test_neighbour_light_taken_out_before_the_refit():
     """A bright trail (SNR ~ 100) with a catalogue neighbour 2.5 px across it far below any
     threshold (SNR ~ 3, unreported): on the noiseless frame the blind fit is pulled across
     towards the neighbour; refitted with the neighbour's light at its true flux taken out
-    (step 6 of _guide.py) the pull is gone, and with the flux 1.5 x off (a zero point's
-    colour error) at least halved."""
-    from starbench.processing.identification._guide import _neighbour_refit
-
+    (``guided_trails``' neighbours, no candidate) the pull is gone, and with the flux 1.5 x
+    off (a zero point's colour error) at least halved."""
     cam = _camera()
     shape = (cam.height_px, cam.width_px)
     blur = _blur(cam)
@@ -257,18 +255,17 @@ def test_neighbour_light_taken_out_before_the_refit():
     det0 = pd.DataFrame({"x_mid_px": [star[0]], "y_mid_px": [star[1]], "flux": [f_star],
                          "snr": [100.0], "trail_length_px": [127.0]})
     fit = fit_trails(img, cam, blur, det0, background=bkg).detections
-    state = {"background": bkg, "gain_e_per_dn": None, "prnu_frac": 0.0,
-             "threshold_sigma": 5.0, "saturated": None}
     # across the trail (the trail runs along y at rotation about x): the x offset
     pull = float(fit["x_px"][0] - star[0])
-    assert abs(pull) > 0.01, pull
-    out, n = _neighbour_refit(img, cam, blur, fit, pd.DataFrame(), np.array([nb[0]]),
-                              np.array([nb[1]]), np.array([f_nb]), state)
-    assert n == 1 and bool(out["neighbour_refit"][0])
-    assert abs(float(out["x_px"][0] - star[0])) < 0.05 * abs(pull)
-    off, _ = _neighbour_refit(img, cam, blur, fit, pd.DataFrame(), np.array([nb[0]]),
-                              np.array([nb[1]]), np.array([1.5 * f_nb]), state)
-    assert abs(float(off["x_px"][0] - star[0])) < 0.5 * abs(pull)
+    assert abs(pull) > 0.01
+    none = pd.DataFrame({"x_mid_px": [], "y_mid_px": []})
+    for scale, share in ((1.0, 0.05), (1.5, 0.5)):
+        rec, _, joint = guided_trails(img, cam, blur, fit, none, background=bkg,
+                                      threshold_sigma=3.0, neighbours=pd.DataFrame(
+                                          {"x_px": [nb[0]], "y_px": [nb[1]],
+                                           "flux": [scale * f_nb]}))
+        assert len(rec) == 0 and list(joint.index) == [0]
+        assert abs(float(joint["x_px"][0] - star[0])) < share * abs(pull)
 
 
 #: the fit's model against the bound's 400-sample erf model, relative to the trail's peak:

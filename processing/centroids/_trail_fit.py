@@ -1767,7 +1767,8 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         screening or the residual search (module notes, "Saturation"); None: none.
     width_test : bool
         Drop the detections (and residual trails) sharper than the optical PSF (module
-        notes, "PSF width test"; ``psf_width_z`` below -:data:`PSF_WIDTH_REJECT_SIGMA`).
+        notes, "PSF width test"; ``psf_width_z`` below -:data:`PSF_WIDTH_REJECT_SIGMA`);
+        False: no test, the ``psf_width_*`` columns NaN.
 
     Returns
     -------
@@ -1937,7 +1938,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                                  else (np.zeros(0), np.zeros(0), np.zeros((0, 2, 5))))
     wz = np.full(len(stars), np.nan)
     wds = np.full(len(stars), np.nan)
-    for grp in objs:  # the PSF width test on the final fit (module notes)
+    for grp in objs if width_test else ():  # the PSF width test on the final fit (notes)
         wz[grp.idx], wds[grp.idx] = _width_scores(grp, stars, blur, psf, gain)
     cols["psf_width_z"], cols["psf_width_dsigma"] = wz, wds
     for grp, (a_inv, b, _) in zip(objs, blocks, strict=True):

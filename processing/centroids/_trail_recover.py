@@ -21,12 +21,15 @@ their model. Subtracting the weighted mean of ``g`` profiles the background out,
 N(0, 1) exactly where no star is (Gaussian pixels of known variance), and ~ N(s, 1) on a
 star whose noiseless matched-filter SNR (with the background free) is s. Trails with ``z``
 at or above the threshold are then fitted
-(:func:`~starbench.processing.centroids._trail_fit.fit_trails`, the rate held) together with
-the found stars whose trails overlap theirs, on the frame less the other found stars'
-models, from the
-predicted position; a fit that fails, moves farther than :data:`MAX_SHIFT_SIGMAS` of its
-own covariance (plus :data:`MAX_SHIFT_FLOOR_PX`) from the prediction, or whose F / sigma
-falls more than :data:`FIT_SNR_SLACK_SIGMA` below the threshold is not reported.
+(:func:`~starbench.processing.centroids._trail_fit.fit_trails`, the rate held) on the frame
+less the other found stars' models, from the predicted position. The found trails that
+overlap a recovered one are fitted with it, and so are those whose matched filter sees
+:data:`NEIGHBOUR_REFIT_SIGMA` or more of the light of neighbours known but not fitted (a
+catalogue's stars below any threshold, at their predicted flux), which is then taken out of
+the frame: the undetected neighbours that pull a blind fit across its trail. A recovered fit
+that fails, moves farther than :data:`MAX_SHIFT_SIGMAS` of its own covariance (plus
+:data:`MAX_SHIFT_FLOOR_PX`) from the prediction, or whose F / sigma falls more than
+:data:`FIT_SNR_SLACK_SIGMA` below the threshold is not reported.
 """
 
 from __future__ import annotations
@@ -38,13 +41,17 @@ import pandas as pd
 
 from ._trail_fit import add_trail_models, fit_trails, unit_trail_box
 
-__all__ = ["FIT_SNR_SLACK_SIGMA", "MAX_SHIFT_FLOOR_PX", "MAX_SHIFT_SIGMAS", "RING_PX",
+__all__ = ["FIT_SNR_SLACK_SIGMA", "MAX_SHIFT_FLOOR_PX", "MAX_SHIFT_SIGMAS",
+           "NEIGHBOUR_REFIT_SIGMA", "RING_PX",
            "found_model", "guided_trails", "model_variance", "trail_template_z"]
 
 #: the forced test's box reaches this far (px) beyond the trail's model box: the constant
 #: background it profiles out is measured mostly there, so the test keeps most of the
 #: star's SNR (a 127 px trail at sigma 1 px: ~0.97 of it, against 0.84 in the model box alone)
 RING_PX = 16.0
+#: a found trail is refitted when its matched filter sees the neighbours' light at this
+#: many sigma (|z| of that light alone)
+NEIGHBOUR_REFIT_SIGMA = 0.1
 #: a recovered trail's fitted F / sigma may fall this far below the test's threshold (the
 #: free fit's statistic and the forced one differ by the position's freedom and the
 #: background's, ~1 sigma)
@@ -155,10 +162,17 @@ def trail_template_z(image, var, camera, blur, x_px, y_px) -> tuple[np.ndarray, 
     return z, flux
 
 
+def _overlaps(boxes, b) -> bool:
+    return bool(np.any((boxes[:, 0] <= b[1]) & (b[0] <= boxes[:, 1])
+                       & (boxes[:, 2] <= b[3]) & (b[2] <= boxes[:, 3])))
+
+
 def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.DataFrame,
                   *, background, threshold_sigma: float, gain_e_per_dn: float | None = None,
-                  prnu_frac: float = 0.0, saturated=None):
-    """Test each candidate trail at its predicted position and fit those at the threshold
+                  prnu_frac: float = 0.0, saturated=None, neighbours=None,
+                  refit_sigma: float = NEIGHBOUR_REFIT_SIGMA):
+    """Test each candidate trail at its predicted position, and fit those at the threshold
+    together with the found trails that overlap them or that the neighbours' light reaches
     (module notes).
 
     Parameters
@@ -169,11 +183,12 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     blur : MotionBlur
         The rate (the trail fit's refined one) and exposure.
     detections : pandas.DataFrame
-        The stars found (``x_px``, ``y_px`` mid-exposure, ``flux``): their models are taken
-        out first.
+        The stars found (``x_px``, ``y_px`` mid-exposure, ``flux``, ``trail_length_px``,
+        ``fit_snr`` or ``snr``): their models are taken out first.
     candidates : pandas.DataFrame
-        ``x_mid_px``, ``y_mid_px``: predicted mid-exposure positions; every other column is
-        carried to the rows reported.
+        ``x_mid_px``, ``y_mid_px``: predicted mid-exposure positions, and optionally
+        ``predicted_flux`` (DN: those below the threshold then join the neighbours); every
+        other column is carried to the rows reported (may be empty).
     background : Background
         The frame's background mesh (its ``rms``: the pixel noise; hot pixels at a huge rms).
     threshold_sigma : float
@@ -184,6 +199,12 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
         rms gain non-uniformity left in the frame.
     saturated : ndarray of bool (H, W), optional
         Clipped pixels: no weight.
+    neighbours : pandas.DataFrame, optional
+        Stars neither found nor candidates whose light is known (``x_px``, ``y_px``,
+        ``flux``: a catalogue's predictions): taken out of the frame for the fit, and a found
+        trail whose matched filter sees ``refit_sigma`` or more of it is refitted.
+    refit_sigma : float
+        That share (sigma, the light's own matched-filter statistic).
 
     Returns
     -------
@@ -194,47 +215,61 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     z : ndarray (n_candidates,)
         Each candidate's statistic (sigma).
     joint : pandas.DataFrame
-        The refitted rows of the found stars whose trails overlap a reported one (fitted
-        together with it), indexed by their row in ``detections``: the fit's columns at the
-        held rate.
+        The refitted rows of the found stars (those whose trails overlap a recovered one or
+        that the neighbours' light reaches), indexed by their row in ``detections``: the
+        fit's columns at the held rate.
     """
     from ..detection._quickdetect import Background
 
     img = np.asarray(image, np.float64)
-    model = found_model(img.shape, camera, blur, detections)
+    det = detections.reset_index(drop=True)
+    model = found_model(img.shape, camera, blur, det)
     var = model_variance(background, model, gain_e_per_dn, prnu_frac)
     if saturated is not None and np.any(saturated):
         var = np.where(np.asarray(saturated, bool), np.inf, var)
-    resid = img - model
     cand = candidates.reset_index(drop=True)
-    z, flux = trail_template_z(resid, var, camera, blur, cand["x_mid_px"].to_numpy(float),
-                               cand["y_mid_px"].to_numpy(float))
+    if len(cand):
+        z, flux = trail_template_z(img - model, var, camera, blur,
+                                   cand["x_mid_px"].to_numpy(float),
+                                   cand["y_mid_px"].to_numpy(float))
+    else:
+        z, flux = np.zeros(0), np.zeros(0)
     keep = np.flatnonzero(np.nan_to_num(z, nan=-np.inf) >= float(threshold_sigma))
-    if keep.size == 0:
-        return pd.DataFrame(), z, pd.DataFrame()
     acc = cand.iloc[keep].reset_index(drop=True)
     acc["x_pred_px"], acc["y_pred_px"] = acc["x_mid_px"], acc["y_mid_px"]
     acc["flux"] = np.maximum(flux[keep], 1e-3)
     acc["snr"] = z[keep]
     acc["trail_length_px"] = np.nan
-    # the found stars whose trails overlap an accepted one are fitted with it (a blind fit of
-    # two trails on one line, 7 px apart along and 1 px across, took both stars' light);
-    # the others' models stay subtracted
-    det = detections.reset_index(drop=True)
+    light = np.zeros(img.shape)
+    if neighbours is not None and len(neighbours):
+        light = found_model(img.shape, camera, blur, neighbours)
+    if "predicted_flux" in cand and len(cand) > keep.size:
+        # the candidates below the threshold are neighbours too, at their predicted flux
+        rest = cand.drop(index=keep)
+        light += found_model(img.shape, camera, blur, pd.DataFrame({
+            "x_px": rest["x_mid_px"], "y_px": rest["y_mid_px"],
+            "flux": rest["predicted_flux"]}))
+    # the found stars refitted: those whose trails overlap an accepted one (a blind fit of
+    # two trails on one line, 7 px apart along and 1 px across, took both stars' light),
+    # and those the neighbours' light reaches; the others' models stay subtracted
     xy = det[["x_px", "y_px"]].to_numpy(float)
     fd = det["flux"].to_numpy(float)
     live = np.flatnonzero(np.all(np.isfinite(xy), axis=1) & np.isfinite(fd) & (fd > 0))
-    boxes_acc = np.array([unit_trail_box(camera, blur, x, y, img.shape)[0] for x, y in
-                          acc[["x_mid_px", "y_mid_px"]].to_numpy(float)])
-    joint = []
-    for k in live:
-        b = unit_trail_box(camera, blur, xy[k, 0], xy[k, 1], img.shape)[0]
-        if np.any((boxes_acc[:, 0] <= b[1]) & (b[0] <= boxes_acc[:, 1])
-                  & (boxes_acc[:, 2] <= b[3]) & (b[2] <= boxes_acc[:, 3])):
-            joint.append(int(k))
-    rest = det.drop(index=joint)
-    model2 = found_model(img.shape, camera, blur, rest)
-    var2 = model_variance(background, model2, gain_e_per_dn, prnu_frac)
+    refit = np.zeros(len(det), bool)
+    if len(acc):
+        boxes_acc = np.array([unit_trail_box(camera, blur, x, y, img.shape)[0] for x, y in
+                              acc[["x_mid_px", "y_mid_px"]].to_numpy(float)])
+        for k in live:
+            refit[k] = _overlaps(boxes_acc, unit_trail_box(camera, blur, xy[k, 0], xy[k, 1],
+                                                           img.shape)[0])
+    if light.any() and live.size:
+        zl, _ = trail_template_z(light, var, camera, blur, xy[live, 0], xy[live, 1])
+        refit[live] |= np.nan_to_num(np.abs(zl), nan=0.0) >= float(refit_sigma)
+    joint = np.flatnonzero(refit)
+    if keep.size == 0 and joint.size == 0:
+        return pd.DataFrame(), z, pd.DataFrame()
+    light += found_model(img.shape, camera, blur, det.drop(index=joint))
+    var2 = model_variance(background, light, gain_e_per_dn, prnu_frac)
     bkg = Background(level=background.level, rms=np.sqrt(np.minimum(var2, 1e12)).astype(
         np.float32), global_rms=background.global_rms)
     jd = det.iloc[joint]
@@ -244,22 +279,23 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
         "flux": jd["flux"].to_numpy(float), "snr": fs0.to_numpy(float),
         "trail_length_px": jd["trail_length_px"].to_numpy(float)}), acc], ignore_index=True)
     # the other stars' shot noise is in var2: the fit adds only its own stars'
-    tf = fit_trails(img - model2, camera, blur, start, background=bkg, omega_sigma_rad_s=0.0,
+    tf = fit_trails(img - light, camera, blur, start, background=bkg, omega_sigma_rad_s=0.0,
                     gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, refine_rate=False,
                     prune_snr=None, residual_snr=None, saturated=saturated, width_test=False)
-    nj = len(joint)
+    nj = joint.size
     upd = tf.detections.iloc[:nj].copy()
-    upd.index = np.asarray(joint, int)
-    tf.detections = tf.detections.iloc[nj:].reset_index(drop=True)
-    out = tf.detections
+    upd.index = joint
+    out = tf.detections.iloc[nj:].reset_index(drop=True)
+    if len(out) == 0:
+        return pd.DataFrame(), z, upd
     out["guided_z"] = z[keep]
     out["guided_flux"] = flux[keep]
     dx = out["x_px"].to_numpy(float) - out["x_pred_px"].to_numpy(float)
     dy = out["y_px"].to_numpy(float) - out["y_pred_px"].to_numpy(float)
     cxx, cxy, cyy = (out[c].to_numpy(float) for c in ("cov_xx", "cov_xy", "cov_yy"))
-    det = cxx * cyy - cxy * cxy
+    dt = cxx * cyy - cxy * cxy
     with np.errstate(divide="ignore", invalid="ignore"):
-        m2 = (cyy * dx * dx - 2 * cxy * dx * dy + cxx * dy * dy) / det
+        m2 = (cyy * dx * dx - 2 * cxy * dx * dy + cxx * dy * dy) / dt
     near = np.hypot(dx, dy) <= MAX_SHIFT_FLOOR_PX
     # the free fit must bear the test out (its F / sigma within FIT_SNR_SLACK_SIGMA of the
     # threshold): one that left for other light, or found none, is not this star

@@ -24,18 +24,21 @@ not 10^6. This step
    :func:`~starbench.processing.centroids._trail_recover.guided_trails` at the threshold
    that :data:`GUIDE_FALSE_ALARMS_PER_FRAME` implies over that many tests:
    ``u_g = Phi^-1(1 - r / n)`` (one-sided: each statistic is N(0, 1) without a star);
-4. fits those at ``u_g``, each together with the reported trails that overlap it (those
-   take the joint fit's position and flux), and reports them (``recovered`` True,
-   ``tyc_id``, ``v_mag``);
-5. with a guide catalogue complete to ``guide_depth_mag``, drops a reported trail that no
+4. with a guide catalogue complete to ``guide_depth_mag``, drops a reported trail that no
    guide star explains (none within :data:`EXPLAIN_PX` across its track and half its
-   length along it) when its fitted F / sigma is
-   below ``u +`` :data:`CONFIRM_MARGIN_SIGMA`, provided no star fainter than the catalogue
-   could reach the detector's threshold on this frame (the predicted SNR at
-   ``guide_depth_mag`` on the frame's shortest trail at least :data:`DEPTH_MARGIN_SIGMA`
-   below u). Such a trail is noise
-   or a sensor defect: the sky holds no star there that the sensor could see. A brighter
-   unexplained source (a planet, a satellite) is kept.
+   length along it) when its fitted F / sigma is below ``u +``
+   :data:`CONFIRM_MARGIN_SIGMA`, provided no star fainter than the catalogue could reach the
+   detector's threshold on this frame (the predicted SNR at ``guide_depth_mag`` on the
+   frame's shortest trail at least :data:`DEPTH_MARGIN_SIGMA` below u). Such a trail is
+   noise or a sensor defect: the sky holds no star there that the sensor could see. A
+   brighter unexplained source (a planet, a satellite) is kept;
+5. fits the candidates at ``u_g`` and reports them (``recovered`` True, ``tyc_id``,
+   ``v_mag``), together with the reported trails that overlap them and those whose matched
+   filter sees the light of the unreported catalogue stars (predicted at the zero point's
+   flux, from :data:`NEIGHBOUR_MIN_SNR`) at
+   :data:`~starbench.processing.centroids._trail_recover.NEIGHBOUR_REFIT_SIGMA` or more,
+   that light taken out of the frame; those reported trails take the joint fit's position
+   and flux (module :mod:`~starbench.processing.centroids._trail_recover`).
 
 On the star1000 (40-800 tests a frame at r = 0.05, the frame's rate and sky) the guided
 threshold is u_g = 3.0-3.9 against the blind u of 4.7-5.3. Rolling-shutter frames (each
@@ -73,15 +76,10 @@ CONFIRM_MARGIN_SIGMA = 3.0
 #: the guide catalogue confirms (step 5) only when a static star at its depth would reach at
 #: most u - this on the frame
 DEPTH_MARGIN_SIGMA = 2.0
-#: a reported trail is refitted (step 6) when its template sees the unreported catalogue
-#: stars' and the recovered stars' light at this many sigma (|z| of that light alone)
-NEIGHBOUR_REFIT_SIGMA = 0.1
 #: the unreported catalogue stars predicted below this SNR are left out of that light (a
 #: neighbour's pull on a trail scales with its flux; the catalogue holds ~10^3 fainter stars
 #: a frame, each a model to draw)
 NEIGHBOUR_MIN_SNR = 0.3
-#: ... and its refitted position is kept when it moved less than this (px)
-NEIGHBOUR_MAX_MOVE_PX = 2.0
 #: a reported trail is explained by a guide star within this across its track (px) and
 #: within max(this, half its trail) along it
 EXPLAIN_PX = 3.0
@@ -182,9 +180,10 @@ def _assigned(gx, gy, d, half, vmag, qx, qy) -> np.ndarray:
 
 
 def _apply_joint(det, upd, state):
-    """(det, n): the found stars refitted with an overlapping recovered one take that fit's
-    position and flux; its covariance too when the rate was known (with a gyro's rate the
-    first fit's, which marginalised the rate, is kept)."""
+    """(det, n): the reported trails refitted (with an overlapping recovered one, or with
+    the unreported neighbours' light taken out) take that fit's position and flux; its
+    covariance too when the rate was known (with a gyro's rate the first fit's, which
+    marginalised the rate, is kept)."""
     if len(upd) == 0:
         return det, 0
     upd = upd[upd["fit_ok"].to_numpy(bool)]
@@ -197,67 +196,9 @@ def _apply_joint(det, upd, state):
                  "cov_start_yy", "sigma_px", "fit_snr"]
     for c in cols:
         if c in det and c in upd:
-            det.loc[rows, c] = upd[c].to_numpy(float)
-    return det, int(rows.size)
-
-
-def _neighbour_refit(image, cam, blur, det, rec, nx, ny, nflux, state):
-    """(det, n): the reported trails whose template sees the unreported catalogue stars'
-    predicted light (``nflux`` at ``nx, ny``) and the recovered stars' fitted light at
-    :data:`NEIGHBOUR_REFIT_SIGMA` or more refitted on the frame less that light (rate held,
-    residual trails searched as in the first fit); their positions move, their covariances
-    (the first fit's, rate marginalised) are kept."""
-    from ..centroids._trail_fit import fit_trails
-    from ..centroids._trail_recover import found_model, model_variance, trail_template_z
-    from ..detection._quickdetect import Background
-
-    shape = np.shape(image)
-    light = found_model(shape, cam, blur, pd.DataFrame({"x_px": nx, "y_px": ny,
-                                                         "flux": nflux}))
-    if len(rec):
-        light += found_model(shape, cam, blur, rec)
-    bkg = state["background"]
-    var = model_variance(bkg, light)
-    zc, _ = trail_template_z(light, var, cam, blur, det["x_px"].to_numpy(float),
-                             det["y_px"].to_numpy(float))
-    pick = np.nan_to_num(np.abs(zc), nan=0.0) >= NEIGHBOUR_REFIT_SIGMA
-    sel = np.flatnonzero(pick)
-    if sel.size == 0:
-        return det, 0
-    # the reported trails not refitted stay in the model as fitted
-    light += found_model(shape, cam, blur, det[~pick])
-    gain = state["gain_e_per_dn"]
-    var = model_variance(bkg, light, gain, state["prnu_frac"])
-    sub = det.iloc[sel].reset_index(drop=True)
-    start = pd.DataFrame({"x_mid_px": sub["x_px"], "y_mid_px": sub["y_px"],
-                          "flux": sub["flux"], "snr": sub.get("fit_snr", sub["snr"]),
-                          "trail_length_px": sub["trail_length_px"]})
-    b2 = Background(level=bkg.level, rms=np.sqrt(np.minimum(var, 1e12)).astype(np.float32),
-                    global_rms=bkg.global_rms)
-    tf = fit_trails(np.asarray(image, np.float64) - light, cam, blur, start, background=b2,
-                    omega_sigma_rad_s=0.0, gain_e_per_dn=gain,
-                    prnu_frac=state["prnu_frac"], refine_rate=False, prune_snr=None,
-                    residual_snr=state["threshold_sigma"], saturated=state["saturated"],
-                    width_test=False)
-    new = tf.detections[~tf.detections["residual_trail"].to_numpy(bool)].reset_index(drop=True)
-    if len(new) != len(sub):
-        return det, 0
-    moved = np.hypot(new["x_px"].to_numpy(float) - sub["x_px"].to_numpy(float),
-                     new["y_px"].to_numpy(float) - sub["y_px"].to_numpy(float))
-    ok = new["fit_ok"].to_numpy(bool) & (moved <= NEIGHBOUR_MAX_MOVE_PX)
-    rows = sel[ok]
-    det = det.copy()
-    dxm = new["x_px"].to_numpy(float)[ok] - det["x_px"].to_numpy(float)[rows]
-    dym = new["y_px"].to_numpy(float)[ok] - det["y_px"].to_numpy(float)[rows]
-    for c in ("x_px", "x", "x_mid_px", "x_start_px"):
-        if c in det:
-            det.loc[rows, c] = det[c].to_numpy(float)[rows] + dxm
-    for c in ("y_px", "y", "y_mid_px", "y_start_px"):
-        if c in det:
-            det.loc[rows, c] = det[c].to_numpy(float)[rows] + dym
-    det.loc[rows, "flux"] = new["flux"].to_numpy(float)[ok]
-    det["neighbour_refit"] = False
-    det.loc[rows, "neighbour_refit"] = True
+            v = det[c].to_numpy(float).copy()
+            v[rows] = upd[c].to_numpy(float)
+            det[c] = v
     return det, int(rows.size)
 
 
@@ -294,16 +235,19 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     false_alarms_per_frame : float
         The guided tests' false-alarm budget (> 0, a frame).
     confirm : bool
-        Drop the unexplained faint trails (step 5) when the depth allows.
+        Drop the unexplained faint trails (step 4) when the depth allows.
+    refit_neighbours : bool
+        Take the unreported catalogue stars' light out and refit the reported trails it
+        reaches (step 5); False: only the trails overlapping a recovered one are refitted.
 
     Returns
     -------
     ProcessResult
         ``result`` with the recovered rows appended (``recovered`` True; the blind rows
         False) and the unexplained ones dropped; ``info['recover']``: the counts
-        (``n_candidates``, ``n_tested``, ``threshold_sigma``, ``n_recovered``,
-        ``n_unexplained_dropped``, ``zero_point_dn``, ``confirmed``) or why it did not run
-        (``skipped``).
+        (``n_candidates``, ``n_tested``, ``threshold_sigma``, ``n_recovered``, ``n_refit``,
+        ``n_unexplained_dropped``, ``zero_point_dn``, ``confirmed``, ``depth_snr``) or why
+        it did not run (``skipped``).
 
     Raises
     ------
@@ -389,27 +333,14 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     n_test = int(test.sum())
     u = float(state["threshold_sigma"])
     counts = {"n_candidates": int(len(g)), "n_tested": n_test, "zero_point_dn": zp,
-              "threshold_sigma": float("nan"), "n_recovered": 0, "n_joint_refit": 0,
+              "threshold_sigma": float("nan"), "n_recovered": 0, "n_refit": 0,
               "n_unexplained_dropped": 0, "confirmed": False}
-    rec = pd.DataFrame()
-    if n_test:
-        u_g = float(-ndtri(r / n_test))
-        counts["threshold_sigma"] = u_g
-        cand = pd.DataFrame({"x_mid_px": gx[test], "y_mid_px": gy[test],
-                             "tyc_id": g["tyc_id"].to_numpy()[test], "v_mag": vmag[test],
-                             "predicted_snr": s_pred[test]})
-        rec, _, upd = guided_trails(result.image, cam, blur, det, cand,
-                                    background=state["background"], threshold_sigma=u_g,
-                                    gain_e_per_dn=state["gain_e_per_dn"],
-                                    prnu_frac=state["prnu_frac"],
-                                    saturated=state["saturated"])
-        counts["n_recovered"] = int(len(rec))
-        det, counts["n_joint_refit"] = _apply_joint(det, upd, state)
-    # step 5: the faint trails no guide star explains
+    # step 4: the faint trails no guide star explains
     # the brightest a star at the depth can be on this frame: its shortest trail's
     best_norm = float(norm.max()) if len(norm) else 1.0 / (2.0 * math.sqrt(math.pi) * psf)
     depth_snr = (zp * 10.0 ** (-0.4 * float(guide_depth_mag)) * best_norm / rms
                  if guide_depth_mag is not None else np.inf)
+    counts["depth_snr"] = float(depth_snr)
     if confirm and depth_snr <= u - DEPTH_MARGIN_SIGMA and len(det):
         counts["confirmed"] = True
         explained = np.zeros(len(det), bool)
@@ -423,18 +354,27 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
         drop = fin & ~explained & (np.nan_to_num(fs, nan=-np.inf) < u + CONFIRM_MARGIN_SIGMA)
         counts["n_unexplained_dropped"] = int(drop.sum())
         det = det[~drop].reset_index(drop=True)
-    counts["depth_snr"] = float(depth_snr)
-    counts["n_neighbour_refit"] = 0
-    if refit_neighbours and len(det):
-        # step 6: the reported trails refitted with the catalogue's unreported stars' light
-        # (at the zero point's flux) and the recovered ones' fitted light taken out
-        left = ~found & ~merged & (s_pred >= NEIGHBOUR_MIN_SNR)
-        if len(rec):
-            near_rec = _found(gx, gy, rec)
-            left &= ~near_rec
-        det, n_refit = _neighbour_refit(result.image, cam, blur, det, rec, gx[left],
-                                        gy[left], zp * 10.0 ** (-0.4 * vmag[left]), state)
-        counts["n_neighbour_refit"] = n_refit
+    # step 5: the candidates at u_g fitted, with the reported trails they overlap and
+    # those the unreported catalogue stars' light (at the zero point's flux) reaches
+    flux_pred = zp * 10.0 ** (-0.4 * vmag)
+    u_g = float(-ndtri(r / n_test)) if n_test else np.inf
+    counts["threshold_sigma"] = u_g if n_test else float("nan")
+    cand = pd.DataFrame({"x_mid_px": gx[test], "y_mid_px": gy[test],
+                         "tyc_id": g["tyc_id"].to_numpy()[test], "v_mag": vmag[test],
+                         "predicted_snr": s_pred[test], "predicted_flux": flux_pred[test]})
+    nb = ~found & ~merged & ~test & (s_pred >= NEIGHBOUR_MIN_SNR)
+    if not refit_neighbours:  # no neighbours' light: the candidates' own left out too
+        nb[:] = False
+        cand = cand.drop(columns="predicted_flux")
+    rec = pd.DataFrame()
+    if len(det) and (n_test or nb.any()):
+        rec, _, upd = guided_trails(
+            result.image, cam, blur, det, cand, background=state["background"],
+            threshold_sigma=u_g, gain_e_per_dn=state["gain_e_per_dn"],
+            prnu_frac=state["prnu_frac"], saturated=state["saturated"],
+            neighbours=pd.DataFrame({"x_px": gx[nb], "y_px": gy[nb], "flux": flux_pred[nb]}))
+        counts["n_recovered"] = int(len(rec))
+        det, counts["n_refit"] = _apply_joint(det, upd, state)
     if len(rec):
         rec["recovered"] = True
         rec["group"] = -1
