@@ -40,7 +40,7 @@ not 10^6. This step
    that light taken out of the frame; those reported trails take the joint fit's position
    and flux (module :mod:`~starbench.processing.centroids._trail_recover`).
 
-On the star1000 (40-800 tests a frame at r = 0.05, the frame's rate and sky) the guided
+On the star1000 (40-930 tests a frame at r = 0.05, the frame's rate and sky) the guided
 threshold is u_g = 3.0-3.9 against the blind u of 4.7-5.3. Rolling-shutter frames (each
 star's own window) and mirrored solutions are returned unchanged (``info['recover']`` says
 why).
