@@ -1726,7 +1726,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                prnu_frac: float = 0.0,
                refine_rate: bool = True, prune_snr: float | None = None,
                residual_snr: float | None = None, saturated=None,
-               width_test: bool = True) -> TrailFit:
+               width_test: bool = True, width_scores: bool = True) -> TrailFit:
     """Maximum-likelihood trail fit of every detection, deblended, with the common rate
     (module notes).
 
@@ -1767,8 +1767,10 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         screening or the residual search (module notes, "Saturation"); None: none.
     width_test : bool
         Drop the detections (and residual trails) sharper than the optical PSF (module
-        notes, "PSF width test"; ``psf_width_z`` below -:data:`PSF_WIDTH_REJECT_SIGMA`);
-        False: no test, the ``psf_width_*`` columns NaN.
+        notes, "PSF width test"; ``psf_width_z`` below -:data:`PSF_WIDTH_REJECT_SIGMA`).
+    width_scores : bool
+        Compute the ``psf_width_*`` columns (True with ``width_test``); False: NaN, no
+        test.
 
     Returns
     -------
@@ -1784,6 +1786,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         "PSF width test").
     """
     psf = float(camera.psf_sigma_px)
+    width_scores = bool(width_scores or width_test)
     omega0 = np.asarray(blur.omega_rad_s, float)
     omega = omega0.copy()
     img = np.asarray(image)
@@ -1938,7 +1941,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                                  else (np.zeros(0), np.zeros(0), np.zeros((0, 2, 5))))
     wz = np.full(len(stars), np.nan)
     wds = np.full(len(stars), np.nan)
-    for grp in objs if width_test else ():  # the PSF width test on the final fit (notes)
+    for grp in objs if width_scores else ():  # the PSF width test on the final fit (notes)
         wz[grp.idx], wds[grp.idx] = _width_scores(grp, stars, blur, psf, gain)
     cols["psf_width_z"], cols["psf_width_dsigma"] = wz, wds
     for grp, (a_inv, b, _) in zip(objs, blocks, strict=True):

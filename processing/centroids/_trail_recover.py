@@ -281,7 +281,8 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     # the other stars' shot noise is in var2: the fit adds only its own stars'
     tf = fit_trails(img - light, camera, blur, start, background=bkg, omega_sigma_rad_s=0.0,
                     gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, refine_rate=False,
-                    prune_snr=None, residual_snr=None, saturated=saturated, width_test=False)
+                    prune_snr=None, residual_snr=None, saturated=saturated, width_test=False,
+                    width_scores=False)
     nj = joint.size
     upd = tf.detections.iloc[:nj].copy()
     upd.index = joint
