@@ -231,6 +231,10 @@ def test_recover_stars_checks_its_input(frame10x):
         recover_stars(dataclasses.replace(res, method="trail_matched"), sc.camera, idn, g)
     with pytest.raises(ValueError, match="false_alarms_per_frame must be finite and > 0"):
         recover_stars(res, sc.camera, idn, g, false_alarms_per_frame=0.0)
+    with pytest.raises(ValueError, match=r"guide must have the columns .* without \['v_mag'\]"):
+        recover_stars(res, sc.camera, idn, g.drop(columns="v_mag"))
+    with pytest.raises(ValueError, match="guide_depth_mag must be a finite V magnitude"):
+        recover_stars(res, sc.camera, idn, g, guide_depth_mag=float("nan"))
     none = dataclasses.replace(idn, status="no_match")
     out = recover_stars(res, sc.camera, none, g)
     assert out.info["recover"]["skipped"] == "not identified"

@@ -56,8 +56,11 @@ import pandas as pd
 from scipy.special import ndtri
 
 __all__ = ["CONFIRM_MARGIN_SIGMA", "DEPTH_MARGIN_SIGMA", "FOUND_RADIUS_PX", "FOUND_SIGMAS",
-           "GUIDE_FALSE_ALARMS_PER_FRAME", "MERGE_PX", "MIN_PREDICTED_SNR", "recover_stars"]
+           "GUIDE_COLUMNS", "GUIDE_FALSE_ALARMS_PER_FRAME", "MERGE_PX", "MIN_PREDICTED_SNR",
+           "recover_stars"]
 
+#: the columns :func:`recover_stars` reads of its guide catalogue
+GUIDE_COLUMNS = ("ra_deg", "dec_deg", "v_mag", "tyc_id")
 #: false alarms a frame the guided tests may add (their threshold, module notes)
 GUIDE_FALSE_ALARMS_PER_FRAME = 0.05
 #: candidates predicted (catalogue V, the frame's zero point) below this SNR are not tested:
@@ -252,7 +255,8 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     Raises
     ------
     ValueError
-        A method other than ``trail_fit``, or ``false_alarms_per_frame`` not > 0.
+        A method other than ``trail_fit``, ``false_alarms_per_frame`` not > 0, a guide
+        without :data:`GUIDE_COLUMNS`, or a non-finite ``guide_depth_mag``.
     """
     from ..centroids._trail_recover import guided_trails
 
@@ -262,6 +266,14 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     r = float(false_alarms_per_frame)
     if not (math.isfinite(r) and r > 0):
         msg = f"false_alarms_per_frame must be finite and > 0 (a frame), got {r!r}"
+        raise ValueError(msg)
+    missing = [c for c in GUIDE_COLUMNS if c not in guide]
+    if missing:
+        msg = (f"guide must have the columns {list(GUIDE_COLUMNS)} (ICRS degrees at the "
+               f"frame's epoch, V mag, Tycho id), got it without {missing}")
+        raise ValueError(msg)
+    if guide_depth_mag is not None and not math.isfinite(float(guide_depth_mag)):
+        msg = f"guide_depth_mag must be a finite V magnitude or None, got {guide_depth_mag!r}"
         raise ValueError(msg)
     det = result.detections.reset_index(drop=True).copy()
     det["recovered"] = False
