@@ -184,7 +184,7 @@ from scipy.special import ndtri
 from ._trail_crlb import WINDOW_SIGMAS
 
 __all__ = ["INIT_MARGIN_PX", "IRLS_PASSES", "RATE_STEPS", "TrailFit", "fit_trails",
-           "add_trail_models", "trail_track", "unit_trail_box"]
+           "add_trail_models", "trail_box", "trail_track", "unit_trail_box"]
 
 #: weighted least-squares passes, the pixel variances re-evaluated at each pass's estimate
 IRLS_PASSES = 2
@@ -671,6 +671,40 @@ def _samples(camera, blur, st: _Star, omega, psf_sigma_px):
     st.dx, st.dy = x[0] - st.x, y[0] - st.y
 
 
+def _star_box(camera, blur, x_px, y_px, shape, ring_px=0.0):
+    """(the star's state, its fit box grown by ``ring_px``, clipped to ``shape``)."""
+    psf = float(camera.psf_sigma_px)
+    st = _Star()
+    st.x, st.y, st.flux, st.ok = float(x_px), float(y_px), 1.0, True
+    _samples(camera, blur, st, np.asarray(blur.omega_rad_s, float), psf)
+    y0, y1, x0, x1 = _box(st, psf, shape, 0.0)
+    if ring_px > 0:
+        r = math.ceil(ring_px)
+        y0, y1 = max(y0 - r, 0), min(y1 + r, shape[0] - 1)
+        x0, x1 = max(x0 - r, 0), min(x1 + r, shape[1] - 1)
+    return st, (y0, y1, x0, x1)
+
+
+def trail_box(camera, blur, x_px: float, y_px: float, shape) -> tuple[int, int, int, int]:
+    """The fit's box of a star's trail (:func:`unit_trail_box`'s, without drawing it).
+
+    Parameters
+    ----------
+    camera : starbench.scenes.Camera
+    blur : MotionBlur
+    x_px, y_px : float
+        The star's mid-exposure position (px).
+    shape : tuple of int
+        The frame's (H, W).
+
+    Returns
+    -------
+    tuple of int
+        (y0, y1, x0, x1), inclusive.
+    """
+    return _star_box(camera, blur, x_px, y_px, shape)[1]
+
+
 def unit_trail_box(camera, blur, x_px: float, y_px: float, shape, ring_px: float = 0.0):
     """The unit-flux trail model of a star at (``x_px``, ``y_px``) (its mid-exposure
     position) on the fit's box around its track, the box grown by ``ring_px``.
@@ -697,16 +731,9 @@ def unit_trail_box(camera, blur, x_px: float, y_px: float, shape, ring_px: float
         The model (sums to the star's light in the box, 1 for a trail wholly inside).
     """
     psf = float(camera.psf_sigma_px)
-    st = _Star()
-    st.x, st.y, st.flux, st.ok = float(x_px), float(y_px), 1.0, True
-    _samples(camera, blur, st, np.asarray(blur.omega_rad_s, float), psf)
+    st, (y0, y1, x0, x1) = _star_box(camera, blur, x_px, y_px, shape, ring_px)
     gt, dt, u0, inv = _profile_table(psf)
     reach = WINDOW_SIGMAS * psf + 1.0
-    y0, y1, x0, x1 = _box(st, psf, shape, 0.0)
-    if ring_px > 0:
-        r = math.ceil(ring_px)
-        y0, y1 = max(y0 - r, 0), min(y1 + r, shape[0] - 1)
-        x0, x1 = max(x0 - r, 0), min(x1 + r, shape[1] - 1)
     h, w = y1 - y0 + 1, x1 - x0 + 1
     gate = (None if blur.line_time_s <= 0 else
             np.ascontiguousarray(_gate(blur, np.arange(y0, y1 + 1), st.times), np.float64))

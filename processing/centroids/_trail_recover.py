@@ -39,7 +39,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from ._trail_fit import add_trail_models, fit_trails, unit_trail_box
+from ._trail_fit import add_trail_models, fit_trails, trail_box, unit_trail_box
 
 __all__ = ["FIT_SNR_SLACK_SIGMA", "MAX_SHIFT_FLOOR_PX", "MAX_SHIFT_SIGMAS",
            "NEIGHBOUR_REFIT_SIGMA", "RING_PX",
@@ -257,11 +257,11 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     live = np.flatnonzero(np.all(np.isfinite(xy), axis=1) & np.isfinite(fd) & (fd > 0))
     refit = np.zeros(len(det), bool)
     if len(acc):
-        boxes_acc = np.array([unit_trail_box(camera, blur, x, y, img.shape)[0] for x, y in
+        boxes_acc = np.array([trail_box(camera, blur, x, y, img.shape) for x, y in
                               acc[["x_mid_px", "y_mid_px"]].to_numpy(float)])
         for k in live:
-            refit[k] = _overlaps(boxes_acc, unit_trail_box(camera, blur, xy[k, 0], xy[k, 1],
-                                                           img.shape)[0])
+            refit[k] = _overlaps(boxes_acc, trail_box(camera, blur, xy[k, 0], xy[k, 1],
+                                                      img.shape))
     if light.any() and live.size:
         zl, _ = trail_template_z(light, var, camera, blur, xy[live, 0], xy[live, 1])
         refit[live] |= np.nan_to_num(np.abs(zl), nan=0.0) >= float(refit_sigma)

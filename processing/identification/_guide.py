@@ -105,24 +105,30 @@ def _tracks(camera, blur, x, y):
     return xs[:, 0], ys[:, 0], xs[:, 1], ys[:, 1]
 
 
-def _gate_hits(px, py, d, half_len, qx, qy, across_px, along_px):
-    """For each point p (with its track direction d and half-length): whether any q lies
-    within ``across_px`` across and max(``along_px``, half-length) along."""
+def _on_track(px, py, d, half_len, qx, qy, across_px, along_px) -> list:
+    """For each point p (with its track's direction ``d`` and half-length): the indices of
+    the points q within ``across_px`` across its track and max(``along_px``, half-length)
+    along it."""
     from scipy.spatial import cKDTree
 
-    hit = np.zeros(len(px), bool)
     if len(qx) == 0 or len(px) == 0:
-        return hit
+        return [np.zeros(0, int) for _ in range(len(px))]
     tree = cKDTree(np.column_stack([qx, qy]))
     reach = np.hypot(np.maximum(along_px, half_len), across_px)
+    out = []
     for i, lst in enumerate(tree.query_ball_point(np.column_stack([px, py]), reach)):
-        if not lst:
-            continue
+        lst = np.asarray(sorted(lst), int)
         ex, ey = qx[lst] - px[i], qy[lst] - py[i]
         al = np.abs(ex * d[i, 0] + ey * d[i, 1])
         ac = np.abs(-ex * d[i, 1] + ey * d[i, 0])
-        hit[i] = bool(np.any((ac <= across_px) & (al <= max(along_px, half_len[i]))))
-    return hit
+        out.append(lst[(ac <= across_px) & (al <= max(along_px, half_len[i]))])
+    return out
+
+
+def _gate_hits(px, py, d, half_len, qx, qy, across_px, along_px):
+    """For each point p: whether any q lies on its track (:func:`_on_track`)."""
+    return np.array([k.size > 0 for k in _on_track(px, py, d, half_len, qx, qy, across_px,
+                                                    along_px)], bool)
 
 
 def _found(gx, gy, det: pd.DataFrame) -> np.ndarray:
@@ -160,25 +166,14 @@ def _assigned(gx, gy, d, half, vmag, qx, qy) -> np.ndarray:
     :data:`FOUND_RADIUS_PX` across it and half its length along) and it is the brightest
     guide star whose track holds that trail: the trail is its light, however far along (a
     blind fit of a trail the frame's edge cuts can sit tens of px along from its star)."""
-    from scipy.spatial import cKDTree
-
+    best = np.full(len(qx), -1)
+    for i, held in enumerate(_on_track(gx, gy, d, half, qx, qy, FOUND_RADIUS_PX,
+                                       FOUND_RADIUS_PX)):
+        for j in held:
+            if best[j] < 0 or vmag[i] < vmag[best[j]]:
+                best[j] = i
     out = np.zeros(len(gx), bool)
-    if len(qx) == 0 or len(gx) == 0:
-        return out
-    tree = cKDTree(np.column_stack([gx, gy]))
-    reach = float(np.max(np.hypot(np.maximum(half, FOUND_RADIUS_PX), FOUND_RADIUS_PX)))
-    for px, py, lst in zip(qx, qy, tree.query_ball_point(np.column_stack([qx, qy]), reach),
-                           strict=True):
-        best = -1
-        for i in lst:
-            ex, ey = px - gx[i], py - gy[i]
-            al = abs(ex * d[i, 0] + ey * d[i, 1])
-            ac = abs(-ex * d[i, 1] + ey * d[i, 0])
-            if ac <= FOUND_RADIUS_PX and al <= max(FOUND_RADIUS_PX, half[i]) and (
-                    best < 0 or vmag[i] < vmag[best]):
-                best = i
-        if best >= 0:
-            out[best] = True
+    out[best[best >= 0]] = True
     return out
 
 
