@@ -298,3 +298,60 @@ def test_batched_trail_models_match_the_bounds_model():
         (y0, y1, x0, x1), g = unit_trail_box(cam, _blur(cam), x, y, shape)
         one[y0:y1 + 1, x0:x1 + 1] += f * g
     assert np.max(np.abs(got - one)) < BATCH_RTOL * float(one.max())
+
+
+#: Gauss-Newton steps from 0.3 px off on a noiseless trail drawn with the bound's model land
+#: on its true position within this (px): the two models' difference (MODEL_RTOL of the peak
+#: at the trail's ends) moves the optimum by ~1e-3 px
+GN_TRUTH_ATOL_PX = 5e-3
+
+
+def test_gauss_newton_steps_reach_the_true_trail():
+    """``gauss_newton_trails`` from a start 0.3 px across and 0.2 px along a noiseless
+    trail (the bound's numpy model, flux and background 10 % and 2 DN off) converges to its
+    position, flux and background in three steps; a start at the truth stays there; a start
+    3 px off is refused (``gn_ok`` False, the input returned)."""
+    from starbench.processing.centroids._trail_fit import GN_MAX_STEP_PX, gauss_newton_trails
+
+    cam = _camera()
+    shape = (cam.height_px, cam.width_px)
+    blur = _blur(cam)
+    x, y, flux = 250.4, 256.7, 5000.0
+    img = LEVEL_DN + flux * _trail(cam, x, y, shape)
+    var = np.full(shape, SIGMA_DN ** 2)
+    rows = pd.DataFrame({"x_px": [x + 0.3, x, x + 3.0], "y_px": [y - 0.2, y, y],
+                         "flux": [1.1 * flux, flux, flux],
+                         "background": [LEVEL_DN + 2.0, LEVEL_DN, LEVEL_DN]})
+    out = [gauss_newton_trails(img, cam, blur, rows.iloc[[k]], variance=var, steps=3)
+           for k in range(3)]
+    for o in out[:2]:
+        assert bool(o["gn_ok"][0])
+        assert abs(float(o["x_px"][0]) - x) < GN_TRUTH_ATOL_PX
+        assert abs(float(o["y_px"][0]) - y) < GN_TRUTH_ATOL_PX
+        assert abs(float(o["flux"][0]) / flux - 1.0) < 1e-3
+        assert abs(float(o["background"][0]) - LEVEL_DN) < 1e-3
+    assert not bool(out[2]["gn_ok"][0]) and float(out[2]["gn_step_px"][0]) > GN_MAX_STEP_PX
+    assert float(out[2]["x_px"][0]) == x + 3.0
+
+
+def test_trail_boxes_hold_the_trails_light():
+    """Every pixel where a trail drawn with the bound's model holds 1e-6 of its peak lies in
+    ``trail_boxes``' box (at 10 deg/s about x and about z, the frame's edge clipping some)."""
+    from starbench.processing.centroids._trail_fit import trail_boxes
+
+    cam = _camera()
+    shape = (cam.height_px, cam.width_px)
+    pts = [(250.4, 256.7), (12.0, 30.5), (500.2, 480.9), (130.0, 400.0)]
+    for omega in (OMEGA, (0.0, 0.0, math.radians(10.0))):
+        blur = motion_blur_for(cam, Rate(omega), anchor="mid")
+        boxes = trail_boxes(cam, blur, [p[0] for p in pts], [p[1] for p in pts], shape)
+        for (x, y), (y0, y1, x0, x1) in zip(pts, boxes, strict=True):
+            n = 400
+            times = (np.arange(n) + 0.5) / n * T_S
+            xs, ys, jac = star_track(cam, x, y, 0.5 * T_S, np.asarray(omega), times)
+            rows, cols = trail_window(xs, ys, psf_sigma_px=1.0, shape=shape)
+            g = trail_model(xs, ys, psf_sigma_px=1.0, rows=rows, cols=cols,
+                            weights=np.full(n, 1.0 / n), jac=jac[:, :, :2]).g
+            r, c = np.nonzero(g > 1e-6 * g.max())
+            assert rows[r].min() >= y0 and rows[r].max() <= y1
+            assert cols[c].min() >= x0 and cols[c].max() <= x1

@@ -183,8 +183,10 @@ from scipy.special import ndtri
 
 from ._trail_crlb import WINDOW_SIGMAS
 
-__all__ = ["INIT_MARGIN_PX", "IRLS_PASSES", "RATE_STEPS", "TrailFit", "fit_trails",
-           "add_trail_models", "trail_box", "trail_track", "unit_trail_box"]
+__all__ = ["GN_MAX_STEP_PX", "INIT_MARGIN_LENGTH", "INIT_MARGIN_PX", "IRLS_PASSES",
+           "RATE_STEPS", "TrailFit", "add_trail_models", "fit_trails", "forced_trail_z",
+           "gauss_newton_trails",
+           "trail_box", "trail_boxes", "trail_track", "unit_trail_box"]
 
 #: weighted least-squares passes, the pixel variances re-evaluated at each pass's estimate
 IRLS_PASSES = 2
@@ -215,6 +217,11 @@ TIME_STEP_SIGMA = 1.0
 #: central-difference steps of the track Jacobian (px; rad/s)
 FD_STEP_PX = 1e-3
 FD_STEP_RAD_S = 1e-6
+#: instants of the exposure at which :func:`trail_boxes` reads a track's extent
+BOX_SAMPLES = 9
+#: :func:`gauss_newton_trails` reports a step longer than this (px) as not converged: the
+#: linearisation about the fitted position holds for a small change of the data only
+GN_MAX_STEP_PX = 0.5
 #: residual trails (undetected neighbours) added to one group at most
 MAX_RESIDUAL_TRAILS = 3
 #: a detection fitted alone is dropped when its flux over sigma falls this far below
@@ -770,11 +777,11 @@ def _add_tracks(out, xs, ys, wts, flux, reach, tab_g, tab_d, tab_u0, tab_inv):  
                     out[r, c0 + c] += b * gx[c]
 
 
-def add_trail_models(out, camera, blur, x_px, y_px, flux) -> np.ndarray:
-    """Add the trails of stars at mid-exposure (``x_px``, ``y_px``) of signal ``flux`` (DN)
-    to ``out`` in place: the fit's model (:func:`unit_trail_box`), drawn for all of them at
-    once on a global shutter (one batch of tracks, every star sampled as finely as the
-    longest needs).
+def add_trail_models(out, camera, blur, x_px, y_px, flux, scale: float = 1.0) -> np.ndarray:
+    """Add ``scale`` times the trails of stars at mid-exposure (``x_px``, ``y_px``) of
+    signal ``flux`` (DN) to ``out`` in place: the fit's model (:func:`unit_trail_box`),
+    drawn for all of them at once on a global shutter (one batch of tracks, every star
+    sampled as finely as the longest needs).
 
     Parameters
     ----------
@@ -787,6 +794,8 @@ def add_trail_models(out, camera, blur, x_px, y_px, flux) -> np.ndarray:
         star (:func:`unit_trail_box`).
     x_px, y_px, flux : array_like (k,)
         Positions (px) and signals (DN); non-finite or non-positive ones are left out.
+    scale : float
+        The factor (-1: the models taken out).
 
     Returns
     -------
@@ -797,7 +806,7 @@ def add_trail_models(out, camera, blur, x_px, y_px, flux) -> np.ndarray:
     y = np.asarray(y_px, float).ravel()
     f = np.asarray(flux, float).ravel()
     ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(f) & (f > 0)
-    x, y, f = x[ok], y[ok], f[ok]
+    x, y, f = x[ok], y[ok], f[ok] * float(scale)
     if x.size == 0:
         return out
     if blur.line_time_s > 0:
@@ -805,6 +814,18 @@ def add_trail_models(out, camera, blur, x_px, y_px, flux) -> np.ndarray:
             (y0, y1, x0, x1), g = unit_trail_box(camera, blur, xi, yi, out.shape)
             out[y0:y1 + 1, x0:x1 + 1] += fi * g
         return out
+    psf = float(camera.psf_sigma_px)
+    xs, ys = _batch_tracks(camera, blur, x, y)
+    n = xs.shape[1]
+    gt, dt, u0, inv = _profile_table(psf)
+    _add_tracks(out, xs, ys, np.full(n, 1.0 / n), np.ascontiguousarray(f),
+                WINDOW_SIGMAS * psf + 1.0, gt, dt, u0, inv)
+    return out
+
+
+def _batch_tracks(camera, blur, x, y):
+    """(xs, ys) (k, n): the global-shutter tracks of stars at mid-exposure (x, y), every
+    one sampled as finely as the longest needs (:data:`TIME_STEP_SIGMA`)."""
     psf = float(camera.psf_sigma_px)
     T = float(blur.exposure_s)
     omega = np.asarray(blur.omega_rad_s, float)
@@ -815,11 +836,184 @@ def add_trail_models(out, camera, blur, x_px, y_px, flux) -> np.ndarray:
     n = max(2, math.ceil(1.02 * lmax / (TIME_STEP_SIGMA * psf)))
     times = (np.arange(n) + 0.5) / n * T
     xs, ys = trail_track(camera, x, y, 0.5 * T, omega, times)
-    gt, dt, u0, inv = _profile_table(psf)
-    _add_tracks(out, np.ascontiguousarray(xs, np.float64), np.ascontiguousarray(ys, np.float64),
-                np.full(n, 1.0 / n), np.ascontiguousarray(f), WINDOW_SIGMAS * psf + 1.0, gt,
-                dt, u0, inv)
+    return np.ascontiguousarray(xs, np.float64), np.ascontiguousarray(ys, np.float64)
+
+
+def trail_boxes(camera, blur, x_px, y_px, shape, ring_px: float = 0.0) -> np.ndarray:
+    """The boxes of many stars' trails at once (a global shutter): each track's extent (at
+    :data:`BOX_SAMPLES` instants) grown by the fit's PSF reach, a px, and ``ring_px``,
+    clipped to the frame: :func:`trail_box`'s box, or a px or two larger.
+
+    Parameters
+    ----------
+    camera : starbench.scenes.Camera
+    blur : MotionBlur
+        A global shutter's.
+    x_px, y_px : array_like (n,)
+        Mid-exposure positions (px).
+    shape : tuple of int
+        The frame's (H, W).
+    ring_px : float
+        Extra px on every side.
+
+    Returns
+    -------
+    ndarray of int (n, 4)
+        (y0, y1, x0, x1) inclusive; a non-finite track's is (0, -1, 0, -1) (empty).
+
+    Raises
+    ------
+    ValueError
+        A rolling shutter.
+    """
+    if blur.line_time_s > 0:
+        msg = (f"trail_boxes draws global-shutter trails only, got line_time_s = "
+               f"{blur.line_time_s} s")
+        raise ValueError(msg)
+    x = np.asarray(x_px, float).ravel()
+    y = np.asarray(y_px, float).ravel()
+    out = np.tile(np.array([0, -1, 0, -1]), (x.size, 1))
+    if x.size == 0:
+        return out
+    # the track's extent from BOX_SAMPLES instants (an arc's sagitta between them is below
+    # 0.05 px on the star1000 up to 20 deg/s: a px of slack covers it)
+    T = float(blur.exposure_s)
+    xs, ys = trail_track(camera, x, y, 0.5 * T, np.asarray(blur.omega_rad_s, float),
+                         np.linspace(0.0, T, BOX_SAMPLES))
+    r = WINDOW_SIGMAS * float(camera.psf_sigma_px) + 2.0
+    ring = math.ceil(ring_px)
+    with np.errstate(invalid="ignore"):
+        lo_x, hi_x = xs.min(axis=1), xs.max(axis=1)
+        lo_y, hi_y = ys.min(axis=1), ys.max(axis=1)
+    fin = np.isfinite(lo_x) & np.isfinite(hi_x) & np.isfinite(lo_y) & np.isfinite(hi_y)
+    h, w = shape
+    out[fin, 0] = np.maximum(np.floor(lo_y[fin] - r) - ring, 0)
+    out[fin, 1] = np.minimum(np.ceil(hi_y[fin] + r) + ring, h - 1)
+    out[fin, 2] = np.maximum(np.floor(lo_x[fin] - r) - ring, 0)
+    out[fin, 3] = np.minimum(np.ceil(hi_x[fin] + r) + ring, w - 1)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _template_sums(img, var, xs, ys, wts, reach, ring, tab_g, tab_d, tab_u0, tab_inv,
+                   z, amp):  # pragma: no cover
+    """For each track k: the unit trail on its box (the track grown by ``reach`` and
+    ``ring`` px), and the matched filter of a trail of free amplitude and free constant
+    background on ``img`` with weights ``1 / var``: ``z[k]`` the statistic, ``amp[k]`` the
+    least-squares amplitude (:func:`forced_trail_z`); NaN where the box holds no weight."""
+    hh, ww = img.shape
+    m = int(math.ceil(reach))
+    gx = np.empty(2 * m + 2)
+    dx = np.empty(2 * m + 2)
+    gy = np.empty(2 * m + 2)
+    dy = np.empty(2 * m + 2)
+    for k in range(xs.shape[0]):
+        z[k] = np.nan
+        amp[k] = np.nan
+        xlo, xhi = xs[k].min(), xs[k].max()
+        ylo, yhi = ys[k].min(), ys[k].max()
+        if not (np.isfinite(xlo) and np.isfinite(xhi) and np.isfinite(ylo)
+                and np.isfinite(yhi)):
+            continue
+        y0 = max(int(math.floor(ylo - reach)) - ring, 0)
+        y1 = min(int(math.ceil(yhi + reach)) + ring, hh - 1)
+        x0 = max(int(math.floor(xlo - reach)) - ring, 0)
+        x1 = min(int(math.ceil(xhi + reach)) + ring, ww - 1)
+        if y1 < y0 or x1 < x0:
+            continue
+        h = y1 - y0 + 1
+        w = x1 - x0 + 1
+        g = np.zeros((h, w))
+        for t in range(xs.shape[1]):
+            x = xs[k, t] - x0
+            y = ys[k, t] - y0
+            c0, c1, r0, r1 = _sample_box(x, y, h, w, reach, m)
+            if c1 < c0 or r1 < r0:
+                continue
+            _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
+            _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
+            for r in range(r0, r1 + 1):
+                b = wts[t] * gy[r - r0]
+                for c in range(c1 - c0 + 1):
+                    g[r, c0 + c] += b * gx[c]
+        sw = 0.0
+        swg = 0.0
+        swgg = 0.0
+        swd = 0.0
+        swgd = 0.0
+        for r in range(h):
+            for c in range(w):
+                wv = 1.0 / var[y0 + r, x0 + c]
+                gv = g[r, c]
+                d = img[y0 + r, x0 + c]
+                sw += wv
+                swg += wv * gv
+                swgg += wv * gv * gv
+                swd += wv * d
+                swgd += wv * gv * d
+        if not sw > 0:
+            continue
+        den = swgg - swg * swg / sw  # sum w g'^2, g' = g - sum w g / sum w
+        if not den > 0:
+            continue
+        num = swgd - swg * swd / sw  # sum w g' d
+        z[k] = num / math.sqrt(den)
+        amp[k] = num / den
+
+
+def forced_trail_z(image, var, camera, blur, x_px, y_px, ring_px: float = 0.0):
+    """The matched filter of a trail of free flux and free constant background at each
+    given mid-exposure position, all at once (a global shutter): ``z = sum w g' d /
+    sqrt(sum w g'^2)``, ``g' = g - sum w g / sum w``, ``w = 1 / var``, over the trail's
+    box (its track grown by the fit's PSF reach and ``ring_px``), ``g`` the unit trail of
+    :func:`add_trail_models` (every star sampled as finely as the longest needs).
+
+    Parameters
+    ----------
+    image : ndarray (H, W)
+        The data (DN).
+    var : ndarray (H, W)
+        Pixel variances (DN^2; ``inf``: no weight).
+    camera : starbench.scenes.Camera
+    blur : MotionBlur
+        A global shutter's (``line_time_s`` 0).
+    x_px, y_px : array_like (n,)
+        Mid-exposure positions (px).
+    ring_px : float
+        Extra px on every side of each box.
+
+    Returns
+    -------
+    z : ndarray (n,)
+        The statistic (sigma; N(0, 1) where no trail is, Gaussian pixels of variance
+        ``var``); NaN where a box holds no weighted pixel.
+    flux : ndarray (n,)
+        The least-squares flux (DN).
+
+    Raises
+    ------
+    ValueError
+        A rolling shutter.
+    """
+    if blur.line_time_s > 0:
+        msg = (f"forced_trail_z draws global-shutter trails only, got line_time_s = "
+               f"{blur.line_time_s} s")
+        raise ValueError(msg)
+    x = np.asarray(x_px, float).ravel()
+    y = np.asarray(y_px, float).ravel()
+    z = np.full(x.size, np.nan)
+    amp = np.full(x.size, np.nan)
+    if x.size == 0:
+        return z, amp
+    psf = float(camera.psf_sigma_px)
+    xs, ys = _batch_tracks(camera, blur, x, y)
+    n = xs.shape[1]
+    gt, dt, u0, inv = _profile_table(psf)
+    _template_sums(np.ascontiguousarray(image, np.float64),
+                   np.ascontiguousarray(var, np.float64), xs, ys, np.full(n, 1.0 / n),
+                   WINDOW_SIGMAS * psf + 1.0, int(math.ceil(ring_px)), gt, dt, u0, inv, z,
+                   amp)
+    return z, amp
 
 
 def _box(st: _Star, psf_sigma_px, shape, margin_px=0.0):
@@ -1748,12 +1942,128 @@ def _start_jacobians(camera, sts, omega, with_rate: bool):
     return tx[:, 0], ty[:, 0], j
 
 
+def gauss_newton_trails(image, camera, blur, detections: pd.DataFrame, *, variance,
+                        gain_e_per_dn: float | None = None, prnu_frac: float = 0.0,
+                        steps: int = 1) -> pd.DataFrame:
+    """Gauss-Newton steps of fitted trails' (x, y, F, B) on a changed frame, the rate held:
+    the update of a converged :func:`fit_trails` solution to a small change of its data
+    (another star's light taken out), at the cost of one Jacobian a step instead of a fit.
+
+    The trails whose boxes overlap step together with one background (the fit's groups);
+    each step solves the whitened normal equations ``(J^T J) d = J^T r`` of the model of
+    the module notes at the current values (the track's Jacobian by central differences,
+    as the fit's covariance), ``r`` the residual on ``image``.
+
+    Parameters
+    ----------
+    image : ndarray (H, W)
+        The changed frame (DN).
+    camera : starbench.scenes.Camera
+    blur : MotionBlur
+        The rate (held) and exposure.
+    detections : pandas.DataFrame
+        The fitted rows: ``x_px``, ``y_px`` (mid-exposure), ``flux``, ``background``.
+    variance : ndarray (H, W)
+        Pixel variances without the rows' own light (DN^2; ``inf``: no weight).
+    gain_e_per_dn : float, optional
+        The rows' own shot noise; None: none.
+    prnu_frac : float
+        rms gain non-uniformity of their light.
+    steps : int
+        Gauss-Newton steps (>= 1).
+
+    Returns
+    -------
+    pandas.DataFrame
+        A copy of ``detections`` with ``x_px, y_px`` (and ``x, y, x_mid_px, y_mid_px``,
+        ``x_start_px, y_start_px`` moved with them), ``flux``, ``background`` stepped and
+        ``gn_step_px`` (the position's total move, the refused step's included) and
+        ``gn_ok``: False where a step was singular or would have moved a position of its
+        group by more than :data:`GN_MAX_STEP_PX` in all (then the group's rows keep the
+        input's values: such a change asks for a fit).
+    """
+    if int(steps) < 1:
+        msg = f"steps must be >= 1 (Gauss-Newton steps), got {steps}"
+        raise ValueError(msg)
+    psf = float(camera.psf_sigma_px)
+    omega = np.asarray(blur.omega_rad_s, float)
+    img = np.asarray(image)
+    var = np.asarray(variance)
+    gain = (float(gain_e_per_dn) if gain_e_per_dn else None, float(prnu_frac))
+    det = detections.reset_index(drop=True)
+    out = det.copy()
+    n = len(det)
+    if n == 0:
+        out["gn_step_px"] = np.zeros(0)
+        return out
+    stars = []
+    for r in det.itertuples(index=False):
+        st = _Star()
+        st.x, st.y, st.flux, st.ok = float(r.x_px), float(r.y_px), max(float(r.flux), 1e-3), True
+        _samples(camera, blur, st, omega, psf)
+        stars.append(st)
+    x0 = np.array([st.x for st in stars])
+    y0 = np.array([st.y for st in stars])
+    b_in = (det["background"].to_numpy(float) if "background" in det else np.full(n, np.nan))
+    bkg = b_in.copy()
+    ok = np.ones(n, bool)
+    tried = np.zeros(n)
+    for idx in _groups([_box(st, psf, img.shape, 0.0) for st in stars]):
+        b = b_in[idx]
+        bg = float(np.mean(b[np.isfinite(b)])) if np.isfinite(b).any() else None
+        for _ in range(int(steps)):
+            grp = _Group(idx, stars, img, var, psf, 0.0, blur)
+            if bg is None:
+                bg = grp.background  # the box's median
+            fl = [stars[i].flux for i in idx]
+            r, jl, _ = _full_jacobian(grp, stars, blur, camera, omega, psf, gain, fl, bg,
+                                      False)
+            try:
+                d = np.linalg.solve(jl.T @ jl, jl.T @ r)
+            except np.linalg.LinAlgError:
+                ok[idx] = False
+                break
+            if not np.all(np.isfinite(d)):
+                ok[idx] = False
+                break
+            reach = np.array([math.hypot(stars[i].x + float(d[3 * j]) - x0[i],
+                                         stars[i].y + float(d[3 * j + 1]) - y0[i])
+                              for j, i in enumerate(idx)])
+            if np.any(reach > GN_MAX_STEP_PX):  # beyond the linearisation: input kept
+                ok[idx] = False
+                tried[idx] = reach
+                break
+            for j, i in enumerate(idx):
+                st = stars[i]
+                st.x += float(d[3 * j])
+                st.y += float(d[3 * j + 1])
+                st.flux = max(st.flux + float(d[3 * j + 2]), 1e-3)
+                _samples(camera, blur, st, omega, psf)
+            bg += float(d[-1])
+        bkg[idx] = bg
+    xs = np.array([st.x for st in stars])
+    ys = np.array([st.y for st in stars])
+    move = np.maximum(np.hypot(xs - x0, ys - y0), tried)
+    xs, ys = np.where(ok, xs, x0), np.where(ok, ys, y0)
+    out["x_px"] = out["x"] = out["x_mid_px"] = xs
+    out["y_px"] = out["y"] = out["y_mid_px"] = ys
+    for c, dv in (("x_start_px", xs - x0), ("y_start_px", ys - y0)):
+        if c in out:
+            out[c] = out[c].to_numpy(float) + dv
+    out["flux"] = np.where(ok, [st.flux for st in stars], det["flux"].to_numpy(float))
+    out["background"] = np.where(ok, bkg, b_in)
+    out["gn_step_px"] = move
+    out["gn_ok"] = ok
+    return out
+
+
 def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                omega_sigma_rad_s: float = 0.0, gain_e_per_dn: float | None = None,
                prnu_frac: float = 0.0,
                refine_rate: bool = True, prune_snr: float | None = None,
                residual_snr: float | None = None, saturated=None,
-               width_test: bool = True, width_scores: bool = True) -> TrailFit:
+               width_test: bool = True, width_scores: bool = True,
+               pixel_variance=None) -> TrailFit:
     """Maximum-likelihood trail fit of every detection, deblended, with the common rate
     (module notes).
 
@@ -1798,6 +2108,9 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     width_scores : bool
         Compute the ``psf_width_*`` columns (True with ``width_test``); False: NaN, no
         test.
+    pixel_variance : ndarray (H, W), optional
+        The pixel variances without the fitted stars' own light (DN^2), in place of
+        ``background.rms`` squared; None: that.
 
     Returns
     -------
@@ -1817,7 +2130,8 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     omega0 = np.asarray(blur.omega_rad_s, float)
     omega = omega0.copy()
     img = np.asarray(image)
-    var_bg = np.asarray(background.rms, np.float64) ** 2
+    var_bg = (np.asarray(background.rms, np.float64) ** 2 if pixel_variance is None
+              else np.array(pixel_variance, np.float64))  # a copy: spikes write inf to it
     if saturated is not None and np.any(saturated):
         # a clipped pixel's likelihood is P(signal >= level): flat in the position over the
         # core of a saturated trail, so it carries ~no position information, and as a

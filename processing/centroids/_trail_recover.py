@@ -36,10 +36,21 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import pandas as pd
 
-from ._trail_fit import add_trail_models, fit_trails, trail_box, unit_trail_box
+from ._trail_fit import (
+    INIT_MARGIN_LENGTH,
+    INIT_MARGIN_PX,
+    add_trail_models,
+    fit_trails,
+    forced_trail_z,
+    gauss_newton_trails,
+    trail_box,
+    trail_boxes,
+    unit_trail_box,
+)
 
 __all__ = ["FIT_SNR_SLACK_SIGMA", "MAX_SHIFT_FLOOR_PX", "MAX_SHIFT_SIGMAS",
            "NEIGHBOUR_REFIT_SIGMA", "RING_PX",
@@ -120,6 +131,32 @@ def model_variance(background, model, gain_e_per_dn=None, prnu_frac=0.0) -> np.n
     return var
 
 
+@numba.njit(cache=True, nogil=True)
+def _variance_kernel(rms, model, inv_gain, prnu, sat, has_sat, out):  # pragma: no cover
+    """``out = rms^2 + max(model, 0) inv_gain + (prnu model)^2``, inf where ``sat``: one
+    pass (:func:`model_variance`)."""
+    h, w = out.shape
+    for r in range(h):
+        for c in range(w):
+            if has_sat and sat[r, c]:
+                out[r, c] = np.inf
+                continue
+            m = model[r, c]
+            s = float(rms[r, c])
+            out[r, c] = s * s + max(m, 0.0) * inv_gain + (prnu * m) ** 2
+
+
+def _variance(rms, model, gain_e_per_dn, prnu_frac, saturated=None) -> np.ndarray:
+    """:func:`model_variance` in one compiled pass, ``inf`` at the ``saturated`` pixels."""
+    out = np.empty(model.shape)
+    has = saturated is not None
+    _variance_kernel(np.ascontiguousarray(rms), np.ascontiguousarray(model, np.float64),
+                     1.0 / float(gain_e_per_dn) if gain_e_per_dn else 0.0,
+                     float(prnu_frac), saturated if has else np.zeros((1, 1), np.bool_),
+                     has, out)
+    return out
+
+
 def trail_template_z(image, var, camera, blur, x_px, y_px) -> tuple[np.ndarray, np.ndarray]:
     """The forced test of a trail at each predicted position (module notes).
 
@@ -142,6 +179,8 @@ def trail_template_z(image, var, camera, blur, x_px, y_px) -> tuple[np.ndarray, 
         The least-squares flux at that position (DN; background profiled out).
     """
     img = np.asarray(image)
+    if blur.line_time_s <= 0:  # all at once
+        return forced_trail_z(img, var, camera, blur, x_px, y_px, RING_PX)
     z = np.full(len(x_px), np.nan)
     flux = np.full(len(x_px), np.nan)
     for k, (x, y) in enumerate(zip(np.asarray(x_px, float), np.asarray(y_px, float),
@@ -162,9 +201,22 @@ def trail_template_z(image, var, camera, blur, x_px, y_px) -> tuple[np.ndarray, 
     return z, flux
 
 
-def _overlaps(boxes, b) -> bool:
-    return bool(np.any((boxes[:, 0] <= b[1]) & (b[0] <= boxes[:, 1])
-                       & (boxes[:, 2] <= b[3]) & (b[2] <= boxes[:, 3])))
+def _boxes(camera, blur, x, y, shape) -> np.ndarray:
+    """(n, 4) fit boxes of the trails at (x, y) (:func:`trail_boxes`; one by one on a
+    rolling shutter)."""
+    if blur.line_time_s <= 0:
+        return trail_boxes(camera, blur, x, y, shape)
+    return np.array([trail_box(camera, blur, a, b, shape) for a, b in zip(x, y, strict=True)],
+                    int).reshape(-1, 4)
+
+
+def _overlap_any(a, b) -> np.ndarray:
+    """Per box of ``a`` (n, 4): it overlaps some box of ``b`` (inclusive (y0, y1, x0, x1))."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros(len(a), bool)
+    return np.any((b[None, :, 0] <= a[:, None, 1]) & (a[:, None, 0] <= b[None, :, 1])
+                  & (b[None, :, 2] <= a[:, None, 3]) & (a[:, None, 2] <= b[None, :, 3]),
+                  axis=1)
 
 
 def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.DataFrame,
@@ -219,59 +271,93 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
         that the neighbours' light reaches), indexed by their row in ``detections``: the
         fit's columns at the held rate.
     """
-    from ..detection._quickdetect import Background
-
-    img = np.asarray(image, np.float64)
+    img = np.asarray(image)
     det = detections.reset_index(drop=True)
+    rms = np.asarray(background.rms)
+    sat = (np.asarray(saturated, bool) if saturated is not None and np.any(saturated)
+           else None)
     model = found_model(img.shape, camera, blur, det)
-    var = model_variance(background, model, gain_e_per_dn, prnu_frac)
-    if saturated is not None and np.any(saturated):
-        var = np.where(np.asarray(saturated, bool), np.inf, var)
+    var = _variance(rms, model, gain_e_per_dn, prnu_frac, sat)
+    resid = img - model  # float64
+    del model
     cand = candidates.reset_index(drop=True)
     if len(cand):
-        z, flux = trail_template_z(img - model, var, camera, blur,
+        z, flux = trail_template_z(resid, var, camera, blur,
                                    cand["x_mid_px"].to_numpy(float),
                                    cand["y_mid_px"].to_numpy(float))
     else:
         z, flux = np.zeros(0), np.zeros(0)
+    del resid
     keep = np.flatnonzero(np.nan_to_num(z, nan=-np.inf) >= float(threshold_sigma))
     acc = cand.iloc[keep].reset_index(drop=True)
     acc["x_pred_px"], acc["y_pred_px"] = acc["x_mid_px"], acc["y_mid_px"]
     acc["flux"] = np.maximum(flux[keep], 1e-3)
     acc["snr"] = z[keep]
     acc["trail_length_px"] = np.nan
-    light = np.zeros(img.shape)
-    if neighbours is not None and len(neighbours):
-        light = found_model(img.shape, camera, blur, neighbours)
-    if "predicted_flux" in cand and len(cand) > keep.size:
-        # the candidates below the threshold are neighbours too, at their predicted flux
-        rest = cand.drop(index=keep)
-        light += found_model(img.shape, camera, blur, pd.DataFrame({
-            "x_px": rest["x_mid_px"], "y_px": rest["y_mid_px"],
-            "flux": rest["predicted_flux"]}))
-    # the found stars refitted: those whose trails overlap an accepted one (a blind fit of
-    # two trails on one line, 7 px apart along and 1 px across, took both stars' light),
-    # and those the neighbours' light reaches; the others' models stay subtracted
     xy = det[["x_px", "y_px"]].to_numpy(float)
     fd = det["flux"].to_numpy(float)
     live = np.flatnonzero(np.all(np.isfinite(xy), axis=1) & np.isfinite(fd) & (fd > 0))
-    refit = np.zeros(len(det), bool)
-    if len(acc):
-        boxes_acc = np.array([trail_box(camera, blur, x, y, img.shape) for x, y in
-                              acc[["x_mid_px", "y_mid_px"]].to_numpy(float)])
-        for k in live:
-            refit[k] = _overlaps(boxes_acc, trail_box(camera, blur, xy[k, 0], xy[k, 1],
-                                                      img.shape))
-    if light.any() and live.size:
+    boxes_det = _boxes(camera, blur, xy[live, 0], xy[live, 1], img.shape)
+    boxes_acc = _boxes(camera, blur, acc["x_mid_px"].to_numpy(float),
+                       acc["y_mid_px"].to_numpy(float), img.shape)
+    # the light known but not fitted: the neighbours' and the candidates' below the
+    # threshold (at their predicted flux), of those whose trails reach a box fitted
+    light = np.zeros(img.shape)
+    has_light = False
+    src = []
+    if neighbours is not None and len(neighbours):
+        src.append((neighbours["x_px"].to_numpy(float), neighbours["y_px"].to_numpy(float),
+                    neighbours["flux"].to_numpy(float)))
+    if "predicted_flux" in cand and len(cand) > keep.size:
+        rest = cand.drop(index=keep)
+        src.append((rest["x_mid_px"].to_numpy(float), rest["y_mid_px"].to_numpy(float),
+                    rest["predicted_flux"].to_numpy(float)))
+    # the boxes that read it: the forced test's (RING_PX beyond the fit's), the fit's
+    # first pass (its window prolonged along the track)
+    grow = math.ceil(max(RING_PX, INIT_MARGIN_PX + INIT_MARGIN_LENGTH * float(np.nanmax(
+        np.r_[0.0, np.hypot(*(boxes_det[:, [3, 1]] - boxes_det[:, [2, 0]]).T)]))))
+    fitted = np.concatenate([boxes_det, boxes_acc]) + np.array([-grow, grow, -grow, grow])
+    for lx, ly, lf in src:
+        near = _overlap_any(_boxes(camera, blur, lx, ly, img.shape), fitted)
+        if near.any():
+            add_trail_models(light, camera, blur, lx[near], ly[near], lf[near])
+            has_light = True
+    # the found stars refitted with the accepted ones: those whose trails overlap one (a
+    # blind fit of two trails on one line, 7 px apart along and 1 px across, took both
+    # stars' light); those the light reaches are stepped (Gauss-Newton) from their fit
+    over = np.zeros(len(det), bool)
+    over[live] = _overlap_any(boxes_det, boxes_acc)
+    reached = np.zeros(len(det), bool)
+    if has_light and live.size:
         zl, _ = trail_template_z(light, var, camera, blur, xy[live, 0], xy[live, 1])
-        refit[live] |= np.nan_to_num(np.abs(zl), nan=0.0) >= float(refit_sigma)
-    joint = np.flatnonzero(refit)
-    if keep.size == 0 and joint.size == 0:
+        reached[live] = np.nan_to_num(np.abs(zl), nan=0.0) >= float(refit_sigma)
+    step = np.flatnonzero(reached & ~over)
+    if keep.size == 0 and not over.any() and step.size == 0:
         return pd.DataFrame(), z, pd.DataFrame()
-    light += found_model(img.shape, camera, blur, det.drop(index=joint))
-    var2 = model_variance(background, light, gain_e_per_dn, prnu_frac)
-    bkg = Background(level=background.level, rms=np.sqrt(np.minimum(var2, 1e12)).astype(
-        np.float32), global_rms=background.global_rms)
+    free = over.copy()
+    free[step] = True
+    # the others' light and shot noise: the frame less it is what the free stars see
+    add_trail_models(light, camera, blur, xy[~free, 0], xy[~free, 1], fd[~free])
+    var2 = _variance(rms, light, gain_e_per_dn, prnu_frac, sat)
+    base = img - light
+    del light
+    upd_step = pd.DataFrame()
+    if step.size:
+        jo = np.flatnonzero(over)
+        add_trail_models(base, camera, blur, xy[jo, 0], xy[jo, 1], fd[jo], scale=-1.0)
+        upd_step = gauss_newton_trails(base, camera, blur, det.iloc[step], variance=var2,
+                                       gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac)
+        upd_step.index = step
+        add_trail_models(base, camera, blur, xy[jo, 0], xy[jo, 1], fd[jo])
+        good = upd_step["gn_ok"].to_numpy(bool)
+        over[step[~good]] = True  # a large step asks for the fit
+        upd_step = upd_step[good]
+        add_trail_models(base, camera, blur, upd_step["x_px"].to_numpy(float),
+                         upd_step["y_px"].to_numpy(float), upd_step["flux"].to_numpy(float),
+                         scale=-1.0)
+    joint = np.flatnonzero(over)
+    if keep.size == 0 and joint.size == 0:
+        return pd.DataFrame(), z, upd_step.drop(columns=["gn_ok", "gn_step_px"])
     jd = det.iloc[joint]
     fs0 = jd["fit_snr"] if "fit_snr" in jd else jd["snr"]
     start = pd.concat([pd.DataFrame({
@@ -279,13 +365,15 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
         "flux": jd["flux"].to_numpy(float), "snr": fs0.to_numpy(float),
         "trail_length_px": jd["trail_length_px"].to_numpy(float)}), acc], ignore_index=True)
     # the other stars' shot noise is in var2: the fit adds only its own stars'
-    tf = fit_trails(img - light, camera, blur, start, background=bkg, omega_sigma_rad_s=0.0,
+    tf = fit_trails(base, camera, blur, start, background=background, omega_sigma_rad_s=0.0,
                     gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, refine_rate=False,
                     prune_snr=None, residual_snr=None, saturated=saturated, width_test=False,
-                    width_scores=False)
+                    width_scores=False, pixel_variance=var2)
     nj = joint.size
     upd = tf.detections.iloc[:nj].copy()
     upd.index = joint
+    if len(upd_step):
+        upd = pd.concat([upd, upd_step.drop(columns=["gn_ok", "gn_step_px"])]).sort_index()
     out = tf.detections.iloc[nj:].reset_index(drop=True)
     if len(out) == 0:
         return pd.DataFrame(), z, upd

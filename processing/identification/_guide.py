@@ -116,7 +116,11 @@ def _on_track(px, py, d, half_len, qx, qy, across_px, along_px) -> list:
     tree = cKDTree(np.column_stack([qx, qy]))
     reach = np.hypot(np.maximum(along_px, half_len), across_px)
     out = []
+    none = np.zeros(0, int)
     for i, lst in enumerate(tree.query_ball_point(np.column_stack([px, py]), reach)):
+        if not lst:
+            out.append(none)
+            continue
         lst = np.asarray(sorted(lst), int)
         ex, ey = qx[lst] - px[i], qy[lst] - py[i]
         al = np.abs(ex * d[i, 0] + ey * d[i, 1])
@@ -175,6 +179,30 @@ def _assigned(gx, gy, d, half, vmag, qx, qy) -> np.ndarray:
     out = np.zeros(len(gx), bool)
     out[best[best >= 0]] = True
     return out
+
+
+def _merged(gx, gy, vmag) -> np.ndarray:
+    """Per guide star: within :data:`MERGE_PX` of a brighter one not itself merged (one
+    source to the optics: the brightest is tested), taken brightest first."""
+    from scipy.spatial import cKDTree
+
+    merged = np.zeros(len(gx), bool)
+    if len(gx) < 2:
+        return merged
+    pairs = cKDTree(np.column_stack([gx, gy])).query_pairs(MERGE_PX, output_type="ndarray")
+    if len(pairs) == 0:
+        return merged
+    near: dict[int, list[int]] = {}
+    for a, b in pairs:
+        near.setdefault(int(a), []).append(int(b))
+        near.setdefault(int(b), []).append(int(a))
+    for i in sorted(near, key=lambda k: (vmag[k], k)):  # argsort's stable order
+        if merged[i]:
+            continue
+        for j in near[i]:
+            if vmag[j] >= vmag[i]:
+                merged[j] = True
+    return merged
 
 
 def _apply_joint(det, upd, state):
@@ -323,19 +351,7 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     dx, dy = det["x_px"].to_numpy(float), det["y_px"].to_numpy(float)
     fin = np.isfinite(dx) & np.isfinite(dy)
     found = _found(gx, gy, det[fin]) | _assigned(gx, gy, d, half, vmag, dx[fin], dy[fin])
-    # one source: a candidate within MERGE_PX of a brighter guide star is that star's
-    order = np.argsort(vmag, kind="stable")
-    merged = np.zeros(len(g), bool)
-    if len(g):
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(np.column_stack([gx, gy]))
-        for i in order:
-            if merged[i]:
-                continue
-            for j in tree.query_ball_point([gx[i], gy[i]], MERGE_PX):
-                if j != i and vmag[j] >= vmag[i]:
-                    merged[j] = True
+    merged = _merged(gx, gy, vmag)
     test = (~found) & (~merged) & (s_pred >= MIN_PREDICTED_SNR)
     n_test = int(test.sum())
     u = float(state["threshold_sigma"])
