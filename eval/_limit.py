@@ -82,8 +82,9 @@ import time
 import numpy as np
 import pandas as pd
 
-__all__ = ["LIMIT_AXES", "MAX_FRAMES", "MAX_OMEGA_DEG_S", "MAX_OMEGA_VALUES", "SNR_HIGH",
-           "SNR_LOW", "check_limit_options", "limit_points", "parse_list"]
+__all__ = ["LIMIT_AXES", "MAX_FRAMES", "MAX_OMEGA_DEG_S", "MAX_OMEGA_VALUES",
+           "RESIDUAL_TRAILS", "SNR_HIGH", "SNR_LOW", "check_limit_options", "limit_points",
+           "parse_list"]
 
 log = logging.getLogger("starbench")
 
@@ -97,6 +98,12 @@ MAX_OMEGA_VALUES = 100
 MAX_FRAMES = 10_000
 #: centroid ratios are over stars with oracle SNR >= SNR_HIGH; SNR_LOW .. SNR_HIGH apart
 SNR_HIGH = 20.0
+#: the trail fit's own residual-trail search (ProcessOptions.residual_trails): off, the
+#: catalogue-guided recovery after identification tests and fits the catalogue's stars
+#: beside each trail (20 frames each of 1, 2, 10 deg/s about x and z: found / oracle and
+#: false per frame the same with it and without, centroid and attitude ratios within their
+#: frame-to-frame scatter)
+RESIDUAL_TRAILS = False
 SNR_LOW = 5.0
 #: methods of the issue not implemented yet, with why
 PLANNED_METHODS: dict[str, str] = {}
@@ -369,9 +376,12 @@ def limit_points(scene, *, omega_deg_s, axes, frames: int, methods, seed: int = 
                 # the sensor's conversion gain and PRNU (no master flat): the trail fit's
                 # star shot noise and gain non-uniformity (the others ignore them)
                 # and the raw level the bound censors at (the fit drops the same pixels)
+                # the trail fit's residual-trail search is left to the recovery that
+                # follows it (recover_result: the catalogue's stars beside each trail)
                 opts = ProcessOptions(gain_e_per_dn=float(sc.gain_e_per_dn),
                                       prnu_frac=_prnu(sc),
-                                      saturation_dn=calibrated_noise_dn(sc)["saturation"])
+                                      saturation_dn=calibrated_noise_dn(sc)["saturation"],
+                                      residual_trails=RESIDUAL_TRAILS)
                 if not warm:  # imports and compiled kernels load outside the timing
                     for m in methods:
                         process(draw.noisy_dn, sc.camera, sc.rate, method=m,

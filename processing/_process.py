@@ -189,6 +189,12 @@ class ProcessOptions:
         (:func:`~starbench.processing.detection._quickdetect.saturation_from_histogram`;
         no pixel saturated when there is none). A simulated sensor's is
         ``sensor.adc_max_dn - 0.5``, the level its bound uses.
+    residual_trails : bool
+        ``"trail_fit"`` searches each fitted group's residual for trails the detector did
+        not report (:mod:`~starbench.processing.centroids._trail_fit`, "Residual trails");
+        False: not, where the catalogue-guided recovery follows
+        (:func:`~starbench.processing.recover_stars` tests and fits the catalogue's stars
+        beside each reported trail, and takes the light of those below any threshold out).
     """
 
     threshold_sigma: float | None = None
@@ -201,8 +207,12 @@ class ProcessOptions:
     gain_e_per_dn: float | None = None
     prnu_frac: float = 0.0
     saturation_dn: float | None = None
+    residual_trails: bool = True
 
     def __post_init__(self):
+        if not isinstance(self.residual_trails, (bool, np.bool_)):
+            msg = f"residual_trails must be True or False, got {self.residual_trails!r}"
+            raise ValueError(msg)
         if self.restore_spatial not in _RESTORE_SPATIAL:
             msg = (f"restore_spatial only takes values from: {sorted(_RESTORE_SPATIAL)}, "
                    f"got {self.restore_spatial!r}")
@@ -864,7 +874,7 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
         tf = fit_trails(frame, camera, blur, det, background=fit_bkg,
                         omega_sigma_rad_s=float(rate.sigma_rad_s),
                         gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, prune_snr=u,
-                        residual_snr=u, saturated=sat)
+                        residual_snr=u if opts.residual_trails else None, saturated=sat)
         info["n_saturated_px"] = 0 if sat is None else int(np.count_nonzero(sat))
         timings["fit"] = 1e3 * (time.perf_counter() - t)
         det = tf.detections

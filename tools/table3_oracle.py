@@ -32,6 +32,7 @@ def main() -> None:
     from starbench.catalog import star_index_for
     from starbench.eval import make_frame, score
     from starbench.eval._identify import db_for_scene, identify_result, recover_result
+    from starbench.eval._limit import RESIDUAL_TRAILS
     from starbench.eval._score import SCORED_FRACTION
     from starbench.eval._trail_bound import labels_with_oracle
     from starbench.processing import ProcessOptions, prepare_frame, process
@@ -46,7 +47,8 @@ def main() -> None:
     nz = sc.noise
     opts = ProcessOptions(gain_e_per_dn=float(sc.gain_e_per_dn),
                           prnu_frac=float(sc.sensor.prnu_frac)
-                          if nz.mode == "physical" and nz.prnu else 0.0)
+                          if nz.mode == "physical" and nz.prnu else 0.0,
+                          residual_trails=RESIDUAL_TRAILS)  # as eval limit's trail fit
     out = {}
     for m in args.methods.split(","):
         res = process(draw.noisy_dn, sc.camera, sc.rate, method=m, prepared=prep,

@@ -91,6 +91,7 @@ def bench_trail(*, omegas=(10.0, 20.0), axes=("x", "z"), repeats: int = 5,
         random_pointing,
         recover_result,
     )
+    from starbench.eval._limit import RESIDUAL_TRAILS
     from starbench.processing import ProcessOptions, identify, process
     from starbench.scenes import load_scene
     from starbench.sim import calibration_for
@@ -110,7 +111,9 @@ def bench_trail(*, omegas=(10.0, 20.0), axes=("x", "z"), repeats: int = 5,
             draw = make_frame(sc, (0, 0, 0))
             noisy, cam, rate, noise = draw.noisy_dn, sc.camera, sc.rate, calibration_for(sc)
             s = sc.sensor
-            opts = ProcessOptions(gain_e_per_dn=float(sc.gain_e_per_dn))
+            # as eval limit runs it: the residual-trail search left to the recovery
+            opts = ProcessOptions(gain_e_per_dn=float(sc.gain_e_per_dn),
+                                  residual_trails=RESIDUAL_TRAILS)
             frame32 = np.asarray(noisy, np.float32)
             spec = sfft.rfft2(np.roll(np.eye(1, frame32.size, 0).reshape(frame32.shape), 3))
 
