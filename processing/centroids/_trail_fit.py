@@ -38,7 +38,8 @@ fit against ~9 here (10 deg/s frame, 29 detections). Within a
 pass the track's shape is held and shifted with the position (its change over a pass's move
 is 0.035 px per px at the star1000's 10 deg/s roll); each pass re-draws it exactly at the
 new position, and a second pass is skipped when the first moved no position by
-:data:`REPASS_PX` nor any flux by :data:`REPASS_FLUX`.
+:data:`REPASS_PX` nor any flux changed its peak pixel's variance by
+:data:`REPASS_VAR_FRAC` (a faint star's own shot noise hardly weighs: its weights stay).
 
 The model is evaluated by numba kernels (:func:`_group_models` in the fit,
 :func:`_trail_kernel`, :func:`_shift_kernel`): per time sample only the pixels within 5 PSF
@@ -196,11 +197,12 @@ MAX_ITERATIONS = 30
 MAX_EVALUATIONS = 60
 POSITION_TOL_PX = 1e-3
 CHI2_TOL = 1e-2
-#: a further pass is skipped when no position moved by more than REPASS_PX (px) and no flux
-#: changed by more than REPASS_FLUX (relative) in the last: its weights and tracks would be
-#: the same to ~1 %
+#: a further pass is skipped when no position moved by more than REPASS_PX (px) and no
+#: star's flux change moved its peak pixel's variance (its shot noise and gain
+#: non-uniformity) by more than REPASS_VAR_FRAC of that pixel's variance in the last: its
+#: weights and tracks would be the same to ~1 %
 REPASS_PX = 0.5
-REPASS_FLUX = 0.2
+REPASS_VAR_FRAC = 0.01
 #: joint Gauss-Newton steps of the rate over all trails
 RATE_STEPS = 10
 #: ... stopping when every rate component moves by less than this many of its sigmas
@@ -1608,10 +1610,30 @@ def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, in
         bkg[members] = p[-1]
         now = np.array([[stars[i].x, stars[i].y, stars[i].flux] for i in members])
         moved = np.hypot(now[:, 0] - start[:, 0], now[:, 1] - start[:, 1]).max()
-        dflux = np.abs(now[:, 2] / np.maximum(start[:, 2], 1e-3) - 1.0).max()
-        if np.isfinite(snr).all() and moved < REPASS_PX and dflux < REPASS_FLUX:
+        if (np.isfinite(snr).all() and moved < REPASS_PX
+                and _weights_kept(start[:, 2], now[:, 2], [stars[i].length for i in members],
+                                  psf, gain, float(np.median(grp.var_bg)))):
             break  # the weights and the track would not change: the next pass is this one
     return snr
+
+
+def _weights_kept(f_old, f_new, lengths, psf, gain, var_px) -> bool:
+    """Whether the flux changes ``f_old -> f_new`` move no star's peak pixel variance (its
+    shot noise ``s / gain`` and ``(prnu s)^2``) by :data:`REPASS_VAR_FRAC` of ``var_px``: the
+    peak ``s = F / (2 pi sigma^2 + sqrt(2 pi) sigma L)`` (a static Gaussian's peak, a long
+    trail's across-profile peak spread over its length L)."""
+    gn, prnu = gain
+    if not (gn or prnu):
+        return True
+    peak = 1.0 / (2.0 * math.pi * psf * psf + math.sqrt(2.0 * math.pi) * psf
+                  * np.maximum(np.asarray(lengths, float), 0.0))
+    s0, s1 = np.asarray(f_old, float) * peak, np.asarray(f_new, float) * peak
+    dv = np.zeros_like(s0)
+    if gn:
+        dv += np.abs(s1 - s0) / gn
+    if prnu:
+        dv += np.abs(s1 * s1 - s0 * s0) * prnu * prnu
+    return bool(np.all(dv <= REPASS_VAR_FRAC * max(var_px, 1e-12)))
 
 
 def _residual_snr(k, kept, stars, img, var_bg, psf, blur, background):
