@@ -325,13 +325,16 @@ def test_gauss_newton_steps_reach_the_true_trail():
     out = [gauss_newton_trails(img, cam, blur, rows.iloc[[k]], variance=var, steps=3)
            for k in range(3)]
     for o in out[:2]:
-        assert bool(o["gn_ok"][0])
-        assert abs(float(o["x_px"][0]) - x) < GN_TRUTH_ATOL_PX
-        assert abs(float(o["y_px"][0]) - y) < GN_TRUTH_ATOL_PX
-        assert abs(float(o["flux"][0]) / flux - 1.0) < 1e-3
-        assert abs(float(o["background"][0]) - LEVEL_DN) < 1e-3
-    assert not bool(out[2]["gn_ok"][0]) and float(out[2]["gn_step_px"][0]) > GN_MAX_STEP_PX
-    assert float(out[2]["x_px"][0]) == x + 3.0
+        r = o.iloc[0]
+        assert bool(r["gn_ok"])
+        assert abs(float(r["x_px"]) - x) < GN_TRUTH_ATOL_PX
+        assert abs(float(r["y_px"]) - y) < GN_TRUTH_ATOL_PX
+        assert abs(float(r["flux"]) / flux - 1.0) < 1e-3
+        assert abs(float(r["background"]) - LEVEL_DN) < 1e-3
+    far = out[2].iloc[0]
+    assert not bool(far["gn_ok"]) and float(far["gn_step_px"]) > GN_MAX_STEP_PX
+    assert float(far["x_px"]) == x + 3.0
+    assert list(out[2].index) == [2]  # indexed as the rows given
 
 
 def test_trail_boxes_hold_the_trails_light():

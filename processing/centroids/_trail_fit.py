@@ -1612,7 +1612,7 @@ def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, in
         moved = np.hypot(now[:, 0] - start[:, 0], now[:, 1] - start[:, 1]).max()
         if (np.isfinite(snr).all() and moved < REPASS_PX
                 and _weights_kept(start[:, 2], now[:, 2], [stars[i].length for i in members],
-                                  psf, gain, float(np.median(grp.var_bg)))):
+                                  psf, gain, float(np.min(grp.var_bg)))):
             break  # the weights and the track would not change: the next pass is this one
     return snr
 
@@ -1997,8 +1997,9 @@ def gauss_newton_trails(image, camera, blur, detections: pd.DataFrame, *, varian
     Returns
     -------
     pandas.DataFrame
-        A copy of ``detections`` with ``x_px, y_px`` (and ``x, y, x_mid_px, y_mid_px``,
-        ``x_start_px, y_start_px`` moved with them), ``flux``, ``background`` stepped and
+        Indexed as ``detections``: ``x_px, y_px`` (and ``x, y, x_mid_px, y_mid_px``, and
+        ``x_start_px, y_start_px`` where given, moved with them), ``flux``, ``background``
+        stepped, ``fit_ok`` (the input's, where given) and
         ``gn_step_px`` (the position's total move, the refused step's included) and
         ``gn_ok``: False where a step was singular or would have moved a position of its
         group by more than :data:`GN_MAX_STEP_PX` in all (then the group's rows keep the
@@ -2012,16 +2013,15 @@ def gauss_newton_trails(image, camera, blur, detections: pd.DataFrame, *, varian
     img = np.asarray(image)
     var = np.asarray(variance)
     gain = (float(gain_e_per_dn) if gain_e_per_dn else None, float(prnu_frac))
-    det = detections.reset_index(drop=True)
-    out = det.copy()
+    det = detections
     n = len(det)
-    if n == 0:
-        out["gn_step_px"] = np.zeros(0)
-        return out
+    xin = det["x_px"].to_numpy(float)
+    yin = det["y_px"].to_numpy(float)
+    fin = det["flux"].to_numpy(float)
     stars = []
-    for r in det.itertuples(index=False):
+    for k in range(n):
         st = _Star()
-        st.x, st.y, st.flux, st.ok = float(r.x_px), float(r.y_px), max(float(r.flux), 1e-3), True
+        st.x, st.y, st.flux, st.ok = float(xin[k]), float(yin[k]), max(float(fin[k]), 1e-3), True
         _samples(camera, blur, st, omega, psf)
         stars.append(st)
     x0 = np.array([st.x for st in stars])
@@ -2067,16 +2067,17 @@ def gauss_newton_trails(image, camera, blur, detections: pd.DataFrame, *, varian
     ys = np.array([st.y for st in stars])
     move = np.maximum(np.hypot(xs - x0, ys - y0), tried)
     xs, ys = np.where(ok, xs, x0), np.where(ok, ys, y0)
-    out["x_px"] = out["x"] = out["x_mid_px"] = xs
-    out["y_px"] = out["y"] = out["y_mid_px"] = ys
+    out = {"x_px": xs, "y_px": ys, "x": xs, "y": ys, "x_mid_px": xs, "y_mid_px": ys}
     for c, dv in (("x_start_px", xs - x0), ("y_start_px", ys - y0)):
-        if c in out:
-            out[c] = out[c].to_numpy(float) + dv
-    out["flux"] = np.where(ok, [st.flux for st in stars], det["flux"].to_numpy(float))
+        if c in det:
+            out[c] = det[c].to_numpy(float) + dv
+    out["flux"] = np.where(ok, [st.flux for st in stars], fin) if n else np.zeros(0)
     out["background"] = np.where(ok, bkg, b_in)
+    if "fit_ok" in det:
+        out["fit_ok"] = det["fit_ok"].to_numpy(bool)
     out["gn_step_px"] = move
     out["gn_ok"] = ok
-    return out
+    return pd.DataFrame(out, index=det.index)
 
 
 def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
@@ -2292,7 +2293,6 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             break
     if with_rate:
         s_inv = np.linalg.inv(s_mat)
-    out = det.copy()
     n_all = len(stars)  # the detections, then the residual trails
     cols = {c: np.full(n_all, np.nan) for c in (
         "x_start_px", "y_start_px", "cov_xx", "cov_xy", "cov_yy", "cov_start_xx",
@@ -2390,18 +2390,18 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
             cols[c][~ok] = sig[~ok] ** 2
         for c in ("cov_xy", "cov_start_xy"):
             cols[c][~ok] = 0.0
-    out["x_init_px"], out["y_init_px"] = init[:n, 0], init[:n, 1]
-    out["x_px"] = out["x"] = out["x_mid_px"] = xm
-    out["y_px"] = out["y"] = out["y_mid_px"] = ym
-    out["flux"] = np.array([s.flux for s in stars]) if n else np.zeros(0)
-    out["background"] = bkg
-    for c, v in cols.items():
-        out[c] = v
-    out["sigma_px"] = np.sqrt(0.5 * (out["cov_xx"] + out["cov_yy"]))
-    out["group"], out["group_size"], out["fit_ok"] = gid, gsize, ok
-    out["residual_trail"] = False
-    out = out[~pruned].reset_index(drop=True)
-    ok = ok[~pruned]
+    new = {"x_init_px": init[:n, 0], "y_init_px": init[:n, 1],
+           "x_px": xm, "x": xm, "x_mid_px": xm, "y_px": ym, "y": ym, "y_mid_px": ym,
+           "flux": np.array([s.flux for s in stars]) if n else np.zeros(0),
+           "background": bkg, **cols,
+           "sigma_px": np.sqrt(0.5 * (cols["cov_xx"] + cols["cov_yy"])),
+           "group": gid, "group_size": gsize, "fit_ok": ok,
+           "residual_trail": np.zeros(n, bool)}
+    kept = ~pruned
+    # one table: the input's columns (updated in place), then the fit's new ones
+    out = pd.DataFrame({c: (new[c] if c in new else det[c].array)[kept] for c in [
+        *det.columns, *(c for c in new if c not in det.columns)]})
+    ok = ok[kept]
     if len(extra_rows):
         extra_rows["x"] = extra_rows["x_mid_px"] = extra_rows["x_init_px"] = extra_rows["x_px"]
         extra_rows["y"] = extra_rows["y_mid_px"] = extra_rows["y_init_px"] = extra_rows["y_px"]

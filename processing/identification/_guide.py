@@ -220,10 +220,12 @@ def _apply_joint(det, upd, state):
     if not float(state.get("omega_sigma_rad_s", 0.0)) > 0:
         cols += ["cov_xx", "cov_xy", "cov_yy", "cov_start_xx", "cov_start_xy",
                  "cov_start_yy", "sigma_px", "fit_snr"]
-    for c in cols:
+    for c in cols:  # a Gauss-Newton row holds no covariance: its own is kept (NaN there)
         if c in det and c in upd:
             v = det[c].to_numpy(float).copy()
-            v[rows] = upd[c].to_numpy(float)
+            u = upd[c].to_numpy(float)
+            has = np.isfinite(u)
+            v[rows[has]] = u[has]
             det[c] = v
     return det, int(rows.size)
 
@@ -323,17 +325,18 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     gx, gy = cam.project(b)
     inside = (np.isfinite(gx) & np.isfinite(gy) & (gx >= -0.5) & (gx <= w - 0.5)
               & (gy >= -0.5) & (gy <= h - 0.5))
-    g = guide[inside].reset_index(drop=True)
     gx, gy = gx[inside], gy[inside]
-    vmag = g["v_mag"].to_numpy(float)
+    vmag = guide["v_mag"].to_numpy(float)[inside]
+    g_tyc = guide["tyc_id"].to_numpy(dtype=object)[inside]
     # the frame's zero point: the identified stars' fitted flux per 10^(-0.4 V)
-    ids = pd.Series(np.arange(len(g)), index=g["tyc_id"].astype(str).to_numpy())
-    ids = ids[~ids.index.duplicated()]
+    ids: dict[str, int] = {}
+    for i, t in enumerate(g_tyc):
+        ids.setdefault(str(t), i)
     k = np.asarray(idn.detection_index, int)
     tyc = np.asarray(idn.tyc_id).astype(str)
-    have = np.isin(tyc, ids.index)
+    have = np.array([t in ids for t in tyc], bool)
     f_id = det["flux"].to_numpy(float)[k[have]]
-    v_id = vmag[ids[tyc[have]].to_numpy()]
+    v_id = vmag[np.array([ids[t] for t in tyc[have]], int)]
     good = np.isfinite(f_id) & (f_id > 0) & np.isfinite(v_id)
     if good.sum() < 3:
         return done("fewer than 3 identified stars with a flux and a magnitude")
@@ -341,8 +344,12 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     x0, y0, x1, y1 = _tracks(cam, blur, gx, gy)
     d, half = _directions(x0, y0, x1, y1)
     psf = float(cam.psf_sigma_px)
-    rms = float(np.median(np.asarray(state["background"].rms)[
-        np.asarray(state["background"].rms) < 1e5]))
+    # the frame's pixel noise: the background mesh's median rms (its cells', before any
+    # hot pixel is set aside)
+    rms = float(state["background"].global_rms)
+    if not (math.isfinite(rms) and rms > 0):
+        r_map = np.asarray(state["background"].rms)[::4, ::4]
+        rms = float(np.median(r_map[r_map < 1e5]))
     # a static Gaussian's sum g^2 = 1 / (4 pi sigma^2), a long trail's ~1 / (2 sqrt(pi)
     # sigma L): the predicted SNR F sqrt(sum g^2) / rms, both ends joined
     norm = 1.0 / np.sqrt(2.0 * math.sqrt(math.pi) * psf * (2.0 * half + 2.0 * math.sqrt(
@@ -355,7 +362,7 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     test = (~found) & (~merged) & (s_pred >= MIN_PREDICTED_SNR)
     n_test = int(test.sum())
     u = float(state["threshold_sigma"])
-    counts = {"n_candidates": int(len(g)), "n_tested": n_test, "zero_point_dn": zp,
+    counts = {"n_candidates": int(len(gx)), "n_tested": n_test, "zero_point_dn": zp,
               "threshold_sigma": float("nan"), "n_recovered": 0, "n_refit": 0,
               "n_unexplained_dropped": 0, "confirmed": False}
     # step 4: the faint trails no guide star explains
@@ -383,7 +390,7 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     u_g = float(-ndtri(r / n_test)) if n_test else np.inf
     counts["threshold_sigma"] = u_g if n_test else float("nan")
     cand = pd.DataFrame({"x_mid_px": gx[test], "y_mid_px": gy[test],
-                         "tyc_id": g["tyc_id"].to_numpy()[test], "v_mag": vmag[test],
+                         "tyc_id": g_tyc[test], "v_mag": vmag[test],
                          "predicted_snr": s_pred[test], "predicted_flux": flux_pred[test]})
     nb = ~found & ~merged & ~test & (s_pred >= NEIGHBOUR_MIN_SNR)
     if not refit_neighbours:  # no neighbours' light: the candidates' own left out too
