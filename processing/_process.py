@@ -60,6 +60,7 @@ paper's Table 3.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -762,10 +763,14 @@ SHARP_PIXEL_SIGMAS = 5.0
 def sharp_pixel_ratio(psf_sigma_px: float) -> float:
     """The largest ratio of a star's brightest pixel to the median of its 4 neighbours: a
     pixel-integrated Gaussian of ``psf_sigma_px``, its centre over a 21 x 21 grid of phases
-    within a pixel (the centred star gives the largest)."""
+    within a pixel (the centred star gives the largest; kept per sigma, ~4 ms each)."""
+    return _sharp_pixel_ratio(max(float(psf_sigma_px), 0.05))
+
+
+@functools.lru_cache(maxsize=16)
+def _sharp_pixel_ratio(sig: float) -> float:
     from scipy.special import ndtr
 
-    sig = max(float(psf_sigma_px), 0.05)
     ph = np.linspace(-0.5, 0.5, 21)[:, None]
     c = np.arange(-2, 3)[None, :]
     p1 = ndtr((c + 0.5 - ph) / sig) - ndtr((c - 0.5 - ph) / sig)  # (phase, pixel -2..2)
