@@ -2153,7 +2153,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     omega0 = np.asarray(blur.omega_rad_s, float)
     omega = omega0.copy()
     img = np.asarray(image)
-    var_bg = (np.asarray(background.rms, np.float64) ** 2 if pixel_variance is None
+    var_bg = (np.square(background.rms, dtype=np.float64) if pixel_variance is None
               else np.array(pixel_variance, np.float64))  # a copy: spikes write inf to it
     if saturated is not None and np.any(saturated):
         # a clipped pixel's likelihood is P(signal >= level): flat in the position over the

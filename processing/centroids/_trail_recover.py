@@ -367,8 +367,8 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     # the other stars' shot noise is in var2: the fit adds only its own stars'
     tf = fit_trails(base, camera, blur, start, background=background, omega_sigma_rad_s=0.0,
                     gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, refine_rate=False,
-                    prune_snr=None, residual_snr=None, saturated=saturated, width_test=False,
-                    width_scores=False, pixel_variance=var2)
+                    prune_snr=None, residual_snr=None, saturated=None, width_test=False,
+                    width_scores=False, pixel_variance=var2)  # var2: inf where saturated
     nj = joint.size
     upd = tf.detections.iloc[:nj].copy()
     upd.index = joint

@@ -719,12 +719,13 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
     margin = int(background_margin_px)
     tiles, centre_template = _plan(blur, (h, w), float(psf_sigma_px), margin, tile)
     # whitened residual r / var (weighted least squares; module notes), zero outside the frame
-    wr = (img - bkg.level) / var
     wvar = 1.0 / var
     pad_y = max(max(t.tpl.kernel.shape[0] for t in tiles), 1)
     pad_x = max(max(t.tpl.kernel.shape[1] for t in tiles), 1)
     wr_pad = np.zeros((h + 2 * pad_y, w + 2 * pad_x), np.float32)
-    wr_pad[pad_y:pad_y + h, pad_x:pad_x + w] = wr
+    inner = wr_pad[pad_y:pad_y + h, pad_x:pad_x + w]
+    np.subtract(img, bkg.level, out=inner, casting="same_kind")
+    np.divide(inner, var, out=inner)
     z = np.full((h, w), np.nan, np.float32)
     flux_map = np.full((h, w), np.nan, np.float32)
     tile_of = np.full((h, w), -1, np.int32)
