@@ -6,8 +6,9 @@ one untimed warm-up (compiled kernels, FFT plans, the pattern database):
 
 - ``detect_ms``: ``process(method="trail_matched")`` (calibration, background, the
   matched-filter detector);
-- ``trail_fit_ms``: ``process(method="trail_fit")`` (the same plus the fit), and ``fit_ms``
-  its ``timings_ms['fit']``;
+- ``trail_fit_ms``: ``process(method="trail_fit")`` (the same plus the fit, its residual-trail
+  search left to the recovery as ``eval limit`` runs it: ``ProcessOptions.residual_trails``),
+  and ``fit_ms`` its ``timings_ms['fit']``;
 - ``identify_ms``: lost-in-space identification of the fitted positions and the attitude
   refined with their covariances (what ``eval identify`` runs for ``trail_fit``, without
   the scoring);

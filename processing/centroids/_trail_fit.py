@@ -38,8 +38,10 @@ fit against ~9 here (10 deg/s frame, 29 detections). Within a
 pass the track's shape is held and shifted with the position (its change over a pass's move
 is 0.035 px per px at the star1000's 10 deg/s roll); each pass re-draws it exactly at the
 new position, and a second pass is skipped when the first moved no position by
-:data:`REPASS_PX` nor any flux changed its peak pixel's variance by
-:data:`REPASS_VAR_FRAC` (a faint star's own shot noise hardly weighs: its weights stay).
+:data:`REPASS_PX` (or by :data:`REPASS_SIGMAS` of its own sigma, where larger: a faint
+trail's redrawn track differs by a small fraction of its error) nor any flux changed its
+peak pixel's variance by :data:`REPASS_VAR_FRAC` (a faint star's own shot noise hardly
+weighs: its weights stay).
 
 The model is evaluated by numba kernels (:func:`_group_models` in the fit,
 :func:`_trail_kernel`, :func:`_shift_kernel`): per time sample only the pixels within 5 PSF
@@ -203,6 +205,9 @@ CHI2_TOL = 1e-2
 #: weights and tracks would be the same to ~1 %
 REPASS_PX = 0.5
 REPASS_VAR_FRAC = 0.01
+#: ... or moved by less than this many of its own position sigma (the pass's, x and y
+#: together): a faint trail's position wanders along by px within its error
+REPASS_SIGMAS = 1.0
 #: joint Gauss-Newton steps of the rate over all trails
 RATE_STEPS = 10
 #: ... stopping when every rate component moves by less than this many of its sigmas
@@ -1609,8 +1614,12 @@ def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, in
             _samples(camera, blur, st, omega, psf)
         bkg[members] = p[-1]
         now = np.array([[stars[i].x, stars[i].y, stars[i].flux] for i in members])
-        moved = np.hypot(now[:, 0] - start[:, 0], now[:, 1] - start[:, 1]).max()
-        if (np.isfinite(snr).all() and moved < REPASS_PX
+        moved = np.hypot(now[:, 0] - start[:, 0], now[:, 1] - start[:, 1])
+        # a move within the star's own position sigma redraws its track by a fraction of
+        # that sigma (the track's shape changes by <= 0.035 px per px on the star1000)
+        sd = np.sqrt(np.nan_to_num(var[0:3 * len(members):3] + var[1:3 * len(members):3],
+                                   nan=0.0, posinf=0.0))
+        if (np.isfinite(snr).all() and np.all(moved < np.maximum(REPASS_PX, REPASS_SIGMAS * sd))
                 and _weights_kept(start[:, 2], now[:, 2], [stars[i].length for i in members],
                                   psf, gain, float(np.min(grp.var_bg)))):
             break  # the weights and the track would not change: the next pass is this one
