@@ -358,3 +358,57 @@ def test_trail_boxes_hold_the_trails_light():
             r, c = np.nonzero(g > 1e-6 * g.max())
             assert rows[r].min() >= y0 and rows[r].max() <= y1
             assert cols[c].min() >= x0 and cols[c].max() <= x1
+
+
+def test_one_star_a_trail_the_fainter_beside_it_in_a_blend():
+    """``_explained``: one reported trail between two catalogue stars 4 px apart (the blind
+    fit took both): the brighter is found, the fainter is in the blend; two trails, one at
+    each star: both found, no blend; a star near no trail: neither."""
+    from starbench.processing.identification._guide import _explained
+
+    gx, gy = np.array([100.0, 103.0, 300.0]), np.array([200.0, 202.6, 50.0])
+    vmag = np.array([6.2, 5.6, 7.0])
+    d = np.tile([0.0, 1.0], (3, 1))  # trails along y
+    half = np.full(3, 6.0)
+    one = pd.DataFrame({"x_px": [101.6], "y_px": [201.4], "cov_xx": [0.01], "cov_xy": [0.0],
+                        "cov_yy": [0.04]})
+    found, blend = _explained(gx, gy, d, half, vmag, one)
+    assert found.tolist() == [False, True, False] and blend.tolist() == [True, False, False]
+    two = pd.DataFrame({"x_px": [100.1, 103.0], "y_px": [200.2, 202.5],
+                        "cov_xx": [0.01, 0.01], "cov_xy": [0.0, 0.0], "cov_yy": [0.04, 0.04]})
+    found, blend = _explained(gx, gy, d, half, vmag, two)
+    assert found.tolist() == [True, True, False] and not blend.any()
+
+
+def test_forced_candidate_fitted_below_the_threshold():
+    """A candidate marked ``forced`` (a catalogue star in a reported trail's blend) is fitted
+    with the trail it overlaps, and reported, at a threshold its forced test misses; both
+    land within 4 sigma of their truths."""
+    cam = _camera()
+    shape = (cam.height_px, cam.width_px)
+    rng = np.random.default_rng(8)
+    blur = _blur(cam)
+    a, b = (250.3, 240.2), (253.1, 247.4)  # 3 px across, 7 px along: one blind trail
+    ga, gb = _trail(cam, *a, shape), _trail(cam, *b, shape)
+    fa = 60.0 / (math.sqrt(float((ga * ga).sum())) / SIGMA_DN)
+    fb = 40.0 / (math.sqrt(float((gb * gb).sum())) / SIGMA_DN)
+    img = LEVEL_DN + fa * ga + fb * gb + rng.normal(0.0, SIGMA_DN, shape)
+    bkg = _background(shape)
+    mid = (0.6 * a[0] + 0.4 * b[0], 0.6 * a[1] + 0.4 * b[1])
+    det0 = pd.DataFrame({"x_mid_px": [mid[0]], "y_mid_px": [mid[1]], "flux": [fa + fb],
+                         "snr": [70.0], "trail_length_px": [127.0]})
+    blend_fit = fit_trails(img, cam, blur, det0, background=bkg).detections
+    cand = pd.DataFrame({"x_mid_px": [b[0]], "y_mid_px": [b[1]], "tyc_id": ["b"]})
+    _, z, _ = guided_trails(img, cam, blur, blend_fit, cand, background=bkg,
+                            threshold_sigma=3.0)
+    thr = float(z[0]) + 0.5  # a threshold its test (on the frame less a's fit) misses
+    rec, _, _ = guided_trails(img, cam, blur, blend_fit, cand, background=bkg,
+                              threshold_sigma=thr)
+    assert len(rec) == 0
+    rec, _, joint = guided_trails(img, cam, blur, blend_fit, cand.assign(forced=True),
+                                  background=bkg, threshold_sigma=thr)
+    assert list(rec["tyc_id"]) == ["b"] and list(joint.index) == [0]
+    for (x, y), r in ((b, rec.iloc[0]), (a, joint.iloc[0])):
+        e = np.array([r["x_px"] - x, r["y_px"] - y])
+        c = np.array([[r["cov_xx"], r["cov_xy"]], [r["cov_xy"], r["cov_yy"]]])
+        assert float(e @ np.linalg.solve(c, e)) < 16.0

@@ -239,8 +239,10 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
         ``fit_snr`` or ``snr``): their models are taken out first.
     candidates : pandas.DataFrame
         ``x_mid_px``, ``y_mid_px``: predicted mid-exposure positions, and optionally
-        ``predicted_flux`` (DN: those below the threshold then join the neighbours); every
-        other column is carried to the rows reported (may be empty).
+        ``predicted_flux`` (DN: those below the threshold then join the neighbours) and
+        ``forced`` (True: fitted whatever the test says, a star whose light a reported
+        trail's fit took with its own); every other column is carried to the rows reported
+        (may be empty).
     background : Background
         The frame's background mesh (its ``rms``: the pixel noise; hot pixels at a huge rms).
     threshold_sigma : float
@@ -288,7 +290,9 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     else:
         z, flux = np.zeros(0), np.zeros(0)
     del resid
-    keep = np.flatnonzero(np.nan_to_num(z, nan=-np.inf) >= float(threshold_sigma))
+    forced = (cand["forced"].to_numpy(bool) if "forced" in cand
+              else np.zeros(len(cand), bool))
+    keep = np.flatnonzero((np.nan_to_num(z, nan=-np.inf) >= float(threshold_sigma)) | forced)
     acc = cand.iloc[keep].reset_index(drop=True)
     acc["x_pred_px"], acc["y_pred_px"] = acc["x_mid_px"], acc["y_mid_px"]
     acc["flux"] = np.maximum(flux[keep], 1e-3)

@@ -14,10 +14,14 @@ not 10^6. This step
 1. projects the guide catalogue's stars (ICRS directions, V magnitudes) with the
    identified attitude through the camera (its distortion included) to their mid-exposure
    positions, and their trails with the fit's rate;
-2. leaves out those the fit already reports (a reported trail within
-   :data:`FOUND_RADIUS_PX`, or :data:`FOUND_SIGMAS` of its fitted covariance, or on the
-   star's track within half its length, the brightest such star's), and
-   merges candidates within :data:`MERGE_PX` of a brighter one (one source to the optics);
+2. leaves out those the fit already reports: one star a reported trail, brightest first,
+   each taking the nearest trail not yet taken within :data:`FOUND_RADIUS_PX`, or
+   :data:`FOUND_SIGMAS` of its fitted covariance, or on the star's track within half its
+   length (:func:`_explained`); a star whose trails brighter ones took is in a blend and,
+   predicted at the blind threshold u or above, is fitted whatever its test says (step 5;
+   a fainter one's light is better taken out at its predicted flux than fitted free beside
+   a bright trail). Candidates within :data:`MERGE_PX` of a brighter
+   one are not tested (one source to the optics; their light is still modelled);
 3. keeps the candidates whose predicted SNR (the identified stars' median flux per
    10^(-0.4 V), the background rms, the trail length) reaches :data:`MIN_PREDICTED_SNR`, and
    tests each with the forced matched filter of
@@ -135,50 +139,63 @@ def _gate_hits(px, py, d, half_len, qx, qy, across_px, along_px):
                                                     along_px)], bool)
 
 
-def _found(gx, gy, det: pd.DataFrame) -> np.ndarray:
-    """Per guide star: a reported trail is it, within :data:`FOUND_RADIUS_PX` or
-    :data:`FOUND_SIGMAS` of that trail's position covariance (its error along a faint long
-    trail reaches several px)."""
+def _near(gx, gy, det: pd.DataFrame) -> list:
+    """Per reported trail: the guide stars within :data:`FOUND_RADIUS_PX` of its position or
+    :data:`FOUND_SIGMAS` of its fitted covariance (its error along a faint long trail
+    reaches several px)."""
     from scipy.spatial import cKDTree
 
-    hit = np.zeros(len(gx), bool)
     if len(det) == 0 or len(gx) == 0:
-        return hit
+        return [np.zeros(0, int) for _ in range(len(det))]
     xy = det[["x_px", "y_px"]].to_numpy(float)
     c = (det[["cov_xx", "cov_xy", "cov_yy"]].to_numpy(float) if "cov_xx" in det
          else np.zeros((len(det), 3)))
     c = np.nan_to_num(c, nan=0.0)
-    sd = np.sqrt(np.maximum(c[:, 0], c[:, 2]))
-    tree = cKDTree(xy)
-    reach = max(FOUND_RADIUS_PX, FOUND_SIGMAS * float(sd.max()))
-    for i, lst in enumerate(tree.query_ball_point(np.column_stack([gx, gy]), reach)):
-        for j in lst:
-            ex, ey = gx[i] - xy[j, 0], gy[i] - xy[j, 1]
-            if math.hypot(ex, ey) <= FOUND_RADIUS_PX:
-                hit[i] = True
-                break
-            a, b, e = c[j]
-            dt = a * e - b * b
-            if dt > 0 and (e * ex * ex - 2 * b * ex * ey + a * ey * ey) / dt <= FOUND_SIGMAS ** 2:
-                hit[i] = True
-                break
-    return hit
-
-
-def _assigned(gx, gy, d, half, vmag, qx, qy) -> np.ndarray:
-    """Per guide star: some reported trail (at ``qx, qy``) lies on its track (within
-    :data:`FOUND_RADIUS_PX` across it and half its length along) and it is the brightest
-    guide star whose track holds that trail: the trail is its light, however far along (a
-    blind fit of a trail the frame's edge cuts can sit tens of px along from its star)."""
-    best = np.full(len(qx), -1)
-    for i, held in enumerate(_on_track(gx, gy, d, half, qx, qy, FOUND_RADIUS_PX,
-                                       FOUND_RADIUS_PX)):
-        for j in held:
-            if best[j] < 0 or vmag[i] < vmag[best[j]]:
-                best[j] = i
-    out = np.zeros(len(gx), bool)
-    out[best[best >= 0]] = True
+    reach = np.maximum(FOUND_RADIUS_PX, FOUND_SIGMAS * np.sqrt(np.maximum(c[:, 0], c[:, 2])))
+    tree = cKDTree(np.column_stack([gx, gy]))
+    out = []
+    for j, lst in enumerate(tree.query_ball_point(xy, reach)):
+        lst = np.asarray(sorted(lst), int)
+        ex, ey = gx[lst] - xy[j, 0], gy[lst] - xy[j, 1]
+        a, b, e = c[j]
+        dt = a * e - b * b
+        near = np.hypot(ex, ey) <= FOUND_RADIUS_PX
+        if dt > 0:
+            near |= (e * ex * ex - 2 * b * ex * ey + a * ey * ey) / dt <= FOUND_SIGMAS ** 2
+        out.append(lst[near])
     return out
+
+
+def _explained(gx, gy, d, half, vmag, det: pd.DataFrame):
+    """(found, blend) per guide star. A guide star and a reported trail go together when the
+    trail is near the star (:func:`_near`) or on its track (within :data:`FOUND_RADIUS_PX`
+    across and half its length along: a blind fit of a trail the frame's edge cuts can sit
+    tens of px along from its star). One star a trail, brightest star first, each taking the
+    nearest trail not yet taken: that star is found. A star whose trails were all taken by
+    brighter ones is in a blend: the blind fit took its light with theirs (two stars 4.6 px
+    apart at 1 deg/s were reported as one trail, between them)."""
+    found = np.zeros(len(gx), bool)
+    blend = np.zeros(len(gx), bool)
+    if len(det) == 0 or len(gx) == 0:
+        return found, blend
+    qx, qy = det["x_px"].to_numpy(float), det["y_px"].to_numpy(float)
+    trails = [set(on.tolist()) for on in _on_track(gx, gy, d, half, qx, qy, FOUND_RADIUS_PX,
+                                                    FOUND_RADIUS_PX)]
+    for j, nr in enumerate(_near(gx, gy, det)):
+        for i in nr:
+            trails[i].add(j)
+    taken = np.zeros(len(det), bool)
+    for i in np.argsort(vmag, kind="stable"):
+        if not trails[i]:
+            continue
+        free = [j for j in trails[i] if not taken[j]]
+        if not free:
+            blend[i] = True
+            continue
+        j = min(free, key=lambda t: (math.hypot(qx[t] - gx[i], qy[t] - gy[i]), t))
+        taken[j] = True
+        found[i] = True
+    return found, blend
 
 
 def _merged(gx, gy, vmag) -> np.ndarray:
@@ -357,7 +374,7 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     s_pred = zp * 10.0 ** (-0.4 * vmag) * norm / rms
     dx, dy = det["x_px"].to_numpy(float), det["y_px"].to_numpy(float)
     fin = np.isfinite(dx) & np.isfinite(dy)
-    found = _found(gx, gy, det[fin]) | _assigned(gx, gy, d, half, vmag, dx[fin], dy[fin])
+    found, blend = _explained(gx, gy, d, half, vmag, det[fin])
     merged = _merged(gx, gy, vmag)
     test = (~found) & (~merged) & (s_pred >= MIN_PREDICTED_SNR)
     n_test = int(test.sum())
@@ -391,8 +408,10 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     counts["threshold_sigma"] = u_g if n_test else float("nan")
     cand = pd.DataFrame({"x_mid_px": gx[test], "y_mid_px": gy[test],
                          "tyc_id": g_tyc[test], "v_mag": vmag[test],
-                         "predicted_snr": s_pred[test], "predicted_flux": flux_pred[test]})
-    nb = ~found & ~merged & ~test & (s_pred >= NEIGHBOUR_MIN_SNR)
+                         "predicted_snr": s_pred[test], "predicted_flux": flux_pred[test],
+                         "forced": blend[test] & (s_pred[test] >= u)})
+    # the merged stars' light is real light too (beside a brighter star, found or tested)
+    nb = ~found & ~test & (s_pred >= NEIGHBOUR_MIN_SNR)
     if not refit_neighbours:  # no neighbours' light: the candidates' own left out too
         nb[:] = False
         cand = cand.drop(columns="predicted_flux")
