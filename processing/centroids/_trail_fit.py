@@ -784,7 +784,8 @@ def _add_tracks(out, xs, ys, wts, flux, reach, tab_g, tab_d, tab_u0, tab_inv):  
                     out[r, c0 + c] += b * gx[c]
 
 
-def add_trail_models(out, camera, blur, x_px, y_px, flux, scale: float = 1.0) -> np.ndarray:
+def add_trail_models(out, camera, blur, x_px, y_px, flux, scale: float = 1.0,
+                     step_sigma: float = TIME_STEP_SIGMA) -> np.ndarray:
     """Add ``scale`` times the trails of stars at mid-exposure (``x_px``, ``y_px``) of
     signal ``flux`` (DN) to ``out`` in place: the fit's model (:func:`unit_trail_box`),
     drawn for all of them at once on a global shutter (one batch of tracks, every star
@@ -803,6 +804,9 @@ def add_trail_models(out, camera, blur, x_px, y_px, flux, scale: float = 1.0) ->
         Positions (px) and signals (DN); non-finite or non-positive ones are left out.
     scale : float
         The factor (-1: the models taken out).
+    step_sigma : float
+        The time samples' step along the track, PSF sigmas (:data:`TIME_STEP_SIGMA`: a
+        relative ripple of 5e-9; 2: 1.4 %, for light known only roughly).
 
     Returns
     -------
@@ -822,7 +826,7 @@ def add_trail_models(out, camera, blur, x_px, y_px, flux, scale: float = 1.0) ->
             out[y0:y1 + 1, x0:x1 + 1] += fi * g
         return out
     psf = float(camera.psf_sigma_px)
-    xs, ys = _batch_tracks(camera, blur, x, y)
+    xs, ys = _batch_tracks(camera, blur, x, y, step_sigma)
     n = xs.shape[1]
     gt, dt, u0, inv = _profile_table(psf)
     _add_tracks(out, xs, ys, np.full(n, 1.0 / n), np.ascontiguousarray(f),
@@ -830,9 +834,9 @@ def add_trail_models(out, camera, blur, x_px, y_px, flux, scale: float = 1.0) ->
     return out
 
 
-def _batch_tracks(camera, blur, x, y):
+def _batch_tracks(camera, blur, x, y, step_sigma: float = TIME_STEP_SIGMA):
     """(xs, ys) (k, n): the global-shutter tracks of stars at mid-exposure (x, y), every
-    one sampled as finely as the longest needs (:data:`TIME_STEP_SIGMA`)."""
+    one sampled as finely as the longest needs (``step_sigma`` PSF sigmas apart)."""
     psf = float(camera.psf_sigma_px)
     T = float(blur.exposure_s)
     omega = np.asarray(blur.omega_rad_s, float)
@@ -840,7 +844,7 @@ def _batch_tracks(camera, blur, x, y):
     length = np.hypot(ex[:, 1] - ex[:, 0], ey[:, 1] - ey[:, 0]) + np.hypot(
         ex[:, 2] - ex[:, 1], ey[:, 2] - ey[:, 1])
     lmax = float(np.nanmax(np.where(np.isfinite(length), length, 0.0)))
-    n = max(2, math.ceil(1.02 * lmax / (TIME_STEP_SIGMA * psf)))
+    n = max(2, math.ceil(1.02 * lmax / (float(step_sigma) * psf)))
     times = (np.arange(n) + 0.5) / n * T
     xs, ys = trail_track(camera, x, y, 0.5 * T, omega, times)
     return np.ascontiguousarray(xs, np.float64), np.ascontiguousarray(ys, np.float64)

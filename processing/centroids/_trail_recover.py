@@ -52,7 +52,7 @@ from ._trail_fit import (
     unit_trail_box,
 )
 
-__all__ = ["FIT_SNR_SLACK_SIGMA", "MAX_SHIFT_FLOOR_PX", "MAX_SHIFT_SIGMAS",
+__all__ = ["FIT_SNR_SLACK_SIGMA", "LIGHT_STEP_SIGMA", "MAX_SHIFT_FLOOR_PX", "MAX_SHIFT_SIGMAS",
            "NEIGHBOUR_REFIT_SIGMA", "RING_PX",
            "found_model", "guided_trails", "model_variance", "trail_template_z"]
 
@@ -63,6 +63,10 @@ RING_PX = 16.0
 #: a found trail is refitted when its matched filter sees the neighbours' light at this
 #: many sigma (|z| of that light alone)
 NEIGHBOUR_REFIT_SIGMA = 0.1
+#: the known-but-unfitted light (catalogue stars at their predicted flux, itself off by up
+#: to x1.5 with the star's colour) is drawn with time samples this many PSF sigmas apart:
+#: a 1.4 % ripple along the trail, at half the cost of the fit's step
+LIGHT_STEP_SIGMA = 2.0
 #: a recovered trail's fitted F / sigma may fall this far below the test's threshold (the
 #: free fit's statistic and the forced one differ by the position's freedom and the
 #: background's, ~1 sigma)
@@ -324,7 +328,8 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     for lx, ly, lf in src:
         near = _overlap_any(_boxes(camera, blur, lx, ly, img.shape), fitted)
         if near.any():
-            add_trail_models(light, camera, blur, lx[near], ly[near], lf[near])
+            add_trail_models(light, camera, blur, lx[near], ly[near], lf[near],
+                             step_sigma=LIGHT_STEP_SIGMA)
             has_light = True
     # the found stars refitted with the accepted ones: those whose trails overlap one (a
     # blind fit of two trails on one line, 7 px apart along and 1 px across, took both

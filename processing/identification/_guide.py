@@ -112,25 +112,27 @@ def _tracks(camera, blur, x, y):
 def _on_track(px, py, d, half_len, qx, qy, across_px, along_px) -> list:
     """For each point p (with its track's direction ``d`` and half-length): the indices of
     the points q within ``across_px`` across its track and max(``along_px``, half-length)
-    along it."""
+    along it (ascending)."""
     from scipy.spatial import cKDTree
 
-    if len(qx) == 0 or len(px) == 0:
-        return [np.zeros(0, int) for _ in range(len(px))]
-    tree = cKDTree(np.column_stack([qx, qy]))
-    reach = np.hypot(np.maximum(along_px, half_len), across_px)
-    out = []
-    none = np.zeros(0, int)
-    for i, lst in enumerate(tree.query_ball_point(np.column_stack([px, py]), reach)):
-        if not lst:
-            out.append(none)
-            continue
-        lst = np.asarray(sorted(lst), int)
-        ex, ey = qx[lst] - px[i], qy[lst] - py[i]
-        al = np.abs(ex * d[i, 0] + ey * d[i, 1])
-        ac = np.abs(-ex * d[i, 1] + ey * d[i, 0])
-        out.append(lst[(ac <= across_px) & (al <= max(along_px, half_len[i]))])
-    return out
+    n = len(px)
+    if len(qx) == 0 or n == 0:
+        return [np.zeros(0, int) for _ in range(n)]
+    half_len = np.asarray(half_len, float)
+    lim = np.maximum(along_px, half_len)
+    # every (p, q) pair within the largest reach at once, then each p's own gate
+    pairs = cKDTree(np.column_stack([px, py])).sparse_distance_matrix(
+        cKDTree(np.column_stack([qx, qy])), float(np.hypot(lim.max(), across_px)),
+        output_type="ndarray")
+    i, j = pairs["i"].astype(int), pairs["j"].astype(int)
+    ex, ey = qx[j] - px[i], qy[j] - py[i]
+    al = np.abs(ex * d[i, 0] + ey * d[i, 1])
+    ac = np.abs(-ex * d[i, 1] + ey * d[i, 0])
+    keep = (ac <= across_px) & (al <= lim[i])
+    i, j = i[keep], j[keep]
+    order = np.lexsort((j, i))
+    i, j = i[order], j[order]
+    return np.split(j, np.searchsorted(i, np.arange(1, n)))
 
 
 def _gate_hits(px, py, d, half_len, qx, qy, across_px, along_px):
