@@ -758,30 +758,39 @@ def unit_trail_box(camera, blur, x_px: float, y_px: float, shape, ring_px: float
 
 
 @numba.njit(cache=True, nogil=True)
-def _add_tracks(out, xs, ys, wts, flux, reach, tab_g, tab_d, tab_u0, tab_inv):  # pragma: no cover
-    """Add ``flux[k]`` times the unit trail of each track ``xs[k], ys[k]`` (samples of
-    weight ``wts``) to ``out`` (H, W), each sample touching the pixels within ``reach``."""
+def _add_track(out, xs, ys, wts, scale, x0, y0, reach, tab_g, tab_d, tab_u0,
+               tab_inv):  # pragma: no cover
+    """Add ``scale`` times the unit trail of the track ``xs, ys`` (samples of weight
+    ``wts``, frame px) to ``out``, whose pixel (0, 0) is the frame's (y0, x0), each sample
+    touching the pixels within ``reach``."""
     h, w = out.shape
     m = int(math.ceil(reach))
     gx = np.empty(2 * m + 2)
     dx = np.empty(2 * m + 2)
     gy = np.empty(2 * m + 2)
     dy = np.empty(2 * m + 2)
+    for t in range(xs.shape[0]):
+        x = xs[t] - x0
+        y = ys[t] - y0
+        c0, c1, r0, r1 = _sample_box(x, y, h, w, reach, m)
+        if c1 < c0 or r1 < r0:
+            continue
+        _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
+        _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
+        a = scale * wts[t]
+        for r in range(r0, r1 + 1):
+            b = a * gy[r - r0]
+            for c in range(c1 - c0 + 1):
+                out[r, c0 + c] += b * gx[c]
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_tracks(out, xs, ys, wts, flux, reach, tab_g, tab_d, tab_u0, tab_inv):  # pragma: no cover
+    """Add ``flux[k]`` times the unit trail of each track ``xs[k], ys[k]`` (samples of
+    weight ``wts``) to ``out`` (H, W), each sample touching the pixels within ``reach``."""
     for k in range(xs.shape[0]):
-        f = flux[k]
-        for t in range(xs.shape[1]):
-            x = xs[k, t]
-            y = ys[k, t]
-            c0, c1, r0, r1 = _sample_box(x, y, h, w, reach, m)
-            if c1 < c0 or r1 < r0:
-                continue
-            _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
-            _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
-            a = f * wts[t]
-            for r in range(r0, r1 + 1):
-                b = a * gy[r - r0]
-                for c in range(c1 - c0 + 1):
-                    out[r, c0 + c] += b * gx[c]
+        _add_track(out, xs[k], ys[k], wts, flux[k], 0.0, 0.0, reach, tab_g, tab_d, tab_u0,
+                   tab_inv)
 
 
 def add_trail_models(out, camera, blur, x_px, y_px, flux, scale: float = 1.0,
@@ -850,6 +859,16 @@ def _batch_tracks(camera, blur, x, y, step_sigma: float = TIME_STEP_SIGMA):
     return np.ascontiguousarray(xs, np.float64), np.ascontiguousarray(ys, np.float64)
 
 
+def _global_positions(name: str, blur, x_px, y_px):
+    """(x, y) float arrays of positions for a batch function drawing global-shutter trails
+    only; ValueError naming ``name`` on a rolling shutter."""
+    if blur.line_time_s > 0:
+        msg = (f"{name} draws global-shutter trails only, got line_time_s = "
+               f"{blur.line_time_s} s")
+        raise ValueError(msg)
+    return np.asarray(x_px, float).ravel(), np.asarray(y_px, float).ravel()
+
+
 def trail_boxes(camera, blur, x_px, y_px, shape, ring_px: float = 0.0) -> np.ndarray:
     """The boxes of many stars' trails at once (a global shutter): each track's extent (at
     :data:`BOX_SAMPLES` instants) grown by the fit's PSF reach, a px, and ``ring_px``,
@@ -877,12 +896,7 @@ def trail_boxes(camera, blur, x_px, y_px, shape, ring_px: float = 0.0) -> np.nda
     ValueError
         A rolling shutter.
     """
-    if blur.line_time_s > 0:
-        msg = (f"trail_boxes draws global-shutter trails only, got line_time_s = "
-               f"{blur.line_time_s} s")
-        raise ValueError(msg)
-    x = np.asarray(x_px, float).ravel()
-    y = np.asarray(y_px, float).ravel()
+    x, y = _global_positions("trail_boxes", blur, x_px, y_px)
     out = np.tile(np.array([0, -1, 0, -1]), (x.size, 1))
     if x.size == 0:
         return out
@@ -913,11 +927,6 @@ def _template_sums(img, var, xs, ys, wts, reach, ring, tab_g, tab_d, tab_u0, tab
     background on ``img`` with weights ``1 / var``: ``z[k]`` the statistic, ``amp[k]`` the
     least-squares amplitude (:func:`forced_trail_z`); NaN where the box holds no weight."""
     hh, ww = img.shape
-    m = int(math.ceil(reach))
-    gx = np.empty(2 * m + 2)
-    dx = np.empty(2 * m + 2)
-    gy = np.empty(2 * m + 2)
-    dy = np.empty(2 * m + 2)
     for k in range(xs.shape[0]):
         z[k] = np.nan
         amp[k] = np.nan
@@ -935,18 +944,8 @@ def _template_sums(img, var, xs, ys, wts, reach, ring, tab_g, tab_d, tab_u0, tab
         h = y1 - y0 + 1
         w = x1 - x0 + 1
         g = np.zeros((h, w))
-        for t in range(xs.shape[1]):
-            x = xs[k, t] - x0
-            y = ys[k, t] - y0
-            c0, c1, r0, r1 = _sample_box(x, y, h, w, reach, m)
-            if c1 < c0 or r1 < r0:
-                continue
-            _profile_run(x, c0, c1, tab_g, tab_d, tab_u0, tab_inv, gx, dx)
-            _profile_run(y, r0, r1, tab_g, tab_d, tab_u0, tab_inv, gy, dy)
-            for r in range(r0, r1 + 1):
-                b = wts[t] * gy[r - r0]
-                for c in range(c1 - c0 + 1):
-                    g[r, c0 + c] += b * gx[c]
+        _add_track(g, xs[k], ys[k], wts, 1.0, float(x0), float(y0), reach, tab_g, tab_d,
+                   tab_u0, tab_inv)
         sw = 0.0
         swg = 0.0
         swgg = 0.0
@@ -1006,12 +1005,7 @@ def forced_trail_z(image, var, camera, blur, x_px, y_px, ring_px: float = 0.0):
     ValueError
         A rolling shutter.
     """
-    if blur.line_time_s > 0:
-        msg = (f"forced_trail_z draws global-shutter trails only, got line_time_s = "
-               f"{blur.line_time_s} s")
-        raise ValueError(msg)
-    x = np.asarray(x_px, float).ravel()
-    y = np.asarray(y_px, float).ravel()
+    x, y = _global_positions("forced_trail_z", blur, x_px, y_px)
     z = np.full(x.size, np.nan)
     amp = np.full(x.size, np.nan)
     if x.size == 0:
