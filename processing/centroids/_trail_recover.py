@@ -20,13 +20,16 @@ the background mesh's variance plus the found stars' shot noise and gain non-uni
 their model. Subtracting the weighted mean of ``g`` profiles the background out, so ``z`` ~
 N(0, 1) exactly where no star is (Gaussian pixels of known variance), and ~ N(s, 1) on a
 star whose noiseless matched-filter SNR (with the background free) is s. Trails with ``z``
-at or above the threshold are then fitted
-(:func:`~starbench.processing.centroids._trail_fit.fit_trails`, the rate held) on the frame
-less the other found stars' models, from the predicted position. The found trails that
-overlap a recovered one are fitted with it, and so are those whose matched filter sees
-:data:`NEIGHBOUR_REFIT_SIGMA` or more of the light of neighbours known but not fitted (a
-catalogue's stars below any threshold, at their predicted flux), which is then taken out of
-the frame: the undetected neighbours that pull a blind fit across its trail. A recovered fit
+at or above the threshold (and those marked ``forced``: in a reported trail's blend) are
+then fitted (:func:`~starbench.processing.centroids._trail_fit.fit_trails`, the rate held)
+on the frame less the other found stars' models and the light of the neighbours known but
+not fitted (a catalogue's stars below any threshold, at their predicted flux), from the
+predicted position; the found trails that overlap a recovered one are fitted with it. A
+found trail whose matched filter sees :data:`NEIGHBOUR_REFIT_SIGMA` or more of that light
+takes a Gauss-Newton step from its fit on the frame less it
+(:func:`~starbench.processing.centroids._trail_fit.gauss_newton_trails`; refitted instead
+where the step would exceed its 0.5 px): the undetected neighbours that pull a blind fit
+across its trail. A recovered fit
 that fails, moves farther than :data:`MAX_SHIFT_SIGMAS` of its own covariance (plus
 :data:`MAX_SHIFT_FLOOR_PX`) from the prediction, or whose F / sigma falls more than
 :data:`FIT_SNR_SLACK_SIGMA` below the threshold is not reported.
