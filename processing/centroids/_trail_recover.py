@@ -110,34 +110,6 @@ def found_model(shape, camera, blur, detections: pd.DataFrame) -> np.ndarray:
                             detections["flux"].to_numpy(float))
 
 
-def model_variance(background, model, gain_e_per_dn=None, prnu_frac=0.0) -> np.ndarray:
-    """Pixel variances (DN^2) of a frame holding the stars' light ``model`` (DN): the
-    background mesh's ``rms``^2 plus their shot noise ``model / gain`` and gain
-    non-uniformity ``(prnu model)^2`` (the fit's noise model, _trail_fit's notes).
-
-    Parameters
-    ----------
-    background : Background
-        The mesh (its ``rms``).
-    model : ndarray (H, W)
-        The stars' light (DN).
-    gain_e_per_dn : float, optional
-        Conversion gain; None: no shot-noise term.
-    prnu_frac : float
-        rms gain non-uniformity; 0: none.
-
-    Returns
-    -------
-    ndarray, float64 (H, W)
-    """
-    var = np.asarray(background.rms, np.float64) ** 2
-    if gain_e_per_dn:
-        var = var + np.maximum(model, 0.0) / float(gain_e_per_dn)
-    if prnu_frac:
-        var = var + (float(prnu_frac) * model) ** 2
-    return var
-
-
 @numba.njit(cache=True, nogil=True)
 def _variance_kernel(rms, model, inv_gain, prnu, sat, has_sat, out):  # pragma: no cover
     """``out = rms^2 + max(model, 0) inv_gain + (prnu model)^2``, inf where ``sat``: one
@@ -153,13 +125,37 @@ def _variance_kernel(rms, model, inv_gain, prnu, sat, has_sat, out):  # pragma: 
             out[r, c] = s * s + max(m, 0.0) * inv_gain + (prnu * m) ** 2
 
 
-def _variance(rms, model, gain_e_per_dn, prnu_frac, saturated=None) -> np.ndarray:
-    """:func:`model_variance` in one compiled pass, ``inf`` at the ``saturated`` pixels."""
-    out = np.empty(model.shape)
+def model_variance(background, model, gain_e_per_dn=None, prnu_frac=0.0,
+                   saturated=None) -> np.ndarray:
+    """Pixel variances (DN^2) of a frame holding the stars' light ``model`` (DN): the
+    background mesh's ``rms``^2 plus their shot noise ``model / gain`` and gain
+    non-uniformity ``(prnu model)^2`` (the fit's noise model, _trail_fit's notes), in one
+    compiled pass.
+
+    Parameters
+    ----------
+    background : Background
+        The mesh (its ``rms``).
+    model : ndarray (H, W)
+        The stars' light (DN).
+    gain_e_per_dn : float, optional
+        Conversion gain; None: no shot-noise term.
+    prnu_frac : float
+        rms gain non-uniformity; 0: none.
+    saturated : ndarray of bool (H, W), optional
+        Clipped pixels: ``inf`` there (no weight).
+
+    Returns
+    -------
+    ndarray, float64 (H, W)
+    """
+    out = np.empty(np.shape(model))
     has = saturated is not None
-    _variance_kernel(np.ascontiguousarray(rms), np.ascontiguousarray(model, np.float64),
+    _variance_kernel(np.ascontiguousarray(background.rms),
+                     np.ascontiguousarray(model, np.float64),
                      1.0 / float(gain_e_per_dn) if gain_e_per_dn else 0.0,
-                     float(prnu_frac), saturated if has else np.zeros((1, 1), np.bool_),
+                     float(prnu_frac),
+                     np.asarray(saturated, np.bool_) if has else np.zeros((1, 1), np.bool_),
                      has, out)
     return out
 
@@ -282,11 +278,10 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     """
     img = np.asarray(image)
     det = detections.reset_index(drop=True)
-    rms = np.asarray(background.rms)
     sat = (np.asarray(saturated, bool) if saturated is not None and np.any(saturated)
            else None)
     model = found_model(img.shape, camera, blur, det)
-    var = _variance(rms, model, gain_e_per_dn, prnu_frac, sat)
+    var = model_variance(background, model, gain_e_per_dn, prnu_frac, sat)
     resid = img - model  # float64
     del model
     cand = candidates.reset_index(drop=True)
@@ -350,7 +345,7 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     free[step] = True
     # the others' light and shot noise: the frame less it is what the free stars see
     add_trail_models(light, camera, blur, xy[~free, 0], xy[~free, 1], fd[~free])
-    var2 = _variance(rms, light, gain_e_per_dn, prnu_frac, sat)
+    var2 = model_variance(background, light, gain_e_per_dn, prnu_frac, sat)
     base = img - light
     del light
     upd_step = pd.DataFrame()
@@ -359,7 +354,6 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
         add_trail_models(base, camera, blur, xy[jo, 0], xy[jo, 1], fd[jo], scale=-1.0)
         upd_step = gauss_newton_trails(base, camera, blur, det.iloc[step], variance=var2,
                                        gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac)
-        upd_step.index = step
         add_trail_models(base, camera, blur, xy[jo, 0], xy[jo, 1], fd[jo])
         good = upd_step["gn_ok"].to_numpy(bool)
         over[step[~good]] = True  # a large step asks for the fit

@@ -41,8 +41,9 @@ not 10^6. This step
    filter sees the light of the unreported catalogue stars (predicted at the zero point's
    flux, from :data:`NEIGHBOUR_MIN_SNR`) at
    :data:`~starbench.processing.centroids._trail_recover.NEIGHBOUR_REFIT_SIGMA` or more,
-   that light taken out of the frame; those reported trails take the joint fit's position
-   and flux (module :mod:`~starbench.processing.centroids._trail_recover`).
+   that light taken out of the frame: the overlapping ones take the joint fit's position
+   and flux, the others a Gauss-Newton step from their own fit (module
+   :mod:`~starbench.processing.centroids._trail_recover`).
 
 On the star1000 (40-930 tests a frame at r = 0.05, the frame's rate and sky) the guided
 threshold is u_g = 3.0-3.9 against the blind u of 4.7-5.3. Rolling-shutter frames (each
@@ -225,10 +226,10 @@ def _merged(gx, gy, vmag) -> np.ndarray:
 
 
 def _apply_joint(det, upd, state):
-    """(det, n): the reported trails refitted (with an overlapping recovered one, or with
-    the unreported neighbours' light taken out) take that fit's position and flux; its
-    covariance too when the rate was known (with a gyro's rate the first fit's, which
-    marginalised the rate, is kept)."""
+    """(det, n): the reported trails refitted with an overlapping recovered one, or stepped
+    (Gauss-Newton) with the unreported neighbours' light taken out, take that position and
+    flux; a refit's covariance too when the rate was known (with a gyro's rate the first
+    fit's, which marginalised the rate, is kept; a step gives none)."""
     if len(upd) == 0:
         return det, 0
     upd = upd[upd["fit_ok"].to_numpy(bool)]
@@ -284,7 +285,7 @@ def recover_stars(result, camera, identification, guide: pd.DataFrame, *,
     confirm : bool
         Drop the unexplained faint trails (step 4) when the depth allows.
     refit_neighbours : bool
-        Take the unreported catalogue stars' light out and refit the reported trails it
+        Take the unreported catalogue stars' light out and step the reported trails it
         reaches (step 5); False: only the trails overlapping a recovered one are refitted.
 
     Returns
