@@ -35,6 +35,8 @@ OMEGA = (math.radians(10.0), 0.0, 0.0)
 N_NULL = 300
 NULL_MEAN_ATOL = 4.0 / math.sqrt(N_NULL)
 NULL_SD_ATOL = 4.0 / math.sqrt(2 * N_NULL)
+#: a fit within this many sigma of its covariance (Mahalanobis) of the truth
+FIT_TRUTH_SIGMAS = 4.0
 #: on a noiseless trail the forced test keeps this share of the known-background SNR at
 #: least (module notes of _trail_recover: the background profiled over the model box grown by
 #: RING_PX loses (sum g)^2 / (n sum g^2) ~ 6 % of s^2 on a 127 px trail)
@@ -128,7 +130,7 @@ def test_guided_trail_beside_a_bright_one_recovered_and_fitted():
     assert list(rec["tyc_id"]) == ["faint"]
     e = np.array([rec["x_px"][0] - faint[0], rec["y_px"][0] - faint[1]])
     c = np.array([[rec["cov_xx"][0], rec["cov_xy"][0]], [rec["cov_xy"][0], rec["cov_yy"][0]]])
-    assert float(e @ np.linalg.solve(c, e)) < 16.0
+    assert float(e @ np.linalg.solve(c, e)) < FIT_TRUTH_SIGMAS ** 2
 
 
 @pytest.fixture(scope="module")
@@ -304,6 +306,9 @@ def test_batched_trail_models_match_the_bounds_model():
 #: on its true position within this (px): the two models' difference (MODEL_RTOL of the peak
 #: at the trail's ends) moves the optimum by ~1e-3 px
 GN_TRUTH_ATOL_PX = 5e-3
+#: ... and its flux within this fraction, its background within this (DN)
+GN_TRUTH_FLUX_RTOL = 1e-3
+GN_TRUTH_BACKGROUND_ATOL_DN = 1e-3
 
 
 def test_gauss_newton_steps_reach_the_true_trail():
@@ -329,8 +334,8 @@ def test_gauss_newton_steps_reach_the_true_trail():
         assert bool(r["gn_ok"])
         assert abs(float(r["x_px"]) - x) < GN_TRUTH_ATOL_PX
         assert abs(float(r["y_px"]) - y) < GN_TRUTH_ATOL_PX
-        assert abs(float(r["flux"]) / flux - 1.0) < 1e-3
-        assert abs(float(r["background"]) - LEVEL_DN) < 1e-3
+        assert abs(float(r["flux"]) / flux - 1.0) < GN_TRUTH_FLUX_RTOL
+        assert abs(float(r["background"]) - LEVEL_DN) < GN_TRUTH_BACKGROUND_ATOL_DN
     far = out[2].iloc[0]
     assert not bool(far["gn_ok"]) and float(far["gn_step_px"]) > GN_MAX_STEP_PX
     assert float(far["x_px"]) == x + 3.0
@@ -411,4 +416,4 @@ def test_forced_candidate_fitted_below_the_threshold():
     for (x, y), r in ((b, rec.iloc[0]), (a, joint.iloc[0])):
         e = np.array([r["x_px"] - x, r["y_px"] - y])
         c = np.array([[r["cov_xx"], r["cov_xy"]], [r["cov_xy"], r["cov_yy"]]])
-        assert float(e @ np.linalg.solve(c, e)) < 16.0
+        assert float(e @ np.linalg.solve(c, e)) < FIT_TRUTH_SIGMAS ** 2

@@ -188,8 +188,7 @@ from ._trail_crlb import WINDOW_SIGMAS
 
 __all__ = ["GN_MAX_STEP_PX", "INIT_MARGIN_LENGTH", "INIT_MARGIN_PX", "IRLS_PASSES",
            "RATE_STEPS", "TrailFit", "add_trail_models", "fit_trails", "forced_trail_z",
-           "gauss_newton_trails",
-           "trail_box", "trail_boxes", "trail_track", "unit_trail_box"]
+           "gauss_newton_trails", "trail_box", "trail_boxes", "trail_track", "unit_trail_box"]
 
 #: weighted least-squares passes, the pixel variances re-evaluated at each pass's estimate
 IRLS_PASSES = 2
