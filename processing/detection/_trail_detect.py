@@ -98,7 +98,7 @@ from .._caches import BoundedCache
 from .._filters import check_image
 from ..restoration._motion_psf import MotionBlur, motion_psf
 from ._detect import DETECTION_COLUMNS, Background, background_mesh, empty_detections
-from ._trail_kernels import maxima_3x3, summed_area, tile_z
+from ._trail_kernels import maxima_3x3, select_sources, subtract_sources, summed_area, tile_z
 
 __all__ = ["FALSE_ALARMS_PER_FRAME", "TrailTemplate", "detect_trails", "expected_false_alarms",
            "matched_filter", "position_sigma_px", "threshold_for_false_alarms", "tile_size_px",
@@ -605,9 +605,10 @@ def _cached_template(blur, x, y, sigma, margin):
                                                      background_margin_px=margin))
 
 
-def _plan(blur: MotionBlur, shape, sigma, margin, tile) -> tuple[list, TrailTemplate]:
-    """The tiles (with their templates and spectra) for a frame shape, rate and PSF: a pure
-    function of its arguments, kept in :data:`PLAN_CACHE`."""
+def _plan(blur: MotionBlur, shape, sigma, margin, tile) -> tuple[list, TrailTemplate, _Pack]:
+    """The tiles (with their templates and spectra) for a frame shape, rate and PSF, the
+    centre tile's template and the tiles' :class:`_Pack`: a pure function of its arguments,
+    kept in :data:`PLAN_CACHE`."""
     def build():
         h, w = shape
         tiles = []
@@ -626,7 +627,7 @@ def _plan(blur: MotionBlur, shape, sigma, margin, tile) -> tuple[list, TrailTemp
                                    min(x1 + 1, w), tpl, margin, direction, (y0, y1, x0, x1)))
                 if centre is None or (abs(xc - cx) <= tile / 2 and abs(yc - cy) <= tile / 2):
                     centre = tpl
-        return tiles, centre
+        return tiles, centre, _Pack(tiles)
 
     key = (blur, tuple(int(v) for v in shape), float(sigma), int(margin), int(tile))
     return PLAN_CACHE.get(key, build)
@@ -717,7 +718,7 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
                    f"got shape {var.shape}")
             raise ValueError(msg)
     margin = int(background_margin_px)
-    tiles, centre_template = _plan(blur, (h, w), float(psf_sigma_px), margin, tile)
+    tiles, centre_template, pack = _plan(blur, (h, w), float(psf_sigma_px), margin, tile)
     # whitened residual r / var (weighted least squares; module notes), zero outside the frame
     wvar = 1.0 / var
     pad_y = max(max(t.tpl.kernel.shape[0] for t in tiles), 1)
@@ -783,7 +784,7 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
     u = (float(threshold_sigma) if threshold_sigma is not None else
          threshold_for_false_alarms(false_alarms_per_frame, max(tested, 1),
                                     centre_template.kernel))
-    table = _peaks(z, fields, tiles, bkg, u, float(psf_sigma_px), flux_map, tile_of)
+    table = _peaks(z, fields, tiles, pack, bkg, u, float(psf_sigma_px), flux_map, tile_of)
     return (table, z, u) if return_map else table
 
 
@@ -825,82 +826,63 @@ def _local_maxima(zmap, lo: float, mask=None):
     return cy, cx, cy + dy, cx + dx, zpk
 
 
-def _select(cy, cx, zpk, it, tiles, u, tol, psf_sigma):
+def _select(cy, cx, zpk, it, pack, u, tol, psf_sigma):
     """One source per maximum, highest first: a maximum is its own source when its z, less
     what the sources kept so far put there (their z times the template's autocorrelation at
     the lag, rho) and the tolerances (``tol`` + NMS_MODEL_TOLERANCE of that prediction),
-    still reaches u; the others count in the nearest kept source's ``area``."""
-    n = cy.size
-    keep = np.zeros(n, bool)
-    area = np.zeros(n, int)
-    kept: list[int] = []
-    half_h = np.array([tiles[i].rho.shape[0] // 2 for i in it], int)
-    half_w = np.array([tiles[i].rho.shape[1] // 2 for i in it], int)
-    length = np.array([tiles[i].tpl.length_px for i in it])
-    dirs = np.array([tiles[i].direction for i in it]).reshape(-1, 2)
-    tau = np.minimum(SHAPE_MISMATCH_GAIN * TILE_MISMATCH_PX / np.maximum(length, 1.0), 1.0)
-    for j in np.argsort(-zpk, kind="stable"):
-        pred = 0.0
-        if kept:
-            ki = np.asarray(kept)
-            ry = cy[j] - cy[ki]
-            rx = cx[j] - cx[ki]
-            near = (np.abs(ry) <= half_h[ki]) & (np.abs(rx) <= half_w[ki])
-            for i, dy_, dx_ in zip(ki[near], ry[near], rx[near], strict=True):
-                pred += float(tiles[it[i]].rho[half_h[i] + dy_, half_w[i] + dx_]) * zpk[i]
-            # within a trail's length of a brighter source, its z's shape is the template's
-            # only to the tile's mismatch (a flat top with maxima at its corners when the
-            # template is turned against the trail, as for roll): trusted to tau z_i
-            reach = length[ki] + 3.0 * psf_sigma
-            d = dirs[ki]
-            on = ((np.abs(rx * d[:, 0] + ry * d[:, 1]) <= reach)
-                  & (np.abs(-rx * d[:, 1] + ry * d[:, 0]) <= SHAPE_ACROSS_SIGMA * psf_sigma + 1.0))
-            if on.any():
-                pred_tol = float(np.max(tau[ki[on]] * zpk[ki[on]]))
-            else:
-                pred_tol = 0.0
-        else:
-            pred_tol = 0.0
-        if zpk[j] - pred - NMS_MODEL_TOLERANCE * abs(pred) - pred_tol - tol[j] >= u:
-            keep[j] = True
-            kept.append(j)
-        elif kept:
-            area[kept[int(np.argmin(np.hypot(cy[j] - cy[ki], cx[j] - cx[ki])))]] += 1
-    return keep, area
+    still reaches u; the others count in the nearest kept source's ``area``. Within a
+    trail's length of a brighter source, its z's shape is the template's only to the
+    tile's mismatch (a flat top with maxima at its corners when the template is turned
+    against the trail, as for roll): trusted to tau z_i (:data:`SHAPE_MISMATCH_GAIN`;
+    the loop compiled, :func:`select_sources`)."""
+    order = np.argsort(-zpk, kind="stable").astype(np.int64)
+    return select_sources(order, np.asarray(cy, np.int64), np.asarray(cx, np.int64),
+                          np.asarray(zpk, np.float64), np.asarray(it, np.int64),
+                          np.asarray(tol, np.float64), float(u), *pack.rho_arrays,
+                          pack.length, pack.tau, pack.direction, float(psf_sigma),
+                          NMS_MODEL_TOLERANCE, SHAPE_ACROSS_SIGMA * psf_sigma + 1.0)
 
 
-def _subtract(zres, pred, org, cy, cx, zpk, it, tiles, psf_sigma):
+def _subtract(zres, pred, org, cy, cx, zpk, it, pack, psf_sigma):
     """The z that kept sources put around them, ``zpk rho(. - p)``, taken from ``zres`` (a
-    field whose pixel (0, 0) is the frame's ``org``) and its magnitude added to ``pred``."""
-    h, w = zres.shape
-    for y, x, zk, i in zip(cy - org[0], cx - org[1], zpk, it, strict=True):
-        rho = tiles[i].rho
-        hh, hw = rho.shape[0] // 2, rho.shape[1] // 2
-        y0, y1 = max(y - hh, 0), min(y + hh + 1, h)
-        x0, x1 = max(x - hw, 0), min(x + hw + 1, w)
-        if y1 <= y0 or x1 <= x0:
-            continue
-        patch = zk * rho[y0 - y + hh:y1 - y + hh, x0 - x + hw:x1 - x + hw]
-        zres[y0:y1, x0:x1] -= patch
-        # the prediction's own error: the tile's template is not the star's (its end points
-        # off by up to TILE_MISMATCH_PX), a larger fraction of a shorter trail
-        tol = min(RESIDUAL_MODEL_TOLERANCE
-                  + RESIDUAL_MISMATCH_GAIN * TILE_MISMATCH_PX / max(tiles[i].tpl.length_px, 1.0),
-                  1.0)
-        pred[y0:y1, x0:x1] += tol * np.abs(patch)
-        # and within its trail's length its z's shape is trusted to tau z_i only (_select)
-        length = tiles[i].tpl.length_px
-        reach = length + 3.0 * psf_sigma
-        yy, xx = np.ogrid[y0 - y:y1 - y, x0 - x:x1 - x]
-        tau = min(SHAPE_MISMATCH_GAIN * TILE_MISMATCH_PX / max(length, 1.0), 1.0)
-        d = tiles[i].direction
-        along = np.abs(xx * d[0] + yy * d[1])
-        across = np.abs(-xx * d[1] + yy * d[0])
-        pred[y0:y1, x0:x1] += np.where((along <= reach) & (across <= SHAPE_ACROSS_SIGMA
-                                                            * psf_sigma + 1.0), tau * zk, 0.0)
+    field whose pixel (0, 0) is the frame's ``org``) and its magnitude added to ``pred``:
+    the prediction's own error (the tile's template is not the star's, its end points off
+    by up to TILE_MISMATCH_PX, a larger fraction of a shorter trail), and within its
+    trail's length tau z_i (:func:`_select`; the loop compiled,
+    :func:`subtract_sources`)."""
+    subtract_sources(zres, pred, int(org[0]), int(org[1]), np.asarray(cy, np.int64),
+                     np.asarray(cx, np.int64), np.asarray(zpk, np.float64),
+                     np.asarray(it, np.int64), *pack.rho_arrays, pack.residual_tol,
+                     pack.tau, pack.length + 3.0 * psf_sigma, pack.direction,
+                     SHAPE_ACROSS_SIGMA * psf_sigma + 1.0)
 
 
-def _tile_maxima(fields, tiles, lo, residual=None, psf_sigma=1.0, stitched=None):
+class _Pack:
+    """The tiles' figures the compiled source loops read (:func:`select_sources`,
+    :func:`subtract_sources`): their autocorrelations flattened into one array with
+    offsets and shapes, and per tile the trail's length, direction, shape trust tau and
+    residual tolerance."""
+
+    def __init__(self, tiles):
+        rhos = [t.rho for t in tiles]
+        sizes = np.array([r.size for r in rhos], np.int64)
+        self.rho_arrays = (
+            np.ascontiguousarray(np.concatenate([r.ravel() for r in rhos]), np.float32)
+            if rhos else np.zeros(0, np.float32),
+            np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64),
+            np.array([r.shape[0] for r in rhos], np.int64),
+            np.array([r.shape[1] for r in rhos], np.int64))
+        self.length = np.array([t.tpl.length_px for t in tiles], np.float64)
+        self.direction = np.ascontiguousarray(
+            np.array([t.direction for t in tiles], np.float64).reshape(-1, 2))
+        self.tau = np.array([min(SHAPE_MISMATCH_GAIN * TILE_MISMATCH_PX
+                                 / max(t.tpl.length_px, 1.0), 1.0) for t in tiles])
+        self.residual_tol = np.array([min(RESIDUAL_MODEL_TOLERANCE + RESIDUAL_MISMATCH_GAIN
+                                          * TILE_MISMATCH_PX / max(t.tpl.length_px, 1.0),
+                                          1.0) for t in tiles])
+
+
+def _tile_maxima(fields, tiles, pack, lo, residual=None, psf_sigma=1.0, stitched=None):
     """Local maxima above ``lo`` in each tile's own field (its core only; neighbours from its
     grown area), as arrays (row, col, y, x, z, Phi / z, tile, tolerance). Without
     ``residual``, ``stitched`` = (z, Phi, tile index) of the frame gives the maxima off the
@@ -923,6 +905,10 @@ def _tile_maxima(fields, tiles, lo, residual=None, psf_sigma=1.0, stitched=None)
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = fs[ry, rx] / zs[ry, rx]
         add(ry, rx, fy, fx, zp, ratio, it, np.zeros(ry.size))
+    if residual is not None:  # the kept sources' reach: their autocorrelations' half sizes
+        ki = np.asarray(residual[3], np.int64)
+        reach_y = int(pack.rho_arrays[2][ki].max()) // 2 if ki.size else 0
+        reach_x = int(pack.rho_arrays[3][ki].max()) // 2 if ki.size else 0
     for it, z0, ft in fields:
         t = tiles[it]
         org = (t.y0, t.x0)
@@ -933,15 +919,13 @@ def _tile_maxima(fields, tiles, lo, residual=None, psf_sigma=1.0, stitched=None)
             if not t.residual_ok:
                 continue
             ky, kx, kz, ki = residual
-            reach_y = max(tiles[i].rho.shape[0] for i in set(ki.tolist())) // 2 if ki.size else 0
-            reach_x = max(tiles[i].rho.shape[1] for i in set(ki.tolist())) // 2 if ki.size else 0
             near = ((ky >= t.y0 - reach_y) & (ky < t.y1 + reach_y) & (kx >= t.x0 - reach_x)
                     & (kx < t.x1 + reach_x))
             if not near.any():
                 continue
             zt = np.array(zt, dtype=np.float32)
             tol_map = np.zeros_like(zt)
-            _subtract(zt, tol_map, org, ky[near], kx[near], kz[near], ki[near], tiles,
+            _subtract(zt, tol_map, org, ky[near], kx[near], kz[near], ki[near], pack,
                       psf_sigma)
         elif stitched is not None:
             mask = t.seam
@@ -960,24 +944,25 @@ def _tile_maxima(fields, tiles, lo, residual=None, psf_sigma=1.0, stitched=None)
     return tuple(np.concatenate(v) if v else np.zeros(0) for v in out)
 
 
-def _peaks(z, fields, tiles, bkg: Background, u: float, psf_sigma: float, flux_map,
+def _peaks(z, fields, tiles, pack, bkg: Background, u: float, psf_sigma: float, flux_map,
            tile_of):
     """Local maxima of z above u, refined to sub-pixel, one per source (module notes): the
     maxima of each tile's z, then those of z less the kept sources' predicted z (a fainter
     star on a brighter one's flank, no maximum of its own in z)."""
     h, w = z.shape
-    cy, cx, fy, fx, zpk, ratio, it, tol = _tile_maxima(fields, tiles, PEAK_SEARCH_FRACTION * u,
+    cy, cx, fy, fx, zpk, ratio, it, tol = _tile_maxima(fields, tiles, pack,
+                                                       PEAK_SEARCH_FRACTION * u,
                                                        stitched=(z, flux_map, tile_of))
     up = zpk >= u
     if not up.any():
         return _empty_table()
     cy, cx, fy, fx, zpk, ratio = (a[up] for a in (cy, cx, fy, fx, zpk, ratio))
     cy, cx, it = cy.astype(int), cx.astype(int), it[up].astype(int)
-    keep, area = _select(cy, cx, zpk, it, tiles, u, np.zeros(cy.size), psf_sigma)
+    keep, area = _select(cy, cx, zpk, it, pack, u, np.zeros(cy.size), psf_sigma)
     k1 = np.flatnonzero(keep)
     parts = [(cy[k1], cx[k1], fy[k1], fx[k1], zpk[k1], ratio[k1], it[k1], area[k1])]
     # a second look: each tile's z less what the kept sources predict there
-    r = _tile_maxima(fields, tiles, PEAK_SEARCH_FRACTION * u,
+    r = _tile_maxima(fields, tiles, pack, PEAK_SEARCH_FRACTION * u,
                      residual=(cy[k1], cx[k1], zpk[k1], it[k1]), psf_sigma=psf_sigma)
     ry, rx, rfy, rfx, rz, rratio, rit, rtol = r
     up = rz - rtol >= u
@@ -985,7 +970,7 @@ def _peaks(z, fields, tiles, bkg: Background, u: float, psf_sigma: float, flux_m
         ry, rx, rfy, rfx, rz, rratio, rtol = (a[up] for a in (ry, rx, rfy, rfx, rz, rratio,
                                                                rtol))
         ry, rx, rit = ry.astype(int), rx.astype(int), rit[up].astype(int)
-        keep2, area2 = _select(ry, rx, rz, rit, tiles, u, rtol, psf_sigma)
+        keep2, area2 = _select(ry, rx, rz, rit, pack, u, rtol, psf_sigma)
         parts.append((ry[keep2], rx[keep2], rfy[keep2], rfx[keep2], rz[keep2], rratio[keep2],
                       rit[keep2], area2[keep2]))
     cy, cx, fy, fx, zpk, ratio, it, area = (np.concatenate(v) for v in zip(*parts, strict=True))

@@ -10,7 +10,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["maxima_3x3", "summed_area", "tile_z"]
+__all__ = ["maxima_3x3", "select_sources", "subtract_sources", "summed_area", "tile_z"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -158,3 +158,156 @@ def tile_z(num, den_k, den_k_map, use_map, ok, use_ok, wvar, ly, lx):  # pragma:
                 z[r, c] = v / math.sqrt(den)
                 f[r, c] = v / den
     return z, f
+
+
+@numba.njit(cache=True, nogil=True)
+def subtract_sources(zres, pred, org_y, org_x, cy, cx, zpk, it, rho, rho_off, rho_h, rho_w,
+                     tol, tau, reach, direction, across_max):  # pragma: no cover
+    """The z that kept sources put around them, taken from ``zres``, and its uncertainty
+    added to ``pred`` (both float32, their pixel (0, 0) the frame's (``org_y``, ``org_x``)):
+    per source j in order, of tile ``i = it[j]``, over its autocorrelation's window (rows
+    ``cy[j] - org_y +- rho_h[i] // 2``, columns likewise), ``p = zpk[j] rho_i``, ``zres -=
+    p``, ``pred += tol[i] |p|``, then ``pred += tau[i] zpk[j]`` where the lag lies within
+    ``reach[i]`` px along ``direction[i]`` and ``across_max`` px across it; each update in
+    float64 and stored as float32, as numpy's in-place ``float32 op= float64``.
+
+    Parameters
+    ----------
+    zres, pred : ndarray (h, w), float32
+        The field and its tolerance map, updated in place.
+    org_y, org_x : int
+        The frame coordinates of their pixel (0, 0).
+    cy, cx : ndarray of int64
+        The sources' integer peaks (frame rows and columns).
+    zpk : ndarray of float64
+        Their peak z.
+    it : ndarray of int64
+        Their tiles.
+    rho : ndarray of float32
+        The tiles' autocorrelations, flattened and concatenated: tile i's at
+        ``rho_off[i]``, ``rho_h[i] x rho_w[i]`` (odd sizes, the zero lag at the centre).
+    rho_off, rho_h, rho_w : ndarray of int64
+    tol, tau, reach : ndarray of float64
+        Per tile: the prediction's relative tolerance, the trail-shape trust and the reach
+        along the trail (px).
+    direction : ndarray (n_tiles, 2) of float64
+        Per tile: the trail's unit direction (x, y).
+    across_max : float
+        The shape window's half-width across the trail (px).
+    """
+    h, w = zres.shape
+    for j in range(cy.size):
+        i = it[j]
+        hh = rho_h[i] // 2
+        hw = rho_w[i] // 2
+        rw = rho_w[i]
+        base = rho_off[i]
+        y = cy[j] - org_y
+        x = cx[j] - org_x
+        y0 = max(y - hh, 0)
+        y1 = min(y + hh + 1, h)
+        x0 = max(x - hw, 0)
+        x1 = min(x + hw + 1, w)
+        if y1 <= y0 or x1 <= x0:
+            continue
+        zk = zpk[j]
+        tl = tol[i]
+        tz = tau[i] * zk
+        rch = reach[i]
+        d0 = direction[i, 0]
+        d1 = direction[i, 1]
+        for r in range(y0, y1):
+            yy = r - y
+            for c in range(x0, x1):
+                xx = c - x
+                p = zk * np.float64(rho[base + (yy + hh) * rw + (xx + hw)])
+                zres[r, c] = np.float32(np.float64(zres[r, c]) - p)
+                v = np.float32(np.float64(pred[r, c]) + tl * abs(p))
+                along = abs(xx * d0 + yy * d1)
+                across = abs(-xx * d1 + yy * d0)
+                if along <= rch and across <= across_max:
+                    v = np.float32(np.float64(v) + tz)
+                pred[r, c] = v
+
+
+@numba.njit(cache=True, nogil=True)
+def select_sources(order, cy, cx, zpk, it, tol, u, rho, rho_off, rho_h, rho_w, length, tau,
+                   direction, psf_sigma, nms_tolerance, across_max):  # pragma: no cover
+    """One source per maximum (the detector's non-maximum suppression), highest z first
+    (``order``): maximum j is kept when ``zpk[j] - pred - nms_tolerance |pred| - pred_tol -
+    tol[j] >= u``, ``pred`` the sum over the kept sources i whose autocorrelation window
+    holds the lag (in kept order) of ``rho_i(lag) zpk[i]``, ``pred_tol`` the largest
+    ``tau[i] zpk[i]`` of the kept sources within ``length[i] + 3 psf_sigma`` px of it along
+    their tile's trail direction and ``across_max`` px across; a maximum not kept adds one
+    to the ``area`` of the nearest kept source (the first of equals).
+
+    Parameters
+    ----------
+    order : ndarray of int64
+        The maxima, highest z first (a stable sort).
+    cy, cx : ndarray of int64
+        Their integer pixels.
+    zpk : ndarray of float64
+        Their z.
+    it : ndarray of int64
+        Their tiles.
+    tol : ndarray of float64
+        Their own tolerances (z).
+    u : float
+        The threshold.
+    rho, rho_off, rho_h, rho_w : ndarray
+        The tiles' autocorrelations (:func:`subtract_sources`).
+    length, tau : ndarray of float64
+        Per tile: the trail's length (px) and the shape trust.
+    direction : ndarray (n_tiles, 2)
+        Per tile: the trail's unit direction (x, y).
+    psf_sigma : float
+        The PSF's sigma (px).
+    nms_tolerance : float
+        The prediction's own relative tolerance.
+    across_max : float
+        The shape window's half-width across the trail (px).
+
+    Returns
+    -------
+    keep : ndarray of bool
+    area : ndarray of int64
+    """
+    n = cy.size
+    keep = np.zeros(n, np.bool_)
+    area = np.zeros(n, np.int64)
+    kept = np.empty(n, np.int64)
+    nk = 0
+    for q in range(n):
+        j = order[q]
+        pred = 0.0
+        pred_tol = 0.0
+        for s in range(nk):
+            i = kept[s]
+            ti = it[i]
+            ry = cy[j] - cy[i]
+            rx = cx[j] - cx[i]
+            hh = rho_h[ti] // 2
+            hw = rho_w[ti] // 2
+            if abs(ry) <= hh and abs(rx) <= hw:
+                pred += np.float64(rho[rho_off[ti] + (hh + ry) * rho_w[ti] + (hw + rx)]) * zpk[i]
+            d0 = direction[ti, 0]
+            d1 = direction[ti, 1]
+            if (abs(rx * d0 + ry * d1) <= length[ti] + 3.0 * psf_sigma
+                    and abs(-rx * d1 + ry * d0) <= across_max):
+                pred_tol = max(pred_tol, tau[ti] * zpk[i])
+        if zpk[j] - pred - nms_tolerance * abs(pred) - pred_tol - tol[j] >= u:
+            keep[j] = True
+            kept[nk] = j
+            nk += 1
+        elif nk:
+            best = kept[0]
+            bd = (cy[j] - cy[best]) ** 2 + (cx[j] - cx[best]) ** 2
+            for s in range(1, nk):
+                i = kept[s]
+                d = (cy[j] - cy[i]) ** 2 + (cx[j] - cx[i]) ** 2
+                if d < bd:
+                    bd = d
+                    best = i
+            area[best] += 1
+    return keep, area
