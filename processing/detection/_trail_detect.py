@@ -98,7 +98,14 @@ from .._caches import BoundedCache
 from .._filters import check_image
 from ..restoration._motion_psf import MotionBlur, motion_psf
 from ._detect import DETECTION_COLUMNS, Background, background_mesh, empty_detections
-from ._trail_kernels import maxima_3x3, select_sources, subtract_sources, summed_area, tile_z
+from ._trail_kernels import (
+    maxima_3x3,
+    refit_cut,
+    select_sources,
+    subtract_sources,
+    summed_area,
+    tile_z,
+)
 
 __all__ = ["FALSE_ALARMS_PER_FRAME", "TrailTemplate", "detect_trails", "expected_false_alarms",
            "matched_filter", "position_sigma_px", "threshold_for_false_alarms", "tile_size_px",
@@ -283,10 +290,17 @@ def expected_false_alarms(threshold: float, area_px: float, kernel) -> float:
     float
         The expected count per frame.
     """
-    lam = gradient_covariance(kernel)
-    u = float(threshold)
-    return float(area_px * math.sqrt(max(np.linalg.det(lam), 0.0)) / (2 * math.pi) ** 1.5
-                 * u * math.exp(-0.5 * u * u))
+    return _excursions(float(threshold), area_px, _lambda_root(kernel))
+
+
+def _lambda_root(kernel) -> float:
+    """sqrt(det Lambda) of :func:`gradient_covariance`."""
+    return math.sqrt(max(np.linalg.det(gradient_covariance(kernel)), 0.0))
+
+
+def _excursions(u: float, area_px: float, lam_root: float) -> float:
+    """:func:`expected_false_alarms` with sqrt(det Lambda) given."""
+    return float(area_px * lam_root / (2 * math.pi) ** 1.5 * u * math.exp(-0.5 * u * u))
 
 
 def threshold_for_false_alarms(false_alarms: float, area_px: float, kernel) -> float:
@@ -311,10 +325,11 @@ def threshold_for_false_alarms(false_alarms: float, area_px: float, kernel) -> f
     if not (math.isfinite(false_alarms) and false_alarms > 0):
         msg = f"false_alarms must be > 0 (detections per frame), got {false_alarms!r}"
         raise ValueError(msg)
-    if expected_false_alarms(1.0, area_px, kernel) <= false_alarms:
+    root = _lambda_root(kernel)
+    if _excursions(1.0, area_px, root) <= false_alarms:
         return 1.0
-    return float(brentq(lambda u: expected_false_alarms(u, area_px, kernel) - false_alarms,
-                        1.0, 40.0, xtol=1e-6))
+    return float(brentq(lambda u: _excursions(u, area_px, root) - false_alarms, 1.0, 40.0,
+                        xtol=1e-6))
 
 
 def _end_points(blur: MotionBlur, x: float, y: float) -> np.ndarray:
@@ -752,20 +767,14 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
             if margin:
                 b0, b1, d0, d1 = t.sat_box
                 ss = _sat(sub[b0:b1, d0:d1])
+            else:
+                ss, b0, d0 = _NO_MAP, 0, 0
             for ri, ci, cut_ok, sk, sk2, n in t.cut:
-                ix = np.ix_(ri, ci)
-                ok[ix] = cut_ok
-                if margin:
-                    # least squares of r = Phi K + b over the box inside the frame, the
-                    # weight 1 / var taken constant over it for the normaliser:
-                    # Phi = (C - S_K B / n) / (w_p (S_K2 - S_K^2 / n))
-                    rr, cc = ri[:, None] - b0, ci[None, :] - d0
-                    box = (ss[rr + kh, cc + kw] - ss[rr, cc + kw] - ss[rr + kh, cc]
-                           + ss[rr, cc])
-                    num[ix] = c[ix] - sk * box / n
-                    den_k[ix] = sk2 - sk * sk / n
-                else:
-                    den_k[ix] = sk2
+                # least squares of r = Phi K + b over the box inside the frame, the weight
+                # 1 / var taken constant over it for the normaliser:
+                # Phi = (C - S_K B / n) / (w_p (S_K2 - S_K^2 / n)) (B the box's data sum)
+                refit_cut(num, den_k, ok, ss, ri, ci, cut_ok, sk, sk2, n, b0, d0, kh, kw,
+                          bool(margin))
         py = np.arange(t.y0, t.y1)
         px = np.arange(t.x0, t.x1)
         # the weight at the light centre (the variance map is smooth on the mesh scale)

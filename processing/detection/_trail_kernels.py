@@ -10,7 +10,8 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["maxima_3x3", "select_sources", "subtract_sources", "summed_area", "tile_z"]
+__all__ = ["maxima_3x3", "refit_cut", "select_sources", "subtract_sources", "summed_area",
+           "tile_z"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -311,3 +312,50 @@ def select_sources(order, cy, cx, zpk, it, tol, u, rho, rho_off, rho_h, rho_w, l
                     best = i
             area[best] += 1
     return keep, area
+
+
+@numba.njit(cache=True, nogil=True)
+def refit_cut(num, den_k, ok, ss, ri, ci, cut_ok, sk, sk2, n, b0, d0, kh, kw,
+              margin):  # pragma: no cover
+    """The positions (``ri`` x ``ci``) of a tile whose templates the frame's edge cuts:
+    ``ok = cut_ok``; with a background ``margin``, the least-squares amplitude's numerator
+    less the box's mean, ``num -= sk * box / n`` (``box`` the data's sum over the template's
+    in-frame box from the summed-area table ``ss`` of the tile's window from row ``b0``,
+    column ``d0``), and ``den_k = sk2 - sk^2 / n``; without, ``den_k = sk2``. In float64,
+    ``num`` stored in its own dtype: numpy's ``num[ix] = num[ix] - sk * box / n``.
+
+    Parameters
+    ----------
+    num : ndarray (ny, nx)
+        The tile's correlation, updated in place.
+    den_k : ndarray (ny, nx) of float64
+        The normalisers, updated in place.
+    ok : ndarray (ny, nx) of bool
+        Tested positions, updated in place.
+    ss : ndarray of float64
+        The summed-area table (:func:`summed_area`) of the window's data.
+    ri, ci : ndarray of int64
+        The cut rows and columns (tile coordinates).
+    cut_ok, sk, sk2, n : ndarray (len(ri), len(ci))
+        Per position: tested, the in-frame sums of K and K^2 and the box's pixel count.
+    b0, d0 : int
+        The table's window origin (tile coordinates).
+    kh, kw : int
+        The template's shape.
+    margin : bool
+        The template has a background margin.
+    """
+    for a in range(ri.size):
+        r = ri[a]
+        rr = r - b0
+        for b in range(ci.size):
+            c = ci[b]
+            ok[r, c] = cut_ok[a, b]
+            if margin:
+                cc = c - d0
+                box = ss[rr + kh, cc + kw] - ss[rr, cc + kw] - ss[rr + kh, cc] + ss[rr, cc]
+                s = sk[a, b]
+                num[r, c] = np.float64(num[r, c]) - s * box / n[a, b]
+                den_k[r, c] = sk2[a, b] - s * s / n[a, b]
+            else:
+                den_k[r, c] = sk2[a, b]
