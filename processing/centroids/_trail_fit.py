@@ -198,6 +198,11 @@ MAX_ITERATIONS = 30
 MAX_EVALUATIONS = 60
 POSITION_TOL_PX = 1e-3
 CHI2_TOL = 1e-2
+#: the damping a refused Levenberg-Marquardt step is retried with at least: with
+#: Marquardt's diagonal scaling a lambda below ~1e-2 changes the step by under 1 %, so the
+#: retries at 1e-4 .. 1e-2 after a refusal (two in five trials on the star1000 at 10 deg/s)
+#: repeat a step already refused
+LM_LAMBDA_REFUSED = 0.1
 #: a further pass is skipped when no position moved by more than REPASS_PX (px) and no
 #: star's flux change moved its peak pixel's variance (its shot noise and gain
 #: non-uniformity) by more than REPASS_VAR_FRAC of that pixel's variance in the last: its
@@ -1364,22 +1369,25 @@ def _fit_group(group: _Group, stars, blur, psf_sigma_px, gain):
     q, done, a = _lm_fit(q, tracks.dxs, tracks.dys, tracks.wts, tracks.off, tracks.gates,
                          tracks.gated, tracks.row0, tracks.col0, tracks.h, tracks.w,
                          tracks.reach, gt, dt, u0, inv, models, group.data_box, isd,
-                         MAX_ITERATIONS, MAX_EVALUATIONS, POSITION_TOL_PX, CHI2_TOL)
+                         MAX_ITERATIONS, MAX_EVALUATIONS, POSITION_TOL_PX, CHI2_TOL,
+                         LM_LAMBDA_REFUSED)
     return q, bool(done), a
 
 
 @numba.njit(cache=True, nogil=True)
 def _lm_fit(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g, tab_d,
             tab_u0, tab_inv, models, data, isd, max_iterations, max_evaluations,
-            position_tol_px, chi2_tol):  # pragma: no cover
+            position_tol_px, chi2_tol, lambda_refused):  # pragma: no cover
     """The Levenberg-Marquardt iterations of :func:`_fit_group` from ``q`` (its models
     ``models`` at q): Marquardt's diagonal scaling, lambda from 1e-3, divided by 3 on a step
-    taken (at least 1e-4), times 10 on one refused; converged when a step is below the
-    tolerances (every position step < ``position_tol_px`` and every relative flux step
-    < 1e-5) or would lower chi^2 by less than ``chi2_tol`` (a fraction ~ sqrt(chi2_tol) of
-    any parameter's sigma), or when no step lowers the cost (a minimum to round-off).
-    A trial's cost comes from its model alone (:func:`_group_models` mode 0), its
-    derivatives only for a step taken. Returns (params, converged, J^T J at the params)."""
+    taken (at least 1e-4), times 10 on one refused (at least ``lambda_refused``,
+    :data:`LM_LAMBDA_REFUSED`); converged when a step is below the tolerances (every
+    position step < ``position_tol_px`` and every relative flux step < 1e-5) or would
+    lower chi^2 by less than ``chi2_tol`` (a fraction ~ sqrt(chi2_tol) of any parameter's
+    sigma), or when no step lowers the cost (a minimum to round-off). A trial's cost
+    comes from its model alone (:func:`_group_models` mode 0), its derivatives only for a
+    step taken and not the last (the converging step moves the parameters by a fraction of
+    their sigma: J^T J is kept from before it). Returns (params, converged, J^T J)."""
     k = off.size - 1
     p = 3 * k + 1
     cost, a, gv = _group_normal(models, q, data, isd)
@@ -1415,17 +1423,20 @@ def _lm_fit(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g,
             cost_n = _group_cost(g_n, qn, data, isd)
             evals += 1
             if cost_n <= cost:
+                q = qn
+                if small:  # converged: this step's derivatives are not needed
+                    taken = True
+                    break
                 models = _group_models(qn, dxs, dys, wts, off, gates, gated, row0, col0, h,
                                        w, reach, tab_g, tab_d, tab_u0, tab_inv, 2)
                 models[:, 0] = g_n[:, 0]
-                q = qn
                 cost, a, gv = _group_normal(models, q, data, isd)
                 lam = max(lam / 3.0, 1e-4)
                 taken = True
                 break
             if small:
                 break
-            lam *= 10.0
+            lam = max(lam * 10.0, lambda_refused)
         if not taken and not small:  # no step lowers the cost: a minimum to round-off
             done = True
             break
