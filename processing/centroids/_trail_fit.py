@@ -372,13 +372,14 @@ def _trail_kernel(xs, ys, wts, jac, gate, row0, col0, h, w, reach, tab_g, tab_d,
 
 @numba.njit(cache=True, nogil=True)
 def _shift_kernel(xs, ys, wts, gate, gated, row0, col0, h, w, reach, tab_g, tab_d, tab_u0,
-                  tab_inv):  # pragma: no cover
+                  tab_inv, with_d):  # pragma: no cover
     """:func:`_trail_kernel` for the Jacobian of a shift of the whole track (dx/dx_ref = 1,
-    dy/dy_ref = 1): (g, dg/dx, dg/dy), each (h, w); ``gated`` False ignores ``gate``."""
+    dy/dy_ref = 1): (g, dg/dx, dg/dy), each (h, w); ``gated`` False ignores ``gate``;
+    ``with_d`` False: g alone (the same sums), the derivatives (1, 1) zeros."""
     n = xs.size
     g = np.zeros((h, w))
-    gdx = np.zeros((h, w))
-    gdy = np.zeros((h, w))
+    gdx = np.zeros((h, w) if with_d else (1, 1))
+    gdy = np.zeros((h, w) if with_d else (1, 1))
     m = int(math.ceil(reach))
     gx = np.empty(2 * m + 2)
     dx = np.empty(2 * m + 2)
@@ -399,10 +400,12 @@ def _shift_kernel(xs, ys, wts, gate, gated, row0, col0, h, w, reach, tab_g, tab_
             if gf == 0.0:
                 continue
             a = wt * gf * gy[r - r0]
-            b = wt * gf * dy[r - r0]
             # unit-stride runs, one array each (vector code; :func:`_group_models`)
             for c in range(nc):
                 g[r, c0 + c] += a * gx[c]
+            if not with_d:
+                continue
+            b = wt * gf * dy[r - r0]
             for c in range(nc):
                 gdx[r, c0 + c] += a * dx[c]
             for c in range(nc):
@@ -444,7 +447,7 @@ def trail_model_shift(x_px, y_px, *, psf_sigma_px, rows, cols, weights, row_open
     return _shift_kernel(np.ascontiguousarray(x_px, dtype=np.float64),
                          np.ascontiguousarray(y_px, dtype=np.float64),
                          np.ascontiguousarray(weights, dtype=np.float64), gate, gated,
-                         int(rows[0]), int(cols[0]), h, w, reach, gt, dt, u0, inv)
+                         int(rows[0]), int(cols[0]), h, w, reach, gt, dt, u0, inv, True)
 
 
 _TABLES: dict = {}
@@ -757,7 +760,7 @@ def unit_trail_box(camera, blur, x_px: float, y_px: float, shape, ring_px: float
             np.ascontiguousarray(_gate(blur, np.arange(y0, y1 + 1), st.times), np.float64))
     g, _, _ = _shift_kernel(st.x + st.dx, st.y + st.dy, st.weights,
                             _NO_GATE if gate is None else gate, gate is not None, y0, x0, h,
-                            w, reach, gt, dt, u0, inv)
+                            w, reach, gt, dt, u0, inv, False)
     return (y0, y1, x0, x1), g
 
 
@@ -1129,9 +1132,10 @@ class _Group:
         self._background = float(value)
 
 
-def _models(group: _Group, stars, blur, psf_sigma_px, xy=None):
+def _models(group: _Group, stars, blur, psf_sigma_px, xy=None, with_d=True):
     """Unit-flux models (g (m,), dg (2, m)) of the group's stars, each at ``xy`` (its
-    current position by default) with its held track shape, on the group's pixels."""
+    current position by default) with its held track shape, on the group's pixels
+    (``with_d`` False: (g, None))."""
     out = []
     gt, dt, u0, inv = _profile_table(psf_sigma_px)
     reach = WINDOW_SIGMAS * float(psf_sigma_px) + 1.0
@@ -1143,11 +1147,13 @@ def _models(group: _Group, stars, blur, psf_sigma_px, xy=None):
         g, gdx, gdy = _shift_kernel(x + st.dx, y + st.dy, st.weights,
                                     _NO_GATE if gate is None else gate, gate is not None,
                                     int(group.rows[0]), int(group.cols[0]), h, w, reach, gt,
-                                    dt, u0, inv)
-        if group.full:
+                                    dt, u0, inv, with_d)
+        m = group.mask
+        if not with_d:
+            out.append((g.ravel() if group.full else g.ravel()[m], None))
+        elif group.full:
             out.append((g.ravel(), np.stack([gdx.ravel(), gdy.ravel()])))
         else:
-            m = group.mask
             out.append((g.ravel()[m], np.stack([gdx.ravel()[m], gdy.ravel()[m]])))
     return out
 
@@ -1667,7 +1673,7 @@ def _residual_snr(k, kept, stars, img, var_bg, psf, blur, background):
     grp.gates = [None if blur.line_time_s <= 0 else
                  np.ascontiguousarray(_gate(blur, grp.rows, stars[i].times), np.float64)
                  for i in grp.idx]
-    models = _models(grp, stars, blur, psf)
+    models = _models(grp, stars, blur, psf, with_d=False)
     r = grp.data - background
     for (g, _), i in zip(models[1:], kept, strict=True):
         r -= stars[i].flux * g
@@ -1746,13 +1752,14 @@ def _residual_peaks(members, stars, img, var_bg, psf, gain, blur, background):
         gate = (_NO_GATE if blur.line_time_s <= 0 else
                 np.ascontiguousarray(_gate(blur, np.arange(y0, y1 + 1), st.times), np.float64))
         g, _, _ = _shift_kernel(st.x + st.dx, st.y + st.dy, st.weights, gate,
-                                blur.line_time_s > 0, y0, x0, h, w, reach, gt, dt, u0, inv)
+                                blur.line_time_s > 0, y0, x0, h, w, reach, gt, dt, u0, inv,
+                                False)
         model += st.flux * g
     ref = stars[max(members, key=lambda i: stars[i].flux)]
     hy = math.ceil(np.max(np.abs(ref.dy)) + reach)
     hx = math.ceil(np.max(np.abs(ref.dx)) + reach)
     k, _, _ = _shift_kernel(hx + ref.dx, hy + ref.dy, ref.weights, _NO_GATE, False, 0, 0,
-                            2 * hy + 1, 2 * hx + 1, reach, gt, dt, u0, inv)
+                            2 * hy + 1, 2 * hx + 1, reach, gt, dt, u0, inv, False)
     num, den = _correlate_same(
         _residual_maps(model, var_bg[y0:y1 + 1, x0:x1 + 1], img[y0:y1 + 1, x0:x1 + 1],
                        float(background), float(gain[0] or 0.0), float(gain[1])),
@@ -1834,7 +1841,7 @@ def _censor_spikes(members, stars, img, var_bg, psf, gain, blur, background) -> 
     their variance is set to infinity in ``var_bg`` (weight 0 from then on, as a saturated
     pixel's); returns how many."""
     grp = _Group(members, stars, img, var_bg, psf, 0.0, blur)
-    models = _models(grp, stars, blur, psf)
+    models = _models(grp, stars, blur, psf, with_d=False)
     fl = [stars[i].flux for i in members]
     mu = background + sum(f * g for (g, _), f in zip(models, fl, strict=True))
     z = (grp.data - mu) / _sd(grp, models, fl, gain)
@@ -1877,7 +1884,7 @@ def _width_scores(grp: _Group, stars, blur, psf_sigma_px, gain):
     k = len(grp.idx)
     eps = PSF_WIDTH_STEP * psf_sigma_px
     base = _models(grp, stars, blur, psf_sigma_px)
-    hi = _models(grp, stars, blur, psf_sigma_px + eps)
+    hi = _models(grp, stars, blur, psf_sigma_px + eps, with_d=False)
     fl = np.array([stars[i].flux for i in grp.idx])
     sd = _sd(grp, base, fl, gain)
     wt = 1.0 / (sd * sd)
