@@ -1554,7 +1554,7 @@ def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega, others=()):
     dt = st.dur / n_win
     k_max = math.ceil(SCAN_REACH_LENGTH * n_win)
     times = st.t_first + (np.arange(-k_max, n_win + k_max) + 0.5) * dt
-    x, y = trail_track(camera, st.x, st.y, st.t_ref, omega, times)
+    x, y = _star_track(camera, st.x, st.y, st.t_ref, omega, times)
     x, y = x[0], y[0]
     if not (np.isfinite(x).all() and np.isfinite(y).all()):
         return None
