@@ -785,29 +785,23 @@ def _sharp_pixel_ratio(sig: float) -> float:
     return best
 
 
-def sharp_pixel_mask(frame, level, var, psf_sigma_px: float):
+def sharp_pixel_mask(frame, level, rms, gain_e_per_dn, psf_sigma_px: float):
     """Cosmic-ray pixels of a calibrated frame: ``r - K m > SHARP_PIXEL_SIGMAS sqrt(var (1 +
     K^2 / 2))`` (``r`` the frame less its background level, ``m`` the median of the 4
-    neighbours, K = :func:`sharp_pixel_ratio`, ``var`` the pixel variances; the median of 4
-    has ~var / 2), grown by one pixel (a track's middle pixels and charge shared with the
-    next ones). Tested only where ``r`` > 2 sqrt(var) (else ``m`` would have to be below
-    -3.5 sigma)."""
-    r = np.asarray(frame, np.float32) - level
-    h, w = r.shape
-    var = np.asarray(var, np.float32)
-    cand = np.flatnonzero(r > 2.0 * np.sqrt(var))
-    mask = np.zeros((h, w), bool)
-    if cand.size == 0:
-        return mask
-    cy, cx = np.divmod(cand, w)
-    nb = np.stack([r[np.maximum(cy - 1, 0), cx], r[np.minimum(cy + 1, h - 1), cx],
-                   r[cy, np.maximum(cx - 1, 0)], r[cy, np.minimum(cx + 1, w - 1)]])
-    med = 0.5 * (nb.sum(axis=0) - nb.max(axis=0) - nb.min(axis=0))
-    k = np.float32(sharp_pixel_ratio(psf_sigma_px))
-    rc, vc = r[cy, cx], var[cy, cx]
-    flag = (rc - k * med) > np.float32(SHARP_PIXEL_SIGMAS) * np.sqrt(vc * (1.0 + k * k / 2.0))
-    for y, x in zip(cy[flag], cx[flag], strict=True):
-        mask[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2] = True
+    neighbours, K = :func:`sharp_pixel_ratio`, ``var`` the pixel variance: the background's
+    ``rms^2`` plus, with the gain, the star's own shot noise ``max(r, 0) / gain``; the median
+    of 4 has ~var / 2), grown by one pixel (a track's middle pixels and charge shared with
+    the next ones). Tested only where ``r`` > 2 sqrt(var) (else ``m`` would have to be below
+    -3.5 sigma). One compiled pass in float32 (:func:`~starbench.processing.detection.
+    _trail_kernels.sharp_pixel_flags`)."""
+    from .detection._trail_kernels import sharp_pixel_flags
+
+    gain = float(gain_e_per_dn) if gain_e_per_dn else 1.0
+    mask, _ = sharp_pixel_flags(np.ascontiguousarray(frame, np.float32),
+                                np.ascontiguousarray(level, np.float32),
+                                np.ascontiguousarray(rms, np.float32), np.float32(gain),
+                                bool(gain_e_per_dn), np.float32(sharp_pixel_ratio(psf_sigma_px)),
+                                np.float32(SHARP_PIXEL_SIGMAS))
     return mask
 
 
@@ -843,10 +837,8 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
     t = time.perf_counter()
     bkg = background_mesh(frame)
     hot = hot_pixel_mask(noise, gain_e_per_dn, bkg.rms)
-    var = np.square(bkg.rms, dtype=np.float32)
-    if gain_e_per_dn:  # the star's own shot noise (DN^2)
-        var = var + np.maximum(frame - bkg.level, 0.0) / np.float32(gain_e_per_dn)
-    sharp = sharp_pixel_mask(frame, bkg.level, var, float(camera.psf_sigma_px))
+    sharp = sharp_pixel_mask(frame, bkg.level, bkg.rms, gain_e_per_dn,
+                             float(camera.psf_sigma_px))
     info["n_sharp_pixels"] = int(sharp.sum())
     hot = sharp if hot is None else (hot | sharp)
     det_frame, fit_bkg = frame, bkg

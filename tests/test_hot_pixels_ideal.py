@@ -165,12 +165,62 @@ def test_sharp_pixels_are_cosmic_rays_not_stars():
 
     scene, img, stars, hits = _spike_frame()
     bkg = background_mesh(img)
-    var = np.square(bkg.rms) + np.maximum(img - bkg.level, 0) / float(scene.gain_e_per_dn)
-    m = sharp_pixel_mask(img, bkg.level, var, float(scene.camera.psf_sigma_px))
+    m = sharp_pixel_mask(img, bkg.level, bkg.rms, float(scene.gain_e_per_dn),
+                         float(scene.camera.psf_sigma_px))
     assert m[hits[:, 1], hits[:, 0]].all()
     yy, xx = np.nonzero(m)
     d_star = cKDTree(stars).query(np.column_stack([xx, yy]))[0]
     assert (d_star > 4).all(), d_star.min()  # no pixel of a star masked
+
+
+def _sharp_reference(frame, level, rms, gain, psf_sigma_px):
+    """The cosmic-ray test in numpy's float32 expressions (whole-array temporaries)."""
+    from starbench.processing._process import SHARP_PIXEL_SIGMAS, sharp_pixel_ratio
+
+    r = frame - level
+    var = np.square(rms, dtype=np.float32) + np.maximum(r, 0.0) / np.float32(gain)
+    h, w = r.shape
+    cy, cx = np.divmod(np.flatnonzero(r > 2.0 * np.sqrt(var)), w)
+    nb = np.stack([r[np.maximum(cy - 1, 0), cx], r[np.minimum(cy + 1, h - 1), cx],
+                   r[cy, np.maximum(cx - 1, 0)], r[cy, np.minimum(cx + 1, w - 1)]])
+    med = 0.5 * (nb.sum(axis=0) - nb.max(axis=0) - nb.min(axis=0))
+    k = np.float32(sharp_pixel_ratio(psf_sigma_px))
+    vc = var[cy, cx]
+    flag = (r[cy, cx] - k * med) > np.float32(SHARP_PIXEL_SIGMAS) * np.sqrt(
+        vc * (1.0 + k * k / 2.0))
+    mask = np.zeros((h, w), bool)
+    for y, x in zip(cy[flag], cx[flag], strict=True):
+        mask[max(y - 1, 0):y + 2, max(x - 1, 0):x + 2] = True
+    return mask
+
+
+def test_sharp_pixel_mask_matches_its_numpy_expressions():
+    """The compiled one-pass test flags exactly the pixels of the numpy expressions (float32
+    throughout), on the spike frame and on a star1000 frame with its own cosmic rays."""
+    from starbench.eval._frame import make_frame
+    from starbench.processing import background_mesh, process
+    from starbench.processing._process import sharp_pixel_mask
+    from starbench.scenes import load_scene
+    from starbench.sim import calibration_for
+
+    scene, img, _, _ = _spike_frame()
+    sc = load_scene("star1000").replace(omega_deg_s=5.0, axis="y")
+    cal = process(make_frame(sc, (2, 0, 0)).noisy_dn, sc.camera, sc.rate, method="none",
+                  noise=calibration_for(sc)).image
+    for frame, gain, psf in ((img, float(scene.gain_e_per_dn), float(scene.camera.psf_sigma_px)),
+                             (np.asarray(cal, np.float32), float(sc.gain_e_per_dn),
+                              float(sc.camera.psf_sigma_px))):
+        bkg = background_mesh(frame)
+        got = sharp_pixel_mask(frame, bkg.level, bkg.rms, gain, psf)
+        want = _sharp_reference(frame, bkg.level, bkg.rms, gain, psf)
+        assert want.any()
+        assert np.array_equal(got, want), (got.sum(), want.sum())
+
+
+#: a detection this near a cosmic-ray hit (and not within 2 px of a star) is the hit's: a
+#: trail fit started on a one- or two-pixel spike (a model of PSF sigma 1 px cannot fit it)
+#: ends up to ~7 px from it
+HIT_MATCH_PX = 8.0
 
 
 @pytest.mark.parametrize("method", ["trail_matched", "trail_fit"])
@@ -189,8 +239,9 @@ def test_cosmic_rays_make_no_detections(method, monkeypatch):
             warnings.simplefilter("ignore")
             res = process(img, scene.camera, scene.rate, method=method)
         d = res.detections[["x_px", "y_px"]].to_numpy(float)
-        return (int((cKDTree(hits).query(d)[0] <= 2.0).sum()),
-                int((cKDTree(stars).query(d)[0] <= 2.0).sum()))
+        at_star = cKDTree(stars).query(d)[0] <= 2.0
+        return (int(((cKDTree(hits).query(d)[0] <= HIT_MATCH_PX) & ~at_star).sum()),
+                int(at_star.sum()))
 
     import starbench.processing.centroids._trail_fit as tfm
 

@@ -51,14 +51,15 @@ model, tested), the samples at most one PSF sigma apart along the track
 (:data:`TIME_STEP_SIGMA`). The Levenberg-Marquardt loop itself is compiled
 (:func:`_lm_fit`): a trial step's chi^2 from its model alone, the derivatives drawn and the
 normal equations formed (:func:`_group_normal`, the whitened Jacobian through BLAS) only for
-a step taken; the tracks (:func:`trail_track`) are one compiled loop for an undistorted
-camera and go through ``Camera.unproject`` / ``project`` with a distortion. Where the time
-goes (a 20 deg/s frame about x, 19 trails of ~380 px): the model and normal equations of
-the ~270 LM evaluations; on a 10 deg/s roll frame (100 short trails, 93 groups), the
-residual-trail search's FFTs and the per-group Python around the compiled parts. The
-first pass's window reaches :data:`INIT_MARGIN_PX`
-or :data:`INIT_MARGIN_LENGTH` of the trail beyond the detector's track at both ends (its
-position along a trail is heavy-tailed).
+a step taken and not the converging one, a refused step retried at a damping that changes
+it (:data:`LM_LAMBDA_REFUSED`); the tracks (:func:`trail_track`) are one compiled loop for
+an undistorted camera and go through ``Camera.unproject`` / ``project`` with a distortion.
+Where the time goes (a 20 deg/s frame about x, 19 trails of ~380 px): the model and normal
+equations of the ~270 LM evaluations; on a 10 deg/s roll frame (100 short trails, 93
+groups), the residual-trail search's FFTs and the per-group Python around the compiled
+parts. The first pass's window reaches :data:`INIT_MARGIN_PX` or :data:`INIT_MARGIN_LENGTH`
+of the trail beyond the detector's track at both ends (its position along a trail is
+heavy-tailed).
 
 The start along a long trail. Along a trail the likelihood is informed by the trail's two
 ends only: beyond the PSF's reach of its optimum, chi^2 against the offset s is a random

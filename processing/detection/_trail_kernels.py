@@ -10,8 +10,8 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["maxima_3x3", "refit_cut", "select_sources", "subtract_sources", "summed_area",
-           "tile_z"]
+__all__ = ["maxima_3x3", "refit_cut", "select_sources", "sharp_pixel_flags", "subtract_sources",
+           "summed_area", "tile_z"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -359,3 +359,74 @@ def refit_cut(num, den_k, ok, ss, ri, ci, cut_ok, sk, sk2, n, b0, d0, kh, kw,
                 den_k[r, c] = sk2[a, b] - s * s / n[a, b]
             else:
                 den_k[r, c] = sk2[a, b]
+
+
+@numba.njit(cache=True, nogil=True)
+def sharp_pixel_flags(frame, level, rms, gain, use_gain, k, sigmas):  # pragma: no cover
+    """The cosmic-ray test of ``processing._process.sharp_pixel_mask`` in one pass, float32
+    as its numpy expressions: ``r = frame - level``, ``var = rms^2 (+ max(r, 0) / gain)``,
+    a pixel with ``r > 2 sqrt(var)`` flagged when ``r - k m > sigmas sqrt(var (1 + k^2 /
+    2))`` (``m`` the mean of its 4 neighbours' r less their largest and smallest, edges
+    clamped), and the flags grown by one pixel.
+
+    Parameters
+    ----------
+    frame, level, rms : ndarray (H, W) of float32
+        The calibrated frame, its background level and rms (DN).
+    gain : float32
+        The conversion gain (e-/DN), with ``use_gain``.
+    use_gain : bool
+        Add the star's shot noise to the variance.
+    k : float32
+        The PSF's largest peak-to-neighbours ratio.
+    sigmas : float32
+        The threshold (sigma).
+
+    Returns
+    -------
+    mask : ndarray (H, W) of bool
+    n_flagged : int
+        The flagged pixels before the growth.
+    """
+    h, w = frame.shape
+    mask = np.zeros((h, w), np.bool_)
+    two = np.float32(2.0)
+    half = np.float32(0.5)
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    kk = np.float32(np.float32(k * k) / two)
+    rr = np.empty(w, np.float32)
+    vv = np.empty(w, np.float32)
+    cand = np.empty(w, np.bool_)
+    n = 0
+    for y in range(h):
+        # the row's test, branch-free (vector code); float32 throughout, sqrt rounded once
+        for x in range(w):
+            r = frame[y, x] - level[y, x]
+            v = rms[y, x] * rms[y, x]
+            if use_gain:
+                v = v + max(r, zero) / gain
+            rr[x] = r
+            vv[x] = v
+            cand[x] = r > two * np.sqrt(v)
+        for x in range(w):
+            if not cand[x]:
+                continue
+            r = rr[x]
+            v = vv[x]
+            ym, yp = max(y - 1, 0), min(y + 1, h - 1)
+            xm, xp = max(x - 1, 0), min(x + 1, w - 1)
+            a0 = frame[ym, x] - level[ym, x]
+            a1 = frame[yp, x] - level[yp, x]
+            a2 = frame[y, xm] - level[y, xm]
+            a3 = frame[y, xp] - level[y, xp]
+            s = ((a0 + a1) + a2) + a3
+            hi = max(max(a0, a1), max(a2, a3))
+            lo = min(min(a0, a1), min(a2, a3))
+            med = half * ((s - hi) - lo)
+            if r - k * med > sigmas * np.sqrt(v * (one + kk)):
+                n += 1
+                for yy in range(max(y - 1, 0), min(y + 2, h)):
+                    for xx in range(max(x - 1, 0), min(x + 2, w)):
+                        mask[yy, xx] = True
+    return mask, n
