@@ -789,3 +789,14 @@ def test_long_trail_started_far_off_along_lands_at_its_optimum(monkeypatch):
     monkeypatch.setattr(tf_mod, "SCAN_MIN_GAIN", math.inf)
     off = [np.max(np.abs(np.subtract(*errors(seed)))) for seed in range(3)]
     assert max(off) > SCAN_OLD_MIN, off
+
+
+def test_compiled_median_is_numpys():
+    """The group background's compiled median gives numpy's value to the bit (odd and even
+    sizes, ties, the sizes of a fit box)."""
+    from starbench.processing.centroids._trail_fit import _median
+
+    rng = np.random.default_rng(5)
+    for n in [*range(1, 40), 2856, 2857]:
+        for a in (rng.normal(100.0, 5.0, n), np.round(rng.normal(100.0, 5.0, n), 1)):
+            assert float(_median(a)) == float(np.median(a))

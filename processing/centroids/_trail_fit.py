@@ -1138,12 +1138,19 @@ class _Group:
     def background(self) -> float:
         """The group's background B: the median of its pixels until set."""
         if self._background is None:
-            self._background = float(np.median(self.data))
+            self._background = float(_median(self.data))
         return self._background
 
     @background.setter
     def background(self, value: float):
         self._background = float(value)
+
+
+@numba.njit(cache=True, nogil=True)
+def _median(a):  # pragma: no cover
+    """``np.median`` of a 1-D array, compiled (numpy's value to the bit: the middle element,
+    or the mean of the two; a few hundred calls a frame)."""
+    return np.median(a)
 
 
 def _models(group: _Group, stars, blur, psf_sigma_px, xy=None, with_d=True):
