@@ -68,10 +68,13 @@ __all__ = ["CONFIRM_MARGIN_SIGMA", "DEPTH_MARGIN_SIGMA", "FOUND_RADIUS_PX", "FOU
 GUIDE_COLUMNS = ("ra_deg", "dec_deg", "v_mag", "tyc_id")
 #: false alarms a frame the guided tests may add (their threshold, module notes)
 GUIDE_FALSE_ALARMS_PER_FRAME = 0.05
-#: candidates predicted (catalogue V, the frame's zero point) below this SNR are not tested:
-#: a star's flux per 10^(-0.4 V) scatters by its colour (B - V) by ~x1.5 about the median,
-#: so one predicted at 2 is rarely above 3.5 in fact
-MIN_PREDICTED_SNR = 2.0
+#: candidates predicted (catalogue V, the frame's zero point) below this SNR are not tested
+#: (their light joins the neighbours' at the predicted flux): a star's flux per 10^(-0.4 V)
+#: scatters by its colour (B - V) by ~x1.5 about the median, and every oracle-detectable
+#: star among those tested on 15-20 frames at 2 and 10 deg/s about z, 10 about x and 20
+#: about y was predicted at >= 3.06 (>= 0.58 of the blind threshold); from 2, the tests
+#: of 2-3 fitted 23-30 % more trails a frame, each a star of SNR ~3
+MIN_PREDICTED_SNR = 3.0
 #: a candidate is the star of a reported trail within this of its position (px; the
 #: scorer's blend radius: the optical PSF's 2 sigma on the star1000) ...
 FOUND_RADIUS_PX = 2.0
