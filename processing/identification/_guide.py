@@ -237,20 +237,20 @@ def _apply_joint(det, upd, state):
         return det, 0
     upd = upd[upd["fit_ok"].to_numpy(bool)]
     rows = upd.index.to_numpy(int)
-    det = det.copy()
     cols = ["x_px", "y_px", "x", "y", "x_mid_px", "y_mid_px", "x_start_px", "y_start_px",
             "flux", "background"]
     if not float(state.get("omega_sigma_rad_s", 0.0)) > 0:
         cols += ["cov_xx", "cov_xy", "cov_yy", "cov_start_xx", "cov_start_xy",
                  "cov_start_yy", "sigma_px", "fit_snr"]
+    new = {}
     for c in cols:  # a Gauss-Newton row holds no covariance: its own is kept (NaN there)
         if c in det and c in upd:
             v = det[c].to_numpy(float).copy()
             u = upd[c].to_numpy(float)
             has = np.isfinite(u)
             v[rows[has]] = u[has]
-            det[c] = v
-    return det, int(rows.size)
+            new[c] = v
+    return det.assign(**new), int(rows.size)
 
 
 def _directions(x0, y0, x1, y1):
