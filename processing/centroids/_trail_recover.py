@@ -347,7 +347,6 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     add_trail_models(light, camera, blur, xy[~free, 0], xy[~free, 1], fd[~free])
     var2 = model_variance(background, light, gain_e_per_dn, prnu_frac, sat)
     base = img - light
-    del light
     upd_step = pd.DataFrame()
     if step.size:
         jo = np.flatnonzero(over)
@@ -398,4 +397,51 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     ok = (out["fit_ok"].to_numpy(bool) & (out["flux"].to_numpy(float) > 0)
           & (fs >= float(threshold_sigma) - FIT_SNR_SLACK_SIGMA)
           & (near | (np.nan_to_num(m2, nan=np.inf) <= MAX_SHIFT_SIGMAS ** 2)))
+    upd = _refit_partners(upd, tf.detections, nj, ok, jd, base, light, camera, blur,
+                          background=background, gain_e_per_dn=gain_e_per_dn,
+                          prnu_frac=prnu_frac, saturated=sat)
     return out[ok].reset_index(drop=True), z, upd
+
+
+def _refit_partners(upd, fitted, nj, ok, jd, base, light, camera, blur, *, background,
+                    gain_e_per_dn, prnu_frac, saturated):
+    """``upd`` with the reported trails fitted together with a candidate that was then not
+    kept (``ok`` False: a forced blend member whose free fit left for its partner's light,
+    a fit that failed) refitted without it: that candidate's light is the catalogue's
+    prediction (``predicted_flux`` at ``x_pred_px, y_pred_px``), as for any unfitted
+    catalogue star, and the group's kept candidates are held at their fits. The joint fit's
+    values for those trails split a light that is not there (a V 4.0 star at SNR 33 with a
+    V 6.2 one 4 px along its trail and 1.5 px across: 10 sigma across in the joint fit, the
+    pair's fluxes degenerate). Without the predictions (``predicted_flux`` absent) those
+    trails keep their blind fits (no row in ``upd``)."""
+    grp = fitted["group"].to_numpy()
+    cand = fitted.iloc[nj:]
+    bad = np.intersect1d(grp[nj:][~ok], grp[:nj])
+    if bad.size == 0:
+        return upd
+    redo = np.flatnonzero(np.isin(grp[:nj], bad))  # rows of jd (the joint fit's first nj)
+    rows = jd.index.to_numpy(int)[redo]  # their rows in the detections, upd's index
+    if "predicted_flux" not in cand:
+        return upd.drop(index=rows)
+    in_bad = np.isin(grp[nj:], bad)
+    rej, kept = in_bad & ~ok, in_bad & ok
+    extra = np.zeros(base.shape)
+    add_trail_models(extra, camera, blur, cand["x_pred_px"].to_numpy(float)[rej],
+                     cand["y_pred_px"].to_numpy(float)[rej],
+                     cand["predicted_flux"].to_numpy(float)[rej])
+    add_trail_models(extra, camera, blur, cand["x_px"].to_numpy(float)[kept],
+                     cand["y_px"].to_numpy(float)[kept], cand["flux"].to_numpy(float)[kept])
+    var3 = model_variance(background, light + extra, gain_e_per_dn, prnu_frac, saturated)
+    sub = jd.iloc[redo]
+    fs0 = sub["fit_snr"] if "fit_snr" in sub else sub["snr"]
+    start = pd.DataFrame({
+        "x_mid_px": sub["x_px"].to_numpy(float), "y_mid_px": sub["y_px"].to_numpy(float),
+        "flux": sub["flux"].to_numpy(float), "snr": fs0.to_numpy(float),
+        "trail_length_px": sub["trail_length_px"].to_numpy(float)})
+    tf = fit_trails(base - extra, camera, blur, start, background=background,
+                    omega_sigma_rad_s=0.0, gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac,
+                    refine_rate=False, prune_snr=None, residual_snr=None, saturated=None,
+                    width_test=False, width_scores=False, pixel_variance=var3)
+    new = tf.detections.copy()
+    new.index = rows
+    return pd.concat([upd.drop(index=rows), new]).sort_index()
