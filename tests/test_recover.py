@@ -417,3 +417,37 @@ def test_forced_candidate_fitted_below_the_threshold():
         e = np.array([r["x_px"] - x, r["y_px"] - y])
         c = np.array([[r["cov_xx"], r["cov_xy"]], [r["cov_xy"], r["cov_yy"]]])
         assert float(e @ np.linalg.solve(c, e)) < FIT_TRUTH_SIGMAS ** 2
+
+
+def test_partner_of_a_rejected_candidate_refitted_with_its_predicted_light():
+    """A reported trail fitted with a forced candidate that is then not kept (its free fit
+    below the threshold) is refitted with that candidate's light at its predicted flux: it
+    lands within 4 sigma of its truth; without a prediction it keeps its blind fit (no row)."""
+    cam = _camera()
+    shape = (cam.height_px, cam.width_px)
+    rng = np.random.default_rng(12)
+    blur = _blur(cam)
+    a, b = (250.3, 240.2), (251.8, 244.2)  # 1.5 px across, 4 px along
+    ga, gb = _trail(cam, *a, shape), _trail(cam, *b, shape)
+    fa = 33.0 / (math.sqrt(float((ga * ga).sum())) / SIGMA_DN)
+    fb = 4.0 / (math.sqrt(float((gb * gb).sum())) / SIGMA_DN)
+    img = LEVEL_DN + fa * ga + fb * gb + rng.normal(0.0, SIGMA_DN, shape)
+    bkg = _background(shape)
+    det0 = pd.DataFrame({"x_mid_px": [a[0]], "y_mid_px": [a[1]], "flux": [fa + fb],
+                         "snr": [33.0], "trail_length_px": [127.0]})
+    blind = fit_trails(img, cam, blur, det0, background=bkg).detections
+    cand = pd.DataFrame({"x_mid_px": [b[0]], "y_mid_px": [b[1]], "tyc_id": ["b"],
+                         "forced": [True]})
+    thr = 50.0  # no fit of b reaches it: b is not kept
+    rec, _, joint = guided_trails(img, cam, blur, blind, cand.assign(predicted_flux=fb),
+                                  background=bkg, threshold_sigma=thr)
+    assert len(rec) == 0 and list(joint.index) == [0]
+    r = joint.iloc[0]
+    e = np.array([r["x_px"] - a[0], r["y_px"] - a[1]])
+    c = np.array([[r["cov_xx"], r["cov_xy"]], [r["cov_xy"], r["cov_yy"]]])
+    assert float(e @ np.linalg.solve(c, e)) < FIT_TRUTH_SIGMAS ** 2
+    flux_sd = float(r["flux"]) / float(r["fit_snr"])
+    assert abs(float(r["flux"]) - fa) < FIT_TRUTH_SIGMAS * flux_sd
+    rec, _, joint = guided_trails(img, cam, blur, blind, cand, background=bkg,
+                                  threshold_sigma=thr)
+    assert len(rec) == 0 and 0 not in joint.index
