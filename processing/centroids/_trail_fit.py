@@ -2211,10 +2211,11 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     det = detections.reset_index(drop=True)
     n = len(det)
     stars: list[_Star] = []
-    for r in det.itertuples(index=False):
+    for x0, y0, f0 in zip(det["x_mid_px"].to_numpy(float), det["y_mid_px"].to_numpy(float),
+                          det["flux"].to_numpy(float), strict=True):
         st = _Star()
-        st.x, st.y = float(r.x_mid_px), float(r.y_mid_px)
-        st.flux = max(float(r.flux), 1e-3)
+        st.x, st.y = float(x0), float(y0)
+        st.flux = max(float(f0), 1e-3)
         st.ok = True
         _samples(camera, blur, st, omega, psf)
         stars.append(st)
