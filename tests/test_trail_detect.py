@@ -521,3 +521,28 @@ def test_compiled_detector_loops_are_the_numpy_expressions():
         zt, ft = tile_z(num, 0.7, den_k, use, ok, use, wvar, ly, lx)
         np.testing.assert_allclose(zt, zr, rtol=LOOP_RTOL, atol=0.0)  # NaN where numpy has NaN
         np.testing.assert_allclose(ft, fr, rtol=LOOP_RTOL, atol=0.0)
+
+
+def test_whitening_pass_matches_its_numpy_expressions():
+    """The detector's compiled whitening gives numpy's float32 values to the bit: the
+    residual over the variance (rms^2, or a variance map given) and the inverse variance,
+    for float32 and float64 background maps."""
+    from starbench.processing.detection._trail_kernels import whiten
+
+    rng = np.random.default_rng(3)
+    h, w, py, px = 40, 50, 7, 3
+    img = (100.0 + rng.normal(0.0, 5.0, (h, w))).astype(np.float32)
+    for dtype in (np.float32, np.float64):
+        level = (100.0 + rng.normal(0.0, 0.3, (h, w))).astype(dtype)
+        rms = (2.0 + rng.uniform(0.0, 1.0, (h, w))).astype(dtype)
+        for var in (None, (rms * rms * 1.3).astype(np.float32)):
+            want_var = np.square(rms, dtype=np.float32) if var is None else var
+            want = np.zeros((h + 2 * py, w + 2 * px), np.float32)
+            inner = want[py:py + h, px:px + w]
+            np.subtract(img, level, out=inner, casting="same_kind")
+            np.divide(inner, want_var, out=inner)
+            got = np.zeros_like(want)
+            wvar = whiten(img, level, rms, np.zeros((1, 1), np.float32) if var is None
+                          else var, var is not None, got, py, px)
+            assert np.array_equal(got, want)
+            assert np.array_equal(wvar, 1.0 / want_var)

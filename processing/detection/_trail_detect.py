@@ -105,6 +105,7 @@ from ._trail_kernels import (
     subtract_sources,
     summed_area,
     tile_z,
+    whiten,
 )
 
 __all__ = ["FALSE_ALARMS_PER_FRAME", "TrailTemplate", "detect_trails", "expected_false_alarms",
@@ -725,7 +726,7 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
         msg = f"tile_px must be >= 8 px, got {tile_px!r}"
         raise ValueError(msg)
     if variance is None:
-        var = np.square(bkg.rms, dtype=np.float32)
+        var = _NO_VAR
     else:
         var = np.asarray(variance, dtype=np.float32)
         if var.shape != img.shape or not np.all(np.isfinite(var) & (var > 0)):
@@ -734,14 +735,14 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
             raise ValueError(msg)
     margin = int(background_margin_px)
     tiles, centre_template, pack = _plan(blur, (h, w), float(psf_sigma_px), margin, tile)
-    # whitened residual r / var (weighted least squares; module notes), zero outside the frame
-    wvar = 1.0 / var
+    # whitened residual r / var (weighted least squares; module notes), zero outside the
+    # frame, var the rms^2 by default; and 1 / var
     pad_y = max(max(t.tpl.kernel.shape[0] for t in tiles), 1)
     pad_x = max(max(t.tpl.kernel.shape[1] for t in tiles), 1)
     wr_pad = np.zeros((h + 2 * pad_y, w + 2 * pad_x), np.float32)
-    inner = wr_pad[pad_y:pad_y + h, pad_x:pad_x + w]
-    np.subtract(img, bkg.level, out=inner, casting="same_kind")
-    np.divide(inner, var, out=inner)
+    level = np.broadcast_to(np.asarray(bkg.level), (h, w))
+    rms = np.broadcast_to(np.asarray(bkg.rms), (h, w)) if variance is None else _NO_VAR
+    wvar = whiten(img, level, rms, var, variance is not None, wr_pad, pad_y, pad_x)
     z = np.full((h, w), np.nan, np.float32)
     flux_map = np.full((h, w), np.nan, np.float32)
     tile_of = np.full((h, w), -1, np.int32)
@@ -810,6 +811,7 @@ _QUAD_PINV = np.linalg.pinv(np.column_stack([np.ones(9), _XX, _YY, _XX**2, _XX *
 
 _NO_MASK = np.zeros((1, 1), bool)
 _NO_MAP = np.zeros((1, 1))
+_NO_VAR = np.zeros((1, 1), np.float32)
 
 
 def _local_maxima(zmap, lo: float, mask=None):

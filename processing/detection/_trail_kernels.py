@@ -11,7 +11,7 @@ import numba
 import numpy as np
 
 __all__ = ["maxima_3x3", "refit_cut", "select_sources", "sharp_pixel_flags", "subtract_sources",
-           "summed_area", "tile_z"]
+           "summed_area", "tile_z", "whiten"]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -430,3 +430,47 @@ def sharp_pixel_flags(frame, level, rms, gain, use_gain, k, sigmas):  # pragma: 
                     for xx in range(max(x - 1, 0), min(x + 2, w)):
                         mask[yy, xx] = True
     return mask, n
+
+
+@numba.njit(cache=True, nogil=True)
+def whiten(img, level, rms, var, use_var, out, pad_y, pad_x):  # pragma: no cover
+    """The detector's whitened residual into ``out[pad_y:pad_y + h, pad_x:pad_x + w]``:
+    ``(img - level) / var`` (the difference in its own dtype, stored as float32, then a
+    float32 division), ``var = float32(rms)^2`` (or ``var`` with ``use_var``), and the
+    inverse variance ``1 / var`` returned: numpy's ``np.subtract(img, level, out=inner)``,
+    ``np.divide(inner, var, out=inner)``, ``np.square(rms, dtype=float32)`` and
+    ``1.0 / var``, in one pass.
+
+    Parameters
+    ----------
+    img : ndarray (h, w) of float32
+    level : ndarray (h, w)
+        The background level.
+    rms : ndarray (h, w)
+        The background rms (without ``use_var``).
+    var : ndarray (h, w) of float32
+        The pixel variances (with ``use_var``).
+    use_var : bool
+    out : ndarray of float32
+        The padded buffer (zeros outside the frame), written in place.
+    pad_y, pad_x : int
+
+    Returns
+    -------
+    ndarray (h, w) of float32
+        ``1 / var``.
+    """
+    h, w = img.shape
+    wvar = np.empty((h, w), np.float32)
+    one = np.float32(1.0)
+    for y in range(h):
+        for x in range(w):
+            if use_var:
+                v = var[y, x]
+            else:
+                r0 = np.float32(rms[y, x])
+                v = r0 * r0
+            d = np.float32(img[y, x] - level[y, x])
+            out[y + pad_y, x + pad_x] = d / v
+            wvar[y, x] = one / v
+    return wvar
