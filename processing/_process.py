@@ -843,7 +843,7 @@ def _run_matched(img, camera, rate, used, *, opts, prepared, timings, info, det_
     hot = sharp if hot is None else (hot | sharp)
     det_frame, fit_bkg = frame, bkg
     if hot is not None and hot.any():
-        det_frame = np.where(hot, bkg.level, frame).astype(np.float32)
+        det_frame = np.where(hot, bkg.level, frame).astype(np.float32, copy=False)
         fit_bkg = Background(level=bkg.level, rms=np.where(hot, np.float32(1e6), bkg.rms),
                              global_rms=bkg.global_rms)
     info["n_hot_pixels"] = int(hot.sum()) if hot is not None else 0

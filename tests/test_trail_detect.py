@@ -518,9 +518,11 @@ def test_compiled_detector_loops_are_the_numpy_expressions():
         with np.errstate(divide="ignore", invalid="ignore"):
             zr = np.where(okk & (den > 0), num / np.sqrt(den), np.nan)
             fr = np.where(okk & (den > 0), num / den, np.nan)
-        zt, ft = tile_z(num, 0.7, den_k, use, ok, use, wvar, ly, lx)
+        zt, ft, z32, f32 = tile_z(num, 0.7, den_k, use, ok, use, wvar, ly, lx)
         np.testing.assert_allclose(zt, zr, rtol=LOOP_RTOL, atol=0.0)  # NaN where numpy has NaN
         np.testing.assert_allclose(ft, fr, rtol=LOOP_RTOL, atol=0.0)
+        np.testing.assert_array_equal(z32, zt.astype(np.float32))  # numpy's cast, NaN too
+        np.testing.assert_array_equal(f32, ft.astype(np.float32))
 
 
 def test_whitening_pass_matches_its_numpy_expressions():

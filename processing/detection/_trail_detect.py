@@ -746,7 +746,7 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
     z = np.full((h, w), np.nan, np.float32)
     flux_map = np.full((h, w), np.nan, np.float32)
     tile_of = np.full((h, w), -1, np.int32)
-    fields = []  # per correlated tile: (index, z, Phi) over its grown area
+    fields = []  # per correlated tile: (index, z, Phi, z as float32) over its grown area
     tested = 0
     for it, t in enumerate(tiles):
         if t.skip:
@@ -782,13 +782,14 @@ def detect_trails(image, blur: MotionBlur, *, psf_sigma_px: float,
         ly = np.clip(py + round(t.tpl.centroid_offset_px[1]), 0, h - 1)
         lx = np.clip(px + round(t.tpl.centroid_offset_px[0]), 0, w - 1)
         # den = wvar[ly, lx] den_k; z = num / sqrt(den), Phi = num / den where ok, den > 0
-        zt, ft = tile_z(np.ascontiguousarray(num), float(t.den_k), den_k, bool(t.cut), ok,
-                        bool(t.cut), wvar, ly.astype(np.int64), lx.astype(np.int64))
-        fields.append((it, zt, ft))
+        zt, ft, z32, f32 = tile_z(np.ascontiguousarray(num), float(t.den_k), den_k,
+                                  bool(t.cut), ok, bool(t.cut), wvar, ly.astype(np.int64),
+                                  lx.astype(np.int64))
+        fields.append((it, zt, ft, z32))
         c0y, c1y, c0x, c1x = t.core
         core = (slice(c0y - t.y0, c1y - t.y0), slice(c0x - t.x0, c1x - t.x0))
-        z[c0y:c1y, c0x:c1x] = zt[core]
-        flux_map[c0y:c1y, c0x:c1x] = ft[core]
+        z[c0y:c1y, c0x:c1x] = z32[core]
+        flux_map[c0y:c1y, c0x:c1x] = f32[core]
         tile_of[c0y:c1y, c0x:c1x] = it
         tested += int(np.count_nonzero(np.isfinite(zt[core])))
     u = (float(threshold_sigma) if threshold_sigma is not None else
@@ -920,10 +921,10 @@ def _tile_maxima(fields, tiles, pack, lo, residual=None, psf_sigma=1.0, stitched
         ki = np.asarray(residual[3], np.int64)
         reach_y = int(pack.rho_arrays[2][ki].max()) // 2 if ki.size else 0
         reach_x = int(pack.rho_arrays[3][ki].max()) // 2 if ki.size else 0
-    for it, z0, ft in fields:
+    for it, z0, ft, z0_32 in fields:
         t = tiles[it]
         org = (t.y0, t.x0)
-        zt = z0
+        zt = z0_32  # the maxima are looked for in float32 (:func:`_local_maxima`)
         tol_map = None
         mask = None
         if residual is not None:
@@ -934,13 +935,13 @@ def _tile_maxima(fields, tiles, pack, lo, residual=None, psf_sigma=1.0, stitched
                     & (kx < t.x1 + reach_x))
             if not near.any():
                 continue
-            zt = np.array(zt, dtype=np.float32)
+            zt = zt.copy()
             tol_map = np.zeros_like(zt)
             _subtract(zt, tol_map, org, ky[near], kx[near], kz[near], ki[near], pack,
                       psf_sigma)
         elif stitched is not None:
             mask = t.seam
-            if not np.any(np.nan_to_num(zt[mask], nan=-np.inf) > lo):
+            if not np.any(np.nan_to_num(z0[mask], nan=-np.inf) > lo):
                 continue
         ry, rx, fy, fx, zp = _local_maxima(zt, lo, mask)
         c0y, c1y, c0x, c1x = t.core

@@ -143,10 +143,15 @@ def tile_z(num, den_k, den_k_map, use_map, ok, use_ok, wvar, ly, lx):  # pragma:
     -------
     z, phi : ndarray (ny, nx), float64
         The matched-filter SNR and the least-squares amplitude.
+    z32, phi32 : ndarray (ny, nx), float32
+        The same rounded to float32 (numpy's cast), for the frame's stitched maps and the
+        maxima search.
     """
     ny, nx = num.shape
     z = np.empty((ny, nx))
     f = np.empty((ny, nx))
+    z32 = np.empty((ny, nx), np.float32)
+    f32 = np.empty((ny, nx), np.float32)
     for r in range(ny):
         for c in range(nx):
             dk = den_k_map[r, c] if use_map else den_k
@@ -158,7 +163,9 @@ def tile_z(num, den_k, den_k_map, use_map, ok, use_ok, wvar, ly, lx):  # pragma:
                 v = np.float64(num[r, c])
                 z[r, c] = v / math.sqrt(den)
                 f[r, c] = v / den
-    return z, f
+            z32[r, c] = np.float32(z[r, c])
+            f32[r, c] = np.float32(f[r, c])
+    return z, f, z32, f32
 
 
 @numba.njit(cache=True, nogil=True)
