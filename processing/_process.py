@@ -792,8 +792,8 @@ def sharp_pixel_mask(frame, level, rms, gain_e_per_dn, psf_sigma_px: float):
     ``rms^2`` plus, with the gain, the star's own shot noise ``max(r, 0) / gain``; the median
     of 4 has ~var / 2), grown by one pixel (a track's middle pixels and charge shared with
     the next ones). Tested only where ``r`` > 2 sqrt(var) (else ``m`` would have to be below
-    -3.5 sigma). One compiled pass in float32 (:func:`~starbench.processing.detection.
-    _trail_kernels.sharp_pixel_flags`)."""
+    -3.5 sigma). One compiled pass in float32 (``sharp_pixel_flags`` of the trail
+    detector's kernels, numpy's values to the bit)."""
     from .detection._trail_kernels import sharp_pixel_flags
 
     gain = float(gain_e_per_dn) if gain_e_per_dn else 1.0

@@ -451,3 +451,27 @@ def test_partner_of_a_rejected_candidate_refitted_with_its_predicted_light():
     rec, _, joint = guided_trails(img, cam, blur, blind, cand, background=bkg,
                                   threshold_sigma=thr)
     assert len(rec) == 0 and 0 not in joint.index
+
+
+def test_model_variance_and_residual_in_one_pass():
+    """``model_variance`` is the noise model's expression (rms^2, squared in the mesh's
+    float32, + model / gain + (prnu model)^2, inf where saturated), and with ``image`` also
+    gives ``image - model``, to the bit."""
+    from starbench.processing.centroids._trail_recover import model_variance
+
+    rng = np.random.default_rng(4)
+    shape = (30, 40)
+    bkg = Background(level=np.full(shape, LEVEL_DN, np.float32),
+                     rms=rng.uniform(1.0, 3.0, shape).astype(np.float32), global_rms=2.0)
+    model = np.maximum(rng.normal(50.0, 80.0, shape), -5.0)
+    img = (LEVEL_DN + model + rng.normal(0.0, 2.0, shape)).astype(np.float32)
+    sat = rng.random(shape) < 0.05
+    gain, prnu = 2.5, 0.01
+    rms2 = np.square(bkg.rms).astype(np.float64)
+    want = rms2 + np.maximum(model, 0.0) * (1.0 / gain) + (prnu * model) ** 2
+    want[sat] = np.inf
+    var = model_variance(bkg, model, gain, prnu, sat)
+    np.testing.assert_allclose(var, want, rtol=1e-15)
+    var2, resid = model_variance(bkg, model, gain, prnu, sat, image=img)
+    assert np.array_equal(var2, var)
+    assert np.array_equal(resid, img - model)

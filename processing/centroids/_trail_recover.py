@@ -111,22 +111,26 @@ def found_model(shape, camera, blur, detections: pd.DataFrame) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _variance_kernel(rms, model, inv_gain, prnu, sat, has_sat, out):  # pragma: no cover
-    """``out = rms^2 + max(model, 0) inv_gain + (prnu model)^2``, inf where ``sat``: one
-    pass (:func:`model_variance`)."""
+def _variance_kernel(rms, model, inv_gain, prnu, sat, has_sat, out, img, has_img,
+                     resid):  # pragma: no cover
+    """``out = rms^2 + max(model, 0) inv_gain + (prnu model)^2`` (``rms^2`` in the rms's
+    own dtype: float32 for a mesh), inf where ``sat``, and with ``has_img`` ``resid = img -
+    model`` (float64): one pass (:func:`model_variance`)."""
     h, w = out.shape
     for r in range(h):
         for c in range(w):
+            m = model[r, c]
+            if has_img:
+                resid[r, c] = np.float64(img[r, c]) - m
             if has_sat and sat[r, c]:
                 out[r, c] = np.inf
                 continue
-            m = model[r, c]
             s = float(rms[r, c])
             out[r, c] = s * s + max(m, 0.0) * inv_gain + (prnu * m) ** 2
 
 
 def model_variance(background, model, gain_e_per_dn=None, prnu_frac=0.0,
-                   saturated=None) -> np.ndarray:
+                   saturated=None, image=None):
     """Pixel variances (DN^2) of a frame holding the stars' light ``model`` (DN): the
     background mesh's ``rms``^2 plus their shot noise ``model / gain`` and gain
     non-uniformity ``(prnu model)^2`` (the fit's noise model, _trail_fit's notes), in one
@@ -144,20 +148,29 @@ def model_variance(background, model, gain_e_per_dn=None, prnu_frac=0.0,
         rms gain non-uniformity; 0: none.
     saturated : ndarray of bool (H, W), optional
         Clipped pixels: ``inf`` there (no weight).
+    image : ndarray (H, W), optional
+        The frame (DN): its residual ``image - model`` is returned too, from the same pass.
 
     Returns
     -------
     ndarray, float64 (H, W)
+        The variances; with ``image``, (variances, residual), both float64.
     """
     out = np.empty(np.shape(model))
     has = saturated is not None
+    has_img = image is not None
+    resid = np.empty(np.shape(model)) if has_img else _NO_RESID
     _variance_kernel(np.ascontiguousarray(background.rms),
                      np.ascontiguousarray(model, np.float64),
                      1.0 / float(gain_e_per_dn) if gain_e_per_dn else 0.0,
                      float(prnu_frac),
                      np.asarray(saturated, np.bool_) if has else np.zeros((1, 1), np.bool_),
-                     has, out)
-    return out
+                     has, out, np.ascontiguousarray(image) if has_img else _NO_RESID,
+                     has_img, resid)
+    return (out, resid) if has_img else out
+
+
+_NO_RESID = np.zeros((1, 1))
 
 
 def trail_template_z(image, var, camera, blur, x_px, y_px) -> tuple[np.ndarray, np.ndarray]:
@@ -281,8 +294,7 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     sat = (np.asarray(saturated, bool) if saturated is not None and np.any(saturated)
            else None)
     model = found_model(img.shape, camera, blur, det)
-    var = model_variance(background, model, gain_e_per_dn, prnu_frac, sat)
-    resid = img - model  # float64
+    var, resid = model_variance(background, model, gain_e_per_dn, prnu_frac, sat, image=img)
     del model
     cand = candidates.reset_index(drop=True)
     if len(cand):
@@ -345,8 +357,7 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     free[step] = True
     # the others' light and shot noise: the frame less it is what the free stars see
     add_trail_models(light, camera, blur, xy[~free, 0], xy[~free, 1], fd[~free])
-    var2 = model_variance(background, light, gain_e_per_dn, prnu_frac, sat)
-    base = img - light
+    var2, base = model_variance(background, light, gain_e_per_dn, prnu_frac, sat, image=img)
     upd_step = pd.DataFrame()
     if step.size:
         jo = np.flatnonzero(over)
