@@ -2206,7 +2206,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
         # measured value (the level, not the signal) it biases the fit. Infinite variance
         # is weight 0 everywhere the variance enters (residual, Jacobian, matched filters);
         # the bound drops the same pixels (pixel_fisher's ``saturation``)
-        var_bg = np.where(np.asarray(saturated, bool), np.inf, var_bg)
+        var_bg[np.asarray(saturated, bool)] = np.inf  # var_bg is this call's own array
     gain = (float(gain_e_per_dn) if gain_e_per_dn else None, float(prnu_frac))
     det = detections.reset_index(drop=True)
     n = len(det)

@@ -308,10 +308,8 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
               else np.zeros(len(cand), bool))
     keep = np.flatnonzero((np.nan_to_num(z, nan=-np.inf) >= float(threshold_sigma)) | forced)
     acc = cand.iloc[keep].reset_index(drop=True)
-    acc["x_pred_px"], acc["y_pred_px"] = acc["x_mid_px"], acc["y_mid_px"]
-    acc["flux"] = np.maximum(flux[keep], 1e-3)
-    acc["snr"] = z[keep]
-    acc["trail_length_px"] = np.nan
+    acc = acc.assign(x_pred_px=acc["x_mid_px"], y_pred_px=acc["y_mid_px"],
+                     flux=np.maximum(flux[keep], 1e-3), snr=z[keep], trail_length_px=np.nan)
     xy = det[["x_px", "y_px"]].to_numpy(float)
     fd = det["flux"].to_numpy(float)
     live = np.flatnonzero(np.all(np.isfinite(xy), axis=1) & np.isfinite(fd) & (fd > 0))
