@@ -797,12 +797,11 @@ def sharp_pixel_mask(frame, level, rms, gain_e_per_dn, psf_sigma_px: float):
     from .detection._trail_kernels import sharp_pixel_flags
 
     gain = float(gain_e_per_dn) if gain_e_per_dn else 1.0
-    mask, _ = sharp_pixel_flags(np.ascontiguousarray(frame, np.float32),
-                                np.ascontiguousarray(level, np.float32),
-                                np.ascontiguousarray(rms, np.float32), np.float32(gain),
-                                bool(gain_e_per_dn), np.float32(sharp_pixel_ratio(psf_sigma_px)),
-                                np.float32(SHARP_PIXEL_SIGMAS))
-    return mask
+    return sharp_pixel_flags(np.ascontiguousarray(frame, np.float32),
+                             np.ascontiguousarray(level, np.float32),
+                             np.ascontiguousarray(rms, np.float32), np.float32(gain),
+                             bool(gain_e_per_dn), np.float32(sharp_pixel_ratio(psf_sigma_px)),
+                             np.float32(SHARP_PIXEL_SIGMAS))
 
 
 def _saturated(raw, level) -> np.ndarray | None:

@@ -563,6 +563,14 @@ def trail_track(camera, x_ref, y_ref, t_ref_s, omega_rad_s, times_s):
         The tracks (px).
     """
     t = np.asarray(times_s, float).reshape(1, -1) - float(t_ref_s)
+    if np.ndim(x_ref) == 0 and np.ndim(omega_rad_s) == 1 and not camera.is_distorted:
+        # one star (a few hundred calls a frame): :func:`_track_rows`' pinhole branch on the
+        # same arrays, without its reshaping wrappers
+        cx, cy = camera.principal_point_px
+        return _pinhole_tracks(np.array([float(x_ref)]), np.array([float(y_ref)]),
+                               np.ascontiguousarray(np.asarray(omega_rad_s, float)
+                                                    .reshape(1, 3)), t, float(cx), float(cy),
+                               float(camera.focal_length_px))
     xr = np.atleast_1d(np.asarray(x_ref, float))
     dt = t if xr.size == 1 else np.repeat(t, xr.size, axis=0)
     return _track_rows(camera, xr, y_ref, omega_rad_s, dt)
@@ -675,7 +683,7 @@ def _samples(camera, blur, st: _Star, omega, psf_sigma_px):
     prev = getattr(st, "times", None)
     n0 = prev.size if prev is not None else 0
     times = lo + (np.arange(n0) + 0.5) / max(n0, 1) * (hi - lo)
-    x, y = _star_track(camera, st.x, st.y, st.t_ref, omega, np.concatenate([ends, times]))
+    x, y = trail_track(camera, st.x, st.y, st.t_ref, omega, np.concatenate([ends, times]))
     st.length = float(math.hypot(x[0, 1] - x[0, 0], y[0, 1] - y[0, 0])
                       + math.hypot(x[0, 2] - x[0, 1], y[0, 2] - y[0, 1]))
     if not math.isfinite(st.length):
@@ -689,21 +697,8 @@ def _samples(camera, blur, st: _Star, omega, psf_sigma_px):
         st.dx, st.dy = x[0, 3:] - st.x, y[0, 3:] - st.y
         return
     st.times = lo + (np.arange(n) + 0.5) / n * (hi - lo)
-    x, y = _star_track(camera, st.x, st.y, st.t_ref, omega, st.times)
+    x, y = trail_track(camera, st.x, st.y, st.t_ref, omega, st.times)
     st.dx, st.dy = x[0] - st.x, y[0] - st.y
-
-
-def _star_track(camera, x, y, t_ref, omega, times):
-    """:func:`trail_track` of one star (x, y scalars, ``omega`` (3,)), an undistorted
-    camera's straight to :func:`_pinhole_tracks` (the same arrays, fewer wrappers: it runs
-    a few hundred times a frame)."""
-    if camera.is_distorted:
-        return trail_track(camera, x, y, t_ref, omega, times)
-    cx, cy = camera.principal_point_px
-    return _pinhole_tracks(np.array([float(x)]), np.array([float(y)]),
-                           np.ascontiguousarray(np.asarray(omega, float).reshape(1, 3)),
-                           (np.asarray(times, float) - float(t_ref)).reshape(1, -1),
-                           float(cx), float(cy), float(camera.focal_length_px))
 
 
 def _star_box(camera, blur, x_px, y_px, shape, ring_px=0.0):
@@ -1562,7 +1557,7 @@ def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega, others=()):
     dt = st.dur / n_win
     k_max = math.ceil(SCAN_REACH_LENGTH * n_win)
     times = st.t_first + (np.arange(-k_max, n_win + k_max) + 0.5) * dt
-    x, y = _star_track(camera, st.x, st.y, st.t_ref, omega, times)
+    x, y = trail_track(camera, st.x, st.y, st.t_ref, omega, times)
     x, y = x[0], y[0]
     if not (np.isfinite(x).all() and np.isfinite(y).all()):
         return None

@@ -373,11 +373,7 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     if keep.size == 0 and joint.size == 0:
         return pd.DataFrame(), z, upd_step.drop(columns=["gn_ok", "gn_step_px"])
     jd = det.iloc[joint]
-    fs0 = jd["fit_snr"] if "fit_snr" in jd else jd["snr"]
-    start = pd.concat([pd.DataFrame({
-        "x_mid_px": jd["x_px"].to_numpy(float), "y_mid_px": jd["y_px"].to_numpy(float),
-        "flux": jd["flux"].to_numpy(float), "snr": fs0.to_numpy(float),
-        "trail_length_px": jd["trail_length_px"].to_numpy(float)}), acc], ignore_index=True)
+    start = pd.concat([_fit_starts(jd), acc], ignore_index=True)
     # the other stars' shot noise is in var2: the fit adds only its own stars'
     tf = fit_trails(base, camera, blur, start, background=background, omega_sigma_rad_s=0.0,
                     gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, refine_rate=False,
@@ -412,6 +408,16 @@ def guided_trails(image, camera, blur, detections: pd.DataFrame, candidates: pd.
     return out[ok].reset_index(drop=True), z, upd
 
 
+def _fit_starts(rows: pd.DataFrame) -> pd.DataFrame:
+    """The trail fit's start table for reported trails: their fitted mid-exposure
+    positions, flux, SNR (``fit_snr``, else ``snr``) and length."""
+    snr = rows["fit_snr"] if "fit_snr" in rows else rows["snr"]
+    return pd.DataFrame({
+        "x_mid_px": rows["x_px"].to_numpy(float), "y_mid_px": rows["y_px"].to_numpy(float),
+        "flux": rows["flux"].to_numpy(float), "snr": snr.to_numpy(float),
+        "trail_length_px": rows["trail_length_px"].to_numpy(float)})
+
+
 def _refit_partners(upd, fitted, nj, ok, jd, base, light, camera, blur, *, background,
                     gain_e_per_dn, prnu_frac, saturated):
     """``upd`` with the reported trails fitted together with a candidate that was then not
@@ -441,15 +447,9 @@ def _refit_partners(upd, fitted, nj, ok, jd, base, light, camera, blur, *, backg
     add_trail_models(extra, camera, blur, cand["x_px"].to_numpy(float)[kept],
                      cand["y_px"].to_numpy(float)[kept], cand["flux"].to_numpy(float)[kept])
     var3 = model_variance(background, light + extra, gain_e_per_dn, prnu_frac, saturated)
-    sub = jd.iloc[redo]
-    fs0 = sub["fit_snr"] if "fit_snr" in sub else sub["snr"]
-    start = pd.DataFrame({
-        "x_mid_px": sub["x_px"].to_numpy(float), "y_mid_px": sub["y_px"].to_numpy(float),
-        "flux": sub["flux"].to_numpy(float), "snr": fs0.to_numpy(float),
-        "trail_length_px": sub["trail_length_px"].to_numpy(float)})
-    tf = fit_trails(base - extra, camera, blur, start, background=background,
-                    omega_sigma_rad_s=0.0, gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac,
-                    refine_rate=False, prune_snr=None, residual_snr=None, saturated=None,
+    tf = fit_trails(base - extra, camera, blur, _fit_starts(jd.iloc[redo]),
+                    background=background, omega_sigma_rad_s=0.0,
+                    gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, refine_rate=False, prune_snr=None, residual_snr=None, saturated=None,
                     width_test=False, width_scores=False, pixel_variance=var3)
     new = tf.detections.copy()
     new.index = rows

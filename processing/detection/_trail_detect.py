@@ -448,6 +448,14 @@ def _rect_sums(sat, r0, r1, c0, c1):
     return sat[r1, c1] - sat[r0, c1] - sat[r1, c0] + sat[r0, c0]
 
 
+def _residual_tolerance(length_px: float) -> float:
+    """The share of a source's predicted z the residual pass trusts it to be wrong by:
+    RESIDUAL_MODEL_TOLERANCE + RESIDUAL_MISMATCH_GAIN TILE_MISMATCH_PX / L (the tile's
+    template is not the star's, a larger fraction of a shorter trail)."""
+    return RESIDUAL_MODEL_TOLERANCE + RESIDUAL_MISMATCH_GAIN * TILE_MISMATCH_PX / max(
+        float(length_px), 1.0)
+
+
 class _Tile:
     """One tile of the correlation plan: its frame slice, template, the kernel's spectrum at
     the tile's FFT shape, and the summed-area tables of K and K^2 for cut templates."""
@@ -477,8 +485,7 @@ class _Tile:
             seam[c0y:c1y, c1x - 1] = True
         self.seam = seam
         # the residual pass (module notes) is made where the prediction can be trusted
-        self.residual_ok = (RESIDUAL_MODEL_TOLERANCE + RESIDUAL_MISMATCH_GAIN * TILE_MISMATCH_PX
-                            / max(tpl.length_px, 1.0)) < 1.0
+        self.residual_ok = _residual_tolerance(tpl.length_px) < 1.0
         self.tpl = tpl
         k = tpl.kernel
         kh, kw = k.shape
@@ -889,9 +896,8 @@ class _Pack:
             np.array([t.direction for t in tiles], np.float64).reshape(-1, 2))
         self.tau = np.array([min(SHAPE_MISMATCH_GAIN * TILE_MISMATCH_PX
                                  / max(t.tpl.length_px, 1.0), 1.0) for t in tiles])
-        self.residual_tol = np.array([min(RESIDUAL_MODEL_TOLERANCE + RESIDUAL_MISMATCH_GAIN
-                                          * TILE_MISMATCH_PX / max(t.tpl.length_px, 1.0),
-                                          1.0) for t in tiles])
+        self.residual_tol = np.array([min(_residual_tolerance(t.tpl.length_px), 1.0)
+                                      for t in tiles])
 
 
 def _tile_maxima(fields, tiles, pack, lo, residual=None, psf_sigma=1.0, stitched=None):

@@ -391,9 +391,7 @@ def sharp_pixel_flags(frame, level, rms, gain, use_gain, k, sigmas):  # pragma: 
 
     Returns
     -------
-    mask : ndarray (H, W) of bool
-    n_flagged : int
-        The flagged pixels before the growth.
+    ndarray (H, W) of bool
     """
     h, w = frame.shape
     mask = np.zeros((h, w), np.bool_)
@@ -405,7 +403,6 @@ def sharp_pixel_flags(frame, level, rms, gain, use_gain, k, sigmas):  # pragma: 
     rr = np.empty(w, np.float32)
     vv = np.empty(w, np.float32)
     cand = np.empty(w, np.bool_)
-    n = 0
     for y in range(h):
         # the row's test, branch-free (vector code); float32 throughout, sqrt rounded once
         for x in range(w):
@@ -432,11 +429,10 @@ def sharp_pixel_flags(frame, level, rms, gain, use_gain, k, sigmas):  # pragma: 
             lo = min(min(a0, a1), min(a2, a3))
             med = half * ((s - hi) - lo)
             if r - k * med > sigmas * np.sqrt(v * (one + kk)):
-                n += 1
                 for yy in range(max(y - 1, 0), min(y + 2, h)):
                     for xx in range(max(x - 1, 0), min(x + 2, w)):
                         mask[yy, xx] = True
-    return mask, n
+    return mask
 
 
 @numba.njit(cache=True, nogil=True)
