@@ -1852,10 +1852,11 @@ def _add_residual_trails(members, stars, img, var_bg, psf, gain, blur, camera, o
     return members, init
 
 
-def _censor_spikes(members, stars, img, var_bg, psf, gain, blur, background) -> int:
+def _censor_spikes(members, stars, img, var_bg, psf, gain, blur, background):
     """Spikes in a fitted group's residual (:data:`SPIKE_SIGMA`, :data:`SPIKE_RATIO`):
     their variance is set to infinity in ``var_bg`` (weight 0 from then on, as a saturated
-    pixel's); returns how many."""
+    pixel's); returns how many, and the group's pixels (:class:`_Group`, as they were
+    before any was censored)."""
     grp = _Group(members, stars, img, var_bg, psf, 0.0, blur)
     models = _models(grp, stars, blur, psf, with_d=False)
     fl = [stars[i].flux for i in members]
@@ -1863,7 +1864,7 @@ def _censor_spikes(members, stars, img, var_bg, psf, gain, blur, background) -> 
     z = (grp.data - mu) / _sd(grp, models, fl, gain)
     cand = np.flatnonzero(z > SPIKE_SIGMA)
     if cand.size == 0:
-        return 0
+        return 0, grp
     h, w = grp.rows.size, grp.cols.size
     zz = np.zeros(h * w)
     zz[grp.mask] = z
@@ -1875,7 +1876,7 @@ def _censor_spikes(members, stars, img, var_bg, psf, gain, blur, background) -> 
         if zz[r + 1, c + 1] > SPIKE_RATIO * np.median(np.delete(nb, 4)):
             var_bg[grp.rows[r], grp.cols[c]] = np.inf
             n += 1
-    return n
+    return n, grp
 
 
 
@@ -1931,50 +1932,103 @@ def _width_scores(grp: _Group, stars, blur, psf_sigma_px, gain):
 def _full_jacobian(group: _Group, stars, blur, camera, omega, psf_sigma_px, gain, fluxes,
                    background, with_rate: bool):
     """Weighted residual (m,), Jacobian of the group's own parameters (m, 3k + 1) and of the
-    rate (m, 3), with the exact track (its Jacobian by central differences)."""
+    rate (m, 3), with the exact track (its Jacobian by central differences); the models and
+    the columns from :func:`_jacobian_columns`."""
     k = len(group.idx)
-    m = group.data.size
-    jl = np.empty((m, 3 * k + 1))
-    jw = np.zeros((m, 3))
-    mu = np.full(m, background)
-    models = []
-    for j, i in enumerate(group.idx):
+    h, hw = FD_STEP_PX, FD_STEP_RAD_S
+    p = 5 if with_rate else 2
+    # the tracks at (x, y), (x +- h, y), (x, y +- h) and, with the rate, at omega +- hw e_a
+    ws = np.tile(np.asarray(omega, float), (11 if with_rate else 5, 1))
+    if with_rate:
+        for a in range(3):
+            ws[5 + 2 * a, a] += hw
+            ws[6 + 2 * a, a] -= hw
+    dx_fd = np.array([0.0, h, -h, 0.0, 0.0] + [0.0] * (6 if with_rate else 0))
+    dy_fd = np.array([0.0, 0.0, 0.0, h, -h] + [0.0] * (6 if with_rate else 0))
+    txs, tys, jacs, gates = [], [], [], []
+    for i in group.idx:
         st = stars[i]
-        h, hw = FD_STEP_PX, FD_STEP_RAD_S
-        xs = st.x + np.array([0.0, h, -h, 0.0, 0.0])
-        ys = st.y + np.array([0.0, 0.0, 0.0, h, -h])
-        ws = np.tile(np.asarray(omega, float), (5, 1))
-        if with_rate:
-            xs = np.concatenate([xs, np.full(6, st.x)])
-            ys = np.concatenate([ys, np.full(6, st.y)])
-            dw = np.zeros((6, 3))
-            for a in range(3):
-                dw[2 * a, a], dw[2 * a + 1, a] = hw, -hw
-            ws = np.vstack([ws, np.asarray(omega, float) + dw])
-        tx, ty = trail_track(camera, xs, ys, st.t_ref, ws, st.times)
-        n = st.times.size
-        p = 5 if with_rate else 2
-        jac = np.empty((n, 2, p))
+        t = (np.asarray(st.times, float) - float(st.t_ref)).reshape(1, -1)
+        tx, ty = _track_rows(camera, st.x + dx_fd, st.y + dy_fd, ws,
+                             np.repeat(t, dx_fd.size, axis=0))
+        jac = np.empty((st.times.size, 2, p))
         jac[:, 0, 0], jac[:, 1, 0] = (tx[1] - tx[2]) / (2 * h), (ty[1] - ty[2]) / (2 * h)
         jac[:, 0, 1], jac[:, 1, 1] = (tx[3] - tx[4]) / (2 * h), (ty[3] - ty[4]) / (2 * h)
         if with_rate:
             for a in range(3):
                 jac[:, 0, 2 + a] = (tx[5 + 2 * a] - tx[6 + 2 * a]) / (2 * hw)
                 jac[:, 1, 2 + a] = (ty[5 + 2 * a] - ty[6 + 2 * a]) / (2 * hw)
-        g, dg = trail_model_fast(tx[0], ty[0], psf_sigma_px=psf_sigma_px, rows=group.rows,
-                                 cols=group.cols, weights=st.weights, jac=jac,
-                                 row_open=_gate(blur, group.rows, st.times))
-        g = g.ravel()[group.mask]
-        dg = dg.reshape(p, -1)[:, group.mask]
+        txs.append(tx[0])
+        tys.append(ty[0])
+        jacs.append(jac)
+        gates.append(_gate(blur, group.rows, st.times))
+    off = np.concatenate([[0], np.cumsum([x.size for x in txs])]).astype(np.int64)
+    gated = gates[0] is not None
+    gt, dt, u0, inv = _profile_table(psf_sigma_px)
+    gn, prnu = gain
+    return _jacobian_columns(
+        np.concatenate(txs), np.concatenate(tys),
+        np.concatenate([stars[i].weights for i in group.idx]).astype(np.float64),
+        np.ascontiguousarray(np.concatenate(jacs), np.float64), off,
+        np.ascontiguousarray(np.concatenate(gates, axis=1), np.float64) if gated else _NO_GATE,
+        gated, int(group.rows[0]), int(group.cols[0]), group.rows.size, group.cols.size,
+        WINDOW_SIGMAS * float(psf_sigma_px) + 1.0, gt, dt, u0, inv,
+        np.flatnonzero(group.mask), np.asarray(fluxes, np.float64), float(background),
+        group.data, group.var_bg, float(gn or 0.0), float(prnu))
+
+
+@numba.njit(cache=True, nogil=True)
+def _jacobian_columns(txs, tys, wts, jacs, off, gates, gated, row0, col0, h, w, reach, tab_g,
+                      tab_d, tab_u0, tab_inv, pix, fluxes, background, data, var_bg, gain,
+                      prnu):  # pragma: no cover
+    """:func:`_full_jacobian` from the k stars' tracks (``txs``, ``tys``, ``wts`` and the
+    track Jacobians ``jacs`` (n, 2, p) of star j at ``off[j]:off[j+1]``; ``gates`` (h,
+    sum n_j) as :func:`_shift_kernel`'s): each star's :func:`_trail_kernel` on the box, on
+    the group's pixels ``pix`` (flat box indices), the model ``mu = B + sum F_j g_j``, the
+    pixel sigmas of :func:`_sd` (``gain`` 0: no shot noise) and the whitened residual and
+    columns (F_j dg_j/dx, F_j dg_j/dy, g_j per star, 1; the rate's sum F_j dg_j/d omega):
+    numpy's operations in numpy's order."""
+    k = off.size - 1
+    p = jacs.shape[2]
+    m = pix.size
+    jl = np.empty((m, 3 * k + 1))
+    jw = np.zeros((m, 3))
+    mu = np.full(m, background)
+    s = np.zeros(m)
+    for j in range(k):
+        a, b = off[j], off[j + 1]
+        gate = gates[:, a:b] if gated else np.ones((h, b - a))
+        g, dg = _trail_kernel(txs[a:b], tys[a:b], wts[a:b], jacs[a:b], gate, row0, col0, h,
+                              w, reach, tab_g, tab_d, tab_u0, tab_inv)
+        gf = g.reshape(h * w)
+        dgf = dg.reshape(p, h * w)
         f = fluxes[j]
-        models.append((g, dg))
-        mu += f * g
-        jl[:, 3 * j], jl[:, 3 * j + 1], jl[:, 3 * j + 2] = f * dg[0], f * dg[1], g
-        if with_rate:
-            jw += (f * dg[2:5]).T
-    jl[:, -1] = 1.0
-    sd = _sd(group, models, fluxes, gain)
-    return (group.data - mu) / sd, jl / sd[:, None], jw / sd[:, None]
+        for i in range(m):
+            q = pix[i]
+            mu[i] += f * gf[q]
+            s[i] += f * gf[q]
+            jl[i, 3 * j] = f * dgf[0, q]
+            jl[i, 3 * j + 1] = f * dgf[1, q]
+            jl[i, 3 * j + 2] = gf[q]
+            for u in range(p - 2):
+                jw[i, u] += f * dgf[2 + u, q]
+    res = np.empty(m)
+    for i in range(m):
+        v = var_bg[i]
+        if gain > 0 or prnu > 0:
+            si = max(s[i], 0.0)
+            if gain > 0:
+                v += si / gain
+            if prnu > 0:
+                v += (prnu * si) * (prnu * si)
+        sd = math.sqrt(max(v, 1e-12))
+        res[i] = (data[i] - mu[i]) / sd
+        jl[i, 3 * k] = 1.0 / sd
+        for u in range(3 * k):
+            jl[i, u] = jl[i, u] / sd
+        for u in range(3):
+            jw[i, u] = jw[i, u] / sd
+    return res, jl, jw
 
 
 def _start_jacobians(camera, sts, omega, with_rate: bool):
@@ -2267,8 +2321,9 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                 members = [i for i in members if i not in low]
                 _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega,
                              init, bkg)
-        if members and _censor_spikes(members, stars, img, var_bg, psf, gain, blur,
-                                      float(bkg[members[0]])):
+        spiked, grp = ((0, None) if not members else _censor_spikes(
+            members, stars, img, var_bg, psf, gain, blur, float(bkg[members[0]])))
+        if spiked:
             n_spikes += 1
             _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, init,
                          bkg)
@@ -2279,7 +2334,8 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                 extra_group[i] = g
         gid[real] = g
         gsize[real] = len(real)
-        grp = _Group(members, stars, img, var_bg, psf, 0.0, blur)
+        if spiked or grp is None:  # refitted (or no member): its pixels now
+            grp = _Group(members, stars, img, var_bg, psf, 0.0, blur)
         grp.background = float(bkg[members[0]])
         objs.append(grp)
     with_rate = bool(refine_rate and omega_sigma_rad_s > 0 and n > 0)
