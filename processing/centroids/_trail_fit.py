@@ -1125,8 +1125,9 @@ class _Group:
         self.mask_box = mask
         self.data_box = np.ascontiguousarray(image[y0:y1 + 1, x0:x1 + 1], np.float64)
         self.var_box = np.ascontiguousarray(var_bg[y0:y1 + 1, x0:x1 + 1], np.float64)
-        self.data = self.data_box.ravel()[self.mask]
-        self.var_bg = self.var_box.ravel()[self.mask]
+        # one star's box (the usual group) is its own mask: the box's pixels as they are
+        self.data = self.data_box.ravel() if self.full else self.data_box.ravel()[self.mask]
+        self.var_bg = self.var_box.ravel() if self.full else self.var_box.ravel()[self.mask]
         self._background = None
 
     @property
@@ -1340,12 +1341,19 @@ class _GroupTracks:
 
     def __init__(self, group: _Group, stars, psf_sigma_px):
         sts = [stars[i] for i in group.idx]
-        self.dxs = np.ascontiguousarray(np.concatenate([st.dx for st in sts]), np.float64)
-        self.dys = np.ascontiguousarray(np.concatenate([st.dy for st in sts]), np.float64)
-        self.wts = np.ascontiguousarray(np.concatenate([st.weights for st in sts]),
-                                        np.float64)
-        self.off = np.concatenate([[0], np.cumsum([st.dx.size for st in sts])]).astype(
-            np.int64)
+        if len(sts) == 1:  # one star (the usual group): its own arrays
+            st = sts[0]
+            self.dxs = np.ascontiguousarray(st.dx, np.float64)
+            self.dys = np.ascontiguousarray(st.dy, np.float64)
+            self.wts = np.ascontiguousarray(st.weights, np.float64)
+            self.off = np.array([0, st.dx.size], np.int64)
+        else:
+            self.dxs = np.ascontiguousarray(np.concatenate([st.dx for st in sts]), np.float64)
+            self.dys = np.ascontiguousarray(np.concatenate([st.dy for st in sts]), np.float64)
+            self.wts = np.ascontiguousarray(np.concatenate([st.weights for st in sts]),
+                                            np.float64)
+            self.off = np.concatenate([[0], np.cumsum([st.dx.size for st in sts])]).astype(
+                np.int64)
         self.gated = group.gates[0] is not None
         self.gates = (np.ascontiguousarray(np.concatenate(group.gates, axis=1), np.float64)
                       if self.gated else _NO_GATE)
@@ -1381,12 +1389,15 @@ def _fit_group(group: _Group, stars, blur, psf_sigma_px, gain):
     var = group.var_box.copy()
     gn, prnu = gain
     if gn or prnu:
-        sig = np.maximum(np.tensordot(q[2:-1:3], models[:, 0], axes=1), 0.0)
+        sig = np.maximum(q[2] * models[0, 0] if k == 1 else
+                         np.tensordot(q[2:-1:3], models[:, 0], axes=1), 0.0)
         if gn:
             var += sig / gn
         if prnu:
             var += (prnu * sig) ** 2
-    isd = np.where(group.mask_box, 1.0 / np.sqrt(np.maximum(var, 1e-12)), 0.0)
+    isd = 1.0 / np.sqrt(np.maximum(var, 1e-12))
+    if not group.full:
+        isd = np.where(group.mask_box, isd, 0.0)
     gt, dt, u0, inv = tracks.tables
     q, done, a = _lm_fit(q, tracks.dxs, tracks.dys, tracks.wts, tracks.off, tracks.gates,
                          tracks.gated, tracks.row0, tracks.col0, tracks.h, tracks.w,
@@ -2058,6 +2069,13 @@ def _start_jacobians(camera, sts, omega, with_rate: bool):
     return tx[:, 0], ty[:, 0], j
 
 
+def _column(table: pd.DataFrame, name: str):
+    """A column's values: its numpy array where its dtype is numpy's (no wrapper to index),
+    else its extension array (strings, nullable types: their dtype kept)."""
+    col = table[name]
+    return col.to_numpy() if isinstance(col.dtype, np.dtype) else col.array
+
+
 def gauss_newton_trails(image, camera, blur, detections: pd.DataFrame, *, variance,
                         gain_e_per_dn: float | None = None, prnu_frac: float = 0.0,
                         steps: int = 1) -> pd.DataFrame:
@@ -2468,7 +2486,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
                 tracks.append(np.column_stack([stars[i].x + stars[i].dx,
                                                stars[i].y + stars[i].dy]))
         rep = kept_rep
-    extra_rows = pd.DataFrame({
+    extra_rows = pd.DataFrame() if not rep else pd.DataFrame({
         "x_px": [stars[i].x for i in rep], "y_px": [stars[i].y for i in rep],
         "flux": [stars[i].flux for i in rep], "snr": cols["fit_snr"][rep],
         "trail_length_px": [stars[i].length for i in rep],
@@ -2496,7 +2514,7 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
            "residual_trail": np.zeros(n, bool)}
     kept = ~pruned
     # one table: the input's columns (updated in place), then the fit's new ones
-    out = pd.DataFrame({c: (new[c] if c in new else det[c].array)[kept] for c in [
+    out = pd.DataFrame({c: (new[c] if c in new else _column(det, c))[kept] for c in [
         *det.columns, *(c for c in new if c not in det.columns)]})
     ok = ok[kept]
     if len(extra_rows):
