@@ -1480,11 +1480,15 @@ def _lm_fit(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g,
 
 
 @numba.njit(cache=True, nogil=True)
-def _scan_sums(xs, ys, data, var, reach, tab_g, tab_d, tab_u0, tab_inv):  # pragma: no cover
-    """Per point (xs, ys) of a box's coordinates: the pixel-integrated PSF's sums
-    ``sum_x P(x - p) (d(x) - B) / var(x)`` and ``sum_x P(x - p) / var(x)`` over the box
-    (``data`` d, ``var`` its variances: a pixel of infinite, non-positive or NaN variance
-    or NaN data has no weight), B the median of every third weighted pixel."""
+def _scan_sums(xs, ys, data, var, reach, tab_g, tab_d, tab_u0, tab_inv, n_win,
+               rho):  # pragma: no cover
+    """:func:`_along_scan`'s profile ``z2`` (one per window of ``n_win`` consecutive points):
+    per point (xs, ys) of a box's coordinates the pixel-integrated PSF's sums
+    ``a = sum_x P(x - p) (d(x) - B) / var(x)`` and ``v = sum_x P(x - p) / var(x)`` over the
+    box (``data`` d, ``var`` its variances: a pixel of infinite, non-positive or NaN
+    variance or NaN data has no weight; B the median of every third weighted pixel), their
+    window means ``C`` and ``N`` (running sums, as ``np.cumsum``) and ``C^2 / (N rho)`` where
+    both are positive, else 0."""
     h, w = data.shape
     ivar = np.zeros((h, w))
     n = 0
@@ -1497,7 +1501,7 @@ def _scan_sums(xs, ys, data, var, reach, tab_g, tab_d, tab_u0, tab_inv):  # prag
     a = np.zeros(xs.size)
     s = np.zeros(xs.size)
     if n == 0:
-        return a, s
+        return _scan_windows(a, s, n_win, rho)
     sub = np.empty((n + 2) // 3)
     k = 0
     j = 0
@@ -1534,7 +1538,27 @@ def _scan_sums(xs, ys, data, var, reach, tab_g, tab_d, tab_u0, tab_inv):  # prag
                 sv += p * ivar[r, c]
         a[t] = sa
         s[t] = sv
-    return a, s
+    return _scan_windows(a, s, n_win, rho)
+
+
+@numba.njit(cache=True, nogil=True)
+def _scan_windows(a, v, n_win, rho):  # pragma: no cover
+    """:func:`_scan_sums`' ``z2`` from its per-point sums."""
+    n = a.size
+    ca = np.empty(n + 1)
+    cv = np.empty(n + 1)
+    ca[0] = 0.0
+    cv[0] = 0.0
+    for i in range(n):
+        ca[i + 1] = ca[i] + a[i]
+        cv[i + 1] = cv[i] + v[i]
+    z2 = np.zeros(n + 1 - n_win)
+    for k in range(n + 1 - n_win):
+        c = (ca[k + n_win] - ca[k]) / n_win  # window k: points k .. k + n_win - 1
+        nv = (cv[k + n_win] - cv[k]) / n_win
+        if c > 0 and nv > 0:
+            z2[k] = c * c / (nv * rho)
+    return z2
 
 
 def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega, others=()):
@@ -1584,16 +1608,11 @@ def _along_scan(st: _Star, img, var_bg, psf, camera, blur, omega, others=()):
             o.x + o.dx, o.y + o.dy, psf_sigma_px=psf, rows=np.arange(y0, y1 + 1),
             cols=np.arange(x0, x1 + 1), weights=o.weights)[0]
     gt, gd, u0, inv = _profile_table(psf)
-    a, v = _scan_sums(x - x0, y - y0, np.ascontiguousarray(data),
-                      np.ascontiguousarray(var_bg[y0:y1 + 1, x0:x1 + 1], np.float64), reach,
-                      gt, gd, u0, inv)
-    ca, cv = np.concatenate([[0.0], np.cumsum(a)]), np.concatenate([[0.0], np.cumsum(v)])
-    c = (ca[n_win:] - ca[:-n_win]) / n_win  # window k: samples k .. k + n_win - 1
-    nv = (cv[n_win:] - cv[:-n_win]) / n_win
     s_px = math.sqrt(2.0 * psf * psf + 1.0 / 6.0)
     rho = 1.0 / (max(st.length, step_px) * math.sqrt(2.0 * math.pi) * s_px)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z2 = np.where((c > 0) & (nv > 0), c * c / (nv * rho), 0.0)
+    z2 = _scan_sums(x - x0, y - y0, np.ascontiguousarray(data),
+                    np.ascontiguousarray(var_bg[y0:y1 + 1, x0:x1 + 1], np.float64), reach,
+                    gt, gd, u0, inv, n_win, rho)
     kb = int(np.argmax(z2))
     gain = float(z2[kb] - z2[k_max])
     # the profile likelihood's second moment about its best, px^2 (module notes,

@@ -1011,9 +1011,20 @@ def _peaks(z, fields, tiles, pack, bkg: Background, u: float, psf_sigma: float, 
     half = np.ceil(length[k] / 2.0 + 3.0 * psf_sigma).astype(int)
     rows.update(x_min=np.maximum(cx[k] - half, 0), x_max=np.minimum(cx[k] + half, w - 1),
                 y_min=np.maximum(cy[k] - half, 0), y_max=np.minimum(cy[k] + half, h - 1))
-    det = pd.DataFrame(rows)
-    det["x"], det["y"] = det["x_px"], det["y_px"]
+    rows["x"], rows["y"] = rows["x_px"], rows["y_px"]
     cols = ["x_px", "y_px", "flux"] + [c for c in DETECTION_COLUMNS if c != "flux"] + [
         "x_mid_px", "y_mid_px", "trail_length_px", "x_light_px", "y_light_px", "trail_dx",
         "trail_dy"]
-    return det[cols].sort_values("flux", ascending=False, ignore_index=True)
+    order = _descending(rows["flux"])
+    return pd.DataFrame({c: np.asarray(rows[c])[order] for c in cols})
+
+
+def _descending(v):
+    """The order of ``DataFrame.sort_values(ascending=False)`` on the values ``v`` (pandas'
+    ``nargsort``: the non-NaN values reversed, argsorted (quicksort), the order reversed
+    back; the NaNs last in their order), without building the table twice."""
+    v = np.asarray(v, float)
+    nan = np.isnan(v)
+    idx = np.arange(v.size)
+    vals, at = v[~nan][::-1], idx[~nan][::-1]
+    return np.concatenate([at[vals.argsort(kind="quicksort")][::-1], idx[nan]])
