@@ -548,3 +548,20 @@ def test_whitening_pass_matches_its_numpy_expressions():
                           else var, var is not None, got, py, px)
             assert np.array_equal(got, want)
             assert np.array_equal(wvar, 1.0 / want_var)
+
+
+def test_detection_table_order_is_sort_values_descending():
+    """The detector's table order (``_descending``) is pandas' ``sort_values(ascending=False)``
+    on the flux, ties and NaNs included (small integer values: many ties)."""
+    import pandas as pd
+
+    from starbench.processing.detection._trail_detect import _descending
+
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        n = int(rng.integers(0, 30))
+        v = rng.integers(0, 5, n).astype(float)
+        v[rng.random(n) < 0.2] = np.nan
+        want = pd.DataFrame({"f": v, "i": np.arange(n)}).sort_values(
+            "f", ascending=False, ignore_index=True)["i"].to_numpy()
+        assert np.array_equal(_descending(v), want)
