@@ -1407,6 +1407,61 @@ def _fit_group(group: _Group, stars, blur, psf_sigma_px, gain):
     return q, bool(done), a
 
 
+def _fit_lone(st: _Star, img, var_bg, psf_sigma_px, gain, margin_px):
+    """:func:`_fit_group` of one star of a global shutter on its box (:func:`_box`) in one
+    compiled call (:func:`_lone_kernel`): returns (params, converged, J^T J, the box's
+    least pixel variance)."""
+    y0, y1, x0, x1 = _box(st, psf_sigma_px, img.shape, margin_px)
+    gt, dt, u0, inv = _profile_table(psf_sigma_px)
+    gn, prnu = gain
+    return _lone_kernel(float(st.x), float(st.y), float(st.flux),
+                        np.ascontiguousarray(st.dx, np.float64),
+                        np.ascontiguousarray(st.dy, np.float64),
+                        np.ascontiguousarray(st.weights, np.float64), img, var_bg, y0, y1,
+                        x0, x1, WINDOW_SIGMAS * float(psf_sigma_px) + 1.0, gt, dt, u0, inv,
+                        float(gn or 0.0), float(prnu), MAX_ITERATIONS, MAX_EVALUATIONS,
+                        POSITION_TOL_PX, CHI2_TOL, LM_LAMBDA_REFUSED)
+
+
+@numba.njit(cache=True, nogil=True)
+def _lone_kernel(x, y, flux, dxs, dys, wts, img, var_bg, y0, y1, x0, x1, reach, tab_g, tab_d,
+                 tab_u0, tab_inv, gain, prnu, max_iterations, max_evaluations,
+                 position_tol_px, chi2_tol, lambda_refused):  # pragma: no cover
+    """:func:`_fit_lone`: the box's data and variances (float64), its median as the start's
+    background (:class:`_Group`), the start's model and pixel sigmas (:func:`_fit_group`)
+    and :func:`_lm_fit`, numpy's operations in numpy's order."""
+    h, w = y1 - y0 + 1, x1 - x0 + 1
+    data = np.empty((h, w))
+    var = np.empty((h, w))
+    for r in range(h):
+        for c in range(w):
+            data[r, c] = img[y0 + r, x0 + c]
+            var[r, c] = var_bg[y0 + r, x0 + c]
+    q = np.empty(4)
+    q[0], q[1], q[2] = x, y, flux
+    q[3] = np.median(data)
+    off = np.array([0, dxs.size], np.int64)
+    gates = np.zeros((1, 1))
+    models = _group_models(q, dxs, dys, wts, off, gates, False, y0, x0, h, w, reach, tab_g,
+                           tab_d, tab_u0, tab_inv, 1)
+    var_min = var.min()
+    isd = np.empty((h, w))
+    for r in range(h):
+        for c in range(w):
+            v = var[r, c]
+            if gain > 0 or prnu > 0:
+                sig = max(q[2] * models[0, 0, r, c], 0.0)
+                if gain > 0:
+                    v += sig / gain
+                if prnu > 0:
+                    v += (prnu * sig) * (prnu * sig)
+            isd[r, c] = 1.0 / math.sqrt(max(v, 1e-12))
+    q, done, a = _lm_fit(q, dxs, dys, wts, off, gates, False, y0, x0, h, w, reach, tab_g,
+                         tab_d, tab_u0, tab_inv, models, data, isd, max_iterations,
+                         max_evaluations, position_tol_px, chi2_tol, lambda_refused)
+    return q, done, a, var_min
+
+
 @numba.njit(cache=True, nogil=True)
 def _lm_fit(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g, tab_d,
             tab_u0, tab_inv, models, data, isd, max_iterations, max_evaluations,
@@ -1646,8 +1701,13 @@ def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, in
         start = np.array([[stars[i].x, stars[i].y, stars[i].flux] for i in members])
         margin = max(INIT_MARGIN_PX, INIT_MARGIN_LENGTH * max(stars[i].length
                                                               for i in members))
-        grp = _Group(members, stars, img, var_bg, psf, margin if it == 0 else 0.0, blur)
-        p, done, a = _fit_group(grp, stars, blur, psf, gain)
+        if len(members) == 1 and blur.line_time_s <= 0:  # the usual group: compiled
+            p, done, a, var_min = _fit_lone(stars[members[0]], img, var_bg, psf, gain,
+                                            margin if it == 0 else 0.0)
+        else:
+            grp = _Group(members, stars, img, var_bg, psf, margin if it == 0 else 0.0, blur)
+            p, done, a = _fit_group(grp, stars, blur, psf, gain)
+            var_min = float(np.min(grp.var_bg))
         try:
             var = np.diag(np.linalg.inv(a))
         except np.linalg.LinAlgError:
@@ -1681,7 +1741,7 @@ def _fit_members(members, stars, img, var_bg, psf, gain, blur, camera, omega, in
                                    nan=0.0, posinf=0.0))
         if (np.isfinite(snr).all() and np.all(moved < np.maximum(REPASS_PX, REPASS_SIGMAS * sd))
                 and _weights_kept(start[:, 2], now[:, 2], [stars[i].length for i in members],
-                                  psf, gain, float(np.min(grp.var_bg)))):
+                                  psf, gain, var_min)):
             break  # the weights and the track would not change: the next pass is this one
     return snr
 
