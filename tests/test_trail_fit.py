@@ -800,3 +800,79 @@ def test_compiled_median_is_numpys():
     for n in [*range(1, 40), 2856, 2857]:
         for a in (rng.normal(100.0, 5.0, n), np.round(rng.normal(100.0, 5.0, n), 1)):
             assert float(_median(a)) == float(np.median(a))
+
+
+def test_fit_groups_are_scipy_connected_components():
+    """The fit's groups (overlapping boxes, transitively) are scipy's connected components
+    of the overlap graph, in its label order, each ascending."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from starbench.processing.centroids._trail_fit import _groups
+
+    rng = np.random.default_rng(2)
+    assert _groups([]) == []
+    for _ in range(200):
+        n = int(rng.integers(1, 40))
+        y0, x0 = rng.integers(0, 200, n), rng.integers(0, 200, n)
+        b = np.column_stack([y0, y0 + rng.integers(0, 40, n), x0, x0 + rng.integers(0, 40, n)])
+        ov = ((b[:, None, 0] <= b[None, :, 1]) & (b[None, :, 0] <= b[:, None, 1])
+              & (b[:, None, 2] <= b[None, :, 3]) & (b[None, :, 2] <= b[:, None, 3]))
+        m, lab = connected_components(csr_matrix(ov), directed=False)
+        assert _groups(b) == [list(np.flatnonzero(lab == k)) for k in range(m)]
+
+
+#: the compiled PSF-width score against its numpy expressions (summation order, LAPACK's
+#: pseudo-inverse): |dz| in sigma, and relative in the width step
+WIDTH_KERNEL_ATOL = 1e-10
+
+
+def test_width_score_kernel_is_the_numpy_expressions():
+    """``_width_scores`` (compiled) against the numpy expressions it stands for, on a group
+    of two overlapping trails and on a lone one, with and without shot noise."""
+    import starbench.processing.centroids._trail_fit as tfm
+
+    cam = _camera()
+    w = np.array([12.0 / (F_PX * T_S), 0.0, 0.0])
+    blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+    psf = float(cam.psf_sigma_px)
+    rng = np.random.default_rng(4)
+    img, _ = _trail_image(cam, w, [(200.0, 210.0, 3e4), (204.0, 214.0, 1e4),
+                                   (400.0, 100.0, 2e4)], rng=rng)
+    var = np.full(img.shape, VAR0)
+
+    def reference(grp, stars, gain):
+        k, eps = len(grp.idx), tfm.PSF_WIDTH_STEP * psf
+        base = tfm._models(grp, stars, blur, psf)
+        hi = tfm._models(grp, stars, blur, psf + eps, with_d=False)
+        fl = np.array([stars[i].flux for i in grp.idx])
+        wt = 1.0 / tfm._sd(grp, base, fl, gain) ** 2
+        r = grp.data - (grp.background + sum(f * g for (g, _), f in zip(base, fl)))
+        cols = [np.ones_like(r)]
+        for (g, dg), f in zip(base, fl):
+            cols += [g, f * dg[0], f * dg[1]]
+        a = np.stack(cols, axis=1)
+        aw = a * wt[:, None]
+        inv = np.linalg.pinv(a.T @ aw)
+        z, ds = np.full(k, np.nan), np.full(k, np.nan)
+        for j in range(k):
+            h = fl[j] * (hi[j][0] - base[j][0]) / eps * psf
+            h = h - a @ (inv @ (aw.T @ h))
+            hwh = float(np.sum(h * h * wt))
+            z[j] = float(np.sum(h * r * wt)) / math.sqrt(hwh)
+            ds[j] = float(np.sum(h * r * wt)) / hwh
+        return z, ds
+
+    stars = []
+    for x, y, f in ((200.3, 209.8, 2.9e4), (203.8, 214.1, 1.1e4), (400.2, 100.1, 2.1e4)):
+        st = tfm._Star()
+        st.x, st.y, st.flux, st.ok = x, y, f, True
+        tfm._samples(cam, blur, st, w, psf)
+        stars.append(st)
+    for idx in ([0, 1], [2]):
+        for gain in ((None, 0.0), (2.0, 0.01)):
+            grp = tfm._Group(idx, stars, img, var, psf, 0.0, blur)
+            z, ds = tfm._width_scores(grp, stars, blur, psf, gain)
+            z0, ds0 = reference(grp, stars, gain)
+            np.testing.assert_allclose(z, z0, rtol=0, atol=WIDTH_KERNEL_ATOL)
+            np.testing.assert_allclose(ds, ds0, rtol=WIDTH_KERNEL_ATOL, atol=0)

@@ -1092,17 +1092,43 @@ def _union_box(boxes):
 
 
 def _groups(boxes) -> list[list[int]]:
-    """Indices of trails whose boxes overlap, transitively (connected components)."""
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
+    """Indices of trails whose boxes overlap, transitively (connected components), each
+    ascending, the components in the order of their first index (scipy's
+    ``connected_components`` labels, which the tests check)."""
+    b = np.asarray(boxes, np.int64).reshape(-1, 4)
+    lab = _box_components(b)
+    out: dict[int, list[int]] = {}
+    for i, k in enumerate(lab.tolist()):
+        out.setdefault(k, []).append(i)
+    return list(out.values())
 
-    b = np.asarray(boxes)
-    if len(b) == 0:
-        return []
-    ov = ((b[:, None, 0] <= b[None, :, 1]) & (b[None, :, 0] <= b[:, None, 1])
-          & (b[:, None, 2] <= b[None, :, 3]) & (b[None, :, 2] <= b[:, None, 3]))
-    n, lab = connected_components(csr_matrix(ov), directed=False)
-    return [list(np.flatnonzero(lab == k)) for k in range(n)]
+
+@numba.njit(cache=True, nogil=True)
+def _box_components(b):  # pragma: no cover
+    """Component label of each inclusive box (y0, y1, x0, x1) under overlap, transitively:
+    labels 0, 1, ... in the order of each component's first box (a flood fill)."""
+    n = b.shape[0]
+    lab = np.full(n, -1, np.int64)
+    stack = np.empty(n, np.int64)
+    k = 0
+    for s0 in range(n):
+        if lab[s0] >= 0:
+            continue
+        lab[s0] = k
+        top = 0
+        stack[0] = s0
+        top = 1
+        while top > 0:
+            top -= 1
+            i = stack[top]
+            for j in range(n):
+                if lab[j] < 0 and (b[i, 0] <= b[j, 1] and b[j, 0] <= b[i, 1]
+                                   and b[i, 2] <= b[j, 3] and b[j, 2] <= b[i, 3]):
+                    lab[j] = k
+                    stack[top] = j
+                    top += 1
+        k += 1
+    return lab
 
 
 class _Group:
@@ -1948,6 +1974,9 @@ def _censor_spikes(members, stars, img, var_bg, psf, gain, blur, background):
     pixel's); returns how many, and the group's pixels (:class:`_Group`, as they were
     before any was censored)."""
     grp = _Group(members, stars, img, var_bg, psf, 0.0, blur)
+    if len(members) == 1 and blur.line_time_s <= 0 and not _spike_candidates(
+            grp, stars[members[0]], psf, gain, background):
+        return 0, grp  # the usual case, compiled: nothing above SPIKE_SIGMA
     models = _models(grp, stars, blur, psf, with_d=False)
     fl = [stars[i].flux for i in members]
     mu = background + sum(f * g for (g, _), f in zip(models, fl, strict=True))
@@ -1970,6 +1999,44 @@ def _censor_spikes(members, stars, img, var_bg, psf, gain, blur, background):
 
 
 
+def _spike_candidates(grp: _Group, st: _Star, psf_sigma_px, gain, background) -> int:
+    """How many pixels of a lone star's box (global shutter) lie above :data:`SPIKE_SIGMA`
+    of its fitted model: :func:`_censor_spikes`' ``z`` by :func:`_spike_kernel`."""
+    gt, dt, u0, inv = _profile_table(psf_sigma_px)
+    gn, prnu = gain
+    return int(_spike_kernel(st.x + st.dx, st.y + st.dy,
+                             np.ascontiguousarray(st.weights, np.float64), grp.data_box,
+                             grp.var_box, int(grp.rows[0]), int(grp.cols[0]),
+                             WINDOW_SIGMAS * float(psf_sigma_px) + 1.0, gt, dt, u0, inv,
+                             float(st.flux), float(background), float(gn or 0.0),
+                             float(prnu), SPIKE_SIGMA))
+
+
+@numba.njit(cache=True, nogil=True)
+def _spike_kernel(xs, ys, wts, data, var_bg, row0, col0, reach, tab_g, tab_d, tab_u0,
+                  tab_inv, flux, background, gain, prnu, spike_sigma):  # pragma: no cover
+    """The count of :func:`_censor_spikes`' ``z > spike_sigma`` for one star on its box:
+    its :func:`_shift_kernel` model, ``mu = B + F g``, the pixel sigmas of :func:`_sd`
+    (``gain`` 0: no shot noise), numpy's operations in numpy's order."""
+    h, w = data.shape
+    g, _, _ = _shift_kernel(xs, ys, wts, np.zeros((1, 1)), False, row0, col0, h, w, reach,
+                            tab_g, tab_d, tab_u0, tab_inv, False)
+    n = 0
+    for r in range(h):
+        for c in range(w):
+            fg = flux * g[r, c]
+            v = var_bg[r, c]
+            if gain > 0 or prnu > 0:
+                sig = max(fg, 0.0)
+                if gain > 0:
+                    v += sig / gain
+                if prnu > 0:
+                    v += (prnu * sig) * (prnu * sig)
+            if (data[r, c] - (background + fg)) / math.sqrt(max(v, 1e-12)) > spike_sigma:
+                n += 1
+    return n
+
+
 def _width_scores(grp: _Group, stars, blur, psf_sigma_px, gain):
     """Per member of a fitted group: the score (Rao) test of the optical PSF's width, and
     the one Gauss-Newton step of the width it asks for (module notes, "PSF width test").
@@ -1988,34 +2055,88 @@ def _width_scores(grp: _Group, stars, blur, psf_sigma_px, gain):
     dsigma : ndarray (k,)
         ``h^T W r / h^T W h``: the width change it asks for, in PSF sigmas.
     """
-    k = len(grp.idx)
     eps = PSF_WIDTH_STEP * psf_sigma_px
-    base = _models(grp, stars, blur, psf_sigma_px)
-    hi = _models(grp, stars, blur, psf_sigma_px + eps, with_d=False)
-    fl = np.array([stars[i].flux for i in grp.idx])
-    sd = _sd(grp, base, fl, gain)
-    wt = 1.0 / (sd * sd)
-    model = grp.background + sum(f * g for (g, _), f in zip(base, fl, strict=True))
-    r = grp.data - model
-    cols = [np.ones_like(r)]
-    for (g, dg), f in zip(base, fl, strict=True):
-        cols += [g, f * dg[0], f * dg[1]]
-    a = np.stack(cols, axis=1)
-    aw = a * wt[:, None]
-    try:
-        ata_inv = np.linalg.pinv(a.T @ aw)
-    except np.linalg.LinAlgError:
-        return np.full(k, np.nan), np.full(k, np.nan)
+    sts = [stars[i] for i in grp.idx]
+    off = np.concatenate([[0], np.cumsum([st.dx.size for st in sts])]).astype(np.int64)
+    gated = grp.gates[0] is not None
+    gn, prnu = gain
+    z, ds = _width_kernel(
+        np.concatenate([st.x + st.dx for st in sts]), np.concatenate([st.y + st.dy for st in sts]),
+        np.concatenate([st.weights for st in sts]).astype(np.float64), off,
+        np.ascontiguousarray(np.concatenate(grp.gates, axis=1), np.float64) if gated
+        else _NO_GATE, gated, int(grp.rows[0]), int(grp.cols[0]), grp.rows.size,
+        grp.cols.size, WINDOW_SIGMAS * float(psf_sigma_px) + 1.0,
+        WINDOW_SIGMAS * float(psf_sigma_px + eps) + 1.0, *_profile_table(psf_sigma_px),
+        *_profile_table(psf_sigma_px + eps), np.flatnonzero(grp.mask),
+        np.ascontiguousarray(grp.data, np.float64), np.ascontiguousarray(grp.var_bg, np.float64),
+        np.array([st.flux for st in sts], np.float64), float(grp.background),
+        float(gn or 0.0), float(prnu), float(eps), float(psf_sigma_px))
+    return z, ds
+
+
+@numba.njit(cache=True, nogil=True)
+def _width_kernel(xs, ys, wts, off, gates, gated, row0, col0, h, w, reach, reach_hi, tab_g,
+                  tab_d, tab_u0, tab_inv, hi_g, hi_d, hi_u0, hi_inv, pix, data, var_bg,
+                  fluxes, background, gain, prnu, eps, psf):  # pragma: no cover
+    """:func:`_width_scores` compiled: each star's :func:`_shift_kernel` model at the PSF's
+    sigma (with its shift derivatives) and at ``sigma + eps`` (tables ``hi_*``, reach
+    ``reach_hi``) on the group's pixels ``pix`` (flat box indices), the nuisances' design
+    matrix (1, then g_j, F_j dg_j/dx, F_j dg_j/dy per star) and its weighted
+    pseudo-inverse, each star's width direction made orthogonal to it and its score."""
+    k = off.size - 1
+    m = pix.size
+    p = 3 * k + 1
+    gs = np.empty((k, m))
+    hs = np.empty((k, m))
+    a = np.empty((m, p))
+    s = np.zeros(m)
+    for i in range(m):
+        a[i, 0] = 1.0
+    for j in range(k):
+        lo, hi = off[j], off[j + 1]
+        gate = np.ascontiguousarray(gates[:, lo:hi]) if gated else np.zeros((1, 1))
+        g, gdx, gdy = _shift_kernel(xs[lo:hi], ys[lo:hi], wts[lo:hi], gate, gated, row0, col0,
+                                    h, w, reach, tab_g, tab_d, tab_u0, tab_inv, True)
+        gh, _, _ = _shift_kernel(xs[lo:hi], ys[lo:hi], wts[lo:hi], gate, gated, row0, col0, h,
+                                 w, reach_hi, hi_g, hi_d, hi_u0, hi_inv, False)
+        g, gdx, gdy, gh = g.ravel(), gdx.ravel(), gdy.ravel(), gh.ravel()
+        f = fluxes[j]
+        for i in range(m):
+            q = pix[i]
+            gs[j, i] = g[q]
+            hs[j, i] = gh[q]
+            s[i] += f * g[q]
+            a[i, 1 + 3 * j] = g[q]
+            a[i, 2 + 3 * j] = f * gdx[q]
+            a[i, 3 + 3 * j] = f * gdy[q]
+    wt = np.empty(m)
+    r = np.empty(m)
+    for i in range(m):
+        v = var_bg[i]
+        if gain > 0 or prnu > 0:
+            si = max(s[i], 0.0)
+            if gain > 0:
+                v += si / gain
+            if prnu > 0:
+                v += (prnu * si) * (prnu * si)
+        sd = math.sqrt(max(v, 1e-12))
+        wt[i] = 1.0 / (sd * sd)
+        r[i] = data[i] - (background + s[i])
+    aw = a * wt.reshape(m, 1)
     z = np.full(k, np.nan)
     ds = np.full(k, np.nan)
+    try:
+        ata_inv = np.linalg.pinv(np.dot(a.T, aw))
+    except Exception:  # no SVD
+        return z, ds
     for j in range(k):
-        h = fl[j] * (hi[j][0] - base[j][0]) / eps * psf_sigma_px  # per PSF sigma
-        h = h - a @ (ata_inv @ (aw.T @ h))
-        hwh = float(np.sum(h * h * wt))
+        hv = fluxes[j] * (hs[j] - gs[j]) / eps * psf  # per PSF sigma
+        hv = hv - np.dot(a, np.dot(ata_inv, np.dot(aw.T, hv)))
+        hwh = np.sum(hv * hv * wt)
         if hwh > 0 and math.isfinite(hwh):
-            s = float(np.sum(h * r * wt))
-            z[j] = s / math.sqrt(hwh)
-            ds[j] = s / hwh
+            sc = np.sum(hv * r * wt)
+            z[j] = sc / math.sqrt(hwh)
+            ds[j] = sc / hwh
     return z, ds
 
 
