@@ -2140,12 +2140,20 @@ def _width_kernel(xs, ys, wts, off, gates, gated, row0, col0, h, w, reach, reach
     return z, ds
 
 
+#: the finite-difference offsets (x, y) of :func:`_full_jacobian`'s tracks (px): the star,
+#: x +- h, y +- h, then (with the rate) six at the star for omega +- h_w e_a
+_FD_OFFSETS = {
+    False: (np.array([0.0, FD_STEP_PX, -FD_STEP_PX, 0.0, 0.0]),
+            np.array([0.0, 0.0, 0.0, FD_STEP_PX, -FD_STEP_PX])),
+    True: (np.array([0.0, FD_STEP_PX, -FD_STEP_PX, 0.0, 0.0] + [0.0] * 6),
+           np.array([0.0, 0.0, 0.0, FD_STEP_PX, -FD_STEP_PX] + [0.0] * 6))}
+
+
 def _full_jacobian(group: _Group, stars, blur, camera, omega, psf_sigma_px, gain, fluxes,
                    background, with_rate: bool):
     """Weighted residual (m,), Jacobian of the group's own parameters (m, 3k + 1) and of the
     rate (m, 3), with the exact track (its Jacobian by central differences); the models and
     the columns from :func:`_jacobian_columns`."""
-    k = len(group.idx)
     h, hw = FD_STEP_PX, FD_STEP_RAD_S
     p = 5 if with_rate else 2
     # the tracks at (x, y), (x +- h, y), (x, y +- h) and, with the rate, at omega +- hw e_a
@@ -2154,12 +2162,11 @@ def _full_jacobian(group: _Group, stars, blur, camera, omega, psf_sigma_px, gain
         for a in range(3):
             ws[5 + 2 * a, a] += hw
             ws[6 + 2 * a, a] -= hw
-    dx_fd = np.array([0.0, h, -h, 0.0, 0.0] + [0.0] * (6 if with_rate else 0))
-    dy_fd = np.array([0.0, 0.0, 0.0, h, -h] + [0.0] * (6 if with_rate else 0))
+    dx_fd, dy_fd = _FD_OFFSETS[with_rate]
     txs, tys, jacs, gates = [], [], [], []
     for i in group.idx:
         st = stars[i]
-        t = (np.asarray(st.times, float) - float(st.t_ref)).reshape(1, -1)
+        t = (st.times - st.t_ref).reshape(1, -1)
         tx, ty = _track_rows(camera, st.x + dx_fd, st.y + dy_fd, ws,
                              np.repeat(t, dx_fd.size, axis=0))
         jac = np.empty((st.times.size, 2, p))
@@ -2173,14 +2180,17 @@ def _full_jacobian(group: _Group, stars, blur, camera, omega, psf_sigma_px, gain
         tys.append(ty[0])
         jacs.append(jac)
         gates.append(_gate(blur, group.rows, st.times))
-    off = np.concatenate([[0], np.cumsum([x.size for x in txs])]).astype(np.int64)
+    off = np.zeros(len(txs) + 1, np.int64)
+    off[1:] = np.cumsum([x.size for x in txs])
     gated = gates[0] is not None
     gt, dt, u0, inv = _profile_table(psf_sigma_px)
     gn, prnu = gain
+    one = len(txs) == 1
     return _jacobian_columns(
-        np.concatenate(txs), np.concatenate(tys),
+        txs[0] if one else np.concatenate(txs), tys[0] if one else np.concatenate(tys),
+        np.ascontiguousarray(stars[group.idx[0]].weights, np.float64) if one else
         np.concatenate([stars[i].weights for i in group.idx]).astype(np.float64),
-        np.ascontiguousarray(np.concatenate(jacs), np.float64), off,
+        jacs[0] if one else np.concatenate(jacs), off,
         np.ascontiguousarray(np.concatenate(gates, axis=1), np.float64) if gated else _NO_GATE,
         gated, int(group.rows[0]), int(group.cols[0]), group.rows.size, group.cols.size,
         WINDOW_SIGMAS * float(psf_sigma_px) + 1.0, gt, dt, u0, inv,

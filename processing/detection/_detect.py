@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import warnings
 
+from functools import lru_cache
+
 import numba
 import numpy as np
 import pandas as pd
@@ -235,9 +237,18 @@ def _interp_matrix(centres: np.ndarray, n: int) -> np.ndarray:
 def _interp(values: np.ndarray, yc, xc, h, w) -> np.ndarray:
     """Separable bicubic spline interpolation of the mesh to every pixel: By @ V @ Bx^T
     (fixed-order sums: the same bits for any BLAS thread count)."""
-    by = _interp_matrix(yc, h).astype(np.float32)
-    bx = _interp_matrix(xc, w).astype(np.float32)
+    by = _interp_matrix32(tuple(np.asarray(yc, float).tolist()), int(h))
+    bx = _interp_matrix32(tuple(np.asarray(xc, float).tolist()), int(w))
     return fixed_order_matmul(fixed_order_matmul(by, values.astype(np.float32)), bx.T)
+
+
+@lru_cache(maxsize=8)
+def _interp_matrix32(centres: tuple, n: int) -> np.ndarray:
+    """:func:`_interp_matrix` as float32, kept for the next frame of the same mesh (read
+    only)."""
+    out = _interp_matrix(np.array(centres, float), n).astype(np.float32)
+    out.flags.writeable = False
+    return out
 
 
 #: the 8 neighbours (row, column offsets) of a peak, in the order their values are summed
