@@ -847,9 +847,9 @@ def test_width_score_kernel_is_the_numpy_expressions():
         hi = tfm._models(grp, stars, blur, psf + eps, with_d=False)
         fl = np.array([stars[i].flux for i in grp.idx])
         wt = 1.0 / tfm._sd(grp, base, fl, gain) ** 2
-        r = grp.data - (grp.background + sum(f * g for (g, _), f in zip(base, fl)))
+        r = grp.data - (grp.background + sum(f * g for (g, _), f in zip(base, fl, strict=True)))
         cols = [np.ones_like(r)]
-        for (g, dg), f in zip(base, fl):
+        for (g, dg), f in zip(base, fl, strict=True):
             cols += [g, f * dg[0], f * dg[1]]
         a = np.stack(cols, axis=1)
         aw = a * wt[:, None]

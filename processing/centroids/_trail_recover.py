@@ -449,7 +449,8 @@ def _refit_partners(upd, fitted, nj, ok, jd, base, light, camera, blur, *, backg
     var3 = model_variance(background, light + extra, gain_e_per_dn, prnu_frac, saturated)
     tf = fit_trails(base - extra, camera, blur, _fit_starts(jd.iloc[redo]),
                     background=background, omega_sigma_rad_s=0.0,
-                    gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, refine_rate=False, prune_snr=None, residual_snr=None, saturated=None,
+                    gain_e_per_dn=gain_e_per_dn, prnu_frac=prnu_frac, refine_rate=False,
+                    prune_snr=None, residual_snr=None, saturated=None,
                     width_test=False, width_scores=False, pixel_variance=var3)
     new = tf.detections.copy()
     new.index = rows

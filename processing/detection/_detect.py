@@ -29,7 +29,6 @@ an 8-bit or a full-range 16-bit copy of a 10-bit frame has its ~25 stuck hot pix
 from __future__ import annotations
 
 import warnings
-
 from functools import lru_cache
 
 import numba
