@@ -54,6 +54,11 @@ normal equations formed (:func:`_group_normal`, the whitened Jacobian through BL
 a step taken and not the converging one, a refused step retried at a damping that changes
 it (:data:`LM_LAMBDA_REFUSED`); the tracks (:func:`trail_track`) are one compiled loop for
 an undistorted camera and go through ``Camera.unproject`` / ``project`` with a distortion.
+A lone star's pass under a global shutter (the usual group) is one compiled call from its
+box to the fitted parameters (:func:`_fit_lone`); the covariance's exact-track Jacobian
+(:func:`_jacobian_columns`), a lone star's spike test (:func:`_spike_kernel`) and the PSF
+width score (:func:`_width_kernel`) are compiled as well, each the numpy expressions it
+replaced in their order (the width score's pseudo-inverse and sums to ~1e-14, tested).
 Where the time goes (a 20 deg/s frame about x, 19 trails of ~380 px): the model and normal
 equations of the ~270 LM evaluations; on a 10 deg/s roll frame (100 short trails, 93
 groups), the residual-trail search's FFTs and the per-group Python around the compiled
