@@ -1224,6 +1224,21 @@ def _sd(group, models, fluxes, noise):
 
 
 @numba.njit(cache=True, nogil=True)
+def _pixel_sd(var_bg, light, gain, prnu):  # pragma: no cover
+    """:func:`_sd` of one pixel, compiled: the background's variance ``var_bg`` plus, for
+    the stars' light there (clipped at 0), its shot noise ``light / gain`` (``gain`` > 0)
+    and ``(prnu light)^2``; the sigma, at least 1e-6."""
+    v = var_bg
+    if gain > 0 or prnu > 0:
+        s = max(light, 0.0)
+        if gain > 0:
+            v += s / gain
+        if prnu > 0:
+            v += (prnu * s) * (prnu * s)
+    return math.sqrt(max(v, 1e-12))
+
+
+@numba.njit(cache=True, nogil=True)
 def _group_models(q, dxs, dys, wts, off, gates, gated, row0, col0, h, w, reach, tab_g, tab_d,
                   tab_u0, tab_inv, mode):  # pragma: no cover
     """The unit-flux models of a group's k stars at the parameters ``q`` (x_j, y_j, F_j ...,
@@ -1479,14 +1494,7 @@ def _lone_kernel(x, y, flux, dxs, dys, wts, img, var_bg, y0, y1, x0, x1, reach, 
     isd = np.empty((h, w))
     for r in range(h):
         for c in range(w):
-            v = var[r, c]
-            if gain > 0 or prnu > 0:
-                sig = max(q[2] * models[0, 0, r, c], 0.0)
-                if gain > 0:
-                    v += sig / gain
-                if prnu > 0:
-                    v += (prnu * sig) * (prnu * sig)
-            isd[r, c] = 1.0 / math.sqrt(max(v, 1e-12))
+            isd[r, c] = 1.0 / _pixel_sd(var[r, c], q[2] * models[0, 0, r, c], gain, prnu)
     q, done, a = _lm_fit(q, dxs, dys, wts, off, gates, False, y0, x0, h, w, reach, tab_g,
                          tab_d, tab_u0, tab_inv, models, data, isd, max_iterations,
                          max_evaluations, position_tol_px, chi2_tol, lambda_refused)
@@ -2003,7 +2011,6 @@ def _censor_spikes(members, stars, img, var_bg, psf, gain, blur, background):
     return n, grp
 
 
-
 def _spike_candidates(grp: _Group, st: _Star, psf_sigma_px, gain, background) -> int:
     """How many pixels of a lone star's box (global shutter) lie above :data:`SPIKE_SIGMA`
     of its fitted model: :func:`_censor_spikes`' ``z`` by :func:`_spike_kernel`."""
@@ -2030,14 +2037,8 @@ def _spike_kernel(xs, ys, wts, data, var_bg, row0, col0, reach, tab_g, tab_d, ta
     for r in range(h):
         for c in range(w):
             fg = flux * g[r, c]
-            v = var_bg[r, c]
-            if gain > 0 or prnu > 0:
-                sig = max(fg, 0.0)
-                if gain > 0:
-                    v += sig / gain
-                if prnu > 0:
-                    v += (prnu * sig) * (prnu * sig)
-            if (data[r, c] - (background + fg)) / math.sqrt(max(v, 1e-12)) > spike_sigma:
+            if (data[r, c] - (background + fg)) / _pixel_sd(var_bg[r, c], fg, gain,
+                                                           prnu) > spike_sigma:
                 n += 1
     return n
 
@@ -2117,14 +2118,7 @@ def _width_kernel(xs, ys, wts, off, gates, gated, row0, col0, h, w, reach, reach
     wt = np.empty(m)
     r = np.empty(m)
     for i in range(m):
-        v = var_bg[i]
-        if gain > 0 or prnu > 0:
-            si = max(s[i], 0.0)
-            if gain > 0:
-                v += si / gain
-            if prnu > 0:
-                v += (prnu * si) * (prnu * si)
-        sd = math.sqrt(max(v, 1e-12))
+        sd = _pixel_sd(var_bg[i], s[i], gain, prnu)
         wt[i] = 1.0 / (sd * sd)
         r[i] = data[i] - (background + s[i])
     aw = a * wt.reshape(m, 1)
@@ -2240,14 +2234,7 @@ def _jacobian_columns(txs, tys, wts, jacs, off, gates, gated, row0, col0, h, w, 
                 jw[i, u] += f * dgf[2 + u, q]
     res = np.empty(m)
     for i in range(m):
-        v = var_bg[i]
-        if gain > 0 or prnu > 0:
-            si = max(s[i], 0.0)
-            if gain > 0:
-                v += si / gain
-            if prnu > 0:
-                v += (prnu * si) * (prnu * si)
-        sd = math.sqrt(max(v, 1e-12))
+        sd = _pixel_sd(var_bg[i], s[i], gain, prnu)
         res[i] = (data[i] - mu[i]) / sd
         jl[i, 3 * k] = 1.0 / sd
         for u in range(3 * k):
