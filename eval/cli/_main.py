@@ -17,6 +17,7 @@ import sys
 
 from starbench.eval._errors import UsageError
 from starbench.eval.cli._json import json_stdout
+from starbench.eval.cli._malloc import tune_malloc
 
 log = logging.getLogger("starbench")
 
@@ -186,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s",
                         handlers=[_StderrHandler()])
     log.setLevel(logging.DEBUG if args.verbose else logging.INFO)
+    tune_malloc()  # frame-sized arrays reused, not page-faulted afresh (_malloc's notes)
     with json_stdout(bool(getattr(args, "json", False))):
         try:
             return int(args.func(args) or 0)
