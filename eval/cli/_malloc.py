@@ -1,12 +1,12 @@
 """glibc's malloc thresholds for the ``starbench`` process.
 
-A frame's work allocates and frees some 40 arrays of frame size (a 1024^2 float64 array is
-8 MiB): the background maps, the detector's fields, the fit's variances, the recovery's
-models. glibc serves such a request with a fresh ``mmap`` and gives it back on ``free``
-(its threshold adapts only up to a point, and the top of the heap is trimmed back to the
-system), so each frame touches ~10,000 new pages, each a page fault that zero-fills 4 KiB:
-~40 MB and 20-25 ms of a 10 deg/s star1000 frame's ~140 ms on the project's machine
-(``bench trail``, measured with ``resource.getrusage``'s minor faults). With the mmap
+A frame's work allocates and frees many frame-sized arrays (4-8 MiB each at 1024^2): the
+background maps, the detector's fields, the fit's variances, the recovery's models. glibc
+serves such a request with a fresh ``mmap`` and gives it back on ``free`` (its threshold
+adapts only up to a point, and the top of the heap is trimmed back to the system), so in a
+loop of ``process``, identification and recovery each 10 deg/s star1000 frame touched
+~10,000 new pages (``resource.getrusage``'s minor faults), each a fault that zero-fills
+4 KiB: ~40 MB and 20-25 ms of its ~140 ms on the project's machine. With the mmap
 threshold at :data:`MMAP_THRESHOLD_BYTES` (glibc's ceiling for it) and the trim threshold at
 :data:`TRIM_THRESHOLD_BYTES`, freed frame arrays stay in the heap and the next frame reuses
 them: no faults after the first frame. The cost: up to :data:`TRIM_THRESHOLD_BYTES` of freed
