@@ -157,10 +157,12 @@ def test_solve_command_imports_no_scipy_pandas_or_numba(tmp_path, frame):
     heavy = {m.split(".")[0] for m in mods} & {"scipy", "pandas", "numba", "imageio",
                                                  "astropy"}
     assert not heavy
-    # the command line registered only the solve command's module
+    # the command line registered only the solve command's module (besides its own core:
+    # the parser, JSON output, argument types and malloc thresholds)
     assert not [m for m in mods if m.startswith("starbench.eval.cli._")
                 and m not in ("starbench.eval.cli._main", "starbench.eval.cli._json",
-                              "starbench.eval.cli._argtypes", "starbench.eval.cli._solve")]
+                              "starbench.eval.cli._argtypes", "starbench.eval.cli._malloc",
+                              "starbench.eval.cli._solve")]
 
 
 def test_stand_in_commands_carry_the_registered_help():
