@@ -876,3 +876,21 @@ def test_width_score_kernel_is_the_numpy_expressions():
             z0, ds0 = reference(grp, stars, gain)
             np.testing.assert_allclose(z, z0, rtol=0, atol=WIDTH_KERNEL_ATOL)
             np.testing.assert_allclose(ds, ds0, rtol=WIDTH_KERNEL_ATOL, atol=0)
+
+
+def test_fit_takes_big_endian_and_integer_frames():
+    """A FITS file's big-endian pixels and an integer frame fit as their native float values
+    do (the compiled passes read the frame as given)."""
+    cam = _camera()
+    w = np.array([10.0 / (F_PX * T_S), 0.0, 0.0])
+    blur = motion_blur_for(cam, Rate(tuple(w)), anchor="mid")
+    rng = np.random.default_rng(8)
+    img, _ = _trail_image(cam, w, [(150.0, 160.0, 2e4), (330.0, 300.0, 1e4)], rng=rng)
+    img = np.round(img)
+    det = _detections(np.array([[150.4, 159.7], [329.8, 300.3]]), [2e4, 1e4], 10.0)
+    bkg = _background(img.shape, VAR0)
+    want = fit_trails(img.astype(np.float64), cam, blur, det, background=bkg,
+                      gain_e_per_dn=1.0).detections
+    for frame in (img.astype(">f8"), img.astype(np.int32), img.astype(">i4")):
+        got = fit_trails(frame, cam, blur, det, background=bkg, gain_e_per_dn=1.0).detections
+        pd.testing.assert_frame_equal(got, want)

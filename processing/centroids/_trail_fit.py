@@ -2467,6 +2467,8 @@ def fit_trails(image, camera, blur, detections: pd.DataFrame, *, background,
     omega0 = np.asarray(blur.omega_rad_s, float)
     omega = omega0.copy()
     img = np.asarray(image)
+    if img.dtype not in (np.float32, np.float64):  # the compiled passes read it as it is
+        img = img.astype(np.float64)  # (a FITS file's big-endian or integer pixels)
     var_bg = (np.square(background.rms, dtype=np.float64) if pixel_variance is None
               else np.array(pixel_variance, np.float64))  # a copy: spikes write inf to it
     if saturated is not None and np.any(saturated):
