@@ -1387,19 +1387,12 @@ class _GroupTracks:
 
     def __init__(self, group: _Group, stars, psf_sigma_px):
         sts = [stars[i] for i in group.idx]
-        if len(sts) == 1:  # one star (the usual group): its own arrays
-            st = sts[0]
-            self.dxs = np.ascontiguousarray(st.dx, np.float64)
-            self.dys = np.ascontiguousarray(st.dy, np.float64)
-            self.wts = np.ascontiguousarray(st.weights, np.float64)
-            self.off = np.array([0, st.dx.size], np.int64)
-        else:
-            self.dxs = np.ascontiguousarray(np.concatenate([st.dx for st in sts]), np.float64)
-            self.dys = np.ascontiguousarray(np.concatenate([st.dy for st in sts]), np.float64)
-            self.wts = np.ascontiguousarray(np.concatenate([st.weights for st in sts]),
-                                            np.float64)
-            self.off = np.concatenate([[0], np.cumsum([st.dx.size for st in sts])]).astype(
-                np.int64)
+        self.dxs = np.ascontiguousarray(np.concatenate([st.dx for st in sts]), np.float64)
+        self.dys = np.ascontiguousarray(np.concatenate([st.dy for st in sts]), np.float64)
+        self.wts = np.ascontiguousarray(np.concatenate([st.weights for st in sts]),
+                                        np.float64)
+        self.off = np.concatenate([[0], np.cumsum([st.dx.size for st in sts])]).astype(
+            np.int64)
         self.gated = group.gates[0] is not None
         self.gates = (np.ascontiguousarray(np.concatenate(group.gates, axis=1), np.float64)
                       if self.gated else _NO_GATE)
@@ -1435,8 +1428,7 @@ def _fit_group(group: _Group, stars, blur, psf_sigma_px, gain):
     var = group.var_box.copy()
     gn, prnu = gain
     if gn or prnu:
-        sig = np.maximum(q[2] * models[0, 0] if k == 1 else
-                         np.tensordot(q[2:-1:3], models[:, 0], axes=1), 0.0)
+        sig = np.maximum(np.tensordot(q[2:-1:3], models[:, 0], axes=1), 0.0)
         if gn:
             var += sig / gn
         if prnu:
